@@ -1,0 +1,132 @@
+"""Command-line interface (thin layer over the library)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from . import __version__
+from .errors import IlcrunError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Iterative learning control experiments for underactuated compliant arms (Pinocchio dynamics, HDF5 results).",
+    pretty_exceptions_enable=False,
+)
+console = Console(stderr=False, highlight=False)
+err_console = Console(stderr=True, highlight=False)
+_state = {"debug": False}
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"ilcrun {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+    debug: bool = typer.Option(False, "--debug", help="Show full tracebacks instead of one-line errors."),
+) -> None:
+    """ilcrun: run, sweep and report ILC experiments."""
+    _state["debug"] = debug
+
+
+def _fail(exc: BaseException, code: int) -> None:
+    if _state["debug"]:
+        raise exc
+    err_console.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+def default_output(stem: str) -> Path:
+    return Path("results") / f"{stem}.h5"
+
+
+@app.command()
+def run(
+    config: Path = typer.Argument(..., help="Experiment YAML file (see configs/two_link.yaml and the README)."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Result file (default: output_path in the config, else results/<config stem>.h5)."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing result file (only once the new run has finished)."),
+    set_: list[str] = typer.Option([], "--set", help="Override a config field: --set controller.epsilon=0.5, list items by index "
+                                   "(--set controller.feedback.upsilon.0=5). Repeatable; validated like the file."),
+    quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar or table."),
+) -> None:
+    """Run the ILC iterations of one experiment and write every trial to an HDF5 file."""
+    from .config import load_config
+    from .experiment import Experiment
+    from .storage import ResultWriter
+
+    try:
+        loaded = load_config(config, set_)
+        exp = Experiment(loaded)
+        out = output or (Path(loaded.config.output_path) if loaded.config.output_path else default_output(loaded.stem))
+        writer = ResultWriter(out, force=force)
+    except IlcrunError as exc:
+        _fail(exc, 2)
+        return
+
+    cfg = loaded.config
+    total = cfg.iterations + (1 if cfg.evaluation else 0)
+    t0 = time.perf_counter()
+    progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("rms {task.fields[rms]}"),
+                        TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=quiet, transient=False)
+    try:
+        with writer, progress:
+            task = progress.add_task(f"{loaded.name}: rollouts", total=total, rms="-")
+            writer.write_header(exp)
+
+            def on_rollout(kind, j, ro):
+                if kind == "iteration":
+                    writer.write_iteration(j, ro)
+                else:
+                    writer.write_rollout("evaluation", ro)
+                progress.update(task, advance=1, rms=f"{ro.rms:.3g}" if not ro.diverged else "diverged")
+
+            result = exp.run(on_rollout)
+            path = writer.finish(result)
+    except KeyboardInterrupt:
+        where = writer.final_path or writer.tmp
+        err_console.print(f"interrupted: finished rollouts saved in {where} (status incomplete)")
+        raise typer.Exit(130)
+    except IlcrunError as exc:
+        where = writer.final_path or writer.tmp
+        _fail(type(exc)(f"{exc} [finished iterations saved in {where}, status incomplete]"), 1)
+        return
+    wall = time.perf_counter() - t0
+
+    if not quiet:
+        table = Table(title=f"{loaded.name}: {len(result.iterations)} iterations, {wall:.2f} s")
+        for col in ("iteration", "RMS y_d - y [rad]", "max |e|", "max |u| [N m]", "status"):
+            table.add_column(col, justify="right")
+        rows = [(str(j), ro) for j, ro in enumerate(result.iterations)]
+        if result.evaluation is not None:
+            rows.append(("eval", result.evaluation))
+        for label, ro in rows:
+            ok = np.isfinite(ro.q).all(axis=1)
+            emax = float(np.max(np.abs(ro.e[ok]))) if ok.any() else float("nan")
+            umax = float(np.max(np.abs(ro.u[ok]))) if ok.any() else float("nan")
+            status = f"diverged at {ro.diverged_at:.3f} s" if ro.diverged else "ok"
+            table.add_row(label, f"{ro.rms:.4g}", f"{emax:.4g}", f"{umax:.4g}", status)
+        console.print(table)
+    if result.status == "diverged":
+        console.print(f"[yellow]{result.message}[/]")
+    console.print(f"wrote {path} (status {result.status}, wall {wall:.2f} s)")
+
+
+def entrypoint() -> None:  # pragma: no cover - console script
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(app())

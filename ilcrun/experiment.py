@@ -1,0 +1,126 @@
+"""An ILC experiment: config -> (plant, controller model, output, law, reference) -> iterations.
+
+Iteration j = 0 .. J-1 applies ``u_j = w_j + u_fb`` (law (4), see :mod:`ilcrun.law`) from
+``x_j(0) = x0``; ``w_0 = u0``; after trial j the feedforward of the next trial is
+``w_{j+1} = u_j + Lff_j e_j``. The evaluation rollout, when configured, replays the
+feedforward of the last learning iteration (``w_{J-1}``) with the feedback active and
+with the disturbances marked ``apply: evaluation`` or ``every``; it is therefore the last
+learning trial seen again under disturbance.
+
+The controller's model is the plant's (no model mismatch); the simulation code already
+keeps them apart (``plant`` and ``ctrl``) so that a mismatched plant can be plugged in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .config import LoadedConfig
+from .errors import ConfigError, RelativeDegreeError
+from .law import MixedILCLaw
+from .model import ArmModel
+from .output import LinearOutput
+from .simulation import Disturbance, Rollout, check_decoupling, rollout
+from .trajectory import min_jerk
+
+
+def _broadcast(values: list[float], size: int, field_name: str) -> np.ndarray:
+    if len(values) == 1:
+        return np.full(size, float(values[0]))
+    if len(values) != size:
+        raise ConfigError(f"{field_name} = {values}: needs {size} values (or one for all)")
+    return np.asarray(values, dtype=float)
+
+
+@dataclass
+class ExperimentResult:
+    iterations: list[Rollout] = field(default_factory=list)
+    evaluation: Rollout | None = None
+    status: str = "complete"           # complete | diverged | incomplete
+    message: str = ""
+
+    @property
+    def rms(self) -> np.ndarray:
+        return np.array([r.rms for r in self.iterations])
+
+
+class Experiment:
+    """Everything needed to run the iterations, built once from a validated config."""
+
+    def __init__(self, loaded: LoadedConfig):
+        cfg = loaded.config
+        self.loaded = loaded
+        self.cfg = cfg
+        self.plant = ArmModel.from_config(cfg.robot, loaded.base_dir)
+        self.ctrl = self.plant  # controller model = plant (no model error)
+        n, m = self.plant.n, self.plant.m
+        self.output = LinearOutput.from_config(cfg.output, n, m)
+        self.r = self.output.relative_degree
+        self.law = MixedILCLaw.from_config(cfg.controller, m, self.r)
+        p = self.output.p
+        self.dt = cfg.dt
+        self.N = cfg.n_steps + 1
+        self.t = np.arange(self.N) * self.dt
+        y0 = _broadcast(cfg.reference.y0, p, "reference.y0")
+        yf = _broadcast(cfg.reference.yf, p, "reference.yf")
+        self.y_d = min_jerk(self.t, y0, yf, cfg.reference.tf, order=self.r)
+        self.u0 = _broadcast(cfg.u0, m, "u0")
+        self.q0 = _broadcast(cfg.q0, n, "q0")
+        self._dist = []
+        for i, d in enumerate(cfg.disturbances):
+            idx = []
+            for name in d.joints:
+                if name not in self.plant.joint_names:
+                    raise ConfigError(
+                        f"disturbances.{i}.joints: '{name}' is not a joint of the URDF (its joints: {self.plant.joint_names})")
+                idx.append(self.plant.joint_names.index(name))
+            delta = _broadcast(d.delta, len(idx), f"disturbances.{i}.delta")
+            self._dist.append((d, Disturbance(k=int(round(d.t / self.dt)), idx=np.array(idx), delta=delta)))
+
+    # ------------------------------------------------------------------
+    def disturbances_for(self, j: int | None) -> list[Disturbance]:
+        """Disturbances of learning iteration j, or of the evaluation rollout (j = None)."""
+        out = []
+        for d, dist in self._dist:
+            if d.apply == "every" or (j is None and d.apply == "evaluation") or (j is not None and d.apply == "iterations" and j in d.iterations):
+                out.append(dist)
+        return out
+
+    def simulate(self, w: np.ndarray, disturbances: list[Disturbance], where: str) -> Rollout:
+        dv = self.cfg.divergence
+        ro = rollout(self.plant, self.ctrl, self.output, self.law, self.y_d, w, self.q0, self.dt, disturbances,
+                     q_max=dv.q_max, dq_max=dv.dq_max)
+        check_decoupling(ro.D, ro.t, dv.d_min, dv.d_cond_max, where)
+        return ro
+
+    def initial_feedforward(self) -> np.ndarray:
+        return np.tile(self.u0, (self.N, 1))
+
+    def run(self, on_rollout: Callable[[str, int | None, Rollout], None] | None = None) -> ExperimentResult:
+        """Run the learning iterations and the evaluation; ``on_rollout(kind, j, rollout)`` after each."""
+        res = ExperimentResult()
+        w = self.initial_feedforward()
+        w_last = w
+        for j in range(self.cfg.iterations):
+            ro = self.simulate(w, self.disturbances_for(j), f"iteration {j}")
+            res.iterations.append(ro)
+            if on_rollout:
+                on_rollout("iteration", j, ro)
+            if ro.diverged:
+                res.status = "diverged"
+                res.message = f"diverged in iteration {j} at t = {ro.diverged_at:.3f} s ({ro.reason})"
+                return res
+            w_last = w
+            w = self.law.next_feedforward(ro.u, w, ro.e, ro.D)
+        if self.cfg.evaluation:
+            ro = self.simulate(w_last, self.disturbances_for(None), "evaluation rollout")
+            res.evaluation = ro
+            if on_rollout:
+                on_rollout("evaluation", None, ro)
+            if ro.diverged:
+                res.status = "diverged"
+                res.message = f"evaluation rollout diverged at t = {ro.diverged_at:.3f} s ({ro.reason})"
+        return res

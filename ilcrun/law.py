@@ -1,0 +1,170 @@
+"""The mixed feedforward / feedback ILC law, equations (4)-(6) of the paper.
+
+Notation (m inputs, relative degree r = 2, ``Ups_i`` m x m gain matrices)::
+
+    (5)  e_j(t)  = sum_{i=0}^{r} Ups_i (y_d^(i)(t) - y_j^(i)(t))                   composite error
+    (4)  u_{j+1} = u_j + Lff_j e_j + Lfb_{j+1} e_{j+1}
+    (6)  Lfb_{j+1} = Gamma_fb Ups_r D^-1(x_{j+1}) Ups_r^-1
+         Lff_j     = Gamma_ff eps D^-1(x_j) Ups_r^-1
+
+The feedforward and feedback composite errors use their own weights (Table I of the
+paper: feedback [20, 10, 1], feedforward [10, 1, 1]). ``Gamma_fb = Gamma_ff = 1`` is
+the paper's rule; the scales let a user depart from it (negative values allowed).
+
+Splitting (4) into its two parts, iteration j+1 applies at every t
+
+    u_{j+1}(t) = w_{j+1}(t) + u_fb(t),   w_{j+1} = u_j + Lff_j e_j         (feedforward, known before the trial)
+                                          u_fb    = Lfb_{j+1} e_{j+1}      (current-iteration feedback)
+
+where ``u_j`` is the *total* input applied in trial j and ``Lff_j``, ``e_j`` use the
+state and output derivatives recorded in trial j (``y_j''`` is the measured acceleration).
+
+Algebraic loop. ``e_{j+1}`` contains ``y^(r) = L_f^r h(x) + D(x) u``, which depends on
+the input being computed. With the controller's model, write
+``e_{j+1} = a(x, t) - Ups_r D(x) u`` with
+
+    a(x, t) = sum_{i<r} Ups_i (y_d^(i) - L_f^i h(x)) + Ups_r (y_d^(r) - L_f^r h(x)),
+
+so that ``u = w + Lfb (a - Ups_r D u)`` is linear in u and has the unique solution
+
+    u = (I + Lfb Ups_r D)^-1 (w + Lfb a).
+
+For the gain (6), ``Lfb Ups_r D = Gamma_fb Ups_r D^-1 Ups_r^-1 Ups_r D = Gamma_fb Ups_r`` is
+constant, so ``u = (I + Gamma_fb Ups_r)^-1 (w + Gamma_fb Ups_r D^-1 Ups_r^-1 a)``; this
+needs ``I + Gamma_fb Ups_r`` invertible (Gamma_fb = -1 with Ups_r = I is not allowed).
+This is the ``model`` loop resolution (exact when the controller's model is the plant).
+The alternative ``previous_step`` uses the output's r-th derivative measured at the
+previous integration step instead (no model in the loop, one step of delay).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import ConfigError
+
+
+def gain_matrices(upsilon: list, m: int, r: int, field: str) -> np.ndarray:
+    """Parse [Ups_0 .. Ups_r] (each scalar, m diagonal entries, or m x m) into an (r+1, m, m) array."""
+    if len(upsilon) != r + 1:
+        raise ConfigError(f"{field} = {upsilon}: needs r + 1 = {r + 1} gains [Ups_0, ..., Ups_{r}]")
+    out = np.empty((r + 1, m, m))
+    for i, g in enumerate(upsilon):
+        try:
+            a = np.asarray(g, dtype=float)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{field}.{i} = {g!r}: must be a number, a list of {m} numbers or an {m} x {m} matrix") from None
+        if a.ndim == 0:
+            out[i] = a * np.eye(m)
+        elif a.shape == (m,):
+            out[i] = np.diag(a)
+        elif a.shape == (m, m):
+            out[i] = a
+        else:
+            raise ConfigError(f"{field}.{i} = {g!r}: shape {list(a.shape)} is not scalar, ({m},) or ({m}, {m})")
+        if not np.all(np.isfinite(out[i])):
+            raise ConfigError(f"{field}.{i} = {g!r}: must be finite")
+    if abs(np.linalg.det(out[r])) < 1e-12:
+        raise ConfigError(f"{field}.{r} = {upsilon[r]!r}: Ups_r must be invertible (the gains (6) use Ups_r^-1)")
+    return out
+
+
+@dataclass
+class MixedILCLaw:
+    """Equations (4)-(6). All matrices are m x m; ``ups_*`` have shape (r+1, m, m)."""
+
+    ups_fb: np.ndarray
+    ups_ff: np.ndarray
+    epsilon: float
+    scale_fb: float = 1.0
+    scale_ff: float = 1.0
+    feedback: bool = True
+    feedforward: bool = True
+    loop: str = "model"
+
+    def __post_init__(self):
+        self.m = self.ups_fb.shape[1]
+        self.r = self.ups_fb.shape[0] - 1
+        I = np.eye(self.m)
+        Ur = self.ups_fb[self.r]
+        self.Ur_fb_inv = np.linalg.inv(Ur)
+        self.Ur_ff_inv = np.linalg.inv(self.ups_ff[self.r])
+        if self.feedback:
+            Mloop = I + self.scale_fb * Ur
+            if abs(np.linalg.det(Mloop)) < 1e-12:
+                raise ConfigError(
+                    f"controller.feedback.scale = {self.scale_fb:g}: I + scale * Ups_r is singular, "
+                    "the algebraic loop of the feedback term has no unique solution"
+                )
+            self.loop_inv = np.linalg.inv(Mloop)
+        else:
+            self.loop_inv = I
+
+    @classmethod
+    def from_config(cls, ctrl_cfg, m: int, r: int) -> "MixedILCLaw":
+        fb, ff = ctrl_cfg.feedback, ctrl_cfg.feedforward
+        return cls(
+            ups_fb=gain_matrices(fb.upsilon, m, r, "controller.feedback.upsilon"),
+            ups_ff=gain_matrices(ff.upsilon, m, r, "controller.feedforward.upsilon"),
+            epsilon=ctrl_cfg.epsilon, scale_fb=fb.scale, scale_ff=ff.scale,
+            feedback=fb.enabled, feedforward=ff.enabled, loop=fb.loop,
+        )
+
+    # ------------------------------------------------------------------ gains (6)
+    def L_fb(self, D: np.ndarray) -> np.ndarray:
+        """Lfb = Gamma_fb Ups_r D^-1 Ups_r^-1 (zero when feedback is off)."""
+        if not self.feedback:
+            return np.zeros((self.m, self.m))
+        Ur = self.ups_fb[self.r]
+        return self.scale_fb * Ur @ np.linalg.solve(D, self.Ur_fb_inv)
+
+    def L_ff(self, D: np.ndarray) -> np.ndarray:
+        """Lff = Gamma_ff eps D^-1 Ups_r^-1 (time-major stacks of D broadcast)."""
+        return self.scale_ff * self.epsilon * np.linalg.solve(D, np.broadcast_to(self.Ur_ff_inv, D.shape))
+
+    # ------------------------------------------------------------------ errors (5)
+    @staticmethod
+    def composite_error(ups: np.ndarray, yd: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """sum_i Ups_i (y_d^(i) - y^(i)); yd, y of shape (..., p, r+1) -> (..., p)."""
+        return np.einsum("iab,...bi->...a", ups, yd - y)
+
+    # ------------------------------------------------------------------ feedback (4), resolved
+    def feedback_input(self, w: np.ndarray, D: np.ndarray, lie: np.ndarray, yd: np.ndarray,
+                       y_r_prev: np.ndarray | None = None) -> np.ndarray:
+        """Total input u at one instant: ``u = (I + Lfb Ups_r D)^-1 (w + Lfb a)`` (see module docstring).
+
+        ``lie`` is [L_f^0 h, .., L_f^r h] (p x (r+1)) from the controller's model, ``yd`` the
+        reference derivatives (p x (r+1)). With ``loop='previous_step'``, ``y_r_prev`` is the
+        measured y^(r) of the previous step and the loop is broken by using it instead.
+        """
+        if not self.feedback:
+            return w
+        if self.loop == "previous_step":
+            y = lie.copy()
+            y[:, self.r] = y_r_prev
+            e = self.composite_error(self.ups_fb, yd, y)
+            return w + self.L_fb(D) @ e
+        a = self.composite_error(self.ups_fb, yd, lie)
+        return self.loop_inv @ (w + self.L_fb(D) @ a)
+
+    # ------------------------------------------------------------------ learning (4)
+    def next_feedforward(self, u: np.ndarray, w: np.ndarray, e_ff: np.ndarray, D: np.ndarray) -> np.ndarray:
+        """w_{j+1}(t) = u_j(t) + Lff_j(t) e_j(t) for all samples (time-major arrays).
+
+        With feedforward learning off the feedforward is kept: ``w_{j+1} = w_j``.
+        """
+        if not self.feedforward:
+            return w.copy()
+        L = self.L_ff(D)
+        return u + np.einsum("kab,kb->ka", L, e_ff)
+
+    def describe(self) -> dict:
+        return {
+            "gain_rule": "paper",
+            "equation": "u_{j+1} = u_j + Gamma_ff*eps*D^-1(x_j) Ups_r^-1 e_j + Gamma_fb*Ups_r D^-1(x_{j+1}) Ups_r^-1 e_{j+1}",
+            "epsilon": self.epsilon, "scale_fb": self.scale_fb, "scale_ff": self.scale_ff,
+            "feedback": self.feedback, "feedforward": self.feedforward, "loop": self.loop,
+            "ups_fb": self.ups_fb.tolist(), "ups_ff": self.ups_ff.tolist(),
+        }

@@ -1,0 +1,198 @@
+"""The compliant arm: Pinocchio rigid-body dynamics plus diagonal springs and dampers.
+
+Equation (1) of the paper::
+
+    M(q) q'' + C(q, q') q' + G(q) + H q' + K (q - q_rest) = S u
+
+* ``M(q)`` from CRBA (:func:`pinocchio.crba`), symmetrised;
+* ``C(q, q') q' + G(q)`` from RNEA with zero acceleration (:func:`pinocchio.rnea`);
+* ``K``, ``H`` diagonal, added by this module (Pinocchio ignores URDF ``<dynamics>``);
+* ``S`` (n x m) selects the actuated joints: column k has a one in the row of the
+  k-th actuated joint, passive joints are zero rows.
+
+The integrator uses ABA (:func:`pinocchio.aba`), ``q'' = M^-1 (tau - C q' - G)`` with
+``tau = S u - K (q - q_rest) - H q'``, which is the same as CRBA/RNEA (tested to 1e-10).
+Since q'' is affine in u, one ABA call at u = 0 gives the drift acceleration
+``a0(x) = -M^-1 (C q' + G + H q' + K (q - q_rest))`` and ``M^-1`` (from the same
+the ABA recursion, :func:`pinocchio.computeMinverse` with q;
+the ``computeMinverse(model, data)`` variant after ``aba`` returns a wrong M^-1 here) gives ``B(q) = M^-1 S``, so that
+``q'' = a0(x) + B(q) u`` for any u.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import ModelError
+
+ERD_PREFIX = "example-robot-data:"
+REPO_ROBOTS = Path(__file__).resolve().parent.parent / "robots"
+
+
+def example_robot_data_dir() -> Path:
+    """The ``robots/`` folder installed by the example-robot-data distribution (found from its file list)."""
+    try:
+        dist = importlib.metadata.distribution("example-robot-data")
+    except importlib.metadata.PackageNotFoundError:
+        raise ModelError("example-robot-data is not installed (pip install example-robot-data)") from None
+    for f in dist.files or []:
+        parts = Path(str(f)).parts
+        if "example-robot-data" in parts and "robots" in parts:
+            i = parts.index("robots")
+            return Path(dist.locate_file(Path(*parts[: i + 1])))
+    raise ModelError("example-robot-data is installed but ships no robots/ folder")
+
+
+def resolve_urdf(spec: str, base_dir: Path) -> Path:
+    """Find a URDF: ``example-robot-data:<rel>``, absolute, relative to the config, or in robots/."""
+    if spec.startswith(ERD_PREFIX):
+        rel = spec[len(ERD_PREFIX):].lstrip("/")
+        p = example_robot_data_dir() / rel
+        if not p.is_file():
+            raise ModelError(f"robot.urdf = '{spec}': no such file in example-robot-data ({p})")
+        return p
+    p = Path(spec)
+    candidates = [p] if p.is_absolute() else [base_dir / p, Path.cwd() / "robots" / p, REPO_ROBOTS / p]
+    for c in candidates:
+        if c.is_file():
+            return c.resolve()
+    tried = ", ".join(str(c) for c in candidates)
+    raise ModelError(f"robot.urdf = '{spec}': file not found (looked in: {tried})")
+
+
+def _per_joint(values: list[float], n: int, field: str) -> np.ndarray:
+    if len(values) == 1:
+        return np.full(n, float(values[0]))
+    if len(values) != n:
+        raise ModelError(f"robot.{field} has {len(values)} values; the arm has {n} joints (give {n} values or one for all)")
+    return np.asarray(values, dtype=float)
+
+
+@dataclass
+class ArmParameters:
+    """Everything that defines an :class:`ArmModel` besides the URDF text."""
+
+    actuated: list[str]
+    stiffness: np.ndarray
+    damping: np.ndarray
+    rest: np.ndarray
+    gravity: np.ndarray
+    armature: np.ndarray
+
+
+class ArmModel:
+    """A serial arm with active and passive elastic joints (equation (1))."""
+
+    def __init__(self, urdf_text: str, actuated: list[str], stiffness, damping, rest=(0.0,), gravity=(0, 0, -9.81),
+                 armature=(0.0,), source: str = "<urdf>"):
+        self.urdf_text = urdf_text
+        self.source = source
+        try:
+            model = pin.buildModelFromXML(urdf_text)
+        except Exception as exc:  # Pinocchio raises ValueError/RuntimeError with multi-line text
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
+            raise ModelError(f"robot.urdf = '{source}': does not parse as a URDF: {first}") from None
+        if model.njoints <= 1:
+            raise ModelError(f"robot.urdf = '{source}': the model has no movable joints")
+        for jid in range(1, model.njoints):
+            j = model.joints[jid]
+            if j.nq != 1 or j.nv != 1:
+                raise ModelError(
+                    f"robot.urdf = '{source}': joint '{model.names[jid]}' is {j.shortname()} with nq={j.nq}, nv={j.nv}; "
+                    "only 1-dof joints are supported (use 'revolute' with wide limits instead of 'continuous')"
+                )
+        self.model = model
+        self.data = model.createData()
+        self.n = model.nv
+        self.joint_names = list(model.names[1:])
+        missing = [a for a in actuated if a not in self.joint_names]
+        if missing:
+            raise ModelError(
+                f"robot.actuated = {actuated}: joint(s) {missing} not in the URDF (its joints: {self.joint_names})"
+            )
+        self.actuated = list(actuated)
+        self.m = len(actuated)
+        self.actuated_idx = np.array([model.joints[model.getJointId(a)].idx_v for a in actuated], dtype=int)
+        self.passive_idx = np.array([i for i in range(self.n) if i not in set(self.actuated_idx)], dtype=int)
+        self.S = np.zeros((self.n, self.m))
+        self.S[self.actuated_idx, np.arange(self.m)] = 1.0
+        self.K = _per_joint(list(stiffness), self.n, "stiffness")
+        self.H = _per_joint(list(damping), self.n, "damping")
+        self.q_rest = _per_joint(list(rest), self.n, "rest")
+        arm = _per_joint(list(armature), self.n, "armature")
+        g = np.asarray(gravity, dtype=float)
+        if g.shape != (3,):
+            raise ModelError(f"robot.gravity = {list(gravity)}: must have 3 components")
+        self.gravity = g
+        model.gravity.linear = g
+        model.armature = arm
+        self.armature = arm
+        self._zero = np.zeros(self.n)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_config(cls, robot_cfg, base_dir: Path) -> "ArmModel":
+        path = resolve_urdf(robot_cfg.urdf, base_dir)
+        try:
+            text = path.read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ModelError(f"robot.urdf = '{robot_cfg.urdf}': cannot read {path}: {exc.__class__.__name__}") from None
+        return cls(text, robot_cfg.actuated, robot_cfg.stiffness, robot_cfg.damping, robot_cfg.rest,
+                   robot_cfg.gravity, robot_cfg.armature, source=str(robot_cfg.urdf))
+
+    # ------------------------------------------------------------------ terms of (1)
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """M(q) from CRBA (Pinocchio fills the upper triangle; symmetrised here)."""
+        M = pin.crba(self.model, self.data, q)
+        return np.triu(M) + np.triu(M, 1).T
+
+    def bias(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """C(q, q') q' + G(q) from RNEA at zero acceleration."""
+        return pin.rnea(self.model, self.data, q, v, self._zero).copy()
+
+    def gravity_torque(self, q: np.ndarray) -> np.ndarray:
+        """G(q)."""
+        return pin.computeGeneralizedGravity(self.model, self.data, q).copy()
+
+    def passive_torque(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """-K (q - q_rest) - H q'."""
+        return -self.K * (q - self.q_rest) - self.H * v
+
+    def acceleration(self, q: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """q'' of (1) by ABA: M^-1 (S u - K (q - q_rest) - H q' - C q' - G)."""
+        tau = self.S @ np.atleast_1d(u) + self.passive_torque(q, v)
+        return pin.aba(self.model, self.data, q, v, tau).copy()
+
+    def acceleration_crba(self, q: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """q'' of (1) by CRBA + RNEA and a dense solve (reference for tests)."""
+        tau = self.S @ np.atleast_1d(u) + self.passive_torque(q, v) - self.bias(q, v)
+        return np.linalg.solve(self.mass_matrix(q), tau)
+
+    def drift_and_input_matrix(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``a0(x)`` and ``B(q) = M^-1 S`` so that ``q'' = a0 + B u`` (one ABA, one computeMinverse)."""
+        a0 = pin.aba(self.model, self.data, q, v, self.passive_torque(q, v)).copy()
+        Minv = pin.computeMinverse(self.model, self.data, q)  # not the (model, data) variant: wrong off-diagonals
+        return a0, Minv[:, self.actuated_idx].copy()
+
+    # ------------------------------------------------------------------ energy
+    def kinetic_energy(self, q: np.ndarray, v: np.ndarray) -> float:
+        return float(pin.computeKineticEnergy(self.model, self.data, q, v))
+
+    def potential_energy(self, q: np.ndarray) -> float:
+        """Gravity potential (Pinocchio) plus spring energy 1/2 (q - q_rest)^T K (q - q_rest)."""
+        dq = q - self.q_rest
+        return float(pin.computePotentialEnergy(self.model, self.data, q)) + 0.5 * float(dq @ (self.K * dq))
+
+    def energy(self, q: np.ndarray, v: np.ndarray) -> float:
+        return self.kinetic_energy(q, v) + self.potential_energy(q)
+
+    def describe(self) -> dict:
+        return {
+            "joint_names": self.joint_names, "actuated": self.actuated, "K": self.K.tolist(), "H": self.H.tolist(),
+            "q_rest": self.q_rest.tolist(), "gravity": self.gravity.tolist(),
+        }

@@ -1,0 +1,208 @@
+"""One trial (rollout) of the closed loop: fixed-step RK4 with the input held over each step.
+
+Samples ``t_k = k dt``, k = 0 .. N-1 with ``N = T/dt + 1``. At each sample:
+
+1. apply the disturbances scheduled at t_k (``q[joints] += delta``);
+2. one ABA call on the *controller's* model gives ``a0(x_k)``, one ``computeMinverse(q)``
+   gives ``B = M^-1 S`` (the data-only variant after ABA does *not* return M^-1 in
+   Pinocchio 3/4: it leaves the off-diagonal blocks zero), hence
+   ``D(x_k) = C B`` and ``L_f^2 h(x_k) = C a0``; the law computes the input
+   ``u_k = (I + Lfb Ups_r D)^-1 (w_k + Lfb a_k)`` (see :mod:`ilcrun.law`);
+3. the plant's acceleration at the sample is ``q''_k = a0 + B u_k`` (shared with step 2
+   when the plant is the controller's model), the first RK4 stage;
+4. three more ABA calls give the remaining RK4 stages with u_k held:
+   ``x_{k+1} = x_k + dt/6 (k1 + 2 k2 + 2 k3 + k4)``.
+
+The input at the last sample is computed and recorded but not integrated.
+
+Divergence: the rollout stops when a state is not finite, ``|q_i| > q_max`` or
+``|q'_i| > dq_max``; the samples after it are NaN. The relative-degree check
+(Assumption 1) looks at D(x) at every sample: smallest singular value below ``d_min``
+or condition number above ``d_cond_max`` raises :class:`RelativeDegreeError`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import RelativeDegreeError
+from .law import MixedILCLaw
+from .model import ArmModel
+from .output import LinearOutput
+
+
+@dataclass
+class Disturbance:
+    """q[idx] += delta at sample k."""
+
+    k: int
+    idx: np.ndarray
+    delta: np.ndarray
+
+
+@dataclass
+class Rollout:
+    t: np.ndarray          # (N,)
+    q: np.ndarray          # (N, n)
+    dq: np.ndarray         # (N, n)
+    ddq: np.ndarray        # (N, n)
+    u: np.ndarray          # (N, m)
+    u_ff: np.ndarray       # (N, m)
+    u_fb: np.ndarray       # (N, m)
+    y: np.ndarray          # (N, p, r+1) measured output and derivatives (y'' from the plant's q'')
+    y_d: np.ndarray        # (N, p, r+1)
+    D: np.ndarray          # (N, m, m) controller-model decoupling matrix
+    e: np.ndarray          # (N, p) feedforward composite error (5) with Ups_ff (the learning error)
+    e_fb: np.ndarray       # (N, p) feedback composite error (5) with Ups_fb
+    rms: float             # RMS of y_d - y over the horizon (all outputs)
+    diverged: bool = False
+    diverged_at: float | None = None
+    reason: str = ""
+    disturbances: list = field(default_factory=list)
+
+    @property
+    def valid(self) -> int:
+        """Number of finite samples."""
+        ok = np.isfinite(self.q).all(axis=1)
+        return int(ok.sum()) if not ok.all() else len(self.t)
+
+
+def check_decoupling(D: np.ndarray, t: np.ndarray, d_min: float, d_cond_max: float, where: str) -> None:
+    """Raise RelativeDegreeError at the first sample where D is (nearly) singular."""
+    finite = np.isfinite(D).all(axis=(1, 2))
+    if not finite.any():
+        return
+    sv = np.linalg.svd(D[finite], compute_uv=False)
+    smin, smax = sv[:, -1], sv[:, 0]
+    with np.errstate(divide="ignore"):
+        cond = np.where(smin > 0, smax / np.where(smin > 0, smin, 1.0), np.inf)
+    bad = (smin < d_min) | (cond > d_cond_max)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        k = int(np.flatnonzero(finite)[i])
+        raise RelativeDegreeError(
+            f"{where}: relative degree lost at t = {t[k]:.4f} s: decoupling matrix D(x) = C M^-1 S has smallest "
+            f"singular value {smin[i]:.3g} (threshold divergence.d_min = {d_min:g}) and condition number "
+            f"{cond[i]:.3g} (threshold divergence.d_cond_max = {d_cond_max:g}); Assumption 1 fails, the gains (6) need D^-1"
+        )
+
+
+def rollout(plant: ArmModel, ctrl: ArmModel, output: LinearOutput, law: MixedILCLaw, y_d: np.ndarray,
+            w: np.ndarray, q0: np.ndarray, dt: float, disturbances: list[Disturbance] = (),
+            q_max: float = 100.0, dq_max: float = 1e4) -> Rollout:
+    """Simulate one trial with feedforward ``w`` (N x m); see the module docstring."""
+    N = y_d.shape[0]
+    n, m, r = plant.n, plant.m, law.r
+    C = output.C
+    t = np.arange(N) * dt
+    nan = np.nan
+    Q = np.full((N, n), nan)
+    V = np.full((N, n), nan)
+    A = np.full((N, n), nan)
+    U = np.full((N, m), nan)
+    Dall = np.full((N, m, m), nan)
+
+    # --- per-sample constants of the law (see ilcrun.law): b_k = c_k - G0 q - G1 v - G2 acc
+    Ur = law.ups_fb[r]
+    c = np.einsum("iab,kbi->ka", law.ups_fb, y_d)  # (N, m)
+    G0 = law.ups_fb[0] @ C
+    G1 = law.ups_fb[1] @ C
+    G2 = Ur @ C
+    P = law.loop_inv
+    gUr = law.scale_fb * Ur
+    Ur_inv = law.Ur_fb_inv
+    feedback = law.feedback
+    model_loop = law.loop == "model"
+    scalar = m == 1
+    if scalar:
+        g_s = float(law.scale_fb)  # Lfb = Gamma Ups_r D^-1 Ups_r^-1 = Gamma / D for m = 1
+        P_s = float(P[0, 0])
+
+    pm, pdata = plant.model, plant.data
+    cm, cdata = ctrl.model, ctrl.data
+    same = ctrl is plant
+    K, H, q_rest = plant.K, plant.H, plant.q_rest
+    S = plant.S
+    act = plant.actuated_idx
+    aba = pin.aba
+    minv = pin.computeMinverse
+    h = dt
+    h2 = 0.5 * dt
+    h6 = dt / 6.0
+
+    dist_at: dict[int, list[Disturbance]] = {}
+    for d in disturbances:
+        dist_at.setdefault(d.k, []).append(d)
+
+    q = np.array(q0, dtype=float)
+    v = np.zeros(n)
+    acc_prev = np.zeros(n)
+    diverged, t_div, reason = False, None, ""
+    for k in range(N):
+        if k in dist_at:
+            for d in dist_at[k]:
+                q[d.idx] += d.delta
+        # controller model at x_k: drift a0 and B = M^-1 S
+        tau0 = -K * (q - q_rest) - H * v
+        a0c = aba(cm, cdata, q, v, tau0 if same else -ctrl.K * (q - ctrl.q_rest) - ctrl.H * v)
+        Bc = minv(cm, cdata, q)[:, act]
+        D = C @ Bc
+        wk = w[k]
+        if feedback:
+            b = c[k] - G0 @ q - G1 @ v - G2 @ (a0c if model_loop else acc_prev)
+            if scalar:
+                uk = P_s * (wk + g_s * b / D[0])
+            else:
+                uk = P @ (wk + gUr @ np.linalg.solve(D, Ur_inv @ b))
+        else:
+            uk = wk
+        if same:
+            a1 = a0c + Bc @ uk
+        else:
+            a1 = aba(pm, pdata, q, v, S @ uk + tau0)
+        Q[k] = q
+        V[k] = v
+        A[k] = a1
+        U[k] = uk
+        Dall[k] = D
+        acc_prev = a1
+        if k == N - 1:
+            break
+        tau_u = S @ uk
+        # RK4 stages 2-4 with u_k held
+        q2 = q + h2 * v
+        v2 = v + h2 * a1
+        a2 = aba(pm, pdata, q2, v2, tau_u - K * (q2 - q_rest) - H * v2)
+        q3 = q + h2 * v2
+        v3 = v + h2 * a2
+        a3 = aba(pm, pdata, q3, v3, tau_u - K * (q3 - q_rest) - H * v3)
+        q4 = q + h * v3
+        v4 = v + h * a3
+        a4 = aba(pm, pdata, q4, v4, tau_u - K * (q4 - q_rest) - H * v4)
+        q = q + h6 * (v + 2.0 * (v2 + v3) + v4)
+        v = v + h6 * (a1 + 2.0 * (a2 + a3) + a4)
+        qa = np.abs(q).max()
+        va = np.abs(v).max()
+        if not (qa <= q_max and va <= dq_max):
+            diverged, t_div = True, float(t[k + 1])
+            if not (np.isfinite(qa) and np.isfinite(va)):
+                reason = "non-finite state"
+            elif qa > q_max:
+                reason = f"|q| = {qa:.3g} > divergence.q_max = {q_max:g}"
+            else:
+                reason = f"|q'| = {va:.3g} > divergence.dq_max = {dq_max:g}"
+            break
+
+    y = np.stack([Q @ C.T, V @ C.T, A @ C.T], axis=-1)
+    u_ff = np.where(np.isfinite(U), w, nan)
+    u_fb = U - u_ff
+    e = MixedILCLaw.composite_error(law.ups_ff, y_d, y)
+    e_fb = MixedILCLaw.composite_error(law.ups_fb, y_d, y)
+    err = y_d[:, :, 0] - y[:, :, 0]
+    rms = float(np.sqrt(np.mean(err**2))) if not diverged else float("nan")
+    return Rollout(t=t, q=Q, dq=V, ddq=A, u=U, u_ff=u_ff, u_fb=u_fb, y=y, y_d=y_d, D=Dall, e=e, e_fb=e_fb,
+                   rms=rms, diverged=diverged, diverged_at=t_div, reason=reason,
+                   disturbances=[(float(t[d.k]), d.idx.tolist(), d.delta.tolist()) for d in disturbances])
