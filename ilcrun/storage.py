@@ -4,7 +4,8 @@ Safety: the file is written under a temporary name in the target folder
 (``.<name>.<pid>.tmp``) and renamed into place with :func:`os.replace` only when the run
 has finished; each finished rollout is flushed, so a killed run leaves a readable
 temporary file with status ``incomplete``. An existing target is never replaced unless
-``force`` is given, and then only by a finished file.
+``force`` is given, and then only by a finished file: an interrupted or failed run puts
+its incomplete file in place only where no file exists, else leaves it under the temporary name.
 """
 
 from __future__ import annotations
@@ -142,11 +143,11 @@ class ResultWriter:
         return self.path
 
     def abort(self, reason: str) -> Path:
-        """Close as ``incomplete``; put it in place only if that loses nothing."""
+        """Close as ``incomplete``; put it in place only if no file is there (even with --force)."""
         if self.f is None:
             return self.final_path or self.tmp
         self._close("incomplete", reason)
-        if not self.path.exists() or self.force:
+        if not self.path.exists():
             os.replace(self.tmp, self.path)
             self.final_path = self.path
         else:

@@ -1,0 +1,78 @@
+"""Shared fixtures: the paper's arm and small, fast experiment configs."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = dict(m=0.55, J=0.01, l=0.089, a=0.085, g=9.81)
+
+
+@pytest.fixture(scope="session")
+def root() -> Path:
+    return ROOT
+
+
+@pytest.fixture(scope="session")
+def arm():
+    from ilcrun.model import ArmModel
+
+    return ArmModel((ROOT / "robots" / "two_link.urdf").read_text(), ["shoulder"], [0.5, 0.5], [0.1, 0.1])
+
+
+def paper_raw() -> dict:
+    return yaml.safe_load((ROOT / "configs" / "two_link.yaml").read_text())
+
+
+def short_raw(**changes) -> dict:
+    """The paper's case on a short horizon with a coarse step and a stable law (feedback scale -0.5)."""
+    raw = paper_raw()
+    raw["horizon"] = 2.0
+    raw["dt"] = 0.005
+    raw["reference"]["tf"] = 1.0
+    raw["iterations"] = 3
+    raw["controller"]["feedback"]["scale"] = -0.5
+    raw["disturbances"][0]["t"] = 1.5
+    raw["robot"]["urdf"] = str(ROOT / "robots" / "two_link.urdf")
+    for k, v in changes.items():
+        cur = raw
+        parts = k.split(".")
+        for p in parts[:-1]:
+            cur = cur[p]
+        cur[parts[-1]] = v
+    return raw
+
+
+@pytest.fixture
+def short_config(tmp_path) -> Path:
+    p = tmp_path / "short.yaml"
+    p.write_text(yaml.safe_dump(short_raw(), sort_keys=False))
+    return p
+
+
+def closed_form_two_link(q, dq, p=PAPER):
+    """Independent Lagrangian derivation for the planar 2-link arm hanging down at q = 0.
+
+    Link i: mass m, inertia J about its CoM, CoM at distance a from its joint, length l.
+    CoM heights z1 = -a cos q1, z2 = -l cos q1 - a cos(q1 + q2); V = m g (z1 + z2).
+    Returns M(q), C(q, dq) dq and G(q).
+    """
+    m, J, l, a, g = p["m"], p["J"], p["l"], p["a"], p["g"]
+    q1, q2 = q
+    c2, s2 = np.cos(q2), np.sin(q2)
+    M11 = J + m * a**2 + J + m * (l**2 + a**2 + 2 * l * a * c2)
+    M12 = J + m * (a**2 + l * a * c2)
+    M22 = J + m * a**2
+    M = np.array([[M11, M12], [M12, M22]])
+    h = m * l * a * s2
+    Cdq = np.array([-h * (2 * dq[0] * dq[1] + dq[1] ** 2), h * dq[0] ** 2])
+    G = np.array([
+        m * g * a * np.sin(q1) + m * g * (l * np.sin(q1) + a * np.sin(q1 + q2)),
+        m * g * a * np.sin(q1 + q2),
+    ])
+    return M, Cdq, G

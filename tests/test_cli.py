@@ -1,0 +1,116 @@
+"""The CLI end to end: real subprocesses for the console script, CliRunner for the rest."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from conftest import ROOT, short_raw
+from ilcrun import __version__
+from ilcrun.cli import app
+from ilcrun.storage import read_result
+
+runner = CliRunner()
+
+
+def _cfg(tmp_path, **changes):
+    p = tmp_path / "exp.yaml"
+    p.write_text(yaml.safe_dump(short_raw(**changes), sort_keys=False))
+    return p
+
+
+def test_console_script_end_to_end(tmp_path):
+    cfg = _cfg(tmp_path)
+    out = tmp_path / "out.h5"
+    proc = subprocess.run([sys.executable, "-m", "ilcrun.cli", "run", str(cfg), "-o", str(out)],
+                          capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "wrote" in proc.stdout and "RMS" in proc.stdout
+    data = read_result(out)
+    assert data["attrs"]["status"] == "complete" and len(data["iterations"]) == 3
+    assert data["evaluation"] is not None
+    # the evaluation rollout carries the disturbance at t = 1.5 s: q1 jumps by 0.8 rad there
+    k = int(round(1.5 / 0.005))
+    dq1 = data["evaluation"]["q"][k, 0] - data["evaluation"]["q"][k - 1, 0]
+    assert dq1 > 0.7
+    # the last learning iteration was not disturbed
+    assert abs(data["iterations"][-1]["q"][k, 0] - data["iterations"][-1]["q"][k - 1, 0]) < 0.05
+
+
+def test_default_output_path_and_overwrite_refusal(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = _cfg(tmp_path)
+    r = runner.invoke(app, ["run", str(cfg), "-q"])
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "results" / "exp.h5"
+    before = out.read_bytes()
+    r = runner.invoke(app, ["run", str(cfg), "-q"])
+    assert r.exit_code == 2 and "result file exists; use --force" in r.output
+    assert out.read_bytes() == before
+    r = runner.invoke(app, ["run", str(cfg), "-q", "--force", "--set", "iterations=2"])
+    assert r.exit_code == 0, r.output
+    assert len(read_result(out)["iterations"]) == 2
+
+
+def test_set_override_changes_the_run(tmp_path):
+    cfg = _cfg(tmp_path)
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(tmp_path / "a.h5"), "--set", "controller.epsilon=0.3",
+                            "--set", "controller.feedforward.upsilon.0=2"])
+    assert r.exit_code == 0, r.output
+    resolved = read_result(tmp_path / "a.h5")["config_resolved"]
+    assert resolved["controller"]["epsilon"] == 0.3 and resolved["controller"]["feedforward"]["upsilon"][0] == 2
+
+
+@pytest.mark.parametrize("args,pattern", [
+    (["--set", "controller.epsilon=1.2"], "controller.epsilon = 1.2: must be in the open interval (0, 1)"),
+    (["--set", "robot.actuated=[wrist]"], "robot.actuated = ['wrist']: joint(s) ['wrist'] not in the URDF"),
+    (["--set", "robot.urdf=missing.urdf"], "robot.urdf = 'missing.urdf': file not found"),
+    (["--set", "output.C=[[1, 1], [0, 1]]"], "output.C has p = 2 rows but robot.actuated has m = 1"),
+    (["--set", "controller.feedback.upsilon=[1, 2]"], "controller.feedback.upsilon = [1, 2]: needs r + 1 = 3 gains"),
+])
+def test_bad_input_one_line_exit_2(tmp_path, args, pattern):
+    cfg = _cfg(tmp_path)
+    out = tmp_path / "x.h5"
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(out)] + args)
+    assert r.exit_code == 2
+    assert pattern in r.output, r.output
+    assert "Traceback" not in r.output and len(r.output.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_debug_shows_traceback(tmp_path):
+    cfg = _cfg(tmp_path)
+    r = runner.invoke(app, ["--debug", "run", str(cfg), "-q", "--set", "controller.epsilon=1.2"])
+    assert r.exit_code != 0 and r.exception is not None
+
+
+def test_diverged_run_exits_0_and_says_where(tmp_path):
+    cfg = _cfg(tmp_path, **{"controller.feedback.scale": 1.0, "dt": 0.001})
+    r = runner.invoke(app, ["run", str(cfg), "-o", str(tmp_path / "d.h5")])
+    assert r.exit_code == 0, r.output
+    assert "diverged in iteration 0 at t =" in r.output
+    assert read_result(tmp_path / "d.h5")["attrs"]["status"] == "diverged"
+
+
+def test_version_and_help():
+    r = runner.invoke(app, ["--version"])
+    assert r.exit_code == 0 and __version__ in r.output
+    r = runner.invoke(app, ["run", "--help"])
+    assert r.exit_code == 0
+    for opt in ("--output", "--force", "--set", "--quiet"):
+        assert opt in r.output
+
+
+@pytest.mark.slow
+def test_paper_case_end_to_end(tmp_path):
+    """The shipped paper config, full horizon, via the CLI: the literal gains diverge in trial 0."""
+    out = tmp_path / "paper.h5"
+    r = runner.invoke(app, ["run", str(ROOT / "configs" / "two_link.yaml"), "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    data = read_result(out)
+    assert data["attrs"]["status"] == "diverged"
+    assert data["reference"]["t"].shape == (10001,)
+    assert np.isclose(data["reference"]["y_d"][-1, 0, 0], np.pi / 2)
