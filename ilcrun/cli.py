@@ -128,5 +128,4 @@ def entrypoint() -> None:  # pragma: no cover - console script
     app()
 
 
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(app())
+# --- command modules: each registers its commands on `app` (one line per module, keep at the end) ---

@@ -99,14 +99,14 @@ def rollout(plant: ArmModel, ctrl: ArmModel, output: LinearOutput, law: MixedILC
     C = output.C
     t = np.arange(N) * dt
     nan = np.nan
-    Q = np.full((N, n), nan)
-    V = np.full((N, n), nan)
+    X = np.full((N, 2 * n), nan)
     A = np.full((N, n), nan)
     U = np.full((N, m), nan)
     Dall = np.full((N, m, m), nan)
 
     # --- per-sample constants of the law (see ilcrun.law): b_k = c_k - G0 q - G1 v - G2 acc
     Ur = law.ups_fb[r]
+    w = np.asarray(w, dtype=float)
     c = np.einsum("iab,kbi->ka", law.ups_fb, y_d)  # (N, m)
     G0 = law.ups_fb[0] @ C
     G1 = law.ups_fb[1] @ C
@@ -124,78 +124,108 @@ def rollout(plant: ArmModel, ctrl: ArmModel, output: LinearOutput, law: MixedILC
     pm, pdata = plant.model, plant.data
     cm, cdata = ctrl.model, ctrl.data
     same = ctrl is plant
-    K, H, q_rest = plant.K, plant.H, plant.q_rest
     S = plant.S
     act = plant.actuated_idx
+    # passive torque -K (q - q_rest) - H q' = Kqr - KH @ x with the stacked state x = [q; q']
+    KH = np.hstack([np.diag(plant.K), np.diag(plant.H)])
+    Kqr = plant.K * plant.q_rest
+    KHc = np.hstack([np.diag(ctrl.K), np.diag(ctrl.H)])
+    Kqrc = ctrl.K * ctrl.q_rest
+    G01 = np.hstack([G0, G1])  # b_k = c_k - G01 @ x - G2 @ acc
+    if scalar:
+        G01r, G2r, Cr, a_i = G01[0], G2[0], C[0], int(act[0])
+        S0 = S[:, 0]
     aba = pin.aba
     minv = pin.computeMinverse
-    h = dt
+    cat = np.concatenate
     h2 = 0.5 * dt
+    h3 = dt / 3.0
     h6 = dt / 6.0
+    x_max2 = q_max**2 + dq_max**2  # cheap first test on ||x||^2, exact test below
 
     dist_at: dict[int, list[Disturbance]] = {}
     for d in disturbances:
         dist_at.setdefault(d.k, []).append(d)
 
-    q = np.array(q0, dtype=float)
-    v = np.zeros(n)
+    x = np.concatenate([np.asarray(q0, dtype=float), np.zeros(n)])
     acc_prev = np.zeros(n)
+    Xl, Al, Ul, Dl = [], [], [], []  # list appends are cheaper than row writes in the loop
+    if scalar:
+        w_s = w[:, 0].tolist()
+        c_s = c[:, 0].tolist()
     diverged, t_div, reason = False, None, ""
     for k in range(N):
         if k in dist_at:
             for d in dist_at[k]:
-                q[d.idx] += d.delta
+                x[d.idx] += d.delta
+        q = x[:n]
+        v = x[n:]
         # controller model at x_k: drift a0 and B = M^-1 S
-        tau0 = -K * (q - q_rest) - H * v
-        a0c = aba(cm, cdata, q, v, tau0 if same else -ctrl.K * (q - ctrl.q_rest) - ctrl.H * v)
-        Bc = minv(cm, cdata, q)[:, act]
-        D = C @ Bc
-        wk = w[k]
-        if feedback:
-            b = c[k] - G0 @ q - G1 @ v - G2 @ (a0c if model_loop else acc_prev)
-            if scalar:
-                uk = P_s * (wk + g_s * b / D[0])
+        tau0 = Kqr - KH @ x
+        a0c = aba(cm, cdata, q, v, tau0 if same else Kqrc - KHc @ x)
+        Minv = minv(cm, cdata, q)
+        if scalar:
+            Bc = Minv[:, a_i]
+            D = float(Cr @ Bc)
+            if feedback:
+                b = c_s[k] - float(G01r @ x) - float(G2r @ (a0c if model_loop else acc_prev))
+                uk = P_s * (w_s[k] + g_s * b / D)
             else:
+                uk = w_s[k]
+            tau_u = S0 * uk
+            a1 = a0c + Bc * uk if same else aba(pm, pdata, q, v, tau_u + tau0)
+        else:
+            wk = w[k]
+            Bc = Minv[:, act]
+            D = C @ Bc
+            if feedback:
+                b = c[k] - G01 @ x - G2 @ (a0c if model_loop else acc_prev)
                 uk = P @ (wk + gUr @ np.linalg.solve(D, Ur_inv @ b))
-        else:
-            uk = wk
-        if same:
-            a1 = a0c + Bc @ uk
-        else:
-            a1 = aba(pm, pdata, q, v, S @ uk + tau0)
-        Q[k] = q
-        V[k] = v
-        A[k] = a1
-        U[k] = uk
-        Dall[k] = D
+            else:
+                uk = wk
+            tau_u = S @ uk
+            a1 = a0c + Bc @ uk if same else aba(pm, pdata, q, v, tau_u + tau0)
+        Xl.append(x)
+        Al.append(a1)
+        Ul.append(uk)
+        Dl.append(D)
         acc_prev = a1
         if k == N - 1:
             break
-        tau_u = S @ uk
-        # RK4 stages 2-4 with u_k held
-        q2 = q + h2 * v
-        v2 = v + h2 * a1
-        a2 = aba(pm, pdata, q2, v2, tau_u - K * (q2 - q_rest) - H * v2)
-        q3 = q + h2 * v2
-        v3 = v + h2 * a2
-        a3 = aba(pm, pdata, q3, v3, tau_u - K * (q3 - q_rest) - H * v3)
-        q4 = q + h * v3
-        v4 = v + h * a3
-        a4 = aba(pm, pdata, q4, v4, tau_u - K * (q4 - q_rest) - H * v4)
-        q = q + h6 * (v + 2.0 * (v2 + v3) + v4)
-        v = v + h6 * (a1 + 2.0 * (a2 + a3) + a4)
-        qa = np.abs(q).max()
-        va = np.abs(v).max()
-        if not (qa <= q_max and va <= dq_max):
-            diverged, t_div = True, float(t[k + 1])
+        # RK4 stages 2-4 with u_k held; f(x) = [q'; q''(x, u_k)]
+        tc = tau_u + Kqr
+        k1 = cat((v, a1))
+        x2 = x + h2 * k1
+        v2 = x2[n:]
+        k2 = cat((v2, aba(pm, pdata, x2[:n], v2, tc - KH @ x2)))
+        x3 = x + h2 * k2
+        v3 = x3[n:]
+        k3 = cat((v3, aba(pm, pdata, x3[:n], v3, tc - KH @ x3)))
+        x4 = x + dt * k3
+        v4 = x4[n:]
+        k4 = cat((v4, aba(pm, pdata, x4[:n], v4, tc - KH @ x4)))
+        x = x + (h6 * (k1 + k4) + h3 * (k2 + k3))
+        if not (x @ x <= x_max2):
+            qa = np.abs(x[:n]).max()
+            va = np.abs(x[n:]).max()
             if not (np.isfinite(qa) and np.isfinite(va)):
                 reason = "non-finite state"
             elif qa > q_max:
                 reason = f"|q| = {qa:.3g} > divergence.q_max = {q_max:g}"
-            else:
+            elif va > dq_max:
                 reason = f"|q'| = {va:.3g} > divergence.dq_max = {dq_max:g}"
+            else:
+                continue
+            diverged, t_div = True, float(t[k + 1])
             break
 
+    done = len(Xl)
+    X[:done] = Xl
+    A[:done] = Al
+    U[:done] = np.reshape(Ul, (done, m))
+    Dall[:done] = np.reshape(Dl, (done, m, m))
+    Q = X[:, :n]
+    V = X[:, n:]
     y = np.stack([Q @ C.T, V @ C.T, A @ C.T], axis=-1)
     u_ff = np.where(np.isfinite(U), w, nan)
     u_fb = U - u_ff

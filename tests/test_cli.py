@@ -25,7 +25,7 @@ def _cfg(tmp_path, **changes):
 def test_console_script_end_to_end(tmp_path):
     cfg = _cfg(tmp_path)
     out = tmp_path / "out.h5"
-    proc = subprocess.run([sys.executable, "-m", "ilcrun.cli", "run", str(cfg), "-o", str(out)],
+    proc = subprocess.run([sys.executable, "-m", "ilcrun", "run", str(cfg), "-o", str(out)],
                           capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "wrote" in proc.stdout and "RMS" in proc.stdout
