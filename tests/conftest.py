@@ -26,7 +26,7 @@ def arm():
 
 
 def paper_raw() -> dict:
-    return yaml.safe_load((ROOT / "configs" / "two_link.yaml").read_text())
+    return yaml.safe_load((ROOT / "configs" / "two_link_literal.yaml").read_text())
 
 
 def short_raw(**changes) -> dict:
