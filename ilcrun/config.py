@@ -160,12 +160,44 @@ class FeedforwardConfig(TermConfig):
     enabled: bool = Field(default=True, description="Learn the feedforward term of (4) from iteration to iteration.")
 
 
+class QFilterConfig(_Strict):
+    """Zero-phase low-pass Q-filter (Butterworth, applied forwards and backwards with scipy.signal.filtfilt)."""
+
+    order: int = Field(default=2, ge=1, le=8, description="Butterworth order (the zero-phase filter has twice the attenuation).")
+    cutoff: Num = Field(gt=0, description="Cut-off frequency [Hz]; must be below the Nyquist frequency 1/(2 dt).")
+    apply: Literal["input", "increment"] = Field(
+        default="input",
+        description="'input': w_{j+1} = Q[u_j + Lff e_j]; 'increment': w_{j+1} = u_j + Q[Lff e_j].",
+    )
+
+
+class KappaSearchConfig(_Strict):
+    """Grid of feedback scales Gamma_fb searched by gain_rule: kappa."""
+
+    scale_min: Num = Field(default=-0.99, description="Smallest Gamma_fb tried.")
+    scale_max: Num = Field(default=1.0, description="Largest Gamma_fb tried.")
+    num: int = Field(default=199, ge=2, le=100000, description="Number of grid points.")
+
+    @model_validator(mode="after")
+    def _order(self) -> "KappaSearchConfig":
+        if not self.scale_min < self.scale_max:
+            raise ValueError(f"scale_min = {self.scale_min:g} must be < scale_max = {self.scale_max:g}")
+        return self
+
+
 class ControllerConfig(_Strict):
     epsilon: Num = Field(description="Learning rate epsilon of (6); must be in (0, 1).")
-    gain_rule: Literal["paper"] = Field(default="paper", description="'paper': the gains of eq. (6).")
-    kappa: Num = Field(default=2.0, ge=0, description="Bound on ||K - K_fb|| (Theorem 1); recorded, checked by the stability report.")
+    gain_rule: Literal["paper", "kappa"] = Field(
+        default="paper",
+        description="'paper': the gains of eq. (6) with the configured scales; 'kappa': eq. (6) with the feedback scale "
+        "Gamma_fb chosen as the one of largest magnitude on kappa_search's grid that makes the final equilibrium stable "
+        "with ||K - K_fb|| <= kappa (the run stops with a message if none does).",
+    )
+    kappa: Num = Field(default=2.0, ge=0, description="Bound on ||K - K_fb||_2 (Theorem 1), checked by the stability report.")
+    kappa_search: KappaSearchConfig = Field(default_factory=KappaSearchConfig)
     feedback: FeedbackConfig
     feedforward: FeedforwardConfig
+    qfilter: QFilterConfig | None = Field(default=None, description="Optional zero-phase Q-filter on the learning update.")
 
     @field_validator("epsilon")
     @classmethod
@@ -231,6 +263,9 @@ class ExperimentConfig(_Strict):
             raise ValueError(f"dt = {self.dt:g} does not divide horizon = {self.horizon:g}")
         if self.reference.tf > self.horizon:
             raise ValueError(f"reference.tf = {self.reference.tf:g} is longer than horizon = {self.horizon:g}")
+        qf = self.controller.qfilter
+        if qf is not None and qf.cutoff >= 0.5 / self.dt:
+            raise ValueError(f"controller.qfilter.cutoff = {qf.cutoff:g} Hz must be below the Nyquist frequency 1/(2 dt) = {0.5 / self.dt:g} Hz")
         for i, d in enumerate(self.disturbances):
             if d.t > self.horizon:
                 raise ValueError(f"disturbances.{i}.t = {d.t:g} is after the horizon {self.horizon:g}")

@@ -59,7 +59,7 @@ class Experiment:
         n, m = self.plant.n, self.plant.m
         self.output = LinearOutput.from_config(cfg.output, n, m)
         self.r = self.output.relative_degree
-        self.law = MixedILCLaw.from_config(cfg.controller, m, self.r)
+        self.law = MixedILCLaw.from_config(cfg.controller, m, self.r, cfg.dt)
         p = self.output.p
         self.dt = cfg.dt
         self.N = cfg.n_steps + 1

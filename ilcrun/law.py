@@ -39,9 +39,11 @@ previous integration step instead (no model in the loop, one step of delay).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import signal
 
 from .errors import ConfigError
 
@@ -71,6 +73,27 @@ def gain_matrices(upsilon: list, m: int, r: int, field: str) -> np.ndarray:
     return out
 
 
+@dataclass(frozen=True)
+class QFilter:
+    """Zero-phase low-pass Butterworth filter Q (order, cut-off [Hz]) applied with filtfilt along time."""
+
+    order: int
+    cutoff: float
+    apply: str = "input"  # 'input': Q[u_j + Lff e_j]; 'increment': u_j + Q[Lff e_j]
+
+    def coefficients(self, dt: float):
+        return signal.butter(self.order, self.cutoff, fs=1.0 / dt)
+
+    def __call__(self, x: np.ndarray, dt: float) -> np.ndarray:
+        b, a = self.coefficients(dt)
+        return signal.filtfilt(b, a, x, axis=0)
+
+    def matrix(self, n: int, dt: float) -> np.ndarray:
+        """Q as an n x n matrix on a grid of step dt (filtfilt is linear: Q x = filtfilt(x))."""
+        b, a = self.coefficients(dt)
+        return signal.filtfilt(b, a, np.eye(n), axis=0, padlen=min(3 * max(len(a), len(b)), n - 1))
+
+
 @dataclass
 class MixedILCLaw:
     """Equations (4)-(6). All matrices are m x m; ``ups_*`` have shape (r+1, m, m)."""
@@ -83,6 +106,9 @@ class MixedILCLaw:
     feedback: bool = True
     feedforward: bool = True
     loop: str = "model"
+    qfilter: QFilter | None = None
+    dt: float | None = None  # sample time of the trials (needed by the Q-filter)
+    gain_rule: str = "paper"
 
     def __post_init__(self):
         self.m = self.ups_fb.shape[1]
@@ -103,14 +129,21 @@ class MixedILCLaw:
             self.loop_inv = I
 
     @classmethod
-    def from_config(cls, ctrl_cfg, m: int, r: int) -> "MixedILCLaw":
+    def from_config(cls, ctrl_cfg, m: int, r: int, dt: float | None = None) -> "MixedILCLaw":
         fb, ff = ctrl_cfg.feedback, ctrl_cfg.feedforward
+        q = ctrl_cfg.qfilter
+        qf = None if q is None else QFilter(q.order, q.cutoff, q.apply)
         return cls(
+            qfilter=qf, dt=dt, gain_rule=ctrl_cfg.gain_rule,
             ups_fb=gain_matrices(fb.upsilon, m, r, "controller.feedback.upsilon"),
             ups_ff=gain_matrices(ff.upsilon, m, r, "controller.feedforward.upsilon"),
             epsilon=ctrl_cfg.epsilon, scale_fb=fb.scale, scale_ff=ff.scale,
             feedback=fb.enabled, feedforward=ff.enabled, loop=fb.loop,
         )
+
+    def with_feedback_scale(self, scale: float) -> "MixedILCLaw":
+        """The same law with another Gamma_fb (used by the kappa gain rule)."""
+        return dataclasses.replace(self, scale_fb=float(scale))
 
     # ------------------------------------------------------------------ gains (6)
     def L_fb(self, D: np.ndarray) -> np.ndarray:
@@ -154,15 +187,23 @@ class MixedILCLaw:
         """w_{j+1}(t) = u_j(t) + Lff_j(t) e_j(t) for all samples (time-major arrays).
 
         With feedforward learning off the feedforward is kept: ``w_{j+1} = w_j``.
+        With a Q-filter (zero-phase Butterworth ``Q``, :func:`scipy.signal.filtfilt` along time):
+        ``w_{j+1} = Q[u_j + Lff_j e_j]`` (apply: input) or ``w_{j+1} = u_j + Q[Lff_j e_j]`` (apply: increment).
         """
         if not self.feedforward:
             return w.copy()
         L = self.L_ff(D)
-        return u + np.einsum("kab,kb->ka", L, e_ff)
+        du = np.einsum("kab,kb->ka", L, e_ff)
+        if self.qfilter is None:
+            return u + du
+        if self.qfilter.apply == "input":
+            return self.qfilter(u + du, self.dt)
+        return u + self.qfilter(du, self.dt)
 
     def describe(self) -> dict:
         return {
-            "gain_rule": "paper",
+            "gain_rule": self.gain_rule,
+            "qfilter": None if self.qfilter is None else dataclasses.asdict(self.qfilter),
             "equation": "u_{j+1} = u_j + Gamma_ff*eps*D^-1(x_j) Ups_r^-1 e_j + Gamma_fb*Ups_r D^-1(x_{j+1}) Ups_r^-1 e_{j+1}",
             "epsilon": self.epsilon, "scale_fb": self.scale_fb, "scale_ff": self.scale_ff,
             "feedback": self.feedback, "feedforward": self.feedforward, "loop": self.loop,
