@@ -94,6 +94,11 @@ def run(
                 progress.update(task, advance=1, rms=f"{ro.rms:.3g}" if not ro.diverged else "diverged")
 
             result = exp.run(on_rollout)
+            progress.update(task, description=f"{loaded.name}: stability and certificate")
+            from .analysis import analyze_run
+
+            analysis = analyze_run(exp, result)
+            writer.write_analysis(analysis)
             path = writer.finish(result)
     except KeyboardInterrupt:
         where = writer.final_path or writer.tmp
@@ -119,9 +124,70 @@ def run(
             status = f"diverged at {ro.diverged_at:.3f} s" if ro.diverged else "ok"
             table.add_row(label, f"{ro.rms:.4g}", f"{emax:.4g}", f"{umax:.4g}", status)
         console.print(table)
+    if not quiet:
+        print_analysis(analysis, exp)
     if result.status == "diverged":
         console.print(f"[yellow]{result.message}[/]")
     console.print(f"wrote {path} (status {result.status}, wall {wall:.2f} s)")
+
+
+def _fmt_eigs(e) -> str:
+    return ", ".join(f"{z.real:.3g}{z.imag:+.3g}i" if abs(z.imag) > 1e-12 else f"{z.real:.4g}" for z in e)
+
+
+def print_analysis(an, exp) -> None:
+    """Stability and certificate tables."""
+    rep = an.stability
+    t = Table(title="final equilibrium and stability (eq. 10)", show_header=True)
+    t.add_column("quantity")
+    t.add_column("value")
+    if rep is not None:
+        t.add_row("q_eq [rad]", ", ".join(f"{x:.4f}" for x in rep.q_eq))
+        t.add_row("u_eq [N m]", ", ".join(f"{x:.4f}" for x in rep.u_eq))
+        t.add_row("residual", f"{rep.residual:.2e} (solver started from {rep.guess_source})")
+        t.add_row("open-loop eigenvalues [1/s]", _fmt_eigs(rep.eig_open))
+        t.add_row("unstable / r m", f"{rep.n_unstable} / {exp.r * exp.plant.m}: "
+                  + ("stabilizable (Prop. 1)" if rep.stabilizable else "NOT stabilizable (Prop. 1)"))
+        t.add_row("closed-loop eigenvalues, as implemented", _fmt_eigs(rep.eig_closed))
+        t.add_row("closed-loop eigenvalues, linear counterpart", _fmt_eigs(rep.eig_closed_linear_counterpart)
+                  + f" (max |A_cl - A_lc| = {rep.closed_loop_agreement:.1e})")
+        t.add_row("closed loop", "[green]stable[/]" if rep.stable_closed else "[red]UNSTABLE[/]")
+        t.add_row("||K - K_fb||_2 vs kappa", f"{rep.stiffness_distance:.4g} vs {rep.kappa:g}: "
+                  + ("ok" if rep.stiffness_ok else "[red]exceeds kappa[/]"))
+        t.add_row("feedback scale Gamma_fb", f"{rep.feedback_scale:g}" + (" (gain_rule kappa)" if exp.law.gain_rule == "kappa" else ""))
+    for p in an.problems:
+        t.add_row("[red]not computed[/]", p)
+    c = an.certificate
+    if c is not None:
+        t.add_row("D(x) range / sign", f"[{an.diagnostics[-1]['D_min']:.4g}, {an.diagnostics[-1]['D_max']:.4g}] / "
+                  f"{ {1: 'positive', -1: 'negative', 0: 'changes sign'}[an.diagnostics[-1]['D_sign']] }")
+        t.add_row("pointwise |I - Lff Ups D|, 1/|I + Lfb Ups D|", f"{an.diagnostics[-1]['rho_ff_max']:.3g}, {an.diagnostics[-1]['rho_fb_max']:.3g}")
+        colour = "green" if c.verdict.startswith("converges") else "red"
+        t.add_row(f"certificate (about {c.about})", f"[{colour}]{c.summary()}[/]")
+    console.print(t)
+
+
+@app.command()
+def certify(
+    config: Path = typer.Argument(..., help="Experiment YAML file."),
+    set_: list[str] = typer.Option([], "--set", help="Override a config field (as for `run`)."),
+    blocks: int = typer.Option(200, "--blocks", min=4, max=2000, help="Blocks of the decimated lifted trial-to-trial map."),
+) -> None:
+    """Before running: will learning converge? Simulates trial 0, linearises the trial-to-trial map about it and
+    reports its spectral radius, largest singular value and transient growth, with the stability report."""
+    from .analysis import certify_config
+    from .config import load_config
+    from .experiment import Experiment
+
+    try:
+        loaded = load_config(config, set_)
+        exp = Experiment(loaded)
+        an, _ = certify_config(exp, blocks=blocks)
+    except IlcrunError as exc:
+        _fail(exc, 2)
+        return
+    print_analysis(an, exp)
+    console.print(f"verdict: {an.certificate.verdict}")
 
 
 def entrypoint() -> None:  # pragma: no cover - console script
@@ -129,3 +195,4 @@ def entrypoint() -> None:  # pragma: no cover - console script
 
 
 # --- command modules: each registers its commands on `app` (one line per module, keep at the end) ---
+from .report_cli import register as _register_report; _register_report(app)

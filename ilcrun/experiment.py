@@ -69,6 +69,12 @@ class Experiment:
         self.y_d = min_jerk(self.t, y0, yf, cfg.reference.tf, order=self.r)
         self.u0 = _broadcast(cfg.u0, m, "u0")
         self.q0 = _broadcast(cfg.q0, n, "q0")
+        self.kappa_table = None
+        if cfg.controller.gain_rule == "kappa":
+            from .stability import kappa_rule
+
+            scale, _, self.kappa_table = kappa_rule(self)
+            self.law = self.law.with_feedback_scale(scale)
         self._dist = []
         for i, d in enumerate(cfg.disturbances):
             idx = []

@@ -128,6 +128,33 @@ class ResultWriter:
         if result.evaluation is not None:
             s.attrs["evaluation_rms"] = result.evaluation.rms
 
+    def write_analysis(self, an) -> None:
+        """/stability (when the equilibrium was found) and /diagnostics."""
+        f = self.f
+        if an.stability is not None:
+            g = f.create_group("stability")
+            for k, v in an.stability.datasets().items():
+                g.create_dataset(k, data=np.asarray(v))
+            g.attrs["guess_source"] = an.stability.guess_source
+            g.attrs["notes"] = json.dumps(an.stability.notes)
+            g.attrs["definition_K_closed"] = "K_fb = K - S du_fb/dq at the equilibrium (feedback linearised as implemented)"
+        d = f.create_group("diagnostics")
+        d.attrs["problems"] = json.dumps(an.problems)
+        if an.diagnostics:
+            for key in an.diagnostics[0]:
+                d.create_dataset(key, data=np.array([x[key] for x in an.diagnostics]))
+        c = an.certificate
+        if c is not None:
+            d.attrs["verdict"] = c.verdict
+            d.attrs["certificate"] = c.summary()
+            d.attrs["about"] = c.about
+            d.attrs["notes"] = json.dumps(c.notes)
+            for k in ("spectral_radius", "sigma_max", "growth", "growth_iterations", "blocks", "block_dt"):
+                d.create_dataset(k, data=getattr(c, k))
+            if c.growth_curve is not None:
+                d.create_dataset("growth_curve", data=c.growth_curve)
+        f.flush()
+
     # ------------------------------------------------------------------ closing
     def _close(self, status: str, message: str = "") -> None:
         self.f.attrs["status"] = status
@@ -172,4 +199,6 @@ def read_result(path: str | Path) -> dict:
         res["iterations"] = [read_rollout(f["iterations"][k]) for k in sorted(f["iterations"].keys())] if "iterations" in f else []
         res["evaluation"] = read_rollout(f["evaluation"]) if "evaluation" in f else None
         res["summary"] = {k: f["summary"][k][()] for k in f["summary"].keys()} if "summary" in f else {}
+        for grp in ("stability", "diagnostics"):
+            res[grp] = ({k: f[grp][k][()] for k in f[grp].keys()} | dict(f[grp].attrs)) if grp in f else None
     return res

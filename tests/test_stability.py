@@ -1,0 +1,175 @@
+"""Equilibrium, linearisation (10), closed loop as implemented, stiffness, kappa rule, lifted map."""
+
+import numpy as np
+import pytest
+
+from conftest import short_raw
+from ilcrun.certificate import lifted_map
+from ilcrun.config import config_from_dict
+from ilcrun.experiment import Experiment
+from ilcrun.simulation import rollout
+from ilcrun.stability import (analyze, closed_loop_jacobian, find_equilibrium, gravity_jacobian, kappa_rule, open_loop,
+                              static_torque)
+from ilcrun.trajectory import min_jerk
+
+
+def _exp(**changes):
+    return Experiment(config_from_dict(short_raw(**changes)))
+
+
+def _fd(f, x, h=1e-6):
+    return np.column_stack([(f(x + h * e) - f(x - h * e)) / (2 * h) for e in np.eye(len(x))])
+
+
+def test_equilibrium_residual_and_passive_balance():
+    exp = _exp()
+    rep = analyze(exp)
+    q, u = rep.q_eq, rep.u_eq
+    assert rep.residual < 1e-10
+    tau = static_torque(exp.plant, q)
+    assert abs(tau[1]) < 1e-10  # the passive elbow carries no torque: gravity balanced by its spring
+    assert abs(q.sum() - np.pi / 2) < 1e-12
+    np.testing.assert_allclose(tau[0], u[0], atol=1e-12)
+    # and it really is an equilibrium of the simulated arm
+    np.testing.assert_allclose(exp.plant.acceleration(q, np.zeros(2), u), 0.0, atol=1e-9)
+
+
+def test_equilibrium_solution_depends_on_guess_and_says_so():
+    exp = _exp()
+    C, yf = exp.output.C, np.array([np.pi / 2])
+    eq = find_equilibrium(exp.plant, C, yf, np.array([1.0, 0.5]), "a test guess")
+    assert eq.guess_source == "a test guess" and eq.residual < 1e-10
+
+
+def test_gravity_derivatives_equal_finite_differences(arm):
+    for q in (np.array([0.3, -1.1]), np.array([2.5, -0.9])):
+        np.testing.assert_allclose(gravity_jacobian(arm, q), _fd(arm.gravity_torque, q), atol=1e-7)
+
+
+def test_open_loop_matrix_is_jacobian_of_dynamics(arm):
+    q = np.array([2.488, -0.917])
+    C = np.ones((1, 2))
+    A, B, Cx = open_loop(arm, C, q)
+    u = static_torque(arm, q)[:1]
+    f = lambda x: np.concatenate([x[2:], arm.acceleration(x[:2], x[2:], u)])  # noqa: E731
+    x0 = np.concatenate([q, np.zeros(2)])
+    # at a non-equilibrium q the M^-1 derivative term is not zero: use the equilibrium from the solver
+    exp = _exp()
+    rep = analyze(exp)
+    x0 = np.concatenate([rep.q_eq, np.zeros(2)])
+    f = lambda x: np.concatenate([x[2:], arm.acceleration(x[:2], x[2:], rep.u_eq)])  # noqa: E731
+    A, B, Cx = open_loop(arm, C, rep.q_eq)
+    np.testing.assert_allclose(A, _fd(f, x0), atol=1e-6)
+    np.testing.assert_allclose(B[2:], np.linalg.solve(arm.mass_matrix(rep.q_eq), arm.S), atol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [-0.3, 1.0])
+def test_closed_loop_jacobian_equals_finite_differences_of_the_law(scale):
+    """Analytical Jacobian vs finite differences of the general law path + plant ABA, off equilibrium."""
+    exp = _exp(**{"controller.feedback.scale": scale})
+    law, arm, out = exp.law, exp.plant, exp.output
+    yd = np.array([[0.9, 0.4, -0.3]])
+    w = np.array([0.7])
+
+    def field(x):
+        q, v = x[:2], x[2:]
+        a0, B = arm.drift_and_input_matrix(q, v)
+        u = law.feedback_input(w, out.decoupling(B), out.lie_derivatives(q, v, a0), yd)
+        return np.concatenate([v, arm.acceleration(q, v, u)])
+
+    x = np.array([0.4, -0.2, 0.3, -0.5])
+    J = closed_loop_jacobian(arm, arm, out.C, law, x[:2], x[2:], w, yd)
+    np.testing.assert_allclose(J.A, _fd(field, x), rtol=1e-6, atol=1e-6)
+    fw = lambda ww: np.concatenate([x[2:], arm.acceleration(x[:2], x[2:], law.feedback_input(  # noqa: E731
+        ww, out.decoupling(arm.drift_and_input_matrix(x[:2], x[2:])[1]),
+        out.lie_derivatives(x[:2], x[2:], arm.drift_and_input_matrix(x[:2], x[2:])[0]), yd))])
+    np.testing.assert_allclose(J.Bw, _fd(fw, w), rtol=1e-6, atol=1e-6)
+
+
+def test_implemented_and_linear_counterpart_agree_at_equilibrium():
+    rep = analyze(_exp())
+    assert rep.closed_loop_agreement < 1e-9
+    np.testing.assert_allclose(np.sort_complex(rep.eig_closed), np.sort_complex(rep.eig_closed_linear_counterpart), atol=1e-8)
+
+
+def test_paper_arm_open_loop_has_one_unstable_eigenvalue():
+    rep = analyze(_exp())
+    assert rep.n_unstable == 1 and rep.stabilizable  # 1 <= r m = 2
+
+
+@pytest.mark.parametrize("scale,stable", [(-0.3, True), (1.0, False), (-0.05, False)])
+def test_eigenvalues_predict_the_nonlinear_simulation(scale, stable):
+    """A small perturbation of the equilibrium decays in the simulation exactly when eig_closed says so,
+    at the rate of the slowest eigenvalue."""
+    exp = _exp(**{"controller.feedback.scale": scale})
+    rep = analyze(exp)
+    assert rep.stable_closed is stable
+    lam = rep.eig_closed.real.max()
+    dt, T = 0.001, min(5.0, 6.0 / abs(lam))
+    t = np.arange(0, T + dt / 2, dt)
+    y_d = min_jerk(t, [np.pi / 2], [np.pi / 2], 1.0)  # constant reference y_f
+    w = np.tile(rep.u_eq, (len(t), 1))
+    q0 = rep.q_eq + np.array([1e-4, -2e-4])
+    ro = rollout(exp.plant, exp.plant, exp.output, exp.law, y_d, w, q0, dt, q_max=1e3)
+    dev = np.linalg.norm(np.hstack([ro.q - rep.q_eq, ro.dq]), axis=1)
+    assert np.all(np.isfinite(dev))
+    if stable:
+        assert dev[-1] < 0.1 * dev[0]
+    else:
+        assert dev[-1] > 3 * dev[0]
+    # growth/decay rate over the last third matches the slowest eigenvalue's real part
+    k1, k2 = int(2 * T / 3 / dt), len(t) - 1
+    rate = np.log(dev[k2] / dev[k1]) / (t[k2] - t[k1])
+    assert abs(rate - lam) < 0.1 * abs(lam) + 0.05
+
+
+def test_stiffness_definition():
+    exp = _exp(**{"controller.feedback.scale": -0.3})
+    rep = analyze(exp)
+    J = closed_loop_jacobian(exp.plant, exp.plant, exp.output.C, exp.law, rep.q_eq, np.zeros(2), rep.u_eq,
+                             np.array([[np.pi / 2, 0, 0]]))
+    np.testing.assert_allclose(rep.K_closed, np.diag([0.5, 0.5]) - exp.plant.S @ J.du_dx[:, :2])
+    assert rep.stiffness_distance == pytest.approx(np.linalg.norm(J.du_dx[:, :2], 2))
+    off = analyze(_exp(**{"controller.feedback.enabled": False}))
+    assert off.stiffness_distance == 0.0 and not off.stable_closed
+
+
+def test_kappa_rule_picks_largest_admissible_scale():
+    raw = short_raw(**{"controller.gain_rule": "kappa"})
+    raw["controller"]["kappa_search"] = {"scale_min": -0.9, "scale_max": 0.5, "num": 57}
+    exp = Experiment(config_from_dict(raw))
+    g = exp.law.scale_fb
+    rep = analyze(exp)
+    assert rep.stable_closed and rep.stiffness_distance <= 2.0
+    ok = [row for row in exp.kappa_table if row[1] and row[2] <= 2.0]
+    assert abs(g) == max(abs(r[0]) for r in ok)
+    bigger = [r for r in exp.kappa_table if abs(r[0]) > abs(g)]
+    assert bigger and all(not r[1] or r[2] > 2.0 for r in bigger)
+
+
+def test_kappa_rule_reports_when_impossible():
+    from ilcrun.errors import IlcrunError
+
+    raw = short_raw(**{"controller.gain_rule": "kappa", "controller.kappa": 0.01})
+    with pytest.raises(IlcrunError, match="no feedback scale"):
+        Experiment(config_from_dict(raw))
+
+
+def test_lifted_map_matches_finite_differences_of_the_trial_map():
+    """Columns of T vs perturbing one sample of w and running the real trial + learning update."""
+    raw = short_raw(**{"controller.feedback.scale": -0.3, "horizon": 0.5, "reference.tf": 0.5,
+                       "controller.feedforward.upsilon": [1, 1, 1]})
+    raw["disturbances"] = []
+    exp = Experiment(config_from_dict(raw))
+    w = exp.initial_feedforward() + 0.2
+    ro = exp.simulate(w, [], "base")
+    base = exp.law.next_feedforward(ro.u, w, ro.e, ro.D)
+    T, Delta = lifted_map(exp, ro, w, blocks=exp.N - 1)
+    assert Delta == exp.dt and T.shape == (exp.N - 1, exp.N - 1)
+    h = 1e-6
+    for b in (3, 40, 80):
+        wp = w.copy()
+        wp[b] += h
+        rp = exp.simulate(wp, [], "pert")
+        col = (exp.law.next_feedforward(rp.u, wp, rp.e, rp.D) - base)[:-1, 0] / h
+        assert np.linalg.norm(col - T[:, b]) < 0.05 * np.linalg.norm(col)  # ZOH of the frozen Jacobian vs RK4: O(dt)
