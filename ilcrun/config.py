@@ -249,7 +249,11 @@ class ExperimentConfig(_Strict):
     dt: Num = Field(gt=0, description="Fixed RK4 step [s]; must divide the horizon.")
     controller: ControllerConfig
     iterations: int = Field(ge=1, le=100000, description="Number of learning iterations (rollouts j = 0 .. iterations-1).")
-    u0: NumList = Field(default=[0.0], description="Initial feedforward guess u_0 (constant in time), one per input.")
+    u0: Literal["quasi_static"] | NumList = Field(
+        default=[0.0],
+        description="Initial feedforward guess u_0: constant value(s), one per input, or 'quasi_static': the static input "
+        "that holds the controller's model at y_d(t) (gravity and springs balanced, passive joints at rest) at every t.",
+    )
     q0: NumList = Field(default=[0.0], description="Initial joint angles x(0) of every rollout [rad].")
     evaluation: bool = Field(default=True, description="Run an evaluation rollout after the last iteration (with its disturbances).")
     disturbances: list[DisturbanceConfig] = Field(default_factory=list)

@@ -67,7 +67,7 @@ class Experiment:
         y0 = _broadcast(cfg.reference.y0, p, "reference.y0")
         yf = _broadcast(cfg.reference.yf, p, "reference.yf")
         self.y_d = min_jerk(self.t, y0, yf, cfg.reference.tf, order=self.r)
-        self.u0 = _broadcast(cfg.u0, m, "u0")
+        self.u0 = None if cfg.u0 == "quasi_static" else _broadcast(cfg.u0, m, "u0")
         self.q0 = _broadcast(cfg.q0, n, "q0")
         self.kappa_table = None
         if cfg.controller.gain_rule == "kappa":
@@ -103,7 +103,32 @@ class Experiment:
         return ro
 
     def initial_feedforward(self) -> np.ndarray:
+        """w_0: the configured constant, or the quasi-static input (see :meth:`quasi_static_input`)."""
+        if self.u0 is None:
+            if not hasattr(self, "_u_qs"):
+                self._u_qs = self.quasi_static_input()
+            return self._u_qs.copy()
         return np.tile(self.u0, (self.N, 1))
+
+    def quasi_static_input(self, points: int = 401) -> np.ndarray:
+        """u_qs(t): the static input holding the controller's model at y_d(t).
+
+        At ``points`` instants spread over [0, tf] (and at tf for the hold) solve
+        ``C q = y_d(t)``, passive rows of ``G(q) + K (q - q_rest) = 0`` by continuation from q0
+        (:func:`ilcrun.stability.find_equilibrium`), take ``u = [G(q) + K (q - q_rest)]_actuated``, and
+        interpolate linearly in time (held at the final value after tf).
+        """
+        from .stability import find_equilibrium
+
+        tf = self.cfg.reference.tf
+        ts = np.linspace(0.0, tf, points)
+        yd = min_jerk(ts, self.y_d[0, :, 0], self.y_d[-1, :, 0], tf, order=0)[:, :, 0]
+        q = self.q0.copy()
+        us = np.empty((points, self.plant.m))
+        for i, y in enumerate(yd):
+            eq = find_equilibrium(self.ctrl, self.output.C, y, q, "the previous point of the quasi-static path")
+            q, us[i] = eq.q, eq.u
+        return np.column_stack([np.interp(self.t, ts, us[:, k]) for k in range(self.plant.m)])
 
     def run(self, on_rollout: Callable[[str, int | None, Rollout], None] | None = None) -> ExperimentResult:
         """Run the learning iterations and the evaluation; ``on_rollout(kind, j, rollout)`` after each."""
