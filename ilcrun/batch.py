@@ -293,12 +293,12 @@ class _PointState:
 
 def run_batch(exps: Sequence[Experiment], threads: int = 1,
               on_done: Callable[[int, ExperimentResult, float], None] | None = None,
-              on_round: Callable[[int, int], None] | None = None) -> list[ExperimentResult]:
+              on_round: Callable[[list[int], list[int]], None] | None = None) -> list[ExperimentResult]:
     """Run every experiment's iterations and evaluation as :meth:`Experiment.run` would, in lockstep batches.
 
     ``on_done(i, result, wall_s)`` is called as soon as point i has finished (``wall_s`` is its share of
     the batch's wall time: each rollout round's time split evenly over the points in it);
-    ``on_round(active, finished)`` after each rollout round. A point whose decoupling check fails gets
+    ``on_round(active, finished)`` after each rollout round (indices into ``exps``). A point whose decoupling check fails gets
     ``status = "error"`` and the message of the :class:`RelativeDegreeError`.
     """
     results: list[ExperimentResult | None] = [None] * len(exps)
@@ -314,6 +314,8 @@ def _run_group(exps, idx, threads, results, on_done, on_round) -> None:
             results[i] = _single(e)
             if on_done:
                 on_done(i, results[i], time.perf_counter() - t0)
+            if on_round:
+                on_round([i], [i])
         return
     states = [_PointState(e) for e in exps]
     for s in states:
@@ -385,7 +387,7 @@ def _run_group(exps, idx, threads, results, on_done, on_round) -> None:
         for p in finished:
             finish(p)
         if on_round:
-            on_round(len(active), len(finished))
+            on_round([idx[p] for p in active], [idx[p] for p in finished])
 
 
 def _single(exp: Experiment) -> ExperimentResult:
