@@ -312,7 +312,8 @@ class SweepData:
     table: np.ndarray | None  # structured
     kappa: float
     kappa_source: str
-    problem: str = ""  # why the table cannot be used, if it cannot
+    problem: str = ""
+    tol: float = float("nan")  # attr tol of /table: the RMS tolerance of iterations_to_tol  # why the table cannot be used, if it cannot
 
     def column(self, key) -> np.ndarray | None:
         if self.table is None or self.table.dtype.names is None or key not in self.table.dtype.names:
@@ -405,7 +406,11 @@ def load_sweep(path: str | Path) -> SweepData:
                 problem = "/table has no attribute 'axes' (JSON list of the swept config paths)"
             elif not len(table):
                 problem = "/table has no rows"
-        return SweepData(path, name, attrs, axes, table, kappa, ksrc, problem)
+        try:
+            tol = float(_attr(ds, "tol", np.nan))
+        except (TypeError, ValueError):
+            tol = np.nan
+        return SweepData(path, name, attrs, axes, table, kappa, ksrc, problem, tol)
 
 
 # =============================================================================== style helpers
@@ -568,7 +573,10 @@ def plot_tracking(run: RunData, notes: list | None = None) -> Figure:
     yd = run.y_d0
     p = yd.shape[1]
     t_ref = run.t_ref if run.t_ref is not None else np.arange(len(yd), dtype=float)
-    fig, axs = _figure(2.5 if p == 1 else 1.4 + 1.2 * p, p, 1, sharex=True)
+    last = run.last if (run.last is not None and run.last.y is not None) else None
+    n_ax = p + (1 if last is not None else 0)
+    ratios = [2.6] * p + ([1.0] if last is not None else [])
+    fig, axs = _figure(3.2 if p == 1 else 1.6 + 1.3 * p, n_ax, 1, sharex=True, gridspec_kw=dict(height_ratios=ratios))
     styles = {None: dict(color="tab:orange", ls="-", lw=1.1), "last": dict(color="tab:blue", ls="-", lw=2.4, alpha=0.6)}
     for i in range(p):
         ax = axs[i, 0]
@@ -585,8 +593,22 @@ def plot_tracking(run: RunData, notes: list | None = None) -> Figure:
         lab = f"y{'' if p == 1 else f'$_{i + 1}$'}"
         ax.set_ylabel(f"{lab} = {expr} [rad]" if expr and len(expr) <= 26 else f"{lab} [rad]")
         _legend(ax, loc="best")
+    if last is not None:
+        axe = axs[p, 0]
+        y = last.y0
+        n = min(len(y), len(yd))
+        t = (last.t if last.t is not None else t_ref)[:n]
+        for i in range(p):
+            axe.plot(t, yd[:n, i] - y[:n, i], color="tab:blue" if p == 1 else None,
+                     label=f"$y_d - y$, {last.label}" if p == 1 else f"output {i + 1}")
+        axe.axhline(0, color="black", lw=0.5)
+        _mark_events(axe, run, [last])
+        axe.set_ylabel(r"$y_d - y$ [rad]")
+        _clip_ylim(axe, [yd[:n] - y[:n]], (-_finite_max(yd[:n]) * 0.05, _finite_max(yd[:n]) * 0.05), factor=20)
+        if p > 1:
+            _legend(axe, loc="best", ncols=min(p, 3))
     axs[-1, 0].set_xlabel("time t [s]")
-    axs[0, 0].set_title(_title(run.name, "(b) output tracking"))
+    axs[0, 0].set_title(_title(run.name, "(b) tracking" + (f", below: error at j = {last.index}" if last is not None else "")))
     return fig
 
 
@@ -731,7 +753,7 @@ def plot_eigenvalues(run: RunData, notes: list | None = None) -> Figure:
     info = []
     nu = _stab(run, "n_unstable")
     if nu is not None:
-        info.append(f"{int(nu)} unstable open-loop")
+        info.append(f"open loop {int(nu)} unstable")
     sb = _stab(run, "stabilizable")
     if sb is not None:
         info.append("stabilizable" if bool(sb) else "not stabilizable")
@@ -739,8 +761,8 @@ def plot_eigenvalues(run: RunData, notes: list | None = None) -> Figure:
     if sc is None and _stab(run, "eig_closed") is not None and np.size(_stab(run, "eig_closed")):
         sc = np.array(bool((np.asarray(_stab(run, "eig_closed")).astype(complex).real < 0).all()))
     if sc is not None:
-        info.append("closed loop " + ("stable" if bool(sc) else "UNSTABLE"))
-    ax.set_title(_title(run.name, "(e) eigenvalues at the final equilibrium" + (f" ({', '.join(info)})" if info else "")))
+        info.append("; closed " + ("stable" if bool(sc) else "UNSTABLE"))
+    ax.set_title(_title(run.name, "(e) eigenvalues at the equilibrium" + (("\n" + ", ".join(info).replace(", ;", ";").lstrip("; ")) if info else "")))
     ax.text(0.985, 0.03, "unstable", transform=ax.transAxes, rotation=90, ha="right", va="bottom", color="tab:red")
     ax.legend(loc="best")
     return fig
@@ -894,6 +916,16 @@ def _fixed_text(fixed: dict) -> str:
     return ", ".join(f"{k} = {_fmt(v)}" for k, v in fixed.items())
 
 
+def _log_colorbar_labels(cb, norm) -> None:
+    """Plain numbers (0.002, 0.5) on a log colour bar; minor ticks labelled when it spans less than a decade."""
+    fmt = matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:.3g}")
+    cb.ax.yaxis.set_major_formatter(fmt)
+    if norm.vmax / norm.vmin < 10:
+        cb.ax.yaxis.set_minor_formatter(fmt)
+    else:
+        cb.ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+
+
 @styled
 def plot_sweep_heatmap(sw: SweepData, ax_x: str, ax_y: str, metric: str = "final_rms") -> Figure:
     """Heatmap of ``final_rms`` (log colour) or ``iterations_to_tol`` over two axes; unstable and
@@ -930,11 +962,16 @@ def plot_sweep_heatmap(sw: SweepData, ax_x: str, ax_y: str, metric: str = "final
         norm = Normalize(vmin=fin.min() if fin.size else 0, vmax=fin.max() if fin.size and fin.max() > fin.min() else (fin.min() + 1 if fin.size else 1))
         Zp = Z
         clabel = "iterations to tolerance"
-        what = "iterations to tolerance"
+        what = "iterations to tolerance" + (f" (RMS {sw.tol:g} rad)" if np.isfinite(sw.tol) else "")
     mesh = ax.pcolormesh(np.arange(len(xs) + 1) - 0.5, np.arange(len(ys) + 1) - 0.5, np.ma.masked_invalid(Zp), norm=norm,
                          cmap="viridis_r", shading="flat")  # bright = good (low RMS, few iterations)
     cb = fig.colorbar(mesh, ax=ax, pad=0.02)
     cb.set_label(clabel)
+    if metric == "final_rms":
+        _log_colorbar_labels(cb, norm)
+    else:
+        cb.locator = matplotlib.ticker.MaxNLocator(integer=True)
+        cb.update_ticks()
     stable = sw.stable()
     over = sw.over_kappa()
     annotate = len(xs) * len(ys) <= 30 and len(xs) <= 6
@@ -1019,7 +1056,7 @@ def plot_sweep_line(sw: SweepData, axis: str, metric: str = "final_rms") -> Figu
         what = "final RMS"
     else:
         ax.set_ylabel("iterations to tolerance")
-        what = "iterations to tolerance"
+        what = "iterations to tolerance" + (f" (RMS {sw.tol:g} rad)" if np.isfinite(sw.tol) else "")
         ax.yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     if not xnum:
         ax.set_xticks(np.arange(len(xs)))
@@ -1203,7 +1240,7 @@ def _sweep_tables(sw: SweepData, top: int = 15) -> str:
                      dist[r], "yes" if over[r] else "no", stat[r], wall[r]])
     counts = {s: int((stat == s).sum()) for s in sorted(set(stat))}
     head = (f"{len(sw.table)} points; " + ", ".join(f"{v} {k}" for k, v in counts.items()) +
-            f"; kappa = {sw.kappa:g} ({sw.kappa_source}). Best first: complete and finite, then stable and within kappa, then lowest final RMS"
+            f"; kappa = {sw.kappa:g} ({sw.kappa_source})" + (f"; tolerance RMS {sw.tol:g} rad" if np.isfinite(sw.tol) else "") + ". Best first: complete and finite, then stable and within kappa, then lowest final RMS"
             + (f" (first {top} of {len(order)})" if len(order) > top else "") + ".\n\n")
     return head + _md_table(["rank"] + axes + ["final RMS [rad]", "iterations to tol", "stable", "stiffness distance [N m/rad]",
                                                  "> kappa", "status", "wall [s]"], rows)

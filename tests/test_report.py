@@ -141,14 +141,17 @@ def test_plotted_data_equals_file(run_file):
     assert _ax_line(ax, "evaluation rollout").get_ydata()[0] == ev_rms
     assert ax.get_yscale() == "log" and "[rad]" in ax.get_ylabel() and ax.get_title().startswith(f"{name}: ")
 
-    ax = plot_tracking(run).axes[0]
+    fig_b = plot_tracking(run)
+    ax = fig_b.axes[0]
     np.testing.assert_array_equal(_ax_line(ax, "$y_d$ (reference)").get_ydata(), y_d)
     np.testing.assert_array_equal(_ax_line(ax, "$y_d$ (reference)").get_xdata(), t)
     np.testing.assert_array_equal(_ax_line(ax, f"$y$, trial j = {j}").get_ydata(), y_last)
     np.testing.assert_array_equal(_ax_line(ax, "$y$, evaluation").get_ydata(), y_ev)
     assert _ax_line(ax, "disturbance").get_xdata()[0] == t_dist == 1.5
-    assert "shoulder + elbow" in ax.get_ylabel() and "[s]" in ax.get_xlabel()
-    assert ax.get_legend() is not None
+    assert "shoulder + elbow" in ax.get_ylabel() and ax.get_legend() is not None
+    axe = fig_b.axes[1]  # the tracking error of the last trial
+    np.testing.assert_allclose(_ax_line(axe, f"$y_d - y$, trial j = {j}").get_ydata(), y_d - y_last)
+    assert "[s]" in axe.get_xlabel() and "[rad]" in axe.get_ylabel()
 
     fig = plot_joints(run)
     top, bottom = fig.axes[:2]
@@ -179,7 +182,7 @@ def test_plotted_data_equals_file(run_file):
         np.testing.assert_array_equal(ln.get_ydata(), ev.imag)
     assert 0.0 in _vlines_x(ax)  # the imaginary axis: stability boundary
     assert "[1/s]" in ax.get_xlabel() and "[1/s]" in ax.get_ylabel()
-    assert "1 unstable open-loop" in ax.get_title() and "closed loop stable" in ax.get_title()
+    assert "open loop 1 unstable, stabilizable; closed stable" in ax.get_title()
 
     fig = plot_stiffness(run)
     axk, axd = fig.axes
