@@ -105,10 +105,10 @@ def test_version_and_help():
 
 
 @pytest.mark.slow
-def test_paper_case_end_to_end(tmp_path):
-    """The shipped paper config, full horizon, via the CLI: the literal gains diverge in trial 0."""
+def test_literal_paper_case_end_to_end(tmp_path):
+    """The paper's literal config, full horizon, via the CLI: the literal gains diverge in trial 0."""
     out = tmp_path / "paper.h5"
-    r = runner.invoke(app, ["run", str(ROOT / "configs" / "two_link.yaml"), "-o", str(out)])
+    r = runner.invoke(app, ["run", str(ROOT / "configs" / "two_link_literal.yaml"), "-o", str(out)])
     assert r.exit_code == 0, r.output
     data = read_result(out)
     assert data["attrs"]["status"] == "diverged"

@@ -15,7 +15,7 @@ def _write(tmp_path, raw, name="c.yaml"):
 
 
 def test_paper_config_loads_with_paper_numbers():
-    lc = load_config(ROOT / "configs" / "two_link.yaml")
+    lc = load_config(ROOT / "configs" / "two_link_literal.yaml")
     c = lc.config
     assert c.controller.epsilon == 0.9 and c.controller.kappa == 2.0 and c.iterations == 10
     assert c.controller.feedback.upsilon == [20, 10, 1] and c.controller.feedforward.upsilon == [10, 1, 1]

@@ -173,3 +173,54 @@ def test_lifted_map_matches_finite_differences_of_the_trial_map():
         rp = exp.simulate(wp, [], "pert")
         col = (exp.law.next_feedforward(rp.u, wp, rp.e, rp.D) - base)[:-1, 0] / h
         assert np.linalg.norm(col - T[:, b]) < 0.05 * np.linalg.norm(col)  # ZOH of the frozen Jacobian vs RK4: O(dt)
+
+
+def test_quasi_static_initial_guess_holds_the_arm_on_the_reference():
+    exp = _exp(**{"u0": "quasi_static"})
+    w = exp.initial_feedforward()
+    assert w.shape == (exp.N, 1) and w[0, 0] == pytest.approx(0.0, abs=1e-12)
+    rep = analyze(exp)
+    np.testing.assert_allclose(w[-1], rep.u_eq, rtol=1e-9)
+    # at a sample, the static torque of the equilibrium at y_d(t) is what w holds (interpolation aside)
+    k = exp.N // 4
+    eq = find_equilibrium(exp.plant, exp.output.C, exp.y_d[k, :, 0], np.zeros(2), "test")
+    assert abs(w[k, 0] - eq.u[0]) < 1e-3 * abs(eq.u[0])
+
+
+def test_result_file_has_stability_and_diagnostics(tmp_path):
+    from typer.testing import CliRunner
+    import yaml
+
+    from ilcrun.cli import app
+    from ilcrun.storage import read_result
+
+    cfg = tmp_path / "s.yaml"
+    cfg.write_text(yaml.safe_dump(short_raw(**{"controller.feedback.scale": -0.3}), sort_keys=False))
+    r = CliRunner().invoke(app, ["run", str(cfg), "-o", str(tmp_path / "s.h5")])
+    assert r.exit_code == 0, r.output
+    assert "eigenvalues" in r.output and "certificate" in r.output and "kappa" in r.output
+    data = read_result(tmp_path / "s.h5")
+    st, dg = data["stability"], data["diagnostics"]
+    rep = analyze(_exp(**{"controller.feedback.scale": -0.3}))
+    np.testing.assert_allclose(st["q_eq"], rep.q_eq, atol=1e-8)
+    assert st["eig_open"].dtype.kind == "c" and st["eig_open"].shape == (4,)
+    assert bool(st["stable_closed"]) and st["kappa"] == 2.0 and st["K_closed"].shape == (2, 2)
+    assert dg["D_max"].shape == (3,) and np.all(dg["D_max"] < 0)  # D < 0 along the motion of this arm
+    np.testing.assert_allclose(dg["rho_ff_max"], 0.1, atol=1e-12)  # |1 - eps| for the rule (6)
+    assert dg["verdict"] in ("converges", "converges (monotone)", "explosive transient", "diverges")
+    assert float(dg["spectral_radius"]) < 1
+
+
+def test_certify_command_flags_literal_and_feedforward_only(tmp_path):
+    from typer.testing import CliRunner
+    import yaml
+
+    from ilcrun.cli import app
+
+    for changes in ({"controller.feedback.scale": 1.0, "dt": 0.001}, {"controller.feedback.enabled": False}):
+        cfg = tmp_path / "c.yaml"
+        cfg.write_text(yaml.safe_dump(short_raw(**changes), sort_keys=False))
+        r = CliRunner().invoke(app, ["certify", str(cfg)])
+        assert r.exit_code == 0, r.output
+        verdict = r.output.strip().splitlines()[-1]
+        assert verdict in ("verdict: diverges", "verdict: explosive transient"), r.output
