@@ -434,9 +434,10 @@ def _figure(height: float, nrows: int = 1, ncols: int = 1, **kw) -> tuple[Figure
 
 def _title(name: str, what: str, width: int = 52) -> str:
     """``name: what``, wrapped to the column width; explicit newlines in ``what`` are kept."""
-    first, *rest = f"{name}: {what}".split("\n")
+    nb = "\u00a0"  # keep "j = 3" together: textwrap does not break at no-break spaces
+    first, *rest = f"{name}: {what}".replace(" = ", f"{nb}={nb}").split("\n")
     lines = textwrap.wrap(first, width) + [w for part in rest for w in textwrap.wrap(part, width)]
-    return "\n".join(lines) or what
+    return "\n".join(lines).replace(nb, " ") or what
 
 
 def _legend(ax, **kw):
@@ -466,7 +467,8 @@ def _clip_ylim(ax, arrays, ref_span: tuple[float, float] | None, factor: float =
     lim_lo, lim_hi = lo - factor * span, hi + factor * span
     if vals.min() >= lim_lo and vals.max() <= lim_hi:
         return False
-    ax.set_ylim(max(vals.min(), lim_lo) - 0.05 * span, min(vals.max(), lim_hi) + 0.05 * span)
+    # the reference range always stays in view
+    ax.set_ylim(min(lo, max(vals.min(), lim_lo)) - 0.05 * span, max(hi, min(vals.max(), lim_hi)) + 0.05 * span)
     return True
 
 
@@ -681,7 +683,7 @@ def plot_input(run: RunData, notes: list | None = None) -> Figure:
         if last.u_fb is not None:
             ax2.plot(t, np.asarray(last.u_fb, float).reshape(len(t), -1)[:, i], color="tab:purple", ls="-.", label="$u_{fb}$ (feedback)")
         _mark_events(ax2, run, [last])
-        ax2.set_ylabel(f"{ulab}, j = {last.index}{nm} [N m]" if m > 1 else f"u, j = {last.index} [N m]")
+        ax2.set_ylabel(f"{ulab}, j = {last.index} [N m]")
         _legend(ax2, loc="best")
         for a, arrs in ((ax, [np.asarray(r.u, float) for r in its]),
                         (ax2, [u] + [x for x in (last.u_ff, last.u_fb) if x is not None])):
@@ -1061,6 +1063,7 @@ def plot_sweep_line(sw: SweepData, axis: str, metric: str = "final_rms") -> Figu
     if not xnum:
         ax.set_xticks(np.arange(len(xs)))
         ax.set_xticklabels([_fmt(v) for v in xs])
+        ax.set_xlim(-0.5, len(xs) - 0.5)
     ax.set_xlabel(axis_label(axis))
     ax.set_title(_title(sw.name, what + (f"\n({_fixed_text(fixed)})" if fixed else "")))
     handles, labels = ax.get_legend_handles_labels()
@@ -1345,6 +1348,7 @@ def make_report(path: str | Path, out_dir: str | Path | None = None, fmt: str = 
     else:
         header = _sweep_header(data)
         sections.append(("best", "Best points", _sweep_tables(data)))
+    res.notes[:] = list(dict.fromkeys(res.notes))  # each note once
     produced = {p.name for p in res.figures.values()}
     res.stale = sorted(p for p in out.iterdir() if _OWN.match(p.name) and p.name not in produced)
     if res.stale:
