@@ -23,7 +23,6 @@ Style: 3.5 in wide figures (a paper's column), every font 8 pt, PNG at 150 dpi.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import re
