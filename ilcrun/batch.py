@@ -8,16 +8,17 @@ makes ONE batched Pinocchio call per integrator stage for all points
 (:func:`pinocchio.abaInParallel` on ``nq x B`` arrays, one column per point):
 
 * stage 1, at the sample ``x_k``: columns ``[q_k; v_k; tau0]`` (the drift ``a0(x_k)``) and, for
-  each input ``i < m``, columns ``[q_k; 0; S e_i]`` and one ``[q_k; 0; 0]``, whose difference is
-  ``B(q_k)[:, i] = M^-1(q_k) S e_i`` exactly up to rounding of ``M^-1 G(q)`` (q'' is affine in
-  the torque; the columns at zero velocity keep the Coriolis term out of that difference, so
-  it stays accurate even when a point runs away). ``D = C B``, the law's input ``u_k``, and
-  ``q''_k = a0 + B u_k`` follow as in :func:`ilcrun.simulation.rollout`;
+  each input ``i < m``, columns ``[q_k; v_k; tau0 + S e_i]``: q'' is affine in the torque, so the
+  difference is ``B(q_k)[:, i] = M^-1(q_k) S e_i`` (to rounding of ``a0``). ``D = C B``, the law's
+  input ``u_k``, and ``q''_k = a0 + B u_k`` follow as in :func:`ilcrun.simulation.rollout`;
+  that is 1 + m ABA per point for stage 1, the same count as the single run's ABA + computeMinverse;
 * stages 2-4: one call each, ``u_k`` held, ``tau = S u_k + K q_rest - K q - H q'``.
 
 This is the arithmetic of :func:`ilcrun.simulation.rollout` (including its scalar path for
 m = 1, ``u = P (w + Gamma b / D)``), so each point's rollouts equal its single run to
-rounding (the tests check 1e-9). ``computeMinverse`` is not used: Pinocchio has no batched
+rounding (the tests check 1e-9 of each array's scale; only the last sample of a runaway, where
+|q''| ~ 1e5 and the state grows by orders of magnitude per step, amplifies the ~1e-14 differences
+between ``abaInParallel`` and ``aba`` beyond that). ``computeMinverse`` is not used: Pinocchio has no batched
 variant, and the data-only ``computeMinverse(model, data)`` after ABA is wrong in Pinocchio 4.1.
 
 A point whose state leaves the divergence bounds drops out of the batch at that step (its
@@ -89,6 +90,15 @@ class _Lanes:
         self.x_max2 = self.q_max**2 + self.dq_max**2
         self.C = C
         self.P = P
+        self._derive()
+
+    def _derive(self) -> None:
+        self.KH = np.hstack([self.K, self.H])                 # (P, 2n): K q + H v = halves of KH * x
+        self.GX = np.concatenate([self.G0, self.G1], axis=2)  # (P, m, 2n)
+        self.GX1, self.G21, self.C1 = self.GX[:, 0, :], self.G2[:, 0, :], self.C[:, 0, :]
+        self.all_fb, self.no_fb = bool(self.feedback.all()), not self.feedback.any()
+        self.all_model, self.no_model = bool(self.model_loop.all()), not self.model_loop.any()
+        self.x_max2_min = float(self.x_max2.min()) if self.P else 0.0
 
     _PER_POINT = ("K", "H", "Kqr", "G0", "G1", "G2", "Pinv", "gUr", "Ur_inv", "g_s", "P_s", "feedback", "model_loop",
                   "q_max", "dq_max", "x_max2", "C")
@@ -99,6 +109,7 @@ class _Lanes:
         self.c = self.c[:, mask]
         self.W = self.W[:, mask]
         self.P = int(mask.sum())
+        self._derive()
 
 
 def simulate_batch(exps: Sequence[Experiment], ws: Sequence[np.ndarray], disturbances: Sequence[Sequence[Disturbance]],
@@ -115,12 +126,10 @@ def simulate_batch(exps: Sequence[Experiment], ws: Sequence[np.ndarray], disturb
     L = _Lanes(exps, ws)
 
     nan = np.nan
-    Qr = np.full((N, P0, n), nan)
-    Vr = np.full((N, P0, n), nan)
+    Xr = np.full((N, P0, 2 * n), nan)        # recorded [q, v] of every sample
     Ar = np.full((N, P0, n), nan)
     Ur = np.full((N, P0, m), nan)
     Dr = np.full((N, P0, m, m), nan)
-    done_k = np.full(P0, N, dtype=int)         # number of recorded samples
     div_at: list[float | None] = [None] * P0
     reasons = [""] * P0
 
@@ -129,102 +138,107 @@ def simulate_batch(exps: Sequence[Experiment], ws: Sequence[np.ndarray], disturb
         for d in ds:
             dist_at.setdefault(d.k, []).append((i, d))
 
-    alive = np.arange(P0)                      # original index of each active lane
-    Q = np.array([e.q0 for e in exps], dtype=float)
-    V = np.zeros((P0, n))
+    alive = np.arange(P0)                    # original index of each active lane
+    full = True                              # alive == arange(P0): record with slices
+    X = np.zeros((P0, 2 * n))
+    X[:, :n] = np.array([e.q0 for e in exps], dtype=float)
     acc_prev = np.zeros((P0, n))
     h2, h3, h6 = 0.5 * dt, dt / 3.0, dt / 6.0
     aba = pin.abaInParallel
 
     def buffers(P):
-        nb = (2 + m) * P
-        return (np.empty((nb, n)), np.empty((nb, n)), np.zeros((nb, n)), np.empty((nb, n)),
-                np.empty((P, n)), np.empty((P, n)))
-
-    Qs, Vs, Ts, As, tq, ta = buffers(P0)
-    # static columns of stage 1: velocity zero, torque S e_i (input i) and zero (the reference column)
-    def static_torques(P):
-        Ts[:] = 0.0
+        # stage 1 columns, block 0: [q, v, tau0] (drift); block 1 + i: [q, v, tau0 + S e_i]
+        Qs = np.empty((1 + m, P, n))
+        Vs = np.empty((1 + m, P, n))
+        Ts = np.empty((1 + m, P, n))
+        E = np.zeros((m, 1, n))
         for i in range(m):
-            Ts[(2 + i) * P:(3 + i) * P, act[i]] = 1.0
-        Vs[P:] = 0.0
+            E[i, 0, act[i]] = 1.0
+        return Qs, Vs, Ts, np.empty((1 + m, P, n)), (1 + m) * P, E
 
-    static_torques(P0)
-    P = P0
+    Qs, Vs, Ts, As, nb, E = buffers(P0)
+    ta = np.empty((P0, n))
     for k in range(N):
         if k in dist_at:
             pos = {int(o): j for j, o in enumerate(alive)}
             for i, d in dist_at[k]:
                 if i in pos:
-                    Q[pos[i], d.idx] += d.delta
+                    X[pos[i], d.idx] += d.delta
+        q = X[:, :n]
+        v = X[:, n:]
         # ---- stage 1: drift a0(x_k) and B(q_k) = M^-1 S in one batched call
-        tau0 = L.Kqr - (L.K * Q + L.H * V)
-        for blk in range(2 + m):
-            Qs[blk * P:(blk + 1) * P] = Q
-        Vs[:P] = V
-        Ts[:P] = tau0
-        aba(threads, pool, Qs.T, Vs.T, Ts.T, As.T)
-        a0 = As[:P]
-        ref = As[P:2 * P]
+        Qs[:] = q
+        Vs[:] = v
+        KHX = L.KH * X
+        np.subtract(L.Kqr, KHX[:, :n] + KHX[:, n:], out=Ts[0])
+        np.add(Ts[0], E, out=Ts[1:])
+        aba(threads, pool, Qs.reshape(nb, n).T, Vs.reshape(nb, n).T, Ts.reshape(nb, n).T, As.reshape(nb, n).T)
+        a0 = As[0]
+        acc = a0 if L.all_model else (acc_prev if L.no_model else np.where(L.model_loop[:, None], a0, acc_prev))
         if scalar:
-            Bv = As[2 * P:3 * P] - ref                                # (P, n)
-            D = np.einsum("pn,pn->p", L.C[:, 0, :], Bv)               # (P,)
+            Bv = As[1] - As[0]                                        # (P, n) = M^-1 S e_0
+            D = (L.C1 * Bv).sum(1)                                     # (P,)
             w_k = L.W[k, :, 0]
-            acc = np.where(L.model_loop[:, None], a0, acc_prev)
-            b = L.c[k, :, 0] - (np.einsum("pn,pn->p", L.G0[:, 0, :], Q) + np.einsum("pn,pn->p", L.G1[:, 0, :], V)) \
-                - np.einsum("pn,pn->p", L.G2[:, 0, :], acc)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                uk = np.where(L.feedback, L.P_s * (w_k + L.g_s * b / D), w_k)
+            b = L.c[k, :, 0] - (L.GX1 * X).sum(1) - (L.G21 * acc).sum(1)
+            if L.all_fb:
+                uk = L.P_s * (w_k + L.g_s * b / D)
+            elif L.no_fb:
+                uk = w_k
+            else:
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    uk = np.where(L.feedback, L.P_s * (w_k + L.g_s * b / D), w_k)
             a1 = a0 + Bv * uk[:, None]
-            tau_u = S[:, 0][None, :] * uk[:, None]
-            Ur[k, alive, 0] = uk
-            Dr[k, alive, 0, 0] = D
+            tc = L.Kqr + S[:, 0] * uk[:, None]
+            Dk = D[:, None, None]
+            uk = uk[:, None]
         else:
-            Bm = np.stack([As[(2 + i) * P:(3 + i) * P] - ref for i in range(m)], axis=-1)   # (P, n, m)
-            D = np.einsum("pan,pnb->pab", L.C, Bm)
+            Bm = np.stack([As[1 + i] - As[0] for i in range(m)], axis=-1)   # (P, n, m)
+            Dk = np.einsum("pan,pnb->pab", L.C, Bm)
             w_k = L.W[k]
-            acc = np.where(L.model_loop[:, None], a0, acc_prev)
-            b = L.c[k] - (np.einsum("pan,pn->pa", L.G0, Q) + np.einsum("pan,pn->pa", L.G1, V)) \
-                - np.einsum("pan,pn->pa", L.G2, acc)
-            fb = np.zeros_like(w_k)
+            b = L.c[k] - np.einsum("pan,pn->pa", L.GX, X) - np.einsum("pan,pn->pa", L.G2, acc)
+            uk = w_k.copy()
             on = L.feedback
             if on.any():
-                z = np.linalg.solve(D[on], np.einsum("pab,pb->pa", L.Ur_inv[on], b[on])[..., None])[..., 0]
+                z = np.linalg.solve(Dk[on], np.einsum("pab,pb->pa", L.Ur_inv[on], b[on])[..., None])[..., 0]
                 fb_in = w_k[on] + np.einsum("pab,pb->pa", L.gUr[on], z)
-                fb[on] = np.einsum("pab,pb->pa", L.Pinv[on], fb_in)
-            uk = np.where(on[:, None], fb, w_k)
+                uk[on] = np.einsum("pab,pb->pa", L.Pinv[on], fb_in)
             a1 = a0 + np.einsum("pnb,pb->pn", Bm, uk)
-            tau_u = uk @ S.T
+            tc = L.Kqr + uk @ S.T
+        if full:
+            Xr[k] = X
+            Ar[k] = a1
+            Ur[k] = uk
+            Dr[k] = Dk
+        else:
+            Xr[k, alive] = X
+            Ar[k, alive] = a1
             Ur[k, alive] = uk
-            Dr[k, alive] = D
-        Qr[k, alive] = Q
-        Vr[k, alive] = V
-        Ar[k, alive] = a1
+            Dr[k, alive] = Dk
         acc_prev = a1
         if k == N - 1:
             break
-        # ---- stages 2-4, u_k held
-        tc = tau_u + L.Kqr
-        q2 = Q + h2 * V
-        v2 = V + h2 * a1
-        aba(threads, pool, q2.T, v2.T, (tc - (L.K * q2 + L.H * v2)).T, ta.T)
-        a2 = ta.copy()
-        q3 = Q + h2 * v2
-        v3 = V + h2 * a2
-        aba(threads, pool, q3.T, v3.T, (tc - (L.K * q3 + L.H * v3)).T, ta.T)
-        a3 = ta.copy()
-        q4 = Q + dt * v3
-        v4 = V + dt * a3
-        aba(threads, pool, q4.T, v4.T, (tc - (L.K * q4 + L.H * v4)).T, ta.T)
-        Q = Q + (h6 * (V + v4) + h3 * (v2 + v3))
-        V = V + (h6 * (a1 + ta) + h3 * (a2 + a3))
-        xx = np.einsum("pn,pn->p", Q, Q) + np.einsum("pn,pn->p", V, V)
-        bad = ~(xx <= L.x_max2)
-        if bad.any():
-            drop = np.zeros(P, dtype=bool)
+        # ---- stages 2-4, u_k held: f(x) = [v; aba(q, v, S u_k + K q_rest - K q - H v)]
+        k1 = np.concatenate((v, a1), axis=1)
+        x2 = X + h2 * k1
+        KHX = L.KH * x2
+        aba(threads, pool, x2[:, :n].T, x2[:, n:].T, (tc - (KHX[:, :n] + KHX[:, n:])).T, ta.T)
+        k2 = np.concatenate((x2[:, n:], ta), axis=1)
+        x3 = X + h2 * k2
+        KHX = L.KH * x3
+        aba(threads, pool, x3[:, :n].T, x3[:, n:].T, (tc - (KHX[:, :n] + KHX[:, n:])).T, ta.T)
+        k3 = np.concatenate((x3[:, n:], ta), axis=1)
+        x4 = X + dt * k3
+        KHX = L.KH * x4
+        aba(threads, pool, x4[:, :n].T, x4[:, n:].T, (tc - (KHX[:, :n] + KHX[:, n:])).T, ta.T)
+        k4 = np.concatenate((x4[:, n:], ta), axis=1)
+        X = X + (h6 * (k1 + k4) + h3 * (k2 + k3))
+        xx = (X * X).sum(1)
+        if not (xx.max() <= L.x_max2_min):
+            bad = ~(xx <= L.x_max2)
+            drop = np.zeros(len(alive), dtype=bool)
             for j in np.flatnonzero(bad):
-                qa = np.abs(Q[j]).max()
-                va = np.abs(V[j]).max()
+                qa = np.abs(X[j, :n]).max()
+                va = np.abs(X[j, n:]).max()
                 if not (np.isfinite(qa) and np.isfinite(va)):
                     reason = "non-finite state"
                 elif qa > L.q_max[j]:
@@ -235,23 +249,22 @@ def simulate_batch(exps: Sequence[Experiment], ws: Sequence[np.ndarray], disturb
                     continue
                 o = int(alive[j])
                 drop[j] = True
-                done_k[o] = k + 1
                 div_at[o] = float(t[k + 1])
                 reasons[o] = reason
             if drop.any():
                 keep = ~drop
                 alive = alive[keep]
-                Q, V, acc_prev = Q[keep], V[keep], acc_prev[keep]
+                full = False
+                X, acc_prev = X[keep], acc_prev[keep]
                 L.keep(keep)
-                P = L.P
-                if P == 0:
+                if L.P == 0:
                     break
-                Qs, Vs, Ts, As, tq, ta = buffers(P)
-                static_torques(P)
+                Qs, Vs, Ts, As, nb, E = buffers(L.P)
+                ta = np.empty((L.P, n))
 
     out = []
     for i, e in enumerate(exps):
-        out.append(_finish(e, ws[i], disturbances[i], t, Qr[:, i], Vr[:, i], Ar[:, i], Ur[:, i], Dr[:, i],
+        out.append(_finish(e, ws[i], disturbances[i], t, Xr[:, i, :n], Xr[:, i, n:], Ar[:, i], Ur[:, i], Dr[:, i],
                            div_at[i], reasons[i]))
     return out
 
@@ -355,7 +368,8 @@ def _run_group(exps, idx, threads, results, on_done, on_round) -> None:
             dv = s.exp.cfg.divergence
             t1 = time.perf_counter()
             try:
-                check_decoupling(ro.D, ro.t, dv.d_min, dv.d_cond_max, where)
+                if not _decoupling_surely_fine(ro.D, dv.d_min):
+                    check_decoupling(ro.D, ro.t, dv.d_min, dv.d_cond_max, where)
             except RelativeDegreeError as exc:
                 s.result.status = "error"
                 s.result.message = str(exc)
@@ -388,6 +402,20 @@ def _run_group(exps, idx, threads, results, on_done, on_round) -> None:
             finish(p)
         if on_round:
             on_round([idx[p] for p in active], [idx[p] for p in finished])
+
+
+def _decoupling_surely_fine(D: np.ndarray, d_min: float) -> bool:
+    """For m = 1, the exact outcome of check_decoupling's test without its SVD of N 1 x 1 matrices.
+
+    With one input, smallest = largest singular value = |D| and the condition number is 1 (inf at D = 0,
+    which |D| < d_min catches too; d_cond_max > 1 by validation): the check fails iff some finite |D| < d_min.
+    Anything else (m > 1, or a failing sample) goes through check_decoupling itself, which words the error.
+    """
+    if D.shape[1:] != (1, 1):
+        return False
+    d = np.abs(D[:, 0, 0])
+    d = d[np.isfinite(d)]
+    return bool(np.all(d >= d_min))
 
 
 def _single(exp: Experiment) -> ExperimentResult:
