@@ -114,3 +114,28 @@ def test_literal_paper_case_end_to_end(tmp_path):
     assert data["attrs"]["status"] == "diverged"
     assert data["reference"]["t"].shape == (10001,)
     assert np.isclose(data["reference"]["y_d"][-1, 0, 0], np.pi / 2)
+
+
+@pytest.mark.slow
+def test_shipped_paper_case_meets_the_four_claims(tmp_path):
+    """configs/two_link.yaml, full horizon (10 s, dt 1 ms, 10 iterations), end to end through the CLI.
+
+    The four claims of the paper (issue 3): RMS <= 0.002 rad at the last iteration, final equilibrium stable
+    under the implemented feedback, ||K - K_fb|| <= kappa, back within 0.01 rad of y_f after the 0.8 rad kick;
+    and the convergence certificate about the last trial passes.
+    """
+    out = tmp_path / "shipped.h5"
+    r = runner.invoke(app, ["run", str(ROOT / "configs" / "two_link.yaml"), "-o", str(out), "-q"])
+    assert r.exit_code == 0, r.output
+    data = read_result(out)
+    assert data["attrs"]["status"] == "complete"
+    rms = data["summary"]["rms"]
+    assert len(rms) == 10 and rms[-1] <= 0.002
+    st, dg = data["stability"], data["diagnostics"]
+    assert bool(st["stable_closed"]) and float(st["stiffness_distance"]) <= float(st["kappa"]) == 2.0
+    ev = data["evaluation"]
+    yf = data["reference"]["y_d"][-1, 0, 0]
+    k6 = int(round(6.0 / 0.001))
+    assert ev["q"][k6, 0] - ev["q"][k6 - 1, 0] > 0.75  # the kick happened
+    assert abs(ev["y"][-1, 0, 0] - yf) <= 0.01
+    assert str(dg["verdict"]).startswith("converges") and float(dg["spectral_radius"]) < 1

@@ -1,0 +1,110 @@
+"""The paper's reported quantities next to ilcrun's, for the literal and the shipped configuration (issue 3).
+
+Runs configs/two_link_literal.yaml and configs/two_link.yaml (full horizon), computes their stability
+reports and certificates, evaluates the paper's quoted equilibrium in this model (static residuals), and
+prints the Markdown reproduction table for the README; writes benchmarks/results/reproduction.json.
+
+    python benchmarks/reproduction.py
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from ilcrun.analysis import analyze_run  # noqa: E402
+from ilcrun.config import load_config  # noqa: E402
+from ilcrun.experiment import Experiment  # noqa: E402
+from ilcrun.stability import open_loop, static_torque  # noqa: E402
+
+# Quoted from the paper (Sec. IV-A); these are the paper's claims, not ilcrun's results.
+PAPER = {
+    "q_eq": [2.72, -1.14],
+    "u_eq": 4.76,
+    "eig_open": "-{2.33 +- 2.88i, 12.02, -2.5} (one unstable: +2.5)",
+    "eig_closed": "-{1.98, 72.19, 5.75 +- 2.67i}",
+    "final_rms": "~0.002 rad",
+    "stiffness": "||K - K_fb|| <= kappa = 2 ('minimal')",
+}
+
+
+def fmt_eigs(e) -> str:
+    return ", ".join(f"{z.real:.3g}{z.imag:+.3g}i" if abs(z.imag) > 1e-9 else f"{z.real:.4g}" for z in e)
+
+
+def recovery(ro, yf, t_dist=6.0, tol=0.01):
+    err = np.abs(ro.y[:, 0, 0] - yf)
+    if not np.all(np.isfinite(err)) or err[-1] > tol:
+        return float("inf"), float(err[-1])
+    bad = np.flatnonzero((err > tol) & (ro.t >= t_dist))
+    return (float(ro.t[bad[-1]] - t_dist) if len(bad) else 0.0), float(err[-1])
+
+
+def study(name: str) -> dict:
+    exp = Experiment(load_config(ROOT / "configs" / name))
+    res = exp.run()
+    an = analyze_run(exp, res)
+    rep, cert = an.stability, an.certificate
+    out = {"config": name, "status": res.status, "message": res.message, "rms": [float(x) for x in res.rms]}
+    if rep is not None:
+        out.update(q_eq=rep.q_eq.tolist(), u_eq=rep.u_eq.tolist(), residual=rep.residual,
+                   eig_open=fmt_eigs(rep.eig_open), n_unstable=rep.n_unstable, eig_closed=fmt_eigs(rep.eig_closed),
+                   stable_closed=rep.stable_closed, stiffness_distance=rep.stiffness_distance,
+                   feedback_scale=rep.feedback_scale)
+    out["certificate"] = cert.summary() if cert else None
+    if res.evaluation is not None and res.status == "complete":
+        out["recovery_s"], out["final_dev"] = recovery(res.evaluation, exp.y_d[-1, 0, 0])
+    return out
+
+
+def paper_equilibrium_in_model() -> dict:
+    exp = Experiment(load_config(ROOT / "configs" / "two_link_literal.yaml"))
+    q = np.array(PAPER["q_eq"])
+    tau = static_torque(exp.plant, q)
+    A, _, _ = open_loop(exp.plant, exp.output.C, q)
+    return {"passive_torque_residual_Nm": float(tau[1]), "u_needed_Nm": float(tau[0]),
+            "eig_open_at_paper_q": fmt_eigs(np.sort_complex(np.linalg.eigvals(A)))}
+
+
+def main() -> None:
+    lit, ship = study("two_link_literal.yaml"), study("two_link.yaml")
+    peq = paper_equilibrium_in_model()
+    (ROOT / "benchmarks" / "results").mkdir(exist_ok=True, parents=True)
+    (ROOT / "benchmarks" / "results" / "reproduction.json").write_text(
+        json.dumps({"literal": lit, "shipped": ship, "paper_equilibrium_in_model": peq, "paper": PAPER}, indent=1))
+
+    def g(d, k, f="{}"):
+        return f.format(d[k]) if k in d else "n/a"
+
+    rows = [
+        ("final equilibrium q [rad]", str(PAPER["q_eq"]), g(lit, "q_eq", "{}"), g(ship, "q_eq", "{}")),
+        ("final input u [N m]", str(PAPER["u_eq"]), g(lit, "u_eq"), g(ship, "u_eq")),
+        ("open-loop eigenvalues [1/s]", PAPER["eig_open"], g(lit, "eig_open"), g(ship, "eig_open")),
+        ("closed-loop eigenvalues [1/s]", PAPER["eig_closed"], g(lit, "eig_closed"), g(ship, "eig_closed")),
+        ("closed loop stable", "yes", g(lit, "stable_closed"), g(ship, "stable_closed")),
+        ("final RMS [rad]", PAPER["final_rms"], f"{lit['status']}: {lit['message'] or lit['rms'][-1]}",
+         f"{ship['rms'][-1]:.4g} ({ship['status']})"),
+        ("||K - K_fb||_2 [N m/rad] (kappa = 2)", PAPER["stiffness"], g(lit, "stiffness_distance", "{:.3g}"),
+         g(ship, "stiffness_distance", "{:.3g}")),
+        ("back within 0.01 rad of y_f after the 0.8 rad kick", "yes (Fig. 1b)", "n/a (diverged)",
+         f"{ship.get('recovery_s', float('nan')):.2f} s after the kick (|y - y_f| = {ship.get('final_dev', float('nan')):.2g} at 10 s)"),
+        ("certificate", "-", lit["certificate"], ship["certificate"]),
+    ]
+    print("| quantity | paper | ilcrun, literal (`two_link_literal.yaml`) | ilcrun, shipped (`two_link.yaml`) |")
+    print("|---|---|---|---|")
+    for r in rows:
+        print("| " + " | ".join(str(x).replace("|", "\\|") for x in r) + " |")
+    print()
+    print(f"The paper's equilibrium q = {PAPER['q_eq']} in this model: the passive elbow would need "
+          f"{peq['passive_torque_residual_Nm']:+.3f} N m to stay there (it has no actuator), the shoulder "
+          f"{peq['u_needed_Nm']:.3f} N m; A of (10) at that q has eigenvalues {peq['eig_open_at_paper_q']}.")
+
+
+if __name__ == "__main__":
+    main()
