@@ -2,7 +2,8 @@
 
 (a) a 64-point sweep of the paper's case (configs/two_link.yaml: horizon 10 s, dt 1 ms, 10 iterations + the
     evaluation rollout), feedback scale Gamma_fb in [-0.9, -0.1] (16 values) x epsilon (4 values), feedforward
-    upsilon [0, 0, 1] (the literal Table I law diverges in trial 0), run with the library's sweep machinery
+    upsilon [0, 0, 1] (the literal Table I law diverges in trial 0), gain_rule paper (the base's kappa rule would
+    pick the scale itself), the base's other settings (feedback [40, 10, 1], u0 quasi_static), run with the library's sweep machinery
     (validation, chunks, local process pool of 2 workers, HDF5 writing), and the same with 1 worker;
 (b) the same points as separate single runs (`Experiment.run()`), 4 of them timed and extrapolated per point;
 (c) the raw cost of the ABA evaluations the sweep needs (per point and rollout: (1 + m) per sample + 3 per
@@ -52,7 +53,7 @@ def sweep_file(d: Path, axes: dict, name: str) -> Path:
 def paper_axes(n_scale: int, n_eps: int, extra: dict | None = None) -> dict:
     axes = {"controller.feedback.scale": {"start": -0.9, "stop": -0.1, "num": n_scale},
             "controller.epsilon": list(np.linspace(0.3, 0.9, n_eps).round(6).tolist()) if n_eps > 1 else [0.9],
-            "controller.feedforward.upsilon": [[0, 0, 1]]}
+            "controller.feedforward.upsilon": [[0, 0, 1]], "controller.gain_rule": ["paper"]}
     axes.update(extra or {})
     return axes
 

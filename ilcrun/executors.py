@@ -14,6 +14,7 @@ Both executors take a list of :class:`ilcrun.sweep.Chunk` and yield point record
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import multiprocessing as mp
 import os
 import queue as _queue
@@ -37,7 +38,7 @@ class LocalExecutor:
                 yield from run_chunk(ch, progress=on_progress)
             return
         ctx = mp.get_context("spawn")
-        with ctx.Manager() as mgr:
+        with (ctx.Manager() if on_progress else contextlib.nullcontext()) as mgr, _single_threaded_blas():
             q = mgr.Queue() if on_progress else None
             with cf.ProcessPoolExecutor(max_workers=min(self.workers, len(chunks)), mp_context=ctx) as pool:
                 futs = {pool.submit(_run_with_queue, ch, q) for ch in chunks}
@@ -52,6 +53,21 @@ class LocalExecutor:
                     for fu in futs:
                         fu.cancel()
                     raise
+
+
+@contextlib.contextmanager
+def _single_threaded_blas():
+    """Worker processes inherit one BLAS/OpenMP thread each (the cores are shared out as processes), unless set."""
+    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    old = {k: os.environ.get(k) for k in names}
+    for k in names:
+        os.environ.setdefault(k, "1")
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
 
 
 def _drain(q, on_progress) -> None:

@@ -260,19 +260,21 @@ def load_sweep(path: str | Path, build: bool = True) -> Sweep:
         if pt.key in seen:
             raise ConfigError(f"{source}: axes: point {i} ({where}) repeats point {seen[pt.key]}")
         seen[pt.key] = i
-        lc = None
         try:
             for a, ov in zip(names, ovs):
                 _build_override_only(base_raw, ov, f"{source}: axes.{a} = {_fmt(params[a])}")
             lc = _build(base_raw, base, ovs, f"{source}: point {i}")
-            if build:
-                exp = Experiment(lc)
         except ValidationError as err:
             raise ConfigError(_point_error(err, source, params, where, i, base_raw, base)) from None
-        except IlcrunError as exc:
-            if isinstance(exc, ConfigError) and lc is None:
-                raise  # apply_override: the message names the axis already
-            raise ConfigError(_point_exc(exc, source, params, where, i)) from None
+        if lc.config.controller.gain_rule == "kappa" and "controller.feedback.scale" in params:
+            raise ConfigError(f"{source}: axes.controller.feedback.scale = {_fmt(params['controller.feedback.scale'])}: "
+                              "has no effect, this point uses controller.gain_rule: kappa (which chooses the scale); "
+                              "add the axis controller.gain_rule: [paper] to sweep the scale")
+        if build:
+            try:
+                exp = Experiment(lc)
+            except IlcrunError as exc:
+                raise ConfigError(_point_exc(exc, source, params, where, i)) from None
         pt.config_resolved = lc.resolved_json()
         pt.kappa = float(lc.config.controller.kappa)
         if build:

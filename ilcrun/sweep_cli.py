@@ -53,7 +53,7 @@ def register(app: typer.Typer) -> None:
             return
 
         t0 = time.perf_counter()
-        progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TaskProgressColumn(),
+        progress = Progress(TextColumn("{task.description}"), BarColumn(bar_width=24), MofNCompleteColumn(),
                             TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
                             console=console, disable=quiet, transient=False)
         counts = {"complete": 0, "diverged": 0, "error": 0}
@@ -61,8 +61,10 @@ def register(app: typer.Typer) -> None:
             with writer:
                 todo = len(sw.points) - len(writer.done)
                 where = scheduler or f"{executor.workers} local worker{'s' if executor.workers > 1 else ''}"
+                if not quiet:
+                    console.print(f"sweep {sw.name}: {todo} of {len(sw.points)} points to simulate on {where}")
                 with progress:
-                    task = progress.add_task(f"{sw.name}: points ({where})", total=max(todo, 1), rate="")
+                    task = progress.add_task(sw.name, total=max(todo, 1), rate="")
 
                     def on_progress(delta):
                         progress.advance(task, delta)

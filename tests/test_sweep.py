@@ -93,6 +93,7 @@ def test_grid_zip_and_ranges(base, tmp_path):
     ({"controller.epsilon": [0.3, 0.5], "dt": [0.005]}, {"mode": "zip"}, "mode zip needs axes of equal length"),
     ({"controller.epsilon": [0.3]}, {"stor": "all"}, "stor: unknown key; did you mean 'store'?"),
     ({"dt": [0.005, 0.3]}, {}, "axes.dt = 0.3: dt = 0.3 does not divide horizon = 2"),
+    ({"controller.gain_rule": ["kappa"], "controller.feedback.scale": [-0.5]}, {}, "has no effect"),
 ])
 def test_every_point_is_validated_before_any_work(base, tmp_path, axes, extra, expected):
     p = write_sweep(tmp_path, axes, **extra)
