@@ -22,6 +22,7 @@ from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import (
+    AfterValidator,
     BaseModel,
     BeforeValidator,
     ConfigDict,
@@ -55,7 +56,9 @@ def _eval_node(node: ast.AST) -> float:
 
 
 def parse_number(value: Any) -> Any:
-    """Turn ``"pi/2"``-style strings into floats; leave everything else to pydantic."""
+    """Turn ``"pi/2"``-style strings into floats; leave everything else to pydantic (booleans are not numbers)."""
+    if isinstance(value, bool):
+        raise ValueError(f"must be a number, not {str(value).lower()}")
     if isinstance(value, str):
         try:
             out = _eval_node(ast.parse(value.strip(), mode="eval"))
@@ -71,7 +74,19 @@ def _finite(v: float) -> float:
     return v
 
 
-Num = Annotated[float, BeforeValidator(parse_number)]
+Num = Annotated[float, BeforeValidator(parse_number), AfterValidator(_finite)]
+
+
+def _not_bool(value: Any) -> Any:
+    if isinstance(value, bool):
+        raise ValueError(f"must be an integer, not {str(value).lower()}")
+    return value
+
+
+Int = Annotated[int, BeforeValidator(_not_bool)]
+
+#: at most this many RK4 steps per rollout (every rollout's arrays are kept in memory and in the file)
+MAX_STEPS = 10_000_000
 
 
 def _num_list(value: Any) -> Any:
@@ -221,11 +236,13 @@ class DisturbanceConfig(_Strict):
     )
     iterations: list[int] = Field(default_factory=list, description="With apply: iterations, the iteration indices.")
 
-    @model_validator(mode="after")
-    def _lengths(self) -> "DisturbanceConfig":
-        if len(self.delta) not in (1, len(self.joints)):
-            raise ValueError(f"delta has {len(self.delta)} values for {len(self.joints)} joints")
-        return self
+    @field_validator("delta")
+    @classmethod
+    def _lengths(cls, v: list[float], info) -> list[float]:
+        joints = info.data.get("joints")
+        if joints is not None and len(v) not in (1, len(joints)):
+            raise ValueError(f"has {len(v)} values for {len(joints)} joints {joints} (give one per joint or one for all)")
+        return v
 
 
 class DivergenceConfig(_Strict):
@@ -248,7 +265,7 @@ class ExperimentConfig(_Strict):
     horizon: Num = Field(gt=0, description="Length T of every rollout [s].")
     dt: Num = Field(gt=0, description="Fixed RK4 step [s]; must divide the horizon.")
     controller: ControllerConfig
-    iterations: int = Field(ge=1, le=100000, description="Number of learning iterations (rollouts j = 0 .. iterations-1).")
+    iterations: Int = Field(ge=1, le=100000, description="Number of learning iterations (rollouts j = 0 .. iterations-1).")
     u0: Literal["quasi_static"] | NumList = Field(
         default=[0.0],
         description="Initial feedforward guess u_0: constant value(s), one per input, or 'quasi_static': the static input "
@@ -263,6 +280,8 @@ class ExperimentConfig(_Strict):
     @model_validator(mode="after")
     def _check(self) -> "ExperimentConfig":
         steps = self.horizon / self.dt
+        if not steps <= MAX_STEPS:
+            raise ValueError(f"horizon / dt = {self.horizon:g} / {self.dt:g} = {steps:.3g} steps; at most {MAX_STEPS:.0e} per rollout")
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
             raise ValueError(f"dt = {self.dt:g} does not divide horizon = {self.horizon:g}")
         if self.reference.tf > self.horizon:
@@ -286,11 +305,13 @@ class ExperimentConfig(_Strict):
 class LoadedConfig:
     """A validated config with the file it came from and its original text."""
 
-    def __init__(self, config: ExperimentConfig, path: Path | None, text: str, raw: dict):
+    def __init__(self, config: ExperimentConfig, path: Path | None, text: str, raw: dict, source: str | None = None):
         self.config = config
         self.path = path
         self.text = text
         self.raw = raw
+        #: the file as the user named it; when set, errors found while building the Experiment start with it
+        self.source = source
 
     @property
     def base_dir(self) -> Path:
@@ -366,9 +387,10 @@ def parse_yaml(text: str, source: str) -> Any:
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else "unknown position"
-        raise ConfigError(f"{source}: YAML syntax error at {where}: {exc.problem}") from None
+        problem = " ".join(str(exc.problem or exc.context or exc.__class__.__name__).split())
+        raise ConfigError(f"{source}: YAML syntax error at {where}: {problem}") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{source}: YAML error: {exc}") from None
+        raise ConfigError(f"{source}: YAML error: {' '.join(str(exc).split())}") from None
 
 
 def apply_override(raw: dict, assignment: str, source: str = "--set") -> None:
@@ -407,13 +429,25 @@ def apply_override(raw: dict, assignment: str, source: str = "--set") -> None:
             raise ConfigError(f"{source}: {where}: cannot set a field inside a {type(cur).__name__} value")
 
 
-def validate_raw(raw: Any, source: str) -> ExperimentConfig:
+def _override_for(err: ValidationError, overrides: list[str]) -> str | None:
+    """The last --set whose key path is the failing field, inside it, or contains it."""
+    loc = [str(x) for x in err.errors()[0]["loc"] if not (isinstance(x, str) and x.startswith("function-"))]
+    for ov in reversed(overrides):
+        key = ov.partition("=")[0].strip().split(".")
+        n = min(len(key), len(loc))
+        if n and key[:n] == loc[:n]:
+            return ov
+    return None
+
+
+def validate_raw(raw: Any, source: str, overrides: list[str] | None = None) -> ExperimentConfig:
     if not isinstance(raw, dict):
         raise ConfigError(f"{source}: the file must be a YAML mapping of fields, got {type(raw).__name__}")
     try:
         return ExperimentConfig.model_validate(raw)
     except ValidationError as err:
-        raise ConfigError(format_validation_error(err, source)) from None
+        ov = _override_for(err, overrides or [])
+        raise ConfigError(format_validation_error(err, f"{source} (--set {ov})" if ov else source)) from None
 
 
 def load_config(path: str | Path, overrides: list[str] | None = None) -> LoadedConfig:
@@ -434,8 +468,8 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> LoadedC
         if not isinstance(raw, dict):
             break
         apply_override(raw, ov, f"{source} (--set {ov})")
-    cfg = validate_raw(raw, source)
-    return LoadedConfig(cfg, p.resolve(), text, raw)
+    cfg = validate_raw(raw, source, overrides)
+    return LoadedConfig(cfg, p.resolve(), text, raw, source=source)
 
 
 def config_from_dict(raw: dict, base_dir: str | Path | None = None, name: str = "experiment") -> LoadedConfig:

@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from .config import LoadedConfig
-from .errors import ConfigError, RelativeDegreeError
+from .errors import ConfigError, IlcrunError, RelativeDegreeError
 from .law import MixedILCLaw
 from .model import ArmModel
 from .output import LinearOutput
@@ -51,6 +51,15 @@ class Experiment:
     """Everything needed to run the iterations, built once from a validated config."""
 
     def __init__(self, loaded: LoadedConfig):
+        try:
+            self._build(loaded)
+        except IlcrunError as exc:  # name the config file (load_config sets loaded.source), keep the type
+            src = getattr(loaded, "source", None)
+            if src and exc.args and not str(exc.args[0]).startswith(src):
+                exc.args = (f"{src}: {exc.args[0]}",) + exc.args[1:]
+            raise
+
+    def _build(self, loaded: LoadedConfig) -> None:
         cfg = loaded.config
         self.loaded = loaded
         self.cfg = cfg

@@ -48,6 +48,17 @@ from scipy import signal
 from .errors import ConfigError
 
 
+def _numbers(g):
+    """Nested lists of numbers, 'pi/2'-style strings evaluated as in the config (bool and None are not numbers)."""
+    from .config import parse_number
+
+    if isinstance(g, (list, tuple)):
+        return [_numbers(x) for x in g]
+    if g is None or isinstance(g, (bool, dict)):
+        raise TypeError("not a number")
+    return parse_number(g)
+
+
 def gain_matrices(upsilon: list, m: int, r: int, field: str) -> np.ndarray:
     """Parse [Ups_0 .. Ups_r] (each scalar, m diagonal entries, or m x m) into an (r+1, m, m) array."""
     if len(upsilon) != r + 1:
@@ -55,7 +66,7 @@ def gain_matrices(upsilon: list, m: int, r: int, field: str) -> np.ndarray:
     out = np.empty((r + 1, m, m))
     for i, g in enumerate(upsilon):
         try:
-            a = np.asarray(g, dtype=float)
+            a = np.asarray(_numbers(g), dtype=float)
         except (TypeError, ValueError):
             raise ConfigError(f"{field}.{i} = {g!r}: must be a number, a list of {m} numbers or an {m} x {m} matrix") from None
         if a.ndim == 0:

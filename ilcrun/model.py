@@ -22,6 +22,9 @@ the ``computeMinverse(model, data)`` variant after ``aba`` returns a wrong M^-1 
 from __future__ import annotations
 
 import importlib.metadata
+import os
+import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -73,6 +76,49 @@ def _per_joint(values: list[float], n: int, field: str) -> np.ndarray:
     return np.asarray(values, dtype=float)
 
 
+def _parse_urdf(urdf_text: str, source: str):
+    """pin.buildModelFromXML with one-line errors: XML syntax checked first (line, column); urdfdom's own
+    messages, which it prints on the C stderr, are captured and put in the error instead."""
+    import xml.etree.ElementTree as ET
+
+    where = f"robot.urdf = '{source}'"
+    try:
+        root = ET.fromstring(urdf_text)
+    except ET.ParseError as exc:
+        line, col = exc.position
+        raise ModelError(f"{where}: does not parse as a URDF: not well-formed XML at line {line}, column {col + 1}: "
+                         f"{str(exc).split(':')[0]}") from None
+    if root.tag != "robot":
+        raise ModelError(f"{where}: does not parse as a URDF: the root element is <{root.tag}>, not <robot>")
+    noise, failure = "", None
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no usable fd 2: parse without capturing
+        saved = None
+    with tempfile.TemporaryFile() as cap:
+        if saved is not None:
+            os.dup2(cap.fileno(), 2)
+        try:
+            model = pin.buildModelFromXML(urdf_text)
+        except Exception as exc:  # Pinocchio raises ValueError/RuntimeError with multi-line text
+            failure = exc
+        finally:
+            if saved is not None:
+                os.dup2(saved, 2)
+                os.close(saved)
+        cap.seek(0)
+        noise = cap.read().decode("utf-8", "replace")
+    if failure is None:
+        if noise:
+            sys.stderr.write(noise)  # warnings of a model that did build: pass them on
+        return model
+    lines = [ln.strip().removeprefix("Error:").strip() for ln in (noise + "\n" + str(failure)).splitlines()
+             if ln.strip() and not ln.strip().startswith("at line")]
+    detail = "; ".join(dict.fromkeys(lines)) or failure.__class__.__name__
+    raise ModelError(f"{where}: does not parse as a URDF: {' '.join(detail.split())}")
+
+
 @dataclass
 class ArmParameters:
     """Everything that defines an :class:`ArmModel` besides the URDF text."""
@@ -92,11 +138,7 @@ class ArmModel:
                  armature=(0.0,), source: str = "<urdf>"):
         self.urdf_text = urdf_text
         self.source = source
-        try:
-            model = pin.buildModelFromXML(urdf_text)
-        except Exception as exc:  # Pinocchio raises ValueError/RuntimeError with multi-line text
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
-            raise ModelError(f"robot.urdf = '{source}': does not parse as a URDF: {first}") from None
+        model = _parse_urdf(urdf_text, source)
         if model.njoints <= 1:
             raise ModelError(f"robot.urdf = '{source}': the model has no movable joints")
         for jid in range(1, model.njoints):

@@ -27,7 +27,10 @@ class LinearOutput:
 
     @classmethod
     def from_config(cls, out_cfg, n: int, m: int) -> "LinearOutput":
-        C = np.ones((1, n)) if out_cfg.C is None else np.asarray(out_cfg.C, dtype=float)
+        rows = out_cfg.C
+        if rows is not None and len({len(r) for r in rows}) > 1:
+            raise ConfigError(f"output.C = {rows}: rows of different lengths {[len(r) for r in rows]}; must be p x n with n = {n} joints")
+        C = np.ones((1, n)) if rows is None else np.asarray(rows, dtype=float)
         if C.ndim != 2 or C.shape[1] != n:
             raise ConfigError(f"output.C has shape {list(np.shape(C))}; must be p x n with n = {n} joints")
         if C.shape[0] != m:
@@ -35,6 +38,9 @@ class LinearOutput:
                 f"output.C has p = {C.shape[0]} rows but robot.actuated has m = {m} joints; "
                 "the law needs a square decoupling matrix (p = m)"
             )
+        if not np.all(np.isfinite(C)) or np.linalg.matrix_rank(C) < C.shape[0]:
+            raise ConfigError(f"output.C = {C.tolist()}: rows must be finite and linearly independent (rank p = {C.shape[0]}), "
+                              "else D(x) = C M^-1 S is singular")
         return cls(C)
 
     def lie_derivatives(self, q: np.ndarray, v: np.ndarray, a0: np.ndarray) -> np.ndarray:
