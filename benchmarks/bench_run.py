@@ -1,10 +1,12 @@
 """Benchmark of `ilcrun run` on the paper's case (issue 2).
 
 Measures, on this machine:
-  (1) wall time of the CLI on configs/two_link.yaml (process start to exit);
+  (1) wall time of the CLI on configs/two_link.yaml (process start to exit: imports, kappa rule,
+      quasi-static guess, 11 rollouts, stability report, certificate, HDF5), and on the literal
+      configs/two_link_literal.yaml (diverges in trial 0);
   (2) wall time of the library run of 10 learning iterations + 1 evaluation rollout of
-      10 s at dt = 1 ms with a law that does not diverge (feedback scale -0.5), so that
-      all 11 rollouts run to the end;
+      10 s at dt = 1 ms of configs/two_link.yaml (all 11 rollouts run to the end), and of the
+      analysis after it (stability report + certificate);
   (3) the floor: the Pinocchio ABA evaluations those 11 rollouts need (4 ABA per RK4
       step + 1 computeMinverse per step, counted as ABA-equivalents), timed as one large
       batched `abaInParallel` call on random states (1 thread and 2 threads).
@@ -45,21 +47,26 @@ def best_of(fn, repeat=3):
 
 def main() -> None:
     cfg = ROOT / "configs" / "two_link.yaml"
+    literal = ROOT / "configs" / "two_link_literal.yaml"
     results: dict = {"machine": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
                      "pinocchio": pin.__version__}
 
     # (1) CLI wall time, literal paper config
     with tempfile.TemporaryDirectory() as d:
         t_cli, proc = best_of(lambda: subprocess.run(
-            [sys.executable, "-m", "ilcrun", "run", str(cfg), "-o", str(Path(d) / "r.h5"), "--force", "-q"],
+            [sys.executable, "-m", "ilcrun", "run", str(literal), "-o", str(Path(d) / "r.h5"), "--force", "-q"],
             capture_output=True, text=True), repeat=3)
     results["cli_wall_s_literal"] = t_cli
     results["cli_literal_output"] = proc.stdout.strip().splitlines()[-2:]
 
     # (2) library run, 11 full rollouts
-    lc = load_config(cfg, ["controller.feedback.scale=-0.5"])
-    exp = Experiment(lc)
+    t_build, exp = best_of(lambda: Experiment(load_config(cfg)), repeat=1)
+    exp.initial_feedforward()  # quasi-static guess, cached
     t_run, res = best_of(exp.run, repeat=3)
+    from ilcrun.analysis import analyze_run
+
+    t_an, _ = best_of(lambda: analyze_run(exp, res), repeat=3)
+    results.update(build_s=t_build, analysis_s=t_an)
     n_roll = len(res.iterations) + (res.evaluation is not None)
     steps = exp.N - 1
     results.update(run_wall_s=t_run, rollouts=n_roll, steps_per_rollout=steps, status=res.status,
@@ -68,8 +75,8 @@ def main() -> None:
     # (2b) CLI wall time with the same non-diverging law (includes imports and HDF5 writing)
     with tempfile.TemporaryDirectory() as d:
         t_cli2, _ = best_of(lambda: subprocess.run(
-            [sys.executable, "-m", "ilcrun", "run", str(cfg), "-o", str(Path(d) / "r.h5"), "--force", "-q",
-             "--set", "controller.feedback.scale=-0.5"], capture_output=True, text=True, check=True), repeat=3)
+            [sys.executable, "-m", "ilcrun", "run", str(cfg), "-o", str(Path(d) / "r.h5"), "--force", "-q"],
+            capture_output=True, text=True, check=True), repeat=3)
     results["cli_wall_s_11_rollouts"] = t_cli2
 
     # (3) ABA floor
@@ -99,9 +106,11 @@ def main() -> None:
     print(json.dumps(results, indent=2))
     print()
     print("| quantity | value |\n|---|---|")
-    print(f"| `ilcrun run configs/two_link.yaml` wall time (CLI, literal gains, diverges in trial 0) | {t_cli:.2f} s |")
-    print(f"| `ilcrun run` wall time, 11 full rollouts (`--set controller.feedback.scale=-0.5`), CLI incl. start-up and HDF5 | {t_cli2:.2f} s |")
+    print(f"| `ilcrun run configs/two_link.yaml` wall time (CLI: start-up, kappa rule, 11 rollouts, analysis, HDF5) | {t_cli2:.2f} s |")
+    print(f"| `ilcrun run configs/two_link_literal.yaml` wall time (diverges in trial 0) | {t_cli:.2f} s |")
+    print(f"| building the experiment (URDF, kappa rule over 199 scales) | {t_build:.2f} s |")
     print(f"| library run, 11 rollouts x {steps} RK4 steps | {t_run:.2f} s ({results['us_per_step']:.1f} us/step) |")
+    print(f"| stability report + certificate (200-block lifted map) | {t_an:.2f} s |")
     print(f"| ABA floor: {n_eval} evaluations in one `abaInParallel` call, 1 thread / 2 threads | {floors[1]:.3f} s / {floors[2]:.3f} s |")
     print(f"| ratio run / floor (1 thread / 2 threads) | {t_run / floors[1]:.1f}x / {t_run / floors[2]:.1f}x |")
 

@@ -79,12 +79,15 @@ def main() -> None:
     (ROOT / "benchmarks" / "results" / "reproduction.json").write_text(
         json.dumps({"literal": lit, "shipped": ship, "paper_equilibrium_in_model": peq, "paper": PAPER}, indent=1))
 
+    def vec(d, k):
+        return "[" + ", ".join(f"{x:.4f}" for x in d[k]) + "]" if k in d else "n/a"
+
     def g(d, k, f="{}"):
         return f.format(d[k]) if k in d else "n/a"
 
     rows = [
-        ("final equilibrium q [rad]", str(PAPER["q_eq"]), g(lit, "q_eq", "{}"), g(ship, "q_eq", "{}")),
-        ("final input u [N m]", str(PAPER["u_eq"]), g(lit, "u_eq"), g(ship, "u_eq")),
+        ("final equilibrium q [rad]", str(PAPER["q_eq"]), vec(lit, "q_eq"), vec(ship, "q_eq")),
+        ("final input u [N m]", str(PAPER["u_eq"]), vec(lit, "u_eq"), vec(ship, "u_eq")),
         ("open-loop eigenvalues [1/s]", PAPER["eig_open"], g(lit, "eig_open"), g(ship, "eig_open")),
         ("closed-loop eigenvalues [1/s]", PAPER["eig_closed"], g(lit, "eig_closed"), g(ship, "eig_closed")),
         ("closed loop stable", "yes", g(lit, "stable_closed"), g(ship, "stable_closed")),
