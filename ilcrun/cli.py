@@ -197,3 +197,4 @@ def entrypoint() -> None:  # pragma: no cover - console script
 # --- command modules: each registers its commands on `app` (one line per module, keep at the end) ---
 from .report_cli import register as _register_report; _register_report(app)
 from .sweep_cli import register as _register_sweep; _register_sweep(app)
+from .rerun_cli import register as _register_rerun; _register_rerun(app)

@@ -1,0 +1,157 @@
+"""ilcrun rerun: the experiment in a result file runs again from the file alone and matches it bit for bit."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from conftest import ROOT, short_raw
+from ilcrun.cli import app
+from ilcrun.errors import IlcrunError
+from ilcrun.experiment import Experiment
+from ilcrun.rerun import compare_files, rerun
+from ilcrun.storage import read_result
+
+runner = CliRunner()
+
+
+def _run(tmp_path, name="exp", args=(), **changes):
+    """A short run whose config and URDF live in a folder that is deleted afterwards."""
+    src = tmp_path / f"src_{name}"
+    src.mkdir()
+    shutil.copy(ROOT / "robots" / "two_link.urdf", src / "arm.urdf")
+    raw = short_raw(**changes)
+    raw["robot"]["urdf"] = "arm.urdf"
+    cfg = src / f"{name}.yaml"
+    cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
+    out = tmp_path / f"{name}.h5"
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(out), *args])
+    shutil.rmtree(src)  # the rerun must not need the config or the URDF on disk
+    return r, out
+
+
+def test_rerun_matches_bit_for_bit_from_the_file_alone(tmp_path):
+    r, out = _run(tmp_path, args=["--set", "controller.epsilon=0.7"])
+    assert r.exit_code == 0, r.output
+    res = runner.invoke(app, ["rerun", str(out), "-q"])
+    assert res.exit_code == 0, res.output
+    new = tmp_path / "exp.rerun.h5"
+    assert new.exists() and f"wrote {new} (status complete)" in res.output
+    assert "identical: all" in res.output and "bit for bit" in res.output
+    assert len(res.output.strip().splitlines()) == 2  # no group lines when nothing differs
+    a, b = read_result(out), read_result(new)
+    assert b["config"] == a["config"] and b["config_resolved"] == a["config_resolved"]
+    assert b["config_resolved"]["controller"]["epsilon"] == 0.7 and b["config_resolved"]["robot"]["urdf"] == "arm.urdf"
+    assert len(b["iterations"]) == 3 and b["attrs"]["name"] == a["attrs"]["name"]
+    for ra, rb in zip(a["iterations"] + [a["evaluation"]], b["iterations"] + [b["evaluation"]]):
+        for k in ("q", "u", "e", "D"):
+            assert ra[k].tobytes() == rb[k].tobytes()
+    with h5py.File(new) as f:
+        assert f.attrs["rerun_of"] == str(out) and f["model"].attrs["urdf_source"] == "arm.urdf"
+    # the library answer agrees, and counts every dataset (iterations, evaluation, model, law, stability, ...)
+    cmp = compare_files(out, new)
+    assert cmp.identical and cmp.datasets > 60 and cmp.diffs == []
+    # the rerun file is itself rerunnable, again identical; an existing output is refused without --force
+    again = runner.invoke(app, ["rerun", str(new), "-q", "-o", str(tmp_path / "again.h5")])
+    assert again.exit_code == 0, again.output
+    refused = runner.invoke(app, ["rerun", str(out), "-q"])
+    assert refused.exit_code == 2 and "result file exists; use --force" in refused.output
+    assert runner.invoke(app, ["rerun", str(out), "-q", "--force"]).exit_code == 0
+
+
+def test_edited_copy_is_reported_and_exits_1(tmp_path):
+    r, out = _run(tmp_path)
+    assert r.exit_code == 0, r.output
+    copy = tmp_path / "copy.h5"
+    shutil.copy(out, copy)
+    with h5py.File(copy, "r+") as f:
+        u = f["iterations/0001/u"]
+        vals = u[()]
+        vals[100, 0] = np.nextafter(vals[100, 0], np.inf)  # one ulp in one sample
+        u[...] = vals
+        f["evaluation"].attrs["rms"] = f["evaluation"].attrs["rms"] * 2
+    res = runner.invoke(app, ["rerun", str(copy), "-q"])
+    assert res.exit_code == 1, res.output
+    lines = res.output.strip().splitlines()
+    assert "/iterations/0001: u: 1 of 401 values differ (max |diff| " in res.output
+    assert any(ln.startswith("/evaluation: @rms: ") for ln in lines)
+    assert lines[-1].startswith("DIFFERENT: 2 of ") and "in 2 of " in lines[-1]
+    assert not any(ln.startswith("/iterations/0000") or ln.startswith("/iterations/0002") for ln in lines)
+    # the original was not touched and still matches its own rerun
+    assert compare_files(out, tmp_path / "copy.rerun.h5").identical  # the edit is in the copy only
+    with h5py.File(out) as f:
+        assert f["iterations/0001/u"][100, 0] != vals[100, 0]
+
+
+def test_diverged_and_failed_runs_rerun_identically(tmp_path):
+    # diverges in trial 0: NaN after the divergence, status diverged
+    r, out = _run(tmp_path, name="div", **{"controller.feedback.scale": 1.0, "dt": 0.001})
+    assert r.exit_code == 0 and read_result(out)["attrs"]["status"] == "diverged"
+    new, cmp = rerun(out)
+    assert cmp.identical, cmp.lines()
+    assert cmp.rerun_status == "diverged" and np.isnan(read_result(new)["iterations"][0]["q"][-1]).all()
+    # relative degree lost in trial 0 (exit 1 for the run): incomplete, with the same message, both times
+    r, out = _run(tmp_path, name="rd", args=["--set", "divergence.d_min=1000"])
+    assert r.exit_code == 1
+    out = next(tmp_path.glob(".rd.h5.*")) if not out.exists() else out
+    new, cmp = rerun(out, tmp_path / "rd.rerun.h5")
+    assert cmp.identical and cmp.rerun_status == "incomplete", cmp.lines()
+    with h5py.File(new) as f:
+        assert f.attrs["message"].startswith("RelativeDegreeError: iteration 0: relative degree lost")
+
+
+def test_incomplete_original_compares_what_it_holds(tmp_path, monkeypatch):
+    real = Experiment.simulate
+    calls = {"n": 0}
+
+    def interrupt_third(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(Experiment, "simulate", interrupt_third)
+    r, out = _run(tmp_path)
+    assert r.exit_code == 130 and len(read_result(out)["iterations"]) == 2
+    monkeypatch.setattr(Experiment, "simulate", real)
+    res = runner.invoke(app, ["rerun", str(out), "-q"])
+    assert res.exit_code == 0, res.output
+    assert "only in the rerun (the original did not finish)" in res.output and "0002" in res.output
+    assert "@status: incomplete, the rerun complete (the original did not finish)" in res.output
+    assert "identical: all" in res.output and "the original is incomplete" in res.output
+
+
+@pytest.mark.parametrize("make,pattern", [
+    (lambda p: None, "file not found"),
+    (lambda p: p.write_text("not hdf5"), "not an HDF5 file"),
+    (lambda p: h5py.File(p, "w").close(), "not a file written by ilcrun run"),
+    (lambda p: h5py.File(p, "w").attrs.__setitem__("kind", "sweep"), "a sweep file; rerun needs"),
+])
+def test_files_that_cannot_be_rerun_are_one_line_exit_2(tmp_path, make, pattern):
+    p = tmp_path / "x.h5"
+    make(p)
+    res = runner.invoke(app, ["rerun", str(p), "-q"])
+    assert res.exit_code == 2, res.output
+    assert res.output.startswith(f"error: {p}: ") and pattern in res.output
+    assert len(res.output.strip().splitlines()) == 1
+    assert not (tmp_path / "x.rerun.h5").exists()
+    with pytest.raises(IlcrunError):
+        rerun(p)
+
+
+def test_stored_config_is_validated_like_a_file(tmp_path):
+    r, out = _run(tmp_path)
+    with h5py.File(out, "r+") as f:
+        d = json.loads(f["config_resolved"][()])
+        d["controller"]["epsilon"] = 1.5
+        del f["config_resolved"]
+        f.create_dataset("config_resolved", data=json.dumps(d), dtype=h5py.string_dtype())
+    res = runner.invoke(app, ["rerun", str(out), "-q"])
+    assert res.exit_code == 2
+    assert f"error: {out}:/config_resolved: controller.epsilon = 1.5: must be in the open interval" in res.output
