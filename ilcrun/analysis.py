@@ -27,7 +27,7 @@ def analyze_run(exp, result, blocks: int = 200) -> RunAnalysis:
         rep = analyze(exp, result)
     except IlcrunError as exc:
         rep, problems = None, [f"stability report: {exc}"]
-    diags = [pointwise_factors(exp.law, ro.D) for ro in result.iterations]
+    diags = [pointwise_factors(exp.law, ro.D, ro.D_plant) for ro in result.iterations]
     cert = None
     if result.iterations:
         last = result.iterations[-1]
@@ -40,11 +40,11 @@ def analyze_run(exp, result, blocks: int = 200) -> RunAnalysis:
 def certify_config(exp, blocks: int = 200) -> tuple[RunAnalysis, object]:
     """Before running: simulate trial 0 (u0, undisturbed) and certify about it."""
     w = exp.initial_feedforward()
-    ro = exp.simulate(w, exp.disturbances_for(0), "trial 0")
+    ro = exp.simulate(w, exp.disturbances_for(0), "trial 0", 0)
     problems = []
     try:
         rep = analyze(exp, None)
     except IlcrunError as exc:
         rep, problems = None, [f"stability report: {exc}"]
     cert = certify(exp, ro, w, rep, blocks=blocks, about="trial 0")
-    return RunAnalysis(rep, cert, [pointwise_factors(exp.law, ro.D)], problems), ro
+    return RunAnalysis(rep, cert, [pointwise_factors(exp.law, ro.D, ro.D_plant)], problems), ro

@@ -1,10 +1,10 @@
 """Convergence diagnostics: pointwise contraction factors and the lifted trial-to-trial map.
 
-Pointwise (along each rollout, from the recorded D(x) of the controller's model; with a
-plant equal to the model, D_plant = D)::
+Pointwise (along each rollout; the gains from the controller's model's D(x), the plant's D_plant(x)
+where they differ, else D_plant = D)::
 
-    rho_ff(t) = || I - Lff(t) Ups^ff_r D(x(t)) ||_2          (= |1 - Gamma_ff eps| for the rule (6))
-    rho_fb(t) = || (I + Lfb(t) Ups^fb_r D(x(t)))^-1 ||_2      (= 1/|1 + Gamma_fb Ups_r| for the rule (6))
+    rho_ff(t) = || I - Lff(t) Ups^ff_r D_plant(x(t)) ||_2          (= |1 - Gamma_ff eps| for the rule (6))
+    rho_fb(t) = || (I + Lfb(t) Ups^fb_r D_plant(x(t)))^-1 ||_2      (= 1/|1 + Gamma_fb Ups_r| for the rule (6))
 
 These are the factors of the paper's proof sketch; for the gains (6) they are constant and
 say nothing about the low-frequency behaviour, which is why the lifted map is needed.
@@ -44,10 +44,11 @@ from .stability import closed_loop_jacobian
 GROWTH_LIMIT = 10.0
 
 
-def pointwise_factors(law, D: np.ndarray) -> dict:
+def pointwise_factors(law, D: np.ndarray, D_plant: np.ndarray | None = None) -> dict:
     """rho_ff, rho_fb and the D range for one rollout's recorded D (N x m x m, NaN after a divergence)."""
     ok = np.isfinite(D).all(axis=(1, 2))
     Dk = D[ok]
+    Dp = Dk if D_plant is None else D_plant[ok]
     m = D.shape[1]
     I = np.eye(m)
     if not len(Dk):
@@ -63,10 +64,10 @@ def pointwise_factors(law, D: np.ndarray) -> dict:
         dmin, dmax = float(sv[:, -1].min()), float(sv[:, 0].max())
         sign = int(np.sign(det.min())) if np.sign(det.min()) == np.sign(det.max()) else 0
     Lff = law.L_ff(Dk)
-    rff = np.linalg.norm(I - Lff @ law.ups_ff[law.r] @ Dk, 2, axis=(1, 2))
+    rff = np.linalg.norm(I - Lff @ law.ups_ff[law.r] @ Dp, 2, axis=(1, 2))
     if law.feedback:
         Lfb = np.stack([law.L_fb(d) for d in Dk]) if m > 1 else law.scale_fb * law.ups_fb[law.r] / Dk * law.Ur_fb_inv
-        rfb = np.linalg.norm(np.linalg.inv(I + Lfb @ law.ups_fb[law.r] @ Dk), 2, axis=(1, 2))
+        rfb = np.linalg.norm(np.linalg.inv(I + Lfb @ law.ups_fb[law.r] @ Dp), 2, axis=(1, 2))
     else:
         rfb = np.ones(len(Dk))
     return dict(D_min=dmin, D_max=dmax, D_sign=sign, rho_ff_max=float(rff.max()), rho_fb_max=float(rfb.max()))
@@ -118,7 +119,10 @@ def lifted_map(exp, ro, w: np.ndarray, blocks: int = 200) -> tuple[np.ndarray, f
         de = -(U[0] @ dy0 + U[1] @ dy1 + U[2] @ dy2)
         Lff = law.L_ff(J.D[None])[0]
         inc = Lff @ ro.e[k]
-        corr = -np.linalg.solve(J.D, np.einsum("akj,k->aj", J.dD_dq, inc))  # (m x n): d(Lff) dq applied to e
+        if law.ff_rule == "arimoto":  # constant learning gain
+            corr = np.zeros((m, n))
+        else:
+            corr = -np.linalg.solve(J.D, np.einsum("akj,k->aj", J.dD_dq, inc))  # (m x n): d(Lff) dq applied to e
         Tl[rows] = Lff @ de + corr @ X[:n]
         Z = np.zeros((2 * n + m, 2 * n + m))
         Z[:2 * n, :2 * n] = J.A

@@ -173,6 +173,11 @@ class FeedbackConfig(TermConfig):
 
 class FeedforwardConfig(TermConfig):
     enabled: bool = Field(default=True, description="Learn the feedforward term of (4) from iteration to iteration.")
+    rule: Literal["paper", "arimoto"] = Field(
+        default="paper",
+        description="'paper': Lff = scale eps D^-1 Ups_r^-1 on the composite error (5) (eq. 6); 'arimoto': the PD-type "
+        "baseline w_{j+1} = u_j + scale (Kp (y_d - y) + Kd (y_d' - y')) with upsilon = [Kp, Kd] (no model, no eps).",
+    )
 
 
 class QFilterConfig(_Strict):
@@ -223,12 +228,18 @@ class ControllerConfig(_Strict):
 
 
 class DisturbanceConfig(_Strict):
-    """An instantaneous displacement q[joints] += delta at time t."""
+    """A disturbance of the listed joints at time t.
 
-    kind: Literal["displacement"] = "displacement"
+    * ``displacement``: ``q[joints] += delta`` [rad] at t;
+    * ``impulse``: a generalized impulse ``p`` (``delta`` [N m s] on the listed joints) at t, so ``q' += M(q)^-1 p``;
+    * ``torque``: an external torque ``delta`` [N m] on the listed joints during ``[t, t + duration)``.
+    """
+
+    kind: Literal["displacement", "impulse", "torque"] = "displacement"
     t: Num = Field(ge=0, description="Time of the disturbance [s].")
-    joints: list[str] = Field(min_length=1, description="Displaced joints.")
-    delta: NumList = Field(description="Displacement of each listed joint [rad].")
+    joints: list[str] = Field(min_length=1, description="Disturbed joints.")
+    delta: NumList = Field(description="Per listed joint: displacement [rad], impulse [N m s] or torque [N m].")
+    duration: Num = Field(default=0.0, ge=0, description="With kind: torque, how long the torque acts [s].")
     apply: Literal["evaluation", "every", "iterations"] = Field(
         default="evaluation",
         description="'evaluation': only in the evaluation rollout; 'every': every learning iteration and the evaluation; "
@@ -242,6 +253,50 @@ class DisturbanceConfig(_Strict):
         joints = info.data.get("joints")
         if joints is not None and len(v) not in (1, len(joints)):
             raise ValueError(f"has {len(v)} values for {len(joints)} joints {joints} (give one per joint or one for all)")
+        return v
+
+
+class PlantScaleConfig(_Strict):
+    """Multiplicative factors: per link (mass, inertia about the CoM, CoM distance) and per joint (K, H)."""
+
+    mass: NumList = Field(default=[1.0], description="Link mass factors, one per link (= per joint) or one for all.")
+    inertia: NumList = Field(default=[1.0], description="Factors of the rotational inertia about the CoM.")
+    com: NumList = Field(default=[1.0], description="Factors of the CoM position in the link frame (its distance from the joint).")
+    stiffness: NumList = Field(default=[1.0], description="Factors of the joint stiffness K.")
+    damping: NumList = Field(default=[1.0], description="Factors of the joint damping H.")
+
+    @field_validator("mass", "inertia", "com", "stiffness", "damping")
+    @classmethod
+    def _positive(cls, v: list[float]) -> list[float]:
+        for x in v:
+            _finite(x)
+            if x <= 0:
+                raise ValueError(f"scale factors must be > 0, got {x:g}")
+        return v
+
+
+class PlantConfig(_Strict):
+    """The simulated plant = the robot of the config with these changes (the controller keeps the nominal model)."""
+
+    scale: PlantScaleConfig = Field(default_factory=PlantScaleConfig)
+    random: Num = Field(default=0.0, ge=0, lt=1,
+                        description="Relative uniform perturbation of every factor, e.g. 0.2 for +-20 % (seeded).")
+    seed: int = Field(default=0, ge=0, description="Seed of the random perturbation (recorded in the result file).")
+
+
+class NoiseConfig(_Strict):
+    """Gaussian white noise on the measured y, y', y'' (what the law sees), independent per sample and trial."""
+
+    std: list[Num] = Field(min_length=3, max_length=3, description="Standard deviations for [y, y', y''] [rad, rad/s, rad/s^2].")
+    seed: int = Field(default=0, ge=0, description="Seed; trial j uses numpy's stream (seed, j + 1), the evaluation (seed, 0).")
+
+    @field_validator("std")
+    @classmethod
+    def _nonneg(cls, v: list[float]) -> list[float]:
+        for x in v:
+            _finite(x)
+            if x < 0:
+                raise ValueError(f"must be >= 0, got {x:g}")
         return v
 
 
@@ -274,6 +329,9 @@ class ExperimentConfig(_Strict):
     q0: NumList = Field(default=[0.0], description="Initial joint angles x(0) of every rollout [rad].")
     evaluation: bool = Field(default=True, description="Run an evaluation rollout after the last iteration (with its disturbances).")
     disturbances: list[DisturbanceConfig] = Field(default_factory=list)
+    plant: PlantConfig | None = Field(
+        default=None, description="Model error: the simulated plant differs from the controller's model (the config's robot).")
+    noise: NoiseConfig | None = Field(default=None, description="Seeded measurement noise on the measured output and its derivatives.")
     divergence: DivergenceConfig = Field(default_factory=DivergenceConfig)
     output_path: str | None = Field(default=None, description="Result file; default results/<config stem>.h5 (relative to the working directory).")
 

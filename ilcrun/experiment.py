@@ -63,8 +63,8 @@ class Experiment:
         cfg = loaded.config
         self.loaded = loaded
         self.cfg = cfg
-        self.plant = ArmModel.from_config(cfg.robot, loaded.base_dir)
-        self.ctrl = self.plant  # controller model = plant (no model error)
+        self.ctrl = ArmModel.from_config(cfg.robot, loaded.base_dir)  # the controller's (nominal) model
+        self.plant = self.ctrl if cfg.plant is None else self.perturbed_plant(self.ctrl, cfg.plant)
         n, m = self.plant.n, self.plant.m
         self.output = LinearOutput.from_config(cfg.output, n, m)
         self.r = self.output.relative_degree
@@ -93,7 +93,11 @@ class Experiment:
                         f"disturbances.{i}.joints: '{name}' is not a joint of the URDF (its joints: {self.plant.joint_names})")
                 idx.append(self.plant.joint_names.index(name))
             delta = _broadcast(d.delta, len(idx), f"disturbances.{i}.delta")
-            self._dist.append((d, Disturbance(k=int(round(d.t / self.dt)), idx=np.array(idx), delta=delta)))
+            k0 = int(round(d.t / self.dt))
+            k1 = int(round((d.t + d.duration) / self.dt)) if d.kind == "torque" else None
+            if d.kind == "torque" and k1 <= k0:
+                raise ConfigError(f"disturbances.{i}.duration = {d.duration:g}: a torque pulse must last at least one step dt = {self.dt:g}")
+            self._dist.append((d, Disturbance(k=k0, idx=np.array(idx), delta=delta, kind=d.kind, k_end=k1)))
 
     # ------------------------------------------------------------------
     def disturbances_for(self, j: int | None) -> list[Disturbance]:
@@ -104,10 +108,41 @@ class Experiment:
                 out.append(dist)
         return out
 
-    def simulate(self, w: np.ndarray, disturbances: list[Disturbance], where: str) -> Rollout:
+    @staticmethod
+    def perturbed_plant(nominal: ArmModel, pc) -> ArmModel:
+        """The plant of a model-error study: nominal parameters times ``plant.scale`` times ``1 + U(-random, random)``.
+
+        The random factors are drawn in the order mass, inertia, com, stiffness, damping (n each) from
+        ``numpy.random.default_rng(plant.seed)``.
+        """
+        n = nominal.n
+        rng = np.random.default_rng(pc.seed)
+        factors = {}
+        for name in ("mass", "inertia", "com", "stiffness", "damping"):
+            base = _broadcast(getattr(pc.scale, name), n, f"plant.scale.{name}")
+            factors[name] = base * (1.0 + rng.uniform(-pc.random, pc.random, n)) if pc.random > 0 else base
+        return nominal.scaled(**factors)
+
+    @property
+    def lockstep_ok(self) -> bool:
+        """True when the batched sweep simulator reproduces this experiment (no model error, noise or torque/impulse)."""
+        return (self.ctrl is self.plant and self.cfg.noise is None
+                and all(d.kind == "displacement" for d, _ in self._dist))
+
+    def noise_for(self, j: int | None) -> np.ndarray | None:
+        """Measurement noise of trial j (stream (seed, j + 1)) or of the evaluation rollout (stream (seed, 0))."""
+        nc = self.cfg.noise
+        if nc is None or not any(nc.std):
+            return None
+        rng = np.random.default_rng([nc.seed, 0 if j is None else j + 1])
+        return rng.standard_normal((self.N, self.output.p, self.r + 1)) * np.asarray(nc.std)[None, None, :]
+
+    def simulate(self, w: np.ndarray, disturbances: list[Disturbance], where: str, j: int | None = -2) -> Rollout:
+        """One rollout; ``j`` is the trial index for the noise stream (None: evaluation, -2: no noise)."""
         dv = self.cfg.divergence
+        noise = None if j == -2 else self.noise_for(j)
         ro = rollout(self.plant, self.ctrl, self.output, self.law, self.y_d, w, self.q0, self.dt, disturbances,
-                     q_max=dv.q_max, dq_max=dv.dq_max)
+                     q_max=dv.q_max, dq_max=dv.dq_max, noise=noise)
         check_decoupling(ro.D, ro.t, dv.d_min, dv.d_cond_max, where)
         return ro
 
@@ -145,7 +180,7 @@ class Experiment:
         w = self.initial_feedforward()
         w_last = w
         for j in range(self.cfg.iterations):
-            ro = self.simulate(w, self.disturbances_for(j), f"iteration {j}")
+            ro = self.simulate(w, self.disturbances_for(j), f"iteration {j}", j)
             res.iterations.append(ro)
             if on_rollout:
                 on_rollout("iteration", j, ro)
@@ -156,7 +191,7 @@ class Experiment:
             w_last = w
             w = self.law.next_feedforward(ro.u, w, ro.e, ro.D)
         if self.cfg.evaluation:
-            ro = self.simulate(w_last, self.disturbances_for(None), "evaluation rollout")
+            ro = self.simulate(w_last, self.disturbances_for(None), "evaluation rollout", None)
             res.evaluation = ro
             if on_rollout:
                 on_rollout("evaluation", None, ro)

@@ -59,27 +59,37 @@ def _numbers(g):
     return parse_number(g)
 
 
-def gain_matrices(upsilon: list, m: int, r: int, field: str) -> np.ndarray:
-    """Parse [Ups_0 .. Ups_r] (each scalar, m diagonal entries, or m x m) into an (r+1, m, m) array."""
-    if len(upsilon) != r + 1:
-        raise ConfigError(f"{field} = {upsilon}: needs r + 1 = {r + 1} gains [Ups_0, ..., Ups_{r}]")
-    out = np.empty((r + 1, m, m))
+def _one_gain(g, m: int, field: str) -> np.ndarray:
+    try:
+        a = np.asarray(_numbers(g), dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{field} = {g!r}: must be a number, a list of {m} numbers or an {m} x {m} matrix") from None
+    if a.ndim == 0:
+        out = a * np.eye(m)
+    elif a.shape == (m,):
+        out = np.diag(a)
+    elif a.shape == (m, m):
+        out = a
+    else:
+        raise ConfigError(f"{field} = {g!r}: shape {list(a.shape)} is not scalar, ({m},) or ({m}, {m})")
+    if not np.all(np.isfinite(out)):
+        raise ConfigError(f"{field} = {g!r}: must be finite")
+    return out
+
+
+def gain_matrices(upsilon: list, m: int, r: int, field: str, arimoto: bool = False) -> np.ndarray:
+    """Parse [Ups_0 .. Ups_r] (each scalar, m diagonal entries, or m x m) into an (r+1, m, m) array.
+
+    With ``arimoto``, ``upsilon`` is [Kp, Kd]; the entries above the first derivative are zero.
+    """
+    need = 2 if arimoto else r + 1
+    if len(upsilon) != need:
+        what = "the arimoto rule needs [Kp, Kd]" if arimoto else f"needs r + 1 = {r + 1} gains [Ups_0, ..., Ups_{r}]"
+        raise ConfigError(f"{field} = {upsilon}: {what}")
+    out = np.zeros((r + 1, m, m))
     for i, g in enumerate(upsilon):
-        try:
-            a = np.asarray(_numbers(g), dtype=float)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{field}.{i} = {g!r}: must be a number, a list of {m} numbers or an {m} x {m} matrix") from None
-        if a.ndim == 0:
-            out[i] = a * np.eye(m)
-        elif a.shape == (m,):
-            out[i] = np.diag(a)
-        elif a.shape == (m, m):
-            out[i] = a
-        else:
-            raise ConfigError(f"{field}.{i} = {g!r}: shape {list(a.shape)} is not scalar, ({m},) or ({m}, {m})")
-        if not np.all(np.isfinite(out[i])):
-            raise ConfigError(f"{field}.{i} = {g!r}: must be finite")
-    if abs(np.linalg.det(out[r])) < 1e-12:
+        out[i] = _one_gain(g, m, f"{field}.{i}")
+    if not arimoto and abs(np.linalg.det(out[r])) < 1e-12:
         raise ConfigError(f"{field}.{r} = {upsilon[r]!r}: Ups_r must be invertible (the gains (6) use Ups_r^-1)")
     return out
 
@@ -117,6 +127,7 @@ class MixedILCLaw:
     feedback: bool = True
     feedforward: bool = True
     loop: str = "model"
+    ff_rule: str = "paper"  # 'paper' (eq. 6) or 'arimoto' (Lff = scale * I on Kp e + Kd e')
     qfilter: QFilter | None = None
     dt: float | None = None  # sample time of the trials (needed by the Q-filter)
     gain_rule: str = "paper"
@@ -127,7 +138,7 @@ class MixedILCLaw:
         I = np.eye(self.m)
         Ur = self.ups_fb[self.r]
         self.Ur_fb_inv = np.linalg.inv(Ur)
-        self.Ur_ff_inv = np.linalg.inv(self.ups_ff[self.r])
+        self.Ur_ff_inv = np.linalg.inv(self.ups_ff[self.r]) if self.ff_rule == "paper" else I
         if self.feedback:
             Mloop = I + self.scale_fb * Ur
             if abs(np.linalg.det(Mloop)) < 1e-12:
@@ -147,7 +158,8 @@ class MixedILCLaw:
         return cls(
             qfilter=qf, dt=dt, gain_rule=ctrl_cfg.gain_rule,
             ups_fb=gain_matrices(fb.upsilon, m, r, "controller.feedback.upsilon"),
-            ups_ff=gain_matrices(ff.upsilon, m, r, "controller.feedforward.upsilon"),
+            ups_ff=gain_matrices(ff.upsilon, m, r, "controller.feedforward.upsilon", arimoto=ff.rule == "arimoto"),
+            ff_rule=ff.rule,
             epsilon=ctrl_cfg.epsilon, scale_fb=fb.scale, scale_ff=ff.scale,
             feedback=fb.enabled, feedforward=ff.enabled, loop=fb.loop,
         )
@@ -165,7 +177,9 @@ class MixedILCLaw:
         return self.scale_fb * Ur @ np.linalg.solve(D, self.Ur_fb_inv)
 
     def L_ff(self, D: np.ndarray) -> np.ndarray:
-        """Lff = Gamma_ff eps D^-1 Ups_r^-1 (time-major stacks of D broadcast)."""
+        """Lff = Gamma_ff eps D^-1 Ups_r^-1 (time-major stacks of D broadcast); Gamma_ff I for the arimoto rule."""
+        if self.ff_rule == "arimoto":
+            return self.scale_ff * np.broadcast_to(np.eye(self.m), D.shape).copy()
         return self.scale_ff * self.epsilon * np.linalg.solve(D, np.broadcast_to(self.Ur_ff_inv, D.shape))
 
     # ------------------------------------------------------------------ errors (5)

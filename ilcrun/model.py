@@ -187,6 +187,31 @@ class ArmModel:
         return cls(text, robot_cfg.actuated, robot_cfg.stiffness, robot_cfg.damping, robot_cfg.rest,
                    robot_cfg.gravity, robot_cfg.armature, source=str(robot_cfg.urdf))
 
+    def scaled(self, mass=(1.0,), inertia=(1.0,), com=(1.0,), stiffness=(1.0,), damping=(1.0,)) -> "ArmModel":
+        """A copy with each link's mass, rotational inertia about its CoM and CoM position multiplied by the
+        given factors (one per joint body or one for all) and K, H scaled per joint (for model-error studies)."""
+        new = ArmModel(self.urdf_text, self.actuated, self.K * _per_joint(list(stiffness), self.n, "plant.scale.stiffness"),
+                       self.H * _per_joint(list(damping), self.n, "plant.scale.damping"), self.q_rest, self.gravity,
+                       self.armature, source=self.source)
+        fm = _per_joint(list(mass), self.n, "plant.scale.mass")
+        fi = _per_joint(list(inertia), self.n, "plant.scale.inertia")
+        fc = _per_joint(list(com), self.n, "plant.scale.com")
+        for jid in range(1, new.model.njoints):
+            Y = new.model.inertias[jid]
+            k = jid - 1
+            new.model.inertias[jid] = pin.Inertia(Y.mass * fm[k], Y.lever * fc[k], Y.inertia * fi[k])
+        new.data = new.model.createData()
+        new.factors = {"mass": fm.tolist(), "inertia": fi.tolist(), "com": fc.tolist(),
+                       "stiffness": _per_joint(list(stiffness), self.n, "s").tolist(),
+                       "damping": _per_joint(list(damping), self.n, "d").tolist()}
+        return new
+
+    def link_parameters(self) -> dict:
+        """Per joint body: mass, CoM in the joint frame, rotational inertia about the CoM (as Pinocchio holds them)."""
+        Ys = [self.model.inertias[j] for j in range(1, self.model.njoints)]
+        return {"link_mass": np.array([Y.mass for Y in Ys]), "link_com": np.array([np.array(Y.lever) for Y in Ys]),
+                "link_inertia": np.array([np.array(Y.inertia) for Y in Ys])}
+
     # ------------------------------------------------------------------ terms of (1)
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """M(q) from CRBA (Pinocchio fills the upper triangle; symmetrised here)."""

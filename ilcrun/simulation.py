@@ -36,11 +36,14 @@ from .output import LinearOutput
 
 @dataclass
 class Disturbance:
-    """q[idx] += delta at sample k."""
+    """At sample k: ``displacement`` q[idx] += delta; ``impulse`` q' += M(q)^-1 p with p[idx] = delta;
+    ``torque``: tau_ext[idx] = delta on the steps k .. k_end - 1 (held over each step like u)."""
 
     k: int
     idx: np.ndarray
     delta: np.ndarray
+    kind: str = "displacement"
+    k_end: int | None = None
 
 
 @dataclass
@@ -62,6 +65,8 @@ class Rollout:
     diverged_at: float | None = None
     reason: str = ""
     disturbances: list = field(default_factory=list)
+    D_plant: np.ndarray | None = None   # (N, m, m) plant decoupling matrix, when the plant is not the controller's model
+    noise: np.ndarray | None = None     # (N, p, r+1) measurement noise added to what the law saw
 
     @property
     def valid(self) -> int:
@@ -92,8 +97,12 @@ def check_decoupling(D: np.ndarray, t: np.ndarray, d_min: float, d_cond_max: flo
 
 def rollout(plant: ArmModel, ctrl: ArmModel, output: LinearOutput, law: MixedILCLaw, y_d: np.ndarray,
             w: np.ndarray, q0: np.ndarray, dt: float, disturbances: list[Disturbance] = (),
-            q_max: float = 100.0, dq_max: float = 1e4) -> Rollout:
-    """Simulate one trial with feedforward ``w`` (N x m); see the module docstring."""
+            q_max: float = 100.0, dq_max: float = 1e4, noise: np.ndarray | None = None) -> Rollout:
+    """Simulate one trial with feedforward ``w`` (N x m); see the module docstring.
+
+    ``noise`` (N x p x (r+1)) is added to the measured [y, y', y''] the law sees: the feedback's composite error
+    and the recorded errors ``e``, ``e_fb`` use ``y + noise``; ``y`` and the RMS are the true output's.
+    """
     N = y_d.shape[0]
     n, m, r = plant.n, plant.m, law.r
     C = output.C
@@ -108,6 +117,11 @@ def rollout(plant: ArmModel, ctrl: ArmModel, output: LinearOutput, law: MixedILC
     Ur = law.ups_fb[r]
     w = np.asarray(w, dtype=float)
     c = np.einsum("iab,kbi->ka", law.ups_fb, y_d)  # (N, m)
+    if noise is not None:  # the feedback sees y + n0, y' + n1 (and y'' + n2 when y'' is measured: previous_step)
+        nz = noise.copy()
+        if law.loop == "model":
+            nz[:, :, r] = 0.0
+        c = c - np.einsum("iab,kbi->ka", law.ups_fb, nz)
     G0 = law.ups_fb[0] @ C
     G1 = law.ups_fb[1] @ C
     G2 = Ur @ C
@@ -144,8 +158,16 @@ def rollout(plant: ArmModel, ctrl: ArmModel, output: LinearOutput, law: MixedILC
     x_max2 = q_max**2 + dq_max**2  # cheap first test on ||x||^2, exact test below
 
     dist_at: dict[int, list[Disturbance]] = {}
+    tau_ext = None
     for d in disturbances:
-        dist_at.setdefault(d.k, []).append(d)
+        if d.kind == "torque":
+            if tau_ext is None:
+                tau_ext = np.zeros((N, n))
+            tau_ext[d.k:d.k_end, d.idx] += d.delta
+        else:
+            dist_at.setdefault(d.k, []).append(d)
+    ext_on = tau_ext.any(axis=1).tolist() if tau_ext is not None else None
+    Dpl = [] if not same else None
 
     x = np.concatenate([np.asarray(q0, dtype=float), np.zeros(n)])
     acc_prev = np.zeros(n)
@@ -157,7 +179,12 @@ def rollout(plant: ArmModel, ctrl: ArmModel, output: LinearOutput, law: MixedILC
     for k in range(N):
         if k in dist_at:
             for d in dist_at[k]:
-                x[d.idx] += d.delta
+                if d.kind == "impulse":
+                    p_imp = np.zeros(n)
+                    p_imp[d.idx] = d.delta
+                    x[n:] += minv(pm, pdata, x[:n]) @ p_imp
+                else:
+                    x[d.idx] += d.delta
         q = x[:n]
         v = x[n:]
         # controller model at x_k: drift a0 and B = M^-1 S
@@ -173,7 +200,6 @@ def rollout(plant: ArmModel, ctrl: ArmModel, output: LinearOutput, law: MixedILC
             else:
                 uk = w_s[k]
             tau_u = S0 * uk
-            a1 = a0c + Bc * uk if same else aba(pm, pdata, q, v, tau_u + tau0)
         else:
             wk = w[k]
             Bc = Minv[:, act]
@@ -184,7 +210,15 @@ def rollout(plant: ArmModel, ctrl: ArmModel, output: LinearOutput, law: MixedILC
             else:
                 uk = wk
             tau_u = S @ uk
-            a1 = a0c + Bc @ uk if same else aba(pm, pdata, q, v, tau_u + tau0)
+        if ext_on is not None and ext_on[k]:
+            tau_u = tau_u + tau_ext[k]
+            a1 = aba(pm, pdata, q, v, tau_u + (tau0 if same else Kqr - KH @ x))
+        elif same:
+            a1 = a0c + (Bc * uk if scalar else Bc @ uk)
+        else:
+            a1 = aba(pm, pdata, q, v, tau_u + Kqr - KH @ x)
+        if Dpl is not None:
+            Dpl.append(C @ minv(pm, pdata, q)[:, act])
         Xl.append(x)
         Al.append(a1)
         Ul.append(uk)
@@ -229,10 +263,15 @@ def rollout(plant: ArmModel, ctrl: ArmModel, output: LinearOutput, law: MixedILC
     y = np.stack([Q @ C.T, V @ C.T, A @ C.T], axis=-1)
     u_ff = np.where(np.isfinite(U), w, nan)
     u_fb = U - u_ff
-    e = MixedILCLaw.composite_error(law.ups_ff, y_d, y)
-    e_fb = MixedILCLaw.composite_error(law.ups_fb, y_d, y)
+    y_meas = y if noise is None else y + noise
+    e = MixedILCLaw.composite_error(law.ups_ff, y_d, y_meas)
+    e_fb = MixedILCLaw.composite_error(law.ups_fb, y_d, y_meas)
+    D_plant = None
+    if Dpl is not None:
+        D_plant = np.full((N, m, m), nan)
+        D_plant[:done] = np.reshape(Dpl, (done, m, m))
     err = y_d[:, :, 0] - y[:, :, 0]
     rms = float(np.sqrt(np.mean(err**2))) if not diverged else float("nan")
     return Rollout(t=t, q=Q, dq=V, ddq=A, u=U, u_ff=u_ff, u_fb=u_fb, y=y, y_d=y_d, D=Dall, e=e, e_fb=e_fb,
-                   rms=rms, diverged=diverged, diverged_at=t_div, reason=reason,
+                   rms=rms, diverged=diverged, diverged_at=t_div, reason=reason, D_plant=D_plant, noise=noise,
                    disturbances=[(float(t[d.k]), d.idx.tolist(), d.delta.tolist()) for d in disturbances])

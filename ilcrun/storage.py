@@ -92,7 +92,11 @@ class ResultWriter:
             _ds(grp, "q_rest", mdl.q_rest)
             _ds(grp, "S", mdl.S)
             _ds(grp, "gravity", mdl.gravity)
+            for key, val in mdl.link_parameters().items():
+                _ds(grp, key, val)
             grp.attrs["urdf_source"] = mdl.source
+            if getattr(mdl, "factors", None) is not None:
+                grp.attrs["factors"] = json.dumps(mdl.factors)
         _ds(g, "C", exp.output.C)
         g.attrs["relative_degree"] = exp.r
         g.attrs["controller_model_is_plant"] = exp.ctrl is exp.plant
@@ -111,6 +115,9 @@ class ResultWriter:
         g = self.f.require_group(os.path.dirname(name) or "/").create_group(os.path.basename(name))
         for key in ("t", "q", "dq", "ddq", "u", "u_ff", "u_fb", "y", "e", "e_fb", "D"):
             _ds(g, key, getattr(ro, key))
+        for key in ("D_plant", "noise"):
+            if getattr(ro, key, None) is not None:
+                _ds(g, key, getattr(ro, key))
         g.attrs["rms"] = ro.rms
         g.attrs["diverged"] = ro.diverged
         g.attrs["diverged_at"] = np.nan if ro.diverged_at is None else ro.diverged_at
