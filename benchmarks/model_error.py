@@ -1,0 +1,69 @@
+"""The paper's law and the baselines on the paper's case, without and with a +-20 % random plant error (issue 6).
+
+For each config in configs/compare/ (paper_law = configs/two_link.yaml, feedforward_only, arimoto, feedback_only):
+one run with the plant equal to the controller's model, and one per seed 0..4 with `plant: {random: 0.2, seed: s}`
+(every link mass, inertia, CoM distance and joint stiffness and damping of the simulated arm scaled by an
+independent factor in [0.8, 1.2]; the controller keeps the nominal model). Reports the final RMS (last of the 10
+iterations) and whether the run completed. Writes benchmarks/results/model_error.json and prints a Markdown table.
+
+    python benchmarks/model_error.py
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from multiprocessing import Pool
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from ilcrun.config import load_config  # noqa: E402
+from ilcrun.experiment import Experiment  # noqa: E402
+
+LAWS = ["paper_law", "feedforward_only", "arimoto", "feedback_only"]
+SEEDS = [0, 1, 2, 3, 4]
+
+
+def one(job):
+    law, seed = job
+    sets = [] if seed is None else [f"plant={{random: 0.2, seed: {seed}}}"]
+    exp = Experiment(load_config(ROOT / "configs" / "compare" / f"{law}.yaml", sets))
+    res = exp.run()
+    final = float(res.rms[-1]) if res.status == "complete" else float("nan")
+    dev = float("nan")
+    if res.evaluation is not None and res.status == "complete":
+        dev = float(abs(res.evaluation.y[-1, 0, 0] - exp.y_d[-1, 0, 0]))
+    return {"law": law, "seed": seed, "status": res.status, "final_rms": final, "rms": [float(x) for x in res.rms],
+            "eval_final_dev": dev, "message": res.message}
+
+
+def main() -> None:
+    jobs = [(law, s) for law in LAWS for s in [None] + SEEDS]
+    with Pool(2) as p:
+        rows = p.map(one, jobs)
+    out = ROOT / "benchmarks" / "results"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "model_error.json").write_text(json.dumps(rows, indent=1))
+
+    def cell(r):
+        if r["status"] != "complete":
+            return f"diverged ({r['message'].split(' (')[0]})"
+        return f"{r['final_rms']:.2g}"
+
+    print("| law | no model error | " + " | ".join(f"+-20 %, seed {s}" for s in SEEDS) + " | median with error |")
+    print("|---|---|" + "---|" * len(SEEDS) + "---|")
+    for law in LAWS:
+        rs = [r for r in rows if r["law"] == law]
+        nominal = [r for r in rs if r["seed"] is None][0]
+        err = [r for r in rs if r["seed"] is not None]
+        finals = [r["final_rms"] if r["status"] == "complete" else np.inf for r in err]
+        med = float(np.median(finals))
+        print(f"| {law} | {cell(nominal)} | " + " | ".join(cell(r) for r in err) + f" | {med:.2g} |")
+
+
+if __name__ == "__main__":
+    main()
