@@ -417,9 +417,40 @@ def _unwrap_model(ann: Any) -> Any:
     return None
 
 
+def _is_tag(x: Any) -> bool:
+    """A pydantic schema tag in an error location (validator wrapper or union member), not a field name."""
+    return isinstance(x, str) and (x.startswith("function-") or "[" in x)
+
+
+def _union_error(errors: list, source: str) -> str | None:
+    """A value that fits no member of a union (e.g. u0: 'quasi_static' or numbers): one line listing the members."""
+    e = errors[0]
+    cut = next((i for i, x in enumerate(e["loc"]) if _is_tag(x) and not x.startswith("function-")), None)
+    if cut is None:
+        return None
+    prefix = e["loc"][:cut]
+    group = [x for x in errors if tuple(x["loc"][:cut]) == tuple(prefix) and len(x["loc"]) > cut]
+    if len({x["loc"][cut] for x in group}) < 2:
+        return None
+    value = next((x.get("input") for x in group if len(x["loc"]) == cut + 1), e.get("input"))
+    alts = []
+    for x in group:
+        sub = ".".join(str(y) for y in x["loc"][cut + 1:] if not _is_tag(y))
+        msg = x["msg"].removeprefix("Value error, ")
+        alt = f"{msg} (at {sub})" if sub else msg
+        if alt not in alts:
+            alts.append(alt)
+    path = ".".join(str(x) for x in prefix)
+    return f"{source}: {path} = {_fmt_value(value)}: fits none of the allowed forms: " + "; or ".join(alts)
+
+
 def format_validation_error(err: ValidationError, source: str, model: type[BaseModel] = ExperimentConfig) -> str:
     """One line for the first error of a pydantic ValidationError."""
     e = err.errors()[0]
+    if e["type"] != "extra_forbidden":
+        union = _union_error(err.errors(), source)
+        if union is not None:
+            return union
     loc = tuple(x for x in e["loc"] if not (isinstance(x, str) and x.startswith("function-")))
     path = ".".join(str(x) for x in loc) or "(top level)"
     msg = e["msg"]

@@ -201,8 +201,8 @@ class _StoredConfig(LoadedConfig):
         return json.dumps(d, indent=2, sort_keys=True)
 
 
-def _read_stored(path: Path) -> tuple[dict, str, str, str, str]:
-    """(resolved config, YAML text, URDF text, name, urdf_source) of a run file."""
+def _read_stored(path: Path) -> tuple[dict, str, str, str, dict]:
+    """(resolved config, YAML text, URDF text, name, {group: urdf_source}) of a run file."""
     if not path.is_file():
         raise RerunError(f"{path}: file not found")
     try:
@@ -224,7 +224,8 @@ def _read_stored(path: Path) -> tuple[dict, str, str, str, str]:
         text = f["config"][()].decode()
         urdf = f["model/urdf"][()].decode()
         name = str(f.attrs.get("name", path.stem))
-        source = str(f["model"].attrs.get("urdf_source", ""))
+        source = {g: str(f[g].attrs["urdf_source"]) for g in ("model", "controller_model")
+                  if g in f and "urdf_source" in f[g].attrs}
     if not isinstance(resolved, dict) or not isinstance(resolved.get("robot"), dict):
         raise RerunError(f"{path}: /config_resolved is not an experiment config")
     return resolved, text, urdf, name, source
@@ -261,7 +262,10 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
         lc = _StoredConfig(cfg, tmpdir / f"{name}.yaml", text, raw, source=f"{path}:/config_resolved",
                            urdf_spec=urdf_spec)
         exp = Experiment(lc)
-        exp.plant.source = urdf_source or str(urdf_spec)
+        # the models were built from the stored text; they report the original's source, as the original did
+        exp.plant.source = urdf_source.get("model", str(urdf_spec))
+        if exp.ctrl is not exp.plant:
+            exp.ctrl.source = urdf_source.get("controller_model", str(urdf_spec))
         writer = ResultWriter(out, force=force)
         try:
             with writer:

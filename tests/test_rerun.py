@@ -155,3 +155,15 @@ def test_stored_config_is_validated_like_a_file(tmp_path):
     res = runner.invoke(app, ["rerun", str(out), "-q"])
     assert res.exit_code == 2
     assert f"error: {out}:/config_resolved: controller.epsilon = 1.5: must be in the open interval" in res.output
+
+
+def test_model_error_and_noise_rerun_identically(tmp_path):
+    """A perturbed plant (seeded) and measurement noise (seeded) are rebuilt from /config_resolved alone."""
+    r, out = _run(tmp_path, name="pn", args=["--set", "plant={random: 0.2, seed: 3}",
+                                             "--set", "noise={std: [0.001, 0.01, 0.1], seed: 5}"])
+    assert r.exit_code == 0, r.output
+    with h5py.File(out) as f:
+        assert "controller_model" in f and not f["model"].attrs["controller_model_is_plant"]
+    new, cmp = rerun(out)
+    assert cmp.identical, cmp.lines()
+    assert cmp.datasets > 100

@@ -51,6 +51,8 @@ BAD = [  # (id, change of the raw config or of its text, extra CLI args, expecte
     ("type-bool-num", dict(mut=_set("controller.epsilon", True)), ": controller.epsilon = true: must be a number, not true"),
     ("type-section", dict(mut=_set("controller.feedback", 3)), ": controller.feedback = 3: Input should be a valid dictionary"),
     ("type-list", dict(mut=_set("robot.actuated", 5)), ": robot.actuated = 5: Input should be a valid list"),
+    ("type-union", dict(mut=_set("u0", "abc")), ": u0 = 'abc': fits none of the allowed forms: Input should be 'quasi_static'; "
+     "or not a number or an arithmetic expression of numbers and pi: 'abc' (at 0)"),
     ("not-finite", dict(mut=_set("q0", float("nan"))), ": q0.0 = NaN: must be a finite number"),
     ("epsilon", dict(mut=_set("controller.epsilon", 1.5)), ": controller.epsilon = 1.5: must be in the open interval (0, 1)"),
     ("stiffness<0", dict(mut=_set("robot.stiffness", [-0.5, 0.5])), ": robot.stiffness = [-0.5, 0.5]: must be >= 0"),
