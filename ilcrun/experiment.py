@@ -53,10 +53,13 @@ class Experiment:
     def __init__(self, loaded: LoadedConfig):
         try:
             self._build(loaded)
-        except IlcrunError as exc:  # name the config file (load_config sets loaded.source), keep the type
+        except IlcrunError as exc:  # one line naming the config file (load_config sets loaded.source), same type
             src = getattr(loaded, "source", None)
-            if src and exc.args and not str(exc.args[0]).startswith(src):
-                exc.args = (f"{src}: {exc.args[0]}",) + exc.args[1:]
+            if exc.args:
+                msg = " ".join(str(exc.args[0]).split())  # e.g. a solver's message with line breaks
+                if src and not msg.startswith(src):
+                    msg = f"{src}: {msg}"
+                exc.args = (msg,) + exc.args[1:]
             raise
 
     def _build(self, loaded: LoadedConfig) -> None:
