@@ -13,6 +13,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
+import tempfile
 from pathlib import Path
 
 import h5py
@@ -20,7 +21,7 @@ import numpy as np
 import pinocchio as pin
 
 from . import SCHEMA_VERSION, __version__
-from .errors import OutputExistsError
+from .errors import IlcrunError, OutputExistsError
 
 _COMP = dict(compression="gzip", compression_opts=4, shuffle=True)
 
@@ -37,6 +38,10 @@ def _text(group: h5py.Group, name: str, text: str) -> None:
     group.create_dataset(name, data=text, dtype=h5py.string_dtype("utf-8"))
 
 
+class OutputError(IlcrunError):
+    """The result file cannot be written where asked (folder not creatable or not writable)."""
+
+
 def check_target(path: Path, force: bool) -> None:
     if path.exists() and not force:
         raise OutputExistsError(f"{path}: result file exists; use --force to replace it or -o to choose another file")
@@ -51,7 +56,12 @@ class ResultWriter:
         self.path = Path(path)
         self.force = force
         check_target(self.path, force)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:  # the folder must exist (or be creatable) and take a new file: fail here, before any work
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            tempfile.TemporaryFile(dir=self.path.parent).close()
+        except OSError as exc:
+            why = " ".join(str(exc.strerror or exc.__class__.__name__).split())
+            raise OutputError(f"{self.path}: cannot write a result file there ({why}: {exc.filename or self.path.parent})") from None
         self.tmp = self.path.parent / f".{self.path.name}.{os.getpid()}.tmp"
         self.f: h5py.File | None = None
         self.final_path: Path | None = None

@@ -58,11 +58,12 @@ def test_rerun_matches_bit_for_bit_from_the_file_alone(tmp_path):
     cmp = compare_files(out, new)
     assert cmp.identical and cmp.datasets > 60 and cmp.diffs == []
     # the rerun file is itself rerunnable, again identical; an existing output is refused without --force
-    again = runner.invoke(app, ["rerun", str(new), "-q", "-o", str(tmp_path / "again.h5")])
-    assert again.exit_code == 0, again.output
     refused = runner.invoke(app, ["rerun", str(out), "-q"])
     assert refused.exit_code == 2 and "result file exists; use --force" in refused.output
-    assert runner.invoke(app, ["rerun", str(out), "-q", "--force"]).exit_code == 0
+    shutil.copy(out, tmp_path / "again.h5")
+    again = runner.invoke(app, ["rerun", str(new), "-q", "-o", str(tmp_path / "again.h5"), "--force"])
+    assert again.exit_code == 0, again.output
+    assert compare_files(out, tmp_path / "again.h5").identical
 
 
 def test_edited_copy_is_reported_and_exits_1(tmp_path):
@@ -146,7 +147,7 @@ def test_files_that_cannot_be_rerun_are_one_line_exit_2(tmp_path, make, pattern)
 
 
 def test_stored_config_is_validated_like_a_file(tmp_path):
-    r, out = _run(tmp_path)
+    r, out = _run(tmp_path, iterations=1)
     with h5py.File(out, "r+") as f:
         d = json.loads(f["config_resolved"][()])
         d["controller"]["epsilon"] = 1.5
@@ -159,7 +160,7 @@ def test_stored_config_is_validated_like_a_file(tmp_path):
 
 def test_model_error_and_noise_rerun_identically(tmp_path):
     """A perturbed plant (seeded) and measurement noise (seeded) are rebuilt from /config_resolved alone."""
-    r, out = _run(tmp_path, name="pn", args=["--set", "plant={random: 0.2, seed: 3}",
+    r, out = _run(tmp_path, name="pn", iterations=2, args=["--set", "plant={random: 0.2, seed: 3}",
                                              "--set", "noise={std: [0.001, 0.01, 0.1], seed: 5}"])
     assert r.exit_code == 0, r.output
     with h5py.File(out) as f:

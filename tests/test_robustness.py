@@ -276,3 +276,14 @@ def test_existing_result_untouched_by_failing_runs(tmp_path, monkeypatch):
         assert f.attrs["status"] == "incomplete" and sorted(f["iterations"]) == ["0000", "0001"]
     assert out.read_bytes() == before and out.stat().st_mtime_ns == mtime
     assert read_result(out)["attrs"]["status"] == "complete"
+
+
+def test_output_that_cannot_be_written_is_one_line_exit_2(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write_case(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    for out, why in (("afile/r.h5", "File exists: afile"), ("afile", "result file exists; use --force")):
+        r = runner.invoke(app, ["run", "exp.yaml", "-q", "-o", out])
+        assert r.exit_code == 2 and r.output.startswith(f"error: {out}: ") and why in r.output, r.output
+        assert len(r.output.strip().splitlines()) == 1
+    assert (tmp_path / "afile").read_text() == "x"
