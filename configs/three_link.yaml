@@ -1,16 +1,34 @@
+# Three-link planar compliant arm (issue 6): robots/three_link.urdf (the paper's link values, three times),
+# only the shoulder driven, elbow and wrist passive and elastic, output the tip orientation y = q1 + q2 + q3.
+# Same law family and recipe as configs/two_link.yaml (kappa rule, acceleration-only learning, Q-filter,
+# quasi-static u0); the numbers were chosen with `ilcrun certify`, the stability table and short searches:
+#   * stiffness [0.5, 3, 1.5]: with K = 0.5 on every joint the elbow and wrist fold under the two distal links'
+#     weight, the quasi-static path to the tip at pi/2 needs q1 = 4.5 rad and D(x) = [1 1 1] M^-1 S changes
+#     sign on the way (relative degree lost). Stiffer passive joints keep D in [-9.3, -6.8] along the motion.
+#   * yf = pi/4 (not pi/2): at the pi/2 equilibrium the open loop is unstable (+2.5 1/s) and every stabilising
+#     feedback within kappa amplifies the feedforward at DC (|du/dw| >= 1.5 at s = 0), so acceleration-only
+#     learning anti-learns there (tried: eps 0.2-0.7, Q-filter 0.3-2 Hz, position weights of either sign --
+#     all grow, or stall at 0.06 rad or more). At pi/4 the open loop is stable and that DC gain is 0.87.
+#   * feedback weights [80, 20, 1] with the kappa rule on a fine grid (Gamma_fb = -0.091, ||K - K_fb|| = 1.99;
+#     the stable scales within kappa are small, |Gamma_fb| < 0.1): trial 0 at 0.0117 rad, 0.0025 after 10;
+#     two_link's [40, 15, 1] gives 0.0133 -> 0.0045.
+#   * eps 0.4 and a 1 Hz filter: with 2 Hz the RMS grows from trial 3 and diverges in trial 9; 0.7 Hz stalls
+#     near 0.007 rad.
+# Result: RMS 0.0117 -> 0.0025 rad in 10 trials, closed loop stable, certificate converges (spectral radius
+# 0.82, growth 3.3). Past ~20 trials the RMS levels off at 0.0023 rad (and creeps up by 25).
 name: three_link
 robot:
-  urdf: three_link.urdf
+  urdf: three_link.urdf        # robots/three_link.urdf (zero angle = hanging down)
   actuated: [shoulder]
-  stiffness: [0.5, 3.0, 1.5]
-  damping: [0.1, 0.1, 0.1]
+  stiffness: [0.5, 3.0, 1.5]   # K [N m/rad]: shoulder as in the paper, stiffer passive elbow and wrist
+  damping: [0.1, 0.1, 0.1]     # H [N m s/rad], the paper's value
   gravity: [0, 0, -9.81]
 output:
-  C: [[1, 1, 1]]
+  C: [[1, 1, 1]]               # y = q1 + q2 + q3 (tip orientation)
 reference:
   kind: min_jerk
   y0: [0]
-  yf: [pi/2]
+  yf: [pi/4]
   tf: 3.0
 horizon: 6.0
 dt: 0.002
@@ -18,17 +36,17 @@ controller:
   epsilon: 0.4
   gain_rule: kappa
   kappa: 2.0
-  kappa_search: {scale_min: -0.3, scale_max: 0.3, num: 601}
+  kappa_search: {scale_min: -0.3, scale_max: 0.3, num: 601}   # the stable scales are small here: fine grid
   feedback:
     enabled: true
-    upsilon: [120, 20, 1]
-    scale: 1.0
+    upsilon: [80, 20, 1]
+    scale: 1.0                 # ignored by gain_rule kappa (the chosen scale is recorded in the result file)
     loop: model
   feedforward:
     enabled: true
-    upsilon: [0, 0, 1]
+    upsilon: [0, 0, 1]         # acceleration error only (D < 0 while the static gain is positive, as for two_link)
     scale: 1.0
-  qfilter: {order: 2, cutoff: 2.0, apply: input}
+  qfilter: {order: 2, cutoff: 1.0, apply: input}
 iterations: 10
 u0: quasi_static
 evaluation: true

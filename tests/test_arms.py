@@ -21,6 +21,7 @@ from conftest import PAPER, ROOT, closed_form_two_link
 from ilcrun.certificate import lifted_map
 from ilcrun.cli import app
 from ilcrun.config import load_config
+from ilcrun.experiment import Experiment
 from ilcrun.law import MixedILCLaw, QFilter, gain_matrices
 from ilcrun.model import ArmModel, example_robot_data_dir
 from ilcrun.output import LinearOutput
@@ -240,6 +241,24 @@ def test_configs_load_full_length():
         assert (arm.n, arm.m) == (n, m)
         _, B = arm.drift_and_input_matrix(np.zeros(n), np.zeros(n))
         assert abs(np.linalg.det(out.decoupling(B))) > 1e-3
+
+
+# final RMS after the 10 trials of each shipped config (the claims in the configs' header comments)
+FULL_RMS = {"three_link": (0.0117, 0.0025), "three_link_two_motors": (0.018, 0.0041), "double_pendulum": (0.0149, 0.0034)}
+
+
+@pytest.mark.parametrize("name", sorted(FULL_RMS))
+def test_shipped_config_learns_monotonically(name):
+    """The full-length configs (library run, no analysis): complete, the RMS falls in every trial to the value the
+    config's comment states."""
+    exp = Experiment(load_config(ROOT / "configs" / f"{name}.yaml", []))
+    res = exp.run()
+    assert res.status == "complete", res.message
+    rms = res.rms
+    first, last = FULL_RMS[name]
+    assert len(rms) == 10 and np.all(np.diff(rms) < 0)
+    assert rms[0] == pytest.approx(first, rel=0.03) and rms[-1] == pytest.approx(last, rel=0.03)
+    assert exp.law.scale_fb < 0  # the kappa rule took a negative feedback scale on every new arm
 
 
 # --------------------------------------------------------------------------- m = 2: the general path
