@@ -127,6 +127,28 @@ def _same(a, b) -> tuple[bool, str]:
     return False, why
 
 
+def _json_paths(a, b, prefix: str = "") -> list[str]:
+    """Dotted paths where two JSON values differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            p = f"{prefix}.{k}" if prefix else str(k)
+            out += [p] if (k in a) != (k in b) else _json_paths(a[k], b[k], p)
+        return out
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [x for i, (u, v) in enumerate(zip(a, b)) for x in _json_paths(u, v, f"{prefix}.{i}" if prefix else str(i))]
+    return [] if a == b else [prefix or "(the whole value)"]
+
+
+def _config_diff(a, b) -> str:
+    try:
+        paths = _json_paths(json.loads(a), json.loads(b))
+    except (TypeError, ValueError):
+        return "text differs"
+    more = f" (+{len(paths) - 5} more)" if len(paths) > 5 else ""
+    return "fields differ: " + ", ".join(paths[:5]) + more if paths else "text differs (same fields)"
+
+
 def _attrs_diff(name: str, ga, gb, d: GroupDiff) -> None:
     skip = VOLATILE_ATTRS.get(name, set())
     for k in sorted(set(ga.attrs) - skip):
@@ -164,6 +186,8 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
                     d.missing.append(k)
                     continue
                 ok, why = _same(obj[()], gb[k][()])
+                if not ok and k == "config_resolved" and why == "text differs":
+                    why = _config_diff(obj[()], gb[k][()])
                 if not ok:
                     d.differ.append(f"{k}: {why}")
             d.extra += [k for k in gb if k not in ga]

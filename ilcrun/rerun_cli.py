@@ -40,7 +40,7 @@ def register(app: typer.Typer) -> None:
             raise typer.Exit(code)
 
         progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                            console=cli.console, disable=quiet, transient=True)
+                            console=cli.console, disable=quiet or not cli.console.is_terminal, transient=True)
         task = progress.add_task(f"rerun of {result.name}: rollouts", total=None)
         try:
             with progress:

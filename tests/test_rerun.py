@@ -168,3 +168,20 @@ def test_model_error_and_noise_rerun_identically(tmp_path):
     new, cmp = rerun(out)
     assert cmp.identical, cmp.lines()
     assert cmp.datasets > 100
+
+
+def test_compare_names_the_config_fields_that_differ(tmp_path):
+    r, out = _run(tmp_path, iterations=1)
+    other = tmp_path / "other.h5"
+    shutil.copy(out, other)
+    with h5py.File(other, "r+") as f:
+        d = json.loads(f["config_resolved"][()])
+        d["controller"]["epsilon"] = 0.8
+        d["robot"]["stiffness"] = [0.5, 0.6]
+        del f["config_resolved"]
+        f.create_dataset("config_resolved", data=json.dumps(d), dtype=h5py.string_dtype())
+        del f["model/K"]
+    cmp = compare_files(out, other)
+    assert not cmp.identical
+    assert cmp.lines()[:2] == ["/: config_resolved: fields differ: controller.epsilon, robot.stiffness.1",
+                               "/model: K: missing in the rerun"]
