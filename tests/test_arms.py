@@ -14,7 +14,6 @@ import types
 
 import numpy as np
 import pytest
-import yaml
 from typer.testing import CliRunner
 
 from conftest import PAPER, ROOT, closed_form_two_link
@@ -147,9 +146,9 @@ def test_double_pendulum_matches_hand_derivation(q, dq):
     """The example-robot-data URDF read by hand (see DOUBLE_PENDULUM) gives the same M, G, C q'."""
     arm = _double_pendulum()
     M, Cdq, G, _, _ = planar_chain(q, dq, DOUBLE_PENDULUM)
-    np.testing.assert_allclose(arm.mass_matrix(q), M, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(arm.mass_matrix(q), M, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(arm.gravity_torque(q), G, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(arm.bias(q, dq), Cdq + G, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(arm.bias(q, dq), Cdq + G, rtol=1e-10, atol=1e-11)
 
 
 def test_double_pendulum_joints_and_continuous_variant_rejected():
@@ -230,6 +229,14 @@ def test_config_runs_end_to_end_on_a_short_horizon(tmp_path, name):
     assert data["reference"]["y_d"].shape == (N, m, 3)
     assert data["stability"] is not None and data["stability"]["q_eq"].shape == (n,)
     assert data["stability"]["u_eq"].shape == (m,)
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_certify_command_on_new_arms(name):
+    """`ilcrun certify` (stability report and lifted map about trial 0) works for n = 3 and m = 2."""
+    r = runner.invoke(app, ["certify", str(ROOT / "configs" / f"{name}.yaml"), "--blocks", "40"] + SHORT)
+    assert r.exit_code == 0, r.output
+    assert "verdict:" in r.output and "stable" in r.output
 
 
 def test_configs_load_full_length():
