@@ -97,6 +97,7 @@ CASES = [
     ("--set", "`--set controller.feedback.upsilon.7=5`", dict(args=["--set", "controller.feedback.upsilon.7=5"])),
     ("--set", "`--set controller.epsilon` (no `=`)", dict(args=["--set", "controller.epsilon"])),
     ("--set", "`--set controller.epsilon=2`", dict(args=["--set", "controller.epsilon=2"])),
+    ("--set", "`--set robot.actuated=[wrist]`", dict(args=["--set", "robot.actuated=[wrist]"])),
     ("result file", "`-o exp.yaml` (exists, no `--force`)", dict(args=["-o", "exp.yaml"])),
     ("result file", "`-o exp.yaml/r.h5` (the folder is a file)", dict(args=["-o", "exp.yaml/r.h5"])),
 ]

@@ -518,9 +518,10 @@ def apply_override(raw: dict, assignment: str, source: str = "--set") -> None:
             raise ConfigError(f"{source}: {where}: cannot set a field inside a {type(cur).__name__} value")
 
 
-def _override_for(err: ValidationError, overrides: list[str]) -> str | None:
-    """The last --set whose key path is the failing field, inside it, or contains it."""
-    loc = [str(x) for x in err.errors()[0]["loc"] if not (isinstance(x, str) and x.startswith("function-"))]
+def _override_for(err: ValidationError | list, overrides: list[str]) -> str | None:
+    """The last --set whose key path is the failing field (a ValidationError or a path), inside it, or contains it."""
+    loc = err if isinstance(err, list) else err.errors()[0]["loc"]
+    loc = [str(x) for x in loc if not (isinstance(x, str) and x.startswith("function-"))]
     for ov in reversed(overrides):
         key = ov.partition("=")[0].strip().split(".")
         n = min(len(key), len(loc))
@@ -536,7 +537,8 @@ def validate_raw(raw: Any, source: str, overrides: list[str] | None = None) -> E
         return ExperimentConfig.model_validate(raw)
     except ValidationError as err:
         ov = _override_for(err, overrides or [])
-        raise ConfigError(format_validation_error(err, f"{source} (--set {ov})" if ov else source)) from None
+        # the key only: the value is in the message (and '[...]' would read as console markup)
+        raise ConfigError(format_validation_error(err, f"{source} (--set {ov.partition('=')[0].strip()})" if ov else source)) from None
 
 
 def load_config(path: str | Path, overrides: list[str] | None = None) -> LoadedConfig:
@@ -558,7 +560,19 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> LoadedC
             break
         apply_override(raw, ov, f"{source} (--set {ov})")
     cfg = validate_raw(raw, source, overrides)
-    return LoadedConfig(cfg, p.resolve(), text, raw, source=source)
+    lc = LoadedConfig(cfg, p.resolve(), text, raw, source=source)
+    lc.overrides = list(overrides or [])
+    return lc
+
+
+def error_source(loaded: LoadedConfig, message: str) -> str | None:
+    """How an error found after validation names its origin: the file, and the --set that gave the field it starts with."""
+    src = getattr(loaded, "source", None)
+    if not src:
+        return None
+    field = message.split(" ", 1)[0].rstrip(":")
+    ov = _override_for(field.split("."), getattr(loaded, "overrides", [])) if field else None
+    return f"{src} (--set {ov.partition('=')[0].strip()})" if ov else src
 
 
 def config_from_dict(raw: dict, base_dir: str | Path | None = None, name: str = "experiment") -> LoadedConfig:

@@ -18,7 +18,7 @@ from typing import Callable
 
 import numpy as np
 
-from .config import LoadedConfig
+from .config import LoadedConfig, error_source
 from .errors import ConfigError, IlcrunError, RelativeDegreeError
 from .law import MixedILCLaw
 from .model import ArmModel
@@ -54,10 +54,10 @@ class Experiment:
         try:
             self._build(loaded)
         except IlcrunError as exc:  # one line naming the config file (load_config sets loaded.source), same type
-            src = getattr(loaded, "source", None)
             if exc.args:
                 msg = " ".join(str(exc.args[0]).split())  # e.g. a solver's message with line breaks
-                if src and not msg.startswith(src):
+                src = error_source(loaded, msg)
+                if src and not msg.startswith(getattr(loaded, "source", None) or src):
                     msg = f"{src}: {msg}"
                 exc.args = (msg,) + exc.args[1:]
             raise

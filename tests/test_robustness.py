@@ -83,10 +83,13 @@ BAD = [  # (id, change of the raw config or of its text, extra CLI args, expecte
     ("q0-len", dict(mut=_set("q0", [0, 0, 0])), ": q0 = [0.0, 0.0, 0.0]: needs 2 values"),
     ("delta-len", dict(mut=_set("disturbances.0.delta", [1, 2])), ": disturbances.0.delta = [1, 2]: has 2 values for 1 joints"),
     ("set-no-field", dict(args=["--set", "controller.gain=1"]),
-     " (--set controller.gain=1): controller.gain: unknown key; did you mean 'gain_rule'?"),
+     " (--set controller.gain): controller.gain: unknown key; did you mean 'gain_rule'?"),
     ("set-inside-value", dict(args=["--set", "robot.urdf.path=x"]),
      " (--set robot.urdf.path=x): robot.urdf.path: cannot set a field inside a str value"),
-    ("set-bad-value", dict(args=["--set", "controller.epsilon=2"]), " (--set controller.epsilon=2): controller.epsilon = 2: must be in"),
+    ("set-bad-value", dict(args=["--set", "controller.epsilon=2"]), " (--set controller.epsilon): controller.epsilon = 2: must be in"),
+    ("set-model-error", dict(args=["--set", "robot.actuated=[wrist]"]),
+     " (--set robot.actuated): robot.actuated = ['wrist']: joint(s) ['wrist'] not in the URDF"),
+    ("set-list-length", dict(args=["--set", "robot.damping=[1, 2, 3]"]), " (--set robot.damping): robot.damping has 3 values"),
 ]
 
 
