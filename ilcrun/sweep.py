@@ -168,11 +168,13 @@ def _point_error(err: ValidationError, source: str, params: dict, where: str, i:
     for a, v in params.items():  # the error is at (or inside, or above) an axis path
         if path and (path == a or path.startswith(a + ".") or a.startswith(path + ".")):
             return _first_error(err, source, a, v)
-    for a, v in params.items():  # one value alone on the base fails
+    for a, v in params.items():  # one value alone on the base fails in the same way
         try:
             _build(base_raw, base, [f"{a}={_value_text(v)}"], source)
         except ValidationError as err1:
-            return _first_error(err1, source, a, v)
+            e1 = err1.errors()[0]
+            if e1["msg"] == e["msg"] and e1["loc"] == e["loc"]:
+                return _first_error(err1, source, a, v)
     return format_validation_error(err, f"{source}: point {i} ({where})")
 
 
@@ -511,7 +513,7 @@ class SweepWriter:
                 if f.attrs.get("kind") != "sweep" or "points" not in f:
                     return -1
                 return sum(1 for g in f["points"].values() if g.attrs.get("done", False))
-        except (OSError, KeyError, ValueError):
+        except Exception:  # unreadable (e.g. killed mid-write): not a candidate
             return -1
 
     def _find_source(self) -> Path | None:

@@ -101,7 +101,7 @@ def test_every_point_is_validated_before_any_work(base, tmp_path, axes, extra, e
     res = runner.invoke(app, ["sweep", str(p), "-o", str(out)])
     assert res.exit_code == 2, res.output
     line = res.output.strip()
-    assert "\n" not in line.replace("\n", "", 0) or len(line.splitlines()) == 1, line
+    assert len(line.splitlines()) == 1, line
     assert line.startswith(f"error: {p}: "), line
     assert expected in " ".join(line.split()), line
     assert not out.exists() and not list(tmp_path.glob(".out.h5.*"))
@@ -203,7 +203,7 @@ def _done_points(path: Path) -> int:
     try:
         with h5py.File(path, "r", locking=False) as f:
             return int(f["table"].shape[0])
-    except (OSError, KeyError):
+    except Exception:  # not there yet, or caught mid-write by this reader
         return 0
 
 
