@@ -28,12 +28,22 @@ def _run_with_queue(chunk: Chunk, q) -> list[dict]:
     return run_chunk(chunk, progress=(lambda d: q.put(d)) if q is not None else None)
 
 
+#: below this many point-samples (points x rollouts x samples) a default local sweep runs in this process:
+#: starting worker processes (spawn, imports) costs more than a second worker saves (about 8 s of work on one core)
+MIN_POOL_WORK = 2_000_000
+
+
 class LocalExecutor:
+    """``workers`` processes; ``workers=None``: the number of cores, or this process alone for a small sweep."""
+
     def __init__(self, workers: int | None = None):
+        self.auto = workers is None
+        self.min_pool_work = MIN_POOL_WORK
         self.workers = max(1, int(workers or os.cpu_count() or 1))
 
     def run(self, chunks: list[Chunk], on_progress: Callable[[float], None] | None = None) -> Iterator[dict]:
-        if self.workers == 1 or len(chunks) <= 1:
+        small = self.auto and sum(pt.work for ch in chunks for pt in ch.points) < self.min_pool_work
+        if self.workers == 1 or len(chunks) <= 1 or small:
             for ch in chunks:
                 yield from run_chunk(ch, progress=on_progress)
             return

@@ -90,6 +90,7 @@ class Point:
     config_resolved: str = ""
     kappa: float = float("nan")
     batch_key: str = ""
+    work: int = 0                          # point-samples to simulate: rollouts x samples per rollout
 
     @property
     def key(self) -> str:
@@ -279,6 +280,7 @@ def load_sweep(path: str | Path, build: bool = True) -> Sweep:
                 raise ConfigError(_point_exc(exc, source, params, where, i)) from None
         pt.config_resolved = lc.resolved_json()
         pt.kappa = float(lc.config.controller.kappa)
+        pt.work = (lc.config.iterations + int(lc.config.evaluation)) * (lc.config.n_steps + 1)
         if build:
             pt.batch_key = hashlib.sha1(repr(batch_key(exp)).encode()).hexdigest()
             sw.urdf.setdefault(_urdf_path(lc), exp.plant.urdf_text)
@@ -732,7 +734,10 @@ def run_sweep(sweep: Sweep, writer: SweepWriter, executor, chunk_size: int | Non
               on_point: Callable[[dict], None] | None = None, on_progress: Callable[[float], None] | None = None) -> Path:
     """Simulate every point not yet in the writer's file and write them as they finish."""
     todo = [pt for pt in sweep.points if pt.key not in writer.done]
-    size = chunk_size or default_chunk_size(len(todo), getattr(executor, "workers", 1))
+    workers = getattr(executor, "workers", 1)
+    if getattr(executor, "auto", False) and sum(pt.work for pt in todo) < getattr(executor, "min_pool_work", 0):
+        workers = 1
+    size = chunk_size or default_chunk_size(len(todo), workers)
     chunks = make_chunks(sweep, todo, size, threads)
     for rec in executor.run(chunks, on_progress):
         writer.add(rec)

@@ -21,7 +21,8 @@ def register(app: typer.Typer) -> None:
                                     "parameter values) and simulate only the others."),
         scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run the chunks on a Dask distributed cluster, "
                                                 "e.g. tcp://127.0.0.1:8786 (default: this machine, nothing to start)."),
-        workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Local worker processes (default: the number of cores)."),
+        workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Local worker processes (default: the number of cores; "
+                                     "a small sweep, under about 8 s of work, runs in this process)."),
         chunk: Optional[int] = typer.Option(None, "--chunk", min=1, help="Points per lockstep batch (default: the points "
                                             "split evenly over the workers, at most 64)."),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar or table."),
@@ -60,9 +61,15 @@ def register(app: typer.Typer) -> None:
         try:
             with writer:
                 todo = len(sw.points) - len(writer.done)
-                where = scheduler or f"{executor.workers} local worker{'s' if executor.workers > 1 else ''}"
+                work = sum(pt.work for pt in sw.points if pt.key not in writer.done)
+                if scheduler:
+                    where = f"on {scheduler}"
+                elif executor.workers == 1 or (executor.auto and work < executor.min_pool_work):
+                    where = "in this process"
+                else:
+                    where = f"on {executor.workers} local worker processes"
                 if not quiet:
-                    console.print(f"sweep {sw.name}: {todo} of {len(sw.points)} points to simulate on {where}")
+                    console.print(f"sweep {sw.name}: {todo} of {len(sw.points)} points to simulate {where}")
                 with progress:
                     task = progress.add_task(sw.name, total=max(todo, 1), rate="")
 
