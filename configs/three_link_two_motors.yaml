@@ -7,12 +7,16 @@
 # Gains per input ([Ups_0, Ups_1, Ups_2], each a list of m diagonal entries; m x m matrices are accepted too).
 #   * Gamma_fb = 1 (the paper's rule): the closed loop at the final equilibrium is unstable (+15.7 1/s) and trial 0
 #     diverges at 0.54 s; the kappa rule picks Gamma_fb = -0.146 (||K - K_fb|| = 1.98 <= 2).
-#   * eps 0.3 and a 1.5 Hz input Q-filter: best of eps 0.2-0.7 x 1-2 Hz (eps >= 0.4 with 1.5-2 Hz grows after a
-#     few trials; 1 Hz stalls near 0.005 rad); `apply: increment` grows from trial 8.
-# Result: RMS 0.018 -> 0.0041 rad in 10 trials (0.0025 after 30, still falling), closed loop stable. The
-# certificate says `diverges` (spectral radius 1.03-1.05 for every gain tried): its dominant eigenvector lives in
-# the last 0.5 s of the horizon (an end-of-trial mode of the filtered update), which the 30-trial run does not
-# show growing yet. Treat it as marginal, not as certified.
+#   * feedforward error: the acceleration (Ups_2 = I) plus a full 2 x 2 position weight Ups_0 = [[115, -90], [0, 7]].
+#     With acceleration only (as in two_link) the learning cannot contract at DC: there the update is
+#     w_{j+1} = Q[u_j] and the closed loop's DC gain du/dw has an eigenvalue 1.017-1.026 along the motion (the
+#     feedback slightly reinforces the feedforward in one input direction), so the certificate found spectral
+#     radius 1.03-1.05 for every eps, filter and feedback weight tried, although the RMS still fell for 30 trials.
+#     Ups_0 was solved from T(0) = du/dw - eps D^-1 Ups_0 dy/dw = 0.9 I at the equilibrium halfway along the path
+#     and rounded (diagonal position weights of either sign do not help: the worst DC eigenvalue stays >= 1.02).
+#   * eps 0.3 and a 1.5 Hz input Q-filter (2 Hz: spectral radius 1.006; eps 0.4: slower).
+# Result: RMS 0.018 -> 0.0049 rad in 10 trials (0.0015 after 30), closed loop stable, certificate converges
+# (spectral radius 0.90, growth 2.0). Acceleration-only learning reaches 0.0041 in 10 trials but is not certified.
 name: three_link_two_motors
 robot:
   urdf: three_link.urdf
@@ -41,7 +45,7 @@ controller:
     loop: model
   feedforward:
     enabled: true
-    upsilon: [[0, 0], [0, 0], [1, 1]]       # acceleration error only
+    upsilon: [[[115, -90], [0, 7]], [[0, 0], [0, 0]], [[1, 0], [0, 1]]]   # m x m matrices [Ups_0, Ups_1, Ups_2]
     scale: 1.0
   qfilter: {order: 2, cutoff: 1.5, apply: input}
 iterations: 10

@@ -251,7 +251,7 @@ def test_configs_load_full_length():
 
 
 # final RMS after the 10 trials of each shipped config (the claims in the configs' header comments)
-FULL_RMS = {"three_link": (0.0117, 0.0025), "three_link_two_motors": (0.018, 0.0041), "double_pendulum": (0.0149, 0.0034)}
+FULL_RMS = {"three_link": (0.0117, 0.0025), "three_link_two_motors": (0.018, 0.0049), "double_pendulum": (0.0149, 0.0034)}
 
 
 @pytest.mark.parametrize("name", sorted(FULL_RMS))
