@@ -3,9 +3,10 @@
 # 0.1 m / 0.2 m of 0.2 kg / 0.3 kg. Its links point along +z at q = 0, so gravity is (0, 0, +9.81): then q = 0
 # is the hanging rest, as in robots/two_link.urdf. Springs and dampers come from here (Pinocchio ignores the
 # URDF's <dynamics damping>); joint1 is driven, joint2 passive; y = q1 + q2 (tip orientation) as in the paper.
-#   * kappa rule on negative scales only: on the default grid it takes Gamma_fb = +0.88, whose closed loop is
-#     barely stable (max Re -0.02 1/s), and with [40, 15, 1], eps 0.4 learning diverged in trial 4; negative
-#     scales give -0.64.
+#   * kappa rule on negative scales only (Gamma_fb = -0.64, ||K - K_fb|| = 1.92): with two_link's weights
+#     [40, 15, 1] the default grid [-0.99, 1] takes Gamma_fb = +0.88, whose closed loop is barely stable (max Re
+#     -0.02 1/s), and learning (eps 0.4) diverged in trial 4. With [160, 40, 1] the default grid also lands on a
+#     negative scale (-0.65); the restriction keeps it there when the weights are changed.
 #   * feedback weights [160, 40, 1]: within kappa the error of trial 0 is 0.015 rad ([40, 15, 1]: 0.018).
 #   * eps 0.7: the direct feedthrough of the trial map is (1 - eps)/(1 + Gamma_fb) = 0.83 (eps 0.4 gives 1.67 and
 #     the certificate's spectral radius 1.67); a 2 Hz input Q-filter.
