@@ -262,3 +262,12 @@ def test_resume_matches_points_by_value_not_position(base, tmp_path):
     base.write_text(yaml.safe_dump(raw, sort_keys=False))
     res = runner.invoke(app, ["sweep", str(p), "-o", str(out), "--resume"])
     assert res.exit_code == 2 and "base config" in res.output and "changed" in res.output
+
+
+def test_shipped_gain_sweep_is_valid():
+    sw = load_sweep(ROOT / "configs" / "sweeps" / "two_link_gains.yaml")
+    assert len(sw.points) == 30 and sw.base.path == (ROOT / "configs" / "two_link.yaml").resolve()
+    assert sw.axes["controller.gain_rule"] == ["paper"] and sw.axes["controller.feedforward.upsilon"] == [[0, 0, 1]]
+    np.testing.assert_allclose(sw.axes["controller.feedback.scale"], np.linspace(-0.9, 0.0, 10))
+    cfg = json.loads(sw.points[0].config_resolved)
+    assert cfg["horizon"] == 10.0 and cfg["dt"] == 0.001 and cfg["controller"]["gain_rule"] == "paper"
