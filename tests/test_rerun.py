@@ -56,7 +56,7 @@ def test_rerun_matches_bit_for_bit_from_the_file_alone(tmp_path):
         assert f.attrs["rerun_of"] == str(out) and f["model"].attrs["urdf_source"] == "arm.urdf"
     # the library answer agrees, and counts every dataset (iterations, evaluation, model, law, stability, ...)
     cmp = compare_files(out, new)
-    assert cmp.identical and cmp.datasets > 60 and cmp.diffs == []
+    assert cmp.identical and cmp.datasets >= 4 * 11 + 16 and cmp.diffs == []  # 4 rollouts, /model, /law, ...
     # the rerun file is itself rerunnable, again identical; an existing output is refused without --force
     refused = runner.invoke(app, ["rerun", str(out), "-q"])
     assert refused.exit_code == 2 and "result file exists; use --force" in refused.output
@@ -167,7 +167,10 @@ def test_model_error_and_noise_rerun_identically(tmp_path):
         assert "controller_model" in f and not f["model"].attrs["controller_model_is_plant"]
     new, cmp = rerun(out)
     assert cmp.identical, cmp.lines()
-    assert cmp.datasets > 100
+    names = []
+    with h5py.File(out) as f:
+        f.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
+    assert cmp.datasets == len(names) and "controller_model/urdf" in names and "iterations/0001/u" in names
 
 
 def test_compare_names_the_config_fields_that_differ(tmp_path):
