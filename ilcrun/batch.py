@@ -77,17 +77,17 @@ class _Lanes:
         self.G0 = np.array([L.ups_fb[0] @ e.output.C for L, e in zip(laws, exps)])                            # (P, m, n)
         self.G1 = np.array([L.ups_fb[1] @ e.output.C for L, e in zip(laws, exps)])
         self.G2 = np.array([L.ups_fb[r] @ e.output.C for L, e in zip(laws, exps)])
-        self.Pinv = np.array([L.loop_inv for L in laws])                                                     # (P, m, m)
+        self.Pinv = np.array([L.input_map for L in laws])                                                     # (P, m, m)
         self.gUr = np.array([L.scale_fb * L.ups_fb[r] for L in laws])
         self.Ur_inv = np.array([L.Ur_fb_inv for L in laws])
         self.g_s = np.array([float(L.scale_fb) for L in laws])                                               # m = 1 path
-        self.P_s = np.array([float(L.loop_inv[0, 0]) for L in laws])
+        self.P_s = np.array([float(L.input_map[0, 0]) for L in laws])
         self.feedback = np.array([bool(L.feedback) for L in laws])
         self.model_loop = np.array([L.loop == "model" for L in laws])
         self.W = np.stack([np.asarray(w, dtype=float) for w in ws], axis=1)                                  # (N, P, m)
         self.q_max = np.array([float(e.cfg.divergence.q_max) for e in exps])
         self.dq_max = np.array([float(e.cfg.divergence.dq_max) for e in exps])
-        self.x_max2 = self.q_max**2 + self.dq_max**2
+        self.x_max2 = np.minimum(self.q_max, self.dq_max) ** 2  # ||x|| below the smaller bound: both bounds hold
         self.C = C
         self.P = P
         self._derive()

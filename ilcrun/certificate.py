@@ -94,8 +94,12 @@ class Certificate:
                 f"max_j<={self.growth_iterations} ||T^j|| = {self.growth:.3g}")
 
 
-def lifted_map(exp, ro, w: np.ndarray, blocks: int = 200) -> tuple[np.ndarray, float]:
-    """The lifted trial-to-trial Jacobian T (blocks*m square) about rollout ``ro`` with feedforward ``w``."""
+def lifted_map(exp, ro, w: np.ndarray, blocks: int = 200, notes: list | None = None) -> tuple[np.ndarray, float]:
+    """The lifted trial-to-trial Jacobian T (blocks*m square) about rollout ``ro`` with feedforward ``w``.
+
+    A Q-filter whose cut-off is not below the block grid's Nyquist frequency 1/(2 Delta) passes everything the grid
+    can represent and is taken as the identity there (a note is appended to ``notes``).
+    """
     plant, ctrl, law, C = exp.plant, exp.ctrl, exp.law, exp.output.C
     n, m = plant.n, plant.m
     N = len(ro.t)
@@ -133,6 +137,11 @@ def lifted_map(exp, ro, w: np.ndarray, blocks: int = 200) -> tuple[np.ndarray, f
         return np.eye(Nb * m), Delta
     if law.qfilter is None:
         return Tu + Tl, Delta
+    if law.qfilter.cutoff >= 0.5 / Delta:
+        if notes is not None:
+            notes.append(f"Q-filter cut-off {law.qfilter.cutoff:g} Hz >= the block grid's Nyquist {0.5 / Delta:g} Hz: "
+                         "taken as the identity on the grid (use more --blocks to resolve it)")
+        return Tu + Tl, Delta
     Q = law.qfilter.matrix(Nb, Delta)
     Qm = np.kron(Q, np.eye(m))
     if law.qfilter.apply == "input":
@@ -151,7 +160,7 @@ def certify(exp, ro, w: np.ndarray, stability=None, blocks: int = 200, iteration
         notes.append(f"the final equilibrium is unstable in closed loop (max Re = {stability.eig_closed.real.max():.3g} 1/s)")
     if ro.diverged:
         return Certificate("diverges", float("nan"), float("nan"), float("nan"), J, blocks, float("nan"), about, notes=notes)
-    T, Delta = lifted_map(exp, ro, w, blocks)
+    T, Delta = lifted_map(exp, ro, w, blocks, notes)
     rho = float(np.max(np.abs(np.linalg.eigvals(T))))
     smax = float(np.linalg.norm(T, 2))
     curve = []

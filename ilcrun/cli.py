@@ -112,14 +112,14 @@ def run(
 
     if not quiet:
         table = Table(title=f"{loaded.name}: {len(result.iterations)} iterations, {wall:.2f} s")
-        for col in ("iteration", "RMS y_d - y [rad]", "max |e|", "max |u| [N m]", "status"):
+        for col in ("iteration", "RMS y_d - y [rad]", "max |y_d - y| [rad]", "max |u| [N m]", "status"):
             table.add_column(col, justify="right")
         rows = [(str(j), ro) for j, ro in enumerate(result.iterations)]
         if result.evaluation is not None:
             rows.append(("eval", result.evaluation))
         for label, ro in rows:
             ok = np.isfinite(ro.q).all(axis=1)
-            emax = float(np.max(np.abs(ro.e[ok]))) if ok.any() else float("nan")
+            emax = float(np.max(np.abs(ro.y_d[ok, :, 0] - ro.y[ok, :, 0]))) if ok.any() else float("nan")
             umax = float(np.max(np.abs(ro.u[ok]))) if ok.any() else float("nan")
             status = f"diverged at {ro.diverged_at:.3f} s" if ro.diverged else "ok"
             table.add_row(label, f"{ro.rms:.4g}", f"{emax:.4g}", f"{umax:.4g}", status)

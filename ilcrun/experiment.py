@@ -7,8 +7,9 @@ feedforward of the last learning iteration (``w_{J-1}``) with the feedback activ
 with the disturbances marked ``apply: evaluation`` or ``every``; it is therefore the last
 learning trial seen again under disturbance.
 
-The controller's model is the plant's (no model mismatch); the simulation code already
-keeps them apart (``plant`` and ``ctrl``) so that a mismatched plant can be plugged in.
+The controller's model ``ctrl`` is the config's robot; the simulated ``plant`` is the same object
+unless ``plant:`` configures a model error (then the controller keeps computing D(x), L_f^i h, the
+gains, the kappa rule and the quasi-static guess from ``ctrl`` only).
 """
 
 from __future__ import annotations

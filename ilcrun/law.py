@@ -164,6 +164,12 @@ class MixedILCLaw:
             feedback=fb.enabled, feedforward=ff.enabled, loop=fb.loop,
         )
 
+    @property
+    def input_map(self) -> np.ndarray:
+        """The matrix applied to ``w + Lfb a`` by the implemented law: ``(I + Lfb Ups_r D)^-1 = (I + Gamma Ups_r)^-1``
+        for the ``model`` loop resolution, the identity for ``previous_step`` (``u = w + Lfb e`` with the measured y'')."""
+        return self.loop_inv if self.loop == "model" else np.eye(self.m)
+
     def with_feedback_scale(self, scale: float) -> "MixedILCLaw":
         """The same law with another Gamma_fb (used by the kappa gain rule)."""
         return dataclasses.replace(self, scale_fb=float(scale))

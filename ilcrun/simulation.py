@@ -125,7 +125,7 @@ def rollout(plant: ArmModel, ctrl: ArmModel, output: LinearOutput, law: MixedILC
     G0 = law.ups_fb[0] @ C
     G1 = law.ups_fb[1] @ C
     G2 = Ur @ C
-    P = law.loop_inv
+    P = law.input_map
     gUr = law.scale_fb * Ur
     Ur_inv = law.Ur_fb_inv
     feedback = law.feedback
@@ -155,7 +155,7 @@ def rollout(plant: ArmModel, ctrl: ArmModel, output: LinearOutput, law: MixedILC
     h2 = 0.5 * dt
     h3 = dt / 3.0
     h6 = dt / 6.0
-    x_max2 = q_max**2 + dq_max**2  # cheap first test on ||x||^2, exact test below
+    x_max2 = min(q_max, dq_max) ** 2  # cheap first test: ||x|| <= min bound implies both bounds hold; exact test below
 
     dist_at: dict[int, list[Disturbance]] = {}
     tau_ext = None

@@ -270,12 +270,64 @@ def final_guess(exp, result=None) -> tuple[np.ndarray, str]:
     return np.linalg.lstsq(exp.output.C, yf, rcond=None)[0], "the least-squares solution of C q = y_f (no finite trial)"
 
 
+def closed_loop_equilibrium(exp, w: np.ndarray, guess: np.ndarray) -> np.ndarray:
+    """q with q'' = 0, q' = 0 of the implemented closed loop (plant + law on the controller's model) for a constant
+    feedforward w and the reference held at y_f (scipy root, Jacobian from :func:`closed_loop_jacobian`)."""
+    n = exp.plant.n
+    yd = np.stack([exp.y_d[-1, :, 0], np.zeros(exp.output.p), np.zeros(exp.output.p)], axis=-1)
+
+    def fun(q):
+        J = closed_loop_jacobian(exp.plant, exp.ctrl, exp.output.C, exp.law, q, np.zeros(n), w, yd)
+        return J.a, J.da_dx[:, :n]
+
+    sol = optimize.root(fun, np.asarray(guess, dtype=float), jac=True, method="hybr", options={"xtol": 1e-14})
+    res = float(np.abs(fun(sol.x)[0]).max())
+    if not np.all(np.isfinite(sol.x)) or res > 1e-8:
+        raise EquilibriumError(f"no rest point of the closed loop with the final feedforward {np.round(w, 4).tolist()} "
+                               f"found from q = {np.round(guess, 4).tolist()}: residual {res:.3g} "
+                               f"({' '.join(str(sol.message).split())})")
+    return sol.x
+
+
 def analyze(exp, result=None) -> StabilityReport:
-    """The stability report of an experiment (after a run: about the end state it reached)."""
+    """The stability report of an experiment (after a run: about the end state it reached).
+
+    With a model error (plant != controller's model) the plant's static equilibrium for y_f is not a rest point of
+    the implemented closed loop (the law acts on the model's prediction of y''). Then the closed loop is linearised
+    at its own rest point for the last trial's final feedforward (or u_eq of the model when there is no trial), the
+    open loop (10) at the plant's static equilibrium, and the report says so.
+    """
     guess, source = final_guess(exp, result)
     y_f = exp.y_d[-1, :, 0]
     eq = find_equilibrium(exp.plant, exp.output.C, y_f, guess, source)
     rep = analyze_law(exp.plant, exp.ctrl, exp.output.C, exp.law, eq, y_f, exp.cfg.controller.kappa, exp.r)
+    if exp.ctrl is not exp.plant:
+        w_end = None
+        if result is not None and result.iterations and np.all(np.isfinite(result.iterations[-1].u_ff[-1])):
+            w_end = result.iterations[-1].u_ff[-1]
+        if w_end is None:
+            w_end = find_equilibrium(exp.ctrl, exp.output.C, y_f, guess, source).u
+        try:
+            q_cl = closed_loop_equilibrium(exp, w_end, eq.q)
+        except EquilibriumError as exc:
+            q_cl = None
+            rep.notes.append(f"model error: {exc}; the closed loop is linearised at the plant's static equilibrium with "
+                             "w = u_eq, which is only approximately a rest point of the implemented loop")
+    if exp.ctrl is not exp.plant and q_cl is not None:
+        yd = np.stack([y_f, np.zeros_like(y_f), np.zeros_like(y_f)], axis=-1)
+        J = closed_loop_jacobian(exp.plant, exp.ctrl, exp.output.C, exp.law, q_cl, np.zeros(exp.plant.n), w_end, yd)
+        eig_cl = _sort(np.linalg.eigvals(J.A))
+        K_closed = rep.K_open - exp.plant.S @ J.du_dx[:, :exp.plant.n]
+        dist = float(np.linalg.norm(rep.K_open - K_closed, 2))
+        rep.A_closed, rep.eig_closed, rep.K_closed, rep.stiffness_distance = J.A, eig_cl, K_closed, dist
+        rep.stiffness_ok = dist <= rep.kappa
+        rep.n_unstable_closed = n_unstable(eig_cl)
+        rep.stable_closed = rep.n_unstable_closed == 0 and bool(np.all(eig_cl.real < -UNSTABLE_TOL))
+        rep.closed_loop_agreement = float("nan")
+        rep.notes.append(
+            f"model error: closed loop linearised at its rest point q = {np.round(q_cl, 4).tolist()} with the final "
+            f"feedforward {np.round(w_end, 4).tolist()} (y = {np.round(exp.output.C @ q_cl, 4).tolist()}, not exactly "
+            f"y_f); the linear counterpart is at the plant's static equilibrium and is not expected to agree")
     if result is not None and result.iterations:
         last = result.iterations[-1]
         rep.feedforward_at_end = last.u_ff[-1] if np.all(np.isfinite(last.u_ff[-1])) else None
@@ -283,7 +335,8 @@ def analyze(exp, result=None) -> StabilityReport:
 
 
 def kappa_rule(exp) -> tuple[float, StabilityReport, list[tuple[float, bool, float]]]:
-    """gain_rule 'kappa': the Gamma_fb of largest |Gamma| on the grid with a stable equilibrium and ||K - K_fb|| <= kappa.
+    """gain_rule 'kappa': the Gamma_fb of largest |Gamma| on the grid with a stable equilibrium and ||K - K_fb|| <= kappa,
+    evaluated on the controller's model (the plant is unknown to the controller).
 
     Returns (scale, report at that scale, [(scale, stable, distance) for every grid point]).
     Raises IlcrunError if no grid point qualifies.
@@ -292,14 +345,15 @@ def kappa_rule(exp) -> tuple[float, StabilityReport, list[tuple[float, bool, flo
     kappa = exp.cfg.controller.kappa
     guess, source = final_guess(exp, None)
     y_f = exp.y_d[-1, :, 0]
-    eq = find_equilibrium(exp.plant, exp.output.C, y_f, guess, source)
+    ctrl = exp.ctrl  # the controller can only tune on its own model
+    eq = find_equilibrium(ctrl, exp.output.C, y_f, guess, source)
     Ur = exp.law.ups_fb[exp.r]
     table = []
     best = None
     for g in np.linspace(ks.scale_min, ks.scale_max, ks.num):
         if abs(np.linalg.det(np.eye(exp.plant.m) + g * Ur)) < 1e-9:
             continue
-        rep = analyze_law(exp.plant, exp.ctrl, exp.output.C, exp.law.with_feedback_scale(g), eq, y_f, kappa, exp.r)
+        rep = analyze_law(ctrl, ctrl, exp.output.C, exp.law.with_feedback_scale(g), eq, y_f, kappa, exp.r)
         table.append((float(g), rep.stable_closed, rep.stiffness_distance))
         if rep.stable_closed and rep.stiffness_ok and (best is None or abs(g) > abs(best[0])):
             best = (float(g), rep)

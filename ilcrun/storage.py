@@ -112,7 +112,8 @@ class ResultWriter:
         g.attrs["controller_model_is_plant"] = exp.ctrl is exp.plant
         law = f.create_group("law")
         law.attrs["description"] = json.dumps(exp.law.describe())
-        law.attrs["gain_rule"] = "paper"
+        law.attrs["gain_rule"] = exp.law.gain_rule
+        law.attrs["feedback_scale"] = exp.law.scale_fb
         law.attrs["loop_resolution"] = exp.law.loop
         _ds(law, "ups_fb", exp.law.ups_fb)
         _ds(law, "ups_ff", exp.law.ups_ff)

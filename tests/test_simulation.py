@@ -134,3 +134,30 @@ def test_relative_degree_loss_stops_with_message(arm):
     exp = Experiment(config_from_dict(raw))
     with pytest.raises(RelativeDegreeError, match=r"relative degree lost at t = 0\.0000 s"):
         exp.run()
+
+
+def test_q_max_bound_fires_at_small_velocity():
+    """|q| > q_max must stop the rollout even while |q'| is far below dq_max (review finding)."""
+    raw = short_raw()
+    raw["divergence"] = {"q_max": 0.5}
+    exp = Experiment(config_from_dict(raw))
+    ro = exp.simulate(exp.initial_feedforward(), [], "t")
+    assert ro.diverged and "q_max" in ro.reason
+    k = int(round(ro.diverged_at / exp.dt))
+    assert np.abs(ro.q[k - 1]).max() <= 0.5 and np.abs(ro.dq[:k]).max() < 100
+
+
+def test_previous_step_loop_is_u_equals_w_plus_Lfb_e(arm):
+    """loop: previous_step applies u = w + Lfb(D) e with the y'' measured one step earlier (no loop inverse)."""
+    out = LinearOutput(np.ones((1, 2)))
+    law = _law(scale_fb=-0.3, loop="previous_step")
+    dt = 1e-3
+    t = np.arange(0, 0.3 + dt / 2, dt)
+    y_d = min_jerk(t, [0.0], [np.pi / 2], 3.0)
+    w = 0.3 + 0.1 * np.sin(5 * t)[:, None]
+    ro = rollout(arm, arm, out, law, y_d, w, np.zeros(2), dt)
+    for k in (1, 50, 200):
+        yk = ro.y[k].copy()
+        yk[:, 2] = ro.y[k - 1, :, 2]
+        e = law.composite_error(law.ups_fb, y_d[k], yk)
+        np.testing.assert_allclose(ro.u[k], w[k] + law.L_fb(ro.D[k]) @ e, rtol=1e-12, atol=1e-12)

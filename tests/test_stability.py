@@ -224,3 +224,55 @@ def test_certify_command_flags_literal_and_feedforward_only(tmp_path):
         assert r.exit_code == 0, r.output
         verdict = r.output.strip().splitlines()[-1]
         assert verdict in ("verdict: diverges", "verdict: explosive transient"), r.output
+
+
+def test_kappa_rule_uses_the_controller_model_only():
+    raw = short_raw(**{"controller.gain_rule": "kappa"})
+    raw["controller"]["kappa_search"] = {"scale_min": -0.9, "scale_max": 0.5, "num": 29}
+    nominal = Experiment(config_from_dict(raw)).law.scale_fb
+    raw["plant"] = {"random": 0.2, "seed": 2}
+    exp = Experiment(config_from_dict(raw))
+    assert exp.plant is not exp.ctrl and exp.law.scale_fb == nominal
+
+
+def test_model_error_report_is_at_the_closed_loop_rest_point():
+    raw = short_raw(**{"controller.feedback.scale": -0.3, "iterations": 2})
+    raw["plant"] = {"random": 0.2, "seed": 2}
+    exp = Experiment(config_from_dict(raw))
+    res = exp.run()
+    rep = analyze(exp, res)
+    assert any("model error" in n for n in rep.notes)
+    # A_closed really is the Jacobian at a rest point of the implemented loop: the field vanishes there
+    from ilcrun.stability import closed_loop_equilibrium
+
+    w_end = res.iterations[-1].u_ff[-1]
+    q_cl = closed_loop_equilibrium(exp, w_end, rep.q_eq)
+    J = closed_loop_jacobian(exp.plant, exp.ctrl, exp.output.C, exp.law, q_cl, np.zeros(2), w_end,
+                             np.array([[np.pi / 2, 0, 0]]))
+    assert np.abs(J.a).max() < 1e-8
+    np.testing.assert_allclose(rep.A_closed, J.A)
+
+
+def test_certificate_with_q_filter_above_block_nyquist_is_a_note_not_a_crash():
+    from ilcrun.analysis import certify_config
+
+    raw = short_raw(**{"controller.feedback.scale": -0.3, "dt": 0.001})
+    raw["controller"]["qfilter"] = {"cutoff": 200.0}
+    exp = Experiment(config_from_dict(raw))
+    an, _ = certify_config(exp, blocks=40)  # block grid 50 ms: Nyquist 10 Hz
+    assert any("Nyquist" in n for n in an.certificate.notes)
+
+
+def test_law_group_records_the_rule_used(tmp_path):
+    from ilcrun.storage import ResultWriter
+    import h5py
+
+    raw = short_raw(**{"controller.gain_rule": "kappa", "iterations": 1})
+    raw["controller"]["kappa_search"] = {"scale_min": -0.9, "scale_max": 0.5, "num": 15}
+    exp = Experiment(config_from_dict(raw))
+    with ResultWriter(tmp_path / "k.h5") as w:
+        w.write_header(exp)
+        w.finish(exp.run())
+    with h5py.File(tmp_path / "k.h5") as f:
+        assert f["law"].attrs["gain_rule"] == "kappa"
+        assert f["law"].attrs["feedback_scale"] == exp.law.scale_fb != 1.0
