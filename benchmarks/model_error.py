@@ -1,6 +1,7 @@
 """The paper's law and the baselines on the paper's case, without and with a +-20 % random plant error (issue 6).
 
-For each config in configs/compare/ (paper_law = configs/two_link.yaml, feedforward_only, arimoto, feedback_only):
+For each config in configs/compare/ (paper_law = configs/two_link.yaml, paper_law_model_loop, feedforward_only, arimoto,
+feedback_only):
 one run with the plant equal to the controller's model, and one per seed 0..4 with `plant: {random: 0.2, seed: s}`
 (every link mass, inertia, CoM distance and joint stiffness and damping of the simulated arm scaled by an
 independent factor in [0.8, 1.2]; the controller keeps the nominal model). Reports the final RMS (last of the 10
@@ -24,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 from ilcrun.config import load_config  # noqa: E402
 from ilcrun.experiment import Experiment  # noqa: E402
 
-LAWS = ["paper_law", "feedforward_only", "arimoto", "feedback_only"]
+LAWS = ["paper_law", "paper_law_model_loop", "feedforward_only", "arimoto", "feedback_only"]
 SEEDS = [0, 1, 2, 3, 4]
 
 

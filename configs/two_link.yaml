@@ -10,7 +10,9 @@
 #     frequency because D(x) < 0 while the static gain is positive;
 #   * epsilon = 0.4 and a zero-phase 2 Hz Q-filter: the lifted trial map then has spectral radius < 1 and little
 #     transient growth (ilcrun certify); eps = 0.9 without a filter grows in the later iterations;
-#   * initial guess u0 = the quasi-static input of the model (the paper leaves u_0 arbitrary, footnote 2).
+#   * initial guess u0 = the quasi-static input of the model (the paper leaves u_0 arbitrary, footnote 2);
+#   * the algebraic loop of the feedback term is broken with the measured y'' of the previous step instead of the
+#     model's prediction: same result on the nominal plant, and no model-error bias (README, model error).
 # Found by benchmarks/paper_case_search.py (results in benchmarks/results/).
 name: two_link
 robot:
@@ -37,7 +39,7 @@ controller:
     enabled: true
     upsilon: [40, 15, 1]
     scale: 1.0                 # ignored by gain_rule kappa (the chosen scale is recorded in the result file)
-    loop: model
+    loop: previous_step        # the law sees the measured y'' of the previous 1 ms step (robust to model error)
   feedforward:
     enabled: true
     upsilon: [0, 0, 1]

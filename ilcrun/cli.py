@@ -45,7 +45,10 @@ def main(
 def _fail(exc: BaseException, code: int) -> None:
     if _state["debug"]:
         raise exc
-    err_console.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False, soft_wrap=True)
+    from rich.text import Text
+
+    # no markup: messages quote user values such as [pi/4] that rich would read as tags
+    err_console.print(Text.assemble(("error:", "bold red"), " ", " ".join(str(exc).split())), soft_wrap=True)
     raise typer.Exit(code)
 
 
@@ -102,7 +105,8 @@ def run(
             path = writer.finish(result)
     except KeyboardInterrupt:
         where = writer.final_path or writer.tmp
-        err_console.print(f"interrupted: finished rollouts saved in {where} (status incomplete)")
+        err_console.print(f"interrupted: finished rollouts saved in {where} (status incomplete)", markup=False,
+                          soft_wrap=True)
         raise typer.Exit(130)
     except IlcrunError as exc:
         where = writer.final_path or writer.tmp

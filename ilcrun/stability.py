@@ -94,7 +94,7 @@ def find_equilibrium(arm: ArmModel, C: np.ndarray, y_f: np.ndarray, guess: np.nd
     if not np.all(np.isfinite(q)) or residual > 1e-8:
         raise EquilibriumError(
             f"no static equilibrium with y = {np.round(y_f, 6).tolist()} found from the guess q = "
-            f"{np.round(guess, 4).tolist()} ({guess_source}): residual {residual:.3g} ({sol.message})")
+            f"{np.round(guess, 4).tolist()} ({guess_source}): residual {residual:.3g} ({' '.join(str(sol.message).split())})")
     return Equilibrium(q=q, u=u, residual=residual, guess=np.asarray(guess, dtype=float), guess_source=guess_source)
 
 

@@ -43,7 +43,7 @@ controller:
     - 15
     - 1
     scale: 1.0
-    loop: model
+    loop: previous_step
   feedforward:
     enabled: false
     upsilon:
