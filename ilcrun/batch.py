@@ -24,8 +24,9 @@ variant, and the data-only ``computeMinverse(model, data)`` after ABA is wrong i
 A point whose state leaves the divergence bounds drops out of the batch at that step (its
 columns are removed; the others' columns are independent, so they are not disturbed). A point
 whose decoupling matrix becomes singular (:func:`ilcrun.simulation.check_decoupling`) stops
-with status ``error``, the others go on. Points whose controller model is not the plant
-(model mismatch) fall back to :meth:`Experiment.run`.
+with status ``error``, the others go on. Points the lockstep simulator does not reproduce
+(``Experiment.lockstep_ok`` false: model error, measurement noise, impulse or torque disturbances)
+are run one by one with :meth:`Experiment.run`, in the same sweep.
 """
 
 from __future__ import annotations
@@ -47,7 +48,14 @@ def batch_key(exp: Experiment) -> tuple:
     """Points with equal keys can share one batch (same Pinocchio model, horizon, step, input count)."""
     p = exp.plant
     return (p.urdf_text, tuple(p.gravity.tolist()), tuple(p.armature.tolist()), tuple(p.actuated), exp.N, float(exp.dt),
-            exp.r, exp.ctrl is exp.plant)
+            exp.r, _lockstep_ok(exp))
+
+
+def _lockstep_ok(exp: Experiment) -> bool:
+    """Whether the lockstep simulator reproduces this point: no model error, no measurement noise, displacement
+    disturbances only (``Experiment.lockstep_ok``); the others are run one by one with :meth:`Experiment.run`."""
+    ok = getattr(exp, "lockstep_ok", None)
+    return bool(ok) if ok is not None else exp.ctrl is exp.plant
 
 
 def group_points(exps: Sequence[Experiment]) -> list[list[int]]:
@@ -321,7 +329,7 @@ def run_batch(exps: Sequence[Experiment], threads: int = 1,
 
 
 def _run_group(exps, idx, threads, results, on_done, on_round) -> None:
-    if not (exps[0].ctrl is exps[0].plant):  # model mismatch: no shared fast path, one run each
+    if not _lockstep_ok(exps[0]):  # model error, noise, impulse/torque disturbances: one run each
         for i, e in zip(idx, exps):
             t0 = time.perf_counter()
             results[i] = _single(e)

@@ -130,3 +130,21 @@ def test_points_with_other_steps_form_other_batches():
     assert len(group_points(exps)) == 3
     for r, raw in zip(run_batch(exps), raws):
         _same_result(r, _exp(raw).run())
+
+
+def test_points_the_lockstep_cannot_do_run_alone_and_still_match():
+    """Measurement noise, torque and impulse disturbances, model error: Experiment.run for those points."""
+    raws = [_raw({"controller.feedback.scale": -0.5}),
+            _raw({"controller.feedback.scale": -0.5}, noise={"std": [1e-3, 1e-2, 0.0], "seed": 3}),
+            _raw({"controller.feedback.scale": -0.5}, disturbances=[
+                {"kind": "torque", "t": 0.5, "duration": 0.1, "joints": ["elbow"], "delta": [0.05], "apply": "every"},
+                {"kind": "impulse", "t": 1.0, "joints": ["shoulder"], "delta": [0.01], "apply": "every"}])]
+    exps = [_exp(r) for r in raws]
+    assert [e.lockstep_ok for e in exps] == [True, False, False]
+    assert len(group_points(exps)) == 2
+    for r, raw in zip(run_batch(exps), raws):
+        single = _exp(raw).run()
+        assert r.status == single.status == "complete"
+        for a, b in zip(r.iterations + [r.evaluation], single.iterations + [single.evaluation]):
+            for k in KEYS:
+                np.testing.assert_allclose(getattr(a, k), getattr(b, k), rtol=1e-9, atol=1e-9)
