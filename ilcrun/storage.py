@@ -49,7 +49,42 @@ def check_target(path: Path, force: bool) -> None:
         raise OutputExistsError(f"{path}: is a directory, not a result file")
 
 
-class ResultWriter:
+class AtomicH5:
+    """Closing rules shared by the run and sweep writers (``self.f`` open on ``self.tmp``, target ``self.path``).
+
+    An exception inside the ``with`` block closes the file as ``incomplete`` (``abort``); a finished file is renamed
+    into place by the writer's ``finish``; an aborted one only where no file exists yet.
+    """
+
+    f: h5py.File | None
+    tmp: Path
+    path: Path
+    final_path: Path | None
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self.f is not None and exc_type is not None:
+            self.abort("interrupted" if exc_type is KeyboardInterrupt else f"{exc_type.__name__}: {exc}")
+
+    def _close(self, status: str, message: str = "") -> None:
+        self.f.attrs["status"] = status
+        self.f.attrs["message"] = message
+        self.f.close()
+        self.f = None
+
+    def abort(self, reason: str) -> Path:
+        """Close as ``incomplete``; put it in place only if no file is there (even with --force)."""
+        if self.f is None:
+            return self.final_path or self.tmp
+        self._close("incomplete", reason)
+        if not self.path.exists():
+            os.replace(self.tmp, self.path)
+            self.final_path = self.path
+        else:
+            self.final_path = self.tmp
+        return self.final_path
+
+
+class ResultWriter(AtomicH5):
     """Write one run's result file; use as a context manager around the run."""
 
     def __init__(self, path: str | Path, force: bool = False):
@@ -77,13 +112,6 @@ class ResultWriter:
         a["kind"] = "run"
         self.f.flush()
         return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if self.f is None:
-            return
-        if exc_type is not None:
-            reason = "interrupted" if exc_type is KeyboardInterrupt else f"{exc_type.__name__}: {exc}"
-            self.abort(reason)
 
     # ------------------------------------------------------------------ content
     def write_header(self, exp) -> None:
@@ -174,30 +202,12 @@ class ResultWriter:
         f.flush()
 
     # ------------------------------------------------------------------ closing
-    def _close(self, status: str, message: str = "") -> None:
-        self.f.attrs["status"] = status
-        self.f.attrs["message"] = message
-        self.f.close()
-        self.f = None
-
     def finish(self, result) -> Path:
         self.write_summary(result)
         self._close(result.status, result.message)
         os.replace(self.tmp, self.path)
         self.final_path = self.path
         return self.path
-
-    def abort(self, reason: str) -> Path:
-        """Close as ``incomplete``; put it in place only if no file is there (even with --force)."""
-        if self.f is None:
-            return self.final_path or self.tmp
-        self._close("incomplete", reason)
-        if not self.path.exists():
-            os.replace(self.tmp, self.path)
-            self.final_path = self.path
-        else:
-            self.final_path = self.tmp
-        return self.final_path
 
 
 # ---------------------------------------------------------------------- reading

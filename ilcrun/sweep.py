@@ -44,6 +44,7 @@ from . import SCHEMA_VERSION, __version__
 from .config import (ExperimentConfig, LoadedConfig, Num, _field_names, apply_override, format_validation_error,
                      load_config, parse_yaml, validate_raw)
 from .errors import ConfigError, IlcrunError, OutputExistsError
+from .storage import AtomicH5
 
 STATUS_LEN = 8  # complete / diverged / error
 
@@ -465,7 +466,7 @@ TABLE_FIELDS = [("status", f"S{STATUS_LEN}"), ("final_rms", np.float64), ("itera
 ROW_ATTRS = [name for name, _ in TABLE_FIELDS]
 
 
-class SweepWriter:
+class SweepWriter(AtomicH5):
     """The sweep's HDF5 file, written under ``.<name>.<pid>.tmp`` in the target folder and renamed at the end.
 
     A fresh sweep never replaces an existing file without ``force``. With ``resume`` the points of the
@@ -573,10 +574,6 @@ class SweepWriter:
         f.flush()
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if self.f is not None and exc_type is not None:
-            self.abort("interrupted" if exc_type is KeyboardInterrupt else f"{exc_type.__name__}: {exc}")
-
     def _adopt(self) -> None:
         """Keep the finished points of the resumed file that are in this sweep (moved to their ids here)."""
         f = self.f
@@ -661,12 +658,6 @@ class SweepWriter:
         f.flush()
 
     # ------------------------------------------------------------------ closing
-    def _close(self, status: str, message: str = "") -> None:
-        self.f.attrs["status"] = status
-        self.f.attrs["message"] = message
-        self.f.close()
-        self.f = None
-
     def finish(self) -> Path:
         missing = len(self.sweep.points) - len(self.done)
         self._new_table(sorted(self.done.values()))  # in sweep order
@@ -676,18 +667,6 @@ class SweepWriter:
             self.source.unlink(missing_ok=True)  # the killed sweep's temporary file, now merged
         self.final_path = self.path
         return self.path
-
-    def abort(self, reason: str) -> Path:
-        """Close as ``incomplete``; put it in place only where no file is (else it stays under the temporary name)."""
-        if self.f is None:
-            return self.final_path or self.tmp
-        self._close("incomplete", reason)
-        if not self.path.exists():
-            os.replace(self.tmp, self.path)
-            self.final_path = self.path
-        else:
-            self.final_path = self.tmp
-        return self.final_path
 
 
 def _text(group: h5py.Group, name: str, text: str) -> None:
