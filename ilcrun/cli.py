@@ -90,10 +90,7 @@ def run(
             writer.write_header(exp)
 
             def on_rollout(kind, j, ro):
-                if kind == "iteration":
-                    writer.write_iteration(j, ro)
-                else:
-                    writer.write_rollout("evaluation", ro)
+                writer.on_rollout(kind, j, ro)
                 progress.update(task, advance=1, rms=f"{ro.rms:.3g}" if not ro.diverged else "diverged")
 
             result = exp.run(on_rollout)

@@ -98,6 +98,15 @@ def _num_list(value: Any) -> Any:
 NumList = Annotated[list[Num], BeforeValidator(_num_list)]
 
 
+def _nonneg_list(v: list[float]) -> list[float]:
+    """Every entry finite and >= 0 (stiffness, damping, armature, noise levels)."""
+    for x in v:
+        _finite(x)
+        if x < 0:
+            raise ValueError(f"must be >= 0, got {x:g}")
+    return v
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_default=True)
 
@@ -122,11 +131,7 @@ class RobotConfig(_Strict):
     @field_validator("stiffness", "damping", "armature")
     @classmethod
     def _nonneg(cls, v: list[float]) -> list[float]:
-        for x in v:
-            _finite(x)
-            if x < 0:
-                raise ValueError(f"must be >= 0, got {x:g}")
-        return v
+        return _nonneg_list(v)
 
     @field_validator("actuated")
     @classmethod
@@ -293,11 +298,7 @@ class NoiseConfig(_Strict):
     @field_validator("std")
     @classmethod
     def _nonneg(cls, v: list[float]) -> list[float]:
-        for x in v:
-            _finite(x)
-            if x < 0:
-                raise ValueError(f"must be >= 0, got {x:g}")
-        return v
+        return _nonneg_list(v)
 
 
 class DivergenceConfig(_Strict):
@@ -541,16 +542,22 @@ def validate_raw(raw: Any, source: str, overrides: list[str] | None = None) -> E
         raise ConfigError(format_validation_error(err, f"{source} (--set {ov.partition('=')[0].strip()})" if ov else source)) from None
 
 
-def load_config(path: str | Path, overrides: list[str] | None = None) -> LoadedConfig:
-    """Read, override (``--set``) and validate an experiment file."""
-    p = Path(path)
+def read_text_file(path: str | Path) -> str:
+    """The text of a config or sweep file, or one ConfigError line saying why it cannot be read."""
     source = str(path)
     try:
-        text = p.read_text()
+        return Path(path).read_text()
     except FileNotFoundError:
         raise ConfigError(f"{source}: file not found") from None
     except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{source}: cannot read: {exc.__class__.__name__}") from None
+
+
+def load_config(path: str | Path, overrides: list[str] | None = None) -> LoadedConfig:
+    """Read, override (``--set``) and validate an experiment file."""
+    p = Path(path)
+    source = str(path)
+    text = read_text_file(p)
     raw = parse_yaml(text, source)
     if raw is None:
         raw = {}

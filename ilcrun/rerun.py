@@ -297,10 +297,7 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
                 writer.write_header(exp)
 
                 def _on(kind, j, ro):
-                    if kind == "iteration":
-                        writer.write_iteration(j, ro)
-                    else:
-                        writer.write_rollout("evaluation", ro)
+                    writer.on_rollout(kind, j, ro)
                     if on_rollout:
                         on_rollout(kind, j, ro)
 

@@ -167,6 +167,13 @@ class ResultWriter(AtomicH5):
     def write_iteration(self, j: int, ro) -> None:
         self.write_rollout(f"iterations/{j:04d}", ro)
 
+    def on_rollout(self, kind: str, j: int | None, ro) -> None:
+        """The ``Experiment.run`` callback: a learning iteration or the evaluation rollout, flushed."""
+        if kind == "iteration":
+            self.write_iteration(j, ro)
+        else:
+            self.write_rollout("evaluation", ro)
+
     def write_summary(self, result) -> None:
         s = self.f.require_group("summary")
         _ds(s, "rms", result.rms, compress=False)

@@ -42,7 +42,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from . import SCHEMA_VERSION, __version__
 from .config import (ExperimentConfig, LoadedConfig, Num, _field_names, apply_override, format_validation_error,
-                     load_config, parse_yaml, validate_raw)
+                     load_config, parse_yaml, read_text_file, validate_raw)
 from .errors import ConfigError, IlcrunError, OutputExistsError
 from .storage import AtomicH5
 
@@ -192,12 +192,7 @@ def load_sweep(path: str | Path, build: bool = True) -> Sweep:
     """Read and validate a sweep file and EVERY point of it (ConfigError with one line on the first problem)."""
     p = Path(path)
     source = str(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise ConfigError(f"{source}: file not found") from None
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{source}: cannot read: {exc.__class__.__name__}") from None
+    text = read_text_file(p)
     raw = parse_yaml(text, source)
     if not isinstance(raw, dict):
         raise ConfigError(f"{source}: a sweep file must be a YAML mapping with base, axes (and mode, store, tol)")
