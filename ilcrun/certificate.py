@@ -94,13 +94,45 @@ class Certificate:
                 f"max_j<={self.growth_iterations} ||T^j|| = {self.growth:.3g}")
 
 
+def _output_rows(exp, J, q, v, w, yd, h=1e-6):
+    """Sensitivities of the measured [y, y', y''] to (x, w) at one point: (Y0x, Y1x, Y2x, Y2w).
+
+    Linear output: ``[C, 0]``, ``[0, C]``, ``C dq''/dx``, ``C dq''/dw``. Frame output: central differences of
+    ``[h(q), J q', J q'' + J' q']`` with q'' the plant's acceleration under the law (as in the simulator).
+    """
+    out, n = exp.output, exp.plant.n
+    if out.linear:
+        C = out.C
+        Z = np.zeros_like(C)
+        return np.hstack([C, Z]), np.hstack([Z, C]), C @ J.da_dx, C @ J.da_dw
+    import pinocchio as pin
+
+    plant, ctrl, law = exp.plant, exp.ctrl, exp.law
+
+    def g(x, ww):
+        qq, vv = x[:n], x[n:]
+        a0 = pin.aba(ctrl.model, ctrl.data, qq, vv, ctrl.passive_torque(qq, vv)).copy()
+        B = np.array(pin.computeMinverse(ctrl.model, ctrl.data, qq))[:, ctrl.actuated_idx]
+        y0, Jy, Jdv = out.evaluate(ctrl, qq, vv)
+        u = law.feedback_input(ww, Jy @ B, np.stack([y0, Jy @ vv, Jy @ a0 + Jdv], axis=-1), yd) if law.feedback else ww
+        a = pin.aba(plant.model, plant.data, qq, vv, plant.S @ u + plant.passive_torque(qq, vv)).copy()
+        y0, Jy, Jdv = out.evaluate(plant, qq, vv)
+        return np.concatenate([y0, Jy @ vv, Jy @ a + Jdv])
+
+    x = np.concatenate([q, v])
+    Gx = np.column_stack([(g(x + h * e, w) - g(x - h * e, w)) / (2 * h) for e in np.eye(2 * n)])
+    Gw = np.column_stack([(g(x, w + h * e) - g(x, w - h * e)) / (2 * h) for e in np.eye(len(w))])
+    p = out.p
+    return Gx[:p], Gx[p:2 * p], Gx[2 * p:], Gw[2 * p:]
+
+
 def lifted_map(exp, ro, w: np.ndarray, blocks: int = 200, notes: list | None = None) -> tuple[np.ndarray, float]:
     """The lifted trial-to-trial Jacobian T (blocks*m square) about rollout ``ro`` with feedforward ``w``.
 
     A Q-filter whose cut-off is not below the block grid's Nyquist frequency 1/(2 Delta) passes everything the grid
     can represent and is taken as the identity there (a note is appended to ``notes``).
     """
-    plant, ctrl, law, C = exp.plant, exp.ctrl, exp.law, exp.output.C
+    plant, ctrl, law, C = exp.plant, exp.ctrl, exp.law, exp.output
     n, m = plant.n, plant.m
     N = len(ro.t)
     L = max(1, (N - 1) // blocks)
@@ -117,9 +149,10 @@ def lifted_map(exp, ro, w: np.ndarray, blocks: int = 200, notes: list | None = N
         E[:, b * m:(b + 1) * m] = np.eye(m)
         rows = slice(b * m, (b + 1) * m)
         Tu[rows] = J.du_dx @ X + J.du_dw @ E
-        dy0 = C @ X[:n]
-        dy1 = C @ X[n:]
-        dy2 = C @ (J.da_dx @ X + J.da_dw @ E)
+        Y0x, Y1x, Y2x, Y2w = _output_rows(exp, J, ro.q[k], ro.dq[k], w[k], ro.y_d[k])
+        dy0 = Y0x @ X
+        dy1 = Y1x @ X
+        dy2 = Y2x @ X + Y2w @ E
         de = -(U[0] @ dy0 + U[1] @ dy1 + U[2] @ dy2)
         Lff = law.L_ff(J.D[None])[0]
         inc = Lff @ ro.e[k]

@@ -142,12 +142,19 @@ class RobotConfig(_Strict):
 
 
 class OutputConfig(_Strict):
-    """Linear output map y = C q (relative degree 2)."""
+    """Output map: linear y = C q, or a frame's orientation angle / position (relative degree 2)."""
 
-    kind: Literal["linear"] = "linear"
+    kind: Literal["linear", "frame_angle", "frame_position"] = Field(
+        default="linear", description="'linear': y = C q; 'frame_angle': the frame's rotation about 'axis' from its "
+        "orientation at q0; 'frame_position': the listed components of the frame's position (base frame).")
     C: list[list[Num]] | None = Field(
-        default=None, description="p x n output matrix; default: the tip orientation [1, ..., 1] (p = 1)."
+        default=None, description="p x n output matrix (linear); default: the tip orientation [1, ..., 1] (p = 1)."
     )
+    frame: str | None = Field(default=None, description="URDF frame (link or joint name) of a frame output.")
+    axis: list[Num] = Field(default=[0.0, 1.0, 0.0], min_length=3, max_length=3,
+                            description="Rotation axis (base frame) of frame_angle: the normal of the plane of motion.")
+    components: list[Literal["x", "y", "z"]] = Field(default=["x", "z"], min_length=1, max_length=3,
+                                                     description="Position components of frame_position.")
 
 
 class ReferenceConfig(_Strict):

@@ -23,7 +23,7 @@ from .config import LoadedConfig, error_source
 from .errors import ConfigError, IlcrunError, RelativeDegreeError
 from .law import MixedILCLaw
 from .model import ArmModel
-from .output import LinearOutput
+from .output import make_output
 from .simulation import Disturbance, Rollout, check_decoupling, rollout
 from .trajectory import min_jerk
 
@@ -70,7 +70,7 @@ class Experiment:
         self.ctrl = ArmModel.from_config(cfg.robot, loaded.base_dir)  # the controller's (nominal) model
         self.plant = self.ctrl if cfg.plant is None else self.perturbed_plant(self.ctrl, cfg.plant)
         n, m = self.plant.n, self.plant.m
-        self.output = LinearOutput.from_config(cfg.output, n, m)
+        self.output = make_output(cfg.output, self.ctrl, _broadcast(cfg.q0, n, "q0"))
         self.r = self.output.relative_degree
         self.law = MixedILCLaw.from_config(cfg.controller, m, self.r, cfg.dt)
         p = self.output.p
@@ -130,7 +130,7 @@ class Experiment:
     @property
     def lockstep_ok(self) -> bool:
         """True when the batched sweep simulator reproduces this experiment (no model error, noise or torque/impulse)."""
-        return (self.ctrl is self.plant and self.cfg.noise is None
+        return (self.ctrl is self.plant and self.cfg.noise is None and self.output.linear
                 and all(d.kind == "displacement" for d, _ in self._dist))
 
     def noise_for(self, j: int | None) -> np.ndarray | None:
@@ -174,7 +174,7 @@ class Experiment:
         q = self.q0.copy()
         us = np.empty((points, self.plant.m))
         for i, y in enumerate(yd):
-            eq = find_equilibrium(self.ctrl, self.output.C, y, q, "the previous point of the quasi-static path")
+            eq = find_equilibrium(self.ctrl, self.output, y, q, "the previous point of the quasi-static path")
             q, us[i] = eq.q, eq.u
         return np.column_stack([np.interp(self.t, ts, us[:, k]) for k in range(self.plant.m)])
 

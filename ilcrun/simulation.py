@@ -103,6 +103,8 @@ def rollout(plant: ArmModel, ctrl: ArmModel, output: LinearOutput, law: MixedILC
     ``noise`` (N x p x (r+1)) is added to the measured [y, y', y''] the law sees: the feedback's composite error
     and the recorded errors ``e``, ``e_fb`` use ``y + noise``; ``y`` and the RMS are the true output's.
     """
+    if not output.linear:
+        return _rollout_general(plant, ctrl, output, law, y_d, w, q0, dt, disturbances, q_max, dq_max, noise)
     N = y_d.shape[0]
     n, m, r = plant.n, plant.m, law.r
     C = output.C
@@ -274,4 +276,96 @@ def rollout(plant: ArmModel, ctrl: ArmModel, output: LinearOutput, law: MixedILC
     rms = float(np.sqrt(np.mean(err**2))) if not diverged else float("nan")
     return Rollout(t=t, q=Q, dq=V, ddq=A, u=U, u_ff=u_ff, u_fb=u_fb, y=y, y_d=y_d, D=Dall, e=e, e_fb=e_fb,
                    rms=rms, diverged=diverged, diverged_at=t_div, reason=reason, D_plant=D_plant, noise=noise,
+                   disturbances=[(float(t[d.k]), d.idx.tolist(), d.delta.tolist()) for d in disturbances])
+
+
+def _rollout_general(plant, ctrl, output, law, y_d, w, q0, dt, disturbances, q_max, dq_max, noise) -> Rollout:
+    """The same trial for a nonlinear output map (frame angle / position), through the law's general path.
+
+    At each sample the controller's model gives a0, B = M^-1 S and the output's (y, J, J' q'):
+    ``lie = [y, J q', J a0 + J' q']``, ``D = J B``; the law gives u (:meth:`MixedILCLaw.feedback_input`,
+    ``previous_step`` with the measured y'' of the previous sample); the plant's q'' = ABA(q, q', S u + tau_p + tau_ext)
+    and RK4 with u held, as in :func:`rollout`. The recorded y'' is ``J q'' + J' q'``.
+    """
+    N = y_d.shape[0]
+    n, m, p, r = plant.n, plant.m, output.p, law.r
+    t = np.arange(N) * dt
+    nan = np.nan
+    Q, V, A = np.full((N, n), nan), np.full((N, n), nan), np.full((N, n), nan)
+    U, Y, Dall = np.full((N, m), nan), np.full((N, p, r + 1), nan), np.full((N, m, m), nan)
+    Dpl = None if ctrl is plant else np.full((N, m, m), nan)
+    w = np.asarray(w, dtype=float)
+    nz = None
+    if noise is not None:
+        nz = noise.copy()
+        if law.loop == "model":
+            nz[:, :, r] = 0.0
+    tau_ext = np.zeros((N, n))
+    jumps: dict[int, list[Disturbance]] = {}
+    for d in disturbances:
+        if d.kind == "torque":
+            tau_ext[d.k:d.k_end, d.idx] += d.delta
+        else:
+            jumps.setdefault(d.k, []).append(d)
+
+    def acc(q, v, tau_u):
+        return pin.aba(plant.model, plant.data, q, v, tau_u + plant.passive_torque(q, v)).copy()
+
+    q = np.array(q0, dtype=float)
+    v = np.zeros(n)
+    y2_prev = np.zeros(p)
+    diverged, t_div, reason = False, None, ""
+    for k in range(N):
+        for d in jumps.get(k, ()):
+            if d.kind == "impulse":
+                imp = np.zeros(n)
+                imp[d.idx] = d.delta
+                v = v + pin.computeMinverse(plant.model, plant.data, q) @ imp
+            else:
+                q = q.copy()
+                q[d.idx] += d.delta
+        a0c = pin.aba(ctrl.model, ctrl.data, q, v, ctrl.passive_torque(q, v)).copy()
+        Bc = np.array(pin.computeMinverse(ctrl.model, ctrl.data, q))[:, ctrl.actuated_idx]
+        y0, J, Jdv = output.evaluate(ctrl, q, v)
+        D = J @ Bc
+        lie = np.stack([y0, J @ v, J @ a0c + Jdv], axis=-1)
+        if nz is not None:
+            lie = lie + nz[k]
+        uk = law.feedback_input(w[k], D, lie, y_d[k], y2_prev + (0 if nz is None else nz[k, :, r]))
+        tau_u = plant.S @ uk + tau_ext[k]
+        a1 = acc(q, v, tau_u)
+        Q[k], V[k], A[k], U[k], Dall[k] = q, v, a1, uk, D
+        Y[k] = np.stack([y0, J @ v, J @ a1 + Jdv], axis=-1)
+        if Dpl is not None:
+            Dpl[k] = output.evaluate(plant, q, v)[1] @ np.array(pin.computeMinverse(plant.model, plant.data, q))[:, plant.actuated_idx]
+        y2_prev = Y[k, :, 2]
+        if k == N - 1:
+            break
+        h2 = 0.5 * dt
+        q2, v2 = q + h2 * v, v + h2 * a1
+        a2 = acc(q2, v2, tau_u)
+        q3, v3 = q + h2 * v2, v + h2 * a2
+        a3 = acc(q3, v3, tau_u)
+        q4, v4 = q + dt * v3, v + dt * a3
+        a4 = acc(q4, v4, tau_u)
+        q = q + dt / 6.0 * (v + 2 * (v2 + v3) + v4)
+        v = v + dt / 6.0 * (a1 + 2 * (a2 + a3) + a4)
+        qa, va = np.abs(q).max(), np.abs(v).max()
+        if not (qa <= q_max and va <= dq_max):
+            if not (np.isfinite(qa) and np.isfinite(va)):
+                reason = "non-finite state"
+            elif qa > q_max:
+                reason = f"|q| = {qa:.3g} > divergence.q_max = {q_max:g}"
+            else:
+                reason = f"|q'| = {va:.3g} > divergence.dq_max = {dq_max:g}"
+            diverged, t_div = True, float(t[k + 1])
+            break
+    u_ff = np.where(np.isfinite(U), w, nan)
+    y_meas = Y if noise is None else Y + noise
+    err = y_d[:, :, 0] - Y[:, :, 0]
+    return Rollout(t=t, q=Q, dq=V, ddq=A, u=U, u_ff=u_ff, u_fb=U - u_ff, y=Y, y_d=y_d, D=Dall,
+                   e=MixedILCLaw.composite_error(law.ups_ff, y_d, y_meas),
+                   e_fb=MixedILCLaw.composite_error(law.ups_fb, y_d, y_meas),
+                   rms=float(np.sqrt(np.mean(err**2))) if not diverged else float("nan"), diverged=diverged,
+                   diverged_at=t_div, reason=reason, D_plant=Dpl, noise=noise,
                    disturbances=[(float(t[d.k]), d.idx.tolist(), d.delta.tolist()) for d in disturbances])

@@ -76,21 +76,34 @@ def static_torque(arm: ArmModel, q: np.ndarray) -> np.ndarray:
     return arm.gravity_torque(q) + arm.K * (q - arm.q_rest)
 
 
-def find_equilibrium(arm: ArmModel, C: np.ndarray, y_f: np.ndarray, guess: np.ndarray, guess_source: str) -> Equilibrium:
+def as_output(C_or_output):
+    """An output map from a matrix C (y = C q) or an output object (passed through)."""
+    if hasattr(C_or_output, "evaluate"):
+        return C_or_output
+    from .output import LinearOutput
+
+    return LinearOutput(np.asarray(C_or_output, dtype=float))
+
+
+def find_equilibrium(arm: ArmModel, C, y_f: np.ndarray, guess: np.ndarray, guess_source: str) -> Equilibrium:
+    """``C`` is the matrix of y = C q or an output map (frame outputs: h(q) and its Jacobian from Pinocchio)."""
     pas = arm.passive_idx
     act = arm.actuated_idx
+    out = as_output(C)
+    zero = np.zeros(arm.n)
 
     def fun(q):
         tau = static_torque(arm, q)
-        F = np.concatenate([C @ q - y_f, tau[pas]])
-        J = np.vstack([C, (gravity_jacobian(arm, q) + np.diag(arm.K))[pas]])
+        y, Jy, _ = out.evaluate(arm, q, zero)
+        F = np.concatenate([y - y_f, tau[pas]])
+        J = np.vstack([Jy, (gravity_jacobian(arm, q) + np.diag(arm.K))[pas]])
         return F, J
 
     sol = optimize.root(fun, np.asarray(guess, dtype=float), jac=True, method="hybr", options={"xtol": 1e-14})
     q = sol.x
     tau = static_torque(arm, q)
     u = tau[act]
-    residual = float(max(np.abs(C @ q - y_f).max(), np.abs(tau - arm.S @ u).max()))
+    residual = float(max(np.abs(out.evaluate(arm, q, zero)[0] - y_f).max(), np.abs(tau - arm.S @ u).max()))
     if not np.all(np.isfinite(q)) or residual > 1e-8:
         raise EquilibriumError(
             f"no static equilibrium with y = {np.round(y_f, 6).tolist()} found from the guess q = "
@@ -98,9 +111,10 @@ def find_equilibrium(arm: ArmModel, C: np.ndarray, y_f: np.ndarray, guess: np.nd
     return Equilibrium(q=q, u=u, residual=residual, guess=np.asarray(guess, dtype=float), guess_source=guess_source)
 
 
-def open_loop(arm: ArmModel, C: np.ndarray, q: np.ndarray):
-    """(A, B, Cx) of eq. (10) at x~ = [q, 0]."""
+def open_loop(arm: ArmModel, C, q: np.ndarray):
+    """(A, B, Cx) of eq. (10) at x~ = [q, 0] (C1 = dh/dq at q for a frame output)."""
     n = arm.n
+    C = as_output(C).evaluate(arm, q, np.zeros(n))[1]
     M = arm.mass_matrix(q)
     A21 = np.linalg.solve(M, gravity_jacobian(arm, q) + np.diag(arm.K))
     A22 = np.linalg.solve(M, np.diag(arm.H))
@@ -132,12 +146,54 @@ def _aba_derivatives(arm: ArmModel, q, v, tau):
     return np.array(dq), np.array(dv)
 
 
-def closed_loop_jacobian(plant: ArmModel, ctrl: ArmModel, C: np.ndarray, law: MixedILCLaw, q: np.ndarray,
+def _closed_loop_fd(plant, ctrl, out, law, q, v, w, yd, h=1e-6) -> ClosedLoopJacobian:
+    """Frame outputs: the same Jacobians by central differences of the law's general path (``model`` loop)."""
+    n, m = plant.n, plant.m
+
+    def parts(x, ww):
+        qq, vv = x[:n], x[n:]
+        a0 = pin.aba(ctrl.model, ctrl.data, qq, vv, ctrl.passive_torque(qq, vv)).copy()
+        B = np.array(pin.computeMinverse(ctrl.model, ctrl.data, qq))[:, ctrl.actuated_idx]
+        y0, J, Jdv = out.evaluate(ctrl, qq, vv)
+        D = J @ B
+        u = law.feedback_input(ww, D, np.stack([y0, J @ vv, J @ a0 + Jdv], axis=-1), yd) if law.feedback else ww
+        a = pin.aba(plant.model, plant.data, qq, vv, plant.S @ u + plant.passive_torque(qq, vv)).copy()
+        return u, a, D
+
+    x = np.concatenate([q, v])
+    u, a, D = parts(x, w)
+    du_dx, da_dx, dD = np.zeros((m, 2 * n)), np.zeros((n, 2 * n)), np.zeros((m, m, n))
+    for i in range(2 * n):
+        e = np.zeros(2 * n)
+        e[i] = h
+        up, ap, Dp = parts(x + e, w)
+        um, am, Dm = parts(x - e, w)
+        du_dx[:, i], da_dx[:, i] = (up - um) / (2 * h), (ap - am) / (2 * h)
+        if i < n:
+            dD[:, :, i] = (Dp - Dm) / (2 * h)
+    du_dw, da_dw = np.zeros((m, m)), np.zeros((n, m))
+    for i in range(m):
+        e = np.zeros(m)
+        e[i] = h
+        up, ap, _ = parts(x, w + e)
+        um, am, _ = parts(x, w - e)
+        du_dw[:, i], da_dw[:, i] = (up - um) / (2 * h), (ap - am) / (2 * h)
+    A = np.vstack([np.hstack([np.zeros((n, n)), np.eye(n)]), da_dx])
+    Bw = np.vstack([np.zeros((n, m)), da_dw])
+    return ClosedLoopJacobian(A=A, Bw=Bw, du_dx=du_dx, du_dw=du_dw, da_dx=da_dx, da_dw=da_dw, dD_dq=dD, D=D, u=u, a=a)
+
+
+def closed_loop_jacobian(plant: ArmModel, ctrl: ArmModel, C, law: MixedILCLaw, q: np.ndarray,
                          v: np.ndarray, w: np.ndarray, yd: np.ndarray) -> ClosedLoopJacobian:
     """Analytical Jacobian of the simulator's closed loop (``model`` loop resolution) at one point.
 
-    ``yd`` is the reference [y_d, y_d', y_d''] as a p x 3 array.
+    ``yd`` is the reference [y_d, y_d', y_d''] as a p x 3 array. ``C`` is the matrix of a linear output or an output
+    map; for a frame output the Jacobian is taken by central differences of the law's general path instead.
     """
+    out = as_output(C)
+    if not out.linear:
+        return _closed_loop_fd(plant, ctrl, out, law, q, v, w, yd)
+    C = out.C
     n, m, r = plant.n, plant.m, law.r
     U = law.ups_fb
     Ur = U[r]
@@ -267,7 +323,9 @@ def final_guess(exp, result=None) -> tuple[np.ndarray, str]:
             if ro is not None and np.all(np.isfinite(ro.q[-1])):
                 return ro.q[-1].copy(), "the end state of the " + ("evaluation rollout" if ro is result.evaluation else "last finite trial")
     yf = exp.y_d[-1, :, 0]
-    return np.linalg.lstsq(exp.output.C, yf, rcond=None)[0], "the least-squares solution of C q = y_f (no finite trial)"
+    y0, J, _ = exp.output.evaluate(exp.ctrl, exp.q0, np.zeros(exp.plant.n))
+    guess = exp.q0 + np.linalg.lstsq(J, yf - y0, rcond=None)[0]
+    return guess, "the least-squares solution of h(q) = y_f linearised at q0 (no finite trial)"
 
 
 def closed_loop_equilibrium(exp, w: np.ndarray, guess: np.ndarray) -> np.ndarray:
@@ -277,7 +335,7 @@ def closed_loop_equilibrium(exp, w: np.ndarray, guess: np.ndarray) -> np.ndarray
     yd = np.stack([exp.y_d[-1, :, 0], np.zeros(exp.output.p), np.zeros(exp.output.p)], axis=-1)
 
     def fun(q):
-        J = closed_loop_jacobian(exp.plant, exp.ctrl, exp.output.C, exp.law, q, np.zeros(n), w, yd)
+        J = closed_loop_jacobian(exp.plant, exp.ctrl, exp.output, exp.law, q, np.zeros(n), w, yd)
         return J.a, J.da_dx[:, :n]
 
     sol = optimize.root(fun, np.asarray(guess, dtype=float), jac=True, method="hybr", options={"xtol": 1e-14})
@@ -299,14 +357,14 @@ def analyze(exp, result=None) -> StabilityReport:
     """
     guess, source = final_guess(exp, result)
     y_f = exp.y_d[-1, :, 0]
-    eq = find_equilibrium(exp.plant, exp.output.C, y_f, guess, source)
-    rep = analyze_law(exp.plant, exp.ctrl, exp.output.C, exp.law, eq, y_f, exp.cfg.controller.kappa, exp.r)
+    eq = find_equilibrium(exp.plant, exp.output, y_f, guess, source)
+    rep = analyze_law(exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, exp.cfg.controller.kappa, exp.r)
     if exp.ctrl is not exp.plant:
         w_end = None
         if result is not None and result.iterations and np.all(np.isfinite(result.iterations[-1].u_ff[-1])):
             w_end = result.iterations[-1].u_ff[-1]
         if w_end is None:
-            w_end = find_equilibrium(exp.ctrl, exp.output.C, y_f, guess, source).u
+            w_end = find_equilibrium(exp.ctrl, exp.output, y_f, guess, source).u
         try:
             q_cl = closed_loop_equilibrium(exp, w_end, eq.q)
         except EquilibriumError as exc:
@@ -315,7 +373,7 @@ def analyze(exp, result=None) -> StabilityReport:
                              "w = u_eq, which is only approximately a rest point of the implemented loop")
     if exp.ctrl is not exp.plant and q_cl is not None:
         yd = np.stack([y_f, np.zeros_like(y_f), np.zeros_like(y_f)], axis=-1)
-        J = closed_loop_jacobian(exp.plant, exp.ctrl, exp.output.C, exp.law, q_cl, np.zeros(exp.plant.n), w_end, yd)
+        J = closed_loop_jacobian(exp.plant, exp.ctrl, exp.output, exp.law, q_cl, np.zeros(exp.plant.n), w_end, yd)
         eig_cl = _sort(np.linalg.eigvals(J.A))
         K_closed = rep.K_open - exp.plant.S @ J.du_dx[:, :exp.plant.n]
         dist = float(np.linalg.norm(rep.K_open - K_closed, 2))
@@ -326,7 +384,7 @@ def analyze(exp, result=None) -> StabilityReport:
         rep.closed_loop_agreement = float("nan")
         rep.notes.append(
             f"model error: closed loop linearised at its rest point q = {np.round(q_cl, 4).tolist()} with the final "
-            f"feedforward {np.round(w_end, 4).tolist()} (y = {np.round(exp.output.C @ q_cl, 4).tolist()}, not exactly "
+            f"feedforward {np.round(w_end, 4).tolist()} (y = {np.round(exp.output.evaluate(exp.plant, q_cl, 0 * q_cl)[0], 4).tolist()}, not exactly "
             f"y_f); the linear counterpart is at the plant's static equilibrium and is not expected to agree")
     if result is not None and result.iterations:
         last = result.iterations[-1]
@@ -346,14 +404,14 @@ def kappa_rule(exp) -> tuple[float, StabilityReport, list[tuple[float, bool, flo
     guess, source = final_guess(exp, None)
     y_f = exp.y_d[-1, :, 0]
     ctrl = exp.ctrl  # the controller can only tune on its own model
-    eq = find_equilibrium(ctrl, exp.output.C, y_f, guess, source)
+    eq = find_equilibrium(ctrl, exp.output, y_f, guess, source)
     Ur = exp.law.ups_fb[exp.r]
     table = []
     best = None
     for g in np.linspace(ks.scale_min, ks.scale_max, ks.num):
         if abs(np.linalg.det(np.eye(exp.plant.m) + g * Ur)) < 1e-9:
             continue
-        rep = analyze_law(ctrl, ctrl, exp.output.C, exp.law.with_feedback_scale(g), eq, y_f, kappa, exp.r)
+        rep = analyze_law(ctrl, ctrl, exp.output, exp.law.with_feedback_scale(g), eq, y_f, kappa, exp.r)
         table.append((float(g), rep.stable_closed, rep.stiffness_distance))
         if rep.stable_closed and rep.stiffness_ok and (best is None or abs(g) > abs(best[0])):
             best = (float(g), rep)

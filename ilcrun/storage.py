@@ -135,7 +135,9 @@ class ResultWriter(AtomicH5):
             grp.attrs["urdf_source"] = mdl.source
             if getattr(mdl, "factors", None) is not None:
                 grp.attrs["factors"] = json.dumps(mdl.factors)
-        _ds(g, "C", exp.output.C)
+        if exp.output.linear:
+            _ds(g, "C", exp.output.C)
+        g.attrs["output"] = json.dumps(exp.output.describe())
         g.attrs["relative_degree"] = exp.r
         g.attrs["controller_model_is_plant"] = exp.ctrl is exp.plant
         law = f.create_group("law")
