@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import expm
 
-from .stability import closed_loop_jacobian
+from .stability import closed_loop_jacobian, closed_loop_point
 
 GROWTH_LIMIT = 10.0
 
@@ -105,17 +105,11 @@ def _output_rows(exp, J, q, v, w, yd, h=1e-6):
         C = out.C
         Z = np.zeros_like(C)
         return np.hstack([C, Z]), np.hstack([Z, C]), C @ J.da_dx, C @ J.da_dw
-    import pinocchio as pin
-
-    plant, ctrl, law = exp.plant, exp.ctrl, exp.law
+    plant = exp.plant
 
     def g(x, ww):
         qq, vv = x[:n], x[n:]
-        a0 = pin.aba(ctrl.model, ctrl.data, qq, vv, ctrl.passive_torque(qq, vv)).copy()
-        B = np.array(pin.computeMinverse(ctrl.model, ctrl.data, qq))[:, ctrl.actuated_idx]
-        y0, Jy, Jdv = out.evaluate(ctrl, qq, vv)
-        u = law.feedback_input(ww, Jy @ B, np.stack([y0, Jy @ vv, Jy @ a0 + Jdv], axis=-1), yd) if law.feedback else ww
-        a = pin.aba(plant.model, plant.data, qq, vv, plant.S @ u + plant.passive_torque(qq, vv)).copy()
+        _, a, _ = closed_loop_point(plant, exp.ctrl, out, exp.law, qq, vv, ww, yd)
         y0, Jy, Jdv = out.evaluate(plant, qq, vv)
         return np.concatenate([y0, Jy @ vv, Jy @ a + Jdv])
 

@@ -146,19 +146,24 @@ def _aba_derivatives(arm: ArmModel, q, v, tau):
     return np.array(dq), np.array(dv)
 
 
+def closed_loop_point(plant, ctrl, out, law, q, v, w, yd):
+    """(u, q'', D) of the implemented closed loop at one state through the law's general path (``model`` loop):
+    ``lie = [y, J q', J a0 + J' q']`` and ``D = J M^-1 S`` on the controller's model, q'' on the plant."""
+    a0 = pin.aba(ctrl.model, ctrl.data, q, v, ctrl.passive_torque(q, v)).copy()
+    B = np.array(pin.computeMinverse(ctrl.model, ctrl.data, q))[:, ctrl.actuated_idx]
+    y0, J, Jdv = out.evaluate(ctrl, q, v)
+    D = J @ B
+    u = law.feedback_input(w, D, np.stack([y0, J @ v, J @ a0 + Jdv], axis=-1), yd) if law.feedback else w
+    a = pin.aba(plant.model, plant.data, q, v, plant.S @ u + plant.passive_torque(q, v)).copy()
+    return u, a, D
+
+
 def _closed_loop_fd(plant, ctrl, out, law, q, v, w, yd, h=1e-6) -> ClosedLoopJacobian:
     """Frame outputs: the same Jacobians by central differences of the law's general path (``model`` loop)."""
     n, m = plant.n, plant.m
 
     def parts(x, ww):
-        qq, vv = x[:n], x[n:]
-        a0 = pin.aba(ctrl.model, ctrl.data, qq, vv, ctrl.passive_torque(qq, vv)).copy()
-        B = np.array(pin.computeMinverse(ctrl.model, ctrl.data, qq))[:, ctrl.actuated_idx]
-        y0, J, Jdv = out.evaluate(ctrl, qq, vv)
-        D = J @ B
-        u = law.feedback_input(ww, D, np.stack([y0, J @ vv, J @ a0 + Jdv], axis=-1), yd) if law.feedback else ww
-        a = pin.aba(plant.model, plant.data, qq, vv, plant.S @ u + plant.passive_torque(qq, vv)).copy()
-        return u, a, D
+        return closed_loop_point(plant, ctrl, out, law, x[:n], x[n:], ww, yd)
 
     x = np.concatenate([q, v])
     u, a, D = parts(x, w)
