@@ -19,7 +19,7 @@ class RunAnalysis:
     problems: list[str] = field(default_factory=list)      # what could not be computed, and why
 
 
-def analyze_run(exp, result, blocks: int = 200) -> RunAnalysis:
+def analyze_run(exp, result) -> RunAnalysis:
     """Stability at the final equilibrium (solver started from the trials' end state), diagnostics, certificate
     about the last learning trial."""
     problems = []
@@ -32,12 +32,12 @@ def analyze_run(exp, result, blocks: int = 200) -> RunAnalysis:
     if result.iterations:
         last = result.iterations[-1]
         j = len(result.iterations) - 1
-        cert = certify(exp, last, np.nan_to_num(last.u_ff) if last.diverged else last.u_ff, rep, blocks=blocks,
-                       about=f"iteration {j}")
+        cert = certify(exp, last, np.nan_to_num(last.u_ff) if last.diverged else last.u_ff, rep,
+                       about=f"iteration {j}", noise=last.noise, disturbances=exp.disturbances_for(j))
     return RunAnalysis(rep, cert, diags, problems)
 
 
-def certify_config(exp, blocks: int = 200) -> tuple[RunAnalysis, object]:
+def certify_config(exp) -> tuple[RunAnalysis, object]:
     """Before running: simulate trial 0 (u0, undisturbed) and certify about it."""
     w = exp.initial_feedforward()
     ro = exp.simulate(w, exp.disturbances_for(0), "trial 0", 0)
@@ -46,5 +46,5 @@ def certify_config(exp, blocks: int = 200) -> tuple[RunAnalysis, object]:
         rep = analyze(exp, None)
     except IlcrunError as exc:
         rep, problems = None, [f"stability report: {exc}"]
-    cert = certify(exp, ro, w, rep, blocks=blocks, about="trial 0")
+    cert = certify(exp, ro, w, rep, about="trial 0", noise=ro.noise, disturbances=exp.disturbances_for(0))
     return RunAnalysis(rep, cert, [pointwise_factors(exp.law, ro.D, ro.D_plant)], problems), ro

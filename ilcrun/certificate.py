@@ -1,35 +1,36 @@
-"""Convergence diagnostics: pointwise contraction factors and the lifted trial-to-trial map.
+"""Convergence certificate: the trial-to-trial map linearised on the trial's own sample grid, matrix-free.
 
-Pointwise (along each rollout; the gains from the controller's model's D(x), the plant's D_plant(x)
-where they differ, else D_plant = D)::
+Pointwise factors (along each rollout; gains from the controller's model's D(x), the plant's D_plant(x)
+where they differ)::
 
     rho_ff(t) = || I - Lff(t) Ups^ff_r D_plant(x(t)) ||_2          (= |1 - Gamma_ff eps| for the rule (6))
     rho_fb(t) = || (I + Lfb(t) Ups^fb_r D_plant(x(t)))^-1 ||_2      (= 1/|1 + Gamma_fb Ups_r| for the rule (6))
 
-These are the factors of the paper's proof sketch; for the gains (6) they are constant and
-say nothing about the low-frequency behaviour, which is why the lifted map is needed.
+Trial map. Learning is ``w_{j+1} = T(w_j)``: run the trial with feedforward ``w_j`` through the closed-loop core
+(:class:`ilcrun.closed_loop.ClosedLoop`), then ``w_{j+1} = Q[u_j + Lff_j e_j]`` (Q-filter on the input),
+``u_j + Q[Lff_j e_j]`` (on the increment) or ``u_j + Lff_j e_j`` (no filter). About one recorded trial it is linearised
+exactly as it runs: at every sample k the core's step ``s_{k+1} = F_k(s_k, w_k)`` (s = (q, q', y''_prev), the last
+part only for ``loop: previous_step``) and the learned input ``g_k = u_k + Lff(D_k) e_k`` give, by
+:meth:`ClosedLoop.jacobians` (central differences of the core's own step, all samples and directions as lanes of one
+batched call)::
 
-Lifted map. The trial map is ``w_{j+1} = T(w_j)``: simulate the trial with feedforward
-``w_j``, then ``w_{j+1} = u_j + Lff_j e_j`` (optionally Q-filtered). It is linearised about
-one trajectory (x(t), w(t)) on a decimated grid of ``blocks`` blocks of length Delta:
-``delta w`` is piecewise constant over blocks, the closed loop is linearised analytically at
-each block start (:func:`ilcrun.stability.closed_loop_jacobian`) and discretised exactly
-with a zero-order hold, ``[Phi, Gam] = expm([[A, Bw], [0, 0]] Delta)``. At block b::
+    ds_{k+1} = A_k ds_k + F^w_k dw_k,   ds_0 = 0           (every trial starts at x0)
+    dg_k     = G^s_k ds_k + G^w_k dw_k,
+    dg_k     = du_k + Lff_k de_k - D_k^-1 (dD_k) Lff_k e_k,   de_k = -sum_i Ups^ff_i dy_k^(i)
 
-    dx_{b+1} = Phi_b dx_b + Gam_b dw_b,           dx_0 = 0 (every trial starts at x(0))
-    du_b     = du/dx dx_b + du/dw dw_b
-    dy_b     = [C dq_b, C dv_b, C (da/dx dx_b + da/dw dw_b)]
-    de_b     = -sum_i Ups^ff_i dy_b^(i)
-    d(Lff e)_b = Lff_b de_b - D_b^-1 (dD/dq dq_b) Lff_b e_b
+and ``dw_{j+1} = Q[dg]`` (or ``du + Q[d(Lff e)]``) with the real filtfilt at the trial's dt. The state recurrence is
+evaluated by a parallel prefix scan (log2 N batched products), its adjoint by the same scan backwards in time, and the
+Q-filter's adjoint by :meth:`ilcrun.law.QFilter.adjoint`, so ``T`` and ``T^T`` are :class:`scipy.sparse.linalg.LinearOperator`
+s of size N m. No grid is chosen by the user.
 
-stacked into one (blocks m) x (blocks m) matrix T. Its spectral radius rho(T) decides
-asymptotic convergence; ||T||_2 > 1 with rho < 1 means transient growth, and
-``growth = max_{1 <= j <= J} ||T^j||_2`` bounds how much a perturbation of the input can
-grow over the J configured iterations.
+Numbers: the spectral radius ``rho(T)`` (ARPACK ``eigs``, largest magnitude; without a Q-filter the map is causal,
+block lower triangular, and rho is the largest eigenvalue of its m x m diagonal blocks, exactly), the largest singular value
+``sigma_max = ||T||_2`` (``svds``) and the transient bound ``growth = max_{1<=j<=J} ||T^j||_2`` (power iteration on
+``(T^j)^T T^j`` at j = 1, 2, 4, ..., J, warm-started; each value is a lower bound that is tight to a few %).
 
-Verdicts: ``diverges`` (the linearisation trial itself diverged, the equilibrium's closed
-loop is unstable -- the error then grows in time once the motion settles -- or rho >= 1); ``explosive transient`` (growth > GROWTH_LIMIT = 10);
-``converges`` otherwise (``monotone`` when ||T||_2 < 1).
+Verdicts: ``diverges`` (the trial diverged, the final equilibrium is unstable in closed loop, or rho >= 1);
+``explosive transient`` (growth > GROWTH_LIMIT = 10 within the configured iterations); ``converges`` otherwise
+(``converges (monotone)`` when sigma_max < 1: every update is smaller than the previous one).
 """
 
 from __future__ import annotations
@@ -37,9 +38,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import expm
-
-from .stability import closed_loop_jacobian, closed_loop_point
 
 GROWTH_LIMIT = 10.0
 
@@ -73,6 +71,186 @@ def pointwise_factors(law, D: np.ndarray, D_plant: np.ndarray | None = None) -> 
     return dict(D_min=dmin, D_max=dmax, D_sign=sign, rho_ff_max=float(rff.max()), rho_fb_max=float(rfb.max()))
 
 
+def _scan_levels(A: np.ndarray) -> list[np.ndarray]:
+    """Products for a Hillis-Steele scan of s_{k+1} = A_k s_k + b_k: level l holds A_k ... A_{k - 2^l + 1}."""
+    levels = [A]
+    o = 1
+    while o < len(A):
+        prev = levels[-1]
+        nxt = prev.copy()
+        nxt[o:] = prev[o:] @ prev[:-o]
+        levels.append(nxt)
+        o *= 2
+    return levels[:-1] if len(levels) > 1 else levels
+
+
+def _scan(levels: list[np.ndarray], b: np.ndarray) -> np.ndarray:
+    """Inclusive scan: returns S with S_k = sum_{i<=k} A_k ... A_{i+1} b_i (i.e. s_{k+1} for s_0 = 0)."""
+    S = b.copy()
+    o = 1
+    for Al in levels:
+        S[o:] = S[o:] + Al[o:] @ S[:-o]
+        o *= 2
+    return S
+
+
+class TrialMap:
+    """The linearised trial-to-trial map ``dw_j -> dw_{j+1}`` about one recorded trial (see the module docstring)."""
+
+    def __init__(self, exp, ro, w: np.ndarray, noise: np.ndarray | None = None, disturbances=()):
+        loop = exp.closed_loop()
+        law = exp.law
+        self.law, self.dt = law, exp.dt
+        n, m, p = loop.n, loop.m, loop.p
+        N = len(ro.t)
+        self.N, self.m = N, m
+        X = np.concatenate([ro.q, ro.dq], axis=1)
+        Y2 = np.zeros((N, p))
+        Y2[1:] = ro.y[:-1, :, 2]
+        c = loop.reference_terms(0, noise)
+        tau = None
+        for dist in disturbances:
+            if dist.kind == "torque":
+                tau = np.zeros((N, n)) if tau is None else tau
+                tau[dist.k:dist.k_end, dist.idx] += dist.delta
+        jac = loop.jacobians(X, Y2, np.asarray(w, dtype=float), c, tau)
+        d = loop.state_dim()
+        self.d = d
+        s_val, s_jac = jac["s"]
+        u_val, u_jac = jac["u"]
+        y_val, y_jac = jac["y"]
+        D_val, D_jac = jac["D"]
+        self.A = np.ascontiguousarray(s_jac[:, :, :d])          # (N, d, d)
+        self.Fw = np.ascontiguousarray(s_jac[:, :, d:])         # (N, d, m)
+        y_meas = y_val if noise is None else y_val + noise
+        e = np.einsum("iab,kbi->ka", law.ups_ff, ro.y_d - y_meas)               # (N, m)
+        de = -np.einsum("iab,kbiz->kaz", law.ups_ff, y_jac)                     # (N, m, nz)
+        Lff = law.L_ff(D_val)                                                   # (N, m, m)
+        inc = np.einsum("kab,kb->ka", Lff, e)
+        dl = Lff @ de
+        if law.ff_rule != "arimoto":  # d(D^-1) = -D^-1 dD D^-1:  d(Lff) e = -D^-1 dD (Lff e)
+            dl = dl - np.linalg.solve(D_val, np.einsum("kabz,kb->kaz", D_jac, inc))
+        self.Us, self.Uw = u_jac[:, :, :d], u_jac[:, :, d:]
+        self.Ls, self.Lw = dl[:, :, :d], dl[:, :, d:]
+        self.levels = _scan_levels(self.A[:-1])
+        AT = np.ascontiguousarray(np.transpose(self.A[1:], (0, 2, 1))[::-1])  # A_k^T for k = N-1 .. 1
+        self.levels_T = _scan_levels(AT)
+        self.rest_residual = float(np.abs(s_val[:-1, :2 * n] - X[1:]).max()) if N > 1 else 0.0
+
+    # ---------------------------------------------------------------- pieces
+    def _states(self, dw):
+        """ds_k for k = 0 .. N-1 (dw: (N, m, B))."""
+        ds = np.zeros((self.N, self.d, dw.shape[-1]))
+        if self.N > 1:
+            ds[1:] = _scan(self.levels, self.Fw[:-1] @ dw[:-1])
+        return ds
+
+    def _costates(self, r):
+        """lam_k = r_k + A_k^T lam_{k+1} (lam_N = 0) for k = N-1 .. 1, returned as lam_{k} at index k (0 unused)."""
+        lam = np.zeros_like(r)
+        if self.N > 1:
+            lam[1:] = _scan(self.levels_T, r[1:][::-1].copy())[::-1]
+        return lam
+
+    def _filter(self, x):
+        return self.law.qfilter(x, self.dt) if self.law.qfilter is not None else x
+
+    def _filter_T(self, x):
+        return self.law.qfilter.adjoint(x, self.dt) if self.law.qfilter is not None else x
+
+    # ---------------------------------------------------------------- T and T^T
+    def apply(self, dw: np.ndarray) -> np.ndarray:
+        """T dw for dw of shape (N, m) or (N, m, B)."""
+        one = dw.ndim == 2
+        dw = dw[..., None] if one else dw
+        if not self.law.feedforward:
+            return dw[..., 0] if one else dw
+        ds = self._states(dw)
+        du = self.Us @ ds + self.Uw @ dw
+        dl = self.Ls @ ds + self.Lw @ dw
+        qf = self.law.qfilter
+        if qf is None:
+            out = du + dl
+        elif qf.apply == "input":
+            out = self._filter(du + dl)
+        else:
+            out = du + self._filter(dl)
+        return out[..., 0] if one else out
+
+    def apply_T(self, y: np.ndarray) -> np.ndarray:
+        """T^T y (the adjoint: filter adjoint, then the time-reversed co-state scan)."""
+        one = y.ndim == 2
+        y = y[..., None] if one else y
+        if not self.law.feedforward:
+            return y[..., 0] if one else y
+        qf = self.law.qfilter
+        if qf is None:
+            yu = yl = y
+        elif qf.apply == "input":
+            yu = yl = self._filter_T(y)
+        else:
+            yu, yl = y, self._filter_T(y)
+        tr = lambda M: np.transpose(M, (0, 2, 1))  # noqa: E731
+        r = tr(self.Us) @ yu + tr(self.Ls) @ yl                # (N, d, B): G^s_k^T y_k
+        lam = self._costates(r)
+        out = tr(self.Uw) @ yu + tr(self.Lw) @ yl
+        out[:-1] += tr(self.Fw[:-1]) @ lam[1:]
+        return out[..., 0] if one else out
+
+    def operator(self, power: int = 1):
+        """``T^power`` as a :class:`scipy.sparse.linalg.LinearOperator` on flattened (N m) vectors."""
+        from scipy.sparse.linalg import LinearOperator
+
+        N, m = self.N, self.m
+
+        def mv(x):
+            v = np.asarray(x, dtype=float).reshape(N, m, -1)
+            for _ in range(power):
+                v = self.apply(v)
+            return v.reshape(N * m, -1).squeeze(-1) if np.ndim(x) == 1 else v.reshape(N * m, -1)
+
+        def rmv(x):
+            v = np.asarray(x, dtype=float).reshape(N, m, -1)
+            for _ in range(power):
+                v = self.apply_T(v)
+            return v.reshape(N * m, -1).squeeze(-1) if np.ndim(x) == 1 else v.reshape(N * m, -1)
+
+        return LinearOperator((N * m, N * m), matvec=mv, rmatvec=rmv, matmat=mv, rmatmat=rmv, dtype=float)
+
+
+def spectral_radius(tm: TrialMap, tol: float = 1e-6, max_restarts: int = 12) -> tuple[float, str]:
+    """rho(T) by ARPACK (largest magnitude, several Ritz values); returns (rho, how)."""
+    from scipy.sparse.linalg import ArpackNoConvergence, eigs
+
+    n = tm.N * tm.m
+    rng = np.random.default_rng(0)
+    v0 = rng.standard_normal(n)
+    try:
+        vals = eigs(tm.operator(), k=min(4, n - 2), which="LM", tol=tol, ncv=min(n - 1, 40), maxiter=max_restarts,
+                    v0=v0, return_eigenvectors=False)
+        return float(np.max(np.abs(vals))), "ARPACK eigs"
+    except ArpackNoConvergence as exc:
+        if len(exc.eigenvalues):
+            return float(np.max(np.abs(exc.eigenvalues))), "ARPACK eigs, not converged (a highly non-normal map)"
+        return float("nan"), "ARPACK eigs, not converged (a highly non-normal map)"
+
+
+def norm_power(tm: TrialMap, power: int, v: np.ndarray, iters: int = 4) -> tuple[float, np.ndarray]:
+    """A lower bound of ||T^power||_2 by ``iters`` power iterations on (T^j)^T T^j from block v (N, m, B)."""
+    for _ in range(iters):
+        v, _ = np.linalg.qr(v.reshape(tm.N * tm.m, -1))
+        v = v.reshape(tm.N, tm.m, -1)
+        y = v
+        for _ in range(power):
+            y = tm.apply(y)
+        est = float(np.linalg.norm(y.reshape(tm.N * tm.m, -1), 2))
+        z = y
+        for _ in range(power):
+            z = tm.apply_T(z)
+        v = z
+    return est, v
+
+
 @dataclass
 class Certificate:
     verdict: str
@@ -80,130 +258,85 @@ class Certificate:
     sigma_max: float
     growth: float
     growth_iterations: int
-    blocks: int
-    block_dt: float
+    samples: int
+    dt: float
     about: str
-    T: np.ndarray | None = None
-    growth_curve: np.ndarray | None = None
+    growth_curve: np.ndarray | None = None   # (j, ||T^j|| lower bound) pairs
     notes: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
-        if self.verdict == "diverges":
+        if self.verdict == "diverges" and not np.isfinite(self.spectral_radius):
             return f"diverges: {'; '.join(self.notes)}"
-        return (f"{self.verdict}: spectral radius {self.spectral_radius:.3g}, largest singular value {self.sigma_max:.3g}, "
+        return (f"{self.verdict}: spectral radius {self.spectral_radius:.4g}, largest singular value {self.sigma_max:.4g}, "
                 f"max_j<={self.growth_iterations} ||T^j|| = {self.growth:.3g}")
 
-
-def _output_rows(exp, J, q, v, w, yd, h=1e-6):
-    """Sensitivities of the measured [y, y', y''] to (x, w) at one point: (Y0x, Y1x, Y2x, Y2w).
-
-    Linear output: ``[C, 0]``, ``[0, C]``, ``C dq''/dx``, ``C dq''/dw``. Frame output: central differences of
-    ``[h(q), J q', J q'' + J' q']`` with q'' the plant's acceleration under the law (as in the simulator).
-    """
-    out, n = exp.output, exp.plant.n
-    if out.linear:
-        C = out.C
-        Z = np.zeros_like(C)
-        return np.hstack([C, Z]), np.hstack([Z, C]), C @ J.da_dx, C @ J.da_dw
-    plant = exp.plant
-
-    def g(x, ww):
-        qq, vv = x[:n], x[n:]
-        _, a, _ = closed_loop_point(plant, exp.ctrl, out, exp.law, qq, vv, ww, yd)
-        y0, Jy, Jdv = out.evaluate(plant, qq, vv)
-        return np.concatenate([y0, Jy @ vv, Jy @ a + Jdv])
-
-    x = np.concatenate([q, v])
-    Gx = np.column_stack([(g(x + h * e, w) - g(x - h * e, w)) / (2 * h) for e in np.eye(2 * n)])
-    Gw = np.column_stack([(g(x, w + h * e) - g(x, w - h * e)) / (2 * h) for e in np.eye(len(w))])
-    p = out.p
-    return Gx[:p], Gx[p:2 * p], Gx[2 * p:], Gw[2 * p:]
+    def explanation(self) -> str:
+        """One line saying why the verdict is what it is."""
+        if self.verdict.startswith("converges"):
+            if self.sigma_max < 1:
+                return "every learning update is smaller than the previous one (||T|| < 1)"
+            return (f"updates shrink asymptotically (rho < 1) and grow at most {self.growth:.3g}x within "
+                    f"{self.growth_iterations} iterations (limit {GROWTH_LIMIT:g})")
+        if self.verdict == "explosive transient":
+            return (f"rho < 1, but an input perturbation can grow {self.growth:.3g}x within {self.growth_iterations} "
+                    f"iterations (limit {GROWTH_LIMIT:g}) before it decays")
+        return "; ".join(self.notes) or "diverges"
 
 
-def lifted_map(exp, ro, w: np.ndarray, blocks: int = 200, notes: list | None = None) -> tuple[np.ndarray, float]:
-    """The lifted trial-to-trial Jacobian T (blocks*m square) about rollout ``ro`` with feedforward ``w``.
-
-    A Q-filter whose cut-off is not below the block grid's Nyquist frequency 1/(2 Delta) passes everything the grid
-    can represent and is taken as the identity there (a note is appended to ``notes``).
-    """
-    plant, ctrl, law, C = exp.plant, exp.ctrl, exp.law, exp.output
-    n, m = plant.n, plant.m
-    N = len(ro.t)
-    L = max(1, (N - 1) // blocks)
-    ks = np.arange(0, N - 1, L)[:blocks]
-    Nb = len(ks)
-    Delta = L * exp.dt
-    U = law.ups_ff
-    X = np.zeros((2 * n, Nb * m))
-    Tu = np.zeros((Nb * m, Nb * m))
-    Tl = np.zeros((Nb * m, Nb * m))
-    for b, k in enumerate(ks):
-        J = closed_loop_jacobian(plant, ctrl, C, law, ro.q[k], ro.dq[k], w[k], ro.y_d[k])
-        E = np.zeros((m, Nb * m))
-        E[:, b * m:(b + 1) * m] = np.eye(m)
-        rows = slice(b * m, (b + 1) * m)
-        Tu[rows] = J.du_dx @ X + J.du_dw @ E
-        Y0x, Y1x, Y2x, Y2w = _output_rows(exp, J, ro.q[k], ro.dq[k], w[k], ro.y_d[k])
-        dy0 = Y0x @ X
-        dy1 = Y1x @ X
-        dy2 = Y2x @ X + Y2w @ E
-        de = -(U[0] @ dy0 + U[1] @ dy1 + U[2] @ dy2)
-        Lff = law.L_ff(J.D[None])[0]
-        inc = Lff @ ro.e[k]
-        if law.ff_rule == "arimoto":  # constant learning gain
-            corr = np.zeros((m, n))
-        else:
-            corr = -np.linalg.solve(J.D, np.einsum("akj,k->aj", J.dD_dq, inc))  # (m x n): d(Lff) dq applied to e
-        Tl[rows] = Lff @ de + corr @ X[:n]
-        Z = np.zeros((2 * n + m, 2 * n + m))
-        Z[:2 * n, :2 * n] = J.A
-        Z[:2 * n, 2 * n:] = J.Bw
-        Phi = expm(Z * Delta)
-        X = Phi[:2 * n, :2 * n] @ X + Phi[:2 * n, 2 * n:] @ E
-    if not law.feedforward:
-        return np.eye(Nb * m), Delta
-    if law.qfilter is None:
-        return Tu + Tl, Delta
-    if law.qfilter.cutoff >= 0.5 / Delta:
-        if notes is not None:
-            notes.append(f"Q-filter cut-off {law.qfilter.cutoff:g} Hz >= the block grid's Nyquist {0.5 / Delta:g} Hz: "
-                         "taken as the identity on the grid (use more --blocks to resolve it)")
-        return Tu + Tl, Delta
-    Q = law.qfilter.matrix(Nb, Delta)
-    Qm = np.kron(Q, np.eye(m))
-    if law.qfilter.apply == "input":
-        return Qm @ (Tu + Tl), Delta
-    return Tu + Qm @ Tl, Delta
-
-
-def certify(exp, ro, w: np.ndarray, stability=None, blocks: int = 200, iterations: int | None = None,
-            about: str = "") -> Certificate:
-    """Verdict on learning convergence about rollout ``ro`` (see the module docstring)."""
-    J = iterations or exp.cfg.iterations
+def certify(exp, ro, w: np.ndarray, stability=None, iterations: int | None = None, about: str = "",
+            noise: np.ndarray | None = None, disturbances=()) -> Certificate:
+    """Verdict on learning convergence about rollout ``ro`` run with feedforward ``w`` (module docstring)."""
+    J = int(iterations if iterations is not None else exp.cfg.iterations) or 1
     notes = []
+    N = len(ro.t)
     if ro.diverged:
         notes.append(f"{about or 'the linearisation trial'} itself diverges at t = {ro.diverged_at:.3f} s under this law")
     if stability is not None and not stability.stable_closed:
-        notes.append(f"the final equilibrium is unstable in closed loop (max Re = {stability.eig_closed.real.max():.3g} 1/s)")
+        notes.append(f"the final equilibrium is unstable in closed loop (max |z| = {np.abs(stability.eig_closed_discrete).max():.6g} per step)")
     if ro.diverged:
-        return Certificate("diverges", float("nan"), float("nan"), float("nan"), J, blocks, float("nan"), about, notes=notes)
-    T, Delta = lifted_map(exp, ro, w, blocks, notes)
-    rho = float(np.max(np.abs(np.linalg.eigvals(T))))
-    smax = float(np.linalg.norm(T, 2))
+        return Certificate("diverges", float("nan"), float("nan"), float("nan"), J, N, exp.dt, about, notes=notes)
+    if any(d.kind == "impulse" for d in disturbances):
+        notes.append("impulse disturbances of this trial are taken as fixed (their dependence on q is not linearised)")
+    tm = TrialMap(exp, ro, w, noise, disturbances)
+    if not exp.law.feedforward:
+        notes.append("feedforward learning is off: the trial map is the identity (nothing is learned)")
+        return Certificate("diverges", 1.0, 1.0, 1.0, J, N, exp.dt, about, np.array([[1, 1.0]]), notes)
+    if exp.law.qfilter is None:  # causal map: block lower triangular, its eigenvalues are the diagonal blocks'
+        diag = tm.Uw + tm.Lw
+        rho = float(np.max(np.abs(np.linalg.eigvals(diag))))
+        how = "exact"
+        notes.append("no Q-filter: the trial map is causal (block lower triangular), so its eigenvalues are those of "
+                     "the m x m blocks dw_{j+1}(t_k)/dw_j(t_k); the transient bound decides")
+    else:
+        rho, how = spectral_radius(tm)
+    rng = np.random.default_rng(1)
+    v = rng.standard_normal((tm.N, tm.m, 2))
     curve = []
-    P = np.eye(T.shape[0])
-    for _ in range(J):
-        P = T @ P
-        curve.append(np.linalg.norm(P, 2))
-    growth = float(max(curve)) if curve else 1.0
+    j = 1
+    js = []
+    while j < J:
+        js.append(j)
+        j *= 2
+    js.append(J)
+    smax = None
+    for j in js:
+        est, v = norm_power(tm, j, v, iters=6 if j == 1 else 3)
+        if j == 1:
+            smax = est
+        curve.append((j, est))
+    growth = max(c[1] for c in curve)
+    if not np.isfinite(rho):  # no Ritz value converged: the growth rate of ||T^J|| bounds rho from below
+        rho = curve[-1][1] ** (1.0 / curve[-1][0])
+        how += f"; ||T^{curve[-1][0]}||^(1/{curve[-1][0]}) used"
+    if how not in ("ARPACK eigs", "exact"):
+        notes.append(f"spectral radius from {how}")
     if rho >= 1.0:
-        notes.append(f"spectral radius {rho:.3g} >= 1")
-    if rho >= 1.0 or ro.diverged or (stability is not None and not stability.stable_closed):
+        notes.append(f"spectral radius {rho:.4g} >= 1: some input direction is amplified every trial")
+    if rho >= 1.0 or (stability is not None and not stability.stable_closed):
         verdict = "diverges"
     elif growth > GROWTH_LIMIT:
         verdict = "explosive transient"
         notes.append(f"an input perturbation can grow {growth:.3g}x within {J} iterations (limit {GROWTH_LIMIT:g})")
     else:
         verdict = "converges" + (" (monotone)" if smax < 1 else "")
-    return Certificate(verdict, rho, smax, growth, J, T.shape[0] // exp.plant.m, Delta, about, T=T,
-                       growth_curve=np.array(curve), notes=notes)
+    return Certificate(verdict, rho, float(smax), float(growth), J, N, exp.dt, about, np.array(curve, dtype=float), notes)

@@ -149,9 +149,12 @@ def print_analysis(an, exp) -> None:
         t.add_row("open-loop eigenvalues [1/s]", _fmt_eigs(rep.eig_open))
         t.add_row("unstable / r m", f"{rep.n_unstable} / {exp.r * exp.plant.m}: "
                   + ("stabilizable (Prop. 1)" if rep.stabilizable else "NOT stabilizable (Prop. 1)"))
-        t.add_row("closed-loop eigenvalues, as implemented", _fmt_eigs(rep.eig_closed))
-        t.add_row("closed-loop eigenvalues, linear counterpart", _fmt_eigs(rep.eig_closed_linear_counterpart)
-                  + f" (max |A_cl - A_lc| = {rep.closed_loop_agreement:.1e})")
+        t.add_row(f"closed-loop eigenvalues, as implemented (loop {rep.loop}) [1/s]", _fmt_eigs(rep.eig_closed))
+        if rep.eig_closed_discrete is not None:
+            t.add_row(f"  same, per step z (dt = {rep.dt:g} s)", _fmt_eigs(rep.eig_closed_discrete))
+        agree = rep.closed_loop_agreement
+        t.add_row("closed-loop eigenvalues, linear counterpart (Prop. 1)", _fmt_eigs(rep.eig_closed_linear_counterpart)
+                  + (f" (max eigenvalue distance {agree:.2g} 1/s)" if np.isfinite(agree) else ""))
         t.add_row("closed loop", "[green]stable[/]" if rep.stable_closed else "[red]UNSTABLE[/]")
         t.add_row("||K - K_fb||_2 vs kappa", f"{rep.stiffness_distance:.4g} vs {rep.kappa:g}: "
                   + ("ok" if rep.stiffness_ok else "[red]exceeds kappa[/]"))
@@ -165,17 +168,27 @@ def print_analysis(an, exp) -> None:
         t.add_row("pointwise |I - Lff Ups D|, 1/|I + Lfb Ups D|", f"{an.diagnostics[-1]['rho_ff_max']:.3g}, {an.diagnostics[-1]['rho_fb_max']:.3g}")
         colour = "green" if c.verdict.startswith("converges") else "red"
         t.add_row(f"certificate (about {c.about})", f"[{colour}]{c.summary()}[/]")
+        t.add_row("  why", c.explanation())
     console.print(t)
+    notes = (list(rep.notes) if rep is not None else []) + (list(c.notes) if c is not None else [])
+    notes.append("the certificate linearises the trial map about one trial (the core's tangent at dt); it cannot see "
+                 "effects beyond that linearisation (other equilibria, large updates, a different plant)")
+    if c is not None and exp.law.gain_rule == "kappa" and not c.verdict.startswith("converges"):
+        notes.insert(0, f"gain_rule kappa chose Gamma_fb = {exp.law.scale_fb:.4g} (stable final equilibrium within "
+                        f"kappa), but the learning certificate says '{c.verdict}': the rule does not make learning converge")
+    for note in notes:
+        console.print(f"note: {note}", markup=False, soft_wrap=True)
 
 
 @app.command()
 def certify(
     config: Path = typer.Argument(..., help="Experiment YAML file."),
     set_: list[str] = typer.Option([], "--set", help="Override a config field (as for `run`)."),
-    blocks: int = typer.Option(200, "--blocks", min=4, max=2000, help="Blocks of the decimated lifted trial-to-trial map."),
+    json_: bool = typer.Option(False, "--json", help="Print the verdict and numbers as one JSON object (for scripts)."),
 ) -> None:
-    """Before running: will learning converge? Simulates trial 0, linearises the trial-to-trial map about it and
-    reports its spectral radius, largest singular value and transient growth, with the stability report."""
+    """Before running: will learning converge? Simulates trial 0, linearises the trial-to-trial map about it on the
+    trial's own time grid and reports its spectral radius, largest singular value and transient growth, with the
+    stability report. Exit code: 0 converges, 1 explosive transient or diverges, 2 bad input."""
     from .analysis import certify_config
     from .config import load_config
     from .experiment import Experiment
@@ -183,12 +196,37 @@ def certify(
     try:
         loaded = load_config(config, set_)
         exp = Experiment(loaded)
-        an, _ = certify_config(exp, blocks=blocks)
     except IlcrunError as exc:
         _fail(exc, 2)
         return
-    print_analysis(an, exp)
-    console.print(f"verdict: {an.certificate.verdict}")
+    from .errors import RelativeDegreeError
+
+    try:
+        an, _ = certify_config(exp)
+    except RelativeDegreeError as exc:  # a verdict on the law, not bad input
+        _fail(exc, 1)
+        return
+    except IlcrunError as exc:
+        _fail(exc, 2)
+        return
+    c = an.certificate
+    if json_:
+        import json
+
+        rep = an.stability
+        out = {"config": str(config), "verdict": c.verdict, "explanation": c.explanation(),
+               "spectral_radius": c.spectral_radius, "sigma_max": c.sigma_max, "growth": c.growth,
+               "growth_iterations": c.growth_iterations, "samples": c.samples, "dt": c.dt, "notes": c.notes,
+               "feedback_scale": exp.law.scale_fb if exp.law.feedback else 0.0, "loop": exp.law.loop,
+               "stable_closed": None if rep is None else bool(rep.stable_closed),
+               "stiffness_distance": None if rep is None else rep.stiffness_distance,
+               "eig_closed": None if rep is None else [[z.real, z.imag] for z in rep.eig_closed],
+               "problems": an.problems}
+        typer.echo(json.dumps(out, allow_nan=True))
+    else:
+        print_analysis(an, exp)
+        console.print(f"verdict: {c.verdict} ({c.explanation()})", markup=False, soft_wrap=True)
+    raise typer.Exit(0 if c.verdict.startswith("converges") else 1)
 
 
 def entrypoint() -> None:  # pragma: no cover - console script

@@ -24,7 +24,7 @@ from .errors import ConfigError, IlcrunError, RelativeDegreeError
 from .law import MixedILCLaw
 from .model import ArmModel
 from .output import make_output
-from .simulation import Disturbance, Rollout, check_decoupling, rollout
+from .closed_loop import ClosedLoop, Disturbance, Lane, Rollout, check_decoupling, run_trials
 from .trajectory import min_jerk
 
 
@@ -141,14 +141,22 @@ class Experiment:
         rng = np.random.default_rng([nc.seed, 0 if j is None else j + 1])
         return rng.standard_normal((self.N, self.output.p, self.r + 1)) * np.asarray(nc.std)[None, None, :]
 
-    def simulate(self, w: np.ndarray, disturbances: list[Disturbance], where: str, j: int | None = -2) -> Rollout:
-        """One rollout; ``j`` is the trial index for the noise stream (None: evaluation, -2: no noise)."""
-        dv = self.cfg.divergence
+    def simulate(self, w: np.ndarray, disturbances: list[Disturbance], where: str, j: int | None = -2,
+                 check: bool = True) -> Rollout:
+        """One rollout through the closed-loop core; ``j`` is the trial index for the noise stream (None: evaluation,
+        -2: no noise). With ``check`` a decoupling failure raises :class:`RelativeDegreeError`."""
         noise = None if j == -2 else self.noise_for(j)
-        ro = rollout(self.plant, self.ctrl, self.output, self.law, self.y_d, w, self.q0, self.dt, disturbances,
-                     q_max=dv.q_max, dq_max=dv.dq_max, noise=noise)
-        check_decoupling(ro.D, ro.t, dv.d_min, dv.d_cond_max, where)
+        ro = self.closed_loop().trial([w], [disturbances], [noise])[0]
+        if check:
+            dv = self.cfg.divergence
+            check_decoupling(ro.D, ro.t, dv.d_min, dv.d_cond_max, where)
         return ro
+
+    def closed_loop(self) -> ClosedLoop:
+        """The one-lane closed loop of this experiment (built once)."""
+        if getattr(self, "_loop", None) is None or self._loop.lanes[0].law is not self.law:
+            self._loop = ClosedLoop([Lane.of(self)])
+        return self._loop
 
     def initial_feedforward(self) -> np.ndarray:
         """w_0: the configured constant, or the quasi-static input (see :meth:`quasi_static_input`)."""
@@ -179,27 +187,7 @@ class Experiment:
         return np.column_stack([np.interp(self.t, ts, us[:, k]) for k in range(self.plant.m)])
 
     def run(self, on_rollout: Callable[[str, int | None, Rollout], None] | None = None) -> ExperimentResult:
-        """Run the learning iterations and the evaluation; ``on_rollout(kind, j, rollout)`` after each."""
-        res = ExperimentResult()
-        w = self.initial_feedforward()
-        w_last = w
-        for j in range(self.cfg.iterations):
-            ro = self.simulate(w, self.disturbances_for(j), f"iteration {j}", j)
-            res.iterations.append(ro)
-            if on_rollout:
-                on_rollout("iteration", j, ro)
-            if ro.diverged:
-                res.status = "diverged"
-                res.message = f"diverged in iteration {j} at t = {ro.diverged_at:.3f} s ({ro.reason})"
-                return res
-            w_last = w
-            w = self.law.next_feedforward(ro.u, w, ro.e, ro.D)
-        if self.cfg.evaluation:
-            ro = self.simulate(w_last, self.disturbances_for(None), "evaluation rollout", None)
-            res.evaluation = ro
-            if on_rollout:
-                on_rollout("evaluation", None, ro)
-            if ro.diverged:
-                res.status = "diverged"
-                res.message = f"evaluation rollout diverged at t = {ro.diverged_at:.3f} s ({ro.reason})"
-        return res
+        """Run the learning iterations and the evaluation (:func:`ilcrun.closed_loop.run_trials` with one lane);
+        ``on_rollout(kind, j, rollout)`` after each."""
+        cb = None if on_rollout is None else (lambda i, kind, j, ro: on_rollout(kind, j, ro))
+        return run_trials([self], on_rollout=cb)[0]

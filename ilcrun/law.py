@@ -109,10 +109,38 @@ class QFilter:
         b, a = self.coefficients(dt)
         return signal.filtfilt(b, a, x, axis=0)
 
-    def matrix(self, n: int, dt: float) -> np.ndarray:
-        """Q as an n x n matrix on a grid of step dt (filtfilt is linear: Q x = filtfilt(x))."""
+    def adjoint(self, y: np.ndarray, dt: float) -> np.ndarray:
+        """Q^T y for the linear operator ``x -> filtfilt(b, a, x, axis=0)`` (scipy's default odd padding).
+
+        filtfilt is ``Crop R A2 A1 E`` with E the odd extension by L = 3 max(len(a), len(b)) samples, A1 the forward
+        pass ``lfilter(b, a, ., zi = zi x_0) = F + h e_0^T`` (F: zero-state filter, h: response to the initial state
+        zi), R time reversal, ``A2 = F R + h e_last^T`` the backward pass. Hence ``Q^T = E^T A1^T A2^T R Crop^T`` with
+        ``F^T = R F R`` (a causal convolution's transpose is the anti-causal one). Checked against <Q x, y> = <x, Q^T y>.
+        """
         b, a = self.coefficients(dt)
-        return signal.filtfilt(b, a, np.eye(n), axis=0, padlen=min(3 * max(len(a), len(b)), n - 1))
+        L = 3 * max(len(a), len(b))
+        N = y.shape[0]
+        zi = signal.lfilter_zi(b, a)
+        tail = (slice(None),) + (None,) * (y.ndim - 1)
+        h = signal.lfilter(b, a, np.zeros(N + 2 * L), zi=zi)[0][tail]
+
+        def FT(v):
+            return signal.lfilter(b, a, v[::-1], axis=0)[::-1]
+
+        g = np.zeros((N + 2 * L,) + y.shape[1:])
+        g[L:L + N] = y
+        g = g[::-1]                                        # R^T = R
+        g2 = FT(g)[::-1]                                   # A2^T = R F^T + e_last h^T
+        g2[-1] += (h * g).sum(axis=0)
+        g1 = FT(g2)                                        # A1^T = F^T + e_0 h^T
+        g1[0] += (h * g2).sum(axis=0)
+        x = g1[L:L + N].copy()                             # E^T: centre, then the odd extensions' terms
+        left, right = g1[:L], g1[L + N:]
+        x[0] += 2.0 * left.sum(axis=0)
+        x[L:0:-1] -= left
+        x[-1] += 2.0 * right.sum(axis=0)
+        x[N - 2:N - 2 - L:-1] -= right
+        return x
 
 
 @dataclass

@@ -192,7 +192,10 @@ class ResultWriter(AtomicH5):
                 g.create_dataset(k, data=np.asarray(v))
             g.attrs["guess_source"] = an.stability.guess_source
             g.attrs["notes"] = json.dumps(an.stability.notes)
-            g.attrs["definition_K_closed"] = "K_fb = K - S du_fb/dq at the equilibrium (feedback linearised as implemented)"
+            g.attrs["definition_K_closed"] = ("K_fb = K - S du/dq at the rest point (the core's step linearised as "
+                                              "implemented, q' and y''_prev held)")
+            g.attrs["loop"] = an.stability.loop
+            g.attrs["linearised"] = "discrete step map of the closed-loop core; eig_closed = log(eig_closed_discrete)/dt"
         d = f.create_group("diagnostics")
         d.attrs["problems"] = json.dumps(an.problems)
         if an.diagnostics:
@@ -204,7 +207,8 @@ class ResultWriter(AtomicH5):
             d.attrs["certificate"] = c.summary()
             d.attrs["about"] = c.about
             d.attrs["notes"] = json.dumps(c.notes)
-            for k in ("spectral_radius", "sigma_max", "growth", "growth_iterations", "blocks", "block_dt"):
+            d.attrs["explanation"] = c.explanation()
+            for k in ("spectral_radius", "sigma_max", "growth", "growth_iterations", "samples", "dt"):
                 d.create_dataset(k, data=getattr(c, k))
             if c.growth_curve is not None:
                 d.create_dataset("growth_curve", data=c.growth_curve)

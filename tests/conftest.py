@@ -43,7 +43,7 @@ def short_raw(**changes) -> dict:
         cur = raw
         parts = k.split(".")
         for p in parts[:-1]:
-            cur = cur[p]
+            cur = cur.setdefault(p, {})
         cur[parts[-1]] = v
     return raw
 

@@ -10,6 +10,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import types
 
 import numpy as np
@@ -17,15 +19,13 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import PAPER, ROOT, closed_form_two_link
-from ilcrun.certificate import lifted_map
 from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.experiment import Experiment
 from ilcrun.law import MixedILCLaw, QFilter, gain_matrices
 from ilcrun.model import ArmModel, example_robot_data_dir
 from ilcrun.output import LinearOutput
-from ilcrun.simulation import rollout
-from ilcrun.stability import closed_loop_jacobian
+from reference import core_rollout as rollout
 from ilcrun.storage import read_result
 from ilcrun.trajectory import min_jerk
 
@@ -234,9 +234,10 @@ def test_config_runs_end_to_end_on_a_short_horizon(tmp_path, name):
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 def test_certify_command_on_new_arms(name):
     """`ilcrun certify` (stability report and lifted map about trial 0) works for n = 3 and m = 2."""
-    r = runner.invoke(app, ["certify", str(ROOT / "configs" / f"{name}.yaml"), "--blocks", "40"] + SHORT)
-    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["certify", str(ROOT / "configs" / f"{name}.yaml")] + SHORT)
+    assert r.exit_code in (0, 1), r.output
     assert "verdict:" in r.output and "stable" in r.output
+    assert (r.exit_code == 0) == ("verdict: converges" in r.output)
 
 
 def test_configs_load_full_length():
@@ -323,41 +324,45 @@ def test_two_motor_learning_update_is_equation_4():
         np.testing.assert_allclose(w_next[k], u[k] + Lff @ e[k], rtol=1e-12, atol=1e-12)
 
 
-def test_two_motor_closed_loop_jacobian_matches_finite_differences():
-    """ilcrun.stability.closed_loop_jacobian for m = 2 against central differences of the simulated vector field."""
+@pytest.mark.parametrize("loop", ["model", "previous_step"])
+def test_two_motor_core_step_jacobian_matches_the_reference_step(loop):
+    """The core's step Jacobian (ClosedLoop.jacobians) for m = 2 against central differences of the independent
+    reference twin's step (tests/reference.py)."""
+    from reference import reference_step
+
+    from ilcrun.closed_loop import ClosedLoop, Lane
+
     arm = _three_link(("shoulder", "elbow"))
     out = LinearOutput(C2)
-    law = _law2(-0.12)
-    n = 3
-    q, v = np.array([0.5, 0.7, -0.3]), np.array([0.3, -0.2, 0.4])
-    w = np.array([2.0, 3.5])
+    law = dataclasses.replace(_law2(-0.12), loop=loop)
+    n, dt = 3, 2e-3
     yd = np.array([[0.6, 0.1, -0.2], [1.0, 0.3, 0.1]])
+    delayed = loop == "previous_step"
 
-    def field(x, w):
-        a0, B = arm.drift_and_input_matrix(x[:n], x[n:])
-        u = law.feedback_input(w, out.decoupling(B), out.lie_derivatives(x[:n], x[n:], a0), yd)
-        return np.concatenate([x[n:], arm.acceleration(x[:n], x[n:], u)]), u
+    def step(z):
+        y2p = z[6:8] if delayed else np.zeros(2)
+        qn, vn, u, y2, _, _ = reference_step(arm, arm, out, law, z[:n], z[n:2 * n], z[-2:], yd, y2p, dt)
+        return np.concatenate([qn, vn] + ([y2] if delayed else []) + [u])
 
-    J = closed_loop_jacobian(arm, arm, C2, law, q, v, w, yd)
-    x = np.concatenate([q, v])
+    z0 = np.array([0.5, 0.7, -0.3, 0.3, -0.2, 0.4] + ([1.5, -2.0] if delayed else []) + [2.0, 3.5])
+    loop_ = ClosedLoop([Lane(arm, arm, out, law, yd[None], np.zeros(n), dt)])
+    d = loop_.state_dim()
+    jac = loop_.jacobians(z0[None, :6], z0[None, 6:8] if delayed else np.zeros((1, 2)), z0[None, -2:], loop_.c[0])
     h = 1e-6
-    A_fd = np.column_stack([(field(x + h * e, w)[0] - field(x - h * e, w)[0]) / (2 * h) for e in np.eye(2 * n)])
-    du_fd = np.column_stack([(field(x + h * e, w)[1] - field(x - h * e, w)[1]) / (2 * h) for e in np.eye(2 * n)])
-    Bw_fd = np.column_stack([(field(x, w + h * e)[0] - field(x, w - h * e)[0]) / (2 * h) for e in np.eye(2)])
-    np.testing.assert_allclose(J.u, field(x, w)[1], rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(J.du_dx, du_fd, rtol=1e-6, atol=1e-6 * np.abs(du_fd).max())
-    np.testing.assert_allclose(J.A, A_fd, rtol=1e-6, atol=1e-6 * np.abs(A_fd).max())
-    np.testing.assert_allclose(J.Bw, Bw_fd, rtol=1e-6, atol=1e-6 * np.abs(Bw_fd).max())
+    ref = np.column_stack([(step(z0 + h * e) - step(z0 - h * e)) / (2 * h) for e in np.eye(len(z0))])
+    np.testing.assert_allclose(jac["s"][0][0], step(z0)[:d], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(jac["s"][1][0], ref[:d], rtol=1e-6, atol=1e-6 * np.abs(ref[:d]).max())
+    np.testing.assert_allclose(jac["u"][1][0], ref[d:], rtol=1e-6, atol=1e-6 * np.abs(ref[d:]).max())
 
 
 @pytest.mark.parametrize("qfilter", [None, QFilter(2, 8.0, "increment"), QFilter(2, 8.0, "input")])
-def test_two_motor_lifted_map_matches_finite_differences_of_the_trial_map(qfilter):
-    """ilcrun.certificate.lifted_map for m = 2 (one block per sample) against central differences of the real
-    trial-to-trial map w_j -> w_{j+1} = u_j + Lff e_j (optionally Q-filtered). The lifted map keeps the feedback
-    continuous within a step where the simulator holds u, so they differ by O(dt): 0.4 % at dt = 4 ms here,
-    0.14 % at 2 ms, 0.05 % at 1 ms. The block grid covers samples 0 .. N-2 (the last sample is not integrated),
-    so the finite differences filter the first N-1 samples: the zero-phase filter's end treatment over N
-    samples differs from that over N-1 (10-45 % in the last few rows with a filter, nowhere else)."""
+def test_two_motor_trial_map_matches_finite_differences_of_the_trial_map(qfilter):
+    """The certificate's trial map for m = 2 on the trial's own grid (every sample, dense by applying it to the unit
+    vectors) against central differences of the real trial-to-trial map w_j -> w_{j+1} (optionally Q-filtered),
+    and its adjoint against the transpose."""
+    from ilcrun.certificate import TrialMap
+    from ilcrun.closed_loop import ClosedLoop, Lane
+
     arm = _three_link(("shoulder", "elbow"))
     out = LinearOutput(C2)
     dt = 4e-3
@@ -366,22 +371,25 @@ def test_two_motor_lifted_map_matches_finite_differences_of_the_trial_map(qfilte
     N = len(t)
     y_d = min_jerk(t, [0.0, 0.0], [np.pi / 4, np.pi / 2], 1.0)
     w = np.column_stack([1.5 * np.sin(2 * t), 0.8 + 0.5 * np.cos(3 * t)])
-    exp = types.SimpleNamespace(plant=arm, ctrl=arm, law=law, output=out, dt=dt)
+    lane = Lane(arm, arm, out, law, y_d, np.zeros(3), dt)
+    exp = types.SimpleNamespace(law=law, dt=dt, closed_loop=lambda: ClosedLoop([lane]))
 
-    def trial(w, n_samples=N):
-        ro = rollout(arm, arm, out, law, y_d[:n_samples], w[:n_samples], np.zeros(3), dt)
-        return ro, law.next_feedforward(ro.u, w[:n_samples], ro.e, ro.D)
+    def trial(w):
+        ro = rollout(arm, arm, out, law, y_d, w, np.zeros(3), dt)
+        return ro, law.next_feedforward(ro.u, w, ro.e, ro.D)
 
     ro, _ = trial(w)
-    T, Delta = lifted_map(exp, ro, w, blocks=N - 1)
-    assert T.shape == (2 * (N - 1), 2 * (N - 1)) and Delta == pytest.approx(dt)
+    tm = TrialMap(exp, ro, w)
+    E = np.eye(2 * N).reshape(2 * N, N, 2).transpose(1, 2, 0)        # (N, m, 2N) unit vectors
+    T = tm.apply(E).reshape(2 * N, 2 * N)
     h = 1e-6
     T_fd = np.zeros_like(T)
-    for b in range(N - 1):
+    for b in range(N):
         for i in range(2):
             wp, wm = w.copy(), w.copy()
             wp[b, i] += h
             wm[b, i] -= h
-            T_fd[:, 2 * b + i] = ((trial(wp, N - 1)[1] - trial(wm, N - 1)[1]) / (2 * h)).ravel()
-    assert np.linalg.norm(T - T_fd) / np.linalg.norm(T_fd) < 1e-2
-    np.testing.assert_allclose(np.diag(T), np.diag(T_fd), rtol=1e-2, atol=1e-3 * np.abs(np.diag(T_fd)).max())
+            T_fd[:, 2 * b + i] = ((trial(wp)[1] - trial(wm)[1]) / (2 * h)).ravel()
+    assert np.linalg.norm(T - T_fd) / np.linalg.norm(T_fd) < 1e-6
+    TT = tm.apply_T(E).reshape(2 * N, 2 * N)
+    np.testing.assert_allclose(TT, T.T, atol=1e-10 * np.abs(T).max())

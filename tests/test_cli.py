@@ -88,7 +88,7 @@ def test_debug_shows_traceback(tmp_path):
 
 
 def test_diverged_run_exits_0_and_says_where(tmp_path):
-    cfg = _cfg(tmp_path, **{"controller.feedback.scale": 1.0, "dt": 0.001})
+    cfg = _cfg(tmp_path, **{"controller.feedback.scale": 1.0, "dt": 0.001, "divergence.q_max": 1.4})
     r = runner.invoke(app, ["run", str(cfg), "-o", str(tmp_path / "d.h5")])
     assert r.exit_code == 0, r.output
     assert "diverged in iteration 0 at t =" in r.output

@@ -7,7 +7,8 @@ from conftest import short_raw
 from ilcrun.config import config_from_dict
 from ilcrun.errors import ConfigError
 from ilcrun.experiment import Experiment
-from ilcrun.simulation import Disturbance, rollout
+from ilcrun.closed_loop import Disturbance
+from reference import core_rollout as rollout
 from ilcrun.storage import ResultWriter, read_result
 
 

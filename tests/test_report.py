@@ -64,7 +64,7 @@ def drop_stability(path):
 def files(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("report")
     base = _run(tmp, "short")
-    diverged = _run(tmp, "diverged", **{"controller.feedback.scale": 1.0})  # the literal law: diverges in trial 0
+    diverged = _run(tmp, "diverged", **{"controller.feedback.scale": 1.0, "divergence.q_max": 1.4})  # the literal law: diverges in trial 0
     return tmp, base, diverged
 
 

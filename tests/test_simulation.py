@@ -10,7 +10,8 @@ from ilcrun.experiment import Experiment
 from ilcrun.law import MixedILCLaw, gain_matrices
 from ilcrun.model import ArmModel
 from ilcrun.output import LinearOutput
-from ilcrun.simulation import Disturbance, rollout
+from ilcrun.closed_loop import Disturbance
+from reference import core_rollout as rollout
 from ilcrun.trajectory import min_jerk
 
 

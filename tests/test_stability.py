@@ -4,11 +4,12 @@ import numpy as np
 import pytest
 
 from conftest import short_raw
-from ilcrun.certificate import lifted_map
+from reference import core_rollout as rollout
+from reference import reference_step
+from ilcrun.certificate import TrialMap
 from ilcrun.config import config_from_dict
 from ilcrun.experiment import Experiment
-from ilcrun.simulation import rollout
-from ilcrun.stability import (analyze, closed_loop_jacobian, find_equilibrium, gravity_jacobian, kappa_rule, open_loop,
+from ilcrun.stability import (analyze, find_equilibrium, gravity_jacobian, kappa_rule, linearise_rest, open_loop,
                               static_torque)
 from ilcrun.trajectory import min_jerk
 
@@ -63,33 +64,42 @@ def test_open_loop_matrix_is_jacobian_of_dynamics(arm):
     np.testing.assert_allclose(B[2:], np.linalg.solve(arm.mass_matrix(rep.q_eq), arm.S), atol=1e-12)
 
 
+@pytest.mark.parametrize("loop", ["model", "previous_step"])
 @pytest.mark.parametrize("scale", [-0.3, 1.0])
-def test_closed_loop_jacobian_equals_finite_differences_of_the_law(scale):
-    """Analytical Jacobian vs finite differences of the general law path + plant ABA, off equilibrium."""
-    exp = _exp(**{"controller.feedback.scale": scale})
+def test_core_step_jacobian_equals_finite_differences_of_the_reference_step(scale, loop):
+    """The core's step linearisation (ClosedLoop.jacobians) against central differences of the independent
+    reference twin's step (tests/reference.py), off equilibrium: state (q, q', y''_prev) and feedforward."""
+    exp = _exp(**{"controller.feedback.scale": scale, "controller.feedback.loop": loop})
     law, arm, out = exp.law, exp.plant, exp.output
     yd = np.array([[0.9, 0.4, -0.3]])
     w = np.array([0.7])
+    delayed = loop == "previous_step"
 
-    def field(x):
-        q, v = x[:2], x[2:]
-        a0, B = arm.drift_and_input_matrix(q, v)
-        u = law.feedback_input(w, out.decoupling(B), out.lie_derivatives(q, v, a0), yd)
-        return np.concatenate([v, arm.acceleration(q, v, u)])
+    def step(z):
+        q, v = z[:2], z[2:4]
+        y2p = z[4:5] if delayed else np.zeros(1)
+        ww = z[-1:]
+        qn, vn, u, y2, _, _ = reference_step(arm, arm, out, law, q, v, ww, yd, y2p, exp.dt)
+        return np.concatenate([qn, vn] + ([y2] if delayed else []) + [u])
 
-    x = np.array([0.4, -0.2, 0.3, -0.5])
-    J = closed_loop_jacobian(arm, arm, out.C, law, x[:2], x[2:], w, yd)
-    np.testing.assert_allclose(J.A, _fd(field, x), rtol=1e-6, atol=1e-6)
-    fw = lambda ww: np.concatenate([x[2:], arm.acceleration(x[:2], x[2:], law.feedback_input(  # noqa: E731
-        ww, out.decoupling(arm.drift_and_input_matrix(x[:2], x[2:])[1]),
-        out.lie_derivatives(x[:2], x[2:], arm.drift_and_input_matrix(x[:2], x[2:])[0]), yd))])
-    np.testing.assert_allclose(J.Bw, _fd(fw, w), rtol=1e-6, atol=1e-6)
+    z0 = np.array([0.4, -0.2, 0.3, -0.5] + ([2.0] if delayed else []) + [0.7])
+    loop_ = exp.closed_loop()
+    c = np.einsum("iab,bi->a", law.ups_fb, yd)[None]
+    jac = loop_.jacobians(z0[None, :4], z0[None, 4:5] if delayed else np.zeros((1, 1)), w[None], c)
+    d = loop_.state_dim()
+    assert d == (5 if delayed else 4)
+    ref = _fd(step, z0)
+    np.testing.assert_allclose(jac["s"][1][0], ref[:d], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(jac["u"][1][0], ref[d:], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(jac["s"][0][0], step(z0)[:d], rtol=1e-12, atol=1e-13)
 
 
-def test_implemented_and_linear_counterpart_agree_at_equilibrium():
-    rep = analyze(_exp())
-    assert rep.closed_loop_agreement < 1e-9
-    np.testing.assert_allclose(np.sort_complex(rep.eig_closed), np.sort_complex(rep.eig_closed_linear_counterpart), atol=1e-8)
+def test_model_loop_step_agrees_with_the_linear_counterpart_as_dt_shrinks():
+    """log(z)/dt of the core's model-loop step converges to Prop. 1's continuous counterpart (input held over dt)."""
+    agree = [analyze(_exp(dt=dt, **{"controller.feedback.loop": "model"})).closed_loop_agreement for dt in (1e-3, 1e-4)]
+    assert agree[0] < 0.05 * abs(analyze(_exp(dt=1e-3)).eig_closed.real).max()
+    assert agree[1] < 0.2 * agree[0]  # O(dt)
+    assert np.isnan(analyze(_exp(**{"controller.feedback.loop": "previous_step"})).closed_loop_agreement)
 
 
 def test_paper_arm_open_loop_has_one_unstable_eigenvalue():
@@ -97,19 +107,21 @@ def test_paper_arm_open_loop_has_one_unstable_eigenvalue():
     assert rep.n_unstable == 1 and rep.stabilizable  # 1 <= r m = 2
 
 
+@pytest.mark.parametrize("loop", ["model", "previous_step"])
 @pytest.mark.parametrize("scale,stable", [(-0.3, True), (1.0, False), (-0.05, False)])
-def test_eigenvalues_predict_the_nonlinear_simulation(scale, stable):
-    """A small perturbation of the equilibrium decays in the simulation exactly when eig_closed says so,
-    at the rate of the slowest eigenvalue."""
-    exp = _exp(**{"controller.feedback.scale": scale})
+def test_eigenvalues_predict_the_nonlinear_simulation(scale, stable, loop):
+    """A small perturbation of the equilibrium decays in the core's simulation exactly when eig_closed says so,
+    at the rate of the slowest eigenvalue (the delayed loop's too: its y''_prev state is part of the linearisation)."""
+    exp = _exp(**{"controller.feedback.scale": scale, "controller.feedback.loop": loop, "dt": 0.001})
     rep = analyze(exp)
     assert rep.stable_closed is stable
+    assert rep.stable_closed == bool(np.all(np.abs(rep.eig_closed_discrete) < 1))
     lam = rep.eig_closed.real.max()
-    dt, T = 0.001, min(5.0, 6.0 / abs(lam))
+    dt, T = 0.001, min(5.0, (6.0 if stable else 4.0) / abs(lam))  # unstable: stay in the linear regime
     t = np.arange(0, T + dt / 2, dt)
     y_d = min_jerk(t, [np.pi / 2], [np.pi / 2], 1.0)  # constant reference y_f
     w = np.tile(rep.u_eq, (len(t), 1))
-    q0 = rep.q_eq + np.array([1e-4, -2e-4])
+    q0 = rep.q_eq + np.array([1e-5, -2e-5])
     ro = rollout(exp.plant, exp.plant, exp.output, exp.law, y_d, w, q0, dt, q_max=1e3)
     dev = np.linalg.norm(np.hstack([ro.q - rep.q_eq, ro.dq]), axis=1)
     assert np.all(np.isfinite(dev))
@@ -117,19 +129,36 @@ def test_eigenvalues_predict_the_nonlinear_simulation(scale, stable):
         assert dev[-1] < 0.1 * dev[0]
     else:
         assert dev[-1] > 3 * dev[0]
-    # growth/decay rate over the last third matches the slowest eigenvalue's real part
-    k1, k2 = int(2 * T / 3 / dt), len(t) - 1
-    rate = np.log(dev[k2] / dev[k1]) / (t[k2] - t[k1])
-    assert abs(rate - lam) < 0.1 * abs(lam) + 0.05
+    # the linearised step map Phi propagates the same initial perturbation as the nonlinear core simulation
+    s = np.zeros((len(t), rep.A_closed.shape[0]))
+    s[0, :2] = q0 - rep.q_eq
+    for k in range(len(t) - 1):
+        s[k + 1] = rep.A_closed @ s[k]
+    dev_lin = np.linalg.norm(s[:, :4], axis=1)
+    assert np.max(np.abs(dev_lin - dev) / dev[0]) < 0.02 * max(1.0, dev.max() / dev[0])
 
 
-def test_stiffness_definition():
-    exp = _exp(**{"controller.feedback.scale": -0.3})
+def test_previous_step_fast_mode_is_the_delay():
+    """The delayed loop's extra discrete mode is about -Gamma Ups_r per step (NOTES), and it is in the report."""
+    exp = _exp(**{"controller.feedback.scale": -0.3, "controller.feedback.loop": "previous_step", "dt": 0.001})
     rep = analyze(exp)
-    J = closed_loop_jacobian(exp.plant, exp.plant, exp.output.C, exp.law, rep.q_eq, np.zeros(2), rep.u_eq,
-                             np.array([[np.pi / 2, 0, 0]]))
-    np.testing.assert_allclose(rep.K_closed, np.diag([0.5, 0.5]) - exp.plant.S @ J.du_dx[:, :2])
-    assert rep.stiffness_distance == pytest.approx(np.linalg.norm(J.du_dx[:, :2], 2))
+    z = rep.eig_closed_discrete
+    assert len(z) == 5
+    fast = z[np.argmin(np.abs(z))]
+    assert abs(fast.imag) < 1e-12 and fast.real == pytest.approx(0.3, abs=0.05)
+
+
+@pytest.mark.parametrize("loop", ["model", "previous_step"])
+def test_stiffness_definition(loop):
+    exp = _exp(**{"controller.feedback.scale": -0.3, "controller.feedback.loop": loop})
+    rep = analyze(exp)
+    lin = linearise_rest(exp.plant, exp.plant, exp.output, exp.law, rep.q_eq, rep.u_eq, np.array([np.pi / 2]), exp.dt)
+    np.testing.assert_allclose(rep.K_closed, np.diag([0.5, 0.5]) - exp.plant.S @ lin.du_ds[:, :2])
+    assert rep.stiffness_distance == pytest.approx(np.linalg.norm(lin.du_ds[:, :2], 2))
+    # du/dq at the rest point from the reference twin's law, with q' and y''_prev held at zero
+    f = lambda q: reference_step(exp.plant, exp.plant, exp.output, exp.law, q, np.zeros(2), rep.u_eq,  # noqa: E731
+                                 np.array([[np.pi / 2, 0, 0]]), np.zeros(1), exp.dt)[2]
+    np.testing.assert_allclose(lin.du_ds[:, :2], _fd(f, rep.q_eq), rtol=1e-6, atol=1e-8)
     off = analyze(_exp(**{"controller.feedback.enabled": False}))
     assert off.stiffness_distance == 0.0 and not off.stable_closed
 
@@ -155,24 +184,32 @@ def test_kappa_rule_reports_when_impossible():
         Experiment(config_from_dict(raw))
 
 
-def test_lifted_map_matches_finite_differences_of_the_trial_map():
-    """Columns of T vs perturbing one sample of w and running the real trial + learning update."""
+@pytest.mark.parametrize("loop,qfilter", [("model", None), ("previous_step", None),
+                                         ("previous_step", {"cutoff": 3.0}),
+                                         ("model", {"cutoff": 3.0, "apply": "increment"})])
+def test_trial_map_predicts_the_next_update_of_a_real_trial(loop, qfilter):
+    """The certificate's tangent map applied to a perturbation dw of the feedforward against central differences of
+    the real trial + learning update (one-step prediction of w_{j+1} - w_j), and its adjoint identity."""
     raw = short_raw(**{"controller.feedback.scale": -0.3, "horizon": 0.5, "reference.tf": 0.5,
-                       "controller.feedforward.upsilon": [1, 1, 1]})
+                       "controller.feedforward.upsilon": [1, 1, 1], "controller.feedback.loop": loop})
     raw["disturbances"] = []
+    raw["controller"]["qfilter"] = qfilter
     exp = Experiment(config_from_dict(raw))
     w = exp.initial_feedforward() + 0.2
     ro = exp.simulate(w, [], "base")
-    base = exp.law.next_feedforward(ro.u, w, ro.e, ro.D)
-    T, Delta = lifted_map(exp, ro, w, blocks=exp.N - 1)
-    assert Delta == exp.dt and T.shape == (exp.N - 1, exp.N - 1)
-    h = 1e-6
-    for b in (3, 40, 80):
-        wp = w.copy()
-        wp[b] += h
-        rp = exp.simulate(wp, [], "pert")
-        col = (exp.law.next_feedforward(rp.u, wp, rp.e, rp.D) - base)[:-1, 0] / h
-        assert np.linalg.norm(col - T[:, b]) < 0.05 * np.linalg.norm(col)  # ZOH of the frozen Jacobian vs RK4: O(dt)
+    tm = TrialMap(exp, ro, w)
+    rng = np.random.default_rng(3)
+    dw = 1e-4 * rng.standard_normal(w.shape)
+
+    def upd(ww):
+        r = exp.simulate(ww, [], "pert")
+        return exp.law.next_feedforward(r.u, ww, r.e, r.D)
+
+    fd = (upd(w + dw) - upd(w - dw)) / 2
+    assert np.linalg.norm(tm.apply(dw) - fd) < 1e-5 * np.linalg.norm(fd)
+    y = rng.standard_normal(w.shape)
+    assert np.sum(tm.apply(dw) * y) == pytest.approx(np.sum(dw * tm.apply_T(y)), rel=1e-10)
+    assert tm.rest_residual < 1e-12  # the recorded trial is the core's own trajectory
 
 
 def test_quasi_static_initial_guess_holds_the_arm_on_the_reference():
@@ -221,9 +258,9 @@ def test_certify_command_flags_literal_and_feedforward_only(tmp_path):
         cfg = tmp_path / "c.yaml"
         cfg.write_text(yaml.safe_dump(short_raw(**changes), sort_keys=False))
         r = CliRunner().invoke(app, ["certify", str(cfg)])
-        assert r.exit_code == 0, r.output
-        verdict = r.output.strip().splitlines()[-1]
-        assert verdict in ("verdict: diverges", "verdict: explosive transient"), r.output
+        assert r.exit_code == 1, r.output  # 1: not converging (2 is bad input)
+        last = r.output.strip().splitlines()[-1]
+        assert last.startswith(("verdict: diverges", "verdict: explosive transient")) or "relative degree lost" in r.output, r.output
 
 
 def test_kappa_rule_uses_the_controller_model_only():
@@ -247,20 +284,9 @@ def test_model_error_report_is_at_the_closed_loop_rest_point():
 
     w_end = res.iterations[-1].u_ff[-1]
     q_cl = closed_loop_equilibrium(exp, w_end, rep.q_eq)
-    J = closed_loop_jacobian(exp.plant, exp.ctrl, exp.output.C, exp.law, q_cl, np.zeros(2), w_end,
-                             np.array([[np.pi / 2, 0, 0]]))
-    assert np.abs(J.a).max() < 1e-8
-    np.testing.assert_allclose(rep.A_closed, J.A)
-
-
-def test_certificate_with_q_filter_above_block_nyquist_is_a_note_not_a_crash():
-    from ilcrun.analysis import certify_config
-
-    raw = short_raw(**{"controller.feedback.scale": -0.3, "dt": 0.001})
-    raw["controller"]["qfilter"] = {"cutoff": 200.0}
-    exp = Experiment(config_from_dict(raw))
-    an, _ = certify_config(exp, blocks=40)  # block grid 50 ms: Nyquist 10 Hz
-    assert any("Nyquist" in n for n in an.certificate.notes)
+    lin = linearise_rest(exp.plant, exp.ctrl, exp.output, exp.law, q_cl, w_end, np.array([np.pi / 2]), exp.dt)
+    assert lin.residual < 1e-10  # a rest point of the core's step
+    np.testing.assert_allclose(rep.A_closed, lin.Phi)
 
 
 def test_law_group_records_the_rule_used(tmp_path):
