@@ -11,8 +11,8 @@ State of one lane at sample ``t_k = k dt`` (k = 0 .. N-1, ``N = T/dt + 1``)::
 
 One step (the paper's equations (4)-(6), with the algebraic loop resolved as configured, see :mod:`ilcrun.law`):
 
-1. controller's model at x_k: ``a0 = ABA(q, q', tau_p)``, ``B = M^-1 S`` (``computeMinverse`` for one lane,
-   columns of a batched ABA otherwise: q'' is affine in tau), the output's ``y = h(q)``, ``J = dh/dq``, ``J' q'``,
+1. controller's model at x_k: ``a0 = ABA(q, q', tau_p)`` (``abaInParallel`` over the lanes of a batch), ``B = M^-1 S``
+   (``computeMinverse`` per lane, so a lane's numbers do not depend on the batch it is in), the output's ``y = h(q)``, ``J = dh/dq``, ``J' q'``,
    so ``D = J B`` and ``L_f^2 h = J a0 + J' q'``;
 2. measured derivatives the feedback sees: ``lie = [y, J q', L2] + noise_k`` with ``L2 = L_f^2 h`` (``model``
    loop; its noise entry is dropped: it is a prediction) or ``L2 = y''_{k-1}`` (``previous_step``);
@@ -197,12 +197,11 @@ class _Dynamics:
         if P == 1 and self.shared and not self.parallel:
             model, data, q = self.arms[0].model, self._data, Q[0]
             return pin.aba(model, data, q, V[0], T0[0])[None, :], pin.computeMinverse(model, data, q)[None][:, :, self.act]
-        if self._parallel(P):
-            Qs = np.broadcast_to(Q, (1 + m, P, n)).reshape((1 + m) * P, n)
-            Vs = np.broadcast_to(V, (1 + m, P, n)).reshape((1 + m) * P, n)
-            Ts = np.concatenate([T0[None], T0[None] + self.E], axis=0).reshape((1 + m) * P, n)
-            As = self.aba(Qs, Vs, Ts).reshape(1 + m, P, n)
-            return As[0], np.moveaxis(As[1:] - As[0], 0, -1)
+        if self._parallel(P):  # drift in one batched call; M^-1 per lane (no batched variant): the same B as one lane
+            a0 = self.aba(Q, V, T0)
+            model, data = self.arms[0].model, self._data
+            B = np.stack([pin.computeMinverse(model, data, Q[i])[:, self.act] for i in range(P)])
+            return a0, B
         if P == 1:
             model, data = self._md(0)
             a0 = pin.aba(model, data, Q[0], V[0], T0[0])[None, :]

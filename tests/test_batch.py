@@ -1,6 +1,8 @@
 """Lockstep batches (ilcrun.batch) reproduce each point's single run (Experiment.run)."""
 
 import numpy as np
+
+from ilcrun.closed_loop import run_trials
 import pytest
 
 from conftest import short_raw
@@ -82,7 +84,7 @@ def test_batch_equals_single_runs():
 def test_diverging_points_drop_out_without_disturbing_the_others():
     good = [_raw({"controller.feedback.scale": s, **FF_ACC}) for s in (-0.5, -0.7)]
     literal = _raw({"controller.feedback.scale": 1.0, "divergence.q_max": 1.4})                      # the paper's gains: trial 0 blows up
-    ff_only = _raw({"controller.feedback.enabled": False}, iterations=8)     # learns in the wrong direction: trial 5
+    ff_only = _raw({"controller.feedback.enabled": False}, iterations=8)     # learns in the wrong direction: D flips in trial 3
     res = run_batch([_exp(r) for r in good[:1] + [literal, ff_only] + good[1:]])
     alone = run_batch([_exp(r) for r in good])
     # the stable points are bit for bit the same with and without the diverging ones in their batch
@@ -92,9 +94,10 @@ def test_diverging_points_drop_out_without_disturbing_the_others():
             for k in KEYS:
                 np.testing.assert_array_equal(getattr(ra, k), getattr(rb, k))
     s_lit = _exp(literal).run()
-    s_ff = _exp(ff_only).run()
+    s_ff = run_trials([_exp(ff_only)], catch=True)[0]
     assert res[1].status == s_lit.status == "diverged" and len(res[1].iterations) == 1
-    assert res[2].status == s_ff.status == "diverged" and len(res[2].iterations) == 6
+    assert res[2].status == s_ff.status == "error" and len(res[2].iterations) == 3
+    assert "relative degree lost between" in res[2].message
     _same_result(res[2], s_ff)
     # the literal gains blow up within a few 5 ms steps (|q''| ~ 1e5): rounding differences of ~1e-14 between
     # abaInParallel and aba are amplified in the very last sample; everything before it agrees to 1e-9
@@ -132,16 +135,15 @@ def test_points_with_other_steps_form_other_batches():
         _same_result(r, _exp(raw).run())
 
 
-def test_points_the_lockstep_cannot_do_run_alone_and_still_match():
-    """Measurement noise, torque and impulse disturbances, model error: Experiment.run for those points."""
+def test_noise_torque_and_impulse_points_run_in_lockstep_and_still_match():
+    """Measurement noise, torque and impulse disturbances are lanes of the same batch and equal their single runs."""
     raws = [_raw({"controller.feedback.scale": -0.5}),
             _raw({"controller.feedback.scale": -0.5}, noise={"std": [1e-3, 1e-2, 0.0], "seed": 3}),
             _raw({"controller.feedback.scale": -0.5}, disturbances=[
                 {"kind": "torque", "t": 0.5, "duration": 0.1, "joints": ["elbow"], "delta": [0.05], "apply": "every"},
                 {"kind": "impulse", "t": 1.0, "joints": ["shoulder"], "delta": [0.01], "apply": "every"}])]
     exps = [_exp(r) for r in raws]
-    assert [e.lockstep_ok for e in exps] == [True, False, False]
-    assert len(group_points(exps)) == 2
+    assert len(group_points(exps)) == 1
     for r, raw in zip(run_batch(exps), raws):
         single = _exp(raw).run()
         assert r.status == single.status == "complete"

@@ -68,6 +68,7 @@ def test_frame_angle_experiment_matches_linear_experiment():
 def test_frame_position_run_end_to_end(tmp_path):
     raw = _raw(kind="frame_position", frame="tip", components=["x"])
     raw["reference"]["yf"] = [0.1]  # tip 0.1 m to the side
+    raw["iterations"] = 1  # the learning update of trial 0 drives trial 1 across D = 0 (relative degree lost, exit 1)
     cfg = tmp_path / "pos.yaml"
     cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
     from ilcrun.cli import app

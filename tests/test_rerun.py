@@ -108,7 +108,9 @@ def test_diverged_and_failed_runs_rerun_identically(tmp_path):
 
 
 def test_incomplete_original_compares_what_it_holds(tmp_path, monkeypatch):
-    real = Experiment.simulate
+    from ilcrun.closed_loop import ClosedLoop
+
+    real = ClosedLoop.trial
     calls = {"n": 0}
 
     def interrupt_third(self, *a, **k):
@@ -117,10 +119,10 @@ def test_incomplete_original_compares_what_it_holds(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(self, *a, **k)
 
-    monkeypatch.setattr(Experiment, "simulate", interrupt_third)
+    monkeypatch.setattr(ClosedLoop, "trial", interrupt_third)
     r, out = _run(tmp_path)
     assert r.exit_code == 130 and len(read_result(out)["iterations"]) == 2
-    monkeypatch.setattr(Experiment, "simulate", real)
+    monkeypatch.setattr(ClosedLoop, "trial", real)
     res = runner.invoke(app, ["rerun", str(out), "-q"])
     assert res.exit_code == 0, res.output
     assert "only in the rerun (the original did not finish)" in res.output and "0002" in res.output

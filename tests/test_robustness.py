@@ -261,8 +261,10 @@ def test_existing_result_untouched_by_failing_runs(tmp_path, monkeypatch):
     assert len(left) == 1 and h5py.File(left[0], "r").attrs["status"] == "incomplete"
     left[0].unlink()
     # --force, interrupted (Ctrl-C) after the second trial: exit 130, the finished trials in the temp file
+    from ilcrun.closed_loop import ClosedLoop
+
     calls = {"n": 0}
-    real = Experiment.simulate
+    real = ClosedLoop.trial
 
     def interrupt_later(self, *a, **k):
         calls["n"] += 1
@@ -270,7 +272,7 @@ def test_existing_result_untouched_by_failing_runs(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(self, *a, **k)
 
-    monkeypatch.setattr(Experiment, "simulate", interrupt_later)
+    monkeypatch.setattr(ClosedLoop, "trial", interrupt_later)
     r = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(out), "--force"])
     assert r.exit_code == 130
     left = list(tmp_path.glob(".r.h5.*.tmp"))

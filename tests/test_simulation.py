@@ -104,9 +104,25 @@ def test_learning_update_is_equation_4(arm):
     np.testing.assert_allclose(law_off.next_feedforward(u, 2 * u, e, D), 2 * u)
 
 
-def test_literal_paper_gains_diverge_in_first_trial():
-    """Gamma_fb = 1 with D < 0 is positive feedback at low frequency: trial 0 blows up (issue 3)."""
+def test_literal_paper_gains_lose_relative_degree_between_samples():
+    """Gamma_fb = 1 with D < 0 is positive feedback at low frequency: trial 0 runs away, and on the way D(x) changes
+    sign between two samples although every sampled |D| is far above d_min: a RelativeDegreeError, not a
+    divergence (issue 13, item 4)."""
+    from ilcrun.errors import RelativeDegreeError
+
     raw = short_raw(**{"controller.feedback.scale": 1.0, "dt": 0.001})
+    exp = Experiment(config_from_dict(raw))
+    with pytest.raises(RelativeDegreeError, match="relative degree lost between t = 0.2") as info:
+        exp.run()
+    assert "changes sign" in str(info.value)
+    ro = exp.simulate(exp.initial_feedforward(), [], "t0", check=False)
+    D = ro.D[np.isfinite(ro.D[:, 0, 0]), 0, 0]
+    assert np.abs(D).min() > exp.cfg.divergence.d_min and (np.sign(D[1:]) != np.sign(D[:-1])).any()
+
+
+def test_literal_paper_gains_diverge_in_first_trial():
+    """Stopped by the divergence bound before the sign change (q_max below pi/2): a divergence."""
+    raw = short_raw(**{"controller.feedback.scale": 1.0, "dt": 0.001, "divergence.q_max": 1.4})
     exp = Experiment(config_from_dict(raw))
     res = exp.run()
     assert res.status == "diverged" and len(res.iterations) == 1

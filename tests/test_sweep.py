@@ -12,6 +12,8 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+
+from ilcrun.closed_loop import run_trials
 import pytest
 import yaml
 from typer.testing import CliRunner
@@ -57,7 +59,7 @@ def same_table(a, b):
         if name == "wall_s":
             continue
         if a.dtype[name].kind == "f":
-            np.testing.assert_array_equal(a[name], b[name], err_msg=name)  # NaN == NaN here
+            np.testing.assert_allclose(a[name], b[name], rtol=1e-8, atol=0, err_msg=name)  # batch composition: rounding only (FD linearisations amplify it)  # NaN == NaN here
         else:
             assert list(a[name]) == list(b[name]), name
 
@@ -132,7 +134,7 @@ def test_sweep_points_equal_their_single_runs(base, tmp_path):
     assert list(table.dtype.names) == ["controller.feedback.scale", "controller.feedback.enabled", "status", "final_rms",
                                        "iterations_done", "iterations_to_tol", "stable", "stiffness_distance", "wall_s"]
     assert attrs["kappa"] == 2.0
-    assert [r.decode() for r in table["status"]] == ["complete", "complete", "complete", "complete", "diverged", "complete"]
+    assert [r.decode() for r in table["status"]] == ["complete", "complete", "complete", "complete", "error", "complete"]
     with h5py.File(out) as f:
         assert f.attrs["kind"] == "sweep" and f.attrs["status"] == "complete" and f.attrs["name"] == "sw"
         assert f["config"][()].decode() == base.read_text() and f["sweep"][()].decode() == p.read_text()
@@ -140,9 +142,10 @@ def test_sweep_points_equal_their_single_runs(base, tmp_path):
             g = f["points"][f"{i:04d}"]
             sc, en = float(row["controller.feedback.scale"]), bool(row["controller.feedback.enabled"])
             assert g.attrs["controller.feedback.scale"] == sc and g.attrs["controller.feedback.enabled"] == en
-            single = Experiment(load_config(base, [f"controller.feedback.scale={sc}",
-                                                   f"controller.feedback.enabled={str(en).lower()}"])).run()
-            its = sorted(g["iterations"].keys())
+            single = run_trials([Experiment(load_config(base, [f"controller.feedback.scale={sc}",
+                                                               f"controller.feedback.enabled={str(en).lower()}"]))],
+                                catch=True)[0]  # catch: the point whose D changes sign ends with status error
+            its = sorted(g["iterations"].keys()) if "iterations" in g else []
             assert len(its) == len(single.iterations) == row["iterations_done"]
             rms = g["summary/rms"][()]
             np.testing.assert_allclose(rms, single.rms, rtol=1e-9)

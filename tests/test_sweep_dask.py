@@ -80,8 +80,11 @@ def test_dask_cluster_gives_the_local_table(cluster, tmp_path):
     assert a.dtype == b.dtype and len(a) == 6
     for name in a.dtype.names:
         if name != "wall_s":
-            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
-    assert b"diverged" in list(b["status"])
+            if a[name].dtype.kind in "fc":  # batch composition: rounding only (FD linearisations amplify it)
+                np.testing.assert_allclose(a[name], b[name], rtol=1e-8, atol=0, err_msg=name)
+            else:
+                np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    assert b"error" in list(b["status"])  # the literal point: D changes sign between samples
 
 
 def test_unreachable_scheduler_is_one_line_and_exit_2(tmp_path):
