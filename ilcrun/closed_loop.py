@@ -144,7 +144,8 @@ class _Dynamics:
         a0 = self.arms[0]
         self.n, self.m = a0.n, a0.m
         self.act = a0.actuated_idx
-        self.shared = all(dynamics_key(a) == dynamics_key(a0) for a in self.arms)
+        keys = {id(a): dynamics_key(a) for a in self.arms}  # (lanes often repeat one arm object)
+        self.shared = len(set(keys.values())) == 1
         self.P = len(self.arms)
         self.threads = max(1, int(threads))
         # fixed at construction, so that lanes dropping out of a batch do not change how the others are computed
@@ -152,9 +153,21 @@ class _Dynamics:
         self._pool = None
         self._datas = [a.model.createData() for a in self.arms] if not self.shared else None
         self._data = a0.model.createData() if self.shared else None
-        self.E = np.zeros((self.m, 1, self.n))
-        for i in range(self.m):
-            self.E[i, 0, self.act[i]] = 1.0
+        a_lo = int(self.act[0])
+        contiguous = np.array_equal(self.act, np.arange(a_lo, a_lo + self.m))
+        self._cols = slice(a_lo, a_lo + self.m) if contiguous else self.act  # a view of M^-1's columns when possible
+        if self.shared and not self.parallel and self.P == 1:  # one lane: bind the plain calls (no per-step branching)
+            model, data, cols = a0.model, self._data, self._cols
+            aba, minv = pin.aba, pin.computeMinverse
+
+            def aba1(Q, V, T):
+                return aba(model, data, Q[0], V[0], T[0])[None]
+
+            def drift1(Q, V, T0):
+                q = Q[0]
+                return aba(model, data, q, V[0], T0[0])[None], minv(model, data, q)[:, cols][None]
+
+            self.aba, self.drift_and_B = aba1, drift1
 
     def take(self, keep: np.ndarray) -> "_Dynamics":
         new = object.__new__(_Dynamics)
@@ -200,7 +213,7 @@ class _Dynamics:
         if self._parallel(P):  # drift in one batched call; M^-1 per lane (no batched variant): the same B as one lane
             a0 = self.aba(Q, V, T0)
             model, data = self.arms[0].model, self._data
-            B = np.stack([pin.computeMinverse(model, data, Q[i])[:, self.act] for i in range(P)])
+            B = np.stack([pin.computeMinverse(model, data, Q[i])[:, self._cols] for i in range(P)])
             return a0, B
         if P == 1:
             model, data = self._md(0)
@@ -211,7 +224,7 @@ class _Dynamics:
         for i in range(P):
             model, data = self._md(i)
             a0[i] = pin.aba(model, data, Q[i], V[i], T0[i])
-            B[i] = pin.computeMinverse(model, data, Q[i])[:, self.act]
+            B[i] = pin.computeMinverse(model, data, Q[i])[:, self._cols]
         return a0, B
 
     def minv(self, i: int, q):
@@ -272,7 +285,7 @@ class _Consts:
     """Per-lane constants as arrays over lanes (first axis)."""
 
     PER_LANE = ("Kp", "Hp", "Kqrp", "Kc", "Hc", "Kqrc", "U", "Pin", "gUr", "Ur_inv", "model_loop", "q_max", "dq_max",
-                "same", "C", "Sp", "KHp", "KHc", "GX", "G2C", "Cm", "KHpm", "KHcm", "U0m", "U1m", "U2m",
+                "same", "C", "KHp", "KHc", "GX", "G2C", "Cm", "KHpm", "KHcm", "U0m", "U1m", "U2m",
                 "Ur_invm", "gUrm", "Pinm")
 
     def __init__(self, lanes: Sequence[Lane]):
@@ -292,6 +305,7 @@ class _Consts:
         self.same = np.array([l.plant is l.ctrl for l in lanes])
         self.C = np.array([l.output.C for l in lanes]) if all(l.output.linear for l in lanes) else None
         self.Sp = lanes[0].plant.S
+        self.SpT = np.ascontiguousarray(self.Sp.T)
         n = lanes[0].plant.n
         # tau_p = Kqr - [K, H] x as one product with the stacked state x = [q; q'] (n x 2n per lane, transposed)
         self.KHp = np.array([np.hstack([np.diag(l.plant.K), np.diag(l.plant.H)]).T for l in lanes])
@@ -323,7 +337,7 @@ class _Consts:
             v = getattr(self, name)
             if isinstance(v, _Mat):
                 setattr(new, name, v.repeat(R))
-            elif v is not None and name != "Sp":
+            elif v is not None:
                 setattr(new, name, np.repeat(v[:1], R, axis=0))
         new.P = R
         new._derive()
@@ -334,26 +348,25 @@ class _Consts:
         new.__dict__.update(self.__dict__)
         for name in self.PER_LANE:
             v = getattr(self, name)
-            if v is not None and name != "Sp":
+            if v is not None:
                 setattr(new, name, v.take(keep) if isinstance(v, _Mat) else v[keep])
         new.P = int(np.sum(keep))
         new._derive()
         return new
 
 
-@dataclass
 class StepOut:
-    """What one step of the core computes for every lane."""
+    """What one step of the core computes for every lane: ``x_next`` (P, 2n) state after the RK4 step (the input state
+    at the last sample), ``u`` (P, m) input held over the step, ``a`` (P, n) plant acceleration at the sample,
+    ``D`` (P, m, m) controller-model decoupling matrix, ``Dp`` the plant's (model error only), ``J`` the output
+    Jacobian (P, p, n), ``Jdv`` J' q' (P, p; None for a linear output), ``y0`` h(q) for a frame output."""
 
-    x_next: np.ndarray   # (P, 2n) state after the RK4 step (equal to x at the last sample)
-    u: np.ndarray        # (P, m) input applied over the step
-    a: np.ndarray        # (P, n) plant acceleration at the sample
-    D: np.ndarray        # (P, m, m) controller-model decoupling matrix
-    _y: np.ndarray | None = None  # (P, p, r+1), computed on demand
-    Dp: np.ndarray | None = None  # (P, m, m) plant decoupling matrix (only with model error)
-    J: np.ndarray | None = None   # output Jacobian (P, p, n)
-    Jdv: np.ndarray | None = None  # J' q' (P, p), None for a linear output
-    y0: np.ndarray | None = None   # h(q) (P, p) for a frame output
+    __slots__ = ("x_in", "x_next", "u", "a", "D", "Dp", "J", "Jdv", "y0", "_y")
+
+    def __init__(self, X, u, a, D, Dp, J, Jdv, y0):
+        self.x_in = self.x_next = X
+        self.u, self.a, self.D, self.Dp, self.J, self.Jdv, self.y0 = u, a, D, Dp, J, Jdv, y0
+        self._y = None
 
     @property
     def y2(self) -> np.ndarray:
@@ -371,9 +384,6 @@ class StepOut:
             y1 = np.matmul(self.J, X[:, n:, None])[..., 0]
             self._y = np.stack([y0, y1, self.y2], axis=-1)
         return self._y
-
-    def __post_init__(self):
-        self.x_in = self.x_next
 
 
 class ClosedLoop:
@@ -457,7 +467,7 @@ class ClosedLoop:
         else:
             u = W
         # 4. plant acceleration at the sample
-        tau_u = u @ K.Sp.T
+        tau_u = u @ K.SpT
         if tau_ext is not None:
             tau_u = tau_u + tau_ext
         tc = tau_u + K.Kqrp
@@ -470,7 +480,7 @@ class ClosedLoop:
             Bp = pd.drift_and_B(Q, V, np.zeros_like(Q))[1]
             Jp = J if linear else np.stack([l.output.evaluate(l.plant, Q[i], V[i])[1] for i, l in enumerate(lanes)])
             Dp = mm(Jp, Bp)
-        out = StepOut(X, u, a, D, None, Dp, J, Jdv, None if linear else y0)
+        out = StepOut(X, u, a, D, Dp, J, Jdv, None if linear else y0)
         if not integrate:
             return out
         # 5. RK4 with u held, f(x) = [q'; q''(x, u_k)]
@@ -527,6 +537,26 @@ class ClosedLoop:
         X = np.zeros((P0, 2 * n))
         X[:, :n] = np.array([l.q0 for l in lanes], dtype=float)
         y2p = np.zeros((P0, p))
+        # samples are kept in lists (cheaper than row writes) and written out per segment of constant lanes
+        rec: list = []
+        k0 = 0
+
+        def flush(k_end):
+            if not rec:
+                return
+            sl = slice(k0, k_end)
+            Xr[sl, alive] = [r[0] for r in rec]
+            Ar[sl, alive] = [r[1] for r in rec]
+            Urec[sl, alive] = [r[2] for r in rec]
+            Dr[sl, alive] = [r[3] for r in rec]
+            if not self.linear:
+                Yr[sl, alive] = [r[4] for r in rec]
+            if plant_D:
+                Dpr[sl, alive] = [r[5] for r in rec]
+            rec.clear()
+
+        xb = float(np.minimum(K.q_max, K.dq_max).min())  # |x_i| <= the smaller bound: both bounds hold (cheap test)
+        linear = self.linear
         for k in range(N):
             if k in jumps:
                 pos = {int(o): j for j, o in enumerate(alive)}
@@ -534,6 +564,7 @@ class ClosedLoop:
                     if i not in pos:
                         continue
                     j = pos[i]
+                    X = X.copy()
                     if d.kind == "impulse":
                         imp = np.zeros(n)
                         imp[d.idx] = d.delta
@@ -547,24 +578,15 @@ class ClosedLoop:
             W_k = Wall[k] if full else Wall[k, alive]
             last = k == N - 1
             s = self.step(X, y2p, W_k, c_k, K, te, lanes, cd, pd, integrate=not last, plant_D=plant_D)
-            sl = slice(None) if full else alive
-            Xr[k, sl] = X
-            Ar[k, sl] = s.a
-            Urec[k, sl] = s.u
-            Dr[k, sl] = s.D
-            if not self.linear:
-                Yr[k, sl] = s.y
-            if plant_D:
-                Dpr[k, sl] = s.Dp
+            rec.append((X, s.a, s.u, s.D, None if linear else s.y, s.Dp))
             if last:
                 break
             X = s.x_next
             if need_y2:
                 y2p = s.y2
-            xx = np.einsum("ij,ij->i", X, X)
-            if not (xx.max() <= K.x_max2):
+            if not (X.max() <= xb and X.min() >= -xb):
                 drop = np.zeros(len(alive), dtype=bool)
-                for j in np.flatnonzero(~(xx <= K.x_max2)):
+                for j in range(len(alive)):
                     qa, va = np.abs(X[j, :n]).max(), np.abs(X[j, n:]).max()
                     if not (np.isfinite(qa) and np.isfinite(va)):
                         reason = "non-finite state"
@@ -578,6 +600,8 @@ class ClosedLoop:
                     div_at[int(alive[j])] = float(t[k + 1])
                     reasons[int(alive[j])] = reason
                 if drop.any():
+                    flush(k + 1)
+                    k0 = k + 1
                     keep = ~drop
                     alive, X, y2p, full = alive[keep], X[keep], y2p[keep], False
                     if not len(alive):
@@ -586,6 +610,9 @@ class ClosedLoop:
                     K, cd = K.take(keep), cd.take(keep)
                     pd = cd if shared_dyn else pd.take(keep)
                     lanes = [l for l, kp in zip(lanes, keep) if kp]
+                    xb = float(np.minimum(K.q_max, K.dq_max).min())
+        if len(alive):
+            flush(k0 + len(rec))
         return [self._assemble(i, t, Xr[:, i], Ar[:, i], Urec[:, i], Dr[:, i], Yr[:, i],
                                None if Dpr is None else Dpr[:, i], Wall[:, i], noises[i], div_at[i], reasons[i],
                                disturbances[i]) for i in range(P0)]

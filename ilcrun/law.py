@@ -222,24 +222,8 @@ class MixedILCLaw:
         """sum_i Ups_i (y_d^(i) - y^(i)); yd, y of shape (..., p, r+1) -> (..., p)."""
         return np.einsum("iab,...bi->...a", ups, yd - y)
 
-    # ------------------------------------------------------------------ feedback (4), resolved
-    def feedback_input(self, w: np.ndarray, D: np.ndarray, lie: np.ndarray, yd: np.ndarray,
-                       y_r_prev: np.ndarray | None = None) -> np.ndarray:
-        """Total input u at one instant: ``u = (I + Lfb Ups_r D)^-1 (w + Lfb a)`` (see module docstring).
-
-        ``lie`` is [L_f^0 h, .., L_f^r h] (p x (r+1)) from the controller's model, ``yd`` the
-        reference derivatives (p x (r+1)). With ``loop='previous_step'``, ``y_r_prev`` is the
-        measured y^(r) of the previous step and the loop is broken by using it instead.
-        """
-        if not self.feedback:
-            return w
-        if self.loop == "previous_step":
-            y = lie.copy()
-            y[:, self.r] = y_r_prev
-            e = self.composite_error(self.ups_fb, yd, y)
-            return w + self.L_fb(D) @ e
-        a = self.composite_error(self.ups_fb, yd, lie)
-        return self.loop_inv @ (w + self.L_fb(D) @ a)
+    # The input at one instant, u = P (w + Lfb e_fb) with the loop resolved as configured, is computed in one place:
+    # ilcrun.closed_loop.ClosedLoop.step (tests/reference.py holds an independent transcription for the tests).
 
     # ------------------------------------------------------------------ learning (4)
     def next_feedforward(self, u: np.ndarray, w: np.ndarray, e_ff: np.ndarray, D: np.ndarray) -> np.ndarray:

@@ -235,17 +235,6 @@ class ArmModel:
         tau = self.S @ np.atleast_1d(u) + self.passive_torque(q, v)
         return pin.aba(self.model, self.data, q, v, tau).copy()
 
-    def acceleration_crba(self, q: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """q'' of (1) by CRBA + RNEA and a dense solve (reference for tests)."""
-        tau = self.S @ np.atleast_1d(u) + self.passive_torque(q, v) - self.bias(q, v)
-        return np.linalg.solve(self.mass_matrix(q), tau)
-
-    def drift_and_input_matrix(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``a0(x)`` and ``B(q) = M^-1 S`` so that ``q'' = a0 + B u`` (one ABA, one computeMinverse)."""
-        a0 = pin.aba(self.model, self.data, q, v, self.passive_torque(q, v)).copy()
-        Minv = pin.computeMinverse(self.model, self.data, q)  # not the (model, data) variant: wrong off-diagonals
-        return a0, Minv[:, self.actuated_idx].copy()
-
     # ------------------------------------------------------------------ energy
     def kinetic_energy(self, q: np.ndarray, v: np.ndarray) -> float:
         return float(pin.computeKineticEnergy(self.model, self.data, q, v))

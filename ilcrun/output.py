@@ -45,14 +45,6 @@ class LinearOutput:
                               "else D(x) = C M^-1 S is singular")
         return cls(C)
 
-    def lie_derivatives(self, q: np.ndarray, v: np.ndarray, a0: np.ndarray) -> np.ndarray:
-        """[L_f^0 h, L_f^1 h, L_f^2 h] as a p x 3 array (time-major arrays broadcast too)."""
-        return np.stack([q @ self.C.T, v @ self.C.T, a0 @ self.C.T], axis=-1)
-
-    def decoupling(self, B: np.ndarray) -> np.ndarray:
-        """D(x) = C M^-1(q) S given B = M^-1 S."""
-        return self.C @ B
-
     def evaluate(self, arm, q: np.ndarray, v: np.ndarray):
         """(y, J, J' q') = (C q, C, 0)."""
         return self.C @ q, self.C, np.zeros(self.p)

@@ -21,11 +21,42 @@ def core_rollout(plant, ctrl, output, law, y_d, w, q0, dt, disturbances=(), q_ma
     return ClosedLoop([lane]).trial([w], [list(disturbances)], [noise])[0]
 
 
+def drift_and_input_matrix(arm, q, v):
+    """``a0(x)`` and ``B(q) = M^-1 S`` so that ``q'' = a0 + B u`` (one ABA, one computeMinverse(q))."""
+    a0 = pin.aba(arm.model, arm.data, q, v, arm.passive_torque(q, v)).copy()
+    Minv = pin.computeMinverse(arm.model, arm.data, q)  # not the (model, data) variant: wrong off-diagonals
+    return a0, Minv[:, arm.actuated_idx].copy()
+
+
+def acceleration_crba(arm, q, v, u):
+    """q'' of (1) by CRBA + RNEA and a dense solve."""
+    tau = arm.S @ np.atleast_1d(u) + arm.passive_torque(q, v) - arm.bias(q, v)
+    return np.linalg.solve(arm.mass_matrix(q), tau)
+
+
+def lie_derivatives(C, q, v, a0):
+    """[L_f^0 h, L_f^1 h, L_f^2 h] = [C q, C q', C a0] (p x 3) for y = C q."""
+    return np.stack([C @ q, C @ v, C @ a0], axis=-1)
+
+
+def feedback_input(law, w, D, lie, yd, y_r_prev=None):
+    """The law's input at one instant written from (4)-(6) directly (module docstring of ilcrun.law):
+    model loop ``u = (I + Gamma Ups_r)^-1 (w + Lfb a)``, previous_step ``u = w + Lfb e`` with the measured y''."""
+    if not law.feedback:
+        return w
+    if law.loop == "previous_step":
+        y = lie.copy()
+        y[:, law.r] = y_r_prev
+        return w + law.L_fb(D) @ MixedILCLaw.composite_error(law.ups_fb, yd, y)
+    a = MixedILCLaw.composite_error(law.ups_fb, yd, lie)
+    return np.linalg.solve(np.eye(law.m) + law.L_fb(D) @ law.ups_fb[law.r] @ D, w + law.L_fb(D) @ a)
+
+
 def reference_law_input(ctrl, output, law, q, v, w, yd, y2_prev):
-    a0, B = ctrl.drift_and_input_matrix(q, v)
+    a0, B = drift_and_input_matrix(ctrl, q, v)
     y0, J, Jdv = output.evaluate(ctrl, q, v)
     lie = np.stack([y0, J @ v, J @ a0 + Jdv], axis=-1)
-    return law.feedback_input(w, J @ B, lie, yd, y2_prev), J @ B
+    return feedback_input(law, w, J @ B, lie, yd, y2_prev), J @ B
 
 
 def reference_step(plant, ctrl, output, law, q, v, w, yd, y2_prev, dt, tau_ext=None):
@@ -69,4 +100,5 @@ def reference_rollout(plant, ctrl, output, law, y_d, w, q0, dt, noise=None):
     return dict(q=np.array(Q), dq=np.array(V), u=np.array(U), y2=np.array(Y2), D=np.array(D))
 
 
-__all__ = ["core_rollout", "reference_rollout", "reference_step", "reference_law_input", "MixedILCLaw"]
+__all__ = ["core_rollout", "reference_rollout", "reference_step", "reference_law_input", "drift_and_input_matrix",
+           "acceleration_crba", "lie_derivatives", "feedback_input"]

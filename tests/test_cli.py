@@ -106,12 +106,19 @@ def test_version_and_help():
 
 @pytest.mark.slow
 def test_literal_paper_case_end_to_end(tmp_path):
-    """The paper's literal config, full horizon, via the CLI: the literal gains diverge in trial 0."""
+    """The paper's literal config, full horizon, via the CLI: in trial 0 the runaway takes D(x) through zero between
+    samples near t = 0.59 s (12 sign changes before |q'| leaves its bound at 0.69 s): lost relative degree, exit 1,
+    the header kept in a file marked incomplete."""
     out = tmp_path / "paper.h5"
     r = runner.invoke(app, ["run", str(ROOT / "configs" / "two_link_literal.yaml"), "-o", str(out)])
-    assert r.exit_code == 0, r.output
-    data = read_result(out)
-    assert data["attrs"]["status"] == "diverged"
+    assert r.exit_code == 1, r.output
+    msg = " ".join(r.output.split())
+    assert "relative degree lost between t = 0.5900 and 0.5910 s" in msg and "12 sign changes" in msg, msg
+    assert "Traceback" not in r.output
+    saved = [p for p in tmp_path.iterdir() if p.name.startswith((".paper.h5", "paper.h5"))]
+    assert len(saved) == 1
+    data = read_result(saved[0])
+    assert data["attrs"]["status"] == "incomplete"
     assert data["reference"]["t"].shape == (10001,)
     assert np.isclose(data["reference"]["y_d"][-1, 0, 0], np.pi / 2)
 

@@ -6,6 +6,7 @@ import pytest
 from conftest import ROOT, closed_form_two_link
 from ilcrun.errors import ModelError
 from ilcrun.model import ArmModel, example_robot_data_dir, resolve_urdf
+from reference import acceleration_crba, drift_and_input_matrix, feedback_input, lie_derivatives  # noqa: F401
 
 rng = np.random.default_rng(0)
 STATES = [(rng.uniform(-3, 3, 2), rng.uniform(-5, 5, 2)) for _ in range(20)]
@@ -31,14 +32,14 @@ def test_equation_1_with_springs_dampers(arm, q, dq):
 @pytest.mark.parametrize("q,dq", STATES)
 def test_aba_agrees_with_crba_rnea(arm, q, dq):
     u = rng.normal(size=1)
-    np.testing.assert_allclose(arm.acceleration(q, dq, u), arm.acceleration_crba(q, dq, u), atol=1e-10, rtol=0)
+    np.testing.assert_allclose(arm.acceleration(q, dq, u), acceleration_crba(arm, q, dq, u), atol=1e-10, rtol=0)
 
 
 @pytest.mark.parametrize("q,dq", STATES[:8])
 def test_drift_and_input_matrix_is_affine_split(arm, q, dq):
-    a0, B = arm.drift_and_input_matrix(q, dq)
+    a0, B = drift_and_input_matrix(arm, q, dq)
     for u in (np.array([0.0]), np.array([1.7]), np.array([-3.1])):
-        np.testing.assert_allclose(a0 + B @ u, arm.acceleration_crba(q, dq, u), atol=1e-10)
+        np.testing.assert_allclose(a0 + B @ u, acceleration_crba(arm, q, dq, u), atol=1e-10)
     M = arm.mass_matrix(q)
     np.testing.assert_allclose(B, np.linalg.solve(M, arm.S), atol=1e-10)
 
@@ -60,7 +61,7 @@ def test_decoupling_sign_of_paper_arm(arm):
     """NOTES: with y = q1 + q2 and only the shoulder driven, D < 0 for |q2| < pi/2."""
     for q2 in np.linspace(-1.4, 1.4, 15):
         q = np.array([0.7, q2])
-        _, B = arm.drift_and_input_matrix(q, np.zeros(2))
+        _, B = drift_and_input_matrix(arm, q, np.zeros(2))
         assert (B.sum()) < 0
 
 
