@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from ilcrun.certificate import certify  # noqa: E402
+from ilcrun.closed_loop import run_trials  # noqa: E402
 from ilcrun.config import load_config  # noqa: E402
 from ilcrun.experiment import Experiment  # noqa: E402
 from ilcrun.stability import analyze  # noqa: E402
@@ -32,7 +33,7 @@ CASES = [("two_link", 200, []), ("three_link", 100, []), ("two_link", 50, ["cont
 
 
 def observe(exp):
-    res = exp.run()
+    res = run_trials([exp], catch=True)[0]  # catch: a runaway may end with lost relative degree (status error)
     ws = [exp.initial_feedforward()]
     for ro in res.iterations:
         ws.append(exp.law.next_feedforward(ro.u, ws[-1], ro.e, ro.D))
@@ -56,15 +57,16 @@ def main():
         except Exception as exc:  # noqa: BLE001 - reported
             print(f"{name}: stability report failed: {exc}")
         last = res.iterations[-1]
+        w_last = np.nan_to_num(last.u_ff)
         t0 = time.perf_counter()
-        c_last = certify(exp, last, last.u_ff, rep, iterations=10, about=f"iteration {len(res.iterations) - 1}")
+        c_last = certify(exp, last, w_last, rep, iterations=10, about=f"iteration {len(res.iterations) - 1}")
         t_cert = time.perf_counter() - t0
         exp0 = Experiment(load_config(ROOT / "configs" / f"{name}.yaml", sets))
         w0 = exp0.initial_feedforward()
         ro0 = exp0.simulate(w0, exp0.disturbances_for(0), "trial 0", 0)
         c0 = certify(exp0, ro0, w0, analyze(exp0), about="trial 0")
         late = float(np.median([r for _, r in ratios])) if ratios else float("nan")
-        row = dict(case=name + (" " + " ".join(sets) if sets else ""), trials=J, status=res.status,
+        row = dict(case=name + (" " + " ".join(sets) if sets else ""), trials=J, status=res.status, message=res.message,
                    trials_done=len(res.iterations), window=[ratios[0][0], ratios[-1][0]] if ratios else None,
                    observed_late_ratio=late, rho_last=c_last.spectral_radius, verdict_last=c_last.verdict,
                    rho_trial0=c0.spectral_radius, verdict_trial0=c0.verdict, growth_trial0=c0.growth,

@@ -19,7 +19,8 @@ batched call)::
     dg_k     = du_k + Lff_k de_k - D_k^-1 (dD_k) Lff_k e_k,   de_k = -sum_i Ups^ff_i dy_k^(i)
 
 and ``dw_{j+1} = Q[dg]`` (or ``du + Q[d(Lff e)]``) with the real filtfilt at the trial's dt. The state recurrence is
-evaluated by a parallel prefix scan (log2 N batched products), its adjoint by the same scan backwards in time, and the
+evaluated by a chunked scan (sqrt(N) chunks swept together, then their carries), its adjoint by the same scan
+backwards in time, and the
 Q-filter's adjoint by :meth:`ilcrun.law.QFilter.adjoint`, so ``T`` and ``T^T`` are :class:`scipy.sparse.linalg.LinearOperator`
 s of size N m. No grid is chosen by the user.
 
@@ -71,27 +72,42 @@ def pointwise_factors(law, D: np.ndarray, D_plant: np.ndarray | None = None) -> 
     return dict(D_min=dmin, D_max=dmax, D_sign=sign, rho_ff_max=float(rff.max()), rho_fb_max=float(rfb.max()))
 
 
-def _scan_levels(A: np.ndarray) -> list[np.ndarray]:
-    """Products for a Hillis-Steele scan of s_{k+1} = A_k s_k + b_k: level l holds A_k ... A_{k - 2^l + 1}."""
-    levels = [A]
-    o = 1
-    while o < len(A):
-        prev = levels[-1]
-        nxt = prev.copy()
-        nxt[o:] = prev[o:] @ prev[:-o]
-        levels.append(nxt)
-        o *= 2
-    return levels[:-1] if len(levels) > 1 else levels
+class _Scan:
+    """Solves ``S_k = b_k + A_k S_{k-1}`` (S_{-1} = 0, k = 0 .. M-1) for many right-hand sides at once.
 
+    Time is cut into C chunks of L ~ sqrt(M) steps: the chunks are swept together (L batched products of C small
+    matrices), then the carries ``E_c = S_{end of chunk c}`` are passed along the C chunks, then added through the
+    within-chunk products ``P_{c,i} = A_{c,i} ... A_{c,0}`` (precomputed once): ``S_{c,i} = loc_{c,i} + P_{c,i} E_{c-1}``.
+    """
 
-def _scan(levels: list[np.ndarray], b: np.ndarray) -> np.ndarray:
-    """Inclusive scan: returns S with S_k = sum_{i<=k} A_k ... A_{i+1} b_i (i.e. s_{k+1} for s_0 = 0)."""
-    S = b.copy()
-    o = 1
-    for Al in levels:
-        S[o:] = S[o:] + Al[o:] @ S[:-o]
-        o *= 2
-    return S
+    def __init__(self, A: np.ndarray):
+        M, d = A.shape[0], A.shape[1]
+        self.M, self.d = M, d
+        L = max(1, int(np.ceil(np.sqrt(M))))
+        C = int(np.ceil(M / L))
+        self.L, self.C = L, C
+        Ap = np.zeros((C * L, d, d))
+        Ap[:M] = A
+        self.A = Ap.reshape(C, L, d, d)
+        P = np.empty_like(self.A)
+        P[:, 0] = self.A[:, 0]
+        for i in range(1, L):
+            P[:, i] = self.A[:, i] @ P[:, i - 1]
+        self.P = P
+
+    def __call__(self, b: np.ndarray) -> np.ndarray:
+        M, L, C = self.M, self.L, self.C
+        B = b.shape[-1]
+        bp = np.zeros((C * L, self.d, B))
+        bp[:M] = b
+        loc = bp.reshape(C, L, self.d, B)
+        for i in range(1, L):
+            loc[:, i] += self.A[:, i] @ loc[:, i - 1]
+        E = np.zeros((C, self.d, B))       # E[c] = S at the end of chunk c - 1 (zero for the first chunk)
+        for c in range(1, C):
+            E[c] = loc[c - 1, L - 1] + self.P[c - 1, L - 1] @ E[c - 1]
+        S = loc + self.P @ E[:, None]
+        return S.reshape(C * L, self.d, B)[:M]
 
 
 class TrialMap:
@@ -132,9 +148,9 @@ class TrialMap:
             dl = dl - np.linalg.solve(D_val, np.einsum("kabz,kb->kaz", D_jac, inc))
         self.Us, self.Uw = u_jac[:, :, :d], u_jac[:, :, d:]
         self.Ls, self.Lw = dl[:, :, :d], dl[:, :, d:]
-        self.levels = _scan_levels(self.A[:-1])
+        self.scan = _Scan(self.A[:-1])
         AT = np.ascontiguousarray(np.transpose(self.A[1:], (0, 2, 1))[::-1])  # A_k^T for k = N-1 .. 1
-        self.levels_T = _scan_levels(AT)
+        self.scan_T = _Scan(AT)
         self.rest_residual = float(np.abs(s_val[:-1, :2 * n] - X[1:]).max()) if N > 1 else 0.0
 
     # ---------------------------------------------------------------- pieces
@@ -142,14 +158,14 @@ class TrialMap:
         """ds_k for k = 0 .. N-1 (dw: (N, m, B))."""
         ds = np.zeros((self.N, self.d, dw.shape[-1]))
         if self.N > 1:
-            ds[1:] = _scan(self.levels, self.Fw[:-1] @ dw[:-1])
+            ds[1:] = self.scan(self.Fw[:-1] @ dw[:-1])
         return ds
 
     def _costates(self, r):
         """lam_k = r_k + A_k^T lam_{k+1} (lam_N = 0) for k = N-1 .. 1, returned as lam_{k} at index k (0 unused)."""
         lam = np.zeros_like(r)
         if self.N > 1:
-            lam[1:] = _scan(self.levels_T, r[1:][::-1].copy())[::-1]
+            lam[1:] = self.scan_T(r[1:][::-1])[::-1]
         return lam
 
     def _filter(self, x):

@@ -286,7 +286,7 @@ class _Consts:
 
     PER_LANE = ("Kp", "Hp", "Kqrp", "Kc", "Hc", "Kqrc", "U", "Pin", "gUr", "Ur_inv", "model_loop", "q_max", "dq_max",
                 "same", "C", "KHp", "KHc", "GX", "G2C", "Cm", "KHpm", "KHcm", "U0m", "U1m", "U2m",
-                "Ur_invm", "gUrm", "Pinm")
+                "Ur_invm", "gUrm", "Pinm", "gUr_s")
 
     def __init__(self, lanes: Sequence[Lane]):
         self.Kp = np.array([l.plant.K for l in lanes])
@@ -319,6 +319,7 @@ class _Consts:
         self.KHpm, self.KHcm = _Mat(np.transpose(self.KHp, (0, 2, 1))), _Mat(np.transpose(self.KHc, (0, 2, 1)))
         self.U0m, self.U1m, self.U2m = _Mat(self.U[:, 0]), _Mat(self.U[:, 1]), _Mat(self.U[:, 2])
         self.Ur_invm, self.gUrm, self.Pinm = _Mat(self.Ur_inv), _Mat(self.gUr), _Mat(self.Pin)
+        self.gUr_s = self.gUr[:, :, 0] * self.Ur_inv[:, :, 0] if self.gUr.shape[1] == 1 else None  # m = 1: (P, 1)
         self.P = len(lanes)
         self._derive()
 
@@ -461,9 +462,12 @@ class ClosedLoop:
                 L2m = None if K.no_model else mm(J, a0[..., None])[..., 0] + Jdv
                 L2 = L2m if K.all_model else (y2p if K.no_model else np.where(K.model_loop[:, None], L2m, y2p))
                 e_fb = c - K.U0m.mv(y0) - K.U1m.mv(y1) - K.U2m.mv(L2)
-            z = K.Ur_invm.mv(e_fb)
-            z = z / D[:, 0] if self.m == 1 else np.linalg.solve(D, z[..., None])[..., 0]
-            u = K.Pinm.mv(W + K.gUrm.mv(z))
+            if self.m == 1:  # Lfb e = Gamma Ups_r D^-1 Ups_r^-1 e is a scalar product per lane
+                u = W + K.gUr_s * e_fb / D[:, 0]
+            else:
+                u = W + K.gUrm.mv(np.linalg.solve(D, K.Ur_invm.mv(e_fb)[..., None])[..., 0])
+            if not K.no_model:
+                u = K.Pinm.mv(u)
         else:
             u = W
         # 4. plant acceleration at the sample
@@ -472,7 +476,7 @@ class ClosedLoop:
             tau_u = tau_u + tau_ext
         tc = tau_u + K.Kqrp
         if K.all_same and tau_ext is None:
-            a = a0 + mm(B, u[..., None])[..., 0]
+            a = a0 + (B[..., 0] * u if self.m == 1 else mm(B, u[..., None])[..., 0])
         else:
             a = pd.aba(Q, V, tc - K.KHpm.mv(X))
         Dp = None
