@@ -78,6 +78,16 @@ def main() -> None:
             [sys.executable, "-m", "ilcrun", "run", str(cfg), "-o", str(Path(d) / "r.h5"), "--force", "-q"],
             capture_output=True, text=True, check=True), repeat=3)
     results["cli_wall_s_11_rollouts"] = t_cli2
+    results["cli_over_rollouts"] = t_cli2 / t_run
+
+    # (2c) ilcrun certify (trial 0, stability report, matrix-free certificate) and ilcrun --help
+    t_cert, proc = best_of(lambda: subprocess.run([sys.executable, "-m", "ilcrun", "certify", str(cfg)],
+                                                  capture_output=True, text=True), repeat=3)
+    results["cli_wall_s_certify"] = t_cert
+    results["certify_exit_code"] = proc.returncode
+    t_help, _ = best_of(lambda: subprocess.run([sys.executable, "-m", "ilcrun", "--help"], capture_output=True,
+                                               text=True, check=True), repeat=5)
+    results["cli_wall_s_help"] = t_help
 
     # (3) ABA floor
     model = exp.plant.model
@@ -107,10 +117,13 @@ def main() -> None:
     print()
     print("| quantity | value |\n|---|---|")
     print(f"| `ilcrun run configs/two_link.yaml` wall time (CLI: start-up, kappa rule, 11 rollouts, analysis, HDF5) | {t_cli2:.2f} s |")
-    print(f"| `ilcrun run configs/two_link_literal.yaml` wall time (diverges in trial 0) | {t_cli:.2f} s |")
+    print(f"| the same / the library's 11 rollouts alone | {t_cli2 / t_run:.2f}x |")
+    print(f"| `ilcrun certify configs/two_link.yaml` wall time (trial 0, stability report, certificate) | {t_cert:.2f} s |")
+    print(f"| `ilcrun --help` wall time | {t_help:.2f} s |")
+    print(f"| `ilcrun run configs/two_link_literal.yaml` wall time (stops in trial 0: relative degree lost) | {t_cli:.2f} s |")
     print(f"| building the experiment (URDF, kappa rule over 199 scales) | {t_build:.2f} s |")
     print(f"| library run, 11 rollouts x {steps} RK4 steps | {t_run:.2f} s ({results['us_per_step']:.1f} us/step) |")
-    print(f"| stability report + certificate (200-block lifted map) | {t_an:.2f} s |")
+    print(f"| stability report + certificate (matrix-free, on the trial's 1 ms grid) | {t_an:.2f} s |")
     print(f"| ABA floor: {n_eval} evaluations in one `abaInParallel` call, 1 thread / 2 threads | {floors[1]:.3f} s / {floors[2]:.3f} s |")
     print(f"| ratio run / floor (1 thread / 2 threads) | {t_run / floors[1]:.1f}x / {t_run / floors[2]:.1f}x |")
 

@@ -22,6 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from ilcrun.closed_loop import run_trials  # noqa: E402
 from ilcrun.config import load_config  # noqa: E402
 from ilcrun.experiment import Experiment  # noqa: E402
 
@@ -33,7 +34,7 @@ def one(job):
     law, seed = job
     sets = [] if seed is None else [f"plant={{random: 0.2, seed: {seed}}}"]
     exp = Experiment(load_config(ROOT / "configs" / "compare" / f"{law}.yaml", sets))
-    res = exp.run()
+    res = run_trials([exp], catch=True)[0]  # a runaway may stop with lost relative degree (status error)
     final = float(res.rms[-1]) if res.status == "complete" else float("nan")
     dev = float("nan")
     if res.evaluation is not None and res.status == "complete":

@@ -27,6 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from ilcrun.closed_loop import run_trials  # noqa: E402
 from ilcrun.config import load_config  # noqa: E402
 from ilcrun.experiment import Experiment  # noqa: E402
 from ilcrun.analysis import analyze_run  # noqa: E402
@@ -89,7 +90,7 @@ def evaluate(point: dict) -> dict:
     out = dict(point)
     try:
         exp = Experiment(load_config(BASE, sets))
-        res = exp.run()
+        res = run_trials([exp], catch=True)[0]  # lost relative degree: status error
         out["status"] = res.status
         out["rms"] = [float(x) for x in res.rms]
         out["final_rms"] = float(res.rms[-1]) if res.status == "complete" else float("inf")

@@ -19,6 +19,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from ilcrun.analysis import analyze_run  # noqa: E402
+from ilcrun.closed_loop import run_trials  # noqa: E402
 from ilcrun.config import load_config  # noqa: E402
 from ilcrun.experiment import Experiment  # noqa: E402
 from ilcrun.stability import open_loop, static_torque  # noqa: E402
@@ -48,16 +49,17 @@ def recovery(ro, yf, t_dist=6.0, tol=0.01):
 
 def study(name: str) -> dict:
     exp = Experiment(load_config(ROOT / "configs" / name))
-    res = exp.run()
+    res = run_trials([exp], catch=True)[0]  # catch: the literal case stops with lost relative degree (status error)
     an = analyze_run(exp, res)
     rep, cert = an.stability, an.certificate
     out = {"config": name, "status": res.status, "message": res.message, "rms": [float(x) for x in res.rms]}
     if rep is not None:
         out.update(q_eq=rep.q_eq.tolist(), u_eq=rep.u_eq.tolist(), residual=rep.residual,
                    eig_open=fmt_eigs(rep.eig_open), n_unstable=rep.n_unstable, eig_closed=fmt_eigs(rep.eig_closed),
+                   eig_closed_discrete=fmt_eigs(rep.eig_closed_discrete), loop=rep.loop,
                    stable_closed=rep.stable_closed, stiffness_distance=rep.stiffness_distance,
                    feedback_scale=rep.feedback_scale)
-    out["certificate"] = cert.summary() if cert else None
+    out["certificate"] = cert.summary() if cert else "not computed: no finished trial to linearise about"
     if res.evaluation is not None and res.status == "complete":
         out["recovery_s"], out["final_dev"] = recovery(res.evaluation, exp.y_d[-1, 0, 0])
     return out
@@ -89,13 +91,15 @@ def main() -> None:
         ("final equilibrium q [rad]", str(PAPER["q_eq"]), vec(lit, "q_eq"), vec(ship, "q_eq")),
         ("final input u [N m]", str(PAPER["u_eq"]), vec(lit, "u_eq"), vec(ship, "u_eq")),
         ("open-loop eigenvalues [1/s]", PAPER["eig_open"], g(lit, "eig_open"), g(ship, "eig_open")),
-        ("closed-loop eigenvalues [1/s]", PAPER["eig_closed"], g(lit, "eig_closed"), g(ship, "eig_closed")),
+        ("closed-loop eigenvalues [1/s] (as implemented: log(z)/dt of the core's step)", PAPER["eig_closed"],
+         g(lit, "eig_closed") + f" (loop {lit.get('loop')})", g(ship, "eig_closed") + f" (loop {ship.get('loop')})"),
+        ("closed-loop eigenvalues z per 1 ms step", "-", g(lit, "eig_closed_discrete"), g(ship, "eig_closed_discrete")),
         ("closed loop stable", "yes", g(lit, "stable_closed"), g(ship, "stable_closed")),
         ("final RMS [rad]", PAPER["final_rms"], f"{lit['status']}: {lit['message'] or lit['rms'][-1]}",
          f"{ship['rms'][-1]:.4g} ({ship['status']})"),
         ("||K - K_fb||_2 [N m/rad] (kappa = 2)", PAPER["stiffness"], g(lit, "stiffness_distance", "{:.3g}"),
          g(ship, "stiffness_distance", "{:.3g}")),
-        ("back within 0.01 rad of y_f after the 0.8 rad kick", "yes (Fig. 1b)", "n/a (diverged)",
+        ("back within 0.01 rad of y_f after the 0.8 rad kick", "yes (Fig. 1b)", f"n/a ({lit['status']})",
          f"{ship.get('recovery_s', float('nan')):.2f} s after the kick (|y - y_f| = {ship.get('final_dev', float('nan')):.2g} at 10 s)"),
         ("certificate", "-", lit["certificate"], ship["certificate"]),
     ]

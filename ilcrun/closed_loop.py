@@ -38,6 +38,7 @@ what runs (including the one-step delay of ``previous_step``, model error and fr
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -144,8 +145,8 @@ class _Dynamics:
         a0 = self.arms[0]
         self.n, self.m = a0.n, a0.m
         self.act = a0.actuated_idx
-        keys = {id(a): dynamics_key(a) for a in self.arms}  # (lanes often repeat one arm object)
-        self.shared = len(set(keys.values())) == 1
+        distinct = {id(a): a for a in self.arms}  # lanes often repeat one arm object
+        self.shared = len({dynamics_key(a) for a in distinct.values()}) == 1
         self.P = len(self.arms)
         self.threads = max(1, int(threads))
         # fixed at construction, so that lanes dropping out of a batch do not change how the others are computed
@@ -161,9 +162,13 @@ class _Dynamics:
             aba, minv = pin.aba, pin.computeMinverse
 
             def aba1(Q, V, T):
+                if Q.ndim == 1:
+                    return aba(model, data, Q, V, T)
                 return aba(model, data, Q[0], V[0], T[0])[None]
 
             def drift1(Q, V, T0):
+                if Q.ndim == 1:
+                    return aba(model, data, Q, V, T0), minv(model, data, Q)[:, cols]
                 q = Q[0]
                 return aba(model, data, q, V[0], T0[0])[None], minv(model, data, q)[:, cols][None]
 
@@ -330,6 +335,16 @@ class _Consts:
         self.fb_any = bool(np.any(self.gUr != 0))
         self.x_max2 = float(np.minimum(self.q_max, self.dq_max).min() ** 2) if self.P else 0.0
 
+    def one(self) -> "_Consts":
+        """The constants of a one-lane set without the lane axis (for the 1-D single-lane step)."""
+        new = object.__new__(_Consts)
+        new.__dict__.update(self.__dict__)
+        for name in self.PER_LANE:
+            v = getattr(self, name)
+            if v is not None and not isinstance(v, _Mat):
+                setattr(new, name, v[0])
+        return new
+
     def repeat(self, R: int) -> "_Consts":
         """The constants of a one-lane set repeated for R lanes."""
         new = object.__new__(_Consts)
@@ -372,6 +387,9 @@ class StepOut:
     @property
     def y2(self) -> np.ndarray:
         """The measured y'' = J q'' + J' q' (P, p)."""
+        if self.a.ndim == 1:
+            y2 = self.J @ self.a
+            return y2 if self.Jdv is None else y2 + self.Jdv
         y2 = np.matmul(self.J, self.a[..., None])[..., 0]
         return y2 if self.Jdv is None else y2 + self.Jdv
 
@@ -380,9 +398,9 @@ class StepOut:
         """[y, y', y''] at the sample (P, p, 3)."""
         if self._y is None:
             X = self.x_in
-            n = self.a.shape[1]
-            y0 = np.matmul(self.J, X[:, :n, None])[..., 0] if self.y0 is None else self.y0
-            y1 = np.matmul(self.J, X[:, n:, None])[..., 0]
+            n = self.a.shape[-1]
+            y0 = np.matmul(self.J, X[..., :n, None])[..., 0] if self.y0 is None else self.y0
+            y1 = np.matmul(self.J, X[..., n:, None])[..., 0]
             self._y = np.stack([y0, y1, self.y2], axis=-1)
         return self._y
 
@@ -421,6 +439,8 @@ class ClosedLoop:
         if K.C is not None:
             y0 = np.matmul(K.C, Q[..., None])[..., 0]
             return y0, K.C, None
+        if Q.ndim == 1:  # one lane without the lane axis
+            return lanes[0].output.evaluate(lanes[0].ctrl, Q, V)
         P = Q.shape[0]
         y0 = np.empty((P, self.p))
         J = np.empty((P, self.p, self.n))
@@ -434,13 +454,14 @@ class ClosedLoop:
              plant_dyn=None, integrate: bool = True, plant_D: bool = False) -> StepOut:
         """One sample of every lane (module docstring, items 1-5). ``X`` (P, 2n), ``y2p`` (P, p) the measured y''
         of the previous step, ``W`` (P, m) feedforward, ``c`` (P, m) = sum_i Ups^fb_i (y_d^(i)(t_k) - n^(i)(t_k)) with the
-        measurement noise n the feedback sees, ``tau_ext`` (P, n) or None."""
+        measurement noise n the feedback sees, ``tau_ext`` (P, n) or None. A single lane may also be given without the
+        lane axis (X (2n,), ...) with ``K = consts.one()``: the same arithmetic on 1-D arrays, which is cheaper."""
         K = K or self.consts
         lanes = lanes or self.lanes
         cd = ctrl_dyn or self.ctrl_dyn
         pd = plant_dyn or self.plant_dyn
         n, dt, mm = self.n, self.dt, np.matmul
-        Q, V = X[:, :n], X[:, n:]
+        Q, V = X[..., :n], X[..., n:]
         # 1. controller's model
         a0, B = cd.drift_and_B(Q, V, K.Kqrc - K.KHcm.mv(X))
         linear = K.GX is not None
@@ -463,7 +484,7 @@ class ClosedLoop:
                 L2 = L2m if K.all_model else (y2p if K.no_model else np.where(K.model_loop[:, None], L2m, y2p))
                 e_fb = c - K.U0m.mv(y0) - K.U1m.mv(y1) - K.U2m.mv(L2)
             if self.m == 1:  # Lfb e = Gamma Ups_r D^-1 Ups_r^-1 e is a scalar product per lane
-                u = W + K.gUr_s * e_fb / D[:, 0]
+                u = W + K.gUr_s * e_fb / D[..., 0]
             else:
                 u = W + K.gUrm.mv(np.linalg.solve(D, K.Ur_invm.mv(e_fb)[..., None])[..., 0])
             if not K.no_model:
@@ -482,7 +503,12 @@ class ClosedLoop:
         Dp = None
         if plant_D and not K.all_same:
             Bp = pd.drift_and_B(Q, V, np.zeros_like(Q))[1]
-            Jp = J if linear else np.stack([l.output.evaluate(l.plant, Q[i], V[i])[1] for i, l in enumerate(lanes)])
+            if linear:
+                Jp = J
+            elif Q.ndim == 1:
+                Jp = lanes[0].output.evaluate(lanes[0].plant, Q, V)[1]
+            else:
+                Jp = np.stack([l.output.evaluate(l.plant, Q[i], V[i])[1] for i, l in enumerate(lanes)])
             Dp = mm(Jp, Bp)
         out = StepOut(X, u, a, D, Dp, J, Jdv, None if linear else y0)
         if not integrate:
@@ -490,13 +516,17 @@ class ClosedLoop:
         # 5. RK4 with u held, f(x) = [q'; q''(x, u_k)]
         aba, KH = pd.aba, K.KHpm.mv
         h2 = 0.5 * dt
-        k1 = np.concatenate((V, a), axis=1)
+        cat = np.concatenate
+        k1 = cat((V, a), axis=-1)
         X2 = X + h2 * k1
-        k2 = np.concatenate((X2[:, n:], aba(X2[:, :n], X2[:, n:], tc - KH(X2))), axis=1)
+        V2 = X2[..., n:]
+        k2 = cat((V2, aba(X2[..., :n], V2, tc - KH(X2))), axis=-1)
         X3 = X + h2 * k2
-        k3 = np.concatenate((X3[:, n:], aba(X3[:, :n], X3[:, n:], tc - KH(X3))), axis=1)
+        V3 = X3[..., n:]
+        k3 = cat((V3, aba(X3[..., :n], V3, tc - KH(X3))), axis=-1)
         X4 = X + dt * k3
-        k4 = np.concatenate((X4[:, n:], aba(X4[:, :n], X4[:, n:], tc - KH(X4))), axis=1)
+        V4 = X4[..., n:]
+        k4 = cat((V4, aba(X4[..., :n], V4, tc - KH(X4))), axis=-1)
         out.x_next = X + ((dt / 6.0) * (k1 + k4) + (dt / 3.0) * (k2 + k3))
         return out
 
@@ -545,41 +575,53 @@ class ClosedLoop:
         rec: list = []
         k0 = 0
 
+        one = P0 == 1 and not cd.parallel   # a single lane runs on 1-D arrays (same arithmetic, fewer costs)
+        if one:
+            K, X, y2p = K.one(), X[0], y2p[0]
+            c_rows, W_rows = list(c_all[:, 0]), list(Wall[:, 0])
+
         def flush(k_end):
             if not rec:
                 return
             sl = slice(k0, k_end)
-            Xr[sl, alive] = [r[0] for r in rec]
-            Ar[sl, alive] = [r[1] for r in rec]
-            Urec[sl, alive] = [r[2] for r in rec]
-            Dr[sl, alive] = [r[3] for r in rec]
+
+            def put(target, i):
+                vals = np.asarray([r[i] for r in rec])
+                target[sl, alive] = vals[:, None] if one else vals
+
+            put(Xr, 0), put(Ar, 1), put(Urec, 2), put(Dr, 3)
             if not self.linear:
-                Yr[sl, alive] = [r[4] for r in rec]
+                put(Yr, 4)
             if plant_D:
-                Dpr[sl, alive] = [r[5] for r in rec]
+                put(Dpr, 5)
             rec.clear()
 
-        xb = float(np.minimum(K.q_max, K.dq_max).min())  # |x_i| <= the smaller bound: both bounds hold (cheap test)
+        xb = float(np.min(np.minimum(K.q_max, K.dq_max)))  # |x_i| <= the smaller bound: both bounds hold (cheap test)
+        xb2 = xb * xb
         linear = self.linear
         for k in range(N):
             if k in jumps:
                 pos = {int(o): j for j, o in enumerate(alive)}
+                X = X.copy()
+                Xv = X.reshape(len(alive), 2 * n)  # a view: lane rows
                 for i, d in jumps[k]:
                     if i not in pos:
                         continue
                     j = pos[i]
-                    X = X.copy()
                     if d.kind == "impulse":
                         imp = np.zeros(n)
                         imp[d.idx] = d.delta
-                        X[j, n:] += pd.minv(j, X[j, :n]) @ imp
+                        Xv[j, n:] += pd.minv(j, Xv[j, :n]) @ imp
                     else:
-                        X[j, d.idx] += d.delta
+                        Xv[j, d.idx] += d.delta
             te = None
             if tau_on is not None and tau_on[k]:
-                te = tau_all[k] if full else tau_all[k, alive]
-            c_k = c_all[k] if full else c_all[k, alive]
-            W_k = Wall[k] if full else Wall[k, alive]
+                te = tau_all[k, 0] if one else (tau_all[k] if full else tau_all[k, alive])
+            if one:
+                c_k, W_k = c_rows[k], W_rows[k]
+            else:
+                c_k = c_all[k] if full else c_all[k, alive]
+                W_k = Wall[k] if full else Wall[k, alive]
             last = k == N - 1
             s = self.step(X, y2p, W_k, c_k, K, te, lanes, cd, pd, integrate=not last, plant_D=plant_D)
             rec.append((X, s.a, s.u, s.D, None if linear else s.y, s.Dp))
@@ -588,16 +630,18 @@ class ClosedLoop:
             X = s.x_next
             if need_y2:
                 y2p = s.y2
-            if not (X.max() <= xb and X.min() >= -xb):
+            if not ((X @ X <= xb2) if one else (X.max() <= xb and X.min() >= -xb)):  # ||x|| <= b: every |x_i| <= b
                 drop = np.zeros(len(alive), dtype=bool)
+                Xv = X.reshape(len(alive), 2 * n)
+                qm, dqm = np.atleast_1d(K.q_max), np.atleast_1d(K.dq_max)
                 for j in range(len(alive)):
-                    qa, va = np.abs(X[j, :n]).max(), np.abs(X[j, n:]).max()
+                    qa, va = np.abs(Xv[j, :n]).max(), np.abs(Xv[j, n:]).max()
                     if not (np.isfinite(qa) and np.isfinite(va)):
                         reason = "non-finite state"
-                    elif qa > K.q_max[j]:
-                        reason = f"|q| = {qa:.3g} > divergence.q_max = {K.q_max[j]:g}"
-                    elif va > K.dq_max[j]:
-                        reason = f"|q'| = {va:.3g} > divergence.dq_max = {K.dq_max[j]:g}"
+                    elif qa > qm[j]:
+                        reason = f"|q| = {qa:.3g} > divergence.q_max = {qm[j]:g}"
+                    elif va > dqm[j]:
+                        reason = f"|q'| = {va:.3g} > divergence.dq_max = {dqm[j]:g}"
                     else:
                         continue
                     drop[j] = True
@@ -607,6 +651,8 @@ class ClosedLoop:
                     flush(k + 1)
                     k0 = k + 1
                     keep = ~drop
+                    if one:
+                        break
                     alive, X, y2p, full = alive[keep], X[keep], y2p[keep], False
                     if not len(alive):
                         break
@@ -614,8 +660,8 @@ class ClosedLoop:
                     K, cd = K.take(keep), cd.take(keep)
                     pd = cd if shared_dyn else pd.take(keep)
                     lanes = [l for l, kp in zip(lanes, keep) if kp]
-                    xb = float(np.minimum(K.q_max, K.dq_max).min())
-        if len(alive):
+                    xb = float(np.min(np.minimum(K.q_max, K.dq_max)))
+        if rec:
             flush(k0 + len(rec))
         return [self._assemble(i, t, Xr[:, i], Ar[:, i], Urec[:, i], Dr[:, i], Yr[:, i],
                                None if Dpr is None else Dpr[:, i], Wall[:, i], noises[i], div_at[i], reasons[i],
@@ -692,8 +738,10 @@ class ClosedLoop:
         new.__dict__.update(self.__dict__)
         new.lanes = [self.lanes[0]] * R
         new.consts = self.consts.take(np.zeros(self.consts.P, dtype=bool) | (np.arange(self.consts.P) == 0)).repeat(R)
-        new.ctrl_dyn = _Dynamics([self.lanes[0].ctrl] * R)
-        new.plant_dyn = new.ctrl_dyn if self.lanes[0].plant is self.lanes[0].ctrl else _Dynamics([self.lanes[0].plant] * R)
+        threads = min(2, os.cpu_count() or 1) if R >= 1000 else 1  # a large batch pays for a second thread
+        new.ctrl_dyn = _Dynamics([self.lanes[0].ctrl] * R, threads)
+        new.plant_dyn = new.ctrl_dyn if self.lanes[0].plant is self.lanes[0].ctrl else \
+            _Dynamics([self.lanes[0].plant] * R, threads)
         return new
 
 
