@@ -44,14 +44,21 @@ def one(job):
 
 
 def main() -> None:
-    jobs = [(law, s) for law in LAWS for s in [None] + SEEDS]
-    with Pool(2) as p:
-        rows = p.map(one, jobs)
     out = ROOT / "benchmarks" / "results"
+    if "--table" in sys.argv:  # the README table from the stored results, without running again
+        rows = json.loads((out / "model_error.json").read_text())
+    else:
+        jobs = [(law, s) for law in LAWS for s in [None] + SEEDS]
+        with Pool(2) as p:
+            rows = p.map(one, jobs)
     out.mkdir(parents=True, exist_ok=True)
     (out / "model_error.json").write_text(json.dumps(rows, indent=1))
 
     def cell(r):
+        if r["status"] == "error":  # lost relative degree: "iteration j: relative degree lost between t = a and b s: ..."
+            head = r["message"].split(":")[0]
+            t = r["message"].split("between t = ")[1].split(" and")[0] if "between t = " in r["message"] else "?"
+            return f"relative degree lost ({head}, t = {float(t):.3f} s)"
         if r["status"] != "complete":
             return f"diverged ({r['message'].split(' (')[0]})"
         return f"{r['final_rms']:.2g}"

@@ -11,8 +11,9 @@ State of one lane at sample ``t_k = k dt`` (k = 0 .. N-1, ``N = T/dt + 1``)::
 
 One step (the paper's equations (4)-(6), with the algebraic loop resolved as configured, see :mod:`ilcrun.law`):
 
-1. controller's model at x_k: ``a0 = ABA(q, q', tau_p)`` (``abaInParallel`` over the lanes of a batch), ``B = M^-1 S``
-   (``computeMinverse`` per lane, so a lane's numbers do not depend on the batch it is in), the output's ``y = h(q)``, ``J = dh/dq``, ``J' q'``,
+1. controller's model at x_k: ``a0 = ABA(q, q', tau_p)``, ``B = M^-1 S`` (one lane: ``computeMinverse(q)``, whose
+   data-only variant after ABA is wrong in Pinocchio 3/4; a batch: one ``abaInParallel`` call on the columns
+   ``tau0`` and ``tau0 + S e_i``, q'' being affine in tau, so B is their difference; equal to rounding), the output's ``y = h(q)``, ``J = dh/dq``, ``J' q'``,
    so ``D = J B`` and ``L_f^2 h = J a0 + J' q'``;
 2. measured derivatives the feedback sees: ``lie = [y, J q', L2] + noise_k`` with ``L2 = L_f^2 h`` (``model``
    loop; its noise entry is dropped: it is a prediction) or ``L2 = y''_{k-1}`` (``previous_step``);
@@ -154,6 +155,9 @@ class _Dynamics:
         self._pool = None
         self._datas = [a.model.createData() for a in self.arms] if not self.shared else None
         self._data = a0.model.createData() if self.shared else None
+        self.E = np.zeros((self.m, 1, self.n))
+        for i in range(self.m):
+            self.E[i, 0, self.act[i]] = 1.0
         a_lo = int(self.act[0])
         contiguous = np.array_equal(self.act, np.arange(a_lo, a_lo + self.m))
         self._cols = slice(a_lo, a_lo + self.m) if contiguous else self.act  # a view of M^-1's columns when possible
@@ -215,11 +219,12 @@ class _Dynamics:
         if P == 1 and self.shared and not self.parallel:
             model, data, q = self.arms[0].model, self._data, Q[0]
             return pin.aba(model, data, q, V[0], T0[0])[None, :], pin.computeMinverse(model, data, q)[None][:, :, self.act]
-        if self._parallel(P):  # drift in one batched call; M^-1 per lane (no batched variant): the same B as one lane
-            a0 = self.aba(Q, V, T0)
-            model, data = self.arms[0].model, self._data
-            B = np.stack([pin.computeMinverse(model, data, Q[i])[:, self._cols] for i in range(P)])
-            return a0, B
+        if self._parallel(P):  # one batched call: the drift and, q'' being affine in tau, B = a(tau0 + S e_i) - a(tau0)
+            Qs = np.broadcast_to(Q, (1 + m, P, n)).reshape((1 + m) * P, n)
+            Vs = np.broadcast_to(V, (1 + m, P, n)).reshape((1 + m) * P, n)
+            Ts = np.concatenate([T0[None], T0[None] + self.E], axis=0).reshape((1 + m) * P, n)
+            As = self.aba(Qs, Vs, Ts).reshape(1 + m, P, n)
+            return As[0], np.moveaxis(As[1:] - As[0], 0, -1)
         if P == 1:
             model, data = self._md(0)
             a0 = pin.aba(model, data, Q[0], V[0], T0[0])[None, :]
