@@ -38,7 +38,7 @@ def analyze_run(exp, result) -> RunAnalysis:
 
 
 def certify_config(exp) -> tuple[RunAnalysis, object]:
-    """Before running: simulate trial 0 (u0, undisturbed) and certify about it."""
+    """Before running: simulate trial 0 (u0, with the disturbances of iteration 0) and certify about it."""
     w = exp.initial_feedforward()
     ro = exp.simulate(w, exp.disturbances_for(0), "trial 0", 0)
     problems = []

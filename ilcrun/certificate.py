@@ -30,8 +30,10 @@ block lower triangular, and rho is the largest eigenvalue of its m x m diagonal 
 ``(T^j)^T T^j`` at j = 1, 2, 4, ..., J, warm-started; each value is a lower bound that is tight to a few %).
 
 Verdicts: ``diverges`` (the trial diverged, the final equilibrium is unstable in closed loop, or rho >= 1);
-``explosive transient`` (growth > GROWTH_LIMIT = 10 within the configured iterations); ``converges`` otherwise
-(``converges (monotone)`` when sigma_max < 1: every update is smaller than the previous one).
+``explosive transient`` (growth > GROWTH_LIMIT = 10 within the configured iterations, or beyond them while ||T^j|| is
+still growing at J, up to GROWTH_HORIZON = 64); ``converges`` otherwise (``converges (monotone)`` when sigma_max < 1:
+every update is smaller than the previous one); ``no learning`` when feedforward learning is off (T = I).
+sigma_max and the growth values are power-iteration lower bounds (within about 1 % of the dense values in tests).
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 GROWTH_LIMIT = 10.0
+GROWTH_HORIZON = 64  # iterations looked at beyond the configured ones while ||T^j|| is still growing
 
 
 def pointwise_factors(law, D: np.ndarray, D_plant: np.ndarray | None = None) -> dict:
@@ -293,9 +296,11 @@ class Certificate:
                 return "every learning update is smaller than the previous one (||T|| < 1)"
             return (f"updates shrink asymptotically (rho < 1) and grow at most {self.growth:.3g}x within "
                     f"{self.growth_iterations} iterations (limit {GROWTH_LIMIT:g})")
+        if self.verdict == "no learning":
+            return "feedforward learning is off: every trial repeats the first, nothing converges or grows"
         if self.verdict == "explosive transient":
             return (f"rho < 1, but an input perturbation can grow {self.growth:.3g}x within {self.growth_iterations} "
-                    f"iterations (limit {GROWTH_LIMIT:g}) before it decays")
+                    f"iterations (limit {GROWTH_LIMIT:g})")
         return "; ".join(self.notes) or "diverges"
 
 
@@ -311,12 +316,12 @@ def certify(exp, ro, w: np.ndarray, stability=None, iterations: int | None = Non
         notes.append(f"the final equilibrium is unstable in closed loop (max |z| = {np.abs(stability.eig_closed_discrete).max():.6g} per step)")
     if ro.diverged:
         return Certificate("diverges", float("nan"), float("nan"), float("nan"), J, N, exp.dt, about, notes=notes)
+    if not exp.law.feedforward:
+        notes.append("feedforward learning is off: the trial map is the identity, every trial repeats the first")
+        return Certificate("no learning", 1.0, 1.0, 1.0, J, N, exp.dt, about, np.array([[1, 1.0]]), notes)
     if any(d.kind == "impulse" for d in disturbances):
         notes.append("impulse disturbances of this trial are taken as fixed (their dependence on q is not linearised)")
     tm = TrialMap(exp, ro, w, noise, disturbances)
-    if not exp.law.feedforward:
-        notes.append("feedforward learning is off: the trial map is the identity (nothing is learned)")
-        return Certificate("diverges", 1.0, 1.0, 1.0, J, N, exp.dt, about, np.array([[1, 1.0]]), notes)
     if exp.law.qfilter is None:  # causal map: block lower triangular, its eigenvalues are the diagonal blocks'
         diag = tm.Uw + tm.Lw
         rho = float(np.max(np.abs(np.linalg.eigvals(diag))))
@@ -340,6 +345,17 @@ def certify(exp, ro, w: np.ndarray, stability=None, iterations: int | None = Non
         if j == 1:
             smax = est
         curve.append((j, est))
+    # still growing at J (the last value is the largest and above 1): look further, up to GROWTH_HORIZON iterations,
+    # so that the verdict does not depend on how few iterations happen to be configured
+    while curve[-1][1] >= max(c[1] for c in curve) and curve[-1][1] > 1.0 and curve[-1][1] <= GROWTH_LIMIT \
+            and curve[-1][0] < GROWTH_HORIZON:
+        j = min(2 * curve[-1][0], GROWTH_HORIZON)
+        est, v = norm_power(tm, j, v, iters=3)
+        curve.append((j, est))
+    if curve[-1][0] > J:
+        notes.append(f"||T^j|| still grows at the configured J = {J}: looked up to j = {curve[-1][0]} "
+                     f"(||T^{curve[-1][0]}|| = {curve[-1][1]:.3g})")
+    J_seen = max(J, curve[-1][0])
     growth = max(c[1] for c in curve)
     if not np.isfinite(rho):  # no Ritz value converged: the growth rate of ||T^J|| bounds rho from below
         rho = curve[-1][1] ** (1.0 / curve[-1][0])
@@ -352,7 +368,8 @@ def certify(exp, ro, w: np.ndarray, stability=None, iterations: int | None = Non
         verdict = "diverges"
     elif growth > GROWTH_LIMIT:
         verdict = "explosive transient"
-        notes.append(f"an input perturbation can grow {growth:.3g}x within {J} iterations (limit {GROWTH_LIMIT:g})")
+        notes.append(f"an input perturbation can grow {growth:.3g}x within {J_seen} iterations (limit {GROWTH_LIMIT:g})")
     else:
         verdict = "converges" + (" (monotone)" if smax < 1 else "")
-    return Certificate(verdict, rho, float(smax), float(growth), J, N, exp.dt, about, np.array(curve, dtype=float), notes)
+    return Certificate(verdict, rho, float(smax), float(growth), J_seen, N, exp.dt, about, np.array(curve, dtype=float),
+                       notes)

@@ -31,7 +31,7 @@ are NaN). Relative degree (Assumption 1, :func:`check_decoupling`): D(x) at ever
 below ``d_min`` or condition number above ``d_cond_max``, *or* ``det D`` changing sign between two consecutive samples
 (rank lost between samples, however large the sampled values are), is a :class:`RelativeDegreeError`.
 
-Linearisation (:meth:`ClosedLoop.step_jacobian`): the Jacobian of the step map ``s_{k+1} = F(s_k, w_k)`` and of its
+Linearisation (:meth:`ClosedLoop.jacobians`): the Jacobian of the step map ``s_{k+1} = F(s_k, w_k)`` and of its
 outputs (``u_k``, the learned input ``u_k + Lff_k e_k``) by central differences *of this same step*, all directions
 evaluated at once as lanes. The certificate and the stability report are built on it, so what is analysed is
 what runs (including the one-step delay of ``previous_step``, model error and frame outputs).
@@ -95,9 +95,12 @@ class Rollout:
         return int(ok.sum()) if not ok.all() else len(self.t)
 
 
-def check_decoupling(D: np.ndarray, t: np.ndarray, d_min: float, d_cond_max: float, where: str) -> None:
+def check_decoupling(D: np.ndarray, t: np.ndarray, d_min: float, d_cond_max: float, where: str,
+                     jumps: Sequence[int] = ()) -> None:
     """Raise RelativeDegreeError at the first sample where D is (nearly) singular, or where det D changes sign
-    between two consecutive finite samples (D lost rank between them)."""
+    between two consecutive finite samples (D lost rank between them). ``jumps`` are samples where a displacement
+    disturbance moved q at once: a sign change from the sample before to such a sample is the jump's, not a rank loss
+    along the motion, and is not counted."""
     finite = np.isfinite(D).all(axis=(1, 2))
     if not finite.any():
         return
@@ -114,6 +117,8 @@ def check_decoupling(D: np.ndarray, t: np.ndarray, d_min: float, d_cond_max: flo
         cond = np.where(smin > 0, smax / np.where(smin > 0, smin, 1.0), np.inf)
     bad = (smin < d_min) | (cond > d_cond_max)
     contiguous = np.diff(idx) == 1
+    if len(jumps):
+        contiguous &= ~np.isin(idx[1:], np.asarray(list(jumps), dtype=int))
     flip = np.flatnonzero(contiguous & (np.sign(det[:-1]) * np.sign(det[1:]) < 0))
     k_bad = int(idx[np.flatnonzero(bad)[0]]) if bad.any() else None
     k_flip = int(idx[flip[0]]) if len(flip) else None
@@ -132,6 +137,23 @@ def check_decoupling(D: np.ndarray, t: np.ndarray, d_min: float, d_cond_max: flo
             f"singular value {smin[i]:.3g} (threshold divergence.d_min = {d_min:g}) and condition number "
             f"{cond[i]:.3g} (threshold divergence.d_cond_max = {d_cond_max:g}); Assumption 1 fails, the gains (6) need D^-1"
         )
+
+
+def _solve_lanes(D: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """D^-1 b per lane ((P, m, m), (P, m) or one lane (m, m), (m,)); NaN for a lane whose D is exactly singular, so
+    that the lane stops as non-finite and the decoupling check reports where D lost rank (the other lanes go on)."""
+    try:
+        return np.linalg.solve(D, b[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        if D.ndim == 2:
+            return np.full(b.shape, np.nan)
+        out = np.full(b.shape, np.nan)
+        for i in range(D.shape[0]):
+            try:
+                out[i] = np.linalg.solve(D[i], b[i])
+            except np.linalg.LinAlgError:
+                pass
+        return out
 
 
 # ---------------------------------------------------------------------------------------------------- dynamics
@@ -491,7 +513,7 @@ class ClosedLoop:
             if self.m == 1:  # Lfb e = Gamma Ups_r D^-1 Ups_r^-1 e is a scalar product per lane
                 u = W + K.gUr_s * e_fb / D[..., 0]
             else:
-                u = W + K.gUrm.mv(np.linalg.solve(D, K.Ur_invm.mv(e_fb)[..., None])[..., 0])
+                u = W + K.gUrm.mv(_solve_lanes(D, K.Ur_invm.mv(e_fb)))
             if not K.no_model:
                 u = K.Pinm.mv(u)
         else:
@@ -619,6 +641,40 @@ class ClosedLoop:
                         Xv[j, n:] += pd.minv(j, Xv[j, :n]) @ imp
                     else:
                         Xv[j, d.idx] += d.delta
+            # divergence bounds on the state at t_k (the start, after a jump, after each step): a lane out of them
+            # stops here, its samples from k on stay NaN
+            if not ((X @ X <= xb2) if one else (X.max() <= xb and X.min() >= -xb)):  # ||x|| <= b: every |x_i| <= b
+                drop = np.zeros(len(alive), dtype=bool)
+                Xv = X.reshape(len(alive), 2 * n)
+                qm, dqm = np.atleast_1d(K.q_max), np.atleast_1d(K.dq_max)
+                for j in range(len(alive)):
+                    qa, va = np.abs(Xv[j, :n]).max(), np.abs(Xv[j, n:]).max()
+                    if not (np.isfinite(qa) and np.isfinite(va)):
+                        reason = "non-finite state"
+                    elif qa > qm[j]:
+                        reason = f"|q| = {qa:.3g} > divergence.q_max = {qm[j]:g}"
+                    elif va > dqm[j]:
+                        reason = f"|q'| = {va:.3g} > divergence.dq_max = {dqm[j]:g}"
+                    else:
+                        continue
+                    drop[j] = True
+                    div_at[int(alive[j])] = float(t[k])
+                    reasons[int(alive[j])] = reason
+                if drop.any():
+                    flush(k)
+                    k0 = k
+                    keep = ~drop
+                    if one:
+                        break
+                    alive, X, y2p, full = alive[keep], X[keep], y2p[keep], False
+                    if not len(alive):
+                        break
+                    shared_dyn = pd is cd
+                    K, cd = K.take(keep), cd.take(keep)
+                    pd = cd if shared_dyn else pd.take(keep)
+                    lanes = [l for l, kp in zip(lanes, keep) if kp]
+                    xb = float(np.min(np.minimum(K.q_max, K.dq_max)))
+                    xb2 = xb * xb
             te = None
             if tau_on is not None and tau_on[k]:
                 te = tau_all[k, 0] if one else (tau_all[k] if full else tau_all[k, alive])
@@ -635,37 +691,6 @@ class ClosedLoop:
             X = s.x_next
             if need_y2:
                 y2p = s.y2
-            if not ((X @ X <= xb2) if one else (X.max() <= xb and X.min() >= -xb)):  # ||x|| <= b: every |x_i| <= b
-                drop = np.zeros(len(alive), dtype=bool)
-                Xv = X.reshape(len(alive), 2 * n)
-                qm, dqm = np.atleast_1d(K.q_max), np.atleast_1d(K.dq_max)
-                for j in range(len(alive)):
-                    qa, va = np.abs(Xv[j, :n]).max(), np.abs(Xv[j, n:]).max()
-                    if not (np.isfinite(qa) and np.isfinite(va)):
-                        reason = "non-finite state"
-                    elif qa > qm[j]:
-                        reason = f"|q| = {qa:.3g} > divergence.q_max = {qm[j]:g}"
-                    elif va > dqm[j]:
-                        reason = f"|q'| = {va:.3g} > divergence.dq_max = {dqm[j]:g}"
-                    else:
-                        continue
-                    drop[j] = True
-                    div_at[int(alive[j])] = float(t[k + 1])
-                    reasons[int(alive[j])] = reason
-                if drop.any():
-                    flush(k + 1)
-                    k0 = k + 1
-                    keep = ~drop
-                    if one:
-                        break
-                    alive, X, y2p, full = alive[keep], X[keep], y2p[keep], False
-                    if not len(alive):
-                        break
-                    shared_dyn = pd is cd
-                    K, cd = K.take(keep), cd.take(keep)
-                    pd = cd if shared_dyn else pd.take(keep)
-                    lanes = [l for l, kp in zip(lanes, keep) if kp]
-                    xb = float(np.min(np.minimum(K.q_max, K.dq_max)))
         if rec:
             flush(k0 + len(rec))
         return [self._assemble(i, t, Xr[:, i], Ar[:, i], Urec[:, i], Dr[:, i], Yr[:, i],
@@ -750,6 +775,11 @@ class ClosedLoop:
         return new
 
 
+def displacement_samples(disturbances: Sequence[Disturbance]) -> list[int]:
+    """Samples at which a displacement disturbance moves q (D(x) may jump there)."""
+    return [d.k for d in disturbances if d.kind == "displacement"]
+
+
 # ---------------------------------------------------------------------------------------------------- trials
 @dataclass
 class TrialState:
@@ -811,6 +841,7 @@ def run_trials(exps: Sequence, threads: int = 1, on_rollout: Callable | None = N
             wheres.append(f"iteration {j}" if j is not None else "evaluation rollout")
         sub = loop if len(active) == len(exps) else ClosedLoop([loop.lanes[i] for i in active], threads)
         ros = sub.trial(ws, dists, noises)
+        dists_by_i = dict(zip(active, dists))
         share = (time.perf_counter() - t0) / len(active)
         finished = []
         for i, ro, where in zip(active, ros, wheres):
@@ -818,7 +849,7 @@ def run_trials(exps: Sequence, threads: int = 1, on_rollout: Callable | None = N
             s.wall += share
             dv = s.exp.cfg.divergence
             try:
-                check_decoupling(ro.D, ro.t, dv.d_min, dv.d_cond_max, where)
+                check_decoupling(ro.D, ro.t, dv.d_min, dv.d_cond_max, where, displacement_samples(dists_by_i[i]))
             except RelativeDegreeError as exc:
                 if not catch:
                     raise

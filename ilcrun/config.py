@@ -355,6 +355,9 @@ class ExperimentConfig(_Strict):
         qf = self.controller.qfilter
         if qf is not None and qf.cutoff >= 0.5 / self.dt:
             raise ValueError(f"controller.qfilter.cutoff = {qf.cutoff:g} Hz must be below the Nyquist frequency 1/(2 dt) = {0.5 / self.dt:g} Hz")
+        if qf is not None and int(round(steps)) + 1 <= 3 * (qf.order + 1):  # scipy filtfilt's padding: 3 max(len(a), len(b))
+            raise ValueError(f"controller.qfilter.order = {qf.order}: the zero-phase filter needs more than {3 * (qf.order + 1)} "
+                             f"samples per trial, the horizon has {int(round(steps)) + 1} (horizon {self.horizon:g} / dt {self.dt:g} + 1)")
         for i, d in enumerate(self.disturbances):
             if d.t > self.horizon:
                 raise ValueError(f"disturbances.{i}.t = {d.t:g} is after the horizon {self.horizon:g}")

@@ -24,7 +24,7 @@ from .errors import ConfigError, IlcrunError, RelativeDegreeError
 from .law import MixedILCLaw
 from .model import ArmModel
 from .output import make_output
-from .closed_loop import ClosedLoop, Disturbance, Lane, Rollout, check_decoupling, run_trials
+from .closed_loop import ClosedLoop, Disturbance, Lane, Rollout, check_decoupling, displacement_samples, run_trials
 from .trajectory import min_jerk
 
 
@@ -127,12 +127,6 @@ class Experiment:
             factors[name] = base * (1.0 + rng.uniform(-pc.random, pc.random, n)) if pc.random > 0 else base
         return nominal.scaled(**factors)
 
-    @property
-    def lockstep_ok(self) -> bool:
-        """True when the batched sweep simulator reproduces this experiment (no model error, noise or torque/impulse)."""
-        return (self.ctrl is self.plant and self.cfg.noise is None and self.output.linear
-                and all(d.kind == "displacement" for d, _ in self._dist))
-
     def noise_for(self, j: int | None) -> np.ndarray | None:
         """Measurement noise of trial j (stream (seed, j + 1)) or of the evaluation rollout (stream (seed, 0))."""
         nc = self.cfg.noise
@@ -149,7 +143,7 @@ class Experiment:
         ro = self.closed_loop().trial([w], [disturbances], [noise])[0]
         if check:
             dv = self.cfg.divergence
-            check_decoupling(ro.D, ro.t, dv.d_min, dv.d_cond_max, where)
+            check_decoupling(ro.D, ro.t, dv.d_min, dv.d_cond_max, where, displacement_samples(disturbances))
         return ro
 
     def closed_loop(self) -> ClosedLoop:

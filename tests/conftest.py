@@ -43,8 +43,11 @@ def short_raw(**changes) -> dict:
         cur = raw
         parts = k.split(".")
         for p in parts[:-1]:
-            cur = cur.setdefault(p, {})
-        cur[parts[-1]] = v
+            cur = cur[int(p)] if isinstance(cur, list) else cur.setdefault(p, {})
+        if isinstance(cur, list):
+            cur[int(parts[-1])] = v
+        else:
+            cur[parts[-1]] = v
     return raw
 
 

@@ -1,9 +1,9 @@
 """Reference twins used only to test the closed-loop core (ilcrun.closed_loop).
 
 ``reference_rollout`` is an independent, deliberately plain transcription of one trial: per sample the
-controller's model gives a0 and B = M^-1 S by :meth:`ArmModel.drift_and_input_matrix` (one ABA + computeMinverse),
-the output map its (y, J, J' q'), the law its input through :meth:`MixedILCLaw.feedback_input` (the law module's own
-formula, not the core's), the plant's q'' by :meth:`ArmModel.acceleration`, then RK4 with u held.
+controller's model gives a0 and B = M^-1 S by :func:`drift_and_input_matrix` below (one ABA + computeMinverse),
+the output map its (y, J, J' q'), the law its input through :func:`feedback_input` below (written from (4)-(6)
+directly, not the core's formula), the plant's q'' by :meth:`ArmModel.acceleration`, then RK4 with u held.
 ``core_rollout`` is the same call signature onto the core, for tests that need one trial of given objects.
 """
 

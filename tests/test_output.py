@@ -50,7 +50,7 @@ def test_tip_position_against_closed_form_and_differences(arm, q, v):
 def test_frame_angle_experiment_matches_linear_experiment():
     lin = Experiment(config_from_dict(_raw(kind="linear", C=[[1, 1]])))
     fr = Experiment(config_from_dict(_raw(kind="frame_angle", frame="tip")))
-    assert not fr.output.linear and not fr.lockstep_ok
+    assert not fr.output.linear
     a, b = lin.run(), fr.run()
     for ra, rb in zip(a.iterations + [a.evaluation], b.iterations + [b.evaluation]):
         np.testing.assert_allclose(rb.q, ra.q, atol=1e-9)
