@@ -35,6 +35,12 @@ Linearisation (:meth:`ClosedLoop.jacobians`): the Jacobian of the step map ``s_{
 outputs (``u_k``, the learned input ``u_k + Lff_k e_k``) by central differences *of this same step*, all directions
 evaluated at once as lanes. The certificate and the stability report are built on it, so what is analysed is
 what runs (including the one-step delay of ``previous_step``, model error and frame outputs).
+
+Backends. Everything outside this module uses :class:`ClosedLoop` through four calls with lane-first arrays:
+``trial(W, disturbances, noises) -> [Rollout]``, ``step(X, y2p, W, c, ...) -> StepOut``,
+``jacobians(X, Y2, W, c, tau_ext) -> {name: (value, d value / d z)}`` and ``state_dim()``; the Pinocchio dynamics sit
+behind :class:`_Dynamics` (``aba``, ``drift_and_B``, ``minv``). A compiled backend (a CasADi transcription of the same
+step) replaces those calls and keeps :func:`run_trials`, :class:`Rollout` and the analysis as they are.
 """
 
 from __future__ import annotations
