@@ -33,7 +33,8 @@ def analyze_run(exp, result) -> RunAnalysis:
         last = result.iterations[-1]
         j = len(result.iterations) - 1
         cert = certify(exp, last, np.nan_to_num(last.u_ff) if last.diverged else last.u_ff, rep,
-                       about=f"iteration {j}", noise=last.noise, disturbances=exp.disturbances_for(j))
+                       about=f"iteration {j}", noise=last.noise, disturbances=exp.disturbances_for(j),
+                       equilibrium_problem="; ".join(problems))
     return RunAnalysis(rep, cert, diags, problems)
 
 
@@ -46,5 +47,6 @@ def certify_config(exp) -> tuple[RunAnalysis, object]:
         rep = analyze(exp, None)
     except IlcrunError as exc:
         rep, problems = None, [f"stability report: {exc}"]
-    cert = certify(exp, ro, w, rep, about="trial 0", noise=ro.noise, disturbances=exp.disturbances_for(0))
+    cert = certify(exp, ro, w, rep, about="trial 0", noise=ro.noise, disturbances=exp.disturbances_for(0),
+                   equilibrium_problem="; ".join(problems))
     return RunAnalysis(rep, cert, [pointwise_factors(exp.law, ro.D, ro.D_plant)], problems), ro

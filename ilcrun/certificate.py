@@ -32,7 +32,8 @@ block lower triangular, and rho is the largest eigenvalue of its m x m diagonal 
 Verdicts: ``diverges`` (the trial diverged, the final equilibrium is unstable in closed loop, or rho >= 1);
 ``explosive transient`` (growth > GROWTH_LIMIT = 10 within the configured iterations, or beyond them while ||T^j|| is
 still growing at J, up to GROWTH_HORIZON = 64); ``converges`` otherwise (``converges (monotone)`` when sigma_max < 1:
-every update is smaller than the previous one); ``no learning`` when feedforward learning is off (T = I).
+every update is smaller than the previous one); ``no learning`` when feedforward learning is off (T = I);
+``not certified`` when the map contracts but no final equilibrium was found (the end state's stability is unknown).
 sigma_max and the growth values are power-iteration lower bounds (within about 1 % of the dense values in tests).
 """
 
@@ -296,6 +297,9 @@ class Certificate:
                 return "every learning update is smaller than the previous one (||T|| < 1)"
             return (f"updates shrink asymptotically (rho < 1) and grow at most {self.growth:.3g}x within "
                     f"{self.growth_iterations} iterations (limit {GROWTH_LIMIT:g})")
+        if self.verdict == "not certified":
+            note = next((n for n in self.notes if n.startswith("not certified: ")), "not certified")
+            return note.removeprefix("not certified: ")
         if self.verdict == "no learning":
             return "feedforward learning is off: every trial repeats the first, nothing converges or grows"
         if self.verdict == "explosive transient":
@@ -305,7 +309,7 @@ class Certificate:
 
 
 def certify(exp, ro, w: np.ndarray, stability=None, iterations: int | None = None, about: str = "",
-            noise: np.ndarray | None = None, disturbances=()) -> Certificate:
+            noise: np.ndarray | None = None, disturbances=(), equilibrium_problem: str = "") -> Certificate:
     """Verdict on learning convergence about rollout ``ro`` run with feedforward ``w`` (module docstring)."""
     J = int(iterations if iterations is not None else exp.cfg.iterations) or 1
     notes = []
@@ -357,13 +361,22 @@ def certify(exp, ro, w: np.ndarray, stability=None, iterations: int | None = Non
                      f"(||T^{curve[-1][0]}|| = {curve[-1][1]:.3g})")
     J_seen = max(J, curve[-1][0])
     growth = max(c[1] for c in curve)
-    if not np.isfinite(rho):  # no Ritz value converged: the growth rate of ||T^J|| bounds rho from below
+    if not np.isfinite(rho):  # no Ritz value converged (a highly non-normal map): estimate from the growth rate
         rho = curve[-1][1] ** (1.0 / curve[-1][0])
-        how += f"; ||T^{curve[-1][0]}||^(1/{curve[-1][0]}) used"
+        how += (f"; estimated as ||T^{curve[-1][0]}||^(1/{curve[-1][0]}), the per-trial growth rate over "
+                f"{curve[-1][0]} iterations (an estimate, not a bound)")
     if how not in ("ARPACK eigs", "exact"):
         notes.append(f"spectral radius from {how}")
     if rho >= 1.0:
-        notes.append(f"spectral radius {rho:.4g} >= 1: some input direction is amplified every trial")
+        notes.append(f"spectral radius {rho:.4g} >= 1: some input direction is amplified every trial"
+                     if how in ("ARPACK eigs", "exact") else
+                     f"growth rate {rho:.4g} >= 1 per trial over {curve[-1][0]} iterations: updates keep growing")
+    if noise is not None:
+        notes.append("with measurement noise the map is linearised about one noisy trial: it says whether the learning "
+                     "dynamics contract, not how far the noise itself keeps the updates from shrinking")
+    if stability is None and equilibrium_problem:
+        notes.append(f"not certified: {equilibrium_problem}; without the final equilibrium the end state's stability "
+                     "is unknown (an unreachable y_f cannot be learned)")
     if rho >= 1.0 or (stability is not None and not stability.stable_closed):
         verdict = "diverges"
     elif growth > GROWTH_LIMIT:
@@ -371,5 +384,7 @@ def certify(exp, ro, w: np.ndarray, stability=None, iterations: int | None = Non
         notes.append(f"an input perturbation can grow {growth:.3g}x within {J_seen} iterations (limit {GROWTH_LIMIT:g})")
     else:
         verdict = "converges" + (" (monotone)" if smax < 1 else "")
+    if verdict.startswith("converges") and stability is None and equilibrium_problem:
+        verdict = "not certified"
     return Certificate(verdict, rho, float(smax), float(growth), J_seen, N, exp.dt, about, np.array(curve, dtype=float),
                        notes)

@@ -180,6 +180,19 @@ def print_analysis(an, exp) -> None:
         console.print(f"note: {note}", markup=False, soft_wrap=True)
 
 
+def _finite_or_null(x):
+    """JSON for scripts: non-finite numbers (a diverged trial's spectral radius, a deadbeat mode's -inf) become null."""
+    if isinstance(x, dict):
+        return {k: _finite_or_null(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite_or_null(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    if isinstance(x, (np.integer, np.bool_)):
+        return x.item()
+    return x
+
+
 @app.command()
 def certify(
     config: Path = typer.Argument(..., help="Experiment YAML file."),
@@ -188,7 +201,8 @@ def certify(
 ) -> None:
     """Before running: will learning converge? Simulates trial 0, linearises the trial-to-trial map about it on the
     trial's own time grid and reports its spectral radius, largest singular value and transient growth, with the
-    stability report. Exit code: 0 converges, 1 explosive transient or diverges, 2 bad input."""
+    stability report. Exit code: 0 converges, 1 explosive transient, diverges, no learning, not certified or relative
+    degree lost, 2 bad input. With --json one JSON object on stdout (non-finite numbers as null)."""
     from .analysis import certify_config
     from .config import load_config
     from .experiment import Experiment
@@ -204,6 +218,11 @@ def certify(
     try:
         an, _ = certify_config(exp)
     except RelativeDegreeError as exc:  # a verdict on the law, not bad input
+        if json_:
+            import json
+
+            typer.echo(json.dumps({"config": str(config), "verdict": "relative degree lost",
+                                   "explanation": " ".join(str(exc).split())}))
         _fail(exc, 1)
         return
     except IlcrunError as exc:
@@ -222,7 +241,7 @@ def certify(
                "stiffness_distance": None if rep is None else rep.stiffness_distance,
                "eig_closed": None if rep is None else [[z.real, z.imag] for z in rep.eig_closed],
                "problems": an.problems}
-        typer.echo(json.dumps(out, allow_nan=True))
+        typer.echo(json.dumps(_finite_or_null(out), allow_nan=False))
     else:
         print_analysis(an, exp)
         console.print(f"verdict: {c.verdict} ({c.explanation()})", markup=False, soft_wrap=True)

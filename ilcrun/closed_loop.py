@@ -567,7 +567,13 @@ class ClosedLoop:
     def trial(self, W: Sequence[np.ndarray], disturbances: Sequence[Sequence[Disturbance]] | None = None,
               noises: Sequence[np.ndarray | None] | None = None) -> list[Rollout]:
         """One trial of every lane in lockstep with feedforward ``W[i]`` (N, m); lanes that leave the divergence
-        bounds drop out at that step. Returns one :class:`Rollout` per lane (before the decoupling check)."""
+        bounds drop out at that step. Returns one :class:`Rollout` per lane (before the decoupling check).
+        Floating-point warnings are silenced: a lane that meets an exactly singular D or overflows becomes non-finite
+        and stops, and the decoupling check or the divergence reason says why, in one line."""
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            return self._trial(W, disturbances, noises)
+
+    def _trial(self, W, disturbances, noises) -> list[Rollout]:
         P0, N, n, m, p = len(self.lanes), self.N, self.n, self.m, self.p
         t = np.arange(N) * self.dt
         disturbances = disturbances or [()] * P0
@@ -758,7 +764,8 @@ class ClosedLoop:
         cf = np.repeat(c, L, axis=0)
         tf = None if tau_ext is None else np.repeat(tau_ext, L, axis=0)
         tl = self._copies(R * L)
-        st = tl.step(np.ascontiguousarray(Xf), np.ascontiguousarray(Y2f), np.ascontiguousarray(Zf[:, d:]), cf, tau_ext=tf)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            st = tl.step(np.ascontiguousarray(Xf), np.ascontiguousarray(Y2f), np.ascontiguousarray(Zf[:, d:]), cf, tau_ext=tf)
         nxt = st.x_next if d == 2 * n else np.concatenate([st.x_next, st.y2], axis=1)
         res = {}
         for name, val in (("s", nxt), ("u", st.u), ("y", st.y), ("D", st.D)):

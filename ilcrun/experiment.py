@@ -83,7 +83,7 @@ class Experiment:
         self.u0 = None if cfg.u0 == "quasi_static" else _broadcast(cfg.u0, m, "u0")
         self.q0 = _broadcast(cfg.q0, n, "q0")
         self.kappa_table = None
-        if cfg.controller.gain_rule == "kappa":
+        if cfg.controller.gain_rule == "kappa" and cfg.controller.feedback.enabled:  # no feedback: nothing to choose
             from .stability import kappa_rule
 
             scale, _, self.kappa_table = kappa_rule(self)

@@ -144,8 +144,9 @@ class Linearisation:
     @property
     def eig_continuous(self) -> np.ndarray:
         z = self.eig_discrete.astype(complex)
-        with np.errstate(divide="ignore"):
-            lam = np.log(z) / self.dt
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = np.log(z) / self.dt   # z = 0 (a deadbeat mode) is -inf 1/s
+        lam = np.where(z == 0, complex(-np.inf, 0.0), lam)
         return _sort(np.where(np.abs(lam.imag) < 1e-9, lam.real + 0j, lam))
 
 

@@ -194,3 +194,27 @@ def test_trial_map_of_frame_outputs_model_error_and_two_inputs_predicts_real_tri
     assert np.linalg.norm(tm.apply(dw) - fd) < 1e-5 * np.linalg.norm(fd)
     y = rng.standard_normal(w.shape)
     assert np.sum(tm.apply(dw) * y) == pytest.approx(np.sum(dw * tm.apply_T(y)), rel=1e-10)
+
+
+def _strict(text):
+    return json.loads(text, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
+
+
+def test_certify_json_is_strict_for_diverged_trials_deadbeat_modes_and_lost_relative_degree(tmp_path):
+    r = _certify(tmp_path, {"controller.feedback.scale": -0.3, "divergence.q_max": 0.01}, "--json")
+    d = _strict(r.output)
+    assert r.exit_code == 1 and d["verdict"] == "diverges" and d["spectral_radius"] is None
+    r = _certify(tmp_path, {"controller.feedback.scale": 1.0, "dt": 0.001}, "--json")
+    assert r.exit_code == 1
+    d = _strict(r.stdout)
+    assert d["verdict"] == "relative degree lost" and "between t =" in d["explanation"]
+
+
+def test_certify_without_a_final_equilibrium_is_not_certified(tmp_path):
+    """A tip position the arm cannot hold: the learning map may contract, but the run cannot converge; exit 1."""
+    changes = {"output": {"kind": "frame_position", "frame": "tip", "components": ["x"]}, "reference.yf": [0.2],
+               "u0": [0.0], "controller.feedback.scale": 0.5}
+    r = _certify(tmp_path, changes, "--json")
+    d = _strict(r.output)
+    assert r.exit_code == 1 and d["verdict"] in ("not certified", "diverges", "explosive transient")
+    assert d["problems"] and "no static equilibrium" in d["problems"][0]
