@@ -99,11 +99,24 @@ def find_equilibrium(arm: ArmModel, C, y_f: np.ndarray, guess: np.ndarray, guess
         J = np.vstack([Jy, (gravity_jacobian(arm, q) + np.diag(arm.K))[pas]])
         return F, J
 
-    sol = optimize.root(fun, np.asarray(guess, dtype=float), jac=True, method="hybr", options={"xtol": 1e-14})
+    def residual_of(q):
+        tau = static_torque(arm, q)
+        return float(max(np.abs(out.evaluate(arm, q, zero)[0] - y_f).max(), np.abs(tau - arm.S @ tau[act]).max()))
+
+    g0 = np.asarray(guess, dtype=float)
+    sol = optimize.root(fun, g0, jac=True, method="hybr", options={"xtol": 1e-14})
+    # MINPACK scales its first step by |x|: from a guess at (or of denormal size near) q = 0 it cannot move.
+    # Retry from a guess moved by 1e-6 rad, then with Levenberg-Marquardt; keep the best.
+    for method, start in (("hybr", g0 + 1e-6), ("lm", g0 + 1e-6)):
+        if np.all(np.isfinite(sol.x)) and residual_of(sol.x) <= 1e-8:
+            break
+        alt = optimize.root(fun, start, jac=True, method=method, options={"xtol": 1e-14})
+        if np.all(np.isfinite(alt.x)) and (not np.all(np.isfinite(sol.x)) or residual_of(alt.x) < residual_of(sol.x)):
+            sol = alt
     q = sol.x
     tau = static_torque(arm, q)
     u = tau[act]
-    residual = float(max(np.abs(out.evaluate(arm, q, zero)[0] - y_f).max(), np.abs(tau - arm.S @ u).max()))
+    residual = residual_of(q)
     if not np.all(np.isfinite(q)) or residual > 1e-8:
         raise EquilibriumError(
             f"no static equilibrium with y = {np.round(y_f, 6).tolist()} found from the guess q = "

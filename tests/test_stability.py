@@ -302,3 +302,12 @@ def test_law_group_records_the_rule_used(tmp_path):
     with h5py.File(tmp_path / "k.h5") as f:
         assert f["law"].attrs["gain_rule"] == "kappa"
         assert f["law"].attrs["feedback_scale"] == exp.law.scale_fb != 1.0
+
+
+def test_quasi_static_guess_from_a_start_off_the_path():
+    """q0 = [0.5, 0] is not on the quasi-static path (C q0 != y0): the first point moves the solver to q = 0, from
+    where MINPACK's first step (scaled by |q|) cannot move; the equilibrium search retries and the guess is built."""
+    exp = _exp(**{"q0": [0.5, 0.0], "u0": "quasi_static"})
+    w = exp.initial_feedforward()
+    assert np.all(np.isfinite(w)) and abs(w[0, 0]) < 1e-6  # hanging at rest: no torque
+    assert w[-1, 0] == pytest.approx(analyze(exp).u_eq[0], rel=1e-6)
