@@ -181,6 +181,7 @@ class _Dynamics:
         # fixed at construction, so that lanes dropping out of a batch do not change how the others are computed
         self.parallel = self.shared and self.P >= PARALLEL_MIN_LANES
         self._pool = None
+        self._buffers: dict = {}
         self._datas = [a.model.createData() for a in self.arms] if not self.shared else None
         self._data = a0.model.createData() if self.shared else None
         self.E = np.zeros((self.m, 1, self.n))
@@ -248,11 +249,20 @@ class _Dynamics:
             model, data, q = self.arms[0].model, self._data, Q[0]
             return pin.aba(model, data, q, V[0], T0[0])[None, :], pin.computeMinverse(model, data, q)[None][:, :, self.act]
         if self._parallel(P):  # one batched call: the drift and, q'' being affine in tau, B = a(tau0 + S e_i) - a(tau0)
-            Qs = np.broadcast_to(Q, (1 + m, P, n)).reshape((1 + m) * P, n)
-            Vs = np.broadcast_to(V, (1 + m, P, n)).reshape((1 + m) * P, n)
-            Ts = np.concatenate([T0[None], T0[None] + self.E], axis=0).reshape((1 + m) * P, n)
-            As = self.aba(Qs, Vs, Ts).reshape(1 + m, P, n)
-            return As[0], np.moveaxis(As[1:] - As[0], 0, -1)
+            buf = self._buffers.get(P)
+            if buf is None:  # column blocks [drift, input 1, .., input m] of P lanes each, reused every step
+                buf = self._buffers[P] = tuple(np.empty((1 + m, P, n)) for _ in range(4))
+            Qs, Vs, Ts, As = buf
+            Qs[:] = Q
+            Vs[:] = V
+            Ts[0] = T0
+            np.add(T0, self.E, out=Ts[1:])
+            pin.abaInParallel(self.threads, self._get_pool(), Qs.reshape(-1, n).T, Vs.reshape(-1, n).T,
+                              Ts.reshape(-1, n).T, As.reshape(-1, n).T)
+            a0 = As[0].copy()
+            if m == 1:
+                return a0, (As[1] - a0)[:, :, None]
+            return a0, np.stack([As[1 + i] - a0 for i in range(m)], axis=-1)
         if P == 1:
             model, data = self._md(0)
             a0 = pin.aba(model, data, Q[0], V[0], T0[0])[None, :]
