@@ -48,6 +48,9 @@ class ExperimentResult:
         return np.array([r.rms for r in self.iterations])
 
 
+_QUASI_STATIC: dict[tuple, np.ndarray] = {}  # quasi-static guesses of this process (at most 64, oldest dropped)
+
+
 class Experiment:
     """Everything needed to run the iterations, built once from a validated config."""
 
@@ -153,12 +156,30 @@ class Experiment:
         return self._loop
 
     def initial_feedforward(self) -> np.ndarray:
-        """w_0: the configured constant, or the quasi-static input (see :meth:`quasi_static_input`)."""
+        """w_0: the configured constant, or the quasi-static input (see :meth:`quasi_static_input`), computed once per
+        process for each distinct controller model, output map, reference and grid (the points of a gain sweep share
+        it)."""
         if self.u0 is None:
             if not hasattr(self, "_u_qs"):
-                self._u_qs = self.quasi_static_input()
+                key = self._quasi_static_key()
+                if key not in _QUASI_STATIC:
+                    if len(_QUASI_STATIC) >= 64:
+                        _QUASI_STATIC.pop(next(iter(_QUASI_STATIC)))
+                    qs = self.quasi_static_input()
+                    qs.setflags(write=False)  # shared between experiments: never changed in place
+                    _QUASI_STATIC[key] = qs
+                self._u_qs = _QUASI_STATIC[key]
             return self._u_qs.copy()
         return np.tile(self.u0, (self.N, 1))
+
+    def _quasi_static_key(self) -> tuple:
+        """Everything the quasi-static input depends on: the controller's Pinocchio model, its springs and rest angles,
+        the output map (a frame angle is measured from the orientation at q0), q0, the reference and the grid."""
+        from .closed_loop import dynamics_key
+
+        c = self.ctrl
+        return (dynamics_key(c), c.K.tobytes(), c.q_rest.tobytes(), repr(self.output.describe()), self.q0.tobytes(),
+                self.cfg.reference.model_dump_json(), float(self.dt), int(self.N))
 
     def quasi_static_input(self, points: int = 401) -> np.ndarray:
         """u_qs(t): the static input holding the controller's model at y_d(t).

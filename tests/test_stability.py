@@ -311,3 +311,15 @@ def test_quasi_static_guess_from_a_start_off_the_path():
     w = exp.initial_feedforward()
     assert np.all(np.isfinite(w)) and abs(w[0, 0]) < 1e-6  # hanging at rest: no torque
     assert w[-1, 0] == pytest.approx(analyze(exp).u_eq[0], rel=1e-6)
+
+
+def test_quasi_static_guess_is_shared_by_points_that_only_differ_in_gains():
+    a = _exp(**{"u0": "quasi_static", "controller.feedback.scale": -0.4})
+    b = _exp(**{"u0": "quasi_static", "controller.feedback.scale": -0.6, "controller.epsilon": 0.3})
+    c = _exp(**{"u0": "quasi_static", "robot.stiffness": [0.6, 0.5]})
+    wa, wb, wc = a.initial_feedforward(), b.initial_feedforward(), c.initial_feedforward()
+    assert a._u_qs is b._u_qs and np.array_equal(wa, wb)
+    assert c._u_qs is not a._u_qs and np.abs(wc - wa).max() > 1e-3
+    np.testing.assert_allclose(wa, a.quasi_static_input(), rtol=0, atol=0)  # the cache holds exactly the computed guess
+    wa[:] = 0.0  # a returned guess is a copy
+    assert np.abs(a.initial_feedforward()).max() > 0
