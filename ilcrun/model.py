@@ -34,7 +34,8 @@ import pinocchio as pin
 from .errors import ModelError
 
 ERD_PREFIX = "example-robot-data:"
-REPO_ROBOTS = Path(__file__).resolve().parent.parent / "robots"
+SHIPPED_ROBOTS = Path(__file__).resolve().parent / "robots"  # the arms shipped with the package (package data;
+# the checkout's top-level robots/ is a link to it)
 
 
 def example_robot_data_dir() -> Path:
@@ -52,7 +53,8 @@ def example_robot_data_dir() -> Path:
 
 
 def resolve_urdf(spec: str, base_dir: Path) -> Path:
-    """Find a URDF: ``example-robot-data:<rel>``, absolute, relative to the config, or in robots/."""
+    """Find a URDF: ``example-robot-data:<rel>``, absolute, relative to the config, in ./robots/, or among the arms
+    shipped with ilcrun (``two_link.urdf``, ``three_link.urdf``; installed with the package)."""
     if spec.startswith(ERD_PREFIX):
         rel = spec[len(ERD_PREFIX):].lstrip("/")
         p = example_robot_data_dir() / rel
@@ -60,7 +62,7 @@ def resolve_urdf(spec: str, base_dir: Path) -> Path:
             raise ModelError(f"robot.urdf = '{spec}': no such file in example-robot-data ({p})")
         return p
     p = Path(spec)
-    candidates = [p] if p.is_absolute() else [base_dir / p, Path.cwd() / "robots" / p, REPO_ROBOTS / p]
+    candidates = [p] if p.is_absolute() else [base_dir / p, Path.cwd() / "robots" / p, SHIPPED_ROBOTS / p]
     for c in candidates:
         if c.is_file():
             return c.resolve()

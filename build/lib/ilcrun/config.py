@@ -1,0 +1,599 @@
+"""Experiment configuration: YAML file -> validated :class:`ExperimentConfig`.
+
+Every field is validated by pydantic with unknown keys rejected. Numbers may be
+written as plain YAML numbers or as short arithmetic strings using ``pi``
+(``"pi/2"``, ``"-0.5*pi"``), evaluated by a tiny whitelist evaluator, never by
+``eval``. Files are read with :func:`yaml.safe_load` only.
+
+Errors are raised as :class:`ilcrun.errors.ConfigError` whose message is one
+line: ``FILE: FIELD.PATH = VALUE: what is allowed``.
+"""
+
+from __future__ import annotations
+
+import ast
+import copy
+import difflib
+import json
+import math
+import operator
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from .errors import ConfigError
+
+# --------------------------------------------------------------------------- numbers
+
+_BINOPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul, ast.Div: operator.truediv, ast.Pow: operator.pow}
+_UNOPS = {ast.UAdd: operator.pos, ast.USub: operator.neg}
+_NAMES = {"pi": math.pi, "e": math.e}
+
+
+def _eval_node(node: ast.AST) -> float:
+    if isinstance(node, ast.Expression):
+        return _eval_node(node.body)
+    if isinstance(node, ast.Constant) and isinstance(node.value, (int, float)) and not isinstance(node.value, bool):
+        return float(node.value)
+    if isinstance(node, ast.Name) and node.id in _NAMES:
+        return _NAMES[node.id]
+    if isinstance(node, ast.BinOp) and type(node.op) in _BINOPS:
+        return _BINOPS[type(node.op)](_eval_node(node.left), _eval_node(node.right))
+    if isinstance(node, ast.UnaryOp) and type(node.op) in _UNOPS:
+        return _UNOPS[type(node.op)](_eval_node(node.operand))
+    raise ValueError("not a number")
+
+
+def parse_number(value: Any) -> Any:
+    """Turn ``"pi/2"``-style strings into floats; leave everything else to pydantic (booleans are not numbers)."""
+    if isinstance(value, bool):
+        raise ValueError(f"must be a number, not {str(value).lower()}")
+    if isinstance(value, str):
+        try:
+            out = _eval_node(ast.parse(value.strip(), mode="eval"))
+        except (SyntaxError, ValueError, ZeroDivisionError, OverflowError, TypeError):
+            raise ValueError(f"not a number or an arithmetic expression of numbers and pi: {value!r}") from None
+        return out
+    return value
+
+
+def _finite(v: float) -> float:
+    if not math.isfinite(v):
+        raise ValueError("must be a finite number")
+    return v
+
+
+Num = Annotated[float, BeforeValidator(parse_number), AfterValidator(_finite)]
+
+
+def _not_bool(value: Any) -> Any:
+    if isinstance(value, bool):
+        raise ValueError(f"must be an integer, not {str(value).lower()}")
+    return value
+
+
+Int = Annotated[int, BeforeValidator(_not_bool)]
+
+#: at most this many RK4 steps per rollout (every rollout's arrays are kept in memory and in the file)
+MAX_STEPS = 10_000_000
+
+
+def _num_list(value: Any) -> Any:
+    if isinstance(value, (int, float, str)) and not isinstance(value, bool):
+        return [value]
+    return value
+
+
+NumList = Annotated[list[Num], BeforeValidator(_num_list)]
+
+
+def _nonneg_list(v: list[float]) -> list[float]:
+    """Every entry finite and >= 0 (stiffness, damping, armature, noise levels)."""
+    for x in v:
+        _finite(x)
+        if x < 0:
+            raise ValueError(f"must be >= 0, got {x:g}")
+    return v
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_default=True)
+
+
+# --------------------------------------------------------------------------- sections
+
+
+class RobotConfig(_Strict):
+    """The arm: a serial URDF with revolute/prismatic joints plus joint springs and dampers."""
+
+    urdf: str = Field(
+        description="URDF file: a path relative to the config file, a file name in the repository's robots/ folder, "
+        "an absolute path, or 'example-robot-data:<path under robots/>' for a file shipped by example-robot-data."
+    )
+    actuated: list[str] = Field(min_length=1, description="Names of the actuated joints (the columns of S), in input order.")
+    stiffness: NumList = Field(description="Diagonal of K [N m/rad], one per joint (or one value for all).")
+    damping: NumList = Field(description="Diagonal of H [N m s/rad], one per joint (or one value for all).")
+    rest: NumList = Field(default=[0.0], description="Spring rest angles q_rest [rad]; the spring torque is -K (q - q_rest).")
+    gravity: list[Num] = Field(default=[0.0, 0.0, -9.81], min_length=3, max_length=3, description="Gravity vector [m/s^2] in the URDF base frame.")
+    armature: NumList = Field(default=[0.0], description="Rotor inertia added to the diagonal of M(q) [kg m^2].")
+
+    @field_validator("stiffness", "damping", "armature")
+    @classmethod
+    def _nonneg(cls, v: list[float]) -> list[float]:
+        return _nonneg_list(v)
+
+    @field_validator("actuated")
+    @classmethod
+    def _unique(cls, v: list[str]) -> list[str]:
+        if len(set(v)) != len(v):
+            raise ValueError(f"joint names must be unique, got {v}")
+        return v
+
+
+class OutputConfig(_Strict):
+    """Output map: linear y = C q, or a frame's orientation angle / position (relative degree 2)."""
+
+    kind: Literal["linear", "frame_angle", "frame_position"] = Field(
+        default="linear", description="'linear': y = C q; 'frame_angle': the frame's rotation about 'axis' from its "
+        "orientation at q0; 'frame_position': the listed components of the frame's position (base frame).")
+    C: list[list[Num]] | None = Field(
+        default=None, description="p x n output matrix (linear); default: the tip orientation [1, ..., 1] (p = 1)."
+    )
+    frame: str | None = Field(default=None, description="URDF frame (link or joint name) of a frame output.")
+    axis: list[Num] = Field(default=[0.0, 1.0, 0.0], min_length=3, max_length=3,
+                            description="Rotation axis (base frame) of frame_angle: the normal of the plane of motion.")
+    components: list[Literal["x", "y", "z"]] = Field(default=["x", "z"], min_length=1, max_length=3,
+                                                     description="Position components of frame_position.")
+
+
+class ReferenceConfig(_Strict):
+    """Minimum-jerk reference from y0 to yf in tf seconds, then held."""
+
+    kind: Literal["min_jerk"] = "min_jerk"
+    y0: NumList = Field(default=[0.0], description="Initial output value(s) [rad].")
+    yf: NumList = Field(description="Final output value(s) [rad].")
+    tf: Num = Field(gt=0, description="Duration of the minimum-jerk motion [s]; the reference is held at yf after it.")
+
+
+class TermConfig(_Strict):
+    upsilon: list[Any] = Field(
+        description="Control gains [Ups_0, ..., Ups_r] of the composite error (5); each a scalar, "
+        "a list of m diagonal entries, or an m x m matrix."
+    )
+    scale: Num = Field(default=1.0, description="Scale of this term's learning gain (1 = the paper's rule (6); negative allowed).")
+
+
+class FeedbackConfig(TermConfig):
+    enabled: bool = Field(default=True, description="Apply the current-iteration feedback term of (4).")
+    loop: Literal["model", "previous_step"] = Field(
+        default="model",
+        description="How the algebraic loop y^(r)(u) is resolved: 'model' solves it exactly with the controller's model "
+        "(y^(r) = L_f^r h + D u); 'previous_step' uses the output derivative measured at the previous step.",
+    )
+
+
+class FeedforwardConfig(TermConfig):
+    enabled: bool = Field(default=True, description="Learn the feedforward term of (4) from iteration to iteration.")
+    rule: Literal["paper", "arimoto"] = Field(
+        default="paper",
+        description="'paper': Lff = scale eps D^-1 Ups_r^-1 on the composite error (5) (eq. 6); 'arimoto': the PD-type "
+        "baseline w_{j+1} = u_j + scale (Kp (y_d - y) + Kd (y_d' - y')) with upsilon = [Kp, Kd] (no model, no eps).",
+    )
+
+
+class QFilterConfig(_Strict):
+    """Zero-phase low-pass Q-filter (Butterworth, applied forwards and backwards with scipy.signal.filtfilt)."""
+
+    order: int = Field(default=2, ge=1, le=8, description="Butterworth order (the zero-phase filter has twice the attenuation).")
+    cutoff: Num = Field(gt=0, description="Cut-off frequency [Hz]; must be below the Nyquist frequency 1/(2 dt).")
+    apply: Literal["input", "increment"] = Field(
+        default="input",
+        description="'input': w_{j+1} = Q[u_j + Lff e_j]; 'increment': w_{j+1} = u_j + Q[Lff e_j].",
+    )
+
+
+class KappaSearchConfig(_Strict):
+    """Grid of feedback scales Gamma_fb searched by gain_rule: kappa."""
+
+    scale_min: Num = Field(default=-0.99, description="Smallest Gamma_fb tried.")
+    scale_max: Num = Field(default=1.0, description="Largest Gamma_fb tried.")
+    num: int = Field(default=199, ge=2, le=100000, description="Number of grid points.")
+
+    @model_validator(mode="after")
+    def _order(self) -> "KappaSearchConfig":
+        if not self.scale_min < self.scale_max:
+            raise ValueError(f"scale_min = {self.scale_min:g} must be < scale_max = {self.scale_max:g}")
+        return self
+
+
+class ControllerConfig(_Strict):
+    epsilon: Num = Field(description="Learning rate epsilon of (6); must be in (0, 1).")
+    gain_rule: Literal["paper", "kappa"] = Field(
+        default="paper",
+        description="'paper': the gains of eq. (6) with the configured scales; 'kappa': eq. (6) with the feedback scale "
+        "Gamma_fb chosen as the one of largest magnitude on kappa_search's grid that makes the final equilibrium stable "
+        "with ||K - K_fb|| <= kappa (the run stops with a message if none does).",
+    )
+    kappa: Num = Field(default=2.0, ge=0, description="Bound on ||K - K_fb||_2 (Theorem 1), checked by the stability report.")
+    kappa_search: KappaSearchConfig = Field(default_factory=KappaSearchConfig)
+    feedback: FeedbackConfig
+    feedforward: FeedforwardConfig
+    qfilter: QFilterConfig | None = Field(default=None, description="Optional zero-phase Q-filter on the learning update.")
+
+    @field_validator("epsilon")
+    @classmethod
+    def _eps(cls, v: float) -> float:
+        if not (0.0 < v < 1.0):
+            raise ValueError(f"must be in the open interval (0, 1), got {v:g}")
+        return v
+
+
+class DisturbanceConfig(_Strict):
+    """A disturbance of the listed joints at time t.
+
+    * ``displacement``: ``q[joints] += delta`` [rad] at t;
+    * ``impulse``: a generalized impulse ``p`` (``delta`` [N m s] on the listed joints) at t, so ``q' += M(q)^-1 p``;
+    * ``torque``: an external torque ``delta`` [N m] on the listed joints during ``[t, t + duration)``.
+    """
+
+    kind: Literal["displacement", "impulse", "torque"] = "displacement"
+    t: Num = Field(ge=0, description="Time of the disturbance [s].")
+    joints: list[str] = Field(min_length=1, description="Disturbed joints.")
+    delta: NumList = Field(description="Per listed joint: displacement [rad], impulse [N m s] or torque [N m].")
+    duration: Num = Field(default=0.0, ge=0, description="With kind: torque, how long the torque acts [s].")
+    apply: Literal["evaluation", "every", "iterations"] = Field(
+        default="evaluation",
+        description="'evaluation': only in the evaluation rollout; 'every': every learning iteration and the evaluation; "
+        "'iterations': only in the learning iterations listed in 'iterations'.",
+    )
+    iterations: list[int] = Field(default_factory=list, description="With apply: iterations, the iteration indices.")
+
+    @field_validator("delta")
+    @classmethod
+    def _lengths(cls, v: list[float], info) -> list[float]:
+        joints = info.data.get("joints")
+        if joints is not None and len(v) not in (1, len(joints)):
+            raise ValueError(f"has {len(v)} values for {len(joints)} joints {joints} (give one per joint or one for all)")
+        return v
+
+
+class PlantScaleConfig(_Strict):
+    """Multiplicative factors: per link (mass, inertia about the CoM, CoM distance) and per joint (K, H)."""
+
+    mass: NumList = Field(default=[1.0], description="Link mass factors, one per link (= per joint) or one for all.")
+    inertia: NumList = Field(default=[1.0], description="Factors of the rotational inertia about the CoM.")
+    com: NumList = Field(default=[1.0], description="Factors of the CoM position in the link frame (its distance from the joint).")
+    stiffness: NumList = Field(default=[1.0], description="Factors of the joint stiffness K.")
+    damping: NumList = Field(default=[1.0], description="Factors of the joint damping H.")
+
+    @field_validator("mass", "inertia", "com", "stiffness", "damping")
+    @classmethod
+    def _positive(cls, v: list[float]) -> list[float]:
+        for x in v:
+            _finite(x)
+            if x <= 0:
+                raise ValueError(f"scale factors must be > 0, got {x:g}")
+        return v
+
+
+class PlantConfig(_Strict):
+    """The simulated plant = the robot of the config with these changes (the controller keeps the nominal model)."""
+
+    scale: PlantScaleConfig = Field(default_factory=PlantScaleConfig)
+    random: Num = Field(default=0.0, ge=0, lt=1,
+                        description="Relative uniform perturbation of every factor, e.g. 0.2 for +-20 % (seeded).")
+    seed: int = Field(default=0, ge=0, description="Seed of the random perturbation (recorded in the result file).")
+
+
+class NoiseConfig(_Strict):
+    """Gaussian white noise on the measured y, y', y'' (what the law sees), independent per sample and trial."""
+
+    std: list[Num] = Field(min_length=3, max_length=3, description="Standard deviations for [y, y', y''] [rad, rad/s, rad/s^2].")
+    seed: int = Field(default=0, ge=0, description="Seed; trial j uses numpy's stream (seed, j + 1), the evaluation (seed, 0).")
+
+    @field_validator("std")
+    @classmethod
+    def _nonneg(cls, v: list[float]) -> list[float]:
+        return _nonneg_list(v)
+
+
+class DivergenceConfig(_Strict):
+    q_max: Num = Field(default=100.0, gt=0, description="A rollout diverges when any |q_i| exceeds this [rad].")
+    dq_max: Num = Field(default=1.0e4, gt=0, description="... or any |q'_i| exceeds this [rad/s] (or a value is not finite).")
+    d_min: Num = Field(
+        default=1.0e-9, gt=0,
+        description="Relative-degree check: the run stops if the smallest singular value of D(x) falls below this.",
+    )
+    d_cond_max: Num = Field(default=1.0e8, gt=1, description="... or if the condition number of D(x) exceeds this.")
+
+
+class ExperimentConfig(_Strict):
+    """One ILC experiment (the whole YAML file)."""
+
+    name: str | None = Field(default=None, description="Experiment name used in titles; default: the config file stem.")
+    robot: RobotConfig
+    output: OutputConfig = Field(default_factory=OutputConfig)
+    reference: ReferenceConfig
+    horizon: Num = Field(gt=0, description="Length T of every rollout [s].")
+    dt: Num = Field(gt=0, description="Fixed RK4 step [s]; must divide the horizon.")
+    controller: ControllerConfig
+    iterations: Int = Field(ge=1, le=100000, description="Number of learning iterations (rollouts j = 0 .. iterations-1).")
+    u0: Literal["quasi_static"] | NumList = Field(
+        default=[0.0],
+        description="Initial feedforward guess u_0: constant value(s), one per input, or 'quasi_static': the static input "
+        "that holds the controller's model at y_d(t) (gravity and springs balanced, passive joints at rest) at every t.",
+    )
+    q0: NumList = Field(default=[0.0], description="Initial joint angles x(0) of every rollout [rad].")
+    evaluation: bool = Field(default=True, description="Run an evaluation rollout after the last iteration (with its disturbances).")
+    disturbances: list[DisturbanceConfig] = Field(default_factory=list)
+    plant: PlantConfig | None = Field(
+        default=None, description="Model error: the simulated plant differs from the controller's model (the config's robot).")
+    noise: NoiseConfig | None = Field(default=None, description="Seeded measurement noise on the measured output and its derivatives.")
+    divergence: DivergenceConfig = Field(default_factory=DivergenceConfig)
+    output_path: str | None = Field(default=None, description="Result file; default results/<config stem>.h5 (relative to the working directory).")
+
+    @model_validator(mode="after")
+    def _check(self) -> "ExperimentConfig":
+        steps = self.horizon / self.dt
+        if not steps <= MAX_STEPS:
+            raise ValueError(f"horizon / dt = {self.horizon:g} / {self.dt:g} = {steps:.3g} steps; at most {MAX_STEPS:.0e} per rollout")
+        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+            raise ValueError(f"dt = {self.dt:g} does not divide horizon = {self.horizon:g}")
+        if self.reference.tf > self.horizon:
+            raise ValueError(f"reference.tf = {self.reference.tf:g} is longer than horizon = {self.horizon:g}")
+        qf = self.controller.qfilter
+        if qf is not None and qf.cutoff >= 0.5 / self.dt:
+            raise ValueError(f"controller.qfilter.cutoff = {qf.cutoff:g} Hz must be below the Nyquist frequency 1/(2 dt) = {0.5 / self.dt:g} Hz")
+        if qf is not None and int(round(steps)) + 1 <= 3 * (qf.order + 1):  # scipy filtfilt's padding: 3 max(len(a), len(b))
+            raise ValueError(f"controller.qfilter.order = {qf.order}: the zero-phase filter needs more than {3 * (qf.order + 1)} "
+                             f"samples per trial, the horizon has {int(round(steps)) + 1} (horizon {self.horizon:g} / dt {self.dt:g} + 1)")
+        for i, d in enumerate(self.disturbances):
+            if d.t > self.horizon:
+                raise ValueError(f"disturbances.{i}.t = {d.t:g} is after the horizon {self.horizon:g}")
+        return self
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.horizon / self.dt))
+
+
+# --------------------------------------------------------------------------- loading
+
+
+class LoadedConfig:
+    """A validated config with the file it came from and its original text."""
+
+    def __init__(self, config: ExperimentConfig, path: Path | None, text: str, raw: dict, source: str | None = None):
+        self.config = config
+        self.path = path
+        self.text = text
+        self.raw = raw
+        #: the file as the user named it; when set, errors found while building the Experiment start with it
+        self.source = source
+
+    @property
+    def base_dir(self) -> Path:
+        return self.path.parent if self.path is not None else Path.cwd()
+
+    @property
+    def stem(self) -> str:
+        return self.path.stem if self.path is not None else "experiment"
+
+    @property
+    def name(self) -> str:
+        return self.config.name or self.stem
+
+    def resolved_json(self) -> str:
+        return json.dumps(self.config.model_dump(mode="json"), indent=2, sort_keys=True)
+
+
+def _fmt_value(v: Any) -> str:
+    s = json.dumps(v, default=str) if not isinstance(v, str) else repr(v)
+    return s if len(s) <= 80 else s[:77] + "..."
+
+
+def _field_names(model: type[BaseModel], loc: tuple) -> list[str]:
+    """Valid field names at the parent of ``loc`` (for 'did you mean')."""
+    cur: Any = model
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue
+        if not (isinstance(cur, type) and issubclass(cur, BaseModel)) or part not in cur.model_fields:
+            return []
+        ann = cur.model_fields[part].annotation
+        cur = _unwrap_model(ann)
+    if isinstance(cur, type) and issubclass(cur, BaseModel):
+        return list(cur.model_fields)
+    return []
+
+
+def _unwrap_model(ann: Any) -> Any:
+    if isinstance(ann, type) and issubclass(ann, BaseModel):
+        return ann
+    for a in getattr(ann, "__args__", ()) or ():
+        m = _unwrap_model(a)
+        if m is not None:
+            return m
+    return None
+
+
+def _is_tag(x: Any) -> bool:
+    """A pydantic schema tag in an error location (validator wrapper or union member), not a field name."""
+    return isinstance(x, str) and (x.startswith("function-") or "[" in x)
+
+
+def _union_error(errors: list, source: str) -> str | None:
+    """A value that fits no member of a union (e.g. u0: 'quasi_static' or numbers): one line listing the members."""
+    e = errors[0]
+    cut = next((i for i, x in enumerate(e["loc"]) if _is_tag(x) and not x.startswith("function-")), None)
+    if cut is None:
+        return None
+    prefix = e["loc"][:cut]
+    group = [x for x in errors if tuple(x["loc"][:cut]) == tuple(prefix) and len(x["loc"]) > cut]
+    if len({x["loc"][cut] for x in group}) < 2:
+        return None
+    value = next((x.get("input") for x in group if len(x["loc"]) == cut + 1), e.get("input"))
+    alts = []
+    for x in group:
+        sub = ".".join(str(y) for y in x["loc"][cut + 1:] if not _is_tag(y))
+        msg = x["msg"].removeprefix("Value error, ")
+        alt = f"{msg} (at {sub})" if sub else msg
+        if alt not in alts:
+            alts.append(alt)
+    path = ".".join(str(x) for x in prefix)
+    return f"{source}: {path} = {_fmt_value(value)}: fits none of the allowed forms: " + "; or ".join(alts)
+
+
+def format_validation_error(err: ValidationError, source: str, model: type[BaseModel] = ExperimentConfig) -> str:
+    """One line for the first error of a pydantic ValidationError."""
+    e = err.errors()[0]
+    if e["type"] != "extra_forbidden":
+        union = _union_error(err.errors(), source)
+        if union is not None:
+            return union
+    loc = tuple(x for x in e["loc"] if not (isinstance(x, str) and x.startswith("function-")))
+    path = ".".join(str(x) for x in loc) or "(top level)"
+    msg = e["msg"]
+    if msg.startswith("Value error, "):
+        msg = msg[len("Value error, "):]
+    if e["type"] == "extra_forbidden":
+        names = _field_names(model, loc)
+        close = difflib.get_close_matches(str(loc[-1]), names, n=1)
+        hint = f"; did you mean '{close[0]}'?" if close else ""
+        allowed = ", ".join(names)
+        return f"{source}: {path}: unknown key{hint} (allowed here: {allowed})"
+    if e["type"] == "missing":
+        return f"{source}: {path}: required field is missing"
+    more = f" (+{len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
+    if loc:
+        return f"{source}: {path} = {_fmt_value(e.get('input'))}: {msg}{more}"
+    return f"{source}: {msg}{more}"
+
+
+def parse_yaml(text: str, source: str) -> Any:
+    try:
+        return yaml.safe_load(text)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else "unknown position"
+        problem = " ".join(str(exc.problem or exc.context or exc.__class__.__name__).split())
+        raise ConfigError(f"{source}: YAML syntax error at {where}: {problem}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{source}: YAML error: {' '.join(str(exc).split())}") from None
+
+
+def apply_override(raw: dict, assignment: str, source: str = "--set") -> None:
+    """Apply ``key.path=value`` to the raw (unvalidated) mapping; list items by index."""
+    if "=" not in assignment:
+        raise ConfigError(f"{source}: {assignment!r}: expected key.path=value")
+    key, _, value_text = assignment.partition("=")
+    key = key.strip()
+    if not key:
+        raise ConfigError(f"{source}: {assignment!r}: empty key path")
+    value = parse_yaml(value_text, f"{source} {key}")
+    parts = key.split(".")
+    cur: Any = raw
+    for i, part in enumerate(parts):
+        last = i == len(parts) - 1
+        where = ".".join(parts[: i + 1])
+        if isinstance(cur, list):
+            try:
+                idx = int(part)
+            except ValueError:
+                raise ConfigError(f"{source}: {where}: '{part}' is not a list index") from None
+            if not -len(cur) <= idx < len(cur):
+                raise ConfigError(f"{source}: {where}: index {idx} out of range (list has {len(cur)} items)")
+            if last:
+                cur[idx] = value
+            else:
+                cur = cur[idx]
+        elif isinstance(cur, dict):
+            if last:
+                cur[part] = value
+            else:
+                if part not in cur or cur[part] is None:
+                    cur[part] = {}
+                cur = cur[part]
+        else:
+            raise ConfigError(f"{source}: {where}: cannot set a field inside a {type(cur).__name__} value")
+
+
+def _override_for(err: ValidationError | list, overrides: list[str]) -> str | None:
+    """The last --set whose key path is the failing field (a ValidationError or a path), inside it, or contains it."""
+    loc = err if isinstance(err, list) else err.errors()[0]["loc"]
+    loc = [str(x) for x in loc if not (isinstance(x, str) and x.startswith("function-"))]
+    for ov in reversed(overrides):
+        key = ov.partition("=")[0].strip().split(".")
+        n = min(len(key), len(loc))
+        if n and key[:n] == loc[:n]:
+            return ov
+    return None
+
+
+def validate_raw(raw: Any, source: str, overrides: list[str] | None = None) -> ExperimentConfig:
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: the file must be a YAML mapping of fields, got {type(raw).__name__}")
+    try:
+        return ExperimentConfig.model_validate(raw)
+    except ValidationError as err:
+        ov = _override_for(err, overrides or [])
+        # the key only: the value is in the message (and '[...]' would read as console markup)
+        raise ConfigError(format_validation_error(err, f"{source} (--set {ov.partition('=')[0].strip()})" if ov else source)) from None
+
+
+def read_text_file(path: str | Path) -> str:
+    """The text of a config or sweep file, or one ConfigError line saying why it cannot be read."""
+    source = str(path)
+    try:
+        return Path(path).read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{source}: file not found") from None
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{source}: cannot read: {exc.__class__.__name__}") from None
+
+
+def load_config(path: str | Path, overrides: list[str] | None = None) -> LoadedConfig:
+    """Read, override (``--set``) and validate an experiment file."""
+    p = Path(path)
+    source = str(path)
+    text = read_text_file(p)
+    raw = parse_yaml(text, source)
+    if raw is None:
+        raw = {}
+    raw = copy.deepcopy(raw)
+    for ov in overrides or []:
+        if not isinstance(raw, dict):
+            break
+        apply_override(raw, ov, f"{source} (--set {ov})")
+    cfg = validate_raw(raw, source, overrides)
+    lc = LoadedConfig(cfg, p.resolve(), text, raw, source=source)
+    lc.overrides = list(overrides or [])
+    return lc
+
+
+def error_source(loaded: LoadedConfig, message: str) -> str | None:
+    """How an error found after validation names its origin: the file, and the --set that gave the field it starts with."""
+    src = getattr(loaded, "source", None)
+    if not src:
+        return None
+    field = message.split(" ", 1)[0].rstrip(":")
+    ov = _override_for(field.split("."), getattr(loaded, "overrides", [])) if field else None
+    return f"{src} (--set {ov.partition('=')[0].strip()})" if ov else src
+
+
+def config_from_dict(raw: dict, base_dir: str | Path | None = None, name: str = "experiment") -> LoadedConfig:
+    """Validate a mapping built in Python (paths resolve against ``base_dir``)."""
+    cfg = validate_raw(copy.deepcopy(raw), name)
+    path = (Path(base_dir) / f"{name}.yaml").resolve() if base_dir is not None else None
+    return LoadedConfig(cfg, path, yaml.safe_dump(raw, sort_keys=False), raw)

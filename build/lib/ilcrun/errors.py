@@ -1,0 +1,21 @@
+"""Exceptions that the CLI turns into one clear line and a non-zero exit."""
+
+
+class IlcrunError(Exception):
+    """Base class: the message is a complete, one-line explanation for the user."""
+
+
+class ConfigError(IlcrunError):
+    """A config, sweep or override is invalid (the message names file, field, value, what is allowed)."""
+
+
+class ModelError(IlcrunError):
+    """The robot model cannot be built (URDF missing, unparsable, joint names, shapes)."""
+
+
+class RelativeDegreeError(IlcrunError):
+    """The decoupling matrix D(x) became singular or ill-conditioned along a rollout (Assumption 1 fails)."""
+
+
+class OutputExistsError(IlcrunError):
+    """The result file exists and --force was not given."""

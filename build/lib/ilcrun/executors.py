@@ -1,0 +1,125 @@
+"""Where the chunks of a sweep run: this machine (default) or a Dask distributed cluster.
+
+Both executors take a list of :class:`ilcrun.sweep.Chunk` and yield point records as chunks finish;
+``on_progress(delta)`` receives fractional points (rollout rounds) when the executor can report them.
+
+* :class:`LocalExecutor`: ``workers`` processes (default: this machine's cores) from a spawn-context
+  process pool, one chunk per task; with one worker or one chunk it runs in this process. Fine-grained
+  progress comes back over a manager queue.
+* :class:`DaskExecutor`: ``distributed.Client(address)``; each chunk is one task calling
+  :func:`ilcrun.sweep.run_chunk` (workers need only ilcrun installed; the URDF text travels with the chunk).
+  Progress is per finished chunk.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import multiprocessing as mp
+import os
+import queue as _queue
+from typing import Callable, Iterator
+
+from .errors import IlcrunError
+from .sweep import Chunk, run_chunk
+
+
+def _run_with_queue(chunk: Chunk, q) -> list[dict]:
+    return run_chunk(chunk, progress=(lambda d: q.put(d)) if q is not None else None)
+
+
+#: below this many point-samples (points x rollouts x samples) a default local sweep runs in this process:
+#: starting worker processes (spawn, imports) costs more than a second worker saves (about 8 s of work on one core)
+MIN_POOL_WORK = 2_000_000
+
+
+class LocalExecutor:
+    """``workers`` processes; ``workers=None``: the number of cores, or this process alone for a small sweep."""
+
+    def __init__(self, workers: int | None = None):
+        self.auto = workers is None
+        self.min_pool_work = MIN_POOL_WORK
+        self.workers = max(1, int(workers or os.cpu_count() or 1))
+
+    def run(self, chunks: list[Chunk], on_progress: Callable[[float], None] | None = None) -> Iterator[dict]:
+        small = self.auto and sum(pt.work for ch in chunks for pt in ch.points) < self.min_pool_work
+        if self.workers == 1 or len(chunks) <= 1 or small:
+            for ch in chunks:
+                yield from run_chunk(ch, progress=on_progress)
+            return
+        ctx = mp.get_context("spawn")
+        with (ctx.Manager() if on_progress else contextlib.nullcontext()) as mgr, _single_threaded_blas():
+            q = mgr.Queue() if on_progress else None
+            with cf.ProcessPoolExecutor(max_workers=min(self.workers, len(chunks)), mp_context=ctx) as pool:
+                futs = {pool.submit(_run_with_queue, ch, q) for ch in chunks}
+                try:
+                    while futs:
+                        done, futs = cf.wait(futs, timeout=0.2, return_when=cf.FIRST_COMPLETED)
+                        _drain(q, on_progress)
+                        for fu in done:
+                            yield from fu.result()
+                    _drain(q, on_progress)
+                except BaseException:
+                    for fu in futs:
+                        fu.cancel()
+                    raise
+
+
+@contextlib.contextmanager
+def _single_threaded_blas():
+    """Worker processes inherit one BLAS/OpenMP thread each (the cores are shared out as processes), unless set."""
+    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    old = {k: os.environ.get(k) for k in names}
+    for k in names:
+        os.environ.setdefault(k, "1")
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+
+
+def _drain(q, on_progress) -> None:
+    if q is None or on_progress is None:
+        return
+    total = 0.0
+    while True:
+        try:
+            total += q.get_nowait()
+        except (_queue.Empty, EOFError, OSError):
+            break
+    if total:
+        on_progress(total)
+
+
+class DaskExecutor:
+    def __init__(self, address: str, timeout: float = 20.0):
+        try:
+            from distributed import Client
+        except ImportError:
+            raise IlcrunError("--scheduler needs dask distributed: pip install 'ilcrun[dask]'") from None
+        try:
+            self.client = Client(address, timeout=timeout)
+        except (OSError, TimeoutError) as exc:
+            raise IlcrunError(f"--scheduler {address}: cannot connect to the Dask scheduler ({exc.__class__.__name__}: {exc})") from None
+        info = self.client.scheduler_info()
+        self.workers = max(1, sum(int(w.get("nthreads", 1)) for w in info.get("workers", {}).values()))
+        self.address = address
+
+    def run(self, chunks: list[Chunk], on_progress: Callable[[float], None] | None = None) -> Iterator[dict]:
+        from distributed import as_completed
+
+        futs = self.client.map(run_chunk, chunks, pure=False)
+        try:
+            for fu in as_completed(futs):
+                recs = fu.result()
+                if on_progress:
+                    on_progress(float(len(recs)))
+                yield from recs
+        except BaseException:
+            self.client.cancel(futs)
+            raise
+
+    def close(self) -> None:
+        self.client.close()

@@ -1,0 +1,208 @@
+"""An ILC experiment: config -> (plant, controller model, output, law, reference) -> iterations.
+
+Iteration j = 0 .. J-1 applies ``u_j = w_j + u_fb`` (law (4), see :mod:`ilcrun.law`) from
+``x_j(0) = x0``; ``w_0 = u0``; after trial j the feedforward of the next trial is
+``w_{j+1} = u_j + Lff_j e_j``. The evaluation rollout, when configured, replays the
+feedforward of the last learning iteration (``w_{J-1}``) with the feedback active and
+with the disturbances marked ``apply: evaluation`` or ``every``; it is therefore the last
+learning trial seen again under disturbance.
+
+The controller's model ``ctrl`` is the config's robot; the simulated ``plant`` is the same object
+unless ``plant:`` configures a model error (then the controller keeps computing D(x), L_f^i h, the
+gains, the kappa rule and the quasi-static guess from ``ctrl`` only).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .config import LoadedConfig, error_source
+from .errors import ConfigError, IlcrunError, RelativeDegreeError
+from .law import MixedILCLaw
+from .model import ArmModel
+from .output import make_output
+from .closed_loop import ClosedLoop, Disturbance, Lane, Rollout, check_decoupling, displacement_samples, run_trials
+from .trajectory import min_jerk
+
+
+def _broadcast(values: list[float], size: int, field_name: str) -> np.ndarray:
+    if len(values) == 1:
+        return np.full(size, float(values[0]))
+    if len(values) != size:
+        raise ConfigError(f"{field_name} = {values}: needs {size} values (or one for all)")
+    return np.asarray(values, dtype=float)
+
+
+@dataclass
+class ExperimentResult:
+    iterations: list[Rollout] = field(default_factory=list)
+    evaluation: Rollout | None = None
+    status: str = "complete"           # complete | diverged | incomplete
+    message: str = ""
+
+    @property
+    def rms(self) -> np.ndarray:
+        return np.array([r.rms for r in self.iterations])
+
+
+_QUASI_STATIC: dict[tuple, np.ndarray] = {}  # quasi-static guesses of this process (at most 64, oldest dropped)
+
+
+class Experiment:
+    """Everything needed to run the iterations, built once from a validated config."""
+
+    def __init__(self, loaded: LoadedConfig):
+        try:
+            self._build(loaded)
+        except IlcrunError as exc:  # one line naming the config file (load_config sets loaded.source), same type
+            if exc.args:
+                msg = " ".join(str(exc.args[0]).split())  # e.g. a solver's message with line breaks
+                src = error_source(loaded, msg)
+                if src and not msg.startswith(getattr(loaded, "source", None) or src):
+                    msg = f"{src}: {msg}"
+                exc.args = (msg,) + exc.args[1:]
+            raise
+
+    def _build(self, loaded: LoadedConfig) -> None:
+        cfg = loaded.config
+        self.loaded = loaded
+        self.cfg = cfg
+        self.ctrl = ArmModel.from_config(cfg.robot, loaded.base_dir)  # the controller's (nominal) model
+        self.plant = self.ctrl if cfg.plant is None else self.perturbed_plant(self.ctrl, cfg.plant)
+        n, m = self.plant.n, self.plant.m
+        self.output = make_output(cfg.output, self.ctrl, _broadcast(cfg.q0, n, "q0"))
+        self.r = self.output.relative_degree
+        self.law = MixedILCLaw.from_config(cfg.controller, m, self.r, cfg.dt)
+        p = self.output.p
+        self.dt = cfg.dt
+        self.N = cfg.n_steps + 1
+        self.t = np.arange(self.N) * self.dt
+        y0 = _broadcast(cfg.reference.y0, p, "reference.y0")
+        yf = _broadcast(cfg.reference.yf, p, "reference.yf")
+        self.y_d = min_jerk(self.t, y0, yf, cfg.reference.tf, order=self.r)
+        self.u0 = None if cfg.u0 == "quasi_static" else _broadcast(cfg.u0, m, "u0")
+        self.q0 = _broadcast(cfg.q0, n, "q0")
+        self.kappa_table = None
+        if cfg.controller.gain_rule == "kappa" and cfg.controller.feedback.enabled:  # no feedback: nothing to choose
+            from .stability import kappa_rule
+
+            scale, _, self.kappa_table = kappa_rule(self)
+            self.law = self.law.with_feedback_scale(scale)
+        self._dist = []
+        for i, d in enumerate(cfg.disturbances):
+            idx = []
+            for name in d.joints:
+                if name not in self.plant.joint_names:
+                    raise ConfigError(
+                        f"disturbances.{i}.joints: '{name}' is not a joint of the URDF (its joints: {self.plant.joint_names})")
+                idx.append(self.plant.joint_names.index(name))
+            delta = _broadcast(d.delta, len(idx), f"disturbances.{i}.delta")
+            k0 = int(round(d.t / self.dt))
+            k1 = int(round((d.t + d.duration) / self.dt)) if d.kind == "torque" else None
+            if d.kind == "torque" and k1 <= k0:
+                raise ConfigError(f"disturbances.{i}.duration = {d.duration:g}: a torque pulse must last at least one step dt = {self.dt:g}")
+            self._dist.append((d, Disturbance(k=k0, idx=np.array(idx), delta=delta, kind=d.kind, k_end=k1)))
+
+    # ------------------------------------------------------------------
+    def disturbances_for(self, j: int | None) -> list[Disturbance]:
+        """Disturbances of learning iteration j, or of the evaluation rollout (j = None)."""
+        out = []
+        for d, dist in self._dist:
+            if d.apply == "every" or (j is None and d.apply == "evaluation") or (j is not None and d.apply == "iterations" and j in d.iterations):
+                out.append(dist)
+        return out
+
+    @staticmethod
+    def perturbed_plant(nominal: ArmModel, pc) -> ArmModel:
+        """The plant of a model-error study: nominal parameters times ``plant.scale`` times ``1 + U(-random, random)``.
+
+        The random factors are drawn in the order mass, inertia, com, stiffness, damping (n each) from
+        ``numpy.random.default_rng(plant.seed)``.
+        """
+        n = nominal.n
+        rng = np.random.default_rng(pc.seed)
+        factors = {}
+        for name in ("mass", "inertia", "com", "stiffness", "damping"):
+            base = _broadcast(getattr(pc.scale, name), n, f"plant.scale.{name}")
+            factors[name] = base * (1.0 + rng.uniform(-pc.random, pc.random, n)) if pc.random > 0 else base
+        return nominal.scaled(**factors)
+
+    def noise_for(self, j: int | None) -> np.ndarray | None:
+        """Measurement noise of trial j (stream (seed, j + 1)) or of the evaluation rollout (stream (seed, 0))."""
+        nc = self.cfg.noise
+        if nc is None or not any(nc.std):
+            return None
+        rng = np.random.default_rng([nc.seed, 0 if j is None else j + 1])
+        return rng.standard_normal((self.N, self.output.p, self.r + 1)) * np.asarray(nc.std)[None, None, :]
+
+    def simulate(self, w: np.ndarray, disturbances: list[Disturbance], where: str, j: int | None = -2,
+                 check: bool = True) -> Rollout:
+        """One rollout through the closed-loop core; ``j`` is the trial index for the noise stream (None: evaluation,
+        -2: no noise). With ``check`` a decoupling failure raises :class:`RelativeDegreeError`."""
+        noise = None if j == -2 else self.noise_for(j)
+        ro = self.closed_loop().trial([w], [disturbances], [noise])[0]
+        if check:
+            dv = self.cfg.divergence
+            check_decoupling(ro.D, ro.t, dv.d_min, dv.d_cond_max, where, displacement_samples(disturbances))
+        return ro
+
+    def closed_loop(self) -> ClosedLoop:
+        """The one-lane closed loop of this experiment (built once)."""
+        if getattr(self, "_loop", None) is None or self._loop.lanes[0].law is not self.law:
+            self._loop = ClosedLoop([Lane.of(self)])
+        return self._loop
+
+    def initial_feedforward(self) -> np.ndarray:
+        """w_0: the configured constant, or the quasi-static input (see :meth:`quasi_static_input`), computed once per
+        process for each distinct controller model, output map, reference and grid (the points of a gain sweep share
+        it)."""
+        if self.u0 is None:
+            if not hasattr(self, "_u_qs"):
+                key = self._quasi_static_key()
+                if key not in _QUASI_STATIC:
+                    if len(_QUASI_STATIC) >= 64:
+                        _QUASI_STATIC.pop(next(iter(_QUASI_STATIC)))
+                    qs = self.quasi_static_input()
+                    qs.setflags(write=False)  # shared between experiments: never changed in place
+                    _QUASI_STATIC[key] = qs
+                self._u_qs = _QUASI_STATIC[key]
+            return self._u_qs.copy()
+        return np.tile(self.u0, (self.N, 1))
+
+    def _quasi_static_key(self) -> tuple:
+        """Everything the quasi-static input depends on: the controller's Pinocchio model, its springs and rest angles,
+        the output map (a frame angle is measured from the orientation at q0), q0, the reference and the grid."""
+        from .closed_loop import dynamics_key
+
+        c = self.ctrl
+        return (dynamics_key(c), c.K.tobytes(), c.q_rest.tobytes(), repr(self.output.describe()), self.q0.tobytes(),
+                self.cfg.reference.model_dump_json(), float(self.dt), int(self.N))
+
+    def quasi_static_input(self, points: int = 401) -> np.ndarray:
+        """u_qs(t): the static input holding the controller's model at y_d(t).
+
+        At ``points`` instants spread over [0, tf] (and at tf for the hold) solve
+        ``C q = y_d(t)``, passive rows of ``G(q) + K (q - q_rest) = 0`` by continuation from q0
+        (:func:`ilcrun.stability.find_equilibrium`), take ``u = [G(q) + K (q - q_rest)]_actuated``, and
+        interpolate linearly in time (held at the final value after tf).
+        """
+        from .stability import find_equilibrium
+
+        tf = self.cfg.reference.tf
+        ts = np.linspace(0.0, tf, points)
+        yd = min_jerk(ts, self.y_d[0, :, 0], self.y_d[-1, :, 0], tf, order=0)[:, :, 0]
+        q = self.q0.copy()
+        us = np.empty((points, self.plant.m))
+        for i, y in enumerate(yd):
+            eq = find_equilibrium(self.ctrl, self.output, y, q, "the previous point of the quasi-static path")
+            q, us[i] = eq.q, eq.u
+        return np.column_stack([np.interp(self.t, ts, us[:, k]) for k in range(self.plant.m)])
+
+    def run(self, on_rollout: Callable[[str, int | None, Rollout], None] | None = None) -> ExperimentResult:
+        """Run the learning iterations and the evaluation (:func:`ilcrun.closed_loop.run_trials` with one lane);
+        ``on_rollout(kind, j, rollout)`` after each."""
+        cb = None if on_rollout is None else (lambda i, kind, j, ro: on_rollout(kind, j, ro))
+        return run_trials([self], on_rollout=cb)[0]

@@ -1,0 +1,309 @@
+"""Reproduce a run from its result file alone, and compare the two files array by array.
+
+:func:`rerun` reads ``/config_resolved`` (the validated config with defaults and ``--set`` applied)
+and the URDF text of ``/model/urdf``, writes that text to a temporary file and points
+``robot.urdf`` at it, so the original URDF on disk is never needed. The experiment is then run
+exactly as ``ilcrun run`` does (same writer, same analysis) into a new file, by default
+``<stem>.rerun.h5`` beside the original, and :func:`compare_files` checks every dataset of the
+original against the new file bit for bit (dtype, shape and bytes; NaN payloads included).
+
+What the new file says about itself: ``/config`` is the original YAML text, ``/config_resolved``
+is the re-validated config with ``robot.urdf`` set back to the original's value (the text used
+is in ``/model/urdf`` either way), ``/model`` attr ``urdf_source`` is the original's, and the
+root attribute ``rerun_of`` names the original file. Attributes are compared too, except
+``created_utc`` and ``rerun_of``; different ``ilcrun_version`` / ``pinocchio_version`` are
+reported as differences (they explain array differences, if any).
+
+An original that did not finish (status ``incomplete``: interrupted or killed) holds fewer
+trials than the config asks for; its arrays are still compared, trials the rerun has in addition
+are listed but do not count as a mismatch.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import h5py
+import numpy as np
+
+from .config import LoadedConfig, validate_raw
+from .errors import IlcrunError
+
+#: root attributes that differ between any two runs
+VOLATILE_ATTRS = {"/": {"created_utc", "rerun_of"}}
+
+
+class RerunError(IlcrunError):
+    """The file cannot be rerun (missing, not an ilcrun run file, no config or URDF stored)."""
+
+
+@dataclass
+class GroupDiff:
+    """What differs in one group (datasets and attributes directly in it)."""
+
+    group: str
+    differ: list[str] = field(default_factory=list)     # "name: why"
+    missing: list[str] = field(default_factory=list)    # in the original, not in the rerun
+    extra: list[str] = field(default_factory=list)      # in the rerun, not in the original
+    expected: list[str] = field(default_factory=list)   # differences explained by an unfinished original
+
+    def line(self, tolerate_extra: bool = False) -> str:
+        parts = list(self.differ)
+        parts += [f"{m}: missing in the rerun" for m in self.missing]
+        parts += [f"{x}: only in the rerun" + (" (the original did not finish)" if tolerate_extra else "") for x in self.extra]
+        parts += [f"{x} (the original did not finish)" for x in self.expected]
+        return f"{self.group}: " + "; ".join(parts)
+
+
+@dataclass
+class Comparison:
+    original: Path
+    rerun: Path
+    datasets: int = 0                      # datasets of the original compared
+    groups: int = 0                        # groups of the original
+    diffs: list[GroupDiff] = field(default_factory=list)
+    original_status: str = ""
+    rerun_status: str = ""
+
+    @property
+    def tolerate_extra(self) -> bool:
+        return self.original_status == "incomplete"
+
+    @property
+    def mismatches(self) -> list[GroupDiff]:
+        """Groups with a real difference (extra trials of a rerun of an unfinished original do not count)."""
+        return [d for d in self.diffs if d.differ or d.missing or (d.extra and not self.tolerate_extra)]
+
+    @property
+    def identical(self) -> bool:
+        return not self.mismatches
+
+    @property
+    def n_differ(self) -> int:
+        return sum(len(d.differ) + len(d.missing) for d in self.mismatches)
+
+    def lines(self) -> list[str]:
+        """One line per group with a difference (or extra content), then the verdict."""
+        out = [d.line(self.tolerate_extra) for d in self.diffs]
+        if self.identical:
+            extra = (" (the original is incomplete; the rerun's further trials are not compared)"
+                     if any(d.extra or d.expected for d in self.diffs) else "")
+            out.append(f"identical: all {self.datasets} datasets in {self.groups} groups of {self.original} match "
+                       f"{self.rerun} bit for bit{extra}")
+        else:
+            out.append(f"DIFFERENT: {self.n_differ} of {self.datasets} datasets/attributes differ, "
+                       f"in {len(self.mismatches)} of {self.groups} groups ({self.original} vs {self.rerun})")
+        return out
+
+
+# ---------------------------------------------------------------------- comparison
+
+def _same(a, b) -> tuple[bool, str]:
+    a, b = np.asarray(a), np.asarray(b)
+    if a.dtype.kind in "OSU" or b.dtype.kind in "OSU":
+        ok = a.shape == b.shape and a.tolist() == b.tolist()
+        return ok, "" if ok else "text differs"
+    if a.dtype != b.dtype:
+        return False, f"dtype {a.dtype} vs {b.dtype}"
+    if a.shape != b.shape:
+        return False, f"shape {list(a.shape)} vs {list(b.shape)}"
+    if np.ascontiguousarray(a).tobytes() == np.ascontiguousarray(b).tobytes():
+        return True, ""
+    why = "values differ"
+    if a.dtype.kind in "fc" and a.size:
+        fa, fb = np.isfinite(a), np.isfinite(b)
+        n = int(np.count_nonzero(~((a == b) | (~fa & ~fb))))
+        both = fa & fb
+        dmax = float(np.max(np.abs(a[both] - b[both]))) if both.any() else float("nan")
+        why = f"{n} of {a.size} values differ (max |diff| {dmax:.3g})"
+        if not np.array_equal(fa, fb):
+            why += ", non-finite samples differ"
+    elif a.size:
+        why = f"{int(np.count_nonzero(a != b))} of {a.size} values differ"
+    return False, why
+
+
+def _json_paths(a, b, prefix: str = "") -> list[str]:
+    """Dotted paths where two JSON values differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            p = f"{prefix}.{k}" if prefix else str(k)
+            out += [p] if (k in a) != (k in b) else _json_paths(a[k], b[k], p)
+        return out
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [x for i, (u, v) in enumerate(zip(a, b)) for x in _json_paths(u, v, f"{prefix}.{i}" if prefix else str(i))]
+    return [] if a == b else [prefix or "(the whole value)"]
+
+
+def _config_diff(a, b) -> str:
+    try:
+        paths = _json_paths(json.loads(a), json.loads(b))
+    except (TypeError, ValueError):
+        return "text differs"
+    more = f" (+{len(paths) - 5} more)" if len(paths) > 5 else ""
+    return "fields differ: " + ", ".join(paths[:5]) + more if paths else "text differs (same fields)"
+
+
+def _attrs_diff(name: str, ga, gb, d: GroupDiff) -> None:
+    skip = VOLATILE_ATTRS.get(name, set())
+    for k in sorted(set(ga.attrs) - skip):
+        if k not in gb.attrs:
+            d.missing.append(f"@{k}")
+            continue
+        ok, why = _same(ga.attrs[k], gb.attrs[k])
+        if not ok:
+            d.differ.append(f"@{k}: {why}")
+    d.extra += [f"@{k}" for k in sorted(set(gb.attrs) - set(ga.attrs) - skip)]
+
+
+def compare_files(original: str | Path, new: str | Path) -> Comparison:
+    """Every dataset and attribute of ``original`` against ``new``, bit for bit."""
+    res = Comparison(Path(original), Path(new))
+    with h5py.File(original, "r") as fa, h5py.File(new, "r") as fb:
+        res.original_status = str(fa.attrs.get("status", ""))
+        res.rerun_status = str(fb.attrs.get("status", ""))
+        groups: list[tuple[str, h5py.Group]] = [("/", fa)]
+        fa.visititems(lambda n, o: groups.append(("/" + n, o)) if isinstance(o, h5py.Group) else None)
+        res.groups = len(groups)
+        for name, ga in groups:
+            d = GroupDiff(name)
+            if name not in fb or not isinstance(fb[name], h5py.Group):
+                d.missing.append("(the whole group)")
+                res.datasets += sum(isinstance(o, h5py.Dataset) for o in ga.values())
+                res.diffs.append(d)
+                continue
+            gb = fb[name]
+            for k, obj in ga.items():
+                if not isinstance(obj, h5py.Dataset):
+                    continue
+                res.datasets += 1
+                if k not in gb or not isinstance(gb[k], h5py.Dataset):
+                    d.missing.append(k)
+                    continue
+                ok, why = _same(obj[()], gb[k][()])
+                if not ok and k == "config_resolved" and why == "text differs":
+                    why = _config_diff(obj[()], gb[k][()])
+                if not ok:
+                    d.differ.append(f"{k}: {why}")
+            d.extra += [k for k in gb if k not in ga]
+            _attrs_diff(name, ga, gb, d)
+            if name == "/" and res.tolerate_extra and res.rerun_status != res.original_status:
+                # an interrupted original: its status and message say so, the rerun's do not
+                for k in ("status", "message"):
+                    hit = [x for x in d.differ if x.startswith(f"@{k}: ")]
+                    for x in hit:
+                        d.differ.remove(x)
+                        d.expected.append(f"@{k}: {res.original_status}, the rerun {res.rerun_status}" if k == "status"
+                                          else f"@{k}: {ga.attrs[k]!r}")
+            if d.differ or d.missing or d.extra or d.expected:
+                res.diffs.append(d)
+    return res
+
+
+# ---------------------------------------------------------------------- rerun
+
+def default_rerun_path(path: str | Path) -> Path:
+    p = Path(path)
+    return p.with_name(f"{p.stem}.rerun.h5")
+
+
+class _StoredConfig(LoadedConfig):
+    """A config rebuilt from a result file: /config_resolved reports the original robot.urdf."""
+
+    def __init__(self, *args, urdf_spec: str, **kw):
+        super().__init__(*args, **kw)
+        self._urdf_spec = urdf_spec
+
+    def resolved_json(self) -> str:
+        d = self.config.model_dump(mode="json")
+        d["robot"]["urdf"] = self._urdf_spec
+        return json.dumps(d, indent=2, sort_keys=True)
+
+
+def _read_stored(path: Path) -> tuple[dict, str, str, str, dict]:
+    """(resolved config, YAML text, URDF text, name, {group: urdf_source}) of a run file."""
+    if not path.is_file():
+        raise RerunError(f"{path}: file not found")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise RerunError(f"{path}: not an HDF5 file ({' '.join(str(exc).split())})") from None
+    with f:
+        kind = f.attrs.get("kind")
+        if kind != "run":
+            what = f"a {kind} file" if kind else "not a file written by ilcrun run"
+            raise RerunError(f"{path}: {what}; rerun needs the result file of one `ilcrun run` (root attr kind = run)")
+        for need in ("config_resolved", "config", "model/urdf"):
+            if need not in f:
+                raise RerunError(f"{path}: /{need} is missing; the experiment cannot be rebuilt from this file")
+        try:
+            resolved = json.loads(f["config_resolved"][()])
+        except (ValueError, TypeError) as exc:
+            raise RerunError(f"{path}: /config_resolved is not valid JSON ({exc.__class__.__name__})") from None
+        text = f["config"][()].decode()
+        urdf = f["model/urdf"][()].decode()
+        name = str(f.attrs.get("name", path.stem))
+        source = {g: str(f[g].attrs["urdf_source"]) for g in ("model", "controller_model")
+                  if g in f and "urdf_source" in f[g].attrs}
+    if not isinstance(resolved, dict) or not isinstance(resolved.get("robot"), dict):
+        raise RerunError(f"{path}: /config_resolved is not an experiment config")
+    return resolved, text, urdf, name, source
+
+
+def rerun(path: str | Path, output: str | Path | None = None, force: bool = False,
+          on_rollout: Callable[[str, int | None, object], None] | None = None) -> tuple[Path, Comparison]:
+    """Run the experiment stored in ``path`` into ``output`` and compare. Returns (new file, comparison).
+
+    Raises :class:`~ilcrun.errors.IlcrunError` when the file cannot be rerun or the new file cannot be
+    written (it exists and ``force`` is not given). A run that fails the same way as the original
+    (relative degree lost) is written as ``incomplete`` like the original and compared.
+    """
+    from .analysis import analyze_run
+    from .experiment import Experiment
+    from .storage import ResultWriter
+
+    path = Path(path)
+    out = Path(output) if output is not None else default_rerun_path(path)
+    if out.resolve() == path.resolve():
+        raise RerunError(f"{out}: is the file being rerun; choose another output with -o")
+    resolved, text, urdf_text, name, urdf_source = _read_stored(path)
+    urdf_spec = resolved["robot"].get("urdf")
+    with tempfile.TemporaryDirectory(prefix="ilcrun-rerun-") as tmp:
+        tmpdir = Path(tmp)
+        urdf_file = tmpdir / (Path(str(urdf_spec)).name if urdf_spec else "model.urdf")
+        if urdf_file.suffix != ".urdf":
+            urdf_file = tmpdir / "model.urdf"
+        urdf_file.write_text(urdf_text)
+        raw = json.loads(json.dumps(resolved))
+        raw["robot"]["urdf"] = str(urdf_file)
+        cfg = validate_raw(raw, f"{path}:/config_resolved")
+        # name: the config's, else the original config file's stem (kept in the root attribute)
+        lc = _StoredConfig(cfg, tmpdir / f"{name}.yaml", text, raw, source=f"{path}:/config_resolved",
+                           urdf_spec=urdf_spec)
+        exp = Experiment(lc)
+        # the models were built from the stored text; they report the original's source, as the original did
+        exp.plant.source = urdf_source.get("model", str(urdf_spec))
+        if exp.ctrl is not exp.plant:
+            exp.ctrl.source = urdf_source.get("controller_model", str(urdf_spec))
+        writer = ResultWriter(out, force=force)
+        try:
+            with writer:
+                writer.f.attrs["rerun_of"] = str(path)
+                writer.write_header(exp)
+
+                def _on(kind, j, ro):
+                    writer.on_rollout(kind, j, ro)
+                    if on_rollout:
+                        on_rollout(kind, j, ro)
+
+                result = exp.run(_on)
+                writer.write_analysis(analyze_run(exp, result))
+                new = writer.finish(result)
+        except IlcrunError:  # failed during the run (as the original may have): compare what was written
+            new = writer.final_path or writer.tmp
+    return new, compare_files(path, new)

@@ -1,0 +1,60 @@
+"""``ilcrun rerun``: run the experiment stored in a result file again and compare (thin layer over :mod:`ilcrun.rerun`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+_HELP = (
+    "Run the experiment stored in a result file again, from the file alone (its /config_resolved and the URDF text "
+    "in /model/urdf; the original config and URDF on disk are not needed), into a new file (default "
+    "<stem>.rerun.h5 beside it), and compare every dataset of the two files bit for bit.\n\n"
+    "Prints one line per group with differences and a verdict. Exit code 0: identical; 1: different; "
+    "2: the file cannot be rerun (missing, not a run file) or the new file exists (use --force)."
+)
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``rerun`` command to the ilcrun app."""
+
+    @app.command(help=_HELP)
+    def rerun(
+        result: Path = typer.Argument(..., help="Result file of `ilcrun run`."),
+        output: Optional[Path] = typer.Option(None, "-o", "--output", help="New result file (default: <stem>.rerun.h5 beside RESULT)."),
+        force: bool = typer.Option(False, "--force", help="Replace an existing output file (only once the rerun has finished)."),
+        quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar."),
+    ) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.text import Text
+
+        from . import cli
+        from .errors import IlcrunError
+        from .rerun import rerun as do_rerun
+
+        def fail(exc: BaseException, code: int) -> None:
+            if cli._state["debug"]:
+                raise exc
+            cli.err_console.print(Text.assemble(("error:", "bold red"), f" {exc}"), soft_wrap=True)
+            raise typer.Exit(code)
+
+        progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                            console=cli.console, disable=quiet or not cli.console.is_terminal, transient=True)
+        task = progress.add_task(f"rerun of {result.name}: rollouts", total=None)
+        try:
+            with progress:
+                new, cmp = do_rerun(result, output, force, on_rollout=lambda *a: progress.update(task, advance=1))
+        except KeyboardInterrupt:
+            cli.err_console.print(Text("interrupted: the rerun did not finish; no file was replaced"), soft_wrap=True)
+            raise typer.Exit(130)
+        except IlcrunError as exc:
+            fail(exc, 2)
+            return
+        for line in cmp.lines()[:-1]:
+            cli.console.print(Text(line), soft_wrap=True)
+        verdict = cmp.lines()[-1]
+        cli.console.print(Text(f"wrote {new} (status {cmp.rerun_status})"), soft_wrap=True)
+        cli.console.print(Text(verdict, style="green" if cmp.identical else "bold red"), soft_wrap=True)
+        if not cmp.identical:
+            raise typer.Exit(1)

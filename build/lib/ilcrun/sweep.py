@@ -1,0 +1,729 @@
+"""Parameter sweeps: a sweep file -> validated points -> lockstep batches -> one HDF5 file with a result table.
+
+Sweep file (YAML, unknown keys rejected)::
+
+    base: ../two_link.yaml                 # experiment config, relative to this file (or absolute)
+    axes:                                  # dotted paths, as `ilcrun run --set` takes them
+      controller.feedback.scale: {start: -0.9, stop: -0.1, num: 5}          # linear (default) or scale: log
+      controller.epsilon: [0.5, 0.9]
+    mode: grid                             # grid (full product, first axis slowest) or zip
+    store: summary                         # summary | last | all
+    tol: 0.002                             # RMS tolerance [rad] for iterations_to_tol
+
+Every point is built (config validated, :class:`~ilcrun.experiment.Experiment` constructed) before
+any simulation starts; a bad axis value is reported as ``FILE: axes.<path> = VALUE: what is allowed``.
+
+Points are simulated by :func:`run_chunk` (one lockstep batch of :mod:`ilcrun.batch` per chunk), locally
+or on Dask workers (:mod:`ilcrun.executors`); results are appended to the file as they arrive
+(:class:`SweepWriter`), so an interrupted sweep keeps every finished point and ``--resume`` completes it.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime as _dt
+import difflib
+import hashlib
+import itertools
+import json
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, Callable, Iterable, Literal
+
+import h5py
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from . import SCHEMA_VERSION, __version__
+from .config import (ExperimentConfig, LoadedConfig, Num, _field_names, apply_override, format_validation_error,
+                     load_config, parse_yaml, read_text_file, validate_raw)
+from .errors import ConfigError, IlcrunError, OutputExistsError
+from .storage import AtomicH5
+
+STATUS_LEN = 8  # complete / diverged / error
+
+
+# --------------------------------------------------------------------------- the sweep file
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_default=True)
+
+
+class RangeAxis(_Strict):
+    """``num`` values from ``start`` to ``stop`` (both included), evenly spaced (linear) or geometrically (log)."""
+
+    start: Num
+    stop: Num
+    num: int = Field(ge=1, le=100000)
+    scale: Literal["linear", "log"] = "linear"
+
+    def values(self) -> list[float]:
+        if self.scale == "log":
+            if not (self.start > 0 and self.stop > 0) and not (self.start < 0 and self.stop < 0):
+                raise ValueError(f"scale: log needs start and stop of the same sign and non-zero, got {self.start:g}, {self.stop:g}")
+            v = np.geomspace(self.start, self.stop, self.num)
+        else:
+            v = np.linspace(self.start, self.stop, self.num)
+        return [float(x) for x in v]
+
+
+class SweepSpec(_Strict):
+    base: str = Field(description="Experiment config: a path relative to the sweep file, or absolute.")
+    axes: dict[str, Any] = Field(min_length=1, description="Dotted config path -> list of values or {start, stop, num, scale}.")
+    mode: Literal["grid", "zip"] = Field(default="grid", description="grid: full product (first axis slowest); zip: axes side by side.")
+    store: Literal["summary", "last", "all"] = Field(default="summary", description="What each point keeps: rms per iteration; "
+                                                     "+ last iteration and evaluation; + every iteration.")
+    tol: Num = Field(default=0.002, gt=0, description="RMS tolerance [rad] for iterations_to_tol.")
+
+
+@dataclass
+class Point:
+    index: int
+    params: dict[str, Any]                 # axis path -> value, in axis order
+    overrides: list[str]                   # `key.path=value` assignments (apply_override)
+    config_resolved: str = ""
+    kappa: float = float("nan")
+    batch_key: str = ""
+    work: int = 0                          # point-samples to simulate: rollouts x samples per rollout
+
+    @property
+    def key(self) -> str:
+        return params_key(self.params)
+
+
+def params_key(params: dict) -> str:
+    """Canonical text of a point's parameter values (floats exactly, via repr): the identity used by --resume."""
+    return json.dumps(params, sort_keys=True, default=str)
+
+
+def _value_text(v: Any) -> str:
+    """YAML text that parses back to exactly ``v`` (floats included)."""
+    return yaml.safe_dump(v, default_flow_style=True, width=10**9).strip().removesuffix("...").strip()
+
+
+def _fmt(v: Any) -> str:
+    s = json.dumps(v, default=str)
+    return s if len(s) <= 80 else s[:77] + "..."
+
+
+@dataclass
+class Sweep:
+    path: Path
+    text: str
+    spec: SweepSpec
+    base: LoadedConfig
+    base_raw: dict
+    axes: dict[str, list[Any]]
+    points: list[Point] = field(default_factory=list)
+    urdf: dict[str, str] = field(default_factory=dict)  # resolved URDF path -> text, for workers elsewhere
+
+    @property
+    def name(self) -> str:
+        return self.path.stem
+
+    @property
+    def axis_names(self) -> list[str]:
+        return list(self.axes)
+
+
+def _first_error(err: ValidationError, source: str, axis: str, value: Any) -> str:
+    """``FILE: axes.<axis> = VALUE: what is allowed`` for a validation error caused by one axis value."""
+    e = err.errors()[0]
+    loc = tuple(x for x in e["loc"] if not (isinstance(x, str) and x.startswith("function-")))
+    path = ".".join(str(x) for x in loc)
+    msg = e["msg"].removeprefix("Value error, ")
+    if e["type"] == "extra_forbidden":
+        names = _field_names(ExperimentConfig, loc)
+        close = difflib.get_close_matches(str(loc[-1]), names, n=1)
+        hint = f"; did you mean '{close[0]}'?" if close else ""
+        msg = f"'{path}' is not a config field{hint} (allowed at that level: {', '.join(names)})"
+    elif e["type"] == "missing":
+        msg = f"{path}: required field is missing"
+    elif path and path != axis:
+        msg = f"{path} = {_fmt(e.get('input'))}: {msg}"
+    return f"{source}: axes.{axis} = {_fmt(value)}: {msg}"
+
+
+def _build(base_raw: dict, base: LoadedConfig, overrides: list[str], source: str):
+    raw = copy.deepcopy(base_raw)
+    for ov in overrides:
+        apply_override(raw, ov, source)
+    cfg = ExperimentConfig.model_validate(raw)
+    return LoadedConfig(cfg, base.path, base.text, raw)
+
+
+def _build_override_only(base_raw: dict, ov: str, source: str) -> None:
+    apply_override(copy.deepcopy(base_raw), ov, source)
+
+
+def _point_error(err: ValidationError, source: str, params: dict, where: str, i: int, base_raw: dict, base) -> str:
+    """Name the axis responsible for a point's validation error when one can be found."""
+    e = err.errors()[0]
+    path = ".".join(str(x) for x in e["loc"] if not (isinstance(x, str) and x.startswith("function-")))
+    for a, v in params.items():  # the error is at (or inside, or above) an axis path
+        if path and (path == a or path.startswith(a + ".") or a.startswith(path + ".")):
+            return _first_error(err, source, a, v)
+    for a, v in params.items():  # one value alone on the base fails in the same way
+        try:
+            _build(base_raw, base, [f"{a}={_value_text(v)}"], source)
+        except ValidationError as err1:
+            e1 = err1.errors()[0]
+            if e1["msg"] == e["msg"] and e1["loc"] == e["loc"]:
+                return _first_error(err1, source, a, v)
+    return format_validation_error(err, f"{source}: point {i} ({where})")
+
+
+def _point_exc(exc: Exception, source: str, params: dict, where: str, i: int) -> str:
+    msg = str(exc)
+    hits = [a for a in params if msg.startswith(a) or f" {a}" in msg or f"{a}." in msg or f"{a} " in msg]
+    if len(hits) == 1:
+        return f"{source}: axes.{hits[0]} = {_fmt(params[hits[0]])}: {msg}"
+    return f"{source}: point {i} ({where}): {msg}"
+
+
+def load_sweep(path: str | Path, build: bool = True) -> Sweep:
+    """Read and validate a sweep file and EVERY point of it (ConfigError with one line on the first problem)."""
+    p = Path(path)
+    source = str(path)
+    text = read_text_file(p)
+    raw = parse_yaml(text, source)
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: a sweep file must be a YAML mapping with base, axes (and mode, store, tol)")
+    try:
+        spec = SweepSpec.model_validate(raw)
+    except ValidationError as err:
+        raise ConfigError(format_validation_error(err, source, SweepSpec)) from None
+    base_path = Path(spec.base)
+    if not base_path.is_absolute():
+        base_path = p.resolve().parent / base_path
+    if not base_path.is_file():
+        raise ConfigError(f"{source}: base = {spec.base!r}: file not found ({base_path})")
+    base = load_config(base_path)
+    base_raw = copy.deepcopy(parse_yaml(base.text, str(base_path)) or {})
+
+    axes: dict[str, list[Any]] = {}
+    for name, val in spec.axes.items():
+        parts = str(name).split(".")
+        if not name or any(not x.strip() for x in parts) or "=" in name:
+            raise ConfigError(f"{source}: axes.{name}: not a dotted config path (e.g. controller.feedback.scale)")
+        if isinstance(val, list):
+            if not val:
+                raise ConfigError(f"{source}: axes.{name} = []: needs at least one value")
+            axes[name] = list(val)
+        elif isinstance(val, dict):
+            try:
+                rng = RangeAxis.model_validate(val)
+                axes[name] = rng.values()
+            except ValidationError as err:
+                e = err.errors()[0]
+                loc = ".".join(str(x) for x in e["loc"])
+                if e["type"] == "extra_forbidden":
+                    raise ConfigError(f"{source}: axes.{name}.{loc}: unknown key of a range (allowed: start, stop, num, scale)") from None
+                if e["type"] == "missing":
+                    raise ConfigError(f"{source}: axes.{name}.{loc}: required field of a range is missing (start, stop, num)") from None
+                raise ConfigError(f"{source}: axes.{name}.{loc} = {_fmt(e.get('input'))}: {e['msg'].removeprefix('Value error, ')}") from None
+            except ValueError as exc:
+                raise ConfigError(f"{source}: axes.{name} = {_fmt(val)}: {exc}") from None
+        else:
+            raise ConfigError(f"{source}: axes.{name} = {_fmt(val)}: must be a list of values or a range "
+                              "{start, stop, num, scale: linear|log}")
+    names = list(axes)
+    for a in names:
+        for b in names:
+            if a != b and b.startswith(a + "."):
+                raise ConfigError(f"{source}: axes.{b}: overlaps axes.{a} (one path inside the other)")
+    if spec.mode == "zip":
+        lens = {a: len(v) for a, v in axes.items()}
+        if len(set(lens.values())) > 1:
+            raise ConfigError(f"{source}: axes: mode zip needs axes of equal length, got "
+                              + ", ".join(f"{a}: {n}" for a, n in lens.items()))
+
+    sw = Sweep(path=p.resolve(), text=text, spec=spec, base=base, base_raw=base_raw, axes=axes)
+    from .batch import batch_key
+    from .experiment import Experiment
+
+    combos = itertools.product(*axes.values()) if spec.mode == "grid" else zip(*axes.values())
+    seen: dict[str, int] = {}
+    for i, combo in enumerate(combos):
+        params = dict(zip(names, combo))
+        ovs = [f"{a}={_value_text(v)}" for a, v in params.items()]
+        where = ", ".join(f"{a}={_fmt(v)}" for a, v in params.items())
+        pt = Point(index=i, params=params, overrides=ovs)
+        if pt.key in seen:
+            raise ConfigError(f"{source}: axes: point {i} ({where}) repeats point {seen[pt.key]}")
+        seen[pt.key] = i
+        try:
+            for a, ov in zip(names, ovs):
+                _build_override_only(base_raw, ov, f"{source}: axes.{a} = {_fmt(params[a])}")
+            lc = _build(base_raw, base, ovs, f"{source}: point {i}")
+        except ValidationError as err:
+            raise ConfigError(_point_error(err, source, params, where, i, base_raw, base)) from None
+        if lc.config.controller.gain_rule == "kappa" and "controller.feedback.scale" in params:
+            raise ConfigError(f"{source}: axes.controller.feedback.scale = {_fmt(params['controller.feedback.scale'])}: "
+                              "has no effect, this point uses controller.gain_rule: kappa (which chooses the scale); "
+                              "add the axis controller.gain_rule: [paper] to sweep the scale")
+        if build:
+            try:
+                exp = Experiment(lc)
+            except IlcrunError as exc:
+                raise ConfigError(_point_exc(exc, source, params, where, i)) from None
+        pt.config_resolved = lc.resolved_json()
+        pt.kappa = float(lc.config.controller.kappa)
+        pt.work = (lc.config.iterations + int(lc.config.evaluation)) * (lc.config.n_steps + 1)
+        if build:
+            pt.batch_key = hashlib.sha1(repr(batch_key(exp)).encode()).hexdigest()
+            sw.urdf.setdefault(_urdf_path(lc), exp.plant.urdf_text)
+        sw.points.append(pt)
+    return sw
+
+
+def _urdf_path(lc: LoadedConfig) -> str:
+    from .model import resolve_urdf
+
+    return str(resolve_urdf(lc.config.robot.urdf, lc.base_dir))
+
+
+# --------------------------------------------------------------------------- work units
+
+
+@dataclass
+class Chunk:
+    """A picklable unit of work: points that share one lockstep batch. Needs only ilcrun where it runs."""
+
+    base_raw: dict
+    base_text: str
+    base_path: str
+    urdf: dict[str, str]
+    points: list[Point]
+    store: str
+    tol: float
+    threads: int = 1
+
+
+def make_chunks(sweep: Sweep, points: list[Point], size: int, threads: int = 1) -> list[Chunk]:
+    """Split ``points`` (grouped by batch key, in sweep order within a group) into chunks of at most ``size``."""
+    groups: dict[str, list[Point]] = {}
+    for pt in points:
+        groups.setdefault(pt.batch_key, []).append(pt)
+    out = []
+    for pts in groups.values():
+        n = max(1, math.ceil(len(pts) / max(1, size)))
+        k = math.ceil(len(pts) / n)  # even chunk sizes
+        for s in range(0, len(pts), k):
+            out.append(Chunk(sweep.base_raw, sweep.base.text, str(sweep.base.path), sweep.urdf, pts[s:s + k],
+                             sweep.spec.store, float(sweep.spec.tol), threads))
+    return out
+
+
+def _materialize_urdf(raw: dict, chunk: Chunk, base_dir: Path) -> None:
+    """On a worker that does not see the URDF file where the client did, write the shipped text to a temp file."""
+    from .model import resolve_urdf
+
+    spec = raw.get("robot", {}).get("urdf")
+    if not isinstance(spec, str):
+        return
+    try:
+        p = str(resolve_urdf(spec, base_dir))
+        if p in chunk.urdf and Path(p).read_text() == chunk.urdf[p]:
+            return
+    except (IlcrunError, OSError):
+        pass
+    texts = list(chunk.urdf.values())
+    if len(texts) != 1:
+        return  # several robots: leave the paths as they are (the error will name the missing file)
+    h = hashlib.sha1(texts[0].encode()).hexdigest()[:16]
+    target = Path(tempfile.gettempdir()) / f"ilcrun-urdf-{h}.urdf"
+    if not target.exists():
+        tmp = target.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(texts[0])
+        os.replace(tmp, target)
+    raw["robot"]["urdf"] = str(target)
+
+
+def point_summary(exp, result, tol: float) -> dict:
+    """The table fields of one finished point (stability from ilcrun.stability when it is there)."""
+    rms = np.array([r.rms for r in result.iterations], dtype=float)
+    below = np.flatnonzero(rms <= tol)
+    rec = dict(status=result.status if result.status in ("complete", "diverged") else "error",
+               message=result.message, rms=rms, iterations_done=len(result.iterations),
+               final_rms=float(rms[-1]) if len(rms) else float("nan"),
+               evaluation_rms=float(result.evaluation.rms) if result.evaluation is not None else float("nan"),
+               iterations_to_tol=int(below[0]) if len(below) else -1,
+               stable=False, stiffness_distance=float("nan"), stability_note="")
+    try:
+        from .stability import analyze
+    except ImportError as exc:
+        rec["stability_note"] = f"ilcrun.stability not available ({exc.__class__.__name__}: {exc})"
+        return rec
+    try:
+        rep = analyze(exp, result)
+        rec["stable"] = bool(rep.stable_closed)
+        rec["stiffness_distance"] = float(rep.stiffness_distance)
+    except Exception as exc:  # a report that cannot be made is recorded, not fatal for the sweep
+        rec["stability_note"] = f"stability report failed: {exc.__class__.__name__}: {exc}"
+    return rec
+
+
+def run_chunk(chunk: Chunk, progress: Callable[[float], None] | None = None) -> list[dict]:
+    """Simulate the chunk's points in lockstep and return one record per point (what the writer stores)."""
+    from .batch import run_batch
+    from .experiment import Experiment
+
+    base_path = Path(chunk.base_path)
+    exps = []
+    for pt in chunk.points:
+        raw = copy.deepcopy(chunk.base_raw)
+        for ov in pt.overrides:
+            apply_override(raw, ov, f"point {pt.index}")
+        _materialize_urdf(raw, chunk, base_path.parent)
+        cfg = validate_raw(raw, f"point {pt.index}")
+        exps.append(Experiment(LoadedConfig(cfg, base_path, chunk.base_text, raw)))
+    records: list[dict | None] = [None] * len(exps)
+    total = [e.cfg.iterations + (1 if e.cfg.evaluation else 0) for e in exps]
+    done_frac = [0.0] * len(exps)
+
+    def on_done(i, result, wall):
+        pt = chunk.points[i]
+        rec = point_summary(exps[i], result, chunk.tol)
+        rec.update(index=pt.index, params=pt.params, key=pt.key, wall_s=float(wall),
+                   config_resolved=exps[i].loaded.resolved_json(), kappa=float(exps[i].cfg.controller.kappa))
+        ros: list[tuple[str, Any]] = []
+        if chunk.store in ("last", "all") and result.iterations:
+            its = list(enumerate(result.iterations))
+            for j, ro in (its if chunk.store == "all" else its[-1:]):
+                ros.append((f"iterations/{j:04d}", ro))
+        if chunk.store in ("last", "all") and result.evaluation is not None:
+            ros.append(("evaluation", result.evaluation))
+        rec["rollouts"] = ros
+        records[i] = rec
+
+    def on_round(active, finished):
+        if progress is None:
+            return
+        delta = 0.0
+        for i in active:
+            step = 1.0 if i in finished else 1.0 / total[i]
+            new = min(1.0, done_frac[i] + step) if i not in finished else 1.0
+            delta += new - done_frac[i]
+            done_frac[i] = new
+        progress(delta)
+
+    run_batch(exps, threads=chunk.threads, on_done=on_done, on_round=on_round)
+    return [r for r in records if r is not None]
+
+
+# --------------------------------------------------------------------------- the result file
+
+
+class _GroupAsFile:
+    """Lets :meth:`ilcrun.storage.ResultWriter.write_rollout` / ``write_summary`` write inside a point's group."""
+
+    def __init__(self, g: h5py.Group):
+        self._g = g
+
+    def require_group(self, name: str) -> h5py.Group:
+        return self._g if name in ("", "/") else self._g.require_group(name)
+
+    def flush(self) -> None:
+        pass
+
+
+def _column_dtype(values: list[Any]):
+    if all(isinstance(v, bool) for v in values):
+        return np.bool_
+    if all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        return np.int64
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+        return np.float64
+    return f"S{max(1, max(len(_cell_text(v)) for v in values))}"
+
+
+def _cell_text(v: Any) -> bytes:
+    return (v if isinstance(v, str) else json.dumps(v)).encode()
+
+
+def _attr_value(v: Any):
+    if isinstance(v, bool) or isinstance(v, (int, float)):
+        return v
+    return v if isinstance(v, str) else json.dumps(v)
+
+
+TABLE_FIELDS = [("status", f"S{STATUS_LEN}"), ("final_rms", np.float64), ("iterations_done", np.int64),
+                ("iterations_to_tol", np.int64), ("stable", np.bool_), ("stiffness_distance", np.float64),
+                ("wall_s", np.float64)]
+ROW_ATTRS = [name for name, _ in TABLE_FIELDS]
+
+
+class SweepWriter(AtomicH5):
+    """The sweep's HDF5 file, written under ``.<name>.<pid>.tmp`` in the target folder and renamed at the end.
+
+    A fresh sweep never replaces an existing file without ``force``. With ``resume`` the points of the
+    existing file (or of the temporary file a killed sweep left behind, whichever has more finished points)
+    are kept and matched by their parameter values; the completed file then replaces it.
+    """
+
+    def __init__(self, path: str | Path, sweep: Sweep, force: bool = False, resume: bool = False):
+        self.path = Path(path)
+        self.sweep = sweep
+        self.force = force
+        self.resume = resume
+        if self.path.exists() and self.path.is_dir():
+            raise OutputExistsError(f"{self.path}: is a directory, not a result file")
+        self.source: Path | None = None
+        if resume:
+            self.source = self._find_source()
+            if self.source is not None:
+                keys = {pt.key for pt in sweep.points}
+                with h5py.File(self.source, "r", locking=False) as f:
+                    old = f["config"][()].decode() if "config" in f else None
+                    for gid, g in f["points"].items():
+                        if g.attrs.get("done", False) and g.attrs["params_key"] not in keys:
+                            raise ConfigError(f"{self.source}: --resume: point {gid} ({g.attrs['params']}) is not a point "
+                                              f"of {sweep.path.name}; use --force to start over or -o for another file")
+                if old != sweep.base.text:
+                    raise ConfigError(f"{self.source}: --resume: the base config {sweep.base.path} has changed since this "
+                                      "file was written; use --force to start over or -o for another file")
+        elif self.path.exists() and not force:
+            raise OutputExistsError(f"{self.path}: result file exists; use --resume to complete it, --force to replace it "
+                                    "or -o to choose another file")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = self.path.parent / f".{self.path.name}.{os.getpid()}.tmp"
+        self.f: h5py.File | None = None
+        self.done: dict[str, str] = {}      # params key -> point id
+        self.final_path: Path | None = None
+        names = sweep.axis_names
+        vals = {a: [pt.params[a] for pt in sweep.points] for a in names}
+        self.dtype = np.dtype([(a, _column_dtype(vals[a])) for a in names] + TABLE_FIELDS)
+        self.width = max(4, len(str(max(0, len(sweep.points) - 1))))
+
+    # ------------------------------------------------------------------ resume
+    @staticmethod
+    def _finished(path: Path) -> int:
+        try:
+            with h5py.File(path, "r", locking=False) as f:
+                if f.attrs.get("kind") != "sweep" or "points" not in f:
+                    return -1
+                return sum(1 for g in f["points"].values() if g.attrs.get("done", False))
+        except Exception:  # unreadable (e.g. killed mid-write): not a candidate
+            return -1
+
+    def _find_source(self) -> Path | None:
+        cands = []
+        if self.path.exists():
+            if self._finished(self.path) < 0:
+                raise ConfigError(f"{self.path}: --resume: not a readable sweep result file")
+            cands.append(self.path)
+        for p in self.path.parent.glob(f".{self.path.name}.*.tmp"):
+            pid = p.name[len(self.path.name) + 2:-4]
+            if not pid.isdigit() or int(pid) == os.getpid() or _alive(int(pid)):
+                continue  # a sweep that is still running owns it
+            if self._finished(p) >= 0:
+                cands.append(p)
+        if not cands:
+            return None
+        return max(cands, key=lambda c: (self._finished(c), c == self.path))
+
+    # ------------------------------------------------------------------ open
+    def __enter__(self) -> "SweepWriter":
+        sw = self.sweep
+        if self.source is not None:
+            shutil.copyfile(self.source, self.tmp)
+            self.f = h5py.File(self.tmp, "r+")
+            f = self.f
+            try:
+                self._adopt()
+            except BaseException:
+                self.f.close()
+                self.f = None
+                self.tmp.unlink(missing_ok=True)
+                raise
+            f.attrs["resumed_utc"] = _now()
+            del f["sweep"]
+            _text(f, "sweep", sw.text)
+        else:
+            self.f = h5py.File(self.tmp, "w")
+            f = self.f
+            a = f.attrs
+            a["kind"] = "sweep"
+            a["name"] = sw.name
+            a["ilcrun_version"] = __version__
+            a["schema_version"] = SCHEMA_VERSION
+            a["created_utc"] = _now()
+            import pinocchio as pin
+
+            a["pinocchio_version"] = pin.__version__
+            a["status"] = "incomplete"
+            a["message"] = ""
+            _text(f, "config", sw.base.text)
+            _text(f, "sweep", sw.text)
+            f.create_group("points")
+            self._new_table([])
+        f.attrs["points_total"] = len(sw.points)
+        f.flush()
+        return self
+
+    def _adopt(self) -> None:
+        """Keep the finished points of the resumed file that are in this sweep (moved to their ids here)."""
+        f = self.f
+        by_key = {pt.key: pt for pt in self.sweep.points}
+        keep = []
+        for gid in list(f["points"].keys()):
+            g = f["points"][gid]
+            if not g.attrs.get("done", False):
+                del f["points"][gid]  # written when the sweep was killed: simulate again
+                continue
+            key = g.attrs["params_key"]
+            if key not in by_key:
+                raise ConfigError(f"{self.source}: --resume: point {gid} ({g.attrs['params']}) is not a point of "
+                                  f"{self.sweep.path.name}; use --force to start over or -o for another file")
+            keep.append((gid, key))
+        for gid, key in keep:  # two passes: ids may be permuted when axis values were inserted
+            if gid != self._id(by_key[key].index):
+                f["points"].move(gid, f"_moving_{gid}")
+        for gid, key in keep:
+            new = self._id(by_key[key].index)
+            if gid != new:
+                f["points"].move(f"_moving_{gid}", new)
+                f["points"][new].attrs["index"] = by_key[key].index
+            self.done[key] = new
+        self._new_table(sorted(self.done.values()))
+
+    # ------------------------------------------------------------------ table
+    def _id(self, index: int) -> str:
+        return f"{index:0{self.width}d}"
+
+    def _row(self, g: h5py.Group) -> np.ndarray:
+        row = np.zeros(1, dtype=self.dtype)
+        params = json.loads(g.attrs["params"])
+        for a in self.sweep.axis_names:
+            v = params[a]
+            row[a] = _cell_text(v) if self.dtype[a].kind == "S" else v
+        for name in ROW_ATTRS:
+            v = g.attrs[name]
+            row[name] = v.encode() if isinstance(v, str) else v
+        return row
+
+    def _new_table(self, ids: list[str]) -> None:
+        f = self.f
+        if "table" in f:
+            del f["table"]
+        rows = np.concatenate([self._row(f["points"][i]) for i in ids]) if ids else np.zeros(0, dtype=self.dtype)
+        t = f.create_dataset("table", data=rows, maxshape=(None,), chunks=(64,), dtype=self.dtype)
+        t.attrs["axes"] = json.dumps(self.sweep.axis_names)
+        t.attrs["kappa"] = float(self.sweep.base.config.controller.kappa)
+        t.attrs["tol"] = float(self.sweep.spec.tol)
+        t.attrs["columns"] = json.dumps(list(self.dtype.names))
+
+    # ------------------------------------------------------------------ points
+    def add(self, rec: dict) -> None:
+        f = self.f
+        gid = self._id(rec["index"])
+        pts = f["points"]
+        if gid in pts:
+            del pts[gid]
+        g = pts.create_group(gid)
+        for a, v in rec["params"].items():
+            g.attrs[a] = _attr_value(v)
+        g.attrs["params"] = json.dumps(rec["params"], default=str)
+        g.attrs["params_key"] = rec["key"]
+        g.attrs["index"] = rec["index"]
+        for name in ROW_ATTRS + ["message", "evaluation_rms", "stability_note", "kappa"]:
+            g.attrs[name] = rec[name]
+        _text(g, "config_resolved", rec["config_resolved"])
+        from .storage import ResultWriter
+
+        shim = SimpleNamespace(f=_GroupAsFile(g))
+        n_it = rec["iterations_done"]
+        ev = None if math.isnan(rec["evaluation_rms"]) else SimpleNamespace(rms=rec["evaluation_rms"])
+        ResultWriter.write_summary(shim, SimpleNamespace(rms=rec["rms"], iterations=[None] * n_it, evaluation=ev))
+        for name, ro in rec.get("rollouts", ()):
+            ResultWriter.write_rollout(shim, name, ro)
+        g.attrs["done"] = True
+        t = f["table"]
+        t.resize((t.shape[0] + 1,))
+        t[-1] = self._row(g)[0]
+        self.done[rec["key"]] = gid
+        f.flush()
+
+    # ------------------------------------------------------------------ closing
+    def finish(self) -> Path:
+        missing = len(self.sweep.points) - len(self.done)
+        self._new_table(sorted(self.done.values()))  # in sweep order
+        self._close("complete" if missing == 0 else "incomplete", "" if missing == 0 else f"{missing} points missing")
+        os.replace(self.tmp, self.path)
+        if self.source is not None and self.source != self.path:
+            self.source.unlink(missing_ok=True)  # the killed sweep's temporary file, now merged
+        self.final_path = self.path
+        return self.path
+
+
+def _text(group: h5py.Group, name: str, text: str) -> None:
+    group.create_dataset(name, data=text, dtype=h5py.string_dtype("utf-8"))
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:  # a zombie (killed, not yet reaped) is not running
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return True
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def read_table(path: str | Path) -> tuple[np.ndarray, dict]:
+    """The /table rows (structured array) and its attributes."""
+    with h5py.File(path, "r") as f:
+        t = f["table"]
+        return t[()], {k: t.attrs[k] for k in t.attrs}
+
+
+# --------------------------------------------------------------------------- orchestration
+
+
+def default_chunk_size(n_points: int, workers: int) -> int:
+    """One chunk per worker (the widest batches amortise the per-step Python best), at most 64 points each."""
+    return max(1, min(64, math.ceil(n_points / max(1, workers))))
+
+
+def run_sweep(sweep: Sweep, writer: SweepWriter, executor, chunk_size: int | None = None, threads: int = 1,
+              on_point: Callable[[dict], None] | None = None, on_progress: Callable[[float], None] | None = None) -> Path:
+    """Simulate every point not yet in the writer's file and write them as they finish."""
+    todo = [pt for pt in sweep.points if pt.key not in writer.done]
+    workers = getattr(executor, "workers", 1)
+    if getattr(executor, "auto", False) and sum(pt.work for pt in todo) < getattr(executor, "min_pool_work", 0):
+        workers = 1
+    size = chunk_size or default_chunk_size(len(todo), workers)
+    chunks = make_chunks(sweep, todo, size, threads)
+    for rec in executor.run(chunks, on_progress):
+        writer.add(rec)
+        if on_point:
+            on_point(rec)
+    return writer.finish()
+
+
+def best_points(table: np.ndarray, kappa: np.ndarray | float, n: int = 10, require_stable: bool = True) -> np.ndarray:
+    """Indices of the rows with the lowest final RMS among the complete ones that are stable and within kappa."""
+    ok = (table["status"] == b"complete") & np.isfinite(table["final_rms"])
+    if require_stable:
+        ok &= table["stable"] & (table["stiffness_distance"] <= kappa)
+    idx = np.flatnonzero(ok)
+    return idx[np.argsort(table["final_rms"][idx], kind="stable")][:n]

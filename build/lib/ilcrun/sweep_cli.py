@@ -1,0 +1,141 @@
+"""``ilcrun sweep``: registered on the CLI app by :func:`register` (one line at the end of ilcrun/cli.py)."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def sweep(
+        sweep_file: Path = typer.Argument(..., help="Sweep YAML file (see configs/sweeps/two_link_gains.yaml and the README)."),
+        output: Optional[Path] = typer.Option(None, "-o", "--output", help="Result file (default: results/<sweep stem>.h5)."),
+        force: bool = typer.Option(False, "--force", help="Replace an existing result file (only once the sweep has finished)."),
+        resume: bool = typer.Option(False, "--resume", help="Keep the points already in the result file (matched by their "
+                                    "parameter values) and simulate only the others."),
+        scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run the chunks on a Dask distributed cluster, "
+                                                "e.g. tcp://127.0.0.1:8786 (default: this machine, nothing to start)."),
+        workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Local worker processes (default: the number of cores; "
+                                     "a small sweep, under about 8 s of work, runs in this process)."),
+        chunk: Optional[int] = typer.Option(None, "--chunk", min=1, help="Points per lockstep batch (default: the points "
+                                            "split evenly over the workers, at most 64)."),
+        quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar or table."),
+    ) -> None:
+        """Run a grid (or zip) of experiment variants in lockstep batches and write one HDF5 file with a result table."""
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn,
+                                   TimeElapsedColumn, TimeRemainingColumn)
+
+        from .cli import _fail, console, default_output, err_console
+        from .errors import IlcrunError
+        from .sweep import SweepWriter, load_sweep, run_sweep
+
+        if force and resume:
+            _fail(IlcrunError("--force and --resume exclude each other (start over, or complete the file)"), 2)
+        try:
+            sw = load_sweep(sweep_file)
+            out = output or default_output(sw.name)
+            writer = SweepWriter(out, sw, force=force, resume=resume)
+            if scheduler:
+                from .executors import DaskExecutor
+
+                executor = DaskExecutor(scheduler)
+            else:
+                from .executors import LocalExecutor
+
+                executor = LocalExecutor(workers)
+        except IlcrunError as exc:
+            _fail(exc, 2)
+            return
+
+        t0 = time.perf_counter()
+        progress = Progress(TextColumn("{task.description}"), BarColumn(bar_width=24), MofNCompleteColumn(),
+                            TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                            console=console, disable=quiet, transient=False)
+        counts = {"complete": 0, "diverged": 0, "error": 0}
+        try:
+            with writer:
+                todo = len(sw.points) - len(writer.done)
+                work = sum(pt.work for pt in sw.points if pt.key not in writer.done)
+                if scheduler:
+                    where = f"on {scheduler}"
+                elif executor.workers == 1 or (executor.auto and work < executor.min_pool_work):
+                    where = "in this process"
+                else:
+                    where = f"on {executor.workers} local worker processes"
+                if not quiet:
+                    console.print(f"sweep {sw.name}: {todo} of {len(sw.points)} points to simulate {where}")
+                with progress:
+                    task = progress.add_task(sw.name, total=max(todo, 1), rate="")
+
+                    def on_progress(delta):
+                        progress.advance(task, delta)
+                        el = time.perf_counter() - t0
+                        done = progress.tasks[0].completed
+                        progress.update(task, rate=f"{done / el:.2f} pt/s" if el > 0 and done > 0 else "")
+
+                    def on_point(rec):
+                        counts[rec["status"]] = counts.get(rec["status"], 0) + 1
+
+                    if resume and writer.done:
+                        console.print(f"resuming {writer.source}: {len(writer.done)} of {len(sw.points)} points already done")
+                    path = run_sweep(sw, writer, executor, chunk_size=chunk, on_point=on_point, on_progress=on_progress)
+                    progress.update(task, completed=max(todo, 1))
+        except KeyboardInterrupt:
+            where_ = writer.final_path or writer.tmp
+            err_console.print(f"interrupted: finished points saved in {where_} (status incomplete; complete it with --resume)")
+            raise typer.Exit(130)
+        except IlcrunError as exc:
+            where_ = writer.final_path or writer.tmp
+            _fail(type(exc)(f"{exc} [finished points saved in {where_}, status incomplete; complete it with --resume]"), 1)
+            return
+        finally:
+            if scheduler and hasattr(executor, "close"):
+                executor.close()
+        wall = time.perf_counter() - t0
+        if not quiet:
+            _print_best(console, path, sw)
+        n = len(sw.points)
+        console.print(f"wrote {path}: {n} points ({counts['complete']} complete, {counts['diverged']} diverged, "
+                      f"{counts['error']} errors this run), wall {wall:.2f} s")
+
+
+def _print_best(console, path: Path, sw) -> None:
+    import h5py
+    from rich.table import Table
+
+    from .sweep import best_points, read_table
+
+    table, attrs = read_table(path)
+    with h5py.File(path, "r") as f:
+        kappa = np.array([f["points"][k].attrs["kappa"] for k in sorted(f["points"].keys())])
+        notes = {f["points"][k].attrs.get("stability_note", "") for k in f["points"].keys()} - {""}
+    if len(kappa) != len(table):
+        kappa = float(attrs["kappa"])
+    idx = best_points(table, kappa)
+    title = "best points by final RMS (complete, stable, ||K - K_fb|| <= kappa)"
+    if len(idx) == 0:
+        idx = best_points(table, kappa, require_stable=False)
+        title = "no point is stable within kappa: best points by final RMS among the complete ones"
+    axes = [a for a in sw.axis_names if len(sw.axes[a]) > 1] or list(sw.axis_names)
+    t = Table(title=title)
+    for c in [".".join(a.split(".")[-2:]) for a in axes] + ["final RMS [rad]", "its to tol", "stable", "||K-K_fb||", "status"]:
+        t.add_column(c, justify="right")
+    for i in idx:
+        row = table[i]
+        cells = []
+        for a in axes:
+            v = row[a]
+            cells.append(v.decode() if isinstance(v, bytes) else f"{v:.4g}" if isinstance(v, float) else str(v))
+        sd = float(row["stiffness_distance"])
+        cells += [f"{row['final_rms']:.4g}", str(row["iterations_to_tol"]), str(bool(row["stable"])),
+                  "-" if math.isnan(sd) else f"{sd:.3g}", row["status"].decode()]
+        t.add_row(*cells)
+    console.print(t)
+    for note in sorted(notes)[:3]:
+        console.print(f"[yellow]note:[/] {note}")
