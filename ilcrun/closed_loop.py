@@ -216,9 +216,6 @@ class _Dynamics:
             new._datas = [d for d, k in zip(self._datas, keep) if k]
         return new
 
-    def _parallel(self, P: int) -> bool:
-        return self.parallel
-
     def _get_pool(self):
         if self._pool is None:
             self._pool = pin.ModelPool(self.arms[0].model, self.threads)
@@ -235,9 +232,7 @@ class _Dynamics:
             out = np.empty((P, self.n))
             pin.abaInParallel(self.threads, self._get_pool(), Q.T, V.T, T.T, out.T)
             return out
-        if P == 1 and self.shared:
-            return pin.aba(self.arms[0].model, self._data, Q[0], V[0], T[0])[None, :]
-        out = np.empty((P, self.n))
+        out = np.empty((P, self.n))  # one model per lane (one lane of a shared model is bound in __init__)
         for i in range(P):
             model, data = self._md(i)
             out[i] = pin.aba(model, data, Q[i], V[i], T[i])
@@ -245,10 +240,7 @@ class _Dynamics:
 
     def drift_and_B(self, Q, V, T0):
         P, n, m = Q.shape[0], self.n, self.m
-        if P == 1 and self.shared and not self.parallel:
-            model, data, q = self.arms[0].model, self._data, Q[0]
-            return pin.aba(model, data, q, V[0], T0[0])[None, :], pin.computeMinverse(model, data, q)[None][:, :, self.act]
-        if self._parallel(P):  # one batched call: the drift and, q'' being affine in tau, B = a(tau0 + S e_i) - a(tau0)
+        if self.parallel:  # one batched call: the drift and, q'' being affine in tau, B = a(tau0 + S e_i) - a(tau0)
             buf = self._buffers.get(P)
             if buf is None:  # column blocks [drift, input 1, .., input m] of P lanes each, reused every step
                 buf = self._buffers[P] = tuple(np.empty((1 + m, P, n)) for _ in range(4))
@@ -263,11 +255,7 @@ class _Dynamics:
             if m == 1:
                 return a0, (As[1] - a0)[:, :, None]
             return a0, np.stack([As[1 + i] - a0 for i in range(m)], axis=-1)
-        if P == 1:
-            model, data = self._md(0)
-            a0 = pin.aba(model, data, Q[0], V[0], T0[0])[None, :]
-            return a0, pin.computeMinverse(model, data, Q[0])[None][:, :, self.act]
-        a0 = np.empty((P, n))
+        a0 = np.empty((P, n))  # one model per lane
         B = np.empty((P, n, m))
         for i in range(P):
             model, data = self._md(i)
@@ -330,44 +318,36 @@ class Lane:
 
 
 class _Consts:
-    """Per-lane constants as arrays over lanes (first axis)."""
+    """Per-lane constants as arrays over lanes (first axis); matrices as :class:`_Mat`."""
 
-    PER_LANE = ("Kp", "Hp", "Kqrp", "Kc", "Hc", "Kqrc", "U", "Pin", "gUr", "Ur_inv", "model_loop", "q_max", "dq_max",
-                "same", "C", "KHp", "KHc", "GX", "G2C", "Cm", "KHpm", "KHcm", "U0m", "U1m", "U2m",
-                "Ur_invm", "gUrm", "Pinm", "gUr_s")
+    PER_LANE = ("Kqrp", "Kqrc", "model_loop", "q_max", "dq_max", "same", "C", "GX", "G2C", "Cm", "KHpm", "KHcm",
+                "U0m", "U1m", "U2m", "Ur_invm", "gUrm", "Pinm", "gUr_s")
 
     def __init__(self, lanes: Sequence[Lane]):
-        self.Kp = np.array([l.plant.K for l in lanes])
-        self.Hp = np.array([l.plant.H for l in lanes])
         self.Kqrp = np.array([l.plant.K * l.plant.q_rest for l in lanes])
-        self.Kc = np.array([l.ctrl.K for l in lanes])
-        self.Hc = np.array([l.ctrl.H for l in lanes])
         self.Kqrc = np.array([l.ctrl.K * l.ctrl.q_rest for l in lanes])
-        self.U = np.array([l.law.ups_fb for l in lanes])                       # (P, r+1, m, m)
-        self.Pin = np.array([l.law.input_map for l in lanes])                  # (P, m, m)
-        self.gUr = np.array([(l.law.scale_fb if l.law.feedback else 0.0) * l.law.ups_fb[l.law.r] for l in lanes])
-        self.Ur_inv = np.array([l.law.Ur_fb_inv for l in lanes])
+        U = np.array([l.law.ups_fb for l in lanes])                            # (P, r+1, m, m)
+        gUr = np.array([(l.law.scale_fb if l.law.feedback else 0.0) * l.law.ups_fb[l.law.r] for l in lanes])
+        Ur_inv = np.array([l.law.Ur_fb_inv for l in lanes])
         self.model_loop = np.array([l.law.loop == "model" for l in lanes])
         self.q_max = np.array([float(l.q_max) for l in lanes])
         self.dq_max = np.array([float(l.dq_max) for l in lanes])
         self.same = np.array([l.plant is l.ctrl for l in lanes])
         self.C = np.array([l.output.C for l in lanes]) if all(l.output.linear for l in lanes) else None
-        self.Sp = lanes[0].plant.S
-        self.SpT = np.ascontiguousarray(self.Sp.T)
-        n = lanes[0].plant.n
-        # tau_p = Kqr - [K, H] x as one product with the stacked state x = [q; q'] (n x 2n per lane, transposed)
-        self.KHp = np.array([np.hstack([np.diag(l.plant.K), np.diag(l.plant.H)]).T for l in lanes])
-        self.KHc = np.array([np.hstack([np.diag(l.ctrl.K), np.diag(l.ctrl.H)]).T for l in lanes])
+        self.SpT = np.ascontiguousarray(lanes[0].plant.S.T)
         if self.C is not None:  # linear output: e_fb = c - [U0 C, U1 C] x - U2 L2, L2 = C a0 (model) or y''_prev
-            self.GX = _Mat(np.concatenate([self.U[:, 0] @ self.C, self.U[:, 1] @ self.C], axis=2))
-            self.G2C = _Mat(self.U[:, 2] @ self.C)
+            self.GX = _Mat(np.concatenate([U[:, 0] @ self.C, U[:, 1] @ self.C], axis=2))
+            self.G2C = _Mat(U[:, 2] @ self.C)
             self.Cm = _Mat(self.C)
         else:
             self.GX = self.G2C = self.Cm = None
-        self.KHpm, self.KHcm = _Mat(np.transpose(self.KHp, (0, 2, 1))), _Mat(np.transpose(self.KHc, (0, 2, 1)))
-        self.U0m, self.U1m, self.U2m = _Mat(self.U[:, 0]), _Mat(self.U[:, 1]), _Mat(self.U[:, 2])
-        self.Ur_invm, self.gUrm, self.Pinm = _Mat(self.Ur_inv), _Mat(self.gUr), _Mat(self.Pin)
-        self.gUr_s = self.gUr[:, :, 0] * self.Ur_inv[:, :, 0] if self.gUr.shape[1] == 1 else None  # m = 1: (P, 1)
+        # tau_p = Kqr - [K, H] x as one product with the stacked state x = [q; q'] (n x 2n per lane)
+        self.KHpm = _Mat(np.array([np.hstack([np.diag(l.plant.K), np.diag(l.plant.H)]) for l in lanes]))
+        self.KHcm = _Mat(np.array([np.hstack([np.diag(l.ctrl.K), np.diag(l.ctrl.H)]) for l in lanes]))
+        self.U0m, self.U1m, self.U2m = _Mat(U[:, 0]), _Mat(U[:, 1]), _Mat(U[:, 2])
+        self.Ur_invm, self.gUrm = _Mat(Ur_inv), _Mat(gUr)
+        self.Pinm = _Mat(np.array([l.law.input_map for l in lanes]))
+        self.gUr_s = gUr[:, :, 0] * Ur_inv[:, :, 0] if gUr.shape[1] == 1 else None  # m = 1: Gamma Ups_r Ups_r^-1, (P, 1)
         self.P = len(lanes)
         self._derive()
 
@@ -375,8 +355,7 @@ class _Consts:
         self.all_same = bool(self.same.all())
         self.all_model = bool(self.model_loop.all())
         self.no_model = not self.model_loop.any()
-        self.fb_any = bool(np.any(self.gUr != 0))
-        self.x_max2 = float(np.minimum(self.q_max, self.dq_max).min() ** 2) if self.P else 0.0
+        self.fb_any = bool(np.any(self.gUrm.M != 0))
 
     def one(self) -> "_Consts":
         """The constants of a one-lane set without the lane axis (for the 1-D single-lane step)."""
@@ -609,7 +588,7 @@ class ClosedLoop:
         Ar = np.full((N, P0, n), nan)
         Urec = np.full((N, P0, m), nan)
         Dr = np.full((N, P0, m, m), nan)
-        Yr = np.full((N, P0, p, self.r + 1), nan)
+        Yr = None if self.linear else np.full((N, P0, p, self.r + 1), nan)  # linear: y from q, q', q'' afterwards
         Dpr = np.full((N, P0, m, m), nan) if plant_D else None
         div_at: list[float | None] = [None] * P0
         reasons = [""] * P0
@@ -715,7 +694,7 @@ class ClosedLoop:
                 y2p = s.y2
         if rec:
             flush(k0 + len(rec))
-        return [self._assemble(i, t, Xr[:, i], Ar[:, i], Urec[:, i], Dr[:, i], Yr[:, i],
+        return [self._assemble(i, t, Xr[:, i], Ar[:, i], Urec[:, i], Dr[:, i], None if Yr is None else Yr[:, i],
                                None if Dpr is None else Dpr[:, i], Wall[:, i], noises[i], div_at[i], reasons[i],
                                disturbances[i]) for i in range(P0)]
 
@@ -757,7 +736,7 @@ class ClosedLoop:
         ``y`` the measured [y, y', y''] (R, p, 3) / (R, p, 3, d + m) and ``D`` (R, m, m) / (R, m, m, d + m).
         The step size is ``h (1 + |z_i|)`` per coordinate.
         """
-        n, m, p = self.n, self.m, self.p
+        n, m = self.n, self.m
         d = self.state_dim()
         R = X.shape[0]
         Z0 = np.concatenate([X, Y2[:, :d - 2 * n], W], axis=1)               # (R, d + m)

@@ -20,7 +20,7 @@ from typing import Callable
 import numpy as np
 
 from .config import LoadedConfig, error_source
-from .errors import ConfigError, IlcrunError, RelativeDegreeError
+from .errors import ConfigError, IlcrunError
 from .law import MixedILCLaw
 from .model import ArmModel
 from .output import make_output

@@ -163,15 +163,20 @@ class Linearisation:
         return _sort(np.where(np.abs(lam.imag) < 1e-9, lam.real + 0j, lam))
 
 
+def _held_reference_loop(plant, ctrl, output, law, y_f, q, dt):
+    """A one-lane, one-sample closed loop of the core with the reference held at (y_f, 0, 0)."""
+    from .closed_loop import ClosedLoop, Lane
+
+    yd = np.zeros((1, len(y_f), law.r + 1))
+    yd[0, :, 0] = y_f
+    return ClosedLoop([Lane(plant, ctrl, output, law, yd, np.asarray(q, dtype=float), dt)])
+
+
 def linearise_rest(plant, ctrl, output, law, q: np.ndarray, w: np.ndarray, y_f: np.ndarray, dt: float) -> Linearisation:
     """Linearise the closed-loop core's step at the rest point (q, 0, y''_prev = 0) with constant feedforward w and
     the reference held at y_f (module docstring)."""
-    from .closed_loop import ClosedLoop, Lane
-
     p = len(y_f)
-    yd = np.zeros((1, p, law.r + 1))
-    yd[0, :, 0] = y_f
-    loop = ClosedLoop([Lane(plant, ctrl, output, law, yd, np.asarray(q, dtype=float), dt)])
+    loop = _held_reference_loop(plant, ctrl, output, law, y_f, q, dt)
     n = plant.n
     X = np.concatenate([q, np.zeros(n)])[None]
     jac = loop.jacobians(X, np.zeros((1, p)), np.asarray(w, dtype=float)[None], loop.c[:, 0])
@@ -295,12 +300,8 @@ def closed_loop_equilibrium(exp, w: np.ndarray, guess: np.ndarray) -> np.ndarray
     """The rest point q of the implemented closed loop (the core's step: plant + law on the controller's model) for a
     constant feedforward w and the reference held at y_f: the plant's acceleration at (q, 0, y''_prev = 0) is zero
     (scipy root, hybr with its own difference Jacobian)."""
-    from .closed_loop import ClosedLoop, Lane
-
     n, p = exp.plant.n, exp.output.p
-    yd = np.zeros((1, p, exp.r + 1))
-    yd[0, :, 0] = exp.y_d[-1, :, 0]
-    loop = ClosedLoop([Lane(exp.plant, exp.ctrl, exp.output, exp.law, yd, exp.q0, exp.dt)])
+    loop = _held_reference_loop(exp.plant, exp.ctrl, exp.output, exp.law, exp.y_d[-1, :, 0], exp.q0, exp.dt)
     W, c, Y2 = np.asarray(w, dtype=float)[None], loop.c[0], np.zeros((1, p))
 
     def fun(q):

@@ -100,5 +100,28 @@ def reference_rollout(plant, ctrl, output, law, y_d, w, q0, dt, noise=None):
     return dict(q=np.array(Q), dq=np.array(V), u=np.array(U), y2=np.array(Y2), D=np.array(D))
 
 
-__all__ = ["core_rollout", "reference_rollout", "reference_step", "reference_law_input", "drift_and_input_matrix",
+def assert_trial_map_predicts(exp, w, seed):
+    """The certificate's tangent (TrialMap.apply) against central differences of real trials + learning updates
+    (one-step prediction of w_{j+1} - w_j), and the adjoint identity <T dw, y> = <dw, T^T y>. Returns the map."""
+    import pytest
+
+    from ilcrun.certificate import TrialMap
+
+    ro = exp.simulate(w, [], "base")
+    tm = TrialMap(exp, ro, w)
+    rng = np.random.default_rng(seed)
+    dw = 1e-4 * rng.standard_normal(w.shape)
+
+    def upd(ww):
+        r = exp.simulate(ww, [], "pert")
+        return exp.law.next_feedforward(r.u, ww, r.e, r.D)
+
+    fd = (upd(w + dw) - upd(w - dw)) / 2
+    assert np.linalg.norm(tm.apply(dw) - fd) < 1e-5 * np.linalg.norm(fd)
+    y = rng.standard_normal(w.shape)
+    assert np.sum(tm.apply(dw) * y) == pytest.approx(np.sum(dw * tm.apply_T(y)), rel=1e-10)
+    return tm
+
+
+__all__ = ["assert_trial_map_predicts", "core_rollout", "reference_rollout", "reference_step", "reference_law_input", "drift_and_input_matrix",
            "acceleration_crba", "lie_derivatives", "feedback_input"]

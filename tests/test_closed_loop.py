@@ -9,7 +9,7 @@ import yaml
 from typer.testing import CliRunner
 
 from conftest import ROOT, short_raw
-from reference import reference_rollout
+from reference import assert_trial_map_predicts, reference_rollout
 from ilcrun.batch import run_batch
 from ilcrun.cli import app
 from ilcrun.closed_loop import Disturbance, check_decoupling, run_trials
@@ -175,25 +175,10 @@ def test_run_trials_lanes_and_single_runs_agree():
 def test_trial_map_of_frame_outputs_model_error_and_two_inputs_predicts_real_trials(name, sets):
     """The certificate's tangent (TrialMap.apply) against central differences of real trials + learning updates, for
     a frame output (the tip angle through Pinocchio's frame kinematics), a model-error plant and m = 2."""
-    from ilcrun.certificate import TrialMap
-
     exp = Experiment(load_config(ROOT / "configs" / f"{name}.yaml",
                                  sets + ["horizon=0.4", "reference.tf=0.3", "disturbances=[]", "iterations=1",
                                          "controller.gain_rule=paper", "controller.feedback.scale=-0.2"]))
-    w = exp.initial_feedforward()
-    ro = exp.simulate(w, [], "base")
-    tm = TrialMap(exp, ro, w)
-    rng = np.random.default_rng(5)
-    dw = 1e-4 * rng.standard_normal(w.shape)
-
-    def upd(ww):
-        r = exp.simulate(ww, [], "pert")
-        return exp.law.next_feedforward(r.u, ww, r.e, r.D)
-
-    fd = (upd(w + dw) - upd(w - dw)) / 2
-    assert np.linalg.norm(tm.apply(dw) - fd) < 1e-5 * np.linalg.norm(fd)
-    y = rng.standard_normal(w.shape)
-    assert np.sum(tm.apply(dw) * y) == pytest.approx(np.sum(dw * tm.apply_T(y)), rel=1e-10)
+    assert_trial_map_predicts(exp, exp.initial_feedforward(), seed=5)
 
 
 def _strict(text):

@@ -5,8 +5,7 @@ import pytest
 
 from conftest import short_raw
 from reference import core_rollout as rollout
-from reference import reference_step
-from ilcrun.certificate import TrialMap
+from reference import assert_trial_map_predicts, reference_step
 from ilcrun.config import config_from_dict
 from ilcrun.experiment import Experiment
 from ilcrun.stability import (analyze, find_equilibrium, gravity_jacobian, kappa_rule, linearise_rest, open_loop,
@@ -195,20 +194,7 @@ def test_trial_map_predicts_the_next_update_of_a_real_trial(loop, qfilter):
     raw["disturbances"] = []
     raw["controller"]["qfilter"] = qfilter
     exp = Experiment(config_from_dict(raw))
-    w = exp.initial_feedforward() + 0.2
-    ro = exp.simulate(w, [], "base")
-    tm = TrialMap(exp, ro, w)
-    rng = np.random.default_rng(3)
-    dw = 1e-4 * rng.standard_normal(w.shape)
-
-    def upd(ww):
-        r = exp.simulate(ww, [], "pert")
-        return exp.law.next_feedforward(r.u, ww, r.e, r.D)
-
-    fd = (upd(w + dw) - upd(w - dw)) / 2
-    assert np.linalg.norm(tm.apply(dw) - fd) < 1e-5 * np.linalg.norm(fd)
-    y = rng.standard_normal(w.shape)
-    assert np.sum(tm.apply(dw) * y) == pytest.approx(np.sum(dw * tm.apply_T(y)), rel=1e-10)
+    tm = assert_trial_map_predicts(exp, exp.initial_feedforward() + 0.2, seed=3)
     assert tm.rest_residual < 1e-12  # the recorded trial is the core's own trajectory
 
 
