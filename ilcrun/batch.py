@@ -36,19 +36,24 @@ def group_points(exps: Sequence[Experiment]) -> list[list[int]]:
 
 def run_batch(exps: Sequence[Experiment], threads: int = 1,
               on_done: Callable[[int, ExperimentResult, float], None] | None = None,
-              on_round: Callable[[list[int], list[int]], None] | None = None) -> list[ExperimentResult]:
+              on_round: Callable[[list[int], list[int]], None] | None = None,
+              on_rollout: Callable | None = None, start: Sequence | None = None) -> list[ExperimentResult]:
     """Run every experiment's iterations and evaluation as :meth:`Experiment.run` would, in lockstep batches.
 
     ``on_done(i, result, wall_s)`` is called as soon as point i has finished (``wall_s`` is its share of
     the batch's wall time: each rollout round's time split evenly over the points in it);
     ``on_round(active, finished)`` after each rollout round (indices into ``exps``). A point whose decoupling check
-    fails gets ``status = "error"`` and the message of the :class:`RelativeDegreeError`.
+    fails gets ``status = "error"`` and the message of the :class:`RelativeDegreeError`. ``on_rollout(i, kind, j,
+    rollout)`` after each rollout, ``start[i]``: the finished trials point i continues from (see ``run_trials``).
     """
     results: list[ExperimentResult | None] = [None] * len(exps)
     for group in group_points(exps):
         sub = [exps[i] for i in group]
         done = (lambda g: (lambda i, res, wall: on_done(g[i], res, wall)))(group) if on_done else None
         rnd = (lambda g: (lambda a, f: on_round([g[i] for i in a], [g[i] for i in f])))(group) if on_round else None
-        for i, res in zip(group, run_trials(sub, threads, on_done=done, on_round=rnd, catch=True)):
+        ro_cb = (lambda g: (lambda i, kind, j, ro: on_rollout(g[i], kind, j, ro)))(group) if on_rollout else None
+        st = [start[i] for i in group] if start is not None else None
+        for i, res in zip(group, run_trials(sub, threads, on_done=done, on_round=rnd, catch=True, on_rollout=ro_cb,
+                                            start=st)):
             results[i] = res
     return results  # type: ignore[return-value]

@@ -63,37 +63,50 @@ def run(
     force: bool = typer.Option(False, "--force", help="Replace an existing result file (only once the new run has finished)."),
     set_: list[str] = typer.Option([], "--set", help="Override a config field: --set controller.epsilon=0.5, list items by index "
                                    "(--set controller.feedback.upsilon.0=5). Repeatable; validated like the file."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the interrupted (killed, Ctrl-C) run of this output "
+                                "and config from its last finished trial (same result as an uninterrupted run)."),
     quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar or table."),
 ) -> None:
     """Run the ILC iterations of one experiment and write every trial to an HDF5 file."""
     from .config import load_config
     from .experiment import Experiment
+    from .journal import PlacementRefused, protect_as
     from .storage import ResultWriter
 
     try:
         loaded = load_config(config, set_)
         exp = Experiment(loaded)
         out = output or (Path(loaded.config.output_path) if loaded.config.output_path else default_output(loaded.stem))
-        writer = ResultWriter(out, force=force)
+        writer = ResultWriter(out, force=force, protect=[protect_as(config, "config")], resume=resume)
+        start = writer.resume_trials(exp) if resume else []
     except IlcrunError as exc:
         _fail(exc, 2)
         return
 
     cfg = loaded.config
     total = cfg.iterations + (1 if cfg.evaluation else 0)
+    if resume and writer.resumed_from is not None:
+        console.print(f"resuming {writer.resumed_from}: {len(start)} of {cfg.iterations} trials already done",
+                      markup=False, soft_wrap=True)
+    elif resume:
+        console.print(f"nothing to resume for {out}: running from the start", markup=False, soft_wrap=True)
+    elif writer.leftovers:
+        err_console.print(f"note: {len(writer.leftovers)} interrupted run(s) of {out} left finished trials in "
+                          f"{', '.join(str(d) for d in writer.leftovers)}; continue with --resume", markup=False,
+                          soft_wrap=True)
     t0 = time.perf_counter()
     progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("rms {task.fields[rms]}"),
                         TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=quiet, transient=False)
     try:
         with writer, progress:
-            task = progress.add_task(f"{loaded.name}: rollouts", total=total, rms="-")
+            task = progress.add_task(f"{loaded.name}: rollouts", total=total, rms="-", completed=len(start))
             writer.write_header(exp)
 
             def on_rollout(kind, j, ro):
                 writer.on_rollout(kind, j, ro)
                 progress.update(task, advance=1, rms=f"{ro.rms:.3g}" if not ro.diverged else "diverged")
 
-            result = exp.run(on_rollout)
+            result = exp.run(on_rollout, start=start)
             progress.update(task, description=f"{loaded.name}: stability and certificate")
             from .analysis import analyze_run
 
@@ -101,13 +114,14 @@ def run(
             writer.write_analysis(analysis)
             path = writer.finish(result)
     except KeyboardInterrupt:
-        where = writer.final_path or writer.tmp
-        err_console.print(f"interrupted: finished rollouts saved in {where} (status incomplete)", markup=False,
+        err_console.print(f"interrupted: {_kept(writer)} (status incomplete; continue with --resume)", markup=False,
                           soft_wrap=True)
         raise typer.Exit(130)
+    except PlacementRefused as exc:
+        _fail(exc, 2)
+        return
     except IlcrunError as exc:
-        where = writer.final_path or writer.tmp
-        _fail(type(exc)(f"{exc} [finished iterations saved in {where}, status incomplete]"), 1)
+        _fail(type(exc)(f"{exc} [{_kept(writer)}, status incomplete]"), 1)
         return
     wall = time.perf_counter() - t0
 
@@ -130,6 +144,17 @@ def run(
     if result.status == "diverged":
         console.print(f"[yellow]{result.message}[/]")
     console.print(f"wrote {path} (status {result.status}, wall {wall:.2f} s)")
+
+
+def _kept(writer) -> str:
+    """Where an unfinished run's trials are, in words (nothing finished: say so)."""
+    n = writer.trials
+    where = writer.final_path or writer.tmp
+    if n == 0:
+        return f"no trial had finished, no trial saved (header only: {where})" if Path(where).is_file() else \
+            "no trial had finished, nothing saved"
+    also = f" (and in {writer.folder} for --resume)" if writer.folder.exists() and where != writer.folder else ""
+    return f"{n} finished trial{'s' if n != 1 else ''} saved in {where}{also}"
 
 
 def _fmt_eigs(e) -> str:

@@ -797,7 +797,8 @@ class TrialState:
 
 
 def run_trials(exps: Sequence, threads: int = 1, on_rollout: Callable | None = None,
-               on_done: Callable | None = None, on_round: Callable | None = None, catch: bool = False) -> list:
+               on_done: Callable | None = None, on_round: Callable | None = None, catch: bool = False,
+               start: Sequence | None = None) -> list:
     """The ILC trial loop (law (4)) for one or more experiments in lockstep.
 
     Iteration j = 0 .. J-1 applies ``u_j = w_j + u_fb`` from ``x_j(0) = x0``; ``w_0 = u0``; after trial j
@@ -805,6 +806,9 @@ def run_trials(exps: Sequence, threads: int = 1, on_rollout: Callable | None = N
     replays ``w_{J-1}`` with the evaluation disturbances. ``on_rollout(i, kind, j, rollout)`` after each rollout,
     ``on_done(i, result, wall_s)`` when experiment i has finished, ``on_round(active, finished)`` after each round.
     With ``catch`` a failed decoupling check ends that experiment with ``status = "error"``; without, it raises.
+    ``start[i]`` (resume): the finished, non-diverged learning trials 0 .. k-1 of experiment i from an interrupted
+    run; the loop continues with trial k from ``w_k = next_feedforward`` of trial k-1 (its ``u_ff`` is ``w_{k-1}``
+    exactly), so the result equals an uninterrupted run. Only the last one needs to be a full rollout.
     """
     import time
 
@@ -812,9 +816,15 @@ def run_trials(exps: Sequence, threads: int = 1, on_rollout: Callable | None = N
 
     loop = ClosedLoop([Lane.of(e) for e in exps], threads)
     states = []
-    for e in exps:
-        w0 = e.initial_feedforward()
-        states.append(TrialState(e, ExperimentResult(), w0, w0))
+    for i, e in enumerate(exps):
+        done = list(start[i]) if start is not None and start[i] else []
+        if done:
+            last = done[-1]
+            w = e.law.next_feedforward(last.u, last.u_ff, last.e, last.D)
+            states.append(TrialState(e, ExperimentResult(iterations=done), w, last.u_ff, j=len(done)))
+        else:
+            w0 = e.initial_feedforward()
+            states.append(TrialState(e, ExperimentResult(), w0, w0))
     results = [s.result for s in states]
 
     def finish(i):
@@ -823,7 +833,7 @@ def run_trials(exps: Sequence, threads: int = 1, on_rollout: Callable | None = N
             on_done(i, states[i].result, states[i].wall)
 
     for i, s in enumerate(states):
-        if s.exp.cfg.iterations == 0:
+        if s.j >= s.exp.cfg.iterations:
             if s.exp.cfg.evaluation:
                 s.phase = "evaluation"
             else:

@@ -36,6 +36,8 @@ MIN_POOL_WORK = 2_000_000
 class LocalExecutor:
     """``workers`` processes; ``workers=None``: the number of cores, or this process alone for a small sweep."""
 
+    shares_disk = True  # the workers write their finished trials and points into the sweep's run folder
+
     def __init__(self, workers: int | None = None):
         self.auto = workers is None
         self.min_pool_work = MIN_POOL_WORK
@@ -60,8 +62,14 @@ class LocalExecutor:
                             yield from fu.result()
                     _drain(q, on_progress)
                 except BaseException:
+                    # interrupted: stop at once. The workers' finished trials and points are already durable pieces
+                    # of the run folder; waiting for the running chunks would take as long as a chunk (many seconds)
                     for fu in futs:
                         fu.cancel()
+                    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                        with contextlib.suppress(Exception):
+                            proc.kill()
+                    pool.shutdown(wait=False, cancel_futures=True)
                     raise
 
 
@@ -94,6 +102,8 @@ def _drain(q, on_progress) -> None:
 
 
 class DaskExecutor:
+    shares_disk = False  # workers may run elsewhere: finished points come back to the client, which writes them
+
     def __init__(self, address: str, timeout: float = 20.0):
         try:
             from distributed import Client

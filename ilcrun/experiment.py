@@ -201,8 +201,9 @@ class Experiment:
             q, us[i] = eq.q, eq.u
         return np.column_stack([np.interp(self.t, ts, us[:, k]) for k in range(self.plant.m)])
 
-    def run(self, on_rollout: Callable[[str, int | None, Rollout], None] | None = None) -> ExperimentResult:
+    def run(self, on_rollout: Callable[[str, int | None, Rollout], None] | None = None,
+            start: list[Rollout] | None = None) -> ExperimentResult:
         """Run the learning iterations and the evaluation (:func:`ilcrun.closed_loop.run_trials` with one lane);
-        ``on_rollout(kind, j, rollout)`` after each."""
+        ``on_rollout(kind, j, rollout)`` after each. ``start``: finished trials of an interrupted run to continue from."""
         cb = None if on_rollout is None else (lambda i, kind, j, ro: on_rollout(kind, j, ro))
-        return run_trials([self], on_rollout=cb)[0]
+        return run_trials([self], on_rollout=cb, start=[start] if start else None)[0]

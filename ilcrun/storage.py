@@ -1,10 +1,10 @@
-"""HDF5 result files (h5py). The layout is documented in the README (schema version 1).
+"""HDF5 result files (h5py). The layout is documented in the README (schema version 2).
 
-Safety: the file is written under a temporary name in the target folder
-(``.<name>.<pid>.tmp``) and renamed into place with :func:`os.replace` only when the run
-has finished; each finished rollout is flushed, so a killed run leaves a readable
-temporary file with status ``incomplete``. An existing target is never replaced unless
-``force`` is given, and then only by a finished file: an interrupted or failed run puts
+Safety (see :mod:`ilcrun.journal`): while a run is going nothing is written into the result file. The header and
+every finished rollout are small files of the run folder ``.<name>.<pid>.run/`` next to the result (temporary name,
+fsync, rename), so a kill at any write loses at most the rollout being written; ``ilcrun run --resume`` continues from
+them. At the end the result is assembled under ``.<name>.<pid>.tmp`` and placed with :func:`ilcrun.journal.place`:
+a name that appeared while the run was going is never replaced (unless ``force``); an interrupted or failed run puts
 its incomplete file in place only where no file exists, else leaves it under the temporary name.
 """
 
@@ -21,9 +21,11 @@ import numpy as np
 import pinocchio as pin
 
 from . import SCHEMA_VERSION, __version__
-from .errors import IlcrunError, OutputExistsError
+from . import journal
+from .errors import ConfigError, IlcrunError, OutputExistsError
 
 _COMP = dict(compression="gzip", compression_opts=4, shuffle=True)
+ROLLOUT_KEYS = ("t", "q", "dq", "ddq", "u", "u_ff", "u_fb", "y", "e", "e_fb", "D")
 
 
 def _ds(group: h5py.Group, name: str, data, compress: bool = True) -> None:
@@ -42,55 +44,74 @@ class OutputError(IlcrunError):
     """The result file cannot be written where asked (folder not creatable or not writable)."""
 
 
-def check_target(path: Path, force: bool) -> None:
-    if path.exists() and not force:
-        raise OutputExistsError(f"{path}: result file exists; use --force to replace it or -o to choose another file")
+def check_target(path: Path, force: bool, protect=()) -> None:
+    for p in protect:
+        if p is not None and path.exists() and Path(p).exists() and os.path.samefile(path, p):
+            journal.check_replaceable(path, protect=[p])
     if path.exists() and path.is_dir():
         raise OutputExistsError(f"{path}: is a directory, not a result file")
+    if (path.exists() or path.is_symlink()) and not force:
+        raise OutputExistsError(f"{path}: result file exists; use --force to replace it or -o to choose another file")
+    if force:
+        journal.check_replaceable(path, protect=protect)
 
 
-class AtomicH5:
-    """Closing rules shared by the run and sweep writers (``self.f`` open on ``self.tmp``, target ``self.path``).
+def write_rollout_group(parent: h5py.Group, name: str, ro) -> h5py.Group:
+    """One rollout as the group ``parent/name`` (datasets and attributes of the README's /iterations/<jjjj>)."""
+    sub = os.path.dirname(name)
+    g = (parent.require_group(sub) if sub else parent).create_group(os.path.basename(name))
+    for key in ROLLOUT_KEYS:
+        _ds(g, key, getattr(ro, key))
+    for key in ("D_plant", "noise"):
+        if getattr(ro, key, None) is not None:
+            _ds(g, key, getattr(ro, key))
+    g.attrs["rms"] = ro.rms
+    g.attrs["diverged"] = ro.diverged
+    g.attrs["diverged_at"] = np.nan if ro.diverged_at is None else ro.diverged_at
+    g.attrs["reason"] = ro.reason
+    g.attrs["disturbances"] = json.dumps(ro.disturbances)
+    return g
 
-    An exception inside the ``with`` block closes the file as ``incomplete`` (``abort``); a finished file is renamed
-    into place by the writer's ``finish``; an aborted one only where no file exists yet.
+
+def rollout_from_group(g: h5py.Group, y_d=None):
+    """A :class:`ilcrun.closed_loop.Rollout` from a group written by :func:`write_rollout_group` (bit for bit)."""
+    from .closed_loop import Rollout
+
+    arr = {k: g[k][()] for k in ROLLOUT_KEYS}
+    at = g.attrs
+    t_div = float(at["diverged_at"])
+    return Rollout(**arr, y_d=y_d, rms=float(at["rms"]), diverged=bool(at["diverged"]),
+                   diverged_at=None if np.isnan(t_div) else t_div, reason=str(at["reason"]),
+                   disturbances=[tuple(d) for d in json.loads(at["disturbances"])],
+                   D_plant=g["D_plant"][()] if "D_plant" in g else None, noise=g["noise"][()] if "noise" in g else None)
+
+
+def copy_members(src: h5py.Group, dst: h5py.Group) -> None:
+    """Every member and attribute of ``src`` into ``dst`` (h5py object copy: the stored bytes, unchanged)."""
+    for k, v in src.attrs.items():
+        dst.attrs[k] = v
+    for k in src.keys():
+        src.copy(src[k], dst, name=k)
+
+
+class ResultWriter:
+    """Write one run's result; use as a context manager around the run.
+
+    ``write_header`` and ``write_rollout`` store pieces in the run folder (``self.folder``); ``write_analysis``
+    keeps the analysis for the end; ``finish`` assembles the result file and places it. With ``resume`` the
+    finished trials of an interrupted run of the same target and config are taken over (:meth:`resume_trials`).
+    An exception inside the ``with`` block ends the run as ``incomplete`` (:meth:`abort`).
     """
 
-    f: h5py.File | None
-    tmp: Path
-    path: Path
-    final_path: Path | None
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if self.f is not None and exc_type is not None:
-            self.abort("interrupted" if exc_type is KeyboardInterrupt else f"{exc_type.__name__}: {exc}")
-
-    def _close(self, status: str, message: str = "") -> None:
-        self.f.attrs["status"] = status
-        self.f.attrs["message"] = message
-        self.f.close()
-        self.f = None
-
-    def abort(self, reason: str) -> Path:
-        """Close as ``incomplete``; put it in place only if no file is there (even with --force)."""
-        if self.f is None:
-            return self.final_path or self.tmp
-        self._close("incomplete", reason)
-        if not self.path.exists():
-            os.replace(self.tmp, self.path)
-            self.final_path = self.path
-        else:
-            self.final_path = self.tmp
-        return self.final_path
-
-
-class ResultWriter(AtomicH5):
-    """Write one run's result file; use as a context manager around the run."""
-
-    def __init__(self, path: str | Path, force: bool = False):
+    def __init__(self, path: str | Path, force: bool = False, protect=(), resume: bool = False):
         self.path = Path(path)
         self.force = force
-        check_target(self.path, force)
+        self.protect = [Path(p) for p in protect if p is not None]
+        self.resume = resume
+        self.own: tuple[int, int] | None = None   # an earlier incomplete result of a resumed run: may be replaced
+        self.leftovers = journal.leftovers(self.path)
+        if not resume or not self._placed_by_leftover():
+            check_target(self.path, force, self.protect)
         try:  # the folder must exist (or be creatable) and take a new file: fail here, before any work
             self.path.parent.mkdir(parents=True, exist_ok=True)
             tempfile.TemporaryFile(dir=self.path.parent).close()
@@ -98,11 +119,34 @@ class ResultWriter(AtomicH5):
             why = " ".join(str(exc.strerror or exc.__class__.__name__).split())
             raise OutputError(f"{self.path}: cannot write a result file there ({why}: {exc.filename or self.path.parent})") from None
         self.tmp = self.path.parent / f".{self.path.name}.{os.getpid()}.tmp"
-        self.f: h5py.File | None = None
+        self.folder = journal.run_folder(self.path)
+        self.f: h5py.File | None = None          # the header piece while it is being written
         self.final_path: Path | None = None
+        self.refused = False
+        self.trials = 0                           # learning trials in the run folder
+        self.resumed_from: Path | None = None
+        self.merged: list[Path] = []              # folders of interrupted runs taken over (removed at the end)
+        self._header_done = False
+        self._analysis = None
+        self._takeover: list[Path] = []           # pieces of the resumed run, linked into this run's folder
+
+    def _placed_by_leftover(self) -> bool:
+        """The target is the incomplete result an interrupted run of it put in place (a resume may replace it)."""
+        ident = journal.identity(self.path)
+        for d in self.leftovers:
+            info = journal.read_json(d / "placed.json")
+            if ident is not None and info and tuple(info.get("identity", ())) == ident:
+                return True
+        return False
 
     def __enter__(self) -> "ResultWriter":
-        self.f = h5py.File(self.tmp, "w")
+        self.folder.mkdir()
+        journal.fsync_dir(self.folder.parent)
+        for p in self._takeover:
+            journal.link_or_copy(p, self.folder / p.name)
+        journal.fsync_dir(self.folder)
+        self.trials = len(self._takeover)
+        self.f = h5py.File(self.folder / ".header.h5.tmp", "w")
         a = self.f.attrs
         a["ilcrun_version"] = __version__
         a["schema_version"] = SCHEMA_VERSION
@@ -110,8 +154,15 @@ class ResultWriter(AtomicH5):
         a["pinocchio_version"] = pin.__version__
         a["status"] = "incomplete"
         a["kind"] = "run"
-        self.f.flush()
         return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None and self.final_path is None:
+            from .errors import RelativeDegreeError
+
+            reason = "interrupted" if exc_type is KeyboardInterrupt else f"{exc_type.__name__}: {exc}"
+            # a stopped run (relative degree lost) is a result: a resume would stop the same way
+            self.abort(reason, keep=not issubclass(exc_type, (RelativeDegreeError, journal.PlacementRefused)))
 
     # ------------------------------------------------------------------ content
     def write_header(self, exp) -> None:
@@ -150,77 +201,201 @@ class ResultWriter(AtomicH5):
         ref = f.create_group("reference")
         _ds(ref, "t", exp.t)
         _ds(ref, "y_d", exp.y_d)
-        f.flush()
+        self._commit_header()
+
+    def _commit_header(self) -> None:
+        if self._header_done:
+            return
+        self.f.close()
+        self.f = None
+        tmp = self.folder / ".header.h5.tmp"
+        journal.fsync_path(tmp)
+        os.rename(tmp, self.folder / "header.h5")
+        journal.fsync_dir(self.folder)
+        self._header_done = True
 
     def write_rollout(self, name: str, ro) -> None:
-        g = self.f.require_group(os.path.dirname(name) or "/").create_group(os.path.basename(name))
-        for key in ("t", "q", "dq", "ddq", "u", "u_ff", "u_fb", "y", "e", "e_fb", "D"):
-            _ds(g, key, getattr(ro, key))
-        for key in ("D_plant", "noise"):
-            if getattr(ro, key, None) is not None:
-                _ds(g, key, getattr(ro, key))
-        g.attrs["rms"] = ro.rms
-        g.attrs["diverged"] = ro.diverged
-        g.attrs["diverged_at"] = np.nan if ro.diverged_at is None else ro.diverged_at
-        g.attrs["reason"] = ro.reason
-        g.attrs["disturbances"] = json.dumps(ro.disturbances)
-        self.f.flush()
+        """A finished rollout (``iterations/<jjjj>`` or ``evaluation``) as its own durable piece of the run folder."""
+        self._commit_header()
+        piece = "evaluation.h5" if name == "evaluation" else f"iter_{int(os.path.basename(name)):04d}.h5"
+        journal.atomic_h5(self.folder / piece, lambda f: write_rollout_group(f, "rollout", ro))
+        if name != "evaluation":
+            self.trials += 1
 
     def write_iteration(self, j: int, ro) -> None:
         self.write_rollout(f"iterations/{j:04d}", ro)
 
     def on_rollout(self, kind: str, j: int | None, ro) -> None:
-        """The ``Experiment.run`` callback: a learning iteration or the evaluation rollout, flushed."""
+        """The ``Experiment.run`` callback: a learning iteration or the evaluation rollout, made durable."""
         if kind == "iteration":
             self.write_iteration(j, ro)
         else:
             self.write_rollout("evaluation", ro)
 
-    def write_summary(self, result) -> None:
-        s = self.f.require_group("summary")
+    def write_analysis(self, an) -> None:
+        """/stability and /diagnostics, written into the result file when it is assembled."""
+        self._analysis = an
+
+    # ------------------------------------------------------------------ resume
+    def resume_trials(self, exp) -> list:
+        """Take over the finished learning trials of the interrupted run of this target with the same config (the one
+        with the most); returns them as rollouts (empty: nothing to resume). Raises ConfigError when interrupted runs
+        are there but none is of this config."""
+        want = exp.loaded.resolved_json()
+        urdf = exp.plant.urdf_text
+        best, best_n, other = None, -1, None
+        for d in self.leftovers:
+            try:
+                with h5py.File(d / "header.h5", "r") as h:
+                    same = h["config_resolved"][()].decode() == want and h["model/urdf"][()].decode() == urdf
+            except Exception:  # no header yet (killed at the start) or unreadable: nothing to take over
+                continue
+            if not same:
+                other = d
+                continue
+            n = len(_trial_pieces(d))
+            if n > best_n:
+                best, best_n = d, n
+        if best is None:
+            if other is not None:
+                raise ConfigError(f"{self.path}: --resume: the interrupted run in {other} is of a different config "
+                                  "(its /config_resolved or URDF differs); run without --resume, or use -o for another file")
+            return []
+        self.resumed_from = best
+        self.merged = [best]
+        info = journal.read_json(best / "placed.json")
+        if info and tuple(info.get("identity", ())) == journal.identity(self.path):
+            self.own = journal.identity(self.path)
+        pieces = _trial_pieces(best)
+        ros = []
+        for j, p in enumerate(pieces):
+            with h5py.File(p, "r") as f:
+                ro = rollout_from_group(f["rollout"], exp.y_d)
+            if ro.diverged:  # the run ended there: simulated again (same result), so that the run ends as it did
+                break
+            ros.append(ro)
+            self._takeover.append(p)
+        return ros
+
+    # ------------------------------------------------------------------ closing
+    def _assemble(self, status: str, message: str, result=None) -> None:
+        """The result file ``self.tmp`` from the pieces (+ summary and analysis when finished), fsynced."""
+        if not self._header_done:
+            if self.f is not None:
+                self._commit_header()
+        with h5py.File(self.tmp, "w") as out:
+            hdr = self.folder / "header.h5"
+            if hdr.exists():
+                with h5py.File(hdr, "r") as h:
+                    copy_members(h, out)
+            pieces = _trial_pieces(self.folder)
+            if result is not None:
+                pieces = pieces[:len(result.iterations)]
+            if pieces:
+                its = out.create_group("iterations")
+                for p in pieces:
+                    with h5py.File(p, "r") as t:
+                        t.copy(t["rollout"], its, name=p.stem.removeprefix("iter_"))
+            ev = self.folder / "evaluation.h5"
+            if ev.exists() and (result is None or result.evaluation is not None):
+                with h5py.File(ev, "r") as t:
+                    t.copy(t["rollout"], out, name="evaluation")
+            if result is not None:
+                self.write_summary_into(out, result)
+                if self._analysis is not None:
+                    write_analysis_into(out, self._analysis)
+            out.attrs["status"] = status
+            out.attrs["message"] = message
+        journal.fsync_path(self.tmp)
+
+    @staticmethod
+    def write_summary_into(f, result) -> None:
+        s = f.require_group("summary")
         _ds(s, "rms", result.rms, compress=False)
         s.attrs["iterations_done"] = len(result.iterations)
         if result.evaluation is not None:
             s.attrs["evaluation_rms"] = result.evaluation.rms
 
-    def write_analysis(self, an) -> None:
-        """/stability (when the equilibrium was found) and /diagnostics."""
-        f = self.f
-        if an.stability is not None:
-            g = f.create_group("stability")
-            for k, v in an.stability.datasets().items():
-                g.create_dataset(k, data=np.asarray(v))
-            g.attrs["guess_source"] = an.stability.guess_source
-            g.attrs["notes"] = json.dumps(an.stability.notes)
-            g.attrs["definition_K_closed"] = ("K_fb = K - S du/dq at the rest point (the core's step linearised as "
-                                              "implemented, q' and y''_prev held)")
-            g.attrs["loop"] = an.stability.loop
-            g.attrs["linearised"] = "discrete step map of the closed-loop core; eig_closed = log(eig_closed_discrete)/dt"
-        d = f.create_group("diagnostics")
-        d.attrs["problems"] = json.dumps(an.problems)
-        if an.diagnostics:
-            for key in an.diagnostics[0]:
-                d.create_dataset(key, data=np.array([x[key] for x in an.diagnostics]))
-        c = an.certificate
-        if c is not None:
-            d.attrs["verdict"] = c.verdict
-            d.attrs["certificate"] = c.summary()
-            d.attrs["about"] = c.about
-            d.attrs["notes"] = json.dumps(c.notes)
-            d.attrs["explanation"] = c.explanation()
-            for k in ("spectral_radius", "sigma_max", "growth", "growth_iterations", "samples", "dt"):
-                d.create_dataset(k, data=getattr(c, k))
-            if c.growth_curve is not None:
-                d.create_dataset("growth_curve", data=c.growth_curve)
-        f.flush()
+    def _place(self, allow_force: bool) -> bool:
+        ok = journal.place(self.tmp, self.path, force=self.force and allow_force, own=self.own, protect=self.protect)
+        self.final_path = self.path if ok else self.tmp
+        self.refused = not ok
+        return ok
 
-    # ------------------------------------------------------------------ closing
+    def _cleanup(self) -> None:
+        journal.remove_tree(self.folder)
+        for d in self.merged:
+            journal.remove_tree(d)
+        journal.fsync_dir(self.path.parent)
+
+    def abort(self, reason: str, keep: bool = True) -> Path:
+        """Close as ``incomplete``; put it in place only if no file is there (even with --force). With ``keep`` the run
+        folder stays, so that ``--resume`` can continue the run (``placed.json`` names the file put in place)."""
+        if self.final_path is not None:
+            return self.final_path
+        try:
+            self._assemble("incomplete", reason)
+        except Exception:  # e.g. no space left: the pieces in the run folder are what is kept
+            self.final_path = self.folder
+            return self.final_path
+        placed = journal.place(self.tmp, self.path, own=self.own)
+        self.final_path = self.path if placed else self.tmp
+        if keep:
+            if placed:
+                journal.atomic_json(self.folder / "placed.json", {"identity": list(journal.identity(self.path))})
+        else:
+            self._cleanup()
+        return self.final_path
+
     def finish(self, result) -> Path:
-        self.write_summary(result)
-        self._close(result.status, result.message)
-        os.replace(self.tmp, self.path)
-        self.final_path = self.path
+        """Assemble the finished result and place it; raises :class:`ilcrun.journal.PlacementRefused` (the result
+        kept under ``self.tmp``) when its name was taken while the run was going."""
+        self._assemble(result.status, result.message, result)
+        if not self._place(allow_force=True):
+            self._cleanup()
+            raise journal.PlacementRefused(journal.refused_message(self.path, self.tmp), self.tmp)
+        self._cleanup()
         return self.path
+
+
+def _trial_pieces(folder: Path) -> list[Path]:
+    """The run folder's learning-trial pieces iter_0000.h5, iter_0001.h5, ... (the leading run without gaps)."""
+    out = []
+    j = 0
+    while (folder / f"iter_{j:04d}.h5").exists():
+        out.append(folder / f"iter_{j:04d}.h5")
+        j += 1
+    return out
+
+
+def write_analysis_into(f: h5py.File, an) -> None:
+    """/stability (when the equilibrium was found) and /diagnostics."""
+    if an.stability is not None:
+        g = f.create_group("stability")
+        for k, v in an.stability.datasets().items():
+            g.create_dataset(k, data=np.asarray(v))
+        g.attrs["guess_source"] = an.stability.guess_source
+        g.attrs["notes"] = json.dumps(an.stability.notes)
+        g.attrs["definition_K_closed"] = ("K_fb = K - S du/dq at the rest point (the core's step linearised as "
+                                          "implemented, q' and y''_prev held)")
+        g.attrs["loop"] = an.stability.loop
+        g.attrs["linearised"] = "discrete step map of the closed-loop core; eig_closed = log(eig_closed_discrete)/dt"
+    d = f.create_group("diagnostics")
+    d.attrs["problems"] = json.dumps(an.problems)
+    if an.diagnostics:
+        for key in an.diagnostics[0]:
+            d.create_dataset(key, data=np.array([x[key] for x in an.diagnostics]))
+    c = an.certificate
+    if c is not None:
+        d.attrs["verdict"] = c.verdict
+        d.attrs["certificate"] = c.summary()
+        d.attrs["about"] = c.about
+        d.attrs["notes"] = json.dumps(c.notes)
+        d.attrs["explanation"] = c.explanation()
+        for k in ("spectral_radius", "sigma_max", "growth", "growth_iterations", "samples", "dt"):
+            d.create_dataset(k, data=getattr(c, k))
+        if c.growth_curve is not None:
+            d.create_dataset("growth_curve", data=c.growth_curve)
 
 
 # ---------------------------------------------------------------------- reading

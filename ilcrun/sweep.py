@@ -28,7 +28,6 @@ import itertools
 import json
 import math
 import os
-import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,7 +43,7 @@ from . import SCHEMA_VERSION, __version__
 from .config import (ExperimentConfig, LoadedConfig, Num, _field_names, apply_override, format_validation_error,
                      load_config, parse_yaml, read_text_file, validate_raw)
 from .errors import ConfigError, IlcrunError, OutputExistsError
-from .storage import AtomicH5
+from . import journal
 
 STATUS_LEN = 8  # complete / diverged / error
 
@@ -305,9 +304,13 @@ class Chunk:
     store: str
     tol: float
     threads: int = 1
+    journal: str | None = None          # run folder the worker writes its pieces into (None: the client does)
+    owner: int = 0                      # pid of the sweep that owns the run folder (a worker stops when it is gone)
+    starts: dict = field(default_factory=dict)  # point index -> finished trials of an interrupted sweep to continue
 
 
-def make_chunks(sweep: Sweep, points: list[Point], size: int, threads: int = 1) -> list[Chunk]:
+def make_chunks(sweep: Sweep, points: list[Point], size: int, threads: int = 1, journal_dir: str | None = None,
+                starts: dict | None = None) -> list[Chunk]:
     """Split ``points`` (grouped by batch key, in sweep order within a group) into chunks of at most ``size``."""
     groups: dict[str, list[Point]] = {}
     for pt in points:
@@ -317,8 +320,11 @@ def make_chunks(sweep: Sweep, points: list[Point], size: int, threads: int = 1) 
         n = max(1, math.ceil(len(pts) / max(1, size)))
         k = math.ceil(len(pts) / n)  # even chunk sizes
         for s in range(0, len(pts), k):
-            out.append(Chunk(sweep.base_raw, sweep.base.text, str(sweep.base.path), sweep.urdf, pts[s:s + k],
-                             sweep.spec.store, float(sweep.spec.tol), threads))
+            part = pts[s:s + k]
+            out.append(Chunk(sweep.base_raw, sweep.base.text, str(sweep.base.path), sweep.urdf, part,
+                             sweep.spec.store, float(sweep.spec.tol), threads, journal=journal_dir,
+                             owner=os.getpid() if journal_dir else 0,
+                             starts={pt.index: starts[pt.index] for pt in part if starts and pt.index in starts}))
     return out
 
 
@@ -387,7 +393,28 @@ def run_chunk(chunk: Chunk, progress: Callable[[float], None] | None = None) -> 
         exps.append(Experiment(LoadedConfig(cfg, base_path, chunk.base_text, raw)))
     records: list[dict | None] = [None] * len(exps)
     total = [e.cfg.iterations + (1 if e.cfg.evaluation else 0) for e in exps]
-    done_frac = [0.0] * len(exps)
+    starts = [chunk.starts.get(pt.index) for pt in chunk.points]
+    for st, e in zip(starts, exps):
+        for ro in st or ():
+            if getattr(ro, "y_d", False) is None:
+                ro.y_d = e.y_d
+    done_frac = [min(1.0, len(st or ()) / max(1, t)) for st, t in zip(starts, total)]
+    folder = Path(chunk.journal) if chunk.journal else None
+    rms_hist = [[float(r.rms) for r in st or ()] for st in starts]
+
+    def owner_gone() -> bool:
+        return bool(chunk.owner) and os.getpid() != chunk.owner and os.getppid() != chunk.owner
+
+    def on_rollout(i, kind, j, ro):
+        if owner_gone():  # the sweep was killed: a worker of a dead sweep must not write into its folder any more
+            os._exit(3)
+        if kind != "iteration":
+            return
+        rms_hist[i].append(float(ro.rms))
+        if folder is None or ro.diverged:
+            return
+        pt = chunk.points[i]
+        write_trial_piece(folder, pt, j, ro, rms_hist[i], keep_previous=chunk.store == "all")
 
     def on_done(i, result, wall):
         pt = chunk.points[i]
@@ -402,6 +429,13 @@ def run_chunk(chunk: Chunk, progress: Callable[[float], None] | None = None) -> 
         if chunk.store in ("last", "all") and result.evaluation is not None:
             ros.append(("evaluation", result.evaluation))
         rec["rollouts"] = ros
+        if folder is not None:
+            if owner_gone():
+                os._exit(3)
+            rec["piece"] = str(write_point_piece(folder, rec))
+            rec["rollouts"] = []  # they are in the piece
+            for p in folder.glob(f"trial_{pt.index:06d}_*.h5"):
+                p.unlink(missing_ok=True)
         records[i] = rec
 
     def on_round(active, finished):
@@ -415,24 +449,58 @@ def run_chunk(chunk: Chunk, progress: Callable[[float], None] | None = None) -> 
             done_frac[i] = new
         progress(delta)
 
-    run_batch(exps, threads=chunk.threads, on_done=on_done, on_round=on_round)
+    run_batch(exps, threads=chunk.threads, on_done=on_done, on_round=on_round, on_rollout=on_rollout,
+              start=starts if any(starts) else None)
     return [r for r in records if r is not None]
 
 
+# --------------------------------------------------------------------------- pieces of the run folder
+
+
+def write_trial_piece(folder: Path, pt: Point, j: int, ro, rms: list[float], keep_previous: bool) -> Path:
+    """The latest finished learning trial of an unfinished point, durable (``trial_<index>_<jjjj>.h5``): the rollout,
+    and the RMS of trials 0 .. j. Without ``keep_previous`` (store summary / last) the point's earlier piece goes."""
+    from .storage import write_rollout_group
+
+    def fill(f):
+        write_rollout_group(f, "rollout", ro)
+        f.attrs["params_key"] = pt.key
+        f.attrs["index"] = pt.index
+        f.attrs["j"] = j
+        f.create_dataset("rms", data=np.asarray(rms, dtype=float))
+
+    path = journal.atomic_h5(folder / f"trial_{pt.index:06d}_{j:04d}.h5", fill)
+    if not keep_previous and j > 0:
+        (folder / f"trial_{pt.index:06d}_{j - 1:04d}.h5").unlink(missing_ok=True)
+    return path
+
+
+def write_point_piece(folder: Path, rec: dict) -> Path:
+    """A finished point, durable (``point_<index>.h5``, group ``/point`` as ``/points/<id>`` of the sweep file)."""
+    return journal.atomic_h5(folder / f"point_{rec['index']:06d}.h5", lambda f: write_point_group(f.create_group("point"), rec))
+
+
+def write_point_group(g: h5py.Group, rec: dict) -> None:
+    """The members of ``/points/<id>`` for a point record (see the README's sweep file layout)."""
+    from .storage import ResultWriter, write_rollout_group
+
+    for a, v in rec["params"].items():
+        g.attrs[a] = _attr_value(v)
+    g.attrs["params"] = json.dumps(rec["params"], default=str)
+    g.attrs["params_key"] = rec["key"]
+    g.attrs["index"] = rec["index"]
+    for name in ROW_ATTRS + ["message", "evaluation_rms", "stability_note", "kappa"]:
+        g.attrs[name] = rec[name]
+    _text(g, "config_resolved", rec["config_resolved"])
+    n_it = rec["iterations_done"]
+    ev = None if math.isnan(rec["evaluation_rms"]) else SimpleNamespace(rms=rec["evaluation_rms"])
+    ResultWriter.write_summary_into(g, SimpleNamespace(rms=rec["rms"], iterations=[None] * n_it, evaluation=ev))
+    for name, ro in rec.get("rollouts", ()):
+        write_rollout_group(g, name, ro)
+    g.attrs["done"] = True
+
+
 # --------------------------------------------------------------------------- the result file
-
-
-class _GroupAsFile:
-    """Lets :meth:`ilcrun.storage.ResultWriter.write_rollout` / ``write_summary`` write inside a point's group."""
-
-    def __init__(self, g: h5py.Group):
-        self._g = g
-
-    def require_group(self, name: str) -> h5py.Group:
-        return self._g if name in ("", "/") else self._g.require_group(name)
-
-    def flush(self) -> None:
-        pass
 
 
 def _column_dtype(values: list[Any]):
@@ -461,43 +529,65 @@ TABLE_FIELDS = [("status", f"S{STATUS_LEN}"), ("final_rms", np.float64), ("itera
 ROW_ATTRS = [name for name, _ in TABLE_FIELDS]
 
 
-class SweepWriter(AtomicH5):
-    """The sweep's HDF5 file, written under ``.<name>.<pid>.tmp`` in the target folder and renamed at the end.
+class _Done:
+    """A finished learning trial of a resumed point of which only the RMS is needed (store summary / last)."""
 
-    A fresh sweep never replaces an existing file without ``force``. With ``resume`` the points of the
-    existing file (or of the temporary file a killed sweep left behind, whichever has more finished points)
-    are kept and matched by their parameter values; the completed file then replaces it.
+    def __init__(self, rms: float):
+        self.rms = rms
+        self.diverged = False
+
+
+class SweepWriter:
+    """The sweep's result; use as a context manager around :func:`run_sweep`.
+
+    While the sweep runs, every finished point and the latest finished trial of every unfinished point are pieces of
+    the run folder ``.<name>.<pid>.run/`` (see :mod:`ilcrun.journal`); :meth:`finish` assembles the sweep file under
+    ``.<name>.<pid>.tmp`` and places it (never over a file that appeared meanwhile, unless ``force``). A fresh sweep
+    never replaces an existing file without ``force``. With ``resume`` the finished points of the existing file, of
+    temporary files and run folders that dead sweeps of the same target left behind are kept (matched by their
+    parameter values), and the finished trials of their unfinished points are continued (:meth:`starts_for`).
     """
 
-    def __init__(self, path: str | Path, sweep: Sweep, force: bool = False, resume: bool = False):
+    def __init__(self, path: str | Path, sweep: Sweep, force: bool = False, resume: bool = False, protect=()):
         self.path = Path(path)
         self.sweep = sweep
         self.force = force
         self.resume = resume
+        self.protect = [Path(p) for p in (sweep.path, sweep.base.path, *protect) if p is not None]
+        journal.protect_as(sweep.path, "sweep file")
+        journal.protect_as(sweep.base.path, "base config")
         if self.path.exists() and self.path.is_dir():
             raise OutputExistsError(f"{self.path}: is a directory, not a result file")
+        for p in self.protect:
+            if self.path.exists() and p.exists() and os.path.samefile(self.path, p):
+                journal.check_replaceable(self.path, protect=[p])
+        self.done: dict[str, tuple[Path, str]] = {}        # params key -> (file, group) of the finished point
+        self.partial: dict[str, dict[int, Path]] = {}       # params key -> {trial j: piece} of unfinished points
         self.source: Path | None = None
+        self.merged_files: list[Path] = []
+        self.merged_folders: list[Path] = []
+        self.own: tuple[int, int] | None = None
+        self.created: str | None = None
         if resume:
-            self.source = self._find_source()
-            if self.source is not None:
-                keys = {pt.key for pt in sweep.points}
-                with h5py.File(self.source, "r", locking=False) as f:
-                    old = f["config"][()].decode() if "config" in f else None
-                    for gid, g in f["points"].items():
-                        if g.attrs.get("done", False) and g.attrs["params_key"] not in keys:
-                            raise ConfigError(f"{self.source}: --resume: point {gid} ({g.attrs['params']}) is not a point "
-                                              f"of {sweep.path.name}; use --force to start over or -o for another file")
-                if old != sweep.base.text:
-                    raise ConfigError(f"{self.source}: --resume: the base config {sweep.base.path} has changed since this "
-                                      "file was written; use --force to start over or -o for another file")
-        elif self.path.exists() and not force:
+            self._gather()
+        elif (self.path.exists() or self.path.is_symlink()) and not force:
             raise OutputExistsError(f"{self.path}: result file exists; use --resume to complete it, --force to replace it "
                                     "or -o to choose another file")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if force:
+            journal.check_replaceable(self.path, protect=self.protect)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            tempfile.TemporaryFile(dir=self.path.parent).close()
+        except OSError as exc:
+            from .storage import OutputError
+
+            why = " ".join(str(exc.strerror or exc.__class__.__name__).split())
+            raise OutputError(f"{self.path}: cannot write a result file there ({why}: {exc.filename or self.path.parent})") from None
         self.tmp = self.path.parent / f".{self.path.name}.{os.getpid()}.tmp"
-        self.f: h5py.File | None = None
-        self.done: dict[str, str] = {}      # params key -> point id
+        self.folder = journal.run_folder(self.path)
+        self.f = None
         self.final_path: Path | None = None
+        self.refused = False
         names = sweep.axis_names
         vals = {a: [pt.params[a] for pt in sweep.points] for a in names}
         self.dtype = np.dtype([(a, _column_dtype(vals[a])) for a in names] + TABLE_FIELDS)
@@ -514,86 +604,114 @@ class SweepWriter(AtomicH5):
         except Exception:  # unreadable (e.g. killed mid-write): not a candidate
             return -1
 
-    def _find_source(self) -> Path | None:
-        cands = []
+    def _not_in_sweep(self, where, gid, params) -> ConfigError:
+        return ConfigError(f"{where}: --resume: point {gid} ({params}) is not a point of {self.sweep.path.name}; "
+                           "use --force to start over or -o for another file")
+
+    def _changed(self, where) -> ConfigError:
+        return ConfigError(f"{where}: --resume: the base config {self.sweep.base.path} has changed since this file was "
+                           "written; use --force to start over or -o for another file")
+
+    def _gather(self) -> None:
+        """Finished points and trials of the existing file and of what dead sweeps of this target left."""
+        keys = {pt.key for pt in self.sweep.points}
+        files = []
         if self.path.exists():
             if self._finished(self.path) < 0:
                 raise ConfigError(f"{self.path}: --resume: not a readable sweep result file")
-            cands.append(self.path)
-        for p in self.path.parent.glob(f".{self.path.name}.*.tmp"):
-            pid = p.name[len(self.path.name) + 2:-4]
-            if not pid.isdigit() or int(pid) == os.getpid() or _alive(int(pid)):
-                continue  # a sweep that is still running owns it
-            if self._finished(p) >= 0:
-                cands.append(p)
-        if not cands:
-            return None
-        return max(cands, key=lambda c: (self._finished(c), c == self.path))
+            files.append(self.path)
+            self.own = journal.identity(self.path)
+        files += [p for p in journal.leftover_tmp_files(self.path) if self._finished(p) >= 0]
+        for file in files:
+            with h5py.File(file, "r", locking=False) as f:
+                if (f["config"][()].decode() if "config" in f else None) != self.sweep.base.text:
+                    raise self._changed(file)
+                self.created = self.created or str(f.attrs.get("created_utc", "")) or None
+                for gid, g in f["points"].items():
+                    if not g.attrs.get("done", False):
+                        continue
+                    key = str(g.attrs["params_key"])
+                    if key not in keys:
+                        raise self._not_in_sweep(file, gid, g.attrs["params"])
+                    self.done.setdefault(key, (file, f"points/{gid}"))
+            if file != self.path:
+                self.merged_files.append(file)
+            self.source = self.source or file
+        for d in journal.leftovers(self.path):
+            meta = journal.read_json(d / "meta.json")
+            if not meta or meta.get("kind") != "sweep":
+                continue
+            if meta.get("base_text") != self.sweep.base.text:
+                raise self._changed(d)
+            self.created = self.created or meta.get("created_utc")
+            for p in sorted(d.glob("point_*.h5")):
+                try:
+                    with h5py.File(p, "r") as f:
+                        key, params = str(f["point"].attrs["params_key"]), f["point"].attrs["params"]
+                except Exception:  # pieces are whole or absent; anything else is not ours
+                    continue
+                if key not in keys:
+                    raise self._not_in_sweep(d, p.stem.removeprefix("point_"), params)
+                self.done.setdefault(key, (p, "point"))
+            for p in sorted(d.glob("trial_*.h5")):
+                try:
+                    with h5py.File(p, "r") as f:
+                        key, j = str(f.attrs["params_key"]), int(f.attrs["j"])
+                except Exception:
+                    continue
+                self.partial.setdefault(key, {})[j] = p
+            self.merged_folders.append(d)
+            self.source = self.source or d
+        for key in list(self.partial):
+            if key in self.done or key not in keys:
+                del self.partial[key]
+
+    def partial_trials(self) -> int:
+        """Finished learning trials of unfinished points taken over by this resume."""
+        n = 0
+        for js in self.partial.values():
+            n += (max(js) + 1) if self.sweep.spec.store != "all" else _prefix(js)
+        return n
+
+    def starts_for(self, points: list[Point]) -> dict[int, list]:
+        """Point index -> its finished trials to continue from (store all: every rollout; else the last one, the
+        earlier ones by their RMS)."""
+        from .storage import rollout_from_group
+
+        out = {}
+        for pt in points:
+            js = self.partial.get(pt.key)
+            if not js:
+                continue
+            if self.sweep.spec.store == "all":
+                n = _prefix(js)
+                if n == 0:
+                    continue
+                ros = []
+                for j in range(n):
+                    with h5py.File(js[j], "r") as f:
+                        ros.append(rollout_from_group(f["rollout"]))
+            else:
+                last = max(js)
+                with h5py.File(js[last], "r") as f:
+                    ro = rollout_from_group(f["rollout"])
+                    rms = f["rms"][()]
+                ros = [_Done(float(r)) for r in rms[:last]] + [ro]
+            out[pt.index] = ros
+        return out
 
     # ------------------------------------------------------------------ open
     def __enter__(self) -> "SweepWriter":
-        sw = self.sweep
-        if self.source is not None:
-            shutil.copyfile(self.source, self.tmp)
-            self.f = h5py.File(self.tmp, "r+")
-            f = self.f
-            try:
-                self._adopt()
-            except BaseException:
-                self.f.close()
-                self.f = None
-                self.tmp.unlink(missing_ok=True)
-                raise
-            f.attrs["resumed_utc"] = _now()
-            del f["sweep"]
-            _text(f, "sweep", sw.text)
-        else:
-            self.f = h5py.File(self.tmp, "w")
-            f = self.f
-            a = f.attrs
-            a["kind"] = "sweep"
-            a["name"] = sw.name
-            a["ilcrun_version"] = __version__
-            a["schema_version"] = SCHEMA_VERSION
-            a["created_utc"] = _now()
-            import pinocchio as pin
-
-            a["pinocchio_version"] = pin.__version__
-            a["status"] = "incomplete"
-            a["message"] = ""
-            _text(f, "config", sw.base.text)
-            _text(f, "sweep", sw.text)
-            f.create_group("points")
-            self._new_table([])
-        f.attrs["points_total"] = len(sw.points)
-        f.flush()
+        self.folder.mkdir()
+        journal.fsync_dir(self.folder.parent)
+        journal.atomic_json(self.folder / "meta.json", {"kind": "sweep", "target": str(self.path),
+                                                        "created_utc": self.created or _now(),
+                                                        "base_text": self.sweep.base.text, "sweep_text": self.sweep.text})
         return self
 
-    def _adopt(self) -> None:
-        """Keep the finished points of the resumed file that are in this sweep (moved to their ids here)."""
-        f = self.f
-        by_key = {pt.key: pt for pt in self.sweep.points}
-        keep = []
-        for gid in list(f["points"].keys()):
-            g = f["points"][gid]
-            if not g.attrs.get("done", False):
-                del f["points"][gid]  # written when the sweep was killed: simulate again
-                continue
-            key = g.attrs["params_key"]
-            if key not in by_key:
-                raise ConfigError(f"{self.source}: --resume: point {gid} ({g.attrs['params']}) is not a point of "
-                                  f"{self.sweep.path.name}; use --force to start over or -o for another file")
-            keep.append((gid, key))
-        for gid, key in keep:  # two passes: ids may be permuted when axis values were inserted
-            if gid != self._id(by_key[key].index):
-                f["points"].move(gid, f"_moving_{gid}")
-        for gid, key in keep:
-            new = self._id(by_key[key].index)
-            if gid != new:
-                f["points"].move(f"_moving_{gid}", new)
-                f["points"][new].attrs["index"] = by_key[key].index
-            self.done[key] = new
-        self._new_table(sorted(self.done.values()))
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None and self.final_path is None and self.folder.exists():
+            self.abort("interrupted" if exc_type is KeyboardInterrupt else f"{exc_type.__name__}: {exc}")
 
     # ------------------------------------------------------------------ table
     def _id(self, index: int) -> str:
@@ -610,10 +728,7 @@ class SweepWriter(AtomicH5):
             row[name] = v.encode() if isinstance(v, str) else v
         return row
 
-    def _new_table(self, ids: list[str]) -> None:
-        f = self.f
-        if "table" in f:
-            del f["table"]
+    def _new_table(self, f: h5py.File, ids: list[str]) -> None:
         rows = np.concatenate([self._row(f["points"][i]) for i in ids]) if ids else np.zeros(0, dtype=self.dtype)
         t = f.create_dataset("table", data=rows, maxshape=(None,), chunks=(64,), dtype=self.dtype)
         t.attrs["axes"] = json.dumps(self.sweep.axis_names)
@@ -623,45 +738,114 @@ class SweepWriter(AtomicH5):
 
     # ------------------------------------------------------------------ points
     def add(self, rec: dict) -> None:
-        f = self.f
-        gid = self._id(rec["index"])
-        pts = f["points"]
-        if gid in pts:
-            del pts[gid]
-        g = pts.create_group(gid)
-        for a, v in rec["params"].items():
-            g.attrs[a] = _attr_value(v)
-        g.attrs["params"] = json.dumps(rec["params"], default=str)
-        g.attrs["params_key"] = rec["key"]
-        g.attrs["index"] = rec["index"]
-        for name in ROW_ATTRS + ["message", "evaluation_rms", "stability_note", "kappa"]:
-            g.attrs[name] = rec[name]
-        _text(g, "config_resolved", rec["config_resolved"])
-        from .storage import ResultWriter
+        """A finished point: its piece (written by the worker, or here when the worker could not reach the folder)."""
+        if rec.get("piece"):
+            piece = Path(rec["piece"])
+        else:
+            piece = write_point_piece(self.folder, rec)
+        self.done[rec["key"]] = (piece, "point")
+        self.partial.pop(rec["key"], None)
 
-        shim = SimpleNamespace(f=_GroupAsFile(g))
-        n_it = rec["iterations_done"]
-        ev = None if math.isnan(rec["evaluation_rms"]) else SimpleNamespace(rms=rec["evaluation_rms"])
-        ResultWriter.write_summary(shim, SimpleNamespace(rms=rec["rms"], iterations=[None] * n_it, evaluation=ev))
-        for name, ro in rec.get("rollouts", ()):
-            ResultWriter.write_rollout(shim, name, ro)
-        g.attrs["done"] = True
-        t = f["table"]
-        t.resize((t.shape[0] + 1,))
-        t[-1] = self._row(g)[0]
-        self.done[rec["key"]] = gid
-        f.flush()
+    def kept(self) -> tuple[int, int, int]:
+        """(finished points, finished trials of unfinished points, unfinished points with trials) kept so far."""
+        trials: dict[str, int] = {}
+        for key, js in self.partial.items():
+            trials[key] = (max(js) + 1) if self.sweep.spec.store != "all" else _prefix(js)
+        for p in self.folder.glob("trial_*.h5") if self.folder.exists() else ():
+            try:
+                with h5py.File(p, "r") as f:
+                    key, j = str(f.attrs["params_key"]), int(f.attrs["j"])
+            except Exception:
+                continue
+            if key not in self.done:
+                trials[key] = max(trials.get(key, 0), j + 1)
+        trials = {k: v for k, v in trials.items() if k not in self.done and v > 0}
+        return len(self.done), sum(trials.values()), len(trials)
 
     # ------------------------------------------------------------------ closing
+    def _assemble(self, status: str, message: str) -> None:
+        sw = self.sweep
+        opened: dict[Path, h5py.File] = {}
+        try:
+            with h5py.File(self.tmp, "w") as f:
+                a = f.attrs
+                a["kind"] = "sweep"
+                a["name"] = sw.name
+                a["ilcrun_version"] = __version__
+                a["schema_version"] = SCHEMA_VERSION
+                a["created_utc"] = self.created or _now()
+                import pinocchio as pin
+
+                a["pinocchio_version"] = pin.__version__
+                if self.source is not None:
+                    a["resumed_utc"] = _now()
+                _text(f, "config", sw.base.text)
+                _text(f, "sweep", sw.text)
+                pts = f.create_group("points")
+                ids = []
+                for pt in sw.points:
+                    if pt.key not in self.done:
+                        continue
+                    file, grp = self.done[pt.key]
+                    if file not in opened:
+                        opened[file] = h5py.File(file, "r", locking=False)
+                    gid = self._id(pt.index)
+                    opened[file].copy(opened[file][grp], pts, name=gid)
+                    pts[gid].attrs["index"] = pt.index
+                    ids.append(gid)
+                self._new_table(f, ids)
+                a["points_total"] = len(sw.points)
+                a["status"] = status
+                a["message"] = message
+        finally:
+            for h in opened.values():
+                h.close()
+        journal.fsync_path(self.tmp)
+
+    def _cleanup(self, merged: bool) -> None:
+        journal.remove_tree(self.folder)
+        if merged:
+            for d in self.merged_folders:
+                journal.remove_tree(d)
+            for p in self.merged_files:
+                p.unlink(missing_ok=True)
+        journal.fsync_dir(self.path.parent)
+
+    def abort(self, reason: str) -> Path | None:
+        """Interrupted or failed: the finished points assembled as ``incomplete`` (put in place only where no file is,
+        or over this sweep's own earlier file), the run folder kept for ``--resume`` when it holds anything."""
+        if self.final_path is not None:
+            return self.final_path
+        points, trials, _ = self.kept()
+        if points:
+            try:
+                self._assemble("incomplete", reason)
+                placed = journal.place(self.tmp, self.path, own=self.own)
+                self.final_path = self.path if placed else self.tmp
+            except Exception:  # e.g. no space left: the pieces are what is kept
+                self.final_path = self.folder
+        has_pieces = any(self.folder.glob("*_*.h5")) if self.folder.exists() else False
+        if not has_pieces:
+            journal.remove_tree(self.folder)
+        return self.final_path
+
     def finish(self) -> Path:
         missing = len(self.sweep.points) - len(self.done)
-        self._new_table(sorted(self.done.values()))  # in sweep order
-        self._close("complete" if missing == 0 else "incomplete", "" if missing == 0 else f"{missing} points missing")
-        os.replace(self.tmp, self.path)
-        if self.source is not None and self.source != self.path:
-            self.source.unlink(missing_ok=True)  # the killed sweep's temporary file, now merged
-        self.final_path = self.path
+        self._assemble("complete" if missing == 0 else "incomplete", "" if missing == 0 else f"{missing} points missing")
+        ok = journal.place(self.tmp, self.path, force=self.force, own=self.own, protect=self.protect)
+        self.final_path = self.path if ok else self.tmp
+        self.refused = not ok
+        self._cleanup(merged=ok)
+        if not ok:
+            raise journal.PlacementRefused(journal.refused_message(self.path, self.tmp, "sweep"), self.tmp)
         return self.path
+
+
+def _prefix(js: dict) -> int:
+    n = 0
+    while n in js:
+        n += 1
+    return n
 
 
 def _text(group: h5py.Group, name: str, text: str) -> None:
@@ -670,20 +854,6 @@ def _text(group: h5py.Group, name: str, text: str) -> None:
 
 def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:  # a zombie (killed, not yet reaped) is not running
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return True
 
 
 # --------------------------------------------------------------------------- reading
@@ -712,7 +882,9 @@ def run_sweep(sweep: Sweep, writer: SweepWriter, executor, chunk_size: int | Non
     if getattr(executor, "auto", False) and sum(pt.work for pt in todo) < getattr(executor, "min_pool_work", 0):
         workers = 1
     size = chunk_size or default_chunk_size(len(todo), workers)
-    chunks = make_chunks(sweep, todo, size, threads)
+    shares_disk = getattr(executor, "shares_disk", False)  # local workers write their pieces into the run folder
+    chunks = make_chunks(sweep, todo, size, threads, journal_dir=str(writer.folder) if shares_disk else None,
+                         starts=writer.starts_for(todo))
     for rec in executor.run(chunks, on_progress):
         writer.add(rec)
         if on_point:

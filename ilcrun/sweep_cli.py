@@ -33,6 +33,7 @@ def register(app: typer.Typer) -> None:
 
         from .cli import _fail, console, default_output, err_console
         from .errors import IlcrunError
+        from .journal import PlacementRefused
         from .sweep import SweepWriter, load_sweep, run_sweep
 
         if force and resume:
@@ -82,17 +83,21 @@ def register(app: typer.Typer) -> None:
                     def on_point(rec):
                         counts[rec["status"]] = counts.get(rec["status"], 0) + 1
 
-                    if resume and writer.done:
-                        console.print(f"resuming {writer.source}: {len(writer.done)} of {len(sw.points)} points already done")
+                    if resume and (writer.done or writer.partial):
+                        extra = (f", {writer.partial_trials()} finished trials of {len(writer.partial)} unfinished points"
+                                 if writer.partial else "")
+                        console.print(f"resuming {writer.source}: {len(writer.done)} of {len(sw.points)} points already "
+                                      f"done{extra}", markup=False, soft_wrap=True)
                     path = run_sweep(sw, writer, executor, chunk_size=chunk, on_point=on_point, on_progress=on_progress)
                     progress.update(task, completed=max(todo, 1))
         except KeyboardInterrupt:
-            where_ = writer.final_path or writer.tmp
-            err_console.print(f"interrupted: finished points saved in {where_} (status incomplete; complete it with --resume)")
+            err_console.print(f"interrupted: {_kept(writer)}", markup=False, soft_wrap=True)
             raise typer.Exit(130)
+        except PlacementRefused as exc:
+            _fail(exc, 2)
+            return
         except IlcrunError as exc:
-            where_ = writer.final_path or writer.tmp
-            _fail(type(exc)(f"{exc} [finished points saved in {where_}, status incomplete; complete it with --resume]"), 1)
+            _fail(type(exc)(f"{exc} [{_kept(writer)}]"), 1)
             return
         finally:
             if scheduler and hasattr(executor, "close"):
@@ -103,6 +108,23 @@ def register(app: typer.Typer) -> None:
         n = len(sw.points)
         console.print(f"wrote {path}: {n} points ({counts['complete']} complete, {counts['diverged']} diverged, "
                       f"{counts['error']} errors this run), wall {wall:.2f} s")
+
+
+def _kept(writer) -> str:
+    """What an interrupted sweep kept, in words (nothing finished: say so)."""
+    points, trials, partial = writer.kept()
+    if points == 0 and trials == 0:
+        return "no point and no learning trial had finished; nothing saved"
+    where = []
+    if writer.final_path is not None and writer.final_path != writer.folder:
+        where.append(str(writer.final_path))
+    if writer.folder.exists():
+        where.append(str(writer.folder))
+    what = f"{points} finished point{'s' if points != 1 else ''}"
+    if trials:
+        what += f" and {trials} finished learning trial{'s' if trials != 1 else ''} of {partial} unfinished point" \
+                f"{'s' if partial != 1 else ''}"
+    return f"{what} saved in {' and '.join(where)} (status incomplete; complete it with --resume)"
 
 
 def _print_best(console, path: Path, sw) -> None:

@@ -147,24 +147,16 @@ SET = ["--set", "controller.feedback.scale=-0.5"]
 
 
 def _start_and_wait(tmp_path, cfg, out, extra=()):
-    """Start `python -m ilcrun run`, wait until its temp file holds at least one finished iteration."""
+    """Start `python -m ilcrun run`, wait until its run folder holds at least one finished iteration."""
     proc = subprocess.Popen([sys.executable, "-m", "ilcrun", "run", str(cfg), "-q", "-o", str(out), *SET, *extra],
                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    tmp = out.parent / f".{out.name}.{proc.pid}.tmp"
-    t0, n = time.monotonic(), 0
-    while time.monotonic() - t0 < 120 and proc.poll() is None:
-        if tmp.exists():
-            try:
-                with h5py.File(tmp, "r", locking=False) as f:
-                    n = len(f["iterations"]) if "iterations" in f else 0
-            except Exception:  # being written: try again
-                n = 0
-        if n >= 1:
-            break
+    folder = out.parent / f".{out.name}.{proc.pid}.run"
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 120 and proc.poll() is None and not (folder / "iter_0000.h5").exists():
         time.sleep(0.02)
-    assert proc.poll() is None and n >= 1, "the run finished before it could be stopped"
-    return proc, tmp
+    assert proc.poll() is None and (folder / "iter_0000.h5").exists(), "the run finished before it could be stopped"
+    return proc, folder
 
 
 def _reference_iterations(cfg, k):
@@ -187,8 +179,8 @@ def _reference_iterations(cfg, k):
     return exp, got
 
 
-def _assert_iterations_equal(f, ref):
-    for j, ro in enumerate(ref):
+def _assert_iterations_equal(f, ref, first=0):
+    for j, ro in enumerate(ref, start=first):
         g = f["iterations"][f"{j:04d}"]
         for key in ROLLOUT_KEYS:
             a, b = g[key][()], getattr(ro, key)
@@ -197,41 +189,48 @@ def _assert_iterations_equal(f, ref):
         assert g.attrs["rms"] == ro.rms and bool(g.attrs["diverged"]) == ro.diverged
 
 
-def test_kill_9_midway_leaves_a_readable_incomplete_file_with_intact_iterations(tmp_path):
+def test_kill_9_midway_keeps_every_finished_trial_and_resume_completes_the_run(tmp_path):
     cfg = _long_config(tmp_path)
     out = tmp_path / "killed.h5"
-    proc, tmp = _start_and_wait(tmp_path, cfg, out)
+    proc, folder = _start_and_wait(tmp_path, cfg, out)
     proc.kill()
     proc.communicate(timeout=30)
     assert proc.returncode == -signal.SIGKILL
-    assert not out.exists()  # never renamed into place
-    with h5py.File(tmp, "r") as f:  # readable without any repair
-        assert f.attrs["status"] == "incomplete" and f.attrs["kind"] == "run"
-        done = sorted(f["iterations"].keys())
-        assert 1 <= len(done) < 10 and "summary" not in f
-        # a trial is written as one group and flushed; the last one may be cut mid-write: only groups with
-        # their attributes (written last) are finished
-        finished = [k for k in done if "rms" in f["iterations"][k].attrs]
-        assert finished == [f"{j:04d}" for j in range(len(finished))] and len(finished) >= len(done) - 1
-        exp, ref = _reference_iterations(cfg, len(finished))
+    assert not out.exists()  # never placed
+    pieces = sorted(folder.glob("iter_*.h5"))
+    assert 1 <= len(pieces) < 10
+    exp, ref = _reference_iterations(cfg, 10)
+    for j, p in enumerate(pieces):  # every finished trial is a whole file, bit for bit the trial of a complete run
+        assert p.name == f"iter_{j:04d}.h5"
+        with h5py.File(p, "r") as f:
+            _assert_iterations_equal({"iterations": {f"{j:04d}": f["rollout"]}}, ref[j:j + 1], first=j)
+    with h5py.File(folder / "header.h5", "r") as f:
+        assert f["reference/y_d"][()].tobytes() == exp.y_d.tobytes() and f["model/K"][()].tolist() == [0.5, 0.5]
+    # the next run says what the killed one left; --resume continues from its last finished trial
+    r = subprocess.run([sys.executable, "-m", "ilcrun", "run", str(cfg), "-q", "-o", str(out), *SET, "--resume"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert f"resuming {folder}: {len(pieces)} of 10 trials already done" in " ".join(r.stdout.split())
+    assert not folder.exists()
+    with h5py.File(out, "r") as f:
+        assert f.attrs["status"] == "complete" and len(f["iterations"]) == 10
         _assert_iterations_equal(f, ref)
-        assert f["reference/y_d"][()].tobytes() == exp.y_d.tobytes()
-        assert f["model/K"][()].tolist() == [0.5, 0.5]
 
 
 def test_sigint_exits_130_and_saves_the_finished_iterations(tmp_path):
     cfg = _long_config(tmp_path)
     out = tmp_path / "interrupted.h5"
-    proc, tmp = _start_and_wait(tmp_path, cfg, out)
+    proc, folder = _start_and_wait(tmp_path, cfg, out)
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr
-    assert "Traceback" not in stderr and f"interrupted: finished rollouts saved in {out}" in stderr.replace("\n", "")
-    assert out.exists() and not tmp.exists()  # no file was there: the incomplete one is put in place
+    assert "Traceback" not in stderr and f"saved in {out}" in stderr.replace("\n", "")
+    assert out.exists() and not (out.parent / f".{out.name}.{proc.pid}.tmp").exists()  # no file was there: put in place
+    assert folder.exists() and "--resume" in stderr  # kept for --resume
     with h5py.File(out, "r") as f:
         assert f.attrs["status"] == "incomplete" and f.attrs["message"] == "interrupted"
         n = len(f["iterations"])
-        assert 1 <= n < 10
+        assert 1 <= n < 10 and f"{n} finished trial" in stderr
         _, ref = _reference_iterations(cfg, n)
         _assert_iterations_equal(f, ref)
 

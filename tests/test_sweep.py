@@ -202,12 +202,9 @@ def test_local_process_pool_gives_the_same_table(base, tmp_path):
 # ------------------------------------------------------------------ resume
 
 
-def _done_points(path: Path) -> int:
-    try:
-        with h5py.File(path, "r", locking=False) as f:
-            return int(f["table"].shape[0])
-    except Exception:  # not there yet, or caught mid-write by this reader
-        return 0
+def _done_points(folder: Path) -> int:
+    """Finished points of a running sweep: the durable point pieces of its run folder."""
+    return len(list(folder.glob("point_*.h5")))
 
 
 def test_resume_after_kill_9_equals_an_uninterrupted_sweep(base, tmp_path):
@@ -219,22 +216,22 @@ def test_resume_after_kill_9_equals_an_uninterrupted_sweep(base, tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen([sys.executable, "-m", "ilcrun", "sweep", str(p), "-o", str(out), "--workers", "1", "--chunk", "1", "-q"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
-    tmp = out.parent / f".sw.h5.{proc.pid}.tmp"
+    folder = out.parent / f".sw.h5.{proc.pid}.run"
     try:
         deadline = time.time() + 60
-        while time.time() < deadline and _done_points(tmp) < 3 and proc.poll() is None:
+        while time.time() < deadline and _done_points(folder) < 3 and proc.poll() is None:
             time.sleep(0.01)
         os.kill(proc.pid, signal.SIGKILL)
     finally:
         proc.wait()
     assert proc.returncode == -signal.SIGKILL, "the sweep ended before it was killed"
-    assert not out.exists() and tmp.exists()
-    partial = _done_points(tmp)
+    assert not out.exists() and folder.exists()
+    partial = _done_points(folder)
     assert 3 <= partial < 8
     res = runner.invoke(app, ["sweep", str(p), "-o", str(out), "--resume"])
     assert res.exit_code == 0, res.output
     assert f"{partial} of 8 points already done" in " ".join(res.output.split())
-    assert not tmp.exists()  # merged into the completed file
+    assert not folder.exists() and not list(out.parent.glob(".sw.h5.*"))  # merged into the completed file
     ref = run_lib(p, tmp_path / "ref.h5")
     same_table(read_table(out)[0], read_table(ref)[0])
     with h5py.File(out) as f:
