@@ -246,13 +246,51 @@ def alive(pid: int) -> bool:
         return True
 
 
-def run_folder(target: Path, pid: int | None = None) -> Path:
+_ACTIVE: set[str] = set()  # run folders owned by writers of this process
+
+
+def _owner(name: str, prefix: str, suffix: str) -> int | None:
+    """The pid in ``.<target>.<pid>[-<n>]<suffix>`` (None: not one of our names)."""
+    if not (name.startswith(prefix) and name.endswith(suffix)):
+        return None
+    tag = name[len(prefix):len(name) - len(suffix)]
+    pid, _, n = tag.partition("-")
+    return int(pid) if pid.isdigit() and (not n or n.isdigit()) else None
+
+
+def run_folder(target: Path) -> Path:
+    """A new run folder name ``.<target name>.<pid>.run`` next to the target (``.<pid>-<n>.run`` when this process
+    already has one there, e.g. a library user running twice); the matching temporary file is :func:`tmp_for`."""
     target = Path(target)
-    return target.parent / f".{target.name}.{os.getpid() if pid is None else pid}{RUN_SUFFIX}"
+    pid = os.getpid()
+    n = 0
+    while True:
+        tag = f"{pid}" if n == 0 else f"{pid}-{n}"
+        p = target.parent / f".{target.name}.{tag}{RUN_SUFFIX}"
+        if str(p) not in _ACTIVE and not p.exists() and not p.with_suffix(".tmp").exists():
+            _ACTIVE.add(str(p))
+            return p
+        n += 1
+
+
+def tmp_for(folder: Path) -> Path:
+    """The assembled result's temporary name of a run folder: ``.<target name>.<pid>.tmp``."""
+    return folder.with_suffix(".tmp")
+
+
+def release(folder: Path) -> None:
+    _ACTIVE.discard(str(folder))
+
+
+def _gone(path: Path, pid: int) -> bool:
+    """The writer of ``path`` is gone: its process died, or (this process) no writer of ours holds it."""
+    if pid == os.getpid():
+        return str(path) not in _ACTIVE and str(path.with_suffix(RUN_SUFFIX)) not in _ACTIVE
+    return not alive(pid)
 
 
 def leftovers(target: Path) -> list[Path]:
-    """Run folders of ``target`` whose process is gone (killed, interrupted, or failed), oldest pid first."""
+    """Run folders of ``target`` whose writer is gone (killed, interrupted, or failed), oldest first."""
     target = Path(target)
     out = []
     prefix = f".{target.name}."
@@ -261,24 +299,34 @@ def leftovers(target: Path) -> list[Path]:
     except OSError:
         return []
     for p in entries:
-        name = p.name
-        if not (name.startswith(prefix) and name.endswith(RUN_SUFFIX)):
-            continue
-        pid = name[len(prefix):-len(RUN_SUFFIX)]
-        if not pid.isdigit() or int(pid) == os.getpid() or alive(int(pid)):
+        pid = _owner(p.name, prefix, RUN_SUFFIX)
+        if pid is None or not _gone(p, pid):
             continue
         if p.is_dir() and not p.is_symlink():
             out.append(p)
-    return sorted(out, key=lambda p: int(p.name[len(prefix):-len(RUN_SUFFIX)]))
+    return sorted(out, key=lambda p: os.lstat(p).st_mtime_ns)
+
+
+def useful_leftovers(target: Path, pattern: str) -> list[Path]:
+    """:func:`leftovers` that hold pieces matching ``pattern`` (e.g. ``iter_*.h5``); the others held nothing that
+    had finished (killed before the first piece) and are removed."""
+    out = []
+    for d in leftovers(target):
+        if any(d.glob(pattern)) or (d / "placed.json").exists():
+            out.append(d)
+        else:
+            remove_tree(d)
+    return out
 
 
 def leftover_tmp_files(target: Path) -> list[Path]:
-    """``.<name>.<pid>.tmp`` files of ``target`` whose process is gone."""
+    """``.<name>.<pid>.tmp`` files of ``target`` whose writer is gone."""
     target = Path(target)
     out = []
+    prefix = f".{target.name}."
     for p in target.parent.glob(f".{target.name}.*.tmp"):
-        pid = p.name[len(target.name) + 2:-4]
-        if pid.isdigit() and int(pid) != os.getpid() and not alive(int(pid)) and p.is_file() and not p.is_symlink():
+        pid = _owner(p.name, prefix, ".tmp")
+        if pid is not None and _gone(p, pid) and p.is_file() and not p.is_symlink():
             out.append(p)
     return sorted(out)
 

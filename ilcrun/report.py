@@ -93,6 +93,7 @@ class ReportResult:
     notes: list[str] = field(default_factory=list)  # drawn, but with something left out or clipped
     stale: list[Path] = field(default_factory=list)  # files named like ours in out_dir from an earlier report
     objects: dict[str, Figure] = field(default_factory=dict)  # only with keep_figures=True
+    found: dict[Path, tuple | None] = field(default_factory=dict, repr=False)  # our names: (dev, inode) at the start
 
     @property
     def files(self) -> list[Path]:
@@ -1278,7 +1279,7 @@ def _write_index(res: ReportResult, header: str, sections: list[tuple[str, str, 
         lines.append("")
         lines.extend(f"* {n}" for n in res.notes)
         lines.append("")
-    res.index.write_text("\n".join(lines), encoding="utf-8")
+    _place_file(res.index, res.found.get(res.index), lambda tmp: tmp.write_text("\n".join(lines), encoding="utf-8"))
 
 
 # =============================================================================== driver
@@ -1297,12 +1298,45 @@ def _prepare_out(out_dir: Path) -> None:
         raise ReportError(f"{out_dir}: cannot create the output folder ({exc.strerror or exc})") from None
 
 
-def _save(fig: Figure, path: Path) -> None:
-    with matplotlib.rc_context(STYLE):
+def _check_targets(targets: list[Path]) -> dict[Path, tuple | None]:
+    """Every name the report will write must be a regular file or free (never a symlink, FIFO, device or folder);
+    returns what each name is now, so that a file that appears or is replaced meanwhile is not overwritten."""
+    from . import journal
+    from .errors import OutputExistsError
+
+    found = {}
+    for t in targets:
         try:
-            fig.savefig(path, dpi=DPI, format=path.suffix[1:])
-        except OSError as exc:
-            raise ReportError(f"{path}: cannot write ({exc.strerror or exc})") from None
+            journal.check_replaceable(t, what="report file")
+        except OutputExistsError as exc:
+            raise ReportError(f"{exc}".replace("--force replaces only regular files", "report writes only regular files "
+                                               "in its output folder")) from None
+        found[t] = journal.identity(t)
+    return found
+
+
+def _place_file(path: Path, found: tuple | None, write: Callable[[Path], None]) -> None:
+    """Write ``path`` under a temporary name and put it in place: over the file that was there when the report
+    started, or where nothing is; never over anything that appeared meanwhile."""
+    import os
+
+    from . import journal
+
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        write(tmp)
+        placed = journal.place(tmp, path, own=found)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise ReportError(f"{path}: cannot write ({exc.strerror or exc})") from None
+    if not placed:
+        raise ReportError(journal.refused_message(path, tmp, "report file").replace(" (rename it yourself, or use "
+                                                                                     "--force)", ""))
+
+
+def _save(fig: Figure, path: Path, found: tuple | None = None) -> None:
+    with matplotlib.rc_context(STYLE):
+        _place_file(path, found, lambda tmp: fig.savefig(tmp, dpi=DPI, format=path.suffix[1:]))
 
 
 def make_report(path: str | Path, out_dir: str | Path | None = None, fmt: str = "png", keep_figures: bool = False) -> ReportResult:
@@ -1325,6 +1359,7 @@ def make_report(path: str | Path, out_dir: str | Path | None = None, fmt: str = 
         name = data.name
     _prepare_out(out)
     res = ReportResult(source=path, kind=kind, name=name, out_dir=out, fmt=fmt, index=out / INDEX)
+    res.found = _check_targets([out / f"fig_{key}.{fmt}" for key, _, _ in specs] + [res.index])
     notes = res.notes
     sections = []
     for key, caption, draw in specs:
@@ -1334,7 +1369,7 @@ def make_report(path: str | Path, out_dir: str | Path | None = None, fmt: str = 
             res.skipped[key] = str(exc)
         else:
             target = out / f"fig_{key}.{fmt}"
-            _save(fig, target)
+            _save(fig, target, res.found.get(target))
             res.figures[key] = target
             if keep_figures:
                 res.objects[key] = fig

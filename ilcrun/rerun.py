@@ -265,6 +265,7 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
     """
     from .analysis import analyze_run
     from .experiment import Experiment
+    from .journal import PlacementRefused
     from .storage import ResultWriter
 
     path = Path(path)
@@ -290,7 +291,7 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
         exp.plant.source = urdf_source.get("model", str(urdf_spec))
         if exp.ctrl is not exp.plant:
             exp.ctrl.source = urdf_source.get("controller_model", str(urdf_spec))
-        writer = ResultWriter(out, force=force)
+        writer = ResultWriter(out, force=force, protect=[path])
         try:
             with writer:
                 writer.f.attrs["rerun_of"] = str(path)
@@ -304,6 +305,8 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
                 result = exp.run(_on)
                 writer.write_analysis(analyze_run(exp, result))
                 new = writer.finish(result)
+        except PlacementRefused:  # the new file's name was taken meanwhile: one line, exit 2 (result kept)
+            raise
         except IlcrunError:  # failed during the run (as the original may have): compare what was written
             new = writer.final_path or writer.tmp
     return new, compare_files(path, new)

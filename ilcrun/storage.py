@@ -109,7 +109,7 @@ class ResultWriter:
         self.protect = [Path(p) for p in protect if p is not None]
         self.resume = resume
         self.own: tuple[int, int] | None = None   # an earlier incomplete result of a resumed run: may be replaced
-        self.leftovers = journal.leftovers(self.path)
+        self.leftovers = journal.useful_leftovers(self.path, "iter_*.h5")
         if not resume or not self._placed_by_leftover():
             check_target(self.path, force, self.protect)
         try:  # the folder must exist (or be creatable) and take a new file: fail here, before any work
@@ -118,8 +118,8 @@ class ResultWriter:
         except OSError as exc:
             why = " ".join(str(exc.strerror or exc.__class__.__name__).split())
             raise OutputError(f"{self.path}: cannot write a result file there ({why}: {exc.filename or self.path.parent})") from None
-        self.tmp = self.path.parent / f".{self.path.name}.{os.getpid()}.tmp"
         self.folder = journal.run_folder(self.path)
+        self.tmp = journal.tmp_for(self.folder)
         self.f: h5py.File | None = None          # the header piece while it is being written
         self.final_path: Path | None = None
         self.refused = False
@@ -163,6 +163,7 @@ class ResultWriter:
             reason = "interrupted" if exc_type is KeyboardInterrupt else f"{exc_type.__name__}: {exc}"
             # a stopped run (relative degree lost) is a result: a resume would stop the same way
             self.abort(reason, keep=not issubclass(exc_type, (RelativeDegreeError, journal.PlacementRefused)))
+        journal.release(self.folder)
 
     # ------------------------------------------------------------------ content
     def write_header(self, exp) -> None:
@@ -324,8 +325,9 @@ class ResultWriter:
 
     def _cleanup(self) -> None:
         journal.remove_tree(self.folder)
-        for d in self.merged:
+        for d in self.merged:  # the interrupted run taken over, and its result if it was being assembled
             journal.remove_tree(d)
+            journal.tmp_for(d).unlink(missing_ok=True)
         journal.fsync_dir(self.path.parent)
 
     def abort(self, reason: str, keep: bool = True) -> Path:

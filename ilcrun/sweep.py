@@ -568,8 +568,13 @@ class SweepWriter:
         self.merged_folders: list[Path] = []
         self.own: tuple[int, int] | None = None
         self.created: str | None = None
+        self.leftovers: list[Path] = []
         if resume:
             self._gather()
+        else:
+            self.leftovers = journal.useful_leftovers(self.path, "*_*.h5") + journal.leftover_tmp_files(self.path)
+        if resume:
+            pass
         elif (self.path.exists() or self.path.is_symlink()) and not force:
             raise OutputExistsError(f"{self.path}: result file exists; use --resume to complete it, --force to replace it "
                                     "or -o to choose another file")
@@ -583,8 +588,8 @@ class SweepWriter:
 
             why = " ".join(str(exc.strerror or exc.__class__.__name__).split())
             raise OutputError(f"{self.path}: cannot write a result file there ({why}: {exc.filename or self.path.parent})") from None
-        self.tmp = self.path.parent / f".{self.path.name}.{os.getpid()}.tmp"
         self.folder = journal.run_folder(self.path)
+        self.tmp = journal.tmp_for(self.folder)
         self.f = None
         self.final_path: Path | None = None
         self.refused = False
@@ -637,7 +642,7 @@ class SweepWriter:
             if file != self.path:
                 self.merged_files.append(file)
             self.source = self.source or file
-        for d in journal.leftovers(self.path):
+        for d in journal.useful_leftovers(self.path, "*_*.h5"):
             meta = journal.read_json(d / "meta.json")
             if not meta or meta.get("kind") != "sweep":
                 continue
@@ -712,6 +717,7 @@ class SweepWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None and self.final_path is None and self.folder.exists():
             self.abort("interrupted" if exc_type is KeyboardInterrupt else f"{exc_type.__name__}: {exc}")
+        journal.release(self.folder)
 
     # ------------------------------------------------------------------ table
     def _id(self, index: int) -> str:
@@ -805,8 +811,9 @@ class SweepWriter:
     def _cleanup(self, merged: bool) -> None:
         journal.remove_tree(self.folder)
         if merged:
-            for d in self.merged_folders:
+            for d in self.merged_folders:  # and the sweep file it may have been assembling when it was killed
                 journal.remove_tree(d)
+                journal.tmp_for(d).unlink(missing_ok=True)
             for p in self.merged_files:
                 p.unlink(missing_ok=True)
         journal.fsync_dir(self.path.parent)

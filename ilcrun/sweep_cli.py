@@ -69,6 +69,10 @@ def register(app: typer.Typer) -> None:
                     where = "in this process"
                 else:
                     where = f"on {executor.workers} local worker processes"
+                if writer.leftovers:
+                    err_console.print(f"note: interrupted sweep(s) of {out} left finished points or trials in "
+                                      f"{', '.join(str(d) for d in writer.leftovers)}; complete them with --resume",
+                                      markup=False, soft_wrap=True)
                 if not quiet:
                     console.print(f"sweep {sw.name}: {todo} of {len(sw.points)} points to simulate {where}")
                 with progress:

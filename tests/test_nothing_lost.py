@@ -1,0 +1,552 @@
+"""Nothing lost: kills at many write calls (real processes, SIGKILL), concurrent writers, --force targets, report
+targets, interrupted sweeps (Ctrl-C) and --resume.
+
+The fault-injection helper forks this (already warmed-up) test process; the child runs the CLI in-process with the
+file-writing calls wrapped (HDF5 file creation, group/dataset creation, attribute writes, object copies, flush, close;
+open for writing, fsync, mkdir, rename, replace, link, unlink, rmtree): it counts them and sends itself SIGKILL
+before the n-th. It also logs, through a raw file descriptor that is not counted, each trial, trial piece and sweep
+point whose writing call returned: those are the "finished" ones that must survive.
+"""
+
+from __future__ import annotations
+
+import builtins
+import os
+import shutil
+import signal
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from conftest import ROOT, short_raw
+from ilcrun.cli import app
+from ilcrun.config import load_config
+from ilcrun.experiment import Experiment
+from ilcrun.rerun import compare_files
+from ilcrun.sweep import SweepWriter, load_sweep, read_table
+
+runner = CliRunner()
+
+
+# ------------------------------------------------------------------ fault injection in a forked child
+
+def _wrap_writes(kill_at: int | None, counter_fd: int):
+    """Wrap the writing calls; SIGKILL before call number ``kill_at`` (1-based); each call appends a byte to
+    ``counter_fd`` (so the parent knows how many there were)."""
+    count = [0]
+
+    def tick():
+        count[0] += 1
+        if kill_at is not None and count[0] >= kill_at:
+            os.kill(os.getpid(), signal.SIGKILL)
+        os.write(counter_fd, b".")
+
+    def wrap(owner, name, pred=None):
+        real = getattr(owner, name)
+
+        def w(*a, **k):
+            if pred is None or pred(*a, **k):
+                tick()
+            return real(*a, **k)
+
+        setattr(owner, name, w)
+
+    def writable_mode(self_or_path, *a, **k):
+        mode = k.get("mode", a[0] if a else "r")
+        return isinstance(mode, str) and any(c in mode for c in "wax+")
+
+    wrap(h5py.File, "__init__", lambda self, name, mode="r", *a, **k: mode != "r")
+    for name in ("create_dataset", "create_group", "copy", "move"):
+        wrap(h5py.Group, name)
+    wrap(h5py.AttributeManager, "__setitem__")
+    wrap(h5py.File, "flush")
+    wrap(h5py.File, "close", lambda self: bool(self.id) and self.mode == "r+")
+    wrap(builtins, "open", lambda file, mode="r", *a, **k: isinstance(mode, str) and any(c in mode for c in "wax+"))
+    for name in ("fsync", "rename", "replace", "link", "unlink", "mkdir", "rmdir"):
+        wrap(os, name)
+    wrap(shutil, "rmtree")
+
+
+def _fork_cli(args: list[str], cwd: Path, kill_at: int | None = None, log: Path | None = None,
+              before_place=None) -> tuple[int, int]:
+    """Run ``ilcrun ARGS`` in a forked child; returns (exit status or -signal, number of write calls)."""
+    rfd, wfd = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # child
+        code = 99
+        try:
+            os.close(rfd)
+            os.chdir(cwd)
+            logfd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644) if log else None
+            from ilcrun import storage, sweep
+
+            def logged(owner, name, line):
+                real = getattr(owner, name)
+
+                def w(*a, **k):
+                    out = real(*a, **k)
+                    if logfd is not None:
+                        os.write(logfd, (line(*a, **k) + "\n").encode())
+                    return out
+
+                setattr(owner, name, w)
+
+            logged(storage.ResultWriter, "write_rollout", lambda self, name, ro: f"run {name}")
+            logged(sweep, "write_trial_piece", lambda folder, pt, j, *a, **k: f"trial {pt.index} {j}")
+            logged(sweep, "write_point_piece", lambda folder, rec: f"point {rec['index']}")
+            if before_place is not None:
+                before_place()
+            _wrap_writes(kill_at, wfd)
+            rc = app(args, standalone_mode=False, prog_name="ilcrun")
+            code = int(rc or 0)
+        except SystemExit as exc:
+            code = int(exc.code or 0)
+        except BaseException:  # noqa: BLE001 - the child must never return into pytest
+            import traceback
+
+            traceback.print_exc()
+            code = 98
+        finally:
+            os._exit(code)
+    os.close(wfd)
+    n = 0
+    while True:
+        chunk = os.read(rfd, 65536)
+        if not chunk:
+            break
+        n += len(chunk)
+    os.close(rfd)
+    _, status = os.waitpid(pid, 0)
+    rc = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
+    return rc, n
+
+
+def _kill_points(total: int, want: int) -> list[int]:
+    """``want`` kill points spread over 1 .. total (all of them when there are fewer)."""
+    if total <= want:
+        return list(range(1, total + 1))
+    return sorted(set(int(round(x)) for x in np.linspace(1, total, want)))
+
+
+def _log_lines(log: Path) -> list[str]:
+    return log.read_text().splitlines() if log.exists() else []
+
+
+def _write_short(tmp_path: Path, name: str = "exp.yaml", **changes) -> Path:
+    p = tmp_path / name
+    p.write_text(yaml.safe_dump(short_raw(**changes), sort_keys=False))
+    return p
+
+
+def test_kill_at_every_kind_of_write_of_a_run_loses_no_finished_trial(tmp_path):
+    cfg = _write_short(tmp_path)
+    ref_dir = tmp_path / "ref"
+    ref_dir.mkdir()
+    shutil.copy(cfg, ref_dir / "exp.yaml")
+    rc, total = _fork_cli(["run", "exp.yaml", "-q", "-o", "r.h5"], ref_dir)
+    assert rc == 0 and total > 50, (rc, total)
+    ref = ref_dir / "r.h5"
+    exp = Experiment(load_config(cfg))
+    points = _kill_points(total, 36)
+    survived = 0
+    for n, k in enumerate(points):
+        d = tmp_path / f"k{k}"
+        d.mkdir()
+        shutil.copy(cfg, d / "exp.yaml")
+        log = d / "log"
+        rc, _ = _fork_cli(["run", "exp.yaml", "-q", "-o", "r.h5"], d, kill_at=k, log=log)
+        assert rc == -signal.SIGKILL, (k, rc)
+        finished = sum(1 for ln in _log_lines(log) if ln.startswith("run iterations/"))
+        out = d / "r.h5"
+        folders = list(d.glob(".r.h5.*.run"))
+        if out.exists():  # killed after the result was placed: it is complete
+            with h5py.File(out, "r") as f:
+                assert f.attrs["status"] == "complete" and len(f["iterations"]) == 3
+            kept = 3
+        else:
+            assert len(folders) <= 1
+            kept = 0
+            if folders:
+                from ilcrun.storage import ResultWriter
+
+                w = ResultWriter(out, resume=True)
+                kept = len(w.resume_trials(exp))
+        assert kept >= finished, f"kill at write {k}: {finished} finished, {kept} kept"
+        survived += 1
+        if not out.exists() and (n % 4 == 0 or kept == 3):  # --resume completes it, equal to the uninterrupted run
+            rc, _ = _fork_cli(["run", "exp.yaml", "-q", "-o", "r.h5", "--resume"], d)
+            assert rc == 0, k
+            cmp = compare_files(ref, out)
+            assert cmp.identical, (k, cmp.lines())
+            assert not list(d.glob(".r.h5.*")), k  # nothing left behind
+        shutil.rmtree(d)
+    assert survived == len(points) >= 30
+    print(f"run: {total} write calls, killed at {len(points)} of them, every finished trial kept")
+
+
+def test_kill_at_every_kind_of_write_of_a_sweep_loses_no_finished_trial(tmp_path):
+    (tmp_path / "base.yaml").write_text(yaml.safe_dump(short_raw(**{"controller.feedforward.upsilon": [0, 0, 1]}),
+                                                       sort_keys=False))
+    sw = tmp_path / "sw.yaml"
+    sw.write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"controller.feedback.scale": [-0.6, -0.4, 1.0]},
+                                  "store": "last"}, sort_keys=False))
+    args = ["sweep", str(sw), "-q", "-o", "s.h5", "--workers", "1"]
+    ref_dir = tmp_path / "ref"
+    ref_dir.mkdir()
+    rc, total = _fork_cli(args, ref_dir)
+    assert rc == 0 and total > 50, (rc, total)
+    ref = read_table(ref_dir / "s.h5")[0]
+    sweep = load_sweep(sw)
+    points = _kill_points(total, 30)
+    mid_point_kills = 0
+    for n, k in enumerate(points):
+        d = tmp_path / f"k{k}"
+        d.mkdir()
+        log = d / "log"
+        rc, _ = _fork_cli(args, d, kill_at=k, log=log)
+        assert rc == -signal.SIGKILL, (k, rc)
+        trials: dict[int, int] = {}
+        done = set()
+        for ln in _log_lines(log):
+            kind, idx, *rest = ln.split()
+            if kind == "trial":
+                trials[int(idx)] = max(trials.get(int(idx), 0), int(rest[0]) + 1)
+            elif kind == "point":
+                done.add(int(idx))
+        out = d / "s.h5"
+        if out.exists():
+            with h5py.File(out, "r") as f:
+                assert f.attrs["status"] == "complete" and len(f["table"]) == 3
+        else:
+            w = SweepWriter(out, sweep, resume=True)
+            kept_done = {pt.index for pt in sweep.points if pt.key in w.done}
+            assert done <= kept_done, (k, done, kept_done)
+            starts = w.starts_for(sweep.points)
+            for idx, n_fin in trials.items():
+                if idx in kept_done:
+                    continue
+                assert len(starts.get(idx, [])) >= n_fin, f"kill at write {k}: point {idx} had {n_fin} finished trials"
+                mid_point_kills += 1
+            if n % 3 == 0 or trials:
+                rc, _ = _fork_cli(args + ["--resume"], d)
+                assert rc == 0, k
+                _same_table(read_table(out)[0], ref)
+                assert not list(d.glob(".s.h5.*")), k
+        shutil.rmtree(d)
+    assert mid_point_kills >= 3  # kills fell between trials of unfinished points, and their trials were kept
+    print(f"sweep: {total} write calls, killed at {len(points)} of them ({mid_point_kills} between trials of "
+          "unfinished points), every finished trial and point kept")
+
+
+def _same_table(a, b):
+    assert a.dtype == b.dtype and len(a) == len(b)
+    for name in a.dtype.names:
+        if name == "wall_s":
+            continue
+        if a.dtype[name].kind == "f":
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+        else:
+            assert list(a[name]) == list(b[name]), name
+
+
+@pytest.mark.skipif(shutil.which("strace") is None, reason="strace not installed")
+def test_kill_at_write_system_calls_of_a_run(tmp_path):
+    """The same at the system-call level: SIGKILL at the n-th pwrite/write/rename of a real `python -m ilcrun run`."""
+    cfg = _write_short(tmp_path, iterations=2)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    probe = subprocess.run(["strace", "-f", "-qq", "-e", "trace=none", "true"], capture_output=True)
+    if probe.returncode != 0:
+        pytest.skip("strace cannot trace here (no ptrace permission)")
+    calls = "pwrite64,write,rename,renameat,renameat2,link,linkat"
+    count = subprocess.run(["strace", "-f", "-c", "-e", f"trace={calls}", sys.executable, "-m", "ilcrun", "run",
+                            str(cfg), "-q", "-o", str(tmp_path / "count.h5")], capture_output=True, text=True, env=env)
+    assert count.returncode == 0, count.stderr[-2000:]
+    n_calls = sum(int(line.split()[3]) for line in count.stderr.splitlines()
+                  if line.strip() and line.split()[-1] in calls.split(",") and line.split()[3].isdigit())
+    assert n_calls > 20
+    exp = Experiment(load_config(cfg))
+    print(f"strace: {n_calls} write/rename/link system calls")
+    for k in _kill_points(n_calls, 6)[1:-1]:
+        d = tmp_path / f"s{k}"
+        d.mkdir()
+        r = subprocess.run(["strace", "-f", "-qq", "-o", "/dev/null", "-e", f"trace={calls}", "-e",
+                            f"inject={calls}:signal=KILL:when={k}", sys.executable, "-m", "ilcrun", "run", str(cfg),
+                            "-q", "-o", str(d / "r.h5")], capture_output=True, text=True, env=env)
+        out = d / "r.h5"
+        if out.exists():
+            with h5py.File(out, "r") as f:
+                assert f.attrs["status"] == "complete"
+            continue
+        assert r.returncode != 0
+        folders = list(d.glob(".r.h5.*.run"))
+        for folder in folders:  # every trial piece there opens and is whole
+            for p in folder.glob("iter_*.h5"):
+                with h5py.File(p, "r") as f:
+                    assert f["rollout"].attrs["rms"] > 0
+        res = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(out), "--resume"])
+        assert res.exit_code == 0, res.output
+        with h5py.File(out, "r") as f:
+            assert f.attrs["status"] == "complete" and len(f["iterations"]) == 2
+
+
+# ------------------------------------------------------------------ concurrent writers
+
+
+def _barrier(folder: Path, parties: int = 2):
+    """Before placing its result, each child waits until all have reached that point: both try at once."""
+    def install():
+        from ilcrun import journal
+
+        real = journal.place
+
+        def place(*a, **k):
+            (folder / str(os.getpid())).write_text("")
+            t0 = time.monotonic()
+            while len(list(folder.iterdir())) < parties and time.monotonic() - t0 < 60:
+                time.sleep(0.005)
+            return real(*a, **k)
+
+        journal.place = place
+
+    return install
+
+
+@pytest.mark.parametrize("kind", ["run", "sweep"])
+def test_two_writers_same_output_exactly_one_places_its_file(tmp_path, kind):
+    cfg = _write_short(tmp_path, "base.yaml", **{"controller.feedforward.upsilon": [0, 0, 1]})
+    if kind == "run":
+        args = ["run", str(cfg), "-q", "-o", "same.h5"]
+    else:
+        sw = tmp_path / "sw.yaml"
+        sw.write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"controller.feedback.scale": [-0.6, -0.4]}}))
+        args = ["sweep", str(sw), "-q", "-o", "same.h5", "--workers", "1"]
+    bar = tmp_path / "barrier"
+    bar.mkdir()
+    pids = []
+    for _ in range(2):
+        rfd, wfd = os.pipe()
+        pid = os.fork()
+        if pid == 0:
+            os.close(rfd)
+            err = os.open(tmp_path / f"err.{os.getpid()}", os.O_WRONLY | os.O_CREAT, 0o644)
+            os.dup2(err, 2)
+            sys.stderr = open(err, "w", buffering=1, closefd=False)
+            code = 99
+            try:
+                os.chdir(tmp_path)
+                _barrier(bar)()
+                code = int(app(args, standalone_mode=False, prog_name="ilcrun") or 0)
+            except SystemExit as exc:
+                code = int(exc.code or 0)
+            except BaseException:  # noqa: BLE001
+                code = 98
+            finally:
+                os._exit(code)
+        os.close(wfd)
+        os.close(rfd)
+        pids.append(pid)
+    codes = {}
+    for pid in pids:
+        _, status = os.waitpid(pid, 0)
+        codes[pid] = os.WEXITSTATUS(status)
+    assert sorted(codes.values()) == [0, 2], codes
+    loser = next(p for p, c in codes.items() if c == 2)
+    winner = next(p for p, c in codes.items() if c == 0)
+    kept = tmp_path / f".same.h5.{loser}.tmp"
+    err = (tmp_path / f"err.{loser}").read_text()
+    assert len(err.strip().splitlines()) == 1 and "appeared while this" in err and kept.name in err.replace("\n", ""), err
+    with h5py.File(tmp_path / "same.h5", "r") as a, h5py.File(kept, "r") as b:
+        assert a.attrs["status"] == b.attrs["status"] == "complete"
+        assert a.attrs["created_utc"] and b.attrs["kind"] == kind
+    assert not (tmp_path / f".same.h5.{winner}.tmp").exists()
+    assert not list(tmp_path.glob(".same.h5.*.run"))
+    if kind == "run":
+        assert compare_files(tmp_path / "same.h5", kept).identical
+
+
+def test_a_file_that_appears_during_the_run_is_not_replaced(tmp_path, monkeypatch):
+    """Another program creates the target while the run is going: the run keeps its result under its temporary name."""
+    monkeypatch.chdir(tmp_path)
+    cfg = _write_short(tmp_path)
+    from ilcrun.closed_loop import ClosedLoop
+
+    real = ClosedLoop.trial
+
+    def trial(self, *a, **k):
+        if not Path("r.h5").exists():
+            Path("r.h5").write_bytes(b"someone else's")
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(ClosedLoop, "trial", trial)
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5"])
+    assert r.exit_code == 2 and "appeared while this result was being made" in r.output, r.output
+    assert Path("r.h5").read_bytes() == b"someone else's"
+    kept = list(tmp_path.glob(".r.h5.*.tmp"))
+    assert len(kept) == 1 and str(kept[0].name) in r.output.replace("\n", "")
+    assert h5py.File(kept[0], "r").attrs["status"] == "complete"
+
+
+# ------------------------------------------------------------------ --force targets, report targets
+
+
+def test_force_replaces_only_regular_files_never_the_config(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = _write_short(tmp_path)
+    text = cfg.read_text()
+    os.mkfifo(tmp_path / "fifo")
+    (tmp_path / "precious.txt").write_text("precious")
+    os.symlink(tmp_path / "precious.txt", tmp_path / "link.h5")
+    cases = [("fifo", "is a FIFO, not a regular file"), ("link.h5", "is a symlink, not a regular file"),
+             ("exp.yaml", "is the config being run"), (str(cfg), "is the config being run")]
+    if os.path.exists("/dev/null"):
+        cases.append(("/dev/null", "is a device, not a regular file"))
+    for out, why in cases:
+        r = runner.invoke(app, ["run", str(cfg), "-q", "-o", out, "--force"])
+        assert r.exit_code == 2 and why in r.output and len(r.output.strip().splitlines()) == 1, (out, r.output)
+    assert stat.S_ISFIFO(os.lstat("fifo").st_mode) and os.path.islink("link.h5") and cfg.read_text() == text
+    assert (tmp_path / "precious.txt").read_text() == "precious" and stat.S_ISCHR(os.stat("/dev/null").st_mode)
+    # the sweep file and its base config
+    sw = tmp_path / "sw.yaml"
+    sw.write_text(yaml.safe_dump({"base": "exp.yaml", "axes": {"controller.feedback.scale": [-0.5]}}))
+    sw_text = sw.read_text()
+    for out, why in (("sw.yaml", "is the sweep file being run"), ("exp.yaml", "is the base config being run"),
+                     ("fifo", "is a FIFO")):
+        r = runner.invoke(app, ["sweep", str(sw), "-q", "-o", out, "--force"])
+        assert r.exit_code == 2 and why in r.output and len(r.output.strip().splitlines()) == 1, (out, r.output)
+    assert sw.read_text() == sw_text and cfg.read_text() == text
+    # rerun: the new file may not be a FIFO either; a regular file is replaced
+    assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5"]).exit_code == 0
+    r = runner.invoke(app, ["rerun", "r.h5", "-q", "-o", "fifo", "--force"])
+    assert r.exit_code == 2 and "is a FIFO" in r.output
+    Path("other.h5").write_bytes(b"old")
+    r = runner.invoke(app, ["rerun", "r.h5", "-q", "-o", "other.h5", "--force"])
+    assert r.exit_code == 0 and h5py.is_hdf5("other.h5")
+
+
+def test_report_refuses_symlinks_and_non_regular_files_in_its_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = _write_short(tmp_path)
+    assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5"]).exit_code == 0
+    (tmp_path / "precious.txt").write_text("precious")
+    rep = tmp_path / "rep"
+    rep.mkdir()
+    os.symlink("../precious.txt", rep / "index.md")
+    r = runner.invoke(app, ["report", "r.h5", "-o", str(rep)])
+    assert r.exit_code == 2 and "index.md: is a symlink" in r.output and len(r.output.strip().splitlines()) == 1
+    assert (tmp_path / "precious.txt").read_text() == "precious" and not list(rep.glob("fig_*"))
+    (rep / "index.md").unlink()
+    os.mkfifo(rep / "fig_a_rms.png")
+    r = runner.invoke(app, ["report", "r.h5", "-o", str(rep)])
+    assert r.exit_code == 2 and "fig_a_rms.png: is a FIFO" in r.output
+    (rep / "fig_a_rms.png").unlink()
+    r = runner.invoke(app, ["report", "r.h5", "-o", str(rep), "-q"])
+    assert r.exit_code == 0, r.output
+    before = {p.name: p.stat().st_ino for p in rep.iterdir()}
+    r = runner.invoke(app, ["report", "r.h5", "-o", str(rep), "-q"])  # its own earlier files are replaced
+    assert r.exit_code == 0 and set(before) == {p.name for p in rep.iterdir()}
+    assert all(p.stat().st_ino != before[p.name] for p in rep.iterdir())
+
+
+# ------------------------------------------------------------------ interrupted sweeps
+
+
+def test_sweep_ctrl_c_exits_fast_keeps_trials_of_every_point_and_resume_matches(tmp_path):
+    """A lockstep chunk on local worker processes is interrupted: exit within 5 s, the finished trials of its
+    unfinished points are kept, --resume continues each point from its last finished trial."""
+    raw = short_raw(**{"controller.feedforward.upsilon": [0, 0, 1], "iterations": 6, "horizon": 4.0, "dt": 0.001,
+                       "reference.tf": 2.0, "disturbances.0.t": 3.0})
+    (tmp_path / "base.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    sw = tmp_path / "sw.yaml"
+    sw.write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"controller.feedback.scale": [-0.7, -0.6, -0.5, -0.4]},
+                                  "store": "all"}))
+    out = tmp_path / "s.h5"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-m", "ilcrun", "sweep", str(sw), "-o", str(out), "--workers", "2",
+                             "--chunk", "2", "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            cwd=tmp_path, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    folder = tmp_path / f".s.h5.{proc.pid}.run"
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 120 and proc.poll() is None and len(list(folder.glob("trial_*.h5"))) < 2:
+        time.sleep(0.01)
+    assert proc.poll() is None, "the sweep ended before it could be interrupted"
+    t_int = time.monotonic()
+    proc.send_signal(signal.SIGINT)  # the main process only: it must stop its workers itself
+    stdout, stderr = proc.communicate(timeout=60)
+    took = time.monotonic() - t_int
+    assert proc.returncode == 130 and took < 5.0, (proc.returncode, took, stderr)
+    print(f"sweep Ctrl-C: exited {took:.2f} s after SIGINT with {len(list(folder.glob('trial_*.h5')))} trial pieces")
+    assert "Traceback" not in stderr and "finished learning trial" in stderr and "--resume" in stderr, stderr
+    pieces = list(folder.glob("trial_*.h5"))
+    assert pieces and not list(folder.glob("point_*.h5"))  # points of a lockstep chunk finish together: none yet
+    time.sleep(0.5)
+    assert len(list(folder.glob("trial_*.h5"))) == len(pieces)  # the workers are gone: nothing writes any more
+    res = runner.invoke(app, ["sweep", str(sw), "-o", str(out), "--resume", "-q", "--workers", "1"])
+    assert res.exit_code == 0, res.output
+    assert "finished trials of" in " ".join(res.output.split())
+    ref = tmp_path / "ref.h5"
+    assert runner.invoke(app, ["sweep", str(sw), "-o", str(ref), "-q", "--workers", "1"]).exit_code == 0
+    _same_table(read_table(out)[0], read_table(ref)[0])
+    with h5py.File(out, "r") as a, h5py.File(ref, "r") as b:  # store all: every trial, bit for bit
+        for gid in b["points"]:
+            for j in b["points"][gid]["iterations"]:
+                for key in ("u", "q", "e"):
+                    assert a[f"points/{gid}/iterations/{j}/{key}"][()].tobytes() == \
+                        b[f"points/{gid}/iterations/{j}/{key}"][()].tobytes()
+    assert not list(tmp_path.glob(".s.h5.*"))
+
+
+def test_interrupted_sweep_with_nothing_finished_says_so(tmp_path, monkeypatch):
+    (tmp_path / "base.yaml").write_text(yaml.safe_dump(short_raw(), sort_keys=False))
+    sw = tmp_path / "sw.yaml"
+    sw.write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"controller.feedback.scale": [-0.6, -0.4]}}))
+    from ilcrun.closed_loop import ClosedLoop
+
+    def trial(self, *a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ClosedLoop, "trial", trial)
+    r = runner.invoke(app, ["sweep", str(sw), "-o", str(tmp_path / "s.h5"), "-q", "--workers", "1"])
+    assert r.exit_code == 130 and "nothing saved" in r.output and "saved in" not in r.output, r.output
+    assert not list(tmp_path.glob(".s.h5.*")) and not (tmp_path / "s.h5").exists()
+
+
+def test_run_interrupted_then_resumed_replaces_its_own_incomplete_file(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = _write_short(tmp_path, iterations=4)
+    from ilcrun.closed_loop import ClosedLoop
+
+    calls = {"n": 0}
+    real = ClosedLoop.trial
+
+    def interrupt_third(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(ClosedLoop, "trial", interrupt_third)
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5"])
+    assert r.exit_code == 130 and "2 finished trials saved in r.h5" in " ".join(r.output.split()), r.output
+    monkeypatch.setattr(ClosedLoop, "trial", real)
+    assert h5py.File("r.h5", "r").attrs["status"] == "incomplete"
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5"])  # plain run: the file is there, the leftover named
+    assert r.exit_code == 2 and "exists" in r.output
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5", "--resume"])
+    assert r.exit_code == 0 and "2 of 4 trials already done" in " ".join(r.output.split()), r.output
+    assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "ref.h5"]).exit_code == 0
+    assert compare_files("ref.h5", "r.h5").identical and not list(tmp_path.glob(".r.h5.*"))
+    # a config that differs from the interrupted run's is refused by --resume (one line, exit 2)
+    monkeypatch.setattr(ClosedLoop, "trial", interrupt_third)
+    calls["n"] = 0
+    assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "x.h5"]).exit_code == 130
+    monkeypatch.setattr(ClosedLoop, "trial", real)
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "x.h5", "--resume", "--set", "controller.epsilon=0.5"])
+    assert r.exit_code == 2 and "different config" in r.output and len(r.output.strip().splitlines()) == 1
