@@ -124,10 +124,11 @@ def _kept(writer) -> str:
         where.append(str(writer.final_path))
     if writer.folder.exists():
         where.append(str(writer.folder))
-    what = f"{points} finished point{'s' if points != 1 else ''}"
+    parts = [f"{points} finished point{'s' if points != 1 else ''}"] if points else []
     if trials:
-        what += f" and {trials} finished learning trial{'s' if trials != 1 else ''} of {partial} unfinished point" \
-                f"{'s' if partial != 1 else ''}"
+        parts.append(f"{trials} finished learning trial{'s' if trials != 1 else ''} of {partial} unfinished point"
+                     f"{'s' if partial != 1 else ''}")
+    what = " and ".join(parts)
     return f"{what} saved in {' and '.join(where)} (status incomplete; complete it with --resume)"
 
 
