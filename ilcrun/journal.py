@@ -314,7 +314,7 @@ def useful_leftovers(target: Path, pattern: str) -> list[Path]:
     for d in leftovers(target):
         if any(d.glob(pattern)) or (d / "placed.json").exists():
             out.append(d)
-        else:
+        elif not any(d.glob("*_*.h5")):  # (a folder with pieces of the other kind, run or sweep, is left alone)
             remove_tree(d)
     return out
 

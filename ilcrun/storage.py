@@ -244,26 +244,29 @@ class ResultWriter:
         are there but none is of this config."""
         want = exp.loaded.resolved_json()
         urdf = exp.plant.urdf_text
-        best, best_n, other = None, -1, None
+        best, best_n, other, same_config = None, -1, None, []
         for d in self.leftovers:
             try:
                 with h5py.File(d / "header.h5", "r") as h:
-                    same = h["config_resolved"][()].decode() == want and h["model/urdf"][()].decode() == urdf
+                    same = (h["config_resolved"][()].decode() == want and h["model/urdf"][()].decode() == urdf
+                            and h.attrs["ilcrun_version"] == __version__ and h.attrs["pinocchio_version"] == pin.__version__)
             except Exception:  # no header yet (killed at the start) or unreadable: nothing to take over
                 continue
             if not same:
                 other = d
                 continue
+            same_config.append(d)
             n = len(_trial_pieces(d))
             if n > best_n:
                 best, best_n = d, n
         if best is None:
             if other is not None:
                 raise ConfigError(f"{self.path}: --resume: the interrupted run in {other} is of a different config "
-                                  "(its /config_resolved or URDF differs); run without --resume, or use -o for another file")
+                                  "(its /config_resolved, URDF, ilcrun or Pinocchio version differs); run without "
+                                  "--resume, or use -o for another file")
             return []
         self.resumed_from = best
-        self.merged = [best]
+        self.merged = same_config  # the others of this config hold fewer trials: removed at the end too
         info = journal.read_json(best / "placed.json")
         if info and tuple(info.get("identity", ())) == journal.identity(self.path):
             self.own = journal.identity(self.path)

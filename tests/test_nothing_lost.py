@@ -1,16 +1,15 @@
 """Nothing lost: kills at many write calls (real processes, SIGKILL), concurrent writers, --force targets, report
 targets, interrupted sweeps (Ctrl-C) and --resume.
 
-The fault-injection helper forks this (already warmed-up) test process; the child runs the CLI in-process with the
-file-writing calls wrapped (HDF5 file creation, group/dataset creation, attribute writes, object copies, flush, close;
-open for writing, fsync, mkdir, rename, replace, link, unlink, rmtree): it counts them and sends itself SIGKILL
-before the n-th. It also logs, through a raw file descriptor that is not counted, each trial, trial piece and sweep
-point whose writing call returned: those are the "finished" ones that must survive.
+The fault injection runs in children forked by tests/faultinject.py (ilcrun imported once): each child runs the CLI
+in-process with the file-writing calls wrapped, counts them and sends itself SIGKILL before the n-th; it logs,
+through a file descriptor that is not counted, each trial, trial piece and sweep point whose writing call returned:
+those are the "finished" ones that must survive.
 """
 
 from __future__ import annotations
 
-import builtins
+import json
 import os
 import shutil
 import signal
@@ -36,97 +35,40 @@ from ilcrun.sweep import SweepWriter, load_sweep, read_table
 runner = CliRunner()
 
 
-# ------------------------------------------------------------------ fault injection in a forked child
-
-def _wrap_writes(kill_at: int | None, counter_fd: int):
-    """Wrap the writing calls; SIGKILL before call number ``kill_at`` (1-based); each call appends a byte to
-    ``counter_fd`` (so the parent knows how many there were)."""
-    count = [0]
-
-    def tick():
-        count[0] += 1
-        if kill_at is not None and count[0] >= kill_at:
-            os.kill(os.getpid(), signal.SIGKILL)
-        os.write(counter_fd, b".")
-
-    def wrap(owner, name, pred=None):
-        real = getattr(owner, name)
-
-        def w(*a, **k):
-            if pred is None or pred(*a, **k):
-                tick()
-            return real(*a, **k)
-
-        setattr(owner, name, w)
-
-    def writable_mode(self_or_path, *a, **k):
-        mode = k.get("mode", a[0] if a else "r")
-        return isinstance(mode, str) and any(c in mode for c in "wax+")
-
-    wrap(h5py.File, "__init__", lambda self, name, mode="r", *a, **k: mode != "r")
-    for name in ("create_dataset", "create_group", "copy", "move"):
-        wrap(h5py.Group, name)
-    wrap(h5py.AttributeManager, "__setitem__")
-    wrap(h5py.File, "flush")
-    wrap(h5py.File, "close", lambda self: bool(self.id) and self.mode == "r+")
-    wrap(builtins, "open", lambda file, mode="r", *a, **k: isinstance(mode, str) and any(c in mode for c in "wax+"))
-    for name in ("fsync", "rename", "replace", "link", "unlink", "mkdir", "rmdir"):
-        wrap(os, name)
-    wrap(shutil, "rmtree")
+# ------------------------------------------------------------------ fault injection in forked children
 
 
-def _fork_cli(args: list[str], cwd: Path, kill_at: int | None = None, log: Path | None = None,
-              before_place=None) -> tuple[int, int]:
+class Forker:
+    """The fork server of tests/faultinject.py (a clean process: forking this pytest process is not safe once
+    Pinocchio's OpenMP threads have run in it)."""
+
+    def __init__(self):
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        self.proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "faultinject.py")], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+        assert self.proc.stdout.readline().strip() == "ready"
+
+    def run(self, reqs):
+        self.proc.stdin.write(json.dumps(reqs) + "\n")
+        self.proc.stdin.flush()
+        return json.loads(self.proc.stdout.readline())
+
+    def close(self):
+        self.proc.stdin.close()
+        self.proc.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def forker():
+    f = Forker()
+    yield f
+    f.close()
+
+
+def _fork_cli(forker, args: list[str], cwd: Path, kill_at: int | None = None, log: Path | None = None) -> tuple[int, int]:
     """Run ``ilcrun ARGS`` in a forked child; returns (exit status or -signal, number of write calls)."""
-    rfd, wfd = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # child
-        code = 99
-        try:
-            os.close(rfd)
-            os.chdir(cwd)
-            logfd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644) if log else None
-            from ilcrun import storage, sweep
-
-            def logged(owner, name, line):
-                real = getattr(owner, name)
-
-                def w(*a, **k):
-                    out = real(*a, **k)
-                    if logfd is not None:
-                        os.write(logfd, (line(*a, **k) + "\n").encode())
-                    return out
-
-                setattr(owner, name, w)
-
-            logged(storage.ResultWriter, "write_rollout", lambda self, name, ro: f"run {name}")
-            logged(sweep, "write_trial_piece", lambda folder, pt, j, *a, **k: f"trial {pt.index} {j}")
-            logged(sweep, "write_point_piece", lambda folder, rec: f"point {rec['index']}")
-            if before_place is not None:
-                before_place()
-            _wrap_writes(kill_at, wfd)
-            rc = app(args, standalone_mode=False, prog_name="ilcrun")
-            code = int(rc or 0)
-        except SystemExit as exc:
-            code = int(exc.code or 0)
-        except BaseException:  # noqa: BLE001 - the child must never return into pytest
-            import traceback
-
-            traceback.print_exc()
-            code = 98
-        finally:
-            os._exit(code)
-    os.close(wfd)
-    n = 0
-    while True:
-        chunk = os.read(rfd, 65536)
-        if not chunk:
-            break
-        n += len(chunk)
-    os.close(rfd)
-    _, status = os.waitpid(pid, 0)
-    rc = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
-    return rc, n
+    (res,) = forker.run([{"args": args, "cwd": str(cwd), "kill_at": kill_at, "log": str(log) if log else None}])
+    return res["rc"], res["calls"]
 
 
 def _kill_points(total: int, want: int) -> list[int]:
@@ -146,12 +88,12 @@ def _write_short(tmp_path: Path, name: str = "exp.yaml", **changes) -> Path:
     return p
 
 
-def test_kill_at_every_kind_of_write_of_a_run_loses_no_finished_trial(tmp_path):
+def test_kill_at_every_kind_of_write_of_a_run_loses_no_finished_trial(tmp_path, forker):
     cfg = _write_short(tmp_path)
     ref_dir = tmp_path / "ref"
     ref_dir.mkdir()
     shutil.copy(cfg, ref_dir / "exp.yaml")
-    rc, total = _fork_cli(["run", "exp.yaml", "-q", "-o", "r.h5"], ref_dir)
+    rc, total = _fork_cli(forker, ["run", "exp.yaml", "-q", "-o", "r.h5"], ref_dir)
     assert rc == 0 and total > 50, (rc, total)
     ref = ref_dir / "r.h5"
     exp = Experiment(load_config(cfg))
@@ -162,7 +104,7 @@ def test_kill_at_every_kind_of_write_of_a_run_loses_no_finished_trial(tmp_path):
         d.mkdir()
         shutil.copy(cfg, d / "exp.yaml")
         log = d / "log"
-        rc, _ = _fork_cli(["run", "exp.yaml", "-q", "-o", "r.h5"], d, kill_at=k, log=log)
+        rc, _ = _fork_cli(forker, ["run", "exp.yaml", "-q", "-o", "r.h5"], d, kill_at=k, log=log)
         assert rc == -signal.SIGKILL, (k, rc)
         finished = sum(1 for ln in _log_lines(log) if ln.startswith("run iterations/"))
         out = d / "r.h5"
@@ -182,7 +124,7 @@ def test_kill_at_every_kind_of_write_of_a_run_loses_no_finished_trial(tmp_path):
         assert kept >= finished, f"kill at write {k}: {finished} finished, {kept} kept"
         survived += 1
         if not out.exists() and (n % 4 == 0 or kept == 3):  # --resume completes it, equal to the uninterrupted run
-            rc, _ = _fork_cli(["run", "exp.yaml", "-q", "-o", "r.h5", "--resume"], d)
+            rc, _ = _fork_cli(forker, ["run", "exp.yaml", "-q", "-o", "r.h5", "--resume"], d)
             assert rc == 0, k
             cmp = compare_files(ref, out)
             assert cmp.identical, (k, cmp.lines())
@@ -192,7 +134,7 @@ def test_kill_at_every_kind_of_write_of_a_run_loses_no_finished_trial(tmp_path):
     print(f"run: {total} write calls, killed at {len(points)} of them, every finished trial kept")
 
 
-def test_kill_at_every_kind_of_write_of_a_sweep_loses_no_finished_trial(tmp_path):
+def test_kill_at_every_kind_of_write_of_a_sweep_loses_no_finished_trial(tmp_path, forker):
     (tmp_path / "base.yaml").write_text(yaml.safe_dump(short_raw(**{"controller.feedforward.upsilon": [0, 0, 1]}),
                                                        sort_keys=False))
     sw = tmp_path / "sw.yaml"
@@ -201,7 +143,7 @@ def test_kill_at_every_kind_of_write_of_a_sweep_loses_no_finished_trial(tmp_path
     args = ["sweep", str(sw), "-q", "-o", "s.h5", "--workers", "1"]
     ref_dir = tmp_path / "ref"
     ref_dir.mkdir()
-    rc, total = _fork_cli(args, ref_dir)
+    rc, total = _fork_cli(forker, args, ref_dir)
     assert rc == 0 and total > 50, (rc, total)
     ref = read_table(ref_dir / "s.h5")[0]
     sweep = load_sweep(sw)
@@ -211,7 +153,7 @@ def test_kill_at_every_kind_of_write_of_a_sweep_loses_no_finished_trial(tmp_path
         d = tmp_path / f"k{k}"
         d.mkdir()
         log = d / "log"
-        rc, _ = _fork_cli(args, d, kill_at=k, log=log)
+        rc, _ = _fork_cli(forker, args, d, kill_at=k, log=log)
         assert rc == -signal.SIGKILL, (k, rc)
         trials: dict[int, int] = {}
         done = set()
@@ -236,7 +178,7 @@ def test_kill_at_every_kind_of_write_of_a_sweep_loses_no_finished_trial(tmp_path
                 assert len(starts.get(idx, [])) >= n_fin, f"kill at write {k}: point {idx} had {n_fin} finished trials"
                 mid_point_kills += 1
             if n % 3 == 0 or trials:
-                rc, _ = _fork_cli(args + ["--resume"], d)
+                rc, _ = _fork_cli(forker, args + ["--resume"], d)
                 assert rc == 0, k
                 _same_table(read_table(out)[0], ref)
                 assert not list(d.glob(".s.h5.*")), k
@@ -300,27 +242,8 @@ def test_kill_at_write_system_calls_of_a_run(tmp_path):
 # ------------------------------------------------------------------ concurrent writers
 
 
-def _barrier(folder: Path, parties: int = 2):
-    """Before placing its result, each child waits until all have reached that point: both try at once."""
-    def install():
-        from ilcrun import journal
-
-        real = journal.place
-
-        def place(*a, **k):
-            (folder / str(os.getpid())).write_text("")
-            t0 = time.monotonic()
-            while len(list(folder.iterdir())) < parties and time.monotonic() - t0 < 60:
-                time.sleep(0.005)
-            return real(*a, **k)
-
-        journal.place = place
-
-    return install
-
-
 @pytest.mark.parametrize("kind", ["run", "sweep"])
-def test_two_writers_same_output_exactly_one_places_its_file(tmp_path, kind):
+def test_two_writers_same_output_exactly_one_places_its_file(tmp_path, kind, forker):
     cfg = _write_short(tmp_path, "base.yaml", **{"controller.feedforward.upsilon": [0, 0, 1]})
     if kind == "run":
         args = ["run", str(cfg), "-q", "-o", "same.h5"]
@@ -330,33 +253,11 @@ def test_two_writers_same_output_exactly_one_places_its_file(tmp_path, kind):
         args = ["sweep", str(sw), "-q", "-o", "same.h5", "--workers", "1"]
     bar = tmp_path / "barrier"
     bar.mkdir()
-    pids = []
-    for _ in range(2):
-        rfd, wfd = os.pipe()
-        pid = os.fork()
-        if pid == 0:
-            os.close(rfd)
-            err = os.open(tmp_path / f"err.{os.getpid()}", os.O_WRONLY | os.O_CREAT, 0o644)
-            os.dup2(err, 2)
-            sys.stderr = open(err, "w", buffering=1, closefd=False)
-            code = 99
-            try:
-                os.chdir(tmp_path)
-                _barrier(bar)()
-                code = int(app(args, standalone_mode=False, prog_name="ilcrun") or 0)
-            except SystemExit as exc:
-                code = int(exc.code or 0)
-            except BaseException:  # noqa: BLE001
-                code = 98
-            finally:
-                os._exit(code)
-        os.close(wfd)
-        os.close(rfd)
-        pids.append(pid)
-    codes = {}
-    for pid in pids:
-        _, status = os.waitpid(pid, 0)
-        codes[pid] = os.WEXITSTATUS(status)
+    res = forker.run([{"args": args, "cwd": str(tmp_path), "barrier": str(bar), "stderr": str(tmp_path / f"err.{i}")}
+                      for i in range(2)])
+    codes = {r["pid"]: r["rc"] for r in res}
+    for i, r in enumerate(res):
+        (tmp_path / f"err.{i}").rename(tmp_path / f"err.{r['pid']}")
     assert sorted(codes.values()) == [0, 2], codes
     loser = next(p for p, c in codes.items() if c == 2)
     winner = next(p for p, c in codes.items() if c == 0)
