@@ -310,11 +310,13 @@ class Lane:
     dt: float
     q_max: float = 100.0
     dq_max: float = 1e4
+    backend: str = "pinocchio"   # auto | pinocchio | casadi (simulation.backend)
 
     @classmethod
     def of(cls, exp) -> "Lane":
         dv = exp.cfg.divergence
-        return cls(exp.plant, exp.ctrl, exp.output, exp.law, exp.y_d, exp.q0, exp.dt, dv.q_max, dv.dq_max)
+        return cls(exp.plant, exp.ctrl, exp.output, exp.law, exp.y_d, exp.q0, exp.dt, dv.q_max, dv.dq_max,
+                   exp.cfg.simulation.backend)
 
 
 class _Consts:
@@ -430,9 +432,14 @@ class StepOut:
 class ClosedLoop:
     """The closed loop of one or more lanes that share n, m, p, dt and the output kind."""
 
-    def __init__(self, lanes: Sequence[Lane], threads: int = 1):
+    def __init__(self, lanes: Sequence[Lane], threads: int = 1, backend: str | None = None):
         self.lanes = list(lanes)
         l0 = self.lanes[0]
+        # the backend asked for: the lanes' (simulation.backend), unless given; "pinocchio" if they differ
+        asked = {l.backend for l in self.lanes} if backend is None else {backend}
+        self.backend_asked = asked.pop() if len(asked) == 1 else "pinocchio"
+        self.threads = max(1, int(threads))
+        self._compiled: dict = {}
         self.n, self.m, self.p, self.r = l0.plant.n, l0.plant.m, l0.output.p, l0.law.r
         self.dt = float(l0.dt)
         self.N = l0.y_d.shape[0]
@@ -581,6 +588,15 @@ class ClosedLoop:
         tau_on = None if tau_all is None else tau_all.any(axis=(1, 2))
         c_all = np.stack([self.reference_terms(i, z) for i, z in enumerate(noises)], axis=1) \
             if any(z is not None for z in noises) else self.c
+        comp = self.compiled(tau_all is not None)
+        if comp is not None:
+            from .compiled import CompiledTrials
+
+            Xr, Ar, Urec, Dr, Yr, Dpr, div_at, reasons = CompiledTrials(self, comp, self.threads).run(
+                Wall, c_all, tau_all, jumps, t)
+            return [self._assemble(i, t, Xr[:, i], Ar[:, i], Urec[:, i], Dr[:, i], None if Yr is None else Yr[:, i],
+                                   None if Dpr is None else Dpr[:, i], Wall[:, i], noises[i], div_at[i], reasons[i],
+                                   disturbances[i]) for i in range(P0)]
         need_y2 = not self.linear or not self.consts.all_model
         plant_D = not self.consts.all_same
         nan = np.nan
@@ -719,6 +735,22 @@ class ClosedLoop:
                        diverged=diverged, diverged_at=t_div, reason=reason, D_plant=Dp, noise=noise,
                        disturbances=[(float(t[d.k]), d.idx.tolist(), d.delta.tolist()) for d in disturbances])
 
+    # ------------------------------------------------------------------------------------------------ backend
+    def compiled(self, has_tau: bool):
+        """The compiled groups of :mod:`ilcrun.compiled` for these lanes (None: run on Pinocchio)."""
+        if self.backend_asked == "pinocchio":
+            return None
+        if has_tau not in self._compiled:
+            from .compiled import build_groups
+
+            self._compiled[has_tau] = build_groups(self, self.backend_asked, has_tau)
+        return self._compiled[has_tau]
+
+    @property
+    def backend(self) -> str:
+        """The backend trials run on: ``casadi`` or ``pinocchio``."""
+        return "casadi" if self.compiled(False) is not None else "pinocchio"
+
     # ------------------------------------------------------------------------------------------------ tangent
     def state_dim(self) -> int:
         """Dimension of the step map's state s = (q, q', y''_prev): 2n, plus p when the law uses the measured y'' of
@@ -739,6 +771,12 @@ class ClosedLoop:
         n, m = self.n, self.m
         d = self.state_dim()
         R = X.shape[0]
+        comp = self.compiled(tau_ext is not None)
+        if comp is not None:  # exact derivatives of the compiled step (forward mode)
+            from .compiled import jacobians
+
+            key0 = next(k for k, (_, idx) in comp.items() if 0 in idx)
+            return jacobians(comp[key0][0], self.lanes[0], X, Y2, W, c, tau_ext, 2 if R >= 1000 else 1)
         Z0 = np.concatenate([X, Y2[:, :d - 2 * n], W], axis=1)               # (R, d + m)
         nz = d + m
         H = h * (1.0 + np.abs(Z0))                                            # (R, nz)
@@ -769,6 +807,7 @@ class ClosedLoop:
         new = object.__new__(ClosedLoop)
         new.__dict__.update(self.__dict__)
         new.lanes = [self.lanes[0]] * R
+        new.backend_asked, new._compiled = "pinocchio", {}
         new.consts = self.consts.take(np.zeros(self.consts.P, dtype=bool) | (np.arange(self.consts.P) == 0)).repeat(R)
         threads = min(2, os.cpu_count() or 1) if R >= 1000 else 1  # a large batch pays for a second thread
         new.ctrl_dyn = _Dynamics([self.lanes[0].ctrl] * R, threads)

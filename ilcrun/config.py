@@ -318,6 +318,16 @@ class DivergenceConfig(_Strict):
     d_cond_max: Num = Field(default=1.0e8, gt=1, description="... or if the condition number of D(x) exceeds this.")
 
 
+class SimulationConfig(_Strict):
+    """How the closed-loop core computes trials (the results agree between backends to 1e-9 of each array's scale)."""
+
+    backend: Literal["auto", "pinocchio", "casadi"] = Field(
+        default="auto",
+        description="auto: the compiled CasADi step where its self-check against Pinocchio passes, else Pinocchio; "
+        "pinocchio: Pinocchio's ABA from Python per step; casadi: the compiled step (falls back to Pinocchio with a "
+        "warning when its self-check fails).")
+
+
 class ExperimentConfig(_Strict):
     """One ILC experiment (the whole YAML file)."""
 
@@ -341,6 +351,7 @@ class ExperimentConfig(_Strict):
         default=None, description="Model error: the simulated plant differs from the controller's model (the config's robot).")
     noise: NoiseConfig | None = Field(default=None, description="Seeded measurement noise on the measured output and its derivatives.")
     divergence: DivergenceConfig = Field(default_factory=DivergenceConfig)
+    simulation: SimulationConfig = Field(default_factory=SimulationConfig)
     output_path: str | None = Field(default=None, description="Result file; default results/<config stem>.h5 (relative to the working directory).")
 
     @model_validator(mode="after")

@@ -163,20 +163,21 @@ class Linearisation:
         return _sort(np.where(np.abs(lam.imag) < 1e-9, lam.real + 0j, lam))
 
 
-def _held_reference_loop(plant, ctrl, output, law, y_f, q, dt):
-    """A one-lane, one-sample closed loop of the core with the reference held at (y_f, 0, 0)."""
+def _held_reference_loop(plant, ctrl, output, law, y_f, q, dt, backend: str = "pinocchio"):
+    """A one-lane, one-sample closed loop of the core with the reference held at (y_f, 0, 0), on ``backend``."""
     from .closed_loop import ClosedLoop, Lane
 
     yd = np.zeros((1, len(y_f), law.r + 1))
     yd[0, :, 0] = y_f
-    return ClosedLoop([Lane(plant, ctrl, output, law, yd, np.asarray(q, dtype=float), dt)])
+    return ClosedLoop([Lane(plant, ctrl, output, law, yd, np.asarray(q, dtype=float), dt, backend=backend)])
 
 
-def linearise_rest(plant, ctrl, output, law, q: np.ndarray, w: np.ndarray, y_f: np.ndarray, dt: float) -> Linearisation:
+def linearise_rest(plant, ctrl, output, law, q: np.ndarray, w: np.ndarray, y_f: np.ndarray, dt: float,
+                   backend: str = "pinocchio") -> Linearisation:
     """Linearise the closed-loop core's step at the rest point (q, 0, y''_prev = 0) with constant feedforward w and
     the reference held at y_f (module docstring)."""
     p = len(y_f)
-    loop = _held_reference_loop(plant, ctrl, output, law, y_f, q, dt)
+    loop = _held_reference_loop(plant, ctrl, output, law, y_f, q, dt, backend)
     n = plant.n
     X = np.concatenate([q, np.zeros(n)])[None]
     jac = loop.jacobians(X, np.zeros((1, p)), np.asarray(w, dtype=float)[None], loop.c[:, 0])
@@ -244,7 +245,7 @@ def _sort(e: np.ndarray) -> np.ndarray:
 
 def analyze_law(plant: ArmModel, ctrl: ArmModel, C, law: MixedILCLaw, eq: Equilibrium,
                 y_f: np.ndarray, kappa: float, r: int, dt: float, w: np.ndarray | None = None,
-                q_cl: np.ndarray | None = None) -> StabilityReport:
+                q_cl: np.ndarray | None = None, backend: str = "pinocchio") -> StabilityReport:
     """Open loop (10) at the equilibrium, the implemented closed loop (the core's step, linearised at its rest point
     ``q_cl`` with feedforward ``w``; default the equilibrium and u_eq) and its linear counterpart, stiffness."""
     n, m = plant.n, plant.m
@@ -253,7 +254,7 @@ def analyze_law(plant: ArmModel, ctrl: ArmModel, C, law: MixedILCLaw, eq: Equili
     nu = n_unstable(eig_open)
     w = eq.u if w is None else w
     qc = eq.q if q_cl is None else q_cl
-    lin = linearise_rest(plant, ctrl, C, law, qc, w, y_f, dt)
+    lin = linearise_rest(plant, ctrl, C, law, qc, w, y_f, dt, backend)
     zd = lin.eig_discrete
     eig_cl = lin.eig_continuous
     Klc = linear_counterpart(A, Cx, law, lin.D)
@@ -329,7 +330,7 @@ def analyze(exp, result=None) -> StabilityReport:
     eq = find_equilibrium(exp.plant, exp.output, y_f, guess, source)
     kappa = exp.cfg.controller.kappa
     if exp.ctrl is exp.plant:
-        return _with_end(analyze_law(exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt), result)
+        return _with_end(analyze_law(exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt, backend=exp.cfg.simulation.backend), result)
     w_end = None
     if result is not None and result.iterations and np.all(np.isfinite(result.iterations[-1].u_ff[-1])):
         w_end = result.iterations[-1].u_ff[-1]
@@ -338,11 +339,12 @@ def analyze(exp, result=None) -> StabilityReport:
     try:
         q_cl = closed_loop_equilibrium(exp, w_end, eq.q)
     except EquilibriumError as exc:
-        rep = analyze_law(exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt)
+        rep = analyze_law(exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt, backend=exp.cfg.simulation.backend)
         rep.notes.append(f"model error: {exc}; the closed loop is linearised at the plant's static equilibrium with "
                          "w = u_eq, which is only approximately a rest point of the implemented loop")
         return _with_end(rep, result)
-    rep = analyze_law(exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt, w=w_end, q_cl=q_cl)
+    rep = analyze_law(exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt, w=w_end, q_cl=q_cl,
+                      backend=exp.cfg.simulation.backend)
     rep.closed_loop_agreement = float("nan")
     rep.notes.append(
         f"model error: closed loop linearised at its rest point q = {np.round(q_cl, 4).tolist()} with the final "
@@ -379,7 +381,7 @@ def kappa_rule(exp) -> tuple[float, StabilityReport, list[tuple[float, bool, flo
     for g in np.linspace(ks.scale_min, ks.scale_max, ks.num):
         if abs(np.linalg.det(np.eye(exp.plant.m) + g * Ur)) < 1e-9:
             continue
-        rep = analyze_law(ctrl, ctrl, exp.output, exp.law.with_feedback_scale(g), eq, y_f, kappa, exp.r, exp.dt)
+        rep = analyze_law(ctrl, ctrl, exp.output, exp.law.with_feedback_scale(g), eq, y_f, kappa, exp.r, exp.dt, backend=exp.cfg.simulation.backend)
         table.append((float(g), rep.stable_closed, rep.stiffness_distance))
         if rep.stable_closed and rep.stiffness_ok and (best is None or abs(g) > abs(best[0])):
             best = (float(g), rep)

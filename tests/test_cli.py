@@ -107,13 +107,23 @@ def test_version_and_help():
 @pytest.mark.slow
 def test_literal_paper_case_end_to_end(tmp_path):
     """The paper's literal config, full horizon, via the CLI: in trial 0 the runaway takes D(x) through zero between
-    samples near t = 0.59 s (12 sign changes before |q'| leaves its bound at 0.69 s): lost relative degree, exit 1,
-    the header kept in a file marked incomplete."""
+    samples near t = 0.59 s (more sign changes follow in the runaway before |q'| leaves its bound; their number is
+    the rollout's own): lost relative degree, exit 1, the header kept in a file marked incomplete."""
+    import re
+
+    from ilcrun.config import load_config
+    from ilcrun.experiment import Experiment
+
     out = tmp_path / "paper.h5"
     r = runner.invoke(app, ["run", str(ROOT / "configs" / "two_link_literal.yaml"), "-o", str(out)])
     assert r.exit_code == 1, r.output
     msg = " ".join(r.output.split())
-    assert "relative degree lost between t = 0.5900 and 0.5910 s" in msg and "12 sign changes" in msg, msg
+    assert "relative degree lost between t = 0.5900 and 0.5910 s" in msg, msg
+    exp = Experiment(load_config(ROOT / "configs" / "two_link_literal.yaml"))
+    ro = exp.simulate(exp.initial_feedforward(), exp.disturbances_for(0), "trial 0", 0, check=False)
+    det = ro.D[np.isfinite(ro.D[:, 0, 0]), 0, 0]
+    flips = int(np.sum(np.sign(det[:-1]) * np.sign(det[1:]) < 0))
+    assert flips > 1 and re.search(rf"\b{flips} sign changes in the trial", msg), (flips, msg)
     assert "Traceback" not in r.output
     saved = [p for p in tmp_path.iterdir() if p.name.startswith((".paper.h5", "paper.h5"))]
     assert len(saved) == 1
