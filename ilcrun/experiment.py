@@ -155,6 +155,11 @@ class Experiment:
             self._loop = ClosedLoop([Lane.of(self)])
         return self._loop
 
+    @property
+    def backend(self) -> str:
+        """The backend its trials run on (``casadi`` or ``pinocchio``; ``simulation.backend`` resolved)."""
+        return self.closed_loop().backend
+
     def initial_feedforward(self) -> np.ndarray:
         """w_0: the configured constant, or the quasi-static input (see :meth:`quasi_static_input`), computed once per
         process for each distinct controller model, output map, reference and grid (the points of a gain sweep share

@@ -11,12 +11,15 @@ What the new file says about itself: ``/config`` is the original YAML text, ``/c
 is the re-validated config with ``robot.urdf`` set back to the original's value (the text used
 is in ``/model/urdf`` either way), ``/model`` attr ``urdf_source`` is the original's, and the
 root attribute ``rerun_of`` names the original file. Attributes are compared too, except
-``created_utc`` and ``rerun_of``; different ``ilcrun_version`` / ``pinocchio_version`` are
+``created_utc`` and ``rerun_of``; different ``ilcrun_version`` / ``pinocchio_version`` / ``casadi_version`` are
 reported as differences (they explain array differences, if any).
 
 An original that did not finish (status ``incomplete``: interrupted or killed) holds fewer
 trials than the config asks for; its arrays are still compared, trials the rerun has in addition
 are listed but do not count as a mismatch.
+
+The trials are rerun on the backend the original ran on (``/law`` attribute ``backend``: ``casadi`` or ``pinocchio``),
+whatever ``simulation.backend`` resolves to today; files without the attribute run as their config says.
 """
 
 from __future__ import annotations
@@ -215,13 +218,16 @@ def default_rerun_path(path: str | Path) -> Path:
 class _StoredConfig(LoadedConfig):
     """A config rebuilt from a result file: /config_resolved reports the original robot.urdf."""
 
-    def __init__(self, *args, urdf_spec: str, **kw):
+    def __init__(self, *args, urdf_spec: str, backend_requested: str | None = None, **kw):
         super().__init__(*args, **kw)
         self._urdf_spec = urdf_spec
+        self._backend_requested = backend_requested
 
     def resolved_json(self) -> str:
         d = self.config.model_dump(mode="json")
         d["robot"]["urdf"] = self._urdf_spec
+        if self._backend_requested is not None:
+            d["simulation"]["backend"] = self._backend_requested
         return json.dumps(d, indent=2, sort_keys=True)
 
 
@@ -248,10 +254,14 @@ def _read_stored(path: Path) -> tuple[dict, str, str, str, dict]:
         text = f["config"][()].decode()
         urdf = f["model/urdf"][()].decode()
         name = str(f.attrs.get("name", path.stem))
+        backend = f["law"].attrs.get("backend") if "law" in f else None
         source = {g: str(f[g].attrs["urdf_source"]) for g in ("model", "controller_model")
                   if g in f and "urdf_source" in f[g].attrs}
     if not isinstance(resolved, dict) or not isinstance(resolved.get("robot"), dict):
         raise RerunError(f"{path}: /config_resolved is not an experiment config")
+    if isinstance(backend, bytes):
+        backend = backend.decode()
+    source["backend"] = str(backend) if backend in ("casadi", "pinocchio") else ""
     return resolved, text, urdf, name, source
 
 
@@ -283,8 +293,12 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
         raw["robot"]["urdf"] = str(urdf_file)
         cfg = validate_raw(raw, f"{path}:/config_resolved")
         # name: the config's, else the original config file's stem (kept in the root attribute)
+        # the trials run on the backend the original ran on (/law attr backend); the config still says what it asked
+        requested = cfg.simulation.backend
+        if urdf_source.get("backend"):
+            cfg.simulation.backend = urdf_source["backend"]
         lc = _StoredConfig(cfg, tmpdir / f"{name}.yaml", text, raw, source=f"{path}:/config_resolved",
-                           urdf_spec=urdf_spec)
+                           urdf_spec=urdf_spec, backend_requested=requested)
         exp = Experiment(lc)
         # the models were built from the stored text; they report the original's source, as the original did
         exp.plant.source = urdf_source.get("model", str(urdf_spec))

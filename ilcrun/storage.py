@@ -108,6 +108,7 @@ class ResultWriter(AtomicH5):
         a["schema_version"] = SCHEMA_VERSION
         a["created_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         a["pinocchio_version"] = pin.__version__
+        a["casadi_version"] = _casadi_version()
         a["status"] = "incomplete"
         a["kind"] = "run"
         self.f.flush()
@@ -145,6 +146,7 @@ class ResultWriter(AtomicH5):
         law.attrs["gain_rule"] = exp.law.gain_rule
         law.attrs["feedback_scale"] = exp.law.scale_fb
         law.attrs["loop_resolution"] = exp.law.loop
+        law.attrs["backend"] = exp.backend  # simulation.backend as resolved (casadi | pinocchio); /config_resolved has what was asked
         _ds(law, "ups_fb", exp.law.ups_fb)
         _ds(law, "ups_ff", exp.law.ups_ff)
         ref = f.create_group("reference")
@@ -243,3 +245,12 @@ def read_result(path: str | Path) -> dict:
         for grp in ("stability", "diagnostics"):
             res[grp] = ({k: f[grp][k][()] for k in f[grp].keys()} | dict(f[grp].attrs)) if grp in f else None
     return res
+
+
+def _casadi_version() -> str:
+    try:
+        import casadi
+
+        return str(casadi.__version__)
+    except Exception:  # pragma: no cover - casadi is a dependency
+        return "not installed"
