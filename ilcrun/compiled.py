@@ -217,17 +217,34 @@ class _Compiled:
         self._jacs: dict = {}
 
     # ------------------------------------------------------------------------------------------ calls
+    @staticmethod
+    def trial_width(L: int) -> tuple[int, int]:
+        """A trial of L samples runs as K blocks of Lc steps (Lc K >= L, Lc ~ sqrt(L)): two nested ``mapaccum``
+        calls build in milliseconds where one of 10,000 steps takes 0.2 s; the up to Lc - 1 padded steps at the end
+        are computed and dropped."""
+        Lc = max(1, int(np.ceil(np.sqrt(L))))
+        return Lc, int(np.ceil(L / Lc))
+
     def trial_fn(self, L: int, lanes: int, threads: int = 1):
-        """(s0 (ns, P), W (m, L P), c (m, L P)[, tau (n, L P)], par (npar, P)) -> (states (ns, L P), rec (nrec, L P))."""
-        key = (L, lanes, threads)
+        """(s0 (ns, P), W (m, Lp P), c (m, Lp P)[, tau (n, Lp P)], par (npar, P)) -> (states (ns, Lp P),
+        rec (nrec, Lp P)) with ``Lp = Lc K`` of :meth:`trial_width` (inputs padded, outputs trimmed by the caller)."""
+        Lc, K = self.trial_width(L)
+        key = (Lc, K, lanes, threads)
         f = self._trials.get(key)
         if f is None:
-            acc = self.step.mapaccum(L)
             MX = ca.MX
             names = self.step.name_in()
-            ins = [MX.sym(nm, self.step.size1_in(i), 1 if i in (0, len(names) - 1) else L) for i, nm in enumerate(names)]
-            res = acc(*ins[:-1], ca.repmat(ins[-1], 1, L))
-            one = ca.Function("ilc_trial", ins, res)
+            last = len(names) - 1
+
+            def syms(width):
+                return [MX.sym(nm, self.step.size1_in(i), 1 if i in (0, last) else width) for i, nm in enumerate(names)]
+
+            ins = syms(Lc)  # one block: Lc steps, returning (final state, states, records)
+            states, rec = self.step.mapaccum(Lc)(*ins[:-1], ca.repmat(ins[-1], 1, Lc))
+            block = ca.Function("ilc_block", ins, [states[:, -1], states, rec])
+            ins = syms(Lc * K)
+            _, states, rec = block.mapaccum(K)(*ins[:-1], ca.repmat(ins[-1], 1, K))
+            one = ca.Function("ilc_trial", ins, [states, rec])
             f = one if lanes == 1 else (one.map(lanes, "thread", threads) if threads > 1 else one.map(lanes))
             self._trials[key] = f
         return f
@@ -358,17 +375,21 @@ class CompiledTrials:
                 li = [idx[j] for j in alive]
                 G = len(li)
                 f = comp.trial_fn(L, G, self.threads if G > 1 else 1)
+                Lc, K = comp.trial_width(L)
+                Lp = Lc * K
 
-                def per_step(arr, rows):  # (N, P, rows) -> (rows, G L) lane-major
-                    return np.ascontiguousarray(arr[a:b][:, li].transpose(2, 1, 0).reshape(rows, G * L))
+                def per_step(arr, rows):  # (N, P, rows) -> (rows, G Lp) lane-major, zero-padded to Lp samples
+                    out = np.zeros((rows, G, Lp))
+                    out[:, :, :L] = arr[a:b][:, li].transpose(2, 1, 0)
+                    return out.reshape(rows, G * Lp)
 
                 args = [S[alive].T, per_step(Wall, m), per_step(c_all, m)]
                 if comp.has_tau:
-                    args.append(per_step(tau_all, n) if tau_all is not None else np.zeros((n, G * L)))
+                    args.append(per_step(tau_all, n) if tau_all is not None else np.zeros((n, G * Lp)))
                 args.append(np.stack([self.params[i] for i in li], axis=1))
                 states, rec = _call(f, args)
-                states = states.reshape(ns, G, L).transpose(2, 1, 0)            # (L, G, ns): state after each step
-                rec = rec.reshape(-1, G, L).transpose(2, 1, 0)                   # (L, G, nrec)
+                states = states.reshape(ns, G, Lp)[:, :, :L].transpose(2, 1, 0)  # (L, G, ns): state after each step
+                rec = rec.reshape(-1, G, Lp)[:, :, :L].transpose(2, 1, 0)         # (L, G, nrec)
                 Xin = np.concatenate([S[alive][None, :, :2 * n], states[:-1, :, :2 * n]], axis=0)  # state at each sample
                 still = []
                 for g, j in enumerate(alive):
