@@ -311,12 +311,13 @@ class Lane:
     q_max: float = 100.0
     dq_max: float = 1e4
     backend: str = "pinocchio"   # auto | pinocchio | casadi (simulation.backend)
+    jit: bool = False            # simulation.jit
 
     @classmethod
     def of(cls, exp) -> "Lane":
         dv = exp.cfg.divergence
         return cls(exp.plant, exp.ctrl, exp.output, exp.law, exp.y_d, exp.q0, exp.dt, dv.q_max, dv.dq_max,
-                   exp.cfg.simulation.backend)
+                   exp.cfg.simulation.backend, exp.cfg.simulation.jit)
 
 
 class _Consts:

@@ -85,7 +85,7 @@ def lane_key(lane, has_tau: bool) -> tuple:
     same = lane.plant is lane.ctrl
     fb = bool(lane.law.feedback and lane.law.scale_fb != 0.0)
     return (dynamics_key(lane.ctrl), None if same else dynamics_key(lane.plant), output_key(lane.output),
-            lane.law.loop if fb else "off", has_tau, float(lane.dt), lane.law.r)
+            lane.law.loop if fb else "off", has_tau, float(lane.dt), lane.law.r, bool(getattr(lane, "jit", False)))
 
 
 def lane_params(lane) -> np.ndarray:
@@ -206,17 +206,46 @@ class _Compiled:
             o += e.numel()
         self.layout = _Layout(n, m, p, ns, slices)
         ins = [s, w, c] + ([tau] if has_tau else []) + [par]
-        self.step = ca.Function("ilc_step", ins, [s_next, ca.vertcat(*[e for _, e in rec])])
-        # the step's Jacobian in z = (s, w) of (s_next, u, y, D), exact (forward mode)
         z = ca.vertcat(s, w)
         outs = ca.vertcat(s_next, u, y_all, _rowmajor(D))
         self.jac_sizes = (ns, m, 3 * p, m * m)
-        self.jac = ca.Function("ilc_step_jac", ins, [outs, ca.jacobian(outs, z)])
+        self.jit = False
+        opts: dict = {}
+        if getattr(lane, "jit", False):
+            import shutil
+
+            if shutil.which("cc") or shutil.which("gcc"):
+                opts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}}
+                self.jit = True
+            else:
+                warn_fallback_jit("no C compiler (cc) found")
+        self._opts = opts
+        self.step = self._function("ilc_step", ins, [s_next, ca.vertcat(*[e for _, e in rec])])
+        # the step's Jacobian in z = (s, w) of (s_next, u, y, D), exact (forward mode); built when first asked for
+        self._jac_expr = (ins, [outs, ca.jacobian(outs, z)])
+        self._jac = None
         self.npar = npar
         self._trials: dict = {}
         self._jacs: dict = {}
 
     # ------------------------------------------------------------------------------------------ calls
+    def _function(self, name, ins, outs):
+        """A CasADi function of the expressions, compiled with ``cc`` when ``simulation.jit`` asks for it and
+        the compiler works (else, with a one-line warning, run in CasADi's virtual machine)."""
+        if self._opts:
+            try:
+                return ca.Function(name, ins, outs, self._opts)
+            except RuntimeError as exc:
+                warn_fallback_jit(str(exc).strip().splitlines()[-1] if str(exc).strip() else "compiler failed")
+                self._opts, self.jit = {}, False
+        return ca.Function(name, ins, outs)
+
+    @property
+    def jac(self):
+        if self._jac is None:
+            self._jac = self._function("ilc_step_jac", *self._jac_expr)
+        return self._jac
+
     @staticmethod
     def trial_width(L: int) -> tuple[int, int]:
         """A trial of L samples runs as K blocks of Lc steps (Lc K >= L, Lc ~ sqrt(L)): two nested ``mapaccum``
@@ -287,6 +316,13 @@ def compiled_for(lane, has_tau: bool, check_lanes=None):
 
 def warn_fallback(reason: str, explicit: bool) -> None:
     msg = f"warning: simulation.backend = {'casadi' if explicit else 'auto'}: the compiled step is not used ({reason}); using pinocchio"
+    if msg not in _WARNED:
+        _WARNED.add(msg)
+        print(msg, file=sys.stderr)
+
+
+def warn_fallback_jit(reason: str) -> None:
+    msg = f"warning: simulation.jit = true: the step is not compiled to machine code ({reason}); using CasADi's virtual machine"
     if msg not in _WARNED:
         _WARNED.add(msg)
         print(msg, file=sys.stderr)

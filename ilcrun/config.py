@@ -326,6 +326,11 @@ class SimulationConfig(_Strict):
         description="auto: the compiled CasADi step where its self-check against Pinocchio passes, else Pinocchio; "
         "pinocchio: Pinocchio's ABA from Python per step; casadi: the compiled step (falls back to Pinocchio with a "
         "warning when its self-check fails).")
+    jit: bool = Field(
+        default=False,
+        description="casadi backend: compile the step to machine code with the system C compiler (cc) before the first "
+        "trial (about 0.3 s per distinct arm, output and loop; about 2.5x faster steps); without a compiler the step "
+        "runs in CasADi's virtual machine with a one-line warning.")
 
 
 class ExperimentConfig(_Strict):

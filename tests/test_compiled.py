@@ -265,3 +265,19 @@ def test_run_records_the_backend_and_rerun_reproduces_on_it(tmp_path):
             assert f["law"].attrs["backend"] == ("pinocchio" if be == "pinocchio" else "casadi")
         r = runner.invoke(app, ["rerun", str(out), "-o", str(tmp_path / f"{be}.rerun.h5")])
         assert r.exit_code == 0 and "identical" in r.output, r.output
+
+
+@pytest.mark.skipif(not (__import__("shutil").which("cc") or __import__("shutil").which("gcc")), reason="no C compiler")
+def test_jit_compiled_step_gives_the_virtual_machine_results():
+    """simulation.jit compiles the same expressions with cc: trials equal the virtual machine's to rounding."""
+    res = {}
+    for jit in (False, True):
+        raw = short_raw(**{"controller.feedback.loop": "previous_step"})
+        raw["simulation"] = {"backend": "casadi", "jit": jit}
+        exp = Experiment(config_from_dict(raw))
+        res[jit] = exp.run()
+        comp = exp.closed_loop().compiled(False)
+        assert next(iter(comp.values()))[0].jit is jit
+    for ra, rb in zip(res[True].iterations, res[False].iterations):
+        for k in ("q", "u", "D"):
+            _scale_close(getattr(ra, k), getattr(rb, k), 1e-12)
