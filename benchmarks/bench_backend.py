@@ -114,19 +114,21 @@ def aba_floor_per_eval(model, evals=200_000) -> float:
 def lanes_bench(floor_eval: float) -> dict:
     scales = np.linspace(-0.8, -0.2, 32)
     res = {}
-    for label, ov in (("pinocchio", ["simulation.backend=pinocchio"]), ("casadi", ["simulation.backend=casadi"]),
-                      ("casadi_jit", ["simulation.backend=casadi", "simulation.jit=true"])):
+    for label, ov, threads in (("pinocchio", ["simulation.backend=pinocchio"], 1),
+                               ("casadi", ["simulation.backend=casadi"], 1),
+                               ("casadi_2threads", ["simulation.backend=casadi"], 2),
+                               ("casadi_jit", ["simulation.backend=casadi", "simulation.jit=true"], 1)):
         exps = [Experiment(load_config(ROOT / "configs" / "two_link.yaml",
                                        ov + [f"controller.feedback.scale={s}", "controller.gain_rule=paper",
                                              "controller.feedforward.upsilon=[0, 0, 1]"])) for s in scales]
-        loop = ClosedLoop([Lane.of(e) for e in exps])
+        loop = ClosedLoop([Lane.of(e) for e in exps], threads)
         W = [e.initial_feedforward() for e in exps]
         loop.trial(W, None, None)
         t, ros = best(lambda: loop.trial(W, None, None))
         lane_steps = sum(r.valid - 1 for r in ros)
         res[label] = {"us_per_lane_step": t / lane_steps * 1e6, "lanes": len(exps), "backend": loop.backend}
     res["floor_us_per_lane_step"] = 5 * floor_eval * 1e6
-    for k in ("pinocchio", "casadi", "casadi_jit"):
+    for k in ("pinocchio", "casadi", "casadi_2threads", "casadi_jit"):
         res[k]["ratio_to_floor"] = res[k]["us_per_lane_step"] / res["floor_us_per_lane_step"]
     return res
 
@@ -177,12 +179,12 @@ def main() -> None:
               f"{r['casadi']['first_trial_s']:.2f} / {r['casadi_jit']['first_trial_s']:.2f} |")
     L = results["lanes"]
     print()
-    print("| 32 lanes of the paper's case in one trial call | pinocchio | casadi | casadi + jit |\n|---|---|---|---|")
-    print(f"| us per lane-step | {L['pinocchio']['us_per_lane_step']:.2f} | {L['casadi']['us_per_lane_step']:.2f} | "
-          f"{L['casadi_jit']['us_per_lane_step']:.2f} |")
-    print(f"| / raw ABA floor ({L['floor_us_per_lane_step']:.2f} us: 4 ABA + 1 computeMinverse) | "
-          f"{L['pinocchio']['ratio_to_floor']:.2f}x | {L['casadi']['ratio_to_floor']:.2f}x | "
-          f"{L['casadi_jit']['ratio_to_floor']:.2f}x |")
+    cols = ("pinocchio", "casadi", "casadi_2threads", "casadi_jit")
+    print("| 32 lanes of the paper's case in one trial call | pinocchio | casadi (map, serial) | casadi (map, 2 threads) "
+          "| casadi + jit |\n|---|---|---|---|---|")
+    print("| us per lane-step | " + " | ".join(f"{L[k]['us_per_lane_step']:.2f}" for k in cols) + " |")
+    print(f"| / raw ABA floor ({L['floor_us_per_lane_step']:.2f} us: 4 ABA + 1 computeMinverse, 1 thread) | "
+          + " | ".join(f"{L[k]['ratio_to_floor']:.2f}x" for k in cols) + " |")
     C = results["cli"]
     print()
     print("| configs/two_link.yaml, end to end | pinocchio | casadi (default) | casadi + jit |\n|---|---|---|---|")

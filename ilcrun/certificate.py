@@ -76,42 +76,47 @@ def pointwise_factors(law, D: np.ndarray, D_plant: np.ndarray | None = None) -> 
     return dict(D_min=dmin, D_max=dmax, D_sign=sign, rho_ff_max=float(rff.max()), rho_fb_max=float(rfb.max()))
 
 
-class _Scan:
-    """Solves ``S_k = b_k + A_k S_{k-1}`` (S_{-1} = 0, k = 0 .. M-1) for many right-hand sides at once.
+class _Recursion:
+    """The tangent recursion of one trial and its adjoint as one banded triangular system.
 
-    Time is cut into C chunks of L ~ sqrt(M) steps: the chunks are swept together (L batched products of C small
-    matrices), then the carries ``E_c = S_{end of chunk c}`` are passed along the C chunks, then added through the
-    within-chunk products ``P_{c,i} = A_{c,i} ... A_{c,0}`` (precomputed once): ``S_{c,i} = loc_{c,i} + P_{c,i} E_{c-1}``.
+    ``ds_{k+1} = A_k ds_k + b_k`` (ds_0 = 0, k = 0 .. N-2) is ``L x = b`` for x = (ds_1, .., ds_{N-1}) with the
+    block-bidiagonal ``L = I - subdiag(A_1, .., A_{N-2})`` (unit lower triangular, bandwidth 2d - 1), and the co-state
+    recursion ``lam_k = r_k + A_k^T lam_{k+1}`` (lam_N = 0, k = N-1 .. 1) is ``L^T y = r`` with the same L. Both are
+    one call of LAPACK's banded triangular solve (``dtbtrs``, forward or transposed substitution: the recursions
+    themselves, O(N d^2) per right-hand side, no Python loop over time).
     """
 
     def __init__(self, A: np.ndarray):
-        M, d = A.shape[0], A.shape[1]
-        self.M, self.d = M, d
-        L = max(1, int(np.ceil(np.sqrt(M))))
-        C = int(np.ceil(M / L))
-        self.L, self.C = L, C
-        Ap = np.zeros((C * L, d, d))
-        Ap[:M] = A
-        self.A = Ap.reshape(C, L, d, d)
-        P = np.empty_like(self.A)
-        P[:, 0] = self.A[:, 0]
-        for i in range(1, L):
-            P[:, i] = self.A[:, i] @ P[:, i - 1]
-        self.P = P
+        N, d = A.shape[0], A.shape[1]
+        self.M, self.d = max(N - 1, 0), d
+        kd = 2 * d - 1
+        ab = np.zeros((kd + 1, self.M * d))   # ab[r - c, c] = L[r, c]; row 0 (the unit diagonal) is not read
+        if self.M > 1:
+            base = np.arange(1, self.M) * d
+            for i in range(d):
+                for j in range(d):
+                    off = d + i - j                  # L[k d + i, (k - 1) d + j] = -A_k[i, j], k = 1 .. N-2
+                    ab[off, base + i - off] = -A[1:self.M, i, j]
+        self.ab = np.asfortranarray(ab)
 
-    def __call__(self, b: np.ndarray) -> np.ndarray:
-        M, L, C = self.M, self.L, self.C
-        B = b.shape[-1]
-        bp = np.zeros((C * L, self.d, B))
-        bp[:M] = b
-        loc = bp.reshape(C, L, self.d, B)
-        for i in range(1, L):
-            loc[:, i] += self.A[:, i] @ loc[:, i - 1]
-        E = np.zeros((C, self.d, B))       # E[c] = S at the end of chunk c - 1 (zero for the first chunk)
-        for c in range(1, C):
-            E[c] = loc[c - 1, L - 1] + self.P[c - 1, L - 1] @ E[c - 1]
-        S = loc + self.P @ E[:, None]
-        return S.reshape(C * L, self.d, B)[:M]
+    def _solve(self, b: np.ndarray, trans: str) -> np.ndarray:
+        from scipy.linalg import lapack
+
+        M, d, B = b.shape
+        if M == 0:
+            return b.copy()
+        x, info = lapack.dtbtrs(self.ab, np.asfortranarray(b.reshape(M * d, B)), uplo="L", trans=trans, diag="U")
+        if info != 0:  # pragma: no cover - a unit-diagonal triangular system is never singular
+            raise np.linalg.LinAlgError(f"dtbtrs info = {info}")
+        return np.ascontiguousarray(x).reshape(M, d, B)
+
+    def forward(self, b: np.ndarray) -> np.ndarray:
+        """(ds_1 .. ds_{N-1}) from (b_0 .. b_{N-2}), each (d, B)."""
+        return self._solve(b, "N")
+
+    def adjoint(self, r: np.ndarray) -> np.ndarray:
+        """(lam_1 .. lam_{N-1}) from (r_1 .. r_{N-1})."""
+        return self._solve(r, "T")
 
 
 class TrialMap:
@@ -152,9 +157,7 @@ class TrialMap:
             dl = dl - np.linalg.solve(D_val, np.einsum("kabz,kb->kaz", D_jac, inc))
         self.Us, self.Uw = u_jac[:, :, :d], u_jac[:, :, d:]
         self.Ls, self.Lw = dl[:, :, :d], dl[:, :, d:]
-        self.scan = _Scan(self.A[:-1])
-        AT = np.ascontiguousarray(np.transpose(self.A[1:], (0, 2, 1))[::-1])  # A_k^T for k = N-1 .. 1
-        self.scan_T = _Scan(AT)
+        self.rec = _Recursion(self.A)
         self.rest_residual = float(np.abs(s_val[:-1, :2 * n] - X[1:]).max()) if N > 1 else 0.0
 
     # ---------------------------------------------------------------- pieces
@@ -162,14 +165,14 @@ class TrialMap:
         """ds_k for k = 0 .. N-1 (dw: (N, m, B))."""
         ds = np.zeros((self.N, self.d, dw.shape[-1]))
         if self.N > 1:
-            ds[1:] = self.scan(self.Fw[:-1] @ dw[:-1])
+            ds[1:] = self.rec.forward(self.Fw[:-1] @ dw[:-1])
         return ds
 
     def _costates(self, r):
         """lam_k = r_k + A_k^T lam_{k+1} (lam_N = 0) for k = N-1 .. 1, returned as lam_{k} at index k (0 unused)."""
         lam = np.zeros_like(r)
         if self.N > 1:
-            lam[1:] = self.scan_T(r[1:][::-1])[::-1]
+            lam[1:] = self.rec.adjoint(r[1:])
         return lam
 
     def _filter(self, x):

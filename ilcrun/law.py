@@ -40,6 +40,7 @@ previous integration step instead (no model in the loop, one step of delay).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -94,6 +95,13 @@ def gain_matrices(upsilon: list, m: int, r: int, field: str, arimoto: bool = Fal
     return out
 
 
+@functools.lru_cache(maxsize=64)
+def _butter(order: int, cutoff: float, dt: float):
+    b, a = signal.butter(order, cutoff, fs=1.0 / dt)
+    b.flags.writeable = a.flags.writeable = False  # shared between calls
+    return b, a
+
+
 @dataclass(frozen=True)
 class QFilter:
     """Zero-phase low-pass Butterworth filter Q (order, cut-off [Hz]) applied with filtfilt along time."""
@@ -103,7 +111,8 @@ class QFilter:
     apply: str = "input"  # 'input': Q[u_j + Lff e_j]; 'increment': u_j + Q[Lff e_j]
 
     def coefficients(self, dt: float):
-        return signal.butter(self.order, self.cutoff, fs=1.0 / dt)
+        """(b, a) of the digital Butterworth design at sample time dt (computed once per filter and dt)."""
+        return _butter(self.order, float(self.cutoff), float(dt))
 
     def __call__(self, x: np.ndarray, dt: float) -> np.ndarray:
         b, a = self.coefficients(dt)
