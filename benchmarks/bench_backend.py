@@ -192,8 +192,9 @@ def main() -> None:
     print(f"| / raw ABA floor of its {C['rollouts']} rollouts ({C['aba_floor_s']:.3f} s) | "
           f"{C['pinocchio']['run_over_floor']:.1f}x | {C['casadi']['run_over_floor']:.1f}x | {C['casadi_jit']['run_over_floor']:.1f}x |")
     print(f"| `ilcrun certify` [s] | {C['pinocchio']['certify_s']:.2f} | {C['casadi']['certify_s']:.2f} | {C['casadi_jit']['certify_s']:.2f} |")
-    print(f"\nprocess start-up: `import ilcrun.cli` {C['import_cli_s']:.2f} s, of which `import scipy.signal` "
-          f"{C['import_scipy_signal_s'] - C['python_start_s']:.2f} s (python itself {C['python_start_s']:.2f} s)")
+    print(f"\nprocess start-up (whole processes): `python -c 'import ilcrun.cli'` {C['import_cli_s']:.2f} s (the commands "
+          f"import the rest inside), `python -c 'import scipy.signal'` {C['import_scipy_signal_s']:.2f} s (numpy and "
+          f"scipy.linalg included; the law's Q-filter needs it), `python -c pass` {C['python_start_s']:.2f} s")
 
 
 if __name__ == "__main__":

@@ -650,15 +650,9 @@ class ClosedLoop:
                 X = X.copy()
                 Xv = X.reshape(len(alive), 2 * n)  # a view: lane rows
                 for i, d in jumps[k]:
-                    if i not in pos:
-                        continue
-                    j = pos[i]
-                    if d.kind == "impulse":
-                        imp = np.zeros(n)
-                        imp[d.idx] = d.delta
-                        Xv[j, n:] += pd.minv(j, Xv[j, :n]) @ imp
-                    else:
-                        Xv[j, d.idx] += d.delta
+                    if i in pos:
+                        j = pos[i]
+                        apply_jump(Xv[j], d, n, lambda q, j=j: pd.minv(j, q))
             # divergence bounds on the state at t_k (the start, after a jump, after each step): a lane out of them
             # stops here, its samples from k on stay NaN
             if not ((X @ X <= xb2) if one else (X.max() <= xb and X.min() >= -xb)):  # ||x|| <= b: every |x_i| <= b
@@ -666,14 +660,8 @@ class ClosedLoop:
                 Xv = X.reshape(len(alive), 2 * n)
                 qm, dqm = np.atleast_1d(K.q_max), np.atleast_1d(K.dq_max)
                 for j in range(len(alive)):
-                    qa, va = np.abs(Xv[j, :n]).max(), np.abs(Xv[j, n:]).max()
-                    if not (np.isfinite(qa) and np.isfinite(va)):
-                        reason = "non-finite state"
-                    elif qa > qm[j]:
-                        reason = f"|q| = {qa:.3g} > divergence.q_max = {qm[j]:g}"
-                    elif va > dqm[j]:
-                        reason = f"|q'| = {va:.3g} > divergence.dq_max = {dqm[j]:g}"
-                    else:
+                    reason = divergence_reason(np.abs(Xv[j, :n]).max(), np.abs(Xv[j, n:]).max(), qm[j], dqm[j])
+                    if not reason:
                         continue
                     drop[j] = True
                     div_at[int(alive[j])] = float(t[k])
@@ -815,6 +803,28 @@ class ClosedLoop:
         new.plant_dyn = new.ctrl_dyn if self.lanes[0].plant is self.lanes[0].ctrl else \
             _Dynamics([self.lanes[0].plant] * R, threads)
         return new
+
+
+def apply_jump(x: np.ndarray, d: Disturbance, n: int, minv: Callable) -> None:
+    """A displacement (``q[idx] += delta``) or impulse (``q' += M(q)^-1 p`` with ``p[idx] = delta``, ``minv(q)`` the
+    plant's M^-1) disturbance on one lane's state ``x = (q, q', ...)``, in place, at the start of its sample."""
+    if d.kind == "impulse":
+        imp = np.zeros(n)
+        imp[d.idx] = d.delta
+        x[n:2 * n] += minv(x[:n]) @ imp
+    else:
+        x[d.idx] += d.delta
+
+
+def divergence_reason(qa: float, va: float, q_max: float, dq_max: float) -> str:
+    """Why a state with ``max |q_i| = qa`` and ``max |q'_i| = va`` is outside the divergence bounds ('' if it is not)."""
+    if not (np.isfinite(qa) and np.isfinite(va)):
+        return "non-finite state"
+    if qa > q_max:
+        return f"|q| = {qa:.3g} > divergence.q_max = {q_max:g}"
+    if va > dq_max:
+        return f"|q'| = {va:.3g} > divergence.dq_max = {dq_max:g}"
+    return ""
 
 
 def displacement_samples(disturbances: Sequence[Disturbance]) -> list[int]:

@@ -29,6 +29,7 @@ states; on any mismatch the loop falls back to the Pinocchio backend with a one-
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
@@ -215,7 +216,11 @@ class _Compiled:
             import shutil
 
             if shutil.which("cc") or shutil.which("gcc"):
-                opts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}}
+                import tempfile
+
+                tmp = tempfile.gettempdir()  # the generated C file and the library go there, never into the cwd
+                opts = {"jit": True, "compiler": "shell", "jit_name": "ilcrun_jit",
+                        "jit_options": {"flags": ["-O2"], "verbose": False, "directory": os.path.join(tmp, "")}}
                 self.jit = True
             else:
                 warn_fallback_jit("no C compiler (cc) found")
@@ -383,6 +388,8 @@ class CompiledTrials:
 
     def run(self, Wall, c_all, tau_all, jumps, t):
         """Records (Xr, Ar, Urec, Dr, Yr, Dpr) (N, P, ...) and the divergence time and reason per lane."""
+        from .closed_loop import divergence_reason
+
         loop = self.loop
         N, P, n, m, p = loop.N, len(loop.lanes), loop.n, loop.m, loop.p
         nan = np.nan
@@ -446,14 +453,8 @@ class CompiledTrials:
                     if Dpr is not None and "Dp" in lay.rec:
                         Dpr[sl, i] = rec[:kk, g, lay.rec["Dp"]].reshape(kk, m, m)
                     if kk < L:
-                        k = a + kk
-                        div_at[i] = float(t[k])
-                        if not (np.isfinite(qa[kk]) and np.isfinite(va[kk])):
-                            reasons[i] = "non-finite state"
-                        elif qa[kk] > lane.q_max:
-                            reasons[i] = f"|q| = {qa[kk]:.3g} > divergence.q_max = {lane.q_max:g}"
-                        else:
-                            reasons[i] = f"|q'| = {va[kk]:.3g} > divergence.dq_max = {lane.dq_max:g}"
+                        div_at[i] = float(t[a + kk])
+                        reasons[i] = divergence_reason(qa[kk], va[kk], lane.q_max, lane.dq_max)
                     else:
                         S[j] = states[-1, g]
                         still.append(j)
@@ -462,22 +463,17 @@ class CompiledTrials:
 
 
 def _apply_jumps(loop, S, idx, alive, events) -> None:
-    """Displacement (q[idx] += delta) and impulse (q' += M_plant(q)^-1 p) disturbances at the start of a sample."""
+    """The core's displacement and impulse disturbances (:func:`ilcrun.closed_loop.apply_jump`) at the start of a
+    sample, on the accumulated states S of the alive lanes."""
     import pinocchio as pin
 
-    n = loop.n
+    from .closed_loop import apply_jump
+
     pos = {idx[j]: j for j in alive}
     for i, d in events:
-        if i not in pos:
-            continue
-        j = pos[i]
-        if d.kind == "impulse":
-            imp = np.zeros(n)
-            imp[d.idx] = d.delta
+        if i in pos:
             plant = loop.lanes[i].plant
-            S[j, n:2 * n] += pin.computeMinverse(plant.model, plant.model.createData(), S[j, :n]) @ imp
-        else:
-            S[j, d.idx] += d.delta
+            apply_jump(S[pos[i]], d, loop.n, lambda q: pin.computeMinverse(plant.model, plant.model.createData(), q))
 
 
 def jacobians(comp: _Compiled, lane, X, Y2, W, c, tau_ext, threads: int = 1) -> dict:
