@@ -310,11 +310,14 @@ class Lane:
     dt: float
     q_max: float = 100.0
     dq_max: float = 1e4
+    backend: str = "pinocchio"   # auto | pinocchio | casadi (simulation.backend)
+    jit: bool = False            # simulation.jit
 
     @classmethod
     def of(cls, exp) -> "Lane":
         dv = exp.cfg.divergence
-        return cls(exp.plant, exp.ctrl, exp.output, exp.law, exp.y_d, exp.q0, exp.dt, dv.q_max, dv.dq_max)
+        return cls(exp.plant, exp.ctrl, exp.output, exp.law, exp.y_d, exp.q0, exp.dt, dv.q_max, dv.dq_max,
+                   exp.cfg.simulation.backend, exp.cfg.simulation.jit)
 
 
 class _Consts:
@@ -430,9 +433,14 @@ class StepOut:
 class ClosedLoop:
     """The closed loop of one or more lanes that share n, m, p, dt and the output kind."""
 
-    def __init__(self, lanes: Sequence[Lane], threads: int = 1):
+    def __init__(self, lanes: Sequence[Lane], threads: int = 1, backend: str | None = None):
         self.lanes = list(lanes)
         l0 = self.lanes[0]
+        # the backend asked for: the lanes' (simulation.backend), unless given; "pinocchio" if they differ
+        asked = {l.backend for l in self.lanes} if backend is None else {backend}
+        self.backend_asked = asked.pop() if len(asked) == 1 else "pinocchio"
+        self.threads = max(1, int(threads))
+        self._compiled: dict = {}
         self.n, self.m, self.p, self.r = l0.plant.n, l0.plant.m, l0.output.p, l0.law.r
         self.dt = float(l0.dt)
         self.N = l0.y_d.shape[0]
@@ -581,6 +589,15 @@ class ClosedLoop:
         tau_on = None if tau_all is None else tau_all.any(axis=(1, 2))
         c_all = np.stack([self.reference_terms(i, z) for i, z in enumerate(noises)], axis=1) \
             if any(z is not None for z in noises) else self.c
+        comp = self.compiled(tau_all is not None)
+        if comp is not None:
+            from .compiled import CompiledTrials
+
+            Xr, Ar, Urec, Dr, Yr, Dpr, div_at, reasons = CompiledTrials(self, comp, self.threads).run(
+                Wall, c_all, tau_all, jumps, t)
+            return [self._assemble(i, t, Xr[:, i], Ar[:, i], Urec[:, i], Dr[:, i], None if Yr is None else Yr[:, i],
+                                   None if Dpr is None else Dpr[:, i], Wall[:, i], noises[i], div_at[i], reasons[i],
+                                   disturbances[i]) for i in range(P0)]
         need_y2 = not self.linear or not self.consts.all_model
         plant_D = not self.consts.all_same
         nan = np.nan
@@ -633,15 +650,9 @@ class ClosedLoop:
                 X = X.copy()
                 Xv = X.reshape(len(alive), 2 * n)  # a view: lane rows
                 for i, d in jumps[k]:
-                    if i not in pos:
-                        continue
-                    j = pos[i]
-                    if d.kind == "impulse":
-                        imp = np.zeros(n)
-                        imp[d.idx] = d.delta
-                        Xv[j, n:] += pd.minv(j, Xv[j, :n]) @ imp
-                    else:
-                        Xv[j, d.idx] += d.delta
+                    if i in pos:
+                        j = pos[i]
+                        apply_jump(Xv[j], d, n, lambda q, j=j: pd.minv(j, q))
             # divergence bounds on the state at t_k (the start, after a jump, after each step): a lane out of them
             # stops here, its samples from k on stay NaN
             if not ((X @ X <= xb2) if one else (X.max() <= xb and X.min() >= -xb)):  # ||x|| <= b: every |x_i| <= b
@@ -649,14 +660,8 @@ class ClosedLoop:
                 Xv = X.reshape(len(alive), 2 * n)
                 qm, dqm = np.atleast_1d(K.q_max), np.atleast_1d(K.dq_max)
                 for j in range(len(alive)):
-                    qa, va = np.abs(Xv[j, :n]).max(), np.abs(Xv[j, n:]).max()
-                    if not (np.isfinite(qa) and np.isfinite(va)):
-                        reason = "non-finite state"
-                    elif qa > qm[j]:
-                        reason = f"|q| = {qa:.3g} > divergence.q_max = {qm[j]:g}"
-                    elif va > dqm[j]:
-                        reason = f"|q'| = {va:.3g} > divergence.dq_max = {dqm[j]:g}"
-                    else:
+                    reason = divergence_reason(np.abs(Xv[j, :n]).max(), np.abs(Xv[j, n:]).max(), qm[j], dqm[j])
+                    if not reason:
                         continue
                     drop[j] = True
                     div_at[int(alive[j])] = float(t[k])
@@ -719,6 +724,22 @@ class ClosedLoop:
                        diverged=diverged, diverged_at=t_div, reason=reason, D_plant=Dp, noise=noise,
                        disturbances=[(float(t[d.k]), d.idx.tolist(), d.delta.tolist()) for d in disturbances])
 
+    # ------------------------------------------------------------------------------------------------ backend
+    def compiled(self, has_tau: bool):
+        """The compiled groups of :mod:`ilcrun.compiled` for these lanes (None: run on Pinocchio)."""
+        if self.backend_asked == "pinocchio":
+            return None
+        if has_tau not in self._compiled:
+            from .compiled import build_groups
+
+            self._compiled[has_tau] = build_groups(self, self.backend_asked, has_tau)
+        return self._compiled[has_tau]
+
+    @property
+    def backend(self) -> str:
+        """The backend trials run on: ``casadi`` or ``pinocchio``."""
+        return "casadi" if self.compiled(False) is not None else "pinocchio"
+
     # ------------------------------------------------------------------------------------------------ tangent
     def state_dim(self) -> int:
         """Dimension of the step map's state s = (q, q', y''_prev): 2n, plus p when the law uses the measured y'' of
@@ -739,6 +760,12 @@ class ClosedLoop:
         n, m = self.n, self.m
         d = self.state_dim()
         R = X.shape[0]
+        comp = self.compiled(tau_ext is not None)
+        if comp is not None:  # exact derivatives of the compiled step (forward mode)
+            from .compiled import jacobians
+
+            key0 = next(k for k, (_, idx) in comp.items() if 0 in idx)
+            return jacobians(comp[key0][0], self.lanes[0], X, Y2, W, c, tau_ext, 2 if R >= 1000 else 1)
         Z0 = np.concatenate([X, Y2[:, :d - 2 * n], W], axis=1)               # (R, d + m)
         nz = d + m
         H = h * (1.0 + np.abs(Z0))                                            # (R, nz)
@@ -769,12 +796,35 @@ class ClosedLoop:
         new = object.__new__(ClosedLoop)
         new.__dict__.update(self.__dict__)
         new.lanes = [self.lanes[0]] * R
+        new.backend_asked, new._compiled = "pinocchio", {}
         new.consts = self.consts.take(np.zeros(self.consts.P, dtype=bool) | (np.arange(self.consts.P) == 0)).repeat(R)
         threads = min(2, os.cpu_count() or 1) if R >= 1000 else 1  # a large batch pays for a second thread
         new.ctrl_dyn = _Dynamics([self.lanes[0].ctrl] * R, threads)
         new.plant_dyn = new.ctrl_dyn if self.lanes[0].plant is self.lanes[0].ctrl else \
             _Dynamics([self.lanes[0].plant] * R, threads)
         return new
+
+
+def apply_jump(x: np.ndarray, d: Disturbance, n: int, minv: Callable) -> None:
+    """A displacement (``q[idx] += delta``) or impulse (``q' += M(q)^-1 p`` with ``p[idx] = delta``, ``minv(q)`` the
+    plant's M^-1) disturbance on one lane's state ``x = (q, q', ...)``, in place, at the start of its sample."""
+    if d.kind == "impulse":
+        imp = np.zeros(n)
+        imp[d.idx] = d.delta
+        x[n:2 * n] += minv(x[:n]) @ imp
+    else:
+        x[d.idx] += d.delta
+
+
+def divergence_reason(qa: float, va: float, q_max: float, dq_max: float) -> str:
+    """Why a state with ``max |q_i| = qa`` and ``max |q'_i| = va`` is outside the divergence bounds ('' if it is not)."""
+    if not (np.isfinite(qa) and np.isfinite(va)):
+        return "non-finite state"
+    if qa > q_max:
+        return f"|q| = {qa:.3g} > divergence.q_max = {q_max:g}"
+    if va > dq_max:
+        return f"|q'| = {va:.3g} > divergence.dq_max = {dq_max:g}"
+    return ""
 
 
 def displacement_samples(disturbances: Sequence[Disturbance]) -> list[int]:
