@@ -793,10 +793,14 @@ class SweepWriter:
                     if pt.key not in self.done:
                         continue
                     file, grp = self.done[pt.key]
-                    if file not in opened:
-                        opened[file] = h5py.File(file, "r", locking=False)
                     gid = self._id(pt.index)
-                    opened[file].copy(opened[file][grp], pts, name=gid)
+                    if grp == "point":  # a piece: opened, copied, closed (a sweep may have many thousands)
+                        with h5py.File(file, "r") as src:
+                            src.copy(src[grp], pts, name=gid)
+                    else:  # a point of an earlier sweep file: that file stays open for its other points
+                        if file not in opened:
+                            opened[file] = h5py.File(file, "r", locking=False)
+                        opened[file].copy(opened[file][grp], pts, name=gid)
                     pts[gid].attrs["index"] = pt.index
                     ids.append(gid)
                 self._new_table(f, ids)

@@ -451,3 +451,39 @@ def test_run_interrupted_then_resumed_replaces_its_own_incomplete_file(tmp_path,
     monkeypatch.setattr(ClosedLoop, "trial", real)
     r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "x.h5", "--resume", "--set", "controller.epsilon=0.5"])
     assert r.exit_code == 2 and "different config" in r.output and len(r.output.strip().splitlines()) == 1
+
+
+def test_report_and_rerun_do_not_replace_a_file_that_appeared_meanwhile(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = _write_short(tmp_path)
+    assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5"]).exit_code == 0
+    import ilcrun.report as report
+
+    real_check = report._check_targets
+
+    def check_then_appear(targets):
+        found = real_check(targets)
+        Path("rep/fig_a_rms.png").write_bytes(b"someone else's")
+        return found
+
+    monkeypatch.setattr(report, "_check_targets", check_then_appear)
+    r = runner.invoke(app, ["report", "r.h5", "-o", "rep", "-q"])
+    assert r.exit_code == 2 and "fig_a_rms.png: appeared while this report file was being made" in r.output, r.output
+    assert Path("rep/fig_a_rms.png").read_bytes() == b"someone else's" and len(list(Path("rep").glob(".fig_a_rms.png.*.tmp"))) == 1
+    monkeypatch.setattr(report, "_check_targets", real_check)
+    # rerun: the new file's name is taken while it runs
+    from ilcrun.closed_loop import ClosedLoop
+
+    real = ClosedLoop.trial
+
+    def trial(self, *a, **k):
+        if not Path("new.h5").exists():
+            Path("new.h5").write_bytes(b"someone else's")
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(ClosedLoop, "trial", trial)
+    r = runner.invoke(app, ["rerun", "r.h5", "-q", "-o", "new.h5"])
+    assert r.exit_code == 2 and "new.h5: appeared while this result was being made" in r.output, r.output
+    assert Path("new.h5").read_bytes() == b"someone else's"
+    kept = list(tmp_path.glob(".new.h5.*.tmp"))
+    assert len(kept) == 1 and compare_files("r.h5", kept[0]).identical
