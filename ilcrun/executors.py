@@ -5,7 +5,7 @@ Both executors take a list of :class:`ilcrun.sweep.Chunk` and yield point record
 
 * :class:`LocalExecutor`: ``workers`` processes (default: this machine's cores) from a spawn-context
   process pool, one chunk per task; with one worker or one chunk it runs in this process. Fine-grained
-  progress comes back over a manager queue.
+  progress comes back over a queue given to each worker when it starts.
 * :class:`DaskExecutor`: ``distributed.Client(address)``; each chunk is one task calling
   :func:`ilcrun.sweep.run_chunk` (workers need only ilcrun installed; the URDF text travels with the chunk).
   Progress is per finished chunk.
@@ -24,7 +24,16 @@ from .errors import IlcrunError
 from .sweep import Chunk, run_chunk
 
 
-def _run_with_queue(chunk: Chunk, q) -> list[dict]:
+_QUEUE = None  # a worker's progress queue (given when the worker starts)
+
+
+def _set_queue(q) -> None:
+    global _QUEUE
+    _QUEUE = q
+
+
+def _run_with_queue(chunk: Chunk) -> list[dict]:
+    q = _QUEUE
     return run_chunk(chunk, progress=(lambda d: q.put(d)) if q is not None else None)
 
 
@@ -50,10 +59,12 @@ class LocalExecutor:
                 yield from run_chunk(ch, progress=on_progress)
             return
         ctx = mp.get_context("spawn")
-        with (ctx.Manager() if on_progress else contextlib.nullcontext()) as mgr, _single_threaded_blas():
-            q = mgr.Queue() if on_progress else None
-            with cf.ProcessPoolExecutor(max_workers=min(self.workers, len(chunks)), mp_context=ctx) as pool:
-                futs = {pool.submit(_run_with_queue, ch, q) for ch in chunks}
+        # a plain queue handed to each worker when it starts (no manager process that a killed sweep would orphan)
+        q = ctx.Queue() if on_progress else None
+        with _single_threaded_blas():
+            with cf.ProcessPoolExecutor(max_workers=min(self.workers, len(chunks)), mp_context=ctx,
+                                        initializer=_set_queue, initargs=(q,)) as pool:
+                futs = {pool.submit(_run_with_queue, ch) for ch in chunks}
                 try:
                     while futs:
                         done, futs = cf.wait(futs, timeout=0.2, return_when=cf.FIRST_COMPLETED)

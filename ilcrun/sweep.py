@@ -635,6 +635,9 @@ class SweepWriter:
                 for gid, g in f["points"].items():
                     if not g.attrs.get("done", False):
                         continue
+                    if "params_key" not in g.attrs or "params" not in g.attrs:
+                        raise ConfigError(f"{file}: --resume: /points/{gid} has no attribute params_key (the point's "
+                                          "identity); the file is damaged: use --force to start over or -o for another file")
                     key = str(g.attrs["params_key"])
                     if key not in keys:
                         raise self._not_in_sweep(file, gid, g.attrs["params"])
