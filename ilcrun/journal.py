@@ -66,13 +66,31 @@ def fsync_dir(path: Path) -> None:
         pass
 
 
+def _read_back(path: Path) -> None:
+    """The piece opens and lists its members (its data chunks were flushed, with errors raised, before it closed)."""
+    with h5py.File(path, "r") as f:
+        f.visit(lambda name: None)
+
+
 def atomic_h5(path: Path, fill: Callable[[h5py.File], None]) -> Path:
-    """Write ``path`` (an HDF5 file) so that it is either complete or absent: ``.<name>.tmp``, fsync, rename."""
+    """Write ``path`` (an HDF5 file) so that it is either complete or absent: ``.<name>.tmp``, read back, fsync,
+    rename, fsync the folder. A failed write removes the temporary piece and raises."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
-    with h5py.File(tmp, "w") as f:
-        fill(f)
-    fsync_path(tmp)
+    try:
+        with h5py.File(tmp, "w") as f:
+            fill(f)
+            # cached chunks are written here, where a failure (no space left) raises; at close, when the datasets
+            # are freed, h5py could only report it as an ignored exception
+            f.flush()
+        _read_back(tmp)
+        fsync_path(tmp)
+    except BaseException:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise
     os.rename(tmp, path)
     fsync_dir(path.parent)
     return path

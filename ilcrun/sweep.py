@@ -14,8 +14,9 @@ Every point is built (config validated, :class:`~ilcrun.experiment.Experiment` c
 any simulation starts; a bad axis value is reported as ``FILE: axes.<path> = VALUE: what is allowed``.
 
 Points are simulated by :func:`run_chunk` (one lockstep batch of :mod:`ilcrun.batch` per chunk), locally
-or on Dask workers (:mod:`ilcrun.executors`); results are appended to the file as they arrive
-(:class:`SweepWriter`), so an interrupted sweep keeps every finished point and ``--resume`` completes it.
+or on Dask workers (:mod:`ilcrun.executors`); every finished point, and the latest finished trial of every
+unfinished point, is a durable piece of the sweep's run folder as soon as it is done (:class:`SweepWriter`,
+:mod:`ilcrun.journal`), so an interrupted sweep keeps every finished trial and ``--resume`` completes it.
 """
 
 from __future__ import annotations
