@@ -487,3 +487,24 @@ def test_report_and_rerun_do_not_replace_a_file_that_appeared_meanwhile(tmp_path
     assert Path("new.h5").read_bytes() == b"someone else's"
     kept = list(tmp_path.glob(".new.h5.*.tmp"))
     assert len(kept) == 1 and compare_files("r.h5", kept[0]).identical
+
+
+@pytest.mark.parametrize("changes", [
+    {},
+    {"noise": {"std": [0.001, 0.01, 0.1], "seed": 5}, "controller.qfilter": {"order": 2, "cutoff": 20.0}},
+    {"controller.feedback.loop": "previous_step", "plant": {"random": 0.2, "seed": 1}},
+], ids=["plain", "noise-qfilter", "previous-step-model-error"])
+def test_resuming_from_any_trial_equals_the_uninterrupted_run(changes):
+    """run_trials from the first k finished trials of a run gives trials k.. and the evaluation bit for bit."""
+    from ilcrun.config import config_from_dict
+
+    exp = Experiment(config_from_dict(short_raw(iterations=4, **changes)))
+    full = exp.run()
+    keys = ("q", "u", "u_ff", "e", "D", "y")
+    for k in range(1, 5):
+        res = Experiment(config_from_dict(short_raw(iterations=4, **changes))).run(start=full.iterations[:k])
+        assert len(res.iterations) == 4 and res.status == full.status
+        for a, b in zip(res.iterations[k:] + [res.evaluation], full.iterations[k:] + [full.evaluation]):
+            for key in keys:
+                assert getattr(a, key).tobytes() == getattr(b, key).tobytes(), (k, key)
+            assert a.rms == b.rms
