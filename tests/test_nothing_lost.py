@@ -508,3 +508,47 @@ def test_resuming_from_any_trial_equals_the_uninterrupted_run(changes):
             for key in keys:
                 assert getattr(a, key).tobytes() == getattr(b, key).tobytes(), (k, key)
             assert a.rms == b.rms
+
+
+def test_sweep_killed_with_sigkill_its_workers_stop_and_resume_matches(tmp_path):
+    """kill -9 of a sweep on local worker processes: the workers notice and exit (they do not write into a dead
+    sweep's folder), no helper process is left, and --resume continues every point."""
+    raw = short_raw(**{"controller.feedforward.upsilon": [0, 0, 1], "iterations": 6, "horizon": 4.0, "dt": 0.001,
+                       "reference.tf": 2.0, "disturbances.0.t": 3.0})
+    (tmp_path / "base.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    sw = tmp_path / "sw.yaml"
+    sw.write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"controller.feedback.scale": [-0.7, -0.6, -0.5, -0.4]}}))
+    out = tmp_path / "s.h5"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-m", "ilcrun", "sweep", str(sw), "-o", str(out), "--workers", "2",
+                             "--chunk", "2", "-q"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
+                            cwd=tmp_path)
+    folder = tmp_path / f".s.h5.{proc.pid}.run"
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 120 and proc.poll() is None and not list(folder.glob("trial_*.h5")):
+        time.sleep(0.01)
+    assert proc.poll() is None, "the sweep ended before it could be killed"
+    children = [int(x) for x in subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True,
+                                               text=True).stdout.split()]
+    assert len(children) >= 2
+    proc.kill()
+    proc.wait()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 30 and any(_running(c) for c in children):
+        time.sleep(0.05)
+    assert not any(_running(c) for c in children), "worker or helper processes outlived the killed sweep"
+    pieces = sorted(p.name for p in folder.glob("*.h5"))
+    assert pieces and not out.exists()
+    res = runner.invoke(app, ["sweep", str(sw), "-o", str(out), "--resume", "-q", "--workers", "1"])
+    assert res.exit_code == 0, res.output
+    ref = tmp_path / "ref.h5"
+    assert runner.invoke(app, ["sweep", str(sw), "-o", str(ref), "-q", "--workers", "1"]).exit_code == 0
+    _same_table(read_table(out)[0], read_table(ref)[0])
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except OSError:
+        return False
