@@ -256,3 +256,4 @@ def entrypoint() -> None:  # pragma: no cover - console script
 from .report_cli import register as _register_report; _register_report(app)
 from .sweep_cli import register as _register_sweep; _register_sweep(app)
 from .rerun_cli import register as _register_rerun; _register_rerun(app)
+from .tune_cli import register as _register_tune; _register_tune(app)

@@ -42,6 +42,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from typing import Sequence
+
 import numpy as np
 import pinocchio as pin
 from scipy import optimize
@@ -360,33 +362,44 @@ def _with_end(rep: StabilityReport, result) -> StabilityReport:
     return rep
 
 
+def kappa_table(exp, scales: Sequence[float], law=None) -> list[tuple[float, bool, float, "StabilityReport"]]:
+    """(scale, stable, ||K - K_fb||, report) of ``law`` (default the experiment's) with each feedback scale, the
+    closed loop linearised as configured at the final equilibrium of the controller's model (the plant is unknown to
+    the controller). Scales where ``I + Gamma Ups_r`` is singular are left out."""
+    law = exp.law if law is None else law
+    kappa = exp.cfg.controller.kappa
+    guess, source = final_guess(exp, None)
+    y_f = exp.y_d[-1, :, 0]
+    ctrl = exp.ctrl  # the controller can only tune on its own model
+    eq = find_equilibrium(ctrl, exp.output, y_f, guess, source)
+    Ur = law.ups_fb[exp.r]
+    rows = []
+    for g in scales:
+        if abs(np.linalg.det(np.eye(exp.plant.m) + g * Ur)) < 1e-9:
+            continue
+        rep = analyze_law(ctrl, ctrl, exp.output, law.with_feedback_scale(g), eq, y_f, kappa, exp.r, exp.dt,
+                          backend=exp.cfg.simulation.backend)
+        rows.append((float(g), bool(rep.stable_closed), float(rep.stiffness_distance), rep))
+    return rows
+
+
 def kappa_rule(exp) -> tuple[float, StabilityReport, list[tuple[float, bool, float]]]:
     """gain_rule 'kappa': the Gamma_fb of largest |Gamma| on the grid whose closed loop, linearised as configured
     (the core's step with the configured loop resolution, Q-filter aside, at dt), is stable at the final
-    equilibrium with ||K - K_fb|| <= kappa, evaluated on the controller's model (the plant is unknown to the
-    controller).
+    equilibrium with ||K - K_fb|| <= kappa (:func:`kappa_table`).
 
     Returns (scale, report at that scale, [(scale, stable, distance) for every grid point]).
     Raises IlcrunError if no grid point qualifies.
     """
     ks = exp.cfg.controller.kappa_search
     kappa = exp.cfg.controller.kappa
-    guess, source = final_guess(exp, None)
-    y_f = exp.y_d[-1, :, 0]
-    ctrl = exp.ctrl  # the controller can only tune on its own model
-    eq = find_equilibrium(ctrl, exp.output, y_f, guess, source)
-    Ur = exp.law.ups_fb[exp.r]
-    table = []
+    rows = kappa_table(exp, np.linspace(ks.scale_min, ks.scale_max, ks.num))
     best = None
-    for g in np.linspace(ks.scale_min, ks.scale_max, ks.num):
-        if abs(np.linalg.det(np.eye(exp.plant.m) + g * Ur)) < 1e-9:
-            continue
-        rep = analyze_law(ctrl, ctrl, exp.output, exp.law.with_feedback_scale(g), eq, y_f, kappa, exp.r, exp.dt, backend=exp.cfg.simulation.backend)
-        table.append((float(g), rep.stable_closed, rep.stiffness_distance))
-        if rep.stable_closed and rep.stiffness_ok and (best is None or abs(g) > abs(best[0])):
-            best = (float(g), rep)
+    for g, stable, dist, rep in rows:
+        if stable and rep.stiffness_ok and (best is None or abs(g) > abs(best[0])):
+            best = (g, rep)
     if best is None:
         raise IlcrunError(
             f"controller.gain_rule = 'kappa': no feedback scale in [{ks.scale_min:g}, {ks.scale_max:g}] ({ks.num} points) "
             f"makes the final equilibrium of the loop '{exp.law.loop}' stable with ||K - K_fb|| <= kappa = {kappa:g}")
-    return best[0], best[1], table
+    return best[0], best[1], [(g, st, d) for g, st, d, _ in rows]

@@ -1,0 +1,335 @@
+"""``ilcrun tune``: from an arm, an output and a trajectory to a law of the family (4)-(6) that provably learns.
+
+The problem is the config without its ``controller`` section and ``u0``: robot, output, reference, horizon, dt,
+iterations, ``controller.kappa``, disturbances, plant, noise, divergence, simulation and output_path are kept exactly
+(the controller section given is only the starting point; it may be absent or the paper's literal gains).
+
+Search (staged; every candidate is a real learning run of the configured iterations on the closed-loop core,
+many candidates at a time as lockstep lanes, the evaluation rollout left out):
+
+A. Feedback, for each loop resolution (``previous_step``, ``model``) and weights ``Ups_fb = [lam^2, 2 lam, 1]`` (the
+   composite error's characteristic polynomial ``(s + lam)^2``; ``lam`` in :data:`FB_LAMBDAS`): the closed loop
+   linearised as configured at the final equilibrium of the controller's model (:func:`ilcrun.stability.kappa_table`)
+   on the scale grid [-0.99, 1]; kept: the stable scale of largest magnitude with ``||K - K_fb|| <= kappa`` and half
+   of it. No feedback at all stable within kappa: exit with the binding constraint.
+B. Feedback screening: each kept feedback with a default feedforward (``[0, 0, 1]``, eps 0.4, 2 Hz Q-filter,
+   quasi-static u0); the :data:`FB_KEEP` of lowest final RMS go on.
+C. Feedforward: ``Ups_ff`` in :data:`FF_WEIGHTS` (acceleration error only, or with velocity and position weights
+   ``(s + lam)^2``), eps in :data:`EPSILONS`, Q-filter none or order 2 at :data:`CUTOFFS` Hz (``apply: input``), u0
+   quasi-static or the config's.
+D. Confirmation: the :data:`CONFIRM` lowest final RMS that *learn* (complete, relative degree kept, final RMS at most
+   :data:`LEARN_FACTOR` times trial 0's) are certified (:func:`ilcrun.analysis.certify_config`: spectral radius and
+   transient of the trial map, closed loop stable, ``||K - K_fb|| <= kappa``); the first with verdict ``converges`` is
+   returned. None: exit with the reason.
+
+``--budget`` bounds the wall time: stages B-C stop starting new batches when it is spent (the best so far goes on
+to D).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import yaml
+
+from .config import LoadedConfig, load_config, validate_raw
+from .errors import IlcrunError
+
+FB_LAMBDAS = (3.0, 6.0, 10.0, 15.0)
+LOOPS = ("previous_step", "model")
+SCALE_GRID = np.linspace(-0.99, 1.0, 200)
+FB_KEEP = 3
+FF_WEIGHTS = ((0.0, 0.0, 1.0), (1.0, 2.0, 1.0), (9.0, 6.0, 1.0))
+EPSILONS = (0.2, 0.4, 0.7)
+CUTOFFS = (None, 1.0, 2.0, 4.0)
+CONFIRM = 6
+LEARN_FACTOR = 0.5
+BATCH = 24
+
+
+class TuneError(IlcrunError):
+    """No candidate meets the constraints (the message names the binding one)."""
+
+
+@dataclass
+class Candidate:
+    """One law of the family: its controller section and u0, and what its learning run gave."""
+
+    controller: dict
+    u0: Any
+    label: str
+    rms: list[float] = field(default_factory=list)
+    status: str = ""
+    message: str = ""
+    stiffness_distance: float = float("nan")
+    verdict: str = ""
+    spectral_radius: float = float("nan")
+
+    @property
+    def final(self) -> float:
+        if self.status != "complete" or not self.rms or not np.isfinite(self.rms[-1]):
+            return math.inf
+        return float(self.rms[-1])
+
+    @property
+    def learns(self) -> bool:
+        return self.final < math.inf and self.final <= LEARN_FACTOR * self.rms[0]
+
+
+@dataclass
+class TuneResult:
+    """The tuned config (``raw``, ``yaml_text``), the chosen candidate and the best ones, what was searched."""
+
+    raw: dict
+    yaml_text: str
+    chosen: Candidate
+    table: list[Candidate]
+    searched: list[str]
+    runs: int
+    elapsed: float
+    start: Candidate | None = None
+
+
+def _problem(raw: dict) -> dict:
+    p = copy.deepcopy(raw)
+    p.pop("u0", None)
+    ctrl = p.get("controller") or {}
+    p["controller"] = {"kappa": ctrl["kappa"]} if isinstance(ctrl, dict) and "kappa" in ctrl else {}
+    return p
+
+
+def _with(problem: dict, controller: dict, u0) -> dict:
+    raw = copy.deepcopy(problem)
+    c = dict(controller)
+    if "kappa" in problem.get("controller", {}):
+        c["kappa"] = problem["controller"]["kappa"]
+    raw["controller"] = c
+    raw["u0"] = u0
+    return raw
+
+
+def _loaded(lc: LoadedConfig, raw: dict, evaluation: bool | None = None) -> LoadedConfig:
+    r = copy.deepcopy(raw)
+    if evaluation is not None:
+        r["evaluation"] = evaluation
+    cfg = validate_raw(r, f"{lc.source or lc.path or 'config'} (tuned candidate)")
+    return LoadedConfig(cfg, lc.path, yaml.safe_dump(r, sort_keys=False), r, source=lc.source)
+
+
+def _fb_section(loop: str, lam: float, scale: float) -> dict:
+    return {"enabled": True, "upsilon": [lam * lam, 2 * lam, 1.0], "scale": float(round(scale, 6)), "loop": loop}
+
+
+def _controller(fb: dict, ff: tuple, eps: float, cutoff: float | None) -> dict:
+    c = {"epsilon": eps, "gain_rule": "paper", "feedback": fb,
+         "feedforward": {"enabled": True, "upsilon": list(ff), "scale": 1.0}}
+    if cutoff is not None:
+        c["qfilter"] = {"order": 2, "cutoff": float(cutoff), "apply": "input"}
+    return c
+
+
+def _label(c: dict, u0) -> str:
+    fb, ff = c["feedback"], c["feedforward"]
+    q = c.get("qfilter")
+    return (f"{fb['loop']}, Ups_fb {[round(x, 3) for x in fb['upsilon']]} x {fb['scale']:g}, Ups_ff "
+            f"{[round(x, 3) for x in ff['upsilon']]}, eps {c['epsilon']:g}, Q {'none' if q is None else str(q['cutoff']) + ' Hz'}, "
+            f"u0 {u0 if isinstance(u0, str) else 'config'}")
+
+
+def _run(lc: LoadedConfig, cands: list[Candidate], threads: int, tick: Callable[[int], None]) -> None:
+    """Real learning runs of the candidates (lockstep lanes), results written into them."""
+    from .batch import run_batch
+    from .experiment import Experiment
+
+    exps, idx = [], []
+    for i, c in enumerate(cands):
+        try:
+            exps.append(Experiment(_loaded(lc, _with(_problem(lc.raw), c.controller, c.u0), evaluation=False)))
+            idx.append(i)
+        except IlcrunError as exc:
+            c.status, c.message = "invalid", str(exc)
+            tick(1)
+    for k in range(0, len(exps), BATCH):
+        part = exps[k:k + BATCH]
+        res = run_batch(part, threads=threads)
+        for j, r in zip(idx[k:k + BATCH], res):
+            cands[j].rms = [float(x) for x in r.rms]
+            cands[j].status = r.status if r.status != "error" else "relative degree lost"
+            cands[j].message = r.message
+        tick(len(part))
+
+
+def _feedback_candidates(lc: LoadedConfig, kappa: float, searched: list[str]) -> list[dict]:
+    from .experiment import Experiment
+    from .stability import kappa_table
+
+    out, stable_dists = [], []
+    for loop in LOOPS:
+        for lam in FB_LAMBDAS:
+            c = _controller(_fb_section(loop, lam, 1.0), (0.0, 0.0, 1.0), 0.4, None)
+            try:
+                exp = Experiment(_loaded(lc, _with(_problem(lc.raw), c, "quasi_static"), evaluation=False))
+                rows = kappa_table(exp, SCALE_GRID)
+            except IlcrunError:
+                continue
+            ok = [(g, d) for g, st, d, _ in rows if st and d <= kappa]
+            stable_dists += [d for g, st, d, _ in rows if st]
+            if not ok:
+                continue
+            g = max(ok, key=lambda t: abs(t[0]))[0]
+            for s in {g, g / 2} if abs(g) > 0.04 else {g}:
+                out.append(_fb_section(loop, lam, s))
+    searched.append(f"feedback: loops {list(LOOPS)}, Ups_fb = [lam^2, 2 lam, 1] for lam in {list(FB_LAMBDAS)}, scale: "
+                    f"the stable one of largest |scale| within kappa = {kappa:g} on [-0.99, 1] (200 points), and half of it")
+    if not out:
+        if stable_dists:
+            raise TuneError(f"no stable feedback within kappa = {kappa:g}: the smallest ||K - K_fb|| of a stabilising "
+                            f"scale is {min(stable_dists):.3g} (loops {', '.join(LOOPS)}, Ups_fb = [lam^2, 2 lam, 1], "
+                            f"lam in {list(FB_LAMBDAS)}, scales in [-0.99, 1]); raise controller.kappa or change the arm")
+        raise TuneError("no feedback scale in [-0.99, 1] makes the final equilibrium stable (loops "
+                        f"{', '.join(LOOPS)}, Ups_fb = [lam^2, 2 lam, 1], lam in {list(FB_LAMBDAS)})")
+    return out
+
+
+def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, budget: float = 300.0,
+         threads: int = 1, progress: Callable[[str, int, int], None] | None = None) -> TuneResult:
+    """Tune the controller of ``config`` (module docstring). ``progress(stage, done, total)`` after each batch.
+    Raises :class:`TuneError` when no candidate meets the constraints, with the binding one."""
+    from .analysis import certify_config
+    from .errors import RelativeDegreeError
+    from .experiment import Experiment
+
+    t0 = time.perf_counter()
+    lc = config if isinstance(config, LoadedConfig) else load_config(config, overrides)
+    kappa = float(lc.config.controller.kappa)
+    searched: list[str] = []
+    u0s: list = ["quasi_static"]
+    u0_cfg = lc.raw.get("u0")
+    if u0_cfg is not None and u0_cfg != "quasi_static":
+        u0s.append(u0_cfg)
+    ny = 0.5 / float(lc.config.dt)
+    cutoffs = [c for c in CUTOFFS if c is None or c < 0.9 * ny]
+    runs = 0
+
+    def tick_for(stage, total):
+        done = [0]
+
+        def tick(k):
+            done[0] += k
+            if progress:
+                progress(stage, done[0], total)
+        return tick
+
+    def over() -> bool:
+        return time.perf_counter() - t0 > budget
+
+    # the starting point, as given (for the header's comparison; it may not even run)
+    start = None
+    if isinstance(lc.raw.get("controller"), dict):
+        start = Candidate(lc.raw["controller"], lc.raw.get("u0", [0.0]), "the config's own controller")
+        try:
+            _run(lc, [start], threads, lambda k: None)
+            runs += 1
+        except IlcrunError as exc:
+            start.status, start.message = "invalid", str(exc)
+
+    fbs = _feedback_candidates(lc, kappa, searched)
+    if progress:
+        progress("feedback", 0, 0)
+    screen = [Candidate(_controller(fb, (0.0, 0.0, 1.0), 0.4, 2.0 if 2.0 in cutoffs else cutoffs[-1]), "quasi_static", "")
+              for fb in fbs]
+    for c in screen:
+        c.label = _label(c.controller, c.u0)
+    _run(lc, screen, threads, tick_for("screening feedback", len(screen)))
+    runs += len(screen)
+    screen.sort(key=lambda c: c.final)
+    keep = [c.controller["feedback"] for c in screen[:FB_KEEP] if c.final < math.inf] or [screen[0].controller["feedback"]]
+    searched.append(f"feedback screening: {len(screen)} feedback laws with Ups_ff [0, 0, 1], eps 0.4, Q 2 Hz; kept the "
+                    f"{len(keep)} of lowest RMS after {lc.config.iterations} trials")
+
+    cands = []
+    for fb in keep:
+        for ff in FF_WEIGHTS:
+            for eps in EPSILONS:
+                for q in cutoffs:
+                    for u0 in u0s:
+                        c = _controller(fb, ff, eps, q)
+                        cands.append(Candidate(c, u0, _label(c, u0)))
+    searched.append(f"feedforward: Ups_ff in {[list(f) for f in FF_WEIGHTS]}, eps in {list(EPSILONS)}, Q-filter "
+                    f"{['none' if q is None else f'{q:g} Hz' for q in cutoffs]} (order 2, apply input), u0 in "
+                    f"{['quasi_static' if isinstance(u, str) else 'the config' for u in u0s]}: {len(cands)} laws")
+    tick = tick_for("feedforward", len(cands))
+    done = []
+    for k in range(0, len(cands), BATCH):
+        if over() and done:
+            searched.append(f"budget {budget:g} s spent after {len(done)} of {len(cands)} feedforward laws")
+            break
+        part = cands[k:k + BATCH]
+        _run(lc, part, threads, tick)
+        done += part
+    runs += len(done)
+    pool = sorted(screen + done, key=lambda c: c.final)
+    learners = [c for c in pool if c.learns]
+    if not learners:
+        best = pool[0]
+        raise TuneError(f"no candidate learns: the best of {runs} runs ends at RMS {best.final:.3g} rad after "
+                        f"{lc.config.iterations} trials ({best.status or 'not run'}; {best.label}); a candidate must "
+                        f"end at or below {LEARN_FACTOR:g} x its trial-0 RMS")
+
+    chosen = None
+    if progress:
+        progress("certifying", 0, min(CONFIRM, len(learners)))
+    for i, c in enumerate(learners[:CONFIRM]):
+        exp = Experiment(_loaded(lc, _with(_problem(lc.raw), c.controller, c.u0)))
+        try:
+            an, _ = certify_config(exp)
+        except RelativeDegreeError as exc:
+            c.verdict = "relative degree lost"
+            c.message = str(exc)
+            continue
+        cert, rep = an.certificate, an.stability
+        c.verdict, c.spectral_radius = cert.verdict, float(cert.spectral_radius)
+        c.stiffness_distance = float(rep.stiffness_distance) if rep is not None else float("nan")
+        if progress:
+            progress("certifying", i + 1, min(CONFIRM, len(learners)))
+        if cert.verdict.startswith("converges") and rep is not None and rep.stable_closed and rep.stiffness_ok:
+            chosen = c
+            break
+    if chosen is None:
+        tried = learners[:CONFIRM]
+        raise TuneError(f"none of the {len(tried)} best learning laws certifies (verdicts: "
+                        f"{', '.join(sorted({c.verdict or 'n/a' for c in tried}))}); the best learning run ends at RMS "
+                        f"{tried[0].final:.3g} rad ({tried[0].label})")
+    raw = _with(lc.raw, chosen.controller, chosen.u0)
+    elapsed = time.perf_counter() - t0
+    table = [c for c in pool if c.final < math.inf][:10]
+    res = TuneResult(raw=raw, yaml_text="", chosen=chosen, table=table, searched=searched, runs=runs, elapsed=elapsed,
+                     start=start)
+    res.yaml_text = tuned_yaml(lc, res)
+    return res
+
+
+def tuned_yaml(lc: LoadedConfig, res: TuneResult) -> str:
+    """The tuned config as YAML: the input with the new controller section and u0, and a header saying what was
+    searched, what was chosen and why, with the certified numbers and the confirmed run."""
+    c = res.chosen
+    lines = [f"# tuned by ilcrun tune from {lc.source or lc.path} ({res.runs} learning runs, {res.elapsed:.0f} s)",
+             "# searched:"]
+    lines += [f"#   - {s}" for s in res.searched]
+    lines += [f"# chosen: {c.label}",
+              f"#   why: the lowest RMS after {len(c.rms)} trials among the laws that learn and certify",
+              f"#   certificate: {c.verdict}, spectral radius {c.spectral_radius:.4g}",
+              f"#   stiffness distance ||K - K_fb|| = {c.stiffness_distance:.4g} (kappa = {lc.config.controller.kappa:g})",
+              "#   RMS per trial [rad]: " + ", ".join(f"{x:.4g}" for x in c.rms)]
+    if res.start is not None:
+        s = res.start
+        lines.append("#   the config's own controller: " + (
+            f"RMS {s.rms[0]:.4g} -> {s.rms[-1]:.4g} rad ({s.status})" if s.rms else f"did not run ({s.status}: "
+            f"{' '.join(s.message.split())[:160]})"))
+    return "\n".join(lines) + "\n" + yaml.safe_dump(res.raw, sort_keys=False)

@@ -1,0 +1,123 @@
+"""``ilcrun tune``: search the law family (4)-(6) for a controller that learns and certifies (thin layer over
+:mod:`ilcrun.tune`)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+_HELP = (
+    "Tune the controller of an experiment: keep the problem (robot, output, reference, horizon, dt, iterations, "
+    "kappa, disturbances, plant, noise, output_path) exactly, search the law family (4)-(6) (loop resolution, "
+    "feedback weights and scale within kappa, feedforward weights, epsilon, Q-filter, initial guess) with real "
+    "learning runs batched as lockstep lanes, certify the best ones, and write a complete YAML with the new "
+    "controller section and a header saying what was searched, chosen and measured.\n\n"
+    "Exit code 0: tuned; 1: no candidate meets the constraints (the binding one is named); 2: bad input or the "
+    "output exists (use --force); 130: interrupted (no YAML is written)."
+)
+
+
+def _relocate_urdf(raw: dict, lc, out_dir: Path) -> str | None:
+    """robot.urdf relative to the config's folder, rewritten relative to the output's folder when they differ (the
+    same file); returns a note or None."""
+    spec = (raw.get("robot") or {}).get("urdf")
+    if not isinstance(spec, str) or spec.startswith("example-robot-data:") or Path(spec).is_absolute():
+        return None
+    src = (lc.base_dir / spec)
+    if not src.is_file() or out_dir.resolve() == lc.base_dir.resolve():
+        return None
+    raw["robot"]["urdf"] = os.path.relpath(src.resolve(), out_dir.resolve())
+    return f"robot.urdf '{spec}' (relative to {lc.base_dir}) written as '{raw['robot']['urdf']}' (relative to this file)"
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``tune`` command to the ilcrun app."""
+
+    @app.command(help=_HELP)
+    def tune(
+        config: Path = typer.Argument(..., help="Experiment YAML file (its controller section is the starting point)."),
+        output: Optional[Path] = typer.Option(None, "-o", "--output", help="Tuned YAML (default: ./<stem>.tuned.yaml)."),
+        set_: list[str] = typer.Option([], "--set", help="Override a config field before tuning (as for `run`)."),
+        budget: float = typer.Option(300.0, "--budget", min=1.0, help="Wall-time budget of the search [s]; the best so far is certified when it is spent."),
+        workers: int = typer.Option(1, "--workers", min=1, max=64, help="Threads for the batched learning runs."),
+        force: bool = typer.Option(False, "--force", help="Replace an existing output file (only once tuning has finished)."),
+        quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar and no table."),
+    ) -> None:
+        import yaml
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.table import Table
+        from rich.text import Text
+
+        from . import cli
+        from .config import load_config
+        from .errors import IlcrunError
+        from .tune import TuneError, tune as do_tune, tuned_yaml
+
+        try:
+            lc = load_config(config, set_)
+        except IlcrunError as exc:
+            cli._fail(exc, 2)
+            return
+        out = output if output is not None else Path(f"{lc.stem}.tuned.yaml")
+        if out.exists() and not force:
+            cli._fail(IlcrunError(f"{out}: exists; use --force to replace it, or -o another file"), 2)
+        if out.exists() and not out.is_file():
+            cli._fail(IlcrunError(f"{out}: exists and is not a regular file; choose another -o"), 2)
+        if out.resolve() == config.resolve():
+            cli._fail(IlcrunError(f"{out}: is the config being tuned; choose another -o"), 2)
+        if not out.parent.is_dir():
+            cli._fail(IlcrunError(f"{out}: folder {out.parent} does not exist"), 2)
+
+        progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                            console=cli.console, disable=quiet, transient=True)
+        task = progress.add_task(f"tune {lc.name}: feedback (stability at the final equilibrium)", total=None)
+
+        def on_progress(stage: str, done: int, total: int) -> None:
+            progress.update(task, description=f"tune {lc.name}: {stage}", completed=done, total=total or None)
+
+        try:
+            with progress:
+                res = do_tune(lc, budget=budget, threads=workers, progress=on_progress)
+        except KeyboardInterrupt:
+            cli.err_console.print(Text("interrupted: tuning did not finish; no YAML was written"), soft_wrap=True)
+            raise typer.Exit(130)
+        except TuneError as exc:
+            cli._fail(exc, 1)
+            return
+        except IlcrunError as exc:
+            cli._fail(exc, 2)
+            return
+        note = _relocate_urdf(res.raw, lc, out.parent)
+        if note:
+            res.searched.append(note)
+        text = tuned_yaml(lc, res)
+        yaml.safe_load(text)  # what is written parses
+        tmp = out.parent / f".{out.name}.{os.getpid()}.tmp"
+        try:
+            tmp.write_text(text)
+            if force:
+                os.replace(tmp, out)
+            else:
+                try:
+                    os.link(tmp, out)  # never replaces a file that appeared meanwhile
+                except FileExistsError:
+                    cli._fail(IlcrunError(f"{out}: appeared while tuning; the tuned config is kept in {tmp}"), 2)
+                os.unlink(tmp)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            cli._fail(IlcrunError(f"{out}: cannot write ({exc.strerror or exc})"), 2)
+        if not quiet:
+            t = Table(title=f"best of {res.runs} learning runs ({res.elapsed:.0f} s)")
+            for col in ("#", "law", "RMS trial 0 [rad]", f"RMS trial {len(res.chosen.rms) - 1} [rad]"):
+                t.add_column(col)
+            for i, c in enumerate(res.table[:8], 1):
+                t.add_row(str(i) + (" *" if c is res.chosen else ""), Text(c.label), f"{c.rms[0]:.4g}", f"{c.final:.4g}")
+            cli.console.print(t)
+        c = res.chosen
+        cli.console.print(Text(f"chosen: {c.label}; {c.verdict} (spectral radius {c.spectral_radius:.4g}), "
+                               f"||K - K_fb|| = {c.stiffness_distance:.3g}, RMS {c.rms[0]:.4g} -> {c.final:.4g} rad "
+                               f"in {len(c.rms)} trials"), soft_wrap=True)
+        cli.console.print(Text(f"wrote {out}"), soft_wrap=True)
