@@ -218,17 +218,30 @@ def certify(
     try:
         an, _ = certify_config(exp)
     except RelativeDegreeError as exc:  # a verdict on the law, not bad input
+        from .tune import likely_fix
+
+        fix = likely_fix(loaded, ("relative degree lost", float("inf"), float("inf")))
         if json_:
             import json
 
             typer.echo(json.dumps({"config": str(config), "verdict": "relative degree lost",
-                                   "explanation": " ".join(str(exc).split())}))
+                                   "explanation": " ".join(str(exc).split()),
+                                   "likely_fix": fix.line if fix else None, "likely_fix_set": fix.sets if fix else None}))
+        elif fix:
+            console.print(fix.line, markup=False, soft_wrap=True)
         _fail(exc, 1)
         return
     except IlcrunError as exc:
         _fail(exc, 2)
         return
     c = an.certificate
+    fix = None
+    if not c.verdict.startswith("converges"):
+        from .tune import likely_fix
+
+        def fin(x):
+            return float(x) if x is not None and np.isfinite(x) else float("inf")
+        fix = likely_fix(loaded, (c.verdict, fin(c.spectral_radius), fin(c.growth)))
     if json_:
         import json
 
@@ -240,11 +253,14 @@ def certify(
                "stable_closed": None if rep is None else bool(rep.stable_closed),
                "stiffness_distance": None if rep is None else rep.stiffness_distance,
                "eig_closed": None if rep is None else [[z.real, z.imag] for z in rep.eig_closed],
-               "problems": an.problems}
+               "problems": an.problems, "likely_fix": fix.line if fix else None,
+               "likely_fix_set": fix.sets if fix else None}
         typer.echo(json.dumps(_finite_or_null(out), allow_nan=False))
     else:
         print_analysis(an, exp)
         console.print(f"verdict: {c.verdict} ({c.explanation()})", markup=False, soft_wrap=True)
+        if fix:
+            console.print(fix.line, markup=False, soft_wrap=True)
     raise typer.Exit(0 if c.verdict.startswith("converges") else 1)
 
 

@@ -333,3 +333,102 @@ def tuned_yaml(lc: LoadedConfig, res: TuneResult) -> str:
             f"RMS {s.rms[0]:.4g} -> {s.rms[-1]:.4g} rad ({s.status})" if s.rms else f"did not run ({s.status}: "
             f"{' '.join(s.message.split())[:160]})"))
     return "\n".join(lines) + "\n" + yaml.safe_dump(res.raw, sort_keys=False)
+
+
+def _set(raw: dict, path: str, value) -> dict:
+    r = copy.deepcopy(raw)
+    cur = r
+    parts = path.split(".")
+    for p in parts[:-1]:
+        cur = cur.setdefault(p, {})
+    if value is None:
+        cur.pop(parts[-1], None)
+    else:
+        cur[parts[-1]] = value
+    return r
+
+
+def _verdict(lc: LoadedConfig, raw: dict) -> tuple[str, float, float]:
+    """(verdict, spectral radius, transient growth) of the certificate about trial 0 ('relative degree lost' or
+    'invalid' with inf, inf when there is none)."""
+    from .analysis import certify_config
+    from .errors import RelativeDegreeError
+    from .experiment import Experiment
+
+    try:
+        an, _ = certify_config(Experiment(_loaded(lc, raw)))
+    except RelativeDegreeError:
+        return "relative degree lost", math.inf, math.inf
+    except IlcrunError:
+        return "invalid", math.inf, math.inf
+    c = an.certificate
+
+    def fin(x):
+        return float(x) if x is not None and np.isfinite(x) else math.inf
+    return c.verdict, fin(c.spectral_radius), fin(c.growth)
+
+
+def _badness(v: tuple[str, float, float]) -> tuple:
+    """Order of certificates: converging first (by spectral radius), then by spectral radius when it is >= 1, then
+    by transient growth."""
+    verdict, rho, growth = v
+    if verdict.startswith("converges"):
+        return (0, rho, growth)
+    return (1, rho, growth) if rho >= 1 else (1, 1.0, growth)
+
+
+@dataclass
+class Fix:
+    """A suggested change: the one line to print and the ``--set`` overrides that make it."""
+
+    line: str
+    sets: list[str]
+
+
+def likely_fix(lc: LoadedConfig, current: tuple[str, float, float] | None = None) -> Fix | None:
+    """One line naming the single change of the controller that improves the certificate the most (makes it
+    converge if one does; else lowers the spectral radius, or the transient growth when the radius is below 1), with
+    the numbers before and after; None when no single change improves it. Tried: the kappa rule for the feedback
+    scale, the scale halved, epsilon halved, the Q-filter's cut-off halved (or a 2 Hz filter added), the
+    feedforward error reduced to the acceleration term, the other loop resolution. The tuner confirms its candidates
+    with the same certificate."""
+    cfg = lc.config.controller
+    raw = copy.deepcopy(lc.raw)
+    raw.setdefault("controller", {})
+    cur = _verdict(lc, raw) if current is None else current
+    tries: list[tuple[str, str, Any]] = []  # (what, field, value)
+    if cfg.feedback.enabled and cfg.gain_rule == "paper":
+        tries.append(("set controller.gain_rule to kappa (the stable feedback scale of largest magnitude within kappa)",
+                      "controller.gain_rule", "kappa"))
+        s = float(cfg.feedback.scale)
+        tries.append((f"halve controller.feedback.scale ({s:g} -> {s / 2:g})", "controller.feedback.scale", s / 2))
+    eps = float(cfg.epsilon)
+    tries.append((f"lower controller.epsilon ({eps:g} -> {eps / 2:g})", "controller.epsilon", eps / 2))
+    q = cfg.qfilter
+    if q is not None:
+        tries.append((f"lower controller.qfilter.cutoff ({q.cutoff:g} -> {q.cutoff / 2:g} Hz)",
+                      "controller.qfilter.cutoff", q.cutoff / 2))
+    elif 2.0 < 0.45 / float(lc.config.dt):
+        tries.append(("add controller.qfilter {order: 2, cutoff: 2 Hz, apply: input}", "controller.qfilter",
+                      {"order": 2, "cutoff": 2.0, "apply": "input"}))
+    ffc = lc.config.controller.feedforward
+    ups = [np.asarray(x, dtype=float) for x in ffc.upsilon]
+    if ffc.rule != "arimoto" and not (len(ups) == 3 and all(np.all(x == v) for x, v in zip(ups, (0, 0, 1)))):
+        tries.append(("set controller.feedforward.upsilon to [0, 0, 1] (learn from the acceleration error only)",
+                      "controller.feedforward.upsilon", [0, 0, 1]))
+    other = "model" if cfg.feedback.loop == "previous_step" else "previous_step"
+    tries.append((f"set controller.feedback.loop to {other}", "controller.feedback.loop", other))
+    best = None
+    for what, path, value in tries:
+        v = _verdict(lc, _set(raw, path, value))
+        if _badness(v) < _badness(cur) and (best is None or _badness(v) < _badness(best[1])):
+            best = (what, v, f"{path}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()}")
+    if best is None:
+        return None
+
+    def show(v):
+        verdict, rho, growth = v
+        return f"{verdict}, spectral radius {rho:.3g}, growth {growth:.3g}x" if np.isfinite(rho) else verdict
+    line = f"likely fix: {best[0]}: {show(cur)} -> {show(best[1])}" + (
+        "" if best[1][0].startswith("converges") else " (still not converging: try `ilcrun tune`)")
+    return Fix(line, [best[2]])
