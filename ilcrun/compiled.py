@@ -34,7 +34,6 @@ import signal
 import sys
 import threading
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
