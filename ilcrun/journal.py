@@ -30,7 +30,7 @@ from typing import Callable, Iterable
 
 import h5py
 
-from .errors import IlcrunError, OutputExistsError
+from .errors import OutputExistsError
 
 RUN_SUFFIX = ".run"
 

@@ -214,7 +214,6 @@ def test_kill_at_write_system_calls_of_a_run(tmp_path):
     n_calls = sum(int(line.split()[3]) for line in count.stderr.splitlines()
                   if line.strip() and line.split()[-1] in calls.split(",") and line.split()[3].isdigit())
     assert n_calls > 20
-    exp = Experiment(load_config(cfg))
     print(f"strace: {n_calls} write/rename/link system calls")
     for k in _kill_points(n_calls, 6)[1:-1]:
         d = tmp_path / f"s{k}"
