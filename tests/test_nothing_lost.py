@@ -551,3 +551,44 @@ def _running(pid: int) -> bool:
             return fh.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
     except OSError:
         return False
+
+
+@pytest.mark.parametrize("how", ["link", "renameat2", "exclusive-create"])
+def test_no_replace_placement_on_every_path(tmp_path, monkeypatch, how):
+    """The result is placed by a hard link; without hard links by renameat2(RENAME_NOREPLACE); without either by
+    claiming the name with O_CREAT | O_EXCL. Each path refuses a taken name and leaves both files as they are."""
+    import errno
+
+    from ilcrun import journal
+
+    if how != "link":
+        def no_link(src, dst, *a, **k):
+            raise OSError(errno.EPERM, "Operation not permitted")
+
+        monkeypatch.setattr(journal.os, "link", no_link)
+    calls = []
+    if how == "exclusive-create":
+        def no_renameat2(src, dst):
+            raise OSError(errno.EINVAL, "Invalid argument")
+
+        monkeypatch.setattr(journal, "_renameat2_noreplace", no_renameat2)
+    elif how == "renameat2":
+        real = journal._renameat2_noreplace
+        monkeypatch.setattr(journal, "_renameat2_noreplace", lambda src, dst: (calls.append(dst), real(src, dst))[1])
+    tmp, final = tmp_path / ".r.h5.1.tmp", tmp_path / "r.h5"
+    tmp.write_bytes(b"new result")
+    final.write_bytes(b"someone else's")
+    assert journal.place(tmp, final) is False
+    assert final.read_bytes() == b"someone else's" and tmp.read_bytes() == b"new result"
+    final.unlink()
+    assert journal.place(tmp, final) is True
+    assert final.read_bytes() == b"new result" and not tmp.exists()
+    assert (len(calls) == 2) == (how == "renameat2")  # the system call itself refused, then placed
+    # --force replaces a regular file, never a FIFO
+    tmp.write_bytes(b"newer")
+    assert journal.place(tmp, final, force=True) and final.read_bytes() == b"newer"
+    os.mkfifo(tmp_path / "fifo")
+    tmp.write_bytes(b"x")
+    with pytest.raises(Exception, match="is a FIFO"):
+        journal.place(tmp, tmp_path / "fifo", force=True)
+    assert stat.S_ISFIFO(os.lstat(tmp_path / "fifo").st_mode)
