@@ -756,8 +756,22 @@ class SweepWriter:
         self.done[rec["key"]] = (piece, "point")
         self.partial.pop(rec["key"], None)
 
+    def _own_points(self) -> None:
+        """Points the local workers finished and wrote as pieces before their chunk came back (interrupted)."""
+        keys = {pt.key for pt in self.sweep.points}
+        for p in sorted(self.folder.glob("point_*.h5")) if self.folder.exists() else ():
+            try:
+                with h5py.File(p, "r") as f:
+                    key = str(f["point"].attrs["params_key"])
+            except Exception:
+                continue
+            if key in keys and key not in self.done:
+                self.done[key] = (p, "point")
+                self.partial.pop(key, None)
+
     def kept(self) -> tuple[int, int, int]:
         """(finished points, finished trials of unfinished points, unfinished points with trials) kept so far."""
+        self._own_points()
         trials: dict[str, int] = {}
         for key, js in self.partial.items():
             trials[key] = (max(js) + 1) if self.sweep.spec.store != "all" else _prefix(js)

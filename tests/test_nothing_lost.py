@@ -365,7 +365,8 @@ def test_sweep_ctrl_c_exits_fast_keeps_trials_of_every_point_and_resume_matches(
                        "reference.tf": 2.0, "disturbances.0.t": 3.0})
     (tmp_path / "base.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
     sw = tmp_path / "sw.yaml"
-    sw.write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"controller.feedback.scale": [-0.7, -0.6, -0.5, -0.4]},
+    # 1.0: that point stops in trial 0 (relative degree lost) while the rest of its chunk goes on
+    sw.write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"controller.feedback.scale": [-0.7, -0.6, -0.5, 1.0]},
                                   "store": "all"}))
     out = tmp_path / "s.h5"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -374,7 +375,8 @@ def test_sweep_ctrl_c_exits_fast_keeps_trials_of_every_point_and_resume_matches(
                             cwd=tmp_path, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     folder = tmp_path / f".s.h5.{proc.pid}.run"
     t0 = time.monotonic()
-    while time.monotonic() - t0 < 120 and proc.poll() is None and len(list(folder.glob("trial_*.h5"))) < 2:
+    while time.monotonic() - t0 < 120 and proc.poll() is None and not (
+            len(list(folder.glob("trial_*.h5"))) >= 2 and list(folder.glob("point_*.h5"))):
         time.sleep(0.01)
     assert proc.poll() is None, "the sweep ended before it could be interrupted"
     t_int = time.monotonic()
@@ -385,18 +387,21 @@ def test_sweep_ctrl_c_exits_fast_keeps_trials_of_every_point_and_resume_matches(
     print(f"sweep Ctrl-C: exited {took:.2f} s after SIGINT with {len(list(folder.glob('trial_*.h5')))} trial pieces")
     assert "Traceback" not in stderr and "finished learning trial" in stderr and "--resume" in stderr, stderr
     pieces = list(folder.glob("trial_*.h5"))
-    assert pieces and not list(folder.glob("point_*.h5"))  # points of a lockstep chunk finish together: none yet
+    assert pieces and len(list(folder.glob("point_*.h5"))) == 1  # the stopped point; the others are unfinished
+    assert "interrupted: 1 finished point and " in " ".join(stderr.split()) and out.exists(), stderr
+    with h5py.File(out, "r") as f:  # no file was there: the finished point is put in place as an incomplete file
+        assert f.attrs["status"] == "incomplete" and list(f["table"]["status"]) == [b"error"]
     time.sleep(0.5)
     assert len(list(folder.glob("trial_*.h5"))) == len(pieces)  # the workers are gone: nothing writes any more
     res = runner.invoke(app, ["sweep", str(sw), "-o", str(out), "--resume", "-q", "--workers", "1"])
     assert res.exit_code == 0, res.output
-    assert "finished trials of" in " ".join(res.output.split())
+    assert "1 of 4 points already done" in " ".join(res.output.split()) and "finished trials of" in res.output
     ref = tmp_path / "ref.h5"
     assert runner.invoke(app, ["sweep", str(sw), "-o", str(ref), "-q", "--workers", "1"]).exit_code == 0
     _same_table(read_table(out)[0], read_table(ref)[0])
     with h5py.File(out, "r") as a, h5py.File(ref, "r") as b:  # store all: every trial, bit for bit
         for gid in b["points"]:
-            for j in b["points"][gid]["iterations"]:
+            for j in b["points"][gid].get("iterations", {}):
                 for key in ("u", "q", "e"):
                     assert a[f"points/{gid}/iterations/{j}/{key}"][()].tobytes() == \
                         b[f"points/{gid}/iterations/{j}/{key}"][()].tobytes()
