@@ -14,11 +14,14 @@ A. Feedback, for each loop resolution (``previous_step``, ``model``) and weights
    of it. No feedback at all stable within kappa: exit with the binding constraint.
 B. Feedback screening: each kept feedback with a default feedforward (``[0, 0, 1]``, eps 0.4, 2 Hz Q-filter,
    quasi-static u0); the :data:`FB_KEEP` of lowest final RMS go on.
-C. Feedforward: ``Ups_ff`` in :data:`FF_WEIGHTS` (acceleration error only, or with velocity and position weights
-   ``(s + lam)^2``), eps in :data:`EPSILONS`, Q-filter none or order 2 at :data:`CUTOFFS` Hz (``apply: input``), u0
+C. Feedforward: ``Ups_ff`` = ``[0, 0, I]`` (the acceleration error only) or ``[mu P, 0, I]`` with the *matched*
+   position weight ``P = D(x_eq) G0^-1`` for mu in :data:`MATCHED` (m x m when m > 1): ``G0 = J (K + dG/dq)^-1 S``
+   is the static gain from u to y at the final equilibrium, so that for slow errors (y'' ~ 0, y ~ G0 w) the update
+   ``dw = eps D^-1 Ups_r^-1 mu P (y_d - G0 w)`` contracts the error by ``1 - eps mu`` per trial whatever the signs
+   and couplings of D and G0 (a position weight of the wrong sign makes slow errors grow); eps in :data:`EPSILONS`, Q-filter none or order 2 at :data:`CUTOFFS` Hz (``apply: input``), u0
    quasi-static or the config's.
-D. Confirmation: the :data:`CONFIRM` lowest final RMS that *learn* (complete, relative degree kept, final RMS at most
-   :data:`LEARN_FACTOR` times trial 0's) are certified (:func:`ilcrun.analysis.certify_config`: spectral radius and
+D. Confirmation: the laws that *learn* (complete, relative degree kept, final RMS at most :data:`LEARN_FACTOR`
+   times trial 0's), lowest final RMS first (up to :data:`CONFIRM`, while the budget lasts), are certified (:func:`ilcrun.analysis.certify_config`: spectral radius and
    transient of the trial map, closed loop stable, ``||K - K_fb|| <= kappa``); the first with verdict ``converges`` is
    returned. None: exit with the reason.
 
@@ -45,10 +48,11 @@ FB_LAMBDAS = (3.0, 6.0, 10.0, 15.0)
 LOOPS = ("previous_step", "model")
 SCALE_GRID = np.linspace(-0.99, 1.0, 200)
 FB_KEEP = 3
-FF_WEIGHTS = ((0.0, 0.0, 1.0), (1.0, 2.0, 1.0), (9.0, 6.0, 1.0))
+MATCHED = (0.25, 1.0, 4.0)
 EPSILONS = (0.2, 0.4, 0.7)
 CUTOFFS = (None, 1.0, 2.0, 4.0)
-CONFIRM = 6
+CONFIRM = 40         # at most this many learning laws are certified, best first (at least 6 even past the budget)
+CONFIRM_MIN = 6
 LEARN_FACTOR = 0.5
 BATCH = 24
 
@@ -126,7 +130,37 @@ def _fb_section(loop: str, lam: float, scale: float) -> dict:
     return {"enabled": True, "upsilon": [lam * lam, 2 * lam, 1.0], "scale": float(round(scale, 6)), "loop": loop}
 
 
-def _controller(fb: dict, ff: tuple, eps: float, cutoff: float | None) -> dict:
+def matched_position_weight(exp) -> np.ndarray | None:
+    """``P = D(x_eq) G0^-1`` (m x m) at the final equilibrium of the controller's model, with the static gain
+    ``G0 = J (K + dG/dq)^-1 S`` (module docstring, stage C); None when there is no equilibrium or G0 is singular."""
+    from .stability import final_guess, find_equilibrium, gravity_jacobian
+
+    arm = exp.ctrl
+    try:
+        guess, src = final_guess(exp, None)
+        q = find_equilibrium(arm, exp.output, exp.y_d[-1, :, 0], guess, src).q
+        _, J, _ = exp.output.evaluate(arm, q, np.zeros(arm.n))
+        D = J @ np.linalg.solve(arm.mass_matrix(q), arm.S)
+        G0 = J @ np.linalg.solve(np.diag(arm.K) + gravity_jacobian(arm, q), arm.S)
+        P = D @ np.linalg.inv(G0)
+    except (IlcrunError, np.linalg.LinAlgError):
+        return None
+    return P if np.all(np.isfinite(P)) else None
+
+
+def _ff_weights(P: np.ndarray | None, m: int) -> list:
+    """The feedforward weights of stage C: [0, 0, I] and [mu P, 0, I] (scalars when m = 1, else m x m lists)."""
+    out: list = [[0.0, 0.0, 1.0]]
+    for mu in MATCHED if P is not None else ():
+        W = mu * P
+        if m == 1:
+            out.append([float(round(W[0, 0], 6)), 0.0, 1.0])
+        else:
+            out.append([np.round(W, 6).tolist(), np.zeros((m, m)).tolist(), np.eye(m).tolist()])
+    return out
+
+
+def _controller(fb: dict, ff, eps: float, cutoff: float | None) -> dict:
     c = {"epsilon": eps, "gain_rule": "paper", "feedback": fb,
          "feedforward": {"enabled": True, "upsilon": list(ff), "scale": 1.0}}
     if cutoff is not None:
@@ -137,8 +171,10 @@ def _controller(fb: dict, ff: tuple, eps: float, cutoff: float | None) -> dict:
 def _label(c: dict, u0) -> str:
     fb, ff = c["feedback"], c["feedforward"]
     q = c.get("qfilter")
-    return (f"{fb['loop']}, Ups_fb {[round(x, 3) for x in fb['upsilon']]} x {fb['scale']:g}, Ups_ff "
-            f"{[round(x, 3) for x in ff['upsilon']]}, eps {c['epsilon']:g}, Q {'none' if q is None else str(q['cutoff']) + ' Hz'}, "
+    def r(v):
+        return np.round(np.asarray(v, dtype=float), 3).tolist()
+    return (f"{fb['loop']}, Ups_fb {[r(x) for x in fb['upsilon']]} x {fb['scale']:g}, Ups_ff "
+            f"{[r(x) for x in ff['upsilon']]}, eps {c['epsilon']:g}, Q {'none' if q is None else str(q['cutoff']) + ' Hz'}, "
             f"u0 {u0 if isinstance(u0, str) else 'config'}")
 
 
@@ -253,15 +289,20 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
     searched.append(f"feedback screening: {len(screen)} feedback laws with Ups_ff [0, 0, 1], eps 0.4, Q 2 Hz; kept the "
                     f"{len(keep)} of lowest RMS after {lc.config.iterations} trials")
 
+    P = matched_position_weight(Experiment(_loaded(lc, _with(_problem(lc.raw), screen[0].controller, "quasi_static"),
+                                                   evaluation=False)))
+    ffs = _ff_weights(P, len(lc.config.robot.actuated))
     cands = []
     for fb in keep:
-        for ff in FF_WEIGHTS:
+        for ff in ffs:
             for eps in EPSILONS:
                 for q in cutoffs:
                     for u0 in u0s:
                         c = _controller(fb, ff, eps, q)
                         cands.append(Candidate(c, u0, _label(c, u0)))
-    searched.append(f"feedforward: Ups_ff in {[list(f) for f in FF_WEIGHTS]}, eps in {list(EPSILONS)}, Q-filter "
+    searched.append(f"feedforward: Ups_ff [0, 0, I] and [mu P, 0, I] with the matched position weight P = D G0^-1 = "
+                    f"{'none (no equilibrium)' if P is None else np.round(P, 3).tolist()} at the final equilibrium, "
+                    f"mu in {list(MATCHED)}, eps in {list(EPSILONS)}, Q-filter "
                     f"{['none' if q is None else f'{q:g} Hz' for q in cutoffs]} (order 2, apply input), u0 in "
                     f"{['quasi_static' if isinstance(u, str) else 'the config' for u in u0s]}: {len(cands)} laws")
     tick = tick_for("feedforward", len(cands))
@@ -286,6 +327,9 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
     if progress:
         progress("certifying", 0, min(CONFIRM, len(learners)))
     for i, c in enumerate(learners[:CONFIRM]):
+        if i >= CONFIRM_MIN and over():
+            searched.append(f"budget {budget:g} s spent after certifying {i} learning laws")
+            break
         exp = Experiment(_loaded(lc, _with(_problem(lc.raw), c.controller, c.u0)))
         try:
             an, _ = certify_config(exp)
@@ -302,7 +346,7 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
             chosen = c
             break
     if chosen is None:
-        tried = learners[:CONFIRM]
+        tried = [c for c in learners[:CONFIRM] if c.verdict]
         raise TuneError(f"none of the {len(tried)} best learning laws certifies (verdicts: "
                         f"{', '.join(sorted({c.verdict or 'n/a' for c in tried}))}); the best learning run ends at RMS "
                         f"{tried[0].final:.3g} rad ({tried[0].label})")
