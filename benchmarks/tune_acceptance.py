@@ -96,19 +96,21 @@ def grid_search(raw: dict, base: Path) -> dict:
                         labels.append((loop, lam, eps, q, r))
                     except Exception:
                         pass
-    best = None
+    learners = []
     for k in range(0, len(exps), 24):
-        for e, lab, res in zip(exps[k:k + 24], labels[k:k + 24], run_batch(exps[k:k + 24])):
+        for lab, res in zip(labels[k:k + 24], run_batch(exps[k:k + 24])):
             if res.status == "complete" and res.rms[-1] <= 0.5 * res.rms[0]:
-                if best is None or res.rms[-1] < best[0]:
-                    best = (float(res.rms[-1]), lab, float(res.rms[0]))
-    out = {"runs": len(exps), "time_s": time.perf_counter() - t0}
-    if best is None:
-        out["final"] = float("inf")
-        return out
-    v = _verdict(loaded(best[1][4], base), best[1][4])
-    out.update(final=best[0], trial0=best[2], label=f"{best[1][0]}, lam {best[1][1]:g}, eps {best[1][2]:g}, Q {best[1][3]:g} Hz",
-               verdict=v[0])
+                learners.append((float(res.rms[-1]), lab, float(res.rms[0])))
+    learners.sort(key=lambda t: t[0])
+    out = {"runs": len(exps), "learning": len(learners), "final": float("inf"),
+           "best_uncertified": learners[0][0] if learners else float("inf")}
+    for fin, lab, r0 in learners[:40]:  # the best learning grid point that certifies, as tune requires
+        v = _verdict(loaded(lab[4], base), lab[4])
+        if v[0].startswith("converges"):
+            out.update(final=fin, trial0=r0, label=f"{lab[0]}, lam {lab[1]:g}, eps {lab[2]:g}, Q {lab[3]:g} Hz",
+                       verdict=v[0])
+            break
+    out["time_s"] = time.perf_counter() - t0
     return out
 
 
@@ -208,13 +210,13 @@ def main() -> None:
         print(f"\ntwo_link_literal tuned: RMS after 10 trials {c['rms_after_10']:.4g} rad, closed loop stable "
               f"{c['stable_closed']}, ||K - K_fb|| = {c['stiffness_distance']:.3g}, back within 0.01 rad "
               f"{c['recovery_s']:.2f} s after the kick; {c['certificate']}")
-    print("\n| held-out problem | trial 0 [rad] | tuned after 10 [rad] | / trial 0 | grid search (72 runs) [rad] | "
-          "tuned / grid | certificate | time tune / grid [s] |\n|---|---|---|---|---|---|---|---|")
+    print("\n| held-out problem | trial 0 [rad] | tuned after 10 [rad] | / trial 0 | grid search: best certified "
+          "(best learning) [rad] | tuned / grid | certificate | time tune / grid [s] |\n|---|---|---|---|---|---|---|---|")
     for name, r in out["held_out"].items():
         g = r["grid"]
         print(f"| {name} | {f(r.get('trial0'), '{:.4g}')} | {f(r.get('final'), '{:.4g}')} | "
               f"{f(r.get('final', float('nan')) / r['trial0'] if 'trial0' in r else float('nan'), '{:.3f}')} | "
-              f"{f(g.get('final'), '{:.4g}')} | {f(r.get('final', float('nan')) / g['final'] if np.isfinite(g.get('final', float('inf'))) else float('nan'), '{:.2f}')} | "
+              f"{f(g.get('final'), '{:.4g}')} ({f(g.get('best_uncertified'), '{:.4g}')}) | {f(r.get('final', float('nan')) / g['final'] if np.isfinite(g.get('final', float('inf'))) else float('nan'), '{:.2f}')} | "
               f"{r.get('verdict', r.get('error', ''))} | {r['time_s']:.0f} / {g['time_s']:.0f} |")
 
 
