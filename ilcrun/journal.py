@@ -96,6 +96,34 @@ def atomic_h5(path: Path, fill: Callable[[h5py.File], None]) -> Path:
     return path
 
 
+def atomic_h5_many(items: list[tuple[Path, Callable[[h5py.File], None]]]) -> list[Path]:
+    """:func:`atomic_h5` for several pieces of one folder at once (a sweep round's trials): all written and read back,
+    then fsynced, then renamed, then the folder fsynced once. Each piece is whole or absent."""
+    tmps = []
+    try:
+        for path, fill in items:
+            tmp = Path(path).with_name(f".{Path(path).name}.tmp")
+            tmps.append(tmp)
+            with h5py.File(tmp, "w") as f:
+                fill(f)
+                f.flush()
+            _read_back(tmp)
+        for tmp in tmps:
+            fsync_path(tmp)
+    except BaseException:
+        for tmp in tmps:
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
+        raise
+    for (path, _), tmp in zip(items, tmps):
+        os.rename(tmp, path)
+    if items:
+        fsync_dir(Path(items[0][0]).parent)
+    return [Path(p) for p, _ in items]
+
+
 def atomic_json(path: Path, obj) -> Path:
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")

@@ -56,15 +56,16 @@ def check_target(path: Path, force: bool, protect=()) -> None:
         journal.check_replaceable(path, protect=protect)
 
 
-def write_rollout_group(parent: h5py.Group, name: str, ro) -> h5py.Group:
-    """One rollout as the group ``parent/name`` (datasets and attributes of the README's /iterations/<jjjj>)."""
+def write_rollout_group(parent: h5py.Group, name: str, ro, compress: bool = True) -> h5py.Group:
+    """One rollout as the group ``parent/name`` (datasets and attributes of the README's /iterations/<jjjj>);
+    without ``compress`` the arrays are stored plain (6x faster than gzip, 1.6x the size: pieces only a resume reads)."""
     sub = os.path.dirname(name)
     g = (parent.require_group(sub) if sub else parent).create_group(os.path.basename(name))
     for key in ROLLOUT_KEYS:
-        _ds(g, key, getattr(ro, key))
+        _ds(g, key, getattr(ro, key), compress=compress)
     for key in ("D_plant", "noise"):
         if getattr(ro, key, None) is not None:
-            _ds(g, key, getattr(ro, key))
+            _ds(g, key, getattr(ro, key), compress=compress)
     g.attrs["rms"] = ro.rms
     g.attrs["diverged"] = ro.diverged
     g.attrs["diverged_at"] = np.nan if ro.diverged_at is None else ro.diverged_at

@@ -406,6 +406,8 @@ def run_chunk(chunk: Chunk, progress: Callable[[float], None] | None = None) -> 
     def owner_gone() -> bool:
         return bool(chunk.owner) and os.getpid() != chunk.owner and os.getppid() != chunk.owner
 
+    pending: dict[int, tuple] = {}  # this round's finished trials, written together at the end of the round
+
     def on_rollout(i, kind, j, ro):
         if owner_gone():  # the sweep was killed: a worker of a dead sweep must not write into its folder any more
             os._exit(3)
@@ -414,8 +416,7 @@ def run_chunk(chunk: Chunk, progress: Callable[[float], None] | None = None) -> 
         rms_hist[i].append(float(ro.rms))
         if folder is None or ro.diverged:
             return
-        pt = chunk.points[i]
-        write_trial_piece(folder, pt, j, ro, rms_hist[i], keep_previous=chunk.store == "all")
+        pending[i] = (chunk.points[i], j, ro, list(rms_hist[i]))
 
     def on_done(i, result, wall):
         pt = chunk.points[i]
@@ -433,6 +434,7 @@ def run_chunk(chunk: Chunk, progress: Callable[[float], None] | None = None) -> 
         if folder is not None:
             if owner_gone():
                 os._exit(3)
+            pending.pop(i, None)  # the point's piece holds it
             rec["piece"] = str(write_point_piece(folder, rec))
             rec["rollouts"] = []  # they are in the piece
             for p in folder.glob(f"trial_{pt.index:06d}_*.h5"):
@@ -440,6 +442,9 @@ def run_chunk(chunk: Chunk, progress: Callable[[float], None] | None = None) -> 
         records[i] = rec
 
     def on_round(active, finished):
+        if pending:
+            write_trial_pieces(folder, list(pending.values()), keep_previous=chunk.store == "all")
+            pending.clear()
         if progress is None:
             return
         delta = 0.0
@@ -458,22 +463,28 @@ def run_chunk(chunk: Chunk, progress: Callable[[float], None] | None = None) -> 
 # --------------------------------------------------------------------------- pieces of the run folder
 
 
-def write_trial_piece(folder: Path, pt: Point, j: int, ro, rms: list[float], keep_previous: bool) -> Path:
-    """The latest finished learning trial of an unfinished point, durable (``trial_<index>_<jjjj>.h5``): the rollout,
-    and the RMS of trials 0 .. j. Without ``keep_previous`` (store summary / last) the point's earlier piece goes."""
+def write_trial_pieces(folder: Path, items: list[tuple], keep_previous: bool) -> list[Path]:
+    """The latest finished learning trials of unfinished points (``items``: (point, j, rollout, RMS of trials 0 .. j)),
+    durable, one piece each (``trial_<index>_<jjjj>.h5``), written together (one round of a lockstep chunk). Without
+    ``keep_previous`` (store summary / last) each point's earlier piece goes."""
     from .storage import write_rollout_group
 
-    def fill(f):
-        write_rollout_group(f, "rollout", ro)
-        f.attrs["params_key"] = pt.key
-        f.attrs["index"] = pt.index
-        f.attrs["j"] = j
-        f.create_dataset("rms", data=np.asarray(rms, dtype=float))
+    def filler(pt, j, ro, rms):
+        def fill(f):
+            write_rollout_group(f, "rollout", ro, compress=False)  # only a resume reads it: plain is 6x faster
+            f.attrs["params_key"] = pt.key
+            f.attrs["index"] = pt.index
+            f.attrs["j"] = j
+            f.create_dataset("rms", data=np.asarray(rms, dtype=float))
+        return fill
 
-    path = journal.atomic_h5(folder / f"trial_{pt.index:06d}_{j:04d}.h5", fill)
-    if not keep_previous and j > 0:
-        (folder / f"trial_{pt.index:06d}_{j - 1:04d}.h5").unlink(missing_ok=True)
-    return path
+    paths = journal.atomic_h5_many([(folder / f"trial_{pt.index:06d}_{j:04d}.h5", filler(pt, j, ro, rms))
+                                    for pt, j, ro, rms in items])
+    if not keep_previous:
+        for pt, j, _, _ in items:
+            if j > 0:
+                (folder / f"trial_{pt.index:06d}_{j - 1:04d}.h5").unlink(missing_ok=True)
+    return paths
 
 
 def write_point_piece(folder: Path, rec: dict) -> Path:

@@ -83,7 +83,8 @@ def _child(req: dict, counter_fd: int) -> int:
         setattr(owner, name, w)
 
     logged(storage.ResultWriter, "write_rollout", lambda self, name, ro: f"run {name}")
-    logged(sweep, "write_trial_piece", lambda folder, pt, j, *a, **k: f"trial {pt.index} {j}")
+    logged(sweep, "write_trial_pieces", lambda folder, items, *a, **k: "\n".join(f"trial {it[0].index} {it[1]}"
+                                                                             for it in items))
     logged(sweep, "write_point_piece", lambda folder, rec: f"point {rec['index']}")
     if req.get("barrier"):
         bar, parties = req["barrier"], int(req.get("parties", 2))
