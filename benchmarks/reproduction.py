@@ -48,7 +48,8 @@ def recovery(ro, yf, t_dist=6.0, tol=0.01):
 
 
 def study(name: str) -> dict:
-    exp = Experiment(load_config(ROOT / "configs" / name))
+    path = Path(name) if Path(name).is_absolute() else ROOT / "configs" / name
+    exp = Experiment(load_config(path))
     res = run_trials([exp], catch=True)[0]  # catch: the literal case stops with lost relative degree (status error)
     an = analyze_run(exp, res)
     rep, cert = an.stability, an.certificate
@@ -76,10 +77,15 @@ def paper_equilibrium_in_model() -> dict:
 
 def main() -> None:
     lit, ship = study("two_link_literal.yaml"), study("two_link.yaml")
+    tuned_path = ROOT / "benchmarks" / "results" / "two_link_literal.tuned.yaml"  # written by tune_acceptance.py
+    tun = study(str(tuned_path)) if tuned_path.is_file() else {"status": "not tuned", "message": "run "
+                                                                "benchmarks/tune_acceptance.py first", "rms": [float("nan")],
+                                                                "certificate": "-"}
     peq = paper_equilibrium_in_model()
     (ROOT / "benchmarks" / "results").mkdir(exist_ok=True, parents=True)
     (ROOT / "benchmarks" / "results" / "reproduction.json").write_text(
-        json.dumps({"literal": lit, "shipped": ship, "paper_equilibrium_in_model": peq, "paper": PAPER}, indent=1))
+        json.dumps({"literal": lit, "shipped": ship, "tuned_from_literal": tun, "paper_equilibrium_in_model": peq,
+                    "paper": PAPER}, indent=1))
 
     def vec(d, k):
         return "[" + ", ".join(f"{x:.4f}" for x in d[k]) + "]" if k in d else "n/a"
@@ -87,24 +93,31 @@ def main() -> None:
     def g(d, k, f="{}"):
         return f.format(d[k]) if k in d else "n/a"
 
+    def rms(d):
+        return f"{d['rms'][-1]:.4g} ({d['status']})" if d["status"] == "complete" else f"{d['status']}: {d['message'] or d['rms'][-1]}"
+
+    def rec(d):
+        if "recovery_s" not in d:
+            return f"n/a ({d['status']})"
+        return (f"{d['recovery_s']:.2f} s after the kick (|y - y_f| = {d.get('final_dev', float('nan')):.2g} at 10 s)")
+
+    cols = (lit, ship, tun)
     rows = [
-        ("final equilibrium q [rad]", str(PAPER["q_eq"]), vec(lit, "q_eq"), vec(ship, "q_eq")),
-        ("final input u [N m]", str(PAPER["u_eq"]), vec(lit, "u_eq"), vec(ship, "u_eq")),
-        ("open-loop eigenvalues [1/s]", PAPER["eig_open"], g(lit, "eig_open"), g(ship, "eig_open")),
-        ("closed-loop eigenvalues [1/s] (as implemented: log(z)/dt of the core's step)", PAPER["eig_closed"],
-         g(lit, "eig_closed") + f" (loop {lit.get('loop')})", g(ship, "eig_closed") + f" (loop {ship.get('loop')})"),
-        ("closed-loop eigenvalues z per 1 ms step", "-", g(lit, "eig_closed_discrete"), g(ship, "eig_closed_discrete")),
-        ("closed loop stable", "yes", g(lit, "stable_closed"), g(ship, "stable_closed")),
-        ("final RMS [rad]", PAPER["final_rms"], f"{lit['status']}: {lit['message'] or lit['rms'][-1]}",
-         f"{ship['rms'][-1]:.4g} ({ship['status']})"),
-        ("||K - K_fb||_2 [N m/rad] (kappa = 2)", PAPER["stiffness"], g(lit, "stiffness_distance", "{:.3g}"),
-         g(ship, "stiffness_distance", "{:.3g}")),
-        ("back within 0.01 rad of y_f after the 0.8 rad kick", "yes (Fig. 1b)", f"n/a ({lit['status']})",
-         f"{ship.get('recovery_s', float('nan')):.2f} s after the kick (|y - y_f| = {ship.get('final_dev', float('nan')):.2g} at 10 s)"),
-        ("certificate", "-", lit["certificate"], ship["certificate"]),
+        ("final equilibrium q [rad]", str(PAPER["q_eq"])) + tuple(vec(d, "q_eq") for d in cols),
+        ("final input u [N m]", str(PAPER["u_eq"])) + tuple(vec(d, "u_eq") for d in cols),
+        ("open-loop eigenvalues [1/s]", PAPER["eig_open"]) + tuple(g(d, "eig_open") for d in cols),
+        ("closed-loop eigenvalues [1/s] (as implemented: log(z)/dt of the core's step)", PAPER["eig_closed"])
+        + tuple(g(d, "eig_closed") + f" (loop {d.get('loop')})" for d in cols),
+        ("closed-loop eigenvalues z per 1 ms step", "-") + tuple(g(d, "eig_closed_discrete") for d in cols),
+        ("closed loop stable", "yes") + tuple(g(d, "stable_closed") for d in cols),
+        ("final RMS [rad]", PAPER["final_rms"]) + tuple(rms(d) for d in cols),
+        ("||K - K_fb||_2 [N m/rad] (kappa = 2)", PAPER["stiffness"]) + tuple(g(d, "stiffness_distance", "{:.3g}") for d in cols),
+        ("back within 0.01 rad of y_f after the 0.8 rad kick", "yes (Fig. 1b)") + tuple(rec(d) for d in cols),
+        ("certificate", "-") + tuple(d["certificate"] for d in cols),
     ]
-    print("| quantity | paper | ilcrun, literal (`two_link_literal.yaml`) | ilcrun, shipped (`two_link.yaml`) |")
-    print("|---|---|---|---|")
+    print("| quantity | paper | ilcrun, literal (`two_link_literal.yaml`) | ilcrun, shipped (`two_link.yaml`) | "
+          "ilcrun, tuned from the literal case (`ilcrun tune two_link_literal.yaml`) |")
+    print("|---|---|---|---|---|")
     for r in rows:
         print("| " + " | ".join(str(x).replace("|", "\\|") for x in r) + " |")
     print()
