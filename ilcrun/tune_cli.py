@@ -41,7 +41,7 @@ def register(app: typer.Typer) -> None:
         config: Path = typer.Argument(..., help="Experiment YAML file (its controller section is the starting point)."),
         output: Optional[Path] = typer.Option(None, "-o", "--output", help="Tuned YAML (default: ./<stem>.tuned.yaml)."),
         set_: list[str] = typer.Option([], "--set", help="Override a config field before tuning (as for `run`)."),
-        budget: float = typer.Option(300.0, "--budget", min=1.0, help="Wall-time budget of the search [s]; the best so far is certified when it is spent."),
+        budget: float = typer.Option(300.0, "--budget", min=1.0, help="Wall-time budget of the search in seconds; the best so far is certified when it is spent."),
         workers: int = typer.Option(1, "--workers", min=1, max=64, help="Threads for the batched learning runs."),
         force: bool = typer.Option(False, "--force", help="Replace an existing output file (only once tuning has finished)."),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar and no table."),
