@@ -391,7 +391,7 @@ class _Consts:
             v = getattr(self, name)
             if v is not None:
                 setattr(new, name, v.take(keep) if isinstance(v, _Mat) else v[keep])
-        new.P = int(np.sum(keep))
+        new.P = int(np.sum(keep)) if np.asarray(keep).dtype == bool else len(keep)  # a mask or lane indices
         new._derive()
         return new
 
@@ -747,9 +747,11 @@ class ClosedLoop:
         K = self.consts
         return 2 * self.n + (0 if K.all_model or not K.fb_any else self.p)
 
-    def jacobians(self, X, Y2, W, c, tau_ext=None, h: float = 1e-6) -> dict:
-        """Central-difference Jacobians of lane 0's step at R points at once (every point and every direction one
-        lane of a single batched :meth:`step` call).
+    def jacobians(self, X, Y2, W, c, tau_ext=None, h: float = 1e-6, lane_of: np.ndarray | None = None) -> dict:
+        """Jacobians of the step at R points at once: point r on lane ``lane_of[r]`` (default lane 0 for all). On
+        the compiled backend CasADi's exact forward-mode Jacobians of the compiled step (one mapped call); on
+        Pinocchio central differences (every point and every direction one lane of a single batched :meth:`step`
+        call).
 
         ``X`` (R, 2n), ``Y2`` (R, p) measured y'' of the previous step, ``W`` (R, m), ``c`` (R, m), ``tau_ext`` (R, n)
         or None. With z = (s, w), s = (x, y''_prev) of :meth:`state_dim`, returns for each output name
@@ -760,12 +762,28 @@ class ClosedLoop:
         n, m = self.n, self.m
         d = self.state_dim()
         R = X.shape[0]
+        lane_of = np.zeros(R, dtype=int) if lane_of is None else np.asarray(lane_of, dtype=int)
         comp = self.compiled(tau_ext is not None)
-        if comp is not None:  # exact derivatives of the compiled step (forward mode)
+        if comp is not None:  # exact derivatives of the compiled step (forward mode), one call per compiled function
             from .compiled import jacobians
 
-            key0 = next(k for k, (_, idx) in comp.items() if 0 in idx)
-            return jacobians(comp[key0][0], self.lanes[0], X, Y2, W, c, tau_ext, 2 if R >= 1000 else 1)
+            parts = []
+            for fn, idx in comp.values():
+                rows = np.flatnonzero(np.isin(lane_of, idx))
+                if len(rows):
+                    sub = (X[rows], Y2[rows], W[rows], c[rows], None if tau_ext is None else tau_ext[rows])
+                    parts.append((rows, jacobians(fn, [self.lanes[i] for i in lane_of[rows]], *sub,
+                                                  2 if len(rows) >= 1000 else 1)))
+            if len(parts) == 1:
+                return parts[0][1]
+            res = {}
+            for name in parts[0][1]:
+                val = np.empty((R,) + parts[0][1][name][0].shape[1:])
+                jac = np.empty((R,) + parts[0][1][name][1].shape[1:])
+                for rows, part in parts:
+                    val[rows], jac[rows] = part[name]
+                res[name] = (val, jac)
+            return res
         Z0 = np.concatenate([X, Y2[:, :d - 2 * n], W], axis=1)               # (R, d + m)
         nz = d + m
         H = h * (1.0 + np.abs(Z0))                                            # (R, nz)
@@ -779,7 +797,7 @@ class ClosedLoop:
         Y2f = Zf[:, 2 * n:d] if d > 2 * n else np.repeat(Y2, L, axis=0)
         cf = np.repeat(c, L, axis=0)
         tf = None if tau_ext is None else np.repeat(tau_ext, L, axis=0)
-        tl = self._copies(R * L)
+        tl = self._copies_of(np.repeat(lane_of, L))
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             st = tl.step(np.ascontiguousarray(Xf), np.ascontiguousarray(Y2f), np.ascontiguousarray(Zf[:, d:]), cf, tau_ext=tf)
         nxt = st.x_next if d == 2 * n else np.concatenate([st.x_next, st.y2], axis=1)
@@ -791,17 +809,18 @@ class ClosedLoop:
             res[name] = (val[:, 0], np.moveaxis(jac, 1, -1))
         return res
 
-    def _copies(self, R: int) -> "ClosedLoop":
-        """A closed loop of R copies of lane 0 (constants repeated, one shared model)."""
+    def _copies_of(self, idx: np.ndarray) -> "ClosedLoop":
+        """A closed loop whose lane r is a copy of lane ``idx[r]`` (constants taken per lane)."""
         new = object.__new__(ClosedLoop)
         new.__dict__.update(self.__dict__)
-        new.lanes = [self.lanes[0]] * R
+        R = len(idx)
+        new.lanes = [self.lanes[i] for i in idx]
         new.backend_asked, new._compiled = "pinocchio", {}
-        new.consts = self.consts.take(np.zeros(self.consts.P, dtype=bool) | (np.arange(self.consts.P) == 0)).repeat(R)
+        new.consts = self.consts.take(np.asarray(idx, dtype=int))
         threads = min(2, os.cpu_count() or 1) if R >= 1000 else 1  # a large batch pays for a second thread
-        new.ctrl_dyn = _Dynamics([self.lanes[0].ctrl] * R, threads)
-        new.plant_dyn = new.ctrl_dyn if self.lanes[0].plant is self.lanes[0].ctrl else \
-            _Dynamics([self.lanes[0].plant] * R, threads)
+        new.ctrl_dyn = _Dynamics([lane.ctrl for lane in new.lanes], threads)
+        same = all(lane.plant is lane.ctrl for lane in new.lanes)
+        new.plant_dyn = new.ctrl_dyn if same else _Dynamics([lane.plant for lane in new.lanes], threads)
         return new
 
 

@@ -475,8 +475,9 @@ def _apply_jumps(loop, S, idx, alive, events) -> None:
             apply_jump(S[pos[i]], d, loop.n, lambda q: pin.computeMinverse(plant.model, plant.model.createData(), q))
 
 
-def jacobians(comp: _Compiled, lane, X, Y2, W, c, tau_ext, threads: int = 1) -> dict:
-    """Exact Jacobians of lane's compiled step at R points, in the format of :meth:`ClosedLoop.jacobians`."""
+def jacobians(comp: _Compiled, lanes, X, Y2, W, c, tau_ext, threads: int = 1) -> dict:
+    """Exact Jacobians of the compiled step at R points, point r with the constants of ``lanes[r]`` (all of one key),
+    in the format of :meth:`ClosedLoop.jacobians`."""
     lay = comp.layout
     n, m, p, ns = lay.n, lay.m, lay.p, lay.ns
     R = X.shape[0]
@@ -485,7 +486,12 @@ def jacobians(comp: _Compiled, lane, X, Y2, W, c, tau_ext, threads: int = 1) -> 
     args = [S0.T, W.T, c.T]
     if comp.has_tau:
         args.append((tau_ext if tau_ext is not None else np.zeros((R, n))).T)
-    args.append(lane_params(lane)[:, None])
+    pars: dict = {}
+    for ln in lanes:
+        if id(ln) not in pars:
+            pars[id(ln)] = lane_params(ln)
+    P = np.stack([pars[id(ln)] for ln in lanes], axis=1)
+    args.append(P[:, :1] if len(pars) == 1 else P)   # one column is broadcast to every point
     val, jac = _call(f, args)
     nz = ns + m
     val = val.T                                   # (R, nout)

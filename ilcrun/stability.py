@@ -178,17 +178,29 @@ def linearise_rest(plant, ctrl, output, law, q: np.ndarray, w: np.ndarray, y_f: 
                    backend: str = "pinocchio") -> Linearisation:
     """Linearise the closed-loop core's step at the rest point (q, 0, y''_prev = 0) with constant feedforward w and
     the reference held at y_f (module docstring)."""
-    p = len(y_f)
-    loop = _held_reference_loop(plant, ctrl, output, law, y_f, q, dt, backend)
-    n = plant.n
-    X = np.concatenate([q, np.zeros(n)])[None]
-    jac = loop.jacobians(X, np.zeros((1, p)), np.asarray(w, dtype=float)[None], loop.c[:, 0])
+    return linearise_rest_many(plant, ctrl, output, [law], q, w, y_f, dt, backend)[0]
+
+
+def linearise_rest_many(plant, ctrl, output, laws, q: np.ndarray, w: np.ndarray, y_f: np.ndarray, dt: float,
+                        backend: str = "pinocchio") -> list[Linearisation]:
+    """:func:`linearise_rest` for several laws (of one loop resolution) at once: one lane per law, every Jacobian
+    in one batched call of the core."""
+    from .closed_loop import ClosedLoop, Lane
+
+    p, n, R = len(y_f), plant.n, len(laws)
+    yd = np.zeros((1, p, laws[0].r + 1))
+    yd[0, :, 0] = y_f
+    q = np.asarray(q, dtype=float)
+    loop = ClosedLoop([Lane(plant, ctrl, output, law, yd, q, dt, backend=backend) for law in laws])
+    X = np.repeat(np.concatenate([q, np.zeros(n)])[None], R, axis=0)
+    jac = loop.jacobians(X, np.zeros((R, p)), np.repeat(np.asarray(w, dtype=float)[None], R, axis=0), loop.c[0],
+                         lane_of=np.arange(R))
     d = loop.state_dim()
     s_val, s_jac = jac["s"]
     u_val, u_jac = jac["u"]
     s0 = np.concatenate([X[0], np.zeros(d - 2 * n)])
-    return Linearisation(Phi=s_jac[0, :, :d], du_ds=u_jac[0, :, :d], D=jac["D"][0][0],
-                         residual=float(np.abs(s_val[0] - s0).max()), n=n, dt=dt)
+    return [Linearisation(Phi=s_jac[i, :, :d], du_ds=u_jac[i, :, :d], D=jac["D"][0][i],
+                          residual=float(np.abs(s_val[i] - s0).max()), n=n, dt=dt) for i in range(R)]
 
 
 def linear_counterpart(A: np.ndarray, Cx: np.ndarray, law: MixedILCLaw, D: np.ndarray) -> np.ndarray:
@@ -247,16 +259,17 @@ def _sort(e: np.ndarray) -> np.ndarray:
 
 def analyze_law(plant: ArmModel, ctrl: ArmModel, C, law: MixedILCLaw, eq: Equilibrium,
                 y_f: np.ndarray, kappa: float, r: int, dt: float, w: np.ndarray | None = None,
-                q_cl: np.ndarray | None = None, backend: str = "pinocchio") -> StabilityReport:
+                q_cl: np.ndarray | None = None, backend: str = "pinocchio", lin: Linearisation | None = None,
+                open_loop_at: tuple | None = None) -> StabilityReport:
     """Open loop (10) at the equilibrium, the implemented closed loop (the core's step, linearised at its rest point
     ``q_cl`` with feedforward ``w``; default the equilibrium and u_eq) and its linear counterpart, stiffness."""
     n, m = plant.n, plant.m
-    A, B, Cx = open_loop(plant, C, eq.q)
+    A, B, Cx = open_loop(plant, C, eq.q) if open_loop_at is None else open_loop_at
     eig_open = _sort(np.linalg.eigvals(A))
     nu = n_unstable(eig_open)
     w = eq.u if w is None else w
     qc = eq.q if q_cl is None else q_cl
-    lin = linearise_rest(plant, ctrl, C, law, qc, w, y_f, dt, backend)
+    lin = linearise_rest(plant, ctrl, C, law, qc, w, y_f, dt, backend) if lin is None else lin
     zd = lin.eig_discrete
     eig_cl = lin.eig_continuous
     Klc = linear_counterpart(A, Cx, law, lin.D)
@@ -373,13 +386,17 @@ def kappa_table(exp, scales: Sequence[float], law=None) -> list[tuple[float, boo
     ctrl = exp.ctrl  # the controller can only tune on its own model
     eq = find_equilibrium(ctrl, exp.output, y_f, guess, source)
     Ur = law.ups_fb[exp.r]
+    gs = [float(g) for g in scales if abs(np.linalg.det(np.eye(exp.plant.m) + g * Ur)) >= 1e-9]
+    if not gs:
+        return []
+    laws = [law.with_feedback_scale(g) for g in gs]
+    lins = linearise_rest_many(ctrl, ctrl, exp.output, laws, eq.q, eq.u, y_f, exp.dt, exp.cfg.simulation.backend)
+    ol = open_loop(ctrl, exp.output, eq.q)
     rows = []
-    for g in scales:
-        if abs(np.linalg.det(np.eye(exp.plant.m) + g * Ur)) < 1e-9:
-            continue
-        rep = analyze_law(ctrl, ctrl, exp.output, law.with_feedback_scale(g), eq, y_f, kappa, exp.r, exp.dt,
-                          backend=exp.cfg.simulation.backend)
-        rows.append((float(g), bool(rep.stable_closed), float(rep.stiffness_distance), rep))
+    for g, lw, lin in zip(gs, laws, lins):
+        rep = analyze_law(ctrl, ctrl, exp.output, lw, eq, y_f, kappa, exp.r, exp.dt,
+                          backend=exp.cfg.simulation.backend, lin=lin, open_loop_at=ol)
+        rows.append((g, bool(rep.stable_closed), float(rep.stiffness_distance), rep))
     return rows
 
 
