@@ -17,6 +17,7 @@ import difflib
 import json
 import math
 import operator
+import os
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -55,14 +56,35 @@ def _eval_node(node: ast.AST) -> float:
     raise ValueError("not a number")
 
 
+def _expr_depth_ok(tree: ast.AST) -> bool:
+    """The syntax tree is at most MAX_EXPR_DEPTH deep (checked without recursion)."""
+    stack = [(tree, 1)]
+    while stack:
+        node, d = stack.pop()
+        if d > MAX_EXPR_DEPTH:
+            return False
+        stack.extend((c, d + 1) for c in ast.iter_child_nodes(node))
+    return True
+
+
 def parse_number(value: Any) -> Any:
-    """Turn ``"pi/2"``-style strings into floats; leave everything else to pydantic (booleans are not numbers)."""
+    """Turn ``"pi/2"``-style strings into floats; leave everything else to pydantic (booleans are not numbers).
+    Expressions are at most :data:`MAX_EXPR_CHARS` characters and :data:`MAX_EXPR_DEPTH` levels deep."""
     if isinstance(value, bool):
         raise ValueError(f"must be a number, not {str(value).lower()}")
     if isinstance(value, str):
+        if len(value) > MAX_EXPR_CHARS:
+            raise ValueError(f"an arithmetic expression of {len(value)} characters; at most {MAX_EXPR_CHARS}")
         try:
-            out = _eval_node(ast.parse(value.strip(), mode="eval"))
-        except (SyntaxError, ValueError, ZeroDivisionError, OverflowError, TypeError):
+            tree = ast.parse(value.strip(), mode="eval")
+        except (SyntaxError, ValueError, MemoryError, RecursionError):
+            raise ValueError(f"not a number or an arithmetic expression of numbers and pi: {value!r}") from None
+        if not _expr_depth_ok(tree):
+            raise ValueError(f"an arithmetic expression nested more than {MAX_EXPR_DEPTH} levels deep "
+                             f"(e.g. more than {MAX_EXPR_DEPTH} terms in one sum); simplify it")
+        try:
+            out = _eval_node(tree)
+        except (ValueError, ZeroDivisionError, OverflowError, TypeError, RecursionError):
             raise ValueError(f"not a number or an arithmetic expression of numbers and pi: {value!r}") from None
         return out
     return value
@@ -87,6 +109,26 @@ Int = Annotated[int, BeforeValidator(_not_bool)]
 
 #: at most this many RK4 steps per rollout (every rollout's arrays are kept in memory and in the file)
 MAX_STEPS = 10_000_000
+#: default bound on the total work of one command, in simulated samples: rollouts x samples per rollout, summed over
+#: the points of a sweep (`--max-work` raises it). 1e8 samples take about an hour of a single run's core on this
+#: machine's class of CPU, and the arrays of a run of that size fill about 16 GB.
+MAX_WORK = 100_000_000
+#: every sweep point counts at least this many samples of work (validating a point and its stability report cost
+#: about as much as simulating that many samples), so that a grid of millions of tiny points is refused up front
+MIN_POINT_WORK = 1_000
+
+
+def run_work(cfg: "ExperimentConfig") -> int:
+    """Simulated samples of one run: (learning iterations + evaluation) x (horizon / dt + 1)."""
+    return (cfg.iterations + int(cfg.evaluation)) * (cfg.n_steps + 1)
+
+
+def check_work(work: float, max_work: float | None, source: str, what: str) -> None:
+    """One ConfigError line when ``work`` simulated samples exceed the bound (default :data:`MAX_WORK`)."""
+    bound = MAX_WORK if max_work is None else max_work
+    if work > bound:
+        raise ConfigError(f"{source}: {what} = {work:.3g} simulated samples; at most {bound:.3g} "
+                          f"(raise the bound with --max-work N)")
 
 
 def _num_list(value: Any) -> Any:
@@ -257,7 +299,8 @@ class DisturbanceConfig(_Strict):
         description="'evaluation': only in the evaluation rollout; 'every': every learning iteration and the evaluation; "
         "'iterations': only in the learning iterations listed in 'iterations'.",
     )
-    iterations: list[int] = Field(default_factory=list, description="With apply: iterations, the iteration indices.")
+    iterations: list[Int] = Field(default_factory=list, description="With apply: iterations, the learning iteration "
+                                  "indices (0 .. iterations - 1) it acts in.")
 
     @field_validator("delta")
     @classmethod
@@ -361,6 +404,19 @@ class ExperimentConfig(_Strict):
         for i, d in enumerate(self.disturbances):
             if d.t > self.horizon:
                 raise ValueError(f"disturbances.{i}.t = {d.t:g} is after the horizon {self.horizon:g}")
+            if d.apply == "iterations":
+                if not d.iterations:
+                    raise ValueError(f"disturbances.{i}.iterations = []: apply: iterations needs the learning iterations "
+                                     f"it acts in (indices 0 .. {self.iterations - 1})")
+                bad = [j for j in d.iterations if not 0 <= j < self.iterations]
+                if bad:
+                    raise ValueError(f"disturbances.{i}.iterations = {d.iterations}: index {bad[0]} is out of range; the "
+                                     f"learning iterations are 0 .. {self.iterations - 1} (iterations = {self.iterations})")
+                if len(set(d.iterations)) != len(d.iterations):
+                    raise ValueError(f"disturbances.{i}.iterations = {d.iterations}: an index is listed twice")
+            elif d.iterations:
+                raise ValueError(f"disturbances.{i}.iterations = {d.iterations}: only used with apply: iterations "
+                                 f"(this disturbance has apply: {d.apply})")
         return self
 
     @property
@@ -481,9 +537,96 @@ def format_validation_error(err: ValidationError, source: str, model: type[BaseM
     return f"{source}: {msg}{more}"
 
 
-def parse_yaml(text: str, source: str) -> Any:
+#: limits on what a config, sweep file or --set value may hold (a config is a few kB)
+MAX_FILE_BYTES = 1 << 20         # bytes of a config or sweep file
+MAX_YAML_NODES = 200_000         # YAML nodes after alias expansion (an alias bomb expands to billions)
+MAX_YAML_DEPTH = 64              # nesting of mappings and lists
+MAX_EXPR_CHARS = 1000            # characters of one arithmetic expression ("pi/2")
+MAX_EXPR_DEPTH = 200             # nesting of one expression's syntax tree (a 1,000-term sum is 1,000 deep)
+
+
+def _check_nodes(root: yaml.Node, source: str, loader: yaml.SafeLoader) -> None:
+    """Duplicate keys (both lines named), recursive aliases, nesting depth and the size after alias expansion.
+
+    Works on the composed node graph (aliases are shared node objects), iteratively, in time linear in the
+    number of distinct nodes, before anything is constructed or validated."""
+    size: dict[int, int] = {}
+    stack: list[tuple[yaml.Node, int, str, bool]] = [(root, 1, "", False)]
+    on_path: set[int] = set()
+    while stack:
+        node, depth, path, leaving = stack.pop()
+        nid = id(node)
+        if leaving:
+            on_path.discard(nid)
+            kids = _children(node)
+            size[nid] = 1 + sum(size[id(c)] for c in kids)
+            if size[nid] > MAX_YAML_NODES:
+                raise ConfigError(f"{source}: {path or '(top level)'}: expands (through aliases) to more than {MAX_YAML_NODES} "
+                                  "YAML values; a file holds at most that many")
+            continue
+        if nid in size:
+            continue
+        if nid in on_path:
+            raise ConfigError(f"{source}: {path or '(top level)'}: a recursive alias (the value contains itself) at "
+                              f"line {node.start_mark.line + 1}")
+        if depth > MAX_YAML_DEPTH:
+            raise ConfigError(f"{source}: {path}: nested more than {MAX_YAML_DEPTH} levels deep (line "
+                              f"{node.start_mark.line + 1})")
+        if isinstance(node, yaml.MappingNode):
+            seen: dict[Any, int] = {}
+            for k, _ in node.value:
+                if not isinstance(k, yaml.ScalarNode) or k.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = _scalar_key(k, loader)
+                line = k.start_mark.line + 1
+                if key in seen:
+                    where = f"{path}.{k.value}" if path else str(k.value)
+                    raise ConfigError(f"{source}: {where}: duplicate key at line {line} (first at line {seen[key]}); "
+                                      "each key may appear once in a mapping")
+                seen[key] = line
+        on_path.add(nid)
+        stack.append((node, depth, path, True))
+        if isinstance(node, yaml.MappingNode):
+            for k, v in node.value:
+                kp = str(k.value) if isinstance(k, yaml.ScalarNode) else "?"
+                stack.append((k, depth + 1, path, False))
+                stack.append((v, depth + 1, f"{path}.{kp}" if path else kp, False))
+        elif isinstance(node, yaml.SequenceNode):
+            for i, v in enumerate(node.value):
+                stack.append((v, depth + 1, f"{path}.{i}" if path else str(i), False))
+
+
+def _children(node: yaml.Node) -> list:
+    if isinstance(node, yaml.MappingNode):
+        return [x for kv in node.value for x in kv]
+    if isinstance(node, yaml.SequenceNode):
+        return list(node.value)
+    return []
+
+
+def _scalar_key(k: yaml.ScalarNode, loader: yaml.SafeLoader) -> Any:
+    """What a scalar key constructs to (1 and 1.0 are the same key of a mapping), else its text."""
     try:
-        return yaml.safe_load(text)
+        v = loader.construct_object(k)
+        hash(v)
+        return v
+    except Exception:  # noqa: BLE001 - an unusual scalar: compare by tag and text
+        return (k.tag, k.value)
+
+
+def parse_yaml(text: str, source: str) -> Any:
+    """``yaml.safe_load`` with one-line errors and limits: duplicate keys rejected (both lines named), aliases may
+    not expand beyond :data:`MAX_YAML_NODES` values, nesting beyond :data:`MAX_YAML_DEPTH` levels."""
+    try:
+        loader = yaml.SafeLoader(text)
+        try:
+            node = loader.get_single_node()
+            if node is None:
+                return None
+            _check_nodes(node, source, loader)
+            return loader.construct_document(node)
+        finally:
+            loader.dispose()
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else "unknown position"
@@ -491,6 +634,8 @@ def parse_yaml(text: str, source: str) -> Any:
         raise ConfigError(f"{source}: YAML syntax error at {where}: {problem}") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"{source}: YAML error: {' '.join(str(exc).split())}") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: YAML nested too deeply (at most {MAX_YAML_DEPTH} levels)") from None
 
 
 def apply_override(raw: dict, assignment: str, source: str = "--set") -> None:
@@ -552,15 +697,38 @@ def validate_raw(raw: Any, source: str, overrides: list[str] | None = None) -> E
         raise ConfigError(format_validation_error(err, f"{source} (--set {ov.partition('=')[0].strip()})" if ov else source)) from None
 
 
-def read_text_file(path: str | Path) -> str:
-    """The text of a config or sweep file, or one ConfigError line saying why it cannot be read."""
+def read_text_file(path: str | Path, limit: int | None = None) -> str:
+    """The text of a config or sweep file, or one ConfigError line saying why it cannot be read: only regular files
+    (a device, FIFO or socket is refused before it is opened) of at most ``limit`` bytes (:data:`MAX_FILE_BYTES`)."""
+    import stat
+
     source = str(path)
+    limit = MAX_FILE_BYTES if limit is None else limit
     try:
-        return Path(path).read_text()
+        st = os.stat(path)
     except FileNotFoundError:
         raise ConfigError(f"{source}: file not found") from None
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+    except (PermissionError, NotADirectoryError, OSError) as exc:
         raise ConfigError(f"{source}: cannot read: {exc.__class__.__name__}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise ConfigError(f"{source}: cannot read: IsADirectoryError")
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("character device" if stat.S_ISCHR(st.st_mode) else "block device" if stat.S_ISBLK(st.st_mode)
+                else "FIFO" if stat.S_ISFIFO(st.st_mode) else "socket" if stat.S_ISSOCK(st.st_mode) else "special file")
+        raise ConfigError(f"{source}: is a {kind}, not a regular file")
+    if st.st_size > limit:
+        raise ConfigError(f"{source}: the file has {st.st_size} bytes; at most {limit} are read")
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(limit + 1)
+    except (IsADirectoryError, PermissionError, OSError) as exc:
+        raise ConfigError(f"{source}: cannot read: {exc.__class__.__name__}") from None
+    if len(data) > limit:  # grew while being read
+        raise ConfigError(f"{source}: the file has more than {limit} bytes; at most {limit} are read")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"{source}: cannot read: UnicodeDecodeError") from None
 
 
 def load_config(path: str | Path, overrides: list[str] | None = None) -> LoadedConfig:
