@@ -56,7 +56,14 @@ class Experiment:
 
     def __init__(self, loaded: LoadedConfig):
         try:
-            self._build(loaded)
+            try:
+                self._build(loaded)
+            except (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivisionError) as exc:
+                # finite but extreme numbers (the kappa rule's or the quasi-static guess's linear algebra overflows)
+                why = " ".join(f"{exc.__class__.__name__}: {exc}".split())
+                raise ConfigError(f"the experiment cannot be built, its linear algebra fails ({why[:200]}): the model's "
+                                  "or the law's numbers are too extreme (stiffness, damping, armature, output.C, gains, "
+                                  "reference)") from None
         except IlcrunError as exc:  # one line naming the config file (load_config sets loaded.source), same type
             if exc.args:
                 msg = " ".join(str(exc.args[0]).split())  # e.g. a solver's message with line breaks

@@ -22,6 +22,7 @@ the ``computeMinverse(model, data)`` variant after ``aba`` returns a wrong M^-1 
 from __future__ import annotations
 
 import importlib.metadata
+import math
 import os
 import sys
 import tempfile
@@ -34,6 +35,10 @@ import pinocchio as pin
 from .errors import ModelError
 
 ERD_PREFIX = "example-robot-data:"
+#: magnitudes beyond which the model's terms are not those of an arm (and their products overflow)
+NUMERIC_BOUND = 1e100
+#: largest condition number of M(q) accepted (beyond it M^-1 and D(x) = C M^-1 S are numerically singular)
+COND_MAX = 1e12
 SHIPPED_ROBOTS = Path(__file__).resolve().parent / "robots"  # the arms shipped with the package (package data;
 # the checkout's top-level robots/ is a link to it)
 
@@ -78,6 +83,123 @@ def _per_joint(values: list[float], n: int, field: str) -> np.ndarray:
     return np.asarray(values, dtype=float)
 
 
+#: numeric attributes of URDF elements: (element, attribute) -> number of components
+_URDF_NUMBERS = {
+    ("origin", "xyz"): 3, ("origin", "rpy"): 3, ("axis", "xyz"): 3, ("mass", "value"): 1,
+    **{("inertia", k): 1 for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")},
+    **{("limit", k): 1 for k in ("lower", "upper", "effort", "velocity")},
+    ("dynamics", "damping"): 1, ("dynamics", "friction"): 1,
+    ("calibration", "rising"): 1, ("calibration", "falling"): 1,
+    **{("safety_controller", k): 1 for k in ("soft_lower_limit", "soft_upper_limit", "k_position", "k_velocity")},
+    ("box", "size"): 3, ("cylinder", "radius"): 1, ("cylinder", "length"): 1, ("sphere", "radius"): 1,
+    ("capsule", "radius"): 1, ("capsule", "length"): 1, ("mesh", "scale"): 3,
+    ("mimic", "multiplier"): 1, ("mimic", "offset"): 1,
+}
+_MOVABLE = ("revolute", "prismatic", "continuous", "planar", "floating")
+
+
+def _urdf_elements(urdf_text: str) -> list[tuple[str, dict, int, int]]:
+    """(tag, attributes, line, index of the parent element or -1) of every element, in document order (expat keeps
+    line numbers)."""
+    import xml.parsers.expat
+
+    out: list[tuple[str, dict, int, int]] = []
+    stack: list[int] = []
+    parser = xml.parsers.expat.ParserCreate()
+
+    def start(tag, attrs):
+        out.append((tag, dict(attrs), parser.CurrentLineNumber, stack[-1] if stack else -1))
+        stack.append(len(out) - 1)
+
+    def end(tag):
+        stack.pop()
+
+    parser.StartElementHandler = start
+    parser.EndElementHandler = end
+    parser.Parse(urdf_text, True)
+    return out
+
+
+def check_urdf(urdf_text: str, source: str) -> None:
+    """What urdfdom does not check, or silently repairs, as one ModelError line with the line number: every number
+    finite (urdfdom drops a whole <inertial> whose mass reads 'nan', 'abc' or '1e309'), the right count of components,
+    no <mimic> joints (ilcrun has no coupled joints), a positive mass and a positive-definite inertia on every link a
+    joint moves, a non-zero axis on every moving joint."""
+    where = f"robot.urdf = '{source}'"
+    el = _urdf_elements(urdf_text)
+    kids: dict[int, list[int]] = {}
+    for i, (_, _, _, par) in enumerate(el):
+        kids.setdefault(par, []).append(i)
+
+    def owner(i: int) -> str:
+        par = el[i][3]
+        while par >= 0:
+            if el[par][0] in ("link", "joint"):
+                return f"{el[par][0]} '{el[par][1].get('name', '?')}' "
+            par = el[par][3]
+        return ""
+
+    top = [i for i in kids.get(0, [])] if el and el[0][0] == "robot" else []
+    moved: dict[str, str] = {}  # child link -> the movable joint that carries it
+    for i in top:
+        tag, attrs, line, _ = el[i]
+        if tag != "joint":
+            continue
+        mimic = [k for k in kids.get(i, []) if el[k][0] == "mimic"]
+        if mimic:
+            raise ModelError(f"{where}: line {el[mimic[0]][2]}: joint '{attrs.get('name', '?')}' has <mimic>: coupled "
+                             "(mimic) joints are not supported; model the coupling as one joint or remove the element")
+        if attrs.get("type") in _MOVABLE:
+            for k in kids.get(i, []):
+                if el[k][0] == "child" and "link" in el[k][1]:
+                    moved[el[k][1]["link"]] = attrs.get("name", "?")
+    for i, (tag, attrs, line, _) in enumerate(el):
+        for (etag, attr), count in _URDF_NUMBERS.items():
+            if etag != tag or attr not in attrs:
+                continue
+            text = attrs[attr]
+            try:
+                vals = [float(x) for x in text.split()]
+            except ValueError:
+                vals = None
+            if vals is None or len(vals) != count or not all(math.isfinite(v) for v in vals):
+                need = "a finite number" if count == 1 else f"{count} finite numbers separated by spaces"
+                raise ModelError(f"{where}: line {line}: {owner(i)}<{tag} {attr}=\"{text}\">: must be {need}")
+    for i in top:
+        tag, attrs, line, _ = el[i]
+        if tag == "joint" and attrs.get("type") in _MOVABLE:
+            for k in kids.get(i, []):
+                if el[k][0] == "axis" and "xyz" in el[k][1]:
+                    ax = [float(x) for x in el[k][1]["xyz"].split()]
+                    if math.sqrt(sum(x * x for x in ax)) < 1e-12:
+                        raise ModelError(f"{where}: line {el[k][2]}: joint '{attrs.get('name', '?')}' <axis xyz=\""
+                                         f"{el[k][1]['xyz']}\">: a moving joint needs a non-zero axis")
+        if tag != "link":
+            continue
+        link = attrs.get("name", "?")
+        inertial = [k for k in kids.get(i, []) if el[k][0] == "inertial"]
+        parts = {el[k][0]: (el[k][1], el[k][2]) for j in inertial for k in kids.get(j, [])}
+        mass = float(parts["mass"][0].get("value", 0.0)) if "mass" in parts else None
+        mline = parts["mass"][1] if "mass" in parts else (el[inertial[0]][2] if inertial else line)
+        if mass is not None and mass < 0:
+            raise ModelError(f"{where}: line {mline}: link '{link}' <mass value=\"{parts['mass'][0].get('value')}\">: "
+                             "a mass must be >= 0")
+        if link in moved and inertial and not (mass is not None and mass > 0):
+            raise ModelError(f"{where}: line {mline}: link '{link}' (moved by joint '{moved[link]}') has mass "
+                             f"{0 if mass is None else mass:g}: a link that a joint moves needs a positive mass")
+        if "inertia" in parts and (mass or 0) > 0:
+            a2, l2 = parts["inertia"]
+            w = np.linalg.eigvalsh(_inertia_matrix(a2))
+            if not (w.min() > 0 and w.min() > 1e-12 * abs(w).max()):
+                raise ModelError(f"{where}: line {l2}: link '{link}' <inertia>: the inertia matrix must be positive "
+                                 f"definite, its eigenvalues are {', '.join(f'{x:.3g}' for x in w)}")
+
+
+def _inertia_matrix(a: dict) -> np.ndarray:
+    g = lambda k: float(a.get(k, 0.0))  # noqa: E731 - urdfdom reads a missing entry as 0
+    return np.array([[g("ixx"), g("ixy"), g("ixz")], [g("ixy"), g("iyy"), g("iyz")], [g("ixz"), g("iyz"), g("izz")]])
+
+
 def _parse_urdf(urdf_text: str, source: str):
     """pin.buildModelFromXML with one-line errors: XML syntax checked first (line, column); urdfdom's own
     messages, which it prints on the C stderr, are captured and put in the error instead."""
@@ -92,6 +214,7 @@ def _parse_urdf(urdf_text: str, source: str):
                          f"{str(exc).split(':')[0]}") from None
     if root.tag != "robot":
         raise ModelError(f"{where}: does not parse as a URDF: the root element is <{root.tag}>, not <robot>")
+    check_urdf(urdf_text, source)
     noise, failure = "", None
     try:
         sys.stderr.flush()
@@ -112,9 +235,14 @@ def _parse_urdf(urdf_text: str, source: str):
         cap.seek(0)
         noise = cap.read().decode("utf-8", "replace")
     if failure is None:
-        if noise:
-            sys.stderr.write(noise)  # warnings of a model that did build: pass them on
-        return model
+        errors = [ln.strip() for ln in noise.splitlines() if ln.strip().lower().startswith("error")]
+        if not errors:
+            if noise:
+                sys.stderr.write(noise)  # warnings of a model that did build: pass them on
+            return model
+        # urdfdom reported an error but built a model anyway (it drops what it could not read): refuse it
+        failure = RuntimeError("urdfdom reported errors")
+        noise = "\n".join(errors)
     lines = [ln.strip().removeprefix("Error:").strip() for ln in (noise + "\n" + str(failure)).splitlines()
              if ln.strip() and not ln.strip().startswith("at line")]
     detail = "; ".join(dict.fromkeys(lines)) or failure.__class__.__name__
@@ -177,6 +305,54 @@ class ArmModel:
         model.armature = arm
         self.armature = arm
         self._zero = np.zeros(self.n)
+        self.check_numerics()
+
+    def check_numerics(self) -> None:
+        """The arm's dynamics are representable: M(q) (armature included) finite, positive definite and not
+        singular to working precision (a chain of massless links makes it singular), and M^-1 K, M^-1 H, M^-1 G
+        well inside the float range (a finite 1e308 stiffness overflows as soon as it is divided by an inertia).
+        Checked at q = 0 and at a generic q, once, when the model is built: every later step divides by M."""
+        where = f"robot.urdf = '{self.source}'"
+        with np.errstate(all="ignore"):
+            for q in (np.zeros(self.n), np.linspace(0.31, 0.97, self.n)):
+                at = "q = 0" if not q.any() else "q = [" + ", ".join(f"{x:.2f}" for x in q) + "]"
+                M = self.mass_matrix(q)
+                arm, self.model.armature = self.model.armature.copy(), np.zeros(self.n)
+                try:
+                    M0 = self.mass_matrix(q)  # the links alone
+                finally:
+                    self.model.armature = arm
+                big = float(np.max(np.abs(M))) if np.isfinite(M).all() else math.inf
+                if not big <= NUMERIC_BOUND:
+                    if float(np.max(self.armature)) > NUMERIC_BOUND:
+                        raise ModelError(f"robot.armature = {self.armature.tolist()}: M(q) would have entries of "
+                                         f"{big:.3g} (at most {NUMERIC_BOUND:.0e}): not a rotor inertia")
+                    raise ModelError(f"{where}: the mass matrix M(q) at {at} has entries of {big:.3g} (at most "
+                                     f"{NUMERIC_BOUND:.0e}): the link masses, inertias or lengths are not those of an arm")
+                w = np.linalg.eigvalsh(M)
+                if not w.min() > w.max() / COND_MAX:
+                    w0 = np.linalg.eigvalsh(M0)
+                    if w0.min() > w0.max() / COND_MAX:
+                        raise ModelError(f"robot.armature = {self.armature.tolist()}: makes M(q) ill-conditioned "
+                                         f"(condition number {w.max() / max(w.min(), 1e-300):.3g} at {at}, at most "
+                                         f"{COND_MAX:.0e}); D(x) = C M^-1 S would be numerically singular")
+                    i = int(np.argmin(np.diag(M) / max(w.max(), 1e-300)))
+                    raise ModelError(f"{where}: the mass matrix M(q) at {at} is singular (eigenvalues "
+                                     f"{', '.join(f'{x:.3g}' for x in w)}): joint '{self.joint_names[i]}' moves no mass "
+                                     "or inertia about its axis (a chain of massless links); give the links it carries "
+                                     "a positive <mass> and <inertia>")
+                Minv = np.linalg.inv(M)
+                for name, vec, unit in (("stiffness", self.K, "1/s^2"), ("damping", self.H, "1/s")):
+                    X = np.abs(Minv * vec[None, :])
+                    worst = float(np.max(X)) if np.isfinite(X).all() else math.inf
+                    if not worst <= NUMERIC_BOUND:
+                        raise ModelError(f"robot.{name} = {vec.tolist()}: M(q)^-1 {'K' if name == 'stiffness' else 'H'} reaches {worst:.3g} "
+                                         f"{unit} at {at} (at most {NUMERIC_BOUND:.0e}): the linearised dynamics overflow")
+                G = self.gravity_torque(q)
+                worst = float(np.max(np.abs(Minv @ G))) if np.isfinite(G).all() else math.inf
+                if not worst <= NUMERIC_BOUND:
+                    raise ModelError(f"robot.gravity = {self.gravity.tolist()}: M(q)^-1 G(q) reaches {worst:.3g} rad/s^2 "
+                                     f"at {at} (at most {NUMERIC_BOUND:.0e})")
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -203,6 +379,7 @@ class ArmModel:
             k = jid - 1
             new.model.inertias[jid] = pin.Inertia(Y.mass * fm[k], Y.lever * fc[k], Y.inertia * fi[k])
         new.data = new.model.createData()
+        new.check_numerics()
         new.factors = {"mass": fm.tolist(), "inertia": fi.tolist(), "com": fc.tolist(),
                        "stiffness": _per_joint(list(stiffness), self.n, "s").tolist(),
                        "damping": _per_joint(list(damping), self.n, "d").tolist()}
