@@ -49,7 +49,19 @@ def _fail(exc: BaseException, code: int) -> None:
 
     # no markup: messages quote user values such as [pi/4] that rich would read as tags
     err_console.print(Text.assemble(("error:", "bold red"), " ", " ".join(str(exc).split())), soft_wrap=True)
+    if getattr(exc, "hard", False):  # a result file's write failed for want of space: HDF5 must not flush it again
+        hard_exit(code)
     raise typer.Exit(code)
+
+
+def hard_exit(code: int) -> None:
+    """End the process now, without the interpreter's clean-up: after a write failed for want of space, closing the
+    HDF5 file (which the library does at exit) would write again and can crash; what was flushed stays on disk."""
+    import os
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def default_output(stem: str) -> Path:
@@ -64,14 +76,22 @@ def run(
     set_: list[str] = typer.Option([], "--set", help="Override a config field: --set controller.epsilon=0.5, list items by index "
                                    "(--set controller.feedback.upsilon.0=5). Repeatable; validated like the file."),
     quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar or table."),
+    max_work: Optional[float] = typer.Option(None, "--max-work", help="Refuse runs of more than this many simulated "
+                                             "samples, (iterations + evaluation) x (horizon / dt + 1) [1e8]."),
 ) -> None:
     """Run the ILC iterations of one experiment and write every trial to an HDF5 file."""
-    from .config import load_config
+    from rich.markup import escape
+
+    from .config import check_work, load_config, run_work
+    from .progress import make_progress
     from .experiment import Experiment
     from .storage import ResultWriter
 
     try:
         loaded = load_config(config, set_)
+        cfg = loaded.config
+        check_work(run_work(cfg), max_work, str(config), f"(iterations + evaluation) x samples = "
+                   f"{cfg.iterations + int(cfg.evaluation)} x {cfg.n_steps + 1}")
         exp = Experiment(loaded)
         out = output or (Path(loaded.config.output_path) if loaded.config.output_path else default_output(loaded.stem))
         writer = ResultWriter(out, force=force)
@@ -82,11 +102,11 @@ def run(
     cfg = loaded.config
     total = cfg.iterations + (1 if cfg.evaluation else 0)
     t0 = time.perf_counter()
-    progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("rms {task.fields[rms]}"),
-                        TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=quiet, transient=False)
+    progress = make_progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("rms {task.fields[rms]}"),
+                             TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=quiet, transient=False)
     try:
         with writer, progress:
-            task = progress.add_task(f"{loaded.name}: rollouts", total=total, rms="-")
+            task = progress.add_task(f"{escape(loaded.name)}: rollouts", total=total, rms="-")
             writer.write_header(exp)
 
             def on_rollout(kind, j, ro):
@@ -94,7 +114,7 @@ def run(
                 progress.update(task, advance=1, rms=f"{ro.rms:.3g}" if not ro.diverged else "diverged")
 
             result = exp.run(on_rollout)
-            progress.update(task, description=f"{loaded.name}: stability and certificate")
+            progress.update(task, description=f"{escape(loaded.name)}: stability and certificate")
             from .analysis import analyze_run
 
             analysis = analyze_run(exp, result)
@@ -107,12 +127,14 @@ def run(
         raise typer.Exit(130)
     except IlcrunError as exc:
         where = writer.final_path or writer.tmp
-        _fail(type(exc)(f"{exc} [finished iterations saved in {where}, status incomplete]"), 1)
+        err = type(exc)(f"{exc} [finished iterations saved in {where}, status incomplete]")
+        err.hard = getattr(exc, "hard", False)
+        _fail(err, 1)
         return
     wall = time.perf_counter() - t0
 
     if not quiet:
-        table = Table(title=f"{loaded.name}: {len(result.iterations)} iterations, {wall:.2f} s")
+        table = Table(title=f"{escape(loaded.name)}: {len(result.iterations)} iterations, {wall:.2f} s")
         for col in ("iteration", "RMS y_d - y [rad]", "max |y_d - y| [rad]", "max |u| [N m]", "status"):
             table.add_column(col, justify="right")
         rows = [(str(j), ro) for j, ro in enumerate(result.iterations)]
@@ -128,8 +150,14 @@ def run(
     if not quiet:
         print_analysis(analysis, exp)
     if result.status == "diverged":
-        console.print(f"[yellow]{result.message}[/]")
-    console.print(f"wrote {path} (status {result.status}, wall {wall:.2f} s)")
+        console.print(f"[yellow]{escape(result.message)}[/]")
+    console.print(f"wrote {path} (status {result.status}, wall {wall:.2f} s)", markup=False, soft_wrap=True)
+
+
+def _esc(text: str) -> str:
+    from rich.markup import escape
+
+    return escape(str(text))
 
 
 def _fmt_eigs(e) -> str:
@@ -160,15 +188,15 @@ def print_analysis(an, exp) -> None:
                   + ("ok" if rep.stiffness_ok else "[red]exceeds kappa[/]"))
         t.add_row("feedback scale Gamma_fb", f"{rep.feedback_scale:g}" + (" (gain_rule kappa)" if exp.law.gain_rule == "kappa" else ""))
     for p in an.problems:
-        t.add_row("[red]not computed[/]", p)
+        t.add_row("[red]not computed[/]", _esc(p))
     c = an.certificate
     if c is not None:
         t.add_row("D(x) range / sign", f"[{an.diagnostics[-1]['D_min']:.4g}, {an.diagnostics[-1]['D_max']:.4g}] / "
                   f"{ {1: 'positive', -1: 'negative', 0: 'changes sign'}[an.diagnostics[-1]['D_sign']] }")
         t.add_row("pointwise |I - Lff Ups D|, 1/|I + Lfb Ups D|", f"{an.diagnostics[-1]['rho_ff_max']:.3g}, {an.diagnostics[-1]['rho_fb_max']:.3g}")
         colour = "green" if c.verdict.startswith("converges") else "red"
-        t.add_row(f"certificate (about {c.about})", f"[{colour}]{c.summary()}[/]")
-        t.add_row("  why", c.explanation())
+        t.add_row(f"certificate (about {c.about})", f"[{colour}]{_esc(c.summary())}[/]")
+        t.add_row("  why", _esc(c.explanation()))
     console.print(t)
     notes = (list(rep.notes) if rep is not None else []) + (list(c.notes) if c is not None else [])
     notes.append("the certificate linearises the trial map about one trial (the core's tangent at dt); it cannot see "

@@ -26,19 +26,30 @@ def register(app: typer.Typer) -> None:
         chunk: Optional[int] = typer.Option(None, "--chunk", min=1, help="Points per lockstep batch (default: the points "
                                             "split evenly over the workers, at most 64)."),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar or table."),
+        max_work: Optional[float] = typer.Option(None, "--max-work", help="Refuse sweeps of more than this many "
+                                                 "simulated samples in total, the sum over the points of (iterations + "
+                                                 "evaluation) x (horizon / dt + 1), each point counted at least 1000 [1e8]."),
     ) -> None:
         """Run a grid (or zip) of experiment variants in lockstep batches and write one HDF5 file with a result table."""
         from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn,
                                    TimeElapsedColumn, TimeRemainingColumn)
 
+        from rich.markup import escape
+
         from .cli import _fail, console, default_output, err_console
         from .errors import IlcrunError
+        from .progress import make_progress
         from .sweep import SweepWriter, load_sweep, run_sweep
 
         if force and resume:
             _fail(IlcrunError("--force and --resume exclude each other (start over, or complete the file)"), 2)
         try:
-            sw = load_sweep(sweep_file)
+            checking = make_progress(TextColumn("{task.description}"), BarColumn(bar_width=24), MofNCompleteColumn(),
+                                     TimeElapsedColumn(), console=console, disable=quiet, transient=True)
+            with checking:
+                vtask = checking.add_task(f"{escape(sweep_file.name)}: validating points", total=None)
+                sw = load_sweep(sweep_file, max_work=max_work,
+                                on_validated=lambda i, n: checking.update(vtask, completed=i, total=n))
             out = output or default_output(sw.name)
             writer = SweepWriter(out, sw, force=force, resume=resume)
             if scheduler:
@@ -54,9 +65,9 @@ def register(app: typer.Typer) -> None:
             return
 
         t0 = time.perf_counter()
-        progress = Progress(TextColumn("{task.description}"), BarColumn(bar_width=24), MofNCompleteColumn(),
-                            TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-                            console=console, disable=quiet, transient=False)
+        progress = make_progress(TextColumn("{task.description}"), BarColumn(bar_width=24), MofNCompleteColumn(),
+                                 TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                                 console=console, disable=quiet, transient=False)
         counts = {"complete": 0, "diverged": 0, "error": 0}
         try:
             with writer:
@@ -69,9 +80,9 @@ def register(app: typer.Typer) -> None:
                 else:
                     where = f"on {executor.workers} local worker processes"
                 if not quiet:
-                    console.print(f"sweep {sw.name}: {todo} of {len(sw.points)} points to simulate {where}")
+                    console.print(f"sweep {sw.name}: {todo} of {len(sw.points)} points to simulate {where}", markup=False)
                 with progress:
-                    task = progress.add_task(sw.name, total=max(todo, 1), rate="")
+                    task = progress.add_task(escape(sw.name), total=max(todo, 1), rate="")
 
                     def on_progress(delta):
                         progress.advance(task, delta)
@@ -83,16 +94,20 @@ def register(app: typer.Typer) -> None:
                         counts[rec["status"]] = counts.get(rec["status"], 0) + 1
 
                     if resume and writer.done:
-                        console.print(f"resuming {writer.source}: {len(writer.done)} of {len(sw.points)} points already done")
+                        console.print(f"resuming {writer.source}: {len(writer.done)} of {len(sw.points)} points already done",
+                                      markup=False)
                     path = run_sweep(sw, writer, executor, chunk_size=chunk, on_point=on_point, on_progress=on_progress)
                     progress.update(task, completed=max(todo, 1))
         except KeyboardInterrupt:
             where_ = writer.final_path or writer.tmp
-            err_console.print(f"interrupted: finished points saved in {where_} (status incomplete; complete it with --resume)")
+            err_console.print(f"interrupted: finished points saved in {where_} (status incomplete; complete it with --resume)",
+                              markup=False)
             raise typer.Exit(130)
         except IlcrunError as exc:
             where_ = writer.final_path or writer.tmp
-            _fail(type(exc)(f"{exc} [finished points saved in {where_}, status incomplete; complete it with --resume]"), 1)
+            err = type(exc)(f"{exc} [finished points saved in {where_}, status incomplete; complete it with --resume]")
+            err.hard = getattr(exc, "hard", False)
+            _fail(err, 1)
             return
         finally:
             if scheduler and hasattr(executor, "close"):
@@ -102,11 +117,12 @@ def register(app: typer.Typer) -> None:
             _print_best(console, path, sw)
         n = len(sw.points)
         console.print(f"wrote {path}: {n} points ({counts['complete']} complete, {counts['diverged']} diverged, "
-                      f"{counts['error']} errors this run), wall {wall:.2f} s")
+                      f"{counts['error']} errors this run), wall {wall:.2f} s", markup=False)
 
 
 def _print_best(console, path: Path, sw) -> None:
     import h5py
+    from rich.markup import escape
     from rich.table import Table
 
     from .sweep import best_points, read_table
@@ -125,7 +141,7 @@ def _print_best(console, path: Path, sw) -> None:
     axes = [a for a in sw.axis_names if len(sw.axes[a]) > 1] or list(sw.axis_names)
     t = Table(title=title)
     for c in [".".join(a.split(".")[-2:]) for a in axes] + ["final RMS [rad]", "its to tol", "stable", "||K-K_fb||", "status"]:
-        t.add_column(c, justify="right")
+        t.add_column(escape(c), justify="right")
     for i in idx:
         row = table[i]
         cells = []
@@ -135,7 +151,7 @@ def _print_best(console, path: Path, sw) -> None:
         sd = float(row["stiffness_distance"])
         cells += [f"{row['final_rms']:.4g}", str(row["iterations_to_tol"]), str(bool(row["stable"])),
                   "-" if math.isnan(sd) else f"{sd:.3g}", row["status"].decode()]
-        t.add_row(*cells)
+        t.add_row(*(escape(c) for c in cells))
     console.print(t)
     for note in sorted(notes)[:3]:
-        console.print(f"[yellow]note:[/] {note}")
+        console.print(f"[yellow]note:[/] {escape(note)}")
