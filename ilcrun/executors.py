@@ -20,8 +20,18 @@ import os
 import queue as _queue
 from typing import Callable, Iterator
 
+from concurrent.futures.process import BrokenProcessPool
+
 from .errors import IlcrunError
 from .sweep import Chunk, run_chunk
+
+
+class WorkerLostError(IlcrunError):
+    """A worker process (local pool or Dask) died while it simulated a chunk; the chunk's points are not finished."""
+
+
+#: address schemes of Dask distributed's communication layer
+DASK_SCHEMES = ("tcp", "tls", "inproc", "ucx", "ws", "wss")
 
 
 def _run_with_queue(chunk: Chunk, q) -> list[dict]:
@@ -57,7 +67,12 @@ class LocalExecutor:
                         done, futs = cf.wait(futs, timeout=0.2, return_when=cf.FIRST_COMPLETED)
                         _drain(q, on_progress)
                         for fu in done:
-                            yield from fu.result()
+                            try:
+                                recs = fu.result()
+                            except BrokenProcessPool:
+                                raise WorkerLostError("a sweep worker process died (killed, or out of memory) while "
+                                                      "simulating a chunk of points") from None
+                            yield from recs
                     _drain(q, on_progress)
                 except BaseException:
                     for fu in futs:
@@ -99,10 +114,15 @@ class DaskExecutor:
             from distributed import Client
         except ImportError:
             raise IlcrunError("--scheduler needs dask distributed: pip install 'ilcrun[dask]'") from None
+        scheme, sep, rest = address.partition("://")
+        if not sep or scheme not in DASK_SCHEMES or not rest.strip():
+            raise IlcrunError(f"--scheduler {address!r}: not a Dask scheduler address; expected SCHEME://HOST:PORT with "
+                              f"SCHEME one of {', '.join(DASK_SCHEMES)} (e.g. tcp://127.0.0.1:8786)")
         try:
             self.client = Client(address, timeout=timeout)
-        except (OSError, TimeoutError) as exc:
-            raise IlcrunError(f"--scheduler {address}: cannot connect to the Dask scheduler ({exc.__class__.__name__}: {exc})") from None
+        except Exception as exc:  # noqa: BLE001 - OSError, TimeoutError, ValueError (bad host or port), ...
+            why = " ".join(f"{exc.__class__.__name__}: {exc}".split())
+            raise IlcrunError(f"--scheduler {address}: cannot connect to the Dask scheduler ({why[:300]})") from None
         info = self.client.scheduler_info()
         self.workers = max(1, sum(int(w.get("nthreads", 1)) for w in info.get("workers", {}).values()))
         self.address = address
@@ -113,7 +133,16 @@ class DaskExecutor:
         futs = self.client.map(run_chunk, chunks, pure=False)
         try:
             for fu in as_completed(futs):
-                recs = fu.result()
+                try:
+                    recs = fu.result()
+                except IlcrunError:
+                    raise
+                except Exception as exc:  # noqa: BLE001 - KilledWorker, a lost connection, ...
+                    name = exc.__class__.__name__
+                    if name in ("KilledWorker", "CommClosedError", "FutureCancelledError", "CancelledError") or isinstance(exc, OSError):
+                        raise WorkerLostError(f"--scheduler {self.address}: a chunk of points was lost ({name}: "
+                                              f"{' '.join(str(exc).split())[:200]})") from None
+                    raise
                 if on_progress:
                     on_progress(float(len(recs)))
                 yield from recs

@@ -11,8 +11,12 @@ its incomplete file in place only where no file exists, else leaves it under the
 from __future__ import annotations
 
 import datetime as _dt
+import errno as _errno
+import functools
+import io
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -24,6 +28,8 @@ from . import SCHEMA_VERSION, __version__
 from .errors import IlcrunError, OutputExistsError
 
 _COMP = dict(compression="gzip", compression_opts=4, shuffle=True)
+#: HDF5 files whose writes failed for want of space: kept open, never flushed (see AtomicH5.abort)
+_BROKEN: list = []
 
 
 def _ds(group: h5py.Group, name: str, data, compress: bool = True) -> None:
@@ -40,6 +46,100 @@ def _text(group: h5py.Group, name: str, text: str) -> None:
 
 class OutputError(IlcrunError):
     """The result file cannot be written where asked (folder not creatable or not writable)."""
+
+
+class DiskFullError(OutputError):
+    """No space left on the device of the result file; the rollouts flushed before are kept (status incomplete)."""
+
+
+#: a rollout is written only when the folder has room for its arrays (uncompressed) plus this much
+SPACE_MARGIN = 1 << 20
+
+
+def is_enospc(exc: BaseException) -> bool:
+    """An OSError with errno ENOSPC, or HDF5's wrapped form of one (its message quotes errno = 28)."""
+    if isinstance(exc, DiskFullError):
+        return True
+    if isinstance(exc, OSError) and exc.errno == _errno.ENOSPC:
+        return True
+    text = str(exc)
+    return f"errno = {_errno.ENOSPC}," in text or "No space left on device" in text
+
+
+def _full(self, where) -> DiskFullError:
+    self.broken = True  # the HDF5 file must not be flushed or closed again (HDF5 can crash on it)
+    exc = DiskFullError(f"{getattr(self, 'path', where)}: no space left on device ({where})")
+    exc.hard = True
+    return exc
+
+
+def guard_space(fn):
+    """Turn a failed write for want of space into one DiskFullError and mark the writer ``broken``.
+
+    HDF5 writes buffered chunks when a dataset is closed, and h5py reports a failure there only as an "exception
+    ignored" (it cannot raise from a destructor): those are caught by a temporary ``sys.unraisablehook``."""
+
+    @functools.wraps(fn)
+    def wrapper(self, *a, **k):
+        import sys
+
+        hit: list[BaseException] = []
+        old = sys.unraisablehook
+
+        def hook(u):
+            if u.exc_value is not None and is_enospc(u.exc_value):
+                hit.append(u.exc_value)
+            else:
+                old(u)
+
+        sys.unraisablehook = hook
+        old_err, sys.stderr = sys.stderr, io.StringIO()  # h5py also prints those tracebacks itself
+        tmp = getattr(self, "tmp", None)
+        where = tmp.parent if tmp is not None else "the result file's folder"
+        try:
+            out = fn(self, *a, **k)
+        except DiskFullError as exc:
+            if getattr(exc, "hard", False):
+                self.broken = True
+            raise
+        except (OSError, RuntimeError, ValueError, KeyError) as exc:
+            if not (hit or is_enospc(exc)):
+                raise
+            raise _full(self, where) from None
+        finally:
+            sys.unraisablehook = old
+            said, sys.stderr = sys.stderr.getvalue(), old_err
+            if said and not (hit or "No space left on device" in said):
+                sys.stderr.write(said)
+        if hit or "No space left on device" in said:
+            raise _full(self, where)
+        return out
+
+    return wrapper
+
+
+def check_space(self, nbytes: int) -> None:
+    """Refuse to start writing ``nbytes`` (plus a margin) into a folder that has not that much room left."""
+    tmp = getattr(self, "tmp", None)
+    if tmp is None:
+        return
+    try:
+        free = shutil.disk_usage(tmp.parent).free
+    except OSError:
+        return
+    if free < nbytes + SPACE_MARGIN:
+        raise DiskFullError(f"{self.path}: no space left on device ({tmp.parent}: {free} bytes free, the next rollout "
+                            f"needs up to {nbytes + SPACE_MARGIN})")
+
+
+def prepare_folder(path: Path) -> None:
+    """The result file's folder exists (or is created) and takes a new file, else one OutputError line."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=path.parent).close()
+    except OSError as exc:
+        why = " ".join(str(exc.strerror or exc.__class__.__name__).split())
+        raise OutputError(f"{path}: cannot write a result file there ({why}: {exc.filename or path.parent})") from None
 
 
 def check_target(path: Path, force: bool) -> None:
@@ -75,6 +175,11 @@ class AtomicH5:
         """Close as ``incomplete``; put it in place only if no file is there (even with --force)."""
         if self.f is None:
             return self.final_path or self.tmp
+        if getattr(self, "broken", False):  # a write failed for want of space: the file holds what was flushed
+            _BROKEN.append(self.f)  # never closed (closing would write again); the process ends without flushing it
+            self.f = None
+            self.final_path = self.tmp
+            return self.tmp
         self._close("incomplete", reason)
         if not self.path.exists():
             os.replace(self.tmp, self.path)
@@ -101,6 +206,7 @@ class ResultWriter(AtomicH5):
         self.f: h5py.File | None = None
         self.final_path: Path | None = None
 
+    @guard_space
     def __enter__(self) -> "ResultWriter":
         self.f = h5py.File(self.tmp, "w")
         a = self.f.attrs
@@ -114,6 +220,7 @@ class ResultWriter(AtomicH5):
         return self
 
     # ------------------------------------------------------------------ content
+    @guard_space
     def write_header(self, exp) -> None:
         f = self.f
         lc = exp.loaded
@@ -152,7 +259,10 @@ class ResultWriter(AtomicH5):
         _ds(ref, "y_d", exp.y_d)
         f.flush()
 
+    @guard_space
     def write_rollout(self, name: str, ro) -> None:
+        check_space(self, sum(np.asarray(getattr(ro, k)).nbytes for k in ("t", "q", "dq", "ddq", "u", "u_ff", "u_fb", "y",
+                                                                          "e", "e_fb", "D") if getattr(ro, k, None) is not None))
         g = self.f.require_group(os.path.dirname(name) or "/").create_group(os.path.basename(name))
         for key in ("t", "q", "dq", "ddq", "u", "u_ff", "u_fb", "y", "e", "e_fb", "D"):
             _ds(g, key, getattr(ro, key))
@@ -176,6 +286,7 @@ class ResultWriter(AtomicH5):
         else:
             self.write_rollout("evaluation", ro)
 
+    @guard_space
     def write_summary(self, result) -> None:
         s = self.f.require_group("summary")
         _ds(s, "rms", result.rms, compress=False)
@@ -183,6 +294,7 @@ class ResultWriter(AtomicH5):
         if result.evaluation is not None:
             s.attrs["evaluation_rms"] = result.evaluation.rms
 
+    @guard_space
     def write_analysis(self, an) -> None:
         """/stability (when the equilibrium was found) and /diagnostics."""
         f = self.f
@@ -215,6 +327,7 @@ class ResultWriter(AtomicH5):
         f.flush()
 
     # ------------------------------------------------------------------ closing
+    @guard_space
     def finish(self, result) -> Path:
         self.write_summary(result)
         self._close(result.status, result.message)

@@ -44,7 +44,7 @@ from . import SCHEMA_VERSION, __version__
 from .config import (ExperimentConfig, LoadedConfig, Num, _field_names, apply_override, format_validation_error,
                      load_config, parse_yaml, read_text_file, validate_raw)
 from .errors import ConfigError, IlcrunError, OutputExistsError
-from .storage import AtomicH5
+from .storage import AtomicH5, guard_space, prepare_folder
 
 STATUS_LEN = 8  # complete / diverged / error
 
@@ -188,8 +188,13 @@ def _point_exc(exc: Exception, source: str, params: dict, where: str, i: int) ->
     return f"{source}: point {i} ({where}): {msg}"
 
 
-def load_sweep(path: str | Path, build: bool = True) -> Sweep:
-    """Read and validate a sweep file and EVERY point of it (ConfigError with one line on the first problem)."""
+def load_sweep(path: str | Path, build: bool = True, max_work: float | None = None,
+               on_validated: Callable[[int, int], None] | None = None) -> Sweep:
+    """Read and validate a sweep file and EVERY point of it (ConfigError with one line on the first problem).
+
+    The total work (simulated samples of every point, each counted at least ``MIN_POINT_WORK``) is bounded by
+    ``max_work`` (default ``ilcrun.config.MAX_WORK``), checked before the points are built when the axes leave the
+    work per point unchanged, else as they are built. ``on_validated(done, total)`` is called after each point."""
     p = Path(path)
     source = str(path)
     text = read_text_file(p)
@@ -247,7 +252,15 @@ def load_sweep(path: str | Path, build: bool = True) -> Sweep:
 
     sw = Sweep(path=p.resolve(), text=text, spec=spec, base=base, base_raw=base_raw, axes=axes)
     from .batch import batch_key
+    from .config import MIN_POINT_WORK, check_work, run_work
     from .experiment import Experiment
+
+    n_points = math.prod(len(v) for v in axes.values()) if spec.mode == "grid" else len(next(iter(axes.values())))
+    work_axes = [a for a in names if a.split(".")[0] in ("iterations", "horizon", "dt", "evaluation")]
+    per_point = MIN_POINT_WORK if work_axes else max(MIN_POINT_WORK, run_work(base.config))
+    check_work(n_points * per_point, max_work, source,
+               f"{n_points} points x {per_point} samples" + (" (at least)" if work_axes else ""))
+    total_work = 0
 
     combos = itertools.product(*axes.values()) if spec.mode == "grid" else zip(*axes.values())
     seen: dict[str, int] = {}
@@ -276,11 +289,15 @@ def load_sweep(path: str | Path, build: bool = True) -> Sweep:
                 raise ConfigError(_point_exc(exc, source, params, where, i)) from None
         pt.config_resolved = lc.resolved_json()
         pt.kappa = float(lc.config.controller.kappa)
-        pt.work = (lc.config.iterations + int(lc.config.evaluation)) * (lc.config.n_steps + 1)
+        pt.work = run_work(lc.config)
+        total_work += max(MIN_POINT_WORK, pt.work)
+        check_work(total_work, max_work, source, f"the work of points 0 .. {i} (of {n_points})")
         if build:
             pt.batch_key = hashlib.sha1(repr(batch_key(exp)).encode()).hexdigest()
             sw.urdf.setdefault(_urdf_path(lc), exp.plant.urdf_text)
         sw.points.append(pt)
+        if on_validated is not None:
+            on_validated(i + 1, n_points)
     return sw
 
 
@@ -480,6 +497,7 @@ class SweepWriter(AtomicH5):
         if resume:
             self.source = self._find_source()
             if self.source is not None:
+                _check_resumable(self.source)
                 keys = {pt.key for pt in sweep.points}
                 with h5py.File(self.source, "r", locking=False) as f:
                     old = f["config"][()].decode() if "config" in f else None
@@ -493,7 +511,7 @@ class SweepWriter(AtomicH5):
         elif self.path.exists() and not force:
             raise OutputExistsError(f"{self.path}: result file exists; use --resume to complete it, --force to replace it "
                                     "or -o to choose another file")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        prepare_folder(self.path)
         self.tmp = self.path.parent / f".{self.path.name}.{os.getpid()}.tmp"
         self.f: h5py.File | None = None
         self.done: dict[str, str] = {}      # params key -> point id
@@ -622,6 +640,7 @@ class SweepWriter(AtomicH5):
         t.attrs["columns"] = json.dumps(list(self.dtype.names))
 
     # ------------------------------------------------------------------ points
+    @guard_space
     def add(self, rec: dict) -> None:
         f = self.f
         gid = self._id(rec["index"])
@@ -653,6 +672,7 @@ class SweepWriter(AtomicH5):
         f.flush()
 
     # ------------------------------------------------------------------ closing
+    @guard_space
     def finish(self) -> Path:
         missing = len(self.sweep.points) - len(self.done)
         self._new_table(sorted(self.done.values()))  # in sweep order
@@ -662,6 +682,19 @@ class SweepWriter(AtomicH5):
             self.source.unlink(missing_ok=True)  # the killed sweep's temporary file, now merged
         self.final_path = self.path
         return self.path
+
+
+def _check_resumable(path: Path) -> None:
+    """The finished points of a file to resume are readable and complete (one line naming the damaged member)."""
+    from .h5check import DamagedFileError, check_sweep_file
+
+    try:
+        with h5py.File(path, "r", locking=False) as f:
+            check_sweep_file(f, str(path), finished_only=True)
+    except DamagedFileError as exc:
+        raise ConfigError(f"{exc} (--resume cannot continue from it; use --force to start over or -o for another file)") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: --resume: not a readable sweep result file ({' '.join(str(exc).split())[:160]})") from None
 
 
 def _text(group: h5py.Group, name: str, text: str) -> None:
