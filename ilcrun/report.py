@@ -1312,8 +1312,14 @@ def make_report(path: str | Path, out_dir: str | Path | None = None, fmt: str = 
     path = Path(path)
     if fmt not in FORMATS:
         raise ReportError(f"--format {fmt!r}: must be one of {', '.join(FORMATS)}")
+    from .h5check import DamagedFileError, check_run_file, check_sweep_file
+
     with _open(path) as f:
         kind = file_kind(f, path)
+        try:  # every member readable and laid out as ilcrun writes it: else one line naming the damaged member
+            (check_run_file if kind == "run" else check_sweep_file)(f, str(path))
+        except DamagedFileError as exc:
+            raise ReportError(str(exc)) from None
     out = Path(out_dir) if out_dir is not None else default_out_dir(path)
     if kind == "run":
         data = load_run(path)

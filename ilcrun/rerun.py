@@ -161,28 +161,63 @@ def _attrs_diff(name: str, ga, gb, d: GroupDiff) -> None:
     d.extra += [f"@{k}" for k in sorted(set(gb.attrs) - set(ga.attrs) - skip)]
 
 
+def _link(g: h5py.Group, name: str):
+    """('soft', target) / ('external', file:path) / ('hard', None) without following the link."""
+    link = g.get(name, getlink=True)
+    if isinstance(link, h5py.SoftLink):
+        return "soft", link.path
+    if isinstance(link, h5py.ExternalLink):
+        return "external", f"{link.filename}:{link.path}"
+    return "hard", None
+
+
 def compare_files(original: str | Path, new: str | Path) -> Comparison:
-    """Every dataset and attribute of ``original`` against ``new``, bit for bit."""
+    """Every member (dataset, group, soft or external link) and attribute of ``original`` against ``new``, bit for
+    bit. Links are compared as links (their kind and target), never followed: members behind a link the rerun does
+    not have are differences, not skipped."""
     res = Comparison(Path(original), Path(new))
     with h5py.File(original, "r") as fa, h5py.File(new, "r") as fb:
         res.original_status = str(fa.attrs.get("status", ""))
         res.rerun_status = str(fb.attrs.get("status", ""))
-        groups: list[tuple[str, h5py.Group]] = [("/", fa)]
-        fa.visititems(lambda n, o: groups.append(("/" + n, o)) if isinstance(o, h5py.Group) else None)
+        groups: list[tuple[str, h5py.Group]] = []
+        stack: list[tuple[str, h5py.Group]] = [("/", fa)]
+        while stack:  # the groups reached by hard links, in file order (no link followed)
+            name, g = stack.pop(0)
+            groups.append((name, g))
+            for k in g.keys():
+                if _link(g, k)[0] == "hard" and isinstance(g[k], h5py.Group):
+                    stack.append((name.rstrip("/") + "/" + k, g[k]))
         res.groups = len(groups)
         for name, ga in groups:
             d = GroupDiff(name)
-            if name not in fb or not isinstance(fb[name], h5py.Group):
+            gb = None
+            if name == "/":
+                gb = fb
+            else:
+                parent, _, leaf = name.rpartition("/")
+                pb = fb[parent or "/"] if (parent or "/") in fb and _all_hard(fb, parent or "/") else None
+                if isinstance(pb, h5py.Group) and leaf in pb and _link(pb, leaf)[0] == "hard" and isinstance(pb[leaf], h5py.Group):
+                    gb = pb[leaf]
+            if gb is None:
                 d.missing.append("(the whole group)")
-                res.datasets += sum(isinstance(o, h5py.Dataset) for o in ga.values())
+                res.datasets += sum(1 for k in ga.keys() if _link(ga, k)[0] != "hard" or isinstance(ga[k], h5py.Dataset))
                 res.diffs.append(d)
                 continue
-            gb = fb[name]
-            for k, obj in ga.items():
+            for k in ga.keys():
+                kind, target = _link(ga, k)
+                if kind != "hard":
+                    res.datasets += 1
+                    if k not in gb.keys():
+                        d.missing.append(f"{k} ({kind} link to {target})")
+                    elif _link(gb, k) != (kind, target):
+                        other = _link(gb, k)
+                        d.differ.append(f"{k}: {kind} link to {target} vs " + (f"{other[0]} link to {other[1]}" if other[0] != "hard" else "a member"))
+                    continue
+                obj = ga[k]
                 if not isinstance(obj, h5py.Dataset):
                     continue
                 res.datasets += 1
-                if k not in gb or not isinstance(gb[k], h5py.Dataset):
+                if k not in gb.keys() or _link(gb, k)[0] != "hard" or not isinstance(gb[k], h5py.Dataset):
                     d.missing.append(k)
                     continue
                 ok, why = _same(obj[()], gb[k][()])
@@ -190,7 +225,11 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
                     why = _config_diff(obj[()], gb[k][()])
                 if not ok:
                     d.differ.append(f"{k}: {why}")
-            d.extra += [k for k in gb if k not in ga]
+            for k in gb.keys():
+                if k in ga.keys():
+                    continue
+                kind, target = _link(gb, k)
+                d.extra.append(k if kind == "hard" else f"{k} ({kind} link to {target})")
             _attrs_diff(name, ga, gb, d)
             if name == "/" and res.tolerate_extra and res.rerun_status != res.original_status:
                 # an interrupted original: its status and message say so, the rerun's do not
@@ -203,6 +242,16 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
             if d.differ or d.missing or d.extra or d.expected:
                 res.diffs.append(d)
     return res
+
+
+def _all_hard(f: h5py.File, path: str) -> bool:
+    """Every step of ``path`` in ``f`` is a hard link (so looking it up follows no link)."""
+    g = f
+    for part in [x for x in path.split("/") if x]:
+        if not isinstance(g, h5py.Group) or part not in g.keys() or _link(g, part)[0] != "hard":
+            return False
+        g = g[part]
+    return True
 
 
 # ---------------------------------------------------------------------- rerun
@@ -225,6 +274,10 @@ class _StoredConfig(LoadedConfig):
         return json.dumps(d, indent=2, sort_keys=True)
 
 
+def _as_text(v) -> str:
+    return v.decode("utf-8", "replace") if isinstance(v, bytes) else str(v)
+
+
 def _read_stored(path: Path) -> tuple[dict, str, str, str, dict]:
     """(resolved config, YAML text, URDF text, name, {group: urdf_source}) of a run file."""
     if not path.is_file():
@@ -234,10 +287,21 @@ def _read_stored(path: Path) -> tuple[dict, str, str, str, dict]:
     except OSError as exc:
         raise RerunError(f"{path}: not an HDF5 file ({' '.join(str(exc).split())})") from None
     with f:
-        kind = f.attrs.get("kind")
+        try:
+            kind = f.attrs.get("kind")
+        except Exception as exc:  # noqa: BLE001 - damaged root attributes
+            raise RerunError(f"{path}: damaged result file: /@kind: unreadable attribute ({exc.__class__.__name__})") from None
+        if isinstance(kind, bytes):
+            kind = kind.decode("utf-8", "replace")
         if kind != "run":
             what = f"a {kind} file" if kind else "not a file written by ilcrun run"
             raise RerunError(f"{path}: {what}; rerun needs the result file of one `ilcrun run` (root attr kind = run)")
+        from .h5check import DamagedFileError, check_run_file
+
+        try:  # every member readable, no external link, the layout's members of the right type and shape
+            check_run_file(f, str(path))
+        except DamagedFileError as exc:
+            raise RerunError(str(exc)) from None
         for need in ("config_resolved", "config", "model/urdf"):
             if need not in f:
                 raise RerunError(f"{path}: /{need} is missing; the experiment cannot be rebuilt from this file")
@@ -245,8 +309,8 @@ def _read_stored(path: Path) -> tuple[dict, str, str, str, dict]:
             resolved = json.loads(f["config_resolved"][()])
         except (ValueError, TypeError) as exc:
             raise RerunError(f"{path}: /config_resolved is not valid JSON ({exc.__class__.__name__})") from None
-        text = f["config"][()].decode()
-        urdf = f["model/urdf"][()].decode()
+        text = _as_text(f["config"][()])
+        urdf = _as_text(f["model/urdf"][()])
         name = str(f.attrs.get("name", path.stem))
         source = {g: str(f[g].attrs["urdf_source"]) for g in ("model", "controller_model")
                   if g in f and "urdf_source" in f[g].attrs}
