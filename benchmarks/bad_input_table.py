@@ -1,10 +1,13 @@
-"""The README's "Bad input" table: every class of bad experiment input and the message `ilcrun run` gives for it.
+"""The README's "Bad input" table: every class of bad input and the one line ilcrun gives for it.
 
 Each case writes `exp.yaml` (the paper's arm, configs/two_link_literal.yaml on a 2 s horizon with dt 5 ms,
-3 iterations, feedback scale -0.5) and `two_link.urdf` into a temporary folder, changes one thing, runs
-`python -m ilcrun run exp.yaml -q -o out.h5 [--set ...]` there as a real process and records its exit code and
-stderr. A case whose output is not exactly one line with exit code 2 is flagged in the table (and the script
-exits 1), so the table doubles as a check.
+3 iterations, feedback scale -0.5), `two_link.urdf` and `sw.yaml` (a 3-point sweep of it) into a temporary folder,
+changes one thing, runs `python -m ilcrun run exp.yaml -q -o out.h5 [--set ...]` there as a real process (or another
+command: `sweep`, `report`, `rerun` of a damaged copy of a real result file) and records its exit code and stderr.
+A case whose output is not exactly one line with the expected exit code (2 for bad input, 1 for a failure during
+the run), or that leaves a result file behind, is flagged in the table (and the script exits 1), so the table
+doubles as a check. The disk-full case writes into a 1.3 MB tmpfs when the script may mount one (root), and is
+left out otherwise.
 
     python benchmarks/bad_input_table.py            # print the markdown table
     python benchmarks/bad_input_table.py --readme   # and replace the table in README.md's "## Bad input" section
@@ -13,6 +16,8 @@ exits 1), so the table doubles as a check.
 from __future__ import annotations
 
 import argparse
+import os
+import re
 import shutil
 import subprocess
 import sys
@@ -106,7 +111,169 @@ CASES = [
 ]
 
 
-def run_case(case) -> tuple[str, str, int, str, bool]:
+def _line(text: str, old: str, new: str, count: int = 1) -> str:
+    assert old in text, old
+    return text.replace(old, new, count)
+
+
+def bomb(levels: int = 9) -> str:
+    """A YAML alias bomb: 10^levels values if expanded, a few hundred bytes of text."""
+    out = ["bomb0: &b0 [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]"]
+    for i in range(1, levels):
+        out.append(f"bomb{i}: &b{i} [" + ", ".join([f"*b{i - 1}"] * 10) + "]")
+    return "\n".join(out)
+
+
+def with_bomb(text: str) -> str:
+    """exp.yaml whose robot.stiffness is the bomb (anchors defined in an unknown top-level key come first)."""
+    lines = text.split("\n")
+    i = next(k for k, ln in enumerate(lines) if ln.startswith("  stiffness:"))
+    j = next(k for k in range(i + 1, len(lines)) if not lines[k].startswith("  - "))
+    lines[i:j] = [f"  stiffness: *b8"]
+    return "anchors:\n" + "\n".join("  " + ln for ln in bomb().split("\n")) + "\n" + "\n".join(lines)
+
+
+def dup_key(text: str, key: str, value: str) -> str:
+    """The same top-level key a second time at the end of the file."""
+    return text + f"{key}: {value}\n"
+
+
+def dup_nested(text: str) -> str:
+    return _line(text, "  epsilon: 0.9\n", "  epsilon: 0.9\n  kappa: 2.0\n  epsilon: 0.5\n")
+
+
+URDF_MESH = URDF.replace('<link name="tip"/>', '<link name="tip"><visual><geometry><mesh/></geometry></visual></link>')
+URDF_MIMIC = URDF.replace('<child link="link2"/>', '<child link="link2"/>\n    <mimic joint="shoulder" multiplier="1"/>')
+URDF_NO_INERTIAL = re.sub(r"<inertial>.*?</inertial>", "", URDF, flags=re.S)
+M = '<mass value="0.55"/>'
+LONG_SUM = "+".join(["0.0009"] * 1000)
+
+
+def _damage(kind: str):
+    """A function (good run file, copy) -> None that damages the copy."""
+    def flip(src, dst):
+        import h5py
+
+        with h5py.File(src, "r") as f:
+            off = f["iterations/0001/q"].id.get_chunk_info(0).byte_offset
+        b = bytearray(Path(src).read_bytes())
+        for i in range(off + 10, off + 40):
+            b[i] ^= 0xFF
+        Path(dst).write_bytes(bytes(b))
+
+    def edit(fn):
+        def f(src, dst):
+            import h5py
+
+            shutil.copyfile(src, dst)
+            with h5py.File(dst, "r+") as h:
+                fn(h)
+        return f
+
+    def shape(h):
+        import numpy as np
+
+        del h["iterations/0001/q"]
+        h["iterations/0001/q"] = np.zeros((3, 3))
+
+    def urdf_num(h):
+        del h["model/urdf"]
+        h["model/urdf"] = 3.0
+
+    def ext(h):
+        import h5py
+
+        h["extra"] = h5py.ExternalLink("/etc/hostname", "/data")
+
+    def no_key(h):
+        del h["points/0001"].attrs["params_key"]
+        h.attrs["status"] = "incomplete"
+
+    return {"flip": flip, "shape": edit(shape), "urdf_num": edit(urdf_num), "ext": edit(ext), "no_key": edit(no_key)}[kind]
+
+
+# cases of other commands: (class, input, how) with how["cmd"] the command line after `python -m ilcrun`
+MORE = [
+    ("duplicate key", "`iterations:` twice in the file", dict(text=lambda t: dup_key(t, "iterations", "5"))),
+    ("duplicate key", "`controller.epsilon:` twice", dict(text=dup_nested)),
+    ("duplicate key", "sweep file: the axis `controller.epsilon` twice",
+     dict(sweep="base: exp.yaml\naxes:\n  controller.epsilon: [0.3, 0.5]\n  controller.epsilon: [0.7]\n", cmd=["sweep", "sw.yaml", "-q", "-o", "out.h5"])),
+    ("YAML limits", "an alias bomb in a typed field (`robot.stiffness: *b8`, 10^9 values expanded)", dict(text=with_bomb)),
+    ("YAML limits", "a recursive alias (`q0: &a [*a]`)", dict(text=lambda t: t + "q0: &a [*a]\n" if "q0:" not in t else t)),
+    ("YAML limits", "100 levels of nested lists in `q0`", dict(text=lambda t: t + "q0: " + "[" * 100 + "1" + "]" * 100 + "\n")),
+    ("YAML limits", "a 2 MB config (a long comment)", dict(text=lambda t: t + "# " + "x" * 2_000_000 + "\n")),
+    ("YAML limits", "`ilcrun run /dev/zero`", dict(cmd=["run", "/dev/zero", "-q", "-o", "out.h5"])),
+    ("YAML limits", "the config is a FIFO", dict(fifo=True, cmd=["run", "fifo.yaml", "-q", "-o", "out.h5"])),
+    ("expression", "`--set controller.epsilon=0.0009+...` (1,000 terms)", dict(args=["--set", f"controller.epsilon={LONG_SUM}"])),
+    ("expression", "`--set controller.epsilon=1+1+...` (300 terms, 599 characters)", dict(args=["--set", "controller.epsilon=" + "+".join(["1"] * 300)])),
+    ("expression", "`--set controller.epsilon=` 210 nested parentheses", dict(args=["--set", "controller.epsilon=" + "(" * 210 + "0.5" + ")" * 210])),
+    ("URDF numbers", "`<mass value=\"nan\">`", dict(urdf=URDF.replace(M, '<mass value="nan"/>', 1))),
+    ("URDF numbers", "`<mass value=\"abc\">`", dict(urdf=URDF.replace(M, '<mass value="abc"/>', 1))),
+    ("URDF numbers", "`<mass value=\"1e309\">` (overflows to inf)", dict(urdf=URDF.replace(M, '<mass value="1e309"/>', 1))),
+    ("URDF numbers", "`<origin xyz=\"0 0\">` (two components)", dict(urdf=URDF.replace('<origin xyz="0 0 -0.089" rpy="0 0 0"/>', '<origin xyz="0 0" rpy="0 0 0"/>', 1))),
+    ("URDF numbers", "`<limit effort=\"x\">`", dict(urdf=URDF.replace('effort="1000"', 'effort="x"', 1))),
+    ("URDF model", "a `<mimic>` joint", dict(urdf=URDF_MIMIC)),
+    ("URDF model", "`<mass value=\"-1\">`", dict(urdf=URDF.replace(M, '<mass value="-1"/>', 1))),
+    ("URDF model", "`<mass value=\"0\">` on a moving link", dict(urdf=URDF.replace(M, '<mass value="0"/>', 1))),
+    ("URDF model", "inertia with `iyy=\"-0.01\"`", dict(urdf=URDF.replace('iyy="0.01"', 'iyy="-0.01"', 1))),
+    ("URDF model", "inertia with `ixy=\"0.5\"` (not positive definite)", dict(urdf=URDF.replace('ixy="0"', 'ixy="0.5"', 1))),
+    ("URDF model", "`<axis xyz=\"0 0 0\">` on a revolute joint", dict(urdf=URDF.replace('<axis xyz="0 1 0"/>', '<axis xyz="0 0 0"/>', 1))),
+    ("URDF model", "urdfdom prints `Error:` but builds (a `<mesh>` without filename)", dict(urdf=URDF_MESH)),
+    ("extreme model", "no `<inertial>` at all (a zero-mass chain)", dict(urdf=URDF_NO_INERTIAL)),
+    ("extreme model", "`<mass value=\"1e308\">` on both links", dict(urdf=URDF.replace(M, '<mass value="1e308"/>'))),
+    ("extreme model", "`--set robot.stiffness=1e308`", dict(args=["--set", "robot.stiffness=1e308"])),
+    ("extreme model", "`--set robot.damping=1e308`", dict(args=["--set", "robot.damping=1e308"])),
+    ("extreme model", "`--set robot.armature=1e308`", dict(args=["--set", "robot.armature=1e308"])),
+    ("extreme model", "`--set robot.armature=[1e15,0]` (M ill-conditioned)", dict(args=["--set", "robot.armature=[1e15, 0]"])),
+    ("extreme model", "`--set robot.gravity=[0,0,1e308]`", dict(args=["--set", "robot.gravity=[0, 0, 1e308]"])),
+    ("disturbance", "`apply: iterations`, `iterations: [5]` with 3 iterations",
+     dict(mut=lambda r: r["disturbances"][0].update(apply="iterations", iterations=[5]))),
+    ("disturbance", "`apply: iterations`, `iterations: [-1]`",
+     dict(mut=lambda r: r["disturbances"][0].update(apply="iterations", iterations=[-1]))),
+    ("disturbance", "`iterations: [1]` with `apply: evaluation`", dict(mut=lambda r: r["disturbances"][0].update(iterations=[1]))),
+    ("total work", "`--set horizon=2000 --set iterations=1000` (4e8 samples)",
+     dict(args=["--set", "horizon=2000", "--set", "iterations=1000", "--set", "reference.tf=1", "--set", "disturbances=[]"])),
+    ("total work", "sweep of 1000 x 1000 points",
+     dict(sweep="base: exp.yaml\naxes:\n  controller.epsilon: {start: 0.1, stop: 0.9, num: 1000}\n"
+                "  controller.feedback.scale: {start: -0.9, stop: -0.1, num: 1000}\n",
+          cmd=["sweep", "sw.yaml", "-q", "-o", "out.h5"])),
+    ("damaged result", "`report` of a file with flipped bytes in `/iterations/0001/q`", dict(damage="flip", cmd=["report", "bad.h5", "-q", "-o", "rep"])),
+    ("damaged result", "`report` of a file whose `/iterations/0001/q` is 3 x 3", dict(damage="shape", cmd=["report", "bad.h5", "-q", "-o", "rep"])),
+    ("damaged result", "`report` of a file with an external link", dict(damage="ext", cmd=["report", "bad.h5", "-q", "-o", "rep"])),
+    ("damaged result", "`rerun` of a file with a numeric `/model/urdf`", dict(damage="urdf_num", cmd=["rerun", "bad.h5", "-q", "-o", "out.h5"])),
+    ("damaged result", "`rerun` of a file with flipped bytes", dict(damage="flip", cmd=["rerun", "bad.h5", "-q", "-o", "out.h5"])),
+    ("damaged result", "`rerun` of a file with an external link", dict(damage="ext", cmd=["rerun", "bad.h5", "-q", "-o", "out.h5"])),
+    ("damaged result", "`sweep --resume` of a file whose point 1 has no `params_key`",
+     dict(damage="no_key", cmd=["sweep", "sw.yaml", "-q", "--resume", "-o", "bad.h5"])),
+    ("sweep", "`-o exp.yaml/s.h5` (the folder is a file)", dict(cmd=["sweep", "sw.yaml", "-q", "-o", "exp.yaml/s.h5"])),
+    ("sweep", "`--scheduler nonsense`", dict(cmd=["sweep", "sw.yaml", "-q", "-o", "out.h5", "--scheduler", "nonsense"])),
+    ("sweep", "`--scheduler tcp://127.0.0.1:1` (no scheduler there)", dict(cmd=["sweep", "sw.yaml", "-q", "-o", "out.h5", "--scheduler", "tcp://127.0.0.1:1"])),
+    ("disk full", "`-o` on a 1.3 MB tmpfs, `--set iterations=40` (the trials that fit are kept)",
+     dict(tmpfs="1300k", expect=1, keep=True, args=["--set", "iterations=40"], cmd=["run", "exp.yaml", "-q", "-o", "FULL/out.h5"])),
+]
+CASES += MORE
+
+SWEEP = "base: exp.yaml\naxes:\n  controller.epsilon: [0.3, 0.5, 0.7]\n"
+_GOOD: dict[str, Path] = {}
+
+
+def good_files(root: Path) -> dict[str, Path]:
+    """A real run file and a real sweep file of the base case (made once per script run)."""
+    if not _GOOD:
+        (root / "two_link.urdf").write_text(URDF)
+        (root / "exp.yaml").write_text(yaml.safe_dump(base_raw(), sort_keys=False))
+        (root / "sw.yaml").write_text(SWEEP)
+        for cmd in (["run", "exp.yaml", "-q", "-o", "good_run.h5"], ["sweep", "sw.yaml", "-q", "-o", "good_sweep.h5"]):
+            subprocess.run([sys.executable, "-m", "ilcrun", *cmd], cwd=root, check=True, capture_output=True, timeout=300)
+        _GOOD.update(run=root / "good_run.h5", sweep=root / "good_sweep.h5")
+    return _GOOD
+
+
+def can_mount() -> bool:
+    return hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("mount") is not None
+
+
+def run_case(case, good: dict[str, Path] | None = None) -> tuple[str, str, int, str, bool]:
     cls, what, how = case
     with tempfile.TemporaryDirectory(prefix="ilcrun-bad-") as d:
         d = Path(d)
@@ -119,10 +286,29 @@ def run_case(case) -> tuple[str, str, int, str, bool]:
             how["mut"](raw)
         text = yaml.safe_dump(raw, sort_keys=False)
         (d / "exp.yaml").write_text(how["text"](text) if "text" in how else text)
-        p = subprocess.run([sys.executable, "-m", "ilcrun", "run", "exp.yaml", "-q", "-o", "out.h5", *how.get("args", [])],
-                           cwd=d, capture_output=True, text=True, timeout=300)
+        (d / "sw.yaml").write_text(how.get("sweep", SWEEP))
+        if how.get("fifo"):
+            os.mkfifo(d / "fifo.yaml")
+        if "damage" in how:
+            _damage(how["damage"])(good["sweep" if how["damage"] == "no_key" else "run"], d / "bad.h5")
+        mounted = None
+        cmd = how.get("cmd", ["run", "exp.yaml", "-q", "-o", "out.h5"])
+        if "tmpfs" in how:
+            mounted = d / "FULL"
+            mounted.mkdir()
+            subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={how['tmpfs']}", "tmpfs", str(mounted)], check=True)
+        try:
+            p = subprocess.run([sys.executable, "-m", "ilcrun", *cmd, *how.get("args", [])],
+                               cwd=d, capture_output=True, text=True, timeout=300)
+            kept = sorted(x.name for x in mounted.iterdir()) if mounted is not None else []
+        finally:
+            if mounted is not None:
+                subprocess.run(["umount", str(mounted)], check=False)
         err = p.stderr.strip().replace(str(d) + "/", "").replace(str(d), ".")
-        ok = p.returncode == 2 and len(err.splitlines()) == 1 and p.stdout == "" and not (d / "out.h5").exists()
+        err = re.sub(r"\.(\w+\.h5)\.\d+\.tmp", r".\1.<pid>.tmp", err)
+        left = [x for x in ("out.h5", "exp.yaml/s.h5") if (d / x).exists()]
+        ok = (p.returncode == how.get("expect", 2) and len(err.splitlines()) == 1 and p.stdout == "" and not left
+              and (not how.get("keep") or bool(kept)))
         return cls, what, p.returncode, err, ok
 
 
@@ -130,7 +316,7 @@ def table(rows) -> str:
     out = ["| class | input | exit | message |", "|---|---|---|---|"]
     for cls, what, code, err, ok in rows:
         msg = " ".join(err.split()).replace("|", "\\|")
-        flag = "" if ok else " **(not one line / not exit 2)**"
+        flag = "" if ok else " **(not one line / not the expected exit code / a file left)**"
         out.append(f"| {cls} | {what} | {code} | `{msg}`{flag} |")
     return "\n".join(out)
 
@@ -140,8 +326,11 @@ def main() -> int:
     ap.add_argument("--readme", action="store_true", help="replace the table of README.md's '## Bad input' section")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
-    with ThreadPoolExecutor(args.workers) as ex:
-        rows = list(ex.map(run_case, CASES))
+    cases = [c for c in CASES if "tmpfs" not in c[2] or can_mount()]
+    with tempfile.TemporaryDirectory(prefix="ilcrun-good-") as g:
+        good = good_files(Path(g))
+        with ThreadPoolExecutor(args.workers) as ex:
+            rows = list(ex.map(lambda c: run_case(c, good), cases))
     md = table(rows)
     print(md)
     if args.readme:

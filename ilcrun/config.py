@@ -561,16 +561,16 @@ def _check_nodes(root: yaml.Node, source: str, loader: yaml.SafeLoader) -> None:
             kids = _children(node)
             size[nid] = 1 + sum(size[id(c)] for c in kids)
             if size[nid] > MAX_YAML_NODES:
-                raise ConfigError(f"{source}: {path or '(top level)'}: expands (through aliases) to more than {MAX_YAML_NODES} "
+                raise ConfigError(f"{source}: {_short(path) or '(top level)'}: expands (through aliases) to more than {MAX_YAML_NODES} "
                                   "YAML values; a file holds at most that many")
             continue
         if nid in size:
             continue
         if nid in on_path:
-            raise ConfigError(f"{source}: {path or '(top level)'}: a recursive alias (the value contains itself) at "
+            raise ConfigError(f"{source}: {_short(path) or '(top level)'}: a recursive alias (the value contains itself) at "
                               f"line {node.start_mark.line + 1}")
         if depth > MAX_YAML_DEPTH:
-            raise ConfigError(f"{source}: {path}: nested more than {MAX_YAML_DEPTH} levels deep (line "
+            raise ConfigError(f"{source}: {_short(path)}: nested more than {MAX_YAML_DEPTH} levels deep (line "
                               f"{node.start_mark.line + 1})")
         if isinstance(node, yaml.MappingNode):
             seen: dict[Any, int] = {}
@@ -594,6 +594,10 @@ def _check_nodes(root: yaml.Node, source: str, loader: yaml.SafeLoader) -> None:
         elif isinstance(node, yaml.SequenceNode):
             for i, v in enumerate(node.value):
                 stack.append((v, depth + 1, f"{path}.{i}" if path else str(i), False))
+
+
+def _short(path: str) -> str:
+    return path if len(path) <= 60 else path[:57] + "..."
 
 
 def _children(node: yaml.Node) -> list:

@@ -34,8 +34,27 @@ class WorkerLostError(IlcrunError):
 DASK_SCHEMES = ("tcp", "tls", "inproc", "ucx", "ws", "wss")
 
 
-def _run_with_queue(chunk: Chunk, q) -> list[dict]:
-    return run_chunk(chunk, progress=(lambda d: q.put(d)) if q is not None else None)
+_QUEUE = None  # a worker's progress queue, set once when the worker starts (not sent with every chunk)
+
+
+def _init_worker(q) -> None:
+    global _QUEUE
+    _QUEUE = q
+
+
+def _run_with_queue(chunk: Chunk) -> list[dict]:
+    q = _QUEUE
+
+    def report(delta: float) -> None:
+        nonlocal q
+        if q is None:
+            return
+        try:
+            q.put(delta)
+        except Exception:  # noqa: BLE001 - the progress queue's process is gone: keep simulating, report nothing
+            q = None
+
+    return run_chunk(chunk, progress=report if q is not None else None)
 
 
 #: below this many point-samples (points x rollouts x samples) a default local sweep runs in this process:
@@ -60,8 +79,9 @@ class LocalExecutor:
         ctx = mp.get_context("spawn")
         with (ctx.Manager() if on_progress else contextlib.nullcontext()) as mgr, _single_threaded_blas():
             q = mgr.Queue() if on_progress else None
-            with cf.ProcessPoolExecutor(max_workers=min(self.workers, len(chunks)), mp_context=ctx) as pool:
-                futs = {pool.submit(_run_with_queue, ch, q) for ch in chunks}
+            with cf.ProcessPoolExecutor(max_workers=min(self.workers, len(chunks)), mp_context=ctx,
+                                        initializer=_init_worker, initargs=(q,)) as pool:
+                futs = {pool.submit(_run_with_queue, ch) for ch in chunks}
                 try:
                     while futs:
                         done, futs = cf.wait(futs, timeout=0.2, return_when=cf.FIRST_COMPLETED)
@@ -72,6 +92,11 @@ class LocalExecutor:
                             except BrokenProcessPool:
                                 raise WorkerLostError("a sweep worker process died (killed, or out of memory) while "
                                                       "simulating a chunk of points") from None
+                            except IlcrunError:
+                                raise
+                            except Exception as exc:  # noqa: BLE001 - one line; --debug shows the worker's traceback
+                                why = " ".join(f"{exc.__class__.__name__}: {exc}".split())[:300]
+                                raise WorkerLostError(f"a sweep worker failed while simulating a chunk of points ({why})") from exc
                             yield from recs
                     _drain(q, on_progress)
                 except BaseException:

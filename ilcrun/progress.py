@@ -79,7 +79,7 @@ class PlainProgress:
 
     def line(self, t: _Task) -> str:
         el = time.monotonic() - t.start
-        done = f"{t.completed:.4g}"
+        done = f"{t.completed:.3g}"
         parts = [f"{t.description} {done}" + (f"/{t.total:g}" if t.total else "")]
         if t.total:
             parts[0] += f" ({100.0 * t.completed / t.total:.0f} %)"

@@ -431,8 +431,14 @@ def _figure(height: float, nrows: int = 1, ncols: int = 1, **kw) -> tuple[Figure
     return fig, axs
 
 
+def _plain(text: str) -> str:
+    """A name from the file drawn as it is: a '$' would start matplotlib's math mode (and can fail to parse)."""
+    return str(text).replace("$", r"\$")
+
+
 def _title(name: str, what: str, width: int = 52) -> str:
     """``name: what``, wrapped to the column width; explicit newlines in ``what`` are kept."""
+    name = _plain(name)
     nb = "\u00a0"  # keep "j = 3" together: textwrap does not break at no-break spaces
     first, *rest = f"{name}: {what}".replace(" = ", f"{nb}={nb}").split("\n")
     lines = textwrap.wrap(first, width) + [w for part in rest for w in textwrap.wrap(part, width)]
@@ -515,7 +521,7 @@ def _is_actuated(run: RunData, name: str) -> bool:
 
 def _joint_label(run: RunData, i: int) -> str:
     nm = run.joint_names[i] if i < len(run.joint_names) else f"q{i + 1}"
-    return f"{nm} ({'actuated' if _is_actuated(run, nm) else 'passive'})"
+    return f"{_plain(nm)} ({'actuated' if _is_actuated(run, nm) else 'passive'})"
 
 
 # =============================================================================== run figures
@@ -592,7 +598,7 @@ def plot_tracking(run: RunData, notes: list | None = None) -> Figure:
             notes.append("(b) y axis clipped to the reference range: a diverging rollout leaves it")
         expr = run.output_expr(i)
         lab = f"y{'' if p == 1 else f'$_{i + 1}$'}"
-        ax.set_ylabel(f"{lab} = {expr} [rad]" if expr and len(expr) <= 26 else f"{lab} [rad]")
+        ax.set_ylabel(f"{lab} = {_plain(expr)} [rad]" if expr and len(expr) <= 26 else f"{lab} [rad]")
         _legend(ax, loc="best")
     if last is not None:
         axe = axs[p, 0]
@@ -658,7 +664,7 @@ def plot_input(run: RunData, notes: list | None = None) -> Figure:
     act = run.actuated
     for i in range(m):
         ax, ax2 = axs[2 * i, 0], axs[2 * i + 1, 0]
-        nm = f" ({act[i]})" if i < len(act) else ""
+        nm = f" ({_plain(act[i])})" if i < len(act) else ""
         ulab = "u" if m == 1 else f"u$_{i + 1}$"
         for r in its:
             u = np.asarray(r.u, float).reshape(len(r.u), -1)

@@ -82,7 +82,7 @@ def register(app: typer.Typer) -> None:
                 if not quiet:
                     console.print(f"sweep {sw.name}: {todo} of {len(sw.points)} points to simulate {where}", markup=False)
                 with progress:
-                    task = progress.add_task(escape(sw.name), total=max(todo, 1), rate="")
+                    task = progress.add_task(f"{escape(sw.name)}: points", total=max(todo, 1), rate="")
 
                     def on_progress(delta):
                         progress.advance(task, delta)
