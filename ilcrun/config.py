@@ -110,8 +110,8 @@ Int = Annotated[int, BeforeValidator(_not_bool)]
 #: at most this many RK4 steps per rollout (every rollout's arrays are kept in memory and in the file)
 MAX_STEPS = 10_000_000
 #: default bound on the total work of one command, in simulated samples: rollouts x samples per rollout, summed over
-#: the points of a sweep (`--max-work` raises it). 1e8 samples take about an hour of a single run's core on this
-#: machine's class of CPU, and the arrays of a run of that size fill about 16 GB.
+#: the points of a sweep (`--max-work` raises it). 1e8 samples take about 50 minutes of a single run at 30 us per
+#: step, and the arrays of a run of that size fill over 10 GB.
 MAX_WORK = 100_000_000
 #: every sweep point counts at least this many samples of work (validating a point and its stability report cost
 #: about as much as simulating that many samples), so that a grid of millions of tiny points is refused up front
