@@ -35,6 +35,8 @@ import pinocchio as pin
 from .errors import ModelError
 
 ERD_PREFIX = "example-robot-data:"
+#: largest URDF file read (example-robot-data's largest arms are a few hundred kB)
+MAX_URDF_BYTES = 64 << 20
 #: magnitudes beyond which the model's terms are not those of an arm (and their products overflow)
 NUMERIC_BOUND = 1e100
 #: largest condition number of M(q) accepted (beyond it M^-1 and D(x) = C M^-1 S are numerically singular)
@@ -71,6 +73,9 @@ def resolve_urdf(spec: str, base_dir: Path) -> Path:
     for c in candidates:
         if c.is_file():
             return c.resolve()
+    special = [c for c in candidates if c.exists() and not c.is_dir()]
+    if special:  # a device, FIFO or socket: never opened (reading /dev/zero would not end)
+        raise ModelError(f"robot.urdf = '{spec}': {special[0]} is not a regular file")
     tried = ", ".join(str(c) for c in candidates)
     raise ModelError(f"robot.urdf = '{spec}': file not found (looked in: {tried})")
 
@@ -359,6 +364,9 @@ class ArmModel:
     def from_config(cls, robot_cfg, base_dir: Path) -> "ArmModel":
         path = resolve_urdf(robot_cfg.urdf, base_dir)
         try:
+            size = path.stat().st_size
+            if size > MAX_URDF_BYTES:
+                raise ModelError(f"robot.urdf = '{robot_cfg.urdf}': {path} has {size} bytes; at most {MAX_URDF_BYTES} are read")
             text = path.read_text()
         except (OSError, UnicodeDecodeError) as exc:
             raise ModelError(f"robot.urdf = '{robot_cfg.urdf}': cannot read {path}: {exc.__class__.__name__}") from None

@@ -26,7 +26,7 @@ def register(app: typer.Typer) -> None:
         force: bool = typer.Option(False, "--force", help="Replace an existing output file (only once the rerun has finished)."),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar."),
     ) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
         from rich.text import Text
 
         from . import cli
@@ -39,9 +39,14 @@ def register(app: typer.Typer) -> None:
             cli.err_console.print(Text.assemble(("error:", "bold red"), f" {exc}"), soft_wrap=True)
             raise typer.Exit(code)
 
-        progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                            console=cli.console, disable=quiet or not cli.console.is_terminal, transient=True)
-        task = progress.add_task(f"rerun of {result.name}: rollouts", total=None)
+        from rich.markup import escape
+
+        from .progress import make_progress
+
+        # a live bar on a terminal, plain periodic lines otherwise (ilcrun.progress)
+        progress = make_progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                                 console=cli.console, disable=quiet, transient=True)
+        task = progress.add_task(f"rerun of {escape(result.name)}: rollouts", total=None)
         try:
             with progress:
                 new, cmp = do_rerun(result, output, force, on_rollout=lambda *a: progress.update(task, advance=1))

@@ -151,6 +151,13 @@ def test_devices_fifos_and_huge_files_are_refused_before_reading(tmp_path):
         assert p.stderr.startswith(f"error: {path}: ") and why in p.stderr
         assert time.perf_counter() - t0 < 30
     assert stat.S_ISFIFO(os.stat(fifo).st_mode)  # untouched
+    # the URDF a config names: a FIFO is never opened either
+    raw = tiny_raw()
+    raw["robot"]["urdf"] = str(fifo)
+    p = subprocess.run([sys.executable, "-m", "ilcrun", "run", str(write(tmp_path, raw, name="u.yaml")), "-q", "-o",
+                        str(tmp_path / "o.h5")], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert f"robot.urdf = '{fifo}': {fifo} is not a regular file" in p.stderr
 
 
 @pytest.mark.parametrize("iters,apply,why", [
@@ -221,6 +228,9 @@ def test_plain_progress_lines_when_stdout_is_not_a_terminal(tmp_path):
     p = subprocess.run([sys.executable, "-m", "ilcrun", "run", "exp.yaml", "-q", "-o", "r2.h5"], cwd=tmp_path, env=env,
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0 and "progress:" not in p.stdout
+    p = subprocess.run([sys.executable, "-m", "ilcrun", "rerun", "r.h5", "-o", "r4.h5"], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and "progress: rerun of r.h5: rollouts 3, elapsed" in p.stdout, p.stdout
     # the default interval: a short run prints no progress line at all
     p = subprocess.run([sys.executable, "-m", "ilcrun", "run", "exp.yaml", "-o", "r3.h5"], cwd=tmp_path,
                        env={k: v for k, v in os.environ.items() if k != "ILCRUN_PROGRESS_INTERVAL"},
