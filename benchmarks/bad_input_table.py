@@ -6,8 +6,8 @@ changes one thing, runs `python -m ilcrun run exp.yaml -q -o out.h5 [--set ...]`
 command: `sweep`, `report`, `rerun` of a damaged copy of a real result file) and records its exit code and stderr.
 A case whose output is not exactly one line with the expected exit code (2 for bad input, 1 for a failure during
 the run), or that leaves a result file behind, is flagged in the table (and the script exits 1), so the table
-doubles as a check. The disk-full case writes into a 1.3 MB tmpfs when the script may mount one (root), and is
-left out otherwise.
+doubles as a check. The disk-full and read-only cases write into a tmpfs (1.3 MB, or mounted read-only) when the
+script may mount one (root), and are left out otherwise.
 
     python benchmarks/bad_input_table.py            # print the markdown table
     python benchmarks/bad_input_table.py --readme   # and replace the table in README.md's "## Bad input" section
@@ -226,6 +226,10 @@ MORE = [
     ("extreme model", "`--set robot.armature=1e308`", dict(args=["--set", "robot.armature=1e308"])),
     ("extreme model", "`--set robot.armature=[1e15,0]` (M ill-conditioned)", dict(args=["--set", "robot.armature=[1e15, 0]"])),
     ("extreme model", "`--set robot.gravity=[0,0,1e308]`", dict(args=["--set", "robot.gravity=[0, 0, 1e308]"])),
+    ("extreme model", "`--set robot.rest=1e308`", dict(args=["--set", "robot.rest=1e308"])),
+    ("extreme model", "`--set output.C=[[1e308,1e308]]`", dict(args=["--set", "output.C=[[1e308, 1e308]]"])),
+    ("extreme model", "`--set reference.tf=1e-300`", dict(args=["--set", "reference.tf=1e-300"])),
+    ("extreme model", "`--set q0=1e300`", dict(args=["--set", "q0=1e300"])),
     ("disturbance", "`apply: iterations`, `iterations: [5]` with 3 iterations",
      dict(mut=lambda r: r["disturbances"][0].update(apply="iterations", iterations=[5]))),
     ("disturbance", "`apply: iterations`, `iterations: [-1]`",
@@ -246,6 +250,10 @@ MORE = [
     ("damaged result", "`sweep --resume` of a file whose point 1 has no `params_key`",
      dict(damage="no_key", cmd=["sweep", "sw.yaml", "-q", "--resume", "-o", "bad.h5"])),
     ("sweep", "`-o exp.yaml/s.h5` (the folder is a file)", dict(cmd=["sweep", "sw.yaml", "-q", "-o", "exp.yaml/s.h5"])),
+    ("sweep", "`-o` in a read-only folder (a tmpfs mounted read-only)",
+     dict(tmpfs="64k", ro=True, cmd=["sweep", "sw.yaml", "-q", "-o", "FULL/s.h5"])),
+    ("result file", "`ilcrun run -o` in a read-only folder (a tmpfs mounted read-only)",
+     dict(tmpfs="64k", ro=True, cmd=["run", "exp.yaml", "-q", "-o", "FULL/r.h5"])),
     ("sweep", "`--scheduler nonsense`", dict(cmd=["sweep", "sw.yaml", "-q", "-o", "out.h5", "--scheduler", "nonsense"])),
     ("sweep", "`--scheduler tcp://127.0.0.1:1` (no scheduler there)", dict(cmd=["sweep", "sw.yaml", "-q", "-o", "out.h5", "--scheduler", "tcp://127.0.0.1:1"])),
     ("disk full", "`-o` on a 1.3 MB tmpfs, `--set iterations=40` (the trials that fit are kept)",
@@ -296,7 +304,8 @@ def run_case(case, good: dict[str, Path] | None = None) -> tuple[str, str, int, 
         if "tmpfs" in how:
             mounted = d / "FULL"
             mounted.mkdir()
-            subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={how['tmpfs']}", "tmpfs", str(mounted)], check=True)
+            opts = f"size={how['tmpfs']}" + (",ro" if how.get("ro") else "")
+            subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(mounted)], check=True)
         try:
             p = subprocess.run([sys.executable, "-m", "ilcrun", *cmd, *how.get("args", [])],
                                cwd=d, capture_output=True, text=True, timeout=300)

@@ -92,6 +92,7 @@ class Experiment:
         self.y_d = min_jerk(self.t, y0, yf, cfg.reference.tf, order=self.r)
         self.u0 = None if cfg.u0 == "quasi_static" else _broadcast(cfg.u0, m, "u0")
         self.q0 = _broadcast(cfg.q0, n, "q0")
+        self._check_scales()
         self.kappa_table = None
         if cfg.controller.gain_rule == "kappa" and cfg.controller.feedback.enabled:  # no feedback: nothing to choose
             from .stability import kappa_rule
@@ -112,6 +113,33 @@ class Experiment:
             if d.kind == "torque" and k1 <= k0:
                 raise ConfigError(f"disturbances.{i}.duration = {d.duration:g}: a torque pulse must last at least one step dt = {self.dt:g}")
             self._dist.append((d, Disturbance(k=k0, idx=np.array(idx), delta=delta, kind=d.kind, k_end=k1)))
+
+    def _check_scales(self) -> None:
+        """Finite but extreme numbers caught where they first matter, before any trial: the reference and its
+        derivatives representable, x(0) inside the divergence bounds, D(x0) = J M^-1 S of a representable size."""
+        from .model import NUMERIC_BOUND
+
+        cfg = self.cfg
+        with np.errstate(all="ignore"):
+            if not np.all(np.isfinite(self.y_d)) or np.max(np.abs(self.y_d)) > NUMERIC_BOUND:
+                k = int(np.argmax([not np.all(np.isfinite(self.y_d[..., i])) or np.max(np.abs(self.y_d[..., i])) > NUMERIC_BOUND
+                                   for i in range(self.y_d.shape[-1])]))
+                raise ConfigError(f"reference: the minimum-jerk reference from y0 = {list(cfg.reference.y0)} to yf = "
+                                  f"{list(cfg.reference.yf)} in tf = {cfg.reference.tf:g} s has a derivative of order {k} "
+                                  f"beyond {NUMERIC_BOUND:.0e} (not representable); use a longer tf or a nearer yf")
+            bad = np.flatnonzero(np.abs(self.q0) > cfg.divergence.q_max)
+            if bad.size:
+                raise ConfigError(f"q0 = {self.q0.tolist()}: |q0| of joint '{self.plant.joint_names[bad[0]]}' exceeds "
+                                  f"divergence.q_max = {cfg.divergence.q_max:g}: every trial would diverge at t = 0")
+            for mdl in (self.ctrl,) if self.plant is self.ctrl else (self.ctrl, self.plant):
+                _, J, _ = self.output.evaluate(mdl, self.q0, np.zeros(n := mdl.n))
+                D = np.asarray(J, float) @ np.linalg.solve(mdl.mass_matrix(self.q0), mdl.S)
+                worst = float(np.max(np.abs(D))) if np.all(np.isfinite(D)) else float("inf")
+                if not worst <= NUMERIC_BOUND:
+                    field = "output.C" if self.output.linear else "output"
+                    raise ConfigError(f"{field}: D(x0) = J M^-1 S at q0 reaches {worst:.3g} (at most {NUMERIC_BOUND:.0e}): the "
+                                      "output's scale is not representable in the law's D^-1")
+                del n
 
     # ------------------------------------------------------------------
     def disturbances_for(self, j: int | None) -> list[Disturbance]:

@@ -353,6 +353,11 @@ class ArmModel:
                     if not worst <= NUMERIC_BOUND:
                         raise ModelError(f"robot.{name} = {vec.tolist()}: M(q)^-1 {'K' if name == 'stiffness' else 'H'} reaches {worst:.3g} "
                                          f"{unit} at {at} (at most {NUMERIC_BOUND:.0e}): the linearised dynamics overflow")
+                spring = Minv @ (self.K * self.q_rest)
+                worst = float(np.max(np.abs(spring))) if np.isfinite(spring).all() else math.inf
+                if not worst <= NUMERIC_BOUND:
+                    raise ModelError(f"robot.rest = {self.q_rest.tolist()}: M(q)^-1 K q_rest reaches {worst:.3g} rad/s^2 "
+                                     f"at {at} (at most {NUMERIC_BOUND:.0e})")
                 G = self.gravity_torque(q)
                 worst = float(np.max(np.abs(Minv @ G))) if np.isfinite(G).all() else math.inf
                 if not worst <= NUMERIC_BOUND:

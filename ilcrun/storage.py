@@ -136,10 +136,14 @@ def prepare_folder(path: Path) -> None:
     """The result file's folder exists (or is created) and takes a new file, else one OutputError line."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tempfile.TemporaryFile(dir=path.parent).close()
     except OSError as exc:
         why = " ".join(str(exc.strerror or exc.__class__.__name__).split())
         raise OutputError(f"{path}: cannot write a result file there ({why}: {exc.filename or path.parent})") from None
+    try:
+        tempfile.TemporaryFile(dir=path.parent).close()
+    except OSError as exc:  # the probe's own name says nothing: name the folder
+        why = " ".join(str(exc.strerror or exc.__class__.__name__).split())
+        raise OutputError(f"{path}: cannot write a result file there ({why}: {path.parent})") from None
 
 
 def check_target(path: Path, force: bool) -> None:
@@ -196,12 +200,7 @@ class ResultWriter(AtomicH5):
         self.path = Path(path)
         self.force = force
         check_target(self.path, force)
-        try:  # the folder must exist (or be creatable) and take a new file: fail here, before any work
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            tempfile.TemporaryFile(dir=self.path.parent).close()
-        except OSError as exc:
-            why = " ".join(str(exc.strerror or exc.__class__.__name__).split())
-            raise OutputError(f"{self.path}: cannot write a result file there ({why}: {exc.filename or self.path.parent})") from None
+        prepare_folder(self.path)  # the folder must exist (or be creatable) and take a new file: fail here, before any work
         self.tmp = self.path.parent / f".{self.path.name}.{os.getpid()}.tmp"
         self.f: h5py.File | None = None
         self.final_path: Path | None = None

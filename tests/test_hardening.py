@@ -298,6 +298,11 @@ def test_urdfdom_error_output_of_a_model_it_still_builds_is_the_one_line(tmp_pat
     (dict(args=["--set", "robot.armature=[0, 1e16]"]), "robot.armature = [0.0, 1e+16]: makes M(q) ill-conditioned"),
     (dict(args=["--set", "robot.gravity=[0, 0, -1e305]"]), "robot.gravity = [0.0, 0.0, -1e+305]: M(q)^-1 G(q) reaches"),
     (dict(args=["--set", "plant.scale.stiffness=[1e300]"]), "M(q)^-1 K reaches"),
+    (dict(args=["--set", "robot.rest=[0, 1e308]"]), "(--set robot.rest): robot.rest = [0.0, 1e+308]: M(q)^-1 K q_rest reaches"),
+    (dict(args=["--set", "output.C=[[1e200, 1e200]]"]), "(--set output.C): output.C: D(x0) = J M^-1 S at q0 reaches 1.7"),
+    (dict(args=["--set", "q0=[1e300, 0]"]), "(--set q0): q0 = [1e+300, 0.0]: |q0| of joint 'shoulder' exceeds divergence.q_max = 100"),
+    (dict(args=["--set", "reference.tf=1e-200"]), "(--set reference.tf): reference: the minimum-jerk reference from y0 = [0.0]"),
+    (dict(args=["--set", "reference.yf=[1e300]"]), "has a derivative of order 0 beyond 1e+100"),
     (dict(args=["--set", "plant.scale.inertia=[1e-300]", "--set", "plant.scale.mass=[1e-300]"]), "M(q) at q = 0 is singular"),
 ])
 def test_extreme_models_are_caught_where_they_first_matter(tmp_path, monkeypatch, change, expected):
@@ -521,7 +526,7 @@ def test_sweep_targets_and_schedulers_that_cannot_work_are_one_line(tmp_path, mo
     (tmp_path / "ro").mkdir()
     monkeypatch.setattr(storage, "tempfile", SimpleNamespace(TemporaryFile=refuse))
     line = one_line(runner.invoke(app, ["sweep", "sw.yaml", "-q", "-o", "ro/s.h5"]))
-    assert line == f"error: ro/s.h5: cannot write a result file there (Permission denied: {tmp_path / 'ro'})"
+    assert line == "error: ro/s.h5: cannot write a result file there (Permission denied: ro)"
 
 
 def _cpu_ticks(pid: int) -> int:
@@ -584,3 +589,20 @@ def test_names_with_markup_and_tex_are_printed_as_they_are(tmp_path, monkeypatch
     (tmp_path / "s[x].yaml").write_text("base: exp.yaml\naxes:\n  controller.epsilon: [0.3, 0.5]\n")
     r = runner.invoke(app, ["sweep", "s[x].yaml", "-o", "s[/].h5"])
     assert r.exit_code == 0 and "sweep s[x]: 2 of 2 points" in r.output and "wrote s[/].h5: 2 points" in r.output
+
+
+@pytest.mark.skipif(not _can_mount(), reason="needs to mount a tmpfs (root)")
+def test_outputs_in_a_really_read_only_folder_are_one_line(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write(tmp_path)
+    (tmp_path / "sw.yaml").write_text("base: exp.yaml\naxes:\n  controller.epsilon: [0.3, 0.5]\n")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k,ro", "tmpfs", str(ro)], check=True)
+    try:
+        for cmd in (["run", "exp.yaml", "-q", "-o", "ro/r.h5"], ["sweep", "sw.yaml", "-q", "-o", "ro/s.h5"]):
+            line = one_line(runner.invoke(app, cmd))
+            assert line == f"error: {cmd[-1]}: cannot write a result file there (Read-only file system: ro)", line
+        assert list(ro.iterdir()) == []
+    finally:
+        subprocess.run(["umount", str(ro)], check=False)
