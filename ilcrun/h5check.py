@@ -26,6 +26,13 @@ ROLLOUT_SHAPES = {  # dataset -> dims in terms of N (samples), n (joints), m (in
     "t": ("N",), "q": ("N", "n"), "dq": ("N", "n"), "ddq": ("N", "n"), "u": ("N", "m"), "u_ff": ("N", "m"),
     "u_fb": ("N", "m"), "y": ("N", "p", "k"), "e": ("N", "p"), "e_fb": ("N", "p"),
 }
+STABILITY_SHAPES = {  # what report and rerun read of /stability; d = the closed-loop step's state (2n, or 2n + p)
+    **{k: () for k in ("closed_loop_agreement", "feedback_scale", "kappa", "n_unstable", "n_unstable_closed", "residual",
+                       "stabilizable", "stable_closed", "stiffness_distance", "stiffness_ok")},
+    "q_eq": ("n",), "u_eq": ("m",), "eig_open": ("2n",), "eig_closed_linear_counterpart": ("2n",),
+    "eig_closed": ("d",), "eig_closed_discrete": ("d",), "A_closed": ("d", "d"),
+    "K_open": ("n", "n"), "K_closed": ("n", "n"), "A": ("2n", "2n"), "B": ("2n", "m"), "C": ("p", "2n"),
+}
 DIM_NAMES = {"N": "samples", "n": "joints", "m": "inputs", "p": "outputs", "k": "derivatives"}
 
 
@@ -106,9 +113,11 @@ class Checker:
             self._attrs(p, obj)
             if kind == "dataset":
                 try:
-                    obj[()]
+                    v = obj[()]
                 except Exception as exc:  # noqa: BLE001 - flipped bytes in compressed chunks, a cut write
                     self.fail(p, f"its data cannot be read ({_why(exc)})")
+                if not _utf8(v):
+                    self.fail(p, "holds text that is not valid UTF-8")
 
     def _attrs(self, p: str, obj) -> None:
         try:
@@ -117,9 +126,11 @@ class Checker:
             self.fail(p, f"its attributes cannot be read ({_why(exc)})")
         for k in keys:
             try:
-                obj.attrs[k]
+                v = obj.attrs[k]
             except Exception as exc:  # noqa: BLE001
                 self.fail(f"{p}@{k}", f"unreadable attribute ({_why(exc)})")
+            if not _utf8(v):
+                self.fail(f"{p}@{k}", "holds text that is not valid UTF-8")
 
     # ------------------------------------------------------------------ layout
     def hard(self, path: str):
@@ -216,6 +227,20 @@ class Checker:
         return v
 
 
+def _utf8(v) -> bool:
+    """Text (bytes, str, or an array of them) that is valid UTF-8; anything else passes."""
+    items = v.ravel().tolist() if isinstance(v, np.ndarray) and v.dtype.kind in "OSU" else [v]
+    for x in items[:100000]:
+        try:
+            if isinstance(x, bytes):
+                x.decode("utf-8")
+            elif isinstance(x, str):
+                x.encode("utf-8")
+        except UnicodeError:
+            return False
+    return True
+
+
 def _describe(ds) -> str:
     try:
         return f"{ds.dtype} of shape {list(ds.shape)}"
@@ -289,6 +314,17 @@ def check_run_file(f: h5py.File, source: str) -> None:
             ds = c.hard(f"/stability/{k}")
             if isinstance(ds, h5py.Dataset) and ds.dtype.kind not in "fiubc":
                 c.fail(f"/stability/{k}", f"holds {_describe(ds)}, not numbers")
+        if "n" in sizes:
+            sizes["2n"] = 2 * sizes["n"]
+        for k, dims in STABILITY_SHAPES.items():
+            c.array(f"/stability/{k}", dims, sizes, kind="fiubc")
+    dg = c.hard("/diagnostics")
+    if isinstance(dg, h5py.Group):
+        for k in ("D_min", "D_max", "D_sign", "rho_ff_max", "rho_fb_max"):
+            c.array(f"/diagnostics/{k}", ("J",), sizes)
+        for k in ("spectral_radius", "sigma_max", "growth", "growth_iterations", "samples", "dt"):
+            c.array(f"/diagnostics/{k}", (), sizes)
+        c.array("/diagnostics/growth_curve", ("G", 2), sizes)
     law = c.hard("/law")
     if law is not None:
         c.attr_text("/law", law, "description", as_json=True)

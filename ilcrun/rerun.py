@@ -299,6 +299,8 @@ def _read_stored(path: Path) -> tuple[dict, str, str, str, dict]:
             raise RerunError(f"{path}: damaged result file: /@kind: unreadable attribute ({exc.__class__.__name__})") from None
         if isinstance(kind, bytes):
             kind = kind.decode("utf-8", "replace")
+        if not isinstance(kind, str):  # a number or an array where ilcrun writes text
+            kind = None if kind is None else f"kind = {type(kind).__name__}"
         if kind != "run":
             what = f"a {kind} file" if kind else "not a file written by ilcrun run"
             raise RerunError(f"{path}: {what}; rerun needs the result file of one `ilcrun run` (root attr kind = run)")

@@ -378,6 +378,12 @@ DAMAGE = [  # (id, how, the member named, what is said)
     ("dangling-soft-link", lambda s, d: _copy_edit(s, d, lambda h: h.__setitem__("model/y", h5py.SoftLink("/nowhere"))),
      "/model/y", "a soft link to /nowhere, which does not exist"),
     ("config-not-json", lambda s, d: _copy_edit(s, d, _replace("config_resolved", "{not json")), "/config_resolved", "is not valid JSON"),
+    ("stability-shape", lambda s, d: _copy_edit(s, d, _replace("stability/K_closed", np.zeros(3))), "/stability/K_closed",
+     "has 1 dimensions, expected 2"),
+    ("stability-flag-array", lambda s, d: _copy_edit(s, d, _replace("stability/stable_closed", np.zeros(2, bool))),
+     "/stability/stable_closed", "has 1 dimensions, expected 0"),
+    ("not-utf8", lambda s, d: _copy_edit(s, d, lambda h: h.attrs.__setitem__("name", np.bytes_(b"\xff\xfe"))), "/@name",
+     "holds text that is not valid UTF-8"),
 ]
 
 
