@@ -56,8 +56,9 @@ class Checker:
         raise DamagedFileError(f"{self.source}: damaged result file: {member}: {what}")
 
     # ------------------------------------------------------------------ every member, no link followed
-    def walk(self) -> Iterator[tuple[str, str, object]]:
-        """(path, kind, object or link) for every member: kind 'group', 'dataset', 'soft', 'external'."""
+    def walk(self, skip: set[str] = frozenset()) -> Iterator[tuple[str, str, object]]:
+        """(path, kind, object or link) for every member: kind 'group', 'dataset', 'soft', 'external' (not inside
+        the groups listed in ``skip``)."""
         stack: list[tuple[str, h5py.Group]] = [("/", self.f)]
         count = 0
         while stack:
@@ -71,6 +72,8 @@ class Checker:
                 if count > MAX_MEMBERS:
                     self.fail(path, f"more than {MAX_MEMBERS} members")
                 p = path.rstrip("/") + "/" + name
+                if p in skip:
+                    continue
                 try:
                     link = g.get(name, getlink=True)
                 except Exception as exc:  # noqa: BLE001
@@ -93,10 +96,11 @@ class Checker:
                 else:
                     yield p, "other", obj
 
-    def readable(self) -> None:
-        """Every dataset's data and every attribute can be read; no external link; soft links resolve."""
+    def readable(self, skip: set[str] = frozenset()) -> None:
+        """Every dataset's data and every attribute can be read; no external link; soft links resolve. Members at or
+        under a path in ``skip`` are not read (their links still are checked)."""
         self._attrs("/", self.f)
-        for p, kind, obj in self.walk():
+        for p, kind, obj in self.walk(skip):
             if kind == "external":
                 self.fail(p, f"an external link to {obj.filename}:{obj.path} (ilcrun result files hold no links; it "
                              "would make HDF5 open another file)")
@@ -334,15 +338,30 @@ SWEEP_ROW = {"status": "S", "final_rms": "fiu", "iterations_done": "iu", "iterat
              "stiffness_distance": "fiu", "wall_s": "fiu"}
 
 
+def _unfinished_points(c: Checker) -> set[str]:
+    """The point groups not marked done (or whose attributes cannot be read): a killed sweep may have cut them."""
+    out: set[str] = set()
+    try:
+        pts = c.f["points"] if isinstance(c.f.get("points", getlink=True), h5py.HardLink) else None
+        names = list(pts.keys()) if isinstance(pts, h5py.Group) else []
+    except Exception:  # noqa: BLE001 - the points index itself: readable() will name it
+        return out
+    for gid in names:
+        try:
+            g = pts[gid]
+            if isinstance(g, h5py.Group) and not bool(g.attrs.get("done", False)):
+                out.add(f"/points/{gid}")
+        except Exception:  # noqa: BLE001
+            out.add(f"/points/{gid}")
+    return out
+
+
 def check_sweep_file(f: h5py.File, source: str, finished_only: bool = False) -> None:
     """A sweep file (``kind = sweep``). With ``finished_only`` (``--resume``) the point groups not marked done, which
     a killed sweep may have left cut, are not read: they are simulated again."""
     c = Checker(f, source)
     if finished_only:
-        c._attrs("/", f)
-        for p, kind, obj in c.walk():
-            if kind == "external":
-                c.fail(p, f"an external link to {obj.filename}:{obj.path} (ilcrun result files hold no links)")
+        c.readable(skip=_unfinished_points(c))
     else:
         c.readable()
     c.text("/config")
@@ -380,22 +399,6 @@ def check_sweep_file(f: h5py.File, source: str, finished_only: bool = False) -> 
             c.fail(gp, "a dataset where ilcrun writes a point group")
         if finished_only and not done:
             continue
-        if finished_only:  # read this point's members and attributes
-            sub = Checker(f, source)
-            sub._attrs(gp, g)
-            stack = [(gp, g)]
-            while stack:
-                p0, g0 = stack.pop()
-                for name in g0.keys():
-                    obj = g0[name]
-                    sub._attrs(f"{p0}/{name}", obj)
-                    if isinstance(obj, h5py.Group):
-                        stack.append((f"{p0}/{name}", obj))
-                    else:
-                        try:
-                            obj[()]
-                        except Exception as exc:  # noqa: BLE001
-                            c.fail(f"{p0}/{name}", f"its data cannot be read ({_why(exc)})")
         if not done:
             continue
         c.attr_text(gp, g, "params_key", required=True)
