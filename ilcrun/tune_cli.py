@@ -47,7 +47,7 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar and no table."),
     ) -> None:
         import yaml
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
         from rich.table import Table
         from rich.text import Text
 
@@ -71,12 +71,17 @@ def register(app: typer.Typer) -> None:
         if not out.parent.is_dir():
             cli._fail(IlcrunError(f"{out}: folder {out.parent} does not exist"), 2)
 
-        progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                            console=cli.console, disable=quiet, transient=True)
-        task = progress.add_task(f"tune {lc.name}: feedback (stability at the final equilibrium)", total=None)
+        from rich.markup import escape
+
+        from .progress import make_progress
+
+        # a live bar on a terminal, plain periodic lines otherwise; the name printed as it is (no markup)
+        progress = make_progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                                 console=cli.console, disable=quiet, transient=True)
+        task = progress.add_task(f"tune {escape(lc.name)}: feedback (stability at the final equilibrium)", total=None)
 
         def on_progress(stage: str, done: int, total: int) -> None:
-            progress.update(task, description=f"tune {lc.name}: {stage}", completed=done, total=total or None)
+            progress.update(task, description=f"tune {escape(lc.name)}: {escape(stage)}", completed=done, total=total or None)
 
         try:
             with progress:
