@@ -89,7 +89,8 @@ class Experiment:
         self.t = np.arange(self.N) * self.dt
         y0 = _broadcast(cfg.reference.y0, p, "reference.y0")
         yf = _broadcast(cfg.reference.yf, p, "reference.yf")
-        self.y_d = min_jerk(self.t, y0, yf, cfg.reference.tf, order=self.r)
+        with np.errstate(all="ignore"):  # an extreme tf or yf overflows: _check_scales says so in one line
+            self.y_d = min_jerk(self.t, y0, yf, cfg.reference.tf, order=self.r)
         self.u0 = None if cfg.u0 == "quasi_static" else _broadcast(cfg.u0, m, "u0")
         self.q0 = _broadcast(cfg.q0, n, "q0")
         self._check_scales()

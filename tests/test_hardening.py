@@ -612,3 +612,12 @@ def test_outputs_in_a_really_read_only_folder_are_one_line(tmp_path, monkeypatch
         assert list(ro.iterdir()) == []
     finally:
         subprocess.run(["umount", str(ro)], check=False)
+
+
+def test_an_overflowing_reference_is_one_line_in_a_real_process(tmp_path):
+    """numpy's overflow warnings would be lines of their own on stderr: only the one error line is printed."""
+    write(tmp_path)
+    p = subprocess.run([sys.executable, "-m", "ilcrun", "run", "exp.yaml", "-q", "-o", "o.h5", "--set", "reference.tf=1e-300"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert "reference: the minimum-jerk reference from y0 = [0.0]" in p.stderr and "Warning" not in p.stderr
