@@ -621,3 +621,32 @@ def test_an_overflowing_reference_is_one_line_in_a_real_process(tmp_path):
                        cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
     assert "reference: the minimum-jerk reference from y0 = [0.0]" in p.stderr and "Warning" not in p.stderr
+
+
+def test_disk_full_in_a_sweep_is_one_line_and_keeps_the_finished_points(tmp_path):
+    """ENOSPC injected into the second point's write (a real process: the failed file is never closed, the process
+    ends at once): one line, exit 1, the first point readable in the kept file."""
+    write(tmp_path)
+    (tmp_path / "sw.yaml").write_text("base: exp.yaml\naxes:\n  controller.epsilon: [0.3, 0.5, 0.7]\n")
+    code = ("import errno, sys, ilcrun.sweep as sw\n"
+            "real = sw.SweepWriter._row\n"
+            "n = [0]\n"
+            "def row(self, g):\n"
+            "    n[0] += 1\n"
+            "    if n[0] == 2:\n"
+            "        raise OSError(errno.ENOSPC, 'No space left on device')\n"
+            "    return real(self, g)\n"
+            "sw.SweepWriter._row = row\n"
+            "from ilcrun.cli import app\n"
+            "sys.argv = ['ilcrun'] + sys.argv[1:]\n"
+            "app()\n")
+    p = subprocess.run([sys.executable, "-c", code, "sweep", "sw.yaml", "-q", "-o", "s.h5"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and p.stderr.startswith("error: s.h5: no space left on device"), p.stderr
+    assert "[finished points saved in" in p.stderr and "complete it with --resume]" in p.stderr
+    kept = list(tmp_path.glob(".s.h5.*.tmp")) + list(tmp_path.glob("s.h5"))
+    assert len(kept) == 1
+    with h5py.File(kept[0], "r") as f:
+        g = f["points/0000"]
+        assert g.attrs["done"] and g.attrs["status"] == "complete" and len(g["summary/rms"][()]) == 2
