@@ -60,6 +60,7 @@ class Checker:
         """(path, kind, object or link) for every member: kind 'group', 'dataset', 'soft', 'external' (not inside
         the groups listed in ``skip``)."""
         stack: list[tuple[str, h5py.Group]] = [("/", self.f)]
+        seen = {object_address(self.f)}  # a group hard-linked twice (or into itself) is walked once
         count = 0
         while stack:
             path, g = stack.pop()
@@ -90,7 +91,10 @@ class Checker:
                     self.fail(p, f"unreadable object ({_why(exc)})")
                 if isinstance(obj, h5py.Group):
                     yield p, "group", obj
-                    stack.append((p, obj))
+                    addr = object_address(obj)
+                    if addr not in seen:
+                        seen.add(addr)
+                        stack.append((p, obj))
                 elif isinstance(obj, h5py.Dataset):
                     yield p, "dataset", obj
                 else:
@@ -229,6 +233,12 @@ class Checker:
             except ValueError:
                 self.fail(f"{path}@{key}", "is not valid JSON")
         return v
+
+
+def object_address(obj) -> tuple:
+    """Where an object lives in its file (the same for every hard link to it)."""
+    info = h5py.h5o.get_info(obj.id)
+    return (info.fileno, info.addr)
 
 
 def _utf8(v) -> bool:

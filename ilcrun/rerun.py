@@ -182,13 +182,21 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
     with h5py.File(original, "r") as fa, h5py.File(new, "r") as fb:
         res.original_status = str(fa.attrs.get("status", ""))
         res.rerun_status = str(fb.attrs.get("status", ""))
+        from .h5check import object_address
+
         groups: list[tuple[str, h5py.Group]] = []
         stack: list[tuple[str, h5py.Group]] = [("/", fa)]
-        while stack:  # the groups reached by hard links, in file order (no link followed)
+        seen = {object_address(fa): "/"}
+        aliases: dict[str, set[str]] = {}  # group -> members that are second hard links to a group seen before
+        while stack:  # the groups reached by hard links, in file order (no link followed; each group once)
             name, g = stack.pop(0)
             groups.append((name, g))
             for k in g.keys():
                 if _link(g, k)[0] == "hard" and isinstance(g[k], h5py.Group):
+                    if object_address(g[k]) in seen:
+                        aliases.setdefault(name, set()).add(k)
+                        continue
+                    seen[object_address(g[k])] = name.rstrip("/") + "/" + k
                     stack.append((name.rstrip("/") + "/" + k, g[k]))
         res.groups = len(groups)
         for name, ga in groups:
@@ -217,6 +225,11 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
                         d.differ.append(f"{k}: {kind} link to {target} vs " + (f"{other[0]} link to {other[1]}" if other[0] != "hard" else "a member"))
                     continue
                 obj = ga[k]
+                if k in aliases.get(name, ()):  # another hard link to a group compared elsewhere
+                    res.datasets += 1
+                    if k not in gb.keys() or _link(gb, k)[0] != "hard" or not isinstance(gb[k], h5py.Group):
+                        d.missing.append(f"{k} (a second link to the group {seen[object_address(obj)]})")
+                    continue
                 if not isinstance(obj, h5py.Dataset):
                     continue
                 res.datasets += 1

@@ -650,3 +650,14 @@ def test_disk_full_in_a_sweep_is_one_line_and_keeps_the_finished_points(tmp_path
     with h5py.File(kept[0], "r") as f:
         g = f["points/0000"]
         assert g.attrs["done"] and g.attrs["status"] == "complete" and len(g["summary/rms"][()]) == 2
+
+
+def test_a_group_linked_into_itself_is_walked_once_and_compared(tmp_path, monkeypatch, good_files):
+    monkeypatch.chdir(tmp_path)
+    _copy_edit(good_files / "run.h5", tmp_path / "cyc.h5", lambda h: h.__setitem__("model/loop", h["model"]))
+    t0 = time.perf_counter()
+    r = runner.invoke(app, ["report", "cyc.h5", "-q", "-o", "rep"])
+    assert r.exit_code == 0 and time.perf_counter() - t0 < 30, r.output
+    r = runner.invoke(app, ["rerun", "cyc.h5", "-o", "new.h5"])
+    assert r.exit_code == 1 and "identical" not in r.output, r.output
+    assert "/model: loop (a second link to the group /model): missing in the rerun" in r.output.replace("\n", " ")
