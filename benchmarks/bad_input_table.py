@@ -5,7 +5,7 @@ Each case writes `exp.yaml` (the paper's arm, configs/two_link_literal.yaml on a
 changes one thing, runs `python -m ilcrun run exp.yaml -q -o out.h5 [--set ...]` there as a real process (or another
 command: `sweep`, `report`, `rerun` of a damaged copy of a real result file) and records its exit code and stderr.
 A case whose output is not exactly one line with the expected exit code (2 for bad input, 1 for a failure during
-the run), or that leaves a result file behind, is flagged in the table (and the script exits 1), so the table
+the run), or bad input that leaves a result file behind, is flagged in the table (and the script exits 1), so the table
 doubles as a check. The disk-full and read-only cases write into a tmpfs (1.3 MB, or mounted read-only) when the
 script may mount one (root), and are left out otherwise.
 
@@ -19,6 +19,8 @@ import argparse
 import os
 import re
 import shutil
+import signal
+import time
 import subprocess
 import sys
 import tempfile
@@ -254,6 +256,10 @@ MORE = [
      dict(tmpfs="64k", ro=True, cmd=["sweep", "sw.yaml", "-q", "-o", "FULL/s.h5"])),
     ("result file", "`ilcrun run -o` in a read-only folder (a tmpfs mounted read-only)",
      dict(tmpfs="64k", ro=True, cmd=["run", "exp.yaml", "-q", "-o", "FULL/r.h5"])),
+    ("sweep", "a worker process killed (`kill -9`) while it simulates (`--workers 2 --chunk 1`, 4 s horizon)",
+     dict(kill_worker=True, expect=1, sweep="base: exp.yaml\naxes:\n  controller.epsilon: [0.2, 0.3, 0.4, 0.5]\n",
+          mut=lambda r: r.update(horizon=4.0, dt=0.002, iterations=4),
+          cmd=["sweep", "sw.yaml", "-q", "-o", "out.h5", "--workers", "2", "--chunk", "1"])),
     ("sweep", "`--scheduler nonsense`", dict(cmd=["sweep", "sw.yaml", "-q", "-o", "out.h5", "--scheduler", "nonsense"])),
     ("sweep", "`--scheduler tcp://127.0.0.1:1` (no scheduler there)", dict(cmd=["sweep", "sw.yaml", "-q", "-o", "out.h5", "--scheduler", "tcp://127.0.0.1:1"])),
     ("disk full", "`-o` on a 1.3 MB tmpfs, `--set iterations=40` (the trials that fit are kept)",
@@ -275,6 +281,36 @@ def good_files(root: Path) -> dict[str, Path]:
             subprocess.run([sys.executable, "-m", "ilcrun", *cmd], cwd=root, check=True, capture_output=True, timeout=300)
         _GOOD.update(run=root / "good_run.h5", sweep=root / "good_sweep.h5")
     return _GOOD
+
+
+def _cpu_ticks(pid: int) -> int:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return int(fields[11]) + int(fields[12])
+    except (OSError, IndexError, ValueError):
+        return 0
+
+
+def run_and_kill_a_worker(argv: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    """Start a sweep with a process pool and kill -9 one of its busy workers (found in /proc) while it simulates."""
+    proc = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 120 and proc.poll() is None:
+        kids = [int(x.name) for x in Path("/proc").iterdir() if x.name.isdigit() and _parent(int(x.name)) == proc.pid]
+        busy = [k for k in kids if _cpu_ticks(k) > 30]
+        if busy:
+            os.kill(busy[0], signal.SIGKILL)
+            break
+        time.sleep(0.05)
+    out, err = proc.communicate(timeout=300)
+    return subprocess.CompletedProcess(argv, proc.returncode, out, err)
+
+
+def _parent(pid: int) -> int:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return -1
 
 
 def can_mount() -> bool:
@@ -307,8 +343,11 @@ def run_case(case, good: dict[str, Path] | None = None) -> tuple[str, str, int, 
             opts = f"size={how['tmpfs']}" + (",ro" if how.get("ro") else "")
             subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(mounted)], check=True)
         try:
-            p = subprocess.run([sys.executable, "-m", "ilcrun", *cmd, *how.get("args", [])],
-                               cwd=d, capture_output=True, text=True, timeout=300)
+            if how.get("kill_worker"):
+                p = run_and_kill_a_worker([sys.executable, "-m", "ilcrun", *cmd], d)
+            else:
+                p = subprocess.run([sys.executable, "-m", "ilcrun", *cmd, *how.get("args", [])],
+                                   cwd=d, capture_output=True, text=True, timeout=300)
             kept = sorted(x.name for x in mounted.iterdir()) if mounted is not None else []
         finally:
             if mounted is not None:
@@ -316,7 +355,8 @@ def run_case(case, good: dict[str, Path] | None = None) -> tuple[str, str, int, 
         err = p.stderr.strip().replace(str(d) + "/", "").replace(str(d), ".")
         err = re.sub(r"\.(\w+\.h5)\.\d+\.tmp", r".\1.<pid>.tmp", err)
         left = [x for x in ("out.h5", "exp.yaml/s.h5") if (d / x).exists()]
-        ok = (p.returncode == how.get("expect", 2) and len(err.splitlines()) == 1 and p.stdout == "" and not left
+        ok = (p.returncode == how.get("expect", 2) and len(err.splitlines()) == 1 and p.stdout == ""
+              and (not left or how.get("expect", 2) != 2)  # bad input writes nothing; a failed run keeps its part
               and (not how.get("keep") or bool(kept)))
         return cls, what, p.returncode, err, ok
 
@@ -335,7 +375,7 @@ def main() -> int:
     ap.add_argument("--readme", action="store_true", help="replace the table of README.md's '## Bad input' section")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
-    cases = [c for c in CASES if "tmpfs" not in c[2] or can_mount()]
+    cases = [c for c in CASES if ("tmpfs" not in c[2] or can_mount()) and ("kill_worker" not in c[2] or Path("/proc").is_dir())]
     with tempfile.TemporaryDirectory(prefix="ilcrun-good-") as g:
         good = good_files(Path(g))
         with ThreadPoolExecutor(args.workers) as ex:
