@@ -262,6 +262,9 @@ MORE = [
           cmd=["sweep", "sw.yaml", "-q", "-o", "out.h5", "--workers", "2", "--chunk", "1"])),
     ("sweep", "`--scheduler nonsense`", dict(cmd=["sweep", "sw.yaml", "-q", "-o", "out.h5", "--scheduler", "nonsense"])),
     ("sweep", "`--scheduler tcp://127.0.0.1:1` (no scheduler there)", dict(cmd=["sweep", "sw.yaml", "-q", "-o", "out.h5", "--scheduler", "tcp://127.0.0.1:1"])),
+    ("command line", "`ilcrun run exp.yaml --bogus`", dict(cmd=["run", "exp.yaml", "--bogus"])),
+    ("command line", "`ilcrun sweep sw.yaml --workers 0`", dict(cmd=["sweep", "sw.yaml", "--workers", "0"])),
+    ("command line", "`ilcrun run exp.yaml --max-work 0`", dict(cmd=["run", "exp.yaml", "--max-work", "0"])),
     ("disk full", "`-o` on a 1.3 MB tmpfs, `--set iterations=40` (the trials that fit are kept)",
      dict(tmpfs="1300k", expect=1, keep=True, args=["--set", "iterations=40"], cmd=["run", "exp.yaml", "-q", "-o", "FULL/out.h5"])),
 ]

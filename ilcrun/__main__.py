@@ -1,5 +1,5 @@
 """`python -m ilcrun ...` runs the CLI."""
 
-from .cli import app
+from .cli import main_process
 
-app(prog_name="ilcrun")
+main_process()

@@ -76,7 +76,7 @@ def run(
     set_: list[str] = typer.Option([], "--set", help="Override a config field: --set controller.epsilon=0.5, list items by index "
                                    "(--set controller.feedback.upsilon.0=5). Repeatable; validated like the file."),
     quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar or table."),
-    max_work: Optional[float] = typer.Option(None, "--max-work", help="Refuse runs of more than this many simulated "
+    max_work: Optional[float] = typer.Option(None, "--max-work", min=1, help="Refuse runs of more than this many simulated "
                                              "samples, (iterations + evaluation) x (horizon / dt + 1) [1e8]."),
 ) -> None:
     """Run the ILC iterations of one experiment and write every trial to an HDF5 file."""
@@ -292,8 +292,31 @@ def certify(
     raise typer.Exit(0 if c.verdict.startswith("converges") else 1)
 
 
+def main_process(argv: list[str] | None = None) -> None:
+    """The console script and ``python -m ilcrun``: a command-line usage error (unknown option, bad option value,
+    missing argument) is one line ``error: ilcrun run: ...`` with exit code 2, like every other bad input."""
+    from rich.text import Text
+
+    try:
+        code = app(args=argv, prog_name="ilcrun", standalone_mode=False)
+    except Exception as exc:  # click's (typer's) UsageError family, matched by name: typer ships its own copy
+        names = {c.__name__ for c in type(exc).__mro__}
+        if "NoArgsIsHelpError" in names or ("UsageError" in names and not exc.format_message().strip()):
+            sys.exit(2)  # the help was printed
+        if "UsageError" in names and not _state["debug"]:
+            ctx = getattr(exc, "ctx", None)
+            where = getattr(ctx, "command_path", None) or "ilcrun"
+            msg = " ".join(exc.format_message().split())
+            err_console.print(Text.assemble(("error:", "bold red"), f" {where}: {msg} (see {where} --help)"), soft_wrap=True)
+            sys.exit(2)
+        if "Abort" in names:
+            sys.exit(130)
+        raise
+    sys.exit(code if isinstance(code, int) else 0)
+
+
 def entrypoint() -> None:  # pragma: no cover - console script
-    app()
+    main_process()
 
 
 # --- command modules: each registers its commands on `app` (one line per module, keep at the end) ---

@@ -658,6 +658,11 @@ def parse_yaml(text: str, source: str) -> Any:
         raise ConfigError(f"{source}: YAML nested too deeply (at most {MAX_YAML_DEPTH} levels)") from None
 
 
+def _clip(text: str, n: int = 100) -> str:
+    """A --set as the error line names it: at most n characters."""
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
 def apply_override(raw: dict, assignment: str, source: str = "--set") -> None:
     """Apply ``key.path=value`` to the raw (unvalidated) mapping; list items by index."""
     if "=" not in assignment:
@@ -714,7 +719,7 @@ def validate_raw(raw: Any, source: str, overrides: list[str] | None = None) -> E
     except ValidationError as err:
         ov = _override_for(err, overrides or [])
         # the key only: the value is in the message (and '[...]' would read as console markup)
-        raise ConfigError(format_validation_error(err, f"{source} (--set {ov.partition('=')[0].strip()})" if ov else source)) from None
+        raise ConfigError(format_validation_error(err, f"{source} (--set {_clip(ov.partition('=')[0].strip())})" if ov else source)) from None
 
 
 def read_text_file(path: str | Path, limit: int | None = None) -> str:
@@ -763,7 +768,7 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> LoadedC
     for ov in overrides or []:
         if not isinstance(raw, dict):
             break
-        apply_override(raw, ov, f"{source} (--set {ov})")
+        apply_override(raw, ov, f"{source} (--set {_clip(ov)})")
     cfg = validate_raw(raw, source, overrides)
     lc = LoadedConfig(cfg, p.resolve(), text, raw, source=source)
     lc.overrides = list(overrides or [])
@@ -777,7 +782,7 @@ def error_source(loaded: LoadedConfig, message: str) -> str | None:
         return None
     field = message.split(" ", 1)[0].rstrip(":")
     ov = _override_for(field.split("."), getattr(loaded, "overrides", [])) if field else None
-    return f"{src} (--set {ov.partition('=')[0].strip()})" if ov else src
+    return f"{src} (--set {_clip(ov.partition('=')[0].strip())})" if ov else src
 
 
 def config_from_dict(raw: dict, base_dir: str | Path | None = None, name: str = "experiment") -> LoadedConfig:

@@ -26,7 +26,7 @@ def register(app: typer.Typer) -> None:
         chunk: Optional[int] = typer.Option(None, "--chunk", min=1, help="Points per lockstep batch (default: the points "
                                             "split evenly over the workers, at most 64)."),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar or table."),
-        max_work: Optional[float] = typer.Option(None, "--max-work", help="Refuse sweeps of more than this many "
+        max_work: Optional[float] = typer.Option(None, "--max-work", min=1, help="Refuse sweeps of more than this many "
                                                  "simulated samples in total, the sum over the points of (iterations + "
                                                  "evaluation) x (horizon / dt + 1), each point counted at least 1000 [1e8]."),
     ) -> None:

@@ -661,3 +661,17 @@ def test_a_group_linked_into_itself_is_walked_once_and_compared(tmp_path, monkey
     r = runner.invoke(app, ["rerun", "cyc.h5", "-o", "new.h5"])
     assert r.exit_code == 1 and "identical" not in r.output, r.output
     assert "/model: loop (a second link to the group /model): missing in the rerun" in r.output.replace("\n", " ")
+
+
+def test_command_line_usage_errors_are_one_line_exit_2(tmp_path):
+    write(tmp_path)
+    for args, text in ((["run", "exp.yaml", "--bogus"], "error: ilcrun run: No such option: --bogus (see ilcrun run --help)"),
+                       (["run", "exp.yaml", "--max-work", "0"], "error: ilcrun run: Invalid value for '--max-work'"),
+                       (["sweep", "sw.yaml", "--workers", "zero"], "error: ilcrun sweep: Invalid value for '--workers'"),
+                       (["sweep"], "error: ilcrun sweep: Missing argument"),
+                       (["nocmd"], "error: ilcrun: No such command 'nocmd'")):
+        p = subprocess.run([sys.executable, "-m", "ilcrun", *args], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2 and p.stdout == "" and len(p.stderr.strip().splitlines()) == 1, (args, p.stderr)
+        assert p.stderr.startswith(text), (args, p.stderr)
+    p = subprocess.run([sys.executable, "-m", "ilcrun"], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "Usage: ilcrun" in p.stdout and p.stderr == ""  # no command: the help
