@@ -45,6 +45,7 @@ except Exception:  # pragma: no cover
 STEP_CHECK_TOL = 1e-10
 _CACHE: dict = {}       # key -> _Compiled or the reason it is unavailable (str)
 _WARNED: set = set()
+_LOCK = threading.RLock()
 
 
 def available() -> bool:
@@ -52,18 +53,24 @@ def available() -> bool:
 
 
 def _call(f, args) -> list[np.ndarray]:
-    """Evaluate a CasADi function on numpy arrays. SIGINT is held back during the call and delivered right after
-    it: a Ctrl-C arriving inside CasADi's argument conversion would otherwise surface as a wrong-arguments error
-    instead of KeyboardInterrupt (one call is one trial of the lanes, a fraction of a second)."""
-    blocked = threading.current_thread() is threading.main_thread() and hasattr(signal, "pthread_sigmask")
-    if blocked:
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    """Evaluate a CasADi function on numpy arrays. A Ctrl-C during the call is held and delivered right after it
+    (one call is one trial of the lanes, a fraction of a second): inside CasADi a KeyboardInterrupt would be
+    swallowed and the call would return no outputs."""
+    main = threading.current_thread() is threading.main_thread()
+    got: list = []
+    old = None
+    if main:
+        old = signal.signal(signal.SIGINT, lambda signum, frame: got.append(signum))
     try:
         res = f.call([ca.DM(np.ascontiguousarray(a, dtype=float)) if np.ndim(a) else ca.DM(float(a)) for a in args])
-        return [r.full() for r in res]
     finally:
-        if blocked:
-            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        if main:
+            signal.signal(signal.SIGINT, old)
+    if got:
+        if callable(old):
+            old(signal.SIGINT, None)   # the handler that was in place (the default raises KeyboardInterrupt)
+        raise KeyboardInterrupt
+    return [r.full() for r in res]
 
 
 def _rowmajor(M):
@@ -79,13 +86,14 @@ def output_key(output) -> tuple:
     return ("position", output.fid, tuple(output.idx.tolist()))
 
 
-def lane_key(lane, has_tau: bool) -> tuple:
+def lane_key(lane, has_tau: bool, carry_y2: bool = False) -> tuple:
     from .closed_loop import dynamics_key
 
     same = lane.plant is lane.ctrl
     fb = bool(lane.law.feedback and lane.law.scale_fb != 0.0)
     return (dynamics_key(lane.ctrl), None if same else dynamics_key(lane.plant), output_key(lane.output),
-            lane.law.loop if fb else "off", has_tau, float(lane.dt), lane.law.r, bool(getattr(lane, "jit", False)))
+            lane.law.loop if fb else "off", has_tau, float(lane.dt), lane.law.r, bool(getattr(lane, "jit", False)),
+            bool(carry_y2))
 
 
 def lane_params(lane) -> np.ndarray:
@@ -111,7 +119,7 @@ class _Layout:
 class _Compiled:
     """The compiled step, trial and Jacobian functions of one key."""
 
-    def __init__(self, lane, has_tau: bool):
+    def __init__(self, lane, has_tau: bool, carry_y2: bool = False):
         from .symbolic import SymbolicArm, chol_solve, cholesky, frame_output, solve_small
 
         self.has_tau = has_tau
@@ -119,7 +127,9 @@ class _Compiled:
         n, m, p = ctrl.n, ctrl.m, out.p
         fb = bool(law.feedback and law.scale_fb != 0.0)
         model_loop = law.loop == "model"
-        need_y2 = fb and not model_loop
+        # the state carries y''_{k-1} when this law reads it, or when another lane of the loop does (so that every
+        # lane of a closed loop has the state of ClosedLoop.state_dim)
+        need_y2 = (fb and not model_loop) or carry_y2
         ns = 2 * n + (p if need_y2 else 0)
         same = plant is ctrl
         dt = float(lane.dt)
@@ -157,7 +167,7 @@ class _Compiled:
         D = J @ B
         y1 = J @ v
         if fb:
-            L2 = (J @ a0 + Jdv) if model_loop else s[2 * n:]
+            L2 = (J @ a0 + Jdv) if model_loop else s[2 * n:2 * n + p]
             e_fb = c - U0 @ y0 - U1 @ y1 - U2 @ L2
             u = w + gUr @ solve_small(D, Urinv @ e_fb)
             if model_loop:
@@ -291,30 +301,34 @@ class _Compiled:
         return f
 
 
-def compiled_for(lane, has_tau: bool, check_lanes=None):
+def compiled_for(lane, has_tau: bool, carry_y2: bool = False):
     """The compiled functions for ``lane``'s key (built and checked once per process), or a string saying why the
     compiled backend is not used for it."""
     if ca is None:
         return "casadi is not importable"
-    key = lane_key(lane, has_tau)
+    key = lane_key(lane, has_tau, carry_y2)
     got = _CACHE.get(key)
     if got is not None:
         return got
     from .symbolic import SymbolicArm, UnsupportedModel, self_check
 
-    try:
-        worst = self_check(SymbolicArm(lane.ctrl), lane.output)
-        if lane.plant is not lane.ctrl:
-            worst = max(worst, self_check(SymbolicArm(lane.plant), lane.output))
-        comp = _Compiled(lane, has_tau)
-        comp.dynamics_error = worst
-        comp.step_error = _check_step(comp, lane, has_tau)
-        if not comp.step_error <= STEP_CHECK_TOL:
-            raise UnsupportedModel(f"compiled step differs from the Pinocchio step by {comp.step_error:.3g}")
-        got = comp
-    except (UnsupportedModel, RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
-        got = f"{exc}".splitlines()[0] if str(exc) else exc.__class__.__name__
-    _CACHE[key] = got
+    with _LOCK:  # threads of one process (Dask workers) build each function once
+        got = _CACHE.get(key)
+        if got is not None:
+            return got
+        try:
+            worst = self_check(SymbolicArm(lane.ctrl), lane.output)
+            if lane.plant is not lane.ctrl:
+                worst = max(worst, self_check(SymbolicArm(lane.plant), lane.output))
+            comp = _Compiled(lane, has_tau, carry_y2)
+            comp.dynamics_error = worst
+            comp.step_error = _check_step(comp, lane, has_tau)
+            if not comp.step_error <= STEP_CHECK_TOL:
+                raise UnsupportedModel(f"compiled step differs from the Pinocchio step by {comp.step_error:.3g}")
+            got = comp
+        except (UnsupportedModel, RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
+            got = f"{exc}".splitlines()[0] if str(exc) else exc.__class__.__name__
+        _CACHE[key] = got
     return got
 
 
@@ -449,8 +463,8 @@ class CompiledTrials:
                     Dr[sl, i] = rec[:kk, g, lay.rec["D"]].reshape(kk, m, m)
                     if Yr is not None:
                         Yr[sl, i] = rec[:kk, g, lay.rec["y"]].reshape(kk, p, 3)
-                    if Dpr is not None and "Dp" in lay.rec:
-                        Dpr[sl, i] = rec[:kk, g, lay.rec["Dp"]].reshape(kk, m, m)
+                    if Dpr is not None:  # a lane whose plant is the controller's model: D_plant = D
+                        Dpr[sl, i] = rec[:kk, g, lay.rec["Dp"]].reshape(kk, m, m) if "Dp" in lay.rec else Dr[sl, i]
                     if kk < L:
                         div_at[i] = float(t[a + kk])
                         reasons[i] = divergence_reason(qa[kk], va[kk], lane.q_max, lane.dq_max)
@@ -506,12 +520,14 @@ def jacobians(comp: _Compiled, lanes, X, Y2, W, c, tau_ext, threads: int = 1) ->
 
 def build_groups(loop, backend: str, has_tau: bool):
     """{key: (compiled, [lane indices])} for every lane of ``loop``, or None when any lane cannot use the compiled
-    step (the whole loop then runs on Pinocchio, so that lanes of one batch are computed one way)."""
+    step (the whole loop then runs on Pinocchio, so that lanes of one batch are computed one way). Every function's
+    state is the loop's (``ClosedLoop.state_dim``)."""
     groups: dict = {}
+    carry = loop.state_dim() > 2 * loop.n
     for i, lane in enumerate(loop.lanes):
-        key = lane_key(lane, has_tau)
+        key = lane_key(lane, has_tau, carry)
         if key not in groups:
-            got = compiled_for(lane, has_tau)
+            got = compiled_for(lane, has_tau, carry)
             if isinstance(got, str):
                 warn_fallback(got, backend == "casadi")
                 return None

@@ -25,8 +25,8 @@ D. Confirmation: the laws that *learn* (complete, relative degree kept, final RM
    transient of the trial map, closed loop stable, ``||K - K_fb|| <= kappa``); the first with verdict ``converges`` is
    returned. None: exit with the reason.
 
-``--budget`` bounds the wall time: stages B-C stop starting new batches when it is spent (the best so far goes on
-to D).
+``--budget`` bounds the wall time: stage C stops starting new batches when it is spent and stage D certifies at most
+:data:`CONFIRM_MIN` more laws (stages A and B always run).
 """
 
 from __future__ import annotations
@@ -250,7 +250,9 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
     if u0_cfg is not None and u0_cfg != "quasi_static":
         u0s.append(u0_cfg)
     ny = 0.5 / float(lc.config.dt)
-    cutoffs = [c for c in CUTOFFS if c is None or c < 0.9 * ny]
+    samples = lc.config.n_steps + 1
+    # a Q-filter needs a cut-off below Nyquist and more than 3 (order + 1) = 9 samples per trial (filtfilt's padding)
+    cutoffs = [c for c in CUTOFFS if c is None or (c < 0.9 * ny and samples > 9)]
     runs = 0
 
     def tick_for(stage, total):
@@ -278,8 +280,8 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
     fbs = _feedback_candidates(lc, kappa, searched)
     if progress:
         progress("feedback", 0, 0)
-    screen = [Candidate(_controller(fb, (0.0, 0.0, 1.0), 0.4, 2.0 if 2.0 in cutoffs else cutoffs[-1]), "quasi_static", "")
-              for fb in fbs]
+    q_screen = 2.0 if 2.0 in cutoffs else cutoffs[-1]
+    screen = [Candidate(_controller(fb, (0.0, 0.0, 1.0), 0.4, q_screen), "quasi_static", "") for fb in fbs]
     for c in screen:
         c.label = _label(c.controller, c.u0)
     _run(lc, screen, threads, tick_for("screening feedback", len(screen)))
@@ -289,8 +291,11 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
     searched.append(f"feedback screening: {len(screen)} feedback laws with Ups_ff [0, 0, 1], eps 0.4, Q 2 Hz; kept the "
                     f"{len(keep)} of lowest RMS after {lc.config.iterations} trials")
 
-    P = matched_position_weight(Experiment(_loaded(lc, _with(_problem(lc.raw), screen[0].controller, "quasi_static"),
-                                                   evaluation=False)))
+    try:
+        P = matched_position_weight(Experiment(_loaded(lc, _with(_problem(lc.raw), screen[0].controller,
+                                                                 "quasi_static"), evaluation=False)))
+    except IlcrunError:
+        P = None
     ffs = _ff_weights(P, len(lc.config.robot.actuated))
     cands = []
     for fb in keep:
@@ -330,11 +335,15 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
         if i >= CONFIRM_MIN and over():
             searched.append(f"budget {budget:g} s spent after certifying {i} learning laws")
             break
-        exp = Experiment(_loaded(lc, _with(_problem(lc.raw), c.controller, c.u0)))
         try:
+            exp = Experiment(_loaded(lc, _with(_problem(lc.raw), c.controller, c.u0)))
             an, _ = certify_config(exp)
         except RelativeDegreeError as exc:
             c.verdict = "relative degree lost"
+            c.message = str(exc)
+            continue
+        except IlcrunError as exc:  # e.g. no equilibrium for this law's report: not certified, try the next one
+            c.verdict = "not certified"
             c.message = str(exc)
             continue
         cert, rep = an.certificate, an.stability
@@ -457,7 +466,10 @@ def likely_fix(lc: LoadedConfig, current: tuple[str, float, float] | None = None
                       {"order": 2, "cutoff": 2.0, "apply": "input"}))
     ffc = lc.config.controller.feedforward
     ups = [np.asarray(x, dtype=float) for x in ffc.upsilon]
-    if ffc.rule != "arimoto" and not (len(ups) == 3 and all(np.all(x == v) for x, v in zip(ups, (0, 0, 1)))):
+
+    def is_(a, v):  # a scalar, per-input diagonal or m x m weight equal to v I
+        return bool(np.allclose(a, v)) if a.ndim < 2 else bool(np.allclose(a, v * np.eye(a.shape[0])))
+    if ffc.rule != "arimoto" and not (len(ups) == 3 and all(is_(x, v) for x, v in zip(ups, (0, 0, 1)))):
         tries.append(("set controller.feedforward.upsilon to [0, 0, 1] (learn from the acceleration error only)",
                       "controller.feedforward.upsilon", [0, 0, 1]))
     other = "model" if cfg.feedback.loop == "previous_step" else "previous_step"

@@ -105,7 +105,17 @@ def register(app: typer.Typer) -> None:
                     os.link(tmp, out)  # never replaces a file that appeared meanwhile
                 except FileExistsError:
                     cli._fail(IlcrunError(f"{out}: appeared while tuning; the tuned config is kept in {tmp}"), 2)
+                except OSError:  # a file system without hard links: exclusive creation, still no clobbering
+                    try:
+                        with open(out, "x") as fh:
+                            fh.write(text)
+                    except FileExistsError:
+                        cli._fail(IlcrunError(f"{out}: appeared while tuning; the tuned config is kept in {tmp}"), 2)
                 os.unlink(tmp)
+        except KeyboardInterrupt:
+            tmp.unlink(missing_ok=True)
+            cli.err_console.print(Text("interrupted while writing: no YAML was written"), soft_wrap=True)
+            raise typer.Exit(130)
         except OSError as exc:
             tmp.unlink(missing_ok=True)
             cli._fail(IlcrunError(f"{out}: cannot write ({exc.strerror or exc})"), 2)

@@ -281,3 +281,57 @@ def test_jit_compiled_step_gives_the_virtual_machine_results():
     for ra, rb in zip(res[True].iterations, res[False].iterations):
         for k in ("q", "u", "D"):
             _scale_close(getattr(ra, k), getattr(rb, k), 1e-12)
+
+
+def test_lanes_of_different_compiled_functions_in_one_loop():
+    """Lanes that compile to different functions in one loop: a feedback scale of exactly 0 (no y''_{k-1} in its
+    law) beside previous_step lanes in one batched linearisation (the kappa table), and a nominal lane beside a
+    model-error lane in one trial (D_plant of the nominal lane is its D, as on Pinocchio)."""
+    from ilcrun.stability import kappa_table
+
+    rows = {}
+    for be in ("pinocchio", "casadi"):
+        raw = short_raw(**{"controller.feedback.loop": "previous_step"})
+        raw["simulation"] = {"backend": be}
+        rows[be] = kappa_table(Experiment(config_from_dict(raw)), [-0.5, 0.0, 0.5])
+    assert [r[:2] for r in rows["casadi"]] == [r[:2] for r in rows["pinocchio"]] and len(rows["casadi"]) == 3
+    np.testing.assert_allclose([r[2] for r in rows["casadi"]], [r[2] for r in rows["pinocchio"]], rtol=1e-5)
+    got = {}
+    for be in ("pinocchio", "casadi"):
+        exps = []
+        for plant in (None, {"random": 0.2, "seed": 3}):
+            raw = short_raw(**{"iterations": 1})
+            raw["simulation"] = {"backend": be}
+            if plant:
+                raw["plant"] = plant
+            exps.append(Experiment(config_from_dict(raw)))
+        loop = ClosedLoop([Lane.of(e) for e in exps])
+        assert loop.backend == be
+        got[be] = loop.trial([e.initial_feedforward() for e in exps])
+    for a, b in zip(got["casadi"], got["pinocchio"]):
+        assert b.D_plant is not None
+        _scale_close(a.D_plant, b.D_plant)
+        _scale_close(a.q, b.q)
+
+
+def test_ctrl_c_during_a_compiled_call_is_a_keyboard_interrupt_after_it():
+    """SIGINT arriving inside a CasADi call is held until the call returns, then raised as KeyboardInterrupt (inside
+    CasADi it would be swallowed and the call would return no outputs)."""
+    import os
+    import signal
+    import threading
+
+    exp = Experiment(config_from_dict(short_raw()))
+    loop = exp.closed_loop()
+    assert loop.backend == "casadi"
+    fn = next(iter(loop.compiled(False).values()))[0]
+    f = fn.trial_fn(200_000, 1)
+    Lc, K = fn.trial_width(200_000)
+    args = [np.zeros(fn.layout.ns), np.zeros((1, Lc * K)), np.zeros((1, Lc * K)), compiled.lane_params(loop.lanes[0])]
+    timer = threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    with pytest.raises(KeyboardInterrupt):
+        compiled._call(f, args)
+    timer.join()
+    out = compiled._call(f, args)  # the handler is back and the function still works
+    assert out[0].shape == (fn.layout.ns, Lc * K) and np.isfinite(out[0]).all()

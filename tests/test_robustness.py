@@ -143,7 +143,9 @@ def _long_config(tmp_path):
     return p
 
 
-SET = ["--set", "controller.feedback.scale=-0.5"]
+# the Pinocchio backend: 10 s trials at dt 1 ms take seconds there, so the run is reliably stopped midway (the
+# compiled step finishes the whole run in about two seconds); SIGINT inside a compiled call: tests/test_compiled.py
+SET = ["--set", "controller.feedback.scale=-0.5", "--set", "simulation.backend=pinocchio"]
 
 
 def _start_and_wait(tmp_path, cfg, out, extra=()):
