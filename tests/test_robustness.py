@@ -171,7 +171,7 @@ def _start_and_wait(tmp_path, cfg, out, extra=()):
 
 def _reference_iterations(cfg, k):
     """The first k iterations of the same config, run in this process (a complete run of them)."""
-    exp = Experiment(load_config(cfg, [SET[1]]))
+    exp = Experiment(load_config(cfg, SET[1::2]))
     got = []
 
     class Enough(Exception):
