@@ -44,7 +44,6 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
 
 from .errors import ConfigError
 
@@ -96,8 +95,15 @@ def gain_matrices(upsilon: list, m: int, r: int, field: str, arimoto: bool = Fal
 
 
 @functools.lru_cache(maxsize=64)
+def _signal():
+    """scipy.signal, imported when a Q-filter is first used (the import alone takes most of a second)."""
+    from scipy import signal
+
+    return signal
+
+
 def _butter(order: int, cutoff: float, dt: float):
-    b, a = signal.butter(order, cutoff, fs=1.0 / dt)
+    b, a = _signal().butter(order, cutoff, fs=1.0 / dt)
     b.flags.writeable = a.flags.writeable = False  # shared between calls
     return b, a
 
@@ -116,7 +122,7 @@ class QFilter:
 
     def __call__(self, x: np.ndarray, dt: float) -> np.ndarray:
         b, a = self.coefficients(dt)
-        return signal.filtfilt(b, a, x, axis=0)
+        return _signal().filtfilt(b, a, x, axis=0)
 
     def adjoint(self, y: np.ndarray, dt: float) -> np.ndarray:
         """Q^T y for the linear operator ``x -> filtfilt(b, a, x, axis=0)`` (scipy's default odd padding).
@@ -129,6 +135,7 @@ class QFilter:
         b, a = self.coefficients(dt)
         L = 3 * max(len(a), len(b))
         N = y.shape[0]
+        signal = _signal()
         zi = signal.lfilter_zi(b, a)
         tail = (slice(None),) + (None,) * (y.ndim - 1)
         h = signal.lfilter(b, a, np.zeros(N + 2 * L), zi=zi)[0][tail]
