@@ -41,7 +41,7 @@ def register(app: typer.Typer) -> None:
         config: Path = typer.Argument(..., help="Experiment YAML file (its controller section is the starting point)."),
         output: Optional[Path] = typer.Option(None, "-o", "--output", help="Tuned YAML (default: ./<stem>.tuned.yaml)."),
         set_: list[str] = typer.Option([], "--set", help="Override a config field before tuning (as for `run`)."),
-        budget: float = typer.Option(300.0, "--budget", min=1.0, help="Wall-time budget of the search [s]; the best so far is certified when it is spent."),
+        budget: float = typer.Option(300.0, "--budget", min=1.0, help="Wall-time budget of the search in seconds; the best so far is certified when it is spent."),
         workers: int = typer.Option(1, "--workers", min=1, max=64, help="Threads for the batched learning runs."),
         force: bool = typer.Option(False, "--force", help="Replace an existing output file (only once tuning has finished)."),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar and no table."),
@@ -110,7 +110,17 @@ def register(app: typer.Typer) -> None:
                     os.link(tmp, out)  # never replaces a file that appeared meanwhile
                 except FileExistsError:
                     cli._fail(IlcrunError(f"{out}: appeared while tuning; the tuned config is kept in {tmp}"), 2)
+                except OSError:  # a file system without hard links: exclusive creation, still no clobbering
+                    try:
+                        with open(out, "x") as fh:
+                            fh.write(text)
+                    except FileExistsError:
+                        cli._fail(IlcrunError(f"{out}: appeared while tuning; the tuned config is kept in {tmp}"), 2)
                 os.unlink(tmp)
+        except KeyboardInterrupt:
+            tmp.unlink(missing_ok=True)
+            cli.err_console.print(Text("interrupted while writing: no YAML was written"), soft_wrap=True)
+            raise typer.Exit(130)
         except OSError as exc:
             tmp.unlink(missing_ok=True)
             cli._fail(IlcrunError(f"{out}: cannot write ({exc.strerror or exc})"), 2)
