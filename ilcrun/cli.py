@@ -49,7 +49,19 @@ def _fail(exc: BaseException, code: int) -> None:
 
     # no markup: messages quote user values such as [pi/4] that rich would read as tags
     err_console.print(Text.assemble(("error:", "bold red"), " ", " ".join(str(exc).split())), soft_wrap=True)
+    if getattr(exc, "hard", False):  # a result file's write failed for want of space: HDF5 must not flush it again
+        hard_exit(code)
     raise typer.Exit(code)
+
+
+def hard_exit(code: int) -> None:
+    """End the process now, without the interpreter's clean-up: after a write failed for want of space, closing the
+    HDF5 file (which the library does at exit) would write again and can crash; what was flushed stays on disk."""
+    import os
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def default_output(stem: str) -> Path:
@@ -66,15 +78,23 @@ def run(
     resume: bool = typer.Option(False, "--resume", help="Continue the interrupted (killed, Ctrl-C) run of this output "
                                 "and config from its last finished trial (same result as an uninterrupted run)."),
     quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar or table."),
+    max_work: Optional[float] = typer.Option(None, "--max-work", min=1, help="Refuse runs of more than this many simulated "
+                                             "samples, (iterations + evaluation) x (horizon / dt + 1) [1e8]."),
 ) -> None:
     """Run the ILC iterations of one experiment and write every trial to an HDF5 file."""
-    from .config import load_config
+    from rich.markup import escape
+
+    from .config import check_work, load_config, run_work
+    from .progress import make_progress
     from .experiment import Experiment
     from .journal import PlacementRefused, protect_as
     from .storage import ResultWriter
 
     try:
         loaded = load_config(config, set_)
+        cfg = loaded.config
+        check_work(run_work(cfg), max_work, str(config), f"(iterations + evaluation) x samples = "
+                   f"{cfg.iterations + int(cfg.evaluation)} x {cfg.n_steps + 1}")
         exp = Experiment(loaded)
         out = output or (Path(loaded.config.output_path) if loaded.config.output_path else default_output(loaded.stem))
         writer = ResultWriter(out, force=force, protect=[protect_as(config, "config")], resume=resume)
@@ -95,11 +115,11 @@ def run(
                           f"{', '.join(str(d) for d in writer.leftovers)}; continue with --resume", markup=False,
                           soft_wrap=True)
     t0 = time.perf_counter()
-    progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("rms {task.fields[rms]}"),
-                        TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=quiet, transient=False)
+    progress = make_progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("rms {task.fields[rms]}"),
+                             TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=quiet, transient=False)
     try:
         with writer, progress:
-            task = progress.add_task(f"{loaded.name}: rollouts", total=total, rms="-", completed=len(start))
+            task = progress.add_task(f"{escape(loaded.name)}: rollouts", total=total, rms="-", completed=len(start))
             writer.write_header(exp)
 
             def on_rollout(kind, j, ro):
@@ -107,7 +127,7 @@ def run(
                 progress.update(task, advance=1, rms=f"{ro.rms:.3g}" if not ro.diverged else "diverged")
 
             result = exp.run(on_rollout, start=start)
-            progress.update(task, description=f"{loaded.name}: stability and certificate")
+            progress.update(task, description=f"{escape(loaded.name)}: stability and certificate")
             from .analysis import analyze_run
 
             analysis = analyze_run(exp, result)
@@ -121,12 +141,14 @@ def run(
         _fail(exc, 2)
         return
     except IlcrunError as exc:
-        _fail(type(exc)(f"{exc} [{_kept(writer)}, status incomplete]"), 1)
+        err = type(exc)(f"{exc} [{_kept(writer)}, status incomplete]")
+        err.hard = getattr(exc, "hard", False)
+        _fail(err, 1)
         return
     wall = time.perf_counter() - t0
 
     if not quiet:
-        table = Table(title=f"{loaded.name}: {len(result.iterations)} iterations, {wall:.2f} s")
+        table = Table(title=f"{escape(loaded.name)}: {len(result.iterations)} iterations, {wall:.2f} s")
         for col in ("iteration", "RMS y_d - y [rad]", "max |y_d - y| [rad]", "max |u| [N m]", "status"):
             table.add_column(col, justify="right")
         rows = [(str(j), ro) for j, ro in enumerate(result.iterations)]
@@ -142,8 +164,14 @@ def run(
     if not quiet:
         print_analysis(analysis, exp)
     if result.status == "diverged":
-        console.print(f"[yellow]{result.message}[/]")
-    console.print(f"wrote {path} (status {result.status}, wall {wall:.2f} s)")
+        console.print(f"[yellow]{escape(result.message)}[/]")
+    console.print(f"wrote {path} (status {result.status}, wall {wall:.2f} s)", markup=False, soft_wrap=True)
+
+
+def _esc(text: str) -> str:
+    from rich.markup import escape
+
+    return escape(str(text))
 
 
 def _kept(writer) -> str:
@@ -185,15 +213,15 @@ def print_analysis(an, exp) -> None:
                   + ("ok" if rep.stiffness_ok else "[red]exceeds kappa[/]"))
         t.add_row("feedback scale Gamma_fb", f"{rep.feedback_scale:g}" + (" (gain_rule kappa)" if exp.law.gain_rule == "kappa" else ""))
     for p in an.problems:
-        t.add_row("[red]not computed[/]", p)
+        t.add_row("[red]not computed[/]", _esc(p))
     c = an.certificate
     if c is not None:
         t.add_row("D(x) range / sign", f"[{an.diagnostics[-1]['D_min']:.4g}, {an.diagnostics[-1]['D_max']:.4g}] / "
                   f"{ {1: 'positive', -1: 'negative', 0: 'changes sign'}[an.diagnostics[-1]['D_sign']] }")
         t.add_row("pointwise |I - Lff Ups D|, 1/|I + Lfb Ups D|", f"{an.diagnostics[-1]['rho_ff_max']:.3g}, {an.diagnostics[-1]['rho_fb_max']:.3g}")
         colour = "green" if c.verdict.startswith("converges") else "red"
-        t.add_row(f"certificate (about {c.about})", f"[{colour}]{c.summary()}[/]")
-        t.add_row("  why", c.explanation())
+        t.add_row(f"certificate (about {c.about})", f"[{colour}]{_esc(c.summary())}[/]")
+        t.add_row("  why", _esc(c.explanation()))
     console.print(t)
     notes = (list(rep.notes) if rep is not None else []) + (list(c.notes) if c is not None else [])
     notes.append("the certificate linearises the trial map about one trial (the core's tangent at dt); it cannot see "
@@ -289,8 +317,31 @@ def certify(
     raise typer.Exit(0 if c.verdict.startswith("converges") else 1)
 
 
+def main_process(argv: list[str] | None = None) -> None:
+    """The console script and ``python -m ilcrun``: a command-line usage error (unknown option, bad option value,
+    missing argument) is one line ``error: ilcrun run: ...`` with exit code 2, like every other bad input."""
+    from rich.text import Text
+
+    try:
+        code = app(args=argv, prog_name="ilcrun", standalone_mode=False)
+    except Exception as exc:  # click's (typer's) UsageError family, matched by name: typer ships its own copy
+        names = {c.__name__ for c in type(exc).__mro__}
+        if "NoArgsIsHelpError" in names or ("UsageError" in names and not exc.format_message().strip()):
+            sys.exit(2)  # the help was printed
+        if "UsageError" in names and not _state["debug"]:
+            ctx = getattr(exc, "ctx", None)
+            where = getattr(ctx, "command_path", None) or "ilcrun"
+            msg = " ".join(exc.format_message().split())
+            err_console.print(Text.assemble(("error:", "bold red"), f" {where}: {msg} (see {where} --help)"), soft_wrap=True)
+            sys.exit(2)
+        if "Abort" in names:
+            sys.exit(130)
+        raise
+    sys.exit(code if isinstance(code, int) else 0)
+
+
 def entrypoint() -> None:  # pragma: no cover - console script
-    app()
+    main_process()
 
 
 # --- command modules: each registers its commands on `app` (one line per module, keep at the end) ---

@@ -11,8 +11,12 @@ its incomplete file in place only where no file exists, else leaves it under the
 from __future__ import annotations
 
 import datetime as _dt
+import errno as _errno
+import functools
+import io
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -26,6 +30,8 @@ from .errors import ConfigError, IlcrunError, OutputExistsError
 
 _COMP = dict(compression="gzip", compression_opts=4, shuffle=True)
 ROLLOUT_KEYS = ("t", "q", "dq", "ddq", "u", "u_ff", "u_fb", "y", "e", "e_fb", "D")
+#: HDF5 files whose writes failed for want of space: kept open, never flushed (see ResultWriter.abort)
+_BROKEN: list = []
 
 
 def _ds(group: h5py.Group, name: str, data, compress: bool = True) -> None:
@@ -42,6 +48,104 @@ def _text(group: h5py.Group, name: str, text: str) -> None:
 
 class OutputError(IlcrunError):
     """The result file cannot be written where asked (folder not creatable or not writable)."""
+
+
+class DiskFullError(OutputError):
+    """No space left on the device of the result file; the rollouts flushed before are kept (status incomplete)."""
+
+
+#: a rollout is written only when the folder has room for its arrays (uncompressed) plus this much
+SPACE_MARGIN = 1 << 20
+
+
+def is_enospc(exc: BaseException) -> bool:
+    """An OSError with errno ENOSPC, or HDF5's wrapped form of one (its message quotes errno = 28)."""
+    if isinstance(exc, DiskFullError):
+        return True
+    if isinstance(exc, OSError) and exc.errno == _errno.ENOSPC:
+        return True
+    text = str(exc)
+    return f"errno = {_errno.ENOSPC}," in text or "No space left on device" in text
+
+
+def _full(self, where) -> DiskFullError:
+    self.broken = True  # the HDF5 file must not be flushed or closed again (HDF5 can crash on it)
+    exc = DiskFullError(f"{getattr(self, 'path', where)}: no space left on device ({where})")
+    exc.hard = True
+    return exc
+
+
+def guard_space(fn):
+    """Turn a failed write for want of space into one DiskFullError and mark the writer ``broken``.
+
+    HDF5 writes buffered chunks when a dataset is closed, and h5py reports a failure there only as an "exception
+    ignored" (it cannot raise from a destructor): those are caught by a temporary ``sys.unraisablehook``."""
+
+    @functools.wraps(fn)
+    def wrapper(self, *a, **k):
+        import sys
+
+        hit: list[BaseException] = []
+        old = sys.unraisablehook
+
+        def hook(u):
+            if u.exc_value is not None and is_enospc(u.exc_value):
+                hit.append(u.exc_value)
+            else:
+                old(u)
+
+        sys.unraisablehook = hook
+        old_err, sys.stderr = sys.stderr, io.StringIO()  # h5py also prints those tracebacks itself
+        tmp = getattr(self, "tmp", None)
+        where = tmp.parent if tmp is not None else "the result file's folder"
+        try:
+            out = fn(self, *a, **k)
+        except DiskFullError as exc:
+            if getattr(exc, "hard", False):
+                self.broken = True
+            raise
+        except (OSError, RuntimeError, ValueError, KeyError) as exc:
+            if not (hit or is_enospc(exc)):
+                raise
+            raise _full(self, where) from None
+        finally:
+            sys.unraisablehook = old
+            said, sys.stderr = sys.stderr.getvalue(), old_err
+            if said and not (hit or "No space left on device" in said):
+                sys.stderr.write(said)
+        if hit or "No space left on device" in said:
+            raise _full(self, where)
+        return out
+
+    return wrapper
+
+
+def check_space(self, nbytes: int) -> None:
+    """Refuse to start writing ``nbytes`` (plus a margin) into a folder that has not that much room left."""
+    tmp = getattr(self, "tmp", None)
+    if tmp is None:
+        return
+    try:
+        free = shutil.disk_usage(tmp.parent).free
+    except OSError:
+        return
+    if free < nbytes + SPACE_MARGIN:
+        raise DiskFullError(f"{self.path}: no space left on device ({tmp.parent}: {free} bytes free, the next rollout "
+                            f"needs up to {nbytes + SPACE_MARGIN})")
+
+
+def prepare_folder(path: Path) -> None:
+    """The result file's folder exists (or is created) and takes a new file, else one OutputError line."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        why = " ".join(str(exc.strerror or exc.__class__.__name__).split())
+        raise OutputError(f"{path}: cannot write a result file there ({why}: {exc.filename or path.parent})") from None
+    try:
+        tempfile.TemporaryFile(dir=path.parent).close()
+    except OSError as exc:  # the probe's own name says nothing: name the folder
+        why = " ".join(str(exc.strerror or exc.__class__.__name__).split())
+        raise OutputError(f"{path}: cannot write a result file there ({why}: {path.parent})") from None
 
 
 def check_target(path: Path, force: bool, protect=()) -> None:
@@ -113,12 +217,7 @@ class ResultWriter:
         self.leftovers = journal.useful_leftovers(self.path, "iter_*.h5")
         if not resume or not self._placed_by_leftover():
             check_target(self.path, force, self.protect)
-        try:  # the folder must exist (or be creatable) and take a new file: fail here, before any work
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            tempfile.TemporaryFile(dir=self.path.parent).close()
-        except OSError as exc:
-            why = " ".join(str(exc.strerror or exc.__class__.__name__).split())
-            raise OutputError(f"{self.path}: cannot write a result file there ({why}: {exc.filename or self.path.parent})") from None
+        prepare_folder(self.path)  # the folder must exist (or be creatable) and take a new file: fail here, before any work
         self.folder = journal.run_folder(self.path)
         self.tmp = journal.tmp_for(self.folder)
         self.f: h5py.File | None = None          # the header piece while it is being written
@@ -168,6 +267,7 @@ class ResultWriter:
         journal.release(self.folder)
 
     # ------------------------------------------------------------------ content
+    @guard_space
     def write_header(self, exp) -> None:
         f = self.f
         lc = exp.loaded
@@ -218,9 +318,11 @@ class ResultWriter:
         journal.fsync_dir(self.folder)
         self._header_done = True
 
+    @guard_space
     def write_rollout(self, name: str, ro) -> None:
         """A finished rollout (``iterations/<jjjj>`` or ``evaluation``) as its own durable piece of the run folder."""
         self._commit_header()
+        check_space(self, sum(np.asarray(getattr(ro, k)).nbytes for k in ROLLOUT_KEYS if getattr(ro, k, None) is not None))
         piece = "evaluation.h5" if name == "evaluation" else f"iter_{int(os.path.basename(name)):04d}.h5"
         journal.atomic_h5(self.folder / piece, lambda f: write_rollout_group(f, "rollout", ro))
         if name != "evaluation":
@@ -341,6 +443,12 @@ class ResultWriter:
         folder stays, so that ``--resume`` can continue the run (``placed.json`` names the file put in place)."""
         if self.final_path is not None:
             return self.final_path
+        if getattr(self, "broken", False):  # no space left: the pieces (each whole) are what is kept
+            if self.f is not None:
+                _BROKEN.append(self.f)  # a header piece that could not be written: never closed (closing writes)
+                self.f = None
+            self.final_path = self.folder
+            return self.final_path
         try:
             self._assemble("incomplete", reason)
         except Exception:  # e.g. no space left: the pieces in the run folder are what is kept
@@ -355,6 +463,7 @@ class ResultWriter:
             self._cleanup()
         return self.final_path
 
+    @guard_space
     def finish(self, result) -> Path:
         """Assemble the finished result and place it; raises :class:`ilcrun.journal.PlacementRefused` (the result
         kept under ``self.tmp``) when its name was taken while the run was going."""

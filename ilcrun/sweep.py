@@ -45,6 +45,7 @@ from .config import (ExperimentConfig, LoadedConfig, Num, _field_names, apply_ov
                      load_config, parse_yaml, read_text_file, validate_raw)
 from .errors import ConfigError, IlcrunError, OutputExistsError
 from . import journal
+from .storage import guard_space, prepare_folder
 
 STATUS_LEN = 8  # complete / diverged / error
 
@@ -188,8 +189,13 @@ def _point_exc(exc: Exception, source: str, params: dict, where: str, i: int) ->
     return f"{source}: point {i} ({where}): {msg}"
 
 
-def load_sweep(path: str | Path, build: bool = True) -> Sweep:
-    """Read and validate a sweep file and EVERY point of it (ConfigError with one line on the first problem)."""
+def load_sweep(path: str | Path, build: bool = True, max_work: float | None = None,
+               on_validated: Callable[[int, int], None] | None = None) -> Sweep:
+    """Read and validate a sweep file and EVERY point of it (ConfigError with one line on the first problem).
+
+    The total work (simulated samples of every point, each counted at least ``MIN_POINT_WORK``) is bounded by
+    ``max_work`` (default ``ilcrun.config.MAX_WORK``), checked before the points are built when the axes leave the
+    work per point unchanged, else as they are built. ``on_validated(done, total)`` is called after each point."""
     p = Path(path)
     source = str(path)
     text = read_text_file(p)
@@ -247,7 +253,15 @@ def load_sweep(path: str | Path, build: bool = True) -> Sweep:
 
     sw = Sweep(path=p.resolve(), text=text, spec=spec, base=base, base_raw=base_raw, axes=axes)
     from .batch import batch_key
+    from .config import MIN_POINT_WORK, check_work, run_work
     from .experiment import Experiment
+
+    n_points = math.prod(len(v) for v in axes.values()) if spec.mode == "grid" else len(next(iter(axes.values())))
+    work_axes = [a for a in names if a.split(".")[0] in ("iterations", "horizon", "dt", "evaluation")]
+    per_point = MIN_POINT_WORK if work_axes else max(MIN_POINT_WORK, run_work(base.config))
+    check_work(n_points * per_point, max_work, source,
+               f"{n_points} points x {per_point} samples" + (" (at least)" if work_axes else ""))
+    total_work = 0
 
     combos = itertools.product(*axes.values()) if spec.mode == "grid" else zip(*axes.values())
     seen: dict[str, int] = {}
@@ -276,11 +290,15 @@ def load_sweep(path: str | Path, build: bool = True) -> Sweep:
                 raise ConfigError(_point_exc(exc, source, params, where, i)) from None
         pt.config_resolved = lc.resolved_json()
         pt.kappa = float(lc.config.controller.kappa)
-        pt.work = (lc.config.iterations + int(lc.config.evaluation)) * (lc.config.n_steps + 1)
+        pt.work = run_work(lc.config)
+        total_work += max(MIN_POINT_WORK, pt.work)
+        check_work(total_work, max_work, source, f"the work of points 0 .. {i} (of {n_points})")
         if build:
             pt.batch_key = hashlib.sha1(repr(batch_key(exp)).encode()).hexdigest()
             sw.urdf.setdefault(_urdf_path(lc), exp.plant.urdf_text)
         sw.points.append(pt)
+        if on_validated is not None:
+            on_validated(i + 1, n_points)
     return sw
 
 
@@ -592,14 +610,7 @@ class SweepWriter:
                                     "or -o to choose another file")
         if force:
             journal.check_replaceable(self.path, protect=self.protect)
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            tempfile.TemporaryFile(dir=self.path.parent).close()
-        except OSError as exc:
-            from .storage import OutputError
-
-            why = " ".join(str(exc.strerror or exc.__class__.__name__).split())
-            raise OutputError(f"{self.path}: cannot write a result file there ({why}: {exc.filename or self.path.parent})") from None
+        prepare_folder(self.path)
         self.folder = journal.run_folder(self.path)
         self.tmp = journal.tmp_for(self.folder)
         self.f = None
@@ -640,6 +651,7 @@ class SweepWriter:
             self.own = journal.identity(self.path)
         files += [p for p in journal.leftover_tmp_files(self.path) if self._finished(p) >= 0]
         for file in files:
+            _check_resumable(file)
             with h5py.File(file, "r", locking=False) as f:
                 if (f["config"][()].decode() if "config" in f else None) != self.sweep.base.text:
                     raise self._changed(file)
@@ -758,6 +770,7 @@ class SweepWriter:
         t.attrs["columns"] = json.dumps(list(self.dtype.names))
 
     # ------------------------------------------------------------------ points
+    @guard_space
     def add(self, rec: dict) -> None:
         """A finished point: its piece (written by the worker, or here when the worker could not reach the folder)."""
         if rec.get("piece"):
@@ -886,6 +899,19 @@ def _prefix(js: dict) -> int:
     while n in js:
         n += 1
     return n
+
+
+def _check_resumable(path: Path) -> None:
+    """The finished points of a file to resume are readable and complete (one line naming the damaged member)."""
+    from .h5check import DamagedFileError, check_sweep_file
+
+    try:
+        with h5py.File(path, "r", locking=False) as f:
+            check_sweep_file(f, str(path), finished_only=True)
+    except DamagedFileError as exc:
+        raise ConfigError(f"{exc} (--resume cannot continue from it; use --force to start over or -o for another file)") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: --resume: not a readable sweep result file ({' '.join(str(exc).split())[:160]})") from None
 
 
 def _text(group: h5py.Group, name: str, text: str) -> None:
