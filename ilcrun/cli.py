@@ -119,7 +119,9 @@ def run(
                              TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=quiet, transient=False)
     try:
         with writer, progress:
-            task = progress.add_task(f"{escape(loaded.name)}: rollouts", total=total, rms="-", completed=len(start))
+            task = progress.add_task(f"{escape(loaded.name)}: rollouts", total=total, rms="-")
+            if start:  # a resumed run: its finished trials
+                progress.update(task, completed=len(start))
             writer.write_header(exp)
 
             def on_rollout(kind, j, ro):

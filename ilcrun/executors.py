@@ -110,8 +110,7 @@ class LocalExecutor:
                     for proc in list((getattr(pool, "_processes", None) or {}).values()):
                         with contextlib.suppress(Exception):
                             proc.kill()
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    raise
+                    raise  # the pool's shutdown then only joins dead processes
 
 
 @contextlib.contextmanager

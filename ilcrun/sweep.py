@@ -870,7 +870,9 @@ class SweepWriter:
         if self.final_path is not None:
             return self.final_path
         points, trials, _ = self.kept()
-        if points:
+        if getattr(self, "broken", False):  # no space left: the pieces (each whole) are what is kept
+            self.final_path = self.folder
+        elif points:
             try:
                 self._assemble("incomplete", reason)
                 placed = journal.place(self.tmp, self.path, own=self.own)
@@ -882,6 +884,7 @@ class SweepWriter:
             journal.remove_tree(self.folder)
         return self.final_path
 
+    @guard_space
     def finish(self) -> Path:
         missing = len(self.sweep.points) - len(self.done)
         self._assemble("complete" if missing == 0 else "incomplete", "" if missing == 0 else f"{missing} points missing")

@@ -460,7 +460,7 @@ def test_disk_full_before_a_rollout_is_one_line_and_keeps_the_finished_trials(tm
     r = runner.invoke(app, ["run", "exp.yaml", "-q", "-o", "out.h5"])
     line = one_line(r, code=1)
     assert line.startswith("error: out.h5: no space left on device (") and "1000 bytes free" in line
-    assert "[finished iterations saved in out.h5, status incomplete]" in line
+    assert "[2 finished trials saved in out.h5" in line and "status incomplete]" in line
     with h5py.File(tmp_path / "out.h5", "r") as f:
         assert f.attrs["status"] == "incomplete" and sorted(f["iterations"]) == ["0000", "0001"]
         assert "no space left on device" in f.attrs["message"]
@@ -493,11 +493,12 @@ def test_disk_full_during_a_write_on_a_real_tiny_filesystem(tmp_path):
                            cwd=tmp_path, capture_output=True, text=True, timeout=120)
         assert p.returncode == 1, (p.returncode, p.stderr[-2000:])
         assert len(p.stderr.strip().splitlines()) == 1 and "no space left on device" in p.stderr, p.stderr[-2000:]
-        left = list(full.glob(".r.h5.*.tmp")) + list(full.glob("r.h5"))
-        assert len(left) == 1
-        with h5py.File(left[0], "r") as f:
-            done = [k for k in f["iterations"] if _readable(f, f"iterations/{k}")]
-            assert len(done) >= 1 and done == [f"{j:04d}" for j in range(len(done))]
+        (folder,) = full.glob(".r.h5.*.run")  # the finished trials are the run folder's pieces, each whole
+        pieces = sorted(folder.glob("iter_*.h5"))
+        assert len(pieces) >= 1 and [p.name for p in pieces] == [f"iter_{j:04d}.h5" for j in range(len(pieces))]
+        for piece in pieces:
+            with h5py.File(piece, "r") as f:
+                assert _readable(f, "rollout")
     finally:
         subprocess.run(["umount", str(full)], check=False)
 
@@ -575,7 +576,8 @@ def test_a_killed_sweep_worker_is_one_line(tmp_path):
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 1, (proc.returncode, err)
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
-    assert "a sweep worker process died" in err and "complete it with --resume" in err
+    # what was kept is named (the finished trials of the run folder), or that nothing had finished yet
+    assert "a sweep worker process died" in err and ("complete it with --resume" in err or "nothing saved" in err)
 
 
 # ------------------------------------------------------------------ names with console markup
@@ -644,11 +646,10 @@ def test_disk_full_in_a_sweep_is_one_line_and_keeps_the_finished_points(tmp_path
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 1, p.stderr
     assert len(p.stderr.strip().splitlines()) == 1 and p.stderr.startswith("error: s.h5: no space left on device"), p.stderr
-    assert "[finished points saved in" in p.stderr and "complete it with --resume]" in p.stderr
-    kept = list(tmp_path.glob(".s.h5.*.tmp")) + list(tmp_path.glob("s.h5"))
-    assert len(kept) == 1
-    with h5py.File(kept[0], "r") as f:
-        g = f["points/0000"]
+    assert "3 finished points saved in" in p.stderr and "complete it with --resume" in p.stderr
+    (folder,) = tmp_path.glob(".s.h5.*.run")  # the finished points are the run folder's pieces
+    with h5py.File(folder / "point_000000.h5", "r") as f:
+        g = f["point"]
         assert g.attrs["done"] and g.attrs["status"] == "complete" and len(g["summary/rms"][()]) == 2
 
 
