@@ -48,10 +48,6 @@ _WARNED: set = set()
 _LOCK = threading.RLock()
 
 
-def available() -> bool:
-    return ca is not None
-
-
 def _call(f, args) -> list[np.ndarray]:
     """Evaluate a CasADi function on numpy arrays. A Ctrl-C during the call is held and delivered right after it
     (one call is one trial of the lanes, a fraction of a second): inside CasADi a KeyboardInterrupt would be

@@ -165,13 +165,15 @@ class Linearisation:
         return _sort(np.where(np.abs(lam.imag) < 1e-9, lam.real + 0j, lam))
 
 
-def _held_reference_loop(plant, ctrl, output, law, y_f, q, dt, backend: str = "pinocchio"):
-    """A one-lane, one-sample closed loop of the core with the reference held at (y_f, 0, 0), on ``backend``."""
+def _held_reference_loop(plant, ctrl, output, laws, y_f, q, dt, backend: str = "pinocchio"):
+    """A one-sample closed loop of the core with the reference held at (y_f, 0, 0), one lane per law, on ``backend``."""
     from .closed_loop import ClosedLoop, Lane
 
-    yd = np.zeros((1, len(y_f), law.r + 1))
+    laws = laws if isinstance(laws, (list, tuple)) else [laws]
+    yd = np.zeros((1, len(y_f), laws[0].r + 1))
     yd[0, :, 0] = y_f
-    return ClosedLoop([Lane(plant, ctrl, output, law, yd, np.asarray(q, dtype=float), dt, backend=backend)])
+    q = np.asarray(q, dtype=float)
+    return ClosedLoop([Lane(plant, ctrl, output, law, yd, q, dt, backend=backend) for law in laws])
 
 
 def linearise_rest(plant, ctrl, output, law, q: np.ndarray, w: np.ndarray, y_f: np.ndarray, dt: float,
@@ -185,13 +187,9 @@ def linearise_rest_many(plant, ctrl, output, laws, q: np.ndarray, w: np.ndarray,
                         backend: str = "pinocchio") -> list[Linearisation]:
     """:func:`linearise_rest` for several laws (of one loop resolution) at once: one lane per law, every Jacobian
     in one batched call of the core."""
-    from .closed_loop import ClosedLoop, Lane
-
     p, n, R = len(y_f), plant.n, len(laws)
-    yd = np.zeros((1, p, laws[0].r + 1))
-    yd[0, :, 0] = y_f
     q = np.asarray(q, dtype=float)
-    loop = ClosedLoop([Lane(plant, ctrl, output, law, yd, q, dt, backend=backend) for law in laws])
+    loop = _held_reference_loop(plant, ctrl, output, list(laws), y_f, q, dt, backend)
     X = np.repeat(np.concatenate([q, np.zeros(n)])[None], R, axis=0)
     jac = loop.jacobians(X, np.zeros((R, p)), np.repeat(np.asarray(w, dtype=float)[None], R, axis=0), loop.c[0],
                          lane_of=np.arange(R))

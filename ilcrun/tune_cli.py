@@ -51,7 +51,7 @@ def register(app: typer.Typer) -> None:
         from rich.table import Table
         from rich.text import Text
 
-        from . import cli
+        from . import cli, journal
         from .config import load_config
         from .errors import IlcrunError
         from .tune import TuneError, tune as do_tune, tuned_yaml
@@ -64,10 +64,10 @@ def register(app: typer.Typer) -> None:
         out = output if output is not None else Path(f"{lc.stem}.tuned.yaml")
         if out.exists() and not force:
             cli._fail(IlcrunError(f"{out}: exists; use --force to replace it, or -o another file"), 2)
-        if out.exists() and not out.is_file():
-            cli._fail(IlcrunError(f"{out}: exists and is not a regular file; choose another -o"), 2)
-        if out.resolve() == config.resolve():
-            cli._fail(IlcrunError(f"{out}: is the config being tuned; choose another -o"), 2)
+        try:
+            journal.check_replaceable(out, "tuned config", protect=[journal.protect_as(config, "config")])
+        except IlcrunError as exc:
+            cli._fail(exc, 2)
         if not out.parent.is_dir():
             cli._fail(IlcrunError(f"{out}: folder {out.parent} does not exist"), 2)
 
@@ -103,27 +103,19 @@ def register(app: typer.Typer) -> None:
         tmp = out.parent / f".{out.name}.{os.getpid()}.tmp"
         try:
             tmp.write_text(text)
-            if force:
-                os.replace(tmp, out)
-            else:
-                try:
-                    os.link(tmp, out)  # never replaces a file that appeared meanwhile
-                except FileExistsError:
-                    cli._fail(IlcrunError(f"{out}: appeared while tuning; the tuned config is kept in {tmp}"), 2)
-                except OSError:  # a file system without hard links: exclusive creation, still no clobbering
-                    try:
-                        with open(out, "x") as fh:
-                            fh.write(text)
-                    except FileExistsError:
-                        cli._fail(IlcrunError(f"{out}: appeared while tuning; the tuned config is kept in {tmp}"), 2)
-                os.unlink(tmp)
+            placed = journal.place(tmp, out, force=force, protect=[config])  # never clobbers without --force
         except KeyboardInterrupt:
             tmp.unlink(missing_ok=True)
             cli.err_console.print(Text("interrupted while writing: no YAML was written"), soft_wrap=True)
             raise typer.Exit(130)
+        except IlcrunError as exc:
+            tmp.unlink(missing_ok=True)
+            cli._fail(exc, 2)
         except OSError as exc:
             tmp.unlink(missing_ok=True)
             cli._fail(IlcrunError(f"{out}: cannot write ({exc.strerror or exc})"), 2)
+        if not placed:
+            cli._fail(IlcrunError(journal.refused_message(out, tmp, "tuned config")), 2)
         if not quiet:
             t = Table(title=f"best of {res.runs} learning runs ({res.elapsed:.0f} s)")
             for col in ("#", "law", "RMS trial 0 [rad]", f"RMS trial {len(res.chosen.rms) - 1} [rad]"):
