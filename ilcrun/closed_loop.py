@@ -889,7 +889,7 @@ def run_trials(exps: Sequence, threads: int = 1, on_rollout: Callable | None = N
         done = list(start[i]) if start is not None and start[i] else []
         if done:
             last = done[-1]
-            w = e.law.next_feedforward(last.u, last.u_ff, last.e, last.D)
+            w = e.next_feedforward(last, len(done) - 1)
             states.append(TrialState(e, ExperimentResult(iterations=done), w, last.u_ff, j=len(done)))
         else:
             w0 = e.initial_feedforward()
@@ -947,7 +947,7 @@ def run_trials(exps: Sequence, threads: int = 1, on_rollout: Callable | None = N
                     finished.append(i)
                     continue
                 s.w_last = s.w
-                s.w = s.exp.law.next_feedforward(ro.u, s.w, ro.e, ro.D)
+                s.w = s.exp.next_feedforward(ro, s.j)
                 s.j += 1
                 if s.j >= s.exp.cfg.iterations:
                     if s.exp.cfg.evaluation:

@@ -242,6 +242,12 @@ class Experiment:
             q, us[i] = eq.q, eq.u
         return np.column_stack([np.interp(self.t, ts, us[:, k]) for k in range(self.plant.m)])
 
+    def next_feedforward(self, ro: Rollout, j: int) -> np.ndarray:
+        """The learning update after trial ``j``: ``w_{j+1}`` from the recorded trial ``ro`` (its feedforward
+        ``ro.u_ff`` is ``w_j``). Every learning rule enters the trial loop here (law (4): ``w_{j+1} = u_j + Lff_j e_j``,
+        :meth:`MixedILCLaw.next_feedforward`)."""
+        return self.law.next_feedforward(ro.u, ro.u_ff, ro.e, ro.D)
+
     def run(self, on_rollout: Callable[[str, int | None, Rollout], None] | None = None,
             start: list[Rollout] | None = None) -> ExperimentResult:
         """Run the learning iterations and the evaluation (:func:`ilcrun.closed_loop.run_trials` with one lane);
