@@ -352,9 +352,9 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
     written (it exists and ``force`` is not given). A run that fails the same way as the original
     (relative degree lost) is written as ``incomplete`` like the original and compared.
     """
-    from .analysis import analyze_run
     from .experiment import Experiment
     from .journal import PlacementRefused
+    from .record import record
     from .storage import ResultWriter
 
     path = Path(path)
@@ -386,18 +386,7 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
             exp.ctrl.source = urdf_source.get("controller_model", str(urdf_spec))
         writer = ResultWriter(out, force=force, protect=[path])
         try:
-            with writer:
-                writer.f.attrs["rerun_of"] = str(path)
-                writer.write_header(exp)
-
-                def _on(kind, j, ro):
-                    writer.on_rollout(kind, j, ro)
-                    if on_rollout:
-                        on_rollout(kind, j, ro)
-
-                result = exp.run(_on)
-                writer.write_analysis(analyze_run(exp, result))
-                new = writer.finish(result)
+            new = record(exp, writer, on_rollout, root_attrs={"rerun_of": str(path)}).path
         except PlacementRefused:  # the new file's name was taken meanwhile: one line, exit 2 (result kept)
             raise
         except IlcrunError:  # failed during the run (as the original may have): compare what was written

@@ -1,4 +1,4 @@
-"""``ilcrun sweep``: registered on the CLI app by :func:`register` (one line at the end of ilcrun/cli.py)."""
+"""``ilcrun sweep``: a gain grid of one experiment, run locally or on a Dask cluster (thin layer over :mod:`ilcrun.sweep`)."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ from typing import Optional
 
 import numpy as np
 import typer
+
+from .common import console, default_result_path, err_console, fail
 
 
 def register(app: typer.Typer) -> None:
@@ -31,19 +33,18 @@ def register(app: typer.Typer) -> None:
                                                  "evaluation) x (horizon / dt + 1), each point counted at least 1000 [1e8]."),
     ) -> None:
         """Run a grid (or zip) of experiment variants in lockstep batches and write one HDF5 file with a result table."""
-        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn,
+        from rich.progress import (BarColumn, MofNCompleteColumn, TextColumn,
                                    TimeElapsedColumn, TimeRemainingColumn)
 
         from rich.markup import escape
 
-        from .cli import _fail, console, default_output, err_console
-        from .errors import IlcrunError
-        from .journal import PlacementRefused
-        from .progress import make_progress
-        from .sweep import SweepWriter, load_sweep, run_sweep
+        from ..errors import IlcrunError
+        from ..journal import PlacementRefused
+        from ..progress import make_progress
+        from ..sweep import SweepWriter, load_sweep, run_sweep
 
         if force and resume:
-            _fail(IlcrunError("--force and --resume exclude each other (start over, or complete the file)"), 2)
+            fail(IlcrunError("--force and --resume exclude each other (start over, or complete the file)"), 2)
         try:
             checking = make_progress(TextColumn("{task.description}"), BarColumn(bar_width=24), MofNCompleteColumn(),
                                      TimeElapsedColumn(), console=console, disable=quiet, transient=True)
@@ -51,18 +52,18 @@ def register(app: typer.Typer) -> None:
                 vtask = checking.add_task(f"{escape(sweep_file.name)}: validating points", total=None)
                 sw = load_sweep(sweep_file, max_work=max_work,
                                 on_validated=lambda i, n: checking.update(vtask, completed=i, total=n))
-            out = output or default_output(sw.name)
+            out = output or default_result_path(sw.name)
             writer = SweepWriter(out, sw, force=force, resume=resume)
             if scheduler:
-                from .executors import DaskExecutor
+                from ..executors import DaskExecutor
 
                 executor = DaskExecutor(scheduler)
             else:
-                from .executors import LocalExecutor
+                from ..executors import LocalExecutor
 
                 executor = LocalExecutor(workers)
         except IlcrunError as exc:
-            _fail(exc, 2)
+            fail(exc, 2)
             return
 
         t0 = time.perf_counter()
@@ -109,12 +110,12 @@ def register(app: typer.Typer) -> None:
             err_console.print(f"interrupted: {_kept(writer)}", markup=False, soft_wrap=True)
             raise typer.Exit(130)
         except PlacementRefused as exc:
-            _fail(exc, 2)
+            fail(exc, 2)
             return
         except IlcrunError as exc:
             err = type(exc)(f"{exc} [{_kept(writer)}]")
             err.hard = getattr(exc, "hard", False)
-            _fail(err, 1)
+            fail(err, 1)
             return
         finally:
             if scheduler and hasattr(executor, "close"):
@@ -150,7 +151,7 @@ def _print_best(console, path: Path, sw) -> None:
     from rich.markup import escape
     from rich.table import Table
 
-    from .sweep import best_points, read_table
+    from ..sweep import best_points, read_table
 
     table, attrs = read_table(path)
     with h5py.File(path, "r") as f:

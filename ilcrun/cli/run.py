@@ -1,74 +1,20 @@
-"""Command-line interface (thin layer over the library)."""
+"""``ilcrun run`` and ``ilcrun certify``: one experiment, learned and analysed, or certified before running (thin layer
+over :mod:`ilcrun.experiment`, :mod:`ilcrun.analysis`)."""
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from . import __version__
-from .errors import IlcrunError
+from ..errors import IlcrunError
+from .common import console, default_result_path, err_console, esc, fail
 
-app = typer.Typer(
-    add_completion=False,
-    no_args_is_help=True,
-    help="Iterative learning control experiments for underactuated compliant arms (Pinocchio dynamics, HDF5 results).",
-    pretty_exceptions_enable=False,
-)
-console = Console(stderr=False, highlight=False)
-err_console = Console(stderr=True, highlight=False)
-_state = {"debug": False}
-
-
-def _version(value: bool) -> None:
-    if value:
-        typer.echo(f"ilcrun {__version__}")
-        raise typer.Exit()
-
-
-@app.callback()
-def main(
-    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
-    debug: bool = typer.Option(False, "--debug", help="Show full tracebacks instead of one-line errors."),
-) -> None:
-    """ilcrun: run, sweep and report ILC experiments."""
-    _state["debug"] = debug
-
-
-def _fail(exc: BaseException, code: int) -> None:
-    if _state["debug"]:
-        raise exc
-    from rich.text import Text
-
-    # no markup: messages quote user values such as [pi/4] that rich would read as tags
-    err_console.print(Text.assemble(("error:", "bold red"), " ", " ".join(str(exc).split())), soft_wrap=True)
-    if getattr(exc, "hard", False):  # a result file's write failed for want of space: HDF5 must not flush it again
-        hard_exit(code)
-    raise typer.Exit(code)
-
-
-def hard_exit(code: int) -> None:
-    """End the process now, without the interpreter's clean-up: after a write failed for want of space, closing the
-    HDF5 file (which the library does at exit) would write again and can crash; what was flushed stays on disk."""
-    import os
-
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
-
-
-def default_output(stem: str) -> Path:
-    return Path("results") / f"{stem}.h5"
-
-
-@app.command()
 def run(
     config: Path = typer.Argument(..., help="Experiment YAML file (see configs/two_link.yaml and the README)."),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="Result file (default: output_path in the config, else results/<config stem>.h5)."),
@@ -84,11 +30,12 @@ def run(
     """Run the ILC iterations of one experiment and write every trial to an HDF5 file."""
     from rich.markup import escape
 
-    from .config import check_work, load_config, run_work
-    from .progress import make_progress
-    from .experiment import Experiment
-    from .journal import PlacementRefused, protect_as
-    from .storage import ResultWriter
+    from ..config import check_work, load_config, run_work
+    from ..progress import make_progress
+    from ..experiment import Experiment
+    from ..journal import PlacementRefused, protect_as
+    from ..record import record
+    from ..storage import ResultWriter
 
     try:
         loaded = load_config(config, set_)
@@ -96,11 +43,11 @@ def run(
         check_work(run_work(cfg), max_work, str(config), f"(iterations + evaluation) x samples = "
                    f"{cfg.iterations + int(cfg.evaluation)} x {cfg.n_steps + 1}")
         exp = Experiment(loaded)
-        out = output or (Path(loaded.config.output_path) if loaded.config.output_path else default_output(loaded.stem))
+        out = output or (Path(loaded.config.output_path) if loaded.config.output_path else default_result_path(loaded.stem))
         writer = ResultWriter(out, force=force, protect=[protect_as(config, "config")], resume=resume)
         start = writer.resume_trials(exp) if resume else []
     except IlcrunError as exc:
-        _fail(exc, 2)
+        fail(exc, 2)
         return
 
     cfg = loaded.config
@@ -118,34 +65,30 @@ def run(
     progress = make_progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("rms {task.fields[rms]}"),
                              TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=quiet, transient=False)
     try:
-        with writer, progress:
+        with progress:
             task = progress.add_task(f"{escape(loaded.name)}: rollouts", total=total, rms="-")
             if start:  # a resumed run: its finished trials
                 progress.update(task, completed=len(start))
-            writer.write_header(exp)
 
             def on_rollout(kind, j, ro):
-                writer.on_rollout(kind, j, ro)
                 progress.update(task, advance=1, rms=f"{ro.rms:.3g}" if not ro.diverged else "diverged")
 
-            result = exp.run(on_rollout, start=start)
-            progress.update(task, description=f"{escape(loaded.name)}: stability and certificate")
-            from .analysis import analyze_run
+            def on_analysis():
+                progress.update(task, description=f"{escape(loaded.name)}: stability and certificate")
 
-            analysis = analyze_run(exp, result)
-            writer.write_analysis(analysis)
-            path = writer.finish(result)
+            rec = record(exp, writer, on_rollout, start=start, on_analysis=on_analysis)
+        result, analysis, path = rec.result, rec.analysis, rec.path
     except KeyboardInterrupt:
         err_console.print(f"interrupted: {_kept(writer)} (status incomplete; continue with --resume)", markup=False,
                           soft_wrap=True)
         raise typer.Exit(130)
     except PlacementRefused as exc:
-        _fail(exc, 2)
+        fail(exc, 2)
         return
     except IlcrunError as exc:
         err = type(exc)(f"{exc} [{_kept(writer)}, status incomplete]")
         err.hard = getattr(exc, "hard", False)
-        _fail(err, 1)
+        fail(err, 1)
         return
     wall = time.perf_counter() - t0
 
@@ -168,12 +111,6 @@ def run(
     if result.status == "diverged":
         console.print(f"[yellow]{escape(result.message)}[/]")
     console.print(f"wrote {path} (status {result.status}, wall {wall:.2f} s)", markup=False, soft_wrap=True)
-
-
-def _esc(text: str) -> str:
-    from rich.markup import escape
-
-    return escape(str(text))
 
 
 def _kept(writer) -> str:
@@ -215,15 +152,15 @@ def print_analysis(an, exp) -> None:
                   + ("ok" if rep.stiffness_ok else "[red]exceeds kappa[/]"))
         t.add_row("feedback scale Gamma_fb", f"{rep.feedback_scale:g}" + (" (gain_rule kappa)" if exp.law.gain_rule == "kappa" else ""))
     for p in an.problems:
-        t.add_row("[red]not computed[/]", _esc(p))
+        t.add_row("[red]not computed[/]", esc(p))
     c = an.certificate
     if c is not None:
         t.add_row("D(x) range / sign", f"[{an.diagnostics[-1]['D_min']:.4g}, {an.diagnostics[-1]['D_max']:.4g}] / "
                   f"{ {1: 'positive', -1: 'negative', 0: 'changes sign'}[an.diagnostics[-1]['D_sign']] }")
         t.add_row("pointwise |I - Lff Ups D|, 1/|I + Lfb Ups D|", f"{an.diagnostics[-1]['rho_ff_max']:.3g}, {an.diagnostics[-1]['rho_fb_max']:.3g}")
         colour = "green" if c.verdict.startswith("converges") else "red"
-        t.add_row(f"certificate (about {c.about})", f"[{colour}]{_esc(c.summary())}[/]")
-        t.add_row("  why", _esc(c.explanation()))
+        t.add_row(f"certificate (about {c.about})", f"[{colour}]{esc(c.summary())}[/]")
+        t.add_row("  why", esc(c.explanation()))
     console.print(t)
     notes = (list(rep.notes) if rep is not None else []) + (list(c.notes) if c is not None else [])
     notes.append("the certificate linearises the trial map about one trial (the core's tangent at dt); it cannot see "
@@ -248,7 +185,6 @@ def _finite_or_null(x):
     return x
 
 
-@app.command()
 def certify(
     config: Path = typer.Argument(..., help="Experiment YAML file."),
     set_: list[str] = typer.Option([], "--set", help="Override a config field (as for `run`)."),
@@ -258,22 +194,22 @@ def certify(
     trial's own time grid and reports its spectral radius, largest singular value and transient growth, with the
     stability report. Exit code: 0 converges, 1 explosive transient, diverges, no learning, not certified or relative
     degree lost, 2 bad input. With --json one JSON object on stdout (non-finite numbers as null)."""
-    from .analysis import certify_config
-    from .config import load_config
-    from .experiment import Experiment
+    from ..analysis import certify_config
+    from ..config import load_config
+    from ..experiment import Experiment
 
     try:
         loaded = load_config(config, set_)
         exp = Experiment(loaded)
     except IlcrunError as exc:
-        _fail(exc, 2)
+        fail(exc, 2)
         return
-    from .errors import RelativeDegreeError
+    from ..errors import RelativeDegreeError
 
     try:
         an, _ = certify_config(exp)
     except RelativeDegreeError as exc:  # a verdict on the law, not bad input
-        from .tune import likely_fix
+        from ..tune import likely_fix
 
         fix = likely_fix(loaded, ("relative degree lost", float("inf"), float("inf")))
         if json_:
@@ -284,15 +220,15 @@ def certify(
                                    "likely_fix": fix.line if fix else None, "likely_fix_set": fix.sets if fix else None}))
         elif fix:
             console.print(fix.line, markup=False, soft_wrap=True)
-        _fail(exc, 1)
+        fail(exc, 1)
         return
     except IlcrunError as exc:
-        _fail(exc, 2)
+        fail(exc, 2)
         return
     c = an.certificate
     fix = None
     if not c.verdict.startswith("converges"):
-        from .tune import likely_fix
+        from ..tune import likely_fix
 
         def fin(x):
             return float(x) if x is not None and np.isfinite(x) else float("inf")
@@ -319,35 +255,7 @@ def certify(
     raise typer.Exit(0 if c.verdict.startswith("converges") else 1)
 
 
-def main_process(argv: list[str] | None = None) -> None:
-    """The console script and ``python -m ilcrun``: a command-line usage error (unknown option, bad option value,
-    missing argument) is one line ``error: ilcrun run: ...`` with exit code 2, like every other bad input."""
-    from rich.text import Text
-
-    try:
-        code = app(args=argv, prog_name="ilcrun", standalone_mode=False)
-    except Exception as exc:  # click's (typer's) UsageError family, matched by name: typer ships its own copy
-        names = {c.__name__ for c in type(exc).__mro__}
-        if "NoArgsIsHelpError" in names or ("UsageError" in names and not exc.format_message().strip()):
-            sys.exit(2)  # the help was printed
-        if "UsageError" in names and not _state["debug"]:
-            ctx = getattr(exc, "ctx", None)
-            where = getattr(ctx, "command_path", None) or "ilcrun"
-            msg = " ".join(exc.format_message().split())
-            err_console.print(Text.assemble(("error:", "bold red"), f" {where}: {msg} (see {where} --help)"), soft_wrap=True)
-            sys.exit(2)
-        if "Abort" in names:
-            sys.exit(130)
-        raise
-    sys.exit(code if isinstance(code, int) else 0)
-
-
-def entrypoint() -> None:  # pragma: no cover - console script
-    main_process()
-
-
-# --- command modules: each registers its commands on `app` (one line per module, keep at the end) ---
-from .report_cli import register as _register_report; _register_report(app)
-from .sweep_cli import register as _register_sweep; _register_sweep(app)
-from .rerun_cli import register as _register_rerun; _register_rerun(app)
-from .tune_cli import register as _register_tune; _register_tune(app)
+def register(app: typer.Typer) -> None:
+    """Add ``run`` and ``certify`` to the ilcrun app."""
+    app.command()(run)
+    app.command()(certify)

@@ -8,6 +8,8 @@ from typing import Optional
 
 import typer
 
+from .common import console, fail
+
 
 class _Format(str, Enum):
     png = "png"
@@ -45,14 +47,13 @@ def register(app: typer.Typer) -> None:
         """Draw the figures of a result file and an index.md with numeric tables (help: _HELP)."""
         from rich.markup import escape
 
-        from .cli import _fail, console
-        from .errors import IlcrunError
-        from .report import make_report
+        from ..errors import IlcrunError
+        from ..report import make_report
 
         try:
             res = make_report(result, output, fmt.value)
         except IlcrunError as exc:
-            _fail(exc, 2)
+            fail(exc, 2)
             return
         def say(text: str) -> None:
             console.print(text, soft_wrap=True)

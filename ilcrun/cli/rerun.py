@@ -7,6 +7,8 @@ from typing import Optional
 
 import typer
 
+from .common import console, err_console, fail
+
 _HELP = (
     "Run the experiment stored in a result file again, from the file alone (its /config_resolved and the URDF text "
     "in /model/urdf; the original config and URDF on disk are not needed), into a new file (default "
@@ -29,37 +31,30 @@ def register(app: typer.Typer) -> None:
         from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
         from rich.text import Text
 
-        from . import cli
-        from .errors import IlcrunError
-        from .rerun import rerun as do_rerun
-
-        def fail(exc: BaseException, code: int) -> None:
-            if cli._state["debug"]:
-                raise exc
-            cli.err_console.print(Text.assemble(("error:", "bold red"), f" {exc}"), soft_wrap=True)
-            raise typer.Exit(code)
+        from ..errors import IlcrunError
+        from ..rerun import rerun as do_rerun
 
         from rich.markup import escape
 
-        from .progress import make_progress
+        from ..progress import make_progress
 
         # a live bar on a terminal, plain periodic lines otherwise (ilcrun.progress)
         progress = make_progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                                 console=cli.console, disable=quiet, transient=True)
+                                 console=console, disable=quiet, transient=True)
         task = progress.add_task(f"rerun of {escape(result.name)}: rollouts", total=None)
         try:
             with progress:
                 new, cmp = do_rerun(result, output, force, on_rollout=lambda *a: progress.update(task, advance=1))
         except KeyboardInterrupt:
-            cli.err_console.print(Text("interrupted: the rerun did not finish; no file was replaced"), soft_wrap=True)
+            err_console.print(Text("interrupted: the rerun did not finish; no file was replaced"), soft_wrap=True)
             raise typer.Exit(130)
         except IlcrunError as exc:
             fail(exc, 2)
             return
         for line in cmp.lines()[:-1]:
-            cli.console.print(Text(line), soft_wrap=True)
+            console.print(Text(line), soft_wrap=True)
         verdict = cmp.lines()[-1]
-        cli.console.print(Text(f"wrote {new} (status {cmp.rerun_status})"), soft_wrap=True)
-        cli.console.print(Text(verdict, style="green" if cmp.identical else "bold red"), soft_wrap=True)
+        console.print(Text(f"wrote {new} (status {cmp.rerun_status})"), soft_wrap=True)
+        console.print(Text(verdict, style="green" if cmp.identical else "bold red"), soft_wrap=True)
         if not cmp.identical:
             raise typer.Exit(1)

@@ -9,6 +9,8 @@ from typing import Optional
 
 import typer
 
+from .common import console, err_console, fail
+
 _HELP = (
     "Tune the controller of an experiment: keep the problem (robot, output, reference, horizon, dt, iterations, "
     "kappa, disturbances, plant, noise, output_path) exactly, search the law family (4)-(6) (loop resolution, "
@@ -51,33 +53,33 @@ def register(app: typer.Typer) -> None:
         from rich.table import Table
         from rich.text import Text
 
-        from . import cli, journal
-        from .config import load_config
-        from .errors import IlcrunError
-        from .tune import TuneError, tune as do_tune, tuned_yaml
+        from .. import journal
+        from ..config import load_config
+        from ..errors import IlcrunError
+        from ..tune import TuneError, tune as do_tune, tuned_yaml
 
         try:
             lc = load_config(config, set_)
         except IlcrunError as exc:
-            cli._fail(exc, 2)
+            fail(exc, 2)
             return
         out = output if output is not None else Path(f"{lc.stem}.tuned.yaml")
         if out.exists() and not force:
-            cli._fail(IlcrunError(f"{out}: exists; use --force to replace it, or -o another file"), 2)
+            fail(IlcrunError(f"{out}: exists; use --force to replace it, or -o another file"), 2)
         try:
             journal.check_replaceable(out, "tuned config", protect=[journal.protect_as(config, "config")])
         except IlcrunError as exc:
-            cli._fail(exc, 2)
+            fail(exc, 2)
         if not out.parent.is_dir():
-            cli._fail(IlcrunError(f"{out}: folder {out.parent} does not exist"), 2)
+            fail(IlcrunError(f"{out}: folder {out.parent} does not exist"), 2)
 
         from rich.markup import escape
 
-        from .progress import make_progress
+        from ..progress import make_progress
 
         # a live bar on a terminal, plain periodic lines otherwise; the name printed as it is (no markup)
         progress = make_progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                                 console=cli.console, disable=quiet, transient=True)
+                                 console=console, disable=quiet, transient=True)
         task = progress.add_task(f"tune {escape(lc.name)}: feedback (stability at the final equilibrium)", total=None)
 
         def on_progress(stage: str, done: int, total: int) -> None:
@@ -87,13 +89,13 @@ def register(app: typer.Typer) -> None:
             with progress:
                 res = do_tune(lc, budget=budget, threads=workers, progress=on_progress)
         except KeyboardInterrupt:
-            cli.err_console.print(Text("interrupted: tuning did not finish; no YAML was written"), soft_wrap=True)
+            err_console.print(Text("interrupted: tuning did not finish; no YAML was written"), soft_wrap=True)
             raise typer.Exit(130)
         except TuneError as exc:
-            cli._fail(exc, 1)
+            fail(exc, 1)
             return
         except IlcrunError as exc:
-            cli._fail(exc, 2)
+            fail(exc, 2)
             return
         note = _relocate_urdf(res.raw, lc, out.parent)
         if note:
@@ -106,25 +108,25 @@ def register(app: typer.Typer) -> None:
             placed = journal.place(tmp, out, force=force, protect=[config])  # never clobbers without --force
         except KeyboardInterrupt:
             tmp.unlink(missing_ok=True)
-            cli.err_console.print(Text("interrupted while writing: no YAML was written"), soft_wrap=True)
+            err_console.print(Text("interrupted while writing: no YAML was written"), soft_wrap=True)
             raise typer.Exit(130)
         except IlcrunError as exc:
             tmp.unlink(missing_ok=True)
-            cli._fail(exc, 2)
+            fail(exc, 2)
         except OSError as exc:
             tmp.unlink(missing_ok=True)
-            cli._fail(IlcrunError(f"{out}: cannot write ({exc.strerror or exc})"), 2)
+            fail(IlcrunError(f"{out}: cannot write ({exc.strerror or exc})"), 2)
         if not placed:
-            cli._fail(IlcrunError(journal.refused_message(out, tmp, "tuned config")), 2)
+            fail(IlcrunError(journal.refused_message(out, tmp, "tuned config")), 2)
         if not quiet:
             t = Table(title=f"best of {res.runs} learning runs ({res.elapsed:.0f} s)")
             for col in ("#", "law", "RMS trial 0 [rad]", f"RMS trial {len(res.chosen.rms) - 1} [rad]"):
                 t.add_column(col)
             for i, c in enumerate(res.table[:8], 1):
                 t.add_row(str(i) + (" *" if c is res.chosen else ""), Text(c.label), f"{c.rms[0]:.4g}", f"{c.final:.4g}")
-            cli.console.print(t)
+            console.print(t)
         c = res.chosen
-        cli.console.print(Text(f"chosen: {c.label}; {c.verdict} (spectral radius {c.spectral_radius:.4g}), "
+        console.print(Text(f"chosen: {c.label}; {c.verdict} (spectral radius {c.spectral_radius:.4g}), "
                                f"||K - K_fb|| = {c.stiffness_distance:.3g}, RMS {c.rms[0]:.4g} -> {c.final:.4g} rad "
                                f"in {len(c.rms)} trials"), soft_wrap=True)
-        cli.console.print(Text(f"wrote {out}"), soft_wrap=True)
+        console.print(Text(f"wrote {out}"), soft_wrap=True)

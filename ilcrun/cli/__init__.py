@@ -1,0 +1,16 @@
+"""Command-line interface: a thin layer over the library.
+
+:mod:`.app` holds the Typer app and the entry point, :mod:`.common` what every command shares (consoles, the debug
+switch, :func:`~.common.fail`); each other module holds one command (or a pair working on one experiment) and adds it
+to the app with ``register(app)``. This file only registers them, in the order ``ilcrun --help`` lists them.
+"""
+
+from __future__ import annotations
+
+from . import report, rerun, run, sweep, tune
+from .app import app, entrypoint, main_process
+
+for _module in (run, report, sweep, rerun, tune):
+    _module.register(app)
+
+__all__ = ["app", "entrypoint", "main_process"]

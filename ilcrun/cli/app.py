@@ -1,0 +1,61 @@
+"""The ``ilcrun`` Typer app: its global options, and the process entry point that turns usage errors into one line."""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+from rich.text import Text
+
+from .. import __version__
+from .common import err_console, state
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Iterative learning control experiments for underactuated compliant arms (Pinocchio dynamics, HDF5 results).",
+    pretty_exceptions_enable=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"ilcrun {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                 help="Print the version and exit."),
+    debug: bool = typer.Option(False, "--debug", help="Show full tracebacks instead of one-line errors."),
+) -> None:
+    """ilcrun: run, sweep and report ILC experiments."""
+    state["debug"] = debug
+
+
+def main_process(argv: list[str] | None = None) -> None:
+    """The console script and ``python -m ilcrun``: a command-line usage error (unknown option, bad option value,
+    missing argument) is one line ``error: ilcrun run: ...`` with exit code 2, like every other bad input."""
+    try:
+        code = app(args=argv, prog_name="ilcrun", standalone_mode=False)
+    except Exception as exc:  # click's (typer's) UsageError family, matched by name: typer ships its own copy
+        names = {c.__name__ for c in type(exc).__mro__}
+        message = getattr(exc, "format_message", lambda: "")
+        if "NoArgsIsHelpError" in names or ("UsageError" in names and not message().strip()):
+            sys.exit(2)  # the help was printed
+        if "UsageError" in names and not state["debug"]:
+            ctx = getattr(exc, "ctx", None)
+            where = getattr(ctx, "command_path", None) or "ilcrun"
+            msg = " ".join(message().split())
+            err_console.print(Text.assemble(("error:", "bold red"), f" {where}: {msg} (see {where} --help)"),
+                              soft_wrap=True)
+            sys.exit(2)
+        if "Abort" in names:
+            sys.exit(130)
+        raise
+    sys.exit(code if isinstance(code, int) else 0)
+
+
+def entrypoint() -> None:  # pragma: no cover - console script
+    main_process()
