@@ -18,7 +18,7 @@ import contextlib
 import multiprocessing as mp
 import os
 import queue as _queue
-from typing import Callable, Iterator
+from typing import Callable, Iterator, Protocol
 
 from concurrent.futures.process import BrokenProcessPool
 
@@ -28,6 +28,24 @@ from .sweep import Chunk, run_chunk
 
 class WorkerLostError(IlcrunError):
     """A worker process (local pool or Dask) died while it simulated a chunk; the chunk's points are not finished."""
+
+
+class Executor(Protocol):
+    """Where a sweep's chunks run. ``workers``: how many chunks can run at once; ``shares_disk``: the workers write
+    their finished trials into the sweep's run folder themselves (else the client writes what comes back);
+    ``run`` yields point records as chunks finish, ``on_progress(delta)`` gets fractional points when known;
+    ``close`` releases the workers."""
+
+    workers: int
+    shares_disk: bool
+
+    def run(self, chunks: list[Chunk], on_progress: Callable[[float], None] | None = None) -> Iterator[dict]: ...
+
+    def workers_for(self, work: int) -> int:
+        """How many workers a sweep of ``work`` point-samples will really use (it sizes the chunks)."""
+        ...
+
+    def close(self) -> None: ...
 
 
 #: address schemes of Dask distributed's communication layer
@@ -72,9 +90,16 @@ class LocalExecutor:
         self.min_pool_work = MIN_POOL_WORK
         self.workers = max(1, int(workers or os.cpu_count() or 1))
 
+    def workers_for(self, work: int) -> int:
+        """1 (this process) for a small sweep with the default worker count (below :data:`MIN_POOL_WORK`
+        point-samples: starting processes costs more than they save), else ``workers``."""
+        return 1 if self.auto and work < self.min_pool_work else self.workers
+
+    def close(self) -> None:
+        """Nothing to release: the pool lives only while :meth:`run` runs."""
+
     def run(self, chunks: list[Chunk], on_progress: Callable[[float], None] | None = None) -> Iterator[dict]:
-        small = self.auto and sum(pt.work for ch in chunks for pt in ch.points) < self.min_pool_work
-        if self.workers == 1 or len(chunks) <= 1 or small:
+        if len(chunks) <= 1 or self.workers_for(sum(pt.work for ch in chunks for pt in ch.points)) == 1:
             for ch in chunks:
                 yield from run_chunk(ch, progress=on_progress)
             return
@@ -142,6 +167,8 @@ def _drain(q, on_progress) -> None:
 
 
 class DaskExecutor:
+    """Chunks as tasks of a Dask distributed cluster (``workers``: the cluster's threads)."""
+
     shares_disk = False  # workers may run elsewhere: finished points come back to the client, which writes them
 
     def __init__(self, address: str, timeout: float = 20.0):
@@ -161,6 +188,9 @@ class DaskExecutor:
         info = self.client.scheduler_info()
         self.workers = max(1, sum(int(w.get("nthreads", 1)) for w in info.get("workers", {}).values()))
         self.address = address
+
+    def workers_for(self, work: int) -> int:
+        return self.workers
 
     def run(self, chunks: list[Chunk], on_progress: Callable[[float], None] | None = None) -> Iterator[dict]:
         from distributed import as_completed

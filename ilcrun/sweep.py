@@ -21,6 +21,11 @@ unfinished point, is a durable piece of the sweep's run folder as soon as it is 
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .executors import Executor
+
 import copy
 import datetime as _dt
 import difflib
@@ -943,15 +948,13 @@ def default_chunk_size(n_points: int, workers: int) -> int:
     return max(1, min(64, math.ceil(n_points / max(1, workers))))
 
 
-def run_sweep(sweep: Sweep, writer: SweepWriter, executor, chunk_size: int | None = None, threads: int = 1,
+def run_sweep(sweep: Sweep, writer: SweepWriter, executor: Executor, chunk_size: int | None = None, threads: int = 1,
               on_point: Callable[[dict], None] | None = None, on_progress: Callable[[float], None] | None = None) -> Path:
     """Simulate every point not yet in the writer's file and write them as they finish."""
     todo = [pt for pt in sweep.points if pt.key not in writer.done]
-    workers = getattr(executor, "workers", 1)
-    if getattr(executor, "auto", False) and sum(pt.work for pt in todo) < getattr(executor, "min_pool_work", 0):
-        workers = 1
+    workers = executor.workers_for(sum(pt.work for pt in todo))
     size = chunk_size or default_chunk_size(len(todo), workers)
-    shares_disk = getattr(executor, "shares_disk", False)  # local workers write their pieces into the run folder
+    shares_disk = executor.shares_disk  # local workers write their pieces into the run folder
     chunks = make_chunks(sweep, todo, size, threads, journal_dir=str(writer.folder) if shares_disk else None,
                          starts=writer.starts_for(todo))
     for rec in executor.run(chunks, on_progress):
