@@ -10,7 +10,6 @@ from .certificate import Certificate, certify, pointwise_factors
 from .errors import IlcrunError
 from .stability import StabilityReport, analyze
 
-
 #: what numpy and scipy raise when a model's numbers are finite but extreme (a matrix with inf or NaN entries after
 #: an overflow, a singular linear system): caught where the analysis first meets them and reported in one line
 NUMERIC_ERRORS = (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivisionError, ValueError)

@@ -18,9 +18,8 @@ import contextlib
 import multiprocessing as mp
 import os
 import queue as _queue
-from typing import Callable, Iterator, Protocol
-
 from concurrent.futures.process import BrokenProcessPool
+from typing import Callable, Iterator, Protocol
 
 from .errors import IlcrunError
 from .sweep import Chunk, run_chunk
@@ -118,13 +117,17 @@ class LocalExecutor:
                             try:
                                 recs = fu.result()
                             except BrokenProcessPool:
-                                raise WorkerLostError("a sweep worker process died (killed, or out of memory) while "
-                                                      "simulating a chunk of points") from None
+                                raise WorkerLostError(
+                                    "a sweep worker process died (killed, or out of memory) while "
+                                    "simulating a chunk of points"
+                                ) from None
                             except IlcrunError:
                                 raise
                             except Exception as exc:  # noqa: BLE001 - one line; --debug shows the worker's traceback
                                 why = " ".join(f"{exc.__class__.__name__}: {exc}".split())[:300]
-                                raise WorkerLostError(f"a sweep worker failed while simulating a chunk of points ({why})") from exc
+                                raise WorkerLostError(
+                                    f"a sweep worker failed while simulating a chunk of points ({why})"
+                                ) from exc
                             yield from recs
                     _drain(q, on_progress)
                 except BaseException:
@@ -178,8 +181,10 @@ class DaskExecutor:
             raise IlcrunError("--scheduler needs dask distributed: pip install 'ilcrun[dask]'") from None
         scheme, sep, rest = address.partition("://")
         if not sep or scheme not in DASK_SCHEMES or not rest.strip():
-            raise IlcrunError(f"--scheduler {address!r}: not a Dask scheduler address; expected SCHEME://HOST:PORT with "
-                              f"SCHEME one of {', '.join(DASK_SCHEMES)} (e.g. tcp://127.0.0.1:8786)")
+            raise IlcrunError(
+                f"--scheduler {address!r}: not a Dask scheduler address; expected SCHEME://HOST:PORT with "
+                f"SCHEME one of {', '.join(DASK_SCHEMES)} (e.g. tcp://127.0.0.1:8786)"
+            )
         try:
             self.client = Client(address, timeout=timeout)
         except Exception as exc:  # noqa: BLE001 - OSError, TimeoutError, ValueError (bad host or port), ...
@@ -204,7 +209,12 @@ class DaskExecutor:
                     raise
                 except Exception as exc:  # noqa: BLE001 - KilledWorker, a lost connection, ...
                     name = exc.__class__.__name__
-                    if name in ("KilledWorker", "CommClosedError", "FutureCancelledError", "CancelledError") or isinstance(exc, OSError):
+                    if name in (
+                        "KilledWorker",
+                        "CommClosedError",
+                        "FutureCancelledError",
+                        "CancelledError",
+                    ) or isinstance(exc, OSError):
                         raise WorkerLostError(f"--scheduler {self.address}: a chunk of points was lost ({name}: "
                                               f"{' '.join(str(exc).split())[:200]})") from None
                     raise

@@ -27,11 +27,33 @@ ROLLOUT_SHAPES = {  # dataset -> dims in terms of N (samples), n (joints), m (in
     "u_fb": ("N", "m"), "y": ("N", "p", "k"), "e": ("N", "p"), "e_fb": ("N", "p"),
 }
 STABILITY_SHAPES = {  # what report and rerun read of /stability; d = the closed-loop step's state (2n, or 2n + p)
-    **{k: () for k in ("closed_loop_agreement", "feedback_scale", "kappa", "n_unstable", "n_unstable_closed", "residual",
-                       "stabilizable", "stable_closed", "stiffness_distance", "stiffness_ok")},
-    "q_eq": ("n",), "u_eq": ("m",), "eig_open": ("2n",), "eig_closed_linear_counterpart": ("2n",),
-    "eig_closed": ("d",), "eig_closed_discrete": ("d",), "A_closed": ("d", "d"),
-    "K_open": ("n", "n"), "K_closed": ("n", "n"), "A": ("2n", "2n"), "B": ("2n", "m"), "C": ("p", "2n"),
+    **{
+        k: ()
+        for k in (
+            "closed_loop_agreement",
+            "feedback_scale",
+            "kappa",
+            "n_unstable",
+            "n_unstable_closed",
+            "residual",
+            "stabilizable",
+            "stable_closed",
+            "stiffness_distance",
+            "stiffness_ok",
+        )
+    },
+    "q_eq": ("n",),
+    "u_eq": ("m",),
+    "eig_open": ("2n",),
+    "eig_closed_linear_counterpart": ("2n",),
+    "eig_closed": ("d",),
+    "eig_closed_discrete": ("d",),
+    "A_closed": ("d", "d"),
+    "K_open": ("n", "n"),
+    "K_closed": ("n", "n"),
+    "A": ("2n", "2n"),
+    "B": ("2n", "m"),
+    "C": ("p", "2n"),
 }
 DIM_NAMES = {"N": "samples", "n": "joints", "m": "inputs", "p": "outputs", "k": "derivatives"}
 
@@ -185,11 +207,18 @@ class Checker:
             self.fail(path, f"holds {_describe(ds)}, not numbers")
         shape = ds.shape
         if len(shape) != len(dims):
-            self.fail(path, f"has {len(shape)} dimensions, expected {len(dims)} ({' x '.join(DIM_NAMES.get(d, str(d)) for d in dims)})")
+            self.fail(
+                path,
+                f"has {len(shape)} dimensions, expected {len(dims)} "
+                f"({' x '.join(DIM_NAMES.get(d, str(d)) for d in dims)})",
+            )
         for got, d in zip(shape, dims):
             if isinstance(d, int):
                 if got != d:
-                    self.fail(path, f"shape {list(shape)}, expected {[x if isinstance(x, int) else sizes.get(x, x) for x in dims]}")
+                    self.fail(
+                        path,
+                        f"shape {list(shape)}, expected {[x if isinstance(x, int) else sizes.get(x, x) for x in dims]}",
+                    )
             elif d in sizes:
                 if got != sizes[d]:
                     want = [x if isinstance(x, int) else sizes.get(x, x) for x in dims]

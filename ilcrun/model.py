@@ -84,7 +84,9 @@ def _per_joint(values: list[float], n: int, field: str) -> np.ndarray:
     if len(values) == 1:
         return np.full(n, float(values[0]))
     if len(values) != n:
-        raise ModelError(f"robot.{field} has {len(values)} values; the arm has {n} joints (give {n} values or one for all)")
+        raise ModelError(
+            f"robot.{field} has {len(values)} values; the arm has {n} joints (give {n} values or one for all)"
+        )
     return np.asarray(values, dtype=float)
 
 
@@ -280,7 +282,8 @@ class ArmModel:
             j = model.joints[jid]
             if j.nq != 1 or j.nv != 1:
                 raise ModelError(
-                    f"robot.urdf = '{source}': joint '{model.names[jid]}' is {j.shortname()} with nq={j.nq}, nv={j.nv}; "
+                    f"robot.urdf = '{source}': joint '{model.names[jid]}' is {j.shortname()} with nq={j.nq}, "
+                    f"nv={j.nv}; "
                     "only 1-dof joints are supported (use 'revolute' with wide limits instead of 'continuous')"
                 )
         self.model = model
@@ -332,8 +335,10 @@ class ArmModel:
                     if float(np.max(self.armature)) > NUMERIC_BOUND:
                         raise ModelError(f"robot.armature = {self.armature.tolist()}: M(q) would have entries of "
                                          f"{big:.3g} (at most {NUMERIC_BOUND:.0e}): not a rotor inertia")
-                    raise ModelError(f"{where}: the mass matrix M(q) at {at} has entries of {big:.3g} (at most "
-                                     f"{NUMERIC_BOUND:.0e}): the link masses, inertias or lengths are not those of an arm")
+                    raise ModelError(
+                        f"{where}: the mass matrix M(q) at {at} has entries of {big:.3g} (at most "
+                        f"{NUMERIC_BOUND:.0e}): the link masses, inertias or lengths are not those of an arm"
+                    )
                 w = np.linalg.eigvalsh(M)
                 if not w.min() > w.max() / COND_MAX:
                     w0 = np.linalg.eigvalsh(M0)
@@ -342,27 +347,36 @@ class ArmModel:
                                          f"(condition number {w.max() / max(w.min(), 1e-300):.3g} at {at}, at most "
                                          f"{COND_MAX:.0e}); D(x) = C M^-1 S would be numerically singular")
                     i = int(np.argmin(np.diag(M) / max(w.max(), 1e-300)))
-                    raise ModelError(f"{where}: the mass matrix M(q) at {at} is singular (eigenvalues "
-                                     f"{', '.join(f'{x:.3g}' for x in w)}): joint '{self.joint_names[i]}' moves no mass "
-                                     "or inertia about its axis (a chain of massless links); give the links it carries "
-                                     "a positive <mass> and <inertia>")
+                    raise ModelError(
+                        f"{where}: the mass matrix M(q) at {at} is singular (eigenvalues "
+                        f"{', '.join(f'{x:.3g}' for x in w)}): joint '{self.joint_names[i]}' moves no mass "
+                        "or inertia about its axis (a chain of massless links); give the links it carries "
+                        "a positive <mass> and <inertia>"
+                    )
                 Minv = np.linalg.inv(M)
                 for name, vec, unit in (("stiffness", self.K, "1/s^2"), ("damping", self.H, "1/s")):
                     X = np.abs(Minv * vec[None, :])
                     worst = float(np.max(X)) if np.isfinite(X).all() else math.inf
                     if not worst <= NUMERIC_BOUND:
-                        raise ModelError(f"robot.{name} = {vec.tolist()}: M(q)^-1 {'K' if name == 'stiffness' else 'H'} reaches {worst:.3g} "
-                                         f"{unit} at {at} (at most {NUMERIC_BOUND:.0e}): the linearised dynamics overflow")
+                        raise ModelError(
+                            f"robot.{name} = {vec.tolist()}: M(q)^-1 {'K' if name == 'stiffness' else 'H'} reaches "
+                            f"{worst:.3g} "
+                            f"{unit} at {at} (at most {NUMERIC_BOUND:.0e}): the linearised dynamics overflow"
+                        )
                 spring = Minv @ (self.K * self.q_rest)
                 worst = float(np.max(np.abs(spring))) if np.isfinite(spring).all() else math.inf
                 if not worst <= NUMERIC_BOUND:
-                    raise ModelError(f"robot.rest = {self.q_rest.tolist()}: M(q)^-1 K q_rest reaches {worst:.3g} rad/s^2 "
-                                     f"at {at} (at most {NUMERIC_BOUND:.0e})")
+                    raise ModelError(
+                        f"robot.rest = {self.q_rest.tolist()}: M(q)^-1 K q_rest reaches {worst:.3g} rad/s^2 "
+                        f"at {at} (at most {NUMERIC_BOUND:.0e})"
+                    )
                 G = self.gravity_torque(q)
                 worst = float(np.max(np.abs(Minv @ G))) if np.isfinite(G).all() else math.inf
                 if not worst <= NUMERIC_BOUND:
-                    raise ModelError(f"robot.gravity = {self.gravity.tolist()}: M(q)^-1 G(q) reaches {worst:.3g} rad/s^2 "
-                                     f"at {at} (at most {NUMERIC_BOUND:.0e})")
+                    raise ModelError(
+                        f"robot.gravity = {self.gravity.tolist()}: M(q)^-1 G(q) reaches {worst:.3g} rad/s^2 "
+                        f"at {at} (at most {NUMERIC_BOUND:.0e})"
+                    )
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -371,7 +385,9 @@ class ArmModel:
         try:
             size = path.stat().st_size
             if size > MAX_URDF_BYTES:
-                raise ModelError(f"robot.urdf = '{robot_cfg.urdf}': {path} has {size} bytes; at most {MAX_URDF_BYTES} are read")
+                raise ModelError(
+                    f"robot.urdf = '{robot_cfg.urdf}': {path} has {size} bytes; at most {MAX_URDF_BYTES} are read"
+                )
             text = path.read_text()
         except (OSError, UnicodeDecodeError) as exc:
             raise ModelError(f"robot.urdf = '{robot_cfg.urdf}': cannot read {path}: {exc.__class__.__name__}") from None
@@ -381,9 +397,16 @@ class ArmModel:
     def scaled(self, mass=(1.0,), inertia=(1.0,), com=(1.0,), stiffness=(1.0,), damping=(1.0,)) -> "ArmModel":
         """A copy with each link's mass, rotational inertia about its CoM and CoM position multiplied by the
         given factors (one per joint body or one for all) and K, H scaled per joint (for model-error studies)."""
-        new = ArmModel(self.urdf_text, self.actuated, self.K * _per_joint(list(stiffness), self.n, "plant.scale.stiffness"),
-                       self.H * _per_joint(list(damping), self.n, "plant.scale.damping"), self.q_rest, self.gravity,
-                       self.armature, source=self.source)
+        new = ArmModel(
+            self.urdf_text,
+            self.actuated,
+            self.K * _per_joint(list(stiffness), self.n, "plant.scale.stiffness"),
+            self.H * _per_joint(list(damping), self.n, "plant.scale.damping"),
+            self.q_rest,
+            self.gravity,
+            self.armature,
+            source=self.source,
+        )
         fm = _per_joint(list(mass), self.n, "plant.scale.mass")
         fi = _per_joint(list(inertia), self.n, "plant.scale.inertia")
         fc = _per_joint(list(com), self.n, "plant.scale.com")

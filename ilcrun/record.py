@@ -33,7 +33,8 @@ def record(exp: Experiment, writer: Any, on_rollout: Callable[[str, int | None, 
 
     ``on_rollout(kind, j, rollout)`` after each trial has been written; ``start``: the finished trials of an
     interrupted run to continue from (``--resume``); ``on_analysis()`` when the trials are done and the analysis
-    starts; ``root_attrs``: extra attributes of the file's root (``rerun_of``). Errors propagate with the writer closed: what was written stays where the writer put it."""
+    starts; ``root_attrs``: extra attributes of the file's root (``rerun_of``).
+    Errors propagate with the writer closed: what was written stays where the writer put it."""
     from .analysis import analyze_run
 
     with writer:

@@ -205,7 +205,10 @@ class SymbolicArm:
 
     def passive_torque(self, q, v):
         """-K (q - q_rest) - H q'."""
-        return -_const(self.K.reshape(-1, 1)) * (q - _const(self.q_rest.reshape(-1, 1))) - _const(self.H.reshape(-1, 1)) * v
+        return (
+            -_const(self.K.reshape(-1, 1)) * (q - _const(self.q_rest.reshape(-1, 1)))
+            - _const(self.H.reshape(-1, 1)) * v
+        )
 
     def factor(self, q, v, liMi=None):
         """(L, b): Cholesky factor of M(q) and the bias C q' + G, for :func:`chol_solve`."""

@@ -18,10 +18,12 @@ C. Feedforward: ``Ups_ff`` = ``[0, 0, I]`` (the acceleration error only) or ``[m
    position weight ``P = D(x_eq) G0^-1`` for mu in :data:`MATCHED` (m x m when m > 1): ``G0 = J (K + dG/dq)^-1 S``
    is the static gain from u to y at the final equilibrium, so that for slow errors (y'' ~ 0, y ~ G0 w) the update
    ``dw = eps D^-1 Ups_r^-1 mu P (y_d - G0 w)`` contracts the error by ``1 - eps mu`` per trial whatever the signs
-   and couplings of D and G0 (a position weight of the wrong sign makes slow errors grow); eps in :data:`EPSILONS`, Q-filter none or order 2 at :data:`CUTOFFS` Hz (``apply: input``), u0
+   and couplings of D and G0 (a position weight of the wrong sign makes slow errors grow); eps in :data:`EPSILONS`,
+   Q-filter none or order 2 at :data:`CUTOFFS` Hz (``apply: input``), u0
    quasi-static or the config's.
 D. Confirmation: the laws that *learn* (complete, relative degree kept, final RMS at most :data:`LEARN_FACTOR`
-   times trial 0's), lowest final RMS first (up to :data:`CONFIRM`, while the budget lasts), are certified (:func:`ilcrun.analysis.certify_config`: spectral radius and
+   times trial 0's), lowest final RMS first (up to :data:`CONFIRM`, while the budget lasts), are certified
+   (:func:`ilcrun.analysis.certify_config`: spectral radius and
    transient of the trial map, closed loop stable, ``||K - K_fb|| <= kappa``); the first with verdict ``converges`` is
    returned. None: exit with the reason.
 
@@ -173,9 +175,12 @@ def _label(c: dict, u0) -> str:
     q = c.get("qfilter")
     def r(v):
         return np.round(np.asarray(v, dtype=float), 3).tolist()
-    return (f"{fb['loop']}, Ups_fb {[r(x) for x in fb['upsilon']]} x {fb['scale']:g}, Ups_ff "
-            f"{[r(x) for x in ff['upsilon']]}, eps {c['epsilon']:g}, Q {'none' if q is None else str(q['cutoff']) + ' Hz'}, "
-            f"u0 {u0 if isinstance(u0, str) else 'config'}")
+    return (
+        f"{fb['loop']}, Ups_fb {[r(x) for x in fb['upsilon']]} x {fb['scale']:g}, Ups_ff "
+        f"{[r(x) for x in ff['upsilon']]}, eps {c['epsilon']:g}, Q "
+        f"{'none' if q is None else str(q['cutoff']) + ' Hz'}, "
+        f"u0 {u0 if isinstance(u0, str) else 'config'}"
+    )
 
 
 def _run(lc: LoadedConfig, cands: list[Candidate], threads: int, tick: Callable[[int], None]) -> None:
@@ -221,13 +226,17 @@ def _feedback_candidates(lc: LoadedConfig, kappa: float, searched: list[str]) ->
             g = max(ok, key=lambda t: abs(t[0]))[0]
             for s in {g, g / 2} if abs(g) > 0.04 else {g}:
                 out.append(_fb_section(loop, lam, s))
-    searched.append(f"feedback: loops {list(LOOPS)}, Ups_fb = [lam^2, 2 lam, 1] for lam in {list(FB_LAMBDAS)}, scale: "
-                    f"the stable one of largest |scale| within kappa = {kappa:g} on [-0.99, 1] (200 points), and half of it")
+    searched.append(
+        f"feedback: loops {list(LOOPS)}, Ups_fb = [lam^2, 2 lam, 1] for lam in {list(FB_LAMBDAS)}, scale: "
+        f"the stable one of largest |scale| within kappa = {kappa:g} on [-0.99, 1] (200 points), and half of it"
+    )
     if not out:
         if stable_dists:
-            raise TuneError(f"no stable feedback within kappa = {kappa:g}: the smallest ||K - K_fb|| of a stabilising "
-                            f"scale is {min(stable_dists):.3g} (loops {', '.join(LOOPS)}, Ups_fb = [lam^2, 2 lam, 1], "
-                            f"lam in {list(FB_LAMBDAS)}, scales in [-0.99, 1]); raise controller.kappa or change the arm")
+            raise TuneError(
+                f"no stable feedback within kappa = {kappa:g}: the smallest ||K - K_fb|| of a stabilising "
+                f"scale is {min(stable_dists):.3g} (loops {', '.join(LOOPS)}, Ups_fb = [lam^2, 2 lam, 1], "
+                f"lam in {list(FB_LAMBDAS)}, scales in [-0.99, 1]); raise controller.kappa or change the arm"
+            )
         raise TuneError("no feedback scale in [-0.99, 1] makes the final equilibrium stable (loops "
                         f"{', '.join(LOOPS)}, Ups_fb = [lam^2, 2 lam, 1], lam in {list(FB_LAMBDAS)})")
     return out
@@ -287,7 +296,9 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
     _run(lc, screen, threads, tick_for("screening feedback", len(screen)))
     runs += len(screen)
     screen.sort(key=lambda c: c.final)
-    keep = [c.controller["feedback"] for c in screen[:FB_KEEP] if c.final < math.inf] or [screen[0].controller["feedback"]]
+    keep = [c.controller["feedback"] for c in screen[:FB_KEEP] if c.final < math.inf] or [
+        screen[0].controller["feedback"]
+    ]
     searched.append(f"feedback screening: {len(screen)} feedback laws with Ups_ff [0, 0, 1], eps 0.4, Q 2 Hz; kept the "
                     f"{len(keep)} of lowest RMS after {lc.config.iterations} trials")
 
@@ -375,11 +386,13 @@ def tuned_yaml(lc: LoadedConfig, res: TuneResult) -> str:
     lines = [f"# tuned by ilcrun tune from {lc.source or lc.path} ({res.runs} learning runs, {res.elapsed:.0f} s)",
              "# searched:"]
     lines += [f"#   - {s}" for s in res.searched]
-    lines += [f"# chosen: {c.label}",
-              f"#   why: the lowest RMS after {len(c.rms)} trials among the laws that learn and certify",
-              f"#   certificate: {c.verdict}, spectral radius {c.spectral_radius:.4g}",
-              f"#   stiffness distance ||K - K_fb|| = {c.stiffness_distance:.4g} (kappa = {lc.config.controller.kappa:g})",
-              "#   RMS per trial [rad]: " + ", ".join(f"{x:.4g}" for x in c.rms)]
+    lines += [
+        f"# chosen: {c.label}",
+        f"#   why: the lowest RMS after {len(c.rms)} trials among the laws that learn and certify",
+        f"#   certificate: {c.verdict}, spectral radius {c.spectral_radius:.4g}",
+        f"#   stiffness distance ||K - K_fb|| = {c.stiffness_distance:.4g} (kappa = {lc.config.controller.kappa:g})",
+        "#   RMS per trial [rad]: " + ", ".join(f"{x:.4g}" for x in c.rms),
+    ]
     if res.start is not None:
         s = res.start
         lines.append("#   the config's own controller: " + (
@@ -478,7 +491,11 @@ def likely_fix(lc: LoadedConfig, current: tuple[str, float, float] | None = None
     for what, path, value in tries:
         v = _verdict(lc, _set(raw, path, value))
         if _badness(v) < _badness(cur) and (best is None or _badness(v) < _badness(best[1])):
-            best = (what, v, f"{path}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()}")
+            best = (
+                what,
+                v,
+                f"{path}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()}",
+            )
     if best is None:
         return None
 

@@ -1,4 +1,4 @@
-"""``ilcrun rerun``: run the experiment stored in a result file again and compare (thin layer over :mod:`ilcrun.rerun`)."""
+"""``ilcrun rerun``: run the experiment stored in a result file again and compare (over :mod:`ilcrun.rerun`)."""
 
 from __future__ import annotations
 
@@ -24,30 +24,39 @@ def register(app: typer.Typer) -> None:
     @app.command(help=_HELP)
     def rerun(
         result: Path = typer.Argument(..., help="Result file of `ilcrun run`."),
-        output: Optional[Path] = typer.Option(None, "-o", "--output", help="New result file (default: <stem>.rerun.h5 beside RESULT)."),
-        force: bool = typer.Option(False, "--force", help="Replace an existing output file (only once the rerun has finished)."),
+        output: Optional[Path] = typer.Option(
+            None, "-o", "--output", help="New result file (default: <stem>.rerun.h5 beside RESULT)."
+        ),
+        force: bool = typer.Option(
+            False, "--force", help="Replace an existing output file (only once the rerun has finished)."
+        ),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar."),
     ) -> None:
+        from rich.markup import escape
         from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
         from rich.text import Text
 
         from ..errors import IlcrunError
+        from ..progress import make_progress
         from ..rerun import rerun as do_rerun
 
-        from rich.markup import escape
-
-        from ..progress import make_progress
-
         # a live bar on a terminal, plain periodic lines otherwise (ilcrun.progress)
-        progress = make_progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                                 console=console, disable=quiet, transient=True)
+        progress = make_progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            console=console,
+            disable=quiet,
+            transient=True,
+        )
         task = progress.add_task(f"rerun of {escape(result.name)}: rollouts", total=None)
         try:
             with progress:
                 new, cmp = do_rerun(result, output, force, on_rollout=lambda *a: progress.update(task, advance=1))
         except KeyboardInterrupt:
             err_console.print(Text("interrupted: the rerun did not finish; no file was replaced"), soft_wrap=True)
-            raise typer.Exit(130)
+            raise typer.Exit(130) from None
         except IlcrunError as exc:
             fail(exc, 2)
             return

@@ -81,7 +81,7 @@ def run(
     except KeyboardInterrupt:
         err_console.print(f"interrupted: {_kept(writer)} (status incomplete; continue with --resume)", markup=False,
                           soft_wrap=True)
-        raise typer.Exit(130)
+        raise typer.Exit(130) from None
     except PlacementRefused as exc:
         fail(exc, 2)
         return

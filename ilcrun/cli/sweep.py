@@ -108,7 +108,7 @@ def register(app: typer.Typer) -> None:
                     progress.update(task, completed=max(todo, 1))
         except KeyboardInterrupt:
             err_console.print(f"interrupted: {_kept(writer)}", markup=False, soft_wrap=True)
-            raise typer.Exit(130)
+            raise typer.Exit(130) from None
         except PlacementRefused as exc:
             fail(exc, 2)
             return

@@ -32,7 +32,9 @@ def _relocate_urdf(raw: dict, lc, out_dir: Path) -> str | None:
     if not src.is_file() or out_dir.resolve() == lc.base_dir.resolve():
         return None
     raw["robot"]["urdf"] = os.path.relpath(src.resolve(), out_dir.resolve())
-    return f"robot.urdf '{spec}' (relative to {lc.base_dir}) written as '{raw['robot']['urdf']}' (relative to this file)"
+    return (
+        f"robot.urdf '{spec}' (relative to {lc.base_dir}) written as '{raw['robot']['urdf']}' (relative to this file)"
+    )
 
 
 def register(app: typer.Typer) -> None:
@@ -41,11 +43,20 @@ def register(app: typer.Typer) -> None:
     @app.command(help=_HELP)
     def tune(
         config: Path = typer.Argument(..., help="Experiment YAML file (its controller section is the starting point)."),
-        output: Optional[Path] = typer.Option(None, "-o", "--output", help="Tuned YAML (default: ./<stem>.tuned.yaml)."),
+        output: Optional[Path] = typer.Option(
+            None, "-o", "--output", help="Tuned YAML (default: ./<stem>.tuned.yaml)."
+        ),
         set_: list[str] = typer.Option([], "--set", help="Override a config field before tuning (as for `run`)."),
-        budget: float = typer.Option(300.0, "--budget", min=1.0, help="Wall-time budget of the search in seconds; the best so far is certified when it is spent."),
+        budget: float = typer.Option(
+            300.0,
+            "--budget",
+            min=1.0,
+            help="Wall-time budget of the search in seconds; the best so far is certified when it is spent.",
+        ),
         workers: int = typer.Option(1, "--workers", min=1, max=64, help="Threads for the batched learning runs."),
-        force: bool = typer.Option(False, "--force", help="Replace an existing output file (only once tuning has finished)."),
+        force: bool = typer.Option(
+            False, "--force", help="Replace an existing output file (only once tuning has finished)."
+        ),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar and no table."),
     ) -> None:
         import yaml
@@ -56,7 +67,8 @@ def register(app: typer.Typer) -> None:
         from .. import journal
         from ..config import load_config
         from ..errors import IlcrunError
-        from ..tune import TuneError, tune as do_tune, tuned_yaml
+        from ..tune import TuneError, tuned_yaml
+        from ..tune import tune as do_tune
 
         try:
             lc = load_config(config, set_)
@@ -78,19 +90,28 @@ def register(app: typer.Typer) -> None:
         from ..progress import make_progress
 
         # a live bar on a terminal, plain periodic lines otherwise; the name printed as it is (no markup)
-        progress = make_progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                                 console=console, disable=quiet, transient=True)
+        progress = make_progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            console=console,
+            disable=quiet,
+            transient=True,
+        )
         task = progress.add_task(f"tune {escape(lc.name)}: feedback (stability at the final equilibrium)", total=None)
 
         def on_progress(stage: str, done: int, total: int) -> None:
-            progress.update(task, description=f"tune {escape(lc.name)}: {escape(stage)}", completed=done, total=total or None)
+            progress.update(
+                task, description=f"tune {escape(lc.name)}: {escape(stage)}", completed=done, total=total or None
+            )
 
         try:
             with progress:
                 res = do_tune(lc, budget=budget, threads=workers, progress=on_progress)
         except KeyboardInterrupt:
             err_console.print(Text("interrupted: tuning did not finish; no YAML was written"), soft_wrap=True)
-            raise typer.Exit(130)
+            raise typer.Exit(130) from None
         except TuneError as exc:
             fail(exc, 1)
             return
@@ -109,7 +130,7 @@ def register(app: typer.Typer) -> None:
         except KeyboardInterrupt:
             tmp.unlink(missing_ok=True)
             err_console.print(Text("interrupted while writing: no YAML was written"), soft_wrap=True)
-            raise typer.Exit(130)
+            raise typer.Exit(130) from None
         except IlcrunError as exc:
             tmp.unlink(missing_ok=True)
             fail(exc, 2)
@@ -123,7 +144,9 @@ def register(app: typer.Typer) -> None:
             for col in ("#", "law", "RMS trial 0 [rad]", f"RMS trial {len(res.chosen.rms) - 1} [rad]"):
                 t.add_column(col)
             for i, c in enumerate(res.table[:8], 1):
-                t.add_row(str(i) + (" *" if c is res.chosen else ""), Text(c.label), f"{c.rms[0]:.4g}", f"{c.final:.4g}")
+                t.add_row(
+                    str(i) + (" *" if c is res.chosen else ""), Text(c.label), f"{c.rms[0]:.4g}", f"{c.final:.4g}"
+                )
             console.print(t)
         c = res.chosen
         console.print(Text(f"chosen: {c.label}; {c.verdict} (spectral radius {c.spectral_radius:.4g}), "
