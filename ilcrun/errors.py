@@ -2,7 +2,12 @@
 
 
 class IlcrunError(Exception):
-    """Base class: the message is a complete, one-line explanation for the user."""
+    """Base class: the message is a complete, one-line explanation for the user.
+
+    ``hard``: a write failed for want of space; the CLI then ends the process at once (closing the HDF5 file would
+    write again)."""
+
+    hard: bool = False
 
 
 class ConfigError(IlcrunError):

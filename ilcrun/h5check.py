@@ -12,7 +12,7 @@ readers rely on against the documented layout; the first problem is a :class:`Da
 from __future__ import annotations
 
 import json
-from typing import Iterator
+from typing import Any, Collection, Iterator
 
 import h5py
 import numpy as np
@@ -78,7 +78,7 @@ class Checker:
         raise DamagedFileError(f"{self.source}: damaged result file: {member}: {what}")
 
     # ------------------------------------------------------------------ every member, no link followed
-    def walk(self, skip: set[str] = frozenset()) -> Iterator[tuple[str, str, object]]:
+    def walk(self, skip: Collection[str] = frozenset()) -> Iterator[tuple[str, str, Any]]:
         """(path, kind, object or link) for every member: kind 'group', 'dataset', 'soft', 'external' (not inside
         the groups listed in ``skip``)."""
         stack: list[tuple[str, h5py.Group]] = [("/", self.f)]
@@ -122,7 +122,7 @@ class Checker:
                 else:
                     yield p, "other", obj
 
-    def readable(self, skip: set[str] = frozenset()) -> None:
+    def readable(self, skip: Collection[str] = frozenset()) -> None:
         """Every dataset's data and every attribute can be read; no external link; soft links resolve. Members at or
         under a path in ``skip`` are not read (their links still are checked)."""
         self._attrs("/", self.f)
@@ -381,7 +381,7 @@ def _unfinished_points(c: Checker) -> set[str]:
     """The point groups not marked done (or whose attributes cannot be read): a killed sweep may have cut them."""
     out: set[str] = set()
     try:
-        pts = c.f["points"] if isinstance(c.f.get("points", getlink=True), h5py.HardLink) else None
+        pts: Any = c.f["points"] if isinstance(c.f.get("points", getlink=True), h5py.HardLink) else None
         names = list(pts.keys()) if isinstance(pts, h5py.Group) else []
     except Exception:  # noqa: BLE001 - the points index itself: readable() will name it
         return out

@@ -55,7 +55,7 @@ def example_robot_data_dir() -> Path:
         parts = Path(str(f)).parts
         if "example-robot-data" in parts and "robots" in parts:
             i = parts.index("robots")
-            return Path(dist.locate_file(Path(*parts[: i + 1])))
+            return Path(str(dist.locate_file(Path(*parts[: i + 1]))))
     raise ModelError("example-robot-data is installed but ships no robots/ folder")
 
 
@@ -270,6 +270,8 @@ class ArmParameters:
 
 class ArmModel:
     """A serial arm with active and passive elastic joints (equation (1))."""
+
+    factors: dict[str, list[float]] | None = None  # the model-error factors of a perturbed copy (plant: section)
 
     def __init__(self, urdf_text: str, actuated: list[str], stiffness, damping, rest=(0.0,), gravity=(0, 0, -9.81),
                  armature=(0.0,), source: str = "<urdf>"):

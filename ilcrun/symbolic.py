@@ -138,7 +138,7 @@ class SymbolicArm:
         g = self.gravity if gravity else np.zeros(3)
         V = [(ca.SX.zeros(3, 1), ca.SX.zeros(3, 1))]
         A = [(_const(-g.reshape(3, 1)), ca.SX.zeros(3, 1))]
-        F = [None] * nj
+        F: list = [None] * nj
         for j in range(1, nj):
             R, p = liMi[j]
             Sl, Sa = self._subspace(j)
@@ -174,7 +174,7 @@ class SymbolicArm:
                 fl = fl + ca.cross(vj[1], hl)
                 fa = fa + ca.cross(vj[1], ha) + ca.cross(vj[0], hl)
             F[j] = [fl, fa]
-        tau = [None] * self.n
+        tau: list = [None] * self.n
         for j in range(nj - 1, 0, -1):
             fl, fa = F[j]
             Sl, Sa = self._subspace(j)

@@ -154,7 +154,7 @@ def _ff_weights(P: np.ndarray | None, m: int) -> list:
     """The feedforward weights of stage C: [0, 0, I] and [mu P, 0, I] (scalars when m = 1, else m x m lists)."""
     out: list = [[0.0, 0.0, 1.0]]
     for mu in MATCHED if P is not None else ():
-        W = mu * P
+        W = mu * np.asarray(P)
         if m == 1:
             out.append([float(round(W[0, 0], 6)), 0.0, 1.0])
         else:
@@ -216,7 +216,7 @@ def _feedback_candidates(lc: LoadedConfig, kappa: float, searched: list[str]) ->
             c = _controller(_fb_section(loop, lam, 1.0), (0.0, 0.0, 1.0), 0.4, None)
             try:
                 exp = Experiment(_loaded(lc, _with(_problem(lc.raw), c, "quasi_static"), evaluation=False))
-                rows = kappa_table(exp, SCALE_GRID)
+                rows = kappa_table(exp, SCALE_GRID.tolist())
             except IlcrunError:
                 continue
             ok = [(g, d) for g, st, d, _ in rows if st and d <= kappa]
@@ -314,15 +314,15 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
             for eps in EPSILONS:
                 for q in cutoffs:
                     for u0 in u0s:
-                        c = _controller(fb, ff, eps, q)
-                        cands.append(Candidate(c, u0, _label(c, u0)))
+                        ctrl = _controller(fb, ff, eps, q)
+                        cands.append(Candidate(ctrl, u0, _label(ctrl, u0)))
     searched.append(f"feedforward: Ups_ff [0, 0, I] and [mu P, 0, I] with the matched position weight P = D G0^-1 = "
                     f"{'none (no equilibrium)' if P is None else np.round(P, 3).tolist()} at the final equilibrium, "
                     f"mu in {list(MATCHED)}, eps in {list(EPSILONS)}, Q-filter "
                     f"{['none' if q is None else f'{q:g} Hz' for q in cutoffs]} (order 2, apply input), u0 in "
                     f"{['quasi_static' if isinstance(u, str) else 'the config' for u in u0s]}: {len(cands)} laws")
     tick = tick_for("feedforward", len(cands))
-    done = []
+    done: list[Candidate] = []
     for k in range(0, len(cands), BATCH):
         if over() and done:
             searched.append(f"budget {budget:g} s spent after {len(done)} of {len(cands)} feedforward laws")
@@ -358,6 +358,7 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
             c.message = str(exc)
             continue
         cert, rep = an.certificate, an.stability
+        assert cert is not None  # certify_config always certifies (a failure raises)
         c.verdict, c.spectral_radius = cert.verdict, float(cert.spectral_radius)
         c.stiffness_distance = float(rep.stiffness_distance) if rep is not None else float("nan")
         if progress:
@@ -428,6 +429,7 @@ def _verdict(lc: LoadedConfig, raw: dict) -> tuple[str, float, float]:
     except IlcrunError:
         return "invalid", math.inf, math.inf
     c = an.certificate
+    assert c is not None
 
     def fin(x):
         return float(x) if x is not None and np.isfinite(x) else math.inf

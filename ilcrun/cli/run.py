@@ -226,6 +226,7 @@ def certify(
         fail(exc, 2)
         return
     c = an.certificate
+    assert c is not None  # certify_config always certifies (a failure raises)
     fix = None
     if not c.verdict.startswith("converges"):
         from ..tune import likely_fix

@@ -54,14 +54,9 @@ def register(app: typer.Typer) -> None:
                                 on_validated=lambda i, n: checking.update(vtask, completed=i, total=n))
             out = output or default_result_path(sw.name)
             writer = SweepWriter(out, sw, force=force, resume=resume)
-            if scheduler:
-                from ..executors import DaskExecutor
+            from ..executors import DaskExecutor, Executor, LocalExecutor
 
-                executor = DaskExecutor(scheduler)
-            else:
-                from ..executors import LocalExecutor
-
-                executor = LocalExecutor(workers)
+            executor: Executor = DaskExecutor(scheduler) if scheduler else LocalExecutor(workers)
         except IlcrunError as exc:
             fail(exc, 2)
             return
@@ -77,7 +72,7 @@ def register(app: typer.Typer) -> None:
                 work = sum(pt.work for pt in sw.points if pt.key not in writer.done)
                 if scheduler:
                     where = f"on {scheduler}"
-                elif executor.workers == 1 or (executor.auto and work < executor.min_pool_work):
+                elif executor.workers_for(work) == 1:
                     where = "in this process"
                 else:
                     where = f"on {executor.workers} local worker processes"
@@ -157,9 +152,10 @@ def _print_best(console, path: Path, sw) -> None:
     with h5py.File(path, "r") as f:
         kappa = np.array([f["points"][k].attrs["kappa"] for k in sorted(f["points"].keys())])
         notes = {f["points"][k].attrs.get("stability_note", "") for k in f["points"].keys()} - {""}
+    kappa_of: np.ndarray | float = kappa
     if len(kappa) != len(table):
-        kappa = float(attrs["kappa"])
-    idx = best_points(table, kappa)
+        kappa_of = float(attrs["kappa"])
+    idx = best_points(table, kappa_of)
     title = "best points by final RMS (complete, stable, ||K - K_fb|| <= kappa)"
     if len(idx) == 0:
         idx = best_points(table, kappa, require_stable=False)
