@@ -11,8 +11,7 @@ State of one lane at sample ``t_k = k dt`` (k = 0 .. N-1, ``N = T/dt + 1``)::
 
 One step (the paper's equations (4)-(6), with the algebraic loop resolved as configured, see :mod:`ilcrun.law`):
 
-1. controller's model at x_k: ``a0 = ABA(q, q', tau_p)``, ``B = M^-1 S`` (one lane: ``computeMinverse(q)``, whose
-   data-only variant after ABA is wrong in Pinocchio 3/4; a batch: one ``abaInParallel`` call on the columns
+1. controller's model at x_k: ``a0 = ABA(q, q', tau_p)``, ``B = M^-1 S`` (one lane: :func:`ilcrun.model.minverse`; a batch: one ``abaInParallel`` call on the columns
    ``tau0`` and ``tau0 + S e_i``, q'' being affine in tau, so B is their difference; equal to rounding), the output's ``y = h(q)``, ``J = dh/dq``, ``J' q'``,
    so ``D = J B`` and ``L_f^2 h = J a0 + J' q'``;
 2. measured derivatives the feedback sees: ``lie = [y, J q', L2] + noise_k`` with ``L2 = L_f^2 h`` (``model``
@@ -54,8 +53,9 @@ import pinocchio as pin
 
 from .errors import RelativeDegreeError
 from .law import MixedILCLaw
+from .model import minverse
 
-PARALLEL_MIN_LANES = 2  # fewer lanes: pin.aba / computeMinverse; more (one shared model): abaInParallel on all lanes
+PARALLEL_MIN_LANES = 2  # fewer lanes: pin.aba / minverse; more (one shared model): abaInParallel on all lanes
 
 
 @dataclass
@@ -192,7 +192,7 @@ class _Dynamics:
         self._cols = slice(a_lo, a_lo + self.m) if contiguous else self.act  # a view of M^-1's columns when possible
         if self.shared and not self.parallel and self.P == 1:  # one lane: bind the plain calls (no per-step branching)
             model, data, cols = a0.model, self._data, self._cols
-            aba, minv = pin.aba, pin.computeMinverse
+            aba, minv = pin.aba, minverse
 
             def aba1(Q, V, T):
                 if Q.ndim == 1:
@@ -260,12 +260,12 @@ class _Dynamics:
         for i in range(P):
             model, data = self._md(i)
             a0[i] = pin.aba(model, data, Q[i], V[i], T0[i])
-            B[i] = pin.computeMinverse(model, data, Q[i])[:, self._cols]
+            B[i] = minverse(model, data, Q[i])[:, self._cols]
         return a0, B
 
     def minv(self, i: int, q):
         model, data = self._md(i)
-        return pin.computeMinverse(model, data, q)
+        return minverse(model, data, q)
 
 
 def dynamics_key(arm) -> tuple:

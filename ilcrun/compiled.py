@@ -474,15 +474,15 @@ class CompiledTrials:
 def _apply_jumps(loop, S, idx, alive, events) -> None:
     """The core's displacement and impulse disturbances (:func:`ilcrun.closed_loop.apply_jump`) at the start of a
     sample, on the accumulated states S of the alive lanes."""
-    import pinocchio as pin
 
     from .closed_loop import apply_jump
+    from .model import minverse
 
     pos = {idx[j]: j for j in alive}
     for i, d in events:
         if i in pos:
             plant = loop.lanes[i].plant
-            apply_jump(S[pos[i]], d, loop.n, lambda q: pin.computeMinverse(plant.model, plant.model.createData(), q))
+            apply_jump(S[pos[i]], d, loop.n, lambda q: minverse(plant.model, plant.model.createData(), q))
 
 
 def jacobians(comp: _Compiled, lanes, X, Y2, W, c, tau_ext, threads: int = 1) -> dict:

@@ -15,7 +15,7 @@ gains, the kappa rule and the quasi-static guess from ``ctrl`` only).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Literal
 
 import numpy as np
 
@@ -174,11 +174,12 @@ class Experiment:
         rng = np.random.default_rng([nc.seed, 0 if j is None else j + 1])
         return rng.standard_normal((self.N, self.output.p, self.r + 1)) * np.asarray(nc.std)[None, None, :]
 
-    def simulate(self, w: np.ndarray, disturbances: list[Disturbance], where: str, j: int | None = -2,
-                 check: bool = True) -> Rollout:
-        """One rollout through the closed-loop core; ``j`` is the trial index for the noise stream (None: evaluation,
-        -2: no noise). With ``check`` a decoupling failure raises :class:`RelativeDegreeError`."""
-        noise = None if j == -2 else self.noise_for(j)
+    def simulate(self, w: np.ndarray, disturbances: list[Disturbance], where: str,
+                 noise_of: int | Literal["evaluation"] | None = None, check: bool = True) -> Rollout:
+        """One rollout through the closed-loop core. ``noise_of``: whose measurement noise the law sees (trial j's
+        stream, ``"evaluation"``'s, or None: no noise). With ``check`` a decoupling failure raises
+        :class:`RelativeDegreeError`."""
+        noise = None if noise_of is None else self.noise_for(None if noise_of == "evaluation" else int(noise_of))
         ro = self.closed_loop().trial([w], [disturbances], [noise])[0]
         if check:
             dv = self.cfg.divergence

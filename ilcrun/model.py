@@ -13,10 +13,8 @@ Equation (1) of the paper::
 The integrator uses ABA (:func:`pinocchio.aba`), ``q'' = M^-1 (tau - C q' - G)`` with
 ``tau = S u - K (q - q_rest) - H q'``, which is the same as CRBA/RNEA (tested to 1e-10).
 Since q'' is affine in u, one ABA call at u = 0 gives the drift acceleration
-``a0(x) = -M^-1 (C q' + G + H q' + K (q - q_rest))`` and ``M^-1`` (from the same
-the ABA recursion, :func:`pinocchio.computeMinverse` with q;
-the ``computeMinverse(model, data)`` variant after ``aba`` returns a wrong M^-1 here) gives ``B(q) = M^-1 S``, so that
-``q'' = a0(x) + B(q) u`` for any u.
+``a0(x) = -M^-1 (C q' + G + H q' + K (q - q_rest))`` and ``M^-1`` (:func:`minverse`) gives ``B(q) = M^-1 S``,
+so that ``q'' = a0(x) + B(q) u`` for any u.
 """
 
 from __future__ import annotations
@@ -78,6 +76,14 @@ def resolve_urdf(spec: str, base_dir: Path) -> Path:
         raise ModelError(f"robot.urdf = '{spec}': {special[0]} is not a regular file")
     tried = ", ".join(str(c) for c in candidates)
     raise ModelError(f"robot.urdf = '{spec}': file not found (looked in: {tried})")
+
+
+def minverse(model: pin.Model, data: pin.Data, q: np.ndarray) -> np.ndarray:
+    """M(q)^-1 (the full symmetric matrix) by Pinocchio's ABA-based recursion."""
+    # Pass q: the data-only variant computeMinverse(model, data) called after aba() returns a wrong M^-1 (measured
+    # on Pinocchio 4.1.0: entries off by ~1e2 on the three_link arm), while computeMinverse(model, data, q) agrees
+    # with inv(crba(q)) to 1e-13.
+    return pin.computeMinverse(model, data, q)
 
 
 def _per_joint(values: list[float], n: int, field: str) -> np.ndarray:
