@@ -2,7 +2,7 @@
 # The paper's case of configs/two_link.yaml; run all four with benchmarks/model_error.py.
 name: compare_paper_law
 robot:
-  urdf: ../../robots/two_link.urdf
+  urdf: two_link.urdf          # a shipped arm (ilcrun/robots/two_link.urdf)
   actuated:
   - shoulder
   stiffness:

@@ -7,10 +7,10 @@ to the app with ``register(app)``. This file only registers them, in the order `
 
 from __future__ import annotations
 
-from . import report, rerun, run, sweep, tune
+from . import examples, report, rerun, run, sweep, tune
 from .app import app, entrypoint, main_process
 
-for _module in (run, report, sweep, rerun, tune):
+for _module in (run, report, sweep, rerun, tune, examples):
     _module.register(app)
 
 __all__ = ["app", "entrypoint", "main_process"]
