@@ -71,7 +71,7 @@ def default_output(stem: str) -> Path:
 @app.command()
 def run(
     config: Path = typer.Argument(..., help="Experiment YAML file (see configs/two_link.yaml and the README)."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Result file (default: output_path in the config, else results/<config stem>.h5)."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Result file, relative to the working directory (default: output_path in the config, relative to the config's folder, else results/<config stem>.h5)."),
     force: bool = typer.Option(False, "--force", help="Replace an existing result file (only once the new run has finished)."),
     set_: list[str] = typer.Option([], "--set", help="Override a config field: --set controller.epsilon=0.5, list items by index "
                                    "(--set controller.feedback.upsilon.0=5). Repeatable; validated like the file."),
@@ -96,7 +96,7 @@ def run(
         check_work(run_work(cfg), max_work, str(config), f"(iterations + evaluation) x samples = "
                    f"{cfg.iterations + int(cfg.evaluation)} x {cfg.n_steps + 1}")
         exp = Experiment(loaded)
-        out = output or (Path(loaded.config.output_path) if loaded.config.output_path else default_output(loaded.stem))
+        out = loaded.output_file(output)  # -o: working directory; output_path: the config's folder
         writer = ResultWriter(out, force=force, protect=[protect_as(config, "config")], resume=resume)
         start = writer.resume_trials(exp) if resume else []
     except IlcrunError as exc:

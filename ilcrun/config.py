@@ -19,7 +19,7 @@ import math
 import operator
 import os
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Union
 
 import yaml
 from pydantic import (
@@ -27,7 +27,9 @@ from pydantic import (
     BaseModel,
     BeforeValidator,
     ConfigDict,
+    Discriminator,
     Field,
+    Tag,
     ValidationError,
     field_validator,
     model_validator,
@@ -200,12 +202,135 @@ class OutputConfig(_Strict):
 
 
 class ReferenceConfig(_Strict):
-    """Minimum-jerk reference from y0 to yf in tf seconds, then held."""
+    """Minimum-jerk reference from y0 to yf in tf seconds, then held (``kind: min_jerk``, the default)."""
 
     kind: Literal["min_jerk"] = "min_jerk"
     y0: NumList = Field(default=[0.0], description="Initial output value(s) [rad].")
     yf: NumList = Field(description="Final output value(s) [rad].")
     tf: Num = Field(gt=0, description="Duration of the minimum-jerk motion [s]; the reference is held at yf after it.")
+
+
+def _rows(value: Any) -> Any:
+    """A flat list of numbers (one row for every output) or a list of per-output rows."""
+    value = _num_list(value)
+    if isinstance(value, list) and value and not any(isinstance(x, list) for x in value):
+        return [value]
+    return value
+
+
+Rows = Annotated[list[NumList], BeforeValidator(_rows)]
+
+
+class PeriodicReference(_Strict):
+    """A periodic reference repeated ``repetitions`` times over the whole horizon (``kind: periodic``).
+
+    * ``shape: point_to_point``: each period is a minimum-jerk move from y0 to yf, a rest of ``hold`` s at yf, the
+      move back and a rest of ``hold`` s at y0 (each move lasts period / 2 - hold); it starts and ends at rest;
+    * ``shape: sines``: ``y_d(t) = y0 + sum_k a_k sin(2 pi k t / period + phi_k)``, harmonics k = 1 .. K.
+
+    The horizon is ``repetitions x period``: omit ``horizon`` to have it derived, or give exactly that value.
+    """
+
+    kind: Literal["periodic"]
+    shape: Literal["point_to_point", "sines"] = Field(
+        default="point_to_point", description="'point_to_point': minimum-jerk out and back in every period; 'sines': "
+        "a sum of harmonics of 1/period.")
+    period: Num = Field(gt=0, description="Period P [s]; dt must divide it.")
+    repetitions: Int = Field(ge=1, le=100000, description="Number of periods R; the horizon is R x P.")
+    y0: NumList = Field(default=[0.0], description="point_to_point: start and end of every period; sines: the offset "
+                        "(mean) [rad].")
+    yf: NumList | None = Field(default=None, description="point_to_point: the far point of every period [rad].")
+    hold: Num = Field(default=0.0, ge=0, description="point_to_point: rest at yf and at y0 in every period [s]; "
+                      "2 hold < period.")
+    amplitude: Rows | None = Field(default=None, description="sines: amplitudes a_k [rad] of harmonics k = 1 .. K, one "
+                                   "list for every output or one list per output.")
+    phase: Rows | None = Field(default=None, description="sines: phases phi_k [rad], shaped like amplitude [0].")
+
+    @model_validator(mode="after")
+    def _shape(self) -> "PeriodicReference":
+        if self.shape == "point_to_point":
+            if self.yf is None:
+                raise ValueError("shape point_to_point needs yf (the far point of every period)")
+            for name in ("amplitude", "phase"):
+                if getattr(self, name) is not None:
+                    raise ValueError(f"{name} is only used with shape: sines (this reference has shape: point_to_point)")
+            if not 2 * self.hold < self.period:
+                raise ValueError(f"hold = {self.hold:g} s: two rests must leave time for the moves, 2 hold < period = "
+                                 f"{self.period:g} s")
+        else:
+            if self.amplitude is None:
+                raise ValueError("shape sines needs amplitude (a_k of harmonics k = 1 .. K)")
+            for name, v in (("yf", self.yf), ("hold", self.hold or None)):
+                if v is not None:
+                    raise ValueError(f"{name} is only used with shape: point_to_point (this reference has shape: sines)")
+            K = {len(r) for r in self.amplitude}
+            if len(K) != 1 or 0 in K:
+                raise ValueError(f"amplitude = {self.amplitude}: every row needs the same number K >= 1 of harmonics")
+            if self.phase is not None and {len(r) for r in self.phase} != K:
+                raise ValueError(f"phase = {self.phase}: needs {next(iter(K))} value(s) per row, like amplitude")
+        return self
+
+
+class FileReference(_Strict):
+    """A reference read from a CSV or NPZ file of t and y_d, resampled onto the experiment's grid (``kind: file``).
+
+    The layout, the smoothing spline and the checks are in :mod:`ilcrun.reference`."""
+
+    kind: Literal["file"]
+    path: str = Field(description="CSV (header t, y or y0 .. y{p-1}, optional dy.., ddy..) or NPZ (t and y_d of shape "
+                      "(N, p, k), or y, dy, ddy) file, relative to the config file's folder (or absolute).")
+    smoothing: Num | None = Field(default=None, ge=0, description="Without derivative columns: the smoothing parameter "
+                                  "lam of scipy's make_smoothing_spline (0: interpolating; none: chosen by generalised "
+                                  "cross-validation).")
+
+
+def _reference_kind(value: Any) -> str:
+    if isinstance(value, dict):
+        kind = value.get("kind", "min_jerk")
+        return kind if kind in ("min_jerk", "periodic", "file") else "invalid"
+    return "min_jerk"  # not a mapping: the min_jerk model says so
+
+
+class _InvalidReference(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+    kind: Literal["min_jerk", "periodic", "file"]
+
+
+_REFERENCE_TAGS = {"[min_jerk]": ReferenceConfig, "[periodic]": PeriodicReference, "[file]": FileReference,
+                   "[invalid]": _InvalidReference}
+
+
+def _without_reference_tags(err: ValidationError) -> ValidationError:
+    """The same errors with the reference union's member tags left out of every location (``reference.period``, not
+    ``reference.[periodic].period``), so that messages, --set and sweep axes name the field as written."""
+    errs = err.errors()
+    if not any(x in _REFERENCE_TAGS for e in errs for x in e["loc"]):
+        return err
+    details = []
+    for e in errs:
+        d = {"type": e["type"], "loc": tuple(x for x in e["loc"] if x not in _REFERENCE_TAGS), "input": e.get("input")}
+        if "ctx" in e:
+            d["ctx"] = e["ctx"]
+        details.append(d)
+    try:
+        clean = ValidationError.from_exception_data(err.title, details)
+    except Exception:  # noqa: BLE001 - an error type that cannot be rebuilt: keep the original
+        return err
+    tags = [x for x in errs[0]["loc"] if x in _REFERENCE_TAGS]
+    _REFERENCE_KIND_OF[id(clean)] = _REFERENCE_TAGS[tags[0]]  # which member the first error is in (field names)
+    if len(_REFERENCE_KIND_OF) > 64:
+        _REFERENCE_KIND_OF.pop(next(iter(_REFERENCE_KIND_OF)))
+    return clean
+
+
+_REFERENCE_KIND_OF: dict[int, type] = {}
+
+
+AnyReference = Annotated[
+    Union[Annotated[ReferenceConfig, Tag("[min_jerk]")], Annotated[PeriodicReference, Tag("[periodic]")],
+          Annotated[FileReference, Tag("[file]")], Annotated[_InvalidReference, Tag("[invalid]")]],
+    Discriminator(lambda v: f"[{_reference_kind(v)}]"),
+]
 
 
 class TermConfig(_Strict):
@@ -382,7 +507,7 @@ class ExperimentConfig(_Strict):
     name: str | None = Field(default=None, description="Experiment name used in titles; default: the config file stem.")
     robot: RobotConfig
     output: OutputConfig = Field(default_factory=OutputConfig)
-    reference: ReferenceConfig
+    reference: AnyReference
     horizon: Num = Field(gt=0, description="Length T of every rollout [s].")
     dt: Num = Field(gt=0, description="Fixed RK4 step [s]; must divide the horizon.")
     controller: ControllerConfig
@@ -400,16 +525,56 @@ class ExperimentConfig(_Strict):
     noise: NoiseConfig | None = Field(default=None, description="Seeded measurement noise on the measured output and its derivatives.")
     divergence: DivergenceConfig = Field(default_factory=DivergenceConfig)
     simulation: SimulationConfig = Field(default_factory=SimulationConfig)
-    output_path: str | None = Field(default=None, description="Result file; default results/<config stem>.h5 (relative to the working directory).")
+    output_path: str | None = Field(default=None, description="Result file, relative to the config file's folder (or "
+                                    "absolute); default (not set): results/<config stem>.h5 relative to the working "
+                                    "directory, like -o.")
+
+    @classmethod
+    def model_validate(cls, obj: Any, *args, **kw) -> "ExperimentConfig":
+        try:
+            return super().model_validate(obj, *args, **kw)
+        except ValidationError as err:
+            clean = _without_reference_tags(err)
+            if clean is err:
+                raise
+            raise clean from None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _derive_horizon(cls, raw: Any) -> Any:
+        """A periodic reference without ``horizon``: the horizon is repetitions x period (both must be valid numbers;
+        if they are not, their own error is reported)."""
+        if isinstance(raw, dict) and "horizon" not in raw and isinstance(raw.get("reference"), dict) \
+                and raw["reference"].get("kind") == "periodic":
+            try:
+                period = float(parse_number(raw["reference"].get("period")))
+                reps = raw["reference"].get("repetitions")
+                if isinstance(reps, int) and not isinstance(reps, bool) and reps >= 1 and math.isfinite(period) and period > 0:
+                    raw = dict(raw)
+                    raw["horizon"] = reps * period
+            except (TypeError, ValueError):
+                pass
+        return raw
 
     @model_validator(mode="after")
     def _check(self) -> "ExperimentConfig":
+        ref = self.reference
+        if ref.kind == "periodic":
+            span = ref.repetitions * ref.period
+            if abs(self.horizon - span) > 1e-9 * max(1.0, span):
+                raise ValueError(f"horizon = {self.horizon:g} must equal reference.repetitions x reference.period = "
+                                 f"{ref.repetitions} x {ref.period:g} = {span:g} s for a periodic reference (omit horizon "
+                                 "to derive it)")
+            per = ref.period / self.dt
+            if abs(per - round(per)) > 1e-6 * max(1.0, per):
+                raise ValueError(f"reference.period = {ref.period:g}: dt = {self.dt:g} does not divide it (every "
+                                 "repetition must be sampled at the same phases)")
         steps = self.horizon / self.dt
         if not steps <= MAX_STEPS:
             raise ValueError(f"horizon / dt = {self.horizon:g} / {self.dt:g} = {steps:.3g} steps; at most {MAX_STEPS:.0e} per rollout")
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
             raise ValueError(f"dt = {self.dt:g} does not divide horizon = {self.horizon:g}")
-        if self.reference.tf > self.horizon:
+        if self.reference.kind == "min_jerk" and self.reference.tf > self.horizon:
             raise ValueError(f"reference.tf = {self.reference.tf:g} is longer than horizon = {self.horizon:g}")
         qf = self.controller.qfilter
         if qf is not None and qf.cutoff >= 0.5 / self.dt:
@@ -462,6 +627,17 @@ class LoadedConfig:
     def stem(self) -> str:
         return self.path.stem if self.path is not None else "experiment"
 
+    def output_file(self, cli_output: str | Path | None = None) -> Path:
+        """Where ``ilcrun run`` writes: ``-o`` as given (relative to the working directory), else ``output_path``
+        relative to the config file's folder (absolute paths and ``~`` as usual), else ``results/<stem>.h5`` relative
+        to the working directory."""
+        if cli_output is not None:
+            return Path(cli_output)
+        if self.config.output_path:
+            p = Path(self.config.output_path).expanduser()
+            return p if p.is_absolute() else self.base_dir / p
+        return Path("results") / f"{self.stem}.h5"
+
     @property
     def name(self) -> str:
         return self.config.name or self.stem
@@ -475,8 +651,9 @@ def _fmt_value(v: Any) -> str:
     return s if len(s) <= 80 else s[:77] + "..."
 
 
-def _field_names(model: type[BaseModel], loc: tuple) -> list[str]:
-    """Valid field names at the parent of ``loc`` (for 'did you mean')."""
+def _field_names(model: type[BaseModel], loc: tuple, reference: type | None = None) -> list[str]:
+    """Valid field names at the parent of ``loc`` (for 'did you mean'); ``reference``: the member of the reference
+    union the error is in."""
     cur: Any = model
     for part in loc[:-1]:
         if isinstance(part, int):
@@ -484,7 +661,7 @@ def _field_names(model: type[BaseModel], loc: tuple) -> list[str]:
         if not (isinstance(cur, type) and issubclass(cur, BaseModel)) or part not in cur.model_fields:
             return []
         ann = cur.model_fields[part].annotation
-        cur = _unwrap_model(ann)
+        cur = reference if (cur is ExperimentConfig and part == "reference" and reference is not None) else _unwrap_model(ann)
     if isinstance(cur, type) and issubclass(cur, BaseModel):
         return list(cur.model_fields)
     return []
@@ -540,7 +717,7 @@ def format_validation_error(err: ValidationError, source: str, model: type[BaseM
     if msg.startswith("Value error, "):
         msg = msg[len("Value error, "):]
     if e["type"] == "extra_forbidden":
-        names = _field_names(model, loc)
+        names = _field_names(model, loc, _REFERENCE_KIND_OF.get(id(err)))
         close = difflib.get_close_matches(str(loc[-1]), names, n=1)
         hint = f"; did you mean '{close[0]}'?" if close else ""
         allowed = ", ".join(names)

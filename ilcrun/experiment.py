@@ -14,6 +14,7 @@ gains, the kappa rule and the quasi-static guess from ``ctrl`` only).
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -25,6 +26,7 @@ from .law import MixedILCLaw
 from .model import ArmModel
 from .output import make_output
 from .closed_loop import ClosedLoop, Disturbance, Lane, Rollout, check_decoupling, displacement_samples, run_trials
+from .references import build_reference
 from .trajectory import min_jerk
 
 
@@ -87,10 +89,9 @@ class Experiment:
         self.dt = cfg.dt
         self.N = cfg.n_steps + 1
         self.t = np.arange(self.N) * self.dt
-        y0 = _broadcast(cfg.reference.y0, p, "reference.y0")
-        yf = _broadcast(cfg.reference.yf, p, "reference.yf")
-        with np.errstate(all="ignore"):  # an extreme tf or yf overflows: _check_scales says so in one line
-            self.y_d = min_jerk(self.t, y0, yf, cfg.reference.tf, order=self.r)
+        # min_jerk, periodic or file (ilcrun.references); an extreme tf or yf overflows: _check_scales says so
+        self.reference = build_reference(cfg.reference, self.t, p, self.r, loaded.base_dir, cfg.horizon, self.dt)
+        self.y_d = self.reference.y_d
         self.u0 = None if cfg.u0 == "quasi_static" else _broadcast(cfg.u0, m, "u0")
         self.q0 = _broadcast(cfg.q0, n, "q0")
         self._check_scales()
@@ -125,9 +126,12 @@ class Experiment:
             if not np.all(np.isfinite(self.y_d)) or np.max(np.abs(self.y_d)) > NUMERIC_BOUND:
                 k = int(np.argmax([not np.all(np.isfinite(self.y_d[..., i])) or np.max(np.abs(self.y_d[..., i])) > NUMERIC_BOUND
                                    for i in range(self.y_d.shape[-1])]))
-                raise ConfigError(f"reference: the minimum-jerk reference from y0 = {list(cfg.reference.y0)} to yf = "
-                                  f"{list(cfg.reference.yf)} in tf = {cfg.reference.tf:g} s has a derivative of order {k} "
-                                  f"beyond {NUMERIC_BOUND:.0e} (not representable); use a longer tf or a nearer yf")
+                if cfg.reference.kind == "min_jerk":
+                    raise ConfigError(f"reference: the minimum-jerk reference from y0 = {list(cfg.reference.y0)} to yf = "
+                                      f"{list(cfg.reference.yf)} in tf = {cfg.reference.tf:g} s has a derivative of order {k} "
+                                      f"beyond {NUMERIC_BOUND:.0e} (not representable); use a longer tf or a nearer yf")
+                raise ConfigError(f"reference: the {cfg.reference.kind} reference has a derivative of order {k} beyond "
+                                  f"{NUMERIC_BOUND:.0e} (not representable); use a longer period or smaller values")
             bad = np.flatnonzero(np.abs(self.q0) > cfg.divergence.q_max)
             if bad.size:
                 raise ConfigError(f"q0 = {self.q0.tolist()}: |q0| of joint '{self.plant.joint_names[bad[0]]}' exceeds "
@@ -220,7 +224,8 @@ class Experiment:
 
         c = self.ctrl
         return (dynamics_key(c), c.K.tobytes(), c.q_rest.tobytes(), repr(self.output.describe()), self.q0.tobytes(),
-                self.cfg.reference.model_dump_json(), float(self.dt), int(self.N))
+                self.cfg.reference.model_dump_json(), hashlib.sha256(self.y_d.tobytes()).hexdigest(), float(self.dt),
+                int(self.N))
 
     def quasi_static_input(self, points: int = 401) -> np.ndarray:
         """u_qs(t): the static input holding the controller's model at y_d(t).
@@ -229,9 +234,26 @@ class Experiment:
         ``C q = y_d(t)``, passive rows of ``G(q) + K (q - q_rest) = 0`` by continuation from q0
         (:func:`ilcrun.stability.find_equilibrium`), take ``u = [G(q) + K (q - q_rest)]_actuated``, and
         interpolate linearly in time (held at the final value after tf).
+
+        Other references: the instants are ``points`` grid samples spread over one period (``kind: periodic``: the
+        static map is time-invariant, so u_qs repeats with the reference; the continuation runs once through the
+        period) or over the whole horizon (``kind: file``), with y_d there; u_qs is interpolated linearly in the
+        sample index.
         """
         from .stability import find_equilibrium
 
+        if self.cfg.reference.kind != "min_jerk":
+            span = self.reference.period_samples or (self.N - 1)
+            idx = np.unique(np.round(np.linspace(0, span, points)).astype(int))
+            q = self.q0.copy()
+            us = np.empty((idx.size, self.plant.m))
+            for i, k in enumerate(idx):
+                eq = find_equilibrium(self.ctrl, self.output, self.y_d[k, :, 0], q, "the previous point of the quasi-static path")
+                q, us[i] = eq.q, eq.u
+            ks = np.arange(self.N)
+            if self.reference.period_samples:
+                ks = np.mod(ks, span)
+            return np.column_stack([np.interp(ks, idx, us[:, c]) for c in range(self.plant.m)])
         tf = self.cfg.reference.tf
         ts = np.linspace(0.0, tf, points)
         yd = min_jerk(ts, self.y_d[0, :, 0], self.y_d[-1, :, 0], tf, order=0)[:, :, 0]

@@ -280,14 +280,18 @@ def default_rerun_path(path: str | Path) -> Path:
 class _StoredConfig(LoadedConfig):
     """A config rebuilt from a result file: /config_resolved reports the original robot.urdf."""
 
-    def __init__(self, *args, urdf_spec: str, backend_requested: str | None = None, **kw):
+    def __init__(self, *args, urdf_spec: str, backend_requested: str | None = None, reference_path: str | None = None,
+                 **kw):
         super().__init__(*args, **kw)
         self._urdf_spec = urdf_spec
         self._backend_requested = backend_requested
+        self._reference_path = reference_path
 
     def resolved_json(self) -> str:
         d = self.config.model_dump(mode="json")
         d["robot"]["urdf"] = self._urdf_spec
+        if self._reference_path is not None:
+            d["reference"]["path"] = self._reference_path
         if self._backend_requested is not None:
             d["simulation"]["backend"] = self._backend_requested
         return json.dumps(d, indent=2, sort_keys=True)
@@ -371,6 +375,7 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
         urdf_file.write_text(urdf_text)
         raw = json.loads(json.dumps(resolved))
         raw["robot"]["urdf"] = str(urdf_file)
+        ref_path = _materialize_reference(path, raw, tmpdir)
         cfg = validate_raw(raw, f"{path}:/config_resolved")
         # name: the config's, else the original config file's stem (kept in the root attribute)
         # the trials run on the backend the original ran on (/law attr backend); the config still says what it asked
@@ -378,7 +383,7 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
         if urdf_source.get("backend"):
             cfg.simulation.backend = urdf_source["backend"]
         lc = _StoredConfig(cfg, tmpdir / f"{name}.yaml", text, raw, source=f"{path}:/config_resolved",
-                           urdf_spec=urdf_spec, backend_requested=requested)
+                           urdf_spec=urdf_spec, backend_requested=requested, reference_path=ref_path)
         exp = Experiment(lc)
         # the models were built from the stored text; they report the original's source, as the original did
         exp.plant.source = urdf_source.get("model", str(urdf_spec))
@@ -403,3 +408,29 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
         except IlcrunError:  # failed during the run (as the original may have): compare what was written
             new = writer.final_path or writer.tmp
     return new, compare_files(path, new)
+
+
+def _materialize_reference(path: Path, raw: dict, tmpdir: Path) -> str | None:
+    """``reference.kind: file``: write the bytes the original read (``/reference/source``, checked against its
+    ``sha256``) into ``tmpdir`` and point ``reference.path`` at them; returns the original ``reference.path``."""
+    import hashlib
+
+    ref = raw.get("reference")
+    if not isinstance(ref, dict) or ref.get("kind") != "file":
+        return None
+    with h5py.File(path, "r") as f:
+        if "reference/source" not in f:
+            raise RerunError(f"{path}: /reference/source is missing; the file reference '{ref.get('path')}' cannot be "
+                             "replayed from this file")
+        ds = f["reference/source"]
+        data = np.asarray(ds[()], dtype=np.uint8).tobytes()
+        digest = _as_text(ds.attrs.get("sha256", ""))
+    if hashlib.sha256(data).hexdigest() != digest:
+        raise RerunError(f"{path}: /reference/source does not match its sha256 attribute: the stored reference file is "
+                         "damaged")
+    original = str(ref["path"])
+    suffix = Path(original).suffix.lower() if Path(original).suffix.lower() in (".csv", ".npz") else ".csv"
+    target = tmpdir / f"reference{suffix}"
+    target.write_bytes(data)
+    ref["path"] = str(target)
+    return original

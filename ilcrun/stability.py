@@ -331,6 +331,20 @@ def closed_loop_equilibrium(exp, w: np.ndarray, guess: np.ndarray) -> np.ndarray
 
 
 def analyze(exp, result=None) -> StabilityReport:
+    """:func:`analyze_at_end`, with a note when the reference does not end at rest (a periodic sum of sines): its
+    final equilibrium is the rest point of holding y_d(T), not a linearisation along the motion."""
+    rep = analyze_at_end(exp, result)
+    ref = getattr(exp, "reference", None)
+    if ref is not None and not ref.ends_at_rest:
+        d = np.abs(exp.y_d[-1, :, 1:]).max()
+        rep.notes.append(f"the {ref.kind} reference does not end at rest (|y_d^(i)(T)| up to {d:.3g} for i >= 1): the "
+                         "final equilibrium is the static equilibrium holding y_d(T) = "
+                         f"{np.round(exp.y_d[-1, :, 0], 4).tolist()}, whose stability says nothing about the periodic "
+                         "motion itself")
+    return rep
+
+
+def analyze_at_end(exp, result=None) -> StabilityReport:
     """The stability report of an experiment (after a run: about the end state it reached).
 
     With a model error (plant != controller's model) the plant's static equilibrium for y_f is not a rest point of

@@ -178,6 +178,18 @@ def write_rollout_group(parent: h5py.Group, name: str, ro, compress: bool = True
     return g
 
 
+def write_reference_source(ref: h5py.Group, exp) -> None:
+    """``kind: file``: the reference file's bytes as ``/reference/source`` (uint8) with attrs ``path`` (as
+    configured), ``sha256``, ``derivatives`` (how they were obtained), so that ``ilcrun rerun`` replays it."""
+    src = getattr(getattr(exp, "reference", None), "source", None)
+    if src is None:
+        return
+    ds = ref.create_dataset("source", data=np.frombuffer(src["bytes"], dtype=np.uint8))
+    for k in ("path", "sha256", "derivatives"):
+        ds.attrs[k] = src[k]
+    ds.attrs["description"] = "bytes of the reference file (reference.path) the run read"
+
+
 def rollout_from_group(g: h5py.Group, y_d=None):
     """A :class:`ilcrun.closed_loop.Rollout` from a group written by :func:`write_rollout_group` (bit for bit)."""
     from .closed_loop import Rollout
@@ -305,6 +317,7 @@ class ResultWriter:
         ref = f.create_group("reference")
         _ds(ref, "t", exp.t)
         _ds(ref, "y_d", exp.y_d)
+        write_reference_source(ref, exp)
         self._commit_header()
 
     def _commit_header(self) -> None:

@@ -41,7 +41,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from . import SCHEMA_VERSION, __version__
-from .config import (ExperimentConfig, LoadedConfig, Num, _field_names, apply_override, format_validation_error,
+from .config import (ExperimentConfig, LoadedConfig, Num, _REFERENCE_KIND_OF, _field_names, apply_override, format_validation_error,
                      load_config, parse_yaml, read_text_file, validate_raw)
 from .errors import ConfigError, IlcrunError, OutputExistsError
 from . import journal
@@ -141,7 +141,7 @@ def _first_error(err: ValidationError, source: str, axis: str, value: Any) -> st
     path = ".".join(str(x) for x in loc)
     msg = e["msg"].removeprefix("Value error, ")
     if e["type"] == "extra_forbidden":
-        names = _field_names(ExperimentConfig, loc)
+        names = _field_names(ExperimentConfig, loc, _REFERENCE_KIND_OF.get(id(err)))
         close = difflib.get_close_matches(str(loc[-1]), names, n=1)
         hint = f"; did you mean '{close[0]}'?" if close else ""
         msg = f"'{path}' is not a config field{hint} (allowed at that level: {', '.join(names)})"
