@@ -279,12 +279,23 @@ class FileReference(_Strict):
     kind: Literal["file"]
     path: str = Field(description="CSV (header t, y or y0 .. y{p-1}, optional dy.., ddy..) or NPZ (t and y_d of shape "
                       "(N, p, k), or y, dy, ddy) file, relative to the config file's folder (or absolute).")
-    smoothing: Num | None = Field(default=None, ge=0, description="Without derivative columns: the smoothing parameter "
-                                  "lam of scipy's make_smoothing_spline (0: interpolating; none: chosen by generalised "
-                                  "cross-validation).")
+    smoothing: Literal["gcv"] | Num = Field(
+        default=0.0, description="Without derivative columns: the smoothing parameter lam >= 0 of scipy's "
+        "make_smoothing_spline (0: the interpolating cubic spline, for exact samples; 'gcv': lam chosen by generalised "
+        "cross-validation, for noisy samples).")
+
+    @field_validator("smoothing")
+    @classmethod
+    def _lam(cls, v: Any) -> Any:
+        if v != "gcv" and v < 0:
+            raise ValueError(f"must be >= 0 or 'gcv', got {v:g}")
+        return v
 
 
 def _reference_kind(value: Any) -> str:
+    """The member of the reference union: by ``kind`` (default min_jerk), of a mapping or of a validated model."""
+    if isinstance(value, BaseModel):
+        return str(getattr(value, "kind", "invalid"))
     if isinstance(value, dict):
         kind = value.get("kind", "min_jerk")
         return kind if kind in ("min_jerk", "periodic", "file") else "invalid"

@@ -27,8 +27,11 @@ Three kinds (``reference.kind``):
     must be each other's derivatives: the cumulative trapezoid integral of y^(i+1) stays within 1 % of the range of
     y^(i) (plus 1e-9) of ``y^(i) - y^(i)(t_0)``;
   - no derivatives: a cubic smoothing spline per output (:func:`scipy.interpolate.make_smoothing_spline`), which
-    minimises ``sum_j (y_j - s(t_j))^2 + lam int s''(t)^2 dt`` (``reference.smoothing`` = lam; 0 interpolates; none:
-    lam by generalised cross-validation). A cubic spline is C^2, enough for r = 2; y_d^(i) = s^(i)(t_k).
+    minimises ``sum_j (y_j - s(t_j))^2 + lam int s''(t)^2 dt`` (``reference.smoothing`` = lam, default 0: the
+    natural interpolating cubic spline, s'' = 0 at both ends; ``gcv``: lam by generalised cross-validation, for noisy
+    samples). A cubic spline is C^2, enough for r = 2; y_d^(i) = s^(i)(t_k). Accuracy on min_jerk (0 -> pi/2 in 3 s)
+    sampled every 10 ms, lam = 0: 5e-10 rad, 2e-7 rad/s, 7e-5 rad/s^2 (tests/test_references.py); GCV over-smooths
+    such exact samples (1.7e-2 rad/s^2).
 
   Continuity up to order r is checked on the data before fitting: a value column (and a given derivative column, or
   with computed derivatives the first divided difference of y, which shows a kink) may not jump: a step between two
@@ -308,8 +311,8 @@ def _check_samples(t: np.ndarray, arrays: list, where: str, horizon: float, r: i
         raise ConfigError(f"{where}: derivatives given up to order {given.index(False)} but not {', '.join(missing)}: "
                           f"give every derivative up to the relative degree r = {r}, or none (a smoothing spline "
                           "computes them)")
-    if all(given) and smoothing is not None:
-        raise ConfigError(f"{where}: reference.smoothing = {smoothing:g} is only used when the file has no derivative "
+    if all(given) and smoothing != 0:
+        raise ConfigError(f"{where}: reference.smoothing = {smoothing}: is only used when the file has no derivative "
                           "columns (this one has them)")
 
 
@@ -341,7 +344,7 @@ def _check_continuity(t: np.ndarray, arrays: list, where: str, r: int) -> None:
                                   f"{t[worst]:g} s (more than {CONSISTENCY:.0%} of its range, {np.ptp(lo[:, c]):.3g})")
 
 
-def resample(t: np.ndarray, arrays: list, grid: np.ndarray, r: int, smoothing: float | None) -> tuple[np.ndarray, str]:
+def resample(t: np.ndarray, arrays: list, grid: np.ndarray, r: int, smoothing: float | str = 0.0) -> tuple[np.ndarray, str]:
     """(y_d on ``grid`` (N, p, r + 1), how the derivatives were obtained) from checked samples."""
     from scipy.interpolate import BPoly, make_smoothing_spline
 
@@ -354,10 +357,10 @@ def resample(t: np.ndarray, arrays: list, grid: np.ndarray, r: int, smoothing: f
                 out[:, c, i] = bp(grid, nu=i) if i else bp(grid)
         return out, "given (quintic Hermite interpolation)"
     for c in range(p):
-        spl = make_smoothing_spline(t, arrays[0][:, c], lam=smoothing)
+        spl = make_smoothing_spline(t, arrays[0][:, c], lam=None if smoothing == "gcv" else float(smoothing))
         for i in range(r + 1):
             out[:, c, i] = spl(grid, nu=i) if i else spl(grid)
-    how = "cubic smoothing spline, lam chosen by GCV" if smoothing is None else f"cubic smoothing spline, lam = {smoothing:g}"
+    how = "cubic smoothing spline, lam chosen by GCV" if smoothing == "gcv" else f"cubic smoothing spline, lam = {float(smoothing):g}"
     return out, how
 
 
