@@ -33,6 +33,25 @@ def _relocate_urdf(raw: dict, lc, out_dir: Path) -> str | None:
     return f"robot.urdf '{spec}' (relative to {lc.base_dir}) written as '{raw['robot']['urdf']}' (relative to this file)"
 
 
+def _relocate_paths(raw: dict, lc, out_dir: Path) -> list[str]:
+    """robot.urdf (:func:`_relocate_urdf`), a file reference's ``reference.path`` and ``output_path`` are relative to
+    the config's folder: rewritten relative to the output's folder when they differ, so that they name the same
+    files; returns the notes."""
+    notes = [n for n in [_relocate_urdf(raw, lc, out_dir)] if n]
+    if out_dir.resolve() == lc.base_dir.resolve():
+        return notes
+    ref = raw.get("reference")
+    targets = [("reference.path", ref, "path")] if isinstance(ref, dict) and ref.get("kind") == "file" else []
+    targets.append(("output_path", raw, "output_path"))
+    for name, holder, key in targets:
+        spec = holder.get(key)
+        if not isinstance(spec, str) or Path(spec).expanduser().is_absolute():
+            continue
+        holder[key] = os.path.relpath((lc.base_dir / spec).resolve(), out_dir.resolve())
+        notes.append(f"{name} '{spec}' (relative to {lc.base_dir}) written as '{holder[key]}' (relative to this file)")
+    return notes
+
+
 def register(app: typer.Typer) -> None:
     """Add the ``tune`` command to the ilcrun app."""
 
@@ -95,9 +114,7 @@ def register(app: typer.Typer) -> None:
         except IlcrunError as exc:
             cli._fail(exc, 2)
             return
-        note = _relocate_urdf(res.raw, lc, out.parent)
-        if note:
-            res.searched.append(note)
+        res.searched.extend(_relocate_paths(res.raw, lc, out.parent))
         text = tuned_yaml(lc, res)
         yaml.safe_load(text)  # what is written parses
         tmp = out.parent / f".{out.name}.{os.getpid()}.tmp"

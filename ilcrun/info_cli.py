@@ -1,0 +1,139 @@
+"""``ilcrun info``: what a config's arm (or a bare URDF) looks like to ilcrun (thin layer over :mod:`ilcrun.info`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+_HELP = (
+    "Describe an arm for writing a config: joints (actuated, passive, stiffness, damping, rest angle), frames, link "
+    "masses, the output and D(x) = J M^-1 S at q0 (value, det, condition number), the final equilibrium for y_d(T) "
+    "(q, u) and its open-loop eigenvalues (the core's step with the feedback off, beside A of eq. 10). With --urdf "
+    "and no config: the URDF's joints, frames and masses only. --json prints one JSON object (non-finite numbers as "
+    "null). Exit code 0, or 2 on bad input."
+)
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.6g}"
+
+
+def _vec(v) -> str:
+    return "[" + ", ".join(_fmt(x) for x in v) + "]"
+
+
+def _eig(rows) -> str:
+    out = []
+    for re, im in rows:
+        out.append(f"{re:.4g}{im:+.4g}i" if abs(im) > 1e-12 else f"{re:.4g}")
+    return ", ".join(out)
+
+
+def _row(t, label: str, value) -> None:
+    """A row of plain text (no console markup: units in brackets stay)."""
+    from rich.text import Text
+
+    t.add_row(Text(label), value if isinstance(value, Text) else Text(str(value)))
+
+
+def print_info(d: dict, console) -> None:
+    """The tables of ``ilcrun info`` (joints, frames, links, then the config's output, D(x0) and equilibrium)."""
+    from rich.table import Table
+    from rich.text import Text
+
+    has_cfg = "actuated" in d
+    t = Table(title=Text(f"joints of {d['source']} (nq = {d['nq']}, nv = {d['nv']})"))
+    cols = ["#", "joint", "type", "axis", "child link"] + ([] if has_cfg else ["parent joint", "limits"])
+    if has_cfg:
+        cols += ["role", "K", "H", "rest"]
+    for c in cols:
+        t.add_column(Text(c))
+    for j in d["joints"]:
+        row = [str(j["index"]), j["name"], j["type"].removeprefix("JointModel"), _vec(j["axis"]) if j["axis"] else "-",
+               j["child_link"] or "-"]
+        if not has_cfg:
+            row += [j["parent"], f"[{_fmt(j['lower'])}, {_fmt(j['upper'])}]" if j["lower"] is not None else "-"]
+        if has_cfg:
+            row += ["actuated" if j["actuated"] else "passive", _fmt(j["stiffness"]), _fmt(j["damping"]), _fmt(j["rest"])]
+        t.add_row(*[Text(x) for x in row])
+    console.print(t)
+    if has_cfg:
+        console.print(Text("K [N m/rad], H [N m s/rad], rest [rad] (prismatic joints: N/m, N s/m, m); the limits are in --json"))
+    t = Table(title=Text("frames (output.frame may name any of them)"))
+    for c in ("frame", "type", "parent joint", "position at q = 0 [m]"):
+        t.add_column(Text(c))
+    for f in d["frames"]:
+        t.add_row(Text(f["name"]), f["type"], Text(f["parent_joint"]), _vec(f["position_at_zero"]))
+    console.print(t)
+    t = Table(title=Text(f"links (total mass {_fmt(d['total_mass'])} kg)"))
+    for c in ("joint", "link", "mass [kg]", "CoM in joint frame [m]", "inertia diag about CoM [kg m^2]"):
+        t.add_column(Text(c))
+    for ln in d["links"]:
+        t.add_row(Text(ln["joint"]), Text(ln["link"] or "-"), _fmt(ln["mass"]), _vec(ln["com"]),
+                  _vec([ln["inertia"][i][i] for i in range(3)]))
+    console.print(t)
+    if not has_cfg:
+        return
+    t = Table(title="output, decoupling matrix and final equilibrium")
+    t.add_column("quantity")
+    t.add_column("value")
+    o = d["output"]
+    _row(t, "actuated / passive", Text(f"{', '.join(d['actuated'])} / {', '.join(d['passive']) or '-'}"))
+    _row(t, "output", Text(f"{o['description']} (p = {o['p']}, relative degree {o['relative_degree']})"))
+    _row(t, "q0 [rad], y(q0)", f"{_vec(o['q0'])}, {_vec(o['y_q0'])}")
+    D = d["D_q0"]
+    _row(t, "D(x0) = J M^-1 S", "[" + "; ".join(_vec(r) for r in D["value"]) + "]")
+    _row(t, "det D(x0), cond D(x0)", f"{_fmt(D['det'])}, {_fmt(D['cond'])}")
+    r = d["reference"]
+    _row(t, "y_f = y_d(T)", _vec(r["y_f"]) + ("" if r["ends_at_rest"] else " (the reference does not end at rest)"))
+    e = d["equilibrium"]
+    if "error" in e:
+        _row(t, "final equilibrium", Text(f"not found: {e['error']}"))
+    else:
+        _row(t, "final equilibrium q_eq [rad]", _vec(e["q"]))
+        _row(t, "u_eq [N m]", _vec(e["u"]))
+        _row(t, "residual", f"{e['residual']:.2e} (solver started from {e['guess_source']})")
+        _row(t, f"open-loop eigenvalues [1/s] (core step, feedback off, log(z)/dt, dt = {e['dt']:g} s)", _eig(e["eig_open"]))
+        _row(t, "  eigenvalues of A of (10) [1/s]", _eig(e["eig_A10"]) + f" (max distance {e['agreement']:.2g})")
+        _row(t, "unstable / r m", f"{e['n_unstable']} / {o['relative_degree'] * len(d['actuated'])}: "
+                  + ("stabilizable (Prop. 1)" if e["stabilizable"] else "NOT stabilizable (Prop. 1)"))
+    console.print(t)
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``info`` command to the ilcrun app."""
+
+    @app.command(help=_HELP)
+    def info(
+        config: Optional[Path] = typer.Argument(None, help="Experiment YAML file."),
+        urdf: Optional[str] = typer.Option(None, "--urdf", help="A URDF instead of a config (a path, a shipped arm "
+                                           "such as two_link.urdf, or example-robot-data:<path>): joints, frames, masses."),
+        set_: list[str] = typer.Option([], "--set", help="Override a config field (as for `run`)."),
+        json_: bool = typer.Option(False, "--json", help="Print one JSON object (for scripts)."),
+    ) -> None:
+        import json
+
+        from . import cli
+        from .errors import IlcrunError
+        from .info import config_info, urdf_file_info
+
+        try:
+            if (config is None) == (urdf is None):
+                raise IlcrunError("ilcrun info: give a config file or --urdf PATH (one of them)")
+            if urdf is not None and set_:
+                raise IlcrunError("ilcrun info: --set needs a config file, not --urdf")
+            if config is not None:
+                from .config import load_config
+
+                d = config_info(load_config(config, set_))
+            else:
+                d = urdf_file_info(urdf)
+        except IlcrunError as exc:
+            cli._fail(exc, 2)
+            return
+        if json_:
+            typer.echo(json.dumps(cli._finite_or_null(d), allow_nan=False))
+        else:
+            print_info(d, cli.console)
