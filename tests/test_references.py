@@ -1,0 +1,410 @@
+"""References: periodic (point to point, sines) and from a file (CSV, NPZ), their validation, output_path."""
+
+from __future__ import annotations
+
+import hashlib
+
+import h5py
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from conftest import ROOT, short_raw
+from ilcrun.cli import app
+from ilcrun.config import load_config
+from ilcrun.errors import ConfigError
+from ilcrun.experiment import Experiment
+from ilcrun.references import find_jump, periodic_point_to_point, periodic_sines, resample
+from ilcrun.trajectory import min_jerk
+
+runner = CliRunner()
+
+
+def _write(tmp_path, raw, name="exp.yaml"):
+    p = tmp_path / name
+    p.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return p
+
+
+def _recipe_raw(**changes) -> dict:
+    """configs/two_link.yaml (the shipped law: kappa rule, previous-step loop, Q-filter, quasi-static u0) on a short
+    horizon with a 5 ms step, 4 trials, no evaluation rollout."""
+    raw = yaml.safe_load((ROOT / "configs" / "two_link.yaml").read_text())
+    raw["robot"]["urdf"] = str(ROOT / "robots" / "two_link.urdf")
+    raw.update(horizon=2.0, dt=0.005, iterations=4, evaluation=False, disturbances=[])
+    raw["reference"]["tf"] = 1.0
+    raw.update(changes)
+    return raw
+
+
+def _periodic_raw(**ref):
+    raw = short_raw()
+    raw.pop("horizon")
+    raw["reference"] = {"kind": "periodic", "y0": [0], "yf": [0.6], "period": 1.0, "repetitions": 2, **ref}
+    raw["disturbances"] = []
+    return raw
+
+
+# ------------------------------------------------------------------------------------------------ periodic
+
+def test_point_to_point_is_min_jerk_out_and_back():
+    P, hold = 2.0, 0.25
+    t = np.linspace(0, 3 * P, 6001)
+    y = periodic_point_to_point(t, [0.1], [0.9], P, hold, order=3)
+    m = P / 2 - hold
+    tau = np.mod(t, P)
+    out = min_jerk(tau, [0.1], [0.9], m, order=3)
+    back = min_jerk(tau - P / 2, [0.9], [0.1], m, order=3)
+    ref = np.where((tau >= P / 2)[:, None, None], back, out)
+    assert np.max(np.abs(y - ref)) < 1e-12
+    # periodic: y(t + P) = y(t); rests at both ends; ends at rest at y0
+    k = 2000  # samples per period
+    assert np.max(np.abs(y[:-k] - y[k:])) < 1e-9
+    assert np.allclose(y[-1, 0, :3], [0.1, 0, 0], atol=1e-12)  # (the jerk jumps at a move start)
+    i = np.searchsorted(t, m + 0.1)
+    assert np.allclose(y[i, 0, :3], [0.9, 0, 0], atol=1e-12)
+
+
+def test_point_to_point_is_c2_with_consistent_derivatives():
+    P = 1.0
+    t = np.arange(0, 2 * P + 1e-12, 1e-4)
+    y = periodic_point_to_point(t, [0.0, -0.2], [0.5, 0.3], P, 0.1, order=2)
+    for i in range(2):  # each derivative is the numerical derivative of the one below (no jump anywhere)
+        num = np.gradient(y[:, :, i], t, axis=0)
+        assert np.max(np.abs(num[1:-1] - y[1:-1, :, i + 1])) < 2e-3 * np.max(np.abs(y[:, :, i + 1]))
+    for i in range(3):
+        assert np.max(np.abs(np.diff(y[:, :, i], axis=0))) < 0.02 * (np.ptp(y[:, :, i]) + 1e-12)
+
+
+def test_sines_match_analytic_derivatives():
+    P = 1.5
+    a = np.array([[0.3, 0.1]])
+    ph = np.array([[0.2, -1.0]])
+    t = np.linspace(0, 3 * P, 901)
+    y = periodic_sines(t, [0.4], a, ph, P, order=3)
+    w1, w2 = 2 * np.pi / P, 4 * np.pi / P
+    exact = [0.4 + 0.3 * np.sin(w1 * t + 0.2) + 0.1 * np.sin(w2 * t - 1.0),
+             0.3 * w1 * np.cos(w1 * t + 0.2) + 0.1 * w2 * np.cos(w2 * t - 1.0),
+             -0.3 * w1**2 * np.sin(w1 * t + 0.2) - 0.1 * w2**2 * np.sin(w2 * t - 1.0),
+             -0.3 * w1**3 * np.cos(w1 * t + 0.2) - 0.1 * w2**3 * np.cos(w2 * t - 1.0)]
+    for i in range(4):
+        assert np.max(np.abs(y[:, 0, i] - exact[i])) < 1e-10 * max(1.0, np.max(np.abs(exact[i])))
+
+
+def test_periodic_horizon_derived_or_checked(tmp_path):
+    lc = load_config(_write(tmp_path, _periodic_raw(repetitions=3)))
+    assert lc.config.horizon == 3.0 and lc.config.reference.kind == "periodic"
+    raw = _periodic_raw()
+    raw["horizon"] = 2.0
+    assert load_config(_write(tmp_path, raw)).config.horizon == 2.0
+    raw["horizon"] = 2.5
+    with pytest.raises(ConfigError, match=r"horizon = 2.5 must equal reference.repetitions x reference.period = 2 x 1 = 2 s"):
+        load_config(_write(tmp_path, raw))
+
+
+def test_min_jerk_reference_unchanged(tmp_path):
+    """kind: min_jerk (the default, also when kind is left out) gives the same bytes as the min_jerk function."""
+    raw = short_raw()
+    raw["reference"].pop("kind")
+    exp = Experiment(load_config(_write(tmp_path, raw)))
+    ref = min_jerk(np.arange(401) * 0.005, [0.0], [np.pi / 2], 1.0, order=2)
+    assert exp.y_d.tobytes() == ref.tobytes()
+    assert exp.reference.kind == "min_jerk" and exp.reference.ends_at_rest
+
+
+# ------------------------------------------------------------------------------------------------ file
+
+def _csv(path, t, cols: dict):
+    names = ["t"] + list(cols)
+    rows = np.column_stack([t] + list(cols.values()))
+    path.write_text("# a comment line\n" + ",".join(names) + "\n"
+                    + "\n".join(",".join(f"{x:.17g}" for x in r) for r in rows) + "\n")
+
+
+def _file_raw(path, **ref):
+    raw = short_raw()
+    raw["reference"] = {"kind": "file", "path": path, **ref}
+    return raw
+
+
+def test_csv_values_only_reproduce_min_jerk(tmp_path):
+    """Min-jerk (0 -> pi/2 in 1 s, held to 2 s) sampled every 10 ms, values only: the interpolating cubic spline
+    gives y_d, y_d', y_d'' on the 5 ms grid within 1e-7, 1e-5, 1e-3 of each one's largest magnitude (measured 1.6e-8,
+    4.4e-6, 6.3e-4: the jerk of min_jerk jumps at 0 and at tf, which a C^2 spline can only follow to O(h^2) in y'')."""
+    ts = np.round(np.arange(201) * 0.01, 12)
+    y = min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0]
+    _csv(tmp_path / "ref.csv", ts, {"y": y})
+    exp = Experiment(load_config(_write(tmp_path, _file_raw("ref.csv"))))
+    exact = min_jerk(exp.t, [0.0], [np.pi / 2], 1.0, order=2)
+    err = np.abs(exp.y_d - exact).max(axis=(0, 1)) / np.abs(exact).max(axis=(0, 1))
+    assert err[0] < 1e-7 and err[1] < 1e-5 and err[2] < 1e-3, err
+    assert exp.reference.source["sha256"] == hashlib.sha256((tmp_path / "ref.csv").read_bytes()).hexdigest()
+
+
+def test_npz_with_derivatives_reproduces_min_jerk(tmp_path):
+    """Derivatives given (NPZ y_d (N, p, 3), the result file's layout): the quintic Hermite interpolant is exact at
+    the samples and within 1e-9 between them."""
+    ts = np.arange(101) * 0.02
+    yd = min_jerk(ts, [0.0, 0.2], [0.5, -0.3], 1.0, order=2)
+    np.savez(tmp_path / "ref.npz", t=ts, y_d=yd)
+    grid = np.arange(401) * 0.005
+    exact = min_jerk(grid, [0.0, 0.2], [0.5, -0.3], 1.0, order=2)
+    got, how = resample(ts, [yd[:, :, i] for i in range(3)], grid, 2)
+    assert "given" in how and np.max(np.abs(got - exact)) < 1e-9
+    # through a config of a 2-output arm (y = [q1, q1 + q2], both joints driven)
+    raw = _file_raw("ref.npz")
+    raw["robot"]["actuated"] = ["shoulder", "elbow"]
+    raw["output"] = {"C": [[1, 0], [1, 1]]}
+    exp = Experiment(load_config(_write(tmp_path, raw)))
+    assert exp.y_d.shape == (401, 2, 3) and np.max(np.abs(exp.y_d - exact)) < 1e-9
+
+
+def test_gcv_smoothing_of_noisy_samples(tmp_path):
+    """Noisy samples (1e-4 rad): the GCV spline's y_d' stays within 0.05 rad/s of the exact one; interpolating
+    them (smoothing 0) is much worse in y_d''."""
+    rng = np.random.default_rng(0)
+    ts = np.arange(201) * 0.01
+    y = min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0] + 1e-4 * rng.standard_normal(ts.size)
+    grid = np.arange(401) * 0.005
+    exact = min_jerk(grid, [0.0], [np.pi / 2], 1.0, order=2)
+    gcv, _ = resample(ts, [y[:, None], None, None], grid, 2, "gcv")
+    interp, _ = resample(ts, [y[:, None], None, None], grid, 2, 0.0)
+    e_gcv = np.abs(gcv - exact).max(axis=(0, 1))
+    e_int = np.abs(interp - exact).max(axis=(0, 1))
+    assert e_gcv[1] < 0.05 and e_gcv[2] < 0.5 * e_int[2], (e_gcv, e_int)
+
+
+def test_jump_detector():
+    t = np.linspace(0, 1, 101)
+    assert find_jump(np.sin(3 * t), t) is None
+    assert find_jump(np.where(t < 0.5, 0.0, 1.0), t) == 49
+    kink = np.abs(t - 0.5)
+    assert find_jump(kink, t) is None and find_jump(np.diff(kink) / np.diff(t), 0.5 * (t[1:] + t[:-1])) is not None
+
+
+def _run_bad(tmp_path, raw, name="bad.yaml"):
+    cfg = _write(tmp_path, raw, name)
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(tmp_path / "x.h5")])
+    return r
+
+
+@pytest.mark.parametrize("case,pattern", [
+    ("missing", "reference.path = 'nope.csv': file not found"),
+    ("few", "too few samples: 3; at least 5"),
+    ("decreasing", "t is not strictly increasing: sample 3 has t = 0.2 after t = 0.3"),
+    ("short", "the samples cover t = [0, 1] s, not the horizon [0, 2] s"),
+    ("nan", "sample 2 (t = 1): a y column is not finite"),
+    ("outputs", "output columns ['y0', 'y1']: the output has p = 1 component, expected y"),
+    ("step", "y jumps from 0 to 1 between t = 0.98 and 1 s: the reference must be continuous"),
+    ("kink", "y' (the divided differences of y) jumps"),
+    ("partial", "derivatives given up to order 1 but not ddy"),
+    ("inconsistent", "dy is not the derivative of y"),
+    ("suffix", "must be a .csv or .npz file (got '.txt')"),
+    ("text", "data line 2: 'abc' is not a number"),
+    ("smoothing", "reference.smoothing = -1: must be >= 0 or 'gcv'"),
+])
+def test_bad_file_references_one_line_exit_2(tmp_path, case, pattern):
+    t = np.linspace(0, 2, 101)
+    path, ref = "ref.csv", {}
+    if case == "missing":
+        path = "nope.csv"
+    elif case == "few":
+        _csv(tmp_path / path, np.array([0, 1.0, 2.0]), {"y": np.zeros(3)})
+    elif case == "decreasing":
+        _csv(tmp_path / path, np.array([0, 0.1, 0.3, 0.2, 2.0]), {"y": np.zeros(5)})
+    elif case == "short":
+        _csv(tmp_path / path, np.linspace(0, 1, 11), {"y": np.zeros(11)})
+    elif case == "nan":
+        _csv(tmp_path / path, np.linspace(0, 2, 5), {"y": [0, 0, np.nan, 0, 0]})
+    elif case == "outputs":
+        _csv(tmp_path / path, t, {"y0": np.zeros(101), "y1": np.zeros(101)})
+    elif case == "step":
+        _csv(tmp_path / path, t, {"y": (t > 0.99).astype(float)})
+    elif case == "kink":
+        _csv(tmp_path / path, t, {"y": np.abs(t - 1.0)})
+    elif case == "partial":
+        _csv(tmp_path / path, t, {"y": np.sin(t), "dy": np.cos(t)})
+    elif case == "inconsistent":
+        _csv(tmp_path / path, t, {"y": np.sin(t), "dy": 2 * np.cos(t), "ddy": -2 * np.sin(t)})
+    elif case == "suffix":
+        path = "ref.txt"
+        (tmp_path / path).write_text("t,y\n0,0\n")
+    elif case == "text":
+        path = "ref.csv"
+        (tmp_path / path).write_text("t,y\n0,0\n0.5,abc\n")
+    elif case == "smoothing":
+        _csv(tmp_path / path, t, {"y": np.sin(t)})
+        ref = {"smoothing": -1}
+    r = _run_bad(tmp_path, _file_raw(path, **ref))
+    assert r.exit_code == 2, r.output
+    assert pattern in r.output, r.output
+    assert "bad.yaml" in r.output and len(r.output.strip().splitlines()) == 1, r.output
+
+
+@pytest.mark.parametrize("ref,horizon,pattern", [
+    (dict(period=0.0013), None, "reference.period = 0.0013: dt = 0.005 does not divide it"),
+    (dict(yf=None), None, "shape point_to_point needs yf"),
+    (dict(hold=0.5), None, "hold = 0.5 s: two rests must leave time for the moves, 2 hold < period = 1 s"),
+    (dict(shape="sines", yf=None), None, "shape sines needs amplitude"),
+    (dict(shape="sines", yf=None, amplitude=[[0.1, 0.2], [0.3]]), None, "every row needs the same number K >= 1"),
+    (dict(shape="sines", amplitude=[0.1]), None, "yf is only used with shape: point_to_point"),
+    (dict(amplitude=[0.1]), None, "amplitude is only used with shape: sines"),
+    (dict(repetitions=0), None, "reference.repetitions = 0: Input should be greater than or equal to 1"),
+    (dict(periods=3), None, "reference.periods: unknown key; did you mean 'period'?"),
+    (dict(), 3.0, "horizon = 3 must equal reference.repetitions x reference.period"),
+    (dict(kind="sine"), None, "reference.kind = 'sine': Input should be 'min_jerk', 'periodic' or 'file'"),
+])
+def test_bad_periodic_references_one_line_exit_2(tmp_path, ref, horizon, pattern):
+    raw = _periodic_raw(**ref)
+    raw["reference"] = {k: v for k, v in raw["reference"].items() if v is not None}
+    if horizon is not None:
+        raw["horizon"] = horizon
+    r = _run_bad(tmp_path, raw)
+    assert r.exit_code == 2, r.output
+    assert pattern in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1, r.output
+
+
+def test_sines_output_count_checked(tmp_path):
+    raw = _periodic_raw(shape="sines", amplitude=[[0.1], [0.2]])
+    raw["reference"].pop("yf")
+    r = _run_bad(tmp_path, raw)
+    assert r.exit_code == 2 and "reference.amplitude = [[0.1], [0.2]]: has 2 rows for p = 1 outputs" in r.output, r.output
+
+
+# ------------------------------------------------------------------------------------------------ end to end
+
+def _rms(path):
+    with h5py.File(path, "r") as f:
+        return f["summary/rms"][()], f["reference/y_d"][()], f.attrs["status"]
+
+
+def test_periodic_run_learns_and_reruns(tmp_path):
+    """ilcrun run on a periodic reference (point to point, 2 periods): complete, learns, the stored y_d is the
+    analytic one, the final equilibrium is the hanging rest y0 = 0, and rerun reproduces it bit for bit."""
+    raw = _recipe_raw()
+    raw.pop("horizon")
+    raw["reference"] = _periodic_raw(hold=0.1)["reference"]
+    cfg = _write(tmp_path, raw, "periodic.yaml")
+    out = tmp_path / "p.h5"
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    rms, y_d, status = _rms(out)
+    assert status == "complete" and rms[-1] < 0.5 * rms[0], rms
+    t = np.arange(401) * 0.005
+    assert np.max(np.abs(y_d - periodic_point_to_point(t, [0.0], [0.6], 1.0, 0.1))) < 1e-12
+    with h5py.File(out, "r") as f:
+        assert np.allclose(f["stability/q_eq"][()], 0.0, atol=1e-9)
+    r = runner.invoke(app, ["rerun", str(out), "-o", str(tmp_path / "p2.h5")])
+    assert r.exit_code == 0 and "identical" in r.output, r.output
+
+
+def test_sines_run_notes_the_end_in_motion(tmp_path):
+    raw = _periodic_raw(shape="sines", amplitude=[0.3], phase=[0.5])
+    raw["reference"].pop("yf")
+    raw["iterations"] = 2
+    cfg = _write(tmp_path, raw, "sines.yaml")
+    out = tmp_path / "s.h5"
+    r = runner.invoke(app, ["run", str(cfg), "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "does not end at rest" in " ".join(r.output.split()), r.output
+    with h5py.File(out, "r") as f:
+        yf = 0.3 * np.sin(0.5)
+        assert abs(f["reference/y_d"][-1, 0, 0] - yf) < 1e-12
+        eq = f["stability/q_eq"][()]
+        assert abs(eq.sum() - yf) < 1e-9  # the equilibrium holds y_d(T): q1 + q2 = y_d(T)
+
+
+def test_file_run_learns_and_rerun_replays_the_recorded_file(tmp_path):
+    """ilcrun run on a CSV reference; the file's bytes are in /reference/source (sha256 checked); rerun reproduces
+    the run bit for bit after the CSV has been deleted; a damaged stored copy is refused."""
+    ts = np.round(np.arange(101) * 0.02, 12)
+    _csv(tmp_path / "ref.csv", ts, {"y": min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0]})
+    sub = tmp_path / "cfgs"
+    sub.mkdir()
+    (sub / "ref.csv").write_bytes((tmp_path / "ref.csv").read_bytes())
+    cfg = _write(sub, _recipe_raw(reference={"kind": "file", "path": "ref.csv"}), "file.yaml")
+    out = tmp_path / "f.h5"
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    rms, y_d, status = _rms(out)
+    assert status == "complete" and rms[-1] < 0.5 * rms[0], rms
+    # the same run on the min_jerk reference the CSV was sampled from (every 20 ms): the same RMS to 1e-4 relative
+    mj = _write(sub, _recipe_raw(), "mj.yaml")
+    r = runner.invoke(app, ["run", str(mj), "-q", "-o", str(tmp_path / "mj.h5")])
+    assert r.exit_code == 0, r.output
+    rms_mj = _rms(tmp_path / "mj.h5")[0]
+    assert np.max(np.abs(rms - rms_mj) / rms_mj) < 1e-4, (rms, rms_mj)  # measured 2e-5
+    with h5py.File(out, "r") as f:
+        src = f["reference/source"]
+        assert src[()].tobytes() == (sub / "ref.csv").read_bytes() and src.attrs["path"] == "ref.csv"
+    (sub / "ref.csv").unlink()
+    r = runner.invoke(app, ["rerun", str(out), "-o", str(tmp_path / "f2.h5")])
+    assert r.exit_code == 0 and "identical" in r.output, r.output
+    with h5py.File(out, "r+") as f:
+        f["reference/source"][0] ^= 1
+    r = runner.invoke(app, ["rerun", str(out), "-o", str(tmp_path / "f3.h5")])
+    assert r.exit_code == 2 and "does not match its sha256" in r.output, r.output
+
+
+@pytest.mark.parametrize("name", ["periodic.yaml", "from_file.yaml"])
+def test_shipped_reference_configs_build(name):
+    exp = Experiment(load_config(ROOT / "configs" / name))
+    assert np.all(np.isfinite(exp.y_d)) and exp.reference.kind == {"periodic.yaml": "periodic", "from_file.yaml": "file"}[name]
+    assert exp.reference.ends_at_rest
+    u = exp.initial_feedforward()  # quasi-static input: finite, holding y_d
+    assert u.shape == (exp.N, 1) and np.all(np.isfinite(u))
+
+
+def test_quasi_static_input_of_a_periodic_reference_repeats(tmp_path):
+    exp = Experiment(load_config(_write(tmp_path, _periodic_raw(repetitions=3))))
+    u = exp.quasi_static_input(points=101)
+    k = exp.reference.period_samples
+    assert np.max(np.abs(u[:-k] - u[k:])) < 1e-12
+    # at the far point the input holds the arm at yf = 0.6 (the equilibrium's input)
+    from ilcrun.stability import find_equilibrium
+    i = int(np.argmax(exp.y_d[:k, 0, 0]))
+    eq = find_equilibrium(exp.ctrl, exp.output, exp.y_d[i, :, 0], exp.q0, "test")
+    assert abs(u[i, 0] - eq.u[0]) < 1e-3
+
+
+def test_kappa_rule_and_sweep_on_a_periodic_reference(tmp_path):
+    """gain_rule kappa picks its scale at the final equilibrium of the periodic reference (the hanging rest); a
+    sweep over the period (horizon derived per point) validates and runs."""
+    raw = _periodic_raw()
+    raw["controller"]["gain_rule"] = "kappa"
+    raw["controller"]["kappa_search"] = {"scale_min": -0.99, "scale_max": 0.0, "num": 12}
+    cfg = _write(tmp_path, raw, "base.yaml")
+    exp = Experiment(load_config(cfg))
+    assert exp.kappa_table is not None and exp.law.scale_fb < 0
+    sw = tmp_path / "sw.yaml"
+    sw.write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"reference.period": [0.5, 1.0]}}))
+    r = runner.invoke(app, ["sweep", str(sw), "-q", "-o", str(tmp_path / "sw.h5")])
+    assert r.exit_code == 0, r.output
+    with h5py.File(tmp_path / "sw.h5", "r") as f:
+        assert f.attrs["status"] == "complete"
+
+
+# ------------------------------------------------------------------------------------------------ output_path
+
+def test_output_path_is_relative_to_the_config_folder(tmp_path, monkeypatch):
+    """output_path in the config: relative to the config's folder; -o: relative to the working directory; neither:
+    results/<stem>.h5 in the working directory."""
+    sub = tmp_path / "cfgs"
+    sub.mkdir()
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    raw = short_raw(iterations=1, evaluation=False)
+    raw["output_path"] = "out/res.h5"
+    (sub / "out").mkdir()
+    cfg = _write(sub, raw, "exp.yaml")
+    r = runner.invoke(app, ["run", str(cfg), "-q"])
+    assert r.exit_code == 0, r.output
+    assert (sub / "out" / "res.h5").is_file() and not (work / "out").exists()
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "here.h5"])
+    assert r.exit_code == 0 and (work / "here.h5").is_file(), r.output
+    r = runner.invoke(app, ["run", str(cfg), "-q", "--set", "output_path=null"])
+    assert r.exit_code == 0 and (work / "results" / "exp.h5").is_file(), r.output
+    assert load_config(cfg).output_file() == sub.resolve() / "out" / "res.h5"
