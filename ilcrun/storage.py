@@ -187,6 +187,7 @@ def write_reference_source(ref: h5py.Group, exp) -> None:
     ds = ref.create_dataset("source", data=np.frombuffer(src["bytes"], dtype=np.uint8))
     for k in ("path", "sha256", "derivatives"):
         ds.attrs[k] = src[k]
+    ds.attrs["units"] = "byte"
     ds.attrs["description"] = "bytes of the reference file (reference.path) the run read"
 
 

@@ -408,3 +408,22 @@ def test_output_path_is_relative_to_the_config_folder(tmp_path, monkeypatch):
     r = runner.invoke(app, ["run", str(cfg), "-q", "--set", "output_path=null"])
     assert r.exit_code == 0 and (work / "results" / "exp.h5").is_file(), r.output
     assert load_config(cfg).output_file() == sub.resolve() / "out" / "res.h5"
+
+
+def test_tune_output_keeps_naming_the_same_files(tmp_path):
+    """The tuned YAML written into another folder: reference.path and output_path (relative to the config's folder)
+    are rewritten relative to the new file, so that they name the same files."""
+    from ilcrun.tune_cli import _relocate_paths
+
+    sub, out = tmp_path / "cfgs", tmp_path / "elsewhere"
+    sub.mkdir()
+    out.mkdir()
+    (sub / "ref.csv").write_text("t,y\n")
+    raw = _file_raw("ref.csv")
+    raw["output_path"] = "res/x.h5"
+    lc = load_config(_write(sub, raw))
+    new = yaml.safe_load(yaml.safe_dump(raw))
+    notes = _relocate_paths(new, lc, out)
+    assert (out / new["reference"]["path"]).resolve() == (sub / "ref.csv").resolve()
+    assert (out / new["output_path"]).resolve() == (sub / "res" / "x.h5").resolve()
+    assert len(notes) == 2 and "reference.path 'ref.csv'" in notes[0]
