@@ -246,29 +246,49 @@ class PeriodicReference(_Strict):
                                    "list for every output or one list per output.")
     phase: Rows | None = Field(default=None, description="sines: phases phi_k [rad], shaped like amplitude [0].")
 
-    @model_validator(mode="after")
-    def _shape(self) -> "PeriodicReference":
-        if self.shape == "point_to_point":
-            if self.yf is None:
-                raise ValueError("shape point_to_point needs yf (the far point of every period)")
-            for name in ("amplitude", "phase"):
-                if getattr(self, name) is not None:
-                    raise ValueError(f"{name} is only used with shape: sines (this reference has shape: point_to_point)")
-            if not 2 * self.hold < self.period:
-                raise ValueError(f"hold = {self.hold:g} s: two rests must leave time for the moves, 2 hold < period = "
-                                 f"{self.period:g} s")
-        else:
-            if self.amplitude is None:
+    # field validators (they run on defaults too), so that an error names its field: reference.hold, not reference
+    @field_validator("yf")
+    @classmethod
+    def _yf(cls, v, info):
+        shape = info.data.get("shape")
+        if shape == "point_to_point" and v is None:
+            raise ValueError("shape point_to_point needs yf (the far point of every period)")
+        if shape == "sines" and v is not None:
+            raise ValueError("only used with shape: point_to_point (this reference has shape: sines)")
+        return v
+
+    @field_validator("hold")
+    @classmethod
+    def _hold(cls, v, info):
+        shape, period = info.data.get("shape"), info.data.get("period")
+        if shape == "sines" and v != 0:
+            raise ValueError("only used with shape: point_to_point (this reference has shape: sines)")
+        if period is not None and not 2 * v < period:
+            raise ValueError(f"two rests must leave time for the moves: 2 hold < period = {period:g} s")
+        return v
+
+    @field_validator("amplitude")
+    @classmethod
+    def _amplitude(cls, v, info):
+        shape = info.data.get("shape")
+        if shape == "point_to_point" and v is not None:
+            raise ValueError("only used with shape: sines (this reference has shape: point_to_point)")
+        if shape == "sines":
+            if v is None:
                 raise ValueError("shape sines needs amplitude (a_k of harmonics k = 1 .. K)")
-            for name, v in (("yf", self.yf), ("hold", self.hold or None)):
-                if v is not None:
-                    raise ValueError(f"{name} is only used with shape: point_to_point (this reference has shape: sines)")
-            K = {len(r) for r in self.amplitude}
-            if len(K) != 1 or 0 in K:
-                raise ValueError(f"amplitude = {self.amplitude}: every row needs the same number K >= 1 of harmonics")
-            if self.phase is not None and {len(r) for r in self.phase} != K:
-                raise ValueError(f"phase = {self.phase}: needs {next(iter(K))} value(s) per row, like amplitude")
-        return self
+            if len({len(r) for r in v}) != 1 or not v[0]:
+                raise ValueError("every row needs the same number K >= 1 of harmonics")
+        return v
+
+    @field_validator("phase")
+    @classmethod
+    def _phase(cls, v, info):
+        shape, amp = info.data.get("shape"), info.data.get("amplitude")
+        if shape == "point_to_point" and v is not None:
+            raise ValueError("only used with shape: sines (this reference has shape: point_to_point)")
+        if v is not None and amp and {len(r) for r in v} != {len(amp[0])}:
+            raise ValueError(f"needs {len(amp[0])} value(s) per row, like amplitude")
+        return v
 
 
 class FileReference(_Strict):
