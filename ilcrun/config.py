@@ -348,7 +348,8 @@ def _without_reference_tags(err: ValidationError) -> ValidationError:
     except Exception:  # noqa: BLE001 - an error type that cannot be rebuilt: keep the original
         return err
     tags = [x for x in errs[0]["loc"] if x in _REFERENCE_TAGS]
-    _REFERENCE_KIND_OF[id(clean)] = _REFERENCE_TAGS[tags[0]]  # which member the first error is in (field names)
+    if tags:  # which member the first error is in (its field names for 'did you mean')
+        _REFERENCE_KIND_OF[id(clean)] = _REFERENCE_TAGS[tags[0]]
     if len(_REFERENCE_KIND_OF) > 64:
         _REFERENCE_KIND_OF.pop(next(iter(_REFERENCE_KIND_OF)))
     return clean
@@ -583,7 +584,7 @@ class ExperimentConfig(_Strict):
                 if isinstance(reps, int) and not isinstance(reps, bool) and reps >= 1 and math.isfinite(period) and period > 0:
                     raw = dict(raw)
                     raw["horizon"] = reps * period
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 pass
         return raw
 
