@@ -20,6 +20,7 @@ Every number comes from the model; nothing is typed by hand.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from pathlib import Path
 
@@ -103,11 +104,10 @@ def config_info(loaded) -> dict:
     from .experiment import Experiment
     from .stability import EquilibriumError, final_guess, find_equilibrium, linearise_rest, n_unstable, open_loop
 
-    cfg = loaded.config.model_copy(deep=True)
-    cfg.controller.gain_rule = "paper"
-    lc = type(loaded).__new__(type(loaded))
-    lc.__dict__.update(loaded.__dict__)
-    lc.config = cfg
+    lc = copy.copy(loaded)  # the same file, text and --set; its config with the kappa rule off
+    lc.config = loaded.config.model_copy(deep=True)
+    lc.config.controller.gain_rule = "paper"
+    cfg = lc.config
     exp = Experiment(lc)
     arm = exp.ctrl
     out = urdf_info(arm.model, source=str(cfg.robot.urdf))
