@@ -7,8 +7,9 @@ from __future__ import annotations
 
 import os
 import sys
-from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
+
+import numpy as np
 
 import typer
 from rich.console import Console
@@ -56,6 +57,14 @@ def esc(text: object) -> str:
     return escape(str(text))
 
 
-def default_result_path(stem: str) -> Path:
-    """The result file of a config (or sweep) with this stem when neither ``-o`` nor ``output_path`` names one."""
-    return Path("results") / f"{stem}.h5"
+def finite_or_null(x: Any) -> Any:
+    """JSON for scripts: non-finite numbers (a diverged trial's spectral radius, a deadbeat mode's -inf) become null."""
+    if isinstance(x, dict):
+        return {k: finite_or_null(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [finite_or_null(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    if isinstance(x, (np.integer, np.bool_)):
+        return x.item()
+    return x

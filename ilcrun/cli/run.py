@@ -13,11 +13,11 @@ from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsed
 from rich.table import Table
 
 from ..errors import IlcrunError
-from .common import console, default_result_path, err_console, esc, fail
+from .common import console, err_console, esc, fail, finite_or_null
 
 def run(
     config: Path = typer.Argument(..., help="Experiment YAML file (see configs/two_link.yaml and the README)."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Result file (default: output_path in the config, else results/<config stem>.h5)."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Result file, relative to the working directory (default: output_path in the config, relative to the config's folder, else results/<config stem>.h5)."),
     force: bool = typer.Option(False, "--force", help="Replace an existing result file (only once the new run has finished)."),
     set_: list[str] = typer.Option([], "--set", help="Override a config field: --set controller.epsilon=0.5, list items by index "
                                    "(--set controller.feedback.upsilon.0=5). Repeatable; validated like the file."),
@@ -43,7 +43,7 @@ def run(
         check_work(run_work(cfg), max_work, str(config), f"(iterations + evaluation) x samples = "
                    f"{cfg.iterations + int(cfg.evaluation)} x {cfg.n_steps + 1}")
         exp = Experiment(loaded)
-        out = output or (Path(loaded.config.output_path) if loaded.config.output_path else default_result_path(loaded.stem))
+        out = loaded.output_file(output)  # -o: working directory; output_path: the config's folder
         writer = ResultWriter(out, force=force, protect=[protect_as(config, "config")], resume=resume)
         start = writer.resume_trials(exp) if resume else []
     except IlcrunError as exc:
@@ -172,19 +172,6 @@ def print_analysis(an, exp) -> None:
         console.print(f"note: {note}", markup=False, soft_wrap=True)
 
 
-def _finite_or_null(x):
-    """JSON for scripts: non-finite numbers (a diverged trial's spectral radius, a deadbeat mode's -inf) become null."""
-    if isinstance(x, dict):
-        return {k: _finite_or_null(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite_or_null(v) for v in x]
-    if isinstance(x, (float, np.floating)):
-        return float(x) if np.isfinite(x) else None
-    if isinstance(x, (np.integer, np.bool_)):
-        return x.item()
-    return x
-
-
 def certify(
     config: Path = typer.Argument(..., help="Experiment YAML file."),
     set_: list[str] = typer.Option([], "--set", help="Override a config field (as for `run`)."),
@@ -247,7 +234,7 @@ def certify(
                "eig_closed": None if rep is None else [[z.real, z.imag] for z in rep.eig_closed],
                "problems": an.problems, "likely_fix": fix.line if fix else None,
                "likely_fix_set": fix.sets if fix else None}
-        typer.echo(json.dumps(_finite_or_null(out), allow_nan=False))
+        typer.echo(json.dumps(finite_or_null(out), allow_nan=False))
     else:
         print_analysis(an, exp)
         console.print(f"verdict: {c.verdict} ({c.explanation()})", markup=False, soft_wrap=True)

@@ -10,7 +10,8 @@ from typing import Optional
 import numpy as np
 import typer
 
-from .common import console, default_result_path, err_console, fail
+from ..config import default_result_file
+from .common import console, err_console, fail
 
 
 def register(app: typer.Typer) -> None:
@@ -52,7 +53,7 @@ def register(app: typer.Typer) -> None:
                 vtask = checking.add_task(f"{escape(sweep_file.name)}: validating points", total=None)
                 sw = load_sweep(sweep_file, max_work=max_work,
                                 on_validated=lambda i, n: checking.update(vtask, completed=i, total=n))
-            out = output or default_result_path(sw.name)
+            out = output or default_result_file(sw.name)
             writer = SweepWriter(out, sw, force=force, resume=resume)
             from ..executors import DaskExecutor, Executor, LocalExecutor
 
