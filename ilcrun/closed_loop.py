@@ -872,7 +872,8 @@ def run_trials(exps: Sequence, threads: int = 1, on_rollout: Callable | None = N
 
     Iteration j = 0 .. J-1 applies ``u_j = w_j + u_fb`` from ``x_j(0) = x0``; ``w_0 = u0``; after trial j
     ``w_{j+1} = u_j + Lff_j e_j`` (:meth:`MixedILCLaw.next_feedforward`); the evaluation rollout, when configured,
-    replays ``w_{J-1}`` with the evaluation disturbances. ``on_rollout(i, kind, j, rollout)`` after each rollout,
+    applies ``w_J`` (``evaluation_feedforward: last_update``, the newest learned input) or replays ``w_{J-1}``
+    (``last_trial``) with the evaluation disturbances. ``on_rollout(i, kind, j, rollout)`` after each rollout,
     ``on_done(i, result, wall_s)`` when experiment i has finished, ``on_round(active, finished)`` after each round.
     With ``catch`` a failed decoupling check ends that experiment with ``status = "error"``; without, it raises.
     ``start[i]`` (resume): the finished, non-diverged learning trials 0 .. k-1 of experiment i from an interrupted
@@ -916,7 +917,7 @@ def run_trials(exps: Sequence, threads: int = 1, on_rollout: Callable | None = N
         for i in active:
             s = states[i]
             j = s.j if s.phase == "iteration" else None
-            ws.append(s.w if j is not None else s.w_last)
+            ws.append(s.w if j is not None or s.exp.cfg.evaluation_feedforward == "last_update" else s.w_last)
             dists.append(s.exp.disturbances_for(j))
             noises.append(s.exp.noise_for(j))
             wheres.append(f"iteration {j}" if j is not None else "evaluation rollout")

@@ -394,6 +394,11 @@ class ExperimentConfig(_Strict):
     )
     q0: NumList = Field(default=[0.0], description="Initial joint angles x(0) of every rollout [rad].")
     evaluation: bool = Field(default=True, description="Run an evaluation rollout after the last iteration (with its disturbances).")
+    evaluation_feedforward: Literal["last_update", "last_trial"] = Field(
+        default="last_update",
+        description="Feedforward of the evaluation rollout: 'last_update' applies w_J, the update computed from the last "
+        "learning trial J-1 (the newest learned input, the paper's 'learned control actions at j = J'); 'last_trial' "
+        "replays w_{J-1}, the feedforward of the last learning trial (the behaviour of files without this field).")
     disturbances: list[DisturbanceConfig] = Field(default_factory=list)
     plant: PlantConfig | None = Field(
         default=None, description="Model error: the simulated plant differs from the controller's model (the config's robot).")

@@ -280,17 +280,36 @@ def default_rerun_path(path: str | Path) -> Path:
 class _StoredConfig(LoadedConfig):
     """A config rebuilt from a result file: /config_resolved reports the original robot.urdf."""
 
-    def __init__(self, *args, urdf_spec: str, backend_requested: str | None = None, **kw):
+    def __init__(self, *args, urdf_spec: str, backend_requested: str | None = None, drop: tuple[str, ...] = (),
+                 **kw):
         super().__init__(*args, **kw)
         self._urdf_spec = urdf_spec
         self._backend_requested = backend_requested
+        self._drop = drop
 
     def resolved_json(self) -> str:
         d = self.config.model_dump(mode="json")
         d["robot"]["urdf"] = self._urdf_spec
         if self._backend_requested is not None:
             d["simulation"]["backend"] = self._backend_requested
+        for key in self._drop:  # fields the original's version did not have (set to its behaviour): not reported
+            d.pop(key, None)
         return json.dumps(d, indent=2, sort_keys=True)
+
+
+#: top-level config fields added after files were first written, with the value that gives the behaviour of a file
+#: written before them (a stored config without the field is replayed with this value)
+ADDED_FIELDS: dict[str, object] = {"evaluation_feedforward": "last_trial"}
+
+
+def complete_stored(resolved: dict) -> tuple[dict, tuple[str, ...]]:
+    """The stored config with the fields of :data:`ADDED_FIELDS` it lacks filled in with the old behaviour; returns
+    (config, the names filled in)."""
+    raw = json.loads(json.dumps(resolved))
+    added = tuple(k for k in ADDED_FIELDS if k not in raw)
+    for k in added:
+        raw[k] = ADDED_FIELDS[k]
+    return raw, added
 
 
 def _as_text(v) -> str:
@@ -369,7 +388,7 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
         if urdf_file.suffix != ".urdf":
             urdf_file = tmpdir / "model.urdf"
         urdf_file.write_text(urdf_text)
-        raw = json.loads(json.dumps(resolved))
+        raw, added = complete_stored(resolved)
         raw["robot"]["urdf"] = str(urdf_file)
         cfg = validate_raw(raw, f"{path}:/config_resolved")
         # name: the config's, else the original config file's stem (kept in the root attribute)
@@ -378,7 +397,7 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
         if urdf_source.get("backend"):
             cfg.simulation.backend = urdf_source["backend"]
         lc = _StoredConfig(cfg, tmpdir / f"{name}.yaml", text, raw, source=f"{path}:/config_resolved",
-                           urdf_spec=urdf_spec, backend_requested=requested)
+                           urdf_spec=urdf_spec, backend_requested=requested, drop=added)
         exp = Experiment(lc)
         # the models were built from the stored text; they report the original's source, as the original did
         exp.plant.source = urdf_source.get("model", str(urdf_spec))
