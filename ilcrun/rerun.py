@@ -52,13 +52,13 @@ class GroupDiff:
     differ: list[str] = field(default_factory=list)     # "name: why"
     missing: list[str] = field(default_factory=list)    # in the original, not in the rerun
     extra: list[str] = field(default_factory=list)      # in the rerun, not in the original
-    expected: list[str] = field(default_factory=list)   # differences explained by an unfinished original
+    expected: list[str] = field(default_factory=list)   # differences explained (unfinished original, older schema)
 
     def line(self, tolerate_extra: bool = False) -> str:
         parts = list(self.differ)
         parts += [f"{m}: missing in the rerun" for m in self.missing]
         parts += [f"{x}: only in the rerun" + (" (the original did not finish)" if tolerate_extra else "") for x in self.extra]
-        parts += [f"{x} (the original did not finish)" for x in self.expected]
+        parts += list(self.expected)
         return f"{self.group}: " + "; ".join(parts)
 
 
@@ -94,7 +94,9 @@ class Comparison:
         out = [d.line(self.tolerate_extra) for d in self.diffs]
         if self.identical:
             extra = (" (the original is incomplete; the rerun's further trials are not compared)"
-                     if any(d.extra or d.expected for d in self.diffs) else "")
+                     if self.tolerate_extra and any(d.extra or d.expected for d in self.diffs) else "")
+            if any("added by schema" in x for d in self.diffs for x in d.expected):
+                extra += " (the rerun is written in the current schema; what it adds is listed above)"
             out.append(f"identical: all {self.datasets} datasets in {self.groups} groups of {self.original} match "
                        f"{self.rerun} bit for bit{extra}")
         else:
@@ -182,6 +184,9 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
     with h5py.File(original, "r") as fa, h5py.File(new, "r") as fb:
         res.original_status = str(fa.attrs.get("status", ""))
         res.rerun_status = str(fb.attrs.get("status", ""))
+        new_schema = int(fb.attrs.get("schema_version", 1))
+        old_schema = int(fa.attrs.get("schema_version", 1))
+        old_schema = old_schema if old_schema < new_schema else 0
         from .h5check import object_address
 
         groups: list[tuple[str, h5py.Group]] = []
@@ -247,17 +252,37 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
                 kind, target = _link(gb, k)
                 d.extra.append(k if kind == "hard" else f"{k} ({kind} link to {target})")
             _attrs_diff(name, ga, gb, d)
+            if old_schema:  # what the newer layout adds is expected in the rerun of an older file
+                _schema_expected(name, d, old_schema, new_schema)
             if name == "/" and res.tolerate_extra and res.rerun_status != res.original_status:
                 # an interrupted original: its status and message say so, the rerun's do not
                 for k in ("status", "message"):
                     hit = [x for x in d.differ if x.startswith(f"@{k}: ")]
                     for x in hit:
                         d.differ.remove(x)
-                        d.expected.append(f"@{k}: {res.original_status}, the rerun {res.rerun_status}" if k == "status"
-                                          else f"@{k}: {ga.attrs[k]!r}")
+                        d.expected.append((f"@{k}: {res.original_status}, the rerun {res.rerun_status}" if k == "status"
+                                           else f"@{k}: {ga.attrs[k]!r}") + " (the original did not finish)")
             if d.differ or d.missing or d.extra or d.expected:
                 res.diffs.append(d)
     return res
+
+
+def _schema_expected(name: str, d: GroupDiff, old: int, new: int) -> None:
+    """Move the differences a newer schema explains (its schema_version, the members and attributes it adds) from
+    ``d.differ`` / ``d.extra`` to ``d.expected``."""
+    from .results import names as N
+
+    added = set(N.ADDED_IN_3_ROOT) if name == "/" and old < 3 <= new else set()
+    added_attrs = set(N.ADDED_IN_3_ATTRS.get(name, ())) if old < 3 <= new else set()
+    hit = [x for x in d.extra if x in added or (x.startswith("@") and x[1:] in added_attrs)]
+    for x in hit:
+        d.extra.remove(x)
+    if hit:
+        d.expected.append(f"added by schema {new}: {', '.join(hit)}")
+    if name == "/":
+        for x in [x for x in d.differ if x.startswith("@schema_version: ")]:
+            d.differ.remove(x)
+            d.expected.append(f"@schema_version: {old} (the rerun is written in schema {new})")
 
 
 def _all_hard(f: h5py.File, path: str) -> bool:

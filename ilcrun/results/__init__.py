@@ -1,0 +1,25 @@
+"""The result files' one owner: names, writers and readers of run and sweep files (HDF5, schema version 3).
+
+* :mod:`~ilcrun.results.names`: the names of groups, datasets, attributes and dimensions, with units and
+  descriptions;
+* :mod:`~ilcrun.results.run_writer`: :class:`ResultWriter` (one run, crash-consistent through the run folder),
+  :func:`write_rollout_group` (one rollout into any group), :func:`write_summary`;
+* :mod:`~ilcrun.results.sweep_writer`: :class:`SweepWriter`;
+* :mod:`~ilcrun.results.describe`: units, descriptions and dimension scales of an assembled file;
+* :mod:`~ilcrun.results.readers`: :class:`RunFile`, :class:`SweepFile` (schemas 1-3) and :func:`rank_points`, the one
+  ranking of sweep points;
+* :mod:`~ilcrun.results.tables`: :func:`trial_dataset` (xarray) and :func:`sweep_table` (pandas), optional extra
+  ``ilcrun[xarray]``.
+
+The atomic pieces and the no-clobber placement are :mod:`ilcrun.journal`'s (:func:`ilcrun.journal.atomic_h5`).
+"""
+
+from __future__ import annotations
+
+from ..journal import atomic_h5
+from .readers import RolloutData, RunFile, SweepFile, best_points, open_result, rank_points
+from .run_writer import ResultWriter, write_rollout_group, write_summary
+from .tables import sweep_table, trial_dataset
+
+__all__ = ["ResultWriter", "RolloutData", "RunFile", "SweepFile", "atomic_h5", "best_points", "open_result",
+           "rank_points", "sweep_table", "trial_dataset", "write_rollout_group", "write_summary"]

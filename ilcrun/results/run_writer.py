@@ -1,0 +1,594 @@
+"""The run writer: one run's HDF5 result file (h5py). The layout is the README's (schema version 3); the names are
+:mod:`ilcrun.results.names`.
+
+Safety (see :mod:`ilcrun.journal`): while a run is going nothing is written into the result file. The header and
+every finished rollout are small files of the run folder ``.<name>.<pid>.run/`` next to the result (temporary name,
+fsync, rename), so a kill at any write loses at most the rollout being written; ``ilcrun run --resume`` continues from
+them. At the end the result is assembled under ``.<name>.<pid>.tmp`` and placed with :func:`ilcrun.journal.place`:
+a name that appeared while the run was going is never replaced (unless ``force``); an interrupted or failed run puts
+its incomplete file in place only where no file exists, else leaves it under the temporary name.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import errno as _errno
+import functools
+import io
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pinocchio as pin
+
+from .. import SCHEMA_VERSION, __version__
+from .. import journal
+from ..errors import ConfigError, IlcrunError, OutputExistsError
+from . import names as N
+from .describe import describe_run
+
+_COMP = dict(compression="gzip", compression_opts=4, shuffle=True)
+ROLLOUT_KEYS = N.ROLLOUT_KEYS
+#: HDF5 files whose writes failed for want of space: kept open, never flushed (see ResultWriter.abort)
+_BROKEN: list = []
+
+
+def _ds(group: h5py.Group, name: str, data, compress: bool = True) -> None:
+    arr = np.asarray(data)
+    if compress and arr.size >= 256:
+        group.create_dataset(name, data=arr, chunks=True, **_COMP)
+    else:
+        group.create_dataset(name, data=arr)
+
+
+def _text(group: h5py.Group, name: str, text: str) -> None:
+    group.create_dataset(name, data=text, dtype=h5py.string_dtype("utf-8"))
+
+
+class OutputError(IlcrunError):
+    """The result file cannot be written where asked (folder not creatable or not writable)."""
+
+
+class DiskFullError(OutputError):
+    """No space left on the device of the result file; the rollouts flushed before are kept (status incomplete)."""
+
+
+#: a rollout is written only when the folder has room for its arrays (uncompressed) plus this much
+SPACE_MARGIN = 1 << 20
+
+
+def is_enospc(exc: BaseException) -> bool:
+    """An OSError with errno ENOSPC, or HDF5's wrapped form of one (its message quotes errno = 28)."""
+    if isinstance(exc, DiskFullError):
+        return True
+    if isinstance(exc, OSError) and exc.errno == _errno.ENOSPC:
+        return True
+    text = str(exc)
+    return f"errno = {_errno.ENOSPC}," in text or "No space left on device" in text
+
+
+def _full(self, where) -> DiskFullError:
+    self.broken = True  # the HDF5 file must not be flushed or closed again (HDF5 can crash on it)
+    exc = DiskFullError(f"{getattr(self, 'path', where)}: no space left on device ({where})")
+    exc.hard = True
+    return exc
+
+
+def guard_space(fn):
+    """Turn a failed write for want of space into one DiskFullError and mark the writer ``broken``.
+
+    HDF5 writes buffered chunks when a dataset is closed, and h5py reports a failure there only as an "exception
+    ignored" (it cannot raise from a destructor): those are caught by a temporary ``sys.unraisablehook``."""
+
+    @functools.wraps(fn)
+    def wrapper(self, *a, **k):
+        import sys
+
+        hit: list[BaseException] = []
+        old = sys.unraisablehook
+
+        def hook(u):
+            if u.exc_value is not None and is_enospc(u.exc_value):
+                hit.append(u.exc_value)
+            else:
+                old(u)
+
+        sys.unraisablehook = hook
+        old_err, sys.stderr = sys.stderr, io.StringIO()  # h5py also prints those tracebacks itself
+        tmp = getattr(self, "tmp", None)
+        where = tmp.parent if tmp is not None else "the result file's folder"
+        try:
+            out = fn(self, *a, **k)
+        except DiskFullError as exc:
+            if getattr(exc, "hard", False):
+                self.broken = True
+            raise
+        except (OSError, RuntimeError, ValueError, KeyError) as exc:
+            if not (hit or is_enospc(exc)):
+                raise
+            raise _full(self, where) from None
+        finally:
+            sys.unraisablehook = old
+            said, sys.stderr = sys.stderr.getvalue(), old_err
+            if said and not (hit or "No space left on device" in said):
+                sys.stderr.write(said)
+        if hit or "No space left on device" in said:
+            raise _full(self, where)
+        return out
+
+    return wrapper
+
+
+def check_space(self, nbytes: int) -> None:
+    """Refuse to start writing ``nbytes`` (plus a margin) into a folder that has not that much room left."""
+    tmp = getattr(self, "tmp", None)
+    if tmp is None:
+        return
+    try:
+        free = shutil.disk_usage(tmp.parent).free
+    except OSError:
+        return
+    if free < nbytes + SPACE_MARGIN:
+        raise DiskFullError(f"{self.path}: no space left on device ({tmp.parent}: {free} bytes free, the next rollout "
+                            f"needs up to {nbytes + SPACE_MARGIN})")
+
+
+def prepare_folder(path: Path) -> None:
+    """The result file's folder exists (or is created) and takes a new file, else one OutputError line."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        why = " ".join(str(exc.strerror or exc.__class__.__name__).split())
+        raise OutputError(f"{path}: cannot write a result file there ({why}: {exc.filename or path.parent})") from None
+    try:
+        tempfile.TemporaryFile(dir=path.parent).close()
+    except OSError as exc:  # the probe's own name says nothing: name the folder
+        why = " ".join(str(exc.strerror or exc.__class__.__name__).split())
+        raise OutputError(f"{path}: cannot write a result file there ({why}: {path.parent})") from None
+
+
+def check_target(path: Path, force: bool, protect=()) -> None:
+    for p in protect:
+        if p is not None and path.exists() and Path(p).exists() and os.path.samefile(path, p):
+            journal.check_replaceable(path, protect=[p])
+    if path.exists() and path.is_dir():
+        raise OutputExistsError(f"{path}: is a directory, not a result file")
+    if (path.exists() or path.is_symlink()) and not force:
+        raise OutputExistsError(f"{path}: result file exists; use --force to replace it or -o to choose another file")
+    if force:
+        journal.check_replaceable(path, protect=protect)
+
+
+def write_rollout_group(parent: h5py.Group, name: str, ro, compress: bool = True,
+                        t: h5py.Dataset | None = None) -> h5py.Group:
+    """One rollout (a :class:`ilcrun.closed_loop.Rollout`) as the group ``parent/name``: the datasets and attributes of
+    the README's /iterations/<jjjj>. Without ``compress`` the arrays are stored plain (6x faster than gzip, 1.6x the
+    size: pieces only a resume reads). With ``t`` (a dataset holding the same samples, bit for bit) the group's ``t``
+    is a hard link to it instead of a copy."""
+    sub = os.path.dirname(name)
+    g = (parent.require_group(sub) if sub else parent).create_group(os.path.basename(name))
+    for key in ROLLOUT_KEYS:
+        if key == "t" and t is not None and _same_bytes(t[()], ro.t):
+            g["t"] = t
+            continue
+        _ds(g, key, getattr(ro, key), compress=compress)
+    for key in N.ROLLOUT_OPTIONAL:
+        if getattr(ro, key, None) is not None:
+            _ds(g, key, getattr(ro, key), compress=compress)
+    g.attrs["rms"] = ro.rms
+    g.attrs["diverged"] = ro.diverged
+    g.attrs["diverged_at"] = np.nan if ro.diverged_at is None else ro.diverged_at
+    g.attrs["reason"] = ro.reason
+    g.attrs["disturbances"] = json.dumps(ro.disturbances)
+    return g
+
+
+def rollout_from_group(g: h5py.Group, y_d=None):
+    """A :class:`ilcrun.closed_loop.Rollout` from a group written by :func:`write_rollout_group` (bit for bit)."""
+    from ..closed_loop import Rollout
+
+    arr = {k: g[k][()] for k in ROLLOUT_KEYS}
+    at = g.attrs
+    t_div = float(at["diverged_at"])
+    return Rollout(**arr, y_d=y_d, rms=float(at["rms"]), diverged=bool(at["diverged"]),
+                   diverged_at=None if np.isnan(t_div) else t_div, reason=str(at["reason"]),
+                   disturbances=[tuple(d) for d in json.loads(at["disturbances"])],
+                   D_plant=g["D_plant"][()] if "D_plant" in g else None, noise=g["noise"][()] if "noise" in g else None)
+
+
+def _same_bytes(a, b) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    return a.dtype == b.dtype and a.shape == b.shape and np.ascontiguousarray(a).tobytes() == np.ascontiguousarray(b).tobytes()
+
+
+def copy_rollout(src: h5py.Group, parent: h5py.Group, name: str, t: h5py.Dataset | None = None) -> h5py.Group:
+    """The rollout group ``src`` (of a piece) as ``parent/name``, its ``t`` a hard link to ``t`` when the samples
+    are the same bytes (the stored bytes of every other member unchanged)."""
+    g = parent.create_group(name)
+    for k, v in src.attrs.items():
+        g.attrs[k] = v
+    for k in src.keys():
+        if k == "t" and t is not None and _same_bytes(src[k][()], t[()]):
+            g["t"] = t
+        else:
+            src.copy(src[k], g, name=k)
+    return g
+
+
+def write_summary(g: h5py.Group, rms, iterations_done: int, evaluation_rms: float | None) -> h5py.Group:
+    """``g/summary``: ``rms`` (one value per learning trial), attrs ``iterations_done`` and ``evaluation_rms`` (when
+    there was an evaluation rollout)."""
+    s = g.require_group(N.SUMMARY)
+    _ds(s, "rms", np.asarray(rms, dtype=float), compress=False)
+    s.attrs["iterations_done"] = int(iterations_done)
+    if evaluation_rms is not None:
+        s.attrs["evaluation_rms"] = float(evaluation_rms)
+    return s
+
+
+def joint_units(mdl) -> list[str]:
+    """Unit of each movable joint's coordinate: ``m`` for prismatic joints, else ``rad``."""
+    out = []
+    for jm in list(mdl.model.joints)[1:]:
+        name = jm.shortname()
+        out.append("m" if "Prismatic" in name or name in ("JointModelPX", "JointModelPY", "JointModelPZ") else "rad")
+    return out
+
+
+def copy_members(src: h5py.Group, dst: h5py.Group) -> None:
+    """Every member and attribute of ``src`` into ``dst`` (h5py object copy: the stored bytes, unchanged)."""
+    for k, v in src.attrs.items():
+        dst.attrs[k] = v
+    for k in src.keys():
+        src.copy(src[k], dst, name=k)
+
+
+class ResultWriter:
+    """Write one run's result; use as a context manager around the run.
+
+    ``write_header`` and ``write_rollout`` store pieces in the run folder (``self.folder``); ``write_analysis``
+    keeps the analysis for the end; ``finish`` assembles the result file and places it. With ``resume`` the
+    finished trials of an interrupted run of the same target and config are taken over (:meth:`resume_trials`).
+    An exception inside the ``with`` block ends the run as ``incomplete`` (:meth:`abort`).
+    """
+
+    def __init__(self, path: str | Path, force: bool = False, protect=(), resume: bool = False):
+        self.path = Path(path)
+        self.force = force
+        self.protect = [Path(p) for p in protect if p is not None]
+        self.resume = resume
+        self.own: tuple[int, int] | None = None   # an earlier incomplete result of a resumed run: may be replaced
+        self.leftovers = journal.useful_leftovers(self.path, "iter_*.h5")
+        if not resume or not self._placed_by_leftover():
+            check_target(self.path, force, self.protect)
+        prepare_folder(self.path)  # the folder must exist (or be creatable) and take a new file: fail here, before any work
+        self.folder = journal.run_folder(self.path)
+        self.tmp = journal.tmp_for(self.folder)
+        self.f: h5py.File | None = None          # the header piece while it is being written
+        self.final_path: Path | None = None
+        self.refused = False
+        self.trials = 0                           # learning trials in the run folder
+        self.resumed_from: Path | None = None
+        self.merged: list[Path] = []              # folders of interrupted runs taken over (removed at the end)
+        self._header_done = False
+        self._analysis = None
+        self._takeover: list[Path] = []           # pieces of the resumed run, linked into this run's folder
+
+    def _placed_by_leftover(self) -> bool:
+        """The target is the incomplete result an interrupted run of it put in place (a resume may replace it)."""
+        ident = journal.identity(self.path)
+        for d in self.leftovers:
+            info = journal.read_json(d / "placed.json")
+            if ident is not None and info and tuple(info.get("identity", ())) == ident:
+                return True
+        return False
+
+    def __enter__(self) -> "ResultWriter":
+        self.folder.mkdir()
+        journal.fsync_dir(self.folder.parent)
+        for p in self._takeover:
+            journal.link_or_copy(p, self.folder / p.name)
+        journal.fsync_dir(self.folder)
+        self.trials = len(self._takeover)
+        self.f = h5py.File(self.folder / ".header.h5.tmp", "w")
+        a = self.f.attrs
+        a["ilcrun_version"] = __version__
+        a["schema_version"] = SCHEMA_VERSION
+        a["created_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        a["pinocchio_version"] = pin.__version__
+        a["casadi_version"] = _casadi_version()
+        a["status"] = "incomplete"
+        a["kind"] = "run"
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None and self.final_path is None:
+            from ..errors import RelativeDegreeError
+
+            reason = "interrupted" if exc_type is KeyboardInterrupt else f"{exc_type.__name__}: {exc}"
+            # a stopped run (relative degree lost) is a result: a resume would stop the same way
+            self.abort(reason, keep=not issubclass(exc_type, (RelativeDegreeError, journal.PlacementRefused)))
+        journal.release(self.folder)
+
+    # ------------------------------------------------------------------ content
+    @guard_space
+    def write_header(self, exp) -> None:
+        f = self.f
+        lc = exp.loaded
+        f.attrs["name"] = lc.name
+        _text(f, "config", lc.text)
+        _text(f, "config_resolved", lc.resolved_json())
+        g = f.create_group("model")
+        for mdl, grp in ((exp.plant, g),) + (() if exp.ctrl is exp.plant else ((exp.ctrl, f.create_group("controller_model")),)):
+            _text(grp, "urdf", mdl.urdf_text)
+            grp.create_dataset("joint_names", data=np.array(mdl.joint_names, dtype=object), dtype=h5py.string_dtype())
+            grp.create_dataset("actuated", data=np.array(mdl.actuated, dtype=object), dtype=h5py.string_dtype())
+            _ds(grp, "K", mdl.K)
+            _ds(grp, "H", mdl.H)
+            _ds(grp, "q_rest", mdl.q_rest)
+            _ds(grp, "S", mdl.S)
+            _ds(grp, "gravity", mdl.gravity)
+            for key, val in mdl.link_parameters().items():
+                _ds(grp, key, val)
+            grp.attrs["urdf_source"] = mdl.source
+            grp.attrs["joint_units"] = json.dumps(joint_units(mdl))
+            if getattr(mdl, "factors", None) is not None:
+                grp.attrs["factors"] = json.dumps(mdl.factors)
+        if exp.output.linear:
+            _ds(g, "C", exp.output.C)
+        g.attrs["output"] = json.dumps(exp.output.describe())
+        g.attrs["relative_degree"] = exp.r
+        g.attrs["controller_model_is_plant"] = exp.ctrl is exp.plant
+        law = f.create_group("law")
+        law.attrs["description"] = json.dumps(exp.law.describe())
+        law.attrs["gain_rule"] = exp.law.gain_rule
+        law.attrs["feedback_scale"] = exp.law.scale_fb
+        law.attrs["loop_resolution"] = exp.law.loop
+        law.attrs["backend"] = exp.backend  # simulation.backend as resolved (casadi | pinocchio); /config_resolved has what was asked
+        _ds(law, "ups_fb", exp.law.ups_fb)
+        _ds(law, "ups_ff", exp.law.ups_ff)
+        ref = f.create_group("reference")
+        _ds(ref, "t", exp.t)
+        _ds(ref, "y_d", exp.y_d)
+        self._commit_header()
+
+    def _commit_header(self) -> None:
+        if self._header_done:
+            return
+        self.f.close()
+        self.f = None
+        tmp = self.folder / ".header.h5.tmp"
+        journal.fsync_path(tmp)
+        os.rename(tmp, self.folder / "header.h5")
+        journal.fsync_dir(self.folder)
+        self._header_done = True
+
+    @guard_space
+    def write_rollout(self, name: str, ro) -> None:
+        """A finished rollout (``iterations/<jjjj>`` or ``evaluation``) as its own durable piece of the run folder."""
+        self._commit_header()
+        check_space(self, sum(np.asarray(getattr(ro, k)).nbytes for k in ROLLOUT_KEYS if getattr(ro, k, None) is not None))
+        piece = "evaluation.h5" if name == "evaluation" else f"iter_{int(os.path.basename(name)):04d}.h5"
+        journal.atomic_h5(self.folder / piece, lambda f: write_rollout_group(f, "rollout", ro))
+        if name != "evaluation":
+            self.trials += 1
+
+    def write_iteration(self, j: int, ro) -> None:
+        self.write_rollout(f"iterations/{j:04d}", ro)
+
+    def on_rollout(self, kind: str, j: int | None, ro) -> None:
+        """The ``Experiment.run`` callback: a learning iteration or the evaluation rollout, made durable."""
+        if kind == "iteration":
+            self.write_iteration(j, ro)
+        else:
+            self.write_rollout("evaluation", ro)
+
+    def write_analysis(self, an) -> None:
+        """/stability and /diagnostics, written into the result file when it is assembled."""
+        self._analysis = an
+
+    # ------------------------------------------------------------------ resume
+    def resume_trials(self, exp) -> list:
+        """Take over the finished learning trials of the interrupted run of this target with the same config (the one
+        with the most); returns them as rollouts (empty: nothing to resume). Raises ConfigError when interrupted runs
+        are there but none is of this config."""
+        want = exp.loaded.resolved_json()
+        urdf = exp.plant.urdf_text
+        best, best_n, other, same_config = None, -1, None, []
+        for d in self.leftovers:
+            try:
+                with h5py.File(d / "header.h5", "r") as h:
+                    same = (h["config_resolved"][()].decode() == want and h["model/urdf"][()].decode() == urdf
+                            and h.attrs["ilcrun_version"] == __version__ and h.attrs["pinocchio_version"] == pin.__version__)
+            except Exception:  # no header yet (killed at the start) or unreadable: nothing to take over
+                continue
+            if not same:
+                other = d
+                continue
+            same_config.append(d)
+            n = len(_trial_pieces(d))
+            if n > best_n:
+                best, best_n = d, n
+        if best is None:
+            if other is not None:
+                raise ConfigError(f"{self.path}: --resume: the interrupted run in {other} is of a different config "
+                                  "(its /config_resolved, URDF, ilcrun or Pinocchio version differs); run without "
+                                  "--resume, or use -o for another file")
+            return []
+        self.resumed_from = best
+        self.merged = same_config  # the others of this config hold fewer trials: removed at the end too
+        info = journal.read_json(best / "placed.json")
+        if info and tuple(info.get("identity", ())) == journal.identity(self.path):
+            self.own = journal.identity(self.path)
+        pieces = _trial_pieces(best)
+        ros = []
+        for j, p in enumerate(pieces):
+            with h5py.File(p, "r") as f:
+                ro = rollout_from_group(f["rollout"], exp.y_d)
+            if ro.diverged:  # the run ended there: simulated again (same result), so that the run ends as it did
+                break
+            ros.append(ro)
+            self._takeover.append(p)
+        return ros
+
+    # ------------------------------------------------------------------ closing
+    def _assemble(self, status: str, message: str, result=None) -> None:
+        """The result file ``self.tmp`` from the pieces (+ summary and analysis when finished), fsynced."""
+        if not self._header_done:
+            if self.f is not None:
+                self._commit_header()
+        with h5py.File(self.tmp, "w") as out:
+            hdr = self.folder / "header.h5"
+            if hdr.exists():
+                with h5py.File(hdr, "r") as h:
+                    copy_members(h, out)
+            pieces = _trial_pieces(self.folder)
+            if result is not None:
+                pieces = pieces[:len(result.iterations)]
+            ref_t = out[N.REFERENCE]["t"] if N.REFERENCE in out and "t" in out[N.REFERENCE] else None
+            if pieces:
+                its = out.create_group(N.ITERATIONS)
+                for p in pieces:
+                    with h5py.File(p, "r") as t:
+                        copy_rollout(t["rollout"], its, p.stem.removeprefix("iter_"), ref_t)
+            ev = self.folder / "evaluation.h5"
+            if ev.exists() and (result is None or result.evaluation is not None):
+                with h5py.File(ev, "r") as t:
+                    copy_rollout(t["rollout"], out, N.EVALUATION, ref_t)
+            if result is not None:
+                self.write_summary_into(out, result)
+                if self._analysis is not None:
+                    write_analysis_into(out, self._analysis)
+            describe_run(out)
+            out.attrs["status"] = status
+            out.attrs["message"] = message
+        journal.fsync_path(self.tmp)
+
+    @staticmethod
+    def write_summary_into(f, result) -> None:
+        write_summary(f, result.rms, len(result.iterations),
+                      None if result.evaluation is None else result.evaluation.rms)
+
+    def _place(self, allow_force: bool) -> bool:
+        ok = journal.place(self.tmp, self.path, force=self.force and allow_force, own=self.own, protect=self.protect)
+        self.final_path = self.path if ok else self.tmp
+        self.refused = not ok
+        return ok
+
+    def _cleanup(self) -> None:
+        journal.remove_tree(self.folder)
+        for d in self.merged:  # the interrupted run taken over, and its result if it was being assembled
+            journal.remove_tree(d)
+            journal.tmp_for(d).unlink(missing_ok=True)
+        journal.fsync_dir(self.path.parent)
+
+    def abort(self, reason: str, keep: bool = True) -> Path:
+        """Close as ``incomplete``; put it in place only if no file is there (even with --force). With ``keep`` the run
+        folder stays, so that ``--resume`` can continue the run (``placed.json`` names the file put in place)."""
+        if self.final_path is not None:
+            return self.final_path
+        if getattr(self, "broken", False):  # no space left: the pieces (each whole) are what is kept
+            if self.f is not None:
+                _BROKEN.append(self.f)  # a header piece that could not be written: never closed (closing writes)
+                self.f = None
+            self.final_path = self.folder
+            return self.final_path
+        try:
+            self._assemble("incomplete", reason)
+        except Exception:  # e.g. no space left: the pieces in the run folder are what is kept
+            self.final_path = self.folder
+            return self.final_path
+        placed = journal.place(self.tmp, self.path, own=self.own)
+        self.final_path = self.path if placed else self.tmp
+        if keep:
+            if placed:
+                journal.atomic_json(self.folder / "placed.json", {"identity": list(journal.identity(self.path))})
+        else:
+            self._cleanup()
+        return self.final_path
+
+    @guard_space
+    def finish(self, result) -> Path:
+        """Assemble the finished result and place it; raises :class:`ilcrun.journal.PlacementRefused` (the result
+        kept under ``self.tmp``) when its name was taken while the run was going."""
+        self._assemble(result.status, result.message, result)
+        if not self._place(allow_force=True):
+            self._cleanup()
+            raise journal.PlacementRefused(journal.refused_message(self.path, self.tmp), self.tmp)
+        self._cleanup()
+        return self.path
+
+
+def _trial_pieces(folder: Path) -> list[Path]:
+    """The run folder's learning-trial pieces iter_0000.h5, iter_0001.h5, ... (the leading run without gaps)."""
+    out = []
+    j = 0
+    while (folder / f"iter_{j:04d}.h5").exists():
+        out.append(folder / f"iter_{j:04d}.h5")
+        j += 1
+    return out
+
+
+def write_analysis_into(f: h5py.File, an) -> None:
+    """/stability (when the equilibrium was found) and /diagnostics."""
+    if an.stability is not None:
+        g = f.create_group("stability")
+        for k, v in an.stability.datasets().items():
+            g.create_dataset(k, data=np.asarray(v))
+        g.attrs["guess_source"] = an.stability.guess_source
+        g.attrs["notes"] = json.dumps(an.stability.notes)
+        g.attrs["definition_K_closed"] = ("K_fb = K - S du/dq at the rest point (the core's step linearised as "
+                                          "implemented, q' and y''_prev held)")
+        g.attrs["loop"] = an.stability.loop
+        g.attrs["linearised"] = "discrete step map of the closed-loop core; eig_closed = log(eig_closed_discrete)/dt"
+    d = f.create_group("diagnostics")
+    d.attrs["problems"] = json.dumps(an.problems)
+    if an.diagnostics:
+        for key in an.diagnostics[0]:
+            d.create_dataset(key, data=np.array([x[key] for x in an.diagnostics]))
+    c = an.certificate
+    if c is not None:
+        d.attrs["verdict"] = c.verdict
+        d.attrs["certificate"] = c.summary()
+        d.attrs["about"] = c.about
+        d.attrs["notes"] = json.dumps(c.notes)
+        d.attrs["explanation"] = c.explanation()
+        for k in ("spectral_radius", "sigma_max", "growth", "growth_iterations", "samples", "dt"):
+            d.create_dataset(k, data=getattr(c, k))
+        if c.growth_curve is not None:
+            d.create_dataset("growth_curve", data=c.growth_curve)
+
+
+# ---------------------------------------------------------------------- reading
+
+def read_rollout(g: h5py.Group) -> dict:
+    out = {k: g[k][()] for k in g.keys()}
+    out.update({k: g.attrs[k] for k in g.attrs.keys()})
+    return out
+
+
+def read_result(path: str | Path) -> dict:
+    """The whole file as nested dicts of numpy arrays (for tests, reports and scripts)."""
+    with h5py.File(path, "r") as f:
+        res = {"attrs": dict(f.attrs), "config": f["config"][()].decode(), "config_resolved": json.loads(f["config_resolved"][()])}
+        res["model"] = {k: f["model"][k][()] for k in f["model"].keys()}
+        res["reference"] = {k: f["reference"][k][()] for k in f["reference"].keys()}
+        res["iterations"] = [read_rollout(f["iterations"][k]) for k in sorted(f["iterations"].keys())] if "iterations" in f else []
+        res["evaluation"] = read_rollout(f["evaluation"]) if "evaluation" in f else None
+        res["summary"] = {k: f["summary"][k][()] for k in f["summary"].keys()} if "summary" in f else {}
+        for grp in ("stability", "diagnostics"):
+            res[grp] = ({k: f[grp][k][()] for k in f[grp].keys()} | dict(f[grp].attrs)) if grp in f else None
+    return res
+
+
+def _casadi_version() -> str:
+    try:
+        import casadi
+
+        return str(casadi.__version__)
+    except Exception:  # pragma: no cover - casadi is a dependency
+        return "not installed"
