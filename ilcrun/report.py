@@ -314,6 +314,7 @@ class SweepData:
     kappa_source: str
     problem: str = ""
     tol: float = float("nan")  # attr tol of /table: the RMS tolerance of iterations_to_tol  # why the table cannot be used, if it cannot
+    kappa_rows: np.ndarray | None = None  # each row's own kappa (ilcrun.results.SweepFile.kappa), when readable
 
     def column(self, key) -> np.ndarray | None:
         if self.table is None or self.table.dtype.names is None or key not in self.table.dtype.names:
@@ -349,7 +350,8 @@ class SweepData:
 
     def over_kappa(self) -> np.ndarray:
         d = self.num("stiffness_distance")
-        return np.isfinite(d) & (d > self.kappa)
+        k = self.kappa_rows if self.kappa_rows is not None and len(self.kappa_rows) == len(d) else self.kappa
+        return np.isfinite(d) & (d > k)
 
     def iterations_to_tol(self) -> np.ndarray:
         it = self.num("iterations_to_tol")
@@ -410,7 +412,14 @@ def load_sweep(path: str | Path) -> SweepData:
             tol = float(_attr(ds, "tol", np.nan))
         except (TypeError, ValueError):
             tol = np.nan
-        return SweepData(path, name, attrs, axes, table, kappa, ksrc, problem, tol)
+        try:  # each point's own kappa, as the sweep console ranks (ilcrun.results.rank_points)
+            from .results import SweepFile
+
+            with SweepFile(path) as sf:
+                kappa_rows = sf.kappa
+        except Exception:  # noqa: BLE001 - a damaged file is reported through the table's problem
+            kappa_rows = None
+        return SweepData(path, name, attrs, axes, table, kappa, ksrc, problem, tol, kappa_rows)
 
 
 # =============================================================================== style helpers

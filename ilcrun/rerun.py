@@ -37,7 +37,7 @@ from .config import LoadedConfig, validate_raw
 from .errors import IlcrunError
 
 #: root attributes that differ between any two runs
-VOLATILE_ATTRS = {"/": {"created_utc", "rerun_of"}}
+VOLATILE_ATTRS = {"/": {"created_utc", "rerun_of", "continued_from"}}
 
 
 class RerunError(IlcrunError):
@@ -204,6 +204,7 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
                     seen[object_address(g[k])] = name.rstrip("/") + "/" + k
                     stack.append((name.rstrip("/") + "/" + k, g[k]))
         res.groups = len(groups)
+        seen_ds: set = set()
         for name, ga in groups:
             d = GroupDiff(name)
             gb = None
@@ -237,7 +238,10 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
                     continue
                 if not isinstance(obj, h5py.Dataset):
                     continue
-                res.datasets += 1
+                addr = object_address(obj)
+                if addr not in seen_ds:  # a dataset hard-linked into several groups (t) counts once; each link is compared
+                    seen_ds.add(addr)
+                    res.datasets += 1
                 if k not in gb.keys() or _link(gb, k)[0] != "hard" or not isinstance(gb[k], h5py.Dataset):
                     d.missing.append(k)
                     continue
@@ -388,6 +392,40 @@ def _read_stored(path: Path) -> tuple[dict, str, str, str, dict]:
     return resolved, text, urdf, name, source
 
 
+def stored_experiment(path: str | Path, tmpdir: Path, changes: dict | None = None):
+    """The experiment stored in the run file ``path`` rebuilt from ``/config_resolved`` and ``/model/urdf`` alone
+    (the URDF text written into ``tmpdir``, which must outlive the experiment's use), with the top-level config
+    fields of ``changes`` replaced (e.g. ``{"iterations": 20}``). The trials run on the backend the original ran on.
+    Returns the :class:`~ilcrun.experiment.Experiment`; raises :class:`RerunError` (one line) when the file cannot
+    be rebuilt."""
+    from .experiment import Experiment
+
+    path = Path(path)
+    resolved, text, urdf_text, name, urdf_source = _read_stored(path)
+    urdf_spec = resolved["robot"].get("urdf")
+    urdf_file = tmpdir / (Path(str(urdf_spec)).name if urdf_spec else "model.urdf")
+    if urdf_file.suffix != ".urdf":
+        urdf_file = tmpdir / "model.urdf"
+    urdf_file.write_text(urdf_text)
+    raw, added = complete_stored(resolved)
+    raw.update(changes or {})
+    raw["robot"]["urdf"] = str(urdf_file)
+    cfg = validate_raw(raw, f"{path}:/config_resolved")
+    # name: the config's, else the original config file's stem (kept in the root attribute)
+    # the trials run on the backend the original ran on (/law attr backend); the config still says what it asked
+    requested = cfg.simulation.backend
+    if urdf_source.get("backend"):
+        cfg.simulation.backend = urdf_source["backend"]
+    lc = _StoredConfig(cfg, tmpdir / f"{name}.yaml", text, raw, source=f"{path}:/config_resolved",
+                       urdf_spec=urdf_spec, backend_requested=requested, drop=added)
+    exp = Experiment(lc)
+    # the models were built from the stored text; they report the original's source, as the original did
+    exp.plant.source = urdf_source.get("model", str(urdf_spec))
+    if exp.ctrl is not exp.plant:
+        exp.ctrl.source = urdf_source.get("controller_model", str(urdf_spec))
+    return exp
+
+
 def rerun(path: str | Path, output: str | Path | None = None, force: bool = False,
           on_rollout: Callable[[str, int | None, object], None] | None = None) -> tuple[Path, Comparison]:
     """Run the experiment stored in ``path`` into ``output`` and compare. Returns (new file, comparison).
@@ -397,37 +435,15 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
     (relative degree lost) is written as ``incomplete`` like the original and compared.
     """
     from .analysis import analyze_run
-    from .experiment import Experiment
     from .journal import PlacementRefused
-    from .storage import ResultWriter
+    from .results import ResultWriter
 
     path = Path(path)
     out = Path(output) if output is not None else default_rerun_path(path)
     if out.resolve() == path.resolve():
         raise RerunError(f"{out}: is the file being rerun; choose another output with -o")
-    resolved, text, urdf_text, name, urdf_source = _read_stored(path)
-    urdf_spec = resolved["robot"].get("urdf")
     with tempfile.TemporaryDirectory(prefix="ilcrun-rerun-") as tmp:
-        tmpdir = Path(tmp)
-        urdf_file = tmpdir / (Path(str(urdf_spec)).name if urdf_spec else "model.urdf")
-        if urdf_file.suffix != ".urdf":
-            urdf_file = tmpdir / "model.urdf"
-        urdf_file.write_text(urdf_text)
-        raw, added = complete_stored(resolved)
-        raw["robot"]["urdf"] = str(urdf_file)
-        cfg = validate_raw(raw, f"{path}:/config_resolved")
-        # name: the config's, else the original config file's stem (kept in the root attribute)
-        # the trials run on the backend the original ran on (/law attr backend); the config still says what it asked
-        requested = cfg.simulation.backend
-        if urdf_source.get("backend"):
-            cfg.simulation.backend = urdf_source["backend"]
-        lc = _StoredConfig(cfg, tmpdir / f"{name}.yaml", text, raw, source=f"{path}:/config_resolved",
-                           urdf_spec=urdf_spec, backend_requested=requested, drop=added)
-        exp = Experiment(lc)
-        # the models were built from the stored text; they report the original's source, as the original did
-        exp.plant.source = urdf_source.get("model", str(urdf_spec))
-        if exp.ctrl is not exp.plant:
-            exp.ctrl.source = urdf_source.get("controller_model", str(urdf_spec))
+        exp = stored_experiment(path, Path(tmp))
         writer = ResultWriter(out, force=force, protect=[path])
         try:
             with writer:

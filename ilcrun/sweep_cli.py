@@ -146,23 +146,18 @@ def _kept(writer) -> str:
 
 
 def _print_best(console, path: Path, sw) -> None:
-    import h5py
     from rich.markup import escape
     from rich.table import Table
 
-    from .sweep import best_points, read_table
+    from .results import SweepFile
 
-    table, attrs = read_table(path)
-    with h5py.File(path, "r") as f:
-        kappa = np.array([f["points"][k].attrs["kappa"] for k in sorted(f["points"].keys())])
-        notes = {f["points"][k].attrs.get("stability_note", "") for k in f["points"].keys()} - {""}
-    if len(kappa) != len(table):
-        kappa = float(attrs["kappa"])
-    idx = best_points(table, kappa)
-    title = "best points by final RMS (complete, stable, ||K - K_fb|| <= kappa)"
-    if len(idx) == 0:
-        idx = best_points(table, kappa, require_stable=False)
-        title = "no point is stable within kappa: best points by final RMS among the complete ones"
+    with SweepFile(path) as sf:  # one ranking (each point's own kappa), the one ilcrun report uses
+        table, notes = sf.table, set(sf.notes)
+        idx = sf.best()
+        title = "best points by final RMS (complete, stable, ||K - K_fb|| <= kappa)"
+        if len(idx) == 0:
+            idx = sf.best(require_stable=False)
+            title = "no point is stable within kappa: best points by final RMS among the complete ones"
     axes = [a for a in sw.axis_names if len(sw.axes[a]) > 1] or list(sw.axis_names)
     t = Table(title=title)
     for c in [".".join(a.split(".")[-2:]) for a in axes] + ["final RMS [rad]", "its to tol", "stable", "||K-K_fb||", "status"]:
@@ -172,10 +167,10 @@ def _print_best(console, path: Path, sw) -> None:
         cells = []
         for a in axes:
             v = row[a]
-            cells.append(v.decode() if isinstance(v, bytes) else f"{v:.4g}" if isinstance(v, float) else str(v))
+            cells.append(f"{v:.4g}" if isinstance(v, float) else str(v))
         sd = float(row["stiffness_distance"])
         cells += [f"{row['final_rms']:.4g}", str(row["iterations_to_tol"]), str(bool(row["stable"])),
-                  "-" if math.isnan(sd) else f"{sd:.3g}", row["status"].decode()]
+                  "-" if math.isnan(sd) else f"{sd:.3g}", str(row["status"])]
         t.add_row(*(escape(c) for c in cells))
     console.print(t)
     for note in sorted(notes)[:3]:

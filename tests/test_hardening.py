@@ -446,7 +446,7 @@ def test_disk_full_before_a_rollout_is_one_line_and_keeps_the_finished_trials(tm
     """ENOSPC injected: the folder reports no room once two trials are written (checked before every rollout)."""
     monkeypatch.chdir(tmp_path)
     write(tmp_path, short_raw(iterations=4))
-    import ilcrun.storage as storage
+    import ilcrun.results.run_writer as run_writer
 
     calls = {"n": 0}
     real = shutil.disk_usage
@@ -487,7 +487,7 @@ def test_disk_full_during_a_write_on_a_real_tiny_filesystem(tmp_path):
     write(tmp_path, tiny_raw(iterations=30, horizon=2.0, dt=0.005, **{"reference": {"kind": "min_jerk", "y0": [0], "yf": ["pi/2"], "tf": 1.0}}))
     subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(full)], check=True)
     try:
-        code = ("import sys, ilcrun.storage as s; s.SPACE_MARGIN = -10**12; from ilcrun.cli import app; "
+        code = ("import sys, ilcrun.results.run_writer as s; s.SPACE_MARGIN = -10**12; from ilcrun.cli import app; "
                 "sys.argv = ['ilcrun'] + sys.argv[1:]; app()")
         p = subprocess.run([sys.executable, "-c", code, "run", "exp.yaml", "-q", "-o", str(full / "r.h5")],
                            cwd=tmp_path, capture_output=True, text=True, timeout=120)
@@ -525,13 +525,13 @@ def test_sweep_targets_and_schedulers_that_cannot_work_are_one_line(tmp_path, mo
     # a read-only folder (as root, permissions do not stop writes: the OS refusing is simulated)
     from types import SimpleNamespace
 
-    import ilcrun.storage as storage
+    import ilcrun.results.run_writer as run_writer
 
     def refuse(*a, **k):
         raise PermissionError(13, "Permission denied", str(tmp_path / "ro"))
 
     (tmp_path / "ro").mkdir()
-    monkeypatch.setattr(storage, "tempfile", SimpleNamespace(TemporaryFile=refuse))
+    monkeypatch.setattr(run_writer, "tempfile", SimpleNamespace(TemporaryFile=refuse))
     line = one_line(runner.invoke(app, ["sweep", "sw.yaml", "-q", "-o", "ro/s.h5"]))
     assert line == "error: ro/s.h5: cannot write a result file there (Permission denied: ro)"
 

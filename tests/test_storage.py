@@ -27,7 +27,7 @@ def test_round_trip(tmp_path):
     exp, res = _run(path)
     data = read_result(path)
     a = data["attrs"]
-    assert a["status"] == "complete" and a["schema_version"] == 2 and "pinocchio_version" in a and "created_utc" in a
+    assert a["status"] == "complete" and a["schema_version"] == 3 and "pinocchio_version" in a and "created_utc" in a
     assert len(data["iterations"]) == 3
     for ro, it in zip(res.iterations, data["iterations"]):
         for key in ("t", "q", "dq", "ddq", "u", "u_ff", "u_fb", "y", "e"):

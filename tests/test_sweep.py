@@ -132,7 +132,8 @@ def test_sweep_points_equal_their_single_runs(base, tmp_path):
     table, attrs = read_table(out)
     assert json.loads(attrs["axes"]) == ["controller.feedback.scale", "controller.feedback.enabled"]
     assert list(table.dtype.names) == ["controller.feedback.scale", "controller.feedback.enabled", "status", "final_rms",
-                                       "iterations_done", "iterations_to_tol", "stable", "stiffness_distance", "wall_s"]
+                                       "iterations_done", "iterations_to_tol", "stable", "stiffness_distance", "wall_s",
+                                       "kappa"]
     assert attrs["kappa"] == 2.0
     assert [r.decode() for r in table["status"]] == ["complete", "complete", "complete", "complete", "error", "complete"]
     with h5py.File(out) as f:
