@@ -24,8 +24,10 @@ def register(app: typer.Typer) -> None:
     def continue_(
         result: Path = typer.Argument(..., help="Result file of a finished `ilcrun run` (status complete)."),
         iterations: int = typer.Option(..., "--iterations", "-n", help="Learning trials to add (N >= 1)."),
-        output: Optional[Path] = typer.Option(None, "-o", "--output", help="New result file (default: <stem>.continued.h5 beside RESULT)."),
-        force: bool = typer.Option(False, "--force", help="Replace an existing output file (only once the continued run has finished)."),
+        output: Optional[Path] = typer.Option(None, "-o", "--output",
+                                              help="New result file (default: <stem>.continued.h5 beside RESULT)."),
+        force: bool = typer.Option(False, "--force",
+                                   help="Replace an existing output file (only once the continued run has finished)."),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar."),
     ) -> None:
         from rich.markup import escape
@@ -60,7 +62,7 @@ def register(app: typer.Typer) -> None:
         except KeyboardInterrupt:
             cli.err_console.print(Text("interrupted: the continued run did not finish; the original is unchanged"),
                                   soft_wrap=True)
-            raise typer.Exit(130)
+            raise typer.Exit(130) from None
         except PlacementRefused as exc:
             fail(exc, 2)
             return

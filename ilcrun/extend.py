@@ -76,8 +76,8 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
     Raises :class:`~ilcrun.errors.IlcrunError` (one line) when ``path`` is not a finished run file, ``n < 1``, or
     ``output`` exists without ``force`` (``output`` = ``path`` needs ``force``)."""
     from .analysis import analyze_run
-    from .results import ResultWriter, RunFile
     from .rerun import stored_experiment
+    from .results import ResultWriter, RunFile
 
     path = Path(path)
     out = Path(output) if output is not None else default_continue_path(path)
@@ -92,6 +92,7 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
             start = [run.rollout(j, exp.y_d) for j in range(J)]
         writer = ResultWriter(out, force=force, protect=[] if replace_original else [path])
         with writer:
+            assert writer.f is not None  # the header piece, open until write_header
             writer.f.attrs[N.ATTR_CONTINUED_FROM] = str(path)
             writer.write_header(exp)
             for j, ro in enumerate(start):  # the run folder holds them as an interrupted run's pieces would

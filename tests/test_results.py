@@ -14,6 +14,7 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from conftest import ROOT, short_raw
 from typer.testing import CliRunner
 
 from ilcrun.cli import app
@@ -22,8 +23,6 @@ from ilcrun.experiment import Experiment
 from ilcrun.rerun import compare_files, rerun
 from ilcrun.results import RunFile, SweepFile, best_points, rank_points, sweep_table, trial_dataset
 from ilcrun.results import names as N
-
-from conftest import ROOT, short_raw
 
 DATA = ROOT / "tests" / "data"
 runner = CliRunner()
@@ -115,7 +114,7 @@ def test_every_dataset_has_units_description_and_named_axes(new_files):
     for key in ("run", "sweep"):
         bad: list[str] = []
 
-        def visit(name, obj):
+        def visit(name, obj, bad=bad):
             if not isinstance(obj, h5py.Dataset):
                 return
             if "units" not in obj.attrs or not str(obj.attrs.get("description", "")).strip():

@@ -24,6 +24,7 @@ from ilcrun.config import load_config
 from ilcrun.errors import ConfigError, OutputExistsError
 from ilcrun.executors import LocalExecutor
 from ilcrun.experiment import Experiment
+from ilcrun.results import names as N
 from ilcrun.storage import read_rollout
 from ilcrun.sweep import SweepWriter, load_sweep, read_table, run_sweep
 
@@ -126,6 +127,11 @@ def test_combination_errors_name_the_point(base, tmp_path):
 
 def test_sweep_points_equal_their_single_runs(base, tmp_path):
     scales = [-0.5, 0.0, 1.0]  # 1.0: Gamma_fb = 1, positive position feedback here -> diverges in trial 0
+    # the statuses below are those of an evaluation that replays w_{J-1}; with w_J (the default) the short literal
+    # case's evaluation loses the relative degree for every point but the first
+    raw = yaml.safe_load(base.read_text())
+    raw["evaluation_feedforward"] = "last_trial"
+    base.write_text(yaml.safe_dump(raw, sort_keys=False))
     p = write_sweep(tmp_path, {"controller.feedback.scale": scales, "controller.feedback.enabled": [True, False]},
                     store="all", tol=0.5)
     out = run_lib(p, tmp_path / "r.h5")
@@ -185,7 +191,8 @@ def test_store_modes_and_existing_files(base, tmp_path):
     p2 = write_sweep(tmp_path, {"controller.feedback.scale": [-0.5, -0.3]}, store="summary", name="s2")
     out = run_lib(p2, out, force=True)
     with h5py.File(out) as f:
-        assert sorted(f["points/0001"].keys()) == ["config_resolved", "summary"]
+        # store summary: no rollouts (the point's coordinate datasets of schema 3 aside)
+        assert sorted(set(f["points/0001"].keys()) - set(N.DIMS)) == ["config_resolved", "summary"]
 
 
 def test_local_process_pool_gives_the_same_table(base, tmp_path):

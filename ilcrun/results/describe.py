@@ -55,7 +55,9 @@ class _Scope:
             ds = g.create_dataset(dim, data=_text_array(list(np.asarray(data).tolist())), dtype=h5py.string_dtype())
             ds.attrs["units"] = ""
         else:
-            ds = g.create_dataset(dim, data=np.asarray(data))
+            arr = np.asarray(data)
+            comp = dict(chunks=True, compression="gzip", compression_opts=4, shuffle=True) if arr.size >= 256 else {}
+            ds = g.create_dataset(dim, data=arr, **comp)
             ds.attrs["units"] = "s" if dim == "time" else "1"
         ds.make_scale(dim)
         ds.attrs["description"] = N.DIMS.get(dim, f"index along {dim}")

@@ -56,7 +56,8 @@ def open_result(path: str | Path, kind: str | None = None) -> h5py.File:
         got = f.attrs.get(N.ATTR_KIND)
         got = _str(got) if got is not None else None
         if got not in (N.KIND_RUN, N.KIND_SWEEP):
-            raise ResultFileError(f"{p}: not an ilcrun result file (root attr kind = {got!r}; expected 'run' or 'sweep')")
+            raise ResultFileError(f"{p}: not an ilcrun result file (root attr kind = {got!r}; "
+                                  "expected 'run' or 'sweep')")
         if kind is not None and got != kind:
             raise ResultFileError(f"{p}: a {got} file, not a {kind} file")
         schema = f.attrs.get(N.ATTR_SCHEMA, 1)
@@ -72,7 +73,8 @@ def open_result(path: str | Path, kind: str | None = None) -> h5py.File:
         raise
     except Exception as exc:  # noqa: BLE001 - damaged root attributes
         f.close()
-        raise ResultFileError(f"{p}: damaged result file: root attributes unreadable ({exc.__class__.__name__})") from None
+        raise ResultFileError(f"{p}: damaged result file: root attributes unreadable "
+                              f"({exc.__class__.__name__})") from None
     return f
 
 

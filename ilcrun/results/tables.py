@@ -31,7 +31,8 @@ def _need(module: str):
     except ImportError:
         from ..errors import IlcrunError
 
-        raise IlcrunError(f"{module} is not installed; install the optional extra: pip install 'ilcrun[xarray]'") from None
+        raise IlcrunError(f"{module} is not installed; install the optional extra: "
+                          "pip install 'ilcrun[xarray]'") from None
 
 
 def trial_dataset(path: str | Path, trial: int | str | None) -> "xarray.Dataset":
@@ -58,7 +59,7 @@ def trial_dataset(path: str | Path, trial: int | str | None) -> "xarray.Dataset"
                 dims = tuple(f"{key}_{i}" for i in range(arr.ndim))
             data_vars[key] = (dims, arr, {"units": _fill_units(units, subst), "description": desc})
         t = g["t"][()]
-        shapes = {d: s for v in data_vars.values() for d, s in zip(v[0], v[1].shape)}
+        shapes = {d: s for v in data_vars.values() for d, s in zip(v[0], v[1].shape, strict=True)}
         coords: dict[str, tuple] = {"time": ("time", t, {"units": "s", "description": N.DIMS["time"]})}
         names = {"joint": run.joint_names, "input": run.actuated,
                  "output": output_names(out_desc, shapes.get("output", 0)),
