@@ -344,8 +344,9 @@ def check_run_file(f: h5py.File, source: str) -> None:
         c.attr_text("/law", law, "description", as_json=True)
 
 
-SWEEP_ROW = {"status": "S", "final_rms": "fiu", "iterations_done": "iu", "iterations_to_tol": "iu", "stable": "biu",
-             "stiffness_distance": "fiu", "wall_s": "fiu"}
+SWEEP_ROW = {"status": "SO",  # fixed-length bytes (schemas 1-2) or UTF-8 strings (3)
+             "final_rms": "fiu", "iterations_done": "iu", "iterations_to_tol": "iu", "stable": "biu",
+             "stiffness_distance": "fiu", "wall_s": "fiu", "kappa": "fiu"}
 
 
 def _unfinished_points(c: Checker) -> set[str]:

@@ -39,6 +39,9 @@ def short_raw(**changes) -> dict:
     raw["controller"]["feedback"]["scale"] = -0.5
     raw["disturbances"][0]["t"] = 1.5
     raw["robot"]["urdf"] = str(ROOT / "robots" / "two_link.urdf")
+    # Table I's feedforward weights anti-learn here (README): the newest update w_J (the default evaluation) leaves
+    # the relative degree in this short case's evaluation; the tests built on it were written for w_{J-1}
+    raw["evaluation_feedforward"] = "last_trial"
     for k, v in changes.items():
         cur = raw
         parts = k.split(".")

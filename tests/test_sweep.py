@@ -127,11 +127,6 @@ def test_combination_errors_name_the_point(base, tmp_path):
 
 def test_sweep_points_equal_their_single_runs(base, tmp_path):
     scales = [-0.5, 0.0, 1.0]  # 1.0: Gamma_fb = 1, positive position feedback here -> diverges in trial 0
-    # the statuses below are those of an evaluation that replays w_{J-1}; with w_J (the default) the short literal
-    # case's evaluation loses the relative degree for every point but the first
-    raw = yaml.safe_load(base.read_text())
-    raw["evaluation_feedforward"] = "last_trial"
-    base.write_text(yaml.safe_dump(raw, sort_keys=False))
     p = write_sweep(tmp_path, {"controller.feedback.scale": scales, "controller.feedback.enabled": [True, False]},
                     store="all", tol=0.5)
     out = run_lib(p, tmp_path / "r.h5")
