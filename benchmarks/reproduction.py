@@ -63,6 +63,12 @@ def study(name: str) -> dict:
     out["certificate"] = cert.summary() if cert else "not computed: no finished trial to linearise about"
     if res.evaluation is not None and res.status == "complete":
         out["recovery_s"], out["final_dev"] = recovery(res.evaluation, exp.y_d[-1, 0, 0])
+        ev, last = res.evaluation, res.iterations[-1]
+        before = ev.t < 6.0  # before the evaluation's kick: what the feedforward alone decides
+        out["evaluation_feedforward"] = exp.cfg.evaluation_feedforward
+        out["evaluation_rms"] = float(ev.rms)
+        out["evaluation_rms_before_kick"] = float(np.sqrt(np.mean((ev.y_d[before, 0, 0] - ev.y[before, 0, 0]) ** 2)))
+        out["last_trial_rms_before_kick"] = float(np.sqrt(np.mean((last.y_d[before, 0, 0] - last.y[before, 0, 0]) ** 2)))
     return out
 
 
@@ -113,6 +119,10 @@ def main() -> None:
         ("final RMS [rad]", PAPER["final_rms"]) + tuple(rms(d) for d in cols),
         ("||K - K_fb||_2 [N m/rad] (kappa = 2)", PAPER["stiffness"]) + tuple(g(d, "stiffness_distance", "{:.3g}") for d in cols),
         ("back within 0.01 rad of y_f after the 0.8 rad kick", "yes (Fig. 1b)") + tuple(rec(d) for d in cols),
+        ("evaluation rollout (applies w_J, the last update): RMS before the kick at 6 s / whole rollout [rad]", "-")
+        + tuple(f"{d['evaluation_rms_before_kick']:.4g} / {d['evaluation_rms']:.4g} (last trial J-1 before the "
+                f"kick: {d['last_trial_rms_before_kick']:.4g})" if "evaluation_rms" in d else f"n/a ({d['status']})"
+                for d in cols),
         ("certificate", "-") + tuple(d["certificate"] for d in cols),
     ]
     print("| quantity | paper | ilcrun, literal (`two_link_literal.yaml`) | ilcrun, shipped (`two_link.yaml`) | "

@@ -74,7 +74,7 @@ def is_enospc(exc: BaseException) -> bool:
 def _full(self, where) -> DiskFullError:
     self.broken = True  # the HDF5 file must not be flushed or closed again (HDF5 can crash on it)
     exc = DiskFullError(f"{getattr(self, 'path', where)}: no space left on device ({where})")
-    exc.hard = True
+    setattr(exc, "hard", True)  # noqa: B010 - read with getattr by the CLI's error printer
     return exc
 
 
@@ -318,6 +318,7 @@ class ResultWriter:
     @guard_space
     def write_header(self, exp) -> None:
         f = self.f
+        assert f is not None, "write_header inside the writer's with block, once"
         lc = exp.loaded
         f.attrs["name"] = lc.name
         _text(f, "config", lc.text)
@@ -359,7 +360,8 @@ class ResultWriter:
     def _commit_header(self) -> None:
         if self._header_done:
             return
-        self.f.close()
+        if self.f is not None:
+            self.f.close()
         self.f = None
         tmp = self.folder / ".header.h5.tmp"
         journal.fsync_path(tmp)
@@ -383,6 +385,7 @@ class ResultWriter:
     def on_rollout(self, kind: str, j: int | None, ro) -> None:
         """The ``Experiment.run`` callback: a learning iteration or the evaluation rollout, made durable."""
         if kind == "iteration":
+            assert j is not None
             self.write_iteration(j, ro)
         else:
             self.write_rollout("evaluation", ro)
@@ -506,7 +509,7 @@ class ResultWriter:
         self.final_path = self.path if placed else self.tmp
         if keep:
             if placed:
-                journal.atomic_json(self.folder / "placed.json", {"identity": list(journal.identity(self.path))})
+                journal.atomic_json(self.folder / "placed.json", {"identity": list(journal.identity(self.path) or ())})
         else:
             self._cleanup()
         return self.final_path
@@ -589,6 +592,6 @@ def _casadi_version() -> str:
     try:
         import casadi
 
-        return str(casadi.__version__)
+        return str(casadi.__version__)  # type: ignore[attr-defined]
     except Exception:  # pragma: no cover - casadi is a dependency
         return "not installed"

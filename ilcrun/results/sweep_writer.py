@@ -325,7 +325,7 @@ class SweepWriter:
         t.attrs["axes"] = json.dumps(self.sweep.axis_names)
         t.attrs["kappa"] = float(self.sweep.base.config.controller.kappa)
         t.attrs["tol"] = float(self.sweep.spec.tol)
-        t.attrs["columns"] = json.dumps(list(self.dtype.names))
+        t.attrs["columns"] = json.dumps(list(self.dtype.names or ()))
         t.attrs["units"] = json.dumps(TABLE_UNITS)
         t.attrs["description"] = N.DATASETS[("root", N.TABLE)][2]
         idx = f.create_dataset("point", data=np.array([int(i) for i in ids], dtype=np.int64))
