@@ -341,10 +341,6 @@ def complete_stored(resolved: dict) -> tuple[dict, tuple[str, ...]]:
     return raw, added
 
 
-def _as_text(v) -> str:
-    return v.decode("utf-8", "replace") if isinstance(v, bytes) else str(v)
-
-
 def _read_stored(path: Path) -> tuple[dict, str, str, str, dict]:
     """(resolved config, YAML text, URDF text, name, {group: urdf_source}) of a run file."""
     if not path.is_file():
@@ -374,21 +370,19 @@ def _read_stored(path: Path) -> tuple[dict, str, str, str, dict]:
         for need in ("config_resolved", "config", "model/urdf"):
             if need not in f:
                 raise RerunError(f"{path}: /{need} is missing; the experiment cannot be rebuilt from this file")
+        from .results import RunFile
+
+        run = RunFile(path, f)  # the typed reader over the file checked above
         try:
-            resolved = json.loads(f["config_resolved"][()])
+            resolved = json.loads(run.config_resolved_text)
         except (ValueError, TypeError) as exc:
             raise RerunError(f"{path}: /config_resolved is not valid JSON ({exc.__class__.__name__})") from None
-        text = _as_text(f["config"][()])
-        urdf = _as_text(f["model/urdf"][()])
-        name = str(f.attrs.get("name", path.stem))
-        backend = f["law"].attrs.get("backend") if "law" in f else None
+        text, urdf, name, backend = run.config_text, run.urdf, run.name, run.backend
         source = {g: str(f[g].attrs["urdf_source"]) for g in ("model", "controller_model")
                   if g in f and "urdf_source" in f[g].attrs}
     if not isinstance(resolved, dict) or not isinstance(resolved.get("robot"), dict):
         raise RerunError(f"{path}: /config_resolved is not an experiment config")
-    if isinstance(backend, bytes):
-        backend = backend.decode()
-    source["backend"] = str(backend) if backend in ("casadi", "pinocchio") else ""
+    source["backend"] = backend if backend in ("casadi", "pinocchio") else ""
     return resolved, text, urdf, name, source
 
 

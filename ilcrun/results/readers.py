@@ -119,9 +119,10 @@ def read_rollout_data(g: h5py.Group, j: int | None) -> RolloutData:
 class _File:
     kind = ""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, h5: h5py.File | None = None):
+        """Open ``path`` (checked by :func:`open_result`), or read the already open and checked file ``h5``."""
         self.path = Path(path)
-        self.h5: h5py.File = open_result(self.path, self.kind)
+        self.h5: h5py.File = h5 if h5 is not None else open_result(self.path, self.kind)
 
     def __enter__(self):
         return self
