@@ -33,8 +33,15 @@ class _Scope:
     def __init__(self, group: h5py.Group, values: dict[str, Values]):
         self.group = group
         self.values = values
+        self._made: dict[tuple[str, int], h5py.Dataset] = {}  # h5py lookups are what costs: each scale found once
 
     def scale(self, dim: str, n: int) -> h5py.Dataset:
+        key = (dim, n)
+        if key not in self._made:
+            self._made[key] = self._scale(dim, n)
+        return self._made[key]
+
+    def _scale(self, dim: str, n: int) -> h5py.Dataset:
         g = self.group
         if dim in g and isinstance(g[dim], h5py.Dataset):
             ds = g[dim]
