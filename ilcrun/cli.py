@@ -88,7 +88,7 @@ def run(
     from .progress import make_progress
     from .experiment import Experiment
     from .journal import PlacementRefused, protect_as
-    from .storage import ResultWriter
+    from .results import ResultWriter
 
     try:
         loaded = load_config(config, set_)
