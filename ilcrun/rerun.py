@@ -37,7 +37,7 @@ from .config import LoadedConfig, validate_raw
 from .errors import IlcrunError
 
 #: root attributes that differ between any two runs
-VOLATILE_ATTRS = {"/": {"created_utc", "rerun_of"}}
+VOLATILE_ATTRS = {"/": {"created_utc", "rerun_of", "continued_from"}}
 
 
 class RerunError(IlcrunError):
@@ -52,13 +52,13 @@ class GroupDiff:
     differ: list[str] = field(default_factory=list)     # "name: why"
     missing: list[str] = field(default_factory=list)    # in the original, not in the rerun
     extra: list[str] = field(default_factory=list)      # in the rerun, not in the original
-    expected: list[str] = field(default_factory=list)   # differences explained by an unfinished original
+    expected: list[str] = field(default_factory=list)   # differences explained (unfinished original, older schema)
 
     def line(self, tolerate_extra: bool = False) -> str:
         parts = list(self.differ)
         parts += [f"{m}: missing in the rerun" for m in self.missing]
         parts += [f"{x}: only in the rerun" + (" (the original did not finish)" if tolerate_extra else "") for x in self.extra]
-        parts += [f"{x} (the original did not finish)" for x in self.expected]
+        parts += list(self.expected)
         return f"{self.group}: " + "; ".join(parts)
 
 
@@ -94,7 +94,9 @@ class Comparison:
         out = [d.line(self.tolerate_extra) for d in self.diffs]
         if self.identical:
             extra = (" (the original is incomplete; the rerun's further trials are not compared)"
-                     if any(d.extra or d.expected for d in self.diffs) else "")
+                     if self.tolerate_extra and any(d.extra or d.expected for d in self.diffs) else "")
+            if any("added by schema" in x for d in self.diffs for x in d.expected):
+                extra += " (the rerun is written in the current schema; what it adds is listed above)"
             out.append(f"identical: all {self.datasets} datasets in {self.groups} groups of {self.original} match "
                        f"{self.rerun} bit for bit{extra}")
         else:
@@ -182,6 +184,9 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
     with h5py.File(original, "r") as fa, h5py.File(new, "r") as fb:
         res.original_status = str(fa.attrs.get("status", ""))
         res.rerun_status = str(fb.attrs.get("status", ""))
+        new_schema = int(fb.attrs.get("schema_version", 1))
+        old_schema = int(fa.attrs.get("schema_version", 1))
+        old_schema = old_schema if old_schema < new_schema else 0
         from .h5check import object_address
 
         groups: list[tuple[str, h5py.Group]] = []
@@ -199,6 +204,7 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
                     seen[object_address(g[k])] = name.rstrip("/") + "/" + k
                     stack.append((name.rstrip("/") + "/" + k, g[k]))
         res.groups = len(groups)
+        seen_ds: set = set()
         for name, ga in groups:
             d = GroupDiff(name)
             gb = None
@@ -232,7 +238,10 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
                     continue
                 if not isinstance(obj, h5py.Dataset):
                     continue
-                res.datasets += 1
+                addr = object_address(obj)
+                if addr not in seen_ds:  # a dataset hard-linked into several groups (t) counts once; each link is compared
+                    seen_ds.add(addr)
+                    res.datasets += 1
                 if k not in gb.keys() or _link(gb, k)[0] != "hard" or not isinstance(gb[k], h5py.Dataset):
                     d.missing.append(k)
                     continue
@@ -247,17 +256,37 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
                 kind, target = _link(gb, k)
                 d.extra.append(k if kind == "hard" else f"{k} ({kind} link to {target})")
             _attrs_diff(name, ga, gb, d)
+            if old_schema:  # what the newer layout adds is expected in the rerun of an older file
+                _schema_expected(name, d, old_schema, new_schema)
             if name == "/" and res.tolerate_extra and res.rerun_status != res.original_status:
                 # an interrupted original: its status and message say so, the rerun's do not
                 for k in ("status", "message"):
                     hit = [x for x in d.differ if x.startswith(f"@{k}: ")]
                     for x in hit:
                         d.differ.remove(x)
-                        d.expected.append(f"@{k}: {res.original_status}, the rerun {res.rerun_status}" if k == "status"
-                                          else f"@{k}: {ga.attrs[k]!r}")
+                        d.expected.append((f"@{k}: {res.original_status}, the rerun {res.rerun_status}" if k == "status"
+                                           else f"@{k}: {ga.attrs[k]!r}") + " (the original did not finish)")
             if d.differ or d.missing or d.extra or d.expected:
                 res.diffs.append(d)
     return res
+
+
+def _schema_expected(name: str, d: GroupDiff, old: int, new: int) -> None:
+    """Move the differences a newer schema explains (its schema_version, the members and attributes it adds) from
+    ``d.differ`` / ``d.extra`` to ``d.expected``."""
+    from .results import names as N
+
+    added = set(N.ADDED_IN_3_ROOT) if name == "/" and old < 3 <= new else set()
+    added_attrs = set(N.ADDED_IN_3_ATTRS.get(name, ())) if old < 3 <= new else set()
+    hit = [x for x in d.extra if x in added or (x.startswith("@") and x[1:] in added_attrs)]
+    for x in hit:
+        d.extra.remove(x)
+    if hit:
+        d.expected.append(f"added by schema {new}: {', '.join(hit)}")
+    if name == "/":
+        for x in [x for x in d.differ if x.startswith("@schema_version: ")]:
+            d.differ.remove(x)
+            d.expected.append(f"@schema_version: {old} (the rerun is written in schema {new})")
 
 
 def _all_hard(f: h5py.File, path: str) -> bool:
@@ -281,11 +310,12 @@ class _StoredConfig(LoadedConfig):
     """A config rebuilt from a result file: /config_resolved reports the original robot.urdf."""
 
     def __init__(self, *args, urdf_spec: str, backend_requested: str | None = None, reference_path: str | None = None,
-                 **kw):
+                 drop: tuple[str, ...] = (), **kw):
         super().__init__(*args, **kw)
         self._urdf_spec = urdf_spec
         self._backend_requested = backend_requested
         self._reference_path = reference_path
+        self._drop = drop
 
     def resolved_json(self) -> str:
         d = self.config.model_dump(mode="json")
@@ -294,11 +324,24 @@ class _StoredConfig(LoadedConfig):
             d["reference"]["path"] = self._reference_path
         if self._backend_requested is not None:
             d["simulation"]["backend"] = self._backend_requested
+        for key in self._drop:  # fields the original's version did not have (set to its behaviour): not reported
+            d.pop(key, None)
         return json.dumps(d, indent=2, sort_keys=True)
 
 
-def _as_text(v) -> str:
-    return v.decode("utf-8", "replace") if isinstance(v, bytes) else str(v)
+#: top-level config fields added after files were first written, with the value that gives the behaviour of a file
+#: written before them (a stored config without the field is replayed with this value)
+ADDED_FIELDS: dict[str, object] = {"evaluation_feedforward": "last_trial"}
+
+
+def complete_stored(resolved: dict) -> tuple[dict, tuple[str, ...]]:
+    """The stored config with the fields of :data:`ADDED_FIELDS` it lacks filled in with the old behaviour; returns
+    (config, the names filled in)."""
+    raw = json.loads(json.dumps(resolved))
+    added = tuple(k for k in ADDED_FIELDS if k not in raw)
+    for k in added:
+        raw[k] = ADDED_FIELDS[k]
+    return raw, added
 
 
 def _read_stored(path: Path) -> tuple[dict, str, str, str, dict]:
@@ -330,22 +373,55 @@ def _read_stored(path: Path) -> tuple[dict, str, str, str, dict]:
         for need in ("config_resolved", "config", "model/urdf"):
             if need not in f:
                 raise RerunError(f"{path}: /{need} is missing; the experiment cannot be rebuilt from this file")
+        from .results import RunFile
+
+        run = RunFile(path, f)  # the typed reader over the file checked above
         try:
-            resolved = json.loads(f["config_resolved"][()])
+            resolved = json.loads(run.config_resolved_text)
         except (ValueError, TypeError) as exc:
             raise RerunError(f"{path}: /config_resolved is not valid JSON ({exc.__class__.__name__})") from None
-        text = _as_text(f["config"][()])
-        urdf = _as_text(f["model/urdf"][()])
-        name = str(f.attrs.get("name", path.stem))
-        backend = f["law"].attrs.get("backend") if "law" in f else None
+        text, urdf, name, backend = run.config_text, run.urdf, run.name, run.backend
         source = {g: str(f[g].attrs["urdf_source"]) for g in ("model", "controller_model")
                   if g in f and "urdf_source" in f[g].attrs}
     if not isinstance(resolved, dict) or not isinstance(resolved.get("robot"), dict):
         raise RerunError(f"{path}: /config_resolved is not an experiment config")
-    if isinstance(backend, bytes):
-        backend = backend.decode()
-    source["backend"] = str(backend) if backend in ("casadi", "pinocchio") else ""
+    source["backend"] = backend if backend in ("casadi", "pinocchio") else ""
     return resolved, text, urdf, name, source
+
+
+def stored_experiment(path: str | Path, tmpdir: Path, changes: dict | None = None):
+    """The experiment stored in the run file ``path`` rebuilt from ``/config_resolved`` and ``/model/urdf`` alone
+    (the URDF text written into ``tmpdir``, which must outlive the experiment's use), with the top-level config
+    fields of ``changes`` replaced (e.g. ``{"iterations": 20}``). The trials run on the backend the original ran on.
+    Returns the :class:`~ilcrun.experiment.Experiment`; raises :class:`RerunError` (one line) when the file cannot
+    be rebuilt."""
+    from .experiment import Experiment
+
+    path = Path(path)
+    resolved, text, urdf_text, name, urdf_source = _read_stored(path)
+    urdf_spec = resolved["robot"].get("urdf")
+    urdf_file = tmpdir / (Path(str(urdf_spec)).name if urdf_spec else "model.urdf")
+    if urdf_file.suffix != ".urdf":
+        urdf_file = tmpdir / "model.urdf"
+    urdf_file.write_text(urdf_text)
+    raw, added = complete_stored(resolved)
+    raw.update(changes or {})
+    raw["robot"]["urdf"] = str(urdf_file)
+    ref_path = _materialize_reference(path, raw, tmpdir)
+    cfg = validate_raw(raw, f"{path}:/config_resolved")
+    # name: the config's, else the original config file's stem (kept in the root attribute)
+    # the trials run on the backend the original ran on (/law attr backend); the config still says what it asked
+    requested = cfg.simulation.backend
+    if urdf_source.get("backend"):
+        cfg.simulation.backend = urdf_source["backend"]
+    lc = _StoredConfig(cfg, tmpdir / f"{name}.yaml", text, raw, source=f"{path}:/config_resolved",
+                       urdf_spec=urdf_spec, backend_requested=requested, reference_path=ref_path, drop=added)
+    exp = Experiment(lc)
+    # the models were built from the stored text; they report the original's source, as the original did
+    exp.plant.source = urdf_source.get("model", str(urdf_spec))
+    if exp.ctrl is not exp.plant:
+        exp.ctrl.source = urdf_source.get("controller_model", str(urdf_spec))
+    return exp
 
 
 def rerun(path: str | Path, output: str | Path | None = None, force: bool = False,
@@ -356,39 +432,16 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
     written (it exists and ``force`` is not given). A run that fails the same way as the original
     (relative degree lost) is written as ``incomplete`` like the original and compared.
     """
-    from .experiment import Experiment
     from .journal import PlacementRefused
     from .record import record
-    from .storage import ResultWriter
+    from .results import ResultWriter
 
     path = Path(path)
     out = Path(output) if output is not None else default_rerun_path(path)
     if out.resolve() == path.resolve():
         raise RerunError(f"{out}: is the file being rerun; choose another output with -o")
-    resolved, text, urdf_text, name, urdf_source = _read_stored(path)
-    urdf_spec = resolved["robot"].get("urdf")
     with tempfile.TemporaryDirectory(prefix="ilcrun-rerun-") as tmp:
-        tmpdir = Path(tmp)
-        urdf_file = tmpdir / (Path(str(urdf_spec)).name if urdf_spec else "model.urdf")
-        if urdf_file.suffix != ".urdf":
-            urdf_file = tmpdir / "model.urdf"
-        urdf_file.write_text(urdf_text)
-        raw = json.loads(json.dumps(resolved))
-        raw["robot"]["urdf"] = str(urdf_file)
-        ref_path = _materialize_reference(path, raw, tmpdir)
-        cfg = validate_raw(raw, f"{path}:/config_resolved")
-        # name: the config's, else the original config file's stem (kept in the root attribute)
-        # the trials run on the backend the original ran on (/law attr backend); the config still says what it asked
-        requested = cfg.simulation.backend
-        if urdf_source.get("backend"):
-            cfg.simulation.backend = urdf_source["backend"]
-        lc = _StoredConfig(cfg, tmpdir / f"{name}.yaml", text, raw, source=f"{path}:/config_resolved",
-                           urdf_spec=urdf_spec, backend_requested=requested, reference_path=ref_path)
-        exp = Experiment(lc)
-        # the models were built from the stored text; they report the original's source, as the original did
-        exp.plant.source = urdf_source.get("model", str(urdf_spec))
-        if exp.ctrl is not exp.plant:
-            exp.ctrl.source = urdf_source.get("controller_model", str(urdf_spec))
+        exp = stored_experiment(path, Path(tmp))
         writer = ResultWriter(out, force=force, protect=[path])
         try:
             new = record(exp, writer, on_rollout, root_attrs={"rerun_of": str(path)}).path
@@ -413,7 +466,8 @@ def _materialize_reference(path: Path, raw: dict, tmpdir: Path) -> str | None:
                              "replayed from this file")
         ds = f["reference/source"]
         data = np.asarray(ds[()], dtype=np.uint8).tobytes()
-        digest = _as_text(ds.attrs.get("sha256", ""))
+        raw_digest = ds.attrs.get("sha256", "")
+        digest = raw_digest.decode("utf-8", "replace") if isinstance(raw_digest, bytes) else str(raw_digest)
     if hashlib.sha256(data).hexdigest() != digest:
         raise RerunError(f"{path}: /reference/source does not match its sha256 attribute: the stored reference file is "
                          "damaged")

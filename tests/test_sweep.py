@@ -24,6 +24,7 @@ from ilcrun.config import load_config
 from ilcrun.errors import ConfigError, OutputExistsError
 from ilcrun.executors import LocalExecutor
 from ilcrun.experiment import Experiment
+from ilcrun.results import names as N
 from ilcrun.storage import read_rollout
 from ilcrun.sweep import SweepWriter, load_sweep, read_table, run_sweep
 
@@ -132,7 +133,8 @@ def test_sweep_points_equal_their_single_runs(base, tmp_path):
     table, attrs = read_table(out)
     assert json.loads(attrs["axes"]) == ["controller.feedback.scale", "controller.feedback.enabled"]
     assert list(table.dtype.names) == ["controller.feedback.scale", "controller.feedback.enabled", "status", "final_rms",
-                                       "iterations_done", "iterations_to_tol", "stable", "stiffness_distance", "wall_s"]
+                                       "iterations_done", "iterations_to_tol", "stable", "stiffness_distance", "wall_s",
+                                       "kappa"]
     assert attrs["kappa"] == 2.0
     assert [r.decode() for r in table["status"]] == ["complete", "complete", "complete", "complete", "error", "complete"]
     with h5py.File(out) as f:
@@ -184,7 +186,8 @@ def test_store_modes_and_existing_files(base, tmp_path):
     p2 = write_sweep(tmp_path, {"controller.feedback.scale": [-0.5, -0.3]}, store="summary", name="s2")
     out = run_lib(p2, out, force=True)
     with h5py.File(out) as f:
-        assert sorted(f["points/0001"].keys()) == ["config_resolved", "summary"]
+        # store summary: no rollouts (the point's coordinate datasets of schema 3 aside)
+        assert sorted(set(f["points/0001"].keys()) - set(N.DIMS)) == ["config_resolved", "summary"]
 
 
 def test_local_process_pool_gives_the_same_table(base, tmp_path):

@@ -31,11 +31,11 @@ def run(
     from rich.markup import escape
 
     from ..config import check_work, load_config, run_work
-    from ..progress import make_progress
     from ..experiment import Experiment
     from ..journal import PlacementRefused, protect_as
+    from ..progress import make_progress
     from ..record import record
-    from ..storage import ResultWriter
+    from ..results import ResultWriter
 
     try:
         loaded = load_config(config, set_)
