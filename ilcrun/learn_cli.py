@@ -1,0 +1,125 @@
+"""``ilcrun learn``: the next trial's feedforward from a measured (or simulated) trial (thin layer over
+:mod:`ilcrun.learning`)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+_HELP = (
+    "Compute the feedforward of the next trial from a measured trial: TRIAL is an ilcrun run file (its learning trial "
+    "--trial J, default the last) or a CSV of measured signals (columns t, q_<joint>, dq_<joint>, u_<actuated>, "
+    "u_ff_<actuated>, optionally ddq_<joint>, y_<i>, dy_<i>, ddy_<i>; see the README, 'From simulation to a real "
+    "arm'). The update is the config's learning rule (law (4)-(6)) applied with the controller's model. Writes NEXT.csv "
+    "with the column t and one column u_ff_<joint> per actuated joint, every number at full precision. With "
+    "--initial no trial is read and the first trial's feedforward w_0 (the config's u0) is written.\n\n"
+    "Exit code 0: written; 1: written, but --certify does not say the learning converges; 2: bad input or the output "
+    "exists (use --force); 130: interrupted (nothing written)."
+)
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``learn`` command to the ilcrun app."""
+
+    @app.command(help=_HELP)
+    def learn(
+        config: Path = typer.Argument(..., help="Experiment YAML file (the arm, output, reference, grid and law)."),
+        trial: Optional[Path] = typer.Argument(None, help="Run file (.h5 of `ilcrun run`) or CSV of measured signals."),
+        output: Path = typer.Option(..., "-o", "--output", help="The next feedforward, as CSV (never replaced without --force)."),
+        trial_index: Optional[int] = typer.Option(None, "--trial", help="Run file: which learning trial j (default the "
+                                                   "last); CSV: the measured trial's index j (default 0)."),
+        set_: list[str] = typer.Option([], "--set", help="Override a config field (as for `run`)."),
+        certify_: bool = typer.Option(False, "--certify", help="Also certify learning about the measured trial (the "
+                                      "trial map of the controller's model linearised about it)."),
+        initial: bool = typer.Option(False, "--initial", help="Write w_0, the first trial's feedforward (no TRIAL)."),
+        force: bool = typer.Option(False, "--force", help="Replace an existing output file."),
+        quiet: bool = typer.Option(False, "-q", "--quiet", help="Print nothing but errors."),
+    ) -> None:
+        import h5py
+        import numpy as np
+        from rich.text import Text
+
+        from . import cli, journal
+        from .errors import IlcrunError
+        from .learning import Learner, MeasuredTrial, TrialError, feedforward_csv, run_config_differences
+
+        def say(msg: str) -> None:
+            if not quiet:
+                cli.console.print(Text(msg), soft_wrap=True)
+
+        try:
+            if initial and trial is not None:
+                raise TrialError(f"{trial}: --initial writes w_0 and reads no trial; give TRIAL or --initial, not both")
+            if not initial and trial is None:
+                raise TrialError("TRIAL is missing: give a run file or a CSV of measured signals (or --initial for w_0)")
+            protect = [journal.protect_as(config, "config")]
+            if trial is not None:
+                protect.append(journal.protect_as(trial, "trial file"))
+            if (output.exists() or output.is_symlink()) and not force:
+                raise IlcrunError(f"{output}: exists; use --force to replace it, or -o another file")
+            journal.check_replaceable(output, "feedforward file", protect=protect)
+            if not output.parent.is_dir():
+                raise IlcrunError(f"{output}: folder {output.parent} does not exist")
+            learner = Learner.from_config(config, set_)
+            exp = learner.exp
+            if initial:
+                w = learner.initial_feedforward()
+                j, tr = -1, None
+            else:
+                is_run = trial.is_file() and h5py.is_hdf5(trial)
+                if is_run:
+                    tr, j = MeasuredTrial.from_run(trial, trial_index)
+                    diff = run_config_differences(trial, exp)
+                    if diff:
+                        more = f" (+{len(diff) - 5} more)" if len(diff) > 5 else ""
+                        cli.err_console.print(Text(f"note: {trial}: the run's config differs from {config} in "
+                                                   f"{', '.join(diff[:5])}{more}; the update is the one of {config}"),
+                                              soft_wrap=True)
+                else:
+                    if trial_index is not None and trial_index < 0:
+                        raise TrialError(f"--trial {trial_index}: a trial index is >= 0")
+                    tr = MeasuredTrial.from_csv(trial, learner)
+                    j = 0 if trial_index is None else trial_index
+                w = learner.next_feedforward(tr, j)
+            cert = learner.certify(tr) if (certify_ and tr is not None) else None
+        except KeyboardInterrupt:
+            cli.err_console.print(Text("interrupted: nothing was written"), soft_wrap=True)
+            raise typer.Exit(130)
+        except IlcrunError as exc:
+            cli._fail(exc, 2)
+            return
+        text = feedforward_csv(exp.t, w, learner.actuated)
+        tmp = output.parent / f".{output.name}.{os.getpid()}.tmp"
+        try:
+            tmp.write_text(text)
+            placed = journal.place(tmp, output, force=force, protect=protect)
+        except KeyboardInterrupt:
+            tmp.unlink(missing_ok=True)
+            cli.err_console.print(Text("interrupted while writing: nothing was written"), soft_wrap=True)
+            raise typer.Exit(130)
+        except IlcrunError as exc:
+            tmp.unlink(missing_ok=True)
+            cli._fail(exc, 2)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            cli._fail(IlcrunError(f"{output}: cannot write ({exc.strerror or exc})"), 2)
+        if not placed:
+            cli._fail(IlcrunError(journal.refused_message(output, tmp, "feedforward file")), 2)
+        if tr is not None:
+            ro = learner.rollout(tr)
+            step = float(np.max(np.abs(w - np.asarray(tr.u_ff, dtype=float))))
+            say(f"trial {j} ({tr.source}): RMS {ro.rms:.4g} rad; next feedforward: max |w_{j + 1}| = "
+                f"{float(np.max(np.abs(w))):.4g}, max |w_{j + 1} - w_{j}| = {step:.4g}")
+        else:
+            say(f"w_0 (u0 = {exp.cfg.u0 if isinstance(exp.cfg.u0, str) else list(exp.cfg.u0)}): max |w_0| = "
+                f"{float(np.max(np.abs(w))):.4g}")
+        say(f"wrote {output} ({len(exp.t)} samples, dt = {exp.dt:g} s, columns t, "
+            f"{', '.join('u_ff_' + a for a in learner.actuated)})")
+        if cert is not None:
+            cli.console.print(Text(f"certificate about {tr.source}: {cert.summary()} ({cert.explanation()})"),
+                              soft_wrap=True)
+            if not cert.verdict.startswith("converges"):
+                raise typer.Exit(1)
