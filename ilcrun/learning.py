@@ -264,13 +264,15 @@ class Learner:
             bad = np.flatnonzero(d <= 0)
             if bad.size:
                 k = int(bad[0])
-                raise TrialError(f"{src}: {nm('t')}: not increasing at sample {k + 1} (t = {t[k]!r} then {t[k + 1]!r} s); "
+                raise TrialError(f"{src}: {nm('t')}: not increasing at sample {k + 1} (t = {float(t[k])!r} then "
+                                 f"{float(t[k + 1])!r} s); "
                                  "the samples must be in time order, one per step")
             step = float(np.median(d))
             off = np.flatnonzero(np.abs(d - step) > 1e-3 * step)
             if off.size:
                 k = int(off[0])
-                raise TrialError(f"{src}: {nm('t')}: not uniform: step {d[k]!r} s at sample {k + 1} (t = {t[k + 1]!r}) "
+                raise TrialError(f"{src}: {nm('t')}: not uniform: step {float(d[k])!r} s at sample {k + 1} (t = "
+                                 f"{float(t[k + 1])!r} s) "
                                  f"where the others are {step:g} s; resample the log onto a uniform grid")
             if abs(step - exp.dt) > T_TOL * exp.dt:
                 raise TrialError(f"{src}: {nm('t')}: step {step:g} s but the config's dt is {exp.dt:g} s; resample the "
@@ -278,11 +280,11 @@ class Learner:
         if len(t) != N:
             raise TrialError(f"{src}: {nm('t')}: {len(t)} samples from {t[0]:g} to {t[-1]:g} s; the config's grid has "
                              f"{N} (0 to horizon {exp.cfg.horizon:g} s in steps of dt = {exp.dt:g} s)")
-        worst = np.abs(t - exp.t)
-        if worst.max() > T_TOL * exp.dt:
-            k = int(np.argmax(worst))
-            raise TrialError(f"{src}: {nm('t')}: t = {t[k]!r} s at sample {k}; the config's grid has "
-                             f"{exp.t[k]!r} s there (t_k = k dt from 0, dt = {exp.dt:g} s)")
+        off = np.flatnonzero(np.abs(t - exp.t) > T_TOL * exp.dt)
+        if off.size:
+            k = int(off[0])
+            raise TrialError(f"{src}: {nm('t')}: t = {float(t[k])!r} s at sample {k}; the config's grid has "
+                             f"{float(exp.t[k])!r} s there (t_k = k dt from 0, dt = {exp.dt:g} s)")
         for key, cols in (("q", n), ("dq", n), ("u", m), ("u_ff", m)) + ((("ddq", n),) if trial.ddq is not None else ()):
             a = np.asarray(getattr(trial, key), dtype=float)
             if a.shape != (N, cols):
@@ -439,8 +441,8 @@ def _check_finite(src: str, name: str, a: np.ndarray, t: np.ndarray) -> None:
     bad = ~np.isfinite(a)
     if bad.any():
         k, i = (int(x[0]) for x in np.nonzero(bad))
-        at = f"t = {t[k]!r} s" if np.isfinite(t[k]) else "its time is not finite either"
-        raise TrialError(f"{src}: {name}: value {a[k, i]!r} at sample {k} ({at}); every value must be a finite number")
+        at = f"t = {float(t[k])!r} s" if np.isfinite(t[k]) else "its time is not finite either"
+        raise TrialError(f"{src}: {name}: value {float(a[k, i])!r} at sample {k} ({at}); every value must be a finite number")
 
 
 def _read_csv(path: Path) -> tuple[list[str], np.ndarray]:
@@ -499,7 +501,7 @@ def _read_csv(path: Path) -> tuple[list[str], np.ndarray]:
     for i, name in enumerate(header):   # NaN or inf spelled out: named with its line
         bad = np.flatnonzero(~np.isfinite(data[:, i]))
         if bad.size:
-            raise TrialError(f"{path}: line {lines[bad[0]]}: column '{name}': value {data[bad[0], i]!r}; every value "
+            raise TrialError(f"{path}: line {lines[bad[0]]}: column '{name}': value {float(data[bad[0], i])!r}; every value "
                              "must be a finite number")
     return header, data
 
@@ -515,13 +517,13 @@ def read_trial_csv(path: str | Path, learner: Learner) -> MeasuredTrial:
     for c in cols:
         if c in known:
             continue
-        for pre, names, what in (("u_ff_", act, "actuated joint"), ("ddq_", joints, "joint"), ("dq_", joints, "joint"),
-                                 ("q_", joints, "joint"), ("u_", act, "actuated joint")):
+        for pre, names, what in (("u_ff_", act, "an actuated joint"), ("ddq_", joints, "a joint"), ("dq_", joints, "a joint"),
+                                 ("q_", joints, "a joint"), ("u_", act, "an actuated joint")):
             if c.startswith(pre):
                 name = c[len(pre):]
-                extra = " (a passive joint has no input)" if what == "actuated joint" and name in joints else ""
-                raise TrialError(f"{path}: column '{c}': '{name}' is not an {what} of the URDF{extra} (its "
-                                 f"{what}s: {', '.join(names)})")
+                extra = " (a passive joint has no input)" if what == "an actuated joint" and name in joints else ""
+                raise TrialError(f"{path}: column '{c}': '{name}' is not {what} of the URDF{extra} (its "
+                                 f"{what.split(' ', 1)[1]}s: {', '.join(names)})")
         raise TrialError(f"{path}: column '{c}' is not a column of a measured trial (required: "
                          f"{', '.join(spec['required'])}; optional: {', '.join(spec['optional'])})")
     for c in spec["required"]:

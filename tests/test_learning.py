@@ -1,0 +1,337 @@
+"""ilcrun.learning and `ilcrun learn`: the learning update on measured trials equals the next trial of a run, the
+feedback controller's input equals the core's, and bad input is one line with exit code 2."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from conftest import closed_form_two_link, short_raw
+from ilcrun.cli import app
+from ilcrun.config import config_from_dict
+from ilcrun.experiment import Experiment
+from ilcrun.learning import Learner, MeasuredTrial, TrialError, write_trial_csv
+
+runner = CliRunner()
+
+
+def _raw(**changes) -> dict:
+    """The paper's arm on a 0.5 s horizon, dt 0.01 s, three trials, no disturbance."""
+    raw = short_raw(**{"horizon": 0.5, "dt": 0.01, "reference.tf": 0.4, **changes})
+    raw["disturbances"] = []
+    raw["evaluation"] = False
+    return raw
+
+
+CASES = {
+    "paper": {},
+    "qfilter": {"controller.qfilter": {"order": 2, "cutoff": 5.0, "apply": "input"}},
+    "increment_filter_previous_step": {"controller.qfilter": {"order": 2, "cutoff": 8.0, "apply": "increment"},
+                                       "controller.feedback.loop": "previous_step"},
+    "noise": {"noise": {"std": [1e-4, 1e-3, 1e-2], "seed": 3}, "controller.feedback.loop": "previous_step"},
+    "model_error": {"plant": {"random": 0.2, "seed": 5}},
+    "frame_output_model_error": {"output": {"kind": "frame_angle", "frame": "tip"}, "plant": {"random": 0.2, "seed": 2},
+                                 "controller.feedback.loop": "previous_step"},
+}
+
+
+def _config(tmp_path, raw, name="exp.yaml"):
+    p = tmp_path / name
+    p.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return p
+
+
+def _run_file(tmp_path, raw, name="run"):
+    cfg = _config(tmp_path, raw, f"{name}.yaml")
+    out = tmp_path / f"{name}.h5"
+    r = runner.invoke(app, ["run", str(cfg), "-o", str(out), "-q"])
+    assert r.exit_code == 0, r.output
+    return cfg, out
+
+
+def _stored(out, key="u_ff"):
+    with h5py.File(out, "r") as f:
+        return [f["iterations"][k][key][()] for k in sorted(f["iterations"])]
+
+
+def _read_csv(path):
+    lines = path.read_text().splitlines()
+    return lines[0].split(","), np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]])
+
+
+# ------------------------------------------------------------------------------------------------ reproduction
+@pytest.mark.parametrize("case", list(CASES))
+def test_learn_reproduces_the_next_trial_of_a_run(tmp_path, case):
+    """`ilcrun learn CONFIG RUN --trial j` writes the feedforward trial j+1 of that run used (its stored u_ff), to
+    1e-12 of its scale, for every j; the API gives the same numbers."""
+    cfg, out = _run_file(tmp_path, _raw(**CASES[case]))
+    uff = _stored(out)
+    learner = Learner.from_config(cfg)
+    for j in range(len(uff) - 1):
+        nxt = tmp_path / f"next{j}.csv"
+        r = runner.invoke(app, ["learn", str(cfg), str(out), "--trial", str(j), "-o", str(nxt)])
+        assert r.exit_code == 0, r.output
+        head, data = _read_csv(nxt)
+        assert head == ["t", "u_ff_shoulder"]
+        np.testing.assert_array_equal(data[:, 0], learner.t)
+        scale = np.abs(uff[j + 1]).max()
+        assert np.abs(data[:, 1:] - uff[j + 1]).max() <= 1e-12 * scale, case
+        tr, jj = MeasuredTrial.from_run(out, j)
+        w = learner.next_feedforward(tr, jj)
+        np.testing.assert_array_equal(w, data[:, 1:])   # the file holds the doubles exactly (repr)
+    # default: the last learning trial (its successor was not run; the value is what a next run would use)
+    r = runner.invoke(app, ["learn", str(cfg), str(out), "-o", str(tmp_path / "last.csv"), "-q"])
+    assert r.exit_code == 0 and r.output == ""
+    tr, jj = MeasuredTrial.from_run(out)
+    assert jj == len(uff) - 1
+    np.testing.assert_array_equal(_read_csv(tmp_path / "last.csv")[1][:, 1:], learner.next_feedforward(tr, jj))
+
+
+def test_update_matches_an_independent_derivation(tmp_path):
+    """The paper's rule (6) by hand: w_{j+1} = u_j + eps D^-1 Ups_r^-1 e_j, D = C M^-1 S from the closed-form
+    Lagrangian of the arm (conftest), e_j = sum_i Ups^ff_i (y_d^(i) - y^(i)) from the measured outputs."""
+    raw = _raw(**{"simulation.backend": "pinocchio"})
+    exp = Experiment(config_from_dict(raw))
+    ro = exp.run().iterations[1]
+    learner = Learner(exp)
+    w = learner.next_feedforward(MeasuredTrial(t=ro.t, q=ro.q, dq=ro.dq, ddq=ro.ddq, u=ro.u, u_ff=ro.u_ff), 1)
+    ups = np.array([float(x) for x in raw["controller"]["feedforward"]["upsilon"]])
+    eps = raw["controller"]["epsilon"]
+    C, S = np.array([[1.0, 1.0]]), np.array([[1.0], [0.0]])
+    yd = exp.y_d[:, 0, :]
+    y = np.stack([ro.q @ C.T, ro.dq @ C.T, ro.ddq @ C.T], axis=-1)[:, 0, :]
+    e = (ups[None, :] * (yd - y)).sum(axis=1)
+    want = np.empty_like(w)
+    for k in range(len(ro.t)):
+        M, _, _ = closed_form_two_link(ro.q[k], ro.dq[k])
+        D = (C @ np.linalg.solve(M, S))[0, 0]
+        want[k] = ro.u[k] + eps * e[k] / (D * ups[2])
+    assert np.abs(w - want).max() <= 1e-9 * np.abs(want).max()
+
+
+@pytest.mark.parametrize("with_y", [False, True])
+def test_csv_trial_reproduces_the_next_trial(tmp_path, with_y):
+    """A CSV of the logged signals (what a lab writes; y computed from q, q', q'' through the output map when its
+    columns are absent) gives the same next feedforward as the run file."""
+    raw = _raw(**({"noise": {"std": [1e-4, 1e-3, 1e-2], "seed": 1}} if with_y else {}))
+    cfg, out = _run_file(tmp_path, raw)
+    uff = _stored(out)
+    exp = Experiment(config_from_dict(raw))
+    with h5py.File(out, "r") as f:
+        from ilcrun.storage import rollout_from_group
+
+        ro = rollout_from_group(f["iterations/0000"])
+    csv = tmp_path / "trial0.csv"
+    write_trial_csv(csv, ro, exp.ctrl.joint_names, exp.ctrl.actuated, with_y=with_y)
+    r = runner.invoke(app, ["learn", str(cfg), str(csv), "-o", str(tmp_path / "n.csv")])
+    assert r.exit_code == 0, r.output
+    got = _read_csv(tmp_path / "n.csv")[1][:, 1:]
+    assert np.abs(got - uff[1]).max() <= 1e-12 * np.abs(uff[1]).max()
+
+
+def test_initial_feedforward_and_readback(tmp_path):
+    raw = _raw(u0="quasi_static")
+    cfg = _config(tmp_path, raw)
+    r = runner.invoke(app, ["learn", str(cfg), "--initial", "-o", str(tmp_path / "w0.csv")])
+    assert r.exit_code == 0, r.output
+    learner = Learner.from_config(cfg)
+    w0 = learner.read_feedforward(tmp_path / "w0.csv")
+    np.testing.assert_array_equal(w0, learner.initial_feedforward())
+    cfg2, out = _run_file(tmp_path, raw, "q")
+    np.testing.assert_array_equal(_stored(out)[0], w0)   # the run's trial 0 used exactly this w_0
+
+
+# ------------------------------------------------------------------------------------------------ the controller
+@pytest.mark.parametrize("case", ["model", "previous_step", "model_error", "frame_previous_step", "feedback_off"])
+def test_controller_input_equals_the_stored_input(case):
+    """FeedbackController.compute_input at the states of a simulated trial gives the core's u sample by sample
+    (1e-12), with the previous sample's measured y'' (or q'') for loop previous_step."""
+    ch = {"model": {}, "previous_step": {"controller.feedback.loop": "previous_step"},
+          "model_error": {"plant": {"random": 0.2, "seed": 4}},
+          "frame_previous_step": {"output": {"kind": "frame_angle", "frame": "tip"}, "controller.feedback.loop": "previous_step"},
+          "feedback_off": {"controller.feedback.enabled": False, "iterations": 1}}[case]
+    for backend in ("pinocchio", "casadi"):
+        exp = Experiment(config_from_dict(_raw(**ch, **{"simulation.backend": backend})))
+        ro = exp.run().iterations[-1]
+        ctrl = Learner(exp).controller(ro.u_ff)
+        for use_ddq in (False, True):
+            ctrl.reset()
+            u = np.empty_like(ro.u)
+            for k, tk in enumerate(ro.t):
+                prev = {} if k == 0 else ({"ddq_prev": ro.ddq[k - 1]} if use_ddq else {"ddy_prev": ro.y[k - 1, :, 2]})
+                u[k] = ctrl.compute_input(tk, ro.q[k], ro.dq[k], **prev)
+            assert np.abs(u - ro.u).max() <= 1e-12 * max(1.0, np.abs(ro.u).max()), (case, backend, use_ddq)
+        if case == "feedback_off":
+            np.testing.assert_array_equal(u, ro.u_ff)
+
+
+def test_controller_refuses_what_it_cannot_compute():
+    exp = Experiment(config_from_dict(_raw(**{"controller.feedback.loop": "previous_step"})))
+    learner = Learner(exp)
+    ctrl = learner.controller(learner.initial_feedforward())
+    q, v = exp.q0, np.zeros(exp.ctrl.n)
+    ctrl.compute_input(0.0, q, v)
+    with pytest.raises(ValueError, match="previous_step needs the measured y''"):
+        ctrl.compute_input(0.01, q, v)
+    with pytest.raises(ValueError, match="outside the trial"):
+        ctrl.compute_input(0.6, q, v, ddy_prev=[0.0])
+    with pytest.raises(TrialError, match="shape"):
+        learner.controller(np.zeros((3, 1)))
+
+
+# ------------------------------------------------------------------------------------------------ certificate
+def test_certify_on_a_measured_trial_is_the_certificate_of_that_trial(tmp_path):
+    """Learner.certify(trial) is certify(exp, ro, w) about the same trial (here a noise-free simulated one)."""
+    from ilcrun.certificate import certify
+    from ilcrun.stability import analyze
+
+    raw = _raw(**{"controller.qfilter": {"order": 2, "cutoff": 5.0, "apply": "input"}, "simulation.backend": "pinocchio"})
+    cfg, out = _run_file(tmp_path, raw)
+    learner = Learner.from_config(cfg)
+    tr, j = MeasuredTrial.from_run(out, 1)
+    got = learner.certify(tr)
+    exp = Experiment(config_from_dict(raw))
+    ro = exp.run().iterations[1]
+    want = certify(exp, ro, ro.u_ff, analyze(exp, None))
+    assert got.verdict == want.verdict
+    assert got.spectral_radius == pytest.approx(want.spectral_radius, rel=1e-6)
+    r = runner.invoke(app, ["learn", str(cfg), str(out), "--trial", "1", "--certify", "-o", str(tmp_path / "n.csv")])
+    assert r.exit_code == (0 if want.verdict.startswith("converges") else 1), r.output
+    assert f"certificate about {out}:/iterations/0001: {want.verdict}" in " ".join(r.output.split())
+    assert (tmp_path / "n.csv").is_file()
+
+
+# ------------------------------------------------------------------------------------------------ bad input
+@pytest.fixture(scope="module")
+def bad_setup(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("bad")
+    raw = _raw()
+    cfg, out = _run_file(tmp, raw)
+    exp = Experiment(config_from_dict(raw))
+    with h5py.File(out, "r") as f:
+        from ilcrun.storage import rollout_from_group
+
+        ro = rollout_from_group(f["iterations/0000"])
+    good = tmp / "good.csv"
+    write_trial_csv(good, ro, exp.ctrl.joint_names, exp.ctrl.actuated, with_y=False)
+    return tmp, cfg, out, good
+
+
+def _edit(good, tmp, name, fn):
+    lines = good.read_text().splitlines()
+    p = tmp / name
+    p.write_text("\n".join(fn(lines)) + "\n")
+    return p
+
+
+def _cols(lines, fn):
+    rows = [ln.split(",") for ln in lines]
+    return [",".join(r) for r in fn(rows)]
+
+
+BAD = {
+    "missing column": (lambda L: _cols(L, lambda R: [r[:1] + r[2:] for r in R]), "column 'q_shoulder' [rad] is missing"),
+    "wrong joint name": (lambda L: [L[0].replace("q_elbow", "q_ellbow", 1)] + L[1:], "column 'q_ellbow': 'ellbow' is not a joint"),
+    "input of a passive joint": (lambda L: [L[0].replace("u_ff_shoulder", "u_ff_elbow")] + L[1:],
+                                 "'elbow' is not an actuated joint of the URDF (a passive joint has no input)"),
+    "non-monotonic t": (lambda L: L[:5] + [L[6], L[5]] + L[7:], "column 't': not increasing at sample 5"),
+    "non-uniform t": (lambda L: L[:4] + [L[4].replace("0.03", "0.0312", 1)] + L[5:], "column 't': not uniform"),
+    "dt mismatch": (lambda L: [L[0]] + [",".join([repr(0.02 * k)] + ln.split(",")[1:]) for k, ln in enumerate(L[1:])],
+                    "column 't': step 0.02 s but the config's dt is 0.01 s"),
+    "horizon mismatch": (lambda L: L[:-5], "column 't': 46 samples from 0 to 0.45 s; the config's grid has 51"),
+    "grid offset": (lambda L: [L[0]] + [",".join([repr(0.01 * k + 0.005)] + ln.split(",")[1:]) for k, ln in enumerate(L[1:])],
+                    "column 't': t = 0.005 s at sample 0; the config's grid has 0.0 s there"),
+    "NaN": (lambda L: L[:8] + [",".join(L[8].split(",")[:3] + ["nan"] + L[8].split(",")[4:])] + L[9:],
+            "line 9: column 'dq_shoulder': value nan; every value must be a finite number"),
+    "not a number": (lambda L: L[:3] + [L[3].replace(",", ",abc,", 1).replace(",abc,", ",abc", 1)] + L[4:],
+                     "is not a number"),
+    "short row": (lambda L: L[:3] + [",".join(L[3].split(",")[:-1])] + L[4:], "line 4: 8 values; the header has 9 columns"),
+    "no acceleration": (lambda L: _cols(L, lambda R: [r[:5] + r[7:] for r in R]),
+                        "needs the accelerations ddq (or the output's second derivative ddy)"),
+    "partial block": (lambda L: _cols(L, lambda R: [r[:5] + r[6:] for r in R]), "column 'ddq_shoulder' is missing: accelerations"),
+    "duplicate column": (lambda L: _cols(L, lambda R: [r + [r[1]] for r in R]), "column 'q_shoulder' appears twice"),
+    "empty": (lambda L: [], "no header line"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_csv_is_one_line_with_exit_2(bad_setup, case):
+    tmp, cfg, out, good = bad_setup
+    fn, msg = BAD[case]
+    p = _edit(good, tmp, f"bad_{case.replace(' ', '_')}.csv", fn)
+    dest = tmp / f"n_{case.replace(' ', '_')}.csv"
+    r = runner.invoke(app, ["learn", str(cfg), str(p), "-o", str(dest)])
+    assert r.exit_code == 2, (case, r.output)
+    text = " ".join(r.output.split())
+    assert text.startswith(f"error: {p}") and msg in text, (case, text)
+    assert len(r.output.strip().splitlines()) == 1 or len(text) > 150   # one line (wrapped by the test terminal)
+    assert not dest.exists()
+
+
+def test_bad_run_files_and_output(bad_setup, tmp_path):
+    tmp, cfg, out, good = bad_setup
+    dest = tmp_path / "n.csv"
+
+    def fails(args, msg):
+        r = runner.invoke(app, ["learn", *map(str, args)])
+        assert r.exit_code == 2, r.output
+        assert msg in " ".join(r.output.split()), r.output
+        assert "Traceback" not in r.output
+
+    fails([cfg, out, "--trial", "3", "-o", dest], "--trial 3: out of range; the file has learning trials 0 .. 2")
+    fails([cfg, out, "--trial", "-1", "-o", dest], "--trial -1: out of range")
+    sweep = tmp_path / "sweep.h5"
+    with h5py.File(sweep, "w") as f:
+        f.attrs["kind"] = "sweep"
+    fails([cfg, sweep, "-o", dest], f"{sweep}: a sweep file; learn needs the result file of one `ilcrun run`")
+    fails([cfg, tmp_path / "missing.csv", "-o", dest], "missing.csv: file not found")
+    fails([cfg, "-o", dest], "TRIAL is missing")
+    dest.write_text("keep\n")
+    fails([cfg, out, "-o", dest], f"{dest}: exists; use --force")
+    assert dest.read_text() == "keep\n"
+    fails([cfg, out, "-o", out, "--force"], "is the trial file being run")
+    fails([cfg, out, "-o", tmp_path / "nofolder" / "n.csv"], "does not exist")
+    r = runner.invoke(app, ["learn", str(cfg), str(out), "-o", str(dest), "--force", "-q"])
+    assert r.exit_code == 0 and dest.read_text().startswith("t,u_ff_shoulder\n")
+    # a config with another grid than the run's: the t column says so
+    other = _config(tmp_path, _raw(dt=0.005), "other.yaml")
+    fails([other, out, "-o", tmp_path / "m.csv"], "step 0.01 s but the config's dt is 0.005 s")
+
+
+def test_bad_input_in_a_real_process_and_debug(bad_setup):
+    """The real console entry point: one 'error:' line, exit 2, no traceback; --debug shows the traceback."""
+    tmp, cfg, out, good = bad_setup
+    p = _edit(good, tmp, "nan_proc.csv", BAD["NaN"][0])
+    cmd = [sys.executable, "-m", "ilcrun", "learn", str(cfg), str(p), "-o", str(tmp / "proc.csv")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.startswith("error: ") and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "ilcrun", "--debug", *cmd[3:]], capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "Traceback" in proc.stderr and "TrialError" in proc.stderr
+
+
+def test_api_arrays_are_checked():
+    exp = Experiment(config_from_dict(_raw()))
+    learner = Learner(exp)
+    N, n = exp.N, exp.ctrl.n
+    ok = dict(t=exp.t, q=np.zeros((N, n)), dq=np.zeros((N, n)), ddq=np.zeros((N, n)), u=np.zeros((N, 1)),
+              u_ff=np.zeros((N, 1)))
+    learner.next_feedforward(MeasuredTrial(**ok))
+    with pytest.raises(TrialError, match=r"q: shape \[51, 3\]; needs \(51, 2\)"):
+        learner.next_feedforward(MeasuredTrial(**{**ok, "q": np.zeros((N, 3))}))
+    bad = ok["u"].copy()
+    bad[7, 0] = np.inf
+    with pytest.raises(TrialError, match=r"u: value inf at sample 7 \(t = 0.07 s\)"):
+        learner.next_feedforward(MeasuredTrial(**{**ok, "u": bad}))
+    with pytest.raises(TrialError, match="needs the accelerations"):
+        learner.next_feedforward(MeasuredTrial(**{**ok, "ddq": None}))
+    y = np.full((N, 1, 3), np.nan)
+    y[:, 0, 2] = 0.0  # y'' measured, y and y' from q and q'
+    learner.next_feedforward(MeasuredTrial(**{**ok, "ddq": None, "y": y}))
