@@ -113,6 +113,9 @@ def register(app: typer.Typer) -> None:
             step = float(np.max(np.abs(w - np.asarray(tr.u_ff, dtype=float))))
             say(f"trial {j} ({tr.source}): RMS {ro.rms:.4g} rad; next feedforward: max |w_{j + 1}| = "
                 f"{float(np.max(np.abs(w))):.4g}, max |w_{j + 1} - w_{j}| = {step:.4g}")
+            if not quiet:
+                dev = float(np.max(np.abs(learner.law_input(tr) - np.asarray(tr.u, dtype=float))))
+                say(f"logged u against the law's input (4) at the logged states: max difference {dev:.3g}")
         else:
             say(f"w_0 (u0 = {exp.cfg.u0 if isinstance(exp.cfg.u0, str) else list(exp.cfg.u0)}): max |w_0| = "
                 f"{float(np.max(np.abs(w))):.4g}")

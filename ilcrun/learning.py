@@ -346,6 +346,30 @@ class Learner:
                        e_fb=MixedILCLaw.composite_error(law.ups_fb, exp.y_d, y),
                        rms=float(np.sqrt(np.mean(err ** 2))), diverged=False)
 
+    def law_input(self, trial: MeasuredTrial) -> np.ndarray:
+        """The input (N, m) the law computes at the logged states: :class:`FeedbackController` with the logged
+        feedforward ``u_ff`` along the trial (for ``previous_step`` with the logged y''_{k-1}, or J q''_{k-1} + J' q'_{k-1}
+        from the logged accelerations). Compared with the logged ``u`` it shows whether the arm's loop applied law (4):
+        equal to rounding for a noise-free simulated trial; measurement noise in a simulated trial entered the core's
+        feedback through y (not through q), so there the two differ by the noise's effect."""
+        self.check(trial)
+        ctrl = self.controller(np.asarray(trial.u_ff, dtype=float))
+        ctrl.reset()
+        N, p, r = self.exp.N, self.exp.output.p, self.exp.r
+        y2 = None
+        if trial.y is not None:
+            g = np.asarray(trial.y, dtype=float)[:, :, r]
+            y2 = None if np.isnan(g).all(axis=0).any() else g
+        u = np.empty((N, self.exp.ctrl.m))
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            for k in range(N):
+                prev = {}
+                if k and ctrl.needs_ddy:
+                    prev = {"ddy_prev": y2[k - 1]} if y2 is not None else {"ddq_prev": np.asarray(trial.ddq)[k - 1]}
+                u[k] = ctrl.compute_input(float(self.exp.t[k]), np.asarray(trial.q[k], dtype=float),
+                                          np.asarray(trial.dq[k], dtype=float), **prev)
+        return u
+
     # -------------------------------------------------------------- the update
     def next_feedforward(self, trial: MeasuredTrial, j: int = 0) -> np.ndarray:
         """w_{j+1} (N, m) after the measured trial j, through the experiment's learning seam

@@ -169,6 +169,8 @@ def test_controller_input_equals_the_stored_input(case):
             assert np.abs(u - ro.u).max() <= 1e-12 * max(1.0, np.abs(ro.u).max()), (case, backend, use_ddq)
         if case == "feedback_off":
             np.testing.assert_array_equal(u, ro.u_ff)
+        tr = MeasuredTrial(t=ro.t, q=ro.q, dq=ro.dq, ddq=ro.ddq, u=ro.u, u_ff=ro.u_ff, y=ro.y)
+        assert np.abs(Learner(exp).law_input(tr) - ro.u).max() <= 1e-12 * max(1.0, np.abs(ro.u).max())
 
 
 def test_controller_refuses_what_it_cannot_compute():
