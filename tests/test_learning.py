@@ -337,3 +337,53 @@ def test_api_arrays_are_checked():
     y = np.full((N, 1, 3), np.nan)
     y[:, 0, 2] = 0.0  # y'' measured, y and y' from q and q'
     learner.next_feedforward(MeasuredTrial(**{**ok, "ddq": None, "y": y}))
+
+
+# ------------------------------------------------------------------------------------------------ a lab's loop
+def _lab_trial(plant, ctrl, learner, w, loop):
+    """A stand-in for the real arm: the plant's own ABA (ArmModel.acceleration) under RK4 with u held over each step,
+    the input from FeedbackController at every sample (the measured y'' of the previous sample for previous_step),
+    everything logged as a lab would."""
+    exp = learner.exp
+    N, n, dt = exp.N, exp.ctrl.n, exp.dt
+    C = exp.output.C
+    q, v = exp.q0.copy(), np.zeros(n)
+    log = {k: np.empty((N, s)) for k, s in (("q", n), ("dq", n), ("ddq", n), ("u", exp.ctrl.m))}
+    ctrl.set_feedforward(w)
+    ctrl.reset()
+    ddy = None
+    for k, t in enumerate(exp.t):
+        u = ctrl.compute_input(t, q, v, **({"ddy_prev": ddy} if ddy is not None and loop == "previous_step" else {}))
+        a = plant.acceleration(q, v, u)
+        log["q"][k], log["dq"][k], log["ddq"][k], log["u"][k] = q, v, a, u
+        ddy = C @ a
+        f = lambda qq, vv: (vv, plant.acceleration(qq, vv, u))  # noqa: E731
+        k1 = (v, a)
+        k2 = f(q + dt / 2 * k1[0], v + dt / 2 * k1[1])
+        k3 = f(q + dt / 2 * k2[0], v + dt / 2 * k2[1])
+        k4 = f(q + dt * k3[0], v + dt * k3[1])
+        q = q + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        v = v + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+    return MeasuredTrial(t=exp.t.copy(), u_ff=np.array(w), **log, source="lab trial")
+
+
+@pytest.mark.parametrize("loop", ["model", "previous_step"])
+def test_a_lab_loop_from_the_public_api_reproduces_the_run(loop):
+    """The loop of the README on a stand-in arm (the plant with a 20 % model error, integrated by the test's own RK4
+    on ArmModel.acceleration): FeedbackController for the input, Learner.next_feedforward between trials. Its trials
+    are the core's trials of the same config (states, inputs and feedforwards to 1e-12 of their scale), so the learned
+    feedforward sequence is the one `ilcrun run` computes."""
+    raw = _raw(**{"plant": {"random": 0.2, "seed": 5}, "controller.feedback.loop": loop,
+                  "controller.qfilter": {"order": 2, "cutoff": 5.0, "apply": "input"}, "simulation.backend": "pinocchio"})
+    exp = Experiment(config_from_dict(raw))
+    res = exp.run()
+    learner = Learner(exp)           # the controller side: exp.ctrl only; the stand-in arm is exp.plant
+    assert exp.plant is not exp.ctrl
+    ctrl = learner.controller(learner.initial_feedforward())
+    w = learner.initial_feedforward()
+    for j, ro in enumerate(res.iterations):
+        tr = _lab_trial(exp.plant, ctrl, learner, w, loop)
+        np.testing.assert_allclose(tr.u_ff, ro.u_ff, rtol=0, atol=1e-12 * np.abs(ro.u_ff).max())
+        np.testing.assert_allclose(tr.q, ro.q, rtol=0, atol=1e-12 * np.abs(ro.q).max())
+        np.testing.assert_allclose(tr.u, ro.u, rtol=0, atol=1e-12 * np.abs(ro.u).max())
+        w = learner.next_feedforward(tr, j)
