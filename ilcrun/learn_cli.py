@@ -83,8 +83,9 @@ def register(app: typer.Typer) -> None:
                         raise TrialError(f"--trial {trial_index}: a trial index is >= 0")
                     tr = MeasuredTrial.from_csv(trial, learner)
                     j = 0 if trial_index is None else trial_index
-                w = learner.next_feedforward(tr, j)
-            cert = learner.certify(tr) if (certify_ and tr is not None) else None
+                ro = learner.rollout(tr)
+                w = learner.update(ro, j, tr.source)
+            cert = learner.certify(tr, ro) if (certify_ and tr is not None) else None
         except KeyboardInterrupt:
             cli.err_console.print(Text("interrupted: nothing was written"), soft_wrap=True)
             raise typer.Exit(130)
@@ -109,7 +110,6 @@ def register(app: typer.Typer) -> None:
         if not placed:
             cli._fail(IlcrunError(journal.refused_message(output, tmp, "feedforward file")), 2)
         if tr is not None:
-            ro = learner.rollout(tr)
             step = float(np.max(np.abs(w - np.asarray(tr.u_ff, dtype=float))))
             say(f"trial {j} ({tr.source}): RMS {ro.rms:.4g} rad; next feedforward: max |w_{j + 1}| = "
                 f"{float(np.max(np.abs(w))):.4g}, max |w_{j + 1} - w_{j}| = {step:.4g}")

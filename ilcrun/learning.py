@@ -271,8 +271,8 @@ class Learner:
             off = np.flatnonzero(np.abs(d - step) > 1e-3 * step)
             if off.size:
                 k = int(off[0])
-                raise TrialError(f"{src}: {nm('t')}: not uniform: step {float(d[k])!r} s at sample {k + 1} (t = "
-                                 f"{float(t[k + 1])!r} s) "
+                raise TrialError(f"{src}: {nm('t')}: not uniform: step {float(d[k]):.9g} s at sample {k + 1} (t = "
+                                 f"{float(t[k + 1]):.9g} s) "
                                  f"where the others are {step:g} s; resample the log onto a uniform grid")
             if abs(step - exp.dt) > T_TOL * exp.dt:
                 raise TrialError(f"{src}: {nm('t')}: step {step:g} s but the config's dt is {exp.dt:g} s; resample the "
@@ -374,14 +374,17 @@ class Learner:
     def next_feedforward(self, trial: MeasuredTrial, j: int = 0) -> np.ndarray:
         """w_{j+1} (N, m) after the measured trial j, through the experiment's learning seam
         :meth:`ilcrun.experiment.Experiment.next_feedforward`."""
-        ro = self.rollout(trial)
+        return self.update(self.rollout(trial), j, trial.source)
+
+    def update(self, ro, j: int = 0, source: str = "measured trial") -> np.ndarray:
+        """w_{j+1} from the Rollout of a measured trial (:meth:`rollout`), through the experiment's learning seam."""
         self._check_rule()
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             w = np.asarray(self.exp.next_feedforward(ro, int(j)), dtype=float)
         if w.shape != (self.exp.N, self.exp.ctrl.m) or not np.all(np.isfinite(w)):
             bad = np.flatnonzero(~np.isfinite(w).all(axis=-1)) if w.ndim == 2 else [0]
             k = int(bad[0]) if len(bad) else 0
-            raise TrialError(f"{trial.source}: the learning update is not finite at t = {k * self.exp.dt:g} s "
+            raise TrialError(f"{source}: the learning update is not finite at t = {k * self.exp.dt:g} s "
                              "(D(x) of the controller's model singular at the measured state?)")
         return w
 
@@ -394,7 +397,7 @@ class Learner:
                              "update, which one measured trial does not give; run those rollouts on the arm and use a "
                              "rule that learns from one trial (paper, arimoto, ...)")
 
-    def certify(self, trial: MeasuredTrial) -> "object":
+    def certify(self, trial: MeasuredTrial, ro=None) -> "object":
         """The convergence certificate (:func:`ilcrun.certificate.certify`) linearised about the measured trial: the
         controller's model's trial map about the measured states and the applied feedforward, with the stability
         report at the final equilibrium, as ``ilcrun certify`` does about trial 0."""
@@ -402,7 +405,7 @@ class Learner:
         from .certificate import certify
         from .stability import analyze
 
-        ro = self.rollout(trial)
+        ro = self.rollout(trial) if ro is None else ro
         problems = []
         try:
             rep = analyze(self.exp, None)
