@@ -617,7 +617,7 @@ def read_trial_run(path: str | Path, trial: int | None = None) -> tuple[Measured
     try:
         f = h5py.File(path, "r")
     except OSError as exc:
-        raise TrialError(f"{path}: not an HDF5 file ({' '.join(str(exc).split())[:160]})") from None
+        raise TrialError(f"{path}: not a readable HDF5 file ({' '.join(str(exc).split())[:160]})") from None
     with f:
         kind = f.attrs.get("kind")
         if isinstance(kind, bytes):

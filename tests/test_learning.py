@@ -112,7 +112,7 @@ def test_update_matches_an_independent_derivation(tmp_path):
         M, _, _ = closed_form_two_link(ro.q[k], ro.dq[k])
         D = (C @ np.linalg.solve(M, S))[0, 0]
         want[k] = ro.u[k] + eps * e[k] / (D * ups[2])
-    assert np.abs(w - want).max() <= 1e-9 * np.abs(want).max()
+    assert np.abs(w - want).max() <= 1e-12 * np.abs(want).max()   # measured 1.5e-15
 
 
 @pytest.mark.parametrize("with_y", [False, True])
@@ -288,10 +288,17 @@ def test_bad_run_files_and_output(bad_setup, tmp_path):
 
     fails([cfg, out, "--trial", "3", "-o", dest], "--trial 3: out of range; the file has learning trials 0 .. 2")
     fails([cfg, out, "--trial", "-1", "-o", dest], "--trial -1: out of range")
+    sw = tmp_path / "sw.yaml"
+    sw.write_text(yaml.safe_dump({"base": str(cfg), "axes": {"controller.epsilon": [0.3, 0.5]}, "store": "summary"}))
     sweep = tmp_path / "sweep.h5"
-    with h5py.File(sweep, "w") as f:
-        f.attrs["kind"] = "sweep"
+    r = runner.invoke(app, ["sweep", str(sw), "-o", str(sweep), "-q"])
+    assert r.exit_code == 0, r.output
     fails([cfg, sweep, "-o", dest], f"{sweep}: a sweep file; learn needs the result file of one `ilcrun run`")
+    trunc = tmp_path / "trunc.h5"
+    trunc.write_bytes(out.read_bytes()[:3000])
+    fails([cfg, trunc, "-o", dest], f"{trunc}: not a readable HDF5 file (")
+    dcfg, dout = _run_file(tmp_path, _raw(**{"divergence.q_max": 0.2}), "div")
+    fails([dcfg, dout, "--trial", "0", "-o", dest], "trial 0 diverged at t = ")
     fails([cfg, tmp_path / "missing.csv", "-o", dest], "missing.csv: file not found")
     fails([cfg, "-o", dest], "TRIAL is missing")
     dest.write_text("keep\n")
