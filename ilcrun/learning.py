@@ -46,6 +46,8 @@ from .errors import IlcrunError
 
 #: largest CSV of measured signals read (a 10 s trial at 1 kHz on a 6-joint arm is a few MB)
 MAX_CSV_BYTES = 512 << 20
+#: learning rules whose update needs rollouts beyond the one trial measured (refused by Learner.next_feedforward)
+EXTRA_ROLLOUT_RULES = ("model_free",)
 #: relative tolerance of a measured time grid against the config's t_k = k dt (in units of dt)
 T_TOL = 1e-6
 
@@ -390,10 +392,10 @@ class Learner:
 
     def _check_rule(self) -> None:
         """A rule that needs rollouts a single measured trial cannot give (extra trials per update) is refused."""
-        rules = _rules(self.exp.cfg.controller.model_dump())
-        rule = next((r for r in rules if r == "model_free"), None)
-        if rule is not None:
-            raise TrialError(f"controller.feedforward.rule = {rule}: estimates its gradient from extra rollouts per "
+        hit = next(((path, r) for path, r in _rules(self.exp.cfg.controller.model_dump()) if r in EXTRA_ROLLOUT_RULES),
+                   None)
+        if hit is not None:
+            raise TrialError(f"{hit[0]} = {hit[1]}: estimates its gradient from extra rollouts per "
                              "update, which one measured trial does not give; run those rollouts on the arm and use a "
                              "rule that learns from one trial (paper, arimoto, ...)")
 
@@ -439,18 +441,19 @@ class Learner:
         return np.ascontiguousarray(tr.u_ff)
 
 
-def _rules(d) -> list[str]:
-    """Every value of a key named ``rule`` in the controller section (wherever a learning rule is selected)."""
-    out: list[str] = []
+def _rules(d, prefix: str = "controller") -> list[tuple[str, str]]:
+    """(field path, value) of every key named ``rule`` in the controller section (wherever a learning rule is
+    selected)."""
+    out: list[tuple[str, str]] = []
     if isinstance(d, dict):
         for k, v in d.items():
             if k == "rule" and isinstance(v, str):
-                out.append(v)
+                out.append((f"{prefix}.{k}", v))
             else:
-                out += _rules(v)
+                out += _rules(v, f"{prefix}.{k}")
     elif isinstance(d, list):
-        for v in d:
-            out += _rules(v)
+        for i, v in enumerate(d):
+            out += _rules(v, f"{prefix}.{i}")
     return out
 
 

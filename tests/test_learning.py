@@ -116,10 +116,12 @@ def test_update_matches_an_independent_derivation(tmp_path):
 
 
 @pytest.mark.parametrize("with_y", [False, True])
-def test_csv_trial_reproduces_the_next_trial(tmp_path, with_y):
+@pytest.mark.parametrize("output", ["linear", "frame_angle"])
+def test_csv_trial_reproduces_the_next_trial(tmp_path, with_y, output):
     """A CSV of the logged signals (what a lab writes; y computed from q, q', q'' through the output map when its
     columns are absent) gives the same next feedforward as the run file."""
-    raw = _raw(**({"noise": {"std": [1e-4, 1e-3, 1e-2], "seed": 1}} if with_y else {}))
+    raw = _raw(**({"noise": {"std": [1e-4, 1e-3, 1e-2], "seed": 1}} if with_y else {}),
+               **({"output": {"kind": "frame_angle", "frame": "tip"}} if output == "frame_angle" else {}))
     cfg, out = _run_file(tmp_path, raw)
     uff = _stored(out)
     exp = Experiment(config_from_dict(raw))
@@ -308,9 +310,22 @@ def test_bad_run_files_and_output(bad_setup, tmp_path):
     fails([cfg, out, "-o", tmp_path / "nofolder" / "n.csv"], "does not exist")
     r = runner.invoke(app, ["learn", str(cfg), str(out), "-o", str(dest), "--force", "-q"])
     assert r.exit_code == 0 and dest.read_text().startswith("t,u_ff_shoulder\n")
-    # a config with another grid than the run's: the t column says so
-    other = _config(tmp_path, _raw(dt=0.005), "other.yaml")
-    fails([other, out, "-o", tmp_path / "m.csv"], "step 0.01 s but the config's dt is 0.005 s")
+    # a config with another grid than the run's (here by --set): the t column says so
+    fails([cfg, out, "-o", tmp_path / "m.csv", "--set", "dt=0.005"], "step 0.01 s but the config's dt is 0.005 s")
+    fails([cfg, out, "-o", tmp_path / "m.csv", "--set", "horizon=0.4"], "51 samples from 0 to 0.5 s; the config's grid has 41")
+    fails([cfg, out, "--initial", "-o", tmp_path / "m.csv"], "--initial writes w_0 and reads no trial")
+
+
+def test_rules_that_need_extra_rollouts_are_refused():
+    """A rule estimating its update from extra rollouts per trial (model_free) cannot learn from one measured trial."""
+    from types import SimpleNamespace
+
+    stub = SimpleNamespace(cfg=SimpleNamespace(controller=SimpleNamespace(
+        model_dump=lambda: {"feedforward": {"rule": "paper"}, "learning": {"rule": "model_free"}})))
+    with pytest.raises(TrialError, match="controller.learning.rule = model_free: estimates its gradient from extra rollouts"):
+        Learner(stub)._check_rule()
+    stub.cfg.controller.model_dump = lambda: {"feedforward": {"rule": "arimoto"}}
+    Learner(stub)._check_rule()
 
 
 def test_bad_input_in_a_real_process_and_debug(bad_setup):
