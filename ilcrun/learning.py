@@ -180,9 +180,7 @@ class FeedbackController:
     def compute_input(self, t: float, q: np.ndarray, dq: np.ndarray, ddy_prev: np.ndarray | None = None,
                       ddq_prev: np.ndarray | None = None) -> np.ndarray:
         """u (m,) at time t for the measured state (q, q') (see the class docstring)."""
-        k = int(math.floor(t / self.dt + 0.5))
-        if not 0 <= k < self.N:
-            raise ValueError(f"t = {t!r} s is outside the trial [0, {(self.N - 1) * self.dt:g}] s")
+        k = self.sample(t)
         if self.needs_ddy:
             if ddy_prev is not None:
                 self._y2 = np.asarray(ddy_prev, dtype=float).reshape(self.p)
@@ -200,7 +198,8 @@ class FeedbackController:
         if self.needs_ddy:
             self._prev = (s.J, s.Jdv)
         self._calls += 1
-        return s.u
+        u = s.u
+        return u.copy() if u is self._w[k] else u   # feedback off: u = w_k, never the controller's own row
 
     def step_out(self, k: int, q: np.ndarray, dq: np.ndarray, y2_prev: np.ndarray, c: np.ndarray | None = None):
         """The core's StepOut at sample k (u, D, J, J' q', h(q)) for state (q, q'), previous y'' and reference term c

@@ -35,6 +35,7 @@ CASES = {
     "increment_filter_previous_step": {"controller.qfilter": {"order": 2, "cutoff": 8.0, "apply": "increment"},
                                        "controller.feedback.loop": "previous_step"},
     "noise": {"noise": {"std": [1e-4, 1e-3, 1e-2], "seed": 3}, "controller.feedback.loop": "previous_step"},
+    "noise_model_loop": {"noise": {"std": [1e-4, 1e-3, 1e-2], "seed": 4}},
     "model_error": {"plant": {"random": 0.2, "seed": 5}},
     "frame_output_model_error": {"output": {"kind": "frame_angle", "frame": "tip"}, "plant": {"random": 0.2, "seed": 2},
                                  "controller.feedback.loop": "previous_step"},
@@ -409,3 +410,15 @@ def test_a_lab_loop_from_the_public_api_reproduces_the_run(loop):
         np.testing.assert_allclose(tr.q, ro.q, rtol=0, atol=1e-12 * np.abs(ro.q).max())
         np.testing.assert_allclose(tr.u, ro.u, rtol=0, atol=1e-12 * np.abs(ro.u).max())
         w = learner.next_feedforward(tr, j)
+
+
+def test_a_run_of_another_config_is_noted(bad_setup, tmp_path):
+    """learn on a run file whose stored config differs from CONFIG says where (the update is CONFIG's)."""
+    tmp, cfg, out, good = bad_setup
+    r = runner.invoke(app, ["learn", str(cfg), str(out), "--trial", "0", "-o", str(tmp_path / "n.csv"),
+                            "--set", "controller.epsilon=0.3"])
+    assert r.exit_code == 0, r.output
+    assert f"note: {out}: the run's config differs from {cfg} in controller.epsilon;" in " ".join(r.output.split())
+    learner = Learner.from_config(cfg, ["controller.epsilon=0.3"])
+    tr, j = MeasuredTrial.from_run(out, 0)
+    np.testing.assert_array_equal(_read_csv(tmp_path / "n.csv")[1][:, 1:], learner.next_feedforward(tr, j))
