@@ -6,7 +6,7 @@ For each shipped arm (configs/two_link.yaml, configs/three_link.yaml) and both l
 ``previous_step``): simulate trial 0 (w_0, Pinocchio backend), then call ``compute_input`` at the trial's measured
 states in time order, cycling through the trial until at least ``CALLS`` (default 20,000) calls, each timed with
 ``time.perf_counter_ns``; report median, p99, p99.9 and max per call, and check that the inputs equal the trial's
-stored u (largest difference). For comparison: the floor of this path, one ``pinocchio.aba`` plus one
+stored u (largest difference), and record the machine's load average. For comparison: the floor of this path, one ``pinocchio.aba`` plus one
 ``pinocchio.computeMinverse`` call from Python at the same states, and one call of the compiled CasADi step
 (``ilcrun.compiled``, virtual machine; it also integrates the RK4 step the controller does not need).
 Writes benchmarks/results/bench_controller.json and prints the README table.
@@ -109,9 +109,12 @@ def bench_arm(name: str, loop: str) -> dict:
 
 
 def main() -> None:
+    load0 = os.getloadavg()[0]
     rows = [bench_arm(a, loop) for a in ARMS for loop in ("model", "previous_step")]
+    load1 = os.getloadavg()[0]
     res = {"machine": {"python": platform.python_version(), "pinocchio": pin.__version__, "cpus": os.cpu_count(),
-                       "platform": platform.platform()}, "calls": CALLS, "rows": rows}
+                       "platform": platform.platform(), "load_average_1min": [load0, load1]},
+           "calls": CALLS, "rows": rows}
     out = ROOT / "benchmarks" / "results" / "bench_controller.json"
     out.write_text(json.dumps(res, indent=2))
     print("| arm | n | loop | compute_input median / p99 / p99.9 / max [us] | floor aba + computeMinverse median [us] "
@@ -123,7 +126,8 @@ def main() -> None:
         cs = f"{cs['median_us']:.1f}" if isinstance(cs, dict) else "-"
         print(f"| {r['arm']} | {r['n']} | {r['loop']} | {s['median_us']:.1f} / {s['p99_us']:.1f} / {s['p999_us']:.1f} / "
               f"{s['max_us']:.0f} | {fl['median_us']:.1f} | {cs} | {r['max_abs_u_minus_stored']:.1e} |")
-    print(f"({CALLS} calls each; wrote {out.relative_to(ROOT)})")
+    print(f"({CALLS} calls each; 1-minute load average {load0:.1f} before, {load1:.1f} after, on {os.cpu_count()} "
+          f"cores; wrote {out.relative_to(ROOT)})")
 
 
 if __name__ == "__main__":
