@@ -356,7 +356,7 @@ class Learner:
         self.check(trial)
         ctrl = self.controller(np.asarray(trial.u_ff, dtype=float))
         ctrl.reset()
-        N, p, r = self.exp.N, self.exp.output.p, self.exp.r
+        N, r = self.exp.N, self.exp.r
         y2 = None
         if trial.y is not None:
             g = np.asarray(trial.y, dtype=float)[:, :, r]

@@ -380,7 +380,7 @@ def _lab_trial(plant, ctrl, learner, w, loop):
         a = plant.acceleration(q, v, u)
         log["q"][k], log["dq"][k], log["ddq"][k], log["u"][k] = q, v, a, u
         ddy = C @ a
-        f = lambda qq, vv: (vv, plant.acceleration(qq, vv, u))  # noqa: E731
+        f = lambda qq, vv, u=u: (vv, plant.acceleration(qq, vv, u))  # noqa: E731
         k1 = (v, a)
         k2 = f(q + dt / 2 * k1[0], v + dt / 2 * k1[1])
         k3 = f(q + dt / 2 * k2[0], v + dt / 2 * k2[1])
