@@ -497,6 +497,7 @@ def _read_csv(path: Path) -> tuple[list[str], np.ndarray]:
     except OSError as exc:
         raise TrialError(f"{path}: cannot read ({exc.strerror or exc})") from None
     header, rows, lines = None, [], []
+    text = text.removeprefix("\ufeff")   # a byte-order mark written by spreadsheet programs
     for ln, raw in enumerate(text.splitlines(), 1):
         s = raw.strip()
         if not s or s.startswith("#"):

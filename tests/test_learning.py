@@ -136,6 +136,11 @@ def test_csv_trial_reproduces_the_next_trial(tmp_path, with_y, output):
     assert r.exit_code == 0, r.output
     got = _read_csv(tmp_path / "n.csv")[1][:, 1:]
     assert np.abs(got - uff[1]).max() <= 1e-12 * np.abs(uff[1]).max()
+    # the same file as a spreadsheet program writes it (byte-order mark, CRLF, a comment line)
+    csv2 = tmp_path / "trial0_excel.csv"
+    csv2.write_bytes(b"\xef\xbb\xbf# logged on the arm\r\n" + csv.read_text().replace("\n", "\r\n").encode())
+    learner = Learner.from_config(cfg)
+    np.testing.assert_array_equal(learner.next_feedforward(MeasuredTrial.from_csv(csv2, learner)), got)
 
 
 def test_initial_feedforward_and_readback(tmp_path):
