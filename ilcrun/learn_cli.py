@@ -16,8 +16,9 @@ _HELP = (
     "arm'). The update is the config's learning rule (law (4)-(6)) applied with the controller's model. Writes NEXT.csv "
     "with the column t and one column u_ff_<joint> per actuated joint, every number at full precision. With "
     "--initial no trial is read and the first trial's feedforward w_0 (the config's u0) is written.\n\n"
-    "Exit code 0: written; 1: written, but --certify does not say the learning converges; 2: bad input or the output "
-    "exists (use --force); 130: interrupted (nothing written)."
+    "Exit code 0: written; 1: written, but --certify does not say the learning converges, or (nothing written) the "
+    "decoupling matrix D(x) is singular at the measured states; 2: bad input or the output exists (use --force); 130: "
+    "interrupted (nothing written)."
 )
 
 
@@ -43,7 +44,7 @@ def register(app: typer.Typer) -> None:
         from rich.text import Text
 
         from . import cli, journal
-        from .errors import IlcrunError
+        from .errors import IlcrunError, RelativeDegreeError
         from .learning import Learner, MeasuredTrial, TrialError, feedforward_csv, run_config_differences
 
         def say(msg: str) -> None:
@@ -89,6 +90,9 @@ def register(app: typer.Typer) -> None:
         except KeyboardInterrupt:
             cli.err_console.print(Text("interrupted: nothing was written"), soft_wrap=True)
             raise typer.Exit(130)
+        except RelativeDegreeError as exc:  # D(x) singular at the measured states: a verdict on the law, as in `run`
+            cli._fail(exc, 1)
+            return
         except IlcrunError as exc:
             cli._fail(exc, 2)
             return

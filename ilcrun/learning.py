@@ -38,11 +38,15 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
 from .errors import IlcrunError
+
+if TYPE_CHECKING:
+    from .certificate import Certificate
+    from .closed_loop import Rollout
 
 #: largest CSV of measured signals read (a 10 s trial at 1 kHz on a 6-joint arm is a few MB)
 MAX_CSV_BYTES = 512 << 20
@@ -307,11 +311,11 @@ class Learner:
             raise TrialError(f"{src}: needs the accelerations ddq (or the output's second derivative ddy): the law's "
                              f"composite errors (5) weigh y'' (Ups_{exp.r} is invertible)")
 
-    def rollout(self, trial: MeasuredTrial) -> "object":
+    def rollout(self, trial: MeasuredTrial) -> Rollout:
         """The :class:`ilcrun.closed_loop.Rollout` of a measured trial, as the core records a simulated one: D(x_k) of
         the controller's model from the core's step at each measured state, y from the output map where not measured,
         the composite errors (5) ``e`` (Ups_ff) and ``e_fb`` (Ups_fb) from the measured outputs."""
-        from .closed_loop import Rollout, StepOut
+        from .closed_loop import Rollout, StepOut, check_decoupling
         from .law import MixedILCLaw
 
         self.check(trial)
@@ -332,6 +336,8 @@ class Learner:
                 ymod[k] = StepOut(s.x_in, s.u, a, s.D, None, s.J, s.Jdv, s.y0).y   # the core's [h(q), J q', J q'' + J' q']
         if ddq is None:
             ymod[:, :, 2] = np.nan
+        dv = exp.cfg.divergence   # Assumption 1 along the measured states, as the core checks every trial
+        check_decoupling(D, exp.t, dv.d_min, dv.d_cond_max, trial.source)
         y = ymod.copy()
         if trial.y is not None:
             given = np.asarray(trial.y, dtype=float)
@@ -377,7 +383,7 @@ class Learner:
         :meth:`ilcrun.experiment.Experiment.next_feedforward`."""
         return self.update(self.rollout(trial), j, trial.source)
 
-    def update(self, ro, j: int = 0, source: str = "measured trial") -> np.ndarray:
+    def update(self, ro: Rollout, j: int = 0, source: str = "measured trial") -> np.ndarray:
         """w_{j+1} from the Rollout of a measured trial (:meth:`rollout`), through the experiment's learning seam."""
         self._check_rule()
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
@@ -398,7 +404,7 @@ class Learner:
                              "update, which one measured trial does not give; run those rollouts on the arm and use a "
                              "rule that learns from one trial (paper, arimoto, ...)")
 
-    def certify(self, trial: MeasuredTrial, ro=None) -> "object":
+    def certify(self, trial: MeasuredTrial, ro: Rollout | None = None) -> Certificate:
         """The convergence certificate (:func:`ilcrun.certificate.certify`) linearised about the measured trial: the
         controller's model's trial map about the measured states and the applied feedforward, with the stability
         report at the final equilibrium, as ``ilcrun certify`` does about trial 0."""

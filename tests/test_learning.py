@@ -427,3 +427,28 @@ def test_a_run_of_another_config_is_noted(bad_setup, tmp_path):
     learner = Learner.from_config(cfg, ["controller.epsilon=0.3"])
     tr, j = MeasuredTrial.from_run(out, 0)
     np.testing.assert_array_equal(_read_csv(tmp_path / "n.csv")[1][:, 1:], learner.next_feedforward(tr, j))
+
+
+def test_singular_decoupling_at_the_measured_states(bad_setup, tmp_path):
+    """A trial through states where D(x) = C M^-1 S changes sign (elbow swept from 0 to 3 rad): the gains (6) need
+    D^-1, so learn says where the relative degree was lost (exit 1, as `run` does) and writes nothing."""
+    from ilcrun.errors import RelativeDegreeError
+
+    tmp, cfg, out, good = bad_setup
+    learner = Learner.from_config(cfg)
+    N, n = learner.exp.N, learner.exp.ctrl.n
+    q = np.zeros((N, n))
+    q[:, 1] = np.linspace(0.0, 3.0, N)
+    tr = MeasuredTrial(t=learner.t, q=q, dq=np.zeros((N, n)), ddq=np.zeros((N, n)), u=np.zeros((N, 1)),
+                       u_ff=np.zeros((N, 1)))
+    with pytest.raises(RelativeDegreeError, match="measured trial: relative degree lost between t = "):
+        learner.next_feedforward(tr)
+    lines = good.read_text().splitlines()
+    rows = [ln.split(",") for ln in lines[1:]]
+    for k, r in enumerate(rows):
+        r[2] = repr(float(q[k, 1]))   # q_elbow
+    p = tmp_path / "sweep_elbow.csv"
+    p.write_text("\n".join([lines[0]] + [",".join(r) for r in rows]) + "\n")
+    r = runner.invoke(app, ["learn", str(cfg), str(p), "-o", str(tmp_path / "n.csv")])
+    assert r.exit_code == 1 and f"error: {p}: relative degree lost" in " ".join(r.output.split()), r.output
+    assert not (tmp_path / "n.csv").exists()
