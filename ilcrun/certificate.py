@@ -120,10 +120,18 @@ class _Recursion:
 
 
 class TrialMap:
-    """The linearised trial-to-trial map ``dw_j -> dw_{j+1}`` about one recorded trial (see the module docstring)."""
+    """The linearised trial-to-trial map ``dw_j -> dw_{j+1}`` about one recorded trial (see the module docstring).
 
-    def __init__(self, exp, ro, w: np.ndarray, noise: np.ndarray | None = None, disturbances=()):
-        loop = exp.closed_loop()
+    The same pieces give the tangent of the trial itself, the lifted error map ``E = d e / d w`` of the learned
+    (feedforward composite) error ``e_k = sum_i Ups^ff_i (y_d^(i) - y^(i))_k`` (:meth:`error_tangent`) and its adjoint
+    ``E^T`` (:meth:`error_adjoint`): ``de_k = E^s_k ds_k + E^w_k dw_k`` with the state recursion above, and
+    ``E^T z = (E^w)^T z + (F^w)^T lam`` with the co-states ``lam_k = (E^s_k)^T z_k + A_k^T lam_{k+1}`` (one banded
+    triangular solve each). For a lifted plant ``y = G w`` with the error ``e = r - G w`` this is ``E = -G``.
+    ``loop``: the closed loop linearised (default the experiment's, i.e. the simulated plant; the learning rules of
+    :mod:`ilcrun.rules` pass the controller's model's loop)."""
+
+    def __init__(self, exp, ro, w: np.ndarray, noise: np.ndarray | None = None, disturbances=(), loop=None):
+        loop = exp.closed_loop() if loop is None else loop
         law = exp.law
         self.law, self.dt = law, exp.dt
         n, m, p = loop.n, loop.m, loop.p
@@ -155,6 +163,7 @@ class TrialMap:
         dl = Lff @ de
         if law.ff_rule != "arimoto":  # d(D^-1) = -D^-1 dD D^-1:  d(Lff) e = -D^-1 dD (Lff e)
             dl = dl - np.linalg.solve(D_val, np.einsum("kabz,kb->kaz", D_jac, inc))
+        self.Es, self.Ew = np.ascontiguousarray(de[:, :, :d]), np.ascontiguousarray(de[:, :, d:])
         self.Us, self.Uw = u_jac[:, :, :d], u_jac[:, :, d:]
         self.Ls, self.Lw = dl[:, :, :d], dl[:, :, d:]
         self.rec = _Recursion(self.A)
@@ -217,6 +226,25 @@ class TrialMap:
         r = tr(self.Us) @ yu + tr(self.Ls) @ yl                # (N, d, B): G^s_k^T y_k
         lam = self._costates(r)
         out = tr(self.Uw) @ yu + tr(self.Lw) @ yl
+        out[:-1] += tr(self.Fw[:-1]) @ lam[1:]
+        return out[..., 0] if one else out
+
+    # ---------------------------------------------------------------- E = de/dw and E^T
+    def error_tangent(self, dw: np.ndarray) -> np.ndarray:
+        """E dw: the change of the learned error e (N, m) of the trial for a feedforward change dw (N, m) or
+        (N, m, B) (a tangent rollout: the banded forward recursion)."""
+        one = dw.ndim == 2
+        dw = dw[..., None] if one else dw
+        out = self.Es @ self._states(dw) + self.Ew @ dw
+        return out[..., 0] if one else out
+
+    def error_adjoint(self, z: np.ndarray) -> np.ndarray:
+        """E^T z (an adjoint rollout: the co-state recursion backwards in time); <E v, z> = <v, E^T z>."""
+        one = z.ndim == 2
+        z = z[..., None] if one else z
+        tr = lambda M: np.transpose(M, (0, 2, 1))  # noqa: E731
+        lam = self._costates(tr(self.Es) @ z)
+        out = tr(self.Ew) @ z
         out[:-1] += tr(self.Fw[:-1]) @ lam[1:]
         return out[..., 0] if one else out
 
@@ -326,6 +354,11 @@ def certify(exp, ro, w: np.ndarray, stability=None, iterations: int | None = Non
     if not exp.law.feedforward:
         notes.append("feedforward learning is off: the trial map is the identity, every trial repeats the first")
         return Certificate("no learning", 1.0, 1.0, 1.0, J, N, exp.dt, about, np.array([[1, 1.0]]), notes)
+    if exp.law.ff_rule not in ("paper", "arimoto"):
+        notes.append(f"not certified: the certificate linearises the paper's and the arimoto update; the "
+                     f"{exp.law.ff_rule} rule's own argument (ilcrun.rules) is monotone convergence for a linear plant, "
+                     "which this nonlinear loop is not")
+        return Certificate("not certified", float("nan"), float("nan"), float("nan"), J, N, exp.dt, about, notes=notes)
     if any(d.kind == "impulse" for d in disturbances):
         notes.append("impulse disturbances of this trial are taken as fixed (their dependence on q is not linearised)")
     tm = TrialMap(exp, ro, w, noise, disturbances)

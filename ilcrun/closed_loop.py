@@ -21,7 +21,8 @@ One step (the paper's equations (4)-(6), with the algebraic loop resolved as con
 
        u_k = P (w_k + Gamma Ups_r D^-1 Ups_r^-1 e_fb),   P = (I + Gamma Ups_r)^-1 (model), I (previous_step)
 
-   (``u_k = w_k`` with the feedback off);
+   (``u_k = w_k`` with the feedback off), saturated to ``robot.effort_limits`` when configured:
+   ``u_k <- clip(u_k, -limit, limit)`` (the recorded ``u`` is what the plant receives);
 4. the plant's acceleration ``q''_k = ABA_plant(q, q', S u_k + tau_ext,k + tau_p)`` (``a0 + B u_k`` when the plant is
    the controller's model and no external torque acts), the measured ``y''_k = J q''_k + J' q'_k``;
 5. RK4 with ``u_k`` held: ``x_{k+1} = x_k + dt/6 (k1 + 2 k2 + 2 k3 + k4)``, ``f(x) = [q'; q''(x, u_k)]``.
@@ -312,19 +313,22 @@ class Lane:
     dq_max: float = 1e4
     backend: str = "pinocchio"   # auto | pinocchio | casadi (simulation.backend)
     jit: bool = False            # simulation.jit
+    u_lim: np.ndarray | None = None  # (m,) input limits |u_i| <= u_lim_i saturating the plant's input (robot.effort_limits)
 
     @classmethod
-    def of(cls, exp) -> "Lane":
+    def of(cls, exp, model: bool = False) -> "Lane":
+        """The lane of experiment ``exp``; with ``model`` its controller's model as the plant (what a model-based
+        learning rule linearises: the controller cannot know the plant's error)."""
         dv = exp.cfg.divergence
-        return cls(exp.plant, exp.ctrl, exp.output, exp.law, exp.y_d, exp.q0, exp.dt, dv.q_max, dv.dq_max,
-                   exp.cfg.simulation.backend, exp.cfg.simulation.jit)
+        return cls(exp.ctrl if model else exp.plant, exp.ctrl, exp.output, exp.law, exp.y_d, exp.q0, exp.dt, dv.q_max,
+                   dv.dq_max, exp.cfg.simulation.backend, exp.cfg.simulation.jit, getattr(exp, "u_lim", None))
 
 
 class _Consts:
     """Per-lane constants as arrays over lanes (first axis); matrices as :class:`_Mat`."""
 
     PER_LANE = ("Kqrp", "Kqrc", "model_loop", "q_max", "dq_max", "same", "C", "GX", "G2C", "Cm", "KHpm", "KHcm",
-                "U0m", "U1m", "U2m", "Ur_invm", "gUrm", "Pinm", "gUr_s")
+                "U0m", "U1m", "U2m", "Ur_invm", "gUrm", "Pinm", "gUr_s", "ulim")
 
     def __init__(self, lanes: Sequence[Lane]):
         self.Kqrp = np.array([l.plant.K * l.plant.q_rest for l in lanes])
@@ -351,6 +355,10 @@ class _Consts:
         self.Ur_invm, self.gUrm = _Mat(Ur_inv), _Mat(gUr)
         self.Pinm = _Mat(np.array([l.law.input_map for l in lanes]))
         self.gUr_s = gUr[:, :, 0] * Ur_inv[:, :, 0] if gUr.shape[1] == 1 else None  # m = 1: Gamma Ups_r Ups_r^-1, (P, 1)
+        # input limits (P, m): inf for a lane without; None when no lane has any (the step then does not clip)
+        m = lanes[0].plant.m
+        self.ulim = None if all(getattr(l, "u_lim", None) is None for l in lanes) else np.array(
+            [np.full(m, np.inf) if getattr(l, "u_lim", None) is None else np.asarray(l.u_lim, float) for l in lanes])
         self.P = len(lanes)
         self._derive()
 
@@ -521,6 +529,8 @@ class ClosedLoop:
                 u = K.Pinm.mv(u)
         else:
             u = W
+        if K.ulim is not None:  # robot.effort_limits: the plant receives sat(u) = clip(u, -limit, limit)
+            u = np.clip(u, -K.ulim, K.ulim)
         # 4. plant acceleration at the sample
         tau_u = u @ K.SpT
         if tau_ext is not None:
@@ -887,13 +897,20 @@ def run_trials(exps: Sequence, threads: int = 1, on_rollout: Callable | None = N
     states = []
     for i, e in enumerate(exps):
         done = list(start[i]) if start is not None and start[i] else []
+        extra = int(getattr(e, "extra_rollouts", 0))
+        lim = getattr(e, "u_lim", None)
         if done:
             last = done[-1]
-            w = e.next_feedforward(last, len(done) - 1)
-            states.append(TrialState(e, ExperimentResult(iterations=done), w, last.u_ff, j=len(done)))
+            # the updates after trials 0 .. k-2 ran their extra rollouts (deterministic: counted, not re-run)
+            res = ExperimentResult(iterations=done, extra_rollouts=[extra] * (len(done) - 1), u_lim=lim)
+            w = last.u_ff
+            if len(done) < e.cfg.iterations:
+                w = e.next_feedforward(last, len(done) - 1)
+                res.extra_rollouts.append(extra)
+            states.append(TrialState(e, res, w, last.u_ff, j=len(done)))
         else:
             w0 = e.initial_feedforward()
-            states.append(TrialState(e, ExperimentResult(), w0, w0))
+            states.append(TrialState(e, ExperimentResult(u_lim=lim), w0, w0))
     results = [s.result for s in states]
 
     def finish(i):
@@ -947,7 +964,9 @@ def run_trials(exps: Sequence, threads: int = 1, on_rollout: Callable | None = N
                     finished.append(i)
                     continue
                 s.w_last = s.w
-                s.w = s.exp.next_feedforward(ro, s.j)
+                if s.j + 1 < s.exp.cfg.iterations:  # after the last learning trial there is no next feedforward to learn
+                    s.w = s.exp.next_feedforward(ro, s.j)
+                    s.result.extra_rollouts.append(int(getattr(s.exp, "extra_rollouts", 0)))
                 s.j += 1
                 if s.j >= s.exp.cfg.iterations:
                     if s.exp.cfg.evaluation:

@@ -7,7 +7,9 @@ The step is the core's (module docstring of :mod:`ilcrun.closed_loop`, the paper
    passive torque ``tau_c = K_c (q_rest - q) - H_c q'``, one Cholesky factorisation and
    ``[a0, B] = M_c^-1 [tau_c - b_c, S]``; the output ``y = h(q)``, ``J``, ``J' q'``; ``D = J B``;
 2. the law: ``e_fb = c - U0 y - U1 J q' - U2 L2`` with ``L2 = J a0 + J' q'`` (``model``) or ``y''_{k-1}``
-   (``previous_step``), ``u = P (w + Gamma Ups_r D^-1 Ups_r^-1 e_fb)`` (``u = w`` with the feedback off);
+   (``previous_step``), ``u = P (w + Gamma Ups_r D^-1 Ups_r^-1 e_fb)`` (``u = w`` with the feedback off), then
+   ``u = min(max(u, -limit), limit)`` with ``robot.effort_limits`` (the limits are the last entries of ``par``; a
+   lane without limits has no clip in its function);
 3. the plant's ``q''_k`` (``a0 + B u`` when the plant is the controller's model and no torque acts, else the plant's
    own factorisation with ``S u + tau_ext``), the measured ``y''_k = J q''_k + J' q'_k``;
 4. RK4 with ``u_k`` (and ``tau_ext,k``) held.
@@ -87,9 +89,15 @@ def lane_key(lane, has_tau: bool, carry_y2: bool = False) -> tuple:
 
     same = lane.plant is lane.ctrl
     fb = bool(lane.law.feedback and lane.law.scale_fb != 0.0)
-    return (dynamics_key(lane.ctrl), None if same else dynamics_key(lane.plant), output_key(lane.output),
-            lane.law.loop if fb else "off", has_tau, float(lane.dt), lane.law.r, bool(getattr(lane, "jit", False)),
-            bool(carry_y2))
+    key = (dynamics_key(lane.ctrl), None if same else dynamics_key(lane.plant), output_key(lane.output),
+           lane.law.loop if fb else "off", has_tau, float(lane.dt), lane.law.r, bool(getattr(lane, "jit", False)),
+           bool(carry_y2))
+    return key + ("saturated",) if _limited(lane) else key
+
+
+def _limited(lane) -> bool:
+    """The lane saturates its input (robot.effort_limits): the step clips u, the limits are constants of ``par``."""
+    return getattr(lane, "u_lim", None) is not None
 
 
 def lane_params(lane) -> np.ndarray:
@@ -100,6 +108,8 @@ def lane_params(lane) -> np.ndarray:
              law.ups_fb[0], law.ups_fb[1], law.ups_fb[2], g * law.ups_fb[law.r], law.Ur_fb_inv, law.input_map]
     if lane.output.linear:
         parts.append(lane.output.C)
+    if _limited(lane):
+        parts.append(lane.u_lim)
     return np.concatenate([np.asarray(a, dtype=float).ravel() for a in parts])
 
 
@@ -135,7 +145,8 @@ class _Compiled:
         npar = lane_params(lane).size
         par = SX.sym("par", npar)
         # unpack the constants
-        sizes = [n, n, n, n, n, n, m * p, m * p, m * p, m * m, m * m, m * m] + ([p * n] if out.linear else [])
+        sizes = [n, n, n, n, n, n, m * p, m * p, m * p, m * m, m * m, m * m] + ([p * n] if out.linear else []) \
+            + ([m] if _limited(lane) else [])
         off = np.concatenate([[0], np.cumsum(sizes)])
         blk = [par[int(off[i]):int(off[i + 1])] for i in range(len(sizes))]
 
@@ -146,6 +157,7 @@ class _Compiled:
         U0, U1, U2 = (mat(b, m, p) for b in blk[6:9])
         gUr, Urinv, Pin = (mat(b, m, m) for b in blk[9:12])
         C = mat(blk[12], p, n) if out.linear else None
+        ulim = blk[-1] if _limited(lane) else None
 
         sc = SymbolicArm(ctrl)
         sp = sc if same else SymbolicArm(plant)
@@ -170,6 +182,8 @@ class _Compiled:
                 u = Pin @ u
         else:
             u = w
+        if ulim is not None:  # robot.effort_limits: the plant receives clip(u, -limit, limit), as in the core's step
+            u = ca.fmin(ca.fmax(u, -ulim), ulim)
         tau_u = Sm @ u + (tau if has_tau else 0)
 
         def accel(qq, vv, arm_s, Kq, Kk, Hh):

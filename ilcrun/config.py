@@ -169,6 +169,10 @@ class RobotConfig(_Strict):
     rest: NumList = Field(default=[0.0], description="Spring rest angles q_rest [rad]; the spring torque is -K (q - q_rest).")
     gravity: list[Num] = Field(default=[0.0, 0.0, -9.81], min_length=3, max_length=3, description="Gravity vector [m/s^2] in the URDF base frame.")
     armature: NumList = Field(default=[0.0], description="Rotor inertia added to the diagonal of M(q) [kg m^2].")
+    effort_limits: Literal["urdf"] | NumList | None = Field(
+        default=None, description="Input limits |u_i| <= limit_i [N m] that saturate the plant's input inside the "
+        "closed-loop step (one per actuated joint or one for all, > 0), or 'urdf': the <limit effort> of each actuated "
+        "joint (Pinocchio's model.effortLimit); default: no limits.")
 
     @field_validator("stiffness", "damping", "armature")
     @classmethod
@@ -225,13 +229,47 @@ class FeedbackConfig(TermConfig):
     )
 
 
+#: the learning rules of controller.feedforward.rule (ilcrun.rules holds the four beside the paper's and arimoto)
+RULES = ("paper", "arimoto", "norm_optimal", "gradient", "model_free", "constrained")
+
+
 class FeedforwardConfig(TermConfig):
     enabled: bool = Field(default=True, description="Learn the feedforward term of (4) from iteration to iteration.")
-    rule: Literal["paper", "arimoto"] = Field(
+    rule: Literal["paper", "arimoto", "norm_optimal", "gradient", "model_free", "constrained"] = Field(
         default="paper",
         description="'paper': Lff = scale eps D^-1 Ups_r^-1 on the composite error (5) (eq. 6); 'arimoto': the PD-type "
-        "baseline w_{j+1} = u_j + scale (Kp (y_d - y) + Kd (y_d' - y')) with upsilon = [Kp, Kd] (no model, no eps).",
+        "baseline w_{j+1} = u_j + scale (Kp (y_d - y) + Kd (y_d' - y')) with upsilon = [Kp, Kd] (no model, no eps); "
+        "'norm_optimal', 'gradient', 'model_free', 'constrained': the optimisation-based rules of ilcrun.rules on the "
+        "composite error (5) with this upsilon, weights in controller.learning.",
     )
+
+
+Weight = Annotated[Any, Field(description="A scalar, a list of m diagonal entries, or an m x m matrix.")]
+
+
+class LearningConfig(_Strict):
+    """Weights of the optimisation-based rules (ilcrun.rules); the paper's and the arimoto rule ignore them.
+
+    Costs are sums over the trial's samples: ||e||_Q^2 = sum_k e_k^T Q e_k."""
+
+    Q: Weight = Field(default=1.0, description="Weight of the composite error e_{j+1} (symmetric positive definite).")
+    S: Weight = Field(default=1.0e-2, description="Weight of the change w_{j+1} - w_j (symmetric positive definite).")
+    R: Weight = Field(default=0.0, description="Weight of the feedforward w_{j+1} itself (symmetric positive semidefinite).")
+    beta: Literal["auto"] | Num = Field(
+        default="auto", description="Step of gradient (w + beta G^T Q e) and model_free; 'auto' (gradient only): "
+        "1 / ||Q^1/2 G||^2 from a power iteration with the tangent and adjoint rollouts.")
+    alpha: Num = Field(default=0.05, gt=0, description="model_free: size [N m] (largest entry) of the probe perturbation "
+                       "alpha * Rev(Q e) / max|Q e| of the third rollout.")
+    cg_iterations: int = Field(default=60, ge=1, le=10000, description="Largest number of conjugate-gradient iterations "
+                               "(norm_optimal) or projected-gradient iterations (constrained) per update.")
+    cg_tol: Num = Field(default=1.0e-8, gt=0, lt=1, description="Relative residual at which conjugate gradients stop.")
+
+    @field_validator("beta")
+    @classmethod
+    def _beta(cls, v):
+        if v != "auto" and not v > 0:
+            raise ValueError(f"must be > 0 or 'auto', got {v:g}")
+        return v
 
 
 class QFilterConfig(_Strict):
@@ -272,6 +310,8 @@ class ControllerConfig(_Strict):
     feedback: FeedbackConfig
     feedforward: FeedforwardConfig
     qfilter: QFilterConfig | None = Field(default=None, description="Optional zero-phase Q-filter on the learning update.")
+    learning: LearningConfig = Field(default_factory=LearningConfig,
+                                     description="Weights of the rules norm_optimal, gradient, model_free, constrained.")
 
     @field_validator("epsilon")
     @classmethod
@@ -467,7 +507,20 @@ class LoadedConfig:
         return self.config.name or self.stem
 
     def resolved_json(self) -> str:
-        return json.dumps(self.config.model_dump(mode="json"), indent=2, sort_keys=True)
+        return json.dumps(dump_config(self.config), indent=2, sort_keys=True)
+
+
+def dump_config(cfg: "ExperimentConfig") -> dict:
+    """The validated config as JSON data (``/config_resolved``). The fields added with the learning rules and input
+    limits (``robot.effort_limits``, ``controller.learning``) are left out while they have their defaults and
+    do not matter (no limits; the paper's or the arimoto rule), so that the files of existing configs stay as they
+    were and older files rerun identically."""
+    d = cfg.model_dump(mode="json")
+    if d["robot"].get("effort_limits") is None:
+        d["robot"].pop("effort_limits", None)
+    if cfg.controller.feedforward.rule in ("paper", "arimoto") and cfg.controller.learning == LearningConfig():
+        d["controller"].pop("learning", None)
+    return d
 
 
 def _fmt_value(v: Any) -> str:

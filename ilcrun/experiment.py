@@ -42,6 +42,8 @@ class ExperimentResult:
     evaluation: Rollout | None = None
     status: str = "complete"           # complete | diverged | incomplete
     message: str = ""
+    extra_rollouts: list[int] = field(default_factory=list)  # per learning iteration: extra rollouts of its update
+    u_lim: np.ndarray | None = None    # robot.effort_limits per input (None: no limits)
 
     @property
     def rms(self) -> np.ndarray:
@@ -83,6 +85,10 @@ class Experiment:
         self.output = make_output(cfg.output, self.ctrl, _broadcast(cfg.q0, n, "q0"))
         self.r = self.output.relative_degree
         self.law = MixedILCLaw.from_config(cfg.controller, m, self.r, cfg.dt)
+        self.u_lim = self._effort_limits()
+        from .rules import Rule
+
+        self.rule = Rule.from_config(cfg, m, self.u_lim)
         p = self.output.p
         self.dt = cfg.dt
         self.N = cfg.n_steps + 1
@@ -114,6 +120,27 @@ class Experiment:
             if d.kind == "torque" and k1 <= k0:
                 raise ConfigError(f"disturbances.{i}.duration = {d.duration:g}: a torque pulse must last at least one step dt = {self.dt:g}")
             self._dist.append((d, Disturbance(k=k0, idx=np.array(idx), delta=delta, kind=d.kind, k_end=k1)))
+
+    def _effort_limits(self) -> np.ndarray | None:
+        """robot.effort_limits as one limit [N m] per input (None: no limits): the configured numbers, or the URDF's
+        ``<limit effort>`` of each actuated joint (Pinocchio's ``model.effortLimit``) with ``urdf``."""
+        el = self.cfg.robot.effort_limits
+        m = self.plant.m
+        if el is None:
+            return None
+        if el == "urdf":
+            lim = np.asarray(self.plant.model.effortLimit, dtype=float)[self.plant.actuated_idx]
+            for name, v in zip(self.plant.actuated, lim):
+                if not (np.isfinite(v) and v > 0):
+                    raise ConfigError(f"robot.effort_limits = 'urdf': actuated joint '{name}' has no usable <limit "
+                                      f"effort> in the URDF (effort = {v:g}); give the limits as numbers")
+            return lim
+        lim = _broadcast(el, m, "robot.effort_limits")
+        bad = np.flatnonzero(~(lim > 0))
+        if bad.size:
+            raise ConfigError(f"robot.effort_limits = {list(el)}: limit {bad[0]} is {lim[bad[0]]:g}; every limit must be "
+                              f"> 0 [N m] (|u_i| <= limit_i)")
+        return lim
 
     def _check_scales(self) -> None:
         """Finite but extreme numbers caught where they first matter, before any trial: the reference and its
@@ -174,11 +201,20 @@ class Experiment:
         rng = np.random.default_rng([nc.seed, 0 if j is None else j + 1])
         return rng.standard_normal((self.N, self.output.p, self.r + 1)) * np.asarray(nc.std)[None, None, :]
 
+    def probe_noise(self, j: int, k: int) -> np.ndarray | None:
+        """Measurement noise of extra rollout k (0, 1, ...) after learning trial j: stream (seed, j + 1, k + 1)."""
+        nc = self.cfg.noise
+        if nc is None or not any(nc.std):
+            return None
+        rng = np.random.default_rng([nc.seed, j + 1, k + 1])
+        return rng.standard_normal((self.N, self.output.p, self.r + 1)) * np.asarray(nc.std)[None, None, :]
+
     def simulate(self, w: np.ndarray, disturbances: list[Disturbance], where: str, j: int | None = -2,
-                 check: bool = True) -> Rollout:
+                 check: bool = True, noise: np.ndarray | None = None) -> Rollout:
         """One rollout through the closed-loop core; ``j`` is the trial index for the noise stream (None: evaluation,
-        -2: no noise). With ``check`` a decoupling failure raises :class:`RelativeDegreeError`."""
-        noise = None if j == -2 else self.noise_for(j)
+        -2: no noise, unless ``noise`` is given). With ``check`` a decoupling failure raises :class:`RelativeDegreeError`."""
+        if noise is None:
+            noise = None if j == -2 else self.noise_for(j)
         ro = self.closed_loop().trial([w], [disturbances], [noise])[0]
         if check:
             dv = self.cfg.divergence
@@ -190,6 +226,15 @@ class Experiment:
         if getattr(self, "_loop", None) is None or self._loop.lanes[0].law is not self.law:
             self._loop = ClosedLoop([Lane.of(self)])
         return self._loop
+
+    def model_loop(self) -> ClosedLoop:
+        """The one-lane closed loop with the controller's model as the plant (what the model-based rules of
+        :mod:`ilcrun.rules` linearise); the experiment's own loop when there is no plant error."""
+        if self.plant is self.ctrl:
+            return self.closed_loop()
+        if getattr(self, "_mloop", None) is None or self._mloop.lanes[0].law is not self.law:
+            self._mloop = ClosedLoop([Lane.of(self, model=True)])
+        return self._mloop
 
     @property
     def backend(self) -> str:
@@ -244,9 +289,18 @@ class Experiment:
 
     def next_feedforward(self, ro: Rollout, j: int) -> np.ndarray:
         """The learning update after trial ``j``: ``w_{j+1}`` from the recorded trial ``ro`` (its feedforward
-        ``ro.u_ff`` is ``w_j``). Every learning rule enters the trial loop here (law (4): ``w_{j+1} = u_j + Lff_j e_j``,
-        :meth:`MixedILCLaw.next_feedforward`)."""
-        return self.law.next_feedforward(ro.u, ro.u_ff, ro.e, ro.D)
+        ``ro.u_ff`` is ``w_j``). Every learning rule enters the trial loop here: the paper's and the arimoto rule
+        (law (4): ``w_{j+1} = u_j + Lff_j e_j``, :meth:`MixedILCLaw.next_feedforward`), and ``norm_optimal``,
+        ``gradient``, ``model_free``, ``constrained`` (:class:`ilcrun.rules.Rule`: from the recorded trial and the
+        controller's model; ``model_free`` runs its two extra rollouts through the core here)."""
+        if self.rule is None:
+            return self.law.next_feedforward(ro.u, ro.u_ff, ro.e, ro.D)
+        return self.rule.update(self, ro, j)
+
+    @property
+    def extra_rollouts(self) -> int:
+        """Plant rollouts each learning update runs besides the trial (model_free: 2, the other rules 0)."""
+        return 0 if self.rule is None else self.rule.extra_rollouts
 
     def run(self, on_rollout: Callable[[str, int | None, Rollout], None] | None = None,
             start: list[Rollout] | None = None) -> ExperimentResult:

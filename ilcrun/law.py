@@ -77,10 +77,12 @@ def _one_gain(g, m: int, field: str) -> np.ndarray:
     return out
 
 
-def gain_matrices(upsilon: list, m: int, r: int, field: str, arimoto: bool = False) -> np.ndarray:
+def gain_matrices(upsilon: list, m: int, r: int, field: str, arimoto: bool = False,
+                  invertible: bool = True) -> np.ndarray:
     """Parse [Ups_0 .. Ups_r] (each scalar, m diagonal entries, or m x m) into an (r+1, m, m) array.
 
-    With ``arimoto``, ``upsilon`` is [Kp, Kd]; the entries above the first derivative are zero.
+    With ``arimoto``, ``upsilon`` is [Kp, Kd]; the entries above the first derivative are zero. ``invertible``: Ups_r
+    must be invertible (the gains (6) use Ups_r^-1; the rules of :mod:`ilcrun.rules` do not).
     """
     need = 2 if arimoto else r + 1
     if len(upsilon) != need:
@@ -89,7 +91,7 @@ def gain_matrices(upsilon: list, m: int, r: int, field: str, arimoto: bool = Fal
     out = np.zeros((r + 1, m, m))
     for i, g in enumerate(upsilon):
         out[i] = _one_gain(g, m, f"{field}.{i}")
-    if not arimoto and abs(np.linalg.det(out[r])) < 1e-12:
+    if not arimoto and invertible and abs(np.linalg.det(out[r])) < 1e-12:
         raise ConfigError(f"{field}.{r} = {upsilon[r]!r}: Ups_r must be invertible (the gains (6) use Ups_r^-1)")
     return out
 
@@ -171,7 +173,7 @@ class MixedILCLaw:
     feedback: bool = True
     feedforward: bool = True
     loop: str = "model"
-    ff_rule: str = "paper"  # 'paper' (eq. 6) or 'arimoto' (Lff = scale * I on Kp e + Kd e')
+    ff_rule: str = "paper"  # 'paper' (eq. 6), 'arimoto' (Lff = scale * I on Kp e + Kd e') or a rule of ilcrun.rules
     qfilter: QFilter | None = None
     dt: float | None = None  # sample time of the trials (needed by the Q-filter)
     gain_rule: str = "paper"
@@ -202,7 +204,8 @@ class MixedILCLaw:
         return cls(
             qfilter=qf, dt=dt, gain_rule=ctrl_cfg.gain_rule,
             ups_fb=gain_matrices(fb.upsilon, m, r, "controller.feedback.upsilon"),
-            ups_ff=gain_matrices(ff.upsilon, m, r, "controller.feedforward.upsilon", arimoto=ff.rule == "arimoto"),
+            ups_ff=gain_matrices(ff.upsilon, m, r, "controller.feedforward.upsilon", arimoto=ff.rule == "arimoto",
+                                 invertible=ff.rule == "paper"),
             ff_rule=ff.rule,
             epsilon=ctrl_cfg.epsilon, scale_fb=fb.scale, scale_ff=ff.scale,
             feedback=fb.enabled, feedforward=ff.enabled, loop=fb.loop,

@@ -286,7 +286,9 @@ class _StoredConfig(LoadedConfig):
         self._backend_requested = backend_requested
 
     def resolved_json(self) -> str:
-        d = self.config.model_dump(mode="json")
+        from .config import dump_config
+
+        d = dump_config(self.config)
         d["robot"]["urdf"] = self._urdf_spec
         if self._backend_requested is not None:
             d["simulation"]["backend"] = self._backend_requested

@@ -424,6 +424,7 @@ class ResultWriter:
         s.attrs["iterations_done"] = len(result.iterations)
         if result.evaluation is not None:
             s.attrs["evaluation_rms"] = result.evaluation.rms
+        _write_rule_summary(s, result)
 
     def _place(self, allow_force: bool) -> bool:
         ok = journal.place(self.tmp, self.path, force=self.force and allow_force, own=self.own, protect=self.protect)
@@ -473,6 +474,28 @@ class ResultWriter:
             raise journal.PlacementRefused(journal.refused_message(self.path, self.tmp), self.tmp)
         self._cleanup()
         return self.path
+
+
+def _write_rule_summary(s: h5py.Group, result) -> None:
+    """The learning rules' and input limits' part of /summary (README, file format), written only when used:
+    ``extra_rollouts`` (J,) the extra plant rollouts of the update after each learning trial (model_free: 2) and attr
+    ``rollouts`` = learning trials + extra rollouts + evaluation; ``saturation`` (J x m) per learning trial and
+    ``saturation_evaluation`` (m) the fraction of samples at which input i was saturated, attr ``effort_limits``."""
+    extra = list(getattr(result, "extra_rollouts", []) or [])
+    if any(extra):
+        per = np.zeros(len(result.iterations), dtype=np.int64)
+        per[:len(extra)] = extra[:len(per)]
+        _ds(s, "extra_rollouts", per, compress=False)
+        s.attrs["rollouts"] = int(len(result.iterations) + per.sum() + (result.evaluation is not None))
+    lim = getattr(result, "u_lim", None)
+    if lim is not None:
+        from .rules import saturation
+
+        s.attrs["effort_limits"] = np.asarray(lim, dtype=float)
+        if result.iterations:
+            _ds(s, "saturation", np.array([saturation(ro, lim) for ro in result.iterations]), compress=False)
+        if result.evaluation is not None:
+            _ds(s, "saturation_evaluation", saturation(result.evaluation, lim), compress=False)
 
 
 def _trial_pieces(folder: Path) -> list[Path]:
