@@ -313,3 +313,16 @@ def test_compare_configs_run_end_to_end(tmp_path, rule):
     if rule == "model_free":  # the probes are recomputed by a rerun: identical file
         r = runner.invoke(app, ["rerun", str(out), "-o", str(tmp_path / "again.h5")])
         assert r.exit_code == 0 and "identical" in r.output, r.output
+
+
+def test_resume_of_a_model_free_run_equals_the_uninterrupted_run():
+    """run_trials continues from finished trials through the same seam: the probes of the update after the last
+    finished trial are run again (same numbers), the earlier ones are counted."""
+    from ilcrun.closed_loop import run_trials
+
+    exp = exp_of(rule_raw("model_free", iterations=3))
+    full = run_trials([exp])[0]
+    again = run_trials([exp_of(rule_raw("model_free", iterations=3))], start=[full.iterations[:2]])[0]
+    assert again.extra_rollouts == full.extra_rollouts == [2, 2]
+    for a, b in zip(full.iterations, again.iterations):
+        assert np.array_equal(a.u, b.u, equal_nan=True) and np.array_equal(a.q, b.q, equal_nan=True)
