@@ -228,12 +228,14 @@ class Experiment:
         return self._loop
 
     def model_loop(self) -> ClosedLoop:
-        """The one-lane closed loop with the controller's model as the plant (what the model-based rules of
-        :mod:`ilcrun.rules` linearise); the experiment's own loop when there is no plant error."""
-        if self.plant is self.ctrl:
-            return self.closed_loop()
+        """The one-lane closed loop with the controller's model as the plant: what the model-based rules of
+        :mod:`ilcrun.rules` linearise. Its Jacobians are the compiled step's exact ones whenever that step passes its
+        check against Pinocchio, whatever ``simulation.backend`` chose for the trials (central differences of the
+        Pinocchio step only where it does not), so that a learned update is the same on both backends: a difference
+        step straddling a saturation limit, where the constrained rule puts the input, would give a slope of 1/2."""
         if getattr(self, "_mloop", None) is None or self._mloop.lanes[0].law is not self.law:
-            self._mloop = ClosedLoop([Lane.of(self, model=True)])
+            asked = self.cfg.simulation.backend
+            self._mloop = ClosedLoop([Lane.of(self, model=True)], backend="casadi" if asked == "casadi" else "auto")
         return self._mloop
 
     @property

@@ -186,9 +186,10 @@ def test_tangent_matches_central_differences_of_real_trials():
 
 
 def test_model_based_rules_linearise_the_controllers_model_not_the_plant():
-    exp = exp_of(rule_raw("norm_optimal", plant={"scale": {"mass": [1.2]}}))
-    assert exp.model_loop() is not exp.closed_loop()
+    exp = exp_of(rule_raw("norm_optimal", plant={"scale": {"mass": [1.2]}}, simulation={"backend": "pinocchio"}))
     assert exp.model_loop().lanes[0].plant is exp.ctrl and exp.closed_loop().lanes[0].plant is exp.plant
+    # the tangent's Jacobians are the compiled step's exact ones even when the trials run on Pinocchio
+    assert exp.backend == "pinocchio" and exp.model_loop().backend == "casadi"
 
 
 # ---------------------------------------------------------------------------------------------- saturation

@@ -58,7 +58,8 @@ controller:
     Q: 1.0
     S: 0.01
     R: 0.0
-    cg_iterations: 60
+    cg_iterations: 100
+    cg_tol: 1.0e-12
 iterations: 10
 u0: quasi_static
 evaluation: true

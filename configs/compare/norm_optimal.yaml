@@ -55,8 +55,8 @@ controller:
     Q: 1.0
     S: 0.01
     R: 0.0
-    cg_iterations: 60
-    cg_tol: 1.0e-8
+    cg_iterations: 300
+    cg_tol: 1.0e-12   # tight: the update is then the solution of the normal equations to rounding
 iterations: 10
 u0: quasi_static
 evaluation: true
