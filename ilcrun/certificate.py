@@ -318,6 +318,8 @@ class Certificate:
     def summary(self) -> str:
         if self.verdict == "diverges" and not np.isfinite(self.spectral_radius):
             return f"diverges: {'; '.join(self.notes)}"
+        if self.verdict == "not certified" and not np.isfinite(self.spectral_radius):  # a rule it does not linearise
+            return "not certified: no spectral radius (the certificate linearises the paper's and the arimoto update only)"
         return (f"{self.verdict}: spectral radius {self.spectral_radius:.4g}, largest singular value {self.sigma_max:.4g}, "
                 f"max_j<={self.growth_iterations} ||T^j|| = {self.growth:.3g}")
 

@@ -228,7 +228,8 @@ def print_analysis(an, exp) -> None:
     notes = (list(rep.notes) if rep is not None else []) + (list(c.notes) if c is not None else [])
     notes.append("the certificate linearises the trial map about one trial (the core's tangent at dt); it cannot see "
                  "effects beyond that linearisation (other equilibria, large updates, a different plant)")
-    if c is not None and exp.law.gain_rule == "kappa" and not c.verdict.startswith("converges"):
+    if c is not None and exp.law.gain_rule == "kappa" and not c.verdict.startswith("converges") \
+            and exp.law.ff_rule in ("paper", "arimoto"):  # the certificate speaks for these updates only
         notes.insert(0, f"gain_rule kappa chose Gamma_fb = {exp.law.scale_fb:.4g} (stable final equilibrium within "
                         f"kappa), but the learning certificate says '{c.verdict}': the rule does not make learning converge")
     for note in notes:
