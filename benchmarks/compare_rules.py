@@ -22,7 +22,9 @@ the stiffness distance ||K - K_fb||_2 of the stability report, and the wall time
 (building the experiment and the stability report not counted). Writes benchmarks/results/compare_rules.json and
 compare_rules.md (the README tables).
 
-    python benchmarks/compare_rules.py [--workers 2] [--seeds 5] [--arms two_link,three_link] [--table]
+    python benchmarks/compare_rules.py [--workers 2] [--seeds 5] [--arms two_link,three_link] [--table] [--out NAME]
+
+(``--workers 1 --seeds 0 --out compare_rules_wall``: the nominal runs only, one process, for wall times.)
 """
 
 from __future__ import annotations
@@ -115,7 +117,8 @@ def tables(rows: list[dict], seeds: list[int]) -> str:
     out = []
     for arm in [a for a in ARMS if any(r["arm"] == a for r in rows)]:
         out.append(f"**{arm}** (RMS [rad] after 10 trials; trials and rollouts to RMS <= 2e-3 rad, '-' never; "
-                   f"+-20 %: median over seeds {seeds[0]}..{seeds[-1]}, worst in brackets, seeds that reach 2e-3)\n")
+                   + (f"+-20 %: median over seeds {seeds[0]}..{seeds[-1]}, worst in brackets, seeds that reach 2e-3)\n"
+                    if seeds else "nominal only)\n"))
         out.append("| rule | RMS nominal | trials to 2e-3 | rollouts to 2e-3 (all) | RMS +-20 % median (worst) | "
                    "seeds to 2e-3 | median trials to 2e-3 +-20 % | \\|\\|K - K_fb\\|\\| | wall [s] |")
         out.append("|---|---|---|---|---|---|---|---|---|")
@@ -163,12 +166,13 @@ def main() -> None:
     ap.add_argument("--arms", default=",".join(ARMS))
     ap.add_argument("--rules", default=",".join(RULES))
     ap.add_argument("--table", action="store_true", help="the tables from the stored results, without running")
+    ap.add_argument("--out", default="compare_rules", help="results file stem in benchmarks/results/")
     a = ap.parse_args()
     out = ROOT / "benchmarks" / "results"
     out.mkdir(parents=True, exist_ok=True)
     seeds = list(range(a.seeds))
     if a.table:
-        data = json.loads((out / "compare_rules.json").read_text())
+        data = json.loads((out / f"{a.out}.json").read_text())
         rows, seeds = data["rows"], data["seeds"]
     else:
         arms = a.arms.split(",")
@@ -183,9 +187,9 @@ def main() -> None:
             rows = p.map(one, jobs, chunksize=1)
         data = {"rows": rows, "seeds": seeds, "limits": lims, "workers": a.workers, "total_wall_s": time.time() - t0,
                 "load_before": load0, "load_after": os.getloadavg(), "cpus": os.cpu_count()}
-        (out / "compare_rules.json").write_text(json.dumps(data, indent=1))
+        (out / f"{a.out}.json").write_text(json.dumps(data, indent=1))
     md = tables(rows, seeds)
-    (out / "compare_rules.md").write_text(md)
+    (out / f"{a.out}.md").write_text(md)
     print(md)
 
 
