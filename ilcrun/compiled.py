@@ -369,6 +369,8 @@ def _check_step(comp: _Compiled, lane, has_tau: bool, samples: int = 4, seed: in
     X = np.concatenate([q0 + rng.uniform(-0.3, 0.3, (samples, n)), rng.uniform(-1, 1, (samples, n))], axis=1)
     Y2 = rng.uniform(-1, 1, (samples, p))
     W = rng.uniform(-0.5, 0.5, (samples, m))
+    if _limited(lane):  # inputs on both sides of the limits, so that the clip itself is checked
+        W = rng.uniform(-1.5, 1.5, (samples, m)) * np.asarray(lane.u_lim, dtype=float)[None, :]
     c = lane_c0(lane)[None] + rng.uniform(-0.1, 0.1, (samples, m))
     tau = rng.uniform(-0.2, 0.2, (samples, n)) if has_tau else None
     with np.errstate(all="ignore"):
