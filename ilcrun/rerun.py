@@ -318,7 +318,9 @@ class _StoredConfig(LoadedConfig):
         self._drop = drop
 
     def resolved_json(self) -> str:
-        d = self.config.model_dump(mode="json")
+        from .config import dump_config
+
+        d = dump_config(self.config)
         d["robot"]["urdf"] = self._urdf_spec
         if self._reference_path is not None:
             d["reference"]["path"] = self._reference_path
