@@ -39,9 +39,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from ilcrun.config import load_config  # noqa: E402
-from ilcrun.executors import LocalExecutor  # noqa: E402
+from ilcrun.sweep.executors import LocalExecutor  # noqa: E402
 from ilcrun.experiment import Experiment  # noqa: E402
-from ilcrun.sweep import SweepWriter, load_sweep, read_table, run_sweep  # noqa: E402
+from ilcrun.sweep import SweepWriter, load_sweep_spec, read_table, run_sweep  # noqa: E402
 
 REPEAT = int(os.environ.get("BENCH_REPEAT", "2"))
 BASE = ROOT / "configs" / "two_link.yaml"
@@ -66,7 +66,7 @@ def time_sweep(path: Path, workers: int, repeat: int = REPEAT) -> tuple[float, n
     for _ in range(repeat):
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
-            sw = load_sweep(path)
+            sw = load_sweep_spec(path)
             with SweepWriter(Path(d) / "s.h5", sw) as w:
                 out = run_sweep(sw, w, LocalExecutor(workers))
             dt = time.perf_counter() - t0
@@ -102,7 +102,7 @@ def main() -> None:
 
     # (a) 64 points, full paper case
     p64 = sweep_file(d, paper_axes(16, 4), "paper64")
-    sw = load_sweep(p64)
+    sw = load_sweep_spec(p64)
     cfg0 = sw.base.config
     n_roll = cfg0.iterations + 1
     N = cfg0.n_steps + 1

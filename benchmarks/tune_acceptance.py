@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from ilcrun.batch import run_batch  # noqa: E402
+from ilcrun.sweep.batch import run_batch  # noqa: E402
 from ilcrun.config import LoadedConfig, load_config, validate_raw  # noqa: E402
 from ilcrun.experiment import Experiment  # noqa: E402
 from ilcrun.model import example_robot_data_dir  # noqa: E402

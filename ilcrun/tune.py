@@ -185,7 +185,7 @@ def _label(c: dict, u0) -> str:
 
 def _run(lc: LoadedConfig, cands: list[Candidate], threads: int, tick: Callable[[int], None]) -> None:
     """Real learning runs of the candidates (lockstep lanes), results written into them."""
-    from .batch import run_batch
+    from .sweep.batch import run_batch
     from .experiment import Experiment
 
     exps, idx = [], []

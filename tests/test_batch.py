@@ -6,7 +6,7 @@ from ilcrun.closed_loop import run_trials
 import pytest
 
 from conftest import short_raw
-from ilcrun.batch import group_points, run_batch
+from ilcrun.sweep.batch import group_points, run_batch
 from ilcrun.config import config_from_dict
 from ilcrun.errors import RelativeDegreeError
 from ilcrun.experiment import Experiment

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from conftest import ROOT, short_raw
 from reference import assert_trial_map_predicts, reference_rollout
-from ilcrun.batch import run_batch
+from ilcrun.sweep.batch import run_batch
 from ilcrun.cli import app
 from ilcrun.closed_loop import Disturbance, check_decoupling, run_trials
 from ilcrun.config import config_from_dict, load_config

@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 
 from conftest import ROOT, short_raw
 from ilcrun import compiled, symbolic
-from ilcrun.batch import run_batch
+from ilcrun.sweep.batch import run_batch
 from ilcrun.cli import app
 from ilcrun.closed_loop import ClosedLoop, Lane
 from ilcrun.config import config_from_dict, load_config

@@ -30,7 +30,7 @@ from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.experiment import Experiment
 from ilcrun.rerun import compare_files
-from ilcrun.sweep import SweepWriter, load_sweep, read_table
+from ilcrun.sweep import SweepWriter, load_sweep_spec, read_table
 
 runner = CliRunner()
 
@@ -146,7 +146,7 @@ def test_kill_at_every_kind_of_write_of_a_sweep_loses_no_finished_trial(tmp_path
     rc, total = _fork_cli(forker, args, ref_dir)
     assert rc == 0 and total > 50, (rc, total)
     ref = read_table(ref_dir / "s.h5")[0]
-    sweep = load_sweep(sw)
+    sweep = load_sweep_spec(sw)
     points = _kill_points(total, 30)
     mid_point_kills = 0
     for n, k in enumerate(points):

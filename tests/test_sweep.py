@@ -22,11 +22,11 @@ from conftest import ROOT, short_raw
 from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.errors import ConfigError, OutputExistsError
-from ilcrun.executors import LocalExecutor
+from ilcrun.sweep.executors import LocalExecutor
 from ilcrun.experiment import Experiment
 from ilcrun.results import names as N
 from ilcrun.storage import read_rollout
-from ilcrun.sweep import SweepWriter, load_sweep, read_table, run_sweep
+from ilcrun.sweep import SweepWriter, load_sweep_spec, read_table, run_sweep
 
 runner = CliRunner()
 KEYS = ("t", "q", "dq", "ddq", "u", "u_ff", "u_fb", "y", "e", "e_fb", "D")
@@ -49,7 +49,7 @@ def write_sweep(tmp_path, axes, name="sw", **extra) -> Path:
 
 
 def run_lib(path, out, workers=1, **kw):
-    sw = load_sweep(path)
+    sw = load_sweep_spec(path)
     with SweepWriter(out, sw, **kw) as w:
         return run_sweep(sw, w, LocalExecutor(workers))
 
@@ -69,13 +69,13 @@ def same_table(a, b):
 
 
 def test_grid_zip_and_ranges(base, tmp_path):
-    sw = load_sweep(write_sweep(tmp_path, {"controller.feedback.scale": {"start": -0.8, "stop": -0.2, "num": 3},
+    sw = load_sweep_spec(write_sweep(tmp_path, {"controller.feedback.scale": {"start": -0.8, "stop": -0.2, "num": 3},
                                            "controller.epsilon": {"start": 0.1, "stop": 0.9, "num": 2, "scale": "log"}}))
     assert len(sw.points) == 6
     np.testing.assert_allclose(sw.axes["controller.feedback.scale"], [-0.8, -0.5, -0.2])
     np.testing.assert_allclose(sw.axes["controller.epsilon"], [0.1, 0.9])
     assert [p.params["controller.epsilon"] for p in sw.points[:2]] == sw.axes["controller.epsilon"]  # last axis fastest
-    z = load_sweep(write_sweep(tmp_path, {"controller.epsilon": [0.3, 0.6], "controller.feedback.loop": ["model", "previous_step"]},
+    z = load_sweep_spec(write_sweep(tmp_path, {"controller.epsilon": [0.3, 0.6], "controller.feedback.loop": ["model", "previous_step"]},
                                name="z", mode="zip"))
     assert [p.params for p in z.points] == [{"controller.epsilon": 0.3, "controller.feedback.loop": "model"},
                                             {"controller.epsilon": 0.6, "controller.feedback.loop": "previous_step"}]
@@ -114,11 +114,11 @@ def test_combination_errors_name_the_point(base, tmp_path):
     # each value is fine on the base (horizon 2 s, tf 1 s); together horizon 0.5 < tf 1.5 is not
     p = write_sweep(tmp_path, {"horizon": [2.0, 0.5], "reference.tf": [1.0, 1.5]})
     with pytest.raises(ConfigError) as err:
-        load_sweep(p)
+        load_sweep_spec(p)
     assert "axes.horizon = 0.5" in str(err.value) and "longer than horizon" in str(err.value)
     p = write_sweep(tmp_path, {"horizon": [2.0, 1.8], "reference.tf": [1.0, 1.9]}, name="combo")
     with pytest.raises(ConfigError) as err:
-        load_sweep(p)
+        load_sweep_spec(p)
     assert "point 3 (horizon=1.8, reference.tf=1.9)" in str(err.value)
 
 
@@ -248,7 +248,7 @@ def test_resume_matches_points_by_value_not_position(base, tmp_path):
     with h5py.File(out) as f:
         kept = f["points/0001/summary/rms"][()]
     p = write_sweep(tmp_path, {"controller.feedback.scale": [-0.7, -0.5, -0.6, -0.3]})
-    sw = load_sweep(p)
+    sw = load_sweep_spec(p)
     seen = []
     with SweepWriter(out, sw, resume=True) as w:
         assert len(w.done) == 2
@@ -268,7 +268,7 @@ def test_resume_matches_points_by_value_not_position(base, tmp_path):
 
 
 def test_shipped_gain_sweep_is_valid():
-    sw = load_sweep(ROOT / "configs" / "sweeps" / "two_link_gains.yaml")
+    sw = load_sweep_spec(ROOT / "configs" / "sweeps" / "two_link_gains.yaml")
     assert len(sw.points) == 30 and sw.base.path == (ROOT / "configs" / "two_link.yaml").resolve()
     assert sw.axes["controller.gain_rule"] == ["paper"] and sw.axes["controller.feedforward.upsilon"] == [[0, 0, 1]]
     np.testing.assert_allclose(sw.axes["controller.feedback.scale"], np.linspace(-0.9, 0.0, 10))

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from conftest import ROOT, short_raw
 from ilcrun.cli import app
-from ilcrun.sweep import make_chunks, load_sweep, run_chunk, read_table
+from ilcrun.sweep import make_chunks, load_sweep_spec, run_chunk, read_table
 
 distributed = pytest.importorskip("distributed")
 runner = CliRunner()
@@ -92,7 +92,7 @@ def test_unreachable_scheduler_is_one_line_and_exit_2(tmp_path):
     (tmp_path / "base.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
     sw = tmp_path / "sw.yaml"
     sw.write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"controller.epsilon": [0.5]}}))
-    from ilcrun import executors
+    from ilcrun.sweep import executors
 
     orig = executors.DaskExecutor.__init__.__defaults__
     executors.DaskExecutor.__init__.__defaults__ = (2.0,)  # short connect timeout for the test
@@ -112,7 +112,7 @@ def test_chunks_carry_the_urdf_for_workers_that_do_not_see_it(tmp_path):
     raw["robot"]["urdf"] = "arm.urdf"  # relative to the base config's folder
     (tmp_path / "base.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
     (tmp_path / "sw.yaml").write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"controller.epsilon": [0.5]}}))
-    sw = load_sweep(tmp_path / "sw.yaml")
+    sw = load_sweep_spec(tmp_path / "sw.yaml")
     (chunk,) = make_chunks(sw, sw.points, 8)
     ref = run_chunk(chunk)
     urdf.unlink()  # now "on another machine"

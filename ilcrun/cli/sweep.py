@@ -41,7 +41,7 @@ def register(app: typer.Typer) -> None:
         from ..errors import IlcrunError
         from ..journal import PlacementRefused
         from ..progress import make_progress
-        from ..sweep import SweepWriter, load_sweep, run_sweep
+        from ..sweep import SweepWriter, load_sweep_spec, run_sweep
 
         if force and resume:
             fail(IlcrunError("--force and --resume exclude each other (start over, or complete the file)"), 2)
@@ -50,11 +50,11 @@ def register(app: typer.Typer) -> None:
                                      TimeElapsedColumn(), console=console, disable=quiet, transient=True)
             with checking:
                 vtask = checking.add_task(f"{escape(sweep_file.name)}: validating points", total=None)
-                sw = load_sweep(sweep_file, max_work=max_work,
+                sw = load_sweep_spec(sweep_file, max_work=max_work,
                                 on_validated=lambda i, n: checking.update(vtask, completed=i, total=n))
             out = output or default_result_file(sw.name)
             writer = SweepWriter(out, sw, force=force, resume=resume)
-            from ..executors import DaskExecutor, Executor, LocalExecutor
+            from ..sweep.executors import DaskExecutor, Executor, LocalExecutor
 
             executor: Executor = DaskExecutor(scheduler) if scheduler else LocalExecutor(workers)
         except IlcrunError as exc:

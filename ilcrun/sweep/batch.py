@@ -16,8 +16,8 @@ from __future__ import annotations
 
 from typing import Callable, Sequence
 
-from .closed_loop import dynamics_key, run_trials
-from .experiment import Experiment, ExperimentResult
+from ..closed_loop import dynamics_key, run_trials
+from ..experiment import Experiment, ExperimentResult
 
 
 def batch_key(exp: Experiment) -> tuple:

@@ -1,0 +1,37 @@
+"""Parameter sweeps: a sweep file -> validated points -> lockstep batches -> one HDF5 file with a result table.
+
+Sweep file (YAML, unknown keys rejected)::
+
+    base: ../two_link.yaml                 # experiment config, relative to this file (or absolute)
+    axes:                                  # dotted paths, as `ilcrun run --set` takes them
+      controller.feedback.scale: {start: -0.9, stop: -0.1, num: 5}          # linear (default) or scale: log
+      controller.epsilon: [0.5, 0.9]
+    mode: grid                             # grid (full product, first axis slowest) or zip
+    store: summary                         # summary | last | all
+    tol: 0.002                             # RMS tolerance [rad] for iterations_to_tol
+
+Every point is built (config validated, :class:`~ilcrun.experiment.Experiment` constructed) before
+any simulation starts; a bad axis value is reported as ``FILE: axes.<path> = VALUE: what is allowed``.
+
+Points are simulated by :func:`~ilcrun.sweep.work.run_chunk` (one lockstep batch of :mod:`ilcrun.sweep.batch` per chunk), locally
+or on Dask workers (:mod:`ilcrun.sweep.executors`); every finished point, and the latest finished trial of every
+unfinished point, is a durable piece of the sweep's run folder as soon as it is done (:class:`ilcrun.results.SweepWriter`,
+:mod:`ilcrun.journal`), so an interrupted sweep keeps every finished trial and ``--resume`` completes it.
+
+The package: :mod:`.spec` (the sweep file and its points), :mod:`.work` (chunks and running one), :mod:`.batch`
+(points as lockstep lanes of the closed-loop core), :mod:`.executors` (where chunks run), :mod:`.run` (the whole
+sweep). The sweep's result file is written and read by :mod:`ilcrun.results`.
+"""
+
+from __future__ import annotations
+
+from ..results.readers import best_points
+from ..results.sweep_writer import SweepWriter, read_table
+from .executors import DaskExecutor, Executor, LocalExecutor
+from .run import default_chunk_size, run_sweep
+from .spec import Point, Sweep, SweepSpec, load_sweep_spec, params_key
+from .work import Chunk, make_chunks, point_summary, run_chunk
+
+__all__ = ["Chunk", "DaskExecutor", "Executor", "LocalExecutor", "Point", "Sweep", "SweepSpec", "SweepWriter",
+           "best_points", "default_chunk_size", "load_sweep_spec", "make_chunks", "params_key", "point_summary",
+           "read_table", "run_chunk", "run_sweep"]
