@@ -461,7 +461,7 @@ def test_report_and_rerun_do_not_replace_a_file_that_appeared_meanwhile(tmp_path
     monkeypatch.chdir(tmp_path)
     cfg = _write_short(tmp_path)
     assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5"]).exit_code == 0
-    import ilcrun.report as report
+    import ilcrun.report.driver as report
 
     real_check = report._check_targets
 

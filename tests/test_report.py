@@ -135,10 +135,11 @@ def test_plotted_data_equals_file(run_file):
         name = f.attrs["name"]
     j = int(last)
 
-    ax = plot_rms(run).axes[0]
+    fig_a = plot_rms(run)
+    ax = fig_a.axes[0]
     np.testing.assert_array_equal(_ax_line(ax, "learning trial").get_ydata(), rms)
     np.testing.assert_array_equal(_ax_line(ax, "learning trial").get_xdata(), np.arange(len(rms)))
-    assert _ax_line(ax, "evaluation rollout").get_ydata()[0] == ev_rms
+    assert _ax_line(fig_a.axes[1], "evaluation rollout").get_ydata()[0] == ev_rms  # apart from the learning curve
     assert ax.get_yscale() == "log" and "[rad]" in ax.get_ylabel() and ax.get_title().startswith(f"{name}: ")
 
     fig_b = plot_tracking(run)
@@ -163,7 +164,7 @@ def test_plotted_data_equals_file(run_file):
         assert axj.get_ylabel() == "joint angle [rad]"
 
     fig = plot_input(run)
-    top, bottom = [a for a in fig.axes if a.get_label() != "<colorbar>"][:2]
+    top, bottom, fb_axis = [a for a in fig.axes if a.get_label() != "<colorbar>"][:3]
     ramp = [ln for ln in top.lines if not _is_vline(ln)]
     assert len(ramp) == len(us)
     for ln, u in zip(ramp, us):
@@ -171,7 +172,7 @@ def test_plotted_data_equals_file(run_file):
     colours = [ln.get_color() for ln in ramp]
     assert len(set(map(tuple, colours))) == len(us)  # a colour per iteration
     np.testing.assert_array_equal(_ax_line(bottom, "$u_{ff}$ (feedforward)").get_ydata(), u_ff)
-    np.testing.assert_array_equal(_ax_line(bottom, "$u_{fb}$ (feedback)").get_ydata(), u_fb)
+    np.testing.assert_array_equal(_ax_line(fb_axis, "$u_{fb}$ (feedback)").get_ydata(), u_fb)  # on its own axis
     np.testing.assert_allclose(_ax_line(bottom, "$u$ = $u_{ff}$ + $u_{fb}$").get_ydata(), u_ff + u_fb)
     assert "[N m]" in top.get_ylabel() and "[N m]" in bottom.get_ylabel()
 
@@ -344,7 +345,7 @@ def test_sweep_two_axes_heatmaps(tmp_path):
     n_over = int(((tab["stiffness_distance"] > 2.0) & complete).sum())
     assert len([h for h in hatched if h.get_hatch() == "////"]) == n_unstable > 0
     assert len(hatched) - n_unstable == n_over > 0
-    assert ax.get_xlabel() == "controller.feedback.scale [-]" and "gain_sweep" in ax.get_title()
+    assert ax.get_xlabel() == r"$\Gamma_{fb}$" and "gain_sweep" in ax.get_title()
     it_ax = res.objects["sweep_iterations_to_tol"].axes[0]
     Zi = np.ma.filled(it_ax.collections[0].get_array(), np.nan).reshape(len(ys), len(xs))
     for r in tab:
@@ -385,8 +386,8 @@ def test_sweep_three_axes_pairs_at_best_point(tmp_path):
     sw = load_sweep(p)
     best = tab[sw.best()]
     ax = res.objects["sweep_final_rms__controller.feedback.scale__horizon"].axes[0]
-    assert f"controller.epsilon = {best['controller.epsilon']:.4g}" in ax.get_title()
-    assert ax.get_ylabel() == "horizon [s]"
+    assert f"$\\varepsilon$ = {best['controller.epsilon']:.4g}" in ax.get_title()
+    assert ax.get_ylabel() == "$T$ [s]"
     Z = np.ma.filled(ax.collections[0].get_array(), np.nan).reshape(3, 3)
     sl = tab[(tab["controller.epsilon"] == best["controller.epsilon"]) & (tab["status"] == b"complete")]
     for r in sl:
