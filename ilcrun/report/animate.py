@@ -9,7 +9,9 @@ parallel, else the plane of the two principal directions of the drawn points ove
 is gravity projected into that plane. For a one-angle output ``y = C q`` the reference orientation of the link
 whose angle y is (``y_d``) is drawn dashed at its joint; a timeline under each arm shows y_d, y, the time cursor and
 the disturbance instants (the arm is drawn red for 0.3 s after each). Frames are decimated to ``fps`` (default 25)
-of simulated time; the GIF is written by matplotlib's ``PillowWriter`` (no external encoder).
+of simulated time; the GIF is written by matplotlib's ``PillowWriter`` (no external encoder), each frame drawn by
+redrawing only the moving artists over the still parts (``FuncAnimation.save`` redraws the whole figure three times
+per frame: some 200 s for the paper's 251 frames on a busy 2-core machine).
 """
 
 from __future__ import annotations
@@ -19,8 +21,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from matplotlib.animation import FuncAnimation, PillowWriter
+from matplotlib.animation import PillowWriter
+from matplotlib.artist import Artist
 from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.text import Text
 
@@ -29,7 +34,7 @@ from .run_figures import disturbances
 from .style import Context, SkipFigure, new_figure, plain
 
 FPS = 25
-DPI_GIF = 80
+DPI_GIF = 90
 FLASH = 0.3  # s: the arm is drawn red this long after a disturbance
 
 
@@ -160,7 +165,6 @@ class ArmAnimation:
     cursors: list[Line2D]
     clock: Text
     fps: float
-    anim: FuncAnimation | None = None
     ref_row: int | None = None  # the row of y whose reference orientation is drawn
     ref_yd: np.ndarray | None = None  # y_d of that row
     ref_link: tuple[int, int] = (0, 0)  # (joint point, end point) of the link whose angle it is
@@ -203,9 +207,44 @@ class ArmAnimation:
         r = np.array([c * d[0] - s * d[1], s * d[0] + c * d[1]])
         return [pts[j][0], pts[j][0] + r[0]], [pts[j][1], pts[j][1] + r[1]]
 
+    def moving(self) -> list[Artist]:
+        return [a for a in [*self.links, *self.refs, *self.cursors, self.clock] if a is not None]
+
     def save(self, path: Path) -> None:
-        assert self.anim is not None
-        self.anim.save(str(path), writer=PillowWriter(fps=self.fps), dpi=DPI_GIF)
+        """Write the GIF: the still parts are drawn once, each frame redraws only the moving artists on a copy
+        of them (a full redraw per frame costs about 100 times more), and Pillow encodes the frames."""
+        fig = self.fig
+        assert isinstance(fig, Figure)
+        fig.set_dpi(DPI_GIF)
+        moving = self.moving()
+        for a in moving:
+            a.set_animated(True)
+        canvas = fig.canvas
+        assert isinstance(canvas, FigureCanvasAgg)
+        canvas.draw()
+        background = canvas.copy_from_bbox(fig.bbox)
+        writer = _CanvasWriter(fps=self.fps)
+        with writer.saving(fig, str(path), DPI_GIF):
+            for k in range(len(self.frames)):
+                self.set_frame(k)
+                canvas.restore_region(background)
+                for a in moving:
+                    fig.draw_artist(a)
+                writer.grab_frame()
+        for a in moving:
+            a.set_animated(False)
+
+
+class _CanvasWriter(PillowWriter):
+    """PillowWriter taking each frame from the canvas as it is (no redraw of the whole figure)."""
+
+    def grab_frame(self, **savefig_kwargs: object) -> None:
+        from PIL import Image
+
+        canvas = self.fig.canvas
+        assert isinstance(canvas, FigureCanvasAgg)
+        w, h = canvas.get_width_height()
+        self._frames.append(Image.frombuffer("RGBA", (w, h), bytes(canvas.buffer_rgba()), "raw", "RGBA", 0, 1))
 
 
 def _polyline(pts: np.ndarray, segments: Sequence[tuple[int, int]]) -> tuple[list[float], list[float]]:
@@ -311,14 +350,15 @@ def make_animation(run: RunData, ctx: Context | None = None, fps: float = FPS) -
             if c == 0 and out is not None:
                 ax.legend(loc="upper left", fontsize=7, frameon=False, handlelength=1.4)
         clock = fig.text(0.5, 0.995, "", ha="center", va="top")
+        fig.draw_without_rendering()
+        fig.set_layout_engine("none")  # the layout is fixed after the first pass: frames only move lines
     aa = ArmAnimation(fig, kin, plane, ros, frames, links, refs, cursors, clock, fps)
     if out is not None and yd is not None:
         aa.ref_row, aa.ref_yd, aa.ref_link = out[0], yd, (out[1], out[2])
         aa.ref_sign = _angle_sign(kin, plane, samples[0], out)
     else:
         aa.notes.append("animation: the output is not one link's angle; no reference orientation drawn")
-    aa.anim = FuncAnimation(fig, lambda k: aa.set_frame(int(k)), frames=len(frames), interval=1000.0 / fps,
-                            blit=False)
+    aa.set_frame(0)
     return aa
 
 

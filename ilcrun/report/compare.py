@@ -18,8 +18,8 @@ from matplotlib.figure import Figure, FigureBase
 
 from .data import RunData
 from .index import md_table
-from .run_figures import _cols, _stab, _time, trials_text
-from .style import WIDE, WIDTH, Context, SkipFigure, finish, legend, new_figure, plain
+from .run_figures import _cols, _stab, _time, mark_events, trials_text
+from .style import WIDE, WIDTH, Context, SkipFigure, figure_legend, finish, new_figure, plain
 
 TOL = 0.002  # rad: the RMS tolerance of "trials to tolerance" (the paper's final RMS, the sweeps' default tol)
 
@@ -28,6 +28,10 @@ def run_labels(runs: Sequence[RunData]) -> list[str]:
     """The runs' names; where two share a name, the file stem is added."""
     names = [r.name for r in runs]
     return [f"{n} ({r.path.stem})" if names.count(n) > 1 else n for n, r in zip(names, runs)]
+
+
+def _numbered(labels: Sequence[str]) -> list[str]:
+    return [f"{k}. {plain(lab)}" for k, lab in enumerate(labels, 1)]
 
 
 def _colors(n: int) -> list[str]:
@@ -48,8 +52,9 @@ class CompareFigure:
 
     def figure(self, runs: Sequence[RunData], labels: Sequence[str], ctx: Context | None = None) -> Figure:
         ctx = ctx if ctx is not None else Context()
+        rows = len(runs) if max(len(x) for x in _numbered(labels)) > 24 else (len(runs) + 1) // 2
         with ctx.rc():
-            fig = new_figure(ctx, self.width, self.height)
+            fig = new_figure(ctx, self.width, self.height + 0.16 * (rows + 1))  # room for the legend below
             self.draw(runs, labels, fig, ctx)
             return finish(fig, ctx)
 
@@ -61,13 +66,13 @@ def _title(fig: FigureBase, ctx: Context, text: str) -> None:
 
 def draw_rms(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBase, ctx: Context) -> None:
     """RMS of y_d - y against the trial for every run; each run's evaluation RMS in the panel on the right."""
-    have = [(r, lab, c) for r, lab, c in zip(runs, labels, _colors(len(runs))) if r.rms()[0].size]
+    have = [(r, lab, c) for r, lab, c in zip(runs, _numbered(labels), _colors(len(runs))) if r.rms()[0].size]
     if not any(np.isfinite(r.rms()[0]).any() for r, _, _ in have):
         raise SkipFigure("no run has a finite RMS value")
     ax, axe = fig.subplots(1, 2, gridspec_kw=dict(width_ratios=[5, 1.3], wspace=0.03), sharey=True)
     for k, (r, lab, c) in enumerate(have):
         rms = r.rms()[0]
-        ax.plot(np.arange(rms.size), rms, "o-", color=c, ms=3, label=plain(lab))
+        ax.plot(np.arange(rms.size), rms, "o-", color=c, ms=3, label=lab)
         ev = r.evaluation_rms if np.isfinite(r.evaluation_rms) else (r.evaluation.rms if r.evaluation else np.nan)
         if np.isfinite(ev) and ev > 0:
             axe.plot([k], [ev], "s", color=c, ms=5)
@@ -82,7 +87,7 @@ def draw_rms(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBase, ct
     axe.set_xlim(-0.6, len(have) - 0.4)
     axe.set_xlabel("evaluation\n(run #)")
     axe.tick_params(labelleft=False)
-    legend(ctx, ax)
+    figure_legend(fig, [ax])
     _title(fig, ctx, "RMS tracking error per trial")
 
 
@@ -91,7 +96,7 @@ def _overlay(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBase, ct
     drawn = 0
     for which, ax in zip(("last", "evaluation"), axs):
         ref_drawn = False
-        for r, lab, c in zip(runs, labels, _colors(len(runs))):
+        for r, lab, c in zip(runs, _numbered(labels), _colors(len(runs))):
             ro = r.last if which == "last" else r.evaluation
             if ro is None:
                 continue
@@ -103,17 +108,19 @@ def _overlay(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBase, ct
                     t_ref = r.t_ref if r.t_ref is not None else np.arange(len(r.y_d0), dtype=float)
                     ax.plot(t_ref, r.y_d0[:, 0], color="black", ls=(0, (4, 2)), lw=0.9, label=r"$y_d$", zorder=3)
                     ref_drawn = True
-                ax.plot(_time(ro, r, len(y)), y[:, 0], color=c, lw=1.0, label=plain(lab))
+                ax.plot(_time(ro, r, len(y)), y[:, 0], color=c, lw=1.0, label=lab)
             else:
                 u = _cols(ro.u)
                 if u is None:
                     continue
-                ax.plot(_time(ro, r, len(u)), u[:, 0], color=c, lw=1.0, label=plain(lab))
+                ax.plot(_time(ro, r, len(u)), u[:, 0], color=c, lw=1.0, label=lab)
             drawn += 1
         ax.text(0.01, 0.97, "last trial" if which == "last" else "evaluation", transform=ax.transAxes, va="top",
                 ha="left", bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="0.7", alpha=0.85))
         ax.set_ylabel("$y$ [rad]" if what == "y" else "$u$ [N m]")
-        legend(ctx, ax)
+        mark_events(ax, [ro for ro in (r.last if which == "last" else r.evaluation for r in runs) if ro is not None],
+                    label=False)
+    figure_legend(fig, axs)
     if not drawn:
         raise SkipFigure(f"no run has {'an output y' if what == 'y' else 'an input u'} in its last trial or evaluation")
     axs[-1].set_xlabel("time t [s]")
@@ -137,12 +144,13 @@ def draw_input(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBase, 
 
 def draw_stability(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBase, ctx: Context) -> None:
     """Closed-loop eigenvalues of every run (open loop once per distinct set) beside the stiffness distances."""
-    with_st = [(r, lab, c) for r, lab, c in zip(runs, labels, _colors(len(runs))) if r.stability is not None]
+    with_st = [(r, lab, c) for r, lab, c in zip(runs, _numbered(labels), _colors(len(runs))) if r.stability is not None]
     if not with_st:
         raise SkipFigure("no run has a /stability group")
     axl, axr = fig.subplots(1, 2, gridspec_kw=dict(width_ratios=[1.4, 1]))
     opened: list[np.ndarray] = []
-    for r, lab, c in with_st:
+    allre: list[float] = []
+    for k, (r, lab, c) in enumerate(with_st):
         eo = _stab(r, "eig_open")
         if eo is not None and np.size(eo):
             eo = np.asarray(eo).astype(complex).ravel()
@@ -153,15 +161,19 @@ def draw_stability(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBa
         ec = _stab(r, "eig_closed")
         if ec is not None and np.size(ec):
             ec = np.asarray(ec).astype(complex).ravel()
-            axl.plot(ec.real, ec.imag, "o", mfc="none", color=c, ms=6, mew=1.2, ls="none", label=plain(lab))
+            allre += list(np.abs(ec.real))
+            ms = max(3.0, 10.0 - 1.6 * k)  # concentric rings: runs with the same eigenvalues stay visible
+            axl.plot(ec.real, ec.imag, "o", mfc="none", color=c, ms=ms, mew=1.1, ls="none", label=lab)
     axl.axvline(0, color="black", lw=1.0)
     axl.axhline(0, color="0.5", lw=0.5)
-    lo, hi = axl.get_xlim()
-    if lo < 0 < hi and -lo / max(hi, 1e-9) > 300:
-        axl.set_xscale("symlog", linthresh=1.0)
+    nz = np.array([v for v in allre if v > 0])
+    if nz.size and nz.max() / nz.min() > 100:
+        axl.set_xscale("symlog", linthresh=max(float(nz.min()), 1e-3))
+        axl.margins(x=0.08)
+        ctx.note("comparison: symmetric-log real axis, the eigenvalues span more than two decades")
     axl.set_xlabel(r"Re $\lambda$ [1/s]")
     axl.set_ylabel(r"Im $\lambda$ [1/s]")
-    legend(ctx, axl)
+    figure_legend(fig, [axl], ncols=3)
     d = [r.stiffness_distance() for r, _, _ in with_st]
     ys = np.arange(len(with_st))[::-1]
     axr.barh(ys, [v if np.isfinite(v) else 0.0 for v in d], 0.6, color=[c for _, _, c in with_st])
@@ -170,7 +182,7 @@ def draw_stability(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBa
         axr.axvline(k, color="black", ls="--", lw=1.1)
         axr.text(k, 1.0, fr" $\kappa$ = {k:g}", transform=axr.get_xaxis_transform(), va="bottom", ha="center")
     axr.set_yticks(ys)
-    axr.set_yticklabels([str(i + 1) for i in range(len(with_st))])
+    axr.set_yticklabels([lab.split(".")[0] for _, lab, _ in with_st])
     axr.set_ylabel("run #")
     axr.set_xlabel(r"$\|K_{open} - K_{closed}\|_2$ [N m/rad]")
     axr.grid(False, axis="y")
@@ -180,11 +192,11 @@ def draw_stability(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBa
 
 
 COMPARE_FIGURES: list[CompareFigure] = [
-    CompareFigure("compare_rms", "RMS error against trial, every run", draw_rms, WIDTH, 2.6),
-    CompareFigure("compare_tracking", "output of each run's last trial and evaluation", draw_tracking, WIDTH, 3.6),
-    CompareFigure("compare_input", "input of each run's last trial and evaluation", draw_input, WIDTH, 3.6),
+    CompareFigure("compare_rms", "RMS error against trial, every run", draw_rms, WIDTH, 2.4),
+    CompareFigure("compare_tracking", "output of each run's last trial and evaluation", draw_tracking, WIDTH, 3.4),
+    CompareFigure("compare_input", "input of each run's last trial and evaluation", draw_input, WIDTH, 3.4),
     CompareFigure("compare_stability", "closed-loop eigenvalues and stiffness distance against kappa", draw_stability,
-                  WIDE, 2.6),
+                  WIDE, 2.4),
 ]
 
 

@@ -143,13 +143,17 @@ def plural(n: int, word: str) -> str:
     return f"{n} {word}{'' if n == 1 else 's'}"
 
 
-def figure_legend(target: FigureBase, axes: Any, ncols: int = 2) -> None:
-    """One legend for several panels, below them (outside every axes: never over data); each label once."""
+def figure_legend(target: FigureBase, axes: Any, ncols: int | None = None) -> None:
+    """One legend for several panels, below them (outside every axes: never over data); each label once. Two
+    columns unless a label is long."""
     seen: dict[str, Any] = {}
     for ax in axes:
         for h, lab in zip(*ax.get_legend_handles_labels()):
-            seen.setdefault(lab, h)
+            if not lab.startswith("_"):
+                seen.setdefault(lab, h)
     if len(seen) > 1:
+        if ncols is None:
+            ncols = 1 if max(len(k) for k in seen) > 24 else 2
         target.legend(list(seen.values()), list(seen.keys()), loc="outside lower center", ncols=ncols,
                       frameon=False)
 
@@ -225,9 +229,13 @@ def covered(bb: Bbox, pts: np.ndarray, boxes: list[Bbox], pad: float = 1.0) -> b
 
 
 def _try(ax: Axes, kw: dict[str, Any], loc: str, renderer: Any) -> bool:
+    """Legend at ``loc``: inside the axes and over no data?"""
     leg = ax.legend(loc=loc, **kw)
+    bb, frame = leg.get_window_extent(renderer), ax.bbox
+    if bb.x0 < frame.x0 - 1 or bb.x1 > frame.x1 + 1 or bb.y0 < frame.y0 - 1 or bb.y1 > frame.y1 + 1:
+        return False
     pts, boxes = data_points(ax)
-    return not covered(leg.get_window_extent(renderer), pts, boxes)
+    return not covered(bb, pts, boxes)
 
 
 def _headroom(ax: Axes, factor: float) -> None:
