@@ -41,11 +41,12 @@ class RunFigure:
     height: Callable[[RunData], float]
     table: Callable[[RunData], str]
     width: float = WIDTH
+    single: bool = True  # --size applies (not to the combined, two-column figure)
 
     def figure(self, run: RunData, ctx: Context | None = None) -> Figure:
         ctx = ctx if ctx is not None else Context()
         with ctx.rc():
-            fig = new_figure(ctx, self.width, self.height(run))
+            fig = new_figure(ctx, self.width, self.height(run), sized=self.single)
             self.draw(run, fig, ctx)
             return finish(fig, ctx)
 
@@ -598,12 +599,8 @@ def draw_stiffness(run: RunData, target: FigureBase, ctx: Context) -> None:
         rel = "" if kappa is None else (r" $\leq$ " if d <= kappa else " > ") + fr"$\kappa$ = {kappa:g}"
         verdict = "" if ok is None else (": within the bound" if ok else ": exceeds the bound")
         line = fr"$\|K_{{open}} - K_{{closed}}\|_2$ = {d:.3g}{rel}{verdict}"
-        if ax is not None:
-            axd.set_title(line)  # the result, not a name: kept in the paper style too
-        elif ctx.style.titles:
-            axd.set_title(axd.get_title() + "\n" + line)
-        else:
-            axd.set_title(line)
+        if ctx.style.titles and not ctx.panel:
+            axd.set_title(line if ax is not None else axd.get_title() + "\n" + line)
     if kappa is not None:
         axd.axvline(kappa, color="black", ls="--", lw=1.2, label=fr"bound $\kappa$ = {kappa:g}")
     right = max([v for v in (d, kappa) if v is not None and np.isfinite(v)] or [1.0]) * 1.25
@@ -711,7 +708,7 @@ def draw_fig1(run: RunData, target: FigureBase, ctx: Context) -> None:
 
 
 FIG1 = RunFigure("fig1", "Fig. 1 (a)-(d) combined, two columns wide", draw_fig1, lambda run: 6.4,
-                 lambda run: "", width=WIDE)
+                 lambda run: "", width=WIDE, single=False)
 
 
 def plot_fig1(run: RunData, ctx: Context | None = None) -> Figure:

@@ -110,9 +110,9 @@ class Context:
             self.notes.append(text)
 
 
-def new_figure(ctx: Context, width: float, height: float) -> Figure:
-    """An Agg figure (no pyplot, no display) of the style's size, else ``width`` x ``height`` inches."""
-    w, h = ctx.style.size or (width, height)
+def new_figure(ctx: Context, width: float, height: float, sized: bool = True) -> Figure:
+    """An Agg figure (no pyplot, no display) of the style's size (``sized``), else ``width`` x ``height`` inches."""
+    w, h = (ctx.style.size if sized else None) or (width, height)
     fig = Figure(figsize=(w, h), layout="constrained")
     FigureCanvasAgg(fig)
     return fig
