@@ -145,6 +145,20 @@ def _kept(writer) -> str:
     return f"{what} saved in {' and '.join(where)} (status incomplete; complete it with --resume)"
 
 
+def column_names(axes: list[str]) -> list[str]:
+    """Short, unique column names for the swept paths: the law's symbols (Gamma_fb, eps, Ups_ff,2), else the path's
+    last parts; the console prints which path each stands for below the table."""
+    from .report.sweep_figures import plain_symbol
+
+    names = [plain_symbol(a) for a in axes]
+    out = []
+    for a, nm in zip(axes, names):
+        if names.count(nm) > 1 or not nm:
+            nm = a
+        out.append(nm)
+    return out
+
+
 def _print_best(console, path: Path, sw) -> None:
     import h5py
     from rich.markup import escape
@@ -164,9 +178,11 @@ def _print_best(console, path: Path, sw) -> None:
         idx = best_points(table, kappa, require_stable=False)
         title = "no point is stable within kappa: best points by final RMS among the complete ones"
     axes = [a for a in sw.axis_names if len(sw.axes[a]) > 1] or list(sw.axis_names)
+    heads = column_names(axes)
     t = Table(title=title)
-    for c in [".".join(a.split(".")[-2:]) for a in axes] + ["final RMS [rad]", "its to tol", "stable", "||K-K_fb||", "status"]:
-        t.add_column(escape(c), justify="right")
+    for c in heads + ["final RMS [rad]", "trials to tol", "stable", "||K - K_fb||", "status"]:
+        # headers wrap at spaces, never shortened to "feedb…"
+        t.add_column(escape(c), justify="right", min_width=max(len(w) for w in c.split()), overflow="fold")
     for i in idx:
         row = table[i]
         cells = []
@@ -174,9 +190,13 @@ def _print_best(console, path: Path, sw) -> None:
             v = row[a]
             cells.append(v.decode() if isinstance(v, bytes) else f"{v:.4g}" if isinstance(v, float) else str(v))
         sd = float(row["stiffness_distance"])
-        cells += [f"{row['final_rms']:.4g}", str(row["iterations_to_tol"]), str(bool(row["stable"])),
+        its = int(row["iterations_to_tol"])
+        cells += [f"{row['final_rms']:.4g}", str(its) if its >= 0 else "n.r.", str(bool(row["stable"])),
                   "-" if math.isnan(sd) else f"{sd:.3g}", row["status"].decode()]
         t.add_row(*(escape(c) for c in cells))
     console.print(t)
+    legend = [f"{h} = {a}" for h, a in zip(heads, axes) if h != a]
+    if legend:
+        console.print(escape("columns: " + ", ".join(legend) + "; n.r.: tolerance not reached"), soft_wrap=True)
     for note in sorted(notes)[:3]:
         console.print(f"[yellow]note:[/] {escape(note)}")

@@ -192,6 +192,7 @@ def test_local_process_pool_gives_the_same_table(base, tmp_path):
     r1 = runner.invoke(app, ["sweep", str(p), "-o", str(tmp_path / "one.h5"), "--workers", "1"])
     assert r1.exit_code == 0, r1.output
     assert "best points by final RMS" in r1.output
+    assert "…" not in r1.output and "columns: Gamma_fb = controller.feedback.scale, eps = controller.epsilon" in r1.output
     r2 = runner.invoke(app, ["sweep", str(p), "-o", str(tmp_path / "two.h5"), "--workers", "2", "--chunk", "2", "-q"])
     assert r2.exit_code == 0, r2.output
     same_table(read_table(tmp_path / "one.h5")[0], read_table(tmp_path / "two.h5")[0])

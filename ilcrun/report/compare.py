@@ -170,6 +170,7 @@ def draw_stability(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBa
     if nz.size and nz.max() / nz.min() > 100:
         axl.set_xscale("symlog", linthresh=max(float(nz.min()), 1e-3))
         axl.margins(x=0.08)
+        axl.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
         ctx.note("comparison: symmetric-log real axis, the eigenvalues span more than two decades")
     axl.set_xlabel(r"Re $\lambda$ [1/s]")
     axl.set_ylabel(r"Im $\lambda$ [1/s]")

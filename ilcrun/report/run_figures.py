@@ -492,13 +492,15 @@ def draw_eigenvalues(run: RunData, target: FigureBase, ctx: Context, ax: Axes | 
     im_ = vals.imag if vals.size else np.array([-1.0, 1.0])
     span = max(np.abs(re_).max(), np.abs(im_).max(), 1e-3)
     nz = np.abs(re_[np.abs(re_) > 0])
-    if nz.size and nz.max() / max(nz.min(), 1e-12) > 300:
+    symlog = bool(nz.size and nz.max() / max(nz.min(), 1e-12) > 300)
+    if symlog:
         ax.set_xscale("symlog", linthresh=max(nz.min(), 1e-3))
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
         ctx.note("(e) symmetric-log real axis: the eigenvalues span more than 2.5 decades")
     xr = (min(re_.min(), 0.0), max(re_.max(), 0.0))
     pad = 0.12 * max(xr[1] - xr[0], 1e-3)
     ax.set_xlim(xr[0] - pad, xr[1] + pad)
-    yr = max(np.abs(im_).max(), 0.15 * span)
+    yr = max(np.abs(im_).max(), 0.5 if symlog else 0.15 * span)  # on a symlog axis the span says nothing
     ax.set_ylim(-1.25 * yr, 1.25 * yr)
     ax.axvspan(0, ax.get_xlim()[1], color="tab:red", alpha=0.08, lw=0)
     ax.axvline(0, color="black", lw=1.0, label=r"stability boundary, Re $\lambda$ = 0")

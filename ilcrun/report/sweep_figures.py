@@ -78,7 +78,7 @@ def axis_label(path: str) -> str:
     return f"{sym} [{unit}]" if unit else sym
 
 
-def _plain_symbol(path: str) -> str:
+def plain_symbol(path: str) -> str:
     """The symbol as plain text for Markdown: Gamma_fb, eps, Ups_ff,2."""
     sym, _ = symbol(path)
     rep = {r"\Gamma": "Gamma", r"\varepsilon": "eps", r"\Upsilon": "Ups", r"\kappa": "kappa", r"\Delta ": "d"}
@@ -347,7 +347,7 @@ def _safe(s: str) -> str:
 
 
 def _named(path: str) -> str:
-    return f"`{path}` ({_plain_symbol(path)})"
+    return f"`{path}` ({plain_symbol(path)})"
 
 
 def _unusable(sw: SweepData, ctx: Context) -> Figure:
