@@ -47,7 +47,7 @@ def legend_overlaps(fig: Figure) -> list[str]:
         if bb.x0 < -1 or bb.y0 < -1 or bb.x1 > W + 1 or bb.y1 > H + 1:
             problems.append(f"legend {[t.get_text() for t in leg.get_texts()]} leaves the figure")
 
-        def under(x, y, pad=0.0):
+        def under(x, y, pad=0.0, bb=bb):
             return (x >= bb.x0 - pad) & (x <= bb.x1 + pad) & (y >= bb.y0 - pad) & (y <= bb.y1 + pad)
 
         for ax in axes:

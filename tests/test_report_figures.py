@@ -12,16 +12,24 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import yaml
+from conftest import ROOT, short_raw
 from legendcheck import has_legend, legend_overlaps
 from matplotlib.figure import Figure
 from PIL import Image
 from test_report import AX2, make_sweep, write_stability
 from typer.testing import CliRunner
 
-from conftest import ROOT, short_raw
 from ilcrun.cli import app
-from ilcrun.report import (COMPARE_FIGURES, ReportError, load_run, make_comparison, make_report,
-                           plot_sweep_heatmap, sweep_figures, load_sweep)
+from ilcrun.report import (
+    COMPARE_FIGURES,
+    ReportError,
+    load_run,
+    load_sweep,
+    make_comparison,
+    make_report,
+    plot_sweep_heatmap,
+    sweep_figures,
+)
 from ilcrun.report.compare import TOL
 from ilcrun.report.run_figures import trials_text
 from ilcrun.report.style import plural
@@ -171,8 +179,9 @@ def _titles(fig):
     stack = [fig]
     while stack:
         f = stack.pop()
-        if f._suptitle is not None and f._suptitle.get_text() and not re.fullmatch(r"\([a-d]\)", f._suptitle.get_text()):
-            out.append(f._suptitle.get_text())
+        text = f._suptitle.get_text() if f._suptitle is not None else ""
+        if text and not re.fullmatch(r"\([a-d]\)", text):  # panel letters are not titles
+            out.append(text)
         stack += list(f.subfigs)
     return out
 
@@ -219,7 +228,8 @@ def test_one_value_sweep_axes_are_not_drawn(tmp_path):
     p = tmp_path / "pins.h5"
     axes = AX2 + ["controller.kappa", "horizon"]
     tab = make_sweep(p, axes, [[-1.0, -0.5, 0.5], [0.3, 0.9], [2.0], [10.0]])
-    tab["status"][:2], tab["final_rms"][:2], tab["iterations_to_tol"][:2] = [b"complete", b"diverged"], [0.5, np.nan], -1
+    tab["status"][:2], tab["final_rms"][:2] = [b"complete", b"diverged"], [0.5, np.nan]
+    tab["iterations_to_tol"][:2] = -1
     tab["stable"][:2] = True
     with h5py.File(p, "a") as f:  # one point that never reached the tolerance, one that failed
         f["table"][...] = tab

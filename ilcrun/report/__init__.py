@@ -22,8 +22,18 @@ from .animate import ArmAnimation, make_animation
 from .compare import COMPARE_FIGURES, compare_table
 from .data import ReportError, RolloutData, RunData, SweepData, load_run, load_sweep
 from .driver import ReportResult, default_out_dir, make_comparison, make_report
-from .run_figures import (FIG1, RUN_FIGURES, RunFigure, plot_eigenvalues, plot_fig1, plot_input, plot_joints,
-                          plot_rms, plot_stiffness, plot_tracking)
+from .run_figures import (
+                          FIG1,
+                          RUN_FIGURES,
+                          RunFigure,
+                          plot_eigenvalues,
+                          plot_fig1,
+                          plot_input,
+                          plot_joints,
+                          plot_rms,
+                          plot_stiffness,
+                          plot_tracking,
+)
 from .style import FORMATS, STYLES, Context, SkipFigure, Style
 from .sweep_figures import axis_label, plot_sweep_heatmap, plot_sweep_line, sweep_figures, symbol
 

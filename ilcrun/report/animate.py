@@ -33,7 +33,7 @@ from .data import RolloutData, RunData
 from .run_figures import disturbances
 from .style import Context, SkipFigure, new_figure, plain
 
-FPS = 25
+FPS: int = 25
 DPI_GIF = 90
 FLASH = 0.3  # s: the arm is drawn red this long after a disturbance
 
@@ -164,7 +164,7 @@ class ArmAnimation:
     refs: list[Line2D | None]
     cursors: list[Line2D]
     clock: Text
-    fps: float
+    fps: int
     ref_row: int | None = None  # the row of y whose reference orientation is drawn
     ref_yd: np.ndarray | None = None  # y_d of that row
     ref_link: tuple[int, int] = (0, 0)  # (joint point, end point) of the link whose angle it is
@@ -244,7 +244,8 @@ class _CanvasWriter(PillowWriter):
         canvas = self.fig.canvas
         assert isinstance(canvas, FigureCanvasAgg)
         w, h = canvas.get_width_height()
-        self._frames.append(Image.frombuffer("RGBA", (w, h), bytes(canvas.buffer_rgba()), "raw", "RGBA", 0, 1))
+        frame = Image.frombuffer("RGBA", (w, h), bytes(canvas.buffer_rgba()), "raw", "RGBA", 0, 1)
+        self._frames.append(frame)  # type: ignore[attr-defined]  # the list PillowWriter.setup makes
 
 
 def _polyline(pts: np.ndarray, segments: Sequence[tuple[int, int]]) -> tuple[list[float], list[float]]:
@@ -291,7 +292,7 @@ def _output_row(run: RunData, kin: Kinematics) -> tuple[int, int, int] | None:
     return None
 
 
-def make_animation(run: RunData, ctx: Context | None = None, fps: float = FPS) -> ArmAnimation:
+def make_animation(run: RunData, ctx: Context | None = None, fps: int = FPS) -> ArmAnimation:
     """The animation of the last trial and the evaluation (whichever exist) side by side."""
     ctx = ctx if ctx is not None else Context()
     ros = [r for r in (run.last, run.evaluation) if r is not None and r.q is not None]

@@ -179,15 +179,15 @@ def draw_stability(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBa
     ys = np.arange(len(with_st))[::-1]
     axr.barh(ys, [v if np.isfinite(v) else 0.0 for v in d], 0.6, color=[c for _, _, c in with_st])
     kappas = {k for k in (r.kappa()[0] for r, _, _ in with_st) if k is not None}
-    for k in sorted(kappas):
-        axr.axvline(k, color="black", ls="--", lw=1.1)
-        axr.text(k, 1.0, fr" $\kappa$ = {k:g}", transform=axr.get_xaxis_transform(), va="bottom", ha="center")
+    for kap in sorted(kappas):
+        axr.axvline(kap, color="black", ls="--", lw=1.1)
+        axr.text(kap, 1.0, fr" $\kappa$ = {kap:g}", transform=axr.get_xaxis_transform(), va="bottom", ha="center")
     axr.set_yticks(ys)
     axr.set_yticklabels([lab.split(".")[0] for _, lab, _ in with_st])
     axr.set_ylabel("run #")
     axr.set_xlabel(r"$\|K_{open} - K_{closed}\|_2$ [N m/rad]")
     axr.grid(False, axis="y")
-    right = max([v for v in d if np.isfinite(v)] + list(kappas) + [1e-3]) * 1.2
+    right = float(max([v for v in d if np.isfinite(v)] + [float(k) for k in kappas] + [1e-3])) * 1.2
     axr.set_xlim(0, right)
     _title(fig, ctx, "closed-loop eigenvalues and stiffness change")
 

@@ -12,7 +12,6 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import h5py
 import numpy as np
@@ -89,10 +88,11 @@ def _rollout(g: h5py.Group, label: str, index: int | None) -> RolloutData:
     except (ValueError, TypeError):
         dist = []
     da = _attr(g, "diverged_at", np.nan)
-    return RolloutData(label, index, *(_read(g, k) for k in ("t", "q", "u", "u_ff", "u_fb", "y")),
-                   rms=float(_attr(g, "rms", np.nan)), diverged=bool(_attr(g, "diverged", False)),
-                   diverged_at=float(da) if da is not None else np.nan, reason=_str(_attr(g, "reason", "")),
-                   disturbances=dist if isinstance(dist, list) else [])
+    return RolloutData(label, index, t=_read(g, "t"), q=_read(g, "q"), u=_read(g, "u"), u_ff=_read(g, "u_ff"),
+                       u_fb=_read(g, "u_fb"), y=_read(g, "y"), rms=float(_attr(g, "rms", np.nan)),
+                       diverged=bool(_attr(g, "diverged", False)),
+                       diverged_at=float(da) if da is not None else np.nan, reason=_str(_attr(g, "reason", "")),
+                       disturbances=dist if isinstance(dist, list) else [])
 
 
 @dataclass
@@ -223,7 +223,7 @@ def load_run(path: str | Path) -> RunData:
         if file_kind(f, path) != "run":
             raise ReportError(f"{path}: a sweep file, not a run file")
         model = f["model"] if "model" in f else None
-        iters = []
+        iters: list[RolloutData] = []
         if "iterations" in f:
             keys = sorted(f["iterations"].keys(), key=lambda k: int(k) if k.isdigit() else 10**9)
             for k in keys:
@@ -258,8 +258,10 @@ def load_run(path: str | Path) -> RunData:
             message=_str(_attr(f, "message", "")), attrs={k: f.attrs[k] for k in f.attrs.keys()},
             joint_names=_strings(_read(model, "joint_names")), actuated=_strings(_read(model, "actuated")),
             C=_read(model, "C"), t_ref=_read(ref, "t"), y_d=_read(ref, "y_d"), iterations=iters, evaluation=ev,
-            summary_rms=_read(summ, "rms"), evaluation_rms=float(_attr(summ, "evaluation_rms", np.nan)) if summ is not None else np.nan,
-            stability=stab, config_resolved=cfg if isinstance(cfg, dict) else {}, law=law if isinstance(law, dict) else {},
+            summary_rms=_read(summ, "rms"),
+            evaluation_rms=float(_attr(summ, "evaluation_rms", np.nan)) if summ is not None else np.nan,
+            stability=stab, config_resolved=cfg if isinstance(cfg, dict) else {},
+            law=law if isinstance(law, dict) else {},
             urdf=_str(urdf) if urdf is not None else "", output=output if isinstance(output, dict) else {},
             verdict=_str(_attr(diag, "verdict", "")) if diag is not None else "", K=_read(model, "K"),
         )
@@ -349,7 +351,8 @@ def load_sweep(path: str | Path) -> SweepData:
         table = ds[()]
         kappa_attr = _attr(ds, "kappa")
         try:
-            kappa, ksrc = (float(kappa_attr), "attribute kappa of /table") if kappa_attr is not None else (2.0, "default 2.0")
+            kappa, ksrc = ((float(kappa_attr), "attribute kappa of /table") if kappa_attr is not None
+                           else (2.0, "default 2.0"))
         except (TypeError, ValueError):
             kappa, ksrc = 2.0, "default 2.0"
         try:

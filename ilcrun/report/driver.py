@@ -23,7 +23,7 @@ from matplotlib.figure import Figure
 from .animate import ArmAnimation, make_animation
 from .compare import COMPARE_FIGURES, compare_header, compare_table, run_labels
 from .data import ReportError, RunData, SweepData, _open, file_kind, load_run, load_sweep
-from .index import Section, index_text, run_header, sweep_header
+from .index import Section, index_text, run_header, sweep_header, write_index
 from .run_figures import FIG1, RUN_FIGURES
 from .style import DPI, FORMATS, STYLES, Context, SkipFigure, Style
 from .sweep_figures import sweep_figures, sweep_table
@@ -184,6 +184,10 @@ def _check_targets(targets: list[Path]) -> dict[Path, tuple | None]:
     return found
 
 
+def _place_in(found: tuple | None, path: Path, write: Callable[[Path], None]) -> None:
+    _place_file(path, found, write)
+
+
 def _place_file(path: Path, found: tuple | None, write: Callable[[Path], None]) -> None:
     """Write ``path`` under a temporary name and put it in place: over the file that was there when the report
     started, or where nothing is; never over anything that appeared meanwhile."""
@@ -260,7 +264,7 @@ def _execute(res: ReportResult, jobs: list[Job], header: str, extra: list[Sectio
         res.notes.append("left from an earlier report in this folder (not part of this one): "
                          + ", ".join(p.name for p in res.stale))
     text = index_text(header, sections, res.figures, res.skipped, res.notes, res.fmt)
-    _place_file(res.index, res.found.get(res.index), lambda tmp: tmp.write_text(text, encoding="utf-8"))
+    write_index(res.index, text, functools.partial(_place_in, res.found.get(res.index)))
     return res
 
 

@@ -129,4 +129,7 @@ def index_text(header: str, sections: Sequence[Section], figures: dict[str, Path
 
 def write_index(path: Path, text: str, place: Callable[[Path, Callable[[Path], None]], None]) -> None:
     """Write ``index.md`` through the driver's no-clobber placement ``place(path, write)``."""
-    place(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+    def write(tmp: Path) -> None:
+        tmp.write_text(text, encoding="utf-8")
+
+    place(path, write)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, cast
 
 import matplotlib
 import matplotlib.cm
@@ -25,8 +26,20 @@ from matplotlib.figure import Figure, FigureBase
 
 from .data import RolloutData, RunData, _str
 from .index import finite_max, fmt, last_finite, md_table
-from .style import (WIDE, WIDTH, Context, SkipFigure, figure_legend, finish, legend, log_ticks, new_figure, plain, plural,
-                    set_title)
+from .style import (
+    WIDE,
+    WIDTH,
+    Context,
+    SkipFigure,
+    figure_legend,
+    finish,
+    legend,
+    log_ticks,
+    new_figure,
+    plain,
+    plural,
+    set_title,
+)
 
 Draw = Callable[[RunData, FigureBase, Context], None]
 
@@ -138,6 +151,11 @@ def _stab(run: RunData, key: str) -> np.ndarray | None:
     return None if v is None else np.asarray(v)
 
 
+def _present(a: np.ndarray | None) -> bool:
+    """A dataset that is there and not empty."""
+    return a is not None and a.size > 0
+
+
 def _status(ro: RolloutData) -> str:
     return f"diverged at t = {ro.diverged_at:.4g} s" if ro.diverged else "ok"
 
@@ -222,7 +240,8 @@ def draw_tracking(run: RunData, target: FigureBase, ctx: Context) -> None:
     n_ax = p + (1 if last is not None else 0)
     ratios = [2.6] * p + ([1.0] if last is not None else [])
     axs = np.atleast_1d(target.subplots(n_ax, 1, sharex=True, gridspec_kw=dict(height_ratios=ratios)))
-    styles = {"eval": dict(color="tab:orange", ls="-", lw=1.1), "last": dict(color="tab:blue", ls="-", lw=2.4, alpha=0.6)}
+    styles = {"eval": dict(color="tab:orange", ls="-", lw=1.1),
+              "last": dict(color="tab:blue", ls="-", lw=2.4, alpha=0.6)}
     for i in range(p):
         ax = axs[i]
         ax.plot(t_ref, yd[:, i], color="black", ls=(0, (4, 2)), lw=0.9, label=r"$y_d$ (reference)", zorder=3)
@@ -240,7 +259,7 @@ def draw_tracking(run: RunData, target: FigureBase, ctx: Context) -> None:
         ax.set_ylabel(f"{lab} = {plain(expr)} [rad]" if expr and len(expr) <= 26 else f"{lab} [rad]")
         legend(ctx, ax)
     if last is not None and last.y0 is not None:
-        axe = axs[p]
+        axe = cast(Axes, axs[p])
         y = last.y0
         n = min(len(y), len(yd))
         t = _time(last, run, len(y))[:n]
@@ -254,7 +273,8 @@ def draw_tracking(run: RunData, target: FigureBase, ctx: Context) -> None:
         if p > 1:
             legend(ctx, axe, ncols=min(p, 3))
     axs[-1].set_xlabel("time t [s]")
-    set_title(axs[0], ctx, run.name, "(b) tracking" + (f", below: error at j = {last.index}" if last is not None else ""))
+    below = f", below: error at j = {last.index}" if last is not None else ""
+    set_title(axs[0], ctx, run.name, "(b) tracking" + below)
 
 
 def table_tracking(run: RunData) -> str:
@@ -419,9 +439,9 @@ def draw_input(run: RunData, target: FigureBase, ctx: Context) -> None:
         legend(ctx, ax2)
         legend(ctx, ax3, always=True)
         _clip_outliers(ax2, parts, ctx)
-    t = last.t
-    if t is not None and len(t) > 1 and np.isfinite([t[0], t[-1]]).all():
-        axs[-1].set_xlim(t[0], t[-1])
+    t_last = last.t
+    if t_last is not None and len(t_last) > 1 and np.isfinite([t_last[0], t_last[-1]]).all():
+        axs[-1].set_xlim(t_last[0], t_last[-1])
     set_title(axs[0], ctx, run.name, "(d) learned input" + (f" (actuated: {', '.join(act)})" if act else ""))
     axs[-1].set_xlabel("time t [s]")
 
@@ -439,7 +459,8 @@ def table_input(run: RunData) -> str:
 
 # ----------------------------------------------------------------------------------------------- (e) eigenvalues
 
-EIG_SETS = [("eig_open", "open loop", dict(marker="x", color="tab:red", ms=6, mew=1.3, ls="none")),
+EIG_SETS: list[tuple[str, str, dict[str, Any]]] = [
+            ("eig_open", "open loop", dict(marker="x", color="tab:red", ms=6, mew=1.3, ls="none")),
             ("eig_closed", "closed loop, law (4)", dict(marker="o", mfc="none", color="tab:blue", ms=6, mew=1.2,
                                                         ls="none")),
             ("eig_closed_linear_counterpart", "closed loop, linear counterpart",
@@ -470,22 +491,21 @@ def stability_summary(run: RunData) -> str:
     return text
 
 
-def draw_eigenvalues(run: RunData, target: FigureBase, ctx: Context, ax: Axes | None = None,
-                     label_prefix: str = "") -> None:
+def draw_eigenvalues(run: RunData, target: FigureBase, ctx: Context) -> None:
     """(e) open- and closed-loop eigenvalues at the final equilibrium, with the imaginary axis."""
     _need_stability(run)
-    have = [(k, lab, st) for k, lab, st in EIG_SETS if _stab(run, k) is not None and np.size(_stab(run, k))]
+    have = [(k, lab, st) for k, lab, st in EIG_SETS if _present(_stab(run, k))]
     if not have:
         raise SkipFigure("/stability has none of eig_open, eig_closed, eig_closed_linear_counterpart")
     missing = [k for k, _, _ in EIG_SETS if k not in [h[0] for h in have]]
     if missing:
         ctx.note(f"(e) not in /stability, not drawn: {', '.join(missing)}")
-    ax = ax if ax is not None else target.subplots(1, 1)
+    ax = target.subplots(1, 1)
     allv = []
     for k, lab, st in have:
         ev = np.asarray(_stab(run, k)).astype(complex).ravel()
         allv.append(ev)
-        ax.plot(ev.real, ev.imag, label=label_prefix + lab, **st)
+        ax.plot(ev.real, ev.imag, label=lab, **st)
     vals = np.concatenate(allv)
     vals = vals[np.isfinite(vals)]
     re_ = vals.real if vals.size else np.array([-1.0, 1.0])
@@ -692,7 +712,8 @@ FIG1_PANELS = ("a_rms", "b_tracking", "c_joints", "d_input")
 
 def draw_fig1(run: RunData, target: FigureBase, ctx: Context) -> None:
     """Fig. 1 (a)-(d) in one figure, two columns wide: each panel as its own figure draws it, lettered."""
-    cells = target.subfigures(2, 2, height_ratios=[1.0, 1.45], wspace=0.03, hspace=0.03).ravel()
+    cells = np.asarray(target.subfigures(2, 2, height_ratios=[1.0, 1.45], wspace=0.03, hspace=0.03),
+                       dtype=object).ravel()
     sub_ctx = ctx.sub()
     drawn = 0
     if ctx.style.titles:

@@ -15,7 +15,7 @@ import textwrap
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import matplotlib
 import numpy as np
@@ -102,7 +102,7 @@ class Context:
 
     @contextmanager
     def rc(self) -> Iterator[None]:
-        with matplotlib.rc_context(self.style.rc):
+        with matplotlib.rc_context(cast(Any, self.style.rc)):
             yield
 
     def note(self, text: str) -> None:
@@ -230,7 +230,7 @@ def covered(bb: Bbox, pts: np.ndarray, boxes: list[Bbox], pad: float = 1.0) -> b
 
 def _try(ax: Axes, kw: dict[str, Any], loc: str, renderer: Any) -> bool:
     """Legend at ``loc``: inside the axes and over no data?"""
-    leg = ax.legend(loc=loc, **kw)
+    leg = ax.legend(loc=cast(Any, loc), **kw)
     bb, frame = leg.get_window_extent(renderer), ax.bbox
     if bb.x0 < frame.x0 - 1 or bb.x1 > frame.x1 + 1 or bb.y0 < frame.y0 - 1 or bb.y1 > frame.y1 + 1:
         return False

@@ -16,7 +16,6 @@ from typing import Any
 import matplotlib
 import matplotlib.ticker
 import numpy as np
-from matplotlib.axes import Axes
 from matplotlib.colorbar import Colorbar
 from matplotlib.colors import LogNorm, Normalize
 from matplotlib.figure import Figure
@@ -142,9 +141,9 @@ def _fixed_text(fixed: dict, sw: SweepData) -> str:
     return ", ".join(f"{symbol(k)[0]} = {fmt(v)}" for k, v in fixed.items() if k in vary)
 
 
-def _log_colorbar(cb: Colorbar, norm: LogNorm) -> None:
-    """Plain numbers (0.002, 0.5) on a log colour bar, at least three of them."""
-    ticks = nice_log_ticks(float(norm.vmin), float(norm.vmax))
+def _log_colorbar(cb: Colorbar, lo: float, hi: float) -> None:
+    """Plain numbers (0.002, 0.5) on a log colour bar from lo to hi, at least three of them."""
+    ticks = nice_log_ticks(lo, hi)
     cb.set_ticks(ticks)
     cb.set_ticklabels([tick_text(t) for t in ticks])
     cb.ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
@@ -213,7 +212,7 @@ def _heatmap(sw: SweepData, ax_x: str, ax_y: str, metric: str, fig: Figure, ctx:
     cb = fig.colorbar(mesh, ax=ax, pad=0.02)
     cb.set_label(clabel)
     if isinstance(norm, LogNorm):
-        _log_colorbar(cb, norm)
+        _log_colorbar(cb, lo, hi)
     else:
         cb.locator = matplotlib.ticker.MaxNLocator(integer=True)
         cb.update_ticks()
