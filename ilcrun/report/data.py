@@ -217,6 +217,20 @@ def file_kind(f: h5py.File, path: Path) -> str:
     return kind
 
 
+def check_file(path: Path) -> str:
+    """The file's kind (``run`` or ``sweep``) after checking that every member is readable and laid out as ilcrun
+    writes it (else one line naming the damaged member)."""
+    from ..h5check import DamagedFileError, check_run_file, check_sweep_file
+
+    with _open(path) as f:
+        kind = file_kind(f, path)
+        try:
+            (check_run_file if kind == "run" else check_sweep_file)(f, str(path))
+        except DamagedFileError as exc:
+            raise ReportError(str(exc)) from None
+    return kind
+
+
 def load_run(path: str | Path) -> RunData:
     path = Path(path)
     with _open(path) as f:

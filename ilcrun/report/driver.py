@@ -17,12 +17,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
-import h5py
 from matplotlib.figure import Figure
 
 from .animate import ArmAnimation, make_animation
 from .compare import COMPARE_FIGURES, compare_header, compare_table, run_labels
-from .data import ReportError, RunData, SweepData, _open, file_kind, load_run, load_sweep
+from .data import ReportError, RunData, SweepData, check_file, load_run, load_sweep
 from .index import Section, index_text, run_header, sweep_header, write_index
 from .run_figures import FIG1, RUN_FIGURES
 from .style import DPI, FORMATS, STYLES, Context, SkipFigure, Style
@@ -220,19 +219,6 @@ def _style(style: Style | str, size: tuple[float, float] | None) -> Style:
     return Style(name, size)
 
 
-def _checked_kind(path: Path) -> str:
-    from ..h5check import DamagedFileError, check_run_file, check_sweep_file
-
-    with _open(path) as f:
-        assert isinstance(f, h5py.File)
-        kind = file_kind(f, path)
-        try:  # every member readable and laid out as ilcrun writes it: else one line naming the damaged member
-            (check_run_file if kind == "run" else check_sweep_file)(f, str(path))
-        except DamagedFileError as exc:
-            raise ReportError(str(exc)) from None
-    return kind
-
-
 def _execute(res: ReportResult, jobs: list[Job], header: str, extra: list[Section], style: Style,
              keep_figures: bool, first: Sequence[Section] = ()) -> ReportResult:
     out = res.out_dir
@@ -278,7 +264,7 @@ def make_report(path: str | Path, out_dir: str | Path | None = None, fmt: str = 
     if fmt not in FORMATS:
         raise ReportError(f"--format {fmt!r}: must be one of {', '.join(FORMATS)}")
     st = _style(style, size)
-    kind = _checked_kind(path)
+    kind = check_file(path)
     out = Path(out_dir) if out_dir is not None else default_out_dir(path)
     if kind == "run":
         run = load_run(path)
@@ -309,7 +295,7 @@ def make_comparison(paths: Sequence[str | Path], out_dir: str | Path | None = No
             raise ReportError(f"{p}: given twice (as {seen[key]}); compare different run files")
         seen[key] = p
     for p in ps:
-        if _checked_kind(p) != "run":
+        if check_file(p) != "run":
             raise ReportError(f"{p}: a sweep file; a comparison takes run files only (report a sweep on its own)")
     runs = [load_run(p) for p in ps]
     labels = run_labels(runs)

@@ -339,7 +339,7 @@ def draw_joints(run: RunData, target: FigureBase, ctx: Context) -> None:
             ax.set_xlim(t[0], t[-1])
     figure_legend(target, axs)
     axs[-1].set_xlabel("time t [s]")
-    set_title(axs[0], ctx, run.name, "(c) joint angles (solid: actuated, dashed: passive)")
+    set_title(axs[0], ctx, run.name, "(c) joint angles")
 
 
 def table_joints(run: RunData) -> str:
