@@ -152,7 +152,7 @@ def run(
     if not quiet:
         n_it = len(result.iterations)
         done = sum(1 for ro in result.iterations if not ro.diverged and np.isfinite(ro.rms))
-        trials = f"{n_it} trial{'s' if n_it != 1 else ''}" + (f" ({done} finished)" if done != n_it else "")
+        trials = f"{n_it} iteration{'s' if n_it != 1 else ''}" + (f" ({done} finished)" if done != n_it else "")
         table = Table(title=f"{escape(loaded.name)}: {trials}, {wall:.2f} s")
         for col in ("iteration", "RMS y_d - y [rad]", "max |y_d - y| [rad]", "max |u| [N m]", "status"):
             table.add_column(col, justify="right")

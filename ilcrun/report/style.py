@@ -338,10 +338,3 @@ def log_ticks(ax: Axes, vals: np.ndarray) -> None:
 def tick_text(v: float) -> str:
     """0.002, 0.05, 1, 20, 1e-05: short and exact enough for a tick."""
     return f"{v:.2g}" if v < 1e-3 or v >= 1e4 else f"{v:.3g}"
-
-
-def figure_base(fig: FigureBase) -> Figure:
-    """The top-level figure of a figure or subfigure."""
-    top = fig.get_figure(root=True) if hasattr(fig, "get_figure") else fig
-    assert isinstance(top, Figure)
-    return top
