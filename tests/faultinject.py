@@ -66,7 +66,8 @@ def _child(req: dict, counter_fd: int) -> int:
     os.dup2(devnull, 1)
     sys.stdout = open(1, "w", buffering=1, closefd=False)
     sys.stderr = open(2, "w", buffering=1, closefd=False)
-    from ilcrun import journal, storage, sweep
+    from ilcrun import journal, storage
+    from ilcrun.sweep import work as sweep  # where run_chunk looks up the piece writers
     from ilcrun.cli import app
 
     logfd = os.open(req["log"], os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644) if req.get("log") else None
