@@ -494,6 +494,8 @@ class ResultWriter:
         folder stays, so that ``--resume`` can continue the run (``placed.json`` names the file put in place)."""
         if self.final_path is not None:
             return self.final_path
+        if self.folder.exists():  # a trial whose piece was renamed into place just before the interrupt counts too
+            self.trials = max(self.trials, len(_trial_pieces(self.folder)))
         if getattr(self, "broken", False):  # no space left: the pieces (each whole) are what is kept
             if self.f is not None:
                 _BROKEN.append(self.f)  # a header piece that could not be written: never closed (closing writes)
