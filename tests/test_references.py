@@ -429,3 +429,37 @@ def test_tune_output_keeps_naming_the_same_files(tmp_path):
     assert (out / new["reference"]["path"]).resolve() == (sub / "ref.csv").resolve()
     assert (out / new["output_path"]).resolve() == (sub / "res" / "x.h5").resolve()
     assert len(notes) == 2 and "reference.path 'ref.csv'" in notes[0]
+
+
+def test_resume_refuses_a_changed_reference_file(tmp_path, monkeypatch):
+    """An interrupted run on a CSV reference; the CSV changes (same config text): --resume refuses in one line naming
+    the file (exit 2); with the original bytes back it resumes."""
+    from ilcrun.closed_loop import ClosedLoop
+
+    monkeypatch.chdir(tmp_path)
+    ts = np.round(np.arange(101) * 0.02, 12)
+    y = min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0]
+    _csv(tmp_path / "ref.csv", ts, {"y": y})
+    original = (tmp_path / "ref.csv").read_bytes()
+    cfg = _write(tmp_path, _recipe_raw(reference={"kind": "file", "path": "ref.csv"}), "file.yaml")
+    calls = {"n": 0}
+    real = ClosedLoop.trial
+
+    def interrupt_third(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(ClosedLoop, "trial", interrupt_third)
+    assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5"]).exit_code == 130
+    monkeypatch.setattr(ClosedLoop, "trial", real)
+    _csv(tmp_path / "ref.csv", ts, {"y": 0.9 * y})
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5", "--resume"])
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "ref.csv" in msg and "changed since the interrupted run" in msg and "Traceback" not in msg, msg
+    (tmp_path / "ref.csv").write_bytes(original)
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5", "--resume"])
+    assert r.exit_code == 0 and "2 of 4 trials already done" in " ".join(r.output.split()), r.output
+    assert h5py.File("r.h5", "r").attrs["status"] == "complete"

@@ -437,22 +437,39 @@ class ResultWriter:
         are there but none is of this config."""
         want = exp.loaded.resolved_json()
         urdf = exp.plant.urdf_text
-        best, best_n, other, same_config = None, -1, None, []
+        y_d = np.ascontiguousarray(exp.y_d)
+        src = getattr(getattr(exp, "reference", None), "source", None)
+        best, best_n, other, same_config, ref_changed = None, -1, None, [], None
         for d in self.leftovers:
             try:
                 with h5py.File(d / "header.h5", "r") as h:
                     same = (h["config_resolved"][()].decode() == want and h["model/urdf"][()].decode() == urdf
                             and h.attrs["ilcrun_version"] == __version__ and h.attrs["pinocchio_version"] == pin.__version__)
+                    # the reference itself (a file reference's content may change under the same config text)
+                    old = h["reference/y_d"][()] if "reference/y_d" in h else None
+                    old_sha = h["reference/source"].attrs.get("sha256") if "reference/source" in h else None
             except Exception:  # no header yet (killed at the start) or unreadable: nothing to take over
                 continue
             if not same:
                 other = d
+                continue
+            same_ref = old is not None and _same_bytes(old, y_d)
+            if src is not None and old_sha != src["sha256"]:
+                same_ref = False
+            if not same_ref:
+                ref_changed = d
                 continue
             same_config.append(d)
             n = len(_trial_pieces(d))
             if n > best_n:
                 best, best_n = d, n
         if best is None:
+            if ref_changed is not None:
+                what = (f"the reference file {src['resolved']} (reference.path = '{src['path']}')" if src is not None
+                        else "the reference y_d")
+                raise ConfigError(f"{self.path}: --resume: {what} has changed since the interrupted run in "
+                                  f"{ref_changed} (its content differs); run without --resume, or use -o for another "
+                                  "file")
             if other is not None:
                 raise ConfigError(f"{self.path}: --resume: the interrupted run in {other} is of a different config "
                                   "(its /config_resolved, URDF, ilcrun or Pinocchio version differs); run without "
