@@ -109,7 +109,26 @@ def _not_bool(value: Any) -> Any:
 
 Int = Annotated[int, BeforeValidator(_not_bool)]
 
+
+def _integral(value: Any) -> int | None:
+    """``value`` as the int field ``Int`` would take it (2, 2.0, "2"), or None."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        return value
+    if isinstance(value, str):
+        try:
+            value = float(value.strip())
+        except ValueError:
+            return None
+    if isinstance(value, float) and math.isfinite(value) and value.is_integer():
+        return int(value)
+    return None
+
 #: at most this many RK4 steps per rollout (every rollout's arrays are kept in memory and in the file)
+#: a periodic point-to-point move spans at least this many steps; sines: harmonics x samples at most this
+MIN_MOVE_SAMPLES = 10
+MAX_SINE_TERMS = 5e7
 MAX_STEPS = 10_000_000
 #: default bound on the total work of one command, in simulated samples: rollouts x samples per rollout, summed over
 #: the points of a sweep (`--max-work` raises it). 1e8 samples take about 50 minutes of a single run at 30 us per
@@ -625,12 +644,15 @@ class ExperimentConfig(_Strict):
                 and raw["reference"].get("kind") == "periodic":
             try:
                 period = float(parse_number(raw["reference"].get("period")))
-                reps = raw["reference"].get("repetitions")
-                if isinstance(reps, int) and not isinstance(reps, bool) and reps >= 1 and math.isfinite(period) and period > 0:
-                    raw = dict(raw)
-                    raw["horizon"] = reps * period
+                reps = _integral(raw["reference"].get("repetitions"))
             except (TypeError, ValueError, OverflowError):
-                pass
+                reps = None
+            if reps is not None and reps >= 1 and math.isfinite(period) and period > 0:
+                if not math.isfinite(reps * period):
+                    raise ValueError(f"reference.repetitions x reference.period = {reps} x {period:g} s: the derived "
+                                     "horizon is not a finite number (give a shorter period)")
+                raw = dict(raw)
+                raw["horizon"] = reps * period
         return raw
 
     @model_validator(mode="after")
@@ -643,9 +665,29 @@ class ExperimentConfig(_Strict):
                                  f"{ref.repetitions} x {ref.period:g} = {span:g} s for a periodic reference (omit horizon "
                                  "to derive it)")
             per = ref.period / self.dt
+            if not per <= MAX_STEPS:  # also inf and nan: round() would overflow
+                raise ValueError(f"reference.period / dt = {ref.period:g} / {self.dt:g} = {per:.3g} steps per period; "
+                                 f"at most {MAX_STEPS:.0e}")
             if abs(per - round(per)) > 1e-6 * max(1.0, per):
                 raise ValueError(f"reference.period = {ref.period:g}: dt = {self.dt:g} does not divide it (every "
                                  "repetition must be sampled at the same phases)")
+            if ref.shape == "point_to_point":
+                move = ref.period / 2 - ref.hold
+                if move < MIN_MOVE_SAMPLES * self.dt * (1 - 1e-9):
+                    raise ValueError(f"reference.hold = {ref.hold:g}, reference.period = {ref.period:g}: each move lasts "
+                                     f"period / 2 - hold = {move:g} s; at least {MIN_MOVE_SAMPLES} steps of dt = "
+                                     f"{self.dt:g} ({MIN_MOVE_SAMPLES * self.dt:g} s) so that the grid resolves it")
+            elif ref.amplitude:
+                k = len(ref.amplitude[0])
+                if not k < ref.period / (2 * self.dt):
+                    raise ValueError(f"reference.amplitude: harmonic {k} has {k / ref.period:g} Hz, not below the Nyquist "
+                                     f"frequency 1/(2 dt) = {0.5 / self.dt:g} Hz; at most harmonic "
+                                     f"{math.ceil(ref.period / (2 * self.dt)) - 1} with period {ref.period:g} s")
+                work = (self.horizon / self.dt + 1) * k * len(ref.amplitude)
+                if not work <= MAX_SINE_TERMS:
+                    raise ValueError(f"reference.amplitude: {k} harmonics x {len(ref.amplitude)} row(s) x "
+                                     f"{self.horizon / self.dt + 1:.3g} samples = {work:.3g} terms; at most "
+                                     f"{MAX_SINE_TERMS:.0e} (fewer harmonics or repetitions)")
         steps = self.horizon / self.dt
         if not steps <= MAX_STEPS:
             raise ValueError(f"horizon / dt = {self.horizon:g} / {self.dt:g} = {steps:.3g} steps; at most {MAX_STEPS:.0e} per rollout")

@@ -120,10 +120,12 @@ def periodic_sines(t: np.ndarray, y0, amplitude: np.ndarray, phase: np.ndarray, 
     ph = np.atleast_2d(np.asarray(phase, dtype=float))
     y0 = np.broadcast_to(np.atleast_1d(np.asarray(y0, dtype=float)), (a.shape[0],))
     w = 2.0 * np.pi * np.arange(1, a.shape[1] + 1) / period               # (K,)
-    arg = t[:, None, None] * w[None, None, :] + ph[None, :, :]            # (N, p, K)
     out = np.empty((t.size, a.shape[0], order + 1))
-    for i in range(order + 1):
-        out[:, :, i] = np.sum(a[None] * w[None, None, :] ** i * np.sin(arg + i * np.pi / 2.0), axis=2)
+    step = max(1, int(1e6 // a.size))  # in chunks of samples: the (n, p, K) terms stay at a few MB
+    for s in range(0, t.size, step):
+        arg = t[s:s + step, None, None] * w[None, None, :] + ph[None, :, :]   # (n, p, K)
+        for i in range(order + 1):
+            out[s:s + step, :, i] = np.sum(a[None] * w[None, None, :] ** i * np.sin(arg + i * np.pi / 2.0), axis=2)
     out[:, :, 0] += y0[None, :]
     return out
 

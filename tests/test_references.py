@@ -463,3 +463,42 @@ def test_resume_refuses_a_changed_reference_file(tmp_path, monkeypatch):
     r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5", "--resume"])
     assert r.exit_code == 0 and "2 of 4 trials already done" in " ".join(r.output.split()), r.output
     assert h5py.File("r.h5", "r").attrs["status"] == "complete"
+
+
+@pytest.mark.parametrize("sets,pattern", [
+    (["reference.period=1e308"], "the derived horizon is not a finite number"),
+    (["dt=1e-320"], "reference.period / dt = 1 / 9.99989e-321 = inf steps per period; at most 1e+07"),
+    (["reference.period=1e300"], "reference.period / dt = 1e+300 / 0.005 = 2e+302 steps per period; at most 1e+07"),
+    (["reference.hold=0.48"], "each move lasts period / 2 - hold = 0.02 s; at least 10 steps of dt = 0.005"),
+    (["reference.shape=sines", "reference.yf=null", "reference.amplitude=[" + ",".join(["0.001"] * 100) + "]"],
+     "reference.amplitude: harmonic 100 has 100 Hz, not below the Nyquist frequency 1/(2 dt) = 100 Hz; at most harmonic 99"),
+])
+def test_extreme_periodic_values_one_line_exit_2(tmp_path, sets, pattern):
+    """Overflowing period / dt ratios, moves the grid cannot resolve and harmonics at Nyquist: one line, exit 2."""
+    cfg = _write(tmp_path, _periodic_raw(), "bad.yaml")
+    args = ["run", str(cfg), "-q", "-o", str(tmp_path / "x.h5")]
+    for s in sets:
+        args += ["--set", s]
+    r = runner.invoke(app, args)
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and pattern in msg and len(r.output.strip().splitlines()) == 1, r.output
+
+
+def test_many_harmonics_bounded_and_chunked(tmp_path):
+    """500 harmonics x 1000 repetitions would be 1e9 terms: refused in one line; the chunked sum equals the
+    closed form."""
+    raw = _periodic_raw(shape="sines", amplitude=[1e-4] * 500, period=20.0, repetitions=1000)
+    raw["reference"].pop("yf")
+    raw["dt"] = 0.01
+    with pytest.raises(ConfigError, match=r"reference.amplitude: 500 harmonics x 1 row\(s\) x .* terms; at most 5e\+07"):
+        load_config(_write(tmp_path, raw))
+    t = np.arange(3001) * 0.001
+    a, ph = np.full((1, 400), 1e-3), np.linspace(0, 1, 400)[None]
+    got = periodic_sines(t, [0.2], a, ph, 3.0, order=1)
+    w = 2 * np.pi * np.arange(1, 401) / 3.0
+    assert np.allclose(got[:, 0, 0], 0.2 + np.sin(np.outer(t, w) + ph).dot(a[0]), atol=1e-12)
+
+
+@pytest.mark.parametrize("reps", [2.0, "2", 2])
+def test_integral_repetitions_derive_the_horizon(tmp_path, reps):
+    assert load_config(_write(tmp_path, _periodic_raw(repetitions=reps))).config.horizon == 2.0
