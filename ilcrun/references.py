@@ -48,6 +48,7 @@ y_d(T), not a linearisation along the periodic motion, and the report says so in
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -199,10 +200,47 @@ def _is_float(s: str) -> bool:
         return False
 
 
+def _check_npz_headers(data: bytes, where: str) -> None:
+    """Every member's shape and dtype from its .npy header, before anything is decompressed in full: real numbers
+    only, and at most MAX_REFERENCE_BYTES decompressed in all (a small compressed file may expand enormously)."""
+    import io
+    import zipfile
+
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(data))
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
+        raise ConfigError(f"{where}: not a readable NPZ file ({exc.__class__.__name__})") from None
+    total = 0
+    with zf:
+        for info in zf.infolist():
+            name = info.filename.removesuffix(".npy")
+            total += info.file_size
+            if total > MAX_REFERENCE_BYTES:
+                raise ConfigError(f"{where}: the arrays expand to more than {MAX_REFERENCE_BYTES} bytes (at '{name}'); "
+                                  f"at most {MAX_REFERENCE_BYTES} are read")
+            try:
+                with zf.open(info) as fh:
+                    version = np.lib.format.read_magic(fh)
+                    read = {(1, 0): np.lib.format.read_array_header_1_0,
+                            (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+                    if read is None:
+                        raise ValueError(f"npy format version {version}")
+                    shape, _, dtype = read(fh)
+            except (ValueError, OSError, EOFError, zipfile.BadZipFile, RuntimeError) as exc:
+                raise ConfigError(f"{where}: array '{name}' is not a readable .npy member "
+                                  f"({exc.__class__.__name__})") from None
+            if dtype.kind not in "fiu":
+                raise ConfigError(f"{where}: array '{name}' has dtype {dtype}; real numbers (float or int) only")
+            if math.prod(shape) * dtype.itemsize > MAX_REFERENCE_BYTES:
+                raise ConfigError(f"{where}: array '{name}' has shape {list(shape)} ({dtype}): more than "
+                                  f"{MAX_REFERENCE_BYTES} bytes; at most {MAX_REFERENCE_BYTES} are read")
+
+
 def _read_npz(data: bytes, where: str, p: int, r: int) -> tuple[np.ndarray, list[np.ndarray | None]]:
     import io
     import zipfile
 
+    _check_npz_headers(data, where)
     try:
         z = np.load(io.BytesIO(data), allow_pickle=False)
     except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
@@ -377,7 +415,15 @@ def file_reference(cfg, grid: np.ndarray, p: int, r: int, base_dir: Path, horizo
     if arrays[1] is None and r > 2:
         raise ConfigError(f"{where}: relative degree r = {r} needs the derivatives in the file (a cubic spline is C^2)")
     _check_continuity(t, arrays, where, r)
-    y_d, how = resample(t, arrays, grid, r, cfg.smoothing)
+    try:
+        with np.errstate(all="ignore"):
+            y_d, how = resample(t, arrays, grid, r, cfg.smoothing)
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+        detail = " ".join(str(exc).split())[:120] or exc.__class__.__name__
+        fit = "the quintic Hermite interpolation" if arrays[1] is not None else \
+            f"the smoothing spline (reference.smoothing = {cfg.smoothing})"
+        raise ConfigError(f"{where}: {fit} failed on these {t.size} samples ({exc.__class__.__name__}: {detail}); "
+                          "use reference.smoothing: 0 (interpolation) or a number lam > 0") from None
     if not np.all(np.isfinite(y_d)):
         raise ConfigError(f"{where}: the resampled reference is not finite (the smoothing spline failed)")
     source = {"path": cfg.path, "resolved": str(path.resolve()), "sha256": hashlib.sha256(data).hexdigest(),

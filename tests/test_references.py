@@ -502,3 +502,38 @@ def test_many_harmonics_bounded_and_chunked(tmp_path):
 @pytest.mark.parametrize("reps", [2.0, "2", 2])
 def test_integral_repetitions_derive_the_horizon(tmp_path, reps):
     assert load_config(_write(tmp_path, _periodic_raw(repetitions=reps))).config.horizon == 2.0
+
+
+def test_gcv_failure_and_npz_bombs_one_line_exit_2(tmp_path):
+    """GCV on 20001 exact samples (scipy: ill-posed) names the smoothing and what to use instead; an NPZ whose arrays
+    expand beyond the size limit, or of complex numbers, is refused from its headers."""
+    import zipfile
+
+    ts = np.linspace(0, 2, 20001)
+    _csv(tmp_path / "dense.csv", ts, {"y": min_jerk(ts, [0.0], [1.5], 1.0, order=0)[:, 0, 0]})
+    r = _run_bad(tmp_path, _file_raw("dense.csv", smoothing="gcv"))
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "the smoothing spline (reference.smoothing = gcv) failed on these 20001 samples" in msg, msg
+    assert "use reference.smoothing: 0 (interpolation) or a number lam > 0" in msg, msg
+    big = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(big, "w", zipfile.ZIP_DEFLATED) as zf:
+        with zf.open("t.npy", "w", force_zip64=True) as fh:
+            np.lib.format.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False, "shape": (10 ** 8,)})
+            chunk = bytes(1 << 20)
+            for _ in range(80):
+                fh.write(chunk)
+    assert big.stat().st_size < 1 << 20
+    r = _run_bad(tmp_path, _file_raw("bomb.npz"))
+    assert r.exit_code == 2 and "the arrays expand to more than 67108864 bytes (at 't')" in " ".join(r.output.split())
+    with zipfile.ZipFile(big, "w", zipfile.ZIP_DEFLATED) as zf:  # a header claiming 8 GB over a few bytes
+        with zf.open("t.npy", "w") as fh:
+            np.lib.format.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False, "shape": (10 ** 9,)})
+            fh.write(bytes(64))
+    r = _run_bad(tmp_path, _file_raw("bomb.npz"))
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "array 't' has shape [1000000000] (float64): more than 67108864 bytes" in " ".join(r.output.split())
+    t = np.linspace(0, 2, 101)
+    np.savez_compressed(tmp_path / "cplx.npz", t=t, y=np.sin(t) + 0j)
+    r = _run_bad(tmp_path, _file_raw("cplx.npz"))
+    assert r.exit_code == 2 and "array 'y' has dtype complex128; real numbers" in r.output, r.output
