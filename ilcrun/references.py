@@ -36,8 +36,12 @@ Three kinds (``reference.kind``):
   Continuity up to order r is checked on the data before fitting: a value column (and a given derivative column, or
   with computed derivatives the first divided difference of y, which shows a kink) may not jump: a step between two
   samples whose slope is more than 10 times that of both neighbouring steps and whose size is more than 5 % of the
-  column's range is a discontinuity (named with its time). The samples must be finite, at least 5, strictly
-  increasing in t and cover [0, horizon].
+  column's range is a discontinuity (named with its time). With smoothing (``gcv`` or lam > 0) the divided
+  differences are those of the smoothing spline at the sample times (the raw ones of a noisy log are noise). A single
+  sample above (or below) both neighbours by more than 5 % of the column's range and 10 times the deviation from
+  the line through the neighbours of the samples two steps away is an outlier. The samples must be finite, at least
+  5, strictly increasing in t (consecutive times at least 1e-6 of the median spacing apart) and cover [0, horizon];
+  CSV numbers are plain decimals (no ``1_0``).
 
 The final equilibrium of the stability report, the kappa rule and tune is the static equilibrium at the reference's
 last value y_d(T) held (y_d(T), 0, 0). For a reference that ends at rest (min_jerk, periodic point_to_point, a file
@@ -49,6 +53,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -64,6 +69,12 @@ MIN_SAMPLES = 5
 #: continuity detector: slope ratio to both neighbouring steps, and step size relative to the column's range
 JUMP_RATIO = 10.0
 JUMP_FRACTION = 0.05
+#: a single sample off the line through its neighbours by more than this fraction of the column's range and this
+#: ratio times the same deviation two samples either side is an outlier
+SPIKE_FRACTION = 0.05
+SPIKE_RATIO = 10.0
+#: consecutive sample times at least this fraction of the median spacing apart
+MIN_SPACING = 1e-6
 #: given derivative columns integrate to the lower ones within this fraction of the lower one's range
 CONSISTENCY = 0.01
 
@@ -159,11 +170,10 @@ def _read_csv(data: bytes, where: str, p: int, r: int) -> tuple[np.ndarray, list
         cells = ln.split(",")
         if len(cells) != len(header):
             raise ConfigError(f"{where}: data line {i - 1} has {len(cells)} values, the header {len(header)} columns")
-        try:
-            rows.append([float(c) for c in cells])
-        except ValueError:
-            bad = next(c for c in cells if not _is_float(c))
-            raise ConfigError(f"{where}: data line {i - 1}: {bad.strip()!r} is not a number") from None
+        bad = next((c for c in cells if not _is_float(c)), None)
+        if bad is not None:
+            raise ConfigError(f"{where}: data line {i - 1}: {bad.strip()!r} is not a number (digits, '.', an exponent)")
+        rows.append([float(c) for c in cells])
     arr = np.asarray(rows, dtype=float).reshape(len(rows), len(header))
     cols = {h: arr[:, j] for j, h in enumerate(header)}
     if "t" not in cols:
@@ -192,12 +202,13 @@ def _read_csv(data: bytes, where: str, p: int, r: int) -> tuple[np.ndarray, list
     return cols["t"], [y] + [take(i) for i in range(1, r + 1)]
 
 
+_NUMBER = re.compile(r"[+-]?((\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?|nan|inf|infinity)", re.IGNORECASE)
+
+
 def _is_float(s: str) -> bool:
-    try:
-        float(s)
-        return True
-    except ValueError:
-        return False
+    """A plain decimal number (Python's float() also takes '1_0' as 10: not here), or nan/inf (refused later as
+    not finite)."""
+    return _NUMBER.fullmatch(s.strip()) is not None
 
 
 def _check_npz_headers(data: bytes, where: str) -> None:
@@ -330,6 +341,25 @@ def find_jump(x: np.ndarray, t: np.ndarray) -> int | None:
     return int(idx[0]) if idx.size else None
 
 
+def find_spike(x: np.ndarray, t: np.ndarray) -> int | None:
+    """Index k of the first sample that is an outlier (module docstring): far from the line through its neighbours
+    relative to the column's range and to the same deviation of the samples two steps away, or None."""
+    x = np.asarray(x, dtype=float)
+    if x.size < 3:
+        return None
+    rng = float(np.ptp(x))
+    if rng == 0.0:
+        return None
+    w = (t[1:-1] - t[:-2]) / (t[2:] - t[:-2])
+    e = np.abs(x[1:-1] - ((1.0 - w) * x[:-2] + w * x[2:]))        # deviation of samples 1 .. N-2
+    pad = np.concatenate([[0.0, 0.0], e, [0.0, 0.0]])
+    around = np.maximum(pad[:-4], pad[4:])
+    same_side = (x[1:-1] - x[:-2]) * (x[1:-1] - x[2:]) > 0                # above (or below) both neighbours
+    bad = same_side & (e > SPIKE_FRACTION * rng) & (e > SPIKE_RATIO * around)
+    idx = np.flatnonzero(bad)
+    return int(idx[0]) + 1 if idx.size else None
+
+
 def _check_samples(t: np.ndarray, arrays: list, where: str, horizon: float, r: int, smoothing) -> None:
     if t.size < MIN_SAMPLES:
         raise ConfigError(f"{where}: too few samples: {t.size}; at least {MIN_SAMPLES}")
@@ -342,6 +372,11 @@ def _check_samples(t: np.ndarray, arrays: list, where: str, horizon: float, r: i
     if np.any(dt <= 0):
         k = int(np.flatnonzero(dt <= 0)[0])
         raise ConfigError(f"{where}: t is not strictly increasing: sample {k + 1} has t = {t[k + 1]:g} after t = {t[k]:g}")
+    tiny = dt <= MIN_SPACING * np.median(dt)
+    if np.any(tiny):
+        k = int(np.flatnonzero(tiny)[0])
+        raise ConfigError(f"{where}: samples {k} and {k + 1} are {dt[k]:.3g} s apart (t = {t[k]:.17g}); at least "
+                          f"{MIN_SPACING:g} of the median spacing {np.median(dt):.3g} s")
     tol = 1e-9 * max(1.0, horizon)
     if t[0] > tol or t[-1] < horizon - tol:
         raise ConfigError(f"{where}: the samples cover t = [{t[0]:g}, {t[-1]:g}] s, not the horizon [0, {horizon:g}] s")
@@ -356,10 +391,15 @@ def _check_samples(t: np.ndarray, arrays: list, where: str, horizon: float, r: i
                           "columns (this one has them)")
 
 
-def _check_continuity(t: np.ndarray, arrays: list, where: str, r: int) -> None:
+def _check_continuity(t: np.ndarray, arrays: list, where: str, r: int, smoothed: np.ndarray | None = None) -> None:
+    """``smoothed``: the smoothing spline at the sample times; the kink check then runs on its divided differences
+    (those of noisy raw samples are noise)."""
     given = arrays[1] is not None
+    base = arrays[0] if smoothed is None else smoothed
+    what = "y' (the divided differences of y)" if smoothed is None else \
+        "y' (the divided differences of the smoothed y)"
     series = [(f"{_ORDER_NAMES[i]}", a) for i, a in enumerate(arrays)] if given else \
-        [("y", arrays[0]), ("y' (the divided differences of y)", np.diff(arrays[0], axis=0) / np.diff(t)[:, None])]
+        [("y", arrays[0]), (what, np.diff(base, axis=0) / np.diff(t)[:, None])]
     for name, a in series:
         tt = t if a.shape[0] == t.size else 0.5 * (t[1:] + t[:-1])
         for c in range(a.shape[1]):
@@ -369,6 +409,15 @@ def _check_continuity(t: np.ndarray, arrays: list, where: str, r: int) -> None:
                 raise ConfigError(f"{where}: {name}{comp} jumps from {a[k, c]:.6g} to {a[k + 1, c]:.6g} between t = "
                                   f"{tt[k]:g} and {tt[k + 1]:g} s: the reference must be continuous with continuous "
                                   f"derivatives up to the relative degree r = {r}")
+    for i, a in enumerate(arrays if given else arrays[:1]):
+        for c in range(a.shape[1]):
+            k = find_spike(a[:, c], t)
+            if k is not None:
+                comp = f" (output {c})" if a.shape[1] > 1 else ""
+                raise ConfigError(f"{where}: {_ORDER_NAMES[i]}{comp} = {a[k, c]:.6g} at t = {t[k]:g} s is an outlier: "
+                                  f"far from its neighbours {a[k - 1, c]:.6g} and {a[k + 1, c]:.6g} (more than "
+                                  f"{SPIKE_FRACTION:.0%} of the column's range); the reference must be continuous "
+                                  f"with continuous derivatives up to the relative degree r = {r}")
     if given:
         for i in range(r):
             lo, hi = arrays[i], arrays[i + 1]
@@ -414,16 +463,22 @@ def file_reference(cfg, grid: np.ndarray, p: int, r: int, base_dir: Path, horizo
     _check_samples(t, arrays, where, horizon, r, cfg.smoothing)
     if arrays[1] is None and r > 2:
         raise ConfigError(f"{where}: relative degree r = {r} needs the derivatives in the file (a cubic spline is C^2)")
-    _check_continuity(t, arrays, where, r)
+    smoothed = arrays[1] is None and cfg.smoothing != 0
+    if not smoothed:
+        _check_continuity(t, arrays, where, r)
     try:
         with np.errstate(all="ignore"):
-            y_d, how = resample(t, arrays, grid, r, cfg.smoothing)
+            # smoothed: the fit at the sample times too, for the kink check on the smoothed values
+            both, how = resample(t, arrays, np.concatenate([grid, t]) if smoothed else grid, r, cfg.smoothing)
+            y_d, at_samples = both[:grid.size], both[grid.size:, :, 0]
     except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
         detail = " ".join(str(exc).split())[:120] or exc.__class__.__name__
         fit = "the quintic Hermite interpolation" if arrays[1] is not None else \
             f"the smoothing spline (reference.smoothing = {cfg.smoothing})"
         raise ConfigError(f"{where}: {fit} failed on these {t.size} samples ({exc.__class__.__name__}: {detail}); "
                           "use reference.smoothing: 0 (interpolation) or a number lam > 0") from None
+    if smoothed:
+        _check_continuity(t, arrays, where, r, at_samples)
     if not np.all(np.isfinite(y_d)):
         raise ConfigError(f"{where}: the resampled reference is not finite (the smoothing spline failed)")
     source = {"path": cfg.path, "resolved": str(path.resolve()), "sha256": hashlib.sha256(data).hexdigest(),

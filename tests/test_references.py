@@ -537,3 +537,48 @@ def test_gcv_failure_and_npz_bombs_one_line_exit_2(tmp_path):
     np.savez_compressed(tmp_path / "cplx.npz", t=t, y=np.sin(t) + 0j)
     r = _run_bad(tmp_path, _file_raw("cplx.npz"))
     assert r.exit_code == 2 and "array 'y' has dtype complex128; real numbers" in r.output, r.output
+
+
+def test_outliers_underscores_and_near_duplicate_times_refused(tmp_path):
+    """A +1 rad spike at one sample, '1_0' (Python's float() reads 10) and two samples 1e-12 s apart: one line each;
+    the same data without them (and 1 mrad noise on it) pass the outlier check."""
+    ts = np.round(np.arange(201) * 0.01, 12)
+    y = min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0]
+    spiky = y.copy()
+    spiky[80] += 1.0
+    _csv(tmp_path / "spike.csv", ts, {"y": spiky})
+    r = _run_bad(tmp_path, _file_raw("spike.csv"))
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "y = 2.47982 at t = 0.8 s is an outlier: far from its neighbours 1.4673 and 1.49143" in msg, msg
+    from ilcrun.references import find_spike
+    noisy = y + 1e-3 * np.random.default_rng(1).standard_normal(y.size)
+    assert find_spike(y, ts) is None and find_spike(noisy, ts) is None and find_spike(spiky, ts) == 80
+    coarse = np.linspace(0, 3, 31)  # a sine sampled 10 times a period: its peaks are not outliers
+    assert find_spike(np.sin(2 * np.pi * coarse), coarse) is None
+    text = (tmp_path / "spike.csv").read_text().replace(f"\n{ts[5]:.17g},", "\n5_0e-3,", 1)
+    (tmp_path / "under.csv").write_text(text)
+    r = _run_bad(tmp_path, _file_raw("under.csv"))
+    assert r.exit_code == 2 and "data line 6: '5_0e-3' is not a number" in r.output, r.output
+    close = ts.copy()
+    close[100] = close[99] + 1e-12
+    _csv(tmp_path / "close.csv", close, {"y": y})
+    r = _run_bad(tmp_path, _file_raw("close.csv"))
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and "samples 99 and 100 are 1e-12 s apart" in msg and "of the median spacing" in msg, msg
+
+
+def test_gcv_on_a_noisy_1khz_log_passes_a_step_does_not(tmp_path):
+    """Min-jerk sampled at 1 kHz with 1 mrad noise: the raw divided differences are noise (about 1.4 rad/s), the
+    kink check runs on the smoothed values with smoothing: gcv, and the run's y_d' is close to the exact one; a
+    real step in the same log is still refused."""
+    ts = np.round(np.arange(2001) * 0.001, 12)
+    y = min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0] + 1e-3 * np.random.default_rng(2).standard_normal(ts.size)
+    _csv(tmp_path / "log.csv", ts, {"y": y})
+    exp = Experiment(load_config(_write(tmp_path, _file_raw("log.csv", smoothing="gcv"))))
+    exact = min_jerk(exp.t, [0.0], [np.pi / 2], 1.0, order=2)
+    assert np.max(np.abs(exp.y_d[:, :, 1] - exact[:, :, 1])) < 0.1, np.max(np.abs(exp.y_d - exact), axis=(0, 1))
+    stepped = y + np.where(ts >= 1.5, 0.3, 0.0)
+    _csv(tmp_path / "step.csv", ts, {"y": stepped})
+    r = _run_bad(tmp_path, _file_raw("step.csv", smoothing="gcv"))
+    assert r.exit_code == 2 and "y jumps from" in r.output and "between t = 1.499 and 1.5 s" in r.output, r.output
