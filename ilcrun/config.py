@@ -625,6 +625,13 @@ class ExperimentConfig(_Strict):
                                     "absolute); default (not set): results/<config stem>.h5 relative to the working "
                                     "directory, like -o.")
 
+    @field_validator("output_path")
+    @classmethod
+    def _output_path(cls, v: Any) -> Any:
+        if v is not None and not str(v).strip():
+            raise ValueError("an empty path; give a file name (or omit output_path for results/<config stem>.h5)")
+        return v
+
     @classmethod
     def model_validate(cls, obj: Any, *args, **kw) -> "ExperimentConfig":
         try:

@@ -156,7 +156,7 @@ def _column_names(p: int, order: int) -> list[str]:
 
 def _read_csv(data: bytes, where: str, p: int, r: int) -> tuple[np.ndarray, list[np.ndarray | None]]:
     try:
-        text = data.decode("utf-8")
+        text = data.decode("utf-8-sig")  # a byte order mark (spreadsheet export) is not part of the header
     except UnicodeDecodeError:
         raise ConfigError(f"{where}: not a UTF-8 text file (a CSV with a header line t, y, ...)") from None
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
@@ -191,8 +191,17 @@ def _read_csv(data: bytes, where: str, p: int, r: int) -> tuple[np.ndarray, list
                               f"(the output has p = {p} component{'s' if p > 1 else ''})")
         return np.column_stack([cols[n] for n in names])
 
-    y = take(0)
+    allowed = ["t"] + [n for i in range(len(_ORDER_NAMES)) for n in _column_names(p, i)]
+    if p == 1:
+        allowed += [f"{n}0" for n in _ORDER_NAMES]
     base = _ORDER_NAMES[0]
+    unknown = [h for h in header if h not in allowed
+               and not (h.startswith(base) and h[len(base):].isdigit())]  # y<k> beyond p: the output-count message
+    if unknown:
+        names = ", ".join(["t"] + [n for i in range(r + 1) for n in _column_names(p, i)])
+        raise ConfigError(f"{where}: unknown column {unknown[0]!r} in the header; the columns are {names}"
+                          + (" (y0, dy0, ... also for y, dy, ...)" if p == 1 else ""))
+    y = take(0)
     extra = sorted(h for h in cols if h.startswith(base) and h[len(base):].isdigit() and int(h[len(base):]) >= p)
     if y is None or extra:
         found = sorted(h for h in cols if h == base or (h.startswith(base) and h[len(base):].isdigit()))
@@ -483,16 +492,22 @@ def file_reference(cfg, grid: np.ndarray, p: int, r: int, base_dir: Path, horizo
         raise ConfigError(f"{where}: the resampled reference is not finite (the smoothing spline failed)")
     source = {"path": cfg.path, "resolved": str(path.resolve()), "sha256": hashlib.sha256(data).hexdigest(),
               "bytes": data, "derivatives": how, "samples": int(t.size)}
-    return Reference(y_d=y_d, kind="file", ends_at_rest=_at_rest(y_d), source=source)
+    return Reference(y_d=y_d, kind="file", ends_at_rest=_at_rest(y_d, AT_REST_FILE), source=source)
 
 
-def _at_rest(y_d: np.ndarray) -> bool:
-    """Every derivative at the last sample at most 1e-6 of its largest magnitude over the horizon (or 1e-12)."""
+#: ends at rest: every derivative at T at most this fraction of its largest magnitude (a file's samples are
+#: measured or rounded: its spline's end slope is not exactly zero)
+AT_REST = 1e-6
+AT_REST_FILE = 1e-3
+
+
+def _at_rest(y_d: np.ndarray, rel: float = AT_REST) -> bool:
+    """Every derivative at the last sample at most ``rel`` of its largest magnitude over the horizon (or 1e-12)."""
     if y_d.shape[-1] < 2:
         return True
     end = np.abs(y_d[-1, :, 1:])
     scale = np.max(np.abs(y_d[:, :, 1:]), axis=0)
-    return bool(np.all(end <= 1e-6 * scale + 1e-12))
+    return bool(np.all(end <= rel * scale + 1e-12))
 
 
 def build_reference(cfg, grid: np.ndarray, p: int, r: int, base_dir: Path, horizon: float, dt: float) -> Reference:

@@ -419,6 +419,9 @@ def stored_experiment(path: str | Path, tmpdir: Path, changes: dict | None = Non
     lc = _StoredConfig(cfg, tmpdir / f"{name}.yaml", text, raw, source=f"{path}:/config_resolved",
                        urdf_spec=urdf_spec, backend_requested=requested, reference_path=ref_path, drop=added)
     exp = Experiment(lc)
+    src = getattr(getattr(exp, "reference", None), "source", None)
+    if ref_path is not None and src is not None:  # read from the stored bytes; /reference/source@path the original's
+        src["path"] = ref_path
     # the models were built from the stored text; they report the original's source, as the original did
     exp.plant.source = urdf_source.get("model", str(urdf_spec))
     if exp.ctrl is not exp.plant:

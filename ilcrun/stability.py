@@ -339,8 +339,8 @@ def analyze(exp, result=None) -> StabilityReport:
         d = np.abs(exp.y_d[-1, :, 1:]).max()
         rep.notes.append(f"the {ref.kind} reference does not end at rest (|y_d^(i)(T)| up to {d:.3g} for i >= 1): the "
                          "final equilibrium is the static equilibrium holding y_d(T) = "
-                         f"{np.round(exp.y_d[-1, :, 0], 4).tolist()}, whose stability says nothing about the periodic "
-                         "motion itself")
+                         f"{np.round(exp.y_d[-1, :, 0], 4).tolist()}, whose stability says nothing about the "
+                         f"{'periodic ' if ref.kind == 'periodic' else ''}motion itself")
     return rep
 
 

@@ -344,6 +344,8 @@ def test_file_run_learns_and_rerun_replays_the_recorded_file(tmp_path):
     (sub / "ref.csv").unlink()
     r = runner.invoke(app, ["rerun", str(out), "-o", str(tmp_path / "f2.h5")])
     assert r.exit_code == 0 and "identical" in r.output, r.output
+    with h5py.File(tmp_path / "f2.h5", "r") as f:  # the rerun read the stored bytes; it names the original file
+        assert f["reference/source"].attrs["path"] == "ref.csv"
     with h5py.File(out, "r+") as f:
         f["reference/source"][0] ^= 1
     r = runner.invoke(app, ["rerun", str(out), "-o", str(tmp_path / "f3.h5")])
@@ -582,3 +584,30 @@ def test_gcv_on_a_noisy_1khz_log_passes_a_step_does_not(tmp_path):
     _csv(tmp_path / "step.csv", ts, {"y": stepped})
     r = _run_bad(tmp_path, _file_raw("step.csv", smoothing="gcv"))
     assert r.exit_code == 2 and "y jumps from" in r.output and "between t = 1.499 and 1.5 s" in r.output, r.output
+
+
+def test_csv_bom_unknown_columns_empty_output_path_and_file_at_rest(tmp_path):
+    """A UTF-8 byte order mark before the header is read; an unknown column ('yd') is refused with the allowed
+    names; output_path: '' is an error; a min-jerk file (end slope about 1e-5 of its peak) ends at rest."""
+    from ilcrun.stability import analyze
+
+    ts = np.round(np.arange(101) * 0.02, 12)
+    y = min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0]
+    _csv(tmp_path / "ref.csv", ts, {"y": y})
+    (tmp_path / "bom.csv").write_bytes(b"\xef\xbb\xbf" + (tmp_path / "ref.csv").read_bytes().split(b"\n", 1)[1])
+    exp = Experiment(load_config(_write(tmp_path, _file_raw("bom.csv"))))
+    assert exp.reference.ends_at_rest and not any("end at rest" in n for n in analyze(exp).notes)
+    _csv(tmp_path / "typo.csv", ts, {"y": y, "yd": y})
+    r = _run_bad(tmp_path, _file_raw("typo.csv"))
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and "unknown column 'yd' in the header; the columns are t, y, dy, ddy" in msg, msg
+    raw = _file_raw("ref.csv")
+    raw["output_path"] = ""
+    r = _run_bad(tmp_path, raw)
+    assert r.exit_code == 2 and "output_path = '': an empty path" in r.output, r.output
+    # a file ending in motion: the note does not speak of a periodic motion
+    moving = np.sin(ts)
+    _csv(tmp_path / "moving.csv", ts, {"y": moving})
+    exp = Experiment(load_config(_write(tmp_path, _file_raw("moving.csv"))))
+    note = [n for n in analyze(exp).notes if "does not end at rest" in n]
+    assert not exp.reference.ends_at_rest and note and "periodic" not in note[0], note
