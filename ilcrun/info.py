@@ -46,8 +46,24 @@ def _joint_axis(model: pin.Model, jid: int) -> list[float] | None:
         return None
 
 
-def urdf_info(model: pin.Model, source: str = "<urdf>") -> dict:
-    """Joints, frames and link inertias of a Pinocchio model (module docstring)."""
+def _urdf_joint_types(text: str | None) -> dict[str, str]:
+    """{joint name: URDF type (revolute, continuous, prismatic, ...)} of a URDF text ({} when not parseable)."""
+    if not text:
+        return {}
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError:
+        return {}
+    return {j.get("name"): j.get("type") for j in root.findall("joint") if j.get("name") and j.get("type")}
+
+
+def urdf_info(model: pin.Model, source: str = "<urdf>", urdf_text: str | None = None) -> dict:
+    """Joints, frames and link inertias of a Pinocchio model (module docstring). With ``urdf_text`` each joint has
+    its URDF type too (``urdf_type``: a continuous joint is Pinocchio's RUBY). A joint body's inertia includes the
+    links attached to its child link by fixed joints (Pinocchio merges them): ``merged_links`` names them."""
+    urdf_types = _urdf_joint_types(urdf_text)
     data = model.createData()
     q0 = pin.neutral(model)
     pin.framesForwardKinematics(model, data, q0)
@@ -60,7 +76,8 @@ def urdf_info(model: pin.Model, source: str = "<urdf>") -> dict:
         j = model.joints[jid]
         iq = j.idx_q
         joints.append({
-            "name": model.names[jid], "index": int(j.idx_v), "type": j.shortname(), "nq": int(j.nq), "nv": int(j.nv),
+            "name": model.names[jid], "index": int(j.idx_v), "type": j.shortname(),
+            "urdf_type": urdf_types.get(model.names[jid]), "nq": int(j.nq), "nv": int(j.nv),
             "axis": _joint_axis(model, jid), "parent": model.names[model.parents[jid]],
             "child_link": child.get(jid),
             "lower": float(model.lowerPositionLimit[iq]) if j.nq == 1 else None,
@@ -76,7 +93,9 @@ def urdf_info(model: pin.Model, source: str = "<urdf>") -> dict:
     links = []
     for jid in range(1, model.njoints):
         Y = model.inertias[jid]
-        links.append({"joint": model.names[jid], "link": child.get(jid), "mass": float(Y.mass),
+        merged = [f.name for f in model.frames if f.type == pin.FrameType.BODY and f.parentJoint == jid
+                  and f.name != child.get(jid)]
+        links.append({"joint": model.names[jid], "link": child.get(jid), "merged_links": merged, "mass": float(Y.mass),
                       "com": [float(x) for x in Y.lever], "inertia": np.asarray(Y.inertia, float).tolist()})
     return {"source": source, "nq": int(model.nq), "nv": int(model.nv), "joints": joints, "frames": frames,
             "links": links, "total_mass": float(sum(x["mass"] for x in links))}
@@ -89,7 +108,7 @@ def urdf_file_info(spec: str, base_dir: Path | None = None) -> dict:
 
     path = resolve_urdf(spec, Path.cwd() if base_dir is None else base_dir)
     text = read_text_file(path, limit=16 << 20)
-    return urdf_info(_parse_urdf(text, spec), source=str(spec))
+    return urdf_info(_parse_urdf(text, spec), source=str(spec), urdf_text=text)
 
 
 def _open_loop_law(law):
@@ -110,7 +129,7 @@ def config_info(loaded) -> dict:
     cfg = lc.config
     exp = Experiment(lc)
     arm = exp.ctrl
-    out = urdf_info(arm.model, source=str(cfg.robot.urdf))
+    out = urdf_info(arm.model, source=str(cfg.robot.urdf), urdf_text=getattr(arm, "urdf_text", None))
     for j in out["joints"]:
         i = j["index"]
         j.update(actuated=j["name"] in arm.actuated, stiffness=float(arm.K[i]), damping=float(arm.H[i]),

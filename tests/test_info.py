@@ -140,3 +140,23 @@ def test_readme_arm_section_is_generated():
     text = (ROOT / "README.md").read_text()
     begin, end = text.index(mod.BEGIN), text.index(mod.END)
     assert text[begin:end + len(mod.END)] == mod.section()
+
+
+def test_info_urdf_type_merged_links_folder_and_urdf_hint(tmp_path, monkeypatch):
+    """A continuous joint is printed by its URDF type (Pinocchio's RUBY beside it); a link attached by a fixed joint
+    is named as merged into its joint body; --urdf with a folder says so; a URDF given as the config hints at --urdf."""
+    text = (ROOT / "robots" / "two_link.urdf").read_text().replace('type="revolute"', 'type="continuous"', 1)
+    (tmp_path / "cont.urdf").write_text(text)
+    d = _info(["--urdf", str(tmp_path / "cont.urdf")])
+    assert [j["urdf_type"] for j in d["joints"]] == ["continuous", "revolute"], d["joints"]
+    assert d["joints"][0]["type"] == "JointModelRUBY"
+    assert [ln["merged_links"] for ln in d["links"]] == [[], ["tip"]]
+    r = runner.invoke(app, ["info", "--urdf", str(tmp_path / "cont.urdf")])
+    out = " ".join(r.output.split())  # the table wraps its cells: the type's two words may be on two lines
+    assert r.exit_code == 0 and "continuous" in out and "(RUBY)" in out and "link2 + tip" in out, r.output
+    assert "include the links attached to it by fixed joints" in out, r.output
+    r = runner.invoke(app, ["info", "--urdf", str(tmp_path)])
+    assert r.exit_code == 2 and "is a folder, not a URDF file" in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1
+    r = runner.invoke(app, ["info", str(tmp_path / "cont.urdf")])
+    assert r.exit_code == 2 and "is a URDF, not a config; use ilcrun info --urdf" in " ".join(r.output.split()), r.output

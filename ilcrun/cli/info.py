@@ -53,7 +53,9 @@ def print_info(d: dict, console) -> None:
     for c in cols:
         t.add_column(Text(c))
     for j in d["joints"]:
-        row = [str(j["index"]), j["name"], j["type"].removeprefix("JointModel"), _vec(j["axis"]) if j["axis"] else "-",
+        kind = j["type"].removeprefix("JointModel")
+        kind = f"{j['urdf_type']} ({kind})" if j.get("urdf_type") else kind  # the URDF's name, Pinocchio's beside it
+        row = [str(j["index"]), j["name"], kind, _vec(j["axis"]) if j["axis"] else "-",
                j["child_link"] or "-"]
         if not has_cfg:
             row += [j["parent"], f"[{_fmt(j['lower'])}, {_fmt(j['upper'])}]" if j["lower"] is not None else "-"]
@@ -69,13 +71,18 @@ def print_info(d: dict, console) -> None:
     for f in d["frames"]:
         t.add_row(Text(f["name"]), f["type"], Text(f["parent_joint"]), _vec(f["position_at_zero"]))
     console.print(t)
+    merged = any(ln.get("merged_links") for ln in d["links"])
     t = Table(title=Text(f"links (total mass {_fmt(d['total_mass'])} kg)"))
     for c in ("joint", "link", "mass [kg]", "CoM in joint frame [m]", "inertia diag about CoM [kg m^2]"):
         t.add_column(Text(c))
     for ln in d["links"]:
-        t.add_row(Text(ln["joint"]), Text(ln["link"] or "-"), _fmt(ln["mass"]), _vec(ln["com"]),
+        name = (ln["link"] or "-") + (f" + {', '.join(ln['merged_links'])}" if ln.get("merged_links") else "")
+        t.add_row(Text(ln["joint"]), Text(name), _fmt(ln["mass"]), _vec(ln["com"]),
                   _vec([ln["inertia"][i][i] for i in range(3)]))
     console.print(t)
+    if merged:
+        console.print(Text("a joint body's mass and inertia include the links attached to it by fixed joints "
+                           "(link + ...: Pinocchio merges them)"))
     if not has_cfg:
         return
     t = Table(title="output, decoupling matrix and final equilibrium")
@@ -125,6 +132,8 @@ def register(app: typer.Typer) -> None:
                 raise IlcrunError("ilcrun info: give a config file or --urdf PATH (one of them)")
             if urdf is not None and set_:
                 raise IlcrunError("ilcrun info: --set needs a config file, not --urdf")
+            if config is not None and config.suffix.lower() == ".urdf":
+                raise IlcrunError(f"ilcrun info: {config} is a URDF, not a config; use ilcrun info --urdf {config}")
             if config is not None:
                 from ..config import load_config
 
