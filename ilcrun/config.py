@@ -681,14 +681,15 @@ class ExperimentConfig(_Strict):
             if ref.shape == "point_to_point":
                 move = ref.period / 2 - ref.hold
                 if move < MIN_MOVE_SAMPLES * self.dt * (1 - 1e-9):
-                    raise ValueError(f"reference.hold = {ref.hold:g}, reference.period = {ref.period:g}: each move lasts "
-                                     f"period / 2 - hold = {move:g} s; at least {MIN_MOVE_SAMPLES} steps of dt = "
-                                     f"{self.dt:g} ({MIN_MOVE_SAMPLES * self.dt:g} s) so that the grid resolves it")
+                    raise ValueError(f"reference.hold = {ref.hold:g}, reference.period = {ref.period:g}: each "
+                                     f"move lasts period / 2 - hold = {move:g} s; at least {MIN_MOVE_SAMPLES} steps "
+                                     f"of dt = {self.dt:g} ({MIN_MOVE_SAMPLES * self.dt:g} s) so that the grid "
+                                     "resolves it")
             elif ref.amplitude:
                 k = len(ref.amplitude[0])
                 if not k < ref.period / (2 * self.dt):
-                    raise ValueError(f"reference.amplitude: harmonic {k} has {k / ref.period:g} Hz, not below the Nyquist "
-                                     f"frequency 1/(2 dt) = {0.5 / self.dt:g} Hz; at most harmonic "
+                    raise ValueError(f"reference.amplitude: harmonic {k} has {k / ref.period:g} Hz, not below "
+                                     f"the Nyquist frequency 1/(2 dt) = {0.5 / self.dt:g} Hz; at most harmonic "
                                      f"{math.ceil(ref.period / (2 * self.dt)) - 1} with period {ref.period:g} s")
                 work = (self.horizon / self.dt + 1) * k * len(ref.amplitude)
                 if not work <= MAX_SINE_TERMS:

@@ -76,7 +76,8 @@ def resolve_urdf(spec: str, base_dir: Path) -> Path:
         raise ModelError(f"robot.urdf = '{spec}': {special[0]} is not a regular file")
     folders = [c for c in candidates if c.is_dir()]
     if folders:
-        raise ModelError(f"robot.urdf = '{spec}': {folders[0]} is a folder, not a URDF file (name the .urdf file in it)")
+        raise ModelError(f"robot.urdf = '{spec}': {folders[0]} is a folder, not a URDF file (name the .urdf file "
+                         "in it)")
     tried = ", ".join(str(c) for c in candidates)
     raise ModelError(f"robot.urdf = '{spec}': file not found (looked in: {tried})")
 

@@ -159,4 +159,5 @@ def test_info_urdf_type_merged_links_folder_and_urdf_hint(tmp_path, monkeypatch)
     assert r.exit_code == 2 and "is a folder, not a URDF file" in r.output, r.output
     assert len(r.output.strip().splitlines()) == 1
     r = runner.invoke(app, ["info", str(tmp_path / "cont.urdf")])
-    assert r.exit_code == 2 and "is a URDF, not a config; use ilcrun info --urdf" in " ".join(r.output.split()), r.output
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and "is a URDF, not a config; use ilcrun info --urdf" in msg, r.output

@@ -473,7 +473,8 @@ def test_resume_refuses_a_changed_reference_file(tmp_path, monkeypatch):
     (["reference.period=1e300"], "reference.period / dt = 1e+300 / 0.005 = 2e+302 steps per period; at most 1e+07"),
     (["reference.hold=0.48"], "each move lasts period / 2 - hold = 0.02 s; at least 10 steps of dt = 0.005"),
     (["reference.shape=sines", "reference.yf=null", "reference.amplitude=[" + ",".join(["0.001"] * 100) + "]"],
-     "reference.amplitude: harmonic 100 has 100 Hz, not below the Nyquist frequency 1/(2 dt) = 100 Hz; at most harmonic 99"),
+     "reference.amplitude: harmonic 100 has 100 Hz, not below the Nyquist frequency 1/(2 dt) = 100 Hz; at most "
+     "harmonic 99"),
 ])
 def test_extreme_periodic_values_one_line_exit_2(tmp_path, sets, pattern):
     """Overflowing period / dt ratios, moves the grid cannot resolve and harmonics at Nyquist: one line, exit 2."""
@@ -492,7 +493,8 @@ def test_many_harmonics_bounded_and_chunked(tmp_path):
     raw = _periodic_raw(shape="sines", amplitude=[1e-4] * 500, period=20.0, repetitions=1000)
     raw["reference"].pop("yf")
     raw["dt"] = 0.01
-    with pytest.raises(ConfigError, match=r"reference.amplitude: 500 harmonics x 1 row\(s\) x .* terms; at most 5e\+07"):
+    with pytest.raises(ConfigError, match=r"reference.amplitude: 500 harmonics x 1 row\(s\) x .* terms; at most "
+                                          r"5e\+07"):
         load_config(_write(tmp_path, raw))
     t = np.arange(3001) * 0.001
     a, ph = np.full((1, 400), 1e-3), np.linspace(0, 1, 400)[None]
@@ -575,7 +577,8 @@ def test_gcv_on_a_noisy_1khz_log_passes_a_step_does_not(tmp_path):
     kink check runs on the smoothed values with smoothing: gcv, and the run's y_d' is close to the exact one; a
     real step in the same log is still refused."""
     ts = np.round(np.arange(2001) * 0.001, 12)
-    y = min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0] + 1e-3 * np.random.default_rng(2).standard_normal(ts.size)
+    noise = 1e-3 * np.random.default_rng(2).standard_normal(ts.size)
+    y = min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0] + noise
     _csv(tmp_path / "log.csv", ts, {"y": y})
     exp = Experiment(load_config(_write(tmp_path, _file_raw("log.csv", smoothing="gcv"))))
     exact = min_jerk(exp.t, [0.0], [np.pi / 2], 1.0, order=2)
