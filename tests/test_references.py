@@ -614,3 +614,31 @@ def test_csv_bom_unknown_columns_empty_output_path_and_file_at_rest(tmp_path):
     exp = Experiment(load_config(_write(tmp_path, _file_raw("moving.csv"))))
     note = [n for n in analyze(exp).notes if "does not end at rest" in n]
     assert not exp.reference.ends_at_rest and note and "periodic" not in note[0], note
+
+
+def test_sweep_resume_refuses_a_changed_reference_file(tmp_path):
+    """A sweep on a CSV reference records the file's sha256; --resume after the CSV changed is refused in one line,
+    with the original bytes back it completes the added point."""
+    ts = np.round(np.arange(101) * 0.02, 12)
+    y = min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0]
+    _csv(tmp_path / "ref.csv", ts, {"y": y})
+    original = (tmp_path / "ref.csv").read_bytes()
+    raw = _file_raw("ref.csv")
+    raw["iterations"] = 2
+    _write(tmp_path, raw, "base.yaml")
+    sw, out = tmp_path / "sw.yaml", tmp_path / "sw.h5"
+    sw.write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"controller.epsilon": [0.3]}}))
+    assert runner.invoke(app, ["sweep", str(sw), "-q", "-o", str(out), "--workers", "1"]).exit_code == 0
+    with h5py.File(out, "r") as f:
+        assert f.attrs["reference_sha256"] == hashlib.sha256(original).hexdigest()
+    _csv(tmp_path / "ref.csv", ts, {"y": 0.9 * y})
+    sw.write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"controller.epsilon": [0.3, 0.4]}}))
+    r = runner.invoke(app, ["sweep", str(sw), "-q", "-o", str(out), "--resume", "--workers", "1"])
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "reference.path = 'ref.csv' has changed since this file was written" in msg, msg
+    (tmp_path / "ref.csv").write_bytes(original)
+    r = runner.invoke(app, ["sweep", str(sw), "-q", "-o", str(out), "--resume", "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    with h5py.File(out, "r") as f:
+        assert f.attrs["status"] == "complete" and len(f["points"]) == 2

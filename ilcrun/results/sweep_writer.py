@@ -196,6 +196,29 @@ class SweepWriter:
         return ConfigError(f"{where}: --resume: point {gid} ({params}) is not a point of {self.sweep.path.name}; "
                            "use --force to start over or -o for another file")
 
+    def _reference_sha256(self) -> str:
+        """sha256 of the base config's reference file (``kind: file``; '' otherwise or when it cannot be read: the
+        run itself then says why). Points that vary reference.path are not covered."""
+        import hashlib
+
+        from ..references import resolve_reference_path
+
+        ref = self.sweep.base.config.reference
+        if ref.kind != "file":
+            return ""
+        try:
+            path = resolve_reference_path(ref.path, self.sweep.base.base_dir)
+            return hashlib.sha256(path.read_bytes()).hexdigest()
+        except OSError:
+            return ""
+
+    def _reference_changed(self, where, stored) -> ConfigError | None:
+        if stored is None or str(stored) == self._reference_sha256():
+            return None  # a file of an older version has no reference_sha256: not checked
+        return ConfigError(f"{where}: --resume: the reference file reference.path = "
+                           f"'{self.sweep.base.config.reference.path}' has changed since this file was written (its "
+                           "content differs); use --force to start over or -o for another file")
+
     def _changed(self, where) -> ConfigError:
         return ConfigError(f"{where}: --resume: the base config {self.sweep.base.path} has changed since this file was "
                            "written; use --force to start over or -o for another file")
@@ -215,6 +238,9 @@ class SweepWriter:
             with h5py.File(file, "r", locking=False) as f:
                 if (f["config"][()].decode() if "config" in f else None) != self.sweep.base.text:
                     raise self._changed(file)
+                err = self._reference_changed(file, f.attrs.get("reference_sha256"))
+                if err is not None:
+                    raise err
                 self.created = self.created or str(f.attrs.get("created_utc", "")) or None
                 for gid, g in f["points"].items():
                     if not g.attrs.get("done", False):
@@ -235,6 +261,9 @@ class SweepWriter:
                 continue
             if meta.get("base_text") != self.sweep.base.text:
                 raise self._changed(d)
+            err = self._reference_changed(d, meta.get("reference_sha256"))
+            if err is not None:
+                raise err
             self.created = self.created or meta.get("created_utc")
             for p in sorted(d.glob("point_*.h5")):
                 try:
@@ -296,7 +325,8 @@ class SweepWriter:
         journal.fsync_dir(self.folder.parent)
         journal.atomic_json(self.folder / "meta.json", {"kind": "sweep", "target": str(self.path),
                                                         "created_utc": self.created or _now(),
-                                                        "base_text": self.sweep.base.text, "sweep_text": self.sweep.text})
+                                                        "base_text": self.sweep.base.text, "sweep_text": self.sweep.text,
+                                                        "reference_sha256": self._reference_sha256()})
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -394,6 +424,7 @@ class SweepWriter:
                 if self.source is not None:
                     a["resumed_utc"] = _now()
                 _text(f, "config", sw.base.text)
+                a["reference_sha256"] = self._reference_sha256()  # '' unless the base reads a reference file
                 _text(f, "sweep", sw.text)
                 pts = f.create_group("points")
                 ids = []
