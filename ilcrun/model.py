@@ -75,7 +75,7 @@ def resolve_urdf(spec: str, base_dir: Path) -> Path:
     if special:  # a device, FIFO or socket: never opened (reading /dev/zero would not end)
         raise ModelError(f"robot.urdf = '{spec}': {special[0]} is not a regular file")
     folders = [c for c in candidates if c.is_dir()]
-    if folders:
+    if folders and spec.strip():  # robot.urdf = "" names the config folder itself: "file not found" below
         raise ModelError(f"robot.urdf = '{spec}': {folders[0]} is a folder, not a URDF file (name the .urdf file "
                          "in it)")
     tried = ", ".join(str(c) for c in candidates)
