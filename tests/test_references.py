@@ -344,6 +344,8 @@ def test_file_run_learns_and_rerun_replays_the_recorded_file(tmp_path):
     (sub / "ref.csv").unlink()
     r = runner.invoke(app, ["rerun", str(out), "-o", str(tmp_path / "f2.h5")])
     assert r.exit_code == 0 and "identical" in r.output, r.output
+    with h5py.File(tmp_path / "f2.h5", "r") as f:  # the rerun read the stored bytes; it names the original file
+        assert f["reference/source"].attrs["path"] == "ref.csv"
     with h5py.File(out, "r+") as f:
         f["reference/source"][0] ^= 1
     r = runner.invoke(app, ["rerun", str(out), "-o", str(tmp_path / "f3.h5")])
@@ -429,3 +431,214 @@ def test_tune_output_keeps_naming_the_same_files(tmp_path):
     assert (out / new["reference"]["path"]).resolve() == (sub / "ref.csv").resolve()
     assert (out / new["output_path"]).resolve() == (sub / "res" / "x.h5").resolve()
     assert len(notes) == 2 and "reference.path 'ref.csv'" in notes[0]
+
+
+def test_resume_refuses_a_changed_reference_file(tmp_path, monkeypatch):
+    """An interrupted run on a CSV reference; the CSV changes (same config text): --resume refuses in one line naming
+    the file (exit 2); with the original bytes back it resumes."""
+    from ilcrun.closed_loop import ClosedLoop
+
+    monkeypatch.chdir(tmp_path)
+    ts = np.round(np.arange(101) * 0.02, 12)
+    y = min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0]
+    _csv(tmp_path / "ref.csv", ts, {"y": y})
+    original = (tmp_path / "ref.csv").read_bytes()
+    cfg = _write(tmp_path, _recipe_raw(reference={"kind": "file", "path": "ref.csv"}), "file.yaml")
+    calls = {"n": 0}
+    real = ClosedLoop.trial
+
+    def interrupt_third(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(ClosedLoop, "trial", interrupt_third)
+    assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5"]).exit_code == 130
+    monkeypatch.setattr(ClosedLoop, "trial", real)
+    _csv(tmp_path / "ref.csv", ts, {"y": 0.9 * y})
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5", "--resume"])
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "ref.csv" in msg and "changed since the interrupted run" in msg and "Traceback" not in msg, msg
+    (tmp_path / "ref.csv").write_bytes(original)
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5", "--resume"])
+    assert r.exit_code == 0 and "2 of 4 trials already done" in " ".join(r.output.split()), r.output
+    assert h5py.File("r.h5", "r").attrs["status"] == "complete"
+
+
+@pytest.mark.parametrize("sets,pattern", [
+    (["reference.period=1e308"], "the derived horizon is not a finite number"),
+    (["dt=1e-320"], "reference.period / dt = 1 / 9.99989e-321 = inf steps per period; at most 1e+07"),
+    (["reference.period=1e300"], "reference.period / dt = 1e+300 / 0.005 = 2e+302 steps per period; at most 1e+07"),
+    (["reference.hold=0.48"], "each move lasts period / 2 - hold = 0.02 s; at least 10 steps of dt = 0.005"),
+    (["reference.shape=sines", "reference.yf=null", "reference.amplitude=[" + ",".join(["0.001"] * 100) + "]"],
+     "reference.amplitude: harmonic 100 has 100 Hz, not below the Nyquist frequency 1/(2 dt) = 100 Hz; at most "
+     "harmonic 99"),
+])
+def test_extreme_periodic_values_one_line_exit_2(tmp_path, sets, pattern):
+    """Overflowing period / dt ratios, moves the grid cannot resolve and harmonics at Nyquist: one line, exit 2."""
+    cfg = _write(tmp_path, _periodic_raw(), "bad.yaml")
+    args = ["run", str(cfg), "-q", "-o", str(tmp_path / "x.h5")]
+    for s in sets:
+        args += ["--set", s]
+    r = runner.invoke(app, args)
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and pattern in msg and len(r.output.strip().splitlines()) == 1, r.output
+
+
+def test_many_harmonics_bounded_and_chunked(tmp_path):
+    """500 harmonics x 1000 repetitions would be 1e9 terms: refused in one line; the chunked sum equals the
+    closed form."""
+    raw = _periodic_raw(shape="sines", amplitude=[1e-4] * 500, period=20.0, repetitions=1000)
+    raw["reference"].pop("yf")
+    raw["dt"] = 0.01
+    with pytest.raises(ConfigError, match=r"reference.amplitude: 500 harmonics x 1 row\(s\) x .* terms; at most "
+                                          r"5e\+07"):
+        load_config(_write(tmp_path, raw))
+    t = np.arange(3001) * 0.001
+    a, ph = np.full((1, 400), 1e-3), np.linspace(0, 1, 400)[None]
+    got = periodic_sines(t, [0.2], a, ph, 3.0, order=1)
+    w = 2 * np.pi * np.arange(1, 401) / 3.0
+    assert np.allclose(got[:, 0, 0], 0.2 + np.sin(np.outer(t, w) + ph).dot(a[0]), atol=1e-12)
+
+
+@pytest.mark.parametrize("reps", [2.0, "2", 2])
+def test_integral_repetitions_derive_the_horizon(tmp_path, reps):
+    assert load_config(_write(tmp_path, _periodic_raw(repetitions=reps))).config.horizon == 2.0
+
+
+def test_gcv_failure_and_npz_bombs_one_line_exit_2(tmp_path):
+    """GCV on 20001 exact samples (scipy: ill-posed) names the smoothing and what to use instead; an NPZ whose arrays
+    expand beyond the size limit, or of complex numbers, is refused from its headers."""
+    import zipfile
+
+    ts = np.linspace(0, 2, 20001)
+    _csv(tmp_path / "dense.csv", ts, {"y": min_jerk(ts, [0.0], [1.5], 1.0, order=0)[:, 0, 0]})
+    r = _run_bad(tmp_path, _file_raw("dense.csv", smoothing="gcv"))
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "the smoothing spline (reference.smoothing = gcv) failed on these 20001 samples" in msg, msg
+    assert "use reference.smoothing: 0 (interpolation) or a number lam > 0" in msg, msg
+    big = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(big, "w", zipfile.ZIP_DEFLATED) as zf:
+        with zf.open("t.npy", "w", force_zip64=True) as fh:
+            np.lib.format.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False, "shape": (10 ** 8,)})
+            chunk = bytes(1 << 20)
+            for _ in range(80):
+                fh.write(chunk)
+    assert big.stat().st_size < 1 << 20
+    r = _run_bad(tmp_path, _file_raw("bomb.npz"))
+    assert r.exit_code == 2 and "the arrays expand to more than 67108864 bytes (at 't')" in " ".join(r.output.split())
+    with zipfile.ZipFile(big, "w", zipfile.ZIP_DEFLATED) as zf:  # a header claiming 8 GB over a few bytes
+        with zf.open("t.npy", "w") as fh:
+            np.lib.format.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False, "shape": (10 ** 9,)})
+            fh.write(bytes(64))
+    r = _run_bad(tmp_path, _file_raw("bomb.npz"))
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "array 't' has shape [1000000000] (float64): more than 67108864 bytes" in " ".join(r.output.split())
+    t = np.linspace(0, 2, 101)
+    np.savez_compressed(tmp_path / "cplx.npz", t=t, y=np.sin(t) + 0j)
+    r = _run_bad(tmp_path, _file_raw("cplx.npz"))
+    assert r.exit_code == 2 and "array 'y' has dtype complex128; real numbers" in r.output, r.output
+
+
+def test_outliers_underscores_and_near_duplicate_times_refused(tmp_path):
+    """A +1 rad spike at one sample, '1_0' (Python's float() reads 10) and two samples 1e-12 s apart: one line each;
+    the same data without them (and 1 mrad noise on it) pass the outlier check."""
+    ts = np.round(np.arange(201) * 0.01, 12)
+    y = min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0]
+    spiky = y.copy()
+    spiky[80] += 1.0
+    _csv(tmp_path / "spike.csv", ts, {"y": spiky})
+    r = _run_bad(tmp_path, _file_raw("spike.csv"))
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "y = 2.47982 at t = 0.8 s is an outlier: far from its neighbours 1.4673 and 1.49143" in msg, msg
+    from ilcrun.references import find_spike
+    noisy = y + 1e-3 * np.random.default_rng(1).standard_normal(y.size)
+    assert find_spike(y, ts) is None and find_spike(noisy, ts) is None and find_spike(spiky, ts) == 80
+    coarse = np.linspace(0, 3, 31)  # a sine sampled 10 times a period: its peaks are not outliers
+    assert find_spike(np.sin(2 * np.pi * coarse), coarse) is None
+    text = (tmp_path / "spike.csv").read_text().replace(f"\n{ts[5]:.17g},", "\n5_0e-3,", 1)
+    (tmp_path / "under.csv").write_text(text)
+    r = _run_bad(tmp_path, _file_raw("under.csv"))
+    assert r.exit_code == 2 and "data line 6: '5_0e-3' is not a number" in r.output, r.output
+    close = ts.copy()
+    close[100] = close[99] + 1e-12
+    _csv(tmp_path / "close.csv", close, {"y": y})
+    r = _run_bad(tmp_path, _file_raw("close.csv"))
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and "samples 99 and 100 are 1e-12 s apart" in msg and "of the median spacing" in msg, msg
+
+
+def test_gcv_on_a_noisy_1khz_log_passes_a_step_does_not(tmp_path):
+    """Min-jerk sampled at 1 kHz with 1 mrad noise: the raw divided differences are noise (about 1.4 rad/s), the
+    kink check runs on the smoothed values with smoothing: gcv, and the run's y_d' is close to the exact one; a
+    real step in the same log is still refused."""
+    ts = np.round(np.arange(2001) * 0.001, 12)
+    noise = 1e-3 * np.random.default_rng(2).standard_normal(ts.size)
+    y = min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0] + noise
+    _csv(tmp_path / "log.csv", ts, {"y": y})
+    exp = Experiment(load_config(_write(tmp_path, _file_raw("log.csv", smoothing="gcv"))))
+    exact = min_jerk(exp.t, [0.0], [np.pi / 2], 1.0, order=2)
+    assert np.max(np.abs(exp.y_d[:, :, 1] - exact[:, :, 1])) < 0.1, np.max(np.abs(exp.y_d - exact), axis=(0, 1))
+    stepped = y + np.where(ts >= 1.5, 0.3, 0.0)
+    _csv(tmp_path / "step.csv", ts, {"y": stepped})
+    r = _run_bad(tmp_path, _file_raw("step.csv", smoothing="gcv"))
+    assert r.exit_code == 2 and "y jumps from" in r.output and "between t = 1.499 and 1.5 s" in r.output, r.output
+
+
+def test_csv_bom_unknown_columns_empty_output_path_and_file_at_rest(tmp_path):
+    """A UTF-8 byte order mark before the header is read; an unknown column ('yd') is refused with the allowed
+    names; output_path: '' is an error; a min-jerk file (end slope about 1e-5 of its peak) ends at rest."""
+    from ilcrun.stability import analyze
+
+    ts = np.round(np.arange(101) * 0.02, 12)
+    y = min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0]
+    _csv(tmp_path / "ref.csv", ts, {"y": y})
+    (tmp_path / "bom.csv").write_bytes(b"\xef\xbb\xbf" + (tmp_path / "ref.csv").read_bytes().split(b"\n", 1)[1])
+    exp = Experiment(load_config(_write(tmp_path, _file_raw("bom.csv"))))
+    assert exp.reference.ends_at_rest and not any("end at rest" in n for n in analyze(exp).notes)
+    _csv(tmp_path / "typo.csv", ts, {"y": y, "yd": y})
+    r = _run_bad(tmp_path, _file_raw("typo.csv"))
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and "unknown column 'yd' in the header; the columns are t, y, dy, ddy" in msg, msg
+    raw = _file_raw("ref.csv")
+    raw["output_path"] = ""
+    r = _run_bad(tmp_path, raw)
+    assert r.exit_code == 2 and "output_path = '': an empty path" in r.output, r.output
+    # a file ending in motion: the note does not speak of a periodic motion
+    moving = np.sin(ts)
+    _csv(tmp_path / "moving.csv", ts, {"y": moving})
+    exp = Experiment(load_config(_write(tmp_path, _file_raw("moving.csv"))))
+    note = [n for n in analyze(exp).notes if "does not end at rest" in n]
+    assert not exp.reference.ends_at_rest and note and "periodic" not in note[0], note
+
+
+def test_sweep_resume_refuses_a_changed_reference_file(tmp_path):
+    """A sweep on a CSV reference records the file's sha256; --resume after the CSV changed is refused in one line,
+    with the original bytes back it completes the added point."""
+    ts = np.round(np.arange(101) * 0.02, 12)
+    y = min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0]
+    _csv(tmp_path / "ref.csv", ts, {"y": y})
+    original = (tmp_path / "ref.csv").read_bytes()
+    raw = _file_raw("ref.csv")
+    raw["iterations"] = 2
+    _write(tmp_path, raw, "base.yaml")
+    sw, out = tmp_path / "sw.yaml", tmp_path / "sw.h5"
+    sw.write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"controller.epsilon": [0.3]}}))
+    assert runner.invoke(app, ["sweep", str(sw), "-q", "-o", str(out), "--workers", "1"]).exit_code == 0
+    with h5py.File(out, "r") as f:
+        assert f.attrs["reference_sha256"] == hashlib.sha256(original).hexdigest()
+    _csv(tmp_path / "ref.csv", ts, {"y": 0.9 * y})
+    sw.write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"controller.epsilon": [0.3, 0.4]}}))
+    r = runner.invoke(app, ["sweep", str(sw), "-q", "-o", str(out), "--resume", "--workers", "1"])
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "reference.path = 'ref.csv' has changed since this file was written" in msg, msg
+    (tmp_path / "ref.csv").write_bytes(original)
+    r = runner.invoke(app, ["sweep", str(sw), "-q", "-o", str(out), "--resume", "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    with h5py.File(out, "r") as f:
+        assert f.attrs["status"] == "complete" and len(f["points"]) == 2
