@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Regenerate the README figures: the shipped paper case (configs/two_link.yaml), then `ilcrun report` into
-# docs/figures (fig_*.png, the combined Fig. 1 (a)-(d), the GIF of the arm and index.md); the five laws of
+# docs/figures (fig_*.png, the combined Fig. 1 (a)-(d), the GIF of the arm and index.md); the nine laws of
 # configs/compare/ and their comparison report into docs/figures/compare; and the stiffness/recovery trade-off plot
 # of the paper-case search.
 # Re-runnable: the runs replace results/*.h5 (--force) and the reports overwrite their own files only.
@@ -12,7 +12,7 @@ ILCRUN=${ILCRUN:-ilcrun}
 "$ILCRUN" run configs/two_link.yaml -o results/two_link.h5 --force -q
 "$ILCRUN" report results/two_link.h5 -o docs/figures --format png --combined --animate
 files=()
-for law in paper_law paper_law_model_loop arimoto feedback_only feedforward_only; do
+for law in paper_law paper_law_model_loop arimoto feedback_only feedforward_only norm_optimal gradient model_free constrained; do
     # feedforward-only learning loses its relative degree in trial 9 (exit 1): its finished trials are kept
     "$ILCRUN" run "configs/compare/$law.yaml" -o "results/compare/$law.h5" --force -q || [ $? -eq 1 ]
     files+=("results/compare/$law.h5")

@@ -70,7 +70,7 @@ def test_readers_read_the_schema2_fixtures():
 def test_one_ranking_with_each_points_kappa():
     """The point (kappa 5, Gamma_fb -0.5) is feasible with its own kappa and best; with the base config's kappa (2)
     it would be over kappa. The console's table and the report's best point agree."""
-    from ilcrun.report import load_sweep_spec
+    from ilcrun.report import load_sweep
 
     with SweepFile(DATA / "schema2_sweep.h5") as sw:
         table, kappa = sw.table, sw.kappa
@@ -79,7 +79,7 @@ def test_one_ranking_with_each_points_kappa():
     assert (table["controller.kappa"][best], table["controller.feedback.scale"][best]) == (5.0, -0.5)
     assert list(best_points(table, kappa)) == [2, 3]
     assert int(rank_points(table, 2.0)[0]) != best  # the base kappa alone ranks another point first
-    assert load_sweep_spec(DATA / "schema2_sweep.h5").best() == best
+    assert load_sweep(DATA / "schema2_sweep.h5").best() == best
 
 
 def test_rerun_of_a_schema2_file_replays_it_identically(tmp_path):
