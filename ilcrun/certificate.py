@@ -21,11 +21,13 @@ batched call)::
 and ``dw_{j+1} = Q[dg]`` (or ``du + Q[d(Lff e)]``) with the real filtfilt at the trial's dt. The state recurrence is
 evaluated by a chunked scan (sqrt(N) chunks swept together, then their carries), its adjoint by the same scan
 backwards in time, and the
-Q-filter's adjoint by :meth:`ilcrun.law.QFilter.adjoint`, so ``T`` and ``T^T`` are :class:`scipy.sparse.linalg.LinearOperator`
+Q-filter's adjoint by :meth:`ilcrun.law.QFilter.adjoint`, so ``T`` and ``T^T`` are
+:class:`scipy.sparse.linalg.LinearOperator`
 s of size N m. No grid is chosen by the user.
 
 Numbers: the spectral radius ``rho(T)`` (ARPACK ``eigs``, largest magnitude; without a Q-filter the map is causal,
-block lower triangular, and rho is the largest eigenvalue of its m x m diagonal blocks, exactly), the largest singular value
+block lower triangular, and rho is the largest eigenvalue of its m x m diagonal blocks, exactly), the largest singular
+value
 ``sigma_max = ||T||_2`` (``svds``) and the transient bound ``growth = max_{1<=j<=J} ||T^j||_2`` (power iteration on
 ``(T^j)^T T^j`` at j = 1, 2, 4, ..., J, warm-started; each value is a lower bound that is tight to a few %).
 
@@ -319,9 +321,13 @@ class Certificate:
         if self.verdict == "diverges" and not np.isfinite(self.spectral_radius):
             return f"diverges: {'; '.join(self.notes)}"
         if self.verdict == "not certified" and not np.isfinite(self.spectral_radius):  # a rule it does not linearise
-            return "not certified: no spectral radius (the certificate linearises the paper's and the arimoto update only)"
-        return (f"{self.verdict}: spectral radius {self.spectral_radius:.4g}, largest singular value {self.sigma_max:.4g}, "
-                f"max_j<={self.growth_iterations} ||T^j|| = {self.growth:.3g}")
+            return (
+                "not certified: no spectral radius (the certificate linearises the paper's and the arimoto update only)"
+            )
+        return (
+            f"{self.verdict}: spectral radius {self.spectral_radius:.4g}, largest singular value {self.sigma_max:.4g}, "
+            f"max_j<={self.growth_iterations} ||T^j|| = {self.growth:.3g}"
+        )
 
     def explanation(self) -> str:
         """One line saying why the verdict is what it is."""
@@ -348,18 +354,25 @@ def certify(exp, ro, w: np.ndarray, stability=None, iterations: int | None = Non
     notes = []
     N = len(ro.t)
     if ro.diverged:
-        notes.append(f"{about or 'the linearisation trial'} itself diverges at t = {ro.diverged_at:.3f} s under this law")
+        notes.append(
+            f"{about or 'the linearisation trial'} itself diverges at t = {ro.diverged_at:.3f} s under this law"
+        )
     if stability is not None and not stability.stable_closed:
-        notes.append(f"the final equilibrium is unstable in closed loop (max |z| = {np.abs(stability.eig_closed_discrete).max():.6g} per step)")
+        notes.append(
+            f"the final equilibrium is unstable in closed loop (max |z| = "
+            f"{np.abs(stability.eig_closed_discrete).max():.6g} per step)"
+        )
     if ro.diverged:
         return Certificate("diverges", float("nan"), float("nan"), float("nan"), J, N, exp.dt, about, notes=notes)
     if not exp.law.feedforward:
         notes.append("feedforward learning is off: the trial map is the identity, every trial repeats the first")
         return Certificate("no learning", 1.0, 1.0, 1.0, J, N, exp.dt, about, np.array([[1, 1.0]]), notes)
     if exp.law.ff_rule not in ("paper", "arimoto"):
-        notes.append(f"not certified: the certificate linearises the paper's and the arimoto update; the "
-                     f"{exp.law.ff_rule} rule's own argument (ilcrun.rules) is monotone convergence for a linear plant, "
-                     "which this nonlinear loop is not")
+        notes.append(
+            f"not certified: the certificate linearises the paper's and the arimoto update; the "
+            f"{exp.law.ff_rule} rule's own argument (ilcrun.rules) is monotone convergence for a linear plant, "
+            "which this nonlinear loop is not"
+        )
         return Certificate("not certified", float("nan"), float("nan"), float("nan"), J, N, exp.dt, about, notes=notes)
     if any(d.kind == "impulse" for d in disturbances):
         notes.append("impulse disturbances of this trial are taken as fixed (their dependence on q is not linearised)")
@@ -419,7 +432,9 @@ def certify(exp, ro, w: np.ndarray, stability=None, iterations: int | None = Non
         verdict = "diverges"
     elif growth > GROWTH_LIMIT:
         verdict = "explosive transient"
-        notes.append(f"an input perturbation can grow {growth:.3g}x within {J_seen} iterations (limit {GROWTH_LIMIT:g})")
+        notes.append(
+            f"an input perturbation can grow {growth:.3g}x within {J_seen} iterations (limit {GROWTH_LIMIT:g})"
+        )
     else:
         verdict = "converges" + (" (monotone)" if smax < 1 else "")
     if verdict.startswith("converges") and stability is None and equilibrium_problem:

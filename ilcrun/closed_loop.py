@@ -11,8 +11,10 @@ State of one lane at sample ``t_k = k dt`` (k = 0 .. N-1, ``N = T/dt + 1``)::
 
 One step (the paper's equations (4)-(6), with the algebraic loop resolved as configured, see :mod:`ilcrun.law`):
 
-1. controller's model at x_k: ``a0 = ABA(q, q', tau_p)``, ``B = M^-1 S`` (one lane: :func:`ilcrun.model.minverse`; a batch: one ``abaInParallel`` call on the columns
-   ``tau0`` and ``tau0 + S e_i``, q'' being affine in tau, so B is their difference; equal to rounding), the output's ``y = h(q)``, ``J = dh/dq``, ``J' q'``,
+1. controller's model at x_k: ``a0 = ABA(q, q', tau_p)``, ``B = M^-1 S`` (one lane: :func:`ilcrun.model.minverse`; a
+batch: one ``abaInParallel`` call on the columns
+   ``tau0`` and ``tau0 + S e_i``, q'' being affine in tau, so B is their difference; equal to rounding), the output's
+   ``y = h(q)``, ``J = dh/dq``, ``J' q'``,
    so ``D = J B`` and ``L_f^2 h = J a0 + J' q'``;
 2. measured derivatives the feedback sees: ``lie = [y, J q', L2] + noise_k`` with ``L2 = L_f^2 h`` (``model``
    loop; its noise entry is dropped: it is a prediction) or ``L2 = y''_{k-1}`` (``previous_step``);
@@ -92,7 +94,7 @@ class Rollout:
     diverged_at: float | None = None
     reason: str = ""
     disturbances: list = field(default_factory=list)
-    D_plant: np.ndarray | None = None   # (N, m, m) plant decoupling matrix, when the plant is not the controller's model
+    D_plant: np.ndarray | None = None  # (N, m, m) plant decoupling matrix, when the plant is not the controller's model
     noise: np.ndarray | None = None     # (N, p, r+1) measurement noise added to what the law saw
 
     @property
@@ -142,7 +144,8 @@ def check_decoupling(D: np.ndarray, t: np.ndarray, d_min: float, d_cond_max: flo
         raise RelativeDegreeError(
             f"{where}: relative degree lost at t = {t[k_bad]:.4f} s: decoupling matrix D(x) = J M^-1 S has smallest "
             f"singular value {smin[i]:.3g} (threshold divergence.d_min = {d_min:g}) and condition number "
-            f"{cond[i]:.3g} (threshold divergence.d_cond_max = {d_cond_max:g}); Assumption 1 fails, the gains (6) need D^-1"
+            f"{cond[i]:.3g} (threshold divergence.d_cond_max = {d_cond_max:g}); Assumption 1 fails, the gains (6) need "
+            f"D^-1"
         )
 
 
@@ -312,8 +315,10 @@ class Lane:
     q_max: float = 100.0
     dq_max: float = 1e4
     backend: str = "pinocchio"   # auto | pinocchio | casadi (simulation.backend)
-    jit: bool = False            # simulation.jit
-    u_lim: np.ndarray | None = None  # (m,) input limits |u_i| <= u_lim_i saturating the plant's input (robot.effort_limits)
+    jit: bool = False  # simulation.jit
+    u_lim: np.ndarray | None = (
+        None  # (m,) input limits |u_i| <= u_lim_i saturating the plant's input (robot.effort_limits)
+    )
 
     @classmethod
     def of(cls, exp, model: bool = False) -> "Lane":
@@ -354,7 +359,9 @@ class _Consts:
         self.U0m, self.U1m, self.U2m = _Mat(U[:, 0]), _Mat(U[:, 1]), _Mat(U[:, 2])
         self.Ur_invm, self.gUrm = _Mat(Ur_inv), _Mat(gUr)
         self.Pinm = _Mat(np.array([l.law.input_map for l in lanes]))
-        self.gUr_s = gUr[:, :, 0] * Ur_inv[:, :, 0] if gUr.shape[1] == 1 else None  # m = 1: Gamma Ups_r Ups_r^-1, (P, 1)
+        self.gUr_s = (
+            gUr[:, :, 0] * Ur_inv[:, :, 0] if gUr.shape[1] == 1 else None
+        )  # m = 1: Gamma Ups_r Ups_r^-1, (P, 1)
         # input limits (P, m): inf for a lane without; None when no lane has any (the step then does not clip)
         m = lanes[0].plant.m
         self.ulim = None if all(getattr(l, "u_lim", None) is None for l in lanes) else np.array(
@@ -491,7 +498,8 @@ class ClosedLoop:
     def step(self, X, y2p, W, c, K: _Consts | None = None, tau_ext=None, lanes=None, ctrl_dyn=None,
              plant_dyn=None, integrate: bool = True, plant_D: bool = False) -> StepOut:
         """One sample of every lane (module docstring, items 1-5). ``X`` (P, 2n), ``y2p`` (P, p) the measured y''
-        of the previous step, ``W`` (P, m) feedforward, ``c`` (P, m) = sum_i Ups^fb_i (y_d^(i)(t_k) - n^(i)(t_k)) with the
+        of the previous step, ``W`` (P, m) feedforward, ``c`` (P, m) = sum_i Ups^fb_i (y_d^(i)(t_k) - n^(i)(t_k)) with
+        the
         measurement noise n the feedback sees, ``tau_ext`` (P, n) or None. A single lane may also be given without the
         lane axis (X (2n,), ...) with ``K = consts.one()``: the same arithmetic on 1-D arrays, which is cheaper."""
         K = K or self.consts
@@ -662,7 +670,7 @@ class ClosedLoop:
                 for i, d in jumps[k]:
                     if i in pos:
                         j = pos[i]
-                        apply_jump(Xv[j], d, n, lambda q, j=j: pd.minv(j, q))
+                        apply_jump(Xv[j], d, n, lambda q, j=j, pd=pd: pd.minv(j, q))
             # divergence bounds on the state at t_k (the start, after a jump, after each step): a lane out of them
             # stops here, its samples from k on stay NaN
             if not ((X @ X <= xb2) if one else (X.max() <= xb and X.min() >= -xb)):  # ||x|| <= b: every |x_i| <= b
@@ -809,7 +817,9 @@ class ClosedLoop:
         tf = None if tau_ext is None else np.repeat(tau_ext, L, axis=0)
         tl = self._copies_of(np.repeat(lane_of, L))
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            st = tl.step(np.ascontiguousarray(Xf), np.ascontiguousarray(Y2f), np.ascontiguousarray(Zf[:, d:]), cf, tau_ext=tf)
+            st = tl.step(
+                np.ascontiguousarray(Xf), np.ascontiguousarray(Y2f), np.ascontiguousarray(Zf[:, d:]), cf, tau_ext=tf
+            )
         nxt = st.x_next if d == 2 * n else np.concatenate([st.x_next, st.y2], axis=1)
         res = {}
         for name, val in (("s", nxt), ("u", st.u), ("y", st.y), ("D", st.D)):
@@ -846,7 +856,8 @@ def apply_jump(x: np.ndarray, d: Disturbance, n: int, minv: Callable) -> None:
 
 
 def divergence_reason(qa: float, va: float, q_max: float, dq_max: float) -> str:
-    """Why a state with ``max |q_i| = qa`` and ``max |q'_i| = va`` is outside the divergence bounds ('' if it is not)."""
+    """Why a state with ``max |q_i| = qa`` and ``max |q'_i| = va`` is outside the divergence bounds ('' if it is
+    not)."""
     if not (np.isfinite(qa) and np.isfinite(va)):
         return "non-finite state"
     if qa > q_max:

@@ -343,14 +343,16 @@ def compiled_for(lane, has_tau: bool, carry_y2: bool = False):
 
 
 def warn_fallback(reason: str, explicit: bool) -> None:
-    msg = f"warning: simulation.backend = {'casadi' if explicit else 'auto'}: the compiled step is not used ({reason}); using pinocchio"
+    msg = (f"warning: simulation.backend = {'casadi' if explicit else 'auto'}: the compiled step is not used "
+           f"({reason}); using pinocchio")
     if msg not in _WARNED:
         _WARNED.add(msg)
         print(msg, file=sys.stderr)
 
 
 def warn_fallback_jit(reason: str) -> None:
-    msg = f"warning: simulation.jit = true: the step is not compiled to machine code ({reason}); using CasADi's virtual machine"
+    msg = (f"warning: simulation.jit = true: the step is not compiled to machine code ({reason}); using CasADi's "
+           "virtual machine")
     if msg not in _WARNED:
         _WARNED.add(msg)
         print(msg, file=sys.stderr)
@@ -446,7 +448,8 @@ class CompiledTrials:
                 Lc, K = comp.trial_width(L)
                 Lp = Lc * K
 
-                def per_step(arr, rows):  # (N, P, rows) -> (rows, G Lp) lane-major, zero-padded to Lp samples
+                def per_step(arr, rows, G=G, Lp=Lp, L=L, a=a, b=b, li=li):
+                    """(N, P, rows) -> (rows, G Lp) lane-major, zero-padded to Lp samples."""
                     out = np.zeros((rows, G, Lp))
                     out[:, :, :L] = arr[a:b][:, li].transpose(2, 1, 0)
                     return out.reshape(rows, G * Lp)
@@ -457,8 +460,10 @@ class CompiledTrials:
                 args.append(np.stack([self.params[i] for i in li], axis=1))
                 states, rec = _call(f, args)
                 states = states.reshape(ns, G, Lp)[:, :, :L].transpose(2, 1, 0)  # (L, G, ns): state after each step
-                rec = rec.reshape(-1, G, Lp)[:, :, :L].transpose(2, 1, 0)         # (L, G, nrec)
-                Xin = np.concatenate([S[alive][None, :, :2 * n], states[:-1, :, :2 * n]], axis=0)  # state at each sample
+                rec = rec.reshape(-1, G, Lp)[:, :, :L].transpose(2, 1, 0)  # (L, G, nrec)
+                Xin = np.concatenate(
+                    [S[alive][None, :, : 2 * n], states[:-1, :, : 2 * n]], axis=0
+                )  # state at each sample
                 still = []
                 for g, j in enumerate(alive):
                     i = idx[j]
@@ -498,7 +503,7 @@ def _apply_jumps(loop, S, idx, alive, events) -> None:
     for i, d in events:
         if i in pos:
             plant = loop.lanes[i].plant
-            apply_jump(S[pos[i]], d, loop.n, lambda q: minverse(plant.model, plant.model.createData(), q))
+            apply_jump(S[pos[i]], d, loop.n, lambda q, plant=plant: minverse(plant.model, plant.model.createData(), q))
 
 
 def jacobians(comp: _Compiled, lanes, X, Y2, W, c, tau_ext, threads: int = 1) -> dict:

@@ -39,7 +39,13 @@ from .errors import ConfigError
 
 # --------------------------------------------------------------------------- numbers
 
-_BINOPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul, ast.Div: operator.truediv, ast.Pow: operator.pow}
+_BINOPS = {
+    ast.Add: operator.add,
+    ast.Sub: operator.sub,
+    ast.Mult: operator.mul,
+    ast.Div: operator.truediv,
+    ast.Pow: operator.pow,
+}
 _UNOPS = {ast.UAdd: operator.pos, ast.USub: operator.neg}
 _NAMES = {"pi": math.pi, "e": math.e}
 
@@ -184,11 +190,20 @@ class RobotConfig(_Strict):
         description="URDF file: a path relative to the config file, a file name in the repository's robots/ folder, "
         "an absolute path, or 'example-robot-data:<path under robots/>' for a file shipped by example-robot-data."
     )
-    actuated: list[str] = Field(min_length=1, description="Names of the actuated joints (the columns of S), in input order.")
+    actuated: list[str] = Field(
+        min_length=1, description="Names of the actuated joints (the columns of S), in input order."
+    )
     stiffness: NumList = Field(description="Diagonal of K [N m/rad], one per joint (or one value for all).")
     damping: NumList = Field(description="Diagonal of H [N m s/rad], one per joint (or one value for all).")
-    rest: NumList = Field(default=[0.0], description="Spring rest angles q_rest [rad]; the spring torque is -K (q - q_rest).")
-    gravity: list[Num] = Field(default=[0.0, 0.0, -9.81], min_length=3, max_length=3, description="Gravity vector [m/s^2] in the URDF base frame.")
+    rest: NumList = Field(
+        default=[0.0], description="Spring rest angles q_rest [rad]; the spring torque is -K (q - q_rest)."
+    )
+    gravity: list[Num] = Field(
+        default=[0.0, 0.0, -9.81],
+        min_length=3,
+        max_length=3,
+        description="Gravity vector [m/s^2] in the URDF base frame.",
+    )
     armature: NumList = Field(default=[0.0], description="Rotor inertia added to the diagonal of M(q) [kg m^2].")
     effort_limits: Literal["urdf"] | NumList | None = Field(
         default=None, description="Input limits |u_i| <= limit_i [N m] that saturate the plant's input inside the "
@@ -393,14 +408,17 @@ class TermConfig(_Strict):
         description="Control gains [Ups_0, ..., Ups_r] of the composite error (5); each a scalar, "
         "a list of m diagonal entries, or an m x m matrix."
     )
-    scale: Num = Field(default=1.0, description="Scale of this term's learning gain (1 = the paper's rule (6); negative allowed).")
+    scale: Num = Field(
+        default=1.0, description="Scale of this term's learning gain (1 = the paper's rule (6); negative allowed)."
+    )
 
 
 class FeedbackConfig(TermConfig):
     enabled: bool = Field(default=True, description="Apply the current-iteration feedback term of (4).")
     loop: Literal["model", "previous_step"] = Field(
         default="model",
-        description="How the algebraic loop y^(r)(u) is resolved: 'model' solves it exactly with the controller's model "
+        description="How the algebraic loop y^(r)(u) is resolved: 'model' solves it exactly with the controller's "
+                    "model "
         "(y^(r) = L_f^r h + D u); 'previous_step' uses the output derivative measured at the previous step.",
     )
 
@@ -430,14 +448,25 @@ class LearningConfig(_Strict):
 
     Q: Weight = Field(default=1.0, description="Weight of the composite error e_{j+1} (symmetric positive definite).")
     S: Weight = Field(default=1.0e-2, description="Weight of the change w_{j+1} - w_j (symmetric positive definite).")
-    R: Weight = Field(default=0.0, description="Weight of the feedforward w_{j+1} itself (symmetric positive semidefinite).")
+    R: Weight = Field(
+        default=0.0, description="Weight of the feedforward w_{j+1} itself (symmetric positive semidefinite)."
+    )
     beta: Literal["auto"] | Num = Field(
         default="auto", description="Step of gradient (w + beta G^T Q e) and model_free; 'auto' (gradient only): "
         "1 / ||Q^1/2 G||^2 from a power iteration with the tangent and adjoint rollouts.")
-    alpha: Num = Field(default=0.05, gt=0, description="model_free: size [N m] (largest entry) of the probe perturbation "
-                       "alpha * Rev(Q e) / max|Q e| of the third rollout.")
-    cg_iterations: int = Field(default=60, ge=1, le=10000, description="Largest number of conjugate-gradient iterations "
-                               "(norm_optimal) or projected-gradient iterations (constrained) per update.")
+    alpha: Num = Field(
+        default=0.05,
+        gt=0,
+        description="model_free: size [N m] (largest entry) of the probe perturbation "
+        "alpha * Rev(Q e) / max|Q e| of the third rollout.",
+    )
+    cg_iterations: int = Field(
+        default=60,
+        ge=1,
+        le=10000,
+        description="Largest number of conjugate-gradient iterations "
+        "(norm_optimal) or projected-gradient iterations (constrained) per update.",
+    )
     cg_tol: Num = Field(default=1.0e-8, gt=0, lt=1, description="Relative residual at which conjugate gradients stop.")
 
     @field_validator("beta")
@@ -451,7 +480,9 @@ class LearningConfig(_Strict):
 class QFilterConfig(_Strict):
     """Zero-phase low-pass Q-filter (Butterworth, applied forwards and backwards with scipy.signal.filtfilt)."""
 
-    order: int = Field(default=2, ge=1, le=8, description="Butterworth order (the zero-phase filter has twice the attenuation).")
+    order: int = Field(
+        default=2, ge=1, le=8, description="Butterworth order (the zero-phase filter has twice the attenuation)."
+    )
     cutoff: Num = Field(gt=0, description="Cut-off frequency [Hz]; must be below the Nyquist frequency 1/(2 dt).")
     apply: Literal["input", "increment"] = Field(
         default="input",
@@ -477,17 +508,25 @@ class ControllerConfig(_Strict):
     epsilon: Num = Field(description="Learning rate epsilon of (6); must be in (0, 1).")
     gain_rule: Literal["paper", "kappa"] = Field(
         default="paper",
-        description="'paper': the gains of eq. (6) with the configured scales; 'kappa': eq. (6) with the feedback scale "
-        "Gamma_fb chosen as the one of largest magnitude on kappa_search's grid that makes the final equilibrium stable "
+        description="'paper': the gains of eq. (6) with the configured scales; 'kappa': eq. (6) with the feedback "
+                    "scale "
+        "Gamma_fb chosen as the one of largest magnitude on kappa_search's grid that makes the final equilibrium "
+        "stable "
         "with ||K - K_fb|| <= kappa (the run stops with a message if none does).",
     )
-    kappa: Num = Field(default=2.0, ge=0, description="Bound on ||K - K_fb||_2 (Theorem 1), checked by the stability report.")
+    kappa: Num = Field(
+        default=2.0, ge=0, description="Bound on ||K - K_fb||_2 (Theorem 1), checked by the stability report."
+    )
     kappa_search: KappaSearchConfig = Field(default_factory=KappaSearchConfig)
     feedback: FeedbackConfig
     feedforward: FeedforwardConfig
-    qfilter: QFilterConfig | None = Field(default=None, description="Optional zero-phase Q-filter on the learning update.")
-    learning: LearningConfig = Field(default_factory=LearningConfig,
-                                     description="Weights of the rules norm_optimal, gradient, model_free, constrained.")
+    qfilter: QFilterConfig | None = Field(
+        default=None, description="Optional zero-phase Q-filter on the learning update."
+    )
+    learning: LearningConfig = Field(
+        default_factory=LearningConfig,
+        description="Weights of the rules norm_optimal, gradient, model_free, constrained.",
+    )
 
     @field_validator("epsilon")
     @classmethod
@@ -512,7 +551,8 @@ class DisturbanceConfig(_Strict):
     duration: Num = Field(default=0.0, ge=0, description="With kind: torque, how long the torque acts [s].")
     apply: Literal["evaluation", "every", "iterations"] = Field(
         default="evaluation",
-        description="'evaluation': only in the evaluation rollout; 'every': every learning iteration and the evaluation; "
+        description="'evaluation': only in the evaluation rollout; 'every': every learning iteration and the "
+                    "evaluation; "
         "'iterations': only in the learning iterations listed in 'iterations'.",
     )
     iterations: list[Int] = Field(default_factory=list, description="With apply: iterations, the learning iteration "
@@ -523,7 +563,9 @@ class DisturbanceConfig(_Strict):
     def _lengths(cls, v: list[float], info) -> list[float]:
         joints = info.data.get("joints")
         if joints is not None and len(v) not in (1, len(joints)):
-            raise ValueError(f"has {len(v)} values for {len(joints)} joints {joints} (give one per joint or one for all)")
+            raise ValueError(
+                f"has {len(v)} values for {len(joints)} joints {joints} (give one per joint or one for all)"
+            )
         return v
 
 
@@ -532,7 +574,9 @@ class PlantScaleConfig(_Strict):
 
     mass: NumList = Field(default=[1.0], description="Link mass factors, one per link (= per joint) or one for all.")
     inertia: NumList = Field(default=[1.0], description="Factors of the rotational inertia about the CoM.")
-    com: NumList = Field(default=[1.0], description="Factors of the CoM position in the link frame (its distance from the joint).")
+    com: NumList = Field(
+        default=[1.0], description="Factors of the CoM position in the link frame (its distance from the joint)."
+    )
     stiffness: NumList = Field(default=[1.0], description="Factors of the joint stiffness K.")
     damping: NumList = Field(default=[1.0], description="Factors of the joint damping H.")
 
@@ -558,8 +602,12 @@ class PlantConfig(_Strict):
 class NoiseConfig(_Strict):
     """Gaussian white noise on the measured y, y', y'' (what the law sees), independent per sample and trial."""
 
-    std: list[Num] = Field(min_length=3, max_length=3, description="Standard deviations for [y, y', y''] [rad, rad/s, rad/s^2].")
-    seed: int = Field(default=0, ge=0, description="Seed; trial j uses numpy's stream (seed, j + 1), the evaluation (seed, 0).")
+    std: list[Num] = Field(
+        min_length=3, max_length=3, description="Standard deviations for [y, y', y''] [rad, rad/s, rad/s^2]."
+    )
+    seed: int = Field(
+        default=0, ge=0, description="Seed; trial j uses numpy's stream (seed, j + 1), the evaluation (seed, 0)."
+    )
 
     @field_validator("std")
     @classmethod
@@ -569,7 +617,9 @@ class NoiseConfig(_Strict):
 
 class DivergenceConfig(_Strict):
     q_max: Num = Field(default=100.0, gt=0, description="A rollout diverges when any |q_i| exceeds this [rad].")
-    dq_max: Num = Field(default=1.0e4, gt=0, description="... or any |q'_i| exceeds this [rad/s] (or a value is not finite).")
+    dq_max: Num = Field(
+        default=1.0e4, gt=0, description="... or any |q'_i| exceeds this [rad/s] (or a value is not finite)."
+    )
     d_min: Num = Field(
         default=1.0e-9, gt=0,
         description="Relative-degree check: the run stops if the smallest singular value of D(x) falls below this.",
@@ -602,23 +652,34 @@ class ExperimentConfig(_Strict):
     horizon: Num = Field(gt=0, description="Length T of every rollout [s].")
     dt: Num = Field(gt=0, description="Fixed RK4 step [s]; must divide the horizon.")
     controller: ControllerConfig
-    iterations: Int = Field(ge=1, le=100000, description="Number of learning iterations (rollouts j = 0 .. iterations-1).")
+    iterations: Int = Field(
+        ge=1, le=100000, description="Number of learning iterations (rollouts j = 0 .. iterations-1)."
+    )
     u0: Literal["quasi_static"] | NumList = Field(
         default=[0.0],
-        description="Initial feedforward guess u_0: constant value(s), one per input, or 'quasi_static': the static input "
-        "that holds the controller's model at y_d(t) (gravity and springs balanced, passive joints at rest) at every t.",
+        description="Initial feedforward guess u_0: constant value(s), one per input, or 'quasi_static': the static "
+        "input that holds the controller's model at y_d(t) (gravity and springs balanced, passive joints at rest) "
+        "at every t.",
     )
     q0: NumList = Field(default=[0.0], description="Initial joint angles x(0) of every rollout [rad].")
-    evaluation: bool = Field(default=True, description="Run an evaluation rollout after the last iteration (with its disturbances).")
+    evaluation: bool = Field(
+        default=True, description="Run an evaluation rollout after the last iteration (with its disturbances)."
+    )
     evaluation_feedforward: Literal["last_update", "last_trial"] = Field(
         default="last_update",
-        description="Feedforward of the evaluation rollout: 'last_update' applies w_J, the update computed from the last "
+        description="Feedforward of the evaluation rollout: 'last_update' applies w_J, the update computed from the "
+                    "last "
         "learning trial J-1 (the newest learned input, the paper's 'learned control actions at j = J'); 'last_trial' "
-        "replays w_{J-1}, the feedforward of the last learning trial (the behaviour of files without this field).")
+        "replays w_{J-1}, the feedforward of the last learning trial (the behaviour of files without this field).",
+    )
     disturbances: list[DisturbanceConfig] = Field(default_factory=list)
     plant: PlantConfig | None = Field(
-        default=None, description="Model error: the simulated plant differs from the controller's model (the config's robot).")
-    noise: NoiseConfig | None = Field(default=None, description="Seeded measurement noise on the measured output and its derivatives.")
+        default=None,
+        description="Model error: the simulated plant differs from the controller's model (the config's robot).",
+    )
+    noise: NoiseConfig | None = Field(
+        default=None, description="Seeded measurement noise on the measured output and its derivatives."
+    )
     divergence: DivergenceConfig = Field(default_factory=DivergenceConfig)
     simulation: SimulationConfig = Field(default_factory=SimulationConfig)
     output_path: str | None = Field(default=None, description="Result file, relative to the config file's folder (or "
@@ -668,9 +729,11 @@ class ExperimentConfig(_Strict):
         if ref.kind == "periodic":
             span = ref.repetitions * ref.period
             if abs(self.horizon - span) > 1e-9 * max(1.0, span):
-                raise ValueError(f"horizon = {self.horizon:g} must equal reference.repetitions x reference.period = "
-                                 f"{ref.repetitions} x {ref.period:g} = {span:g} s for a periodic reference (omit horizon "
-                                 "to derive it)")
+                raise ValueError(
+                    f"horizon = {self.horizon:g} must equal reference.repetitions x reference.period = "
+                    f"{ref.repetitions} x {ref.period:g} = {span:g} s for a periodic reference (omit horizon "
+                    "to derive it)"
+                )
             per = ref.period / self.dt
             if not per <= MAX_STEPS:  # also inf and nan: round() would overflow
                 raise ValueError(f"reference.period / dt = {ref.period:g} / {self.dt:g} = {per:.3g} steps per period; "
@@ -698,28 +761,43 @@ class ExperimentConfig(_Strict):
                                      f"{MAX_SINE_TERMS:.0e} (fewer harmonics or repetitions)")
         steps = self.horizon / self.dt
         if not steps <= MAX_STEPS:
-            raise ValueError(f"horizon / dt = {self.horizon:g} / {self.dt:g} = {steps:.3g} steps; at most {MAX_STEPS:.0e} per rollout")
+            raise ValueError(
+                f"horizon / dt = {self.horizon:g} / {self.dt:g} = {steps:.3g} steps; at most {MAX_STEPS:.0e} per "
+                f"rollout"
+            )
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
             raise ValueError(f"dt = {self.dt:g} does not divide horizon = {self.horizon:g}")
         if self.reference.kind == "min_jerk" and self.reference.tf > self.horizon:
             raise ValueError(f"reference.tf = {self.reference.tf:g} is longer than horizon = {self.horizon:g}")
         qf = self.controller.qfilter
         if qf is not None and qf.cutoff >= 0.5 / self.dt:
-            raise ValueError(f"controller.qfilter.cutoff = {qf.cutoff:g} Hz must be below the Nyquist frequency 1/(2 dt) = {0.5 / self.dt:g} Hz")
-        if qf is not None and int(round(steps)) + 1 <= 3 * (qf.order + 1):  # scipy filtfilt's padding: 3 max(len(a), len(b))
-            raise ValueError(f"controller.qfilter.order = {qf.order}: the zero-phase filter needs more than {3 * (qf.order + 1)} "
-                             f"samples per trial, the horizon has {int(round(steps)) + 1} (horizon {self.horizon:g} / dt {self.dt:g} + 1)")
+            raise ValueError(
+                f"controller.qfilter.cutoff = {qf.cutoff:g} Hz must be below the Nyquist frequency 1/(2 dt) = "
+                f"{0.5 / self.dt:g} Hz"
+            )
+        if qf is not None and int(round(steps)) + 1 <= 3 * (
+            qf.order + 1
+        ):  # scipy filtfilt's padding: 3 max(len(a), len(b))
+            raise ValueError(
+                f"controller.qfilter.order = {qf.order}: the zero-phase filter needs more than {3 * (qf.order + 1)} "
+                f"samples per trial, the horizon has {int(round(steps)) + 1} (horizon {self.horizon:g} / dt "
+                f"{self.dt:g} + 1)"
+            )
         for i, d in enumerate(self.disturbances):
             if d.t > self.horizon:
                 raise ValueError(f"disturbances.{i}.t = {d.t:g} is after the horizon {self.horizon:g}")
             if d.apply == "iterations":
                 if not d.iterations:
-                    raise ValueError(f"disturbances.{i}.iterations = []: apply: iterations needs the learning iterations "
-                                     f"it acts in (indices 0 .. {self.iterations - 1})")
+                    raise ValueError(
+                        f"disturbances.{i}.iterations = []: apply: iterations needs the learning iterations "
+                        f"it acts in (indices 0 .. {self.iterations - 1})"
+                    )
                 bad = [j for j in d.iterations if not 0 <= j < self.iterations]
                 if bad:
-                    raise ValueError(f"disturbances.{i}.iterations = {d.iterations}: index {bad[0]} is out of range; the "
-                                     f"learning iterations are 0 .. {self.iterations - 1} (iterations = {self.iterations})")
+                    raise ValueError(
+                        f"disturbances.{i}.iterations = {d.iterations}: index {bad[0]} is out of range; the "
+                        f"learning iterations are 0 .. {self.iterations - 1} (iterations = {self.iterations})"
+                    )
                 if len(set(d.iterations)) != len(d.iterations):
                     raise ValueError(f"disturbances.{i}.iterations = {d.iterations}: an index is listed twice")
             elif d.iterations:
@@ -807,7 +885,11 @@ def _field_names(model: type[BaseModel], loc: tuple, reference: type | None = No
         if not (isinstance(cur, type) and issubclass(cur, BaseModel)) or part not in cur.model_fields:
             return []
         ann = cur.model_fields[part].annotation
-        cur = reference if (cur is ExperimentConfig and part == "reference" and reference is not None) else _unwrap_model(ann)
+        cur = (
+            reference
+            if (cur is ExperimentConfig and part == "reference" and reference is not None)
+            else _unwrap_model(ann)
+        )
     if isinstance(cur, type) and issubclass(cur, BaseModel):
         return list(cur.model_fields)
     return []
@@ -900,14 +982,19 @@ def _check_nodes(root: yaml.Node, source: str, loader: yaml.SafeLoader) -> None:
             kids = _children(node)
             size[nid] = 1 + sum(size[id(c)] for c in kids)
             if size[nid] > MAX_YAML_NODES:
-                raise ConfigError(f"{source}: {_short(path) or '(top level)'}: expands (through aliases) to more than {MAX_YAML_NODES} "
-                                  "YAML values; a file holds at most that many")
+                raise ConfigError(
+                    f"{source}: {_short(path) or '(top level)'}: expands (through aliases) to more than "
+                    f"{MAX_YAML_NODES} "
+                    "YAML values; a file holds at most that many"
+                )
             continue
         if nid in size:
             continue
         if nid in on_path:
-            raise ConfigError(f"{source}: {_short(path) or '(top level)'}: a recursive alias (the value contains itself) at "
-                              f"line {node.start_mark.line + 1}")
+            raise ConfigError(
+                f"{source}: {_short(path) or '(top level)'}: a recursive alias (the value contains itself) at "
+                f"line {node.start_mark.line + 1}"
+            )
         if depth > MAX_YAML_DEPTH:
             raise ConfigError(f"{source}: {_short(path)}: nested more than {MAX_YAML_DEPTH} levels deep (line "
                               f"{node.start_mark.line + 1})")
@@ -1042,7 +1129,9 @@ def validate_raw(raw: Any, source: str, overrides: list[str] | None = None) -> E
     except ValidationError as err:
         ov = _override_for(err, overrides or [])
         # the key only: the value is in the message (and '[...]' would read as console markup)
-        raise ConfigError(format_validation_error(err, f"{source} (--set {_clip(ov.partition('=')[0].strip())})" if ov else source)) from None
+        raise ConfigError(
+            format_validation_error(err, f"{source} (--set {_clip(ov.partition('=')[0].strip())})" if ov else source)
+        ) from None
 
 
 def read_text_file(path: str | Path, limit: int | None = None) -> str:
@@ -1099,7 +1188,8 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> LoadedC
 
 
 def error_source(loaded: LoadedConfig, message: str) -> str | None:
-    """How an error found after validation names its origin: the file, and the --set that gave the field it starts with."""
+    """How an error found after validation names its origin: the file, and the --set that gave the field it starts
+    with."""
     src = getattr(loaded, "source", None)
     if not src:
         return None

@@ -1,6 +1,7 @@
 """The example configs shipped with ilcrun (installed with the package, also by a non-editable ``pip install .``).
 
-They live in ``ilcrun/example_configs/`` (in a checkout, a link to the top-level ``configs/``). Their ``robot.urdf`` names a
+They live in ``ilcrun/example_configs/`` (in a checkout, a link to the top-level ``configs/``). Their ``robot.urdf``
+names a
 shipped arm (``two_link.urdf``, ``three_link.urdf``, found by :func:`ilcrun.model.resolve_urdf`) or an
 example-robot-data file, so a copy runs from any folder.
 """

@@ -20,12 +20,12 @@ from typing import Callable, Literal
 
 import numpy as np
 
+from .closed_loop import ClosedLoop, Disturbance, Lane, Rollout, check_decoupling, displacement_samples, run_trials
 from .config import LoadedConfig, error_source
 from .errors import ConfigError, IlcrunError
 from .law import MixedILCLaw
 from .model import ArmModel
 from .output import make_output
-from .closed_loop import ClosedLoop, Disturbance, Lane, Rollout, check_decoupling, displacement_samples, run_trials
 from .references import build_reference
 from .trajectory import min_jerk
 
@@ -65,9 +65,11 @@ class Experiment:
             except (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivisionError) as exc:
                 # finite but extreme numbers (the kappa rule's or the quasi-static guess's linear algebra overflows)
                 why = " ".join(f"{exc.__class__.__name__}: {exc}".split())
-                raise ConfigError(f"the experiment cannot be built, its linear algebra fails ({why[:200]}): the model's "
-                                  "or the law's numbers are too extreme (stiffness, damping, armature, output.C, gains, "
-                                  "reference)") from None
+                raise ConfigError(
+                    f"the experiment cannot be built, its linear algebra fails ({why[:200]}): the model's "
+                    "or the law's numbers are too extreme (stiffness, damping, armature, output.C, gains, "
+                    "reference)"
+                ) from None
         except IlcrunError as exc:  # one line naming the config file (load_config sets loaded.source), same type
             if exc.args:
                 msg = " ".join(str(exc.args[0]).split())  # e.g. a solver's message with line breaks
@@ -113,13 +115,18 @@ class Experiment:
             for name in d.joints:
                 if name not in self.plant.joint_names:
                     raise ConfigError(
-                        f"disturbances.{i}.joints: '{name}' is not a joint of the URDF (its joints: {self.plant.joint_names})")
+                        f"disturbances.{i}.joints: '{name}' is not a joint of the URDF (its joints: "
+                        f"{self.plant.joint_names})"
+                    )
                 idx.append(self.plant.joint_names.index(name))
             delta = _broadcast(d.delta, len(idx), f"disturbances.{i}.delta")
             k0 = int(round(d.t / self.dt))
             k1 = int(round((d.t + d.duration) / self.dt)) if d.kind == "torque" else None
             if d.kind == "torque" and k1 <= k0:
-                raise ConfigError(f"disturbances.{i}.duration = {d.duration:g}: a torque pulse must last at least one step dt = {self.dt:g}")
+                raise ConfigError(
+                    f"disturbances.{i}.duration = {d.duration:g}: a torque pulse must last at least one step dt = "
+                    f"{self.dt:g}"
+                )
             self._dist.append((d, Disturbance(k=k0, idx=np.array(idx), delta=delta, kind=d.kind, k_end=k1)))
 
     def _effort_limits(self) -> np.ndarray | None:
@@ -139,8 +146,10 @@ class Experiment:
         lim = _broadcast(el, m, "robot.effort_limits")
         bad = np.flatnonzero(~(lim > 0))
         if bad.size:
-            raise ConfigError(f"robot.effort_limits = {list(el)}: limit {bad[0]} is {lim[bad[0]]:g}; every limit must be "
-                              f"> 0 [N m] (|u_i| <= limit_i)")
+            raise ConfigError(
+                f"robot.effort_limits = {list(el)}: limit {bad[0]} is {lim[bad[0]]:g}; every limit must be "
+                f"> 0 [N m] (|u_i| <= limit_i)"
+            )
         return lim
 
     def _check_scales(self) -> None:
@@ -151,12 +160,21 @@ class Experiment:
         cfg = self.cfg
         with np.errstate(all="ignore"):
             if not np.all(np.isfinite(self.y_d)) or np.max(np.abs(self.y_d)) > NUMERIC_BOUND:
-                k = int(np.argmax([not np.all(np.isfinite(self.y_d[..., i])) or np.max(np.abs(self.y_d[..., i])) > NUMERIC_BOUND
-                                   for i in range(self.y_d.shape[-1])]))
+                k = int(
+                    np.argmax(
+                        [
+                            not np.all(np.isfinite(self.y_d[..., i]))
+                            or np.max(np.abs(self.y_d[..., i])) > NUMERIC_BOUND
+                            for i in range(self.y_d.shape[-1])
+                        ]
+                    )
+                )
                 if cfg.reference.kind == "min_jerk":
-                    raise ConfigError(f"reference: the minimum-jerk reference from y0 = {list(cfg.reference.y0)} to yf = "
-                                      f"{list(cfg.reference.yf)} in tf = {cfg.reference.tf:g} s has a derivative of order {k} "
-                                      f"beyond {NUMERIC_BOUND:.0e} (not representable); use a longer tf or a nearer yf")
+                    raise ConfigError(
+                        f"reference: the minimum-jerk reference from y0 = {list(cfg.reference.y0)} to yf = "
+                        f"{list(cfg.reference.yf)} in tf = {cfg.reference.tf:g} s has a derivative of order {k} "
+                        f"beyond {NUMERIC_BOUND:.0e} (not representable); use a longer tf or a nearer yf"
+                    )
                 raise ConfigError(f"reference: the {cfg.reference.kind} reference has a derivative of order {k} beyond "
                                   f"{NUMERIC_BOUND:.0e} (not representable); use a longer period or smaller values")
             bad = np.flatnonzero(np.abs(self.q0) > cfg.divergence.q_max)
@@ -169,8 +187,10 @@ class Experiment:
                 worst = float(np.max(np.abs(D))) if np.all(np.isfinite(D)) else float("inf")
                 if not worst <= NUMERIC_BOUND:
                     field = "output.C" if self.output.linear else "output"
-                    raise ConfigError(f"{field}: D(x0) = J M^-1 S at q0 reaches {worst:.3g} (at most {NUMERIC_BOUND:.0e}): the "
-                                      "output's scale is not representable in the law's D^-1")
+                    raise ConfigError(
+                        f"{field}: D(x0) = J M^-1 S at q0 reaches {worst:.3g} (at most {NUMERIC_BOUND:.0e}): the "
+                        "output's scale is not representable in the law's D^-1"
+                    )
                 del n
 
     # ------------------------------------------------------------------
@@ -178,7 +198,11 @@ class Experiment:
         """Disturbances of learning iteration j, or of the evaluation rollout (j = None)."""
         out = []
         for d, dist in self._dist:
-            if d.apply == "every" or (j is None and d.apply == "evaluation") or (j is not None and d.apply == "iterations" and j in d.iterations):
+            if (
+                d.apply == "every"
+                or (j is None and d.apply == "evaluation")
+                or (j is not None and d.apply == "iterations" and j in d.iterations)
+            ):
                 out.append(dist)
         return out
 
@@ -297,7 +321,9 @@ class Experiment:
             q = self.q0.copy()
             us = np.empty((idx.size, self.plant.m))
             for i, k in enumerate(idx):
-                eq = find_equilibrium(self.ctrl, self.output, self.y_d[k, :, 0], q, "the previous point of the quasi-static path")
+                eq = find_equilibrium(
+                    self.ctrl, self.output, self.y_d[k, :, 0], q, "the previous point of the quasi-static path"
+                )
                 q, us[i] = eq.q, eq.u
             ks = np.arange(self.N)
             if self.reference.period_samples:
@@ -331,6 +357,7 @@ class Experiment:
     def run(self, on_rollout: Callable[[str, int | None, Rollout], None] | None = None,
             start: list[Rollout] | None = None) -> ExperimentResult:
         """Run the learning iterations and the evaluation (:func:`ilcrun.closed_loop.run_trials` with one lane);
-        ``on_rollout(kind, j, rollout)`` after each. ``start``: finished trials of an interrupted run to continue from."""
+        ``on_rollout(kind, j, rollout)`` after each. ``start``: finished trials of an interrupted run to continue
+        from."""
         cb = None if on_rollout is None else (lambda i, kind, j, ro: on_rollout(kind, j, ro))
         return run_trials([self], on_rollout=cb, start=[start] if start else None)[0]

@@ -140,12 +140,22 @@ def config_info(loaded) -> dict:
     q0 = exp.q0
     y, J, _ = exp.output.evaluate(arm, q0, np.zeros(arm.n))
     D = np.asarray(J, float) @ np.linalg.solve(arm.mass_matrix(q0), arm.S)
-    out["output"] = {"description": exp.output.describe(), "p": int(exp.output.p), "relative_degree": int(exp.r),
-                     "q0": q0.tolist(), "y_q0": np.atleast_1d(y).astype(float).tolist(), "J_q0": np.asarray(J, float).tolist()}
+    out["output"] = {
+        "description": exp.output.describe(),
+        "p": int(exp.output.p),
+        "relative_degree": int(exp.r),
+        "q0": q0.tolist(),
+        "y_q0": np.atleast_1d(y).astype(float).tolist(),
+        "J_q0": np.asarray(J, float).tolist(),
+    }
     out["D_q0"] = {"value": D.tolist(), "det": float(np.linalg.det(D)), "cond": float(np.linalg.cond(D)),
                    "singular_values": np.linalg.svd(D, compute_uv=False).tolist()}
     y_f = exp.y_d[-1, :, 0]
-    out["reference"] = {"kind": cfg.reference.kind, "y_f": y_f.tolist(), "ends_at_rest": bool(exp.reference.ends_at_rest)}
+    out["reference"] = {
+        "kind": cfg.reference.kind,
+        "y_f": y_f.tolist(),
+        "ends_at_rest": bool(exp.reference.ends_at_rest),
+    }
     guess, source = final_guess(exp, None)
     try:
         eq = find_equilibrium(arm, exp.output, y_f, guess, source)

@@ -192,10 +192,22 @@ def check_replaceable(path: Path, what: str = "result file", protect: Iterable[P
         return
     if stat.S_ISREG(st.st_mode):
         return
-    kind = ("a symlink" if stat.S_ISLNK(st.st_mode) else "a directory" if stat.S_ISDIR(st.st_mode) else
-            "a FIFO" if stat.S_ISFIFO(st.st_mode) else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode)
-            else "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
-    raise OutputExistsError(f"{path}: is {kind}, not a regular file; --force replaces only regular files (choose another -o)")
+    kind = (
+        "a symlink"
+        if stat.S_ISLNK(st.st_mode)
+        else "a directory"
+        if stat.S_ISDIR(st.st_mode)
+        else "a FIFO"
+        if stat.S_ISFIFO(st.st_mode)
+        else "a device"
+        if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode)
+        else "a socket"
+        if stat.S_ISSOCK(st.st_mode)
+        else "not a regular file"
+    )
+    raise OutputExistsError(
+        f"{path}: is {kind}, not a regular file; --force replaces only regular files (choose another -o)"
+    )
 
 
 _PROTECT_NAMES: dict[str, str] = {}

@@ -132,7 +132,8 @@ class QFilter:
         filtfilt is ``Crop R A2 A1 E`` with E the odd extension by L = 3 max(len(a), len(b)) samples, A1 the forward
         pass ``lfilter(b, a, ., zi = zi x_0) = F + h e_0^T`` (F: zero-state filter, h: response to the initial state
         zi), R time reversal, ``A2 = F R + h e_last^T`` the backward pass. Hence ``Q^T = E^T A1^T A2^T R Crop^T`` with
-        ``F^T = R F R`` (a causal convolution's transpose is the anti-causal one). Checked against <Q x, y> = <x, Q^T y>.
+        ``F^T = R F R`` (a causal convolution's transpose is the anti-causal one). Checked against <Q x, y> = <x, Q^T
+        y>.
         """
         b, a = self.coefficients(dt)
         L = 3 * max(len(a), len(b))
@@ -214,7 +215,8 @@ class MixedILCLaw:
     @property
     def input_map(self) -> np.ndarray:
         """The matrix applied to ``w + Lfb a`` by the implemented law: ``(I + Lfb Ups_r D)^-1 = (I + Gamma Ups_r)^-1``
-        for the ``model`` loop resolution, the identity for ``previous_step`` (``u = w + Lfb e`` with the measured y'')."""
+        for the ``model`` loop resolution, the identity for ``previous_step`` (``u = w + Lfb e`` with the measured
+        y'')."""
         return self.loop_inv if self.loop == "model" else np.eye(self.m)
 
     def with_feedback_scale(self, scale: float) -> "MixedILCLaw":
@@ -266,8 +268,14 @@ class MixedILCLaw:
         return {
             "gain_rule": self.gain_rule,
             "qfilter": None if self.qfilter is None else dataclasses.asdict(self.qfilter),
-            "equation": "u_{j+1} = u_j + Gamma_ff*eps*D^-1(x_j) Ups_r^-1 e_j + Gamma_fb*Ups_r D^-1(x_{j+1}) Ups_r^-1 e_{j+1}",
-            "epsilon": self.epsilon, "scale_fb": self.scale_fb, "scale_ff": self.scale_ff,
-            "feedback": self.feedback, "feedforward": self.feedforward, "loop": self.loop,
-            "ups_fb": self.ups_fb.tolist(), "ups_ff": self.ups_ff.tolist(),
+            "equation": "u_{j+1} = u_j + Gamma_ff*eps*D^-1(x_j) Ups_r^-1 e_j + Gamma_fb*Ups_r D^-1(x_{j+1}) Ups_r^-1 "
+                        "e_{j+1}",
+            "epsilon": self.epsilon,
+            "scale_fb": self.scale_fb,
+            "scale_ff": self.scale_ff,
+            "feedback": self.feedback,
+            "feedforward": self.feedforward,
+            "loop": self.loop,
+            "ups_fb": self.ups_fb.tolist(),
+            "ups_ff": self.ups_ff.tolist(),
         }

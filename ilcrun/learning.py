@@ -290,7 +290,9 @@ class Learner:
             k = int(off[0])
             raise TrialError(f"{src}: {nm('t')}: t = {float(t[k])!r} s at sample {k}; the config's grid has "
                              f"{float(exp.t[k])!r} s there (t_k = k dt from 0, dt = {exp.dt:g} s)")
-        for key, cols in (("q", n), ("dq", n), ("u", m), ("u_ff", m)) + ((("ddq", n),) if trial.ddq is not None else ()):
+        for key, cols in (("q", n), ("dq", n), ("u", m), ("u_ff", m)) + (
+            (("ddq", n),) if trial.ddq is not None else ()
+        ):
             a = np.asarray(getattr(trial, key), dtype=float)
             if a.shape != (N, cols):
                 raise TrialError(f"{src}: {nm(key)}: shape {list(a.shape)}; needs ({N}, {cols}) (samples x "
@@ -333,7 +335,9 @@ class Learner:
                 s = fc.step_out(k, q[k], dq[k], zero)
                 D[k] = s.D
                 a = ddq[k] if ddq is not None else np.zeros(n)
-                ymod[k] = StepOut(s.x_in, s.u, a, s.D, None, s.J, s.Jdv, s.y0).y   # the core's [h(q), J q', J q'' + J' q']
+                ymod[k] = StepOut(
+                    s.x_in, s.u, a, s.D, None, s.J, s.Jdv, s.y0
+                ).y  # the core's [h(q), J q', J q'' + J' q']
         if ddq is None:
             ymod[:, :, 2] = np.nan
         dv = exp.cfg.divergence   # Assumption 1 along the measured states, as the core checks every trial
@@ -355,7 +359,8 @@ class Learner:
 
     def law_input(self, trial: MeasuredTrial) -> np.ndarray:
         """The input (N, m) the law computes at the logged states: :class:`FeedbackController` with the logged
-        feedforward ``u_ff`` along the trial (for ``previous_step`` with the logged y''_{k-1}, or J q''_{k-1} + J' q'_{k-1}
+        feedforward ``u_ff`` along the trial (for ``previous_step`` with the logged y''_{k-1}, or J q''_{k-1} + J'
+        q'_{k-1}
         from the logged accelerations). Compared with the logged ``u`` it shows whether the arm's loop applied law (4):
         equal to rounding for a noise-free simulated trial; measurement noise in a simulated trial entered the core's
         feedback through y (not through q), so there the two differ by the noise's effect."""
@@ -437,7 +442,9 @@ class Learner:
         need = ["t"] + [f"u_ff_{a}" for a in self.actuated]
         for c in need:
             if c not in cols:
-                raise TrialError(f"{path}: column '{c}' is missing (a feedforward file has the columns {', '.join(need)})")
+                raise TrialError(
+                    f"{path}: column '{c}' is missing (a feedforward file has the columns {', '.join(need)})"
+                )
         tr = MeasuredTrial(t=data[:, cols.index("t")], q=np.zeros((len(data), self.exp.ctrl.n)),
                            dq=np.zeros((len(data), self.exp.ctrl.n)), u=np.zeros((len(data), self.exp.ctrl.m)),
                            u_ff=data[:, [cols.index(c) for c in need[1:]]], ddq=np.zeros((len(data), self.exp.ctrl.n)),
@@ -477,7 +484,9 @@ def _check_finite(src: str, name: str, a: np.ndarray, t: np.ndarray) -> None:
     if bad.any():
         k, i = (int(x[0]) for x in np.nonzero(bad))
         at = f"t = {float(t[k])!r} s" if np.isfinite(t[k]) else "its time is not finite either"
-        raise TrialError(f"{src}: {name}: value {float(a[k, i])!r} at sample {k} ({at}); every value must be a finite number")
+        raise TrialError(
+            f"{src}: {name}: value {float(a[k, i])!r} at sample {k} ({at}); every value must be a finite number"
+        )
 
 
 def _read_csv(path: Path) -> tuple[list[str], np.ndarray]:
@@ -537,8 +546,10 @@ def _read_csv(path: Path) -> tuple[list[str], np.ndarray]:
     for i, name in enumerate(header):   # NaN or inf spelled out: named with its line
         bad = np.flatnonzero(~np.isfinite(data[:, i]))
         if bad.size:
-            raise TrialError(f"{path}: line {lines[bad[0]]}: column '{name}': value {float(data[bad[0], i])!r}; every value "
-                             "must be a finite number")
+            raise TrialError(
+                f"{path}: line {lines[bad[0]]}: column '{name}': value {float(data[bad[0], i])!r}; every value "
+                "must be a finite number"
+            )
     return header, data
 
 
@@ -553,8 +564,13 @@ def read_trial_csv(path: str | Path, learner: Learner) -> MeasuredTrial:
     for c in cols:
         if c in known:
             continue
-        for pre, names, what in (("u_ff_", act, "an actuated joint"), ("ddq_", joints, "a joint"), ("dq_", joints, "a joint"),
-                                 ("q_", joints, "a joint"), ("u_", act, "an actuated joint")):
+        for pre, names, what in (
+            ("u_ff_", act, "an actuated joint"),
+            ("ddq_", joints, "a joint"),
+            ("dq_", joints, "a joint"),
+            ("q_", joints, "a joint"),
+            ("u_", act, "an actuated joint"),
+        ):
             if c.startswith(pre):
                 name = c[len(pre):]
                 extra = " (a passive joint has no input)" if what == "an actuated joint" and name in joints else ""

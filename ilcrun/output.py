@@ -31,7 +31,10 @@ class LinearOutput:
     def from_config(cls, out_cfg, n: int, m: int) -> "LinearOutput":
         rows = out_cfg.C
         if rows is not None and len({len(r) for r in rows}) > 1:
-            raise ConfigError(f"output.C = {rows}: rows of different lengths {[len(r) for r in rows]}; must be p x n with n = {n} joints")
+            raise ConfigError(
+                f"output.C = {rows}: rows of different lengths {[len(r) for r in rows]}; must be p x n with n = {n} "
+                f"joints"
+            )
         C = np.ones((1, n)) if rows is None else np.asarray(rows, dtype=float)
         if C.ndim != 2 or C.shape[1] != n:
             raise ConfigError(f"output.C has shape {list(np.shape(C))}; must be p x n with n = {n} joints")
@@ -41,8 +44,10 @@ class LinearOutput:
                 "the law needs a square decoupling matrix (p = m)"
             )
         if not np.all(np.isfinite(C)) or np.linalg.matrix_rank(C) < C.shape[0]:
-            raise ConfigError(f"output.C = {C.tolist()}: rows must be finite and linearly independent (rank p = {C.shape[0]}), "
-                              "else D(x) = C M^-1 S is singular")
+            raise ConfigError(
+                f"output.C = {C.tolist()}: rows must be finite and linearly independent (rank p = {C.shape[0]}), "
+                "else D(x) = C M^-1 S is singular"
+            )
         return cls(C)
 
     def evaluate(self, arm, q: np.ndarray, v: np.ndarray):
@@ -115,7 +120,11 @@ class FrameOutput:
 
     def describe(self) -> dict:
         d = {"kind": f"frame_{self.kind}", "frame": self.frame}
-        d.update({"axis": self.axis.tolist()} if self.kind == "angle" else {"components": [k for k, i in _COMP.items() if i in self.idx]})
+        d.update(
+            {"axis": self.axis.tolist()}
+            if self.kind == "angle"
+            else {"components": [k for k, i in _COMP.items() if i in self.idx]}
+        )
         return d
 
 

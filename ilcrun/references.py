@@ -125,7 +125,9 @@ def periodic_point_to_point(t: np.ndarray, y0, yf, period: float, hold: float = 
     return out
 
 
-def periodic_sines(t: np.ndarray, y0, amplitude: np.ndarray, phase: np.ndarray, period: float, order: int = 2) -> np.ndarray:
+def periodic_sines(
+    t: np.ndarray, y0, amplitude: np.ndarray, phase: np.ndarray, period: float, order: int = 2
+) -> np.ndarray:
     """``y0 + sum_k a_k sin(2 pi k t / P + phi_k)`` and its exact derivatives; amplitude, phase (p, K)."""
     t = np.asarray(t, dtype=float)
     a = np.atleast_2d(np.asarray(amplitude, dtype=float))
@@ -187,8 +189,10 @@ def _read_csv(data: bytes, where: str, p: int, r: int) -> tuple[np.ndarray, list
         if not have:
             return None
         if len(have) != len(names):
-            raise ConfigError(f"{where}: columns {', '.join(have)} given but not {', '.join(n for n in names if n not in cols)} "
-                              f"(the output has p = {p} component{'s' if p > 1 else ''})")
+            raise ConfigError(
+                f"{where}: columns {', '.join(have)} given but not {', '.join(n for n in names if n not in cols)} "
+                f"(the output has p = {p} component{'s' if p > 1 else ''})"
+            )
         return np.column_stack([cols[n] for n in names])
 
     allowed = ["t"] + [n for i in range(len(_ORDER_NAMES)) for n in _column_names(p, i)]
@@ -276,8 +280,10 @@ def _read_npz(data: bytes, where: str, p: int, r: int) -> tuple[np.ndarray, list
                 if yd.ndim == 2:
                     yd = yd[:, :, None]
                 if yd.ndim != 3 or yd.shape[-1] < 1:
-                    raise ConfigError(f"{where}: y_d has shape {list(yd.shape)}; expected (N, p, k) with k = 1 .. {r + 1} "
-                                      "(y_d and its derivatives, as /reference/y_d of a result file)")
+                    raise ConfigError(
+                        f"{where}: y_d has shape {list(yd.shape)}; expected (N, p, k) with k = 1 .. {r + 1} "
+                        "(y_d and its derivatives, as /reference/y_d of a result file)"
+                    )
                 if yd.shape[-1] > r + 1:
                     yd = yd[:, :, : r + 1]
                 arrays = [yd[:, :, i] for i in range(yd.shape[-1])] + [None] * (r + 1 - yd.shape[-1])
@@ -297,7 +303,9 @@ def _read_npz(data: bytes, where: str, p: int, r: int) -> tuple[np.ndarray, list
         if a is None:
             continue
         if a.ndim != 2 or a.shape[0] != t.size:
-            raise ConfigError(f"{where}: {_ORDER_NAMES[i]} has shape {list(a.shape)}; expected (N, p) = ({t.size}, {p})")
+            raise ConfigError(
+                f"{where}: {_ORDER_NAMES[i]} has shape {list(a.shape)}; expected (N, p) = ({t.size}, {p})"
+            )
         if a.shape[1] != p:
             raise ConfigError(f"{where}: {_ORDER_NAMES[i]} has {a.shape[1]} output column(s); the output has p = {p}")
     return t, arrays
@@ -376,11 +384,15 @@ def _check_samples(t: np.ndarray, arrays: list, where: str, horizon: float, r: i
         bad = np.argwhere(~np.isfinite(a))
         if bad.size:
             name = "t" if i == 0 else "a y column"
-            raise ConfigError(f"{where}: sample {int(bad[0, 0])} (t = {t[bad[0, 0]]:g}): {name} is not finite (NaN or inf)")
+            raise ConfigError(
+                f"{where}: sample {int(bad[0, 0])} (t = {t[bad[0, 0]]:g}): {name} is not finite (NaN or inf)"
+            )
     dt = np.diff(t)
     if np.any(dt <= 0):
         k = int(np.flatnonzero(dt <= 0)[0])
-        raise ConfigError(f"{where}: t is not strictly increasing: sample {k + 1} has t = {t[k + 1]:g} after t = {t[k]:g}")
+        raise ConfigError(
+            f"{where}: t is not strictly increasing: sample {k + 1} has t = {t[k + 1]:g} after t = {t[k]:g}"
+        )
     tiny = dt <= MIN_SPACING * np.median(dt)
     if np.any(tiny):
         k = int(np.flatnonzero(tiny)[0])
@@ -442,7 +454,9 @@ def _check_continuity(t: np.ndarray, arrays: list, where: str, r: int, smoothed:
                                   f"{t[worst]:g} s (more than {CONSISTENCY:.0%} of its range, {np.ptp(lo[:, c]):.3g})")
 
 
-def resample(t: np.ndarray, arrays: list, grid: np.ndarray, r: int, smoothing: float | str = 0.0) -> tuple[np.ndarray, str]:
+def resample(
+    t: np.ndarray, arrays: list, grid: np.ndarray, r: int, smoothing: float | str = 0.0
+) -> tuple[np.ndarray, str]:
     """(y_d on ``grid`` (N, p, r + 1), how the derivatives were obtained) from checked samples."""
     from scipy.interpolate import BPoly, make_smoothing_spline
 
@@ -458,7 +472,11 @@ def resample(t: np.ndarray, arrays: list, grid: np.ndarray, r: int, smoothing: f
         spl = make_smoothing_spline(t, arrays[0][:, c], lam=None if smoothing == "gcv" else float(smoothing))
         for i in range(r + 1):
             out[:, c, i] = spl(grid, nu=i) if i else spl(grid)
-    how = "cubic smoothing spline, lam chosen by GCV" if smoothing == "gcv" else f"cubic smoothing spline, lam = {float(smoothing):g}"
+    how = (
+        "cubic smoothing spline, lam chosen by GCV"
+        if smoothing == "gcv"
+        else f"cubic smoothing spline, lam = {float(smoothing):g}"
+    )
     return out, how
 
 

@@ -57,7 +57,9 @@ class GroupDiff:
     def line(self, tolerate_extra: bool = False) -> str:
         parts = list(self.differ)
         parts += [f"{m}: missing in the rerun" for m in self.missing]
-        parts += [f"{x}: only in the rerun" + (" (the original did not finish)" if tolerate_extra else "") for x in self.extra]
+        parts += [
+            f"{x}: only in the rerun" + (" (the original did not finish)" if tolerate_extra else "") for x in self.extra
+        ]
         parts += list(self.expected)
         return f"{self.group}: " + "; ".join(parts)
 
@@ -141,7 +143,9 @@ def _json_paths(a, b, prefix: str = "") -> list[str]:
             out += [p] if (k in a) != (k in b) else _json_paths(a[k], b[k], p)
         return out
     if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
-        return [x for i, (u, v) in enumerate(zip(a, b)) for x in _json_paths(u, v, f"{prefix}.{i}" if prefix else str(i))]
+        return [
+            x for i, (u, v) in enumerate(zip(a, b)) for x in _json_paths(u, v, f"{prefix}.{i}" if prefix else str(i))
+        ]
     return [] if a == b else [prefix or "(the whole value)"]
 
 
@@ -213,11 +217,18 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
             else:
                 parent, _, leaf = name.rpartition("/")
                 pb = fb[parent or "/"] if (parent or "/") in fb and _all_hard(fb, parent or "/") else None
-                if isinstance(pb, h5py.Group) and leaf in pb and _link(pb, leaf)[0] == "hard" and isinstance(pb[leaf], h5py.Group):
+                if (
+                    isinstance(pb, h5py.Group)
+                    and leaf in pb
+                    and _link(pb, leaf)[0] == "hard"
+                    and isinstance(pb[leaf], h5py.Group)
+                ):
                     gb = pb[leaf]
             if gb is None:
                 d.missing.append("(the whole group)")
-                res.datasets += sum(1 for k in ga.keys() if _link(ga, k)[0] != "hard" or isinstance(ga[k], h5py.Dataset))
+                res.datasets += sum(
+                    1 for k in ga.keys() if _link(ga, k)[0] != "hard" or isinstance(ga[k], h5py.Dataset)
+                )
                 res.diffs.append(d)
                 continue
             for k in ga.keys():
@@ -228,7 +239,10 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
                         d.missing.append(f"{k} ({kind} link to {target})")
                     elif _link(gb, k) != (kind, target):
                         other = _link(gb, k)
-                        d.differ.append(f"{k}: {kind} link to {target} vs " + (f"{other[0]} link to {other[1]}" if other[0] != "hard" else "a member"))
+                        d.differ.append(
+                            f"{k}: {kind} link to {target} vs "
+                            + (f"{other[0]} link to {other[1]}" if other[0] != "hard" else "a member")
+                        )
                     continue
                 obj = ga[k]
                 if k in aliases.get(name, ()):  # another hard link to a group compared elsewhere
@@ -239,7 +253,9 @@ def compare_files(original: str | Path, new: str | Path) -> Comparison:
                 if not isinstance(obj, h5py.Dataset):
                     continue
                 addr = object_address(obj)
-                if addr not in seen_ds:  # a dataset hard-linked into several groups (t) counts once; each link is compared
+                if (
+                    addr not in seen_ds
+                ):  # a dataset hard-linked into several groups (t) counts once; each link is compared
                     seen_ds.add(addr)
                     res.datasets += 1
                 if k not in gb.keys() or _link(gb, k)[0] != "hard" or not isinstance(gb[k], h5py.Dataset):
@@ -358,7 +374,9 @@ def _read_stored(path: Path) -> tuple[dict, str, str, str, dict]:
         try:
             kind = f.attrs.get("kind")
         except Exception as exc:  # noqa: BLE001 - damaged root attributes
-            raise RerunError(f"{path}: damaged result file: /@kind: unreadable attribute ({exc.__class__.__name__})") from None
+            raise RerunError(
+                f"{path}: damaged result file: /@kind: unreadable attribute ({exc.__class__.__name__})"
+            ) from None
         if isinstance(kind, bytes):
             kind = kind.decode("utf-8", "replace")
         if not isinstance(kind, str):  # a number or an array where ilcrun writes text

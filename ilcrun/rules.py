@@ -245,7 +245,7 @@ class Rule:
             return x
         yv, t = x.copy(), 1.0
         k = 0
-        for k in range(1, self.iterations + 1):
+        for k in range(1, self.iterations + 1):  # noqa: B007 - k, the iterations done, is read after the loop
             x_new = np.clip(yv - (self._H(tm, yv) + g) / L, lo, hi)
             t_new = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * t * t))
             yv = x_new + ((t - 1.0) / t_new) * (x_new - x)
@@ -268,9 +268,11 @@ class Rule:
             ro = exp.simulate(wp, exp.disturbances_for(j), f"iteration {j}, model_free probe rollout {k + 1}",
                               noise=exp.probe_noise(j, k))
             if ro.diverged:
-                raise IlcrunError(f"iteration {j}: the model_free probe rollout {k + 1} (feedforward "
-                                  f"{'the mean of w_j' if k == 0 else 'the mean of w_j + alpha Rev(Q e_j)'}) diverged at "
-                                  f"t = {ro.diverged_at:.3f} s ({ro.reason}); use a smaller controller.learning.alpha")
+                raise IlcrunError(
+                    f"iteration {j}: the model_free probe rollout {k + 1} (feedforward "
+                    f"{'the mean of w_j' if k == 0 else 'the mean of w_j + alpha Rev(Q e_j)'}) diverged at "
+                    f"t = {ro.diverged_at:.3f} s ({ro.reason}); use a smaller controller.learning.alpha"
+                )
             e_probe.append(ro.e)
         self.stats.extra_rollouts = 2
         grad = (e_probe[0] - e_probe[1])[::-1] / a          # ~ G^T Q e_j

@@ -41,7 +41,6 @@ spring ``-S F_q``, so the closed-loop stiffness is::
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-
 from typing import Sequence
 
 import numpy as np
@@ -122,7 +121,9 @@ def find_equilibrium(arm: ArmModel, C, y_f: np.ndarray, guess: np.ndarray, guess
     if not np.all(np.isfinite(q)) or residual > 1e-8:
         raise EquilibriumError(
             f"no static equilibrium with y = {np.round(y_f, 6).tolist()} found from the guess q = "
-            f"{np.round(guess, 4).tolist()} ({guess_source}): residual {residual:.3g} ({' '.join(str(sol.message).split())})")
+            f"{np.round(guess, 4).tolist()} ({guess_source}): residual {residual:.3g} "
+            f"({' '.join(str(sol.message).split())})"
+        )
     return Equilibrium(q=q, u=u, residual=residual, guess=np.asarray(guess, dtype=float), guess_source=guess_source)
 
 
@@ -244,10 +245,30 @@ class StabilityReport:
     notes: list[str] = field(default_factory=list)
 
     def datasets(self) -> dict:
-        keys = ["q_eq", "u_eq", "residual", "A", "B", "C", "eig_open", "n_unstable", "stabilizable", "A_closed",
-                "eig_closed", "eig_closed_discrete", "eig_closed_linear_counterpart", "closed_loop_agreement",
-                "n_unstable_closed", "stable_closed", "K_open", "K_closed", "stiffness_distance", "kappa", "stiffness_ok",
-                "feedback_scale"]
+        keys = [
+            "q_eq",
+            "u_eq",
+            "residual",
+            "A",
+            "B",
+            "C",
+            "eig_open",
+            "n_unstable",
+            "stabilizable",
+            "A_closed",
+            "eig_closed",
+            "eig_closed_discrete",
+            "eig_closed_linear_counterpart",
+            "closed_loop_agreement",
+            "n_unstable_closed",
+            "stable_closed",
+            "K_open",
+            "K_closed",
+            "stiffness_distance",
+            "kappa",
+            "stiffness_ok",
+            "feedback_scale",
+        ]
         return {k: getattr(self, k) for k in keys}
 
 
@@ -303,7 +324,9 @@ def final_guess(exp, result=None) -> tuple[np.ndarray, str]:
     if result is not None:
         for ro in ([result.evaluation] if result.evaluation is not None else []) + result.iterations[::-1]:
             if ro is not None and np.all(np.isfinite(ro.q[-1])):
-                return ro.q[-1].copy(), "the end state of the " + ("evaluation rollout" if ro is result.evaluation else "last finite trial")
+                return ro.q[-1].copy(), "the end state of the " + (
+                    "evaluation rollout" if ro is result.evaluation else "last finite trial"
+                )
     yf = exp.y_d[-1, :, 0]
     y0, J, _ = exp.output.evaluate(exp.ctrl, exp.q0, np.zeros(exp.plant.n))
     guess = exp.q0 + np.linalg.lstsq(J, yf - y0, rcond=None)[0]
@@ -357,7 +380,21 @@ def analyze_at_end(exp, result=None) -> StabilityReport:
     eq = find_equilibrium(exp.plant, exp.output, y_f, guess, source)
     kappa = exp.cfg.controller.kappa
     if exp.ctrl is exp.plant:
-        return _with_end(analyze_law(exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt, backend=exp.cfg.simulation.backend), result)
+        return _with_end(
+            analyze_law(
+                exp.plant,
+                exp.ctrl,
+                exp.output,
+                exp.law,
+                eq,
+                y_f,
+                kappa,
+                exp.r,
+                exp.dt,
+                backend=exp.cfg.simulation.backend,
+            ),
+            result,
+        )
     w_end = None
     if result is not None and result.iterations and np.all(np.isfinite(result.iterations[-1].u_ff[-1])):
         w_end = result.iterations[-1].u_ff[-1]
@@ -366,7 +403,9 @@ def analyze_at_end(exp, result=None) -> StabilityReport:
     try:
         q_cl = closed_loop_equilibrium(exp, w_end, eq.q)
     except EquilibriumError as exc:
-        rep = analyze_law(exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt, backend=exp.cfg.simulation.backend)
+        rep = analyze_law(
+            exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt, backend=exp.cfg.simulation.backend
+        )
         rep.notes.append(f"model error: {exc}; the closed loop is linearised at the plant's static equilibrium with "
                          "w = u_eq, which is only approximately a rest point of the implemented loop")
         return _with_end(rep, result)
@@ -375,8 +414,10 @@ def analyze_at_end(exp, result=None) -> StabilityReport:
     rep.closed_loop_agreement = float("nan")
     rep.notes.append(
         f"model error: closed loop linearised at its rest point q = {np.round(q_cl, 4).tolist()} with the final "
-        f"feedforward {np.round(w_end, 4).tolist()} (y = {np.round(exp.output.evaluate(exp.plant, q_cl, 0 * q_cl)[0], 4).tolist()}, not exactly "
-        f"y_f); the linear counterpart is at the plant's static equilibrium and is not expected to agree")
+        f"feedforward {np.round(w_end, 4).tolist()} (y = "
+        f"{np.round(exp.output.evaluate(exp.plant, q_cl, 0 * q_cl)[0], 4).tolist()}, not exactly "
+        f"y_f); the linear counterpart is at the plant's static equilibrium and is not expected to agree"
+    )
     return _with_end(rep, result)
 
 
@@ -424,11 +465,13 @@ def kappa_rule(exp) -> tuple[float, StabilityReport, list[tuple[float, bool, flo
     kappa = exp.cfg.controller.kappa
     rows = kappa_table(exp, np.linspace(ks.scale_min, ks.scale_max, ks.num))
     best = None
-    for g, stable, dist, rep in rows:
+    for g, stable, _dist, rep in rows:
         if stable and rep.stiffness_ok and (best is None or abs(g) > abs(best[0])):
             best = (g, rep)
     if best is None:
         raise IlcrunError(
-            f"controller.gain_rule = 'kappa': no feedback scale in [{ks.scale_min:g}, {ks.scale_max:g}] ({ks.num} points) "
-            f"makes the final equilibrium of the loop '{exp.law.loop}' stable with ||K - K_fb|| <= kappa = {kappa:g}")
+            f"controller.gain_rule = 'kappa': no feedback scale in [{ks.scale_min:g}, {ks.scale_max:g}] ({ks.num} "
+            f"points) "
+            f"makes the final equilibrium of the loop '{exp.law.loop}' stable with ||K - K_fb|| <= kappa = {kappa:g}"
+        )
     return best[0], best[1], [(g, st, d) for g, st, d, _ in rows]

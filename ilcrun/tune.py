@@ -185,8 +185,8 @@ def _label(c: dict, u0) -> str:
 
 def _run(lc: LoadedConfig, cands: list[Candidate], threads: int, tick: Callable[[int], None]) -> None:
     """Real learning runs of the candidates (lockstep lanes), results written into them."""
-    from .sweep.batch import run_batch
     from .experiment import Experiment
+    from .sweep.batch import run_batch
 
     exps, idx = [], []
     for i, c in enumerate(cands):

@@ -10,7 +10,6 @@ import sys
 from typing import Any, NoReturn
 
 import numpy as np
-
 import typer
 from rich.console import Console
 from rich.markup import escape

@@ -19,7 +19,8 @@ def examples(
 ) -> None:
     """List the example configs installed with ilcrun (name, first comment line, installed path), or copy them
     with --copy DIR; a copy runs from any folder: `ilcrun run DIR/two_link.yaml`."""
-    from ..examples import copy_examples, examples as shipped
+    from ..examples import copy_examples
+    from ..examples import examples as shipped
 
     if copy is not None:
         try:

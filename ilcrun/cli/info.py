@@ -60,11 +60,18 @@ def print_info(d: dict, console) -> None:
         if not has_cfg:
             row += [j["parent"], f"[{_fmt(j['lower'])}, {_fmt(j['upper'])}]" if j["lower"] is not None else "-"]
         if has_cfg:
-            row += ["actuated" if j["actuated"] else "passive", _fmt(j["stiffness"]), _fmt(j["damping"]), _fmt(j["rest"])]
+            row += [
+                "actuated" if j["actuated"] else "passive",
+                _fmt(j["stiffness"]),
+                _fmt(j["damping"]),
+                _fmt(j["rest"]),
+            ]
         t.add_row(*[Text(x) for x in row])
     console.print(t)
     if has_cfg:
-        console.print(Text("K [N m/rad], H [N m s/rad], rest [rad] (prismatic joints: N/m, N s/m, m); the limits are in --json"))
+        console.print(
+            Text("K [N m/rad], H [N m s/rad], rest [rad] (prismatic joints: N/m, N s/m, m); the limits are in --json")
+        )
     t = Table(title=Text("frames (output.frame may name any of them)"))
     for c in ("frame", "type", "parent joint", "position at q = 0 [m]"):
         t.add_column(Text(c))
@@ -104,7 +111,11 @@ def print_info(d: dict, console) -> None:
         _row(t, "final equilibrium q_eq [rad]", _vec(e["q"]))
         _row(t, "u_eq [N m]", _vec(e["u"]))
         _row(t, "residual", f"{e['residual']:.2e} (solver started from {e['guess_source']})")
-        _row(t, f"open-loop eigenvalues [1/s] (core step, feedback off, log(z)/dt, dt = {e['dt']:g} s)", _eig(e["eig_open"]))
+        _row(
+            t,
+            f"open-loop eigenvalues [1/s] (core step, feedback off, log(z)/dt, dt = {e['dt']:g} s)",
+            _eig(e["eig_open"]),
+        )
         _row(t, "  eigenvalues of A of (10) [1/s]", _eig(e["eig_A10"]) + f" (max distance {e['agreement']:.2g})")
         _row(t, "unstable / r m", f"{e['n_unstable']} / {o['relative_degree'] * len(d['actuated'])}: "
                   + ("stabilizable (Prop. 1)" if e["stabilizable"] else "NOT stabilizable (Prop. 1)"))
@@ -117,8 +128,12 @@ def register(app: typer.Typer) -> None:
     @app.command(help=_HELP)
     def info(
         config: Optional[Path] = typer.Argument(None, help="Experiment YAML file."),
-        urdf: Optional[str] = typer.Option(None, "--urdf", help="A URDF instead of a config (a path, a shipped arm "
-                                           "such as two_link.urdf, or example-robot-data:<path>): joints, frames, masses."),
+        urdf: Optional[str] = typer.Option(
+            None,
+            "--urdf",
+            help="A URDF instead of a config (a path, a shipped arm "
+            "such as two_link.urdf, or example-robot-data:<path>): joints, frames, masses.",
+        ),
         set_: list[str] = typer.Option([], "--set", help="Override a config field (as for `run`)."),
         json_: bool = typer.Option(False, "--json", help="Print one JSON object (for scripts)."),
     ) -> None:

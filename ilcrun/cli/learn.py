@@ -15,7 +15,8 @@ _HELP = (
     "Compute the feedforward of the next trial from a measured trial: TRIAL is an ilcrun run file (its learning trial "
     "--trial J, default the last) or a CSV of measured signals (columns t, q_<joint>, dq_<joint>, u_<actuated>, "
     "u_ff_<actuated>, optionally ddq_<joint>, y_<i>, dy_<i>, ddy_<i>; see the README, 'From simulation to a real "
-    "arm'). The update is the config's learning rule (law (4)-(6)) applied with the controller's model. Writes NEXT.csv "
+    "arm'). The update is the config's learning rule (law (4)-(6)) applied with the controller's model. Writes "
+    "NEXT.csv "
     "with the column t and one column u_ff_<joint> per actuated joint, every number at full precision. With "
     "--initial no trial is read and the first trial's feedforward w_0 (the config's u0) is written.\n\n"
     "Exit code 0: written; 1: written, but --certify does not say the learning converges, or (nothing written) the "
@@ -31,12 +32,21 @@ def register(app: typer.Typer) -> None:
     def learn(
         config: Path = typer.Argument(..., help="Experiment YAML file (the arm, output, reference, grid and law)."),
         trial: Optional[Path] = typer.Argument(None, help="Run file (.h5 of `ilcrun run`) or CSV of measured signals."),
-        output: Path = typer.Option(..., "-o", "--output", help="The next feedforward, as CSV (never replaced without --force)."),
-        trial_index: Optional[int] = typer.Option(None, "--trial", help="Run file: which learning trial j (default the "
-                                                   "last); CSV: the measured trial's index j (default 0)."),
+        output: Path = typer.Option(
+            ..., "-o", "--output", help="The next feedforward, as CSV (never replaced without --force)."
+        ),
+        trial_index: Optional[int] = typer.Option(
+            None,
+            "--trial",
+            help="Run file: which learning trial j (default the last); CSV: the measured trial's index j (default 0).",
+        ),
         set_: list[str] = typer.Option([], "--set", help="Override a config field (as for `run`)."),
-        certify_: bool = typer.Option(False, "--certify", help="Also certify learning about the measured trial (the "
-                                      "trial map of the controller's model linearised about it)."),
+        certify_: bool = typer.Option(
+            False,
+            "--certify",
+            help="Also certify learning about the measured trial (the "
+            "trial map of the controller's model linearised about it).",
+        ),
         initial: bool = typer.Option(False, "--initial", help="Write w_0, the first trial's feedforward (no TRIAL)."),
         force: bool = typer.Option(False, "--force", help="Replace an existing output file."),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="Print nothing but errors."),
@@ -57,7 +67,9 @@ def register(app: typer.Typer) -> None:
             if initial and trial is not None:
                 raise TrialError(f"{trial}: --initial writes w_0 and reads no trial; give TRIAL or --initial, not both")
             if not initial and trial is None:
-                raise TrialError("TRIAL is missing: give a run file or a CSV of measured signals (or --initial for w_0)")
+                raise TrialError(
+                    "TRIAL is missing: give a run file or a CSV of measured signals (or --initial for w_0)"
+                )
             protect = [journal.protect_as(config, "config")]
             if trial is not None:
                 protect.append(journal.protect_as(trial, "trial file"))

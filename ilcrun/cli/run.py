@@ -15,17 +15,39 @@ from rich.table import Table
 from ..errors import IlcrunError
 from .common import console, err_console, esc, fail, finite_or_null
 
+
 def run(
     config: Path = typer.Argument(..., help="Experiment YAML file (see configs/two_link.yaml and the README)."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Result file, relative to the working directory (default: output_path in the config, relative to the config's folder, else results/<config stem>.h5)."),
-    force: bool = typer.Option(False, "--force", help="Replace an existing result file (only once the new run has finished)."),
-    set_: list[str] = typer.Option([], "--set", help="Override a config field: --set controller.epsilon=0.5, list items by index "
-                                   "(--set controller.feedback.upsilon.0=5). Repeatable; validated like the file."),
-    resume: bool = typer.Option(False, "--resume", help="Continue the interrupted (killed, Ctrl-C) run of this output "
-                                "and config from its last finished trial (same result as an uninterrupted run)."),
+    output: Optional[Path] = typer.Option(
+        None,
+        "-o",
+        "--output",
+        help="Result file, relative to the working directory (default: output_path in the config, relative to the "
+             "config's folder, else results/<config stem>.h5).",
+    ),
+    force: bool = typer.Option(
+        False, "--force", help="Replace an existing result file (only once the new run has finished)."
+    ),
+    set_: list[str] = typer.Option(
+        [],
+        "--set",
+        help="Override a config field: --set controller.epsilon=0.5, list items by index "
+        "(--set controller.feedback.upsilon.0=5). Repeatable; validated like the file.",
+    ),
+    resume: bool = typer.Option(
+        False,
+        "--resume",
+        help="Continue the interrupted (killed, Ctrl-C) run of this output "
+        "and config from its last finished trial (same result as an uninterrupted run).",
+    ),
     quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar or table."),
-    max_work: Optional[float] = typer.Option(None, "--max-work", min=1, help="Refuse runs of more than this many simulated "
-                                             "samples, (iterations + evaluation) x (horizon / dt + 1) [1e8]."),
+    max_work: Optional[float] = typer.Option(
+        None,
+        "--max-work",
+        min=1,
+        help="Refuse runs of more than this many simulated "
+        "samples, (iterations + evaluation) x (horizon / dt + 1) [1e8].",
+    ),
 ) -> None:
     """Run the ILC iterations of one experiment and write every trial to an HDF5 file."""
     from rich.markup import escape
@@ -62,8 +84,17 @@ def run(
                           f"{', '.join(str(d) for d in writer.leftovers)}; continue with --resume", markup=False,
                           soft_wrap=True)
     t0 = time.perf_counter()
-    progress = make_progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("rms {task.fields[rms]}"),
-                             TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=quiet, transient=False)
+    progress = make_progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("rms {task.fields[rms]}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        disable=quiet,
+        transient=False,
+    )
     try:
         with progress:
             task = progress.add_task(f"{escape(loaded.name)}: rollouts", total=total, rms="-")
@@ -153,14 +184,20 @@ def print_analysis(an, exp) -> None:
         t.add_row("closed loop", "[green]stable[/]" if rep.stable_closed else "[red]UNSTABLE[/]")
         t.add_row("||K - K_fb||_2 vs kappa", f"{rep.stiffness_distance:.4g} vs {rep.kappa:g}: "
                   + ("ok" if rep.stiffness_ok else "[red]exceeds kappa[/]"))
-        t.add_row("feedback scale Gamma_fb", f"{rep.feedback_scale:g}" + (" (gain_rule kappa)" if exp.law.gain_rule == "kappa" else ""))
+        t.add_row(
+            "feedback scale Gamma_fb",
+            f"{rep.feedback_scale:g}" + (" (gain_rule kappa)" if exp.law.gain_rule == "kappa" else ""),
+        )
     for p in an.problems:
         t.add_row("[red]not computed[/]", esc(p))
     c = an.certificate
     if c is not None:
         t.add_row("D(x) range / sign", f"[{an.diagnostics[-1]['D_min']:.4g}, {an.diagnostics[-1]['D_max']:.4g}] / "
                   f"{ {1: 'positive', -1: 'negative', 0: 'changes sign'}[an.diagnostics[-1]['D_sign']] }")
-        t.add_row("pointwise |I - Lff Ups D|, 1/|I + Lfb Ups D|", f"{an.diagnostics[-1]['rho_ff_max']:.3g}, {an.diagnostics[-1]['rho_fb_max']:.3g}")
+        t.add_row(
+            "pointwise |I - Lff Ups D|, 1/|I + Lfb Ups D|",
+            f"{an.diagnostics[-1]['rho_ff_max']:.3g}, {an.diagnostics[-1]['rho_fb_max']:.3g}",
+        )
         colour = "green" if c.verdict.startswith("converges") else "red"
         t.add_row(f"certificate (about {c.about})", f"[{colour}]{esc(c.summary())}[/]")
         t.add_row("  why", esc(c.explanation()))
@@ -170,8 +207,11 @@ def print_analysis(an, exp) -> None:
                  "effects beyond that linearisation (other equilibria, large updates, a different plant)")
     if c is not None and exp.law.gain_rule == "kappa" and not c.verdict.startswith("converges") \
             and exp.law.ff_rule in ("paper", "arimoto"):  # the certificate speaks for these updates only
-        notes.insert(0, f"gain_rule kappa chose Gamma_fb = {exp.law.scale_fb:.4g} (stable final equilibrium within "
-                        f"kappa), but the learning certificate says '{c.verdict}': the rule does not make learning converge")
+        notes.insert(
+            0,
+            f"gain_rule kappa chose Gamma_fb = {exp.law.scale_fb:.4g} (stable final equilibrium within "
+            f"kappa), but the learning certificate says '{c.verdict}': the rule does not make learning converge",
+        )
     for note in notes:
         console.print(f"note: {note}", markup=False, soft_wrap=True)
 
@@ -206,9 +246,17 @@ def certify(
         if json_:
             import json
 
-            typer.echo(json.dumps({"config": str(config), "verdict": "relative degree lost",
-                                   "explanation": " ".join(str(exc).split()),
-                                   "likely_fix": fix.line if fix else None, "likely_fix_set": fix.sets if fix else None}))
+            typer.echo(
+                json.dumps(
+                    {
+                        "config": str(config),
+                        "verdict": "relative degree lost",
+                        "explanation": " ".join(str(exc).split()),
+                        "likely_fix": fix.line if fix else None,
+                        "likely_fix_set": fix.sets if fix else None,
+                    }
+                )
+            )
         elif fix:
             console.print(fix.line, markup=False, soft_wrap=True)
         fail(exc, 1)

@@ -1,4 +1,4 @@
-"""``ilcrun sweep``: a gain grid of one experiment, run locally or on a Dask cluster (thin layer over :mod:`ilcrun.sweep`)."""
+"""``ilcrun sweep``: a gain grid of one experiment, run locally or on a Dask cluster (over :mod:`ilcrun.sweep`)."""
 
 from __future__ import annotations
 
@@ -16,27 +16,53 @@ from .common import console, err_console, fail
 def register(app: typer.Typer) -> None:
     @app.command()
     def sweep(
-        sweep_file: Path = typer.Argument(..., help="Sweep YAML file (see configs/sweeps/two_link_gains.yaml and the README)."),
-        output: Optional[Path] = typer.Option(None, "-o", "--output", help="Result file (default: results/<sweep stem>.h5)."),
-        force: bool = typer.Option(False, "--force", help="Replace an existing result file (only once the sweep has finished)."),
-        resume: bool = typer.Option(False, "--resume", help="Keep the points already in the result file (matched by their "
-                                    "parameter values) and simulate only the others."),
-        scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run the chunks on a Dask distributed cluster, "
-                                                "e.g. tcp://127.0.0.1:8786 (default: this machine, nothing to start)."),
-        workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Local worker processes (default: the number of cores; "
-                                     "a small sweep, under about 8 s of work, runs in this process)."),
-        chunk: Optional[int] = typer.Option(None, "--chunk", min=1, help="Points per lockstep batch (default: the points "
-                                            "split evenly over the workers, at most 64)."),
+        sweep_file: Path = typer.Argument(
+            ..., help="Sweep YAML file (see configs/sweeps/two_link_gains.yaml and the README)."
+        ),
+        output: Optional[Path] = typer.Option(
+            None, "-o", "--output", help="Result file (default: results/<sweep stem>.h5)."
+        ),
+        force: bool = typer.Option(
+            False, "--force", help="Replace an existing result file (only once the sweep has finished)."
+        ),
+        resume: bool = typer.Option(
+            False,
+            "--resume",
+            help="Keep the points already in the result file (matched by their "
+            "parameter values) and simulate only the others.",
+        ),
+        scheduler: Optional[str] = typer.Option(
+            None,
+            "--scheduler",
+            help="Run the chunks on a Dask distributed cluster, "
+            "e.g. tcp://127.0.0.1:8786 (default: this machine, nothing to start).",
+        ),
+        workers: Optional[int] = typer.Option(
+            None,
+            "--workers",
+            min=1,
+            help="Local worker processes (default: the number of cores; "
+            "a small sweep, under about 8 s of work, runs in this process).",
+        ),
+        chunk: Optional[int] = typer.Option(
+            None,
+            "--chunk",
+            min=1,
+            help="Points per lockstep batch (default: the points split evenly over the workers, at most 64).",
+        ),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar or table."),
-        max_work: Optional[float] = typer.Option(None, "--max-work", min=1, help="Refuse sweeps of more than this many "
-                                                 "simulated samples in total, the sum over the points of (iterations + "
-                                                 "evaluation) x (horizon / dt + 1), each point counted at least 1000 [1e8]."),
+        max_work: Optional[float] = typer.Option(
+            None,
+            "--max-work",
+            min=1,
+            help="Refuse sweeps of more than this many "
+            "simulated samples in total, the sum over the points of (iterations + "
+            "evaluation) x (horizon / dt + 1), each point counted at least 1000 [1e8].",
+        ),
     ) -> None:
-        """Run a grid (or zip) of experiment variants in lockstep batches and write one HDF5 file with a result table."""
-        from rich.progress import (BarColumn, MofNCompleteColumn, TextColumn,
-                                   TimeElapsedColumn, TimeRemainingColumn)
-
+        """Run a grid (or zip) of experiment variants in lockstep batches; write one HDF5 file with a result table."""
         from rich.markup import escape
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         from ..errors import IlcrunError
         from ..journal import PlacementRefused
@@ -62,9 +88,18 @@ def register(app: typer.Typer) -> None:
             return
 
         t0 = time.perf_counter()
-        progress = make_progress(TextColumn("{task.description}"), BarColumn(bar_width=24), MofNCompleteColumn(),
-                                 TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-                                 console=console, disable=quiet, transient=False)
+        progress = make_progress(
+            TextColumn("{task.description}"),
+            BarColumn(bar_width=24),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[rate]}"),
+            TimeElapsedColumn(),
+            TextColumn("ETA"),
+            TimeRemainingColumn(),
+            console=console,
+            disable=quiet,
+            transient=False,
+        )
         counts = {"complete": 0, "diverged": 0, "error": 0}
         try:
             with writer:
@@ -81,7 +116,9 @@ def register(app: typer.Typer) -> None:
                                       f"{', '.join(str(d) for d in writer.leftovers)}; complete them with --resume",
                                       markup=False, soft_wrap=True)
                 if not quiet:
-                    console.print(f"sweep {sw.name}: {todo} of {len(sw.points)} points to simulate {where}", markup=False)
+                    console.print(
+                        f"sweep {sw.name}: {todo} of {len(sw.points)} points to simulate {where}", markup=False
+                    )
                 with progress:
                     task = progress.add_task(f"{escape(sw.name)}: points", total=max(todo, 1), rate="")
 
@@ -95,10 +132,17 @@ def register(app: typer.Typer) -> None:
                         counts[rec["status"]] = counts.get(rec["status"], 0) + 1
 
                     if resume and (writer.done or writer.partial):
-                        extra = (f", {writer.partial_trials()} finished trials of {len(writer.partial)} unfinished points"
-                                 if writer.partial else "")
-                        console.print(f"resuming {writer.source}: {len(writer.done)} of {len(sw.points)} points already "
-                                      f"done{extra}", markup=False, soft_wrap=True)
+                        extra = (
+                            f", {writer.partial_trials()} finished trials of {len(writer.partial)} unfinished points"
+                            if writer.partial
+                            else ""
+                        )
+                        console.print(
+                            f"resuming {writer.source}: {len(writer.done)} of {len(sw.points)} points already "
+                            f"done{extra}",
+                            markup=False,
+                            soft_wrap=True,
+                        )
                     path = run_sweep(sw, writer, executor, chunk_size=chunk, on_point=on_point, on_progress=on_progress)
                     progress.update(task, completed=max(todo, 1))
         except KeyboardInterrupt:

@@ -25,8 +25,7 @@ import h5py
 import numpy as np
 import pinocchio as pin
 
-from .. import SCHEMA_VERSION, __version__
-from .. import journal
+from .. import SCHEMA_VERSION, __version__, journal
 from ..errors import ConfigError, IlcrunError, OutputExistsError
 from . import names as N
 from .describe import describe_run
@@ -237,7 +236,11 @@ def rollout_from_group(g: h5py.Group, y_d=None):
 
 def _same_bytes(a, b) -> bool:
     a, b = np.asarray(a), np.asarray(b)
-    return a.dtype == b.dtype and a.shape == b.shape and np.ascontiguousarray(a).tobytes() == np.ascontiguousarray(b).tobytes()
+    return (
+        a.dtype == b.dtype
+        and a.shape == b.shape
+        and np.ascontiguousarray(a).tobytes() == np.ascontiguousarray(b).tobytes()
+    )
 
 
 def copy_rollout(src: h5py.Group, parent: h5py.Group, name: str, t: h5py.Dataset | None = None) -> h5py.Group:
@@ -300,7 +303,9 @@ class ResultWriter:
         self.leftovers = journal.useful_leftovers(self.path, "iter_*.h5")
         if not resume or not self._placed_by_leftover():
             check_target(self.path, force, self.protect)
-        prepare_folder(self.path)  # the folder must exist (or be creatable) and take a new file: fail here, before any work
+        prepare_folder(
+            self.path
+        )  # the folder must exist (or be creatable) and take a new file: fail here, before any work
         self.folder = journal.run_folder(self.path)
         self.tmp = journal.tmp_for(self.folder)
         self.f: h5py.File | None = None          # the header piece while it is being written
@@ -359,7 +364,9 @@ class ResultWriter:
         _text(f, "config", lc.text)
         _text(f, "config_resolved", lc.resolved_json())
         g = f.create_group("model")
-        for mdl, grp in ((exp.plant, g),) + (() if exp.ctrl is exp.plant else ((exp.ctrl, f.create_group("controller_model")),)):
+        for mdl, grp in ((exp.plant, g),) + (
+            () if exp.ctrl is exp.plant else ((exp.ctrl, f.create_group("controller_model")),)
+        ):
             _text(grp, "urdf", mdl.urdf_text)
             grp.create_dataset("joint_names", data=np.array(mdl.joint_names, dtype=object), dtype=h5py.string_dtype())
             grp.create_dataset("actuated", data=np.array(mdl.actuated, dtype=object), dtype=h5py.string_dtype())
@@ -384,7 +391,9 @@ class ResultWriter:
         law.attrs["gain_rule"] = exp.law.gain_rule
         law.attrs["feedback_scale"] = exp.law.scale_fb
         law.attrs["loop_resolution"] = exp.law.loop
-        law.attrs["backend"] = exp.backend  # simulation.backend as resolved (casadi | pinocchio); /config_resolved has what was asked
+        law.attrs["backend"] = (
+            exp.backend
+        )  # simulation.backend as resolved (casadi | pinocchio); /config_resolved has what was asked
         _ds(law, "ups_fb", exp.law.ups_fb)
         _ds(law, "ups_ff", exp.law.ups_ff)
         ref = f.create_group("reference")
@@ -409,7 +418,9 @@ class ResultWriter:
     def write_rollout(self, name: str, ro) -> None:
         """A finished rollout (``iterations/<jjjj>`` or ``evaluation``) as its own durable piece of the run folder."""
         self._commit_header()
-        check_space(self, sum(np.asarray(getattr(ro, k)).nbytes for k in ROLLOUT_KEYS if getattr(ro, k, None) is not None))
+        check_space(
+            self, sum(np.asarray(getattr(ro, k)).nbytes for k in ROLLOUT_KEYS if getattr(ro, k, None) is not None)
+        )
         piece = "evaluation.h5" if name == "evaluation" else f"iter_{int(os.path.basename(name)):04d}.h5"
         journal.atomic_h5(self.folder / piece, lambda f: write_rollout_group(f, "rollout", ro))
         if name != "evaluation":
@@ -443,8 +454,12 @@ class ResultWriter:
         for d in self.leftovers:
             try:
                 with h5py.File(d / "header.h5", "r") as h:
-                    same = (h["config_resolved"][()].decode() == want and h["model/urdf"][()].decode() == urdf
-                            and h.attrs["ilcrun_version"] == __version__ and h.attrs["pinocchio_version"] == pin.__version__)
+                    same = (
+                        h["config_resolved"][()].decode() == want
+                        and h["model/urdf"][()].decode() == urdf
+                        and h.attrs["ilcrun_version"] == __version__
+                        and h.attrs["pinocchio_version"] == pin.__version__
+                    )
                     # the reference itself (a file reference's content may change under the same config text)
                     old = h["reference/y_d"][()] if "reference/y_d" in h else None
                     old_sha = h["reference/source"].attrs.get("sha256") if "reference/source" in h else None
@@ -482,7 +497,7 @@ class ResultWriter:
             self.own = journal.identity(self.path)
         pieces = _trial_pieces(best)
         ros = []
-        for j, p in enumerate(pieces):
+        for p in pieces:
             with h5py.File(p, "r") as f:
                 ro = rollout_from_group(f["rollout"], exp.y_d)
             if ro.diverged:  # the run ended there: simulated again (same result), so that the run ends as it did
@@ -633,10 +648,16 @@ def read_rollout(g: h5py.Group) -> dict:
 def read_result(path: str | Path) -> dict:
     """The whole file as nested dicts of numpy arrays (for tests, reports and scripts)."""
     with h5py.File(path, "r") as f:
-        res = {"attrs": dict(f.attrs), "config": f["config"][()].decode(), "config_resolved": json.loads(f["config_resolved"][()])}
+        res = {
+            "attrs": dict(f.attrs),
+            "config": f["config"][()].decode(),
+            "config_resolved": json.loads(f["config_resolved"][()]),
+        }
         res["model"] = {k: f["model"][k][()] for k in f["model"].keys()}
         res["reference"] = {k: f["reference"][k][()] for k in f["reference"].keys()}
-        res["iterations"] = [read_rollout(f["iterations"][k]) for k in sorted(f["iterations"].keys())] if "iterations" in f else []
+        res["iterations"] = (
+            [read_rollout(f["iterations"][k]) for k in sorted(f["iterations"].keys())] if "iterations" in f else []
+        )
         res["evaluation"] = read_rollout(f["evaluation"]) if "evaluation" in f else None
         res["summary"] = {k: f["summary"][k][()] for k in f["summary"].keys()} if "summary" in f else {}
         for grp in ("stability", "diagnostics"):

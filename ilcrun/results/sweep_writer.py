@@ -19,8 +19,7 @@ from typing import TYPE_CHECKING, Any
 import h5py
 import numpy as np
 
-from .. import SCHEMA_VERSION, __version__
-from .. import journal
+from .. import SCHEMA_VERSION, __version__, journal
 from ..errors import ConfigError, OutputExistsError
 from . import names as N
 from .describe import describe_point, describe_sweep, strip_scales
@@ -56,7 +55,9 @@ def write_trial_pieces(folder: Path, items: list[tuple], keep_previous: bool) ->
 
 def write_point_piece(folder: Path, rec: dict) -> Path:
     """A finished point, durable (``point_<index>.h5``, group ``/point`` as ``/points/<id>`` of the sweep file)."""
-    return journal.atomic_h5(folder / f"point_{rec['index']:06d}.h5", lambda f: write_point_group(f.create_group("point"), rec))
+    return journal.atomic_h5(
+        folder / f"point_{rec['index']:06d}.h5", lambda f: write_point_group(f.create_group("point"), rec)
+    )
 
 
 def write_point_group(g: h5py.Group, rec: dict) -> None:
@@ -166,8 +167,10 @@ class SweepWriter:
         if resume:
             pass
         elif (self.path.exists() or self.path.is_symlink()) and not force:
-            raise OutputExistsError(f"{self.path}: result file exists; use --resume to complete it, --force to replace it "
-                                    "or -o to choose another file")
+            raise OutputExistsError(
+                f"{self.path}: result file exists; use --resume to complete it, --force to replace it "
+                "or -o to choose another file"
+            )
         if force:
             journal.check_replaceable(self.path, protect=self.protect)
         prepare_folder(self.path)
@@ -246,8 +249,10 @@ class SweepWriter:
                     if not g.attrs.get("done", False):
                         continue
                     if "params_key" not in g.attrs or "params" not in g.attrs:
-                        raise ConfigError(f"{file}: --resume: /points/{gid} has no attribute params_key (the point's "
-                                          "identity); the file is damaged: use --force to start over or -o for another file")
+                        raise ConfigError(
+                            f"{file}: --resume: /points/{gid} has no attribute params_key (the point's "
+                            "identity); the file is damaged: use --force to start over or -o for another file"
+                        )
                     key = str(g.attrs["params_key"])
                     if key not in keys:
                         raise self._not_in_sweep(file, gid, g.attrs["params"])
@@ -323,10 +328,17 @@ class SweepWriter:
     def __enter__(self) -> "SweepWriter":
         self.folder.mkdir()
         journal.fsync_dir(self.folder.parent)
-        journal.atomic_json(self.folder / "meta.json", {"kind": "sweep", "target": str(self.path),
-                                                        "created_utc": self.created or _now(),
-                                                        "base_text": self.sweep.base.text, "sweep_text": self.sweep.text,
-                                                        "reference_sha256": self._reference_sha256()})
+        journal.atomic_json(
+            self.folder / "meta.json",
+            {
+                "kind": "sweep",
+                "target": str(self.path),
+                "created_utc": self.created or _now(),
+                "base_text": self.sweep.base.text,
+                "sweep_text": self.sweep.text,
+                "reference_sha256": self._reference_sha256(),
+            },
+        )
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -487,7 +499,9 @@ class SweepWriter:
     @guard_space
     def finish(self) -> Path:
         missing = len(self.sweep.points) - len(self.done)
-        self._assemble("complete" if missing == 0 else "incomplete", "" if missing == 0 else f"{missing} points missing")
+        self._assemble(
+            "complete" if missing == 0 else "incomplete", "" if missing == 0 else f"{missing} points missing"
+        )
         ok = journal.place(self.tmp, self.path, force=self.force, own=self.own, protect=self.protect)
         self.final_path = self.path if ok else self.tmp
         self.refused = not ok
@@ -512,9 +526,13 @@ def _check_resumable(path: Path) -> None:
         with h5py.File(path, "r", locking=False) as f:
             check_sweep_file(f, str(path), finished_only=True)
     except DamagedFileError as exc:
-        raise ConfigError(f"{exc} (--resume cannot continue from it; use --force to start over or -o for another file)") from None
+        raise ConfigError(
+            f"{exc} (--resume cannot continue from it; use --force to start over or -o for another file)"
+        ) from None
     except OSError as exc:
-        raise ConfigError(f"{path}: --resume: not a readable sweep result file ({' '.join(str(exc).split())[:160]})") from None
+        raise ConfigError(
+            f"{path}: --resume: not a readable sweep result file ({' '.join(str(exc).split())[:160]})"
+        ) from None
 
 
 def _text(group: h5py.Group, name: str, text: str) -> None:

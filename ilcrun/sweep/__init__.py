@@ -13,9 +13,11 @@ Sweep file (YAML, unknown keys rejected)::
 Every point is built (config validated, :class:`~ilcrun.experiment.Experiment` constructed) before
 any simulation starts; a bad axis value is reported as ``FILE: axes.<path> = VALUE: what is allowed``.
 
-Points are simulated by :func:`~ilcrun.sweep.work.run_chunk` (one lockstep batch of :mod:`ilcrun.sweep.batch` per chunk), locally
+Points are simulated by :func:`~ilcrun.sweep.work.run_chunk` (one lockstep batch of :mod:`ilcrun.sweep.batch` per
+chunk), locally
 or on Dask workers (:mod:`ilcrun.sweep.executors`); every finished point, and the latest finished trial of every
-unfinished point, is a durable piece of the sweep's run folder as soon as it is done (:class:`ilcrun.results.SweepWriter`,
+unfinished point, is a durable piece of the sweep's run folder as soon as it is done
+(:class:`ilcrun.results.SweepWriter`,
 :mod:`ilcrun.journal`), so an interrupted sweep keeps every finished trial and ``--resume`` completes it.
 
 The package: :mod:`.spec` (the sweep file and its points), :mod:`.work` (chunks and running one), :mod:`.batch`

@@ -20,8 +20,15 @@ def default_chunk_size(n_points: int, workers: int) -> int:
     return max(1, min(64, math.ceil(n_points / max(1, workers))))
 
 
-def run_sweep(sweep: Sweep, writer: SweepWriter, executor: Executor, chunk_size: int | None = None, threads: int = 1,
-              on_point: Callable[[dict], None] | None = None, on_progress: Callable[[float], None] | None = None) -> Path:
+def run_sweep(
+    sweep: Sweep,
+    writer: SweepWriter,
+    executor: Executor,
+    chunk_size: int | None = None,
+    threads: int = 1,
+    on_point: Callable[[dict], None] | None = None,
+    on_progress: Callable[[float], None] | None = None,
+) -> Path:
     """Simulate every point not yet in the writer's file and write them as they finish."""
     todo = [pt for pt in sweep.points if pt.key not in writer.done]
     workers = executor.workers_for(sum(pt.work for pt in todo))

@@ -46,7 +46,9 @@ class RangeAxis(_Strict):
     def values(self) -> list[float]:
         if self.scale == "log":
             if not (self.start > 0 and self.stop > 0) and not (self.start < 0 and self.stop < 0):
-                raise ValueError(f"scale: log needs start and stop of the same sign and non-zero, got {self.start:g}, {self.stop:g}")
+                raise ValueError(
+                    f"scale: log needs start and stop of the same sign and non-zero, got {self.start:g}, {self.stop:g}"
+                )
             v = np.geomspace(self.start, self.stop, self.num)
         else:
             v = np.linspace(self.start, self.stop, self.num)
@@ -55,10 +57,16 @@ class RangeAxis(_Strict):
 
 class SweepSpec(_Strict):
     base: str = Field(description="Experiment config: a path relative to the sweep file, or absolute.")
-    axes: dict[str, Any] = Field(min_length=1, description="Dotted config path -> list of values or {start, stop, num, scale}.")
-    mode: Literal["grid", "zip"] = Field(default="grid", description="grid: full product (first axis slowest); zip: axes side by side.")
-    store: Literal["summary", "last", "all"] = Field(default="summary", description="What each point keeps: rms per iteration; "
-                                                     "+ last iteration and evaluation; + every iteration.")
+    axes: dict[str, Any] = Field(
+        min_length=1, description="Dotted config path -> list of values or {start, stop, num, scale}."
+    )
+    mode: Literal["grid", "zip"] = Field(
+        default="grid", description="grid: full product (first axis slowest); zip: axes side by side."
+    )
+    store: Literal["summary", "last", "all"] = Field(
+        default="summary",
+        description="What each point keeps: rms per iteration; + last iteration and evaluation; + every iteration.",
+    )
     tol: Num = Field(default=0.002, gt=0, description="RMS tolerance [rad] for iterations_to_tol.")
 
 
@@ -209,10 +217,16 @@ def load_sweep_spec(path: str | Path, build: bool = True, max_work: float | None
                 e = err.errors()[0]
                 loc = ".".join(str(x) for x in e["loc"])
                 if e["type"] == "extra_forbidden":
-                    raise ConfigError(f"{source}: axes.{name}.{loc}: unknown key of a range (allowed: start, stop, num, scale)") from None
+                    raise ConfigError(
+                        f"{source}: axes.{name}.{loc}: unknown key of a range (allowed: start, stop, num, scale)"
+                    ) from None
                 if e["type"] == "missing":
-                    raise ConfigError(f"{source}: axes.{name}.{loc}: required field of a range is missing (start, stop, num)") from None
-                raise ConfigError(f"{source}: axes.{name}.{loc} = {_fmt(e.get('input'))}: {e['msg'].removeprefix('Value error, ')}") from None
+                    raise ConfigError(
+                        f"{source}: axes.{name}.{loc}: required field of a range is missing (start, stop, num)"
+                    ) from None
+                raise ConfigError(
+                    f"{source}: axes.{name}.{loc} = {_fmt(e.get('input'))}: {e['msg'].removeprefix('Value error, ')}"
+                ) from None
             except ValueError as exc:
                 raise ConfigError(f"{source}: axes.{name} = {_fmt(val)}: {exc}") from None
         else:
@@ -258,9 +272,11 @@ def load_sweep_spec(path: str | Path, build: bool = True, max_work: float | None
         except ValidationError as err:
             raise ConfigError(_point_error(err, source, params, where, i, base_raw, base)) from None
         if lc.config.controller.gain_rule == "kappa" and "controller.feedback.scale" in params:
-            raise ConfigError(f"{source}: axes.controller.feedback.scale = {_fmt(params['controller.feedback.scale'])}: "
-                              "has no effect, this point uses controller.gain_rule: kappa (which chooses the scale); "
-                              "add the axis controller.gain_rule: [paper] to sweep the scale")
+            raise ConfigError(
+                f"{source}: axes.controller.feedback.scale = {_fmt(params['controller.feedback.scale'])}: "
+                "has no effect, this point uses controller.gain_rule: kappa (which chooses the scale); "
+                "add the axis controller.gain_rule: [paper] to sweep the scale"
+            )
         if build:
             try:
                 exp = Experiment(lc)
