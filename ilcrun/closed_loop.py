@@ -49,14 +49,18 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 import pinocchio as pin
 
 from .errors import RelativeDegreeError
 from .law import MixedILCLaw
-from .model import minverse
+from .model import ArmModel, minverse
+from .output import FrameOutput, LinearOutput
+
+if TYPE_CHECKING:  # experiment imports this module
+    from .experiment import Experiment, ExperimentResult
 
 PARALLEL_MIN_LANES = 2  # fewer lanes: pin.aba / minverse; more (one shared model): abaInParallel on all lanes
 
@@ -305,9 +309,9 @@ class _Mat:
 class Lane:
     """One lane's closed loop: plant, controller's model, output map, law, reference, start and bounds."""
 
-    plant: object
-    ctrl: object
-    output: object
+    plant: ArmModel
+    ctrl: ArmModel
+    output: LinearOutput | FrameOutput
     law: MixedILCLaw
     y_d: np.ndarray          # (N, p, r+1)
     q0: np.ndarray
@@ -877,8 +881,8 @@ def displacement_samples(disturbances: Sequence[Disturbance]) -> list[int]:
 class TrialState:
     """One experiment's progress through its trials (the ILC trial loop)."""
 
-    exp: object
-    result: object
+    exp: Experiment
+    result: ExperimentResult
     w: np.ndarray
     w_last: np.ndarray
     j: int = 0
