@@ -49,7 +49,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence, cast
 
 import numpy as np
 import pinocchio as pin
@@ -213,7 +213,7 @@ class _Dynamics:
                 q = Q[0]
                 return aba(model, data, q, V[0], T0[0])[None], minv(model, data, q)[:, cols][None]
 
-            self.aba, self.drift_and_B = aba1, drift1
+            self.aba, self.drift_and_B = aba1, drift1  # type: ignore[method-assign]  # per-instance fast path
 
     def take(self, keep: np.ndarray) -> "_Dynamics":
         new = object.__new__(_Dynamics)
@@ -221,6 +221,7 @@ class _Dynamics:
         new.arms = [a for a, k in zip(self.arms, keep) if k]
         new.P = len(new.arms)
         if not self.shared:
+            assert self._datas is not None  # one data per arm when the lanes' models differ
             new._datas = [d for d, k in zip(self._datas, keep) if k]
         return new
 
@@ -335,6 +336,11 @@ class Lane:
 
 class _Consts:
     """Per-lane constants as arrays over lanes (first axis); matrices as :class:`_Mat`."""
+
+    C: np.ndarray | None
+    GX: _Mat | None
+    G2C: _Mat | None
+    Cm: _Mat | None
 
     PER_LANE = ("Kqrp", "Kqrc", "model_loop", "q_max", "dq_max", "same", "C", "GX", "G2C", "Cm", "KHpm", "KHcm",
                 "U0m", "U1m", "U2m", "Ur_invm", "gUrm", "Pinm", "gUr_s", "ulim")
@@ -514,25 +520,26 @@ class ClosedLoop:
         Q, V = X[..., :n], X[..., n:]
         # 1. controller's model
         a0, B = cd.drift_and_B(Q, V, K.Kqrc - K.KHcm.mv(X))
+        # type ignores in this step: the branch taken (linear output, model loop) fixes which optionals are set
         linear = K.GX is not None
         if linear:
             J, Jdv = K.C, None
-            D = mm(J, B) if not K.Cm.shared else mm(K.Cm.M[0], B)
+            D = mm(J, B) if not K.Cm.shared else mm(K.Cm.M[0], B)  # type: ignore[arg-type, union-attr]
         else:
             y0, J, Jdv = self._output(K, cd, Q, V, lanes)
             D = mm(J, B)
         # 2.-3. the law's input (noise is already in c: c = sum_i Ups_i (y_d^(i) - n^(i)))
         if K.fb_any:
             if linear:
-                L2m = None if K.no_model else K.G2C.mv(a0)
+                L2m = None if K.no_model else K.G2C.mv(a0)  # type: ignore[union-attr]  # linear: G2C set
                 L2p = None if K.all_model else K.U2m.mv(y2p)
-                U2L2 = L2m if K.all_model else (L2p if K.no_model else np.where(K.model_loop[:, None], L2m, L2p))
-                e_fb = c - K.GX.mv(X) - U2L2
+                U2L2 = L2m if K.all_model else (L2p if K.no_model else np.where(K.model_loop[:, None], L2m, L2p))  # type: ignore[arg-type]
+                e_fb = c - K.GX.mv(X) - U2L2  # type: ignore[union-attr]  # linear: GX set
             else:
-                y1 = mm(J, V[..., None])[..., 0]
-                L2m = None if K.no_model else mm(J, a0[..., None])[..., 0] + Jdv
+                y1 = mm(J, V[..., None])[..., 0]  # type: ignore[arg-type]  # frame output: J from _output
+                L2m = None if K.no_model else mm(J, a0[..., None])[..., 0] + Jdv  # type: ignore[arg-type]
                 L2 = L2m if K.all_model else (y2p if K.no_model else np.where(K.model_loop[:, None], L2m, y2p))
-                e_fb = c - K.U0m.mv(y0) - K.U1m.mv(y1) - K.U2m.mv(L2)
+                e_fb = c - K.U0m.mv(y0) - K.U1m.mv(y1) - K.U2m.mv(L2)  # type: ignore[arg-type]
             if self.m == 1:  # Lfb e = Gamma Ups_r D^-1 Ups_r^-1 e is a scalar product per lane
                 u = W + K.gUr_s * e_fb / D[..., 0]
             else:
@@ -561,7 +568,7 @@ class ClosedLoop:
                 Jp = lanes[0].output.evaluate(lanes[0].plant, Q, V)[1]
             else:
                 Jp = np.stack([l.output.evaluate(l.plant, Q[i], V[i])[1] for i, l in enumerate(lanes)])
-            Dp = mm(Jp, Bp)
+            Dp = mm(Jp, Bp)  # type: ignore[arg-type]  # J set by either branch
         out = StepOut(X, u, a, D, Dp, J, Jdv, None if linear else y0)
         if not integrate:
             return out
@@ -608,10 +615,11 @@ class ClosedLoop:
                     tau_all[d.k:d.k_end, i, d.idx] += d.delta
                 else:
                     jumps.setdefault(d.k, []).append((i, d))
-        tau_on = None if tau_all is None else tau_all.any(axis=(1, 2))
+        tau_on = None if tau_all is None else cast(np.ndarray, tau_all.any(axis=(1, 2)))  # axes given: an array
         c_all = np.stack([self.reference_terms(i, z) for i, z in enumerate(noises)], axis=1) \
             if any(z is not None for z in noises) else self.c
         comp = self.compiled(tau_all is not None)
+        div_at: list[float | None]
         if comp is not None:
             from .compiled import CompiledTrials
 
@@ -629,7 +637,7 @@ class ClosedLoop:
         Dr = np.full((N, P0, m, m), nan)
         Yr = None if self.linear else np.full((N, P0, p, self.r + 1), nan)  # linear: y from q, q', q'' afterwards
         Dpr = np.full((N, P0, m, m), nan) if plant_D else None
-        div_at: list[float | None] = [None] * P0
+        div_at = [None] * P0
         reasons = [""] * P0
 
         alive = np.arange(P0)
@@ -705,6 +713,7 @@ class ClosedLoop:
                     xb2 = xb * xb
             te = None
             if tau_on is not None and tau_on[k]:
+                assert tau_all is not None  # tau_on is only set with tau_all
                 te = tau_all[k, 0] if one else (tau_all[k] if full else tau_all[k, alive])
             if one:
                 c_k, W_k = c_rows[k], W_rows[k]
