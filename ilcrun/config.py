@@ -19,7 +19,7 @@ import math
 import operator
 import os
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import TYPE_CHECKING, Annotated, Any, Callable, Literal, Union
 
 import yaml
 from pydantic import (
@@ -37,6 +37,9 @@ from pydantic import (
 
 from .errors import ConfigError
 
+if TYPE_CHECKING:
+    from pydantic_core import InitErrorDetails
+
 # --------------------------------------------------------------------------- numbers
 
 _BINOPS = {
@@ -46,7 +49,7 @@ _BINOPS = {
     ast.Div: operator.truediv,
     ast.Pow: operator.pow,
 }
-_UNOPS = {ast.UAdd: operator.pos, ast.USub: operator.neg}
+_UNOPS: dict[type, Callable[[Any], Any]] = {ast.UAdd: operator.pos, ast.USub: operator.neg}
 _NAMES = {"pi": math.pi, "e": math.e}
 
 
@@ -375,9 +378,10 @@ def _without_reference_tags(err: ValidationError) -> ValidationError:
     errs = err.errors()
     if not any(x in _REFERENCE_TAGS for e in errs for x in e["loc"]):
         return err
-    details = []
+    details: list[InitErrorDetails] = []
     for e in errs:
-        d = {"type": e["type"], "loc": tuple(x for x in e["loc"] if x not in _REFERENCE_TAGS), "input": e.get("input")}
+        d: InitErrorDetails = {"type": e["type"], "loc": tuple(x for x in e["loc"] if x not in _REFERENCE_TAGS),
+                               "input": e.get("input")}
         if "ctx" in e:
             d["ctx"] = e["ctx"]
         details.append(d)
@@ -727,6 +731,7 @@ class ExperimentConfig(_Strict):
     def _check(self) -> "ExperimentConfig":
         ref = self.reference
         if ref.kind == "periodic":
+            assert isinstance(ref, PeriodicReference)  # the kind tag selects the member
             span = ref.repetitions * ref.period
             if abs(self.horizon - span) > 1e-9 * max(1.0, span):
                 raise ValueError(
@@ -767,7 +772,7 @@ class ExperimentConfig(_Strict):
             )
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
             raise ValueError(f"dt = {self.dt:g} does not divide horizon = {self.horizon:g}")
-        if self.reference.kind == "min_jerk" and self.reference.tf > self.horizon:
+        if isinstance(self.reference, ReferenceConfig) and self.reference.tf > self.horizon:  # kind min_jerk
             raise ValueError(f"reference.tf = {self.reference.tf:g} is longer than horizon = {self.horizon:g}")
         qf = self.controller.qfilter
         if qf is not None and qf.cutoff >= 0.5 / self.dt:
@@ -821,6 +826,8 @@ def default_result_file(stem: str) -> Path:
 
 class LoadedConfig:
     """A validated config with the file it came from and its original text."""
+
+    overrides: list[str]  # the --set assignments applied, set by load_config
 
     def __init__(self, config: ExperimentConfig, path: Path | None, text: str, raw: dict, source: str | None = None):
         self.config = config
