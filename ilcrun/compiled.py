@@ -42,7 +42,7 @@ import numpy as np
 try:  # casadi is a dependency; a broken install only loses this backend
     import casadi as ca
 except Exception:  # pragma: no cover
-    ca = None
+    ca = None  # type: ignore[assignment]  # the backend reports itself unavailable
 
 STEP_CHECK_TOL = 1e-10
 _CACHE: dict = {}       # key -> _Compiled or the reason it is unavailable (str)
@@ -125,6 +125,9 @@ class _Layout:
 class _Compiled:
     """The compiled step, trial and Jacobian functions of one key."""
 
+    dynamics_error: float  # set by compiled() after the self-check
+    step_error: float
+
     def __init__(self, lane, has_tau: bool, carry_y2: bool = False):
         from .symbolic import SymbolicArm, chol_solve, cholesky, frame_output, solve_small
 
@@ -169,6 +172,7 @@ class _Compiled:
         sol = chol_solve(Lc, ca.horzcat(Kqrc - Kc * q - Hc * v - bc, Sm))
         a0, B = sol[:, 0], sol[:, 1:]
         if out.linear:
+            assert C is not None  # unpacked above for a linear output
             y0, J, Jdv = C @ q, C, SX.zeros(p, 1)
         else:
             y0, J, Jdv = frame_output(sc, out, q, v, sc.world_placements(q, liMi))
@@ -381,7 +385,7 @@ def _check_step(comp: _Compiled, lane, has_tau: bool, samples: int = 4, seed: in
     worst = 0.0
     for i in range(samples):
         S0 = np.concatenate([X[i], Y2[i]])[:ns]
-        args = [S0, W[i], c[i]] + ([tau[i]] if has_tau else []) + [par]
+        args = [S0, W[i], c[i]] + ([tau[i]] if tau is not None else []) + [par]  # tau is drawn iff has_tau
         sn, rec = (r.ravel() for r in _call(comp.step, args))
         pairs = [(sn[:2 * n], ref.x_next[i]), (rec[lay.rec["a"]], ref.a[i]), (rec[lay.rec["u"]], ref.u[i]),
                  (rec[lay.rec["D"]], ref.D[i].ravel())]
