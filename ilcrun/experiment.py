@@ -21,7 +21,7 @@ from typing import Callable, Literal
 import numpy as np
 
 from .closed_loop import ClosedLoop, Disturbance, Lane, Rollout, check_decoupling, displacement_samples, run_trials
-from .config import LoadedConfig, error_source
+from .config import LoadedConfig, ReferenceConfig, error_source
 from .errors import ConfigError, IlcrunError
 from .law import MixedILCLaw
 from .model import ArmModel
@@ -57,6 +57,9 @@ _QUASI_STATIC: dict[tuple, np.ndarray] = {}  # quasi-static guesses of this proc
 
 class Experiment:
     """Everything needed to run the iterations, built once from a validated config."""
+
+    _loop: ClosedLoop   # built on first use by closed_loop()
+    _mloop: ClosedLoop  # and by model_loop()
 
     def __init__(self, loaded: LoadedConfig):
         try:
@@ -122,7 +125,7 @@ class Experiment:
             delta = _broadcast(d.delta, len(idx), f"disturbances.{i}.delta")
             k0 = int(round(d.t / self.dt))
             k1 = int(round((d.t + d.duration) / self.dt)) if d.kind == "torque" else None
-            if d.kind == "torque" and k1 <= k0:
+            if d.kind == "torque" and k1 is not None and k1 <= k0:  # k1 is set for a torque pulse
                 raise ConfigError(
                     f"disturbances.{i}.duration = {d.duration:g}: a torque pulse must last at least one step dt = "
                     f"{self.dt:g}"
@@ -170,6 +173,7 @@ class Experiment:
                     )
                 )
                 if cfg.reference.kind == "min_jerk":
+                    assert isinstance(cfg.reference, ReferenceConfig)  # the kind tag selects the member
                     raise ConfigError(
                         f"reference: the minimum-jerk reference from y0 = {list(cfg.reference.y0)} to yf = "
                         f"{list(cfg.reference.yf)} in tf = {cfg.reference.tf:g} s has a derivative of order {k} "
@@ -329,6 +333,7 @@ class Experiment:
             if self.reference.period_samples:
                 ks = np.mod(ks, span)
             return np.column_stack([np.interp(ks, idx, us[:, c]) for c in range(self.plant.m)])
+        assert isinstance(self.cfg.reference, ReferenceConfig)  # kind min_jerk here
         tf = self.cfg.reference.tf
         ts = np.linspace(0.0, tf, points)
         yd = min_jerk(ts, self.y_d[0, :, 0], self.y_d[-1, :, 0], tf, order=0)[:, :, 0]
