@@ -84,6 +84,7 @@ def register(app: typer.Typer) -> None:
                 w = learner.initial_feedforward()
                 j, tr = -1, None
             else:
+                assert trial is not None  # checked above: TRIAL is given without --initial
                 is_run = trial.is_file() and h5py.is_hdf5(trial)
                 if is_run:
                     tr, j = MeasuredTrial.from_run(trial, trial_index)
@@ -140,6 +141,7 @@ def register(app: typer.Typer) -> None:
         say(f"wrote {output} ({len(exp.t)} samples, dt = {exp.dt:g} s, columns t, "
             f"{', '.join('u_ff_' + a for a in learner.actuated)})")
         if cert is not None:
+            assert tr is not None  # certified only about a measured trial
             console.print(Text(f"certificate about {tr.source}: {cert.summary()} ({cert.explanation()})"),
                               soft_wrap=True)
             if not cert.verdict.startswith("converges"):

@@ -146,6 +146,7 @@ class SweepWriter:
         self.resume = resume
         self.protect = [Path(p) for p in (sweep.path, sweep.base.path, *protect) if p is not None]
         journal.protect_as(sweep.path, "sweep file")
+        assert sweep.base.path is not None  # the base config is loaded from its file
         journal.protect_as(sweep.base.path, "base config")
         if self.path.exists() and self.path.is_dir():
             raise OutputExistsError(f"{self.path}: is a directory, not a result file")
@@ -204,11 +205,13 @@ class SweepWriter:
         run itself then says why). Points that vary reference.path are not covered."""
         import hashlib
 
+        from ..config import FileReference
         from ..references import resolve_reference_path
 
         ref = self.sweep.base.config.reference
         if ref.kind != "file":
             return ""
+        assert isinstance(ref, FileReference)  # the kind tag selects the member
         try:
             path = resolve_reference_path(ref.path, self.sweep.base.base_dir)
             return hashlib.sha256(path.read_bytes()).hexdigest()
@@ -218,8 +221,12 @@ class SweepWriter:
     def _reference_changed(self, where, stored) -> ConfigError | None:
         if stored is None or str(stored) == self._reference_sha256():
             return None  # a file of an older version has no reference_sha256: not checked
+        from ..config import FileReference
+
+        ref = self.sweep.base.config.reference
+        assert isinstance(ref, FileReference)  # a stored hash that differs: the same base, reading a file
         return ConfigError(f"{where}: --resume: the reference file reference.path = "
-                           f"'{self.sweep.base.config.reference.path}' has changed since this file was written (its "
+                           f"'{ref.path}' has changed since this file was written (its "
                            "content differs); use --force to start over or -o for another file")
 
     def _changed(self, where) -> ConfigError:
