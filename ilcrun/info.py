@@ -56,7 +56,7 @@ def _urdf_joint_types(text: str | None) -> dict[str, str]:
         root = ET.fromstring(text)
     except ET.ParseError:
         return {}
-    return {j.get("name"): j.get("type") for j in root.findall("joint") if j.get("name") and j.get("type")}
+    return {name: kind for j in root.findall("joint") if (name := j.get("name")) and (kind := j.get("type"))}
 
 
 def urdf_info(model: pin.Model, source: str = "<urdf>", urdf_text: str | None = None) -> dict:

@@ -171,7 +171,7 @@ class FeedbackController:
     def reset(self) -> None:
         """Start a trial: no previous sample (y''_{k-1} = 0 at the first call)."""
         self._y2 = np.zeros(self.p)
-        self._prev = None     # (J, J' q') of the previous call, for ddq_prev
+        self._prev: tuple | None = None     # (J, J' q') of the previous call, for ddq_prev
         self._calls = 0
 
     def sample(self, t: float) -> int:

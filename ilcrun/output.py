@@ -119,7 +119,7 @@ class FrameOutput:
         return y, J6[:3][self.idx], np.array(acc.linear)[self.idx]
 
     def describe(self) -> dict:
-        d = {"kind": f"frame_{self.kind}", "frame": self.frame}
+        d: dict = {"kind": f"frame_{self.kind}", "frame": self.frame}
         d.update(
             {"axis": self.axis.tolist()}
             if self.kind == "angle"

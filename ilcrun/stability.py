@@ -428,7 +428,8 @@ def _with_end(rep: StabilityReport, result) -> StabilityReport:
     return rep
 
 
-def kappa_table(exp, scales: Sequence[float], law=None) -> list[tuple[float, bool, float, "StabilityReport"]]:
+def kappa_table(exp, scales: Sequence[float] | np.ndarray,
+                law=None) -> list[tuple[float, bool, float, "StabilityReport"]]:
     """(scale, stable, ||K - K_fb||, report) of ``law`` (default the experiment's) with each feedback scale, the
     closed loop linearised as configured at the final equilibrium of the controller's model (the plant is unknown to
     the controller). Scales where ``I + Gamma Ups_r`` is singular are left out."""
