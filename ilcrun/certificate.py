@@ -400,6 +400,7 @@ def certify(exp, ro, w: np.ndarray, stability=None, iterations: int | None = Non
         if j == 1:
             smax = est
         curve.append((j, est))
+    assert smax is not None  # js starts at j = 1
     # still growing at J (the last value is the largest and above 1): look further, up to GROWTH_HORIZON iterations,
     # so that the verdict does not depend on how few iterations happen to be configured
     while curve[-1][1] >= max(c[1] for c in curve) and curve[-1][1] > 1.0 and curve[-1][1] <= GROWTH_LIMIT \

@@ -260,6 +260,7 @@ class MixedILCLaw:
         du = np.einsum("kab,kb->ka", L, e_ff)
         if self.qfilter is None:
             return u + du
+        assert self.dt is not None  # the experiment builds its law with the trials' dt
         if self.qfilter.apply == "input":
             return self.qfilter(u + du, self.dt)
         return u + self.qfilter(du, self.dt)

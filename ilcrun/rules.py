@@ -175,6 +175,7 @@ class Rule:
         if law.qfilter is not None:  # the configured Q-filter on the input or on the increment, as for the paper's law
             new = law.qfilter(new, law.dt) if law.qfilter.apply == "input" else w + law.qfilter(new - w, law.dt)
         if self.name == "constrained":  # the bounds hold exactly (after any filter)
+            assert self.u_lim is not None  # the constrained rule is built with the input limits
             new = np.clip(new, -self.u_lim, self.u_lim)
         return new
 

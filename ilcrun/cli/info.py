@@ -154,6 +154,7 @@ def register(app: typer.Typer) -> None:
 
                 d = config_info(load_config(config, set_))
             else:
+                assert urdf is not None  # exactly one of config and --urdf, checked above
                 d = urdf_file_info(urdf)
         except IlcrunError as exc:
             fail(exc, 2)
