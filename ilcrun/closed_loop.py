@@ -11,8 +11,10 @@ State of one lane at sample ``t_k = k dt`` (k = 0 .. N-1, ``N = T/dt + 1``)::
 
 One step (the paper's equations (4)-(6), with the algebraic loop resolved as configured, see :mod:`ilcrun.law`):
 
-1. controller's model at x_k: ``a0 = ABA(q, q', tau_p)``, ``B = M^-1 S`` (one lane: :func:`ilcrun.model.minverse`; a batch: one ``abaInParallel`` call on the columns
-   ``tau0`` and ``tau0 + S e_i``, q'' being affine in tau, so B is their difference; equal to rounding), the output's ``y = h(q)``, ``J = dh/dq``, ``J' q'``,
+1. controller's model at x_k: ``a0 = ABA(q, q', tau_p)``, ``B = M^-1 S`` (one lane: :func:`ilcrun.model.minverse`; a
+batch: one ``abaInParallel`` call on the columns
+   ``tau0`` and ``tau0 + S e_i``, q'' being affine in tau, so B is their difference; equal to rounding), the output's
+   ``y = h(q)``, ``J = dh/dq``, ``J' q'``,
    so ``D = J B`` and ``L_f^2 h = J a0 + J' q'``;
 2. measured derivatives the feedback sees: ``lie = [y, J q', L2] + noise_k`` with ``L2 = L_f^2 h`` (``model``
    loop; its noise entry is dropped: it is a prediction) or ``L2 = y''_{k-1}`` (``previous_step``);
@@ -47,14 +49,18 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence, cast
 
 import numpy as np
 import pinocchio as pin
 
 from .errors import RelativeDegreeError
 from .law import MixedILCLaw
-from .model import minverse
+from .model import ArmModel, minverse
+from .output import FrameOutput, LinearOutput
+
+if TYPE_CHECKING:  # experiment imports this module
+    from .experiment import Experiment, ExperimentResult
 
 PARALLEL_MIN_LANES = 2  # fewer lanes: pin.aba / minverse; more (one shared model): abaInParallel on all lanes
 
@@ -92,7 +98,7 @@ class Rollout:
     diverged_at: float | None = None
     reason: str = ""
     disturbances: list = field(default_factory=list)
-    D_plant: np.ndarray | None = None   # (N, m, m) plant decoupling matrix, when the plant is not the controller's model
+    D_plant: np.ndarray | None = None  # (N, m, m) plant decoupling matrix, when the plant is not the controller's model
     noise: np.ndarray | None = None     # (N, p, r+1) measurement noise added to what the law saw
 
     @property
@@ -142,7 +148,8 @@ def check_decoupling(D: np.ndarray, t: np.ndarray, d_min: float, d_cond_max: flo
         raise RelativeDegreeError(
             f"{where}: relative degree lost at t = {t[k_bad]:.4f} s: decoupling matrix D(x) = J M^-1 S has smallest "
             f"singular value {smin[i]:.3g} (threshold divergence.d_min = {d_min:g}) and condition number "
-            f"{cond[i]:.3g} (threshold divergence.d_cond_max = {d_cond_max:g}); Assumption 1 fails, the gains (6) need D^-1"
+            f"{cond[i]:.3g} (threshold divergence.d_cond_max = {d_cond_max:g}); Assumption 1 fails, the gains (6) need "
+            f"D^-1"
         )
 
 
@@ -206,7 +213,7 @@ class _Dynamics:
                 q = Q[0]
                 return aba(model, data, q, V[0], T0[0])[None], minv(model, data, q)[:, cols][None]
 
-            self.aba, self.drift_and_B = aba1, drift1
+            self.aba, self.drift_and_B = aba1, drift1  # type: ignore[method-assign]  # per-instance fast path
 
     def take(self, keep: np.ndarray) -> "_Dynamics":
         new = object.__new__(_Dynamics)
@@ -214,6 +221,7 @@ class _Dynamics:
         new.arms = [a for a, k in zip(self.arms, keep) if k]
         new.P = len(new.arms)
         if not self.shared:
+            assert self._datas is not None  # one data per arm when the lanes' models differ
             new._datas = [d for d, k in zip(self._datas, keep) if k]
         return new
 
@@ -302,9 +310,9 @@ class _Mat:
 class Lane:
     """One lane's closed loop: plant, controller's model, output map, law, reference, start and bounds."""
 
-    plant: object
-    ctrl: object
-    output: object
+    plant: ArmModel
+    ctrl: ArmModel
+    output: LinearOutput | FrameOutput
     law: MixedILCLaw
     y_d: np.ndarray          # (N, p, r+1)
     q0: np.ndarray
@@ -312,8 +320,10 @@ class Lane:
     q_max: float = 100.0
     dq_max: float = 1e4
     backend: str = "pinocchio"   # auto | pinocchio | casadi (simulation.backend)
-    jit: bool = False            # simulation.jit
-    u_lim: np.ndarray | None = None  # (m,) input limits |u_i| <= u_lim_i saturating the plant's input (robot.effort_limits)
+    jit: bool = False  # simulation.jit
+    u_lim: np.ndarray | None = (
+        None  # (m,) input limits |u_i| <= u_lim_i saturating the plant's input (robot.effort_limits)
+    )
 
     @classmethod
     def of(cls, exp, model: bool = False) -> "Lane":
@@ -326,6 +336,11 @@ class Lane:
 
 class _Consts:
     """Per-lane constants as arrays over lanes (first axis); matrices as :class:`_Mat`."""
+
+    C: np.ndarray | None
+    GX: _Mat | None
+    G2C: _Mat | None
+    Cm: _Mat | None
 
     PER_LANE = ("Kqrp", "Kqrc", "model_loop", "q_max", "dq_max", "same", "C", "GX", "G2C", "Cm", "KHpm", "KHcm",
                 "U0m", "U1m", "U2m", "Ur_invm", "gUrm", "Pinm", "gUr_s", "ulim")
@@ -354,7 +369,9 @@ class _Consts:
         self.U0m, self.U1m, self.U2m = _Mat(U[:, 0]), _Mat(U[:, 1]), _Mat(U[:, 2])
         self.Ur_invm, self.gUrm = _Mat(Ur_inv), _Mat(gUr)
         self.Pinm = _Mat(np.array([l.law.input_map for l in lanes]))
-        self.gUr_s = gUr[:, :, 0] * Ur_inv[:, :, 0] if gUr.shape[1] == 1 else None  # m = 1: Gamma Ups_r Ups_r^-1, (P, 1)
+        self.gUr_s = (
+            gUr[:, :, 0] * Ur_inv[:, :, 0] if gUr.shape[1] == 1 else None
+        )  # m = 1: Gamma Ups_r Ups_r^-1, (P, 1)
         # input limits (P, m): inf for a lane without; None when no lane has any (the step then does not clip)
         m = lanes[0].plant.m
         self.ulim = None if all(getattr(l, "u_lim", None) is None for l in lanes) else np.array(
@@ -491,7 +508,8 @@ class ClosedLoop:
     def step(self, X, y2p, W, c, K: _Consts | None = None, tau_ext=None, lanes=None, ctrl_dyn=None,
              plant_dyn=None, integrate: bool = True, plant_D: bool = False) -> StepOut:
         """One sample of every lane (module docstring, items 1-5). ``X`` (P, 2n), ``y2p`` (P, p) the measured y''
-        of the previous step, ``W`` (P, m) feedforward, ``c`` (P, m) = sum_i Ups^fb_i (y_d^(i)(t_k) - n^(i)(t_k)) with the
+        of the previous step, ``W`` (P, m) feedforward, ``c`` (P, m) = sum_i Ups^fb_i (y_d^(i)(t_k) - n^(i)(t_k)) with
+        the
         measurement noise n the feedback sees, ``tau_ext`` (P, n) or None. A single lane may also be given without the
         lane axis (X (2n,), ...) with ``K = consts.one()``: the same arithmetic on 1-D arrays, which is cheaper."""
         K = K or self.consts
@@ -502,25 +520,26 @@ class ClosedLoop:
         Q, V = X[..., :n], X[..., n:]
         # 1. controller's model
         a0, B = cd.drift_and_B(Q, V, K.Kqrc - K.KHcm.mv(X))
+        # type ignores in this step: the branch taken (linear output, model loop) fixes which optionals are set
         linear = K.GX is not None
         if linear:
             J, Jdv = K.C, None
-            D = mm(J, B) if not K.Cm.shared else mm(K.Cm.M[0], B)
+            D = mm(J, B) if not K.Cm.shared else mm(K.Cm.M[0], B)  # type: ignore[arg-type, union-attr]
         else:
             y0, J, Jdv = self._output(K, cd, Q, V, lanes)
             D = mm(J, B)
         # 2.-3. the law's input (noise is already in c: c = sum_i Ups_i (y_d^(i) - n^(i)))
         if K.fb_any:
             if linear:
-                L2m = None if K.no_model else K.G2C.mv(a0)
+                L2m = None if K.no_model else K.G2C.mv(a0)  # type: ignore[union-attr]  # linear: G2C set
                 L2p = None if K.all_model else K.U2m.mv(y2p)
-                U2L2 = L2m if K.all_model else (L2p if K.no_model else np.where(K.model_loop[:, None], L2m, L2p))
-                e_fb = c - K.GX.mv(X) - U2L2
+                U2L2 = L2m if K.all_model else (L2p if K.no_model else np.where(K.model_loop[:, None], L2m, L2p))  # type: ignore[arg-type]
+                e_fb = c - K.GX.mv(X) - U2L2  # type: ignore[union-attr]  # linear: GX set
             else:
-                y1 = mm(J, V[..., None])[..., 0]
-                L2m = None if K.no_model else mm(J, a0[..., None])[..., 0] + Jdv
+                y1 = mm(J, V[..., None])[..., 0]  # type: ignore[arg-type]  # frame output: J from _output
+                L2m = None if K.no_model else mm(J, a0[..., None])[..., 0] + Jdv  # type: ignore[arg-type]
                 L2 = L2m if K.all_model else (y2p if K.no_model else np.where(K.model_loop[:, None], L2m, y2p))
-                e_fb = c - K.U0m.mv(y0) - K.U1m.mv(y1) - K.U2m.mv(L2)
+                e_fb = c - K.U0m.mv(y0) - K.U1m.mv(y1) - K.U2m.mv(L2)  # type: ignore[arg-type]
             if self.m == 1:  # Lfb e = Gamma Ups_r D^-1 Ups_r^-1 e is a scalar product per lane
                 u = W + K.gUr_s * e_fb / D[..., 0]
             else:
@@ -549,7 +568,7 @@ class ClosedLoop:
                 Jp = lanes[0].output.evaluate(lanes[0].plant, Q, V)[1]
             else:
                 Jp = np.stack([l.output.evaluate(l.plant, Q[i], V[i])[1] for i, l in enumerate(lanes)])
-            Dp = mm(Jp, Bp)
+            Dp = mm(Jp, Bp)  # type: ignore[arg-type]  # J set by either branch
         out = StepOut(X, u, a, D, Dp, J, Jdv, None if linear else y0)
         if not integrate:
             return out
@@ -596,10 +615,11 @@ class ClosedLoop:
                     tau_all[d.k:d.k_end, i, d.idx] += d.delta
                 else:
                     jumps.setdefault(d.k, []).append((i, d))
-        tau_on = None if tau_all is None else tau_all.any(axis=(1, 2))
+        tau_on = None if tau_all is None else cast(np.ndarray, tau_all.any(axis=(1, 2)))  # axes given: an array
         c_all = np.stack([self.reference_terms(i, z) for i, z in enumerate(noises)], axis=1) \
             if any(z is not None for z in noises) else self.c
         comp = self.compiled(tau_all is not None)
+        div_at: list[float | None]
         if comp is not None:
             from .compiled import CompiledTrials
 
@@ -617,7 +637,7 @@ class ClosedLoop:
         Dr = np.full((N, P0, m, m), nan)
         Yr = None if self.linear else np.full((N, P0, p, self.r + 1), nan)  # linear: y from q, q', q'' afterwards
         Dpr = np.full((N, P0, m, m), nan) if plant_D else None
-        div_at: list[float | None] = [None] * P0
+        div_at = [None] * P0
         reasons = [""] * P0
 
         alive = np.arange(P0)
@@ -662,7 +682,7 @@ class ClosedLoop:
                 for i, d in jumps[k]:
                     if i in pos:
                         j = pos[i]
-                        apply_jump(Xv[j], d, n, lambda q, j=j: pd.minv(j, q))
+                        apply_jump(Xv[j], d, n, lambda q, j=j, pd=pd: pd.minv(j, q))
             # divergence bounds on the state at t_k (the start, after a jump, after each step): a lane out of them
             # stops here, its samples from k on stay NaN
             if not ((X @ X <= xb2) if one else (X.max() <= xb and X.min() >= -xb)):  # ||x|| <= b: every |x_i| <= b
@@ -693,6 +713,7 @@ class ClosedLoop:
                     xb2 = xb * xb
             te = None
             if tau_on is not None and tau_on[k]:
+                assert tau_all is not None  # tau_on is only set with tau_all
                 te = tau_all[k, 0] if one else (tau_all[k] if full else tau_all[k, alive])
             if one:
                 c_k, W_k = c_rows[k], W_rows[k]
@@ -809,7 +830,9 @@ class ClosedLoop:
         tf = None if tau_ext is None else np.repeat(tau_ext, L, axis=0)
         tl = self._copies_of(np.repeat(lane_of, L))
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            st = tl.step(np.ascontiguousarray(Xf), np.ascontiguousarray(Y2f), np.ascontiguousarray(Zf[:, d:]), cf, tau_ext=tf)
+            st = tl.step(
+                np.ascontiguousarray(Xf), np.ascontiguousarray(Y2f), np.ascontiguousarray(Zf[:, d:]), cf, tau_ext=tf
+            )
         nxt = st.x_next if d == 2 * n else np.concatenate([st.x_next, st.y2], axis=1)
         res = {}
         for name, val in (("s", nxt), ("u", st.u), ("y", st.y), ("D", st.D)):
@@ -846,7 +869,8 @@ def apply_jump(x: np.ndarray, d: Disturbance, n: int, minv: Callable) -> None:
 
 
 def divergence_reason(qa: float, va: float, q_max: float, dq_max: float) -> str:
-    """Why a state with ``max |q_i| = qa`` and ``max |q'_i| = va`` is outside the divergence bounds ('' if it is not)."""
+    """Why a state with ``max |q_i| = qa`` and ``max |q'_i| = va`` is outside the divergence bounds ('' if it is
+    not)."""
     if not (np.isfinite(qa) and np.isfinite(va)):
         return "non-finite state"
     if qa > q_max:
@@ -866,8 +890,8 @@ def displacement_samples(disturbances: Sequence[Disturbance]) -> list[int]:
 class TrialState:
     """One experiment's progress through its trials (the ILC trial loop)."""
 
-    exp: object
-    result: object
+    exp: Experiment
+    result: ExperimentResult
     w: np.ndarray
     w_last: np.ndarray
     j: int = 0

@@ -42,7 +42,7 @@ import numpy as np
 try:  # casadi is a dependency; a broken install only loses this backend
     import casadi as ca
 except Exception:  # pragma: no cover
-    ca = None
+    ca = None  # type: ignore[assignment]  # the backend reports itself unavailable
 
 STEP_CHECK_TOL = 1e-10
 _CACHE: dict = {}       # key -> _Compiled or the reason it is unavailable (str)
@@ -125,6 +125,9 @@ class _Layout:
 class _Compiled:
     """The compiled step, trial and Jacobian functions of one key."""
 
+    dynamics_error: float  # set by compiled() after the self-check
+    step_error: float
+
     def __init__(self, lane, has_tau: bool, carry_y2: bool = False):
         from .symbolic import SymbolicArm, chol_solve, cholesky, frame_output, solve_small
 
@@ -169,6 +172,7 @@ class _Compiled:
         sol = chol_solve(Lc, ca.horzcat(Kqrc - Kc * q - Hc * v - bc, Sm))
         a0, B = sol[:, 0], sol[:, 1:]
         if out.linear:
+            assert C is not None  # unpacked above for a linear output
             y0, J, Jdv = C @ q, C, SX.zeros(p, 1)
         else:
             y0, J, Jdv = frame_output(sc, out, q, v, sc.world_placements(q, liMi))
@@ -343,14 +347,16 @@ def compiled_for(lane, has_tau: bool, carry_y2: bool = False):
 
 
 def warn_fallback(reason: str, explicit: bool) -> None:
-    msg = f"warning: simulation.backend = {'casadi' if explicit else 'auto'}: the compiled step is not used ({reason}); using pinocchio"
+    msg = (f"warning: simulation.backend = {'casadi' if explicit else 'auto'}: the compiled step is not used "
+           f"({reason}); using pinocchio")
     if msg not in _WARNED:
         _WARNED.add(msg)
         print(msg, file=sys.stderr)
 
 
 def warn_fallback_jit(reason: str) -> None:
-    msg = f"warning: simulation.jit = true: the step is not compiled to machine code ({reason}); using CasADi's virtual machine"
+    msg = (f"warning: simulation.jit = true: the step is not compiled to machine code ({reason}); using CasADi's "
+           "virtual machine")
     if msg not in _WARNED:
         _WARNED.add(msg)
         print(msg, file=sys.stderr)
@@ -379,7 +385,7 @@ def _check_step(comp: _Compiled, lane, has_tau: bool, samples: int = 4, seed: in
     worst = 0.0
     for i in range(samples):
         S0 = np.concatenate([X[i], Y2[i]])[:ns]
-        args = [S0, W[i], c[i]] + ([tau[i]] if has_tau else []) + [par]
+        args = [S0, W[i], c[i]] + ([tau[i]] if tau is not None else []) + [par]  # tau is drawn iff has_tau
         sn, rec = (r.ravel() for r in _call(comp.step, args))
         pairs = [(sn[:2 * n], ref.x_next[i]), (rec[lay.rec["a"]], ref.a[i]), (rec[lay.rec["u"]], ref.u[i]),
                  (rec[lay.rec["D"]], ref.D[i].ravel())]
@@ -446,7 +452,8 @@ class CompiledTrials:
                 Lc, K = comp.trial_width(L)
                 Lp = Lc * K
 
-                def per_step(arr, rows):  # (N, P, rows) -> (rows, G Lp) lane-major, zero-padded to Lp samples
+                def per_step(arr, rows, G=G, Lp=Lp, L=L, a=a, b=b, li=li):
+                    """(N, P, rows) -> (rows, G Lp) lane-major, zero-padded to Lp samples."""
                     out = np.zeros((rows, G, Lp))
                     out[:, :, :L] = arr[a:b][:, li].transpose(2, 1, 0)
                     return out.reshape(rows, G * Lp)
@@ -457,8 +464,10 @@ class CompiledTrials:
                 args.append(np.stack([self.params[i] for i in li], axis=1))
                 states, rec = _call(f, args)
                 states = states.reshape(ns, G, Lp)[:, :, :L].transpose(2, 1, 0)  # (L, G, ns): state after each step
-                rec = rec.reshape(-1, G, Lp)[:, :, :L].transpose(2, 1, 0)         # (L, G, nrec)
-                Xin = np.concatenate([S[alive][None, :, :2 * n], states[:-1, :, :2 * n]], axis=0)  # state at each sample
+                rec = rec.reshape(-1, G, Lp)[:, :, :L].transpose(2, 1, 0)  # (L, G, nrec)
+                Xin = np.concatenate(
+                    [S[alive][None, :, : 2 * n], states[:-1, :, : 2 * n]], axis=0
+                )  # state at each sample
                 still = []
                 for g, j in enumerate(alive):
                     i = idx[j]
@@ -498,7 +507,7 @@ def _apply_jumps(loop, S, idx, alive, events) -> None:
     for i, d in events:
         if i in pos:
             plant = loop.lanes[i].plant
-            apply_jump(S[pos[i]], d, loop.n, lambda q: minverse(plant.model, plant.model.createData(), q))
+            apply_jump(S[pos[i]], d, loop.n, lambda q, plant=plant: minverse(plant.model, plant.model.createData(), q))
 
 
 def jacobians(comp: _Compiled, lanes, X, Y2, W, c, tau_ext, threads: int = 1) -> dict:

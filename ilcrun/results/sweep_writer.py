@@ -19,8 +19,7 @@ from typing import TYPE_CHECKING, Any
 import h5py
 import numpy as np
 
-from .. import SCHEMA_VERSION, __version__
-from .. import journal
+from .. import SCHEMA_VERSION, __version__, journal
 from ..errors import ConfigError, OutputExistsError
 from . import names as N
 from .describe import describe_point, describe_sweep, strip_scales
@@ -56,7 +55,9 @@ def write_trial_pieces(folder: Path, items: list[tuple], keep_previous: bool) ->
 
 def write_point_piece(folder: Path, rec: dict) -> Path:
     """A finished point, durable (``point_<index>.h5``, group ``/point`` as ``/points/<id>`` of the sweep file)."""
-    return journal.atomic_h5(folder / f"point_{rec['index']:06d}.h5", lambda f: write_point_group(f.create_group("point"), rec))
+    return journal.atomic_h5(
+        folder / f"point_{rec['index']:06d}.h5", lambda f: write_point_group(f.create_group("point"), rec)
+    )
 
 
 def write_point_group(g: h5py.Group, rec: dict) -> None:
@@ -145,6 +146,7 @@ class SweepWriter:
         self.resume = resume
         self.protect = [Path(p) for p in (sweep.path, sweep.base.path, *protect) if p is not None]
         journal.protect_as(sweep.path, "sweep file")
+        assert sweep.base.path is not None  # the base config is loaded from its file
         journal.protect_as(sweep.base.path, "base config")
         if self.path.exists() and self.path.is_dir():
             raise OutputExistsError(f"{self.path}: is a directory, not a result file")
@@ -166,8 +168,10 @@ class SweepWriter:
         if resume:
             pass
         elif (self.path.exists() or self.path.is_symlink()) and not force:
-            raise OutputExistsError(f"{self.path}: result file exists; use --resume to complete it, --force to replace it "
-                                    "or -o to choose another file")
+            raise OutputExistsError(
+                f"{self.path}: result file exists; use --resume to complete it, --force to replace it "
+                "or -o to choose another file"
+            )
         if force:
             journal.check_replaceable(self.path, protect=self.protect)
         prepare_folder(self.path)
@@ -201,11 +205,13 @@ class SweepWriter:
         run itself then says why). Points that vary reference.path are not covered."""
         import hashlib
 
+        from ..config import FileReference
         from ..references import resolve_reference_path
 
         ref = self.sweep.base.config.reference
         if ref.kind != "file":
             return ""
+        assert isinstance(ref, FileReference)  # the kind tag selects the member
         try:
             path = resolve_reference_path(ref.path, self.sweep.base.base_dir)
             return hashlib.sha256(path.read_bytes()).hexdigest()
@@ -215,8 +221,12 @@ class SweepWriter:
     def _reference_changed(self, where, stored) -> ConfigError | None:
         if stored is None or str(stored) == self._reference_sha256():
             return None  # a file of an older version has no reference_sha256: not checked
+        from ..config import FileReference
+
+        ref = self.sweep.base.config.reference
+        assert isinstance(ref, FileReference)  # a stored hash that differs: the same base, reading a file
         return ConfigError(f"{where}: --resume: the reference file reference.path = "
-                           f"'{self.sweep.base.config.reference.path}' has changed since this file was written (its "
+                           f"'{ref.path}' has changed since this file was written (its "
                            "content differs); use --force to start over or -o for another file")
 
     def _changed(self, where) -> ConfigError:
@@ -246,8 +256,10 @@ class SweepWriter:
                     if not g.attrs.get("done", False):
                         continue
                     if "params_key" not in g.attrs or "params" not in g.attrs:
-                        raise ConfigError(f"{file}: --resume: /points/{gid} has no attribute params_key (the point's "
-                                          "identity); the file is damaged: use --force to start over or -o for another file")
+                        raise ConfigError(
+                            f"{file}: --resume: /points/{gid} has no attribute params_key (the point's "
+                            "identity); the file is damaged: use --force to start over or -o for another file"
+                        )
                     key = str(g.attrs["params_key"])
                     if key not in keys:
                         raise self._not_in_sweep(file, gid, g.attrs["params"])
@@ -323,10 +335,17 @@ class SweepWriter:
     def __enter__(self) -> "SweepWriter":
         self.folder.mkdir()
         journal.fsync_dir(self.folder.parent)
-        journal.atomic_json(self.folder / "meta.json", {"kind": "sweep", "target": str(self.path),
-                                                        "created_utc": self.created or _now(),
-                                                        "base_text": self.sweep.base.text, "sweep_text": self.sweep.text,
-                                                        "reference_sha256": self._reference_sha256()})
+        journal.atomic_json(
+            self.folder / "meta.json",
+            {
+                "kind": "sweep",
+                "target": str(self.path),
+                "created_utc": self.created or _now(),
+                "base_text": self.sweep.base.text,
+                "sweep_text": self.sweep.text,
+                "reference_sha256": self._reference_sha256(),
+            },
+        )
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -487,7 +506,9 @@ class SweepWriter:
     @guard_space
     def finish(self) -> Path:
         missing = len(self.sweep.points) - len(self.done)
-        self._assemble("complete" if missing == 0 else "incomplete", "" if missing == 0 else f"{missing} points missing")
+        self._assemble(
+            "complete" if missing == 0 else "incomplete", "" if missing == 0 else f"{missing} points missing"
+        )
         ok = journal.place(self.tmp, self.path, force=self.force, own=self.own, protect=self.protect)
         self.final_path = self.path if ok else self.tmp
         self.refused = not ok
@@ -512,9 +533,13 @@ def _check_resumable(path: Path) -> None:
         with h5py.File(path, "r", locking=False) as f:
             check_sweep_file(f, str(path), finished_only=True)
     except DamagedFileError as exc:
-        raise ConfigError(f"{exc} (--resume cannot continue from it; use --force to start over or -o for another file)") from None
+        raise ConfigError(
+            f"{exc} (--resume cannot continue from it; use --force to start over or -o for another file)"
+        ) from None
     except OSError as exc:
-        raise ConfigError(f"{path}: --resume: not a readable sweep result file ({' '.join(str(exc).split())[:160]})") from None
+        raise ConfigError(
+            f"{path}: --resume: not a readable sweep result file ({' '.join(str(exc).split())[:160]})"
+        ) from None
 
 
 def _text(group: h5py.Group, name: str, text: str) -> None:
