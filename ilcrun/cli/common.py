@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import os
 import sys
-from typing import Any, NoReturn
+from pathlib import Path
+from typing import Any, NoReturn, Sequence
 
 import numpy as np
 import typer
@@ -39,6 +40,31 @@ def hard_exit(code: int) -> NoReturn:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
+
+
+def place_text(out: Path, text: str, what: str, force: bool, protect: Sequence[Path | str]) -> None:
+    """Write ``text`` to ``out`` without ever clobbering: a temporary file beside it, then the project's no-clobber
+    placement (:func:`ilcrun.journal.place`; ``--force`` replaces only a regular file that is not protected).
+    Interrupted: nothing is written, exit 130; refused or failed: one line, exit 2."""
+    from .. import journal
+    from ..errors import IlcrunError
+
+    tmp = out.parent / f".{out.name}.{os.getpid()}.tmp"
+    try:
+        tmp.write_text(text)
+        placed = journal.place(tmp, out, force=force, protect=[Path(p) for p in protect])
+    except KeyboardInterrupt:
+        tmp.unlink(missing_ok=True)
+        err_console.print(Text(f"interrupted while writing: no {what} was written"), soft_wrap=True)
+        raise typer.Exit(130) from None
+    except IlcrunError as exc:
+        tmp.unlink(missing_ok=True)
+        fail(exc, 2)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        fail(IlcrunError(f"{out}: cannot write ({exc.strerror or exc})"), 2)
+    if not placed:
+        fail(IlcrunError(journal.refused_message(out, tmp, what)), 2)
 
 
 def say(text: str) -> None:

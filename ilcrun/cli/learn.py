@@ -3,13 +3,12 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-from .common import console, err_console, fail
+from .common import console, err_console, fail, place_text
 
 _HELP = (
     "Compute the feedforward of the next trial from a measured trial: TRIAL is an ilcrun run file (its learning trial "
@@ -112,22 +111,7 @@ def register(app: typer.Typer) -> None:
             fail(exc, 2)
             return
         text = feedforward_csv(exp.t, w, learner.actuated)
-        tmp = output.parent / f".{output.name}.{os.getpid()}.tmp"
-        try:
-            tmp.write_text(text)
-            placed = journal.place(tmp, output, force=force, protect=protect)
-        except KeyboardInterrupt:
-            tmp.unlink(missing_ok=True)
-            err_console.print(Text("interrupted while writing: nothing was written"), soft_wrap=True)
-            raise typer.Exit(130) from None
-        except IlcrunError as exc:
-            tmp.unlink(missing_ok=True)
-            fail(exc, 2)
-        except OSError as exc:
-            tmp.unlink(missing_ok=True)
-            fail(IlcrunError(f"{output}: cannot write ({exc.strerror or exc})"), 2)
-        if not placed:
-            fail(IlcrunError(journal.refused_message(output, tmp, "feedforward file")), 2)
+        place_text(output, text, "feedforward file", force, protect)
         if tr is not None:
             step = float(np.max(np.abs(w - np.asarray(tr.u_ff, dtype=float))))
             say(f"trial {j} ({tr.source}): RMS {ro.rms:.4g} rad; next feedforward: max |w_{j + 1}| = "

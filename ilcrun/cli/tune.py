@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from .common import console, err_console, fail
+from .common import console, err_console, fail, place_text
 
 _HELP = (
     "Tune the controller of an experiment: keep the problem (robot, output, reference, horizon, dt, iterations, "
@@ -140,22 +140,7 @@ def register(app: typer.Typer) -> None:
         res.searched.extend(_relocate_paths(res.raw, lc, out.parent))
         text = tuned_yaml(lc, res)
         yaml.safe_load(text)  # what is written parses
-        tmp = out.parent / f".{out.name}.{os.getpid()}.tmp"
-        try:
-            tmp.write_text(text)
-            placed = journal.place(tmp, out, force=force, protect=[config])  # never clobbers without --force
-        except KeyboardInterrupt:
-            tmp.unlink(missing_ok=True)
-            err_console.print(Text("interrupted while writing: no YAML was written"), soft_wrap=True)
-            raise typer.Exit(130) from None
-        except IlcrunError as exc:
-            tmp.unlink(missing_ok=True)
-            fail(exc, 2)
-        except OSError as exc:
-            tmp.unlink(missing_ok=True)
-            fail(IlcrunError(f"{out}: cannot write ({exc.strerror or exc})"), 2)
-        if not placed:
-            fail(IlcrunError(journal.refused_message(out, tmp, "tuned config")), 2)
+        place_text(out, text, "tuned config", force, [config])  # never clobbers without --force
         if not quiet:
             t = Table(title=f"best of {res.runs} learning runs ({res.elapsed:.0f} s)")
             for col in ("#", "law", "RMS trial 0 [rad]", f"RMS trial {len(res.chosen.rms) - 1} [rad]"):
