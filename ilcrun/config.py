@@ -471,7 +471,8 @@ class LearningConfig(_Strict):
         description="Largest number of conjugate-gradient iterations "
         "(norm_optimal) or projected-gradient iterations (constrained) per update.",
     )
-    cg_tol: Num = Field(default=1.0e-8, gt=0, lt=1, description="Relative residual at which conjugate gradients stop.")
+    cg_tol: Num = Field(default=1.0e-8, ge=1e-15, lt=1,
+                        description="Relative residual at which conjugate gradients stop (1e-15 .. 1).")
 
     @field_validator("beta")
     @classmethod

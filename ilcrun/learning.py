@@ -145,7 +145,7 @@ class FeedbackController:
         from .closed_loop import ClosedLoop, Lane
 
         lane = Lane(exp.ctrl, exp.ctrl, exp.output, exp.law, exp.y_d, exp.q0, exp.dt, exp.cfg.divergence.q_max,
-                    exp.cfg.divergence.dq_max, backend="pinocchio")
+                    exp.cfg.divergence.dq_max, backend="pinocchio", u_lim=getattr(exp, "u_lim", None))
         self.loop = ClosedLoop([lane], backend="pinocchio")
         self.exp = exp
         self.dt = float(exp.dt)
@@ -176,6 +176,8 @@ class FeedbackController:
 
     def sample(self, t: float) -> int:
         """The sample index k of time t (nearest grid point; t within [-dt/2, T + dt/2])."""
+        if not math.isfinite(t):
+            raise ValueError(f"t = {t!r} s is not a finite time")
         k = int(math.floor(t / self.dt + 0.5))
         if not 0 <= k < self.N:
             raise ValueError(f"t = {t!r} s is outside the trial [0, {(self.N - 1) * self.dt:g}] s")
@@ -198,6 +200,9 @@ class FeedbackController:
                 raise ValueError("loop previous_step needs the measured y'' of the previous sample: pass ddy_prev (p,) "
                                  "or ddq_prev (n,)")
         X = np.concatenate((q, dq)).astype(float, copy=False)
+        if X.shape != (2 * self.exp.plant.n,) or not np.isfinite(X).all():
+            raise ValueError(f"compute_input: q and dq must be {self.exp.plant.n} finite numbers each, got q = "
+                             f"{np.asarray(q).tolist()}, dq = {np.asarray(dq).tolist()}")
         s = self.loop.step(X, self._y2, self._w[k], self._c[k], self._K, integrate=False)
         if self.needs_ddy:
             self._prev = (s.J, s.Jdv)

@@ -73,12 +73,21 @@ from .errors import ConfigError, IlcrunError
 POWER_ITERATIONS = 20
 
 
+#: magnitudes of the learning weights' entries (beyond them the cost sums over a trial overflow or underflow)
+WEIGHT_MIN, WEIGHT_MAX = 1e-100, 1e100
+
+
 def weight_matrix(value, m: int, name: str, definite: bool) -> np.ndarray:
     """An m x m weight of ``controller.learning`` (a scalar, m diagonal entries, or m x m), symmetric and positive
     definite (``definite``) or semidefinite, else one ConfigError line."""
     from .law import _one_gain
 
     W = _one_gain(value, m, f"controller.learning.{name}")
+    big = float(np.abs(W).max())
+    nonzero = np.abs(W[W != 0])
+    if big > WEIGHT_MAX or (nonzero.size and float(nonzero.min()) < WEIGHT_MIN):
+        raise ConfigError(f"controller.learning.{name} = {value!r}: entries must be 0 or between {WEIGHT_MIN:g} and "
+                          f"{WEIGHT_MAX:g} in magnitude (the costs' sums over the trial would overflow or underflow)")
     if not np.allclose(W, W.T, rtol=0, atol=1e-12 * max(1.0, float(np.abs(W).max()))):
         raise ConfigError(f"controller.learning.{name} = {value!r}: must be symmetric")
     lo = float(np.linalg.eigvalsh(0.5 * (W + W.T)).min())
@@ -224,7 +233,10 @@ class Rule:
         k = 0
         while k < self.iterations and rr > self.tol ** 2 * bb:
             hp = self._H(tm, p)
-            a = rr / float(np.sum(p * hp))
+            php = float(np.sum(p * hp))
+            if not (np.isfinite(php) and php > 0):  # the residual is at rounding level: no further descent
+                break
+            a = rr / php
             x += a * p
             r -= a * hp
             rr_new = float(np.sum(r * r))

@@ -181,6 +181,20 @@ def test_controller_input_equals_the_stored_input(case):
         assert np.abs(Learner(exp).law_input(tr) - ro.u).max() <= 1e-12 * max(1.0, np.abs(ro.u).max())
 
 
+def test_controller_saturates_as_the_core_does():
+    """With robot.effort_limits binding, the controller's u is the core's saturated u sample by sample."""
+    umax = float(np.abs(Experiment(config_from_dict(_raw())).run().iterations[-1].u).max())
+    lim = 0.7 * umax
+    for backend in ("pinocchio", "casadi"):
+        exp = Experiment(config_from_dict(_raw(**{"robot.effort_limits": [lim], "simulation.backend": backend})))
+        ro = exp.run().iterations[-1]
+        assert np.isclose(np.abs(ro.u).max(), lim)  # the limit binds in the stored trial
+        ctrl = Learner(exp).controller(ro.u_ff)
+        u = np.array([ctrl.compute_input(tk, ro.q[k], ro.dq[k]) for k, tk in enumerate(ro.t)])
+        assert np.abs(u).max() <= lim
+        assert np.abs(u - ro.u).max() <= 1e-12 * umax, backend
+
+
 def test_controller_refuses_what_it_cannot_compute():
     exp = Experiment(config_from_dict(_raw(**{"controller.feedback.loop": "previous_step"})))
     learner = Learner(exp)
@@ -193,6 +207,12 @@ def test_controller_refuses_what_it_cannot_compute():
         ctrl.compute_input(0.6, q, v, ddy_prev=[0.0])
     with pytest.raises(TrialError, match="shape"):
         learner.controller(np.zeros((3, 1)))
+    with pytest.raises(ValueError, match="finite numbers"):
+        ctrl.compute_input(0.01, np.array([np.nan, 0.0]), v, ddy_prev=[0.0])
+    with pytest.raises(ValueError, match="finite numbers"):
+        ctrl.compute_input(0.01, q[:1], v, ddy_prev=[0.0])
+    with pytest.raises(ValueError, match="not a finite time"):
+        ctrl.compute_input(float("nan"), q, v, ddy_prev=[0.0])
 
 
 # ------------------------------------------------------------------------------------------------ certificate
