@@ -273,3 +273,29 @@ def test_continue_bad_input_is_one_line_exit_2(new_files, tmp_path):
     assert r.exit_code == 0, r.output
     with RunFile(tmp_path / "own.h5") as f:
         assert f.n_trials == 3
+
+
+_SHORT = ["--set", "horizon=1", "--set", "dt=0.005", "--set", "reference.tf=0.6", "--set", "disturbances=[]"]
+
+
+def test_continue_of_a_damaged_file_is_one_line_and_a_failed_new_trial_exits_1(tmp_path):
+    """A trial member missing: one line naming it, exit 2, nothing written. A new trial that loses the relative
+    degree is a result (exit 1), not bad input."""
+    cfg = str(ROOT / "configs" / "two_link.yaml")
+    good = tmp_path / "a.h5"
+    r = _cli("run", cfg, *_SHORT, "--set", "iterations=2", "-o", str(good), "-q")
+    assert r.exit_code == 0, r.output
+    bad = tmp_path / "d.h5"
+    shutil.copyfile(good, bad)
+    with h5py.File(bad, "a") as f:
+        del f["iterations/0001/e"]
+    r = _cli("continue", str(bad), "--iterations", "1", "-o", str(tmp_path / "dc.h5"))
+    line = r.output.strip()
+    assert r.exit_code == 2 and "\n" not in line and "/iterations/0001/e: missing" in line, r.output
+    assert not (tmp_path / "dc.h5").exists()
+    steep = tmp_path / "g.h5"
+    r = _cli("run", cfg, *_SHORT, "--set", "iterations=3", "--set", "controller.feedforward.scale=8",
+             "--set", "evaluation=false", "-o", str(steep), "-q")
+    assert r.exit_code == 0, r.output
+    r = _cli("continue", str(steep), "--iterations", "2", "-o", str(tmp_path / "g5.h5"))
+    assert r.exit_code == 1 and "relative degree lost" in r.output, r.output

@@ -36,7 +36,7 @@ def register(app: typer.Typer) -> None:
         from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
         from rich.text import Text
 
-        from ..errors import IlcrunError
+        from ..errors import IlcrunError, RelativeDegreeError
         from ..extend import continue_run
         from ..journal import PlacementRefused
         from ..progress import make_progress
@@ -54,14 +54,19 @@ def register(app: typer.Typer) -> None:
             with progress:
                 new, res, _an, _exp, J = continue_run(result, iterations, output, force, on_rollout=on_rollout)
         except KeyboardInterrupt:
-            err_console.print(Text("interrupted: the continued run did not finish; the original is unchanged"),
-                                  soft_wrap=True)
+            from ..extend import default_continue_path
+
+            out = output if output is not None else default_continue_path(result)
+            err_console.print(Text(f"interrupted: the continued run did not finish; the original is unchanged; its "
+                                   f"finished trials are kept in {out} (status incomplete) or, if that name was taken, "
+                                   f"in the hidden .{out.name}.<pid>.tmp file and .run folder beside it"),
+                              soft_wrap=True)
             raise typer.Exit(130) from None
         except PlacementRefused as exc:
             fail(exc, 2)
             return
-        except IlcrunError as exc:
-            fail(exc, 1 if started[0] else 2)
+        except IlcrunError as exc:  # a trial that failed (relative degree lost) is a result, not bad input: exit 1
+            fail(exc, 1 if started[0] or isinstance(exc, RelativeDegreeError) else 2)
             return
         ev = f", evaluation RMS {res.evaluation.rms:.4g}" if res.evaluation is not None else ""
         last = f"{res.iterations[-1].rms:.4g}" if res.iterations else "-"

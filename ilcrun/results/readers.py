@@ -266,9 +266,21 @@ class RunFile(_File):
 
     def rollout(self, j: int | None, y_d: np.ndarray | None = None):
         """Trial ``j`` as the simulation's :class:`ilcrun.closed_loop.Rollout`, bit for bit (resume, continue)."""
-        from .run_writer import rollout_from_group
+        from .run_writer import ROLLOUT_KEYS, rollout_from_group
 
-        return rollout_from_group(self.trial_group(j), y_d)
+        g = self.trial_group(j)
+        for key in ROLLOUT_KEYS:
+            if key not in g:
+                raise ResultFileError(f"{self.path}: damaged result file: {g.name}/{key}: missing")
+        try:
+            ro = rollout_from_group(g, y_d)
+        except (KeyError, OSError, ValueError, TypeError) as exc:
+            why = " ".join(f"{exc.__class__.__name__}: {exc}".split())[:200]
+            raise ResultFileError(f"{self.path}: damaged result file: {g.name}: cannot be read ({why})") from None
+        if not np.isfinite(ro.u_ff).all() and not ro.diverged:
+            raise ResultFileError(f"{self.path}: damaged result file: {g.name}/u_ff: not finite in a trial that did "
+                                  "not diverge")
+        return ro
 
     # ------------------------------------------------------------------ summary and analysis
     @property
