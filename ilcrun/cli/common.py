@@ -67,6 +67,18 @@ def place_text(out: Path, text: str, what: str, force: bool, protect: Sequence[P
         fail(IlcrunError(journal.refused_message(out, tmp, what)), 2)
 
 
+def task_progress(quiet: bool) -> Any:
+    """The progress display of a command that counts rollouts of unknown total: description, bar, count, elapsed
+    time; a live bar on a terminal, plain periodic lines otherwise (:func:`ilcrun.progress.make_progress`); it
+    disappears when done."""
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+
+    from ..progress import make_progress
+
+    return make_progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                         console=console, disable=quiet, transient=True)
+
+
 def say(text: str) -> None:
     """One plain line on stdout (no markup, no wrapping)."""
     console.print(text, markup=False, soft_wrap=True)

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from .common import console, err_console, fail
+from .common import console, err_console, fail, task_progress
 
 _HELP = (
     "Add N learning trials to a finished run from its stored state, and redo its evaluation rollout: the new file "
@@ -33,16 +33,13 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar."),
     ) -> None:
         from rich.markup import escape
-        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
         from rich.text import Text
 
         from ..errors import IlcrunError, RelativeDegreeError
         from ..extend import continue_run
         from ..journal import PlacementRefused
-        from ..progress import make_progress
 
-        progress = make_progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                 TimeElapsedColumn(), console=console, disable=quiet, transient=True)
+        progress = task_progress(quiet)
         task = progress.add_task(f"continue {escape(result.name)}: rollouts", total=None)
         started = [False]
 

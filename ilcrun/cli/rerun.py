@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from .common import console, err_console, fail
+from .common import console, err_console, fail, task_progress
 
 _HELP = (
     "Run the experiment stored in a result file again, from the file alone (its /config_resolved and the URDF text "
@@ -33,23 +33,12 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar."),
     ) -> None:
         from rich.markup import escape
-        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
         from rich.text import Text
 
         from ..errors import IlcrunError
-        from ..progress import make_progress
         from ..rerun import rerun as do_rerun
 
-        # a live bar on a terminal, plain periodic lines otherwise (ilcrun.progress)
-        progress = make_progress(
-            TextColumn("{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            console=console,
-            disable=quiet,
-            transient=True,
-        )
+        progress = task_progress(quiet)
         task = progress.add_task(f"rerun of {escape(result.name)}: rollouts", total=None)
         try:
             with progress:

@@ -118,7 +118,7 @@ def run(
         return
     except IlcrunError as exc:
         err = type(exc)(f"{exc} [{_kept(writer)}, status incomplete]")
-        err.hard = getattr(exc, "hard", False)
+        err.hard = exc.hard
         fail(err, 1)
         return
     wall = time.perf_counter() - t0

@@ -153,12 +153,11 @@ def register(app: typer.Typer) -> None:
             return
         except IlcrunError as exc:
             err = type(exc)(f"{exc} [{_kept(writer)}]")
-            err.hard = getattr(exc, "hard", False)
+            err.hard = exc.hard
             fail(err, 1)
             return
         finally:
-            if scheduler and hasattr(executor, "close"):
-                executor.close()
+            executor.close()
         wall = time.perf_counter() - t0
         if not quiet:
             _print_best(console, path, sw)

@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from .common import console, err_console, fail, place_text
+from .common import console, err_console, fail, place_text, task_progress
 
 _HELP = (
     "Tune the controller of an experiment: keep the problem (robot, output, reference, horizon, dt, iterations, "
@@ -79,7 +79,6 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar and no table."),
     ) -> None:
         import yaml
-        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
         from rich.table import Table
         from rich.text import Text
 
@@ -106,18 +105,8 @@ def register(app: typer.Typer) -> None:
 
         from rich.markup import escape
 
-        from ..progress import make_progress
 
-        # a live bar on a terminal, plain periodic lines otherwise; the name printed as it is (no markup)
-        progress = make_progress(
-            TextColumn("{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            console=console,
-            disable=quiet,
-            transient=True,
-        )
+        progress = task_progress(quiet)  # the name printed as it is (no markup)
         task = progress.add_task(f"tune {escape(lc.name)}: feedback (stability at the final equilibrium)", total=None)
 
         def on_progress(stage: str, done: int, total: int) -> None:
