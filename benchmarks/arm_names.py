@@ -1,4 +1,4 @@
-"""Write the README section "Joint and frame names of the shipped arms" from `ilcrun info` (ilcrun.info).
+"""Write the README section "Joint and frame names of the shipped arms" from `ilcrun info` (ilcrun.experiment.inspect).
 
 Run from the repository root: ``python benchmarks/arm_names.py`` rewrites the part of README.md between the
 markers; ``python benchmarks/arm_names.py --check`` exits 1 if it is out of date (tests/test_info.py checks it too).
@@ -21,7 +21,7 @@ def _vec(v) -> str:
 
 
 def section() -> str:
-    from ilcrun.info import urdf_file_info
+    from ilcrun.experiment.inspect import urdf_file_info
 
     lines = [BEGIN, "", "| arm (`robot.urdf`) | used by | joints (index: name, type, axis; link mass) | frames (type; position at q = 0 [m]) |",
              "|---|---|---|---|"]

@@ -34,11 +34,11 @@ import pinocchio as pin
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ilcrun import compiled  # noqa: E402
-from ilcrun.closed_loop import ClosedLoop, Lane  # noqa: E402
+from ilcrun.loop import casadi_step as compiled  # noqa: E402
+from ilcrun.loop.closed_loop import ClosedLoop, Lane  # noqa: E402
 from ilcrun.config import config_from_dict, load_config  # noqa: E402
-from ilcrun.experiment import Experiment  # noqa: E402
-from ilcrun.model import example_robot_data_dir  # noqa: E402
+from ilcrun.experiment.experiment import Experiment  # noqa: E402
+from ilcrun.model.arm import example_robot_data_dir  # noqa: E402
 
 REPEAT = int(os.environ.get("BENCH_REPEAT", "3"))
 

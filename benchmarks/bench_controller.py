@@ -1,5 +1,5 @@
 """Benchmark of the feedback term as a real-time controller (issue 12, item 3): the per-call time of
-:meth:`ilcrun.learning.FeedbackController.compute_input` (the core's step, items 1-3, ``integrate=False``, on its 1-D
+:meth:`ilcrun.real_arm.learner.FeedbackController.compute_input` (the core's step, items 1-3, ``integrate=False``, on its 1-D
 single-lane path) for a 1 kHz loop.
 
 For each shipped arm (configs/two_link.yaml, configs/three_link.yaml) and both loop resolutions (``model``,
@@ -8,7 +8,7 @@ states in time order, cycling through the trial until at least ``CALLS`` (defaul
 ``time.perf_counter_ns``; report median, p99, p99.9 and max per call, and check that the inputs equal the trial's
 stored u (largest difference), and record the machine's load average. For comparison: the floor of this path, one ``pinocchio.aba`` plus one
 ``pinocchio.computeMinverse`` call from Python at the same states, and one call of the compiled CasADi step
-(``ilcrun.compiled``, virtual machine; it also integrates the RK4 step the controller does not need).
+(``ilcrun.loop.casadi_step``, virtual machine; it also integrates the RK4 step the controller does not need).
 Writes benchmarks/results/bench_controller.json and prints the README table.
 
     python benchmarks/bench_controller.py
@@ -30,7 +30,7 @@ import pinocchio as pin
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ilcrun.learning import Learner  # noqa: E402
+from ilcrun.real_arm.learner import Learner  # noqa: E402
 
 CALLS = int(os.environ.get("BENCH_CALLS", "20000"))
 ARMS = ("two_link", "three_link")
@@ -90,8 +90,8 @@ def bench_arm(name: str, loop: str) -> dict:
     out = {"arm": name, "n": exp.ctrl.n, "m": exp.ctrl.m, "loop": loop, "dt": exp.dt, "samples": N,
            "compute_input": stats(ts), "floor_aba_minverse": stats(fl), "max_abs_u_minus_stored": du}
     try:
-        from ilcrun.closed_loop import Lane
-        from ilcrun.compiled import compiled_for, lane_params
+        from ilcrun.loop.closed_loop import Lane
+        from ilcrun.loop.casadi_step import compiled_for, lane_params
 
         lane = Lane.of(exp)
         comp = compiled_for(lane, False)

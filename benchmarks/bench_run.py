@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from ilcrun.config import load_config  # noqa: E402
-from ilcrun.experiment import Experiment  # noqa: E402
+from ilcrun.experiment.experiment import Experiment  # noqa: E402
 
 
 def best_of(fn, repeat=3):
@@ -63,7 +63,7 @@ def main() -> None:
     t_build, exp = best_of(lambda: Experiment(load_config(cfg)), repeat=1)
     exp.initial_feedforward()  # quasi-static guess, cached
     t_run, res = best_of(exp.run, repeat=3)
-    from ilcrun.analysis import analyze_run
+    from ilcrun.analysis.run import analyze_run
 
     t_an, _ = best_of(lambda: analyze_run(exp, res), repeat=3)
     results.update(build_s=t_build, analysis_s=t_an)

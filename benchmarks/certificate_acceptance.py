@@ -3,7 +3,7 @@
 For each case: run J trials of the shipped config (evaluation off) through the library, record the feedforward
 updates dw_j = w_{j+1} - w_j, and compute the observed contraction ratio ||dw_{j+1}|| / ||dw_j|| over the trials
 where ||dw_j|| / ||w_j|| lies in [1e-10, 1e-6] (the linear regime, above the rounding floor). The certificate
-(``ilcrun.certificate.certify``) is computed about the last trial, as ``ilcrun run`` does, and about trial 0, as
+(``ilcrun.analysis.certificate.certify``) is computed about the last trial, as ``ilcrun run`` does, and about trial 0, as
 ``ilcrun certify`` does, and its spectral radius compared with the observed late ratio (median over the window).
 Cases: two_link (200 trials), three_link (100 trials), two_link without its Q-filter (50 trials, expected not to
 converge). Writes benchmarks/results/certificate_acceptance.json and prints a Markdown table for the README.
@@ -23,11 +23,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ilcrun.certificate import TrialMap, certify  # noqa: E402
-from ilcrun.closed_loop import run_trials  # noqa: E402
+from ilcrun.analysis.certificate import TrialMap, certify  # noqa: E402
+from ilcrun.loop.closed_loop import run_trials  # noqa: E402
 from ilcrun.config import load_config  # noqa: E402
-from ilcrun.experiment import Experiment  # noqa: E402
-from ilcrun.stability import analyze  # noqa: E402
+from ilcrun.experiment.experiment import Experiment  # noqa: E402
+from ilcrun.analysis.stability import analyze  # noqa: E402
 
 CASES = [("two_link", 200, []), ("three_link", 100, []), ("two_link", 50, ["controller.qfilter=null"])]
 

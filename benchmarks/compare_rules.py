@@ -7,7 +7,7 @@ iterations, no evaluation rollout):
 * ``paper_law_model_loop``: the same with ``controller.feedback.loop: model``;
 * ``feedforward_only``: ``controller.feedback.enabled: false``; ``feedback_only``: ``controller.feedforward.enabled:
   false``; ``arimoto``: ``rule: arimoto`` with ``upsilon: [0.5, 0.1]`` (configs/compare/arimoto.yaml's gains);
-* ``norm_optimal``, ``gradient``, ``model_free``, ``constrained`` (ilcrun.rules) on the position error
+* ``norm_optimal``, ``gradient``, ``model_free``, ``constrained`` (ilcrun.rules.base) on the position error
   (``upsilon: [1, 0, 0]``), without the Q-filter, with the weights of configs/compare/<rule>.yaml (Q = 1, S = 0.01,
   R = 0; gradient beta auto; model_free beta 1.5, alpha 0.05 N m, the same on every arm); ``constrained`` with
   ``robot.effort_limits`` = 1.01 x the largest quasi-static input of the arm, per input (binding wherever the motion
@@ -42,10 +42,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ilcrun.closed_loop import run_trials  # noqa: E402
+from ilcrun.loop.closed_loop import run_trials  # noqa: E402
 from ilcrun.config import load_config  # noqa: E402
 from ilcrun.errors import IlcrunError  # noqa: E402
-from ilcrun.experiment import Experiment  # noqa: E402
+from ilcrun.experiment.experiment import Experiment  # noqa: E402
 
 ARMS = ["two_link", "three_link", "three_link_two_motors", "double_pendulum"]
 RULES = ["paper_law", "norm_optimal", "gradient", "model_free", "constrained", "arimoto", "paper_law_model_loop",
@@ -74,7 +74,7 @@ def _limits(arm: str) -> list[float]:
 
 def one(job):
     arm, rule, seed, lim = job
-    from ilcrun.stability import analyze
+    from ilcrun.analysis.stability import analyze
 
     sets = ["iterations=10", "evaluation=false", *SETS[rule]]
     if rule == "constrained":

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ilcrun.trajectory import min_jerk
+from ilcrun.reference.min_jerk import min_jerk
 
 
 def samples() -> tuple[np.ndarray, np.ndarray]:

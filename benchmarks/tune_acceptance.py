@@ -29,11 +29,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from ilcrun.sweep.batch import run_batch  # noqa: E402
+from ilcrun.experiment.batch import run_batch  # noqa: E402
 from ilcrun.config import LoadedConfig, load_config, validate_raw  # noqa: E402
-from ilcrun.experiment import Experiment  # noqa: E402
-from ilcrun.model import example_robot_data_dir  # noqa: E402
-from ilcrun.tune import FB_LAMBDAS, LOOPS, TuneError, _verdict, tune  # noqa: E402
+from ilcrun.experiment.experiment import Experiment  # noqa: E402
+from ilcrun.model.arm import example_robot_data_dir  # noqa: E402
+from ilcrun.tuning.search import FB_LAMBDAS, LOOPS, TuneError, _verdict, tune  # noqa: E402
 
 LITERAL = {"epsilon": 0.9, "gain_rule": "paper",
            "feedback": {"enabled": True, "upsilon": [20, 10, 1], "scale": 1.0, "loop": "model"},
@@ -175,7 +175,7 @@ def main() -> None:
         tuned_path.parent.mkdir(parents=True, exist_ok=True)
         exp = Experiment(loaded(row["raw"], ROOT / "configs"))
         res = exp.run()
-        from ilcrun.analysis import analyze_run
+        from ilcrun.analysis.run import analyze_run
 
         an = analyze_run(exp, res)
         rec, dev = recovery(res.evaluation, exp.y_d[-1, 0, 0])

@@ -1,5 +1,5 @@
 """`python -m ilcrun ...` runs the CLI."""
 
-from .cli import main_process
+from ilcrun.cli import main_process
 
 main_process()

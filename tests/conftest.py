@@ -20,7 +20,7 @@ def root() -> Path:
 
 @pytest.fixture(scope="session")
 def arm():
-    from ilcrun.model import ArmModel
+    from ilcrun.model.arm import ArmModel
 
     return ArmModel((ROOT / "robots" / "two_link.urdf").read_text(), ["shoulder"], [0.5, 0.5], [0.1, 0.1])
 

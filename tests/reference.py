@@ -1,4 +1,4 @@
-"""Reference twins used only to test the closed-loop core (ilcrun.closed_loop).
+"""Reference twins used only to test the closed-loop core (ilcrun.loop.closed_loop).
 
 ``reference_rollout`` is an independent, deliberately plain transcription of one trial: per sample the
 controller's model gives a0 and B = M^-1 S by :func:`drift_and_input_matrix` below (one ABA + computeMinverse),
@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from ilcrun.closed_loop import ClosedLoop, Lane
-from ilcrun.law import MixedILCLaw
+from ilcrun.loop.closed_loop import ClosedLoop, Lane
+from ilcrun.law.mixed import MixedILCLaw
 
 
 def core_rollout(plant, ctrl, output, law, y_d, w, q0, dt, disturbances=(), q_max=100.0, dq_max=1e4, noise=None):
@@ -40,7 +40,7 @@ def lie_derivatives(C, q, v, a0):
 
 
 def feedback_input(law, w, D, lie, yd, y_r_prev=None):
-    """The law's input at one instant written from (4)-(6) directly (module docstring of ilcrun.law):
+    """The law's input at one instant written from (4)-(6) directly (module docstring of ilcrun.law.mixed):
     model loop ``u = (I + Gamma Ups_r)^-1 (w + Lfb a)``, previous_step ``u = w + Lfb e`` with the measured y''."""
     if not law.feedback:
         return w
@@ -105,7 +105,7 @@ def assert_trial_map_predicts(exp, w, seed):
     (one-step prediction of w_{j+1} - w_j), and the adjoint identity <T dw, y> = <dw, T^T y>. Returns the map."""
     import pytest
 
-    from ilcrun.certificate import TrialMap
+    from ilcrun.analysis.certificate import TrialMap
 
     ro = exp.simulate(w, [], "base")
     tm = TrialMap(exp, ro, w)

@@ -5,7 +5,7 @@
 * the example-robot-data arm: energy conservation along an undamped, unforced rollout and M > 0 along it;
 * every new config end to end through the CLI on a short horizon, with the shapes of the result file;
 * m = 2: the law's algebra along a real rollout (the general m x m path of the simulator) and the
-  implemented closed loop's Jacobian (ilcrun.stability) against finite differences.
+  implemented closed loop's Jacobian (ilcrun.analysis.stability) against finite differences.
 """
 
 from __future__ import annotations
@@ -21,13 +21,13 @@ from typer.testing import CliRunner
 from conftest import PAPER, ROOT, closed_form_two_link
 from ilcrun.cli import app
 from ilcrun.config import load_config
-from ilcrun.experiment import Experiment
-from ilcrun.law import MixedILCLaw, QFilter, gain_matrices
-from ilcrun.model import ArmModel, example_robot_data_dir
-from ilcrun.output import LinearOutput
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.law.mixed import MixedILCLaw, QFilter, gain_matrices
+from ilcrun.model.arm import ArmModel, example_robot_data_dir
+from ilcrun.model.outputs import LinearOutput
 from reference import core_rollout as rollout
-from ilcrun.storage import read_result
-from ilcrun.trajectory import min_jerk
+from ilcrun.results.run_writer import read_result
+from ilcrun.reference.min_jerk import min_jerk
 from reference import acceleration_crba, drift_and_input_matrix, feedback_input, lie_derivatives  # noqa: F401
 
 G0 = 9.81
@@ -331,7 +331,7 @@ def test_two_motor_core_step_jacobian_matches_the_reference_step(loop):
     reference twin's step (tests/reference.py)."""
     from reference import reference_step
 
-    from ilcrun.closed_loop import ClosedLoop, Lane
+    from ilcrun.loop.closed_loop import ClosedLoop, Lane
 
     arm = _three_link(("shoulder", "elbow"))
     out = LinearOutput(C2)
@@ -361,8 +361,8 @@ def test_two_motor_trial_map_matches_finite_differences_of_the_trial_map(qfilter
     """The certificate's trial map for m = 2 on the trial's own grid (every sample, dense by applying it to the unit
     vectors) against central differences of the real trial-to-trial map w_j -> w_{j+1} (optionally Q-filtered),
     and its adjoint against the transpose."""
-    from ilcrun.certificate import TrialMap
-    from ilcrun.closed_loop import ClosedLoop, Lane
+    from ilcrun.analysis.certificate import TrialMap
+    from ilcrun.loop.closed_loop import ClosedLoop, Lane
 
     arm = _three_link(("shoulder", "elbow"))
     out = LinearOutput(C2)

@@ -2,14 +2,14 @@
 
 import numpy as np
 
-from ilcrun.closed_loop import run_trials
+from ilcrun.loop.closed_loop import run_trials
 import pytest
 
 from conftest import short_raw
-from ilcrun.sweep.batch import group_points, run_batch
+from ilcrun.experiment.batch import group_points, run_batch
 from ilcrun.config import config_from_dict
 from ilcrun.errors import RelativeDegreeError
-from ilcrun.experiment import Experiment
+from ilcrun.experiment.experiment import Experiment
 
 KEYS = ("t", "q", "dq", "ddq", "u", "u_ff", "u_fb", "y", "e", "e_fb", "D")
 FF_ACC = {"controller.feedforward.upsilon": [0, 0, 1]}

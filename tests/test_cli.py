@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from conftest import ROOT, short_raw
 from ilcrun import __version__
 from ilcrun.cli import app
-from ilcrun.storage import read_result
+from ilcrun.results.run_writer import read_result
 
 runner = CliRunner()
 
@@ -112,7 +112,7 @@ def test_literal_paper_case_end_to_end(tmp_path):
     import re
 
     from ilcrun.config import load_config
-    from ilcrun.experiment import Experiment
+    from ilcrun.experiment.experiment import Experiment
 
     out = tmp_path / "paper.h5"
     r = runner.invoke(app, ["run", str(ROOT / "configs" / "two_link_literal.yaml"), "-o", str(out)])

@@ -1,4 +1,4 @@
-"""The closed-loop core (ilcrun.closed_loop) and the certify command built on it: edge cases of the step, the
+"""The closed-loop core (ilcrun.loop.closed_loop) and the certify command built on it: edge cases of the step, the
 decoupling check, the divergence bounds, and the certificate's verdicts and exit codes."""
 
 import json
@@ -10,12 +10,12 @@ from typer.testing import CliRunner
 
 from conftest import ROOT, short_raw
 from reference import assert_trial_map_predicts, reference_rollout
-from ilcrun.sweep.batch import run_batch
+from ilcrun.experiment.batch import run_batch
 from ilcrun.cli import app
-from ilcrun.closed_loop import Disturbance, check_decoupling, run_trials
+from ilcrun.loop.closed_loop import Disturbance, check_decoupling, run_trials
 from ilcrun.config import config_from_dict, load_config
 from ilcrun.errors import RelativeDegreeError
-from ilcrun.experiment import Experiment
+from ilcrun.experiment.experiment import Experiment
 
 runner = CliRunner()
 

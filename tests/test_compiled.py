@@ -1,4 +1,4 @@
-"""The compiled backend (ilcrun.symbolic, ilcrun.compiled): the symbolic dynamics against Pinocchio, whole trials
+"""The compiled backend (ilcrun.model.symbolic, ilcrun.loop.casadi_step): the symbolic dynamics against Pinocchio, whole trials
 against the Pinocchio backend of the core on every shipped config and on the hard cases (disturbances, noise, model
 error, frame outputs, both loops, divergence, lockstep lanes), the exact step Jacobians against central differences
 and Pinocchio's ABA derivatives, the fallback, the recorded backend and rerun."""
@@ -17,14 +17,15 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import ROOT, short_raw
-from ilcrun import compiled, symbolic
-from ilcrun.sweep.batch import run_batch
+from ilcrun.loop import casadi_step as compiled
+from ilcrun.model import symbolic
+from ilcrun.experiment.batch import run_batch
 from ilcrun.cli import app
-from ilcrun.closed_loop import ClosedLoop, Lane
+from ilcrun.loop.closed_loop import ClosedLoop, Lane
 from ilcrun.config import config_from_dict, load_config
-from ilcrun.experiment import Experiment
-from ilcrun.model import ArmModel, example_robot_data_dir
-from ilcrun.output import FrameOutput
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.model.arm import ArmModel, example_robot_data_dir
+from ilcrun.model.outputs import FrameOutput
 
 runner = CliRunner()
 
@@ -287,7 +288,7 @@ def test_lanes_of_different_compiled_functions_in_one_loop():
     """Lanes that compile to different functions in one loop: a feedback scale of exactly 0 (no y''_{k-1} in its
     law) beside previous_step lanes in one batched linearisation (the kappa table), and a nominal lane beside a
     model-error lane in one trial (D_plant of the nominal lane is its D, as on Pinocchio)."""
-    from ilcrun.stability import kappa_table
+    from ilcrun.analysis.stability import kappa_table
 
     rows = {}
     for be in ("pinocchio", "casadi"):

@@ -7,7 +7,7 @@ from typer.testing import CliRunner
 
 from ilcrun.cli import app
 from ilcrun.config import load_config
-from ilcrun.examples import EXAMPLES_DIR, copy_examples, examples
+from ilcrun.config.examples import EXAMPLES_DIR, copy_examples, examples
 
 runner = CliRunner()
 

@@ -16,7 +16,7 @@ from conftest import short_raw
 from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.errors import IlcrunError
-from ilcrun.experiment import Experiment
+from ilcrun.experiment.experiment import Experiment
 
 runner = CliRunner()
 # no example database (nothing written into the checkout), no deadline (runs vary in length), derandomized so that

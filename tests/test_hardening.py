@@ -446,7 +446,7 @@ def test_disk_full_before_a_rollout_is_one_line_and_keeps_the_finished_trials(tm
     """ENOSPC injected: the folder reports no room once two trials are written (checked before every rollout)."""
     monkeypatch.chdir(tmp_path)
     write(tmp_path, short_raw(iterations=4))
-    import ilcrun.storage as storage
+    import ilcrun.results.run_writer as storage
 
     calls = {"n": 0}
     real = shutil.disk_usage

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from conftest import ROOT
 from ilcrun.cli import app
 from ilcrun.config import load_config
-from ilcrun.model import resolve_urdf
+from ilcrun.model.arm import resolve_urdf
 
 runner = CliRunner()
 CONFIGS = sorted(p.name for p in (ROOT / "configs").glob("*.yaml"))

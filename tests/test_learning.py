@@ -1,4 +1,4 @@
-"""ilcrun.learning and `ilcrun learn`: the learning update on measured trials equals the next trial of a run, the
+"""ilcrun.real_arm.learner and `ilcrun learn`: the learning update on measured trials equals the next trial of a run, the
 feedback controller's input equals the core's, and bad input is one line with exit code 2."""
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from typer.testing import CliRunner
 from conftest import closed_form_two_link, short_raw
 from ilcrun.cli import app
 from ilcrun.config import config_from_dict
-from ilcrun.experiment import Experiment
-from ilcrun.learning import Learner, MeasuredTrial, TrialError, write_trial_csv
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.real_arm.learner import Learner, MeasuredTrial, TrialError, write_trial_csv
 
 runner = CliRunner()
 
@@ -127,7 +127,7 @@ def test_csv_trial_reproduces_the_next_trial(tmp_path, with_y, output):
     uff = _stored(out)
     exp = Experiment(config_from_dict(raw))
     with h5py.File(out, "r") as f:
-        from ilcrun.storage import rollout_from_group
+        from ilcrun.results.run_writer import rollout_from_group
 
         ro = rollout_from_group(f["iterations/0000"])
     csv = tmp_path / "trial0.csv"
@@ -218,8 +218,8 @@ def test_controller_refuses_what_it_cannot_compute():
 # ------------------------------------------------------------------------------------------------ certificate
 def test_certify_on_a_measured_trial_is_the_certificate_of_that_trial(tmp_path):
     """Learner.certify(trial) is certify(exp, ro, w) about the same trial (here a noise-free simulated one)."""
-    from ilcrun.certificate import certify
-    from ilcrun.stability import analyze
+    from ilcrun.analysis.certificate import certify
+    from ilcrun.analysis.stability import analyze
 
     raw = _raw(**{"controller.qfilter": {"order": 2, "cutoff": 5.0, "apply": "input"}, "simulation.backend": "pinocchio"})
     cfg, out = _run_file(tmp_path, raw)
@@ -245,7 +245,7 @@ def bad_setup(tmp_path_factory):
     cfg, out = _run_file(tmp, raw)
     exp = Experiment(config_from_dict(raw))
     with h5py.File(out, "r") as f:
-        from ilcrun.storage import rollout_from_group
+        from ilcrun.results.run_writer import rollout_from_group
 
         ro = rollout_from_group(f["iterations/0000"])
     good = tmp / "good.csv"

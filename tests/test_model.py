@@ -1,11 +1,11 @@
-"""ilcrun.model against an independent closed-form derivation and physical invariants."""
+"""ilcrun.model.arm against an independent closed-form derivation and physical invariants."""
 
 import numpy as np
 import pytest
 
 from conftest import ROOT, closed_form_two_link
 from ilcrun.errors import ModelError
-from ilcrun.model import ArmModel, example_robot_data_dir, resolve_urdf
+from ilcrun.model.arm import ArmModel, example_robot_data_dir, resolve_urdf
 from reference import acceleration_crba, drift_and_input_matrix, feedback_input, lie_derivatives  # noqa: F401
 
 rng = np.random.default_rng(0)

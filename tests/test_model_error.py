@@ -6,10 +6,10 @@ import pytest
 from conftest import short_raw
 from ilcrun.config import config_from_dict
 from ilcrun.errors import ConfigError
-from ilcrun.experiment import Experiment
-from ilcrun.closed_loop import Disturbance
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.loop.closed_loop import Disturbance
 from reference import core_rollout as rollout
-from ilcrun.storage import ResultWriter, read_result
+from ilcrun.results.run_writer import ResultWriter, read_result
 
 
 def _exp(raw):
@@ -52,7 +52,7 @@ def test_plant_really_differs_from_the_controller_model():
 
 def test_scaled_plant_matches_hand_changed_urdf():
     """Doubling link masses via plant.scale = editing the URDF masses (an independent path)."""
-    from ilcrun.model import ArmModel
+    from ilcrun.model.arm import ArmModel
 
     raw = short_raw()
     raw["plant"] = {"scale": {"mass": [2.0, 2.0]}}
@@ -99,8 +99,8 @@ def test_measurement_noise_is_seeded_and_enters_the_law():
 
 
 def test_impulse_and_torque_disturbances(arm):
-    from ilcrun.law import MixedILCLaw, gain_matrices
-    from ilcrun.output import LinearOutput
+    from ilcrun.law.mixed import MixedILCLaw, gain_matrices
+    from ilcrun.model.outputs import LinearOutput
 
     law = MixedILCLaw(gain_matrices([1, 1, 1], 1, 2, "x"), gain_matrices([1, 1, 1], 1, 2, "x"), 0.5, feedback=False)
     out = LinearOutput(np.ones((1, 2)))

@@ -28,8 +28,8 @@ from typer.testing import CliRunner
 from conftest import ROOT, short_raw
 from ilcrun.cli import app
 from ilcrun.config import load_config
-from ilcrun.experiment import Experiment
-from ilcrun.rerun import compare_files
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.experiment.replay import compare_files
 from ilcrun.sweep import SweepWriter, load_sweep_spec, read_table
 
 runner = CliRunner()
@@ -117,7 +117,7 @@ def test_kill_at_every_kind_of_write_of_a_run_loses_no_finished_trial(tmp_path, 
             assert len(folders) <= 1
             kept = 0
             if folders:
-                from ilcrun.storage import ResultWriter
+                from ilcrun.results.run_writer import ResultWriter
 
                 w = ResultWriter(out, resume=True)
                 kept = len(w.resume_trials(exp))
@@ -276,7 +276,7 @@ def test_a_file_that_appears_during_the_run_is_not_replaced(tmp_path, monkeypatc
     """Another program creates the target while the run is going: the run keeps its result under its temporary name."""
     monkeypatch.chdir(tmp_path)
     cfg = _write_short(tmp_path)
-    from ilcrun.closed_loop import ClosedLoop
+    from ilcrun.loop.closed_loop import ClosedLoop
 
     real = ClosedLoop.trial
 
@@ -412,7 +412,7 @@ def test_interrupted_sweep_with_nothing_finished_says_so(tmp_path, monkeypatch):
     (tmp_path / "base.yaml").write_text(yaml.safe_dump(short_raw(), sort_keys=False))
     sw = tmp_path / "sw.yaml"
     sw.write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"controller.feedback.scale": [-0.6, -0.4]}}))
-    from ilcrun.closed_loop import ClosedLoop
+    from ilcrun.loop.closed_loop import ClosedLoop
 
     def trial(self, *a, **k):
         raise KeyboardInterrupt
@@ -426,7 +426,7 @@ def test_interrupted_sweep_with_nothing_finished_says_so(tmp_path, monkeypatch):
 def test_run_interrupted_then_resumed_replaces_its_own_incomplete_file(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     cfg = _write_short(tmp_path, iterations=4)
-    from ilcrun.closed_loop import ClosedLoop
+    from ilcrun.loop.closed_loop import ClosedLoop
 
     calls = {"n": 0}
     real = ClosedLoop.trial
@@ -476,7 +476,7 @@ def test_report_and_rerun_do_not_replace_a_file_that_appeared_meanwhile(tmp_path
     assert Path("rep/fig_a_rms.png").read_bytes() == b"someone else's" and len(list(Path("rep").glob(".fig_a_rms.png.*.tmp"))) == 1
     monkeypatch.setattr(report, "_check_targets", real_check)
     # rerun: the new file's name is taken while it runs
-    from ilcrun.closed_loop import ClosedLoop
+    from ilcrun.loop.closed_loop import ClosedLoop
 
     real = ClosedLoop.trial
 
@@ -564,7 +564,7 @@ def test_no_replace_placement_on_every_path(tmp_path, monkeypatch, how):
     claiming the name with O_CREAT | O_EXCL. Each path refuses a taken name and leaves both files as they are."""
     import errno
 
-    from ilcrun import journal
+    from ilcrun.results import durable as journal
 
     if how != "link":
         def no_link(src, dst, *a, **k):

@@ -8,8 +8,8 @@ from typer.testing import CliRunner
 from conftest import short_raw
 from ilcrun.config import config_from_dict
 from ilcrun.errors import ConfigError
-from ilcrun.experiment import Experiment
-from ilcrun.output import FrameOutput, LinearOutput
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.model.outputs import FrameOutput, LinearOutput
 
 rng = np.random.default_rng(7)
 STATES = [(rng.uniform(-2, 2, 2), rng.uniform(-3, 3, 2)) for _ in range(6)]
@@ -56,7 +56,7 @@ def test_frame_angle_experiment_matches_linear_experiment():
         np.testing.assert_allclose(rb.q, ra.q, atol=1e-9)
         np.testing.assert_allclose(rb.u, ra.u, atol=1e-8)
         np.testing.assert_allclose(rb.y, ra.y, atol=1e-8)
-    from ilcrun.analysis import analyze_run
+    from ilcrun.analysis.run import analyze_run
 
     sa, sb = analyze_run(lin, a), analyze_run(fr, b)
     np.testing.assert_allclose(sb.stability.q_eq, sa.stability.q_eq, atol=1e-9)
@@ -72,7 +72,7 @@ def test_frame_position_run_end_to_end(tmp_path):
     cfg = tmp_path / "pos.yaml"
     cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
     from ilcrun.cli import app
-    from ilcrun.storage import read_result
+    from ilcrun.results.run_writer import read_result
 
     r = CliRunner().invoke(app, ["run", str(cfg), "-q", "-o", str(tmp_path / "pos.h5")])
     assert r.exit_code == 0, r.output

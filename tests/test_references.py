@@ -14,9 +14,9 @@ from conftest import ROOT, short_raw
 from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.errors import ConfigError
-from ilcrun.experiment import Experiment
-from ilcrun.references import find_jump, periodic_point_to_point, periodic_sines, resample
-from ilcrun.trajectory import min_jerk
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.reference.base import find_jump, periodic_point_to_point, periodic_sines, resample
+from ilcrun.reference.min_jerk import min_jerk
 
 runner = CliRunner()
 
@@ -367,7 +367,7 @@ def test_quasi_static_input_of_a_periodic_reference_repeats(tmp_path):
     k = exp.reference.period_samples
     assert np.max(np.abs(u[:-k] - u[k:])) < 1e-12
     # at the far point the input holds the arm at yf = 0.6 (the equilibrium's input)
-    from ilcrun.stability import find_equilibrium
+    from ilcrun.analysis.stability import find_equilibrium
     i = int(np.argmax(exp.y_d[:k, 0, 0]))
     eq = find_equilibrium(exp.ctrl, exp.output, exp.y_d[i, :, 0], exp.q0, "test")
     assert abs(u[i, 0] - eq.u[0]) < 1e-3
@@ -436,7 +436,7 @@ def test_tune_output_keeps_naming_the_same_files(tmp_path):
 def test_resume_refuses_a_changed_reference_file(tmp_path, monkeypatch):
     """An interrupted run on a CSV reference; the CSV changes (same config text): --resume refuses in one line naming
     the file (exit 2); with the original bytes back it resumes."""
-    from ilcrun.closed_loop import ClosedLoop
+    from ilcrun.loop.closed_loop import ClosedLoop
 
     monkeypatch.chdir(tmp_path)
     ts = np.round(np.arange(101) * 0.02, 12)
@@ -555,7 +555,7 @@ def test_outliers_underscores_and_near_duplicate_times_refused(tmp_path):
     msg = " ".join(r.output.split())
     assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
     assert "y = 2.47982 at t = 0.8 s is an outlier: far from its neighbours 1.4673 and 1.49143" in msg, msg
-    from ilcrun.references import find_spike
+    from ilcrun.reference.base import find_spike
     noisy = y + 1e-3 * np.random.default_rng(1).standard_normal(y.size)
     assert find_spike(y, ts) is None and find_spike(noisy, ts) is None and find_spike(spiky, ts) == 80
     coarse = np.linspace(0, 3, 31)  # a sine sampled 10 times a period: its peaks are not outliers
@@ -592,7 +592,7 @@ def test_gcv_on_a_noisy_1khz_log_passes_a_step_does_not(tmp_path):
 def test_csv_bom_unknown_columns_empty_output_path_and_file_at_rest(tmp_path):
     """A UTF-8 byte order mark before the header is read; an unknown column ('yd') is refused with the allowed
     names; output_path: '' is an error; a min-jerk file (end slope about 1e-5 of its peak) ends at rest."""
-    from ilcrun.stability import analyze
+    from ilcrun.analysis.stability import analyze
 
     ts = np.round(np.arange(101) * 0.02, 12)
     y = min_jerk(ts, [0.0], [np.pi / 2], 1.0, order=0)[:, 0, 0]

@@ -14,9 +14,9 @@ from typer.testing import CliRunner
 from conftest import ROOT, short_raw
 from ilcrun.cli import app
 from ilcrun.errors import IlcrunError
-from ilcrun.experiment import Experiment
-from ilcrun.rerun import compare_files, rerun
-from ilcrun.storage import read_result
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.experiment.replay import compare_files, rerun
+from ilcrun.results.run_writer import read_result
 
 runner = CliRunner()
 
@@ -108,7 +108,7 @@ def test_diverged_and_failed_runs_rerun_identically(tmp_path):
 
 
 def test_incomplete_original_compares_what_it_holds(tmp_path, monkeypatch):
-    from ilcrun.closed_loop import ClosedLoop
+    from ilcrun.loop.closed_loop import ClosedLoop
 
     real = ClosedLoop.trial
     calls = {"n": 0}

@@ -19,8 +19,8 @@ from typer.testing import CliRunner
 
 from ilcrun.cli import app
 from ilcrun.config import LoadedConfig, validate_raw
-from ilcrun.experiment import Experiment
-from ilcrun.rerun import compare_files, rerun
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.experiment.replay import compare_files, rerun
 from ilcrun.results import RunFile, SweepFile, best_points, rank_points, sweep_table, trial_dataset
 from ilcrun.results import names as N
 
@@ -84,8 +84,12 @@ def test_one_ranking_with_each_points_kappa():
 
 def test_rerun_of_a_schema2_file_replays_it_identically(tmp_path):
     """No evaluation_feedforward in its config: replayed with the old w_{J-1}, /config_resolved as stored."""
-    new, cmp = rerun(DATA / "schema2_run.h5", tmp_path / "rr.h5")
+    new, bitwise = rerun(DATA / "schema2_run.h5", tmp_path / "rr.h5")
+    # the fixture was written on another machine: bit-for-bit identity holds only on one CPU and library build, so
+    # the replay is compared to a relative 1e-9 (measured differences: ulps, up to 3e-14 in eigenvalues)
+    cmp = compare_files(DATA / "schema2_run.h5", new, rtol=1e-9)
     assert cmp.identical, cmp.lines()
+    assert bitwise.datasets == cmp.datasets
     assert "added by schema 3" in " ".join(cmp.lines()) and cmp.datasets == 89
     with RunFile(new) as run:
         assert run.schema_version == N.READABLE_SCHEMAS[-1] and "evaluation_feedforward" not in run.config_resolved
@@ -237,7 +241,7 @@ def test_continue_equals_a_longer_run_bit_for_bit(new_files):
 
 def test_continue_of_a_schema2_file_keeps_its_evaluation_rule(tmp_path):
     """A file without evaluation_feedforward continues with the old rule and equals its own longer rerun."""
-    new, _, _, exp, J = __import__("ilcrun.extend", fromlist=["continue_run"]).continue_run(
+    new, _, _, exp, J = __import__("ilcrun.experiment.extend", fromlist=["continue_run"]).continue_run(
         DATA / "schema2_run.h5", 1, tmp_path / "c.h5")
     assert J == 2 and exp.cfg.evaluation_feedforward == "last_trial"
     with RunFile(new) as run:
@@ -299,3 +303,22 @@ def test_continue_of_a_damaged_file_is_one_line_and_a_failed_new_trial_exits_1(t
     assert r.exit_code == 0, r.output
     r = _cli("continue", str(steep), "--iterations", "2", "-o", str(tmp_path / "g5.h5"))
     assert r.exit_code == 1 and "relative degree lost" in r.output, r.output
+
+
+def test_compare_files_tolerance_admits_ulps_and_refuses_real_differences(tmp_path):
+    import shutil
+
+    import h5py
+
+    a = tmp_path / "a.h5"
+    shutil.copy(DATA / "schema2_run.h5", a)
+    for rel, expect_tol in ((1e-13, True), (1e-6, False)):
+        b = tmp_path / f"b{rel}.h5"
+        shutil.copy(a, b)
+        with h5py.File(b, "r+") as f:
+            ds = f["/iterations/0000/y"]
+            v = ds[()]
+            ds[...] = v * (1 + rel) + rel
+        assert not compare_files(a, b).identical
+        assert compare_files(a, b, rtol=1e-9).identical is expect_tol
+    assert compare_files(a, a).identical

@@ -18,8 +18,8 @@ from typer.testing import CliRunner
 from conftest import ROOT, paper_raw, short_raw
 from ilcrun.cli import app
 from ilcrun.config import load_config
-from ilcrun.experiment import Experiment
-from ilcrun.storage import read_result
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.results.run_writer import read_result
 
 runner = CliRunner()
 URDF = (ROOT / "robots" / "two_link.urdf").read_text()
@@ -262,7 +262,7 @@ def test_existing_result_untouched_by_failing_runs(tmp_path, monkeypatch):
     assert len(left) == 1 and h5py.File(left[0], "r").attrs["status"] == "incomplete"
     left[0].unlink()
     # --force, interrupted (Ctrl-C) after the second trial: exit 130, the finished trials in the temp file
-    from ilcrun.closed_loop import ClosedLoop
+    from ilcrun.loop.closed_loop import ClosedLoop
 
     calls = {"n": 0}
     real = ClosedLoop.trial

@@ -1,4 +1,4 @@
-"""The learning rules of ilcrun.rules (norm_optimal, gradient, model_free, constrained) and the input limits.
+"""The learning rules of ilcrun.rules.base (norm_optimal, gradient, model_free, constrained) and the input limits.
 
 Independent checks: a linear closed loop (a one-joint arm without gravity: constant M, linear spring and damper, the
 law linear in the state) whose lifted map is built column by column from real trials of the core, against which the
@@ -20,8 +20,8 @@ from typer.testing import CliRunner
 from conftest import ROOT, short_raw
 from ilcrun.cli import app
 from ilcrun.config import config_from_dict, load_config
-from ilcrun.experiment import Experiment
-from ilcrun.rules import lifted_map, saturation
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.rules.base import lifted_map, saturation
 
 runner = CliRunner()
 
@@ -324,7 +324,7 @@ def test_compare_configs_run_end_to_end(tmp_path, rule):
 def test_resume_of_a_model_free_run_equals_the_uninterrupted_run():
     """run_trials continues from finished trials through the same seam: the probes of the update after the last
     finished trial are run again (same numbers), the earlier ones are counted."""
-    from ilcrun.closed_loop import run_trials
+    from ilcrun.loop.closed_loop import run_trials
 
     exp = exp_of(rule_raw("model_free", iterations=3))
     full = run_trials([exp])[0]

@@ -6,13 +6,13 @@ import pytest
 from conftest import ROOT, short_raw
 from ilcrun.config import config_from_dict
 from ilcrun.errors import RelativeDegreeError
-from ilcrun.experiment import Experiment
-from ilcrun.law import MixedILCLaw, gain_matrices
-from ilcrun.model import ArmModel
-from ilcrun.output import LinearOutput
-from ilcrun.closed_loop import Disturbance
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.law.mixed import MixedILCLaw, gain_matrices
+from ilcrun.model.arm import ArmModel
+from ilcrun.model.outputs import LinearOutput
+from ilcrun.loop.closed_loop import Disturbance
 from reference import core_rollout as rollout
-from ilcrun.trajectory import min_jerk
+from ilcrun.reference.min_jerk import min_jerk
 from reference import acceleration_crba, drift_and_input_matrix, feedback_input, lie_derivatives  # noqa: F401
 
 

@@ -7,10 +7,17 @@ from conftest import short_raw
 from reference import core_rollout as rollout
 from reference import assert_trial_map_predicts, reference_step
 from ilcrun.config import config_from_dict
-from ilcrun.experiment import Experiment
-from ilcrun.stability import (analyze, find_equilibrium, gravity_jacobian, kappa_rule, linearise_rest, open_loop,
-                              static_torque)
-from ilcrun.trajectory import min_jerk
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.analysis.stability import (
+    analyze,
+    find_equilibrium,
+    gravity_jacobian,
+    kappa_rule,
+    linearise_rest,
+    open_loop,
+    static_torque,
+)
+from ilcrun.reference.min_jerk import min_jerk
 
 
 def _exp(**changes):
@@ -215,7 +222,7 @@ def test_result_file_has_stability_and_diagnostics(tmp_path):
     import yaml
 
     from ilcrun.cli import app
-    from ilcrun.storage import read_result
+    from ilcrun.results.run_writer import read_result
 
     cfg = tmp_path / "s.yaml"
     cfg.write_text(yaml.safe_dump(short_raw(**{"controller.feedback.scale": -0.3}), sort_keys=False))
@@ -266,7 +273,7 @@ def test_model_error_report_is_at_the_closed_loop_rest_point():
     rep = analyze(exp, res)
     assert any("model error" in n for n in rep.notes)
     # A_closed really is the Jacobian at a rest point of the implemented loop: the field vanishes there
-    from ilcrun.stability import closed_loop_equilibrium
+    from ilcrun.analysis.stability import closed_loop_equilibrium
 
     w_end = res.iterations[-1].u_ff[-1]
     q_cl = closed_loop_equilibrium(exp, w_end, rep.q_eq)
@@ -276,7 +283,7 @@ def test_model_error_report_is_at_the_closed_loop_rest_point():
 
 
 def test_law_group_records_the_rule_used(tmp_path):
-    from ilcrun.storage import ResultWriter
+    from ilcrun.results.run_writer import ResultWriter
     import h5py
 
     raw = short_raw(**{"controller.gain_rule": "kappa", "iterations": 1})

@@ -9,8 +9,8 @@ import pytest
 from conftest import short_raw
 from ilcrun.config import config_from_dict
 from ilcrun.errors import OutputExistsError
-from ilcrun.experiment import Experiment
-from ilcrun.storage import ResultWriter, read_result
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.results.run_writer import ResultWriter, read_result
 
 
 def _run(path, force=False, **changes):

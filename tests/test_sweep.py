@@ -13,7 +13,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from ilcrun.closed_loop import run_trials
+from ilcrun.loop.closed_loop import run_trials
 import pytest
 import yaml
 from typer.testing import CliRunner
@@ -23,9 +23,9 @@ from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.errors import ConfigError, OutputExistsError
 from ilcrun.sweep.executors import LocalExecutor
-from ilcrun.experiment import Experiment
+from ilcrun.experiment.experiment import Experiment
 from ilcrun.results import names as N
-from ilcrun.storage import read_rollout
+from ilcrun.results.run_writer import read_rollout
 from ilcrun.sweep import SweepWriter, load_sweep_spec, read_table, run_sweep
 
 runner = CliRunner()

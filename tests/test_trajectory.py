@@ -1,6 +1,6 @@
 import numpy as np
 
-from ilcrun.trajectory import min_jerk
+from ilcrun.reference.min_jerk import min_jerk
 
 
 def test_boundary_values_and_hold():

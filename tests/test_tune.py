@@ -14,8 +14,8 @@ from typer.testing import CliRunner
 from conftest import short_raw
 from ilcrun.cli import app
 from ilcrun.config import config_from_dict, load_config
-from ilcrun.experiment import Experiment
-from ilcrun.tune import TuneError, tune
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.tuning.search import TuneError, tune
 
 runner = CliRunner()
 
@@ -83,7 +83,7 @@ def test_tune_cli_end_to_end(tmp_path, monkeypatch):
     r = runner.invoke(app, ["tune", str(bad), "-o", str(tmp_path / "no.yaml"), "-q"])
     assert r.exit_code == 1 and "no stable feedback within kappa" in r.output and len(r.output.strip().splitlines()) == 1
     assert not (tmp_path / "no.yaml").exists()
-    import ilcrun.tune as tmod
+    import ilcrun.tuning.search as tmod
 
     def interrupted(*a, **k):
         raise KeyboardInterrupt

@@ -7,8 +7,9 @@ to the app with ``register(app)``. This file only registers them, in the order `
 
 from __future__ import annotations
 
-from . import examples, extend, info, learn, report, rerun, run, sweep, tune
-from .app import app, entrypoint, main_process
+from ilcrun.cli import continue_cmd as extend
+from ilcrun.cli import examples, info, learn, report, rerun, run, sweep, tune
+from ilcrun.cli.app import app, entrypoint, main_process
 
 for _module in (run, report, sweep, rerun, extend, tune, learn, info, examples):
     _module.register(app)

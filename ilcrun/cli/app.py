@@ -7,8 +7,8 @@ import sys
 import typer
 from rich.text import Text
 
-from .. import __version__
-from .common import err_console, state
+from ilcrun import __version__
+from ilcrun.cli.common import err_console, state
 
 app = typer.Typer(
     add_completion=False,

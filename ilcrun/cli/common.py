@@ -44,10 +44,10 @@ def hard_exit(code: int) -> NoReturn:
 
 def place_text(out: Path, text: str, what: str, force: bool, protect: Sequence[Path | str]) -> None:
     """Write ``text`` to ``out`` without ever clobbering: a temporary file beside it, then the project's no-clobber
-    placement (:func:`ilcrun.journal.place`; ``--force`` replaces only a regular file that is not protected).
+    placement (:func:`ilcrun.results.durable.place`; ``--force`` replaces only a regular file that is not protected).
     Interrupted: nothing is written, exit 130; refused or failed: one line, exit 2."""
-    from .. import journal
-    from ..errors import IlcrunError
+    from ilcrun.errors import IlcrunError
+    from ilcrun.results import durable as journal
 
     tmp = out.parent / f".{out.name}.{os.getpid()}.tmp"
     try:
@@ -69,11 +69,11 @@ def place_text(out: Path, text: str, what: str, force: bool, protect: Sequence[P
 
 def task_progress(quiet: bool) -> Any:
     """The progress display of a command that counts rollouts of unknown total: description, bar, count, elapsed
-    time; a live bar on a terminal, plain periodic lines otherwise (:func:`ilcrun.progress.make_progress`); it
+    time; a live bar on a terminal, plain periodic lines otherwise (:func:`ilcrun.cli.progress.make_progress`); it
     disappears when done."""
     from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 
-    from ..progress import make_progress
+    from ilcrun.cli.progress import make_progress
 
     return make_progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                          console=console, disable=quiet, transient=True)

@@ -9,8 +9,8 @@ import typer
 from rich.table import Table
 from rich.text import Text
 
-from ..errors import IlcrunError
-from .common import console, fail, say
+from ilcrun.cli.common import console, fail, say
+from ilcrun.errors import IlcrunError
 
 
 def examples(
@@ -19,8 +19,8 @@ def examples(
 ) -> None:
     """List the example configs installed with ilcrun (name, first comment line, installed path), or copy them
     with --copy DIR; a copy runs from any folder: `ilcrun run DIR/two_link.yaml`."""
-    from ..examples import copy_examples
-    from ..examples import examples as shipped
+    from ilcrun.config.examples import copy_examples
+    from ilcrun.config.examples import examples as shipped
 
     if copy is not None:
         try:

@@ -1,4 +1,5 @@
-"""``ilcrun info``: what a config's arm (or a bare URDF) looks like to ilcrun (thin layer over :mod:`ilcrun.info`)."""
+"""``ilcrun info``: what a config's arm (or a bare URDF) looks like to ilcrun (thin layer over
+:mod:`ilcrun.experiment.inspect`)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from .common import console, fail, finite_or_null
+from ilcrun.cli.common import console, fail, finite_or_null
 
 _HELP = (
     "Describe an arm for writing a config: joints (actuated, passive, stiffness, damping, rest angle), frames, link "
@@ -139,8 +140,8 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         import json
 
-        from ..errors import IlcrunError
-        from ..info import config_info, urdf_file_info
+        from ilcrun.errors import IlcrunError
+        from ilcrun.experiment.inspect import config_info, urdf_file_info
 
         try:
             if (config is None) == (urdf is None):
@@ -150,7 +151,7 @@ def register(app: typer.Typer) -> None:
             if config is not None and config.suffix.lower() == ".urdf":
                 raise IlcrunError(f"ilcrun info: {config} is a URDF, not a config; use ilcrun info --urdf {config}")
             if config is not None:
-                from ..config import load_config
+                from ilcrun.config import load_config
 
                 d = config_info(load_config(config, set_))
             else:

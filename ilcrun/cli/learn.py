@@ -1,5 +1,5 @@
 """``ilcrun learn``: the next trial's feedforward from a measured (or simulated) trial (thin layer over
-:mod:`ilcrun.learning`)."""
+:mod:`ilcrun.real_arm.learner`)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from .common import console, err_console, fail, place_text
+from ilcrun.cli.common import console, err_console, fail, place_text
 
 _HELP = (
     "Compute the feedforward of the next trial from a measured trial: TRIAL is an ilcrun run file (its learning trial "
@@ -54,9 +54,15 @@ def register(app: typer.Typer) -> None:
         import numpy as np
         from rich.text import Text
 
-        from .. import journal
-        from ..errors import IlcrunError, RelativeDegreeError
-        from ..learning import Learner, MeasuredTrial, TrialError, feedforward_csv, run_config_differences
+        from ilcrun.errors import IlcrunError, RelativeDegreeError
+        from ilcrun.real_arm.learner import (
+            Learner,
+            MeasuredTrial,
+            TrialError,
+            feedforward_csv,
+            run_config_differences,
+        )
+        from ilcrun.results import durable as journal
 
         def say(msg: str) -> None:
             if not quiet:

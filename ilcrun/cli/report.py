@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from .common import console, fail
+from ilcrun.cli.common import console, fail
 
 
 class _Format(str, Enum):
@@ -42,7 +42,7 @@ _HELP = "\n\n".join(_PARAGRAPHS)
 
 def parse_size(text: str) -> tuple[float, float]:
     """``--size W,H`` in inches (each 0.5-30)."""
-    from ..report import ReportError
+    from ilcrun.report import ReportError
 
     parts = text.replace("x", ",").split(",")
     try:
@@ -81,8 +81,8 @@ def register(app: typer.Typer) -> None:
         """Draw the figures of result files and an index.md with numeric tables (help: _HELP)."""
         from rich.markup import escape
 
-        from ..errors import IlcrunError
-        from ..report import make_comparison, make_report
+        from ilcrun.errors import IlcrunError
+        from ilcrun.report import make_comparison, make_report
 
         try:
             sz = parse_size(size) if size is not None else None

@@ -1,4 +1,5 @@
-"""``ilcrun rerun``: run the experiment stored in a result file again and compare (over :mod:`ilcrun.rerun`)."""
+"""``ilcrun rerun``: run the experiment stored in a result file again and compare (over
+:mod:`ilcrun.experiment.replay`)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from .common import console, err_console, fail, task_progress
+from ilcrun.cli.common import console, err_console, fail, task_progress
 
 _HELP = (
     "Run the experiment stored in a result file again, from the file alone (its /config_resolved and the URDF text "
@@ -35,8 +36,8 @@ def register(app: typer.Typer) -> None:
         from rich.markup import escape
         from rich.text import Text
 
-        from ..errors import IlcrunError
-        from ..rerun import rerun as do_rerun
+        from ilcrun.errors import IlcrunError
+        from ilcrun.experiment.replay import rerun as do_rerun
 
         progress = task_progress(quiet)
         task = progress.add_task(f"rerun of {escape(result.name)}: rollouts", total=None)

@@ -1,5 +1,5 @@
 """``ilcrun run`` and ``ilcrun certify``: one experiment, learned and analysed, or certified before running (thin layer
-over :mod:`ilcrun.experiment`, :mod:`ilcrun.analysis`)."""
+over :mod:`ilcrun.experiment.experiment`, :mod:`ilcrun.analysis.run`)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from ..errors import IlcrunError
-from .common import console, err_console, esc, fail, finite_or_null
+from ilcrun.cli.common import console, err_console, esc, fail, finite_or_null
+from ilcrun.errors import IlcrunError
 
 
 def run(
@@ -52,12 +52,12 @@ def run(
     """Run the ILC iterations of one experiment and write every trial to an HDF5 file."""
     from rich.markup import escape
 
-    from ..config import check_work, load_config, run_work
-    from ..experiment import Experiment
-    from ..journal import PlacementRefused, protect_as
-    from ..progress import make_progress
-    from ..record import record
-    from ..results import ResultWriter
+    from ilcrun.cli.progress import make_progress
+    from ilcrun.config import check_work, load_config, run_work
+    from ilcrun.experiment.experiment import Experiment
+    from ilcrun.experiment.record import record
+    from ilcrun.results import ResultWriter
+    from ilcrun.results.durable import PlacementRefused, protect_as
 
     try:
         loaded = load_config(config, set_)
@@ -225,9 +225,9 @@ def certify(
     trial's own time grid and reports its spectral radius, largest singular value and transient growth, with the
     stability report. Exit code: 0 converges, 1 explosive transient, diverges, no learning, not certified or relative
     degree lost, 2 bad input. With --json one JSON object on stdout (non-finite numbers as null)."""
-    from ..analysis import certify_config
-    from ..config import load_config
-    from ..experiment import Experiment
+    from ilcrun.analysis.run import certify_config
+    from ilcrun.config import load_config
+    from ilcrun.experiment.experiment import Experiment
 
     try:
         loaded = load_config(config, set_)
@@ -235,12 +235,12 @@ def certify(
     except IlcrunError as exc:
         fail(exc, 2)
         return
-    from ..errors import RelativeDegreeError
+    from ilcrun.errors import RelativeDegreeError
 
     try:
         an, _ = certify_config(exp)
     except RelativeDegreeError as exc:  # a verdict on the law, not bad input
-        from ..tune import likely_fix
+        from ilcrun.tuning.search import likely_fix
 
         fix = likely_fix(loaded, ("relative degree lost", float("inf"), float("inf")))
         if json_:
@@ -268,7 +268,7 @@ def certify(
     assert c is not None  # certify_config always certifies (a failure raises)
     fix = None
     if not c.verdict.startswith("converges"):
-        from ..tune import likely_fix
+        from ilcrun.tuning.search import likely_fix
 
         def fin(x):
             return float(x) if x is not None and np.isfinite(x) else float("inf")

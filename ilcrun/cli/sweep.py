@@ -9,8 +9,8 @@ from typing import Optional
 
 import typer
 
-from ..config import default_result_file
-from .common import console, err_console, fail
+from ilcrun.cli.common import console, err_console, fail
+from ilcrun.config import default_result_file
 
 
 def register(app: typer.Typer) -> None:
@@ -64,10 +64,10 @@ def register(app: typer.Typer) -> None:
         from rich.markup import escape
         from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-        from ..errors import IlcrunError
-        from ..journal import PlacementRefused
-        from ..progress import make_progress
-        from ..sweep import SweepWriter, load_sweep_spec, run_sweep
+        from ilcrun.cli.progress import make_progress
+        from ilcrun.errors import IlcrunError
+        from ilcrun.results.durable import PlacementRefused
+        from ilcrun.sweep import SweepWriter, load_sweep_spec, run_sweep
 
         if force and resume:
             fail(IlcrunError("--force and --resume exclude each other (start over, or complete the file)"), 2)
@@ -80,7 +80,7 @@ def register(app: typer.Typer) -> None:
                                 on_validated=lambda i, n: checking.update(vtask, completed=i, total=n))
             out = output or default_result_file(sw.name)
             writer = SweepWriter(out, sw, force=force, resume=resume)
-            from ..sweep.executors import DaskExecutor, Executor, LocalExecutor
+            from ilcrun.sweep.executors import DaskExecutor, Executor, LocalExecutor
 
             executor: Executor = DaskExecutor(scheduler) if scheduler else LocalExecutor(workers)
         except IlcrunError as exc:
@@ -187,7 +187,7 @@ def _kept(writer) -> str:
 def column_names(axes: list[str]) -> list[str]:
     """Short, unique column names for the swept paths: the law's symbols (Gamma_fb, eps, Ups_ff,2), else the path's
     last parts; the console prints which path each stands for below the table."""
-    from ..report.sweep_figures import plain_symbol
+    from ilcrun.report.sweep_figures import plain_symbol
 
     names = [plain_symbol(a) for a in axes]
     out = []
@@ -202,7 +202,7 @@ def _print_best(console, path: Path, sw) -> None:
     from rich.markup import escape
     from rich.table import Table
 
-    from ..results import SweepFile
+    from ilcrun.results import SweepFile
 
     with SweepFile(path) as sf:  # one ranking (each point's own kappa), the one ilcrun report uses
         table, notes = sf.table, set(sf.notes)

@@ -1,5 +1,5 @@
 """``ilcrun tune``: search the law family (4)-(6) for a controller that learns and certifies (thin layer over
-:mod:`ilcrun.tune`)."""
+:mod:`ilcrun.tuning.search`)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from .common import console, err_console, fail, place_text, task_progress
+from ilcrun.cli.common import console, err_console, fail, place_text, task_progress
 
 _HELP = (
     "Tune the controller of an experiment: keep the problem (robot, output, reference, horizon, dt, iterations, "
@@ -82,11 +82,11 @@ def register(app: typer.Typer) -> None:
         from rich.table import Table
         from rich.text import Text
 
-        from .. import journal
-        from ..config import load_config
-        from ..errors import IlcrunError
-        from ..tune import TuneError, tuned_yaml
-        from ..tune import tune as do_tune
+        from ilcrun.config import load_config
+        from ilcrun.errors import IlcrunError
+        from ilcrun.results import durable as journal
+        from ilcrun.tuning.search import TuneError, tuned_yaml
+        from ilcrun.tuning.search import tune as do_tune
 
         try:
             lc = load_config(config, set_)

@@ -18,24 +18,24 @@ are returned in :class:`ReportResult` and written into ``index.md``. Every figur
 :class:`matplotlib.figure.Figure` on an Agg canvas (no pyplot, no GUI) so that tests can inspect the artists.
 """
 
-from .animate import ArmAnimation, make_animation
-from .compare import COMPARE_FIGURES, compare_table
-from .data import ReportError, RolloutData, RunData, SweepData, load_run, load_sweep
-from .driver import ReportResult, default_out_dir, make_comparison, make_report
-from .run_figures import (
-                          FIG1,
-                          RUN_FIGURES,
-                          RunFigure,
-                          plot_eigenvalues,
-                          plot_fig1,
-                          plot_input,
-                          plot_joints,
-                          plot_rms,
-                          plot_stiffness,
-                          plot_tracking,
+from ilcrun.report.animate import ArmAnimation, make_animation
+from ilcrun.report.compare import COMPARE_FIGURES, compare_table
+from ilcrun.report.data import ReportError, RolloutData, RunData, SweepData, load_run, load_sweep
+from ilcrun.report.driver import ReportResult, default_out_dir, make_comparison, make_report
+from ilcrun.report.run_figures import (
+    FIG1,
+    RUN_FIGURES,
+    RunFigure,
+    plot_eigenvalues,
+    plot_fig1,
+    plot_input,
+    plot_joints,
+    plot_rms,
+    plot_stiffness,
+    plot_tracking,
 )
-from .style import FORMATS, STYLES, Context, SkipFigure, Style
-from .sweep_figures import axis_label, plot_sweep_heatmap, plot_sweep_line, sweep_figures, symbol
+from ilcrun.report.style import FORMATS, STYLES, Context, SkipFigure, Style
+from ilcrun.report.sweep_figures import axis_label, plot_sweep_heatmap, plot_sweep_line, sweep_figures, symbol
 
 __all__ = ["ArmAnimation", "COMPARE_FIGURES", "Context", "FIG1", "FORMATS", "RUN_FIGURES", "ReportError",
            "ReportResult", "RolloutData", "RunData", "RunFigure", "STYLES", "SkipFigure", "Style", "SweepData",

@@ -29,9 +29,9 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.text import Text
 
-from .data import RolloutData, RunData
-from .run_figures import disturbances
-from .style import Context, SkipFigure, new_figure, plain
+from ilcrun.report.data import RolloutData, RunData
+from ilcrun.report.run_figures import disturbances
+from ilcrun.report.style import Context, SkipFigure, new_figure, plain
 
 FPS: int = 25
 DPI_GIF = 90
@@ -61,8 +61,8 @@ class Kinematics:
 
 def build_kinematics(run: RunData) -> Kinematics:
     """The arm of the file, as rerun builds it (``/model/urdf`` and the robot section of ``/config_resolved``)."""
-    from ..errors import IlcrunError
-    from ..model import ArmModel
+    from ilcrun.errors import IlcrunError
+    from ilcrun.model.arm import ArmModel
 
     if not run.urdf:
         raise SkipFigure("no /model/urdf in the file: the arm cannot be drawn")

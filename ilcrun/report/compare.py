@@ -16,10 +16,10 @@ import matplotlib.ticker
 import numpy as np
 from matplotlib.figure import Figure, FigureBase
 
-from .data import RunData
-from .index import md_table
-from .run_figures import _cols, _stab, _time, mark_events, trials_text
-from .style import WIDE, WIDTH, Context, SkipFigure, figure_legend, finish, new_figure, plain
+from ilcrun.report.data import RunData
+from ilcrun.report.index import md_table
+from ilcrun.report.run_figures import _cols, _stab, _time, mark_events, trials_text
+from ilcrun.report.style import WIDE, WIDTH, Context, SkipFigure, figure_legend, finish, new_figure, plain
 
 TOL = 0.002  # rad: the RMS tolerance of "trials to tolerance" (the paper's final RMS, the sweeps' default tol)
 

@@ -1,7 +1,7 @@
 """All of the report's reading of result files: :func:`load_run` and :func:`load_sweep`.
 
 This is the one module of :mod:`ilcrun.report` that opens HDF5 files (besides the layout check of
-:mod:`ilcrun.h5check` in the driver), so that it can be swapped for typed readers of the file format.
+:mod:`ilcrun.results.check` in the driver), so that it can be swapped for typed readers of the file format.
 It reads schema 1 and 2 files; text (attributes, string datasets, the sweep table's text columns) may be
 stored as bytes or as str and is returned as str.
 """
@@ -16,7 +16,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from ..errors import IlcrunError
+from ilcrun.errors import IlcrunError
 
 
 class ReportError(IlcrunError):
@@ -191,7 +191,7 @@ class RunData:
 
 STABILITY_KEYS = ("q_eq", "u_eq", "residual", "eig_open", "eig_closed", "eig_closed_linear_counterpart", "n_unstable",
                   "stabilizable", "K_open", "K_closed", "stiffness_distance", "kappa", "stiffness_ok",
-                  # optional extras written by ilcrun.stability
+                  # optional extras written by ilcrun.analysis.stability
                   "n_unstable_closed", "stable_closed", "closed_loop_agreement", "feedback_scale")
 
 
@@ -220,7 +220,7 @@ def file_kind(f: h5py.File, path: Path) -> str:
 def check_file(path: Path) -> str:
     """The file's kind (``run`` or ``sweep``) after checking that every member is readable and laid out as ilcrun
     writes it (else one line naming the damaged member)."""
-    from ..h5check import DamagedFileError, check_run_file, check_sweep_file
+    from ilcrun.results.check import DamagedFileError, check_run_file, check_sweep_file
 
     with _open(path) as f:
         kind = file_kind(f, path)
@@ -392,7 +392,7 @@ def load_sweep(path: str | Path) -> SweepData:
         except (TypeError, ValueError):
             tol = np.nan
         try:  # each point's own kappa: the one ranking of ilcrun.results (the sweep console's too)
-            from ..results import SweepFile
+            from ilcrun.results import SweepFile
 
             with SweepFile(path) as sf:
                 kappa_rows = sf.kappa

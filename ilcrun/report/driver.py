@@ -19,13 +19,13 @@ from typing import Protocol
 
 from matplotlib.figure import Figure
 
-from .animate import ArmAnimation, make_animation
-from .compare import COMPARE_FIGURES, compare_header, compare_table, run_labels
-from .data import ReportError, RunData, SweepData, check_file, load_run, load_sweep
-from .index import Section, index_text, run_header, sweep_header, write_index
-from .run_figures import FIG1, RUN_FIGURES
-from .style import DPI, FORMATS, STYLES, Context, SkipFigure, Style
-from .sweep_figures import sweep_figures, sweep_table
+from ilcrun.report.animate import ArmAnimation, make_animation
+from ilcrun.report.compare import COMPARE_FIGURES, compare_header, compare_table, run_labels
+from ilcrun.report.data import ReportError, RunData, SweepData, check_file, load_run, load_sweep
+from ilcrun.report.index import Section, index_text, run_header, sweep_header, write_index
+from ilcrun.report.run_figures import FIG1, RUN_FIGURES
+from ilcrun.report.style import DPI, FORMATS, STYLES, Context, SkipFigure, Style
+from ilcrun.report.sweep_figures import sweep_figures, sweep_table
 
 INDEX = "index.md"
 ANIMATION_KEY = "arm"
@@ -169,8 +169,8 @@ def _prepare_out(out_dir: Path) -> None:
 def _check_targets(targets: list[Path]) -> dict[Path, tuple | None]:
     """Every name the report will write must be a regular file or free (never a symlink, FIFO, device or folder);
     returns what each name is now, so that a file that appears or is replaced meanwhile is not overwritten."""
-    from .. import journal
-    from ..errors import OutputExistsError
+    from ilcrun.errors import OutputExistsError
+    from ilcrun.results import durable as journal
 
     found = {}
     for t in targets:
@@ -190,7 +190,7 @@ def _place_in(found: tuple | None, path: Path, write: Callable[[Path], None]) ->
 def _place_file(path: Path, found: tuple | None, write: Callable[[Path], None]) -> None:
     """Write ``path`` under a temporary name and put it in place: over the file that was there when the report
     started, or where nothing is; never over anything that appeared meanwhile."""
-    from .. import journal
+    from ilcrun.results import durable as journal
 
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:

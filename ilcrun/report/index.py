@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .data import RunData, SweepData, _str
+from ilcrun.report.data import RunData, SweepData, _str
 
 
 @dataclass(frozen=True)

@@ -24,9 +24,9 @@ from matplotlib.axes import Axes
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure, FigureBase
 
-from .data import RolloutData, RunData, _str
-from .index import finite_max, fmt, last_finite, md_table
-from .style import (
+from ilcrun.report.data import RolloutData, RunData, _str
+from ilcrun.report.index import finite_max, fmt, last_finite, md_table
+from ilcrun.report.style import (
     WIDE,
     WIDTH,
     Context,

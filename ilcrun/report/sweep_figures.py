@@ -22,9 +22,19 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
 
-from .data import SweepData, _str
-from .index import fmt, md_table
-from .style import WIDTH, Context, SkipFigure, finish, log_ticks, new_figure, nice_log_ticks, set_title, tick_text
+from ilcrun.report.data import SweepData, _str
+from ilcrun.report.index import fmt, md_table
+from ilcrun.report.style import (
+    WIDTH,
+    Context,
+    SkipFigure,
+    finish,
+    log_ticks,
+    new_figure,
+    nice_log_ticks,
+    set_title,
+    tick_text,
+)
 
 # (dotted path, with an optional list index, symbol without / with the index "{i}" in mathtext, unit)
 _IDX = r"(?:\.(\d+))?"

@@ -11,15 +11,16 @@
 * :mod:`~ilcrun.results.tables`: :func:`trial_dataset` (xarray) and :func:`sweep_table` (pandas), optional extra
   ``ilcrun[xarray]``.
 
-The atomic pieces and the no-clobber placement are :mod:`ilcrun.journal`'s (:func:`ilcrun.journal.atomic_h5`).
+The atomic pieces and the no-clobber placement are :mod:`ilcrun.results.durable`'s
+(:func:`ilcrun.results.durable.atomic_h5`).
 """
 
 from __future__ import annotations
 
-from ..journal import atomic_h5
-from .readers import RolloutData, RunFile, SweepFile, best_points, open_result, rank_points
-from .run_writer import ResultWriter, write_rollout_group, write_summary
-from .tables import sweep_table, trial_dataset
+from ilcrun.results.durable import atomic_h5
+from ilcrun.results.readers import RolloutData, RunFile, SweepFile, best_points, open_result, rank_points
+from ilcrun.results.run_writer import ResultWriter, write_rollout_group, write_summary
+from ilcrun.results.tables import sweep_table, trial_dataset
 
 __all__ = ["ResultWriter", "RolloutData", "RunFile", "SweepFile", "atomic_h5", "best_points", "open_result",
            "rank_points", "sweep_table", "trial_dataset", "write_rollout_group", "write_summary"]

@@ -18,7 +18,7 @@ from typing import Callable
 import h5py
 import numpy as np
 
-from . import names as N
+from ilcrun.results import names as N
 
 Values = Callable[[int], np.ndarray]
 

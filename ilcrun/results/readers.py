@@ -22,8 +22,8 @@ from typing import Any
 import h5py
 import numpy as np
 
-from ..errors import IlcrunError
-from . import names as N
+from ilcrun.errors import IlcrunError
+from ilcrun.results import names as N
 
 
 class ResultFileError(IlcrunError):
@@ -265,8 +265,8 @@ class RunFile(_File):
         return self.trial(None) if N.EVALUATION in self.h5 else None
 
     def rollout(self, j: int | None, y_d: np.ndarray | None = None):
-        """Trial ``j`` as the simulation's :class:`ilcrun.closed_loop.Rollout`, bit for bit (resume, continue)."""
-        from .run_writer import ROLLOUT_KEYS, rollout_from_group
+        """Trial ``j`` as the simulation's :class:`ilcrun.loop.closed_loop.Rollout`, bit for bit (resume, continue)."""
+        from ilcrun.results.run_writer import ROLLOUT_KEYS, rollout_from_group
 
         g = self.trial_group(j)
         for key in ROLLOUT_KEYS:

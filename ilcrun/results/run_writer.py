@@ -1,10 +1,11 @@
 """The run writer: one run's HDF5 result file (h5py). The layout is the README's (schema version 3); the names are
 :mod:`ilcrun.results.names`.
 
-Safety (see :mod:`ilcrun.journal`): while a run is going nothing is written into the result file. The header and
+Safety (see :mod:`ilcrun.results.durable`): while a run is going nothing is written into the result file. The header and
 every finished rollout are small files of the run folder ``.<name>.<pid>.run/`` next to the result (temporary name,
 fsync, rename), so a kill at any write loses at most the rollout being written; ``ilcrun run --resume`` continues from
-them. At the end the result is assembled under ``.<name>.<pid>.tmp`` and placed with :func:`ilcrun.journal.place`:
+them. At the end the result is assembled under ``.<name>.<pid>.tmp`` and placed with
+:func:`ilcrun.results.durable.place`:
 a name that appeared while the run was going is never replaced (unless ``force``); an interrupted or failed run puts
 its incomplete file in place only where no file exists, else leaves it under the temporary name.
 """
@@ -25,10 +26,11 @@ import h5py
 import numpy as np
 import pinocchio as pin
 
-from .. import SCHEMA_VERSION, __version__, journal
-from ..errors import ConfigError, IlcrunError, OutputExistsError
-from . import names as N
-from .describe import describe_run
+from ilcrun import SCHEMA_VERSION, __version__
+from ilcrun.errors import ConfigError, IlcrunError, OutputExistsError
+from ilcrun.results import durable as journal
+from ilcrun.results import names as N
+from ilcrun.results.describe import describe_run
 
 _COMP = dict(compression="gzip", compression_opts=4, shuffle=True)
 ROLLOUT_KEYS = N.ROLLOUT_KEYS
@@ -175,7 +177,7 @@ def write_rule_summary(s: h5py.Group, result) -> None:
         s.attrs["rollouts"] = int(len(result.iterations) + per.sum() + (result.evaluation is not None))
     lim = getattr(result, "u_lim", None)
     if lim is not None:
-        from ..rules import saturation
+        from ilcrun.rules.base import saturation
 
         s.attrs["effort_limits"] = np.asarray(lim, dtype=float)
         if result.iterations:
@@ -199,7 +201,8 @@ def write_reference_source(ref: h5py.Group, exp) -> None:
 
 def write_rollout_group(parent: h5py.Group, name: str, ro, compress: bool = True,
                         t: h5py.Dataset | None = None) -> h5py.Group:
-    """One rollout (a :class:`ilcrun.closed_loop.Rollout`) as the group ``parent/name``: the datasets and attributes of
+    """One rollout (a :class:`ilcrun.loop.closed_loop.Rollout`) as the group ``parent/name``: the datasets and
+    attributes of
     the README's /iterations/<jjjj>. Without ``compress`` the arrays are stored plain (6x faster than gzip, 1.6x the
     size: pieces only a resume reads). With ``t`` (a dataset holding the same samples, bit for bit) the group's ``t``
     is a hard link to it instead of a copy."""
@@ -222,8 +225,8 @@ def write_rollout_group(parent: h5py.Group, name: str, ro, compress: bool = True
 
 
 def rollout_from_group(g: h5py.Group, y_d=None):
-    """A :class:`ilcrun.closed_loop.Rollout` from a group written by :func:`write_rollout_group` (bit for bit)."""
-    from ..closed_loop import Rollout
+    """A :class:`ilcrun.loop.closed_loop.Rollout` from a group written by :func:`write_rollout_group` (bit for bit)."""
+    from ilcrun.loop.closed_loop import Rollout
 
     arr = {k: g[k][()] for k in ROLLOUT_KEYS}
     at = g.attrs
@@ -347,7 +350,7 @@ class ResultWriter:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None and self.final_path is None:
-            from ..errors import RelativeDegreeError
+            from ilcrun.errors import RelativeDegreeError
 
             reason = "interrupted" if exc_type is KeyboardInterrupt else f"{exc_type.__name__}: {exc}"
             # a stopped run (relative degree lost) is a result: a resume would stop the same way
@@ -587,7 +590,8 @@ class ResultWriter:
 
     @guard_space
     def finish(self, result) -> Path:
-        """Assemble the finished result and place it; raises :class:`ilcrun.journal.PlacementRefused` (the result
+        """Assemble the finished result and place it; raises :class:`ilcrun.results.durable.PlacementRefused` (the
+        result
         kept under ``self.tmp``) when its name was taken while the run was going."""
         self._assemble(result.status, result.message, result)
         if not self._place(allow_force=True):

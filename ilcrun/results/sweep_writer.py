@@ -2,7 +2,8 @@
 
 Layout: the README's "Sweep file layout" (schema version 3; names in :mod:`ilcrun.results.names`). While the sweep
 runs, every finished point (``point_<index>.h5``) and the latest finished trial of every unfinished point
-(``trial_<index>_<jjjj>.h5``) is a piece of the run folder (see :mod:`ilcrun.journal`); :meth:`SweepWriter.finish`
+(``trial_<index>_<jjjj>.h5``) is a piece of the run folder (see :mod:`ilcrun.results.durable`);
+:meth:`SweepWriter.finish`
 assembles ``/points/<id>`` from them, writes ``/table`` (one row per point, text columns as UTF-8 strings, each
 point's own ``kappa``), makes the file describe itself (:func:`ilcrun.results.describe.describe_point`) and places it.
 """
@@ -19,14 +20,21 @@ from typing import TYPE_CHECKING, Any
 import h5py
 import numpy as np
 
-from .. import SCHEMA_VERSION, __version__, journal
-from ..errors import ConfigError, OutputExistsError
-from . import names as N
-from .describe import describe_point, describe_sweep, strip_scales
-from .run_writer import guard_space, prepare_folder, rollout_from_group, write_rollout_group, write_summary
+from ilcrun import SCHEMA_VERSION, __version__
+from ilcrun.errors import ConfigError, OutputExistsError
+from ilcrun.results import durable as journal
+from ilcrun.results import names as N
+from ilcrun.results.describe import describe_point, describe_sweep, strip_scales
+from ilcrun.results.run_writer import (
+    guard_space,
+    prepare_folder,
+    rollout_from_group,
+    write_rollout_group,
+    write_summary,
+)
 
 if TYPE_CHECKING:
-    from ..sweep import Point, Sweep
+    from ilcrun.sweep import Point, Sweep
 
 # --------------------------------------------------------------------------- pieces of the run folder
 
@@ -132,7 +140,8 @@ class SweepWriter:
     """The sweep's result; use as a context manager around :func:`run_sweep`.
 
     While the sweep runs, every finished point and the latest finished trial of every unfinished point are pieces of
-    the run folder ``.<name>.<pid>.run/`` (see :mod:`ilcrun.journal`); :meth:`finish` assembles the sweep file under
+    the run folder ``.<name>.<pid>.run/`` (see :mod:`ilcrun.results.durable`); :meth:`finish` assembles the sweep
+    file under
     ``.<name>.<pid>.tmp`` and places it (never over a file that appeared meanwhile, unless ``force``). A fresh sweep
     never replaces an existing file without ``force``. With ``resume`` the finished points of the existing file, of
     temporary files and run folders that dead sweeps of the same target left behind are kept (matched by their
@@ -205,8 +214,8 @@ class SweepWriter:
         run itself then says why). Points that vary reference.path are not covered."""
         import hashlib
 
-        from ..config import FileReference
-        from ..references import resolve_reference_path
+        from ilcrun.config import FileReference
+        from ilcrun.reference.base import resolve_reference_path
 
         ref = self.sweep.base.config.reference
         if ref.kind != "file":
@@ -221,7 +230,7 @@ class SweepWriter:
     def _reference_changed(self, where, stored) -> ConfigError | None:
         if stored is None or str(stored) == self._reference_sha256():
             return None  # a file of an older version has no reference_sha256: not checked
-        from ..config import FileReference
+        from ilcrun.config import FileReference
 
         ref = self.sweep.base.config.reference
         assert isinstance(ref, FileReference)  # a stored hash that differs: the same base, reading a file
@@ -527,7 +536,7 @@ def _prefix(js: dict) -> int:
 
 def _check_resumable(path: Path) -> None:
     """The finished points of a file to resume are readable and complete (one line naming the damaged member)."""
-    from ..h5check import DamagedFileError, check_sweep_file
+    from ilcrun.results.check import DamagedFileError, check_sweep_file
 
     try:
         with h5py.File(path, "r", locking=False) as f:

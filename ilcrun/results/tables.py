@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from . import names as N
-from .readers import RunFile, SweepFile
+from ilcrun.results import names as N
+from ilcrun.results.readers import RunFile, SweepFile
 
 if TYPE_CHECKING:
     import pandas
@@ -29,7 +29,7 @@ def _need(module: str):
     try:
         return importlib.import_module(module)
     except ImportError:
-        from ..errors import IlcrunError
+        from ilcrun.errors import IlcrunError
 
         raise IlcrunError(f"{module} is not installed; install the optional extra: "
                           "pip install 'ilcrun[xarray]'") from None
@@ -39,7 +39,7 @@ def trial_dataset(path: str | Path, trial: int | str | None) -> "xarray.Dataset"
     """Learning trial ``trial`` (an int j) or the evaluation rollout (``"evaluation"`` or ``None``) of a run file as
     an ``xarray.Dataset``; the rollout's attributes (rms, diverged, ...) are the Dataset's attributes."""
     xr = _need("xarray")
-    from .describe import _fill_units, _units, output_names
+    from ilcrun.results.describe import _fill_units, _units, output_names
 
     j = None if trial is None or trial == N.EVALUATION else int(trial)
     with RunFile(path) as run:

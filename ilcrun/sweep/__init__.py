@@ -10,15 +10,15 @@ Sweep file (YAML, unknown keys rejected)::
     store: summary                         # summary | last | all
     tol: 0.002                             # RMS tolerance [rad] for iterations_to_tol
 
-Every point is built (config validated, :class:`~ilcrun.experiment.Experiment` constructed) before
+Every point is built (config validated, :class:`~ilcrun.experiment.experiment.Experiment` constructed) before
 any simulation starts; a bad axis value is reported as ``FILE: axes.<path> = VALUE: what is allowed``.
 
-Points are simulated by :func:`~ilcrun.sweep.work.run_chunk` (one lockstep batch of :mod:`ilcrun.sweep.batch` per
+Points are simulated by :func:`~ilcrun.sweep.work.run_chunk` (one lockstep batch of :mod:`ilcrun.experiment.batch` per
 chunk), locally
 or on Dask workers (:mod:`ilcrun.sweep.executors`); every finished point, and the latest finished trial of every
 unfinished point, is a durable piece of the sweep's run folder as soon as it is done
 (:class:`ilcrun.results.SweepWriter`,
-:mod:`ilcrun.journal`), so an interrupted sweep keeps every finished trial and ``--resume`` completes it.
+:mod:`ilcrun.results.durable`), so an interrupted sweep keeps every finished trial and ``--resume`` completes it.
 
 The package: :mod:`.spec` (the sweep file and its points), :mod:`.work` (chunks and running one), :mod:`.batch`
 (points as lockstep lanes of the closed-loop core), :mod:`.executors` (where chunks run), :mod:`.run` (the whole
@@ -27,12 +27,12 @@ sweep). The sweep's result file is written and read by :mod:`ilcrun.results`.
 
 from __future__ import annotations
 
-from ..results.readers import best_points
-from ..results.sweep_writer import SweepWriter, read_table
-from .executors import DaskExecutor, Executor, LocalExecutor
-from .run import default_chunk_size, run_sweep
-from .spec import Point, Sweep, SweepSpec, load_sweep_spec, params_key
-from .work import Chunk, make_chunks, point_summary, run_chunk
+from ilcrun.results.readers import best_points
+from ilcrun.results.sweep_writer import SweepWriter, read_table
+from ilcrun.sweep.executors import DaskExecutor, Executor, LocalExecutor
+from ilcrun.sweep.run import default_chunk_size, run_sweep
+from ilcrun.sweep.spec import Point, Sweep, SweepSpec, load_sweep_spec, params_key
+from ilcrun.sweep.work import Chunk, make_chunks, point_summary, run_chunk
 
 __all__ = ["Chunk", "DaskExecutor", "Executor", "LocalExecutor", "Point", "Sweep", "SweepSpec", "SweepWriter",
            "best_points", "default_chunk_size", "load_sweep_spec", "make_chunks", "params_key", "point_summary",

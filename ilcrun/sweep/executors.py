@@ -21,8 +21,8 @@ import queue as _queue
 from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterator, Protocol
 
-from ..errors import IlcrunError
-from .work import Chunk, run_chunk
+from ilcrun.errors import IlcrunError
+from ilcrun.sweep.work import Chunk, run_chunk
 
 
 class WorkerLostError(IlcrunError):

@@ -7,10 +7,10 @@ import math
 from pathlib import Path
 from typing import Callable
 
-from ..results.sweep_writer import SweepWriter
-from .executors import Executor
-from .spec import Sweep
-from .work import make_chunks
+from ilcrun.results.sweep_writer import SweepWriter
+from ilcrun.sweep.executors import Executor
+from ilcrun.sweep.spec import Sweep
+from ilcrun.sweep.work import make_chunks
 
 # --------------------------------------------------------------------------- orchestration
 

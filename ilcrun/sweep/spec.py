@@ -17,7 +17,7 @@ import numpy as np
 import yaml
 from pydantic import Field, ValidationError
 
-from ..config import (
+from ilcrun.config import (
     _REFERENCE_KIND_OF,
     ExperimentConfig,
     LoadedConfig,
@@ -30,7 +30,7 @@ from ..config import (
     parse_yaml,
     read_text_file,
 )
-from ..errors import ConfigError, IlcrunError
+from ilcrun.errors import ConfigError, IlcrunError
 
 # --------------------------------------------------------------------------- the sweep file
 
@@ -244,9 +244,9 @@ def load_sweep_spec(path: str | Path, build: bool = True, max_work: float | None
                               + ", ".join(f"{a}: {n}" for a, n in lens.items()))
 
     sw = Sweep(path=p.resolve(), text=text, spec=spec, base=base, base_raw=base_raw, axes=axes)
-    from ..config import MIN_POINT_WORK, check_work, run_work
-    from ..experiment import Experiment
-    from .batch import batch_key
+    from ilcrun.config import MIN_POINT_WORK, check_work, run_work
+    from ilcrun.experiment.batch import batch_key
+    from ilcrun.experiment.experiment import Experiment
 
     n_points = math.prod(len(v) for v in axes.values()) if spec.mode == "grid" else len(next(iter(axes.values())))
     work_axes = [a for a in names if a.split(".")[0] in ("iterations", "horizon", "dt", "evaluation")]
@@ -297,6 +297,6 @@ def load_sweep_spec(path: str | Path, build: bool = True, max_work: float | None
 
 
 def _urdf_path(lc: LoadedConfig) -> str:
-    from ..model import resolve_urdf
+    from ilcrun.model.arm import resolve_urdf
 
     return str(resolve_urdf(lc.config.robot.urdf, lc.base_dir))

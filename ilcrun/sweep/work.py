@@ -1,5 +1,6 @@
 """Work units of a sweep: chunks of points (with the URDF text, so that a remote worker needs only ilcrun), and
-:func:`run_chunk`, which simulates one chunk as lockstep lanes (:mod:`ilcrun.sweep.batch`) and returns point records."""
+:func:`run_chunk`, which simulates one chunk as lockstep lanes (:mod:`ilcrun.experiment.batch`) and returns point
+records."""
 
 from __future__ import annotations
 
@@ -15,10 +16,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..config import LoadedConfig, apply_override, validate_raw
-from ..errors import IlcrunError
-from ..results.sweep_writer import write_point_piece, write_trial_pieces
-from .spec import Point, Sweep
+from ilcrun.config import LoadedConfig, apply_override, validate_raw
+from ilcrun.errors import IlcrunError
+from ilcrun.results.sweep_writer import write_point_piece, write_trial_pieces
+from ilcrun.sweep.spec import Point, Sweep
 
 # --------------------------------------------------------------------------- work units
 
@@ -61,7 +62,7 @@ def make_chunks(sweep: Sweep, points: list[Point], size: int, threads: int = 1, 
 
 def _materialize_urdf(raw: dict, chunk: Chunk, base_dir: Path) -> None:
     """On a worker that does not see the URDF file where the client did, write the shipped text to a temp file."""
-    from ..model import resolve_urdf
+    from ilcrun.model.arm import resolve_urdf
 
     spec = raw.get("robot", {}).get("urdf")
     if not isinstance(spec, str):
@@ -85,7 +86,7 @@ def _materialize_urdf(raw: dict, chunk: Chunk, base_dir: Path) -> None:
 
 
 def point_summary(exp, result, tol: float) -> dict:
-    """The table fields of one finished point (stability from ilcrun.stability when it is there)."""
+    """The table fields of one finished point (stability from ilcrun.analysis.stability when it is there)."""
     rms = np.array([r.rms for r in result.iterations], dtype=float)
     below = np.flatnonzero(rms <= tol)
     rec = dict(status=result.status if result.status in ("complete", "diverged") else "error",
@@ -95,9 +96,9 @@ def point_summary(exp, result, tol: float) -> dict:
                iterations_to_tol=int(below[0]) if len(below) else -1,
                stable=False, stiffness_distance=float("nan"), stability_note="")
     try:
-        from ..stability import analyze
+        from ilcrun.analysis.stability import analyze
     except ImportError as exc:
-        rec["stability_note"] = f"ilcrun.stability not available ({exc.__class__.__name__}: {exc})"
+        rec["stability_note"] = f"ilcrun.analysis.stability not available ({exc.__class__.__name__}: {exc})"
         return rec
     try:
         rep = analyze(exp, result)
@@ -111,8 +112,8 @@ def point_summary(exp, result, tol: float) -> dict:
 def point_coordinates(exp) -> dict:
     """The names a point group of the sweep file carries as coordinates (joints, inputs, outputs) and the units of q
     and y (attrs ``joint_units``, ``output``)."""
-    from ..results.describe import output_names
-    from ..results.run_writer import joint_units
+    from ilcrun.results.describe import output_names
+    from ilcrun.results.run_writer import joint_units
 
     desc = exp.output.describe()
     return dict(joint_names=list(exp.plant.joint_names), actuated=list(exp.plant.actuated),
@@ -122,8 +123,8 @@ def point_coordinates(exp) -> dict:
 
 def run_chunk(chunk: Chunk, progress: Callable[[float], None] | None = None) -> list[dict]:
     """Simulate the chunk's points in lockstep and return one record per point (what the writer stores)."""
-    from ..experiment import Experiment
-    from .batch import run_batch
+    from ilcrun.experiment.batch import run_batch
+    from ilcrun.experiment.experiment import Experiment
 
     base_path = Path(chunk.base_path)
     exps = []

@@ -1,0 +1,444 @@
+"""Convergence certificate: the trial-to-trial map linearised on the trial's own sample grid, matrix-free.
+
+Pointwise factors (along each rollout; gains from the controller's model's D(x), the plant's D_plant(x)
+where they differ)::
+
+    rho_ff(t) = || I - Lff(t) Ups^ff_r D_plant(x(t)) ||_2          (= |1 - Gamma_ff eps| for the rule (6))
+    rho_fb(t) = || (I + Lfb(t) Ups^fb_r D_plant(x(t)))^-1 ||_2      (= 1/|1 + Gamma_fb Ups_r| for the rule (6))
+
+Trial map. Learning is ``w_{j+1} = T(w_j)``: run the trial with feedforward ``w_j`` through the closed-loop core
+(:class:`ilcrun.loop.closed_loop.ClosedLoop`), then ``w_{j+1} = Q[u_j + Lff_j e_j]`` (Q-filter on the input),
+``u_j + Q[Lff_j e_j]`` (on the increment) or ``u_j + Lff_j e_j`` (no filter). About one recorded trial it is linearised
+exactly as it runs: at every sample k the core's step ``s_{k+1} = F_k(s_k, w_k)`` (s = (q, q', y''_prev), the last
+part only for ``loop: previous_step``) and the learned input ``g_k = u_k + Lff(D_k) e_k`` give, by
+:meth:`ClosedLoop.jacobians` (central differences of the core's own step, all samples and directions as lanes of one
+batched call)::
+
+    ds_{k+1} = A_k ds_k + F^w_k dw_k,   ds_0 = 0           (every trial starts at x0)
+    dg_k     = G^s_k ds_k + G^w_k dw_k,
+    dg_k     = du_k + Lff_k de_k - D_k^-1 (dD_k) Lff_k e_k,   de_k = -sum_i Ups^ff_i dy_k^(i)
+
+and ``dw_{j+1} = Q[dg]`` (or ``du + Q[d(Lff e)]``) with the real filtfilt at the trial's dt. The state recurrence is
+evaluated by a chunked scan (sqrt(N) chunks swept together, then their carries), its adjoint by the same scan
+backwards in time, and the
+Q-filter's adjoint by :meth:`ilcrun.law.mixed.QFilter.adjoint`, so ``T`` and ``T^T`` are
+:class:`scipy.sparse.linalg.LinearOperator`
+s of size N m. No grid is chosen by the user.
+
+Numbers: the spectral radius ``rho(T)`` (ARPACK ``eigs``, largest magnitude; without a Q-filter the map is causal,
+block lower triangular, and rho is the largest eigenvalue of its m x m diagonal blocks, exactly), the largest singular
+value
+``sigma_max = ||T||_2`` (``svds``) and the transient bound ``growth = max_{1<=j<=J} ||T^j||_2`` (power iteration on
+``(T^j)^T T^j`` at j = 1, 2, 4, ..., J, warm-started; each value is a lower bound that is tight to a few %).
+
+Verdicts: ``diverges`` (the trial diverged, the final equilibrium is unstable in closed loop, or rho >= 1);
+``explosive transient`` (growth > GROWTH_LIMIT = 10 within the configured iterations, or beyond them while ||T^j|| is
+still growing at J, up to GROWTH_HORIZON = 64); ``converges`` otherwise (``converges (monotone)`` when sigma_max < 1:
+every update is smaller than the previous one); ``no learning`` when feedforward learning is off (T = I);
+``not certified`` when the map contracts but no final equilibrium was found (the end state's stability is unknown).
+sigma_max and the growth values are power-iteration lower bounds (within about 1 % of the dense values in tests).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+GROWTH_LIMIT = 10.0
+GROWTH_HORIZON = 64  # iterations looked at beyond the configured ones while ||T^j|| is still growing
+
+
+def pointwise_factors(law, D: np.ndarray, D_plant: np.ndarray | None = None) -> dict:
+    """rho_ff, rho_fb and the D range for one rollout's recorded D (N x m x m, NaN after a divergence)."""
+    ok = np.isfinite(D).all(axis=(1, 2))
+    Dk = D[ok]
+    Dp = Dk if D_plant is None else D_plant[ok]
+    m = D.shape[1]
+    I = np.eye(m)
+    if not len(Dk):
+        nan = float("nan")
+        return dict(D_min=nan, D_max=nan, D_sign=0, rho_ff_max=nan, rho_fb_max=nan)
+    if m == 1:
+        dvals = Dk[:, 0, 0]
+        dmin, dmax = float(dvals.min()), float(dvals.max())
+        sign = int(np.sign(dmin)) if np.sign(dmin) == np.sign(dmax) else 0
+    else:
+        sv = np.linalg.svd(Dk, compute_uv=False)
+        det = np.linalg.det(Dk)
+        dmin, dmax = float(sv[:, -1].min()), float(sv[:, 0].max())
+        sign = int(np.sign(det.min())) if np.sign(det.min()) == np.sign(det.max()) else 0
+    Lff = law.L_ff(Dk)
+    rff = np.linalg.norm(I - Lff @ law.ups_ff[law.r] @ Dp, 2, axis=(1, 2))
+    if law.feedback:
+        Lfb = np.stack([law.L_fb(d) for d in Dk]) if m > 1 else law.scale_fb * law.ups_fb[law.r] / Dk * law.Ur_fb_inv
+        rfb = np.linalg.norm(np.linalg.inv(I + Lfb @ law.ups_fb[law.r] @ Dp), 2, axis=(1, 2))
+    else:
+        rfb = np.ones(len(Dk))
+    return dict(D_min=dmin, D_max=dmax, D_sign=sign, rho_ff_max=float(rff.max()), rho_fb_max=float(rfb.max()))
+
+
+class _Recursion:
+    """The tangent recursion of one trial and its adjoint as one banded triangular system.
+
+    ``ds_{k+1} = A_k ds_k + b_k`` (ds_0 = 0, k = 0 .. N-2) is ``L x = b`` for x = (ds_1, .., ds_{N-1}) with the
+    block-bidiagonal ``L = I - subdiag(A_1, .., A_{N-2})`` (unit lower triangular, bandwidth 2d - 1), and the co-state
+    recursion ``lam_k = r_k + A_k^T lam_{k+1}`` (lam_N = 0, k = N-1 .. 1) is ``L^T y = r`` with the same L. Both are
+    one call of LAPACK's banded triangular solve (``dtbtrs``, forward or transposed substitution: the recursions
+    themselves, O(N d^2) per right-hand side, no Python loop over time).
+    """
+
+    def __init__(self, A: np.ndarray):
+        N, d = A.shape[0], A.shape[1]
+        self.M, self.d = max(N - 1, 0), d
+        kd = 2 * d - 1
+        ab = np.zeros((kd + 1, self.M * d))   # ab[r - c, c] = L[r, c]; row 0 (the unit diagonal) is not read
+        if self.M > 1:
+            base = np.arange(1, self.M) * d
+            for i in range(d):
+                for j in range(d):
+                    off = d + i - j                  # L[k d + i, (k - 1) d + j] = -A_k[i, j], k = 1 .. N-2
+                    ab[off, base + i - off] = -A[1:self.M, i, j]
+        self.ab = np.asfortranarray(ab)
+
+    def _solve(self, b: np.ndarray, trans: str) -> np.ndarray:
+        from scipy.linalg import lapack
+
+        M, d, B = b.shape
+        if M == 0:
+            return b.copy()
+        x, info = lapack.dtbtrs(self.ab, np.asfortranarray(b.reshape(M * d, B)), uplo="L", trans=trans, diag="U")
+        if info != 0:  # pragma: no cover - a unit-diagonal triangular system is never singular
+            raise np.linalg.LinAlgError(f"dtbtrs info = {info}")
+        return np.ascontiguousarray(x).reshape(M, d, B)
+
+    def forward(self, b: np.ndarray) -> np.ndarray:
+        """(ds_1 .. ds_{N-1}) from (b_0 .. b_{N-2}), each (d, B)."""
+        return self._solve(b, "N")
+
+    def adjoint(self, r: np.ndarray) -> np.ndarray:
+        """(lam_1 .. lam_{N-1}) from (r_1 .. r_{N-1})."""
+        return self._solve(r, "T")
+
+
+class TrialMap:
+    """The linearised trial-to-trial map ``dw_j -> dw_{j+1}`` about one recorded trial (see the module docstring).
+
+    The same pieces give the tangent of the trial itself, the lifted error map ``E = d e / d w`` of the learned
+    (feedforward composite) error ``e_k = sum_i Ups^ff_i (y_d^(i) - y^(i))_k`` (:meth:`error_tangent`) and its adjoint
+    ``E^T`` (:meth:`error_adjoint`): ``de_k = E^s_k ds_k + E^w_k dw_k`` with the state recursion above, and
+    ``E^T z = (E^w)^T z + (F^w)^T lam`` with the co-states ``lam_k = (E^s_k)^T z_k + A_k^T lam_{k+1}`` (one banded
+    triangular solve each). For a lifted plant ``y = G w`` with the error ``e = r - G w`` this is ``E = -G``.
+    ``loop``: the closed loop linearised (default the experiment's, i.e. the simulated plant; the learning rules of
+    :mod:`ilcrun.rules.base` pass the controller's model's loop)."""
+
+    def __init__(self, exp, ro, w: np.ndarray, noise: np.ndarray | None = None, disturbances=(), loop=None):
+        loop = exp.closed_loop() if loop is None else loop
+        law = exp.law
+        self.law, self.dt = law, exp.dt
+        n, m, p = loop.n, loop.m, loop.p
+        N = len(ro.t)
+        self.N, self.m = N, m
+        X = np.concatenate([ro.q, ro.dq], axis=1)
+        Y2 = np.zeros((N, p))
+        Y2[1:] = ro.y[:-1, :, 2]
+        c = loop.reference_terms(0, noise)
+        tau = None
+        for dist in disturbances:
+            if dist.kind == "torque":
+                tau = np.zeros((N, n)) if tau is None else tau
+                tau[dist.k:dist.k_end, dist.idx] += dist.delta
+        jac = loop.jacobians(X, Y2, np.asarray(w, dtype=float), c, tau)
+        d = loop.state_dim()
+        self.d = d
+        s_val, s_jac = jac["s"]
+        u_val, u_jac = jac["u"]
+        y_val, y_jac = jac["y"]
+        D_val, D_jac = jac["D"]
+        self.A = np.ascontiguousarray(s_jac[:, :, :d])          # (N, d, d)
+        self.Fw = np.ascontiguousarray(s_jac[:, :, d:])         # (N, d, m)
+        y_meas = y_val if noise is None else y_val + noise
+        e = np.einsum("iab,kbi->ka", law.ups_ff, ro.y_d - y_meas)               # (N, m)
+        de = -np.einsum("iab,kbiz->kaz", law.ups_ff, y_jac)                     # (N, m, nz)
+        Lff = law.L_ff(D_val)                                                   # (N, m, m)
+        inc = np.einsum("kab,kb->ka", Lff, e)
+        dl = Lff @ de
+        if law.ff_rule != "arimoto":  # d(D^-1) = -D^-1 dD D^-1:  d(Lff) e = -D^-1 dD (Lff e)
+            dl = dl - np.linalg.solve(D_val, np.einsum("kabz,kb->kaz", D_jac, inc))
+        self.Es, self.Ew = np.ascontiguousarray(de[:, :, :d]), np.ascontiguousarray(de[:, :, d:])
+        self.Us, self.Uw = u_jac[:, :, :d], u_jac[:, :, d:]
+        self.Ls, self.Lw = dl[:, :, :d], dl[:, :, d:]
+        self.rec = _Recursion(self.A)
+        self.rest_residual = float(np.abs(s_val[:-1, :2 * n] - X[1:]).max()) if N > 1 else 0.0
+
+    # ---------------------------------------------------------------- pieces
+    def _states(self, dw):
+        """ds_k for k = 0 .. N-1 (dw: (N, m, B))."""
+        ds = np.zeros((self.N, self.d, dw.shape[-1]))
+        if self.N > 1:
+            ds[1:] = self.rec.forward(self.Fw[:-1] @ dw[:-1])
+        return ds
+
+    def _costates(self, r):
+        """lam_k = r_k + A_k^T lam_{k+1} (lam_N = 0) for k = N-1 .. 1, returned as lam_{k} at index k (0 unused)."""
+        lam = np.zeros_like(r)
+        if self.N > 1:
+            lam[1:] = self.rec.adjoint(r[1:])
+        return lam
+
+    def _filter(self, x):
+        return self.law.qfilter(x, self.dt) if self.law.qfilter is not None else x
+
+    def _filter_T(self, x):
+        return self.law.qfilter.adjoint(x, self.dt) if self.law.qfilter is not None else x
+
+    # ---------------------------------------------------------------- T and T^T
+    def apply(self, dw: np.ndarray) -> np.ndarray:
+        """T dw for dw of shape (N, m) or (N, m, B)."""
+        one = dw.ndim == 2
+        dw = dw[..., None] if one else dw
+        if not self.law.feedforward:
+            return dw[..., 0] if one else dw
+        ds = self._states(dw)
+        du = self.Us @ ds + self.Uw @ dw
+        dl = self.Ls @ ds + self.Lw @ dw
+        qf = self.law.qfilter
+        if qf is None:
+            out = du + dl
+        elif qf.apply == "input":
+            out = self._filter(du + dl)
+        else:
+            out = du + self._filter(dl)
+        return out[..., 0] if one else out
+
+    def apply_T(self, y: np.ndarray) -> np.ndarray:
+        """T^T y (the adjoint: filter adjoint, then the time-reversed co-state scan)."""
+        one = y.ndim == 2
+        y = y[..., None] if one else y
+        if not self.law.feedforward:
+            return y[..., 0] if one else y
+        qf = self.law.qfilter
+        if qf is None:
+            yu = yl = y
+        elif qf.apply == "input":
+            yu = yl = self._filter_T(y)
+        else:
+            yu, yl = y, self._filter_T(y)
+        tr = lambda M: np.transpose(M, (0, 2, 1))  # noqa: E731
+        r = tr(self.Us) @ yu + tr(self.Ls) @ yl                # (N, d, B): G^s_k^T y_k
+        lam = self._costates(r)
+        out = tr(self.Uw) @ yu + tr(self.Lw) @ yl
+        out[:-1] += tr(self.Fw[:-1]) @ lam[1:]
+        return out[..., 0] if one else out
+
+    # ---------------------------------------------------------------- E = de/dw and E^T
+    def error_tangent(self, dw: np.ndarray) -> np.ndarray:
+        """E dw: the change of the learned error e (N, m) of the trial for a feedforward change dw (N, m) or
+        (N, m, B) (a tangent rollout: the banded forward recursion)."""
+        one = dw.ndim == 2
+        dw = dw[..., None] if one else dw
+        out = self.Es @ self._states(dw) + self.Ew @ dw
+        return out[..., 0] if one else out
+
+    def error_adjoint(self, z: np.ndarray) -> np.ndarray:
+        """E^T z (an adjoint rollout: the co-state recursion backwards in time); <E v, z> = <v, E^T z>."""
+        one = z.ndim == 2
+        z = z[..., None] if one else z
+        tr = lambda M: np.transpose(M, (0, 2, 1))  # noqa: E731
+        lam = self._costates(tr(self.Es) @ z)
+        out = tr(self.Ew) @ z
+        out[:-1] += tr(self.Fw[:-1]) @ lam[1:]
+        return out[..., 0] if one else out
+
+    def operator(self, power: int = 1):
+        """``T^power`` as a :class:`scipy.sparse.linalg.LinearOperator` on flattened (N m) vectors."""
+        from scipy.sparse.linalg import LinearOperator
+
+        N, m = self.N, self.m
+
+        def mv(x):
+            v = np.asarray(x, dtype=float).reshape(N, m, -1)
+            for _ in range(power):
+                v = self.apply(v)
+            return v.reshape(N * m, -1).squeeze(-1) if np.ndim(x) == 1 else v.reshape(N * m, -1)
+
+        def rmv(x):
+            v = np.asarray(x, dtype=float).reshape(N, m, -1)
+            for _ in range(power):
+                v = self.apply_T(v)
+            return v.reshape(N * m, -1).squeeze(-1) if np.ndim(x) == 1 else v.reshape(N * m, -1)
+
+        return LinearOperator((N * m, N * m), matvec=mv, rmatvec=rmv, matmat=mv, rmatmat=rmv, dtype=float)
+
+
+def spectral_radius(tm: TrialMap, tol: float = 1e-6, max_restarts: int = 12) -> tuple[float, str]:
+    """rho(T) by ARPACK (largest magnitude, several Ritz values); returns (rho, how)."""
+    from scipy.sparse.linalg import ArpackNoConvergence, eigs
+
+    n = tm.N * tm.m
+    rng = np.random.default_rng(0)
+    v0 = rng.standard_normal(n)
+    try:
+        vals = eigs(tm.operator(), k=min(4, n - 2), which="LM", tol=tol, ncv=min(n - 1, 40), maxiter=max_restarts,
+                    v0=v0, return_eigenvectors=False)
+        return float(np.max(np.abs(vals))), "ARPACK eigs"
+    except ArpackNoConvergence as exc:
+        if len(exc.eigenvalues):
+            return float(np.max(np.abs(exc.eigenvalues))), "ARPACK eigs, not converged (a highly non-normal map)"
+        return float("nan"), "ARPACK eigs, not converged (a highly non-normal map)"
+
+
+def norm_power(tm: TrialMap, power: int, v: np.ndarray, iters: int = 4) -> tuple[float, np.ndarray]:
+    """A lower bound of ||T^power||_2 by ``iters`` power iterations on (T^j)^T T^j from block v (N, m, B)."""
+    for _ in range(iters):
+        v, _ = np.linalg.qr(v.reshape(tm.N * tm.m, -1))
+        v = v.reshape(tm.N, tm.m, -1)
+        y = v
+        for _ in range(power):
+            y = tm.apply(y)
+        est = float(np.linalg.norm(y.reshape(tm.N * tm.m, -1), 2))
+        z = y
+        for _ in range(power):
+            z = tm.apply_T(z)
+        v = z
+    return est, v
+
+
+@dataclass
+class Certificate:
+    verdict: str
+    spectral_radius: float
+    sigma_max: float
+    growth: float
+    growth_iterations: int
+    samples: int
+    dt: float
+    about: str
+    growth_curve: np.ndarray | None = None   # (j, ||T^j|| lower bound) pairs
+    notes: list[str] = field(default_factory=list)
+
+    def summary(self) -> str:
+        if self.verdict == "diverges" and not np.isfinite(self.spectral_radius):
+            return f"diverges: {'; '.join(self.notes)}"
+        if self.verdict == "not certified" and not np.isfinite(self.spectral_radius):  # a rule it does not linearise
+            return (
+                "not certified: no spectral radius (the certificate linearises the paper's and the arimoto update only)"
+            )
+        return (
+            f"{self.verdict}: spectral radius {self.spectral_radius:.4g}, largest singular value {self.sigma_max:.4g}, "
+            f"max_j<={self.growth_iterations} ||T^j|| = {self.growth:.3g}"
+        )
+
+    def explanation(self) -> str:
+        """One line saying why the verdict is what it is."""
+        if self.verdict.startswith("converges"):
+            if self.sigma_max < 1:
+                return "every learning update is smaller than the previous one (||T|| < 1)"
+            return (f"updates shrink asymptotically (rho < 1) and grow at most {self.growth:.3g}x within "
+                    f"{self.growth_iterations} iterations (limit {GROWTH_LIMIT:g})")
+        if self.verdict == "not certified":
+            note = next((n for n in self.notes if n.startswith("not certified: ")), "not certified")
+            return note.removeprefix("not certified: ")
+        if self.verdict == "no learning":
+            return "feedforward learning is off: every trial repeats the first, nothing converges or grows"
+        if self.verdict == "explosive transient":
+            return (f"rho < 1, but an input perturbation can grow {self.growth:.3g}x within {self.growth_iterations} "
+                    f"iterations (limit {GROWTH_LIMIT:g})")
+        return "; ".join(self.notes) or "diverges"
+
+
+def certify(exp, ro, w: np.ndarray, stability=None, iterations: int | None = None, about: str = "",
+            noise: np.ndarray | None = None, disturbances=(), equilibrium_problem: str = "") -> Certificate:
+    """Verdict on learning convergence about rollout ``ro`` run with feedforward ``w`` (module docstring)."""
+    J = int(iterations if iterations is not None else exp.cfg.iterations) or 1
+    notes = []
+    N = len(ro.t)
+    if ro.diverged:
+        notes.append(
+            f"{about or 'the linearisation trial'} itself diverges at t = {ro.diverged_at:.3f} s under this law"
+        )
+    if stability is not None and not stability.stable_closed:
+        notes.append(
+            f"the final equilibrium is unstable in closed loop (max |z| = "
+            f"{np.abs(stability.eig_closed_discrete).max():.6g} per step)"
+        )
+    if ro.diverged:
+        return Certificate("diverges", float("nan"), float("nan"), float("nan"), J, N, exp.dt, about, notes=notes)
+    if not exp.law.feedforward:
+        notes.append("feedforward learning is off: the trial map is the identity, every trial repeats the first")
+        return Certificate("no learning", 1.0, 1.0, 1.0, J, N, exp.dt, about, np.array([[1, 1.0]]), notes)
+    if exp.law.ff_rule not in ("paper", "arimoto"):
+        notes.append(
+            f"not certified: the certificate linearises the paper's and the arimoto update; the "
+            f"{exp.law.ff_rule} rule's own argument (ilcrun.rules.base) is monotone convergence for a linear plant, "
+            "which this nonlinear loop is not"
+        )
+        return Certificate("not certified", float("nan"), float("nan"), float("nan"), J, N, exp.dt, about, notes=notes)
+    if any(d.kind == "impulse" for d in disturbances):
+        notes.append("impulse disturbances of this trial are taken as fixed (their dependence on q is not linearised)")
+    tm = TrialMap(exp, ro, w, noise, disturbances)
+    if exp.law.qfilter is None:  # causal map: block lower triangular, its eigenvalues are the diagonal blocks'
+        diag = tm.Uw + tm.Lw
+        rho = float(np.max(np.abs(np.linalg.eigvals(diag))))
+        how = "exact"
+        notes.append("no Q-filter: the trial map is causal (block lower triangular), so its eigenvalues are those of "
+                     "the m x m blocks dw_{j+1}(t_k)/dw_j(t_k); the transient bound decides")
+    else:
+        rho, how = spectral_radius(tm)
+    rng = np.random.default_rng(1)
+    v = rng.standard_normal((tm.N, tm.m, 2))
+    curve = []
+    j = 1
+    js = []
+    while j < J:
+        js.append(j)
+        j *= 2
+    js.append(J)
+    smax = None
+    for j in js:
+        est, v = norm_power(tm, j, v, iters=6 if j == 1 else 3)
+        if j == 1:
+            smax = est
+        curve.append((j, est))
+    assert smax is not None  # js starts at j = 1
+    # still growing at J (the last value is the largest and above 1): look further, up to GROWTH_HORIZON iterations,
+    # so that the verdict does not depend on how few iterations happen to be configured
+    while curve[-1][1] >= max(c[1] for c in curve) and curve[-1][1] > 1.0 and curve[-1][1] <= GROWTH_LIMIT \
+            and curve[-1][0] < GROWTH_HORIZON:
+        j = min(2 * curve[-1][0], GROWTH_HORIZON)
+        est, v = norm_power(tm, j, v, iters=3)
+        curve.append((j, est))
+    if curve[-1][0] > J:
+        notes.append(f"||T^j|| still grows at the configured J = {J}: looked up to j = {curve[-1][0]} "
+                     f"(||T^{curve[-1][0]}|| = {curve[-1][1]:.3g})")
+    J_seen = max(J, curve[-1][0])
+    growth = max(c[1] for c in curve)
+    if not np.isfinite(rho):  # no Ritz value converged (a highly non-normal map): estimate from the growth rate
+        rho = curve[-1][1] ** (1.0 / curve[-1][0])
+        how += (f"; estimated as ||T^{curve[-1][0]}||^(1/{curve[-1][0]}), the per-trial growth rate over "
+                f"{curve[-1][0]} iterations (an estimate, not a bound)")
+    if how not in ("ARPACK eigs", "exact"):
+        notes.append(f"spectral radius from {how}")
+    if rho >= 1.0:
+        notes.append(f"spectral radius {rho:.4g} >= 1: some input direction is amplified every trial"
+                     if how in ("ARPACK eigs", "exact") else
+                     f"growth rate {rho:.4g} >= 1 per trial over {curve[-1][0]} iterations: updates keep growing")
+    if noise is not None:
+        notes.append("with measurement noise the map is linearised about one noisy trial: it says whether the learning "
+                     "dynamics contract, not how far the noise itself keeps the updates from shrinking")
+    if stability is None and equilibrium_problem:
+        notes.append(f"not certified: {equilibrium_problem}; without the final equilibrium the end state's stability "
+                     "is unknown (an unreachable y_f cannot be learned)")
+    if rho >= 1.0 or (stability is not None and not stability.stable_closed):
+        verdict = "diverges"
+    elif growth > GROWTH_LIMIT:
+        verdict = "explosive transient"
+        notes.append(
+            f"an input perturbation can grow {growth:.3g}x within {J_seen} iterations (limit {GROWTH_LIMIT:g})"
+        )
+    else:
+        verdict = "converges" + (" (monotone)" if smax < 1 else "")
+    if verdict.startswith("converges") and stability is None and equilibrium_problem:
+        verdict = "not certified"
+    return Certificate(verdict, rho, float(smax), float(growth), J_seen, N, exp.dt, about, np.array(curve, dtype=float),
+                       notes)

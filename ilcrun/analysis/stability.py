@@ -1,0 +1,478 @@
+"""Final equilibrium, linearisation (10), closed-loop eigenvalues and the stiffness bound.
+
+Equilibrium. For the final output value y_f, find q~ with::
+
+    C q~ = y_f                                           (p = m equations)
+    [G(q~) + K (q~ - q_rest)]_i = 0   for passive i       (n - m equations: static balance)
+    u~ = [G(q~) + K (q~ - q_rest)]_actuated               (the actuated rows of (1) at rest)
+
+solved by :func:`scipy.optimize.root` (hybr) with the analytical Jacobian
+``[C; (dG/dq + K)_passive]`` (``dG/dq`` from :func:`pinocchio.computeGeneralizedGravityDerivatives`).
+Several equilibria can exist; the one returned is the one the solver reaches from the
+guess (the end state of the last trial when there is one), and the report says so.
+
+Open loop, eq. (10), at x~ = [q~, 0], u~::
+
+    A = [[0, I], [-A21, -A22]],  A21 = M^-1 (dG/dq + K),  A22 = M^-1 H,  B = [0; M^-1 S],  C = [C1, 0]
+
+Closed loop as implemented, from the core. The closed loop that runs is the discrete-time step map of
+:class:`ilcrun.loop.closed_loop.ClosedLoop` (law at the sample, input held, RK4): ``s_{k+1} = F(s_k; w, y_d)`` with
+``s = (q, q', y''_prev)`` (the last part only with ``loop: previous_step``: its one-step delay is a state). At the
+rest point (``q~, 0, 0``, ``w = u~``, ``y_d = (y_f, 0, 0)``) the report linearises F by central differences of the
+core's own step (:meth:`ClosedLoop.jacobians`)::
+
+    Phi = dF/ds   (discrete, per step dt),   eigenvalues z_i,   continuous equivalents lambda_i = log(z_i) / dt
+
+The closed loop is stable iff every |z_i| < 1. ``A_closed`` is Phi; ``eig_closed`` the continuous equivalents,
+``eig_closed_discrete`` the z_i. The paper's "linear counterpart" (Proposition 1) is
+``u_fb = -(I + Gamma Ups_r)^-1 Lfb(x~) sum_i Ups_i C A^i z`` with ``A``, ``C`` of (10); it describes the ``model``
+loop in continuous time, whose step's log(z)/dt must agree with it to the RK4 error (``closed_loop_agreement``, the
+largest eigenvalue distance). The delayed loop has p more states and is not expected to agree.
+
+Stiffness. Linearising the law's input at the rest point as ``u ~ u~ + F_q dq + F_v dq' + F_y dy''_prev``
+(``F = du/ds`` from the same core step), the torque ``S u`` acts on a static displacement (q' = 0, y'' = 0) as a
+spring ``-S F_q``, so the closed-loop stiffness is::
+
+    K_fb = K - S F_q,        stiffness_distance = ||K - K_fb||_2 = ||S F_q||_2   (<= kappa ?)
+
+``K`` is the joint spring matrix of (1) (gravity is not counted as stiffness).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import pinocchio as pin
+from scipy import optimize
+
+from ilcrun.errors import IlcrunError
+from ilcrun.law.mixed import MixedILCLaw
+from ilcrun.model.arm import ArmModel
+
+UNSTABLE_TOL = 1e-9  # an eigenvalue with real part above this counts as unstable
+
+
+class EquilibriumError(IlcrunError):
+    """No static equilibrium reaching y_f was found."""
+
+
+@dataclass
+class Equilibrium:
+    q: np.ndarray
+    u: np.ndarray
+    residual: float
+    guess: np.ndarray
+    guess_source: str
+
+
+def gravity_jacobian(arm: ArmModel, q: np.ndarray) -> np.ndarray:
+    """dG/dq (analytical, Pinocchio)."""
+    return np.array(pin.computeGeneralizedGravityDerivatives(arm.model, arm.data, q), dtype=float)
+
+
+def static_torque(arm: ArmModel, q: np.ndarray) -> np.ndarray:
+    """G(q) + K (q - q_rest): the torque the joints must carry at rest."""
+    return arm.gravity_torque(q) + arm.K * (q - arm.q_rest)
+
+
+def as_output(C_or_output):
+    """An output map from a matrix C (y = C q) or an output object (passed through)."""
+    if hasattr(C_or_output, "evaluate"):
+        return C_or_output
+    from ilcrun.model.outputs import LinearOutput
+
+    return LinearOutput(np.asarray(C_or_output, dtype=float))
+
+
+def find_equilibrium(arm: ArmModel, C, y_f: np.ndarray, guess: np.ndarray, guess_source: str) -> Equilibrium:
+    """``C`` is the matrix of y = C q or an output map (frame outputs: h(q) and its Jacobian from Pinocchio)."""
+    pas = arm.passive_idx
+    act = arm.actuated_idx
+    out = as_output(C)
+    zero = np.zeros(arm.n)
+
+    def fun(q):
+        tau = static_torque(arm, q)
+        y, Jy, _ = out.evaluate(arm, q, zero)
+        F = np.concatenate([y - y_f, tau[pas]])
+        J = np.vstack([Jy, (gravity_jacobian(arm, q) + np.diag(arm.K))[pas]])
+        return F, J
+
+    def residual_of(q):
+        tau = static_torque(arm, q)
+        return float(max(np.abs(out.evaluate(arm, q, zero)[0] - y_f).max(), np.abs(tau - arm.S @ tau[act]).max()))
+
+    g0 = np.asarray(guess, dtype=float)
+    sol = optimize.root(fun, g0, jac=True, method="hybr", options={"xtol": 1e-14})
+    # MINPACK scales its first step by |x|: from a guess at (or of denormal size near) q = 0 it cannot move.
+    # Retry from a guess moved by 1e-6 rad, then with Levenberg-Marquardt; keep the best.
+    for method, start in (("hybr", g0 + 1e-6), ("lm", g0 + 1e-6)):
+        if np.all(np.isfinite(sol.x)) and residual_of(sol.x) <= 1e-8:
+            break
+        alt = optimize.root(fun, start, jac=True, method=method, options={"xtol": 1e-14})
+        if np.all(np.isfinite(alt.x)) and (not np.all(np.isfinite(sol.x)) or residual_of(alt.x) < residual_of(sol.x)):
+            sol = alt
+    q = sol.x
+    tau = static_torque(arm, q)
+    u = tau[act]
+    residual = residual_of(q)
+    if not np.all(np.isfinite(q)) or residual > 1e-8:
+        raise EquilibriumError(
+            f"no static equilibrium with y = {np.round(y_f, 6).tolist()} found from the guess q = "
+            f"{np.round(guess, 4).tolist()} ({guess_source}): residual {residual:.3g} "
+            f"({' '.join(str(sol.message).split())})"
+        )
+    return Equilibrium(q=q, u=u, residual=residual, guess=np.asarray(guess, dtype=float), guess_source=guess_source)
+
+
+def open_loop(arm: ArmModel, C, q: np.ndarray):
+    """(A, B, Cx) of eq. (10) at x~ = [q, 0] (C1 = dh/dq at q for a frame output)."""
+    n = arm.n
+    C = as_output(C).evaluate(arm, q, np.zeros(n))[1]
+    M = arm.mass_matrix(q)
+    A21 = np.linalg.solve(M, gravity_jacobian(arm, q) + np.diag(arm.K))
+    A22 = np.linalg.solve(M, np.diag(arm.H))
+    B2 = np.linalg.solve(M, arm.S)
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-A21, -A22]])
+    B = np.vstack([np.zeros((n, arm.m)), B2])
+    Cx = np.hstack([C, np.zeros((C.shape[0], n))])
+    return A, B, Cx
+
+
+@dataclass
+class Linearisation:
+    """The core's step linearised at one rest point: ``Phi = dF/ds`` (d x d), ``F = du/ds`` (m x d), the rest
+    point's step residual |F(s) - s|, the state dimension split (2n, plus p for the delayed loop)."""
+
+    Phi: np.ndarray
+    du_ds: np.ndarray
+    D: np.ndarray
+    residual: float
+    n: int
+    dt: float
+
+    @property
+    def eig_discrete(self) -> np.ndarray:
+        return _sort(np.linalg.eigvals(self.Phi))
+
+    @property
+    def eig_continuous(self) -> np.ndarray:
+        z = self.eig_discrete.astype(complex)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = np.log(z) / self.dt   # z = 0 (a deadbeat mode) is -inf 1/s
+        lam = np.where(z == 0, complex(-np.inf, 0.0), lam)
+        return _sort(np.where(np.abs(lam.imag) < 1e-9, lam.real + 0j, lam))
+
+
+def _held_reference_loop(plant, ctrl, output, laws, y_f, q, dt, backend: str = "pinocchio"):
+    """A one-sample closed loop of the core with the reference held at (y_f, 0, 0), one lane per law, on ``backend``."""
+    from ilcrun.loop.closed_loop import ClosedLoop, Lane
+
+    laws = laws if isinstance(laws, (list, tuple)) else [laws]
+    yd = np.zeros((1, len(y_f), laws[0].r + 1))
+    yd[0, :, 0] = y_f
+    q = np.asarray(q, dtype=float)
+    return ClosedLoop([Lane(plant, ctrl, output, law, yd, q, dt, backend=backend) for law in laws])
+
+
+def linearise_rest(plant, ctrl, output, law, q: np.ndarray, w: np.ndarray, y_f: np.ndarray, dt: float,
+                   backend: str = "pinocchio") -> Linearisation:
+    """Linearise the closed-loop core's step at the rest point (q, 0, y''_prev = 0) with constant feedforward w and
+    the reference held at y_f (module docstring)."""
+    return linearise_rest_many(plant, ctrl, output, [law], q, w, y_f, dt, backend)[0]
+
+
+def linearise_rest_many(plant, ctrl, output, laws, q: np.ndarray, w: np.ndarray, y_f: np.ndarray, dt: float,
+                        backend: str = "pinocchio") -> list[Linearisation]:
+    """:func:`linearise_rest` for several laws (of one loop resolution) at once: one lane per law, every Jacobian
+    in one batched call of the core."""
+    p, n, R = len(y_f), plant.n, len(laws)
+    q = np.asarray(q, dtype=float)
+    loop = _held_reference_loop(plant, ctrl, output, list(laws), y_f, q, dt, backend)
+    X = np.repeat(np.concatenate([q, np.zeros(n)])[None], R, axis=0)
+    jac = loop.jacobians(X, np.zeros((R, p)), np.repeat(np.asarray(w, dtype=float)[None], R, axis=0), loop.c[0],
+                         lane_of=np.arange(R))
+    d = loop.state_dim()
+    s_val, s_jac = jac["s"]
+    u_val, u_jac = jac["u"]
+    s0 = np.concatenate([X[0], np.zeros(d - 2 * n)])
+    return [Linearisation(Phi=s_jac[i, :, :d], du_ds=u_jac[i, :, :d], D=jac["D"][0][i],
+                          residual=float(np.abs(s_val[i] - s0).max()), n=n, dt=dt) for i in range(R)]
+
+
+def linear_counterpart(A: np.ndarray, Cx: np.ndarray, law: MixedILCLaw, D: np.ndarray) -> np.ndarray:
+    """Feedback gain of Proposition 1: u_fb = -(I + Gamma Ups_r)^-1 Lfb sum_i Ups_i C A^i z (m x 2n)."""
+    if not law.feedback:
+        return np.zeros((D.shape[0], A.shape[0]))
+    S = sum(law.ups_fb[i] @ Cx @ np.linalg.matrix_power(A, i) for i in range(law.r + 1))
+    return -law.loop_inv @ law.L_fb(D) @ S
+
+
+def n_unstable(eigs: np.ndarray) -> int:
+    return int(np.sum(eigs.real > UNSTABLE_TOL))
+
+
+@dataclass
+class StabilityReport:
+    q_eq: np.ndarray
+    u_eq: np.ndarray
+    residual: float
+    guess_source: str
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    eig_open: np.ndarray
+    n_unstable: int
+    stabilizable: bool           # Proposition 1: n_unstable <= r m
+    A_closed: np.ndarray
+    eig_closed: np.ndarray
+    eig_closed_linear_counterpart: np.ndarray
+    closed_loop_agreement: float  # max |A_cl - A_lc| entry
+    n_unstable_closed: int
+    stable_closed: bool
+    K_open: np.ndarray
+    K_closed: np.ndarray
+    stiffness_distance: float
+    kappa: float
+    stiffness_ok: bool
+    feedback_scale: float
+    eig_closed_discrete: np.ndarray | None = None   # z per step of the core's step map
+    loop: str = "model"
+    dt: float = 0.0
+    feedforward_at_end: np.ndarray | None = None
+    notes: list[str] = field(default_factory=list)
+
+    def datasets(self) -> dict:
+        keys = [
+            "q_eq",
+            "u_eq",
+            "residual",
+            "A",
+            "B",
+            "C",
+            "eig_open",
+            "n_unstable",
+            "stabilizable",
+            "A_closed",
+            "eig_closed",
+            "eig_closed_discrete",
+            "eig_closed_linear_counterpart",
+            "closed_loop_agreement",
+            "n_unstable_closed",
+            "stable_closed",
+            "K_open",
+            "K_closed",
+            "stiffness_distance",
+            "kappa",
+            "stiffness_ok",
+            "feedback_scale",
+        ]
+        return {k: getattr(self, k) for k in keys}
+
+
+def _sort(e: np.ndarray) -> np.ndarray:
+    return e[np.lexsort((e.imag, e.real))]
+
+
+def analyze_law(plant: ArmModel, ctrl: ArmModel, C, law: MixedILCLaw, eq: Equilibrium,
+                y_f: np.ndarray, kappa: float, r: int, dt: float, w: np.ndarray | None = None,
+                q_cl: np.ndarray | None = None, backend: str = "pinocchio", lin: Linearisation | None = None,
+                open_loop_at: tuple | None = None) -> StabilityReport:
+    """Open loop (10) at the equilibrium, the implemented closed loop (the core's step, linearised at its rest point
+    ``q_cl`` with feedforward ``w``; default the equilibrium and u_eq) and its linear counterpart, stiffness."""
+    n, m = plant.n, plant.m
+    A, B, Cx = open_loop(plant, C, eq.q) if open_loop_at is None else open_loop_at
+    eig_open = _sort(np.linalg.eigvals(A))
+    nu = n_unstable(eig_open)
+    w = eq.u if w is None else w
+    qc = eq.q if q_cl is None else q_cl
+    lin = linearise_rest(plant, ctrl, C, law, qc, w, y_f, dt, backend) if lin is None else lin
+    zd = lin.eig_discrete
+    eig_cl = lin.eig_continuous
+    Klc = linear_counterpart(A, Cx, law, lin.D)
+    A_lc = A + B @ Klc
+    eig_lc = _sort(np.linalg.eigvals(A_lc))
+    delayed = lin.Phi.shape[0] > 2 * n
+    agree = float("nan") if delayed else float(np.max(np.abs(eig_cl - eig_lc)))
+    F_q = lin.du_ds[:, :n]
+    K_open = np.diag(plant.K)
+    K_closed = K_open - plant.S @ F_q
+    dist = float(np.linalg.norm(K_open - K_closed, 2))
+    n_bad = int(np.sum(np.abs(zd) >= 1.0 - 1e-12))
+    notes = [f"equilibrium reached by the solver from {eq.guess_source}; other equilibria with the same y_f may exist",
+             f"closed loop linearised as implemented: the core's {dt:g} s step with loop '{law.loop}'"
+             + (f" (state q, q', y''_prev: {2 * n} + {lin.Phi.shape[0] - 2 * n} modes, eigenvalues z per step, "
+                "continuous equivalents log(z)/dt)" if delayed else " (eigenvalues log(z)/dt of the step)")
+             + f"; rest-point step residual {lin.residual:.1e}"]
+    if delayed:
+        notes.append("the linear counterpart (Prop. 1) describes the model loop in continuous time; the delayed loop "
+                     "has more modes and is not expected to agree with it")
+    return StabilityReport(
+        q_eq=eq.q, u_eq=eq.u, residual=eq.residual, guess_source=eq.guess_source, A=A, B=B, C=Cx,
+        eig_open=eig_open, n_unstable=nu, stabilizable=nu <= r * m, A_closed=lin.Phi, eig_closed=eig_cl,
+        eig_closed_discrete=zd, eig_closed_linear_counterpart=eig_lc, closed_loop_agreement=agree,
+        n_unstable_closed=n_bad, stable_closed=n_bad == 0,
+        K_open=K_open, K_closed=K_closed, stiffness_distance=dist, kappa=float(kappa), stiffness_ok=dist <= kappa,
+        feedback_scale=law.scale_fb if law.feedback else 0.0, loop=law.loop, dt=float(dt), notes=notes,
+    )
+
+
+def final_guess(exp, result=None) -> tuple[np.ndarray, str]:
+    """The trial end state if there is a finite one, else the least-squares solution of C q = y_f."""
+    if result is not None:
+        for ro in ([result.evaluation] if result.evaluation is not None else []) + result.iterations[::-1]:
+            if ro is not None and np.all(np.isfinite(ro.q[-1])):
+                return ro.q[-1].copy(), "the end state of the " + (
+                    "evaluation rollout" if ro is result.evaluation else "last finite trial"
+                )
+    yf = exp.y_d[-1, :, 0]
+    y0, J, _ = exp.output.evaluate(exp.ctrl, exp.q0, np.zeros(exp.plant.n))
+    guess = exp.q0 + np.linalg.lstsq(J, yf - y0, rcond=None)[0]
+    return guess, "the least-squares solution of h(q) = y_f linearised at q0 (no finite trial)"
+
+
+def closed_loop_equilibrium(exp, w: np.ndarray, guess: np.ndarray) -> np.ndarray:
+    """The rest point q of the implemented closed loop (the core's step: plant + law on the controller's model) for a
+    constant feedforward w and the reference held at y_f: the plant's acceleration at (q, 0, y''_prev = 0) is zero
+    (scipy root, hybr with its own difference Jacobian)."""
+    n, p = exp.plant.n, exp.output.p
+    loop = _held_reference_loop(exp.plant, exp.ctrl, exp.output, exp.law, exp.y_d[-1, :, 0], exp.q0, exp.dt)
+    W, c, Y2 = np.asarray(w, dtype=float)[None], loop.c[0], np.zeros((1, p))
+
+    def fun(q):
+        return loop.step(np.concatenate([q, np.zeros(n)])[None], Y2, W, c, integrate=False).a[0]
+
+    sol = optimize.root(fun, np.asarray(guess, dtype=float), method="hybr", options={"xtol": 1e-14})
+    res = float(np.abs(fun(sol.x)).max())
+    if not np.all(np.isfinite(sol.x)) or res > 1e-8:
+        raise EquilibriumError(f"no rest point of the closed loop with the final feedforward {np.round(w, 4).tolist()} "
+                               f"found from q = {np.round(guess, 4).tolist()}: residual {res:.3g} "
+                               f"({' '.join(str(sol.message).split())})")
+    return sol.x
+
+
+def analyze(exp, result=None) -> StabilityReport:
+    """:func:`analyze_at_end`, with a note when the reference does not end at rest (a periodic sum of sines): its
+    final equilibrium is the rest point of holding y_d(T), not a linearisation along the motion."""
+    rep = analyze_at_end(exp, result)
+    ref = getattr(exp, "reference", None)
+    if ref is not None and not ref.ends_at_rest:
+        d = np.abs(exp.y_d[-1, :, 1:]).max()
+        rep.notes.append(f"the {ref.kind} reference does not end at rest (|y_d^(i)(T)| up to {d:.3g} for i >= 1): the "
+                         "final equilibrium is the static equilibrium holding y_d(T) = "
+                         f"{np.round(exp.y_d[-1, :, 0], 4).tolist()}, whose stability says nothing about the "
+                         f"{'periodic ' if ref.kind == 'periodic' else ''}motion itself")
+    return rep
+
+
+def analyze_at_end(exp, result=None) -> StabilityReport:
+    """The stability report of an experiment (after a run: about the end state it reached).
+
+    With a model error (plant != controller's model) the plant's static equilibrium for y_f is not a rest point of
+    the implemented closed loop (the law acts on the model's prediction of y''). Then the closed loop is linearised
+    at its own rest point for the last trial's final feedforward (or u_eq of the model when there is no trial), the
+    open loop (10) at the plant's static equilibrium, and the report says so.
+    """
+    guess, source = final_guess(exp, result)
+    y_f = exp.y_d[-1, :, 0]
+    eq = find_equilibrium(exp.plant, exp.output, y_f, guess, source)
+    kappa = exp.cfg.controller.kappa
+    if exp.ctrl is exp.plant:
+        return _with_end(
+            analyze_law(
+                exp.plant,
+                exp.ctrl,
+                exp.output,
+                exp.law,
+                eq,
+                y_f,
+                kappa,
+                exp.r,
+                exp.dt,
+                backend=exp.cfg.simulation.backend,
+            ),
+            result,
+        )
+    w_end = None
+    if result is not None and result.iterations and np.all(np.isfinite(result.iterations[-1].u_ff[-1])):
+        w_end = result.iterations[-1].u_ff[-1]
+    if w_end is None:
+        w_end = find_equilibrium(exp.ctrl, exp.output, y_f, guess, source).u
+    try:
+        q_cl = closed_loop_equilibrium(exp, w_end, eq.q)
+    except EquilibriumError as exc:
+        rep = analyze_law(
+            exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt, backend=exp.cfg.simulation.backend
+        )
+        rep.notes.append(f"model error: {exc}; the closed loop is linearised at the plant's static equilibrium with "
+                         "w = u_eq, which is only approximately a rest point of the implemented loop")
+        return _with_end(rep, result)
+    rep = analyze_law(exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt, w=w_end, q_cl=q_cl,
+                      backend=exp.cfg.simulation.backend)
+    rep.closed_loop_agreement = float("nan")
+    rep.notes.append(
+        f"model error: closed loop linearised at its rest point q = {np.round(q_cl, 4).tolist()} with the final "
+        f"feedforward {np.round(w_end, 4).tolist()} (y = "
+        f"{np.round(exp.output.evaluate(exp.plant, q_cl, 0 * q_cl)[0], 4).tolist()}, not exactly "
+        f"y_f); the linear counterpart is at the plant's static equilibrium and is not expected to agree"
+    )
+    return _with_end(rep, result)
+
+
+def _with_end(rep: StabilityReport, result) -> StabilityReport:
+    if result is not None and result.iterations:
+        last = result.iterations[-1]
+        rep.feedforward_at_end = last.u_ff[-1] if np.all(np.isfinite(last.u_ff[-1])) else None
+    return rep
+
+
+def kappa_table(exp, scales: Sequence[float] | np.ndarray,
+                law=None) -> list[tuple[float, bool, float, "StabilityReport"]]:
+    """(scale, stable, ||K - K_fb||, report) of ``law`` (default the experiment's) with each feedback scale, the
+    closed loop linearised as configured at the final equilibrium of the controller's model (the plant is unknown to
+    the controller). Scales where ``I + Gamma Ups_r`` is singular are left out."""
+    law = exp.law if law is None else law
+    kappa = exp.cfg.controller.kappa
+    guess, source = final_guess(exp, None)
+    y_f = exp.y_d[-1, :, 0]
+    ctrl = exp.ctrl  # the controller can only tune on its own model
+    eq = find_equilibrium(ctrl, exp.output, y_f, guess, source)
+    Ur = law.ups_fb[exp.r]
+    gs = [float(g) for g in scales if abs(np.linalg.det(np.eye(exp.plant.m) + g * Ur)) >= 1e-9]
+    if not gs:
+        return []
+    laws = [law.with_feedback_scale(g) for g in gs]
+    lins = linearise_rest_many(ctrl, ctrl, exp.output, laws, eq.q, eq.u, y_f, exp.dt, exp.cfg.simulation.backend)
+    ol = open_loop(ctrl, exp.output, eq.q)
+    rows = []
+    for g, lw, lin in zip(gs, laws, lins):
+        rep = analyze_law(ctrl, ctrl, exp.output, lw, eq, y_f, kappa, exp.r, exp.dt,
+                          backend=exp.cfg.simulation.backend, lin=lin, open_loop_at=ol)
+        rows.append((g, bool(rep.stable_closed), float(rep.stiffness_distance), rep))
+    return rows
+
+
+def kappa_rule(exp) -> tuple[float, StabilityReport, list[tuple[float, bool, float]]]:
+    """gain_rule 'kappa': the Gamma_fb of largest |Gamma| on the grid whose closed loop, linearised as configured
+    (the core's step with the configured loop resolution, Q-filter aside, at dt), is stable at the final
+    equilibrium with ||K - K_fb|| <= kappa (:func:`kappa_table`).
+
+    Returns (scale, report at that scale, [(scale, stable, distance) for every grid point]).
+    Raises IlcrunError if no grid point qualifies.
+    """
+    ks = exp.cfg.controller.kappa_search
+    kappa = exp.cfg.controller.kappa
+    rows = kappa_table(exp, np.linspace(ks.scale_min, ks.scale_max, ks.num))
+    best = None
+    for g, stable, _dist, rep in rows:
+        if stable and rep.stiffness_ok and (best is None or abs(g) > abs(best[0])):
+            best = (g, rep)
+    if best is None:
+        raise IlcrunError(
+            f"controller.gain_rule = 'kappa': no feedback scale in [{ks.scale_min:g}, {ks.scale_max:g}] ({ks.num} "
+            f"points) "
+            f"makes the final equilibrium of the loop '{exp.law.loop}' stable with ||K - K_fb|| <= kappa = {kappa:g}"
+        )
+    return best[0], best[1], [(g, st, d) for g, st, d, _ in rows]

@@ -1,0 +1,72 @@
+"""``ilcrun continue``: add learning trials to a finished run (thin layer over :mod:`ilcrun.experiment.extend`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ilcrun.cli.common import console, err_console, fail, task_progress
+
+_HELP = (
+    "Add N learning trials to a finished run from its stored state, and redo its evaluation rollout: the new file "
+    "equals a run configured with the larger iteration count (the same mechanism as `run --resume`).\n\n"
+    "The original is never modified: the longer run goes to -o (default <stem>.continued.h5 beside RESULT); -o naming "
+    "RESULT itself replaces it only with --force, once the continued run has finished.\n\n"
+    "Exit code 0: written; 1: the continued run failed (its trials are kept, status incomplete); 2: bad input (not a "
+    "finished run file, N < 1, the output exists without --force); 130: interrupted."
+)
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``continue`` command to the ilcrun app."""
+
+    @app.command(name="continue", help=_HELP)
+    def continue_(
+        result: Path = typer.Argument(..., help="Result file of a finished `ilcrun run` (status complete)."),
+        iterations: int = typer.Option(..., "--iterations", "-n", help="Learning trials to add (N >= 1)."),
+        output: Optional[Path] = typer.Option(None, "-o", "--output",
+                                              help="New result file (default: <stem>.continued.h5 beside RESULT)."),
+        force: bool = typer.Option(False, "--force",
+                                   help="Replace an existing output file (only once the continued run has finished)."),
+        quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar."),
+    ) -> None:
+        from rich.markup import escape
+        from rich.text import Text
+
+        from ilcrun.errors import IlcrunError, RelativeDegreeError
+        from ilcrun.experiment.extend import continue_run
+        from ilcrun.results.durable import PlacementRefused
+
+        progress = task_progress(quiet)
+        task = progress.add_task(f"continue {escape(result.name)}: rollouts", total=None)
+        started = [False]
+
+        def on_rollout(kind: str, j: int | None, ro: object) -> None:
+            started[0] = True
+            progress.update(task, advance=1)
+
+        try:
+            with progress:
+                new, res, _an, _exp, J = continue_run(result, iterations, output, force, on_rollout=on_rollout)
+        except KeyboardInterrupt:
+            from ilcrun.experiment.extend import default_continue_path
+
+            out = output if output is not None else default_continue_path(result)
+            err_console.print(Text(f"interrupted: the continued run did not finish; the original is unchanged; its "
+                                   f"finished trials are kept in {out} (status incomplete) or, if that name was taken, "
+                                   f"in the hidden .{out.name}.<pid>.tmp file and .run folder beside it"),
+                              soft_wrap=True)
+            raise typer.Exit(130) from None
+        except PlacementRefused as exc:
+            fail(exc, 2)
+            return
+        except IlcrunError as exc:  # a trial that failed (relative degree lost) is a result, not bad input: exit 1
+            fail(exc, 1 if started[0] or isinstance(exc, RelativeDegreeError) else 2)
+            return
+        ev = f", evaluation RMS {res.evaluation.rms:.4g}" if res.evaluation is not None else ""
+        last = f"{res.iterations[-1].rms:.4g}" if res.iterations else "-"
+        console.print(Text(f"wrote {new}: trials 0 .. {len(res.iterations) - 1} ({J} from {result}, "
+                               f"{len(res.iterations) - J} new), final RMS {last}{ev} (status {res.status})"),
+                          soft_wrap=True)

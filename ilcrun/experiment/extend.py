@@ -1,0 +1,112 @@
+"""Add learning trials to a finished run (``ilcrun continue``): the same mechanism as resuming an interrupted run.
+
+A run file holds everything the trial loop needs to go on: the validated config (``/config_resolved``), the URDF
+text, and every learning trial j = 0 .. J-1 bit for bit (trial J-1's u, u_ff = w_{J-1}, e and D give
+w_J = next_feedforward(trial J-1), law (4)). :func:`continue_run` rebuilds the experiment from the file
+(:func:`ilcrun.experiment.replay.stored_experiment`) with ``iterations = J + N``, hands the J stored trials to the
+trial loop
+as its start (``run_trials(start=...)``, exactly as ``ilcrun run --resume`` hands over the finished trials of an
+interrupted run), and lets it run trials J .. J+N-1 and the evaluation rollout (redone with the new last
+feedforward). Noise is seeded per trial (stream (seed, j + 1)), the Q-filter acts inside the update: the result
+equals a run configured with J + N iterations from the start (the tests check it bit for bit).
+
+The new file is the run file of that longer run: ``/config_resolved`` says J + N iterations, ``/config`` keeps the
+original YAML text, the root attribute ``continued_from`` names the original. The original is never modified; it
+is replaced only when ``-o`` names it and ``--force`` is given (then only once the continued run has finished, by
+:func:`ilcrun.results.durable.place`; its trials are in the new file bit for bit, its evaluation rollout and analysis
+are
+redone).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+from typing import Callable
+
+from ilcrun.errors import IlcrunError
+from ilcrun.results import names as N
+
+
+class ContinueError(IlcrunError):
+    """The run file cannot be continued (not a finished run file, a bad trial count, ...)."""
+
+
+def default_continue_path(path: str | Path) -> Path:
+    """``<stem>.continued.h5`` beside the original."""
+    p = Path(path)
+    return p.with_name(f"{p.stem}.continued.h5")
+
+
+def _check_source(path: Path, n: int) -> int:
+    """The number J of stored learning trials of a finished, non-diverged run file; else one ContinueError line."""
+    from ilcrun.results.readers import ResultFileError, RunFile
+
+    if isinstance(n, bool) or not isinstance(n, int) or n <= 0:
+        raise ContinueError(f"{path}: --iterations = {n!r}: must be a whole number >= 1 (the learning trials to add)")
+    try:
+        run = RunFile(path)
+    except ResultFileError as exc:
+        raise ContinueError(f"{exc}; continue needs the result file of one `ilcrun run`") from None
+    with run:
+        status, message = run.status, run.message
+        keys = run.trial_keys()
+        iterations = run.config_resolved.get("iterations")
+        diverged = [k for k in keys if bool(run.h5[N.ITERATIONS][k].attrs.get("diverged", False))]
+    if status == N.STATUS_DIVERGED or diverged:
+        where = f" (trial {diverged[0]})" if diverged else ""
+        raise ContinueError(f"{path}: status = diverged{where}: {message or 'the run diverged'}; a diverged run has "
+                            "no state to continue from")
+    if status != N.STATUS_COMPLETE:
+        raise ContinueError(f"{path}: status = {status!r}{': ' + message if message else ''}; continue needs a "
+                            "finished run (status complete); finish an interrupted one with `ilcrun run CONFIG "
+                            "--resume`")
+    if keys != [N.trial_name(j) for j in range(len(keys))] or not keys:
+        raise ContinueError(f"{path}: /iterations holds {', '.join(keys) or 'no trials'}; expected 0000 .. "
+                            f"{N.trial_name(max(len(keys), 1) - 1)} without gaps")
+    if iterations != len(keys):
+        raise ContinueError(f"{path}: /config_resolved iterations = {iterations!r} but /iterations holds "
+                            f"{len(keys)} trials")
+    return len(keys)
+
+
+def continue_run(path: str | Path, n: int, output: str | Path | None = None, force: bool = False,
+                 on_rollout: Callable[[str, int | None, object], None] | None = None):
+    """Add ``n`` learning trials to the finished run ``path`` and write the longer run to ``output``
+    (default :func:`default_continue_path`). Returns (new file, result, analysis, experiment, J).
+
+    Raises :class:`~ilcrun.errors.IlcrunError` (one line) when ``path`` is not a finished run file, ``n < 1``, or
+    ``output`` exists without ``force`` (``output`` = ``path`` needs ``force``)."""
+    from ilcrun.analysis.run import analyze_run
+    from ilcrun.experiment.replay import stored_experiment
+    from ilcrun.results import ResultWriter, RunFile
+
+    path = Path(path)
+    out = Path(output) if output is not None else default_continue_path(path)
+    replace_original = out.exists() and path.exists() and out.resolve() == path.resolve()
+    if replace_original and not force:
+        raise ContinueError(f"{out}: is the run being continued; use --force to replace it with the longer run once "
+                            "that has finished, or choose another -o")
+    J = _check_source(path, n)
+    with tempfile.TemporaryDirectory(prefix="ilcrun-continue-") as tmp:
+        exp = stored_experiment(path, Path(tmp), {"iterations": J + int(n)})
+        with RunFile(path) as run:  # the stored trials, bit for bit: the trial loop's start
+            start = [run.rollout(j, exp.y_d) for j in range(J)]
+        writer = ResultWriter(out, force=force, protect=[] if replace_original else [path])
+        with writer:
+            assert writer.f is not None  # the header piece, open until write_header
+            writer.f.attrs[N.ATTR_CONTINUED_FROM] = str(path)
+            writer.write_header(exp)
+            for j, ro in enumerate(start):  # the run folder holds them as an interrupted run's pieces would
+                writer.write_iteration(j, ro)
+
+            def _on(kind: str, j: int | None, ro) -> None:
+                writer.on_rollout(kind, j, ro)
+                if on_rollout:
+                    on_rollout(kind, j, ro)
+
+            result = exp.run(_on, start=start)
+            analysis = analyze_run(exp, result)
+            writer.write_analysis(analysis)
+            new = writer.finish(result)
+    return new, result, analysis, exp, J

@@ -1,0 +1,510 @@
+"""``ilcrun tune``: from an arm, an output and a trajectory to a law of the family (4)-(6) that provably learns.
+
+The problem is the config without its ``controller`` section and ``u0``: robot, output, reference, horizon, dt,
+iterations, ``controller.kappa``, disturbances, plant, noise, divergence, simulation and output_path are kept exactly
+(the controller section given is only the starting point; it may be absent or the paper's literal gains).
+
+Search (staged; every candidate is a real learning run of the configured iterations on the closed-loop core,
+many candidates at a time as lockstep lanes, the evaluation rollout left out):
+
+A. Feedback, for each loop resolution (``previous_step``, ``model``) and weights ``Ups_fb = [lam^2, 2 lam, 1]`` (the
+   composite error's characteristic polynomial ``(s + lam)^2``; ``lam`` in :data:`FB_LAMBDAS`): the closed loop
+   linearised as configured at the final equilibrium of the controller's model
+   (:func:`ilcrun.analysis.stability.kappa_table`)
+   on the scale grid [-0.99, 1]; kept: the stable scale of largest magnitude with ``||K - K_fb|| <= kappa`` and half
+   of it. No feedback at all stable within kappa: exit with the binding constraint.
+B. Feedback screening: each kept feedback with a default feedforward (``[0, 0, 1]``, eps 0.4, 2 Hz Q-filter,
+   quasi-static u0); the :data:`FB_KEEP` of lowest final RMS go on.
+C. Feedforward: ``Ups_ff`` = ``[0, 0, I]`` (the acceleration error only) or ``[mu P, 0, I]`` with the *matched*
+   position weight ``P = D(x_eq) G0^-1`` for mu in :data:`MATCHED` (m x m when m > 1): ``G0 = J (K + dG/dq)^-1 S``
+   is the static gain from u to y at the final equilibrium, so that for slow errors (y'' ~ 0, y ~ G0 w) the update
+   ``dw = eps D^-1 Ups_r^-1 mu P (y_d - G0 w)`` contracts the error by ``1 - eps mu`` per trial whatever the signs
+   and couplings of D and G0 (a position weight of the wrong sign makes slow errors grow); eps in :data:`EPSILONS`,
+   Q-filter none or order 2 at :data:`CUTOFFS` Hz (``apply: input``), u0
+   quasi-static or the config's.
+D. Confirmation: the laws that *learn* (complete, relative degree kept, final RMS at most :data:`LEARN_FACTOR`
+   times trial 0's), lowest final RMS first (up to :data:`CONFIRM`, while the budget lasts), are certified
+   (:func:`ilcrun.analysis.run.certify_config`: spectral radius and
+   transient of the trial map, closed loop stable, ``||K - K_fb|| <= kappa``); the first with verdict ``converges`` is
+   returned. None: exit with the reason.
+
+``--budget`` bounds the wall time: stage C stops starting new batches when it is spent and stage D certifies at most
+:data:`CONFIRM_MIN` more laws (stages A and B always run).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import yaml
+
+from ilcrun.config import LoadedConfig, load_config, validate_raw
+from ilcrun.errors import IlcrunError
+
+FB_LAMBDAS = (3.0, 6.0, 10.0, 15.0)
+LOOPS = ("previous_step", "model")
+SCALE_GRID = np.linspace(-0.99, 1.0, 200)
+FB_KEEP = 3
+MATCHED = (0.25, 1.0, 4.0)
+EPSILONS = (0.2, 0.4, 0.7)
+CUTOFFS = (None, 1.0, 2.0, 4.0)
+CONFIRM = 40         # at most this many learning laws are certified, best first (at least 6 even past the budget)
+CONFIRM_MIN = 6
+LEARN_FACTOR = 0.5
+BATCH = 24
+
+
+class TuneError(IlcrunError):
+    """No candidate meets the constraints (the message names the binding one)."""
+
+
+@dataclass
+class Candidate:
+    """One law of the family: its controller section and u0, and what its learning run gave."""
+
+    controller: dict
+    u0: Any
+    label: str
+    rms: list[float] = field(default_factory=list)
+    status: str = ""
+    message: str = ""
+    stiffness_distance: float = float("nan")
+    verdict: str = ""
+    spectral_radius: float = float("nan")
+
+    @property
+    def final(self) -> float:
+        if self.status != "complete" or not self.rms or not np.isfinite(self.rms[-1]):
+            return math.inf
+        return float(self.rms[-1])
+
+    @property
+    def learns(self) -> bool:
+        return self.final < math.inf and self.final <= LEARN_FACTOR * self.rms[0]
+
+
+@dataclass
+class TuneResult:
+    """The tuned config (``raw``, ``yaml_text``), the chosen candidate and the best ones, what was searched."""
+
+    raw: dict
+    yaml_text: str
+    chosen: Candidate
+    table: list[Candidate]
+    searched: list[str]
+    runs: int
+    elapsed: float
+    start: Candidate | None = None
+
+
+def _problem(raw: dict) -> dict:
+    p = copy.deepcopy(raw)
+    p.pop("u0", None)
+    ctrl = p.get("controller") or {}
+    p["controller"] = {"kappa": ctrl["kappa"]} if isinstance(ctrl, dict) and "kappa" in ctrl else {}
+    return p
+
+
+def _with(problem: dict, controller: dict, u0) -> dict:
+    raw = copy.deepcopy(problem)
+    c = dict(controller)
+    if "kappa" in problem.get("controller", {}):
+        c["kappa"] = problem["controller"]["kappa"]
+    raw["controller"] = c
+    raw["u0"] = u0
+    return raw
+
+
+def _loaded(lc: LoadedConfig, raw: dict, evaluation: bool | None = None) -> LoadedConfig:
+    r = copy.deepcopy(raw)
+    if evaluation is not None:
+        r["evaluation"] = evaluation
+    cfg = validate_raw(r, f"{lc.source or lc.path or 'config'} (tuned candidate)")
+    return LoadedConfig(cfg, lc.path, yaml.safe_dump(r, sort_keys=False), r, source=lc.source)
+
+
+def _fb_section(loop: str, lam: float, scale: float) -> dict:
+    return {"enabled": True, "upsilon": [lam * lam, 2 * lam, 1.0], "scale": float(round(scale, 6)), "loop": loop}
+
+
+def matched_position_weight(exp) -> np.ndarray | None:
+    """``P = D(x_eq) G0^-1`` (m x m) at the final equilibrium of the controller's model, with the static gain
+    ``G0 = J (K + dG/dq)^-1 S`` (module docstring, stage C); None when there is no equilibrium or G0 is singular."""
+    from ilcrun.analysis.stability import final_guess, find_equilibrium, gravity_jacobian
+
+    arm = exp.ctrl
+    try:
+        guess, src = final_guess(exp, None)
+        q = find_equilibrium(arm, exp.output, exp.y_d[-1, :, 0], guess, src).q
+        _, J, _ = exp.output.evaluate(arm, q, np.zeros(arm.n))
+        D = J @ np.linalg.solve(arm.mass_matrix(q), arm.S)
+        G0 = J @ np.linalg.solve(np.diag(arm.K) + gravity_jacobian(arm, q), arm.S)
+        P = D @ np.linalg.inv(G0)
+    except (IlcrunError, np.linalg.LinAlgError):
+        return None
+    return P if np.all(np.isfinite(P)) else None
+
+
+def _ff_weights(P: np.ndarray | None, m: int) -> list:
+    """The feedforward weights of stage C: [0, 0, I] and [mu P, 0, I] (scalars when m = 1, else m x m lists)."""
+    out: list = [[0.0, 0.0, 1.0]]
+    for mu in MATCHED if P is not None else ():
+        W = mu * np.asarray(P)
+        if m == 1:
+            out.append([float(round(W[0, 0], 6)), 0.0, 1.0])
+        else:
+            out.append([np.round(W, 6).tolist(), np.zeros((m, m)).tolist(), np.eye(m).tolist()])
+    return out
+
+
+def _controller(fb: dict, ff, eps: float, cutoff: float | None) -> dict:
+    c = {"epsilon": eps, "gain_rule": "paper", "feedback": fb,
+         "feedforward": {"enabled": True, "upsilon": list(ff), "scale": 1.0}}
+    if cutoff is not None:
+        c["qfilter"] = {"order": 2, "cutoff": float(cutoff), "apply": "input"}
+    return c
+
+
+def _label(c: dict, u0) -> str:
+    fb, ff = c["feedback"], c["feedforward"]
+    q = c.get("qfilter")
+    def r(v):
+        return np.round(np.asarray(v, dtype=float), 3).tolist()
+    return (
+        f"{fb['loop']}, Ups_fb {[r(x) for x in fb['upsilon']]} x {fb['scale']:g}, Ups_ff "
+        f"{[r(x) for x in ff['upsilon']]}, eps {c['epsilon']:g}, Q "
+        f"{'none' if q is None else str(q['cutoff']) + ' Hz'}, "
+        f"u0 {u0 if isinstance(u0, str) else 'config'}"
+    )
+
+
+def _run(lc: LoadedConfig, cands: list[Candidate], threads: int, tick: Callable[[int], None]) -> None:
+    """Real learning runs of the candidates (lockstep lanes), results written into them."""
+    from ilcrun.experiment.batch import run_batch
+    from ilcrun.experiment.experiment import Experiment
+
+    exps, idx = [], []
+    for i, c in enumerate(cands):
+        try:
+            exps.append(Experiment(_loaded(lc, _with(_problem(lc.raw), c.controller, c.u0), evaluation=False)))
+            idx.append(i)
+        except IlcrunError as exc:
+            c.status, c.message = "invalid", str(exc)
+            tick(1)
+    for k in range(0, len(exps), BATCH):
+        part = exps[k:k + BATCH]
+        res = run_batch(part, threads=threads)
+        for j, r in zip(idx[k:k + BATCH], res):
+            cands[j].rms = [float(x) for x in r.rms]
+            cands[j].status = r.status if r.status != "error" else "relative degree lost"
+            cands[j].message = r.message
+        tick(len(part))
+
+
+def _feedback_candidates(lc: LoadedConfig, kappa: float, searched: list[str]) -> list[dict]:
+    from ilcrun.analysis.stability import kappa_table
+    from ilcrun.experiment.experiment import Experiment
+
+    out, stable_dists = [], []
+    for loop in LOOPS:
+        for lam in FB_LAMBDAS:
+            c = _controller(_fb_section(loop, lam, 1.0), (0.0, 0.0, 1.0), 0.4, None)
+            try:
+                exp = Experiment(_loaded(lc, _with(_problem(lc.raw), c, "quasi_static"), evaluation=False))
+                rows = kappa_table(exp, SCALE_GRID.tolist())
+            except IlcrunError:
+                continue
+            ok = [(g, d) for g, st, d, _ in rows if st and d <= kappa]
+            stable_dists += [d for g, st, d, _ in rows if st]
+            if not ok:
+                continue
+            g = max(ok, key=lambda t: abs(t[0]))[0]
+            for s in {g, g / 2} if abs(g) > 0.04 else {g}:
+                out.append(_fb_section(loop, lam, s))
+    searched.append(
+        f"feedback: loops {list(LOOPS)}, Ups_fb = [lam^2, 2 lam, 1] for lam in {list(FB_LAMBDAS)}, scale: "
+        f"the stable one of largest |scale| within kappa = {kappa:g} on [-0.99, 1] (200 points), and half of it"
+    )
+    if not out:
+        if stable_dists:
+            raise TuneError(
+                f"no stable feedback within kappa = {kappa:g}: the smallest ||K - K_fb|| of a stabilising "
+                f"scale is {min(stable_dists):.3g} (loops {', '.join(LOOPS)}, Ups_fb = [lam^2, 2 lam, 1], "
+                f"lam in {list(FB_LAMBDAS)}, scales in [-0.99, 1]); raise controller.kappa or change the arm"
+            )
+        raise TuneError("no feedback scale in [-0.99, 1] makes the final equilibrium stable (loops "
+                        f"{', '.join(LOOPS)}, Ups_fb = [lam^2, 2 lam, 1], lam in {list(FB_LAMBDAS)})")
+    return out
+
+
+def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, budget: float = 300.0,
+         threads: int = 1, progress: Callable[[str, int, int], None] | None = None) -> TuneResult:
+    """Tune the controller of ``config`` (module docstring). ``progress(stage, done, total)`` after each batch.
+    Raises :class:`TuneError` when no candidate meets the constraints, with the binding one."""
+    from ilcrun.analysis.run import certify_config
+    from ilcrun.errors import RelativeDegreeError
+    from ilcrun.experiment.experiment import Experiment
+
+    t0 = time.perf_counter()
+    lc = config if isinstance(config, LoadedConfig) else load_config(config, overrides)
+    kappa = float(lc.config.controller.kappa)
+    searched: list[str] = []
+    u0s: list = ["quasi_static"]
+    u0_cfg = lc.raw.get("u0")
+    if u0_cfg is not None and u0_cfg != "quasi_static":
+        u0s.append(u0_cfg)
+    ny = 0.5 / float(lc.config.dt)
+    samples = lc.config.n_steps + 1
+    # a Q-filter needs a cut-off below Nyquist and more than 3 (order + 1) = 9 samples per trial (filtfilt's padding)
+    cutoffs = [c for c in CUTOFFS if c is None or (c < 0.9 * ny and samples > 9)]
+    runs = 0
+
+    def tick_for(stage, total):
+        done = [0]
+
+        def tick(k):
+            done[0] += k
+            if progress:
+                progress(stage, done[0], total)
+        return tick
+
+    def over() -> bool:
+        return time.perf_counter() - t0 > budget
+
+    # the starting point, as given (for the header's comparison; it may not even run)
+    start = None
+    if isinstance(lc.raw.get("controller"), dict):
+        start = Candidate(lc.raw["controller"], lc.raw.get("u0", [0.0]), "the config's own controller")
+        try:
+            _run(lc, [start], threads, lambda k: None)
+            runs += 1
+        except IlcrunError as exc:
+            start.status, start.message = "invalid", str(exc)
+
+    fbs = _feedback_candidates(lc, kappa, searched)
+    if progress:
+        progress("feedback", 0, 0)
+    q_screen = 2.0 if 2.0 in cutoffs else cutoffs[-1]
+    screen = [Candidate(_controller(fb, (0.0, 0.0, 1.0), 0.4, q_screen), "quasi_static", "") for fb in fbs]
+    for c in screen:
+        c.label = _label(c.controller, c.u0)
+    _run(lc, screen, threads, tick_for("screening feedback", len(screen)))
+    runs += len(screen)
+    screen.sort(key=lambda c: c.final)
+    keep = [c.controller["feedback"] for c in screen[:FB_KEEP] if c.final < math.inf] or [
+        screen[0].controller["feedback"]
+    ]
+    searched.append(f"feedback screening: {len(screen)} feedback laws with Ups_ff [0, 0, 1], eps 0.4, Q 2 Hz; kept the "
+                    f"{len(keep)} of lowest RMS after {lc.config.iterations} trials")
+
+    try:
+        P = matched_position_weight(Experiment(_loaded(lc, _with(_problem(lc.raw), screen[0].controller,
+                                                                 "quasi_static"), evaluation=False)))
+    except IlcrunError:
+        P = None
+    ffs = _ff_weights(P, len(lc.config.robot.actuated))
+    cands = []
+    for fb in keep:
+        for ff in ffs:
+            for eps in EPSILONS:
+                for q in cutoffs:
+                    for u0 in u0s:
+                        ctrl = _controller(fb, ff, eps, q)
+                        cands.append(Candidate(ctrl, u0, _label(ctrl, u0)))
+    searched.append(f"feedforward: Ups_ff [0, 0, I] and [mu P, 0, I] with the matched position weight P = D G0^-1 = "
+                    f"{'none (no equilibrium)' if P is None else np.round(P, 3).tolist()} at the final equilibrium, "
+                    f"mu in {list(MATCHED)}, eps in {list(EPSILONS)}, Q-filter "
+                    f"{['none' if q is None else f'{q:g} Hz' for q in cutoffs]} (order 2, apply input), u0 in "
+                    f"{['quasi_static' if isinstance(u, str) else 'the config' for u in u0s]}: {len(cands)} laws")
+    tick = tick_for("feedforward", len(cands))
+    done: list[Candidate] = []
+    for k in range(0, len(cands), BATCH):
+        if over() and done:
+            searched.append(f"budget {budget:g} s spent after {len(done)} of {len(cands)} feedforward laws")
+            break
+        part = cands[k:k + BATCH]
+        _run(lc, part, threads, tick)
+        done += part
+    runs += len(done)
+    pool = sorted(screen + done, key=lambda c: c.final)
+    learners = [c for c in pool if c.learns]
+    if not learners:
+        best = pool[0]
+        raise TuneError(f"no candidate learns: the best of {runs} runs ends at RMS {best.final:.3g} rad after "
+                        f"{lc.config.iterations} trials ({best.status or 'not run'}; {best.label}); a candidate must "
+                        f"end at or below {LEARN_FACTOR:g} x its trial-0 RMS")
+
+    chosen = None
+    if progress:
+        progress("certifying", 0, min(CONFIRM, len(learners)))
+    for i, c in enumerate(learners[:CONFIRM]):
+        if i >= CONFIRM_MIN and over():
+            searched.append(f"budget {budget:g} s spent after certifying {i} learning laws")
+            break
+        try:
+            exp = Experiment(_loaded(lc, _with(_problem(lc.raw), c.controller, c.u0)))
+            an, _ = certify_config(exp)
+        except RelativeDegreeError as exc:
+            c.verdict = "relative degree lost"
+            c.message = str(exc)
+            continue
+        except IlcrunError as exc:  # e.g. no equilibrium for this law's report: not certified, try the next one
+            c.verdict = "not certified"
+            c.message = str(exc)
+            continue
+        cert, rep = an.certificate, an.stability
+        assert cert is not None  # certify_config always certifies (a failure raises)
+        c.verdict, c.spectral_radius = cert.verdict, float(cert.spectral_radius)
+        c.stiffness_distance = float(rep.stiffness_distance) if rep is not None else float("nan")
+        if progress:
+            progress("certifying", i + 1, min(CONFIRM, len(learners)))
+        if cert.verdict.startswith("converges") and rep is not None and rep.stable_closed and rep.stiffness_ok:
+            chosen = c
+            break
+    if chosen is None:
+        tried = [c for c in learners[:CONFIRM] if c.verdict]
+        raise TuneError(f"none of the {len(tried)} best learning laws certifies (verdicts: "
+                        f"{', '.join(sorted({c.verdict or 'n/a' for c in tried}))}); the best learning run ends at RMS "
+                        f"{tried[0].final:.3g} rad ({tried[0].label})")
+    raw = _with(lc.raw, chosen.controller, chosen.u0)
+    elapsed = time.perf_counter() - t0
+    table = [c for c in pool if c.final < math.inf][:10]
+    res = TuneResult(raw=raw, yaml_text="", chosen=chosen, table=table, searched=searched, runs=runs, elapsed=elapsed,
+                     start=start)
+    res.yaml_text = tuned_yaml(lc, res)
+    return res
+
+
+def tuned_yaml(lc: LoadedConfig, res: TuneResult) -> str:
+    """The tuned config as YAML: the input with the new controller section and u0, and a header saying what was
+    searched, what was chosen and why, with the certified numbers and the confirmed run."""
+    c = res.chosen
+    lines = [f"# tuned by ilcrun tune from {lc.source or lc.path} ({res.runs} learning runs, {res.elapsed:.0f} s)",
+             "# searched:"]
+    lines += [f"#   - {s}" for s in res.searched]
+    lines += [
+        f"# chosen: {c.label}",
+        f"#   why: the lowest RMS after {len(c.rms)} trials among the laws that learn and certify",
+        f"#   certificate: {c.verdict}, spectral radius {c.spectral_radius:.4g}",
+        f"#   stiffness distance ||K - K_fb|| = {c.stiffness_distance:.4g} (kappa = {lc.config.controller.kappa:g})",
+        "#   RMS per trial [rad]: " + ", ".join(f"{x:.4g}" for x in c.rms),
+    ]
+    if res.start is not None:
+        s = res.start
+        lines.append("#   the config's own controller: " + (
+            f"RMS {s.rms[0]:.4g} -> {s.rms[-1]:.4g} rad ({s.status})" if s.rms else f"did not run ({s.status}: "
+            f"{' '.join(s.message.split())[:160]})"))
+    return "\n".join(lines) + "\n" + yaml.safe_dump(res.raw, sort_keys=False)
+
+
+def _set(raw: dict, path: str, value) -> dict:
+    r = copy.deepcopy(raw)
+    cur = r
+    parts = path.split(".")
+    for p in parts[:-1]:
+        cur = cur.setdefault(p, {})
+    if value is None:
+        cur.pop(parts[-1], None)
+    else:
+        cur[parts[-1]] = value
+    return r
+
+
+def _verdict(lc: LoadedConfig, raw: dict) -> tuple[str, float, float]:
+    """(verdict, spectral radius, transient growth) of the certificate about trial 0 ('relative degree lost' or
+    'invalid' with inf, inf when there is none)."""
+    from ilcrun.analysis.run import certify_config
+    from ilcrun.errors import RelativeDegreeError
+    from ilcrun.experiment.experiment import Experiment
+
+    try:
+        an, _ = certify_config(Experiment(_loaded(lc, raw)))
+    except RelativeDegreeError:
+        return "relative degree lost", math.inf, math.inf
+    except IlcrunError:
+        return "invalid", math.inf, math.inf
+    c = an.certificate
+    assert c is not None
+
+    def fin(x):
+        return float(x) if x is not None and np.isfinite(x) else math.inf
+    return c.verdict, fin(c.spectral_radius), fin(c.growth)
+
+
+def _badness(v: tuple[str, float, float]) -> tuple:
+    """Order of certificates: converging first (by spectral radius), then by spectral radius when it is >= 1, then
+    by transient growth."""
+    verdict, rho, growth = v
+    if verdict.startswith("converges"):
+        return (0, rho, growth)
+    return (1, rho, growth) if rho >= 1 else (1, 1.0, growth)
+
+
+@dataclass
+class Fix:
+    """A suggested change: the one line to print and the ``--set`` overrides that make it."""
+
+    line: str
+    sets: list[str]
+
+
+def likely_fix(lc: LoadedConfig, current: tuple[str, float, float] | None = None) -> Fix | None:
+    """One line naming the single change of the controller that improves the certificate the most (makes it
+    converge if one does; else lowers the spectral radius, or the transient growth when the radius is below 1), with
+    the numbers before and after; None when no single change improves it. Tried: the kappa rule for the feedback
+    scale, the scale halved, epsilon halved, the Q-filter's cut-off halved (or a 2 Hz filter added), the
+    feedforward error reduced to the acceleration term, the other loop resolution. The tuner confirms its candidates
+    with the same certificate."""
+    cfg = lc.config.controller
+    raw = copy.deepcopy(lc.raw)
+    raw.setdefault("controller", {})
+    cur = _verdict(lc, raw) if current is None else current
+    tries: list[tuple[str, str, Any]] = []  # (what, field, value)
+    if cfg.feedback.enabled and cfg.gain_rule == "paper":
+        tries.append(("set controller.gain_rule to kappa (the stable feedback scale of largest magnitude within kappa)",
+                      "controller.gain_rule", "kappa"))
+        s = float(cfg.feedback.scale)
+        tries.append((f"halve controller.feedback.scale ({s:g} -> {s / 2:g})", "controller.feedback.scale", s / 2))
+    eps = float(cfg.epsilon)
+    tries.append((f"lower controller.epsilon ({eps:g} -> {eps / 2:g})", "controller.epsilon", eps / 2))
+    q = cfg.qfilter
+    if q is not None:
+        tries.append((f"lower controller.qfilter.cutoff ({q.cutoff:g} -> {q.cutoff / 2:g} Hz)",
+                      "controller.qfilter.cutoff", q.cutoff / 2))
+    elif 2.0 < 0.45 / float(lc.config.dt):
+        tries.append(("add controller.qfilter {order: 2, cutoff: 2 Hz, apply: input}", "controller.qfilter",
+                      {"order": 2, "cutoff": 2.0, "apply": "input"}))
+    ffc = lc.config.controller.feedforward
+    ups = [np.asarray(x, dtype=float) for x in ffc.upsilon]
+
+    def is_(a, v):  # a scalar, per-input diagonal or m x m weight equal to v I
+        return bool(np.allclose(a, v)) if a.ndim < 2 else bool(np.allclose(a, v * np.eye(a.shape[0])))
+    if ffc.rule != "arimoto" and not (len(ups) == 3 and all(is_(x, v) for x, v in zip(ups, (0, 0, 1)))):
+        tries.append(("set controller.feedforward.upsilon to [0, 0, 1] (learn from the acceleration error only)",
+                      "controller.feedforward.upsilon", [0, 0, 1]))
+    other = "model" if cfg.feedback.loop == "previous_step" else "previous_step"
+    tries.append((f"set controller.feedback.loop to {other}", "controller.feedback.loop", other))
+    best = None
+    for what, path, value in tries:
+        v = _verdict(lc, _set(raw, path, value))
+        if _badness(v) < _badness(cur) and (best is None or _badness(v) < _badness(best[1])):
+            best = (
+                what,
+                v,
+                f"{path}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()}",
+            )
+    if best is None:
+        return None
+
+    def show(v):
+        verdict, rho, growth = v
+        return f"{verdict}, spectral radius {rho:.3g}, growth {growth:.3g}x" if np.isfinite(rho) else verdict
+    line = f"likely fix: {best[0]}: {show(cur)} -> {show(best[1])}" + (
+        "" if best[1][0].startswith("converges") else " (still not converging: try `ilcrun tune`)")
+    return Fix(line, [best[2]])
