@@ -20,10 +20,10 @@ import os
 import re
 import shutil
 import signal
-import time
 import subprocess
 import sys
 import tempfile
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -131,7 +131,7 @@ def with_bomb(text: str) -> str:
     lines = text.split("\n")
     i = next(k for k, ln in enumerate(lines) if ln.startswith("  stiffness:"))
     j = next(k for k in range(i + 1, len(lines)) if not lines[k].startswith("  - "))
-    lines[i:j] = [f"  stiffness: *b8"]
+    lines[i:j] = ["  stiffness: *b8"]
     return "anchors:\n" + "\n".join("  " + ln for ln in bomb().split("\n")) + "\n" + "\n".join(lines)
 
 

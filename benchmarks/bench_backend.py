@@ -34,10 +34,10 @@ import pinocchio as pin
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ilcrun.loop import casadi_step as compiled  # noqa: E402
-from ilcrun.loop.closed_loop import ClosedLoop, Lane  # noqa: E402
 from ilcrun.config import config_from_dict, load_config  # noqa: E402
 from ilcrun.experiment.experiment import Experiment  # noqa: E402
+from ilcrun.loop import casadi_step as compiled  # noqa: E402
+from ilcrun.loop.closed_loop import ClosedLoop  # noqa: E402
 from ilcrun.model.arm import example_robot_data_dir  # noqa: E402
 
 REPEAT = int(os.environ.get("BENCH_REPEAT", "3"))
@@ -86,7 +86,7 @@ def per_step(make) -> dict:
         exp = Experiment(make(ov))
         w = exp.initial_feedforward()
         t0 = time.perf_counter()
-        loop = ClosedLoop([Lane.of(exp)])
+        loop = ClosedLoop([exp.problem.lane()])
         ro = loop.trial([w], [[]], [None])[0]
         build = time.perf_counter() - t0
         steps = exp.N - 1
@@ -121,7 +121,7 @@ def lanes_bench(floor_eval: float) -> dict:
         exps = [Experiment(load_config(ROOT / "configs" / "two_link.yaml",
                                        ov + [f"controller.feedback.scale={s}", "controller.gain_rule=paper",
                                              "controller.feedforward.upsilon=[0, 0, 1]"])) for s in scales]
-        loop = ClosedLoop([Lane.of(e) for e in exps], threads)
+        loop = ClosedLoop([e.problem.lane() for e in exps], threads)
         W = [e.initial_feedforward() for e in exps]
         loop.trial(W, None, None)
         t, ros = best(lambda: loop.trial(W, None, None))

@@ -90,11 +90,11 @@ def bench_arm(name: str, loop: str) -> dict:
     out = {"arm": name, "n": exp.ctrl.n, "m": exp.ctrl.m, "loop": loop, "dt": exp.dt, "samples": N,
            "compute_input": stats(ts), "floor_aba_minverse": stats(fl), "max_abs_u_minus_stored": du}
     try:
-        from ilcrun.loop.closed_loop import Lane
         from ilcrun.loop.casadi_step import compiled_for, lane_params
+        from ilcrun.loop.closed_loop import ClosedLoop
 
-        lane = Lane.of(exp)
-        comp = compiled_for(lane, False)
+        lane = exp.problem.lane()
+        comp = compiled_for(lane, False, reference=ClosedLoop.pinocchio_twin)
         if not isinstance(comp, str):
             par = lane_params(lane)
             c = exp.closed_loop().reference_terms(0)

@@ -23,11 +23,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ilcrun.analysis.certificate import TrialMap, certify  # noqa: E402
-from ilcrun.loop.closed_loop import run_trials  # noqa: E402
+from ilcrun.analysis.certificate import certify
+from ilcrun.analysis.stability import analyze  # noqa: E402
 from ilcrun.config import load_config  # noqa: E402
 from ilcrun.experiment.experiment import Experiment  # noqa: E402
-from ilcrun.analysis.stability import analyze  # noqa: E402
+from ilcrun.experiment.trials import run_trials  # noqa: E402
+from ilcrun.loop.tangent import TrialMap  # noqa: E402
 
 CASES = [("two_link", 200, []), ("three_link", 100, []), ("two_link", 50, ["controller.qfilter=null"])]
 

@@ -42,10 +42,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ilcrun.loop.closed_loop import run_trials  # noqa: E402
 from ilcrun.config import load_config  # noqa: E402
 from ilcrun.errors import IlcrunError  # noqa: E402
 from ilcrun.experiment.experiment import Experiment  # noqa: E402
+from ilcrun.experiment.trials import run_trials  # noqa: E402
 
 ARMS = ["two_link", "three_link", "three_link_two_motors", "double_pendulum"]
 RULES = ["paper_law", "norm_optimal", "gradient", "model_free", "constrained", "arimoto", "paper_law_model_loop",

@@ -22,9 +22,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ilcrun.loop.closed_loop import run_trials  # noqa: E402
 from ilcrun.config import load_config  # noqa: E402
 from ilcrun.experiment.experiment import Experiment  # noqa: E402
+from ilcrun.experiment.trials import run_trials  # noqa: E402
 
 LAWS = ["paper_law", "paper_law_model_loop", "feedforward_only", "arimoto", "feedback_only"]
 SEEDS = [0, 1, 2, 3, 4]

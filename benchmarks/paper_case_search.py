@@ -27,10 +27,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ilcrun.loop.closed_loop import run_trials  # noqa: E402
+from ilcrun.analysis.run import analyze_run  # noqa: E402
 from ilcrun.config import load_config  # noqa: E402
 from ilcrun.experiment.experiment import Experiment  # noqa: E402
-from ilcrun.analysis.run import analyze_run  # noqa: E402
+from ilcrun.experiment.trials import run_trials  # noqa: E402
 
 BASE = ROOT / "configs" / "two_link_literal.yaml"
 GRIDS = {

@@ -19,10 +19,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from ilcrun.analysis.run import analyze_run  # noqa: E402
-from ilcrun.loop.closed_loop import run_trials  # noqa: E402
 from ilcrun.config import load_config  # noqa: E402
 from ilcrun.experiment.experiment import Experiment  # noqa: E402
-from ilcrun.analysis.stability import open_loop, static_torque  # noqa: E402
+from ilcrun.experiment.trials import run_trials  # noqa: E402
+from ilcrun.model.equilibrium import open_loop, static_torque  # noqa: E402
 
 # Quoted from the paper (Sec. IV-A); these are the paper's claims, not ilcrun's results.
 PAPER = {

@@ -29,8 +29,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from ilcrun.experiment.batch import run_batch  # noqa: E402
 from ilcrun.config import LoadedConfig, load_config, validate_raw  # noqa: E402
+from ilcrun.experiment.batch import run_batch  # noqa: E402
 from ilcrun.experiment.experiment import Experiment  # noqa: E402
 from ilcrun.model.arm import example_robot_data_dir  # noqa: E402
 from ilcrun.tuning.search import FB_LAMBDAS, LOOPS, TuneError, _verdict, tune  # noqa: E402

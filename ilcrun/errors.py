@@ -24,3 +24,7 @@ class RelativeDegreeError(IlcrunError):
 
 class OutputExistsError(IlcrunError):
     """The result file exists and --force was not given."""
+
+
+class EquilibriumError(IlcrunError):
+    """No static equilibrium reaching y_f was found."""

@@ -66,9 +66,10 @@ def _child(req: dict, counter_fd: int) -> int:
     os.dup2(devnull, 1)
     sys.stdout = open(1, "w", buffering=1, closefd=False)
     sys.stderr = open(2, "w", buffering=1, closefd=False)
-    from ilcrun.results import durable as journal, run_writer as storage
-    from ilcrun.sweep import work as sweep  # where run_chunk looks up the piece writers
     from ilcrun.cli import app
+    from ilcrun.results import durable as journal
+    from ilcrun.results import run_writer as storage
+    from ilcrun.sweep import work as sweep  # where run_chunk looks up the piece writers
 
     logfd = os.open(req["log"], os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644) if req.get("log") else None
 
@@ -140,6 +141,7 @@ def _finish(pid: int, rfd: int) -> dict:
 
 def main() -> None:
     import h5py  # noqa: F401 - imported once here, shared by every child
+
     import ilcrun.cli  # noqa: F401
     import ilcrun.loop.closed_loop  # moved from ilcrun.closed_loop  # noqa: F401
     import ilcrun.sweep  # noqa: F401

@@ -12,8 +12,9 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from ilcrun.loop.closed_loop import ClosedLoop, Lane
 from ilcrun.law.mixed import MixedILCLaw
+from ilcrun.loop.closed_loop import ClosedLoop
+from ilcrun.loop.lanes import Lane
 
 
 def core_rollout(plant, ctrl, output, law, y_d, w, q0, dt, disturbances=(), q_max=100.0, dq_max=1e4, noise=None):
@@ -105,7 +106,7 @@ def assert_trial_map_predicts(exp, w, seed):
     (one-step prediction of w_{j+1} - w_j), and the adjoint identity <T dw, y> = <dw, T^T y>. Returns the map."""
     import pytest
 
-    from ilcrun.analysis.certificate import TrialMap
+    from ilcrun.loop.tangent import TrialMap
 
     ro = exp.simulate(w, [], "base")
     tm = TrialMap(exp, ro, w)

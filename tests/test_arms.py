@@ -11,24 +11,23 @@
 from __future__ import annotations
 
 import dataclasses
-
 import types
 
 import numpy as np
 import pytest
+from conftest import PAPER, ROOT, closed_form_two_link
+from reference import acceleration_crba, drift_and_input_matrix, feedback_input, lie_derivatives  # noqa: F401
+from reference import core_rollout as rollout
 from typer.testing import CliRunner
 
-from conftest import PAPER, ROOT, closed_form_two_link
 from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.experiment.experiment import Experiment
 from ilcrun.law.mixed import MixedILCLaw, QFilter, gain_matrices
 from ilcrun.model.arm import ArmModel, example_robot_data_dir
 from ilcrun.model.outputs import LinearOutput
-from reference import core_rollout as rollout
-from ilcrun.results.run_writer import read_result
 from ilcrun.reference.min_jerk import min_jerk
-from reference import acceleration_crba, drift_and_input_matrix, feedback_input, lie_derivatives  # noqa: F401
+from ilcrun.results.run_writer import read_result
 
 G0 = 9.81
 DP_URDF = "double_pendulum_description/urdf/double_pendulum_simple.urdf"
@@ -331,7 +330,8 @@ def test_two_motor_core_step_jacobian_matches_the_reference_step(loop):
     reference twin's step (tests/reference.py)."""
     from reference import reference_step
 
-    from ilcrun.loop.closed_loop import ClosedLoop, Lane
+    from ilcrun.loop.closed_loop import ClosedLoop
+    from ilcrun.loop.lanes import Lane
 
     arm = _three_link(("shoulder", "elbow"))
     out = LinearOutput(C2)
@@ -361,8 +361,9 @@ def test_two_motor_trial_map_matches_finite_differences_of_the_trial_map(qfilter
     """The certificate's trial map for m = 2 on the trial's own grid (every sample, dense by applying it to the unit
     vectors) against central differences of the real trial-to-trial map w_j -> w_{j+1} (optionally Q-filtered),
     and its adjoint against the transpose."""
-    from ilcrun.analysis.certificate import TrialMap
-    from ilcrun.loop.closed_loop import ClosedLoop, Lane
+    from ilcrun.loop.closed_loop import ClosedLoop
+    from ilcrun.loop.lanes import Lane
+    from ilcrun.loop.tangent import TrialMap
 
     arm = _three_link(("shoulder", "elbow"))
     out = LinearOutput(C2)

@@ -1,15 +1,14 @@
 """Lockstep batches (ilcrun.batch) reproduce each point's single run (Experiment.run)."""
 
 import numpy as np
-
-from ilcrun.loop.closed_loop import run_trials
 import pytest
-
 from conftest import short_raw
-from ilcrun.experiment.batch import group_points, run_batch
+
 from ilcrun.config import config_from_dict
 from ilcrun.errors import RelativeDegreeError
+from ilcrun.experiment.batch import group_points, run_batch
 from ilcrun.experiment.experiment import Experiment
+from ilcrun.experiment.trials import run_trials
 
 KEYS = ("t", "q", "dq", "ddq", "u", "u_ff", "u_fb", "y", "e", "e_fb", "D")
 FF_ACC = {"controller.feedforward.upsilon": [0, 0, 1]}

@@ -6,9 +6,9 @@ import sys
 import numpy as np
 import pytest
 import yaml
+from conftest import ROOT, short_raw
 from typer.testing import CliRunner
 
-from conftest import ROOT, short_raw
 from ilcrun import __version__
 from ilcrun.cli import app
 from ilcrun.results.run_writer import read_result

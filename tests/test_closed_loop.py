@@ -6,16 +6,18 @@ import json
 import numpy as np
 import pytest
 import yaml
-from typer.testing import CliRunner
-
 from conftest import ROOT, short_raw
 from reference import assert_trial_map_predicts, reference_rollout
-from ilcrun.experiment.batch import run_batch
+from typer.testing import CliRunner
+
 from ilcrun.cli import app
-from ilcrun.loop.closed_loop import Disturbance, check_decoupling, run_trials
 from ilcrun.config import config_from_dict, load_config
 from ilcrun.errors import RelativeDegreeError
+from ilcrun.experiment.batch import run_batch
 from ilcrun.experiment.experiment import Experiment
+from ilcrun.experiment.trials import run_trials
+from ilcrun.loop.checks import check_decoupling
+from ilcrun.loop.rollout import Disturbance
 
 runner = CliRunner()
 

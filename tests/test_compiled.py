@@ -14,16 +14,17 @@ import h5py
 import numpy as np
 import pinocchio as pin
 import pytest
+from conftest import ROOT, short_raw
 from typer.testing import CliRunner
 
-from conftest import ROOT, short_raw
-from ilcrun.loop import casadi_step as compiled
-from ilcrun.model import symbolic
-from ilcrun.experiment.batch import run_batch
 from ilcrun.cli import app
-from ilcrun.loop.closed_loop import ClosedLoop, Lane
 from ilcrun.config import config_from_dict, load_config
+from ilcrun.experiment.batch import run_batch
 from ilcrun.experiment.experiment import Experiment
+from ilcrun.loop import casadi_step as compiled
+from ilcrun.loop.closed_loop import ClosedLoop
+from ilcrun.loop.lanes import Lane
+from ilcrun.model import symbolic
 from ilcrun.model.arm import ArmModel, example_robot_data_dir
 from ilcrun.model.outputs import FrameOutput
 
@@ -288,7 +289,7 @@ def test_lanes_of_different_compiled_functions_in_one_loop():
     """Lanes that compile to different functions in one loop: a feedback scale of exactly 0 (no y''_{k-1} in its
     law) beside previous_step lanes in one batched linearisation (the kappa table), and a nominal lane beside a
     model-error lane in one trial (D_plant of the nominal lane is its D, as on Pinocchio)."""
-    from ilcrun.analysis.stability import kappa_table
+    from ilcrun.analysis.kappa import kappa_table
 
     rows = {}
     for be in ("pinocchio", "casadi"):
@@ -306,7 +307,7 @@ def test_lanes_of_different_compiled_functions_in_one_loop():
             if plant:
                 raw["plant"] = plant
             exps.append(Experiment(config_from_dict(raw)))
-        loop = ClosedLoop([Lane.of(e) for e in exps])
+        loop = ClosedLoop([e.problem.lane() for e in exps])
         assert loop.backend == be
         got[be] = loop.trial([e.initial_feedforward() for e in exps])
     for a, b in zip(got["casadi"], got["pinocchio"]):

@@ -2,8 +2,8 @@
 
 import pytest
 import yaml
-
 from conftest import ROOT, short_raw
+
 from ilcrun.config import load_config
 from ilcrun.errors import ConfigError
 

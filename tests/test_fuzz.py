@@ -8,11 +8,11 @@ import tempfile
 from pathlib import Path
 
 import yaml
+from conftest import short_raw
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from conftest import short_raw
 from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.errors import IlcrunError

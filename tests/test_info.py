@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
+from conftest import ROOT
 from typer.testing import CliRunner
 
-from conftest import ROOT
 from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.model.arm import resolve_urdf

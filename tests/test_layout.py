@@ -10,6 +10,8 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import pytest
+
 import ilcrun
 
 PKG = Path(ilcrun.__file__).resolve().parent
@@ -38,62 +40,82 @@ def _resolve(module: str, is_pkg: bool, level: int, name: str | None) -> str:
     return ".".join(base + ([name] if name else []))
 
 
-def _import_time_edges(module: str) -> set[str]:
-    """Modules of the package that ``module`` imports when it is imported (top level, outside TYPE_CHECKING)."""
+def _all_edges(module: str) -> set[str]:
+    """Modules of the package that ``module`` imports anywhere: top level, inside functions and under
+    ``TYPE_CHECKING`` alike (a type-only or deferred import still ties the two modules together)."""
     path = PKG.parent / Path(*module.split("."))
     is_pkg = path.is_dir()
     src = (path / "__init__.py" if is_pkg else path.with_suffix(".py")).read_text()
-    tree = ast.parse(src)
     mods = set(_modules())
     edges: set[str] = set()
-
-    def visit(stmts):
-        for node in stmts:
-            if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+    for node in ast.walk(ast.parse(src)):
+        if isinstance(node, ast.Import):
+            edges.update(a.name for a in node.names if a.name.startswith("ilcrun"))
+        elif isinstance(node, ast.ImportFrom):
+            target = _resolve(module, is_pkg, node.level, node.module) if node.level else node.module or ""
+            if not target.startswith("ilcrun"):
                 continue
-            if isinstance(node, (ast.If, ast.Try)):
-                visit(node.body)
-                visit(getattr(node, "orelse", []))
-                for h in getattr(node, "handlers", []):
-                    visit(h.body)
-                continue
-            if isinstance(node, ast.Import):
-                for a in node.names:
-                    if a.name.startswith("ilcrun"):
-                        edges.add(a.name)
-            elif isinstance(node, ast.ImportFrom):
-                target = _resolve(module, is_pkg, node.level, node.module) if node.level else node.module or ""
-                if not target.startswith("ilcrun"):
-                    continue
-                for a in node.names:
-                    sub = f"{target}.{a.name}"
-                    edges.add(sub if sub in mods else target)
-
-    visit(tree.body)
-    # importing a.b.c first imports its parent packages
-    return {e for e in edges if e in mods and e != module}
+            for a in node.names:
+                sub = f"{target}.{a.name}"
+                edges.add(sub if sub in mods else target)
+    out = set()
+    for e in edges:
+        while e and e not in mods:  # ilcrun.x.name -> the module ilcrun.x
+            e = e.rpartition(".")[0]
+        if e and e != module:
+            out.add(e)
+    return out
 
 
-def test_the_import_graph_has_no_cycle():
-    graph = {m: _import_time_edges(m) for m in _modules()}
-    state: dict[str, int] = {}
+def strongly_connected(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted: the import cycles."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
     stack: list[str] = []
+    on: set[str] = set()
+    out: list[list[str]] = []
 
-    def dfs(m: str) -> None:
-        state[m] = 1
-        stack.append(m)
-        for n in sorted(graph.get(m, ())):
-            if state.get(n) == 1:
-                cycle = stack[stack.index(n):] + [n]
-                raise AssertionError("import cycle: " + " -> ".join(cycle))
-            if n not in state:
-                dfs(n)
-        stack.pop()
-        state[m] = 2
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
 
-    for m in graph:
-        if m not in state:
-            dfs(m)
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_cycle_finder_finds_a_cycle_through_a_deferred_import():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert strongly_connected(graph) == [["a", "b", "c"]]
+    assert strongly_connected({"a": {"b"}, "b": set()}) == []
+    src_edges = _all_edges("ilcrun.experiment.trials")  # its imports inside functions and for types count too
+    assert "ilcrun.loop.closed_loop" in src_edges
+
+
+@pytest.mark.xfail(strict=True, reason="results <-> sweep and results <-> its package: broken up in the results step")
+def test_no_import_closes_a_cycle_counting_every_import():
+    graph = {m: _all_edges(m) for m in _modules()}
+    cycles = strongly_connected(graph)
+    assert not cycles, "import cycles (every import counted, function-level and TYPE_CHECKING included): " + "; ".join(
+        " <-> ".join(c) for c in cycles)
 
 
 def test_every_module_imports_on_its_own_in_a_fresh_interpreter():

@@ -10,9 +10,9 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from conftest import closed_form_two_link, short_raw
 from typer.testing import CliRunner
 
-from conftest import closed_form_two_link, short_raw
 from ilcrun.cli import app
 from ilcrun.config import config_from_dict
 from ilcrun.experiment.experiment import Experiment

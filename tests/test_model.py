@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
-
 from conftest import ROOT, closed_form_two_link
+from reference import acceleration_crba, drift_and_input_matrix, feedback_input, lie_derivatives  # noqa: F401
+
 from ilcrun.errors import ModelError
 from ilcrun.model.arm import ArmModel, example_robot_data_dir, resolve_urdf
-from reference import acceleration_crba, drift_and_input_matrix, feedback_input, lie_derivatives  # noqa: F401
 
 rng = np.random.default_rng(0)
 STATES = [(rng.uniform(-3, 3, 2), rng.uniform(-5, 5, 2)) for _ in range(20)]

@@ -2,14 +2,14 @@
 
 import numpy as np
 import pytest
-
 from conftest import short_raw
+from reference import core_rollout as rollout
+
 from ilcrun.config import config_from_dict
 from ilcrun.errors import ConfigError
 from ilcrun.experiment.experiment import Experiment
-from ilcrun.loop.closed_loop import Disturbance
-from reference import core_rollout as rollout
-from ilcrun.results.run_writer import ResultWriter, read_result
+from ilcrun.loop.rollout import Disturbance
+from ilcrun.results.run_writer import ResultWriter
 
 
 def _exp(raw):

@@ -23,9 +23,9 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from conftest import ROOT, short_raw
 from typer.testing import CliRunner
 
-from conftest import ROOT, short_raw
 from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.experiment.experiment import Experiment

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 import yaml
+from conftest import short_raw
 from typer.testing import CliRunner
 
-from conftest import short_raw
 from ilcrun.config import config_from_dict
 from ilcrun.errors import ConfigError
 from ilcrun.experiment.experiment import Experiment

@@ -8,9 +8,9 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from conftest import ROOT, short_raw
 from typer.testing import CliRunner
 
-from conftest import ROOT, short_raw
 from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.errors import ConfigError
@@ -367,7 +367,7 @@ def test_quasi_static_input_of_a_periodic_reference_repeats(tmp_path):
     k = exp.reference.period_samples
     assert np.max(np.abs(u[:-k] - u[k:])) < 1e-12
     # at the far point the input holds the arm at yf = 0.6 (the equilibrium's input)
-    from ilcrun.analysis.stability import find_equilibrium
+    from ilcrun.model.equilibrium import find_equilibrium
     i = int(np.argmax(exp.y_d[:k, 0, 0]))
     eq = find_equilibrium(exp.ctrl, exp.output, exp.y_d[i, :, 0], exp.q0, "test")
     assert abs(u[i, 0] - eq.u[0]) < 1e-3

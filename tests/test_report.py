@@ -12,14 +12,27 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from conftest import short_raw
 from matplotlib.colors import LogNorm
 from matplotlib.patches import Rectangle
 from typer.testing import CliRunner
 
-from conftest import short_raw
 from ilcrun.cli import app
-from ilcrun.report import (ReportError, SkipFigure, load_run, load_sweep, make_report, plot_eigenvalues, plot_input,
-                           plot_joints, plot_rms, plot_stiffness, plot_sweep_heatmap, plot_sweep_line, plot_tracking)
+from ilcrun.report import (
+    ReportError,
+    SkipFigure,
+    load_run,
+    load_sweep,
+    make_report,
+    plot_eigenvalues,
+    plot_input,
+    plot_joints,
+    plot_rms,
+    plot_stiffness,
+    plot_sweep_heatmap,
+    plot_sweep_line,
+    plot_tracking,
+)
 
 runner = CliRunner()
 RUN_KEYS = ["a_rms", "b_tracking", "c_joints", "d_input", "e_eigenvalues", "f_stiffness"]

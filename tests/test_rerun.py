@@ -9,12 +9,11 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from conftest import ROOT, short_raw
 from typer.testing import CliRunner
 
-from conftest import ROOT, short_raw
 from ilcrun.cli import app
 from ilcrun.errors import IlcrunError
-from ilcrun.experiment.experiment import Experiment
 from ilcrun.experiment.replay import compare_files, rerun
 from ilcrun.results.run_writer import read_result
 

@@ -3,7 +3,6 @@ finished trials, an existing result is never touched by a run that does not fini
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -13,9 +12,9 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from conftest import ROOT, paper_raw, short_raw
 from typer.testing import CliRunner
 
-from conftest import ROOT, paper_raw, short_raw
 from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.experiment.experiment import Experiment

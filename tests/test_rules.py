@@ -15,9 +15,9 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from conftest import ROOT, short_raw
 from typer.testing import CliRunner
 
-from conftest import ROOT, short_raw
 from ilcrun.cli import app
 from ilcrun.config import config_from_dict, load_config
 from ilcrun.experiment.experiment import Experiment
@@ -324,7 +324,7 @@ def test_compare_configs_run_end_to_end(tmp_path, rule):
 def test_resume_of_a_model_free_run_equals_the_uninterrupted_run():
     """run_trials continues from finished trials through the same seam: the probes of the update after the last
     finished trial are run again (same numbers), the earlier ones are counted."""
-    from ilcrun.loop.closed_loop import run_trials
+    from ilcrun.experiment.trials import run_trials
 
     exp = exp_of(rule_raw("model_free", iterations=3))
     full = run_trials([exp])[0]

@@ -2,18 +2,18 @@
 
 import numpy as np
 import pytest
-
 from conftest import ROOT, short_raw
+from reference import acceleration_crba, drift_and_input_matrix, feedback_input, lie_derivatives  # noqa: F401
+from reference import core_rollout as rollout
+
 from ilcrun.config import config_from_dict
 from ilcrun.errors import RelativeDegreeError
 from ilcrun.experiment.experiment import Experiment
 from ilcrun.law.mixed import MixedILCLaw, gain_matrices
+from ilcrun.loop.rollout import Disturbance
 from ilcrun.model.arm import ArmModel
 from ilcrun.model.outputs import LinearOutput
-from ilcrun.loop.closed_loop import Disturbance
-from reference import core_rollout as rollout
 from ilcrun.reference.min_jerk import min_jerk
-from reference import acceleration_crba, drift_and_input_matrix, feedback_input, lie_derivatives  # noqa: F401
 
 
 def _law(**kw):

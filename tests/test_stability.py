@@ -2,19 +2,19 @@
 
 import numpy as np
 import pytest
-
 from conftest import short_raw
-from reference import core_rollout as rollout
 from reference import assert_trial_map_predicts, reference_step
+from reference import core_rollout as rollout
+
+from ilcrun.analysis.stability import analyze, linearise_rest
 from ilcrun.config import config_from_dict
 from ilcrun.experiment.experiment import Experiment
-from ilcrun.analysis.stability import (
-    analyze,
+from ilcrun.model.equilibrium import (
+    cached_quasi_static_input,
     find_equilibrium,
     gravity_jacobian,
-    kappa_rule,
-    linearise_rest,
     open_loop,
+    quasi_static_key,
     static_torque,
 )
 from ilcrun.reference.min_jerk import min_jerk
@@ -218,8 +218,8 @@ def test_quasi_static_initial_guess_holds_the_arm_on_the_reference():
 
 
 def test_result_file_has_stability_and_diagnostics(tmp_path):
-    from typer.testing import CliRunner
     import yaml
+    from typer.testing import CliRunner
 
     from ilcrun.cli import app
     from ilcrun.results.run_writer import read_result
@@ -242,8 +242,8 @@ def test_result_file_has_stability_and_diagnostics(tmp_path):
 
 
 def test_certify_command_flags_literal_and_feedforward_only(tmp_path):
-    from typer.testing import CliRunner
     import yaml
+    from typer.testing import CliRunner
 
     from ilcrun.cli import app
 
@@ -283,8 +283,9 @@ def test_model_error_report_is_at_the_closed_loop_rest_point():
 
 
 def test_law_group_records_the_rule_used(tmp_path):
-    from ilcrun.results.run_writer import ResultWriter
     import h5py
+
+    from ilcrun.results.run_writer import ResultWriter
 
     raw = short_raw(**{"controller.gain_rule": "kappa", "iterations": 1})
     raw["controller"]["kappa_search"] = {"scale_min": -0.9, "scale_max": 0.5, "num": 15}
@@ -311,8 +312,16 @@ def test_quasi_static_guess_is_shared_by_points_that_only_differ_in_gains():
     b = _exp(**{"u0": "quasi_static", "controller.feedback.scale": -0.6, "controller.epsilon": 0.3})
     c = _exp(**{"u0": "quasi_static", "robot.stiffness": [0.6, 0.5]})
     wa, wb, wc = a.initial_feedforward(), b.initial_feedforward(), c.initial_feedforward()
-    assert a._u_qs is b._u_qs and np.array_equal(wa, wb)
-    assert c._u_qs is not a._u_qs and np.abs(wc - wa).max() > 1e-3
+
+    def cached(e):
+        pb = e.problem
+        return cached_quasi_static_input(pb.ctrl, pb.output, pb.reference, pb.t, pb.q0, pb.reference_tf)
+
+    assert quasi_static_key(a.ctrl, a.output, a.reference, a.t, a.q0, a.problem.reference_tf) == quasi_static_key(
+        b.ctrl, b.output, b.reference, b.t, b.q0, b.problem.reference_tf)
+    assert cached(a) is cached(b) and np.array_equal(wa, wb)
+    assert cached(c) is not cached(a) and np.abs(wc - wa).max() > 1e-3
+    assert not cached(a).flags.writeable  # shared between problems: read-only
     np.testing.assert_allclose(wa, a.quasi_static_input(), rtol=0, atol=0)  # the cache holds exactly the computed guess
     wa[:] = 0.0  # a returned guess is a copy
     assert np.abs(a.initial_feedforward()).max() > 0

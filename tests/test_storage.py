@@ -5,8 +5,8 @@ import json
 import h5py
 import numpy as np
 import pytest
-
 from conftest import short_raw
+
 from ilcrun.config import config_from_dict
 from ilcrun.errors import OutputExistsError
 from ilcrun.experiment.experiment import Experiment

@@ -12,21 +12,20 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-
-from ilcrun.loop.closed_loop import run_trials
 import pytest
 import yaml
+from conftest import ROOT, short_raw
 from typer.testing import CliRunner
 
-from conftest import ROOT, short_raw
 from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.errors import ConfigError, OutputExistsError
-from ilcrun.sweep.executors import LocalExecutor
 from ilcrun.experiment.experiment import Experiment
+from ilcrun.experiment.trials import run_trials
 from ilcrun.results import names as N
 from ilcrun.results.run_writer import read_rollout
 from ilcrun.sweep import SweepWriter, load_sweep_spec, read_table, run_sweep
+from ilcrun.sweep.executors import LocalExecutor
 
 runner = CliRunner()
 KEYS = ("t", "q", "dq", "ddq", "u", "u_ff", "u_fb", "y", "e", "e_fb", "D")

@@ -6,17 +6,15 @@ import os
 import socket
 import subprocess
 import sys
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from conftest import ROOT, short_raw
 from typer.testing import CliRunner
 
-from conftest import ROOT, short_raw
 from ilcrun.cli import app
-from ilcrun.sweep import make_chunks, load_sweep_spec, run_chunk, read_table
+from ilcrun.sweep import load_sweep_spec, make_chunks, read_table, run_chunk
 
 distributed = pytest.importorskip("distributed")
 runner = CliRunner()

@@ -9,9 +9,9 @@ import re
 import numpy as np
 import pytest
 import yaml
+from conftest import short_raw
 from typer.testing import CliRunner
 
-from conftest import short_raw
 from ilcrun.cli import app
 from ilcrun.config import config_from_dict, load_config
 from ilcrun.experiment.experiment import Experiment

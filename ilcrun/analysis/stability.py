@@ -41,104 +41,18 @@ spring ``-S F_q``, so the closed-loop stiffness is::
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
-import pinocchio as pin
 from scipy import optimize
 
-from ilcrun.errors import IlcrunError
+from ilcrun.errors import EquilibriumError
 from ilcrun.law.mixed import MixedILCLaw
+from ilcrun.loop.closed_loop import ClosedLoop
+from ilcrun.loop.lanes import Lane
 from ilcrun.model.arm import ArmModel
+from ilcrun.model.equilibrium import Equilibrium, find_equilibrium, open_loop
 
 UNSTABLE_TOL = 1e-9  # an eigenvalue with real part above this counts as unstable
-
-
-class EquilibriumError(IlcrunError):
-    """No static equilibrium reaching y_f was found."""
-
-
-@dataclass
-class Equilibrium:
-    q: np.ndarray
-    u: np.ndarray
-    residual: float
-    guess: np.ndarray
-    guess_source: str
-
-
-def gravity_jacobian(arm: ArmModel, q: np.ndarray) -> np.ndarray:
-    """dG/dq (analytical, Pinocchio)."""
-    return np.array(pin.computeGeneralizedGravityDerivatives(arm.model, arm.data, q), dtype=float)
-
-
-def static_torque(arm: ArmModel, q: np.ndarray) -> np.ndarray:
-    """G(q) + K (q - q_rest): the torque the joints must carry at rest."""
-    return arm.gravity_torque(q) + arm.K * (q - arm.q_rest)
-
-
-def as_output(C_or_output):
-    """An output map from a matrix C (y = C q) or an output object (passed through)."""
-    if hasattr(C_or_output, "evaluate"):
-        return C_or_output
-    from ilcrun.model.outputs import LinearOutput
-
-    return LinearOutput(np.asarray(C_or_output, dtype=float))
-
-
-def find_equilibrium(arm: ArmModel, C, y_f: np.ndarray, guess: np.ndarray, guess_source: str) -> Equilibrium:
-    """``C`` is the matrix of y = C q or an output map (frame outputs: h(q) and its Jacobian from Pinocchio)."""
-    pas = arm.passive_idx
-    act = arm.actuated_idx
-    out = as_output(C)
-    zero = np.zeros(arm.n)
-
-    def fun(q):
-        tau = static_torque(arm, q)
-        y, Jy, _ = out.evaluate(arm, q, zero)
-        F = np.concatenate([y - y_f, tau[pas]])
-        J = np.vstack([Jy, (gravity_jacobian(arm, q) + np.diag(arm.K))[pas]])
-        return F, J
-
-    def residual_of(q):
-        tau = static_torque(arm, q)
-        return float(max(np.abs(out.evaluate(arm, q, zero)[0] - y_f).max(), np.abs(tau - arm.S @ tau[act]).max()))
-
-    g0 = np.asarray(guess, dtype=float)
-    sol = optimize.root(fun, g0, jac=True, method="hybr", options={"xtol": 1e-14})
-    # MINPACK scales its first step by |x|: from a guess at (or of denormal size near) q = 0 it cannot move.
-    # Retry from a guess moved by 1e-6 rad, then with Levenberg-Marquardt; keep the best.
-    for method, start in (("hybr", g0 + 1e-6), ("lm", g0 + 1e-6)):
-        if np.all(np.isfinite(sol.x)) and residual_of(sol.x) <= 1e-8:
-            break
-        alt = optimize.root(fun, start, jac=True, method=method, options={"xtol": 1e-14})
-        if np.all(np.isfinite(alt.x)) and (not np.all(np.isfinite(sol.x)) or residual_of(alt.x) < residual_of(sol.x)):
-            sol = alt
-    q = sol.x
-    tau = static_torque(arm, q)
-    u = tau[act]
-    residual = residual_of(q)
-    if not np.all(np.isfinite(q)) or residual > 1e-8:
-        raise EquilibriumError(
-            f"no static equilibrium with y = {np.round(y_f, 6).tolist()} found from the guess q = "
-            f"{np.round(guess, 4).tolist()} ({guess_source}): residual {residual:.3g} "
-            f"({' '.join(str(sol.message).split())})"
-        )
-    return Equilibrium(q=q, u=u, residual=residual, guess=np.asarray(guess, dtype=float), guess_source=guess_source)
-
-
-def open_loop(arm: ArmModel, C, q: np.ndarray):
-    """(A, B, Cx) of eq. (10) at x~ = [q, 0] (C1 = dh/dq at q for a frame output)."""
-    n = arm.n
-    C = as_output(C).evaluate(arm, q, np.zeros(n))[1]
-    M = arm.mass_matrix(q)
-    A21 = np.linalg.solve(M, gravity_jacobian(arm, q) + np.diag(arm.K))
-    A22 = np.linalg.solve(M, np.diag(arm.H))
-    B2 = np.linalg.solve(M, arm.S)
-    A = np.block([[np.zeros((n, n)), np.eye(n)], [-A21, -A22]])
-    B = np.vstack([np.zeros((n, arm.m)), B2])
-    Cx = np.hstack([C, np.zeros((C.shape[0], n))])
-    return A, B, Cx
 
 
 @dataclass
@@ -168,8 +82,6 @@ class Linearisation:
 
 def _held_reference_loop(plant, ctrl, output, laws, y_f, q, dt, backend: str = "pinocchio"):
     """A one-sample closed loop of the core with the reference held at (y_f, 0, 0), one lane per law, on ``backend``."""
-    from ilcrun.loop.closed_loop import ClosedLoop, Lane
-
     laws = laws if isinstance(laws, (list, tuple)) else [laws]
     yd = np.zeros((1, len(y_f), laws[0].r + 1))
     yd[0, :, 0] = y_f
@@ -378,7 +290,7 @@ def analyze_at_end(exp, result=None) -> StabilityReport:
     guess, source = final_guess(exp, result)
     y_f = exp.y_d[-1, :, 0]
     eq = find_equilibrium(exp.plant, exp.output, y_f, guess, source)
-    kappa = exp.cfg.controller.kappa
+    kappa = exp.kappa
     if exp.ctrl is exp.plant:
         return _with_end(
             analyze_law(
@@ -391,7 +303,7 @@ def analyze_at_end(exp, result=None) -> StabilityReport:
                 kappa,
                 exp.r,
                 exp.dt,
-                backend=exp.cfg.simulation.backend,
+                backend=exp.backend_asked,
             ),
             result,
         )
@@ -404,13 +316,13 @@ def analyze_at_end(exp, result=None) -> StabilityReport:
         q_cl = closed_loop_equilibrium(exp, w_end, eq.q)
     except EquilibriumError as exc:
         rep = analyze_law(
-            exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt, backend=exp.cfg.simulation.backend
+            exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt, backend=exp.backend_asked
         )
         rep.notes.append(f"model error: {exc}; the closed loop is linearised at the plant's static equilibrium with "
                          "w = u_eq, which is only approximately a rest point of the implemented loop")
         return _with_end(rep, result)
     rep = analyze_law(exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt, w=w_end, q_cl=q_cl,
-                      backend=exp.cfg.simulation.backend)
+                      backend=exp.backend_asked)
     rep.closed_loop_agreement = float("nan")
     rep.notes.append(
         f"model error: closed loop linearised at its rest point q = {np.round(q_cl, 4).tolist()} with the final "
@@ -426,53 +338,3 @@ def _with_end(rep: StabilityReport, result) -> StabilityReport:
         last = result.iterations[-1]
         rep.feedforward_at_end = last.u_ff[-1] if np.all(np.isfinite(last.u_ff[-1])) else None
     return rep
-
-
-def kappa_table(exp, scales: Sequence[float] | np.ndarray,
-                law=None) -> list[tuple[float, bool, float, "StabilityReport"]]:
-    """(scale, stable, ||K - K_fb||, report) of ``law`` (default the experiment's) with each feedback scale, the
-    closed loop linearised as configured at the final equilibrium of the controller's model (the plant is unknown to
-    the controller). Scales where ``I + Gamma Ups_r`` is singular are left out."""
-    law = exp.law if law is None else law
-    kappa = exp.cfg.controller.kappa
-    guess, source = final_guess(exp, None)
-    y_f = exp.y_d[-1, :, 0]
-    ctrl = exp.ctrl  # the controller can only tune on its own model
-    eq = find_equilibrium(ctrl, exp.output, y_f, guess, source)
-    Ur = law.ups_fb[exp.r]
-    gs = [float(g) for g in scales if abs(np.linalg.det(np.eye(exp.plant.m) + g * Ur)) >= 1e-9]
-    if not gs:
-        return []
-    laws = [law.with_feedback_scale(g) for g in gs]
-    lins = linearise_rest_many(ctrl, ctrl, exp.output, laws, eq.q, eq.u, y_f, exp.dt, exp.cfg.simulation.backend)
-    ol = open_loop(ctrl, exp.output, eq.q)
-    rows = []
-    for g, lw, lin in zip(gs, laws, lins):
-        rep = analyze_law(ctrl, ctrl, exp.output, lw, eq, y_f, kappa, exp.r, exp.dt,
-                          backend=exp.cfg.simulation.backend, lin=lin, open_loop_at=ol)
-        rows.append((g, bool(rep.stable_closed), float(rep.stiffness_distance), rep))
-    return rows
-
-
-def kappa_rule(exp) -> tuple[float, StabilityReport, list[tuple[float, bool, float]]]:
-    """gain_rule 'kappa': the Gamma_fb of largest |Gamma| on the grid whose closed loop, linearised as configured
-    (the core's step with the configured loop resolution, Q-filter aside, at dt), is stable at the final
-    equilibrium with ||K - K_fb|| <= kappa (:func:`kappa_table`).
-
-    Returns (scale, report at that scale, [(scale, stable, distance) for every grid point]).
-    Raises IlcrunError if no grid point qualifies.
-    """
-    ks = exp.cfg.controller.kappa_search
-    kappa = exp.cfg.controller.kappa
-    rows = kappa_table(exp, np.linspace(ks.scale_min, ks.scale_max, ks.num))
-    best = None
-    for g, stable, _dist, rep in rows:
-        if stable and rep.stiffness_ok and (best is None or abs(g) > abs(best[0])):
-            best = (g, rep)
-    if best is None:
-        raise IlcrunError(
-            f"controller.gain_rule = 'kappa': no feedback scale in [{ks.scale_min:g}, {ks.scale_max:g}] ({ks.num} "
-            f"points) "
-            f"makes the final equilibrium of the loop '{exp.law.loop}' stable with ||K - K_fb|| <= kappa = {kappa:g}"
-        )
-    return best[0], best[1], [(g, st, d) for g, st, d, _ in rows]

@@ -4,7 +4,7 @@
 Each point is an :class:`ilcrun.experiment.experiment.Experiment` (built from its own validated config, so every law
 option,
 disturbance and divergence bound comes from one place). Points with equal :func:`batch_key` advance through their
-trials together (:func:`ilcrun.loop.closed_loop.run_trials`, the same trial loop a single run uses): in every round each
+trials together (:func:`ilcrun.experiment.trials.run_trials`, the trial loop a single run uses): in every round each
 active point simulates its next rollout, and within a rollout every RK4 stage is one batched Pinocchio call for all
 points (:func:`pinocchio.abaInParallel`, one column per point, when they share one Pinocchio model). A point whose
 state leaves the divergence bounds drops out of the batch at that step; a point whose decoupling matrix becomes
@@ -17,8 +17,9 @@ from __future__ import annotations
 
 from typing import Callable, Sequence
 
-from ilcrun.experiment.experiment import Experiment, ExperimentResult
-from ilcrun.loop.closed_loop import dynamics_key, run_trials
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.experiment.trials import ExperimentResult, run_trials
+from ilcrun.model.arm import dynamics_key
 
 
 def batch_key(exp: Experiment) -> tuple:

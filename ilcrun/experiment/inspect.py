@@ -8,13 +8,13 @@ validated config (the controller's model, i.e. the config's robot):
 * per joint: actuated or passive, stiffness K, damping H, rest angle q_rest;
 * the output at q0: y = h(q0), its Jacobian J, and the decoupling matrix ``D(x0) = J M^-1(q0) S`` with its
   determinant and 2-norm condition number (the law needs D invertible along every trial);
-* the final equilibrium for ``y_f = y_d(T)`` (:func:`ilcrun.analysis.stability.find_equilibrium`, started where the
+* the final equilibrium for ``y_f = y_d(T)`` (:func:`ilcrun.model.equilibrium.find_equilibrium`, started where the
 stability
   report starts without a trial: the least-squares solution of h(q) = y_f linearised at q0): q_eq, u_eq, residual;
 * its open-loop eigenvalues: the closed-loop core's step at the rest point (q_eq, 0) with the feedforward held at
   u_eq and the feedback off (:func:`ilcrun.analysis.stability.linearise_rest`, i.e. :meth:`ClosedLoop.jacobians`), as
   continuous equivalents ``log(z) / dt`` of the step's eigenvalues z, and beside them the eigenvalues of A of (10)
-  (:func:`ilcrun.analysis.stability.open_loop`); they agree to the RK4 error of one step.
+  (:func:`ilcrun.model.equilibrium.open_loop`); they agree to the RK4 error of one step.
 
 Every number comes from the model; nothing is typed by hand.
 """
@@ -121,15 +121,10 @@ def config_info(loaded) -> dict:
     """Everything of :func:`urdf_info` plus the config's springs, output, D(x0), final equilibrium and its open-loop
     eigenvalues (module docstring). The feedback scale does not matter here: a ``gain_rule: kappa`` config is built
     with the configured scale (the kappa rule is not run)."""
-    from ilcrun.analysis.stability import (
-        EquilibriumError,
-        final_guess,
-        find_equilibrium,
-        linearise_rest,
-        n_unstable,
-        open_loop,
-    )
+    from ilcrun.analysis.stability import final_guess, linearise_rest, n_unstable
+    from ilcrun.errors import EquilibriumError
     from ilcrun.experiment.experiment import Experiment
+    from ilcrun.model.equilibrium import find_equilibrium, open_loop
 
     lc = copy.copy(loaded)  # the same file, text and --set; its config with the kappa rule off
     lc.config = loaded.config.model_copy(deep=True)

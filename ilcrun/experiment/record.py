@@ -13,8 +13,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from ilcrun.experiment.experiment import Experiment, ExperimentResult
-from ilcrun.loop.closed_loop import Rollout
+from ilcrun.experiment.experiment import Experiment
+from ilcrun.experiment.trials import ExperimentResult
+from ilcrun.loop.rollout import Rollout
 
 
 @dataclass

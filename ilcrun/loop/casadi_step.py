@@ -37,8 +37,12 @@ import signal
 import sys
 import threading
 from dataclasses import dataclass
+from typing import Any, Callable, Sequence
 
 import numpy as np
+
+from ilcrun.loop.checks import apply_jump, divergence_reason
+from ilcrun.model.arm import dynamics_key, minverse
 
 try:  # casadi is a dependency; a broken install only loses this backend
     import casadi as ca
@@ -86,7 +90,6 @@ def output_key(output) -> tuple:
 
 
 def lane_key(lane, has_tau: bool, carry_y2: bool = False) -> tuple:
-    from ilcrun.loop.closed_loop import dynamics_key
 
     same = lane.plant is lane.ctrl
     fb = bool(lane.law.feedback and lane.law.scale_fb != 0.0)
@@ -316,9 +319,10 @@ class _Compiled:
         return f
 
 
-def compiled_for(lane, has_tau: bool, carry_y2: bool = False):
+def compiled_for(lane, has_tau: bool, carry_y2: bool = False, reference: Callable[[Sequence], Any] | None = None):
     """The compiled functions for ``lane``'s key (built and checked once per process), or a string saying why the
-    compiled backend is not used for it."""
+    compiled backend is not used for it. ``reference(lanes)`` builds the Pinocchio closed loop of those lanes that
+    the compiled step is checked against (the core passes its own; this module never imports it)."""
     if ca is None:
         return "casadi is not importable"
     key = lane_key(lane, has_tau, carry_y2)
@@ -337,7 +341,9 @@ def compiled_for(lane, has_tau: bool, carry_y2: bool = False):
                 worst = max(worst, self_check(SymbolicArm(lane.plant), lane.output))
             comp = _Compiled(lane, has_tau, carry_y2)
             comp.dynamics_error = worst
-            comp.step_error = _check_step(comp, lane, has_tau)
+            if reference is None:
+                raise ValueError("compiled_for needs the Pinocchio closed loop to check the compiled step against")
+            comp.step_error = _check_step(comp, lane, has_tau, reference)
             if not comp.step_error <= STEP_CHECK_TOL:
                 raise UnsupportedModel(f"compiled step differs from the Pinocchio step by {comp.step_error:.3g}")
             got = comp
@@ -363,15 +369,15 @@ def warn_fallback_jit(reason: str) -> None:
         print(msg, file=sys.stderr)
 
 
-def _check_step(comp: _Compiled, lane, has_tau: bool, samples: int = 4, seed: int = 1) -> float:
+def _check_step(comp: _Compiled, lane, has_tau: bool, reference: Callable[[Sequence], Any], samples: int = 4,
+                seed: int = 1) -> float:
     """Largest difference (relative to each quantity's scale) between the compiled step and the Pinocchio step of
-    the core (:meth:`ClosedLoop.step`) at random states, inputs and reference terms of this lane."""
-    from ilcrun.loop.closed_loop import ClosedLoop
-
+    the core (``reference(lanes).step``, :meth:`ilcrun.loop.closed_loop.ClosedLoop.step`) at random states, inputs and
+    reference terms of this lane."""
     lay = comp.layout
     n, m, p, ns = lay.n, lay.m, lay.p, lay.ns
     rng = np.random.default_rng(seed)
-    loop = ClosedLoop([lane] * samples, backend="pinocchio")
+    loop = reference([lane] * samples)
     q0 = np.asarray(lane.q0, dtype=float)
     X = np.concatenate([q0 + rng.uniform(-0.3, 0.3, (samples, n)), rng.uniform(-1, 1, (samples, n))], axis=1)
     Y2 = rng.uniform(-1, 1, (samples, p))
@@ -420,8 +426,6 @@ class CompiledTrials:
 
     def run(self, Wall, c_all, tau_all, jumps, t):
         """Records (Xr, Ar, Urec, Dr, Yr, Dpr) (N, P, ...) and the divergence time and reason per lane."""
-        from ilcrun.loop.closed_loop import divergence_reason
-
         loop = self.loop
         N, P, n, m, p = loop.N, len(loop.lanes), loop.n, loop.m, loop.p
         nan = np.nan
@@ -500,10 +504,6 @@ class CompiledTrials:
 def _apply_jumps(loop, S, idx, alive, events) -> None:
     """The core's displacement and impulse disturbances (:func:`ilcrun.loop.closed_loop.apply_jump`) at the start of a
     sample, on the accumulated states S of the alive lanes."""
-
-    from ilcrun.loop.closed_loop import apply_jump
-    from ilcrun.model.arm import minverse
-
     pos = {idx[j]: j for j in alive}
     for i, d in events:
         if i in pos:
@@ -549,7 +549,7 @@ def build_groups(loop, backend: str, has_tau: bool):
     for i, lane in enumerate(loop.lanes):
         key = lane_key(lane, has_tau, carry)
         if key not in groups:
-            got = compiled_for(lane, has_tau, carry)
+            got = compiled_for(lane, has_tau, carry, loop.pinocchio_twin)
             if isinstance(got, str):
                 warn_fallback(got, backend == "casadi")
                 return None

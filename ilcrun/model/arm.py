@@ -479,3 +479,11 @@ class ArmModel:
             "joint_names": self.joint_names, "actuated": self.actuated, "K": self.K.tolist(), "H": self.H.tolist(),
             "q_rest": self.q_rest.tolist(), "gravity": self.gravity.tolist(),
         }
+
+
+def dynamics_key(arm) -> tuple:
+    """Arms with equal keys have the same Pinocchio model (URDF, gravity, armature, inertia factors)."""
+    f = getattr(arm, "factors", None)
+    return (arm.urdf_text, tuple(arm.gravity.tolist()), tuple(arm.armature.tolist()), tuple(arm.actuated),
+            None if f is None else tuple((k, tuple(v)) for k, v in sorted(f.items())))
+

@@ -100,7 +100,7 @@ class SymbolicArm:
     # ------------------------------------------------------------------------------------------ kinematics
     def placements_of(self, q):
         """liMi(q) per joint: (R, p) with R 3x3 and p 3x1 SX (index 0 unused)."""
-        out = [None]
+        out: list = [None]
         for j in range(1, len(self.parents)):
             Rp, pp = self.placements[j]
             kind, a = self.kinds[j - 1]
@@ -244,7 +244,7 @@ def chol_solve(L, B):
             for j in range(i):
                 s = s - L[i, j] * Y[j][c]
             Y[i][c] = s / L[i, i]
-    X = [[None] * k for _ in range(n)]
+    X: list[list] = [[None] * k for _ in range(n)]
     for c in range(k):
         for i in range(n - 1, -1, -1):
             s = Y[i][c]

@@ -23,7 +23,7 @@ Both halves are the project's own code paths, not copies:
   as in every simulated trial;
 * the update is :meth:`ilcrun.experiment.experiment.Experiment.next_feedforward` (the one seam every learning rule
 enters
-  through) on a :class:`ilcrun.loop.closed_loop.Rollout` built from the measured trial: ``D(x_k) = J M^-1(q_k) S`` of
+  through) on a :class:`ilcrun.loop.rollout.Rollout` built from the measured trial: ``D(x_k) = J M^-1(q_k) S`` of
   the
   controller's model from the same step, the learning error (5) ``e_k = sum_i Ups^ff_i (y_d^(i)(t_k) - y^(i)_k)``
   from the measured outputs by :meth:`ilcrun.law.mixed.MixedILCLaw.composite_error` (as the core's Rollout), so that for
@@ -48,7 +48,7 @@ from ilcrun.errors import IlcrunError
 
 if TYPE_CHECKING:
     from ilcrun.analysis.certificate import Certificate
-    from ilcrun.loop.closed_loop import Rollout
+    from ilcrun.loop.rollout import Rollout
 
 #: largest CSV of measured signals read (a 10 s trial at 1 kHz on a 6-joint arm is a few MB)
 MAX_CSV_BYTES = 512 << 20
@@ -144,7 +144,8 @@ class FeedbackController:
     """
 
     def __init__(self, exp, w: np.ndarray):
-        from ilcrun.loop.closed_loop import ClosedLoop, Lane
+        from ilcrun.loop.closed_loop import ClosedLoop
+        from ilcrun.loop.lanes import Lane
 
         lane = Lane(exp.ctrl, exp.ctrl, exp.output, exp.law, exp.y_d, exp.q0, exp.dt, exp.cfg.divergence.q_max,
                     exp.cfg.divergence.dq_max, backend="pinocchio", u_lim=getattr(exp, "u_lim", None))
@@ -321,12 +322,13 @@ class Learner:
                              f"composite errors (5) weigh y'' (Ups_{exp.r} is invertible)")
 
     def rollout(self, trial: MeasuredTrial) -> Rollout:
-        """The :class:`ilcrun.loop.closed_loop.Rollout` of a measured trial, as the core records a simulated one:
+        """The :class:`ilcrun.loop.rollout.Rollout` of a measured trial, as the core records a simulated one:
         D(x_k) of
         the controller's model from the core's step at each measured state, y from the output map where not measured,
         the composite errors (5) ``e`` (Ups_ff) and ``e_fb`` (Ups_fb) from the measured outputs."""
         from ilcrun.law.mixed import MixedILCLaw
-        from ilcrun.loop.closed_loop import Rollout, StepOut, check_decoupling
+        from ilcrun.loop.checks import check_decoupling
+        from ilcrun.loop.rollout import Rollout, StepOut
 
         self.check(trial)
         exp = self.exp

@@ -265,7 +265,7 @@ class RunFile(_File):
         return self.trial(None) if N.EVALUATION in self.h5 else None
 
     def rollout(self, j: int | None, y_d: np.ndarray | None = None):
-        """Trial ``j`` as the simulation's :class:`ilcrun.loop.closed_loop.Rollout`, bit for bit (resume, continue)."""
+        """Trial ``j`` as the simulation's :class:`ilcrun.loop.rollout.Rollout`, bit for bit (resume, continue)."""
         from ilcrun.results.run_writer import ROLLOUT_KEYS, rollout_from_group
 
         g = self.trial_group(j)

@@ -201,7 +201,7 @@ def write_reference_source(ref: h5py.Group, exp) -> None:
 
 def write_rollout_group(parent: h5py.Group, name: str, ro, compress: bool = True,
                         t: h5py.Dataset | None = None) -> h5py.Group:
-    """One rollout (a :class:`ilcrun.loop.closed_loop.Rollout`) as the group ``parent/name``: the datasets and
+    """One rollout (a :class:`ilcrun.loop.rollout.Rollout`) as the group ``parent/name``: the datasets and
     attributes of
     the README's /iterations/<jjjj>. Without ``compress`` the arrays are stored plain (6x faster than gzip, 1.6x the
     size: pieces only a resume reads). With ``t`` (a dataset holding the same samples, bit for bit) the group's ``t``
@@ -225,8 +225,8 @@ def write_rollout_group(parent: h5py.Group, name: str, ro, compress: bool = True
 
 
 def rollout_from_group(g: h5py.Group, y_d=None):
-    """A :class:`ilcrun.loop.closed_loop.Rollout` from a group written by :func:`write_rollout_group` (bit for bit)."""
-    from ilcrun.loop.closed_loop import Rollout
+    """A :class:`ilcrun.loop.rollout.Rollout` from a group written by :func:`write_rollout_group` (bit for bit)."""
+    from ilcrun.loop.rollout import Rollout
 
     arr = {k: g[k][()] for k in ROLLOUT_KEYS}
     at = g.attrs

@@ -9,12 +9,12 @@ costs are sums over the trial's samples, ``||e||_Q^2 = sum_k e_k^T Q e_k`` with 
 ``controller.learning`` (the same at every sample).
 
 Lifted trial map. Trial j maps ``w -> e(w)``; about the recorded trial it is ``e(w_j + dw) ~ e_j + E_j dw`` with
-``E_j = de/dw``, the tangent of the closed-loop core (:class:`ilcrun.analysis.certificate.TrialMap`: the exact
+``E_j = de/dw``, the tangent of the closed-loop core (:class:`ilcrun.loop.tangent.TrialMap`: the exact
 Jacobians of the
 core's step at every recorded sample, :meth:`ilcrun.loop.closed_loop.ClosedLoop.jacobians`, then the banded forward
 recursion for ``E v`` and its adjoint, the co-state recursion backwards in time, for ``E^T z``). For the usual lifted
 plant ``y = G w``, ``e = r - G w``, ``E = -G``. The rules linearise the *controller's model* about the recorded
-states (the lane ``Lane.of(exp, model=True)``): with a plant error they do not see the plant, as on a real arm.
+states (the lane ``problem.lane(model=True)``): with a plant error they do not see the plant, as on a real arm.
 
 Rules (w_j = the feedforward of trial j, ``ro.u_ff``):
 
@@ -70,6 +70,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ilcrun.errors import ConfigError, IlcrunError
+from ilcrun.loop.problem import ILCProblem
+from ilcrun.loop.tangent import TrialMap
 
 #: power iterations for beta: auto and the step of the constrained rule
 POWER_ITERATIONS = 20
@@ -167,23 +169,24 @@ class Rule:
         return cls(name, Q, S, R, beta, float(lc.alpha), int(lc.cg_iterations), float(lc.cg_tol), u_lim)
 
     # ------------------------------------------------------------------ the update
-    def update(self, exp, ro, j: int) -> np.ndarray:
+    def update(self, problem: ILCProblem, ro, j: int) -> np.ndarray:
         """w_{j+1} from the recorded trial ``ro`` (its ``u_ff`` is w_j) of learning iteration j."""
         self.stats = RuleStats()
         w = np.asarray(ro.u_ff, dtype=float)
         e = np.asarray(ro.e, dtype=float)
         if self.name == "model_free":
-            new = self._model_free(exp, w, e, j)
+            new = self._model_free(problem, w, e, j)
         else:
-            tm = lifted_map(exp, ro, j)
+            tm = lifted_map(problem, ro, j)
             if self.name == "gradient":
                 new = w + self._gradient_step(tm, w, e)
             elif self.name == "norm_optimal":
                 new = w + self._norm_optimal_step(tm, w, e)
             else:
                 new = w + self._constrained_step(tm, w, e)
-        law = exp.law
+        law = problem.law
         if law.qfilter is not None:  # the configured Q-filter on the input or on the increment, as for the paper's law
+            assert law.dt is not None  # the problem's law is built with the trials' dt
             new = law.qfilter(new, law.dt) if law.qfilter.apply == "input" else w + law.qfilter(new - w, law.dt)
         if self.name == "constrained":  # the bounds hold exactly (after any filter)
             assert self.u_lim is not None  # the constrained rule is built with the input limits
@@ -251,6 +254,7 @@ class Rule:
 
     def _constrained_step(self, tm, w, e):
         """FISTA on the box-constrained QP in dw: min 1/2 dw^T H dw + g^T dw, -lim - w <= dw <= lim - w."""
+        assert self.u_lim is not None  # the constrained rule is built with the input limits
         lo, hi = -self.u_lim[None, :] - w, self.u_lim[None, :] - w
         g = self._grad(tm, w, e)
         L = self.largest_eigenvalue(tm, with_S=True) * 1.05  # margin over the power-iteration lower bound
@@ -271,7 +275,7 @@ class Rule:
         self.stats.iterations += k
         return x
 
-    def _model_free(self, exp, w, e, j):
+    def _model_free(self, problem: ILCProblem, w, e, j):
         Qe = self._Qm(e)
         scale = float(np.max(np.abs(Qe)))
         if not scale > 0:  # nothing to learn
@@ -280,8 +284,8 @@ class Rule:
         wbar = np.broadcast_to(w.mean(axis=0), w.shape).copy()
         e_probe = []
         for k, wp in enumerate((wbar, wbar + a * Qe[::-1])):
-            ro = exp.simulate(wp, exp.disturbances_for(j), f"iteration {j}, model_free probe rollout {k + 1}",
-                              noise=exp.probe_noise(j, k))
+            ro = problem.simulate(wp, problem.disturbances_for(j), f"iteration {j}, model_free probe rollout {k + 1}",
+                                  noise=problem.probe_noise(j, k))
             if ro.diverged:
                 raise IlcrunError(
                     f"iteration {j}: the model_free probe rollout {k + 1} (feedforward "
@@ -294,10 +298,8 @@ class Rule:
         return w + self.beta * (grad - w @ self.R.T)
 
 
-def lifted_map(exp, ro, j: int):
+def lifted_map(problem: ILCProblem, ro, j: int) -> TrialMap:
     """The tangent of trial j's map w -> e about the recorded trial, on the controller's model's closed loop
-    (:class:`ilcrun.analysis.certificate.TrialMap` with ``loop = exp.model_loop()``)."""
-    from ilcrun.analysis.certificate import TrialMap
-
+    (:class:`ilcrun.loop.tangent.TrialMap` with ``loop = problem.model_loop()``)."""
     w = np.asarray(ro.u_ff, dtype=float)
-    return TrialMap(exp, ro, w, ro.noise, exp.disturbances_for(j), loop=exp.model_loop())
+    return TrialMap(problem, ro, w, ro.noise, problem.disturbances_for(j), loop=problem.model_loop())

@@ -187,6 +187,7 @@ def run_chunk(chunk: Chunk, progress: Callable[[float], None] | None = None) -> 
 
     def on_round(active, finished):
         if pending:
+            assert folder is not None  # trials are only kept pending with a folder to write them to
             write_trial_pieces(folder, list(pending.values()), keep_previous=chunk.store == "all")
             pending.clear()
         if progress is None:

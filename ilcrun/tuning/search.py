@@ -10,7 +10,7 @@ many candidates at a time as lockstep lanes, the evaluation rollout left out):
 A. Feedback, for each loop resolution (``previous_step``, ``model``) and weights ``Ups_fb = [lam^2, 2 lam, 1]`` (the
    composite error's characteristic polynomial ``(s + lam)^2``; ``lam`` in :data:`FB_LAMBDAS`): the closed loop
    linearised as configured at the final equilibrium of the controller's model
-   (:func:`ilcrun.analysis.stability.kappa_table`)
+   (:func:`ilcrun.analysis.kappa.kappa_table`)
    on the scale grid [-0.99, 1]; kept: the stable scale of largest magnitude with ``||K - K_fb|| <= kappa`` and half
    of it. No feedback at all stable within kappa: exit with the binding constraint.
 B. Feedback screening: each kept feedback with a default feedforward (``[0, 0, 1]``, eps 0.4, 2 Hz Q-filter,
@@ -136,7 +136,8 @@ def _fb_section(loop: str, lam: float, scale: float) -> dict:
 def matched_position_weight(exp) -> np.ndarray | None:
     """``P = D(x_eq) G0^-1`` (m x m) at the final equilibrium of the controller's model, with the static gain
     ``G0 = J (K + dG/dq)^-1 S`` (module docstring, stage C); None when there is no equilibrium or G0 is singular."""
-    from ilcrun.analysis.stability import final_guess, find_equilibrium, gravity_jacobian
+    from ilcrun.analysis.stability import final_guess
+    from ilcrun.model.equilibrium import find_equilibrium, gravity_jacobian
 
     arm = exp.ctrl
     try:
@@ -208,7 +209,7 @@ def _run(lc: LoadedConfig, cands: list[Candidate], threads: int, tick: Callable[
 
 
 def _feedback_candidates(lc: LoadedConfig, kappa: float, searched: list[str]) -> list[dict]:
-    from ilcrun.analysis.stability import kappa_table
+    from ilcrun.analysis.kappa import kappa_table
     from ilcrun.experiment.experiment import Experiment
 
     out, stable_dists = [], []
@@ -217,7 +218,7 @@ def _feedback_candidates(lc: LoadedConfig, kappa: float, searched: list[str]) ->
             c = _controller(_fb_section(loop, lam, 1.0), (0.0, 0.0, 1.0), 0.4, None)
             try:
                 exp = Experiment(_loaded(lc, _with(_problem(lc.raw), c, "quasi_static"), evaluation=False))
-                rows = kappa_table(exp, SCALE_GRID.tolist())
+                rows = kappa_table(exp.problem, SCALE_GRID.tolist())
             except IlcrunError:
                 continue
             ok = [(g, d) for g, st, d, _ in rows if st and d <= kappa]

@@ -1,0 +1,201 @@
+"""Config -> problem: every adapter from the validated config to the frozen :class:`ilcrun.loop.problem.ILCProblem`.
+
+``build_problem(loaded)`` is the only place that reads the config's numbers for the numerics. In order:
+
+1. the controller's model ``ctrl`` from ``robot`` (URDF, springs, dampers) and the simulated ``plant`` (``ctrl``
+   itself, or ``ctrl`` with the parameter errors of ``plant:``, :func:`perturbed_plant`);
+2. the output map y = h(q) (``output``), its relative degree r, the law (4)-(6) (``controller``), the input limits
+   (``robot.effort_limits``), the reference on the grid ``t_k = k dt`` (``reference``), q0 and u0;
+3. scale checks: finite but extreme numbers are refused where they first matter, before any trial
+   (:func:`check_scales`);
+4. the kappa gain rule (``controller.gain_rule: kappa`` with the feedback on): an explicit step that replaces the
+   law by the law with the chosen Gamma_fb (:func:`ilcrun.analysis.kappa.kappa_rule`), its table kept as the
+   build's record;
+5. the disturbance schedule and the noise streams.
+
+The learning rule of ``controller.feedforward.rule`` is built beside it (:func:`build`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from ilcrun.analysis.kappa import kappa_rule
+from ilcrun.config import LoadedConfig, ReferenceConfig
+from ilcrun.errors import ConfigError
+from ilcrun.law.mixed import MixedILCLaw
+from ilcrun.loop.problem import Bounds, ILCProblem, Noise, ScheduledDisturbance
+from ilcrun.loop.rollout import Disturbance
+from ilcrun.model.arm import NUMERIC_BOUND, ArmModel
+from ilcrun.model.outputs import make_output
+from ilcrun.reference.base import build_reference
+from ilcrun.rules.base import Rule
+
+
+def broadcast(values: list[float], size: int, field_name: str) -> np.ndarray:
+    """One value for all (``[v]``) or exactly ``size`` values, as a float array; else a ConfigError naming the
+    field."""
+    if len(values) == 1:
+        return np.full(size, float(values[0]))
+    if len(values) != size:
+        raise ConfigError(f"{field_name} = {values}: needs {size} values (or one for all)")
+    return np.asarray(values, dtype=float)
+
+
+@dataclass(frozen=True)
+class Built:
+    """What building from a config gives: the problem, its learning rule (None: the paper's or the arimoto rule,
+    which the law computes), and the kappa rule's table (None when the rule did not run)."""
+
+    problem: ILCProblem
+    rule: Rule | None
+    kappa_table: list[tuple[float, bool, float]] | None
+
+
+def perturbed_plant(nominal: ArmModel, pc: Any) -> ArmModel:
+    """The plant of a model-error study: nominal parameters times ``plant.scale`` times ``1 + U(-random, random)``.
+
+    The random factors are drawn in the order mass, inertia, com, stiffness, damping (n each) from
+    ``numpy.random.default_rng(plant.seed)``.
+    """
+    n = nominal.n
+    rng = np.random.default_rng(pc.seed)
+    factors = {}
+    for name in ("mass", "inertia", "com", "stiffness", "damping"):
+        base = broadcast(getattr(pc.scale, name), n, f"plant.scale.{name}")
+        factors[name] = base * (1.0 + rng.uniform(-pc.random, pc.random, n)) if pc.random > 0 else base
+    return nominal.scaled(**factors)
+
+
+def effort_limits(el: Any, plant: ArmModel) -> np.ndarray | None:
+    """robot.effort_limits as one limit [N m] per input (None: no limits): the configured numbers, or the URDF's
+    ``<limit effort>`` of each actuated joint (Pinocchio's ``model.effortLimit``) with ``urdf``."""
+    m = plant.m
+    if el is None:
+        return None
+    if el == "urdf":
+        lim = np.asarray(plant.model.effortLimit, dtype=float)[plant.actuated_idx]
+        for name, v in zip(plant.actuated, lim):
+            if not (np.isfinite(v) and v > 0):
+                raise ConfigError(f"robot.effort_limits = 'urdf': actuated joint '{name}' has no usable <limit "
+                                  f"effort> in the URDF (effort = {v:g}); give the limits as numbers")
+        return lim
+    lim = broadcast(el, m, "robot.effort_limits")
+    bad = np.flatnonzero(~(lim > 0))
+    if bad.size:
+        raise ConfigError(
+            f"robot.effort_limits = {list(el)}: limit {bad[0]} is {lim[bad[0]]:g}; every limit must be "
+            f"> 0 [N m] (|u_i| <= limit_i)"
+        )
+    return lim
+
+
+def check_scales(problem: ILCProblem, cfg: Any) -> None:
+    """Finite but extreme numbers caught where they first matter, before any trial: the reference and its
+    derivatives representable, x(0) inside the divergence bounds, D(x0) = J M^-1 S of a representable size."""
+    y_d, q0, plant, ctrl, output = problem.y_d, problem.q0, problem.plant, problem.ctrl, problem.output
+    with np.errstate(all="ignore"):
+        if not np.all(np.isfinite(y_d)) or np.max(np.abs(y_d)) > NUMERIC_BOUND:
+            k = int(
+                np.argmax(
+                    [
+                        not np.all(np.isfinite(y_d[..., i])) or np.max(np.abs(y_d[..., i])) > NUMERIC_BOUND
+                        for i in range(y_d.shape[-1])
+                    ]
+                )
+            )
+            if cfg.reference.kind == "min_jerk":
+                assert isinstance(cfg.reference, ReferenceConfig)  # the kind tag selects the member
+                raise ConfigError(
+                    f"reference: the minimum-jerk reference from y0 = {list(cfg.reference.y0)} to yf = "
+                    f"{list(cfg.reference.yf)} in tf = {cfg.reference.tf:g} s has a derivative of order {k} "
+                    f"beyond {NUMERIC_BOUND:.0e} (not representable); use a longer tf or a nearer yf"
+                )
+            raise ConfigError(f"reference: the {cfg.reference.kind} reference has a derivative of order {k} beyond "
+                              f"{NUMERIC_BOUND:.0e} (not representable); use a longer period or smaller values")
+        bad = np.flatnonzero(np.abs(q0) > cfg.divergence.q_max)
+        if bad.size:
+            raise ConfigError(f"q0 = {q0.tolist()}: |q0| of joint '{plant.joint_names[bad[0]]}' exceeds "
+                              f"divergence.q_max = {cfg.divergence.q_max:g}: every trial would diverge at t = 0")
+        for mdl in (ctrl,) if plant is ctrl else (ctrl, plant):
+            _, J, _ = output.evaluate(mdl, q0, np.zeros(mdl.n))
+            D = np.asarray(J, float) @ np.linalg.solve(mdl.mass_matrix(q0), mdl.S)
+            worst = float(np.max(np.abs(D))) if np.all(np.isfinite(D)) else float("inf")
+            if not worst <= NUMERIC_BOUND:
+                field = "output.C" if output.linear else "output"
+                raise ConfigError(
+                    f"{field}: D(x0) = J M^-1 S at q0 reaches {worst:.3g} (at most {NUMERIC_BOUND:.0e}): the "
+                    "output's scale is not representable in the law's D^-1"
+                )
+
+
+def disturbance_schedule(cfg: Any, plant: ArmModel, dt: float) -> tuple[ScheduledDisturbance, ...]:
+    """``disturbances:`` as events on the grid: joint names to indices, times to samples ``k = round(t / dt)``."""
+    out = []
+    for i, d in enumerate(cfg.disturbances):
+        idx = []
+        for name in d.joints:
+            if name not in plant.joint_names:
+                raise ConfigError(
+                    f"disturbances.{i}.joints: '{name}' is not a joint of the URDF (its joints: "
+                    f"{plant.joint_names})"
+                )
+            idx.append(plant.joint_names.index(name))
+        delta = broadcast(d.delta, len(idx), f"disturbances.{i}.delta")
+        k0 = int(round(d.t / dt))
+        k1 = int(round((d.t + d.duration) / dt)) if d.kind == "torque" else None
+        if d.kind == "torque" and k1 is not None and k1 <= k0:  # k1 is set for a torque pulse
+            raise ConfigError(
+                f"disturbances.{i}.duration = {d.duration:g}: a torque pulse must last at least one step dt = "
+                f"{dt:g}"
+            )
+        out.append(ScheduledDisturbance(Disturbance(k=k0, idx=np.array(idx), delta=delta, kind=d.kind, k_end=k1),
+                                        d.apply, tuple(d.iterations)))
+    return tuple(out)
+
+
+def build(loaded: LoadedConfig) -> Built:
+    """The frozen problem of a validated config, its learning rule and the kappa rule's table; see the module
+    docstring for the steps (errors are raised in the order of the config's sections as the steps meet them)."""
+    cfg = loaded.config
+    ctrl = ArmModel.from_config(cfg.robot, loaded.base_dir)  # the controller's (nominal) model
+    plant = ctrl if cfg.plant is None else perturbed_plant(ctrl, cfg.plant)
+    n, m = plant.n, plant.m
+    q0 = broadcast(cfg.q0, n, "q0")
+    output = make_output(cfg.output, ctrl, q0)
+    r = output.relative_degree
+    law = MixedILCLaw.from_config(cfg.controller, m, r, cfg.dt)
+    u_lim = effort_limits(cfg.robot.effort_limits, plant)
+    rule = Rule.from_config(cfg, m, u_lim)
+    dt = cfg.dt
+    N = cfg.n_steps + 1
+    t = np.arange(N) * dt
+    # min_jerk, periodic or file (ilcrun.reference.base); an extreme tf or yf overflows: check_scales says so
+    reference = build_reference(cfg.reference, t, output.p, r, loaded.base_dir, cfg.horizon, dt)
+    u0 = None if cfg.u0 == "quasi_static" else broadcast(cfg.u0, m, "u0")
+    dv = cfg.divergence
+    nc = cfg.noise
+    problem = ILCProblem(
+        plant=plant, ctrl=ctrl, output=output, law=law, reference=reference, dt=dt, q0=q0, u0=u0, u_lim=u_lim,
+        bounds=Bounds(dv.q_max, dv.dq_max, dv.d_min, dv.d_cond_max), iterations=cfg.iterations,
+        evaluation=bool(cfg.evaluation), evaluation_feedforward=cfg.evaluation_feedforward,
+        kappa=cfg.controller.kappa, backend_asked=cfg.simulation.backend, jit=cfg.simulation.jit,
+        noise=None if nc is None or not any(nc.std) else Noise(tuple(float(s) for s in nc.std), nc.seed),
+        reference_tf=cfg.reference.tf if isinstance(cfg.reference, ReferenceConfig) else None,
+    )
+    check_scales(problem, cfg)
+    table = None
+    if cfg.controller.gain_rule == "kappa" and cfg.controller.feedback.enabled:  # no feedback: nothing to choose
+        ks = cfg.controller.kappa_search
+        scale, _, table = kappa_rule(problem, ks.scale_min, ks.scale_max, ks.num)
+        problem = problem.with_law(problem.law.with_feedback_scale(scale))
+    problem = replace(problem, disturbances=disturbance_schedule(cfg, plant, dt))
+    return Built(problem, rule, table)
+
+
+def build_problem(loaded: LoadedConfig) -> ILCProblem:
+    """The frozen problem of a validated config (:func:`build` without the rule and the table)."""
+    return build(loaded).problem

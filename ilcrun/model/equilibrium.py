@@ -1,0 +1,188 @@
+"""Static equilibria of the arm, eq. (1) at rest, and what depends on them alone.
+
+Equilibrium. For an output value y_f, find q~ with::
+
+    h(q~) = y_f                                          (p = m equations; y = C q for a linear output)
+    [G(q~) + K (q~ - q_rest)]_i = 0   for passive i       (n - m equations: static balance)
+    u~ = [G(q~) + K (q~ - q_rest)]_actuated               (the actuated rows of (1) at rest)
+
+solved by :func:`scipy.optimize.root` (hybr) with the analytical Jacobian
+``[dh/dq; (dG/dq + K)_passive]`` (``dG/dq`` from :func:`pinocchio.computeGeneralizedGravityDerivatives`).
+Several equilibria can exist; the one returned is the one the solver reaches from the guess.
+
+Open loop, eq. (10), at x~ = [q~, 0], u~::
+
+    A = [[0, I], [-A21, -A22]],  A21 = M^-1 (dG/dq + K),  A22 = M^-1 H,  B = [0; M^-1 S],  C = [C1, 0]
+
+Quasi-static input (:func:`quasi_static_input`): the static input holding the model at y_d(t), found by
+continuation along the reference; :func:`cached_quasi_static_input` keeps the last 64 distinct ones of the process
+(the points of a gain sweep share one).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+from scipy import optimize
+
+from ilcrun.errors import EquilibriumError
+from ilcrun.model.arm import ArmModel, dynamics_key
+from ilcrun.model.outputs import LinearOutput
+from ilcrun.reference.base import Reference
+from ilcrun.reference.min_jerk import min_jerk
+
+__all__ = ["Equilibrium", "EquilibriumError", "as_output", "cached_quasi_static_input", "find_equilibrium",
+           "gravity_jacobian", "open_loop", "quasi_static_input", "static_torque"]
+
+
+@dataclass
+class Equilibrium:
+    q: np.ndarray
+    u: np.ndarray
+    residual: float
+    guess: np.ndarray
+    guess_source: str
+
+
+def gravity_jacobian(arm: ArmModel, q: np.ndarray) -> np.ndarray:
+    """dG/dq (analytical, Pinocchio)."""
+    return np.array(pin.computeGeneralizedGravityDerivatives(arm.model, arm.data, q), dtype=float)
+
+
+def static_torque(arm: ArmModel, q: np.ndarray) -> np.ndarray:
+    """G(q) + K (q - q_rest): the torque the joints must carry at rest."""
+    return arm.gravity_torque(q) + arm.K * (q - arm.q_rest)
+
+
+def as_output(C_or_output):
+    """An output map from a matrix C (y = C q) or an output object (passed through)."""
+    if hasattr(C_or_output, "evaluate"):
+        return C_or_output
+    return LinearOutput(np.asarray(C_or_output, dtype=float))
+
+
+def find_equilibrium(arm: ArmModel, C, y_f: np.ndarray, guess: np.ndarray, guess_source: str) -> Equilibrium:
+    """``C`` is the matrix of y = C q or an output map (frame outputs: h(q) and its Jacobian from Pinocchio)."""
+    pas = arm.passive_idx
+    act = arm.actuated_idx
+    out = as_output(C)
+    zero = np.zeros(arm.n)
+
+    def fun(q):
+        tau = static_torque(arm, q)
+        y, Jy, _ = out.evaluate(arm, q, zero)
+        F = np.concatenate([y - y_f, tau[pas]])
+        J = np.vstack([Jy, (gravity_jacobian(arm, q) + np.diag(arm.K))[pas]])
+        return F, J
+
+    def residual_of(q):
+        tau = static_torque(arm, q)
+        return float(max(np.abs(out.evaluate(arm, q, zero)[0] - y_f).max(), np.abs(tau - arm.S @ tau[act]).max()))
+
+    g0 = np.asarray(guess, dtype=float)
+    sol = optimize.root(fun, g0, jac=True, method="hybr", options={"xtol": 1e-14})
+    # MINPACK scales its first step by |x|: from a guess at (or of denormal size near) q = 0 it cannot move.
+    # Retry from a guess moved by 1e-6 rad, then with Levenberg-Marquardt; keep the best.
+    for method, start in (("hybr", g0 + 1e-6), ("lm", g0 + 1e-6)):
+        if np.all(np.isfinite(sol.x)) and residual_of(sol.x) <= 1e-8:
+            break
+        alt = optimize.root(fun, start, jac=True, method=method, options={"xtol": 1e-14})
+        if np.all(np.isfinite(alt.x)) and (not np.all(np.isfinite(sol.x)) or residual_of(alt.x) < residual_of(sol.x)):
+            sol = alt
+    q = sol.x
+    tau = static_torque(arm, q)
+    u = tau[act]
+    residual = residual_of(q)
+    if not np.all(np.isfinite(q)) or residual > 1e-8:
+        raise EquilibriumError(
+            f"no static equilibrium with y = {np.round(y_f, 6).tolist()} found from the guess q = "
+            f"{np.round(guess, 4).tolist()} ({guess_source}): residual {residual:.3g} "
+            f"({' '.join(str(sol.message).split())})"
+        )
+    return Equilibrium(q=q, u=u, residual=residual, guess=np.asarray(guess, dtype=float), guess_source=guess_source)
+
+
+def open_loop(arm: ArmModel, C, q: np.ndarray):
+    """(A, B, Cx) of eq. (10) at x~ = [q, 0] (C1 = dh/dq at q for a frame output)."""
+    n = arm.n
+    C = as_output(C).evaluate(arm, q, np.zeros(n))[1]
+    M = arm.mass_matrix(q)
+    A21 = np.linalg.solve(M, gravity_jacobian(arm, q) + np.diag(arm.K))
+    A22 = np.linalg.solve(M, np.diag(arm.H))
+    B2 = np.linalg.solve(M, arm.S)
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-A21, -A22]])
+    B = np.vstack([np.zeros((n, arm.m)), B2])
+    Cx = np.hstack([C, np.zeros((C.shape[0], n))])
+    return A, B, Cx
+
+
+def quasi_static_input(ctrl: ArmModel, output, reference: Reference, t: np.ndarray, q0: np.ndarray,
+                       tf: float | None, points: int = 401) -> np.ndarray:
+    """u_qs(t): the static input holding the model ``ctrl`` at y_d(t), on the grid ``t`` (N, m).
+
+    min_jerk references (``tf`` given): at ``points`` instants spread over [0, tf] (and at tf for the hold) solve
+    ``h(q) = y_d(t)``, passive rows of ``G(q) + K (q - q_rest) = 0`` by continuation from q0
+    (:func:`find_equilibrium`), take ``u = [G(q) + K (q - q_rest)]_actuated``, and interpolate linearly in time
+    (held at the final value after tf).
+
+    Other references: the instants are ``points`` grid samples spread over one period (``kind: periodic``: the
+    static map is time-invariant, so u_qs repeats with the reference; the continuation runs once through the
+    period) or over the whole horizon (``kind: file``), with y_d there; u_qs is interpolated linearly in the
+    sample index.
+    """
+    y_d = reference.y_d
+    N = len(t)
+    m = ctrl.m
+    if tf is None:
+        span = reference.period_samples or (N - 1)
+        idx = np.unique(np.round(np.linspace(0, span, points)).astype(int))
+        q = np.asarray(q0, dtype=float).copy()
+        us = np.empty((idx.size, m))
+        for i, k in enumerate(idx):
+            eq = find_equilibrium(ctrl, output, y_d[k, :, 0], q, "the previous point of the quasi-static path")
+            q, us[i] = eq.q, eq.u
+        ks = np.arange(N)
+        if reference.period_samples:
+            ks = np.mod(ks, span)
+        return np.column_stack([np.interp(ks, idx, us[:, c]) for c in range(m)])
+    ts = np.linspace(0.0, tf, points)
+    yd = min_jerk(ts, y_d[0, :, 0], y_d[-1, :, 0], tf, order=0)[:, :, 0]
+    q = np.asarray(q0, dtype=float).copy()
+    us = np.empty((points, m))
+    for i, y in enumerate(yd):
+        eq = find_equilibrium(ctrl, output, y, q, "the previous point of the quasi-static path")
+        q, us[i] = eq.q, eq.u
+    return np.column_stack([np.interp(t, ts, us[:, k]) for k in range(m)])
+
+
+QUASI_STATIC_CACHE_SIZE = 64
+_CACHE: dict[tuple, np.ndarray] = {}  # quasi-static inputs of this process (oldest dropped beyond the size)
+
+
+def quasi_static_key(ctrl: ArmModel, output, reference: Reference, t: np.ndarray, q0: np.ndarray,
+                     tf: float | None) -> tuple:
+    """Everything :func:`quasi_static_input` depends on: the model's Pinocchio model, its springs and rest angles,
+    the output map (a frame angle is measured from the orientation at q0), q0, the reference (kind, values, tf,
+    period) and the grid."""
+    dt = float(t[1] - t[0]) if len(t) > 1 else 0.0
+    return (dynamics_key(ctrl), ctrl.K.tobytes(), ctrl.q_rest.tobytes(), repr(output.describe()),
+            np.asarray(q0, dtype=float).tobytes(), reference.kind, tf, reference.period_samples,
+            hashlib.sha256(np.ascontiguousarray(reference.y_d).tobytes()).hexdigest(), dt, int(len(t)))
+
+
+def cached_quasi_static_input(ctrl: ArmModel, output, reference: Reference, t: np.ndarray, q0: np.ndarray,
+                              tf: float | None) -> np.ndarray:
+    """:func:`quasi_static_input` (401 points), computed once per process for each distinct key of
+    :func:`quasi_static_key` (at most :data:`QUASI_STATIC_CACHE_SIZE` kept). The array returned is shared and
+    read-only: copy it before changing it."""
+    key = quasi_static_key(ctrl, output, reference, t, q0, tf)
+    if key not in _CACHE:
+        if len(_CACHE) >= QUASI_STATIC_CACHE_SIZE:
+            _CACHE.pop(next(iter(_CACHE)))
+        qs = quasi_static_input(ctrl, output, reference, t, q0, tf)
+        qs.setflags(write=False)  # shared between problems: never changed in place
+        _CACHE[key] = qs
+    return _CACHE[key]
