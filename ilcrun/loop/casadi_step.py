@@ -42,6 +42,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from ilcrun.loop.checks import apply_jump, divergence_reason
+from ilcrun.loop.recorder import TrialRecord
 from ilcrun.model.arm import dynamics_key, minverse
 
 try:  # casadi is a dependency; a broken install only loses this backend
@@ -424,19 +425,12 @@ class CompiledTrials:
         self.threads = threads
         self.params = [lane_params(l) for l in loop.lanes]
 
-    def run(self, Wall, c_all, tau_all, jumps, t):
-        """Records (Xr, Ar, Urec, Dr, Yr, Dpr) (N, P, ...) and the divergence time and reason per lane."""
+    def run(self, Wall, c_all, tau_all, jumps, t, record: TrialRecord) -> None:
+        """Fill ``record`` (:class:`ilcrun.loop.recorder.TrialRecord`, the core's): the samples every lane reaches,
+        and the divergence time and reason of the lanes that stop."""
         loop = self.loop
-        N, P, n, m, p = loop.N, len(loop.lanes), loop.n, loop.m, loop.p
-        nan = np.nan
-        Xr = np.full((N, P, 2 * n), nan)
-        Ar = np.full((N, P, n), nan)
-        Ur = np.full((N, P, m), nan)
-        Dr = np.full((N, P, m, m), nan)
-        Yr = None if loop.linear else np.full((N, P, p, 3), nan)
-        Dpr = np.full((N, P, m, m), nan) if not loop.consts.all_same else None
-        div_at: list = [None] * P
-        reasons = [""] * P
+        N, n, m, p = loop.N, loop.n, loop.m, loop.p
+        Xr, Ar, Ur, Dr, Yr, Dpr = record.X, record.A, record.U, record.D, record.Y, record.Dp
         cuts = sorted(k for k in jumps if 0 < k < N)
         bounds = [0] + cuts + [N]
         for (comp, idx) in self.groups.values():
@@ -492,13 +486,11 @@ class CompiledTrials:
                     if Dpr is not None:  # a lane whose plant is the controller's model: D_plant = D
                         Dpr[sl, i] = rec[:kk, g, lay.rec["Dp"]].reshape(kk, m, m) if "Dp" in lay.rec else Dr[sl, i]
                     if kk < L:
-                        div_at[i] = float(t[a + kk])
-                        reasons[i] = divergence_reason(qa[kk], va[kk], lane.q_max, lane.dq_max)
+                        record.stop(i, t[a + kk], divergence_reason(qa[kk], va[kk], lane.q_max, lane.dq_max))
                     else:
                         S[j] = states[-1, g]
                         still.append(j)
                 alive = still
-        return Xr, Ar, Ur, Dr, Yr, Dpr, div_at, reasons
 
 
 def _apply_jumps(loop, S, idx, alive, events) -> None:

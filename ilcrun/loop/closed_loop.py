@@ -59,6 +59,7 @@ from ilcrun.law.mixed import MixedILCLaw
 from ilcrun.loop.checks import apply_jump, divergence_reason
 from ilcrun.loop.lanes import Lane, LaneConstants
 from ilcrun.loop.pinocchio_step import PinocchioDynamics, solve_lanes
+from ilcrun.loop.recorder import TrialRecord
 from ilcrun.loop.rollout import Disturbance, Rollout, StepOut
 
 
@@ -226,26 +227,14 @@ class ClosedLoop:
         c_all = np.stack([self.reference_terms(i, z) for i, z in enumerate(noises)], axis=1) \
             if any(z is not None for z in noises) else self.c
         comp = self.compiled(tau_all is not None)
-        div_at: list[float | None]
+        plant_D = not self.consts.all_same
+        R = TrialRecord(N, P0, n, m, p, self.r, self.linear, plant_D)
         if comp is not None:
             from ilcrun.loop.casadi_step import CompiledTrials
 
-            Xr, Ar, Urec, Dr, Yr, Dpr, div_at, reasons = CompiledTrials(self, comp, self.threads).run(
-                Wall, c_all, tau_all, jumps, t)
-            return [self._assemble(i, t, Xr[:, i], Ar[:, i], Urec[:, i], Dr[:, i], None if Yr is None else Yr[:, i],
-                                   None if Dpr is None else Dpr[:, i], Wall[:, i], noises[i], div_at[i], reasons[i],
-                                   disturbances[i]) for i in range(P0)]
+            CompiledTrials(self, comp, self.threads).run(Wall, c_all, tau_all, jumps, t, R)
+            return self._rollouts(R, t, Wall, noises, disturbances)
         need_y2 = not self.linear or not self.consts.all_model
-        plant_D = not self.consts.all_same
-        nan = np.nan
-        Xr = np.full((N, P0, 2 * n), nan)
-        Ar = np.full((N, P0, n), nan)
-        Urec = np.full((N, P0, m), nan)
-        Dr = np.full((N, P0, m, m), nan)
-        Yr = None if self.linear else np.full((N, P0, p, self.r + 1), nan)  # linear: y from q, q', q'' afterwards
-        Dpr = np.full((N, P0, m, m), nan) if plant_D else None
-        div_at = [None] * P0
-        reasons = [""] * P0
 
         alive = np.arange(P0)
         full = True
@@ -271,11 +260,11 @@ class ClosedLoop:
                 vals = np.asarray([r[i] for r in rec])
                 target[sl, alive] = vals[:, None] if one else vals
 
-            put(Xr, 0), put(Ar, 1), put(Urec, 2), put(Dr, 3)
-            if not self.linear:
-                put(Yr, 4)
-            if plant_D:
-                put(Dpr, 5)
+            put(R.X, 0), put(R.A, 1), put(R.U, 2), put(R.D, 3)
+            if R.Y is not None:
+                put(R.Y, 4)
+            if R.Dp is not None:
+                put(R.Dp, 5)
             rec.clear()
 
         xb = float(np.min(np.minimum(K.q_max, K.dq_max)))  # |x_i| <= the smaller bound: both bounds hold (cheap test)
@@ -301,8 +290,7 @@ class ClosedLoop:
                     if not reason:
                         continue
                     drop[j] = True
-                    div_at[int(alive[j])] = float(t[k])
-                    reasons[int(alive[j])] = reason
+                    R.stop(int(alive[j]), t[k], reason)
                 if drop.any():
                     flush(k)
                     k0 = k
@@ -337,9 +325,13 @@ class ClosedLoop:
                 y2p = s.y2
         if rec:
             flush(k0 + len(rec))
-        return [self._assemble(i, t, Xr[:, i], Ar[:, i], Urec[:, i], Dr[:, i], None if Yr is None else Yr[:, i],
-                               None if Dpr is None else Dpr[:, i], Wall[:, i], noises[i], div_at[i], reasons[i],
-                               disturbances[i]) for i in range(P0)]
+        return self._rollouts(R, t, Wall, noises, disturbances)
+
+    def _rollouts(self, R: TrialRecord, t, Wall, noises, disturbances) -> list[Rollout]:
+        """One :class:`Rollout` per lane from the trial's record (either backend's)."""
+        return [self._assemble(i, t, R.X[:, i], R.A[:, i], R.U[:, i], R.D[:, i], None if R.Y is None else R.Y[:, i],
+                               None if R.Dp is None else R.Dp[:, i], Wall[:, i], noises[i], R.div_at[i], R.reasons[i],
+                               disturbances[i]) for i in range(len(self.lanes))]
 
     def _assemble(self, i, t, X, A, U, D, Y, Dp, w, noise, t_div, reason, disturbances) -> Rollout:
         lane = self.lanes[i]

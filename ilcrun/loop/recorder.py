@@ -1,0 +1,34 @@
+"""The record of one trial of P lanes, shared by both backends of the core.
+
+A backend fills, for every lane i and sample k that the lane reaches, the state ``X[k, i] = x_k`` (q, q'), the
+plant's acceleration ``A[k, i] = q''_k``, the input ``U[k, i] = u_k`` (what the plant receives, after saturation),
+the controller-model decoupling matrix ``D[k, i]``, the measured output ``Y[k, i] = [y, y', y'']`` (frame outputs
+only: a linear output's y is ``C q`` and is formed afterwards) and the plant's ``D_plant`` (model error only).
+Samples a lane does not reach stay NaN; :meth:`TrialRecord.stop` notes when and why a lane left the divergence
+bounds. :meth:`ilcrun.loop.closed_loop.ClosedLoop.trial` turns the record into one
+:class:`ilcrun.loop.rollout.Rollout` per lane.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class TrialRecord:
+    """The arrays (N, P, ...) one trial of P lanes fills, and each lane's divergence time and reason."""
+
+    def __init__(self, N: int, P: int, n: int, m: int, p: int, r: int, linear: bool, plant_D: bool):
+        nan = np.nan
+        self.X = np.full((N, P, 2 * n), nan)
+        self.A = np.full((N, P, n), nan)
+        self.U = np.full((N, P, m), nan)
+        self.D = np.full((N, P, m, m), nan)
+        self.Y = None if linear else np.full((N, P, p, r + 1), nan)  # linear: y from q, q', q'' afterwards
+        self.Dp = np.full((N, P, m, m), nan) if plant_D else None
+        self.div_at: list[float | None] = [None] * P
+        self.reasons: list[str] = [""] * P
+
+    def stop(self, i: int, t: float, reason: str) -> None:
+        """Lane i left the divergence bounds at time t (its samples from there on stay NaN)."""
+        self.div_at[i] = float(t)
+        self.reasons[i] = reason
