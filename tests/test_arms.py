@@ -22,6 +22,7 @@ from typer.testing import CliRunner
 
 from ilcrun.cli import app
 from ilcrun.config import load_config
+from ilcrun.experiment.adapters import arm_from_config, linear_output_from_config
 from ilcrun.experiment.experiment import Experiment
 from ilcrun.law.mixed import MixedILCLaw, QFilter, gain_matrices
 from ilcrun.model.arm import ArmModel, example_robot_data_dir
@@ -244,8 +245,8 @@ def test_configs_load_full_length():
     """The shipped (full-length) configs validate and build; the decoupling matrix is invertible at q = 0."""
     for name, (n, m) in CONFIGS.items():
         loaded = load_config(ROOT / "configs" / f"{name}.yaml", [])
-        arm = ArmModel.from_config(loaded.config.robot, loaded.base_dir)
-        out = LinearOutput.from_config(loaded.config.output, arm.n, arm.m)
+        arm = arm_from_config(loaded.config.robot, loaded.base_dir)
+        out = linear_output_from_config(loaded.config.output, arm.n, arm.m)
         assert (arm.n, arm.m) == (n, m)
         _, B = drift_and_input_matrix(arm, np.zeros(n), np.zeros(n))
         assert abs(np.linalg.det((out.C @ B))) > 1e-3

@@ -26,12 +26,11 @@ import numpy as np
 from ilcrun.analysis.kappa import kappa_rule
 from ilcrun.config import LoadedConfig, ReferenceConfig
 from ilcrun.errors import ConfigError
+from ilcrun.experiment.adapters import arm_from_config, output_from_config, reference_from_config, rule_from_config
 from ilcrun.law.mixed import MixedILCLaw
 from ilcrun.loop.problem import Bounds, ILCProblem, Noise, ScheduledDisturbance
 from ilcrun.loop.rollout import Disturbance
 from ilcrun.model.arm import NUMERIC_BOUND, ArmModel
-from ilcrun.model.outputs import make_output
-from ilcrun.reference.base import build_reference
 from ilcrun.rules.base import Rule
 
 
@@ -161,20 +160,20 @@ def build(loaded: LoadedConfig) -> Built:
     """The frozen problem of a validated config, its learning rule and the kappa rule's table; see the module
     docstring for the steps (errors are raised in the order of the config's sections as the steps meet them)."""
     cfg = loaded.config
-    ctrl = ArmModel.from_config(cfg.robot, loaded.base_dir)  # the controller's (nominal) model
+    ctrl = arm_from_config(cfg.robot, loaded.base_dir)  # the controller's (nominal) model
     plant = ctrl if cfg.plant is None else perturbed_plant(ctrl, cfg.plant)
     n, m = plant.n, plant.m
     q0 = broadcast(cfg.q0, n, "q0")
-    output = make_output(cfg.output, ctrl, q0)
+    output = output_from_config(cfg.output, ctrl, q0)
     r = output.relative_degree
     law = MixedILCLaw.from_config(cfg.controller, m, r, cfg.dt)
     u_lim = effort_limits(cfg.robot.effort_limits, plant)
-    rule = Rule.from_config(cfg, m, u_lim)
+    rule = rule_from_config(cfg, m, u_lim)
     dt = cfg.dt
     N = cfg.n_steps + 1
     t = np.arange(N) * dt
     # min_jerk, periodic or file (ilcrun.reference.base); an extreme tf or yf overflows: check_scales says so
-    reference = build_reference(cfg.reference, t, output.p, r, loaded.base_dir, cfg.horizon, dt)
+    reference = reference_from_config(cfg.reference, t, output.p, r, loaded.base_dir, cfg.horizon, dt)
     u0 = None if cfg.u0 == "quasi_static" else broadcast(cfg.u0, m, "u0")
     dv = cfg.divergence
     nc = cfg.noise

@@ -391,21 +391,6 @@ class ArmModel:
                     )
 
     # ------------------------------------------------------------------ construction
-    @classmethod
-    def from_config(cls, robot_cfg, base_dir: Path) -> "ArmModel":
-        path = resolve_urdf(robot_cfg.urdf, base_dir)
-        try:
-            size = path.stat().st_size
-            if size > MAX_URDF_BYTES:
-                raise ModelError(
-                    f"robot.urdf = '{robot_cfg.urdf}': {path} has {size} bytes; at most {MAX_URDF_BYTES} are read"
-                )
-            text = path.read_text()
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ModelError(f"robot.urdf = '{robot_cfg.urdf}': cannot read {path}: {exc.__class__.__name__}") from None
-        return cls(text, robot_cfg.actuated, robot_cfg.stiffness, robot_cfg.damping, robot_cfg.rest,
-                   robot_cfg.gravity, robot_cfg.armature, source=str(robot_cfg.urdf))
-
     def scaled(self, mass=(1.0,), inertia=(1.0,), com=(1.0,), stiffness=(1.0,), damping=(1.0,)) -> "ArmModel":
         """A copy with each link's mass, rotational inertia about its CoM and CoM position multiplied by the
         given factors (one per joint body or one for all) and K, H scaled per joint (for model-error studies)."""

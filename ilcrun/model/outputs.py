@@ -27,29 +27,6 @@ class LinearOutput:
         self.C = np.atleast_2d(np.asarray(C, dtype=float))
         self.p, self.n = self.C.shape
 
-    @classmethod
-    def from_config(cls, out_cfg, n: int, m: int) -> "LinearOutput":
-        rows = out_cfg.C
-        if rows is not None and len({len(r) for r in rows}) > 1:
-            raise ConfigError(
-                f"output.C = {rows}: rows of different lengths {[len(r) for r in rows]}; must be p x n with n = {n} "
-                f"joints"
-            )
-        C = np.ones((1, n)) if rows is None else np.asarray(rows, dtype=float)
-        if C.ndim != 2 or C.shape[1] != n:
-            raise ConfigError(f"output.C has shape {list(np.shape(C))}; must be p x n with n = {n} joints")
-        if C.shape[0] != m:
-            raise ConfigError(
-                f"output.C has p = {C.shape[0]} rows but robot.actuated has m = {m} joints; "
-                "the law needs a square decoupling matrix (p = m)"
-            )
-        if not np.all(np.isfinite(C)) or np.linalg.matrix_rank(C) < C.shape[0]:
-            raise ConfigError(
-                f"output.C = {C.tolist()}: rows must be finite and linearly independent (rank p = {C.shape[0]}), "
-                "else D(x) = C M^-1 S is singular"
-            )
-        return cls(C)
-
     def evaluate(self, arm, q: np.ndarray, v: np.ndarray):
         """(y, J, J' q') = (C q, C, 0)."""
         return self.C @ q, self.C, np.zeros(self.p)
@@ -126,17 +103,3 @@ class FrameOutput:
             else {"components": [k for k, i in _COMP.items() if i in self.idx]}
         )
         return d
-
-
-def make_output(out_cfg, arm, q_ref=None):
-    """The output map of the config: ``linear`` (y = C q) or a frame's angle / position."""
-    if out_cfg.kind == "linear":
-        return LinearOutput.from_config(out_cfg, arm.n, arm.m)
-    if out_cfg.frame is None:
-        raise ConfigError(f"output.frame: required with output.kind = {out_cfg.kind}")
-    out = FrameOutput(arm, out_cfg.frame, "angle" if out_cfg.kind == "frame_angle" else "position",
-                      out_cfg.axis, out_cfg.components, q_ref)
-    if out.p != arm.m:
-        raise ConfigError(f"output has p = {out.p} components but robot.actuated has m = {arm.m} joints; "
-                          "the law needs a square decoupling matrix (p = m)")
-    return out

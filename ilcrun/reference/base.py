@@ -57,6 +57,7 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -93,7 +94,7 @@ class Reference:
     source: dict | None = None       # file: {'path', 'resolved', 'sha256', 'bytes', 'derivatives'}
 
 
-def _broadcast_rows(rows: list[list[float]], p: int, field: str) -> np.ndarray:
+def broadcast_rows(rows: list[list[float]], p: int, field: str) -> np.ndarray:
     a = np.asarray(rows, dtype=float)
     if a.shape[0] == 1:
         return np.repeat(a, p, axis=0)
@@ -103,7 +104,7 @@ def _broadcast_rows(rows: list[list[float]], p: int, field: str) -> np.ndarray:
     return a
 
 
-def _vector(values: list[float], p: int, field: str) -> np.ndarray:
+def vector(values: list[float], p: int, field: str) -> np.ndarray:
     if len(values) == 1:
         return np.full(p, float(values[0]))
     if len(values) != p:
@@ -481,37 +482,39 @@ def resample(
     return out, how
 
 
-def file_reference(cfg, grid: np.ndarray, p: int, r: int, base_dir: Path, horizon: float) -> Reference:
-    """A ``kind: file`` reference on the grid (module docstring)."""
-    path = resolve_reference_path(cfg.path, base_dir)
-    where = f"reference.path = '{cfg.path}'"
+def file_reference(ref_path: str, smoothing: Any, grid: np.ndarray, p: int, r: int, base_dir: Path,
+                   horizon: float) -> Reference:
+    """A ``kind: file`` reference on the grid from the file ``ref_path`` (``reference.path``, relative to
+    ``base_dir``) with ``smoothing`` (``reference.smoothing``: 0, a number lam > 0 or ``gcv``; module docstring)."""
+    path = resolve_reference_path(ref_path, base_dir)
+    where = f"reference.path = '{ref_path}'"
     if r > 3:
         raise ConfigError(f"{where}: relative degree r = {r}: a file reference supports r <= 3")
     t, arrays, data = load_samples(path, where, p, r)
-    _check_samples(t, arrays, where, horizon, r, cfg.smoothing)
+    _check_samples(t, arrays, where, horizon, r, smoothing)
     if arrays[1] is None and r > 2:
         raise ConfigError(f"{where}: relative degree r = {r} needs the derivatives in the file (a cubic spline is C^2)")
-    smoothed = arrays[1] is None and cfg.smoothing != 0
+    smoothed = arrays[1] is None and smoothing != 0
     if not smoothed:
         _check_continuity(t, arrays, where, r)
     try:
         with np.errstate(all="ignore"):
             # smoothed: the fit at the sample times too, for the kink check on the smoothed values
-            both, how = resample(t, arrays, np.concatenate([grid, t]) if smoothed else grid, r, cfg.smoothing)
+            both, how = resample(t, arrays, np.concatenate([grid, t]) if smoothed else grid, r, smoothing)
             y_d, at_samples = both[:grid.size], both[grid.size:, :, 0]
     except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
         detail = " ".join(str(exc).split())[:120] or exc.__class__.__name__
         fit = "the quintic Hermite interpolation" if arrays[1] is not None else \
-            f"the smoothing spline (reference.smoothing = {cfg.smoothing})"
+            f"the smoothing spline (reference.smoothing = {smoothing})"
         raise ConfigError(f"{where}: {fit} failed on these {t.size} samples ({exc.__class__.__name__}: {detail}); "
                           "use reference.smoothing: 0 (interpolation) or a number lam > 0") from None
     if smoothed:
         _check_continuity(t, arrays, where, r, at_samples)
     if not np.all(np.isfinite(y_d)):
         raise ConfigError(f"{where}: the resampled reference is not finite (the smoothing spline failed)")
-    source = {"path": cfg.path, "resolved": str(path.resolve()), "sha256": hashlib.sha256(data).hexdigest(),
+    source = {"path": ref_path, "resolved": str(path.resolve()), "sha256": hashlib.sha256(data).hexdigest(),
               "bytes": data, "derivatives": how, "samples": int(t.size)}
-    return Reference(y_d=y_d, kind="file", ends_at_rest=_at_rest(y_d, AT_REST_FILE), source=source)
+    return Reference(y_d=y_d, kind="file", ends_at_rest=at_rest(y_d, AT_REST_FILE), source=source)
 
 
 #: ends at rest: every derivative at T at most this fraction of its largest magnitude (a file's samples are
@@ -520,31 +523,10 @@ AT_REST = 1e-6
 AT_REST_FILE = 1e-3
 
 
-def _at_rest(y_d: np.ndarray, rel: float = AT_REST) -> bool:
+def at_rest(y_d: np.ndarray, rel: float = AT_REST) -> bool:
     """Every derivative at the last sample at most ``rel`` of its largest magnitude over the horizon (or 1e-12)."""
     if y_d.shape[-1] < 2:
         return True
     end = np.abs(y_d[-1, :, 1:])
     scale = np.max(np.abs(y_d[:, :, 1:]), axis=0)
     return bool(np.all(end <= rel * scale + 1e-12))
-
-
-def build_reference(cfg, grid: np.ndarray, p: int, r: int, base_dir: Path, horizon: float, dt: float) -> Reference:
-    """The configured reference on ``grid`` (t_k = k dt), shape (N, p, r + 1)."""
-    with np.errstate(all="ignore"):  # an extreme tf or yf overflows: the experiment's scale check says so in one line
-        if cfg.kind == "min_jerk":
-            y0 = _vector(cfg.y0, p, "reference.y0")
-            yf = _vector(cfg.yf, p, "reference.yf")
-            return Reference(min_jerk(grid, y0, yf, cfg.tf, order=r), "min_jerk", True)
-        if cfg.kind == "periodic":
-            n_per = int(round(cfg.period / dt))
-            y0 = _vector(cfg.y0, p, "reference.y0")
-            if cfg.shape == "point_to_point":
-                yf = _vector(cfg.yf, p, "reference.yf")
-                y_d = periodic_point_to_point(grid, y0, yf, cfg.period, cfg.hold, order=r)
-                return Reference(y_d, "periodic", True, period_samples=n_per)
-            a = _broadcast_rows(cfg.amplitude, p, "reference.amplitude")
-            ph = np.zeros_like(a) if cfg.phase is None else _broadcast_rows(cfg.phase, p, "reference.phase")
-            y_d = periodic_sines(grid, y0, a, ph, cfg.period, order=r)
-            return Reference(y_d, "periodic", _at_rest(y_d), period_samples=n_per)
-    return file_reference(cfg, grid, p, r, base_dir, horizon)

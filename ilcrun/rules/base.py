@@ -148,26 +148,6 @@ class Rule:
         """Plant rollouts per update besides the learning trial (model_free: 2)."""
         return 2 if self.name == "model_free" else 0
 
-    @classmethod
-    def from_config(cls, cfg, m: int, u_lim: np.ndarray | None) -> "Rule | None":
-        """The rule of ``controller.feedforward.rule`` (None for the paper's and the arimoto rule, which
-        :class:`ilcrun.law.mixed.MixedILCLaw` computes)."""
-        name = cfg.controller.feedforward.rule
-        if name in ("paper", "arimoto") or not cfg.controller.feedforward.enabled:
-            return None
-        lc = cfg.controller.learning
-        Q = weight_matrix(lc.Q, m, "Q", definite=True)
-        S = weight_matrix(lc.S, m, "S", definite=name in ("norm_optimal", "constrained"))
-        R = weight_matrix(lc.R, m, "R", definite=False)
-        if name == "model_free" and lc.beta == "auto":
-            raise ConfigError("controller.learning.beta = 'auto': the model_free rule has no model to size its step; "
-                              "give a number > 0")
-        if name == "constrained" and u_lim is None:
-            raise ConfigError("controller.feedforward.rule = 'constrained': needs input limits robot.effort_limits "
-                              "(numbers, one per actuated joint, or 'urdf')")
-        beta = None if lc.beta == "auto" else float(lc.beta)
-        return cls(name, Q, S, R, beta, float(lc.alpha), int(lc.cg_iterations), float(lc.cg_tol), u_lim)
-
     # ------------------------------------------------------------------ the update
     def update(self, problem: ILCProblem, ro, j: int) -> np.ndarray:
         """w_{j+1} from the recorded trial ``ro`` (its ``u_ff`` is w_j) of learning iteration j."""
