@@ -18,24 +18,24 @@ import yaml
 from pydantic import Field, ValidationError
 
 from ilcrun.config import (
-    _REFERENCE_KIND_OF,
     ExperimentConfig,
     LoadedConfig,
     Num,
-    _field_names,
-    _Strict,
+    Strict,
     apply_override,
+    field_names,
     format_validation_error,
     load_config,
     parse_yaml,
     read_text_file,
+    reference_member,
 )
 from ilcrun.errors import ConfigError, IlcrunError
 
 # --------------------------------------------------------------------------- the sweep file
 
 
-class RangeAxis(_Strict):
+class RangeAxis(Strict):
     """``num`` values from ``start`` to ``stop`` (both included), evenly spaced (linear) or geometrically (log)."""
 
     start: Num
@@ -55,7 +55,7 @@ class RangeAxis(_Strict):
         return [float(x) for x in v]
 
 
-class SweepSpec(_Strict):
+class SweepSpec(Strict):
     base: str = Field(description="Experiment config: a path relative to the sweep file, or absolute.")
     axes: dict[str, Any] = Field(
         min_length=1, description="Dotted config path -> list of values or {start, stop, num, scale}."
@@ -127,7 +127,7 @@ def _first_error(err: ValidationError, source: str, axis: str, value: Any) -> st
     path = ".".join(str(x) for x in loc)
     msg = e["msg"].removeprefix("Value error, ")
     if e["type"] == "extra_forbidden":
-        names = _field_names(ExperimentConfig, loc, _REFERENCE_KIND_OF.get(id(err)))
+        names = field_names(ExperimentConfig, loc, reference_member(err))
         close = difflib.get_close_matches(str(loc[-1]), names, n=1)
         hint = f"; did you mean '{close[0]}'?" if close else ""
         msg = f"'{path}' is not a config field{hint} (allowed at that level: {', '.join(names)})"
