@@ -20,9 +20,9 @@ from typer.testing import CliRunner
 
 from conftest import PAPER, ROOT, closed_form_two_link
 from ilcrun.cli import app
-from ilcrun.config import load_config
+from ilcrun.config import gain_matrices, load_config
 from ilcrun.experiment.experiment import Experiment
-from ilcrun.law.mixed import MixedILCLaw, QFilter, gain_matrices
+from ilcrun.law.mixed import MixedILCLaw, QFilter
 from ilcrun.model.arm import ArmModel, example_robot_data_dir
 from ilcrun.model.outputs import LinearOutput
 from reference import core_rollout as rollout

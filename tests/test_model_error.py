@@ -99,7 +99,8 @@ def test_measurement_noise_is_seeded_and_enters_the_law():
 
 
 def test_impulse_and_torque_disturbances(arm):
-    from ilcrun.law.mixed import MixedILCLaw, gain_matrices
+    from ilcrun.config import gain_matrices
+    from ilcrun.law.mixed import MixedILCLaw
     from ilcrun.model.outputs import LinearOutput
 
     law = MixedILCLaw(gain_matrices([1, 1, 1], 1, 2, "x"), gain_matrices([1, 1, 1], 1, 2, "x"), 0.5, feedback=False)

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, short_raw
-from ilcrun.config import config_from_dict
+from ilcrun.config import config_from_dict, gain_matrices
 from ilcrun.errors import RelativeDegreeError
 from ilcrun.experiment.experiment import Experiment
-from ilcrun.law.mixed import MixedILCLaw, gain_matrices
+from ilcrun.law.mixed import MixedILCLaw
 from ilcrun.model.arm import ArmModel
 from ilcrun.model.outputs import LinearOutput
 from ilcrun.loop.closed_loop import Disturbance

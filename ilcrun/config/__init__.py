@@ -30,6 +30,7 @@ from ilcrun.config.budget import (
     check_work,
     run_work,
 )
+from ilcrun.config.gains import controller_gains, gain_matrices, gain_matrix
 from ilcrun.config.loaded import (
     LoadedConfig,
     config_from_dict,
@@ -89,6 +90,8 @@ __all__ = [
     "field_names", "format_validation_error",
     # overrides
     "apply_override",
+    # gains
+    "controller_gains", "gain_matrices", "gain_matrix",
     # loaded
     "LoadedConfig", "config_from_dict", "default_result_file", "dump_config", "error_source", "load_config",
     "validate_raw",

@@ -20,7 +20,7 @@ from typing import Callable, Literal
 
 import numpy as np
 
-from ilcrun.config import LoadedConfig, ReferenceConfig, error_source
+from ilcrun.config import LoadedConfig, ReferenceConfig, controller_gains, error_source
 from ilcrun.errors import ConfigError, IlcrunError
 from ilcrun.law.mixed import MixedILCLaw
 from ilcrun.loop.closed_loop import (
@@ -99,7 +99,8 @@ class Experiment:
         n, m = self.plant.n, self.plant.m
         self.output = make_output(cfg.output, self.ctrl, _broadcast(cfg.q0, n, "q0"))
         self.r = self.output.relative_degree
-        self.law = MixedILCLaw.from_config(cfg.controller, m, self.r, cfg.dt)
+        ups_fb, ups_ff = controller_gains(cfg.controller, m, self.r)  # the gains as written -> (r+1, m, m)
+        self.law = MixedILCLaw.from_config(cfg.controller, ups_fb, ups_ff, cfg.dt)
         self.u_lim = self._effort_limits()
         from ilcrun.rules.base import Rule
 

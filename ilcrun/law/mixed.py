@@ -48,54 +48,6 @@ import numpy as np
 from ilcrun.errors import ConfigError
 
 
-def _numbers(g):
-    """Nested lists of numbers, 'pi/2'-style strings evaluated as in the config (bool and None are not numbers)."""
-    from ilcrun.config import parse_number
-
-    if isinstance(g, (list, tuple)):
-        return [_numbers(x) for x in g]
-    if g is None or isinstance(g, (bool, dict)):
-        raise TypeError("not a number")
-    return parse_number(g)
-
-
-def _one_gain(g, m: int, field: str) -> np.ndarray:
-    try:
-        a = np.asarray(_numbers(g), dtype=float)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{field} = {g!r}: must be a number, a list of {m} numbers or an {m} x {m} matrix") from None
-    if a.ndim == 0:
-        out = a * np.eye(m)
-    elif a.shape == (m,):
-        out = np.diag(a)
-    elif a.shape == (m, m):
-        out = a
-    else:
-        raise ConfigError(f"{field} = {g!r}: shape {list(a.shape)} is not scalar, ({m},) or ({m}, {m})")
-    if not np.all(np.isfinite(out)):
-        raise ConfigError(f"{field} = {g!r}: must be finite")
-    return out
-
-
-def gain_matrices(upsilon: list, m: int, r: int, field: str, arimoto: bool = False,
-                  invertible: bool = True) -> np.ndarray:
-    """Parse [Ups_0 .. Ups_r] (each scalar, m diagonal entries, or m x m) into an (r+1, m, m) array.
-
-    With ``arimoto``, ``upsilon`` is [Kp, Kd]; the entries above the first derivative are zero. ``invertible``: Ups_r
-    must be invertible (the gains (6) use Ups_r^-1; the rules of :mod:`ilcrun.rules.base` do not).
-    """
-    need = 2 if arimoto else r + 1
-    if len(upsilon) != need:
-        what = "the arimoto rule needs [Kp, Kd]" if arimoto else f"needs r + 1 = {r + 1} gains [Ups_0, ..., Ups_{r}]"
-        raise ConfigError(f"{field} = {upsilon}: {what}")
-    out = np.zeros((r + 1, m, m))
-    for i, g in enumerate(upsilon):
-        out[i] = _one_gain(g, m, f"{field}.{i}")
-    if not arimoto and invertible and abs(np.linalg.det(out[r])) < 1e-12:
-        raise ConfigError(f"{field}.{r} = {upsilon[r]!r}: Ups_r must be invertible (the gains (6) use Ups_r^-1)")
-    return out
-
-
 @functools.lru_cache(maxsize=64)
 def _signal():
     """scipy.signal, imported when a Q-filter is first used (the import alone takes most of a second)."""
@@ -198,15 +150,17 @@ class MixedILCLaw:
             self.loop_inv = I
 
     @classmethod
-    def from_config(cls, ctrl_cfg, m: int, r: int, dt: float | None = None) -> "MixedILCLaw":
+    def from_config(cls, ctrl_cfg, ups_fb: np.ndarray, ups_ff: np.ndarray, dt: float | None = None) -> "MixedILCLaw":
+        """The law of a validated controller section (its numbers already parsed by the config's schema) with the
+        gain arrays ``ups_fb``, ``ups_ff`` of shape (r+1, m, m): the law reads numbers only; the config package parses
+        the gains as written (its ``controller_gains``)."""
         fb, ff = ctrl_cfg.feedback, ctrl_cfg.feedforward
         q = ctrl_cfg.qfilter
         qf = None if q is None else QFilter(q.order, q.cutoff, q.apply)
         return cls(
             qfilter=qf, dt=dt, gain_rule=ctrl_cfg.gain_rule,
-            ups_fb=gain_matrices(fb.upsilon, m, r, "controller.feedback.upsilon"),
-            ups_ff=gain_matrices(ff.upsilon, m, r, "controller.feedforward.upsilon", arimoto=ff.rule == "arimoto",
-                                 invertible=ff.rule == "paper"),
+            ups_fb=ups_fb,
+            ups_ff=ups_ff,
             ff_rule=ff.rule,
             epsilon=ctrl_cfg.epsilon, scale_fb=fb.scale, scale_ff=ff.scale,
             feedback=fb.enabled, feedforward=ff.enabled, loop=fb.loop,

@@ -82,9 +82,9 @@ WEIGHT_MIN, WEIGHT_MAX = 1e-100, 1e100
 def weight_matrix(value, m: int, name: str, definite: bool) -> np.ndarray:
     """An m x m weight of ``controller.learning`` (a scalar, m diagonal entries, or m x m), symmetric and positive
     definite (``definite``) or semidefinite, else one ConfigError line."""
-    from ilcrun.law.mixed import _one_gain
+    from ilcrun.config import gain_matrix
 
-    W = _one_gain(value, m, f"controller.learning.{name}")
+    W = gain_matrix(value, m, f"controller.learning.{name}")
     big = float(np.abs(W).max())
     nonzero = np.abs(W[W != 0])
     if big > WEIGHT_MAX or (nonzero.size and float(nonzero.min()) < WEIGHT_MIN):
