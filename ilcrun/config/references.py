@@ -21,6 +21,7 @@ from ilcrun.config.sections import Strict
 if TYPE_CHECKING:
     from pydantic_core import InitErrorDetails
 
+
 class ReferenceConfig(Strict):
     """Minimum-jerk reference from y0 to yf in tf seconds, then held (``kind: min_jerk``, the default)."""
 
@@ -147,6 +148,9 @@ class _InvalidReference(BaseModel):
     kind: Literal["min_jerk", "periodic", "file"]
 
 
+#: id of a ValidationError returned by without_reference_tags -> the union member its first error is in (the 64 newest)
+_KIND_OF: dict[int, type] = {}
+
 _REFERENCE_TAGS = {"[min_jerk]": ReferenceConfig, "[periodic]": PeriodicReference, "[file]": FileReference,
                    "[invalid]": _InvalidReference}
 
@@ -174,9 +178,6 @@ def without_reference_tags(err: ValidationError) -> ValidationError:
     if len(_KIND_OF) > 64:
         _KIND_OF.pop(next(iter(_KIND_OF)))
     return clean
-
-
-_KIND_OF: dict[int, type] = {}
 
 
 AnyReference = Annotated[

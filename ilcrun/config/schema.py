@@ -1,10 +1,15 @@
 """The whole experiment file: :class:`ExperimentConfig`, its sections and the checks that span them.
 
-The checks across sections: dt divides the horizon (and a periodic reference's period), a periodic reference's
-horizon equals repetitions x period (derived when omitted), a min_jerk reference fits the horizon, the Q-filter's
-cut-off is below the Nyquist frequency 1/(2 dt) and the trial long enough for its zero-phase padding, disturbances
-fall inside the horizon and their iterations inside the learning iterations, and the size bounds of
-:mod:`ilcrun.config.budget` hold.
+The checks across sections (after every field is valid):
+
+* dt divides the horizon, horizon / dt <= :data:`~ilcrun.config.budget.MAX_STEPS`;
+* min_jerk reference: tf <= horizon;
+* periodic reference: horizon = repetitions x period (derived when omitted), dt divides the period; point_to_point:
+  each move spans at least :data:`~ilcrun.config.budget.MIN_MOVE_SAMPLES` steps; sines: the highest harmonic K / period
+  is below the Nyquist frequency 1/(2 dt) and K x rows x samples <= :data:`~ilcrun.config.budget.MAX_SINE_TERMS`;
+* Q-filter: cut-off below 1/(2 dt), more than 3 (order + 1) samples per trial (filtfilt's padding);
+* disturbances: t within the horizon, their iterations within 0 .. iterations - 1 (listed once, only with
+  ``apply: iterations``).
 """
 
 from __future__ import annotations
