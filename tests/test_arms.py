@@ -21,10 +21,10 @@ from reference import core_rollout as rollout
 from typer.testing import CliRunner
 
 from ilcrun.cli import app
-from ilcrun.config import load_config
+from ilcrun.config import gain_matrices, load_config
 from ilcrun.experiment.adapters import arm_from_config, linear_output_from_config
 from ilcrun.experiment.experiment import Experiment
-from ilcrun.law.mixed import MixedILCLaw, QFilter, gain_matrices
+from ilcrun.law.mixed import MixedILCLaw, QFilter
 from ilcrun.model.arm import ArmModel, example_robot_data_dir
 from ilcrun.model.outputs import LinearOutput
 from ilcrun.reference.min_jerk import min_jerk

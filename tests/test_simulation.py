@@ -6,10 +6,10 @@ from conftest import ROOT, short_raw
 from reference import acceleration_crba, drift_and_input_matrix, feedback_input, lie_derivatives  # noqa: F401
 from reference import core_rollout as rollout
 
-from ilcrun.config import config_from_dict
+from ilcrun.config import config_from_dict, gain_matrices
 from ilcrun.errors import RelativeDegreeError
 from ilcrun.experiment.experiment import Experiment
-from ilcrun.law.mixed import MixedILCLaw, gain_matrices
+from ilcrun.law.mixed import MixedILCLaw
 from ilcrun.loop.rollout import Disturbance
 from ilcrun.model.arm import ArmModel
 from ilcrun.model.outputs import LinearOutput

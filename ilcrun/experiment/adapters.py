@@ -10,7 +10,9 @@ from typing import Any
 
 import numpy as np
 
+from ilcrun.config import controller_gains
 from ilcrun.errors import ConfigError, ModelError
+from ilcrun.law.mixed import MixedILCLaw, QFilter
 from ilcrun.model.arm import MAX_URDF_BYTES, ArmModel, resolve_urdf
 from ilcrun.model.outputs import FrameOutput, LinearOutput
 from ilcrun.reference.base import (
@@ -81,6 +83,24 @@ def output_from_config(out_cfg: Any, arm: ArmModel, q_ref: np.ndarray | None = N
         raise ConfigError(f"output has p = {out.p} components but robot.actuated has m = {arm.m} joints; "
                           "the law needs a square decoupling matrix (p = m)")
     return out
+
+
+def law_from_config(ctrl_cfg: Any, m: int, r: int, dt: float | None = None) -> MixedILCLaw:
+    """``controller:`` -> the law (4)-(6) for m inputs and relative degree r: the gains as written parsed by the
+    config (:func:`ilcrun.config.controller_gains`, (r+1, m, m) each), the scales, epsilon, the loop resolution and
+    the Q-filter."""
+    ups_fb, ups_ff = controller_gains(ctrl_cfg, m, r)
+    fb, ff = ctrl_cfg.feedback, ctrl_cfg.feedforward
+    q = ctrl_cfg.qfilter
+    qf = None if q is None else QFilter(q.order, q.cutoff, q.apply)
+    return MixedILCLaw(
+        qfilter=qf, dt=dt, gain_rule=ctrl_cfg.gain_rule,
+        ups_fb=ups_fb,
+        ups_ff=ups_ff,
+        ff_rule=ff.rule,
+        epsilon=ctrl_cfg.epsilon, scale_fb=fb.scale, scale_ff=ff.scale,
+        feedback=fb.enabled, feedforward=ff.enabled, loop=fb.loop,
+    )
 
 
 def reference_from_config(cfg: Any, grid: np.ndarray, p: int, r: int, base_dir: Path, horizon: float,

@@ -26,8 +26,13 @@ import numpy as np
 from ilcrun.analysis.kappa import kappa_rule
 from ilcrun.config import LoadedConfig, ReferenceConfig
 from ilcrun.errors import ConfigError
-from ilcrun.experiment.adapters import arm_from_config, output_from_config, reference_from_config, rule_from_config
-from ilcrun.law.mixed import MixedILCLaw
+from ilcrun.experiment.adapters import (
+    arm_from_config,
+    law_from_config,
+    output_from_config,
+    reference_from_config,
+    rule_from_config,
+)
 from ilcrun.loop.problem import Bounds, ILCProblem, Noise, ScheduledDisturbance
 from ilcrun.loop.rollout import Disturbance
 from ilcrun.model.arm import NUMERIC_BOUND, ArmModel
@@ -166,7 +171,7 @@ def build(loaded: LoadedConfig) -> Built:
     q0 = broadcast(cfg.q0, n, "q0")
     output = output_from_config(cfg.output, ctrl, q0)
     r = output.relative_degree
-    law = MixedILCLaw.from_config(cfg.controller, m, r, cfg.dt)
+    law = law_from_config(cfg.controller, m, r, cfg.dt)
     u_lim = effort_limits(cfg.robot.effort_limits, plant)
     rule = rule_from_config(cfg, m, u_lim)
     dt = cfg.dt
