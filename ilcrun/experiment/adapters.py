@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from ilcrun.config import controller_gains
+from ilcrun.config import controller_gains, gain_matrix
 from ilcrun.errors import ConfigError, ModelError
 from ilcrun.law.mixed import MixedILCLaw, QFilter
 from ilcrun.model.arm import MAX_URDF_BYTES, ArmModel, resolve_urdf
@@ -25,7 +25,7 @@ from ilcrun.reference.base import (
     vector,
 )
 from ilcrun.reference.min_jerk import min_jerk
-from ilcrun.rules.base import Rule, weight_matrix
+from ilcrun.rules.base import WEIGHT_MAX, WEIGHT_MIN, Rule
 
 
 def arm_from_config(robot_cfg: Any, base_dir: Path) -> ArmModel:
@@ -123,6 +123,27 @@ def reference_from_config(cfg: Any, grid: np.ndarray, p: int, r: int, base_dir: 
             y_d = periodic_sines(grid, y0, a, ph, cfg.period, order=r)
             return Reference(y_d, "periodic", at_rest(y_d), period_samples=n_per)
     return file_reference(cfg.path, cfg.smoothing, grid, p, r, base_dir, horizon)
+
+
+def weight_matrix(value, m: int, name: str, definite: bool) -> np.ndarray:
+    """An m x m weight of ``controller.learning`` (a scalar, m diagonal entries, or m x m), symmetric and positive
+    definite (``definite``) or semidefinite, else one ConfigError line."""
+    W = gain_matrix(value, m, f"controller.learning.{name}")
+    big = float(np.abs(W).max())
+    nonzero = np.abs(W[W != 0])
+    if big > WEIGHT_MAX or (nonzero.size and float(nonzero.min()) < WEIGHT_MIN):
+        raise ConfigError(f"controller.learning.{name} = {value!r}: entries must be 0 or between {WEIGHT_MIN:g} and "
+                          f"{WEIGHT_MAX:g} in magnitude (the costs' sums over the trial would overflow or underflow)")
+    if not np.allclose(W, W.T, rtol=0, atol=1e-12 * max(1.0, float(np.abs(W).max()))):
+        raise ConfigError(f"controller.learning.{name} = {value!r}: must be symmetric")
+    lo = float(np.linalg.eigvalsh(0.5 * (W + W.T)).min())
+    if definite and not lo > 0:
+        raise ConfigError(f"controller.learning.{name} = {value!r}: must be positive definite (smallest eigenvalue "
+                          f"{lo:g}; a scalar > 0, or m positive entries)")
+    if not definite and lo < 0:
+        raise ConfigError(f"controller.learning.{name} = {value!r}: must be positive semidefinite (smallest eigenvalue "
+                          f"{lo:g}; a scalar >= 0, or m entries >= 0)")
+    return 0.5 * (W + W.T)
 
 
 def rule_from_config(cfg: Any, m: int, u_lim: np.ndarray | None) -> Rule | None:

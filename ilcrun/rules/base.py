@@ -69,7 +69,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ilcrun.errors import ConfigError, IlcrunError
+from ilcrun.errors import IlcrunError
 from ilcrun.loop.problem import ILCProblem
 from ilcrun.loop.tangent import TrialMap
 
@@ -79,29 +79,6 @@ POWER_ITERATIONS = 20
 
 #: magnitudes of the learning weights' entries (beyond them the cost sums over a trial overflow or underflow)
 WEIGHT_MIN, WEIGHT_MAX = 1e-100, 1e100
-
-
-def weight_matrix(value, m: int, name: str, definite: bool) -> np.ndarray:
-    """An m x m weight of ``controller.learning`` (a scalar, m diagonal entries, or m x m), symmetric and positive
-    definite (``definite``) or semidefinite, else one ConfigError line."""
-    from ilcrun.config import gain_matrix
-
-    W = gain_matrix(value, m, f"controller.learning.{name}")
-    big = float(np.abs(W).max())
-    nonzero = np.abs(W[W != 0])
-    if big > WEIGHT_MAX or (nonzero.size and float(nonzero.min()) < WEIGHT_MIN):
-        raise ConfigError(f"controller.learning.{name} = {value!r}: entries must be 0 or between {WEIGHT_MIN:g} and "
-                          f"{WEIGHT_MAX:g} in magnitude (the costs' sums over the trial would overflow or underflow)")
-    if not np.allclose(W, W.T, rtol=0, atol=1e-12 * max(1.0, float(np.abs(W).max()))):
-        raise ConfigError(f"controller.learning.{name} = {value!r}: must be symmetric")
-    lo = float(np.linalg.eigvalsh(0.5 * (W + W.T)).min())
-    if definite and not lo > 0:
-        raise ConfigError(f"controller.learning.{name} = {value!r}: must be positive definite (smallest eigenvalue "
-                          f"{lo:g}; a scalar > 0, or m positive entries)")
-    if not definite and lo < 0:
-        raise ConfigError(f"controller.learning.{name} = {value!r}: must be positive semidefinite (smallest eigenvalue "
-                          f"{lo:g}; a scalar >= 0, or m entries >= 0)")
-    return 0.5 * (W + W.T)
 
 
 def saturation(ro, u_lim: np.ndarray | None) -> np.ndarray | None:
