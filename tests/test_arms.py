@@ -26,7 +26,7 @@ from ilcrun.law.mixed import MixedILCLaw, QFilter, gain_matrices
 from ilcrun.model.arm import ArmModel, example_robot_data_dir
 from ilcrun.model.outputs import LinearOutput
 from reference import core_rollout as rollout
-from ilcrun.results.run_writer import read_result
+from ilcrun.results.readers import read_result
 from ilcrun.reference.min_jerk import min_jerk
 from reference import acceleration_crba, drift_and_input_matrix, feedback_input, lie_derivatives  # noqa: F401
 

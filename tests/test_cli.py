@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from conftest import ROOT, short_raw
 from ilcrun import __version__
 from ilcrun.cli import app
-from ilcrun.results.run_writer import read_result
+from ilcrun.results.readers import read_result
 
 runner = CliRunner()
 

@@ -127,9 +127,10 @@ def test_csv_trial_reproduces_the_next_trial(tmp_path, with_y, output):
     uff = _stored(out)
     exp = Experiment(config_from_dict(raw))
     with h5py.File(out, "r") as f:
-        from ilcrun.results.run_writer import rollout_from_group
+        from ilcrun.loop.closed_loop import Rollout
+        from ilcrun.results.readers import rollout_fields
 
-        ro = rollout_from_group(f["iterations/0000"])
+        ro = Rollout(**rollout_fields(f["iterations/0000"]))
     csv = tmp_path / "trial0.csv"
     write_trial_csv(csv, ro, exp.ctrl.joint_names, exp.ctrl.actuated, with_y=with_y)
     r = runner.invoke(app, ["learn", str(cfg), str(csv), "-o", str(tmp_path / "n.csv")])
@@ -245,9 +246,10 @@ def bad_setup(tmp_path_factory):
     cfg, out = _run_file(tmp, raw)
     exp = Experiment(config_from_dict(raw))
     with h5py.File(out, "r") as f:
-        from ilcrun.results.run_writer import rollout_from_group
+        from ilcrun.loop.closed_loop import Rollout
+        from ilcrun.results.readers import rollout_fields
 
-        ro = rollout_from_group(f["iterations/0000"])
+        ro = Rollout(**rollout_fields(f["iterations/0000"]))
     good = tmp / "good.csv"
     write_trial_csv(good, ro, exp.ctrl.joint_names, exp.ctrl.actuated, with_y=False)
     return tmp, cfg, out, good

@@ -9,7 +9,8 @@ from ilcrun.errors import ConfigError
 from ilcrun.experiment.experiment import Experiment
 from ilcrun.loop.closed_loop import Disturbance
 from reference import core_rollout as rollout
-from ilcrun.results.run_writer import ResultWriter, read_result
+from ilcrun.results.readers import read_result
+from ilcrun.results.run_writer import ResultWriter
 
 
 def _exp(raw):

@@ -117,10 +117,11 @@ def test_kill_at_every_kind_of_write_of_a_run_loses_no_finished_trial(tmp_path, 
             assert len(folders) <= 1
             kept = 0
             if folders:
+                from ilcrun.loop.closed_loop import Rollout
                 from ilcrun.results.run_writer import ResultWriter
 
                 w = ResultWriter(out, resume=True)
-                kept = len(w.resume_trials(exp))
+                kept = len(w.resume_trials(exp, Rollout))
         assert kept >= finished, f"kill at write {k}: {finished} finished, {kept} kept"
         survived += 1
         if not out.exists() and (n % 4 == 0 or kept == 3):  # --resume completes it, equal to the uninterrupted run

@@ -72,7 +72,7 @@ def test_frame_position_run_end_to_end(tmp_path):
     cfg = tmp_path / "pos.yaml"
     cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
     from ilcrun.cli import app
-    from ilcrun.results.run_writer import read_result
+    from ilcrun.results.readers import read_result
 
     r = CliRunner().invoke(app, ["run", str(cfg), "-q", "-o", str(tmp_path / "pos.h5")])
     assert r.exit_code == 0, r.output

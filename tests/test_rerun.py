@@ -16,7 +16,7 @@ from ilcrun.cli import app
 from ilcrun.errors import IlcrunError
 from ilcrun.experiment.experiment import Experiment
 from ilcrun.experiment.replay import compare_files, rerun
-from ilcrun.results.run_writer import read_result
+from ilcrun.results.readers import read_result
 
 runner = CliRunner()
 

@@ -19,7 +19,7 @@ from conftest import ROOT, paper_raw, short_raw
 from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.experiment.experiment import Experiment
-from ilcrun.results.run_writer import read_result
+from ilcrun.results.readers import read_result
 
 runner = CliRunner()
 URDF = (ROOT / "robots" / "two_link.urdf").read_text()

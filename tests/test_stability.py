@@ -222,7 +222,7 @@ def test_result_file_has_stability_and_diagnostics(tmp_path):
     import yaml
 
     from ilcrun.cli import app
-    from ilcrun.results.run_writer import read_result
+    from ilcrun.results.readers import read_result
 
     cfg = tmp_path / "s.yaml"
     cfg.write_text(yaml.safe_dump(short_raw(**{"controller.feedback.scale": -0.3}), sort_keys=False))

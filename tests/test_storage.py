@@ -10,7 +10,8 @@ from conftest import short_raw
 from ilcrun.config import config_from_dict
 from ilcrun.errors import OutputExistsError
 from ilcrun.experiment.experiment import Experiment
-from ilcrun.results.run_writer import ResultWriter, read_result
+from ilcrun.results.readers import read_result
+from ilcrun.results.run_writer import ResultWriter
 
 
 def _run(path, force=False, **changes):

@@ -25,7 +25,7 @@ from ilcrun.errors import ConfigError, OutputExistsError
 from ilcrun.sweep.executors import LocalExecutor
 from ilcrun.experiment.experiment import Experiment
 from ilcrun.results import names as N
-from ilcrun.results.run_writer import read_rollout
+from ilcrun.results.readers import read_rollout
 from ilcrun.sweep import SweepWriter, load_sweep_spec, read_table, run_sweep
 
 runner = CliRunner()

@@ -56,6 +56,7 @@ def run(
     from ilcrun.config import check_work, load_config, run_work
     from ilcrun.experiment.experiment import Experiment
     from ilcrun.experiment.record import record
+    from ilcrun.loop.closed_loop import Rollout
     from ilcrun.results import ResultWriter
     from ilcrun.results.durable import PlacementRefused, protect_as
 
@@ -67,7 +68,7 @@ def run(
         exp = Experiment(loaded)
         out = loaded.output_file(output)  # -o: working directory; output_path: the config's folder
         writer = ResultWriter(out, force=force, protect=[protect_as(config, "config")], resume=resume)
-        start = writer.resume_trials(exp) if resume else []
+        start = writer.resume_trials(exp, Rollout) if resume else []
     except IlcrunError as exc:
         fail(exc, 2)
         return

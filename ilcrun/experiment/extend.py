@@ -79,7 +79,9 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
     ``output`` exists without ``force`` (``output`` = ``path`` needs ``force``)."""
     from ilcrun.analysis.run import analyze_run
     from ilcrun.experiment.replay import stored_experiment
+    from ilcrun.loop.closed_loop import Rollout
     from ilcrun.results import ResultWriter, RunFile
+    from ilcrun.rules.base import saturation
 
     path = Path(path)
     out = Path(output) if output is not None else default_continue_path(path)
@@ -91,7 +93,7 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
     with tempfile.TemporaryDirectory(prefix="ilcrun-continue-") as tmp:
         exp = stored_experiment(path, Path(tmp), {"iterations": J + int(n)})
         with RunFile(path) as run:  # the stored trials, bit for bit: the trial loop's start
-            start = [run.rollout(j, exp.y_d) for j in range(J)]
+            start = [Rollout(**run.rollout_fields(j, exp.y_d)) for j in range(J)]
         writer = ResultWriter(out, force=force, protect=[] if replace_original else [path])
         with writer:
             assert writer.f is not None  # the header piece, open until write_header
@@ -108,5 +110,5 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
             result = exp.run(_on, start=start)
             analysis = analyze_run(exp, result)
             writer.write_analysis(analysis)
-            new = writer.finish(result)
+            new = writer.finish(result, saturation)
     return new, result, analysis, exp, J

@@ -36,6 +36,7 @@ def record(exp: Experiment, writer: Any, on_rollout: Callable[[str, int | None, 
     starts; ``root_attrs``: extra attributes of the file's root (``rerun_of``).
     Errors propagate with the writer closed: what was written stays where the writer put it."""
     from ilcrun.analysis.run import analyze_run
+    from ilcrun.rules.base import saturation
 
     with writer:
         for key, value in (root_attrs or {}).items():
@@ -52,5 +53,5 @@ def record(exp: Experiment, writer: Any, on_rollout: Callable[[str, int | None, 
             on_analysis()
         analysis = analyze_run(exp, result)
         writer.write_analysis(analysis)
-        path = writer.finish(result)
+        path = writer.finish(result, saturation)
     return Recorded(result, analysis, Path(path))

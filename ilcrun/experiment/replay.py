@@ -141,24 +141,24 @@ def _same(a, b, rtol: float = 0.0) -> tuple[bool, str]:
     return False, why
 
 
-def _json_paths(a, b, prefix: str = "") -> list[str]:
+def json_paths(a, b, prefix: str = "") -> list[str]:
     """Dotted paths where two JSON values differ."""
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
         for k in sorted(set(a) | set(b)):
             p = f"{prefix}.{k}" if prefix else str(k)
-            out += [p] if (k in a) != (k in b) else _json_paths(a[k], b[k], p)
+            out += [p] if (k in a) != (k in b) else json_paths(a[k], b[k], p)
         return out
     if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
         return [
-            x for i, (u, v) in enumerate(zip(a, b)) for x in _json_paths(u, v, f"{prefix}.{i}" if prefix else str(i))
+            x for i, (u, v) in enumerate(zip(a, b)) for x in json_paths(u, v, f"{prefix}.{i}" if prefix else str(i))
         ]
     return [] if a == b else [prefix or "(the whole value)"]
 
 
 def _config_diff(a, b) -> str:
     try:
-        paths = _json_paths(json.loads(a), json.loads(b))
+        paths = json_paths(json.loads(a), json.loads(b))
     except (TypeError, ValueError):
         return "text differs"
     more = f" (+{len(paths) - 5} more)" if len(paths) > 5 else ""
@@ -194,7 +194,9 @@ def compare_files(original: str | Path, new: str | Path, rtol: float = 0.0) -> C
     ``rtol * max(1, |value|)`` (bitwise identity holds only on one CPU and library build; a file written on another
     machine can differ by an ulp)."""
     res = Comparison(Path(original), Path(new))
-    with h5py.File(original, "r") as fa, h5py.File(new, "r") as fb:
+    from ilcrun.results.readers import open_h5
+
+    with open_h5(original) as fa, open_h5(new) as fb:
         res.original_status = str(fa.attrs.get("status", ""))
         res.rerun_status = str(fb.attrs.get("status", ""))
         new_schema = int(fb.attrs.get("schema_version", 1))
@@ -373,21 +375,21 @@ def complete_stored(resolved: dict) -> tuple[dict, tuple[str, ...]]:
 
 def _read_stored(path: Path) -> tuple[dict, str, str, str, dict]:
     """(resolved config, YAML text, URDF text, name, {group: urdf_source}) of a run file."""
+    from ilcrun.results.readers import RunFile, open_h5, root_kind
+
     if not path.is_file():
         raise RerunError(f"{path}: file not found")
     try:
-        f = h5py.File(path, "r")
+        f = open_h5(path)
     except OSError as exc:
         raise RerunError(f"{path}: not an HDF5 file ({' '.join(str(exc).split())})") from None
     with f:
         try:
-            kind = f.attrs.get("kind")
+            kind = root_kind(f)
         except Exception as exc:  # noqa: BLE001 - damaged root attributes
             raise RerunError(
                 f"{path}: damaged result file: /@kind: unreadable attribute ({exc.__class__.__name__})"
             ) from None
-        if isinstance(kind, bytes):
-            kind = kind.decode("utf-8", "replace")
         if not isinstance(kind, str):  # a number or an array where ilcrun writes text
             kind = None if kind is None else f"kind = {type(kind).__name__}"
         if kind != "run":
@@ -402,16 +404,13 @@ def _read_stored(path: Path) -> tuple[dict, str, str, str, dict]:
         for need in ("config_resolved", "config", "model/urdf"):
             if need not in f:
                 raise RerunError(f"{path}: /{need} is missing; the experiment cannot be rebuilt from this file")
-        from ilcrun.results import RunFile
-
         run = RunFile(path, f)  # the typed reader over the file checked above
         try:
             resolved = json.loads(run.config_resolved_text)
         except (ValueError, TypeError) as exc:
             raise RerunError(f"{path}: /config_resolved is not valid JSON ({exc.__class__.__name__})") from None
         text, urdf, name, backend = run.config_text, run.urdf, run.name, run.backend
-        source = {g: str(f[g].attrs["urdf_source"]) for g in ("model", "controller_model")
-                  if g in f and "urdf_source" in f[g].attrs}
+        source = run.urdf_sources
     if not isinstance(resolved, dict) or not isinstance(resolved.get("robot"), dict):
         raise RerunError(f"{path}: /config_resolved is not an experiment config")
     source["backend"] = backend if backend in ("casadi", "pinocchio") else ""
@@ -493,14 +492,14 @@ def _materialize_reference(path: Path, raw: dict, tmpdir: Path) -> str | None:
     ref = raw.get("reference")
     if not isinstance(ref, dict) or ref.get("kind") != "file":
         return None
-    with h5py.File(path, "r") as f:
-        if "reference/source" not in f:
-            raise RerunError(f"{path}: /reference/source is missing; the file reference '{ref.get('path')}' cannot be "
-                             "replayed from this file")
-        ds = f["reference/source"]
-        data = np.asarray(ds[()], dtype=np.uint8).tobytes()
-        raw_digest = ds.attrs.get("sha256", "")
-        digest = raw_digest.decode("utf-8", "replace") if isinstance(raw_digest, bytes) else str(raw_digest)
+    from ilcrun.results.readers import RunFile, open_h5
+
+    with RunFile(path, open_h5(path)) as run:
+        stored = run.reference_source
+    if stored is None:
+        raise RerunError(f"{path}: /reference/source is missing; the file reference '{ref.get('path')}' cannot be "
+                         "replayed from this file")
+    data, digest = stored
     if hashlib.sha256(data).hexdigest() != digest:
         raise RerunError(f"{path}: /reference/source does not match its sha256 attribute: the stored reference file is "
                          "damaged")

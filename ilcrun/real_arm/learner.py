@@ -641,21 +641,18 @@ def write_trial_csv(path: str | Path, ro, joints: Sequence[str], actuated: Seque
 
 def read_trial_run(path: str | Path, trial: int | None = None) -> tuple[MeasuredTrial, int]:
     """Trial ``trial`` of a run file as a measured trial (see :meth:`MeasuredTrial.from_run`)."""
-    import h5py
-
     from ilcrun.results.check import DamagedFileError, check_run_file
+    from ilcrun.results.readers import open_h5, read_rollout_data, root_kind
 
     path = Path(path)
     if not path.is_file():
         raise TrialError(f"{path}: file not found" if not path.exists() else f"{path}: not a regular file")
     try:
-        f = h5py.File(path, "r")
+        f = open_h5(path)
     except OSError as exc:
         raise TrialError(f"{path}: not a readable HDF5 file ({' '.join(str(exc).split())[:160]})") from None
     with f:
-        kind = f.attrs.get("kind")
-        if isinstance(kind, bytes):
-            kind = kind.decode("utf-8", "replace")
+        kind = root_kind(f)
         if kind != "run":
             what = f"a {kind} file" if isinstance(kind, str) and kind else "not a file written by ilcrun run"
             raise TrialError(f"{path}: {what}; learn needs the result file of one `ilcrun run` (root attr kind = run) "
@@ -675,8 +672,8 @@ def read_trial_run(path: str | Path, trial: int | None = None) -> tuple[Measured
         if bool(g.attrs.get("diverged", False)):
             raise TrialError(f"{path}: trial {trial} diverged at t = {float(g.attrs['diverged_at']):.3f} s "
                              f"({g.attrs.get('reason', '')}); a diverged trial has no next feedforward")
-        arr = {k: g[k][()] for k in ("t", "q", "dq", "ddq", "u", "u_ff", "y")}
-        noise = g["noise"][()] if "noise" in g else None
+        ro = read_rollout_data(g, trial, keys=("t", "q", "dq", "ddq", "u", "u_ff", "y", "noise"))
+    arr, noise = ro.arrays, ro.noise
     y = arr["y"] if noise is None else arr["y"] + noise
     return MeasuredTrial(t=arr["t"], q=arr["q"], dq=arr["dq"], ddq=arr["ddq"], u=arr["u"], u_ff=arr["u_ff"], y=y,
                          source=f"{path}:/iterations/{its[trial]}"), trial
@@ -685,12 +682,11 @@ def read_trial_run(path: str | Path, trial: int | None = None) -> tuple[Measured
 def run_config_differences(path: str | Path, exp) -> list[str]:
     """Fields of the run file's /config_resolved that differ from the experiment's (robot.urdf and output_path,
     which name files, are not compared)."""
-    import h5py
-
-    from ilcrun.experiment.replay import _json_paths
+    from ilcrun.experiment.replay import json_paths
+    from ilcrun.results.readers import open_h5
 
     try:
-        with h5py.File(path, "r") as f:
+        with open_h5(path) as f:
             stored = json.loads(f["config_resolved"][()])
     except Exception:  # noqa: BLE001 - checked by read_trial_run already; nothing to compare
         return []
@@ -698,4 +694,4 @@ def run_config_differences(path: str | Path, exp) -> list[str]:
     for d in (stored, mine):
         d.get("robot", {}).pop("urdf", None)
         d.pop("output_path", None)
-    return _json_paths(stored, mine)
+    return json_paths(stored, mine)

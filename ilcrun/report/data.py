@@ -1,14 +1,14 @@
 """All of the report's reading of result files: :func:`load_run` and :func:`load_sweep`.
 
-This is the one module of :mod:`ilcrun.report` that opens HDF5 files (besides the layout check of
-:mod:`ilcrun.results.check` in the driver), so that it can be swapped for typed readers of the file format.
-It reads schema 1 and 2 files; text (attributes, string datasets, the sweep table's text columns) may be
-stored as bytes or as str and is returned as str.
+This is the one module of :mod:`ilcrun.report` that reads result files, through the readers of the file format
+(:mod:`ilcrun.results.readers`: the open, the tolerant reads of members and attributes, :class:`RolloutData`), and
+the layout check of :mod:`ilcrun.results.check`. It reads schemas 1-3; text (attributes, string datasets, the sweep
+table's text columns) may be stored as bytes or as str and is returned as str. A member or attribute that cannot be
+read counts as missing.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,82 +17,26 @@ import h5py
 import numpy as np
 
 from ilcrun.errors import IlcrunError
+from ilcrun.results.readers import attr as _attr
+from ilcrun.results.readers import dataset as _read
+from ilcrun.results.readers import json_attr, json_dataset, member, open_h5, read_rollout_data, strings
+from ilcrun.results.readers import text as as_text
+from ilcrun.results.rollout import RolloutData
+
+__all__ = ["STABILITY_KEYS", "ReportError", "RolloutData", "RunData", "SweepData", "as_text", "check_file",
+           "file_kind", "load_run", "load_sweep"]
 
 
 class ReportError(IlcrunError):
     """The file cannot be reported on (missing, not HDF5, not an ilcrun result, bad output folder)."""
 
 
+#: the arrays of a rollout the report draws (the others are not read)
+REPORT_ROLLOUT_KEYS = ("t", "q", "u", "u_ff", "u_fb", "y")
 
 
-def _str(v) -> str:
-    if isinstance(v, bytes):
-        return v.decode("utf-8", "replace")
-    if isinstance(v, np.ndarray) and v.shape == ():
-        return _str(v[()])
-    return str(v)
-
-
-def _attr(obj, key, default=None):
-    try:
-        return obj.attrs[key] if key in obj.attrs else default
-    except Exception:  # noqa: BLE001 - unreadable attribute: treat as missing
-        return default
-
-
-def _read(group, key):
-    """Dataset ``key`` of ``group`` as an array, or None if missing/unreadable."""
-    try:
-        if group is None or key not in group or not isinstance(group[key], h5py.Dataset):
-            return None
-        return group[key][()]
-    except Exception:  # noqa: BLE001
-        return None
-
-
-def _strings(arr) -> list[str]:
-    if arr is None:
-        return []
-    return [_str(x) for x in np.atleast_1d(arr)]
-
-
-@dataclass
-class RolloutData:
-    """One stored rollout (a learning trial or the evaluation) as the report reads it."""
-
-    label: str  # "trial j = 3" / "evaluation"
-    index: int | None  # iteration index, None for the evaluation rollout
-    t: np.ndarray | None
-    q: np.ndarray | None
-    u: np.ndarray | None
-    u_ff: np.ndarray | None
-    u_fb: np.ndarray | None
-    y: np.ndarray | None  # N x p x (r + 1)
-    rms: float
-    diverged: bool
-    diverged_at: float
-    reason: str
-    disturbances: list
-
-    @property
-    def y0(self) -> np.ndarray | None:
-        if self.y is None:
-            return None
-        y = np.asarray(self.y, float)
-        return y[:, :, 0] if y.ndim == 3 else y.reshape(len(y), -1)
-
-
-def _rollout(g: h5py.Group, label: str, index: int | None) -> RolloutData:
-    try:
-        dist = json.loads(_str(_attr(g, "disturbances", "[]")))
-    except (ValueError, TypeError):
-        dist = []
-    da = _attr(g, "diverged_at", np.nan)
-    return RolloutData(label, index, t=_read(g, "t"), q=_read(g, "q"), u=_read(g, "u"), u_ff=_read(g, "u_ff"),
-                       u_fb=_read(g, "u_fb"), y=_read(g, "y"), rms=float(_attr(g, "rms", np.nan)),
-                       diverged=bool(_attr(g, "diverged", False)),
-                       diverged_at=float(da) if da is not None else np.nan, reason=_str(_attr(g, "reason", "")),
-                       disturbances=dist if isinstance(dist, list) else [])
+def _rollout(g, index: int | None) -> RolloutData:
+    return read_rollout_data(g, index, keys=REPORT_ROLLOUT_KEYS, tolerant=True)
 
 
 @dataclass
@@ -202,7 +146,7 @@ def _open(path: Path) -> h5py.File:
     if path.is_dir():
         raise ReportError(f"{path}: is a directory, not a result file")
     try:
-        return h5py.File(path, "r")
+        return open_h5(path)
     except OSError as exc:
         raise ReportError(f"{path}: not a readable HDF5 file ({str(exc).split(';')[0].strip()})") from None
 
@@ -211,7 +155,7 @@ def file_kind(f: h5py.File, path: Path) -> str:
     kind = _attr(f, "kind")
     if kind is None:
         raise ReportError(f"{path}: not an ilcrun result file (no root attribute 'kind'; expected 'run' or 'sweep')")
-    kind = _str(kind)
+    kind = as_text(kind)
     if kind not in ("run", "sweep"):
         raise ReportError(f"{path}: root attribute kind = {kind!r}; ilcrun report handles 'run' and 'sweep' files")
     return kind
@@ -236,48 +180,36 @@ def load_run(path: str | Path) -> RunData:
     with _open(path) as f:
         if file_kind(f, path) != "run":
             raise ReportError(f"{path}: a sweep file, not a run file")
-        model = f["model"] if "model" in f else None
+        model = member(f, "model")
         iters: list[RolloutData] = []
         if "iterations" in f:
             keys = sorted(f["iterations"].keys(), key=lambda k: int(k) if k.isdigit() else 10**9)
             for k in keys:
-                j = int(k) if k.isdigit() else len(iters)
-                iters.append(_rollout(f["iterations"][k], f"trial j = {j}", j))
-        ev = _rollout(f["evaluation"], "evaluation", None) if "evaluation" in f else None
-        summ = f["summary"] if "summary" in f else None
+                iters.append(_rollout(f["iterations"][k], int(k) if k.isdigit() else len(iters)))
+        ev = _rollout(f["evaluation"], None) if "evaluation" in f else None
+        summ = member(f, "summary")
         stab = None
         if "stability" in f and isinstance(f["stability"], h5py.Group):
             g = f["stability"]
             stab = {k: _read(g, k) for k in STABILITY_KEYS}
             stab.update({f"attr:{k}": g.attrs[k] for k in g.attrs.keys()})
-        try:
-            cfg = json.loads(_str(f["config_resolved"][()])) if "config_resolved" in f else {}
-        except (ValueError, TypeError):
-            cfg = {}
-        law = {}
-        if "law" in f:
-            try:
-                law = json.loads(_str(_attr(f["law"], "description", "{}")))
-            except (ValueError, TypeError):
-                law = {}
-        ref = f["reference"] if "reference" in f else None
-        diag = f["diagnostics"] if "diagnostics" in f else None
-        try:
-            output = json.loads(_str(_attr(model, "output", "{}"))) if model is not None else {}
-        except (ValueError, TypeError):
-            output = {}
+        cfg = json_dataset(f, "config_resolved")
+        law = json_attr(f["law"], "description", "{}", dict) if "law" in f else {}
+        ref = member(f, "reference")
+        diag = member(f, "diagnostics")
+        output = json_attr(model, "output", "{}", dict) if model is not None else {}
         urdf = _read(model, "urdf")
         return RunData(
-            path=path, name=_str(_attr(f, "name", path.stem)), status=_str(_attr(f, "status", "unknown")),
-            message=_str(_attr(f, "message", "")), attrs={k: f.attrs[k] for k in f.attrs.keys()},
-            joint_names=_strings(_read(model, "joint_names")), actuated=_strings(_read(model, "actuated")),
+            path=path, name=as_text(_attr(f, "name", path.stem)), status=as_text(_attr(f, "status", "unknown")),
+            message=as_text(_attr(f, "message", "")), attrs={k: f.attrs[k] for k in f.attrs.keys()},
+            joint_names=strings(_read(model, "joint_names")), actuated=strings(_read(model, "actuated")),
             C=_read(model, "C"), t_ref=_read(ref, "t"), y_d=_read(ref, "y_d"), iterations=iters, evaluation=ev,
             summary_rms=_read(summ, "rms"),
             evaluation_rms=float(_attr(summ, "evaluation_rms", np.nan)) if summ is not None else np.nan,
             stability=stab, config_resolved=cfg if isinstance(cfg, dict) else {},
-            law=law if isinstance(law, dict) else {},
-            urdf=_str(urdf) if urdf is not None else "", output=output if isinstance(output, dict) else {},
-            verdict=_str(_attr(diag, "verdict", "")) if diag is not None else "", K=_read(model, "K"),
+            law=law,
+            urdf=as_text(urdf) if urdf is not None else "", output=output,
+            verdict=as_text(_attr(diag, "verdict", "")) if diag is not None else "", K=_read(model, "K"),
         )
 
 
@@ -299,7 +231,7 @@ class SweepData:
             return None
         col = self.table[key]
         if col.dtype.kind in "SOU":
-            return np.array([_str(v) for v in col], dtype=object)
+            return np.array([as_text(v) for v in col], dtype=object)
         return col
 
     def num(self, key) -> np.ndarray:
@@ -316,7 +248,7 @@ class SweepData:
     def status(self) -> np.ndarray:
         c = self.column("status")
         n = 0 if self.table is None else len(self.table)
-        return np.array(["?"] * n, dtype=object) if c is None else np.array([_str(v) for v in c], dtype=object)
+        return np.array(["?"] * n, dtype=object) if c is None else np.array([as_text(v) for v in c], dtype=object)
 
     def stable(self) -> np.ndarray:
         """True / False / None (unknown) per row."""
@@ -359,7 +291,7 @@ def load_sweep(path: str | Path) -> SweepData:
     with _open(path) as f:
         if file_kind(f, path) != "sweep":
             raise ReportError(f"{path}: a run file, not a sweep file")
-        name = _str(_attr(f, "name", path.stem))
+        name = as_text(_attr(f, "name", path.stem))
         attrs = {k: f.attrs[k] for k in f.attrs.keys()}
         if "table" not in f or not isinstance(f["table"], h5py.Dataset):
             return SweepData(path, name, attrs, [], None, 2.0, "default", "no dataset /table in the file")
@@ -371,11 +303,7 @@ def load_sweep(path: str | Path) -> SweepData:
                            else (2.0, "default 2.0"))
         except (TypeError, ValueError):
             kappa, ksrc = 2.0, "default 2.0"
-        try:
-            axes = json.loads(_str(_attr(ds, "axes", "[]")))
-            axes = [str(a) for a in axes] if isinstance(axes, list) else []
-        except (ValueError, TypeError):
-            axes = []
+        axes = [str(a) for a in json_attr(ds, "axes", "[]", list)]
         problem = ""
         if table.dtype.names is None:
             problem, table = "/table is not a structured (compound) dataset", None

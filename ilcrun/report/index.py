@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from ilcrun.report.data import RunData, SweepData, _str
+from ilcrun.report.data import RunData, SweepData, as_text
 
 
 @dataclass(frozen=True)
@@ -75,7 +75,8 @@ def run_header(run: RunData) -> str:
     law = run.law
     joints = ", ".join(f"{nm} ({'actuated' if nm in run.actuated else 'passive'})" for nm in run.joint_names)
     rows = [["file", f"`{run.path.name}`"], ["status", run.status + (f" ({run.message})" if run.message else "")],
-            ["created (UTC)", _str(a.get("created_utc", "-"))], ["ilcrun version", _str(a.get("ilcrun_version", "-"))],
+            ["created (UTC)", as_text(a.get("created_utc", "-"))],
+            ["ilcrun version", as_text(a.get("ilcrun_version", "-"))],
             ["joints", joints or "-"],
             ["learning trials in the file", f"{n_it} ({n_done} finished)" if n_done != n_it else str(n_it)],
             ["evaluation rollout", "yes" if run.evaluation is not None else "no"]]
@@ -93,12 +94,12 @@ def run_header(run: RunData) -> str:
 
 def sweep_header(sw: SweepData) -> str:
     a = sw.attrs
-    rows = [["file", f"`{sw.path.name}`"], ["created (UTC)", _str(a.get("created_utc", "-"))],
-            ["ilcrun version", _str(a.get("ilcrun_version", "-"))],
+    rows = [["file", f"`{sw.path.name}`"], ["created (UTC)", as_text(a.get("created_utc", "-"))],
+            ["ilcrun version", as_text(a.get("ilcrun_version", "-"))],
             ["axes", ", ".join(f"`{x}`" for x in sw.axes) or "-"],
             ["points", str(len(sw.table)) if sw.table is not None else "-"]]
     if "status" in a:
-        rows.append(["status", _str(a["status"])])
+        rows.append(["status", as_text(a["status"])])
     return f"# ilcrun report: sweep {sw.name}\n\n" + md_table(["", ""], rows)
 
 

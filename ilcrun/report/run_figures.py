@@ -24,7 +24,7 @@ from matplotlib.axes import Axes
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure, FigureBase
 
-from ilcrun.report.data import RolloutData, RunData, _str
+from ilcrun.report.data import RolloutData, RunData, as_text
 from ilcrun.report.index import finite_max, fmt, last_finite, md_table
 from ilcrun.report.style import (
     WIDE,
@@ -544,7 +544,7 @@ def table_eigenvalues(run: RunData) -> str:
     for k in ("guess_source", "notes"):
         v = st.get(f"attr:{k}")
         if v is not None:
-            v = _str(v)
+            v = as_text(v)
             try:
                 v = "; ".join(json.loads(v)) if k == "notes" else v
             except (ValueError, TypeError):

@@ -22,7 +22,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
 
-from ilcrun.report.data import SweepData, _str
+from ilcrun.report.data import SweepData, as_text
 from ilcrun.report.index import fmt, md_table
 from ilcrun.report.style import (
     WIDTH,
@@ -122,7 +122,7 @@ def _axis_values(sw: SweepData, key: str) -> tuple[list, np.ndarray, bool]:
         pos = {v: i for i, v in enumerate(uniq)}
         return list(uniq), np.array([pos.get(v, -1) for v in num]), True
     except (TypeError, ValueError):
-        vals = [_str(v) for v in col]
+        vals = [as_text(v) for v in col]
         suniq = sorted(set(vals))
         spos = {v: i for i, v in enumerate(suniq)}
         return list(suniq), np.array([spos[v] for v in vals]), False

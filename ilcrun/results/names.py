@@ -16,6 +16,9 @@ copy) as ``t`` into every trial group.
 
 from __future__ import annotations
 
+from ilcrun.results.rollout import ROLLOUT_KEYS as ROLLOUT_KEYS
+from ilcrun.results.rollout import ROLLOUT_OPTIONAL as ROLLOUT_OPTIONAL
+
 # ------------------------------------------------------------------------------------------- kinds, root attributes
 KIND_RUN = "run"
 KIND_SWEEP = "sweep"
@@ -46,10 +49,8 @@ POINTS = "points"                    # sweep: one group per finished point
 TABLE = "table"                      # sweep: one row per finished point
 SWEEP_TEXT = "sweep"                 # sweep: the sweep YAML text
 
-#: the arrays of one rollout (a learning trial or the evaluation), always present
-ROLLOUT_KEYS = ("t", "q", "dq", "ddq", "u", "u_ff", "u_fb", "y", "e", "e_fb", "D")
-#: arrays of a rollout present only with model error (D_plant) or measurement noise (noise)
-ROLLOUT_OPTIONAL = ("D_plant", "noise")
+#: ROLLOUT_KEYS (the arrays of one rollout, always present) and ROLLOUT_OPTIONAL (present only with model error,
+#: D_plant, or measurement noise, noise) are defined beside the rollout's data type, ilcrun.results.rollout
 #: attributes of a rollout group
 ROLLOUT_ATTRS = ("rms", "diverged", "diverged_at", "reason", "disturbances")
 

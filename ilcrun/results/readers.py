@@ -15,7 +15,6 @@ per point) first, then by final RMS. The sweep console and ``ilcrun report`` bot
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +23,11 @@ import numpy as np
 
 from ilcrun.errors import IlcrunError
 from ilcrun.results import names as N
+from ilcrun.results.rollout import RolloutData
+
+__all__ = ["ResultFileError", "RolloutData", "RunFile", "SweepFile", "attr", "best_points", "dataset", "feasible",
+           "finished", "json_attr", "json_dataset", "member", "open_h5", "open_result", "rank_points", "read_result",
+           "read_rollout", "read_rollout_data", "rollout_fields", "root_kind", "strings", "text"]
 
 
 class ResultFileError(IlcrunError):
@@ -78,42 +82,138 @@ def open_result(path: str | Path, kind: str | None = None) -> h5py.File:
     return f
 
 
-@dataclass
-class RolloutData:
-    """One stored rollout (a learning trial, ``j`` its index, or the evaluation, ``j = None``)."""
-
-    j: int | None
-    arrays: dict[str, np.ndarray]
-    rms: float
-    diverged: bool
-    diverged_at: float            # NaN when it did not diverge
-    reason: str
-    disturbances: list = field(default_factory=list)
-
-    def __getattr__(self, key: str) -> np.ndarray:
-        arrays = self.__dict__.get("arrays", {})
-        if key in arrays:
-            return arrays[key]
-        if key in N.ROLLOUT_KEYS or key in N.ROLLOUT_OPTIONAL:
-            return None  # type: ignore[return-value]  # an optional array this rollout has not
-        raise AttributeError(key)
-
-    @property
-    def label(self) -> str:
-        return "evaluation" if self.j is None else f"trial j = {self.j}"
+def open_h5(path: str | Path, locking: bool | None = None) -> h5py.File:
+    """``path`` opened read-only with h5py, nothing checked (``OSError`` when it is not HDF5): the one place that
+    opens a result file for reading. Callers that word their own errors (rerun, learn, report) check the path and
+    the root attributes themselves; :func:`open_result` is the checked open. ``locking=False``: without HDF5's file
+    lock (a file another process may hold open: a sweep's earlier result, read by a resume)."""
+    return h5py.File(path, "r") if locking is None else h5py.File(path, "r", locking=locking)
 
 
-def read_rollout_data(g: h5py.Group, j: int | None) -> RolloutData:
-    at = g.attrs
-    arrays = {k: g[k][()] for k in g.keys() if isinstance(g[k], h5py.Dataset)}
+def text(v: Any) -> str:
+    """A stored text value (bytes or str, scalar array or not) as ``str``."""
+    return _str(v)
+
+
+def strings(values: Any) -> list[str]:
+    """A stored array of text values (or ``None``: ``[]``) as a list of ``str``."""
+    if values is None:
+        return []
+    return [_str(x) for x in np.atleast_1d(values)]
+
+
+def attr(obj: Any, key: str, default: Any = None) -> Any:
+    """Attribute ``key`` of ``obj`` (a file, group or dataset; ``None``: ``default``), ``default`` when it is missing
+    or cannot be read."""
     try:
-        dist = json.loads(_str(at.get("disturbances", "[]")))
+        return obj.attrs[key] if obj is not None and key in obj.attrs else default
+    except Exception:  # noqa: BLE001 - unreadable attribute: treat as missing
+        return default
+
+
+def root_kind(f: h5py.File) -> Any:
+    """The root attribute ``kind`` as stored, bytes decoded (``None`` when missing; raises when unreadable)."""
+    kind = f.attrs.get(N.ATTR_KIND)
+    return kind.decode("utf-8", "replace") if isinstance(kind, bytes) else kind
+
+
+def member(group: Any, key: str) -> Any:
+    """Member ``key`` of ``group`` (``None`` when ``group`` is ``None`` or has no such member)."""
+    return group[key] if group is not None and key in group else None
+
+
+def dataset(group: Any, key: str) -> np.ndarray | None:
+    """Dataset ``key`` of ``group`` as an array, or ``None`` when missing, not a dataset or unreadable."""
+    try:
+        if group is None or key not in group or not isinstance(group[key], h5py.Dataset):
+            return None
+        return group[key][()]
+    except Exception:  # noqa: BLE001
+        return None
+
+
+def json_attr(obj: Any, key: str, default: str, kind: type) -> Any:
+    """Attribute ``key`` of ``obj`` parsed as JSON, the parsed ``default`` when missing; ``kind()`` when it is not
+    JSON or not of type ``kind``."""
+    try:
+        v = json.loads(_str(attr(obj, key, default)))
+    except (ValueError, TypeError):
+        return kind()
+    return v if isinstance(v, kind) else kind()
+
+
+def json_dataset(group: Any, key: str) -> Any:
+    """Dataset ``key`` of ``group`` parsed as JSON (``{}`` when missing or not JSON)."""
+    try:
+        return json.loads(_str(group[key][()])) if group is not None and key in group else {}
+    except (ValueError, TypeError):
+        return {}
+
+
+def read_rollout_data(g: h5py.Group, j: int | None, keys: tuple[str, ...] | None = None,
+                      tolerant: bool = False) -> RolloutData:
+    """The rollout group ``g`` as :class:`RolloutData`: every dataset of it (or only ``keys``); with ``tolerant`` a
+    member or attribute that cannot be read counts as missing (the report's reading)."""
+    at = g.attrs
+    if tolerant:
+        got = {k: dataset(g, k) for k in (keys if keys is not None else tuple(g.keys()))}
+        arrays = {k: v for k, v in got.items() if v is not None}
+
+        def get(key, default):
+            return attr(g, key, default)
+    else:
+        arrays = {k: g[k][()] for k in (keys if keys is not None else g.keys())
+                  if k in g and isinstance(g[k], h5py.Dataset)}
+        get = at.get
+    try:
+        dist = json.loads(_str(get("disturbances", "[]")))
     except (TypeError, ValueError):
         dist = []
-    da = at.get("diverged_at", np.nan)
-    return RolloutData(j, arrays, float(at.get("rms", np.nan)), bool(at.get("diverged", False)),
-                       float(np.nan if da is None else da), _str(at.get("reason", "")),
+    da = get("diverged_at", np.nan)
+    return RolloutData(j, arrays, float(get("rms", np.nan)), bool(get("diverged", False)),
+                       float(np.nan if da is None else da), _str(get("reason", "")),
                        dist if isinstance(dist, list) else [])
+
+
+def rollout_fields(g: h5py.Group, y_d: np.ndarray | None = None) -> dict[str, Any]:
+    """The rollout group ``g`` (written by :func:`ilcrun.results.run_writer.write_rollout_group`) as the keyword
+    arguments of the simulation's :class:`ilcrun.loop.closed_loop.Rollout`, bit for bit (resume, continue):
+    ``Rollout(**rollout_fields(g, y_d))``."""
+    arr: dict[str, Any] = {k: g[k][()] for k in N.ROLLOUT_KEYS}
+    at = g.attrs
+    t_div = float(at["diverged_at"])
+    return dict(**arr, y_d=y_d, rms=float(at["rms"]), diverged=bool(at["diverged"]),
+                diverged_at=None if np.isnan(t_div) else t_div, reason=str(at["reason"]),
+                disturbances=[tuple(d) for d in json.loads(at["disturbances"])],
+                D_plant=g["D_plant"][()] if "D_plant" in g else None, noise=g["noise"][()] if "noise" in g else None)
+
+
+def read_rollout(g: h5py.Group) -> dict:
+    """Every dataset and attribute of the rollout group ``g`` in one dict (:func:`read_result`)."""
+    out = {k: g[k][()] for k in g.keys()}
+    out.update({k: g.attrs[k] for k in g.attrs.keys()})
+    return out
+
+
+def read_result(path: str | Path) -> dict:
+    """The whole run file as nested dicts of numpy arrays (for tests, reports and scripts)."""
+    with open_h5(path) as f:
+        res = {
+            "attrs": dict(f.attrs),
+            "config": f["config"][()].decode(),
+            "config_resolved": json.loads(f["config_resolved"][()]),
+        }
+        res["model"] = {k: f["model"][k][()] for k in f["model"].keys()}
+        res["reference"] = {k: f["reference"][k][()] for k in f["reference"].keys()}
+        res["iterations"] = (
+            [read_rollout(f["iterations"][k]) for k in sorted(f["iterations"].keys())] if "iterations" in f
+            else []
+        )
+        res["evaluation"] = read_rollout(f["evaluation"]) if "evaluation" in f else None
+        res["summary"] = {k: f["summary"][k][()] for k in f["summary"].keys()} if "summary" in f else {}
+        for grp in ("stability", "diagnostics"):
+            res[grp] = ({k: f[grp][k][()] for k in f[grp].keys()} | dict(f[grp].attrs)) if grp in f else None
+    return res
 
 
 class _File:
@@ -200,6 +300,12 @@ class RunFile(_File):
         return "" if ds is None else _str(ds[()])
 
     @property
+    def urdf_sources(self) -> dict[str, str]:
+        """Attr ``urdf_source`` of /model and /controller_model, by group name (where stored)."""
+        return {g: str(self.h5[g].attrs["urdf_source"]) for g in (N.MODEL, N.CONTROLLER_MODEL)
+                if g in self.h5 and "urdf_source" in self.h5[g].attrs}
+
+    @property
     def relative_degree(self) -> int | None:
         g = self.h5.get(N.MODEL)
         return int(g.attrs["relative_degree"]) if isinstance(g, h5py.Group) and "relative_degree" in g.attrs else None
@@ -231,6 +337,16 @@ class RunFile(_File):
     def y_d(self) -> np.ndarray | None:
         g = self.h5.get(N.REFERENCE)
         return g["y_d"][()] if isinstance(g, h5py.Group) and "y_d" in g else None
+
+    @property
+    def reference_source(self) -> tuple[bytes, str] | None:
+        """``/reference/source`` (the bytes of a file reference) and its attr ``sha256``; ``None`` when not stored."""
+        if "reference/source" not in self.h5:
+            return None
+        ds = self.h5["reference/source"]
+        data = np.asarray(ds[()], dtype=np.uint8).tobytes()
+        raw_digest = ds.attrs.get("sha256", "")
+        return data, raw_digest.decode("utf-8", "replace") if isinstance(raw_digest, bytes) else str(raw_digest)
 
     def trial_keys(self) -> list[str]:
         """The group names under /iterations in trial order."""
@@ -264,20 +380,20 @@ class RunFile(_File):
     def evaluation(self) -> RolloutData | None:
         return self.trial(None) if N.EVALUATION in self.h5 else None
 
-    def rollout(self, j: int | None, y_d: np.ndarray | None = None):
-        """Trial ``j`` as the simulation's :class:`ilcrun.loop.closed_loop.Rollout`, bit for bit (resume, continue)."""
-        from ilcrun.results.run_writer import ROLLOUT_KEYS, rollout_from_group
-
+    def rollout_fields(self, j: int | None, y_d: np.ndarray | None = None) -> dict[str, Any]:
+        """Trial ``j`` as the keyword arguments of the simulation's :class:`ilcrun.loop.closed_loop.Rollout`, bit for
+        bit (resume, continue): ``Rollout(**run.rollout_fields(j, y_d))``; a damaged trial is one
+        :class:`ResultFileError` line naming the member."""
         g = self.trial_group(j)
-        for key in ROLLOUT_KEYS:
+        for key in N.ROLLOUT_KEYS:
             if key not in g:
                 raise ResultFileError(f"{self.path}: damaged result file: {g.name}/{key}: missing")
         try:
-            ro = rollout_from_group(g, y_d)
+            ro = rollout_fields(g, y_d)
         except (KeyError, OSError, ValueError, TypeError) as exc:
             why = " ".join(f"{exc.__class__.__name__}: {exc}".split())[:200]
             raise ResultFileError(f"{self.path}: damaged result file: {g.name}: cannot be read ({why})") from None
-        if not np.isfinite(ro.u_ff).all() and not ro.diverged:
+        if not np.isfinite(ro["u_ff"]).all() and not ro["diverged"]:
             raise ResultFileError(f"{self.path}: damaged result file: {g.name}/u_ff: not finite in a trial that did "
                                   "not diverge")
         return ro
@@ -434,3 +550,4 @@ def best_points(table: np.ndarray, kappa: np.ndarray | float, n: int = 10, requi
     order = rank_points(table, kappa)
     ok = finished(table) & (feasible(table, kappa) if require_stable else True)
     return np.array([i for i in order if ok[i]][:n], dtype=int)
+

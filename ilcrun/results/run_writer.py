@@ -21,6 +21,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+from typing import Any, Callable
 
 import h5py
 import numpy as np
@@ -31,6 +32,8 @@ from ilcrun.errors import ConfigError, IlcrunError, OutputExistsError
 from ilcrun.results import durable as journal
 from ilcrun.results import names as N
 from ilcrun.results.describe import describe_run
+from ilcrun.results.readers import open_h5, rollout_fields
+from ilcrun.results.readers import read_result as read_result  # moved to the readers; kept importable here
 
 _COMP = dict(compression="gzip", compression_opts=4, shuffle=True)
 ROLLOUT_KEYS = N.ROLLOUT_KEYS
@@ -164,11 +167,13 @@ def check_target(path: Path, force: bool, protect=()) -> None:
         journal.check_replaceable(path, protect=protect)
 
 
-def write_rule_summary(s: h5py.Group, result) -> None:
+def write_rule_summary(s: h5py.Group, result, saturation: Callable[[Any, Any], Any] | None = None) -> None:
     """The learning rules' and input limits' part of /summary (README, file format), written only when used:
     ``extra_rollouts`` (J,) the extra plant rollouts of the update after each learning trial (model_free: 2) and attr
     ``rollouts`` = learning trials + extra rollouts + evaluation; ``saturation`` (J x m) per learning trial and
-    ``saturation_evaluation`` (m) the fraction of samples at which input i was saturated, attr ``effort_limits``."""
+    ``saturation_evaluation`` (m) the fraction of samples at which input i was saturated, attr ``effort_limits``.
+    ``saturation(rollout, limits)`` computes that fraction (the caller's, :func:`ilcrun.rules.base.saturation`);
+    it is needed when the result has input limits."""
     extra = list(getattr(result, "extra_rollouts", []) or [])
     if any(extra):
         per = np.zeros(len(result.iterations), dtype=np.int64)
@@ -177,8 +182,9 @@ def write_rule_summary(s: h5py.Group, result) -> None:
         s.attrs["rollouts"] = int(len(result.iterations) + per.sum() + (result.evaluation is not None))
     lim = getattr(result, "u_lim", None)
     if lim is not None:
-        from ilcrun.rules.base import saturation
-
+        if saturation is None:
+            raise ValueError("write_rule_summary: the result has input limits; pass saturation (the fraction of "
+                             "saturated samples, ilcrun.rules.base.saturation)")
         s.attrs["effort_limits"] = np.asarray(lim, dtype=float)
         if result.iterations:
             _ds(s, "saturation", np.array([saturation(ro, lim) for ro in result.iterations]), compress=False)
@@ -222,19 +228,6 @@ def write_rollout_group(parent: h5py.Group, name: str, ro, compress: bool = True
     g.attrs["reason"] = ro.reason
     g.attrs["disturbances"] = json.dumps(ro.disturbances)
     return g
-
-
-def rollout_from_group(g: h5py.Group, y_d=None):
-    """A :class:`ilcrun.loop.closed_loop.Rollout` from a group written by :func:`write_rollout_group` (bit for bit)."""
-    from ilcrun.loop.closed_loop import Rollout
-
-    arr = {k: g[k][()] for k in ROLLOUT_KEYS}
-    at = g.attrs
-    t_div = float(at["diverged_at"])
-    return Rollout(**arr, y_d=y_d, rms=float(at["rms"]), diverged=bool(at["diverged"]),
-                   diverged_at=None if np.isnan(t_div) else t_div, reason=str(at["reason"]),
-                   disturbances=[tuple(d) for d in json.loads(at["disturbances"])],
-                   D_plant=g["D_plant"][()] if "D_plant" in g else None, noise=g["noise"][()] if "noise" in g else None)
 
 
 def _same_bytes(a, b) -> bool:
@@ -445,10 +438,11 @@ class ResultWriter:
         self._analysis = an
 
     # ------------------------------------------------------------------ resume
-    def resume_trials(self, exp) -> list:
+    def resume_trials(self, exp, make_rollout: Callable[..., Any]) -> list:
         """Take over the finished learning trials of the interrupted run of this target with the same config (the one
-        with the most); returns them as rollouts (empty: nothing to resume). Raises ConfigError when interrupted runs
-        are there but none is of this config."""
+        with the most); returns them as rollouts made by ``make_rollout(**fields)`` (the simulation's
+        :class:`ilcrun.loop.closed_loop.Rollout`; fields: :func:`ilcrun.results.readers.rollout_fields`), empty:
+        nothing to resume. Raises ConfigError when interrupted runs are there but none is of this config."""
         want = exp.loaded.resolved_json()
         urdf = exp.plant.urdf_text
         y_d = np.ascontiguousarray(exp.y_d)
@@ -456,7 +450,7 @@ class ResultWriter:
         best, best_n, other, same_config, ref_changed = None, -1, None, [], None
         for d in self.leftovers:
             try:
-                with h5py.File(d / "header.h5", "r") as h:
+                with open_h5(d / "header.h5") as h:
                     same = (
                         h["config_resolved"][()].decode() == want
                         and h["model/urdf"][()].decode() == urdf
@@ -501,8 +495,8 @@ class ResultWriter:
         pieces = _trial_pieces(best)
         ros = []
         for p in pieces:
-            with h5py.File(p, "r") as f:
-                ro = rollout_from_group(f["rollout"], exp.y_d)
+            with open_h5(p) as f:
+                ro = make_rollout(**rollout_fields(f["rollout"], exp.y_d))
             if ro.diverged:  # the run ended there: simulated again (same result), so that the run ends as it did
                 break
             ros.append(ro)
@@ -510,7 +504,7 @@ class ResultWriter:
         return ros
 
     # ------------------------------------------------------------------ closing
-    def _assemble(self, status: str, message: str, result=None) -> None:
+    def _assemble(self, status: str, message: str, result=None, saturation=None) -> None:
         """The result file ``self.tmp`` from the pieces (+ summary and analysis when finished), fsynced."""
         if not self._header_done:
             if self.f is not None:
@@ -518,7 +512,7 @@ class ResultWriter:
         with h5py.File(self.tmp, "w") as out:
             hdr = self.folder / "header.h5"
             if hdr.exists():
-                with h5py.File(hdr, "r") as h:
+                with open_h5(hdr) as h:
                     copy_members(h, out)
             pieces = _trial_pieces(self.folder)
             if result is not None:
@@ -527,14 +521,14 @@ class ResultWriter:
             if pieces:
                 its = out.create_group(N.ITERATIONS)
                 for p in pieces:
-                    with h5py.File(p, "r") as t:
+                    with open_h5(p) as t:
                         copy_rollout(t["rollout"], its, p.stem.removeprefix("iter_"), ref_t)
             ev = self.folder / "evaluation.h5"
             if ev.exists() and (result is None or result.evaluation is not None):
-                with h5py.File(ev, "r") as t:
+                with open_h5(ev) as t:
                     copy_rollout(t["rollout"], out, N.EVALUATION, ref_t)
             if result is not None:
-                self.write_summary_into(out, result)
+                self.write_summary_into(out, result, saturation)
                 if self._analysis is not None:
                     write_analysis_into(out, self._analysis)
             describe_run(out)
@@ -543,10 +537,10 @@ class ResultWriter:
         journal.fsync_path(self.tmp)
 
     @staticmethod
-    def write_summary_into(f, result) -> None:
+    def write_summary_into(f, result, saturation: Callable[[Any, Any], Any] | None = None) -> None:
         s = write_summary(f, result.rms, len(result.iterations),
                           None if result.evaluation is None else result.evaluation.rms)
-        write_rule_summary(s, result)
+        write_rule_summary(s, result, saturation)
 
     def _place(self, allow_force: bool) -> bool:
         ok = journal.place(self.tmp, self.path, force=self.force and allow_force, own=self.own, protect=self.protect)
@@ -589,11 +583,12 @@ class ResultWriter:
         return self.final_path
 
     @guard_space
-    def finish(self, result) -> Path:
+    def finish(self, result, saturation: Callable[[Any, Any], Any] | None = None) -> Path:
         """Assemble the finished result and place it; raises :class:`ilcrun.results.durable.PlacementRefused` (the
         result
-        kept under ``self.tmp``) when its name was taken while the run was going."""
-        self._assemble(result.status, result.message, result)
+        kept under ``self.tmp``) when its name was taken while the run was going. ``saturation``: see
+        :func:`write_rule_summary` (needed when the result has input limits)."""
+        self._assemble(result.status, result.message, result, saturation)
         if not self._place(allow_force=True):
             self._cleanup()
             raise journal.PlacementRefused(journal.refused_message(self.path, self.tmp), self.tmp)
@@ -639,34 +634,6 @@ def write_analysis_into(f: h5py.File, an) -> None:
             d.create_dataset(k, data=getattr(c, k))
         if c.growth_curve is not None:
             d.create_dataset("growth_curve", data=c.growth_curve)
-
-
-# ---------------------------------------------------------------------- reading
-
-def read_rollout(g: h5py.Group) -> dict:
-    out = {k: g[k][()] for k in g.keys()}
-    out.update({k: g.attrs[k] for k in g.attrs.keys()})
-    return out
-
-
-def read_result(path: str | Path) -> dict:
-    """The whole file as nested dicts of numpy arrays (for tests, reports and scripts)."""
-    with h5py.File(path, "r") as f:
-        res = {
-            "attrs": dict(f.attrs),
-            "config": f["config"][()].decode(),
-            "config_resolved": json.loads(f["config_resolved"][()]),
-        }
-        res["model"] = {k: f["model"][k][()] for k in f["model"].keys()}
-        res["reference"] = {k: f["reference"][k][()] for k in f["reference"].keys()}
-        res["iterations"] = (
-            [read_rollout(f["iterations"][k]) for k in sorted(f["iterations"].keys())] if "iterations" in f else []
-        )
-        res["evaluation"] = read_rollout(f["evaluation"]) if "evaluation" in f else None
-        res["summary"] = {k: f["summary"][k][()] for k in f["summary"].keys()} if "summary" in f else {}
-        for grp in ("stability", "diagnostics"):
-            res[grp] = ({k: f[grp][k][()] for k in f[grp].keys()} | dict(f[grp].attrs)) if grp in f else None
-    return res
 
 
 def _casadi_version() -> str:

@@ -25,10 +25,10 @@ from ilcrun.errors import ConfigError, OutputExistsError
 from ilcrun.results import durable as journal
 from ilcrun.results import names as N
 from ilcrun.results.describe import describe_point, describe_sweep, strip_scales
+from ilcrun.results.readers import rollout_fields
 from ilcrun.results.run_writer import (
     guard_space,
     prepare_folder,
-    rollout_from_group,
     write_rollout_group,
     write_summary,
 )
@@ -330,11 +330,11 @@ class SweepWriter:
                 ros = []
                 for j in range(n):
                     with h5py.File(js[j], "r") as f:
-                        ros.append(rollout_from_group(f["rollout"]))
+                        ros.append(_rollout(f["rollout"]))
             else:
                 last = max(js)
                 with h5py.File(js[last], "r") as f:
-                    ro = rollout_from_group(f["rollout"])
+                    ro = _rollout(f["rollout"])
                     rms = f["rms"][()]
                 ros = [_Done(float(r)) for r in rms[:last]] + [ro]
             out[pt.index] = ros
@@ -525,6 +525,14 @@ class SweepWriter:
         if not ok:
             raise journal.PlacementRefused(journal.refused_message(self.path, self.tmp, "sweep"), self.tmp)
         return self.path
+
+
+def _rollout(g: h5py.Group):
+    """The simulation's rollout of a trial piece (the lazy import of the loop that the run writer's
+    rollout_from_group made; the writer is given the rollout type instead in a later step)."""
+    from ilcrun.loop.closed_loop import Rollout
+
+    return Rollout(**rollout_fields(g))
 
 
 def _prefix(js: dict) -> int:
