@@ -15,6 +15,7 @@ per point) first, then by final RMS. The sweep console and ``ilcrun report`` bot
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +28,7 @@ from ilcrun.results.rollout import RolloutData
 
 __all__ = ["ResultFileError", "RolloutData", "RunFile", "SweepFile", "attr", "best_points", "dataset", "feasible",
            "finished", "json_attr", "json_dataset", "member", "open_h5", "open_result", "rank_points", "read_result",
-           "read_rollout", "read_rollout_data", "rollout_fields", "root_kind", "strings", "text"]
+           "read_rollout", "read_rollout_data", "read_table", "rollout_fields", "root_kind", "strings", "text"]
 
 
 class ResultFileError(IlcrunError):
@@ -551,3 +552,91 @@ def best_points(table: np.ndarray, kappa: np.ndarray | float, n: int = 10, requi
     ok = finished(table) & (feasible(table, kappa) if require_stable else True)
     return np.array([i for i in order if ok[i]][:n], dtype=int)
 
+
+# ---------------------------------------------------------------------------------------------- sweep pieces
+
+
+def read_table(path: str | Path) -> tuple[np.ndarray, dict]:
+    """The /table rows (structured array, as stored) and its attributes."""
+    with open_h5(path) as f:
+        t = f["table"]
+        return t[()], {k: t.attrs[k] for k in t.attrs}
+
+
+def finished_points(path: Path) -> int:
+    """The number of finished points (``done``) of the sweep file ``path``; -1 when it is not a readable sweep file
+    (e.g. killed mid-write)."""
+    try:
+        with open_h5(path, locking=False) as f:
+            if f.attrs.get("kind") != "sweep" or "points" not in f:
+                return -1
+            return sum(1 for g in f["points"].values() if g.attrs.get("done", False))
+    except Exception:  # unreadable (e.g. killed mid-write): not a candidate
+        return -1
+
+
+def check_sweep_resumable(path: Path) -> None:
+    """The finished points of the sweep file ``path`` are readable and complete: a
+    :class:`~ilcrun.results.check.DamagedFileError` naming the damaged member, or ``OSError``."""
+    from ilcrun.results.check import check_sweep_file
+
+    with open_h5(path, locking=False) as f:
+        check_sweep_file(f, str(path), finished_only=True)
+
+
+@dataclass
+class StoredPoint:
+    """A point group ``/points/<id>`` of a sweep file as a resume sees it."""
+
+    gid: str
+    done: bool
+    key: str | None       # attr params_key (None when missing)
+    params: Any           # attr params as stored (None when missing)
+
+
+@dataclass
+class StoredSweep:
+    """What a resume compares of an earlier sweep file: base config text, reference hash, creation time, points."""
+
+    config: str | None
+    reference_sha256: Any
+    created_utc: str
+    points: list[StoredPoint]
+
+
+def read_stored_sweep(path: Path) -> StoredSweep:
+    """The sweep file ``path`` (checked by :func:`check_sweep_resumable`) as a resume compares it."""
+    with open_h5(path, locking=False) as f:
+        pts = []
+        for gid, g in f["points"].items():
+            done = bool(g.attrs.get("done", False))
+            whole = done and "params_key" in g.attrs and "params" in g.attrs
+            pts.append(StoredPoint(gid, done, str(g.attrs["params_key"]) if whole else None,
+                                   g.attrs["params"] if whole else None))
+        return StoredSweep(f["config"][()].decode() if "config" in f else None, f.attrs.get("reference_sha256"),
+                           str(f.attrs.get("created_utc", "")), pts)
+
+
+def read_point_piece(path: Path) -> tuple[str, Any]:
+    """(params key, attr params) of a finished point's piece ``point_<index>.h5`` (raises when unreadable)."""
+    with open_h5(path) as f:
+        return str(f["point"].attrs["params_key"]), f["point"].attrs["params"]
+
+
+def read_trial_piece(path: Path) -> tuple[str, int]:
+    """(params key, trial j) of an unfinished point's trial piece ``trial_<index>_<jjjj>.h5`` (raises when
+    unreadable)."""
+    with open_h5(path) as f:
+        return str(f.attrs["params_key"]), int(f.attrs["j"])
+
+
+def read_trial_piece_rollout(path: Path) -> tuple[dict[str, Any], np.ndarray]:
+    """The rollout of a trial piece as :func:`rollout_fields` and the RMS of trials 0 .. j stored with it."""
+    with open_h5(path) as f:
+        return rollout_fields(f["rollout"]), f["rms"][()]
+
+
+def read_trial_piece_fields(path: Path) -> dict[str, Any]:
+    """The rollout of a trial piece as :func:`rollout_fields`."""
+    with open_h5(path) as f:
+        return rollout_fields(f["rollout"])

@@ -14,18 +14,26 @@ import datetime as _dt
 import json
 import math
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Callable, Protocol
 
 import h5py
 import numpy as np
 
 from ilcrun import SCHEMA_VERSION, __version__
-from ilcrun.errors import ConfigError, OutputExistsError
+from ilcrun.errors import OutputExistsError
 from ilcrun.results import durable as journal
 from ilcrun.results import names as N
 from ilcrun.results.describe import describe_point, describe_sweep, strip_scales
-from ilcrun.results.readers import rollout_fields
+from ilcrun.results.readers import (
+    open_h5,
+    read_point_piece,
+    read_trial_piece,
+    read_trial_piece_fields,
+    read_trial_piece_rollout,
+)
+from ilcrun.results.readers import read_table as read_table  # moved to the readers; kept importable here
 from ilcrun.results.run_writer import (
     guard_space,
     prepare_folder,
@@ -33,8 +41,50 @@ from ilcrun.results.run_writer import (
     write_summary,
 )
 
-if TYPE_CHECKING:
-    from ilcrun.sweep import Point, Sweep
+
+class PlanPoint(Protocol):
+    """A point as the writer needs it (:class:`ilcrun.sweep.Point` is one): its index, identity and parameters."""
+
+    @property
+    def index(self) -> int: ...
+
+    @property
+    def key(self) -> str: ...
+
+    @property
+    def params(self) -> dict[str, Any]: ...
+
+
+@dataclass
+class SweepPlan:
+    """What the sweep writer needs of a sweep, as plain data (made by :func:`ilcrun.sweep.resume.plan_of`)."""
+
+    name: str
+    text: str                          # the sweep file's YAML text (/sweep)
+    base_text: str                     # the base config's YAML text (/config)
+    sweep_path: Path                   # the sweep file (protected: never replaced)
+    base_path: Path                    # the base config file (protected)
+    axis_names: list[str]
+    points: list[Any]                  # PlanPoint: every point of the sweep, in order
+    store: str                         # summary | last | all
+    tol: float                         # attr tol of /table
+    kappa: float                       # the base config's kappa (attr kappa of /table)
+    #: sha256 of the base config's reference file ('' unless it reads one), computed when asked (each write of it)
+    reference_sha256: Callable[[], str] = field(default=lambda: "")
+
+
+@dataclass
+class Resumable:
+    """What a resume takes over (decided by :func:`ilcrun.sweep.resume.gather`): the finished points, the finished
+    trials of unfinished points, and where they came from."""
+
+    done: dict[str, tuple[Path, str]] = field(default_factory=dict)   # params key -> (file, group)
+    partial: dict[str, dict[int, Path]] = field(default_factory=dict)  # params key -> {trial j: piece}
+    source: Path | None = None
+    merged_files: list[Path] = field(default_factory=list)
+    merged_folders: list[Path] = field(default_factory=list)
+    own: tuple[int, int] | None = None
+    created: str | None = None
 
 # --------------------------------------------------------------------------- pieces of the run folder
 
@@ -143,40 +193,47 @@ class SweepWriter:
     the run folder ``.<name>.<pid>.run/`` (see :mod:`ilcrun.results.durable`); :meth:`finish` assembles the sweep
     file under
     ``.<name>.<pid>.tmp`` and places it (never over a file that appeared meanwhile, unless ``force``). A fresh sweep
-    never replaces an existing file without ``force``. With ``resume`` the finished points of the existing file, of
-    temporary files and run folders that dead sweeps of the same target left behind are kept (matched by their
-    parameter values), and the finished trials of their unfinished points are continued (:meth:`starts_for`).
+    never replaces an existing file without ``force``. With ``gather`` (a resume) the finished points of the existing
+    file, of temporary files and run folders that dead sweeps of the same target left behind are kept, as that policy
+    (:func:`ilcrun.sweep.resume.gather`) decided, and the finished trials of their unfinished points are continued
+    (:meth:`starts_for`). The sweep itself comes in as plain data (:class:`SweepPlan`); this module imports nothing
+    of :mod:`ilcrun.sweep`, :mod:`ilcrun.config` or :mod:`ilcrun.reference`.
     """
 
-    def __init__(self, path: str | Path, sweep: Sweep, force: bool = False, resume: bool = False, protect=()):
+    def __init__(self, path: str | Path, plan: SweepPlan, force: bool = False,
+                 gather: Callable[[Path], Resumable] | None = None, protect=(),
+                 make_rollout: Callable[..., Any] | None = None):
+        """``gather``: the resume (``--resume``), called with the target once it is known not to be protected: what
+        may be taken over (:func:`ilcrun.sweep.resume.gather`). ``make_rollout(**fields)``: the simulation's
+        rollout from a stored trial (:meth:`starts_for`)."""
         self.path = Path(path)
-        self.sweep = sweep
+        self.plan = plan
         self.force = force
-        self.resume = resume
-        self.protect = [Path(p) for p in (sweep.path, sweep.base.path, *protect) if p is not None]
-        journal.protect_as(sweep.path, "sweep file")
-        assert sweep.base.path is not None  # the base config is loaded from its file
-        journal.protect_as(sweep.base.path, "base config")
+        self.resume = gather is not None
+        self.make_rollout = make_rollout
+        self.protect = [Path(p) for p in (plan.sweep_path, plan.base_path, *protect) if p is not None]
+        journal.protect_as(plan.sweep_path, "sweep file")
+        assert plan.base_path is not None  # the base config is loaded from its file
+        journal.protect_as(plan.base_path, "base config")
         if self.path.exists() and self.path.is_dir():
             raise OutputExistsError(f"{self.path}: is a directory, not a result file")
         for p in self.protect:
             if self.path.exists() and p.exists() and os.path.samefile(self.path, p):
                 journal.check_replaceable(self.path, protect=[p])
-        self.done: dict[str, tuple[Path, str]] = {}        # params key -> (file, group) of the finished point
-        self.partial: dict[str, dict[int, Path]] = {}       # params key -> {trial j: piece} of unfinished points
-        self.source: Path | None = None
-        self.merged_files: list[Path] = []
-        self.merged_folders: list[Path] = []
-        self.own: tuple[int, int] | None = None
-        self.created: str | None = None
         self.leftovers: list[Path] = []
-        if resume:
-            self._gather()
+        if gather is not None:
+            got = gather(self.path)
         else:
+            got = Resumable()
             self.leftovers = journal.useful_leftovers(self.path, "*_*.h5") + journal.leftover_tmp_files(self.path)
-        if resume:
-            pass
-        elif (self.path.exists() or self.path.is_symlink()) and not force:
+        self.done: dict[str, tuple[Path, str]] = got.done          # params key -> (file, group) of the finished point
+        self.partial: dict[str, dict[int, Path]] = got.partial     # params key -> {trial j: piece} of unfinished points
+        self.source: Path | None = got.source
+        self.merged_files: list[Path] = got.merged_files
+        self.merged_folders: list[Path] = got.merged_folders
+        self.own: tuple[int, int] | None = got.own
+        self.created: str | None = got.created
+        if gather is None and (self.path.exists() or self.path.is_symlink()) and not force:
             raise OutputExistsError(
                 f"{self.path}: result file exists; use --resume to complete it, --force to replace it "
                 "or -o to choose another file"
@@ -189,153 +246,40 @@ class SweepWriter:
         self.f = None
         self.final_path: Path | None = None
         self.refused = False
-        names = sweep.axis_names
-        vals = {a: [pt.params[a] for pt in sweep.points] for a in names}
+        names = plan.axis_names
+        vals = {a: [pt.params[a] for pt in plan.points] for a in names}
         self.dtype = np.dtype([(a, _column_dtype(vals[a])) for a in names] + TABLE_FIELDS)
-        self.width = max(4, len(str(max(0, len(sweep.points) - 1))))
+        self.width = max(4, len(str(max(0, len(plan.points) - 1))))
 
     # ------------------------------------------------------------------ resume
-    @staticmethod
-    def _finished(path: Path) -> int:
-        try:
-            with h5py.File(path, "r", locking=False) as f:
-                if f.attrs.get("kind") != "sweep" or "points" not in f:
-                    return -1
-                return sum(1 for g in f["points"].values() if g.attrs.get("done", False))
-        except Exception:  # unreadable (e.g. killed mid-write): not a candidate
-            return -1
-
-    def _not_in_sweep(self, where, gid, params) -> ConfigError:
-        return ConfigError(f"{where}: --resume: point {gid} ({params}) is not a point of {self.sweep.path.name}; "
-                           "use --force to start over or -o for another file")
-
-    def _reference_sha256(self) -> str:
-        """sha256 of the base config's reference file (``kind: file``; '' otherwise or when it cannot be read: the
-        run itself then says why). Points that vary reference.path are not covered."""
-        import hashlib
-
-        from ilcrun.config import FileReference
-        from ilcrun.reference.base import resolve_reference_path
-
-        ref = self.sweep.base.config.reference
-        if ref.kind != "file":
-            return ""
-        assert isinstance(ref, FileReference)  # the kind tag selects the member
-        try:
-            path = resolve_reference_path(ref.path, self.sweep.base.base_dir)
-            return hashlib.sha256(path.read_bytes()).hexdigest()
-        except OSError:
-            return ""
-
-    def _reference_changed(self, where, stored) -> ConfigError | None:
-        if stored is None or str(stored) == self._reference_sha256():
-            return None  # a file of an older version has no reference_sha256: not checked
-        from ilcrun.config import FileReference
-
-        ref = self.sweep.base.config.reference
-        assert isinstance(ref, FileReference)  # a stored hash that differs: the same base, reading a file
-        return ConfigError(f"{where}: --resume: the reference file reference.path = "
-                           f"'{ref.path}' has changed since this file was written (its "
-                           "content differs); use --force to start over or -o for another file")
-
-    def _changed(self, where) -> ConfigError:
-        return ConfigError(f"{where}: --resume: the base config {self.sweep.base.path} has changed since this file was "
-                           "written; use --force to start over or -o for another file")
-
-    def _gather(self) -> None:
-        """Finished points and trials of the existing file and of what dead sweeps of this target left."""
-        keys = {pt.key for pt in self.sweep.points}
-        files = []
-        if self.path.exists():
-            if self._finished(self.path) < 0:
-                raise ConfigError(f"{self.path}: --resume: not a readable sweep result file")
-            files.append(self.path)
-            self.own = journal.identity(self.path)
-        files += [p for p in journal.leftover_tmp_files(self.path) if self._finished(p) >= 0]
-        for file in files:
-            _check_resumable(file)
-            with h5py.File(file, "r", locking=False) as f:
-                if (f["config"][()].decode() if "config" in f else None) != self.sweep.base.text:
-                    raise self._changed(file)
-                err = self._reference_changed(file, f.attrs.get("reference_sha256"))
-                if err is not None:
-                    raise err
-                self.created = self.created or str(f.attrs.get("created_utc", "")) or None
-                for gid, g in f["points"].items():
-                    if not g.attrs.get("done", False):
-                        continue
-                    if "params_key" not in g.attrs or "params" not in g.attrs:
-                        raise ConfigError(
-                            f"{file}: --resume: /points/{gid} has no attribute params_key (the point's "
-                            "identity); the file is damaged: use --force to start over or -o for another file"
-                        )
-                    key = str(g.attrs["params_key"])
-                    if key not in keys:
-                        raise self._not_in_sweep(file, gid, g.attrs["params"])
-                    self.done.setdefault(key, (file, f"points/{gid}"))
-            if file != self.path:
-                self.merged_files.append(file)
-            self.source = self.source or file
-        for d in journal.useful_leftovers(self.path, "*_*.h5"):
-            meta = journal.read_json(d / "meta.json")
-            if not meta or meta.get("kind") != "sweep":
-                continue
-            if meta.get("base_text") != self.sweep.base.text:
-                raise self._changed(d)
-            err = self._reference_changed(d, meta.get("reference_sha256"))
-            if err is not None:
-                raise err
-            self.created = self.created or meta.get("created_utc")
-            for p in sorted(d.glob("point_*.h5")):
-                try:
-                    with h5py.File(p, "r") as f:
-                        key, params = str(f["point"].attrs["params_key"]), f["point"].attrs["params"]
-                except Exception:  # pieces are whole or absent; anything else is not ours
-                    continue
-                if key not in keys:
-                    raise self._not_in_sweep(d, p.stem.removeprefix("point_"), params)
-                self.done.setdefault(key, (p, "point"))
-            for p in sorted(d.glob("trial_*.h5")):
-                try:
-                    with h5py.File(p, "r") as f:
-                        key, j = str(f.attrs["params_key"]), int(f.attrs["j"])
-                except Exception:
-                    continue
-                self.partial.setdefault(key, {})[j] = p
-            self.merged_folders.append(d)
-            self.source = self.source or d
-        for key in list(self.partial):
-            if key in self.done or key not in keys:
-                del self.partial[key]
-
     def partial_trials(self) -> int:
         """Finished learning trials of unfinished points taken over by this resume."""
         n = 0
         for js in self.partial.values():
-            n += (max(js) + 1) if self.sweep.spec.store != "all" else _prefix(js)
+            n += (max(js) + 1) if self.plan.store != "all" else prefix_length(js)
         return n
 
-    def starts_for(self, points: list[Point]) -> dict[int, list]:
+    def starts_for(self, points: list[Any]) -> dict[int, list]:
         """Point index -> its finished trials to continue from (store all: every rollout; else the last one, the
-        earlier ones by their RMS)."""
+        earlier ones by their RMS), each made by ``make_rollout(**fields)`` (fields:
+        :func:`ilcrun.results.readers.rollout_fields`)."""
         out = {}
         for pt in points:
             js = self.partial.get(pt.key)
             if not js:
                 continue
-            if self.sweep.spec.store == "all":
-                n = _prefix(js)
+            assert self.make_rollout is not None, "a writer that resumes trials is given make_rollout"
+            if self.plan.store == "all":
+                n = prefix_length(js)
                 if n == 0:
                     continue
                 ros = []
                 for j in range(n):
-                    with h5py.File(js[j], "r") as f:
-                        ros.append(_rollout(f["rollout"]))
+                    ros.append(self.make_rollout(**read_trial_piece_fields(js[j])))
             else:
                 last = max(js)
-                with h5py.File(js[last], "r") as f:
-                    ro = _rollout(f["rollout"])
-                    rms = f["rms"][()]
+                fields, rms = read_trial_piece_rollout(js[last])
+                ro = self.make_rollout(**fields)
                 ros = [_Done(float(r)) for r in rms[:last]] + [ro]
             out[pt.index] = ros
         return out
@@ -350,9 +294,9 @@ class SweepWriter:
                 "kind": "sweep",
                 "target": str(self.path),
                 "created_utc": self.created or _now(),
-                "base_text": self.sweep.base.text,
-                "sweep_text": self.sweep.text,
-                "reference_sha256": self._reference_sha256(),
+                "base_text": self.plan.base_text,
+                "sweep_text": self.plan.text,
+                "reference_sha256": self.plan.reference_sha256(),
             },
         )
         return self
@@ -369,7 +313,7 @@ class SweepWriter:
     def _row(self, g: h5py.Group) -> np.ndarray:
         row = np.zeros(1, dtype=self.dtype)
         params = json.loads(g.attrs["params"])
-        for a in self.sweep.axis_names:
+        for a in self.plan.axis_names:
             v = params[a]
             row[a] = _cell_text(v) if self.dtype[a].kind == "O" else v
         for name in ROW_ATTRS:
@@ -380,9 +324,9 @@ class SweepWriter:
     def _new_table(self, f: h5py.File, ids: list[str]) -> None:
         rows = np.concatenate([self._row(f["points"][i]) for i in ids]) if ids else np.zeros(0, dtype=self.dtype)
         t = f.create_dataset("table", data=rows, maxshape=(None,), chunks=(64,), dtype=self.dtype)
-        t.attrs["axes"] = json.dumps(self.sweep.axis_names)
-        t.attrs["kappa"] = float(self.sweep.base.config.controller.kappa)
-        t.attrs["tol"] = float(self.sweep.spec.tol)
+        t.attrs["axes"] = json.dumps(self.plan.axis_names)
+        t.attrs["kappa"] = float(self.plan.kappa)
+        t.attrs["tol"] = float(self.plan.tol)
         t.attrs["columns"] = json.dumps(list(self.dtype.names or ()))
         t.attrs["units"] = json.dumps(TABLE_UNITS)
         t.attrs["description"] = N.DATASETS[("root", N.TABLE)][2]
@@ -406,11 +350,10 @@ class SweepWriter:
 
     def _own_points(self) -> None:
         """Points the local workers finished and wrote as pieces before their chunk came back (interrupted)."""
-        keys = {pt.key for pt in self.sweep.points}
+        keys = {pt.key for pt in self.plan.points}
         for p in sorted(self.folder.glob("point_*.h5")) if self.folder.exists() else ():
             try:
-                with h5py.File(p, "r") as f:
-                    key = str(f["point"].attrs["params_key"])
+                key, _ = read_point_piece(p)
             except Exception:
                 continue
             if key in keys and key not in self.done:
@@ -422,11 +365,10 @@ class SweepWriter:
         self._own_points()
         trials: dict[str, int] = {}
         for key, js in self.partial.items():
-            trials[key] = (max(js) + 1) if self.sweep.spec.store != "all" else _prefix(js)
+            trials[key] = (max(js) + 1) if self.plan.store != "all" else prefix_length(js)
         for p in self.folder.glob("trial_*.h5") if self.folder.exists() else ():
             try:
-                with h5py.File(p, "r") as f:
-                    key, j = str(f.attrs["params_key"]), int(f.attrs["j"])
+                key, j = read_trial_piece(p)
             except Exception:
                 continue
             if key not in self.done:
@@ -436,7 +378,7 @@ class SweepWriter:
 
     # ------------------------------------------------------------------ closing
     def _assemble(self, status: str, message: str) -> None:
-        sw = self.sweep
+        sw = self.plan
         opened: dict[Path, h5py.File] = {}
         try:
             with h5py.File(self.tmp, "w") as f:
@@ -451,8 +393,8 @@ class SweepWriter:
                 a["pinocchio_version"] = pin.__version__
                 if self.source is not None:
                     a["resumed_utc"] = _now()
-                _text(f, "config", sw.base.text)
-                a["reference_sha256"] = self._reference_sha256()  # '' unless the base reads a reference file
+                _text(f, "config", sw.base_text)
+                a["reference_sha256"] = sw.reference_sha256()  # '' unless the base reads a reference file
                 _text(f, "sweep", sw.text)
                 pts = f.create_group("points")
                 ids = []
@@ -462,11 +404,11 @@ class SweepWriter:
                     file, grp = self.done[pt.key]
                     gid = self._id(pt.index)
                     if grp == "point":  # a piece: opened, copied, closed (a sweep may have many thousands)
-                        with h5py.File(file, "r") as src:
+                        with open_h5(file) as src:
                             src.copy(src[grp], pts, name=gid)
                     else:  # a point of an earlier sweep file: that file stays open for its other points
                         if file not in opened:
-                            opened[file] = h5py.File(file, "r", locking=False)
+                            opened[file] = open_h5(file, locking=False)
                         opened[file].copy(opened[file][grp], pts, name=gid)
                     pts[gid].attrs["index"] = pt.index
                     strip_scales(pts[gid])  # a point of an earlier file: its scales pointed into that file
@@ -514,7 +456,7 @@ class SweepWriter:
 
     @guard_space
     def finish(self) -> Path:
-        missing = len(self.sweep.points) - len(self.done)
+        missing = len(self.plan.points) - len(self.done)
         self._assemble(
             "complete" if missing == 0 else "incomplete", "" if missing == 0 else f"{missing} points missing"
         )
@@ -527,36 +469,12 @@ class SweepWriter:
         return self.path
 
 
-def _rollout(g: h5py.Group):
-    """The simulation's rollout of a trial piece (the lazy import of the loop that the run writer's
-    rollout_from_group made; the writer is given the rollout type instead in a later step)."""
-    from ilcrun.loop.closed_loop import Rollout
-
-    return Rollout(**rollout_fields(g))
-
-
-def _prefix(js: dict) -> int:
+def prefix_length(js: dict) -> int:
+    """The number of trials 0, 1, ... in ``js`` without a gap."""
     n = 0
     while n in js:
         n += 1
     return n
-
-
-def _check_resumable(path: Path) -> None:
-    """The finished points of a file to resume are readable and complete (one line naming the damaged member)."""
-    from ilcrun.results.check import DamagedFileError, check_sweep_file
-
-    try:
-        with h5py.File(path, "r", locking=False) as f:
-            check_sweep_file(f, str(path), finished_only=True)
-    except DamagedFileError as exc:
-        raise ConfigError(
-            f"{exc} (--resume cannot continue from it; use --force to start over or -o for another file)"
-        ) from None
-    except OSError as exc:
-        raise ConfigError(
-            f"{path}: --resume: not a readable sweep result file ({' '.join(str(exc).split())[:160]})"
-        ) from None
 
 
 def _text(group: h5py.Group, name: str, text: str) -> None:
@@ -565,13 +483,3 @@ def _text(group: h5py.Group, name: str, text: str) -> None:
 
 def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-
-
-# --------------------------------------------------------------------------- reading
-
-
-def read_table(path: str | Path) -> tuple[np.ndarray, dict]:
-    """The /table rows (structured array) and its attributes."""
-    with h5py.File(path, "r") as f:
-        t = f["table"]
-        return t[()], {k: t.attrs[k] for k in t.attrs}

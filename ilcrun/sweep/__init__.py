@@ -17,19 +17,20 @@ Points are simulated by :func:`~ilcrun.sweep.work.run_chunk` (one lockstep batch
 chunk), locally
 or on Dask workers (:mod:`ilcrun.sweep.executors`); every finished point, and the latest finished trial of every
 unfinished point, is a durable piece of the sweep's run folder as soon as it is done
-(:class:`ilcrun.results.SweepWriter`,
-:mod:`ilcrun.results.durable`), so an interrupted sweep keeps every finished trial and ``--resume`` completes it.
+(:class:`ilcrun.sweep.resume.SweepWriter`, :mod:`ilcrun.results.durable`), so an interrupted sweep keeps every
+finished trial and ``--resume`` completes it.
 
 The package: :mod:`.spec` (the sweep file and its points), :mod:`.work` (chunks and running one), :mod:`.batch`
 (points as lockstep lanes of the closed-loop core), :mod:`.executors` (where chunks run), :mod:`.run` (the whole
-sweep). The sweep's result file is written and read by :mod:`ilcrun.results`.
+sweep), :mod:`.resume` (what a resume may take over; the sweep's writer). The sweep's result file is written and
+read by :mod:`ilcrun.results`.
 """
 
 from __future__ import annotations
 
-from ilcrun.results.readers import best_points
-from ilcrun.results.sweep_writer import SweepWriter, read_table
+from ilcrun.results.readers import best_points, read_table
 from ilcrun.sweep.executors import DaskExecutor, Executor, LocalExecutor
+from ilcrun.sweep.resume import SweepWriter
 from ilcrun.sweep.run import default_chunk_size, run_sweep
 from ilcrun.sweep.spec import Point, Sweep, SweepSpec, load_sweep_spec, params_key
 from ilcrun.sweep.work import Chunk, make_chunks, point_summary, run_chunk
