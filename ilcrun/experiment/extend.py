@@ -52,7 +52,7 @@ def _check_source(path: Path, n: int) -> int:
         status, message = run.status, run.message
         keys = run.trial_keys()
         iterations = run.config_resolved.get("iterations")
-        diverged = [k for k in keys if bool(run.h5[N.ITERATIONS][k].attrs.get("diverged", False))]
+        diverged = run.diverged_trials()
     if status == N.STATUS_DIVERGED or diverged:
         where = f" (trial {diverged[0]})" if diverged else ""
         raise ContinueError(f"{path}: status = diverged{where}: {message or 'the run diverged'}; a diverged run has "

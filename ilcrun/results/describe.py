@@ -85,7 +85,7 @@ def strip_scales(g: h5py.Group) -> None:
     g.visititems(visit)
 
 
-def _fill_units(units: str, subst: dict[str, str]) -> str:
+def fill_units(units: str, subst: dict[str, str]) -> str:
     for k, v in subst.items():
         units = units.replace(k, v)
     return units
@@ -97,7 +97,7 @@ def _annotate(ds: h5py.Dataset, kind: str, name: str, scope: _Scope, subst: dict
         units, dims, desc = "", tuple(f"{name}_{i}" for i in range(ds.ndim)), "(not described)"
     else:
         units, dims, desc = spec
-    ds.attrs["units"] = _fill_units(units, subst)
+    ds.attrs["units"] = fill_units(units, subst)
     ds.attrs["description"] = desc
     if ds.ndim != len(dims):  # an unexpected shape: name the axes after the dataset rather than guess
         dims = tuple(f"{name}_{i}" for i in range(ds.ndim))
@@ -119,7 +119,7 @@ def _annotate_group(g: h5py.Group, kind: str, scope: _Scope, subst: dict[str, st
             _annotate(obj, kind, name, scope, subst)
 
 
-def _units(f: h5py.Group, model_path: str) -> dict[str, str]:
+def unit_substitutions(f: h5py.Group, model_path: str) -> dict[str, str]:
     """{q}: rad (or m for prismatic joints), {y}: the output's unit, {u}: N m (N for prismatic inputs)."""
     joint_u, out_u, in_u = "rad", "rad", "N m"
     model = f if model_path in ("", ".") else f.get(model_path)
@@ -180,7 +180,7 @@ def describe_run(f: h5py.File) -> None:
     root)."""
     t = f[N.REFERENCE]["t"][()] if N.REFERENCE in f and "t" in f[N.REFERENCE] else None
     scope = _Scope(f, _coord_values(f, N.MODEL, t))
-    subst = _units(f, N.MODEL)
+    subst = unit_substitutions(f, N.MODEL)
     _describe_tree(f, scope, subst, root_kind="root")
 
 
@@ -197,7 +197,7 @@ def describe_point(g: h5py.Group, model: h5py.Group | None = None) -> None:
                 break
     src = model if model is not None else g
     scope = _Scope(g, _coord_values(src, "" if model is None else N.MODEL, t))
-    subst = _units(src, "" if model is None else N.MODEL)
+    subst = unit_substitutions(src, "" if model is None else N.MODEL)
     _describe_tree(g, scope, subst, root_kind="point")
     for name, obj in list(g.items()):  # coordinates no array used (no rollout stored): scales all the same
         if name in N.DIMS and isinstance(obj, h5py.Dataset) and obj.ndim == 1 and not obj.is_scale:

@@ -54,7 +54,7 @@ def open_result(path: str | Path, kind: str | None = None) -> h5py.File:
     if not p.is_file():
         raise ResultFileError(f"{p}: file not found" if not p.exists() else f"{p}: not a regular file")
     try:
-        f = h5py.File(p, "r")
+        f = open_h5(p)
     except OSError as exc:
         raise ResultFileError(f"{p}: not an HDF5 file ({' '.join(str(exc).split())[:160]})") from None
     try:
@@ -355,6 +355,10 @@ class RunFile(_File):
         if not isinstance(g, h5py.Group):
             return []
         return sorted(g.keys(), key=lambda k: int(k) if k.isdigit() else 10**9)
+
+    def diverged_trials(self) -> list[str]:
+        """The group names under /iterations of the trials whose attr ``diverged`` is true, in trial order."""
+        return [k for k in self.trial_keys() if bool(self.h5[N.ITERATIONS][k].attrs.get("diverged", False))]
 
     @property
     def n_trials(self) -> int:

@@ -39,12 +39,12 @@ def trial_dataset(path: str | Path, trial: int | str | None) -> "xarray.Dataset"
     """Learning trial ``trial`` (an int j) or the evaluation rollout (``"evaluation"`` or ``None``) of a run file as
     an ``xarray.Dataset``; the rollout's attributes (rms, diverged, ...) are the Dataset's attributes."""
     xr = _need("xarray")
-    from ilcrun.results.describe import _fill_units, _units, output_names
+    from ilcrun.results.describe import fill_units, output_names, unit_substitutions
 
     j = None if trial is None or trial == N.EVALUATION else int(trial)
     with RunFile(path) as run:
         g = run.trial_group(j)
-        subst = _units(run.h5, N.MODEL)
+        subst = unit_substitutions(run.h5, N.MODEL)
         try:
             out_desc = json.loads(run.h5[N.MODEL].attrs.get("output", "{}")) if N.MODEL in run.h5 else {}
         except (TypeError, ValueError):
@@ -57,7 +57,7 @@ def trial_dataset(path: str | Path, trial: int | str | None) -> "xarray.Dataset"
             arr = g[key][()]
             if arr.ndim != len(dims):
                 dims = tuple(f"{key}_{i}" for i in range(arr.ndim))
-            data_vars[key] = (dims, arr, {"units": _fill_units(units, subst), "description": desc})
+            data_vars[key] = (dims, arr, {"units": fill_units(units, subst), "description": desc})
         t = g["t"][()]
         shapes = {d: s for v in data_vars.values() for d, s in zip(v[0], v[1].shape, strict=True)}
         coords: dict[str, tuple] = {"time": ("time", t, {"units": "s", "description": N.DIMS["time"]})}
