@@ -26,20 +26,20 @@ from ilcrun.errors import OutputExistsError
 from ilcrun.results import durable as journal
 from ilcrun.results import names as N
 from ilcrun.results.describe import describe_point, describe_sweep, strip_scales
-from ilcrun.results.readers import (
-    open_h5,
-    read_point_piece,
-    read_trial_piece,
-    read_trial_piece_fields,
-    read_trial_piece_rollout,
-)
-from ilcrun.results.readers import read_table as read_table  # moved to the readers; kept importable here
+from ilcrun.results.readers import open_h5
 from ilcrun.results.run_writer import (
     guard_space,
     prepare_folder,
     write_rollout_group,
     write_summary,
 )
+from ilcrun.results.sweep_readers import (
+    read_point_piece,
+    read_trial_piece,
+    read_trial_piece_fields,
+    read_trial_piece_rollout,
+)
+from ilcrun.results.sweep_readers import read_table as read_table  # moved to the sweep readers; kept importable here
 
 
 class PlanPoint(Protocol):

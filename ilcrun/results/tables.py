@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ilcrun.results import names as N
-from ilcrun.results.readers import RunFile, SweepFile
+from ilcrun.results.readers import RunFile
+from ilcrun.results.sweep_readers import SweepFile
 
 if TYPE_CHECKING:
     import pandas

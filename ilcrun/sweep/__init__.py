@@ -28,7 +28,7 @@ read by :mod:`ilcrun.results`.
 
 from __future__ import annotations
 
-from ilcrun.results.readers import best_points, read_table
+from ilcrun.results.sweep_readers import best_points, read_table
 from ilcrun.sweep.executors import DaskExecutor, Executor, LocalExecutor
 from ilcrun.sweep.resume import SweepWriter
 from ilcrun.sweep.run import default_chunk_size, run_sweep

@@ -21,7 +21,7 @@ from ilcrun.reference.base import resolve_reference_path
 from ilcrun.results import durable as journal
 from ilcrun.results import sweep_writer as results_sweep
 from ilcrun.results.check import DamagedFileError
-from ilcrun.results.readers import (
+from ilcrun.results.sweep_readers import (
     check_sweep_resumable,
     finished_points,
     read_point_piece,
