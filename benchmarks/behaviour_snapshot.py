@@ -16,7 +16,8 @@ Usage::
 
 ``compare`` reads the two records with h5py alone (no ilcrun import, so it does not depend on the layout it checks):
 every dataset must hold the same values (bitwise; NaN equals NaN) and the same attributes, except the volatile ones
-(creation time, host, process, versions, absolute paths of the checkout), and every text must be the same after the
+(creation time, host, process, versions, absolute paths of the checkout; object references, as in the dimension
+scales' attributes, are compared by the path they point to), and every text must be the same after the
 checkout's path and wall-clock figures are masked. It exits 0 when nothing differs and 1 with one line per
 difference otherwise. Both records must come from the same machine and library build (bitwise identity holds only
 there).
@@ -48,7 +49,7 @@ BAD = [
     ("iterations", ["--set", "iterations=many"]),
 ]
 VOLATILE_ATTRS = {"created_utc", "ilcrun_version", "hostname", "pid", "python_version", "host", "started_utc",
-                  "finished_utc", "wall_time_s", "elapsed_s", "versions"}
+                  "finished_utc", "wall_time_s", "elapsed_s", "versions", "wall_s"}
 _TIME = re.compile(r"\d+(\.\d+)?\s?(s|ms|min)\b")
 
 
@@ -108,8 +109,32 @@ def _attrs(obj, prefix: str, diffs: list[str], a, b, roots) -> None:
             sb = vb.decode() if isinstance(vb, bytes) else str(vb)
             if _mask(sa, *roots[0]) != _mask(sb, *roots[1]):
                 diffs.append(f"{prefix}@{k}: {sa[:60]!r} != {sb[:60]!r}")
+        elif _has_refs(va) or _has_refs(vb):  # dimension scales (DIMENSION_LIST, REFERENCE_LIST): compare targets
+            pa, pb = _plain(va, a.file), _plain(vb, b.file)
+            if repr(pa) != repr(pb):
+                diffs.append(f"{prefix}@{k}: references {pa!r} != {pb!r}")
         elif not np.array_equal(np.asarray(va), np.asarray(vb), equal_nan=np.asarray(va).dtype.kind == "f"):
             diffs.append(f"{prefix}@{k}: {va!r} != {vb!r}")
+
+
+def _has_refs(v) -> bool:
+    """Whether an attribute value holds HDF5 object references (object or compound arrays)."""
+    arr = np.asarray(v)
+    return arr.dtype.kind == "O" or arr.dtype.names is not None or isinstance(v, h5py.Reference)
+
+
+def _plain(v, f):
+    """An attribute value with every object reference replaced by the path of the object it points to (references
+    are file addresses, which differ between two files with the same content)."""
+    if isinstance(v, h5py.Reference):
+        return f[v].name if v else None
+    if isinstance(v, np.void) and v.dtype.names:
+        return tuple(_plain(v[n], f) for n in v.dtype.names)
+    if isinstance(v, np.ndarray) and (v.dtype.kind == "O" or v.dtype.names):
+        return [_plain(x, f) for x in v]
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return v
 
 
 def compare_h5(fa: Path, fb: Path, roots) -> list[str]:
@@ -139,8 +164,15 @@ def compare_h5(fa: Path, fb: Path, roots) -> list[str]:
                     elif va.dtype.names is None and not np.array_equal(va, vb, equal_nan=va.dtype.kind in "fc"):
                         diffs.append(f"{fa.name}:/{n}: values differ (max |d| "
                                      f"{np.nanmax(np.abs(va.astype(float) - vb.astype(float))):.3g})")
-                    elif va.dtype.names is not None and va.tobytes() != vb.tobytes():
-                        diffs.append(f"{fa.name}:/{n}: table values differ")
+                    elif va.dtype.names is not None:  # a table: field by field (text fields are pointers in memory)
+                        for fld in va.dtype.names:
+                            if fld in VOLATILE_ATTRS:  # the table's wall-clock column
+                                continue
+                            xa, xb = va[fld], vb[fld]
+                            same = (_plain(xa, a) == _plain(xb, b)) if xa.dtype.kind == "O" else np.array_equal(
+                                xa, xb, equal_nan=xa.dtype.kind in "fc")
+                            if not same:
+                                diffs.append(f"{fa.name}:/{n}: table column {fld!r} differs")
     return diffs
 
 

@@ -28,7 +28,7 @@ from ilcrun.law.mixed import MixedILCLaw, QFilter
 from ilcrun.model.arm import ArmModel, example_robot_data_dir
 from ilcrun.model.outputs import LinearOutput
 from ilcrun.reference.min_jerk import min_jerk
-from ilcrun.results.run_writer import read_result
+from ilcrun.results.readers import read_result
 
 G0 = 9.81
 DP_URDF = "double_pendulum_description/urdf/double_pendulum_simple.urdf"

@@ -10,8 +10,6 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import pytest
-
 import ilcrun
 
 PKG = Path(ilcrun.__file__).resolve().parent
@@ -110,7 +108,6 @@ def test_the_cycle_finder_finds_a_cycle_through_a_deferred_import():
     assert "ilcrun.loop.closed_loop" in src_edges
 
 
-@pytest.mark.xfail(strict=True, reason="results <-> sweep and results <-> its package: broken up in the results step")
 def test_no_import_closes_a_cycle_counting_every_import():
     graph = {m: _all_edges(m) for m in _modules()}
     cycles = strongly_connected(graph)

@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from ilcrun.cli import app
 from ilcrun.errors import IlcrunError
 from ilcrun.experiment.replay import compare_files, rerun
-from ilcrun.results.run_writer import read_result
+from ilcrun.results.readers import read_result
 
 runner = CliRunner()
 

@@ -23,7 +23,7 @@ from ilcrun.errors import ConfigError, OutputExistsError
 from ilcrun.experiment.experiment import Experiment
 from ilcrun.experiment.trials import run_trials
 from ilcrun.results import names as N
-from ilcrun.results.run_writer import read_rollout
+from ilcrun.results.readers import read_rollout
 from ilcrun.sweep import SweepWriter, load_sweep_spec, read_table, run_sweep
 from ilcrun.sweep.executors import LocalExecutor
 

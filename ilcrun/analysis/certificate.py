@@ -183,7 +183,7 @@ def certify(exp: ILCProblem, ro, w: np.ndarray, stability=None, iterations: int 
     if exp.law.ff_rule not in ("paper", "arimoto"):
         notes.append(
             f"not certified: the certificate linearises the paper's and the arimoto update; the "
-            f"{exp.law.ff_rule} rule's own argument (ilcrun.rules.base) is monotone convergence for a linear plant, "
+            f"{exp.law.ff_rule} rule's own argument (ilcrun.rules) is monotone convergence for a linear plant, "
             "which this nonlinear loop is not"
         )
         return Certificate("not certified", float("nan"), float("nan"), float("nan"), J, N, exp.dt, about, notes=notes)

@@ -11,12 +11,22 @@ work exceeds :data:`MAX_WORK` (or the ``--max-work`` bound) is refused up front 
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from ilcrun.errors import ConfigError
 
-if TYPE_CHECKING:
-    from ilcrun.config.schema import ExperimentConfig
+
+class _Sized(Protocol):
+    """What the work of a run depends on (an :class:`ilcrun.config.schema.ExperimentConfig`)."""
+
+    @property
+    def iterations(self) -> int: ...
+
+    @property
+    def evaluation(self) -> bool: ...
+
+    @property
+    def n_steps(self) -> int: ...
 
 #: a periodic point-to-point move spans at least this many steps; sines: harmonics x samples at most this
 MIN_MOVE_SAMPLES = 10
@@ -32,7 +42,7 @@ MAX_WORK = 100_000_000
 MIN_POINT_WORK = 1_000
 
 
-def run_work(cfg: "ExperimentConfig") -> int:
+def run_work(cfg: _Sized) -> int:
     """Simulated samples of one run: (learning iterations + evaluation) x (horizon / dt + 1)."""
     return (cfg.iterations + int(cfg.evaluation)) * (cfg.n_steps + 1)
 

@@ -52,7 +52,7 @@ def _check_source(path: Path, n: int) -> int:
         status, message = run.status, run.message
         keys = run.trial_keys()
         iterations = run.config_resolved.get("iterations")
-        diverged = [k for k in keys if bool(run.h5[N.ITERATIONS][k].attrs.get("diverged", False))]
+        diverged = run.diverged_trials()
     if status == N.STATUS_DIVERGED or diverged:
         where = f" (trial {diverged[0]})" if diverged else ""
         raise ContinueError(f"{path}: status = diverged{where}: {message or 'the run diverged'}; a diverged run has "
@@ -79,7 +79,9 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
     ``output`` exists without ``force`` (``output`` = ``path`` needs ``force``)."""
     from ilcrun.analysis.run import analyze_run
     from ilcrun.experiment.replay import stored_experiment
+    from ilcrun.loop.rollout import Rollout
     from ilcrun.results import ResultWriter, RunFile
+    from ilcrun.rules.base import saturation
 
     path = Path(path)
     out = Path(output) if output is not None else default_continue_path(path)
@@ -91,7 +93,7 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
     with tempfile.TemporaryDirectory(prefix="ilcrun-continue-") as tmp:
         exp = stored_experiment(path, Path(tmp), {"iterations": J + int(n)})
         with RunFile(path) as run:  # the stored trials, bit for bit: the trial loop's start
-            start = [run.rollout(j, exp.y_d) for j in range(J)]
+            start = [Rollout(**run.rollout_fields(j, exp.y_d)) for j in range(J)]
         writer = ResultWriter(out, force=force, protect=[] if replace_original else [path])
         with writer:
             assert writer.f is not None  # the header piece, open until write_header
@@ -108,5 +110,5 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
             result = exp.run(_on, start=start)
             analysis = analyze_run(exp, result)
             writer.write_analysis(analysis)
-            new = writer.finish(result)
+            new = writer.finish(result, saturation)
     return new, result, analysis, exp, J
