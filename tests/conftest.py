@@ -1,16 +1,63 @@
-"""Shared fixtures: the paper's arm and small, fast experiment configs."""
+"""Shared fixtures: the paper's arm and small, fast experiment configs; the test tiers (markers) and the Hypothesis
+profiles.
+
+Tiers: a default ``pytest`` deselects the markers ``slow``, ``process``, ``faults`` and ``dask`` (pyproject.toml's
+addopts); ``pytest -m ""`` runs everything. Tests are marked where they are defined, except that
+:func:`pytest_collection_modifyitems` marks whole files listed in :data:`FILE_TIERS` and every test that uses a
+fixture listed in :data:`FIXTURE_TIERS` (the fork server of fault injection, a real Dask cluster).
+
+Hypothesis: the profile is ``$HYPOTHESIS_PROFILE`` (default ``dev``). ``ci`` has the full example counts, ``dev``
+a tenth of them; a test asks for its count with :func:`examples`.
+"""
 
 from __future__ import annotations
 
 import copy
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from hypothesis import settings
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = dict(m=0.55, J=0.01, l=0.089, a=0.085, g=9.81)
+
+# ----------------------------------------------------------------------------------------------------- tiers
+
+# a file whose every test is one tier (none today: every file with expensive tests also has fast ones)
+FILE_TIERS: dict[str, str] = {}
+# a test that uses one of these fixtures is of that tier
+FIXTURE_TIERS = {"forker": "faults", "cluster": "dask"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        tier = FILE_TIERS.get(item.path.name)
+        if tier:
+            item.add_marker(getattr(pytest.mark, tier))
+        for name in getattr(item, "fixturenames", ()):
+            if name in FIXTURE_TIERS:
+                item.add_marker(getattr(pytest.mark, FIXTURE_TIERS[name]))
+
+
+# ------------------------------------------------------------------------------------------------ hypothesis
+
+# ci: today's example counts; dev (the default tier between two edits): a tenth of them, at least 5
+PROFILES = {"ci": 1.0, "dev": 0.1}
+for _name, _share in PROFILES.items():
+    settings.register_profile(_name, max_examples=max(5, int(100 * _share)))
+PROFILE = os.environ.get("HYPOTHESIS_PROFILE", "dev")
+if PROFILE not in PROFILES:
+    raise pytest.UsageError(f"HYPOTHESIS_PROFILE={PROFILE!r}: one of {', '.join(PROFILES)}")
+settings.load_profile(PROFILE)
+
+
+def examples(ci: int) -> int:
+    """The number of examples of a test that has ``ci`` of them in the ci profile: scaled by the profile's
+    ``max_examples`` (100 in ci)."""
+    return max(5, round(ci * settings.default.max_examples / 100))
 
 
 @pytest.fixture(scope="session")

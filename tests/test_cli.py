@@ -22,6 +22,7 @@ def _cfg(tmp_path, **changes):
     return p
 
 
+@pytest.mark.process
 def test_console_script_end_to_end(tmp_path):
     cfg = _cfg(tmp_path)
     out = tmp_path / "out.h5"

@@ -139,9 +139,14 @@ def _runs_equal(lc_maker, fields=("q", "dq", "ddq", "u", "u_fb", "D", "y", "e", 
 
 
 SHIPPED = sorted(glob.glob(str(ROOT / "configs" / "*.yaml")) + glob.glob(str(ROOT / "configs" / "compare" / "*.yaml")))
+# the fast slice of the default tier: the paper's arm, two motors, a periodic reference; the rest are marked slow
+FAST_SHIPPED = {"two_link.yaml", "three_link_two_motors.yaml", "periodic.yaml"}
+assert FAST_SHIPPED <= {p.split("configs/")[-1] for p in SHIPPED}, "a config of the fast slice was renamed"
 
 
-@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.split("configs/")[-1])
+@pytest.mark.parametrize("path", [pytest.param(p, marks=() if p.split("configs/")[-1] in FAST_SHIPPED
+                                               else pytest.mark.slow) for p in SHIPPED],
+                         ids=lambda p: p.split("configs/")[-1])
 def test_every_shipped_config_equal_between_backends(path):
     """Every shipped experiment, 3 trials and the evaluation rollout (with its disturbance) on its own horizon and
     step, equal between the backends to 1e-9 of each array's scale; the literal case stops the same way."""

@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from conftest import short_raw
+from conftest import examples, short_raw
 from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.errors import IlcrunError
@@ -21,6 +21,7 @@ from ilcrun.experiment.experiment import Experiment
 runner = CliRunner()
 # no example database (nothing written into the checkout), no deadline (runs vary in length), derandomized so that
 # the suite is repeatable (a deeper random search: call the tests' inner functions with other settings)
+# example counts: examples(n) is n in the ci profile (HYPOTHESIS_PROFILE=ci, the full suite) and n / 10 in dev
 FUZZ = settings(deadline=None, database=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
@@ -103,7 +104,7 @@ def check_load(path: Path, overrides=()) -> str:
     return ""
 
 
-@settings(FUZZ, max_examples=500)
+@settings(FUZZ, max_examples=examples(500))
 @given(st.data())
 def test_mutated_configs_load_or_fail_in_one_line(data):
     raw = mutate(data, short_raw(), max_mutations=4)
@@ -117,7 +118,7 @@ YAMLISH = st.lists(st.sampled_from(list("ab01 :-[]{},\n\t#&*!|>'\"%@`?.") + ["pi
                    max_size=40).map("".join)
 
 
-@settings(FUZZ, max_examples=300)
+@settings(FUZZ, max_examples=examples(300))
 @given(st.one_of(st.text(max_size=80), YAMLISH,
                  st.builds(lambda cut, junk: yaml.safe_dump(short_raw(), sort_keys=False)[:cut] + junk,
                            st.integers(0, 1200), YAMLISH)))
@@ -132,7 +133,7 @@ SET_VALUES = st.sampled_from(["1", "-0.5", "0", "pi/2", "[1, 2]", "[[1, 1]]", "{
                               ".nan", "1e9", "[shoulder]", "kappa", "quasi_static", "''"])
 
 
-@settings(FUZZ, max_examples=150)
+@settings(FUZZ, max_examples=examples(150))
 @given(st.data())
 def test_cli_run_exit_0_or_one_line_exit_2(data):
     raw = mutate(data, tiny_raw(), max_mutations=2) if data.draw(st.booleans(), label="mutate file") else tiny_raw()

@@ -136,6 +136,7 @@ def test_long_and_deep_expressions_are_one_line_not_recursion_errors(tmp_path, m
     assert parse_number("+".join(["0.01"] * 50)) == pytest.approx(0.5)  # moderate expressions still work
 
 
+@pytest.mark.process
 def test_devices_fifos_and_huge_files_are_refused_before_reading(tmp_path):
     fifo = tmp_path / "fifo.yaml"
     os.mkfifo(fifo)
@@ -210,6 +211,7 @@ def test_total_work_is_bounded_and_the_bound_can_be_raised(tmp_path, monkeypatch
     assert not (tmp_path / "s.h5").exists()
 
 
+@pytest.mark.process
 def test_plain_progress_lines_when_stdout_is_not_a_terminal(tmp_path):
     write(tmp_path)
     (tmp_path / "sw.yaml").write_text("base: exp.yaml\naxes:\n  controller.epsilon: [0.3, 0.5]\n")
@@ -278,6 +280,7 @@ def test_urdf_numbers_and_model_are_checked_before_urdfdom(tmp_path, monkeypatch
     assert not (tmp_path / "out.h5").exists()
 
 
+@pytest.mark.process
 def test_urdfdom_error_output_of_a_model_it_still_builds_is_the_one_line(tmp_path):
     """urdfdom prints 'Error:' on the C-level stderr and builds the model without the element: a real process."""
     write(tmp_path, urdf=URDF.replace('<link name="tip"/>', '<link name="tip"><visual><geometry><mesh/></geometry></visual></link>'))
@@ -478,6 +481,7 @@ def _can_mount() -> bool:
     return ok
 
 
+@pytest.mark.process
 @pytest.mark.skipif(not _can_mount(), reason="needs to mount a tmpfs (root)")
 def test_disk_full_during_a_write_on_a_real_tiny_filesystem(tmp_path):
     """A real ENOSPC inside HDF5's write (the space check before the rollout disabled): one line, exit 1, no crash
@@ -557,6 +561,7 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+@pytest.mark.faults
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc to find the worker processes")
 def test_a_killed_sweep_worker_is_one_line(tmp_path):
     raw = short_raw(horizon=4.0, dt=0.002, iterations=4)
@@ -616,6 +621,7 @@ def test_outputs_in_a_really_read_only_folder_are_one_line(tmp_path, monkeypatch
         subprocess.run(["umount", str(ro)], check=False)
 
 
+@pytest.mark.process
 def test_an_overflowing_reference_is_one_line_in_a_real_process(tmp_path):
     """numpy's overflow warnings would be lines of their own on stderr: only the one error line is printed."""
     write(tmp_path)
@@ -625,6 +631,7 @@ def test_an_overflowing_reference_is_one_line_in_a_real_process(tmp_path):
     assert "reference: the minimum-jerk reference from y0 = [0.0]" in p.stderr and "Warning" not in p.stderr
 
 
+@pytest.mark.process
 def test_disk_full_in_a_sweep_is_one_line_and_keeps_the_finished_points(tmp_path):
     """ENOSPC injected into the second point's write (a real process: the failed file is never closed, the process
     ends at once): one line, exit 1, the first point readable in the kept file."""
@@ -664,6 +671,7 @@ def test_a_group_linked_into_itself_is_walked_once_and_compared(tmp_path, monkey
     assert "/model: loop (a second link to the group /model): missing in the rerun" in r.output.replace("\n", " ")
 
 
+@pytest.mark.process
 def test_command_line_usage_errors_are_one_line_exit_2(tmp_path):
     write(tmp_path)
     for args, text in ((["run", "exp.yaml", "--bogus"], "error: ilcrun run: No such option: --bogus (see ilcrun run --help)"),

@@ -354,6 +354,7 @@ def test_rules_that_need_extra_rollouts_are_refused():
     Learner(stub)._check_rule()
 
 
+@pytest.mark.process
 def test_bad_input_in_a_real_process_and_debug(bad_setup):
     """The real console entry point: one 'error:' line, exit 2, no traceback; --debug shows the traceback."""
     tmp, cfg, out, good = bad_setup

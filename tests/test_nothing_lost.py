@@ -199,6 +199,7 @@ def _same_table(a, b):
             assert list(a[name]) == list(b[name]), name
 
 
+@pytest.mark.faults
 @pytest.mark.skipif(shutil.which("strace") is None, reason="strace not installed")
 def test_kill_at_write_system_calls_of_a_run(tmp_path):
     """The same at the system-call level: SIGKILL at the n-th pwrite/write/rename of a real `python -m ilcrun run`."""
@@ -358,6 +359,7 @@ def test_report_refuses_symlinks_and_non_regular_files_in_its_folder(tmp_path, m
 # ------------------------------------------------------------------ interrupted sweeps
 
 
+@pytest.mark.process
 def test_sweep_ctrl_c_exits_fast_keeps_trials_of_every_point_and_resume_matches(tmp_path):
     """A lockstep chunk on local worker processes is interrupted: exit within 5 s, the finished trials of its
     unfinished points are kept, --resume continues each point from its last finished trial."""
@@ -514,6 +516,7 @@ def test_resuming_from_any_trial_equals_the_uninterrupted_run(changes):
             assert a.rms == b.rms
 
 
+@pytest.mark.faults
 def test_sweep_killed_with_sigkill_its_workers_stop_and_resume_matches(tmp_path):
     """kill -9 of a sweep on local worker processes: the workers notice and exit (they do not write into a dead
     sweep's folder), no helper process is left, and --resume continues every point."""

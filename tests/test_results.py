@@ -188,6 +188,7 @@ def _readme_recipes() -> list[str]:
     return blocks
 
 
+@pytest.mark.process
 def test_readme_reading_results_recipes_run(new_files, tmp_path):
     """Every Python block of the README's "Reading results" runs, in order, on a run and a sweep file."""
     pytest.importorskip("xarray")

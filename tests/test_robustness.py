@@ -121,6 +121,7 @@ def test_every_bad_input_is_one_line_naming_the_file(tmp_path, monkeypatch, case
     assert not (tmp_path / "out.h5").exists() and not list(tmp_path.glob(".out.h5.*"))
 
 
+@pytest.mark.process
 def test_urdf_parser_noise_does_not_reach_the_terminal(tmp_path):
     """urdfdom prints its errors on the C-level stderr; a real process must still show exactly one line."""
     write_case(tmp_path, urdf=URDF.replace('<parent link="link1"/>', '<parent link="nolink"/>'))
@@ -191,6 +192,7 @@ def _assert_iterations_equal(f, ref, first=0):
         assert g.attrs["rms"] == ro.rms and bool(g.attrs["diverged"]) == ro.diverged
 
 
+@pytest.mark.faults
 def test_kill_9_midway_keeps_every_finished_trial_and_resume_completes_the_run(tmp_path):
     cfg = _long_config(tmp_path)
     out = tmp_path / "killed.h5"
@@ -219,6 +221,7 @@ def test_kill_9_midway_keeps_every_finished_trial_and_resume_completes_the_run(t
         _assert_iterations_equal(f, ref)
 
 
+@pytest.mark.process
 def test_sigint_exits_130_and_saves_the_finished_iterations(tmp_path):
     cfg = _long_config(tmp_path)
     out = tmp_path / "interrupted.h5"

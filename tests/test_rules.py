@@ -274,6 +274,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, change, needle):
     assert not (tmp_path / "o.h5").exists()
 
 
+@pytest.mark.process
 def test_rule_specific_bad_input_in_a_real_process(tmp_path):
     for change, needle in (({"controller.feedforward.rule": "model_free", "controller.learning": {"beta": "auto"}},
                             "controller.learning.beta = 'auto': the model_free rule has no model"),

@@ -190,6 +190,7 @@ def test_store_modes_and_existing_files(base, tmp_path):
         assert sorted(set(f["points/0001"].keys()) - set(N.DIMS)) == ["config_resolved", "summary"]
 
 
+@pytest.mark.process
 def test_local_process_pool_gives_the_same_table(base, tmp_path):
     p = write_sweep(tmp_path, {"controller.feedback.scale": [-0.6, -0.4, 1.0], "controller.epsilon": [0.5, 0.9]})
     r1 = runner.invoke(app, ["sweep", str(p), "-o", str(tmp_path / "one.h5"), "--workers", "1"])
@@ -211,6 +212,7 @@ def _done_points(folder: Path) -> int:
     return len(list(folder.glob("point_*.h5")))
 
 
+@pytest.mark.faults
 def test_resume_after_kill_9_equals_an_uninterrupted_sweep(base, tmp_path):
     raw = yaml.safe_load(base.read_text())
     raw["iterations"] = 6
