@@ -7,7 +7,6 @@ import ast
 import re
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import ilcrun
@@ -96,14 +95,32 @@ def test_the_import_graph_has_no_cycle():
             dfs(m)
 
 
-def test_every_module_imports_on_its_own_in_a_fresh_interpreter():
-    def one(m: str) -> tuple[str, int, str]:
-        r = subprocess.run([sys.executable, "-c", f"import {m}"], capture_output=True, text=True, timeout=120)
-        return m, r.returncode, r.stderr.strip().splitlines()[-1] if r.returncode else ""
+# one child interpreter imports each module with every ilcrun module dropped from sys.modules first, so that each
+# import starts from nothing of the package (what a fresh interpreter per module showed, without ~60 start-ups)
+_IMPORT_EACH = """
+import importlib, json, sys, traceback
+bad = []
+for m in json.loads(sys.argv[1]):
+    for name in [k for k in sys.modules if k == "ilcrun" or k.startswith("ilcrun.")]:
+        del sys.modules[name]
+    try:
+        importlib.import_module(m)
+    except BaseException as exc:  # noqa: BLE001 (a SystemExit or KeyboardInterrupt at import is a failure too)
+        bad.append([m, traceback.format_exception_only(type(exc), exc)[-1].strip()])
+print(json.dumps(bad))
+"""
 
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        # ilcrun.__main__ runs the CLI when imported
-        bad = [x for x in pool.map(one, [m for m in _modules() if m != "ilcrun.__main__"]) if x[1] != 0]
+
+def test_every_module_imports_on_its_own_in_a_fresh_interpreter():
+    import json
+
+    # ilcrun.__main__ runs the CLI when imported
+    mods = [m for m in _modules() if m != "ilcrun.__main__"]
+    assert len(mods) > 10 and "ilcrun.cli" in mods
+    r = subprocess.run([sys.executable, "-c", _IMPORT_EACH, json.dumps(mods)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    bad = json.loads(r.stdout.strip().splitlines()[-1])
     assert not bad, bad
 
 
