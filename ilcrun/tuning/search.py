@@ -29,7 +29,8 @@ D. Confirmation: the laws that *learn* (complete, relative degree kept, final RM
    returned. None: exit with the reason.
 
 ``--budget`` bounds the wall time: stage C stops starting new batches when it is spent and stage D certifies at most
-:data:`CONFIRM_MIN` more laws (stages A and B always run).
+:data:`CONFIRM_MIN` more laws (stages A and B always run). ``max_candidates`` (API only; default: no bound) bounds
+stage C by a count instead: at most that many feedforward laws are run, whatever the machine's load.
 """
 
 from __future__ import annotations
@@ -244,8 +245,11 @@ def _feedback_candidates(lc: LoadedConfig, kappa: float, searched: list[str]) ->
 
 
 def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, budget: float = 300.0,
-         threads: int = 1, progress: Callable[[str, int, int], None] | None = None) -> TuneResult:
-    """Tune the controller of ``config`` (module docstring). ``progress(stage, done, total)`` after each batch.
+         threads: int = 1, progress: Callable[[str, int, int], None] | None = None,
+         max_candidates: int | None = None) -> TuneResult:
+    """Tune the controller of ``config`` (module docstring). ``progress(stage, done, total)`` after each batch;
+    ``max_candidates``: at most this many feedforward laws in stage C (with ``budget=math.inf``, a search that does
+    not depend on the wall time).
     Raises :class:`TuneError` when no candidate meets the constraints, with the binding one."""
     from ilcrun.analysis.run import certify_config
     from ilcrun.errors import RelativeDegreeError
@@ -328,9 +332,15 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
         if over() and done:
             searched.append(f"budget {budget:g} s spent after {len(done)} of {len(cands)} feedforward laws")
             break
+        if max_candidates is not None and len(done) >= max_candidates:
+            break
         part = cands[k:k + BATCH]
+        if max_candidates is not None:
+            part = part[:max_candidates - len(done)]
         _run(lc, part, threads, tick)
         done += part
+    if max_candidates is not None and max_candidates <= len(done) < len(cands):
+        searched.append(f"bound of {max_candidates} laws reached: ran {len(done)} of {len(cands)} feedforward laws")
     runs += len(done)
     pool = sorted(screen + done, key=lambda c: c.final)
     learners = [c for c in pool if c.learns]
