@@ -4,6 +4,7 @@ infeasible kappa gives the binding constraint, the CLI end to end (exit codes, n
 from __future__ import annotations
 
 import copy
+import math
 import re
 
 import numpy as np
@@ -28,10 +29,24 @@ def _literal_short(tmp_path, **changes):
     return p, raw
 
 
-@pytest.fixture(scope="module")
-def tuned(tmp_path_factory):
+# the searches are bounded by counts, not by the wall time (budget=inf): their results do not depend on the load of
+# the machine. LAWS: the feedforward laws of the fast tier's search (two batches); the full search is marked slow
+LAWS = 48
+
+
+def _bounded_tune(real):
+    """``tune`` as the CLI calls it, with the wall-time budget replaced by the bound of LAWS feedforward laws."""
+    def bounded(*a, budget, **k):
+        assert budget == 300.0  # the CLI's default --budget reaches tune
+        return real(*a, budget=math.inf, max_candidates=LAWS, **k)
+    return bounded
+
+
+@pytest.fixture(scope="module", params=[pytest.param(LAWS, id=f"{LAWS}-laws"),
+                                        pytest.param(None, id="every-law", marks=pytest.mark.slow)])
+def tuned(request, tmp_path_factory):
     p, raw = _literal_short(tmp_path_factory.mktemp("tune"))
-    return p, raw, tune(load_config(p), budget=120)
+    return p, raw, tune(load_config(p), budget=math.inf, max_candidates=request.param)
 
 
 def test_tuned_short_problem_learns_certifies_and_keeps_the_problem(tuned):
@@ -61,7 +76,7 @@ def test_tuned_short_problem_learns_certifies_and_keeps_the_problem(tuned):
 def test_infeasible_kappa_names_the_binding_constraint(tmp_path):
     p, raw = _literal_short(tmp_path, **{"controller.kappa": 0.05})
     with pytest.raises(TuneError) as ei:
-        tune(load_config(p), budget=60)
+        tune(load_config(p), budget=math.inf, max_candidates=LAWS)
     msg = str(ei.value)
     m = re.match(r"no stable feedback within kappa = 0\.05: the smallest \|\|K - K_fb\|\| of a stabilising scale is "
                  r"([0-9.e+-]+)", msg)
@@ -69,6 +84,9 @@ def test_infeasible_kappa_names_the_binding_constraint(tmp_path):
 
 
 def test_tune_cli_end_to_end(tmp_path, monkeypatch):
+    import ilcrun.tuning.search as tmod
+
+    monkeypatch.setattr(tmod, "tune", _bounded_tune(tmod.tune))
     p, raw = _literal_short(tmp_path)
     out = tmp_path / "tuned.yaml"
     r = runner.invoke(app, ["tune", str(p), "-o", str(out), "-q"])
@@ -83,7 +101,6 @@ def test_tune_cli_end_to_end(tmp_path, monkeypatch):
     r = runner.invoke(app, ["tune", str(bad), "-o", str(tmp_path / "no.yaml"), "-q"])
     assert r.exit_code == 1 and "no stable feedback within kappa" in r.output and len(r.output.strip().splitlines()) == 1
     assert not (tmp_path / "no.yaml").exists()
-    import ilcrun.tuning.search as tmod
 
     def interrupted(*a, **k):
         raise KeyboardInterrupt
