@@ -71,6 +71,19 @@ def _fork_cli(forker, args: list[str], cwd: Path, kill_at: int | None = None, lo
     return res["rc"], res["calls"]
 
 
+# kill-point density: a factor on each fault-injection test's number of kill points (today's: 36 of a run's write
+# calls, 30 of a sweep's, 6 of a run's system calls); e.g. ILCRUN_TEST_KILL_DENSITY=0.25 for a quick look, 3 for a
+# deeper search. The number of kill points the run test asserts scales with it; the sweep test's "at least 3 kills
+# between trials" does not (a low density may miss them). At the default 1 everything is today's.
+KILL_DENSITY = float(os.environ.get("ILCRUN_TEST_KILL_DENSITY", "1"))
+assert KILL_DENSITY > 0, "ILCRUN_TEST_KILL_DENSITY must be positive"
+
+
+def _dense(n: int) -> int:
+    """``n`` (today's count) times the kill-point density, at least 3."""
+    return max(3, round(n * KILL_DENSITY))
+
+
 def _kill_points(total: int, want: int) -> list[int]:
     """``want`` kill points spread over 1 .. total (all of them when there are fewer)."""
     if total <= want:
@@ -97,7 +110,7 @@ def test_kill_at_every_kind_of_write_of_a_run_loses_no_finished_trial(tmp_path, 
     assert rc == 0 and total > 50, (rc, total)
     ref = ref_dir / "r.h5"
     exp = Experiment(load_config(cfg))
-    points = _kill_points(total, 36)
+    points = _kill_points(total, _dense(36))
     survived = 0
     for n, k in enumerate(points):
         d = tmp_path / f"k{k}"
@@ -130,7 +143,7 @@ def test_kill_at_every_kind_of_write_of_a_run_loses_no_finished_trial(tmp_path, 
             assert cmp.identical, (k, cmp.lines())
             assert not list(d.glob(".r.h5.*")), k  # nothing left behind
         shutil.rmtree(d)
-    assert survived == len(points) >= 30
+    assert survived == len(points) >= _dense(30)
     print(f"run: {total} write calls, killed at {len(points)} of them, every finished trial kept")
 
 
@@ -147,7 +160,7 @@ def test_kill_at_every_kind_of_write_of_a_sweep_loses_no_finished_trial(tmp_path
     assert rc == 0 and total > 50, (rc, total)
     ref = read_table(ref_dir / "s.h5")[0]
     sweep = load_sweep_spec(sw)
-    points = _kill_points(total, 30)
+    points = _kill_points(total, _dense(30))
     mid_point_kills = 0
     for n, k in enumerate(points):
         d = tmp_path / f"k{k}"
@@ -216,7 +229,7 @@ def test_kill_at_write_system_calls_of_a_run(tmp_path):
                   if line.strip() and line.split()[-1] in calls.split(",") and line.split()[3].isdigit())
     assert n_calls > 20
     print(f"strace: {n_calls} write/rename/link system calls")
-    for k in _kill_points(n_calls, 6)[1:-1]:
+    for k in _kill_points(n_calls, _dense(6))[1:-1]:
         d = tmp_path / f"s{k}"
         d.mkdir()
         r = subprocess.run(["strace", "-f", "-qq", "-o", "/dev/null", "-e", f"trace={calls}", "-e",
