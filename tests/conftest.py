@@ -108,6 +108,27 @@ def short_config(tmp_path) -> Path:
     return p
 
 
+@pytest.fixture(scope="session")
+def short_run(tmp_path_factory) -> Path:
+    """A complete run file of :func:`short_raw` (``ilcrun run``), shared by the session: read it or copy it
+    (``shutil.copyfile`` to ``tmp_path``), never write it; the session checks at its end that it is unchanged."""
+    import hashlib
+
+    from typer.testing import CliRunner
+
+    from ilcrun.cli import app
+
+    d = tmp_path_factory.mktemp("short_run")
+    cfg = d / "short.yaml"
+    cfg.write_text(yaml.safe_dump(short_raw(), sort_keys=False))
+    out = d / "short.h5"
+    r = CliRunner().invoke(app, ["run", str(cfg), "-q", "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    digest = hashlib.sha256(out.read_bytes()).hexdigest()
+    yield out
+    assert hashlib.sha256(out.read_bytes()).hexdigest() == digest, f"a test wrote the shared {out}"
+
+
 def closed_form_two_link(q, dq, p=PAPER):
     """Independent Lagrangian derivation for the planar 2-link arm hanging down at q = 0.
 

@@ -336,11 +336,11 @@ def test_extreme_law_numbers_never_give_a_traceback(tmp_path, monkeypatch):
 # ------------------------------------------------------------------ damaged result files
 
 @pytest.fixture(scope="module")
-def good_files(tmp_path_factory):
+def good_files(tmp_path_factory, short_run):
     d = tmp_path_factory.mktemp("good")
     write(d, short_raw())  # 401 samples: the larger arrays are compressed in chunks
     (d / "sw.yaml").write_text("base: exp.yaml\naxes:\n  controller.epsilon: [0.3, 0.5, 0.7]\n")
-    assert runner.invoke(app, ["run", str(d / "exp.yaml"), "-q", "-o", str(d / "run.h5")]).exit_code == 0
+    shutil.copyfile(short_run, d / "run.h5")  # the run of exp.yaml (the session's short run)
     assert runner.invoke(app, ["sweep", str(d / "sw.yaml"), "-q", "-o", str(d / "sweep.h5")]).exit_code == 0
     return d
 

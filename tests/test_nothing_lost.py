@@ -345,10 +345,9 @@ def test_force_replaces_only_regular_files_never_the_config(tmp_path, monkeypatc
     assert r.exit_code == 0 and h5py.is_hdf5("other.h5")
 
 
-def test_report_refuses_symlinks_and_non_regular_files_in_its_folder(tmp_path, monkeypatch):
+def test_report_refuses_symlinks_and_non_regular_files_in_its_folder(tmp_path, monkeypatch, short_run):
     monkeypatch.chdir(tmp_path)
-    cfg = _write_short(tmp_path)
-    assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5"]).exit_code == 0
+    shutil.copyfile(short_run, tmp_path / "r.h5")  # a complete short run
     (tmp_path / "precious.txt").write_text("precious")
     rep = tmp_path / "rep"
     rep.mkdir()
