@@ -149,6 +149,7 @@ def test_legend_check_finds_a_legend_over_data():
     assert not legend_overlaps(fig)
 
 
+@pytest.mark.slow  # five reports, one of each kind
 def test_no_legend_over_data_in_any_figure(runs, tmp_path):
     tmp, files = runs
     p = tmp_path / "run.h5"
@@ -186,6 +187,7 @@ def _titles(fig):
     return out
 
 
+@pytest.mark.slow  # three reports
 def test_paper_style_has_no_titles_and_size_applies(runs, tmp_path):
     tmp, files = runs
     p = tmp_path / "run.h5"
@@ -206,6 +208,7 @@ def test_paper_style_has_no_titles_and_size_applies(runs, tmp_path):
     assert all(_titles(fig) == [] for fig in cmp.objects.values())
 
 
+@pytest.mark.slow  # a combined report (fig1 is drawn by the paper-style test too)
 def test_combined_fig1_has_four_lettered_panels(runs, tmp_path):
     tmp, files = runs
     res = make_report(files[0], tmp_path / "f", keep_figures=True, combined=True)
@@ -316,7 +319,7 @@ def _fk_points(urdf_text, q):
     return np.array([data.oMi[1].translation, data.oMi[2].translation, tip])
 
 
-@pytest.mark.parametrize("axis", ["y", "x"])
+@pytest.mark.parametrize("axis", ["y", pytest.param("x", marks=pytest.mark.slow)])  # the fast slice: y
 def test_animation_frames_size_and_forward_kinematics(axis, tmp_path):
     urdf = None
     if axis == "x":  # the same arm turning about +x: its plane of motion is y-z, not x-z
