@@ -345,6 +345,7 @@ def test_force_replaces_only_regular_files_never_the_config(tmp_path, monkeypatc
     assert r.exit_code == 0 and h5py.is_hdf5("other.h5")
 
 
+@pytest.mark.slow  # four full reports (the default tier: test_report_and_rerun_do_not_replace_a_file_that_appeared_...)
 def test_report_refuses_symlinks_and_non_regular_files_in_its_folder(tmp_path, monkeypatch, short_run):
     monkeypatch.chdir(tmp_path)
     shutil.copyfile(short_run, tmp_path / "r.h5")  # a complete short run
