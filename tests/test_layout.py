@@ -151,3 +151,15 @@ def test_the_readme_layout_lists_every_module():
     assert not missing, f"README 'Layout' does not list {missing}"
     stale = [m for m in listed if m not in set(_modules())]
     assert not stale, f"README 'Layout' lists modules that do not exist: {stale}"
+
+
+def test_no_module_imports_another_modules_private_names():
+    bad = []
+    for m in _modules():
+        path = PKG.parent / Path(*m.split("."))
+        src = (path / "__init__.py" if path.is_dir() else path.with_suffix(".py")).read_text()
+        for node in ast.walk(ast.parse(src)):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("ilcrun") and node.module != m:
+                bad += [f"{m} imports {node.module}.{a.name}" for a in node.names
+                        if a.name.startswith("_") and not a.name.startswith("__")]
+    assert not bad, bad

@@ -105,11 +105,11 @@ def urdf_info(model: pin.Model, source: str = "<urdf>", urdf_text: str | None = 
 def urdf_file_info(spec: str, base_dir: Path | None = None) -> dict:
     """:func:`urdf_info` of a URDF named as ``robot.urdf`` would be (a path, a shipped arm, example-robot-data:...)."""
     from ilcrun.config import read_text_file
-    from ilcrun.model.arm import _parse_urdf, resolve_urdf
+    from ilcrun.model.arm import parse_urdf, resolve_urdf
 
     path = resolve_urdf(spec, Path.cwd() if base_dir is None else base_dir)
     text = read_text_file(path, limit=16 << 20)
-    return urdf_info(_parse_urdf(text, spec), source=str(spec), urdf_text=text)
+    return urdf_info(parse_urdf(text, spec), source=str(spec), urdf_text=text)
 
 
 def _open_loop_law(law):

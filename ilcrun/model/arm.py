@@ -217,7 +217,7 @@ def _inertia_matrix(a: dict) -> np.ndarray:
     return np.array([[g("ixx"), g("ixy"), g("ixz")], [g("ixy"), g("iyy"), g("iyz")], [g("ixz"), g("iyz"), g("izz")]])
 
 
-def _parse_urdf(urdf_text: str, source: str):
+def parse_urdf(urdf_text: str, source: str):
     """pin.buildModelFromXML with one-line errors: XML syntax checked first (line, column); urdfdom's own
     messages, which it prints on the C stderr, are captured and put in the error instead."""
     import xml.etree.ElementTree as ET
@@ -287,7 +287,7 @@ class ArmModel:
                  armature=(0.0,), source: str = "<urdf>"):
         self.urdf_text = urdf_text
         self.source = source
-        model = _parse_urdf(urdf_text, source)
+        model = parse_urdf(urdf_text, source)
         if model.njoints <= 1:
             raise ModelError(f"robot.urdf = '{source}': the model has no movable joints")
         for jid in range(1, model.njoints):

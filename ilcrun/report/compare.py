@@ -18,7 +18,7 @@ from matplotlib.figure import Figure, FigureBase
 
 from ilcrun.report.data import RunData
 from ilcrun.report.index import md_table
-from ilcrun.report.run_figures import _cols, _stab, _time, mark_events, trials_text
+from ilcrun.report.run_figures import columns, mark_events, stability_array, trial_time, trials_text
 from ilcrun.report.style import WIDE, WIDTH, Context, SkipFigure, figure_legend, finish, new_figure, plain
 
 TOL = 0.002  # rad: the RMS tolerance of "trials to tolerance" (the paper's final RMS, the sweeps' default tol)
@@ -108,12 +108,12 @@ def _overlay(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBase, ct
                     t_ref = r.t_ref if r.t_ref is not None else np.arange(len(r.y_d0), dtype=float)
                     ax.plot(t_ref, r.y_d0[:, 0], color="black", ls=(0, (4, 2)), lw=0.9, label=r"$y_d$", zorder=3)
                     ref_drawn = True
-                ax.plot(_time(ro, r, len(y)), y[:, 0], color=c, lw=1.0, label=lab)
+                ax.plot(trial_time(ro, r, len(y)), y[:, 0], color=c, lw=1.0, label=lab)
             else:
-                u = _cols(ro.u)
+                u = columns(ro.u)
                 if u is None:
                     continue
-                ax.plot(_time(ro, r, len(u)), u[:, 0], color=c, lw=1.0, label=lab)
+                ax.plot(trial_time(ro, r, len(u)), u[:, 0], color=c, lw=1.0, label=lab)
             drawn += 1
         ax.text(0.01, 0.97, "last trial" if which == "last" else "evaluation", transform=ax.transAxes, va="top",
                 ha="left", bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="0.7", alpha=0.85))
@@ -130,7 +130,7 @@ def _overlay(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBase, ct
 
 
 def _several(r: RunData) -> bool:
-    u = _cols(r.last.u) if r.last is not None else None
+    u = columns(r.last.u) if r.last is not None else None
     return (r.y_d0 is not None and r.y_d0.shape[1] > 1) or (u is not None and u.shape[1] > 1)
 
 
@@ -151,14 +151,14 @@ def draw_stability(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBa
     opened: list[np.ndarray] = []
     allre: list[float] = []
     for k, (r, lab, c) in enumerate(with_st):
-        eo = _stab(r, "eig_open")
+        eo = stability_array(r, "eig_open")
         if eo is not None and np.size(eo):
             eo = np.asarray(eo).astype(complex).ravel()
             if not any(len(o) == len(eo) and np.allclose(np.sort_complex(o), np.sort_complex(eo)) for o in opened):
                 axl.plot(eo.real, eo.imag, "x", color="0.3", ms=6, mew=1.2, ls="none",
                          label="open loop" if not opened else None)
                 opened.append(eo)
-        ec = _stab(r, "eig_closed")
+        ec = stability_array(r, "eig_closed")
         if ec is not None and np.size(ec):
             ec = np.asarray(ec).astype(complex).ravel()
             allre += list(np.abs(ec.real))

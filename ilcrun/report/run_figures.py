@@ -136,17 +136,17 @@ def tracking_rollouts(run: RunData) -> list[RolloutData]:
     return ros
 
 
-def _time(ro: RolloutData, run: RunData, n: int) -> np.ndarray:
+def trial_time(ro: RolloutData, run: RunData, n: int) -> np.ndarray:
     if ro.t is not None:
         return np.asarray(ro.t, float)
     return run.t_ref if run.t_ref is not None else np.arange(n, dtype=float)
 
 
-def _cols(a: np.ndarray | None) -> np.ndarray | None:
+def columns(a: np.ndarray | None) -> np.ndarray | None:
     return None if a is None else np.asarray(a, float).reshape(len(a), -1)
 
 
-def _stab(run: RunData, key: str) -> np.ndarray | None:
+def stability_array(run: RunData, key: str) -> np.ndarray | None:
     v = (run.stability or {}).get(key)
     return None if v is None else np.asarray(v)
 
@@ -248,7 +248,7 @@ def draw_tracking(run: RunData, target: FigureBase, ctx: Context) -> None:
         for ro in ros:
             y0 = ro.y0
             assert y0 is not None
-            ax.plot(_time(ro, run, len(y0)), y0[:, i], label=f"$y$, {ro.label}",
+            ax.plot(trial_time(ro, run, len(y0)), y0[:, i], label=f"$y$, {ro.label}",
                     **styles["eval" if ro.index is None else "last"])
         mark_events(ax, ros)
         span = (float(np.nanmin(yd[:, i])), float(np.nanmax(yd[:, i])))
@@ -262,7 +262,7 @@ def draw_tracking(run: RunData, target: FigureBase, ctx: Context) -> None:
         axe = cast(Axes, axs[p])
         y = last.y0
         n = min(len(y), len(yd))
-        t = _time(last, run, len(y))[:n]
+        t = trial_time(last, run, len(y))[:n]
         for i in range(p):
             axe.plot(t, yd[:n, i] - y[:n, i], color="tab:blue" if p == 1 else None,
                      label=f"$y_d - y$, {last.label}" if p == 1 else f"output {i + 1}")
@@ -324,7 +324,7 @@ def draw_joints(run: RunData, target: FigureBase, ctx: Context) -> None:
     span = (float(np.nanmin(run.y_d0)), float(np.nanmax(run.y_d0))) if run.y_d0 is not None else None
     for ax, ro in zip(axs, ros):
         q = np.asarray(ro.q, float)
-        t = _time(ro, run, len(q))
+        t = trial_time(ro, run, len(q))
         for i in range(q.shape[1]):
             nm = run.joint_names[i] if i < len(run.joint_names) else f"q{i + 1}"
             ax.plot(t, q[:, i], color=colors[i % len(colors)], ls="-" if nm in run.actuated else "--",
@@ -362,7 +362,7 @@ def _input_trials(run: RunData) -> list[RolloutData]:
 
 def _m(run: RunData) -> int:
     its = _input_trials(run)
-    u = _cols(its[0].u) if its else None
+    u = columns(its[0].u) if its else None
     return 1 if u is None else u.shape[1]
 
 
@@ -394,11 +394,11 @@ def draw_input(run: RunData, target: FigureBase, ctx: Context) -> None:
         ax, ax2, ax3 = axs[3 * i], axs[3 * i + 1], axs[3 * i + 2]
         ulab = "u" if m == 1 else f"u$_{i + 1}$"
         for r in its:
-            u = _cols(r.u)
+            u = columns(r.u)
             assert u is not None
             lab = f"j = {r.index}" if r is its[0] or r is last else None
-            ax.plot(_time(r, run, len(u)), u[:, i], color=cmap(norm(r.index if r.index is not None else 0)), lw=0.9,
-                    label=lab)
+            ax.plot(trial_time(r, run, len(u)), u[:, i], color=cmap(norm(r.index if r.index is not None else 0)),
+                    lw=0.9, label=lab)
         mark_events(ax, its)
         ax.set_ylabel("$u_j$ [N m]" if m == 1 else f"{ulab}$_{{,j}}$ [N m]")
         ramp = len(its) > 2  # a colour bar names the trials
@@ -411,26 +411,27 @@ def draw_input(run: RunData, target: FigureBase, ctx: Context) -> None:
         else:
             legend(ctx, ax, ncols=2)
         _clip_outliers(ax, [np.asarray(r.u, float) for r in its], ctx)
-        u = _cols(last.u)
+        u = columns(last.u)
         assert u is not None
-        t = _time(last, run, len(u))
+        t = trial_time(last, run, len(u))
         ax2.plot(t, u[:, i], color="black", label="$u$ = $u_{ff}$ + $u_{fb}$")
         parts = [u]
-        uff = _cols(last.u_ff)
+        uff = columns(last.u_ff)
         if uff is not None:
             ax2.plot(t, uff[:, i], color="tab:green", ls="--", label="$u_{ff}$ (feedforward)")
             parts.append(uff)
-        ufb = _cols(last.u_fb)
+        ufb = columns(last.u_fb)
         if ufb is not None:
             ax3.plot(t, ufb[:, i], color="tab:purple", label="$u_{fb}$ (feedback)")
         if ev is not None:
-            uev = _cols(ev.u)
+            uev = columns(ev.u)
             assert uev is not None
-            ax2.plot(_time(ev, run, len(uev)), uev[:, i], color="tab:orange", lw=0.9, label="$u$, evaluation")
+            ax2.plot(trial_time(ev, run, len(uev)), uev[:, i], color="tab:orange", lw=0.9, label="$u$, evaluation")
             parts.append(uev)
-            fev = _cols(ev.u_fb)
+            fev = columns(ev.u_fb)
             if fev is not None:
-                ax3.plot(_time(ev, run, len(fev)), fev[:, i], color="tab:orange", lw=0.9, label="$u_{fb}$, evaluation")
+                ax3.plot(trial_time(ev, run, len(fev)), fev[:, i], color="tab:orange", lw=0.9,
+                         label="$u_{fb}$, evaluation")
         mark_events(ax2, [last] + ([ev] if ev is not None else []))
         mark_events(ax3, [last] + ([ev] if ev is not None else []), label=False)
         ax2.set_ylabel(f"{ulab}, j = {last.index} [N m]")
@@ -475,14 +476,14 @@ def _need_stability(run: RunData) -> None:
 def stability_summary(run: RunData) -> str:
     """``open loop 1 unstable, stabilizable; closed stable`` from /stability (empty when nothing is known)."""
     info = []
-    nu = _stab(run, "n_unstable")
+    nu = stability_array(run, "n_unstable")
     if nu is not None:
         info.append(f"open loop {int(nu)} unstable")
-    sb = _stab(run, "stabilizable")
+    sb = stability_array(run, "stabilizable")
     if sb is not None:
         info.append("stabilizable" if bool(sb) else "not stabilizable")
-    sc = _stab(run, "stable_closed")
-    ec = _stab(run, "eig_closed")
+    sc = stability_array(run, "stable_closed")
+    ec = stability_array(run, "eig_closed")
     if sc is None and ec is not None and np.size(ec):
         sc = np.array(bool((ec.astype(complex).real < 0).all()))
     text = ", ".join(info)
@@ -494,7 +495,7 @@ def stability_summary(run: RunData) -> str:
 def draw_eigenvalues(run: RunData, target: FigureBase, ctx: Context) -> None:
     """(e) open- and closed-loop eigenvalues at the final equilibrium, with the imaginary axis."""
     _need_stability(run)
-    have = [(k, lab, st) for k, lab, st in EIG_SETS if _present(_stab(run, k))]
+    have = [(k, lab, st) for k, lab, st in EIG_SETS if _present(stability_array(run, k))]
     if not have:
         raise SkipFigure("/stability has none of eig_open, eig_closed, eig_closed_linear_counterpart")
     missing = [k for k, _, _ in EIG_SETS if k not in [h[0] for h in have]]
@@ -503,7 +504,7 @@ def draw_eigenvalues(run: RunData, target: FigureBase, ctx: Context) -> None:
     ax = target.subplots(1, 1)
     allv = []
     for k, lab, st in have:
-        ev = np.asarray(_stab(run, k)).astype(complex).ravel()
+        ev = np.asarray(stability_array(run, k)).astype(complex).ravel()
         allv.append(ev)
         ax.plot(ev.real, ev.imag, label=lab, **st)
     vals = np.concatenate(allv)
@@ -569,8 +570,8 @@ def table_eigenvalues(run: RunData) -> str:
 def draw_stiffness(run: RunData, target: FigureBase, ctx: Context) -> None:
     """(f) entries of the open- and closed-loop stiffness K, and ||K_open - K_closed||_2 against kappa."""
     _need_stability(run)
-    Ko, Kc = _stab(run, "K_open"), _stab(run, "K_closed")
-    dist = _stab(run, "stiffness_distance")
+    Ko, Kc = stability_array(run, "K_open"), stability_array(run, "K_closed")
+    dist = stability_array(run, "stiffness_distance")
     if Ko is None and Kc is None and dist is None:
         raise SkipFigure("/stability has none of K_open, K_closed, stiffness_distance")
     kappa, _ = run.kappa()
@@ -613,7 +614,7 @@ def draw_stiffness(run: RunData, target: FigureBase, ctx: Context) -> None:
     else:
         set_title(axd, ctx, run.name, "(f) stiffness change")
     d = float(np.asarray(dist, float).ravel()[0]) if dist is not None else np.nan
-    ok_ = _stab(run, "stiffness_ok")
+    ok_ = stability_array(run, "stiffness_ok")
     ok = bool(ok_) if ok_ is not None else (d <= kappa if kappa is not None and np.isfinite(d) else None)
     if np.isfinite(d):
         axd.barh([0], [d], 0.5, color="tab:green" if ok else ("tab:red" if ok is False else "0.5"),
@@ -677,7 +678,8 @@ RUN_FIGURES: list[RunFigure] = [
     RunFigure("e_eigenvalues", "(e) eigenvalues at the final equilibrium", draw_eigenvalues, lambda run: 2.9,
               table_eigenvalues),
     RunFigure("f_stiffness", "(f) open- vs closed-loop stiffness", draw_stiffness,
-              lambda run: 3.0 if _stab(run, "K_open") is not None or _stab(run, "K_closed") is not None else 1.5,
+              lambda run: 3.0 if (stability_array(run, "K_open") is not None
+                                  or stability_array(run, "K_closed") is not None) else 1.5,
               table_stiffness),
 ]
 FIGURES = {spec.key: spec for spec in RUN_FIGURES}
