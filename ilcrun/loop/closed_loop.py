@@ -51,15 +51,14 @@ are; it is checked against :meth:`ClosedLoop.pinocchio_twin` and never imports t
 from __future__ import annotations
 
 import os
-from typing import Sequence, cast
+from typing import Sequence
 
 import numpy as np
 
 from ilcrun.law.mixed import MixedILCLaw
-from ilcrun.loop.checks import apply_jump, divergence_reason
 from ilcrun.loop.lanes import Lane, LaneConstants
-from ilcrun.loop.pinocchio_step import PinocchioDynamics, solve_lanes
-from ilcrun.loop.recorder import TrialRecord
+from ilcrun.loop.pinocchio_step import PinocchioDynamics, PinocchioTrials, solve_lanes
+from ilcrun.loop.recorder import TrialBackend, TrialRecord
 from ilcrun.loop.rollout import Disturbance, Rollout, StepOut
 
 
@@ -223,108 +222,19 @@ class ClosedLoop:
                     tau_all[d.k:d.k_end, i, d.idx] += d.delta
                 else:
                     jumps.setdefault(d.k, []).append((i, d))
-        tau_on = None if tau_all is None else cast(np.ndarray, tau_all.any(axis=(1, 2)))  # axes given: an array
         c_all = np.stack([self.reference_terms(i, z) for i, z in enumerate(noises)], axis=1) \
             if any(z is not None for z in noises) else self.c
         comp = self.compiled(tau_all is not None)
         plant_D = not self.consts.all_same
         R = TrialRecord(N, P0, n, m, p, self.r, self.linear, plant_D)
+        backend: TrialBackend
         if comp is not None:
-            from ilcrun.loop.casadi_step import CompiledTrials
+            from ilcrun.loop.casadi_step import CompiledTrials  # CasADi is loaded only when a trial is compiled
 
-            CompiledTrials(self, comp, self.threads).run(Wall, c_all, tau_all, jumps, t, R)
-            return self._rollouts(R, t, Wall, noises, disturbances)
-        need_y2 = not self.linear or not self.consts.all_model
-
-        alive = np.arange(P0)
-        full = True
-        K, cd, pd, lanes = self.consts, self.ctrl_dyn, self.plant_dyn, self.lanes
-        X = np.zeros((P0, 2 * n))
-        X[:, :n] = np.array([l.q0 for l in lanes], dtype=float)
-        y2p = np.zeros((P0, p))
-        # samples are kept in lists (cheaper than row writes) and written out per segment of constant lanes
-        rec: list = []
-        k0 = 0
-
-        one = P0 == 1 and not cd.parallel   # a single lane runs on 1-D arrays (same arithmetic, fewer costs)
-        if one:
-            K, X, y2p = K.one(), X[0], y2p[0]
-            c_rows, W_rows = list(c_all[:, 0]), list(Wall[:, 0])
-
-        def flush(k_end):
-            if not rec:
-                return
-            sl = slice(k0, k_end)
-
-            def put(target, i):
-                vals = np.asarray([r[i] for r in rec])
-                target[sl, alive] = vals[:, None] if one else vals
-
-            put(R.X, 0), put(R.A, 1), put(R.U, 2), put(R.D, 3)
-            if R.Y is not None:
-                put(R.Y, 4)
-            if R.Dp is not None:
-                put(R.Dp, 5)
-            rec.clear()
-
-        xb = float(np.min(np.minimum(K.q_max, K.dq_max)))  # |x_i| <= the smaller bound: both bounds hold (cheap test)
-        xb2 = xb * xb
-        linear = self.linear
-        for k in range(N):
-            if k in jumps:
-                pos = {int(o): j for j, o in enumerate(alive)}
-                X = X.copy()
-                Xv = X.reshape(len(alive), 2 * n)  # a view: lane rows
-                for i, d in jumps[k]:
-                    if i in pos:
-                        j = pos[i]
-                        apply_jump(Xv[j], d, n, lambda q, j=j, pd=pd: pd.minv(j, q))
-            # divergence bounds on the state at t_k (the start, after a jump, after each step): a lane out of them
-            # stops here, its samples from k on stay NaN
-            if not ((X @ X <= xb2) if one else (X.max() <= xb and X.min() >= -xb)):  # ||x|| <= b: every |x_i| <= b
-                drop = np.zeros(len(alive), dtype=bool)
-                Xv = X.reshape(len(alive), 2 * n)
-                qm, dqm = np.atleast_1d(K.q_max), np.atleast_1d(K.dq_max)
-                for j in range(len(alive)):
-                    reason = divergence_reason(np.abs(Xv[j, :n]).max(), np.abs(Xv[j, n:]).max(), qm[j], dqm[j])
-                    if not reason:
-                        continue
-                    drop[j] = True
-                    R.stop(int(alive[j]), t[k], reason)
-                if drop.any():
-                    flush(k)
-                    k0 = k
-                    keep = ~drop
-                    if one:
-                        break
-                    alive, X, y2p, full = alive[keep], X[keep], y2p[keep], False
-                    if not len(alive):
-                        break
-                    shared_dyn = pd is cd
-                    K, cd = K.take(keep), cd.take(keep)
-                    pd = cd if shared_dyn else pd.take(keep)
-                    lanes = [l for l, kp in zip(lanes, keep) if kp]
-                    xb = float(np.min(np.minimum(K.q_max, K.dq_max)))
-                    xb2 = xb * xb
-            te = None
-            if tau_on is not None and tau_on[k]:
-                assert tau_all is not None  # tau_on is only set with tau_all
-                te = tau_all[k, 0] if one else (tau_all[k] if full else tau_all[k, alive])
-            if one:
-                c_k, W_k = c_rows[k], W_rows[k]
-            else:
-                c_k = c_all[k] if full else c_all[k, alive]
-                W_k = Wall[k] if full else Wall[k, alive]
-            last = k == N - 1
-            s = self.step(X, y2p, W_k, c_k, K, te, lanes, cd, pd, integrate=not last, plant_D=plant_D)
-            rec.append((X, s.a, s.u, s.D, None if linear else s.y, s.Dp))
-            if last:
-                break
-            X = s.x_next
-            if need_y2:
-                y2p = s.y2
-        if rec:
-            flush(k0 + len(rec))
+            backend = CompiledTrials(self, comp, self.threads)
+        else:
+            backend = PinocchioTrials(self)
+        backend.run(Wall, c_all, tau_all, jumps, t, R)
         return self._rollouts(R, t, Wall, noises, disturbances)
 
     def _rollouts(self, R: TrialRecord, t, Wall, noises, disturbances) -> list[Rollout]:

@@ -11,6 +11,8 @@ bounds. :meth:`ilcrun.loop.closed_loop.ClosedLoop.trial` turns the record into o
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 
 
@@ -32,3 +34,17 @@ class TrialRecord:
         """Lane i left the divergence bounds at time t (its samples from there on stay NaN)."""
         self.div_at[i] = float(t)
         self.reasons[i] = reason
+
+
+class TrialBackend(Protocol):
+    """What a backend of the core implements for a trial: fill the core's :class:`TrialRecord` for every lane of its
+    closed loop (``Wall`` (N, P, m) the feedforward, ``c_all`` (N, P, m) the reference terms of the feedback error,
+    ``tau_all`` (N, P, n) external torques or None, ``jumps`` ``{k: [(lane, Disturbance)]}`` the displacements and
+    impulses at the start of sample k, ``t`` the grid). The Pinocchio backend
+    (:class:`ilcrun.loop.pinocchio_step.PinocchioTrials`) and the compiled one
+    (:class:`ilcrun.loop.casadi_step.CompiledTrials`) implement it; the core
+    (:meth:`ilcrun.loop.closed_loop.ClosedLoop.trial`) picks one and turns the record into rollouts. Neither
+    backend imports the core: each receives the loop it runs."""
+
+    def run(self, Wall: np.ndarray, c_all: np.ndarray, tau_all: np.ndarray | None, jumps: dict, t: np.ndarray,
+            record: TrialRecord) -> None: ...
