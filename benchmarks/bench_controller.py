@@ -1,5 +1,5 @@
 """Benchmark of the feedback term as a real-time controller (issue 12, item 3): the per-call time of
-:meth:`ilcrun.real_arm.learner.FeedbackController.compute_input` (the core's step, items 1-3, ``integrate=False``, on its 1-D
+:meth:`ilcrun.real_arm.controller.FeedbackController.compute_input` (the core's step, items 1-3, ``integrate=False``, on its 1-D
 single-lane path) for a 1 kHz loop.
 
 For each shipped arm (configs/two_link.yaml, configs/three_link.yaml) and both loop resolutions (``model``,

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 from ilcrun.cli import app
 from ilcrun.config import config_from_dict
 from ilcrun.experiment.experiment import Experiment
-from ilcrun.real_arm.learner import Learner, MeasuredTrial, TrialError, write_trial_csv
+from ilcrun.real_arm import Learner, MeasuredTrial, TrialError, write_trial_csv
 
 runner = CliRunner()
 

@@ -55,13 +55,8 @@ def register(app: typer.Typer) -> None:
         from rich.text import Text
 
         from ilcrun.errors import IlcrunError, RelativeDegreeError
-        from ilcrun.real_arm.learner import (
-            Learner,
-            MeasuredTrial,
-            TrialError,
-            feedforward_csv,
-            run_config_differences,
-        )
+        from ilcrun.real_arm.learner import Learner
+        from ilcrun.real_arm.trial import MeasuredTrial, TrialError, feedforward_csv, run_config_differences
         from ilcrun.results import durable as journal
 
         def say(msg: str) -> None:
