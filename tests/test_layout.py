@@ -163,3 +163,13 @@ def test_no_module_imports_another_modules_private_names():
                 bad += [f"{m} imports {node.module}.{a.name}" for a in node.names
                         if a.name.startswith("_") and not a.name.startswith("__")]
     assert not bad, bad
+
+
+def test_a_module_over_500_lines_says_why_in_its_docstring():
+    long = []
+    for m in _modules():
+        path = PKG.parent / Path(*m.split("."))
+        src = (path / "__init__.py" if path.is_dir() else path.with_suffix(".py")).read_text()
+        if src.count("\n") > 500 and "Size:" not in (ast.get_docstring(ast.parse(src)) or ""):
+            long.append(f"{m} ({src.count(chr(10))} lines)")
+    assert not long, f"over 500 lines without a 'Size:' reason in the module docstring: {long}"

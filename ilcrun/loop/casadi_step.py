@@ -28,6 +28,9 @@ Trust: every function is built only after :func:`ilcrun.model.symbolic.self_chec
 output
 against Pinocchio to 1e-10) *and* a check of the compiled step against the Pinocchio step of the core at random
 states; on any mismatch the loop falls back to the Pinocchio backend with a one-line warning.
+
+Size: over 500 lines because the transcription, its compiled functions, the check against the Pinocchio step,
+the mapped trials and the exact Jacobians must be read together: they share one layout of the compiled state.
 """
 
 from __future__ import annotations

@@ -48,6 +48,9 @@ The final equilibrium of the stability report, the kappa rule and tune is the st
 last value y_d(T) held (y_d(T), 0, 0). For a reference that ends at rest (min_jerk, periodic point_to_point, a file
 ending at rest) that is where the arm settles; for one that ends in motion (sines) it is the rest point of holding
 y_d(T), not a linearisation along the periodic motion, and the report says so in a note.
+
+Size: over 500 lines because it holds the three reference kinds with their checks (sampling, continuity,
+smoothing of recorded files); the kinds share the grid checks and the :class:`Reference` record.
 """
 
 from __future__ import annotations

@@ -7,6 +7,9 @@ subfigure (so that :func:`plot_fig1` can combine (a)-(d) in one file) or raises 
 (a) RMS error against the trial, the evaluation rollout in its own panel; (b) tracking at the last trial and in the
 evaluation, the error below; (c) joint angles; (d) learned input u_j of every trial, then u and u_ff of the last
 trial and the evaluation, then u_fb on its own axis; (e) open/closed-loop eigenvalues; (f) stiffness against kappa.
+
+Size: over 500 lines because every run figure (a)-(f) and Fig. 1 sits next to its table in one list of specs, so
+that a figure and the numbers printed for it cannot drift apart.
 """
 
 from __future__ import annotations

@@ -8,6 +8,9 @@ them. At the end the result is assembled under ``.<name>.<pid>.tmp`` and placed 
 :func:`ilcrun.results.durable.place`:
 a name that appeared while the run was going is never replaced (unless ``force``); an interrupted or failed run puts
 its incomplete file in place only where no file exists, else leaves it under the temporary name.
+
+Size: over 500 lines because the writer's crash-consistent pieces, their assembly into the final file and the
+one rollout-group layout are one format and must change together.
 """
 
 from __future__ import annotations

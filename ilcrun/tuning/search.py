@@ -31,6 +31,9 @@ D. Confirmation: the laws that *learn* (complete, relative degree kept, final RM
 ``--budget`` bounds the wall time: stage C stops starting new batches when it is spent and stage D certifies at most
 :data:`CONFIRM_MIN` more laws (stages A and B always run). ``max_candidates`` (API only; default: no bound) bounds
 stage C by a count instead: at most that many feedforward laws are run, whatever the machine's load.
+
+Size: over 500 lines because the four stages of the search (A-D) share the candidate records and the batch
+runner's bookkeeping; each stage is one function below.
 """
 
 from __future__ import annotations
