@@ -143,7 +143,7 @@ def main() -> None:
     import h5py  # noqa: F401 - imported once here, shared by every child
 
     import ilcrun.cli  # noqa: F401
-    import ilcrun.loop.closed_loop  # moved from ilcrun.closed_loop  # noqa: F401
+    import ilcrun.loop.closed_loop  # noqa: F401
     import ilcrun.sweep  # noqa: F401
 
     out = sys.stdout

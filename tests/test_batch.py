@@ -1,4 +1,4 @@
-"""Lockstep batches (ilcrun.batch) reproduce each point's single run (Experiment.run)."""
+"""Lockstep batches (ilcrun.experiment.batch) reproduce each point's single run (Experiment.run)."""
 
 import numpy as np
 import pytest

@@ -497,7 +497,7 @@ class CompiledTrials:
 
 
 def _apply_jumps(loop, S, idx, alive, events) -> None:
-    """The core's displacement and impulse disturbances (:func:`ilcrun.loop.closed_loop.apply_jump`) at the start of a
+    """The core's displacement and impulse disturbances (:func:`ilcrun.loop.checks.apply_jump`) at the start of a
     sample, on the accumulated states S of the alive lanes."""
     pos = {idx[j]: j for j in alive}
     for i, d in events:
