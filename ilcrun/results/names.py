@@ -31,6 +31,11 @@ ATTR_MESSAGE = "message"
 ATTR_NAME = "name"
 ATTR_CONTINUED_FROM = "continued_from"   # a run extended by ``ilcrun continue``: the file it continued
 ATTR_RERUN_OF = "rerun_of"
+#: JSON of what bitwise identity of a rerun depends on (run and sweep files written since issue 25; older files lack
+#: it: environment unknown); the keys, in the writer's order:
+ATTR_ENVIRONMENT = "environment"
+ENVIRONMENT_KEYS = ("ilcrun", "numpy", "scipy", "pinocchio", "casadi", "blas", "lapack", "cpu", "machine", "os",
+                    "python")
 STATUS_COMPLETE, STATUS_DIVERGED, STATUS_INCOMPLETE = "complete", "diverged", "incomplete"
 
 # ------------------------------------------------------------------------------------------- groups and datasets

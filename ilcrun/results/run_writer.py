@@ -339,6 +339,7 @@ class ResultWriter:
         a["created_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         a["pinocchio_version"] = pin.__version__
         a["casadi_version"] = _casadi_version()
+        a[N.ATTR_ENVIRONMENT] = environment_json()
         a["status"] = "incomplete"
         a["kind"] = "run"
         return self
@@ -636,6 +637,69 @@ def write_analysis_into(f: h5py.File, an) -> None:
             d.create_dataset(k, data=getattr(c, k))
         if c.growth_curve is not None:
             d.create_dataset("growth_curve", data=c.growth_curve)
+
+
+def _blas(cfg: Any, which: str) -> str:
+    """``name version`` of numpy's BLAS or LAPACK from ``numpy.show_config(mode="dicts")``, "" when not known."""
+    dep = cfg.get("Build Dependencies", {}).get(which, {}) if isinstance(cfg, dict) else {}
+    if not isinstance(dep, dict):
+        return ""
+    return " ".join(str(dep[k]) for k in ("name", "version") if dep.get(k))
+
+
+def _cpu_model() -> str:
+    """The CPU model: /proc/cpuinfo ``model name`` on Linux, else platform.processor(), else platform.machine()."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+            for line in fh:
+                key, _, value = line.partition(":")
+                if key.strip() in ("model name", "Processor", "cpu model") and value.strip():
+                    return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+@functools.lru_cache(maxsize=1)
+def environment() -> dict[str, str]:
+    """What bitwise identity of a rerun depends on besides ilcrun's own code: the numerical libraries' versions,
+    the BLAS/LAPACK numpy uses, the CPU model, the OS (with its C library, whose libm the math functions use) and
+    Python. Written as JSON into the root attribute ``environment`` of every run and sweep file
+    (:data:`ilcrun.results.names.ENVIRONMENT_KEYS`); values not found are ``""``."""
+    import io as _io
+    import platform
+    from contextlib import redirect_stdout
+
+    import scipy
+
+    cfg: Any = {}
+    try:
+        with redirect_stdout(_io.StringIO()):  # older numpy prints as well
+            cfg = np.show_config(mode="dicts")
+    except Exception:  # noqa: BLE001 - numpy < 1.26 has no mode=; the BLAS stays unknown
+        cfg = {}
+    env = {
+        "ilcrun": __version__,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "pinocchio": str(pin.__version__),
+        "casadi": _casadi_version(),
+        "blas": _blas(cfg, "blas"),
+        "lapack": _blas(cfg, "lapack"),
+        "cpu": _cpu_model(),
+        "machine": platform.machine(),
+        "os": platform.platform(),
+        "python": f"{platform.python_implementation()} {platform.python_version()}",
+    }
+    assert tuple(env) == N.ENVIRONMENT_KEYS
+    return env
+
+
+def environment_json() -> str:
+    """:func:`environment` as the JSON text of the root attribute ``environment`` (keys sorted)."""
+    return json.dumps(environment(), sort_keys=True)
 
 
 def _casadi_version() -> str:

@@ -28,6 +28,7 @@ from ilcrun.results import names as N
 from ilcrun.results.describe import describe_point, describe_sweep, strip_scales
 from ilcrun.results.readers import open_h5
 from ilcrun.results.run_writer import (
+    environment_json,
     guard_space,
     prepare_folder,
     write_rollout_group,
@@ -390,6 +391,7 @@ class SweepWriter:
                 import pinocchio as pin
 
                 a["pinocchio_version"] = pin.__version__
+                a[N.ATTR_ENVIRONMENT] = environment_json()
                 if self.source is not None:
                     a["resumed_utc"] = _now()
                 _text(f, "config", sw.base_text)
