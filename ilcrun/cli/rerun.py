@@ -14,7 +14,12 @@ _HELP = (
     "Run the experiment stored in a result file again, from the file alone (its /config_resolved and the URDF text "
     "in /model/urdf; the original config and URDF on disk are not needed), into a new file (default "
     "<stem>.rerun.h5 beside it), and compare every dataset of the two files bit for bit.\n\n"
-    "Prints one line per group with differences and a verdict. Exit code 0: identical; 1: different; "
+    "Bit-for-bit identity holds only on one CPU and library build: when the replay is not bitwise equal and the "
+    "environment recorded in the file (libraries, BLAS, CPU, OS, Python) differs from this one, or is unknown (older "
+    "files), values within --rtol pass as 'equal to rtol X (environment differs: ...)'. In the same environment any "
+    "difference counts.\n\n"
+    "Prints one line per group with differences and a verdict. Exit code 0: identical, or equal within --rtol in "
+    "another environment; 1: different; "
     "2: the file cannot be rerun (missing, not a run file) or the new file exists (use --force)."
 )
 
@@ -32,6 +37,10 @@ def register(app: typer.Typer) -> None:
             False, "--force", help="Replace an existing output file (only once the rerun has finished)."
         ),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar."),
+        rtol: Optional[float] = typer.Option(
+            None, "--rtol", help="Relative tolerance |a-b| <= rtol*max(1,|a|,|b|) of a replay in another "
+            "environment (default 1e-9: cross-build differences measured were below 3e-14); 0: bit for bit only.",
+        ),
     ) -> None:
         from rich.markup import escape
         from rich.text import Text
@@ -43,7 +52,8 @@ def register(app: typer.Typer) -> None:
         task = progress.add_task(f"rerun of {escape(result.name)}: rollouts", total=None)
         try:
             with progress:
-                new, cmp = do_rerun(result, output, force, on_rollout=lambda *a: progress.update(task, advance=1))
+                new, cmp = do_rerun(result, output, force, on_rollout=lambda *a: progress.update(task, advance=1),
+                                    **({} if rtol is None else {"rtol": rtol}))
         except KeyboardInterrupt:
             err_console.print(Text("interrupted: the rerun did not finish; no file was replaced"), soft_wrap=True)
             raise typer.Exit(130) from None
@@ -54,6 +64,7 @@ def register(app: typer.Typer) -> None:
             console.print(Text(line), soft_wrap=True)
         verdict = cmp.lines()[-1]
         console.print(Text(f"wrote {new} (status {cmp.rerun_status})"), soft_wrap=True)
-        console.print(Text(verdict, style="green" if cmp.identical else "bold red"), soft_wrap=True)
+        style = ("green" if cmp.bitwise else "yellow") if cmp.identical else "bold red"
+        console.print(Text(verdict, style=style), soft_wrap=True)
         if not cmp.identical:
             raise typer.Exit(1)

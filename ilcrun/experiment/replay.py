@@ -11,8 +11,15 @@ What the new file says about itself: ``/config`` is the original YAML text, ``/c
 is the re-validated config with ``robot.urdf`` set back to the original's value (the text used
 is in ``/model/urdf`` either way), ``/model`` attr ``urdf_source`` is the original's, and the
 root attribute ``rerun_of`` names the original file. Attributes are compared too, except
-``created_utc`` and ``rerun_of``; different ``ilcrun_version`` / ``pinocchio_version`` / ``casadi_version`` are
-reported as differences (they explain array differences, if any).
+``created_utc``, ``rerun_of``, ``continued_from`` and ``environment``; different ``ilcrun_version`` /
+``pinocchio_version`` / ``casadi_version`` are reported as differences (they explain array differences, if any).
+
+Portable reproducibility (:func:`judge`): bitwise identity holds only on one CPU and library build. Every file
+records where it was written (root attribute ``environment``, JSON: library versions, numpy's BLAS/LAPACK, CPU model,
+OS, Python). A replay that is bit for bit is "identical"; one that is not, where the environments differ (or the
+original's is unknown: older files), passes as "equal to rtol X" when every float is within
+``rtol * max(1, |a|, |b|)`` (default :data:`DEFAULT_RTOL`; the version attributes are then listed as the
+environment's); in the same recorded environment any difference is a difference.
 
 An original that did not finish (status ``incomplete``: interrupted or killed) holds fewer
 trials than the config asks for; its arrays are still compared, trials the rerun has in addition
@@ -39,8 +46,18 @@ import numpy as np
 from ilcrun.config import LoadedConfig, validate_raw
 from ilcrun.errors import IlcrunError
 
-#: root attributes that differ between any two runs
-VOLATILE_ATTRS = {"/": {"created_utc", "rerun_of", "continued_from"}}
+#: root attributes that differ between any two runs (``environment``: where the file was written, not what it holds)
+VOLATILE_ATTRS = {"/": {"created_utc", "rerun_of", "continued_from", "environment"}}
+#: root attributes that are part of the environment: with a tolerance (``rtol > 0``, a replay elsewhere) a different
+#: value is listed as explained by the environment, not counted as a difference
+PROVENANCE_ATTRS = {"/": {"ilcrun_version", "pinocchio_version", "casadi_version"}}
+
+#: the default relative tolerance of ``ilcrun rerun`` when the replay is not bit for bit and the environment differs
+#: (or the original's is unknown). The largest cross-build differences measured (the schema 2 fixture, written on
+#: another machine and library build, replayed here) were 2.8e-14 relative (``/stability/linear_counterpart``) and
+#: 1.4e-16 in an RMS: 1e-9 leaves five orders of magnitude for longer runs and other BLAS kernels, and is still far
+#: below any change a config edit or a code change makes (the smallest such, one gain step, moves values by ~1e-6).
+DEFAULT_RTOL = 1e-9
 
 
 class RerunError(IlcrunError):
@@ -76,6 +93,9 @@ class Comparison:
     diffs: list[GroupDiff] = field(default_factory=list)
     original_status: str = ""
     rerun_status: str = ""
+    rtol: float = 0.0                      # the tolerance of the comparison (0: bit for bit)
+    tolerated: int = 0                     # datasets/attributes equal only within rtol (not bit for bit)
+    environment: str = ""                  # why bits may differ: "environment differs: ..." (set by rerun)
 
     @property
     def tolerate_extra(self) -> bool:
@@ -102,19 +122,47 @@ class Comparison:
                      if self.tolerate_extra and any(d.extra or d.expected for d in self.diffs) else "")
             if any("added by schema" in x for d in self.diffs for x in d.expected):
                 extra += " (the rerun is written in the current schema; what it adds is listed above)"
-            out.append(f"identical: all {self.datasets} datasets in {self.groups} groups of {self.original} match "
-                       f"{self.rerun} bit for bit{extra}")
+            if self.tolerated:
+                why = f" ({self.environment})" if self.environment else ""
+                out.append(f"equal to rtol {_num(self.rtol)}{why}: all {self.datasets} datasets in {self.groups} "
+                           f"groups of {self.original} match {self.rerun}, {self.tolerated} of them within the "
+                           f"tolerance, not bit for bit{extra}")
+            else:
+                out.append(f"identical: all {self.datasets} datasets in {self.groups} groups of {self.original} "
+                           f"match {self.rerun} bit for bit{extra}")
         else:
-            out.append(f"DIFFERENT: {self.n_differ} of {self.datasets} datasets/attributes differ, "
+            if self.rtol > 0:
+                how = f" beyond rtol {_num(self.rtol)}" + (f" ({self.environment})" if self.environment else "")
+            elif self.environment:
+                how = f" ({self.environment})"
+            else:
+                how = ""
+            out.append(f"DIFFERENT: {self.n_differ} of {self.datasets} datasets/attributes differ{how}, "
                        f"in {len(self.mismatches)} of {self.groups} groups ({self.original} vs {self.rerun})")
         return out
+
+    @property
+    def bitwise(self) -> bool:
+        """Identical bit for bit (no value passed only by the tolerance)."""
+        return self.identical and not self.tolerated
+
+
+def _num(x: float) -> str:
+    """A tolerance as people write it: 1e-9, 0.001."""
+    import re
+
+    return re.sub(r"e([+-])0*(\d)", r"e\1\2", f"{x:g}").replace("e+", "e")
 
 
 # ---------------------------------------------------------------------- comparison
 
+#: the ``why`` of :func:`_same` for values equal only within the tolerance
+WITHIN_RTOL = "within rtol"
+
 def _same(a, b, rtol: float = 0.0) -> tuple[bool, str]:
     """Bit-for-bit equality of two values; with ``rtol > 0`` floating-point values may also differ by at most
-    ``rtol * max(1, |a|, |b|)`` element by element (non-finite samples must still match exactly)."""
+    ``rtol * max(1, |a|, |b|)`` element by element (non-finite samples must still match exactly). Returns
+    (equal, why): why is "" when bit for bit, ``WITHIN_RTOL`` when equal only within the tolerance."""
     a, b = np.asarray(a), np.asarray(b)
     if a.dtype.kind in "OSU" or b.dtype.kind in "OSU":
         ok = a.shape == b.shape and a.tolist() == b.tolist()
@@ -138,7 +186,7 @@ def _same(a, b, rtol: float = 0.0) -> tuple[bool, str]:
             nonfinite_same = bool(np.all((a == b)[~both])) if (~both).any() else True
             scale = np.maximum(1.0, np.maximum(np.abs(a[both]), np.abs(b[both])))
             if nonfinite_same and bool(np.all(np.abs(a[both] - b[both]) <= rtol * scale)):
-                return True, ""
+                return True, WITHIN_RTOL
     elif a.size:
         why = f"{int(np.count_nonzero(a != b))} of {a.size} values differ"
     return False, why
@@ -168,16 +216,26 @@ def _config_diff(a, b) -> str:
     return "fields differ: " + ", ".join(paths[:5]) + more if paths else "text differs (same fields)"
 
 
-def _attrs_diff(name: str, ga, gb, d: GroupDiff, rtol: float = 0.0) -> None:
+def _attrs_diff(name: str, ga, gb, d: GroupDiff, rtol: float = 0.0) -> int:
+    """The attributes of ``ga`` against ``gb`` into ``d``; returns how many are equal only within ``rtol`` (or, with
+    ``rtol > 0``, are versions that differ: :data:`PROVENANCE_ATTRS`, listed as explained)."""
     skip = VOLATILE_ATTRS.get(name, set())
+    provenance = PROVENANCE_ATTRS.get(name, set()) if rtol > 0 else set()
+    tolerated = 0
     for k in sorted(set(ga.attrs) - skip):
         if k not in gb.attrs:
             d.missing.append(f"@{k}")
             continue
         ok, why = _same(ga.attrs[k], gb.attrs[k], rtol)
-        if not ok:
+        if not ok and k in provenance:
+            d.expected.append(f"@{k}: {ga.attrs[k]} -> {gb.attrs[k]} (the environment)")
+            tolerated += 1
+        elif not ok:
             d.differ.append(f"@{k}: {why}")
+        elif why == WITHIN_RTOL:
+            tolerated += 1
     d.extra += [f"@{k}" for k in sorted(set(gb.attrs) - set(ga.attrs) - skip)]
+    return tolerated
 
 
 def _link(g: h5py.Group, name: str):
@@ -195,8 +253,10 @@ def compare_files(original: str | Path, new: str | Path, rtol: float = 0.0) -> C
     bit. Links are compared as links (their kind and target), never followed: members behind a link the rerun does
     not have are differences, not skipped. With ``rtol > 0`` floating-point values may differ by at most
     ``rtol * max(1, |value|)`` (bitwise identity holds only on one CPU and library build; a file written on another
-    machine can differ by an ulp)."""
-    res = Comparison(Path(original), Path(new))
+    machine can differ by an ulp); the values equal only within it are counted (:attr:`Comparison.tolerated`), and
+    different library versions (:data:`PROVENANCE_ATTRS`) are listed as explained. The root attribute
+    ``environment`` is never compared (:data:`VOLATILE_ATTRS`)."""
+    res = Comparison(Path(original), Path(new), rtol=rtol)
     from ilcrun.results.readers import open_h5
 
     with open_h5(original) as fa, open_h5(new) as fb:
@@ -280,12 +340,14 @@ def compare_files(original: str | Path, new: str | Path, rtol: float = 0.0) -> C
                     why = _config_diff(obj[()], gb[k][()])
                 if not ok:
                     d.differ.append(f"{k}: {why}")
+                elif why == WITHIN_RTOL:
+                    res.tolerated += 1
             for k in gb.keys():
                 if k in ga.keys():
                     continue
                 kind, target = _link(gb, k)
                 d.extra.append(k if kind == "hard" else f"{k} ({kind} link to {target})")
-            _attrs_diff(name, ga, gb, d, rtol)
+            res.tolerated += _attrs_diff(name, ga, gb, d, rtol)
             if old_schema:  # what the newer layout adds is expected in the rerun of an older file
                 _schema_expected(name, d, old_schema, new_schema)
             if name == "/" and res.tolerate_extra and res.rerun_status != res.original_status:
@@ -459,9 +521,68 @@ def stored_experiment(path: str | Path, tmpdir: Path, changes: dict | None = Non
     return exp
 
 
+def stored_environment(path: str | Path) -> dict | None:
+    """The root attribute ``environment`` of a result file as a dict; None when unknown (a file written before it
+    was recorded, or an unreadable value)."""
+    from ilcrun.results import names as N
+    from ilcrun.results.readers import open_h5
+
+    try:
+        with open_h5(path) as f:
+            text = f.attrs.get(N.ATTR_ENVIRONMENT)
+        env = json.loads(text.decode() if isinstance(text, bytes) else str(text)) if text is not None else None
+    except (OSError, ValueError, TypeError):
+        return None
+    return env if isinstance(env, dict) else None
+
+
+_ENV_LABELS = {"cpu": "CPU", "os": "OS", "python": "Python", "blas": "BLAS", "lapack": "LAPACK", "ilcrun": "ilcrun"}
+
+
+def environment_change(old: dict | None, new: dict | None) -> str:
+    """What differs between two recorded environments, e.g. ``environment differs: numpy 1.26.4 -> 2.1.0, CPU 'X'
+    -> 'Y'``; ``environment of the original unknown ...`` when ``old`` is None; "" when they are the same."""
+    from ilcrun.results import names as N
+
+    if old is None:
+        return "environment of the original unknown: written before ilcrun recorded it"
+    new = new or {}
+    keys = [k for k in N.ENVIRONMENT_KEYS if k in old or k in new]
+    keys += sorted((set(old) | set(new)) - set(keys))
+    parts = []
+    for k in keys:
+        a, b = old.get(k, "?"), new.get(k, "?")
+        if a == b:
+            continue
+        if k in ("cpu", "os", "blas", "lapack"):
+            a, b = f"'{a}'", f"'{b}'"
+        parts.append(f"{_ENV_LABELS.get(k, k)} {a} -> {b}")
+    return "environment differs: " + ", ".join(parts) if parts else ""
+
+
+def judge(path: str | Path, new: str | Path, rtol: float = DEFAULT_RTOL) -> Comparison:
+    """The verdict of a rerun: bit for bit first; if not, and the environments differ (or the original's is unknown),
+    equal within ``rtol`` passes; in the same recorded environment any difference is one (bitwise is promised)."""
+    bitwise = compare_files(path, new)
+    if bitwise.identical:
+        return bitwise
+    change = environment_change(stored_environment(path), stored_environment(new))
+    if not change:
+        bitwise.environment = "same environment: bit for bit is promised"
+        return bitwise
+    if rtol <= 0:
+        bitwise.environment = f"{change}; --rtol 0 asks for bit for bit"
+        return bitwise
+    tol = compare_files(path, new, rtol=rtol)
+    tol.environment = change
+    return tol
+
+
 def rerun(path: str | Path, output: str | Path | None = None, force: bool = False,
-          on_rollout: Callable[[str, int | None, object], None] | None = None) -> tuple[Path, Comparison]:
-    """Run the experiment stored in ``path`` into ``output`` and compare. Returns (new file, comparison).
+          on_rollout: Callable[[str, int | None, object], None] | None = None,
+          rtol: float = DEFAULT_RTOL) -> tuple[Path, Comparison]:
+    """Run the experiment stored in ``path`` into ``output`` and compare (:func:`judge`: bit for bit, or within
+    ``rtol`` when the environment differs). Returns (new file, comparison).
 
     Raises :class:`~ilcrun.errors.IlcrunError` when the file cannot be rerun or the new file cannot be
     written (it exists and ``force`` is not given). A run that fails the same way as the original
@@ -472,6 +593,8 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
     from ilcrun.results.durable import PlacementRefused
 
     path = Path(path)
+    if not (isinstance(rtol, (int, float)) and 0 <= rtol < 1):
+        raise RerunError(f"--rtol = {rtol!r}: must be a number with 0 <= rtol < 1 (0: bit for bit only)")
     out = Path(output) if output is not None else default_rerun_path(path)
     if out.resolve() == path.resolve():
         raise RerunError(f"{out}: is the file being rerun; choose another output with -o")
@@ -484,7 +607,7 @@ def rerun(path: str | Path, output: str | Path | None = None, force: bool = Fals
             raise
         except IlcrunError:  # failed during the run (as the original may have): compare what was written
             new = writer.final_path or writer.tmp
-    return new, compare_files(path, new)
+    return new, judge(path, new, rtol)
 
 
 def _materialize_reference(path: Path, raw: dict, tmpdir: Path) -> str | None:
