@@ -189,3 +189,91 @@ def test_compare_names_the_config_fields_that_differ(tmp_path):
     assert not cmp.identical
     assert cmp.lines()[:2] == ["/: config_resolved: fields differ: controller.epsilon, robot.stiffness.1",
                                "/model: K: missing in the rerun"]
+
+
+# ------------------------------------------------------------------------------ portable reproducibility (issue 25)
+
+def _edited(src, dst, rel, environment=None):
+    """A copy of ``src`` with the largest |u| of trial 1 (|u| >= 1) scaled by 1 + rel, and the root attribute
+    environment changed by ``environment`` (keys -> values) when given."""
+    shutil.copy(src, dst)
+    with h5py.File(dst, "r+") as f:
+        u = f["iterations/0001/u"]
+        vals = u[()]
+        k = np.unravel_index(np.argmax(np.abs(vals)), vals.shape)
+        assert abs(vals[k]) >= 1.0  # the tolerance is relative to max(1, |a|, |b|): an absolute one below 1
+        vals[k] *= 1.0 + rel
+        u[...] = vals
+        if environment is not None:
+            env = json.loads(f.attrs["environment"])
+            env.update(environment)
+            f.attrs["environment"] = json.dumps(env, sort_keys=True)
+    return dst
+
+
+def test_another_environment_passes_within_rtol_and_fails_beyond_it(tmp_path):
+    r, out = _run(tmp_path)
+    assert r.exit_code == 0, r.output
+    with h5py.File(out) as f:
+        here = json.loads(f.attrs["environment"])
+    other = {"numpy": "1.26.4", "cpu": "Other CPU 9000"}
+    near = _edited(out, tmp_path / "near.h5", 1e-13, other)
+    res = runner.invoke(app, ["rerun", str(near), "-q"])
+    assert res.exit_code == 0, res.output
+    verdict = res.output.strip().splitlines()[-1]
+    assert verdict.startswith(f"equal to rtol 1e-9 (environment differs: numpy 1.26.4 -> {here['numpy']}, CPU "
+                              f"'Other CPU 9000' -> '{here['cpu']}'): all ")
+    assert "1 of them within the tolerance, not bit for bit" in verdict and "identical" not in res.output
+    # --rtol 0: bit for bit only, whatever the environment
+    res = runner.invoke(app, ["rerun", str(near), "-q", "-o", str(tmp_path / "b.h5"), "--rtol", "0"])
+    assert res.exit_code == 1, res.output
+    assert "DIFFERENT: 1 of " in res.output and "--rtol 0 asks for bit for bit" in res.output
+    # beyond the tolerance it is a difference, in another environment too
+    far = _edited(out, tmp_path / "far.h5", 1e-6, other)
+    res = runner.invoke(app, ["rerun", str(far), "-q"])
+    assert res.exit_code == 1, res.output
+    lines = res.output.strip().splitlines()
+    assert lines[-1].startswith("DIFFERENT: 1 of ") and "beyond rtol 1e-9 (environment differs: numpy" in lines[-1]
+    assert any(ln.startswith("/iterations/0001: u: 1 of ") for ln in lines)
+    # a looser tolerance takes it
+    res = runner.invoke(app, ["rerun", str(far), "-q", "-o", str(tmp_path / "c.h5"), "--rtol", "1e-5"])
+    assert res.exit_code == 0 and "equal to rtol 1e-5 (environment differs" in res.output, res.output
+    bad = runner.invoke(app, ["rerun", str(far), "-q", "-o", str(tmp_path / "d.h5"), "--rtol", "-1"])
+    assert bad.exit_code == 2 and "--rtol = -1.0: must be a number with 0 <= rtol < 1" in bad.output, bad.output
+
+
+def test_in_the_same_environment_any_difference_counts(tmp_path):
+    """Bitwise is promised where the file was written: 1e-13 relative is a difference, though within rtol."""
+    r, out = _run(tmp_path)
+    assert r.exit_code == 0, r.output
+    near = _edited(out, tmp_path / "near.h5", 1e-13)
+    res = runner.invoke(app, ["rerun", str(near), "-q"])
+    assert res.exit_code == 1, res.output
+    verdict = res.output.strip().splitlines()[-1]
+    assert verdict.startswith("DIFFERENT: 1 of ") and "(same environment: bit for bit is promised)" in verdict
+    assert "/iterations/0001: u: 1 of 401 values differ" in res.output
+
+
+def test_the_environment_is_not_compared_and_versions_are_its_own_under_a_tolerance(tmp_path):
+    from ilcrun.experiment.replay import DEFAULT_RTOL, environment_change, judge
+
+    r, out = _run(tmp_path)
+    assert r.exit_code == 0, r.output
+    res = runner.invoke(app, ["rerun", str(out), "-q"])
+    new = tmp_path / "exp.rerun.h5"
+    assert res.exit_code == 0 and "identical: all" in res.output, res.output
+    # an unreadable or missing environment is unknown; a changed one is not a difference by itself
+    copy = tmp_path / "copy.h5"
+    shutil.copy(out, copy)
+    with h5py.File(copy, "r+") as f:
+        f.attrs["environment"] = "not json"
+        f.attrs["pinocchio_version"] = "0.0.1"
+    assert compare_files(copy, new, rtol=DEFAULT_RTOL).identical
+    cmp = judge(copy, new)
+    assert cmp.identical and not cmp.bitwise, cmp.lines()
+    assert "/: @pinocchio_version: 0.0.1 -> " in cmp.lines()[0] and "(the environment)" in cmp.lines()[0]
+    assert "(environment of the original unknown" in cmp.lines()[-1]
+    assert not compare_files(copy, new).identical  # bit for bit, a different version is a difference (as before)
+    assert environment_change({"numpy": "1", "os": "A"}, {"numpy": "2", "os": "A"}) == \
+        "environment differs: numpy 1 -> 2"
+    assert environment_change({"numpy": "1"}, {"numpy": "1"}) == ""

@@ -83,8 +83,16 @@ def test_one_ranking_with_each_points_kappa():
 
 
 def test_rerun_of_a_schema2_file_replays_it_identically(tmp_path):
-    """No evaluation_feedforward in its config: replayed with the old w_{J-1}, /config_resolved as stored."""
-    new, bitwise = rerun(DATA / "schema2_run.h5", tmp_path / "rr.h5")
+    """No evaluation_feedforward in its config: replayed with the old w_{J-1}, /config_resolved as stored. The
+    fixture was written on another machine and records no environment: ``ilcrun rerun`` accepts it within its
+    tolerance (or bit for bit, on a build that happens to match), never by requiring bits."""
+    new = tmp_path / "rr.h5"
+    r = _cli("rerun", str(DATA / "schema2_run.h5"), "-o", str(new), "-q")
+    assert r.exit_code == 0, r.output
+    verdict = r.output.strip().splitlines()[-1]
+    assert verdict.startswith(("identical: all 89 ", "equal to rtol 1e-9 (environment of the original unknown")), \
+        verdict
+    bitwise = compare_files(DATA / "schema2_run.h5", new)
     # the fixture was written on another machine: bit-for-bit identity holds only on one CPU and library build, so
     # the replay is compared to a relative 1e-9 (measured differences: ulps, up to 3e-14 in eigenvalues)
     cmp = compare_files(DATA / "schema2_run.h5", new, rtol=1e-9)
@@ -113,6 +121,20 @@ def test_readers_refuse_other_files_in_one_line(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------- schema 3
+
+def test_run_and_sweep_files_record_their_environment(new_files):
+    """What bitwise identity depends on, as JSON in the root attribute environment (issue 25)."""
+    import json
+
+    from ilcrun import __version__
+
+    for key in ("run", "sweep"):
+        with h5py.File(new_files[key]) as f:
+            env = json.loads(f.attrs[N.ATTR_ENVIRONMENT])
+            assert tuple(sorted(env)) == tuple(sorted(N.ENVIRONMENT_KEYS)), key
+            assert env["numpy"] == np.__version__ and env["ilcrun"] == __version__
+            assert env["pinocchio"] == f.attrs["pinocchio_version"]
+            assert all(isinstance(v, str) for v in env.values()) and env["cpu"] and env["python"] and env["os"]
 
 def test_every_dataset_has_units_description_and_named_axes(new_files):
     for key in ("run", "sweep"):
@@ -232,12 +254,13 @@ def test_continue_equals_a_longer_run_bit_for_bit(new_files):
     assert cmp.identical and cmp.datasets > 100, cmp.lines()
     with RunFile(cont) as run, RunFile(new_files["run"]) as orig:
         assert run.attrs["continued_from"] == str(new_files["run"]) and run.n_trials == 4
+        assert run.attrs[N.ATTR_ENVIRONMENT] == orig.attrs[N.ATTR_ENVIRONMENT]  # written by the continue writer too
         for j in range(2):  # the original's trials carried over unchanged
             np.testing.assert_array_equal(run.trial(j).u, orig.trial(j).u)
         assert run.evaluation.rms != orig.evaluation.rms
     # a continued file reruns identically (its config says 4 iterations)
     _, cmp = rerun(cont, d / "cont.rerun.h5")
-    assert cmp.identical, cmp.lines()
+    assert cmp.bitwise, cmp.lines()
 
 
 def test_continue_of_a_schema2_file_keeps_its_evaluation_rule(tmp_path):
