@@ -28,8 +28,9 @@ are listed but do not count as a mismatch.
 The trials are rerun on the backend the original ran on (``/law`` attribute ``backend``: ``casadi`` or ``pinocchio``),
 whatever ``simulation.backend`` resolves to today; files without the attribute run as their config says.
 
-Size: about 500 lines because rebuilding a run from its file and comparing the replay (value by value, with the
-tolerance of :func:`compare_files`) share the stored-run reading; splitting them would pass that state across modules.
+Size: about 640 lines because rebuilding a run from its file, comparing the replay (value by value, with the
+tolerance of :func:`compare_files`) and judging it against the recorded environments (:func:`judge`) share the
+stored-run reading; splitting them would pass that state across modules.
 """
 
 from __future__ import annotations
