@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.errors import ConfigError
+from ilcrun.experiment.build import build
 from ilcrun.experiment.experiment import Experiment
 from ilcrun.reference.base import find_jump, periodic_point_to_point, periodic_sines, resample
 from ilcrun.reference.min_jerk import min_jerk
@@ -380,8 +381,8 @@ def test_kappa_rule_and_sweep_on_a_periodic_reference(tmp_path):
     raw["controller"]["gain_rule"] = "kappa"
     raw["controller"]["kappa_search"] = {"scale_min": -0.99, "scale_max": 0.0, "num": 12}
     cfg = _write(tmp_path, raw, "base.yaml")
-    exp = Experiment(load_config(cfg))
-    assert exp.kappa_table is not None and exp.law.scale_fb < 0
+    built = build(load_config(cfg))
+    assert built.kappa_table is not None and built.problem.law.scale_fb < 0
     sw = tmp_path / "sw.yaml"
     sw.write_text(yaml.safe_dump({"base": "base.yaml", "axes": {"reference.period": [0.5, 1.0]}}))
     r = runner.invoke(app, ["sweep", str(sw), "-q", "-o", str(tmp_path / "sw.h5")])

@@ -8,6 +8,7 @@ from reference import core_rollout as rollout
 
 from ilcrun.analysis.stability import analyze, linearise_rest
 from ilcrun.config import config_from_dict
+from ilcrun.experiment.build import build
 from ilcrun.experiment.experiment import Experiment
 from ilcrun.model.equilibrium import (
     cached_quasi_static_input,
@@ -172,13 +173,14 @@ def test_stiffness_definition(loop):
 def test_kappa_rule_picks_largest_admissible_scale():
     raw = short_raw(**{"controller.gain_rule": "kappa"})
     raw["controller"]["kappa_search"] = {"scale_min": -0.9, "scale_max": 0.5, "num": 57}
-    exp = Experiment(config_from_dict(raw))
-    g = exp.law.scale_fb
-    rep = analyze(exp)
+    built = build(config_from_dict(raw))  # the kappa rule is a step of building the problem; its table is the record
+    g = built.problem.law.scale_fb
+    rep = analyze(built.problem)
     assert rep.stable_closed and rep.stiffness_distance <= 2.0
-    ok = [row for row in exp.kappa_table if row[1] and row[2] <= 2.0]
+    assert built.kappa_table is not None
+    ok = [row for row in built.kappa_table if row[1] and row[2] <= 2.0]
     assert abs(g) == max(abs(r[0]) for r in ok)
-    bigger = [r for r in exp.kappa_table if abs(r[0]) > abs(g)]
+    bigger = [r for r in built.kappa_table if abs(r[0]) > abs(g)]
     assert bigger and all(not r[1] or r[2] > 2.0 for r in bigger)
 
 

@@ -160,10 +160,10 @@ class Certificate:
         return "; ".join(self.notes) or "diverges"
 
 
-def certify(exp: ILCProblem, ro, w: np.ndarray, stability=None, iterations: int | None = None, about: str = "",
+def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: int | None = None, about: str = "",
             noise: np.ndarray | None = None, disturbances=(), equilibrium_problem: str = "") -> Certificate:
     """Verdict on learning convergence about rollout ``ro`` run with feedforward ``w`` (module docstring)."""
-    J = int(iterations if iterations is not None else exp.iterations) or 1
+    J = int(iterations if iterations is not None else problem.iterations) or 1
     notes = []
     N = len(ro.t)
     if ro.diverged:
@@ -176,21 +176,22 @@ def certify(exp: ILCProblem, ro, w: np.ndarray, stability=None, iterations: int 
             f"{np.abs(stability.eig_closed_discrete).max():.6g} per step)"
         )
     if ro.diverged:
-        return Certificate("diverges", float("nan"), float("nan"), float("nan"), J, N, exp.dt, about, notes=notes)
-    if not exp.law.feedforward:
+        return Certificate("diverges", float("nan"), float("nan"), float("nan"), J, N, problem.dt, about, notes=notes)
+    if not problem.law.feedforward:
         notes.append("feedforward learning is off: the trial map is the identity, every trial repeats the first")
-        return Certificate("no learning", 1.0, 1.0, 1.0, J, N, exp.dt, about, np.array([[1, 1.0]]), notes)
-    if exp.law.ff_rule not in ("paper", "arimoto"):
+        return Certificate("no learning", 1.0, 1.0, 1.0, J, N, problem.dt, about, np.array([[1, 1.0]]), notes)
+    if problem.law.ff_rule not in ("paper", "arimoto"):
         notes.append(
             f"not certified: the certificate linearises the paper's and the arimoto update; the "
-            f"{exp.law.ff_rule} rule's own argument (ilcrun.rules) is monotone convergence for a linear plant, "
+            f"{problem.law.ff_rule} rule's own argument (ilcrun.rules) is monotone convergence for a linear plant, "
             "which this nonlinear loop is not"
         )
-        return Certificate("not certified", float("nan"), float("nan"), float("nan"), J, N, exp.dt, about, notes=notes)
+        return Certificate("not certified", float("nan"), float("nan"), float("nan"), J, N, problem.dt, about,
+                           notes=notes)
     if any(d.kind == "impulse" for d in disturbances):
         notes.append("impulse disturbances of this trial are taken as fixed (their dependence on q is not linearised)")
-    tm = TrialMap(exp, ro, w, noise, disturbances)
-    if exp.law.qfilter is None:  # causal map: block lower triangular, its eigenvalues are the diagonal blocks'
+    tm = TrialMap(problem, ro, w, noise, disturbances)
+    if problem.law.qfilter is None:  # causal map: block lower triangular, its eigenvalues are the diagonal blocks'
         diag = tm.Uw + tm.Lw
         rho = float(np.max(np.abs(np.linalg.eigvals(diag))))
         how = "exact"
@@ -253,5 +254,5 @@ def certify(exp: ILCProblem, ro, w: np.ndarray, stability=None, iterations: int 
         verdict = "converges" + (" (monotone)" if smax < 1 else "")
     if verdict.startswith("converges") and stability is None and equilibrium_problem:
         verdict = "not certified"
-    return Certificate(verdict, rho, float(smax), float(growth), J_seen, N, exp.dt, about, np.array(curve, dtype=float),
-                       notes)
+    return Certificate(verdict, rho, float(smax), float(growth), J_seen, N, problem.dt, about,
+                       np.array(curve, dtype=float), notes)

@@ -22,33 +22,33 @@ if TYPE_CHECKING:
     from ilcrun.loop.problem import ILCProblem
 
 
-def kappa_table(exp: ILCProblem, scales: Sequence[float] | np.ndarray,
+def kappa_table(problem: ILCProblem, scales: Sequence[float] | np.ndarray,
                 law=None) -> list[tuple[float, bool, float, "StabilityReport"]]:
     """(scale, stable, ||K - K_fb||, report) of ``law`` (default the experiment's) with each feedback scale, the
     closed loop linearised as configured at the final equilibrium of the controller's model (the plant is unknown to
     the controller). Scales where ``I + Gamma Ups_r`` is singular are left out."""
-    law = exp.law if law is None else law
-    kappa = exp.kappa
-    guess, source = final_guess(exp, None)
-    y_f = exp.y_d[-1, :, 0]
-    ctrl = exp.ctrl  # the controller can only tune on its own model
-    eq = find_equilibrium(ctrl, exp.output, y_f, guess, source)
-    Ur = law.ups_fb[exp.r]
-    gs = [float(g) for g in scales if abs(np.linalg.det(np.eye(exp.plant.m) + g * Ur)) >= 1e-9]
+    law = problem.law if law is None else law
+    kappa = problem.kappa
+    guess, source = final_guess(problem, None)
+    y_f = problem.y_d[-1, :, 0]
+    ctrl = problem.ctrl  # the controller can only tune on its own model
+    eq = find_equilibrium(ctrl, problem.output, y_f, guess, source)
+    Ur = law.ups_fb[problem.r]
+    gs = [float(g) for g in scales if abs(np.linalg.det(np.eye(problem.plant.m) + g * Ur)) >= 1e-9]
     if not gs:
         return []
     laws = [law.with_feedback_scale(g) for g in gs]
-    lins = linearise_rest_many(ctrl, ctrl, exp.output, laws, eq.q, eq.u, y_f, exp.dt, exp.backend_asked)
-    ol = open_loop(ctrl, exp.output, eq.q)
+    lins = linearise_rest_many(ctrl, ctrl, problem.output, laws, eq.q, eq.u, y_f, problem.dt, problem.backend_asked)
+    ol = open_loop(ctrl, problem.output, eq.q)
     rows = []
     for g, lw, lin in zip(gs, laws, lins):
-        rep = analyze_law(ctrl, ctrl, exp.output, lw, eq, y_f, kappa, exp.r, exp.dt,
-                          backend=exp.backend_asked, lin=lin, open_loop_at=ol)
+        rep = analyze_law(ctrl, ctrl, problem.output, lw, eq, y_f, kappa, problem.r, problem.dt,
+                          backend=problem.backend_asked, lin=lin, open_loop_at=ol)
         rows.append((g, bool(rep.stable_closed), float(rep.stiffness_distance), rep))
     return rows
 
 
-def kappa_rule(exp: ILCProblem, scale_min: float, scale_max: float,
+def kappa_rule(problem: ILCProblem, scale_min: float, scale_max: float,
                num: int) -> tuple[float, StabilityReport, list[tuple[float, bool, float]]]:
     """gain_rule 'kappa': the Gamma_fb of largest |Gamma| on the grid whose closed loop, linearised as configured
     (the core's step with the configured loop resolution, Q-filter aside, at dt), is stable at the final
@@ -57,8 +57,8 @@ def kappa_rule(exp: ILCProblem, scale_min: float, scale_max: float,
     Returns (scale, report at that scale, [(scale, stable, distance) for every grid point]).
     Raises IlcrunError if no grid point qualifies.
     """
-    kappa = exp.kappa
-    rows = kappa_table(exp, np.linspace(scale_min, scale_max, num))
+    kappa = problem.kappa
+    rows = kappa_table(problem, np.linspace(scale_min, scale_max, num))
     best = None
     for g, stable, _dist, rep in rows:
         if stable and rep.stiffness_ok and (best is None or abs(g) > abs(best[0])):
@@ -66,7 +66,7 @@ def kappa_rule(exp: ILCProblem, scale_min: float, scale_max: float,
     if best is None:
         raise IlcrunError(
             f"controller.gain_rule = 'kappa': no feedback scale in [{scale_min:g}, {scale_max:g}] ({num} "
-            f"points) "
-            f"makes the final equilibrium of the loop '{exp.law.loop}' stable with ||K - K_fb|| <= kappa = {kappa:g}"
+            f"points) makes the final equilibrium of the loop '{problem.law.loop}' stable with ||K - K_fb|| <= "
+            f"kappa = {kappa:g}"
         )
     return best[0], best[1], [(g, st, d) for g, st, d, _ in rows]

@@ -49,6 +49,7 @@ from ilcrun.errors import EquilibriumError
 from ilcrun.law.mixed import MixedILCLaw
 from ilcrun.loop.closed_loop import ClosedLoop
 from ilcrun.loop.lanes import Lane
+from ilcrun.loop.problem import ILCProblem
 from ilcrun.model.arm import ArmModel
 from ilcrun.model.equilibrium import Equilibrium, find_equilibrium, open_loop
 
@@ -231,7 +232,7 @@ def analyze_law(plant: ArmModel, ctrl: ArmModel, C, law: MixedILCLaw, eq: Equili
     )
 
 
-def final_guess(exp, result=None) -> tuple[np.ndarray, str]:
+def final_guess(problem: ILCProblem, result=None) -> tuple[np.ndarray, str]:
     """The trial end state if there is a finite one, else the least-squares solution of C q = y_f."""
     if result is not None:
         for ro in ([result.evaluation] if result.evaluation is not None else []) + result.iterations[::-1]:
@@ -239,18 +240,19 @@ def final_guess(exp, result=None) -> tuple[np.ndarray, str]:
                 return ro.q[-1].copy(), "the end state of the " + (
                     "evaluation rollout" if ro is result.evaluation else "last finite trial"
                 )
-    yf = exp.y_d[-1, :, 0]
-    y0, J, _ = exp.output.evaluate(exp.ctrl, exp.q0, np.zeros(exp.plant.n))
-    guess = exp.q0 + np.linalg.lstsq(J, yf - y0, rcond=None)[0]
+    yf = problem.y_d[-1, :, 0]
+    y0, J, _ = problem.output.evaluate(problem.ctrl, problem.q0, np.zeros(problem.plant.n))
+    guess = problem.q0 + np.linalg.lstsq(J, yf - y0, rcond=None)[0]
     return guess, "the least-squares solution of h(q) = y_f linearised at q0 (no finite trial)"
 
 
-def closed_loop_equilibrium(exp, w: np.ndarray, guess: np.ndarray) -> np.ndarray:
+def closed_loop_equilibrium(problem: ILCProblem, w: np.ndarray, guess: np.ndarray) -> np.ndarray:
     """The rest point q of the implemented closed loop (the core's step: plant + law on the controller's model) for a
     constant feedforward w and the reference held at y_f: the plant's acceleration at (q, 0, y''_prev = 0) is zero
     (scipy root, hybr with its own difference Jacobian)."""
-    n, p = exp.plant.n, exp.output.p
-    loop = _held_reference_loop(exp.plant, exp.ctrl, exp.output, exp.law, exp.y_d[-1, :, 0], exp.q0, exp.dt)
+    n, p = problem.plant.n, problem.output.p
+    loop = _held_reference_loop(problem.plant, problem.ctrl, problem.output, problem.law, problem.y_d[-1, :, 0],
+                                problem.q0, problem.dt)
     W, c, Y2 = np.asarray(w, dtype=float)[None], loop.c[0], np.zeros((1, p))
 
     def fun(q):
@@ -265,21 +267,21 @@ def closed_loop_equilibrium(exp, w: np.ndarray, guess: np.ndarray) -> np.ndarray
     return sol.x
 
 
-def analyze(exp, result=None) -> StabilityReport:
+def analyze(problem: ILCProblem, result=None) -> StabilityReport:
     """:func:`analyze_at_end`, with a note when the reference does not end at rest (a periodic sum of sines): its
     final equilibrium is the rest point of holding y_d(T), not a linearisation along the motion."""
-    rep = analyze_at_end(exp, result)
-    ref = getattr(exp, "reference", None)
+    rep = analyze_at_end(problem, result)
+    ref = getattr(problem, "reference", None)
     if ref is not None and not ref.ends_at_rest:
-        d = np.abs(exp.y_d[-1, :, 1:]).max()
+        d = np.abs(problem.y_d[-1, :, 1:]).max()
         rep.notes.append(f"the {ref.kind} reference does not end at rest (|y_d^(i)(T)| up to {d:.3g} for i >= 1): the "
                          "final equilibrium is the static equilibrium holding y_d(T) = "
-                         f"{np.round(exp.y_d[-1, :, 0], 4).tolist()}, whose stability says nothing about the "
+                         f"{np.round(problem.y_d[-1, :, 0], 4).tolist()}, whose stability says nothing about the "
                          f"{'periodic ' if ref.kind == 'periodic' else ''}motion itself")
     return rep
 
 
-def analyze_at_end(exp, result=None) -> StabilityReport:
+def analyze_at_end(problem: ILCProblem, result=None) -> StabilityReport:
     """The stability report of an experiment (after a run: about the end state it reached).
 
     With a model error (plant != controller's model) the plant's static equilibrium for y_f is not a rest point of
@@ -287,23 +289,23 @@ def analyze_at_end(exp, result=None) -> StabilityReport:
     at its own rest point for the last trial's final feedforward (or u_eq of the model when there is no trial), the
     open loop (10) at the plant's static equilibrium, and the report says so.
     """
-    guess, source = final_guess(exp, result)
-    y_f = exp.y_d[-1, :, 0]
-    eq = find_equilibrium(exp.plant, exp.output, y_f, guess, source)
-    kappa = exp.kappa
-    if exp.ctrl is exp.plant:
+    guess, source = final_guess(problem, result)
+    y_f = problem.y_d[-1, :, 0]
+    eq = find_equilibrium(problem.plant, problem.output, y_f, guess, source)
+    kappa = problem.kappa
+    if problem.ctrl is problem.plant:
         return _with_end(
             analyze_law(
-                exp.plant,
-                exp.ctrl,
-                exp.output,
-                exp.law,
+                problem.plant,
+                problem.ctrl,
+                problem.output,
+                problem.law,
                 eq,
                 y_f,
                 kappa,
-                exp.r,
-                exp.dt,
-                backend=exp.backend_asked,
+                problem.r,
+                problem.dt,
+                backend=problem.backend_asked,
             ),
             result,
         )
@@ -311,23 +313,24 @@ def analyze_at_end(exp, result=None) -> StabilityReport:
     if result is not None and result.iterations and np.all(np.isfinite(result.iterations[-1].u_ff[-1])):
         w_end = result.iterations[-1].u_ff[-1]
     if w_end is None:
-        w_end = find_equilibrium(exp.ctrl, exp.output, y_f, guess, source).u
+        w_end = find_equilibrium(problem.ctrl, problem.output, y_f, guess, source).u
     try:
-        q_cl = closed_loop_equilibrium(exp, w_end, eq.q)
+        q_cl = closed_loop_equilibrium(problem, w_end, eq.q)
     except EquilibriumError as exc:
         rep = analyze_law(
-            exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt, backend=exp.backend_asked
+            problem.plant, problem.ctrl, problem.output, problem.law, eq, y_f, kappa, problem.r, problem.dt,
+            backend=problem.backend_asked,
         )
         rep.notes.append(f"model error: {exc}; the closed loop is linearised at the plant's static equilibrium with "
                          "w = u_eq, which is only approximately a rest point of the implemented loop")
         return _with_end(rep, result)
-    rep = analyze_law(exp.plant, exp.ctrl, exp.output, exp.law, eq, y_f, kappa, exp.r, exp.dt, w=w_end, q_cl=q_cl,
-                      backend=exp.backend_asked)
+    rep = analyze_law(problem.plant, problem.ctrl, problem.output, problem.law, eq, y_f, kappa, problem.r, problem.dt,
+                      w=w_end, q_cl=q_cl, backend=problem.backend_asked)
     rep.closed_loop_agreement = float("nan")
     rep.notes.append(
         f"model error: closed loop linearised at its rest point q = {np.round(q_cl, 4).tolist()} with the final "
         f"feedforward {np.round(w_end, 4).tolist()} (y = "
-        f"{np.round(exp.output.evaluate(exp.plant, q_cl, 0 * q_cl)[0], 4).tolist()}, not exactly "
+        f"{np.round(problem.output.evaluate(problem.plant, q_cl, 0 * q_cl)[0], 4).tolist()}, not exactly "
         f"y_f); the linear counterpart is at the plant's static equilibrium and is not expected to agree"
     )
     return _with_end(rep, result)

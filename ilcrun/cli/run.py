@@ -239,7 +239,7 @@ def certify(
     from ilcrun.errors import RelativeDegreeError
 
     try:
-        an, _ = certify_config(exp)
+        an, _ = certify_config(exp.problem)
     except RelativeDegreeError as exc:  # a verdict on the law, not bad input
         from ilcrun.tuning.search import likely_fix
 

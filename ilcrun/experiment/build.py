@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 
 from ilcrun.analysis.kappa import kappa_rule
-from ilcrun.config import LoadedConfig, ReferenceConfig
-from ilcrun.errors import ConfigError
+from ilcrun.config import LoadedConfig, ReferenceConfig, error_source
+from ilcrun.errors import ConfigError, IlcrunError
 from ilcrun.experiment.adapters import (
     arm_from_config,
     law_from_config,
@@ -163,7 +163,32 @@ def disturbance_schedule(cfg: Any, plant: ArmModel, dt: float) -> tuple[Schedule
 
 def build(loaded: LoadedConfig) -> Built:
     """The frozen problem of a validated config, its learning rule and the kappa rule's table; see the module
-    docstring for the steps (errors are raised in the order of the config's sections as the steps meet them)."""
+    docstring for the steps (errors are raised in the order of the config's sections as the steps meet them).
+
+    Every error is one :class:`ilcrun.errors.IlcrunError` line of the same type, prefixed with the config file that
+    holds the field (:func:`ilcrun.config.error_source`); finite but extreme numbers whose linear algebra fails (the
+    kappa rule's, the quasi-static guess's) are a :class:`ilcrun.errors.ConfigError` saying so."""
+    try:
+        try:
+            return _build(loaded)
+        except (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivisionError) as exc:
+            why = " ".join(f"{exc.__class__.__name__}: {exc}".split())
+            raise ConfigError(
+                f"the experiment cannot be built, its linear algebra fails ({why[:200]}): the model's "
+                "or the law's numbers are too extreme (stiffness, damping, armature, output.C, gains, "
+                "reference)"
+            ) from None
+    except IlcrunError as exc:  # one line naming the config file (load_config sets loaded.source), same type
+        if exc.args:
+            msg = " ".join(str(exc.args[0]).split())  # e.g. a solver's message with line breaks
+            src = error_source(loaded, msg)
+            if src and not msg.startswith(getattr(loaded, "source", None) or src):
+                msg = f"{src}: {msg}"
+            exc.args = (msg,) + exc.args[1:]
+        raise
+
+
+def _build(loaded: LoadedConfig) -> Built:
     cfg = loaded.config
     ctrl = arm_from_config(cfg.robot, loaded.base_dir)  # the controller's (nominal) model
     plant = ctrl if cfg.plant is None else perturbed_plant(ctrl, cfg.plant)

@@ -18,9 +18,8 @@ from typing import Callable, Literal
 
 import numpy as np
 
-from ilcrun.config import LoadedConfig, error_source
-from ilcrun.errors import ConfigError, IlcrunError
-from ilcrun.experiment.build import build, perturbed_plant
+from ilcrun.config import LoadedConfig
+from ilcrun.experiment.build import build
 from ilcrun.experiment.trials import ExperimentResult, run_trials
 from ilcrun.law.mixed import MixedILCLaw
 from ilcrun.loop.closed_loop import ClosedLoop
@@ -43,35 +42,13 @@ class Experiment:
     loaded: LoadedConfig
     problem: ILCProblem
     rule: Rule | None
-    kappa_table: list[tuple[float, bool, float]] | None
 
     def __init__(self, loaded: LoadedConfig):
-        try:
-            try:
-                built = build(loaded)
-            except (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivisionError) as exc:
-                # finite but extreme numbers (the kappa rule's or the quasi-static guess's linear algebra overflows)
-                why = " ".join(f"{exc.__class__.__name__}: {exc}".split())
-                raise ConfigError(
-                    f"the experiment cannot be built, its linear algebra fails ({why[:200]}): the model's "
-                    "or the law's numbers are too extreme (stiffness, damping, armature, output.C, gains, "
-                    "reference)"
-                ) from None
-        except IlcrunError as exc:  # one line naming the config file (load_config sets loaded.source), same type
-            if exc.args:
-                msg = " ".join(str(exc.args[0]).split())  # e.g. a solver's message with line breaks
-                src = error_source(loaded, msg)
-                if src and not msg.startswith(getattr(loaded, "source", None) or src):
-                    msg = f"{src}: {msg}"
-                exc.args = (msg,) + exc.args[1:]
-            raise
+        built = build(loaded)  # errors: one line naming the config file (ilcrun.experiment.build.build)
         self.loaded = loaded
         self.cfg = loaded.config  # provenance (what the writers store); the numerics read self.problem
         self.problem = built.problem
         self.rule = built.rule
-        self.kappa_table = built.kappa_table  # the kappa gain rule's record (None: the rule did not run)
-
-    perturbed_plant = staticmethod(perturbed_plant)
 
     # ------------------------------------------------------------------ the problem's parts
     @property

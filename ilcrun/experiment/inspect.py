@@ -159,7 +159,7 @@ def config_info(loaded) -> dict:
         "y_f": y_f.tolist(),
         "ends_at_rest": bool(exp.reference.ends_at_rest),
     }
-    guess, source = final_guess(exp, None)
+    guess, source = final_guess(exp.problem, None)
     try:
         eq = find_equilibrium(arm, exp.output, y_f, guess, source)
     except EquilibriumError as exc:

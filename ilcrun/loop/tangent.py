@@ -89,11 +89,11 @@ class TrialMap:
     ``loop``: the closed loop linearised (default the experiment's, i.e. the simulated plant; the learning rules of
     :mod:`ilcrun.rules.base` pass the controller's model's loop)."""
 
-    def __init__(self, exp: ILCProblem, ro, w: np.ndarray, noise: np.ndarray | None = None, disturbances=(),
+    def __init__(self, problem: ILCProblem, ro, w: np.ndarray, noise: np.ndarray | None = None, disturbances=(),
                  loop: ClosedLoop | None = None):
-        loop = exp.closed_loop() if loop is None else loop
-        law = exp.law
-        self.law, self.dt = law, exp.dt
+        loop = problem.closed_loop() if loop is None else loop
+        law = problem.law
+        self.law, self.dt = law, problem.dt
         n, m, p = loop.n, loop.m, loop.p
         N = len(ro.t)
         self.N, self.m = N, m

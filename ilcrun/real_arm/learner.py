@@ -262,13 +262,13 @@ class Learner:
         ro = self.rollout(trial) if ro is None else ro
         problems = []
         try:
-            rep = analyze(self.exp, None)
+            rep = analyze(self.exp.problem, None)
         except IlcrunError as exc:
             rep, problems = None, [f"stability report: {exc}"]
         except NUMERIC_ERRORS as exc:
             rep, problems = None, [numeric_problem("stability report", exc)]
         try:
-            return certify(self.exp, ro, np.asarray(trial.u_ff, dtype=float), rep, about=trial.source,
+            return certify(self.exp.problem, ro, np.asarray(trial.u_ff, dtype=float), rep, about=trial.source,
                            equilibrium_problem="; ".join(problems))
         except NUMERIC_ERRORS as exc:
             raise IlcrunError(numeric_problem("certificate", exc)) from None

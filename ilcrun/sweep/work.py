@@ -101,7 +101,7 @@ def point_summary(exp, result, tol: float) -> dict:
         rec["stability_note"] = f"ilcrun.analysis.stability not available ({exc.__class__.__name__}: {exc})"
         return rec
     try:
-        rep = analyze(exp, result)
+        rep = analyze(exp.problem, result)
         rec["stable"] = bool(rep.stable_closed)
         rec["stiffness_distance"] = float(rep.stiffness_distance)
     except Exception as exc:  # a report that cannot be made is recorded, not fatal for the sweep

@@ -145,7 +145,7 @@ def matched_position_weight(exp) -> np.ndarray | None:
 
     arm = exp.ctrl
     try:
-        guess, src = final_guess(exp, None)
+        guess, src = final_guess(exp.problem, None)
         q = find_equilibrium(arm, exp.output, exp.y_d[-1, :, 0], guess, src).q
         _, J, _ = exp.output.evaluate(arm, q, np.zeros(arm.n))
         D = J @ np.linalg.solve(arm.mass_matrix(q), arm.S)
@@ -363,7 +363,7 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
             break
         try:
             exp = Experiment(_loaded(lc, _with(_problem(lc.raw), c.controller, c.u0)))
-            an, _ = certify_config(exp)
+            an, _ = certify_config(exp.problem)
         except RelativeDegreeError as exc:
             c.verdict = "relative degree lost"
             c.message = str(exc)
@@ -438,7 +438,7 @@ def _verdict(lc: LoadedConfig, raw: dict) -> tuple[str, float, float]:
     from ilcrun.experiment.experiment import Experiment
 
     try:
-        an, _ = certify_config(Experiment(_loaded(lc, raw)))
+        an, _ = certify_config(Experiment(_loaded(lc, raw)).problem)
     except RelativeDegreeError:
         return "relative degree lost", math.inf, math.inf
     except IlcrunError:
