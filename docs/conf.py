@@ -38,7 +38,7 @@ nitpicky = False
 suppress_warnings = ["myst.xref_missing"]
 
 autodoc_member_order = "bysource"
-autodoc_typehints = "description"
+autodoc_typehints = "none"
 autodoc_default_options = {"members": True, "show-inheritance": False}
 autodoc_pydantic_model_show_json = False
 autodoc_pydantic_model_show_config_summary = False
@@ -48,6 +48,10 @@ autodoc_pydantic_model_show_field_summary = True
 autodoc_pydantic_field_list_validators = False
 autodoc_pydantic_model_member_order = "bysource"
 autodoc_pydantic_model_undoc_members = True
+autodoc_pydantic_model_show_field_summary = True
+autodoc_pydantic_field_show_constraints = False
+autodoc_pydantic_model_signature_prefix = "section"
+autodoc_pydantic_field_signature_prefix = "field"
 
 
 def _hdf5_tables() -> str:
@@ -72,6 +76,37 @@ def _write_generated(app) -> None:  # noqa: ANN001
         target.write_text(text)
 
 
+def _plain_field_text(app, what, name, obj, options, lines) -> None:  # noqa: ANN001
+    """The config models' field descriptions are plain text in which ``|u_i|`` means an absolute value, not a
+    reStructuredText substitution: escape the bars so that a description is shown as written."""
+    if not name.startswith("ilcrun.config."):
+        return
+    for i, line in enumerate(lines):
+        lines[i] = _bars(line)
+
+
+def _bars(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def _escape_field_descriptions() -> None:
+    """autodoc_pydantic adds a field's ``description`` without the docstring event: escape it the same way."""
+    from sphinxcontrib.autodoc_pydantic.directives.autodocumenters import PydanticFieldDocumenter
+
+    original = PydanticFieldDocumenter._get_field_description
+    if getattr(original, "_ilcrun_escaped", False):
+        return
+
+    def escaped(self):  # noqa: ANN001, ANN202
+        d = original(self)
+        return _bars(d) if isinstance(d, str) else d
+
+    escaped._ilcrun_escaped = True  # type: ignore[attr-defined]
+    PydanticFieldDocumenter._get_field_description = escaped
+
+
 def setup(app):  # noqa: ANN001, ANN201
     app.connect("builder-inited", _write_generated)
+    app.connect("autodoc-process-docstring", _plain_field_text)
+    _escape_field_descriptions()
     return {"parallel_read_safe": True}
