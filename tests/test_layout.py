@@ -1,5 +1,5 @@
-"""The package's layout: no import cycle, every module importable on its own, the README's layout section in step
-with the tree."""
+"""The package's layout: no import cycle, every module importable on its own, the docs' layout page
+(docs/explanation/layout.md) in step with the tree."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from pathlib import Path
 import ilcrun
 
 PKG = Path(ilcrun.__file__).resolve().parent
-README = PKG.parent / "README.md"
+LAYOUT_PAGE = PKG.parent / "docs" / "explanation" / "layout.md"
 
 
 def _modules() -> list[str]:
@@ -143,14 +143,13 @@ def test_every_module_imports_on_its_own_in_a_fresh_interpreter():
     assert not bad, bad
 
 
-def test_the_readme_layout_lists_every_module():
-    text = README.read_text()
-    section = text.split("\n## Layout", 1)[1].split("\n## ", 1)[0]
+def test_the_docs_layout_page_lists_every_module():
+    section = LAYOUT_PAGE.read_text()
     listed = set(re.findall(r"`(ilcrun(?:\.[a-z_0-9]+)*)`", section))
     missing = [m for m in _modules() if m not in listed]
-    assert not missing, f"README 'Layout' does not list {missing}"
+    assert not missing, f"docs/explanation/layout.md does not list {missing}"
     stale = [m for m in listed if m not in set(_modules())]
-    assert not stale, f"README 'Layout' lists modules that do not exist: {stale}"
+    assert not stale, f"docs/explanation/layout.md lists modules that do not exist: {stale}"
 
 
 def test_no_module_imports_another_modules_private_names():
