@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import signal
 import sys
 
 import typer
 from rich.text import Text
 
 from ilcrun import __version__
+from ilcrun.cli import signals
 from ilcrun.cli.common import err_console, state
 
 app = typer.Typer(
@@ -36,9 +38,14 @@ def main(
 
 def main_process(argv: list[str] | None = None) -> None:
     """The console script and ``python -m ilcrun``: a command-line usage error (unknown option, bad option value,
-    missing argument) is one line ``error: ilcrun run: ...`` with exit code 2, like every other bad input."""
+    missing argument) is one line ``error: ilcrun run: ...`` with exit code 2, like every other bad input.
+
+    SIGTERM is Ctrl-C for the whole command (:mod:`ilcrun.cli.signals`): same message, same pieces kept, exit 143
+    (130 for Ctrl-C). Once an interrupt has ended the command, further SIGINT/SIGTERM are ignored until the process
+    exits (the interpreter's own clean-up, closing files, must not be cut short)."""
     try:
-        code = app(args=argv, prog_name="ilcrun", standalone_mode=False)
+        with signals.handled():
+            code = app(args=argv, prog_name="ilcrun", standalone_mode=False)
     except Exception as exc:  # click's (typer's) UsageError family, matched by name: typer ships its own copy
         names = {c.__name__ for c in type(exc).__mro__}
         message = getattr(exc, "format_message", lambda: "")
@@ -51,10 +58,20 @@ def main_process(argv: list[str] | None = None) -> None:
             err_console.print(Text.assemble(("error:", "bold red"), f" {where}: {msg} (see {where} --help)"),
                               soft_wrap=True)
             sys.exit(2)
-        if "Abort" in names:
-            sys.exit(130)
+        if "Abort" in names:  # click's answer to an interrupt no command caught (e.g. during `report`)
+            _hold_signals()
+            sys.exit(signals.exit_code(exc))
         raise
+    if signals.received():
+        _hold_signals()
     sys.exit(code if isinstance(code, int) else 0)
+
+
+def _hold_signals() -> None:
+    """The command was interrupted and is ending: ignore further SIGINT/SIGTERM while the process exits."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        if signal.getsignal(s) != signal.SIG_IGN:
+            signal.signal(s, signal.SIG_IGN)
 
 
 def entrypoint() -> None:  # pragma: no cover - console script

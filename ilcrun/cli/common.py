@@ -45,7 +45,8 @@ def hard_exit(code: int) -> NoReturn:
 def place_text(out: Path, text: str, what: str, force: bool, protect: Sequence[Path | str]) -> None:
     """Write ``text`` to ``out`` without ever clobbering: a temporary file beside it, then the project's no-clobber
     placement (:func:`ilcrun.results.durable.place`; ``--force`` replaces only a regular file that is not protected).
-    Interrupted: nothing is written, exit 130; refused or failed: one line, exit 2."""
+    Interrupted: nothing is written, exit 130 (143 for SIGTERM); refused or failed: one line, exit 2."""
+    from ilcrun.cli.signals import exit_code
     from ilcrun.errors import IlcrunError
     from ilcrun.results import durable as journal
 
@@ -53,10 +54,10 @@ def place_text(out: Path, text: str, what: str, force: bool, protect: Sequence[P
     try:
         tmp.write_text(text)
         placed = journal.place(tmp, out, force=force, protect=[Path(p) for p in protect])
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as stop:
         tmp.unlink(missing_ok=True)
         err_console.print(Text(f"interrupted while writing: no {what} was written"), soft_wrap=True)
-        raise typer.Exit(130) from None
+        raise typer.Exit(exit_code(stop)) from None
     except IlcrunError as exc:
         tmp.unlink(missing_ok=True)
         fail(exc, 2)

@@ -8,6 +8,7 @@ from typing import Optional
 import typer
 
 from ilcrun.cli.common import console, err_console, fail, task_progress
+from ilcrun.cli.signals import exit_code
 
 _HELP = (
     "Add N learning trials to a finished run from its stored state, and redo its evaluation rollout: the new file "
@@ -50,7 +51,7 @@ def register(app: typer.Typer) -> None:
         try:
             with progress:
                 new, res, _an, _exp, J = continue_run(result, iterations, output, force, on_rollout=on_rollout)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as stop:
             from ilcrun.experiment.extend import default_continue_path
 
             out = output if output is not None else default_continue_path(result)
@@ -58,7 +59,7 @@ def register(app: typer.Typer) -> None:
                                    f"finished trials are kept in {out} (status incomplete) or, if that name was taken, "
                                    f"in the hidden .{out.name}.<pid>.tmp file and .run folder beside it"),
                               soft_wrap=True)
-            raise typer.Exit(130) from None
+            raise typer.Exit(exit_code(stop)) from None
         except PlacementRefused as exc:
             fail(exc, 2)
             return

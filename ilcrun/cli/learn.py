@@ -9,6 +9,7 @@ from typing import Optional
 import typer
 
 from ilcrun.cli.common import console, err_console, fail, place_text
+from ilcrun.cli.signals import exit_code
 
 _HELP = (
     "Compute the feedforward of the next trial from a measured trial: TRIAL is an ilcrun run file (its learning trial "
@@ -102,9 +103,9 @@ def register(app: typer.Typer) -> None:
                 ro = learner.rollout(tr)
                 w = learner.update(ro, j, tr.source)
             cert = learner.certify(tr, ro) if (certify_ and tr is not None) else None
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as stop:
             err_console.print(Text("interrupted: nothing was written"), soft_wrap=True)
-            raise typer.Exit(130) from None
+            raise typer.Exit(exit_code(stop)) from None
         except RelativeDegreeError as exc:  # D(x) singular at the measured states: a verdict on the law, as in `run`
             fail(exc, 1)
             return

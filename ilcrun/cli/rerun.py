@@ -9,6 +9,7 @@ from typing import Optional
 import typer
 
 from ilcrun.cli.common import console, err_console, fail, task_progress
+from ilcrun.cli.signals import exit_code
 
 _HELP = (
     "Run the experiment stored in a result file again, from the file alone (its /config_resolved and the URDF text "
@@ -44,9 +45,9 @@ def register(app: typer.Typer) -> None:
         try:
             with progress:
                 new, cmp = do_rerun(result, output, force, on_rollout=lambda *a: progress.update(task, advance=1))
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as stop:
             err_console.print(Text("interrupted: the rerun did not finish; no file was replaced"), soft_wrap=True)
-            raise typer.Exit(130) from None
+            raise typer.Exit(exit_code(stop)) from None
         except IlcrunError as exc:
             fail(exc, 2)
             return

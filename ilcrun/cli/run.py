@@ -13,6 +13,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsed
 from rich.table import Table
 
 from ilcrun.cli.common import console, err_console, esc, fail, finite_or_null
+from ilcrun.cli.signals import exit_code
 from ilcrun.errors import IlcrunError
 
 
@@ -110,10 +111,10 @@ def run(
 
             rec = record(exp, writer, on_rollout, start=start, on_analysis=on_analysis)
         result, analysis, path = rec.result, rec.analysis, rec.path
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as stop:
         err_console.print(f"interrupted: {_kept(writer)} (status incomplete; continue with --resume)", markup=False,
                           soft_wrap=True)
-        raise typer.Exit(130) from None
+        raise typer.Exit(exit_code(stop)) from None
     except PlacementRefused as exc:
         fail(exc, 2)
         return

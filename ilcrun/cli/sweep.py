@@ -10,6 +10,7 @@ from typing import Optional
 import typer
 
 from ilcrun.cli.common import console, err_console, fail
+from ilcrun.cli.signals import exit_code
 from ilcrun.config import default_result_file
 
 
@@ -145,9 +146,9 @@ def register(app: typer.Typer) -> None:
                         )
                     path = run_sweep(sw, writer, executor, chunk_size=chunk, on_point=on_point, on_progress=on_progress)
                     progress.update(task, completed=max(todo, 1))
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as stop:
             err_console.print(f"interrupted: {_kept(writer)}", markup=False, soft_wrap=True)
-            raise typer.Exit(130) from None
+            raise typer.Exit(exit_code(stop)) from None
         except PlacementRefused as exc:
             fail(exc, 2)
             return

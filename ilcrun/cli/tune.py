@@ -10,6 +10,7 @@ from typing import Optional
 import typer
 
 from ilcrun.cli.common import console, err_console, fail, place_text, task_progress
+from ilcrun.cli.signals import exit_code
 
 _HELP = (
     "Tune the controller of an experiment: keep the problem (robot, output, reference, horizon, dt, iterations, "
@@ -117,9 +118,9 @@ def register(app: typer.Typer) -> None:
         try:
             with progress:
                 res = do_tune(lc, budget=budget, threads=workers, progress=on_progress)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as stop:
             err_console.print(Text("interrupted: tuning did not finish; no YAML was written"), soft_wrap=True)
-            raise typer.Exit(130) from None
+            raise typer.Exit(exit_code(stop)) from None
         except TuneError as exc:
             fail(exc, 1)
             return

@@ -347,7 +347,7 @@ class ResultWriter:
         if exc_type is not None and self.final_path is None:
             from ilcrun.errors import RelativeDegreeError
 
-            reason = "interrupted" if exc_type is KeyboardInterrupt else f"{exc_type.__name__}: {exc}"
+            reason = "interrupted" if issubclass(exc_type, KeyboardInterrupt) else f"{exc_type.__name__}: {exc}"
             # a stopped run (relative degree lost) is a result: a resume would stop the same way
             self.abort(reason, keep=not issubclass(exc_type, (RelativeDegreeError, journal.PlacementRefused)))
         journal.release(self.folder)

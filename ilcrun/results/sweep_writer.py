@@ -302,7 +302,7 @@ class SweepWriter:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None and self.final_path is None and self.folder.exists():
-            self.abort("interrupted" if exc_type is KeyboardInterrupt else f"{exc_type.__name__}: {exc}")
+            self.abort("interrupted" if issubclass(exc_type, KeyboardInterrupt) else f"{exc_type.__name__}: {exc}")
         journal.release(self.folder)
 
     # ------------------------------------------------------------------ table
