@@ -60,24 +60,35 @@ _LOCK = threading.RLock()
 
 
 def _call(f, args) -> list[np.ndarray]:
-    """Evaluate a CasADi function on numpy arrays. A Ctrl-C during the call is held and delivered right after it
-    (one call is one trial of the lanes, a fraction of a second): inside CasADi a KeyboardInterrupt would be
-    swallowed and the call would return no outputs."""
+    """Evaluate a CasADi function on numpy arrays. A Ctrl-C (SIGINT) or SIGTERM during the call is held and
+    delivered right after it (one call is one trial of the lanes, a fraction of a second): inside CasADi a
+    KeyboardInterrupt would be swallowed and the call would return no outputs. Delivered means: the handler that was
+    in place is called (the CLI's raises KeyboardInterrupt, or its subclass for SIGTERM); a default SIGTERM is
+    raised again with that default in place (the process ends as it would have); an ignored signal is not held."""
     main = threading.current_thread() is threading.main_thread()
     got: list = []
-    old = None
+    old: dict = {}
     if main:
-        old = signal.signal(signal.SIGINT, lambda signum, frame: got.append(signum))
+        for s in _HELD:
+            if signal.getsignal(s) != signal.SIG_IGN:
+                old[s] = signal.signal(s, lambda signum, frame: got.append(signum))
     try:
         res = f.call([ca.DM(np.ascontiguousarray(a, dtype=float)) if np.ndim(a) else ca.DM(float(a)) for a in args])
     finally:
-        if main:
-            signal.signal(signal.SIGINT, old)
-    if got:
-        if callable(old):
-            old(signal.SIGINT, None)   # the handler that was in place (the default raises KeyboardInterrupt)
-        raise KeyboardInterrupt
+        for s, h in old.items():
+            signal.signal(s, h)
+    for s in dict.fromkeys(got):  # each signal once, in the order they came
+        h = old[s]
+        if callable(h):
+            h(s, None)   # the handler that was in place (the default SIGINT handler raises KeyboardInterrupt)
+        elif h == signal.SIG_DFL:
+            signal.raise_signal(s)  # SIGTERM's default: the process ends now, as without the hold
+    if signal.SIGINT in got:
+        raise KeyboardInterrupt  # a handler that did not raise: Ctrl-C still stops the run, as before
     return [r.full() for r in res]
+
+
+_HELD = (signal.SIGINT, signal.SIGTERM)
 
 
 def _rowmajor(M):
