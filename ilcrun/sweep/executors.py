@@ -18,6 +18,7 @@ import contextlib
 import multiprocessing as mp
 import os
 import queue as _queue
+import signal
 from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterator, Protocol
 
@@ -55,8 +56,13 @@ _QUEUE = None  # a worker's progress queue, set once when the worker starts (not
 
 
 def _init_worker(q) -> None:
+    """A worker's start: its progress queue; SIGINT and SIGTERM ignored. Ctrl-C at a terminal, ``timeout``, Slurm and
+    systemd signal the whole process group; the sweep's main process answers for all (it keeps what the workers
+    finished and ends them), a worker that also stopped on its own would print a traceback or look like a lost one."""
     global _QUEUE
     _QUEUE = q
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
 
 
 def _run_with_queue(chunk: Chunk) -> list[dict]:
