@@ -8,7 +8,8 @@ from typing import Optional
 
 import typer
 
-from ilcrun.cli.common import console, fail
+from ilcrun.cli.common import console, err_console, fail
+from ilcrun.cli.signals import exit_code
 
 
 class _Format(str, Enum):
@@ -80,6 +81,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Draw the figures of result files and an index.md with numeric tables (help: _HELP)."""
         from rich.markup import escape
+        from rich.text import Text
 
         from ilcrun.errors import IlcrunError
         from ilcrun.report import make_comparison, make_report
@@ -94,6 +96,10 @@ def register(app: typer.Typer) -> None:
                     raise IlcrunError("--combined and --animate take one run file, not a comparison of "
                                       f"{len(results)} files")
                 res = make_comparison(results, output, fmt.value, style=style.value, size=sz)
+        except KeyboardInterrupt as stop:  # Ctrl-C or SIGTERM
+            err_console.print(Text("interrupted: the report did not finish (the figures drawn so far are whole files; "
+                                   "index.md is written last); run it again for the whole report"), soft_wrap=True)
+            raise typer.Exit(exit_code(stop)) from None
         except IlcrunError as exc:
             fail(exc, 2)
             return

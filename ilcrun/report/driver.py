@@ -199,6 +199,9 @@ def _place_file(path: Path, found: tuple | None, write: Callable[[Path], None]) 
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         raise ReportError(f"{path}: cannot write ({exc.strerror or exc})") from None
+    except BaseException:  # interrupted (Ctrl-C, SIGTERM) while drawing: no half-written temporary file stays
+        tmp.unlink(missing_ok=True)
+        raise
     if not placed:
         raise ReportError(journal.refused_message(path, tmp, "report file").replace(
             " (rename it yourself, or use --force)", ""))
