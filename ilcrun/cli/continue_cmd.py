@@ -16,7 +16,7 @@ _HELP = (
     "The original is never modified: the longer run goes to -o (default <stem>.continued.h5 beside RESULT); -o naming "
     "RESULT itself replaces it only with --force, once the continued run has finished.\n\n"
     "Exit code 0: written; 1: the continued run failed (its trials are kept, status incomplete); 2: bad input (not a "
-    "finished run file, N < 1, the output exists without --force); 130: interrupted."
+    "finished run file, N < 1, the output exists without --force); 130: interrupted (Ctrl-C; 143 for SIGTERM)."
 )
 
 

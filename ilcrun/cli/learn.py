@@ -21,7 +21,7 @@ _HELP = (
     "--initial no trial is read and the first trial's feedforward w_0 (the config's u0) is written.\n\n"
     "Exit code 0: written; 1: written, but --certify does not say the learning converges, or (nothing written) the "
     "decoupling matrix D(x) is singular at the measured states; 2: bad input or the output exists (use --force); 130: "
-    "interrupted (nothing written)."
+    "interrupted (Ctrl-C; 143 for SIGTERM; nothing written)."
 )
 
 

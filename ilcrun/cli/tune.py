@@ -19,7 +19,7 @@ _HELP = (
     "learning runs batched as lockstep lanes, certify the best ones, and write a complete YAML with the new "
     "controller section and a header saying what was searched, chosen and measured.\n\n"
     "Exit code 0: tuned; 1: no candidate meets the constraints (the binding one is named); 2: bad input or the "
-    "output exists (use --force); 130: interrupted (no YAML is written)."
+    "output exists (use --force); 130: interrupted (Ctrl-C; 143 for SIGTERM; no YAML is written)."
 )
 
 
