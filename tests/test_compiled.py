@@ -342,3 +342,30 @@ def test_ctrl_c_during_a_compiled_call_is_a_keyboard_interrupt_after_it():
     timer.join()
     out = compiled._call(f, args)  # the handler is back and the function still works
     assert out[0].shape == (fn.layout.ns, Lc * K) and np.isfinite(out[0]).all()
+
+
+def test_sigterm_during_a_compiled_call_is_held_and_raised_as_terminated_after_it():
+    """SIGTERM under the CLI's handler (ilcrun.cli.signals) is held through a CasADi call as SIGINT is, then
+    delivered: Terminated (a KeyboardInterrupt) right after the call, the handlers restored."""
+    import os
+    import signal
+    import threading
+
+    from ilcrun.cli import signals
+
+    exp = Experiment(config_from_dict(short_raw()))
+    loop = exp.closed_loop()
+    fn = next(iter(loop.compiled(False).values()))[0]
+    f = fn.trial_fn(200_000, 1)
+    Lc, K = fn.trial_width(200_000)
+    args = [np.zeros(fn.layout.ns), np.zeros((1, Lc * K)), np.zeros((1, Lc * K)), compiled.lane_params(loop.lanes[0])]
+    before = signal.getsignal(signal.SIGTERM)
+    with signals.handled():
+        timer = threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGTERM))
+        timer.start()
+        with pytest.raises(signals.Terminated):
+            compiled._call(f, args)
+        timer.join()
+    assert signal.getsignal(signal.SIGTERM) == before
+    out = compiled._call(f, args)
+    assert out[0].shape == (fn.layout.ns, Lc * K) and np.isfinite(out[0]).all()
