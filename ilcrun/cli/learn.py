@@ -9,6 +9,7 @@ from typing import Optional
 import typer
 
 from ilcrun.cli.common import console, err_console, fail, place_text
+from ilcrun.cli.signals import exit_code
 
 _HELP = (
     "Compute the feedforward of the next trial from a measured trial: TRIAL is an ilcrun run file (its learning trial "
@@ -20,7 +21,7 @@ _HELP = (
     "--initial no trial is read and the first trial's feedforward w_0 (the config's u0) is written.\n\n"
     "Exit code 0: written; 1: written, but --certify does not say the learning converges, or (nothing written) the "
     "decoupling matrix D(x) is singular at the measured states; 2: bad input or the output exists (use --force); 130: "
-    "interrupted (nothing written)."
+    "interrupted (Ctrl-C; 143 for SIGTERM; nothing written)."
 )
 
 
@@ -102,9 +103,9 @@ def register(app: typer.Typer) -> None:
                 ro = learner.rollout(tr)
                 w = learner.update(ro, j, tr.source)
             cert = learner.certify(tr, ro) if (certify_ and tr is not None) else None
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as stop:
             err_console.print(Text("interrupted: nothing was written"), soft_wrap=True)
-            raise typer.Exit(130) from None
+            raise typer.Exit(exit_code(stop)) from None
         except RelativeDegreeError as exc:  # D(x) singular at the measured states: a verdict on the law, as in `run`
             fail(exc, 1)
             return

@@ -10,6 +10,7 @@ from typing import Optional
 import typer
 
 from ilcrun.cli.common import console, err_console, fail, place_text, task_progress
+from ilcrun.cli.signals import exit_code
 
 _HELP = (
     "Tune the controller of an experiment: keep the problem (robot, output, reference, horizon, dt, iterations, "
@@ -18,7 +19,7 @@ _HELP = (
     "learning runs batched as lockstep lanes, certify the best ones, and write a complete YAML with the new "
     "controller section and a header saying what was searched, chosen and measured.\n\n"
     "Exit code 0: tuned; 1: no candidate meets the constraints (the binding one is named); 2: bad input or the "
-    "output exists (use --force); 130: interrupted (no YAML is written)."
+    "output exists (use --force); 130: interrupted (Ctrl-C; 143 for SIGTERM; no YAML is written)."
 )
 
 
@@ -117,9 +118,9 @@ def register(app: typer.Typer) -> None:
         try:
             with progress:
                 res = do_tune(lc, budget=budget, threads=workers, progress=on_progress)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as stop:
             err_console.print(Text("interrupted: tuning did not finish; no YAML was written"), soft_wrap=True)
-            raise typer.Exit(130) from None
+            raise typer.Exit(exit_code(stop)) from None
         except TuneError as exc:
             fail(exc, 1)
             return
