@@ -241,13 +241,19 @@ def read_trial_csv(path: str | Path, learner: HasExperiment) -> MeasuredTrial:
                          y=y, source=str(path), fields=fields)
 
 
-def write_trial_csv(path: str | Path, ro, joints: Sequence[str], actuated: Sequence[str], with_y: bool = True) -> None:
-    """A rollout as a measured-trial CSV (for tests and examples: what a lab would log)."""
+def trial_csv_text(ro, joints: Sequence[str], actuated: Sequence[str], with_y: bool = True) -> str:
+    """The text of a measured-trial CSV (the columns :func:`read_trial_csv` reads) of a rollout or a
+    :class:`MeasuredTrial`: t, q_*, dq_*, ddq_*, u_*, u_ff_* and, ``with_y``, the output the law saw (y plus the
+    stored noise) and its derivatives y_*, dy_*, ddy_*; every number in ``repr`` (the shortest text that reads back as
+    the same double), so reading it back gives the same arrays bit for bit."""
     head = ["t"] + [f"q_{j}" for j in joints] + [f"dq_{j}" for j in joints] + [f"ddq_{j}" for j in joints] + \
         [f"u_{a}" for a in actuated] + [f"u_ff_{a}" for a in actuated]
     y = None
-    if with_y:
-        y = ro.y if getattr(ro, "noise", None) is None else ro.y + ro.noise
+    if with_y and getattr(ro, "y", None) is not None:
+        y = np.asarray(ro.y, dtype=float)
+        noise = getattr(ro, "noise", None)
+        if noise is not None:
+            y = y + noise
         p = y.shape[1]
         head += [f"{pre}y_{i}" for pre in ("", "d", "dd") for i in range(p)]
     lines = [",".join(head)]
@@ -256,13 +262,45 @@ def write_trial_csv(path: str | Path, ro, joints: Sequence[str], actuated: Seque
         if y is not None:
             vals += [*y[k, :, 0], *y[k, :, 1], *y[k, :, 2]]
         lines.append(",".join(repr(float(v)) for v in vals))
-    Path(path).write_text("\n".join(lines) + "\n")
+    return "\n".join(lines) + "\n"
+
+
+def write_trial_csv(path: str | Path, ro, joints: Sequence[str], actuated: Sequence[str], with_y: bool = True) -> None:
+    """A rollout as a measured-trial CSV (:func:`trial_csv_text`; overwrites: ``ilcrun export`` places it without
+    clobbering)."""
+    Path(path).write_text(trial_csv_text(ro, joints, actuated, with_y))
+
+
+@dataclass
+class RunTrial:
+    """One rollout of a run file as a measured trial (:func:`read_run_trial`): the trial, its index j (None: the
+    evaluation rollout), the run's joint and actuated names and its disturbances [(kind, joint, value, t)]."""
+
+    trial: MeasuredTrial
+    index: int | None
+    joints: list[str]
+    actuated: list[str]
+    disturbances: list = field(default_factory=list)
+
+    @property
+    def label(self) -> str:
+        return "the evaluation rollout" if self.index is None else f"learning trial {self.index}"
 
 
 def read_trial_run(path: str | Path, trial: int | None = None) -> tuple[MeasuredTrial, int]:
     """Trial ``trial`` of a run file as a measured trial (see :meth:`MeasuredTrial.from_run`)."""
+    got = read_run_trial(path, trial)
+    assert got.index is not None  # a learning trial, not the evaluation
+    return got.trial, got.index
+
+
+def read_run_trial(path: str | Path, trial: int | None = None, evaluation: bool = False,
+                   command: str = "learn") -> RunTrial:
+    """Learning trial ``trial`` (default: the last) or, ``evaluation``, the evaluation rollout of a run file, as a
+    measured trial: the stored q, q', q'', u, u_ff and the output the law saw (the true y plus the stored measurement
+    noise). Every problem is one :class:`TrialError` line naming the file and what is wrong."""
     from ilcrun.results.check import DamagedFileError, check_run_file
-    from ilcrun.results.readers import open_h5, read_rollout_data, root_kind
+    from ilcrun.results.readers import open_h5, read_rollout_data, root_kind, strings
 
     path = Path(path)
     if not path.is_file():
@@ -275,28 +313,43 @@ def read_trial_run(path: str | Path, trial: int | None = None) -> tuple[Measured
         kind = root_kind(f)
         if kind != "run":
             what = f"a {kind} file" if isinstance(kind, str) and kind else "not a file written by ilcrun run"
-            raise TrialError(f"{path}: {what}; learn needs the result file of one `ilcrun run` (root attr kind = run) "
-                             "or a CSV of measured signals")
+            raise TrialError(f"{path}: {what}; {command} needs the result file of one `ilcrun run` (root attr kind = "
+                             "run)" + (" or a CSV of measured signals" if command == "learn" else ""))
         try:
             check_run_file(f, str(path))
         except DamagedFileError as exc:
             raise TrialError(str(exc)) from None
         its = sorted(f["iterations"].keys()) if "iterations" in f else []
-        if not its:
-            raise TrialError(f"{path}: no learning trial in the file (/iterations is empty)")
-        if trial is None:
-            trial = len(its) - 1
-        if not 0 <= trial < len(its):
-            raise TrialError(f"{path}: --trial {trial}: out of range; the file has learning trials 0 .. {len(its) - 1}")
-        g = f["iterations"][its[trial]]
+        if evaluation:
+            if trial is not None:
+                raise TrialError(f"{path}: --trial {trial} and --evaluation: give one of them")
+            if "evaluation" not in f:
+                raise TrialError(f"{path}: no evaluation rollout in the file (the run had evaluation: false or "
+                                 f"stopped before it); its learning trials are 0 .. {len(its) - 1}")
+            g, where = f["evaluation"], "evaluation"
+        else:
+            if not its:
+                raise TrialError(f"{path}: no learning trial in the file (/iterations is empty)")
+            if trial is None:
+                trial = len(its) - 1
+            if not 0 <= trial < len(its):
+                raise TrialError(f"{path}: --trial {trial}: out of range; the file has learning trials 0 .. "
+                                 f"{len(its) - 1}")
+            g, where = f["iterations"][its[trial]], f"iterations/{its[trial]}"
+        which = "the evaluation rollout" if evaluation else f"trial {trial}"
         if bool(g.attrs.get("diverged", False)):
-            raise TrialError(f"{path}: trial {trial} diverged at t = {float(g.attrs['diverged_at']):.3f} s "
+            raise TrialError(f"{path}: {which} diverged at t = {float(g.attrs['diverged_at']):.3f} s "
                              f"({g.attrs.get('reason', '')}); a diverged trial has no next feedforward")
-        ro = read_rollout_data(g, trial, keys=("t", "q", "dq", "ddq", "u", "u_ff", "y", "noise"))
+        ro = read_rollout_data(g, None if evaluation else trial,
+                               keys=("t", "q", "dq", "ddq", "u", "u_ff", "y", "noise"))
+        model = f["model"] if "model" in f else {}
+        joints = strings(model["joint_names"][()]) if "joint_names" in model else []
+        actuated = strings(model["actuated"][()]) if "actuated" in model else []
     arr, noise = ro.arrays, ro.noise
     y = arr["y"] if noise is None else arr["y"] + noise
-    return MeasuredTrial(t=arr["t"], q=arr["q"], dq=arr["dq"], ddq=arr["ddq"], u=arr["u"], u_ff=arr["u_ff"], y=y,
-                         source=f"{path}:/iterations/{its[trial]}"), trial
+    tr = MeasuredTrial(t=arr["t"], q=arr["q"], dq=arr["dq"], ddq=arr["ddq"], u=arr["u"], u_ff=arr["u_ff"], y=y,
+                       source=f"{path}:/{where}")
+    return RunTrial(tr, None if evaluation else trial, joints, actuated, list(ro.disturbances))
 
 
 def run_config_differences(path: str | Path, exp) -> list[str]:
