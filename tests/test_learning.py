@@ -475,3 +475,84 @@ def test_singular_decoupling_at_the_measured_states(bad_setup, tmp_path):
     r = runner.invoke(app, ["learn", str(cfg), str(p), "-o", str(tmp_path / "n.csv")])
     assert r.exit_code == 1 and f"error: {p}: relative degree lost" in " ".join(r.output.split()), r.output
     assert not (tmp_path / "n.csv").exists()
+
+
+# ------------------------------------------------------------------------------------------------ ilcrun export
+@pytest.mark.parametrize("case", ["paper", "noise"])
+def test_export_round_trips_with_learn(tmp_path, case):
+    """`ilcrun export RUN --trial j -o trial.csv` then `ilcrun learn CONFIG trial.csv` gives the same next feedforward
+    as `ilcrun learn CONFIG RUN --trial j` (to 1e-12; measured: bit for bit), for a middle and the default trial."""
+    cfg, out = _run_file(tmp_path, _raw(**CASES[case]))
+    for j in (1, None):
+        csv, a, b = tmp_path / f"trial{j}.csv", tmp_path / f"a{j}.csv", tmp_path / f"b{j}.csv"
+        r = runner.invoke(app, ["export", str(out), "-o", str(csv)] + ([] if j is None else ["--trial", str(j)]))
+        assert r.exit_code == 0, r.output
+        assert f"learning trial {2 if j is None else j} of {out}" in r.output
+        r = runner.invoke(app, ["learn", str(cfg), str(csv), "-o", str(a)] + ([] if j is None else ["--trial", str(j)]))
+        assert r.exit_code == 0, r.output
+        assert "within it, the logged u is the law's input" in r.output
+        r = runner.invoke(app, ["learn", str(cfg), str(out), "-o", str(b)] + ([] if j is None else ["--trial", str(j)]))
+        assert r.exit_code == 0, r.output
+        wa, wb = _read_csv(a)[1], _read_csv(b)[1]
+        assert np.abs(wa - wb).max() <= 1e-12 * np.abs(wb).max()
+        assert a.read_text() == b.read_text()
+
+
+def test_export_evaluation_and_errors(tmp_path):
+    raw = _raw()
+    raw["evaluation"] = True
+    raw["disturbances"] = [{"kind": "displacement", "t": 0.2, "joints": ["shoulder"], "delta": [0.1],
+                            "apply": "evaluation"}]
+    cfg, out = _run_file(tmp_path, raw)
+    ev = tmp_path / "eval.csv"
+    r = runner.invoke(app, ["export", str(out), "--evaluation", "-o", str(ev)])
+    assert r.exit_code == 0, r.output
+    assert "the evaluation rollout of" in r.output and "disturbance at 0.2 s" in r.output
+    with h5py.File(out, "r") as f:
+        q = f["evaluation/q"][()]
+    head, data = _read_csv(ev)
+    assert head[:3] == ["t", "q_shoulder", "q_elbow"]
+    np.testing.assert_array_equal(data[:, 1:3], q)
+    before = ev.read_text()
+    cases = [
+        (["export", str(out), "--trial", "9", "-o", str(tmp_path / "x.csv")], "--trial 9: out of range; the file has "
+         "learning trials 0 .. 2"),
+        (["export", str(out), "--trial", "-1", "-o", str(tmp_path / "x.csv")], "a trial index is >= 0"),
+        (["export", str(tmp_path / "none.h5"), "-o", str(tmp_path / "x.csv")], "none.h5: file not found"),
+        (["export", str(cfg), "-o", str(tmp_path / "x.csv")], "not a readable HDF5 file"),
+        (["export", str(out), "--evaluation", "--trial", "1", "-o", str(tmp_path / "x.csv")], "give one of them"),
+        (["export", str(out), "-o", str(ev)], "exists; use --force"),
+        (["export", str(out), "-o", str(tmp_path / "no" / "x.csv")], "does not exist"),
+    ]
+    for args, msg in cases:
+        r = runner.invoke(app, args)
+        assert r.exit_code == 2, (args, r.output)
+        assert msg in r.output, (args, r.output)
+        assert r.output.count("\n") == 1, r.output
+    assert ev.read_text() == before and not (tmp_path / "x.csv").exists()
+    r = runner.invoke(app, ["export", str(out), "--trial", "0", "-o", str(ev), "--force", "-q"])
+    assert r.exit_code == 0 and r.output == "" and ev.read_text() != before
+    with h5py.File(tmp_path / "sweep_like.h5", "w") as f:
+        f.attrs["kind"] = "sweep"
+    r = runner.invoke(app, ["export", str(tmp_path / "sweep_like.h5"), "-o", str(tmp_path / "x.csv")])
+    assert r.exit_code == 2 and "a sweep file; export needs the result file of one `ilcrun run`" in r.output
+    r = runner.invoke(app, ["export", "--help"])
+    assert r.exit_code == 0 and "--evaluation" in r.output and "ilcrun learn" in r.output
+
+
+def test_logged_input_check_flags_a_different_loop(tmp_path):
+    """The logged-u threshold is computed from the trial (noise effect + rounding): a noisy simulated trial is within
+    it, the same trial with its logged u changed by 1e-3 max |u| is above it."""
+    cfg, out = _run_file(tmp_path, _raw(**CASES["noise_model_loop"]))
+    learner = Learner.from_config(cfg)
+    tr, _ = MeasuredTrial.from_run(out, 1)
+    c = learner.logged_input_check(tr)
+    assert c["noise_effect"] > 0 and not c["matters"] and c["difference"] <= c["threshold"]
+    tr.u = tr.u + 1e-3 * np.abs(tr.u).max() + c["threshold"]
+    c2 = learner.logged_input_check(tr)
+    assert c2["matters"]
+    csv = tmp_path / "off.csv"
+    write_trial_csv(csv, tr, learner.joint_names, learner.actuated)
+    r = runner.invoke(app, ["learn", str(cfg), str(csv), "-o", str(tmp_path / "n.csv")])
+    assert r.exit_code == 0, r.output
+    assert "ABOVE it, so the arm's loop did not apply law (4)" in r.output

@@ -17,11 +17,35 @@ _HELP = (
     "arm'). The update is the config's learning rule (law (4)-(6)) applied with the controller's model. Writes "
     "NEXT.csv "
     "with the column t and one column u_ff_<joint> per actuated joint, every number at full precision. With "
-    "--initial no trial is read and the first trial's feedforward w_0 (the config's u0) is written.\n\n"
+    "--initial no trial is read and the first trial's feedforward w_0 (the config's u0) is written. A CSV of a "
+    "run's trial is written by `ilcrun export`.\n\n"
+    "Check of the logged input: learn prints max |u_law - u| (the law's input (4) at the logged states against the "
+    "logged u, also relative to max |u|) and a threshold computed from the trial: how much the logged outputs' "
+    "deviation from the output map (measurement noise) moves the law's input, plus rounding (1e-9 max(1, max |u|)). "
+    "Within it, the logged u is the law's input; above it, the arm's loop did not apply law (4) with this config "
+    "(gains, dt, controller model, saturation or delays), and the update learns from a different loop.\n\n"
     "Exit code 0: written; 1: written, but --certify does not say the learning converges, or (nothing written) the "
     "decoupling matrix D(x) is singular at the measured states; 2: bad input or the output exists (use --force); 130: "
     "interrupted (nothing written)."
 )
+
+
+def logged_input_line(learner, tr) -> str:
+    """The console line of the logged-u check (:meth:`ilcrun.real_arm.learner.Learner.logged_input_check`): the
+    difference, relative to max |u|, against the computed threshold (the logged outputs' noise effect + rounding)."""
+    from ilcrun.real_arm.trial import prismatic
+
+    c = learner.logged_input_check(tr)
+    unit = "N" if prismatic(learner.exp.ctrl, c["joint"]) else "N m"
+    rel = c["difference"] / c["u_max"] if c["u_max"] > 0 else float("inf")
+    head = (f"logged u against the law's input (4) at the logged states: max difference {c['difference']:.3g} {unit} "
+            f"({rel:.2g} of max|u| = {c['u_max']:.4g} {unit}; u_{c['joint']} at t = {c['at']:g} s); threshold "
+            f"{c['threshold']:.3g} {unit} = noise effect {c['noise_effect']:.3g} (the law's input moved by the logged "
+            f"outputs' deviation from h(q), J q', J q'' + J' q') + rounding {c['rounding']:.1g}")
+    if c["matters"]:
+        return (head + ": ABOVE it, so the arm's loop did not apply law (4) with this config (gains, dt, controller "
+                "model, saturation or delays differ); the update learns from the logged u regardless")
+    return head + ": within it, the logged u is the law's input"
 
 
 def register(app: typer.Typer) -> None:
@@ -118,8 +142,7 @@ def register(app: typer.Typer) -> None:
             say(f"trial {j} ({tr.source}): RMS {ro.rms:.4g} rad; next feedforward: max |w_{j + 1}| = "
                 f"{float(np.max(np.abs(w))):.4g}, max |w_{j + 1} - w_{j}| = {step:.4g}")
             if not quiet:
-                dev = float(np.max(np.abs(learner.law_input(tr) - np.asarray(tr.u, dtype=float))))
-                say(f"logged u against the law's input (4) at the logged states: max difference {dev:.3g}")
+                say(logged_input_line(learner, tr))
         else:
             say(f"w_0 (u0 = {exp.cfg.u0 if isinstance(exp.cfg.u0, str) else list(exp.cfg.u0)}): max |w_0| = "
                 f"{float(np.max(np.abs(w))):.4g}")

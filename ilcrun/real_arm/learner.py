@@ -198,21 +198,29 @@ class Learner:
                        e_fb=MixedILCLaw.composite_error(law.ups_fb, exp.y_d, y),
                        rms=float(np.sqrt(np.mean(err ** 2))), diverged=False)
 
-    def law_input(self, trial: MeasuredTrial) -> np.ndarray:
+    def law_input(self, trial: MeasuredTrial, logged_outputs: bool = False) -> np.ndarray:
         """The input (N, m) the law computes at the logged states: :class:`FeedbackController` with the logged
         feedforward ``u_ff`` along the trial (for ``previous_step`` with the logged y''_{k-1}, or J q''_{k-1} + J'
         q'_{k-1}
         from the logged accelerations). Compared with the logged ``u`` it shows whether the arm's loop applied law (4):
         equal to rounding for a noise-free simulated trial; measurement noise in a simulated trial entered the core's
-        feedback through y (not through q), so there the two differ by the noise's effect."""
+        feedback through y (not through q), so there the two differ by the noise's effect. With ``logged_outputs`` the
+        feedback sees the logged outputs y, y' (where the trial gives them) instead of h(q), J q', as the core's
+        feedback sees y + noise: their difference from the input at h(q), J q' is what the logged outputs' deviation
+        from the output map (measurement noise) does to the input (:meth:`logged_input_check`)."""
         self.check(trial)
         ctrl = self.controller(np.asarray(trial.u_ff, dtype=float))
         ctrl.reset()
         N, r = self.exp.N, self.exp.r
+        if logged_outputs and trial.y is not None:
+            dev = self.output_deviation(trial)
+            ctrl._c = [np.ascontiguousarray(row) for row in ctrl.loop.reference_terms(0, dev)]
         y2 = None
         if trial.y is not None:
             g = np.asarray(trial.y, dtype=float)[:, :, r]
             y2 = None if np.isnan(g).all(axis=0).any() else g
+            if logged_outputs and trial.ddq is not None:
+                y2 = None   # y''_{k-1} of the output map; the logged y'' deviation is in the reference terms
         u = np.empty((N, self.exp.ctrl.m))
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             for k in range(N):
@@ -222,6 +230,48 @@ class Learner:
                 u[k] = ctrl.compute_input(float(self.exp.t[k]), np.asarray(trial.q[k], dtype=float),
                                           np.asarray(trial.dq[k], dtype=float), **prev)
         return u
+
+    def output_deviation(self, trial: MeasuredTrial) -> np.ndarray:
+        """(N, p, r+1): the logged outputs y, y', y'' minus h(q), J q', J q'' + J' q' of the controller's model at the
+        logged states (0 where not logged; y'' only with logged accelerations q'')."""
+        exp = self.exp
+        N, p, r = exp.N, exp.output.p, exp.r
+        dev = np.zeros((N, p, r + 1))
+        if trial.y is None:
+            return dev
+        given = np.asarray(trial.y, dtype=float)
+        q, dq = np.asarray(trial.q, dtype=float), np.asarray(trial.dq, dtype=float)
+        ddq = None if trial.ddq is None else np.asarray(trial.ddq, dtype=float)
+        for k in range(N):
+            y0, J, Jdv = exp.output.evaluate(exp.ctrl, q[k], dq[k])
+            dev[k, :, 0] = given[k, :, 0] - y0
+            if r >= 2:
+                dev[k, :, 1] = given[k, :, 1] - J @ dq[k]
+            if ddq is not None:
+                dev[k, :, r] = given[k, :, r] - (J @ ddq[k] + Jdv)
+        return np.where(np.isnan(dev), 0.0, dev)
+
+    def logged_input_check(self, trial: MeasuredTrial) -> dict:
+        """How far the logged input ``u`` is from the law's input (4) at the logged states, and when that matters.
+
+        ``difference``: max |u_law - u| with the law's feedback at h(q), J q' (:meth:`law_input`); ``u_max``: max |u|;
+        ``noise_effect``: max |u_law(logged y, y') - u_law(h(q), J q')|, what the logged outputs' deviation from the
+        output map (measurement noise, sensor offsets) moves the input by; ``rounding``: 1e-9 max(1, max |u|);
+        ``threshold`` = noise_effect + rounding. A difference above the threshold means the arm's loop did not apply
+        law (4) with this config (other gains, dt, controller model, saturation or delays), and the learning update,
+        which uses the logged u, then learns from a different law; ``matters`` says so."""
+        u = np.asarray(trial.u, dtype=float)
+        at_q = self.law_input(trial)
+        diff = float(np.max(np.abs(at_q - u)))
+        u_max = float(np.max(np.abs(u)))
+        noise = 0.0
+        if trial.y is not None:
+            noise = float(np.max(np.abs(self.law_input(trial, logged_outputs=True) - at_q)))
+        rounding = 1e-9 * max(1.0, u_max)
+        k, i = np.unravel_index(int(np.argmax(np.abs(at_q - u))), u.shape)
+        return {"difference": diff, "u_max": u_max, "noise_effect": noise, "rounding": rounding,
+                "threshold": noise + rounding, "matters": bool(diff > noise + rounding), "at": float(self.exp.t[k]),
+                "joint": self.actuated[int(i)]}
 
     # -------------------------------------------------------------- the update
     def next_feedforward(self, trial: MeasuredTrial, j: int = 0) -> np.ndarray:
