@@ -276,3 +276,23 @@ def test_shipped_gain_sweep_is_valid():
     np.testing.assert_allclose(sw.axes["controller.feedback.scale"], np.linspace(-0.9, 0.0, 10))
     cfg = json.loads(sw.points[0].config_resolved)
     assert cfg["horizon"] == 10.0 and cfg["dt"] == 0.001 and cfg["controller"]["gain_rule"] == "paper"
+
+
+def test_sweep_console_lists_the_points_left_out_with_the_reason(base, tmp_path):
+    """Points left out of the best-points list are named with the reason (over kappa, unstable, failed)."""
+    from ilcrun.cli.sweep import left_out_reason
+
+    p = write_sweep(tmp_path, {"controller.feedback.scale": [-0.5, 1.0]})
+    r = runner.invoke(app, ["sweep", str(p), "-o", str(tmp_path / "lo.h5"), "--workers", "1"])
+    assert r.exit_code in (0, 1), r.output
+    table = read_table(tmp_path / "lo.h5")[0]
+    bad = [i for i in range(len(table)) if left_out_reason(table[i], 2.0, True)]
+    assert bad, table
+    assert "left out of the best points (" in r.output
+    assert "Gamma_fb = 1: " in r.output
+    row = dict(zip(table.dtype.names, table[0]))
+    assert left_out_reason({**row, "status": "diverged"}, 2.0, True) == "failed (diverged)"
+    assert left_out_reason({**row, "status": "complete", "final_rms": 0.1, "stable": False,
+                            "stiffness_distance": 3.0}, 2.0, True) == "unstable, over kappa (3 > 2)"
+    assert left_out_reason({**row, "status": "complete", "final_rms": 0.1, "stable": True,
+                            "stiffness_distance": 1.0}, 2.0, True) is None

@@ -207,6 +207,7 @@ def _print_best(console, path: Path, sw) -> None:
     with SweepFile(path) as sf:  # one ranking (each point's own kappa), the one ilcrun report uses
         table, notes = sf.table, set(sf.notes)
         idx = sf.best()
+        kappa = sf.kappa
         title = "best points by final RMS (complete, stable, ||K - K_fb|| <= kappa)"
         if len(idx) == 0:
             idx = sf.best(require_stable=False)
@@ -229,11 +230,54 @@ def _print_best(console, path: Path, sw) -> None:
                   "-" if math.isnan(sd) else f"{sd:.3g}", _text(row["status"])]
         t.add_row(*(escape(c) for c in cells))
     console.print(t)
+    _print_left_out(console, table, kappa, axes, heads, require_stable=title.startswith("best points"))
     legend = [f"{h} = {a}" for h, a in zip(heads, axes) if h != a]
     if legend:
         console.print(escape("columns: " + ", ".join(legend) + "; n.r.: tolerance not reached"), soft_wrap=True)
     for note in sorted(notes)[:3]:
         console.print(f"[yellow]note:[/] {escape(note)}")
+
+
+def left_out_reason(row, kappa: float, require_stable: bool) -> str | None:
+    """Why a sweep point is not in the best-points list (None: it is eligible): failed (not complete or no finite
+    final RMS), unstable (closed loop not stable) or over kappa (||K - K_fb||_2 > kappa)."""
+    status = _text(row["status"])
+    rms = float(row["final_rms"])
+    if status != "complete" or not math.isfinite(rms):
+        reason = f"failed ({status})" if status != "complete" else "failed (no finite final RMS)"
+        return reason
+    if not require_stable:
+        return None
+    reasons = []
+    if not bool(row["stable"]):
+        reasons.append("unstable")
+    sd = float(row["stiffness_distance"])
+    if not (sd <= kappa):
+        reasons.append(f"over kappa ({'-' if math.isnan(sd) else f'{sd:.3g}'} > {kappa:g})")
+    return ", ".join(reasons) or None
+
+
+def _print_left_out(console, table, kappa, axes, heads, require_stable: bool) -> None:
+    """One line per point left out of the best-points list with the reason (over kappa, unstable, failed)."""
+    import numpy as np
+    from rich.markup import escape
+
+    kap = np.broadcast_to(np.asarray(kappa, float), (len(table),))
+    out = []
+    for i in range(len(table)):
+        why = left_out_reason(table[i], float(kap[i]), require_stable)
+        if why is None:
+            continue
+        where = ", ".join(f"{h} = {table[i][a]:.4g}" if isinstance(table[i][a], float) else f"{h} = {table[i][a]}"
+                          for h, a in zip(heads, axes))
+        out.append(f"  {where}: {why}")
+    if out:
+        console.print(escape(f"left out of the best points ({len(out)} of {len(table)}):"), soft_wrap=True)
+        for line in out[:20]:
+            console.print(escape(line), soft_wrap=True)
+        if len(out) > 20:
+            console.print(escape(f"  ... and {len(out) - 20} more (the full table: ilcrun report or /table)"),
+                          soft_wrap=True)
 
 
 def _text(v: object) -> str:
