@@ -157,3 +157,53 @@ def test_shipped_paper_case_meets_the_four_claims(tmp_path):
     assert ev["q"][k6, 0] - ev["q"][k6 - 1, 0] > 0.75  # the kick happened
     assert abs(ev["y"][-1, 0, 0] - yf) <= 0.01
     assert str(dg["verdict"]).startswith("converges") and float(dg["spectral_radius"]) < 1
+
+
+# ------------------------------------------------------------------ console of issue 24
+def test_run_console_names_the_disturbance_glossary_and_urdf_damping(tmp_path):
+    import re as _re
+
+    import yaml as _yaml
+    from conftest import short_raw
+    from typer.testing import CliRunner as _Runner
+
+    from ilcrun.cli import app as _app
+
+    urdf = (ROOT / "robots" / "two_link.urdf").read_text()
+    urdf = _re.sub(r'(<joint name="shoulder"[^>]*>)', r'\1<dynamics damping="0.3"/>', urdf, count=1)
+    (tmp_path / "damped.urdf").write_text(urdf)
+    raw = short_raw(iterations=2)
+    raw["robot"]["urdf"] = str(tmp_path / "damped.urdf")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(_yaml.safe_dump(raw, sort_keys=False))
+    r = _Runner().invoke(_app, ["run", str(cfg), "-o", str(tmp_path / "r.h5")], terminal_width=200)
+    assert r.exit_code == 0, r.output
+    assert "eval (kick 0.8" in r.output   # the table wraps the label at 80 columns
+    from ilcrun.cli.run import disturbance_text
+    from ilcrun.config import load_config
+    from ilcrun.experiment.experiment import Experiment
+
+    exp = Experiment(load_config(cfg, []))
+    assert disturbance_text(exp.problem.disturbances_for(None), exp) == "kick 0.8 rad on shoulder at 1.5 s"
+    assert (f"warning: {tmp_path / 'damped.urdf'}: <dynamics damping> of joint shoulder 0.3 is ignored; "
+            "robot.damping sets the damping H") in r.output
+    h = _Runner().invoke(_app, ["run", "--help"], terminal_width=200)
+    assert "r m = relative degree r times actuated joints m" in " ".join(h.output.split())
+    h = _Runner().invoke(_app, ["certify", "--help"], terminal_width=200)
+    assert "rho = the spectral radius" in " ".join(h.output.split())
+
+
+def test_a_failed_run_prints_its_trial_table(tmp_path):
+    import yaml as _yaml
+    from conftest import short_raw
+    from typer.testing import CliRunner as _Runner
+
+    from ilcrun.cli import app as _app
+
+    raw = short_raw(iterations=3)
+    raw["controller"]["feedback"]["scale"] = 1.0   # positive feedback here (D(x) < 0): the run fails or diverges
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(_yaml.safe_dump(raw, sort_keys=False))
+    r = _Runner().invoke(_app, ["run", str(cfg), "-o", str(tmp_path / "r.h5")], terminal_width=200)
+    assert r.exit_code in (0, 1), r.output
+    assert "RMS y_d - y [rad]" in r.output and "│         0 │" in r.output.replace("│ 0 ", "│         0 ")

@@ -84,6 +84,8 @@ def run(
         err_console.print(f"note: {len(writer.leftovers)} interrupted run(s) of {out} left finished trials in "
                           f"{', '.join(str(d) for d in writer.leftovers)}; continue with --resume", markup=False,
                           soft_wrap=True)
+    damping_warning(exp)
+    seen: list = []
     t0 = time.perf_counter()
     progress = make_progress(
         TextColumn("{task.description}"),
@@ -103,6 +105,7 @@ def run(
                 progress.update(task, completed=len(start))
 
             def on_rollout(kind, j, ro):
+                seen.append((kind, j, ro))
                 progress.update(task, advance=1, rms=f"{ro.rms:.3g}" if not ro.diverged else "diverged")
 
             def on_analysis():
@@ -118,6 +121,11 @@ def run(
         fail(exc, 2)
         return
     except IlcrunError as exc:
+        if not quiet and seen:  # the trials that finished before the failure, as a successful run prints them
+            its = list(start) + [ro for kind, _j, ro in seen if kind != "evaluation"]
+            ev = next((ro for kind, _j, ro in seen if kind == "evaluation"), None)
+            print_trials(f"{escape(loaded.name)}: failed after {len(its)} trial{'s' if len(its) != 1 else ''}", its,
+                         ev, exp)
         err = type(exc)(f"{exc} [{_kept(writer)}, status incomplete]")
         err.hard = exc.hard
         fail(err, 1)
@@ -128,24 +136,111 @@ def run(
         n_it = len(result.iterations)
         done = sum(1 for ro in result.iterations if not ro.diverged and np.isfinite(ro.rms))
         trials = f"{n_it} iteration{'s' if n_it != 1 else ''}" + (f" ({done} finished)" if done != n_it else "")
-        table = Table(title=f"{escape(loaded.name)}: {trials}, {wall:.2f} s")
-        for col in ("iteration", "RMS y_d - y [rad]", "max |y_d - y| [rad]", "max |u| [N m]", "status"):
-            table.add_column(col, justify="right")
-        rows = [(str(j), ro) for j, ro in enumerate(result.iterations)]
-        if result.evaluation is not None:
-            rows.append(("eval", result.evaluation))
-        for label, ro in rows:
-            ok = np.isfinite(ro.q).all(axis=1)
-            emax = float(np.max(np.abs(ro.y_d[ok, :, 0] - ro.y[ok, :, 0]))) if ok.any() else float("nan")
-            umax = float(np.max(np.abs(ro.u[ok]))) if ok.any() else float("nan")
-            status = f"diverged at {ro.diverged_at:.3f} s" if ro.diverged else "ok"
-            table.add_row(label, f"{ro.rms:.4g}", f"{emax:.4g}", f"{umax:.4g}", status)
-        console.print(table)
+        print_trials(f"{escape(loaded.name)}: {trials}, {wall:.2f} s", result.iterations, result.evaluation, exp)
     if not quiet:
         print_analysis(analysis, exp)
     if result.status == "diverged":
         console.print(f"[yellow]{escape(result.message)}[/]")
     console.print(f"wrote {path} (status {result.status}, wall {wall:.2f} s)", markup=False, soft_wrap=True)
+
+
+def disturbance_text(ds, exp) -> str:
+    """The disturbances of a rollout in words: "kick 0.8 rad at 6 s" (displacement), "impulse 0.5 N m s at 2 s",
+    "torque 1 N m from 2 to 2.5 s"; the joint is named when the arm has more than one actuated or moved joint."""
+    from ilcrun.real_arm.trial import prismatic
+
+    names = list(exp.plant.joint_names)
+    many = len(names) > 1
+    parts = []
+    for d in ds:
+        idx = [int(i) for i in np.atleast_1d(d.idx)]
+        delta = [float(x) for x in np.atleast_1d(d.delta)]
+        t0 = float(exp.t[min(int(d.k), len(exp.t) - 1)])
+        vals = []
+        for i, x in zip(idx, delta):
+            lin = prismatic(exp.plant, names[i])
+            unit = {"displacement": "m" if lin else "rad", "impulse": "N s" if lin else "N m s"}.get(
+                d.kind, "N" if lin else "N m")
+            vals.append(f"{x:g} {unit}" + (f" on {names[i]}" if many and len(idx) == 1 else f" {names[i]}"
+                                           if many else ""))
+        what = {"displacement": "kick", "impulse": "impulse", "torque": "torque"}.get(d.kind, d.kind)
+        when = f"at {t0:g} s"
+        if d.kind == "torque" and d.k_end is not None:
+            when = f"from {t0:g} to {int(d.k_end) * float(exp.dt):g} s"
+        parts.append(f"{what} {', '.join(vals)} {when}")
+    return "; ".join(parts)
+
+
+def print_trials(title: str, iterations, evaluation, exp) -> None:
+    """The per-trial table: RMS and max tracking error, max |u| and status per learning trial, then the evaluation
+    rollout, its label naming the disturbances it includes ("eval (kick 0.8 rad on shoulder at 6 s)")."""
+    from rich.markup import escape
+
+    table = Table(title=title)
+    for col in ("iteration", "RMS y_d - y [rad]", "max |y_d - y| [rad]", "max |u| [N m]", "status"):
+        table.add_column(col, justify="right")
+    rows = [(str(j), ro) for j, ro in enumerate(iterations)]
+    if evaluation is not None:
+        ds = exp.problem.disturbances_for(None)
+        rows.append((f"eval ({disturbance_text(ds, exp)})" if ds else "eval (no disturbance)", evaluation))
+    for label, ro in rows:
+        ok = np.isfinite(ro.q).all(axis=1)
+        emax = float(np.max(np.abs(ro.y_d[ok, :, 0] - ro.y[ok, :, 0]))) if ok.any() else float("nan")
+        umax = float(np.max(np.abs(ro.u[ok]))) if ok.any() else float("nan")
+        status = f"diverged at {ro.diverged_at:.3f} s" if ro.diverged else "ok"
+        table.add_row(escape(label), f"{ro.rms:.4g}", f"{emax:.4g}", f"{umax:.4g}", status)
+    console.print(table)
+
+
+def urdf_damping_ignored(exp) -> list[tuple[str, float]]:
+    """(joint, value) of every nonzero ``<dynamics damping=...>`` in the URDF that the config's robot.damping does
+    not use (the model's damping H comes from robot.damping only)."""
+    import xml.etree.ElementTree as ET
+
+    arm = exp.plant
+    try:
+        root = ET.fromstring(arm.urdf_text)
+    except ET.ParseError:
+        return []
+    H = np.asarray(getattr(arm, "H", np.zeros(arm.n)), float)
+    names = list(arm.joint_names)
+    out = []
+    for j in root.iter("joint"):
+        dyn = j.find("dynamics")
+        if dyn is None or dyn.get("damping") is None:
+            continue
+        try:
+            val = float(dyn.get("damping", "0"))
+        except ValueError:
+            continue
+        name = j.get("name", "")
+        if val != 0.0 and name in names and float(H[names.index(name)]) != val:
+            out.append((name, val))
+    return out
+
+
+def damping_warning(exp) -> None:
+    """One stderr line when the URDF has nonzero damping that the config does not use."""
+    ignored = urdf_damping_ignored(exp)
+    if ignored:
+        vals = ", ".join(f"{n} {v:g}" for n, v in ignored)
+        err_console.print(f"warning: {exp.plant.source}: <dynamics damping> of joint{'s' if len(ignored) > 1 else ''} "
+                          f"{vals} is ignored; robot.damping sets the damping H [N m s/rad] (now "
+                          f"{', '.join(f'{x:g}' for x in np.asarray(exp.plant.H, float))})", markup=False,
+                          soft_wrap=True)
+
+
+GLOSSARY = (
+    "Symbols in the tables: RMS y_d - y = root mean square of the tracking error over the trial; eval = the "
+    "evaluation rollout after learning (its label names the disturbance it includes, e.g. a kick of the configured "
+    "size); r m = relative degree r times actuated joints m, the number of unstable open-loop modes the feedback can "
+    "stabilise; Prop. 1 = the paper's Proposition 1 (stabilisable if the unstable modes are at most r m); K - K_fb = "
+    "the joint stiffness minus the stiffness the feedback adds, ||.||_2 its largest singular value, kappa its allowed "
+    "bound (controller.kappa); Gamma_fb = the feedback scale; D(x) = the decoupling matrix J M^-1 S of y'' = ... + D(x) u; "
+    "rho = the spectral radius of the trial-to-trial map (learning converges asymptotically if rho < 1); sigma_max "
+    "= its largest singular value (the worst one-trial growth); max_j ||T^j|| = transient growth within the horizon; "
+    "Lff, Lfb = the feedforward and feedback learning gains; Ups = the weights of the composite errors (5)."
+)
 
 
 def _kept(writer) -> str:
@@ -236,6 +331,7 @@ def certify(
     except IlcrunError as exc:
         fail(exc, 2)
         return
+    damping_warning(exp)
     from ilcrun.errors import RelativeDegreeError
 
     try:
@@ -298,5 +394,5 @@ def certify(
 
 def register(app: typer.Typer) -> None:
     """Add ``run`` and ``certify`` to the ilcrun app."""
-    app.command()(run)
-    app.command()(certify)
+    app.command(epilog=GLOSSARY)(run)
+    app.command(epilog=GLOSSARY)(certify)
