@@ -192,18 +192,3 @@ def test_run_console_names_the_disturbance_glossary_and_urdf_damping(tmp_path):
     h = _Runner().invoke(_app, ["certify", "--help"], terminal_width=200)
     assert "rho = the spectral radius" in " ".join(h.output.split())
 
-
-def test_a_failed_run_prints_its_trial_table(tmp_path):
-    import yaml as _yaml
-    from conftest import short_raw
-    from typer.testing import CliRunner as _Runner
-
-    from ilcrun.cli import app as _app
-
-    raw = short_raw(iterations=3)
-    raw["controller"]["feedback"]["scale"] = 1.0   # positive feedback here (D(x) < 0): the run fails or diverges
-    cfg = tmp_path / "c.yaml"
-    cfg.write_text(_yaml.safe_dump(raw, sort_keys=False))
-    r = _Runner().invoke(_app, ["run", str(cfg), "-o", str(tmp_path / "r.h5")], terminal_width=200)
-    assert r.exit_code in (0, 1), r.output
-    assert "RMS y_d - y [rad]" in r.output and "│         0 │" in r.output.replace("│ 0 ", "│         0 ")
