@@ -1,5 +1,6 @@
 """The CLI end to end: real subprocesses for the console script, CliRunner for the rest."""
 
+import re
 import subprocess
 import sys
 
@@ -179,7 +180,7 @@ def test_run_console_names_the_disturbance_glossary_and_urdf_damping(tmp_path):
     r = _Runner().invoke(_app, ["run", str(cfg), "-o", str(tmp_path / "r.h5")], terminal_width=200)
     assert r.exit_code == 0, r.output
     assert "eval (kick 0.8" in r.output   # the table wraps the label at 80 columns
-    from ilcrun.cli.run import disturbance_text
+    from ilcrun.cli.tables import disturbance_text
     from ilcrun.config import load_config
     from ilcrun.experiment.experiment import Experiment
 
@@ -192,3 +193,24 @@ def test_run_console_names_the_disturbance_glossary_and_urdf_damping(tmp_path):
     h = _Runner().invoke(_app, ["certify", "--help"], terminal_width=200)
     assert "rho = the spectral radius" in " ".join(h.output.split())
 
+
+
+def test_a_failed_run_and_a_continued_run_print_their_trial_tables(tmp_path):
+    """A run that fails in trial 13 (Table I's feedforward weights anti-learn in the short case: the relative degree
+    is lost) prints the table of its 13 finished trials before the error; `continue` prints the longer run's table."""
+    raw = short_raw(iterations=15)
+    raw.pop("evaluation_feedforward")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
+    r = CliRunner().invoke(app, ["run", str(cfg), "-o", str(tmp_path / "r.h5")])
+    assert r.exit_code == 1, r.output
+    assert "failed after 13 trials" in r.output and "RMS y_d - y" in r.output
+    assert re.search(r"│\s+12 │", r.output) and "error: iteration 13: relative degree lost" in r.output
+    raw = short_raw(iterations=2)
+    cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
+    r = CliRunner().invoke(app, ["run", str(cfg), "-o", str(tmp_path / "s.h5"), "-q"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["continue", str(tmp_path / "s.h5"), "-n", "1", "-o", str(tmp_path / "s2.h5")])
+    assert r.exit_code == 0, r.output
+    assert "s2.h5: trials 0 .. 2 (2 from s.h5, 1 new)" in r.output and re.search(r"│\s+2 │", r.output)
+    assert "eval (kick 0.8" in r.output

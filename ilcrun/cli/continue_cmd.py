@@ -8,6 +8,7 @@ from typing import Optional
 import typer
 
 from ilcrun.cli.common import console, err_console, fail, task_progress
+from ilcrun.cli.tables import print_trials
 
 _HELP = (
     "Add N learning trials to a finished run from its stored state, and redo its evaluation rollout: the new file "
@@ -42,9 +43,11 @@ def register(app: typer.Typer) -> None:
         progress = task_progress(quiet)
         task = progress.add_task(f"continue {escape(result.name)}: rollouts", total=None)
         started = [False]
+        seen: list = []
 
         def on_rollout(kind: str, j: int | None, ro: object) -> None:
             started[0] = True
+            seen.append((kind, j, ro))
             progress.update(task, advance=1)
 
         try:
@@ -63,8 +66,19 @@ def register(app: typer.Typer) -> None:
             fail(exc, 2)
             return
         except IlcrunError as exc:  # a trial that failed (relative degree lost) is a result, not bad input: exit 1
+            new_trials = [ro for kind, _j, ro in seen if kind != "evaluation"]
+            if not quiet and new_trials:  # the new trials that finished, as a successful continue prints them
+                from ilcrun.results import RunFile
+
+                with RunFile(result) as run:
+                    first = run.n_trials
+                print_trials(f"continue {escape(result.name)}: failed after {len(new_trials)} new "
+                             f"trial{'s' if len(new_trials) != 1 else ''}", new_trials, None, None, first=first)
             fail(exc, 1 if started[0] or isinstance(exc, RelativeDegreeError) else 2)
             return
+        if not quiet:
+            print_trials(f"{escape(new.name)}: trials 0 .. {len(res.iterations) - 1} ({J} from {escape(result.name)}, "
+                         f"{len(res.iterations) - J} new)", res.iterations, res.evaluation, _exp)
         ev = f", evaluation RMS {res.evaluation.rms:.4g}" if res.evaluation is not None else ""
         last = f"{res.iterations[-1].rms:.4g}" if res.iterations else "-"
         console.print(Text(f"wrote {new}: trials 0 .. {len(res.iterations) - 1} ({J} from {result}, "
