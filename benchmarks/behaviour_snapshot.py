@@ -93,8 +93,12 @@ def record(out: Path, root: Path, quick: bool) -> None:
 
 
 def _mask(s: str, root: str, out: str) -> str:
+    """The text with the checkout's and the record's paths and every wall-clock figure masked; the periodic
+    ``progress:`` lines (one every few seconds when not on a terminal, so their number depends on the machine's
+    speed) are left out, and runs of blanks count as one (a centred title moves with the width of its time)."""
     s = s.replace(root, "<ROOT>").replace(out, "<OUT>")
-    return _TIME.sub("<T>", s)
+    s = "\n".join(line for line in s.split("\n") if not line.lstrip().startswith("progress:"))
+    return re.sub(r"[ \t]+", " ", _TIME.sub("<T>", s))
 
 
 def _attrs(obj, prefix: str, diffs: list[str], a, b, roots) -> None:
