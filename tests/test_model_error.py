@@ -70,7 +70,7 @@ def test_both_models_saved(tmp_path):
     raw["plant"] = {"random": 0.2, "seed": 1}
     exp = _exp(raw)
     with ResultWriter(tmp_path / "r.h5") as w:
-        w.write_header(exp)
+        w.write_header(exp.problem, exp.provenance)
         res = exp.run(lambda kind, j, ro: w.write_iteration(j, ro) if kind == "iteration" else w.write_rollout("evaluation", ro))
         w.finish(res)
     import h5py

@@ -134,7 +134,7 @@ def test_kill_at_every_kind_of_write_of_a_run_loses_no_finished_trial(tmp_path, 
                 from ilcrun.results.run_writer import ResultWriter
 
                 w = ResultWriter(out, resume=True)
-                kept = len(w.resume_trials(exp, Rollout))
+                kept = len(w.resume_trials(exp.problem, exp.provenance, Rollout))
         assert kept >= finished, f"kill at write {k}: {finished} finished, {kept} kept"
         survived += 1
         if not out.exists() and (n % 4 == 0 or kept == 3):  # --resume completes it, equal to the uninterrupted run

@@ -293,7 +293,7 @@ def test_law_group_records_the_rule_used(tmp_path):
     raw["controller"]["kappa_search"] = {"scale_min": -0.9, "scale_max": 0.5, "num": 15}
     exp = Experiment(config_from_dict(raw))
     with ResultWriter(tmp_path / "k.h5") as w:
-        w.write_header(exp)
+        w.write_header(exp.problem, exp.provenance)
         w.finish(exp.run())
     with h5py.File(tmp_path / "k.h5") as f:
         assert f["law"].attrs["gain_rule"] == "kappa"

@@ -17,7 +17,7 @@ from ilcrun.results.run_writer import ResultWriter
 def _run(path, force=False, **changes):
     exp = Experiment(config_from_dict(short_raw(**changes)))
     with ResultWriter(path, force=force) as w:
-        w.write_header(exp)
+        w.write_header(exp.problem, exp.provenance)
         res = exp.run(lambda kind, j, ro: w.write_iteration(j, ro) if kind == "iteration" else w.write_rollout("evaluation", ro))
         w.finish(res)
     return exp, res
@@ -67,7 +67,7 @@ def test_failed_run_leaves_existing_file_untouched_even_with_force(tmp_path, exc
     w = ResultWriter(path, force=True)
     with pytest.raises(type(exc)):
         with w:
-            w.write_header(exp)
+            w.write_header(exp.problem, exp.provenance)
             w.write_iteration(0, exp.simulate(exp.initial_feedforward(), [], "it"))
             raise exc
     assert path.read_bytes() == before
@@ -80,7 +80,7 @@ def test_failed_run_without_existing_file_is_put_in_place(tmp_path):
     exp = Experiment(config_from_dict(short_raw()))
     with pytest.raises(KeyboardInterrupt):
         with ResultWriter(path) as w:
-            w.write_header(exp)
+            w.write_header(exp.problem, exp.provenance)
             raise KeyboardInterrupt
     data = read_result(path)
     assert data["attrs"]["status"] == "incomplete" and data["attrs"]["message"] == "interrupted"

@@ -70,7 +70,7 @@ def run(
         exp = Experiment(loaded)
         out = loaded.output_file(output)  # -o: working directory; output_path: the config's folder
         writer = ResultWriter(out, force=force, protect=[protect_as(config, "config")], resume=resume)
-        start = writer.resume_trials(exp, Rollout) if resume else []
+        start = writer.resume_trials(exp.problem, exp.provenance, Rollout) if resume else []
     except IlcrunError as exc:
         fail(exc, 2)
         return

@@ -28,6 +28,7 @@ from ilcrun.loop.rollout import Disturbance, Rollout
 from ilcrun.model.arm import ArmModel
 from ilcrun.model.outputs import FrameOutput, LinearOutput
 from ilcrun.reference.base import Reference
+from ilcrun.results.run_writer import Provenance
 from ilcrun.rules.base import Rule
 
 __all__ = ["Experiment", "ExperimentResult"]
@@ -49,6 +50,12 @@ class Experiment:
         self.cfg = loaded.config  # provenance (what the writers store); the numerics read self.problem
         self.problem = built.problem
         self.rule = built.rule
+
+    @property
+    def provenance(self) -> Provenance:
+        """The run's name and its config as written and resolved, for the result file's header."""
+        lc = self.loaded
+        return Provenance(lc.name, lc.text, lc.resolved_json())
 
     # ------------------------------------------------------------------ the problem's parts
     @property

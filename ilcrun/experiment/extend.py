@@ -98,7 +98,7 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
         with writer:
             assert writer.f is not None  # the header piece, open until write_header
             writer.f.attrs[N.ATTR_CONTINUED_FROM] = str(path)
-            writer.write_header(exp)
+            writer.write_header(exp.problem, exp.provenance)
             for j, ro in enumerate(start):  # the run folder holds them as an interrupted run's pieces would
                 writer.write_iteration(j, ro)
 

@@ -23,8 +23,9 @@ import json
 import os
 import shutil
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import h5py
 import numpy as np
@@ -36,6 +37,19 @@ from ilcrun.results import durable as journal
 from ilcrun.results import names as N
 from ilcrun.results.describe import describe_run
 from ilcrun.results.readers import open_h5, rollout_fields
+
+if TYPE_CHECKING:
+    from ilcrun.loop.problem import ILCProblem
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """Where a run came from, as the file stores it: the run's name, its config file's text as written and the
+    resolved config as JSON (``/config``, ``/config_resolved``; the resume check compares the latter)."""
+
+    name: str
+    text: str
+    resolved_json: str
 
 _COMP = dict(compression="gzip", compression_opts=4, shuffle=True)
 ROLLOUT_KEYS = N.ROLLOUT_KEYS
@@ -355,13 +369,14 @@ class ResultWriter:
 
     # ------------------------------------------------------------------ content
     @guard_space
-    def write_header(self, exp) -> None:
+    def write_header(self, exp: ILCProblem, provenance: Provenance) -> None:
+        """The file's header: the run's name, its config as written and resolved (``provenance``), the models, the
+        output map, the law and the grid of the problem ``exp``."""
         f = self.f
         assert f is not None, "write_header inside the writer's with block, once"
-        lc = exp.loaded
-        f.attrs["name"] = lc.name
-        _text(f, "config", lc.text)
-        _text(f, "config_resolved", lc.resolved_json())
+        f.attrs["name"] = provenance.name
+        _text(f, "config", provenance.text)
+        _text(f, "config_resolved", provenance.resolved_json)
         g = f.create_group("model")
         for mdl, grp in ((exp.plant, g),) + (
             () if exp.ctrl is exp.plant else ((exp.ctrl, f.create_group("controller_model")),)
@@ -441,15 +456,15 @@ class ResultWriter:
         self._analysis = an
 
     # ------------------------------------------------------------------ resume
-    def resume_trials(self, exp, make_rollout: Callable[..., Any]) -> list:
+    def resume_trials(self, exp: ILCProblem, provenance: Provenance, make_rollout: Callable[..., Any]) -> list:
         """Take over the finished learning trials of the interrupted run of this target with the same config (the one
         with the most); returns them as rollouts made by ``make_rollout(**fields)`` (the simulation's
         :class:`ilcrun.loop.rollout.Rollout`; fields: :func:`ilcrun.results.readers.rollout_fields`), empty:
         nothing to resume. Raises ConfigError when interrupted runs are there but none is of this config."""
-        want = exp.loaded.resolved_json()
+        want = provenance.resolved_json
         urdf = exp.plant.urdf_text
         y_d = np.ascontiguousarray(exp.y_d)
-        src = getattr(getattr(exp, "reference", None), "source", None)
+        src = exp.reference.source
         best, best_n, other, same_config, ref_changed = None, -1, None, [], None
         for d in self.leftovers:
             try:
