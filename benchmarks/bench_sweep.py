@@ -40,7 +40,8 @@ sys.path.insert(0, str(ROOT))
 
 from ilcrun.config import load_config  # noqa: E402
 from ilcrun.experiment.experiment import Experiment  # noqa: E402
-from ilcrun.sweep import SweepWriter, load_sweep_spec, read_table, run_sweep  # noqa: E402
+from ilcrun.results.sweep_readers import read_table  # noqa: E402
+from ilcrun.sweep import SweepWriter, load_sweep_spec, run_sweep  # noqa: E402
 from ilcrun.sweep.executors import LocalExecutor  # noqa: E402
 
 REPEAT = int(os.environ.get("BENCH_REPEAT", "2"))

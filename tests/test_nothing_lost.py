@@ -30,7 +30,8 @@ from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.experiment.experiment import Experiment
 from ilcrun.experiment.replay import compare_files
-from ilcrun.sweep import SweepWriter, load_sweep_spec, read_table
+from ilcrun.results.sweep_readers import read_table
+from ilcrun.sweep import SweepWriter, load_sweep_spec
 
 runner = CliRunner()
 

@@ -23,7 +23,7 @@ from typer.testing import CliRunner
 from ilcrun.cli import app
 from ilcrun.cli import signals as sig
 from ilcrun.experiment.replay import compare_files
-from ilcrun.sweep import read_table
+from ilcrun.results.sweep_readers import read_table
 
 runner = CliRunner()
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))

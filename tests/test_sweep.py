@@ -24,7 +24,8 @@ from ilcrun.experiment.experiment import Experiment
 from ilcrun.experiment.trials import run_trials
 from ilcrun.results import names as N
 from ilcrun.results.readers import read_rollout
-from ilcrun.sweep import SweepWriter, load_sweep_spec, read_table, run_sweep
+from ilcrun.results.sweep_readers import read_table
+from ilcrun.sweep import SweepWriter, load_sweep_spec, run_sweep
 from ilcrun.sweep.executors import LocalExecutor
 
 runner = CliRunner()

@@ -14,7 +14,8 @@ from conftest import ROOT, short_raw
 from typer.testing import CliRunner
 
 from ilcrun.cli import app
-from ilcrun.sweep import load_sweep_spec, make_chunks, read_table, run_chunk
+from ilcrun.results.sweep_readers import read_table
+from ilcrun.sweep import load_sweep_spec, make_chunks, run_chunk
 
 distributed = pytest.importorskip("distributed")
 runner = CliRunner()

@@ -6,24 +6,10 @@ where they differ)::
     rho_ff(t) = || I - Lff(t) Ups^ff_r D_plant(x(t)) ||_2          (= |1 - Gamma_ff eps| for the rule (6))
     rho_fb(t) = || (I + Lfb(t) Ups^fb_r D_plant(x(t)))^-1 ||_2      (= 1/|1 + Gamma_fb Ups_r| for the rule (6))
 
-Trial map. Learning is ``w_{j+1} = T(w_j)``: run the trial with feedforward ``w_j`` through the closed-loop core
-(:class:`ilcrun.loop.closed_loop.ClosedLoop`), then ``w_{j+1} = Q[u_j + Lff_j e_j]`` (Q-filter on the input),
-``u_j + Q[Lff_j e_j]`` (on the increment) or ``u_j + Lff_j e_j`` (no filter). About one recorded trial it is linearised
-exactly as it runs: at every sample k the core's step ``s_{k+1} = F_k(s_k, w_k)`` (s = (q, q', y''_prev), the last
-part only for ``loop: previous_step``) and the learned input ``g_k = u_k + Lff(D_k) e_k`` give, by
-:meth:`ClosedLoop.jacobians` (central differences of the core's own step, all samples and directions as lanes of one
-batched call)::
-
-    ds_{k+1} = A_k ds_k + F^w_k dw_k,   ds_0 = 0           (every trial starts at x0)
-    dg_k     = G^s_k ds_k + G^w_k dw_k,
-    dg_k     = du_k + Lff_k de_k - D_k^-1 (dD_k) Lff_k e_k,   de_k = -sum_i Ups^ff_i dy_k^(i)
-
-and ``dw_{j+1} = Q[dg]`` (or ``du + Q[d(Lff e)]``) with the real filtfilt at the trial's dt. The state recurrence is
-evaluated by a chunked scan (sqrt(N) chunks swept together, then their carries), its adjoint by the same scan
-backwards in time, and the
-Q-filter's adjoint by :meth:`ilcrun.law.mixed.QFilter.adjoint`, so ``T`` and ``T^T`` are
-:class:`scipy.sparse.linalg.LinearOperator`
-s of size N m. No grid is chosen by the user.
+Trial map. Learning is ``w_{j+1} = T(w_j)``; about one recorded trial, ``T`` and ``T^T`` are the matrix-free
+linearisation of :class:`ilcrun.loop.tangent.TrialMap` (the core's own step Jacobians at every sample, a chunked
+scan forward and its adjoint backwards, the Q-filter and its adjoint), :class:`scipy.sparse.linalg.LinearOperator`
+s of size N m on the trial's own grid; see :mod:`ilcrun.loop.tangent` for the equations.
 
 Numbers: the spectral radius ``rho(T)`` (ARPACK ``eigs``, largest magnitude; without a Q-filter the map is causal,
 block lower triangular, and rho is the largest eigenvalue of its m x m diagonal blocks, exactly), the largest singular

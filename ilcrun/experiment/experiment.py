@@ -2,10 +2,10 @@
 
 Iteration j = 0 .. J-1 applies ``u_j = w_j + u_fb`` (law (4), see :mod:`ilcrun.law.mixed`) from
 ``x_j(0) = x0``; ``w_0 = u0``; after trial j the feedforward of the next trial is
-``w_{j+1} = u_j + Lff_j e_j``. The evaluation rollout, when configured, replays the
-feedforward of the last learning iteration (``w_{J-1}``) with the feedback active and
-with the disturbances marked ``apply: evaluation`` or ``every``; it is therefore the last
-learning trial seen again under disturbance.
+``w_{j+1} = u_j + Lff_j e_j``. The evaluation rollout, when configured, applies the newest learned
+feedforward ``w_J`` (``evaluation_feedforward: last_update``, the default) or replays the last learning
+trial's ``w_{J-1}`` (``last_trial``), with the feedback active and with the disturbances marked
+``apply: evaluation`` or ``every``.
 
 The controller's model ``ctrl`` is the config's robot; the simulated ``plant`` is the same object
 unless ``plant:`` configures a model error (then the controller keeps computing D(x), L_f^i h, the

@@ -1,8 +1,10 @@
-"""The one closed-loop core: the law's input at one instant, the plant's acceleration, the RK4 step, the
-divergence and decoupling checks, the trial loop and the :class:`Rollout` they produce, vectorised over a
-leading *lane* axis (one lane for ``ilcrun run``, many for a sweep's lockstep batch or for the finite-difference
-directions of a linearisation). Everything that simulates or linearises the closed loop goes through
-:meth:`ClosedLoop.step`; nothing else in the package computes the law's input, integrates, or builds a Rollout.
+"""The one closed-loop core: the law's input at one instant, the plant's acceleration and the RK4 step (the numpy step,
+:meth:`ClosedLoop.step`), with the divergence and decoupling checks of :mod:`ilcrun.loop.checks`, the trials of
+either backend (:mod:`ilcrun.loop.pinocchio_step`, :mod:`ilcrun.loop.casadi_step`) and the
+:class:`ilcrun.loop.rollout.Rollout` they produce, vectorised over a leading *lane* axis (one lane for ``ilcrun
+run``, many for a sweep's lockstep batch or for the finite-difference directions of a linearisation). Everything
+that simulates or linearises the closed loop goes through :meth:`ClosedLoop.step`; nothing else in the package
+computes the law's input, integrates, or builds a Rollout.
 
 State of one lane at sample ``t_k = k dt`` (k = 0 .. N-1, ``N = T/dt + 1``)::
 

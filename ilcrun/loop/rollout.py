@@ -26,7 +26,7 @@ class Disturbance:
 
 @dataclass
 class Rollout:
-    """One trial. Shared by simulation, storage, analysis and report."""
+    """One trial. Shared by the simulation, the writers, the analysis and the learning rules."""
 
     t: np.ndarray          # (N,)
     q: np.ndarray          # (N, n)

@@ -20,15 +20,14 @@ unfinished point, is a durable piece of the sweep's run folder as soon as it is 
 (:class:`ilcrun.sweep.resume.SweepWriter`, :mod:`ilcrun.results.durable`), so an interrupted sweep keeps every
 finished trial and ``--resume`` completes it.
 
-The package: :mod:`.spec` (the sweep file and its points), :mod:`.work` (chunks and running one), :mod:`.batch`
-(points as lockstep lanes of the closed-loop core), :mod:`.executors` (where chunks run), :mod:`.run` (the whole
+The package: :mod:`.spec` (the sweep file and its points), :mod:`.work` (chunks and running one; the lockstep
+batches of points are :mod:`ilcrun.experiment.batch`), :mod:`.executors` (where chunks run), :mod:`.run` (the whole
 sweep), :mod:`.resume` (what a resume may take over; the sweep's writer). The sweep's result file is written and
-read by :mod:`ilcrun.results`.
+read by :mod:`ilcrun.results` (the table: :func:`ilcrun.results.sweep_readers.read_table`).
 """
 
 from __future__ import annotations
 
-from ilcrun.results.sweep_readers import best_points, read_table
 from ilcrun.sweep.executors import DaskExecutor, Executor, LocalExecutor
 from ilcrun.sweep.resume import SweepWriter
 from ilcrun.sweep.run import default_chunk_size, run_sweep
@@ -36,5 +35,5 @@ from ilcrun.sweep.spec import Point, Sweep, SweepSpec, load_sweep_spec, params_k
 from ilcrun.sweep.work import Chunk, make_chunks, point_summary, run_chunk
 
 __all__ = ["Chunk", "DaskExecutor", "Executor", "LocalExecutor", "Point", "Sweep", "SweepSpec", "SweepWriter",
-           "best_points", "default_chunk_size", "load_sweep_spec", "make_chunks", "params_key", "point_summary",
-           "read_table", "run_chunk", "run_sweep"]
+           "default_chunk_size", "load_sweep_spec", "make_chunks", "params_key", "point_summary", "run_chunk",
+           "run_sweep"]
