@@ -86,7 +86,8 @@ class RunData:
         return y[:, :, 0] if y.ndim == 3 else y.reshape(len(y), -1)
 
     def output_expr(self, i: int) -> str:
-        """``y = shoulder + elbow`` from row i of /model/C and the joint names (empty if unknown)."""
+        """``q_shoulder + q_elbow`` from row i of /model/C and the joint names (empty if unknown): the joint angles
+        ``q_<joint>``, not the joints' names, are what the output sums."""
         if self.C is None or not self.joint_names:
             return ""
         C = np.atleast_2d(np.asarray(self.C, float))
@@ -97,7 +98,7 @@ class RunData:
             if c == 0:
                 continue
             mag = "" if abs(c) == 1 else f"{abs(c):g} "
-            terms.append(("- " if c < 0 else "+ ") + mag + nm)
+            terms.append(("- " if c < 0 else "+ ") + mag + f"q_{nm}")
         if not terms:
             return ""
         s = " ".join(terms)
