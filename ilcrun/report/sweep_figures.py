@@ -186,6 +186,10 @@ def plot_sweep_heatmap(sw: SweepData, ax_x: str, ax_y: str, metric: str = "final
         return finish(fig, ctx)
 
 
+NO_VALUE_NOTE = {"iterations_to_tol": "no point reached tolerance",
+                 "final_rms": "no point has a finite final RMS"}
+
+
 def _heatmap(sw: SweepData, ax_x: str, ax_y: str, metric: str, fig: Figure, ctx: Context) -> None:
     mask, fixed = _slice_rows(sw, (ax_x, ax_y))
     xs, xi, _ = _axis_values(sw, ax_x)
@@ -219,13 +223,19 @@ def _heatmap(sw: SweepData, ax_x: str, ax_y: str, metric: str, fig: Figure, ctx:
         Zp = Z
     mesh = ax.pcolormesh(np.arange(len(xs) + 1) - 0.5, np.arange(len(ys) + 1) - 0.5, np.ma.masked_invalid(Zp),
                          norm=norm, cmap="viridis_r", shading="flat")  # bright = good (low RMS, few trials)
-    cb = fig.colorbar(mesh, ax=ax, pad=0.02)
-    cb.set_label(clabel)
-    if isinstance(norm, LogNorm):
-        _log_colorbar(cb, lo, hi)
-    else:
-        cb.locator = matplotlib.ticker.MaxNLocator(integer=True)
-        cb.update_ticks()
+    if fin.size:
+        cb = fig.colorbar(mesh, ax=ax, pad=0.02)
+        cb.set_label(clabel)
+        if isinstance(norm, LogNorm):
+            _log_colorbar(cb, lo, hi)
+        else:
+            cb.locator = matplotlib.ticker.MaxNLocator(integer=True)
+            cb.update_ticks()
+    else:  # a colour bar over no value would show a made-up range: say so in the panel instead
+        note = NO_VALUE_NOTE[metric] if metric in NO_VALUE_NOTE else "no point has a value"
+        ax.text(0.5, 0.98, note, transform=ax.transAxes, ha="center", va="top", zorder=5,
+                bbox=dict(boxstyle="round,pad=0.3", fc="white", ec="0.5"))
+        ctx.note(f"{what}: {note}, no colour bar")
     stable, over = sw.stable(), sw.over_kappa()
     annotate = len(xs) * len(ys) <= 30 and len(xs) <= 6
     box = dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.8)
@@ -314,6 +324,12 @@ def _line(sw: SweepData, axis: str, metric: str, fig: Figure, ctx: Context) -> N
     if nr.any() and metric != "final_rms":
         for k, r in enumerate(np.where(nr)[0]):
             ax.axvline(x[r], color="0.7", ls="--", lw=1.0, label="tolerance not reached" if k == 0 else None)
+    if not np.isfinite(vo).any():  # nothing to draw on the y axis: say why instead of a bare 0-1 range
+        note = NO_VALUE_NOTE[metric] if metric in NO_VALUE_NOTE else "no point has a value"
+        ax.text(0.5, 0.5, note, transform=ax.transAxes, ha="center", va="center", zorder=5,
+                bbox=dict(boxstyle="round,pad=0.3", fc="white", ec="0.5"))
+        ax.tick_params(axis="y", labelleft=False)
+        ctx.note(f"{what}: {note}")
     failed = mask & (xi >= 0) & ~sw.ok()
     for k, r in enumerate(np.where(failed)[0]):
         ax.axvline(x[r], color="0.3", ls=":", lw=1.0, label="failed (diverged, error)" if k == 0 else None)

@@ -1,0 +1,92 @@
+"""Issue 24 item 5: the five figure defects a reviewer would send back, each with a layout check drawn on the
+canvas (``tests/legendcheck.py``): eigenvalue tick labels that collide and poles cut by the axes' edge, a fast mode
+that flattens the comparison's other eigenvalues, comparison legends that leave the figure, an empty 0-1 colour
+bar when no sweep point reached tolerance, and an output label that reads joint names as angles."""
+
+from __future__ import annotations
+
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+from legendcheck import clipped_markers, legends_outside_figure, tick_label_overlaps
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from test_report import AX2, make_sweep, write_stability
+
+from ilcrun.report import load_run, load_sweep, plot_sweep_heatmap
+from ilcrun.report.run_figures import FIGURES
+
+# a slow mode near zero, a lightly damped pair, and a fast pair at 3140i (the comparison's defect)
+WIDE_OPEN = np.array([-0.0004 + 1.2j, -0.0004 - 1.2j, -0.8 + 5j, -0.8 - 5j, -3140.0, 0.002])
+WIDE_CLOSED = np.array([-0.0012 + 1.1j, -0.0012 - 1.1j, -2.1 + 4.6j, -2.1 - 4.6j, -3000.0 + 3140j, -3000.0 - 3140j])
+
+
+def _wide(path):
+    write_stability(path)
+    with h5py.File(path, "a") as f:
+        g = f["stability"]
+        for k, v in dict(eig_open=WIDE_OPEN, eig_closed=WIDE_CLOSED,
+                         eig_closed_linear_counterpart=WIDE_CLOSED * 1.01).items():
+            del g[k]
+            g.create_dataset(k, data=v)
+
+
+@pytest.fixture
+def wide_run(short_run, tmp_path):
+    p = tmp_path / "wide.h5"
+    shutil.copyfile(short_run, p)
+    _wide(p)
+    return load_run(p)
+
+
+# ---------------------------------------------------------------------------------------------- the checks
+
+
+def test_layout_checks_find_the_defects():
+    """The helpers themselves: colliding tick labels and a marker on the axes' edge are reported."""
+    fig = Figure(figsize=(3, 2))
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    ax.plot([0.0, 1.0], [0.0, 1.0], "o", ms=8)
+    ax.set_xticks([0.5, 0.501], ["-0.001", "0.001"])
+    ax.set_xlim(0, 1)
+    assert tick_label_overlaps(fig) and clipped_markers(fig)
+    ax.set_xticks([0.2, 0.8], ["-0.001", "0.001"])
+    ax.set_xlim(-0.1, 1.1)
+    ax.set_ylim(-0.1, 1.1)
+    assert not tick_label_overlaps(fig) and not clipped_markers(fig)
+    fig.legend(["a very long label that cannot fit into a three inch wide figure at all"], loc="lower left",
+               bbox_to_anchor=(-0.2, 0))
+    assert legends_outside_figure(fig)
+
+
+# ---------------------------------------------------------------------------------------------- (5) output label
+
+
+def test_output_label_names_the_joint_angles(short_run):
+    run = load_run(short_run)
+    assert run.output_expr(0) == "q_shoulder + q_elbow"
+    fig = FIGURES["b_tracking"].figure(run)
+    assert fig.axes[0].get_ylabel() == "y = q_shoulder + q_elbow [rad]"
+
+
+# ---------------------------------------------------------------------------------------------- (4) heatmap
+
+
+def test_heatmap_without_any_point_at_tolerance_says_so(tmp_path):
+    p = tmp_path / "none.h5"
+    tab = make_sweep(p, AX2, [[-1.0, -0.5, 0.25], [0.3, 0.9]])
+    tab["iterations_to_tol"] = -1
+    with h5py.File(p, "a") as f:
+        f["table"][...] = tab
+    fig = plot_sweep_heatmap(load_sweep(p), *AX2, metric="iterations_to_tol")
+    assert len(fig.axes) == 1, "no colour bar over no value"
+    texts = [t.get_text() for t in fig.axes[0].texts]
+    assert "no point reached tolerance" in texts
+    # with points at tolerance: the colour bar, integer ticks within the trials found, no note
+    q = tmp_path / "some.h5"
+    make_sweep(q, AX2, [[-1.0, -0.5, 0.25], [0.3, 0.9]])
+    fig = plot_sweep_heatmap(load_sweep(q), *AX2, metric="iterations_to_tol")
+    assert len(fig.axes) == 2 and "no point reached tolerance" not in [t.get_text() for t in fig.axes[0].texts]
