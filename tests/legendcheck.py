@@ -129,7 +129,8 @@ def clipped_markers(fig: Figure) -> list[str]:
     for ax in fig.axes:
         bb = ax.get_window_extent()
         for label, xy, r in marker_points(ax):
-            inside = (xy[:, 0] >= bb.x0 - r) & (xy[:, 0] <= bb.x1 + r) & (xy[:, 1] >= bb.y0 - r) & (xy[:, 1] <= bb.y1 + r)
+            inside = (xy[:, 0] >= bb.x0 - r) & (xy[:, 0] <= bb.x1 + r) & (xy[:, 1] >= bb.y0 - r) \
+                & (xy[:, 1] <= bb.y1 + r)
             whole = (xy[:, 0] - r >= bb.x0 - 0.5) & (xy[:, 0] + r <= bb.x1 + 0.5) & (xy[:, 1] - r >= bb.y0 - 0.5) \
                 & (xy[:, 1] + r <= bb.y1 + 0.5)
             if (inside & ~whole).any():  # a marker cut by the axes' edge (one entirely outside is clipped away)

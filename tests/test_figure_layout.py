@@ -5,6 +5,7 @@ bar when no sweep point reached tolerance, and an output label that reads joint 
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 
 import h5py
@@ -15,7 +16,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from test_report import AX2, make_sweep, write_stability
 
-from ilcrun.report import load_run, load_sweep, plot_sweep_heatmap
+from ilcrun.report import COMPARE_FIGURES, load_run, load_sweep, plot_sweep_heatmap
+from ilcrun.report.compare import run_labels
 from ilcrun.report.run_figures import FIGURES
 
 # a slow mode near zero, a lightly damped pair, and a fast pair at 3140i (the comparison's defect)
@@ -90,3 +92,20 @@ def test_heatmap_without_any_point_at_tolerance_says_so(tmp_path):
     make_sweep(q, AX2, [[-1.0, -0.5, 0.25], [0.3, 0.9]])
     fig = plot_sweep_heatmap(load_sweep(q), *AX2, metric="iterations_to_tol")
     assert len(fig.axes) == 2 and "no point reached tolerance" not in [t.get_text() for t in fig.axes[0].texts]
+
+
+# ---------------------------------------------------------------------------------------------- (3) comparison legends
+
+
+def _named(run, names):
+    return [dataclasses.replace(run, name=n) for n in names]
+
+
+@pytest.mark.parametrize("names", [["compare_paper_law", "compare_constrained", "compare_model_free"],
+                                   ["a", "b"], ["paper_law_with_a_long_name_here", "b", "c", "d"]])
+def test_comparison_legends_stay_inside_the_figure(short_run, names):
+    runs = _named(load_run(short_run), names)
+    specs = {s.key: s for s in COMPARE_FIGURES}
+    for key in ("compare_rms", "compare_tracking", "compare_input"):
+        fig = specs[key].figure(runs, run_labels(runs))
+        assert fig.legends and legends_outside_figure(fig) == [], (key, names)

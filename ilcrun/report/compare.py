@@ -54,8 +54,14 @@ class CompareFigure:
         ctx = ctx if ctx is not None else Context()
         rows = len(runs) if max(len(x) for x in _numbered(labels)) > 24 else (len(runs) + 1) // 2
         with ctx.rc():
-            fig = new_figure(ctx, self.width, self.height + 0.16 * (rows + 1))  # room for the legend below
+            room = 0.16 * (rows + 1)
+            fig = new_figure(ctx, self.width, self.height + room)  # room for the legend below
             self.draw(runs, labels, fig, ctx)
+            if not ctx.style.size and fig.legends:  # fewer columns than guessed (to fit the width): a taller figure
+                renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
+                need = max(leg.get_window_extent(renderer).height for leg in fig.legends) / fig.dpi
+                if need > room:
+                    fig.set_figheight(fig.get_figheight() + need - room)
             return finish(fig, ctx)
 
 

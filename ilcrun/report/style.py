@@ -154,8 +154,15 @@ def figure_legend(target: FigureBase, axes: Any, ncols: int | None = None) -> No
     if len(seen) > 1:
         if ncols is None:
             ncols = 1 if max(len(k) for k in seen) > 24 else 2
-        target.legend(list(seen.values()), list(seen.keys()), loc="outside lower center", ncols=ncols,
-                      frameon=False)
+        ncols = min(ncols, len(seen))
+        renderer = target.get_figure(root=True).canvas.get_renderer()  # type: ignore[attr-defined]
+        while True:  # fewer columns until the legend fits the width: a centred legend wider than the figure
+            leg = target.legend(list(seen.values()), list(seen.keys()), loc="outside lower center", ncols=ncols,
+                                frameon=False)  # loses its first and last columns' ends at the edges
+            if ncols == 1 or leg.get_window_extent(renderer).width <= 0.98 * target.bbox.width:
+                break
+            leg.remove()
+            ncols -= 1
 
 
 def legend(ctx: Context, ax: Axes, **kw: Any) -> None:
