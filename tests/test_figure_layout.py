@@ -11,7 +11,7 @@ import shutil
 import h5py
 import numpy as np
 import pytest
-from legendcheck import clipped_markers, legends_outside_figure, tick_label_overlaps
+from legendcheck import clipped_markers, legend_overlaps, legends_outside_figure, tick_label_overlaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from test_report import AX2, make_sweep, write_stability
@@ -20,9 +20,9 @@ from ilcrun.report import COMPARE_FIGURES, load_run, load_sweep, plot_sweep_heat
 from ilcrun.report.compare import run_labels
 from ilcrun.report.run_figures import FIGURES
 
-# a slow mode near zero, a lightly damped pair, and a fast pair at 3140i (the comparison's defect)
-WIDE_OPEN = np.array([-0.0004 + 1.2j, -0.0004 - 1.2j, -0.8 + 5j, -0.8 - 5j, -3140.0, 0.002])
-WIDE_CLOSED = np.array([-0.0012 + 1.1j, -0.0012 - 1.1j, -2.1 + 4.6j, -2.1 - 4.6j, -3000.0 + 3140j, -3000.0 - 3140j])
+# a slow pair near zero, a lightly damped pair, a fast real pole and a fast pair at 3140i (the comparison's defect)
+WIDE_OPEN = np.array([-0.0004 + 1.2j, -0.0004 - 1.2j, -3140.0, 0.002])
+WIDE_CLOSED = np.array([-2.1 + 4.6j, -2.1 - 4.6j, -3000.0 + 3140j, -3000.0 - 3140j])
 
 
 def _wide(path):
@@ -109,3 +109,28 @@ def test_comparison_legends_stay_inside_the_figure(short_run, names):
     for key in ("compare_rms", "compare_tracking", "compare_input"):
         fig = specs[key].figure(runs, run_labels(runs))
         assert fig.legends and legends_outside_figure(fig) == [], (key, names)
+
+
+# ---------------------------------------------------------------------------------------------- (1) eigenvalues
+
+
+def test_eigenvalue_ticks_apart_and_fast_poles_whole(wide_run, run_file_linear):
+    """Five decades of real parts (-3140 .. 0.002) and a 3140i pair: a symmetric-log plot whose tick labels do not
+    touch and whose extreme poles are drawn whole; the linear case (every magnitude within 2.5 decades) too."""
+    for run in (wide_run, run_file_linear):
+        fig = FIGURES["e_eigenvalues"].figure(run)
+        assert tick_label_overlaps(fig) == [] and clipped_markers(fig) == [], run.path.name
+        assert legend_overlaps(fig) == [] and legends_outside_figure(fig) == []
+    ax = FIGURES["e_eigenvalues"].figure(wide_run).axes[0]
+    assert ax.get_xscale() == "symlog" and ax.get_yscale() == "symlog"
+    labels = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]
+    assert "0" in labels and len(labels) >= 3
+
+
+@pytest.fixture
+def run_file_linear(short_run, tmp_path):
+    p = tmp_path / "linear.h5"
+    shutil.copyfile(short_run, p)
+    write_stability(p)
+    return load_run(p)
+

@@ -42,6 +42,7 @@ from ilcrun.report.style import (
     plain,
     plural,
     set_title,
+    symlog_axis,
 )
 
 Draw = Callable[[RunData, FigureBase, Context], None]
@@ -515,17 +516,21 @@ def draw_eigenvalues(run: RunData, target: FigureBase, ctx: Context) -> None:
     re_ = vals.real if vals.size else np.array([-1.0, 1.0])
     im_ = vals.imag if vals.size else np.array([-1.0, 1.0])
     span = max(np.abs(re_).max(), np.abs(im_).max(), 1e-3)
-    nz = np.abs(re_[np.abs(re_) > 0])
-    symlog = bool(nz.size and nz.max() / max(nz.min(), 1e-12) > 300)
+    symlog = symlog_axis(ax, re_, "x", decades=2.5, most=8.0)  # (e) is about the sign: keep the decades to 0
     if symlog:
-        ax.set_xscale("symlog", linthresh=max(nz.min(), 1e-3))
-        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
-        ctx.note("(e) symmetric-log real axis: the eigenvalues span more than 2.5 decades")
-    xr = (min(re_.min(), 0.0), max(re_.max(), 0.0))
-    pad = 0.12 * max(xr[1] - xr[0], 1e-3)
-    ax.set_xlim(xr[0] - pad, xr[1] + pad)
-    yr = max(np.abs(im_).max(), 0.5 if symlog else 0.15 * span)  # on a symlog axis the span says nothing
-    ax.set_ylim(-1.25 * yr, 1.25 * yr)
+        ctx.note(f"(e) symmetric-log real axis: the eigenvalues span more than 2.5 decades (linear within +-{symlog:g} "
+                 "1/s)")
+    else:
+        xr = (min(re_.min(), 0.0), max(re_.max(), 0.0))
+        pad = 0.12 * max(xr[1] - xr[0], 1e-3)
+        ax.set_xlim(xr[0] - pad, xr[1] + pad)
+    lin_im = symlog_axis(ax, im_, "y", decades=2.0, pad=0.12, symmetric=True, floor=1e-2)
+    if lin_im:
+        ctx.note(f"(e) symmetric-log imaginary axis: a fast mode would flatten the others onto zero (linear within "
+                 f"+-{lin_im:g} 1/s)")
+    else:
+        yr = max(np.abs(im_).max(), 0.5 if symlog else 0.15 * span)  # on a symlog axis the span says nothing
+        ax.set_ylim(-1.25 * yr, 1.25 * yr)
     ax.axvspan(0, ax.get_xlim()[1], color="tab:red", alpha=0.08, lw=0)
     ax.axvline(0, color="black", lw=1.0, label=r"stability boundary, Re $\lambda$ = 0")
     ax.axhline(0, color="0.5", lw=0.5)

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any, cast
 
 import matplotlib
+import matplotlib.ticker
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -159,7 +160,7 @@ def figure_legend(target: FigureBase, axes: Any, ncols: int | None = None) -> No
         while True:  # fewer columns until the legend fits the width: a centred legend wider than the figure
             leg = target.legend(list(seen.values()), list(seen.keys()), loc="outside lower center", ncols=ncols,
                                 frameon=False)  # loses its first and last columns' ends at the edges
-            if ncols == 1 or leg.get_window_extent(renderer).width <= 0.98 * target.bbox.width:
+            if ncols == 1 or leg.get_window_extent(renderer).width <= 0.98 * cast(Any, target).bbox.width:
                 break
             leg.remove()
             ncols -= 1
@@ -246,11 +247,13 @@ def _try(ax: Axes, kw: dict[str, Any], loc: str, renderer: Any) -> bool:
 
 
 def _headroom(ax: Axes, factor: float) -> None:
+    """Raise the top of the y axis by ``factor`` of its height, in the axis' own scale (linear, log or symlog)."""
     lo, hi = ax.get_ylim()
-    if ax.get_yscale() == "log" and lo > 0 and hi > 0:
-        ax.set_ylim(lo, hi * (hi / lo) ** factor)
-    else:
-        ax.set_ylim(lo, hi + (hi - lo) * factor)
+    if ax.get_yscale() == "log" and not (lo > 0 and hi > 0):
+        return
+    tr = ax.yaxis.get_transform()
+    tlo, thi = tr.transform(np.array([[lo], [hi]], float)).ravel()
+    ax.set_ylim(lo, float(tr.inverted().transform(np.array([[thi + (thi - tlo) * factor]], float)).ravel()[0]))
 
 
 def _outside(ax: Axes, kw: dict[str, Any]) -> None:
@@ -345,3 +348,55 @@ def log_ticks(ax: Axes, vals: np.ndarray) -> None:
 def tick_text(v: float) -> str:
     """0.002, 0.05, 1, 20, 1e-05: short and exact enough for a tick."""
     return f"{v:.2g}" if v < 1e-3 or v >= 1e4 else f"{v:.3g}"
+
+
+def _symlog_label(v: float, _pos: Any = None) -> str:
+    if v == 0:
+        return "0"
+    if 1e-3 <= abs(v) < 1e4:
+        return f"{v:g}".replace("-", "\N{MINUS SIGN}")  # the minus of the mathtext labels beside it
+    return ("$-" if v < 0 else "$") + f"10^{{{round(math.log10(abs(v)))}}}$"
+
+
+def symlog_axis(ax: Axes, values: np.ndarray, which: str = "x", decades: float = 2.0, pad: float = 0.08,
+                symmetric: bool = False, floor: float = 1e-3, most: float = 5.0) -> float:
+    """A symmetric-log ``which`` axis over ``values`` when their nonzero magnitudes span more than ``decades``
+    decades (else nothing is changed and 0 is returned): linear within +-linthresh (returned), logarithmic beyond.
+    linthresh is the smallest magnitude, at least ``floor`` and at most ``most`` decades below the largest (one
+    stray pole at 0.002 must not give the decades down to it as much room as the modes). The limits take 0 and
+    ``pad`` of the span beyond the extreme values *in the axis' own scale* (a linear pad on a log axis leaves the
+    extreme markers cut by the edge); ``symmetric`` makes them symmetric about 0. The ticks are 0 and the decades
+    +-10^k, every second or third decade when there are too many for the axis' length, so that no two labels
+    touch (a 1e-3 linthresh put "-0.001", "0" and "0.001" side by side)."""
+    v = np.asarray(values, float).ravel()
+    v = v[np.isfinite(v)]
+    nz = np.abs(v[v != 0])
+    if not nz.size or nz.max() / nz.min() <= 10.0 ** decades:
+        return 0.0
+    lin = max(float(nz.min()), floor, float(nz.max()) * 10.0 ** -most)
+    axis = ax.xaxis if which == "x" else ax.yaxis
+    (ax.set_xscale if which == "x" else ax.set_yscale)("symlog", linthresh=lin)
+    tr = axis.get_transform()
+    lo, hi = min(float(v.min()), 0.0), max(float(v.max()), 0.0)
+    if symmetric:
+        lo, hi = -max(-lo, hi), max(-lo, hi)
+    tlo, thi = tr.transform(np.array([[lo], [hi]], float)).ravel()
+    span = max(thi - tlo, 1e-9)
+    inv = tr.inverted()
+    lims = inv.transform(np.array([[tlo - pad * span], [thi + pad * span]], float)).ravel()
+    (ax.set_xlim if which == "x" else ax.set_ylim)(float(lims[0]), float(lims[1]))
+    fig = ax.get_figure(root=True)
+    w, h = fig.get_size_inches() if fig is not None else (4.0, 3.0)
+    pos = ax.get_position()
+    length = (pos.width * w) if which == "x" else (pos.height * h)
+    max_ticks = max(3, int(length / (0.45 if which == "x" else 0.3)))
+    k0, k1 = math.ceil(math.log10(lin) - 1e-9), math.floor(math.log10(max(abs(lims[0]), abs(lims[1]))) + 1e-9)
+    for step in range(1, 20):
+        ks = [k for k in range(k1, k0 - 1, -1) if (k1 - k) % step == 0]
+        ticks = sorted([0.0] + [s * 10.0 ** k for k in ks for s in (-1.0, 1.0) if lims[0] <= s * 10.0 ** k <= lims[1]])
+        if len(ticks) <= max_ticks:
+            break
+    axis.set_major_locator(matplotlib.ticker.FixedLocator(ticks))
+    axis.set_major_formatter(matplotlib.ticker.FuncFormatter(_symlog_label))
+    axis.set_minor_locator(matplotlib.ticker.NullLocator())
+    return lin
