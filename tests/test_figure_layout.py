@@ -134,3 +134,27 @@ def run_file_linear(short_run, tmp_path):
     write_stability(p)
     return load_run(p)
 
+
+# ---------------------------------------------------------------------------------------------- (2) comparison poles
+
+
+def test_comparison_stability_spreads_the_slow_eigenvalues(wide_run, run_file_linear):
+    """A fast mode at 3140i must not flatten the other eigenvalues onto zero: the slow ones (|lambda| < 100) of
+    both runs cover more than a quarter of the eigenvalue axes in both directions, and the note says why."""
+    from ilcrun.report.style import Context
+
+    runs = [dataclasses.replace(run_file_linear, name="slow"), dataclasses.replace(wide_run, name="fast_mode")]
+    spec = {s.key: s for s in COMPARE_FIGURES}["compare_stability"]
+    ctx = Context()
+    fig = spec.figure(runs, run_labels(runs), ctx)
+    ax = fig.axes[0]
+    fig.canvas.draw()
+    slow = np.concatenate([ax.transData.transform(np.asarray(ln.get_xydata(), float)) for ln in ax.lines
+                           if ln.get_marker() in ("o", "x")])
+    slow_values = np.concatenate([np.asarray(ln.get_xydata(), float) for ln in ax.lines
+                                  if ln.get_marker() in ("o", "x")])
+    slow = slow[np.hypot(*slow_values.T) < 100]
+    bb = ax.get_window_extent()
+    assert np.ptp(slow[:, 0]) > 0.25 * bb.width and np.ptp(slow[:, 1]) > 0.25 * bb.height
+    assert tick_label_overlaps(fig) == [] and clipped_markers(fig) == [] and legends_outside_figure(fig) == []
+    assert any("symmetric-log" in n and "3140i" in n for n in ctx.notes)

@@ -19,7 +19,17 @@ from matplotlib.figure import Figure, FigureBase
 from ilcrun.report.data import RunData
 from ilcrun.report.index import md_table
 from ilcrun.report.run_figures import columns, mark_events, stability_array, trial_time, trials_text
-from ilcrun.report.style import WIDE, WIDTH, Context, SkipFigure, figure_legend, finish, new_figure, plain
+from ilcrun.report.style import (
+    WIDE,
+    WIDTH,
+    Context,
+    SkipFigure,
+    figure_legend,
+    finish,
+    new_figure,
+    plain,
+    symlog_axis,
+)
 
 TOL = 0.002  # rad: the RMS tolerance of "trials to tolerance" (the paper's final RMS, the sweeps' default tol)
 
@@ -155,7 +165,7 @@ def draw_stability(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBa
         raise SkipFigure("no run has a /stability group")
     axl, axr = fig.subplots(1, 2, gridspec_kw=dict(width_ratios=[1.4, 1]))
     opened: list[np.ndarray] = []
-    allre: list[float] = []
+    drawn: list[np.ndarray] = []
     for k, (r, lab, c) in enumerate(with_st):
         eo = stability_array(r, "eig_open")
         if eo is not None and np.size(eo):
@@ -164,20 +174,30 @@ def draw_stability(runs: Sequence[RunData], labels: Sequence[str], fig: FigureBa
                 axl.plot(eo.real, eo.imag, "x", color="0.3", ms=6, mew=1.2, ls="none",
                          label="open loop" if not opened else None)
                 opened.append(eo)
+                drawn.append(eo)
         ec = stability_array(r, "eig_closed")
         if ec is not None and np.size(ec):
             ec = np.asarray(ec).astype(complex).ravel()
-            allre += list(np.abs(ec.real))
+            drawn.append(ec)
             ms = max(3.0, 10.0 - 1.6 * k)  # concentric rings: runs with the same eigenvalues stay visible
             axl.plot(ec.real, ec.imag, "o", mfc="none", color=c, ms=ms, mew=1.1, ls="none", label=lab)
     axl.axvline(0, color="black", lw=1.0)
     axl.axhline(0, color="0.5", lw=0.5)
-    nz = np.array([v for v in allre if v > 0])
-    if nz.size and nz.max() / nz.min() > 100:
-        axl.set_xscale("symlog", linthresh=max(float(nz.min()), 1e-3))
-        axl.margins(x=0.08)
-        axl.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
-        ctx.note("comparison: symmetric-log real axis, the eigenvalues span more than two decades")
+    ev = np.concatenate(drawn) if drawn else np.zeros(0, complex)
+    ev = ev[np.isfinite(ev)]
+    # One fast mode (a stiff joint's 3140i) on linear axes sets the scale and flattens every other eigenvalue onto
+    # zero: each axis whose magnitudes span more than two decades is symmetric-log instead (linear near zero, so
+    # the sign and the imaginary axis stay where they are), and the note says so.
+    logs = []
+    for name, vals, sym, floor in (("real", ev.real, False, 1e-3), ("imaginary", ev.imag, True, 1e-2)):
+        lin = symlog_axis(axl, vals, "x" if name == "real" else "y", decades=2.0, pad=0.1, symmetric=sym, floor=floor)
+        if lin:
+            logs.append(f"{name} (linear within +-{lin:g} 1/s)")
+    if logs:
+        fast = ev[np.argmax(np.abs(ev))] if ev.size else 0j
+        ctx.note("comparison stability: symmetric-log " + " and ".join(logs) + " axis; the fastest eigenvalue, "
+                 f"{fast.real:.4g} {'+' if fast.imag >= 0 else '-'} {abs(fast.imag):.4g}i 1/s, would flatten the "
+                 "others onto zero on a linear axis")
     axl.set_xlabel(r"Re $\lambda$ [1/s]")
     axl.set_ylabel(r"Im $\lambda$ [1/s]")
     figure_legend(fig, [axl], ncols=3)
@@ -202,8 +222,8 @@ COMPARE_FIGURES: list[CompareFigure] = [
     CompareFigure("compare_rms", "RMS error against trial, every run", draw_rms, WIDTH, 2.4),
     CompareFigure("compare_tracking", "output of each run's last trial and evaluation", draw_tracking, WIDTH, 3.4),
     CompareFigure("compare_input", "input of each run's last trial and evaluation", draw_input, WIDTH, 3.4),
-    CompareFigure("compare_stability", "closed-loop eigenvalues and stiffness distance against kappa", draw_stability,
-                  WIDE, 2.4),
+    CompareFigure("compare_stability", "closed-loop eigenvalues (symmetric-log axes where they span more than two "
+                  "decades, see the notes) and stiffness distance against kappa", draw_stability, WIDE, 2.4),
 ]
 
 
