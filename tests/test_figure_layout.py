@@ -18,7 +18,7 @@ from test_report import AX2, make_sweep, write_stability
 
 from ilcrun.report import COMPARE_FIGURES, load_run, load_sweep, plot_sweep_heatmap
 from ilcrun.report.compare import run_labels
-from ilcrun.report.run_figures import FIGURES
+from ilcrun.report.run_figures import FIGURES, output_label
 
 # a slow pair near zero, a lightly damped pair, a fast real pole and a fast pair at 3140i (the comparison's defect)
 WIDE_OPEN = np.array([-0.0004 + 1.2j, -0.0004 - 1.2j, -3140.0, 0.002])
@@ -71,7 +71,13 @@ def test_output_label_names_the_joint_angles(short_run):
     run = load_run(short_run)
     assert run.output_expr(0) == "q_shoulder + q_elbow"
     fig = FIGURES["b_tracking"].figure(run)
-    assert fig.axes[0].get_ylabel() == "y = q_shoulder + q_elbow [rad]"
+    assert fig.axes[0].get_ylabel() == r"$y = q_\mathrm{shoulder} + q_\mathrm{elbow}$ [rad]"  # q with subscripts
+    assert tick_label_overlaps(fig) == []
+    # a name math text cannot take stays plain text; a sum too long for the axis is left to the table
+    odd = dataclasses.replace(run, joint_names=["a$b", "elbow"])
+    assert output_label(odd, 0, 1) == r"y = q_a\$b + q_elbow [rad]"
+    long = dataclasses.replace(run, joint_names=["a_very_long_shoulder_joint", "an_equally_long_elbow_joint"])
+    assert output_label(long, 0, 1) == "y [rad]"
 
 
 # ---------------------------------------------------------------------------------------------- (4) heatmap

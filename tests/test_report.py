@@ -162,7 +162,7 @@ def test_plotted_data_equals_file(run_file):
     np.testing.assert_array_equal(_ax_line(ax, f"$y$, trial j = {j}").get_ydata(), y_last)
     np.testing.assert_array_equal(_ax_line(ax, "$y$, evaluation").get_ydata(), y_ev)
     assert _ax_line(ax, "disturbance").get_xdata()[0] == t_dist == 1.5
-    assert "q_shoulder + q_elbow" in ax.get_ylabel() and ax.get_legend() is not None
+    assert r"q_\mathrm{shoulder} + q_\mathrm{elbow}" in ax.get_ylabel() and ax.get_legend() is not None
     axe = fig_b.axes[1]  # the tracking error of the last trial
     np.testing.assert_allclose(_ax_line(axe, f"$y_d - y$, trial j = {j}").get_ydata(), y_d - y_last)
     assert "[s]" in axe.get_xlabel() and "[rad]" in axe.get_ylabel()

@@ -15,6 +15,7 @@ that a figure and the numbers printed for it cannot drift apart.
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, cast
@@ -258,9 +259,7 @@ def draw_tracking(run: RunData, target: FigureBase, ctx: Context) -> None:
         span = (float(np.nanmin(yd[:, i])), float(np.nanmax(yd[:, i])))
         if clip_ylim(ax, [r.y0[:, i] for r in ros if r.y0 is not None], span):
             ctx.note("(b) y axis clipped to the reference range: a diverging rollout leaves it")
-        expr = run.output_expr(i)
-        lab = f"y{'' if p == 1 else f'$_{i + 1}$'}"
-        ax.set_ylabel(f"{lab} = {plain(expr)} [rad]" if expr and len(expr) <= 26 else f"{lab} [rad]")
+        ax.set_ylabel(output_label(run, i, p))
         legend(ctx, ax)
     if last is not None and last.y0 is not None:
         axe = cast(Axes, axs[p])
@@ -279,6 +278,24 @@ def draw_tracking(run: RunData, target: FigureBase, ctx: Context) -> None:
     axs[-1].set_xlabel("time t [s]")
     below = f", below: error at j = {last.index}" if last is not None else ""
     set_title(axs[0], ctx, run.name, "(b) tracking" + below)
+
+
+_MATH_NAME = re.compile(r"[A-Za-z0-9_.]+")
+
+
+def output_label(run: RunData, i: int, p: int) -> str:
+    """The y label of output i: ``y = q_shoulder + q_elbow [rad]`` with the joint angles as subscripted q's in
+    math text when every joint name can be one (letters, digits, ``_`` and ``.``), else as plain text; just
+    ``y [rad]`` when the sum is too long for the axis or unknown."""
+    expr = run.output_expr(i)
+    names = run.joint_names or []
+    if expr and all(_MATH_NAME.fullmatch(n) for n in names):
+        math = re.sub(r"q_([A-Za-z0-9_.]+)", lambda m: r"q_\mathrm{" + m.group(1).replace("_", r"\_") + "}", expr)
+        sub = sum(len(m.group(1)) for m in re.finditer(r"q_([A-Za-z0-9_.]+)", expr))
+        if len(expr) - 0.35 * sub <= 26:  # subscripts are about two thirds the width of the text
+            return f"$y{'' if p == 1 else f'_{i + 1}'} = {math}$ [rad]"
+    lab = f"y{'' if p == 1 else f'$_{i + 1}$'}"
+    return f"{lab} = {plain(expr)} [rad]" if expr and len(expr) <= 26 else f"{lab} [rad]"
 
 
 def table_tracking(run: RunData) -> str:
