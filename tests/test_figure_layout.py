@@ -16,7 +16,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from test_report import AX2, make_sweep, write_stability
 
-from ilcrun.report import COMPARE_FIGURES, load_run, load_sweep, plot_sweep_heatmap
+from ilcrun.report import COMPARE_FIGURES, load_run, load_sweep, plot_sweep_heatmap, plot_sweep_line
 from ilcrun.report.compare import run_labels
 from ilcrun.report.run_figures import FIGURES, output_label
 
@@ -99,6 +99,19 @@ def test_heatmap_without_any_point_at_tolerance_says_so(tmp_path):
     fig = plot_sweep_heatmap(load_sweep(q), *AX2, metric="iterations_to_tol")
     assert len(fig.axes) == 2 and "no point reached tolerance" not in [t.get_text() for t in fig.axes[0].texts]
 
+
+
+def test_sweep_line_without_any_point_at_tolerance_says_so(tmp_path):
+    """One varied axis: no bare 0-1 y axis either, and the x tick labels of nine values do not touch."""
+    p = tmp_path / "line.h5"
+    tab = make_sweep(p, ["controller.feedback.scale"], [list(np.linspace(-0.9, -0.1, 9))])
+    tab["iterations_to_tol"] = -1
+    with h5py.File(p, "a") as f:
+        f["table"][...] = tab
+    fig = plot_sweep_line(load_sweep(p), "controller.feedback.scale", metric="iterations_to_tol")
+    ax = fig.axes[0]
+    assert "no point reached tolerance" in [t.get_text() for t in ax.texts] and list(ax.get_yticks()) == []
+    assert tick_label_overlaps(fig) == [] and legends_outside_figure(fig) == []
 
 # ---------------------------------------------------------------------------------------------- (3) comparison legends
 

@@ -328,7 +328,6 @@ def _line(sw: SweepData, axis: str, metric: str, fig: Figure, ctx: Context) -> N
         note = NO_VALUE_NOTE[metric] if metric in NO_VALUE_NOTE else "no point has a value"
         ax.text(0.5, 0.5, note, transform=ax.transAxes, ha="center", va="center", zorder=5,
                 bbox=dict(boxstyle="round,pad=0.3", fc="white", ec="0.5"))
-        ax.tick_params(axis="y", labelleft=False)
         ctx.note(f"{what}: {note}")
     failed = mask & (xi >= 0) & ~sw.ok()
     for k, r in enumerate(np.where(failed)[0]):
@@ -340,10 +339,14 @@ def _line(sw: SweepData, axis: str, metric: str, fig: Figure, ctx: Context) -> N
         if (vo > 0).any():
             ax.set_yscale("log")
             log_ticks(ax, vo)
-    else:
+    elif np.isfinite(vo).any():
         ax.yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
+    else:
+        ax.set_yticks([])  # no value: no scale to read
     ax.set_ylabel(ylabel)
-    if not xnum:
+    if xnum:  # at most five or six labels: "-0.60-0.55-0.50" touched on a column-wide axis
+        ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(nbins=5, steps=[1, 2, 2.5, 5, 10]))
+    else:
         ax.set_xticks(np.arange(len(xs)))
         ax.set_xticklabels([fmt(v) for v in xs])
         ax.set_xlim(-0.5, len(xs) - 0.5)
