@@ -15,6 +15,7 @@ that a figure and the numbers printed for it cannot drift apart.
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, cast
@@ -42,6 +43,7 @@ from ilcrun.report.style import (
     plain,
     plural,
     set_title,
+    symlog_axis,
 )
 
 Draw = Callable[[RunData, FigureBase, Context], None]
@@ -257,9 +259,7 @@ def draw_tracking(run: RunData, target: FigureBase, ctx: Context) -> None:
         span = (float(np.nanmin(yd[:, i])), float(np.nanmax(yd[:, i])))
         if clip_ylim(ax, [r.y0[:, i] for r in ros if r.y0 is not None], span):
             ctx.note("(b) y axis clipped to the reference range: a diverging rollout leaves it")
-        expr = run.output_expr(i)
-        lab = f"y{'' if p == 1 else f'$_{i + 1}$'}"
-        ax.set_ylabel(f"{lab} = {plain(expr)} [rad]" if expr and len(expr) <= 26 else f"{lab} [rad]")
+        ax.set_ylabel(output_label(run, i, p))
         legend(ctx, ax)
     if last is not None and last.y0 is not None:
         axe = cast(Axes, axs[p])
@@ -278,6 +278,24 @@ def draw_tracking(run: RunData, target: FigureBase, ctx: Context) -> None:
     axs[-1].set_xlabel("time t [s]")
     below = f", below: error at j = {last.index}" if last is not None else ""
     set_title(axs[0], ctx, run.name, "(b) tracking" + below)
+
+
+_MATH_NAME = re.compile(r"[A-Za-z0-9_.]+")
+
+
+def output_label(run: RunData, i: int, p: int) -> str:
+    """The y label of output i: ``y = q_shoulder + q_elbow [rad]`` with the joint angles as subscripted q's in
+    math text when every joint name can be one (letters, digits, ``_`` and ``.``), else as plain text; just
+    ``y [rad]`` when the sum is too long for the axis or unknown."""
+    expr = run.output_expr(i)
+    names = run.joint_names or []
+    if expr and all(_MATH_NAME.fullmatch(n) for n in names):
+        math = re.sub(r"q_([A-Za-z0-9_.]+)", lambda m: r"q_\mathrm{" + m.group(1).replace("_", r"\_") + "}", expr)
+        sub = sum(len(m.group(1)) for m in re.finditer(r"q_([A-Za-z0-9_.]+)", expr))
+        if len(expr) - 0.35 * sub <= 26:  # subscripts are about two thirds the width of the text
+            return f"$y{'' if p == 1 else f'_{i + 1}'} = {math}$ [rad]"
+    lab = f"y{'' if p == 1 else f'$_{i + 1}$'}"
+    return f"{lab} = {plain(expr)} [rad]" if expr and len(expr) <= 26 else f"{lab} [rad]"
 
 
 def table_tracking(run: RunData) -> str:
@@ -515,17 +533,21 @@ def draw_eigenvalues(run: RunData, target: FigureBase, ctx: Context) -> None:
     re_ = vals.real if vals.size else np.array([-1.0, 1.0])
     im_ = vals.imag if vals.size else np.array([-1.0, 1.0])
     span = max(np.abs(re_).max(), np.abs(im_).max(), 1e-3)
-    nz = np.abs(re_[np.abs(re_) > 0])
-    symlog = bool(nz.size and nz.max() / max(nz.min(), 1e-12) > 300)
+    symlog = symlog_axis(ax, re_, "x", decades=2.5, most=8.0)  # (e) is about the sign: keep the decades to 0
     if symlog:
-        ax.set_xscale("symlog", linthresh=max(nz.min(), 1e-3))
-        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
-        ctx.note("(e) symmetric-log real axis: the eigenvalues span more than 2.5 decades")
-    xr = (min(re_.min(), 0.0), max(re_.max(), 0.0))
-    pad = 0.12 * max(xr[1] - xr[0], 1e-3)
-    ax.set_xlim(xr[0] - pad, xr[1] + pad)
-    yr = max(np.abs(im_).max(), 0.5 if symlog else 0.15 * span)  # on a symlog axis the span says nothing
-    ax.set_ylim(-1.25 * yr, 1.25 * yr)
+        ctx.note(f"(e) symmetric-log real axis: the eigenvalues span more than 2.5 decades (linear within +-{symlog:g} "
+                 "1/s)")
+    else:
+        xr = (min(re_.min(), 0.0), max(re_.max(), 0.0))
+        pad = 0.12 * max(xr[1] - xr[0], 1e-3)
+        ax.set_xlim(xr[0] - pad, xr[1] + pad)
+    lin_im = symlog_axis(ax, im_, "y", decades=2.0, pad=0.12, symmetric=True, floor=1e-2)
+    if lin_im:
+        ctx.note(f"(e) symmetric-log imaginary axis: a fast mode would flatten the others onto zero (linear within "
+                 f"+-{lin_im:g} 1/s)")
+    else:
+        yr = max(np.abs(im_).max(), 0.5 if symlog else 0.15 * span)  # on a symlog axis the span says nothing
+        ax.set_ylim(-1.25 * yr, 1.25 * yr)
     ax.axvspan(0, ax.get_xlim()[1], color="tab:red", alpha=0.08, lw=0)
     ax.axvline(0, color="black", lw=1.0, label=r"stability boundary, Re $\lambda$ = 0")
     ax.axhline(0, color="0.5", lw=0.5)
