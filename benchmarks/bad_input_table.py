@@ -1,4 +1,4 @@
-"""The README's "Bad input" table: every class of bad input and the one line ilcrun gives for it.
+"""The docs' "Bad input" table (docs/reference/errors-and-limits.md): every class of bad input and the one line ilcrun gives for it.
 
 Each case writes `exp.yaml` (the paper's arm, configs/two_link_literal.yaml on a 2 s horizon with dt 5 ms,
 3 iterations, feedback scale -0.5), `two_link.urdf` and `sw.yaml` (a 3-point sweep of it) into a temporary folder,
@@ -10,7 +10,7 @@ doubles as a check. The disk-full and read-only cases write into a tmpfs (1.3 MB
 script may mount one (root), and are left out otherwise.
 
     python benchmarks/bad_input_table.py            # print the markdown table
-    python benchmarks/bad_input_table.py --readme   # and replace the table in README.md's "## Bad input" section
+    python benchmarks/bad_input_table.py --docs     # and replace the table in docs/reference/errors-and-limits.md
 """
 
 from __future__ import annotations
@@ -375,7 +375,8 @@ def table(rows) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--readme", action="store_true", help="replace the table of README.md's '## Bad input' section")
+    ap.add_argument("--docs", action="store_true",
+                    help="replace the table of docs/reference/errors-and-limits.md's '## Bad input' section")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     cases = [c for c in CASES if ("tmpfs" not in c[2] or can_mount()) and ("kill_worker" not in c[2] or Path("/proc").is_dir())]
@@ -385,12 +386,12 @@ def main() -> int:
             rows = list(ex.map(lambda c: run_case(c, good), cases))
     md = table(rows)
     print(md)
-    if args.readme:
-        readme = ROOT / "README.md"
+    if args.docs:
+        readme = ROOT / "docs" / "reference" / "errors-and-limits.md"
         text = readme.read_text()
         head, sep, rest = text.partition("\n## Bad input\n")
         if not sep:
-            print("README.md has no '## Bad input' section", file=sys.stderr)
+            print(f"{readme} has no '## Bad input' section", file=sys.stderr)
             return 1
         lines = rest.split("\n")
         start = next(i for i, ln in enumerate(lines) if ln.startswith("| class |"))

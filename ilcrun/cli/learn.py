@@ -14,9 +14,9 @@ from ilcrun.cli.signals import exit_code
 _HELP = (
     "Compute the feedforward of the next trial from a measured trial: TRIAL is an ilcrun run file (its learning trial "
     "--trial J, default the last) or a CSV of measured signals (columns t, q_<joint>, dq_<joint>, u_<actuated>, "
-    "u_ff_<actuated>, optionally ddq_<joint>, y_<i>, dy_<i>, ddy_<i>; see the README, 'From simulation to a real "
-    "arm'). The update is the config's learning rule (law (4)-(6)) applied with the controller's model. Writes "
-    "NEXT.csv "
+    "u_ff_<actuated>, optionally ddq_<joint>, y_<i>, dy_<i>, ddy_<i>; see the docs' how-to 'The real-arm loop', "
+    "docs/how-to/real-arm.md). The update is the config's learning rule (law (4)-(6)) applied with the controller's "
+    "model. Writes NEXT.csv "
     "with the column t and one column u_ff_<joint> per actuated joint, every number at full precision. With "
     "--initial no trial is read and the first trial's feedforward w_0 (the config's u0) is written. A CSV of a "
     "run's trial is written by `ilcrun export`.\n\n"
