@@ -254,9 +254,10 @@ class Learner:
     def logged_input_check(self, trial: MeasuredTrial) -> dict:
         """How far the logged input ``u`` is from the law's input (4) at the logged states, and when that matters.
 
-        ``difference``: max |u_law - u| with the law's feedback at h(q), J q' (:meth:`law_input`); ``u_max``: max |u|;
-        ``noise_effect``: max |u_law(logged y, y') - u_law(h(q), J q')|, what the logged outputs' deviation from the
-        output map (measurement noise, sensor offsets) moves the input by; ``rounding``: 1e-9 max(1, max |u|);
+        ``difference``: ``max |u_law - u|`` with the law's feedback at h(q), J q' (:meth:`law_input`); ``u_max``:
+        ``max |u|``;
+        ``noise_effect``: ``max |u_law(logged y, y') - u_law(h(q), J q')|``, what the logged outputs' deviation from the
+        output map (measurement noise, sensor offsets) moves the input by; ``rounding``: ``1e-9 max(1, max |u|)``;
         ``threshold`` = noise_effect + rounding. A difference above the threshold means the arm's loop did not apply
         law (4) with this config (other gains, dt, controller model, saturation or delays), and the learning update,
         which uses the logged u, then learns from a different law; ``matters`` says so."""
