@@ -335,11 +335,17 @@ def test_ctrl_c_during_a_compiled_call_is_a_keyboard_interrupt_after_it():
     f = fn.trial_fn(200_000, 1)
     Lc, K = fn.trial_width(200_000)
     args = [np.zeros(fn.layout.ns), np.zeros((1, Lc * K)), np.zeros((1, Lc * K)), compiled.lane_params(loop.lanes[0])]
-    timer = threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT))
-    timer.start()
-    with pytest.raises(KeyboardInterrupt):
-        compiled._call(f, args)
-    timer.join()
+    # the test owns SIGINT: Python's default handler, also at the C level (a test before it in this process may have
+    # left the disposition changed underneath Python)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        timer = threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT))
+        timer.start()
+        with pytest.raises(KeyboardInterrupt):
+            compiled._call(f, args)
+        timer.join()
+    finally:
+        signal.signal(signal.SIGINT, previous)
     out = compiled._call(f, args)  # the handler is back and the function still works
     assert out[0].shape == (fn.layout.ns, Lc * K) and np.isfinite(out[0]).all()
 
@@ -369,3 +375,27 @@ def test_sigterm_during_a_compiled_call_is_held_and_raised_as_terminated_after_i
     assert signal.getsignal(signal.SIGTERM) == before
     out = compiled._call(f, args)
     assert out[0].shape == (fn.layout.ns, Lc * K) and np.isfinite(out[0]).all()
+
+
+def test_a_signal_held_during_casadi_is_delivered_after_it_even_if_casadi_swallowed_it():
+    """CasADi turns a KeyboardInterrupt raised inside it into a RuntimeError (a build then looked like an
+    unsupported model and the run went on without the compiled step): under signals_held the signal is only
+    recorded while CasADi runs, and delivered when the block ends, whatever the block did with its errors."""
+    import os
+    import signal
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with compiled.signals_held() as held:
+                os.kill(os.getpid(), signal.SIGINT)
+                try:
+                    raise RuntimeError("what CasADi makes of an interrupt")
+                except RuntimeError:
+                    pass  # the build's fallback path
+                assert held == [signal.SIGINT]  # recorded, not raised, inside
+        with compiled.signals_held() as held:  # nothing held: nothing raised
+            pass
+        assert held == []
+    finally:
+        signal.signal(signal.SIGINT, previous)

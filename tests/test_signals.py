@@ -35,6 +35,10 @@ N_RUN = 12  # iterations of the interrupted run: the compiled step takes a fract
 
 
 def test_sigterm_raises_terminated_a_keyboard_interrupt_and_the_handlers_come_back():
+    # the dispositions a command starts with (a test before it in this process may have left SIGINT changed at the
+    # C level, underneath what signal.getsignal reports)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     with pytest.raises(KeyboardInterrupt) as got:
         with sig.handled():
@@ -64,6 +68,19 @@ def test_a_second_signal_during_the_cleanup_is_ignored():
     assert cleaned and sig.received()
 
 
+@pytest.mark.process
+def test_sigterm_as_soon_as_the_handler_is_in_place_is_one_line_and_143(tmp_path):
+    """A SIGTERM that arrives while typer still parses the command line (before any command's own handling) is
+    still one line and exit 143, never a traceback."""
+    proc = _start(["run", str(ROOT / "configs" / "two_link.yaml"), "-o", str(tmp_path / "r.h5"), "-q"], tmp_path)
+    _wait_for(proc, lambda: _catches(proc, signal.SIGTERM), "run", limit=60)
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 143, stderr
+    _one_clean_line(stderr)
+    assert not (tmp_path / "r.h5").exists()
+
+
 def test_abort_caused_by_sigterm_is_143():
     class Abort(RuntimeError):
         pass
@@ -91,6 +108,16 @@ def _wait_for(proc: subprocess.Popen, ready, what: str, limit: float = 120.0) ->
     while time.monotonic() - t0 < limit and proc.poll() is None and not ready():
         time.sleep(0.01)
     assert proc.poll() is None and ready(), f"{what}: the command ended before it could be stopped"
+
+
+def _catches(proc: subprocess.Popen, signum: int) -> bool:
+    """Whether the process has a handler for ``signum`` installed (Linux: the SigCgt mask of /proc/PID/status)."""
+    try:
+        status = Path(f"/proc/{proc.pid}/status").read_text()
+    except OSError:
+        return False
+    mask = next((int(ln.split()[1], 16) for ln in status.splitlines() if ln.startswith("SigCgt:")), 0)
+    return bool(mask >> (int(signum) - 1) & 1)
 
 
 def _one_clean_line(stderr: str) -> str:
@@ -235,11 +262,14 @@ def test_sigterm_during_continue_keeps_the_original_and_the_new_trials(tmp_path)
 @pytest.mark.process
 def test_sigterm_during_tune_writes_no_yaml(tmp_path):
     cfg = tmp_path / "exp.yaml"
-    cfg.write_text(yaml.safe_dump(short_raw(), sort_keys=False))
+    # a search that cannot end within the wait (40 learning trials per candidate), so the signal meets it searching
+    cfg.write_text(yaml.safe_dump(short_raw(iterations=40), sort_keys=False))
     out = tmp_path / "tuned.yaml"
     proc = _start(["tune", str(cfg), "-o", str(out), "-q"], tmp_path)
-    t0 = time.monotonic()
-    _wait_for(proc, lambda: time.monotonic() - t0 > 4.0, "tune", limit=10)  # past the imports, searching
+    # as soon as the command catches SIGTERM (its handler is in place): the signal then meets the CasADi build or
+    # the search, and must not be swallowed in either
+    _wait_for(proc, lambda: _catches(proc, signal.SIGTERM), "tune", limit=60)
+    time.sleep(1.0)  # past typer's parsing: the command's work (the CasADi build, then the search) has begun
     proc.send_signal(signal.SIGTERM)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 143, stderr

@@ -62,6 +62,11 @@ def main_process(argv: list[str] | None = None) -> None:
             _hold_signals()
             sys.exit(signals.exit_code(exc))
         raise
+    except KeyboardInterrupt as stop:  # an interrupt outside every command's own handling (e.g. while typer parses)
+        _hold_signals()
+        err_console.print(Text("interrupted: the command stopped before its work began; nothing was written"),
+                          soft_wrap=True)
+        sys.exit(signals.exit_code(stop))
     if signals.received():
         _hold_signals()
     sys.exit(code if isinstance(code, int) else 0)

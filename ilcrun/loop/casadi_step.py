@@ -35,12 +35,13 @@ the mapped trials and the exact Jacobians must be read together: they share one 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sys
 import threading
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -59,32 +60,40 @@ _WARNED: set = set()
 _LOCK = threading.RLock()
 
 
-def _call(f, args) -> list[np.ndarray]:
-    """Evaluate a CasADi function on numpy arrays. A Ctrl-C (SIGINT) or SIGTERM during the call is held and
-    delivered right after it (one call is one trial of the lanes, a fraction of a second): inside CasADi a
-    KeyboardInterrupt would be swallowed and the call would return no outputs. Delivered means: the handler that was
-    in place is called (the CLI's raises KeyboardInterrupt, or its subclass for SIGTERM); a default SIGTERM is
-    raised again with that default in place (the process ends as it would have); an ignored signal is not held."""
-    main = threading.current_thread() is threading.main_thread()
-    got: list = []
+@contextlib.contextmanager
+def signals_held() -> Iterator[list[int]]:
+    """Hold SIGINT and SIGTERM while CasADi runs (in the main thread), then deliver them: inside CasADi a
+    KeyboardInterrupt raised by a Python handler is swallowed (CasADi turns it into a RuntimeError, or a call returns
+    no outputs). Yields the list of signals held so far. Delivered means: the handler that was in place is called (the
+    CLI's raises KeyboardInterrupt, or its subclass for SIGTERM); a default SIGTERM is raised again with that default
+    in place (the process ends as it would have); an ignored signal is not held; a held SIGINT whose handler did not
+    raise still raises KeyboardInterrupt."""
+    got: list[int] = []
     old: dict = {}
-    if main:
+    if threading.current_thread() is threading.main_thread():
         for s in _HELD:
             if signal.getsignal(s) != signal.SIG_IGN:
                 old[s] = signal.signal(s, lambda signum, frame: got.append(signum))
     try:
-        res = f.call([ca.DM(np.ascontiguousarray(a, dtype=float)) if np.ndim(a) else ca.DM(float(a)) for a in args])
+        yield got
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-    for s in dict.fromkeys(got):  # each signal once, in the order they came
-        h = old[s]
+    for signum in dict.fromkeys(got):  # each signal once, in the order they came
+        h = old[signal.Signals(signum)]
         if callable(h):
-            h(s, None)   # the handler that was in place (the default SIGINT handler raises KeyboardInterrupt)
+            h(signum, None)   # the handler that was in place (the default SIGINT handler raises KeyboardInterrupt)
         elif h == signal.SIG_DFL:
-            signal.raise_signal(s)  # SIGTERM's default: the process ends now, as without the hold
+            signal.raise_signal(signum)  # SIGTERM's default: the process ends now, as without the hold
     if signal.SIGINT in got:
         raise KeyboardInterrupt  # a handler that did not raise: Ctrl-C still stops the run, as before
+
+
+def _call(f, args) -> list[np.ndarray]:
+    """Evaluate a CasADi function on numpy arrays, with SIGINT and SIGTERM held during the call
+    (:func:`signals_held`; one call is one trial of the lanes, a fraction of a second)."""
+    with signals_held():
+        res = f.call([ca.DM(np.ascontiguousarray(a, dtype=float)) if np.ndim(a) else ca.DM(float(a)) for a in args])
     return [r.full() for r in res]
 
 
@@ -346,7 +355,7 @@ def compiled_for(lane, has_tau: bool, carry_y2: bool = False, reference: Callabl
         return got
     from ilcrun.model.symbolic import SymbolicArm, UnsupportedModel, self_check
 
-    with _LOCK:  # threads of one process (Dask workers) build each function once
+    with _LOCK, signals_held() as held:  # threads of one process (Dask workers) build each function once
         got = _CACHE.get(key)
         if got is not None:
             return got
@@ -364,7 +373,8 @@ def compiled_for(lane, has_tau: bool, carry_y2: bool = False, reference: Callabl
             got = comp
         except (UnsupportedModel, RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
             got = f"{exc}".splitlines()[0] if str(exc) else exc.__class__.__name__
-        _CACHE[key] = got
+        if not held:  # an interrupted build is not a verdict on the model: nothing is cached, the signal is delivered
+            _CACHE[key] = got
     return got
 
 
