@@ -20,7 +20,6 @@ are returned in :class:`ReportResult` and written into ``index.md``. Every figur
 
 from ilcrun.report.animate import ArmAnimation, make_animation
 from ilcrun.report.compare import COMPARE_FIGURES, compare_table
-from ilcrun.report.data import ReportError, RolloutData, RunData, SweepData, load_run, load_sweep
 from ilcrun.report.driver import ReportResult, default_out_dir, make_comparison, make_report
 from ilcrun.report.run_figures import (
     FIG1,
@@ -36,6 +35,7 @@ from ilcrun.report.run_figures import (
 )
 from ilcrun.report.style import FORMATS, STYLES, Context, SkipFigure, Style
 from ilcrun.report.sweep_figures import axis_label, plot_sweep_heatmap, plot_sweep_line, sweep_figures, symbol
+from ilcrun.results.views import ReportError, RolloutData, RunData, SweepData, load_run, load_sweep
 
 __all__ = ["ArmAnimation", "COMPARE_FIGURES", "Context", "FIG1", "FORMATS", "RUN_FIGURES", "ReportError",
            "ReportResult", "RolloutData", "RunData", "RunFigure", "STYLES", "SkipFigure", "Style", "SweepData",

@@ -29,9 +29,9 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.text import Text
 
-from ilcrun.report.data import RolloutData, RunData
 from ilcrun.report.run_figures import disturbances
 from ilcrun.report.style import Context, SkipFigure, new_figure, plain
+from ilcrun.results.views import RolloutData, RunData
 
 FPS: int = 25
 DPI_GIF = 90

@@ -16,7 +16,6 @@ import matplotlib.ticker
 import numpy as np
 from matplotlib.figure import Figure, FigureBase
 
-from ilcrun.report.data import RunData
 from ilcrun.report.index import md_table
 from ilcrun.report.run_figures import columns, mark_events, stability_array, trial_time, trials_text
 from ilcrun.report.style import (
@@ -30,6 +29,7 @@ from ilcrun.report.style import (
     plain,
     symlog_axis,
 )
+from ilcrun.results.views import RunData
 
 TOL = 0.002  # rad: the RMS tolerance of "trials to tolerance" (the paper's final RMS, the sweeps' default tol)
 

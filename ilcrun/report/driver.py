@@ -21,11 +21,11 @@ from matplotlib.figure import Figure
 
 from ilcrun.report.animate import ArmAnimation, make_animation
 from ilcrun.report.compare import COMPARE_FIGURES, compare_header, compare_table, run_labels
-from ilcrun.report.data import ReportError, RunData, SweepData, check_file, load_run, load_sweep
 from ilcrun.report.index import Section, index_text, run_header, sweep_header, write_index
 from ilcrun.report.run_figures import FIG1, RUN_FIGURES
 from ilcrun.report.style import DPI, FORMATS, STYLES, Context, SkipFigure, Style
 from ilcrun.report.sweep_figures import sweep_figures, sweep_table
+from ilcrun.results.views import ReportError, RunData, SweepData, check_file, load_run, load_sweep
 
 INDEX = "index.md"
 ANIMATION_KEY = "arm"

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from ilcrun.report.data import RunData, SweepData, as_text
+from ilcrun.results.views import RunData, SweepData, as_text
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,6 @@ from matplotlib.axes import Axes
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure, FigureBase
 
-from ilcrun.report.data import RolloutData, RunData, as_text
 from ilcrun.report.index import finite_max, fmt, last_finite, md_table
 from ilcrun.report.style import (
     WIDE,
@@ -45,6 +44,7 @@ from ilcrun.report.style import (
     set_title,
     symlog_axis,
 )
+from ilcrun.results.views import RolloutData, RunData, as_text
 
 Draw = Callable[[RunData, FigureBase, Context], None]
 

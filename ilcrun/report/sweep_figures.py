@@ -22,7 +22,6 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
 
-from ilcrun.report.data import SweepData, as_text
 from ilcrun.report.index import fmt, md_table
 from ilcrun.report.style import (
     WIDTH,
@@ -35,6 +34,7 @@ from ilcrun.report.style import (
     set_title,
     tick_text,
 )
+from ilcrun.results.views import SweepData, as_text
 
 # (dotted path, with an optional list index, symbol without / with the index "{i}" in mathtext, unit)
 _IDX = r"(?:\.(\d+))?"

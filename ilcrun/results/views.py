@@ -1,6 +1,8 @@
-"""All of the report's reading of result files: :func:`load_run` and :func:`load_sweep`.
+"""Whole result files as plain data for the report: :func:`load_run` (:class:`RunData`) and :func:`load_sweep`
+(:class:`SweepData`).
 
-This is the one module of :mod:`ilcrun.report` that reads result files, through the readers of the file format
+The report (:mod:`ilcrun.report`) reads result files only through this module, which reads them through the readers
+of the file format
 (:mod:`ilcrun.results.readers`: the open, the tolerant reads of members and attributes, :class:`RolloutData`), and
 the layout check of :mod:`ilcrun.results.check`. It reads schemas 1-3; text (attributes, string datasets, the sweep
 table's text columns) may be stored as bytes or as str and is returned as str. A member or attribute that cannot be
