@@ -16,7 +16,6 @@ of ``numpy.random.default_rng``, the evaluation rollout's stream ``(seed, 0)``, 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from functools import cached_property
 from typing import Literal
 
 import numpy as np
@@ -143,17 +142,10 @@ class ILCProblem:
         return Lane(self.ctrl if model else self.plant, self.ctrl, self.output, self.law, self.y_d, self.q0, self.dt,
                     b.q_max, b.dq_max, self.backend_asked, self.jit, self.u_lim)
 
-    @cached_property
-    def _loop(self) -> ClosedLoop:
-        return ClosedLoop([self.lane()])
-
-    @cached_property
-    def _model_loop(self) -> ClosedLoop:
-        return ClosedLoop([self.lane(model=True)], backend="casadi" if self.backend_asked == "casadi" else "auto")
-
     def closed_loop(self) -> ClosedLoop:
-        """The one-lane closed loop of this problem (built on first use)."""
-        return self._loop
+        """The one-lane closed loop of this problem (a new one each call: the problem keeps no state; the compiled
+        functions a loop uses are built once per process by :mod:`ilcrun.loop.casadi_step`)."""
+        return ClosedLoop([self.lane()])
 
     def model_loop(self) -> ClosedLoop:
         """The one-lane closed loop with the controller's model as the plant: what the model-based rules of
@@ -162,7 +154,7 @@ class ILCProblem:
         differences of the Pinocchio step only where it does not), so that a learned update is the same on both
         backends: a difference step straddling a saturation limit, where the constrained rule puts the input,
         would give a slope of 1/2."""
-        return self._model_loop
+        return ClosedLoop([self.lane(model=True)], backend="casadi" if self.backend_asked == "casadi" else "auto")
 
     @property
     def backend(self) -> str:
