@@ -407,7 +407,10 @@ def test_sweep_ctrl_c_exits_fast_keeps_trials_of_every_point_and_resume_matches(
     assert pieces and len(list(folder.glob("point_*.h5"))) == 1  # the stopped point; the others are unfinished
     assert "interrupted: 1 finished point and " in " ".join(stderr.split()) and out.exists(), stderr
     with h5py.File(out, "r") as f:  # no file was there: the finished point is put in place as an incomplete file
-        assert f.attrs["status"] == "incomplete" and list(f["table"]["status"]) == [b"error"]
+        # which point finished first depends on the workers' timing: usually the one stopped in trial 0 (error), on
+        # a fast or quiet machine sometimes a whole point (complete); exactly one either way
+        status = [bytes(s) for s in f["table"]["status"]]
+        assert f.attrs["status"] == "incomplete" and len(status) == 1 and status[0] in (b"error", b"complete")
     time.sleep(0.5)
     assert len(list(folder.glob("trial_*.h5"))) == len(pieces)  # the workers are gone: nothing writes any more
     res = runner.invoke(app, ["sweep", str(sw), "-o", str(out), "--resume", "-q", "--workers", "1"])
