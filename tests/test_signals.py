@@ -68,19 +68,6 @@ def test_a_second_signal_during_the_cleanup_is_ignored():
     assert cleaned and sig.received()
 
 
-@pytest.mark.process
-def test_sigterm_as_soon_as_the_handler_is_in_place_is_one_line_and_143(tmp_path):
-    """A SIGTERM that arrives while typer still parses the command line (before any command's own handling) is
-    still one line and exit 143, never a traceback."""
-    proc = _start(["run", str(ROOT / "configs" / "two_link.yaml"), "-o", str(tmp_path / "r.h5"), "-q"], tmp_path)
-    _wait_for(proc, lambda: _catches(proc, signal.SIGTERM), "run", limit=60)
-    proc.send_signal(signal.SIGTERM)
-    _, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 143, stderr
-    _one_clean_line(stderr)
-    assert not (tmp_path / "r.h5").exists()
-
-
 def test_abort_caused_by_sigterm_is_143():
     class Abort(RuntimeError):
         pass

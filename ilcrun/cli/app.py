@@ -58,8 +58,9 @@ def main_process(argv: list[str] | None = None) -> None:
             err_console.print(Text.assemble(("error:", "bold red"), f" {where}: {msg} (see {where} --help)"),
                               soft_wrap=True)
             sys.exit(2)
-        if "Abort" in names:  # click's answer to an interrupt no command caught (e.g. during `report`)
+        if "Abort" in names:  # click's answer to an interrupt no command caught (e.g. while typer parses)
             _hold_signals()
+            err_console.print(Text("interrupted: the command stopped before it finished"), soft_wrap=True)
             sys.exit(signals.exit_code(exc))
         raise
     except KeyboardInterrupt as stop:  # an interrupt outside every command's own handling (e.g. while typer parses)

@@ -77,10 +77,13 @@ def received() -> bool:
 def exit_code(exc: BaseException | None = None) -> int:
     """The exit status of a command ended by ``exc`` (a KeyboardInterrupt): 143 for SIGTERM, else 130 (Ctrl-C)."""
     seen: BaseException | None = exc
+    interrupt = False
     while seen is not None:  # click's Abort wraps the interrupt: look at what caused it
         if isinstance(seen, Terminated):
             return SIGTERM_EXIT
+        interrupt = interrupt or isinstance(seen, KeyboardInterrupt)
         seen = seen.__cause__ or seen.__context__
-    if exc is None and _received and _received[0] == signal.SIGTERM:
+    # no interrupt in the chain (an Abort that lost its cause, or no exception): the command's first signal decides
+    if not interrupt and _received and _received[0] == signal.SIGTERM:
         return SIGTERM_EXIT
     return SIGINT_EXIT
