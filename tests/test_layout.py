@@ -37,12 +37,17 @@ def _resolve(module: str, is_pkg: bool, level: int, name: str | None) -> str:
     return ".".join(base + ([name] if name else []))
 
 
+def _source(module: str) -> str:
+    """The text of a module of the package (a package's ``__init__.py``)."""
+    path = PKG.parent / Path(*module.split("."))
+    return (path / "__init__.py" if path.is_dir() else path.with_suffix(".py")).read_text()
+
+
 def _all_edges(module: str) -> set[str]:
     """Modules of the package that ``module`` imports anywhere: top level, inside functions and under
     ``TYPE_CHECKING`` alike (a type-only or deferred import still ties the two modules together)."""
-    path = PKG.parent / Path(*module.split("."))
-    is_pkg = path.is_dir()
-    src = (path / "__init__.py" if is_pkg else path.with_suffix(".py")).read_text()
+    is_pkg = (PKG.parent / Path(*module.split("."))).is_dir()
+    src = _source(module)
     mods = set(_modules())
     edges: set[str] = set()
     for node in ast.walk(ast.parse(src)):
@@ -155,8 +160,7 @@ def test_the_docs_layout_page_lists_every_module():
 def test_no_module_imports_another_modules_private_names():
     bad = []
     for m in _modules():
-        path = PKG.parent / Path(*m.split("."))
-        src = (path / "__init__.py" if path.is_dir() else path.with_suffix(".py")).read_text()
+        src = _source(m)
         for node in ast.walk(ast.parse(src)):
             if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("ilcrun") and node.module != m:
                 bad += [f"{m} imports {node.module}.{a.name}" for a in node.names
@@ -167,8 +171,7 @@ def test_no_module_imports_another_modules_private_names():
 def test_a_module_over_500_lines_says_why_in_its_docstring():
     long = []
     for m in _modules():
-        path = PKG.parent / Path(*m.split("."))
-        src = (path / "__init__.py" if path.is_dir() else path.with_suffix(".py")).read_text()
+        src = _source(m)
         if src.count("\n") > 500 and "Size:" not in (ast.get_docstring(ast.parse(src)) or ""):
             long.append(f"{m} ({src.count(chr(10))} lines)")
     assert not long, f"over 500 lines without a 'Size:' reason in the module docstring: {long}"
