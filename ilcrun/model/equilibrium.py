@@ -14,8 +14,9 @@ Open loop, eq. (10), at x~ = [q~, 0], u~::
 
     A = [[0, I], [-A21, -A22]],  A21 = M^-1 (dG/dq + K),  A22 = M^-1 H,  B = [0; M^-1 S],  C = [C1, 0]
 
-Quasi-static input (:func:`quasi_static_input`): the static input holding the model at y_d(t), found by
-continuation along the reference; :func:`cached_quasi_static_input` keeps the last 64 distinct ones of the process
+Quasi-static path (:func:`quasi_static_path`): the equilibria and static inputs holding the model at y_d(t),
+found by continuation along the reference; :func:`quasi_static_input` interpolates its inputs on the trial grid;
+:func:`cached_quasi_static_input` keeps the last 64 distinct ones of the process
 (the points of a gain sweep share one).
 """
 
@@ -35,7 +36,8 @@ from ilcrun.reference.base import Reference
 from ilcrun.reference.min_jerk import min_jerk
 
 __all__ = ["Equilibrium", "EquilibriumError", "as_output", "cached_quasi_static_input", "find_equilibrium",
-           "gravity_jacobian", "open_loop", "quasi_static_input", "static_torque"]
+           "gravity_jacobian", "open_loop", "quasi_static_input", "quasi_static_path", "QuasiStaticPath",
+           "static_torque"]
 
 
 @dataclass
@@ -119,43 +121,69 @@ def open_loop(arm: ArmModel, C, q: np.ndarray):
     return A, B, Cx
 
 
-def quasi_static_input(ctrl: ArmModel, output, reference: Reference, t: np.ndarray, q0: np.ndarray,
-                       tf: float | None, points: int = 401) -> np.ndarray:
-    """u_qs(t): the static input holding the model ``ctrl`` at y_d(t), on the grid ``t`` (N, m).
+@dataclass(frozen=True)
+class QuasiStaticPath:
+    """The quasi-static equilibria along a reference: at the instants ``t_k`` (``k`` an index into the trial grid
+    for file and periodic references, the time for min_jerk ones) the pose ``q_k`` with ``h(q_k) = y_d(t_k)`` and the
+    passive rows of ``G(q_k) + K (q_k - q_rest) = 0``, and the static input ``u_k`` holding it (the actuated rows).
+    ``at`` holds the instants as times [s]; ``y`` the output values solved for."""
 
-    min_jerk references (``tf`` given): at ``points`` instants spread over [0, tf] (and at tf for the hold) solve
-    ``h(q) = y_d(t)``, passive rows of ``G(q) + K (q - q_rest) = 0`` by continuation from q0
-    (:func:`find_equilibrium`), take ``u = [G(q) + K (q - q_rest)]_actuated``, and interpolate linearly in time
-    (held at the final value after tf).
+    at: np.ndarray      # (P,) instants [s]
+    y: np.ndarray       # (P, p) output values y_d(t_k)
+    q: np.ndarray       # (P, n) quasi-static poses
+    u: np.ndarray       # (P, m) static inputs holding them
+    index: np.ndarray | None  # (P,) grid indices (file / periodic references), None for min_jerk (times)
+
+    def input_on(self, t: np.ndarray, reference: Reference) -> np.ndarray:
+        """u_qs on the grid ``t`` (N, m): linear interpolation in time (min_jerk, held after tf) or in the sample
+        index (file, periodic: repeated with the period)."""
+        m = self.u.shape[1]
+        if self.index is None:
+            return np.column_stack([np.interp(t, self.at, self.u[:, k]) for k in range(m)])
+        ks = np.arange(len(t))
+        if reference.period_samples:
+            ks = np.mod(ks, int(self.index[-1]))
+        return np.column_stack([np.interp(ks, self.index, self.u[:, c]) for c in range(m)])
+
+
+def quasi_static_path(ctrl: ArmModel, output, reference: Reference, t: np.ndarray, q0: np.ndarray,
+                      tf: float | None, points: int = 401) -> QuasiStaticPath:
+    """The quasi-static equilibria of the model ``ctrl`` along the reference (:class:`QuasiStaticPath`).
+
+    min_jerk references (``tf`` given): at ``points`` instants spread over [0, tf] solve ``h(q) = y_d(t)``, passive
+    rows of ``G(q) + K (q - q_rest) = 0`` by continuation from q0 (:func:`find_equilibrium`, each point starting
+    from the previous one), ``u = [G(q) + K (q - q_rest)]_actuated``.
 
     Other references: the instants are ``points`` grid samples spread over one period (``kind: periodic``: the
-    static map is time-invariant, so u_qs repeats with the reference; the continuation runs once through the
-    period) or over the whole horizon (``kind: file``), with y_d there; u_qs is interpolated linearly in the
-    sample index.
+    static map is time-invariant, so the path repeats with the reference; the continuation runs once through the
+    period) or over the whole horizon (``kind: file``), with y_d there.
     """
     y_d = reference.y_d
     N = len(t)
-    m = ctrl.m
     if tf is None:
         span = reference.period_samples or (N - 1)
         idx = np.unique(np.round(np.linspace(0, span, points)).astype(int))
-        q = np.asarray(q0, dtype=float).copy()
-        us = np.empty((idx.size, m))
-        for i, k in enumerate(idx):
-            eq = find_equilibrium(ctrl, output, y_d[k, :, 0], q, "the previous point of the quasi-static path")
-            q, us[i] = eq.q, eq.u
-        ks = np.arange(N)
-        if reference.period_samples:
-            ks = np.mod(ks, span)
-        return np.column_stack([np.interp(ks, idx, us[:, c]) for c in range(m)])
-    ts = np.linspace(0.0, tf, points)
-    yd = min_jerk(ts, y_d[0, :, 0], y_d[-1, :, 0], tf, order=0)[:, :, 0]
+        ys = y_d[idx, :, 0]
+        at = np.asarray(t, dtype=float)[idx]
+    else:
+        idx = None
+        at = np.linspace(0.0, tf, points)
+        ys = min_jerk(at, y_d[0, :, 0], y_d[-1, :, 0], tf, order=0)[:, :, 0]
     q = np.asarray(q0, dtype=float).copy()
-    us = np.empty((points, m))
-    for i, y in enumerate(yd):
+    qs = np.empty((len(ys), ctrl.n))
+    us = np.empty((len(ys), ctrl.m))
+    for i, y in enumerate(ys):
         eq = find_equilibrium(ctrl, output, y, q, "the previous point of the quasi-static path")
-        q, us[i] = eq.q, eq.u
-    return np.column_stack([np.interp(t, ts, us[:, k]) for k in range(m)])
+        q, qs[i], us[i] = eq.q, eq.q, eq.u
+    return QuasiStaticPath(at=at, y=np.array(ys, dtype=float), q=qs, u=us, index=idx)
+
+
+def quasi_static_input(ctrl: ArmModel, output, reference: Reference, t: np.ndarray, q0: np.ndarray,
+                       tf: float | None, points: int = 401) -> np.ndarray:
+    """u_qs(t): the static input holding the model ``ctrl`` at y_d(t), on the grid ``t`` (N, m): the inputs of
+    :func:`quasi_static_path` interpolated linearly in time (held at the final value after tf) or, for file and
+    periodic references, in the sample index."""
+    return quasi_static_path(ctrl, output, reference, t, q0, tf, points).input_on(t, reference)
 
 
 QUASI_STATIC_CACHE_SIZE = 64
