@@ -80,6 +80,8 @@ def dump_config(cfg: "ExperimentConfig") -> dict:
         d["robot"].pop("effort_limits", None)
     if cfg.controller.feedforward.rule in ("paper", "arimoto") and cfg.controller.learning == LearningConfig():
         d["controller"].pop("learning", None)
+    elif d["controller"].get("learning", {}).get("basis", 1) is None:  # no basis: the files of before the basis
+        d["controller"]["learning"].pop("basis")
     return d
 
 

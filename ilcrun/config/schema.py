@@ -8,6 +8,7 @@ The checks across sections (after every field is valid):
   each move spans at least :data:`~ilcrun.config.budget.MIN_MOVE_SAMPLES` steps; sines: the highest harmonic K / period
   is below the Nyquist frequency 1/(2 dt) and K x rows x samples <= :data:`~ilcrun.config.budget.MAX_SINE_TERMS`;
 * Q-filter: cut-off below 1/(2 dt), more than 3 (order + 1) samples per trial (filtfilt's padding);
+* learning basis: only with the optimisation-based rules, knot spacing between dt and the horizon;
 * disturbances: t within the horizon, their iterations within 0 .. iterations - 1 (listed once, only with
   ``apply: iterations``).
 """
@@ -177,6 +178,20 @@ class ExperimentConfig(Strict):
                 f"samples per trial, the horizon has {int(round(steps)) + 1} (horizon {self.horizon:g} / dt "
                 f"{self.dt:g} + 1)"
             )
+        basis = self.controller.learning.basis
+        if basis is not None:
+            h = basis.knot_spacing
+            if self.controller.feedforward.rule in ("paper", "arimoto"):
+                raise ValueError(f"controller.learning.basis: the {self.controller.feedforward.rule} rule learns per "
+                                 "sample; a basis is for the rules norm_optimal, gradient, model_free, constrained "
+                                 "(or remove the basis)")
+            if h > self.horizon * (1 + 1e-12):
+                raise ValueError(f"controller.learning.basis.knot_spacing = {h:g}: longer than the horizon "
+                                 f"{self.horizon:g} s; allowed: dt = {self.dt:g} .. horizon = {self.horizon:g} s")
+            if h < self.dt * (1 - 1e-12):
+                raise ValueError(f"controller.learning.basis.knot_spacing = {h:g}: shorter than the step dt = "
+                                 f"{self.dt:g} s (coefficients without samples); allowed: dt = {self.dt:g} .. "
+                                 f"horizon = {self.horizon:g} s")
         for i, d in enumerate(self.disturbances):
             if d.t > self.horizon:
                 raise ValueError(f"disturbances.{i}.t = {d.t:g} is after the horizon {self.horizon:g}")

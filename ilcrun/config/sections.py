@@ -124,6 +124,17 @@ class FeedforwardConfig(TermConfig):
 Weight = Annotated[Any, Field(description="A scalar, a list of m diagonal entries, or an m x m matrix.")]
 
 
+class BasisConfig(Strict):
+    """The feedforward's basis (ilcrun.law.basis): w = Phi theta, clamped uniform B-splines on the trial's grid, one
+    block per input; the optimisation-based rules then update the coefficients theta."""
+
+    kind: Literal["bspline"] = Field(default="bspline", description="'bspline': B-splines of the given degree.")
+    knot_spacing: Num = Field(
+        gt=0, description="Spacing of the knots [s], at least dt and at most the horizon; the spacing used is "
+        "T / ceil(T / knot_spacing) <= knot_spacing, so that the knots divide the trial.")
+    degree: int = Field(default=3, ge=0, le=5, description="Degree of the B-splines (3: cubic).")
+
+
 class LearningConfig(Strict):
     """Weights of the optimisation-based rules (ilcrun.rules.base); the paper's and the arimoto rule ignore them.
 
@@ -152,6 +163,10 @@ class LearningConfig(Strict):
     )
     cg_tol: Num = Field(default=1.0e-8, ge=1e-15, lt=1,
                         description="Relative residual at which conjugate gradients stop (1e-15 .. 1).")
+    basis: BasisConfig | None = Field(
+        default=None, description="Feedforward basis of the optimisation-based rules (norm_optimal, gradient, "
+        "model_free, constrained): w = Phi theta and the rule updates theta; none (the default): w free at every "
+        "sample. The initial feedforward u0 is projected onto the basis (least squares).")
 
     @field_validator("beta")
     @classmethod

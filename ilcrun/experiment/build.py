@@ -33,6 +33,7 @@ from ilcrun.experiment.adapters import (
     reference_from_config,
     rule_from_config,
 )
+from ilcrun.law.basis import BasisError, BSplineBasis
 from ilcrun.loop.problem import Bounds, ILCProblem, Noise, ScheduledDisturbance
 from ilcrun.loop.rollout import Disturbance
 from ilcrun.model.arm import NUMERIC_BOUND, ArmModel
@@ -95,6 +96,16 @@ def effort_limits(el: Any, plant: ArmModel) -> np.ndarray | None:
             f"> 0 [N m] (|u_i| <= limit_i)"
         )
     return lim
+
+
+def basis_from_config(bc: Any, t: np.ndarray) -> BSplineBasis | None:
+    """``controller.learning.basis`` on the trial's grid (:class:`ilcrun.law.basis.BSplineBasis`; None: per sample)."""
+    if bc is None:
+        return None
+    try:
+        return BSplineBasis(t, float(bc.knot_spacing), int(bc.degree))
+    except BasisError as exc:
+        raise ConfigError(f"controller.learning.basis.knot_spacing = {bc.knot_spacing:g}: {exc}") from None
 
 
 def check_scales(problem: ILCProblem, cfg: Any) -> None:
@@ -214,6 +225,7 @@ def _build(loaded: LoadedConfig) -> Built:
         kappa=cfg.controller.kappa, backend_asked=cfg.simulation.backend, jit=cfg.simulation.jit,
         noise=None if nc is None or not any(nc.std) else Noise(tuple(float(s) for s in nc.std), nc.seed),
         reference_tf=cfg.reference.tf if isinstance(cfg.reference, ReferenceConfig) else None,
+        basis=basis_from_config(cfg.controller.learning.basis, t),
     )
     check_scales(problem, cfg)
     table = None

@@ -20,6 +20,7 @@ from typing import Literal
 
 import numpy as np
 
+from ilcrun.law.basis import BSplineBasis
 from ilcrun.law.mixed import MixedILCLaw
 from ilcrun.loop.checks import check_decoupling, displacement_samples
 from ilcrun.loop.closed_loop import ClosedLoop
@@ -93,6 +94,7 @@ class ILCProblem:
     disturbances: tuple[ScheduledDisturbance, ...] = ()
     noise: Noise | None = None
     reference_tf: float | None = None        # min_jerk: the motion's duration (the quasi-static input's instants)
+    basis: BSplineBasis | None = None        # controller.learning.basis: w = Phi theta (None: w free per sample)
 
     # ------------------------------------------------------------------ sizes and grid
     @property
@@ -184,8 +186,22 @@ class ILCProblem:
     def initial_feedforward(self) -> np.ndarray:
         """w_0 (N, m): the configured constant u0, or the quasi-static input, computed once per process for each
         distinct controller model, output map, reference and grid (the points of a gain sweep share it;
-        :func:`ilcrun.model.equilibrium.cached_quasi_static_input`)."""
+        :func:`ilcrun.model.equilibrium.cached_quasi_static_input`). With a basis (``controller.learning.basis``)
+        its least-squares projection onto the span, ``w_0 = Phi theta_0``, ``theta_0 = (Phi^T Phi)^-1 Phi^T u_0``
+        (:mod:`ilcrun.law.basis`; :meth:`initial_projection_residual` is what the projection changed)."""
+        w = self._initial_input()
+        return w if self.basis is None else self.basis.project(w)
+
+    def _initial_input(self) -> np.ndarray:
         if self.u0 is None:
             return cached_quasi_static_input(self.ctrl, self.output, self.reference, self.t, self.q0,
                                              self.reference_tf).copy()
         return np.tile(self.u0, (self.N, 1))
+
+    def initial_projection_residual(self) -> np.ndarray | None:
+        """Per input, the largest |u_0(t_k) - w_0(t_k)| [N m] of the projection onto the basis (None without one;
+        0 up to rounding for a constant u0: constants are in the span)."""
+        if self.basis is None:
+            return None
+        u = self._initial_input()
+        return np.abs(u - self.basis.project(u)).max(axis=0)

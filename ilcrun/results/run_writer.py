@@ -410,6 +410,16 @@ class ResultWriter:
         )  # simulation.backend as resolved (casadi | pinocchio); /config_resolved has what was asked
         _ds(law, "ups_fb", exp.law.ups_fb)
         _ds(law, "ups_ff", exp.law.ups_ff)
+        basis = getattr(exp, "basis", None)
+        if basis is not None:  # controller.learning.basis (ilcrun.law.basis): w = Phi theta
+            bg = law.create_group("basis")
+            for k, v in basis.describe().items():
+                bg.attrs[k] = v
+            bg.attrs["knots"] = np.asarray(basis.knots, dtype=float)
+            res = exp.initial_projection_residual()
+            bg.attrs["u0_projection_residual"] = np.asarray(res, dtype=float)
+            bg.attrs["u0_projection"] = ("w_0 = Phi theta_0, theta_0 = argmin ||Phi theta - u_0||^2 (least squares); "
+                                         "u0_projection_residual: per input max_k |u_0(t_k) - w_0(t_k)| [N m]")
         ref = f.create_group("reference")
         _ds(ref, "t", exp.t)
         _ds(ref, "y_d", exp.y_d)

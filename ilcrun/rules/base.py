@@ -59,6 +59,41 @@ Rules (w_j = the feedforward of trial j, ``ro.u_ff``):
   ``cg_iterations`` steps, started from the projected unconstrained norm-optimal step): the learned feedforward
   respects the limits at every sample by construction.
 
+Basis (``controller.learning.basis``, :mod:`ilcrun.law.basis`; basis-function ILC, e.g. Phan and Frueh, "Learning
+control for trajectory tracking using basis functions", Proc. 35th IEEE CDC, 1996; van de Wijdeven and Bosgra,
+"Using basis functions in iterative learning control: analysis and design theory", Int. J. Control 83(4), 2010).
+With a basis the feedforward is ``w = Phi theta`` (``Phi``: the N x n_b B-spline design matrix, one block per input,
+sparse) and the rules update the coefficients about the recorded trial, ``w_{j+1} = w_j + Phi dtheta``, through
+the same tangent and adjoint composed with ``Phi`` and ``Phi^T`` (``E Phi`` and ``Phi^T E^T``: nothing dense in N).
+The weights keep their per-sample meaning, the costs are the same sums over the samples restricted to the span
+(``||Phi v||_S^2 = v^T (Phi^T Phi (x) S) v``), so with ``Phi = I`` every equation is the per-sample one::
+
+    norm_optimal:  theta_{j+1} = argmin ||e_j + E Phi (theta - theta_j)||_Q^2 + ||Phi (theta - theta_j)||_S^2
+                                        + ||Phi theta||_R^2
+                   <=>  Phi^T (E^T Q E + S + R) Phi dtheta = -Phi^T (E^T Q e_j + R w_j)   (CG on theta)
+                   (with G = -E: theta_{j+1} = theta_j + (Phi^T G^T Q G Phi + S_Phi + R_Phi)^-1
+                                                          (Phi^T G^T Q e_j - R_Phi theta_j),  X_Phi = Phi^T X Phi)
+    gradient:      w_{j+1} = w_j - beta P (E^T Q e_j + R w_j),   P = Phi (Phi^T Phi)^-1 Phi^T
+                   (theta_{j+1} = theta_j - beta (Phi^T Phi)^-1 Phi^T (E^T Q e_j + R w_j): the steepest descent of
+                   the cost restricted to the span, in the samples' metric, so beta keeps its meaning;
+                   beta: auto = 1 / lambda_max(P (E^T Q E + R) P) <= 1 / lambda_max(E^T Q E + R), from power
+                   iterations of the pencil (Phi^T (E^T Q E + R) Phi, Phi^T Phi))
+    model_free:    w_{j+1} = w_j + beta P (g_j - R w_j),  g_j the probe estimate of G^T Q e_j above
+                   (the probes themselves are per sample; only the step is projected)
+    constrained:   min over dtheta of the norm-optimal cost with |theta_j + dtheta| <= limit per coefficient,
+                   theta_j = (Phi^T Phi)^-1 Phi^T w_j (FISTA in theta, L = lambda_max(Phi^T (E^T Q E + S + R) Phi));
+                   B-splines are >= 0 and sum to 1, so the coefficient box lies inside the sample box
+                   |w(t_k)| <= limit (conservative); the final clip keeps the bounds exact after any filter.
+
+The Q-filter composes as without a basis (on ``w_j + Phi dtheta`` or on the increment ``Phi dtheta``); it leaves
+the span, so with a Q-filter ``w_j`` is in general not ``Phi theta_j``, which the increments above do not need.
+The initial feedforward is projected onto the span by least squares (:meth:`ILCProblem.initial_feedforward`), so
+without a Q-filter every ``w_j`` is ``Phi theta_j``. Why a basis helps (measured in the docs): on a non-minimum-phase
+output the lifted ``E`` has singular values that go to zero with the samples of the NMP directions; a rule that
+inverts ``E`` sample by sample (an inverse-based gain) has no monotone convergence there, the norm-optimal step is
+bounded by the weight ``S`` and converges, slowly in those directions; a smooth basis of ``n_b << N`` coefficients
+keeps the high-frequency part of the update out (the inverse's part) and the update small.
+
 Input limits (``robot.effort_limits``) saturate the plant's input inside the core's step for every rule;
 :func:`saturation` is what the result file records per trial.
 """
@@ -70,6 +105,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ilcrun.errors import IlcrunError
+from ilcrun.law.basis import BSplineBasis
 from ilcrun.loop.problem import ILCProblem
 from ilcrun.loop.tangent import TrialMap
 
@@ -119,6 +155,7 @@ class Rule:
     tol: float
     u_lim: np.ndarray | None = None
     stats: RuleStats = field(default_factory=RuleStats)
+    _basis: BSplineBasis | None = field(default=None, init=False, repr=False)  # the problem's, set by update
 
     @property
     def extra_rollouts(self) -> int:
@@ -129,6 +166,8 @@ class Rule:
     def update(self, problem: ILCProblem, ro, j: int) -> np.ndarray:
         """w_{j+1} from the recorded trial ``ro`` (its ``u_ff`` is w_j) of learning iteration j."""
         self.stats = RuleStats()
+        self._basis = problem.basis
+        lift = (lambda v: v) if self._basis is None else self._basis.lift  # noqa: E731
         w = np.asarray(ro.u_ff, dtype=float)
         e = np.asarray(ro.e, dtype=float)
         if self.name == "model_free":
@@ -136,11 +175,11 @@ class Rule:
         else:
             tm = lifted_map(problem, ro, j)
             if self.name == "gradient":
-                new = w + self._gradient_step(tm, w, e)
+                new = w + lift(self._gradient_step(tm, w, e))
             elif self.name == "norm_optimal":
-                new = w + self._norm_optimal_step(tm, w, e)
+                new = w + lift(self._norm_optimal_step(tm, w, e))
             else:
-                new = w + self._constrained_step(tm, w, e)
+                new = w + lift(self._constrained_step(tm, w, e))
         law = problem.law
         if law.qfilter is not None:  # the configured Q-filter on the input or on the increment, as for the paper's law
             assert law.dt is not None  # the problem's law is built with the trials' dt
@@ -150,27 +189,43 @@ class Rule:
             new = np.clip(new, -self.u_lim, self.u_lim)
         return new
 
-    # pieces: H v = E^T Q E v + S v + R v and the right-hand side
+    # pieces: H v = E^T Q E v + S v + R v and the right-hand side; with a basis, v holds coefficients and
+    # H v = Phi^T (E^T Q E + S + R) Phi v, the gradient Phi^T (E^T Q e + R w)
     def _Qm(self, z):
         return z @ self.Q.T if z.ndim == 2 else np.einsum("ab,kbz->kaz", self.Q, z)
 
     def _H(self, tm, v, with_S: bool = True):
         self.stats.tangents += 1
         self.stats.adjoints += 1
+        B = self._basis
+        if B is not None:
+            dw = B.lift(v)
+            out = tm.error_adjoint(self._Qm(tm.error_tangent(dw))) + dw @ self.R.T
+            return B.restrict(out + dw @ self.S.T if with_S else out)
         out = tm.error_adjoint(self._Qm(tm.error_tangent(v))) + v @ self.R.T
         return out + v @ self.S.T if with_S else out
 
     def _grad(self, tm, w, e):
-        """E^T Q e + R w: half the gradient of ||e||_Q^2 + ||w||_R^2 in w."""
+        """E^T Q e + R w: half the gradient of ||e||_Q^2 + ||w||_R^2 in w (with a basis Phi^T of it: in theta)."""
         self.stats.adjoints += 1
-        return tm.error_adjoint(self._Qm(e)) + w @ self.R.T
+        g = tm.error_adjoint(self._Qm(e)) + w @ self.R.T
+        return g if self._basis is None else self._basis.restrict(g)
 
-    def largest_eigenvalue(self, tm, with_S: bool) -> float:
-        """Largest eigenvalue of E^T Q E + R (+ S) by power iteration (a lower bound, tight to a few %)."""
+    def largest_eigenvalue(self, tm, with_S: bool, gram: bool = False) -> float:
+        """Largest eigenvalue of E^T Q E + R (+ S) by power iteration (a lower bound, tight to a few %). With a basis:
+        of Phi^T (E^T Q E + R (+ S)) Phi, or with ``gram`` of the pencil (that, Phi^T Phi), i.e. of
+        P (E^T Q E + R) P on the span (Rayleigh quotients in the metric Phi^T Phi)."""
+        B = self._basis
         rng = np.random.default_rng(0)
-        v = rng.standard_normal((tm.N, tm.m))
+        v = rng.standard_normal((tm.N if B is None else B.size, tm.m))
         lam = 0.0
         for _ in range(POWER_ITERATIONS):
+            if B is not None and gram:
+                v /= np.sqrt(float(np.sum(v * B.gram(v))))
+                hv = self._H(tm, v, with_S)
+                lam = float(np.sum(v * hv))
+                v = B.gram_solve(hv)
+                continue
             v /= np.linalg.norm(v)
             hv = self._H(tm, v, with_S)
             lam = float(np.sum(v * hv))
@@ -178,14 +233,21 @@ class Rule:
         return lam
 
     def _gradient_step(self, tm, w, e):
+        """-beta (E^T Q e + R w); with a basis the coefficients -beta (Phi^T Phi)^-1 Phi^T (E^T Q e + R w)."""
         beta = self.beta
         if beta is None:
-            beta = 1.0 / self.largest_eigenvalue(tm, with_S=False)
+            beta = 1.0 / self.largest_eigenvalue(tm, with_S=False, gram=True)
         self.stats.residual = float(beta)
-        return -beta * self._grad(tm, w, e)
+        g = self._grad(tm, w, e)
+        return -beta * (g if self._basis is None else self._basis.gram_solve(g))
 
     def _norm_optimal_step(self, tm, w, e, x0: np.ndarray | None = None):
-        """CG on (E^T Q E + S + R) dw = -(E^T Q e + R w)."""
+        """CG on (E^T Q E + S + R) dw = -(E^T Q e + R w); with a basis on
+        Phi^T (E^T Q E + S + R) Phi dtheta = -Phi^T (E^T Q e + R w), preconditioned by the weights' part
+        (Phi^T Phi) (x) (S + R) (a banded solve and an m x m one: CG then sees the samples' conditioning, not the
+        Gram matrix's). Both stop at ||b - H x|| <= cg_tol ||b||."""
+        if self._basis is not None:
+            return self._pcg(tm, w, e)
         b = -self._grad(tm, w, e)
         x = np.zeros_like(b) if x0 is None else x0.copy()
         r = b - self._H(tm, x) if x0 is not None else b.copy()
@@ -209,10 +271,46 @@ class Rule:
         self.stats.residual = float(np.sqrt(rr / bb))
         return x
 
+    def _pcg(self, tm, w, e):
+        B = self._basis
+        assert B is not None
+        W_inv = np.linalg.inv(self.S + self.R)  # S is positive definite for the solving rules
+
+        def prec(r):
+            return B.gram_solve(r) @ W_inv.T
+
+        b = -self._grad(tm, w, e)
+        x = np.zeros_like(b)
+        r = b.copy()
+        z = prec(r)
+        p = z.copy()
+        rz = float(np.sum(r * z))
+        rr = float(np.sum(r * r))
+        bb = float(np.sum(b * b)) or 1.0
+        k = 0
+        while k < self.iterations and rr > self.tol ** 2 * bb:
+            hp = self._H(tm, p)
+            php = float(np.sum(p * hp))
+            if not (np.isfinite(php) and php > 0):  # the residual is at rounding level: no further descent
+                break
+            a = rz / php
+            x += a * p
+            r -= a * hp
+            z = prec(r)
+            rz_new = float(np.sum(r * z))
+            p = z + (rz_new / rz) * p
+            rz, rr = rz_new, float(np.sum(r * r))
+            k += 1
+        self.stats.iterations = k
+        self.stats.residual = float(np.sqrt(rr / bb))
+        return x
+
     def _constrained_step(self, tm, w, e):
-        """FISTA on the box-constrained QP in dw: min 1/2 dw^T H dw + g^T dw, -lim - w <= dw <= lim - w."""
+        """FISTA on the box-constrained QP in dw: min 1/2 dw^T H dw + g^T dw, -lim - w <= dw <= lim - w (with a basis
+        in dtheta, the box on the coefficients theta_j + dtheta)."""
         assert self.u_lim is not None  # the constrained rule is built with the input limits
-        lo, hi = -self.u_lim[None, :] - w, self.u_lim[None, :] - w
+        base = w if self._basis is None else self._basis.coefficients(w)
+        lo, hi = -self.u_lim[None, :] - base, self.u_lim[None, :] - base
         g = self._grad(tm, w, e)
         L = self.largest_eigenvalue(tm, with_S=True) * 1.05  # margin over the power-iteration lower bound
         x0 = self._norm_optimal_step(tm, w, e)
@@ -252,6 +350,8 @@ class Rule:
             e_probe.append(ro.e)
         self.stats.extra_rollouts = 2
         grad = (e_probe[0] - e_probe[1])[::-1] / a          # ~ G^T Q e_j
+        if self._basis is not None:  # the step projected onto the span: w + beta P (g - R w)
+            return w + self.beta * self._basis.project(grad - w @ self.R.T)
         return w + self.beta * (grad - w @ self.R.T)
 
 
@@ -259,4 +359,5 @@ def lifted_map(problem: ILCProblem, ro, j: int) -> TrialMap:
     """The tangent of trial j's map w -> e about the recorded trial, on the controller's model's closed loop
     (:class:`ilcrun.loop.tangent.TrialMap` with ``loop = problem.model_loop()``)."""
     w = np.asarray(ro.u_ff, dtype=float)
-    return TrialMap(problem, ro, w, ro.noise, problem.disturbances_for(j), loop=problem.model_loop())
+    return TrialMap(problem, ro, w, ro.noise, problem.disturbances_for(j), loop=problem.model_loop(),
+                    error_only=True)
