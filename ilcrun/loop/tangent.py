@@ -87,11 +87,10 @@ class TrialMap:
     ``E^T z = (E^w)^T z + (F^w)^T lam`` with the co-states ``lam_k = (E^s_k)^T z_k + A_k^T lam_{k+1}`` (one banded
     triangular solve each). For a lifted plant ``y = G w`` with the error ``e = r - G w`` this is ``E = -G``.
     ``loop``: the closed loop linearised (default the experiment's, i.e. the simulated plant; the learning rules of
-    :mod:`ilcrun.rules.base` pass the controller's model's loop). ``error_only``: only E and E^T (what those rules
-    use), without the gain Lff of (6) and its derivative, which need D^-1 (so a trial across D = 0 linearises)."""
+    :mod:`ilcrun.rules.base` pass the controller's model's loop)."""
 
     def __init__(self, problem: ILCProblem, ro, w: np.ndarray, noise: np.ndarray | None = None, disturbances=(),
-                 loop: ClosedLoop | None = None, error_only: bool = False):
+                 loop: ClosedLoop | None = None):
         loop = problem.closed_loop() if loop is None else loop
         law = problem.law
         self.law, self.dt = law, problem.dt
@@ -119,15 +118,14 @@ class TrialMap:
         y_meas = y_val if noise is None else y_val + noise
         e = np.einsum("iab,kbi->ka", law.ups_ff, ro.y_d - y_meas)               # (N, m)
         de = -np.einsum("iab,kbiz->kaz", law.ups_ff, y_jac)                     # (N, m, nz)
+        Lff = law.L_ff(D_val)                                                   # (N, m, m)
+        inc = np.einsum("kab,kb->ka", Lff, e)
+        dl = Lff @ de
+        if law.ff_rule != "arimoto":  # d(D^-1) = -D^-1 dD D^-1:  d(Lff) e = -D^-1 dD (Lff e)
+            dl = dl - np.linalg.solve(D_val, np.einsum("kabz,kb->kaz", D_jac, inc))
         self.Es, self.Ew = np.ascontiguousarray(de[:, :, :d]), np.ascontiguousarray(de[:, :, d:])
         self.Us, self.Uw = u_jac[:, :, :d], u_jac[:, :, d:]
-        if not error_only:
-            Lff = law.L_ff(D_val)                                                   # (N, m, m)
-            inc = np.einsum("kab,kb->ka", Lff, e)
-            dl = Lff @ de
-            if law.ff_rule != "arimoto":  # d(D^-1) = -D^-1 dD D^-1:  d(Lff) e = -D^-1 dD (Lff e)
-                dl = dl - np.linalg.solve(D_val, np.einsum("kabz,kb->kaz", D_jac, inc))
-            self.Ls, self.Lw = dl[:, :, :d], dl[:, :, d:]
+        self.Ls, self.Lw = dl[:, :, :d], dl[:, :, d:]
         self.rec = _Recursion(self.A)
         self.rest_residual = float(np.abs(s_val[:-1, :2 * n] - X[1:]).max()) if N > 1 else 0.0
 

@@ -359,5 +359,4 @@ def lifted_map(problem: ILCProblem, ro, j: int) -> TrialMap:
     """The tangent of trial j's map w -> e about the recorded trial, on the controller's model's closed loop
     (:class:`ilcrun.loop.tangent.TrialMap` with ``loop = problem.model_loop()``)."""
     w = np.asarray(ro.u_ff, dtype=float)
-    return TrialMap(problem, ro, w, ro.noise, problem.disturbances_for(j), loop=problem.model_loop(),
-                    error_only=True)
+    return TrialMap(problem, ro, w, ro.noise, problem.disturbances_for(j), loop=problem.model_loop())
