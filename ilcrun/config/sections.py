@@ -96,6 +96,14 @@ class TermConfig(Strict):
     )
 
 
+class LqrConfig(Strict):
+    """Weights of the LQR design of ``controller.feedback.kind: state`` (ilcrun.law.feedback.lqr_gain)."""
+
+    q: Num | NumList = Field(default=1.0, description="State weight: a scalar or 2n diagonal entries for x = [q; q'] "
+                             "(all >= 0).")
+    r: Num | NumList = Field(default=1.0, description="Input weight: a scalar or m diagonal entries (all > 0).")
+
+
 class FeedbackConfig(TermConfig):
     enabled: bool = Field(default=True, description="Apply the current-iteration feedback term of (4).")
     loop: Literal["model", "previous_step"] = Field(
@@ -104,6 +112,24 @@ class FeedbackConfig(TermConfig):
                     "model "
         "(y^(r) = L_f^r h + D u); 'previous_step' uses the output derivative measured at the previous step.",
     )
+    kind: Literal["paper", "pd", "state"] = Field(
+        default="paper",
+        description="'paper': the output feedback (4)-(6), Lfb = scale Ups_r D^-1 Ups_r^-1 (needs D^-1); 'pd': "
+        "u_fb = scale (Kp (q*_a - q_a) + Kd (q*'_a - q'_a)) on the actuated joints about the quasi-static path q*(t) "
+        "of the controller's model; 'state': u_fb = -scale K_s (x - x*(t)), x = [q; q'], K_s given (gains) or "
+        "designed by LQR at the final equilibrium (lqr). pd and state need no D^-1 (ilcrun.law.feedback).",
+    )
+    kp: Num | NumList | None = Field(
+        default=None, description="kind pd: proportional gains [N m/rad], a scalar or one per input (required).")
+    kd: Num | NumList = Field(
+        default=0.0, description="kind pd: derivative gains [N m s/rad], a scalar or one per input.")
+    gains: list[NumList] | None = Field(
+        default=None, description="kind state: the gain K_s, m rows of 2n entries (x = [q; q']); default: the "
+        "LQR design from lqr.")
+    lqr: LqrConfig | None = Field(
+        default=None, description="kind state: LQR weights (scipy.linalg.solve_continuous_are on the open-loop "
+        "linearisation (10) at the final equilibrium of the controller's model); default q = 1, r = 1 when no "
+        "gains are given.")
 
 
 #: the learning rules of controller.feedforward.rule (ilcrun.rules.base holds the four beside the paper's and arimoto)
@@ -196,7 +222,8 @@ class ControllerConfig(Strict):
                     "scale "
         "Gamma_fb chosen as the one of largest magnitude on kappa_search's grid that makes the final equilibrium "
         "stable "
-        "with ||K - K_fb|| <= kappa (the run stops with a message if none does).",
+        "with ||K - K_fb|| <= kappa (the run stops with a message if none does); with feedback.kind pd or state "
+        "the scale multiplies Kp, Kd or K_s (grid points <= 0 skipped).",
     )
     kappa: Num = Field(
         default=2.0, ge=0, description="Bound on ||K - K_fb||_2 (Theorem 1), checked by the stability report."

@@ -12,6 +12,7 @@ import numpy as np
 
 from ilcrun.config import controller_gains, gain_matrix
 from ilcrun.errors import ConfigError, ModelError
+from ilcrun.law.feedback import design_from_config
 from ilcrun.law.mixed import MixedILCLaw, QFilter
 from ilcrun.model.arm import MAX_URDF_BYTES, ArmModel, resolve_urdf
 from ilcrun.model.outputs import FrameOutput, LinearOutput
@@ -88,7 +89,8 @@ def output_from_config(out_cfg: Any, arm: ArmModel, q_ref: np.ndarray | None = N
 def law_from_config(ctrl_cfg: Any, m: int, r: int, dt: float | None = None) -> MixedILCLaw:
     """``controller:`` -> the law (4)-(6) for m inputs and relative degree r: the gains as written parsed by the
     config (:func:`ilcrun.config.controller_gains`, (r+1, m, m) each), the scales, epsilon, the loop resolution and
-    the Q-filter."""
+    the Q-filter; the feedback kind with its configured gains (:mod:`ilcrun.law.feedback`; the state gain K_s is
+    resolved on the arm by :func:`ilcrun.law.feedback.resolve_gain` when the problem is built)."""
     ups_fb, ups_ff = controller_gains(ctrl_cfg, m, r)
     fb, ff = ctrl_cfg.feedback, ctrl_cfg.feedforward
     q = ctrl_cfg.qfilter
@@ -100,6 +102,7 @@ def law_from_config(ctrl_cfg: Any, m: int, r: int, dt: float | None = None) -> M
         ff_rule=ff.rule,
         epsilon=ctrl_cfg.epsilon, scale_fb=fb.scale, scale_ff=ff.scale,
         feedback=fb.enabled, feedforward=ff.enabled, loop=fb.loop,
+        fb_kind=getattr(fb, "kind", "paper"), fb_design=design_from_config(fb, m),
     )
 
 

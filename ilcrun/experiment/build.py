@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from ilcrun.analysis.kappa import kappa_rule
+from ilcrun.analysis.stability import final_guess
 from ilcrun.config import LoadedConfig, ReferenceConfig, error_source
 from ilcrun.errors import ConfigError, IlcrunError
 from ilcrun.experiment.adapters import (
@@ -33,6 +34,7 @@ from ilcrun.experiment.adapters import (
     reference_from_config,
     rule_from_config,
 )
+from ilcrun.law.feedback import resolve_gain
 from ilcrun.loop.problem import Bounds, ILCProblem, Noise, ScheduledDisturbance
 from ilcrun.loop.rollout import Disturbance
 from ilcrun.model.arm import NUMERIC_BOUND, ArmModel
@@ -215,6 +217,8 @@ def _build(loaded: LoadedConfig) -> Built:
         noise=None if nc is None or not any(nc.std) else Noise(tuple(float(s) for s in nc.std), nc.seed),
         reference_tf=cfg.reference.tf if isinstance(cfg.reference, ReferenceConfig) else None,
     )
+    if law.fb_kind != "paper":  # pd / state: K_s on the controller's model (LQR at its final equilibrium)
+        problem = problem.with_law(resolve_gain(law, ctrl, output, reference.y_d[-1, :, 0], final_guess(problem)[0]))
     check_scales(problem, cfg)
     table = None
     if cfg.controller.gain_rule == "kappa" and cfg.controller.feedback.enabled:  # no feedback: nothing to choose

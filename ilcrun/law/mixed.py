@@ -42,6 +42,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -130,6 +131,11 @@ class MixedILCLaw:
     qfilter: QFilter | None = None
     dt: float | None = None  # sample time of the trials (needed by the Q-filter)
     gain_rule: str = "paper"
+    # controller.feedback.kind (ilcrun.law.feedback): 'paper' (6) or the D^-1-free 'pd' / 'state' feedback
+    # u_fb = -scale_fb K_s (x - x*(t)); fb_design holds their configured gains, fb_gain the resolved K_s (m x 2n)
+    fb_kind: str = "paper"
+    fb_design: Any = None
+    fb_gain: np.ndarray | None = None
 
     def __post_init__(self):
         self.m = self.ups_fb.shape[1]
@@ -138,7 +144,7 @@ class MixedILCLaw:
         Ur = self.ups_fb[self.r]
         self.Ur_fb_inv = np.linalg.inv(Ur)
         self.Ur_ff_inv = np.linalg.inv(self.ups_ff[self.r]) if self.ff_rule == "paper" else I
-        if self.feedback:
+        if self.feedback and self.fb_kind == "paper":
             Mloop = I + self.scale_fb * Ur
             if abs(np.linalg.det(Mloop)) < 1e-12:
                 raise ConfigError(
@@ -148,6 +154,17 @@ class MixedILCLaw:
             self.loop_inv = np.linalg.inv(Mloop)
         else:
             self.loop_inv = I
+
+    @property
+    def state_gain(self) -> np.ndarray | None:
+        """scale_fb K_s (m x 2n) of a pd or state feedback that is on (u_fb = -scale_fb K_s (x - x*(t)),
+        :mod:`ilcrun.law.feedback`); None for the paper kind or with the feedback off."""
+        if self.fb_kind == "paper" or not self.feedback:
+            return None
+        if self.fb_gain is None:
+            raise ValueError(f"controller.feedback.kind = '{self.fb_kind}': the state gain K_s is not resolved "
+                             "(ilcrun.law.feedback.resolve_gain)")
+        return self.scale_fb * np.asarray(self.fb_gain, dtype=float)
 
     @property
     def input_map(self) -> np.ndarray:
@@ -162,8 +179,8 @@ class MixedILCLaw:
 
     # ------------------------------------------------------------------ gains (6)
     def L_fb(self, D: np.ndarray) -> np.ndarray:
-        """Lfb = Gamma_fb Ups_r D^-1 Ups_r^-1 (zero when feedback is off)."""
-        if not self.feedback:
+        """Lfb = Gamma_fb Ups_r D^-1 Ups_r^-1 (zero when feedback is off or of a kind other than paper)."""
+        if not self.feedback or self.fb_kind != "paper":
             return np.zeros((self.m, self.m))
         Ur = self.ups_fb[self.r]
         return self.scale_fb * Ur @ np.linalg.solve(D, self.Ur_fb_inv)
@@ -216,4 +233,9 @@ class MixedILCLaw:
             "loop": self.loop,
             "ups_fb": self.ups_fb.tolist(),
             "ups_ff": self.ups_ff.tolist(),
+            "feedback_kind": self.fb_kind,
+            **({} if self.fb_kind == "paper" else {
+                "feedback_design": None if self.fb_design is None else self.fb_design.describe(),
+                "feedback_gain": None if self.fb_gain is None else np.asarray(self.fb_gain).tolist(),
+                "feedback_equation": "u = w - scale_fb K_s (x - x*(t)), x* the quasi-static path"}),
         }
