@@ -35,7 +35,10 @@ spring ``-S F_q``, so the closed-loop stiffness is::
 
     K_fb = K - S F_q,        stiffness_distance = ||K - K_fb||_2 = ||S F_q||_2   (<= kappa ?)
 
-``K`` is the joint spring matrix of (1) (gravity is not counted as stiffness).
+``K`` is the joint spring matrix of (1) (gravity is not counted as stiffness). For the feedback kinds of
+:mod:`ilcrun.law.feedback` this is ``Gamma max_i kp_i`` (pd) and ``||S Gamma K_s[:, :n]||_2`` (state), and their linear
+counterpart is ``A - B Gamma K_s``; the target x* of their held-reference loop is the controller's model's
+equilibrium at y_f.
 """
 
 from __future__ import annotations
@@ -87,7 +90,12 @@ def _held_reference_loop(plant, ctrl, output, laws, y_f, q, dt, backend: str = "
     yd = np.zeros((1, len(y_f), laws[0].r + 1))
     yd[0, :, 0] = y_f
     q = np.asarray(q, dtype=float)
-    return ClosedLoop([Lane(plant, ctrl, output, law, yd, q, dt, backend=backend) for law in laws])
+    x_ref = None
+    if any(law.state_gain is not None for law in laws):  # pd / state: x* = the controller's model's pose at y_f
+        qs = q if ctrl is plant else find_equilibrium(ctrl, output, np.asarray(y_f, float), q,
+                                                      "the closed loop's rest point").q
+        x_ref = np.concatenate([qs, np.zeros_like(qs)])[None]
+    return ClosedLoop([Lane(plant, ctrl, output, law, yd, q, dt, backend=backend, x_ref=x_ref) for law in laws])
 
 
 def linearise_rest(plant, ctrl, output, law, q: np.ndarray, w: np.ndarray, y_f: np.ndarray, dt: float,
@@ -116,9 +124,12 @@ def linearise_rest_many(plant, ctrl, output, laws, q: np.ndarray, w: np.ndarray,
 
 
 def linear_counterpart(A: np.ndarray, Cx: np.ndarray, law: MixedILCLaw, D: np.ndarray) -> np.ndarray:
-    """Feedback gain of Proposition 1: u_fb = -(I + Gamma Ups_r)^-1 Lfb sum_i Ups_i C A^i z (m x 2n)."""
+    """Feedback gain of Proposition 1: u_fb = -(I + Gamma Ups_r)^-1 Lfb sum_i Ups_i C A^i z (m x 2n); of a pd or
+    state feedback (:mod:`ilcrun.law.feedback`) u_fb = -Gamma K_s z."""
     if not law.feedback:
         return np.zeros((D.shape[0], A.shape[0]))
+    if law.state_gain is not None:
+        return -law.state_gain
     S = sum(law.ups_fb[i] @ Cx @ np.linalg.matrix_power(A, i) for i in range(law.r + 1))
     return -law.loop_inv @ law.L_fb(D) @ S
 

@@ -8,7 +8,8 @@ The step is the core's (module docstring of :mod:`ilcrun.loop.closed_loop`, the 
    ``[a0, B] = M_c^-1 [tau_c - b_c, S]``; the output ``y = h(q)``, ``J``, ``J' q'``; ``D = J B``;
 2. the law: ``e_fb = c - U0 y - U1 J q' - U2 L2`` with ``L2 = J a0 + J' q'`` (``model``) or ``y''_{k-1}``
    (``previous_step``), ``u = P (w + Gamma Ups_r D^-1 Ups_r^-1 e_fb)`` (``u = w`` with the feedback off), then
-   ``u = min(max(u, -limit), limit)`` with ``robot.effort_limits`` (the limits are the last entries of ``par``; a
+   ``u = w + c - Gamma K_s x`` for a pd or state feedback (:mod:`ilcrun.law.feedback`; ``c = Gamma K_s x*(t_k)``,
+   ``Gamma K_s`` in ``par``), then ``u = min(max(u, -limit), limit)`` with ``robot.effort_limits`` (the limits are the last entries of ``par``; a
    lane without limits has no clip in its function);
 3. the plant's ``q''_k`` (``a0 + B u`` when the plant is the controller's model and no torque acts, else the plant's
    own factorisation with ``S u + tau_ext``), the measured ``y''_k = J q''_k + J' q'_k``;
@@ -117,10 +118,16 @@ def lane_key(lane, has_tau: bool, carry_y2: bool = False) -> tuple:
 
     same = lane.plant is lane.ctrl
     fb = bool(lane.law.feedback and lane.law.scale_fb != 0.0)
+    kind = lane.law.fb_kind
     key = (dynamics_key(lane.ctrl), None if same else dynamics_key(lane.plant), output_key(lane.output),
-           lane.law.loop if fb else "off", has_tau, float(lane.dt), lane.law.r, bool(getattr(lane, "jit", False)),
+           ("state" if kind != "paper" else lane.law.loop) if fb else "off", has_tau, float(lane.dt), lane.law.r, bool(getattr(lane, "jit", False)),
            bool(carry_y2))
     return key + ("saturated",) if _limited(lane) else key
+
+
+def _state_fb(lane) -> bool:
+    """The lane's law has a pd or state feedback (ilcrun.law.feedback) that is on: u = w + c - Gamma K_s x."""
+    return lane.law.state_gain is not None and lane.law.scale_fb != 0.0
 
 
 def _limited(lane) -> bool:
@@ -131,9 +138,11 @@ def _limited(lane) -> bool:
 def lane_params(lane) -> np.ndarray:
     """The lane's constants in the order :class:`_Compiled` unpacks them."""
     law, pl, ct = lane.law, lane.plant, lane.ctrl
-    g = law.scale_fb if law.feedback else 0.0
+    g = law.scale_fb if law.feedback and law.fb_kind == "paper" else 0.0
     parts = [pl.K, pl.H, pl.K * pl.q_rest, ct.K, ct.H, ct.K * ct.q_rest,
              law.ups_fb[0], law.ups_fb[1], law.ups_fb[2], g * law.ups_fb[law.r], law.Ur_fb_inv, law.input_map]
+    if _state_fb(lane):  # pd / state feedback: Gamma K_s (m x 2n)
+        parts.append(law.state_gain)
     if lane.output.linear:
         parts.append(lane.output.C)
     if _limited(lane):
@@ -162,7 +171,8 @@ class _Compiled:
         self.has_tau = has_tau
         plant, ctrl, out, law = lane.plant, lane.ctrl, lane.output, lane.law
         n, m, p = ctrl.n, ctrl.m, out.p
-        fb = bool(law.feedback and law.scale_fb != 0.0)
+        sfb = _state_fb(lane)
+        fb = bool(law.feedback and law.scale_fb != 0.0) and not sfb
         model_loop = law.loop == "model"
         # the state carries y''_{k-1} when this law reads it, or when another lane of the loop does (so that every
         # lane of a closed loop has the state of ClosedLoop.state_dim)
@@ -176,8 +186,8 @@ class _Compiled:
         npar = lane_params(lane).size
         par = SX.sym("par", npar)
         # unpack the constants
-        sizes = [n, n, n, n, n, n, m * p, m * p, m * p, m * m, m * m, m * m] + ([p * n] if out.linear else []) \
-            + ([m] if _limited(lane) else [])
+        sizes = [n, n, n, n, n, n, m * p, m * p, m * p, m * m, m * m, m * m] + ([m * 2 * n] if sfb else []) \
+            + ([p * n] if out.linear else []) + ([m] if _limited(lane) else [])
         off = np.concatenate([[0], np.cumsum(sizes)])
         blk = [par[int(off[i]):int(off[i + 1])] for i in range(len(sizes))]
 
@@ -187,7 +197,8 @@ class _Compiled:
         Kp, Hp, Kqrp, Kc, Hc, Kqrc = blk[:6]
         U0, U1, U2 = (mat(b, m, p) for b in blk[6:9])
         gUr, Urinv, Pin = (mat(b, m, m) for b in blk[9:12])
-        C = mat(blk[12], p, n) if out.linear else None
+        Ksg = mat(blk[12], m, 2 * n) if sfb else None
+        C = mat(blk[12 + int(sfb)], p, n) if out.linear else None
         ulim = blk[-1] if _limited(lane) else None
 
         sc = SymbolicArm(ctrl)
@@ -212,6 +223,8 @@ class _Compiled:
             u = w + gUr @ solve_small(D, Urinv @ e_fb)
             if model_loop:
                 u = Pin @ u
+        elif sfb:  # pd / state feedback: u = w + c - Gamma K_s x, c = Gamma K_s x*(t_k) (no D^-1)
+            u = w + c - Ksg @ s[:2 * n]
         else:
             u = w
         if ulim is not None:  # robot.effort_limits: the plant receives clip(u, -limit, limit), as in the core's step
@@ -436,6 +449,9 @@ def _check_step(comp: _Compiled, lane, has_tau: bool, reference: Callable[[Seque
 
 def lane_c0(lane) -> np.ndarray:
     """c at t = 0 of a lane (a representative reference term for the step check)."""
+    G = lane.law.state_gain
+    if G is not None and lane.x_ref is not None:
+        return np.asarray(lane.x_ref, dtype=float)[0] @ G.T
     return np.einsum("iab,bi->a", lane.law.ups_fb, lane.y_d[0])
 
 

@@ -24,7 +24,9 @@ batch: one ``abaInParallel`` call on the columns
 
        u_k = P (w_k + Gamma Ups_r D^-1 Ups_r^-1 e_fb),   P = (I + Gamma Ups_r)^-1 (model), I (previous_step)
 
-   (``u_k = w_k`` with the feedback off), saturated to ``robot.effort_limits`` when configured:
+   (``u_k = w_k`` with the feedback off); with a feedback kind ``pd`` or ``state`` (:mod:`ilcrun.law.feedback`,
+   no D^-1, no algebraic loop) instead ``u_k = w_k + c_k - Gamma K_s x_k``, ``c_k = Gamma K_s x*(t_k)`` the
+   reference part about the quasi-static path x*; saturated to ``robot.effort_limits`` when configured:
    ``u_k <- clip(u_k, -limit, limit)`` (the recorded ``u`` is what the plant receives);
 4. the plant's acceleration ``q''_k = ABA_plant(q, q', S u_k + tau_ext,k + tau_p)`` (``a0 + B u_k`` when the plant is
    the controller's model and no external torque acts), the measured ``y''_k = J q''_k + J' q'_k``;
@@ -83,13 +85,23 @@ class ClosedLoop:
         self.ctrl_dyn = PinocchioDynamics([l.ctrl for l in self.lanes], threads)
         same = self.consts.all_same
         self.plant_dyn = self.ctrl_dyn if same else PinocchioDynamics([l.plant for l in self.lanes], threads)
-        # reference part of the feedback error, c_k = sum_i Ups_i y_d^(i): (N, P, m)
-        self.c = np.stack([np.einsum("iab,kbi->ka", l.law.ups_fb, l.y_d) for l in self.lanes], axis=1)
+        # reference part of the feedback error, c_k = sum_i Ups_i y_d^(i): (N, P, m); of a pd / state feedback
+        # lane c_k = Gamma K_s x*(t_k) (ilcrun.law.feedback)
+        self.c = np.stack([self._lane_c(l) for l in self.lanes], axis=1)
+
+    def _lane_c(self, lane: Lane) -> np.ndarray:
+        G = lane.law.state_gain
+        if G is None:
+            return np.einsum("iab,kbi->ka", lane.law.ups_fb, lane.y_d)
+        if lane.x_ref is None:
+            raise ValueError(f"controller.feedback.kind = '{lane.law.fb_kind}': the lane has no target x*(t) (x_ref)")
+        xr = np.asarray(lane.x_ref, dtype=float)
+        return np.broadcast_to(xr @ G.T, (self.N, self.m)) if len(xr) == 1 else xr @ G.T
 
     def reference_terms(self, i: int, noise: np.ndarray | None = None) -> np.ndarray:
         """c_k = sum_i Ups^fb_i (y_d^(i)(t_k) - n^(i)(t_k)) of lane i (N, m): the feedback sees y + n; with the
         ``model`` loop the y'' entry is the model's prediction, not a measurement, and carries no noise."""
-        if noise is None:
+        if noise is None or self.consts.sf_lane[i]:  # a pd / state feedback reads the state, not the noisy output
             return self.c[:, i]
         law = self.lanes[i].law
         z = np.array(noise, dtype=float)
@@ -157,6 +169,9 @@ class ClosedLoop:
                 u = K.Pinm.mv(u)
         else:
             u = W
+        if K.sf_any:  # pd / state feedback (ilcrun.law.feedback): u = w + Gamma K_s (x*(t_k) - x), c = Gamma K_s x*
+            usf = W + c - K.Ksm.mv(X)
+            u = usf if K.sf_all else np.where(K.sf_lane[..., None], usf, u)
         if K.ulim is not None:  # robot.effort_limits: the plant receives sat(u) = clip(u, -limit, limit)
             u = np.clip(u, -K.ulim, K.ulim)
         # 4. plant acceleration at the sample

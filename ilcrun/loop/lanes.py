@@ -55,6 +55,7 @@ class Lane:
     u_lim: np.ndarray | None = (
         None  # (m,) input limits |u_i| <= u_lim_i saturating the plant's input (robot.effort_limits)
     )
+    x_ref: np.ndarray | None = None  # (N, 2n) x*(t) a pd / state feedback tracks (ilcrun.law.feedback); (1, 2n) held
 
 
 class LaneConstants:
@@ -66,13 +67,14 @@ class LaneConstants:
     Cm: LaneMatrix | None
 
     PER_LANE = ("Kqrp", "Kqrc", "model_loop", "q_max", "dq_max", "same", "C", "GX", "G2C", "Cm", "KHpm", "KHcm",
-                "U0m", "U1m", "U2m", "Ur_invm", "gUrm", "Pinm", "gUr_s", "ulim")
+                "U0m", "U1m", "U2m", "Ur_invm", "gUrm", "Pinm", "gUr_s", "ulim", "Ksm", "sf_lane")
 
     def __init__(self, lanes: Sequence[Lane]):
         self.Kqrp = np.array([l.plant.K * l.plant.q_rest for l in lanes])
         self.Kqrc = np.array([l.ctrl.K * l.ctrl.q_rest for l in lanes])
         U = np.array([l.law.ups_fb for l in lanes])                            # (P, r+1, m, m)
-        gUr = np.array([(l.law.scale_fb if l.law.feedback else 0.0) * l.law.ups_fb[l.law.r] for l in lanes])
+        gUr = np.array([(l.law.scale_fb if l.law.feedback and l.law.fb_kind == "paper" else 0.0)
+                        * l.law.ups_fb[l.law.r] for l in lanes])
         Ur_inv = np.array([l.law.Ur_fb_inv for l in lanes])
         self.model_loop = np.array([l.law.loop == "model" for l in lanes])
         self.q_max = np.array([float(l.q_max) for l in lanes])
@@ -99,6 +101,12 @@ class LaneConstants:
         m = lanes[0].plant.m
         self.ulim = None if all(getattr(l, "u_lim", None) is None for l in lanes) else np.array(
             [np.full(m, np.inf) if getattr(l, "u_lim", None) is None else np.asarray(l.u_lim, float) for l in lanes])
+        # pd / state feedback (ilcrun.law.feedback): u = w + c - Gamma K_s x with c_k = Gamma K_s x*(t_k); Ksm the
+        # per-lane Gamma K_s (P, m, 2n), zero for a paper lane; sf_lane which lanes have it
+        n = lanes[0].plant.n
+        Ks = [l.law.state_gain for l in lanes]
+        self.sf_lane = np.array([g is not None for g in Ks])
+        self.Ksm = LaneMatrix(np.array([np.zeros((m, 2 * n)) if g is None else g for g in Ks]))
         self.P = len(lanes)
         self._derive()
 
@@ -107,6 +115,8 @@ class LaneConstants:
         self.all_model = bool(self.model_loop.all())
         self.no_model = not self.model_loop.any()
         self.fb_any = bool(np.any(self.gUrm.M != 0))
+        self.sf_any = bool(np.any(self.sf_lane))
+        self.sf_all = bool(np.all(self.sf_lane))
 
     def one(self) -> "LaneConstants":
         """The constants of a one-lane set without the lane axis (for the 1-D single-lane step)."""

@@ -20,13 +20,14 @@ from typing import Literal
 
 import numpy as np
 
+from ilcrun.law.feedback import feedback_target
 from ilcrun.law.mixed import MixedILCLaw
 from ilcrun.loop.checks import check_decoupling, displacement_samples
 from ilcrun.loop.closed_loop import ClosedLoop
 from ilcrun.loop.lanes import Lane
 from ilcrun.loop.rollout import Disturbance, Rollout
 from ilcrun.model.arm import ArmModel
-from ilcrun.model.equilibrium import cached_quasi_static_input, quasi_static_input
+from ilcrun.model.equilibrium import QuasiStaticPath, cached_quasi_static_input, quasi_static_input, quasi_static_path
 from ilcrun.model.outputs import FrameOutput, LinearOutput
 from ilcrun.reference.base import Reference
 
@@ -140,7 +141,14 @@ class ILCProblem:
         model-based learning rule linearises: the controller cannot know the plant's error)."""
         b = self.bounds
         return Lane(self.ctrl if model else self.plant, self.ctrl, self.output, self.law, self.y_d, self.q0, self.dt,
-                    b.q_max, b.dq_max, self.backend_asked, self.jit, self.u_lim)
+                    b.q_max, b.dq_max, self.backend_asked, self.jit, self.u_lim, self.feedback_target())
+
+    def feedback_target(self) -> np.ndarray | None:
+        """x*(t) (N, 2n) a pd or state feedback tracks: the quasi-static path of the controller's model on the grid
+        (:func:`ilcrun.law.feedback.feedback_target`, cached per process); None for the paper's feedback."""
+        if self.law.state_gain is None:
+            return None
+        return feedback_target(self.ctrl, self.output, self.reference, self.t, self.q0, self.reference_tf)
 
     def closed_loop(self) -> ClosedLoop:
         """The one-lane closed loop of this problem (a new one each call: the problem keeps no state; the compiled
@@ -180,6 +188,11 @@ class ILCProblem:
         """u_qs(t) of the controller's model along the reference
         (:func:`ilcrun.model.equilibrium.quasi_static_input`)."""
         return quasi_static_input(self.ctrl, self.output, self.reference, self.t, self.q0, self.reference_tf, points)
+
+    def quasi_static_path(self, points: int = 401) -> QuasiStaticPath:
+        """The quasi-static equilibria of the controller's model along the reference
+        (:func:`ilcrun.model.equilibrium.quasi_static_path`)."""
+        return quasi_static_path(self.ctrl, self.output, self.reference, self.t, self.q0, self.reference_tf, points)
 
     def initial_feedforward(self) -> np.ndarray:
         """w_0 (N, m): the configured constant u0, or the quasi-static input, computed once per process for each
