@@ -62,7 +62,7 @@ def pointwise_factors(law, D: np.ndarray, D_plant: np.ndarray | None = None) -> 
         sign = int(np.sign(det.min())) if np.sign(det.min()) == np.sign(det.max()) else 0
     Lff = law.L_ff(Dk)
     rff = np.linalg.norm(I - Lff @ law.ups_ff[law.r] @ Dp, 2, axis=(1, 2))
-    if law.feedback:
+    if law.feedback and law.fb_kind == "paper":  # pd / state feedback: no Lfb on the relative-degree channel
         Lfb = np.stack([law.L_fb(d) for d in Dk]) if m > 1 else law.scale_fb * law.ups_fb[law.r] / Dk * law.Ur_fb_inv
         rfb = np.linalg.norm(np.linalg.inv(I + Lfb @ law.ups_fb[law.r] @ Dp), 2, axis=(1, 2))
     else:

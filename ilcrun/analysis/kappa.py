@@ -1,5 +1,8 @@
 """The kappa gain rule (``controller.gain_rule: kappa``): choose the feedback scale Gamma_fb of law (6) from the
-closed loop's stability at the final equilibrium and the stiffness bound ||K - K_fb|| <= kappa.
+closed loop's stability at the final equilibrium and the stiffness bound ||K - K_fb|| <= kappa. With a pd or state
+feedback (:mod:`ilcrun.law.feedback`) Gamma is the scale of its gain, ``u_fb = -Gamma K_s (x - x*)`` (pd: Gamma Kp,
+Gamma Kd; state: Gamma K_s), on the positive part of the same grid, so that ||K - K_fb|| = Gamma max kp (pd) or
+Gamma ||S K_s[:, :n]||_2 (state).
 
 For each scale g on the grid ``linspace(scale_min, scale_max, num)`` (those where ``I + g Ups_r`` is invertible),
 the law with Gamma_fb = g is linearised as configured at the final equilibrium of the controller's model
@@ -26,7 +29,9 @@ def kappa_table(problem: ILCProblem, scales: Sequence[float] | np.ndarray,
                 law=None) -> list[tuple[float, bool, float, "StabilityReport"]]:
     """(scale, stable, ||K - K_fb||, report) of ``law`` (default the experiment's) with each feedback scale, the
     closed loop linearised as configured at the final equilibrium of the controller's model (the plant is unknown to
-    the controller). Scales where ``I + Gamma Ups_r`` is singular are left out."""
+    the controller). Scales where ``I + Gamma Ups_r`` is singular are left out; for a pd or state feedback
+    (:mod:`ilcrun.law.feedback`) the scale is the generic gain scale Gamma of ``u_fb = -Gamma K_s (x - x*)`` and the
+    scales <= 0 are left out."""
     law = problem.law if law is None else law
     kappa = problem.kappa
     guess, source = final_guess(problem, None)
@@ -34,7 +39,10 @@ def kappa_table(problem: ILCProblem, scales: Sequence[float] | np.ndarray,
     ctrl = problem.ctrl  # the controller can only tune on its own model
     eq = find_equilibrium(ctrl, problem.output, y_f, guess, source)
     Ur = law.ups_fb[problem.r]
-    gs = [float(g) for g in scales if abs(np.linalg.det(np.eye(problem.plant.m) + g * Ur)) >= 1e-9]
+    if law.fb_kind == "paper":
+        gs = [float(g) for g in scales if abs(np.linalg.det(np.eye(problem.plant.m) + g * Ur)) >= 1e-9]
+    else:  # pd / state: the scale multiplies Kp, Kd or K_s; zero is no feedback, a negative one reverses its sign
+        gs = [float(g) for g in scales if g > 0]
     if not gs:
         return []
     laws = [law.with_feedback_scale(g) for g in gs]
@@ -64,6 +72,14 @@ def kappa_rule(problem: ILCProblem, scale_min: float, scale_max: float,
         if stable and rep.stiffness_ok and (best is None or abs(g) > abs(best[0])):
             best = (g, rep)
     if best is None:
+        kind = problem.law.fb_kind
+        if kind != "paper":
+            dists = [d for g, st, d, _ in rows if st]
+            extra = (f"; the smallest ||K - K_fb|| of a stabilising scale is {min(dists):.3g}" if dists
+                     else "; no scale on the grid stabilises it")
+            raise IlcrunError(
+                f"controller.gain_rule = 'kappa': no {kind} feedback scale in ({max(scale_min, 0):g}, {scale_max:g}] "
+                f"({num} points) makes the final equilibrium stable with ||K - K_fb|| <= kappa = {kappa:g}{extra}")
         raise IlcrunError(
             f"controller.gain_rule = 'kappa': no feedback scale in [{scale_min:g}, {scale_max:g}] ({num} "
             f"points) makes the final equilibrium of the loop '{problem.law.loop}' stable with ||K - K_fb|| <= "

@@ -15,7 +15,7 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 
 from ilcrun.errors import RelativeDegreeError
-from ilcrun.loop.checks import check_decoupling, displacement_samples
+from ilcrun.loop.checks import check_trial_decoupling, displacement_samples
 from ilcrun.loop.closed_loop import ClosedLoop
 from ilcrun.loop.problem import ILCProblem
 from ilcrun.loop.rollout import Rollout
@@ -139,7 +139,8 @@ def run_trials(exps: Sequence[ExperimentLike], threads: int = 1, on_rollout: Cal
             s.wall += share
             dv = s.exp.problem.bounds
             try:
-                check_decoupling(ro.D, ro.t, dv.d_min, dv.d_cond_max, where, displacement_samples(dists_by_i[i]))
+                check_trial_decoupling(ro, s.exp.problem.law, dv.d_min, dv.d_cond_max, where,
+                                       displacement_samples(dists_by_i[i]))
             except RelativeDegreeError as exc:
                 if not catch:
                     raise

@@ -58,6 +58,36 @@ def check_decoupling(D: np.ndarray, t: np.ndarray, d_min: float, d_cond_max: flo
         )
 
 
+def decoupling_crossings(D: np.ndarray, t: np.ndarray, jumps: Sequence[int] = ()) -> list[tuple[int, float]]:
+    """The D(x) crossings of a trial whose law needs no D^-1 (:func:`ilcrun.law.feedback.law_uses_D_inverse` false):
+    ``(k, t_k)`` for every pair of consecutive finite samples k, k + 1 between which det D changes sign, or where
+    D is exactly singular at k (samples ``jumps`` of a displacement disturbance not counted, as in
+    :func:`check_decoupling`). Recorded on the rollout, not fatal."""
+    finite = np.isfinite(D).all(axis=(1, 2))
+    if not finite.any():
+        return []
+    idx = np.flatnonzero(finite)
+    det = D[finite][:, 0, 0] if D.shape[1] == 1 else np.linalg.det(D[finite])
+    contiguous = np.diff(idx) == 1
+    if len(jumps):
+        contiguous &= ~np.isin(idx[1:], np.asarray(list(jumps), dtype=int))
+    flip = contiguous & (np.sign(det[:-1]) * np.sign(det[1:]) < 0)
+    ks = sorted(set(idx[:-1][flip].tolist()) | set(idx[det == 0].tolist()))
+    return [(int(k), float(t[k])) for k in ks]
+
+
+def check_trial_decoupling(ro, law, d_min: float, d_cond_max: float, where: str, jumps: Sequence[int] = ()) -> None:
+    """The relative-degree rule of a trial: where the law uses D^-1 (:func:`ilcrun.law.feedback.law_uses_D_inverse`)
+    Assumption 1 must hold (:func:`check_decoupling`, a :class:`RelativeDegreeError` otherwise); elsewhere the D(x)
+    crossings are recorded on the rollout (``ro.d_crossings``, :func:`decoupling_crossings`) and the trial stands."""
+    from ilcrun.law.feedback import law_uses_D_inverse
+
+    if law_uses_D_inverse(law):
+        check_decoupling(ro.D, ro.t, d_min, d_cond_max, where, jumps)
+    else:
+        ro.d_crossings = decoupling_crossings(ro.D, ro.t, jumps)
+
+
 def apply_jump(x: np.ndarray, d: Disturbance, n: int, minv: Callable) -> None:
     """A displacement (``q[idx] += delta``) or impulse (``q' += M(q)^-1 p`` with ``p[idx] = delta``, ``minv(q)`` the
     plant's M^-1) disturbance on one lane's state ``x = (q, q', ...)``, in place, at the start of its sample."""

@@ -22,7 +22,7 @@ import numpy as np
 
 from ilcrun.law.feedback import feedback_target
 from ilcrun.law.mixed import MixedILCLaw
-from ilcrun.loop.checks import check_decoupling, displacement_samples
+from ilcrun.loop.checks import check_trial_decoupling, displacement_samples
 from ilcrun.loop.closed_loop import ClosedLoop
 from ilcrun.loop.lanes import Lane
 from ilcrun.loop.rollout import Disturbance, Rollout
@@ -174,13 +174,14 @@ class ILCProblem:
                  noise: np.ndarray | None = None) -> Rollout:
         """One rollout through the closed-loop core. ``noise_of``: whose measurement noise the law sees (trial j's
         stream, ``"evaluation"``'s, or None: no noise), unless ``noise`` gives it. With ``check`` a decoupling
-        failure raises :class:`ilcrun.errors.RelativeDegreeError`."""
+        failure raises :class:`ilcrun.errors.RelativeDegreeError` where the law uses D^-1 (else the crossings are
+        recorded on the rollout, :func:`ilcrun.loop.checks.check_trial_decoupling`)."""
         if noise is None and noise_of is not None:
             noise = self.noise_for(None if noise_of == "evaluation" else int(noise_of))
         ro = self.closed_loop().trial([w], [disturbances], [noise])[0]
         if check:
             b = self.bounds
-            check_decoupling(ro.D, ro.t, b.d_min, b.d_cond_max, where, displacement_samples(disturbances))
+            check_trial_decoupling(ro, self.law, b.d_min, b.d_cond_max, where, displacement_samples(disturbances))
         return ro
 
     # ------------------------------------------------------------------ the initial feedforward

@@ -47,6 +47,7 @@ class Rollout:
     disturbances: list = field(default_factory=list)
     D_plant: np.ndarray | None = None  # (N, m, m) plant decoupling matrix, when the plant is not the controller's model
     noise: np.ndarray | None = None     # (N, p, r+1) measurement noise added to what the law saw
+    d_crossings: list = field(default_factory=list)  # [(k, t_k)] det D(x) sign changes of a law without D^-1
 
     @property
     def valid(self) -> int:

@@ -118,11 +118,14 @@ class TrialMap:
         y_meas = y_val if noise is None else y_val + noise
         e = np.einsum("iab,kbi->ka", law.ups_ff, ro.y_d - y_meas)               # (N, m)
         de = -np.einsum("iab,kbiz->kaz", law.ups_ff, y_jac)                     # (N, m, nz)
-        Lff = law.L_ff(D_val)                                                   # (N, m, m)
-        inc = np.einsum("kab,kb->ka", Lff, e)
-        dl = Lff @ de
-        if law.ff_rule != "arimoto":  # d(D^-1) = -D^-1 dD D^-1:  d(Lff) e = -D^-1 dD (Lff e)
-            dl = dl - np.linalg.solve(D_val, np.einsum("kabz,kb->kaz", D_jac, inc))
+        if law.ff_rule in ("paper", "arimoto"):
+            Lff = law.L_ff(D_val)                                               # (N, m, m)
+            inc = np.einsum("kab,kb->ka", Lff, e)
+            dl = Lff @ de
+            if law.ff_rule != "arimoto":  # d(D^-1) = -D^-1 dD D^-1:  d(Lff) e = -D^-1 dD (Lff e)
+                dl = dl - np.linalg.solve(D_val, np.einsum("kabz,kb->kaz", D_jac, inc))
+        else:  # a rule of ilcrun.rules uses E only (no Lff, no D^-1: it may cross D = 0); T has no Lff part
+            dl = np.zeros_like(de)
         self.Es, self.Ew = np.ascontiguousarray(de[:, :, :d]), np.ascontiguousarray(de[:, :, d:])
         self.Us, self.Uw = u_jac[:, :, :d], u_jac[:, :, d:]
         self.Ls, self.Lw = dl[:, :, :d], dl[:, :, d:]

@@ -33,7 +33,8 @@ class FeedbackController:
         from ilcrun.loop.lanes import Lane
 
         lane = Lane(exp.ctrl, exp.ctrl, exp.output, exp.law, exp.y_d, exp.q0, exp.dt, exp.cfg.divergence.q_max,
-                    exp.cfg.divergence.dq_max, backend="pinocchio", u_lim=getattr(exp, "u_lim", None))
+                    exp.cfg.divergence.dq_max, backend="pinocchio", u_lim=getattr(exp, "u_lim", None),
+                    x_ref=exp.problem.feedback_target())
         self.loop = ClosedLoop([lane], backend="pinocchio")
         self.exp = exp
         self.dt = float(exp.dt)

@@ -158,6 +158,7 @@ class Learner:
         the controller's model from the core's step at each measured state, y from the output map where not measured,
         the composite errors (5) ``e`` (Ups_ff) and ``e_fb`` (Ups_fb) from the measured outputs."""
         from ilcrun.law.mixed import MixedILCLaw
+        from ilcrun.law.feedback import law_uses_D_inverse
         from ilcrun.loop.checks import check_decoupling
         from ilcrun.loop.rollout import Rollout, StepOut
 
@@ -182,7 +183,8 @@ class Learner:
         if ddq is None:
             ymod[:, :, 2] = np.nan
         dv = exp.cfg.divergence   # Assumption 1 along the measured states, as the core checks every trial
-        check_decoupling(D, exp.t, dv.d_min, dv.d_cond_max, trial.source)
+        if law_uses_D_inverse(exp.law):  # a law without D^-1 (pd / state feedback, rules) meets D = 0 unharmed
+            check_decoupling(D, exp.t, dv.d_min, dv.d_cond_max, trial.source)
         y = ymod.copy()
         if trial.y is not None:
             given = np.asarray(trial.y, dtype=float)
