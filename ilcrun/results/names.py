@@ -58,6 +58,9 @@ SWEEP_TEXT = "sweep"                 # sweep: the sweep YAML text
 #: D_plant, or measurement noise, noise) are defined beside the rollout's data type, ilcrun.results.rollout
 #: attributes of a rollout group
 ROLLOUT_ATTRS = ("rms", "diverged", "diverged_at", "reason", "disturbances")
+#: optional attribute of a rollout group: the det D(x) sign changes [[k, t_k], ...] (JSON) of a trial whose law uses
+#: no D^-1 (ilcrun.law.feedback.law_uses_D_inverse), written only when there is one
+ROLLOUT_D_CROSSINGS = "d_crossings"
 
 
 def trial_name(j: int) -> str:

@@ -243,6 +243,8 @@ def write_rollout_group(parent: h5py.Group, name: str, ro, compress: bool = True
     g.attrs["diverged_at"] = np.nan if ro.diverged_at is None else ro.diverged_at
     g.attrs["reason"] = ro.reason
     g.attrs["disturbances"] = json.dumps(ro.disturbances)
+    if getattr(ro, "d_crossings", None):  # a law without D^-1 crossed D(x) = 0: [[k, t_k], ...] (JSON)
+        g.attrs[N.ROLLOUT_D_CROSSINGS] = json.dumps([[int(k), float(tk)] for k, tk in ro.d_crossings])
     return g
 
 
