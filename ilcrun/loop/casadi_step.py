@@ -9,8 +9,8 @@ The step is the core's (module docstring of :mod:`ilcrun.loop.closed_loop`, the 
 2. the law: ``e_fb = c - U0 y - U1 J q' - U2 L2`` with ``L2 = J a0 + J' q'`` (``model``) or ``y''_{k-1}``
    (``previous_step``), ``u = P (w + Gamma Ups_r D^-1 Ups_r^-1 e_fb)`` (``u = w`` with the feedback off), then
    ``u = w + c - Gamma K_s x`` for a pd or state feedback (:mod:`ilcrun.law.feedback`; ``c = Gamma K_s x*(t_k)``,
-   ``Gamma K_s`` in ``par``), then ``u = min(max(u, -limit), limit)`` with ``robot.effort_limits`` (the limits are the last entries of ``par``; a
-   lane without limits has no clip in its function);
+   ``Gamma K_s`` in ``par``), then ``u = min(max(u, -limit), limit)`` with ``robot.effort_limits`` (the limits
+   are the last entries of ``par``; a lane without limits has no clip in its function);
 3. the plant's ``q''_k`` (``a0 + B u`` when the plant is the controller's model and no torque acts, else the plant's
    own factorisation with ``S u + tau_ext``), the measured ``y''_k = J q''_k + J' q'_k``;
 4. RK4 with ``u_k`` (and ``tau_ext,k``) held.
@@ -120,8 +120,8 @@ def lane_key(lane, has_tau: bool, carry_y2: bool = False) -> tuple:
     fb = bool(lane.law.feedback and lane.law.scale_fb != 0.0)
     kind = lane.law.fb_kind
     key = (dynamics_key(lane.ctrl), None if same else dynamics_key(lane.plant), output_key(lane.output),
-           ("state" if kind != "paper" else lane.law.loop) if fb else "off", has_tau, float(lane.dt), lane.law.r, bool(getattr(lane, "jit", False)),
-           bool(carry_y2))
+           ("state" if kind != "paper" else lane.law.loop) if fb else "off", has_tau, float(lane.dt), lane.law.r,
+           bool(getattr(lane, "jit", False)), bool(carry_y2))
     return key + ("saturated",) if _limited(lane) else key
 
 
@@ -224,7 +224,7 @@ class _Compiled:
             if model_loop:
                 u = Pin @ u
         elif sfb:  # pd / state feedback: u = w + c - Gamma K_s x, c = Gamma K_s x*(t_k) (no D^-1)
-            u = w + c - Ksg @ s[:2 * n]
+            u = w + c - Ksg @ s[:2 * n]  # type: ignore[operator]  # sfb: Ksg unpacked above
         else:
             u = w
         if ulim is not None:  # robot.effort_limits: the plant receives clip(u, -limit, limit), as in the core's step

@@ -157,8 +157,8 @@ class Learner:
         D(x_k) of
         the controller's model from the core's step at each measured state, y from the output map where not measured,
         the composite errors (5) ``e`` (Ups_ff) and ``e_fb`` (Ups_fb) from the measured outputs."""
-        from ilcrun.law.mixed import MixedILCLaw
         from ilcrun.law.feedback import law_uses_D_inverse
+        from ilcrun.law.mixed import MixedILCLaw
         from ilcrun.loop.checks import check_decoupling
         from ilcrun.loop.rollout import Rollout, StepOut
 
