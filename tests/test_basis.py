@@ -271,6 +271,14 @@ def test_basis_run_records_the_basis_and_reruns_and_continues(tmp_path):
         rms = f["summary/rms"][()]
     r = runner.invoke(app, ["rerun", str(out), "-o", str(tmp_path / "again.h5")])
     assert r.exit_code == 0 and "identical" in r.output, r.output
+    # `ilcrun learn` (real_arm.Learner) from trial 0 of the file gives the feedforward trial 1 used
+    r = runner.invoke(app, ["learn", str(cfg), str(out), "--trial", "0", "-o", str(tmp_path / "next.csv"), "-q"])
+    assert r.exit_code == 0, r.output
+    lines = (tmp_path / "next.csv").read_text().splitlines()
+    nxt = np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]])[:, 1:]
+    with h5py.File(out, "r") as f:
+        stored = f["iterations/0001/u_ff"][()]
+    assert np.abs(nxt - stored).max() <= 1e-12 * np.abs(stored).max()
     r = runner.invoke(app, ["continue", str(out), "--iterations", "1", "-o", str(tmp_path / "more.h5")])
     assert r.exit_code == 0, r.output
     with h5py.File(tmp_path / "more.h5", "r") as f:
@@ -294,3 +302,36 @@ def test_files_without_a_basis_keep_their_resolved_config():
     lc = config_from_dict(rule_raw("norm_optimal", **{"controller.learning.basis": {"knot_spacing": 0.05}}), None, "x")
     assert json.loads(lc.resolved_json())["controller"]["learning"]["basis"] == {"kind": "bspline",
                                                                                  "knot_spacing": 0.05, "degree": 3}
+
+
+# ---------------------------------------------------------------------------------------------- across D = 0
+def soft_two_link_raw(**changes) -> dict:
+    """The shipped two-link arm with soft springs [0.2, 0.2] to y_f = pi/4 (every rest-to-rest motion crosses
+    D(q) = 0 at |q2| = pi/2), shoulder PD kp = 1.5 (no D^-1), norm-optimal on the position error over cubic
+    B-splines; 4 s horizon, dt = 0.01 s (short)."""
+    raw = rule_raw("norm_optimal", **{
+        "robot.stiffness": [0.2, 0.2], "reference.yf": ["pi/4"], "reference.tf": 3.0, "horizon": 4.0, "dt": 0.01,
+        "disturbances": [], "iterations": 4, "evaluation": False,
+        "controller.gain_rule": "paper",
+        "controller.feedback": {"enabled": True, "kind": "pd", "kp": 1.5, "kd": 0.1, "upsilon": [40, 15, 1],
+                                "scale": 1.0, "loop": "previous_step"},
+        "controller.learning": {"Q": 1.0, "S": 0.01, "cg_iterations": 300, "cg_tol": 1e-10,
+                                "basis": {"knot_spacing": 0.1}}})
+    raw.update(changes)
+    return raw
+
+
+def test_a_d_crossing_case_learns_with_the_basis():
+    """D(q) = C M^-1(q) S (CRBA, computed here from the recorded poses) changes sign in every trial; the run does not
+    stop there (the law uses no D^-1) and the RMS falls at every trial, below 2e-3 rad within four trials."""
+    exp = exp_of(soft_two_link_raw())
+    res = exp.run()
+    assert res.status == "complete"
+    arm = exp.ctrl
+    C = np.array([[1.0, 1.0]])
+    for ro in res.iterations:
+        D = np.array([(C @ np.linalg.solve(arm.mass_matrix(q), arm.S))[0, 0] for q in ro.q[::5]])
+        assert D.min() < 0 < D.max(), (D.min(), D.max())
+    rms = res.rms
+    assert np.all(np.diff(rms) < 0), rms
+    assert rms[-1] <= 2e-3 < rms[0], rms

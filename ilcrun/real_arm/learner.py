@@ -82,7 +82,8 @@ class Learner:
         return list(self.exp.ctrl.actuated)
 
     def initial_feedforward(self) -> np.ndarray:
-        """w_0 (N, m): the config's u0 (a constant or the quasi-static input)."""
+        """w_0 (N, m): the config's u0 (a constant or the quasi-static input; projected onto the basis when
+        ``controller.learning.basis`` is configured)."""
         return self.exp.initial_feedforward()
 
     def controller(self, w: np.ndarray) -> FeedbackController:

@@ -72,7 +72,8 @@ The weights keep their per-sample meaning, the costs are the same sums over the 
                                         + ||Phi theta||_R^2
                    <=>  Phi^T (E^T Q E + S + R) Phi dtheta = -Phi^T (E^T Q e_j + R w_j)   (CG on theta)
                    (with G = -E: theta_{j+1} = theta_j + (Phi^T G^T Q G Phi + S_Phi + R_Phi)^-1
-                                                          (Phi^T G^T Q e_j - R_Phi theta_j),  X_Phi = Phi^T X Phi)
+                                                          (Phi^T G^T Q e_j - R_Phi theta_j),  X_Phi = Phi^T X Phi,
+                    for w_j = Phi theta_j; the code solves for the increment dtheta, which needs no theta_j)
     gradient:      w_{j+1} = w_j - beta P (E^T Q e_j + R w_j),   P = Phi (Phi^T Phi)^-1 Phi^T
                    (theta_{j+1} = theta_j - beta (Phi^T Phi)^-1 Phi^T (E^T Q e_j + R w_j): the steepest descent of
                    the cost restricted to the span, in the samples' metric, so beta keeps its meaning;
@@ -87,12 +88,13 @@ The weights keep their per-sample meaning, the costs are the same sums over the 
 
 The Q-filter composes as without a basis (on ``w_j + Phi dtheta`` or on the increment ``Phi dtheta``); it leaves
 the span, so with a Q-filter ``w_j`` is in general not ``Phi theta_j``, which the increments above do not need.
-The initial feedforward is projected onto the span by least squares (:meth:`ILCProblem.initial_feedforward`), so
-without a Q-filter every ``w_j`` is ``Phi theta_j``. Why a basis helps (measured in the docs): on a non-minimum-phase
-output the lifted ``E`` has singular values that go to zero with the samples of the NMP directions; a rule that
-inverts ``E`` sample by sample (an inverse-based gain) has no monotone convergence there, the norm-optimal step is
-bounded by the weight ``S`` and converges, slowly in those directions; a smooth basis of ``n_b << N`` coefficients
-keeps the high-frequency part of the update out (the inverse's part) and the update small.
+The initial feedforward is projected onto the span by least squares
+(:meth:`ilcrun.loop.problem.ILCProblem.initial_feedforward`), so without a Q-filter every ``w_j`` is
+``Phi theta_j``. What a basis changes (``benchmarks/basis_learning.py``, docs/explanation/learning-rules.md): on a
+non-minimum-phase output ``E`` has small singular values in the directions of the right-half-plane zeros; an update
+that inverts the plant there is large and rough, the norm-optimal step is bounded by ``S`` and converges, slowly in
+those directions. With a small ``S`` the per-sample feedforward gathers a rough part trial after trial that buys
+little error; a smooth basis of ``n_b << N`` coefficients cannot hold it and keeps the update small.
 
 Input limits (``robot.effort_limits``) saturate the plant's input inside the core's step for every rule;
 :func:`saturation` is what the result file records per trial.
