@@ -234,3 +234,25 @@ def test_kappa_rule_scales_the_pd_gain():
     g = pr.law.scale_fb
     assert 0 < g and g * 1.5 <= 1.0 + 1e-12    # within kappa: ||K - K_fb|| = g kp
     assert (g + 0.1) * 1.5 > 1.0                # the largest such grid point
+
+
+@pytest.mark.parametrize("backend", ["pinocchio", "casadi"])
+def test_a_lockstep_batch_of_paper_and_pd_lanes_runs_each_lane_as_alone(backend):
+    from ilcrun.loop.closed_loop import ClosedLoop
+
+    def prob(**fb):
+        raw = soft_raw(**fb)
+        raw["robot"]["stiffness"] = [0.5, 0.5]
+        raw["horizon"], raw["dt"], raw["reference"]["tf"] = 1.5, 0.005, 1.0
+        return problem_of(raw, backend=backend)
+
+    probs = [prob(scale=-0.5), prob(kind="pd", kp=1.0, kd=0.2, loop="model"), prob(kind="state", loop="model")]
+    lanes = [p.lane() for p in probs]
+    ws = [p.initial_feedforward() for p in probs]
+    together = ClosedLoop(lanes).trial(ws)
+    for p, lane, w, ro in zip(probs, lanes, ws, together):
+        alone = ClosedLoop([lane]).trial([w])[0]
+        assert not alone.diverged
+        np.testing.assert_allclose(ro.q, alone.q, atol=1e-12, rtol=0)
+        np.testing.assert_allclose(ro.u, alone.u, atol=1e-12, rtol=0)
+    assert np.abs(together[1].u - together[0].u).max() > 1e-3   # the kinds act differently
