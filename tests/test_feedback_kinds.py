@@ -250,9 +250,28 @@ def test_a_lockstep_batch_of_paper_and_pd_lanes_runs_each_lane_as_alone(backend)
     lanes = [p.lane() for p in probs]
     ws = [p.initial_feedforward() for p in probs]
     together = ClosedLoop(lanes).trial(ws)
-    for p, lane, w, ro in zip(probs, lanes, ws, together):
+    for lane, w, ro in zip(lanes, ws, together):
         alone = ClosedLoop([lane]).trial([w])[0]
         assert not alone.diverged
         np.testing.assert_allclose(ro.q, alone.q, atol=1e-12, rtol=0)
         np.testing.assert_allclose(ro.u, alone.u, atol=1e-12, rtol=0)
     assert np.abs(together[1].u - together[0].u).max() > 1e-3   # the kinds act differently
+
+
+@pytest.mark.parametrize("kind", ["pd", "state"])
+def test_the_certificate_tangent_predicts_pd_and_state_trials(kind):
+    """The trial map's tangent (certificate, rules) through a pd / state feedback against central differences of
+    real trials and updates (tests/reference.py)."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from reference import assert_trial_map_predicts
+
+    fb = {"kind": kind, "loop": "model"}
+    if kind == "pd":
+        fb.update(kp=1.0, kd=0.2)
+    raw = soft_raw(**fb)
+    raw["robot"]["stiffness"] = [0.5, 0.5]
+    raw["horizon"], raw["dt"], raw["reference"]["tf"] = 1.5, 0.005, 1.0
+    pr = problem_of(raw)
+    assert_trial_map_predicts(pr, pr.initial_feedforward(), 3)

@@ -84,14 +84,15 @@ class Linearisation:
         return _sort(np.where(np.abs(lam.imag) < 1e-9, lam.real + 0j, lam))
 
 
-def _held_reference_loop(plant, ctrl, output, laws, y_f, q, dt, backend: str = "pinocchio"):
-    """A one-sample closed loop of the core with the reference held at (y_f, 0, 0), one lane per law, on ``backend``."""
+def _held_reference_loop(plant, ctrl, output, laws, y_f, q, dt, backend: str = "pinocchio", x_ref=None):
+    """A one-sample closed loop of the core with the reference held at (y_f, 0, 0), one lane per law, on ``backend``;
+    a pd / state feedback targets ``x_ref`` (1, 2n), by default the controller's model's equilibrium at y_f found
+    from ``q``."""
     laws = laws if isinstance(laws, (list, tuple)) else [laws]
     yd = np.zeros((1, len(y_f), laws[0].r + 1))
     yd[0, :, 0] = y_f
     q = np.asarray(q, dtype=float)
-    x_ref = None
-    if any(law.state_gain is not None for law in laws):  # pd / state: x* = the controller's model's pose at y_f
+    if x_ref is None and any(law.state_gain is not None for law in laws):  # pd / state: the model's pose at y_f
         qs = q if ctrl is plant else find_equilibrium(ctrl, output, np.asarray(y_f, float), q,
                                                       "the closed loop's rest point").q
         x_ref = np.concatenate([qs, np.zeros_like(qs)])[None]
@@ -262,8 +263,9 @@ def closed_loop_equilibrium(problem: ILCProblem, w: np.ndarray, guess: np.ndarra
     constant feedforward w and the reference held at y_f: the plant's acceleration at (q, 0, y''_prev = 0) is zero
     (scipy root, hybr with its own difference Jacobian)."""
     n, p = problem.plant.n, problem.output.p
+    xr = problem.feedback_target()
     loop = _held_reference_loop(problem.plant, problem.ctrl, problem.output, problem.law, problem.y_d[-1, :, 0],
-                                problem.q0, problem.dt)
+                                problem.q0, problem.dt, x_ref=None if xr is None else xr[-1:])
     W, c, Y2 = np.asarray(w, dtype=float)[None], loop.c[0], np.zeros((1, p))
 
     def fun(q):

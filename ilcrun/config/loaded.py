@@ -72,14 +72,19 @@ class LoadedConfig:
 
 def dump_config(cfg: "ExperimentConfig") -> dict:
     """The validated config as JSON data (``/config_resolved``). The fields added with the learning rules and input
-    limits (``robot.effort_limits``, ``controller.learning``) are left out while they have their defaults and
-    do not matter (no limits; the paper's or the arimoto rule), so that the files of existing configs stay as they
+    limits (``robot.effort_limits``, ``controller.learning``) and the feedback kinds (``controller.feedback.kind``,
+    ``kp``, ``kd``, ``gains``, ``lqr``) are left out while they have their defaults and do not matter (no limits;
+    the paper's or the arimoto rule; the paper's feedback), so that the files of existing configs stay as they
     were and older files rerun identically."""
     d = cfg.model_dump(mode="json")
     if d["robot"].get("effort_limits") is None:
         d["robot"].pop("effort_limits", None)
     if cfg.controller.feedforward.rule in ("paper", "arimoto") and cfg.controller.learning == LearningConfig():
         d["controller"].pop("learning", None)
+    fb, fbd = cfg.controller.feedback, d["controller"]["feedback"]
+    if fb.kind == "paper" and fb.kp is None and fb.kd == 0.0 and fb.gains is None and fb.lqr is None:
+        for k in ("kind", "kp", "kd", "gains", "lqr"):  # the feedback kinds' fields at their defaults
+            fbd.pop(k, None)
     return d
 
 

@@ -233,8 +233,8 @@ class MixedILCLaw:
             "loop": self.loop,
             "ups_fb": self.ups_fb.tolist(),
             "ups_ff": self.ups_ff.tolist(),
-            "feedback_kind": self.fb_kind,
-            **({} if self.fb_kind == "paper" else {
+            **({} if self.fb_kind == "paper" else {  # the paper's description as it was (older files rerun equal)
+                "feedback_kind": self.fb_kind,
                 "feedback_design": None if self.fb_design is None else self.fb_design.describe(),
                 "feedback_gain": None if self.fb_gain is None else np.asarray(self.fb_gain).tolist(),
                 "feedback_equation": "u = w - scale_fb K_s (x - x*(t)), x* the quasi-static path"}),
