@@ -224,16 +224,22 @@ def test_config_errors_are_one_line():
         problem_of(soft_raw(kind="pd", kp=1.0, kd=[1.0, 2.0]))
 
 
-def test_kappa_rule_scales_the_pd_gain():
-    raw = soft_raw(kind="pd", kp=1.5, kd=0.3, loop="model")
+@pytest.mark.parametrize("kind", ["pd", "state"])
+def test_kappa_rule_scales_the_feedback_gain(kind):
+    """gain_rule kappa on a pd / state feedback: the largest positive grid scale g with g ||S K_s[:, :n]|| <= kappa
+    (pd: g kp) whose final equilibrium is stable."""
+    fb = {"kind": kind, "loop": "model"}
+    fb.update({"kp": 1.5, "kd": 0.3} if kind == "pd" else {"gains": [[2.0, -0.5, 0.7, 0.1]]})
+    raw = soft_raw(**fb)
     raw["robot"]["stiffness"] = [0.5, 0.5]
     raw["controller"]["gain_rule"] = "kappa"
     raw["controller"]["kappa"] = 1.0
     raw["controller"]["kappa_search"] = {"scale_min": -1.0, "scale_max": 1.0, "num": 21}
     pr = problem_of(raw)
     g = pr.law.scale_fb
-    assert 0 < g and g * 1.5 <= 1.0 + 1e-12    # within kappa: ||K - K_fb|| = g kp
-    assert (g + 0.1) * 1.5 > 1.0                # the largest such grid point
+    stiff = 1.5 if kind == "pd" else float(np.hypot(2.0, 0.5))   # ||S K_s[:, :n]||_2 by hand
+    assert 0 < g and g * stiff <= 1.0 + 1e-12    # within kappa
+    assert (g + 0.1) * stiff > 1.0               # the largest such grid point
 
 
 @pytest.mark.parametrize("backend", ["pinocchio", "casadi"])
