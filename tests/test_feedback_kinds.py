@@ -162,11 +162,11 @@ def test_both_backends_agree_on_a_trial(kind):
 def test_pd_trial_input_is_the_pd_law_about_the_quasi_static_path():
     """u_k = w_k + g (kp (q*_1 - q_1) + kd (q*_1' - q_1')) at every sample, q* from the quasi-static path."""
     raw = soft_raw(kind="pd", kp=1.5, kd=0.3, scale=0.5, loop="model")
-    raw["horizon"] = 4.0
+    raw["horizon"], raw["dt"], raw["reference"]["tf"] = 2.0, 0.004, 1.5
     pr = problem_of(raw)
-    w = pr.initial_feedforward()
-    ro = pr.closed_loop().trial([w])[0]
     path = pr.quasi_static_path()
+    w = path.input_on(pr.t, pr.reference)
+    ro = pr.closed_loop().trial([w])[0]
     qs = np.interp(ro.t, path.at, path.q[:, 0])
     dqs = np.gradient(qs, ro.t)
     u = w[:, 0] + 0.5 * (1.5 * (qs - ro.q[:, 0]) + 0.3 * (dqs - ro.dq[:, 0]))
@@ -249,7 +249,7 @@ def test_a_lockstep_batch_of_paper_and_pd_lanes_runs_each_lane_as_alone(backend)
     def prob(**fb):
         raw = soft_raw(**fb)
         raw["robot"]["stiffness"] = [0.5, 0.5]
-        raw["horizon"], raw["dt"], raw["reference"]["tf"] = 1.5, 0.005, 1.0
+        raw["horizon"], raw["dt"], raw["reference"]["tf"] = 1.0, 0.005, 0.8
         return problem_of(raw, backend=backend)
 
     probs = [prob(scale=-0.5), prob(kind="pd", kp=1.0, kd=0.2, loop="model"), prob(kind="state", loop="model")]
