@@ -10,6 +10,7 @@ augmented system, and the LQR gain from scipy's Riccati solver on that open loop
 from __future__ import annotations
 
 import copy
+import json
 from pathlib import Path
 
 import numpy as np
@@ -281,3 +282,33 @@ def test_the_certificate_tangent_predicts_pd_and_state_trials(kind):
     raw["horizon"], raw["dt"], raw["reference"]["tf"] = 1.5, 0.005, 1.0
     pr = problem_of(raw)
     assert_trial_map_predicts(pr, pr.initial_feedforward(), 3)
+
+
+@pytest.mark.slow
+def test_run_of_a_pd_law_through_the_D_crossing_end_to_end(tmp_path):
+    """`ilcrun run` of the soft case with a pd feedback and norm_optimal: exit 0, every trial in the file with its
+    D crossings recorded; the same with the paper's feedback stops with the relative-degree verdict (exit 1)."""
+    import h5py
+    from typer.testing import CliRunner
+
+    from ilcrun.cli import app
+
+    raw = soft_raw(kind="pd", kp=1.5, kd=0.1, loop="model")
+    raw["controller"]["feedforward"].update(rule="norm_optimal", upsilon=[1, 0, 0])
+    raw["iterations"] = 2
+    cfg = tmp_path / "soft_pd.yaml"
+    cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
+    out = tmp_path / "soft_pd.h5"
+    r = CliRunner().invoke(app, ["run", str(cfg), "-q", "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    with h5py.File(out) as f:
+        for j in ("0000", "0001"):
+            g = f["iterations"][j]
+            crossings = json.loads(g.attrs["d_crossings"])
+            k = crossings[0][0]
+            assert np.sign(g["D"][k, 0, 0]) != np.sign(g["D"][k + 1, 0, 0])
+    raw = soft_raw(scale=0.5)
+    raw["iterations"] = 1
+    cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
+    r = CliRunner().invoke(app, ["run", str(cfg), "-q", "-o", str(tmp_path / "paper.h5")])
+    assert r.exit_code == 1 and "relative degree lost" in r.output, r.output
