@@ -10,6 +10,7 @@ augmented system, and the LQR gain from scipy's Riccati solver on that open loop
 from __future__ import annotations
 
 import copy
+import json
 from pathlib import Path
 
 import numpy as np
@@ -162,11 +163,11 @@ def test_both_backends_agree_on_a_trial(kind):
 def test_pd_trial_input_is_the_pd_law_about_the_quasi_static_path():
     """u_k = w_k + g (kp (q*_1 - q_1) + kd (q*_1' - q_1')) at every sample, q* from the quasi-static path."""
     raw = soft_raw(kind="pd", kp=1.5, kd=0.3, scale=0.5, loop="model")
-    raw["horizon"] = 4.0
+    raw["horizon"], raw["dt"], raw["reference"]["tf"] = 2.0, 0.004, 1.5
     pr = problem_of(raw)
-    w = pr.initial_feedforward()
-    ro = pr.closed_loop().trial([w])[0]
     path = pr.quasi_static_path()
+    w = path.input_on(pr.t, pr.reference)
+    ro = pr.closed_loop().trial([w])[0]
     qs = np.interp(ro.t, path.at, path.q[:, 0])
     dqs = np.gradient(qs, ro.t)
     u = w[:, 0] + 0.5 * (1.5 * (qs - ro.q[:, 0]) + 0.3 * (dqs - ro.dq[:, 0]))
@@ -224,13 +225,90 @@ def test_config_errors_are_one_line():
         problem_of(soft_raw(kind="pd", kp=1.0, kd=[1.0, 2.0]))
 
 
-def test_kappa_rule_scales_the_pd_gain():
-    raw = soft_raw(kind="pd", kp=1.5, kd=0.3, loop="model")
+@pytest.mark.parametrize("kind", ["pd", "state"])
+def test_kappa_rule_scales_the_feedback_gain(kind):
+    """gain_rule kappa on a pd / state feedback: the largest positive grid scale g with g ||S K_s[:, :n]|| <= kappa
+    (pd: g kp) whose final equilibrium is stable."""
+    fb = {"kind": kind, "loop": "model"}
+    fb.update({"kp": 1.5, "kd": 0.3} if kind == "pd" else {"gains": [[2.0, -0.5, 0.7, 0.1]]})
+    raw = soft_raw(**fb)
     raw["robot"]["stiffness"] = [0.5, 0.5]
     raw["controller"]["gain_rule"] = "kappa"
     raw["controller"]["kappa"] = 1.0
     raw["controller"]["kappa_search"] = {"scale_min": -1.0, "scale_max": 1.0, "num": 21}
     pr = problem_of(raw)
     g = pr.law.scale_fb
-    assert 0 < g and g * 1.5 <= 1.0 + 1e-12    # within kappa: ||K - K_fb|| = g kp
-    assert (g + 0.1) * 1.5 > 1.0                # the largest such grid point
+    stiff = 1.5 if kind == "pd" else float(np.hypot(2.0, 0.5))   # ||S K_s[:, :n]||_2 by hand
+    assert 0 < g and g * stiff <= 1.0 + 1e-12    # within kappa
+    assert (g + 0.1) * stiff > 1.0               # the largest such grid point
+
+
+@pytest.mark.parametrize("backend", ["pinocchio", "casadi"])
+def test_a_lockstep_batch_of_paper_and_pd_lanes_runs_each_lane_as_alone(backend):
+    from ilcrun.loop.closed_loop import ClosedLoop
+
+    def prob(**fb):
+        raw = soft_raw(**fb)
+        raw["robot"]["stiffness"] = [0.5, 0.5]
+        raw["horizon"], raw["dt"], raw["reference"]["tf"] = 1.0, 0.005, 0.8
+        return problem_of(raw, backend=backend)
+
+    probs = [prob(scale=-0.5), prob(kind="pd", kp=1.0, kd=0.2, loop="model"), prob(kind="state", loop="model")]
+    lanes = [p.lane() for p in probs]
+    ws = [p.initial_feedforward() for p in probs]
+    together = ClosedLoop(lanes).trial(ws)
+    for lane, w, ro in zip(lanes, ws, together):
+        alone = ClosedLoop([lane]).trial([w])[0]
+        assert not alone.diverged
+        np.testing.assert_allclose(ro.q, alone.q, atol=1e-12, rtol=0)
+        np.testing.assert_allclose(ro.u, alone.u, atol=1e-12, rtol=0)
+    assert np.abs(together[1].u - together[0].u).max() > 1e-3   # the kinds act differently
+
+
+@pytest.mark.parametrize("kind", ["pd", "state"])
+def test_the_certificate_tangent_predicts_pd_and_state_trials(kind):
+    """The trial map's tangent (certificate, rules) through a pd / state feedback against central differences of
+    real trials and updates (tests/reference.py)."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from reference import assert_trial_map_predicts
+
+    fb = {"kind": kind, "loop": "model"}
+    if kind == "pd":
+        fb.update(kp=1.0, kd=0.2)
+    raw = soft_raw(**fb)
+    raw["robot"]["stiffness"] = [0.5, 0.5]
+    raw["horizon"], raw["dt"], raw["reference"]["tf"] = 1.5, 0.005, 1.0
+    pr = problem_of(raw)
+    assert_trial_map_predicts(pr, pr.initial_feedforward(), 3)
+
+
+@pytest.mark.slow
+def test_run_of_a_pd_law_through_the_D_crossing_end_to_end(tmp_path):
+    """`ilcrun run` of the soft case with a pd feedback and norm_optimal: exit 0, every trial in the file with its
+    D crossings recorded; the same with the paper's feedback stops with the relative-degree verdict (exit 1)."""
+    import h5py
+    from typer.testing import CliRunner
+
+    from ilcrun.cli import app
+
+    raw = soft_raw(kind="pd", kp=1.5, kd=0.1, loop="model")
+    raw["controller"]["feedforward"].update(rule="norm_optimal", upsilon=[1, 0, 0])
+    raw["iterations"] = 2
+    cfg = tmp_path / "soft_pd.yaml"
+    cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
+    out = tmp_path / "soft_pd.h5"
+    r = CliRunner().invoke(app, ["run", str(cfg), "-q", "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    with h5py.File(out) as f:
+        for j in ("0000", "0001"):
+            g = f["iterations"][j]
+            crossings = json.loads(g.attrs["d_crossings"])
+            k = crossings[0][0]
+            assert np.sign(g["D"][k, 0, 0]) != np.sign(g["D"][k + 1, 0, 0])
+    raw = soft_raw(scale=0.5)
+    raw["iterations"] = 1
+    cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
+    r = CliRunner().invoke(app, ["run", str(cfg), "-q", "-o", str(tmp_path / "paper.h5")])
+    assert r.exit_code == 1 and "relative degree lost" in r.output, r.output
