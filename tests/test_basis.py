@@ -138,6 +138,23 @@ def test_basis_norm_optimal_matches_its_closed_form_on_a_linear_loop(tmp_path, b
     assert 0.95 * lam <= 1.0 / exp_a.rule.stats.residual <= lam * (1 + 1e-9)
 
 
+def test_basis_model_free_step_is_the_projected_probe_gradient(tmp_path):
+    """On a linear loop the probes give Rev E Rev (Q e) exactly; with a basis the step is projected:
+    w+ = w - beta P Rev E Rev (Q e), P = Phi (Phi^T Phi)^-1 Phi^T (no R)."""
+    raw = linear_raw(tmp_path, "pinocchio", **{"controller.feedforward.rule": "model_free",
+                                               "controller.learning": {"Q": 2.0, "beta": 0.5, "alpha": 0.1,
+                                                                       "basis": {"knot_spacing": 0.05}}})
+    exp = exp_of(raw)
+    E, _ = lifted_error_map(exp)
+    Phi = exp.problem.basis.Phi.toarray()
+    P = Phi @ np.linalg.solve(Phi.T @ Phi, Phi.T)
+    w = np.full((exp.N, 1), 0.2)
+    ro = exp.simulate(w, [], "trial")
+    Qe = 2.0 * ro.e[:, 0]
+    want = w[:, 0] - 0.5 * P @ (E @ Qe[::-1])[::-1]
+    np.testing.assert_allclose(exp.next_feedforward(ro, 0)[:, 0], want, atol=1e-9)
+
+
 def test_basis_constrained_keeps_coefficients_and_samples_in_the_box(tmp_path):
     """The constrained rule on the coefficients: |theta| <= limit, hence |Phi theta| <= limit (convex hull)."""
     lim = 0.25
@@ -161,7 +178,8 @@ def test_initial_feedforward_is_projected_and_its_residual_recorded(tmp_path):
     raw = rule_raw("norm_optimal", **{"controller.learning.basis": {"knot_spacing": 0.1}, "iterations": 1})
     exp = exp_of(raw)
     b = exp.problem.basis
-    u_qs = exp.quasi_static_input()
+    u_qs = exp.problem.initial_input()          # the quasi-static input (cached), before the projection
+    np.testing.assert_array_equal(u_qs, exp_of(rule_raw("norm_optimal")).initial_feedforward())
     w0 = exp.initial_feedforward()
     np.testing.assert_allclose(w0, b.lift(np.linalg.lstsq(b.Phi.toarray(), u_qs, rcond=None)[0]), atol=1e-10)
     res = exp.problem.initial_projection_residual()
@@ -171,8 +189,6 @@ def test_initial_feedforward_is_projected_and_its_residual_recorded(tmp_path):
     exp_c = exp_of({**raw, "u0": [0.3]})
     np.testing.assert_allclose(exp_c.initial_feedforward(), 0.3, atol=1e-13)
     assert exp_c.problem.initial_projection_residual()[0] <= 1e-13
-    # without a basis nothing changes: w0 is the quasi-static input itself
-    np.testing.assert_array_equal(exp_of(rule_raw("norm_optimal")).initial_feedforward(), u_qs)
 
 
 # ---------------------------------------------------------------------------------------------- NMP case learns

@@ -72,10 +72,10 @@ class LoadedConfig:
 
 def dump_config(cfg: "ExperimentConfig") -> dict:
     """The validated config as JSON data (``/config_resolved``). The fields added with the learning rules and input
-    limits (``robot.effort_limits``, ``controller.learning``) and the feedback kinds (``controller.feedback.kind``,
-    ``kp``, ``kd``, ``gains``, ``lqr``) are left out while they have their defaults and do not matter (no limits;
-    the paper's or the arimoto rule; the paper's feedback), so that the files of existing configs stay as they
-    were and older files rerun identically."""
+    limits (``robot.effort_limits``, ``controller.learning``; its ``basis`` when none) and the feedback kinds
+    (``controller.feedback.kind``, ``kp``, ``kd``, ``gains``, ``lqr``) are left out while they have their defaults
+    and do not matter (no limits; the paper's or the arimoto rule; the paper's feedback), so that the files of
+    existing configs stay as they were and older files rerun identically."""
     d = cfg.model_dump(mode="json")
     if d["robot"].get("effort_limits") is None:
         d["robot"].pop("effort_limits", None)

@@ -203,10 +203,11 @@ class ILCProblem:
         :func:`ilcrun.model.equilibrium.cached_quasi_static_input`). With a basis (``controller.learning.basis``)
         its least-squares projection onto the span, ``w_0 = Phi theta_0``, ``theta_0 = (Phi^T Phi)^-1 Phi^T u_0``
         (:mod:`ilcrun.law.basis`; :meth:`initial_projection_residual` is what the projection changed)."""
-        w = self._initial_input()
+        w = self.initial_input()
         return w if self.basis is None else self.basis.project(w)
 
-    def _initial_input(self) -> np.ndarray:
+    def initial_input(self) -> np.ndarray:
+        """u_0 (N, m) before any projection: the constant u0 or the (cached) quasi-static input."""
         if self.u0 is None:
             return cached_quasi_static_input(self.ctrl, self.output, self.reference, self.t, self.q0,
                                              self.reference_tf).copy()
@@ -217,5 +218,5 @@ class ILCProblem:
         0 up to rounding for a constant u0: constants are in the span)."""
         if self.basis is None:
             return None
-        u = self._initial_input()
+        u = self.initial_input()
         return np.abs(u - self.basis.project(u)).max(axis=0)
