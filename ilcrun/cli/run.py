@@ -263,6 +263,13 @@ def print_analysis(an, exp) -> None:
             f"gain_rule kappa chose Gamma_fb = {exp.law.scale_fb:.4g} (stable final equilibrium within "
             f"kappa), but the learning certificate says '{c.verdict}': the rule does not make learning converge",
         )
+    basis = getattr(exp.problem, "basis", None)
+    if basis is not None:  # controller.learning.basis: what the feedforward is (ilcrun.law.basis)
+        res = exp.problem.initial_projection_residual()
+        notes.append(f"feedforward w = Phi theta over {basis.size} cubic B-splines per input" if basis.degree == 3
+                     else f"feedforward w = Phi theta over {basis.size} B-splines of degree {basis.degree} per input")
+        notes[-1] += (f" (knots every {basis.spacing:.4g} s); u0 projected onto them by least squares, largest "
+                      f"change {float(np.max(res)):.2g} N m")
     for note in notes:
         console.print(f"note: {note}", markup=False, soft_wrap=True)
 
