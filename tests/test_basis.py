@@ -276,8 +276,10 @@ def test_basis_run_records_the_basis_and_reruns_and_continues(tmp_path):
     raw = rule_raw("norm_optimal", **{"controller.learning.basis": {"knot_spacing": 0.05}, "iterations": 2})
     cfg = _cfg(tmp_path, raw)
     out = tmp_path / "b.h5"
-    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(out)])
+    r = runner.invoke(app, ["run", str(cfg), "-o", str(out)])
     assert r.exit_code == 0, r.output
+    assert "feedforward w = Phi theta over 43 cubic B-splines per input (knots every 0.05 s)" in " ".join(
+        r.output.split()), r.output
     with h5py.File(out, "r") as f:
         g = f["law/basis"]
         assert g.attrs["kind"] == "bspline" and g.attrs["degree"] == 3
