@@ -142,9 +142,13 @@ def _finish(pid: int, rfd: int) -> dict:
 def main() -> None:
     import h5py  # noqa: F401 - imported once here, shared by every child
 
+    import ilcrun.analysis.run  # noqa: F401 - the commands import these inside (after validating their input)
     import ilcrun.cli  # noqa: F401
+    import ilcrun.experiment.experiment  # noqa: F401
     import ilcrun.loop.closed_loop  # noqa: F401
-    import ilcrun.sweep  # noqa: F401
+    import ilcrun.results  # noqa: F401
+    import ilcrun.sweep.run  # noqa: F401
+    import ilcrun.sweep.work  # noqa: F401
 
     out = sys.stdout
     out.write("ready\n")

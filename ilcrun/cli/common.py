@@ -5,12 +5,12 @@ Each command module imports this at its top; none imports another command module
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 from pathlib import Path
 from typing import Any, NoReturn, Sequence
 
-import numpy as np
 import typer
 from rich.console import Console
 from rich.markup import escape
@@ -32,6 +32,15 @@ def fail(exc: BaseException, code: int) -> NoReturn:
     if getattr(exc, "hard", False):
         hard_exit(code)
     raise typer.Exit(code)
+
+
+def require_existing(path: Path, hint: str = "") -> None:
+    """A missing input file ends the command at once with ``PATH: file not found<hint>`` (exit 2), before the
+    command imports the numerical stack to read it (the readers say the same, and more for a damaged file)."""
+    if not os.path.lexists(path):
+        from ilcrun.errors import IlcrunError
+
+        fail(IlcrunError(f"{path}: file not found{hint}"), 2)
 
 
 def hard_exit(code: int) -> NoReturn:
@@ -101,8 +110,9 @@ def finite_or_null(x: Any) -> Any:
         return {k: finite_or_null(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [finite_or_null(v) for v in x]
-    if isinstance(x, (float, np.floating)):
-        return float(x) if np.isfinite(x) else None
-    if isinstance(x, (np.integer, np.bool_)):
+    np = sys.modules.get("numpy")  # a numpy value exists only once numpy is imported: not imported here for it
+    if isinstance(x, float) or (np is not None and isinstance(x, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    if np is not None and isinstance(x, (np.integer, np.bool_)):
         return x.item()
     return x

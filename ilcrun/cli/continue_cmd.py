@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from ilcrun.cli.common import console, err_console, fail, task_progress
+from ilcrun.cli.common import console, err_console, fail, require_existing, task_progress
 from ilcrun.cli.signals import exit_code
 from ilcrun.cli.tables import print_trials
 
@@ -34,6 +34,7 @@ def register(app: typer.Typer) -> None:
                                    help="Replace an existing output file (only once the continued run has finished)."),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar."),
     ) -> None:
+        require_existing(result, "; continue needs the result file of one `ilcrun run`")
         from rich.markup import escape
         from rich.text import Text
 

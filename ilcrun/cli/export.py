@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from ilcrun.cli.common import console, fail, place_text
+from ilcrun.cli.common import console, fail, place_text, require_existing
 from ilcrun.cli.signals import exit_code
 
 _HELP = (
@@ -46,6 +46,7 @@ def register(app: typer.Typer) -> None:
         force: bool = typer.Option(False, "--force", help="Replace an existing output file."),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="Print nothing but errors."),
     ) -> None:
+        require_existing(result)
         from rich.text import Text
 
         from ilcrun.errors import IlcrunError

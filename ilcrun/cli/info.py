@@ -141,7 +141,6 @@ def register(app: typer.Typer) -> None:
         import json
 
         from ilcrun.errors import IlcrunError
-        from ilcrun.experiment.inspect import config_info, urdf_file_info
 
         try:
             if (config is None) == (urdf is None):
@@ -153,9 +152,14 @@ def register(app: typer.Typer) -> None:
             if config is not None:
                 from ilcrun.config import load_config
 
-                d = config_info(load_config(config, set_))
+                loaded = load_config(config, set_)  # validated before the numerical stack is imported
+                from ilcrun.experiment.inspect import config_info
+
+                d = config_info(loaded)
             else:
                 assert urdf is not None  # exactly one of config and --urdf, checked above
+                from ilcrun.experiment.inspect import urdf_file_info
+
                 d = urdf_file_info(urdf)
         except IlcrunError as exc:
             fail(exc, 2)

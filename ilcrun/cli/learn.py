@@ -75,11 +75,20 @@ def register(app: typer.Typer) -> None:
         force: bool = typer.Option(False, "--force", help="Replace an existing output file."),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="Print nothing but errors."),
     ) -> None:
+        from ilcrun.config import load_config
+        from ilcrun.errors import IlcrunError
+
+        try:  # the config is validated before the numerical stack is imported
+            loaded = load_config(config, set_)
+        except IlcrunError as exc:
+            fail(exc, 2)
+            return
         import h5py
         import numpy as np
         from rich.text import Text
 
-        from ilcrun.errors import IlcrunError, RelativeDegreeError
+        from ilcrun.errors import RelativeDegreeError
+        from ilcrun.experiment.experiment import Experiment
         from ilcrun.real_arm.learner import Learner
         from ilcrun.real_arm.trial import MeasuredTrial, TrialError, feedforward_csv, run_config_differences
         from ilcrun.results import durable as journal
@@ -103,7 +112,7 @@ def register(app: typer.Typer) -> None:
             journal.check_replaceable(output, "feedforward file", protect=protect)
             if not output.parent.is_dir():
                 raise IlcrunError(f"{output}: folder {output.parent} does not exist")
-            learner = Learner.from_config(config, set_)
+            learner = Learner(Experiment(loaded))  # as Learner.from_config(config, set_)
             exp = learner.exp
             if initial:
                 w = learner.initial_feedforward()

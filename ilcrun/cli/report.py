@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from ilcrun.cli.common import console, err_console, fail
+from ilcrun.cli.common import console, err_console, fail, require_existing
 from ilcrun.cli.signals import exit_code
 
 
@@ -80,6 +80,8 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "-q", "--quiet", help="Print only the index.md path."),
     ) -> None:
         """Draw the figures of result files and an index.md with numeric tables (help: _HELP)."""
+        for r in results:
+            require_existing(r)
         from rich.markup import escape
         from rich.text import Text
 

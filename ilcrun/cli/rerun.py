@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from ilcrun.cli.common import console, err_console, fail, task_progress
+from ilcrun.cli.common import console, err_console, fail, require_existing, task_progress
 from ilcrun.cli.signals import exit_code
 
 _HELP = (
@@ -43,6 +43,7 @@ def register(app: typer.Typer) -> None:
             "environment (default 1e-9: cross-build differences measured were below 3e-14); 0: bit for bit only.",
         ),
     ) -> None:
+        require_existing(result)
         from rich.markup import escape
         from rich.text import Text
 

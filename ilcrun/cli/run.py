@@ -7,10 +7,7 @@ import time
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-from rich.table import Table
 
 from ilcrun.cli.common import console, err_console, esc, fail, finite_or_null
 from ilcrun.cli.signals import exit_code
@@ -52,10 +49,21 @@ def run(
     ),
 ) -> None:
     """Run the ILC iterations of one experiment and write every trial to an HDF5 file."""
+    from ilcrun.config import check_work, load_config, run_work
+
+    try:  # the config is validated before the numerical stack is imported (a bad config fails in a fraction of a s)
+        loaded = load_config(config, set_)
+        cfg = loaded.config
+        check_work(run_work(cfg), max_work, str(config), f"(iterations + evaluation) x samples = "
+                   f"{cfg.iterations + int(cfg.evaluation)} x {cfg.n_steps + 1}")
+    except IlcrunError as exc:
+        fail(exc, 2)
+        return
+    import numpy as np
     from rich.markup import escape
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     from ilcrun.cli.progress import make_progress
-    from ilcrun.config import check_work, load_config, run_work
     from ilcrun.experiment.experiment import Experiment
     from ilcrun.experiment.record import record
     from ilcrun.loop.rollout import Rollout
@@ -63,10 +71,6 @@ def run(
     from ilcrun.results.durable import PlacementRefused, protect_as
 
     try:
-        loaded = load_config(config, set_)
-        cfg = loaded.config
-        check_work(run_work(cfg), max_work, str(config), f"(iterations + evaluation) x samples = "
-                   f"{cfg.iterations + int(cfg.evaluation)} x {cfg.n_steps + 1}")
         exp = Experiment(loaded)
         out = loaded.output_file(output)  # -o: working directory; output_path: the config's folder
         writer = ResultWriter(out, force=force, protect=[protect_as(config, "config")], resume=resume)
@@ -151,6 +155,8 @@ def urdf_damping_ignored(exp) -> list[tuple[str, float]]:
     not use (the model's damping H comes from robot.damping only)."""
     import xml.etree.ElementTree as ET
 
+    import numpy as np
+
     arm = exp.plant
     try:
         root = ET.fromstring(arm.urdf_text)
@@ -177,6 +183,8 @@ def damping_warning(exp) -> None:
     """One stderr line when the URDF has nonzero damping that the config does not use."""
     ignored = urdf_damping_ignored(exp)
     if ignored:
+        import numpy as np
+
         vals = ", ".join(f"{n} {v:g}" for n, v in ignored)
         err_console.print(f"warning: {exp.plant.source}: <dynamics damping> of joint{'s' if len(ignored) > 1 else ''} "
                           f"{vals} is ignored; robot.damping sets the damping H [N m s/rad] (now "
@@ -215,6 +223,9 @@ def _fmt_eigs(e) -> str:
 
 def print_analysis(an, exp) -> None:
     """Stability and certificate tables."""
+    import numpy as np
+    from rich.table import Table
+
     rep = an.stability
     t = Table(title="final equilibrium and stability (eq. 10)", show_header=True)
     t.add_column("quantity")
@@ -276,12 +287,19 @@ def certify(
     trial's own time grid and reports its spectral radius, largest singular value and transient growth, with the
     stability report. Exit code: 0 converges, 1 explosive transient, diverges, no learning, not certified or relative
     degree lost, 2 bad input. With --json one JSON object on stdout (non-finite numbers as null)."""
-    from ilcrun.analysis.run import certify_config
     from ilcrun.config import load_config
+
+    try:  # validated before the numerical stack is imported
+        loaded = load_config(config, set_)
+    except IlcrunError as exc:
+        fail(exc, 2)
+        return
+    import numpy as np
+
+    from ilcrun.analysis.run import certify_config
     from ilcrun.experiment.experiment import Experiment
 
     try:
-        loaded = load_config(config, set_)
         exp = Experiment(loaded)
     except IlcrunError as exc:
         fail(exc, 2)

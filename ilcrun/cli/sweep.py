@@ -11,7 +11,6 @@ import typer
 
 from ilcrun.cli.common import console, err_console, fail
 from ilcrun.cli.signals import exit_code
-from ilcrun.config import default_result_file
 
 
 def register(app: typer.Typer) -> None:
@@ -67,8 +66,7 @@ def register(app: typer.Typer) -> None:
 
         from ilcrun.cli.progress import make_progress
         from ilcrun.errors import IlcrunError
-        from ilcrun.results.durable import PlacementRefused
-        from ilcrun.sweep import SweepWriter, load_sweep_spec, run_sweep
+        from ilcrun.sweep.spec import load_sweep_spec
 
         if force and resume:
             fail(IlcrunError("--force and --resume exclude each other (start over, or complete the file)"), 2)
@@ -79,6 +77,10 @@ def register(app: typer.Typer) -> None:
                 vtask = checking.add_task(f"{escape(sweep_file.name)}: validating points", total=None)
                 sw = load_sweep_spec(sweep_file, max_work=max_work,
                                 on_validated=lambda i, n: checking.update(vtask, completed=i, total=n))
+            from ilcrun.config import default_result_file
+            from ilcrun.results.durable import PlacementRefused
+            from ilcrun.sweep import SweepWriter, run_sweep
+
             out = output or default_result_file(sw.name)
             writer = SweepWriter(out, sw, force=force, resume=resume)
             from ilcrun.sweep.executors import DaskExecutor, Executor, LocalExecutor

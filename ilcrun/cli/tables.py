@@ -3,15 +3,14 @@ rollout's disturbances in words (:func:`disturbance_text`). Not a command: the c
 
 from __future__ import annotations
 
-import numpy as np
-from rich.table import Table
-
 from ilcrun.cli.common import console
 
 
 def disturbance_text(ds, exp) -> str:
     """The disturbances of a rollout in words: "kick 0.8 rad at 6 s" (displacement), "impulse 0.5 N m s at 2 s",
     "torque 1 N m from 2 to 2.5 s"; the joint is named when the arm has more than one actuated or moved joint."""
+    import numpy as np
+
     from ilcrun.real_arm.trial import prismatic
 
     names = list(exp.plant.joint_names)
@@ -40,7 +39,9 @@ def print_trials(title: str, iterations, evaluation, exp, first: int = 0) -> Non
     """The per-trial table: RMS and max tracking error, max |u| and status per learning trial, then the evaluation
     rollout, its label naming the disturbances it includes ("eval (kick 0.8 rad on shoulder at 6 s)"); the learning
     trials are numbered from ``first``."""
+    import numpy as np
     from rich.markup import escape
+    from rich.table import Table
 
     table = Table(title=title)
     for col in ("iteration", "RMS y_d - y [rad]", "max |y_d - y| [rad]", "max |u| [N m]", "status"):

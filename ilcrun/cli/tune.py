@@ -85,15 +85,16 @@ def register(app: typer.Typer) -> None:
 
         from ilcrun.config import load_config
         from ilcrun.errors import IlcrunError
-        from ilcrun.results import durable as journal
-        from ilcrun.tuning.search import TuneError, tuned_yaml
-        from ilcrun.tuning.search import tune as do_tune
 
-        try:
+        try:  # validated before the numerical stack is imported
             lc = load_config(config, set_)
         except IlcrunError as exc:
             fail(exc, 2)
             return
+        from ilcrun.results import durable as journal
+        from ilcrun.tuning.search import TuneError, tuned_yaml
+        from ilcrun.tuning.search import tune as do_tune
+
         out = output if output is not None else Path(f"{lc.stem}.tuned.yaml")
         if out.exists() and not force:
             fail(IlcrunError(f"{out}: exists; use --force to replace it, or -o another file"), 2)

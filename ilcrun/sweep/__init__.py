@@ -28,11 +28,32 @@ read by :mod:`ilcrun.results` (the table: :func:`ilcrun.results.sweep_readers.re
 
 from __future__ import annotations
 
-from ilcrun.sweep.executors import DaskExecutor, Executor, LocalExecutor
-from ilcrun.sweep.resume import SweepWriter
-from ilcrun.sweep.run import default_chunk_size, run_sweep
-from ilcrun.sweep.spec import Point, Sweep, SweepSpec, load_sweep_spec, params_key
-from ilcrun.sweep.work import Chunk, make_chunks, point_summary, run_chunk
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from ilcrun.sweep.executors import DaskExecutor, Executor, LocalExecutor
+    from ilcrun.sweep.resume import SweepWriter
+    from ilcrun.sweep.run import default_chunk_size, run_sweep
+    from ilcrun.sweep.spec import Point, Sweep, SweepSpec, load_sweep_spec, params_key
+    from ilcrun.sweep.work import Chunk, make_chunks, point_summary, run_chunk
+
+# The names are imported when first used (PEP 562): ``ilcrun sweep`` validates a sweep file through :mod:`.spec`
+# alone, before the numerical stack (executors, lockstep batches, writers) is imported.
+_HOME = {"DaskExecutor": "executors", "Executor": "executors", "LocalExecutor": "executors", "SweepWriter": "resume",
+         "default_chunk_size": "run", "run_sweep": "run", "Point": "spec", "Sweep": "spec", "SweepSpec": "spec",
+         "load_sweep_spec": "spec", "params_key": "spec", "Chunk": "work", "make_chunks": "work",
+         "point_summary": "work", "run_chunk": "work"}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _HOME:
+        raise AttributeError(f"module 'ilcrun.sweep' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f"ilcrun.sweep.{_HOME[name]}"), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = ["Chunk", "DaskExecutor", "Executor", "LocalExecutor", "Point", "Sweep", "SweepSpec", "SweepWriter",
            "default_chunk_size", "load_sweep_spec", "make_chunks", "params_key", "point_summary", "run_chunk",

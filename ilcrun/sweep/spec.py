@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Literal
 
-import numpy as np
 import yaml
 from pydantic import Field, ValidationError
 
@@ -44,6 +43,8 @@ class RangeAxis(Strict):
     scale: Literal["linear", "log"] = "linear"
 
     def values(self) -> list[float]:
+        import numpy as np
+
         if self.scale == "log":
             if not (self.start > 0 and self.stop > 0) and not (self.start < 0 and self.stop < 0):
                 raise ValueError(
