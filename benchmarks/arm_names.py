@@ -1,6 +1,6 @@
-"""Write the README section "Joint and frame names of the shipped arms" from `ilcrun info` (ilcrun.experiment.inspect).
+"""Write the section "Joint and frame names" of docs/reference/arms.md from `ilcrun info` (ilcrun.experiment.inspect).
 
-Run from the repository root: ``python benchmarks/arm_names.py`` rewrites the part of README.md between the
+Run from the repository root: ``python benchmarks/arm_names.py`` rewrites the part of docs/reference/arms.md between the
 markers; ``python benchmarks/arm_names.py --check`` exits 1 if it is out of date (tests/test_info.py checks it too).
 """
 
@@ -36,13 +36,13 @@ def section() -> str:
 
 
 def main() -> int:
-    readme = ROOT / "README.md"
+    readme = ROOT / "docs" / "reference" / "arms.md"
     text = readme.read_text()
     new = section()
     begin, end = text.index(BEGIN), text.index(END) + len(END)
     if "--check" in sys.argv:
         same = text[begin:end] == new
-        print("README arm names up to date" if same else "README arm names out of date: run python benchmarks/arm_names.py")
+        print("arm names up to date" if same else "arm names out of date: run python benchmarks/arm_names.py")
         return 0 if same else 1
     readme.write_text(text[:begin] + new + text[end:])
     print(f"wrote the arm names section of {readme}")

@@ -1,21 +1,22 @@
 # Three-link planar compliant arm (issue 6): robots/three_link.urdf (the paper's link values, three times),
 # only the shoulder driven, elbow and wrist passive and elastic, output the tip orientation y = q1 + q2 + q3.
 # Same law family and recipe as configs/two_link.yaml (kappa rule, acceleration-only learning, Q-filter,
-# quasi-static u0); the numbers were chosen with `ilcrun certify`, the stability table and short searches:
+# quasi-static u0); the values were chosen with `ilcrun certify`, the stability table and short searches:
 #   * stiffness [0.5, 3, 1.5]: with K = 0.5 on every joint the elbow and wrist fold under the two distal links'
-#     weight, the quasi-static path to the tip at pi/2 needs q1 = 4.5 rad and D(x) = [1 1 1] M^-1 S changes
-#     sign on the way (relative degree lost). Stiffer passive joints keep D in [-9.3, -6.8] along the motion.
-#   * yf = pi/4 (not pi/2): at the pi/2 equilibrium the open loop is unstable (+2.5 1/s) and every stabilising
-#     feedback within kappa amplifies the feedforward at DC (|du/dw| >= 1.5 at s = 0), so acceleration-only
-#     learning anti-learns there (tried: eps 0.2-0.7, Q-filter 0.3-2 Hz, position weights of either sign --
-#     all grow, or stall at 0.06 rad or more). At pi/4 the open loop is stable and that DC gain is 0.87.
-#   * feedback weights [80, 20, 1] with the kappa rule on a fine grid (Gamma_fb = -0.091, ||K - K_fb|| = 1.99;
-#     the stable scales within kappa are small, |Gamma_fb| < 0.1): trial 0 at 0.0117 rad, 0.0025 after 10;
-#     two_link's [40, 15, 1] gives 0.0133 -> 0.0045.
-#   * eps 0.4 and a 1 Hz filter: with 2 Hz the RMS grows from trial 3 and diverges in trial 9; 0.7 Hz stalls
-#     near 0.007 rad.
-# Result: RMS 0.0117 -> 0.0025 rad in 10 trials, closed loop stable, certificate converges (spectral radius
-# 0.82, growth 3.3). Past ~20 trials the RMS levels off at 0.0023 rad (and creeps up by 25).
+#     weight, and D(x) = [1 1 1] M^-1 S changes sign on the way to the tip at pi/2 (relative degree lost). The
+#     stiffer passive joints keep D negative along the motion (ilcrun info configs/three_link.yaml: D(x0)).
+#   * yf = pi/4 (not pi/2): at the pi/2 equilibrium the open loop is unstable and every stabilising feedback within
+#     kappa amplifies the feedforward at DC, so acceleration-only learning anti-learns there (tried: eps, Q-filter
+#     cut-offs, position weights of either sign -- all grow or stall; ilcrun certify configs/three_link.yaml
+#     --set "reference.yf=[pi/2]"). At pi/4 the open loop is stable.
+#   * feedback weights [80, 20, 1] with the kappa rule on a fine grid (the stable scales within kappa are small):
+#     a smaller error than two_link's [40, 15, 1].
+#   * eps 0.4 and a 1 Hz filter: with 2 Hz the RMS grows from the first trials and the run diverges (ilcrun run
+#     configs/three_link.yaml --set controller.qfilter.cutoff=2); 0.7 Hz stalls.
+# Every figure of this case (the chosen Gamma_fb and ||K - K_fb||, the poles, the spectral radius and transient
+# growth, the RMS per trial; where the RMS levels off: --set iterations=40), measured rather than typed here:
+#   ilcrun certify configs/three_link.yaml
+#   ilcrun run configs/three_link.yaml
 name: three_link
 robot:
   urdf: three_link.urdf        # robots/three_link.urdf (zero angle = hanging down)

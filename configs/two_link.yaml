@@ -14,6 +14,10 @@
 #   * the algebraic loop of the feedback term is broken with the measured y'' of the previous step instead of the
 #     model's prediction: same result on the nominal plant, and no model-error bias (README, model error).
 # Found by benchmarks/paper_case_search.py (results in benchmarks/results/).
+# Every figure of this case (the chosen Gamma_fb and ||K - K_fb||, the poles, the spectral radius and transient
+# growth, the RMS per trial and the recovery after the kick), measured rather than typed here:
+#   ilcrun certify configs/two_link.yaml
+#   ilcrun run configs/two_link.yaml
 name: two_link
 robot:
   urdf: two_link.urdf          # robots/two_link.urdf (zero angle = hanging down)

@@ -2,6 +2,7 @@
 # Two-link arm, only the shoulder actuated, y = q1 + q2 (tip orientation),
 # minimum jerk 0 -> pi/2 in 3 s, horizon 10 s, eps = 0.9, Table I gains,
 # kappa = 2, 10 iterations, 0.8 rad disturbance at t = 6 s in an evaluation rollout.
+# Where and why it stops: ilcrun run configs/two_link_literal.yaml
 name: two_link_literal
 robot:
   urdf: two_link.urdf          # robots/two_link.urdf (zero angle = hanging down)

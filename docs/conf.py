@@ -10,6 +10,7 @@ from pathlib import Path
 DOCS = Path(__file__).resolve().parent
 ROOT = DOCS.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(DOCS / "_ext"))  # benchtables: the benchmarks page from benchmarks/results/*.json
 
 import ilcrun  # noqa: E402
 
@@ -24,11 +25,12 @@ extensions = [
     "sphinx.ext.mathjax",
     "sphinxcontrib.typer",
     "sphinxcontrib.autodoc_pydantic",
+    "benchtables",
 ]
 source_suffix = {".md": "markdown", ".rst": "restructuredtext"}
 myst_enable_extensions = ["dollarmath", "amsmath", "colon_fence", "deflist"]
 myst_heading_anchors = 3
-exclude_patterns = ["_build", "figures/make_figures.sh"]
+exclude_patterns = ["_build", "_ext", "figures/make_figures.sh"]
 html_theme = "furo"
 html_title = f"ilcrun {release}"
 html_static_path: list[str] = []

@@ -73,3 +73,26 @@ def test_docs_build_with_warnings_as_errors(tmp_path):
     assert r.returncode == 0, (r.stdout + r.stderr)[-4000:]
     assert (tmp_path / "html" / "tutorials" / "own-arm.html").is_file()
     assert "max-work" in (tmp_path / "html" / "reference" / "cli.html").read_text()
+
+
+def _bench_module(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.slow
+@pytest.mark.process
+def test_console_excerpts_of_readme_and_first_run_are_current():
+    """The console output shown in the README's quick start and the first-run tutorial is what ``ilcrun certify`` and
+    ``ilcrun run configs/two_link.yaml`` print now (benchmarks/console_excerpts.py; wall times aside)."""
+    mod = _bench_module("console_excerpts")
+    new = mod.outputs()
+    for rel, names in mod.FILES.items():
+        text = (ROOT / rel).read_text()
+        for n in names:
+            assert mod.WALL.sub("T s", mod._blocks(text, n)) == mod.WALL.sub("T s", new[n]), (
+                f"{rel}: console block {n} is out of date; run python benchmarks/console_excerpts.py")

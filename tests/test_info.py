@@ -131,13 +131,14 @@ def test_info_bad_input_exit_2(args, pattern, monkeypatch):
 
 
 def test_readme_arm_section_is_generated():
-    """The README's joint and frame names of the shipped arms are the output of benchmarks/arm_names.py."""
+    """The docs' joint and frame names of the shipped arms (docs/reference/arms.md) are the output of
+    benchmarks/arm_names.py."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("arm_names", ROOT / "benchmarks" / "arm_names.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    text = (ROOT / "README.md").read_text()
+    text = (ROOT / "docs" / "reference" / "arms.md").read_text()
     begin, end = text.index(mod.BEGIN), text.index(mod.END)
     assert text[begin:end + len(mod.END)] == mod.section()
 

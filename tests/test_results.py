@@ -202,9 +202,10 @@ def test_trial_dataset_and_sweep_table_read_old_and_new_files(new_files):
 
 
 def _readme_recipes() -> list[str]:
-    text = (ROOT / "README.md").read_text()
-    m = re.search(r"^## Reading results\n(.*?)(?=^## )", text, flags=re.S | re.M)
-    assert m, "README has no section 'Reading results'"
+    """The Python blocks of the section "Quick recipes" of docs/how-to/read-results.md (moved there from the README)."""
+    text = (ROOT / "docs" / "how-to" / "read-results.md").read_text()
+    m = re.search(r"^## Quick recipes\n(.*?)(?=^## )", text, flags=re.S | re.M)
+    assert m, "docs/how-to/read-results.md has no section 'Quick recipes'"
     blocks = re.findall(r"```python\n(.*?)```", m.group(1), flags=re.S)
     assert len(blocks) >= 3
     return blocks
@@ -212,7 +213,7 @@ def _readme_recipes() -> list[str]:
 
 @pytest.mark.process
 def test_readme_reading_results_recipes_run(new_files, tmp_path):
-    """Every Python block of the README's "Reading results" runs, in order, on a run and a sweep file."""
+    """Every Python block of the docs' "Quick recipes" for reading results runs, in order, on a run and a sweep file."""
     pytest.importorskip("xarray")
     (tmp_path / "results").mkdir()
     shutil.copy(new_files["run"], tmp_path / "results" / "two_link.h5")

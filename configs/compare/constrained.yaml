@@ -1,6 +1,6 @@
 # Bound-constrained norm-optimal ILC: the norm-optimal update with |w(t)| <= 2.33 N m at every sample (projected
-# gradients), the plant's input saturated at the same limit (1 % above the largest quasi-static input, 2.30 N m,
-# below the paper's law's peak of 2.35 N m).
+# gradients), the plant's input saturated at the same limit (1 % above the largest quasi-static input along the
+# reference, below the paper's law's peak |u|: the max |u| column of ilcrun run configs/two_link.yaml).
 # The paper's case of configs/two_link.yaml (robot, reference, horizon, feedback term (4)-(6) with the kappa rule,
 # quasi-static u0, disturbance) with another learning rule (ilcrun/rules.py, README 'Learning rules').
 name: compare_constrained

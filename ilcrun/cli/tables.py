@@ -45,7 +45,7 @@ def print_trials(title: str, iterations, evaluation, exp, first: int = 0) -> Non
 
     table = Table(title=title)
     for col in ("iteration", "RMS y_d - y [rad]", "max |y_d - y| [rad]", "max |u| [N m]", "status"):
-        table.add_column(col, justify="right")
+        table.add_column(escape(col), justify="right")  # "[rad]" is not a markup tag
     rows = [(str(j), ro) for j, ro in enumerate(iterations, first)]
     if evaluation is not None:
         ds = exp.problem.disturbances_for(None)

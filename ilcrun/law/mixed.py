@@ -48,7 +48,6 @@ import numpy as np
 from ilcrun.errors import ConfigError
 
 
-@functools.lru_cache(maxsize=64)
 def _signal():
     """scipy.signal, imported when a Q-filter is first used (the import alone takes most of a second)."""
     from scipy import signal
@@ -56,6 +55,7 @@ def _signal():
     return signal
 
 
+@functools.lru_cache(maxsize=64)
 def _butter(order: int, cutoff: float, dt: float):
     b, a = _signal().butter(order, cutoff, fs=1.0 / dt)
     b.flags.writeable = a.flags.writeable = False  # shared between calls
