@@ -270,6 +270,36 @@ def test_resume_matches_points_by_value_not_position(base, tmp_path):
     assert res.exit_code == 2 and "base config" in res.output and "changed" in res.output
 
 
+def test_a_resumed_sweep_builds_only_the_points_it_has_left(base, tmp_path, monkeypatch):
+    """--resume validates every point but constructs the experiments (URDF, kappa rule, quasi-static guess: most of
+    the validation's cost) only of the points not finished in the file, so a resume pays for what it has left."""
+    from ilcrun.sweep.resume import finished_keys
+
+    out = tmp_path / "r.h5"
+    run_lib(write_sweep(tmp_path, {"controller.feedback.scale": [-0.5, -0.3]}), out)
+    p = write_sweep(tmp_path, {"controller.feedback.scale": [-0.7, -0.5, -0.6, -0.3]})
+    plain = load_sweep_spec(p, build=False)
+    done = finished_keys(plain, out)
+    assert done == {pt.key for pt in plain.points if pt.params["controller.feedback.scale"] in (-0.5, -0.3)}
+    built = []
+    real_init = Experiment.__init__
+
+    def counting(self, loaded, *a, **k):
+        built.append(loaded.config.controller.feedback.scale)
+        real_init(self, loaded, *a, **k)
+
+    monkeypatch.setattr(Experiment, "__init__", counting)
+    sw = load_sweep_spec(p, skip_build=done)
+    assert sorted(built) == [-0.7, -0.6]
+    assert [bool(pt.batch_key) for pt in sw.points] == [True, False, True, False]
+    monkeypatch.setattr(Experiment, "__init__", real_init)
+    res = runner.invoke(app, ["sweep", str(p), "-o", str(out), "--resume"])
+    assert res.exit_code == 0, res.output
+    assert "2 of 4 points already done" in " ".join(res.output.split())
+    ref = run_lib(p, tmp_path / "ref.h5")
+    same_table(read_table(out)[0], read_table(ref)[0])
+
+
 def test_shipped_gain_sweep_is_valid():
     sw = load_sweep_spec(ROOT / "configs" / "sweeps" / "two_link_gains.yaml")
     assert len(sw.points) == 30 and sw.base.path == (ROOT / "configs" / "two_link.yaml").resolve()

@@ -73,11 +73,18 @@ def register(app: typer.Typer) -> None:
         try:
             checking = make_progress(TextColumn("{task.description}"), BarColumn(bar_width=24), MofNCompleteColumn(),
                                      TimeElapsedColumn(), console=console, disable=quiet, transient=True)
+            from ilcrun.config import default_result_file
+
+            skip: set[str] = set()
+            if resume:  # the points the file already holds are validated, not built again
+                from ilcrun.sweep.resume import finished_keys
+
+                plain = load_sweep_spec(sweep_file, build=False, max_work=max_work)
+                skip = finished_keys(plain, output or default_result_file(plain.name))
             with checking:
                 vtask = checking.add_task(f"{escape(sweep_file.name)}: validating points", total=None)
-                sw = load_sweep_spec(sweep_file, max_work=max_work,
+                sw = load_sweep_spec(sweep_file, max_work=max_work, skip_build=skip,
                                 on_validated=lambda i, n: checking.update(vtask, completed=i, total=n))
-            from ilcrun.config import default_result_file
             from ilcrun.results.durable import PlacementRefused
             from ilcrun.sweep import SweepWriter, run_sweep
 

@@ -157,6 +157,13 @@ def gather(sweep: Sweep, path: Path) -> Resumable:
     return got
 
 
+def finished_keys(sweep: Sweep, path: str | Path) -> set[str]:
+    """The keys of the points that ``--resume`` onto ``path`` would take over as finished (from the file and what
+    dead sweeps of it left; read only, nothing is written or moved). ``sweep`` may be loaded without building its
+    points; one ConfigError line when the file is of another sweep or damaged, as the writer would say."""
+    return set(gather(sweep, Path(path)).done)
+
+
 class SweepWriter(results_sweep.SweepWriter):
     """The sweep's result writer for ``sweep`` (:class:`ilcrun.results.sweep_writer.SweepWriter` with this sweep's
     plan, its resume policy (:func:`gather`) when ``resume``, and the simulation's rollouts for resumed trials)."""

@@ -11,7 +11,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any, Callable, Collection, Literal
 
 import yaml
 from pydantic import Field, ValidationError
@@ -177,8 +177,13 @@ def _point_exc(exc: Exception, source: str, params: dict, where: str, i: int) ->
 
 
 def load_sweep_spec(path: str | Path, build: bool = True, max_work: float | None = None,
-               on_validated: Callable[[int, int], None] | None = None) -> Sweep:
+               on_validated: Callable[[int, int], None] | None = None, skip_build: Collection[str] = ()) -> Sweep:
     """Read and validate a sweep file and EVERY point of it (ConfigError with one line on the first problem).
+
+    ``build``: also construct each point's experiment (URDF, kappa rule, quasi-static guess: most of the cost), which
+    checks what only the model can check and gives the point its batch key; ``skip_build``: keys of points that are
+    validated but not built (the finished points a ``--resume`` takes over: they are not simulated again, so a
+    resumed sweep pays only for the points it has left; :func:`ilcrun.sweep.resume.finished_keys`).
 
     The total work (simulated samples of every point, each counted at least ``MIN_POINT_WORK``) is bounded by
     ``max_work`` (default ``ilcrun.config.MAX_WORK``), checked before the points are built when the axes leave the
@@ -278,7 +283,8 @@ def load_sweep_spec(path: str | Path, build: bool = True, max_work: float | None
                 "has no effect, this point uses controller.gain_rule: kappa (which chooses the scale); "
                 "add the axis controller.gain_rule: [paper] to sweep the scale"
             )
-        if build:
+        built = build and pt.key not in skip_build
+        if built:
             try:
                 exp = Experiment(lc)
             except IlcrunError as exc:
@@ -288,7 +294,7 @@ def load_sweep_spec(path: str | Path, build: bool = True, max_work: float | None
         pt.work = run_work(lc.config)
         total_work += max(MIN_POINT_WORK, pt.work)
         check_work(total_work, max_work, source, f"the work of points 0 .. {i} (of {n_points})")
-        if build:
+        if built:
             pt.batch_key = hashlib.sha1(repr(batch_key(exp)).encode()).hexdigest()
             sw.urdf.setdefault(_urdf_path(lc), exp.plant.urdf_text)
         sw.points.append(pt)
