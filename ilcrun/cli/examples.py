@@ -6,8 +6,6 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.table import Table
-from rich.text import Text
 
 from ilcrun.cli.common import console, fail, say
 from ilcrun.errors import IlcrunError
@@ -34,6 +32,9 @@ def examples(
     items = shipped()
     if not items:
         fail(IlcrunError("no example configs are installed with this ilcrun"), 1)
+    from rich.table import Table
+    from rich.text import Text
+
     t = Table(title=f"example configs ({len(items)})")
     t.add_column("config")
     t.add_column("what")
