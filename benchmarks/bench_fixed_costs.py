@@ -208,7 +208,13 @@ def main() -> None:
     a = np.zeros((model.nv, n_eval), order="F")
     pool = pin.ModelPool(model, 1)
     floor, floors, _ = best(lambda: pin.abaInParallel(1, pool, q, v, tau, a))
-    res["aba_floor"] = {"evaluations": n_eval, "best_s": floor, "all_s": floors, "threads": 1}
+    floor_cpu = []
+    for _ in range(REPEAT):
+        c = time.process_time()
+        pin.abaInParallel(1, pool, q, v, tau, a)
+        floor_cpu.append(time.process_time() - c)
+    res["aba_floor"] = {"evaluations": n_eval, "best_s": floor, "all_s": floors, "cpu_best_s": min(floor_cpu),
+                        "threads": 1}
     run_wall = wall["ilcrun run configs/two_link.yaml"]["best_s"]
     res["ratio_run_over_floor"] = run_wall / floor
     res["ratio_rollouts_over_floor"] = ph["rollouts_s"] / floor
@@ -235,7 +241,9 @@ def main() -> None:
         "ABA floor of the run's rollouts, 1 thread [s]": floor,
         "run / ABA floor (target 3)": res["ratio_run_over_floor"],
         "rollouts / ABA floor": res["ratio_rollouts_over_floor"],
-        "run CPU time / ABA floor (target 3)": wall["ilcrun run configs/two_link.yaml"]["cpu_best_s"] / floor,
+        "ABA floor, CPU time [s]": min(floor_cpu),
+        "run CPU time / ABA floor CPU time (target 3)":
+            wall["ilcrun run configs/two_link.yaml"]["cpu_best_s"] / min(floor_cpu),
         "resumed sweep (6 of 10 points done) [s]": res["resumed_sweep"]["resume_s"],
         "sweep of the 4 points left alone [s]": res["resumed_sweep"]["sweep_of_the_4_left_s"],
         "whole 10-point sweep [s]": res["resumed_sweep"]["full_sweep_s"],
