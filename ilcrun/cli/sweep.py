@@ -11,7 +11,6 @@ import typer
 
 from ilcrun.cli.common import console, err_console, fail
 from ilcrun.cli.signals import exit_code
-from ilcrun.config import default_result_file
 
 
 def register(app: typer.Typer) -> None:
@@ -67,18 +66,28 @@ def register(app: typer.Typer) -> None:
 
         from ilcrun.cli.progress import make_progress
         from ilcrun.errors import IlcrunError
-        from ilcrun.results.durable import PlacementRefused
-        from ilcrun.sweep import SweepWriter, load_sweep_spec, run_sweep
+        from ilcrun.sweep.spec import load_sweep_spec
 
         if force and resume:
             fail(IlcrunError("--force and --resume exclude each other (start over, or complete the file)"), 2)
         try:
             checking = make_progress(TextColumn("{task.description}"), BarColumn(bar_width=24), MofNCompleteColumn(),
                                      TimeElapsedColumn(), console=console, disable=quiet, transient=True)
+            from ilcrun.config import default_result_file
+
+            skip: set[str] = set()
+            if resume:  # the points the file already holds are validated, not built again
+                from ilcrun.sweep.resume import finished_keys
+
+                plain = load_sweep_spec(sweep_file, build=False, max_work=max_work)
+                skip = finished_keys(plain, output or default_result_file(plain.name))
             with checking:
                 vtask = checking.add_task(f"{escape(sweep_file.name)}: validating points", total=None)
-                sw = load_sweep_spec(sweep_file, max_work=max_work,
+                sw = load_sweep_spec(sweep_file, max_work=max_work, skip_build=skip,
                                 on_validated=lambda i, n: checking.update(vtask, completed=i, total=n))
+            from ilcrun.results.durable import PlacementRefused
+            from ilcrun.sweep import SweepWriter, run_sweep
+
             out = output or default_result_file(sw.name)
             writer = SweepWriter(out, sw, force=force, resume=resume)
             from ilcrun.sweep.executors import DaskExecutor, Executor, LocalExecutor
