@@ -11,18 +11,42 @@ linearisation of :class:`ilcrun.loop.tangent.TrialMap` (the core's own step Jaco
 scan forward and its adjoint backwards, the Q-filter and its adjoint), :class:`scipy.sparse.linalg.LinearOperator`
 s of size N m on the trial's own grid; see :mod:`ilcrun.loop.tangent` for the equations.
 
-Numbers: the spectral radius ``rho(T)`` (ARPACK ``eigs``, largest magnitude; without a Q-filter the map is causal,
-block lower triangular, and rho is the largest eigenvalue of its m x m diagonal blocks, exactly), the largest singular
-value
-``sigma_max = ||T||_2`` (``svds``) and the transient bound ``growth = max_{1<=j<=J} ||T^j||_2`` (power iteration on
-``(T^j)^T T^j`` at j = 1, 2, 4, ..., J, warm-started; each value is a lower bound that is tight to a few %).
+Numbers: the spectral radius ``rho(T)`` (ARPACK ``eigs``, largest magnitude; without a Q-filter the paper's map is
+causal, block lower triangular, and rho is the largest eigenvalue of its m x m diagonal blocks, exactly), the largest
+singular value ``sigma_max = ||T||_2`` and the transient curve ``||T^j||_2`` (power iteration on ``(T^j)^T T^j``,
+warm-started from one j to the next; each value is a lower bound that is tight to a few %).
+
+Transient growth from the whole curve (:func:`growth_curve`), whatever J is configured: ``||T^j||`` is evaluated at
+j = 1, 2, 3, 4, 6, 8, 12, 16, ... (about 1.5x apart) up to GROWTH_WINDOW = 16, and the window is doubled while the
+curve still rises anywhere in its second half (a later value above an earlier one by more than RISE_TOL = 1 %), up to
+GROWTH_HORIZON = 256 trials. The bound: the power iterations cost O(j) rollouts of the tangent at each j, and a
+transient that peaks after 256 trials is beyond any run configured here (the longest measured runs have 200); a curve
+still rising at the bound is reported as such ("not certified"). ``growth = max_j ||T^j||`` over the whole curve.
+
+Fixed point (issue 23). About the trial (w_j, e_j) the learning is ``w_{j+1} ~ w_j^+ + T (w - w_j)`` with w_j^+ the
+rule's real update from that trial; its fixed point solves ``(I - T) (w_inf - w_j) = w_j^+ - w_j`` (GMRES, matrix-free,
+:func:`scipy.sparse.linalg.gmres` with T as a LinearOperator), and the tracking error it leaves is, by the output's
+tangent y = y_j + Y dw (:meth:`TrialMap.output_tangent`)::
+
+    e_inf ~ (y_d - y_j) - Y (w_inf - w_j),      RMS_inf = sqrt(mean(e_inf^2))
+
+and after K more updates ``dw_K = sum_{i<K} T^i (w_j^+ - w_j)`` (the linear map iterated K times), ``RMS_K`` alike.
+K = J - 1 from trial 0 (the last configured trial), J from a finished run's last trial (a ``continue`` by J).
 
 Verdicts: ``diverges`` (the trial diverged, the final equilibrium is unstable in closed loop, or rho >= 1);
-``explosive transient`` (growth > GROWTH_LIMIT = 10 within the configured iterations, or beyond them while ||T^j|| is
-still growing at J, up to GROWTH_HORIZON = 64); ``converges`` otherwise (``converges (monotone)`` when sigma_max < 1:
-every update is smaller than the previous one); ``no learning`` when feedforward learning is off (T = I);
-``not certified`` when the map contracts but no final equilibrium was found (the end state's stability is unknown).
-sigma_max and the growth values are power-iteration lower bounds (within about 1 % of the dense values in tests).
+``explosive transient`` (growth > GROWTH_LIMIT = 10 anywhere on the curve); ``no learning`` when feedforward learning
+is off (T = I); ``not certified`` when the map contracts but no final equilibrium was found (the end state's
+stability is unknown) or the curve still rises at GROWTH_HORIZON; otherwise by the fixed point's RMS:
+``converges`` (RMS_inf <= the tolerance, default RMS_TOLERANCE = 0.002 rad, the paper's final RMS;
+``converges (monotone)`` when also sigma_max < 1: every update is smaller than the previous one),
+``converges above tolerance`` (tolerance < RMS_inf <= the reference RMS: trial 0's) and ``biased fixed point``
+(RMS_inf above trial 0's: the updates shrink, but to an error larger than where learning started), with the likely
+causes named (:func:`likely_causes`). sigma_max and the growth values are power-iteration lower bounds (within about
+1 % of the dense values in tests).
+
+Rules. The paper's and the arimoto update are linearised by :class:`TrialMap`; ``norm_optimal``, ``gradient``,
+``model_free`` and ``constrained`` (active set frozen) by :class:`ilcrun.analysis.rule_maps.RuleMap`; the
+certificate's ``rule`` says which.
 """
 
 from __future__ import annotations
@@ -32,13 +56,20 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ilcrun.analysis.rule_maps import RuleMap
 from ilcrun.loop.tangent import TrialMap
 
 if TYPE_CHECKING:
     from ilcrun.loop.problem import ILCProblem
 
 GROWTH_LIMIT = 10.0
-GROWTH_HORIZON = 64  # iterations looked at beyond the configured ones while ||T^j|| is still growing
+GROWTH_WINDOW = 16    # the curve ||T^j|| is always evaluated up to this j, whatever J is configured
+GROWTH_HORIZON = 256  # the window doubles while the curve still rises in its second half, up to this j
+RISE_TOL = 0.01       # a later value above an earlier one by more than this fraction counts as rising
+RMS_TOLERANCE = 0.002  # rad: default tolerance of the fixed point's RMS (the paper's reported final RMS)
+GMRES_RTOL = 1e-8
+GMRES_RESTART = 60
+GMRES_MAXITER = 10    # restarts
 
 
 def pointwise_factors(law, D: np.ndarray, D_plant: np.ndarray | None = None) -> dict:
@@ -103,6 +134,138 @@ def norm_power(tm: TrialMap, power: int, v: np.ndarray, iters: int = 4) -> tuple
     return est, v
 
 
+def curve_grid(horizon: int = GROWTH_HORIZON) -> list[int]:
+    """The j at which ||T^j|| is evaluated: 1, 2, 3, 4, 6, 8, 12, 16, 24, ... (powers of 2 and 1.5 times them)."""
+    out, p = [1], 2
+    while p <= horizon:
+        out += [x for x in (p, p + p // 2) if x <= horizon and x not in out]
+        p *= 2
+    return sorted(out)
+
+
+def rising(curve: list[tuple[int, float]], start: float) -> bool:
+    """Does the curve rise anywhere at j >= start (a later value above an earlier one by more than RISE_TOL)?"""
+    vals = [v for j, v in curve if j >= start]
+    low = np.inf
+    for v in vals:
+        if v > low * (1.0 + RISE_TOL):
+            return True
+        low = min(low, v)
+    return False
+
+
+def growth_curve(tm, limit: float = GROWTH_LIMIT, window: int = GROWTH_WINDOW,
+                 horizon: int = GROWTH_HORIZON) -> tuple[list[tuple[int, float]], float, str]:
+    """(j, ||T^j|| lower bound) on :func:`curve_grid` (module docstring), ||T|| from the first point, and why it
+    stopped: ``"limit"`` (a value above ``limit``), ``"settled"`` (not rising in the window's second half) or
+    ``"horizon"`` (still rising at ``horizon``). Independent of the configured J."""
+    rng = np.random.default_rng(1)
+    v = rng.standard_normal((tm.N, tm.m, 2))
+    curve: list[tuple[int, float]] = []
+    end = min(window, horizon)
+    why = "settled"
+    for j in curve_grid(horizon):
+        while j > end:
+            if not rising(curve, end / 2):
+                return curve, curve[0][1], "settled"
+            end = min(2 * end, horizon)
+        est, v = norm_power(tm, j, v, iters=6 if j == 1 else 2 if j <= 4 else 1)
+        curve.append((j, est))
+        if est > limit:
+            return curve, curve[0][1], "limit"
+    if rising(curve, end / 2):
+        why = "horizon"
+    return curve, curve[0][1], why
+
+
+@dataclass
+class FixedPoint:
+    """Where the linearised learning ends (module docstring): the RMS of y_d - y at the fixed point and after
+    ``updates`` more updates, the trial's own RMS, GMRES's relative residual and its matrix-vector products, the
+    relative size of the step ||w_inf - w_j|| / ||w_j||, and the learned error's RMS at the fixed point."""
+
+    rms_final: float
+    rms_after: float
+    updates: int
+    rms_about: float
+    residual: float
+    matvecs: int
+    step: float
+    learned_error_rms: float
+
+
+def fixed_point(tm, w: np.ndarray, w_next: np.ndarray, err: np.ndarray, updates: int,
+                e_learned: np.ndarray | None = None) -> FixedPoint:
+    """Solve ``(I - T) d = w_next - w`` (GMRES) and predict the tracking error ``err - Y d`` (module docstring);
+    ``err`` = y_d - y of the trial (N, p), ``e_learned`` its learned error (N, m) for the learned error's RMS."""
+    from scipy.sparse.linalg import LinearOperator, gmres
+
+    N, m = tm.N, tm.m
+    b = (np.asarray(w_next, dtype=float) - np.asarray(w, dtype=float)).reshape(N * m)
+    count = [0]
+
+    def mv(x):
+        count[0] += 1
+        x = np.asarray(x, dtype=float).reshape(N, m)
+        return (x - tm.apply(x)).reshape(N * m)
+
+    A = LinearOperator((N * m, N * m), matvec=mv, dtype=float)
+    bn = float(np.linalg.norm(b))
+    if bn == 0.0:
+        d = np.zeros(N * m)
+    else:
+        d, _info = gmres(A, b, rtol=GMRES_RTOL, restart=GMRES_RESTART, maxiter=GMRES_MAXITER)
+    res = float(np.linalg.norm(b - mv(d)) / bn) if bn > 0 else 0.0
+    count[0] -= 1 if bn > 0 else 0
+    d = d.reshape(N, m)
+    dK = np.zeros((N, m))
+    bb = b.reshape(N, m)
+    for _ in range(max(int(updates), 0)):
+        dK = tm.apply(dK) + bb
+    rms = lambda x: float(np.sqrt(np.mean(x ** 2)))  # noqa: E731
+    e_inf = err - tm.output_tangent(d)
+    e_K = err - tm.output_tangent(dK)
+    le = float("nan")
+    if e_learned is not None and hasattr(tm, "Ep"):
+        le = rms(e_learned + tm.Ep.error_tangent(d))
+    elif e_learned is not None:
+        le = rms(e_learned + tm.error_tangent(d))
+    wn = float(np.linalg.norm(w)) or 1.0
+    return FixedPoint(rms(e_inf), rms(e_K), int(updates), rms(err), res, count[0], float(np.linalg.norm(d)) / wn, le)
+
+
+def likely_causes(problem: ILCProblem, rule=None, fp: FixedPoint | None = None) -> list[str]:
+    """What can leave a fixed point with an error (a biased fixed point), most likely first, from the problem's
+    configuration (and the fixed point's learned error: a small learned error with a large tracking error means the
+    learned error does not see what is tracked)."""
+    law = problem.law
+    out = []
+    model_error = problem.ctrl is not problem.plant
+    if model_error and law.feedback and law.loop == "model":
+        out.append("the model loop's bias under plant model error: the feedback term resolves y'' with the "
+                   "controller's model (loop: model), so the learning converges for the model's prediction, not the "
+                   "plant's output (loop: previous_step measures y'' instead)")
+    if model_error and rule is not None and rule.name != "model_free":
+        out.append(f"the {rule.name} rule's model is the controller's, not the plant (plant model error)")
+    elif model_error and not out:
+        out.append("plant model error: the learning gains come from the controller's model")
+    if fp is not None and np.isfinite(fp.learned_error_rms) and fp.rms_final > 0 \
+            and fp.learned_error_rms < 0.1 * fp.rms_final and rule is None:
+        out.append(f"the learned error (feedforward upsilon {np.round(law.ups_ff[:, 0, 0], 4).tolist()}) is small at "
+                   f"the fixed point (RMS {fp.learned_error_rms:.3g}) while y_d - y is not: it does not see the "
+                   "tracking error")
+    if law.qfilter is not None:
+        out.append(f"the Q-filter's cut-off ({law.qfilter.cutoff:g} Hz, apply: {law.qfilter.apply}): the fixed "
+                   "point w = Q[...] keeps the error content the filter removes")
+    if rule is not None and np.any(np.asarray(rule.R) != 0):
+        out.append("the rule's input weight R > 0 pulls w towards zero")
+    if problem.u_lim is not None:
+        out.append("input limits (robot.effort_limits) saturate the input")
+    if problem.noise is not None:
+        out.append("measurement noise enters every update")
+    return out
+
+
 @dataclass
 class Certificate:
     verdict: str
@@ -115,26 +278,56 @@ class Certificate:
     about: str
     growth_curve: np.ndarray | None = None   # (j, ||T^j|| lower bound) pairs
     notes: list[str] = field(default_factory=list)
+    rule: str = "paper"                      # the update that was linearised
+    fixed_point: FixedPoint | None = None
+    tolerance: float = RMS_TOLERANCE
+    rms_reference: float = float("nan")      # trial 0's RMS ("above trial 0's")
+    causes: list[str] = field(default_factory=list)
+    iterations: int = 0                      # the configured J
+
+    @property
+    def predicted_rms_final(self) -> float:
+        return self.fixed_point.rms_final if self.fixed_point is not None else float("nan")
+
+    @property
+    def predicted_rms_after(self) -> float:
+        return self.fixed_point.rms_after if self.fixed_point is not None else float("nan")
 
     def summary(self) -> str:
         if self.verdict == "diverges" and not np.isfinite(self.spectral_radius):
             return f"diverges: {'; '.join(self.notes)}"
-        if self.verdict == "not certified" and not np.isfinite(self.spectral_radius):  # a rule it does not linearise
-            return (
-                "not certified: no spectral radius (the certificate linearises the paper's and the arimoto update only)"
-            )
-        return (
-            f"{self.verdict}: spectral radius {self.spectral_radius:.4g}, largest singular value {self.sigma_max:.4g}, "
-            f"max_j<={self.growth_iterations} ||T^j|| = {self.growth:.3g}"
-        )
+        if self.verdict == "not certified" and not np.isfinite(self.spectral_radius):
+            return "not certified: " + "; ".join(n.removeprefix("not certified: ") for n in self.notes
+                                                 if n.startswith("not certified: "))
+        out = (f"{self.verdict}: spectral radius {self.spectral_radius:.4g}, largest singular value "
+               f"{self.sigma_max:.4g}, max_j<={self.growth_iterations} ||T^j|| = {self.growth:.3g}")
+        if self.fixed_point is not None and np.isfinite(self.predicted_rms_final) and self.spectral_radius < 1:
+            out += (f"; predicted RMS {self.predicted_rms_after:.3g} after {self.fixed_point.updates} more "
+                    f"update{'s' if self.fixed_point.updates != 1 else ''}, {self.predicted_rms_final:.3g} at "
+                    "convergence")
+        return out
 
     def explanation(self) -> str:
         """One line saying why the verdict is what it is."""
+        fp = f"{self.predicted_rms_final:.3g} rad" if self.fixed_point is not None else "?"
         if self.verdict.startswith("converges"):
+            if self.verdict == "converges above tolerance":
+                head = (f"converges, but to an error above the tolerance: predicted RMS {fp} at convergence "
+                        f"(tolerance {self.tolerance:g}, trial 0 {self.rms_reference:.3g})")
+            else:
+                head = f"converges to RMS {fp} (<= tolerance {self.tolerance:g})"
             if self.sigma_max < 1:
-                return "every learning update is smaller than the previous one (||T|| < 1)"
-            return (f"updates shrink asymptotically (rho < 1) and grow at most {self.growth:.3g}x within "
-                    f"{self.growth_iterations} iterations (limit {GROWTH_LIMIT:g})")
+                why = "every learning update is smaller than the previous one (||T|| < 1)"
+            else:
+                why = (f"updates shrink asymptotically (rho < 1) and grow at most {self.growth:.3g}x over "
+                       f"{self.growth_iterations} iterations (limit {GROWTH_LIMIT:g})")
+            tail = f"; likely cause: {self.causes[0]}" if self.verdict == "converges above tolerance" and self.causes \
+                else ""
+            return f"{head}: {why}{tail}"
+        if self.verdict == "biased fixed point":
+            return (f"converges, but to an error above trial 0's: predicted RMS {fp} at convergence vs "
+                    f"{self.rms_reference:.3g} in trial 0 (updates shrink, rho {self.spectral_radius:.3g}); likely "
+                    f"cause: {self.causes[0] if self.causes else 'the linearisation about this trial'}")
         if self.verdict == "not certified":
             note = next((n for n in self.notes if n.startswith("not certified: ")), "not certified")
             return note.removeprefix("not certified: ")
@@ -145,13 +338,38 @@ class Certificate:
                     f"iterations (limit {GROWTH_LIMIT:g})")
         return "; ".join(self.notes) or "diverges"
 
+    def json(self) -> dict:
+        """The certificate's numbers for ``ilcrun certify --json`` (non-finite numbers are the caller's to map)."""
+        fp = self.fixed_point
+        return {"verdict": self.verdict, "explanation": self.explanation(), "rule": self.rule, "about": self.about,
+                "spectral_radius": self.spectral_radius, "sigma_max": self.sigma_max, "growth": self.growth,
+                "growth_iterations": self.growth_iterations, "samples": self.samples, "dt": self.dt,
+                "rms_about": None if fp is None else fp.rms_about, "rms_trial0": self.rms_reference,
+                "predicted_rms_final": self.predicted_rms_final, "predicted_rms_after": self.predicted_rms_after,
+                "predicted_after_updates": None if fp is None else fp.updates, "tolerance": self.tolerance,
+                "fixed_point_residual": None if fp is None else fp.residual, "likely_causes": self.causes,
+                "notes": self.notes}
+
+
+def rule_name(problem: ILCProblem, rule=None) -> str:
+    return rule.name if rule is not None else problem.law.ff_rule
+
 
 def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: int | None = None, about: str = "",
-            noise: np.ndarray | None = None, disturbances=(), equilibrium_problem: str = "") -> Certificate:
-    """Verdict on learning convergence about rollout ``ro`` run with feedforward ``w`` (module docstring)."""
+            noise: np.ndarray | None = None, disturbances=(), equilibrium_problem: str = "", rule=None,
+            j: int = 0, updates: int | None = None, rms_reference: float | None = None,
+            tolerance: float = RMS_TOLERANCE, w_next: np.ndarray | None = None) -> Certificate:
+    """Verdict on learning convergence about rollout ``ro`` (trial ``j``) run with feedforward ``w`` (module
+    docstring). ``rule``: the experiment's :class:`ilcrun.rules.base.Rule` (None: the law's paper or arimoto update);
+    ``updates``: how many more updates the "after" prediction iterates (default J - 1); ``rms_reference``: trial 0's
+    RMS (default this trial's); ``w_next``: the rule's update from this trial when already known."""
     J = int(iterations if iterations is not None else problem.iterations) or 1
+    K = J - 1 if updates is None else int(updates)
+    name = rule_name(problem, rule)
     notes = []
     N = len(ro.t)
+    ref = float(ro.rms) if rms_reference is None else float(rms_reference)
+    base = dict(rule=name, tolerance=tolerance, rms_reference=ref, iterations=J)
     if ro.diverged:
         notes.append(
             f"{about or 'the linearisation trial'} itself diverges at t = {ro.diverged_at:.3f} s under this law"
@@ -162,22 +380,34 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
             f"{np.abs(stability.eig_closed_discrete).max():.6g} per step)"
         )
     if ro.diverged:
-        return Certificate("diverges", float("nan"), float("nan"), float("nan"), J, N, problem.dt, about, notes=notes)
+        return Certificate("diverges", float("nan"), float("nan"), float("nan"), J, N, problem.dt, about, notes=notes,
+                           **base)
     if not problem.law.feedforward:
         notes.append("feedforward learning is off: the trial map is the identity, every trial repeats the first")
-        return Certificate("no learning", 1.0, 1.0, 1.0, J, N, problem.dt, about, np.array([[1, 1.0]]), notes)
-    if problem.law.ff_rule not in ("paper", "arimoto"):
-        notes.append(
-            f"not certified: the certificate linearises the paper's and the arimoto update; the "
-            f"{problem.law.ff_rule} rule's own argument (ilcrun.rules) is monotone convergence for a linear plant, "
-            "which this nonlinear loop is not"
-        )
+        fp = FixedPoint(float(ro.rms), float(ro.rms), K, float(ro.rms), 0.0, 0, 0.0, float("nan"))
+        return Certificate("no learning", 1.0, 1.0, 1.0, J, N, problem.dt, about, np.array([[1, 1.0]]), notes,
+                           fixed_point=fp, **base)
+    if rule is None and problem.law.ff_rule not in ("paper", "arimoto"):
+        notes.append(f"not certified: the {problem.law.ff_rule} rule needs its Rule object to be linearised")
         return Certificate("not certified", float("nan"), float("nan"), float("nan"), J, N, problem.dt, about,
-                           notes=notes)
+                           notes=notes, **base)
     if any(d.kind == "impulse" for d in disturbances):
         notes.append("impulse disturbances of this trial are taken as fixed (their dependence on q is not linearised)")
-    tm = TrialMap(problem, ro, w, noise, disturbances)
-    if problem.law.qfilter is None:  # causal map: block lower triangular, its eigenvalues are the diagonal blocks'
+    w = np.asarray(w, dtype=float)
+    tm: TrialMap | RuleMap
+    if rule is None:
+        tm = TrialMap(problem, ro, w, noise, disturbances)
+        if w_next is None:
+            w_next = problem.law.next_feedforward(ro.u, w, ro.e, ro.D)
+    else:
+        if w_next is None:
+            w_next = rule.update(problem, ro, j)
+        tm = RuleMap(problem, rule, ro, w, j, disturbances, w_next=w_next)
+        notes += tm.notes
+        notes.append(f"the {name} update linearised with its weights and its model frozen at {about or 'this trial'} "
+                     "(the change of the model's linearisation with w is left out)")
+    if rule is None and problem.law.qfilter is None:  # causal map: block lower triangular
+        assert isinstance(tm, TrialMap)
         diag = tm.Uw + tm.Lw
         rho = float(np.max(np.abs(np.linalg.eigvals(diag))))
         how = "exact"
@@ -185,34 +415,15 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
                      "the m x m blocks dw_{j+1}(t_k)/dw_j(t_k); the transient bound decides")
     else:
         rho, how = spectral_radius(tm)
-    rng = np.random.default_rng(1)
-    v = rng.standard_normal((tm.N, tm.m, 2))
-    curve = []
-    j = 1
-    js = []
-    while j < J:
-        js.append(j)
-        j *= 2
-    js.append(J)
-    smax = None
-    for j in js:
-        est, v = norm_power(tm, j, v, iters=6 if j == 1 else 3)
-        if j == 1:
-            smax = est
-        curve.append((j, est))
-    assert smax is not None  # js starts at j = 1
-    # still growing at J (the last value is the largest and above 1): look further, up to GROWTH_HORIZON iterations,
-    # so that the verdict does not depend on how few iterations happen to be configured
-    while curve[-1][1] >= max(c[1] for c in curve) and curve[-1][1] > 1.0 and curve[-1][1] <= GROWTH_LIMIT \
-            and curve[-1][0] < GROWTH_HORIZON:
-        j = min(2 * curve[-1][0], GROWTH_HORIZON)
-        est, v = norm_power(tm, j, v, iters=3)
-        curve.append((j, est))
-    if curve[-1][0] > J:
-        notes.append(f"||T^j|| still grows at the configured J = {J}: looked up to j = {curve[-1][0]} "
-                     f"(||T^{curve[-1][0]}|| = {curve[-1][1]:.3g})")
-    J_seen = max(J, curve[-1][0])
+    curve, smax, why = growth_curve(tm)
+    j_seen = curve[-1][0]
     growth = max(c[1] for c in curve)
+    if why == "horizon":
+        notes.append(f"not certified: ||T^j|| still rises at j = {j_seen} (the horizon looked at, "
+                     f"||T^{j_seen}|| = {curve[-1][1]:.3g})")
+    if j_seen > J:
+        notes.append(f"the transient curve ||T^j|| was followed to j = {j_seen}, past the configured J = {J}, until it "
+                     "stopped rising (the verdict does not depend on J)")
     if not np.isfinite(rho):  # no Ritz value converged (a highly non-normal map): estimate from the growth rate
         rho = curve[-1][1] ** (1.0 / curve[-1][0])
         how += (f"; estimated as ||T^{curve[-1][0]}||^(1/{curve[-1][0]}), the per-trial growth rate over "
@@ -229,16 +440,37 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
     if stability is None and equilibrium_problem:
         notes.append(f"not certified: {equilibrium_problem}; without the final equilibrium the end state's stability "
                      "is unknown (an unreachable y_f cannot be learned)")
+    fp = None
+    causes: list[str] = []
+    if rho < 1.0:
+        err = ro.y_d[:, :, 0] - ro.y[:, :, 0]
+        fp = fixed_point(tm, w, w_next, err, K, np.asarray(ro.e, dtype=float))
+        if fp.residual > 1e-3:
+            notes.append(f"the fixed point's GMRES residual is {fp.residual:.2g} (not converged in {fp.matvecs} "
+                         "products): its RMS is approximate")
+        if fp.step > 0.5:
+            notes.append(f"the fixed point is far from this trial (||w_inf - w|| = {fp.step:.2g} ||w||): the "
+                         "linearised prediction of its RMS is rough; certify about a later trial (ilcrun certify "
+                         "RESULT.h5) for a closer one")
+        causes = likely_causes(problem, rule, fp)
     if rho >= 1.0 or (stability is not None and not stability.stable_closed):
         verdict = "diverges"
     elif growth > GROWTH_LIMIT:
         verdict = "explosive transient"
         notes.append(
-            f"an input perturbation can grow {growth:.3g}x within {J_seen} iterations (limit {GROWTH_LIMIT:g})"
+            f"an input perturbation can grow {growth:.3g}x within {j_seen} iterations (limit {GROWTH_LIMIT:g})"
         )
-    else:
-        verdict = "converges" + (" (monotone)" if smax < 1 else "")
-    if verdict.startswith("converges") and stability is None and equilibrium_problem:
+    elif why == "horizon" or (stability is None and equilibrium_problem):
         verdict = "not certified"
-    return Certificate(verdict, rho, float(smax), float(growth), J_seen, N, problem.dt, about,
-                       np.array(curve, dtype=float), notes)
+    else:
+        assert fp is not None
+        if fp.rms_final > ref and fp.rms_final > tolerance:
+            verdict = "biased fixed point"
+            notes.append(f"biased fixed point: the updates converge, but the predicted RMS at convergence "
+                         f"{fp.rms_final:.3g} is above trial 0's {ref:.3g}; likely causes: " + "; ".join(causes))
+        elif fp.rms_final > tolerance:
+            verdict = "converges above tolerance"
+        else:
+            verdict = "converges" + (" (monotone)" if smax < 1 else "")
+    return Certificate(verdict, rho, float(smax), float(growth), j_seen, N, problem.dt, about,
+                       np.array(curve, dtype=float), notes, fixed_point=fp, causes=causes, **base)

@@ -124,6 +124,8 @@ class TrialMap:
         if law.ff_rule != "arimoto":  # d(D^-1) = -D^-1 dD D^-1:  d(Lff) e = -D^-1 dD (Lff e)
             dl = dl - np.linalg.solve(D_val, np.einsum("kabz,kb->kaz", D_jac, inc))
         self.Es, self.Ew = np.ascontiguousarray(de[:, :, :d]), np.ascontiguousarray(de[:, :, d:])
+        # the tracked output's tangent (dy_k = Y^s_k ds_k + Y^w_k dw_k, position only): what the RMS of y_d - y sees
+        self.Ys, self.Yw = np.ascontiguousarray(y_jac[:, :, 0, :d]), np.ascontiguousarray(y_jac[:, :, 0, d:])
         self.Us, self.Uw = u_jac[:, :, :d], u_jac[:, :, d:]
         self.Ls, self.Lw = dl[:, :, :d], dl[:, :, d:]
         self.rec = _Recursion(self.A)
@@ -196,6 +198,14 @@ class TrialMap:
         one = dw.ndim == 2
         dw = dw[..., None] if one else dw
         out = self.Es @ self._states(dw) + self.Ew @ dw
+        return out[..., 0] if one else out
+
+    def output_tangent(self, dw: np.ndarray) -> np.ndarray:
+        """dy: the change of the trial's output y (N, p; position, as measured without noise) for a feedforward
+        change dw (N, m) or (N, m, B); the tracking error y_d - y changes by -dy."""
+        one = dw.ndim == 2
+        dw = dw[..., None] if one else dw
+        out = self.Ys @ self._states(dw) + self.Yw @ dw
         return out[..., 0] if one else out
 
     def error_adjoint(self, z: np.ndarray) -> np.ndarray:

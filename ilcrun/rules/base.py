@@ -150,6 +150,14 @@ class Rule:
             new = np.clip(new, -self.u_lim, self.u_lim)
         return new
 
+    def raw_step(self, problem: ILCProblem, ro, j: int) -> np.ndarray:
+        """The model-based step x of trial j (``w_{j+1} = F[w_j + x]`` before the Q-filter F and the final clip):
+        what the certificate reads the constrained rule's active set from (:mod:`ilcrun.analysis.rule_maps`)."""
+        w, e = np.asarray(ro.u_ff, dtype=float), np.asarray(ro.e, dtype=float)
+        step = {"gradient": self._gradient_step, "norm_optimal": self._norm_optimal_step,
+                "constrained": self._constrained_step}[self.name]
+        return step(lifted_map(problem, ro, j), w, e)
+
     # pieces: H v = E^T Q E v + S v + R v and the right-hand side
     def _Qm(self, z):
         return z @ self.Q.T if z.ndim == 2 else np.einsum("ab,kbz->kaz", self.Q, z)
