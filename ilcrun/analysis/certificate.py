@@ -302,9 +302,7 @@ class Certificate:
         out = (f"{self.verdict}: spectral radius {self.spectral_radius:.4g}, largest singular value "
                f"{self.sigma_max:.4g}, max_j<={self.growth_iterations} ||T^j|| = {self.growth:.3g}")
         if self.fixed_point is not None and np.isfinite(self.predicted_rms_final) and self.spectral_radius < 1:
-            out += (f"; predicted RMS {self.predicted_rms_after:.3g} after {self.fixed_point.updates} more "
-                    f"update{'s' if self.fixed_point.updates != 1 else ''}, {self.predicted_rms_final:.3g} at "
-                    "convergence")
+            out += f"; predicted RMS {self.predicted_rms_final:.3g} at convergence"
         return out
 
     def explanation(self) -> str:

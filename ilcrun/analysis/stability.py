@@ -341,3 +341,52 @@ def _with_end(rep: StabilityReport, result) -> StabilityReport:
         last = result.iterations[-1]
         rep.feedforward_at_end = last.u_ff[-1] if np.all(np.isfinite(last.u_ff[-1])) else None
     return rep
+
+
+#: the stiffness along a rollout is evaluated at about this many samples (every k-th, k = ceil(N / this)), then at
+#: every sample within k of the largest one (so a peak between coarse samples is found)
+PATH_STIFFNESS_SAMPLES = 1000
+
+
+def stiffness_at(problem: ILCProblem, ro, idx: np.ndarray, disturbances=(), loop: ClosedLoop | None = None
+                 ) -> np.ndarray:
+    """||K - K_fb(t_k)||_2 = ||S F_q(t_k)||_2 at the samples ``idx`` of rollout ``ro``, ``F_q = du/dq`` of the core's
+    step (:meth:`ClosedLoop.jacobians`) at the recorded state, feedforward and previous y'' of each sample (with the
+    rollout's torque disturbances; a displacement is in the recorded state already)."""
+    loop = problem.closed_loop() if loop is None else loop
+    n, p = loop.n, loop.p
+    idx = np.asarray(idx, dtype=int)
+    X = np.concatenate([ro.q, ro.dq], axis=1)[idx]
+    Y2 = np.zeros((len(ro.t), p))
+    Y2[1:] = ro.y[:-1, :, 2]
+    c = loop.reference_terms(0, ro.noise)[idx]
+    tau = None
+    for dist in disturbances:
+        if dist.kind == "torque":
+            tau = np.zeros((len(ro.t), n)) if tau is None else tau
+            tau[dist.k:dist.k_end, dist.idx] += dist.delta
+    jac = loop.jacobians(X, Y2[idx], np.asarray(ro.u_ff, dtype=float)[idx], c, None if tau is None else tau[idx])
+    F_q = jac["u"][1][:, :, :n]                                     # (R, m, n)
+    return np.linalg.norm(problem.plant.S[None] @ F_q, 2, axis=(1, 2))
+
+
+def path_stiffness(problem: ILCProblem, ro, disturbances=(), samples: int = PATH_STIFFNESS_SAMPLES) -> dict:
+    """The largest ||K - K_fb|| along rollout ``ro`` (:func:`stiffness_at`): ``stiffness_max``, the time
+    ``stiffness_max_t`` where it is reached and ``stiffness_every`` (the coarse sampling step k, 1: every sample).
+    A diverged rollout is evaluated up to its last finite sample."""
+    ok = np.flatnonzero(np.isfinite(ro.q).all(axis=1) & np.isfinite(ro.u_ff).all(axis=1))
+    if not len(ok):
+        return dict(stiffness_max=float("nan"), stiffness_max_t=float("nan"), stiffness_every=1)
+    last = int(ok[-1])
+    k = max(1, int(np.ceil((last + 1) / samples)))
+    loop = problem.closed_loop()
+    coarse = np.arange(0, last + 1, k)
+    vals = stiffness_at(problem, ro, coarse, disturbances, loop)
+    i = int(np.nanargmax(vals))
+    best, at = float(vals[i]), int(coarse[i])
+    if k > 1:
+        fine = np.arange(max(0, at - k + 1), min(last, at + k - 1) + 1)
+        fv = stiffness_at(problem, ro, fine, disturbances, loop)
+        if np.nanmax(fv) > best:
+            best, at = float(np.nanmax(fv)), int(fine[int(np.nanargmax(fv))])
+    return dict(stiffness_max=best, stiffness_max_t=float(ro.t[at]), stiffness_every=k)

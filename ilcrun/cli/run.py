@@ -11,6 +11,7 @@ import numpy as np
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
+from rich.text import Text
 
 from ilcrun.cli.common import console, err_console, esc, fail, finite_or_null
 from ilcrun.cli.signals import exit_code
@@ -213,7 +214,25 @@ def _fmt_eigs(e) -> str:
     return ", ".join(f"{z.real:.3g}{z.imag:+.3g}i" if abs(z.imag) > 1e-12 else f"{z.real:.4g}" for z in e)
 
 
-def print_analysis(an, exp) -> None:
+def _path_rows(t, an) -> None:
+    """||K - K_fb|| along the trials and the evaluation rollout, beside the equilibrium value."""
+    k = an.kappa
+    vals = [(j, d) for j, d in enumerate(an.diagnostics) if "stiffness_max" in d]
+    if vals:
+        j, d = max(vals, key=lambda x: x[1]["stiffness_max"] if np.isfinite(x[1]["stiffness_max"]) else -1.0)
+        every = f", every {d['stiffness_every']}th sample and around the peak" if d["stiffness_every"] > 1 else ""
+        where = f"trial {j}" if len(vals) > 1 else "the trial"
+        ok = "ok" if not d["stiffness_max"] > k else "[red]exceeds kappa[/]"
+        t.add_row("||K - K_fb||_2 along the path, max", f"{d['stiffness_max']:.4g} vs {k:g} in {where} at t = "
+                  f"{d['stiffness_max_t']:.3f} s{every}: {ok}")
+    ev = an.evaluation_stiffness
+    if ev is not None:
+        ok = "ok" if not ev["stiffness_max"] > k else "[red]exceeds kappa[/]"
+        t.add_row("  same, evaluation rollout", f"{ev['stiffness_max']:.4g} vs {k:g} at t = "
+                  f"{ev['stiffness_max_t']:.3f} s: {ok}")
+
+
+def print_analysis(an, exp, show_stiffness: bool = True) -> None:
     """Stability and certificate tables."""
     rep = an.stability
     t = Table(title="final equilibrium and stability (eq. 10)", show_header=True)
@@ -233,12 +252,13 @@ def print_analysis(an, exp) -> None:
         t.add_row("closed-loop eigenvalues, linear counterpart (Prop. 1)", _fmt_eigs(rep.eig_closed_linear_counterpart)
                   + (f" (max eigenvalue distance {agree:.2g} 1/s)" if np.isfinite(agree) else ""))
         t.add_row("closed loop", "[green]stable[/]" if rep.stable_closed else "[red]UNSTABLE[/]")
-        t.add_row("||K - K_fb||_2 vs kappa", f"{rep.stiffness_distance:.4g} vs {rep.kappa:g}: "
+        t.add_row("||K - K_fb||_2 vs kappa (final equilibrium)", f"{rep.stiffness_distance:.4g} vs {rep.kappa:g}: "
                   + ("ok" if rep.stiffness_ok else "[red]exceeds kappa[/]"))
         t.add_row(
             "feedback scale Gamma_fb",
             f"{rep.feedback_scale:g}" + (" (gain_rule kappa)" if exp.law.gain_rule == "kappa" else ""),
         )
+    _path_rows(t, an)
     for p in an.problems:
         t.add_row("[red]not computed[/]", esc(p))
     c = an.certificate
@@ -250,14 +270,19 @@ def print_analysis(an, exp) -> None:
             f"{an.diagnostics[-1]['rho_ff_max']:.3g}, {an.diagnostics[-1]['rho_fb_max']:.3g}",
         )
         colour = "green" if c.verdict.startswith("converges") else "red"
-        t.add_row(f"certificate (about {c.about})", f"[{colour}]{esc(c.summary())}[/]")
+        t.add_row(f"certificate (rule {c.rule}, about {c.about})", f"[{colour}]{esc(c.summary())}[/]")
+        fp = c.fixed_point
+        if fp is not None and np.isfinite(fp.rms_final):
+            t.add_row("  predicted RMS y_d - y", f"{fp.rms_after:.4g} after {fp.updates} more update"
+                      f"{'s' if fp.updates != 1 else ''}, {fp.rms_final:.4g} at convergence (this trial "
+                      f"{fp.rms_about:.4g}, trial 0 {c.rms_reference:.4g}, tolerance {c.tolerance:g})")
         t.add_row("  why", esc(c.explanation()))
     console.print(t)
     notes = (list(rep.notes) if rep is not None else []) + (list(c.notes) if c is not None else [])
     notes.append("the certificate linearises the trial map about one trial (the core's tangent at dt); it cannot see "
                  "effects beyond that linearisation (other equilibria, large updates, a different plant)")
     if c is not None and exp.law.gain_rule == "kappa" and not c.verdict.startswith("converges") \
-            and exp.law.ff_rule in ("paper", "arimoto"):  # the certificate speaks for these updates only
+            and np.isfinite(c.spectral_radius):
         notes.insert(
             0,
             f"gain_rule kappa chose Gamma_fb = {exp.law.scale_fb:.4g} (stable final equilibrium within "
@@ -265,21 +290,54 @@ def print_analysis(an, exp) -> None:
         )
     for note in notes:
         console.print(f"note: {note}", markup=False, soft_wrap=True)
+    for line in an.stiffness_exceeded() if show_stiffness else []:
+        console.print(Text(f"stiffness bound exceeded: {line}", style="red"), soft_wrap=True)
+
+
+def _is_result_file(path: Path) -> bool:
+    """An HDF5 file (by its signature; a missing file by its suffix .h5 / .hdf5)."""
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(8) == b"\x89HDF\r\n\x1a\n"
+    except OSError:
+        return path.suffix.lower() in (".h5", ".hdf5")
 
 
 def certify(
-    config: Path = typer.Argument(..., help="Experiment YAML file."),
-    set_: list[str] = typer.Option([], "--set", help="Override a config field (as for `run`)."),
+    config: Path = typer.Argument(..., help="Experiment YAML file, or the result file (.h5) of a finished run."),
+    set_: list[str] = typer.Option([], "--set", help="Override a config field (as for `run`; not with a result file)."),
     json_: bool = typer.Option(False, "--json", help="Print the verdict and numbers as one JSON object (for scripts)."),
+    tolerance: float = typer.Option(0.002, "--tolerance", min=0.0,
+                                    help="RMS of y_d - y [output units] below which the fixed point counts as "
+                                         "learnt ('converges'); above it 'converges above tolerance', above trial "
+                                         "0's 'biased fixed point'."),
 ) -> None:
-    """Before running: will learning converge? Simulates trial 0, linearises the trial-to-trial map about it on the
-    trial's own time grid and reports its spectral radius, largest singular value and transient growth, with the
-    stability report. Exit code: 0 converges, 1 explosive transient, diverges, no learning, not certified or relative
-    degree lost, 2 bad input. With --json one JSON object on stdout (non-finite numbers as null)."""
+    """Will learning converge, and to what error? With a config: simulates trial 0 and linearises the learning rule's
+    trial-to-trial map about it on the trial's own time grid; with a finished run's result file: about its last trial
+    (will `ilcrun continue` keep learning?). Reports the spectral radius, largest singular value, the transient growth
+    over the whole curve ||T^j||, the fixed point's predicted RMS after the configured trials and at convergence, the
+    rule linearised, the stiffness ||K - K_fb|| along the trial beside its equilibrium value, with the stability
+    report. Exit code: 0 converges (also above tolerance), 1 biased fixed point, explosive transient, diverges, no
+    learning, not certified or relative degree lost, 2 bad input. With --json one JSON object on stdout (non-finite
+    numbers as null)."""
     from ilcrun.analysis.run import certify_config
     from ilcrun.config import load_config
     from ilcrun.experiment.experiment import Experiment
 
+    if _is_result_file(config):
+        from ilcrun.experiment.extend import certify_stored
+
+        if set_:
+            fail(IlcrunError(f"{config}: --set does not apply to a result file (the run's stored config is "
+                             "certified)"), 2)
+            return
+        try:
+            an, exp, _J = certify_stored(config, tolerance)
+        except IlcrunError as exc:
+            fail(exc, 2)
+            return
+        _certify_out(an, exp, None, config, json_)
+        return
     try:
         loaded = load_config(config, set_)
         exp = Experiment(loaded)
@@ -290,7 +348,7 @@ def certify(
     from ilcrun.errors import RelativeDegreeError
 
     try:
-        an, _ = certify_config(exp.problem, rule=exp.rule)
+        an, _ = certify_config(exp.problem, rule=exp.rule, tolerance=tolerance)
     except RelativeDegreeError as exc:  # a verdict on the law, not bad input
         from ilcrun.tuning.search import likely_fix
 
@@ -316,32 +374,42 @@ def certify(
     except IlcrunError as exc:
         fail(exc, 2)
         return
+    _certify_out(an, exp, loaded, config, json_)
+
+
+def _certify_out(an, exp, loaded, config: Path, json_: bool) -> None:
+    """Print the certificate (table or JSON) and exit with its code."""
     c = an.certificate
     assert c is not None  # certify_config always certifies (a failure raises)
     fix = None
-    if not c.verdict.startswith("converges"):
+    if not c.verdict.startswith("converges") and loaded is not None:
         from ilcrun.tuning.search import likely_fix
 
         def fin(x):
             return float(x) if x is not None and np.isfinite(x) else float("inf")
         fix = likely_fix(loaded, (c.verdict, fin(c.spectral_radius), fin(c.growth)))
+    stiff = an.stiffness_exceeded()
+    diag = an.diagnostics[-1] if an.diagnostics else {}
     if json_:
         import json
 
         rep = an.stability
-        out = {"config": str(config), "verdict": c.verdict, "explanation": c.explanation(),
-               "spectral_radius": c.spectral_radius, "sigma_max": c.sigma_max, "growth": c.growth,
-               "growth_iterations": c.growth_iterations, "samples": c.samples, "dt": c.dt, "notes": c.notes,
+        out = {"config": str(config), **c.json(),
                "feedback_scale": exp.law.scale_fb if exp.law.feedback else 0.0, "loop": exp.law.loop,
                "stable_closed": None if rep is None else bool(rep.stable_closed),
                "stiffness_distance": None if rep is None else rep.stiffness_distance,
+               "stiffness_path_max": diag.get("stiffness_max"), "stiffness_path_max_t": diag.get("stiffness_max_t"),
+               "stiffness_path_every": diag.get("stiffness_every"), "kappa": exp.problem.kappa,
+               "stiffness_ok": not stiff, "stiffness_exceeded": stiff,
                "eig_closed": None if rep is None else [[z.real, z.imag] for z in rep.eig_closed],
                "problems": an.problems, "likely_fix": fix.line if fix else None,
                "likely_fix_set": fix.sets if fix else None}
         typer.echo(json.dumps(finite_or_null(out), allow_nan=False))
     else:
-        print_analysis(an, exp)
+        print_analysis(an, exp, show_stiffness=False)
         console.print(f"verdict: {c.verdict} ({c.explanation()})", markup=False, soft_wrap=True)
+        for line in stiff:
+            console.print(Text(f"stiffness bound exceeded: {line}", style="red"), soft_wrap=True)
         if fix:
             console.print(fix.line, markup=False, soft_wrap=True)
     raise typer.Exit(0 if c.verdict.startswith("converges") else 1)

@@ -112,3 +112,46 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
             writer.write_analysis(analysis)
             new = writer.finish(result, saturation)
     return new, result, analysis, exp, J
+
+
+def certify_stored(path: str | Path, tolerance: float | None = None):
+    """The certificate of a finished run about its last trial J - 1 (``ilcrun certify RESULT.h5``: will ``continue``
+    keep learning?): the experiment rebuilt from the file, the stored last trial (bit for bit), the stability report
+    about its end state, the certificate with the run's rule predicting the RMS after J more trials (``continue -n J``)
+    and at convergence, trial 0's RMS the reference of "biased". Returns (analysis, experiment, J); one
+    :class:`ContinueError` line when the file is not a finished, non-diverged run file."""
+    from types import SimpleNamespace
+
+    from ilcrun.analysis.certificate import certify
+    from ilcrun.analysis.run import NUMERIC_ERRORS, RunAnalysis, numeric_problem, pointwise_factors
+    from ilcrun.analysis.stability import analyze, path_stiffness
+    from ilcrun.experiment.replay import stored_experiment
+    from ilcrun.loop.rollout import Rollout
+    from ilcrun.results import RunFile
+
+    path = Path(path)
+    J = _check_source(path, 1)
+    with tempfile.TemporaryDirectory(prefix="ilcrun-certify-") as tmp:
+        exp = stored_experiment(path, Path(tmp))
+        problem = exp.problem
+        with RunFile(path) as run:
+            last = Rollout(**run.rollout_fields(J - 1, exp.y_d))
+            rms0 = float(run.rollout_fields(0, exp.y_d)["rms"]) if J > 1 else float(last.rms)
+        problems: list[str] = []
+        try:
+            rep = analyze(problem, SimpleNamespace(iterations=[last], evaluation=None))
+        except IlcrunError as exc:
+            rep, problems = None, [f"stability report: {exc}"]
+        except NUMERIC_ERRORS as exc:
+            rep, problems = None, [numeric_problem("stability report", exc)]
+        extra = {} if tolerance is None else {"tolerance": tolerance}
+        try:
+            cert = certify(problem, last, last.u_ff, rep, about=f"iteration {J - 1} of {path.name}",
+                           noise=last.noise, disturbances=problem.disturbances_for(J - 1),
+                           equilibrium_problem="; ".join(problems), rule=exp.rule, j=J - 1, updates=J,
+                           rms_reference=rms0, **extra)
+        except NUMERIC_ERRORS as exc:
+            raise IlcrunError(numeric_problem("certificate", exc)) from None
+        diag = pointwise_factors(problem.law, last.D, last.D_plant)
+        diag.update(path_stiffness(problem, last, problem.disturbances_for(J - 1)))
+    return RunAnalysis(rep, cert, [diag], problems, None, problem.kappa), exp, J

@@ -652,6 +652,22 @@ def write_analysis_into(f: h5py.File, an) -> None:
             d.create_dataset(k, data=getattr(c, k))
         if c.growth_curve is not None:
             d.create_dataset("growth_curve", data=c.growth_curve)
+        d.attrs["rule"] = c.rule
+        d.attrs["likely_causes"] = json.dumps(c.causes)
+        d.create_dataset("tolerance", data=float(c.tolerance))
+        if c.fixed_point is not None:
+            fp = c.fixed_point
+            for k, v in (("predicted_rms_final", fp.rms_final), ("predicted_rms_after", fp.rms_after),
+                         ("predicted_after_updates", fp.updates), ("fixed_point_residual", fp.residual)):
+                d.create_dataset(k, data=v)
+    ev = getattr(an, "evaluation_stiffness", None)
+    if ev is not None:
+        d.create_dataset("stiffness_max_evaluation", data=float(ev["stiffness_max"]))
+        d.create_dataset("stiffness_max_t_evaluation", data=float(ev["stiffness_max_t"]))
+    if hasattr(an, "stiffness_exceeded"):
+        exceeded = an.stiffness_exceeded()
+        d.attrs["stiffness_exceeded"] = json.dumps(exceeded)
+        d.create_dataset("stiffness_ok", data=not exceeded)
 
 
 def _blas(cfg: Any, which: str) -> str:
