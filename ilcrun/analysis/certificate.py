@@ -420,8 +420,10 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
         notes.append(f"not certified: ||T^j|| still rises at j = {j_seen} (the horizon looked at, "
                      f"||T^{j_seen}|| = {curve[-1][1]:.3g})")
     if j_seen > J:
-        notes.append(f"the transient curve ||T^j|| was followed to j = {j_seen}, past the configured J = {J}, until it "
-                     "stopped rising (the verdict does not depend on J)")
+        until = {"settled": "until it stopped rising", "limit": f"until it passed the limit {GROWTH_LIMIT:g}",
+                 "horizon": "to the horizon"}[why]
+        notes.append(f"the transient curve ||T^j|| was followed to j = {j_seen}, past the configured J = {J}, {until} "
+                     "(the verdict does not depend on J)")
     if not np.isfinite(rho):  # no Ritz value converged (a highly non-normal map): estimate from the growth rate
         rho = curve[-1][1] ** (1.0 / curve[-1][0])
         how += (f"; estimated as ||T^{curve[-1][0]}||^(1/{curve[-1][0]}), the per-trial growth rate over "
