@@ -27,7 +27,6 @@ from ilcrun.analysis.stability import path_stiffness
 from ilcrun.cli import app
 from ilcrun.config import load_config
 from ilcrun.experiment.experiment import Experiment
-from ilcrun.loop.tangent import TrialMap
 
 runner = CliRunner()
 

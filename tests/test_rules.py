@@ -300,7 +300,9 @@ def test_compare_configs_run_end_to_end(tmp_path, rule):
         assert f.attrs["status"] == "complete"
         rms = f["summary/rms"][()]
         assert rms[-1] < rms[0]
-        assert f["diagnostics"].attrs["verdict"] == "not certified"
+        d = f["diagnostics"]   # every rule is certified (issue 23): its map linearised, the rule named
+        assert d.attrs["rule"] == rule and np.isfinite(d["spectral_radius"][()])
+        assert d.attrs["verdict"] != "not certified" and np.isfinite(d["predicted_rms_final"][()])
         s = f["summary"]
         if rule == "model_free":
             # the update after the last trial is applied by the evaluation rollout (evaluation_feedforward:

@@ -68,6 +68,7 @@ GROWTH_HORIZON = 256  # the window doubles while the curve still rises in its se
 RISE_TOL = 0.01       # a later value above an earlier one by more than this fraction counts as rising
 RMS_TOLERANCE = 0.002  # rad: default tolerance of the fixed point's RMS (the paper's reported final RMS)
 GMRES_RTOL = 1e-8
+ARPACK_NOT_CONVERGED = "ARPACK eigs, not converged (a highly non-normal map, or eigenvalues clustered at the largest)"
 GMRES_RESTART = 60
 GMRES_MAXITER = 10    # restarts
 
@@ -101,7 +102,7 @@ def pointwise_factors(law, D: np.ndarray, D_plant: np.ndarray | None = None) -> 
     return dict(D_min=dmin, D_max=dmax, D_sign=sign, rho_ff_max=float(rff.max()), rho_fb_max=float(rfb.max()))
 
 
-def spectral_radius(tm: TrialMap, tol: float = 1e-6, max_restarts: int = 12) -> tuple[float, str]:
+def spectral_radius(tm: TrialMap | RuleMap, tol: float = 1e-6, max_restarts: int = 12) -> tuple[float, str]:
     """rho(T) by ARPACK (largest magnitude, several Ritz values); returns (rho, how)."""
     from scipy.sparse.linalg import ArpackNoConvergence, eigs
 
@@ -114,11 +115,11 @@ def spectral_radius(tm: TrialMap, tol: float = 1e-6, max_restarts: int = 12) -> 
         return float(np.max(np.abs(vals))), "ARPACK eigs"
     except ArpackNoConvergence as exc:
         if len(exc.eigenvalues):
-            return float(np.max(np.abs(exc.eigenvalues))), "ARPACK eigs, not converged (a highly non-normal map)"
-        return float("nan"), "ARPACK eigs, not converged (a highly non-normal map)"
+            return float(np.max(np.abs(exc.eigenvalues))), ARPACK_NOT_CONVERGED
+        return float("nan"), ARPACK_NOT_CONVERGED
 
 
-def norm_power(tm: TrialMap, power: int, v: np.ndarray, iters: int = 4) -> tuple[float, np.ndarray]:
+def norm_power(tm, power: int, v: np.ndarray, iters: int = 4) -> tuple[float, np.ndarray]:
     """A lower bound of ||T^power||_2 by ``iters`` power iterations on (T^j)^T T^j from block v (N, m, B)."""
     for _ in range(iters):
         v, _ = np.linalg.qr(v.reshape(tm.N * tm.m, -1))
@@ -356,7 +357,7 @@ def rule_name(problem: ILCProblem, rule=None) -> str:
 def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: int | None = None, about: str = "",
             noise: np.ndarray | None = None, disturbances=(), equilibrium_problem: str = "", rule=None,
             j: int = 0, updates: int | None = None, rms_reference: float | None = None,
-            tolerance: float = RMS_TOLERANCE, w_next: np.ndarray | None = None) -> Certificate:
+            tolerance: float | None = None, w_next: np.ndarray | None = None) -> Certificate:
     """Verdict on learning convergence about rollout ``ro`` (trial ``j``) run with feedforward ``w`` (module
     docstring). ``rule``: the experiment's :class:`ilcrun.rules.base.Rule` (None: the law's paper or arimoto update);
     ``updates``: how many more updates the "after" prediction iterates (default J - 1); ``rms_reference``: trial 0's
@@ -364,10 +365,14 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
     J = int(iterations if iterations is not None else problem.iterations) or 1
     K = J - 1 if updates is None else int(updates)
     name = rule_name(problem, rule)
-    notes = []
+    notes: list[str] = []
     N = len(ro.t)
     ref = float(ro.rms) if rms_reference is None else float(rms_reference)
-    base = dict(rule=name, tolerance=tolerance, rms_reference=ref, iterations=J)
+    tol = RMS_TOLERANCE if tolerance is None else float(tolerance)
+
+    def made(verdict, rho, smax, growth, j_seen, curve=None, fp=None, causes=()) -> Certificate:
+        return Certificate(verdict, rho, smax, growth, j_seen, N, problem.dt, about, curve, notes, rule=name,
+                           fixed_point=fp, tolerance=tol, rms_reference=ref, causes=list(causes), iterations=J)
     if ro.diverged:
         notes.append(
             f"{about or 'the linearisation trial'} itself diverges at t = {ro.diverged_at:.3f} s under this law"
@@ -378,17 +383,14 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
             f"{np.abs(stability.eig_closed_discrete).max():.6g} per step)"
         )
     if ro.diverged:
-        return Certificate("diverges", float("nan"), float("nan"), float("nan"), J, N, problem.dt, about, notes=notes,
-                           **base)
+        return made("diverges", float("nan"), float("nan"), float("nan"), J)
     if not problem.law.feedforward:
         notes.append("feedforward learning is off: the trial map is the identity, every trial repeats the first")
-        fp = FixedPoint(float(ro.rms), float(ro.rms), K, float(ro.rms), 0.0, 0, 0.0, float("nan"))
-        return Certificate("no learning", 1.0, 1.0, 1.0, J, N, problem.dt, about, np.array([[1, 1.0]]), notes,
-                           fixed_point=fp, **base)
+        return made("no learning", 1.0, 1.0, 1.0, J, np.array([[1, 1.0]]),
+                    FixedPoint(float(ro.rms), float(ro.rms), K, float(ro.rms), 0.0, 0, 0.0, float("nan")))
     if rule is None and problem.law.ff_rule not in ("paper", "arimoto"):
         notes.append(f"not certified: the {problem.law.ff_rule} rule needs its Rule object to be linearised")
-        return Certificate("not certified", float("nan"), float("nan"), float("nan"), J, N, problem.dt, about,
-                           notes=notes, **base)
+        return made("not certified", float("nan"), float("nan"), float("nan"), J)
     if any(d.kind == "impulse" for d in disturbances):
         notes.append("impulse disturbances of this trial are taken as fixed (their dependence on q is not linearised)")
     w = np.asarray(w, dtype=float)
@@ -440,7 +442,7 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
     if stability is None and equilibrium_problem:
         notes.append(f"not certified: {equilibrium_problem}; without the final equilibrium the end state's stability "
                      "is unknown (an unreachable y_f cannot be learned)")
-    fp = None
+    fp: FixedPoint | None = None
     causes: list[str] = []
     if rho < 1.0:
         err = ro.y_d[:, :, 0] - ro.y[:, :, 0]
@@ -464,13 +466,12 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
         verdict = "not certified"
     else:
         assert fp is not None
-        if fp.rms_final > ref and fp.rms_final > tolerance:
+        if fp.rms_final > ref and fp.rms_final > tol:
             verdict = "biased fixed point"
             notes.append(f"biased fixed point: the updates converge, but the predicted RMS at convergence "
                          f"{fp.rms_final:.3g} is above trial 0's {ref:.3g}; likely causes: " + "; ".join(causes))
-        elif fp.rms_final > tolerance:
+        elif fp.rms_final > tol:
             verdict = "converges above tolerance"
         else:
             verdict = "converges" + (" (monotone)" if smax < 1 else "")
-    return Certificate(verdict, rho, float(smax), float(growth), j_seen, N, problem.dt, about,
-                       np.array(curve, dtype=float), notes, fixed_point=fp, causes=causes, **base)
+    return made(verdict, rho, float(smax), float(growth), j_seen, np.array(curve, dtype=float), fp, causes)

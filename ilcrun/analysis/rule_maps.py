@@ -41,8 +41,8 @@ if TYPE_CHECKING:
     from ilcrun.loop.problem import ILCProblem
 
 #: relative residual of the inner conjugate-gradient solves with H (and H_FF), and their largest iteration count
-INNER_TOL = 1e-9
-INNER_MAX = 500
+INNER_TOL = 1e-8
+INNER_MAX = 200
 #: power iterations for beta: auto (as the rule does)
 POWER_ITERATIONS = 20
 #: |w| >= limit (1 - ACTIVE_TOL) counts as on the bound

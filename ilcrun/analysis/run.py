@@ -89,7 +89,8 @@ def analyze_run(problem: ILCProblem, result, rule=None, updates: int | None = No
     return RunAnalysis(rep, cert, diags, problems, ev_stiff, problem.kappa)
 
 
-def certify_config(problem: ILCProblem, rule=None, tolerance: float | None = None) -> tuple[RunAnalysis, object]:
+def certify_config(problem: ILCProblem, rule=None,
+                   tolerance: float | None = None) -> tuple[RunAnalysis, object]:
     """Before running: simulate trial 0 (u0, with the disturbances of iteration 0) and certify about it (``rule``: the
     experiment's learning rule, None for the law's own update)."""
     w = problem.initial_feedforward()
@@ -114,6 +115,5 @@ def certify_config(problem: ILCProblem, rule=None, tolerance: float | None = Non
 
 
 def _certify_trial0(problem: ILCProblem, ro, w, rep, problems, rule=None, tolerance: float | None = None):
-    extra = {} if tolerance is None else {"tolerance": tolerance}
     return certify(problem, ro, w, rep, about="trial 0", noise=ro.noise, disturbances=problem.disturbances_for(0),
-                   equilibrium_problem="; ".join(problems), rule=rule, j=0, **extra)
+                   equilibrium_problem="; ".join(problems), rule=rule, j=0, tolerance=tolerance)

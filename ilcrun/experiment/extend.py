@@ -144,12 +144,11 @@ def certify_stored(path: str | Path, tolerance: float | None = None):
             rep, problems = None, [f"stability report: {exc}"]
         except NUMERIC_ERRORS as exc:
             rep, problems = None, [numeric_problem("stability report", exc)]
-        extra = {} if tolerance is None else {"tolerance": tolerance}
         try:
             cert = certify(problem, last, last.u_ff, rep, about=f"iteration {J - 1} of {path.name}",
                            noise=last.noise, disturbances=problem.disturbances_for(J - 1),
                            equilibrium_problem="; ".join(problems), rule=exp.rule, j=J - 1, updates=J,
-                           rms_reference=rms0, **extra)
+                           rms_reference=rms0, tolerance=tolerance)
         except NUMERIC_ERRORS as exc:
             raise IlcrunError(numeric_problem("certificate", exc)) from None
         diag = pointwise_factors(problem.law, last.D, last.D_plant)
