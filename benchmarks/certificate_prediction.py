@@ -13,6 +13,7 @@ Writes benchmarks/results/certificate_prediction.json and prints a Markdown tabl
 
     python benchmarks/certificate_prediction.py            # all cases
     python benchmarks/certificate_prediction.py two_link   # cases whose label starts with it
+    python benchmarks/certificate_prediction.py --table    # the Markdown table of the stored results
 """
 
 from __future__ import annotations
@@ -88,24 +89,30 @@ def case(label, cfg, sets, L):
 def fmt(x, pct=False):
     if x is None or (isinstance(x, float) and not np.isfinite(x)):
         return "-"
-    return f"{100 * x:+.0f} %" if pct else f"{x:.3g}"
+    return f"{100 * x:+.1f} %" if pct else f"{x:.3g}"
 
 
 def table(rows) -> str:
-    head = ("| case | J / L | trial 0 | observed trial J-1 | observed trial L-1 | predicted from trial 0: J-1, inf | "
-            "predicted from trial J-1: L-1, inf | error (from J-1, L-1) | verdict (trial 0) |")
+    head = ("| case | J / L | RMS trial 0 | observed trial J-1 | observed final (trial L-1) | predicted from trial 0: "
+            "trial J-1 (error) | predicted from trial 0: at convergence (error vs final) | predicted from trial J-1: "
+            "at convergence (error vs final) | verdict from trial 0 |")
     lines = [head, "|" + "---|" * 9]
     for r in rows:
-        lines.append(f"| {r['case']} | {r['J']} / {r['L']} | {fmt(r['rms_trial0'])} | {fmt(r['observed_rms_J'])} | "
-                     f"{fmt(r['observed_rms_final'])} | {fmt(r['predicted_trial0_rms_J'])}, "
-                     f"{fmt(r['predicted_trial0_rms_final'])} | {fmt(r.get('predicted_trialJ_rms_L'))}, "
-                     f"{fmt(r.get('predicted_trialJ_rms_final'))} | {fmt(r.get('error_trialJ_rms_L'), True)} | "
+        obs_J = r["observed_rms_J"]
+        err_J = (r["predicted_trial0_rms_J"] - obs_J) / obs_J if obs_J else None
+        lines.append(f"| {r['case']} | {r['J']} / {r['L']} | {fmt(r['rms_trial0'])} | {fmt(obs_J)} | "
+                     f"{fmt(r['observed_rms_final'])} | {fmt(r['predicted_trial0_rms_J'])} ({fmt(err_J, True)}) | "
+                     f"{fmt(r['predicted_trial0_rms_final'])} ({fmt(r.get('error_trial0_rms_final'), True)}) | "
+                     f"{fmt(r.get('predicted_trialJ_rms_final'))} ({fmt(r.get('error_trialJ_rms_final'), True)}) | "
                      f"{r['verdict_trial0']} |")
     return "\n".join(lines)
 
 
 def main(argv):
     out = ROOT / "benchmarks" / "results" / "certificate_prediction.json"
+    if argv == ["--table"]:  # the table of the stored results only
+        print(table(json.loads(out.read_text())["rows"]))
+        return
     rows = []
     if argv and out.exists():  # a partial rerun keeps the other cases
         rows = [r for r in json.loads(out.read_text())["rows"] if not r["case"].startswith(tuple(argv))]

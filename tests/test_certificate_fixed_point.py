@@ -47,6 +47,7 @@ def _dense_map(exp, w, h=1e-4):
 
 
 # ------------------------------------------------------------------------------------------- fixed point, linear
+@pytest.mark.slow
 @pytest.mark.parametrize("rule", ["paper", "gradient"])
 def test_fixed_point_of_a_linear_loop_equals_its_closed_form_and_a_long_run(tmp_path, rule):
     """Linear loop: w+ = T w + c exactly, so w_inf = (I - T)^-1 c, and the RMS of y_d - y(w_inf) is where a long
@@ -183,7 +184,8 @@ def test_double_pendulum_with_a_4_hz_filter_is_not_converges_at_any_j():
 # ------------------------------------------------------------------------------------------- every rule linearised
 RULES = [("norm_optimal", {}), ("gradient", {"controller.learning.beta": "auto"}),
          ("model_free", {"controller.learning": {"Q": 2.0, "beta": 0.05, "alpha": 0.1}}),
-         ("constrained", {"robot.effort_limits": [0.6], "controller.learning.cg_iterations": 2000})]
+         pytest.param("constrained", {"robot.effort_limits": [0.6], "controller.learning.cg_iterations": 2000},
+                      marks=pytest.mark.slow)]
 
 
 @pytest.mark.parametrize("rule,extra", RULES)
@@ -264,6 +266,7 @@ def test_path_stiffness_equals_an_independent_linearisation_at_its_peak():
 
 
 # ------------------------------------------------------------------------------------------- CLI
+@pytest.mark.slow
 def test_certify_json_reports_rule_prediction_and_path_stiffness(short_config):
     r = runner.invoke(app, ["certify", str(short_config), "--json"])
     out = json.loads(r.stdout)

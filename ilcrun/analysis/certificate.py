@@ -106,6 +106,9 @@ def spectral_radius(tm: TrialMap | RuleMap, tol: float = 1e-6, max_restarts: int
     """rho(T) by ARPACK (largest magnitude, several Ritz values); returns (rho, how)."""
     from scipy.sparse.linalg import ArpackNoConvergence, eigs
 
+    dense = getattr(tm, "dense", None)
+    if dense is not None:  # a small rule map formed densely: all its eigenvalues
+        return float(np.max(np.abs(np.linalg.eigvals(dense)))), "exact"
     n = tm.N * tm.m
     rng = np.random.default_rng(0)
     v0 = rng.standard_normal(n)

@@ -25,7 +25,8 @@ error e_j), and for model_free the change of the probe's linearisation point wit
 (the finite difference is taken as exact). The tests check the map against finite differences of the real update.
 
 :class:`RuleMap` has the interface of :class:`TrialMap` that the certificate uses (``N``, ``m``, ``apply``,
-``apply_T``, ``operator``, ``output_tangent``). ``rule`` is the experiment's :class:`ilcrun.rules.base.Rule`
+``apply_T``, ``operator``, ``output_tangent``); maps of at most DENSE_MAX unknowns are formed densely once (one
+batched application to the unit vectors). ``rule`` is the experiment's :class:`ilcrun.rules.base.Rule`
 (duck-typed here: analysis and rules are independent layers).
 """
 
@@ -47,6 +48,9 @@ INNER_MAX = 200
 POWER_ITERATIONS = 20
 #: |w| >= limit (1 - ACTIVE_TOL) counts as on the bound
 ACTIVE_TOL = 1e-9
+#: maps of at most this many unknowns (N m) are formed as a dense matrix once (every unit vector one column of one
+#: batched application, the inner solves batched too); larger ones stay matrix-free
+DENSE_MAX = 1500
 
 
 def _cg(op, b: np.ndarray, tol: float = INNER_TOL, maxiter: int = INNER_MAX) -> np.ndarray:
@@ -107,6 +111,11 @@ class RuleMap:
             act = 1.0 - self.free.mean()
             self.notes.append(f"constrained: active set frozen at trial {j} ({100 * act:.3g} % of the samples on a "
                               "bound); the linearised map holds while it does not change")
+
+        self.dense: np.ndarray | None = None
+        if self.N * self.m <= DENSE_MAX:
+            n = self.N * self.m
+            self.dense = self.apply(np.eye(n).reshape(self.N, self.m, n)).reshape(n, n)
 
     # ------------------------------------------------------------ pieces
     def _Qm(self, z, M=None):
@@ -181,7 +190,15 @@ class RuleMap:
         return P * y - self._G_T(k) + (1 - P) * self._H(k)
 
     # ------------------------------------------------------------ T and T^T
+    def _dense(self, M: np.ndarray, v: np.ndarray) -> np.ndarray:
+        one = v.ndim == 2
+        x = v.reshape(self.N * self.m, -1)
+        out = (M @ x).reshape(self.N, self.m, -1)
+        return out[..., 0] if one else out
+
     def apply(self, dw: np.ndarray) -> np.ndarray:
+        if self.dense is not None:
+            return self._dense(self.dense, dw)
         one = dw.ndim == 2
         dw = dw[..., None] if one else dw
         raw = self._raw(dw)
@@ -197,6 +214,8 @@ class RuleMap:
         return out[..., 0] if one else out
 
     def apply_T(self, y: np.ndarray) -> np.ndarray:
+        if self.dense is not None:
+            return self._dense(self.dense.T, y)
         one = y.ndim == 2
         y = y[..., None] if one else y
         if self.clip_free is not None:

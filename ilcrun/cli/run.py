@@ -407,11 +407,11 @@ def _certify_out(an, exp, loaded, config: Path, json_: bool) -> None:
         typer.echo(json.dumps(finite_or_null(out), allow_nan=False))
     else:
         print_analysis(an, exp, show_stiffness=False)
-        console.print(f"verdict: {c.verdict} ({c.explanation()})", markup=False, soft_wrap=True)
         for line in stiff:
             console.print(Text(f"stiffness bound exceeded: {line}", style="red"), soft_wrap=True)
         if fix:
             console.print(fix.line, markup=False, soft_wrap=True)
+        console.print(f"verdict: {c.verdict} ({c.explanation()})", markup=False, soft_wrap=True)  # the last line
     raise typer.Exit(0 if c.verdict.startswith("converges") else 1)
 
 

@@ -351,6 +351,8 @@ def compare_files(original: str | Path, new: str | Path, rtol: float = 0.0) -> C
             res.tolerated += _attrs_diff(name, ga, gb, d, rtol)
             if old_schema:  # what the newer layout adds is expected in the rerun of an older file
                 _schema_expected(name, d, old_schema, new_schema)
+            if name == "/diagnostics":
+                _certificate_expected(d, ga, gb)
             if name == "/" and res.tolerate_extra and res.rerun_status != res.original_status:
                 # an interrupted original: its status and message say so, the rerun's do not
                 for k in ("status", "message"):
@@ -380,6 +382,21 @@ def _schema_expected(name: str, d: GroupDiff, old: int, new: int) -> None:
         for x in [x for x in d.differ if x.startswith("@schema_version: ")]:
             d.differ.remove(x)
             d.expected.append(f"@schema_version: {old} (the rerun is written in schema {new})")
+
+
+def _certificate_expected(d: GroupDiff, ga: h5py.Group, gb: h5py.Group) -> None:
+    """The analysis of a rerun by a newer certificate (its attr ``certificate_version`` above the original's, absent
+    = 1) is recomputed by another method: its differences in /diagnostics are explained, not differences of the
+    replay (the trials are compared as ever)."""
+    from ilcrun.results import names as N
+
+    old = int(ga.attrs.get(N.ATTR_CERTIFICATE_VERSION, 1))
+    new = int(gb.attrs.get(N.ATTR_CERTIFICATE_VERSION, 1))
+    if old >= new or not (d.differ or d.extra or d.missing):
+        return
+    what = d.differ + [f"{x}: only in the rerun" for x in d.extra] + [f"{x}: missing in the rerun" for x in d.missing]
+    d.differ, d.extra, d.missing = [], [], []
+    d.expected.append(f"recomputed by certificate version {new} (the original's is {old}): {'; '.join(what)}")
 
 
 def _all_hard(f: h5py.File, path: str) -> bool:

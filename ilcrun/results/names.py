@@ -50,6 +50,10 @@ EVALUATION = "evaluation"
 SUMMARY = "summary"
 STABILITY = "stability"
 DIAGNOSTICS = "diagnostics"
+#: /diagnostics attribute: the certificate's method version (absent = 1; 2: the fixed point, the whole transient curve,
+#: every rule, the stiffness along the path, issue 23); a rerun by a newer version recomputes the analysis
+ATTR_CERTIFICATE_VERSION = "certificate_version"
+CERTIFICATE_VERSION = 2
 POINTS = "points"                    # sweep: one group per finished point
 TABLE = "table"                      # sweep: one row per finished point
 SWEEP_TEXT = "sweep"                 # sweep: the sweep YAML text

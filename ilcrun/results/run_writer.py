@@ -638,6 +638,7 @@ def write_analysis_into(f: h5py.File, an) -> None:
         g.attrs["linearised"] = "discrete step map of the closed-loop core; eig_closed = log(eig_closed_discrete)/dt"
     d = f.create_group("diagnostics")
     d.attrs["problems"] = json.dumps(an.problems)
+    d.attrs[N.ATTR_CERTIFICATE_VERSION] = N.CERTIFICATE_VERSION
     if an.diagnostics:
         for key in an.diagnostics[0]:
             d.create_dataset(key, data=np.array([x[key] for x in an.diagnostics]))
