@@ -320,7 +320,7 @@ class Learner:
             rep, problems = None, [numeric_problem("stability report", exc)]
         try:
             return certify(self.exp.problem, ro, np.asarray(trial.u_ff, dtype=float), rep, about=trial.source,
-                           equilibrium_problem="; ".join(problems))
+                           equilibrium_problem="; ".join(problems), rule=self.exp.rule)
         except NUMERIC_ERRORS as exc:
             raise IlcrunError(numeric_problem("certificate", exc)) from None
 
