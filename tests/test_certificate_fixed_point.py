@@ -207,7 +207,9 @@ def test_rule_maps_equal_finite_differences_of_the_real_update_on_a_linear_loop(
         assert 0 < 1 - rm.free.mean() < 1          # the bound is active somewhere, not everywhere
     c = certify(exp.problem, ro, w, None, rule=exp.rule, j=0)
     assert c.rule == rule
-    assert c.spectral_radius == pytest.approx(max(abs(np.linalg.eigvals(T_fd))), rel=1e-4, abs=1e-8)
+    ev = np.linalg.eigvals(T_fd)
+    ev = ev[np.abs(ev - 1) > 1e-6]   # directions the error does not see (eigenvalue 1) are set aside, and said
+    assert c.spectral_radius == pytest.approx(max(abs(ev)), rel=1e-4, abs=1e-8)
     if rule == "constrained":
         assert any("active set frozen" in n for n in c.notes)
 

@@ -68,6 +68,7 @@ GROWTH_HORIZON = 256  # the window doubles while the curve still rises in its se
 RISE_TOL = 0.01       # a later value above an earlier one by more than this fraction counts as rising
 RMS_TOLERANCE = 0.002  # rad: default tolerance of the fixed point's RMS (the paper's reported final RMS)
 GMRES_RTOL = 1e-8
+MARGINAL_TOL = 1e-9   # |lambda - 1| below this: a direction the learning neither changes nor amplifies
 ARPACK_NOT_CONVERGED = "ARPACK eigs, not converged (a highly non-normal map, or eigenvalues clustered at the largest)"
 GMRES_RESTART = 60
 GMRES_MAXITER = 10    # restarts
@@ -107,8 +108,13 @@ def spectral_radius(tm: TrialMap | RuleMap, tol: float = 1e-6, max_restarts: int
     from scipy.sparse.linalg import ArpackNoConvergence, eigs
 
     dense = getattr(tm, "dense", None)
-    if dense is not None:  # a small rule map formed densely: all its eigenvalues
-        return float(np.max(np.abs(np.linalg.eigvals(dense)))), "exact"
+    if dense is not None:  # a small rule map formed densely: all its eigenvalues, those equal to 1 set aside
+        ev = np.linalg.eigvals(dense)
+        one = np.abs(ev - 1.0) <= MARGINAL_TOL
+        rest = np.abs(ev[~one])
+        if one.any():
+            tm.unit_eigenvalues = int(one.sum())
+        return (float(rest.max()) if len(rest) else 1.0), "exact"
     n = tm.N * tm.m
     rng = np.random.default_rng(0)
     v0 = rng.standard_normal(n)
@@ -435,6 +441,15 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
                 f"{curve[-1][0]} iterations (an estimate, not a bound)")
     if how not in ("ARPACK eigs", "exact"):
         notes.append(f"spectral radius from {how}")
+    n_unit = int(getattr(tm, "unit_eigenvalues", 0))
+    if n_unit:
+        notes.append(f"{n_unit} eigenvalue(s) of T equal 1 to rounding: input directions the learned error does not "
+                     "see (e.g. the input of the last samples, which acts after the error is measured); the rule "
+                     f"neither learns nor amplifies them; the spectral radius {rho:.4g} is that of the rest")
+    elif abs(rho - 1.0) <= MARGINAL_TOL:
+        notes.append("the largest eigenvalue of T is 1 to rounding: a direction the learning neither changes nor "
+                     "amplifies (not a divergence); the verdict follows the transient curve and the fixed point")
+        rho = min(rho, 1.0 - 1e-15)
     if rho >= 1.0:
         notes.append(f"spectral radius {rho:.4g} >= 1: some input direction is amplified every trial"
                      if how in ("ARPACK eigs", "exact") else
