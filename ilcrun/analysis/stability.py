@@ -346,6 +346,7 @@ def _with_end(rep: StabilityReport, result) -> StabilityReport:
 #: the stiffness along a rollout is evaluated at about this many samples (every k-th, k = ceil(N / this)), then at
 #: every sample within k of the largest one (so a peak between coarse samples is found)
 PATH_STIFFNESS_SAMPLES = 1000
+PATH_REFINE = 5
 
 
 def stiffness_at(problem: ILCProblem, ro, idx: np.ndarray, disturbances=(), loop: ClosedLoop | None = None
@@ -373,20 +374,25 @@ def stiffness_at(problem: ILCProblem, ro, idx: np.ndarray, disturbances=(), loop
 def path_stiffness(problem: ILCProblem, ro, disturbances=(), samples: int = PATH_STIFFNESS_SAMPLES) -> dict:
     """The largest ||K - K_fb|| along rollout ``ro`` (:func:`stiffness_at`): ``stiffness_max``, the time
     ``stiffness_max_t`` where it is reached and ``stiffness_every`` (the coarse sampling step k, 1: every sample).
-    A diverged rollout is evaluated up to its last finite sample."""
+    Evaluated at every k-th sample and at every sample of the 2 k after each disturbance's onset (a kick's peak is
+    narrow), then at every sample within k of the PATH_REFINE largest coarse values. A diverged rollout is evaluated
+    up to its last finite sample."""
     ok = np.flatnonzero(np.isfinite(ro.q).all(axis=1) & np.isfinite(ro.u_ff).all(axis=1))
     if not len(ok):
         return dict(stiffness_max=float("nan"), stiffness_max_t=float("nan"), stiffness_every=1)
     last = int(ok[-1])
     k = max(1, int(np.ceil((last + 1) / samples)))
     loop = problem.closed_loop()
-    coarse = np.arange(0, last + 1, k)
+    idx = [np.arange(0, last + 1, k)] + [np.arange(d.k, min(d.k + 2 * k, last + 1)) for d in disturbances
+                                         if 0 <= d.k <= last]
+    coarse = np.unique(np.concatenate(idx))
     vals = stiffness_at(problem, ro, coarse, disturbances, loop)
-    i = int(np.nanargmax(vals))
-    best, at = float(vals[i]), int(coarse[i])
     if k > 1:
-        fine = np.arange(max(0, at - k + 1), min(last, at + k - 1) + 1)
-        fv = stiffness_at(problem, ro, fine, disturbances, loop)
-        if np.nanmax(fv) > best:
-            best, at = float(np.nanmax(fv)), int(fine[int(np.nanargmax(fv))])
-    return dict(stiffness_max=best, stiffness_max_t=float(ro.t[at]), stiffness_every=k)
+        top = coarse[np.argsort(np.nan_to_num(vals, nan=-np.inf))[-PATH_REFINE:]]
+        fine = np.unique(np.concatenate([np.arange(max(0, a - k + 1), min(last, a + k - 1) + 1) for a in top]))
+        fine = np.setdiff1d(fine, coarse)
+        if len(fine):
+            coarse = np.concatenate([coarse, fine])
+            vals = np.concatenate([vals, stiffness_at(problem, ro, fine, disturbances, loop)])
+    i = int(np.nanargmax(vals))
+    return dict(stiffness_max=float(vals[i]), stiffness_max_t=float(ro.t[coarse[i]]), stiffness_every=k)
