@@ -399,7 +399,9 @@ def _certify_out(an, exp, loaded, config: Path, json_: bool) -> None:
                "stable_closed": None if rep is None else bool(rep.stable_closed),
                "stiffness_distance": None if rep is None else rep.stiffness_distance,
                "stiffness_path_max": diag.get("stiffness_max"), "stiffness_path_max_t": diag.get("stiffness_max_t"),
-               "stiffness_path_every": diag.get("stiffness_every"), "kappa": exp.problem.kappa,
+               "stiffness_path_every": diag.get("stiffness_every"),
+               "stiffness_path_max_evaluation": None if an.evaluation_stiffness is None
+               else an.evaluation_stiffness["stiffness_max"], "kappa": exp.problem.kappa,
                "stiffness_ok": not stiff, "stiffness_exceeded": stiff,
                "eig_closed": None if rep is None else [[z.real, z.imag] for z in rep.eig_closed],
                "problems": an.problems, "likely_fix": fix.line if fix else None,

@@ -137,6 +137,10 @@ def certify_stored(path: str | Path, tolerance: float | None = None):
         with RunFile(path) as run:
             last = Rollout(**run.rollout_fields(J - 1, exp.y_d))
             rms0 = float(run.rollout_fields(0, exp.y_d)["rms"]) if J > 1 else float(last.rms)
+            try:  # the run's evaluation rollout (with its disturbance), for the stiffness along its path
+                ev = Rollout(**run.rollout_fields(None, exp.y_d))
+            except KeyError:
+                ev = None
         problems: list[str] = []
         try:
             rep = analyze(problem, SimpleNamespace(iterations=[last], evaluation=None))
@@ -153,4 +157,5 @@ def certify_stored(path: str | Path, tolerance: float | None = None):
             raise IlcrunError(numeric_problem("certificate", exc)) from None
         diag = pointwise_factors(problem.law, last.D, last.D_plant)
         diag.update(path_stiffness(problem, last, problem.disturbances_for(J - 1)))
-    return RunAnalysis(rep, cert, [diag], problems, None, problem.kappa), exp, J
+        ev_stiff = None if ev is None else path_stiffness(problem, ev, problem.disturbances_for(None))
+    return RunAnalysis(rep, cert, [diag], problems, ev_stiff, problem.kappa), exp, J
