@@ -107,13 +107,11 @@ def spectral_radius(tm: TrialMap | RuleMap, tol: float = 1e-6, max_restarts: int
     """rho(T) by ARPACK (largest magnitude, several Ritz values); returns (rho, how)."""
     from scipy.sparse.linalg import ArpackNoConvergence, eigs
 
-    dense = getattr(tm, "dense", None)
-    if dense is not None:  # a small rule map formed densely: all its eigenvalues, those equal to 1 set aside
-        ev = np.linalg.eigvals(dense)
+    if isinstance(tm, RuleMap) and tm.dense is not None:  # formed densely: all eigenvalues, those equal to 1 aside
+        ev = np.linalg.eigvals(tm.dense)
         one = np.abs(ev - 1.0) <= MARGINAL_TOL
         rest = np.abs(ev[~one])
-        if one.any():
-            tm.unit_eigenvalues = int(one.sum())
+        tm.unit_eigenvalues = int(one.sum())  # said in the notes
         return (float(rest.max()) if len(rest) else 1.0), "exact"
     n = tm.N * tm.m
     rng = np.random.default_rng(0)

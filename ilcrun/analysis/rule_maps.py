@@ -112,6 +112,7 @@ class RuleMap:
             self.notes.append(f"constrained: active set frozen at trial {j} ({100 * act:.3g} % of the samples on a "
                               "bound); the linearised map holds while it does not change")
 
+        self.unit_eigenvalues = 0   # eigenvalues equal to 1 (set by the certificate's spectral radius)
         self.dense: np.ndarray | None = None
         if self.N * self.m <= DENSE_MAX:
             n = self.N * self.m
