@@ -89,6 +89,10 @@ def run_header(run: RunData) -> str:
         rows.append(["law", ", ".join(desc)])
     if run.stability is None:
         rows.append(["stability analysis", "none (no /stability group)"])
+    if run.stability_exceeded_known():
+        ex = run.stiffness_exceeded or []
+        rows.append(["stiffness bound ||K - K_fb|| <= kappa",
+                     "**exceeded**: " + "; ".join(ex) if ex else "holds at the final equilibrium and along every path"])
     return f"# ilcrun report: {run.name}\n\n" + md_table(["", ""], rows)
 
 

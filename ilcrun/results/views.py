@@ -64,6 +64,12 @@ class RunData:
     output: dict = field(default_factory=dict)  # /model attr output (JSON: kind, C or frame/axis/components)
     verdict: str = ""  # /diagnostics attr verdict of the convergence certificate
     K: np.ndarray | None = None  # /model/K
+    #: /diagnostics attr stiffness_exceeded: one line per place ||K - K_fb|| > kappa (None: not recorded, older file)
+    stiffness_exceeded: list | None = None
+
+    def stability_exceeded_known(self) -> bool:
+        """Whether the file records where the stiffness bound is exceeded (certificate version 2 on)."""
+        return self.stiffness_exceeded is not None
 
     @property
     def finished(self) -> list[RolloutData]:
@@ -213,6 +219,8 @@ def load_run(path: str | Path) -> RunData:
             law=law,
             urdf=as_text(urdf) if urdf is not None else "", output=output,
             verdict=as_text(_attr(diag, "verdict", "")) if diag is not None else "", K=_read(model, "K"),
+            stiffness_exceeded=json_attr(diag, "stiffness_exceeded", "null", list)
+            if diag is not None and "stiffness_exceeded" in diag.attrs else None,
         )
 
 
