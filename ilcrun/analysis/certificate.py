@@ -203,7 +203,7 @@ class FixedPoint:
 
 
 def fixed_point(tm, w: np.ndarray, w_next: np.ndarray, err: np.ndarray, updates: int,
-                e_learned: np.ndarray | None = None) -> FixedPoint:
+                e_learned: np.ndarray | None = None, maxiter: int = GMRES_MAXITER) -> FixedPoint:
     """Solve ``(I - T) d = w_next - w`` (GMRES) and predict the tracking error ``err - Y d`` (module docstring);
     ``err`` = y_d - y of the trial (N, p), ``e_learned`` its learned error (N, m) for the learned error's RMS."""
     from scipy.sparse.linalg import LinearOperator, gmres
@@ -222,7 +222,7 @@ def fixed_point(tm, w: np.ndarray, w_next: np.ndarray, err: np.ndarray, updates:
     if bn == 0.0:
         d = np.zeros(N * m)
     else:
-        d, _info = gmres(A, b, rtol=GMRES_RTOL, restart=GMRES_RESTART, maxiter=GMRES_MAXITER)
+        d, _info = gmres(A, b, rtol=GMRES_RTOL, restart=GMRES_RESTART, maxiter=maxiter)
     res = float(np.linalg.norm(b - mv(d)) / bn) if bn > 0 else 0.0
     count[0] -= 1 if bn > 0 else 0
     d = d.reshape(N, m)
@@ -420,6 +420,8 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
         how = "exact"
         notes.append("no Q-filter: the trial map is causal (block lower triangular), so its eigenvalues are those of "
                      "the m x m blocks dw_{j+1}(t_k)/dw_j(t_k); the transient bound decides")
+    elif isinstance(tm, RuleMap) and tm.approximate:   # each product an inner solve: fewer of them
+        rho, how = spectral_radius(tm, tol=1e-3, max_restarts=3)
     else:
         rho, how = spectral_radius(tm)
     curve, smax, why = growth_curve(tm)
@@ -462,7 +464,8 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
     causes: list[str] = []
     if rho < 1.0:
         err = ro.y_d[:, :, 0] - ro.y[:, :, 0]
-        fp = fixed_point(tm, w, w_next, err, K, np.asarray(ro.e, dtype=float))
+        fp = fixed_point(tm, w, w_next, err, K, np.asarray(ro.e, dtype=float),
+                         maxiter=2 if isinstance(tm, RuleMap) and tm.approximate else GMRES_MAXITER)
         if fp.residual > 1e-3:
             notes.append(f"the fixed point's GMRES residual is {fp.residual:.2g} (not converged in {fp.matvecs} "
                          "products): its RMS is approximate")

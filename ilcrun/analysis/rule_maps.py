@@ -51,6 +51,11 @@ ACTIVE_TOL = 1e-9
 #: maps of at most this many unknowns (N m) are formed as a dense matrix once (every unit vector one column of one
 #: batched application, the inner solves batched too); larger ones stay matrix-free
 DENSE_MAX = 1500
+#: larger norm-optimal and constrained maps (each application an inner solve of up to INNER_MAX tangent and adjoint
+#: rollouts, minutes on a 10001-sample grid) limit their inner solves to LARGE_INNER_MAX iterations to LARGE_INNER_TOL:
+#: an approximate map (said in a note), so that the certificate of a run stays within about a minute
+LARGE_INNER_MAX = 30
+LARGE_INNER_TOL = 1e-5
 
 
 def _cg(op, b: np.ndarray, tol: float = INNER_TOL, maxiter: int = INNER_MAX) -> np.ndarray:
@@ -114,6 +119,14 @@ class RuleMap:
 
         self.unit_eigenvalues = 0   # eigenvalues equal to 1 (set by the certificate's spectral radius)
         self.dense: np.ndarray | None = None
+        self.inner = (INNER_TOL, INNER_MAX)
+        self.approximate = False    # inner solves limited (a large map): the certificate uses fewer products too
+        if self.N * self.m > DENSE_MAX and self.name in ("norm_optimal", "constrained"):
+            self.inner, self.approximate = (LARGE_INNER_TOL, LARGE_INNER_MAX), True
+            self.notes.append(f"approximate map: {self.N * self.m} unknowns (more than {DENSE_MAX}), so each inner "
+                              f"solve with H is limited to {LARGE_INNER_MAX} conjugate-gradient iterations (relative "
+                              f"residual {LARGE_INNER_TOL:g}) and the spectral radius and the fixed point to fewer "
+                              "products: their digits beyond the second are not to be trusted")
         if self.N * self.m <= DENSE_MAX:
             n = self.N * self.m
             self.dense = self.apply(np.eye(n).reshape(self.N, self.m, n)).reshape(n, n)
@@ -162,10 +175,11 @@ class RuleMap:
 
     def _H_free_inv(self, r):
         """K r = P (P H P)^-1 P r (P: the free samples; all samples outside the constrained rule)."""
+        tol, maxiter = self.inner
         if self.free is None:
-            return _cg(self._H, r)
+            return _cg(self._H, r, tol, maxiter)
         P = self.free[..., None].astype(float)
-        return _cg(lambda v: P * self._H(P * v), P * r)
+        return _cg(lambda v: P * self._H(P * v), P * r, tol, maxiter)
 
     # ------------------------------------------------------------ the raw step's derivative and its transpose
     def _raw(self, dw):
