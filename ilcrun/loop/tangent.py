@@ -127,6 +127,8 @@ class TrialMap:
         else:  # a rule of ilcrun.rules uses E only (no Lff, no D^-1: it may cross D = 0); T has no Lff part
             dl = np.zeros_like(de)
         self.Es, self.Ew = np.ascontiguousarray(de[:, :, :d]), np.ascontiguousarray(de[:, :, d:])
+        # the tracked output's tangent (dy_k = Y^s_k ds_k + Y^w_k dw_k, position only): what the RMS of y_d - y sees
+        self.Ys, self.Yw = np.ascontiguousarray(y_jac[:, :, 0, :d]), np.ascontiguousarray(y_jac[:, :, 0, d:])
         self.Us, self.Uw = u_jac[:, :, :d], u_jac[:, :, d:]
         self.Ls, self.Lw = dl[:, :, :d], dl[:, :, d:]
         self.rec = _Recursion(self.A)
@@ -199,6 +201,14 @@ class TrialMap:
         one = dw.ndim == 2
         dw = dw[..., None] if one else dw
         out = self.Es @ self._states(dw) + self.Ew @ dw
+        return out[..., 0] if one else out
+
+    def output_tangent(self, dw: np.ndarray) -> np.ndarray:
+        """dy: the change of the trial's output y (N, p; position, as measured without noise) for a feedforward
+        change dw (N, m) or (N, m, B); the tracking error y_d - y changes by -dy."""
+        one = dw.ndim == 2
+        dw = dw[..., None] if one else dw
+        out = self.Ys @ self._states(dw) + self.Yw @ dw
         return out[..., 0] if one else out
 
     def error_adjoint(self, z: np.ndarray) -> np.ndarray:

@@ -50,6 +50,10 @@ EVALUATION = "evaluation"
 SUMMARY = "summary"
 STABILITY = "stability"
 DIAGNOSTICS = "diagnostics"
+#: /diagnostics attribute: the certificate's method version (absent = 1; 2: the fixed point, the whole transient curve,
+#: every rule, the stiffness along the path, issue 23); a rerun by a newer version recomputes the analysis
+ATTR_CERTIFICATE_VERSION = "certificate_version"
+CERTIFICATE_VERSION = 2
 POINTS = "points"                    # sweep: one group per finished point
 TABLE = "table"                      # sweep: one row per finished point
 SWEEP_TEXT = "sweep"                 # sweep: the sweep YAML text
@@ -183,6 +187,21 @@ DATASETS: dict[tuple[str, str], tuple[str, tuple[str, ...], str]] = {
     ("diagnostics", "samples"): ("1", (), "samples of the trial grid the certificate used"),
     ("diagnostics", "dt"): ("s", (), "step of the certificate's grid"),
     ("diagnostics", "growth_curve"): ("1", ("growth_step", "growth_column"), "(j, lower bound of ||T^j||) rows"),
+    ("diagnostics", "stiffness_max"): (INPUT_U + "/" + JOINT_U, ("trial",),
+                                       "largest ||K - K_fb(t)||_2 = ||S du/dq|| along each learning trial"),
+    ("diagnostics", "stiffness_max_t"): ("s", ("trial",), "time of the largest ||K - K_fb(t)||_2 per trial"),
+    ("diagnostics", "stiffness_every"): ("1", ("trial",), "coarse sampling step k of the path's stiffness "
+                                                         "(then every sample around the peak)"),
+    ("diagnostics", "stiffness_max_evaluation"): (INPUT_U + "/" + JOINT_U, (),
+                                                  "largest ||K - K_fb(t)||_2 along the evaluation rollout"),
+    ("diagnostics", "stiffness_max_t_evaluation"): ("s", (), "time of the evaluation's largest ||K - K_fb(t)||_2"),
+    ("diagnostics", "stiffness_ok"): ("1", (), "||K - K_fb|| <= kappa at the final equilibrium and along every "
+                                               "trial and the evaluation"),
+    ("diagnostics", "tolerance"): (OUTPUT_U, (), "RMS tolerance of the certificate's fixed point"),
+    ("diagnostics", "predicted_rms_final"): (OUTPUT_U, (), "predicted RMS of y_d - y at the learning's fixed point"),
+    ("diagnostics", "predicted_rms_after"): (OUTPUT_U, (), "predicted RMS after predicted_after_updates more updates"),
+    ("diagnostics", "predicted_after_updates"): ("1", (), "updates the 'after' prediction iterates"),
+    ("diagnostics", "fixed_point_residual"): ("1", (), "relative GMRES residual of the fixed point"),
     ("root", "config"): ("", (), "the YAML config text as given"),
     ("root", "config_resolved"): ("", (), "JSON of the validated config (defaults filled in, --set applied)"),
     ("root", "sweep"): ("", (), "the sweep YAML text"),

@@ -650,6 +650,7 @@ def write_analysis_into(f: h5py.File, an) -> None:
         g.attrs["linearised"] = "discrete step map of the closed-loop core; eig_closed = log(eig_closed_discrete)/dt"
     d = f.create_group("diagnostics")
     d.attrs["problems"] = json.dumps(an.problems)
+    d.attrs[N.ATTR_CERTIFICATE_VERSION] = N.CERTIFICATE_VERSION
     if an.diagnostics:
         for key in an.diagnostics[0]:
             d.create_dataset(key, data=np.array([x[key] for x in an.diagnostics]))
@@ -664,6 +665,22 @@ def write_analysis_into(f: h5py.File, an) -> None:
             d.create_dataset(k, data=getattr(c, k))
         if c.growth_curve is not None:
             d.create_dataset("growth_curve", data=c.growth_curve)
+        d.attrs["rule"] = c.rule
+        d.attrs["likely_causes"] = json.dumps(c.causes)
+        d.create_dataset("tolerance", data=float(c.tolerance))
+        if c.fixed_point is not None:
+            fp = c.fixed_point
+            for k, v in (("predicted_rms_final", fp.rms_final), ("predicted_rms_after", fp.rms_after),
+                         ("predicted_after_updates", fp.updates), ("fixed_point_residual", fp.residual)):
+                d.create_dataset(k, data=v)
+    ev = getattr(an, "evaluation_stiffness", None)
+    if ev is not None:
+        d.create_dataset("stiffness_max_evaluation", data=float(ev["stiffness_max"]))
+        d.create_dataset("stiffness_max_t_evaluation", data=float(ev["stiffness_max_t"]))
+    if hasattr(an, "stiffness_exceeded"):
+        exceeded = an.stiffness_exceeded()
+        d.attrs["stiffness_exceeded"] = json.dumps(exceeded)
+        d.create_dataset("stiffness_ok", data=not exceeded)
 
 
 def _blas(cfg: Any, which: str) -> str:

@@ -191,6 +191,17 @@ class Rule:
             new = np.clip(new, -self.u_lim, self.u_lim)
         return new
 
+    def raw_step(self, problem: ILCProblem, ro, j: int) -> np.ndarray:
+        """The model-based step x of trial j (``w_{j+1} = F[w_j + x]`` before the Q-filter F and the final clip),
+        per sample (with a basis: the coefficient step lifted, ``Phi dtheta``): what the certificate reads the
+        constrained rule's active set from (:mod:`ilcrun.analysis.rule_maps`)."""
+        self._basis = problem.basis
+        lift = (lambda v: v) if self._basis is None else self._basis.lift  # noqa: E731
+        w, e = np.asarray(ro.u_ff, dtype=float), np.asarray(ro.e, dtype=float)
+        step = {"gradient": self._gradient_step, "norm_optimal": self._norm_optimal_step,
+                "constrained": self._constrained_step}[self.name]
+        return lift(step(lifted_map(problem, ro, j), w, e))
+
     # pieces: H v = E^T Q E v + S v + R v and the right-hand side; with a basis, v holds coefficients and
     # H v = Phi^T (E^T Q E + S + R) Phi v, the gradient Phi^T (E^T Q e + R w)
     def _Qm(self, z):
