@@ -102,7 +102,7 @@ class RuleMap:
         if self.basis is not None and self.name == "constrained":
             self.unsupported = ("the constrained rule with a feedforward basis (a box on the B-spline coefficients) "
                                 "is not linearised")
-            self.dense = None
+            self.dense: np.ndarray | None = None
             self.approximate = False
             return
         if self.basis is not None:
@@ -136,7 +136,7 @@ class RuleMap:
                               "bound); the linearised map holds while it does not change")
 
         self.unit_eigenvalues = 0   # eigenvalues equal to 1 (set by the certificate's spectral radius)
-        self.dense: np.ndarray | None = None
+        self.dense = None
         self.inner = (INNER_TOL, INNER_MAX)
         self.approximate = False    # inner solves limited (a large map): the certificate uses fewer products too
         if self.N * self.m > DENSE_MAX and self.name in ("norm_optimal", "constrained"):
