@@ -7,8 +7,9 @@ replaces each block between its markers ``<!-- console:NAME ... -->`` and ``<!--
 * ``run-short``: the run's per-trial table cut to its first two and last rows, and its ``wrote`` line;
 * ``run``: the whole per-trial table and the ``wrote`` line.
 
-The wall times in them are those of the run that wrote the blocks (this machine); ``--check`` compares everything
-else and exits 1 if a block is out of date (tests/test_docs.py runs it in the slow tier).
+Wall times are written as ``… s`` (they depend on the machine and its load; the benchmarks page has measured ones);
+``--check`` compares everything else and exits 1 if a block is out of date (tests/test_docs.py runs it in the slow
+tier).
 
     python benchmarks/console_excerpts.py [--check]
 """
@@ -26,6 +27,11 @@ ROOT = Path(__file__).resolve().parent.parent
 CFG = "configs/two_link.yaml"
 FILES = {"README.md": ("certify", "run-short"), "docs/tutorials/first-run.md": ("certify", "run")}
 WALL = re.compile(r"\d+(\.\d+)? s\b")  # a wall time in a table title or the wrote line
+
+
+def _masked(block: str) -> str:
+    """The block with its wall times as '… s'."""
+    return WALL.sub("… s", block)
 
 
 def begin_marker(name: str) -> str:
@@ -92,10 +98,10 @@ def main() -> int:
         path = ROOT / rel
         text = path.read_text()
         if "--check" in sys.argv:
-            stale += [f"{rel}: {n}" for n in names if WALL.sub("T s", _blocks(text, n)) != WALL.sub("T s", new[n])]
+            stale += [f"{rel}: {n}" for n in names if _masked(_blocks(text, n)) != _masked(new[n])]
             continue
         for n in names:
-            text = _replace(text, n, new[n])
+            text = _replace(text, n, _masked(new[n]))
         path.write_text(text)
         print(f"wrote the console excerpts of {rel}")
     if stale:
