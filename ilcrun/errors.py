@@ -28,3 +28,16 @@ class OutputExistsError(IlcrunError):
 
 class EquilibriumError(IlcrunError):
     """No static equilibrium reaching y_f was found."""
+
+
+class VerdictError(IlcrunError):
+    """No law of the configured kind can solve the problem (a structural or physical impossibility, e.g. no feedback
+    gain within kappa stabilises the final equilibrium): a verdict with its cause, exit 1, not bad input.
+
+    ``problem``: the problem it concerns (its diagnosis is printed with the verdict), or None; ``table``: rows
+    ``(feedback scale, stable, ||K - K_fb||)`` of the search that failed, or None."""
+
+    def __init__(self, message: str, problem=None, table=None):
+        super().__init__(message)
+        self.problem = problem
+        self.table = table

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 
 from ilcrun.analysis.stability import StabilityReport, analyze_law, final_guess, linearise_rest_many
-from ilcrun.errors import IlcrunError
+from ilcrun.errors import VerdictError
 from ilcrun.model.equilibrium import find_equilibrium, open_loop
 
 if TYPE_CHECKING:
@@ -55,7 +55,8 @@ def kappa_rule(problem: ILCProblem, scale_min: float, scale_max: float,
     equilibrium with ||K - K_fb|| <= kappa (:func:`kappa_table`).
 
     Returns (scale, report at that scale, [(scale, stable, distance) for every grid point]).
-    Raises IlcrunError if no grid point qualifies.
+    Raises :class:`ilcrun.errors.VerdictError` (a verdict, exit 1: no scale of the paper's law can do it) if no grid
+    point qualifies, with the problem and the table.
     """
     kappa = problem.kappa
     rows = kappa_table(problem, np.linspace(scale_min, scale_max, num))
@@ -64,9 +65,13 @@ def kappa_rule(problem: ILCProblem, scale_min: float, scale_max: float,
         if stable and rep.stiffness_ok and (best is None or abs(g) > abs(best[0])):
             best = (g, rep)
     if best is None:
-        raise IlcrunError(
+        stable = [d for _g, st, d, _ in rows if st]
+        raise VerdictError(
             f"controller.gain_rule = 'kappa': no feedback scale in [{scale_min:g}, {scale_max:g}] ({num} "
             f"points) makes the final equilibrium of the loop '{problem.law.loop}' stable with ||K - K_fb|| <= "
-            f"kappa = {kappa:g}"
+            f"kappa = {kappa:g} ("
+            + (f"the smallest ||K - K_fb|| of a stabilising scale is {min(stable):.3g}" if stable
+               else "no scale on the grid stabilises it") + ")",
+            problem=problem, table=[(g, st, d) for g, st, d, _ in rows],
         )
     return best[0], best[1], [(g, st, d) for g, st, d, _ in rows]

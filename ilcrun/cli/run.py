@@ -15,7 +15,7 @@ from rich.table import Table
 from ilcrun.cli.common import console, err_console, esc, fail, finite_or_null
 from ilcrun.cli.signals import exit_code
 from ilcrun.cli.tables import print_trials
-from ilcrun.errors import IlcrunError
+from ilcrun.errors import IlcrunError, VerdictError
 
 
 def run(
@@ -71,6 +71,10 @@ def run(
         out = loaded.output_file(output)  # -o: working directory; output_path: the config's folder
         writer = ResultWriter(out, force=force, protect=[protect_as(config, "config")], resume=resume)
         start = writer.resume_trials(exp.problem, exp.provenance, Rollout) if resume else []
+    except VerdictError as exc:  # no law of the configured kind can do it: a verdict, not bad input
+        from ilcrun.cli.verdicts import verdict_exit
+
+        verdict_exit(exc, loaded)
     except IlcrunError as exc:
         fail(exc, 2)
         return
@@ -277,17 +281,22 @@ def certify(
     stability report. Exit code: 0 converges, 1 explosive transient, diverges, no learning, not certified or relative
     degree lost, 2 bad input. With --json one JSON object on stdout (non-finite numbers as null)."""
     from ilcrun.analysis.run import certify_config
+    from ilcrun.cli.verdicts import diagnosis_json, print_diagnosis, verdict_exit
     from ilcrun.config import load_config
     from ilcrun.experiment.experiment import Experiment
 
     try:
         loaded = load_config(config, set_)
         exp = Experiment(loaded)
+    except VerdictError as exc:  # no law of the configured kind can do it: a verdict, not bad input
+        verdict_exit(exc, loaded, json_)
     except IlcrunError as exc:
         fail(exc, 2)
         return
     damping_warning(exp)
     from ilcrun.errors import RelativeDegreeError
+
+    diag = exp.diagnosis()
 
     try:
         an, _ = certify_config(exp.problem)
@@ -306,11 +315,14 @@ def certify(
                         "explanation": " ".join(str(exc).split()),
                         "likely_fix": fix.line if fix else None,
                         "likely_fix_set": fix.sets if fix else None,
+                        "diagnosis": diagnosis_json(diag),
                     }
                 )
             )
-        elif fix:
-            console.print(fix.line, markup=False, soft_wrap=True)
+        else:
+            print_diagnosis(diag)
+            if fix:
+                console.print(fix.line, markup=False, soft_wrap=True)
         fail(exc, 1)
         return
     except IlcrunError as exc:
@@ -337,13 +349,16 @@ def certify(
                "stiffness_distance": None if rep is None else rep.stiffness_distance,
                "eig_closed": None if rep is None else [[z.real, z.imag] for z in rep.eig_closed],
                "problems": an.problems, "likely_fix": fix.line if fix else None,
-               "likely_fix_set": fix.sets if fix else None}
+               "likely_fix_set": fix.sets if fix else None, "diagnosis": diagnosis_json(diag)}
         typer.echo(json.dumps(finite_or_null(out), allow_nan=False))
     else:
         print_analysis(an, exp)
+        print_diagnosis(diag)
         console.print(f"verdict: {c.verdict} ({c.explanation()})", markup=False, soft_wrap=True)
         if fix:
             console.print(fix.line, markup=False, soft_wrap=True)
+    if diag.blocking:  # no law of the configured kind can solve it, whatever the certificate of the updates says
+        fail(VerdictError(diag.blocking[0]), 1)
     raise typer.Exit(0 if c.verdict.startswith("converges") else 1)
 
 

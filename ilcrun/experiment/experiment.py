@@ -50,6 +50,11 @@ class Experiment:
         self.cfg = loaded.config  # provenance (what the writers store); the numerics read self.problem
         self.problem = built.problem
         self.rule = built.rule
+        self.kappa_table = built.kappa_table  # (scale, stable, ||K - K_fb||) rows of the kappa rule, None without it
+
+    def diagnosis(self):
+        """The diagnosis along the path of this experiment (:func:`config_diagnosis`; cached per problem)."""
+        return config_diagnosis(self.loaded, self.problem, self.kappa_table)
 
     @property
     def provenance(self) -> Provenance:
@@ -176,3 +181,12 @@ class Experiment:
         from."""
         cb = None if on_rollout is None else (lambda i, kind, j, ro: on_rollout(kind, j, ro))
         return run_trials([self], on_rollout=cb, start=[start] if start else None)[0]
+
+
+def config_diagnosis(loaded: LoadedConfig, problem: ILCProblem, table=None):
+    """:func:`ilcrun.analysis.diagnosis.diagnose` of ``problem`` with the config's kappa search grid (the scales the
+    paper's law may take) and the kappa rule's ``table`` when the build ran it."""
+    from ilcrun.analysis.diagnosis import diagnose
+
+    ks = loaded.config.controller.kappa_search
+    return diagnose(problem, np.linspace(ks.scale_min, ks.scale_max, ks.num), table)

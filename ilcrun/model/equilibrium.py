@@ -35,9 +35,9 @@ from ilcrun.model.outputs import LinearOutput
 from ilcrun.reference.base import Reference
 from ilcrun.reference.min_jerk import min_jerk
 
-__all__ = ["Equilibrium", "EquilibriumError", "as_output", "cached_quasi_static_input", "find_equilibrium",
-           "gravity_jacobian", "open_loop", "quasi_static_input", "quasi_static_path", "QuasiStaticPath",
-           "static_torque"]
+__all__ = ["Equilibrium", "EquilibriumError", "as_output", "cached_quasi_static_input", "cached_quasi_static_path",
+           "find_equilibrium", "gravity_jacobian", "open_loop", "quasi_static_input", "quasi_static_path",
+           "QuasiStaticPath", "static_torque"]
 
 
 @dataclass
@@ -188,6 +188,7 @@ def quasi_static_input(ctrl: ArmModel, output, reference: Reference, t: np.ndarr
 
 QUASI_STATIC_CACHE_SIZE = 64
 _CACHE: dict[tuple, np.ndarray] = {}  # quasi-static inputs of this process (oldest dropped beyond the size)
+_PATHS: dict[tuple, "QuasiStaticPath"] = {}  # quasi-static paths of this process (the same keys)
 
 
 def quasi_static_key(ctrl: ArmModel, output, reference: Reference, t: np.ndarray, q0: np.ndarray,
@@ -201,16 +202,32 @@ def quasi_static_key(ctrl: ArmModel, output, reference: Reference, t: np.ndarray
             hashlib.sha256(np.ascontiguousarray(reference.y_d).tobytes()).hexdigest(), dt, int(len(t)))
 
 
+def cached_quasi_static_path(ctrl: ArmModel, output, reference: Reference, t: np.ndarray, q0: np.ndarray,
+                             tf: float | None) -> QuasiStaticPath:
+    """:func:`quasi_static_path` (401 points), computed once per process for each distinct key of
+    :func:`quasi_static_key` (at most :data:`QUASI_STATIC_CACHE_SIZE` kept): the initial feedforward and the path
+    diagnosis (:mod:`ilcrun.analysis.diagnosis`) share it. Its arrays are read-only."""
+    key = quasi_static_key(ctrl, output, reference, t, q0, tf)
+    if key not in _PATHS:
+        if len(_PATHS) >= QUASI_STATIC_CACHE_SIZE:
+            _PATHS.pop(next(iter(_PATHS)))
+        path = quasi_static_path(ctrl, output, reference, t, q0, tf)
+        for a in (path.at, path.y, path.q, path.u):
+            a.setflags(write=False)
+        _PATHS[key] = path
+    return _PATHS[key]
+
+
 def cached_quasi_static_input(ctrl: ArmModel, output, reference: Reference, t: np.ndarray, q0: np.ndarray,
                               tf: float | None) -> np.ndarray:
-    """:func:`quasi_static_input` (401 points), computed once per process for each distinct key of
-    :func:`quasi_static_key` (at most :data:`QUASI_STATIC_CACHE_SIZE` kept). The array returned is shared and
-    read-only: copy it before changing it."""
+    """:func:`quasi_static_input` (401 points) from :func:`cached_quasi_static_path`, computed once per process for
+    each distinct key of :func:`quasi_static_key` (at most :data:`QUASI_STATIC_CACHE_SIZE` kept). The array returned
+    is shared and read-only: copy it before changing it."""
     key = quasi_static_key(ctrl, output, reference, t, q0, tf)
     if key not in _CACHE:
         if len(_CACHE) >= QUASI_STATIC_CACHE_SIZE:
             _CACHE.pop(next(iter(_CACHE)))
-        qs = quasi_static_input(ctrl, output, reference, t, q0, tf)
+        qs = cached_quasi_static_path(ctrl, output, reference, t, q0, tf).input_on(t, reference)
         qs.setflags(write=False)  # shared between problems: never changed in place
         _CACHE[key] = qs
     return _CACHE[key]

@@ -1,0 +1,529 @@
+"""The diagnosis along the path: what the model says about a problem before any trial, and why a law cannot work.
+
+:func:`diagnose` (cached per problem) computes, on the controller's model (the plant is unknown to the controller):
+
+* the quasi-static equilibria along the reference (:func:`ilcrun.model.equilibrium.quasi_static_path`,
+  :data:`PATH_POINTS` instants): poses q_k with h(q_k) = y_d(t_k) and the passive rows of G + K (q - q_rest) = 0,
+  static inputs u_k;
+* the decoupling matrix at rest along them, ``D(q_k) = J(q_k) M^-1(q_k) S`` (y'' = L_f^2 h + D u), and every zero
+  crossing of det D: where det D changes sign between path points k and k+1, the crossing is placed by linear
+  interpolation, ``s = det_k / (det_k - det_{k+1})``, ``t = t_k + s (t_{k+1} - t_k)``, ``y = y_k + s (y_{k+1} - y_k)``;
+* the open-loop linearisation (10) at each q_k (:func:`ilcrun.model.equilibrium.open_loop`: A, B, C) and
+
+  - its eigenvalues (open-loop stability; the final pose's largest real part),
+  - the output's transmission zeros (p = m): the finite generalised eigenvalues s of the Rosenbrock pencil
+    ``[[A, B], [C, 0]] - s [[I, 0], [0, 0]]`` (:func:`scipy.linalg.eig` with ``b``); floating point returns the
+    pencil's infinite eigenvalues as huge finite ones, so |s| > :data:`ZERO_INF` 1/s (far above any sampling rate)
+    counts as infinite. A zero with real part > 0 makes the output non-minimum phase there;
+  - the static gain ``G_0 = -C A^-1 B`` (dy/du at rest); the static input u(y) is monotone where det G_0 keeps its
+    sign; a sign change is placed like a D crossing, by interpolating ``du/dy`` (p = 1) or ``det G_0^-1`` (p > 1);
+
+* for each feedback kind, whether a gain within the stiffness bound ||K - K_fb||_2 <= kappa (the stiffness the
+  feedback adds, ``||S F_q||_2`` with F_q = du_fb/dq) stabilises the final equilibrium and every path point (frozen
+  at each point: max Re eig < 0 of the closed linearisation):
+
+  - ``paper`` (law (6), the model loop's linear counterpart of Prop. 1, :func:`ilcrun.analysis.stability.
+    linear_counterpart`): ``A + B K_lc(Gamma)`` with ``K_lc = -(I + Gamma Ups_r)^-1 Gamma Ups_r D^-1 Ups_r^-1
+    sum_i Ups_i C A^i`` for every Gamma of the kappa search grid; at the final point the implemented loop as
+    configured (:func:`ilcrun.analysis.kappa.kappa_table`, the core's step) decides; along the path one constant
+    Gamma must stabilise every point (D changes sign at a crossing, and with it the sign of Gamma that stabilises);
+  - ``pd`` (``u_fb = Kp (q*_a - q_a) + Kd (q*'_a - q'_a)``, scalar kp, kd on every actuated joint): ``A - B [kp S^T,
+    kd S^T]``, ||K - K_fb|| = kp; kp on a grid up to kappa, kd on :data:`PD_KD`;
+  - ``state`` (``u_fb = -K_s (x - x*)``): K_s by LQR at the final equilibrium (:func:`scipy.linalg.
+    solve_continuous_are` on (10), Q = I_2n, R = rho I_m, rho on :data:`LQR_RHO`), ``A - B K_s`` at every path point,
+    ||K - K_fb|| = ||S K_s[:, :n]||_2;
+
+  and, when no gain within kappa stabilises the final equilibrium, the smallest ||K - K_fb|| of a stabilising gain
+  found on a wider grid;
+* the static holding input at the final pose and the path maximum against the input limits (robot.effort_limits);
+* the largest reachable target: the last path value y_k before the first D crossing (for a law that uses D^-1), and
+  the largest y_k up to which the configured kind stabilises each point within kappa.
+
+Each problem found is one line (:attr:`Diagnosis.findings`) naming the cause with numbers and what to change; the
+other lines (:attr:`Diagnosis.lines`) are context. Every number is computed; nothing is typed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+import scipy.linalg as sl
+
+from ilcrun.errors import IlcrunError
+from ilcrun.model.equilibrium import cached_quasi_static_path, open_loop, quasi_static_key
+
+if TYPE_CHECKING:
+    from ilcrun.loop.problem import ILCProblem
+
+KIND_POINTS = 41             # path points (spread evenly, the final one included) where the feedback kinds are tried
+ZERO_INF = 1e6               # |s| above this [1/s] is an infinite zero of the pencil
+STABLE_TOL = 1e-9            # max Re eig below -STABLE_TOL counts as stable
+PD_KD = (0.0, 0.01, 0.03, 0.1, 0.3, 1.0)                 # kd [N m s/rad] tried with every kp
+LQR_RHO = (1e-2, 1.0, 1e2, 1e4, 1e6)  # R = rho I of the LQR designs tried
+ZERO_POINTS = 101            # path points (spread evenly, the final one included) where the zeros are computed
+KINDS = ("paper", "pd", "state")
+DEFAULT_SCALES = (-0.99, 1.0, 199)  # controller.kappa_search's defaults (scale_min, scale_max, num)
+
+
+@dataclass
+class KindVerdict:
+    """Whether feedback of one kind, with a gain within kappa, stabilises the final equilibrium and the whole path."""
+
+    kind: str
+    final: bool                  # some gain within kappa stabilises the final equilibrium
+    path: bool                   # one gain within kappa stabilises every path point
+    gain: str                    # the gain found (words), "" if none
+    distance: float              # ||K - K_fb|| of that gain (final or path one), nan if none
+    min_distance: float          # smallest ||K - K_fb|| of a gain stabilising the final equilibrium (inf: none found)
+    reach: int                   # one past the last path point up to which every point is stabilisable (P: all)
+    detail: str = ""             # why the path fails (words)
+
+
+@dataclass
+class Diagnosis:
+    """The diagnosis of one problem (module docstring). Arrays along the path have P rows."""
+
+    at: np.ndarray               # (P,) instants of the reference [s]
+    y: np.ndarray                # (P, p) y_d there
+    q: np.ndarray                # (P, n) quasi-static poses
+    u: np.ndarray                # (P, m) static inputs
+    det_D: np.ndarray            # (P,) det D(q_k) at rest
+    crossings: np.ndarray        # (c, 1 + p): t, y of each zero crossing of det D
+    max_re_open: np.ndarray      # (P,) largest real part of eig(A) [1/s]
+    max_re_zero: np.ndarray      # (P,) largest real part of a finite transmission zero (nan: none / not square),
+    #                              computed at ZERO_POINTS of them and interpolated between
+    zeros_final: np.ndarray      # finite transmission zeros at the final pose [1/s] (complex)
+    eig_open_final: np.ndarray   # eig(A) at the final pose [1/s] (complex)
+    static_gain_det: np.ndarray  # (P,) det G_0, G_0 = -C A^-1 B
+    gain_changes: np.ndarray     # (g, 1 + p): t, y where the static gain changes sign
+    u_hold: np.ndarray           # (m,) static input at the final pose
+    u_path_max: np.ndarray       # (m,) max |u_k| along the path
+    u_lim: np.ndarray | None
+    kinds: dict[str, KindVerdict]
+    configured: str              # the configured feedback kind ("off": feedback disabled)
+    uses_D_inverse: bool
+    lines: list[str] = field(default_factory=list)
+    findings: list[str] = field(default_factory=list)
+    blocking: list[str] = field(default_factory=list)   # findings no law of the configured kind can get past
+    error: str = ""              # why the path could not be computed ("" when it was)
+
+    @property
+    def stabilizable(self) -> bool:
+        """The configured law (its kind, a gain within kappa) stabilises the final equilibrium."""
+        v = self.kinds.get(self.configured)
+        return bool(v is not None and v.final)
+
+    def datasets(self) -> dict:
+        """The arrays of the result file's group ``/diagnosis`` (names in :mod:`ilcrun.results.names`)."""
+        ks = list(KINDS)
+        return {
+            "t": self.at, "y": self.y, "q": self.q, "u": self.u, "det_D": self.det_D,
+            "D_crossings": self.crossings, "max_re_open": self.max_re_open, "max_re_zero": self.max_re_zero,
+            "zeros_final": self.zeros_final.astype(complex), "static_gain_det": self.static_gain_det,
+            "gain_sign_changes": self.gain_changes,
+            "kind_final": np.array([self.kinds[k].final for k in ks if k in self.kinds]),
+            "kind_path": np.array([self.kinds[k].path for k in ks if k in self.kinds]),
+            "kind_min_distance": np.array([self.kinds[k].min_distance for k in ks if k in self.kinds]),
+        }
+
+
+_CACHE: dict[tuple, Diagnosis] = {}
+_CACHE_SIZE = 16
+
+
+def configured_kind(law) -> str:
+    """The law's feedback kind: ``controller.feedback.kind`` when the law carries it, ``paper`` otherwise; ``off``
+    with the feedback disabled."""
+    if not law.feedback:
+        return "off"
+    return str(getattr(law, "feedback_kind", None) or getattr(law, "kind", None) or "paper")
+
+
+def uses_D_inverse(law) -> bool:
+    """Whether the law needs D^-1: feedback of kind paper (gain (6)) or the feedforward rule paper (eq. (6)'s Lff)."""
+    try:
+        from ilcrun.law import law_uses_D_inverse  # type: ignore[attr-defined]  # the feedback kinds' own rule
+        return bool(law_uses_D_inverse(law))
+    except ImportError:
+        return configured_kind(law) == "paper" or law.ff_rule == "paper"
+
+
+def _fmt(x: float, d: int = 3) -> str:
+    return f"{x:.{d}g}"
+
+
+def _vec(v) -> str:
+    v = np.atleast_1d(np.asarray(v, dtype=float))
+    return ", ".join(_fmt(x) for x in v) if v.size > 1 else _fmt(float(v[0]))
+
+
+def transmission_zeros(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Finite transmission zeros of (A, B, C, 0): the finite generalised eigenvalues of the Rosenbrock pencil (module
+    docstring), sorted by real part; empty unless p = m."""
+    n, m, p = A.shape[0], B.shape[1], C.shape[0]
+    if p != m:
+        return np.zeros(0, complex)
+    Mp = np.block([[A, B], [C, np.zeros((p, m))]])
+    Np = np.zeros_like(Mp)
+    Np[:n, :n] = np.eye(n)
+    w = sl.eig(Mp, Np, right=False)
+    w = w[np.isfinite(w) & (np.abs(w) < ZERO_INF)]
+    w = np.where(np.abs(w.imag) < 1e-9 * np.maximum(1.0, np.abs(w)), w.real + 0j, w)
+    return w[np.lexsort((w.imag, w.real))]
+
+
+def _max_re(mats: np.ndarray) -> np.ndarray:
+    """Largest real part of the eigenvalues of a stack of square matrices (..., d, d)."""
+    return np.linalg.eigvals(mats).real.max(axis=-1)
+
+
+def _crossings(at: np.ndarray, y: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(t, y...) rows where ``f`` changes sign between consecutive points (linear interpolation)."""
+    rows = []
+    for k in range(len(f) - 1):
+        a, b = f[k], f[k + 1]
+        if not (np.isfinite(a) and np.isfinite(b)) or a == 0 or np.sign(a) == np.sign(b):
+            continue
+        s = a / (a - b)
+        rows.append(np.concatenate([[at[k] + s * (at[k + 1] - at[k])], y[k] + s * (y[k + 1] - y[k])]))
+    return np.array(rows).reshape(-1, 1 + y.shape[1])
+
+
+def _first_false(ok: np.ndarray) -> int:
+    """Index of the first False (len when all True)."""
+    bad = np.flatnonzero(~ok)
+    return int(bad[0]) if bad.size else len(ok)
+
+
+def _paper_verdict(problem: ILCProblem, at: np.ndarray, As, Bs, Cs, Ds, scales, kappa, final_table) -> KindVerdict:
+    """The paper's law (6) along the path (module docstring)."""
+    law = problem.law
+    n, m = problem.ctrl.n, problem.ctrl.m
+    S = problem.ctrl.S
+    Ur = law.ups_fb[law.r]
+    Urinv = np.linalg.inv(Ur)
+    gs = np.array([g for g in scales if abs(np.linalg.det(np.eye(m) + g * Ur)) >= 1e-9])
+    P = len(As)
+    # sum_i Ups_i C A^i at every point (P, m, 2n)
+    Apow = np.broadcast_to(np.eye(2 * n), As.shape).copy()
+    Ssum = np.zeros((P, m, 2 * n))
+    for i in range(law.r + 1):
+        Ssum += law.ups_fb[i] @ Cs @ Apow
+        Apow = Apow @ As
+    base = Ur @ np.linalg.solve(Ds, np.broadcast_to(Urinv, Ds.shape)) @ Ssum     # Ups_r D^-1 Ups_r^-1 Ssum (P, m, 2n)
+    loops = np.stack([np.linalg.inv(np.eye(m) + g * Ur) * g for g in gs])        # (G, m, m): g (I + g Ur)^-1
+    K = -np.einsum("gij,pjk->pgik", loops, base)                                 # (P, G, m, 2n)
+    Acl = As[:, None] + np.einsum("pij,pgjk->pgik", Bs, K)
+    stable = _max_re(Acl) < -STABLE_TOL                                          # (P, G)
+    dist = np.linalg.norm(np.einsum("ij,pgjk->pgik", S, K[..., :n]), ord=2, axis=(-2, -1))
+    within = dist <= kappa
+    ok = stable & within
+    if final_table:  # the implemented loop as configured decides at the final point
+        tab = {round(g, 12): (st, d) for g, st, d in final_table}
+        fin = np.array([tab.get(round(float(g), 12), (ok[-1, i], dist[-1, i])) for i, g in enumerate(gs)], dtype=float)
+        ok[-1] = (fin[:, 0] > 0) & (fin[:, 1] <= kappa)
+        stable[-1], dist[-1] = fin[:, 0] > 0, fin[:, 1]
+    final = bool(ok[-1].any())
+    on_path = ok.all(axis=0)
+    stab_final = dist[-1][stable[-1]]
+    min_d = float(stab_final.min()) if stab_final.size else float("inf")
+    reach_ok = ok.any(axis=1)
+    k_bad = _first_false(reach_ok)
+    if on_path.any():
+        i = int(np.argmax(np.where(on_path, np.abs(gs), -1.0)))
+        return KindVerdict("paper", final, True, f"Gamma_fb = {gs[i]:.3g}", float(dist[-1, i]), min_d, P)
+    # why: the signs of Gamma that stabilise each point
+    neg = (ok & (gs < 0)[None]).any(axis=1)
+    pos = (ok & (gs > 0)[None]).any(axis=1)
+    detail = ""
+    if neg.any() and pos.any():
+        kn = np.flatnonzero(neg)
+        kp = np.flatnonzero(pos)
+        if kn.max() < kp.min():
+            detail = (f"before t = {0.5 * (at[kn.max()] + at[kp.min()]):.3g} s only Gamma_fb < 0 stabilises, after it "
+                      "only Gamma_fb > 0")
+        elif kp.max() < kn.min():
+            detail = (f"before t = {0.5 * (at[kp.max()] + at[kn.min()]):.3g} s only Gamma_fb > 0 stabilises, after it "
+                      "only Gamma_fb < 0")
+    if not detail:
+        detail = "the scales stabilising one point do not stabilise the others"
+    i = int(np.argmax(np.where(ok[-1], np.abs(gs), -1.0))) if final else -1
+    return KindVerdict("paper", final, False, f"Gamma_fb = {gs[i]:.3g}" if final else "",
+                       float(dist[-1, i]) if final else float("nan"), min_d,
+                       k_bad, detail)
+
+
+def _pd_verdict(As, Bs, S, kappa) -> KindVerdict:
+    cap = kappa if np.isfinite(kappa) else 100.0
+    kps = np.linspace(cap / 40, cap, 40)
+    wide = np.geomspace(max(cap, 1e-3), 1e4, 60)
+
+    def grid(kp_list):
+        pairs = [(kp, kd) for kp in kp_list for kd in PD_KD]
+        F = np.stack([np.hstack([kp * S.T, kd * S.T]) for kp, kd in pairs])            # (G, m, 2n)
+        Acl = As[:, None] - np.einsum("pij,gjk->pgik", Bs, F)
+        return pairs, _max_re(Acl) < -STABLE_TOL
+
+    pairs, st = grid(kps)
+    dist = np.array([kp for kp, _ in pairs])
+    final = bool(st[-1].any())
+    on_path = st.all(axis=0)
+    reach = st.any(axis=1)
+    k_bad = _first_false(reach)
+    if final:
+        min_d = float(dist[st[-1]].min())
+    else:
+        pw, sw = grid(wide)
+        dw = np.array([kp for kp, _ in pw])
+        min_d = float(dw[sw[-1]].min()) if sw[-1].any() else float("inf")
+    if on_path.any():
+        i = int(np.flatnonzero(on_path)[0])  # the smallest kp that holds the whole path
+        return KindVerdict("pd", final, True, f"kp = {pairs[i][0]:.3g}, kd = {pairs[i][1]:.3g}", float(dist[i]),
+                           min_d, len(As))
+    i = int(np.flatnonzero(st[-1])[0]) if final else -1
+    return KindVerdict("pd", final, False, f"kp = {pairs[i][0]:.3g}, kd = {pairs[i][1]:.3g}" if final else "",
+                       float(dist[i]) if final else float("nan"), min_d,
+                       k_bad, "no (kp, kd) on the grid holds every path point")
+
+
+def _state_verdict(As, Bs, S, kappa) -> KindVerdict:
+    n, m = S.shape
+    A, B = As[-1], Bs[-1]
+    gains, dists = [], []
+    for rho in LQR_RHO:
+        try:
+            X = sl.solve_continuous_are(A, B, np.eye(2 * n), rho * np.eye(m))
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+        Ks = np.linalg.solve(rho * np.eye(m), B.T @ X)
+        gains.append((rho, Ks))
+        dists.append(float(np.linalg.norm(S @ Ks[:, :n], 2)))
+    if not gains:
+        return KindVerdict("state", False, False, "", float("nan"), float("inf"), 0,
+                           "no LQR design at the final equilibrium ((A, B) not stabilisable)")
+    Ks = np.stack([k for _, k in gains])
+    d = np.array(dists)
+    Acl = As[:, None] - np.einsum("pij,gjk->pgik", Bs, Ks)
+    st = _max_re(Acl) < -STABLE_TOL
+    within = d <= kappa
+    ok = st & within[None]
+    final = bool(ok[-1].any())
+    min_d = float(d[st[-1]].min()) if st[-1].any() else float("inf")
+    on_path = ok.all(axis=0)
+    k_bad = _first_false(ok.any(axis=1))
+    if on_path.any():
+        i = int(np.argmax(np.where(on_path, d, -1.0)))
+        return KindVerdict("state", final, True, f"LQR R = {gains[i][0]:.3g} I (Q = I)", float(d[i]), min_d, len(As))
+    i = int(np.argmax(np.where(ok[-1], d, -1.0))) if final else -1
+    return KindVerdict("state", final, False, f"LQR R = {gains[i][0]:.3g} I (Q = I)" if final else "",
+                       float(d[i]) if final else float("nan"), min_d, k_bad,
+                       "the gain designed at the final equilibrium does not hold every path point")
+
+
+def _failed(problem: ILCProblem, why: str) -> Diagnosis:
+    z = np.zeros(0)
+    d = Diagnosis(at=z, y=np.zeros((0, problem.output.p)), q=np.zeros((0, problem.ctrl.n)),
+                  u=np.zeros((0, problem.ctrl.m)), det_D=z, crossings=np.zeros((0, 1 + problem.output.p)),
+                  max_re_open=z, max_re_zero=z, zeros_final=np.zeros(0, complex), eig_open_final=np.zeros(0, complex),
+                  static_gain_det=z, gain_changes=np.zeros((0, 1 + problem.output.p)), u_hold=np.zeros(0),
+                  u_path_max=np.zeros(0), u_lim=problem.u_lim, kinds={}, configured=configured_kind(problem.law),
+                  uses_D_inverse=uses_D_inverse(problem.law), error=why)
+    d.findings.append(f"no quasi-static path along the reference: {why}; choose a smaller target or stiffer springs")
+    return d
+
+
+def diagnose(problem: ILCProblem, scales=None, final_table=None) -> Diagnosis:
+    """The diagnosis of ``problem`` (module docstring), computed once per process for each distinct problem (its
+    controller model, output, reference, grid, law and kappa). ``scales``: the feedback scales the paper's law may
+    take (default controller.kappa_search's default grid); ``final_table``: the kappa rule's (scale, stable,
+    ||K - K_fb||) rows when the build ran it (the implemented loop at the final point)."""
+    if scales is None:
+        scales = np.linspace(*DEFAULT_SCALES[:2], DEFAULT_SCALES[2])
+    scales = np.asarray(scales, dtype=float)
+    law = problem.law
+    key = (quasi_static_key(problem.ctrl, problem.output, problem.reference, problem.t, problem.q0,
+                            problem.reference_tf), repr(law.describe()), float(problem.kappa),
+           None if problem.u_lim is None else np.asarray(problem.u_lim).tobytes(), scales.tobytes(),
+           None if final_table is None else tuple((float(g), bool(s), float(d)) for g, s, d in final_table))
+    if key not in _CACHE:
+        if len(_CACHE) >= _CACHE_SIZE:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = _diagnose(problem, scales, final_table)
+    return _CACHE[key]
+
+
+def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis:
+    arm, out = problem.ctrl, problem.output
+    n, m, p = arm.n, arm.m, out.p
+    try:
+        path = cached_quasi_static_path(arm, out, problem.reference, problem.t, problem.q0, problem.reference_tf)
+    except IlcrunError as exc:
+        return _failed(problem, " ".join(str(exc).split()))
+    P = len(path.at)
+    lins = [open_loop(arm, out, q) for q in path.q]
+    As = np.stack([a for a, _, _ in lins])
+    Bs = np.stack([b for _, b, _ in lins])
+    Cs = np.stack([c for _, _, c in lins])
+    Ds = np.einsum("pij,pjk->pik", Cs[:, :, :n], Bs[:, n:, :])
+    detD = np.linalg.det(Ds) if p == m else np.linalg.svd(Ds, compute_uv=False).min(axis=1)
+    crossings = _crossings(path.at, path.y, detD) if p == m else np.zeros((0, 1 + p))
+    max_re_open = _max_re(As)
+    zsub = np.unique(np.round(np.linspace(0, P - 1, min(ZERO_POINTS, P))).astype(int))
+    zeros = {int(k): transmission_zeros(*lins[k]) for k in zsub}
+    max_re_zero = np.interp(np.arange(P), zsub, [z.real.max() if z.size else np.nan for z in zeros.values()])
+    eig_final = np.linalg.eigvals(As[-1])
+    eig_final = eig_final[np.lexsort((eig_final.imag, eig_final.real))]
+    with np.errstate(all="ignore"):
+        G0 = np.stack([-c @ np.linalg.lstsq(a, b, rcond=None)[0] for a, b, c in lins])
+        g_det = np.linalg.det(G0) if p == m else np.full(P, np.nan)
+        if p == 1 and m == 1:
+            dudy = np.gradient(path.u[:, 0], path.y[:, 0])
+            g_changes = _crossings(path.at, path.y, dudy)
+        elif p == m:
+            g_changes = _crossings(path.at, path.y, 1.0 / g_det)
+        else:
+            g_changes = np.zeros((0, 1 + p))
+    kappa = float(problem.kappa)
+    if final_table is None and p == m and configured_kind(problem.law) == "paper":
+        from ilcrun.analysis.kappa import kappa_table
+
+        try:  # the implemented loop as configured at the final point (the kappa rule's table)
+            final_table = [(g, st, dist) for g, st, dist, _ in kappa_table(problem, scales)]
+        except IlcrunError:
+            final_table = None
+    sub = np.unique(np.round(np.linspace(0, P - 1, min(KIND_POINTS, P))).astype(int))
+    kinds = {"paper": _paper_verdict(problem, path.at[sub], As[sub], Bs[sub], Cs[sub], Ds[sub], scales, kappa,
+                                     final_table) if p == m else None,
+             "pd": _pd_verdict(As[sub], Bs[sub], arm.S, kappa), "state": _state_verdict(As[sub], Bs[sub], arm.S, kappa)}
+    for v in kinds.values():  # the first failing point of the subsample -> one past the last good point of the path
+        if v is not None:
+            v.reach = 0 if v.reach == 0 else P if v.reach >= len(sub) else int(sub[v.reach - 1]) + 1
+    kinds = {k: v for k, v in kinds.items() if v is not None}
+    u_hold = path.u[-1]
+    d = Diagnosis(at=path.at, y=path.y, q=path.q, u=path.u, det_D=detD, crossings=crossings, max_re_open=max_re_open,
+                  max_re_zero=max_re_zero, zeros_final=zeros[P - 1], eig_open_final=eig_final, static_gain_det=g_det,
+                  gain_changes=g_changes, u_hold=u_hold, u_path_max=np.abs(path.u).max(axis=0),
+                  u_lim=None if problem.u_lim is None else np.asarray(problem.u_lim, dtype=float), kinds=kinds,
+                  configured=configured_kind(problem.law), uses_D_inverse=uses_D_inverse(problem.law))
+    _words(d, problem, kappa)
+    return d
+
+
+def _yw(y) -> str:
+    return f"y = {_vec(y)}"
+
+
+def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
+    """The context lines and the findings (one line each) of a diagnosis."""
+    p = d.y.shape[1]
+    yunit = "rad" if problem.output.linear else ""
+    L, F = d.lines, d.findings
+    yf = d.y[-1]
+    # D along the path
+    L.append(f"quasi-static path: {len(d.at)} equilibria for t in [0, {d.at[-1]:.3g}] s, y from {_vec(d.y[0])} to "
+             f"{_vec(yf)}; det D(x) at rest in [{d.det_D.min():.3g}, {d.det_D.max():.3g}]"
+             + (f", zero at {', '.join(f'{_yw(c[1:])} (t = {c[0]:.3g} s)' for c in d.crossings)}"
+                if len(d.crossings) else ", no zero crossing"))
+    # zeros and open loop
+    z = d.zeros_final
+    rhp = z[z.real > 0]
+    nmp_path = np.nanmax(d.max_re_zero) > 0 if np.isfinite(d.max_re_zero).any() else False
+    if p == problem.ctrl.m:
+        zs = ", ".join(f"{x.real:+.3g}" if abs(x.imag) < 1e-9 else f"{x.real:+.3g}{x.imag:+.3g}i" for x in z) or "none"
+        L.append(f"transmission zeros at the final pose [1/s]: {zs} ("
+                 + ("non-minimum phase: right-half-plane zero" + ("s " if rhp.size > 1 else " ")
+                    + ", ".join(f"{x.real:+.3g}" for x in rhp) if rhp.size else "minimum phase")
+                 + "); along the path " + ("non-minimum phase at "
+                                           f"{int(np.sum(d.max_re_zero > 0))} of {len(d.at)} points"
+                                           if nmp_path else "minimum phase everywhere"))
+    ure = float(d.eig_open_final.real.max())
+    L.append("final pose open loop: " + (f"UNSTABLE (eigenvalue {ure:+.3g} 1/s)" if ure > STABLE_TOL
+                                          else f"stable (largest real part {ure:+.3g} 1/s)")
+             + f"; along the path unstable at {int(np.sum(d.max_re_open > STABLE_TOL))} of {len(d.at)} points")
+    # feedback kinds
+    for k, v in d.kinds.items():
+        tag = " (configured)" if k == d.configured else ""
+        if v.path:
+            L.append(f"feedback {k}{tag}: {v.gain} stabilises the final equilibrium and the whole path within kappa = "
+                     f"{kappa:g} (||K - K_fb|| = {v.distance:.3g})")
+        elif v.final:
+            L.append(f"feedback {k}{tag}: {v.gain} stabilises the final equilibrium within kappa = {kappa:g} "
+                     f"(||K - K_fb|| = {v.distance:.3g}), but no gain within kappa holds the whole path: {v.detail}")
+        else:
+            L.append(f"feedback {k}{tag}: no gain within kappa = {kappa:g} stabilises the final equilibrium "
+                     + (f"(smallest ||K - K_fb|| of a stabilising gain: {v.min_distance:.3g})"
+                        if np.isfinite(v.min_distance) else "(none found that stabilises it)"))
+    # static gain
+    if len(d.gain_changes):
+        L.append("static gain dy/du changes sign at " + ", ".join(f"{_yw(c[1:])} (t = {c[0]:.3g} s)"
+                                                                    for c in d.gain_changes)
+                 + f": the static input u(y) is not monotone (peak {_vec(d.u_path_max)} N m on the path)")
+    else:
+        L.append("static gain: keeps its sign along the path (u(y) monotone)")
+    L.append(f"static holding input at the final pose: {_vec(d.u_hold)} N m (path maximum |u| {_vec(d.u_path_max)})"
+             + (f", input limits {_vec(d.u_lim)}" if d.u_lim is not None else ", no input limits"))
+
+    # ---------------------------------------------------------------- findings
+    others = [k for k, v in d.kinds.items() if k != d.configured and v.path]
+    better = "; ".join(f"controller.feedback.kind: {k} ({d.kinds[k].gain}) holds the whole path within kappa"
+                       for k in others)
+
+    def reach_of(k_bad: int) -> str:
+        if k_bad < 1 or k_bad >= len(d.at):
+            return ""
+        return f"a smaller target (largest reachable: y_f = {_vec(d.y[int(k_bad) - 1])} {yunit})".replace(" )", ")")
+
+    if d.u_lim is not None and np.any(np.abs(d.u_hold) > d.u_lim):
+        over = np.abs(d.u_hold) > d.u_lim
+        ok = np.all(np.abs(d.u) <= d.u_lim[None], axis=1)
+        kb = _first_false(ok)
+        msg = (f"the static input holding y_f = {_vec(yf)} is {_vec(np.abs(d.u_hold)[over])} N m but the input limit "
+               f"(robot.effort_limits) is {_vec(d.u_lim[over])} N m: no law can hold the target; raise the limit, "
+               "stiffen the springs or choose " + (reach_of(kb) or "a smaller target"))
+        F.append(msg)
+        d.blocking.append(msg)
+    elif d.u_lim is not None and np.any(d.u_path_max > d.u_lim):
+        kb = _first_false(np.all(np.abs(d.u) <= d.u_lim[None], axis=1))
+        F.append(f"the static input along the path reaches {_vec(d.u_path_max)} N m, above the input limit "
+                 f"{_vec(d.u_lim)} N m (at {_yw(d.y[kb])}, t = {d.at[kb]:.3g} s): the motion cannot be followed "
+                 "slowly; raise the limit or choose " + (reach_of(kb) or "another reference"))
+    if len(d.crossings):
+        c = d.crossings[0]
+        kb = int(np.searchsorted(d.at, c[0]))
+        where = f"{_yw(c[1:])} {yunit} (t = {c[0]:.3g} s of the reference)".replace("  ", " ")
+        if d.uses_D_inverse:
+            F.append(f"det D(x) = 0 on the quasi-static path at {where}: the relative degree is lost and the law's "
+                     "gains (6) need D^-1; use a feedback kind that needs none (controller.feedback.kind: pd or state)"
+                     " with a learning rule that needs no D^-1 (norm_optimal, gradient), "
+                     + (reach_of(kb) or "a smaller target") + ", stiffer springs or another output")
+        else:
+            L.append(f"det D(x) = 0 at {where}: not fatal for this law (it needs no D^-1)")
+    v = d.kinds.get(d.configured)
+    if d.configured == "off" and ure > STABLE_TOL:
+        F.append(f"the final pose is open-loop unstable ({ure:+.3g} 1/s) and the feedback is off: turn it on "
+                 f"(controller.feedback.enabled){'; ' + better if better else ''}")
+    elif v is not None and not v.final:
+        alt = [k for k, w in d.kinds.items() if k != d.configured and w.final]
+        why = ([f"open-loop unstable, {ure:+.3g} 1/s"] if ure > STABLE_TOL else []) + (
+            [f"output non-minimum phase, zero{'s' if rhp.size > 1 else ''} "
+             + ", ".join(f"{x.real:+.3g}" for x in rhp) + " 1/s"] if rhp.size else [])
+        if alt:
+            change = f"; use controller.feedback.kind: {alt[0]} ({d.kinds[alt[0]].gain})"
+        elif any(np.isfinite(w.min_distance) for w in d.kinds.values()):
+            change = f"; raise kappa to at least {min(w.min_distance for w in d.kinds.values()):.3g}"
+        else:
+            change = "; stiffer springs or another output"
+        msg = (f"no gain of the configured feedback ({d.configured}) within kappa = {kappa:g} stabilises the final "
+               "equilibrium" + (f" ({'; '.join(why)})" if why else "")
+               + (f"; the smallest ||K - K_fb|| of a stabilising gain is {v.min_distance:.3g}"
+                  if np.isfinite(v.min_distance) else "; no gain of this kind tried stabilises it")
+               + change + (f", or {reach_of(v.reach)}" if reach_of(v.reach) else ""))
+        F.append(msg)
+        d.blocking.append(msg)
+    elif v is not None and not v.path:
+        F.append(f"no constant gain of the configured feedback ({d.configured}) within kappa = {kappa:g} stabilises "
+                 f"the whole path ({v.detail})"
+                 + (f"; {better}" if better else "; no feedback kind holds it within kappa")
+                 + (f", or {reach_of(v.reach)}" if reach_of(v.reach) else ""))
