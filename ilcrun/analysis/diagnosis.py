@@ -197,7 +197,8 @@ def _first_false(ok: np.ndarray) -> int:
     return int(bad[0]) if bad.size else len(ok)
 
 
-def _paper_verdict(problem: ILCProblem, at: np.ndarray, As, Bs, Cs, Ds, scales, kappa, final_table) -> KindVerdict:
+def _paper_verdict(problem: ILCProblem, at: np.ndarray, problem_y: np.ndarray, As, Bs, Cs, Ds, scales, kappa,
+                   final_table) -> KindVerdict:
     """The paper's law (6) along the path (module docstring)."""
     law = problem.law
     n, m = problem.ctrl.n, problem.ctrl.m
@@ -237,16 +238,18 @@ def _paper_verdict(problem: ILCProblem, at: np.ndarray, As, Bs, Cs, Ds, scales, 
     # why: the signs of Gamma that stabilise each point
     neg = (ok & (gs < 0)[None]).any(axis=1)
     pos = (ok & (gs > 0)[None]).any(axis=1)
+    only_neg, only_pos, none = neg & ~pos, pos & ~neg, ~(neg | pos)
     detail = ""
-    if neg.any() and pos.any():
-        kn = np.flatnonzero(neg)
-        kp = np.flatnonzero(pos)
-        if kn.max() < kp.min():
-            detail = (f"before t = {0.5 * (at[kn.max()] + at[kp.min()]):.3g} s only Gamma_fb < 0 stabilises, after it "
-                      "only Gamma_fb > 0")
-        elif kp.max() < kn.min():
-            detail = (f"before t = {0.5 * (at[kp.max()] + at[kn.min()]):.3g} s only Gamma_fb > 0 stabilises, after it "
-                      "only Gamma_fb < 0")
+    if only_neg.any() and only_pos.any():
+        kn, kp = np.flatnonzero(only_neg), np.flatnonzero(only_pos)
+        first, second = ("< 0", "> 0") if kn[0] < kp[0] else ("> 0", "< 0")
+        k2 = kp[0] if kn[0] < kp[0] else kn[0]
+        k1 = max(k for k in (kn if kn[0] < kp[0] else kp) if k < k2)
+        detail = (f"only Gamma_fb {first} stabilises at t = {at[k1]:.3g} s (y = {_vec(problem_y[k1])}), only Gamma_fb "
+                  f"{second} at t = {at[k2]:.3g} s (y = {_vec(problem_y[k2])})")
+    elif none.any():
+        k = int(np.flatnonzero(none)[0])
+        detail = f"no scale within kappa stabilises the point at t = {at[k]:.3g} s (y = {_vec(problem_y[k])})"
     if not detail:
         detail = "the scales stabilising one point do not stabilise the others"
     i = int(np.argmax(np.where(ok[-1], np.abs(gs), -1.0))) if final else -1
@@ -394,8 +397,8 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
         except IlcrunError:
             final_table = None
     sub = np.unique(np.round(np.linspace(0, P - 1, min(KIND_POINTS, P))).astype(int))
-    kinds = {"paper": _paper_verdict(problem, path.at[sub], As[sub], Bs[sub], Cs[sub], Ds[sub], scales, kappa,
-                                     final_table) if p == m else None,
+    kinds = {"paper": _paper_verdict(problem, path.at[sub], path.y[sub], As[sub], Bs[sub], Cs[sub], Ds[sub], scales,
+                                     kappa, final_table) if p == m else None,
              "pd": _pd_verdict(As[sub], Bs[sub], arm.S, kappa), "state": _state_verdict(As[sub], Bs[sub], arm.S, kappa)}
     for v in kinds.values():  # the first failing point of the subsample -> one past the last good point of the path
         if v is not None:

@@ -118,9 +118,19 @@ def print_info(d: dict, console) -> None:
             _eig(e["eig_open"]),
         )
         _row(t, "  eigenvalues of A of (10) [1/s]", _eig(e["eig_A10"]) + f" (max distance {e['agreement']:.2g})")
-        _row(t, "unstable / r m", f"{e['n_unstable']} / {o['relative_degree'] * len(d['actuated'])}: "
-                  + ("stabilizable (Prop. 1)" if e["stabilizable"] else "NOT stabilizable (Prop. 1)"))
+        _row(t, "unstable / r m", f"{e['n_unstable']} / {o['relative_degree'] * len(d['actuated'])} (Prop. 1's "
+                  "count " + ("allows" if e["count_ok"] else "rules out") + " stabilisation by some feedback)")
+    g = d.get("diagnosis")
+    if g is not None:
+        _row(t, f"configured law (feedback {g['configured_kind']})",
+             Text(("stabilizes" if g["stabilizable"] else "CANNOT stabilize")
+                  + f" the final equilibrium within kappa = {g['kappa']:g}"))
     console.print(t)
+    if g is not None:
+        for line in g["lines"]:
+            console.print(Text(f"diagnosis: {line}"), soft_wrap=True)
+        for line in g["findings"]:
+            console.print(Text(f"problem: {line}"), soft_wrap=True)
 
 
 def register(app: typer.Typer) -> None:

@@ -228,8 +228,8 @@ def print_analysis(an, exp) -> None:
         t.add_row("u_eq [N m]", ", ".join(f"{x:.4f}" for x in rep.u_eq))
         t.add_row("residual", f"{rep.residual:.2e} (solver started from {rep.guess_source})")
         t.add_row("open-loop eigenvalues [1/s]", _fmt_eigs(rep.eig_open))
-        t.add_row("unstable / r m", f"{rep.n_unstable} / {exp.r * exp.plant.m}: "
-                  + ("stabilizable (Prop. 1)" if rep.stabilizable else "NOT stabilizable (Prop. 1)"))
+        t.add_row("unstable / r m", f"{rep.n_unstable} / {exp.r * exp.plant.m} (Prop. 1's count "
+                  + ("allows" if rep.stabilizable else "rules out") + " stabilisation by some feedback)")
         t.add_row(f"closed-loop eigenvalues, as implemented (loop {rep.loop}) [1/s]", _fmt_eigs(rep.eig_closed))
         if rep.eig_closed_discrete is not None:
             t.add_row(f"  same, per step z (dt = {rep.dt:g} s)", _fmt_eigs(rep.eig_closed_discrete))

@@ -57,6 +57,21 @@ def _relocate_paths(raw: dict, lc, out_dir: Path) -> list[str]:
     return notes
 
 
+def _start_diagnosis(lc):
+    """The diagnosis of the config as given (:mod:`ilcrun.analysis.diagnosis`), also when its kappa rule finds no
+    scale (the problem the verdict carries); None when the problem cannot be built (the search reports that)."""
+    from ilcrun.cli.verdicts import diagnosis_of
+    from ilcrun.errors import IlcrunError, VerdictError
+    from ilcrun.experiment.experiment import Experiment
+
+    try:
+        return Experiment(lc).diagnosis()
+    except VerdictError as exc:
+        return diagnosis_of(lc, exc.problem, exc.table)
+    except IlcrunError:
+        return None
+
+
 def register(app: typer.Typer) -> None:
     """Add the ``tune`` command to the ilcrun app."""
 
@@ -84,7 +99,7 @@ def register(app: typer.Typer) -> None:
         from rich.text import Text
 
         from ilcrun.config import load_config
-        from ilcrun.errors import IlcrunError
+        from ilcrun.errors import IlcrunError, VerdictError
         from ilcrun.results import durable as journal
         from ilcrun.tuning.search import TuneError, tuned_yaml
         from ilcrun.tuning.search import tune as do_tune
@@ -106,7 +121,11 @@ def register(app: typer.Typer) -> None:
 
         from rich.markup import escape
 
+        from ilcrun.cli.verdicts import print_diagnosis
 
+        diag = _start_diagnosis(lc)  # the configured problem's diagnosis: context now, the cause if tuning fails
+        if not quiet:
+            print_diagnosis(diag, context=False)
         progress = task_progress(quiet)  # the name printed as it is (no markup)
         task = progress.add_task(f"tune {escape(lc.name)}: feedback (stability at the final equilibrium)", total=None)
 
@@ -121,7 +140,8 @@ def register(app: typer.Typer) -> None:
         except KeyboardInterrupt as stop:
             err_console.print(Text("interrupted: tuning did not finish; no YAML was written"), soft_wrap=True)
             raise typer.Exit(exit_code(stop)) from None
-        except TuneError as exc:
+        except (TuneError, VerdictError) as exc:  # no law found (or none of the configured kind can work): a verdict
+            print_diagnosis(diag)
             fail(exc, 1)
             return
         except IlcrunError as exc:

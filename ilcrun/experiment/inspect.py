@@ -11,6 +11,9 @@ validated config (the controller's model, i.e. the config's robot):
 * the final equilibrium for ``y_f = y_d(T)`` (:func:`ilcrun.model.equilibrium.find_equilibrium`, started where the
 stability
   report starts without a trial: the least-squares solution of h(q) = y_f linearised at q0): q_eq, u_eq, residual;
+* the diagnosis along the path (:mod:`ilcrun.analysis.diagnosis`): its lines, its findings, and whether the
+  configured law (its feedback kind, a gain within kappa) stabilises the final equilibrium (``stabilizable``; Prop.
+  1's count of unstable modes against r m, ``count_ok``, is necessary only);
 * its open-loop eigenvalues: the closed-loop core's step at the rest point (q_eq, 0) with the feedforward held at
   u_eq and the feedback off (:func:`ilcrun.analysis.stability.linearise_rest`, i.e. :meth:`ClosedLoop.jacobians`), as
   continuous equivalents ``log(z) / dt`` of the step's eigenvalues z, and beside them the eigenvalues of A of (10)
@@ -176,7 +179,15 @@ def config_info(loaded) -> dict:
         "guess_source": source, "eig_open": [[float(z.real), float(z.imag)] for z in eig_core],
         "eig_open_discrete": [[float(z.real), float(z.imag)] for z in lin.eig_discrete],
         "eig_A10": [[float(z.real), float(z.imag)] for z in eig_a], "dt": float(exp.dt),
-        "n_unstable": nu, "stabilizable": bool(nu <= exp.r * arm.m),
+        "n_unstable": nu, "count_ok": bool(nu <= exp.r * arm.m),
         "agreement": float(np.max(np.abs(eig_core - eig_a))) if eig_core.size == eig_a.size else float("nan"),
     }
+    from ilcrun.experiment.experiment import config_diagnosis
+
+    dg = config_diagnosis(loaded, exp.problem)
+    out["equilibrium"]["stabilizable"] = bool(dg.stabilizable)  # by the configured law, within kappa
+    out["diagnosis"] = {"configured_kind": dg.configured, "stabilizable": bool(dg.stabilizable),
+                        "kappa": float(exp.problem.kappa), "lines": list(dg.lines), "findings": list(dg.findings),
+                        "blocking": list(dg.blocking), "D_crossings": dg.crossings.tolist(),
+                        "zeros_final": [[float(z.real), float(z.imag)] for z in dg.zeros_final]}
     return out
