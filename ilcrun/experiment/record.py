@@ -42,7 +42,7 @@ def record(exp: Experiment, writer: Any, on_rollout: Callable[[str, int | None, 
     with writer:
         for key, value in (root_attrs or {}).items():
             writer.f.attrs[key] = value
-        writer.write_header(exp.problem, exp.provenance)
+        writer.write_header(exp.problem, exp.provenance, exp.diagnosis())
 
         def _on(kind: str, j: int | None, ro: Rollout) -> None:
             writer.on_rollout(kind, j, ro)

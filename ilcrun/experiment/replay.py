@@ -258,6 +258,7 @@ def compare_files(original: str | Path, new: str | Path, rtol: float = 0.0) -> C
     different library versions (:data:`PROVENANCE_ATTRS`) are listed as explained. The root attribute
     ``environment`` is never compared (:data:`VOLATILE_ATTRS`)."""
     res = Comparison(Path(original), Path(new), rtol=rtol)
+    from ilcrun.results import names as N
     from ilcrun.results.readers import open_h5
 
     with open_h5(original) as fa, open_h5(new) as fb:
@@ -351,6 +352,12 @@ def compare_files(original: str | Path, new: str | Path, rtol: float = 0.0) -> C
             res.tolerated += _attrs_diff(name, ga, gb, d, rtol)
             if old_schema:  # what the newer layout adds is expected in the rerun of an older file
                 _schema_expected(name, d, old_schema, new_schema)
+            if name == "/":  # the path diagnosis (issue 22) is newer than some files of this schema
+                hit = [x for x in d.extra if x in N.ADDED_DIAGNOSIS_ROOT]
+                for x in hit:
+                    d.extra.remove(x)
+                if hit:
+                    d.expected.append(f"added by the path diagnosis: {', '.join(hit)}")
             if name == "/" and res.tolerate_extra and res.rerun_status != res.original_status:
                 # an interrupted original: its status and message say so, the rerun's do not
                 for k in ("status", "message"):

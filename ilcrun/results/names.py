@@ -50,6 +50,7 @@ EVALUATION = "evaluation"
 SUMMARY = "summary"
 STABILITY = "stability"
 DIAGNOSTICS = "diagnostics"
+DIAGNOSIS = "diagnosis"              # the diagnosis along the path (ilcrun.analysis.diagnosis), before any trial
 POINTS = "points"                    # sweep: one group per finished point
 TABLE = "table"                      # sweep: one row per finished point
 SWEEP_TEXT = "sweep"                 # sweep: the sweep YAML text
@@ -99,6 +100,12 @@ DIMS = {
     "growth_step": "row of the growth curve",
     "growth_column": "column of the growth curve: 0 = j, 1 = lower bound of ||T^j||",
     "point": "sweep point (row of /table)",
+    "path_point": "point k of the quasi-static path along the reference (/diagnosis)",
+    "crossing": "zero crossing of det D(x) along the quasi-static path",
+    "gain_change": "sign change of the static gain along the quasi-static path",
+    "event_column": "column of a path event: 0 = t [s], 1.. = y there",
+    "zero": "index of a finite transmission zero at the final pose",
+    "feedback_kind": "feedback kind: 0 = paper, 1 = pd, 2 = state (the group's attribute kinds names them)",
 }
 
 # ------------------------------------------------------------------------------------------- datasets
@@ -180,6 +187,26 @@ DATASETS: dict[tuple[str, str], tuple[str, tuple[str, ...], str]] = {
     ("diagnostics", "samples"): ("1", (), "samples of the trial grid the certificate used"),
     ("diagnostics", "dt"): ("s", (), "step of the certificate's grid"),
     ("diagnostics", "growth_curve"): ("1", ("growth_step", "growth_column"), "(j, lower bound of ||T^j||) rows"),
+    ("diagnosis", "t"): ("s", ("path_point",), "instants t_k of the quasi-static path"),
+    ("diagnosis", "y"): (OUTPUT_U, ("path_point", "output"), "y_d(t_k), the output each equilibrium holds"),
+    ("diagnosis", "q"): (JOINT_U, ("path_point", "joint"), "quasi-static poses q_k"),
+    ("diagnosis", "u"): (INPUT_U, ("path_point", "input"), "static inputs u_k holding them"),
+    ("diagnosis", "det_D"): ("(" + OUTPUT_U + "/s^2/" + INPUT_U + ")^p", ("path_point",),
+                             "det D(q_k) at rest, D = dh/dq M^-1 S (smallest singular value if p != m)"),
+    ("diagnosis", "D_crossings"): ("s|" + OUTPUT_U, ("crossing", "event_column"),
+                                   "(t, y) of each zero crossing of det D, interpolated between path points"),
+    ("diagnosis", "max_re_open"): ("1/s", ("path_point",), "largest real part of eig(A) of (10) at q_k"),
+    ("diagnosis", "max_re_zero"): ("1/s", ("path_point",),
+                                   "largest real part of a finite transmission zero at q_k (> 0: non-minimum phase)"),
+    ("diagnosis", "zeros_final"): ("1/s", ("zero",), "finite transmission zeros at the final pose"),
+    ("diagnosis", "static_gain_det"): ("(" + OUTPUT_U + "/" + INPUT_U + ")^p", ("path_point",),
+                                       "det of the static gain -C A^-1 B of (10) at q_k"),
+    ("diagnosis", "gain_sign_changes"): ("s|" + OUTPUT_U, ("gain_change", "event_column"),
+                                         "(t, y) where the static gain changes sign (u(y) not monotone)"),
+    ("diagnosis", "kind_final"): ("1", ("feedback_kind",), "a gain within kappa stabilises the final equilibrium"),
+    ("diagnosis", "kind_path"): ("1", ("feedback_kind",), "one gain within kappa stabilises every path point"),
+    ("diagnosis", "kind_min_distance"): (INPUT_U + "/" + JOINT_U, ("feedback_kind",),
+                                         "smallest ||K - K_fb||_2 of a gain stabilising the final equilibrium"),
     ("root", "config"): ("", (), "the YAML config text as given"),
     ("root", "config_resolved"): ("", (), "JSON of the validated config (defaults filled in, --set applied)"),
     ("root", "sweep"): ("", (), "the sweep YAML text"),
@@ -190,8 +217,11 @@ DATASETS: dict[tuple[str, str], tuple[str, tuple[str, ...], str]] = {
 #: what schema 3 adds to a run file (members of the root, attributes of groups): a rerun of an older file has them
 #: in addition, which is not a difference of the replay
 ADDED_IN_3_ROOT = frozenset(DIMS)
+#: what the path diagnosis adds to a run file's root (issue 22): a rerun of an older file has them in addition
+ADDED_DIAGNOSIS_ROOT = frozenset({DIAGNOSIS, "path_point", "crossing", "gain_change", "event_column", "zero",
+                                  "feedback_kind"})
 ADDED_IN_3_ATTRS = {"/model": frozenset({"joint_units"}), "/controller_model": frozenset({"joint_units"})}
 
 #: group kind of the groups of a run file by path (trial groups are recognised by their parent)
 GROUP_KIND = {MODEL: "model", CONTROLLER_MODEL: "model", LAW: "law", REFERENCE: "reference", SUMMARY: "summary",
-              STABILITY: "stability", DIAGNOSTICS: "diagnostics", EVALUATION: "rollout"}
+              STABILITY: "stability", DIAGNOSTICS: "diagnostics", DIAGNOSIS: "diagnosis", EVALUATION: "rollout"}

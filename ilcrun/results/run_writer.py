@@ -369,9 +369,10 @@ class ResultWriter:
 
     # ------------------------------------------------------------------ content
     @guard_space
-    def write_header(self, exp: ILCProblem, provenance: Provenance) -> None:
+    def write_header(self, exp: ILCProblem, provenance: Provenance, diagnosis=None) -> None:
         """The file's header: the run's name, its config as written and resolved (``provenance``), the models, the
-        output map, the law and the grid of the problem ``exp``."""
+        output map, the law and the grid of the problem ``exp``, and its ``diagnosis`` along the path when given
+        (:func:`write_diagnosis_into`)."""
         f = self.f
         assert f is not None, "write_header inside the writer's with block, once"
         f.attrs["name"] = provenance.name
@@ -414,6 +415,8 @@ class ResultWriter:
         _ds(ref, "t", exp.t)
         _ds(ref, "y_d", exp.y_d)
         write_reference_source(ref, exp)
+        if diagnosis is not None:
+            write_diagnosis_into(f, diagnosis)
         self._commit_header()
 
     def _commit_header(self) -> None:
@@ -622,6 +625,21 @@ def _trial_pieces(folder: Path) -> list[Path]:
         out.append(folder / f"iter_{j:04d}.h5")
         j += 1
     return out
+
+
+def write_diagnosis_into(f: h5py.Group, d) -> None:
+    """/diagnosis: the arrays of :meth:`ilcrun.analysis.diagnosis.Diagnosis.datasets` and, as attributes, its lines,
+    findings and blocking findings (JSON lists of one-line strings), the configured feedback kind, the kinds in the
+    order of the ``feedback_kind`` axis, and why the path could not be computed (``error``, "" when it was)."""
+    g = f.create_group(N.DIAGNOSIS)
+    for k, v in d.datasets().items():
+        _ds(g, k, v)
+    g.attrs["lines"] = json.dumps(list(d.lines))
+    g.attrs["findings"] = json.dumps(list(d.findings))
+    g.attrs["blocking"] = json.dumps(list(d.blocking))
+    g.attrs["configured_kind"] = d.configured
+    g.attrs["kinds"] = json.dumps(list(d.kinds))
+    g.attrs["error"] = d.error
 
 
 def write_analysis_into(f: h5py.File, an) -> None:
