@@ -18,21 +18,10 @@
   - the static gain ``G_0 = -C A^-1 B`` (dy/du at rest); the static input u(y) is monotone where det G_0 keeps its
     sign; a sign change is placed like a D crossing, by interpolating ``du/dy`` (p = 1) or ``det G_0^-1`` (p > 1);
 
-* for each feedback kind, whether a gain within the stiffness bound ||K - K_fb||_2 <= kappa (the stiffness the
-  feedback adds, ``||S F_q||_2`` with F_q = du_fb/dq) stabilises the final equilibrium and every path point (frozen
-  at each point: max Re eig < 0 of the closed linearisation):
-
-  - ``paper`` (law (6), the model loop's linear counterpart of Prop. 1, :func:`ilcrun.analysis.stability.
-    linear_counterpart`): ``A + B K_lc(Gamma)`` with ``K_lc = -(I + Gamma Ups_r)^-1 Gamma Ups_r D^-1 Ups_r^-1
-    sum_i Ups_i C A^i`` for every Gamma of the kappa search grid; at the final point the implemented loop as
-    configured (:func:`ilcrun.analysis.kappa.kappa_table`, the core's step) decides; along the path one constant
-    Gamma must stabilise every point (D changes sign at a crossing, and with it the sign of Gamma that stabilises);
-  - ``pd`` (``u_fb = Kp (q*_a - q_a) + Kd (q*'_a - q'_a)``, scalar kp, kd on every actuated joint): ``A - B [kp S^T,
-    kd S^T]``, ||K - K_fb|| = kp; kp on a grid up to kappa, kd on :data:`PD_KD`;
-  - ``state`` (``u_fb = -K_s (x - x*)``): K_s by LQR at the final equilibrium (:func:`scipy.linalg.
-    solve_continuous_are` on (10), Q = I_2n, R = rho I_m, rho on :data:`LQR_RHO`), ``A - B K_s`` at every path point,
-    ||K - K_fb|| = ||S K_s[:, :n]||_2;
-
+* for each feedback kind (paper, pd, state), whether a gain within the stiffness bound ||K - K_fb||_2 <= kappa (the
+  stiffness the feedback adds, ``||S F_q||_2`` with F_q = du_fb/dq) stabilises the final equilibrium and every path
+  point (frozen at each point: max Re eig < 0 of the closed linearisation; :mod:`ilcrun.analysis.path_feedback`
+  says how each kind closes the loop), at :data:`KIND_POINTS` points of the path;
   and, when no gain within kappa stabilises the final equilibrium, the smallest ||K - K_fb|| of a stabilising gain
   found on a wider grid;
 * the static holding input at the final pose and the path maximum against the input limits (robot.effort_limits);
@@ -51,6 +40,16 @@ from typing import TYPE_CHECKING
 import numpy as np
 import scipy.linalg as sl
 
+from ilcrun.analysis.path_feedback import (
+    STABLE_TOL,
+    KindVerdict,
+    first_false,
+    max_re,
+    paper_verdict,
+    pd_verdict,
+    state_verdict,
+    vec,
+)
 from ilcrun.errors import IlcrunError
 from ilcrun.model.equilibrium import cached_quasi_static_path, open_loop, quasi_static_key
 
@@ -59,26 +58,9 @@ if TYPE_CHECKING:
 
 KIND_POINTS = 41             # path points (spread evenly, the final one included) where the feedback kinds are tried
 ZERO_INF = 1e6               # |s| above this [1/s] is an infinite zero of the pencil
-STABLE_TOL = 1e-9            # max Re eig below -STABLE_TOL counts as stable
-PD_KD = (0.0, 0.01, 0.03, 0.1, 0.3, 1.0)                 # kd [N m s/rad] tried with every kp
-LQR_RHO = (1e-2, 1.0, 1e2, 1e4, 1e6)  # R = rho I of the LQR designs tried
 ZERO_POINTS = 101            # path points (spread evenly, the final one included) where the zeros are computed
 KINDS = ("paper", "pd", "state")
 DEFAULT_SCALES = (-0.99, 1.0, 199)  # controller.kappa_search's defaults (scale_min, scale_max, num)
-
-
-@dataclass
-class KindVerdict:
-    """Whether feedback of one kind, with a gain within kappa, stabilises the final equilibrium and the whole path."""
-
-    kind: str
-    final: bool                  # some gain within kappa stabilises the final equilibrium
-    path: bool                   # one gain within kappa stabilises every path point
-    gain: str                    # the gain found (words), "" if none
-    distance: float              # ||K - K_fb|| of that gain (final or path one), nan if none
-    min_distance: float          # smallest ||K - K_fb|| of a gain stabilising the final equilibrium (inf: none found)
-    reach: int                   # one past the last path point up to which every point is stabilisable (P: all)
-    detail: str = ""             # why the path fails (words)
 
 
 @dataclass
@@ -150,14 +132,6 @@ def uses_D_inverse(law) -> bool:
         return configured_kind(law) == "paper" or law.ff_rule == "paper"
 
 
-def _fmt(x: float, d: int = 3) -> str:
-    return f"{x:.{d}g}"
-
-
-def _vec(v) -> str:
-    v = np.atleast_1d(np.asarray(v, dtype=float))
-    return ", ".join(_fmt(x) for x in v) if v.size > 1 else _fmt(float(v[0]))
-
 
 def transmission_zeros(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
     """Finite transmission zeros of (A, B, C, 0): the finite generalised eigenvalues of the Rosenbrock pencil (module
@@ -174,10 +148,6 @@ def transmission_zeros(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarra
     return w[np.lexsort((w.imag, w.real))]
 
 
-def _max_re(mats: np.ndarray) -> np.ndarray:
-    """Largest real part of the eigenvalues of a stack of square matrices (..., d, d)."""
-    return np.linalg.eigvals(mats).real.max(axis=-1)
-
 
 def _crossings(at: np.ndarray, y: np.ndarray, f: np.ndarray) -> np.ndarray:
     """(t, y...) rows where ``f`` changes sign between consecutive points (linear interpolation)."""
@@ -191,138 +161,6 @@ def _crossings(at: np.ndarray, y: np.ndarray, f: np.ndarray) -> np.ndarray:
     return np.array(rows).reshape(-1, 1 + y.shape[1])
 
 
-def _first_false(ok: np.ndarray) -> int:
-    """Index of the first False (len when all True)."""
-    bad = np.flatnonzero(~ok)
-    return int(bad[0]) if bad.size else len(ok)
-
-
-def _paper_verdict(problem: ILCProblem, at: np.ndarray, problem_y: np.ndarray, As, Bs, Cs, Ds, scales, kappa,
-                   final_table) -> KindVerdict:
-    """The paper's law (6) along the path (module docstring)."""
-    law = problem.law
-    n, m = problem.ctrl.n, problem.ctrl.m
-    S = problem.ctrl.S
-    Ur = law.ups_fb[law.r]
-    Urinv = np.linalg.inv(Ur)
-    gs = np.array([g for g in scales if abs(np.linalg.det(np.eye(m) + g * Ur)) >= 1e-9])
-    P = len(As)
-    # sum_i Ups_i C A^i at every point (P, m, 2n)
-    Apow = np.broadcast_to(np.eye(2 * n), As.shape).copy()
-    Ssum = np.zeros((P, m, 2 * n))
-    for i in range(law.r + 1):
-        Ssum += law.ups_fb[i] @ Cs @ Apow
-        Apow = Apow @ As
-    base = Ur @ np.linalg.solve(Ds, np.broadcast_to(Urinv, Ds.shape)) @ Ssum     # Ups_r D^-1 Ups_r^-1 Ssum (P, m, 2n)
-    loops = np.stack([np.linalg.inv(np.eye(m) + g * Ur) * g for g in gs])        # (G, m, m): g (I + g Ur)^-1
-    K = -np.einsum("gij,pjk->pgik", loops, base)                                 # (P, G, m, 2n)
-    Acl = As[:, None] + np.einsum("pij,pgjk->pgik", Bs, K)
-    stable = _max_re(Acl) < -STABLE_TOL                                          # (P, G)
-    dist = np.linalg.norm(np.einsum("ij,pgjk->pgik", S, K[..., :n]), ord=2, axis=(-2, -1))
-    within = dist <= kappa
-    ok = stable & within
-    if final_table:  # the implemented loop as configured decides at the final point
-        tab = {round(g, 12): (st, d) for g, st, d in final_table}
-        fin = np.array([tab.get(round(float(g), 12), (ok[-1, i], dist[-1, i])) for i, g in enumerate(gs)], dtype=float)
-        ok[-1] = (fin[:, 0] > 0) & (fin[:, 1] <= kappa)
-        stable[-1], dist[-1] = fin[:, 0] > 0, fin[:, 1]
-    final = bool(ok[-1].any())
-    on_path = ok.all(axis=0)
-    stab_final = dist[-1][stable[-1]]
-    min_d = float(stab_final.min()) if stab_final.size else float("inf")
-    reach_ok = ok.any(axis=1)
-    k_bad = _first_false(reach_ok)
-    if on_path.any():
-        i = int(np.argmax(np.where(on_path, np.abs(gs), -1.0)))
-        return KindVerdict("paper", final, True, f"Gamma_fb = {gs[i]:.3g}", float(dist[-1, i]), min_d, P)
-    # why: the signs of Gamma that stabilise each point
-    neg = (ok & (gs < 0)[None]).any(axis=1)
-    pos = (ok & (gs > 0)[None]).any(axis=1)
-    only_neg, only_pos, none = neg & ~pos, pos & ~neg, ~(neg | pos)
-    detail = ""
-    if only_neg.any() and only_pos.any():
-        kn, kp = np.flatnonzero(only_neg), np.flatnonzero(only_pos)
-        first, second = ("< 0", "> 0") if kn[0] < kp[0] else ("> 0", "< 0")
-        k2 = kp[0] if kn[0] < kp[0] else kn[0]
-        k1 = max(k for k in (kn if kn[0] < kp[0] else kp) if k < k2)
-        detail = (f"only Gamma_fb {first} stabilises at t = {at[k1]:.3g} s (y = {_vec(problem_y[k1])}), only Gamma_fb "
-                  f"{second} at t = {at[k2]:.3g} s (y = {_vec(problem_y[k2])})")
-    elif none.any():
-        k = int(np.flatnonzero(none)[0])
-        detail = f"no scale within kappa stabilises the point at t = {at[k]:.3g} s (y = {_vec(problem_y[k])})"
-    if not detail:
-        detail = "the scales stabilising one point do not stabilise the others"
-    i = int(np.argmax(np.where(ok[-1], np.abs(gs), -1.0))) if final else -1
-    return KindVerdict("paper", final, False, f"Gamma_fb = {gs[i]:.3g}" if final else "",
-                       float(dist[-1, i]) if final else float("nan"), min_d,
-                       k_bad, detail)
-
-
-def _pd_verdict(As, Bs, S, kappa) -> KindVerdict:
-    cap = kappa if np.isfinite(kappa) else 100.0
-    kps = np.linspace(cap / 40, cap, 40)
-    wide = np.geomspace(max(cap, 1e-3), 1e4, 60)
-
-    def grid(kp_list):
-        pairs = [(kp, kd) for kp in kp_list for kd in PD_KD]
-        F = np.stack([np.hstack([kp * S.T, kd * S.T]) for kp, kd in pairs])            # (G, m, 2n)
-        Acl = As[:, None] - np.einsum("pij,gjk->pgik", Bs, F)
-        return pairs, _max_re(Acl) < -STABLE_TOL
-
-    pairs, st = grid(kps)
-    dist = np.array([kp for kp, _ in pairs])
-    final = bool(st[-1].any())
-    on_path = st.all(axis=0)
-    reach = st.any(axis=1)
-    k_bad = _first_false(reach)
-    if final:
-        min_d = float(dist[st[-1]].min())
-    else:
-        pw, sw = grid(wide)
-        dw = np.array([kp for kp, _ in pw])
-        min_d = float(dw[sw[-1]].min()) if sw[-1].any() else float("inf")
-    if on_path.any():
-        i = int(np.flatnonzero(on_path)[0])  # the smallest kp that holds the whole path
-        return KindVerdict("pd", final, True, f"kp = {pairs[i][0]:.3g}, kd = {pairs[i][1]:.3g}", float(dist[i]),
-                           min_d, len(As))
-    i = int(np.flatnonzero(st[-1])[0]) if final else -1
-    return KindVerdict("pd", final, False, f"kp = {pairs[i][0]:.3g}, kd = {pairs[i][1]:.3g}" if final else "",
-                       float(dist[i]) if final else float("nan"), min_d,
-                       k_bad, "no (kp, kd) on the grid holds every path point")
-
-
-def _state_verdict(As, Bs, S, kappa) -> KindVerdict:
-    n, m = S.shape
-    A, B = As[-1], Bs[-1]
-    gains, dists = [], []
-    for rho in LQR_RHO:
-        try:
-            X = sl.solve_continuous_are(A, B, np.eye(2 * n), rho * np.eye(m))
-        except (np.linalg.LinAlgError, ValueError):
-            continue
-        Ks = np.linalg.solve(rho * np.eye(m), B.T @ X)
-        gains.append((rho, Ks))
-        dists.append(float(np.linalg.norm(S @ Ks[:, :n], 2)))
-    if not gains:
-        return KindVerdict("state", False, False, "", float("nan"), float("inf"), 0,
-                           "no LQR design at the final equilibrium ((A, B) not stabilisable)")
-    Ks = np.stack([k for _, k in gains])
-    d = np.array(dists)
-    Acl = As[:, None] - np.einsum("pij,gjk->pgik", Bs, Ks)
-    st = _max_re(Acl) < -STABLE_TOL
-    within = d <= kappa
-    ok = st & within[None]
-    final = bool(ok[-1].any())
-    min_d = float(d[st[-1]].min()) if st[-1].any() else float("inf")
-    on_path = ok.all(axis=0)
-    k_bad = _first_false(ok.any(axis=1))
-    if on_path.any():
-        i = int(np.argmax(np.where(on_path, d, -1.0)))
-        return KindVerdict("state", final, True, f"LQR R = {gains[i][0]:.3g} I (Q = I)", float(d[i]), min_d, len(As))
-    i = int(np.argmax(np.where(ok[-1], d, -1.0))) if final else -1
-    return KindVerdict("state", final, False, f"LQR R = {gains[i][0]:.3g} I (Q = I)" if final else "",
-                       float(d[i]) if final else float("nan"), min_d, k_bad,
-                       "the gain designed at the final equilibrium does not hold every path point")
 
 
 def _failed(problem: ILCProblem, why: str) -> Diagnosis:
@@ -372,7 +210,7 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
     Ds = np.einsum("pij,pjk->pik", Cs[:, :, :n], Bs[:, n:, :])
     detD = np.linalg.det(Ds) if p == m else np.linalg.svd(Ds, compute_uv=False).min(axis=1)
     crossings = _crossings(path.at, path.y, detD) if p == m else np.zeros((0, 1 + p))
-    max_re_open = _max_re(As)
+    max_re_open = max_re(As)
     zsub = np.unique(np.round(np.linspace(0, P - 1, min(ZERO_POINTS, P))).astype(int))
     zeros = {int(k): transmission_zeros(*lins[k]) for k in zsub}
     max_re_zero = np.interp(np.arange(P), zsub, [z.real.max() if z.size else np.nan for z in zeros.values()])
@@ -397,9 +235,9 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
         except IlcrunError:
             final_table = None
     sub = np.unique(np.round(np.linspace(0, P - 1, min(KIND_POINTS, P))).astype(int))
-    kinds = {"paper": _paper_verdict(problem, path.at[sub], path.y[sub], As[sub], Bs[sub], Cs[sub], Ds[sub], scales,
-                                     kappa, final_table) if p == m else None,
-             "pd": _pd_verdict(As[sub], Bs[sub], arm.S, kappa), "state": _state_verdict(As[sub], Bs[sub], arm.S, kappa)}
+    kinds = {"paper": paper_verdict(problem.law, arm.S, path.at[sub], path.y[sub], As[sub], Bs[sub], Cs[sub],
+                                    Ds[sub], scales, kappa, final_table) if p == m else None,
+             "pd": pd_verdict(As[sub], Bs[sub], arm.S, kappa), "state": state_verdict(As[sub], Bs[sub], arm.S, kappa)}
     for v in kinds.values():  # the first failing point of the subsample -> one past the last good point of the path
         if v is not None:
             v.reach = 0 if v.reach == 0 else P if v.reach >= len(sub) else int(sub[v.reach - 1]) + 1
@@ -415,7 +253,7 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
 
 
 def _yw(y) -> str:
-    return f"y = {_vec(y)}"
+    return f"y = {vec(y)}"
 
 
 def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
@@ -425,8 +263,8 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
     L, F = d.lines, d.findings
     yf = d.y[-1]
     # D along the path
-    L.append(f"quasi-static path: {len(d.at)} equilibria for t in [0, {d.at[-1]:.3g}] s, y from {_vec(d.y[0])} to "
-             f"{_vec(yf)}; det D(x) at rest in [{d.det_D.min():.3g}, {d.det_D.max():.3g}]"
+    L.append(f"quasi-static path: {len(d.at)} equilibria for t in [0, {d.at[-1]:.3g}] s, y from {vec(d.y[0])} to "
+             f"{vec(yf)}; det D(x) at rest in [{d.det_D.min():.3g}, {d.det_D.max():.3g}]"
              + (f", zero at {', '.join(f'{_yw(c[1:])} (t = {c[0]:.3g} s)' for c in d.crossings)}"
                 if len(d.crossings) else ", no zero crossing"))
     # zeros and open loop
@@ -462,11 +300,11 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
     if len(d.gain_changes):
         L.append("static gain dy/du changes sign at " + ", ".join(f"{_yw(c[1:])} (t = {c[0]:.3g} s)"
                                                                     for c in d.gain_changes)
-                 + f": the static input u(y) is not monotone (peak {_vec(d.u_path_max)} N m on the path)")
+                 + f": the static input u(y) is not monotone (peak {vec(d.u_path_max)} N m on the path)")
     else:
         L.append("static gain: keeps its sign along the path (u(y) monotone)")
-    L.append(f"static holding input at the final pose: {_vec(d.u_hold)} N m (path maximum |u| {_vec(d.u_path_max)})"
-             + (f", input limits {_vec(d.u_lim)}" if d.u_lim is not None else ", no input limits"))
+    L.append(f"static holding input at the final pose: {vec(d.u_hold)} N m (path maximum |u| {vec(d.u_path_max)})"
+             + (f", input limits {vec(d.u_lim)}" if d.u_lim is not None else ", no input limits"))
 
     # ---------------------------------------------------------------- findings
     others = [k for k, v in d.kinds.items() if k != d.configured and v.path]
@@ -476,21 +314,21 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
     def reach_of(k_bad: int) -> str:
         if k_bad < 1 or k_bad >= len(d.at):
             return ""
-        return f"a smaller target (largest reachable: y_f = {_vec(d.y[int(k_bad) - 1])} {yunit})".replace(" )", ")")
+        return f"a smaller target (largest reachable: y_f = {vec(d.y[int(k_bad) - 1])} {yunit})".replace(" )", ")")
 
     if d.u_lim is not None and np.any(np.abs(d.u_hold) > d.u_lim):
         over = np.abs(d.u_hold) > d.u_lim
         ok = np.all(np.abs(d.u) <= d.u_lim[None], axis=1)
-        kb = _first_false(ok)
-        msg = (f"the static input holding y_f = {_vec(yf)} is {_vec(np.abs(d.u_hold)[over])} N m but the input limit "
-               f"(robot.effort_limits) is {_vec(d.u_lim[over])} N m: no law can hold the target; raise the limit, "
+        kb = first_false(ok)
+        msg = (f"the static input holding y_f = {vec(yf)} is {vec(np.abs(d.u_hold)[over])} N m but the input limit "
+               f"(robot.effort_limits) is {vec(d.u_lim[over])} N m: no law can hold the target; raise the limit, "
                "stiffen the springs or choose " + (reach_of(kb) or "a smaller target"))
         F.append(msg)
         d.blocking.append(msg)
     elif d.u_lim is not None and np.any(d.u_path_max > d.u_lim):
-        kb = _first_false(np.all(np.abs(d.u) <= d.u_lim[None], axis=1))
-        F.append(f"the static input along the path reaches {_vec(d.u_path_max)} N m, above the input limit "
-                 f"{_vec(d.u_lim)} N m (at {_yw(d.y[kb])}, t = {d.at[kb]:.3g} s): the motion cannot be followed "
+        kb = first_false(np.all(np.abs(d.u) <= d.u_lim[None], axis=1))
+        F.append(f"the static input along the path reaches {vec(d.u_path_max)} N m, above the input limit "
+                 f"{vec(d.u_lim)} N m (at {_yw(d.y[kb])}, t = {d.at[kb]:.3g} s): the motion cannot be followed "
                  "slowly; raise the limit or choose " + (reach_of(kb) or "another reference"))
     if len(d.crossings):
         c = d.crossings[0]
