@@ -235,13 +235,14 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
         except IlcrunError:
             final_table = None
     sub = np.unique(np.round(np.linspace(0, P - 1, min(KIND_POINTS, P))).astype(int))
-    kinds = {"paper": paper_verdict(problem.law, arm.S, path.at[sub], path.y[sub], As[sub], Bs[sub], Cs[sub],
-                                    Ds[sub], scales, kappa, final_table) if p == m else None,
-             "pd": pd_verdict(As[sub], Bs[sub], arm.S, kappa), "state": state_verdict(As[sub], Bs[sub], arm.S, kappa)}
-    for v in kinds.values():  # the first failing point of the subsample -> one past the last good point of the path
-        if v is not None:
-            v.reach = 0 if v.reach == 0 else P if v.reach >= len(sub) else int(sub[v.reach - 1]) + 1
-    kinds = {k: v for k, v in kinds.items() if v is not None}
+    kinds: dict[str, KindVerdict] = {}
+    if p == m:  # the paper's law needs D square
+        kinds["paper"] = paper_verdict(problem.law, arm.S, path.at[sub], path.y[sub], As[sub], Bs[sub], Cs[sub],
+                                       Ds[sub], scales, kappa, final_table)
+    kinds["pd"] = pd_verdict(As[sub], Bs[sub], arm.S, kappa)
+    kinds["state"] = state_verdict(As[sub], Bs[sub], arm.S, kappa)
+    for kv in kinds.values():  # the first failing point of the subsample -> one past the last good point of the path
+        kv.reach = 0 if kv.reach == 0 else P if kv.reach >= len(sub) else int(sub[kv.reach - 1]) + 1
     u_hold = path.u[-1]
     d = Diagnosis(at=path.at, y=path.y, q=path.q, u=path.u, det_D=detD, crossings=crossings, max_re_open=max_re_open,
                   max_re_zero=max_re_zero, zeros_final=zeros[P - 1], eig_open_final=eig_final, static_gain_det=g_det,
@@ -341,11 +342,11 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
                      + (reach_of(kb) or "a smaller target") + ", stiffer springs or another output")
         else:
             L.append(f"det D(x) = 0 at {where}: not fatal for this law (it needs no D^-1)")
-    v = d.kinds.get(d.configured)
+    cv = d.kinds.get(d.configured)
     if d.configured == "off" and ure > STABLE_TOL:
         F.append(f"the final pose is open-loop unstable ({ure:+.3g} 1/s) and the feedback is off: turn it on "
                  f"(controller.feedback.enabled){'; ' + better if better else ''}")
-    elif v is not None and not v.final:
+    elif cv is not None and not cv.final:
         alt = [k for k, w in d.kinds.items() if k != d.configured and w.final]
         why = ([f"open-loop unstable, {ure:+.3g} 1/s"] if ure > STABLE_TOL else []) + (
             [f"output non-minimum phase, zero{'s' if rhp.size > 1 else ''} "
@@ -358,13 +359,13 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
             change = "; stiffer springs or another output"
         msg = (f"no gain of the configured feedback ({d.configured}) within kappa = {kappa:g} stabilises the final "
                "equilibrium" + (f" ({'; '.join(why)})" if why else "")
-               + (f"; the smallest ||K - K_fb|| of a stabilising gain is {v.min_distance:.3g}"
-                  if np.isfinite(v.min_distance) else "; no gain of this kind tried stabilises it")
-               + change + (f", or {reach_of(v.reach)}" if reach_of(v.reach) else ""))
+               + (f"; the smallest ||K - K_fb|| of a stabilising gain is {cv.min_distance:.3g}"
+                  if np.isfinite(cv.min_distance) else "; no gain of this kind tried stabilises it")
+               + change + (f", or {reach_of(cv.reach)}" if reach_of(cv.reach) else ""))
         F.append(msg)
         d.blocking.append(msg)
-    elif v is not None and not v.path:
+    elif cv is not None and not cv.path:
         F.append(f"no constant gain of the configured feedback ({d.configured}) within kappa = {kappa:g} stabilises "
-                 f"the whole path ({v.detail})"
+                 f"the whole path ({cv.detail})"
                  + (f"; {better}" if better else "; no feedback kind holds it within kappa")
-                 + (f", or {reach_of(v.reach)}" if reach_of(v.reach) else ""))
+                 + (f", or {reach_of(cv.reach)}" if reach_of(cv.reach) else ""))

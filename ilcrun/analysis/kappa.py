@@ -65,12 +65,12 @@ def kappa_rule(problem: ILCProblem, scale_min: float, scale_max: float,
         if stable and rep.stiffness_ok and (best is None or abs(g) > abs(best[0])):
             best = (g, rep)
     if best is None:
-        stable = [d for _g, st, d, _ in rows if st]
+        stable_d = [d for _g, st, d, _ in rows if st]
         raise VerdictError(
             f"controller.gain_rule = 'kappa': no feedback scale in [{scale_min:g}, {scale_max:g}] ({num} "
             f"points) makes the final equilibrium of the loop '{problem.law.loop}' stable with ||K - K_fb|| <= "
             f"kappa = {kappa:g} ("
-            + (f"the smallest ||K - K_fb|| of a stabilising scale is {min(stable):.3g}" if stable
+            + (f"the smallest ||K - K_fb|| of a stabilising scale is {min(stable_d):.3g}" if stable_d
                else "no scale on the grid stabilises it") + ")",
             problem=problem, table=[(g, st, d) for g, st, d, _ in rows],
         )
