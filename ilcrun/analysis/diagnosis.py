@@ -2,8 +2,9 @@
 
 :func:`diagnose` (cached per problem) computes, on the controller's model (the plant is unknown to the controller):
 
-* the quasi-static equilibria along the reference (:func:`ilcrun.model.equilibrium.quasi_static_path`,
-  :data:`PATH_POINTS` instants): poses q_k with h(q_k) = y_d(t_k) and the passive rows of G + K (q - q_rest) = 0,
+* the quasi-static equilibria along the reference (:func:`ilcrun.model.equilibrium.cached_quasi_static_path`, the
+  path the quasi-static feedforward comes from; :data:`PATH_POINTS` of its instants): poses q_k with h(q_k) = y_d(t_k)
+  and the passive rows of G + K (q - q_rest) = 0,
   static inputs u_k;
 * the decoupling matrix at rest along them, ``D(q_k) = J(q_k) M^-1(q_k) S`` (y'' = L_f^2 h + D u), and every zero
   crossing of det D: where det D changes sign between path points k and k+1, the crossing is placed by linear
@@ -34,7 +35,7 @@ other lines (:attr:`Diagnosis.lines`) are context. Every number is computed; not
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -56,6 +57,7 @@ from ilcrun.model.equilibrium import cached_quasi_static_path, open_loop, quasi_
 if TYPE_CHECKING:
     from ilcrun.loop.problem import ILCProblem
 
+PATH_POINTS = 201            # points of the 401-point quasi-static path the diagnosis looks at (the final one included)
 KIND_POINTS = 41             # path points (spread evenly, the final one included) where the feedback kinds are tried
 ZERO_INF = 1e6               # |s| above this [1/s] is an infinite zero of the pencil
 ZERO_POINTS = 101            # path points (spread evenly, the final one included) where the zeros are computed
@@ -202,6 +204,9 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
         path = cached_quasi_static_path(arm, out, problem.reference, problem.t, problem.q0, problem.reference_tf)
     except IlcrunError as exc:
         return _failed(problem, " ".join(str(exc).split()))
+    keep = np.unique(np.round(np.linspace(0, len(path.at) - 1, min(PATH_POINTS, len(path.at)))).astype(int))
+    path = replace(path, at=path.at[keep], y=path.y[keep], q=path.q[keep], u=path.u[keep],
+                   index=None if path.index is None else path.index[keep])
     P = len(path.at)
     lins = [open_loop(arm, out, q) for q in path.q]
     As = np.stack([a for a, _, _ in lins])

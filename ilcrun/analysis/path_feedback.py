@@ -123,7 +123,7 @@ def paper_verdict(law, S: np.ndarray, at: np.ndarray, problem_y: np.ndarray, As,
 
 def pd_verdict(As, Bs, S, kappa) -> KindVerdict:
     cap = kappa if np.isfinite(kappa) else 100.0
-    kps = np.linspace(cap / 40, cap, 40)
+    kps = np.linspace(cap / 24, cap, 24)
     wide = np.geomspace(max(cap, 1e-3), 1e4, 60)
 
     def grid(kp_list):
