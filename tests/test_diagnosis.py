@@ -176,3 +176,37 @@ def test_certify_with_no_law_of_the_configured_kind_is_a_verdict():
     assert any(ln.startswith("problem: no gain of the configured feedback") for ln in r.output.splitlines())
     assert "error:" in r.output and "no feedback scale in [-0.99, 1]" in r.output
     assert "Traceback" not in r.output
+
+
+@pytest.mark.slow
+def test_certify_names_a_holding_input_above_the_limit_and_exits_1():
+    r = runner.invoke(app, ["certify", str(ROOT / "configs" / "two_link.yaml"), "--set", "robot.effort_limits=[0.5]"])
+    assert r.exit_code == 1, r.output
+    probs = [ln for ln in r.output.splitlines() if ln.startswith("problem: ")]
+    assert len(probs) == 1 and "robot.effort_limits" in probs[0] and "0.5 N m" in probs[0]
+
+
+@pytest.mark.slow
+def test_run_with_no_law_of_the_configured_kind_exits_1_and_writes_nothing(tmp_path):
+    out = tmp_path / "u3.h5"
+    r = runner.invoke(app, ["run", str(USER3), "-q", "-o", str(out)])
+    assert r.exit_code == 1, r.output
+    assert "problem: no gain of the configured feedback" in r.output
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_run_file_holds_the_diagnosis(short_run):
+    import json
+
+    import h5py
+
+    with h5py.File(short_run, "r") as f:
+        g = f["diagnosis"]
+        q, y = g["q"][()], g["y"][()]
+        assert q.shape[0] == y.shape[0] == g["t"].shape[0] > 100
+        C = f["model/C"][()]
+        np.testing.assert_allclose(q @ C.T, y, atol=1e-9)   # each pose holds its output value
+        lines = json.loads(g.attrs["lines"])
+        assert lines[0].startswith("quasi-static path: ") and g.attrs["configured_kind"] == "paper"
+        assert g["det_D"].shape == g["t"].shape and np.all(g["det_D"][()] < 0)   # the paper arm: D < 0 throughout
+        assert g["t"].attrs["units"] == "s"
