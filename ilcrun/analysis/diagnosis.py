@@ -258,6 +258,21 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
     return d
 
 
+def _runs(at: np.ndarray, flag: np.ndarray, what: str) -> str:
+    """``what for t in [a, b] s, ...``: the time spans of the runs of consecutive True in ``flag``."""
+    spans, k = [], 0
+    while k < len(flag):
+        if flag[k]:
+            j = k
+            while j + 1 < len(flag) and flag[j + 1]:
+                j += 1
+            spans.append(f"[{at[k]:.3g}, {at[j]:.3g}]")
+            k = j + 1
+        else:
+            k += 1
+    return f"{what} for t in " + ", ".join(spans[:3]) + (" ..." if len(spans) > 3 else "") + " s"
+
+
 def _yw(y) -> str:
     return f"y = {vec(y)}"
 
@@ -282,13 +297,13 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
         L.append(f"transmission zeros at the final pose [1/s]: {zs} ("
                  + ("non-minimum phase: right-half-plane zero" + ("s " if rhp.size > 1 else " ")
                     + ", ".join(f"{x.real:+.3g}" for x in rhp) if rhp.size else "minimum phase")
-                 + "); along the path " + ("non-minimum phase at "
-                                           f"{int(np.sum(d.max_re_zero > 0))} of {len(d.at)} points"
+                 + "); along the path " + (_runs(d.at, d.max_re_zero > 0, "non-minimum phase")
                                            if nmp_path else "minimum phase everywhere"))
     ure = float(d.eig_open_final.real.max())
     L.append("final pose open loop: " + (f"UNSTABLE (eigenvalue {ure:+.3g} 1/s)" if ure > STABLE_TOL
                                           else f"stable (largest real part {ure:+.3g} 1/s)")
-             + f"; along the path unstable at {int(np.sum(d.max_re_open > STABLE_TOL))} of {len(d.at)} points")
+             + "; along the path " + (_runs(d.at, d.max_re_open > STABLE_TOL, "unstable")
+                                      if np.any(d.max_re_open > STABLE_TOL) else "stable everywhere"))
     # feedback kinds
     for k, v in d.kinds.items():
         tag = " (configured)" if k == d.configured else ""

@@ -91,6 +91,10 @@ def run(
                           f"{', '.join(str(d) for d in writer.leftovers)}; continue with --resume", markup=False,
                           soft_wrap=True)
     damping_warning(exp)
+    if not quiet:  # the problems the diagnosis along the path finds (also written to the file's /diagnosis)
+        from ilcrun.cli.verdicts import print_diagnosis
+
+        print_diagnosis(exp.diagnosis(), context=False)
     seen: list = []
     t0 = time.perf_counter()
     progress = make_progress(
