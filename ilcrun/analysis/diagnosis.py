@@ -134,7 +134,6 @@ def uses_D_inverse(law) -> bool:
         return configured_kind(law) == "paper" or law.ff_rule == "paper"
 
 
-
 def transmission_zeros(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
     """Finite transmission zeros of (A, B, C, 0): the finite generalised eigenvalues of the Rosenbrock pencil (module
     docstring), sorted by real part; empty unless p = m."""
@@ -150,7 +149,6 @@ def transmission_zeros(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarra
     return w[np.lexsort((w.imag, w.real))]
 
 
-
 def _crossings(at: np.ndarray, y: np.ndarray, f: np.ndarray) -> np.ndarray:
     """(t, y...) rows where ``f`` changes sign between consecutive points (linear interpolation)."""
     rows = []
@@ -161,8 +159,6 @@ def _crossings(at: np.ndarray, y: np.ndarray, f: np.ndarray) -> np.ndarray:
         s = a / (a - b)
         rows.append(np.concatenate([[at[k] + s * (at[k + 1] - at[k])], y[k] + s * (y[k + 1] - y[k])]))
     return np.array(rows).reshape(-1, 1 + y.shape[1])
-
-
 
 
 def _failed(problem: ILCProblem, why: str) -> Diagnosis:
