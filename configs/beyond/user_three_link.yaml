@@ -1,10 +1,11 @@
-# A new user's planar 3-link arm (issue 22): the links of robots/three_link.urdf (the paper's link values, three
-# times), only the shoulder driven (its spring as in the paper), elbow and wrist passive with springs 3 and 2 N m/rad,
-# output the tip orientation y = q1 + q2 + q3 from 0 to 1.0 rad in 2 s; the controller section is the one of
-# configs/three_link.yaml with the default kappa search. No feedback scale of the paper's law stabilises the final
-# equilibrium within kappa, so `ilcrun certify` and `ilcrun run` end with a verdict (exit 1) and the diagnosis.
-# The numbers are measured by `ilcrun info configs/beyond/user_three_link.yaml` (the diagnosis lines: zeros,
-# open-loop eigenvalues, which feedback kind stabilises) -- see docs/explanation/diagnosis.md.
+# A new user's planar 3-link arm (issue 22): user_three_link.urdf beside this file (robots/three_link.urdf with
+# 0.3 m links, centres of mass at 0.15 m; the paper's masses and inertias), only the shoulder driven (its spring as
+# in the paper), elbow and wrist passive with springs 3 and 2 N m/rad, output the tip orientation y = q1 + q2 + q3
+# from 0 to 1.0 rad in 2 s; the controller section is configs/three_link.yaml's with the default kappa search.
+# The final pose is open-loop unstable, the output non-minimum phase there, and no feedback scale of the paper's
+# law stabilises the final equilibrium within kappa: `ilcrun certify` and `ilcrun run` end with a verdict (exit 1),
+# the kappa table and the diagnosis. Measured by `ilcrun info configs/beyond/user_three_link.yaml` (the diagnosis
+# lines: zeros, open-loop eigenvalues, which feedback kind stabilises; docs/explanation/diagnosis.md).
 name: user_three_link
 robot:
   urdf: user_three_link.urdf   # beside this file: three_link.urdf with 0.3 m links (its header says why)

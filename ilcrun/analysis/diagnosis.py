@@ -237,11 +237,17 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
             final_table = None
     sub = np.unique(np.round(np.linspace(0, P - 1, min(KIND_POINTS, P))).astype(int))
     kinds: dict[str, KindVerdict] = {}
-    if p == m:  # the paper's law needs D square
-        kinds["paper"] = paper_verdict(problem.law, arm.S, path.at[sub], path.y[sub], As[sub], Bs[sub], Cs[sub],
-                                       Ds[sub], scales, kappa, final_table)
-    kinds["pd"] = pd_verdict(As[sub], Bs[sub], arm.S, kappa)
-    kinds["state"] = state_verdict(As[sub], Bs[sub], arm.S, kappa)
+    tries = {"paper": (lambda: paper_verdict(problem.law, arm.S, path.at[sub], path.y[sub], As[sub], Bs[sub], Cs[sub],
+                                             Ds[sub], scales, kappa, final_table)) if p == m else None,  # D square
+             "pd": lambda: pd_verdict(As[sub], Bs[sub], arm.S, kappa),
+             "state": lambda: state_verdict(As[sub], Bs[sub], arm.S, kappa)}
+    for name, fn in tries.items():
+        if fn is None:
+            continue
+        try:
+            kinds[name] = fn()
+        except (np.linalg.LinAlgError, ValueError):  # D exactly singular at a path point: the kind is not judged
+            continue
     for kv in kinds.values():  # the first failing point of the subsample -> one past the last good point of the path
         kv.reach = 0 if kv.reach == 0 else P if kv.reach >= len(sub) else int(sub[kv.reach - 1]) + 1
     u_hold = path.u[-1]
