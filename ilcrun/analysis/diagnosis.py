@@ -169,7 +169,7 @@ def _failed(problem: ILCProblem, why: str) -> Diagnosis:
                   static_gain_det=z, gain_changes=np.zeros((0, 1 + problem.output.p)), u_hold=np.zeros(0),
                   u_path_max=np.zeros(0), u_lim=problem.u_lim, kinds={}, configured=configured_kind(problem.law),
                   uses_D_inverse=uses_D_inverse(problem.law), error=why)
-    d.findings.append(f"no quasi-static path along the reference: {why}; choose a smaller target or stiffer springs")
+    d.findings.append(f"no diagnosis along the path: {why}; check the target, the springs and the gains")
     return d
 
 
@@ -189,7 +189,10 @@ def diagnose(problem: ILCProblem, scales=None, final_table=None) -> Diagnosis:
     if key not in _CACHE:
         if len(_CACHE) >= _CACHE_SIZE:
             _CACHE.pop(next(iter(_CACHE)))
-        _CACHE[key] = _diagnose(problem, scales, final_table)
+        try:
+            _CACHE[key] = _diagnose(problem, scales, final_table)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:  # non-finite numbers (absurd inputs)
+            _CACHE[key] = _failed(problem, f"the linearisation along it is not finite ({exc})")
     return _CACHE[key]
 
 
@@ -199,7 +202,7 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
     try:
         path = cached_quasi_static_path(arm, out, problem.reference, problem.t, problem.q0, problem.reference_tf)
     except IlcrunError as exc:
-        return _failed(problem, " ".join(str(exc).split()))
+        return _failed(problem, "no quasi-static path: " + " ".join(str(exc).split()))
     keep = np.unique(np.round(np.linspace(0, len(path.at) - 1, min(PATH_POINTS, len(path.at)))).astype(int))
     path = replace(path, at=path.at[keep], y=path.y[keep], q=path.q[keep], u=path.u[keep],
                    index=None if path.index is None else path.index[keep])
@@ -233,7 +236,7 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
 
         try:  # the implemented loop as configured at the final point (the kappa rule's table)
             final_table = [(g, st, dist) for g, st, dist, _ in kappa_table(problem, scales)]
-        except IlcrunError:
+        except (IlcrunError, np.linalg.LinAlgError, ValueError):  # absurd gains: the linear counterpart decides
             final_table = None
     sub = np.unique(np.round(np.linspace(0, P - 1, min(KIND_POINTS, P))).astype(int))
     kinds: dict[str, KindVerdict] = {}

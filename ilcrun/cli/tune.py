@@ -141,7 +141,8 @@ def register(app: typer.Typer) -> None:
             err_console.print(Text("interrupted: tuning did not finish; no YAML was written"), soft_wrap=True)
             raise typer.Exit(exit_code(stop)) from None
         except (TuneError, VerdictError) as exc:  # no law found (or none of the configured kind can work): a verdict
-            print_diagnosis(diag)
+            if not quiet:
+                print_diagnosis(diag)
             fail(exc, 1)
             return
         except IlcrunError as exc:
