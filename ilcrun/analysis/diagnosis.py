@@ -231,13 +231,6 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
         else:
             g_changes = np.zeros((0, 1 + p))
     kappa = float(problem.kappa)
-    if final_table is None and p == m and configured_kind(problem.law) == "paper":
-        from ilcrun.analysis.kappa import kappa_table
-
-        try:  # the implemented loop as configured at the final point (the kappa rule's table)
-            final_table = [(g, st, dist) for g, st, dist, _ in kappa_table(problem, scales)]
-        except (IlcrunError, np.linalg.LinAlgError, ValueError):  # absurd gains: the linear counterpart decides
-            final_table = None
     sub = np.unique(np.round(np.linspace(0, P - 1, min(KIND_POINTS, P))).astype(int))
     kinds: dict[str, KindVerdict] = {}
     tries = {"paper": (lambda: paper_verdict(problem.law, arm.S, path.at[sub], path.y[sub], As[sub], Bs[sub], Cs[sub],

@@ -125,7 +125,7 @@ def config_info(loaded) -> dict:
     eigenvalues (module docstring). The feedback scale does not matter here: a ``gain_rule: kappa`` config is built
     with the configured scale (the kappa rule is not run)."""
     from ilcrun.analysis.stability import final_guess, linearise_rest, n_unstable
-    from ilcrun.errors import EquilibriumError
+    from ilcrun.errors import EquilibriumError, IlcrunError
     from ilcrun.experiment.experiment import Experiment
     from ilcrun.model.equilibrium import find_equilibrium, open_loop
 
@@ -184,7 +184,18 @@ def config_info(loaded) -> dict:
     }
     from ilcrun.experiment.experiment import config_diagnosis
 
-    dg = config_diagnosis(loaded, exp.problem)
+    table = None
+    ctl = loaded.config.controller
+    if ctl.gain_rule == "kappa" and ctl.feedback.enabled:  # what the build would choose from: the kappa rule's table
+        from ilcrun.analysis.kappa import kappa_table
+
+        ks = ctl.kappa_search
+        try:
+            table = [(g, st, dist) for g, st, dist, _ in kappa_table(exp.problem, np.linspace(ks.scale_min,
+                                                                                             ks.scale_max, ks.num))]
+        except (IlcrunError, np.linalg.LinAlgError, ValueError):
+            table = None
+    dg = config_diagnosis(loaded, exp.problem, table)
     out["equilibrium"]["stabilizable"] = bool(dg.stabilizable)  # by the configured law, within kappa
     out["diagnosis"] = {"configured_kind": dg.configured, "stabilizable": bool(dg.stabilizable),
                         "kappa": float(exp.problem.kappa), "lines": list(dg.lines), "findings": list(dg.findings),
