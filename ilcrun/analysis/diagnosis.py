@@ -58,7 +58,7 @@ if TYPE_CHECKING:
     from ilcrun.loop.problem import ILCProblem
 
 PATH_POINTS = 201            # points of the 401-point quasi-static path the diagnosis looks at (the final one included)
-KIND_POINTS = 41             # path points (spread evenly, the final one included) where the feedback kinds are tried
+KIND_POINTS = 25             # path points (spread evenly, the final one included) where the feedback kinds are tried
 ZERO_INF = 1e6               # |s| above this [1/s] is an infinite zero of the pencil
 ZERO_POINTS = 101            # path points (spread evenly, the final one included) where the zeros are computed
 KINDS = ("paper", "pd", "state")
@@ -313,7 +313,7 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
                      f"(||K - K_fb|| = {v.distance:.3g}), but no gain within kappa holds the whole path: {v.detail}")
         else:
             L.append(f"feedback {k}{tag}: no gain within kappa = {kappa:g} stabilises the final equilibrium "
-                     + (f"(smallest ||K - K_fb|| of a stabilising gain: {v.min_distance:.3g})"
+                     + (f"(smallest ||K - K_fb|| of the stabilising gains tried: {v.min_distance:.3g})"
                         if np.isfinite(v.min_distance) else "(none found that stabilises it)"))
     # static gain
     if len(d.gain_changes):
@@ -377,7 +377,7 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
             change = "; stiffer springs or another output"
         msg = (f"no gain of the configured feedback ({d.configured}) within kappa = {kappa:g} stabilises the final "
                "equilibrium" + (f" ({'; '.join(why)})" if why else "")
-               + (f"; the smallest ||K - K_fb|| of a stabilising gain is {cv.min_distance:.3g}"
+               + (f"; the smallest ||K - K_fb|| of the stabilising gains tried is {cv.min_distance:.3g}"
                   if np.isfinite(cv.min_distance) else "; no gain of this kind tried stabilises it")
                + change + (f", or {reach_of(cv.reach)}" if reach_of(cv.reach) else ""))
         F.append(msg)

@@ -23,7 +23,7 @@ import numpy as np
 import scipy.linalg as sl
 
 STABLE_TOL = 1e-9            # max Re eig below -STABLE_TOL counts as stable
-PD_KD = (0.0, 0.01, 0.03, 0.1, 0.3, 1.0)                 # kd [N m s/rad] tried with every kp
+PD_KD = (0.0, 0.01, 0.1, 0.3, 1.0)                 # kd [N m s/rad] tried with every kp
 LQR_RHO = (1e-2, 1.0, 1e2, 1e4, 1e6)  # R = rho I of the LQR designs tried
 
 
@@ -123,7 +123,7 @@ def paper_verdict(law, S: np.ndarray, at: np.ndarray, problem_y: np.ndarray, As,
 
 def pd_verdict(As, Bs, S, kappa) -> KindVerdict:
     cap = kappa if np.isfinite(kappa) else 100.0
-    kps = np.linspace(cap / 24, cap, 24)
+    kps = np.linspace(cap / 20, cap, 20)
     wide = np.geomspace(max(cap, 1e-3), 1e4, 60)
 
     def grid(kp_list):
