@@ -289,13 +289,16 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
     # zeros and open loop
     z = d.zeros_final
     rhp = z[z.real > 0]
-    nmp_path = np.nanmax(d.max_re_zero) > 0 if np.isfinite(d.max_re_zero).any() else False
+    nmp_path = bool(np.nanmax(d.max_re_zero) > 0) if np.isfinite(d.max_re_zero).any() else False
+    pos = d.max_re_zero[d.max_re_zero > 0] if nmp_path else np.zeros(0)
     if p == problem.ctrl.m:
         zs = ", ".join(f"{x.real:+.3g}" if abs(x.imag) < 1e-9 else f"{x.real:+.3g}{x.imag:+.3g}i" for x in z) or "none"
         L.append(f"transmission zeros at the final pose [1/s]: {zs} ("
                  + ("non-minimum phase: right-half-plane zero" + ("s " if rhp.size > 1 else " ")
                     + ", ".join(f"{x.real:+.3g}" for x in rhp) if rhp.size else "minimum phase")
                  + "); along the path " + (_runs(d.at, d.max_re_zero > 0, "non-minimum phase")
+                                           + f" (largest real part of a zero there {np.nanmin(pos):+.3g} to "
+                                             f"{np.nanmax(pos):+.3g} 1/s)"
                                            if nmp_path else "minimum phase everywhere"))
     ure = float(d.eig_open_final.real.max())
     L.append("final pose open loop: " + (f"UNSTABLE (eigenvalue {ure:+.3g} 1/s)" if ure > STABLE_TOL
