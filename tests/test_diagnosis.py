@@ -210,3 +210,35 @@ def test_run_file_holds_the_diagnosis(short_run):
         assert lines[0].startswith("quasi-static path: ") and g.attrs["configured_kind"] == "paper"
         assert g["det_D"].shape == g["t"].shape and np.all(g["det_D"][()] < 0)   # the paper arm: D < 0 throughout
         assert g["t"].attrs["units"] == "s"
+
+
+@pytest.mark.slow
+def test_info_json_says_stabilizable_only_of_the_configured_law():
+    import json
+
+    r = runner.invoke(app, ["info", str(USER3), "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    e, g = d["equilibrium"], d["diagnosis"]
+    assert e["n_unstable"] == 1 and e["count_ok"]          # Prop. 1's count allows some feedback ...
+    assert not e["stabilizable"] and not g["stabilizable"]  # ... but not the configured one
+    assert g["configured_kind"] == "paper" and len(g["findings"]) == 1 and g["blocking"] == g["findings"]
+
+
+@pytest.mark.slow
+def test_the_kappa_rule_failing_carries_its_problem_and_table():
+    from ilcrun.errors import VerdictError
+
+    with pytest.raises(VerdictError) as info:
+        _problem(USER3)
+    exc = info.value
+    assert exc.problem is not None and len(exc.table) == 199
+    assert not any(st and d <= 2.0 for _g, st, d in exc.table)   # what the message says: no scale qualifies
+
+
+@pytest.mark.slow
+def test_certify_of_the_soft_arm_names_the_D_crossing():
+    r = runner.invoke(app, ["certify", str(SOFT)])
+    assert r.exit_code == 1, r.output
+    probs = [ln for ln in r.output.splitlines() if ln.startswith("problem: ")]
+    assert probs and "det D(x) = 0" in probs[0] and "t = 2.48 s" in probs[0]
