@@ -92,6 +92,9 @@ class Diagnosis:
     findings: list[str] = field(default_factory=list)
     blocking: list[str] = field(default_factory=list)   # findings no law of the configured kind can get past
     error: str = ""              # why the path could not be computed ("" when it was)
+    #: the configured pd / state gain Gamma K_s along the path: (largest real part at the final pose [1/s], first
+    #: instant where it does not stabilise [s] or None, ||K - K_fb||_2); None for the paper kind
+    configured_gain: tuple[float, float | None, float] | None = None
 
     @property
     def stabilizable(self) -> bool:
@@ -118,20 +121,18 @@ _CACHE_SIZE = 16
 
 
 def configured_kind(law) -> str:
-    """The law's feedback kind: ``controller.feedback.kind`` when the law carries it, ``paper`` otherwise; ``off``
-    with the feedback disabled."""
+    """The law's feedback kind (``controller.feedback.kind``: paper, pd or state); ``off`` with the feedback
+    disabled."""
     if not law.feedback:
         return "off"
-    return str(getattr(law, "feedback_kind", None) or getattr(law, "kind", None) or "paper")
+    return str(getattr(law, "fb_kind", None) or "paper")
 
 
 def uses_D_inverse(law) -> bool:
-    """Whether the law needs D^-1: feedback of kind paper (gain (6)) or the feedforward rule paper (eq. (6)'s Lff)."""
-    try:
-        from ilcrun.law import law_uses_D_inverse  # type: ignore[attr-defined]  # the feedback kinds' own rule
-        return bool(law_uses_D_inverse(law))
-    except ImportError:
-        return configured_kind(law) == "paper" or law.ff_rule == "paper"
+    """Whether the law needs D^-1 (:func:`ilcrun.law.feedback.law_uses_D_inverse`)."""
+    from ilcrun.law.feedback import law_uses_D_inverse
+
+    return bool(law_uses_D_inverse(law))
 
 
 def transmission_zeros(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
@@ -246,12 +247,23 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
             continue
     for kv in kinds.values():  # the first failing point of the subsample -> one past the last good point of the path
         kv.reach = 0 if kv.reach == 0 else P if kv.reach >= len(sub) else int(sub[kv.reach - 1]) + 1
+    configured_gain = None
+    try:
+        Ks = problem.law.state_gain  # scale_fb K_s of a pd / state law (None for the paper kind)
+    except (AttributeError, ValueError):
+        Ks = None
+    if Ks is not None:  # the configured gain itself, frozen at every path point: A - B Gamma K_s
+        mr = max_re(As - np.einsum("pij,jk->pik", Bs, Ks))
+        k_bad = first_false(mr < -STABLE_TOL)
+        configured_gain = (float(mr[-1]), None if k_bad == P else float(path.at[k_bad]),
+                           float(np.linalg.norm(arm.S @ Ks[:, :n], 2)))
     u_hold = path.u[-1]
     d = Diagnosis(at=path.at, y=path.y, q=path.q, u=path.u, det_D=detD, crossings=crossings, max_re_open=max_re_open,
                   max_re_zero=max_re_zero, zeros_final=zeros[P - 1], eig_open_final=eig_final, static_gain_det=g_det,
                   gain_changes=g_changes, u_hold=u_hold, u_path_max=np.abs(path.u).max(axis=0),
                   u_lim=None if problem.u_lim is None else np.asarray(problem.u_lim, dtype=float), kinds=kinds,
-                  configured=configured_kind(problem.law), uses_D_inverse=uses_D_inverse(problem.law))
+                  configured=configured_kind(problem.law), uses_D_inverse=uses_D_inverse(problem.law),
+                  configured_gain=configured_gain)
     _words(d, problem, kappa)
     return d
 
@@ -318,6 +330,12 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
             L.append(f"feedback {k}{tag}: no gain within kappa = {kappa:g} stabilises the final equilibrium "
                      + (f"(smallest ||K - K_fb|| of the stabilising gains tried: {v.min_distance:.3g})"
                         if np.isfinite(v.min_distance) else "(none found that stabilises it)"))
+    if d.configured_gain is not None:
+        re_f, t_bad, dist = d.configured_gain
+        L.append(f"configured {d.configured} gain: " + ("stabilises" if re_f < -STABLE_TOL else "does NOT stabilise")
+                 + f" the final equilibrium (largest real part {re_f:+.3g} 1/s), "
+                 + ("and every path point" if t_bad is None else f"not the path point at t = {t_bad:.3g} s")
+                 + f"; ||K - K_fb|| = {dist:.3g}")
     # static gain
     if len(d.gain_changes):
         L.append("static gain dy/du changes sign at " + ", ".join(f"{_yw(c[1:])} (t = {c[0]:.3g} s)"
@@ -357,13 +375,22 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
         kb = int(np.searchsorted(d.at, c[0]))
         where = f"{_yw(c[1:])} {yunit} (t = {c[0]:.3g} s of the reference)".replace("  ", " ")
         if d.uses_D_inverse:
-            F.append(f"det D(x) = 0 on the quasi-static path at {where}: the relative degree is lost and the law's "
-                     "gains (6) need D^-1; use a feedback kind that needs none (controller.feedback.kind: pd or state)"
-                     " with a learning rule that needs no D^-1 (norm_optimal, gradient), "
+            fb = d.configured == "paper"
+            ff = problem.law.feedforward and problem.law.ff_rule == "paper"
+            needs = " and ".join((["the feedback gain (6)"] if fb else [])
+                                 + (["the feedforward gain (6)"] if ff else []))
+            change = ", ".join((["a feedback kind that needs none (controller.feedback.kind: pd or state)"] if fb
+                                else []) + (["a learning rule that needs none (norm_optimal, gradient)"] if ff else []))
+            F.append(f"det D(x) = 0 on the quasi-static path at {where}: the relative degree is lost and {needs} "
+                     f"need{'s' if not (fb and ff) else ''} D^-1; use {change}, "
                      + (reach_of(kb) or "a smaller target") + ", stiffer springs or another output")
         else:
             L.append(f"det D(x) = 0 at {where}: not fatal for this law (it needs no D^-1)")
     cv = d.kinds.get(d.configured)
+    if d.configured_gain is not None and d.configured_gain[0] >= -STABLE_TOL and cv is not None and cv.final:
+        F.append(f"the configured {d.configured} gain does not stabilise the final equilibrium (largest real part "
+                 f"{d.configured_gain[0]:+.3g} 1/s) but {cv.gain} does within kappa = {kappa:g}; set it, or "
+                 "controller.gain_rule: kappa")
     if d.configured == "off" and ure > STABLE_TOL:
         F.append(f"the final pose is open-loop unstable ({ure:+.3g} 1/s) and the feedback is off: turn it on "
                  f"(controller.feedback.enabled){'; ' + better if better else ''}")
