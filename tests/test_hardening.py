@@ -327,8 +327,10 @@ def test_extreme_law_numbers_never_give_a_traceback(tmp_path, monkeypatch):
         r = runner.invoke(app, ["run", "exp.yaml", "-o", "out.h5", "--force", *args])
         assert r.exception is None or isinstance(r.exception, SystemExit), (args, repr(r.exception))
         assert "Traceback" not in r.output and r.exit_code in (0, 1, 2), (args, r.output)
-        if r.exit_code:
-            assert len(r.output.strip().splitlines()) == 1, r.output
+        if r.exit_code:  # one line; a verdict (exit 1: no law of the configured kind) shows its table and diagnosis
+            lines = r.output.strip().splitlines()
+            assert len(lines) == 1 or (r.exit_code == 1 and lines[-1].startswith("error: ")
+                                       and sum(ln.startswith("error: ") for ln in lines) == 1), r.output
         r = runner.invoke(app, ["certify", "exp.yaml", *args])
         assert r.exception is None or isinstance(r.exception, SystemExit), (args, repr(r.exception))
 
