@@ -12,7 +12,7 @@ import typer
 from ilcrun.cli.common import console, err_console, esc, fail, finite_or_null
 from ilcrun.cli.signals import exit_code
 from ilcrun.cli.tables import print_trials
-from ilcrun.errors import IlcrunError
+from ilcrun.errors import IlcrunError, VerdictError
 
 
 def run(
@@ -75,6 +75,10 @@ def run(
         out = loaded.output_file(output)  # -o: working directory; output_path: the config's folder
         writer = ResultWriter(out, force=force, protect=[protect_as(config, "config")], resume=resume)
         start = writer.resume_trials(exp.problem, exp.provenance, Rollout) if resume else []
+    except VerdictError as exc:  # no law of the configured kind can do it: a verdict, not bad input
+        from ilcrun.cli.verdicts import verdict_exit
+
+        verdict_exit(exc, loaded)
     except IlcrunError as exc:
         fail(exc, 2)
         return
@@ -91,6 +95,10 @@ def run(
                           f"{', '.join(str(d) for d in writer.leftovers)}; continue with --resume", markup=False,
                           soft_wrap=True)
     damping_warning(exp)
+    if not quiet:  # the problems the diagnosis along the path finds (also written to the file's /diagnosis)
+        from ilcrun.cli.verdicts import print_diagnosis
+
+        print_diagnosis(exp.diagnosis(), context=False)
     seen: list = []
     t0 = time.perf_counter()
     progress = make_progress(
@@ -256,8 +264,8 @@ def print_analysis(an, exp, show_stiffness: bool = True) -> None:
         t.add_row("u_eq [N m]", ", ".join(f"{x:.4f}" for x in rep.u_eq))
         t.add_row("residual", f"{rep.residual:.2e} (solver started from {rep.guess_source})")
         t.add_row("open-loop eigenvalues [1/s]", _fmt_eigs(rep.eig_open))
-        t.add_row("unstable / r m", f"{rep.n_unstable} / {exp.r * exp.plant.m}: "
-                  + ("stabilizable (Prop. 1)" if rep.stabilizable else "NOT stabilizable (Prop. 1)"))
+        t.add_row("unstable / r m", f"{rep.n_unstable} / {exp.r * exp.plant.m} (Prop. 1's count "
+                  + ("allows" if rep.stabilizable else "rules out") + " stabilisation by some feedback)")
         t.add_row(f"closed-loop eigenvalues, as implemented (loop {rep.loop}) [1/s]", _fmt_eigs(rep.eig_closed))
         if rep.eig_closed_discrete is not None:
             t.add_row(f"  same, per step z (dt = {rep.dt:g} s)", _fmt_eigs(rep.eig_closed_discrete))
@@ -362,15 +370,20 @@ def certify(
         fail(exc, 2)
         return
     from ilcrun.analysis.run import certify_config
+    from ilcrun.cli.verdicts import diagnosis_json, print_diagnosis, verdict_exit
     from ilcrun.experiment.experiment import Experiment
 
     try:
         exp = Experiment(loaded)
+    except VerdictError as exc:  # no law of the configured kind can do it: a verdict, not bad input
+        verdict_exit(exc, loaded, json_)
     except IlcrunError as exc:
         fail(exc, 2)
         return
     damping_warning(exp)
     from ilcrun.errors import RelativeDegreeError
+
+    diag = exp.diagnosis()
 
     try:
         an, _ = certify_config(exp.problem, rule=exp.rule, tolerance=tolerance)
@@ -389,23 +402,30 @@ def certify(
                         "explanation": " ".join(str(exc).split()),
                         "likely_fix": fix.line if fix else None,
                         "likely_fix_set": fix.sets if fix else None,
+                        "diagnosis": diagnosis_json(diag),
                     }
                 )
             )
-        elif fix:
-            console.print(fix.line, markup=False, soft_wrap=True)
+        else:
+            print_diagnosis(diag)
+            if fix:
+                console.print(fix.line, markup=False, soft_wrap=True)
         fail(exc, 1)
         return
     except IlcrunError as exc:
         fail(exc, 2)
         return
-    _certify_out(an, exp, loaded, config, json_)
+    _certify_out(an, exp, loaded, config, json_, diag)
 
 
-def _certify_out(an, exp, loaded, config: Path, json_: bool) -> None:
-    """Print the certificate (table or JSON) and exit with its code."""
+def _certify_out(an, exp, loaded, config: Path, json_: bool, path_diag=None) -> None:
+    """Print the certificate (table or JSON), the path diagnosis ``path_diag`` (:mod:`ilcrun.analysis.diagnosis`,
+    None for a result file) and exit with its code: 1 also when the diagnosis finds that no law of the configured
+    kind can solve the problem."""
     import numpy as np
     from rich.text import Text
+
+    from ilcrun.cli.verdicts import diagnosis_json, print_diagnosis
 
     c = an.certificate
     assert c is not None  # certify_config always certifies (a failure raises)
@@ -433,15 +453,20 @@ def _certify_out(an, exp, loaded, config: Path, json_: bool) -> None:
                "stiffness_ok": not stiff, "stiffness_exceeded": stiff,
                "eig_closed": None if rep is None else [[z.real, z.imag] for z in rep.eig_closed],
                "problems": an.problems, "likely_fix": fix.line if fix else None,
-               "likely_fix_set": fix.sets if fix else None}
+               "likely_fix_set": fix.sets if fix else None,
+               "diagnosis": None if path_diag is None else diagnosis_json(path_diag)}
         typer.echo(json.dumps(finite_or_null(out), allow_nan=False))
     else:
         print_analysis(an, exp, show_stiffness=False)
         for line in stiff:
             console.print(Text(f"stiffness bound exceeded: {line}", style="red"), soft_wrap=True)
+        if path_diag is not None:
+            print_diagnosis(path_diag)
         if fix:
             console.print(fix.line, markup=False, soft_wrap=True)
         console.print(f"verdict: {c.verdict} ({c.explanation()})", markup=False, soft_wrap=True)  # the last line
+    if path_diag is not None and path_diag.blocking:  # no law of the configured kind can solve it, whatever the
+        fail(VerdictError(path_diag.blocking[0]), 1)    # certificate of the updates says
     raise typer.Exit(0 if c.verdict.startswith("converges") else 1)
 
 

@@ -11,6 +11,9 @@ validated config (the controller's model, i.e. the config's robot):
 * the final equilibrium for ``y_f = y_d(T)`` (:func:`ilcrun.model.equilibrium.find_equilibrium`, started where the
 stability
   report starts without a trial: the least-squares solution of h(q) = y_f linearised at q0): q_eq, u_eq, residual;
+* the diagnosis along the path (:mod:`ilcrun.analysis.diagnosis`): its lines, its findings, and whether the
+  configured law (its feedback kind, a gain within kappa) stabilises the final equilibrium (``stabilizable``; Prop.
+  1's count of unstable modes against r m, ``count_ok``, is necessary only);
 * its open-loop eigenvalues: the closed-loop core's step at the rest point (q_eq, 0) with the feedforward held at
   u_eq and the feedback off (:func:`ilcrun.analysis.stability.linearise_rest`, i.e. :meth:`ClosedLoop.jacobians`), as
   continuous equivalents ``log(z) / dt`` of the step's eigenvalues z, and beside them the eigenvalues of A of (10)
@@ -122,7 +125,7 @@ def config_info(loaded) -> dict:
     eigenvalues (module docstring). The feedback scale does not matter here: a ``gain_rule: kappa`` config is built
     with the configured scale (the kappa rule is not run)."""
     from ilcrun.analysis.stability import final_guess, linearise_rest, n_unstable
-    from ilcrun.errors import EquilibriumError
+    from ilcrun.errors import EquilibriumError, IlcrunError
     from ilcrun.experiment.experiment import Experiment
     from ilcrun.model.equilibrium import find_equilibrium, open_loop
 
@@ -176,7 +179,26 @@ def config_info(loaded) -> dict:
         "guess_source": source, "eig_open": [[float(z.real), float(z.imag)] for z in eig_core],
         "eig_open_discrete": [[float(z.real), float(z.imag)] for z in lin.eig_discrete],
         "eig_A10": [[float(z.real), float(z.imag)] for z in eig_a], "dt": float(exp.dt),
-        "n_unstable": nu, "stabilizable": bool(nu <= exp.r * arm.m),
+        "n_unstable": nu, "count_ok": bool(nu <= exp.r * arm.m),
         "agreement": float(np.max(np.abs(eig_core - eig_a))) if eig_core.size == eig_a.size else float("nan"),
     }
+    from ilcrun.experiment.experiment import config_diagnosis
+
+    table = None
+    ctl = loaded.config.controller
+    if ctl.gain_rule == "kappa" and ctl.feedback.enabled:  # what the build would choose from: the kappa rule's table
+        from ilcrun.analysis.kappa import kappa_table
+
+        ks = ctl.kappa_search
+        try:
+            table = [(g, st, dist) for g, st, dist, _ in kappa_table(exp.problem, np.linspace(ks.scale_min,
+                                                                                             ks.scale_max, ks.num))]
+        except (IlcrunError, np.linalg.LinAlgError, ValueError):
+            table = None
+    dg = config_diagnosis(loaded, exp.problem, table)
+    out["equilibrium"]["stabilizable"] = bool(dg.stabilizable)  # by the configured law, within kappa
+    out["diagnosis"] = {"configured_kind": dg.configured, "stabilizable": bool(dg.stabilizable),
+                        "kappa": float(exp.problem.kappa), "lines": list(dg.lines), "findings": list(dg.findings),
+                        "blocking": list(dg.blocking), "D_crossings": dg.crossings.tolist(),
+                        "zeros_final": [[float(z.real), float(z.imag)] for z in dg.zeros_final]}
     return out
