@@ -272,13 +272,13 @@ def test_model_error_report_is_at_the_closed_loop_rest_point():
     raw["plant"] = {"random": 0.2, "seed": 2}
     exp = Experiment(config_from_dict(raw))
     res = exp.run()
-    rep = analyze(exp, res)
+    rep = analyze(exp.problem, res)
     assert any("model error" in n for n in rep.notes)
     # A_closed really is the Jacobian at a rest point of the implemented loop: the field vanishes there
     from ilcrun.analysis.stability import closed_loop_equilibrium
 
     w_end = res.iterations[-1].u_ff[-1]
-    q_cl = closed_loop_equilibrium(exp, w_end, rep.q_eq)
+    q_cl = closed_loop_equilibrium(exp.problem, w_end, rep.q_eq)
     lin = linearise_rest(exp.plant, exp.ctrl, exp.output, exp.law, q_cl, w_end, np.array([np.pi / 2]), exp.dt)
     assert lin.residual < 1e-10  # a rest point of the core's step
     np.testing.assert_allclose(rep.A_closed, lin.Phi)
