@@ -22,6 +22,11 @@ class RelativeDegreeError(IlcrunError):
     """The decoupling matrix D(x) became singular or ill-conditioned along a rollout (Assumption 1 fails)."""
 
 
+class SafetyError(IlcrunError):
+    """A trial left the safety envelope (``safety:``): a verdict on the law, not bad input (exit 1); the message names
+    the trial, the joint, the time, the value and the limit."""
+
+
 class OutputExistsError(IlcrunError):
     """The result file exists and --force was not given."""
 

@@ -82,7 +82,7 @@ def test_batch_equals_single_runs():
 
 def test_diverging_points_drop_out_without_disturbing_the_others():
     good = [_raw({"controller.feedback.scale": s, **FF_ACC}) for s in (-0.5, -0.7)]
-    literal = _raw({"controller.feedback.scale": 1.0, "divergence.q_max": 1.4})                      # the paper's gains: trial 0 blows up
+    literal = _raw({"controller.feedback.scale": 1.0, "divergence.q_max": 1.4, "safety.enabled": False})                      # the paper's gains: trial 0 blows up
     ff_only = _raw({"controller.feedback.enabled": False}, iterations=8)     # learns in the wrong direction: D flips in trial 3
     res = run_batch([_exp(r) for r in good[:1] + [literal, ff_only] + good[1:]])
     alone = run_batch([_exp(r) for r in good])

@@ -90,7 +90,7 @@ def test_debug_shows_traceback(tmp_path):
 
 
 def test_diverged_run_exits_0_and_says_where(tmp_path):
-    cfg = _cfg(tmp_path, **{"controller.feedback.scale": 1.0, "dt": 0.001, "divergence.q_max": 1.4})
+    cfg = _cfg(tmp_path, **{"controller.feedback.scale": 1.0, "dt": 0.001, "divergence.q_max": 1.4, "safety.enabled": False})
     r = runner.invoke(app, ["run", str(cfg), "-o", str(tmp_path / "d.h5")])
     assert r.exit_code == 0, r.output
     assert "diverged in iteration 0 at t =" in r.output
@@ -110,18 +110,27 @@ def test_version_and_help():
 def test_literal_paper_case_end_to_end(tmp_path):
     """The paper's literal config, full horizon, via the CLI: in trial 0 the runaway takes D(x) through zero between
     samples near t = 0.59 s (more sign changes follow in the runaway before |q'| leaves its bound; their number is
-    the rollout's own): lost relative degree, exit 1, the header kept in a file marked incomplete."""
+    the rollout's own): lost relative degree, exit 1, the header kept in a file marked incomplete. That is without
+    the safety envelope; with it (the default) the runaway leaves it first: |q'| passes 30 rad/s at 0.58 s."""
     import re
 
     from ilcrun.config import load_config
     from ilcrun.experiment.experiment import Experiment
 
+    safe = tmp_path / "safe.h5"
+    r = runner.invoke(app, ["run", str(ROOT / "configs" / "two_link_literal.yaml"), "-o", str(safe)])
+    assert r.exit_code == 1, r.output
+    msg = " ".join(r.output.split())
+    assert re.search(r"error: trial 0 left the safety envelope: joint \w+ at t = 0\.58\d s, \|q'\| = [0-9.]+ rad/s > "
+                     r"dq_max = 30 rad/s", msg), msg
+    assert read_result(safe)["attrs"]["status"] == "unsafe"
     out = tmp_path / "paper.h5"
-    r = runner.invoke(app, ["run", str(ROOT / "configs" / "two_link_literal.yaml"), "-o", str(out)])
+    r = runner.invoke(app, ["run", str(ROOT / "configs" / "two_link_literal.yaml"), "-o", str(out), "--set",
+                            "safety.enabled=false"])
     assert r.exit_code == 1, r.output
     msg = " ".join(r.output.split())
     assert "relative degree lost between t = 0.5900 and 0.5910 s" in msg, msg
-    exp = Experiment(load_config(ROOT / "configs" / "two_link_literal.yaml"))
+    exp = Experiment(load_config(ROOT / "configs" / "two_link_literal.yaml", ["safety.enabled=false"]))
     ro = exp.simulate(exp.initial_feedforward(), exp.disturbances_for(0), "trial 0", 0, check=False)
     det = ro.D[np.isfinite(ro.D[:, 0, 0]), 0, 0]
     flips = int(np.sum(np.sign(det[:-1]) * np.sign(det[1:]) < 0))
@@ -198,7 +207,7 @@ def test_run_console_names_the_disturbance_glossary_and_urdf_damping(tmp_path):
 def test_a_failed_run_and_a_continued_run_print_their_trial_tables(tmp_path):
     """A run that fails in trial 13 (Table I's feedforward weights anti-learn in the short case: the relative degree
     is lost) prints the table of its 13 finished trials before the error; `continue` prints the longer run's table."""
-    raw = short_raw(iterations=15)
+    raw = short_raw(iterations=15, **{"safety.enabled": False})  # trial 12 would leave the envelope first
     raw.pop("evaluation_feedforward")
     cfg = tmp_path / "c.yaml"
     cfg.write_text(yaml.safe_dump(raw, sort_keys=False))

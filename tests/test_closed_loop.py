@@ -191,10 +191,14 @@ def test_certify_json_is_strict_for_diverged_trials_deadbeat_modes_and_lost_rela
     r = _certify(tmp_path, {"controller.feedback.scale": -0.3, "divergence.q_max": 0.01}, "--json")
     d = _strict(r.output)
     assert r.exit_code == 1 and d["verdict"] == "diverges" and d["spectral_radius"] is None
-    r = _certify(tmp_path, {"controller.feedback.scale": 1.0, "dt": 0.001}, "--json")
+    r = _certify(tmp_path, {"controller.feedback.scale": 1.0, "dt": 0.001, "safety.enabled": False}, "--json")
     assert r.exit_code == 1
     d = _strict(r.stdout)
     assert d["verdict"] == "relative degree lost" and "between t =" in d["explanation"]
+    # with the safety envelope (the default) the runaway leaves it before D(x) changes sign: the trial stops there
+    r = _certify(tmp_path, {"controller.feedback.scale": 1.0, "dt": 0.001}, "--json")
+    d = _strict(r.stdout)
+    assert r.exit_code == 1 and d["verdict"] == "diverges" and "left the safety envelope: joint" in d["explanation"]
 
 
 def test_certify_without_a_final_equilibrium_is_not_certified(tmp_path):

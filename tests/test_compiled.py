@@ -180,7 +180,7 @@ HARD = {
                                    "reference.yf": [0.1], "controller.feedback.loop": "model",
                                    "controller.feedback.scale": -0.3, "iterations": 1},
     "feedback off": {"controller.feedback.enabled": False},
-    "diverges": {"controller.feedback.scale": 3.0, "divergence.q_max": 1.4},
+    "diverges": {"controller.feedback.scale": 3.0, "divergence.q_max": 1.4, "safety.enabled": False},
 }
 
 
@@ -201,7 +201,7 @@ def test_lockstep_lanes_equal_between_backends():
     its own pinocchio run (lanes are grouped by compiled function and mapped)."""
     changes = [{"controller.feedback.scale": s, "controller.feedback.loop": lp}
                for s in (-0.2, -0.5) for lp in ("model", "previous_step")]
-    changes.append({"controller.feedback.scale": 3.0, "divergence.q_max": 1.4})
+    changes.append({"controller.feedback.scale": 3.0, "divergence.q_max": 1.4, "safety.enabled": False})
     got = {}
     for be in ("pinocchio", "casadi"):
         exps = []

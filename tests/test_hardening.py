@@ -33,6 +33,7 @@ MASS = '<mass value="0.55"/>'
 def tiny_raw(**kw) -> dict:
     raw = short_raw(horizon=0.2, dt=0.005, iterations=2, **{"reference.tf": 0.1})
     raw["disturbances"][0]["t"] = 0.1
+    raw["safety"] = {"dq_max": 200}  # y moves pi/2 in 0.1 s: its joints are faster than the default 30 rad/s
     raw.update(kw)
     return raw
 
@@ -327,7 +328,9 @@ def test_extreme_law_numbers_never_give_a_traceback(tmp_path, monkeypatch):
         r = runner.invoke(app, ["run", "exp.yaml", "-o", "out.h5", "--force", *args])
         assert r.exception is None or isinstance(r.exception, SystemExit), (args, repr(r.exception))
         assert "Traceback" not in r.output and r.exit_code in (0, 1, 2), (args, r.output)
-        if r.exit_code:
+        if r.exit_code == 1 and "left the safety envelope" in r.output:  # a verdict: the tables, then its one line
+            assert r.output.strip().splitlines()[-1].startswith("error: trial 0 left the safety envelope"), r.output
+        elif r.exit_code:
             assert len(r.output.strip().splitlines()) == 1, r.output
         r = runner.invoke(app, ["certify", "exp.yaml", *args])
         assert r.exception is None or isinstance(r.exception, SystemExit), (args, repr(r.exception))

@@ -77,7 +77,7 @@ def drop_stability(path):
 def files(tmp_path_factory, short_run):
     tmp = tmp_path_factory.mktemp("report")
     base = short_run  # a complete short run (the session's; copied before any edit)
-    diverged = _run(tmp, "diverged", **{"controller.feedback.scale": 1.0, "divergence.q_max": 1.4})  # the literal law: diverges in trial 0
+    diverged = _run(tmp, "diverged", **{"controller.feedback.scale": 1.0, "divergence.q_max": 1.4, "safety.enabled": False})  # the literal law: diverges in trial 0
     return tmp, base, diverged
 
 

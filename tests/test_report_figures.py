@@ -298,7 +298,7 @@ def test_titles_count_finished_trials(runs, tmp_path):
     assert trials_text(run) == "3 trials"
     fig = make_report(files[0], tmp_path / "a", keep_figures=True).objects["a_rms"]
     assert fig.axes[0].get_title().endswith("(a) RMS tracking error, 3 trials")
-    div = _run(tmp_path, "diverges", **{"controller.feedback.scale": 1.0, "divergence.q_max": 1.4})
+    div = _run(tmp_path, "diverges", **{"controller.feedback.scale": 1.0, "divergence.q_max": 1.4, "safety.enabled": False})
     run = load_run(div)
     assert len(run.iterations) == 1 and not run.finished
     assert trials_text(run) == "0 of 1 trial finished"

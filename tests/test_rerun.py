@@ -91,7 +91,7 @@ def test_edited_copy_is_reported_and_exits_1(tmp_path):
 
 def test_diverged_and_failed_runs_rerun_identically(tmp_path):
     # diverges in trial 0: NaN after the divergence, status diverged
-    r, out = _run(tmp_path, name="div", **{"controller.feedback.scale": 1.0, "dt": 0.001, "divergence.q_max": 1.4})
+    r, out = _run(tmp_path, name="div", **{"controller.feedback.scale": 1.0, "dt": 0.001, "divergence.q_max": 1.4, "safety.enabled": False})
     assert r.exit_code == 0 and read_result(out)["attrs"]["status"] == "diverged"
     new, cmp = rerun(out)
     assert cmp.identical, cmp.lines()

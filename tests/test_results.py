@@ -307,8 +307,8 @@ _SHORT = ["--set", "horizon=1", "--set", "dt=0.005", "--set", "reference.tf=0.6"
 
 
 def test_continue_of_a_damaged_file_is_one_line_and_a_failed_new_trial_exits_1(tmp_path):
-    """A trial member missing: one line naming it, exit 2, nothing written. A new trial that loses the relative
-    degree is a result (exit 1), not bad input."""
+    """A trial member missing: one line naming it, exit 2, nothing written. A new trial that fails (here it leaves the
+    safety envelope before it loses the relative degree) is a result (exit 1), not bad input."""
     cfg = str(ROOT / "configs" / "two_link.yaml")
     good = tmp_path / "a.h5"
     r = _cli("run", cfg, *_SHORT, "--set", "iterations=2", "-o", str(good), "-q")
@@ -326,7 +326,9 @@ def test_continue_of_a_damaged_file_is_one_line_and_a_failed_new_trial_exits_1(t
              "--set", "evaluation=false", "-o", str(steep), "-q")
     assert r.exit_code == 0, r.output
     r = _cli("continue", str(steep), "--iterations", "2", "-o", str(tmp_path / "g5.h5"))
-    assert r.exit_code == 1 and "relative degree lost" in r.output, r.output
+    assert r.exit_code == 1 and "error: trial 3 left the safety envelope: joint" in r.output, r.output
+    with h5py.File(tmp_path / "g5.h5", "r") as f:
+        assert f.attrs["status"] == "unsafe" and len(f["iterations"]) == 4   # the 3 stored and the stopped one
 
 
 def test_compare_files_tolerance_admits_ulps_and_refuses_real_differences(tmp_path):

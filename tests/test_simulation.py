@@ -111,8 +111,8 @@ def test_literal_paper_gains_lose_relative_degree_between_samples():
     divergence (issue 13, item 4)."""
     from ilcrun.errors import RelativeDegreeError
 
-    raw = short_raw(**{"controller.feedback.scale": 1.0, "dt": 0.001})
-    exp = Experiment(config_from_dict(raw))
+    raw = short_raw(**{"controller.feedback.scale": 1.0, "dt": 0.001, "safety.enabled": False})  # else the runaway
+    exp = Experiment(config_from_dict(raw))                                     # leaves the safety envelope first
     with pytest.raises(RelativeDegreeError, match="relative degree lost between t = 0.2") as info:
         exp.run()
     assert "changes sign" in str(info.value)
@@ -123,7 +123,7 @@ def test_literal_paper_gains_lose_relative_degree_between_samples():
 
 def test_literal_paper_gains_diverge_in_first_trial():
     """Stopped by the divergence bound before the sign change (q_max below pi/2): a divergence."""
-    raw = short_raw(**{"controller.feedback.scale": 1.0, "dt": 0.001, "divergence.q_max": 1.4})
+    raw = short_raw(**{"controller.feedback.scale": 1.0, "dt": 0.001, "divergence.q_max": 1.4, "safety.enabled": False})
     exp = Experiment(config_from_dict(raw))
     res = exp.run()
     assert res.status == "diverged" and len(res.iterations) == 1

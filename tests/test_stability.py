@@ -249,7 +249,8 @@ def test_certify_command_flags_literal_and_feedforward_only(tmp_path):
 
     from ilcrun.cli import app
 
-    for changes in ({"controller.feedback.scale": 1.0, "dt": 0.001}, {"controller.feedback.enabled": False}):
+    for changes in ({"controller.feedback.scale": 1.0, "dt": 0.001, "safety.enabled": False},
+                    {"controller.feedback.enabled": False}):
         cfg = tmp_path / "c.yaml"
         cfg.write_text(yaml.safe_dump(short_raw(**changes), sort_keys=False))
         r = CliRunner().invoke(app, ["certify", str(cfg)])

@@ -88,7 +88,7 @@ def test_failed_run_without_existing_file_is_put_in_place(tmp_path):
 
 def test_diverged_run_is_saved(tmp_path):
     path = tmp_path / "d.h5"
-    _, res = _run(path, **{"controller.feedback.scale": 1.0, "dt": 0.001, "divergence.q_max": 1.4})
+    _, res = _run(path, **{"controller.feedback.scale": 1.0, "dt": 0.001, "divergence.q_max": 1.4, "safety.enabled": False})
     data = read_result(path)
     assert data["attrs"]["status"] == "diverged" and "iteration 0" in data["attrs"]["message"]
     assert len(data["iterations"]) == 1 and data["iterations"][0]["diverged"]

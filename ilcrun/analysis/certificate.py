@@ -153,9 +153,10 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
     notes = []
     N = len(ro.t)
     if ro.diverged:
+        viol = getattr(ro, "violation", None)
         notes.append(
             f"{about or 'the linearisation trial'} itself diverges at t = {ro.diverged_at:.3f} s under this law"
-        )
+            if viol is None else f"{about or 'the linearisation trial'} itself {viol.line()} under this law")
     if stability is not None and not stability.stable_closed:
         notes.append(
             f"the final equilibrium is unstable in closed loop (max |z| = "

@@ -85,3 +85,7 @@ def register(app: typer.Typer) -> None:
         console.print(Text(f"wrote {new}: trials 0 .. {len(res.iterations) - 1} ({J} from {result}, "
                                f"{len(res.iterations) - J} new), final RMS {last}{ev} (status {res.status})"),
                           soft_wrap=True)
+        if res.violation is not None:  # a new trial left the safety envelope: a verdict (its trials are written)
+            from ilcrun.errors import SafetyError
+
+            fail(SafetyError(res.message), 1)

@@ -144,6 +144,10 @@ def run(
     if result.status == "diverged":
         console.print(f"[yellow]{escape(result.message)}[/]")
     console.print(f"wrote {path} (status {result.status}, wall {wall:.2f} s)", markup=False, soft_wrap=True)
+    if result.violation is not None:  # the safety envelope stopped the run: a verdict (the trials before it are kept)
+        from ilcrun.errors import SafetyError
+
+        fail(SafetyError(result.message), 1)
 
 
 def urdf_damping_ignored(exp) -> list[tuple[str, float]]:

@@ -54,5 +54,7 @@ def print_trials(title: str, iterations, evaluation, exp, first: int = 0) -> Non
         emax = float(np.max(np.abs(ro.y_d[ok, :, 0] - ro.y[ok, :, 0]))) if ok.any() else float("nan")
         umax = float(np.max(np.abs(ro.u[ok]))) if ok.any() else float("nan")
         status = f"diverged at {ro.diverged_at:.3f} s" if ro.diverged else "ok"
+        if getattr(ro, "violation", None) is not None:
+            status = f"left the safety envelope at {ro.diverged_at:.3f} s"
         table.add_row(escape(label), f"{ro.rms:.4g}", f"{emax:.4g}", f"{umax:.4g}", status)
     console.print(table)

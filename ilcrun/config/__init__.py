@@ -68,6 +68,7 @@ from ilcrun.config.sections import (
     PlantScaleConfig,
     QFilterConfig,
     RobotConfig,
+    SafetyConfig,
     SimulationConfig,
     Strict,
     TermConfig,
@@ -83,7 +84,7 @@ __all__ = [
     "RULES", "AnyReference", "ControllerConfig", "DisturbanceConfig", "DivergenceConfig", "ExperimentConfig",
     "FeedbackConfig", "FeedforwardConfig", "FileReference", "KappaSearchConfig", "LearningConfig", "NoiseConfig",
     "OutputConfig", "PeriodicReference", "PlantConfig", "PlantScaleConfig", "QFilterConfig", "ReferenceConfig",
-    "RobotConfig", "Rows", "SimulationConfig", "Strict", "TermConfig", "Weight", "reference_member",
+    "RobotConfig", "Rows", "SafetyConfig", "SimulationConfig", "Strict", "TermConfig", "Weight", "reference_member",
     # budget
     "MAX_SINE_TERMS", "MAX_STEPS", "MAX_WORK", "MIN_MOVE_SAMPLES", "MIN_POINT_WORK", "check_work", "run_work",
     # messages

@@ -30,6 +30,7 @@ from ilcrun.config.sections import (
     OutputConfig,
     PlantConfig,
     RobotConfig,
+    SafetyConfig,
     SimulationConfig,
     Strict,
 )
@@ -74,6 +75,9 @@ class ExperimentConfig(Strict):
         default=None, description="Seeded measurement noise on the measured output and its derivatives."
     )
     divergence: DivergenceConfig = Field(default_factory=DivergenceConfig)
+    safety: SafetyConfig = Field(
+        default_factory=SafetyConfig, description="The safety envelope of every trial (joint position, velocity and "
+        "input bounds; by default the URDF's limits capped at one turn and 30 rad/s, and robot.effort_limits).")
     simulation: SimulationConfig = Field(default_factory=SimulationConfig)
     output_path: str | None = Field(default=None, description="Result file, relative to the config file's folder (or "
                                     "absolute); default (not set): results/<config stem>.h5 relative to the working "

@@ -311,6 +311,47 @@ class DivergenceConfig(Strict):
     d_cond_max: Num = Field(default=1.0e8, gt=1, description="... or if the condition number of D(x) exceeds this.")
 
 
+#: the default velocity bound of the safety envelope [rad/s] where the URDF gives none or a larger one (see
+#: SafetyConfig.dq_max)
+DQ_CAP = 30.0
+
+
+class SafetyConfig(Strict):
+    """The safety envelope checked at every sample of every trial (learning trials and the evaluation rollout, on
+    either backend): a trial whose state or input leaves it stops there with a one-line verdict naming the joint, the
+    time, the value and the limit; the run ends with status ``unsafe`` (exit 1), the trials before it kept in the
+    result file."""
+
+    enabled: bool = Field(default=True, description="Check the envelope (false: no envelope, only the divergence "
+                          "bounds stop a trial).")
+    q_max: NumList | None = Field(
+        default=None, description="Joint position bound |q_i| <= q_max [rad] (m for a prismatic joint), one per "
+        "joint or one for all, > 0. Default: the URDF's <limit lower upper> of each joint, capped at one turn, "
+        "-2 pi <= q_i <= 2 pi for a revolute joint (the shipped URDFs give +-1000 only to keep their joints "
+        "revolute).")
+    dq_max: NumList | None = Field(
+        default=None, description="Joint velocity bound |q'_i| <= dq_max [rad/s], one per joint or one for all, > 0. "
+        "Default: the URDF's <limit velocity> of each joint, capped at 30 rad/s; a joint without a usable velocity "
+        "limit gets 30 rad/s. The cap: about 5 turns per second, above the rated speed of arm joint drives and more "
+        "than 10x the fastest joint in every shipped config's trials and evaluation kicks (benchmarks/"
+        "envelope_margins.py); a trial faster than that is a runaway, not a motion.")
+    u_max: NumList | None = Field(
+        default=None, description="Input bound |u_a| <= u_max_a [N m] on the input the plant receives, one per "
+        "actuated joint or one for all, > 0. It is a check, not a saturation: robot.effort_limits saturates the "
+        "input first, so with the default (robot.effort_limits when configured, else no bound) a saturated input "
+        "never breaks it; a u_max below the effort limits (or without them) stops the trial at the first sample "
+        "whose input exceeds it.")
+
+    @field_validator("q_max", "dq_max", "u_max")
+    @classmethod
+    def _positive(cls, v: list[float] | None) -> list[float] | None:
+        for x in v or []:
+            finite(x)
+            if not x > 0:
+                raise ValueError(f"every bound must be > 0, got {x:g}")
+        return v
+
+
 class SimulationConfig(Strict):
     """How the closed-loop core computes trials (the results agree between backends to 1e-9 of each array's scale)."""
 

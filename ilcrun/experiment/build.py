@@ -5,7 +5,8 @@
 1. the controller's model ``ctrl`` from ``robot`` (URDF, springs, dampers) and the simulated ``plant`` (``ctrl``
    itself, or ``ctrl`` with the parameter errors of ``plant:``, :func:`perturbed_plant`);
 2. the output map y = h(q) (``output``), its relative degree r, the law (4)-(6) (``controller``), the input limits
-   (``robot.effort_limits``), the reference on the grid ``t_k = k dt`` (``reference``), q0 and u0;
+   (``robot.effort_limits``), the reference on the grid ``t_k = k dt`` (``reference``), q0 and u0, the safety
+   envelope (``safety``, :func:`safety_envelope`; q0 must lie inside it);
 3. scale checks: finite but extreme numbers are refused where they first matter, before any trial
    (:func:`check_scales`);
 4. the kappa gain rule (``controller.gain_rule: kappa`` with the feedback on): an explicit step that replaces the
@@ -25,6 +26,7 @@ import numpy as np
 
 from ilcrun.analysis.kappa import kappa_rule
 from ilcrun.config import LoadedConfig, ReferenceConfig, error_source
+from ilcrun.config.sections import DQ_CAP
 from ilcrun.errors import ConfigError, IlcrunError
 from ilcrun.experiment.adapters import (
     arm_from_config,
@@ -33,6 +35,7 @@ from ilcrun.experiment.adapters import (
     reference_from_config,
     rule_from_config,
 )
+from ilcrun.loop.checks import Envelope
 from ilcrun.loop.problem import Bounds, ILCProblem, Noise, ScheduledDisturbance
 from ilcrun.loop.rollout import Disturbance
 from ilcrun.model.arm import NUMERIC_BOUND, ArmModel
@@ -95,6 +98,62 @@ def effort_limits(el: Any, plant: ArmModel) -> np.ndarray | None:
             f"> 0 [N m] (|u_i| <= limit_i)"
         )
     return lim
+
+
+#: the default position bound of a revolute joint in the safety envelope: one turn, |q| <= 2 pi [rad]
+ONE_TURN = 2.0 * np.pi
+
+
+def _prismatic(plant: ArmModel, i: int) -> bool:
+    return "Prismatic" in plant.model.joints[i + 1].shortname()
+
+
+def safety_envelope(sc: Any, plant: ArmModel, u_lim: np.ndarray | None) -> Envelope | None:
+    """The ``safety:`` section as the :class:`ilcrun.loop.checks.Envelope` of every trial (None: ``enabled: false``).
+
+    Defaults (a field not given): positions ``max(lower, -2 pi) <= q_i <= min(upper, 2 pi)`` from the URDF's
+    ``<limit lower upper>`` (Pinocchio's ``lowerPositionLimit``, ``upperPositionLimit``) for a revolute joint, the
+    URDF's own limits for a prismatic one, and -2 pi .. 2 pi (revolute) or no bound (prismatic) where the URDF gives no
+    range (lower >= upper, urdfdom's 0, 0 for a missing limit); velocities ``min(velocity, DQ_CAP)`` from ``<limit
+    velocity>`` (``velocityLimit``), DQ_CAP where it is missing or not positive; inputs ``robot.effort_limits`` (no
+    bound without them). Given bounds are symmetric: ``|q_i| <= q_max_i``."""
+    if not sc.enabled:
+        return None
+    n, m, mdl = plant.n, plant.m, plant.model
+    prism = np.array([_prismatic(plant, i) for i in range(n)])
+    if sc.q_max is not None:
+        b = broadcast(sc.q_max, n, "safety.q_max")
+        lo, hi = -b, b
+    else:
+        lo = np.asarray(mdl.lowerPositionLimit, dtype=float).copy()
+        hi = np.asarray(mdl.upperPositionLimit, dtype=float).copy()
+        none = ~(lo < hi)  # no usable range in the URDF
+        lo[none], hi[none] = -np.inf, np.inf
+        lo = np.where(prism, lo, np.maximum(lo, -ONE_TURN))
+        hi = np.where(prism, hi, np.minimum(hi, ONE_TURN))
+    if sc.dq_max is not None:
+        dq = broadcast(sc.dq_max, n, "safety.dq_max")
+    else:
+        v = np.asarray(mdl.velocityLimit, dtype=float)
+        dq = np.where(np.isfinite(v) & (v > 0), np.minimum(v, DQ_CAP), DQ_CAP)
+    if sc.u_max is not None:
+        um = broadcast(sc.u_max, m, "safety.u_max")
+    else:
+        um = np.full(m, np.inf) if u_lim is None else np.asarray(u_lim, dtype=float).copy()
+    return Envelope(lo, hi, dq, um, tuple(plant.joint_names), tuple(plant.actuated),
+                    tuple("m" if p else "rad" for p in prism))
+
+
+def check_envelope_start(envelope: Envelope | None, q0: np.ndarray, given: bool) -> None:
+    """q0 inside the safety envelope (else every trial would stop at t = 0: bad input, a ConfigError)."""
+    if envelope is None:
+        return
+    viol = envelope.state_violation(q0, np.zeros_like(q0), 0.0)
+    if viol is not None:
+        src = "safety.q_max" if given else "the envelope's default (the URDF's limits capped at one turn, 2 pi)"
+        raise ConfigError(f"q0 = {q0.tolist()}: joint '{viol.joint}' starts at {viol.value:g} {viol.unit}, outside "
+                          f"the safety envelope ({viol.bound} = {viol.limit:.4g} {viol.unit}, {src}): every trial "
+                          "would stop at t = 0; change q0 or set safety.q_max")
 
 
 def check_scales(problem: ILCProblem, cfg: Any) -> None:
@@ -214,8 +273,10 @@ def _build(loaded: LoadedConfig) -> Built:
         kappa=cfg.controller.kappa, backend_asked=cfg.simulation.backend, jit=cfg.simulation.jit,
         noise=None if nc is None or not any(nc.std) else Noise(tuple(float(s) for s in nc.std), nc.seed),
         reference_tf=cfg.reference.tf if isinstance(cfg.reference, ReferenceConfig) else None,
+        envelope=safety_envelope(cfg.safety, plant, u_lim),
     )
     check_scales(problem, cfg)
+    check_envelope_start(problem.envelope, q0, cfg.safety.q_max is not None)
     table = None
     if cfg.controller.gain_rule == "kappa" and cfg.controller.feedback.enabled:  # no feedback: nothing to choose
         ks = cfg.controller.kappa_search

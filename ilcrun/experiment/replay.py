@@ -426,7 +426,7 @@ class _StoredConfig(LoadedConfig):
 
 #: top-level config fields added after files were first written, with the value that gives the behaviour of a file
 #: written before them (a stored config without the field is replayed with this value)
-ADDED_FIELDS: dict[str, object] = {"evaluation_feedforward": "last_trial"}
+ADDED_FIELDS: dict[str, object] = {"evaluation_feedforward": "last_trial", "safety": {"enabled": False}}
 
 
 def complete_stored(resolved: dict) -> tuple[dict, tuple[str, ...]]:

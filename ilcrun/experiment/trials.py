@@ -4,6 +4,12 @@ Iteration j = 0 .. J-1 applies ``u_j = w_j + u_fb`` from ``x_j(0) = x0``; ``w_0 
 ``w_{j+1}`` is the learning rule's update (law (4): ``w_{j+1} = u_j + Lff_j e_j``). The evaluation rollout, when
 configured, applies ``w_J`` or replays ``w_{J-1}`` under the evaluation disturbances. The trials of all experiments
 run through one :class:`ilcrun.loop.closed_loop.ClosedLoop`, one lane per experiment.
+
+A trial that leaves the safety envelope (``safety:``, :class:`ilcrun.loop.checks.Envelope`) ends its experiment
+there, as a divergence does: the trial is kept (stopped at the violation), no further trial runs, and the result has
+``status = "unsafe"``, ``violation`` (the first :class:`ilcrun.loop.checks.Violation`) and a one-line ``message``
+(e.g. "trial 2 left the safety envelope: joint shoulder at t = 0.820 s, q = 6.29 rad > q_max = 6.28 rad", the
+spinning target of tests/test_safety.py).
 """
 
 from __future__ import annotations
@@ -15,10 +21,13 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 
 from ilcrun.errors import RelativeDegreeError
-from ilcrun.loop.checks import check_decoupling, displacement_samples
+from ilcrun.loop.checks import Violation, check_decoupling, displacement_samples
 from ilcrun.loop.closed_loop import ClosedLoop
 from ilcrun.loop.problem import ILCProblem
 from ilcrun.loop.rollout import Rollout
+
+#: the status of a run stopped by the safety envelope (a verdict: ``ilcrun run`` exits 1 with its message)
+STATUS_UNSAFE = "unsafe"
 
 
 class ExperimentLike(Protocol):
@@ -39,10 +48,11 @@ class ExperimentLike(Protocol):
 class ExperimentResult:
     iterations: list[Rollout] = field(default_factory=list)
     evaluation: Rollout | None = None
-    status: str = "complete"           # complete | diverged | incomplete
+    status: str = "complete"           # complete | diverged | unsafe (left the safety envelope) | incomplete
     message: str = ""
     extra_rollouts: list[int] = field(default_factory=list)  # per learning iteration: extra rollouts of its update
     u_lim: np.ndarray | None = None    # robot.effort_limits per input (None: no limits)
+    violation: Violation | None = None  # where the first trial that left the safety envelope left it (None: none did)
 
     @property
     def rms(self) -> np.ndarray:
@@ -150,6 +160,11 @@ def run_trials(exps: Sequence[ExperimentLike], threads: int = 1, on_rollout: Cal
                 s.result.iterations.append(ro)
                 if on_rollout:
                     on_rollout(i, "iteration", s.j, ro)
+                if ro.violation is not None:  # the safety envelope: the run stops here, a verdict
+                    s.result.status, s.result.violation = STATUS_UNSAFE, ro.violation
+                    s.result.message = f"trial {s.j} {ro.violation.line()}"
+                    finished.append(i)
+                    continue
                 if ro.diverged:
                     s.result.status = "diverged"
                     s.result.message = f"diverged in iteration {s.j} at t = {ro.diverged_at:.3f} s ({ro.reason})"
@@ -169,7 +184,10 @@ def run_trials(exps: Sequence[ExperimentLike], threads: int = 1, on_rollout: Cal
                 s.result.evaluation = ro
                 if on_rollout:
                     on_rollout(i, "evaluation", None, ro)
-                if ro.diverged:
+                if ro.violation is not None:
+                    s.result.status, s.result.violation = STATUS_UNSAFE, ro.violation
+                    s.result.message = f"the evaluation rollout {ro.violation.line()}"
+                elif ro.diverged:
                     s.result.status = "diverged"
                     s.result.message = f"evaluation rollout diverged at t = {ro.diverged_at:.3f} s ({ro.reason})"
                 finished.append(i)

@@ -22,7 +22,8 @@ placements, gravity, armature), the output kind, the loop resolution and dt are 
 
 Displacement and impulse disturbances split the trial into segments (the jump is applied between them, as the core
 does at the start of the sample); the divergence bounds are applied to the computed states afterwards (a lane's
-samples from the first state outside them on are NaN, as in the core, which stops the lane there).
+samples from the first state outside them on are NaN, as in the core, which stops the lane there), and so is the
+safety envelope (:class:`ilcrun.loop.checks.Envelope`: the state, then the input the step gives at that state).
 
 Trust: every function is built only after :func:`ilcrun.model.symbolic.self_check` (M, C q' + G, ABA and the frame
 output
@@ -45,7 +46,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from ilcrun.loop.checks import apply_jump, divergence_reason
+from ilcrun.loop.checks import apply_jump, state_reason
 from ilcrun.loop.recorder import TrialRecord
 from ilcrun.model.arm import dynamics_key, minverse
 
@@ -499,6 +500,12 @@ class CompiledTrials:
                     qa = np.abs(xs[:, :n]).max(axis=1)
                     va = np.abs(xs[:, n:]).max(axis=1)
                     bad = ~(np.isfinite(qa) & np.isfinite(va)) | (qa > lane.q_max) | (va > lane.dq_max)
+                    env = lane.envelope
+                    if env is not None:  # the safety envelope on the state and on the input the plant receives
+                        q_, v_ = xs[:, :n], xs[:, n:]
+                        bad |= ((q_ < env.q_lo) | (q_ > env.q_hi) | (np.abs(v_) > env.dq_max)).any(axis=1)
+                        bad_u = (np.abs(rec[:, g, lay.rec["u"]]) > env.u_max).any(axis=1)
+                        bad |= bad_u
                     kk = int(np.argmax(bad)) if bad.any() else L
                     sl = slice(a, a + kk)
                     Xr[sl, i] = xs[:kk]
@@ -510,7 +517,11 @@ class CompiledTrials:
                     if Dpr is not None:  # a lane whose plant is the controller's model: D_plant = D
                         Dpr[sl, i] = rec[:kk, g, lay.rec["Dp"]].reshape(kk, m, m) if "Dp" in lay.rec else Dr[sl, i]
                     if kk < L:
-                        record.stop(i, t[a + kk], divergence_reason(qa[kk], va[kk], lane.q_max, lane.dq_max))
+                        reason, viol = state_reason(xs[kk], n, lane.q_max, lane.dq_max, env, t[a + kk])
+                        if not reason and env is not None:  # the state is inside: the input broke the envelope
+                            viol = env.input_violation(rec[kk, g, lay.rec["u"]], t[a + kk])
+                            reason = viol.line() if viol is not None else ""
+                        record.stop(i, t[a + kk], reason, viol)
                     else:
                         S[j] = states[-1, g]
                         still.append(j)

@@ -31,7 +31,10 @@ batch: one ``abaInParallel`` call on the columns
 5. RK4 with ``u_k`` held: ``x_{k+1} = x_k + dt/6 (k1 + 2 k2 + 2 k3 + k4)``, ``f(x) = [q'; q''(x, u_k)]``.
 
 Divergence: a lane stops when its state is not finite, ``|q_i| > q_max`` or ``|q'_i| > dq_max`` (samples after it
-are NaN). Relative degree (Assumption 1, :func:`check_decoupling`): D(x) at every sample with smallest singular value
+are NaN). Safety envelope (the lane's :class:`ilcrun.loop.checks.Envelope`, ``safety:``): a lane stops the same way at
+the first sample whose state leaves ``q_lo <= q <= q_hi``, ``|q'| <= dq_max`` or whose input (after the saturation
+of item 3) exceeds ``u_max``; its rollout carries the :class:`ilcrun.loop.checks.Violation`.
+Relative degree (Assumption 1, :func:`check_decoupling`): D(x) at every sample with smallest singular value
 below ``d_min`` or condition number above ``d_cond_max``, *or* ``det D`` changing sign between two consecutive samples
 (rank lost between samples, however large the sampled values are), is a :class:`RelativeDegreeError`.
 
@@ -243,9 +246,9 @@ class ClosedLoop:
         """One :class:`Rollout` per lane from the trial's record (either backend's)."""
         return [self._assemble(i, t, R.X[:, i], R.A[:, i], R.U[:, i], R.D[:, i], None if R.Y is None else R.Y[:, i],
                                None if R.Dp is None else R.Dp[:, i], Wall[:, i], noises[i], R.div_at[i], R.reasons[i],
-                               disturbances[i]) for i in range(len(self.lanes))]
+                               disturbances[i], R.violations[i]) for i in range(len(self.lanes))]
 
-    def _assemble(self, i, t, X, A, U, D, Y, Dp, w, noise, t_div, reason, disturbances) -> Rollout:
+    def _assemble(self, i, t, X, A, U, D, Y, Dp, w, noise, t_div, reason, disturbances, violation=None) -> Rollout:
         lane = self.lanes[i]
         n = self.n
         law, y_d = lane.law, lane.y_d
@@ -264,7 +267,8 @@ class ClosedLoop:
                        e_fb=MixedILCLaw.composite_error(law.ups_fb, y_d, y_meas),
                        rms=float(np.sqrt(np.mean(err**2))) if not diverged else float("nan"),
                        diverged=diverged, diverged_at=t_div, reason=reason, D_plant=Dp, noise=noise,
-                       disturbances=[(float(t[d.k]), d.idx.tolist(), d.delta.tolist()) for d in disturbances])
+                       disturbances=[(float(t[d.k]), d.idx.tolist(), d.delta.tolist()) for d in disturbances],
+                       violation=violation)
 
     # ------------------------------------------------------------------------------------------------ backend
     def compiled(self, has_tau: bool):

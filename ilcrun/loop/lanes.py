@@ -11,6 +11,7 @@ from typing import Sequence
 import numpy as np
 
 from ilcrun.law.mixed import MixedILCLaw
+from ilcrun.loop.checks import Envelope
 from ilcrun.model.arm import ArmModel
 from ilcrun.model.outputs import FrameOutput, LinearOutput
 
@@ -55,6 +56,7 @@ class Lane:
     u_lim: np.ndarray | None = (
         None  # (m,) input limits |u_i| <= u_lim_i saturating the plant's input (robot.effort_limits)
     )
+    envelope: Envelope | None = None  # the safety envelope checked at every sample (None: not checked)
 
 
 class LaneConstants:
@@ -64,9 +66,14 @@ class LaneConstants:
     GX: LaneMatrix | None
     G2C: LaneMatrix | None
     Cm: LaneMatrix | None
+    env_lo: np.ndarray | None
+    env_hi: np.ndarray | None
+    env_dq: np.ndarray | None
+    env_u: np.ndarray | None
 
     PER_LANE = ("Kqrp", "Kqrc", "model_loop", "q_max", "dq_max", "same", "C", "GX", "G2C", "Cm", "KHpm", "KHcm",
-                "U0m", "U1m", "U2m", "Ur_invm", "gUrm", "Pinm", "gUr_s", "ulim")
+                "U0m", "U1m", "U2m", "Ur_invm", "gUrm", "Pinm", "gUr_s", "ulim", "env_lo", "env_hi", "env_dq",
+                "env_u")
 
     def __init__(self, lanes: Sequence[Lane]):
         self.Kqrp = np.array([l.plant.K * l.plant.q_rest for l in lanes])
@@ -99,6 +106,16 @@ class LaneConstants:
         m = lanes[0].plant.m
         self.ulim = None if all(getattr(l, "u_lim", None) is None for l in lanes) else np.array(
             [np.full(m, np.inf) if getattr(l, "u_lim", None) is None else np.asarray(l.u_lim, float) for l in lanes])
+        # the safety envelope (P, n) / (P, m), +-inf for a lane without; None when no lane has one
+        self.env_lo = self.env_hi = self.env_dq = self.env_u = None
+        if any(getattr(l, "envelope", None) is not None for l in lanes):
+            n = lanes[0].plant.n
+            inf = np.inf
+            envs = [getattr(l, "envelope", None) for l in lanes]
+            self.env_lo = np.array([np.full(n, -inf) if e is None else e.q_lo for e in envs], dtype=float)
+            self.env_hi = np.array([np.full(n, inf) if e is None else e.q_hi for e in envs], dtype=float)
+            self.env_dq = np.array([np.full(n, inf) if e is None else e.dq_max for e in envs], dtype=float)
+            self.env_u = np.array([np.full(m, inf) if e is None else e.u_max for e in envs], dtype=float)
         self.P = len(lanes)
         self._derive()
 
@@ -107,6 +124,15 @@ class LaneConstants:
         self.all_model = bool(self.model_loop.all())
         self.no_model = not self.model_loop.any()
         self.fb_any = bool(np.any(self.gUrm.M != 0))
+        self.env_on = self.env_lo is not None
+        self.env_u_on = self.env_u is not None and bool(np.isfinite(self.env_u).any())
+
+    def env_bound(self) -> float:
+        """A bound b with: every |x_i| <= b implies the state is inside every lane's envelope (0 when none is)."""
+        lo, hi, dq = self.env_lo, self.env_hi, self.env_dq
+        if lo is None or hi is None or dq is None:
+            return np.inf
+        return float(max(0.0, min(np.min(-lo), np.min(hi), np.min(dq))))
 
     def one(self) -> "LaneConstants":
         """The constants of a one-lane set without the lane axis (for the 1-D single-lane step)."""

@@ -13,7 +13,7 @@ from typing import Sequence, cast
 import numpy as np
 import pinocchio as pin
 
-from ilcrun.loop.checks import apply_jump, divergence_reason
+from ilcrun.loop.checks import apply_jump, state_reason
 from ilcrun.loop.recorder import TrialRecord
 from ilcrun.model.arm import dynamics_key, minverse
 
@@ -195,7 +195,10 @@ class PinocchioTrials:
                 put(R.Dp, 5)
             rec.clear()
 
-        xb = float(np.min(np.minimum(K.q_max, K.dq_max)))  # |x_i| <= the smaller bound: both bounds hold (cheap test)
+        def bound(K) -> float:  # |x_i| <= b for every i: inside every divergence bound and envelope (cheap test)
+            return min(float(np.min(np.minimum(K.q_max, K.dq_max))), K.env_bound())
+
+        xb = bound(K)
         xb2 = xb * xb
         linear = loop.linear
         for k in range(N):
@@ -207,33 +210,35 @@ class PinocchioTrials:
                     if i in pos:
                         j = pos[i]
                         apply_jump(Xv[j], d, n, lambda q, j=j, pd=pd: pd.minv(j, q))
-            # divergence bounds on the state at t_k (the start, after a jump, after each step): a lane out of them
-            # stops here, its samples from k on stay NaN
+            # divergence bounds and safety envelope on the state at t_k (the start, after a jump, after each step): a
+            # lane out of them stops here, its samples from k on stay NaN
+            drop = None
             if not ((X @ X <= xb2) if one else (X.max() <= xb and X.min() >= -xb)):  # ||x|| <= b: every |x_i| <= b
                 drop = np.zeros(len(alive), dtype=bool)
                 Xv = X.reshape(len(alive), 2 * n)
                 qm, dqm = np.atleast_1d(K.q_max), np.atleast_1d(K.dq_max)
                 for j in range(len(alive)):
-                    reason = divergence_reason(np.abs(Xv[j, :n]).max(), np.abs(Xv[j, n:]).max(), qm[j], dqm[j])
-                    if not reason:
-                        continue
-                    drop[j] = True
-                    R.stop(int(alive[j]), t[k], reason)
-                if drop.any():
-                    flush(k)
-                    k0 = k
-                    keep = ~drop
-                    if one:
-                        break
-                    alive, X, y2p, full = alive[keep], X[keep], y2p[keep], False
-                    if not len(alive):
-                        break
-                    shared_dyn = pd is cd
-                    K, cd = K.take(keep), cd.take(keep)
-                    pd = cd if shared_dyn else pd.take(keep)
-                    lanes = [l for l, kp in zip(lanes, keep) if kp]
-                    xb = float(np.min(np.minimum(K.q_max, K.dq_max)))
-                    xb2 = xb * xb
+                    reason, viol = state_reason(Xv[j], n, qm[j], dqm[j], lanes[j].envelope, t[k])
+                    if reason:
+                        drop[j] = True
+                        R.stop(int(alive[j]), t[k], reason, viol)
+                if not drop.any():
+                    drop = None
+            if drop is not None:
+                flush(k)
+                k0 = k
+                keep = ~drop
+                if one:
+                    break
+                alive, X, y2p, full = alive[keep], X[keep], y2p[keep], False
+                if not len(alive):
+                    break
+                shared_dyn = pd is cd
+                K, cd = K.take(keep), cd.take(keep)
+                pd = cd if shared_dyn else pd.take(keep)
+                lanes = [l for l, kp in zip(lanes, keep) if kp]
+                xb = bound(K)
+                xb2 = xb * xb
             te = None
             if tau_on is not None and tau_on[k]:
                 assert tau_all is not None  # tau_on is only set with tau_all
@@ -245,6 +250,42 @@ class PinocchioTrials:
                 W_k = Wall[k] if full else Wall[k, alive]
             last = k == N - 1
             s = loop.step(X, y2p, W_k, c_k, K, te, lanes, cd, pd, integrate=not last, plant_D=plant_D)
+            udrop = None
+            if K.env_u_on and np.any(np.abs(s.u) > K.env_u):  # the envelope's input bound on what the plant receives
+                U2 = s.u.reshape(len(alive), -1)
+                udrop = np.zeros(len(alive), dtype=bool)
+                for j in range(len(alive)):
+                    env = lanes[j].envelope
+                    viol = None if env is None else env.input_violation(U2[j], t[k])
+                    if viol is not None:
+                        udrop[j] = True
+                        R.stop(int(alive[j]), t[k], viol.line(), viol)
+            if udrop is not None and udrop.any():
+                flush(k)
+                k0 = k
+                if one:
+                    break
+                keep = ~udrop
+                sub = (X[keep], s.a[keep], s.u[keep], s.D[keep], None if linear else s.y[keep],
+                       None if s.Dp is None else s.Dp[keep])
+                nxt = None if last else s.x_next[keep]
+                y2n = s.y2[keep] if need_y2 and not last else None
+                alive, full = alive[keep], False
+                if not len(alive):
+                    break
+                shared_dyn = pd is cd
+                K, cd = K.take(keep), cd.take(keep)
+                pd = cd if shared_dyn else pd.take(keep)
+                lanes = [l for l, kp in zip(lanes, keep) if kp]
+                xb = bound(K)
+                xb2 = xb * xb
+                rec.append(sub)
+                if last or nxt is None:
+                    break
+                X = nxt
+                if y2n is not None:
+                    y2p = y2n
+                continue
             rec.append((X, s.a, s.u, s.D, None if linear else s.y, s.Dp))
             if last:
                 break

@@ -4,7 +4,8 @@ and frozen.
 An :class:`ILCProblem` holds the plant (the simulated arm), the controller's model ``ctrl`` (the plant itself unless
 a model error is configured), the output map y = h(q), the law (4)-(6) with its gains already chosen, the reference
 y_d on the grid ``t_k = k dt`` (k = 0 .. N-1), the start q0, the initial feedforward (a constant u0 or the
-quasi-static input), the input limits, the divergence and decoupling bounds, the disturbance schedule and the
+quasi-static input), the input limits, the divergence and decoupling bounds, the safety envelope (checked at every
+sample of every trial of the plant, :class:`ilcrun.loop.checks.Envelope`), the disturbance schedule and the
 measurement-noise streams. It is passed down to the closed-loop core, the analysis, the learning rules and the
 writers; none of them reads the config. A different law is a different problem (:meth:`ILCProblem.with_law`).
 
@@ -21,7 +22,7 @@ from typing import Literal
 import numpy as np
 
 from ilcrun.law.mixed import MixedILCLaw
-from ilcrun.loop.checks import check_decoupling, displacement_samples
+from ilcrun.loop.checks import Envelope, check_decoupling, displacement_samples
 from ilcrun.loop.closed_loop import ClosedLoop
 from ilcrun.loop.lanes import Lane
 from ilcrun.loop.rollout import Disturbance, Rollout
@@ -93,6 +94,7 @@ class ILCProblem:
     disturbances: tuple[ScheduledDisturbance, ...] = ()
     noise: Noise | None = None
     reference_tf: float | None = None        # min_jerk: the motion's duration (the quasi-static input's instants)
+    envelope: Envelope | None = None         # the safety envelope of every trial (safety:; None: not checked)
 
     # ------------------------------------------------------------------ sizes and grid
     @property
@@ -140,7 +142,7 @@ class ILCProblem:
         model-based learning rule linearises: the controller cannot know the plant's error)."""
         b = self.bounds
         return Lane(self.ctrl if model else self.plant, self.ctrl, self.output, self.law, self.y_d, self.q0, self.dt,
-                    b.q_max, b.dq_max, self.backend_asked, self.jit, self.u_lim)
+                    b.q_max, b.dq_max, self.backend_asked, self.jit, self.u_lim, None if model else self.envelope)
 
     def closed_loop(self) -> ClosedLoop:
         """The one-lane closed loop of this problem (a new one each call: the problem keeps no state; the compiled

@@ -5,8 +5,9 @@ plant's acceleration ``A[k, i] = q''_k``, the input ``U[k, i] = u_k`` (what the 
 the controller-model decoupling matrix ``D[k, i]``, the measured output ``Y[k, i] = [y, y', y'']`` (frame outputs
 only: a linear output's y is ``C q`` and is formed afterwards) and the plant's ``D_plant`` (model error only).
 Samples a lane does not reach stay NaN; :meth:`TrialRecord.stop` notes when and why a lane left the divergence
-bounds. :meth:`ilcrun.loop.closed_loop.ClosedLoop.trial` turns the record into one
-:class:`ilcrun.loop.rollout.Rollout` per lane.
+bounds or the safety envelope (then with the :class:`ilcrun.loop.checks.Violation`).
+:meth:`ilcrun.loop.closed_loop.ClosedLoop.trial` turns the record into one :class:`ilcrun.loop.rollout.Rollout` per
+lane.
 """
 
 from __future__ import annotations
@@ -29,11 +30,14 @@ class TrialRecord:
         self.Dp = np.full((N, P, m, m), nan) if plant_D else None
         self.div_at: list[float | None] = [None] * P
         self.reasons: list[str] = [""] * P
+        self.violations: list = [None] * P
 
-    def stop(self, i: int, t: float, reason: str) -> None:
-        """Lane i left the divergence bounds at time t (its samples from there on stay NaN)."""
+    def stop(self, i: int, t: float, reason: str, violation=None) -> None:
+        """Lane i left the divergence bounds, or the safety envelope (``violation``), at time t (its samples from
+        there on stay NaN)."""
         self.div_at[i] = float(t)
         self.reasons[i] = reason
+        self.violations[i] = violation
 
 
 class TrialBackend(Protocol):

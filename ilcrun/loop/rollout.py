@@ -2,12 +2,15 @@
 simulation, the writers, the analysis and the report), :class:`StepOut` (what one step computes for every lane) and
 :class:`Disturbance` (an event the plant meets during a trial).
 
-A rollout's arrays are sampled on the grid ``t_k = k dt``, k = 0 .. N-1; samples after a divergence are NaN.
+A rollout's arrays are sampled on the grid ``t_k = k dt``, k = 0 .. N-1; samples after a divergence are NaN. A
+trial that left the safety envelope stopped the same way (``diverged``, ``diverged_at``, ``reason``) and carries its
+``violation``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -47,6 +50,8 @@ class Rollout:
     disturbances: list = field(default_factory=list)
     D_plant: np.ndarray | None = None  # (N, m, m) plant decoupling matrix, when the plant is not the controller's model
     noise: np.ndarray | None = None     # (N, p, r+1) measurement noise added to what the law saw
+    violation: Any = None               # ilcrun.loop.checks.Violation: where the trial left the safety envelope
+    # (then diverged is True too: the trial stopped there, its later samples are NaN, and reason is its line)
 
     @property
     def valid(self) -> int:

@@ -58,6 +58,14 @@ SWEEP_TEXT = "sweep"                 # sweep: the sweep YAML text
 #: D_plant, or measurement noise, noise) are defined beside the rollout's data type, ilcrun.results.rollout
 #: attributes of a rollout group
 ROLLOUT_ATTRS = ("rms", "diverged", "diverged_at", "reason", "disturbances")
+#: attribute of a rollout group that stopped at the safety envelope: JSON of its violation (joint, index, t, quantity,
+#: value, limit, bound, unit); such a rollout also has diverged = true, diverged_at = t and reason = the verdict line
+ATTR_ENVELOPE_VIOLATION = "envelope_violation"
+#: attribute of /model: JSON of the safety envelope of every trial (q_min, q_max, dq_max, u_max per joint / input,
+#: null where not bounded); absent when no envelope was checked (safety.enabled false, files written before it)
+ATTR_SAFETY_ENVELOPE = "safety_envelope"
+#: the root status of a run stopped by the safety envelope (its message is the one-line verdict)
+STATUS_UNSAFE = "unsafe"
 
 
 def trial_name(j: int) -> str:

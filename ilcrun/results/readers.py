@@ -184,7 +184,18 @@ def rollout_fields(g: h5py.Group, y_d: np.ndarray | None = None) -> dict[str, An
     return dict(**arr, y_d=y_d, rms=float(at["rms"]), diverged=bool(at["diverged"]),
                 diverged_at=None if np.isnan(t_div) else t_div, reason=str(at["reason"]),
                 disturbances=[tuple(d) for d in json.loads(at["disturbances"])],
-                D_plant=g["D_plant"][()] if "D_plant" in g else None, noise=g["noise"][()] if "noise" in g else None)
+                D_plant=g["D_plant"][()] if "D_plant" in g else None, noise=g["noise"][()] if "noise" in g else None,
+                violation=_violation(at))
+
+
+def _violation(at) -> Any:
+    """The safety-envelope violation of a rollout group (:data:`ilcrun.results.names.ATTR_ENVELOPE_VIOLATION`), as the
+    simulation's :class:`ilcrun.loop.checks.Violation`; None when the trial did not stop there."""
+    if N.ATTR_ENVELOPE_VIOLATION not in at:
+        return None
+    from ilcrun.loop.checks import Violation
+
+    return Violation(**json.loads(_str(at[N.ATTR_ENVELOPE_VIOLATION])))
 
 
 def read_rollout(g: h5py.Group) -> dict:

@@ -243,6 +243,8 @@ def write_rollout_group(parent: h5py.Group, name: str, ro, compress: bool = True
     g.attrs["diverged_at"] = np.nan if ro.diverged_at is None else ro.diverged_at
     g.attrs["reason"] = ro.reason
     g.attrs["disturbances"] = json.dumps(ro.disturbances)
+    if getattr(ro, "violation", None) is not None:  # the trial stopped at the safety envelope
+        g.attrs[N.ATTR_ENVELOPE_VIOLATION] = json.dumps(ro.violation.as_dict())
     return g
 
 
@@ -400,6 +402,9 @@ class ResultWriter:
         g.attrs["output"] = json.dumps(exp.output.describe())
         g.attrs["relative_degree"] = exp.r
         g.attrs["controller_model_is_plant"] = exp.ctrl is exp.plant
+        env = getattr(exp, "envelope", None)
+        if env is not None:  # the safety envelope of every trial (files without it: none was checked)
+            g.attrs[N.ATTR_SAFETY_ENVELOPE] = json.dumps(env.describe())
         law = f.create_group("law")
         law.attrs["description"] = json.dumps(exp.law.describe())
         law.attrs["gain_rule"] = exp.law.gain_rule
