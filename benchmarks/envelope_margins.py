@@ -51,6 +51,9 @@ def measure(path: Path) -> dict:
         status, message = res.status, res.message
     except IlcrunError as exc:  # e.g. the literal law's relative-degree stop: the trials before it are measured
         status, message = "error", str(exc)
+        if not seen["iteration"]:  # it stopped in trial 0: that trial up to where it stopped (check off)
+            seen["iteration"].append(exp.simulate(exp.initial_feedforward(), exp.disturbances_for(0), "trial 0", 0,
+                                                  check=False))
     out = {"config": str(path.relative_to(ROOT)), "status": status, "message": message,
            "wall_s": time.perf_counter() - t0, "envelope": env.describe() if env is not None else None,
            "trials": peaks(seen["iteration"]) if seen["iteration"] else {"max_abs_q": [], "max_abs_dq": [],

@@ -105,8 +105,8 @@ def test_a_kick_out_of_the_envelope_in_a_learning_trial_and_in_the_evaluation(tm
 
 
 def test_the_shipped_kick_stays_inside_the_default_envelope():
-    """configs/two_link.yaml's evaluation kick of 0.8 rad at 6 s, on the evaluation's own feedforward (the last
-    trial's, w_{J-1}: a replay without the learning run): inside the default envelope."""
+    """configs/two_link.yaml's evaluation kick of 0.8 rad at 6 s, applied to trial 0's feedforward w_0 (the learned
+    inputs are measured by benchmarks/envelope_margins.py): inside the default envelope, with margin."""
     exp = Experiment(load_config(ROOT / "configs" / "two_link.yaml", ["iterations=1"]))
     w = exp.initial_feedforward()
     ro = exp.simulate(w, exp.disturbances_for(None), "evaluation", "evaluation")
@@ -124,15 +124,17 @@ def _problem(tmp_path, sets):
     (["safety.q_max=0.5"], "q"),                       # trial 0 of the short case: max |q| 0.68 rad
     (["safety.dq_max=1.0"], "q'"),                     # max |q'| 1.40 rad/s
     (["robot.effort_limits=[0.9]", "safety.u_max=[0.7]"], "u"),  # max |u| 1.01 N m without limits
+    (["disturbances.0.delta=[6.0]"], "q"),             # the evaluation kick at 1.5 s, 6 rad: past 2 pi at once
 ])
 def test_both_backends_stop_at_the_same_sample(tmp_path, sets, quantity):
     pb = _problem(tmp_path, sets)
     w = pb.initial_feedforward()
+    kick = pb.disturbances_for(None)  # the evaluation's kick (0.8 rad at 1.5 s unless changed): a split trial
     got = {}
     for be in ("pinocchio", "casadi"):
         loop = ClosedLoop([pb.lane()], backend=be)
         assert loop.backend == be
-        got[be] = loop.trial([w])[0]
+        got[be] = loop.trial([w], [kick])[0]
     a, b = got["pinocchio"], got["casadi"]
     assert a.violation is not None and b.violation is not None
     assert a.violation.quantity == b.violation.quantity == quantity
@@ -142,7 +144,7 @@ def test_both_backends_stop_at_the_same_sample(tmp_path, sets, quantity):
     for ro in (a, b):
         assert np.isfinite(ro.q[:k]).all() and np.isnan(ro.q[k:]).all() and np.isnan(ro.u[k:]).all()
     # independently of the check: the first sample outside, from the same trial without the envelope
-    ro = ClosedLoop([replace(pb.lane(), envelope=None)], backend="pinocchio").trial([w])[0]
+    ro = ClosedLoop([replace(pb.lane(), envelope=None)], backend="pinocchio").trial([w], [kick])[0]
     env = pb.envelope
     series = {"q": np.abs(ro.q) > env.q_hi, "q'": np.abs(ro.dq) > env.dq_max, "u": np.abs(ro.u) > env.u_max}[quantity]
     assert int(np.flatnonzero(series.any(axis=1))[0]) == k

@@ -70,7 +70,8 @@ def test_tuned_short_problem_learns_certifies_and_keeps_the_problem(tuned):
     np.testing.assert_allclose(got, reported, rtol=1e-3)
     # the starting point (the literal gains) did not learn, and the header says so
     assert res.start is not None and not res.start.learns
-    assert "the config's own controller: did not run (relative degree lost" in res.yaml_text
+    # (its runaway leaves the safety envelope in trial 0, before the relative degree is lost)
+    assert "the config's own controller: trial 0 left the safety envelope: joint" in res.yaml_text
 
 
 def test_infeasible_kappa_names_the_binding_constraint(tmp_path):

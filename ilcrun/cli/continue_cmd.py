@@ -82,10 +82,11 @@ def register(app: typer.Typer) -> None:
                          f"{len(res.iterations) - J} new)", res.iterations, res.evaluation, _exp)
         ev = f", evaluation RMS {res.evaluation.rms:.4g}" if res.evaluation is not None else ""
         last = f"{res.iterations[-1].rms:.4g}" if res.iterations else "-"
-        console.print(Text(f"wrote {new}: trials 0 .. {len(res.iterations) - 1} ({J} from {result}, "
-                               f"{len(res.iterations) - J} new), final RMS {last}{ev} (status {res.status})"),
-                          soft_wrap=True)
         if res.violation is not None:  # a new trial left the safety envelope: a verdict (its trials are written)
             from ilcrun.errors import SafetyError
 
-            fail(SafetyError(res.message), 1)
+            fail(SafetyError(f"{res.message} [trials 0 .. {len(res.iterations) - 1} ({J} from {result}) saved in "
+                             f"{new}, status unsafe]"), 1)
+        console.print(Text(f"wrote {new}: trials 0 .. {len(res.iterations) - 1} ({J} from {result}, "
+                               f"{len(res.iterations) - J} new), final RMS {last}{ev} (status {res.status})"),
+                          soft_wrap=True)

@@ -51,7 +51,9 @@ def run(
         "samples, (iterations + evaluation) x (horizon / dt + 1) [1e8].",
     ),
 ) -> None:
-    """Run the ILC iterations of one experiment and write every trial to an HDF5 file."""
+    """Run the ILC iterations of one experiment and write every trial to an HDF5 file. Exit code: 0 written (also
+    when a trial diverged: status diverged); 1 a trial left the safety envelope (safety:; the trials are written,
+    status unsafe) or a trial failed (relative degree lost; status incomplete); 2 bad input."""
     from rich.markup import escape
 
     from ilcrun.cli.progress import make_progress
@@ -143,11 +145,18 @@ def run(
         print_analysis(analysis, exp)
     if result.status == "diverged":
         console.print(f"[yellow]{escape(result.message)}[/]")
-    console.print(f"wrote {path} (status {result.status}, wall {wall:.2f} s)", markup=False, soft_wrap=True)
     if result.violation is not None:  # the safety envelope stopped the run: a verdict (the trials before it are kept)
         from ilcrun.errors import SafetyError
 
-        fail(SafetyError(result.message), 1)
+        fail(SafetyError(f"{result.message} [{_kept_unsafe(result, path)}, status unsafe]"), 1)
+    console.print(f"wrote {path} (status {result.status}, wall {wall:.2f} s)", markup=False, soft_wrap=True)
+
+
+def _kept_unsafe(result, path) -> str:
+    """What the result file of a run stopped by the safety envelope holds, in words."""
+    done = len(result.iterations) - (0 if result.evaluation is not None else 1)
+    what = "its evaluation rollout" if result.evaluation is not None else f"trial {done}"
+    return (f"{done} finished trial{'s' if done != 1 else ''} and {what} up to the violation saved in {path}")
 
 
 def urdf_damping_ignored(exp) -> list[tuple[str, float]]:

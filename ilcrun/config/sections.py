@@ -333,8 +333,9 @@ class SafetyConfig(Strict):
         default=None, description="Joint velocity bound |q'_i| <= dq_max [rad/s], one per joint or one for all, > 0. "
         "Default: the URDF's <limit velocity> of each joint, capped at 30 rad/s; a joint without a usable velocity "
         "limit gets 30 rad/s. The cap: about 5 turns per second, above the rated speed of arm joint drives and more "
-        "than 10x the fastest joint in every shipped config's trials and evaluation kicks (benchmarks/"
-        "envelope_margins.py); a trial faster than that is a runaway, not a motion.")
+        "than 10x the fastest joint (2.4 rad/s) in the trials and evaluation kicks of every shipped config that "
+        "learns (benchmarks/envelope_margins.py); a trial faster than that is a runaway, not a motion (the literal "
+        "paper law of configs/two_link_literal.yaml passes 30 rad/s 0.58 s into trial 0).")
     u_max: NumList | None = Field(
         default=None, description="Input bound |u_a| <= u_max_a [N m] on the input the plant receives, one per "
         "actuated joint or one for all, > 0. It is a check, not a saturation: robot.effort_limits saturates the "

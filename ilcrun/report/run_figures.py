@@ -104,7 +104,9 @@ def mark_events(ax: Axes, ros: list[RolloutData], label: bool = True) -> None:
     first = True
     for ro in ros:
         if ro.diverged and np.isfinite(ro.diverged_at):
-            ax.axvline(ro.diverged_at, color="tab:red", ls="-.", lw=0.9, label="divergence" if first else None)
+            ax.axvline(ro.diverged_at, color="tab:red", ls="-.", lw=0.9,
+                       label=("divergence" if _stopped(ro) == "diverged" else "left the safety envelope") if first
+                       else None)
             first = False
 
 
@@ -161,8 +163,13 @@ def _present(a: np.ndarray | None) -> bool:
     return a is not None and a.size > 0
 
 
+def _stopped(ro: RolloutData) -> str:
+    """How a stopped trial stopped: ``diverged``, or ``left the safety envelope`` (its reason is the verdict)."""
+    return "left the safety envelope" if str(ro.reason).startswith("left the safety envelope") else "diverged"
+
+
 def _status(ro: RolloutData) -> str:
-    return f"diverged at t = {ro.diverged_at:.4g} s" if ro.diverged else "ok"
+    return f"{_stopped(ro)} at t = {ro.diverged_at:.4g} s" if ro.diverged else "ok"
 
 
 def trials_text(run: RunData) -> str:
@@ -316,7 +323,7 @@ def table_tracking(run: RunData) -> str:
             rows.append([ro.label, f"y{i + 1}" if p > 1 else "y", float(yd[-1, i]),
                          float(yT[0]) if yT is not None else np.nan,
                          float(np.sqrt(np.mean(e[fin] ** 2))) if fin.all() else np.nan, finite_max(e),
-                         "diverged" if ro.diverged else "ok"])
+                         _stopped(ro) if ro.diverged else "ok"])
     txt = ""
     exprs = [run.output_expr(i) for i in range(p)]
     if any(exprs):

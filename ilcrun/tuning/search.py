@@ -412,6 +412,7 @@ def tuned_yaml(lc: LoadedConfig, res: TuneResult) -> str:
     if res.start is not None:
         s = res.start
         lines.append("#   the config's own controller: " + (
+            f"{' '.join(s.message.split())[:160]} ({s.status})" if s.status == "unsafe" else
             f"RMS {s.rms[0]:.4g} -> {s.rms[-1]:.4g} rad ({s.status})" if s.rms else f"did not run ({s.status}: "
             f"{' '.join(s.message.split())[:160]})"))
     return "\n".join(lines) + "\n" + yaml.safe_dump(res.raw, sort_keys=False)
