@@ -120,7 +120,7 @@ def main() -> None:
     print(f"| the same / the library's 11 rollouts alone | {t_cli2 / t_run:.2f}x |")
     print(f"| `ilcrun certify configs/two_link.yaml` wall time (trial 0, stability report, certificate) | {t_cert:.2f} s |")
     print(f"| `ilcrun --help` wall time | {t_help:.2f} s |")
-    print(f"| `ilcrun run configs/two_link_literal.yaml` wall time (stops in trial 0: relative degree lost) | {t_cli:.2f} s |")
+    print(f"| `ilcrun run configs/two_link_literal.yaml` wall time (stops in trial 0) | {t_cli:.2f} s |")
     print(f"| building the experiment (URDF, kappa rule over 199 scales) | {t_build:.2f} s |")
     print(f"| library run, 11 rollouts x {steps} RK4 steps | {t_run:.2f} s ({results['us_per_step']:.1f} us/step) |")
     print(f"| stability report + certificate (matrix-free, on the trial's 1 ms grid) | {t_an:.2f} s |")

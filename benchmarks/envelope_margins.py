@@ -3,8 +3,9 @@
 Each config of ``configs/`` (and ``docs/tutorials/my_arm.yaml``) runs as shipped with the envelope switched off
 (``--set safety.enabled=false``, so that every trial runs to its end), and the peaks over all learning trials and over
 the evaluation rollout (with its disturbances) are compared with the envelope the config gets by default
-(:func:`ilcrun.experiment.build.safety_envelope`). Writes ``benchmarks/results/envelope_margins.json`` and prints one
-line per config::
+(:func:`ilcrun.experiment.build.safety_envelope`); a config that leaves it is run once more as shipped, for the
+verdict. Writes ``benchmarks/results/envelope_margins.json`` and prints one line per config, then the Markdown table
+of docs/benchmarks.md::
 
     PYTHONPATH=. python benchmarks/envelope_margins.py [config ...]
 """
@@ -72,7 +73,29 @@ def measure(path: Path) -> dict:
             p["inside"] = bool(ok)
             inside &= bool(ok)
     out["inside"] = inside
+    if not inside:  # what the default envelope does to it: the verdict of the run as shipped
+        try:
+            shipped_res = Experiment(load_config(path, [])).run()
+            out["with_envelope"] = {"status": shipped_res.status, "message": shipped_res.message}
+        except IlcrunError as exc:
+            out["with_envelope"] = {"status": "error", "message": str(exc)}
     return out
+
+
+def markdown(rows: list[dict]) -> str:
+    """The table of docs/benchmarks.md."""
+    def f(v):
+        return "[" + ", ".join(f"{x:.3g}" for x in v) + "]" if v else "-"
+
+    out = ["| config | trials: max \\|q\\| [rad] | trials: max \\|q'\\| [rad/s] | evaluation: max \\|q\\| | "
+           "evaluation: max \\|q'\\| | default envelope \\|q\\|, \\|q'\\| | inside |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        e, ev = r["envelope"], r.get("evaluation", {})
+        env = f"{min(e['q_max']):.3g} rad, {min(e['dq_max']):.3g} rad/s"
+        note = "yes" if r["inside"] else "no: " + r.get("with_envelope", {}).get("message", "").replace("|", "\\|")
+        out.append(f"| `{r['config']}` | {f(r['trials']['max_abs_q'])} | {f(r['trials']['max_abs_dq'])} | "
+                   f"{f(ev.get('max_abs_q'))} | {f(ev.get('max_abs_dq'))} | {env} | {note} |")
+    return "\n".join(out)
 
 
 def main(argv: list[str]) -> None:
@@ -92,6 +115,7 @@ def main(argv: list[str]) -> None:
         out = ROOT / "benchmarks" / "results" / "envelope_margins.json"
         out.write_text(json.dumps(rows, indent=1) + "\n")
         print(f"wrote {out}")
+    print(markdown(rows))
 
 
 if __name__ == "__main__":

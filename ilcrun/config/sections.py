@@ -330,7 +330,8 @@ class SafetyConfig(Strict):
         "-2 pi <= q_i <= 2 pi for a revolute joint (the shipped URDFs give +-1000 only to keep their joints "
         "revolute).")
     dq_max: NumList | None = Field(
-        default=None, description="Joint velocity bound |q'_i| <= dq_max [rad/s], one per joint or one for all, > 0. "
+        default=None, description="Joint velocity bound |q'_i| <= dq_max [rad/s] (m/s for a prismatic joint), one "
+        "per joint or one for all, > 0. "
         "Default: the URDF's <limit velocity> of each joint, capped at 30 rad/s; a joint without a usable velocity "
         "limit gets 30 rad/s. The cap: about 5 turns per second, above the rated speed of arm joint drives and more "
         "than 10x the fastest joint (2.4 rad/s) in the trials and evaluation kicks of every shipped config that "
