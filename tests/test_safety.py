@@ -240,3 +240,17 @@ def test_bad_safety_values_are_one_line_exit_2(tmp_path, sets, pattern):
     assert pattern in " ".join(r.output.split()), r.output
     assert "Traceback" not in r.output and len(r.output.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_a_sweep_point_that_leaves_the_envelope_is_an_error_with_the_verdict(tmp_path):
+    import h5py
+
+    _write(tmp_path, short_raw(), "base.yaml")
+    (tmp_path / "sw.yaml").write_text("base: base.yaml\naxes:\n  reference.yf: [[1.0], [8.0]]\n")
+    r = runner.invoke(app, ["sweep", str(tmp_path / "sw.yaml"), "-o", str(tmp_path / "sw.h5"), "-q"])
+    assert r.exit_code == 0, r.output
+    with h5py.File(tmp_path / "sw.h5", "r") as f:
+        status = [s.decode() if isinstance(s, bytes) else s for s in f["table"]["status"]]
+        msgs = {f["points"][k].attrs["index"]: f["points"][k].attrs["message"] for k in f["points"]}
+    assert status == ["complete", "error"]
+    assert msgs[1].startswith("trial 2 left the safety envelope: joint shoulder at t = ")
