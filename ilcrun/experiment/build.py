@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from ilcrun.analysis.kappa import kappa_rule
+from ilcrun.analysis.stability import final_guess
 from ilcrun.config import LoadedConfig, ReferenceConfig, error_source
 from ilcrun.config.sections import DQ_CAP
 from ilcrun.errors import ConfigError, IlcrunError
@@ -35,6 +36,8 @@ from ilcrun.experiment.adapters import (
     reference_from_config,
     rule_from_config,
 )
+from ilcrun.law.basis import BasisError, BSplineBasis
+from ilcrun.law.feedback import resolve_gain
 from ilcrun.loop.checks import Envelope
 from ilcrun.loop.problem import Bounds, ILCProblem, Noise, ScheduledDisturbance
 from ilcrun.loop.rollout import Disturbance
@@ -98,6 +101,16 @@ def effort_limits(el: Any, plant: ArmModel) -> np.ndarray | None:
             f"> 0 [N m] (|u_i| <= limit_i)"
         )
     return lim
+
+
+def basis_from_config(bc: Any, t: np.ndarray) -> BSplineBasis | None:
+    """``controller.learning.basis`` on the trial's grid (:class:`ilcrun.law.basis.BSplineBasis`; None: per sample)."""
+    if bc is None:
+        return None
+    try:
+        return BSplineBasis(t, float(bc.knot_spacing), int(bc.degree))
+    except BasisError as exc:
+        raise ConfigError(f"controller.learning.basis.knot_spacing = {bc.knot_spacing:g}: {exc}") from None
 
 
 #: the default position bound of a revolute joint in the safety envelope: one turn, |q| <= 2 pi [rad]
@@ -273,8 +286,11 @@ def _build(loaded: LoadedConfig) -> Built:
         kappa=cfg.controller.kappa, backend_asked=cfg.simulation.backend, jit=cfg.simulation.jit,
         noise=None if nc is None or not any(nc.std) else Noise(tuple(float(s) for s in nc.std), nc.seed),
         reference_tf=cfg.reference.tf if isinstance(cfg.reference, ReferenceConfig) else None,
+        basis=basis_from_config(cfg.controller.learning.basis, t),
         envelope=safety_envelope(cfg.safety, plant, u_lim),
     )
+    if law.fb_kind != "paper":  # pd / state: K_s on the controller's model (LQR at its final equilibrium)
+        problem = problem.with_law(resolve_gain(law, ctrl, output, reference.y_d[-1, :, 0], final_guess(problem)[0]))
     check_scales(problem, cfg)
     check_envelope_start(problem.envelope, q0, cfg.safety.q_max is not None)
     table = None

@@ -243,6 +243,8 @@ def write_rollout_group(parent: h5py.Group, name: str, ro, compress: bool = True
     g.attrs["diverged_at"] = np.nan if ro.diverged_at is None else ro.diverged_at
     g.attrs["reason"] = ro.reason
     g.attrs["disturbances"] = json.dumps(ro.disturbances)
+    if getattr(ro, "d_crossings", None):  # a law without D^-1 crossed D(x) = 0: [[k, t_k], ...] (JSON)
+        g.attrs[N.ROLLOUT_D_CROSSINGS] = json.dumps([[int(k), float(tk)] for k, tk in ro.d_crossings])
     if getattr(ro, "violation", None) is not None:  # the trial stopped at the safety envelope
         g.attrs[N.ATTR_ENVELOPE_VIOLATION] = json.dumps(ro.violation.as_dict())
     return g
@@ -415,6 +417,16 @@ class ResultWriter:
         )  # simulation.backend as resolved (casadi | pinocchio); /config_resolved has what was asked
         _ds(law, "ups_fb", exp.law.ups_fb)
         _ds(law, "ups_ff", exp.law.ups_ff)
+        basis = getattr(exp, "basis", None)
+        if basis is not None:  # controller.learning.basis (ilcrun.law.basis): w = Phi theta
+            bg = law.create_group("basis")
+            for k, v in basis.describe().items():
+                bg.attrs[k] = v
+            bg.attrs["knots"] = np.asarray(basis.knots, dtype=float)
+            res = exp.initial_projection_residual()
+            bg.attrs["u0_projection_residual"] = np.asarray(res, dtype=float)
+            bg.attrs["u0_projection"] = ("w_0 = Phi theta_0, theta_0 = argmin ||Phi theta - u_0||^2 (least squares); "
+                                         "u0_projection_residual: per input max_k |u_0(t_k) - w_0(t_k)| [N m]")
         ref = f.create_group("reference")
         _ds(ref, "t", exp.t)
         _ds(ref, "y_d", exp.y_d)
