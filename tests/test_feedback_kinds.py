@@ -201,6 +201,7 @@ def test_relative_degree_rule_per_law_on_the_soft_two_link():
 
     raw = soft_raw(scale=0.5)
     raw["iterations"] = 1
+    raw["safety"] = {"enabled": False}  # else its runaway leaves the safety envelope (|q'| > 30 rad/s) first
     with pytest.raises(RelativeDegreeError, match="relative degree lost"):
         Experiment(config_from_dict(copy.deepcopy(raw), ROOT / "configs")).run()
     raw = soft_raw(kind="pd", kp=1.5, kd=0.1, loop="model")
@@ -311,4 +312,8 @@ def test_run_of_a_pd_law_through_the_D_crossing_end_to_end(tmp_path):
     raw["iterations"] = 1
     cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
     r = CliRunner().invoke(app, ["run", str(cfg), "-q", "-o", str(tmp_path / "paper.h5")])
+    # the paper's feedback runs away: with the safety envelope (the default) it leaves it before the D crossing
+    assert r.exit_code == 1 and "error: trial 0 left the safety envelope: joint shoulder" in r.output, r.output
+    r = CliRunner().invoke(app, ["run", str(cfg), "-q", "-o", str(tmp_path / "paper2.h5"), "--set",
+                                 "safety.enabled=false"])
     assert r.exit_code == 1 and "relative degree lost" in r.output, r.output
