@@ -33,6 +33,7 @@ MASS = '<mass value="0.55"/>'
 def tiny_raw(**kw) -> dict:
     raw = short_raw(horizon=0.2, dt=0.005, iterations=2, **{"reference.tf": 0.1})
     raw["disturbances"][0]["t"] = 0.1
+    raw["safety"] = {"dq_max": 200}  # y moves pi/2 in 0.1 s: its joints are faster than the default 30 rad/s
     raw.update(kw)
     return raw
 

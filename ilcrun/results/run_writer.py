@@ -245,6 +245,8 @@ def write_rollout_group(parent: h5py.Group, name: str, ro, compress: bool = True
     g.attrs["disturbances"] = json.dumps(ro.disturbances)
     if getattr(ro, "d_crossings", None):  # a law without D^-1 crossed D(x) = 0: [[k, t_k], ...] (JSON)
         g.attrs[N.ROLLOUT_D_CROSSINGS] = json.dumps([[int(k), float(tk)] for k, tk in ro.d_crossings])
+    if getattr(ro, "violation", None) is not None:  # the trial stopped at the safety envelope
+        g.attrs[N.ATTR_ENVELOPE_VIOLATION] = json.dumps(ro.violation.as_dict())
     return g
 
 
@@ -403,6 +405,9 @@ class ResultWriter:
         g.attrs["output"] = json.dumps(exp.output.describe())
         g.attrs["relative_degree"] = exp.r
         g.attrs["controller_model_is_plant"] = exp.ctrl is exp.plant
+        env = getattr(exp, "envelope", None)
+        if env is not None:  # the safety envelope of every trial (files without it: none was checked)
+            g.attrs[N.ATTR_SAFETY_ENVELOPE] = json.dumps(env.describe())
         law = f.create_group("law")
         law.attrs["description"] = json.dumps(exp.law.describe())
         law.attrs["gain_rule"] = exp.law.gain_rule
