@@ -7,8 +7,8 @@ to the app with ``register(app)``. This file only registers them, in the order `
 
 from __future__ import annotations
 
-from ilcrun.cli import continue_cmd as extend
 from ilcrun.cli import codegen, examples, export, info, learn, report, rerun, run, sweep, tune
+from ilcrun.cli import continue_cmd as extend
 from ilcrun.cli.app import app, entrypoint, main_process
 
 for _module in (run, report, sweep, rerun, extend, tune, learn, export, codegen, info, examples):

@@ -68,8 +68,8 @@ def register(app: typer.Typer) -> None:
             fail(exc, 2)
             return
         if not quiet:
-            what = gen.kind + (f" feedback, loop {gen.loop}" if gen.loop else " feedback" if gen.kind != "off"
-                               else " (feedback off: u = w)")
+            what = ("feedback off: u = w" if gen.kind == "off" else
+                    f"{gen.kind} feedback" + (f", loop {gen.loop}" if gen.loop else ""))
             lim = "none" if gen.u_limit is None else ", ".join(f"{x:g}" for x in gen.u_limit)
             say(f"wrote {output}: the C controller of {gen.label} ({what}; {gen.N} samples, dt = {gen.dt:g} s; "
                 f"{gen.n} joints, {gen.m} input{'s' if gen.m > 1 else ''}; input limits {lim}); at the trial's "

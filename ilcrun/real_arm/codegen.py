@@ -230,28 +230,26 @@ def generate_controller(result: str | Path, trial: int | None = None) -> Generat
     label = f"{got.label} of {result.name}"
     digest = hashlib.sha256(result.read_bytes()).hexdigest()
     units = ["N" if _prismatic(exp.ctrl, a) else "N m" for a in exp.ctrl.actuated]
-    head = [f"Source: {label} (sha256 {digest}), config '{exp.cfg.name or result.stem}', {N} samples, dt = {exp.dt!r} s.",
+    name = exp.cfg.name or result.stem
+    head = [f"Source: {label} (sha256 {digest}), config '{name}', {N} samples, dt = {exp.dt!r} s.",
             f"Arm: joints {', '.join(exp.ctrl.joint_names)}; actuated {', '.join(exp.ctrl.actuated)} "
             f"[{', '.join(units)}]; outputs 0 .. {p - 1}.",
             *_law_lines(exp, kind, loop),
             "Input limits: " + ("none" if u_lim is None else f"|u_i| <= {_fmt(u_lim)}") + ".",
             f"Check when generated: the generated input at the trial's logged states differs from the logged u by at "
             f"most {check:.3g} (max |u| = {float(np.max(np.abs(ulog))):.4g})."]
+    defines = [("ILC_N", str(N), "samples, k = 0 .. ILC_N - 1"), ("ILC_DT", _num(exp.dt), "s"),
+               ("ILC_NQ", str(n), "joints (q, dq, ddq)"), ("ILC_M", str(m), "inputs (u)"),
+               ("ILC_P", str(p), "outputs (ddy_prev)"),
+               ("ILC_NEEDS_DDY", str(int(needs_ddy)), "loop previous_step: the step reads y''_{k-1}"),
+               ("ILC_HAS_U_LIMIT", str(int(u_lim is not None)), "input limits (ilc_u_limit)"),
+               ("ILC_FEEDBACK_KIND", c_string(kind), "paper, pd, state or off"),
+               ("ILC_LOOP", c_string(loop), "model or previous_step (paper kind)"),
+               ("ILC_SOURCE_TRIAL", c_string(label), "the trial of the built-in feedforward table")]
     config_h = ["/* ilc_config.h: what this copy of the C controller was generated for (written by `ilcrun "
                 "codegen`; the API: ilc_controller.h).", " *"]
-    config_h += [f" * {_comment(h)}" for h in head] + [" */", "#ifndef ILC_CONFIG_H", "#define ILC_CONFIG_H", "",
-                                                        f"#define ILC_N {N}            /* samples, k = 0 .. ILC_N - 1 */",
-                                                        f"#define ILC_DT {_num(exp.dt)}        /* s */",
-                                                        f"#define ILC_NQ {n}           /* joints (q, dq, ddq) */",
-                                                        f"#define ILC_M {m}            /* inputs (u) */",
-                                                        f"#define ILC_P {p}            /* outputs (ddy_prev) */",
-                                                        f"#define ILC_NEEDS_DDY {int(needs_ddy)}    /* loop "
-                                                        "previous_step: the step reads y''_{k-1} */",
-                                                        f"#define ILC_HAS_U_LIMIT {int(u_lim is not None)}",
-                                                        f"#define ILC_FEEDBACK_KIND {c_string(kind)}",
-                                                        f"#define ILC_LOOP {c_string(loop)}",
-                                                        f"#define ILC_SOURCE_TRIAL {c_string(label)}",
-                                                        "", "#endif", ""]
+    config_h += [f" * {_comment(h)}" for h in head] + [" */", "#ifndef ILC_CONFIG_H", "#define ILC_CONFIG_H", ""]
+    config_h += [f"#define {k} {v}  /* {_comment(what)} */" for k, v, what in defines] + ["", "#endif", ""]
     files["ilc_config.h"] = "\n".join(config_h)
     files["ilc_table.c"] = (
         "/* ilc_table.c: the tables of the C controller over the trial's samples (written by `ilcrun codegen`; "
