@@ -87,7 +87,7 @@ def controller_functions(ctrl):
     compiled step is not available for this arm (the reason of :func:`~ilcrun.loop.casadi_step.compiled_for`)."""
     import casadi as ca
 
-    from ilcrun.loop.casadi_step import compiled_for, lane_params
+    from ilcrun.loop.casadi_step import compiled_for, lane_params, signals_held
     from ilcrun.loop.closed_loop import ClosedLoop
     from ilcrun.model.symbolic import SymbolicArm, frame_output
 
@@ -102,7 +102,8 @@ def controller_functions(ctrl):
     SX = ca.SX
     q, dq, y2, w, c = SX.sym("q", n), SX.sym("dq", n), SX.sym("ddy_prev", p), SX.sym("w", m), SX.sym("c", m)
     s = ca.vertcat(q, dq, y2) if lay.ns > 2 * n else ca.vertcat(q, dq)
-    _, rec = comp.step(s, w, c, ca.DM(lane_params(lane)))
+    with signals_held():
+        _, rec = comp.step(s, w, c, ca.DM(lane_params(lane)))
     f_u = ca.Function("ilc_input", [q, dq, y2, w, c], [rec[lay.rec["u"]]],
                       ["q", "dq", "ddy_prev", "w", "c"], ["u"])
     ddq = SX.sym("ddq", n)
@@ -120,7 +121,9 @@ def _generate_casadi(functions) -> dict[str, str]:
     """ilc_casadi.c / .h of the functions (casadi.CodeGenerator, with a header; casadi_real = double)."""
     import casadi as ca
 
-    with tempfile.TemporaryDirectory(prefix="ilcrun-codegen-") as tmp:
+    from ilcrun.loop.casadi_step import signals_held
+
+    with tempfile.TemporaryDirectory(prefix="ilcrun-codegen-") as tmp, signals_held():
         g = ca.CodeGenerator("ilc_casadi.c", {"with_header": True, "casadi_real": "double"})
         for f in functions:
             g.add(f)
@@ -185,6 +188,7 @@ def generate_controller(result: str | Path, trial: int | None = None) -> Generat
     the experiment rebuilt from the file (:func:`ilcrun.experiment.replay.stored_experiment`), the feedforward the
     trial applied (its ``u_ff``) as the table. Raises :class:`CodegenError` (bad input) or :class:`CodegenVerdict`."""
     from ilcrun.experiment.replay import RerunError, stored_experiment
+    from ilcrun.loop.casadi_step import signals_held
     from ilcrun.real_arm.controller import FeedbackController
     from ilcrun.real_arm.trial import TrialError, read_run_trial
 
@@ -218,9 +222,11 @@ def generate_controller(result: str | Path, trial: int | None = None) -> Generat
     if tr.y is not None and np.isfinite(np.asarray(tr.y)[:, :, 2]).all():
         Y2 = np.asarray(tr.y, dtype=float)[:, :, 2]
     else:
-        Y2 = np.asarray(f_a.map(N)(Q.T, V.T, np.asarray(tr.ddq, dtype=float).T)).T
+        with signals_held():
+            Y2 = np.asarray(f_a.map(N)(Q.T, V.T, np.asarray(tr.ddq, dtype=float).T)).T
     Y2p = np.vstack([np.zeros((1, p)), Y2[:-1]])
-    U = np.asarray(f_u.map(N)(Q.T, V.T, Y2p.T, w.T, c.T)).T
+    with signals_held():   # inside CasADi a Ctrl-C would be swallowed: held, then delivered
+        U = np.asarray(f_u.map(N)(Q.T, V.T, Y2p.T, w.T, c.T)).T
     ulog = np.asarray(tr.u, dtype=float)
     check = float(np.max(np.abs(U - ulog)))
     noise = getattr(exp.cfg, "noise", None) is not None
