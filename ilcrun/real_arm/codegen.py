@@ -268,11 +268,14 @@ def generate_controller(result: str | Path, trial: int | None = None) -> Generat
         + _names("ilc_joint_names", exp.ctrl.joint_names, "ILC_NQ")
         + _names("ilc_actuated_names", exp.ctrl.actuated, "ILC_M"))
     notes = []
+    umax = float(np.max(np.abs(ulog)))
+    if not noise and not check <= 1e-9 * max(1.0, umax):
+        notes.append("the difference is above rounding (1e-9 max(1, max |u|)): the logged u of this trial is not the "
+                     "controller's input at the logged states (another loop, delays or a damaged file?)")
     if noise:
         notes.append("the run had measurement noise: the logged u saw it, the controller (reading q, q') does not, so "
                      "the replay differs by the noise's effect")
-    return GeneratedController(files, label, kind, loop, N, float(exp.dt), n, m, p, u_lim, check,
-                               float(np.max(np.abs(ulog))), noise, notes)
+    return GeneratedController(files, label, kind, loop, N, float(exp.dt), n, m, p, u_lim, check, umax, noise, notes)
 
 
 def _prismatic(arm, name: str) -> bool:
