@@ -21,12 +21,9 @@ from conftest import ROOT, short_raw
 
 CC = shutil.which("cc")
 MAKE = shutil.which("make")
-pytestmark = [
-    pytest.mark.process,
-    pytest.mark.skipif(CC is None or MAKE is None,
-                       reason=f"no {'C compiler (cc)' if CC is None else 'make'} on PATH: the generated C controller "
-                              "cannot be built on this machine"),
-]
+needs_cc = pytest.mark.skipif(CC is None or MAKE is None,
+                              reason=f"no {'C compiler (cc)' if CC is None else 'make'} on PATH: the generated C "
+                                     "controller cannot be built on this machine")
 ENV = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 SHORT = {"horizon": 0.5, "dt": 0.01, "reference.tf": 0.4, "simulation.backend": "pinocchio"}
 ARIMOTO = {"controller.feedforward.rule": "arimoto", "controller.feedforward.upsilon": [1.0, 0.1]}
@@ -112,6 +109,8 @@ def paper_model(lab):
 
 
 # ------------------------------------------------------------------------------------------------ replay
+@pytest.mark.process
+@needs_cc
 @pytest.mark.parametrize("case", list(CASES))
 def test_replay_of_a_simulated_trial_reproduces_the_logged_input(case, lab):
     """The C controller's u at every sample of a simulated trial (Pinocchio backend) equals the logged u to 1e-9 of
@@ -134,6 +133,8 @@ def test_replay_of_a_simulated_trial_reproduces_the_logged_input(case, lab):
         assert f"#define ILC_NEEDS_DDY {int(loop == 'previous_step')}" in config
 
 
+@pytest.mark.process
+@needs_cc
 def test_replay_measures_a_difference_and_takes_a_table(paper_model):
     """The reported difference is the logged u's: a logged u moved by 1e-3 at one sample is reported as 1e-3; the
     CSV of another trial is refused against the table built in, and replayed with --csv-feedforward (the table
@@ -170,6 +171,8 @@ def _cell(lines: list[str], row: int, col: int, value: str) -> list[str]:
     return lines[:row] + [",".join(cells)] + lines[row + 1:]
 
 
+@pytest.mark.process
+@needs_cc
 def test_hostile_csvs_are_one_line_and_a_nonzero_exit(paper_model):
     """A trial of another arm (other joint names), another length, a cell that is not a plain decimal number, a
     missing column, another time grid, a missing file: replay prints one line on stderr, nothing on stdout, exit 2."""
@@ -226,6 +229,8 @@ int main(void) {
 """
 
 
+@pytest.mark.process
+@needs_cc
 def test_the_c_api_from_a_program_linked_as_documented(lab, tmp_path):
     """A loop program compiled with -I DIR and linked with DIR/libilc_controller.a -lm (the docs' line): the step
     refuses a sample outside the trial, a NaN state, q'' before any sample, a missing y''_{k-1} with previous_step,
@@ -244,6 +249,8 @@ def test_the_c_api_from_a_program_linked_as_documented(lab, tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------ the command
+@pytest.mark.process
+@needs_cc
 def test_bad_command_input_is_one_line_exit_2_and_nothing_is_overwritten(paper_model, tmp_path):
     _, run, _, folder = paper_model
     kept = tmp_path / "kept"
@@ -276,3 +283,58 @@ def test_bad_command_input_is_one_line_exit_2_and_nothing_is_overwritten(paper_m
     proc = ilcrun("codegen", "--help")
     for word in ("--trial", "--force", "replay", "max_abs_diff", "us_per_call", "Makefile", "previous_step"):
         assert word in proc.stdout, word
+
+
+# ------------------------------------------------------------------------------------------------ no compiler needed
+def _controller(changes: dict):
+    from ilcrun.config import config_from_dict
+    from ilcrun.experiment.experiment import Experiment
+    from ilcrun.real_arm import FeedbackController
+
+    raw = short_raw(**{**SHORT, **changes})
+    raw["disturbances"] = []
+    raw["evaluation"] = False
+    exp = Experiment(config_from_dict(raw))
+    rng = np.random.default_rng(7)
+    return exp, FeedbackController(exp, rng.uniform(-1, 1, (exp.N, exp.ctrl.m))), rng
+
+
+@pytest.mark.slow  # a CasADi build and self-check per case: seconds on a loaded machine
+@pytest.mark.parametrize("case", ["paper_model", "paper_previous_step_frame_ddq", "pd_limited"])
+def test_the_generated_functions_are_the_python_controller(case):
+    """ilc_input at random states, y''_{k-1} and samples equals FeedbackController.compute_input (the core's Pinocchio
+    step) to 1e-12 of |u|, the limit included; ilc_output_acc equals J q'' + J' q' of the output's own evaluate."""
+    from ilcrun.real_arm.codegen import controller_functions
+
+    exp, ctrl, rng = _controller(CASES[case])
+    f_u, f_a = controller_functions(ctrl)
+    c = ctrl.loop.reference_terms(0)
+    n, p = exp.ctrl.n, exp.output.p
+    clipped = 0
+    for k in rng.integers(0, exp.N, 12):
+        q = exp.q0 + rng.uniform(-0.4, 0.4, n)
+        dq, y2, ddq = rng.uniform(-1, 1, n), rng.uniform(-1, 1, p), rng.uniform(-2, 2, n)
+        ctrl.reset()
+        want = ctrl.compute_input(k * exp.dt, q, dq, ddy_prev=y2)
+        got = np.asarray(f_u(q, dq, y2, ctrl._w[k], c[k])).ravel()
+        assert np.abs(got - want).max() <= 1e-12 * max(1.0, np.abs(want).max()), (case, k, got, want)
+        clipped += bool(np.isclose(np.abs(want), LIMIT).any())
+        _, J, Jdv = exp.output.evaluate(exp.ctrl, q, dq)
+        ref = np.asarray(J) @ ddq + (0.0 if Jdv is None else np.asarray(Jdv))
+        assert np.allclose(np.asarray(f_a(q, dq, ddq)).ravel(), ref, rtol=1e-12, atol=1e-12)
+    if case == "pd_limited":
+        assert clipped  # some of the random states saturate the input
+
+
+def test_c_string_literals_read_back():
+    """Joint names become C string literals whose escapes decode to the same UTF-8 text (read back with Python's
+    own parser of the same octal escapes)."""
+    import ast
+
+    from ilcrun.real_arm.codegen import c_string
+
+    for name in ['shoulder', 'a"b', "back\\slash", "tri??/graph", "comma,name", "é-joint", "new\nline", "*/"]:
+        lit = c_string(name)
+        assert lit.startswith('"') and lit.endswith('"') and all(32 <= ord(ch) < 127 for ch in lit)
+        assert "??" not in lit   # no trigraph
+        assert ast.literal_eval("b" + lit).decode("utf-8") == name
