@@ -296,7 +296,8 @@ def _controller(changes: dict):
     raw["evaluation"] = False
     exp = Experiment(config_from_dict(raw))
     rng = np.random.default_rng(7)
-    return exp, FeedbackController(exp, rng.uniform(-1, 1, (exp.N, exp.ctrl.m))), rng
+    w = rng.uniform(-1, 1, (exp.N, exp.ctrl.m))
+    return exp, w, FeedbackController(exp, w), rng
 
 
 @pytest.mark.slow  # a CasADi build and self-check per case: seconds on a loaded machine
@@ -306,7 +307,7 @@ def test_the_generated_functions_are_the_python_controller(case):
     step) to 1e-12 of |u|, the limit included; ilc_output_acc equals J q'' + J' q' of the output's own evaluate."""
     from ilcrun.real_arm.codegen import controller_functions
 
-    exp, ctrl, rng = _controller(CASES[case])
+    exp, w, ctrl, rng = _controller(CASES[case])
     f_u, f_a = controller_functions(ctrl)
     c = ctrl.loop.reference_terms(0)
     n, p = exp.ctrl.n, exp.output.p
@@ -316,7 +317,7 @@ def test_the_generated_functions_are_the_python_controller(case):
         dq, y2, ddq = rng.uniform(-1, 1, n), rng.uniform(-1, 1, p), rng.uniform(-2, 2, n)
         ctrl.reset()
         want = ctrl.compute_input(k * exp.dt, q, dq, ddy_prev=y2)
-        got = np.asarray(f_u(q, dq, y2, ctrl._w[k], c[k])).ravel()
+        got = np.asarray(f_u(q, dq, y2, w[k], c[k])).ravel()
         assert np.abs(got - want).max() <= 1e-12 * max(1.0, np.abs(want).max()), (case, k, got, want)
         clipped += bool(np.isclose(np.abs(want), LIMIT).any())
         _, J, Jdv = exp.output.evaluate(exp.ctrl, q, dq)
