@@ -134,7 +134,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         ys = r["us_per_call_repeats"]
-        print(f"| {r['arm']} | {r['case']} | {r['samples']} | {r['max_abs_diff']:.1e} | "
+        case = r["case"].replace("|", "\\|")   # a Markdown table cell
+        print(f"| {r['arm']} | {case} | {r['samples']} | {r['max_abs_diff']:.1e} | "
               f"{r['max_abs_diff_relative']:.1e} | {r['us_per_call']:.2f} ({min(ys):.2f}-{max(ys):.2f}) | "
               f"{r['python_compute_input_median_us']:.1f} |")
     print(f"({REPEATS} replays each; {cc_version}; 1-minute load average {load0:.1f} before, {load1:.1f} after, on "
