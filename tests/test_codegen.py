@@ -19,6 +19,8 @@ import pytest
 import yaml
 from conftest import ROOT, short_raw
 
+from ilcrun.real_arm.codegen import FILES
+
 CC = shutil.which("cc")
 MAKE = shutil.which("make")
 needs_cc = pytest.mark.skipif(CC is None or MAKE is None,
@@ -279,6 +281,16 @@ def test_bad_command_input_is_one_line_exit_2_and_nothing_is_overwritten(paper_m
     proc = ilcrun("codegen", run, "-o", kept, "--force", "-q")
     assert proc.stdout == "" and (kept / "notes.txt").read_text() == "notes\n"
     assert (kept / "ilc_table.c").read_text() != "mine\n" and (kept / "Makefile").is_file()
+    # an empty folder is written into; --force never replaces what is not a regular file
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    ilcrun("codegen", run, "-o", empty, "-q")
+    assert sorted(p.name for p in empty.iterdir()) == sorted(FILES)
+    (kept / "Makefile").unlink()
+    (kept / "Makefile").mkdir()
+    proc = ilcrun("codegen", run, "-o", kept, "--force", check=False)
+    assert proc.returncode == 2 and len(proc.stderr.splitlines()) == 1 and "is a directory" in proc.stderr, proc.stderr
+    assert (kept / "Makefile").is_dir() and (kept / "notes.txt").read_text() == "notes\n"
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]   # no staging folder left behind
     proc = ilcrun("codegen", "--help")
     for word in ("--trial", "--force", "replay", "max_abs_diff", "us_per_call", "Makefile", "previous_step"):
