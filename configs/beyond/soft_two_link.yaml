@@ -2,10 +2,10 @@
 # tip orientation to pi/4. Every rest-to-rest motion to pi/4 crosses det D(x) = 0 (D = -m2 l1 a2 cos q2 / det M is
 # zero where the quasi-static elbow passes -pi/2), the target pose is open-loop unstable, and no constant feedback
 # scale of the paper's law stabilises the whole path (each sign of Gamma_fb stabilises only one side of the
-# crossing); the paper's gains (6) need D^-1, so the relative degree is lost in trial 0.
+# crossing); the paper's gains (6) need D^-1, so the paper's law cannot follow this motion.
 # Measured by `ilcrun info configs/beyond/soft_two_link.yaml` (the diagnosis lines and problems: where D crosses
-# zero, the final pose's eigenvalues and zeros, which feedback kind holds the path) and `ilcrun certify
-# configs/beyond/soft_two_link.yaml` (exit 1: relative degree lost, with the diagnosis). The controller section
+# zero, the final pose's eigenvalues and zeros, which feedback kind holds the path) and by
+# `ilcrun certify configs/beyond/soft_two_link.yaml` (exit 1, with the diagnosis). The controller section
 # below is configs/two_link.yaml's, the starting point of `ilcrun tune`.
 name: soft_two_link
 robot:
