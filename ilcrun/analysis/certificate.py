@@ -72,7 +72,7 @@ def pointwise_factors(law, D: np.ndarray, D_plant: np.ndarray | None = None) -> 
 
 def spectral_radius(tm: TrialMap, tol: float = 1e-6, max_restarts: int = 12) -> tuple[float, str]:
     """rho(T) by ARPACK (largest magnitude, several Ritz values); returns (rho, how)."""
-    from scipy.sparse.linalg import ArpackNoConvergence, eigs
+    from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, eigs
 
     n = tm.N * tm.m
     rng = np.random.default_rng(0)
@@ -85,6 +85,8 @@ def spectral_radius(tm: TrialMap, tol: float = 1e-6, max_restarts: int = 12) -> 
         if len(exc.eigenvalues):
             return float(np.max(np.abs(exc.eigenvalues))), "ARPACK eigs, not converged (a highly non-normal map)"
         return float("nan"), "ARPACK eigs, not converged (a highly non-normal map)"
+    except ArpackError as exc:  # e.g. -9 "starting vector is zero" (T v0 = 0: every sample saturated), -9999
+        return float("nan"), f"ARPACK eigs, failed ({' '.join(str(exc).split())})"
 
 
 def norm_power(tm: TrialMap, power: int, v: np.ndarray, iters: int = 4) -> tuple[float, np.ndarray]:
@@ -120,6 +122,8 @@ class Certificate:
         if self.verdict == "diverges" and not np.isfinite(self.spectral_radius):
             return f"diverges: {'; '.join(self.notes)}"
         if self.verdict == "not certified" and not np.isfinite(self.spectral_radius):  # a rule it does not linearise
+            if not any("linearises the paper's" in n for n in self.notes):
+                return f"not certified: {self.explanation()}"
             return (
                 "not certified: no spectral radius (the certificate linearises the paper's and the arimoto update only)"
             )
@@ -144,6 +148,16 @@ class Certificate:
             return (f"rho < 1, but an input perturbation can grow {self.growth:.3g}x within {self.growth_iterations} "
                     f"iterations (limit {GROWTH_LIMIT:g})")
         return "; ".join(self.notes) or "diverges"
+
+
+def not_computable(problem: ILCProblem, ro, about: str, why: str, iterations: int | None = None) -> Certificate:
+    """The verdict "not certified" when the trial map's linearisation fails numerically (``why``: the error, one
+    line): a verdict about this trial (exit 1), not bad input."""
+    J = int(iterations if iterations is not None else problem.iterations) or 1
+    note = (f"not certified: the trial map about {about or 'this trial'} is not computable ({why}); its states, "
+            "inputs or the law's numbers are too extreme to linearise")
+    nan = float("nan")
+    return Certificate("not certified", nan, nan, nan, J, len(ro.t), problem.dt, about, notes=[note])
 
 
 def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: int | None = None, about: str = "",
@@ -219,6 +233,12 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
                 f"{curve[-1][0]} iterations (an estimate, not a bound)")
     if how not in ("ARPACK eigs", "exact"):
         notes.append(f"spectral radius from {how}")
+    if not (np.isfinite(rho) and np.isfinite(growth) and np.isfinite(smax)):
+        notes.append(f"not certified: the trial map's norms are not finite numbers (spectral radius {rho!r}, "
+                     f"||T|| {smax!r}, growth {growth!r}; {how}): the linearisation about {about or 'this trial'} "
+                     "is numerically unusable (input limits saturating every sample, extreme states or gains)")
+        return Certificate("not certified", float("nan"), float(smax), float(growth), J_seen, N, problem.dt, about,
+                           np.array(curve, dtype=float), notes)
     if rho >= 1.0:
         notes.append(f"spectral radius {rho:.4g} >= 1: some input direction is amplified every trial"
                      if how in ("ARPACK eigs", "exact") else

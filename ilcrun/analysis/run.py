@@ -67,8 +67,10 @@ def certify_config(problem: ILCProblem) -> tuple[RunAnalysis, object]:
         rep, problems = None, [numeric_problem("stability report", exc)]
     try:
         cert = _certify_trial0(problem, ro, w, rep, problems)
-    except NUMERIC_ERRORS as exc:
-        raise IlcrunError(numeric_problem("certificate", exc)) from None
+    except NUMERIC_ERRORS as exc:  # a verdict about trial 0 (exit 1), not bad input
+        from ilcrun.analysis.certificate import not_computable
+
+        cert = not_computable(problem, ro, "trial 0", " ".join(f"{type(exc).__name__}: {exc}".split()))
     return RunAnalysis(rep, cert, [pointwise_factors(problem.law, ro.D, ro.D_plant)], problems), ro
 
 

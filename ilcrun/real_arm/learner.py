@@ -321,8 +321,10 @@ class Learner:
         try:
             return certify(self.exp.problem, ro, np.asarray(trial.u_ff, dtype=float), rep, about=trial.source,
                            equilibrium_problem="; ".join(problems))
-        except NUMERIC_ERRORS as exc:
-            raise IlcrunError(numeric_problem("certificate", exc)) from None
+        except NUMERIC_ERRORS as exc:  # a verdict about this trial (exit 1), not bad input
+            from ilcrun.analysis.certificate import not_computable
+
+            return not_computable(self.exp.problem, ro, trial.source, " ".join(f"{type(exc).__name__}: {exc}".split()))
 
     # -------------------------------------------------------------- files
     def write_feedforward(self, w: np.ndarray, path: str | Path) -> None:
