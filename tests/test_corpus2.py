@@ -96,3 +96,86 @@ def test_input_limits_saturating_every_sample_certify_without_a_traceback(tmp_pa
     assert r.exit_code == 0 and r.exception is None, (r.output, repr(r.exception))
     with h5py.File(tmp_path / "out.h5", "r") as f:
         assert f.attrs["status"] == "complete"
+
+
+# ------------------------------------------------------------------------------------------------ one target, two writers
+def test_a_second_writer_of_a_live_writers_target_is_refused(setup, tmp_path, monkeypatch):
+    """run, continue and sweep refuse a target another live process is writing (its run folder names its pid)."""
+    import os
+
+    tmp, cfg, out, good = setup
+    monkeypatch.chdir(tmp_path)
+    other = os.getppid()   # a live process that is not this one
+    for name in ("R.h5", "S.h5"):
+        (tmp_path / f".{name}.{other}.run").mkdir()
+    src = tmp_path / "R.h5"
+    src.write_bytes(out.read_bytes())
+    before = src.read_bytes()
+    for args in (["run", str(cfg), "-o", "R.h5", "--force", "-q"],
+                 ["continue", "R.h5", "-n", "1", "-o", "R.h5", "--force", "-q"]):
+        text = one_line(runner.invoke(app, args), 2)
+        assert f"R.h5: another ilcrun process (pid {other}) is writing this result file" in text, text
+        assert src.read_bytes() == before
+    sw = tmp_path / "sw.yaml"
+    sw.write_text(yaml.safe_dump({"base": str(cfg), "axes": {"controller.epsilon": [0.3, 0.5]}, "store": "summary"}))
+    text = one_line(runner.invoke(app, ["sweep", str(sw), "-o", "S.h5", "-q"]), 2)
+    assert f"S.h5: another ilcrun process (pid {other}) is writing this result file" in text, text
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([".R.h5.%d.run" % other, ".S.h5.%d.run" % other,
+                                                                 "R.h5", "sw.yaml"])
+
+
+def test_continue_onto_its_source_keeps_a_result_that_replaced_the_source_meanwhile(setup, tmp_path):
+    """Two `continue R.h5 -o R.h5 --force` at once: the one that finishes second read the original, so it must not
+    replace the other's finished result; its own is kept under its temporary name, named in one line."""
+    from ilcrun.experiment.extend import continue_run
+    from ilcrun.results.durable import PlacementRefused
+
+    tmp, cfg, out, good = setup
+    src = tmp_path / "R.h5"
+    src.write_bytes(out.read_bytes())
+    theirs = tmp_path / "theirs.h5"
+    theirs.write_bytes(out.read_bytes() + b"")   # another process's finished result, placed while ours runs
+    done = []
+
+    def meanwhile(kind, j, ro):
+        if not done:
+            os_replace(theirs, src)
+            done.append(1)
+
+    import os
+    os_replace = os.replace
+    with pytest.raises(PlacementRefused) as exc:
+        continue_run(src, 1, src, force=True, on_rollout=meanwhile)
+    assert exc.value.kept.is_file() and exc.value.kept != src
+    assert not theirs.exists() and src.is_file()      # theirs is in place, not replaced
+    assert str(src) in str(exc.value)
+
+
+@pytest.mark.process
+def test_two_concurrent_continues_onto_one_file_never_drop_the_longer_result(tmp_path):
+    """The corpus's data loss: `continue R.h5 -n 200 -o R.h5 --force` and, while it runs, `-n 1` onto the same file.
+    The second is refused (exit 2, one line); R.h5 ends with the 200 new trials."""
+    import subprocess
+    import sys
+    import time
+
+    from conftest import ROOT
+
+    raw = _raw(**{"controller.feedforward.enabled": False})
+    raw["robot"]["urdf"] = str(ROOT / "robots" / "two_link.urdf")
+    cfg = _config(tmp_path, raw)
+    cmd = [sys.executable, "-m", "ilcrun"]
+    subprocess.run(cmd + ["run", str(cfg), "-o", "R.h5", "-q"], cwd=tmp_path, check=True)
+    first = subprocess.Popen(cmd + ["continue", "R.h5", "-n", "200", "-o", "R.h5", "--force", "-q"], cwd=tmp_path,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".R.h5.*.run")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    second = subprocess.run(cmd + ["continue", "R.h5", "-n", "1", "-o", "R.h5", "--force", "-q"], cwd=tmp_path,
+                            capture_output=True, text=True)
+    out, err = first.communicate(timeout=600)
+    assert first.returncode == 0, err
+    assert second.returncode == 2, second.stderr
+    assert len(second.stderr.strip().splitlines()) == 1 and "is writing this result file" in second.stderr
+    with h5py.File(tmp_path / "R.h5", "r") as f:
+        assert len(f["iterations"]) == 203 and f.attrs["status"] == "complete"

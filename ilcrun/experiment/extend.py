@@ -89,12 +89,17 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
     if replace_original and not force:
         raise ContinueError(f"{out}: is the run being continued; use --force to replace it with the longer run once "
                             "that has finished, or choose another -o")
+    from ilcrun.results import durable as journal
+
+    source_identity = journal.identity(path)  # before reading: a replace of it meanwhile is seen at placement
     J = _check_source(path, n)
     with tempfile.TemporaryDirectory(prefix="ilcrun-continue-") as tmp:
         exp = stored_experiment(path, Path(tmp), {"iterations": J + int(n)})
         with RunFile(path) as run:  # the stored trials, bit for bit: the trial loop's start
             start = [Rollout(**run.rollout_fields(j, exp.y_d)) for j in range(J)]
         writer = ResultWriter(out, force=force, protect=[] if replace_original else [path])
+        if replace_original:  # replace the original only if it is still the file read (another continue onto it
+            writer.replace_if = source_identity  # may have finished meanwhile: its result is kept)
         with writer:
             assert writer.f is not None  # the header piece, open until write_header
             writer.f.attrs[N.ATTR_CONTINUED_FROM] = str(path)

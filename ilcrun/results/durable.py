@@ -365,6 +365,28 @@ def leftovers(target: Path) -> list[Path]:
     return sorted(out, key=lambda p: os.lstat(p).st_mtime_ns)
 
 
+class TargetBusy(OutputExistsError):
+    """Another live process is writing the same result file (two ``continue R.h5 -o R.h5 --force`` at once)."""
+
+
+def check_sole_writer(target: Path, folder: Path | None) -> None:
+    """Refuse when another live process has a run folder of ``target`` (it is writing the same file). Called after
+    this writer's own ``folder`` exists, so of two writers started at once at least one sees the other: never both
+    go on and the later one silently replaces the earlier's finished result."""
+    target = Path(target)
+    prefix = f".{target.name}."
+    try:
+        entries = list(target.parent.iterdir())
+    except OSError:
+        return
+    for p in entries:
+        pid = _owner(p.name, prefix, RUN_SUFFIX)
+        if pid is None or pid == os.getpid() or p == folder or not p.is_dir() or not alive(pid):
+            continue
+        raise TargetBusy(f"{target}: another ilcrun process (pid {pid}) is writing this result file (its run folder "
+                         f"{p.name}); wait for it to finish or choose another -o")
+
+
 def useful_leftovers(target: Path, pattern: str) -> list[Path]:
     """:func:`leftovers` that hold pieces matching ``pattern`` (e.g. ``iter_*.h5``); the others held nothing that
     had finished (killed before the first piece) and are removed."""

@@ -312,9 +312,11 @@ class ResultWriter:
         self.protect = [Path(p) for p in protect if p is not None]
         self.resume = resume
         self.own: tuple[int, int] | None = None   # an earlier incomplete result of a resumed run: may be replaced
+        self.replace_if: tuple[int, int] | None = None  # finished: replace the target only if it is still this file
         self.leftovers = journal.useful_leftovers(self.path, "iter_*.h5")
         if not resume or not self._placed_by_leftover():
             check_target(self.path, force, self.protect)
+        journal.check_sole_writer(self.path, None)  # before any work; again once this writer's folder exists
         prepare_folder(
             self.path
         )  # the folder must exist (or be creatable) and take a new file: fail here, before any work
@@ -342,6 +344,12 @@ class ResultWriter:
     def __enter__(self) -> "ResultWriter":
         self.folder.mkdir()
         journal.fsync_dir(self.folder.parent)
+        try:
+            journal.check_sole_writer(self.path, self.folder)
+        except journal.TargetBusy:
+            journal.remove_tree(self.folder)
+            journal.release(self.folder)
+            raise
         for p in self._takeover:
             journal.link_or_copy(p, self.folder / p.name)
         journal.fsync_dir(self.folder)
@@ -561,7 +569,11 @@ class ResultWriter:
         write_rule_summary(s, result, saturation)
 
     def _place(self, allow_force: bool) -> bool:
-        ok = journal.place(self.tmp, self.path, force=self.force and allow_force, own=self.own, protect=self.protect)
+        if allow_force and self.replace_if is not None:
+            ok = journal.place(self.tmp, self.path, own=self.replace_if, protect=self.protect)
+        else:
+            ok = journal.place(self.tmp, self.path, force=self.force and allow_force, own=self.own,
+                               protect=self.protect)
         self.final_path = self.path if ok else self.tmp
         self.refused = not ok
         return ok

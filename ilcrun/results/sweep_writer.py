@@ -240,6 +240,7 @@ class SweepWriter:
             )
         if force:
             journal.check_replaceable(self.path, protect=self.protect)
+        journal.check_sole_writer(self.path, None)  # before any work; again once this writer's folder exists
         prepare_folder(self.path)
         self.folder = journal.run_folder(self.path)
         self.tmp = journal.tmp_for(self.folder)
@@ -288,6 +289,12 @@ class SweepWriter:
     def __enter__(self) -> "SweepWriter":
         self.folder.mkdir()
         journal.fsync_dir(self.folder.parent)
+        try:
+            journal.check_sole_writer(self.path, self.folder)
+        except journal.TargetBusy:
+            journal.remove_tree(self.folder)
+            journal.release(self.folder)
+            raise
         journal.atomic_json(
             self.folder / "meta.json",
             {
