@@ -179,3 +179,120 @@ def test_two_concurrent_continues_onto_one_file_never_drop_the_longer_result(tmp
     assert len(second.stderr.strip().splitlines()) == 1 and "is writing this result file" in second.stderr
     with h5py.File(tmp_path / "R.h5", "r") as f:
         assert len(f["iterations"]) == 203 and f.attrs["status"] == "complete"
+
+
+# ------------------------------------------------------------------------------------------------ CSV readers
+def _ref_csv(path, t, cols: dict, t_scale=1.0):
+    names = ["t"] + list(cols)
+    rows = np.column_stack([t * t_scale] + list(cols.values()))
+    path.write_text(",".join(names) + "\n" + "\n".join(",".join(f"{x:.17g}" for x in r) for r in rows) + "\n")
+
+
+def _ref_raw(tmp, path="ref.csv"):
+    raw = short_raw()
+    raw["reference"] = {"kind": "file", "path": path}
+    return raw
+
+
+@pytest.mark.parametrize("cell", ["1_0", "\u0661", "\u0661.5", "0x1", "\uff11"])
+def test_one_number_format_for_references_and_measured_trials(setup, tmp_path, cell):
+    """`1_0` (Python's float reads 10), Arabic-Indic and full-width digits (float reads 1): refused by the measured-trial
+    reader exactly as by the reference reader (one parser), naming the file, the line and the column."""
+    tmp, cfg, out, good = setup
+    bad = _edit_cell(good, tmp_path / "trial.csv", 3, "q_shoulder", cell)
+    text = one_line(runner.invoke(app, ["learn", str(cfg), str(bad), "-o", str(tmp_path / "n.csv")]), 2)
+    assert f"{bad}: line 4: column 'q_shoulder': '{cell}' is not a number (ASCII digits" in text, text
+    assert not (tmp_path / "n.csv").exists()
+    t = np.linspace(0, 2, 101)
+    _ref_csv(tmp_path / "ref.csv", t, {"y": 0.1 * np.sin(t) ** 2})
+    lines = (tmp_path / "ref.csv").read_text().splitlines()
+    lines[3] = lines[3].split(",")[0] + "," + cell
+    (tmp_path / "ref.csv").write_text("\n".join(lines) + "\n")
+    cfgr = _config(tmp_path, _ref_raw(tmp_path), "ref.yaml")
+    text = one_line(runner.invoke(app, ["run", str(cfgr), "-q", "-o", str(tmp_path / "x.h5")]), 2)
+    assert f"data line 3: '{cell}' is not a number (ASCII digits" in text, text
+
+
+def test_joint_names_with_commas_and_quotes_round_trip_through_the_csv_header(tmp_path):
+    from types import SimpleNamespace
+
+    from ilcrun.real_arm.trial import read_csv, trial_csv_text
+
+    joints, act = ["sh,oulder", 'el"bow'], ["sh,oulder"]
+    N = 4
+    ro = SimpleNamespace(t=np.arange(N) * 0.1, q=np.ones((N, 2)), dq=np.zeros((N, 2)), ddq=np.zeros((N, 2)),
+                         u=np.full((N, 1), 2.0), u_ff=np.full((N, 1), 3.0), y=None)
+    p = tmp_path / "t.csv"
+    p.write_text(trial_csv_text(ro, joints, act, with_y=False))
+    cols, data = read_csv(p)
+    assert cols == ["t", "q_sh,oulder", 'q_el"bow', "dq_sh,oulder", 'dq_el"bow', "ddq_sh,oulder", 'ddq_el"bow',
+                    "u_sh,oulder", "u_ff_sh,oulder"]
+    assert data.shape == (N, 9) and np.all(data[:, 1] == 1.0) and np.all(data[:, 8] == 3.0)
+
+
+def _two_actuated(tmp, name_b="ff_shoulder"):
+    from conftest import ROOT
+
+    urdf = (ROOT / "robots" / "two_link.urdf").read_text().replace('"elbow"', f'"{name_b}"')
+    (tmp / "amb.urdf").write_text(urdf)
+    raw = _raw(**{"robot.actuated": ["shoulder", name_b], "output.C": [[1, 1], [0, 1]]})
+    raw["robot"]["urdf"] = "amb.urdf"
+    return _config(tmp, raw, "amb.yaml")
+
+
+def test_joint_names_whose_columns_collide_are_refused(setup, tmp_path):
+    """Joints `shoulder` and `ff_shoulder`, both actuated: `u_ff_shoulder` is u of one and u_ff of the other; the
+    reader read the wrong column. Refused in one line naming the column and the joints."""
+    tmp, cfg, out, good = setup
+    cfg2 = _two_actuated(tmp_path)
+    header = "t,q_shoulder,q_ff_shoulder,dq_shoulder,dq_ff_shoulder,u_shoulder,u_ff_shoulder,u_ff_ff_shoulder\n"
+    trial = tmp_path / "trial.csv"
+    trial.write_text(header + "".join(",".join(["0.0"] * 8) + "\n" for _ in range(51)))
+    text = one_line(runner.invoke(app, ["learn", str(cfg2), str(trial), "-o", str(tmp_path / "n.csv")]), 2)
+    assert "the CSV column 'u_ff_shoulder' would name two signals" in text and "'ff_shoulder'" in text, text
+
+
+def test_readers_refuse_the_wrong_kind_of_csv(setup, tmp_path):
+    """A measured-trial CSV as a feedforward, a feedforward as a measured trial, a measured trial as a reference:
+    one line naming the column and the kind the file is."""
+    from ilcrun.real_arm import Learner, TrialError
+
+    tmp, cfg, out, good = setup
+    learner = Learner.from_config(cfg)
+    with pytest.raises(TrialError, match="column 'q_shoulder' is not a column of a feedforward file .*the one of a "
+                                         "measured trial CSV"):
+        learner.read_feedforward(good)
+    ff = tmp_path / "ff.csv"
+    r = runner.invoke(app, ["learn", str(cfg), str(good), "-o", str(ff)])
+    assert r.exit_code == 0, r.output
+    assert learner.read_feedforward(ff).shape == (51, 1)
+    text = one_line(runner.invoke(app, ["learn", str(cfg), str(ff), "-o", str(tmp_path / "n.csv")]), 2)
+    assert "column 'q_shoulder' [rad] is missing" in text and "the one of a feedforward CSV" in text, text
+    raw = _ref_raw(tmp_path, str(good))
+    raw.update(horizon=0.5, dt=0.01)
+    raw["disturbances"] = []
+    text = one_line(runner.invoke(app, ["run", str(_config(tmp_path, raw, "r.yaml")), "-q", "-o",
+                                        str(tmp_path / "x.h5")]), 2)
+    assert "unknown column 'q_shoulder'" in text and "the one of a measured trial CSV" in text, text
+
+
+@pytest.mark.parametrize("case,pattern", [
+    ("y and y0", "columns 'y' and 'y0' both given; for p = 1 they are the same output, give one of them"),
+    ("t in ms", "column t runs to 2000 but the horizon is 2 s: a time column in milliseconds?"),
+    ("all in ms", "median step 20 s over 2000 s (horizon 2000 s): a time column in milliseconds?"),
+])
+def test_ambiguous_or_unit_suspicious_reference_columns_are_named(tmp_path, case, pattern):
+    t = np.linspace(0, 2, 101)
+    y = 0.1 * np.sin(np.pi * t / 2) ** 2
+    raw = _ref_raw(tmp_path)
+    if case == "y and y0":
+        _ref_csv(tmp_path / "ref.csv", t, {"y": y, "y0": y})
+    elif case == "t in ms":
+        _ref_csv(tmp_path / "ref.csv", t, {"y": y}, t_scale=1000.0)
+    else:
+        _ref_csv(tmp_path / "ref.csv", t, {"y": y}, t_scale=1000.0)
+        raw.update(horizon=2000.0, dt=1.0)
+        raw["disturbances"] = []
+    text = one_line(runner.invoke(app, ["run", str(_config(tmp_path, raw, "r.yaml")), "-q", "-o",
+                                        str(tmp_path / "x.h5")]), 2)
+    assert pattern in text, text

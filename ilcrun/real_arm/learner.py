@@ -335,6 +335,12 @@ class Learner:
         """A feedforward CSV written by :meth:`write_feedforward` (``ilcrun learn``), checked against the grid."""
         cols, data = read_csv(Path(path))
         need = ["t"] + [f"u_ff_{a}" for a in self.actuated]
+        from ilcrun.reference.csv_text import kind_hint
+
+        for c in cols:
+            if c not in need:
+                raise TrialError(f"{path}: column '{c}' is not a column of a feedforward file (its columns: "
+                                 f"{', '.join(need)}){kind_hint(cols, 'feedforward')}")
         for c in need:
             if c not in cols:
                 raise TrialError(

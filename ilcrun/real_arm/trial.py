@@ -15,6 +15,9 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 
 from ilcrun.errors import IlcrunError
+from ilcrun.reference.csv_text import cells as csv_cells
+from ilcrun.reference.csv_text import header_line, kind_hint
+from ilcrun.reference.csv_text import number as csv_number
 
 
 class HasExperiment(Protocol):
@@ -81,6 +84,7 @@ def csv_columns(exp) -> dict:
         [f"u_ff_{a}" for a in act]
     p = exp.output.p
     opt = [f"ddq_{j}" for j in joints] + [f"{pre}y_{i}" for pre in ("", "d", "dd") for i in range(p)]
+    check_column_names(ctrl, req + opt)
     units = {"t": "s"}
     for j in joints:
         units[f"q_{j}"], units[f"dq_{j}"], units[f"ddq_{j}"] = unit_q[j], f"{unit_q[j]}/s", f"{unit_q[j]}/s^2"
@@ -89,6 +93,23 @@ def csv_columns(exp) -> dict:
     for i in range(p):
         units[f"y_{i}"], units[f"dy_{i}"], units[f"ddy_{i}"] = "output unit", "output unit/s", "output unit/s^2"
     return {"required": req, "optional": opt, "units": units}
+
+
+def check_column_names(arm, names: Sequence[str]) -> None:
+    """Every CSV column names one signal: refuse joint names that make two columns one (joints ``shoulder`` and
+    ``ff_shoulder`` both actuated: ``u_ff_shoulder`` is u of one and u_ff of the other) or break a line."""
+    source = "robot.urdf"
+    for nm in arm.joint_names:
+        if any(ch in nm for ch in "\r\n") or nm != nm.strip():
+            raise TrialError(f"{source}: joint name {nm!r}: a line break or spaces around it cannot be a CSV column "
+                             "name; rename the joint in the URDF")
+    seen: dict[str, int] = {}
+    for i, c in enumerate(names):
+        if c in seen:
+            raise TrialError(f"{source}: joint names {', '.join(repr(j) for j in arm.joint_names)}: the CSV column "
+                             f"'{c}' would name two signals (u_ff_<joint> of one joint is u_<joint> of another); "
+                             "rename a joint in the URDF")
+        seen[c] = i
 
 
 def prismatic(arm, name: str) -> bool:
@@ -101,7 +122,7 @@ def prismatic(arm, name: str) -> bool:
 def feedforward_csv(t: np.ndarray, w: np.ndarray, actuated: Sequence[str]) -> str:
     """The CSV text of a feedforward: ``t`` then ``u_ff_<joint>`` per actuated joint, every number in ``repr`` (the
     shortest text that reads back as the same double)."""
-    lines = [",".join(["t"] + [f"u_ff_{a}" for a in actuated])]
+    lines = [header_line(["t"] + [f"u_ff_{a}" for a in actuated])]
     for tk, row in zip(np.asarray(t, dtype=float), np.asarray(w, dtype=float)):
         lines.append(",".join([repr(float(tk))] + [repr(float(x)) for x in row]))
     return "\n".join(lines) + "\n"
@@ -146,7 +167,10 @@ def read_csv(path: Path) -> tuple[list[str], np.ndarray]:
         s = raw.strip()
         if not s or s.startswith("#"):
             continue
-        cells = [c.strip() for c in s.split(",")]
+        try:
+            cells = csv_cells(s)
+        except ValueError as exc:
+            raise TrialError(f"{path}: line {ln}: {exc}") from None
         if header is None:
             header = cells
             seen = set()
@@ -162,9 +186,10 @@ def read_csv(path: Path) -> tuple[list[str], np.ndarray]:
         vals = []
         for c, name in zip(cells, header):
             try:
-                vals.append(float(c))
+                vals.append(csv_number(c))
             except ValueError:
-                raise TrialError(f"{path}: line {ln}: column '{name}': '{c[:40]}' is not a number") from None
+                raise TrialError(f"{path}: line {ln}: column '{name}': '{c[:40]}' is not a number (ASCII digits, "
+                                 "'.', an exponent)") from None
         rows.append(vals)
         lines.append(ln)
     if header is None:
@@ -206,11 +231,12 @@ def read_trial_csv(path: str | Path, learner: HasExperiment) -> MeasuredTrial:
                 raise TrialError(f"{path}: column '{c}': '{name}' is not {what} of the URDF{extra} (its "
                                  f"{what.split(' ', 1)[1]}s: {', '.join(names)})")
         raise TrialError(f"{path}: column '{c}' is not a column of a measured trial (required: "
-                         f"{', '.join(spec['required'])}; optional: {', '.join(spec['optional'])})")
+                         f"{', '.join(spec['required'])}; optional: {', '.join(spec['optional'])})"
+                         f"{kind_hint(cols, 'measured trial')}")
     for c in spec["required"]:
         if c not in cols:
             raise TrialError(f"{path}: column '{c}' [{spec['units'][c]}] is missing (required: "
-                             f"{', '.join(spec['required'])})")
+                             f"{', '.join(spec['required'])}){kind_hint(cols, 'measured trial')}")
 
     def block(names: list[str], optional: bool, label: str):
         have = [nm in cols for nm in names]
@@ -256,7 +282,12 @@ def trial_csv_text(ro, joints: Sequence[str], actuated: Sequence[str], with_y: b
             y = y + noise
         p = y.shape[1]
         head += [f"{pre}y_{i}" for pre in ("", "d", "dd") for i in range(p)]
-    lines = [",".join(head)]
+    dup = next((c for i, c in enumerate(head) if c in head[:i]), None)
+    if dup is not None:
+        raise TrialError(f"robot.urdf: joint names {', '.join(repr(j) for j in joints)}: the CSV column '{dup}' would "
+                         "name two signals (u_ff_<joint> of one joint is u_<joint> of another); rename a joint in the "
+                         "URDF")
+    lines = [header_line(head)]
     for k in range(len(ro.t)):
         vals = [ro.t[k], *ro.q[k], *ro.dq[k], *ro.ddq[k], *ro.u[k], *ro.u_ff[k]]
         if y is not None:

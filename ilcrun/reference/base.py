@@ -57,7 +57,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -65,6 +64,7 @@ from typing import Any
 import numpy as np
 
 from ilcrun.errors import ConfigError
+from ilcrun.reference import csv_text
 from ilcrun.reference.min_jerk import min_jerk
 
 #: a reference file is read only up to this size
@@ -84,6 +84,8 @@ MIN_SPACING = 1e-6
 CONSISTENCY = 0.01
 
 _ORDER_NAMES = ("y", "dy", "ddy", "dddy")
+#: a file whose t runs past this many horizons, and to 1000 horizons, has its time column in milliseconds
+MS_SUSPECT = 100.0
 
 
 @dataclass
@@ -169,22 +171,35 @@ def _read_csv(data: bytes, where: str, p: int, r: int) -> tuple[np.ndarray, list
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise ConfigError(f"{where}: empty file; a CSV needs a header line (t, y or y0 .. y{p - 1}, optional dy, ddy)")
-    header = [h.strip() for h in lines[0].split(",")]
+    try:
+        header = csv_text.cells(lines[0])
+    except ValueError as exc:
+        raise ConfigError(f"{where}: header line: {exc}") from None
     if len(set(header)) != len(header):
         raise ConfigError(f"{where}: header {header}: a column name appears twice")
     rows = []
     for i, ln in enumerate(lines[1:], start=2):
-        cells = ln.split(",")
+        try:
+            cells = csv_text.cells(ln)
+        except ValueError as exc:
+            raise ConfigError(f"{where}: data line {i - 1}: {exc}") from None
         if len(cells) != len(header):
             raise ConfigError(f"{where}: data line {i - 1} has {len(cells)} values, the header {len(header)} columns")
-        bad = next((c for c in cells if not _is_float(c)), None)
+        bad = next((c for c in cells if not csv_text.is_number(c)), None)
         if bad is not None:
-            raise ConfigError(f"{where}: data line {i - 1}: {bad.strip()!r} is not a number (digits, '.', an exponent)")
-        rows.append([float(c) for c in cells])
+            raise ConfigError(f"{where}: data line {i - 1}: {bad.strip()!r} is not a number (ASCII digits, '.', an "
+                              "exponent)")
+        rows.append([csv_text.number(c) for c in cells])
     arr = np.asarray(rows, dtype=float).reshape(len(rows), len(header))
     cols = {h: arr[:, j] for j, h in enumerate(header)}
     if "t" not in cols:
-        raise ConfigError(f"{where}: no column 't' (header: {', '.join(header)})")
+        raise ConfigError(f"{where}: no column 't' (header: {', '.join(header)})"
+                          f"{csv_text.kind_hint(header, 'reference')}")
+    if p == 1:
+        for name in _ORDER_NAMES:
+            if name in cols and f"{name}0" in cols:
+                raise ConfigError(f"{where}: columns {name!r} and '{name}0' both given; for p = 1 they are the same "
+                                  "output, give one of them")
 
     def take(order: int) -> np.ndarray | None:
         names = _column_names(p, order)
@@ -209,7 +224,8 @@ def _read_csv(data: bytes, where: str, p: int, r: int) -> tuple[np.ndarray, list
     if unknown:
         names = ", ".join(["t"] + [n for i in range(r + 1) for n in _column_names(p, i)])
         raise ConfigError(f"{where}: unknown column {unknown[0]!r} in the header; the columns are {names}"
-                          + (" (y0, dy0, ... also for y, dy, ...)" if p == 1 else ""))
+                          + (" (y0, dy0, ... also for y, dy, ...)" if p == 1 else "")
+                          + csv_text.kind_hint(header, "reference"))
     y = take(0)
     extra = sorted(h for h in cols if h.startswith(base) and h[len(base):].isdigit() and int(h[len(base):]) >= p)
     if y is None or extra:
@@ -218,15 +234,6 @@ def _read_csv(data: bytes, where: str, p: int, r: int) -> tuple[np.ndarray, list
                           f"{'s' if p > 1 else ''}, expected {', '.join(_column_names(p, 0))}"
                           + (" (or y0)" if p == 1 else ""))
     return cols["t"], [y] + [take(i) for i in range(1, r + 1)]
-
-
-_NUMBER = re.compile(r"[+-]?((\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?|nan|inf|infinity)", re.IGNORECASE)
-
-
-def _is_float(s: str) -> bool:
-    """A plain decimal number (Python's float() also takes '1_0' as 10: not here), or nan/inf (refused later as
-    not finite)."""
-    return _NUMBER.fullmatch(s.strip()) is not None
 
 
 def _check_npz_headers(data: bytes, where: str) -> None:
@@ -404,6 +411,14 @@ def _check_samples(t: np.ndarray, arrays: list, where: str, horizon: float, r: i
         raise ConfigError(f"{where}: samples {k} and {k + 1} are {dt[k]:.3g} s apart (t = {t[k]:.17g}); at least "
                           f"{MIN_SPACING:g} of the median spacing {np.median(dt):.3g} s")
     tol = 1e-9 * max(1.0, horizon)
+    step = float(np.median(dt))
+    if t[-1] > MS_SUSPECT * horizon and t[-1] / 1000.0 >= horizon - tol:
+        raise ConfigError(f"{where}: column t runs to {t[-1]:g} but the horizon is {horizon:g} s: a time column in "
+                          "milliseconds? t is in seconds (divide it by 1000)")
+    if step >= 0.5 and t[-1] >= 1000.0:
+        raise ConfigError(f"{where}: column t: median step {step:g} s over {t[-1]:g} s (horizon {horizon:g} s): a time "
+                          "column in milliseconds? t, horizon and dt are in seconds (an arm's reference is sampled "
+                          "in ms, not s)")
     if t[0] > tol or t[-1] < horizon - tol:
         raise ConfigError(f"{where}: the samples cover t = [{t[0]:g}, {t[-1]:g}] s, not the horizon [0, {horizon:g}] s")
     given = [a is not None for a in arrays[1:]]
