@@ -296,3 +296,28 @@ def test_ambiguous_or_unit_suspicious_reference_columns_are_named(tmp_path, case
     text = one_line(runner.invoke(app, ["run", str(_config(tmp_path, raw, "r.yaml")), "-q", "-o",
                                         str(tmp_path / "x.h5")]), 2)
     assert pattern in text, text
+
+
+# ------------------------------------------------------------------------------------------------ the real-arm controller
+def test_compute_input_refuses_non_finite_and_wrongly_sized_inputs():
+    """NaN in ddy_prev or ddq_prev returned NaN inputs; q of n+1 and dq of n-1 numbers passed the joint size check."""
+    from ilcrun.config import config_from_dict
+    from ilcrun.experiment.experiment import Experiment
+    from ilcrun.real_arm import Learner
+
+    exp = Experiment(config_from_dict(_raw(**{"controller.feedback.loop": "previous_step"})))
+    learner = Learner(exp)
+    ctrl = learner.controller(learner.initial_feedforward())
+    q, v = np.asarray(exp.q0, dtype=float), np.zeros(exp.ctrl.n)
+    u0 = ctrl.compute_input(0.0, q, v)
+    assert np.isfinite(u0).all()
+    for kw, what in (({"ddy_prev": [np.nan]}, "ddy_prev must be 1 finite numbers"),
+                     ({"ddy_prev": [0.0, 0.0]}, "ddy_prev must be 1 finite numbers"),
+                     ({"ddq_prev": [0.0, np.inf]}, "ddq_prev must be 2 finite numbers"),
+                     ({"ddq_prev": [0.0]}, "ddq_prev must be 2 finite numbers")):
+        with pytest.raises(ValueError, match=what) as exc:
+            ctrl.compute_input(0.01, q, v, **kw)
+        assert "\n" not in str(exc.value)
+    with pytest.raises(ValueError, match="q and dq must be 2 finite numbers each"):
+        ctrl.compute_input(0.01, np.append(q, 0.0), v[:1], ddy_prev=[0.0])
+    assert np.isfinite(ctrl.compute_input(0.01, q, v, ddq_prev=np.zeros(2))).all()   # still works after refusals

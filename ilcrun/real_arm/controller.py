@@ -75,21 +75,30 @@ class FeedbackController:
                       ddq_prev: np.ndarray | None = None) -> np.ndarray:
         """u (m,) at time t for the measured state (q, q') (see the class docstring)."""
         k = self.sample(t)
+        n = self.exp.plant.n
         if self.needs_ddy:
             if ddy_prev is not None:
-                self._y2 = np.asarray(ddy_prev, dtype=float).reshape(self.p)
+                y2 = np.asarray(ddy_prev, dtype=float)
+                if y2.size != self.p or not np.isfinite(y2).all():
+                    raise ValueError(f"compute_input: ddy_prev must be {self.p} finite numbers (the output's y'' at "
+                                     f"the previous sample), got {y2.tolist()}")
+                self._y2 = y2.reshape(self.p)
             elif ddq_prev is not None:
                 if self._prev is None:
                     raise ValueError("ddq_prev given at the first call after reset(): there is no previous sample")
+                a = np.asarray(ddq_prev, dtype=float)
+                if a.shape != (n,) or not np.isfinite(a).all():
+                    raise ValueError(f"compute_input: ddq_prev must be {n} finite numbers (the joints' q'' at the "
+                                     f"previous sample), got {a.tolist()}")
                 J, Jdv = self._prev
-                y2 = J @ np.asarray(ddq_prev, dtype=float)
+                y2 = J @ a
                 self._y2 = y2 if Jdv is None else y2 + Jdv
             elif self._calls:
                 raise ValueError("loop previous_step needs the measured y'' of the previous sample: pass ddy_prev (p,) "
                                  "or ddq_prev (n,)")
         X = np.concatenate((q, dq)).astype(float, copy=False)
-        if X.shape != (2 * self.exp.plant.n,) or not np.isfinite(X).all():
-            raise ValueError(f"compute_input: q and dq must be {self.exp.plant.n} finite numbers each, got q = "
+        if X.shape != (2 * n,) or len(q) != n or not np.isfinite(X).all():
+            raise ValueError(f"compute_input: q and dq must be {n} finite numbers each, got q = "
                              f"{np.asarray(q).tolist()}, dq = {np.asarray(dq).tolist()}")
         s = self.loop.step(X, self._y2, self._w[k], self._c[k], self._K, integrate=False)
         if self.needs_ddy:
