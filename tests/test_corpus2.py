@@ -321,3 +321,17 @@ def test_compute_input_refuses_non_finite_and_wrongly_sized_inputs():
     with pytest.raises(ValueError, match="q and dq must be 2 finite numbers each"):
         ctrl.compute_input(0.01, np.append(q, 0.0), v[:1], ddy_prev=[0.0])
     assert np.isfinite(ctrl.compute_input(0.01, q, v, ddq_prev=np.zeros(2))).all()   # still works after refusals
+
+
+# ------------------------------------------------------------------------------------------------ work bound
+def test_the_work_bound_applies_to_continue(setup, tmp_path):
+    tmp, cfg, out, good = setup
+    dest = tmp_path / "c.h5"
+    text = one_line(runner.invoke(app, ["continue", str(out), "-n", "2000000", "-o", str(dest)]), 2)
+    assert f"{out}: continue -n 2000000: (new iterations + evaluation) x samples = 2000000 x 51 = 1.02e+08 simulated " \
+           "samples; at most 1e+08 (raise the bound with --max-work N)" in text, text
+    text = one_line(runner.invoke(app, ["continue", str(out), "-n", "20", "-o", str(dest), "--max-work", "1000"]), 2)
+    assert "20 x 51 = 1.02e+03 simulated samples; at most 1e+03" in text, text
+    assert not dest.exists()
+    r = runner.invoke(app, ["continue", str(out), "-n", "1", "-o", str(dest), "--max-work", "1000", "-q"])
+    assert r.exit_code == 0 and dest.is_file(), r.output

@@ -33,6 +33,9 @@ def register(app: typer.Typer) -> None:
         force: bool = typer.Option(False, "--force",
                                    help="Replace an existing output file (only once the continued run has finished)."),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar."),
+        max_work: Optional[float] = typer.Option(
+            None, "--max-work", min=1, help="Bound on the simulated samples of the new rollouts ((N + evaluation) x "
+            "samples; default 1e8, as for `run`)."),
     ) -> None:
         from rich.markup import escape
         from rich.text import Text
@@ -53,7 +56,8 @@ def register(app: typer.Typer) -> None:
 
         try:
             with progress:
-                new, res, _an, _exp, J = continue_run(result, iterations, output, force, on_rollout=on_rollout)
+                new, res, _an, _exp, J = continue_run(result, iterations, output, force, on_rollout=on_rollout,
+                                                         max_work=max_work)
         except KeyboardInterrupt as stop:
             from ilcrun.experiment.extend import default_continue_path
 

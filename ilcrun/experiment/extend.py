@@ -38,7 +38,7 @@ def default_continue_path(path: str | Path) -> Path:
     return p.with_name(f"{p.stem}.continued.h5")
 
 
-def _check_source(path: Path, n: int) -> int:
+def _check_source(path: Path, n: int, max_work: float | None = None) -> int:
     """The number J of stored learning trials of a finished, non-diverged run file; else one ContinueError line."""
     from ilcrun.results.readers import ResultFileError, RunFile
 
@@ -51,7 +51,8 @@ def _check_source(path: Path, n: int) -> int:
     with run:
         status, message = run.status, run.message
         keys = run.trial_keys()
-        iterations = run.config_resolved.get("iterations")
+        resolved = run.config_resolved
+        iterations = resolved.get("iterations")
         diverged = run.diverged_trials()
     if status == N.STATUS_DIVERGED or diverged:
         where = f" (trial {diverged[0]})" if diverged else ""
@@ -67,11 +68,26 @@ def _check_source(path: Path, n: int) -> int:
     if iterations != len(keys):
         raise ContinueError(f"{path}: /config_resolved iterations = {iterations!r} but /iterations holds "
                             f"{len(keys)} trials")
+    _check_work(path, n, resolved, max_work)
     return len(keys)
 
 
+def _check_work(path: Path, n: int, resolved: dict, max_work: float | None) -> None:
+    """The work bound of `run` (:func:`ilcrun.config.budget.check_work`) on the rollouts continue simulates: the n
+    new trials and the evaluation rollout, each of horizon / dt + 1 samples."""
+    from ilcrun.config.budget import check_work
+
+    try:
+        samples = int(round(float(resolved["horizon"]) / float(resolved["dt"]))) + 1
+    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        return  # an unreadable grid is reported where the stored experiment is built
+    ev = int(bool(resolved.get("evaluation", False)))
+    check_work((n + ev) * samples, max_work, f"{path}: continue -n {n}",
+               f"(new iterations + evaluation) x samples = {n + ev} x {samples}")
+
+
 def continue_run(path: str | Path, n: int, output: str | Path | None = None, force: bool = False,
-                 on_rollout: Callable[[str, int | None, object], None] | None = None):
+                 on_rollout: Callable[[str, int | None, object], None] | None = None, max_work: float | None = None):
     """Add ``n`` learning trials to the finished run ``path`` and write the longer run to ``output``
     (default :func:`default_continue_path`). Returns (new file, result, analysis, experiment, J).
 
@@ -92,7 +108,7 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
     from ilcrun.results import durable as journal
 
     source_identity = journal.identity(path)  # before reading: a replace of it meanwhile is seen at placement
-    J = _check_source(path, n)
+    J = _check_source(path, n, max_work)
     with tempfile.TemporaryDirectory(prefix="ilcrun-continue-") as tmp:
         exp = stored_experiment(path, Path(tmp), {"iterations": J + int(n)})
         with RunFile(path) as run:  # the stored trials, bit for bit: the trial loop's start
