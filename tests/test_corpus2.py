@@ -335,3 +335,34 @@ def test_the_work_bound_applies_to_continue(setup, tmp_path):
     assert not dest.exists()
     r = runner.invoke(app, ["continue", str(out), "-n", "1", "-o", str(dest), "--max-work", "1000", "-q"])
     assert r.exit_code == 0 and dest.is_file(), r.output
+
+
+# ------------------------------------------------------------------------------------------------ huge URDFs
+def _chain(n: int) -> str:
+    inertia = '<inertia ixx="0.001" iyy="0.001" izz="0.001" ixy="0" ixz="0" iyz="0"/>'
+    parts = ['<robot name="chain">', f'<link name="l0"><inertial><mass value="1"/>{inertia}</inertial></link>']
+    for i in range(1, n + 1):
+        parts.append(f'<link name="l{i}"><inertial><mass value="0.1"/>{inertia}</inertial></link>')
+        parts.append(f'<joint name="j{i}" type="revolute"><parent link="l{i - 1}"/><child link="l{i}"/>'
+                     '<origin xyz="0 0 -0.1"/><axis xyz="0 1 0"/></joint>')
+    return "\n".join(parts + ["</robot>"])
+
+
+@pytest.mark.parametrize("n", [101, 5000])
+def test_huge_urdfs_are_refused_before_pinocchio_builds_them(tmp_path, monkeypatch, n):
+    """A 500-joint chain ran out of 4 GB in `info --urdf`, a 5000-joint one crashed: a bound on the joints and links,
+    checked on the XML before urdfdom and Pinocchio see it (for `info --urdf` and a config's robot.urdf)."""
+    import pinocchio
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "chain.urdf").write_text(_chain(n))
+    built = []
+    monkeypatch.setattr(pinocchio, "buildModelFromXML", lambda *a, **k: built.append(1))
+    want = f"robot.urdf = 'chain.urdf': {n} moving joints and {n + 1} links; at most 100 moving joints and 200 links"
+    text = one_line(runner.invoke(app, ["info", "--urdf", "chain.urdf"]), 2)
+    assert want in text, text
+    raw = _raw()
+    raw["robot"]["urdf"] = "chain.urdf"
+    text = one_line(runner.invoke(app, ["run", str(_config(tmp_path, raw)), "-q", "-o", "x.h5"]), 2)
+    assert want in text, text
+    assert not built and not (tmp_path / "x.h5").exists()

@@ -35,6 +35,11 @@ from ilcrun.errors import ModelError
 ERD_PREFIX = "example-robot-data:"
 #: largest URDF file read (example-robot-data's largest arms are a few hundred kB)
 MAX_URDF_BYTES = 64 << 20
+#: at most this many moving joints and links in a URDF, checked before Pinocchio builds it: its model, the closed
+#: loop and the analysis grow faster than linearly with the joint count (`ilcrun info --urdf` of a 500-joint chain
+#: ran out of 4 GB, a 5000-joint chain crashed the process); an arm has tens of joints
+MAX_URDF_JOINTS = 100
+MAX_URDF_LINKS = 200
 #: magnitudes beyond which the model's terms are not those of an arm (and their products overflow)
 NUMERIC_BOUND = 1e100
 #: largest condition number of M(q) accepted (beyond it M^-1 and D(x) = C M^-1 S are numerically singular)
@@ -157,6 +162,12 @@ def check_urdf(urdf_text: str, source: str) -> None:
         return ""
 
     top = [i for i in kids.get(0, [])] if el and el[0][0] == "robot" else []
+    n_links = sum(1 for i in top if el[i][0] == "link")
+    n_moving = sum(1 for i in top if el[i][0] == "joint" and el[i][1].get("type") in _MOVABLE)
+    if n_moving > MAX_URDF_JOINTS or n_links > MAX_URDF_LINKS:
+        raise ModelError(f"{where}: {n_moving} moving joints and {n_links} links; at most {MAX_URDF_JOINTS} moving "
+                         f"joints and {MAX_URDF_LINKS} links are modelled (the dynamics and analysis grow faster than "
+                         "linearly with the joint count)")
     moved: dict[str, str] = {}  # child link -> the movable joint that carries it
     for i in top:
         tag, attrs, line, _ = el[i]
