@@ -366,3 +366,17 @@ def test_huge_urdfs_are_refused_before_pinocchio_builds_them(tmp_path, monkeypat
     text = one_line(runner.invoke(app, ["run", str(_config(tmp_path, raw)), "-q", "-o", "x.h5"]), 2)
     assert want in text, text
     assert not built and not (tmp_path / "x.h5").exists()
+
+
+# ------------------------------------------------------------------------------------------------ damaged run files
+@pytest.mark.parametrize("member", ["q", "dq", "ddq", "u", "u_ff", "y"])
+def test_a_run_file_with_a_deleted_member_as_the_learn_input_is_one_line(setup, tmp_path, member):
+    tmp, cfg, out, good = setup
+    bad = tmp_path / "damaged.h5"
+    bad.write_bytes(out.read_bytes())
+    with h5py.File(bad, "a") as f:
+        del f[f"iterations/0002/{member}"]
+    text = one_line(runner.invoke(app, ["learn", str(cfg), str(bad), "-o", str(tmp_path / "n.csv")]), 2)
+    assert f"{bad}: /iterations/0002/{member}: missing (a trial of a run file holds q, dq, ddq, u, u_ff, y); the " \
+           "file is damaged" in text, text
+    assert not (tmp_path / "n.csv").exists()

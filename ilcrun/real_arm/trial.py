@@ -371,8 +371,16 @@ def read_run_trial(path: str | Path, trial: int | None = None, evaluation: bool 
         if bool(g.attrs.get("diverged", False)):
             raise TrialError(f"{path}: {which} diverged at t = {float(g.attrs['diverged_at']):.3f} s "
                              f"({g.attrs.get('reason', '')}); a diverged trial has no next feedforward")
-        ro = read_rollout_data(g, None if evaluation else trial,
-                               keys=("t", "q", "dq", "ddq", "u", "u_ff", "y", "noise"))
+        need = ("q", "dq", "ddq", "u", "u_ff", "y")
+        missing = [k for k in need if k not in g]
+        if missing:
+            raise TrialError(f"{path}: /{where}/{missing[0]}: missing (a trial of a run file holds "
+                             f"{', '.join(need)}); the file is damaged")
+        try:
+            ro = read_rollout_data(g, None if evaluation else trial,
+                                   keys=("t", "q", "dq", "ddq", "u", "u_ff", "y", "noise"))
+        except KeyError as exc:  # a member the layout check does not require (a dangling t link, ...)
+            raise TrialError(f"{path}: /{where}: member {exc} missing; the file is damaged") from None
         model = f["model"] if "model" in f else {}
         joints = strings(model["joint_names"][()]) if "joint_names" in model else []
         actuated = strings(model["actuated"][()]) if "actuated" in model else []
