@@ -380,3 +380,23 @@ def test_a_run_file_with_a_deleted_member_as_the_learn_input_is_one_line(setup, 
     assert f"{bad}: /iterations/0002/{member}: missing (a trial of a run file holds q, dq, ddq, u, u_ff, y); the " \
            "file is damaged" in text, text
     assert not (tmp_path / "n.csv").exists()
+
+
+# ------------------------------------------------------------------------------------------------ the run's reference
+def test_a_reference_file_edited_after_the_run_is_named_by_its_sha256(tmp_path, monkeypatch):
+    """`learn CONFIG RUN.h5` measured the run's trial against the edited reference file (an RMS of 0.31 instead of
+    0.055): the run's /reference/source sha256 is checked against the file the config reads now."""
+    monkeypatch.chdir(tmp_path)
+    t = np.linspace(0, 0.5, 51)
+    _ref_csv(tmp_path / "ref.csv", t, {"y": 0.2 * np.sin(np.pi * t) ** 2})
+    raw = _raw()
+    raw["reference"] = {"kind": "file", "path": "ref.csv"}
+    cfg = _config(tmp_path, raw)
+    assert runner.invoke(app, ["run", str(cfg), "-o", "R.h5", "-q"]).exit_code == 0
+    r = runner.invoke(app, ["learn", str(cfg), "R.h5", "-o", "a.csv", "-q"])
+    assert r.exit_code == 0, r.output
+    _ref_csv(tmp_path / "ref.csv", t, {"y": 0.4 * np.sin(np.pi * t) ** 2})
+    text = one_line(runner.invoke(app, ["learn", str(cfg), "R.h5", "-o", "b.csv"]), 2)
+    assert f"{cfg}: reference.path = 'ref.csv' has sha256" in text and "but R.h5 was run with a reference file of " \
+           "sha256" in text and "the file changed after the run" in text, text
+    assert not (tmp_path / "b.csv").exists()

@@ -81,7 +81,13 @@ def register(app: typer.Typer) -> None:
 
         from ilcrun.errors import IlcrunError, RelativeDegreeError
         from ilcrun.real_arm.learner import Learner
-        from ilcrun.real_arm.trial import MeasuredTrial, TrialError, feedforward_csv, run_config_differences
+        from ilcrun.real_arm.trial import (
+            MeasuredTrial,
+            TrialError,
+            check_run_reference,
+            feedforward_csv,
+            run_config_differences,
+        )
         from ilcrun.results import durable as journal
 
         def say(msg: str) -> None:
@@ -113,6 +119,7 @@ def register(app: typer.Typer) -> None:
                 is_run = trial.is_file() and h5py.is_hdf5(trial)
                 if is_run:
                     tr, j = MeasuredTrial.from_run(trial, trial_index)
+                    check_run_reference(trial, exp, config)
                     diff = run_config_differences(trial, exp)
                     if diff:
                         more = f" (+{len(diff) - 5} more)" if len(diff) > 5 else ""

@@ -391,6 +391,38 @@ def read_run_trial(path: str | Path, trial: int | None = None, evaluation: bool 
     return RunTrial(tr, None if evaluation else trial, joints, actuated, list(ro.disturbances))
 
 
+def check_run_reference(path: str | Path, exp, config: str | Path) -> None:
+    """The run file's reference file, by its stored sha256 (``/reference/source``), is the one the config reads now:
+    else one TrialError line (a reference CSV edited after the run would make every error and RMS of the trial one
+    against another reference)."""
+    from ilcrun.results.readers import open_h5
+
+    src = getattr(getattr(exp, "reference", None), "source", None)
+    try:
+        with open_h5(path) as f:
+            ds = f["reference/source"] if "reference/source" in f else None
+            old = ds.attrs.get("sha256") if ds is not None else None
+    except (OSError, KeyError):
+        return  # read_run_trial reports an unreadable file
+    if isinstance(old, bytes):
+        old = old.decode("utf-8", "replace")
+    new = src["sha256"] if src is not None else None
+    if old is None and new is None:
+        return
+    if old is None:
+        raise TrialError(f"{config}: reference.path = '{src['path']}': {path} was not run with a reference file "
+                         "(no /reference/source); learn from a run of this config")
+    if new is None:
+        raise TrialError(f"{config}: reference.kind = '{exp.cfg.reference.kind}': {path} was run with a reference file "
+                         "(/reference/source); learn with the config of that run")
+    if str(old) != new:
+        raise TrialError(f"{config}: reference.path = '{src['path']}' has sha256 {new[:16]}..., but {path} was run "
+                         f"with a reference file of sha256 {str(old)[:16]}... (/reference/source attr sha256): the "
+                         "file changed after the run, so the trial's error would be measured against another "
+                         "reference; restore it (the run's copy is /reference/source) or learn from a run of the new "
+                         "one")
+
+
 def run_config_differences(path: str | Path, exp) -> list[str]:
     """Fields of the run file's /config_resolved that differ from the experiment's (robot.urdf and output_path,
     which name files, are not compared)."""
