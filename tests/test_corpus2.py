@@ -400,3 +400,24 @@ def test_a_reference_file_edited_after_the_run_is_named_by_its_sha256(tmp_path, 
     assert f"{cfg}: reference.path = 'ref.csv' has sha256" in text and "but R.h5 was run with a reference file of " \
            "sha256" in text and "the file changed after the run" in text, text
     assert not (tmp_path / "b.csv").exists()
+
+
+# ------------------------------------------------------------------------------------------------ closed pipe
+@pytest.mark.process
+@pytest.mark.parametrize("args", [["info", "CONFIG"], ["info", "--urdf", "URDF"], ["info", "--urdf", "URDF", "--json"]])
+def test_a_closed_stdout_pipe_ends_quietly_with_exit_0(tmp_path, args):
+    """`ilcrun info CONFIG | head`: the reader goes away before ilcrun writes; exit 0 and nothing on stderr."""
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    raw = _raw()
+    raw["robot"]["urdf"] = str(ROOT / "robots" / "two_link.urdf")
+    cfg = _config(tmp_path, raw)
+    args = [str(cfg) if a == "CONFIG" else str(ROOT / "robots" / "two_link.urdf") if a == "URDF" else a for a in args]
+    p = subprocess.Popen([sys.executable, "-m", "ilcrun", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()   # no reader: every write to stdout fails with EPIPE
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 0, err
+    assert err == ""

@@ -46,6 +46,15 @@ def main_process(argv: list[str] | None = None) -> None:
     try:
         with signals.handled():
             code = app(args=argv, prog_name="ilcrun", standalone_mode=False)
+            sys.stdout.flush()   # what click's echo left in the buffer: a closed pipe shows here, not at exit
+    except BrokenPipeError:  # `ilcrun info CONFIG | head`: the reader has gone; end quietly as Unix tools do
+        _quiet_stdout()
+        sys.exit(0)
+    except SystemExit as done:  # typer's and rich's answer to a closed stdout is exit 1: 0, as Unix tools do
+        if done.code == 1 and isinstance(done.__context__, BrokenPipeError):
+            _quiet_stdout()
+            sys.exit(0)
+        raise
     except Exception as exc:  # click's (typer's) UsageError family, matched by name: typer ships its own copy
         names = {c.__name__ for c in type(exc).__mro__}
         message = getattr(exc, "format_message", lambda: "")
@@ -71,6 +80,17 @@ def main_process(argv: list[str] | None = None) -> None:
     if signals.received():
         _hold_signals()
     sys.exit(code if isinstance(code, int) else 0)
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's final flush of the closed pipe raises nothing."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
 
 
 def _hold_signals() -> None:
