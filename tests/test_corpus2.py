@@ -421,3 +421,145 @@ def test_a_closed_stdout_pipe_ends_quietly_with_exit_0(tmp_path, args):
     err = p.stderr.read().decode()
     assert p.wait(timeout=120) == 0, err
     assert err == ""
+
+
+# ------------------------------------------------------------------------------------------------ cluster, no shared disk
+@pytest.fixture
+def cluster(tmp_path):
+    """`dask scheduler` and `dask worker` as separate processes, each in its own empty working folder."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    distributed = pytest.importorskip("distributed")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    addr = f"tcp://127.0.0.1:{port}"
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    procs, logs = [], []
+    try:
+        for name, args in (("scheduler", ["scheduler", "--host", "127.0.0.1", "--port", str(port)]),
+                           ("worker", ["worker", addr, "--host", "127.0.0.1", "--nworkers", "2", "--nthreads", "1",
+                                       "--memory-limit", "0"])):
+            cwd = tmp_path / f"{name}_cwd"
+            cwd.mkdir()
+            logs.append(open(tmp_path / f"{name}.log", "w"))
+            procs.append(subprocess.Popen([sys.executable, "-m", "dask", *args, "--no-dashboard"], cwd=cwd, env=env,
+                                          stdout=logs[-1], stderr=subprocess.STDOUT))
+        client = distributed.Client(addr, timeout=60)
+        try:
+            client.wait_for_workers(2, timeout=60)
+        finally:
+            client.close()
+        yield addr
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+        for f in logs:
+            f.close()
+
+
+def _file_sweep(folder):
+    """A sweep whose points read two reference files (axis reference.path) and a URDF, all next to the base config."""
+    from conftest import ROOT
+
+    folder.mkdir()
+    (folder / "arm.urdf").write_text((ROOT / "robots" / "two_link.urdf").read_text())
+    t = np.linspace(0, 0.5, 51)
+    _ref_csv(folder / "a.csv", t, {"y": 0.2 * np.sin(np.pi * t) ** 2})
+    _ref_csv(folder / "b.csv", t, {"y": 0.3 * np.sin(np.pi * t) ** 2})
+    raw = _raw()
+    raw["robot"]["urdf"] = "arm.urdf"
+    raw["reference"] = {"kind": "file", "path": "a.csv"}
+    _config(folder, raw, "base.yaml")
+    (folder / "sw.yaml").write_text(yaml.safe_dump({"base": "base.yaml", "axes": {
+        "reference.path": ["a.csv", "b.csv"], "controller.epsilon": [0.3, 0.5]}}))
+    return folder / "sw.yaml"
+
+
+def test_dask_workers_without_the_clients_disk_get_every_file_a_point_needs(cluster, tmp_path):
+    """Chunks carry the URDF and the reference files' bytes (checked by sha256): the client's folder is deleted before
+    the chunks reach workers started in their own empty folders, and the records equal the local run's."""
+    import shutil
+
+    import distributed
+
+    from ilcrun.sweep import load_sweep_spec, make_chunks, run_chunk
+
+    sw = load_sweep_spec(_file_sweep(tmp_path / "client"))
+    chunks = make_chunks(sw, sw.points, 1)
+    local = [rec for ch in chunks for rec in run_chunk(ch)]
+    shutil.rmtree(tmp_path / "client")   # "another machine": nothing of the client's disk is there
+    client = distributed.Client(cluster, timeout=60)
+    try:
+        remote = [rec for recs in client.gather(client.map(run_chunk, chunks, pure=False)) for rec in recs]
+    finally:
+        client.close()
+    assert len(remote) == len(local) == 4
+    by_index = {r["index"]: r for r in remote}
+    for rec in local:
+        got = by_index[rec["index"]]
+        assert got["status"] == rec["status"] == "complete", (got["message"], rec["message"])
+        np.testing.assert_allclose(got["rms"], rec["rms"], rtol=1e-9, atol=0)
+    assert by_index[0]["rms"][0] != by_index[1]["rms"][0]   # a.csv and b.csv (same epsilon) really differ
+
+
+def test_shipped_file_bytes_are_checked_by_their_sha256(tmp_path):
+    import shutil
+
+    from ilcrun.errors import IlcrunError
+    from ilcrun.sweep import load_sweep_spec, make_chunks, run_chunk
+
+    sw = load_sweep_spec(_file_sweep(tmp_path / "client"))
+    (chunk,) = make_chunks(sw, sw.points[:1], 1)
+    key = next(k for k in chunk.files if k.endswith("a.csv"))
+    digest, data, where = chunk.files[key]
+    chunk.files[key] = (digest, data.replace(b"0.", b"1.", 1), where)
+    shutil.rmtree(tmp_path / "client")
+    with pytest.raises(IlcrunError, match=f"{where}: the reference bytes shipped to this worker do not match their "
+                                          f"sha256 {digest}"):
+        run_chunk(chunk)
+
+
+def test_resume_sees_an_edit_of_any_reference_file_the_points_read(tmp_path, monkeypatch):
+    """An axis reference.path: editing the second file (not the base config's) is refused by --resume."""
+    monkeypatch.chdir(tmp_path)
+    sw = _file_sweep(tmp_path / "client")
+    out = tmp_path / "S.h5"
+    r = runner.invoke(app, ["sweep", str(sw), "-o", str(out), "-q"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["sweep", str(sw), "-o", str(out), "-q", "--resume"])
+    assert r.exit_code == 0, r.output
+    b = tmp_path / "client" / "b.csv"
+    b.write_text(b.read_text().replace("0.3", "0.31", 1) if "0.3" in b.read_text() else b.read_text() + "# edited\n")
+    t = np.linspace(0, 0.5, 51)
+    _ref_csv(b, t, {"y": 0.35 * np.sin(np.pi * t) ** 2})
+    text = one_line(runner.invoke(app, ["sweep", str(sw), "-o", str(out), "-q", "--resume"]), 2)
+    assert "--resume: one of the reference files the points read" in text and "b.csv" in text, text
+
+
+def test_sweep_on_a_cluster_of_other_folders_gives_the_local_table(cluster, tmp_path, monkeypatch):
+    """`ilcrun sweep sw.yaml --scheduler ...` from the client's folder (relative names: base.yaml, arm.urdf, a.csv,
+    b.csv), workers in their own folders where none of these names exist: the table equals the local one."""
+    from ilcrun.results.sweep_readers import read_table
+
+    _file_sweep(tmp_path / "client")
+    monkeypatch.chdir(tmp_path / "client")
+    r = runner.invoke(app, ["sweep", "sw.yaml", "-o", "local.h5", "--workers", "1", "-q"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["sweep", "sw.yaml", "-o", "dask.h5", "--scheduler", cluster, "--chunk", "1", "-q"])
+    assert r.exit_code == 0, r.output
+    a, _ = read_table(tmp_path / "client" / "local.h5")
+    b, _ = read_table(tmp_path / "client" / "dask.h5")
+    assert list(a["status"]) == list(b["status"]) == [b"complete"] * 4
+    np.testing.assert_allclose(b["final_rms"], a["final_rms"], rtol=1e-9, atol=0)

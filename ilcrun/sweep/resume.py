@@ -34,8 +34,16 @@ from ilcrun.sweep.spec import Sweep
 
 def reference_sha256(sweep: Sweep) -> str:
     """sha256 of the base config's reference file (``kind: file``; '' otherwise or when it cannot be read: the
-    run itself then says why). Points that vary reference.path are not covered."""
+    run itself then says why). When the points read other reference files (an axis reference.path), the sha256 of
+    the lines ``<path> <sha256>`` of every one, sorted, so that an edit of any of them is seen by --resume."""
     ref = sweep.base.config.reference
+    others = dict(sweep.reference_files)
+    if ref.kind == "file":
+        assert isinstance(ref, FileReference)
+        others.pop(str(resolve_reference_path(ref.path, sweep.base.base_dir)), None)
+    if others:
+        return hashlib.sha256("".join(f"{p} {h}\n" for p, h in sorted(sweep.reference_files.items()))
+                              .encode()).hexdigest()
     if ref.kind != "file":
         return ""
     assert isinstance(ref, FileReference)  # the kind tag selects the member
@@ -65,6 +73,10 @@ def _reference_changed(sweep: Sweep, where, stored) -> ConfigError | None:
     if stored is None or str(stored) == reference_sha256(sweep):
         return None  # a file of an older version has no reference_sha256: not checked
     ref = sweep.base.config.reference
+    if sweep.reference_files and (ref.kind != "file" or len(sweep.reference_files) > 1):
+        return ConfigError(f"{where}: --resume: one of the reference files the points read (reference.path: "
+                           f"{', '.join(sorted(sweep.reference_files))}) has changed since this file was written (the "
+                           "sha256 of their contents differs); use --force to start over or -o for another file")
     assert isinstance(ref, FileReference)  # a stored hash that differs: the same base, reading a file
     return ConfigError(f"{where}: --resume: the reference file reference.path = "
                        f"'{ref.path}' has changed since this file was written (its "

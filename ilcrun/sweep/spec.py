@@ -110,6 +110,11 @@ class Sweep:
     axes: dict[str, list[Any]]
     points: list[Point] = field(default_factory=list)
     urdf: dict[str, str] = field(default_factory=dict)  # resolved URDF path -> text, for workers elsewhere
+    #: 'robot.urdf=<as configured>' or 'reference.path=<resolved>' -> (sha256, bytes, the client's path) of every file a
+    #: point reads: shipped to workers that may not see the client's disk
+    files: dict[str, tuple[str, bytes, str]] = field(default_factory=dict)
+    #: resolved path -> sha256 of every reference file a point reads (the resume check covers each)
+    reference_files: dict[str, str] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -290,6 +295,17 @@ def load_sweep_spec(path: str | Path, build: bool = True, max_work: float | None
         if build:
             pt.batch_key = hashlib.sha1(repr(batch_key(exp)).encode()).hexdigest()
             sw.urdf.setdefault(_urdf_path(lc), exp.plant.urdf_text)
+            data = exp.plant.urdf_text.encode("utf-8")
+            # keyed by the configured name (every point resolves it against the base config's folder)
+            sw.files.setdefault(f"robot.urdf={lc.config.robot.urdf}", (hashlib.sha256(data).hexdigest(), data,
+                                                                       _urdf_path(lc)))
+            src = getattr(exp.reference, "source", None)
+            if src is not None:  # keyed as a worker resolves the point's reference.path (no symlinks followed)
+                from ilcrun.reference.base import resolve_reference_path
+
+                key = str(resolve_reference_path(src["path"], lc.base_dir))
+                sw.files.setdefault(f"reference.path={key}", (src["sha256"], src["bytes"], key))
+                sw.reference_files.setdefault(key, src["sha256"])
         sw.points.append(pt)
         if on_validated is not None:
             on_validated(i + 1, n_points)

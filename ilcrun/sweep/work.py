@@ -39,6 +39,7 @@ class Chunk:
     journal: str | None = None          # run folder the worker writes its pieces into (None: the client does)
     owner: int = 0                      # pid of the sweep that owns the run folder (a worker stops when it is gone)
     starts: dict = field(default_factory=dict)  # point index -> finished trials of an interrupted sweep to continue
+    files: dict = field(default_factory=dict)   # the URDFs and reference files: see Sweep.files
 
 
 def make_chunks(sweep: Sweep, points: list[Point], size: int, threads: int = 1, journal_dir: str | None = None,
@@ -56,8 +57,54 @@ def make_chunks(sweep: Sweep, points: list[Point], size: int, threads: int = 1, 
             out.append(Chunk(sweep.base_raw, sweep.base.text, str(sweep.base.path), sweep.urdf, part,
                              sweep.spec.store, float(sweep.spec.tol), threads, journal=journal_dir,
                              owner=os.getpid() if journal_dir else 0,
-                             starts={pt.index: starts[pt.index] for pt in part if starts and pt.index in starts}))
+                             starts={pt.index: starts[pt.index] for pt in part if starts and pt.index in starts},
+                             files=dict(sweep.files)))
     return out
+
+
+def _shipped(chunk: Chunk, key: str, what: str) -> Path | None:
+    """The file of ``key`` (``robot.urdf=<name>``, ``reference.path=<path>``) as this worker should read it: the
+    client's path when it is here with the client's bytes (by sha256), else the bytes shipped with the chunk, checked
+    against their sha256 and written once to a temp file named by the hash; None when the chunk carries no such file
+    (the point's own error then names it)."""
+    got = chunk.files.get(key)
+    if got is None:
+        return None
+    digest, data, where = got
+    try:
+        if hashlib.sha256(Path(where).read_bytes()).hexdigest() == digest:
+            return Path(where)
+    except OSError:
+        pass
+    if hashlib.sha256(data).hexdigest() != digest:
+        raise IlcrunError(f"{where}: the {what} bytes shipped to this worker do not match their sha256 {digest}")
+    target = Path(tempfile.gettempdir()) / f"ilcrun-{what}-{digest[:16]}{Path(where).suffix}"
+    try:
+        ok = hashlib.sha256(target.read_bytes()).hexdigest() == digest
+    except OSError:
+        ok = False
+    if not ok:
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, target)
+    return target
+
+
+def _materialize_files(raw: dict, chunk: Chunk, base_dir: Path) -> None:
+    """A point's robot.urdf and file reference.path on a worker that may not see the client's disk: the client's
+    bytes, checked by sha256 (:func:`_shipped`)."""
+    from ilcrun.reference.base import resolve_reference_path
+
+    robot = raw.get("robot")
+    if isinstance(robot, dict) and isinstance(robot.get("urdf"), str):
+        p = _shipped(chunk, f"robot.urdf={robot['urdf']}", "urdf")
+        if p is not None:
+            robot["urdf"] = str(p)
+    ref = raw.get("reference")
+    if isinstance(ref, dict) and ref.get("kind") == "file" and isinstance(ref.get("path"), str):
+        p = _shipped(chunk, f"reference.path={resolve_reference_path(ref['path'], base_dir)}", "reference")
+        if p is not None:
+            ref["path"] = str(p)
 
 
 def _materialize_urdf(raw: dict, chunk: Chunk, base_dir: Path) -> None:
@@ -132,7 +179,10 @@ def run_chunk(chunk: Chunk, progress: Callable[[float], None] | None = None) -> 
         raw = copy.deepcopy(chunk.base_raw)
         for ov in pt.overrides:
             apply_override(raw, ov, f"point {pt.index}")
-        _materialize_urdf(raw, chunk, base_path.parent)
+        if chunk.files:
+            _materialize_files(raw, chunk, base_path.parent)
+        else:  # a chunk of an older client: the URDF text only
+            _materialize_urdf(raw, chunk, base_path.parent)
         cfg = validate_raw(raw, f"point {pt.index}")
         exps.append(Experiment(LoadedConfig(cfg, base_path, chunk.base_text, raw)))
     records: list[dict | None] = [None] * len(exps)
