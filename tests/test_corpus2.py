@@ -86,6 +86,7 @@ def test_certifying_a_trial_with_huge_positions_is_a_one_line_verdict(setup, tmp
     assert (tmp_path / "n.csv").is_file()   # the update itself is written; the verdict is about learning
 
 
+@pytest.mark.slow
 def test_input_limits_saturating_every_sample_certify_without_a_traceback(tmp_path, monkeypatch):
     """ARPACK's "starting vector is zero" (T v0 = 0 when every sample is saturated) is not a traceback: the spectral
     radius is estimated from the growth of ||T^j||, and `run` writes its result."""
@@ -98,7 +99,7 @@ def test_input_limits_saturating_every_sample_certify_without_a_traceback(tmp_pa
         assert f.attrs["status"] == "complete"
 
 
-# ------------------------------------------------------------------------------------------------ one target, two writers
+# ---------------------------------------------------------------------------------------------- one target, two writers
 def test_a_second_writer_of_a_live_writers_target_is_refused(setup, tmp_path, monkeypatch):
     """run, continue and sweep refuse a target another live process is writing (its run folder names its pid)."""
     import os
@@ -196,8 +197,8 @@ def _ref_raw(tmp, path="ref.csv"):
 
 @pytest.mark.parametrize("cell", ["1_0", "\u0661", "\u0661.5", "0x1", "\uff11"])
 def test_one_number_format_for_references_and_measured_trials(setup, tmp_path, cell):
-    """`1_0` (Python's float reads 10), Arabic-Indic and full-width digits (float reads 1): refused by the measured-trial
-    reader exactly as by the reference reader (one parser), naming the file, the line and the column."""
+    """`1_0` (Python's float reads 10), Arabic-Indic and full-width digits (float reads 1): refused by the measured-
+    trial reader exactly as by the reference reader (one parser), naming the file, the line and the column."""
     tmp, cfg, out, good = setup
     bad = _edit_cell(good, tmp_path / "trial.csv", 3, "q_shoulder", cell)
     text = one_line(runner.invoke(app, ["learn", str(cfg), str(bad), "-o", str(tmp_path / "n.csv")]), 2)
@@ -298,7 +299,7 @@ def test_ambiguous_or_unit_suspicious_reference_columns_are_named(tmp_path, case
     assert pattern in text, text
 
 
-# ------------------------------------------------------------------------------------------------ the real-arm controller
+# ---------------------------------------------------------------------------------------------- the real-arm controller
 def test_compute_input_refuses_non_finite_and_wrongly_sized_inputs():
     """NaN in ddy_prev or ddq_prev returned NaN inputs; q of n+1 and dq of n-1 numbers passed the joint size check."""
     from ilcrun.config import config_from_dict
@@ -348,7 +349,7 @@ def _chain(n: int) -> str:
     return "\n".join(parts + ["</robot>"])
 
 
-@pytest.mark.parametrize("n", [101, 5000])
+@pytest.mark.parametrize("n", [101, pytest.param(5000, marks=pytest.mark.slow)])
 def test_huge_urdfs_are_refused_before_pinocchio_builds_them(tmp_path, monkeypatch, n):
     """A 500-joint chain ran out of 4 GB in `info --urdf`, a 5000-joint one crashed: a bound on the joints and links,
     checked on the XML before urdfdom and Pinocchio see it (for `info --urdf` and a config's robot.urdf)."""
@@ -369,7 +370,8 @@ def test_huge_urdfs_are_refused_before_pinocchio_builds_them(tmp_path, monkeypat
 
 
 # ------------------------------------------------------------------------------------------------ damaged run files
-@pytest.mark.parametrize("member", ["q", "dq", "ddq", "u", "u_ff", "y"])
+@pytest.mark.parametrize("member", ["q"] + [pytest.param(m, marks=pytest.mark.slow)
+                                            for m in ("dq", "ddq", "u", "u_ff", "y")])
 def test_a_run_file_with_a_deleted_member_as_the_learn_input_is_one_line(setup, tmp_path, member):
     tmp, cfg, out, good = setup
     bad = tmp_path / "damaged.h5"
@@ -383,6 +385,7 @@ def test_a_run_file_with_a_deleted_member_as_the_learn_input_is_one_line(setup, 
 
 
 # ------------------------------------------------------------------------------------------------ the run's reference
+@pytest.mark.slow
 def test_a_reference_file_edited_after_the_run_is_named_by_its_sha256(tmp_path, monkeypatch):
     """`learn CONFIG RUN.h5` measured the run's trial against the edited reference file (an RMS of 0.31 instead of
     0.055): the run's /reference/source sha256 is checked against the file the config reads now."""
@@ -423,7 +426,7 @@ def test_a_closed_stdout_pipe_ends_quietly_with_exit_0(tmp_path, args):
     assert err == ""
 
 
-# ------------------------------------------------------------------------------------------------ cluster, no shared disk
+# ---------------------------------------------------------------------------------------------- cluster, no shared disk
 @pytest.fixture
 def cluster(tmp_path):
     """`dask scheduler` and `dask worker` as separate processes, each in its own empty working folder."""
@@ -531,6 +534,7 @@ def test_shipped_file_bytes_are_checked_by_their_sha256(tmp_path):
         run_chunk(chunk)
 
 
+@pytest.mark.slow
 def test_resume_sees_an_edit_of_any_reference_file_the_points_read(tmp_path, monkeypatch):
     """An axis reference.path: editing the second file (not the base config's) is refused by --resume."""
     monkeypatch.chdir(tmp_path)

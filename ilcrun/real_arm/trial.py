@@ -410,12 +410,14 @@ def check_run_reference(path: str | Path, exp, config: str | Path) -> None:
     if old is None and new is None:
         return
     if old is None:
+        assert src is not None  # new is src's sha256
         raise TrialError(f"{config}: reference.path = '{src['path']}': {path} was not run with a reference file "
                          "(no /reference/source); learn from a run of this config")
     if new is None:
         raise TrialError(f"{config}: reference.kind = '{exp.cfg.reference.kind}': {path} was run with a reference file "
                          "(/reference/source); learn with the config of that run")
     if str(old) != new:
+        assert src is not None
         raise TrialError(f"{config}: reference.path = '{src['path']}' has sha256 {new[:16]}..., but {path} was run "
                          f"with a reference file of sha256 {str(old)[:16]}... (/reference/source attr sha256): the "
                          "file changed after the run, so the trial's error would be measured against another "
