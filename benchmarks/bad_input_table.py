@@ -147,6 +147,17 @@ def dup_nested(text: str) -> str:
 URDF_MESH = URDF.replace('<link name="tip"/>', '<link name="tip"><visual><geometry><mesh/></geometry></visual></link>')
 URDF_MIMIC = URDF.replace('<child link="link2"/>', '<child link="link2"/>\n    <mimic joint="shoulder" multiplier="1"/>')
 URDF_NO_INERTIAL = re.sub(r"<inertial>.*?</inertial>", "", URDF, flags=re.S)
+
+
+def chain_urdf(n: int) -> str:
+    """A chain of n revolute joints (issue 25's corpus: 500 ran out of 4 GB, 5000 crashed before the size bound)."""
+    inertia = '<inertia ixx="0.001" iyy="0.001" izz="0.001" ixy="0" ixz="0" iyz="0"/>'
+    parts = ['<robot name="chain">', f'<link name="l0"><inertial><mass value="1"/>{inertia}</inertial></link>']
+    for i in range(1, n + 1):
+        parts.append(f'<link name="l{i}"><inertial><mass value="0.1"/>{inertia}</inertial></link>')
+        parts.append(f'<joint name="j{i}" type="revolute"><parent link="l{i - 1}"/><child link="l{i}"/>'
+                     '<origin xyz="0 0 -0.1"/><axis xyz="0 1 0"/></joint>')
+    return "\n".join(parts + ["</robot>"])
 M = '<mass value="0.55"/>'
 LONG_SUM = "+".join(["0.0009"] * 1000)
 
@@ -191,7 +202,11 @@ def _damage(kind: str):
         del h["points/0001"].attrs["params_key"]
         h.attrs["status"] = "incomplete"
 
-    return {"flip": flip, "shape": edit(shape), "urdf_num": edit(urdf_num), "ext": edit(ext), "no_key": edit(no_key)}[kind]
+    def del_u(h):
+        del h["iterations/0002/u"]
+
+    return {"flip": flip, "shape": edit(shape), "urdf_num": edit(urdf_num), "ext": edit(ext), "no_key": edit(no_key),
+            "del_u": edit(del_u), "copy": edit(lambda h: None)}[kind]
 
 
 # cases of other commands: (class, input, how) with how["cmd"] the command line after `python -m ilcrun`
@@ -221,6 +236,7 @@ MORE = [
     ("URDF model", "inertia with `ixy=\"0.5\"` (not positive definite)", dict(urdf=URDF.replace('ixy="0"', 'ixy="0.5"', 1))),
     ("URDF model", "`<axis xyz=\"0 0 0\">` on a revolute joint", dict(urdf=URDF.replace('<axis xyz="0 1 0"/>', '<axis xyz="0 0 0"/>', 1))),
     ("URDF model", "urdfdom prints `Error:` but builds (a `<mesh>` without filename)", dict(urdf=URDF_MESH)),
+    ("URDF model", "a chain of 500 moving joints (at most 100)", dict(urdf=chain_urdf(500))),
     ("extreme model", "no `<inertial>` at all (a zero-mass chain)", dict(urdf=URDF_NO_INERTIAL)),
     ("extreme model", "`<mass value=\"1e308\">` on both links", dict(urdf=URDF.replace(M, '<mass value="1e308"/>'))),
     ("extreme model", "`--set robot.stiffness=1e308`", dict(args=["--set", "robot.stiffness=1e308"])),
@@ -246,6 +262,10 @@ MORE = [
     ("damaged result", "`report` of a file with flipped bytes in `/iterations/0001/q`", dict(damage="flip", cmd=["report", "bad.h5", "-q", "-o", "rep"])),
     ("damaged result", "`report` of a file whose `/iterations/0001/q` is 3 x 3", dict(damage="shape", cmd=["report", "bad.h5", "-q", "-o", "rep"])),
     ("damaged result", "`report` of a file with an external link", dict(damage="ext", cmd=["report", "bad.h5", "-q", "-o", "rep"])),
+    ("damaged result", "`learn` from a file whose `/iterations/0002/u` was deleted",
+     dict(damage="del_u", cmd=["learn", "exp.yaml", "bad.h5", "-q", "-o", "next.csv"])),
+    ("total work", "`continue -n 2000000` of a finished run (8e8 samples)",
+     dict(damage="copy", cmd=["continue", "bad.h5", "-n", "2000000", "-q", "-o", "out.h5"])),
     ("damaged result", "`rerun` of a file with a numeric `/model/urdf`", dict(damage="urdf_num", cmd=["rerun", "bad.h5", "-q", "-o", "out.h5"])),
     ("damaged result", "`rerun` of a file with flipped bytes", dict(damage="flip", cmd=["rerun", "bad.h5", "-q", "-o", "out.h5"])),
     ("damaged result", "`rerun` of a file with an external link", dict(damage="ext", cmd=["rerun", "bad.h5", "-q", "-o", "out.h5"])),
