@@ -101,7 +101,9 @@ def test_input_limits_saturating_every_sample_certify_without_a_traceback(tmp_pa
 
 # ---------------------------------------------------------------------------------------------- one target, two writers
 def test_a_second_writer_of_a_live_writers_target_is_refused(setup, tmp_path, monkeypatch):
-    """run, continue and sweep refuse a target another live process is writing (its run folder names its pid)."""
+    """run, continue and sweep refuse to replace (--force) a target another live process is writing (its run folder
+    names its pid); without --force two writers are safe (one places its file, the other keeps its result under its
+    temporary name: tests/test_nothing_lost.py)."""
     import os
 
     tmp, cfg, out, good = setup
@@ -119,7 +121,7 @@ def test_a_second_writer_of_a_live_writers_target_is_refused(setup, tmp_path, mo
         assert src.read_bytes() == before
     sw = tmp_path / "sw.yaml"
     sw.write_text(yaml.safe_dump({"base": str(cfg), "axes": {"controller.epsilon": [0.3, 0.5]}, "store": "summary"}))
-    text = one_line(runner.invoke(app, ["sweep", str(sw), "-o", "S.h5", "-q"]), 2)
+    text = one_line(runner.invoke(app, ["sweep", str(sw), "-o", "S.h5", "--force", "-q"]), 2)
     assert f"S.h5: another ilcrun process (pid {other}) is writing this result file" in text, text
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([".R.h5.%d.run" % other, ".S.h5.%d.run" % other,
                                                                  "R.h5", "sw.yaml"])

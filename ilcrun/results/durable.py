@@ -369,20 +369,32 @@ class TargetBusy(OutputExistsError):
     """Another live process is writing the same result file (two ``continue R.h5 -o R.h5 --force`` at once)."""
 
 
-def check_sole_writer(target: Path, folder: Path | None) -> None:
-    """Refuse when another live process has a run folder of ``target`` (it is writing the same file). Called after
-    this writer's own ``folder`` exists, so of two writers started at once at least one sees the other: never both
-    go on and the later one silently replaces the earlier's finished result."""
+def check_sole_writer(target: Path, folder: Path | None, replaces: bool = True) -> None:
+    """Refuse when another live process has a run folder of ``target`` (it is writing the same file) and this writer
+    may replace the file (``--force``, continue onto its source): the later of the two would silently replace the
+    earlier's finished result. Without replacing, placement is an atomic no-clobber step and the later writer keeps
+    its result under its temporary name, so nothing is refused. Called before any work (``folder`` None) and again
+    once this writer's own ``folder`` exists; writers that started at once are ordered by their folders' (mtime, name),
+    the same order for all of them, so that exactly one of them goes on."""
+    if not replaces:
+        return
     target = Path(target)
     prefix = f".{target.name}."
     try:
         entries = list(target.parent.iterdir())
+        mine = (os.lstat(folder).st_mtime_ns, folder.name) if folder is not None else None
     except OSError:
         return
     for p in entries:
         pid = _owner(p.name, prefix, RUN_SUFFIX)
         if pid is None or pid == os.getpid() or p == folder or not p.is_dir() or not alive(pid):
             continue
+        try:
+            theirs = (os.lstat(p).st_mtime_ns, p.name)
+        except OSError:
+            continue
+        if mine is not None and theirs > mine:
+            continue  # it started after this writer: it refuses
         raise TargetBusy(f"{target}: another ilcrun process (pid {pid}) is writing this result file (its run folder "
                          f"{p.name}); wait for it to finish or choose another -o")
 

@@ -316,7 +316,7 @@ class ResultWriter:
         self.leftovers = journal.useful_leftovers(self.path, "iter_*.h5")
         if not resume or not self._placed_by_leftover():
             check_target(self.path, force, self.protect)
-        journal.check_sole_writer(self.path, None)  # before any work; again once this writer's folder exists
+        journal.check_sole_writer(self.path, None, force)  # before any work; again once its folder exists
         prepare_folder(
             self.path
         )  # the folder must exist (or be creatable) and take a new file: fail here, before any work
@@ -345,7 +345,7 @@ class ResultWriter:
         self.folder.mkdir()
         journal.fsync_dir(self.folder.parent)
         try:
-            journal.check_sole_writer(self.path, self.folder)
+            journal.check_sole_writer(self.path, self.folder, self.force)
         except journal.TargetBusy:
             journal.remove_tree(self.folder)
             journal.release(self.folder)

@@ -240,7 +240,7 @@ class SweepWriter:
             )
         if force:
             journal.check_replaceable(self.path, protect=self.protect)
-        journal.check_sole_writer(self.path, None)  # before any work; again once this writer's folder exists
+        journal.check_sole_writer(self.path, None, force)  # before any work; again once its folder exists
         prepare_folder(self.path)
         self.folder = journal.run_folder(self.path)
         self.tmp = journal.tmp_for(self.folder)
@@ -290,7 +290,7 @@ class SweepWriter:
         self.folder.mkdir()
         journal.fsync_dir(self.folder.parent)
         try:
-            journal.check_sole_writer(self.path, self.folder)
+            journal.check_sole_writer(self.path, self.folder, self.force)
         except journal.TargetBusy:
             journal.remove_tree(self.folder)
             journal.release(self.folder)
