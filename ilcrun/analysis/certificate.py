@@ -105,7 +105,7 @@ def pointwise_factors(law, D: np.ndarray, D_plant: np.ndarray | None = None) -> 
 
 def spectral_radius(tm: TrialMap | RuleMap, tol: float = 1e-6, max_restarts: int = 12) -> tuple[float, str]:
     """rho(T) by ARPACK (largest magnitude, several Ritz values); returns (rho, how)."""
-    from scipy.sparse.linalg import ArpackNoConvergence, eigs
+    from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, eigs
 
     if isinstance(tm, RuleMap) and tm.dense is not None:  # formed densely: all eigenvalues, those equal to 1 aside
         ev = np.linalg.eigvals(tm.dense)
@@ -124,6 +124,8 @@ def spectral_radius(tm: TrialMap | RuleMap, tol: float = 1e-6, max_restarts: int
         if len(exc.eigenvalues):
             return float(np.max(np.abs(exc.eigenvalues))), ARPACK_NOT_CONVERGED
         return float("nan"), ARPACK_NOT_CONVERGED
+    except ArpackError as exc:  # e.g. -9 "starting vector is zero" (T v0 = 0: every sample saturated), -9999
+        return float("nan"), f"ARPACK eigs, failed ({' '.join(str(exc).split())})"
 
 
 def norm_power(tm, power: int, v: np.ndarray, iters: int = 4) -> tuple[float, np.ndarray]:
@@ -361,6 +363,16 @@ def rule_name(problem: ILCProblem, rule=None) -> str:
     return rule.name if rule is not None else problem.law.ff_rule
 
 
+def not_computable(problem: ILCProblem, ro, about: str, why: str, iterations: int | None = None) -> Certificate:
+    """The verdict "not certified" when the trial map's linearisation fails numerically (``why``: the error, one
+    line): a verdict about this trial (exit 1), not bad input."""
+    J = int(iterations if iterations is not None else problem.iterations) or 1
+    note = (f"not certified: the trial map about {about or 'this trial'} is not computable ({why}); its states, "
+            "inputs or the law's numbers are too extreme to linearise")
+    nan = float("nan")
+    return Certificate("not certified", nan, nan, nan, J, len(ro.t), problem.dt, about, notes=[note])
+
+
 def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: int | None = None, about: str = "",
             noise: np.ndarray | None = None, disturbances=(), equilibrium_problem: str = "", rule=None,
             j: int = 0, updates: int | None = None, rms_reference: float | None = None,
@@ -445,6 +457,12 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
                 f"{curve[-1][0]} iterations (an estimate, not a bound)")
     if how not in ("ARPACK eigs", "exact"):
         notes.append(f"spectral radius from {how}")
+    if not (np.isfinite(rho) and np.isfinite(growth) and np.isfinite(smax)):
+        notes.append(f"not certified: the trial map's norms are not finite numbers (spectral radius {rho!r}, "
+                     f"||T|| {smax!r}, growth {growth!r}; {how}): the linearisation about {about or 'this trial'} "
+                     "is numerically unusable (input limits saturating every sample, extreme states or gains)")
+        return made("not certified", float("nan"), float(smax), float(growth), j_seen,
+                    np.array(curve, dtype=float))
     n_unit = int(getattr(tm, "unit_eigenvalues", 0))
     if n_unit:
         notes.append(f"{n_unit} eigenvalue(s) of T equal 1 to rounding: input directions the learned error does not "

@@ -104,8 +104,10 @@ def certify_config(problem: ILCProblem, rule=None,
         rep, problems = None, [numeric_problem("stability report", exc)]
     try:
         cert = _certify_trial0(problem, ro, w, rep, problems, rule, tolerance)
-    except NUMERIC_ERRORS as exc:
-        raise IlcrunError(numeric_problem("certificate", exc)) from None
+    except NUMERIC_ERRORS as exc:  # a verdict about trial 0 (exit 1), not bad input
+        from ilcrun.analysis.certificate import not_computable
+
+        cert = not_computable(problem, ro, "trial 0", " ".join(f"{type(exc).__name__}: {exc}".split()))
     diag = pointwise_factors(problem.law, ro.D, ro.D_plant)
     try:
         diag.update(path_stiffness(problem, ro, problem.disturbances_for(0)))

@@ -324,8 +324,10 @@ class Learner:
         try:
             return certify(self.exp.problem, ro, np.asarray(trial.u_ff, dtype=float), rep, about=trial.source,
                            equilibrium_problem="; ".join(problems), rule=self.exp.rule)
-        except NUMERIC_ERRORS as exc:
-            raise IlcrunError(numeric_problem("certificate", exc)) from None
+        except NUMERIC_ERRORS as exc:  # a verdict about this trial (exit 1), not bad input
+            from ilcrun.analysis.certificate import not_computable
+
+            return not_computable(self.exp.problem, ro, trial.source, " ".join(f"{type(exc).__name__}: {exc}".split()))
 
     # -------------------------------------------------------------- files
     def write_feedforward(self, w: np.ndarray, path: str | Path) -> None:
@@ -336,6 +338,12 @@ class Learner:
         """A feedforward CSV written by :meth:`write_feedforward` (``ilcrun learn``), checked against the grid."""
         cols, data = read_csv(Path(path))
         need = ["t"] + [f"u_ff_{a}" for a in self.actuated]
+        from ilcrun.reference.csv_text import kind_hint
+
+        for c in cols:
+            if c not in need:
+                raise TrialError(f"{path}: column '{c}' is not a column of a feedforward file (its columns: "
+                                 f"{', '.join(need)}){kind_hint(cols, 'feedforward')}")
         for c in need:
             if c not in cols:
                 raise TrialError(

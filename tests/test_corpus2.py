@@ -1,0 +1,571 @@
+"""The second hostile corpus (issue 25): each class of misuse fails in one line naming the file, the field, the
+value and what is allowed (exit 2 for bad input, 1 for a verdict), or works; nothing finished is dropped."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+import yaml
+from conftest import short_raw
+from typer.testing import CliRunner
+
+from ilcrun.cli import app
+from ilcrun.real_arm import write_trial_csv
+
+runner = CliRunner()
+
+
+def _raw(**changes) -> dict:
+    """The paper's arm on a 0.5 s horizon, dt 0.01 s, three trials, no disturbance (as tests/test_learning.py)."""
+    raw = short_raw(**{"horizon": 0.5, "dt": 0.01, "reference.tf": 0.4, **changes})
+    raw["disturbances"] = []
+    raw["evaluation"] = False
+    return raw
+
+
+def _config(tmp, raw, name="exp.yaml"):
+    p = tmp / name
+    p.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return p
+
+
+def one_line(r, code: int) -> str:
+    assert r.exit_code == code, r.output
+    assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
+    text = " ".join(r.output.split())
+    assert "Traceback" not in r.output and text.startswith("error:"), r.output
+    return text
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    """A config, its run file (3 trials) and trial 0 as a measured-trial CSV."""
+    tmp = tmp_path_factory.mktemp("corpus2")
+    raw = _raw()
+    cfg = _config(tmp, raw, "run.yaml")
+    out = tmp / "run.h5"
+    r = runner.invoke(app, ["run", str(cfg), "-o", str(out), "-q"])
+    assert r.exit_code == 0, r.output
+    from ilcrun.config import config_from_dict
+    from ilcrun.experiment.experiment import Experiment
+    from ilcrun.loop.rollout import Rollout
+    from ilcrun.results.readers import rollout_fields
+
+    exp = Experiment(config_from_dict(raw))
+    with h5py.File(out, "r") as f:
+        ro = Rollout(**rollout_fields(f["iterations/0000"]))
+    good = tmp / "good.csv"
+    write_trial_csv(good, ro, exp.ctrl.joint_names, exp.ctrl.actuated, with_y=False)
+    return tmp, cfg, out, good
+
+
+def _edit_cell(good, dst, row: int, col: str, text: str):
+    lines = good.read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[row].split(",")
+    cells[header.index(col)] = text
+    lines[row] = ",".join(cells)
+    dst.write_text("\n".join(lines) + "\n")
+    return dst
+
+
+# ------------------------------------------------------------------------------------------------ numerical failures
+def test_certifying_a_trial_with_huge_positions_is_a_one_line_verdict(setup, tmp_path):
+    tmp, cfg, out, good = setup
+    bad = tmp_path / "huge.csv"
+    lines = good.read_text().splitlines()
+    k = lines[0].split(",").index("q_elbow")
+    bad.write_text("\n".join([lines[0]] + [",".join(c if i != k else "1e10" for i, c in enumerate(ln.split(",")))
+                                          for ln in lines[1:]]) + "\n")
+    r = runner.invoke(app, ["learn", str(cfg), str(bad), "--certify", "-o", str(tmp_path / "n.csv")])
+    assert "Traceback" not in r.output and r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
+    assert r.exit_code == 1, r.output
+    text = " ".join(r.output.split())
+    assert f"certificate about {bad}: not certified: the trial map about {bad} is not computable (" in text, text
+    assert (tmp_path / "n.csv").is_file()   # the update itself is written; the verdict is about learning
+
+
+@pytest.mark.slow
+def test_input_limits_saturating_every_sample_certify_without_a_traceback(tmp_path, monkeypatch):
+    """ARPACK's "starting vector is zero" (T v0 = 0 when every sample is saturated) is not a traceback: the spectral
+    radius is estimated from the growth of ||T^j||, and `run` writes its result."""
+    monkeypatch.chdir(tmp_path)
+    raw = _raw(**{"robot.effort_limits": [1e-3], "controller.qfilter": {"order": 2, "cutoff": 5.0, "apply": "input"}})
+    cfg = _config(tmp_path, raw)
+    r = runner.invoke(app, ["run", str(cfg), "-o", "out.h5", "-q"])
+    assert r.exit_code == 0 and r.exception is None, (r.output, repr(r.exception))
+    with h5py.File(tmp_path / "out.h5", "r") as f:
+        assert f.attrs["status"] == "complete"
+
+
+# ---------------------------------------------------------------------------------------------- one target, two writers
+def test_a_second_writer_of_a_live_writers_target_is_refused(setup, tmp_path, monkeypatch):
+    """run, continue and sweep refuse to replace (--force) a target another live process is writing (its run folder
+    names its pid); without --force two writers are safe (one places its file, the other keeps its result under its
+    temporary name: tests/test_nothing_lost.py)."""
+    import os
+
+    tmp, cfg, out, good = setup
+    monkeypatch.chdir(tmp_path)
+    other = os.getppid()   # a live process that is not this one
+    for name in ("R.h5", "S.h5"):
+        (tmp_path / f".{name}.{other}.run").mkdir()
+    src = tmp_path / "R.h5"
+    src.write_bytes(out.read_bytes())
+    before = src.read_bytes()
+    for args in (["run", str(cfg), "-o", "R.h5", "--force", "-q"],
+                 ["continue", "R.h5", "-n", "1", "-o", "R.h5", "--force", "-q"]):
+        text = one_line(runner.invoke(app, args), 2)
+        assert f"R.h5: another ilcrun process (pid {other}) is writing this result file" in text, text
+        assert src.read_bytes() == before
+    sw = tmp_path / "sw.yaml"
+    sw.write_text(yaml.safe_dump({"base": str(cfg), "axes": {"controller.epsilon": [0.3, 0.5]}, "store": "summary"}))
+    text = one_line(runner.invoke(app, ["sweep", str(sw), "-o", "S.h5", "--force", "-q"]), 2)
+    assert f"S.h5: another ilcrun process (pid {other}) is writing this result file" in text, text
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([".R.h5.%d.run" % other, ".S.h5.%d.run" % other,
+                                                                 "R.h5", "sw.yaml"])
+
+
+def test_continue_onto_its_source_keeps_a_result_that_replaced_the_source_meanwhile(setup, tmp_path):
+    """Two `continue R.h5 -o R.h5 --force` at once: the one that finishes second read the original, so it must not
+    replace the other's finished result; its own is kept under its temporary name, named in one line."""
+    from ilcrun.experiment.extend import continue_run
+    from ilcrun.results.durable import PlacementRefused
+
+    tmp, cfg, out, good = setup
+    src = tmp_path / "R.h5"
+    src.write_bytes(out.read_bytes())
+    theirs = tmp_path / "theirs.h5"
+    theirs.write_bytes(out.read_bytes() + b"")   # another process's finished result, placed while ours runs
+    done = []
+
+    def meanwhile(kind, j, ro):
+        if not done:
+            os_replace(theirs, src)
+            done.append(1)
+
+    import os
+    os_replace = os.replace
+    with pytest.raises(PlacementRefused) as exc:
+        continue_run(src, 1, src, force=True, on_rollout=meanwhile)
+    assert exc.value.kept.is_file() and exc.value.kept != src
+    assert not theirs.exists() and src.is_file()      # theirs is in place, not replaced
+    assert str(src) in str(exc.value)
+
+
+@pytest.mark.process
+def test_two_concurrent_continues_onto_one_file_never_drop_the_longer_result(tmp_path):
+    """The corpus's data loss: `continue R.h5 -n 200 -o R.h5 --force` and, while it runs, `-n 1` onto the same file.
+    The second is refused (exit 2, one line); R.h5 ends with the 200 new trials."""
+    import subprocess
+    import sys
+    import time
+
+    from conftest import ROOT
+
+    raw = _raw(**{"controller.feedforward.enabled": False})
+    raw["robot"]["urdf"] = str(ROOT / "robots" / "two_link.urdf")
+    cfg = _config(tmp_path, raw)
+    cmd = [sys.executable, "-m", "ilcrun"]
+    subprocess.run(cmd + ["run", str(cfg), "-o", "R.h5", "-q"], cwd=tmp_path, check=True)
+    first = subprocess.Popen(cmd + ["continue", "R.h5", "-n", "200", "-o", "R.h5", "--force", "-q"], cwd=tmp_path,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".R.h5.*.run")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    second = subprocess.run(cmd + ["continue", "R.h5", "-n", "1", "-o", "R.h5", "--force", "-q"], cwd=tmp_path,
+                            capture_output=True, text=True)
+    out, err = first.communicate(timeout=600)
+    assert first.returncode == 0, err
+    assert second.returncode == 2, second.stderr
+    assert len(second.stderr.strip().splitlines()) == 1 and "is writing this result file" in second.stderr
+    with h5py.File(tmp_path / "R.h5", "r") as f:
+        assert len(f["iterations"]) == 203 and f.attrs["status"] == "complete"
+
+
+# ------------------------------------------------------------------------------------------------ CSV readers
+def _ref_csv(path, t, cols: dict, t_scale=1.0):
+    names = ["t"] + list(cols)
+    rows = np.column_stack([t * t_scale] + list(cols.values()))
+    path.write_text(",".join(names) + "\n" + "\n".join(",".join(f"{x:.17g}" for x in r) for r in rows) + "\n")
+
+
+def _ref_raw(tmp, path="ref.csv"):
+    raw = short_raw()
+    raw["reference"] = {"kind": "file", "path": path}
+    return raw
+
+
+@pytest.mark.parametrize("cell", ["1_0", "\u0661", "\u0661.5", "0x1", "\uff11"])
+def test_one_number_format_for_references_and_measured_trials(setup, tmp_path, cell):
+    """`1_0` (Python's float reads 10), Arabic-Indic and full-width digits (float reads 1): refused by the measured-
+    trial reader exactly as by the reference reader (one parser), naming the file, the line and the column."""
+    tmp, cfg, out, good = setup
+    bad = _edit_cell(good, tmp_path / "trial.csv", 3, "q_shoulder", cell)
+    text = one_line(runner.invoke(app, ["learn", str(cfg), str(bad), "-o", str(tmp_path / "n.csv")]), 2)
+    assert f"{bad}: line 4: column 'q_shoulder': '{cell}' is not a number (ASCII digits" in text, text
+    assert not (tmp_path / "n.csv").exists()
+    t = np.linspace(0, 2, 101)
+    _ref_csv(tmp_path / "ref.csv", t, {"y": 0.1 * np.sin(t) ** 2})
+    lines = (tmp_path / "ref.csv").read_text().splitlines()
+    lines[3] = lines[3].split(",")[0] + "," + cell
+    (tmp_path / "ref.csv").write_text("\n".join(lines) + "\n")
+    cfgr = _config(tmp_path, _ref_raw(tmp_path), "ref.yaml")
+    text = one_line(runner.invoke(app, ["run", str(cfgr), "-q", "-o", str(tmp_path / "x.h5")]), 2)
+    assert f"data line 3: '{cell}' is not a number (ASCII digits" in text, text
+
+
+def test_joint_names_with_commas_and_quotes_round_trip_through_the_csv_header(tmp_path):
+    from types import SimpleNamespace
+
+    from ilcrun.real_arm.trial import read_csv, trial_csv_text
+
+    joints, act = ["sh,oulder", 'el"bow'], ["sh,oulder"]
+    N = 4
+    ro = SimpleNamespace(t=np.arange(N) * 0.1, q=np.ones((N, 2)), dq=np.zeros((N, 2)), ddq=np.zeros((N, 2)),
+                         u=np.full((N, 1), 2.0), u_ff=np.full((N, 1), 3.0), y=None)
+    p = tmp_path / "t.csv"
+    p.write_text(trial_csv_text(ro, joints, act, with_y=False))
+    cols, data = read_csv(p)
+    assert cols == ["t", "q_sh,oulder", 'q_el"bow', "dq_sh,oulder", 'dq_el"bow', "ddq_sh,oulder", 'ddq_el"bow',
+                    "u_sh,oulder", "u_ff_sh,oulder"]
+    assert data.shape == (N, 9) and np.all(data[:, 1] == 1.0) and np.all(data[:, 8] == 3.0)
+
+
+def _two_actuated(tmp, name_b="ff_shoulder"):
+    from conftest import ROOT
+
+    urdf = (ROOT / "robots" / "two_link.urdf").read_text().replace('"elbow"', f'"{name_b}"')
+    (tmp / "amb.urdf").write_text(urdf)
+    raw = _raw(**{"robot.actuated": ["shoulder", name_b], "output.C": [[1, 1], [0, 1]]})
+    raw["robot"]["urdf"] = "amb.urdf"
+    return _config(tmp, raw, "amb.yaml")
+
+
+def test_joint_names_whose_columns_collide_are_refused(setup, tmp_path):
+    """Joints `shoulder` and `ff_shoulder`, both actuated: `u_ff_shoulder` is u of one and u_ff of the other; the
+    reader read the wrong column. Refused in one line naming the column and the joints."""
+    tmp, cfg, out, good = setup
+    cfg2 = _two_actuated(tmp_path)
+    header = "t,q_shoulder,q_ff_shoulder,dq_shoulder,dq_ff_shoulder,u_shoulder,u_ff_shoulder,u_ff_ff_shoulder\n"
+    trial = tmp_path / "trial.csv"
+    trial.write_text(header + "".join(",".join(["0.0"] * 8) + "\n" for _ in range(51)))
+    text = one_line(runner.invoke(app, ["learn", str(cfg2), str(trial), "-o", str(tmp_path / "n.csv")]), 2)
+    assert "the CSV column 'u_ff_shoulder' would name two signals" in text and "'ff_shoulder'" in text, text
+
+
+def test_readers_refuse_the_wrong_kind_of_csv(setup, tmp_path):
+    """A measured-trial CSV as a feedforward, a feedforward as a measured trial, a measured trial as a reference:
+    one line naming the column and the kind the file is."""
+    from ilcrun.real_arm import Learner, TrialError
+
+    tmp, cfg, out, good = setup
+    learner = Learner.from_config(cfg)
+    with pytest.raises(TrialError, match="column 'q_shoulder' is not a column of a feedforward file .*the one of a "
+                                         "measured trial CSV"):
+        learner.read_feedforward(good)
+    ff = tmp_path / "ff.csv"
+    r = runner.invoke(app, ["learn", str(cfg), str(good), "-o", str(ff)])
+    assert r.exit_code == 0, r.output
+    assert learner.read_feedforward(ff).shape == (51, 1)
+    text = one_line(runner.invoke(app, ["learn", str(cfg), str(ff), "-o", str(tmp_path / "n.csv")]), 2)
+    assert "column 'q_shoulder' [rad] is missing" in text and "the one of a feedforward CSV" in text, text
+    raw = _ref_raw(tmp_path, str(good))
+    raw.update(horizon=0.5, dt=0.01)
+    raw["disturbances"] = []
+    text = one_line(runner.invoke(app, ["run", str(_config(tmp_path, raw, "r.yaml")), "-q", "-o",
+                                        str(tmp_path / "x.h5")]), 2)
+    assert "unknown column 'q_shoulder'" in text and "the one of a measured trial CSV" in text, text
+
+
+@pytest.mark.parametrize("case,pattern", [
+    ("y and y0", "columns 'y' and 'y0' both given; for p = 1 they are the same output, give one of them"),
+    ("t in ms", "column t runs to 2000 but the horizon is 2 s: a time column in milliseconds?"),
+    ("all in ms", "median step 20 s over 2000 s (horizon 2000 s): a time column in milliseconds?"),
+])
+def test_ambiguous_or_unit_suspicious_reference_columns_are_named(tmp_path, case, pattern):
+    t = np.linspace(0, 2, 101)
+    y = 0.1 * np.sin(np.pi * t / 2) ** 2
+    raw = _ref_raw(tmp_path)
+    if case == "y and y0":
+        _ref_csv(tmp_path / "ref.csv", t, {"y": y, "y0": y})
+    elif case == "t in ms":
+        _ref_csv(tmp_path / "ref.csv", t, {"y": y}, t_scale=1000.0)
+    else:
+        _ref_csv(tmp_path / "ref.csv", t, {"y": y}, t_scale=1000.0)
+        raw.update(horizon=2000.0, dt=1.0)
+        raw["disturbances"] = []
+    text = one_line(runner.invoke(app, ["run", str(_config(tmp_path, raw, "r.yaml")), "-q", "-o",
+                                        str(tmp_path / "x.h5")]), 2)
+    assert pattern in text, text
+
+
+# ---------------------------------------------------------------------------------------------- the real-arm controller
+def test_compute_input_refuses_non_finite_and_wrongly_sized_inputs():
+    """NaN in ddy_prev or ddq_prev returned NaN inputs; q of n+1 and dq of n-1 numbers passed the joint size check."""
+    from ilcrun.config import config_from_dict
+    from ilcrun.experiment.experiment import Experiment
+    from ilcrun.real_arm import Learner
+
+    exp = Experiment(config_from_dict(_raw(**{"controller.feedback.loop": "previous_step"})))
+    learner = Learner(exp)
+    ctrl = learner.controller(learner.initial_feedforward())
+    q, v = np.asarray(exp.q0, dtype=float), np.zeros(exp.ctrl.n)
+    u0 = ctrl.compute_input(0.0, q, v)
+    assert np.isfinite(u0).all()
+    for kw, what in (({"ddy_prev": [np.nan]}, "ddy_prev must be 1 finite numbers"),
+                     ({"ddy_prev": [0.0, 0.0]}, "ddy_prev must be 1 finite numbers"),
+                     ({"ddq_prev": [0.0, np.inf]}, "ddq_prev must be 2 finite numbers"),
+                     ({"ddq_prev": [0.0]}, "ddq_prev must be 2 finite numbers")):
+        with pytest.raises(ValueError, match=what) as exc:
+            ctrl.compute_input(0.01, q, v, **kw)
+        assert "\n" not in str(exc.value)
+    with pytest.raises(ValueError, match="q and dq must be 2 finite numbers each"):
+        ctrl.compute_input(0.01, np.append(q, 0.0), v[:1], ddy_prev=[0.0])
+    assert np.isfinite(ctrl.compute_input(0.01, q, v, ddq_prev=np.zeros(2))).all()   # still works after refusals
+
+
+# ------------------------------------------------------------------------------------------------ work bound
+def test_the_work_bound_applies_to_continue(setup, tmp_path):
+    tmp, cfg, out, good = setup
+    dest = tmp_path / "c.h5"
+    text = one_line(runner.invoke(app, ["continue", str(out), "-n", "2000000", "-o", str(dest)]), 2)
+    assert f"{out}: continue -n 2000000: (new iterations + evaluation) x samples = 2000000 x 51 = 1.02e+08 simulated " \
+           "samples; at most 1e+08 (raise the bound with --max-work N)" in text, text
+    text = one_line(runner.invoke(app, ["continue", str(out), "-n", "20", "-o", str(dest), "--max-work", "1000"]), 2)
+    assert "20 x 51 = 1.02e+03 simulated samples; at most 1e+03" in text, text
+    assert not dest.exists()
+    r = runner.invoke(app, ["continue", str(out), "-n", "1", "-o", str(dest), "--max-work", "1000", "-q"])
+    assert r.exit_code == 0 and dest.is_file(), r.output
+
+
+# ------------------------------------------------------------------------------------------------ huge URDFs
+def _chain(n: int) -> str:
+    inertia = '<inertia ixx="0.001" iyy="0.001" izz="0.001" ixy="0" ixz="0" iyz="0"/>'
+    parts = ['<robot name="chain">', f'<link name="l0"><inertial><mass value="1"/>{inertia}</inertial></link>']
+    for i in range(1, n + 1):
+        parts.append(f'<link name="l{i}"><inertial><mass value="0.1"/>{inertia}</inertial></link>')
+        parts.append(f'<joint name="j{i}" type="revolute"><parent link="l{i - 1}"/><child link="l{i}"/>'
+                     '<origin xyz="0 0 -0.1"/><axis xyz="0 1 0"/></joint>')
+    return "\n".join(parts + ["</robot>"])
+
+
+@pytest.mark.parametrize("n", [101, pytest.param(5000, marks=pytest.mark.slow)])
+def test_huge_urdfs_are_refused_before_pinocchio_builds_them(tmp_path, monkeypatch, n):
+    """A 500-joint chain ran out of 4 GB in `info --urdf`, a 5000-joint one crashed: a bound on the joints and links,
+    checked on the XML before urdfdom and Pinocchio see it (for `info --urdf` and a config's robot.urdf)."""
+    import pinocchio
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "chain.urdf").write_text(_chain(n))
+    built = []
+    monkeypatch.setattr(pinocchio, "buildModelFromXML", lambda *a, **k: built.append(1))
+    want = f"robot.urdf = 'chain.urdf': {n} moving joints and {n + 1} links; at most 100 moving joints and 200 links"
+    text = one_line(runner.invoke(app, ["info", "--urdf", "chain.urdf"]), 2)
+    assert want in text, text
+    raw = _raw()
+    raw["robot"]["urdf"] = "chain.urdf"
+    text = one_line(runner.invoke(app, ["run", str(_config(tmp_path, raw)), "-q", "-o", "x.h5"]), 2)
+    assert want in text, text
+    assert not built and not (tmp_path / "x.h5").exists()
+
+
+# ------------------------------------------------------------------------------------------------ damaged run files
+@pytest.mark.parametrize("member", ["q"] + [pytest.param(m, marks=pytest.mark.slow)
+                                            for m in ("dq", "ddq", "u", "u_ff", "y")])
+def test_a_run_file_with_a_deleted_member_as_the_learn_input_is_one_line(setup, tmp_path, member):
+    tmp, cfg, out, good = setup
+    bad = tmp_path / "damaged.h5"
+    bad.write_bytes(out.read_bytes())
+    with h5py.File(bad, "a") as f:
+        del f[f"iterations/0002/{member}"]
+    text = one_line(runner.invoke(app, ["learn", str(cfg), str(bad), "-o", str(tmp_path / "n.csv")]), 2)
+    assert f"{bad}: /iterations/0002/{member}: missing (a trial of a run file holds q, dq, ddq, u, u_ff, y); the " \
+           "file is damaged" in text, text
+    assert not (tmp_path / "n.csv").exists()
+
+
+# ------------------------------------------------------------------------------------------------ the run's reference
+@pytest.mark.slow
+def test_a_reference_file_edited_after_the_run_is_named_by_its_sha256(tmp_path, monkeypatch):
+    """`learn CONFIG RUN.h5` measured the run's trial against the edited reference file (an RMS of 0.31 instead of
+    0.055): the run's /reference/source sha256 is checked against the file the config reads now."""
+    monkeypatch.chdir(tmp_path)
+    t = np.linspace(0, 0.5, 51)
+    _ref_csv(tmp_path / "ref.csv", t, {"y": 0.2 * np.sin(np.pi * t) ** 2})
+    raw = _raw()
+    raw["reference"] = {"kind": "file", "path": "ref.csv"}
+    cfg = _config(tmp_path, raw)
+    assert runner.invoke(app, ["run", str(cfg), "-o", "R.h5", "-q"]).exit_code == 0
+    r = runner.invoke(app, ["learn", str(cfg), "R.h5", "-o", "a.csv", "-q"])
+    assert r.exit_code == 0, r.output
+    _ref_csv(tmp_path / "ref.csv", t, {"y": 0.4 * np.sin(np.pi * t) ** 2})
+    text = one_line(runner.invoke(app, ["learn", str(cfg), "R.h5", "-o", "b.csv"]), 2)
+    assert f"{cfg}: reference.path = 'ref.csv' has sha256" in text and "but R.h5 was run with a reference file of " \
+           "sha256" in text and "the file changed after the run" in text, text
+    assert not (tmp_path / "b.csv").exists()
+
+
+# ------------------------------------------------------------------------------------------------ closed pipe
+@pytest.mark.process
+@pytest.mark.parametrize("args", [["info", "CONFIG"], ["info", "--urdf", "URDF"], ["info", "--urdf", "URDF", "--json"]])
+def test_a_closed_stdout_pipe_ends_quietly_with_exit_0(tmp_path, args):
+    """`ilcrun info CONFIG | head`: the reader goes away before ilcrun writes; exit 0 and nothing on stderr."""
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    raw = _raw()
+    raw["robot"]["urdf"] = str(ROOT / "robots" / "two_link.urdf")
+    cfg = _config(tmp_path, raw)
+    args = [str(cfg) if a == "CONFIG" else str(ROOT / "robots" / "two_link.urdf") if a == "URDF" else a for a in args]
+    p = subprocess.Popen([sys.executable, "-m", "ilcrun", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()   # no reader: every write to stdout fails with EPIPE
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 0, err
+    assert err == ""
+
+
+# ---------------------------------------------------------------------------------------------- cluster, no shared disk
+@pytest.fixture
+def cluster(tmp_path):
+    """`dask scheduler` and `dask worker` as separate processes, each in its own empty working folder."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    distributed = pytest.importorskip("distributed")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    addr = f"tcp://127.0.0.1:{port}"
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    procs, logs = [], []
+    try:
+        for name, args in (("scheduler", ["scheduler", "--host", "127.0.0.1", "--port", str(port)]),
+                           ("worker", ["worker", addr, "--host", "127.0.0.1", "--nworkers", "2", "--nthreads", "1",
+                                       "--memory-limit", "0"])):
+            cwd = tmp_path / f"{name}_cwd"
+            cwd.mkdir()
+            logs.append(open(tmp_path / f"{name}.log", "w"))
+            procs.append(subprocess.Popen([sys.executable, "-m", "dask", *args, "--no-dashboard"], cwd=cwd, env=env,
+                                          stdout=logs[-1], stderr=subprocess.STDOUT))
+        client = distributed.Client(addr, timeout=60)
+        try:
+            client.wait_for_workers(2, timeout=60)
+        finally:
+            client.close()
+        yield addr
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+        for f in logs:
+            f.close()
+
+
+def _file_sweep(folder):
+    """A sweep whose points read two reference files (axis reference.path) and a URDF, all next to the base config."""
+    from conftest import ROOT
+
+    folder.mkdir()
+    (folder / "arm.urdf").write_text((ROOT / "robots" / "two_link.urdf").read_text())
+    t = np.linspace(0, 0.5, 51)
+    _ref_csv(folder / "a.csv", t, {"y": 0.2 * np.sin(np.pi * t) ** 2})
+    _ref_csv(folder / "b.csv", t, {"y": 0.3 * np.sin(np.pi * t) ** 2})
+    raw = _raw()
+    raw["robot"]["urdf"] = "arm.urdf"
+    raw["reference"] = {"kind": "file", "path": "a.csv"}
+    _config(folder, raw, "base.yaml")
+    (folder / "sw.yaml").write_text(yaml.safe_dump({"base": "base.yaml", "axes": {
+        "reference.path": ["a.csv", "b.csv"], "controller.epsilon": [0.3, 0.5]}}))
+    return folder / "sw.yaml"
+
+
+def test_dask_workers_without_the_clients_disk_get_every_file_a_point_needs(cluster, tmp_path):
+    """Chunks carry the URDF and the reference files' bytes (checked by sha256): the client's folder is deleted before
+    the chunks reach workers started in their own empty folders, and the records equal the local run's."""
+    import shutil
+
+    import distributed
+
+    from ilcrun.sweep import load_sweep_spec, make_chunks, run_chunk
+
+    sw = load_sweep_spec(_file_sweep(tmp_path / "client"))
+    chunks = make_chunks(sw, sw.points, 1)
+    local = [rec for ch in chunks for rec in run_chunk(ch)]
+    shutil.rmtree(tmp_path / "client")   # "another machine": nothing of the client's disk is there
+    client = distributed.Client(cluster, timeout=60)
+    try:
+        remote = [rec for recs in client.gather(client.map(run_chunk, chunks, pure=False)) for rec in recs]
+    finally:
+        client.close()
+    assert len(remote) == len(local) == 4
+    by_index = {r["index"]: r for r in remote}
+    for rec in local:
+        got = by_index[rec["index"]]
+        assert got["status"] == rec["status"] == "complete", (got["message"], rec["message"])
+        np.testing.assert_allclose(got["rms"], rec["rms"], rtol=1e-9, atol=0)
+    assert by_index[0]["rms"][0] != by_index[1]["rms"][0]   # a.csv and b.csv (same epsilon) really differ
+
+
+def test_shipped_file_bytes_are_checked_by_their_sha256(tmp_path):
+    import shutil
+
+    from ilcrun.errors import IlcrunError
+    from ilcrun.sweep import load_sweep_spec, make_chunks, run_chunk
+
+    sw = load_sweep_spec(_file_sweep(tmp_path / "client"))
+    (chunk,) = make_chunks(sw, sw.points[:1], 1)
+    key = next(k for k in chunk.files if k.endswith("a.csv"))
+    digest, data, where = chunk.files[key]
+    chunk.files[key] = (digest, data.replace(b"0.", b"1.", 1), where)
+    shutil.rmtree(tmp_path / "client")
+    with pytest.raises(IlcrunError, match=f"{where}: the reference bytes shipped to this worker do not match their "
+                                          f"sha256 {digest}"):
+        run_chunk(chunk)
+
+
+@pytest.mark.slow
+def test_resume_sees_an_edit_of_any_reference_file_the_points_read(tmp_path, monkeypatch):
+    """An axis reference.path: editing the second file (not the base config's) is refused by --resume."""
+    monkeypatch.chdir(tmp_path)
+    sw = _file_sweep(tmp_path / "client")
+    out = tmp_path / "S.h5"
+    r = runner.invoke(app, ["sweep", str(sw), "-o", str(out), "-q"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["sweep", str(sw), "-o", str(out), "-q", "--resume"])
+    assert r.exit_code == 0, r.output
+    b = tmp_path / "client" / "b.csv"
+    b.write_text(b.read_text().replace("0.3", "0.31", 1) if "0.3" in b.read_text() else b.read_text() + "# edited\n")
+    t = np.linspace(0, 0.5, 51)
+    _ref_csv(b, t, {"y": 0.35 * np.sin(np.pi * t) ** 2})
+    text = one_line(runner.invoke(app, ["sweep", str(sw), "-o", str(out), "-q", "--resume"]), 2)
+    assert "--resume: one of the reference files the points read" in text and "b.csv" in text, text
+
+
+def test_sweep_on_a_cluster_of_other_folders_gives_the_local_table(cluster, tmp_path, monkeypatch):
+    """`ilcrun sweep sw.yaml --scheduler ...` from the client's folder (relative names: base.yaml, arm.urdf, a.csv,
+    b.csv), workers in their own folders where none of these names exist: the table equals the local one."""
+    from ilcrun.results.sweep_readers import read_table
+
+    _file_sweep(tmp_path / "client")
+    monkeypatch.chdir(tmp_path / "client")
+    r = runner.invoke(app, ["sweep", "sw.yaml", "-o", "local.h5", "--workers", "1", "-q"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["sweep", "sw.yaml", "-o", "dask.h5", "--scheduler", cluster, "--chunk", "1", "-q"])
+    assert r.exit_code == 0, r.output
+    a, _ = read_table(tmp_path / "client" / "local.h5")
+    b, _ = read_table(tmp_path / "client" / "dask.h5")
+    assert list(a["status"]) == list(b["status"]) == [b"complete"] * 4
+    np.testing.assert_allclose(b["final_rms"], a["final_rms"], rtol=1e-9, atol=0)
