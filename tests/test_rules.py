@@ -300,7 +300,11 @@ def test_compare_configs_run_end_to_end(tmp_path, rule):
         assert f.attrs["status"] == "complete"
         rms = f["summary/rms"][()]
         assert rms[-1] < rms[0]
-        assert f["diagnostics"].attrs["verdict"] == "not certified"
+        verdict = f["diagnostics"].attrs["verdict"]
+        if rule == "model_free":  # its probe rollouts are not linearised
+            assert verdict == "not certified"
+        else:  # the rule's own update linearised (ilcrun.analysis.certificate.RuleMap): a spectral radius below 1
+            assert verdict.startswith("converges"), verdict
         s = f["summary"]
         if rule == "model_free":
             # the update after the last trial is applied by the evaluation rollout (evaluation_feedforward:

@@ -23,6 +23,9 @@ still growing at J, up to GROWTH_HORIZON = 64); ``converges`` otherwise (``conve
 every update is smaller than the previous one); ``no learning`` when feedforward learning is off (T = I);
 ``not certified`` when the map contracts but no final equilibrium was found (the end state's stability is unknown).
 sigma_max and the growth values are power-iteration lower bounds (within about 1 % of the dense values in tests).
+
+The optimisation-based rules norm_optimal, gradient and constrained (:mod:`ilcrun.rules.base`) are certified with their
+own update linearised (:class:`RuleMap`, given the rule); model_free (probe rollouts) is ``not certified``.
 """
 
 from __future__ import annotations
@@ -147,8 +150,11 @@ class Certificate:
 
 
 def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: int | None = None, about: str = "",
-            noise: np.ndarray | None = None, disturbances=(), equilibrium_problem: str = "") -> Certificate:
-    """Verdict on learning convergence about rollout ``ro`` run with feedforward ``w`` (module docstring)."""
+            noise: np.ndarray | None = None, disturbances=(), equilibrium_problem: str = "",
+            rule=None) -> Certificate:
+    """Verdict on learning convergence about rollout ``ro`` run with feedforward ``w`` (module docstring).
+    ``rule``: the optimisation-based rule of the experiment (:class:`ilcrun.rules.base.Rule`; its map is linearised
+    by :class:`RuleMap`), None for the paper's and the arimoto rule."""
     J = int(iterations if iterations is not None else problem.iterations) or 1
     notes = []
     N = len(ro.t)
@@ -166,6 +172,9 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
     if not problem.law.feedforward:
         notes.append("feedforward learning is off: the trial map is the identity, every trial repeats the first")
         return Certificate("no learning", 1.0, 1.0, 1.0, J, N, problem.dt, about, np.array([[1, 1.0]]), notes)
+    if problem.law.ff_rule in RULE_MAP_RULES and rule is not None and getattr(rule, "name", "") == problem.law.ff_rule:
+        return _certify_rule(problem, ro, w, rule, stability, J, about, noise, disturbances, equilibrium_problem,
+                             notes)
     if problem.law.ff_rule not in ("paper", "arimoto"):
         notes.append(
             f"not certified: the certificate linearises the paper's and the arimoto update; the "
@@ -241,4 +250,102 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
     if verdict.startswith("converges") and stability is None and equilibrium_problem:
         verdict = "not certified"
     return Certificate(verdict, rho, float(smax), float(growth), J_seen, N, problem.dt, about,
+                       np.array(curve, dtype=float), notes)
+
+
+#: the optimisation-based rules whose update the certificate linearises (:class:`RuleMap`); model_free's probe
+#: rollouts are not linearised
+RULE_MAP_RULES = ("norm_optimal", "gradient", "constrained")
+
+
+class RuleMap:
+    """The trial map of an optimisation-based rule (:mod:`ilcrun.rules.base`) linearised about one recorded trial.
+
+    The rule's update is affine in the recorded pair (w_j, e_j) for a fixed tangent, ``w_{j+1} = w_j + Inc(w_j, e_j)``:
+    norm_optimal (and constrained where no bound is active) ``Inc(w, e) = -(E_m^T Q E_m + S + R)^-1 (E_m^T Q e + R w)``,
+    gradient ``Inc(w, e) = -beta (E_m^T Q e + R w)``, with ``E_m`` the tangent of the controller's model's loop that the
+    rule itself uses (:func:`ilcrun.rules.base.lifted_map`). The error of the next trial moves with the plant's tangent,
+    ``de = E_p dw``, so about the trial::
+
+        dw_{j+1} = T dw_j,   T dw = F(dw + Inc(dw, E_p dw))
+
+    (F: the configured Q-filter on the input, or on the increment). Each application of T is one tangent rollout of
+    the plant and one linear solve of the rule (conjugate gradients with the rule's own ``cg_iterations`` and
+    ``cg_tol``). For a linear plant equal to the model, R = 0 and S = s I this is ``T = s (E^T Q E + s I)^-1``, whose
+    eigenvalues ``s / (s + lambda_i(E^T Q E))`` lie in (0, 1] (monotone convergence; Amann, Owens and Rogers 1996).
+    No transpose is formed: the spectral radius is ARPACK's (matrix-vector products only) and the transient growth
+    ``max_j ||T^j V|| / ||V||`` over a block V of random inputs is a lower bound of ``max_j ||T^j||``."""
+
+    def __init__(self, problem, ro, w, rule, noise=None, disturbances=()):
+        from ilcrun.loop.tangent import TrialMap
+
+        self.law, self.dt, self.rule = problem.law, problem.dt, rule
+        self.tm_p = TrialMap(problem, ro, w, noise, disturbances)
+        self.tm_m = TrialMap(problem, ro, w, ro.noise, disturbances, loop=problem.model_loop())
+        self.N, self.m = self.tm_p.N, self.tm_p.m
+        self.beta = None
+        if rule.name == "gradient":
+            self.beta = rule.beta if rule.beta is not None else 1.0 / rule.largest_eigenvalue(self.tm_m, with_S=False)
+
+    def _inc(self, dw: np.ndarray, de: np.ndarray) -> np.ndarray:
+        r = self.rule
+        if r.name == "gradient":
+            return -self.beta * r._grad(self.tm_m, dw, de)
+        return r._norm_optimal_step(self.tm_m, dw, de)
+
+    def apply(self, dw: np.ndarray) -> np.ndarray:
+        """T dw for dw of shape (N, m) or (N, m, B) (columns one at a time: the rule's solver works on one)."""
+        if dw.ndim == 3:
+            return np.stack([self.apply(dw[:, :, b]) for b in range(dw.shape[2])], axis=2)
+        inc = self._inc(dw, self.tm_p.error_tangent(dw))
+        qf = self.law.qfilter
+        if qf is None:
+            return dw + inc
+        return qf(dw + inc, self.dt) if qf.apply == "input" else dw + qf(inc, self.dt)
+
+    def operator(self):
+        from scipy.sparse.linalg import LinearOperator
+
+        N, m = self.N, self.m
+
+        def mv(x):
+            return self.apply(np.asarray(x, dtype=float).reshape(N, m)).reshape(-1)
+        return LinearOperator((N * m, N * m), matvec=mv, dtype=float)
+
+
+def _certify_rule(problem, ro, w, rule, stability, J, about, noise, disturbances, equilibrium_problem, notes):
+    """The certificate of an optimisation-based rule (:class:`RuleMap`): the same verdicts as for the paper's law."""
+    N = len(ro.t)
+    rm = RuleMap(problem, ro, w, rule, noise, disturbances)
+    rho, how = spectral_radius(rm, tol=1e-4)
+    rng = np.random.default_rng(1)
+    V = rng.standard_normal((rm.N, rm.m, 2))
+    n0 = np.linalg.norm(V.reshape(-1, 2), axis=0)
+    curve = []
+    for j in range(1, J + 1):
+        V = rm.apply(V)
+        curve.append((j, float(np.max(np.linalg.norm(V.reshape(-1, 2), axis=0) / n0))))
+    growth = max(c[1] for c in curve)
+    smax = float("nan")  # no transpose: ||T|| is not computed (the growth curve's j = 1 value is a lower bound)
+    notes.append(f"the {rule.name} update linearised about {about or 'the trial'}: T dw = F(dw + Inc(dw, E_p dw)) "
+                 f"(ilcrun.analysis.certificate.RuleMap); spectral radius from {how}; the transient growth is a "
+                 f"lower bound from {J} forward iterations of 2 random inputs; ||T|| is not computed")
+    if not np.isfinite(rho):
+        rho = curve[-1][1] ** (1.0 / curve[-1][0])
+        notes.append(f"spectral radius estimated as the growth rate ||T^{J} V||^(1/{J}) (an estimate, not a bound)")
+    if rho >= 1.0:
+        notes.append(f"spectral radius {rho:.4g} >= 1: some input direction is amplified every trial")
+    if stability is None and equilibrium_problem:
+        notes.append(f"not certified: {equilibrium_problem}; without the final equilibrium the end state's stability "
+                     "is unknown (an unreachable y_f cannot be learned)")
+    if rho >= 1.0 or (stability is not None and not stability.stable_closed):
+        verdict = "diverges"
+    elif growth > GROWTH_LIMIT:
+        verdict = "explosive transient"
+        notes.append(f"an input perturbation can grow {growth:.3g}x within {J} iterations (limit {GROWTH_LIMIT:g})")
+    else:
+        verdict = "converges"
+    if verdict.startswith("converges") and stability is None and equilibrium_problem:
+        verdict = "not certified"
+    return Certificate(verdict, float(rho), float(smax), float(growth), J, N, problem.dt, about,
                        np.array(curve, dtype=float), notes)

@@ -30,9 +30,10 @@ class RunAnalysis:
     problems: list[str] = field(default_factory=list)      # what could not be computed, and why
 
 
-def analyze_run(problem: ILCProblem, result) -> RunAnalysis:
+def analyze_run(problem: ILCProblem, result, rule=None) -> RunAnalysis:
     """Stability at the final equilibrium (solver started from the trials' end state), diagnostics, certificate
-    about the last learning trial."""
+    about the last learning trial (``rule``: the experiment's optimisation-based rule, if any, see
+    :func:`ilcrun.analysis.certificate.certify`)."""
     problems = []
     try:
         rep = analyze(problem, result)
@@ -48,14 +49,15 @@ def analyze_run(problem: ILCProblem, result) -> RunAnalysis:
         try:
             cert = certify(problem, last, np.nan_to_num(last.u_ff) if last.diverged else last.u_ff, rep,
                            about=f"iteration {j}", noise=last.noise, disturbances=problem.disturbances_for(j),
-                           equilibrium_problem="; ".join(problems))
+                           equilibrium_problem="; ".join(problems), rule=rule)
         except NUMERIC_ERRORS as exc:
             problems.append(numeric_problem("certificate", exc))
     return RunAnalysis(rep, cert, diags, problems)
 
 
-def certify_config(problem: ILCProblem) -> tuple[RunAnalysis, object]:
-    """Before running: simulate trial 0 (u0, with the disturbances of iteration 0) and certify about it."""
+def certify_config(problem: ILCProblem, rule=None) -> tuple[RunAnalysis, object]:
+    """Before running: simulate trial 0 (u0, with the disturbances of iteration 0) and certify about it (``rule``: the
+    experiment's optimisation-based rule, if any)."""
     w = problem.initial_feedforward()
     ro = problem.simulate(w, problem.disturbances_for(0), "trial 0", 0)
     problems = []
@@ -66,12 +68,12 @@ def certify_config(problem: ILCProblem) -> tuple[RunAnalysis, object]:
     except NUMERIC_ERRORS as exc:
         rep, problems = None, [numeric_problem("stability report", exc)]
     try:
-        cert = _certify_trial0(problem, ro, w, rep, problems)
+        cert = _certify_trial0(problem, ro, w, rep, problems, rule)
     except NUMERIC_ERRORS as exc:
         raise IlcrunError(numeric_problem("certificate", exc)) from None
     return RunAnalysis(rep, cert, [pointwise_factors(problem.law, ro.D, ro.D_plant)], problems), ro
 
 
-def _certify_trial0(problem: ILCProblem, ro, w, rep, problems):
+def _certify_trial0(problem: ILCProblem, ro, w, rep, problems, rule=None):
     return certify(problem, ro, w, rep, about="trial 0", noise=ro.noise, disturbances=problem.disturbances_for(0),
-                   equilibrium_problem="; ".join(problems))
+                   equilibrium_problem="; ".join(problems), rule=rule)

@@ -290,7 +290,7 @@ def certify(
     from ilcrun.errors import RelativeDegreeError
 
     try:
-        an, _ = certify_config(exp.problem)
+        an, _ = certify_config(exp.problem, exp.rule)
     except RelativeDegreeError as exc:  # a verdict on the law, not bad input
         from ilcrun.tuning.search import likely_fix
 

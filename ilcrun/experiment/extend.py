@@ -108,7 +108,7 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
                     on_rollout(kind, j, ro)
 
             result = exp.run(_on, start=start)
-            analysis = analyze_run(exp.problem, result)
+            analysis = analyze_run(exp.problem, result, exp.rule)
             writer.write_analysis(analysis)
             new = writer.finish(result, saturation)
     return new, result, analysis, exp, J

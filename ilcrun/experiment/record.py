@@ -52,7 +52,7 @@ def record(exp: Experiment, writer: Any, on_rollout: Callable[[str, int | None, 
         result = exp.run(_on, start=start)
         if on_analysis is not None:
             on_analysis()
-        analysis = analyze_run(exp.problem, result)
+        analysis = analyze_run(exp.problem, result, exp.rule)
         writer.write_analysis(analysis)
         path = writer.finish(result, saturation)
     return Recorded(result, analysis, Path(path))

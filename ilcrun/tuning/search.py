@@ -363,7 +363,7 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
             break
         try:
             exp = Experiment(_loaded(lc, _with(_problem(lc.raw), c.controller, c.u0)))
-            an, _ = certify_config(exp.problem)
+            an, _ = certify_config(exp.problem, exp.rule)
         except RelativeDegreeError as exc:
             c.verdict = "relative degree lost"
             c.message = str(exc)
