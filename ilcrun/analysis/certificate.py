@@ -73,15 +73,15 @@ def pointwise_factors(law, D: np.ndarray, D_plant: np.ndarray | None = None) -> 
     return dict(D_min=dmin, D_max=dmax, D_sign=sign, rho_ff_max=float(rff.max()), rho_fb_max=float(rfb.max()))
 
 
-def spectral_radius(tm: TrialMap, tol: float = 1e-6, max_restarts: int = 12) -> tuple[float, str]:
-    """rho(T) by ARPACK (largest magnitude, several Ritz values); returns (rho, how)."""
+def spectral_radius(tm, tol: float = 1e-6, max_restarts: int = 12, ncv: int = 40, k: int = 4) -> tuple[float, str]:
+    """rho(T) by ARPACK (largest magnitude, ``k`` Ritz values, ``ncv`` Lanczos vectors); returns (rho, how)."""
     from scipy.sparse.linalg import ArpackNoConvergence, eigs
 
     n = tm.N * tm.m
     rng = np.random.default_rng(0)
     v0 = rng.standard_normal(n)
     try:
-        vals = eigs(tm.operator(), k=min(4, n - 2), which="LM", tol=tol, ncv=min(n - 1, 40), maxiter=max_restarts,
+        vals = eigs(tm.operator(), k=min(k, n - 2), which="LM", tol=tol, ncv=min(n - 1, ncv), maxiter=max_restarts,
                     v0=v0, return_eigenvectors=False)
         return float(np.max(np.abs(vals))), "ARPACK eigs"
     except ArpackNoConvergence as exc:
@@ -317,7 +317,7 @@ def _certify_rule(problem, ro, w, rule, stability, J, about, noise, disturbances
     """The certificate of an optimisation-based rule (:class:`RuleMap`): the same verdicts as for the paper's law."""
     N = len(ro.t)
     rm = RuleMap(problem, ro, w, rule, noise, disturbances)
-    rho, how = spectral_radius(rm, tol=1e-4)
+    rho, how = spectral_radius(rm, tol=1e-4, max_restarts=3, ncv=20, k=2)
     rng = np.random.default_rng(1)
     V = rng.standard_normal((rm.N, rm.m, 2))
     n0 = np.linalg.norm(V.reshape(-1, 2), axis=0)

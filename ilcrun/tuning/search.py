@@ -81,6 +81,7 @@ class Candidate:
     stiffness_distance: float = float("nan")
     verdict: str = ""
     spectral_radius: float = float("nan")
+    unsafe: str = ""   # '' or the first sample of a trial outside the safety envelope (ilcrun.tuning.family)
 
     @property
     def final(self) -> float:
@@ -90,7 +91,7 @@ class Candidate:
 
     @property
     def learns(self) -> bool:
-        return self.final < math.inf and self.final <= LEARN_FACTOR * self.rms[0]
+        return self.final < math.inf and self.final <= LEARN_FACTOR * self.rms[0] and not self.unsafe
 
 
 @dataclass
@@ -193,6 +194,7 @@ def _run(lc: LoadedConfig, cands: list[Candidate], threads: int, tick: Callable[
     """Real learning runs of the candidates (lockstep lanes), results written into them."""
     from ilcrun.experiment.batch import run_batch
     from ilcrun.experiment.experiment import Experiment
+    from ilcrun.tuning.family import envelope_violation
 
     exps, idx = [], []
     for i, c in enumerate(cands):
@@ -205,10 +207,11 @@ def _run(lc: LoadedConfig, cands: list[Candidate], threads: int, tick: Callable[
     for k in range(0, len(exps), BATCH):
         part = exps[k:k + BATCH]
         res = run_batch(part, threads=threads)
-        for j, r in zip(idx[k:k + BATCH], res):
+        for exp, j, r in zip(part, idx[k:k + BATCH], res):
             cands[j].rms = [float(x) for x in r.rms]
             cands[j].status = r.status if r.status != "error" else "relative degree lost"
             cands[j].message = r.message
+            cands[j].unsafe = envelope_violation(exp, r)
         tick(len(part))
 
 
@@ -254,13 +257,88 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
     """Tune the controller of ``config`` (module docstring). ``progress(stage, done, total)`` after each batch;
     ``max_candidates``: at most this many feedforward laws in stage C (with ``budget=math.inf``, a search that does
     not depend on the wall time).
+
+    The paper's family first (stages A-D, with half the budget) unless D(q*) crosses zero along the path; when it
+    gives no law, or none that ends at or below :data:`ilcrun.tuning.family.TARGET_RMS`, the wider family
+    (:func:`ilcrun.tuning.family.family_search`: feedback kinds pd / state, the optimisation-based rules, the basis)
+    with the rest; the law of lower final RMS is returned. Every returned law stays inside the safety envelope in
+    every trial it ran and certifies.
     Raises :class:`TuneError` when no candidate meets the constraints, with the binding one."""
+    from ilcrun.experiment.experiment import Experiment
+    from ilcrun.tuning import family as fam
+
+    t0 = time.perf_counter()
+    lc = config if isinstance(config, LoadedConfig) else load_config(config, overrides)
+    wide = fam.has_feedback_kinds()
+    facts = fam.PathFacts()
+    if wide:
+        try:
+            probe = _controller({"enabled": False, "upsilon": [1.0, 1.0, 1.0], "scale": 1.0, "loop": "model"},
+                                (1.0, 0.0, 0.0), 0.4, None)
+            probe["feedforward"]["rule"] = "norm_optimal"
+            facts = fam.path_facts(Experiment(_loaded(lc, _with(_problem(lc.raw), probe, "quasi_static"),
+                                                      evaluation=False)))
+        except IlcrunError:
+            facts = fam.PathFacts()
+    paper: TuneResult | None = None
+    paper_err: TuneError | None = None
+    if facts.paper_possible:
+        try:
+            paper = _paper_tune(lc, t0, budget / 2 if wide else budget, threads, progress, max_candidates)
+        except TuneError as exc:
+            paper_err = exc
+    if not wide or (paper is not None and paper.chosen.final <= fam.TARGET_RMS):
+        if paper is None:
+            assert paper_err is not None
+            raise paper_err
+        return paper
+    searched = list(paper.searched) if paper is not None else []
+    if paper_err is not None:
+        searched.append(f"the paper's family gave no law: {' '.join(str(paper_err).split())[:300]}")
+    elif not facts.paper_possible:
+        searched.append("the paper's family (4)-(6) skipped: its gains need D^-1")
+    runs = paper.runs if paper is not None else 0
+    start = paper.start if paper is not None else None
+
+    def tick_for(stage, total):
+        done = [0]
+
+        def tick(k):
+            done[0] += k
+            if progress:
+                progress(stage, done[0], total)
+        return tick
+    try:
+        chosen, pool, n = fam.family_search(lc, facts, t0, budget, threads, tick_for, searched, max_candidates)
+    except TuneError as exc:
+        if paper is not None:
+            paper.searched.append(f"beyond the paper: {' '.join(str(exc).split())[:300]}")
+            return paper
+        if paper_err is not None and not facts.d_crossing and "no stable feedback within kappa" in str(paper_err) \
+                and "no stabilising feedback" not in str(exc):
+            raise TuneError(f"{exc} (the paper's family: {paper_err})") from None
+        raise
+    runs += n
+    if paper is not None and paper.chosen.final <= chosen.final:
+        paper.searched = searched + [f"beyond the paper: best {chosen.final:.3g} rad ({chosen.label}); the paper's "
+                                     "law is lower"]
+        return paper
+    raw = _with(lc.raw, chosen.controller, chosen.u0)
+    table = sorted([c for c in pool if c.final < math.inf] + (paper.table if paper is not None else []),
+                   key=lambda c: c.final)[:10]
+    res = TuneResult(raw=raw, yaml_text="", chosen=chosen, table=table, searched=searched, runs=runs,
+                     elapsed=time.perf_counter() - t0, start=start)
+    res.yaml_text = tuned_yaml(lc, res)
+    return res
+
+
+def _paper_tune(lc: LoadedConfig, t0: float, budget: float, threads: int,
+                progress: Callable[[str, int, int], None] | None, max_candidates: int | None) -> TuneResult:
+    """Stages A-D (module docstring) within ``budget`` seconds from ``t0``."""
     from ilcrun.analysis.run import certify_config
     from ilcrun.errors import RelativeDegreeError
     from ilcrun.experiment.experiment import Experiment
 
-    t0 = time.perf_counter()
-    lc = config if isinstance(config, LoadedConfig) else load_config(config, overrides)
     kappa = float(lc.config.controller.kappa)
     searched: list[str] = []
     u0s: list = ["quasi_static"]
@@ -405,9 +483,10 @@ def tuned_yaml(lc: LoadedConfig, res: TuneResult) -> str:
     lines += [
         f"# chosen: {c.label}",
         f"#   why: the lowest RMS after {len(c.rms)} trials among the laws that learn and certify",
-        f"#   certificate: {c.verdict}, spectral radius {c.spectral_radius:.4g}",
+        f"#   certificate: {c.verdict}, spectral radius {c.spectral_radius:.6g}",
         f"#   stiffness distance ||K - K_fb|| = {c.stiffness_distance:.4g} (kappa = {lc.config.controller.kappa:g})",
         "#   RMS per trial [rad]: " + ", ".join(f"{x:.4g}" for x in c.rms),
+        "#   safety envelope: every sample of every trial run inside it (ilcrun.tuning.family.envelope_violation)",
     ]
     if res.start is not None:
         s = res.start
