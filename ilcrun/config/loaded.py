@@ -81,6 +81,8 @@ def dump_config(cfg: "ExperimentConfig") -> dict:
         d["robot"].pop("effort_limits", None)
     if cfg.controller.feedforward.rule in ("paper", "arimoto") and cfg.controller.learning == LearningConfig():
         d["controller"].pop("learning", None)
+    elif d["controller"].get("learning", {}).get("basis", 1) is None:  # no basis: the files of before the basis
+        d["controller"]["learning"].pop("basis")
     fb, fbd = cfg.controller.feedback, d["controller"]["feedback"]
     if fb.kind == "paper" and fb.kp is None and fb.kd == 0.0 and fb.gains is None and fb.lqr is None:
         for k in ("kind", "kp", "kd", "gains", "lqr"):  # the feedback kinds' fields at their defaults

@@ -34,6 +34,7 @@ from ilcrun.experiment.adapters import (
     reference_from_config,
     rule_from_config,
 )
+from ilcrun.law.basis import BasisError, BSplineBasis
 from ilcrun.law.feedback import resolve_gain
 from ilcrun.loop.problem import Bounds, ILCProblem, Noise, ScheduledDisturbance
 from ilcrun.loop.rollout import Disturbance
@@ -97,6 +98,16 @@ def effort_limits(el: Any, plant: ArmModel) -> np.ndarray | None:
             f"> 0 [N m] (|u_i| <= limit_i)"
         )
     return lim
+
+
+def basis_from_config(bc: Any, t: np.ndarray) -> BSplineBasis | None:
+    """``controller.learning.basis`` on the trial's grid (:class:`ilcrun.law.basis.BSplineBasis`; None: per sample)."""
+    if bc is None:
+        return None
+    try:
+        return BSplineBasis(t, float(bc.knot_spacing), int(bc.degree))
+    except BasisError as exc:
+        raise ConfigError(f"controller.learning.basis.knot_spacing = {bc.knot_spacing:g}: {exc}") from None
 
 
 def check_scales(problem: ILCProblem, cfg: Any) -> None:
@@ -216,6 +227,7 @@ def _build(loaded: LoadedConfig) -> Built:
         kappa=cfg.controller.kappa, backend_asked=cfg.simulation.backend, jit=cfg.simulation.jit,
         noise=None if nc is None or not any(nc.std) else Noise(tuple(float(s) for s in nc.std), nc.seed),
         reference_tf=cfg.reference.tf if isinstance(cfg.reference, ReferenceConfig) else None,
+        basis=basis_from_config(cfg.controller.learning.basis, t),
     )
     if law.fb_kind != "paper":  # pd / state: K_s on the controller's model (LQR at its final equilibrium)
         problem = problem.with_law(resolve_gain(law, ctrl, output, reference.y_d[-1, :, 0], final_guess(problem)[0]))
