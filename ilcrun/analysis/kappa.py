@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 
 from ilcrun.analysis.stability import StabilityReport, analyze_law, final_guess, linearise_rest_many
-from ilcrun.errors import IlcrunError
+from ilcrun.errors import VerdictError
 from ilcrun.model.equilibrium import find_equilibrium, open_loop
 
 if TYPE_CHECKING:
@@ -63,7 +63,8 @@ def kappa_rule(problem: ILCProblem, scale_min: float, scale_max: float,
     equilibrium with ||K - K_fb|| <= kappa (:func:`kappa_table`).
 
     Returns (scale, report at that scale, [(scale, stable, distance) for every grid point]).
-    Raises IlcrunError if no grid point qualifies.
+    Raises :class:`ilcrun.errors.VerdictError` (a verdict, exit 1: no scale of the paper's law can do it) if no grid
+    point qualifies, with the problem and the table.
     """
     kappa = problem.kappa
     rows = kappa_table(problem, np.linspace(scale_min, scale_max, num))
@@ -73,16 +74,20 @@ def kappa_rule(problem: ILCProblem, scale_min: float, scale_max: float,
             best = (g, rep)
     if best is None:
         kind = problem.law.fb_kind
+        stable_d = [d for _g, st, d, _ in rows if st]
         if kind != "paper":
-            dists = [d for g, st, d, _ in rows if st]
-            extra = (f"; the smallest ||K - K_fb|| of a stabilising scale is {min(dists):.3g}" if dists
+            extra = (f"; the smallest ||K - K_fb|| of a stabilising scale is {min(stable_d):.3g}" if stable_d
                      else "; no scale on the grid stabilises it")
-            raise IlcrunError(
+            raise VerdictError(
                 f"controller.gain_rule = 'kappa': no {kind} feedback scale in ({max(scale_min, 0):g}, {scale_max:g}] "
-                f"({num} points) makes the final equilibrium stable with ||K - K_fb|| <= kappa = {kappa:g}{extra}")
-        raise IlcrunError(
+                f"({num} points) makes the final equilibrium stable with ||K - K_fb|| <= kappa = {kappa:g}{extra}",
+                problem=problem, table=[(g, st, d) for g, st, d, _ in rows])
+        raise VerdictError(
             f"controller.gain_rule = 'kappa': no feedback scale in [{scale_min:g}, {scale_max:g}] ({num} "
             f"points) makes the final equilibrium of the loop '{problem.law.loop}' stable with ||K - K_fb|| <= "
-            f"kappa = {kappa:g}"
+            f"kappa = {kappa:g} ("
+            + (f"the smallest ||K - K_fb|| of a stabilising scale is {min(stable_d):.3g}" if stable_d
+               else "no scale on the grid stabilises it") + ")",
+            problem=problem, table=[(g, st, d) for g, st, d, _ in rows],
         )
     return best[0], best[1], [(g, st, d) for g, st, d, _ in rows]
