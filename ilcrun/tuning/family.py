@@ -69,6 +69,8 @@ class PathFacts:
 
     d_crossing: tuple[float, float] | None = None   # (time [s], y) of the first sign change of det D along the path
     findings: list[str] = field(default_factory=list)  # the diagnosis's one-line causes (when the module is present)
+    open_loop_growth: float | None = None   # largest real part of the final pose's open-loop eigenvalues [1/s]
+    rhp_zero: float | None = None           # largest real part of a finite transmission zero at the final pose [1/s]
 
     @property
     def paper_possible(self) -> bool:
@@ -100,12 +102,33 @@ def path_facts(exp) -> PathFacts:
     except (IlcrunError, np.linalg.LinAlgError, ValueError):
         pass
     try:
-        from ilcrun.analysis import diagnosis  # type: ignore[attr-defined]
+        from ilcrun.analysis import diagnosis
 
-        facts.findings = [str(f) for f in diagnosis.diagnose(pb).findings]
+        dg = diagnosis.diagnose(pb)
+        facts.findings = [str(f) for f in dg.findings]
+        if len(dg.crossings) and facts.d_crossing is None:
+            facts.d_crossing = (float(dg.crossings[0][0]), float(dg.crossings[0][1]))
+        if len(dg.eig_open_final):
+            facts.open_loop_growth = float(np.max(np.real(dg.eig_open_final)))
+        z = np.asarray(dg.zeros_final)
+        if z.size and np.isfinite(z).any():
+            facts.rhp_zero = float(np.max(np.real(z[np.isfinite(z)])))
     except (ImportError, AttributeError, IlcrunError, np.linalg.LinAlgError, ValueError):
-        facts.findings = []
+        pass
     return facts
+
+
+def facts_words(facts: PathFacts) -> str:
+    """'the output is non-minimum phase with a zero at +6.35 1/s, the final pose is open-loop unstable (+3.3 1/s),
+    D crosses zero at t = 2.49 s' (what applies), or ''."""
+    parts = []
+    if facts.rhp_zero is not None and facts.rhp_zero > 0:
+        parts.append(f"the output is non-minimum phase with a zero at +{facts.rhp_zero:.3g} 1/s at the final pose")
+    if facts.open_loop_growth is not None and facts.open_loop_growth > 0:
+        parts.append(f"the final pose is open-loop unstable (+{facts.open_loop_growth:.3g} 1/s)")
+    if facts.d_crossing is not None:
+        parts.append(f"D(q*) crosses zero at t = {facts.d_crossing[0]:.3g} s (y = {facts.d_crossing[1]:.3g})")
+    return ", ".join(parts)
 
 
 # ---------------------------------------------------------------------------------------------------- the envelope
@@ -408,11 +431,13 @@ def family_search(lc, facts: PathFacts, t0: float, budget: float, threads: int, 
         safe = [c for c in pool if not c.unsafe and c.final < math.inf]
         b = safe[0] if safe else (pool[0] if pool else None)
         unsafe = sum(1 for c in pool if c.unsafe)
-        what = "no law learns" if b is None else (
-            f"no law learns: the best of {runs} runs ends at RMS {b.final:.3g} rad after "
-            f"{lc.config.iterations} trials ({b.status or 'not run'}; {b.label})")
+        fw = facts_words(facts)
+        what = (f"{fw + ' and ' if fw else ''}no law of {runs} reached {TARGET_RMS:g} rad or learnt in "
+                f"{lc.config.iterations} trials" + ("" if b is None else
+                f" (best: RMS {b.final:.3g} rad, {b.status or 'not run'}, with {b.label})"))
         if unsafe:
-            what += f"; {unsafe} of {len(pool)} left the safety envelope (e.g. {next(c for c in pool if c.unsafe).unsafe})"
+            first = next(c for c in pool if c.unsafe)
+            what += f"; {unsafe} of {len(pool)} left the safety envelope (e.g. {first.unsafe})"
         raise S.TuneError(_with_findings(what + f"; a law must end at or below {S.LEARN_FACTOR:g} x its trial-0 RMS",
                                          facts))
     chosen = None
