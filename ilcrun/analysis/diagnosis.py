@@ -134,7 +134,6 @@ def uses_D_inverse(law) -> bool:
         return configured_kind(law) == "paper" or law.ff_rule == "paper"
 
 
-
 def transmission_zeros(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
     """Finite transmission zeros of (A, B, C, 0): the finite generalised eigenvalues of the Rosenbrock pencil (module
     docstring), sorted by real part; empty unless p = m."""
@@ -150,7 +149,6 @@ def transmission_zeros(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarra
     return w[np.lexsort((w.imag, w.real))]
 
 
-
 def _crossings(at: np.ndarray, y: np.ndarray, f: np.ndarray) -> np.ndarray:
     """(t, y...) rows where ``f`` changes sign between consecutive points (linear interpolation)."""
     rows = []
@@ -161,8 +159,6 @@ def _crossings(at: np.ndarray, y: np.ndarray, f: np.ndarray) -> np.ndarray:
         s = a / (a - b)
         rows.append(np.concatenate([[at[k] + s * (at[k + 1] - at[k])], y[k] + s * (y[k + 1] - y[k])]))
     return np.array(rows).reshape(-1, 1 + y.shape[1])
-
-
 
 
 def _failed(problem: ILCProblem, why: str) -> Diagnosis:
@@ -241,11 +237,17 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
             final_table = None
     sub = np.unique(np.round(np.linspace(0, P - 1, min(KIND_POINTS, P))).astype(int))
     kinds: dict[str, KindVerdict] = {}
-    if p == m:  # the paper's law needs D square
-        kinds["paper"] = paper_verdict(problem.law, arm.S, path.at[sub], path.y[sub], As[sub], Bs[sub], Cs[sub],
-                                       Ds[sub], scales, kappa, final_table)
-    kinds["pd"] = pd_verdict(As[sub], Bs[sub], arm.S, kappa)
-    kinds["state"] = state_verdict(As[sub], Bs[sub], arm.S, kappa)
+    tries = {"paper": (lambda: paper_verdict(problem.law, arm.S, path.at[sub], path.y[sub], As[sub], Bs[sub], Cs[sub],
+                                             Ds[sub], scales, kappa, final_table)) if p == m else None,  # D square
+             "pd": lambda: pd_verdict(As[sub], Bs[sub], arm.S, kappa),
+             "state": lambda: state_verdict(As[sub], Bs[sub], arm.S, kappa)}
+    for name, fn in tries.items():
+        if fn is None:
+            continue
+        try:
+            kinds[name] = fn()
+        except (np.linalg.LinAlgError, ValueError):  # D exactly singular at a path point: the kind is not judged
+            continue
     for kv in kinds.values():  # the first failing point of the subsample -> one past the last good point of the path
         kv.reach = 0 if kv.reach == 0 else P if kv.reach >= len(sub) else int(sub[kv.reach - 1]) + 1
     u_hold = path.u[-1]
@@ -256,6 +258,21 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
                   configured=configured_kind(problem.law), uses_D_inverse=uses_D_inverse(problem.law))
     _words(d, problem, kappa)
     return d
+
+
+def _runs(at: np.ndarray, flag: np.ndarray, what: str) -> str:
+    """``what for t in [a, b] s, ...``: the time spans of the runs of consecutive True in ``flag``."""
+    spans, k = [], 0
+    while k < len(flag):
+        if flag[k]:
+            j = k
+            while j + 1 < len(flag) and flag[j + 1]:
+                j += 1
+            spans.append(f"[{at[k]:.3g}, {at[j]:.3g}]")
+            k = j + 1
+        else:
+            k += 1
+    return f"{what} for t in " + ", ".join(spans[:3]) + (" ..." if len(spans) > 3 else "") + " s"
 
 
 def _yw(y) -> str:
@@ -282,13 +299,13 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
         L.append(f"transmission zeros at the final pose [1/s]: {zs} ("
                  + ("non-minimum phase: right-half-plane zero" + ("s " if rhp.size > 1 else " ")
                     + ", ".join(f"{x.real:+.3g}" for x in rhp) if rhp.size else "minimum phase")
-                 + "); along the path " + ("non-minimum phase at "
-                                           f"{int(np.sum(d.max_re_zero > 0))} of {len(d.at)} points"
+                 + "); along the path " + (_runs(d.at, d.max_re_zero > 0, "non-minimum phase")
                                            if nmp_path else "minimum phase everywhere"))
     ure = float(d.eig_open_final.real.max())
     L.append("final pose open loop: " + (f"UNSTABLE (eigenvalue {ure:+.3g} 1/s)" if ure > STABLE_TOL
                                           else f"stable (largest real part {ure:+.3g} 1/s)")
-             + f"; along the path unstable at {int(np.sum(d.max_re_open > STABLE_TOL))} of {len(d.at)} points")
+             + "; along the path " + (_runs(d.at, d.max_re_open > STABLE_TOL, "unstable")
+                                      if np.any(d.max_re_open > STABLE_TOL) else "stable everywhere"))
     # feedback kinds
     for k, v in d.kinds.items():
         tag = " (configured)" if k == d.configured else ""
