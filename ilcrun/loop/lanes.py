@@ -11,6 +11,7 @@ from typing import Sequence
 import numpy as np
 
 from ilcrun.law.mixed import MixedILCLaw
+from ilcrun.loop.checks import Envelope
 from ilcrun.model.arm import ArmModel
 from ilcrun.model.outputs import FrameOutput, LinearOutput
 
@@ -56,6 +57,7 @@ class Lane:
         None  # (m,) input limits |u_i| <= u_lim_i saturating the plant's input (robot.effort_limits)
     )
     x_ref: np.ndarray | None = None  # (N, 2n) x*(t) a pd / state feedback tracks (ilcrun.law.feedback); (1, 2n) held
+    envelope: Envelope | None = None  # the safety envelope checked at every sample (None: not checked)
 
 
 class LaneConstants:
@@ -65,9 +67,14 @@ class LaneConstants:
     GX: LaneMatrix | None
     G2C: LaneMatrix | None
     Cm: LaneMatrix | None
+    env_lo: np.ndarray | None
+    env_hi: np.ndarray | None
+    env_dq: np.ndarray | None
+    env_u: np.ndarray | None
 
     PER_LANE = ("Kqrp", "Kqrc", "model_loop", "q_max", "dq_max", "same", "C", "GX", "G2C", "Cm", "KHpm", "KHcm",
-                "U0m", "U1m", "U2m", "Ur_invm", "gUrm", "Pinm", "gUr_s", "ulim", "Ksm", "sf_lane")
+                "U0m", "U1m", "U2m", "Ur_invm", "gUrm", "Pinm", "gUr_s", "ulim", "Ksm", "sf_lane", "env_lo", "env_hi",
+                "env_dq", "env_u")
 
     def __init__(self, lanes: Sequence[Lane]):
         self.Kqrp = np.array([l.plant.K * l.plant.q_rest for l in lanes])
@@ -107,6 +114,16 @@ class LaneConstants:
         Ks = [l.law.state_gain for l in lanes]
         self.sf_lane = np.array([g is not None for g in Ks])
         self.Ksm = LaneMatrix(np.array([np.zeros((m, 2 * n)) if g is None else g for g in Ks]))
+        # the safety envelope (P, n) / (P, m), +-inf for a lane without; None when no lane has one
+        self.env_lo = self.env_hi = self.env_dq = self.env_u = None
+        if any(getattr(l, "envelope", None) is not None for l in lanes):
+            n = lanes[0].plant.n
+            inf = np.inf
+            envs = [getattr(l, "envelope", None) for l in lanes]
+            self.env_lo = np.array([np.full(n, -inf) if e is None else e.q_lo for e in envs], dtype=float)
+            self.env_hi = np.array([np.full(n, inf) if e is None else e.q_hi for e in envs], dtype=float)
+            self.env_dq = np.array([np.full(n, inf) if e is None else e.dq_max for e in envs], dtype=float)
+            self.env_u = np.array([np.full(m, inf) if e is None else e.u_max for e in envs], dtype=float)
         self.P = len(lanes)
         self._derive()
 
@@ -117,6 +134,15 @@ class LaneConstants:
         self.fb_any = bool(np.any(self.gUrm.M != 0))
         self.sf_any = bool(np.any(self.sf_lane))
         self.sf_all = bool(np.all(self.sf_lane))
+        self.env_on = self.env_lo is not None
+        self.env_u_on = self.env_u is not None and bool(np.isfinite(self.env_u).any())
+
+    def env_bound(self) -> float:
+        """A bound b with: every |x_i| <= b implies the state is inside every lane's envelope (0 when none is)."""
+        lo, hi, dq = self.env_lo, self.env_hi, self.env_dq
+        if lo is None or hi is None or dq is None:
+            return np.inf
+        return float(max(0.0, min(np.min(-lo), np.min(hi), np.min(dq))))
 
     def one(self) -> "LaneConstants":
         """The constants of a one-lane set without the lane axis (for the 1-D single-lane step)."""

@@ -62,6 +62,14 @@ ROLLOUT_ATTRS = ("rms", "diverged", "diverged_at", "reason", "disturbances")
 #: optional attribute of a rollout group: the det D(x) sign changes [[k, t_k], ...] (JSON) of a trial whose law uses
 #: no D^-1 (ilcrun.law.feedback.law_uses_D_inverse), written only when there is one
 ROLLOUT_D_CROSSINGS = "d_crossings"
+#: attribute of a rollout group that stopped at the safety envelope: JSON of its violation (joint, index, t, quantity,
+#: value, limit, bound, unit); such a rollout also has diverged = true, diverged_at = t and reason = the verdict line
+ATTR_ENVELOPE_VIOLATION = "envelope_violation"
+#: attribute of /model: JSON of the safety envelope of every trial (q_min, q_max, dq_max, u_max per joint / input,
+#: null where not bounded); absent when no envelope was checked (safety.enabled false, files written before it)
+ATTR_SAFETY_ENVELOPE = "safety_envelope"
+#: the root status of a run stopped by the safety envelope (its message is the one-line verdict)
+STATUS_UNSAFE = "unsafe"
 
 
 def trial_name(j: int) -> str:
