@@ -70,7 +70,9 @@ def test_tuned_short_problem_learns_certifies_and_keeps_the_problem(tuned):
     np.testing.assert_allclose(got, reported, rtol=1e-3)
     # the starting point (the literal gains) did not learn, and the header says so
     assert res.start is not None and not res.start.learns
-    assert "the config's own controller: did not run (relative degree lost" in res.yaml_text
+    # (its trial 0 leaves the default safety envelope, or loses the relative degree, before it finishes)
+    assert re.search(r"the config's own controller: did not run \((relative degree lost|unsafe)", res.yaml_text), \
+        res.yaml_text[:2000]
 
 
 def test_infeasible_kappa_names_the_binding_constraint(tmp_path):
@@ -99,7 +101,9 @@ def test_tune_cli_end_to_end(tmp_path, monkeypatch):
     assert r.exit_code == 2 and "exists" in r.output and out.read_bytes() == before
     bad, _ = _literal_short(tmp_path, **{"controller.kappa": 0.05})
     r = runner.invoke(app, ["tune", str(bad), "-o", str(tmp_path / "no.yaml"), "-q"])
-    assert r.exit_code == 1 and "no stable feedback within kappa" in r.output and len(r.output.strip().splitlines()) == 1
+    # a verdict (exit 1): the diagnosis of the problem, then the one line naming the binding constraint
+    errors = [ln for ln in r.output.strip().splitlines() if ln.startswith("error:")]
+    assert r.exit_code == 1 and len(errors) == 1 and "no stable feedback within kappa" in errors[0], r.output
     assert not (tmp_path / "no.yaml").exists()
 
     def interrupted(*a, **k):

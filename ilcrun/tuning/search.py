@@ -314,9 +314,9 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
         if paper is not None:
             paper.searched.append(f"beyond the paper: {' '.join(str(exc).split())[:300]}")
             return paper
-        if paper_err is not None and not facts.d_crossing and "no stable feedback within kappa" in str(paper_err) \
-                and "no stabilising feedback" not in str(exc):
-            raise TuneError(f"{exc} (the paper's family: {paper_err})") from None
+        if paper_err is not None:  # both families failed: the paper's binding constraint first, then the wider one
+            raise TuneError(f"{' '.join(str(paper_err).split())}; beyond the paper's law: "
+                            f"{' '.join(str(exc).split())}") from None
         raise
     runs += n
     if paper is not None and paper.chosen.final <= chosen.final:
@@ -490,9 +490,12 @@ def tuned_yaml(lc: LoadedConfig, res: TuneResult) -> str:
     ]
     if res.start is not None:
         s = res.start
+        finite = [x for x in s.rms if np.isfinite(x)]
+        why = f"({s.status}: {' '.join(s.message.split())[:160]})"
         lines.append("#   the config's own controller: " + (
-            f"RMS {s.rms[0]:.4g} -> {s.rms[-1]:.4g} rad ({s.status})" if s.rms else f"did not run ({s.status}: "
-            f"{' '.join(s.message.split())[:160]})"))
+            f"RMS {s.rms[0]:.4g} -> {s.rms[-1]:.4g} rad ({s.status})" if s.status == "complete" and s.rms else
+            f"stopped after {len(finite)} trials, RMS {finite[0]:.4g} -> {finite[-1]:.4g} rad {why}" if finite else
+            f"did not run {why}"))
     return "\n".join(lines) + "\n" + yaml.safe_dump(res.raw, sort_keys=False)
 
 
