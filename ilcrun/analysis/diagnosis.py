@@ -58,7 +58,7 @@ if TYPE_CHECKING:
     from ilcrun.loop.problem import ILCProblem
 
 PATH_POINTS = 201            # points of the 401-point quasi-static path the diagnosis looks at (the final one included)
-KIND_POINTS = 41             # path points (spread evenly, the final one included) where the feedback kinds are tried
+KIND_POINTS = 25             # path points (spread evenly, the final one included) where the feedback kinds are tried
 ZERO_INF = 1e6               # |s| above this [1/s] is an infinite zero of the pencil
 ZERO_POINTS = 101            # path points (spread evenly, the final one included) where the zeros are computed
 KINDS = ("paper", "pd", "state")
@@ -169,7 +169,7 @@ def _failed(problem: ILCProblem, why: str) -> Diagnosis:
                   static_gain_det=z, gain_changes=np.zeros((0, 1 + problem.output.p)), u_hold=np.zeros(0),
                   u_path_max=np.zeros(0), u_lim=problem.u_lim, kinds={}, configured=configured_kind(problem.law),
                   uses_D_inverse=uses_D_inverse(problem.law), error=why)
-    d.findings.append(f"no quasi-static path along the reference: {why}; choose a smaller target or stiffer springs")
+    d.findings.append(f"no diagnosis along the path: {why}; check the target, the springs and the gains")
     return d
 
 
@@ -189,7 +189,10 @@ def diagnose(problem: ILCProblem, scales=None, final_table=None) -> Diagnosis:
     if key not in _CACHE:
         if len(_CACHE) >= _CACHE_SIZE:
             _CACHE.pop(next(iter(_CACHE)))
-        _CACHE[key] = _diagnose(problem, scales, final_table)
+        try:
+            _CACHE[key] = _diagnose(problem, scales, final_table)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:  # non-finite numbers (absurd inputs)
+            _CACHE[key] = _failed(problem, f"the linearisation along it is not finite ({exc})")
     return _CACHE[key]
 
 
@@ -199,7 +202,7 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
     try:
         path = cached_quasi_static_path(arm, out, problem.reference, problem.t, problem.q0, problem.reference_tf)
     except IlcrunError as exc:
-        return _failed(problem, " ".join(str(exc).split()))
+        return _failed(problem, "no quasi-static path: " + " ".join(str(exc).split()))
     keep = np.unique(np.round(np.linspace(0, len(path.at) - 1, min(PATH_POINTS, len(path.at)))).astype(int))
     path = replace(path, at=path.at[keep], y=path.y[keep], q=path.q[keep], u=path.u[keep],
                    index=None if path.index is None else path.index[keep])
@@ -228,13 +231,6 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
         else:
             g_changes = np.zeros((0, 1 + p))
     kappa = float(problem.kappa)
-    if final_table is None and p == m and configured_kind(problem.law) == "paper":
-        from ilcrun.analysis.kappa import kappa_table
-
-        try:  # the implemented loop as configured at the final point (the kappa rule's table)
-            final_table = [(g, st, dist) for g, st, dist, _ in kappa_table(problem, scales)]
-        except IlcrunError:
-            final_table = None
     sub = np.unique(np.round(np.linspace(0, P - 1, min(KIND_POINTS, P))).astype(int))
     kinds: dict[str, KindVerdict] = {}
     tries = {"paper": (lambda: paper_verdict(problem.law, arm.S, path.at[sub], path.y[sub], As[sub], Bs[sub], Cs[sub],
@@ -293,13 +289,16 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
     # zeros and open loop
     z = d.zeros_final
     rhp = z[z.real > 0]
-    nmp_path = np.nanmax(d.max_re_zero) > 0 if np.isfinite(d.max_re_zero).any() else False
+    nmp_path = bool(np.nanmax(d.max_re_zero) > 0) if np.isfinite(d.max_re_zero).any() else False
+    pos = d.max_re_zero[d.max_re_zero > 0] if nmp_path else np.zeros(0)
     if p == problem.ctrl.m:
         zs = ", ".join(f"{x.real:+.3g}" if abs(x.imag) < 1e-9 else f"{x.real:+.3g}{x.imag:+.3g}i" for x in z) or "none"
         L.append(f"transmission zeros at the final pose [1/s]: {zs} ("
                  + ("non-minimum phase: right-half-plane zero" + ("s " if rhp.size > 1 else " ")
                     + ", ".join(f"{x.real:+.3g}" for x in rhp) if rhp.size else "minimum phase")
                  + "); along the path " + (_runs(d.at, d.max_re_zero > 0, "non-minimum phase")
+                                           + f" (largest real part of a zero there {np.nanmin(pos):+.3g} to "
+                                             f"{np.nanmax(pos):+.3g} 1/s)"
                                            if nmp_path else "minimum phase everywhere"))
     ure = float(d.eig_open_final.real.max())
     L.append("final pose open loop: " + (f"UNSTABLE (eigenvalue {ure:+.3g} 1/s)" if ure > STABLE_TOL
@@ -317,7 +316,7 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
                      f"(||K - K_fb|| = {v.distance:.3g}), but no gain within kappa holds the whole path: {v.detail}")
         else:
             L.append(f"feedback {k}{tag}: no gain within kappa = {kappa:g} stabilises the final equilibrium "
-                     + (f"(smallest ||K - K_fb|| of a stabilising gain: {v.min_distance:.3g})"
+                     + (f"(smallest ||K - K_fb|| of the stabilising gains tried: {v.min_distance:.3g})"
                         if np.isfinite(v.min_distance) else "(none found that stabilises it)"))
     # static gain
     if len(d.gain_changes):
@@ -381,7 +380,7 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
             change = "; stiffer springs or another output"
         msg = (f"no gain of the configured feedback ({d.configured}) within kappa = {kappa:g} stabilises the final "
                "equilibrium" + (f" ({'; '.join(why)})" if why else "")
-               + (f"; the smallest ||K - K_fb|| of a stabilising gain is {cv.min_distance:.3g}"
+               + (f"; the smallest ||K - K_fb|| of the stabilising gains tried is {cv.min_distance:.3g}"
                   if np.isfinite(cv.min_distance) else "; no gain of this kind tried stabilises it")
                + change + (f", or {reach_of(cv.reach)}" if reach_of(cv.reach) else ""))
         F.append(msg)
