@@ -493,6 +493,7 @@ def tuned_yaml(lc: LoadedConfig, res: TuneResult) -> str:
         finite = [x for x in s.rms if np.isfinite(x)]
         why = f"({s.status}: {' '.join(s.message.split())[:160]})"
         lines.append("#   the config's own controller: " + (
+            f"{' '.join(s.message.split())[:160]} ({s.status})" if s.status == "unsafe" else
             f"RMS {s.rms[0]:.4g} -> {s.rms[-1]:.4g} rad ({s.status})" if s.status == "complete" and s.rms else
             f"stopped after {len(finite)} trials, RMS {finite[0]:.4g} -> {finite[-1]:.4g} rad {why}" if finite else
             f"did not run {why}"))
