@@ -15,8 +15,11 @@ from ilcrun.cli.signals import exit_code
 _HELP = (
     "Tune the controller of an experiment: keep the problem (robot, output, reference, horizon, dt, iterations, "
     "kappa, disturbances, plant, noise, output_path) exactly, search the law family (4)-(6) (loop resolution, "
-    "feedback weights and scale within kappa, feedforward weights, epsilon, Q-filter, initial guess) with real "
-    "learning runs batched as lockstep lanes, certify the best ones, and write a complete YAML with the new "
+    "feedback weights and scale within kappa, feedforward weights, epsilon, Q-filter, initial guess) and, where it "
+    "cannot work (D(x) crosses zero along the path, no stabilising scale within kappa, or no law reaching 2e-3 rad), "
+    "the wider family (pd or state feedback within kappa; the norm_optimal, gradient, constrained and arimoto "
+    "rules; a B-spline basis) with real learning runs batched as lockstep lanes, reject every law with a trial "
+    "outside the safety envelope, certify the best ones, and write a complete YAML with the new "
     "controller section and a header saying what was searched, chosen and measured.\n\n"
     "Exit code 0: tuned; 1: no candidate meets the constraints (the binding one is named); 2: bad input or the "
     "output exists (use --force); 130: interrupted (Ctrl-C; 143 for SIGTERM; no YAML is written)."

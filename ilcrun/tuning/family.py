@@ -47,7 +47,7 @@ from ilcrun.errors import IlcrunError
 #: the acceptance tolerance [rad]: a search stops looking further once a law ends at or below it
 TARGET_RMS = 2e-3
 PD_FRACTIONS = (1.0, 0.5)
-PD_KD = (0.05, 0.2)
+PD_KD = (0.05, 0.2, 1.0)
 #: pd gains past kappa, tried only to name the binding constraint when none within kappa stabilises
 PD_BEYOND = (1.5, 2.0, 3.0, 5.0, 8.0)
 LQR_R = (1.0, 100.0)
@@ -58,7 +58,9 @@ FB_KEEP = 2
 CG_ITERATIONS = 20
 CG_TOL = 1e-6
 KNOTS_PER_MOTION = 60
-FAMILY_BATCH = 12
+FAMILY_BATCH = 6
+#: share of the budget after which no new batch of learning runs starts (the rest is kept for certifying)
+RUN_SHARE = 0.8
 CONFIRM = 4
 ONE_TURN = 2 * math.pi
 
@@ -354,8 +356,8 @@ def family_search(lc, facts: PathFacts, t0: float, budget: float, threads: int, 
     kappa = float(lc.config.controller.kappa)
     problem = S._problem(lc.raw)
 
-    def over() -> bool:
-        return time.perf_counter() - t0 > budget
+    def over(share: float = 1.0) -> bool:
+        return time.perf_counter() - t0 > share * budget
 
     def build(ctrl: dict, u0: Any = "quasi_static", evaluation: bool | None = False):
         return Experiment(S._loaded(lc, S._with(problem, ctrl, u0), evaluation=evaluation))
@@ -412,8 +414,9 @@ def family_search(lc, facts: PathFacts, t0: float, budget: float, threads: int, 
         tick = tick_for("beyond the paper: learning rules", len(cands))
         done = []
         for i in range(0, len(cands), FAMILY_BATCH):
-            if over() and done:
-                searched.append(f"budget {budget:g} s spent after {len(done)} of {len(cands)} laws")
+            if over(RUN_SHARE) and done:
+                searched.append(f"{RUN_SHARE:.0%} of the budget {budget:g} s spent after {len(done)} of {len(cands)} "
+                                "laws (the rest is for certifying)")
                 break
             part = cands[i:i + FAMILY_BATCH]
             S._run(lc, part, threads, tick)

@@ -28,6 +28,15 @@ D. Confirmation: the laws that *learn* (complete, relative degree kept, final RM
    transient of the trial map, closed loop stable, ``||K - K_fb|| <= kappa``); the first with verdict ``converges`` is
    returned. None: exit with the reason.
 
+E-I. Beyond the paper's law (:mod:`ilcrun.tuning.family`): when D(q*) crosses zero along the path (stages A-D are
+   skipped: their gains need D^-1), or stages A-D give no law, or none that ends at or below
+   :data:`ilcrun.tuning.family.TARGET_RMS`: feedback kinds pd / state within kappa, the optimisation-based rules
+   (norm_optimal, gradient, constrained with input limits), arimoto, the B-spline basis; certified with the rule's own
+   linearised update. Stages A-D then get half the budget. The law of lower final RMS is returned.
+
+Every candidate's every trial is checked against the safety envelope (:func:`ilcrun.tuning.family.envelope_violation`);
+a law with a trial outside it never learns in the sense above, so it is never returned.
+
 ``--budget`` bounds the wall time: stage C stops starting new batches when it is spent and stage D certifies at most
 :data:`CONFIRM_MIN` more laws (stages A and B always run). ``max_candidates`` (API only; default: no bound) bounds
 stage C by a count instead: at most that many feedforward laws are run, whatever the machine's load.
@@ -106,6 +115,7 @@ class TuneResult:
     runs: int
     elapsed: float
     start: Candidate | None = None
+    unsafe: list[Candidate] = field(default_factory=list)  # the candidates run that left the safety envelope
 
 
 def _problem(raw: dict) -> dict:
@@ -327,7 +337,8 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
     table = sorted([c for c in pool if c.final < math.inf] + (paper.table if paper is not None else []),
                    key=lambda c: c.final)[:10]
     res = TuneResult(raw=raw, yaml_text="", chosen=chosen, table=table, searched=searched, runs=runs,
-                     elapsed=time.perf_counter() - t0, start=start)
+                     elapsed=time.perf_counter() - t0, start=start,
+                     unsafe=[c for c in pool if c.unsafe] + (paper.unsafe if paper is not None else []))
     res.yaml_text = tuned_yaml(lc, res)
     return res
 
@@ -468,7 +479,7 @@ def _paper_tune(lc: LoadedConfig, t0: float, budget: float, threads: int,
     elapsed = time.perf_counter() - t0
     table = [c for c in pool if c.final < math.inf][:10]
     res = TuneResult(raw=raw, yaml_text="", chosen=chosen, table=table, searched=searched, runs=runs, elapsed=elapsed,
-                     start=start)
+                     start=start, unsafe=[c for c in pool if c.unsafe])
     res.yaml_text = tuned_yaml(lc, res)
     return res
 
