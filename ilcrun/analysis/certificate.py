@@ -257,6 +257,8 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
 #: the optimisation-based rules whose update the certificate linearises (:class:`RuleMap`); model_free's probe
 #: rollouts are not linearised
 RULE_MAP_RULES = ("norm_optimal", "gradient", "constrained")
+#: at most this many unknowns (coefficients x inputs): the rule's map is formed as a matrix (exact eigenvalues, norms)
+DENSE_MAX = 400
 
 
 class RuleMap:
@@ -270,39 +272,61 @@ class RuleMap:
 
         dw_{j+1} = T dw_j,   T dw = F(dw + Inc(dw, E_p dw))
 
-    (F: the configured Q-filter on the input, or on the increment). Each application of T is one tangent rollout of
-    the plant and one linear solve of the rule (conjugate gradients with the rule's own ``cg_iterations`` and
-    ``cg_tol``). For a linear plant equal to the model, R = 0 and S = s I this is ``T = s (E^T Q E + s I)^-1``, whose
-    eigenvalues ``s / (s + lambda_i(E^T Q E))`` lie in (0, 1] (monotone convergence; Amann, Owens and Rogers 1996).
-    No transpose is formed: the spectral radius is ARPACK's (matrix-vector products only) and the transient growth
-    ``max_j ||T^j V|| / ||V||`` over a block V of random inputs is a lower bound of ``max_j ||T^j||``."""
+    (F: the configured Q-filter on the input, or on the increment). With a feedforward basis ``w = Phi theta``
+    (``controller.learning.basis``) and no Q-filter every trial's w lies in the span, and the map is the one of the
+    coefficients, ``dtheta_{j+1} = dtheta_j + Inc_theta(Phi dtheta_j, E_p Phi dtheta_j)`` (n_b m unknowns; the rule's
+    own coefficient step). Each application of T is one tangent rollout of the plant and one linear solve of the rule
+    (conjugate gradients with the rule's own ``cg_iterations`` and ``cg_tol``). For a linear plant equal to the
+    model, R = 0 and S = s I this is ``T = s (E^T Q E + s I)^-1``, whose eigenvalues ``s / (s + lambda_i(E^T Q E))``
+    lie in (0, 1] (monotone convergence; Amann, Owens and Rogers 1996). No transpose is formed: the spectral radius
+    is ARPACK's (matrix-vector products only) and the transient growth ``max_j ||T^j V|| / ||V||`` over a block V of
+    random inputs is a lower bound of ``max_j ||T^j||``."""
 
     def __init__(self, problem, ro, w, rule, noise=None, disturbances=()):
         from ilcrun.loop.tangent import TrialMap
 
         self.law, self.dt, self.rule = problem.law, problem.dt, rule
+        B = getattr(problem, "basis", None)
+        if hasattr(rule, "_basis"):
+            rule._basis = B  # the rule's steps work on the coefficients of the problem's basis (set as update does)
         self.tm_p = TrialMap(problem, ro, w, noise, disturbances)
         self.tm_m = TrialMap(problem, ro, w, ro.noise, disturbances, loop=problem.model_loop())
-        self.N, self.m = self.tm_p.N, self.tm_p.m
+        self.coefficients = B is not None and self.law.qfilter is None
+        self.B = B
+        self.N, self.m = (B.size if self.coefficients else self.tm_p.N), self.tm_p.m
         self.beta = None
         if rule.name == "gradient":
-            self.beta = rule.beta if rule.beta is not None else 1.0 / rule.largest_eigenvalue(self.tm_m, with_S=False)
+            if rule.beta is not None:
+                self.beta = rule.beta
+            else:
+                lam = (rule.largest_eigenvalue(self.tm_m, with_S=False, gram=True) if B is not None else
+                       rule.largest_eigenvalue(self.tm_m, with_S=False))
+                self.beta = 1.0 / lam
 
-    def _inc(self, dw: np.ndarray, de: np.ndarray) -> np.ndarray:
-        r = self.rule
+    def _step(self, dw: np.ndarray, de: np.ndarray) -> np.ndarray:
+        """The rule's increment for (dw, de): in coefficients with a basis, else in samples."""
+        r, B = self.rule, self.B
         if r.name == "gradient":
-            return -self.beta * r._grad(self.tm_m, dw, de)
+            g = r._grad(self.tm_m, dw, de)
+            return -self.beta * (g if B is None else B.gram_solve(g))
         return r._norm_optimal_step(self.tm_m, dw, de)
 
-    def apply(self, dw: np.ndarray) -> np.ndarray:
-        """T dw for dw of shape (N, m) or (N, m, B) (columns one at a time: the rule's solver works on one)."""
-        if dw.ndim == 3:
-            return np.stack([self.apply(dw[:, :, b]) for b in range(dw.shape[2])], axis=2)
-        inc = self._inc(dw, self.tm_p.error_tangent(dw))
+    def apply(self, dv: np.ndarray) -> np.ndarray:
+        """T dv for dv of shape (N, m) or (N, m, B) (columns one at a time: the rule's solver works on one); N is
+        the number of coefficients per input with a basis and no Q-filter."""
+        if dv.ndim == 3:
+            return np.stack([self.apply(dv[:, :, b]) for b in range(dv.shape[2])], axis=2)
+        if self.coefficients:
+            assert self.B is not None
+            dw = self.B.lift(dv)
+            return dv + self._step(dw, self.tm_p.error_tangent(dw))
+        inc = self._step(dv, self.tm_p.error_tangent(dv))
+        if self.B is not None:
+            inc = self.B.lift(inc)
         qf = self.law.qfilter
         if qf is None:
-            return dw + inc
-        return qf(dw + inc, self.dt) if qf.apply == "input" else dw + qf(inc, self.dt)
+            return dv + inc
+        return qf(dv + inc, self.dt) if qf.apply == "input" else dv + qf(inc, self.dt)
 
     def operator(self):
         from scipy.sparse.linalg import LinearOperator
@@ -318,19 +342,46 @@ def _certify_rule(problem, ro, w, rule, stability, J, about, noise, disturbances
     """The certificate of an optimisation-based rule (:class:`RuleMap`): the same verdicts as for the paper's law."""
     N = len(ro.t)
     rm = RuleMap(problem, ro, w, rule, noise, disturbances)
-    rho, how = spectral_radius(rm, tol=1e-4, max_restarts=3, ncv=20, k=2)
-    rng = np.random.default_rng(1)
-    V = rng.standard_normal((rm.N, rm.m, 2))
-    n0 = np.linalg.norm(V.reshape(-1, 2), axis=0)
     curve = []
-    for j in range(1, J + 1):
-        V = rm.apply(V)
-        curve.append((j, float(np.max(np.linalg.norm(V.reshape(-1, 2), axis=0) / n0))))
+    if rm.N * rm.m <= DENSE_MAX:  # few unknowns (a basis): T as a matrix, its numbers exact
+        n = rm.N * rm.m
+        eye = np.eye(n).reshape(rm.N, rm.m, n)
+        T = rm.apply(eye).reshape(n, n)
+        # directions that do not move the error (E_p Phi v = 0, e.g. a spline acting only after the last sample that
+        # matters) are left unchanged by the update (eigenvalue 1 with R = 0) and cannot grow: T on the rest,
+        # T_r = U^T T U with U the right singular vectors of E_p Phi above 1e-9 of its largest singular value
+        lift = rm.B.lift if rm.coefficients and rm.B is not None else (lambda v: v)  # noqa: E731
+        E = np.stack([rm.tm_p.error_tangent(lift(eye[:, :, i])).reshape(-1) for i in range(n)], axis=1)
+        _, sv, Vt = np.linalg.svd(E, full_matrices=False)
+        keep = sv > 1e-9 * (sv[0] if len(sv) and sv[0] > 0 else 1.0)
+        if not keep.all():
+            U = Vt[keep].T
+            T = U.T @ T @ U
+            notes.append(f"{int((~keep).sum())} of {n} directions do not change the error (E_p v = 0): the update "
+                         "leaves them as they are; the map is taken on the other directions")
+        rho, how = float(np.max(np.abs(np.linalg.eigvals(T)))), f"the dense {len(T)} x {len(T)} map"
+        n = len(T)
+        P = np.eye(n)
+        for j in range(1, J + 1):
+            P = T @ P
+            curve.append((j, float(np.linalg.norm(P, 2))))
+        smax = curve[0][1]
+        bound = "exact (dense)"
+    else:
+        rho, how = spectral_radius(rm, tol=1e-4, max_restarts=3, ncv=20, k=2)
+        rng = np.random.default_rng(1)
+        V = rng.standard_normal((rm.N, rm.m, 2))
+        n0 = np.linalg.norm(V.reshape(-1, 2), axis=0)
+        for j in range(1, J + 1):
+            V = rm.apply(V)
+            curve.append((j, float(np.max(np.linalg.norm(V.reshape(-1, 2), axis=0) / n0))))
+        smax = float("nan")  # no transpose: ||T|| is not computed (the growth curve's j = 1 value is a lower bound)
+        bound = f"a lower bound from {J} forward iterations of 2 random inputs; ||T|| is not computed"
     growth = max(c[1] for c in curve)
-    smax = float("nan")  # no transpose: ||T|| is not computed (the growth curve's j = 1 value is a lower bound)
-    notes.append(f"the {rule.name} update linearised about {about or 'the trial'}: T dw = F(dw + Inc(dw, E_p dw)) "
-                 f"(ilcrun.analysis.certificate.RuleMap); spectral radius from {how}; the transient growth is a "
-                 f"lower bound from {J} forward iterations of 2 random inputs; ||T|| is not computed")
+    how_map = ("dtheta -> dtheta + Inc_theta(Phi dtheta, E_p Phi dtheta) on the basis coefficients"
+               if rm.coefficients else "T dw = F(dw + Inc(dw, E_p dw))")
+    notes.append(f"the {rule.name} update linearised about {about or 'the trial'}: {how_map} "
+                 f"(ilcrun.analysis.certificate.RuleMap); spectral radius from {how}; the transient growth: {bound}")
     if not np.isfinite(rho):
         rho = curve[-1][1] ** (1.0 / curve[-1][0])
         notes.append(f"spectral radius estimated as the growth rate ||T^{J} V||^(1/{J}) (an estimate, not a bound)")
@@ -345,7 +396,7 @@ def _certify_rule(problem, ro, w, rule, stability, J, about, noise, disturbances
         verdict = "explosive transient"
         notes.append(f"an input perturbation can grow {growth:.3g}x within {J} iterations (limit {GROWTH_LIMIT:g})")
     else:
-        verdict = "converges"
+        verdict = "converges" + (" (monotone)" if smax < 1 else "")
     if verdict.startswith("converges") and stability is None and equilibrium_problem:
         verdict = "not certified"
     return Certificate(verdict, float(rho), float(smax), float(growth), J, N, problem.dt, about,
