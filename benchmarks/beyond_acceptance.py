@@ -8,7 +8,8 @@ closed-loop stability and ||K - K_fb|| (--json); the run's status, RMS per trial
 
 Run from the repository root: ``python benchmarks/beyond_acceptance.py [NAME ...]`` writes
 benchmarks/results/beyond_acceptance.json (NAME: config stems to measure, default all; the others keep their
-entries). Several minutes per config on 2 shared cores.
+entries) and the Markdown table benchmarks/results/beyond_acceptance.md (``--table``: only the table, from the
+stored JSON). Several minutes per config on 2 shared cores.
 """
 
 from __future__ import annotations
@@ -87,7 +88,37 @@ def measure(cfg: Path, tmp: Path) -> dict:
     return rec
 
 
+TABLE = ROOT / "benchmarks" / "results" / "beyond_acceptance.md"
+
+
+def table(data: dict) -> str:
+    """The results as a Markdown table (docs/how-to/beyond-the-paper.md includes it)."""
+    rows = ["| config | `ilcrun tune` | chosen law | certify | RMS trial 0 -> last [rad] | max abs q [rad] | "
+            "max abs u [N m] | in envelope |", "|---|---|---|---|---|---|---|---|"]
+    for name, r in sorted(data["results"].items()):
+        if r["tune_exit"] != 0:
+            v = r.get("verdict", "").removeprefix("error: ").replace("|", "/")
+            rows.append(f"| `{name}` | exit {r['tune_exit']} after {r['tune_wall_s']:g} s: {v} | - | - | - | - | - "
+                        "| - |")
+            continue
+        c, run = r.get("certify", {}), r.get("run", {})
+        rms = run.get("rms") or []
+        chosen = (r.get("tuned_header", {}).get("chosen") or "").replace("|", "/")
+        cert = f"{c.get('verdict')} (rho {c.get('spectral_radius') or float('nan'):.4g}), " \
+               f"||K - K_fb|| = {c.get('stiffness_distance') or float('nan'):.3g}"
+        rms_s = f"{rms[0]:.3g} -> {rms[-1]:.3g} ({len(rms)} trials)" if rms else run.get("status", "")
+        rows.append(f"| `{name}` | exit 0 in {r['tune_wall_s']:g} s | {chosen} | {cert} | {rms_s} | "
+                    f"{run.get('max_abs_q')} | {run.get('max_abs_u')} | {run.get('inside_envelope')} |")
+    head = (f"Measured by `{data['command']}` on {data['machine']['cpu_count']} cores "
+            f"(Python {data['machine']['python']}); tolerance {data['tolerance_rad']:g} rad.\n\n")
+    return head + "\n".join(rows) + "\n"
+
+
 def main(names: list[str]) -> None:
+    if names == ["--table"]:  # only the Markdown table, from the stored results
+        TABLE.write_text(table(json.loads(OUT.read_text())))
+        print(f"wrote {TABLE}")
+        return
     cfgs = sorted(CONFIGS.glob("*.yaml"))
     if names:
         cfgs = [c for c in cfgs if c.stem in names]
@@ -103,7 +134,8 @@ def main(names: list[str]) -> None:
         "tolerance_rad": TOLERANCE,
         "machine": {"python": platform.python_version(), "cpu_count": os.cpu_count(), "platform": platform.platform()},
         "results": results}, indent=1) + "\n")
-    print(f"wrote {OUT}")
+    TABLE.write_text(table(json.loads(OUT.read_text())))
+    print(f"wrote {OUT} and {TABLE}")
 
 
 if __name__ == "__main__":

@@ -293,8 +293,8 @@ class RuleMap:
         self.tm_m = TrialMap(problem, ro, w, ro.noise, disturbances, loop=problem.model_loop())
         self.coefficients = B is not None and self.law.qfilter is None
         self.B = B
-        self.N, self.m = (B.size if self.coefficients else self.tm_p.N), self.tm_p.m
-        self.beta = None
+        self.N, self.m = (B.size if B is not None and self.coefficients else self.tm_p.N), self.tm_p.m
+        self.beta: float = 1.0
         if rule.name == "gradient":
             if rule.beta is not None:
                 self.beta = rule.beta

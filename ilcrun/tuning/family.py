@@ -28,10 +28,10 @@ I. Confirmation: the laws that learn (complete, every trial inside the safety en
    spectral radius and transient growth of the trial map, closed loop stable, ``||K - K_fb|| <= kappa``); the first
    that converges is returned.
 
-Safety envelope: every recorded trial is checked at every sample (:func:`envelope_violation`): |q_i| <= q_max_i,
-|q'_i| <= dq_max_i, |u_i| <= u_max_i, with the envelope of the config's ``safety:`` section as the problem resolves
-it, else |q| <= 2 pi (one turn) and the input limits ``robot.effort_limits``. A law with any trial outside is never
-returned.
+Safety envelope: every recorded trial is checked at every sample
+(:func:`ilcrun.tuning.candidates.envelope_violation`) against the problem's envelope (``safety:``, the URDF's limits
+capped at one turn by default; the core stops a trial that leaves it, status ``unsafe``). A law with any trial outside
+is never returned.
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ilcrun.errors import IlcrunError
+from ilcrun.tuning.candidates import envelope, envelope_violation  # noqa: F401 - the envelope of stage I, re-exported
 
 #: the acceptance tolerance [rad]: a search stops looking further once a law ends at or below it
 TARGET_RMS = 2e-3
@@ -62,7 +63,6 @@ FAMILY_BATCH = 6
 #: share of the budget after which no new batch of learning runs starts (the rest is kept for certifying)
 RUN_SHARE = 0.8
 CONFIRM = 4
-ONE_TURN = 2 * math.pi
 
 
 @dataclass
@@ -131,54 +131,6 @@ def facts_words(facts: PathFacts) -> str:
     if facts.d_crossing is not None:
         parts.append(f"D(q*) crosses zero at t = {facts.d_crossing[0]:.3g} s (y = {facts.d_crossing[1]:.3g})")
     return ", ".join(parts)
-
-
-# ---------------------------------------------------------------------------------------------------- the envelope
-def envelope(exp) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """(q_max (n,), dq_max (n,), u_max (m,) or None) of the experiment (module docstring)."""
-    pb = exp.problem
-    n = exp.ctrl.n
-    env = getattr(pb, "safety", None) or getattr(pb, "envelope", None)
-    q_max = np.full(n, ONE_TURN)
-    dq_max = np.full(n, np.inf)
-    u_max = None if pb.u_lim is None else np.asarray(pb.u_lim, dtype=float)
-    if env is not None:
-        for name, cur in (("q_max", "q"), ("dq_max", "dq"), ("u_max", "u")):
-            v = getattr(env, name, None)
-            if v is None:
-                continue
-            v = np.asarray(v, dtype=float)
-            if cur == "q":
-                q_max = np.broadcast_to(v, (n,)).copy()
-            elif cur == "dq":
-                dq_max = np.broadcast_to(v, (n,)).copy()
-            else:
-                u_max = np.broadcast_to(v, (exp.ctrl.m,)).copy()
-    return q_max, dq_max, u_max
-
-
-def envelope_violation(exp, result) -> str:
-    """'' when every recorded trial of ``result`` stays in the envelope at every sample, else one line naming the
-    trial, the joint (or input), the time and the value."""
-    q_max, dq_max, u_max = envelope(exp)
-    names = list(getattr(exp.ctrl, "joint_names", [])) or [f"q{i + 1}" for i in range(exp.ctrl.n)]
-    if getattr(result, "status", "") not in ("complete", "") and "envelope" in (getattr(result, "message", "") or ""):
-        return " ".join(result.message.split())[:200]
-    rollouts = list(result.iterations) + ([result.evaluation] if result.evaluation is not None else [])
-    for j, ro in enumerate(rollouts):
-        what = f"trial {j}" if j < len(result.iterations) else "the evaluation rollout"
-        checks: list[tuple[str, np.ndarray, np.ndarray, str]] = [("q", ro.q, q_max, "rad"), ("q'", ro.dq, dq_max,
-                                                                                             "rad/s")]
-        if u_max is not None:
-            checks.append(("u", ro.u, u_max * (1 + 1e-9), "N m"))
-        for label, X, lim, unit in checks:
-            over = np.abs(np.nan_to_num(X, nan=0.0)) > lim[None, :]
-            if over.any():
-                k, i = (int(a[0]) for a in np.nonzero(over))
-                who = names[i] if label != "u" and i < len(names) else f"input {i}"
-                return (f"{what}: {label} of {who} reaches {X[k, i]:.3g} {unit} at t = {ro.t[k]:.3f} s (limit "
-                        f"{lim[i]:.3g})")
-    return ""
 
 
 # ---------------------------------------------------------------------------------------------------- candidates
@@ -351,16 +303,16 @@ def family_search(lc, facts: PathFacts, t0: float, budget: float, threads: int, 
 
     from ilcrun.analysis.run import certify_config
     from ilcrun.experiment.experiment import Experiment
-    from ilcrun.tuning import search as S
+    from ilcrun.tuning import candidates as S
 
     kappa = float(lc.config.controller.kappa)
-    problem = S._problem(lc.raw)
+    problem = S.problem_of(lc.raw)
 
     def over(share: float = 1.0) -> bool:
         return time.perf_counter() - t0 > share * budget
 
     def build(ctrl: dict, u0: Any = "quasi_static", evaluation: bool | None = False):
-        return Experiment(S._loaded(lc, S._with(problem, ctrl, u0), evaluation=evaluation))
+        return Experiment(S.loaded_config(lc, S.with_controller(problem, ctrl, u0), evaluation=evaluation))
 
     default = lambda fb: controller(fb, "norm_optimal", [1.0, 0.0, 0.0])  # noqa: E731
     if facts.d_crossing is not None:
@@ -381,7 +333,7 @@ def family_search(lc, facts: PathFacts, t0: float, budget: float, threads: int, 
         c.label = f"{fb_label(fb)}; {ff_label(c.controller)}; u0 quasi_static"
         c.stiffness_distance = dist
         screen.append(c)
-    S._run(lc, screen, threads, tick_for("beyond the paper: screening feedback", len(screen)))
+    S.run_candidates(lc, screen, threads, tick_for("beyond the paper: screening feedback", len(screen)))
     runs += len(screen)
     screen.sort(key=lambda c: (bool(c.unsafe), c.final))
     keep = [c for c in screen if not c.unsafe and c.final < math.inf][:FB_KEEP]
@@ -412,14 +364,14 @@ def family_search(lc, facts: PathFacts, t0: float, budget: float, threads: int, 
                         f"{'arimoto (Kp = 0.5 / G0), ' if G0 else ''}"
                         f"{'paper (6) on [0, 0, 1], ' if facts.paper_possible else ''}{len(cands)} laws")
         tick = tick_for("beyond the paper: learning rules", len(cands))
-        done = []
+        done: list = []
         for i in range(0, len(cands), FAMILY_BATCH):
             if over(RUN_SHARE) and done:
                 searched.append(f"{RUN_SHARE:.0%} of the budget {budget:g} s spent after {len(done)} of {len(cands)} "
                                 "laws (the rest is for certifying)")
                 break
             part = cands[i:i + FAMILY_BATCH]
-            S._run(lc, part, threads, tick)
+            S.run_candidates(lc, part, threads, tick)
             done += part
             runs += len(part)
             if min((c.final for c in part if c.learns), default=math.inf) <= TARGET_RMS:

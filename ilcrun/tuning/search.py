@@ -34,8 +34,9 @@ E-I. Beyond the paper's law (:mod:`ilcrun.tuning.family`): when D(q*) crosses ze
    (norm_optimal, gradient, constrained with input limits), arimoto, the B-spline basis; certified with the rule's own
    linearised update. Stages A-D then get half the budget. The law of lower final RMS is returned.
 
-Every candidate's every trial is checked against the safety envelope (:func:`ilcrun.tuning.family.envelope_violation`);
-a law with a trial outside it never learns in the sense above, so it is never returned.
+Every candidate's every trial is checked against the safety envelope
+(:func:`ilcrun.tuning.candidates.envelope_violation`); a law with a trial outside it never learns in the sense above,
+so it is never returned.
 
 ``--budget`` bounds the wall time: stage C stops starting new batches when it is spent and stage D certifies at most
 :data:`CONFIRM_MIN` more laws (stages A and B always run). ``max_candidates`` (API only; default: no bound) bounds
@@ -57,8 +58,18 @@ from typing import Any, Callable
 import numpy as np
 import yaml
 
-from ilcrun.config import LoadedConfig, load_config, validate_raw
+from ilcrun.config import LoadedConfig, load_config
 from ilcrun.errors import IlcrunError
+from ilcrun.tuning.candidates import (  # noqa: F401 - LEARN_FACTOR, BATCH and TuneError are part of this module's API
+    BATCH,
+    LEARN_FACTOR,
+    Candidate,
+    TuneError,
+)
+from ilcrun.tuning.candidates import loaded_config as _loaded
+from ilcrun.tuning.candidates import problem_of as _problem
+from ilcrun.tuning.candidates import run_candidates as _run
+from ilcrun.tuning.candidates import with_controller as _with
 
 FB_LAMBDAS = (3.0, 6.0, 10.0, 15.0)
 LOOPS = ("previous_step", "model")
@@ -69,38 +80,6 @@ EPSILONS = (0.2, 0.4, 0.7)
 CUTOFFS = (None, 1.0, 2.0, 4.0)
 CONFIRM = 40         # at most this many learning laws are certified, best first (at least 6 even past the budget)
 CONFIRM_MIN = 6
-LEARN_FACTOR = 0.5
-BATCH = 24
-
-
-class TuneError(IlcrunError):
-    """No candidate meets the constraints (the message names the binding one)."""
-
-
-@dataclass
-class Candidate:
-    """One law of the family: its controller section and u0, and what its learning run gave."""
-
-    controller: dict
-    u0: Any
-    label: str
-    rms: list[float] = field(default_factory=list)
-    status: str = ""
-    message: str = ""
-    stiffness_distance: float = float("nan")
-    verdict: str = ""
-    spectral_radius: float = float("nan")
-    unsafe: str = ""   # '' or the first sample of a trial outside the safety envelope (ilcrun.tuning.family)
-
-    @property
-    def final(self) -> float:
-        if self.status != "complete" or not self.rms or not np.isfinite(self.rms[-1]):
-            return math.inf
-        return float(self.rms[-1])
-
-    @property
-    def learns(self) -> bool:
-        return self.final < math.inf and self.final <= LEARN_FACTOR * self.rms[0] and not self.unsafe
 
 
 @dataclass
@@ -116,32 +95,6 @@ class TuneResult:
     elapsed: float
     start: Candidate | None = None
     unsafe: list[Candidate] = field(default_factory=list)  # the candidates run that left the safety envelope
-
-
-def _problem(raw: dict) -> dict:
-    p = copy.deepcopy(raw)
-    p.pop("u0", None)
-    ctrl = p.get("controller") or {}
-    p["controller"] = {"kappa": ctrl["kappa"]} if isinstance(ctrl, dict) and "kappa" in ctrl else {}
-    return p
-
-
-def _with(problem: dict, controller: dict, u0) -> dict:
-    raw = copy.deepcopy(problem)
-    c = dict(controller)
-    if "kappa" in problem.get("controller", {}):
-        c["kappa"] = problem["controller"]["kappa"]
-    raw["controller"] = c
-    raw["u0"] = u0
-    return raw
-
-
-def _loaded(lc: LoadedConfig, raw: dict, evaluation: bool | None = None) -> LoadedConfig:
-    r = copy.deepcopy(raw)
-    if evaluation is not None:
-        r["evaluation"] = evaluation
-    cfg = validate_raw(r, f"{lc.source or lc.path or 'config'} (tuned candidate)")
-    return LoadedConfig(cfg, lc.path, yaml.safe_dump(r, sort_keys=False), r, source=lc.source)
 
 
 def _fb_section(loop: str, lam: float, scale: float) -> dict:
@@ -198,31 +151,6 @@ def _label(c: dict, u0) -> str:
         f"{'none' if q is None else str(q['cutoff']) + ' Hz'}, "
         f"u0 {u0 if isinstance(u0, str) else 'config'}"
     )
-
-
-def _run(lc: LoadedConfig, cands: list[Candidate], threads: int, tick: Callable[[int], None]) -> None:
-    """Real learning runs of the candidates (lockstep lanes), results written into them."""
-    from ilcrun.experiment.batch import run_batch
-    from ilcrun.experiment.experiment import Experiment
-    from ilcrun.tuning.family import envelope_violation
-
-    exps, idx = [], []
-    for i, c in enumerate(cands):
-        try:
-            exps.append(Experiment(_loaded(lc, _with(_problem(lc.raw), c.controller, c.u0), evaluation=False)))
-            idx.append(i)
-        except IlcrunError as exc:
-            c.status, c.message = "invalid", str(exc)
-            tick(1)
-    for k in range(0, len(exps), BATCH):
-        part = exps[k:k + BATCH]
-        res = run_batch(part, threads=threads)
-        for exp, j, r in zip(part, idx[k:k + BATCH], res):
-            cands[j].rms = [float(x) for x in r.rms]
-            cands[j].status = r.status if r.status != "error" else "relative degree lost"
-            cands[j].message = r.message
-            cands[j].unsafe = envelope_violation(exp, r)
-        tick(len(part))
 
 
 def _feedback_candidates(lc: LoadedConfig, kappa: float, searched: list[str]) -> list[dict]:
@@ -497,7 +425,7 @@ def tuned_yaml(lc: LoadedConfig, res: TuneResult) -> str:
         f"#   certificate: {c.verdict}, spectral radius {c.spectral_radius:.6g}",
         f"#   stiffness distance ||K - K_fb|| = {c.stiffness_distance:.4g} (kappa = {lc.config.controller.kappa:g})",
         "#   RMS per trial [rad]: " + ", ".join(f"{x:.4g}" for x in c.rms),
-        "#   safety envelope: every sample of every trial run inside it (ilcrun.tuning.family.envelope_violation)",
+        "#   safety envelope: every sample of every trial run inside it (ilcrun.tuning.candidates.envelope_violation)",
     ]
     if res.start is not None:
         s = res.start
