@@ -129,3 +129,65 @@ def test_no_returned_law_leaves_the_envelope_where_the_naive_ones_do():
     exp, got = _rerun(res, BEYOND)
     assert got.status == "complete" and _inside_one_turn(got)
     assert got.rms[-1] <= 0.5 * got.rms[0]
+
+
+def _short_exp(**changes):
+    from conftest import short_raw
+
+    raw = short_raw(**{"horizon": 1.5, **changes})
+    raw["disturbances"] = []
+    return Experiment(config_from_dict(raw, base_dir=ROOT))
+
+
+def test_envelope_violation_names_the_trial_the_joint_the_time_and_the_value():
+    from types import SimpleNamespace
+
+    from ilcrun.tuning.candidates import envelope_violation
+
+    exp = _short_exp()
+    N, n = exp.N, exp.ctrl.n
+    t = np.arange(N) * exp.dt
+
+    def ro(q_at=None):
+        q = np.zeros((N, n))
+        if q_at is not None:
+            q[q_at[0], q_at[1]] = q_at[2]
+        return SimpleNamespace(t=t, q=q, dq=np.zeros((N, n)), u=np.zeros((N, 1)))
+    ok = SimpleNamespace(status="complete", message="", iterations=[ro(), ro()], evaluation=None)
+    assert envelope_violation(exp, ok) == ""
+    # one sample of the elbow a little past one turn (the default envelope of this URDF's wide limits) in trial 1
+    bad = SimpleNamespace(status="complete", message="", iterations=[ro(), ro((7, 1, 2 * np.pi + 0.01))],
+                          evaluation=None)
+    msg = envelope_violation(exp, bad)
+    assert msg.startswith("trial 1: q of elbow reaches 6.29 rad at t = ") and f"{t[7]:.3f}" in msg, msg
+    # switched off by the config: nothing is checked
+    off = _short_exp(safety={"enabled": False})
+    assert envelope_violation(off, bad) == ""
+
+
+@pytest.mark.slow
+def test_norm_optimal_certificate_against_the_closed_form_map():
+    """About trial 0 the norm-optimal update is T = I - (E^T Q E + S)^-1 E^T Q E (plant = model, R = 0; Amann, Owens
+    and Rogers 1996): its eigenvalues s / (s + lambda_i(E^T E)) lie in (0, 1]. The certificate's spectral radius
+    (the rule's own CG solve composed with the tangent) equals the closed form's on the directions that move the
+    error."""
+    from ilcrun.analysis.run import certify_config
+    from ilcrun.loop.tangent import TrialMap
+
+    exp = _short_exp(**{"controller.feedforward.rule": "norm_optimal", "controller.feedforward.upsilon": [1, 0, 0],
+                        "controller.qfilter": None, "controller.learning": {"cg_iterations": 400, "cg_tol": 1e-12}})
+    an, ro = certify_config(exp.problem, exp.rule)
+    cert = an.certificate
+    w = exp.problem.initial_feedforward()
+    tm = TrialMap(exp.problem, ro, w)
+    N = tm.N
+    E = np.stack([tm.error_tangent(np.eye(N)[:, [i]]).ravel() for i in range(N)], axis=1)
+    s = 1e-2  # controller.learning.S's default, Q = 1
+    A = E.T @ E
+    T = np.eye(N) - np.linalg.solve(A + s * np.eye(N), A)
+    _, sv, Vt = np.linalg.svd(E)
+    U = Vt[sv > 1e-9 * sv[0]].T
+    lam = np.linalg.eigvals(U.T @ T @ U)
+    assert np.all(np.abs(lam.imag) < 1e-8) and lam.real.min() > 0 and lam.real.max() < 1
+    assert cert is not None and cert.verdict.startswith("converges")
+    np.testing.assert_allclose(cert.spectral_radius, np.abs(lam).max(), rtol=1e-6)
