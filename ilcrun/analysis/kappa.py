@@ -73,21 +73,22 @@ def kappa_rule(problem: ILCProblem, scale_min: float, scale_max: float,
         if stable and rep.stiffness_ok and (best is None or abs(g) > abs(best[0])):
             best = (g, rep)
     if best is None:
-        kind = problem.law.fb_kind
         stable_d = [d for _g, st, d, _ in rows if st]
+        table = [(g, st, d) for g, st, d, _ in rows]
+        kind = problem.law.fb_kind
         if kind != "paper":
             extra = (f"; the smallest ||K - K_fb|| of a stabilising scale is {min(stable_d):.3g}" if stable_d
                      else "; no scale on the grid stabilises it")
             raise VerdictError(
                 f"controller.gain_rule = 'kappa': no {kind} feedback scale in ({max(scale_min, 0):g}, {scale_max:g}] "
                 f"({num} points) makes the final equilibrium stable with ||K - K_fb|| <= kappa = {kappa:g}{extra}",
-                problem=problem, table=[(g, st, d) for g, st, d, _ in rows])
+                problem=problem, table=table)
         raise VerdictError(
             f"controller.gain_rule = 'kappa': no feedback scale in [{scale_min:g}, {scale_max:g}] ({num} "
             f"points) makes the final equilibrium of the loop '{problem.law.loop}' stable with ||K - K_fb|| <= "
             f"kappa = {kappa:g} ("
             + (f"the smallest ||K - K_fb|| of a stabilising scale is {min(stable_d):.3g}" if stable_d
                else "no scale on the grid stabilises it") + ")",
-            problem=problem, table=[(g, st, d) for g, st, d, _ in rows],
+            problem=problem, table=table,
         )
     return best[0], best[1], [(g, st, d) for g, st, d, _ in rows]
