@@ -53,6 +53,8 @@ PD_KD = (0.05, 0.2, 1.0)
 PD_BEYOND = (1.5, 2.0, 3.0, 5.0, 8.0)
 LQR_R = (1.0, 100.0)
 LQR_BEYOND = (0.1, 0.01, 0.001)
+#: relative accuracy of the smallest stabilising pd gain named when none within kappa stabilises
+BISECT_REL = 0.02
 FB_KEEP = 2
 #: conjugate-gradient iterations and tolerance of the norm-optimal solves of the candidates (the rule's defaults are
 #: 60 and 1e-8: a search of many laws cannot afford them, and a trial's update needs no more)
@@ -227,6 +229,23 @@ def feedback_candidates(build: Callable[[dict], Any], kappa: float, searched: li
             check("pd", _pd(f * base, c * f * base))
     for r in LQR_BEYOND:
         check("state", _state(r))
+    # the pd threshold by bisection on kp (kd = c kp of the smallest stabilising grid gain): the stiffness the
+    # feedback must add at least, to BISECT_REL of it
+    pd_ok = [(dd, fb) for k, fb, st, dd in rows if k == "pd" and st]
+    if pd_ok:
+        hi, fb_hi = min(pd_ok, key=lambda t: t[0])
+        c = fb_hi["kd"] / fb_hi["kp"] if fb_hi["kp"] else 0.0
+        lo = max([dd for k, fb, st, dd in rows if k == "pd" and not st and dd < hi] + [0.0])
+        while hi - lo > BISECT_REL * hi:
+            mid = 0.5 * (lo + hi)
+            n_before = len(rows)
+            check("pd", _pd(mid, c * mid))
+            if len(rows) == n_before:  # not computable: stop at what is known
+                break
+            if rows[-1][2]:
+                hi = rows[-1][3]
+            else:
+                lo = mid
     parts = []
     for kind, what in (("pd", "pd"), ("state", "state (LQR)")):
         d = [dd for k, _, st, dd in rows if k == kind and st]
@@ -442,7 +461,7 @@ def has_feedback_kinds() -> bool:
 
 
 def _with_findings(msg: str, facts: PathFacts) -> str:
-    """The message, then the diagnosis's causes (one line: '; '-joined)."""
-    if not facts.findings:
-        return msg
-    return msg + " -- diagnosis: " + "; ".join(" ".join(f.split()) for f in facts.findings[:4])
+    """The message as it is: the structural facts are in it (:func:`facts_words`), and the CLI prints the
+    diagnosis of the configured problem before the verdict (``facts.findings`` are those of the search's probe
+    law, not the user's)."""
+    return msg
