@@ -42,8 +42,9 @@ so it is never returned.
 :data:`CONFIRM_MIN` more laws (stages A and B always run). ``max_candidates`` (API only; default: no bound) bounds
 stage C by a count instead: at most that many feedforward laws are run, whatever the machine's load.
 
-Size: over 500 lines because the four stages of the search (A-D) share the candidate records and the batch
-runner's bookkeeping; each stage is one function below.
+Size: over 500 lines because the four stages of the paper's search (A-D), the orchestration with the wider family
+and certify's likely fix share the candidates' bookkeeping (:mod:`ilcrun.tuning.candidates`); each stage is one
+function below.
 """
 
 from __future__ import annotations
