@@ -98,16 +98,17 @@ def table(data: dict) -> str:
             "max abs u [N m] | in envelope |", "|---|---|---|---|---|---|---|---|"]
     for name, r in sorted(data["results"].items()):
         if r["tune_exit"] != 0:
-            v = r.get("verdict", "").removeprefix("error: ").replace("|", "/")
+            v = r.get("verdict", "").removeprefix("error: ").replace("|", "\\|")
             rows.append(f"| `{name}` | exit {r['tune_exit']} after {r['tune_wall_s']:g} s: {v} | - | - | - | - | - "
                         "| - |")
             continue
         c, run = r.get("certify", {}), r.get("run", {})
         rms = run.get("rms") or []
-        chosen = (r.get("tuned_header", {}).get("chosen") or "").replace("|", "/")
+        chosen = (r.get("tuned_header", {}).get("chosen") or "").replace("|", "\\|")
         rho = c.get("spectral_radius")
         rho_s = "n/a" if rho is None else (f"1 - {1 - rho:.1e}" if 0.9999 < rho < 1 else f"{rho:.4g}")
-        cert = f"{c.get('verdict')} (rho {rho_s}), ||K - K_fb|| = {c.get('stiffness_distance') or float('nan'):.3g}"
+        dist = c.get("stiffness_distance") or float("nan")
+        cert = f"{c.get('verdict')} (rho {rho_s}), \\|\\|K - K_fb\\|\\| = {dist:.3g}"
         rms_s = f"{rms[0]:.3g} -> {rms[-1]:.3g} ({len(rms)} trials)" if rms else run.get("status", "")
         rows.append(f"| `{name}` | exit 0 in {r['tune_wall_s']:g} s | {chosen} | {cert} | {rms_s} | "
                     f"{run.get('max_abs_q')} | {run.get('max_abs_u')} | {run.get('inside_envelope')} |")
