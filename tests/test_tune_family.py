@@ -191,3 +191,19 @@ def test_norm_optimal_certificate_against_the_closed_form_map():
     assert np.all(np.abs(lam.imag) < 1e-8) and lam.real.min() > 0 and lam.real.max() < 1
     assert cert is not None and cert.verdict.startswith("converges")
     np.testing.assert_allclose(cert.spectral_radius, np.abs(lam).max(), rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_tolerance_not_reached_is_a_verdict_naming_the_cause(tmp_path):
+    """With --tolerance below what any law reaches, tune exits 1 naming the structural cause (here the D crossing)
+    and the best law's RMS, and writes nothing."""
+    out = tmp_path / "t.yaml"
+    r = runner.invoke(app, ["tune", str(BEYOND / "soft_two_link.yaml"), "-o", str(out), "-q", "--tolerance", "1e-9",
+                            *[a for s in SHORT_SOFT for a in ("--set", s)]])
+    errors = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert r.exit_code == 1 and len(errors) == 1, r.output
+    m = re.search(r"D\(q\*\) crosses zero at t = ([0-9.]+) s .*no law reached the tolerance 1e-09 in 4 trials \(best: "
+                  r"RMS ([0-9.e+-]+) -> ([0-9.e+-]+) ", errors[0])
+    assert m, errors[0]
+    assert 0 < float(m.group(1)) < 3.0 and float(m.group(3)) < float(m.group(2))
+    assert not out.exists()

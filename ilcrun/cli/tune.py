@@ -96,6 +96,12 @@ def register(app: typer.Typer) -> None:
             False, "--force", help="Replace an existing output file (only once tuning has finished)."
         ),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar and no table."),
+        tolerance: Optional[float] = typer.Option(
+            None, "--tolerance", min=0.0,
+            help="RMS [rad, or m for a position output] the tuned law must reach after the configured trials: when "
+            "the best law ends above it, exit 1 naming the cause and write nothing (default: any law that learns is "
+            "written; a note says when it ends above 2e-3).",
+        ),
     ) -> None:
         import yaml
         from rich.table import Table
@@ -151,6 +157,11 @@ def register(app: typer.Typer) -> None:
         except IlcrunError as exc:
             fail(exc, 2)
             return
+        if tolerance is not None and not res.chosen.final <= tolerance:
+            print_diagnosis(diag)
+            c = res.chosen
+            fail(TuneError(f"{res.cause + ' and ' if res.cause else ''}no law reached the tolerance {tolerance:g} in "
+                           f"{len(c.rms)} trials (best: RMS {c.rms[0]:.3g} -> {c.final:.3g} with {c.label})"), 1)
         res.searched.extend(_relocate_paths(res.raw, lc, out.parent))
         text = tuned_yaml(lc, res)
         yaml.safe_load(text)  # what is written parses
@@ -168,4 +179,6 @@ def register(app: typer.Typer) -> None:
         console.print(Text(f"chosen: {c.label}; {c.verdict} (spectral radius {c.spectral_radius:.4g}), "
                                f"||K - K_fb|| = {c.stiffness_distance:.3g}, RMS {c.rms[0]:.4g} -> {c.final:.4g} rad "
                                f"in {len(c.rms)} trials"), soft_wrap=True)
+        if res.shortfall:
+            console.print(Text(f"note: {res.shortfall}"), soft_wrap=True)
         console.print(Text(f"wrote {out}"), soft_wrap=True)

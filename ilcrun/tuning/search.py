@@ -96,6 +96,8 @@ class TuneResult:
     elapsed: float
     start: Candidate | None = None
     unsafe: list[Candidate] = field(default_factory=list)  # the candidates run that left the safety envelope
+    shortfall: str = ""  # '' or why the chosen law ends above ilcrun.tuning.family.TARGET_RMS (the cause, the best)
+    cause: str = ""      # the problem's structural facts (ilcrun.tuning.family.facts_words), '' when none applies
 
 
 def _fb_section(loop: str, lam: float, scale: float) -> dict:
@@ -252,7 +254,7 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
     except TuneError as exc:
         if paper is not None:
             paper.searched.append(f"beyond the paper: {' '.join(str(exc).split())[:300]}")
-            return paper
+            return _with_shortfall(lc, paper, facts)
         if paper_err is not None:  # both families failed: the paper's binding constraint first, then the wider one
             raise TuneError(f"{' '.join(str(paper_err).split())}; beyond the paper's law: "
                             f"{' '.join(str(exc).split())}") from None
@@ -261,13 +263,26 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
     if paper is not None and paper.chosen.final <= chosen.final:
         paper.searched = searched + [f"beyond the paper: best {chosen.final:.3g} rad ({chosen.label}); the paper's "
                                      "law is lower"]
-        return paper
+        return _with_shortfall(lc, paper, facts)
     raw = _with(lc.raw, chosen.controller, chosen.u0)
     table = sorted([c for c in pool if c.final < math.inf] + (paper.table if paper is not None else []),
                    key=lambda c: c.final)[:10]
     res = TuneResult(raw=raw, yaml_text="", chosen=chosen, table=table, searched=searched, runs=runs,
                      elapsed=time.perf_counter() - t0, start=start,
                      unsafe=[c for c in pool if c.unsafe] + (paper.unsafe if paper is not None else []))
+    return _with_shortfall(lc, res, facts)
+
+
+def _with_shortfall(lc: LoadedConfig, res: TuneResult, facts) -> TuneResult:
+    """``res`` with :attr:`TuneResult.shortfall` (when its law ends above the target) and its YAML."""
+    from ilcrun.tuning import family as fam
+
+    c = res.chosen
+    fw = res.cause = fam.facts_words(facts)
+    if c.final > fam.TARGET_RMS:
+        res.shortfall = (f"{fw + ': ' if fw else ''}no law reached {fam.TARGET_RMS:g} rad in "
+                         f"{lc.config.iterations} trials (best: RMS {c.rms[0]:.3g} -> {c.final:.3g} rad with "
+                         f"{c.label})")
     res.yaml_text = tuned_yaml(lc, res)
     return res
 
@@ -428,6 +443,8 @@ def tuned_yaml(lc: LoadedConfig, res: TuneResult) -> str:
         "#   RMS per trial [rad]: " + ", ".join(f"{x:.4g}" for x in c.rms),
         "#   safety envelope: every sample of every trial run inside it (ilcrun.tuning.candidates.envelope_violation)",
     ]
+    if res.shortfall:
+        lines.append(f"#   short of the target: {res.shortfall}")
     if res.start is not None:
         s = res.start
         finite = [x for x in s.rms if np.isfinite(x)]
