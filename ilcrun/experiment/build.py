@@ -111,6 +111,8 @@ def basis_from_config(bc: Any, t: np.ndarray) -> BSplineBasis | None:
         return BSplineBasis(t, float(bc.knot_spacing), int(bc.degree))
     except BasisError as exc:
         raise ConfigError(f"controller.learning.basis.knot_spacing = {bc.knot_spacing:g}: {exc}") from None
+
+
 #: the default position bound of a revolute joint in the safety envelope: one turn, |q| <= 2 pi [rad]
 ONE_TURN = 2.0 * np.pi
 

@@ -146,7 +146,7 @@ class ILCProblem:
         b = self.bounds
         return Lane(self.ctrl if model else self.plant, self.ctrl, self.output, self.law, self.y_d, self.q0, self.dt,
                     b.q_max, b.dq_max, self.backend_asked, self.jit, self.u_lim, self.feedback_target(),
-                    None if model else self.envelope)
+                    envelope=None if model else self.envelope)
 
     def feedback_target(self) -> np.ndarray | None:
         """x*(t) (N, 2n) a pd or state feedback tracks: the quasi-static path of the controller's model on the grid
