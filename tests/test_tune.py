@@ -100,7 +100,9 @@ def test_tune_cli_end_to_end(tmp_path, monkeypatch):
     assert r.exit_code == 2 and "exists" in r.output and out.read_bytes() == before
     bad, _ = _literal_short(tmp_path, **{"controller.kappa": 0.05})
     r = runner.invoke(app, ["tune", str(bad), "-o", str(tmp_path / "no.yaml"), "-q"])
-    assert r.exit_code == 1 and "no stable feedback within kappa" in r.output and len(r.output.strip().splitlines()) == 1
+    # a verdict (exit 1): the diagnosis of the problem, then the one line naming the binding constraint
+    errors = [ln for ln in r.output.strip().splitlines() if ln.startswith("error:")]
+    assert r.exit_code == 1 and len(errors) == 1 and "no stable feedback within kappa" in errors[0], r.output
     assert not (tmp_path / "no.yaml").exists()
 
     def interrupted(*a, **k):

@@ -15,8 +15,11 @@ from ilcrun.cli.signals import exit_code
 _HELP = (
     "Tune the controller of an experiment: keep the problem (robot, output, reference, horizon, dt, iterations, "
     "kappa, disturbances, plant, noise, output_path) exactly, search the law family (4)-(6) (loop resolution, "
-    "feedback weights and scale within kappa, feedforward weights, epsilon, Q-filter, initial guess) with real "
-    "learning runs batched as lockstep lanes, certify the best ones, and write a complete YAML with the new "
+    "feedback weights and scale within kappa, feedforward weights, epsilon, Q-filter, initial guess) and, where it "
+    "cannot work (D(x) crosses zero along the path, no stabilising scale within kappa, or no law reaching 2e-3 rad), "
+    "the wider family (pd or state feedback within kappa; the norm_optimal, gradient, constrained and arimoto "
+    "rules; a B-spline basis) with real learning runs batched as lockstep lanes, reject every law with a trial "
+    "outside the safety envelope, certify the best ones, and write a complete YAML with the new "
     "controller section and a header saying what was searched, chosen and measured.\n\n"
     "Exit code 0: tuned; 1: no candidate meets the constraints (the binding one is named); 2: bad input or the "
     "output exists (use --force); 130: interrupted (Ctrl-C; 143 for SIGTERM; no YAML is written)."
@@ -93,6 +96,12 @@ def register(app: typer.Typer) -> None:
             False, "--force", help="Replace an existing output file (only once tuning has finished)."
         ),
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar and no table."),
+        tolerance: Optional[float] = typer.Option(
+            None, "--tolerance", min=0.0,
+            help="RMS [rad, or m for a position output] the tuned law must reach after the configured trials: when "
+            "the best law ends above it, exit 1 naming the cause and write nothing (default: any law that learns is "
+            "written; a note says when it ends above 2e-3).",
+        ),
     ) -> None:
         import yaml
         from rich.table import Table
@@ -149,6 +158,11 @@ def register(app: typer.Typer) -> None:
         except IlcrunError as exc:
             fail(exc, 2)
             return
+        if tolerance is not None and not res.chosen.final <= tolerance:
+            print_diagnosis(diag)
+            c = res.chosen
+            fail(TuneError(f"{res.cause + ' and ' if res.cause else ''}no law reached the tolerance {tolerance:g} in "
+                           f"{len(c.rms)} trials (best: RMS {c.rms[0]:.3g} -> {c.final:.3g} with {c.label})"), 1)
         res.searched.extend(_relocate_paths(res.raw, lc, out.parent))
         text = tuned_yaml(lc, res)
         yaml.safe_load(text)  # what is written parses
@@ -166,4 +180,6 @@ def register(app: typer.Typer) -> None:
         console.print(Text(f"chosen: {c.label}; {c.verdict} (spectral radius {c.spectral_radius:.4g}), "
                                f"||K - K_fb|| = {c.stiffness_distance:.3g}, RMS {c.rms[0]:.4g} -> {c.final:.4g} rad "
                                f"in {len(c.rms)} trials"), soft_wrap=True)
+        if res.shortfall:
+            console.print(Text(f"note: {res.shortfall}"), soft_wrap=True)
         console.print(Text(f"wrote {out}"), soft_wrap=True)

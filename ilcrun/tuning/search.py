@@ -28,12 +28,23 @@ D. Confirmation: the laws that *learn* (complete, relative degree kept, final RM
    transient of the trial map, closed loop stable, ``||K - K_fb|| <= kappa``); the first with verdict ``converges`` is
    returned. None: exit with the reason.
 
+E-I. Beyond the paper's law (:mod:`ilcrun.tuning.family`): when D(q*) crosses zero along the path (stages A-D are
+   skipped: their gains need D^-1), or stages A-D give no law, or none that ends at or below
+   :data:`ilcrun.tuning.family.TARGET_RMS`: feedback kinds pd / state within kappa, the optimisation-based rules
+   (norm_optimal, gradient, constrained with input limits), arimoto, the B-spline basis; certified with the rule's own
+   linearised update. Stages A-D then get half the budget. The law of lower final RMS is returned.
+
+Every candidate's every trial is checked against the safety envelope
+(:func:`ilcrun.tuning.candidates.envelope_violation`); a law with a trial outside it never learns in the sense above,
+so it is never returned.
+
 ``--budget`` bounds the wall time: stage C stops starting new batches when it is spent and stage D certifies at most
 :data:`CONFIRM_MIN` more laws (stages A and B always run). ``max_candidates`` (API only; default: no bound) bounds
 stage C by a count instead: at most that many feedforward laws are run, whatever the machine's load.
 
-Size: over 500 lines because the four stages of the search (A-D) share the candidate records and the batch
-runner's bookkeeping; each stage is one function below.
+Size: over 500 lines because the four stages of the paper's search (A-D), the orchestration with the wider family
+and certify's likely fix share the candidates' bookkeeping (:mod:`ilcrun.tuning.candidates`); each stage is one
+function below.
 """
 
 from __future__ import annotations
@@ -48,8 +59,18 @@ from typing import Any, Callable
 import numpy as np
 import yaml
 
-from ilcrun.config import LoadedConfig, load_config, validate_raw
+from ilcrun.config import LoadedConfig, load_config
 from ilcrun.errors import IlcrunError
+from ilcrun.tuning.candidates import (  # noqa: F401 - LEARN_FACTOR, BATCH and TuneError are part of this module's API
+    BATCH,
+    LEARN_FACTOR,
+    Candidate,
+    TuneError,
+)
+from ilcrun.tuning.candidates import loaded_config as _loaded
+from ilcrun.tuning.candidates import problem_of as _problem
+from ilcrun.tuning.candidates import run_candidates as _run
+from ilcrun.tuning.candidates import with_controller as _with
 
 FB_LAMBDAS = (3.0, 6.0, 10.0, 15.0)
 LOOPS = ("previous_step", "model")
@@ -60,37 +81,6 @@ EPSILONS = (0.2, 0.4, 0.7)
 CUTOFFS = (None, 1.0, 2.0, 4.0)
 CONFIRM = 40         # at most this many learning laws are certified, best first (at least 6 even past the budget)
 CONFIRM_MIN = 6
-LEARN_FACTOR = 0.5
-BATCH = 24
-
-
-class TuneError(IlcrunError):
-    """No candidate meets the constraints (the message names the binding one)."""
-
-
-@dataclass
-class Candidate:
-    """One law of the family: its controller section and u0, and what its learning run gave."""
-
-    controller: dict
-    u0: Any
-    label: str
-    rms: list[float] = field(default_factory=list)
-    status: str = ""
-    message: str = ""
-    stiffness_distance: float = float("nan")
-    verdict: str = ""
-    spectral_radius: float = float("nan")
-
-    @property
-    def final(self) -> float:
-        if self.status != "complete" or not self.rms or not np.isfinite(self.rms[-1]):
-            return math.inf
-        return float(self.rms[-1])
-
-    @property
-    def learns(self) -> bool:
-        return self.final < math.inf and self.final <= LEARN_FACTOR * self.rms[0]
 
 
 @dataclass
@@ -105,32 +95,9 @@ class TuneResult:
     runs: int
     elapsed: float
     start: Candidate | None = None
-
-
-def _problem(raw: dict) -> dict:
-    p = copy.deepcopy(raw)
-    p.pop("u0", None)
-    ctrl = p.get("controller") or {}
-    p["controller"] = {"kappa": ctrl["kappa"]} if isinstance(ctrl, dict) and "kappa" in ctrl else {}
-    return p
-
-
-def _with(problem: dict, controller: dict, u0) -> dict:
-    raw = copy.deepcopy(problem)
-    c = dict(controller)
-    if "kappa" in problem.get("controller", {}):
-        c["kappa"] = problem["controller"]["kappa"]
-    raw["controller"] = c
-    raw["u0"] = u0
-    return raw
-
-
-def _loaded(lc: LoadedConfig, raw: dict, evaluation: bool | None = None) -> LoadedConfig:
-    r = copy.deepcopy(raw)
-    if evaluation is not None:
-        r["evaluation"] = evaluation
-    cfg = validate_raw(r, f"{lc.source or lc.path or 'config'} (tuned candidate)")
-    return LoadedConfig(cfg, lc.path, yaml.safe_dump(r, sort_keys=False), r, source=lc.source)
+    unsafe: list[Candidate] = field(default_factory=list)  # the candidates run that left the safety envelope
+    shortfall: str = ""  # '' or why the chosen law ends above ilcrun.tuning.family.TARGET_RMS (the cause, the best)
+    cause: str = ""      # the problem's structural facts (ilcrun.tuning.family.facts_words), '' when none applies
 
 
 def _fb_section(loop: str, lam: float, scale: float) -> dict:
@@ -189,29 +156,6 @@ def _label(c: dict, u0) -> str:
     )
 
 
-def _run(lc: LoadedConfig, cands: list[Candidate], threads: int, tick: Callable[[int], None]) -> None:
-    """Real learning runs of the candidates (lockstep lanes), results written into them."""
-    from ilcrun.experiment.batch import run_batch
-    from ilcrun.experiment.experiment import Experiment
-
-    exps, idx = [], []
-    for i, c in enumerate(cands):
-        try:
-            exps.append(Experiment(_loaded(lc, _with(_problem(lc.raw), c.controller, c.u0), evaluation=False)))
-            idx.append(i)
-        except IlcrunError as exc:
-            c.status, c.message = "invalid", str(exc)
-            tick(1)
-    for k in range(0, len(exps), BATCH):
-        part = exps[k:k + BATCH]
-        res = run_batch(part, threads=threads)
-        for j, r in zip(idx[k:k + BATCH], res):
-            cands[j].rms = [float(x) for x in r.rms]
-            cands[j].status = r.status if r.status != "error" else "relative degree lost"
-            cands[j].message = r.message
-        tick(len(part))
-
-
 def _feedback_candidates(lc: LoadedConfig, kappa: float, searched: list[str]) -> list[dict]:
     from ilcrun.analysis.kappa import kappa_table
     from ilcrun.experiment.experiment import Experiment
@@ -254,13 +198,102 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
     """Tune the controller of ``config`` (module docstring). ``progress(stage, done, total)`` after each batch;
     ``max_candidates``: at most this many feedforward laws in stage C (with ``budget=math.inf``, a search that does
     not depend on the wall time).
+
+    The paper's family first (stages A-D, with half the budget) unless D(q*) crosses zero along the path; when it
+    gives no law, or none that ends at or below :data:`ilcrun.tuning.family.TARGET_RMS`, the wider family
+    (:func:`ilcrun.tuning.family.family_search`: feedback kinds pd / state, the optimisation-based rules, the basis)
+    with the rest; the law of lower final RMS is returned. Every returned law stays inside the safety envelope in
+    every trial it ran and certifies.
     Raises :class:`TuneError` when no candidate meets the constraints, with the binding one."""
+    from ilcrun.experiment.experiment import Experiment
+    from ilcrun.tuning import family as fam
+
+    t0 = time.perf_counter()
+    lc = config if isinstance(config, LoadedConfig) else load_config(config, overrides)
+    wide = fam.has_feedback_kinds()
+    facts = fam.PathFacts()
+    if wide:
+        try:
+            probe = _controller({"enabled": False, "upsilon": [1.0, 1.0, 1.0], "scale": 1.0, "loop": "model"},
+                                (1.0, 0.0, 0.0), 0.4, None)
+            probe["feedforward"]["rule"] = "norm_optimal"
+            facts = fam.path_facts(Experiment(_loaded(lc, _with(_problem(lc.raw), probe, "quasi_static"),
+                                                      evaluation=False)))
+        except IlcrunError:
+            facts = fam.PathFacts()
+    paper: TuneResult | None = None
+    paper_err: TuneError | None = None
+    if facts.paper_possible:
+        try:
+            paper = _paper_tune(lc, t0, budget / 2 if wide else budget, threads, progress, max_candidates)
+        except TuneError as exc:
+            paper_err = exc
+    if not wide or (paper is not None and paper.chosen.final <= fam.TARGET_RMS):
+        if paper is None:
+            assert paper_err is not None
+            raise paper_err
+        return paper
+    searched = list(paper.searched) if paper is not None else []
+    if paper_err is not None:
+        searched.append(f"the paper's family gave no law: {' '.join(str(paper_err).split())[:300]}")
+    elif not facts.paper_possible:
+        searched.append("the paper's family (4)-(6) skipped: its gains need D^-1")
+    runs = paper.runs if paper is not None else 0
+    start = paper.start if paper is not None else None
+
+    def tick_for(stage, total):
+        done = [0]
+
+        def tick(k):
+            done[0] += k
+            if progress:
+                progress(stage, done[0], total)
+        return tick
+    try:
+        chosen, pool, n = fam.family_search(lc, facts, t0, budget, threads, tick_for, searched, max_candidates)
+    except TuneError as exc:
+        if paper is not None:
+            paper.searched.append(f"beyond the paper: {' '.join(str(exc).split())[:300]}")
+            return _with_shortfall(lc, paper, facts)
+        if paper_err is not None:  # both families failed: the paper's binding constraint first, then the wider one
+            raise TuneError(f"{' '.join(str(paper_err).split())}; beyond the paper's law: "
+                            f"{' '.join(str(exc).split())}") from None
+        raise
+    runs += n
+    if paper is not None and paper.chosen.final <= chosen.final:
+        paper.searched = searched + [f"beyond the paper: best {chosen.final:.3g} rad ({chosen.label}); the paper's "
+                                     "law is lower"]
+        return _with_shortfall(lc, paper, facts)
+    raw = _with(lc.raw, chosen.controller, chosen.u0)
+    table = sorted([c for c in pool if c.final < math.inf] + (paper.table if paper is not None else []),
+                   key=lambda c: c.final)[:10]
+    res = TuneResult(raw=raw, yaml_text="", chosen=chosen, table=table, searched=searched, runs=runs,
+                     elapsed=time.perf_counter() - t0, start=start,
+                     unsafe=[c for c in pool if c.unsafe] + (paper.unsafe if paper is not None else []))
+    return _with_shortfall(lc, res, facts)
+
+
+def _with_shortfall(lc: LoadedConfig, res: TuneResult, facts) -> TuneResult:
+    """``res`` with :attr:`TuneResult.shortfall` (when its law ends above the target) and its YAML."""
+    from ilcrun.tuning import family as fam
+
+    c = res.chosen
+    fw = res.cause = fam.facts_words(facts)
+    if c.final > fam.TARGET_RMS:
+        res.shortfall = (f"{fw + ': ' if fw else ''}no law reached {fam.TARGET_RMS:g} rad in "
+                         f"{lc.config.iterations} trials (best: RMS {c.rms[0]:.3g} -> {c.final:.3g} rad with "
+                         f"{c.label})")
+    res.yaml_text = tuned_yaml(lc, res)
+    return res
+
+
+def _paper_tune(lc: LoadedConfig, t0: float, budget: float, threads: int,
+                progress: Callable[[str, int, int], None] | None, max_candidates: int | None) -> TuneResult:
+    """Stages A-D (module docstring) within ``budget`` seconds from ``t0``."""
     from ilcrun.analysis.run import certify_config
     from ilcrun.errors import RelativeDegreeError
     from ilcrun.experiment.experiment import Experiment
 
-    t0 = time.perf_counter()
-    lc = config if isinstance(config, LoadedConfig) else load_config(config, overrides)
     kappa = float(lc.config.controller.kappa)
     searched: list[str] = []
     u0s: list = ["quasi_static"]
@@ -363,7 +396,7 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
             break
         try:
             exp = Experiment(_loaded(lc, _with(_problem(lc.raw), c.controller, c.u0)))
-            an, _ = certify_config(exp.problem)
+            an, _ = certify_config(exp.problem, exp.rule)
         except RelativeDegreeError as exc:
             c.verdict = "relative degree lost"
             c.message = str(exc)
@@ -390,7 +423,7 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
     elapsed = time.perf_counter() - t0
     table = [c for c in pool if c.final < math.inf][:10]
     res = TuneResult(raw=raw, yaml_text="", chosen=chosen, table=table, searched=searched, runs=runs, elapsed=elapsed,
-                     start=start)
+                     start=start, unsafe=[c for c in pool if c.unsafe])
     res.yaml_text = tuned_yaml(lc, res)
     return res
 
@@ -405,16 +438,22 @@ def tuned_yaml(lc: LoadedConfig, res: TuneResult) -> str:
     lines += [
         f"# chosen: {c.label}",
         f"#   why: the lowest RMS after {len(c.rms)} trials among the laws that learn and certify",
-        f"#   certificate: {c.verdict}, spectral radius {c.spectral_radius:.4g}",
+        f"#   certificate: {c.verdict}, spectral radius {c.spectral_radius:.6g}",
         f"#   stiffness distance ||K - K_fb|| = {c.stiffness_distance:.4g} (kappa = {lc.config.controller.kappa:g})",
         "#   RMS per trial [rad]: " + ", ".join(f"{x:.4g}" for x in c.rms),
+        "#   safety envelope: every sample of every trial run inside it (ilcrun.tuning.candidates.envelope_violation)",
     ]
+    if res.shortfall:
+        lines.append(f"#   short of the target: {res.shortfall}")
     if res.start is not None:
         s = res.start
+        finite = [x for x in s.rms if np.isfinite(x)]
+        why = f"({s.status}: {' '.join(s.message.split())[:160]})"
         lines.append("#   the config's own controller: " + (
             f"{' '.join(s.message.split())[:160]} ({s.status})" if s.status == "unsafe" else
-            f"RMS {s.rms[0]:.4g} -> {s.rms[-1]:.4g} rad ({s.status})" if s.rms else f"did not run ({s.status}: "
-            f"{' '.join(s.message.split())[:160]})"))
+            f"RMS {s.rms[0]:.4g} -> {s.rms[-1]:.4g} rad ({s.status})" if s.status == "complete" and s.rms else
+            f"stopped after {len(finite)} trials, RMS {finite[0]:.4g} -> {finite[-1]:.4g} rad {why}" if finite else
+            f"did not run {why}"))
     return "\n".join(lines) + "\n" + yaml.safe_dump(res.raw, sort_keys=False)
 
 
