@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import signal
 import sys
+from typing import NoReturn
 
 import typer
 from rich.text import Text
@@ -26,6 +26,9 @@ def _version(value: bool) -> None:
         raise typer.Exit()
 
 
+_started: list[bool] = []  # the app's callback ran: a command's own work may have begun
+
+
 @app.callback()
 def main(
     version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
@@ -34,18 +37,26 @@ def main(
 ) -> None:
     """ilcrun: run, sweep and report ILC experiments."""
     state["debug"] = debug
+    _started.append(True)
 
 
 def main_process(argv: list[str] | None = None) -> None:
     """The console script and ``python -m ilcrun``: a command-line usage error (unknown option, bad option value,
     missing argument) is one line ``error: ilcrun run: ...`` with exit code 2, like every other bad input.
 
-    SIGTERM is Ctrl-C for the whole command (:mod:`ilcrun.cli.signals`): same message, same pieces kept, exit 143
-    (130 for Ctrl-C). Once an interrupt has ended the command, further SIGINT/SIGTERM are ignored until the process
-    exits (the interpreter's own clean-up, closing files, must not be cut short)."""
+    SIGTERM is Ctrl-C for the whole command (:mod:`ilcrun.cli.signals`, installed before the command line is read):
+    same message, same pieces kept, exit 143 (130 for Ctrl-C). An interrupt that no command reported (it came while
+    typer read the command line, or in a part of a command outside its own interrupted path; typer turns it into a
+    silent exit 130) is one line here, with the status of the first signal. Once the command has ended, further
+    SIGINT/SIGTERM are ignored until the process exits (the interpreter's own clean-up, closing files, must not be
+    cut short). This function ends the process (it always raises SystemExit)."""
+    code: object = None
     try:
-        with signals.handled():
+        try:
+            signals.install()
             code = app(args=argv, prog_name="ilcrun", standalone_mode=False)
+        finally:
+            signals.hold()
     except Exception as exc:  # click's (typer's) UsageError family, matched by name: typer ships its own copy
         names = {c.__name__ for c in type(exc).__mro__}
         message = getattr(exc, "format_message", lambda: "")
@@ -58,26 +69,24 @@ def main_process(argv: list[str] | None = None) -> None:
             err_console.print(Text.assemble(("error:", "bold red"), f" {where}: {msg} (see {where} --help)"),
                               soft_wrap=True)
             sys.exit(2)
-        if "Abort" in names:  # click's answer to an interrupt no command caught (e.g. while typer parses)
-            _hold_signals()
-            err_console.print(Text("interrupted: the command stopped before it finished"), soft_wrap=True)
-            sys.exit(signals.exit_code(exc))
+        if "Abort" in names:  # click's answer to an interrupt no command caught (typer's prompts)
+            _interrupted(exc)
         raise
-    except KeyboardInterrupt as stop:  # an interrupt outside every command's own handling (e.g. while typer parses)
-        _hold_signals()
-        err_console.print(Text("interrupted: the command stopped before its work began; nothing was written"),
-                          soft_wrap=True)
-        sys.exit(signals.exit_code(stop))
-    if signals.received():
-        _hold_signals()
+    except KeyboardInterrupt as stop:  # outside typer's own catching: while it builds the command or installing
+        if code is None:
+            _interrupted(stop)
+        # else: the command had returned (its work done) before the signal, which the handler took just before
+        # hold(): the command's status stands
+    if code == signals.SIGINT_EXIT and not signals.reported():  # typer's silent exit 130 for an interrupt
+        _interrupted(None)
     sys.exit(code if isinstance(code, int) else 0)
 
 
-def _hold_signals() -> None:
-    """The command was interrupted and is ending: ignore further SIGINT/SIGTERM while the process exits."""
-    for s in (signal.SIGINT, signal.SIGTERM):
-        if signal.getsignal(s) != signal.SIG_IGN:
-            signal.signal(s, signal.SIG_IGN)
+def _interrupted(exc: BaseException | None) -> NoReturn:
+    """The one line and exit status of an interrupt no command reported."""
+    what = "before it finished" if _started else "before its work began; nothing was written"
+    err_console.print(Text(f"interrupted: the command stopped {what}"), soft_wrap=True)
+    sys.exit(signals.exit_code(exc))
 
 
 def entrypoint() -> None:  # pragma: no cover - console script

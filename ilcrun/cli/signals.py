@@ -1,81 +1,173 @@
-"""Process signals of a command: SIGTERM ends a command exactly as Ctrl-C does.
+"""Process signals of a command: SIGTERM ends a command exactly as Ctrl-C does, and no interrupt is lost.
 
 ``timeout``, Slurm, systemd and container runtimes stop a process with SIGTERM, whose default action kills it at
-once (no message, the writers get no chance to place what was finished). While :func:`handled` is active (the
-process entry point, :func:`ilcrun.cli.app.main_process`, wraps every command in it) SIGTERM raises
-:class:`Terminated` in the main thread: a :class:`KeyboardInterrupt`, so every ``except KeyboardInterrupt`` of the
-commands and the writers' interrupted paths run as for Ctrl-C (same one-line message, same pieces kept). The exit
-status follows the convention of the Ctrl-C path, 128 + the signal's number: 130 for SIGINT, 143 for SIGTERM (what a
-shell reports for a process that SIGTERM killed, so callers see the same status as before, now after a clean stop).
+once (no message, the writers get no chance to place what was finished). The process entry point
+(:func:`ilcrun.cli.app.main_process`) calls :func:`install` before it reads the command line: from then on SIGTERM
+raises :class:`Terminated` in the main thread, a :class:`KeyboardInterrupt`, so every ``except KeyboardInterrupt``
+of the commands and the writers' interrupted paths run as for Ctrl-C (same one-line message, same pieces kept). The
+exit status follows the convention of the Ctrl-C path, 128 + the number of the command's first signal: 130 for
+SIGINT, 143 for SIGTERM (what a shell reports for a process that SIGTERM killed, so callers see the same status as
+before, now after a clean stop). Before :func:`install` (the interpreter's start and ilcrun's imports) a signal has
+its default effect: the process ends at once, before it has read its command line or written anything.
 
 Repeated signals: the first SIGINT or SIGTERM raises; any further one while the command cleans up (writers placing
 an incomplete file, the sweep stopping its workers) is ignored, so the cleanup finishes and no traceback appears.
 Handlers someone else installed (or SIG_IGN, e.g. SIGINT of a background job) are left alone.
+
+Swallowed interrupts: Python runs a signal's handler in whatever Python code the main thread executes at that
+moment, which can be a ``__del__``, a weakref callback (e.g. a ``WeakValueDictionary``'s) or another finaliser. An
+exception raised there cannot propagate: the interpreter passes it to :func:`sys.unraisablehook` (which prints
+"Exception ignored in ...") and the code that was interrupted goes on, as if no signal had come. While the handler
+is installed the hook is :func:`_unraisable`: an interrupt that reaches it is not printed but delivered again
+:data:`REDELIVER_AFTER` seconds later (``_thread.interrupt_main``, which runs the handler at the main thread's next
+step), and again, until it lands in code that can raise it, so a Ctrl-C or SIGTERM always ends the command.
 """
 
 from __future__ import annotations
 
+import _thread
 import contextlib
 import signal
+import sys
 import threading
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 #: the exit status of an interrupted command: 128 + the signal's number
 SIGINT_EXIT = 128 + int(signal.SIGINT)
 SIGTERM_EXIT = 128 + int(signal.SIGTERM)
+#: seconds after which an interrupt that a finaliser swallowed is delivered again
+REDELIVER_AFTER = 0.05
+
+_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
 class Terminated(KeyboardInterrupt):
     """SIGTERM arrived: handled as Ctrl-C (a :class:`KeyboardInterrupt`), exit status 143."""
 
 
-_received: list[int] = []  # the signals received while handled() is active, in order
+class _State:
+    """What the handler has seen since :func:`install`."""
+
+    def __init__(self) -> None:
+        self.previous_hook: Callable[[Any], Any] | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        self.received: list[int] = []              # the signals received, in order
+        self.raised: BaseException | None = None   # the interrupt raised (on its way to the command, or caught)
+        self.swallowed = False                     # ... and a finaliser swallowed it: it is delivered again
+        self.reported = False                      # a command's interrupted path asked for its exit status
+
+
+_state = _State()
 
 
 def _handler(signum: int, frame: Any) -> None:
-    first = not _received
-    _received.append(signum)
-    if not first:
+    _state.received.append(signum)
+    if _state.raised is not None and not _state.swallowed:
         return  # the command is already ending: let its cleanup finish
-    if signum == signal.SIGTERM:
-        raise Terminated()
-    raise KeyboardInterrupt
+    _state.swallowed = False
+    # the command's first signal names the interrupt (and the exit status), also when it is delivered again
+    exc = Terminated() if _state.received[0] == signal.SIGTERM else KeyboardInterrupt()
+    _state.raised = exc
+    raise exc
+
+
+def _from_interrupt(exc: BaseException | None) -> bool:
+    seen = exc
+    for _ in range(20):  # an exception chain (a finaliser that turned the interrupt into another error)
+        if seen is None:
+            return False
+        if seen is _state.raised or isinstance(seen, KeyboardInterrupt):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
+def _unraisable(unraisable: Any) -> None:
+    """sys.unraisablehook while the handler is installed: an interrupt raised inside a finaliser is delivered again
+    (not printed); anything else goes to the hook that was in place."""
+    if _state.raised is not None and _from_interrupt(unraisable.exc_value):
+        if not _state.reported and not _state.swallowed:
+            _state.swallowed = True
+            timer = threading.Timer(REDELIVER_AFTER, _redeliver)
+            timer.daemon = True
+            timer.start()
+        return
+    (_state.previous_hook or sys.__unraisablehook__)(unraisable)
+
+
+def _redeliver() -> None:
+    if _state.swallowed and not _state.reported and _state.received:
+        with contextlib.suppress(Exception):
+            _thread.interrupt_main(_state.received[0])  # nothing happens if the signal is no longer handled
 
 
 def _ours(signum: int, current: Any) -> bool:
-    """Whether ``current`` (the handler in place) is the interpreter's default, which :func:`handled` replaces."""
+    """Whether ``current`` (the handler in place) is the interpreter's default, which :func:`install` replaces."""
     if signum == signal.SIGINT:
         return current is signal.default_int_handler
     return current == signal.SIG_DFL
 
 
+def install() -> None:
+    """From now on SIGTERM (and SIGINT, where it has Python's default handler) raise :class:`Terminated` /
+    KeyboardInterrupt in the main thread, and interrupts swallowed by finalisers are delivered again (the module's
+    docstring). Forgets the signals of an earlier :func:`install`. Outside the main thread it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    _state.reset()
+    if sys.unraisablehook is not _unraisable:
+        _state.previous_hook = sys.unraisablehook
+        sys.unraisablehook = _unraisable
+    for s in _SIGNALS:
+        if _ours(s, signal.getsignal(s)):
+            signal.signal(s, _handler)
+
+
+def hold() -> None:
+    """The command is over (finished or interrupted) and the process ends: ignore SIGINT and SIGTERM from now on,
+    so the interpreter's own clean-up (closing files) is not cut short."""
+    for s in _SIGNALS:
+        if signal.getsignal(s) != signal.SIG_IGN:
+            signal.signal(s, signal.SIG_IGN)
+
+
 @contextlib.contextmanager
 def handled() -> Iterator[None]:
-    """SIGTERM (and SIGINT, when it has Python's default handler) raise :class:`Terminated` / KeyboardInterrupt in
-    the main thread for the duration of the block; the previous handlers are restored afterwards. Outside the main
-    thread (signals cannot be handled there) it does nothing."""
+    """:func:`install` for the duration of the block; the previous handlers (and unraisable hook) are restored
+    afterwards. Outside the main thread it does nothing."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    mine = [s for s, h in old.items() if _ours(s, h)]
-    _received.clear()
-    for s in mine:
-        signal.signal(s, _handler)
+    old = {s: signal.getsignal(s) for s in _SIGNALS}
+    hook = sys.unraisablehook
     try:
+        install()
         yield
     finally:
-        for s in mine:
-            signal.signal(s, old[s])
+        for s, h in old.items():
+            if h is not None and signal.getsignal(s) is not h:
+                signal.signal(s, h)
+        sys.unraisablehook = hook
 
 
 def received() -> bool:
-    """Whether a SIGINT or SIGTERM arrived during the last :func:`handled` block."""
-    return bool(_received)
+    """Whether a SIGINT or SIGTERM arrived since the last :func:`install`."""
+    return bool(_state.received)
+
+
+def reported() -> bool:
+    """Whether a command's interrupted path has asked :func:`exit_code` for its exit status (it has printed its line)."""
+    return _state.reported
 
 
 def exit_code(exc: BaseException | None = None) -> int:
-    """The exit status of a command ended by ``exc`` (a KeyboardInterrupt): 143 for SIGTERM, else 130 (Ctrl-C)."""
+    """The exit status of a command ended by ``exc`` (a KeyboardInterrupt): 143 for SIGTERM, else 130 (Ctrl-C).
+
+    Calling it means the command reports its interruption (its one line is printed or about to be): the interrupt
+    has arrived, a finaliser that swallows a late copy of it no longer makes it be delivered again."""
+    _state.reported = True
     seen: BaseException | None = exc
     interrupt = False
     while seen is not None:  # click's Abort wraps the interrupt: look at what caused it
@@ -84,6 +176,6 @@ def exit_code(exc: BaseException | None = None) -> int:
         interrupt = interrupt or isinstance(seen, KeyboardInterrupt)
         seen = seen.__cause__ or seen.__context__
     # no interrupt in the chain (an Abort that lost its cause, or no exception): the command's first signal decides
-    if not interrupt and _received and _received[0] == signal.SIGTERM:
+    if not interrupt and _state.received and _state.received[0] == signal.SIGTERM:
         return SIGTERM_EXIT
     return SIGINT_EXIT

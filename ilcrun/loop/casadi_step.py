@@ -66,16 +66,19 @@ def signals_held() -> Iterator[list[int]]:
     """Hold SIGINT and SIGTERM while CasADi runs (in the main thread), then deliver them: inside CasADi a
     KeyboardInterrupt raised by a Python handler is swallowed (CasADi turns it into a RuntimeError, or a call returns
     no outputs). Yields the list of signals held so far. Delivered means: the handler that was in place is called (the
-    CLI's raises KeyboardInterrupt, or its subclass for SIGTERM); a default SIGTERM is raised again with that default
-    in place (the process ends as it would have); an ignored signal is not held; a held SIGINT whose handler did not
-    raise still raises KeyboardInterrupt."""
+    CLI's raises KeyboardInterrupt, or its subclass for SIGTERM, unless the command is already ending); a default
+    signal is raised again with that default in place (the process ends as it would have); an ignored signal, or one
+    whose handler was not set from Python, is not held.
+
+    The handlers are swapped inside the ``try``: a signal that the CLI's handler raises between two swaps (Python runs
+    handlers between statements) cannot leave the holding handler in place."""
     got: list[int] = []
     old: dict = {}
-    if threading.current_thread() is threading.main_thread():
-        for s in _HELD:
-            if signal.getsignal(s) != signal.SIG_IGN:
-                old[s] = signal.signal(s, lambda signum, frame: got.append(signum))
     try:
+        if threading.current_thread() is threading.main_thread():
+            for s in _HELD:
+                if signal.getsignal(s) not in (signal.SIG_IGN, None):
+                    old[s] = signal.signal(s, lambda signum, frame: got.append(signum))
         yield got
     finally:
         for s, h in old.items():
@@ -85,9 +88,7 @@ def signals_held() -> Iterator[list[int]]:
         if callable(h):
             h(signum, None)   # the handler that was in place (the default SIGINT handler raises KeyboardInterrupt)
         elif h == signal.SIG_DFL:
-            signal.raise_signal(signum)  # SIGTERM's default: the process ends now, as without the hold
-    if signal.SIGINT in got:
-        raise KeyboardInterrupt  # a handler that did not raise: Ctrl-C still stops the run, as before
+            signal.raise_signal(signum)  # the default (SIGTERM's: the process ends now), as without the hold
 
 
 def _call(f, args) -> list[np.ndarray]:
