@@ -8,10 +8,12 @@ The process tests start real `python -m ilcrun` processes and send them real sig
 from __future__ import annotations
 
 import os
+import random
 import signal
 import subprocess
 import sys
 import time
+import weakref
 from pathlib import Path
 
 import h5py
@@ -34,12 +36,22 @@ N_RUN = 12  # iterations of the interrupted run: the compiled step takes a fract
 # ------------------------------------------------------------------ in this process
 
 
-def test_sigterm_raises_terminated_a_keyboard_interrupt_and_the_handlers_come_back():
-    # the dispositions a command starts with (a test before it in this process may have left SIGINT changed at the
-    # C level, underneath what signal.getsignal reports)
+@pytest.fixture
+def defaults():
+    """The dispositions a command starts with, owned by the test (a test before it in this process may have left
+    SIGINT changed at the C level, underneath what signal.getsignal reports); put back afterwards."""
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    yield
+    for s, h in old.items():
+        if h is not None:
+            signal.signal(s, h)
+
+
+def test_sigterm_raises_terminated_a_keyboard_interrupt_and_the_handlers_come_back(defaults):
     before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    hook = sys.unraisablehook
     with pytest.raises(KeyboardInterrupt) as got:
         with sig.handled():
             os.kill(os.getpid(), signal.SIGTERM)
@@ -51,9 +63,10 @@ def test_sigterm_raises_terminated_a_keyboard_interrupt_and_the_handlers_come_ba
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(5)
     assert not isinstance(got.value, sig.Terminated) and sig.exit_code(got.value) == 130
+    assert {s: signal.getsignal(s) for s in before} == before and sys.unraisablehook is hook
 
 
-def test_a_second_signal_during_the_cleanup_is_ignored():
+def test_a_second_signal_during_the_cleanup_is_ignored(defaults):
     cleaned = []
     with pytest.raises(sig.Terminated):
         with sig.handled():
@@ -66,6 +79,68 @@ def test_a_second_signal_during_the_cleanup_is_ignored():
                 time.sleep(0.05)
                 cleaned.append(True)
     assert cleaned and sig.received()
+
+
+def _interrupted(signum: int, inside: list) -> None:
+    """Send ourselves ``signum`` and wait: the handler runs here. Called in a finaliser, where an exception cannot
+    propagate (the interpreter reports it as "Exception ignored in ..." and the interrupted code goes on)."""
+    try:
+        os.kill(os.getpid(), signum)
+        time.sleep(2)  # the handler runs here (or as os.kill returns)
+    except KeyboardInterrupt:
+        inside.append(True)
+        raise  # lost: a finaliser cannot raise
+
+
+class _Dying:
+    def __init__(self, signum: int, inside: list):
+        self.signum, self.inside = signum, inside
+
+    def __del__(self):
+        _interrupted(self.signum, self.inside)
+
+
+class _Value:
+    pass
+
+
+@pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")  # "Exception ignored" fails the test
+@pytest.mark.parametrize("where", ["finaliser", "weakref callback"])
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_an_interrupt_swallowed_by_a_finaliser_is_delivered_again(defaults, where, signum):
+    inside: list = []
+    after: list = []
+    with pytest.raises(KeyboardInterrupt) as got:
+        with sig.handled():
+            if where == "finaliser":
+                _Dying(signum, inside)  # no reference kept: finalised at once
+            else:  # a WeakValueDictionary removes a key in such a callback
+                value = _Value()
+                ref = weakref.ref(value, lambda r: _interrupted(signum, inside))
+                del value  # the callback runs now
+            after.append(True)  # the interrupted finaliser did not stop this code ...
+            for _ in range(400):  # ... the interrupt comes again while it goes on (20 s at most)
+                time.sleep(0.05)
+    assert inside == [True] and after == [True]  # raised inside the finaliser first, then delivered again
+    assert isinstance(got.value, sig.Terminated) == (signum == signal.SIGTERM)
+    assert sig.exit_code(got.value) == 128 + signum
+
+
+def test_an_interrupt_is_not_delivered_again_once_the_command_reported_it(defaults):
+    """After the command's interrupted path took its exit status (exit_code), a finaliser that swallows a signal
+    is left alone: the cleanup is not interrupted a second time."""
+    inside: list = []
+    with pytest.raises(KeyboardInterrupt):
+        with sig.handled():
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(5)
+            except KeyboardInterrupt as stop:
+                assert sig.exit_code(stop) == 130
+                _Dying(signal.SIGINT, inside)  # a later signal inside a finaliser: ignored by the handler
+                time.sleep(3 * sig.REDELIVER_AFTER)  # no second interrupt arrives here
+                raise
+    assert inside == []
 
 
 def test_abort_caused_by_sigterm_is_143():
@@ -162,6 +237,107 @@ def test_more_signals_during_the_cleanup_give_no_traceback(tmp_path, delays):
     assert proc.returncode == 143 or (delays == (0.0, 0.0) and proc.returncode == 130), stderr
     line = _one_clean_line(stderr)
     assert "--resume" in line and out.exists() and list(folder.glob("iter_*.h5"))
+
+
+#: a long run: the shipped case with a 4 s horizon at 4 ms, many trials of a fraction of a second each
+LONG_N = 30
+
+
+def _long_args(out: Path, *extra: str) -> list[str]:
+    return ["run", str(TWO_LINK), "-q", "-o", str(out), "--set", "horizon=4.0", "--set", "dt=0.004",
+            "--set", "disturbances.0.t=3.5", "--set", f"iterations={LONG_N}", *extra]
+
+
+def _until(proc: subprocess.Popen, ready, limit: float = 300.0) -> None:
+    """Wait until ``ready()`` or the process ended (a loaded machine: no timing assumption but the limit)."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < limit and proc.poll() is None and not ready():
+        time.sleep(0.005)
+
+
+def _interrupt_long_run(tmp_path: Path, seed: int, at: int | None, signals: list[int]) -> tuple[int, str]:
+    """Start a long run, wait for the handler to be in place (``at`` None) or for trial ``at``'s piece, then a
+    seeded random delay, then ``signals`` a few ms apart; returns (exit status, stderr)."""
+    rng = random.Random(seed)
+    out = tmp_path / "r.h5"
+    proc = _start(_long_args(out), tmp_path)
+    folder = tmp_path / f".r.h5.{proc.pid}.run"
+    _until(proc, lambda: _catches(proc, signal.SIGTERM))
+    if at is not None:
+        _until(proc, lambda: (folder / f"iter_{at:04d}.h5").exists())
+    time.sleep(rng.uniform(0.0, 0.5))
+    for s in signals:
+        if proc.poll() is None:
+            proc.send_signal(s)
+        time.sleep(rng.uniform(0.0, 0.05))
+    _, stderr = proc.communicate(timeout=300)
+    return proc.returncode, stderr
+
+
+def _assert_ended_cleanly(tmp_path: Path, code: int, stderr: str, signals: list[int]) -> None:
+    """Interrupted: one line, 128 + a signal's number, and what is on disk completes with --resume. Or the signals
+    came after the run's work was done (they are then ignored): the result is complete."""
+    out = tmp_path / "r.h5"
+    assert "Traceback" not in stderr and "Exception ignored" not in stderr, stderr
+    if out.exists():
+        with h5py.File(out, "r") as f:
+            if f.attrs["status"] == "complete":  # finished before the signal took effect: nothing to resume
+                assert code == 0 and not stderr.strip() or code in (130, 143) and len(stderr.splitlines()) == 1, \
+                    (code, stderr)
+                assert len(f["iterations"]) == LONG_N
+                return
+    # the first signal decides; signals pending together are taken in the order of their numbers
+    assert code == 128 + signals[0] or code in {128 + s for s in signals[1:]}, (code, stderr)
+    _one_clean_line(stderr)
+    r = runner.invoke(app, _long_args(out, "--resume"))
+    assert r.exit_code == 0, r.output
+    with h5py.File(out, "r") as f:
+        assert f.attrs["status"] == "complete" and len(f["iterations"]) == LONG_N
+    assert not list(tmp_path.glob(".r.h5.*"))
+
+
+INT, TERM = int(signal.SIGINT), int(signal.SIGTERM)
+
+
+@pytest.mark.process
+@pytest.mark.parametrize("signum", [INT, TERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_the_instant_the_handler_is_in_place_is_one_line_and_128_plus_its_number(tmp_path, signum):
+    """The signal meets typer reading the command line (or the command's first steps): one line, 130 / 143."""
+    proc = _start(_long_args(tmp_path / "r.h5"), tmp_path)
+    _until(proc, lambda: _catches(proc, signal.SIGTERM))  # installed first, SIGINT's handler right after it
+    proc.send_signal(signum)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signum, stderr
+    _one_clean_line(stderr)
+    if (tmp_path / "r.h5").exists():  # a fast machine: the signal met the trials
+        _assert_ended_cleanly(tmp_path, proc.returncode, stderr, [signum])
+
+
+@pytest.mark.process
+def test_sigterm_before_the_handler_is_in_place_ends_the_process_and_writes_nothing(tmp_path):
+    """The documented start-up behaviour: while the interpreter starts and imports ilcrun, SIGTERM has its default
+    effect (the process ends at once, status -15, what a shell shows as 143), or, if the handler was already in
+    place, the one line and 143. Nothing is written either way."""
+    proc = _start(_long_args(tmp_path / "r.h5"), tmp_path)
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == -TERM and not stderr or proc.returncode == 143 and _one_clean_line(stderr), stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.process
+@pytest.mark.parametrize("seed,at,signals", [
+    (1, None, [TERM]), (2, None, [INT, INT]),          # start-up: typer, the config, the CasADi build
+    (3, 0, [INT]), (4, 0, [TERM, TERM, INT]),          # the first trials
+    (5, LONG_N // 2, [TERM]), (6, LONG_N // 2, [INT, TERM, INT]),
+    (7, LONG_N - 1, [INT]), (8, LONG_N - 1, [TERM, INT]),  # the evaluation, the certificate, the writing
+], ids=lambda v: str(v) if not isinstance(v, list) else "-".join(signal.Signals(s).name for s in v))
+def test_signals_at_random_times_of_a_long_run_always_end_it_cleanly(tmp_path, seed, at, signals):
+    """Ctrl-C and SIGTERM, once or several in quick succession, at seeded random times over start-up, the trials and
+    the writing: never swallowed (no "Exception ignored", the run does not go on), one line, 130 / 143, and
+    --resume completes what was kept."""
+    code, stderr = _interrupt_long_run(tmp_path, seed, at, signals)
+    _assert_ended_cleanly(tmp_path, code, stderr, signals)
 
 
 def _sweep_files(tmp_path: Path) -> Path:

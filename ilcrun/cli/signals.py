@@ -19,8 +19,7 @@ moment, which can be a ``__del__``, a weakref callback (e.g. a ``WeakValueDictio
 exception raised there cannot propagate: the interpreter passes it to :func:`sys.unraisablehook` (which prints
 "Exception ignored in ...") and the code that was interrupted goes on, as if no signal had come. While the handler
 is installed the hook is :func:`_unraisable`: an interrupt that reaches it is not printed but delivered again
-:data:`REDELIVER_AFTER` seconds later (``_thread.interrupt_main``, which runs the handler at the main thread's next
-step), and again, until it lands in code that can raise it, so a Ctrl-C or SIGTERM always ends the command.
+:data:`REDELIVER_AFTER` seconds later (the same signal, sent to the main thread), and again, until it lands in code that can raise it, so a Ctrl-C or SIGTERM always ends the command.
 """
 
 from __future__ import annotations
@@ -57,6 +56,7 @@ class _State:
         self.raised: BaseException | None = None   # the interrupt raised (on its way to the command, or caught)
         self.swallowed = False                     # ... and a finaliser swallowed it: it is delivered again
         self.reported = False                      # a command's interrupted path asked for its exit status
+        self.active = False                        # between install() and the end of handled()
 
 
 _state = _State()
@@ -98,9 +98,17 @@ def _unraisable(unraisable: Any) -> None:
 
 
 def _redeliver() -> None:
-    if _state.swallowed and not _state.reported and _state.received:
-        with contextlib.suppress(Exception):
-            _thread.interrupt_main(_state.received[0])  # nothing happens if the signal is no longer handled
+    """Deliver the swallowed interrupt again: as a real signal to the main thread when the handler is in place (it
+    also ends a blocking call such as a sleep), else simulated (``interrupt_main`` runs the Python handler in place,
+    e.g. the CasADi hold's, and does nothing for SIG_IGN or SIG_DFL)."""
+    if not (_state.active and _state.swallowed and not _state.reported and _state.received):
+        return
+    signum = _state.received[0]
+    with contextlib.suppress(Exception):
+        if signal.getsignal(signum) is _handler:
+            signal.pthread_kill(threading.main_thread().ident or 0, signum)
+        else:
+            _thread.interrupt_main(signum)
 
 
 def _ours(signum: int, current: Any) -> bool:
@@ -117,6 +125,7 @@ def install() -> None:
     if threading.current_thread() is not threading.main_thread():
         return
     _state.reset()
+    _state.active = True
     if sys.unraisablehook is not _unraisable:
         _state.previous_hook = sys.unraisablehook
         sys.unraisablehook = _unraisable
@@ -146,6 +155,7 @@ def handled() -> Iterator[None]:
         install()
         yield
     finally:
+        _state.active = False  # no interrupt is delivered again after the block
         for s, h in old.items():
             if h is not None and signal.getsignal(s) is not h:
                 signal.signal(s, h)
