@@ -118,6 +118,7 @@ def test_an_interrupt_swallowed_by_a_finaliser_is_delivered_again(defaults, wher
                 value = _Value()
                 ref = weakref.ref(value, lambda r: _interrupted(signum, inside))
                 del value  # the callback runs now
+                assert ref() is None
             after.append(True)  # the interrupted finaliser did not stop this code ...
             for _ in range(400):  # ... the interrupt comes again while it goes on (20 s at most)
                 time.sleep(0.05)

@@ -19,7 +19,8 @@ moment, which can be a ``__del__``, a weakref callback (e.g. a ``WeakValueDictio
 exception raised there cannot propagate: the interpreter passes it to :func:`sys.unraisablehook` (which prints
 "Exception ignored in ...") and the code that was interrupted goes on, as if no signal had come. While the handler
 is installed the hook is :func:`_unraisable`: an interrupt that reaches it is not printed but delivered again
-:data:`REDELIVER_AFTER` seconds later (the same signal, sent to the main thread), and again, until it lands in code that can raise it, so a Ctrl-C or SIGTERM always ends the command.
+:data:`REDELIVER_AFTER` seconds later (the same signal, sent to the main thread), and again, until it lands in
+code that can raise it, so a Ctrl-C or SIGTERM always ends the command.
 """
 
 from __future__ import annotations
@@ -108,7 +109,7 @@ def _redeliver() -> None:
         if signal.getsignal(signum) is _handler:
             signal.pthread_kill(threading.main_thread().ident or 0, signum)
         else:
-            _thread.interrupt_main(signum)
+            _thread.interrupt_main(signal.Signals(signum))
 
 
 def _ours(signum: int, current: Any) -> bool:
@@ -168,7 +169,7 @@ def received() -> bool:
 
 
 def reported() -> bool:
-    """Whether a command's interrupted path has asked :func:`exit_code` for its exit status (it has printed its line)."""
+    """Whether a command's interrupted path asked :func:`exit_code` for its exit status (it printed its line)."""
     return _state.reported
 
 
