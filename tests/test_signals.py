@@ -7,6 +7,7 @@ The process tests start real `python -m ilcrun` processes and send them real sig
 
 from __future__ import annotations
 
+import contextlib
 import os
 import random
 import signal
@@ -402,6 +403,26 @@ def test_sigterm_mid_sweep_ends_the_workers_quietly_and_resume_matches(tmp_path,
     a, b = read_table(out)[0], read_table(ref)[0]
     assert list(a["status"]) == list(b["status"]) and list(a["final_rms"]) == list(b["final_rms"])
     assert not list(tmp_path.glob(".s.h5.*"))
+
+
+@pytest.mark.process
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_ctrl_c_to_the_group_while_the_sweep_workers_start_gives_one_line_and_no_worker_traceback(tmp_path, seed):
+    """Ctrl-C at a terminal signals the whole group: a worker that is still importing (before it ignores SIGINT)
+    printed a KeyboardInterrupt traceback; the workers now start with the signals blocked."""
+    sw = _sweep_files(tmp_path)
+    proc = _start(["sweep", str(sw), "-o", str(tmp_path / "s.h5"), "--workers", "2", "--chunk", "2", "-q"], tmp_path,
+                  start_new_session=True)
+    _until(proc, lambda: _catches(proc, signal.SIGTERM))
+    _until(proc, lambda: bool(_children(proc.pid)))  # the pool is starting its processes
+    time.sleep(random.Random(seed).uniform(0.0, 1.0))
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    if proc.returncode == 0:  # a fast machine: the sweep finished first
+        return
+    assert proc.returncode == 130, stderr
+    _one_clean_line(stderr)
 
 
 @pytest.mark.process

@@ -19,6 +19,7 @@ import multiprocessing as mp
 import os
 import queue as _queue
 import signal
+import threading
 from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterator, Protocol
 
@@ -61,8 +62,29 @@ def _init_worker(q) -> None:
     finished and ends them), a worker that also stopped on its own would print a traceback or look like a lost one."""
     global _QUEUE
     _QUEUE = q
-    for s in (signal.SIGINT, signal.SIGTERM):
+    for s in _STOP:
         signal.signal(s, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP)  # blocked since the worker started (_workers_start_deaf)
+
+
+_STOP = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextlib.contextmanager
+def _workers_start_deaf() -> Iterator[None]:
+    """SIGINT and SIGTERM blocked in this (the main) thread while the pool starts its workers: a process inherits the
+    mask, so a Ctrl-C or SIGTERM to the process group while a worker starts (imports, before :func:`_init_worker`
+    ignores them) stays pending there and is discarded, instead of a KeyboardInterrupt traceback from the worker's
+    imports or a worker killed before it ran. This process takes its own signal when the block ends (a blocked
+    signal stays pending, nothing is lost)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _run_with_queue(chunk: Chunk) -> list[dict]:
@@ -114,8 +136,10 @@ class LocalExecutor:
         with _single_threaded_blas():
             with cf.ProcessPoolExecutor(max_workers=min(self.workers, len(chunks)), mp_context=ctx,
                                         initializer=_init_worker, initargs=(q,)) as pool:
-                futs = {pool.submit(_run_with_queue, ch) for ch in chunks}
+                futs: set = set()
                 try:
+                    with _workers_start_deaf():
+                        futs = {pool.submit(_run_with_queue, ch) for ch in chunks}  # the workers start here
                     while futs:
                         done, futs = cf.wait(futs, timeout=0.2, return_when=cf.FIRST_COMPLETED)
                         _drain(q, on_progress)
