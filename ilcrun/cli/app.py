@@ -79,14 +79,20 @@ def main_process(argv: list[str] | None = None) -> None:
         # hold(): the command's status stands
     if code == signals.SIGINT_EXIT and not signals.reported():  # typer's silent exit 130 for an interrupt
         _interrupted(None)
-    sys.exit(code if isinstance(code, int) else 0)
+    _exit(code if isinstance(code, int) else 0)
 
 
 def _interrupted(exc: BaseException | None) -> NoReturn:
     """The one line and exit status of an interrupt no command reported."""
     what = "before it finished" if _started else "before its work began; nothing was written"
     err_console.print(Text(f"interrupted: the command stopped {what}"), soft_wrap=True)
-    sys.exit(signals.exit_code(exc))
+    _exit(signals.exit_code(exc))
+
+
+def _exit(code: int) -> NoReturn:
+    if signals.received():
+        signals.forget_escaped_interrupt()  # else CPython may end the process by SIGINT, not with ``code``
+    sys.exit(code)
 
 
 def entrypoint() -> None:  # pragma: no cover - console script

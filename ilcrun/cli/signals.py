@@ -163,6 +163,18 @@ def handled() -> Iterator[None]:
         sys.unraisablehook = hook
 
 
+def forget_escaped_interrupt() -> None:
+    """CPython remembers a KeyboardInterrupt that escaped code it ran through ``PyRun_*`` (as C extensions do, e.g.
+    boost.python's ``exec``) and then ends the process by SIGINT at exit, whatever exit status was asked for: status
+    -2 instead of 130 (seen with two Ctrl-C 0.2-0.5 s into ``ilcrun run``, while it loads the config and builds the
+    model; resetting the record below made those runs exit 130). Running an empty string through
+    ``PyRun_SimpleString`` resets it (CPython clears it at the start of every such run)."""
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.pythonapi.PyRun_SimpleString(b"")
+
+
 def received() -> bool:
     """Whether a SIGINT or SIGTERM arrived since the last :func:`install`."""
     return bool(_state.received)
