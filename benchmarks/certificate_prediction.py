@@ -28,12 +28,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ilcrun.analysis.certificate import certify  # noqa: E402
-from ilcrun.analysis.run import certify_config  # noqa: E402
-from ilcrun.config import load_config  # noqa: E402
-from ilcrun.experiment.experiment import Experiment  # noqa: E402
-from ilcrun.experiment.trials import run_trials  # noqa: E402
-
 MODEL_ERROR = ["plant.random=0.2", "controller.feedback.loop=model"]
 
 #: (label, config, --set overrides, long-run trials L)
@@ -50,6 +44,12 @@ CASES = [
 
 
 def case(label, cfg, sets, L):
+    from ilcrun.analysis.certificate import certify
+    from ilcrun.analysis.run import certify_config
+    from ilcrun.config import load_config
+    from ilcrun.experiment.experiment import Experiment
+    from ilcrun.experiment.trials import run_trials
+
     path = ROOT / "configs" / cfg
     exp0 = Experiment(load_config(path, sets))
     J = exp0.problem.iterations

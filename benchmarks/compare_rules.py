@@ -24,7 +24,9 @@ compare_rules.md (the README tables).
 
     python benchmarks/compare_rules.py [--workers 2] [--seeds 5] [--arms two_link,three_link] [--table] [--out NAME]
 
-(``--workers 1 --seeds 0 --out compare_rules_wall``: the nominal runs only, one process, for wall times.)
+(``--workers 1 --seeds 0 --out compare_rules_wall``: the nominal runs only, one process, for wall times. With
+``--rules`` or ``--arms`` a subset is rerun and merged into the stored file: the other pairs' runs are kept, the
+rerun listed under ``partial_reruns``.)
 """
 
 from __future__ import annotations
@@ -42,10 +44,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ilcrun.config import load_config  # noqa: E402
-from ilcrun.errors import IlcrunError  # noqa: E402
-from ilcrun.experiment.experiment import Experiment  # noqa: E402
-from ilcrun.experiment.trials import run_trials  # noqa: E402
 
 ARMS = ["two_link", "three_link", "three_link_two_motors", "double_pendulum"]
 RULES = ["paper_law", "norm_optimal", "gradient", "model_free", "constrained", "arimoto", "paper_law_model_loop",
@@ -68,6 +66,9 @@ SETS = {
 
 def _limits(arm: str) -> list[float]:
     """1.01 x the largest |quasi-static input| per input of the arm's nominal model."""
+    from ilcrun.config import load_config
+    from ilcrun.experiment.experiment import Experiment
+
     exp = Experiment(load_config(ROOT / "configs" / f"{arm}.yaml", ["u0=quasi_static"]))
     return (1.01 * np.abs(exp.initial_feedforward()).max(axis=0)).round(4).tolist()
 
@@ -75,6 +76,10 @@ def _limits(arm: str) -> list[float]:
 def one(job):
     arm, rule, seed, lim = job
     from ilcrun.analysis.stability import analyze
+    from ilcrun.config import load_config
+    from ilcrun.errors import IlcrunError
+    from ilcrun.experiment.experiment import Experiment
+    from ilcrun.experiment.trials import run_trials
 
     sets = ["iterations=10", "evaluation=false", *SETS[rule]]
     if rule == "constrained":
@@ -187,8 +192,19 @@ def main() -> None:
             rows = p.map(one, jobs, chunksize=1)
         data = {"rows": rows, "seeds": seeds, "limits": lims, "workers": a.workers, "total_wall_s": time.time() - t0,
                 "load_before": load0, "load_after": os.getloadavg(), "cpus": os.cpu_count()}
+        old = out / f"{a.out}.json"
+        if (a.rules != ",".join(RULES) or a.arms != ",".join(ARMS)) and old.is_file():
+            # a partial rerun: the stored runs of the other (arm, rule) pairs are kept, the rerun pairs recorded
+            prev = json.loads(old.read_text())
+            done = {(r["arm"], r["rule"]) for r in rows}
+            kept = [r for r in prev["rows"] if (r["arm"], r["rule"]) not in done]
+            order = {(arm, rule): i for i, (arm, rule) in enumerate((x, y) for x in ARMS for y in RULES)}
+            merged = sorted(kept + rows, key=lambda r: order.get((r["arm"], r["rule"]), len(order)))
+            reruns = prev.get("partial_reruns", []) + [{"arms": arms, "rules": rules, "runs": len(rows),
+                                                        "total_wall_s": data["total_wall_s"]}]
+            data = {**prev, "rows": merged, "partial_reruns": reruns, "limits": {**prev.get("limits", {}), **lims}}
         (out / f"{a.out}.json").write_text(json.dumps(data, indent=1))
-    md = tables(rows, seeds)
+    md = tables(data["rows"], data["seeds"])
     (out / f"{a.out}.md").write_text(md)
     print(md)
 

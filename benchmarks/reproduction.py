@@ -18,11 +18,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ilcrun.analysis.run import analyze_run  # noqa: E402
-from ilcrun.config import load_config  # noqa: E402
-from ilcrun.experiment.experiment import Experiment  # noqa: E402
-from ilcrun.experiment.trials import run_trials  # noqa: E402
-from ilcrun.model.equilibrium import open_loop, static_torque  # noqa: E402
 
 # Quoted from the paper (Sec. IV-A); these are the paper's claims, not ilcrun's results.
 PAPER = {
@@ -48,10 +43,15 @@ def recovery(ro, yf, t_dist=6.0, tol=0.01):
 
 
 def study(name: str) -> dict:
+    from ilcrun.analysis.run import analyze_run
+    from ilcrun.config import load_config
+    from ilcrun.experiment.experiment import Experiment
+    from ilcrun.experiment.trials import run_trials
+
     path = Path(name) if Path(name).is_absolute() else ROOT / "configs" / name
     exp = Experiment(load_config(path))
     res = run_trials([exp], catch=True)[0]  # catch: the literal case stops with lost relative degree (status error)
-    an = analyze_run(exp, res)
+    an = analyze_run(exp.problem, res, rule=exp.rule)
     rep, cert = an.stability, an.certificate
     out = {"config": name, "status": res.status, "message": res.message, "rms": [float(x) for x in res.rms]}
     if rep is not None:
@@ -73,6 +73,10 @@ def study(name: str) -> dict:
 
 
 def paper_equilibrium_in_model() -> dict:
+    from ilcrun.config import load_config
+    from ilcrun.experiment.experiment import Experiment
+    from ilcrun.model.equilibrium import open_loop, static_torque
+
     exp = Experiment(load_config(ROOT / "configs" / "two_link_literal.yaml"))
     q = np.array(PAPER["q_eq"])
     tau = static_torque(exp.plant, q)
@@ -89,9 +93,16 @@ def main() -> None:
                                                                 "certificate": "-"}
     peq = paper_equilibrium_in_model()
     (ROOT / "benchmarks" / "results").mkdir(exist_ok=True, parents=True)
-    (ROOT / "benchmarks" / "results" / "reproduction.json").write_text(
-        json.dumps({"literal": lit, "shipped": ship, "tuned_from_literal": tun, "paper_equilibrium_in_model": peq,
-                    "paper": PAPER}, indent=1))
+    data = {"literal": lit, "shipped": ship, "tuned_from_literal": tun, "paper_equilibrium_in_model": peq,
+            "paper": PAPER}
+    (ROOT / "benchmarks" / "results" / "reproduction.json").write_text(json.dumps(data, indent=1))
+    print(table(data))
+
+
+def table(data: dict) -> str:
+    """The Markdown reproduction table and the line on the paper's equilibrium, from reproduction.json's contents."""
+    lit, ship, tun = data["literal"], data["shipped"], data["tuned_from_literal"]
+    paper, peq = data["paper"], data["paper_equilibrium_in_model"]
 
     def vec(d, k):
         return "[" + ", ".join(f"{x:.4f}" for x in d[k]) + "]" if k in d else "n/a"
@@ -109,32 +120,30 @@ def main() -> None:
 
     cols = (lit, ship, tun)
     rows = [
-        ("final equilibrium q [rad]", str(PAPER["q_eq"])) + tuple(vec(d, "q_eq") for d in cols),
-        ("final input u [N m]", str(PAPER["u_eq"])) + tuple(vec(d, "u_eq") for d in cols),
-        ("open-loop eigenvalues [1/s]", PAPER["eig_open"]) + tuple(g(d, "eig_open") for d in cols),
-        ("closed-loop eigenvalues [1/s] (as implemented: log(z)/dt of the core's step)", PAPER["eig_closed"])
+        ("final equilibrium q [rad]", str(paper["q_eq"])) + tuple(vec(d, "q_eq") for d in cols),
+        ("final input u [N m]", str(paper["u_eq"])) + tuple(vec(d, "u_eq") for d in cols),
+        ("open-loop eigenvalues [1/s]", paper["eig_open"]) + tuple(g(d, "eig_open") for d in cols),
+        ("closed-loop eigenvalues [1/s] (as implemented: log(z)/dt of the core's step)", paper["eig_closed"])
         + tuple(g(d, "eig_closed") + f" (loop {d.get('loop')})" for d in cols),
         ("closed-loop eigenvalues z per 1 ms step", "-") + tuple(g(d, "eig_closed_discrete") for d in cols),
         ("closed loop stable", "yes") + tuple(g(d, "stable_closed") for d in cols),
-        ("final RMS [rad]", PAPER["final_rms"]) + tuple(rms(d) for d in cols),
-        ("||K - K_fb||_2 [N m/rad] (kappa = 2)", PAPER["stiffness"]) + tuple(g(d, "stiffness_distance", "{:.3g}") for d in cols),
+        ("feedback scale Gamma_fb", "1") + tuple(g(d, "feedback_scale", "{:.4g}") for d in cols),
+        ("final RMS [rad]", paper["final_rms"]) + tuple(rms(d) for d in cols),
+        ("||K - K_fb||_2 [N m/rad] (kappa = 2)", paper["stiffness"]) + tuple(g(d, "stiffness_distance", "{:.3g}") for d in cols),
         ("back within 0.01 rad of y_f after the 0.8 rad kick", "yes (Fig. 1b)") + tuple(rec(d) for d in cols),
         ("evaluation rollout (applies w_J, the last update): RMS before the kick at 6 s / whole rollout [rad]", "-")
         + tuple(f"{d['evaluation_rms_before_kick']:.4g} / {d['evaluation_rms']:.4g} (last trial J-1 before the "
                 f"kick: {d['last_trial_rms_before_kick']:.4g})" if "evaluation_rms" in d else f"n/a ({d['status']})"
                 for d in cols),
-        ("certificate", "-") + tuple(d["certificate"] for d in cols),
+        ("certificate", "-") + tuple(" ".join(str(d["certificate"]).split()) for d in cols),
     ]
-    print("| quantity | paper | ilcrun, literal (`two_link_literal.yaml`) | ilcrun, shipped (`two_link.yaml`) | "
-          "ilcrun, tuned from the literal case (`ilcrun tune two_link_literal.yaml`) |")
-    print("|---|---|---|---|---|")
-    for r in rows:
-        print("| " + " | ".join(str(x).replace("|", "\\|") for x in r) + " |")
-    print()
-    print(f"The paper's equilibrium q = {PAPER['q_eq']} in this model: the passive elbow would need "
-          f"{peq['passive_torque_residual_Nm']:+.3f} N m to stay there (it has no actuator), the shoulder "
-          f"{peq['u_needed_Nm']:.3f} N m; A of (10) at that q has eigenvalues {peq['eig_open_at_paper_q']}.")
-
+    out = ["| quantity | paper | ilcrun, literal (`two_link_literal.yaml`) | ilcrun, shipped (`two_link.yaml`) | "
+           "ilcrun, tuned from the literal case (`ilcrun tune two_link_literal.yaml`) |", "|---|---|---|---|---|"]
+    out += ["| " + " | ".join(str(x).replace("|", "\\|") for x in r) + " |" for r in rows]
+    out += ["", f"The paper's equilibrium q = {paper['q_eq']} in this model: the passive elbow would need "
+                f"{peq['passive_torque_residual_Nm']:+.3f} N m to stay there (it has no actuator), the shoulder "
+                f"{peq['u_needed_Nm']:.3f} N m; A of (10) at that q has eigenvalues {peq['eig_open_at_paper_q']}."]
+    return "\n".join(out)
 
 if __name__ == "__main__":
     main()

@@ -13,7 +13,7 @@ ILCRUN=${ILCRUN:-ilcrun}
 "$ILCRUN" report results/two_link.h5 -o docs/figures --format png --combined --animate
 files=()
 for law in paper_law paper_law_model_loop arimoto feedback_only feedforward_only norm_optimal gradient model_free constrained; do
-    # feedforward-only learning loses its relative degree in trial 9 (exit 1): its finished trials are kept
+    # feedforward-only learning runs away and stops (exit 1: it leaves the safety envelope): its finished trials are kept
     "$ILCRUN" run "configs/compare/$law.yaml" -o "results/compare/$law.h5" --force -q || [ $? -eq 1 ]
     files+=("results/compare/$law.h5")
 done

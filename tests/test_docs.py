@@ -96,3 +96,31 @@ def test_console_excerpts_of_readme_and_first_run_are_current():
         for n in names:
             assert mod.WALL.sub("T s", mod._blocks(text, n)) == mod.WALL.sub("T s", new[n]), (
                 f"{rel}: console block {n} is out of date; run python benchmarks/console_excerpts.py")
+
+
+def test_result_tables_of_readme_and_docs_are_current():
+    """Every results table of the README and the docs pages (the certificate's predicted vs observed final RMS, the
+    rules compared, the reproduction of the paper, the controller's timing) is what benchmarks/doc_tables.py renders
+    from benchmarks/results/*.json now (it reads JSON only: no run)."""
+    mod = _bench_module("doc_tables")
+    assert mod.stale() == [], "run python benchmarks/doc_tables.py"
+    readme = (ROOT / "README.md").read_text()
+    table = mod.block(readme, "certificate-prediction").splitlines()
+    assert len(table) >= 2 + 6, "the README's certificate table has fewer than six cases"
+
+
+def test_result_tables_check_detects_an_edited_cell(tmp_path, monkeypatch):
+    """The check fails when a rendered table is edited by hand (one number changed) or its markers are lost."""
+    mod = _bench_module("doc_tables")
+    page = tmp_path / "README.md"
+    text = (ROOT / "README.md").read_text()
+    block = mod.block(text, "certificate-prediction")
+    row = block.splitlines()[2]
+    cell = row.split("|")[3]
+    edited = row.replace(cell, cell.replace(cell.strip(), cell.strip() + "1"), 1)
+    page.write_text(text.replace(row, edited))
+    monkeypatch.setattr(mod, "ROOT", tmp_path)
+    monkeypatch.setattr(mod, "FILES", {"README.md": ("certificate-prediction",)})
+    assert mod.stale() == ["README.md: certificate-prediction"]
+    page.write_text(text.replace(mod.end_marker("certificate-prediction"), ""))
+    assert mod.stale() == ["README.md: certificate-prediction (no markers)"]

@@ -2,11 +2,12 @@
 # tip orientation to pi/4. Every rest-to-rest motion to pi/4 crosses det D(x) = 0 (D = -m2 l1 a2 cos q2 / det M is
 # zero where the quasi-static elbow passes -pi/2), the target pose is open-loop unstable, and no constant feedback
 # scale of the paper's law stabilises the whole path (each sign of Gamma_fb stabilises only one side of the
-# crossing); the paper's gains (6) need D^-1, so the relative degree is lost in trial 0.
+# crossing); the paper's gains (6) need D^-1, so trial 0 cannot pass the crossing: its runaway stops it there (relative
+# degree lost) or before (it leaves the safety envelope).
 # Measured by `ilcrun info configs/beyond/soft_two_link.yaml` (the diagnosis lines and problems: where D crosses
-# zero, the final pose's eigenvalues and zeros, which feedback kind holds the path) and `ilcrun certify
-# configs/beyond/soft_two_link.yaml` (exit 1: relative degree lost, with the diagnosis). The controller section
-# below is configs/two_link.yaml's, the starting point of `ilcrun tune`.
+# zero, the final pose's eigenvalues and zeros, which feedback kind holds the path) and by
+# `ilcrun certify configs/beyond/soft_two_link.yaml` (exit 1: its verdict names where trial 0 stopped, with the
+# diagnosis). The controller section below is configs/two_link.yaml's, the starting point of `ilcrun tune`.
 name: soft_two_link
 robot:
   urdf: two_link.urdf          # robots/two_link.urdf (zero angle = hanging down)

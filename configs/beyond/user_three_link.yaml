@@ -3,8 +3,8 @@
 # in the paper), elbow and wrist passive with springs 3 and 2 N m/rad, output the tip orientation y = q1 + q2 + q3
 # from 0 to 1.0 rad in 2 s; the controller section is configs/three_link.yaml's with the default kappa search.
 # The final pose is open-loop unstable, the output non-minimum phase there, and no feedback scale of the paper's
-# law stabilises the final equilibrium within kappa: `ilcrun certify` and `ilcrun run` end with a verdict (exit 1),
-# the kappa table and the diagnosis. Measured by `ilcrun info configs/beyond/user_three_link.yaml` (the diagnosis
+# law stabilises the final equilibrium within kappa: `ilcrun certify configs/beyond/user_three_link.yaml` and
+# `ilcrun run` end with a verdict (exit 1), the kappa table and the diagnosis. Measured by `ilcrun info configs/beyond/user_three_link.yaml` (the diagnosis
 # lines: zeros, open-loop eigenvalues, which feedback kind stabilises; docs/explanation/diagnosis.md).
 name: user_three_link
 robot:
