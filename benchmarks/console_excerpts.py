@@ -9,7 +9,8 @@ replaces each block between its markers ``<!-- console:NAME ... -->`` and ``<!--
 * ``learn`` (docs/how-to/real-arm.md): ``ilcrun learn arm.yaml trial_0.csv --trial 0 -o w1.csv --certify`` on trial 0
   of that run, exported by ``ilcrun export`` (``arm.yaml`` a copy of the config), as the real-arm loop runs it.
 
-Wall times are written as ``… s`` (they depend on the machine and its load; the benchmarks page has measured ones);
+Round-off-sized numbers of ``learn`` (below 1e-12, e.g. the logged-u check on a simulated trial) are written as
+``<1e-12`` (they differ between machines). Wall times are written as ``… s`` (they depend on the machine and its load; the benchmarks page has measured ones);
 ``--check`` compares everything else and exits 1 if a block is out of date (tests/test_docs.py runs it in the slow
 tier).
 
@@ -33,11 +34,13 @@ FILES = {"README.md": ("certify", "run-short"), "docs/tutorials/first-run.md": (
          "docs/how-to/real-arm.md": ("learn",)}
 LEARN = ["learn", "arm.yaml", "trial_0.csv", "--trial", "0", "-o", "w1.csv", "--certify"]
 WALL = re.compile(r"\d+(\.\d+)? s\b")  # a wall time in a table title or the wrote line
+ROUNDOFF = re.compile(r"\b\d(\.\d+)?e-(1[3-9]|[2-9]\d|\d{3})\b")  # a round-off-sized number: differs between machines
+MASKED = {"certify", "run-short", "run"}  # the blocks with wall times
 
 
-def _masked(block: str) -> str:
-    """The block with its wall times as '… s'."""
-    return WALL.sub("… s", block)
+def _masked(block: str, name: str = "run") -> str:
+    """The block with its wall times as '… s' (the certify and run blocks; learn has none)."""
+    return WALL.sub("… s", block) if name in MASKED else block
 
 
 def begin_marker(name: str) -> str:
@@ -81,8 +84,14 @@ def outputs() -> dict[str, str]:
     return {"certify": fence.format(verdict),
             "run-short": fence.format("\n".join(short + [wrote])),
             "run": fence.format("\n".join(table + ["...", wrote])),
-            "learn": fence.format("\n".join(["$ ilcrun " + " ".join(LEARN)] + [ln.rstrip() for ln in learn.splitlines()
-                                                                               if ln.strip()]))}
+            "learn": fence.format(_roundoff("\n".join(
+                ["$ ilcrun " + " ".join(LEARN)] + [ln.rstrip() for ln in learn.splitlines() if ln.strip()])))}
+
+
+def _roundoff(text: str) -> str:
+    """Round-off-sized numbers as '<1e-12', and on their lines the times too (where a round-off maximum lies)."""
+    return "\n".join(WALL.sub("… s", ROUNDOFF.sub("<1e-12", ln)) if ROUNDOFF.search(ln) else ln
+                      for ln in text.splitlines())
 
 
 def _dots(row: str) -> str:
@@ -112,10 +121,10 @@ def main() -> int:
         path = ROOT / rel
         text = path.read_text()
         if "--check" in sys.argv:
-            stale += [f"{rel}: {n}" for n in names if _masked(_blocks(text, n)) != _masked(new[n])]
+            stale += [f"{rel}: {n}" for n in names if _masked(_blocks(text, n), n) != _masked(new[n], n)]
             continue
         for n in names:
-            text = _replace(text, n, _masked(new[n]))
+            text = _replace(text, n, _masked(new[n], n))
         path.write_text(text)
         print(f"wrote the console excerpts of {rel}")
     if stale:

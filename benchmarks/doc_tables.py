@@ -59,8 +59,8 @@ def _pct(x) -> str:
 def certificate_prediction_short() -> str:
     """The README's table: per case trial 0's RMS, the run's final RMS and the two predictions of it."""
     rows = _load("certificate_prediction.json")["rows"]
-    lines = ["| case | RMS trial 0 [rad] | final RMS, run | predicted by `certify CONFIG` (error) | "
-             "by `certify RESULT.h5` after J trials | verdict of `certify CONFIG` |",
+    lines = ["| case | RMS [rad] trial 0 | run's final | `certify CONFIG` predicts | `certify RESULT.h5` (trial J-1) | "
+             "verdict |",
              "|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['case']} | {_g(r['rms_trial0'])} | {_g(r['observed_rms_final'])} | "
