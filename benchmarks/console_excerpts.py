@@ -43,6 +43,12 @@ def _masked(block: str, name: str = "run") -> str:
     return WALL.sub("… s", block) if name in MASKED else block
 
 
+def comparable(block: str, name: str) -> str:
+    """The block as --check and the test compare it: wall times masked, each line stripped (a table title is
+    centred, so its indent depends on the width of the time it shows)."""
+    return "\n".join(ln.strip() for ln in _masked(block, name).splitlines())
+
+
 def begin_marker(name: str) -> str:
     source = (f"ilcrun export / learn on trial 0 of ilcrun run {CFG}" if name == "learn" else
               f"ilcrun certify / run {CFG}")
@@ -121,7 +127,7 @@ def main() -> int:
         path = ROOT / rel
         text = path.read_text()
         if "--check" in sys.argv:
-            stale += [f"{rel}: {n}" for n in names if _masked(_blocks(text, n), n) != _masked(new[n], n)]
+            stale += [f"{rel}: {n}" for n in names if comparable(_blocks(text, n), n) != comparable(new[n], n)]
             continue
         for n in names:
             text = _replace(text, n, _masked(new[n], n))

@@ -94,7 +94,7 @@ def test_console_excerpts_of_readme_and_first_run_are_current():
     for rel, names in mod.FILES.items():
         text = (ROOT / rel).read_text()
         for n in names:
-            assert mod.WALL.sub("T s", mod._blocks(text, n)) == mod.WALL.sub("T s", new[n]), (
+            assert mod.comparable(mod._blocks(text, n), n) == mod.comparable(new[n], n), (
                 f"{rel}: console block {n} is out of date; run python benchmarks/console_excerpts.py")
 
 
