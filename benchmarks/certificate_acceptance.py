@@ -54,18 +54,19 @@ def main():
         t_run = time.perf_counter() - t0
         rep = None
         try:
-            rep = analyze(exp, res)
+            rep = analyze(exp.problem, res)
         except Exception as exc:  # noqa: BLE001 - reported
             print(f"{name}: stability report failed: {exc}")
         last = res.iterations[-1]
         w_last = np.nan_to_num(last.u_ff)
         t0 = time.perf_counter()
-        c_last = certify(exp, last, w_last, rep, iterations=10, about=f"iteration {len(res.iterations) - 1}")
+        c_last = certify(exp.problem, last, w_last, rep, iterations=10, about=f"iteration {len(res.iterations) - 1}",
+                         j=len(res.iterations) - 1, rms_reference=float(res.rms[0]) if len(res.rms) else None)
         t_cert = time.perf_counter() - t0
         exp0 = Experiment(load_config(ROOT / "configs" / f"{name}.yaml", sets))
         w0 = exp0.initial_feedforward()
         ro0 = exp0.simulate(w0, exp0.disturbances_for(0), "trial 0", 0)
-        c0 = certify(exp0, ro0, w0, analyze(exp0), about="trial 0")
+        c0 = certify(exp0.problem, ro0, w0, analyze(exp0.problem), about="trial 0")
         # per-trial rate over the window: the ratios oscillate (a complex pair), so the geometric mean, not the median
         late = float((dws[ratios[-1][0] + 1] / dws[ratios[0][0]]) ** (1.0 / (ratios[-1][0] + 1 - ratios[0][0]))) \
             if ratios else float("nan")
@@ -74,7 +75,7 @@ def main():
         # rho only slowly (a non-normal map), which is what the learning run shows in its window too
         rates = {}
         if not last.diverged:
-            tm = TrialMap(exp, last, w_last)
+            tm = TrialMap(exp.problem, last, w_last)
             v = np.random.default_rng(0).standard_normal(w_last.shape)
             logs = []
             for _ in range(600):

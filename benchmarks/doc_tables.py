@@ -86,12 +86,12 @@ def certificate_acceptance() -> str:
              "(`ilcrun certify`) |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         win = (f"{r['observed_late_ratio']:.4f} ({r['window'][0]}-{r['window'][1]})" if r["window"] else
-               f"no linear regime: {r['status']} after {r['trials_done']} trials ({' '.join(r['message'].split())[:90]})")
+               f"no linear regime: {r['status']} after {r['trials_done']} trials ({' '.join(r['message'].split())[:160]})")
         lr = r["linear_map_rates"]
         tl = ", ".join(f"{lr[k]:.4f}" for k in ("50-100", "100-200", "400-600")) if lr else "-"
         diff = f"{100 * r['rel_diff_last']:.1f} %" if r["window"] else "-"
-        lines.append(f"| `{r['case']}` | {r['trials']} | {win.replace('|', '')} | {tl} | {r['rho_last']:.4f} | {diff} | "
-                     f"{r['verdict_last']} | {r['rho_trial0']:.4f}, {r['verdict_trial0']} |")
+        lines.append(f"| `{r['case']}` | {r['trials']} | {win.replace('|', '')} | {tl} | {_g(r['rho_last'], '{:.4f}')} | {diff} | "
+                     f"{r['verdict_last']} | {_g(r['rho_trial0'], '{:.4f}')}, {r['verdict_trial0']} |")
     return "\n".join(lines)
 
 
