@@ -58,7 +58,7 @@ def test_frame_angle_experiment_matches_linear_experiment():
         np.testing.assert_allclose(rb.y, ra.y, atol=1e-8)
     from ilcrun.analysis.run import analyze_run
 
-    sa, sb = analyze_run(lin, a), analyze_run(fr, b)
+    sa, sb = analyze_run(lin.problem, a), analyze_run(fr.problem, b)
     np.testing.assert_allclose(sb.stability.q_eq, sa.stability.q_eq, atol=1e-9)
     np.testing.assert_allclose(np.sort_complex(sb.stability.eig_closed), np.sort_complex(sa.stability.eig_closed), atol=1e-4)
     assert abs(sb.stability.stiffness_distance - sa.stability.stiffness_distance) < 1e-5

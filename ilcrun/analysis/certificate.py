@@ -47,6 +47,10 @@ causes named (:func:`likely_causes`). sigma_max and the growth values are power-
 Rules. The paper's and the arimoto update are linearised by :class:`TrialMap`; ``norm_optimal``, ``gradient``,
 ``model_free`` and ``constrained`` (active set frozen) by :class:`ilcrun.analysis.rule_maps.RuleMap`; the
 certificate's ``rule`` says which.
+
+Size: one verdict from one linearisation: the spectral radius, the whole transient curve, the fixed point and its
+predicted error, and the verdict texts read together (the optimisation rules' maps are in
+:mod:`ilcrun.analysis.rule_maps`).
 """
 
 from __future__ import annotations
