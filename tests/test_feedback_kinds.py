@@ -317,3 +317,20 @@ def test_run_of_a_pd_law_through_the_D_crossing_end_to_end(tmp_path):
     r = CliRunner().invoke(app, ["run", str(cfg), "-q", "-o", str(tmp_path / "paper2.h5"), "--set",
                                  "safety.enabled=false"])
     assert r.exit_code == 1 and "relative degree lost" in r.output, r.output
+
+
+@pytest.mark.parametrize("kind, extra, field", [
+    ("paper", {"kp": 1.0}, "kp"),
+    ("paper", {"gains": [[1.0, 0.0, 0.0, 0.0]]}, "gains"),
+    ("paper", {"lqr": {"q": 1.0}}, "lqr"),
+    ("paper", {"kd": 0.5}, "kd"),
+    ("pd", {"kp": 1.0, "gains": [[1.0, 0.0, 0.0, 0.0]]}, "gains"),
+    ("pd", {"kp": 1.0, "lqr": {"r": 2.0}}, "lqr"),
+    ("state", {"kp": 1.0}, "kp"),
+    ("state", {"kd": 0.3}, "kd"),
+])
+def test_gains_of_another_feedback_kind_are_refused(kind, extra, field):
+    """A gain that the configured kind does not use (kp under kind state, LQR weights under pd, ...) is bad input
+    naming the field and the kind it belongs to, not silently ignored."""
+    with pytest.raises(ConfigError, match=rf"controller\.feedback\.{field} = .*kind = '{kind}'"):
+        problem_of(soft_raw(kind=kind, **extra))

@@ -98,8 +98,16 @@ def _per(value, size: int, name: str, positive: bool = False) -> np.ndarray:
 
 def design_from_config(fb_cfg, m: int) -> FeedbackDesign | None:
     """``controller.feedback`` -> the :class:`FeedbackDesign` of a pd or state kind (None for paper); kp of pd
-    required, gains and lqr of state exclusive (default lqr q = 1, r = 1)."""
+    required, gains and lqr of state exclusive (default lqr q = 1, r = 1); a field of another kind (kp or kd
+    under paper or state, gains or lqr under paper or pd) is refused rather than ignored."""
     kind = getattr(fb_cfg, "kind", "paper")
+    uses = {"paper": (), "pd": ("kp", "kd"), "state": ("gains", "lqr")}[kind]
+    for name, owner in (("kp", "pd"), ("kd", "pd"), ("gains", "state"), ("lqr", "state")):
+        value = getattr(fb_cfg, name, None)
+        if name not in uses and value is not None and not (name == "kd" and value == 0.0):
+            shown = value.model_dump() if hasattr(value, "model_dump") else value
+            raise ConfigError(f"controller.feedback.{name} = {shown!r}: used only by kind = '{owner}', not by "
+                              f"kind = '{kind}'; remove it or set controller.feedback.kind: {owner}")
     if kind == "paper":
         return None
     if kind == "pd":
