@@ -226,6 +226,8 @@ def test_a_violation_below_the_lower_urdf_limit_names_q_min(tmp_path):
     (["safety.q_max=[1, 2, 3]"], "safety.q_max = [1.0, 2.0, 3.0]: needs 2 values"),
     (["safety.speed=3"], "safety.speed"),
     (["safety.q_max=abc"], "safety.q_max"),
+    (["safety.enabled=false", "safety.q_max=[1]"], "safety.q_max = [1.0]: a bound with safety.enabled = false "
+                                                   "is never checked"),
     (["q0=[7, 0]", "divergence.q_max=100"], "q0 = [7.0, 0.0]: joint 'shoulder' starts at 7 rad, outside the safety "
                                             "envelope"),
 ])

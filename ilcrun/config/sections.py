@@ -395,6 +395,15 @@ class SafetyConfig(Strict):
                 raise ValueError(f"every bound must be > 0, got {x:g}")
         return v
 
+    @model_validator(mode="after")
+    def _unused_bounds(self) -> "SafetyConfig":
+        if not self.enabled:
+            for name in ("q_max", "dq_max", "u_max"):
+                if getattr(self, name) is not None:
+                    raise ValueError(f"safety.{name} = {getattr(self, name)}: a bound with safety.enabled = false is "
+                                     "never checked; remove it or set safety.enabled: true")
+        return self
+
 
 class SimulationConfig(Strict):
     """How the closed-loop core computes trials (the results agree between backends to 1e-9 of each array's scale)."""
