@@ -327,3 +327,21 @@ def test_rule_maps_with_a_basis_equal_finite_differences_of_the_real_update(tmp_
     np.testing.assert_allclose(T_t, T_l.T, atol=1e-7 * np.abs(T_l).max())
     c = certify(exp.problem, ro, w, None, rule=exp.rule, j=0)
     assert c.rule == rule and c.verdict != "not certified"
+
+
+@pytest.mark.parametrize("name, content, pattern", [
+    ("missing.h5", None, "missing.h5: file not found; certify needs the result file of one `ilcrun run`"),
+    ("text.h5", b"hello\n", "text.h5: not an HDF5 file"),
+    ("trial.csv", b"t,q_shoulder\n0,0\n", "trial.csv: a CSV file; certify takes an experiment YAML file or the "
+                                          "result file (.h5) of one `ilcrun run`"),
+])
+def test_certify_of_something_that_is_no_config_or_run_file_says_what_it_takes(tmp_path, name, content, pattern):
+    """A missing or non-HDF5 .h5 and a CSV: one line naming the file and what certify takes (not 'continue needs'
+    nor 'must be a YAML mapping'), exit 2."""
+    p = tmp_path / name
+    if content is not None:
+        p.write_bytes(content)
+    r = runner.invoke(app, ["certify", str(p)])
+    assert r.exit_code == 2, r.output
+    assert pattern in " ".join(r.output.split()), r.output
+    assert "continue" not in r.output and len(r.output.strip().splitlines()) == 1

@@ -336,12 +336,14 @@ def print_analysis(an, exp, show_stiffness: bool = True) -> None:
 
 
 def _is_result_file(path: Path) -> bool:
-    """An HDF5 file (by its signature; a missing file by its suffix .h5 / .hdf5)."""
+    """An HDF5 file (by its signature) or a file named .h5 / .hdf5 (whose reader then says what is wrong with it)."""
     try:
         with open(path, "rb") as fh:
-            return fh.read(8) == b"\x89HDF\r\n\x1a\n"
+            if fh.read(8) == b"\x89HDF\r\n\x1a\n":
+                return True
     except OSError:
-        return path.suffix.lower() in (".h5", ".hdf5")
+        pass
+    return path.suffix.lower() in (".h5", ".hdf5")
 
 
 def certify(
@@ -363,6 +365,10 @@ def certify(
     numbers as null)."""
     from ilcrun.config import load_config
 
+    if config.suffix.lower() == ".csv" and not _is_result_file(config):
+        fail(IlcrunError(f"{config}: a CSV file; certify takes an experiment YAML file or the result file (.h5) of "
+                         "one `ilcrun run`"), 2)
+        return
     if _is_result_file(config):
         if set_:
             fail(IlcrunError(f"{config}: --set does not apply to a result file (the run's stored config is "

@@ -38,8 +38,9 @@ def default_continue_path(path: str | Path) -> Path:
     return p.with_name(f"{p.stem}.continued.h5")
 
 
-def _check_source(path: Path, n: int, max_work: float | None = None) -> int:
-    """The number J of stored learning trials of a finished, non-diverged run file; else one ContinueError line."""
+def _check_source(path: Path, n: int, max_work: float | None = None, command: str = "continue") -> int:
+    """The number J of stored learning trials of a finished, non-diverged run file; else one ContinueError line
+    naming ``command`` (continue, certify)."""
     from ilcrun.results.readers import ResultFileError, RunFile
 
     if isinstance(n, bool) or not isinstance(n, int) or n <= 0:
@@ -47,7 +48,7 @@ def _check_source(path: Path, n: int, max_work: float | None = None) -> int:
     try:
         run = RunFile(path)
     except ResultFileError as exc:
-        raise ContinueError(f"{exc}; continue needs the result file of one `ilcrun run`") from None
+        raise ContinueError(f"{exc}; {command} needs the result file of one `ilcrun run`") from None
     with run:
         status, message = run.status, run.message
         keys = run.trial_keys()
@@ -59,7 +60,7 @@ def _check_source(path: Path, n: int, max_work: float | None = None) -> int:
         raise ContinueError(f"{path}: status = diverged{where}: {message or 'the run diverged'}; a diverged run has "
                             "no state to continue from")
     if status != N.STATUS_COMPLETE:
-        raise ContinueError(f"{path}: status = {status!r}{': ' + message if message else ''}; continue needs a "
+        raise ContinueError(f"{path}: status = {status!r}{': ' + message if message else ''}; {command} needs a "
                             "finished run (status complete); finish an interrupted one with `ilcrun run CONFIG "
                             "--resume`")
     if keys != [N.trial_name(j) for j in range(len(keys))] or not keys:
@@ -151,7 +152,7 @@ def certify_stored(path: str | Path, tolerance: float | None = None):
     from ilcrun.results import RunFile
 
     path = Path(path)
-    J = _check_source(path, 1)
+    J = _check_source(path, 1, command="certify")
     with tempfile.TemporaryDirectory(prefix="ilcrun-certify-") as tmp:
         exp = stored_experiment(path, Path(tmp))
         problem = exp.problem
