@@ -242,3 +242,16 @@ def test_certify_of_the_soft_arm_names_the_D_crossing():
     assert r.exit_code == 1, r.output
     probs = [ln for ln in r.output.splitlines() if ln.startswith("problem: ")]
     assert probs and "det D(x) = 0" in probs[0] and "t = 2.48 s" in probs[0]
+
+
+def test_state_feedback_reaches_whatever_pd_reaches():
+    """A pd gain is a state gain, K_s = [Kp S^T, Kd S^T] (ilcrun.law.feedback.pd_gain): where a pd within kappa
+    stabilises the user's three-link arm, the state kind is not reported as having no gain within kappa (its LQR
+    designs with Q = I all exceed kappa there)."""
+    d = _problem(USER3, "controller.gain_rule=paper").diagnosis()
+    pd, state = d.kinds["pd"], d.kinds["state"]
+    assert pd.final
+    assert state.final and state.min_distance <= pd.min_distance + 1e-12
+    assert (not pd.path) or state.path
+    line = next(x for x in d.lines if x.startswith("feedback state"))
+    assert "no gain within kappa" not in line and "kp S^T" in line, line

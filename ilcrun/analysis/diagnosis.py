@@ -245,6 +245,11 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
             kinds[name] = fn()
         except (np.linalg.LinAlgError, ValueError):  # D exactly singular at a path point: the kind is not judged
             continue
+    pd_v, st_v = kinds.get("pd"), kinds.get("state")
+    if pd_v is not None and st_v is not None and ((pd_v.path and not st_v.path) or (pd_v.final and not st_v.final)):
+        # a pd gain is a state gain K_s = [Kp S^T, Kd S^T] (ilcrun.law.feedback.pd_gain): state reaches what pd does
+        kinds["state"] = replace(pd_v, kind="state", gain=f"K_s = [kp S^T, kd S^T] with {pd_v.gain}",
+                                 min_distance=min(pd_v.min_distance, st_v.min_distance))
     for kv in kinds.values():  # the first failing point of the subsample -> one past the last good point of the path
         kv.reach = 0 if kv.reach == 0 else P if kv.reach >= len(sub) else int(sub[kv.reach - 1]) + 1
     configured_gain = None
