@@ -345,3 +345,27 @@ def test_certify_of_something_that_is_no_config_or_run_file_says_what_it_takes(t
     assert r.exit_code == 2, r.output
     assert pattern in " ".join(r.output.split()), r.output
     assert "continue" not in r.output and len(r.output.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("status, message, pattern, absent", [
+    ("incomplete", "RelativeDegreeError: iteration 4: relative degree lost", "stopped on a failed trial", "--resume"),
+    ("incomplete", "", "--resume", None),
+    ("diverged", "diverged in iteration 1", "a diverged run has no trial to certify about", "continue"),
+])
+def test_certify_of_a_run_that_did_not_finish_says_why_in_certify_terms(short_run, tmp_path, status, message,
+                                                                        pattern, absent):
+    """A run that failed (relative degree lost) is not told to --resume (that repeats the failure); an interrupted
+    one is; a diverged one is named in certify's terms, not continue's."""
+    import h5py
+
+    from ilcrun.results import names as N
+
+    p = tmp_path / "run.h5"
+    shutil.copyfile(short_run, p)
+    with h5py.File(p, "a") as f:
+        f.attrs[N.ATTR_STATUS] = status
+        f.attrs[N.ATTR_MESSAGE] = message
+    r = runner.invoke(app, ["certify", str(p)])
+    assert r.exit_code == 2, r.output
+    out = " ".join(r.output.split())
+    assert pattern in out and (absent is None or absent not in out), out

@@ -57,12 +57,15 @@ def _check_source(path: Path, n: int, max_work: float | None = None, command: st
         diverged = run.diverged_trials()
     if status == N.STATUS_DIVERGED or diverged:
         where = f" (trial {diverged[0]})" if diverged else ""
+        what = "state to continue from" if command == "continue" else f"trial to {command} about"
         raise ContinueError(f"{path}: status = diverged{where}: {message or 'the run diverged'}; a diverged run has "
-                            "no state to continue from")
+                            f"no {what}")
     if status != N.STATUS_COMPLETE:
+        failed = bool(message) and "interrupt" not in message.lower()  # a failed trial (relative degree lost, ...)
+        hint = ("; it stopped on a failed trial (its message above), which resuming the run would repeat: change "
+                "the config" if failed else "; finish an interrupted one with `ilcrun run CONFIG --resume`")
         raise ContinueError(f"{path}: status = {status!r}{': ' + message if message else ''}; {command} needs a "
-                            "finished run (status complete); finish an interrupted one with `ilcrun run CONFIG "
-                            "--resume`")
+                            f"finished run (status complete){hint}")
     if keys != [N.trial_name(j) for j in range(len(keys))] or not keys:
         raise ContinueError(f"{path}: /iterations holds {', '.join(keys) or 'no trials'}; expected 0000 .. "
                             f"{N.trial_name(max(len(keys), 1) - 1)} without gaps")
