@@ -334,3 +334,14 @@ def test_gains_of_another_feedback_kind_are_refused(kind, extra, field):
     naming the field and the kind it belongs to, not silently ignored."""
     with pytest.raises(ConfigError, match=rf"controller\.feedback\.{field} = .*kind = '{kind}'"):
         problem_of(soft_raw(kind=kind, **extra))
+
+
+def test_an_lqr_weight_without_a_finite_riccati_solution_is_one_line_without_warnings():
+    """q = 1e300: scipy's Riccati solver fails (after a RuntimeWarning of its own): one ConfigError line, no warning
+    printed above it."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ConfigError, match="controller.feedback.lqr: the Riccati equation"):
+            problem_of(soft_raw(kind="state", lqr={"q": 1e300}))

@@ -144,8 +144,12 @@ def lqr_gain(A: np.ndarray, B: np.ndarray, q, r) -> np.ndarray:
     nx, m = B.shape
     Q = np.diag(_per(q, nx, "controller.feedback.lqr.q"))
     R = np.diag(_per(r, m, "controller.feedback.lqr.r", positive=True))
+    import warnings
+
     try:
-        P = linalg.solve_continuous_are(A, B, Q, R)
+        with warnings.catch_warnings(), np.errstate(all="ignore"):  # absurd weights: the error below says it once
+            warnings.simplefilter("ignore", RuntimeWarning)
+            P = linalg.solve_continuous_are(A, B, Q, R)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise ConfigError(f"controller.feedback.lqr: the Riccati equation at the final equilibrium has no stabilising "
                           f"solution ({' '.join(str(exc).split())[:120]}); the final pose may not be stabilisable "
