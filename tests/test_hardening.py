@@ -638,7 +638,9 @@ def test_an_overflowing_reference_is_one_line_in_a_real_process(tmp_path):
 def test_disk_full_in_a_sweep_is_one_line_and_keeps_the_finished_points(tmp_path):
     """ENOSPC injected into the second point's write (a real process: the failed file is never closed, the process
     ends at once): one line, exit 1, the first point readable in the kept file."""
-    write(tmp_path)
+    raw = tiny_raw()
+    raw["safety"] = {"enabled": False}  # about the disk, not the envelope: a point of this fast tiny motion passes 200 rad/s
+    write(tmp_path, raw)
     (tmp_path / "sw.yaml").write_text("base: exp.yaml\naxes:\n  controller.epsilon: [0.3, 0.5, 0.7]\n")
     code = ("import errno, sys, ilcrun.sweep as sw\n"
             "real = sw.SweepWriter._row\n"
