@@ -133,18 +133,19 @@ def register(app: typer.Typer) -> None:
 
         from ilcrun.cli.verdicts import print_diagnosis
 
-        diag = _start_diagnosis(lc)  # the configured problem's diagnosis: context now, the cause if tuning fails
-        if not quiet:
-            print_diagnosis(diag, context=False)
-        progress = task_progress(quiet)  # the name printed as it is (no markup)
-        task = progress.add_task(f"tune {escape(lc.name)}: feedback (stability at the final equilibrium)", total=None)
-
         def on_progress(stage: str, done: int, total: int) -> None:
             progress.update(
                 task, description=f"tune {escape(lc.name)}: {escape(stage)}", completed=done, total=total or None
             )
 
-        try:
+        diag = None
+        try:  # from the diagnosis on: an interrupt there is the same as one in the search
+            diag = _start_diagnosis(lc)  # the configured problem's diagnosis: context now, the cause if tuning fails
+            if not quiet:
+                print_diagnosis(diag, context=False)
+            progress = task_progress(quiet)  # the name printed as it is (no markup)
+            task = progress.add_task(f"tune {escape(lc.name)}: feedback (stability at the final equilibrium)",
+                                     total=None)
             with progress:
                 res = do_tune(lc, budget=budget, threads=workers, progress=on_progress)
         except KeyboardInterrupt as stop:
