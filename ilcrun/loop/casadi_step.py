@@ -95,9 +95,12 @@ def signals_held() -> Iterator[list[int]]:
 def _call(f, args) -> list[np.ndarray]:
     """Evaluate a CasADi function on numpy arrays, with SIGINT and SIGTERM held during the call
     (:func:`signals_held`; one call is one trial of the lanes, a fraction of a second)."""
-    with signals_held():
+    with signals_held():  # the conversions too: a KeyboardInterrupt raised inside CasADi's SWIG code is lost there
         res = f.call([ca.DM(np.ascontiguousarray(a, dtype=float)) if np.ndim(a) else ca.DM(float(a)) for a in args])
-    return [r.full() for r in res]
+        out = [r.full() for r in res]
+    if any(o is None for o in out):  # CasADi returned no value without raising: never go on with it
+        raise RuntimeError(f"CasADi function {f.name()} returned no output")
+    return out
 
 
 _HELD = (signal.SIGINT, signal.SIGTERM)
