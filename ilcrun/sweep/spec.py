@@ -313,6 +313,14 @@ def load_sweep_spec(path: str | Path, build: bool = True, max_work: float | None
                 key = str(resolve_reference_path(src["path"], lc.base_dir))
                 sw.files.setdefault(f"reference.path={key}", (src["sha256"], src["bytes"], key))
                 sw.reference_files.setdefault(key, src["sha256"])
+        elif lc.config.reference.kind == "file":  # a point not built (finished, --resume): its file still counts
+            from ilcrun.reference.base import resolve_reference_path
+
+            key = str(resolve_reference_path(lc.config.reference.path, lc.base_dir))  # type: ignore[union-attr]
+            try:
+                sw.reference_files.setdefault(key, hashlib.sha256(Path(key).read_bytes()).hexdigest())
+            except OSError:
+                pass  # unreadable: the resume check then sees a change, and says so
         sw.points.append(pt)
         if on_validated is not None:
             on_validated(i + 1, n_points)
