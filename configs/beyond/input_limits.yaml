@@ -1,8 +1,9 @@
 # Binding input limits (issue 22's acceptance): the shipped two-link arm of configs/two_link.yaml moved to pi/2 in
-# 1.5 s instead of 3 s, with the shoulder's input limited to 2.32 N m, about 1 % above the static input that holds
-# the final pose (the moving arm needs more: the limit binds while it rises). robot.effort_limits saturates the
+# 1.5 s instead of 3 s, with the shoulder's input limited to 2.32 N m, just above the static input that holds the
+# final pose (the moving arm needs more: the limit binds while it rises). robot.effort_limits saturates the
 # plant's input in every trial and is the safety envelope's input bound; the `constrained` rule keeps the learned
-# feedforward inside it. The static inputs along the path: `ilcrun info configs/beyond/input_limits.yaml`; measured
+# feedforward inside it. The static inputs along the path: `ilcrun info configs/beyond/input_limits.yaml`; the certificate:
+# `ilcrun certify configs/beyond/input_limits.yaml`; measured
 # (tune, certify and run of the tuned file): `python benchmarks/beyond_acceptance.py` ->
 # benchmarks/results/beyond_acceptance.json. The controller section is configs/two_link.yaml's, only the starting
 # point of `ilcrun tune`.
