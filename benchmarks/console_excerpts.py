@@ -33,7 +33,8 @@ CFG = "configs/two_link.yaml"
 FILES = {"README.md": ("certify", "run-short"), "docs/tutorials/first-run.md": ("certify", "run"),
          "docs/how-to/real-arm.md": ("learn",)}
 LEARN = ["learn", "arm.yaml", "trial_0.csv", "--trial", "0", "-o", "w1.csv", "--certify"]
-WALL = re.compile(r"\d+(\.\d+)? s\b")  # a wall time in a table title or the wrote line
+WALL = re.compile(r"(?<=iterations, )\d+(\.\d+)? s\b|(?<=wall )\d+(\.\d+)? s\b")  # the table title's, the wrote line's
+TIME = re.compile(r"\d+(\.\d+)? s\b")  # any time (on a line with a round-off number: where its maximum lies)
 ROUNDOFF = re.compile(r"\b\d(\.\d+)?e-(1[3-9]|[2-9]\d|\d{3})\b")  # a round-off-sized number: differs between machines
 MASKED = {"certify", "run-short", "run"}  # the blocks with wall times
 
@@ -96,7 +97,7 @@ def outputs() -> dict[str, str]:
 
 def _roundoff(text: str) -> str:
     """Round-off-sized numbers as '<1e-12', and on their lines the times too (where a round-off maximum lies)."""
-    return "\n".join(WALL.sub("… s", ROUNDOFF.sub("<1e-12", ln)) if ROUNDOFF.search(ln) else ln
+    return "\n".join(TIME.sub("… s", ROUNDOFF.sub("<1e-12", ln)) if ROUNDOFF.search(ln) else ln
                       for ln in text.splitlines())
 
 
