@@ -146,6 +146,15 @@ class PinocchioDynamics:
         return minverse(model, data, q)
 
 
+def _narrowed(keep, K, cd, pd, lanes):
+    """The lane constants, the controller's and the plant's dynamics and the lanes of the lanes still running
+    (``keep``: a mask over the current ones); dynamics shared by plant and controller stay shared."""
+    shared_dyn = pd is cd
+    K, cd = K.take(keep), cd.take(keep)
+    pd = cd if shared_dyn else pd.take(keep)
+    return K, cd, pd, [l for l, kp in zip(lanes, keep) if kp]
+
+
 class PinocchioTrials:
     """Trials of a :class:`ilcrun.loop.closed_loop.ClosedLoop` on its Pinocchio step (:meth:`ClosedLoop.step`, the
     numpy transcription of the module docstring of :mod:`ilcrun.loop.closed_loop`): sample by sample, every alive
@@ -233,10 +242,7 @@ class PinocchioTrials:
                 alive, X, y2p, full = alive[keep], X[keep], y2p[keep], False
                 if not len(alive):
                     break
-                shared_dyn = pd is cd
-                K, cd = K.take(keep), cd.take(keep)
-                pd = cd if shared_dyn else pd.take(keep)
-                lanes = [l for l, kp in zip(lanes, keep) if kp]
+                K, cd, pd, lanes = _narrowed(keep, K, cd, pd, lanes)
                 xb = bound(K)
                 xb2 = xb * xb
             te = None
@@ -273,10 +279,7 @@ class PinocchioTrials:
                 alive, full = alive[keep], False
                 if not len(alive):
                     break
-                shared_dyn = pd is cd
-                K, cd = K.take(keep), cd.take(keep)
-                pd = cd if shared_dyn else pd.take(keep)
-                lanes = [l for l, kp in zip(lanes, keep) if kp]
+                K, cd, pd, lanes = _narrowed(keep, K, cd, pd, lanes)
                 xb = bound(K)
                 xb2 = xb * xb
                 rec.append(sub)

@@ -192,6 +192,20 @@ def _feedback_candidates(lc: LoadedConfig, kappa: float, searched: list[str]) ->
     return out
 
 
+def _ticker(progress):
+    """``tick_for(stage, total)``: a counter of stage ``stage`` that reports ``(stage, done, total)`` to ``progress``
+    (or nothing when it is None) each time it is called with the number of units just finished."""
+    def tick_for(stage, total):
+        done = [0]
+
+        def tick(k):
+            done[0] += k
+            if progress:
+                progress(stage, done[0], total)
+        return tick
+    return tick_for
+
+
 def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, budget: float = 300.0,
          threads: int = 1, progress: Callable[[str, int, int], None] | None = None,
          max_candidates: int | None = None) -> TuneResult:
@@ -241,14 +255,7 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
     runs = paper.runs if paper is not None else 0
     start = paper.start if paper is not None else None
 
-    def tick_for(stage, total):
-        done = [0]
-
-        def tick(k):
-            done[0] += k
-            if progress:
-                progress(stage, done[0], total)
-        return tick
+    tick_for = _ticker(progress)
     try:
         chosen, pool, n = fam.family_search(lc, facts, t0, budget, threads, tick_for, searched, max_candidates)
     except TuneError as exc:
@@ -306,14 +313,7 @@ def _paper_tune(lc: LoadedConfig, t0: float, budget: float, threads: int,
     cutoffs = [c for c in CUTOFFS if c is None or (c < 0.9 * ny and samples > 9)]
     runs = 0
 
-    def tick_for(stage, total):
-        done = [0]
-
-        def tick(k):
-            done[0] += k
-            if progress:
-                progress(stage, done[0], total)
-        return tick
+    tick_for = _ticker(progress)
 
     def over() -> bool:
         return time.perf_counter() - t0 > budget
