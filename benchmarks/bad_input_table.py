@@ -112,6 +112,9 @@ CASES = [
     ("--set", "`--set controller.epsilon=2`", dict(args=["--set", "controller.epsilon=2"])),
     ("--set", "`--set robot.actuated=[wrist]`", dict(args=["--set", "robot.actuated=[wrist]"])),
     ("result file", "`-o exp.yaml` (exists, no `--force`)", dict(args=["-o", "exp.yaml"])),
+    ("result file", "`-o exp.yaml --force` (the config being run)", dict(args=["-o", "exp.yaml", "--force"])),
+    ("result file", "`-o fifo.yaml --force` (a FIFO; also symlinks, devices such as `/dev/null`, sockets)",
+     dict(fifo=True, args=["-o", "fifo.yaml", "--force"])),
     ("result file", "`-o exp.yaml/r.h5` (the folder is a file)", dict(args=["-o", "exp.yaml/r.h5"])),
 ]
 
@@ -378,7 +381,7 @@ def run_case(case, good: dict[str, Path] | None = None) -> tuple[str, str, int, 
         finally:
             if mounted is not None:
                 subprocess.run(["umount", str(mounted)], check=False)
-        err = p.stderr.strip().replace(str(d) + "/", "").replace(str(d), ".")
+        err = p.stderr.strip().replace(str(d) + "/", "").replace(str(d), ".").replace(str(ROOT), "<checkout>")
         err = re.sub(r"\.(\w+\.h5)\.\d+\.tmp", r".\1.<pid>.tmp", err)
         left = [x for x in ("out.h5", "exp.yaml/s.h5") if (d / x).exists()]
         ok = (p.returncode == how.get("expect", 2) and len(err.splitlines()) == 1 and p.stdout == ""

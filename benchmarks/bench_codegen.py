@@ -91,7 +91,12 @@ def bench(tmp: Path, arm: str, label: str, extra: list[str]) -> dict:
     tag = f"{arm}_{len(list(tmp.iterdir()))}"
     run, csv, folder = tmp / f"{tag}.h5", tmp / f"{tag}.csv", tmp / f"{tag}_c"
     set_args = [a for s in sets for a in ("--set", s)]
-    ilcrun("run", cfg, "-o", run, "-q", *set_args)
+    proc = subprocess.run([sys.executable, "-m", "ilcrun", "run", str(cfg), "-o", str(run), "-q", *set_args],
+                          capture_output=True, text=True, env=ENV)
+    # the pd case's 2 N m is below the 2.27 N m that holds y_f: run writes the trials and exits 1 on that verdict
+    if not (proc.returncode == 0 or (proc.returncode == 1 and "no law can hold the target" in proc.stderr
+                                     and run.is_file())):
+        raise RuntimeError(f"ilcrun run {cfg}: exit {proc.returncode}: {proc.stderr.strip()}")
     ilcrun("export", run, "--trial", "1", "-o", csv, "-q")
     t0 = time.perf_counter()
     ilcrun("codegen", run, "--trial", "1", "-o", folder, "-q")

@@ -13,6 +13,7 @@ Measures, best of ``BENCH_REPEAT`` (default 3) passes each:
   (3) the floor: the ABA evaluations of the run's rollouts (4 ABA per RK4 step + one computeMinverse per sample,
       counted as ABA-equivalents) in one ``pinocchio.abaInParallel`` call on random states (1 thread), in the same
       run, and the ratio of the whole command to it (the issue's target: at most 3x).
+Every command runs with ilcrun's byte code compiled first (``compileall``), as after ``pip install``.
 Writes benchmarks/results/fixed_costs.json (rendered on the docs' benchmarks page).
 
     python benchmarks/bench_fixed_costs.py
@@ -33,64 +34,104 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 CFG = ROOT / "configs" / "two_link.yaml"
 REPEAT = int(os.environ.get("BENCH_REPEAT", "3"))
-ENV = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+# what a user's process sees: the package's byte code compiled (pip writes it at install; a checkout writes it on the
+# first import unless PYTHONDONTWRITEBYTECODE is set, as it may be in a development shell), so no command pays for it
+ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+ENV["PYTHONPATH"] = str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")
 
-# The phases of `ilcrun run`, timed in a fresh interpreter (printed as one JSON line).
-_PHASES = r'''
+# The phases of `ilcrun run`, timed in a fresh interpreter (printed as one JSON line). Start-up imports exactly what
+# the command imports before it builds the experiment (the CLI, then the modules ilcrun.cli.run imports in its
+# function); a package imported later (lazily, by the phase that needs it) is paid inside that phase. Phases are
+# timed exclusively (a phase called inside another is subtracted from it); "rollouts" is what record() spent outside
+# every other phase.
+_PHASES = r"""
 import json, sys, time
 T0 = time.perf_counter()
-marks = {}
-def timed_import(name):
-    t = time.perf_counter(); __import__(name); marks["import " + name] = time.perf_counter() - t
-for name in ("typer", "pydantic", "numpy", "h5py", "pinocchio", "casadi", "scipy.optimize", "scipy.sparse.linalg",
-             "scipy.signal"):
-    timed_import(name)
-t = time.perf_counter()
-import ilcrun.cli, ilcrun.config, ilcrun.experiment.experiment, ilcrun.experiment.record, ilcrun.results
-import ilcrun.analysis.run
-marks["import ilcrun (the rest)"] = time.perf_counter() - t
-startup = time.perf_counter() - T0
-startup_cpu = time.process_time()
+import ilcrun.cli.app
 from ilcrun.config import load_config
 from ilcrun.experiment.experiment import Experiment
 from ilcrun.experiment.record import record
 from ilcrun.results import ResultWriter
-import ilcrun.analysis.run as an_mod
+startup = time.perf_counter() - T0
+startup_cpu = time.process_time()
 
-acc = {"writing": 0.0, "learning updates": 0.0, "analysis": 0.0}
-cpu = {k: 0.0 for k in acc}
-def wrap(owner, name, key):
-    real = getattr(owner, name)
+acc, cpu, stack = {}, {}, []
+def timed(real, key):
     def w(*a, **k):
-        t, c = time.perf_counter(), time.process_time()
+        stack.append([time.perf_counter(), time.process_time(), 0.0, 0.0])
         try:
             return real(*a, **k)
         finally:
-            acc[key] += time.perf_counter() - t
-            cpu[key] += time.process_time() - c
-    setattr(owner, name, w)
+            t0, c0, ct, cc = stack.pop()
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
+            acc[key] = acc.get(key, 0.0) + dt - ct
+            cpu[key] = cpu.get(key, 0.0) + dc - cc
+            if stack:
+                stack[-1][2] += dt
+                stack[-1][3] += dc
+    return w
 
-c0 = time.process_time()
-t = time.perf_counter(); loaded = load_config(sys.argv[1]); t_cfg = time.perf_counter() - t
-t = time.perf_counter(); exp = Experiment(loaded); t_build = time.perf_counter() - t
-c_build = time.process_time() - c0
+def patch(module, name, key):
+    # the function replaced everywhere it was imported by name, so every caller goes through the timer
+    import importlib
+    real = getattr(importlib.import_module(module), name)
+    w = timed(real, key)
+    for m in list(sys.modules.values()):
+        if getattr(m, name, None) is real:
+            setattr(m, name, w)
+
+import ilcrun.analysis.certificate, ilcrun.analysis.diagnosis, ilcrun.analysis.stability, ilcrun.analysis.run
+patch("ilcrun.analysis.diagnosis", "diagnose", "diagnosis")
+patch("ilcrun.analysis.stability", "analyze", "stability report")
+patch("ilcrun.analysis.stability", "path_stiffness", "stiffness along the path")
+patch("ilcrun.analysis.certificate", "certify", "certificate")
+patch("ilcrun.analysis.run", "analyze_run", "analysis (rest)")
+loaded = timed(load_config, "config validation")(sys.argv[1])
+exp = timed(Experiment, "build")(loaded)
 writer = ResultWriter(__import__("pathlib").Path(sys.argv[2]), force=True)
 for name in ("write_header", "on_rollout", "write_analysis", "finish"):
-    wrap(writer, name, "writing")
-wrap(exp, "next_feedforward", "learning updates")
-wrap(an_mod, "analyze_run", "analysis")
+    setattr(writer, name, timed(getattr(writer, name), "writing"))
+exp.next_feedforward = timed(exp.next_feedforward, "learning updates")
+before, before_cpu = dict(acc), dict(cpu)
 t = time.perf_counter(); c = time.process_time(); rec = record(exp, writer); t_rec = time.perf_counter() - t
 c_rec = time.process_time() - c
+inside = sum(acc.values()) - sum(before.values())
+inside_cpu = sum(cpu.values()) - sum(before_cpu.values())
+acc["rollouts"], cpu["rollouts"] = t_rec - inside, c_rec - inside_cpu
 n_roll = len(rec.result.iterations) + (rec.result.evaluation is not None)
-rollouts = t_rec - sum(acc.values())
-print("PHASES " + json.dumps({"startup_imports_s": startup, "imports_s": marks, "config_s": t_cfg,
-                              "build_s": t_build, "rollouts_s": rollouts, **{k.replace(" ", "_") + "_s": v
-                                                                            for k, v in acc.items()},
-                              "record_s": t_rec, "n_rollouts": n_roll, "steps": exp.N - 1, "samples": exp.N,
-                              "cpu_s": {"startup_imports": startup_cpu, "config_and_build": c_build,
-                                        "rollouts": c_rec - sum(cpu.values()),
-                                        **{k.replace(" ", "_"): v for k, v in cpu.items()}}}))
-'''
+print("PHASES " + json.dumps({"startup_imports_s": startup, "startup_imports_cpu_s": startup_cpu, "phases_s": acc,
+                              "phases_cpu_s": cpu, "record_s": t_rec, "n_rollouts": n_roll, "steps": exp.N - 1,
+                              "samples": exp.N}))
+"""
+
+# The groups of modules whose import `python -X importtime` times inside the command itself: each module's own
+# (self) time counts in the group of the longest prefix it starts with (scipy's submodules are groups of their own;
+# scipy._lib, imported by all of them, is one too).
+_GROUPS = ("typer", "click", "rich", "pydantic", "pydantic_core", "yaml", "numpy", "h5py", "pinocchio", "casadi",
+           "scipy", "scipy._lib", "scipy.linalg", "scipy.sparse", "scipy.optimize", "scipy.signal", "scipy.stats",
+           "scipy.special", "scipy.interpolate", "scipy.fft", "scipy.ndimage", "matplotlib", "dask", "ilcrun")
+
+
+def import_breakdown(args: list[str], cwd: Path) -> dict:
+    """The command's imports by ``-X importtime``: the total [s] (top-level imports' cumulative times), and per
+    group of :data:`_GROUPS` the sum of its modules' self times [s] (everything else under "other")."""
+    p = subprocess.run([sys.executable, "-X", "importtime", *args], capture_output=True, text=True, env=ENV,
+                       cwd=cwd)
+    groups: dict[str, float] = {}
+    total = 0.0
+    for ln in p.stderr.splitlines():
+        if not ln.startswith("import time:") or "self [us]" in ln:
+            continue
+        self_us, cum_us, mod = ln[len("import time:"):].split("|")
+        depth = (len(mod) - len(mod.lstrip(" ")) - 1) // 2
+        mod = mod.strip()
+        if depth == 0:
+            total += int(cum_us) / 1e6
+        hit = [g for g in _GROUPS if mod == g or mod.startswith(g + ".")]
+        key = max(hit, key=len) if hit else "other"
+        groups[key] = groups.get(key, 0.0) + int(self_us) / 1e6
+    return {"imports_total_s": total, "self_s_by_group": dict(sorted(groups.items(), key=lambda kv: -kv[1])),
+            "exit": p.returncode}
 
 
 def best(fn, repeat=REPEAT, cpu: list | None = None):
@@ -114,11 +155,13 @@ def proc(args: list[str], cwd: Path | None = None) -> subprocess.CompletedProces
 
 def main() -> None:
     py = sys.executable
+    subprocess.run([py, "-m", "compileall", "-q", str(ROOT / "ilcrun")], check=True, env=ENV)
     res: dict = {"machine": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
                  "repeat": REPEAT, "config": "configs/two_link.yaml", "load_average_start": list(os.getloadavg())}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         (tmp / "bad.yaml").write_text("robot:\n  urdf: two_link.urdf\nhorizon: 1.0\n")
+        (tmp / "badsweep.yaml").write_text("base: bad.yaml\naxes:\n  controller.epsilon: [0.1, 0.2]\n")
         wall: dict = {}
         cases = {
             "python -c pass": [py, "-c", "pass"],
@@ -128,6 +171,7 @@ def main() -> None:
             "ilcrun run BAD.yaml (a required field missing)": [py, "-m", "ilcrun", "run", "bad.yaml"],
             "ilcrun run MISSING.yaml": [py, "-m", "ilcrun", "run", "missing.yaml"],
             "ilcrun certify BAD.yaml": [py, "-m", "ilcrun", "certify", "bad.yaml"],
+            "ilcrun sweep BAD.yaml (its base config lacks a field)": [py, "-m", "ilcrun", "sweep", "badsweep.yaml"],
             "ilcrun continue MISSING.h5 -n 2": [py, "-m", "ilcrun", "continue", "missing.h5", "-n", "2"],
             "ilcrun run configs/two_link.yaml": [py, "-m", "ilcrun", "run", str(CFG), "-o", str(tmp / "r.h5"),
                                                  "--force", "-q"],
@@ -147,8 +191,11 @@ def main() -> None:
             if line is None:
                 raise SystemExit(p.stderr)
             passes.append(json.loads(line[len("PHASES "):]))
-        ph = min(passes, key=lambda x: x["startup_imports_s"] + x["config_s"] + x["build_s"] + x["record_s"])
+        ph = min(passes, key=lambda x: x["startup_imports_s"] + sum(x["phases_s"].values()))
         res["breakdown"] = ph
+        imports = import_breakdown(["-m", "ilcrun", "run", str(CFG), "-o", str(tmp / "imp.h5"), "--force", "-q"],
+                                   cwd=tmp)
+        res["imports"] = imports
         res["breakdown_passes"] = passes
 
         # (4) a resumed sweep against the work it has left: 10 points of the paper's case (horizon 4 s, 3 trials +
@@ -217,7 +264,7 @@ def main() -> None:
                         "threads": 1}
     run_wall = wall["ilcrun run configs/two_link.yaml"]["best_s"]
     res["ratio_run_over_floor"] = run_wall / floor
-    res["ratio_rollouts_over_floor"] = ph["rollouts_s"] / floor
+    res["ratio_rollouts_over_floor"] = ph["phases_s"]["rollouts"] / floor
     res["target_ratio"] = 3.0
     res["load_average_end"] = list(os.getloadavg())
     bad = [k for k in wall if wall[k]["exit"] == 2]
@@ -232,12 +279,9 @@ def main() -> None:
         "ilcrun run configs/two_link.yaml [s]": run_wall,
         "ilcrun certify configs/two_link.yaml [s]": wall["ilcrun certify configs/two_link.yaml"]["best_s"],
         "run: start-up imports (after the interpreter) [s]": ph["startup_imports_s"],
-        "run: config validation [s]": ph["config_s"],
-        "run: build (URDF, kappa rule, quasi-static guess) [s]": ph["build_s"],
-        "run: rollouts [s]": ph["rollouts_s"],
-        "run: learning updates (rule, Q-filter) [s]": ph["learning_updates_s"],
-        "run: analysis (stability report, certificate) [s]": ph["analysis_s"],
-        "run: writing (header, trial pieces, assembly, placement) [s]": ph["writing_s"],
+        **{f"run: {k} [s]": v for k, v in ph["phases_s"].items()},
+        "run: imports in all, by -X importtime [s]": imports["imports_total_s"],
+        **{f"run: imports of {k} (self times) [s]": v for k, v in imports["self_s_by_group"].items() if v >= 0.005},
         "ABA floor of the run's rollouts, 1 thread [s]": floor,
         "run / ABA floor (target 3)": res["ratio_run_over_floor"],
         "rollouts / ABA floor": res["ratio_rollouts_over_floor"],

@@ -65,7 +65,7 @@ def main() -> None:
     t_run, res = best_of(exp.run, repeat=3)
     from ilcrun.analysis.run import analyze_run
 
-    t_an, _ = best_of(lambda: analyze_run(exp, res), repeat=3)
+    t_an, _ = best_of(lambda: analyze_run(exp.problem, res, rule=exp.rule), repeat=3)
     results.update(build_s=t_build, analysis_s=t_an)
     n_roll = len(res.iterations) + (res.evaluation is not None)
     steps = exp.N - 1

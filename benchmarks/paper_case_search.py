@@ -99,7 +99,7 @@ def evaluate(point: dict) -> dict:
             out["final_dev"] = float(abs(res.evaluation.y[-1, 0, 0] - exp.y_d[-1, 0, 0]))
         else:
             out["recovery_s"], out["final_dev"] = float("inf"), float("inf")
-        an = analyze_run(exp, res)
+        an = analyze_run(exp.problem, res, rule=exp.rule)
         rep = an.stability
         if an.certificate is not None:
             c = an.certificate

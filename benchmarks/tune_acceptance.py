@@ -177,7 +177,7 @@ def main() -> None:
         res = exp.run()
         from ilcrun.analysis.run import analyze_run
 
-        an = analyze_run(exp, res)
+        an = analyze_run(exp.problem, res, rule=exp.rule)
         rec, dev = recovery(res.evaluation, exp.y_d[-1, 0, 0])
         row.update(claims={"rms_after_10": float(res.rms[-1]), "stable_closed": bool(an.stability.stable_closed),
                            "stiffness_distance": float(an.stability.stiffness_distance), "recovery_s": rec,

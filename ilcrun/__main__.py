@@ -1,5 +1,5 @@
-"""`python -m ilcrun ...` runs the CLI."""
+"""`python -m ilcrun ...` runs the CLI (through :mod:`ilcrun._entry`: an interrupt during the imports is one line)."""
 
-from ilcrun.cli import main_process
+from ilcrun._entry import main
 
-main_process()
+main()

@@ -12,7 +12,6 @@ a tenth of them; a test asks for its count with :func:`examples`.
 
 from __future__ import annotations
 
-import copy
 import os
 from pathlib import Path
 
@@ -30,6 +29,36 @@ PAPER = dict(m=0.55, J=0.01, l=0.089, a=0.085, g=9.81)
 FILE_TIERS: dict[str, str] = {}
 # a test that uses one of these fixtures is of that tier
 FIXTURE_TIERS = {"forker": "faults", "cluster": "dask"}
+
+
+_PROBE_HEAD = """
+import json, runpy, sys
+sys.argv = ["ilcrun"] + sys.argv[1:]
+code = 0
+try:
+    runpy.run_module("ilcrun", run_name="__main__")
+except SystemExit as exc:
+    code = exc.code
+"""
+
+
+def cli_probe(args: list[str], cwd: Path, report: str, env: dict | None = None, timeout: float = 600):
+    """Run ``ilcrun ARGS`` as ``python -m ilcrun`` does, in a fresh interpreter in ``cwd`` (this checkout first on
+    the path), then evaluate the Python code ``report``, which sets the dict ``probe`` (what the process imported,
+    say). Returns (``{"code": exit code, **probe}``, the finished process)."""
+    import json
+    import subprocess
+    import sys
+
+    if env is None:
+        env = dict(os.environ)
+    env = dict(env, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    script = _PROBE_HEAD + report + '\nprint("PROBE " + json.dumps({"code": code, **probe}))\n'
+    proc = subprocess.run([sys.executable, "-c", script, *map(str, args)], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=timeout)
+    line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("PROBE ")), None)
+    assert line is not None, proc.stderr
+    return json.loads(line[len("PROBE "):]), proc
 
 
 def pytest_collection_modifyitems(config, items):

@@ -5,7 +5,8 @@ calls start, is not fork-safe, so the forking process must never have used it), 
 on stdin, forks a child per request and answers one JSON line ``{"rc": exit status or -signal, "calls": n}``.
 
 The child runs the CLI in-process with the file-writing calls wrapped (HDF5 file creation, group and dataset
-creation, attribute writes, object copies and moves, flush, close of a writable file; ``open`` for writing,
+creation, attribute writes, object copies and moves, also those the writers make with h5py's low-level calls
+(``describe.set_text_attr``, ``run_writer._copy_object``), flush, close of a writable file; ``open`` for writing,
 ``os.fsync``, ``os.mkdir``, ``os.rename``, ``os.replace``, ``os.link``, ``os.unlink``, ``os.rmdir``,
 ``shutil.rmtree``): it counts them and sends itself SIGKILL before the ``kill_at``-th. Through a raw file descriptor
 (not counted) it logs each run rollout, sweep trial piece and sweep point whose writing call returned: the finished
@@ -48,6 +49,11 @@ def _wrap_writes(kill_at, counter_fd):
     wrap(h5py.File, "__init__", lambda self, name, mode="r", *a, **k: mode != "r")
     for name in ("create_dataset", "create_group", "copy", "move"):
         wrap(h5py.Group, name)
+    # the writers' own attribute writes and object copies through h5py's low-level calls (one each, as above)
+    from ilcrun.results import describe, run_writer
+
+    wrap(describe, "set_text_attr")
+    wrap(run_writer, "_copy_object")
     wrap(h5py.AttributeManager, "__setitem__")
     wrap(h5py.File, "flush")
     wrap(h5py.File, "close", lambda self: bool(self.id) and self.mode == "r+")

@@ -210,7 +210,12 @@ CONFIGS = {"three_link": (3, 1), "three_link_two_motors": (3, 2), "double_pendul
 SHORT = ["--set", "horizon=1.0", "--set", "dt=0.005", "--set", "iterations=2", "--set", "reference.tf=0.8"]
 
 
-@pytest.mark.parametrize("name", sorted(CONFIGS))
+# the fast slice of the new arms end to end: two motors on three links (n = 3, m = 2, the general path)
+ARMS_FAST = {"three_link_two_motors"}
+ARMS_PARAMS = [pytest.param(n, marks=() if n in ARMS_FAST else pytest.mark.slow) for n in sorted(CONFIGS)]
+
+
+@pytest.mark.parametrize("name", ARMS_PARAMS)
 def test_config_runs_end_to_end_on_a_short_horizon(tmp_path, name):
     n, m = CONFIGS[name]
     out = tmp_path / f"{name}.h5"
@@ -232,7 +237,7 @@ def test_config_runs_end_to_end_on_a_short_horizon(tmp_path, name):
     assert data["stability"]["u_eq"].shape == (m,)
 
 
-@pytest.mark.parametrize("name", sorted(CONFIGS))
+@pytest.mark.parametrize("name", ARMS_PARAMS)
 def test_certify_command_on_new_arms(name):
     """`ilcrun certify` (stability report and lifted map about trial 0) works for n = 3 and m = 2."""
     r = runner.invoke(app, ["certify", str(ROOT / "configs" / f"{name}.yaml")] + SHORT)
@@ -256,7 +261,9 @@ def test_configs_load_full_length():
 FULL_RMS = {"three_link": (0.0117, 0.0025), "three_link_two_motors": (0.018, 0.0049), "double_pendulum": (0.0149, 0.0034)}
 
 
-@pytest.mark.parametrize("name", sorted(FULL_RMS))
+# full-length configs are the slow tier; the fast slice: the double pendulum (the shortest)
+@pytest.mark.parametrize("name", [pytest.param(n, marks=() if n == "double_pendulum" else pytest.mark.slow)
+                                  for n in sorted(FULL_RMS)])
 def test_shipped_config_learns_monotonically(name):
     """The full-length configs (library run, no analysis): complete, the RMS falls in every trial to the value the
     config's comment states."""
@@ -357,7 +364,9 @@ def test_two_motor_core_step_jacobian_matches_the_reference_step(loop):
     np.testing.assert_allclose(jac["u"][1][0], ref[d:], rtol=1e-6, atol=1e-6 * np.abs(ref[d:]).max())
 
 
-@pytest.mark.parametrize("qfilter", [None, QFilter(2, 8.0, "increment"), QFilter(2, 8.0, "input")])
+# the fast slice: no Q-filter (the Q-filtered trial map of m = 1 is in test_stability's fast tier)
+@pytest.mark.parametrize("qfilter", [None] + [pytest.param(QFilter(2, 8.0, a), marks=pytest.mark.slow)
+                                             for a in ("increment", "input")])
 def test_two_motor_trial_map_matches_finite_differences_of_the_trial_map(qfilter):
     """The certificate's trial map for m = 2 on the trial's own grid (every sample, dense by applying it to the unit
     vectors) against central differences of the real trial-to-trial map w_j -> w_{j+1} (optionally Q-filtered),

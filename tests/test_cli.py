@@ -215,6 +215,10 @@ def test_a_failed_run_and_a_continued_run_print_their_trial_tables(tmp_path):
     assert r.exit_code == 1, r.output
     assert "failed after 13 trials" in r.output and "RMS y_d - y" in r.output
     assert re.search(r"│\s+12 │", r.output) and "error: iteration 13: relative degree lost" in r.output
+    # the C controller of a trial of that incomplete run says where it comes from
+    r = CliRunner().invoke(app, ["codegen", str(tmp_path / "r.h5"), "--trial", "12", "-o", str(tmp_path / "c")])
+    assert r.exit_code == 0, r.output
+    assert "note: the run's status is incomplete (" in " ".join(r.output.split()) and "relative degree" in r.output
     raw = short_raw(iterations=2)
     cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
     r = CliRunner().invoke(app, ["run", str(cfg), "-o", str(tmp_path / "s.h5"), "-q"])
@@ -223,3 +227,18 @@ def test_a_failed_run_and_a_continued_run_print_their_trial_tables(tmp_path):
     assert r.exit_code == 0, r.output
     assert "s2.h5: trials 0 .. 2 (2 from s.h5, 1 new)" in r.output and re.search(r"│\s+2 │", r.output)
     assert "eval (kick 0.8" in r.output
+
+
+@pytest.mark.process
+def test_numpy_warnings_of_extreme_inputs_do_not_reach_stderr_unless_debug(tmp_path):
+    """A feedforward scale of 1e300 overflows numpy's products in the certificate: the command ends on its verdict,
+    and stderr carries no 'RuntimeWarning: overflow encountered' with its file:line and code line (--debug does)."""
+    cfg = tmp_path / "x.yaml"
+    cfg.write_text(yaml.safe_dump(short_raw(**{"controller.feedforward.scale": 1e300}), sort_keys=False))
+    plain = subprocess.run([sys.executable, "-m", "ilcrun", "certify", str(cfg)], capture_output=True, text=True,
+                           timeout=300, cwd=tmp_path)
+    assert "verdict:" in plain.stdout + plain.stderr, plain.stderr
+    assert "RuntimeWarning" not in plain.stderr, plain.stderr
+    debug = subprocess.run([sys.executable, "-m", "ilcrun", "--debug", "certify", str(cfg)], capture_output=True,
+                           text=True, timeout=300, cwd=tmp_path)
+    assert "RuntimeWarning" in debug.stderr, debug.stderr

@@ -136,6 +136,7 @@ def test_certify_json_and_exit_codes(tmp_path):
     assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1
 
 
+@pytest.mark.slow  # 2001 samples (the transient needs the long horizon)
 def test_without_a_q_filter_the_verdict_does_not_depend_on_few_configured_iterations(tmp_path):
     """A causal map with rho = 1 - eps but large non-normal growth: with 2 configured iterations the growth is
     still rising at J, the certificate looks further and does not say 'converges'."""
@@ -149,6 +150,7 @@ def test_without_a_q_filter_the_verdict_does_not_depend_on_few_configured_iterat
     assert d["growth_iterations"] > 2 and d["growth"] > 10
 
 
+@pytest.mark.slow  # a kappa search of 15 gains and the certificate
 def test_kappa_rule_says_when_the_certificate_then_fails(tmp_path):
     """gain_rule kappa only speaks for the final equilibrium; with anti-learning weights the console says so."""
     changes = {"controller.gain_rule": "kappa", "controller.feedforward.upsilon": [10, 1, 1],

@@ -83,7 +83,10 @@ def build(tmp: Path, name: str, changes: dict, trial: int = 1, no_y: bool = Fals
     cfg = tmp / f"{name}.yaml"
     cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
     run, csv, folder = tmp / f"{name}.h5", tmp / f"{name}.csv", tmp / f"{name}_c"
-    ilcrun("run", cfg, "-o", run, "-q")
+    proc = ilcrun("run", cfg, "-o", run, "-q", check=False)
+    # a limit below the holding input (pd_limited: 2 N m < 2.27 N m) is a verdict on the target, exit 1, trials written
+    assert proc.returncode == 0 or (proc.returncode == 1 and "no law can hold the target" in proc.stderr
+                                    and run.is_file()), proc.stderr
     ilcrun("export", run, "--trial", trial, "-o", csv, "-q", *(["--no-y"] if no_y else []))
     proc = ilcrun("codegen", run, "--trial", trial, "-o", folder)
     assert f"the C controller of learning trial {trial} of {run.name}" in proc.stdout, proc.stdout
@@ -268,6 +271,7 @@ def test_bad_command_input_is_one_line_exit_2_and_nothing_is_overwritten(paper_m
         ([run, "-o", kept], "exists and is not empty; use --force"),
         ([run, "-o", afile], "exists and is not a folder"),
         ([run, "-o", tmp_path / "no" / "a"], "does not exist"),
+        ([run, "-o", afile / "sub"], f"{afile / 'sub'}: {afile} is a file, not a folder"),
         ([tmp_path / "kept" / "notes.txt", "-o", tmp_path / "a"], "not a readable HDF5 file"),
     ]
     for args, msg in cases:

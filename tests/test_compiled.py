@@ -140,8 +140,9 @@ def _runs_equal(lc_maker, fields=("q", "dq", "ddq", "u", "u_fb", "D", "y", "e", 
 
 
 SHIPPED = sorted(glob.glob(str(ROOT / "configs" / "*.yaml")) + glob.glob(str(ROOT / "configs" / "compare" / "*.yaml")))
-# the fast slice of the default tier: the paper's arm, two motors, a periodic reference; the rest are marked slow
-FAST_SHIPPED = {"two_link.yaml", "three_link_two_motors.yaml", "periodic.yaml"}
+# the fast slice of the default tier: two motors on three links (the paper's arm on its short case is in the hard
+# cases below); the rest, with the paper's arm and the periodic reference on their full horizons, are marked slow
+FAST_SHIPPED = {"three_link_two_motors.yaml"}
 assert FAST_SHIPPED <= {p.split("configs/")[-1] for p in SHIPPED}, "a config of the fast slice was renamed"
 
 
@@ -245,6 +246,7 @@ def test_a_failed_self_check_falls_back_to_pinocchio_with_one_warning(monkeypatc
     orig = symbolic.SymbolicArm.bias
     monkeypatch.setattr(symbolic.SymbolicArm, "bias", lambda self, q, v, liMi=None: orig(self, q, v, liMi) + 1e-6)
     monkeypatch.setattr(compiled, "_CACHE", {})
+    monkeypatch.setattr(compiled, "_CHECKED", {})
     monkeypatch.setattr(compiled, "_WARNED", set())
     for be in ("casadi", "auto"):
         raw = short_raw(**{"controller.feedback.scale": -0.41})
@@ -257,6 +259,33 @@ def test_a_failed_self_check_falls_back_to_pinocchio_with_one_warning(monkeypatc
         assert re.search(r"differ from Pinocchio by 1\.\d+e-06 \(tolerance 1e-10\)\); using pinocchio$", err[0]), err
 
 
+def test_a_lane_whose_constants_fail_the_step_check_leaves_the_compiled_step_to_other_lanes(monkeypatch, capsys):
+    """The step check is made with a lane's constants: pd gains so large that the step overflows at the check's
+    random states refuse the compiled step for that lane only; a later lane of the same key (same arm, law structure
+    and dt) with ordinary gains is checked again and runs compiled (the failure used to be cached for the key, and
+    every later lane of the process ran on Pinocchio); the first lane's constants stay refused after that (the
+    backend of a lane does not depend on what the process ran before), and the key's functions are built once."""
+    monkeypatch.setattr(compiled, "_CACHE", {})
+    monkeypatch.setattr(compiled, "_CHECKED", {})
+    monkeypatch.setattr(compiled, "_WARNED", set())
+
+    def problem(kp):
+        raw = short_raw(**{"controller.feedback.kind": "pd", "controller.feedback.kp": kp,
+                           "controller.feedback.kd": 0.3})
+        raw["simulation"] = {"backend": "casadi"}
+        return Experiment(config_from_dict(raw)).problem
+
+    bad = problem(1e150)
+    assert bad.closed_loop().backend == "pinocchio"
+    assert "differs from the Pinocchio step by inf" in capsys.readouterr().err
+    built = dict(compiled._CACHE)
+    assert len(built) == 1 and not isinstance(next(iter(built.values())), str)
+    assert problem(1.5).closed_loop().backend == "casadi"
+    assert problem(1e150).closed_loop().backend == "pinocchio"
+    assert compiled._CACHE == built and len(compiled._CHECKED) == 2
+
+
+@pytest.mark.slow  # two runs and two reruns; the casadi rerun: test_rerun
 def test_run_records_the_backend_and_rerun_reproduces_on_it(tmp_path):
     cfg = tmp_path / "c.yaml"
     import yaml
@@ -350,6 +379,7 @@ def test_ctrl_c_during_a_compiled_call_is_a_keyboard_interrupt_after_it():
     assert out[0].shape == (fn.layout.ns, Lc * K) and np.isfinite(out[0]).all()
 
 
+@pytest.mark.slow  # two 200 000-step calls; the fast slice of signals held in CasADi: the Ctrl-C test and signals_held
 def test_sigterm_during_a_compiled_call_is_held_and_raised_as_terminated_after_it():
     """SIGTERM under the CLI's handler (ilcrun.cli.signals) is held through a CasADi call as SIGINT is, then
     delivered: Terminated (a KeyboardInterrupt) right after the call, the handlers restored."""

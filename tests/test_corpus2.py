@@ -7,7 +7,7 @@ import h5py
 import numpy as np
 import pytest
 import yaml
-from conftest import short_raw
+from conftest import ROOT, short_raw
 from typer.testing import CliRunner
 
 from ilcrun.cli import app
@@ -89,12 +89,14 @@ def test_certifying_a_trial_with_huge_positions_is_a_one_line_verdict(setup, tmp
 @pytest.mark.slow
 def test_input_limits_saturating_every_sample_certify_without_a_traceback(tmp_path, monkeypatch):
     """ARPACK's "starting vector is zero" (T v0 = 0 when every sample is saturated) is not a traceback: the spectral
-    radius is estimated from the growth of ||T^j||, and `run` writes its result."""
+    radius is estimated from the growth of ||T^j||, and `run` writes its result (then ends on the verdict that the
+    limit cannot hold the target, exit 1)."""
     monkeypatch.chdir(tmp_path)
     raw = _raw(**{"robot.effort_limits": [1e-3], "controller.qfilter": {"order": 2, "cutoff": 5.0, "apply": "input"}})
     cfg = _config(tmp_path, raw)
     r = runner.invoke(app, ["run", str(cfg), "-o", "out.h5", "-q"])
-    assert r.exit_code == 0 and r.exception is None, (r.output, repr(r.exception))
+    assert r.exit_code == 1 and "Traceback" not in r.output, (r.output, repr(r.exception))
+    assert "no law can hold the target" in r.output
     with h5py.File(tmp_path / "out.h5", "r") as f:
         assert f.attrs["status"] == "complete"
 
@@ -216,6 +218,35 @@ def test_one_number_format_for_references_and_measured_trials(setup, tmp_path, c
     assert f"data line 3: '{cell}' is not a number (ASCII digits" in text, text
 
 
+def test_a_measured_trial_cut_off_inside_its_last_row_is_refused_as_truncated(setup, tmp_path):
+    """A trial CSV cut inside its last value (7.9970902788772955e-08 cut to 7.9970902788 is still a number, and no
+    line end follows): `learn` refused nothing and read the cut value as measurement noise, which
+    widened its input check 1e8-fold; now one line names the file and the row. The same rows with the line end are
+    read (a CRLF file too)."""
+    tmp, cfg, out, good = setup
+    data = good.read_bytes()
+    assert data.endswith(b"\n")
+    cut = tmp_path / "cut.csv"
+    body = data.rstrip(b"\n")
+    start = body.rfind(b"\n") + 1
+    cells = body[start:].split(b",")
+    i = max(j for j, c in enumerate(cells) if len(c) > 6)   # a long value of the last row
+    end = start + len(b",".join(cells[:i + 1])) - 2         # cut inside it: what is left is still a number
+    cut.write_bytes(body[:end])
+    rows = len(data.decode().splitlines())
+    text = one_line(runner.invoke(app, ["learn", str(cfg), str(cut), "-o", str(tmp_path / "n.csv")]), 2)
+    assert f"{cut}: line {rows}: the file ends inside this row (no line end after it): a truncated file?" in text, text
+    assert not (tmp_path / "n.csv").exists()
+    whole = tmp_path / "whole.csv"
+    whole.write_bytes(body[:end] + b"\n")  # the same cut, ended: a row with too few values, said as such
+    r = runner.invoke(app, ["learn", str(cfg), str(whole), "-o", str(tmp_path / "n.csv")])
+    assert "truncated" not in r.output and (i == len(cells) - 1 or "values; the header has" in r.output), r.output
+    crlf = tmp_path / "crlf.csv"
+    crlf.write_bytes(data.replace(b"\n", b"\r\n"))
+    r = runner.invoke(app, ["learn", str(cfg), str(crlf), "-o", str(tmp_path / "n2.csv")])
+    assert r.exit_code == 0, r.output
+
+
 def test_joint_names_with_commas_and_quotes_round_trip_through_the_csv_header(tmp_path):
     from types import SimpleNamespace
 
@@ -314,15 +345,27 @@ def test_compute_input_refuses_non_finite_and_wrongly_sized_inputs():
     q, v = np.asarray(exp.q0, dtype=float), np.zeros(exp.ctrl.n)
     u0 = ctrl.compute_input(0.0, q, v)
     assert np.isfinite(u0).all()
-    for kw, what in (({"ddy_prev": [np.nan]}, "ddy_prev must be 1 finite numbers"),
-                     ({"ddy_prev": [0.0, 0.0]}, "ddy_prev must be 1 finite numbers"),
-                     ({"ddq_prev": [0.0, np.inf]}, "ddq_prev must be 2 finite numbers"),
-                     ({"ddq_prev": [0.0]}, "ddq_prev must be 2 finite numbers")):
+    for kw, what in (({"ddy_prev": [np.nan]}, "ddy_prev must be 1 finite real numbers"),
+                     ({"ddy_prev": [0.0, 0.0]}, "ddy_prev must be 1 finite real numbers"),
+                     ({"ddy_prev": [0.1 + 1j]}, "ddy_prev must be 1 finite real numbers"),
+                     ({"ddq_prev": [0.0, np.inf]}, "ddq_prev must be 2 finite real numbers"),
+                     ({"ddq_prev": [0.0]}, "ddq_prev must be 2 finite real numbers")):
         with pytest.raises(ValueError, match=what) as exc:
             ctrl.compute_input(0.01, q, v, **kw)
         assert "\n" not in str(exc.value)
-    with pytest.raises(ValueError, match="q and dq must be 2 finite numbers each"):
-        ctrl.compute_input(0.01, np.append(q, 0.0), v[:1], ddy_prev=[0.0])
+    # the second corpus pass: a complex q (its imaginary part was dropped), None or a scalar q (raw numpy errors), a
+    # time given as text, and a state so large that the input overflowed to -inf (returned as it was)
+    for args, what in (((0.01, np.append(q, 0.0), v), "q must be 2 finite real numbers"),
+                       ((0.01, q, v[:1]), "dq must be 2 finite real numbers"),
+                       ((0.01, q + 1j, v), "q must be 2 finite real numbers"),
+                       ((0.01, None, v), "q must be 2 finite real numbers"),
+                       ((0.01, 0.0, v), "q must be 2 finite real numbers"),
+                       (("0.1", q, v), "must be a time in s"),
+                       ((0.01, np.array([1e308, 0.0]), v), "beyond divergence.q_max = 100 rad"),
+                       ((0.01, q, np.array([1e308, 1e308])), "beyond divergence.q_max")):
+        with pytest.raises(ValueError, match=what) as exc:
+            ctrl.compute_input(*args, ddy_prev=[0.0])
+        assert "\n" not in str(exc.value)
     assert np.isfinite(ctrl.compute_input(0.01, q, v, ddq_prev=np.zeros(2))).all()   # still works after refusals
 
 
@@ -369,6 +412,64 @@ def test_huge_urdfs_are_refused_before_pinocchio_builds_them(tmp_path, monkeypat
     text = one_line(runner.invoke(app, ["run", str(_config(tmp_path, raw)), "-q", "-o", "x.h5"]), 2)
     assert want in text, text
     assert not built and not (tmp_path / "x.h5").exists()
+
+
+def test_an_element_with_too_many_attributes_is_refused_before_pinocchio_builds_it(tmp_path, monkeypatch):
+    """200 000 attributes on one <link> (2.3 MB, within the byte bound) kept urdfdom's attribute lookups busy for
+    minutes inside Pinocchio's build, where no signal is acted on: a bound per element, checked on the XML first."""
+    import pinocchio
+
+    monkeypatch.chdir(tmp_path)
+    text = _chain(2).replace('<link name="l1">', '<link name="l1" ' + " ".join(f'a{i}="1"' for i in range(200000))
+                             + ">", 1)
+    (tmp_path / "attrs.urdf").write_text(text)
+    built = []
+    monkeypatch.setattr(pinocchio, "buildModelFromXML", lambda *a, **k: built.append(1))
+    out = one_line(runner.invoke(app, ["info", "--urdf", "attrs.urdf"]), 2)
+    assert "robot.urdf = 'attrs.urdf': line 3: <link> has 200001 attributes; at most 64 per element are read" in out, out
+    assert not built
+
+
+@pytest.mark.parametrize("name", ["sh\noulder", " shoulder", "shoulder\t", "sho\x7fulder"])
+def test_a_joint_name_that_cannot_name_a_csv_column_is_refused_when_the_model_is_built(tmp_path, name):
+    """A moving joint's name names CSV columns (q_<joint>, u_<joint>): with a line break `export` wrote a header split
+    over two lines that `learn` could not read back, and `learn FROM.h5` wrote such a feedforward; with spaces around
+    it, only one reader refused it. Refused in one line when the arm is built (run, info alike)."""
+    from xml.sax.saxutils import quoteattr
+
+    src = (ROOT / "robots" / "two_link.urdf").read_text()
+    attr = quoteattr(name).replace("\n", "&#10;").replace("\t", "&#9;")
+    (tmp_path / "arm.urdf").write_text(src.replace('<joint name="shoulder"', f"<joint name={attr}", 1))
+    out = one_line(runner.invoke(app, ["info", "--urdf", str(tmp_path / "arm.urdf")]), 2)
+    assert f"joint name {name!r}: a moving joint's name names the CSV columns" in out, out
+    raw = _raw()
+    raw["robot"]["urdf"] = str(tmp_path / "arm.urdf")
+    raw["robot"]["actuated"] = [name]
+    out = one_line(runner.invoke(app, ["run", str(_config(tmp_path, raw)), "-q", "-o", str(tmp_path / "x.h5")]), 2)
+    assert f"joint name {name!r}" in out and not (tmp_path / "x.h5").exists(), out
+
+
+@pytest.mark.parametrize("attr, value, expect", [
+    ("schema_version", "x", "attribute schema_version = 'x' is not an integer"),
+    ("schema_version", 99, "schema_version = 99; this ilcrun reads versions 1, 2, 3"),
+    ("kind", np.array([b"run", b"run"]), ("not a file written by ilcrun run", "root attribute kind = ")),
+])
+@pytest.mark.parametrize("command", ["rerun", "export", "learn", "codegen", "report"])
+def test_root_attributes_of_the_wrong_type_or_version_are_one_line(setup, tmp_path, attr, value, expect, command):
+    """schema_version 'x' gave rerun a traceback (int('x')), an array kind gave export, learn and codegen one (its
+    truth value), schema 99 was read by export, learn, codegen and report: one line, exit 2, for each."""
+    tmp, cfg, out, good = setup
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(out.read_bytes())
+    with h5py.File(bad, "a") as f:
+        f.attrs[attr] = value
+    args = {"rerun": ["rerun", str(bad), "-o", str(tmp_path / "o.h5")],
+            "export": ["export", str(bad), "-o", str(tmp_path / "x.csv")],
+            "learn": ["learn", str(cfg), str(bad), "-o", str(tmp_path / "n.csv")],
+            "codegen": ["codegen", str(bad), "-o", str(tmp_path / "c")],
+            "report": ["report", str(bad), "-o", str(tmp_path / "rep")]}[command]
+    text = one_line(runner.invoke(app, args), 2)
+    assert any(e in text for e in ((expect,) if isinstance(expect, str) else expect)), text
 
 
 # ------------------------------------------------------------------------------------------------ damaged run files
@@ -569,3 +670,102 @@ def test_sweep_on_a_cluster_of_other_folders_gives_the_local_table(cluster, tmp_
     b, _ = read_table(tmp_path / "client" / "dask.h5")
     assert list(a["status"]) == list(b["status"]) == [b"complete"] * 4
     np.testing.assert_allclose(b["final_rms"], a["final_rms"], rtol=1e-9, atol=0)
+
+
+@pytest.mark.parametrize("value", ["1e300", "1.0e+300", "2**900"])
+def test_finite_but_extreme_gain_names_its_field(tmp_path, value):
+    """A pd gain of 1e300 (finite, positive: valid by its own rule) breaks the build's linear algebra on the soft
+    two-link arm (its quasi-static path under the pd law): the one line names the field and the value, exit 2, no
+    traceback, no file."""
+    from pathlib import Path
+
+    cfg = Path(__file__).resolve().parents[1] / "configs" / "beyond" / "soft_two_link.yaml"
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(tmp_path / "r.h5"), "--set", "controller.feedback.kind=pd",
+                            "--set", f"controller.feedback.kp={value}"])
+    out = " ".join(r.output.split())
+    assert r.exit_code == 2 and "Traceback" not in r.output, r.output
+    assert "the most extreme: controller.feedback.kp = " in out and ("e+300" in out or "e+270" in out), r.output
+    assert not (tmp_path / "r.h5").exists()
+
+
+@pytest.mark.parametrize("path,value", [("safety.enabled", "yes"), ("evaluation", "no"),
+                                        ("controller.feedback.enabled", "true"), ("simulation.jit", "1")])
+def test_quoted_booleans_are_refused_in_one_line(tmp_path, path, value):
+    """A quoted 'yes' is a string: a boolean field refuses it (pydantic's lax mode read 'yes' and '1' as true)."""
+    raw = short_raw()
+    cur = raw
+    *head, last = path.split(".")
+    for k in head:
+        cur = cur.setdefault(k, {})
+    cur[last] = value
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
+    assert f"{last}: '{value}'" in cfg.read_text()  # written quoted: a string in the file
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(tmp_path / "r.h5")])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert f"{path} = '{value}': must be true or false" in r.output, r.output
+    assert not (tmp_path / "r.h5").exists()
+
+
+def test_tune_refuses_an_initial_state_beyond_the_divergence_bound_as_certify_does(tmp_path):
+    """q0 = [1e10, 0]: certify and info say it is bad input (exit 2); tune searched and ended naming no feedback
+    scale that stabilises (exit 1). The same line as certify's now, and no YAML."""
+    raw = _raw(q0=[1e10, 0.0])
+    cfg = _config(tmp_path, raw)
+    want = "|q0| of joint 'shoulder' exceeds divergence.q_max = 100: every trial would diverge at t = 0"
+    for args in (["certify", str(cfg)], ["tune", str(cfg), "-q", "-o", str(tmp_path / "t.yaml")]):
+        text = one_line(runner.invoke(app, args), 2)
+        assert want in text, (args[0], text)
+    assert not (tmp_path / "t.yaml").exists()
+
+
+def test_tune_names_an_effort_limit_below_the_holding_input_at_once(tmp_path):
+    """robot.effort_limits = [0.5] below the 2.27 N m that holds y_f: no law of any kind can hold the target. tune
+    searched the whole family (73 s with --budget 5) and ended naming other causes (with -q the limit was not named);
+    it ends at once on the diagnosis's line, exit 1, no YAML."""
+    cfg = ROOT / "configs" / "two_link.yaml"
+    out = tmp_path / "t.yaml"
+    text = one_line(runner.invoke(app, ["tune", str(cfg), "--set", "robot.effort_limits=[0.5]", "-q", "-o", str(out)]),
+                    1)
+    assert "no law can do it: the static input holding y_f = 1.57 is 2.27 N m but the input limit " \
+        "(robot.effort_limits) is 0.5 N m" in text, text
+    assert not out.exists()
+
+
+def test_continue_of_a_file_whose_config_does_not_describe_its_trials_is_one_line(setup, tmp_path):
+    """/config_resolved edited (horizon doubled) under trials of the original grid: continue ended in a broadcast
+    traceback inside the compiled step and left a run folder; one line now, nothing left."""
+    import json
+
+    tmp, cfg, out, good = setup
+    bad = tmp_path / "edited.h5"
+    bad.write_bytes(out.read_bytes())
+    with h5py.File(bad, "a") as f:
+        resolved = json.loads(f["config_resolved"][()])
+        resolved["horizon"] = 2 * float(resolved["horizon"])
+        del f["config_resolved"]
+        f["config_resolved"] = json.dumps(resolved)
+    text = one_line(runner.invoke(app, ["continue", str(bad), "-n", "1", "-o", str(tmp_path / "c.h5")]), 2)
+    assert "damaged result file: /iterations/0000 has" in text and "the stored config does not describe" in text, text
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["edited.h5"]
+
+
+@pytest.mark.parametrize("damage, expect", [
+    (lambda f: f.__delitem__("iterations"), "/iterations: missing in a complete run"),
+    (lambda f: f.move("iterations/0001", "iterations/abc"), "/iterations: holds 0000, 0002, abc; ilcrun writes"),
+    (lambda f: f.move("iterations/0001", "iterations/0007"), "/iterations: holds 0000, 0002, 0007; ilcrun writes"),
+], ids=["no-iterations", "renamed", "gap"])
+def test_a_run_file_without_its_trials_or_with_renamed_trials_is_damaged_for_every_reader(setup, tmp_path, damage,
+                                                                                          expect):
+    """report of a complete run with /iterations deleted wrote five figures (exit 0); /iterations/0002 renamed to
+    abc or 0007 was read as 'trial 2': the layout check every reader uses names the member."""
+    tmp, cfg, out, good = setup
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(out.read_bytes())
+    with h5py.File(bad, "a") as f:
+        damage(f)
+    for args in (["report", str(bad), "-o", str(tmp_path / "rep")], ["export", str(bad), "-o", str(tmp_path / "x.csv")],
+                 ["learn", str(cfg), str(bad), "-o", str(tmp_path / "n.csv")]):
+        text = one_line(runner.invoke(app, args), 2)
+        assert f"{bad}: damaged result file: {expect}" in text, (args[0], text)
+    assert not (tmp_path / "rep").exists()

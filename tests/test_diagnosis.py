@@ -19,6 +19,7 @@ import re
 
 import numpy as np
 import pytest
+import yaml
 from conftest import ROOT
 from scipy import optimize, signal
 from typer.testing import CliRunner
@@ -184,6 +185,25 @@ def test_certify_names_a_holding_input_above_the_limit_and_exits_1():
     assert r.exit_code == 1, r.output
     probs = [ln for ln in r.output.splitlines() if ln.startswith("problem: ")]
     assert len(probs) == 1 and "robot.effort_limits" in probs[0] and "0.5 N m" in probs[0]
+    # the verdict line says what the exit status says (it said "converges above tolerance", whose exit is 0)
+    verdict = next(ln for ln in r.output.splitlines() if ln.startswith("verdict: "))
+    assert verdict.startswith("verdict: no law of the configured kind can solve it (the static input holding y_f")
+    assert "the learning updates alone: " in verdict
+
+
+def test_run_into_a_holding_input_above_the_limit_writes_its_trials_and_exits_1(tmp_path):
+    """A physical impossibility is a verdict: run simulates and writes the (saturated) trials, then ends on the
+    diagnosis's line with exit 1 (it ended 'status complete', exit 0)."""
+    from conftest import short_raw
+
+    cfg = tmp_path / "lim.yaml"
+    cfg.write_text(yaml.safe_dump(short_raw(**{"robot.effort_limits": [0.5]}), sort_keys=False))
+    out = tmp_path / "lim.h5"
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(out)])
+    assert r.exit_code == 1, r.output
+    text = " ".join(r.output.split())
+    assert "error: the static input holding y_f" in text and "robot.effort_limits" in text, text
+    assert f"[the trials are written to {out}]" in text and out.is_file()
 
 
 @pytest.mark.slow
@@ -255,3 +275,23 @@ def test_state_feedback_reaches_whatever_pd_reaches():
     assert (not pd.path) or state.path
     line = next(x for x in d.lines if x.startswith("feedback state"))
     assert "no gain within kappa" not in line and "kp S^T" in line, line
+
+
+def test_info_json_has_the_verdict_of_every_feedback_kind():
+    """info --json carries, per feedback kind, what the text prints: whether a gain within kappa holds the final pose
+    and the path, and the smallest ||K - K_fb|| of a stabilising gain (above kappa where none is within it)."""
+    import json
+
+    r = runner.invoke(app, ["info", str(ROOT / "configs" / "beyond" / "impossible_kappa.yaml"), "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)["diagnosis"]
+    kappa = d["kappa"]
+    assert set(d["kinds"]) == {"paper", "pd", "state"}
+    for k, v in d["kinds"].items():
+        assert v["final"] is False and v["path"] is False, k
+        assert v["min_distance"] is None or v["min_distance"] > kappa, (k, v)
+    r = runner.invoke(app, ["info", str(ROOT / "configs" / "beyond" / "soft_two_link.yaml"), "--json"])
+    d = json.loads(r.output)["diagnosis"]
+    pd = d["kinds"]["pd"]
+    assert pd["final"] and pd["path"] and 0 < pd["distance"] <= d["kappa"]
+    assert any(line.startswith("feedback pd:") and "whole path" in line for line in d["lines"])

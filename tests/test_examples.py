@@ -24,6 +24,11 @@ def test_every_example_is_listed_and_loads():
         if ex.name.startswith("sweeps/"):
             continue
         load_config(ex.path)  # validates, and resolves the URDF it names
+        # what an example names is shipped with it: beside it or a shipped arm, never a path out of the package
+        # (``../../robots/two_link.urdf`` resolved only in a checkout, whose robots/ links to ilcrun/robots)
+        raw = yaml.safe_load(ex.path.read_text())
+        named = [raw["robot"]["urdf"], (raw.get("reference") or {}).get("path")]
+        assert not [x for x in named if x and (".." in Path(x).parts or Path(x).is_absolute())], (ex.name, named)
 
 
 def test_examples_command_lists_them():

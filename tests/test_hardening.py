@@ -317,6 +317,7 @@ def test_extreme_models_are_caught_where_they_first_matter(tmp_path, monkeypatch
     assert not (tmp_path / "out.h5").exists()
 
 
+@pytest.mark.slow  # four runs and four certifications
 def test_extreme_law_numbers_never_give_a_traceback(tmp_path, monkeypatch):
     """Finite but absurd gains or outputs: the run (a result, diverged) or one line; the analysis says what it could
     not compute instead of a LinAlgError."""
@@ -665,6 +666,7 @@ def test_disk_full_in_a_sweep_is_one_line_and_keeps_the_finished_points(tmp_path
         assert g.attrs["done"] and g.attrs["status"] == "complete" and len(g["summary/rms"][()]) == 2
 
 
+@pytest.mark.slow  # a report of six figures and a rerun
 def test_a_group_linked_into_itself_is_walked_once_and_compared(tmp_path, monkeypatch, good_files):
     monkeypatch.chdir(tmp_path)
     _copy_edit(good_files / "run.h5", tmp_path / "cyc.h5", lambda h: h.__setitem__("model/loop", h["model"]))

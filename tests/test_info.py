@@ -45,7 +45,12 @@ def _pin_model(cfg_path: Path):
     return lc, model, names, S, C, _per_joint(rc.stiffness, n), _per_joint(rc.damping, n), _per_joint(rc.rest, n)
 
 
-@pytest.mark.parametrize("name", CONFIGS)
+# the fast slice: the paper's arm and two motors on three links
+INFO_SLOW = {"three_link.yaml", "from_file.yaml", "periodic.yaml", "double_pendulum.yaml", "two_link_literal.yaml"}
+assert INFO_SLOW <= set(CONFIGS), "a config of the slow slice was renamed"
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow if n in INFO_SLOW else ()) for n in CONFIGS])
 def test_info_of_each_shipped_config(name):
     """Joints, masses, D(x0) = C M^-1 S, the equilibrium (C q = y_f, passive joints in static balance, u the
     actuated static torque) and the open-loop eigenvalues against a central-difference Jacobian of

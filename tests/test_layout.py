@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import ilcrun
 
 PKG = Path(ilcrun.__file__).resolve().parent
@@ -135,6 +137,7 @@ print(json.dumps(bad))
 """
 
 
+@pytest.mark.process  # a fresh interpreter importing each module alone
 def test_every_module_imports_on_its_own_in_a_fresh_interpreter():
     import json
 

@@ -67,7 +67,12 @@ def _read_csv(path):
 
 
 # ------------------------------------------------------------------------------------------------ reproduction
-@pytest.mark.parametrize("case", list(CASES))
+# the fast slice: the paper's law, noise on the previous-step loop, a frame output on a model-error plant
+LEARN_FAST = {"paper", "noise", "frame_output_model_error"}
+assert LEARN_FAST <= set(CASES)
+
+
+@pytest.mark.parametrize("case", [pytest.param(c, marks=() if c in LEARN_FAST else pytest.mark.slow) for c in CASES])
 def test_learn_reproduces_the_next_trial_of_a_run(tmp_path, case):
     """`ilcrun learn CONFIG RUN --trial j` writes the feedforward trial j+1 of that run used (its stored u_ff), to
     1e-12 of its scale, for every j; the API gives the same numbers."""
@@ -208,9 +213,9 @@ def test_controller_refuses_what_it_cannot_compute():
         ctrl.compute_input(0.6, q, v, ddy_prev=[0.0])
     with pytest.raises(TrialError, match="shape"):
         learner.controller(np.zeros((3, 1)))
-    with pytest.raises(ValueError, match="finite numbers"):
+    with pytest.raises(ValueError, match="finite real numbers"):
         ctrl.compute_input(0.01, np.array([np.nan, 0.0]), v, ddy_prev=[0.0])
-    with pytest.raises(ValueError, match="finite numbers"):
+    with pytest.raises(ValueError, match="finite real numbers"):
         ctrl.compute_input(0.01, q[:1], v, ddy_prev=[0.0])
     with pytest.raises(ValueError, match="not a finite time"):
         ctrl.compute_input(float("nan"), q, v, ddy_prev=[0.0])
@@ -478,7 +483,8 @@ def test_singular_decoupling_at_the_measured_states(bad_setup, tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------ ilcrun export
-@pytest.mark.parametrize("case", ["paper", "noise"])
+# the fast slice: paper (learn on a noisy run is in the fast slice of test_learn_reproduces_the_next_trial_of_a_run)
+@pytest.mark.parametrize("case", ["paper", pytest.param("noise", marks=pytest.mark.slow)])
 def test_export_round_trips_with_learn(tmp_path, case):
     """`ilcrun export RUN --trial j -o trial.csv` then `ilcrun learn CONFIG trial.csv` gives the same next feedforward
     as `ilcrun learn CONFIG RUN --trial j` (to 1e-12; measured: bit for bit), for a middle and the default trial."""
@@ -556,3 +562,41 @@ def test_logged_input_check_flags_a_different_loop(tmp_path):
     r = runner.invoke(app, ["learn", str(cfg), str(csv), "-o", str(tmp_path / "n.csv")])
     assert r.exit_code == 0, r.output
     assert "ABOVE it, so the arm's loop did not apply law (4)" in r.output
+
+
+def test_export_and_codegen_default_to_the_last_trial_that_did_not_diverge(bad_setup, tmp_path):
+    """A run whose last trial diverged (a run stopped by the safety envelope or the divergence bound): the default
+    trial of export (and codegen, read the same way) is the last trial that did not, said in a note; the diverged
+    trial asked for by --trial is refused in one line naming the trial to use; a run whose every trial diverged
+    names that. (The default took the diverged last trial and was refused, naming no way out.)"""
+    import shutil
+
+    tmp, cfg, out, good = bad_setup
+    run = tmp_path / "div.h5"
+    shutil.copy(out, run)
+    with h5py.File(run, "r+") as f:
+        names = sorted(f["iterations"])
+        f["iterations"][names[-1]].attrs["diverged"] = True
+        f["iterations"][names[-1]].attrs["diverged_at"] = 0.5
+        f["iterations"][names[-1]].attrs["reason"] = "q_max exceeded"
+    last = len(names) - 1
+    r = runner.invoke(app, ["export", str(run), "-o", str(tmp_path / "t.csv")])
+    assert r.exit_code == 0, r.output
+    text = " ".join(r.output.split())
+    assert f"note: the last learning trial ({last}) diverged; using trial {last - 1}, the last that did not" in text
+    assert f"learning trial {last - 1} of {run}" in text, text
+    r = runner.invoke(app, ["export", str(run), "--trial", str(last), "-o", str(tmp_path / "t2.csv")])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 2 and f"trial {last} diverged at t = 0.500 s (q_max exceeded)" in text, text
+    assert f"(the last learning trial that did not diverge: --trial {last - 1})" in text, text
+    r = runner.invoke(app, ["codegen", str(run), "--trial", str(last), "-o", str(tmp_path / "c")])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 2 and "a diverged trial's feedforward is no controller for the arm" in text, text
+    with h5py.File(run, "r+") as f:
+        for name in names:
+            f["iterations"][name].attrs["diverged"] = True
+            f["iterations"][name].attrs["diverged_at"] = 0.25
+    r = runner.invoke(app, ["export", str(run), "-o", str(tmp_path / "t3.csv")])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 2 and "every learning trial diverged (trial 0 at t = 0.250 s); there is no trial to export" \
+        in text, text

@@ -407,10 +407,12 @@ def test_sweep_ctrl_c_exits_fast_keeps_trials_of_every_point_and_resume_matches(
     assert pieces and len(list(folder.glob("point_*.h5"))) == 1  # the stopped point; the others are unfinished
     assert "interrupted: 1 finished point and " in " ".join(stderr.split()) and out.exists(), stderr
     with h5py.File(out, "r") as f:  # no file was there: the finished point is put in place as an incomplete file
-        # which point finished first depends on the workers' timing: usually the one stopped in trial 0 (error), on
-        # a fast or quiet machine sometimes a whole point (complete); exactly one either way
+        # which point finished first depends on the workers' timing: usually the one stopped in trial 0 (by the
+        # safety envelope: unsafe, or error), on a fast or quiet machine sometimes a whole point (complete); exactly
+        # one either way
         status = [bytes(s) for s in f["table"]["status"]]
-        assert f.attrs["status"] == "incomplete" and len(status) == 1 and status[0] in (b"error", b"complete")
+        assert f.attrs["status"] == "incomplete" and len(status) == 1
+        assert status[0] in (b"unsafe", b"error", b"complete"), status
     time.sleep(0.5)
     assert len(list(folder.glob("trial_*.h5"))) == len(pieces)  # the workers are gone: nothing writes any more
     res = runner.invoke(app, ["sweep", str(sw), "-o", str(out), "--resume", "-q", "--workers", "1"])
@@ -475,6 +477,30 @@ def test_run_interrupted_then_resumed_replaces_its_own_incomplete_file(tmp_path,
     monkeypatch.setattr(ClosedLoop, "trial", real)
     r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "x.h5", "--resume", "--set", "controller.epsilon=0.5"])
     assert r.exit_code == 2 and "different config" in r.output and len(r.output.strip().splitlines()) == 1
+
+
+def test_run_interrupted_after_its_result_was_placed_says_it_is_complete(tmp_path, monkeypatch):
+    """An interrupt between the writer's placement of the finished file and the command's return: the file is the
+    complete result, and the line says so (not "status incomplete; continue with --resume")."""
+    monkeypatch.chdir(tmp_path)
+    cfg = _write_short(tmp_path, iterations=2)
+    from ilcrun.results.run_writer import ResultWriter
+
+    real = ResultWriter.finish
+
+    def finish_then_interrupt(self, *a, **k):
+        real(self, *a, **k)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ResultWriter, "finish", finish_then_interrupt)
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5"])
+    out = " ".join(r.output.split())
+    assert r.exit_code == 130 and "after the result was written: r.h5 (status complete" in out, r.output
+    assert "continue with --resume" not in out
+    monkeypatch.setattr(ResultWriter, "finish", real)
+    assert h5py.File("r.h5", "r").attrs["status"] == "complete"
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "ref.h5"])
+    assert r.exit_code == 0 and compare_files("ref.h5", "r.h5").identical
 
 
 def test_report_and_rerun_do_not_replace_a_file_that_appeared_meanwhile(tmp_path, monkeypatch):

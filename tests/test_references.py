@@ -342,6 +342,8 @@ def test_file_run_learns_and_rerun_replays_the_recorded_file(tmp_path):
     with h5py.File(out, "r") as f:
         src = f["reference/source"]
         assert src[()].tobytes() == (sub / "ref.csv").read_bytes() and src.attrs["path"] == "ref.csv"
+        assert src.attrs["units"] == "byte" and src.dims[0].label == "byte"  # described like every other dataset
+        assert src.attrs["description"].startswith("bytes of the reference file (reference.path) the run read")
     (sub / "ref.csv").unlink()
     r = runner.invoke(app, ["rerun", str(out), "-o", str(tmp_path / "f2.h5")])
     assert r.exit_code == 0 and "identical" in r.output, r.output
@@ -573,6 +575,7 @@ def test_outliers_underscores_and_near_duplicate_times_refused(tmp_path):
     assert r.exit_code == 2 and "samples 99 and 100 are 1e-12 s apart" in msg and "of the median spacing" in msg, msg
 
 
+@pytest.mark.slow  # GCV on 1 kHz logs; the fast slice: test_gcv_smoothing_of_noisy_samples
 def test_gcv_on_a_noisy_1khz_log_passes_a_step_does_not(tmp_path):
     """Min-jerk sampled at 1 kHz with 1 mrad noise: the raw divided differences are noise (about 1.4 rad/s), the
     kink check runs on the smoothed values with smoothing: gcv, and the run's y_d' is close to the exact one; a

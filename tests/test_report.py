@@ -90,6 +90,17 @@ def run_file(files, tmp_path):
     return p
 
 
+@pytest.fixture(scope="module")
+def full_report(files):
+    """The report of a complete run file with a known /stability group, its figures kept: written once and read by
+    the tests of the report's files, index and figure sizes (each report draws every figure, seconds of work)."""
+    tmp = files[0]
+    p = tmp / "run_full.h5"
+    shutil.copy(files[1], p)
+    write_stability(p)
+    return p, make_report(p, tmp / "rep_full", keep_figures=True)
+
+
 def _ax_line(ax, label):
     lines = [ln for ln in ax.lines if ln.get_label() == label]
     assert len(lines) == 1, [ln.get_label() for ln in ax.lines]
@@ -109,9 +120,8 @@ def _vlines_x(ax):
 # ---------------------------------------------------------------------------------------------- run files
 
 
-def test_run_report_every_figure_and_index(run_file, tmp_path):
-    out = tmp_path / "rep"
-    res = make_report(run_file, out)
+def test_run_report_every_figure_and_index(full_report):
+    run_file, res = full_report
     assert list(res.figures) == RUN_KEYS and not res.skipped
     for p in res.files:
         assert p.exists() and p.stat().st_size > 1000 if p.suffix == ".png" else p.exists()
@@ -214,8 +224,8 @@ def _is_vline(ln):
     return x.size == 2 and x[0] == x[1] and list(ln.get_ydata()) == [0, 1]
 
 
-def test_figures_fit_a_column_and_fonts_at_least_8pt(run_file):
-    res = make_report(run_file, run_file.parent / "rep", keep_figures=True)
+def test_figures_fit_a_column_and_fonts_at_least_8pt(full_report):
+    _, res = full_report
     for key, fig in res.objects.items():
         assert fig.get_size_inches()[0] == pytest.approx(3.5), key
         for text in fig.findobj(lambda a: hasattr(a, "get_fontsize") and hasattr(a, "get_text")):
@@ -236,6 +246,7 @@ def test_without_stability_every_other_figure_and_reasons(files, tmp_path):
     assert not (tmp_path / "rep" / "fig_e_eigenvalues.png").exists()
 
 
+@pytest.mark.slow  # two reports
 def test_partial_stability_group(files, tmp_path):
     p = tmp_path / "partial.h5"
     shutil.copy(files[1], p)
@@ -268,6 +279,7 @@ def test_diverged_first_trial(files, tmp_path):
     assert "`a_rms`: no finite RMS value" in res.index.read_text()
 
 
+@pytest.mark.slow  # a report of four figures
 def test_diverged_later_trial_and_incomplete_file(files, tmp_path):
     """A run that diverges in its last trial (NaN after the divergence) and has no /summary or /evaluation."""
     p = tmp_path / "cut.h5"
@@ -297,10 +309,11 @@ def test_diverged_later_trial_and_incomplete_file(files, tmp_path):
 def test_file_with_header_only(files, tmp_path):
     p = tmp_path / "empty.h5"
     shutil.copy(files[1], p)
-    with h5py.File(p, "a") as f:
+    with h5py.File(p, "a") as f:  # a run stopped before its first trial (a complete one without trials is damaged)
         for g in ("iterations", "evaluation", "summary", "stability"):
             if g in f:
                 del f[g]
+        f.attrs["status"] = "incomplete"
     res = make_report(p, tmp_path / "rep")
     assert not res.figures and set(res.skipped) == set(RUN_KEYS)
     assert "no learning iteration" in res.skipped["a_rms"] and res.index.exists()
@@ -390,6 +403,7 @@ def test_sweep_one_axis_lines(tmp_path):
     assert "kappa = 2 (default 2.0)" in res.index.read_text()
 
 
+@pytest.mark.slow  # six figures; one and two axes are the fast slice
 def test_sweep_three_axes_pairs_at_best_point(tmp_path):
     p = tmp_path / "sw3.h5"
     axes = AX2 + ["horizon"]
@@ -424,6 +438,7 @@ def test_sweep_bad_table_is_skipped_with_reason(tmp_path):
 # ---------------------------------------------------------------------------------------------- CLI
 
 
+@pytest.mark.slow  # three reports (png, pdf, sweep); the fast CLI report: test_hardening's names with markup
 def test_cli_report_end_to_end(run_file, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "results" / run_file.stem

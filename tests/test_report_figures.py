@@ -268,6 +268,29 @@ def test_one_value_sweep_axes_are_not_drawn(tmp_path):
     assert not res.figures and "every axis of the sweep has one value" in res.skipped["sweep"]
 
 
+def test_heat_map_cell_labels_of_a_wide_grid_do_not_run_into_each_other(tmp_path):
+    """Ten columns of failed points across a one-column figure (the shipped gain sweep's shape): the cell labels are
+    drawn smaller or left out so that no two overlap ("err. err.uns." ran together), the legend lists every label
+    present ("uns." was missing) and the report's index spells them out."""
+    p = tmp_path / "wide.h5"
+    scales = list(np.linspace(-0.9, 0.0, 10))
+    tab = make_sweep(p, AX2, [scales, [0.2, 0.5, 0.9]])
+    kinds = [b"error", b"unsafe", b"diverged"]
+    tab["status"][:] = [kinds[i % 3] for i in range(len(tab))]
+    tab["final_rms"][:] = np.nan
+    with h5py.File(p, "a") as f:
+        f["table"][...] = tab
+    res = make_report(p, tmp_path / "rep", keep_figures=True)
+    fig = res.objects["sweep_final_rms"]
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    boxes = [t.get_window_extent() for t in ax.texts if t.get_text() in ("div.", "err.", "uns.")]
+    assert all(not a.overlaps(b) for i, a in enumerate(boxes) for b in boxes[i + 1:])
+    legend = " ".join(t.get_text() for lg in fig.legends for t in lg.get_texts())
+    assert "failed (div., err., uns.)" in legend, legend
+    assert "uns. left the safety envelope" in res.index.read_text()
+
+
 def test_sweep_table_text_as_str_or_bytes(tmp_path):
     """Text columns of /table stored as UTF-8 strings (variable length) read like fixed-length bytes."""
     p = tmp_path / "b.h5"
@@ -291,6 +314,7 @@ def test_sweep_table_text_as_str_or_bytes(tmp_path):
 # ---------------------------------------------------------------------------------------------- counts
 
 
+@pytest.mark.slow  # two reports and a run
 def test_titles_count_finished_trials(runs, tmp_path):
     assert plural(0, "trial") == "0 trials" and plural(1, "trial") == "1 trial" and plural(3, "trial") == "3 trials"
     tmp, files = runs

@@ -35,6 +35,22 @@ def _run(tmp_path, name="exp", args=(), **changes):
     return r, out
 
 
+@pytest.fixture(scope="module")
+def plain_run(tmp_path_factory):
+    """The run of ``_run`` without changes, made once for the tests that edit copies of it."""
+    r, out = _run(tmp_path_factory.mktemp("plain"))
+    assert r.exit_code == 0, r.output
+    return out
+
+
+@pytest.fixture
+def exp_file(plain_run, tmp_path):
+    """A copy of :func:`plain_run` in the test's own folder (``exp.h5``, where ``_run(tmp_path)`` writes it)."""
+    out = tmp_path / "exp.h5"
+    shutil.copyfile(plain_run, out)
+    return out
+
+
 def test_rerun_matches_bit_for_bit_from_the_file_alone(tmp_path):
     r, out = _run(tmp_path, args=["--set", "controller.epsilon=0.7"])
     assert r.exit_code == 0, r.output
@@ -65,9 +81,8 @@ def test_rerun_matches_bit_for_bit_from_the_file_alone(tmp_path):
     assert compare_files(out, tmp_path / "again.h5").identical
 
 
-def test_edited_copy_is_reported_and_exits_1(tmp_path):
-    r, out = _run(tmp_path)
-    assert r.exit_code == 0, r.output
+def test_edited_copy_is_reported_and_exits_1(tmp_path, exp_file):
+    out = exp_file
     copy = tmp_path / "copy.h5"
     shutil.copy(out, copy)
     with h5py.File(copy, "r+") as f:
@@ -211,9 +226,9 @@ def _edited(src, dst, rel, environment=None):
     return dst
 
 
-def test_another_environment_passes_within_rtol_and_fails_beyond_it(tmp_path):
-    r, out = _run(tmp_path)
-    assert r.exit_code == 0, r.output
+@pytest.mark.slow  # five reruns; the fast slice of the tolerance: the same-environment and environment tests
+def test_another_environment_passes_within_rtol_and_fails_beyond_it(tmp_path, exp_file):
+    out = exp_file
     with h5py.File(out) as f:
         here = json.loads(f.attrs["environment"])
     other = {"numpy": "1.26.4", "cpu": "Other CPU 9000"}
@@ -242,10 +257,37 @@ def test_another_environment_passes_within_rtol_and_fails_beyond_it(tmp_path):
     assert bad.exit_code == 2 and "--rtol = -1.0: must be a number with 0 <= rtol < 1" in bad.output, bad.output
 
 
-def test_in_the_same_environment_any_difference_counts(tmp_path):
+def test_cpus_of_one_model_name_with_other_simd_extensions_are_other_environments():
+    """Two machines whose CPU model name is the same (a virtual machine's 'AMD EPYC') but whose SIMD extensions
+    differ (AVX-512 on one) run other numpy kernels: the environments differ, and the rerun says by what."""
+    from ilcrun.experiment.replay import environment_change
+    from ilcrun.results.run_writer import environment
+
+    here = dict(environment())
+    there = dict(here, cpu_features=here["cpu_features"] + " AVX512_SKX")
+    assert environment_change(here, dict(here)) == ""
+    assert "written before ilcrun recorded it" in environment_change(None, here)
+    assert environment_change(there, here) == (f"environment differs: CPU features '{there['cpu_features']}' -> "
+                                               f"'{here['cpu_features']}'")
+
+
+def test_an_environment_attribute_that_is_not_json_is_named_as_such(tmp_path, exp_file):
+    """A damaged or edited attribute environment is not 'written before ilcrun recorded it'."""
+    import shutil
+
+    from ilcrun.experiment.replay import environment_change, stored_environment
+
+    bad = tmp_path / "bad_env.h5"
+    shutil.copy(exp_file, bad)
+    with h5py.File(bad, "r+") as f:
+        f.attrs["environment"] = "{not json"
+    change = environment_change(stored_environment(bad), stored_environment(exp_file))
+    assert change == "environment of the original unknown: its attribute environment is not a JSON object (damaged?)"
+
+
+def test_in_the_same_environment_any_difference_counts(tmp_path, exp_file):
     """Bitwise is promised where the file was written: 1e-13 relative is a difference, though within rtol."""
-    r, out = _run(tmp_path)
-    assert r.exit_code == 0, r.output
+    out = exp_file
     near = _edited(out, tmp_path / "near.h5", 1e-13)
     res = runner.invoke(app, ["rerun", str(near), "-q"])
     assert res.exit_code == 1, res.output
@@ -254,11 +296,10 @@ def test_in_the_same_environment_any_difference_counts(tmp_path):
     assert "/iterations/0001: u: 1 of 401 values differ" in res.output
 
 
-def test_the_environment_is_not_compared_and_versions_are_its_own_under_a_tolerance(tmp_path):
+def test_the_environment_is_not_compared_and_versions_are_its_own_under_a_tolerance(tmp_path, exp_file):
     from ilcrun.experiment.replay import DEFAULT_RTOL, environment_change, judge
 
-    r, out = _run(tmp_path)
-    assert r.exit_code == 0, r.output
+    out = exp_file
     res = runner.invoke(app, ["rerun", str(out), "-q"])
     new = tmp_path / "exp.rerun.h5"
     assert res.exit_code == 0 and "identical: all" in res.output, res.output

@@ -135,6 +135,20 @@ def test_run_and_sweep_files_record_their_environment(new_files):
             assert env["numpy"] == np.__version__ and env["ilcrun"] == __version__
             assert env["pinocchio"] == f.attrs["pinocchio_version"]
             assert all(isinstance(v, str) for v in env.values()) and env["cpu"] and env["python"] and env["os"]
+            simd = np.show_config(mode="dicts")["SIMD Extensions"]  # as numpy reports what it uses on this CPU
+            assert env["cpu_features"].split() == list(simd["baseline"]) + list(simd["found"]), env["cpu_features"]
+
+@pytest.mark.process
+def test_the_environment_names_package_versions_without_importing_them():
+    """scipy and casadi are recorded by version without being imported for it (a run that did not need them does
+    not pay their import), and the version is the one the imported package reports."""
+    code = ("import sys, json; from ilcrun.results.run_writer import environment; e = environment(); "
+            "before = sorted(m for m in ('scipy', 'casadi') if m in sys.modules); import scipy, casadi; "
+            "print(json.dumps([before, e['scipy'], scipy.__version__, e['casadi'], casadi.__version__]))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    before, env_scipy, scipy_v, env_casadi, casadi_v = __import__("json").loads(out.stdout)
+    assert before == [] and env_scipy == scipy_v and env_casadi == casadi_v
+
 
 def test_every_dataset_has_units_description_and_named_axes(new_files):
     for key in ("run", "sweep"):
@@ -349,3 +363,27 @@ def test_compare_files_tolerance_admits_ulps_and_refuses_real_differences(tmp_pa
         assert not compare_files(a, b).identical
         assert compare_files(a, b, rtol=1e-9).identical is expect_tol
     assert compare_files(a, a).identical
+
+
+@pytest.mark.slow  # 450 short trials (8 s)
+def test_a_run_of_450_trials_is_assembled_and_described(tmp_path):
+    """Every dataset of every trial is attached to the /time dimension scale, whose list of attached datasets is one
+    attribute: in HDF5's earliest file format an attribute is at most 64 KB, and past ~420 trials the finished run
+    failed to be assembled (H5DSattach_scale) and was never placed. The result files use the 1.8 format
+    (names.LIBVER), which stores a larger attribute densely: 450 trials are written, complete and described."""
+    from conftest import short_raw
+
+    from ilcrun.cli import app
+
+    raw = short_raw(horizon=0.3, dt=0.01, iterations=450, disturbances=[], evaluation=False,
+                    **{"reference.tf": 0.2, "reference.yf": [0.05], "controller.feedforward.enabled": False})
+    cfg = tmp_path / "many.yaml"
+    cfg.write_text(__import__("yaml").safe_dump(raw, sort_keys=False))
+    out = tmp_path / "many.h5"
+    r = CliRunner().invoke(app, ["run", str(cfg), "-q", "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    with h5py.File(out) as f:
+        assert f.attrs["status"] == "complete" and len(f["iterations"]) == 450
+        assert f["iterations/0449/q"].dims[0].label == "time"
+        assert f["iterations/0449/q"].dims[0][0] == f["time"]
+    assert not list(tmp_path.glob(".many.h5.*"))

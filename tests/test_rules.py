@@ -291,7 +291,9 @@ SHORT = ["--set", "horizon=2", "--set", "reference.tf=1.5", "--set", "dt=0.005",
          "--set", "disturbances.0.t=1.8"]
 
 
-@pytest.mark.parametrize("rule", ["norm_optimal", "gradient", "model_free", "constrained"])
+# the fast slice: norm_optimal (every rule learns on a short case in test_each_rule_learns_on_a_short_case)
+@pytest.mark.parametrize("rule", ["norm_optimal"] + [pytest.param(r, marks=pytest.mark.slow)
+                                                     for r in ("gradient", "model_free", "constrained")])
 def test_compare_configs_run_end_to_end(tmp_path, rule):
     out = tmp_path / f"{rule}.h5"
     r = runner.invoke(app, ["run", str(ROOT / "configs" / "compare" / f"{rule}.yaml"), "-q", "-o", str(out), *SHORT])

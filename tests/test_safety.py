@@ -244,7 +244,7 @@ def test_bad_safety_values_are_one_line_exit_2(tmp_path, sets, pattern):
     assert not out.exists()
 
 
-def test_a_sweep_point_that_leaves_the_envelope_is_an_error_with_the_verdict(tmp_path):
+def test_a_sweep_point_that_leaves_the_envelope_is_unsafe_with_the_verdict(tmp_path):
     import h5py
 
     _write(tmp_path, short_raw(), "base.yaml")
@@ -254,5 +254,6 @@ def test_a_sweep_point_that_leaves_the_envelope_is_an_error_with_the_verdict(tmp
     with h5py.File(tmp_path / "sw.h5", "r") as f:
         status = [s.decode() if isinstance(s, bytes) else s for s in f["table"]["status"]]
         msgs = {f["points"][k].attrs["index"]: f["points"][k].attrs["message"] for k in f["points"]}
-    assert status == ["complete", "error"]
+    assert status == ["complete", "unsafe"]
+    assert "1 left the safety envelope" in " ".join(r.output.split())
     assert msgs[1].startswith("trial 2 left the safety envelope: joint shoulder at t = ")

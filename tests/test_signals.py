@@ -460,3 +460,39 @@ def test_sigterm_during_tune_writes_no_yaml(tmp_path):
     assert proc.returncode == 143, stderr
     assert "no YAML was written" in _one_clean_line(stderr)
     assert not out.exists() and not list(tmp_path.glob(".tuned.yaml*"))
+
+
+_DURING_IMPORT = """
+import os, signal, sys
+
+MODE = sys.argv[1]
+
+
+class Interrupting:  # the signal arrives while the CLI's modules are imported (before its handlers exist)
+    def find_spec(self, name, path=None, target=None):
+        if name == "ilcrun.cli":
+            sys.meta_path.remove(self)
+            if MODE == "TERM":
+                os.kill(os.getpid(), signal.SIGTERM)
+            else:
+                raise KeyboardInterrupt
+        return None
+
+sys.meta_path.insert(0, Interrupting())
+sys.argv = ["ilcrun", "run", "missing.yaml"]
+from ilcrun._entry import main
+main()
+"""
+
+
+@pytest.mark.process
+@pytest.mark.parametrize("sig, code", [("INT", 130), ("TERM", 143)])
+def test_a_signal_while_the_cli_is_imported_is_one_line_with_its_status(tmp_path, sig, code):
+    """Ctrl-C 0.1 s after start printed the import's KeyboardInterrupt traceback; SIGTERM then killed the process
+    silently (-15). One line and the signal's status (nothing was done yet)."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.run([sys.executable, "-c", _DURING_IMPORT, sig], cwd=tmp_path, env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == code, (p.returncode, p.stderr)
+    assert p.stderr.strip().splitlines() == [
+        f"interrupted: {'SIGTERM' if sig == 'TERM' else 'Ctrl-C'} before the command started; nothing was done"]

@@ -243,6 +243,7 @@ def test_result_file_has_stability_and_diagnostics(tmp_path):
     assert float(dg["spectral_radius"]) < 1
 
 
+@pytest.mark.slow  # the literal case on 2001 samples; its certify verdict is in test_closed_loop's strict JSON test too
 def test_certify_command_flags_literal_and_feedforward_only(tmp_path):
     import yaml
     from typer.testing import CliRunner
@@ -328,3 +329,23 @@ def test_quasi_static_guess_is_shared_by_points_that_only_differ_in_gains():
     np.testing.assert_allclose(wa, a.quasi_static_input(), rtol=0, atol=0)  # the cache holds exactly the computed guess
     wa[:] = 0.0  # a returned guess is a copy
     assert np.abs(a.initial_feedforward()).max() > 0
+
+
+def test_path_stiffness_time_is_the_first_sample_of_a_plateau(monkeypatch):
+    """||K - K_fb|| flat at its maximum with rounding-level ripple (as at rest): the reported time is the plateau's
+    first sample, whichever sample the ripple makes largest."""
+    import types
+
+    import ilcrun.analysis.stability as st
+
+    N = 3001
+    t = np.arange(N) * 1e-3
+    ro = types.SimpleNamespace(t=t, q=np.zeros((N, 2)), u_ff=np.zeros((N, 1)))
+    level = 1.5 * np.minimum(1.0, t / 1.0)           # ramps up, flat from t = 1 s
+    rng = np.random.default_rng(3)
+    ripple = 1e-13 * rng.standard_normal(N)
+    prob = types.SimpleNamespace(closed_loop=lambda: None)
+    monkeypatch.setattr(st, "stiffness_at", lambda problem, r, idx, dist, loop: level[idx] + ripple[idx])
+    got = st.path_stiffness(prob, ro, (), samples=300)
+    assert got["stiffness_max"] == pytest.approx(1.5, abs=1e-12)
+    assert got["stiffness_max_t"] == pytest.approx(1.0, abs=1e-3 * got["stiffness_every"])

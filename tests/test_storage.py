@@ -92,3 +92,49 @@ def test_diverged_run_is_saved(tmp_path):
     data = read_result(path)
     assert data["attrs"]["status"] == "diverged" and "iteration 0" in data["attrs"]["message"]
     assert len(data["iterations"]) == 1 and data["iterations"][0]["diverged"]
+
+
+def test_every_piece_is_on_the_disk_before_its_name_and_the_result_before_its_placement(tmp_path, monkeypatch):
+    """The order the durability promise rests on (docs/explanation/durability.md, what each fsync is for): each piece
+    is fsynced under its temporary name before it is renamed (a power loss never leaves a named piece without its
+    data), the header's rename is made durable by a folder fsync, and the assembled result is fsynced before it is
+    linked to its name, the folder after that."""
+    import os
+
+    from ilcrun.results import durable
+
+    log: list[tuple[str, str, str]] = []
+    real_fsync, real_rename, real_link = durable.fsync_path, os.rename, os.link
+
+    def fsync_path(p):
+        log.append(("fsync", os.path.basename(os.path.abspath(p)), ""))
+        real_fsync(p)
+
+    def rename(a, b, *k, **kw):
+        log.append(("rename", os.path.basename(a), os.path.basename(b)))
+        return real_rename(a, b, *k, **kw)
+
+    def link(a, b, *k, **kw):
+        log.append(("link", os.path.basename(a), os.path.basename(b)))
+        return real_link(a, b, *k, **kw)
+
+    monkeypatch.setattr(durable, "fsync_path", fsync_path)
+    monkeypatch.setattr(os, "rename", rename)
+    monkeypatch.setattr(os, "link", link)
+    _run(tmp_path / "r.h5")
+    monkeypatch.undo()
+
+    def at(entry):
+        assert entry in log, (entry, log)
+        return log.index(entry)
+
+    run_dir = next(n for op, n, _ in log if op == "fsync" and n.endswith(".run"))
+    pieces = [f"iter_{j:04d}.h5" for j in range(3)] + ["evaluation.h5", "header.h5"]
+    for name in pieces:
+        assert at(("fsync", f".{name}.tmp", "")) < at(("rename", f".{name}.tmp", name)), name
+    renamed = at(("rename", ".header.h5.tmp", "header.h5"))
+    assert any(op == "fsync" and n == run_dir for op, n, _ in log[renamed:]), "the header's rename made durable"
+    tmp = next(a for op, a, b in log if op == "link" and b == "r.h5")
+    placed = at(("link", tmp, "r.h5"))
+    assert at(("fsync", tmp, "")) < placed
+    assert any(op == "fsync" and n == tmp_path.name for op, n, _ in log[placed:]), "the placement made durable"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -136,7 +137,7 @@ def test_sweep_points_equal_their_single_runs(base, tmp_path):
                                        "iterations_done", "iterations_to_tol", "stable", "stiffness_distance", "wall_s",
                                        "kappa"]
     assert attrs["kappa"] == 2.0
-    assert [r.decode() for r in table["status"]] == ["complete", "complete", "complete", "complete", "error", "complete"]
+    assert [r.decode() for r in table["status"]] == ["complete", "complete", "complete", "complete", "unsafe", "complete"]
     with h5py.File(out) as f:
         assert f.attrs["kind"] == "sweep" and f.attrs["status"] == "complete" and f.attrs["name"] == "sw"
         assert f["config"][()].decode() == base.read_text() and f["sweep"][()].decode() == p.read_text()
@@ -146,7 +147,7 @@ def test_sweep_points_equal_their_single_runs(base, tmp_path):
             assert g.attrs["controller.feedback.scale"] == sc and g.attrs["controller.feedback.enabled"] == en
             single = run_trials([Experiment(load_config(base, [f"controller.feedback.scale={sc}",
                                                                f"controller.feedback.enabled={str(en).lower()}"]))],
-                                catch=True)[0]  # catch: the point whose D changes sign ends with status error
+                                catch=True)[0]  # catch: the runaway point stopped by the safety envelope (unsafe)
             its = sorted(g["iterations"].keys()) if "iterations" in g else []
             assert len(its) == len(single.iterations) == row["iterations_done"]
             rms = g["summary/rms"][()]
@@ -327,3 +328,80 @@ def test_sweep_console_lists_the_points_left_out_with_the_reason(base, tmp_path)
                             "stiffness_distance": 3.0}, 2.0, True) == "unstable, over kappa (3 > 2)"
     assert left_out_reason({**row, "status": "complete", "final_rms": 0.1, "stable": True,
                             "stiffness_distance": 1.0}, 2.0, True) is None
+
+
+def test_resume_refuses_a_changed_urdf_file_in_the_file_and_in_a_dead_sweeps_folder(base, tmp_path):
+    """The URDF the points read is recorded by its sha256 (root attribute urdf_sha256 and the run folder's
+    meta.json): after an edit of the arm (a link's mass), --resume refuses in one line, from a finished file and from
+    the folder an interrupted sweep left, instead of keeping points of the old arm (or continuing their trials on the
+    new one); with the original bytes back it resumes."""
+    arm = tmp_path / "arm.urdf"
+    original = (ROOT / "robots" / "two_link.urdf").read_bytes()
+    arm.write_bytes(original)
+    raw = yaml.safe_load(base.read_text())
+    raw["robot"]["urdf"] = "arm.urdf"
+    base.write_text(yaml.safe_dump(raw, sort_keys=False))
+    p = write_sweep(tmp_path, {"controller.feedback.scale": [-0.5]})
+    out = tmp_path / "sw.h5"
+    run_lib(p, out)
+    with h5py.File(out) as f:
+        stored = f.attrs["urdf_sha256"]
+    assert stored == hashlib.sha256(f"{arm.resolve()} {hashlib.sha256(original).hexdigest()}\n".encode()).hexdigest()
+    heavier = original.replace(b'<mass value="', b'<mass value="1', 1)
+    assert heavier != original
+    arm.write_bytes(heavier)
+    p = write_sweep(tmp_path, {"controller.feedback.scale": [-0.5, -0.3]})
+    r = runner.invoke(app, ["sweep", str(p), "-q", "-o", str(out), "--resume", "--workers", "1"])
+    msg = " ".join(r.output.split())
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert f"the URDF file the points read (robot.urdf: {arm.resolve()}) has changed since this file was written" \
+        in msg, msg
+    # a dead sweep's folder: interrupted after its first point, the arm edited, then --resume
+    arm.write_bytes(original)
+    out2 = tmp_path / "sw2.h5"
+    sw = load_sweep_spec(p)
+
+    def stop(*_a, **_k):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        with SweepWriter(out2, sw) as w:
+            run_sweep(sw, w, LocalExecutor(1), chunk_size=1, on_point=stop)
+    folders = list(tmp_path.glob(".sw2.h5.*.run"))
+    assert len(folders) == 1 and json.loads((folders[0] / "meta.json").read_text())["urdf_sha256"] == stored
+    arm.write_bytes(heavier)
+    r = runner.invoke(app, ["sweep", str(p), "-q", "-o", str(out2), "--resume", "--workers", "1"])
+    assert r.exit_code == 2 and "the URDF file the points read" in " ".join(r.output.split()), r.output
+    arm.write_bytes(original)
+    for target in (out, out2):
+        r = runner.invoke(app, ["sweep", str(p), "-q", "-o", str(target), "--resume", "--workers", "1"])
+        assert r.exit_code == 0, r.output
+        with h5py.File(target) as f:
+            assert f.attrs["status"] == "complete" and len(f["points"]) == 2
+
+
+def test_after_an_interrupt_the_pool_managers_cancelled_future_error_is_not_printed(monkeypatch):
+    """The second corpus pass: two SIGINTs to a two-worker sweep printed, in 2 of 7 tries, the pool manager thread's
+    'InvalidStateError: CANCELLED: <Future ...>' traceback before the one line. After an interrupt that exception
+    of a thread is not printed; any other thread exception still is."""
+    import concurrent.futures as cf
+    import threading
+
+    from ilcrun.sweep import executors
+
+    seen: list = []
+    monkeypatch.setattr(threading, "excepthook", lambda args: seen.append(args.exc_type))  # what prints them
+    executors._quiet_pool_manager()
+    executors._quiet_pool_manager()  # once is enough; a second call does not stack hooks
+
+    def fail(exc):
+        def body():
+            raise exc
+        t = threading.Thread(target=body)
+        t.start()
+        t.join()
+
+    fail(cf.InvalidStateError("CANCELLED: <Future at 0x0 state=cancelled>"))
+    assert seen == []
+    fail(ValueError("a real failure"))
+    assert seen == [ValueError]

@@ -83,7 +83,7 @@ def test_dask_cluster_gives_the_local_table(cluster, tmp_path):
                 np.testing.assert_allclose(a[name], b[name], rtol=1e-8, atol=0, err_msg=name)
             else:
                 np.testing.assert_array_equal(a[name], b[name], err_msg=name)
-    assert b"error" in list(b["status"])  # the literal point: D changes sign between samples
+    assert b"unsafe" in list(b["status"])  # the literal point (Gamma_fb = 1): a runaway the safety envelope stops
 
 
 def test_unreachable_scheduler_is_one_line_and_exit_2(tmp_path):

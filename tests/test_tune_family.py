@@ -207,3 +207,13 @@ def test_tolerance_not_reached_is_a_verdict_naming_the_cause(tmp_path):
     assert m, errors[0]
     assert 0 < float(m.group(1)) < 3.0 and float(m.group(3)) < float(m.group(2))
     assert not out.exists()
+
+
+def test_tune_messages_name_the_outputs_unit():
+    """A frame position output is in metres: tune's RMS figures say m there, rad for joint-angle outputs."""
+    from ilcrun.config import load_config
+    from ilcrun.tuning.candidates import y_unit
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    assert y_unit(load_config(root / "beyond" / "frame_output.yaml")) == "m"
+    assert y_unit(load_config(root / "two_link.yaml")) == "rad"

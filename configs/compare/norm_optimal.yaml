@@ -4,7 +4,7 @@
 # quasi-static u0, disturbance) with another learning rule (ilcrun/rules.py, README 'Learning rules').
 name: compare_norm_optimal
 robot:
-  urdf: ../../robots/two_link.urdf
+  urdf: two_link.urdf          # a shipped arm (ilcrun/robots/two_link.urdf)
   actuated:
   - shoulder
   stiffness:

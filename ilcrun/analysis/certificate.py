@@ -75,6 +75,14 @@ GMRES_RTOL = 1e-8
 MARGINAL_TOL = 1e-9   # |lambda - 1| below this: a direction the learning neither changes nor amplifies
 ARPACK_NOT_CONVERGED = "ARPACK eigs, not converged (a highly non-normal map, or eigenvalues clustered at the largest)"
 GMRES_RESTART = 60
+#: Arnoldi vectors of ARPACK's eigs: the map's eigenvalues next to the largest are close and it is far from normal, so
+#: a shorter basis (40 were used) restarts several times and may stop on a Ritz value that passes ARPACK's residual
+#: test but is visibly off the eigenvalue; one basis of 60 usually converges at once, to the eigenvalue of a 100-vector
+#: reference (benchmarks/arpack_basis.py measures both on the example configs)
+ARPACK_NCV = 60
+#: the approximate maps of the optimisation rules (inner solves cut short: each product costs up to LARGE_INNER_MAX
+#: inner iterations, and the map is only as exact as those) keep a shorter basis and fewer restarts
+ARPACK_NCV_APPROXIMATE = 40
 GMRES_MAXITER = 10    # restarts
 
 
@@ -107,8 +115,9 @@ def pointwise_factors(law, D: np.ndarray, D_plant: np.ndarray | None = None) -> 
     return dict(D_min=dmin, D_max=dmax, D_sign=sign, rho_ff_max=float(rff.max()), rho_fb_max=float(rfb.max()))
 
 
-def spectral_radius(tm: TrialMap | RuleMap, tol: float = 1e-6, max_restarts: int = 12) -> tuple[float, str]:
-    """rho(T) by ARPACK (largest magnitude, several Ritz values); returns (rho, how)."""
+def spectral_radius(tm: TrialMap | RuleMap, tol: float = 1e-6, max_restarts: int = 12,
+                    ncv: int = ARPACK_NCV) -> tuple[float, str]:
+    """rho(T) by ARPACK (largest magnitude, several Ritz values, ``ncv`` Arnoldi vectors); returns (rho, how)."""
     from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, eigs
 
     if isinstance(tm, RuleMap) and tm.dense is not None:  # formed densely: all eigenvalues, those equal to 1 aside
@@ -121,7 +130,7 @@ def spectral_radius(tm: TrialMap | RuleMap, tol: float = 1e-6, max_restarts: int
     rng = np.random.default_rng(0)
     v0 = rng.standard_normal(n)
     try:
-        vals = eigs(tm.operator(), k=min(4, n - 2), which="LM", tol=tol, ncv=min(n - 1, 40), maxiter=max_restarts,
+        vals = eigs(tm.operator(), k=min(4, n - 2), which="LM", tol=tol, ncv=min(n - 1, ncv), maxiter=max_restarts,
                     v0=v0, return_eigenvectors=False)
         return float(np.max(np.abs(vals))), "ARPACK eigs"
     except ArpackNoConvergence as exc:
@@ -132,20 +141,28 @@ def spectral_radius(tm: TrialMap | RuleMap, tol: float = 1e-6, max_restarts: int
         return float("nan"), f"ARPACK eigs, failed ({' '.join(str(exc).split())})"
 
 
-def norm_power(tm, power: int, v: np.ndarray, iters: int = 4) -> tuple[float, np.ndarray]:
-    """A lower bound of ||T^power||_2 by ``iters`` power iterations on (T^j)^T T^j from block v (N, m, B)."""
-    for _ in range(iters):
-        v, _ = np.linalg.qr(v.reshape(tm.N * tm.m, -1))
-        v = v.reshape(tm.N, tm.m, -1)
-        y = v
+def norm_power(tm, power: int, v, iters: int = 4) -> tuple[float, tuple[int, np.ndarray]]:
+    """A lower bound of ||T^power||_2 by ``iters`` power iterations on (T^j)^T T^j from block v (N, m, B).
+
+    ``v`` is a block, or a pending start ``(j, y)`` returned by the previous call: its last product ``y = T^j v``
+    whose back-multiplication ``(T^j)^T y`` (the next start) is done here, only when a next point is evaluated (the
+    curve's last point needs none). Returns the bound and the pending start for the next call."""
+    if isinstance(v, tuple):
+        j, y = v
+        for _ in range(j):
+            y = tm.apply_T(y)
+        v = y
+    est, y = 0.0, v
+    for it in range(iters):
+        if it:
+            for _ in range(power):
+                y = tm.apply_T(y)
+        v, _ = np.linalg.qr(y.reshape(tm.N * tm.m, -1))
+        y = v.reshape(tm.N, tm.m, -1)
         for _ in range(power):
             y = tm.apply(y)
         est = float(np.linalg.norm(y.reshape(tm.N * tm.m, -1), 2))
-        z = y
-        for _ in range(power):
-            z = tm.apply_T(z)
-        v = z
-    return est, v
+    return est, (power, y)
 
 
 def curve_grid(horizon: int = GROWTH_HORIZON) -> list[int]:
@@ -174,7 +191,7 @@ def growth_curve(tm, limit: float = GROWTH_LIMIT, window: int = GROWTH_WINDOW,
     stopped: ``"limit"`` (a value above ``limit``), ``"settled"`` (not rising in the window's second half) or
     ``"horizon"`` (still rising at ``horizon``). Independent of the configured J."""
     rng = np.random.default_rng(1)
-    v = rng.standard_normal((tm.N, tm.m, 2))
+    v: np.ndarray | tuple[int, np.ndarray] = rng.standard_normal((tm.N, tm.m, 2))
     curve: list[tuple[int, float]] = []
     end = min(window, horizon)
     why = "settled"
@@ -441,7 +458,7 @@ def certify(problem: ILCProblem, ro, w: np.ndarray, stability=None, iterations: 
         notes.append("no Q-filter: the trial map is causal (block lower triangular), so its eigenvalues are those of "
                      "the m x m blocks dw_{j+1}(t_k)/dw_j(t_k); the transient bound decides")
     elif isinstance(tm, RuleMap) and tm.approximate:   # each product an inner solve: fewer of them
-        rho, how = spectral_radius(tm, tol=1e-3, max_restarts=3)
+        rho, how = spectral_radius(tm, tol=1e-3, max_restarts=3, ncv=ARPACK_NCV_APPROXIMATE)
     else:
         rho, how = spectral_radius(tm)
     curve, smax, why = growth_curve(tm)

@@ -52,7 +52,7 @@ from ilcrun.analysis.path_feedback import (
     vec,
 )
 from ilcrun.errors import IlcrunError
-from ilcrun.model.equilibrium import cached_quasi_static_path, open_loop, quasi_static_key
+from ilcrun.model.equilibrium import cached_quasi_static_path, open_loop_many, quasi_static_key
 
 if TYPE_CHECKING:
     from ilcrun.loop.problem import ILCProblem
@@ -91,6 +91,7 @@ class Diagnosis:
     lines: list[str] = field(default_factory=list)
     findings: list[str] = field(default_factory=list)
     blocking: list[str] = field(default_factory=list)   # findings no law of the configured kind can get past
+    impossible: list[str] = field(default_factory=list)  # findings no law of any kind can get past (physics)
     error: str = ""              # why the path could not be computed ("" when it was)
     #: the configured pd / state gain Gamma K_s along the path: (largest real part at the final pose [1/s], first
     #: instant where it does not stabilise [s] or None, ||K - K_fb||_2); None for the paper kind
@@ -137,7 +138,8 @@ def uses_D_inverse(law) -> bool:
 
 def transmission_zeros(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
     """Finite transmission zeros of (A, B, C, 0): the finite generalised eigenvalues of the Rosenbrock pencil (module
-    docstring), sorted by real part; empty unless p = m."""
+    docstring), sorted by real part (to 1e-9: the two of a complex pair, whose real parts the QZ algorithm gives
+    equal only to rounding, then by imaginary part); empty unless p = m."""
     n, m, p = A.shape[0], B.shape[1], C.shape[0]
     if p != m:
         return np.zeros(0, complex)
@@ -147,7 +149,7 @@ def transmission_zeros(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarra
     w = sl.eig(Mp, Np, right=False)
     w = w[np.isfinite(w) & (np.abs(w) < ZERO_INF)]
     w = np.where(np.abs(w.imag) < 1e-9 * np.maximum(1.0, np.abs(w)), w.real + 0j, w)
-    return w[np.lexsort((w.imag, w.real))]
+    return w[np.lexsort((w.imag, np.round(w.real, 9)))]
 
 
 def _crossings(at: np.ndarray, y: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -208,10 +210,8 @@ def _diagnose(problem: ILCProblem, scales: np.ndarray, final_table) -> Diagnosis
     path = replace(path, at=path.at[keep], y=path.y[keep], q=path.q[keep], u=path.u[keep],
                    index=None if path.index is None else path.index[keep])
     P = len(path.at)
-    lins = [open_loop(arm, out, q) for q in path.q]
-    As = np.stack([a for a, _, _ in lins])
-    Bs = np.stack([b for _, b, _ in lins])
-    Cs = np.stack([c for _, _, c in lins])
+    As, Bs, Cs = open_loop_many(arm, out, path.q)
+    lins = list(zip(As, Bs, Cs))
     Ds = np.einsum("pij,pjk->pik", Cs[:, :, :n], Bs[:, n:, :])
     detD = np.linalg.det(Ds) if p == m else np.linalg.svd(Ds, compute_uv=False).min(axis=1)
     crossings = _crossings(path.at, path.y, detD) if p == m else np.zeros((0, 1 + p))
@@ -370,6 +370,7 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
                "stiffen the springs or choose " + (reach_of(kb) or "a smaller target"))
         F.append(msg)
         d.blocking.append(msg)
+        d.impossible.append(msg)
     elif d.u_lim is not None and np.any(d.u_path_max > d.u_lim):
         kb = first_false(np.all(np.abs(d.u) <= d.u_lim[None], axis=1))
         F.append(f"the static input along the path reaches {vec(d.u_path_max)} N m, above the input limit "

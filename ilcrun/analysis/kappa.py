@@ -48,10 +48,12 @@ def kappa_table(problem: ILCProblem, scales: Sequence[float] | np.ndarray,
     laws = [law.with_feedback_scale(g) for g in gs]
     lins = linearise_rest_many(ctrl, ctrl, problem.output, laws, eq.q, eq.u, y_f, problem.dt, problem.backend_asked)
     ol = open_loop(ctrl, problem.output, eq.q)
+    eig_open = np.linalg.eigvals(ol[0])
+    eig_open = eig_open[np.lexsort((eig_open.imag, eig_open.real))]  # one open loop for every scale
     rows = []
     for g, lw, lin in zip(gs, laws, lins):
         rep = analyze_law(ctrl, ctrl, problem.output, lw, eq, y_f, kappa, problem.r, problem.dt,
-                          backend=problem.backend_asked, lin=lin, open_loop_at=ol)
+                          backend=problem.backend_asked, lin=lin, open_loop_at=ol, eig_open=eig_open)
         rows.append((g, bool(rep.stable_closed), float(rep.stiffness_distance), rep))
     return rows
 

@@ -6,8 +6,9 @@ Equilibrium. For the final output value y_f, find q~ with::
     [G(q~) + K (q~ - q_rest)]_i = 0   for passive i       (n - m equations: static balance)
     u~ = [G(q~) + K (q~ - q_rest)]_actuated               (the actuated rows of (1) at rest)
 
-solved by :func:`scipy.optimize.root` (hybr) with the analytical Jacobian
-``[C; (dG/dq + K)_passive]`` (``dG/dq`` from :func:`pinocchio.computeGeneralizedGravityDerivatives`).
+solved by damped Newton with the analytical Jacobian ``[C; (dG/dq + K)_passive]`` (``dG/dq`` from
+:func:`pinocchio.computeGeneralizedGravityDerivatives`), scipy's root solvers as the fallback
+(:func:`ilcrun.model.equilibrium.find_equilibrium`).
 Several equilibria can exist; the one returned is the one the solver reaches from the
 guess (the end state of the last trial when there is one), and the report says so.
 
@@ -46,7 +47,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import optimize
 
 from ilcrun.errors import EquilibriumError
 from ilcrun.law.mixed import MixedILCLaw
@@ -54,7 +54,7 @@ from ilcrun.loop.closed_loop import ClosedLoop
 from ilcrun.loop.lanes import Lane
 from ilcrun.loop.problem import ILCProblem
 from ilcrun.model.arm import ArmModel
-from ilcrun.model.equilibrium import Equilibrium, find_equilibrium, open_loop
+from ilcrun.model.equilibrium import Equilibrium, find_equilibrium, newton, open_loop
 
 UNSTABLE_TOL = 1e-9  # an eigenvalue with real part above this counts as unstable
 
@@ -70,18 +70,24 @@ class Linearisation:
     residual: float
     n: int
     dt: float
+    eig: np.ndarray | None = None  # Phi's eigenvalues when computed already (a batch of linearisations)
 
     @property
     def eig_discrete(self) -> np.ndarray:
-        return _sort(np.linalg.eigvals(self.Phi))
+        return _sort(np.linalg.eigvals(self.Phi) if self.eig is None else self.eig)
 
     @property
     def eig_continuous(self) -> np.ndarray:
-        z = self.eig_discrete.astype(complex)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lam = np.log(z) / self.dt   # z = 0 (a deadbeat mode) is -inf 1/s
-        lam = np.where(z == 0, complex(-np.inf, 0.0), lam)
-        return _sort(np.where(np.abs(lam.imag) < 1e-9, lam.real + 0j, lam))
+        return _continuous(self.eig_discrete, self.dt)
+
+
+def _continuous(zd: np.ndarray, dt: float) -> np.ndarray:
+    """lambda_i = log(z_i) / dt of the sorted discrete eigenvalues ``zd``, sorted (z = 0, a deadbeat mode: -inf)."""
+    z = zd.astype(complex)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = np.log(z) / dt
+    lam = np.where(z == 0, complex(-np.inf, 0.0), lam)
+    return _sort(np.where(np.abs(lam.imag) < 1e-9, lam.real + 0j, lam))
 
 
 def _held_reference_loop(plant, ctrl, output, laws, y_f, q, dt, backend: str = "pinocchio", x_ref=None):
@@ -120,8 +126,9 @@ def linearise_rest_many(plant, ctrl, output, laws, q: np.ndarray, w: np.ndarray,
     s_val, s_jac = jac["s"]
     u_val, u_jac = jac["u"]
     s0 = np.concatenate([X[0], np.zeros(d - 2 * n)])
+    eig = np.linalg.eigvals(s_jac[:, :, :d]) if R > 1 else [None]  # one batched call for all laws
     return [Linearisation(Phi=s_jac[i, :, :d], du_ds=u_jac[i, :, :d], D=jac["D"][0][i],
-                          residual=float(np.abs(s_val[i] - s0).max()), n=n, dt=dt) for i in range(R)]
+                          residual=float(np.abs(s_val[i] - s0).max()), n=n, dt=dt, eig=eig[i]) for i in range(R)]
 
 
 def linear_counterpart(A: np.ndarray, Cx: np.ndarray, law: MixedILCLaw, D: np.ndarray) -> np.ndarray:
@@ -204,18 +211,19 @@ def _sort(e: np.ndarray) -> np.ndarray:
 def analyze_law(plant: ArmModel, ctrl: ArmModel, C, law: MixedILCLaw, eq: Equilibrium,
                 y_f: np.ndarray, kappa: float, r: int, dt: float, w: np.ndarray | None = None,
                 q_cl: np.ndarray | None = None, backend: str = "pinocchio", lin: Linearisation | None = None,
-                open_loop_at: tuple | None = None) -> StabilityReport:
+                open_loop_at: tuple | None = None, eig_open: np.ndarray | None = None) -> StabilityReport:
     """Open loop (10) at the equilibrium, the implemented closed loop (the core's step, linearised at its rest point
-    ``q_cl`` with feedforward ``w``; default the equilibrium and u_eq) and its linear counterpart, stiffness."""
+    ``q_cl`` with feedforward ``w``; default the equilibrium and u_eq) and its linear counterpart, stiffness.
+    ``open_loop_at`` (A, B, Cx) and ``eig_open`` (A's sorted eigenvalues): given when several laws share them."""
     n, m = plant.n, plant.m
     A, B, Cx = open_loop(plant, C, eq.q) if open_loop_at is None else open_loop_at
-    eig_open = _sort(np.linalg.eigvals(A))
+    eig_open = _sort(np.linalg.eigvals(A)) if eig_open is None else eig_open
     nu = n_unstable(eig_open)
     w = eq.u if w is None else w
     qc = eq.q if q_cl is None else q_cl
     lin = linearise_rest(plant, ctrl, C, law, qc, w, y_f, dt, backend) if lin is None else lin
     zd = lin.eig_discrete
-    eig_cl = lin.eig_continuous
+    eig_cl = _continuous(zd, lin.dt)
     Klc = linear_counterpart(A, Cx, law, lin.D)
     A_lc = A + B @ Klc
     eig_lc = _sort(np.linalg.eigvals(A_lc))
@@ -260,18 +268,43 @@ def final_guess(problem: ILCProblem, result=None) -> tuple[np.ndarray, str]:
 
 def closed_loop_equilibrium(problem: ILCProblem, w: np.ndarray, guess: np.ndarray) -> np.ndarray:
     """The rest point q of the implemented closed loop (the core's step: plant + law on the controller's model) for a
-    constant feedforward w and the reference held at y_f: the plant's acceleration at (q, 0, y''_prev = 0) is zero
-    (scipy root, hybr with its own difference Jacobian)."""
+    constant feedforward w and the reference held at y_f: the plant's acceleration ``a(q) = q''(q, 0, y''_prev = 0)``
+    is zero. Damped Newton (:func:`ilcrun.model.equilibrium.newton`) with the Jacobian ``da/dq`` by central
+    differences of the same step (``(a(q + h_i e_i) - a(q - h_i e_i)) / 2 h_i``, ``h_i = 1e-6 (1 + |q_i|)``, the 2n
+    points as lanes of one call); when it fails, scipy root (hybr with its own difference Jacobian)."""
     n, p = problem.plant.n, problem.output.p
     xr = problem.feedback_target()
-    loop = _held_reference_loop(problem.plant, problem.ctrl, problem.output, problem.law, problem.y_d[-1, :, 0],
-                                problem.q0, problem.dt, x_ref=None if xr is None else xr[-1:])
+    y_f = problem.y_d[-1, :, 0]
+    x_ref = None if xr is None else xr[-1:]
+    loop = _held_reference_loop(problem.plant, problem.ctrl, problem.output, problem.law, y_f, problem.q0,
+                                problem.dt, x_ref=x_ref)
     W, c, Y2 = np.asarray(w, dtype=float)[None], loop.c[0], np.zeros((1, p))
 
     def fun(q):
         return loop.step(np.concatenate([q, np.zeros(n)])[None], Y2, W, c, integrate=False).a[0]
 
-    sol = optimize.root(fun, np.asarray(guess, dtype=float), method="hybr", options={"xtol": 1e-14})
+    lanes = _held_reference_loop(problem.plant, problem.ctrl, problem.output, [problem.law] * (2 * n), y_f,
+                                 problem.q0, problem.dt, x_ref=x_ref)
+    ar = np.arange(n)
+    W2, c2, Y22 = np.repeat(W, 2 * n, axis=0), np.repeat(c, 2 * n, axis=0), np.zeros((2 * n, p))
+
+    def fun_jac(q):
+        h = 1e-6 * (1.0 + np.abs(q))
+        Q = np.repeat(q[None], 2 * n, axis=0)
+        Q[2 * ar, ar] += h
+        Q[2 * ar + 1, ar] -= h
+        a = lanes.step(np.concatenate([Q, np.zeros((2 * n, n))], axis=1), Y22, W2, c2, integrate=False).a
+        return fun(q), ((a[0::2] - a[1::2]) / (2.0 * h)[:, None]).T
+
+    g0 = np.asarray(guess, dtype=float)
+    with np.errstate(all="ignore"):
+        q = newton(fun_jac, g0)
+        res = float(np.abs(fun(q)).max()) if q is not None else np.inf
+    if q is not None and np.isfinite(res) and res <= 1e-8:
+        return q
+    from scipy import optimize  # only when Newton fails: a plain run does without scipy.optimize
+
+    sol = optimize.root(fun, g0, method="hybr", options={"xtol": 1e-14})
     res = float(np.abs(fun(sol.x)).max())
     if not np.all(np.isfinite(sol.x)) or res > 1e-8:
         raise EquilibriumError(f"no rest point of the closed loop with the final feedforward {np.round(w, 4).tolist()} "
@@ -365,8 +398,9 @@ PATH_REFINE = 5
 def stiffness_at(problem: ILCProblem, ro, idx: np.ndarray, disturbances=(), loop: ClosedLoop | None = None
                  ) -> np.ndarray:
     """||K - K_fb(t_k)||_2 = ||S F_q(t_k)||_2 at the samples ``idx`` of rollout ``ro``, ``F_q = du/dq`` of the core's
-    step (:meth:`ClosedLoop.jacobians`) at the recorded state, feedforward and previous y'' of each sample (with the
-    rollout's torque disturbances; a displacement is in the recorded state already)."""
+    input (:meth:`ClosedLoop.input_jacobian_q`, the q block of :meth:`ClosedLoop.jacobians`) at the recorded state,
+    feedforward and previous y'' of each sample (with the rollout's torque disturbances; a displacement is in the
+    recorded state already)."""
     loop = problem.closed_loop() if loop is None else loop
     n, p = loop.n, loop.p
     idx = np.asarray(idx, dtype=int)
@@ -379,14 +413,20 @@ def stiffness_at(problem: ILCProblem, ro, idx: np.ndarray, disturbances=(), loop
         if dist.kind == "torque":
             tau = np.zeros((len(ro.t), n)) if tau is None else tau
             tau[dist.k:dist.k_end, dist.idx] += dist.delta
-    jac = loop.jacobians(X, Y2[idx], np.asarray(ro.u_ff, dtype=float)[idx], c, None if tau is None else tau[idx])
-    F_q = jac["u"][1][:, :, :n]                                     # (R, m, n)
+    F_q = loop.input_jacobian_q(X, Y2[idx], np.asarray(ro.u_ff, dtype=float)[idx], c,
+                                None if tau is None else tau[idx])  # (R, m, n)
     return np.linalg.norm(problem.plant.S[None] @ F_q, 2, axis=(1, 2))
+
+
+#: values of ||K - K_fb|| this close (relative) to the path's maximum count as reaching it (a plateau's first sample)
+STIFFNESS_TIE = 1e-9
 
 
 def path_stiffness(problem: ILCProblem, ro, disturbances=(), samples: int = PATH_STIFFNESS_SAMPLES) -> dict:
     """The largest ||K - K_fb|| along rollout ``ro`` (:func:`stiffness_at`): ``stiffness_max``, the time
-    ``stiffness_max_t`` where it is reached and ``stiffness_every`` (the coarse sampling step k, 1: every sample).
+    ``stiffness_max_t`` where it is reached (the earliest evaluated sample within :data:`STIFFNESS_TIE` (relative) of
+    the maximum: on a plateau, e.g. at rest, rounding then cannot move it) and ``stiffness_every`` (the coarse sampling
+    step k, 1: every sample).
     Evaluated at every k-th sample and at every sample of the 2 k after each disturbance's onset (a kick's peak is
     narrow), then at every sample within k of the PATH_REFINE largest coarse values. A diverged rollout is evaluated
     up to its last finite sample."""
@@ -407,5 +447,7 @@ def path_stiffness(problem: ILCProblem, ro, disturbances=(), samples: int = PATH
         if len(fine):
             coarse = np.concatenate([coarse, fine])
             vals = np.concatenate([vals, stiffness_at(problem, ro, fine, disturbances, loop)])
-    i = int(np.nanargmax(vals))
-    return dict(stiffness_max=float(vals[i]), stiffness_max_t=float(ro.t[coarse[i]]), stiffness_every=k)
+    vmax = float(np.nanmax(vals))
+    near = np.flatnonzero(vals >= vmax - STIFFNESS_TIE * max(1.0, abs(vmax)))  # a plateau: its first sample
+    i = int(near[np.argmin(coarse[near])])
+    return dict(stiffness_max=vmax, stiffness_max_t=float(ro.t[coarse[i]]), stiffness_every=k)

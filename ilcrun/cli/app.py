@@ -6,11 +6,10 @@ import sys
 from typing import NoReturn
 
 import typer
-from rich.text import Text
 
 from ilcrun import __version__
 from ilcrun.cli import signals
-from ilcrun.cli.common import err_console, state
+from ilcrun.cli.common import err_console, error_line, state
 
 app = typer.Typer(
     add_completion=False,
@@ -51,6 +50,12 @@ def main_process(argv: list[str] | None = None) -> None:
     SIGINT/SIGTERM are ignored until the process exits (the interpreter's own clean-up, closing files, must not be
     cut short). This function ends the process (it always raises SystemExit)."""
     code: object = None
+    if "--debug" not in (sys.argv[1:] if argv is None else argv):
+        import warnings
+
+        # numpy's overflow and invalid-value warnings from extreme inputs: the command says what they lead to (a
+        # verdict, a one-line error) and the warning's file:line and code line are noise to a user (--debug shows them)
+        warnings.filterwarnings("ignore", category=RuntimeWarning)
     try:
         try:
             signals.install()
@@ -75,8 +80,7 @@ def main_process(argv: list[str] | None = None) -> None:
             ctx = getattr(exc, "ctx", None)
             where = getattr(ctx, "command_path", None) or "ilcrun"
             msg = " ".join(message().split())
-            err_console.print(Text.assemble(("error:", "bold red"), f" {where}: {msg} (see {where} --help)"),
-                              soft_wrap=True)
+            error_line(f"{where}: {msg} (see {where} --help)")
             sys.exit(2)
         if "Abort" in names:  # click's answer to an interrupt no command caught (typer's prompts)
             _interrupted(exc)
@@ -94,6 +98,8 @@ def main_process(argv: list[str] | None = None) -> None:
 def _interrupted(exc: BaseException | None) -> NoReturn:
     """The one line and exit status of an interrupt no command reported."""
     what = "before it finished" if _started else "before its work began; nothing was written"
+    from rich.text import Text
+
     err_console.print(Text(f"interrupted: the command stopped {what}"), soft_wrap=True)
     _exit(signals.exit_code(exc))
 

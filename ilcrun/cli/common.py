@@ -9,16 +9,77 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import Any, NoReturn, Sequence
+from typing import TYPE_CHECKING, Any, NoReturn, Sequence
 
 import typer
-from rich.console import Console
-from rich.markup import escape
-from rich.text import Text
 
-console = Console(stderr=False, highlight=False)
-err_console = Console(stderr=True, highlight=False)
+if TYPE_CHECKING:
+    from rich.console import Console
+
+
+class LazyConsole:
+    """A rich ``Console(stderr=..., highlight=False)`` made when it is first used: a command that ends on a one-line
+    error before it prints anything else does not import rich (:func:`fail` writes that line itself when rich would
+    write it plain). Every attribute is the console's; :meth:`get` is the console itself (for rich's own classes)."""
+
+    def __init__(self, stderr: bool):
+        self._stderr = stderr
+        self._console: Console | None = None
+
+    def get(self) -> "Console":
+        if self._console is None:
+            from rich.console import Console
+
+            self._console = Console(stderr=self._stderr, highlight=False)
+            # a pipe or a log file: a line is not broken at the 80 columns rich assumes there (a script reading
+            # "wall 6.21 s" found it split inside the number); tables keep their width
+            self._console.soft_wrap = not self._console.is_terminal
+        return self._console
+
+    @property
+    def made(self) -> bool:
+        return self._console is not None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.get(), name)
+
+
+console = LazyConsole(stderr=False)
+err_console = LazyConsole(stderr=True)
 state = {"debug": False}  # set by the app's --debug option
+
+# rich's Console decides from these (and from the stream being a terminal) whether it writes colours and styles
+_RICH_TERMINAL_ENV = ("FORCE_COLOR", "TTY_COMPATIBLE", "TTY_INTERACTIVE", "JUPYTER_COLUMNS", "JUPYTER_LINES")
+
+
+def _plain_stderr() -> Any:
+    """The stream rich would write ``err_console``'s output to without any style (not a terminal, and no variable
+    or notebook says otherwise), else None."""
+    if err_console.made or "IPython" in sys.modules or any(os.environ.get(k) is not None for k in _RICH_TERMINAL_ENV):
+        return None
+    stream = getattr(sys.stderr, "rich_proxied_file", sys.stderr)  # as rich's Console.file
+    isatty = getattr(stream, "isatty", None)
+    try:
+        return stream if isatty is not None and not isatty() else None
+    except ValueError:  # a closed stream: not a terminal for rich either
+        return stream
+
+
+def error_line(text: str) -> None:
+    """``error: <text>`` on stderr, ``error:`` in bold red on a terminal (rich), on one line (no wrapping). When rich
+    would write it plain (stderr is not a terminal), it is written here without importing rich: the same
+    characters (a rich Text drops the control characters BEL, BS, VT, FF and CR)."""
+    stream = _plain_stderr()
+    if stream is not None:
+        stream.write("error: " + text.translate(_RICH_STRIPPED) + "\n")
+        stream.flush()
+        return
+    from rich.text import Text
+
+    err_console.print(Text.assemble(("error:", "bold red"), " ", text), soft_wrap=True)
+
+
+_RICH_STRIPPED = {7: None, 8: None, 11: None, 12: None, 13: None}  # rich.control.strip_control_codes
 
 
 def fail(exc: BaseException, code: int) -> NoReturn:
@@ -28,7 +89,7 @@ def fail(exc: BaseException, code: int) -> NoReturn:
     tags) and on one line. An error marked ``hard`` (a write failed for want of space) ends the process at once."""
     if state["debug"]:
         raise exc
-    err_console.print(Text.assemble(("error:", "bold red"), " ", " ".join(str(exc).split())), soft_wrap=True)
+    error_line(" ".join(str(exc).split()))
     if getattr(exc, "hard", False):
         hard_exit(code)
     raise typer.Exit(code)
@@ -65,6 +126,8 @@ def place_text(out: Path, text: str, what: str, force: bool, protect: Sequence[P
         placed = journal.place(tmp, out, force=force, protect=[Path(p) for p in protect])
     except KeyboardInterrupt as stop:
         tmp.unlink(missing_ok=True)
+        from rich.text import Text
+
         err_console.print(Text(f"interrupted while writing: no {what} was written"), soft_wrap=True)
         raise typer.Exit(exit_code(stop)) from None
     except IlcrunError as exc:
@@ -101,6 +164,8 @@ def warn(text: str) -> None:
 
 def esc(text: object) -> str:
     """``text`` with rich markup escaped (for names printed inside markup)."""
+    from rich.markup import escape
+
     return escape(str(text))
 
 

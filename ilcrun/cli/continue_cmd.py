@@ -63,10 +63,17 @@ def register(app: typer.Typer) -> None:
             from ilcrun.experiment.extend import default_continue_path
 
             out = output if output is not None else default_continue_path(result)
-            err_console.print(Text(f"interrupted: the continued run did not finish; the original is unchanged; its "
-                                   f"finished trials are kept in {out} (status incomplete) or, if that name was taken, "
-                                   f"in the hidden .{out.name}.<pid>.tmp file and .run folder beside it"),
-                              soft_wrap=True)
+            kept = getattr(stop, "ilcrun_kept", None)
+            if kept is not None:  # the writer said where it placed them
+                n, where = kept
+                line = (f"interrupted: the continued run did not finish; the original is unchanged; {n} finished "
+                        f"trial{'s' if n != 1 else ''} (the stored ones and the new) kept in {where} (status "
+                        "incomplete)")
+            else:
+                line = (f"interrupted: the continued run did not finish; the original is unchanged; its finished "
+                        f"trials are kept in {out} (status incomplete) or, if that name was taken, in the hidden "
+                        f".{out.name}.<pid>.tmp file and .run folder beside it")
+            err_console.print(Text(line), soft_wrap=True)
             raise typer.Exit(exit_code(stop)) from None
         except PlacementRefused as exc:
             fail(exc, 2)

@@ -13,7 +13,8 @@ from ilcrun.cli.signals import exit_code
 
 _HELP = (
     "Write one rollout of a run file (RESULT.h5 of `ilcrun run`) as the CSV of a measured trial that `ilcrun learn "
-    "CONFIG TRIAL.csv` reads: learning trial --trial J (default: the last learning trial) or, with --evaluation, the "
+    "CONFIG TRIAL.csv` reads: learning trial --trial J (default: the last that did not diverge) or, with "
+    "--evaluation, the "
     "evaluation rollout. Columns: t, q_<joint>, dq_<joint>, ddq_<joint> for every joint (URDF order, passive ones "
     "included), u_<actuated> (the total input applied), u_ff_<actuated> (the feedforward w_J applied), and y_<i>, "
     "dy_<i>, ddy_<i> (the output the law saw: y plus the stored measurement noise); units rad, rad/s, rad/s^2 and "
@@ -35,7 +36,7 @@ def register(app: typer.Typer) -> None:
             ..., "-o", "--output", help="The trial CSV to write (never replaced without --force)."
         ),
         trial: Optional[int] = typer.Option(
-            None, "--trial", help="Learning trial j to export, 0 .. J-1 (default: the last learning trial)."
+            None, "--trial", help="Learning trial j to export, 0 .. J-1 (default: the last that did not diverge)."
         ),
         evaluation: bool = typer.Option(
             False, "--evaluation", help="Export the evaluation rollout instead of a learning trial."
@@ -80,5 +81,7 @@ def register(app: typer.Typer) -> None:
                 times = ", ".join(f"{float(d[0]):g} s" for d in got.disturbances)
                 dist = f"; it includes the configured disturbance{'s' if len(got.disturbances) > 1 else ''} at {times}"
             head = text.split("\n", 1)[0].split(",")
+            if got.note:
+                console.print(Text(f"note: {got.note}"), soft_wrap=True)
             console.print(Text(f"wrote {output}: {got.label} of {result} ({len(got.trial.t)} samples, {len(head)} "
                                f"columns{dist}); next: ilcrun learn CONFIG {output} -o next.csv"), soft_wrap=True)

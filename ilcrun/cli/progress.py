@@ -105,5 +105,9 @@ def make_progress(*columns, console, disable: bool = False, transient: bool = Fa
     if console.is_terminal:
         from rich.progress import Progress
 
-        return Progress(*columns, console=console, disable=disable, transient=transient, **kw)
+        # ilcrun.cli.common's LazyConsole hands out the rich Console it wraps (a rich Console has no ``get``); not
+        # imported here: common imports this module
+        get = getattr(console, "get", None)
+        real = get() if callable(get) else console
+        return Progress(*columns, console=real, disable=disable, transient=transient, **kw)
     return PlainProgress(console, disable=disable)

@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from ilcrun.cli.common import console, err_console, esc, fail, finite_or_null
+from ilcrun.cli.common import console, err_console, fail, finite_or_null, require_existing
 from ilcrun.cli.signals import exit_code
 from ilcrun.cli.tables import print_trials
 from ilcrun.errors import IlcrunError, VerdictError
@@ -50,7 +50,9 @@ def run(
 ) -> None:
     """Run the ILC iterations of one experiment and write every trial to an HDF5 file. Exit code: 0 written (also
     when a trial diverged: status diverged); 1 a trial left the safety envelope (safety:; the trials are written,
-    status unsafe) or a trial failed (relative degree lost; status incomplete); 2 bad input."""
+    status unsafe), a trial failed (relative degree lost; status incomplete) or the target is out of reach of any
+    law (the holding input above the input limit; the trials are written); 2 bad input."""
+    require_existing(config)  # load_config says the same, after importing the config models
     from ilcrun.config import check_work, load_config, run_work
 
     try:  # the config is validated before the numerical stack is imported (a bad config fails in a fraction of a s)
@@ -130,8 +132,7 @@ def run(
             rec = record(exp, writer, on_rollout, start=start, on_analysis=on_analysis)
         result, analysis, path = rec.result, rec.analysis, rec.path
     except KeyboardInterrupt as stop:
-        err_console.print(f"interrupted: {_kept(writer)} (status incomplete; continue with --resume)", markup=False,
-                          soft_wrap=True)
+        err_console.print(_interrupted(writer), markup=False, soft_wrap=True)
         raise typer.Exit(exit_code(stop)) from None
     except PlacementRefused as exc:
         fail(exc, 2)
@@ -154,6 +155,8 @@ def run(
         trials = f"{n_it} iteration{'s' if n_it != 1 else ''}" + (f" ({done} finished)" if done != n_it else "")
         print_trials(f"{escape(loaded.name)}: {trials}, {wall:.2f} s", result.iterations, result.evaluation, exp)
     if not quiet:
+        from ilcrun.cli.tables import print_analysis
+
         print_analysis(analysis, exp)
     if result.status == "diverged":
         console.print(f"[yellow]{escape(result.message)}[/]")
@@ -162,6 +165,9 @@ def run(
 
         fail(SafetyError(f"{result.message} [{_kept_unsafe(result, path)}, status unsafe]"), 1)
     console.print(f"wrote {path} (status {result.status}, wall {wall:.2f} s)", markup=False, soft_wrap=True)
+    blocking = exp.diagnosis().blocking
+    if blocking:  # a physical impossibility the trials ran into (e.g. the holding input above the limit): a verdict
+        fail(VerdictError(f"{blocking[0]} [the trials are written to {path}]"), 1)
 
 
 def _kept_unsafe(result, path) -> str:
@@ -227,6 +233,23 @@ GLOSSARY = (
 )
 
 
+def _interrupted(writer) -> str:
+    """The line of an interrupted run: what was kept, or, when the interrupt came after the finished result had been
+    placed (between the writer's last step and the command's return), that the result is complete."""
+    status = None
+    if writer.final_path is not None and writer.final_path == writer.path and not writer.refused:
+        try:
+            import h5py
+
+            with h5py.File(writer.path, "r") as f:
+                status = str(f.attrs.get("status", ""))
+        except (OSError, KeyError):
+            status = None
+    if status and status != "incomplete":
+        return f"interrupted after the result was written: {writer.path} (status {status}; nothing to resume)"
+    return f"interrupted: {_kept(writer)} (status incomplete; continue with --resume)"
+
+
 def _kept(writer) -> str:
     """Where an unfinished run's trials are, in words (nothing finished: say so)."""
     n = writer.trials
@@ -236,103 +259,6 @@ def _kept(writer) -> str:
             "no trial had finished, nothing saved"
     also = f" (and in {writer.folder} for --resume)" if writer.folder.exists() and where != writer.folder else ""
     return f"{n} finished trial{'s' if n != 1 else ''} saved in {where}{also}"
-
-
-def _fmt_eigs(e) -> str:
-    return ", ".join(f"{z.real:.3g}{z.imag:+.3g}i" if abs(z.imag) > 1e-12 else f"{z.real:.4g}" for z in e)
-
-
-def _path_rows(t, an) -> None:
-    """||K - K_fb|| along the trials and the evaluation rollout, beside the equilibrium value."""
-    import numpy as np
-
-    k = an.kappa
-    vals = [(j, d) for j, d in enumerate(an.diagnostics) if "stiffness_max" in d]
-    if vals:
-        j, d = max(vals, key=lambda x: x[1]["stiffness_max"] if np.isfinite(x[1]["stiffness_max"]) else -1.0)
-        every = f", every {d['stiffness_every']}th sample and around the peak" if d["stiffness_every"] > 1 else ""
-        where = f"trial {j}" if len(vals) > 1 else "the trial"
-        ok = "ok" if not d["stiffness_max"] > k else "[red]exceeds kappa[/]"
-        t.add_row("||K - K_fb||_2 along the path, max", f"{d['stiffness_max']:.4g} vs {k:g} in {where} at t = "
-                  f"{d['stiffness_max_t']:.3f} s{every}: {ok}")
-    ev = an.evaluation_stiffness
-    if ev is not None:
-        ok = "ok" if not ev["stiffness_max"] > k else "[red]exceeds kappa[/]"
-        t.add_row("  same, evaluation rollout", f"{ev['stiffness_max']:.4g} vs {k:g} at t = "
-                  f"{ev['stiffness_max_t']:.3f} s: {ok}")
-
-
-def print_analysis(an, exp, show_stiffness: bool = True) -> None:
-    """Stability and certificate tables."""
-    import numpy as np
-    from rich.table import Table
-    from rich.text import Text
-
-    rep = an.stability
-    t = Table(title="final equilibrium and stability (eq. 10)", show_header=True)
-    t.add_column("quantity")
-    t.add_column("value")
-    if rep is not None:
-        t.add_row("q_eq [rad]", ", ".join(f"{x:.4f}" for x in rep.q_eq))
-        t.add_row("u_eq [N m]", ", ".join(f"{x:.4f}" for x in rep.u_eq))
-        t.add_row("residual", f"{rep.residual:.2e} (solver started from {rep.guess_source})")
-        t.add_row("open-loop eigenvalues [1/s]", _fmt_eigs(rep.eig_open))
-        t.add_row("unstable / r m", f"{rep.n_unstable} / {exp.r * exp.plant.m} (Prop. 1's count "
-                  + ("allows" if rep.stabilizable else "rules out") + " stabilisation by some feedback)")
-        t.add_row(f"closed-loop eigenvalues, as implemented (loop {rep.loop}) [1/s]", _fmt_eigs(rep.eig_closed))
-        if rep.eig_closed_discrete is not None:
-            t.add_row(f"  same, per step z (dt = {rep.dt:g} s)", _fmt_eigs(rep.eig_closed_discrete))
-        agree = rep.closed_loop_agreement
-        t.add_row("closed-loop eigenvalues, linear counterpart (Prop. 1)", _fmt_eigs(rep.eig_closed_linear_counterpart)
-                  + (f" (max eigenvalue distance {agree:.2g} 1/s)" if np.isfinite(agree) else ""))
-        t.add_row("closed loop", "[green]stable[/]" if rep.stable_closed else "[red]UNSTABLE[/]")
-        t.add_row("||K - K_fb||_2 vs kappa (final equilibrium)", f"{rep.stiffness_distance:.4g} vs {rep.kappa:g}: "
-                  + ("ok" if rep.stiffness_ok else "[red]exceeds kappa[/]"))
-        t.add_row(
-            "feedback scale Gamma_fb",
-            f"{rep.feedback_scale:g}" + (" (gain_rule kappa)" if exp.law.gain_rule == "kappa" else ""),
-        )
-    _path_rows(t, an)
-    for p in an.problems:
-        t.add_row("[red]not computed[/]", esc(p))
-    c = an.certificate
-    if c is not None:
-        t.add_row("D(x) range / sign", f"[{an.diagnostics[-1]['D_min']:.4g}, {an.diagnostics[-1]['D_max']:.4g}] / "
-                  f"{ {1: 'positive', -1: 'negative', 0: 'changes sign'}[an.diagnostics[-1]['D_sign']] }")
-        t.add_row(
-            "pointwise |I - Lff Ups D|, 1/|I + Lfb Ups D|",
-            f"{an.diagnostics[-1]['rho_ff_max']:.3g}, {an.diagnostics[-1]['rho_fb_max']:.3g}",
-        )
-        colour = "green" if c.verdict.startswith("converges") else "red"
-        t.add_row(f"certificate (rule {c.rule}, about {c.about})", f"[{colour}]{esc(c.summary())}[/]")
-        fp = c.fixed_point
-        if fp is not None and np.isfinite(fp.rms_final):
-            t.add_row("  predicted RMS y_d - y", f"{fp.rms_after:.4g} after {fp.updates} more update"
-                      f"{'s' if fp.updates != 1 else ''}, {fp.rms_final:.4g} at convergence (this trial "
-                      f"{fp.rms_about:.4g}, trial 0 {c.rms_reference:.4g}, tolerance {c.tolerance:g})")
-        t.add_row("  why", esc(c.explanation()))
-    console.print(t)
-    notes = (list(rep.notes) if rep is not None else []) + (list(c.notes) if c is not None else [])
-    notes.append("the certificate linearises the trial map about one trial (the core's tangent at dt); it cannot see "
-                 "effects beyond that linearisation (other equilibria, large updates, a different plant)")
-    if c is not None and exp.law.gain_rule == "kappa" and not c.verdict.startswith("converges") \
-            and np.isfinite(c.spectral_radius):
-        notes.insert(
-            0,
-            f"gain_rule kappa chose Gamma_fb = {exp.law.scale_fb:.4g} (stable final equilibrium within "
-            f"kappa), but the learning certificate says '{c.verdict}': the rule does not make learning converge",
-        )
-    basis = getattr(exp.problem, "basis", None)
-    if basis is not None:  # controller.learning.basis: what the feedforward is (ilcrun.law.basis)
-        res = exp.problem.initial_projection_residual()
-        notes.append(f"feedforward w = Phi theta over {basis.size} cubic B-splines per input" if basis.degree == 3
-                     else f"feedforward w = Phi theta over {basis.size} B-splines of degree {basis.degree} per input")
-        notes[-1] += (f" (knots every {basis.spacing:.4g} s); u0 projected onto them by least squares, largest "
-                      f"change {float(np.max(res)):.2g} N m")
-    for note in notes:
-        console.print(f"note: {note}", markup=False, soft_wrap=True)
-    for line in an.stiffness_exceeded() if show_stiffness else []:
-        console.print(Text(f"stiffness bound exceeded: {line}", style="red"), soft_wrap=True)
 
 
 def _is_result_file(path: Path) -> bool:
@@ -351,7 +277,7 @@ def certify(
     set_: list[str] = typer.Option([], "--set", help="Override a config field (as for `run`; not with a result file)."),
     json_: bool = typer.Option(False, "--json", help="Print the verdict and numbers as one JSON object (for scripts)."),
     tolerance: float = typer.Option(0.002, "--tolerance", min=0.0,
-                                    help="RMS of y_d - y [output units] below which the fixed point counts as "
+                                    help="RMS of y_d - y (in the output's units) below which the fixed point counts as "
                                          "learnt ('converges'); above it 'converges above tolerance', above trial "
                                          "0's 'biased fixed point'."),
 ) -> None:
@@ -363,8 +289,6 @@ def certify(
     report. Exit code: 0 converges (also above tolerance), 1 biased fixed point, explosive transient, diverges, no
     learning, not certified or relative degree lost, 2 bad input. With --json one JSON object on stdout (non-finite
     numbers as null)."""
-    from ilcrun.config import load_config
-
     if config.suffix.lower() == ".csv" and not _is_result_file(config):
         fail(IlcrunError(f"{config}: a CSV file; certify takes an experiment YAML file or the result file (.h5) of "
                          "one `ilcrun run`"), 2)
@@ -383,6 +307,9 @@ def certify(
             return
         _certify_out(an, exp, None, config, json_)
         return
+    require_existing(config)  # load_config says the same, after importing the config models
+    from ilcrun.config import load_config
+
     try:  # validated before the numerical stack is imported
         loaded = load_config(config, set_)
     except IlcrunError as exc:
@@ -476,6 +403,8 @@ def _certify_out(an, exp, loaded, config: Path, json_: bool, path_diag=None) -> 
                "diagnosis": None if path_diag is None else diagnosis_json(path_diag)}
         typer.echo(json.dumps(finite_or_null(out), allow_nan=False))
     else:
+        from ilcrun.cli.tables import print_analysis
+
         print_analysis(an, exp, show_stiffness=False)
         for line in stiff:
             console.print(Text(f"stiffness bound exceeded: {line}", style="red"), soft_wrap=True)
@@ -483,7 +412,11 @@ def _certify_out(an, exp, loaded, config: Path, json_: bool, path_diag=None) -> 
             print_diagnosis(path_diag)
         if fix:
             console.print(fix.line, markup=False, soft_wrap=True)
-        console.print(f"verdict: {c.verdict} ({c.explanation()})", markup=False, soft_wrap=True)  # the last line
+        if path_diag is not None and path_diag.blocking:  # the exit status is the diagnosis's: say so in the verdict
+            console.print(f"verdict: no law of the configured kind can solve it ({path_diag.blocking[0]}); the "
+                          f"learning updates alone: {c.verdict} ({c.explanation()})", markup=False, soft_wrap=True)
+        else:
+            console.print(f"verdict: {c.verdict} ({c.explanation()})", markup=False, soft_wrap=True)  # the last line
     if path_diag is not None and path_diag.blocking:  # no law of the configured kind can solve it, whatever the
         fail(VerdictError(path_diag.blocking[0]), 1)    # certificate of the updates says
     raise typer.Exit(0 if c.verdict.startswith("converges") else 1)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import typer
 
@@ -60,19 +60,19 @@ def register(app: typer.Typer) -> None:
             "evaluation) x (horizon / dt + 1), each point counted at least 1000 [1e8].",
         ),
     ) -> None:
-        """Run a grid (or zip) of experiment variants in lockstep batches; write one HDF5 file with a result table."""
-        from rich.markup import escape
-        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        """Run a grid (or zip) of experiment variants in lockstep batches; write one HDF5 file with a result table.
 
-        from ilcrun.cli.progress import make_progress
+        Exit code 0: written (points that diverged, left the safety envelope or failed are rows of the table with
+        their status); 1: the sweep stopped on an error of the experiments (the finished points are kept); 2: bad
+        input (the sweep file, its base config or a point does not validate, --resume onto a file of another sweep)
+        or the output cannot be placed; 130 (Ctrl-C) or 143 (SIGTERM): interrupted, finished points and trials kept
+        for --resume."""
         from ilcrun.errors import IlcrunError
         from ilcrun.sweep.spec import load_sweep_spec
 
         if force and resume:
             fail(IlcrunError("--force and --resume exclude each other (start over, or complete the file)"), 2)
         try:
-            checking = make_progress(TextColumn("{task.description}"), BarColumn(bar_width=24), MofNCompleteColumn(),
-                                     TimeElapsedColumn(), console=console, disable=quiet, transient=True)
             from ilcrun.config import default_result_file
 
             skip: set[str] = set()
@@ -81,10 +81,13 @@ def register(app: typer.Typer) -> None:
 
                 plain = load_sweep_spec(sweep_file, build=False, max_work=max_work)
                 skip = finished_keys(plain, output or default_result_file(plain.name))
-            with checking:
-                vtask = checking.add_task(f"{escape(sweep_file.name)}: validating points", total=None)
-                sw = load_sweep_spec(sweep_file, max_work=max_work, skip_build=skip,
-                                on_validated=lambda i, n: checking.update(vtask, completed=i, total=n))
+            # the validation bar starts with the first validated point: a sweep file or base config that is bad
+            # input fails before rich's progress is imported (a one-line error costs the imports it needs)
+            checking = _LazyBar(sweep_file.name, quiet)
+            try:
+                sw = load_sweep_spec(sweep_file, max_work=max_work, skip_build=skip, on_validated=checking.update)
+            finally:
+                checking.stop()
             from ilcrun.results.durable import PlacementRefused
             from ilcrun.sweep import SweepWriter, run_sweep
 
@@ -96,6 +99,11 @@ def register(app: typer.Typer) -> None:
         except IlcrunError as exc:
             fail(exc, 2)
             return
+
+        from rich.markup import escape
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        from ilcrun.cli.progress import make_progress
 
         t0 = time.perf_counter()
         progress = make_progress(
@@ -110,7 +118,7 @@ def register(app: typer.Typer) -> None:
             disable=quiet,
             transient=False,
         )
-        counts = {"complete": 0, "diverged": 0, "error": 0}
+        counts = {"complete": 0, "diverged": 0, "unsafe": 0, "error": 0}
         try:
             with writer:
                 todo = len(sw.points) - len(writer.done)
@@ -172,8 +180,36 @@ def register(app: typer.Typer) -> None:
         if not quiet:
             _print_best(console, path, sw)
         n = len(sw.points)
+        unsafe = f"{counts['unsafe']} left the safety envelope, " if counts["unsafe"] else ""
         console.print(f"wrote {path}: {n} points ({counts['complete']} complete, {counts['diverged']} diverged, "
-                      f"{counts['error']} errors this run), wall {wall:.2f} s", markup=False)
+                      f"{unsafe}{counts['error']} errors this run), wall {wall:.2f} s", markup=False)
+
+
+class _LazyBar:
+    """The "validating points" bar, started at the first validated point (rich's progress is imported then)."""
+
+    def __init__(self, name: str, quiet: bool):
+        self.name, self.quiet = name, quiet
+        self.bar: Any = None
+        self.task: Any = None
+
+    def update(self, done: int, total: int) -> None:
+        if self.bar is None:
+            from rich.markup import escape
+            from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+
+            from ilcrun.cli.progress import make_progress
+
+            self.bar = make_progress(TextColumn("{task.description}"), BarColumn(bar_width=24), MofNCompleteColumn(),
+                                     TimeElapsedColumn(), console=console, disable=self.quiet, transient=True)
+            self.bar.__enter__()
+            self.task = self.bar.add_task(f"{escape(self.name)}: validating points", total=total)
+        self.bar.update(self.task, completed=done, total=total)
+
+    def stop(self) -> None:
+        if self.bar is not None:
+            self.bar.__exit__(None, None, None)
+            self.bar = None
 
 
 def _kept(writer) -> str:

@@ -64,13 +64,15 @@ def _start_diagnosis(lc):
     """The diagnosis of the config as given (:mod:`ilcrun.analysis.diagnosis`), also when its kappa rule finds no
     scale (the problem the verdict carries); None when the problem cannot be built (the search reports that)."""
     from ilcrun.cli.verdicts import diagnosis_of
-    from ilcrun.errors import IlcrunError, VerdictError
+    from ilcrun.errors import ConfigError, IlcrunError, VerdictError
     from ilcrun.experiment.experiment import Experiment
 
     try:
         return Experiment(lc).diagnosis()
     except VerdictError as exc:
         return diagnosis_of(lc, exc.problem, exc.table)
+    except ConfigError:  # bad input no law can change (q0 beyond divergence.q_max, ...): said as certify says it
+        raise
     except IlcrunError:
         return None
 
@@ -98,15 +100,11 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress bar and no table."),
         tolerance: Optional[float] = typer.Option(
             None, "--tolerance", min=0.0,
-            help="RMS [rad, or m for a position output] the tuned law must reach after the configured trials: when "
+            help="RMS (rad, or m for a position output) the tuned law must reach after the configured trials: when "
             "the best law ends above it, exit 1 naming the cause and write nothing (default: any law that learns is "
             "written; a note says when it ends above 2e-3).",
         ),
     ) -> None:
-        import yaml
-        from rich.table import Table
-        from rich.text import Text
-
         from ilcrun.config import load_config
         from ilcrun.errors import IlcrunError, VerdictError
 
@@ -115,41 +113,47 @@ def register(app: typer.Typer) -> None:
         except IlcrunError as exc:
             fail(exc, 2)
             return
-        from ilcrun.results import durable as journal
-        from ilcrun.tuning.search import TuneError, tuned_yaml
-        from ilcrun.tuning.search import tune as do_tune
-
-        out = output if output is not None else Path(f"{lc.stem}.tuned.yaml")
-        if out.exists() and not force:
-            fail(IlcrunError(f"{out}: exists; use --force to replace it, or -o another file"), 2)
-        try:
-            journal.check_replaceable(out, "tuned config", protect=[journal.protect_as(config, "config")])
-        except IlcrunError as exc:
-            fail(exc, 2)
-        if not out.parent.is_dir():
-            fail(IlcrunError(f"{out}: folder {out.parent} does not exist"), 2)
-
-        from rich.markup import escape
-
-        from ilcrun.cli.verdicts import print_diagnosis
-
-        def on_progress(stage: str, done: int, total: int) -> None:
-            progress.update(
-                task, description=f"tune {escape(lc.name)}: {escape(stage)}", completed=done, total=total or None
-            )
-
         diag = None
-        try:  # from the diagnosis on: an interrupt there is the same as one in the search
+        try:  # from the validated config on: an interrupt in the imports, the checks, the diagnosis or the search
+            import yaml
+            from rich.table import Table
+            from rich.text import Text
+
+            from ilcrun.results import durable as journal
+            from ilcrun.tuning.search import TuneError, tuned_yaml, y_unit
+            from ilcrun.tuning.search import tune as do_tune
+
+            out = output if output is not None else Path(f"{lc.stem}.tuned.yaml")
+            if out.exists() and not force:
+                fail(IlcrunError(f"{out}: exists; use --force to replace it, or -o another file"), 2)
+            try:
+                journal.check_replaceable(out, "tuned config", protect=[journal.protect_as(config, "config")])
+            except IlcrunError as exc:
+                fail(exc, 2)
+            if not out.parent.is_dir():
+                fail(IlcrunError(f"{out}: folder {out.parent} does not exist"), 2)
+
+            from rich.markup import escape
+
+            from ilcrun.cli.verdicts import print_diagnosis
+
+            def on_progress(stage: str, done: int, total: int) -> None:
+                progress.update(
+                    task, description=f"tune {escape(lc.name)}: {escape(stage)}", completed=done, total=total or None
+                )
+
             diag = _start_diagnosis(lc)  # the configured problem's diagnosis: context now, the cause if tuning fails
             if not quiet:
                 print_diagnosis(diag, context=False)
+            if diag is not None and diag.impossible:  # no law of any kind can (the holding input above the limit):
+                raise TuneError(f"no law can do it: {diag.impossible[0]}")  # said now, not after the whole search
             progress = task_progress(quiet)  # the name printed as it is (no markup)
             task = progress.add_task(f"tune {escape(lc.name)}: feedback (stability at the final equilibrium)",
                                      total=None)
             with progress:
                 res = do_tune(lc, budget=budget, threads=workers, progress=on_progress)
         except KeyboardInterrupt as stop:
-            err_console.print(Text("interrupted: tuning did not finish; no YAML was written"), soft_wrap=True)
+            err_console.print("interrupted: tuning did not finish; no YAML was written", markup=False, soft_wrap=True)
             raise typer.Exit(exit_code(stop)) from None
         except (TuneError, VerdictError) as exc:  # no law found (or none of the configured kind can work): a verdict
             if not quiet:
@@ -179,8 +183,8 @@ def register(app: typer.Typer) -> None:
             console.print(t)
         c = res.chosen
         console.print(Text(f"chosen: {c.label}; {c.verdict} (spectral radius {c.spectral_radius:.4g}), "
-                               f"||K - K_fb|| = {c.stiffness_distance:.3g}, RMS {c.rms[0]:.4g} -> {c.final:.4g} rad "
-                               f"in {len(c.rms)} trials"), soft_wrap=True)
+                           f"||K - K_fb|| = {c.stiffness_distance:.3g}, RMS {c.rms[0]:.4g} -> {c.final:.4g} "
+                           f"{y_unit(lc)} in {len(c.rms)} trials"), soft_wrap=True)
         if res.shortfall:
             console.print(Text(f"note: {res.shortfall}"), soft_wrap=True)
         console.print(Text(f"wrote {out}"), soft_wrap=True)

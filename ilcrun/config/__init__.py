@@ -21,6 +21,14 @@ This package's public face; the concepts live in one module each:
 * :mod:`~ilcrun.config.loaded`: :func:`load_config` and :class:`LoadedConfig`.
 """
 
+import os as _os
+
+# pydantic builds every model of the config when its module is imported, and would look for pydantic plugins at the
+# first one (reading the entry points of every installed distribution); the config models use none. Switched off
+# while they are built and put back below (typer does the same while it builds its parameter types).
+_plugins_were = _os.environ.get("PYDANTIC_DISABLE_PLUGINS")
+_os.environ["PYDANTIC_DISABLE_PLUGINS"] = "__all__"
+
 from ilcrun.config.budget import (
     MAX_SINE_TERMS,
     MAX_STEPS,
@@ -74,6 +82,11 @@ from ilcrun.config.sections import (
     TermConfig,
     Weight,
 )
+
+if _plugins_were is None:
+    del _os.environ["PYDANTIC_DISABLE_PLUGINS"]
+else:
+    _os.environ["PYDANTIC_DISABLE_PLUGINS"] = _plugins_were
 
 __all__ = [
     # numbers

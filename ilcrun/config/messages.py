@@ -103,6 +103,8 @@ def format_validation_error(err: ValidationError, source: str, model: type[BaseM
         return f"{source}: {path}: unknown key{hint} (allowed here: {allowed})"
     if e["type"] == "missing":
         return f"{source}: {path}: required field is missing"
+    if e["type"] == "bool_type":  # StrictBool: a quoted 'yes' or 'no' is a string, not a boolean
+        msg = "must be true or false (a YAML boolean, unquoted)"
     more = f" (+{len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
     if loc:
         return f"{source}: {path} = {_fmt_value(e.get('input'))}: {msg}{more}"

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from typing import Any, Literal
 
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import Field, StrictBool, ValidationError, field_validator, model_validator
 
 from ilcrun.config.budget import MAX_SINE_TERMS, MAX_STEPS, MIN_MOVE_SAMPLES
 from ilcrun.config.numbers import Int, Num, NumList, integral, parse_number
@@ -57,7 +57,7 @@ class ExperimentConfig(Strict):
         "at every t.",
     )
     q0: NumList = Field(default=[0.0], description="Initial joint angles x(0) of every rollout [rad].")
-    evaluation: bool = Field(
+    evaluation: StrictBool = Field(
         default=True, description="Run an evaluation rollout after the last iteration (with its disturbances)."
     )
     evaluation_feedforward: Literal["last_update", "last_trial"] = Field(

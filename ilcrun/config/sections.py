@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator, model_validator
 
 from ilcrun.config.numbers import Int, Num, NumList, finite
 
@@ -105,7 +105,7 @@ class LqrConfig(Strict):
 
 
 class FeedbackConfig(TermConfig):
-    enabled: bool = Field(default=True, description="Apply the current-iteration feedback term of (4).")
+    enabled: StrictBool = Field(default=True, description="Apply the current-iteration feedback term of (4).")
     loop: Literal["model", "previous_step"] = Field(
         default="model",
         description="How the algebraic loop y^(r)(u) is resolved: 'model' solves it exactly with the controller's "
@@ -137,7 +137,8 @@ RULES = ("paper", "arimoto", "norm_optimal", "gradient", "model_free", "constrai
 
 
 class FeedforwardConfig(TermConfig):
-    enabled: bool = Field(default=True, description="Learn the feedforward term of (4) from iteration to iteration.")
+    enabled: StrictBool = Field(default=True,
+                                description="Learn the feedforward term of (4) from iteration to iteration.")
     rule: Literal["paper", "arimoto", "norm_optimal", "gradient", "model_free", "constrained"] = Field(
         default="paper",
         description="'paper': Lff = scale eps D^-1 Ups_r^-1 on the composite error (5) (eq. 6); 'arimoto': the PD-type "
@@ -203,7 +204,8 @@ class LearningConfig(Strict):
 
 
 class QFilterConfig(Strict):
-    """Zero-phase low-pass Q-filter (Butterworth, applied forwards and backwards with scipy.signal.filtfilt)."""
+    """Zero-phase low-pass Q-filter (Butterworth, applied forwards and backwards as scipy.signal.filtfilt does, with its
+    default odd padding; ilcrun.law.qfilter)."""
 
     order: int = Field(
         default=2, ge=1, le=8, description="Butterworth order (the zero-phase filter has twice the attenuation)."
@@ -364,7 +366,7 @@ class SafetyConfig(Strict):
     time, the value and the limit; the run ends with status ``unsafe`` (exit 1), the trials before it kept in the
     result file."""
 
-    enabled: bool = Field(default=True, description="Check the envelope (false: no envelope, only the divergence "
+    enabled: StrictBool = Field(default=True, description="Check the envelope (false: no envelope, only the divergence "
                           "bounds stop a trial).")
     q_max: NumList | None = Field(
         default=None, description="Joint position bound |q_i| <= q_max [rad] (m for a prismatic joint), one per "
@@ -413,7 +415,7 @@ class SimulationConfig(Strict):
         description="auto: the compiled CasADi step where its self-check against Pinocchio passes, else Pinocchio; "
         "pinocchio: Pinocchio's ABA from Python per step; casadi: the compiled step (falls back to Pinocchio with a "
         "warning when its self-check fails).")
-    jit: bool = Field(
+    jit: StrictBool = Field(
         default=False,
         description="casadi backend: compile the step to machine code with the system C compiler (cc) before the first "
         "trial (about 0.3 s per distinct arm, output and loop; about 2.5x faster steps); without a compiler the step "

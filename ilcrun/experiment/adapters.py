@@ -86,7 +86,23 @@ def output_from_config(out_cfg: Any, arm: ArmModel, q_ref: np.ndarray | None = N
     return out
 
 
-def law_from_config(ctrl_cfg: Any, m: int, r: int, dt: float | None = None) -> MixedILCLaw:
+def check_qfilter(order: int, cutoff: float, dt: float, samples: int) -> None:
+    """Refuse a Q-filter whose (b, a) form cannot be computed at this cut-off and sample time
+    (:func:`ilcrun.law.qfilter.dc_error` above :data:`ilcrun.law.qfilter.DC_TOL`), naming the highest order that can."""
+    from ilcrun.law.qfilter import DC_TOL, dc_error
+
+    err = dc_error(order, cutoff, dt, samples)
+    if err <= DC_TOL:
+        return
+    ok = [n for n in range(order - 1, 0, -1) if dc_error(n, cutoff, dt, samples) <= DC_TOL]
+    fix = f"order <= {ok[0]} at this cut-off" if ok else "a higher cut-off"
+    raise ConfigError(f"controller.qfilter: order {order} at cutoff = {cutoff:g} Hz with dt = {dt:g} s cannot be "
+                      f"computed in the filter's (b, a) form: it filters a constant with an error of {err:.3g} "
+                      f"(at most {DC_TOL:g} allowed; its poles crowd z = 1); use {fix}")
+
+
+def law_from_config(ctrl_cfg: Any, m: int, r: int, dt: float | None = None,
+                    samples: int | None = None) -> MixedILCLaw:
     """``controller:`` -> the law (4)-(6) for m inputs and relative degree r: the gains as written parsed by the
     config (:func:`ilcrun.config.controller_gains`, (r+1, m, m) each), the scales, epsilon, the loop resolution and
     the Q-filter; the feedback kind with its configured gains (:mod:`ilcrun.law.feedback`; the state gain K_s is
@@ -95,6 +111,8 @@ def law_from_config(ctrl_cfg: Any, m: int, r: int, dt: float | None = None) -> M
     fb, ff = ctrl_cfg.feedback, ctrl_cfg.feedforward
     q = ctrl_cfg.qfilter
     qf = None if q is None else QFilter(q.order, q.cutoff, q.apply)
+    if q is not None and dt is not None and samples is not None:
+        check_qfilter(q.order, float(q.cutoff), float(dt), int(samples))
     return MixedILCLaw(
         qfilter=qf, dt=dt, gain_rule=ctrl_cfg.gain_rule,
         ups_fb=ups_fb,

@@ -233,6 +233,42 @@ def disturbance_schedule(cfg: Any, plant: ArmModel, dt: float) -> tuple[Schedule
     return tuple(out)
 
 
+#: numbers of a config whose magnitude is this far from 1 (above EXTREME or below 1/EXTREME, nonzero) are named when the
+#: experiment's linear algebra fails
+EXTREME = 1e8
+
+
+def extreme_fields(raw: dict, limit: int = 3) -> list[tuple[str, float]]:
+    """The (dotted path, value) of the config's numbers farthest from 1 in magnitude (beyond :data:`EXTREME`), at
+    most ``limit``, most extreme first: what to name when finite numbers break the build's linear algebra."""
+    import math
+
+    from ilcrun.config.numbers import parse_number
+
+    found: list[tuple[float, str, float]] = []
+
+    def walk(obj, path: str) -> None:
+        if isinstance(obj, dict):
+            for k, v in obj.items():
+                walk(v, f"{path}.{k}" if path else str(k))
+        elif isinstance(obj, list):
+            for i, v in enumerate(obj):
+                walk(v, f"{path}.{i}")
+        else:
+            if isinstance(obj, str):  # "1e300" or "pi/2" (YAML reads 1e300 without a dot as a string)
+                try:
+                    obj = parse_number(obj)
+                except ValueError:
+                    return
+            if isinstance(obj, (int, float)) and not isinstance(obj, bool) and obj != 0 and math.isfinite(obj):
+                size = abs(math.log10(abs(float(obj))))
+                if size > math.log10(EXTREME):
+                    found.append((size, path, float(obj)))
+
+    walk(raw, "")
+    return [(p, v) for _s, p, v in sorted(found, key=lambda x: -x[0])[:limit]]
+
+
 def build(loaded: LoadedConfig) -> Built:
     """The frozen problem of a validated config, its learning rule and the kappa rule's table; see the module
     docstring for the steps (errors are raised in the order of the config's sections as the steps meet them).
@@ -245,10 +281,12 @@ def build(loaded: LoadedConfig) -> Built:
             return _build(loaded)
         except (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivisionError) as exc:
             why = " ".join(f"{exc.__class__.__name__}: {exc}".split())
+            extreme = extreme_fields(getattr(loaded, "raw", None) or {})
+            named = ("; the most extreme: " + ", ".join(f"{k} = {v:g}" for k, v in extreme)) if extreme else ""
             raise ConfigError(
                 f"the experiment cannot be built, its linear algebra fails ({why[:200]}): the model's "
                 "or the law's numbers are too extreme (stiffness, damping, armature, output.C, gains, "
-                "reference)"
+                f"reference){named}"
             ) from None
     except IlcrunError as exc:  # one line naming the config file (load_config sets loaded.source), same type
         if exc.args:
@@ -268,7 +306,7 @@ def _build(loaded: LoadedConfig) -> Built:
     q0 = broadcast(cfg.q0, n, "q0")
     output = output_from_config(cfg.output, ctrl, q0)
     r = output.relative_degree
-    law = law_from_config(cfg.controller, m, r, cfg.dt)
+    law = law_from_config(cfg.controller, m, r, cfg.dt, cfg.n_steps + 1)
     u_lim = effort_limits(cfg.robot.effort_limits, plant)
     rule = rule_from_config(cfg, m, u_lim)
     dt = cfg.dt

@@ -14,7 +14,7 @@ gains, the kappa rule and the quasi-static guess from ``ctrl`` only).
 
 from __future__ import annotations
 
-from typing import Callable, Literal
+from typing import TYPE_CHECKING, Callable, Literal
 
 import numpy as np
 
@@ -28,8 +28,10 @@ from ilcrun.loop.rollout import Disturbance, Rollout
 from ilcrun.model.arm import ArmModel
 from ilcrun.model.outputs import FrameOutput, LinearOutput
 from ilcrun.reference.base import Reference
-from ilcrun.results.run_writer import Provenance
 from ilcrun.rules.base import Rule
+
+if TYPE_CHECKING:  # the result files (h5py) are imported by the commands that write one
+    from ilcrun.results.run_writer import Provenance
 
 __all__ = ["Experiment", "ExperimentResult"]
 
@@ -60,6 +62,8 @@ class Experiment:
     def provenance(self) -> Provenance:
         """The run's name and its config as written and resolved, for the result file's header."""
         lc = self.loaded
+        from ilcrun.results.run_writer import Provenance
+
         return Provenance(lc.name, lc.text, lc.resolved_json())
 
     # ------------------------------------------------------------------ the problem's parts

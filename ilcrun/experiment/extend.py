@@ -117,26 +117,44 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
         exp = stored_experiment(path, Path(tmp), {"iterations": J + int(n)})
         with RunFile(path) as run:  # the stored trials, bit for bit: the trial loop's start
             start = [Rollout(**run.rollout_fields(j, exp.y_d)) for j in range(J)]
+        _check_grid(path, start, exp)
         writer = ResultWriter(out, force=force, protect=[] if replace_original else [path])
         if replace_original:  # replace the original only if it is still the file read (another continue onto it
             writer.replace_if = source_identity  # may have finished meanwhile: its result is kept)
-        with writer:
-            assert writer.f is not None  # the header piece, open until write_header
-            writer.f.attrs[N.ATTR_CONTINUED_FROM] = str(path)
-            writer.write_header(exp.problem, exp.provenance)
-            for j, ro in enumerate(start):  # the run folder holds them as an interrupted run's pieces would
-                writer.write_iteration(j, ro)
+        try:
+            with writer:
+                assert writer.f is not None  # the header piece, open until write_header
+                writer.f.attrs[N.ATTR_CONTINUED_FROM] = str(path)
+                writer.write_header(exp.problem, exp.provenance)
+                for j, ro in enumerate(start):  # the run folder holds them as an interrupted run's pieces would
+                    writer.write_iteration(j, ro)
 
-            def _on(kind: str, j: int | None, ro) -> None:
-                writer.on_rollout(kind, j, ro)
-                if on_rollout:
-                    on_rollout(kind, j, ro)
+                def _on(kind: str, j: int | None, ro) -> None:
+                    writer.on_rollout(kind, j, ro)
+                    if on_rollout:
+                        on_rollout(kind, j, ro)
 
-            result = exp.run(_on, start=start)
-            analysis = analyze_run(exp.problem, result, rule=exp.rule)
-            writer.write_analysis(analysis)
-            new = writer.finish(result, saturation)
+                result = exp.run(_on, start=start)
+                analysis = analyze_run(exp.problem, result, rule=exp.rule)
+                writer.write_analysis(analysis)
+                new = writer.finish(result, saturation)
+        except KeyboardInterrupt as stop:  # what was kept, for the command's line (the writer placed it on exit)
+            stop.ilcrun_kept = (writer.trials, Path(writer.final_path or writer.tmp))  # type: ignore[attr-defined]
+            raise
     return new, result, analysis, exp, J
+
+
+def _check_grid(path: Path, start: list, exp) -> None:
+    """The stored trials are on the grid of the stored config (horizon / dt + 1 samples, the same inputs): else the
+    file's /config_resolved does not describe its trials (damaged or edited), one ContinueError line."""
+    import numpy as np
+
+    for j, ro in enumerate(start):
+        if len(ro.t) != exp.N or np.shape(ro.u_ff) != (exp.N, exp.ctrl.m):
+            raise ContinueError(f"{path}: damaged result file: /iterations/{j:04d} has {len(ro.t)} samples of "
+                                f"{np.shape(ro.u_ff)[-1] if np.ndim(ro.u_ff) == 2 else '?'} inputs but "
+                                f"/config_resolved's grid (horizon / dt + 1) has {exp.N} of {exp.ctrl.m}: the stored "
+                                "config does not describe the stored trials")
 
 
 def certify_stored(path: str | Path, tolerance: float | None = None):

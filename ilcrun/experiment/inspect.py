@@ -200,5 +200,16 @@ def config_info(loaded) -> dict:
     out["diagnosis"] = {"configured_kind": dg.configured, "stabilizable": bool(dg.stabilizable),
                         "kappa": float(exp.problem.kappa), "lines": list(dg.lines), "findings": list(dg.findings),
                         "blocking": list(dg.blocking), "D_crossings": dg.crossings.tolist(),
-                        "zeros_final": [[float(z.real), float(z.imag)] for z in dg.zeros_final]}
+                        "zeros_final": [[float(z.real), float(z.imag)] for z in dg.zeros_final],
+                        # per feedback kind: a gain within kappa holds the final pose / the whole path, the gain
+                        # found, its ||K - K_fb|| and the smallest ||K - K_fb|| of a stabilising gain (null: none)
+                        "kinds": {k: {"final": bool(v.final), "path": bool(v.path), "gain": v.gain,
+                                      "distance": _finite(v.distance), "min_distance": _finite(v.min_distance)}
+                                  for k, v in dg.kinds.items()}}
     return out
+
+
+def _finite(x) -> float | None:
+    """A float for JSON: None for NaN or an infinite value."""
+    x = float(x)
+    return x if np.isfinite(x) else None

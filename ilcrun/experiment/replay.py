@@ -546,22 +546,32 @@ def stored_experiment(path: str | Path, tmpdir: Path, changes: dict | None = Non
     return exp
 
 
+#: what :func:`stored_environment` returns for an attribute ``environment`` that is there but not a JSON object
+UNREADABLE_ENVIRONMENT = {"__unreadable__": True}
+
+
 def stored_environment(path: str | Path) -> dict | None:
-    """The root attribute ``environment`` of a result file as a dict; None when unknown (a file written before it
-    was recorded, or an unreadable value)."""
+    """The root attribute ``environment`` of a result file as a dict; None when the file has none (written before it
+    was recorded), :data:`UNREADABLE_ENVIRONMENT` when it is there but not a JSON object (a damaged or edited file)."""
     from ilcrun.results import names as N
     from ilcrun.results.readers import open_h5
 
     try:
         with open_h5(path) as f:
             text = f.attrs.get(N.ATTR_ENVIRONMENT)
-        env = json.loads(text.decode() if isinstance(text, bytes) else str(text)) if text is not None else None
     except (OSError, ValueError, TypeError):
         return None
-    return env if isinstance(env, dict) else None
+    if text is None:
+        return None
+    try:
+        env = json.loads(text.decode() if isinstance(text, bytes) else str(text))
+    except (ValueError, TypeError, UnicodeDecodeError):
+        return UNREADABLE_ENVIRONMENT
+    return env if isinstance(env, dict) else UNREADABLE_ENVIRONMENT
 
 
-_ENV_LABELS = {"cpu": "CPU", "os": "OS", "python": "Python", "blas": "BLAS", "lapack": "LAPACK", "ilcrun": "ilcrun"}
+_ENV_LABELS = {"cpu": "CPU", "cpu_features": "CPU features",
+               "os": "OS", "python": "Python", "blas": "BLAS", "lapack": "LAPACK", "ilcrun": "ilcrun"}
 
 
 def environment_change(old: dict | None, new: dict | None) -> str:
@@ -571,6 +581,10 @@ def environment_change(old: dict | None, new: dict | None) -> str:
 
     if old is None:
         return "environment of the original unknown: written before ilcrun recorded it"
+    if old is UNREADABLE_ENVIRONMENT or old == UNREADABLE_ENVIRONMENT:
+        return "environment of the original unknown: its attribute environment is not a JSON object (damaged?)"
+    if new is UNREADABLE_ENVIRONMENT or new == UNREADABLE_ENVIRONMENT:
+        return "environment of the rerun unknown: its attribute environment is not a JSON object"
     new = new or {}
     keys = [k for k in N.ENVIRONMENT_KEYS if k in old or k in new]
     keys += sorted((set(old) | set(new)) - set(keys))
@@ -579,7 +593,7 @@ def environment_change(old: dict | None, new: dict | None) -> str:
         a, b = old.get(k, "?"), new.get(k, "?")
         if a == b:
             continue
-        if k in ("cpu", "os", "blas", "lapack"):
+        if k in ("cpu", "cpu_features", "os", "blas", "lapack"):
             a, b = f"'{a}'", f"'{b}'"
         parts.append(f"{_ENV_LABELS.get(k, k)} {a} -> {b}")
     return "environment differs: " + ", ".join(parts) if parts else ""

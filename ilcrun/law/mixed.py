@@ -47,25 +47,25 @@ from typing import Any
 import numpy as np
 
 from ilcrun.errors import ConfigError
-
-
-def _signal():
-    """scipy.signal, imported when a Q-filter is first used (the import alone takes most of a second)."""
-    from scipy import signal
-
-    return signal
+from ilcrun.law import qfilter as _qf  # the module (MixedILCLaw.qfilter is the filter)
 
 
 @functools.lru_cache(maxsize=64)
 def _butter(order: int, cutoff: float, dt: float):
-    b, a = _signal().butter(order, cutoff, fs=1.0 / dt)
+    b, a = _qf.butter(order, cutoff, dt)
     b.flags.writeable = a.flags.writeable = False  # shared between calls
     return b, a
 
 
+@functools.lru_cache(maxsize=64)
+def _iir(order: int, cutoff: float, dt: float) -> _qf.IIR:
+    return _qf.IIR(*_butter(order, cutoff, dt))
+
+
 @dataclass(frozen=True)
 class QFilter:
-    """Zero-phase low-pass Butterworth filter Q (order, cut-off [Hz]) applied with filtfilt along time."""
+    """Zero-phase low-pass Butterworth filter Q (order, cut-off [Hz]) applied with filtfilt along time
+    (:mod:`ilcrun.law.qfilter`: the design, lfilter and filtfilt, equal to scipy.signal's to rounding)."""
 
     order: int
     cutoff: float
@@ -75,44 +75,16 @@ class QFilter:
         """(b, a) of the digital Butterworth design at sample time dt (computed once per filter and dt)."""
         return _butter(self.order, float(self.cutoff), float(dt))
 
+    def _iir(self, dt: float) -> _qf.IIR:
+        return _iir(self.order, float(self.cutoff), float(dt))
+
     def __call__(self, x: np.ndarray, dt: float) -> np.ndarray:
-        b, a = self.coefficients(dt)
-        return _signal().filtfilt(b, a, x, axis=0)
+        return self._iir(dt).filtfilt(x)
 
     def adjoint(self, y: np.ndarray, dt: float) -> np.ndarray:
-        """Q^T y for the linear operator ``x -> filtfilt(b, a, x, axis=0)`` (scipy's default odd padding).
-
-        filtfilt is ``Crop R A2 A1 E`` with E the odd extension by L = 3 max(len(a), len(b)) samples, A1 the forward
-        pass ``lfilter(b, a, ., zi = zi x_0) = F + h e_0^T`` (F: zero-state filter, h: response to the initial state
-        zi), R time reversal, ``A2 = F R + h e_last^T`` the backward pass. Hence ``Q^T = E^T A1^T A2^T R Crop^T`` with
-        ``F^T = R F R`` (a causal convolution's transpose is the anti-causal one). Checked against <Q x, y> = <x, Q^T
-        y>.
-        """
-        b, a = self.coefficients(dt)
-        L = 3 * max(len(a), len(b))
-        N = y.shape[0]
-        signal = _signal()
-        zi = signal.lfilter_zi(b, a)
-        tail = (slice(None),) + (None,) * (y.ndim - 1)
-        h = signal.lfilter(b, a, np.zeros(N + 2 * L), zi=zi)[0][tail]
-
-        def FT(v):
-            return signal.lfilter(b, a, v[::-1], axis=0)[::-1]
-
-        g = np.zeros((N + 2 * L,) + y.shape[1:])
-        g[L:L + N] = y
-        g = g[::-1]                                        # R^T = R
-        g2 = FT(g)[::-1]                                   # A2^T = R F^T + e_last h^T
-        g2[-1] += (h * g).sum(axis=0)
-        g1 = FT(g2)                                        # A1^T = F^T + e_0 h^T
-        g1[0] += (h * g2).sum(axis=0)
-        x = g1[L:L + N].copy()                             # E^T: centre, then the odd extensions' terms
-        left, right = g1[:L], g1[L + N:]
-        x[0] += 2.0 * left.sum(axis=0)
-        x[L:0:-1] -= left
-        x[-1] += 2.0 * right.sum(axis=0)
-        x[N - 2:N - 2 - L:-1] -= right
-        return x
+        """Q^T y for the linear operator ``x -> filtfilt(b, a, x, axis=0)`` (scipy's default odd padding; the
+        derivation in :meth:`ilcrun.law.qfilter.IIR.filtfilt_adjoint`)."""
+        return self._iir(dt).filtfilt_adjoint(y)
 
 
 @dataclass
@@ -205,7 +177,7 @@ class MixedILCLaw:
         """w_{j+1}(t) = u_j(t) + Lff_j(t) e_j(t) for all samples (time-major arrays).
 
         With feedforward learning off the feedforward is kept: ``w_{j+1} = w_j``.
-        With a Q-filter (zero-phase Butterworth ``Q``, :func:`scipy.signal.filtfilt` along time):
+        With a Q-filter (zero-phase Butterworth ``Q``, filtfilt along time, :func:`ilcrun.law.qfilter.filtfilt`):
         ``w_{j+1} = Q[u_j + Lff_j e_j]`` (apply: input) or ``w_{j+1} = u_j + Q[Lff_j e_j]`` (apply: increment).
         """
         if not self.feedforward:

@@ -57,7 +57,11 @@ except Exception:  # pragma: no cover
     ca = None  # type: ignore[assignment]  # the backend reports itself unavailable
 
 STEP_CHECK_TOL = 1e-10
-_CACHE: dict = {}       # key -> _Compiled or the reason it is unavailable (str)
+_CACHE: dict = {}       # key -> _Compiled (the key's functions, built once), or why the key's model is unsupported
+#: (key, a lane's constants) -> the _Compiled when the step check passed with them, else why it failed (str); at most
+#: CHECKED_SIZE kept (oldest dropped)
+_CHECKED: dict = {}
+CHECKED_SIZE = 256
 _WARNED: set = set()
 _LOCK = threading.RLock()
 
@@ -362,37 +366,62 @@ class _Compiled:
 
 
 def compiled_for(lane, has_tau: bool, carry_y2: bool = False, reference: Callable[[Sequence], Any] | None = None):
-    """The compiled functions for ``lane``'s key (built and checked once per process), or a string saying why the
-    compiled backend is not used for it. ``reference(lanes)`` builds the Pinocchio closed loop of those lanes that
-    the compiled step is checked against (the core passes its own; this module never imports it)."""
+    """The compiled functions for ``lane``'s key (built once per process), or a string saying why the compiled
+    backend is not used for it. ``reference(lanes)`` builds the Pinocchio closed loop of those lanes that the compiled
+    step is checked against (the core passes its own; this module never imports it).
+
+    What is decided once for what: the symbolic model's check (:func:`ilcrun.model.symbolic.self_check`) and the
+    functions depend on the key's model and structure only, so they are made once per key (an unsupported model is
+    refused once per key); the step check (:func:`_check_step`) compares the compiled and the Pinocchio step with the
+    lane's constants (gains, springs, limits; a few ms), so its verdict is kept per key and constants: a lane whose
+    gains overflow at the check's states runs on Pinocchio without taking the compiled step away from the key's other
+    lanes in the process (a test suite, a sweep's worker), and which backend a lane runs on does not depend on what
+    the process ran before."""
     if ca is None:
         return "casadi is not importable"
     key = lane_key(lane, has_tau, carry_y2)
-    got = _CACHE.get(key)
+    consts = (key, lane_params(lane).tobytes())
+    got = _CHECKED.get(consts)
+    if got is None and isinstance(_CACHE.get(key), str):
+        got = _CACHE[key]
     if got is not None:
         return got
     from ilcrun.model.symbolic import SymbolicArm, UnsupportedModel, self_check
 
+    errors = (UnsupportedModel, RuntimeError, ValueError, np.linalg.LinAlgError)
     with _LOCK, signals_held() as held:  # threads of one process (Dask workers) build each function once
-        got = _CACHE.get(key)
-        if got is not None:
+        got = _CHECKED.get(consts) or _CACHE.get(key)
+        if isinstance(got, str) or (got is not None and consts in _CHECKED):
             return got
+        comp = got
+        if comp is None:
+            try:
+                worst = self_check(SymbolicArm(lane.ctrl), lane.output)
+                if lane.plant is not lane.ctrl:
+                    worst = max(worst, self_check(SymbolicArm(lane.plant), lane.output))
+                comp = _Compiled(lane, has_tau, carry_y2)
+                comp.dynamics_error = worst
+            except errors as exc:
+                why = f"{exc}".splitlines()[0] if str(exc) else exc.__class__.__name__
+                if not held:  # an interrupted build is not a verdict on the model: nothing is cached
+                    _CACHE[key] = why
+                return why
+            if not held:
+                _CACHE[key] = comp
+        if reference is None:
+            raise ValueError("compiled_for needs the Pinocchio closed loop to check the compiled step against")
         try:
-            worst = self_check(SymbolicArm(lane.ctrl), lane.output)
-            if lane.plant is not lane.ctrl:
-                worst = max(worst, self_check(SymbolicArm(lane.plant), lane.output))
-            comp = _Compiled(lane, has_tau, carry_y2)
-            comp.dynamics_error = worst
-            if reference is None:
-                raise ValueError("compiled_for needs the Pinocchio closed loop to check the compiled step against")
-            comp.step_error = _check_step(comp, lane, has_tau, reference)
-            if not comp.step_error <= STEP_CHECK_TOL:
-                raise UnsupportedModel(f"compiled step differs from the Pinocchio step by {comp.step_error:.3g}")
+            err = _check_step(comp, lane, has_tau, reference)
+            if not err <= STEP_CHECK_TOL:
+                raise UnsupportedModel(f"compiled step differs from the Pinocchio step by {err:.3g}")
+            comp.step_error = max(getattr(comp, "step_error", 0.0), err)
             got = comp
-        except (UnsupportedModel, RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
+        except errors as exc:
             got = f"{exc}".splitlines()[0] if str(exc) else exc.__class__.__name__
-        if not held:  # an interrupted build is not a verdict on the model: nothing is cached, the signal is delivered
-            _CACHE[key] = got
+        if not held:
+            if len(_CHECKED) >= CHECKED_SIZE:
+                _CHECKED.pop(next(iter(_CHECKED)))
+            _CHECKED[consts] = got
     return got
 
 
@@ -569,12 +598,13 @@ def jacobians(comp: _Compiled, lanes, X, Y2, W, c, tau_ext, threads: int = 1) ->
     args = [S0.T, W.T, c.T]
     if comp.has_tau:
         args.append((tau_ext if tau_ext is not None else np.zeros((R, n))).T)
-    pars: dict = {}
-    for ln in lanes:
-        if id(ln) not in pars:
-            pars[id(ln)] = lane_params(ln)
-    P = np.stack([pars[id(ln)] for ln in lanes], axis=1)
-    args.append(P[:, :1] if len(pars) == 1 else P)   # one column is broadcast to every point
+    uniq = {id(ln): ln for ln in lanes}
+    if len(uniq) == 1:   # one column is broadcast to every point (the usual case: all points on one lane)
+        P = lane_params(lanes[0])[:, None]
+    else:
+        pars = {k: lane_params(ln) for k, ln in uniq.items()}
+        P = np.stack([pars[id(ln)] for ln in lanes], axis=1)
+    args.append(P)
     val, jac = _call(f, args)
     nz = ns + m
     val = val.T                                   # (R, nout)

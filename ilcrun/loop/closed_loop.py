@@ -377,6 +377,30 @@ class ClosedLoop:
             res[name] = (val[:, 0], np.moveaxis(jac, 1, -1))
         return res
 
+    def input_jacobian_q(self, X, Y2, W, c, tau_ext=None, h: float = 1e-6) -> np.ndarray:
+        """``F_q = du_k/dq`` (R, m, n) of the law's input (items 1-3 of the module docstring, with the saturation) at R
+        points of lane 0, by central differences of :meth:`step` without the integration: the n directions of q
+        (step ``h (1 + |q_i|)``, as :meth:`jacobians`) of every point as lanes of one call, on the Pinocchio step
+        (the compiled one is checked against it). The input does not depend on the RK4 stages, so this is the q
+        block of ``jacobians(...)["u"]`` at a fraction of its cost. A frame output on the compiled backend: that q
+        block of the compiled step's exact Jacobians (cheaper there than per-lane kinematics)."""
+        n = self.n
+        if not self.linear and self.compiled(tau_ext is not None) is not None:  # frame output: its lanes' kinematics
+            return self.jacobians(X, Y2, W, c, tau_ext)["u"][1][:, :, :n]     # run per lane; the compiled AD is cheaper
+        R = X.shape[0]
+        H = h * (1.0 + np.abs(X[:, :n]))                                       # (R, n)
+        L = 2 * n
+        Xf = np.repeat(X[:, None, :], L, axis=1)                               # (R, 2n, 2n)
+        ar = np.arange(n)
+        Xf[:, 2 * ar, ar] += H
+        Xf[:, 2 * ar + 1, ar] -= H
+        rep = (lambda a: None if a is None else np.repeat(a, L, axis=0))
+        tl = self._copies_of(np.zeros(R * L, dtype=int))
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            u = tl.step(Xf.reshape(R * L, -1), np.ascontiguousarray(rep(Y2)), rep(W), rep(c), tau_ext=rep(tau_ext),
+                        integrate=False).u.reshape(R, n, 2, self.m)
+        return np.moveaxis((u[:, :, 0] - u[:, :, 1]) / (2 * H)[:, :, None], 1, -1)
+
     def _copies_of(self, idx: np.ndarray) -> "ClosedLoop":
         """A closed loop whose lane r is a copy of lane ``idx[r]`` (constants taken per lane)."""
         new = object.__new__(ClosedLoop)

@@ -13,8 +13,8 @@ batched call)::
     dg_k     = du_k + Lff_k de_k - D_k^-1 (dD_k) Lff_k e_k,   de_k = -sum_i Ups^ff_i dy_k^(i)
 
 and ``dw_{j+1} = Q[dg]`` (or ``du + Q[d(Lff e)]``) with the real filtfilt at the trial's dt. The state recurrence is
-evaluated by a chunked scan (sqrt(N) chunks swept together, then their carries), its adjoint by the same scan
-backwards in time, and the
+evaluated by one banded triangular solve (:class:`_Recursion`), its adjoint by the transposed solve (backwards in
+time), a block of B vectors at once, stored column by column; ``G = U + L`` is summed once; and the
 Q-filter's adjoint by :meth:`ilcrun.law.mixed.QFilter.adjoint`, so ``T`` and ``T^T`` are
 :class:`scipy.sparse.linalg.LinearOperator`
 s of size N m. No grid is chosen by the user.
@@ -33,6 +33,18 @@ import numpy as np
 if TYPE_CHECKING:
     from ilcrun.loop.closed_loop import ClosedLoop
     from ilcrun.loop.problem import ILCProblem
+
+
+def _mv(M: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """out[b, k, a] = sum_i M[k, a, i] x[b, k, i]: M (K, A, I) per sample, x (B, K, I) a block of columns -> (B, K, A).
+    One einsum per row of M (numpy's einsum over all indices at once is several times slower for A, B > 1), one
+    broadcast product when I = 1."""
+    if M.shape[2] == 1:
+        return M[:, :, 0] * x[:, :, :1]
+    out = np.empty(x.shape[:2] + (M.shape[1],))
+    for a in range(M.shape[1]):
+        out[:, :, a] = np.einsum("ki,bki->bk", M[:, a], x)
+    return out
 
 
 class _Recursion:
@@ -59,22 +71,24 @@ class _Recursion:
         self.ab = np.asfortranarray(ab)
 
     def _solve(self, b: np.ndarray, trans: str) -> np.ndarray:
+        """b: (B, M, d) C-contiguous, one right-hand side per leading index (overwritten); x of the same shape."""
         from scipy.linalg import lapack
 
-        M, d, B = b.shape
+        B, M, d = b.shape
         if M == 0:
             return b.copy()
-        x, info = lapack.dtbtrs(self.ab, np.asfortranarray(b.reshape(M * d, B)), uplo="L", trans=trans, diag="U")
+        # (B, M d) in C order is the (M d, B) Fortran matrix LAPACK wants: no copy in, none out
+        x, info = lapack.dtbtrs(self.ab, b.reshape(B, M * d).T, uplo="L", trans=trans, diag="U", overwrite_b=1)
         if info != 0:  # pragma: no cover - a unit-diagonal triangular system is never singular
             raise np.linalg.LinAlgError(f"dtbtrs info = {info}")
-        return np.ascontiguousarray(x).reshape(M, d, B)
+        return x.T.reshape(B, M, d)
 
     def forward(self, b: np.ndarray) -> np.ndarray:
-        """(ds_1 .. ds_{N-1}) from (b_0 .. b_{N-2}), each (d, B)."""
+        """(ds_1 .. ds_{N-1}) from (b_0 .. b_{N-2}): (B, N-1, d), one column per leading index."""
         return self._solve(b, "N")
 
     def adjoint(self, r: np.ndarray) -> np.ndarray:
-        """(lam_1 .. lam_{N-1}) from (r_1 .. r_{N-1})."""
+        """(lam_1 .. lam_{N-1}) from (r_1 .. r_{N-1}): (B, N-1, d)."""
         return self._solve(r, "T")
 
 
@@ -129,25 +143,64 @@ class TrialMap:
         self.Es, self.Ew = np.ascontiguousarray(de[:, :, :d]), np.ascontiguousarray(de[:, :, d:])
         # the tracked output's tangent (dy_k = Y^s_k ds_k + Y^w_k dw_k, position only): what the RMS of y_d - y sees
         self.Ys, self.Yw = np.ascontiguousarray(y_jac[:, :, 0, :d]), np.ascontiguousarray(y_jac[:, :, 0, d:])
-        self.Us, self.Uw = u_jac[:, :, :d], u_jac[:, :, d:]
-        self.Ls, self.Lw = dl[:, :, :d], dl[:, :, d:]
+        self.Us, self.Uw = np.ascontiguousarray(u_jac[:, :, :d]), np.ascontiguousarray(u_jac[:, :, d:])
+        self.Ls, self.Lw = np.ascontiguousarray(dl[:, :, :d]), np.ascontiguousarray(dl[:, :, d:])
         self.rec = _Recursion(self.A)
         self.rest_residual = float(np.abs(s_val[:-1, :2 * n] - X[1:]).max()) if N > 1 else 0.0
+        # the learned input's total tangent g = u + Lff e (what T is without a filter or with the filter on the
+        # input): G^s_k = U^s_k + L^s_k, G^w_k = U^w_k + L^w_k, summed once here instead of at every application
+        self.Gs, self.Gw = np.ascontiguousarray(self.Us + self.Ls), np.ascontiguousarray(self.Uw + self.Lw)
+        self._Fw0 = np.ascontiguousarray(self.Fw[:-1])     # F^w_k, k = 0 .. N-2 (what drives ds_1 .. ds_{N-1})
+        if law.qfilter is not None and law.qfilter.apply == "increment":  # T^T: [U; L]^T (y; Q^T y), one co-state
+            self.ULs, self.ULw = np.concatenate([self.Us, self.Ls], axis=1), np.concatenate([self.Uw, self.Lw], axis=1)
+        self._transposed: dict[str, np.ndarray] = {}
 
     # ---------------------------------------------------------------- pieces
-    def _states(self, dw):
-        """ds_k for k = 0 .. N-1 (dw: (N, m, B))."""
-        ds = np.zeros((self.N, self.d, dw.shape[-1]))
-        if self.N > 1:
-            ds[1:] = self.rec.forward(self.Fw[:-1] @ dw[:-1])
-        return ds
+    # Internally a block of B vectors is stored column by column, (B, N, .) in C order: each column is contiguous,
+    # which is the Fortran (N d, B) matrix the banded solve takes (no copies), and the per-sample products are one
+    # einsum over the block. The public methods take and return (N, m) or (N, m, B).
+    @staticmethod
+    def _cols(x: np.ndarray) -> np.ndarray:
+        """(N, k, B) -> (B, N, k), C-contiguous."""
+        return np.ascontiguousarray(np.moveaxis(x, -1, 0))
 
-    def _costates(self, r):
-        """lam_k = r_k + A_k^T lam_{k+1} (lam_N = 0) for k = N-1 .. 1, returned as lam_{k} at index k (0 unused)."""
-        lam = np.zeros_like(r)
+    @staticmethod
+    def _out(y: np.ndarray, one: bool) -> np.ndarray:
+        """(B, N, k) -> (N, k) when ``one``, else (N, k, B) (C-contiguous)."""
+        return y[0] if one else np.ascontiguousarray(np.moveaxis(y, 0, -1))
+
+    def _states_c(self, xc: np.ndarray) -> np.ndarray:
+        """ds_k for k = 1 .. N-1, (B, N-1, d), from the columns dw (B, N, m) (ds_0 = 0)."""
+        return self.rec.forward(_mv(self._Fw0, xc[:, :-1]))
+
+    def _costates_c(self, rc: np.ndarray) -> np.ndarray:
+        """lam_k = r_k + A_k^T lam_{k+1} (lam_N = 0) for k = 1 .. N-1, (B, N-1, d), from r_1 .. r_{N-1}."""
+        return self.rec.adjoint(rc)
+
+    def _tr(self, name: str) -> np.ndarray:
+        """The per-sample transpose of the coefficient ``name`` (K, I, A), formed once."""
+        got = self._transposed.get(name)
+        if got is None:
+            got = self._transposed[name] = np.ascontiguousarray(np.transpose(getattr(self, name), (0, 2, 1)))
+        return got
+
+    def _tangent_c(self, Ms: str, Mw: str, xc: np.ndarray, ds: np.ndarray | None = None) -> np.ndarray:
+        """M^s_k ds_k + M^w_k dw_k for every k, (B, N, rows of M), from the columns dw (B, N, m); ``Ms``, ``Mw``
+        name the coefficients (N, rows, d) and (N, rows, m)."""
+        out = _mv(getattr(self, Mw), xc)
         if self.N > 1:
-            lam[1:] = self.rec.adjoint(r[1:])
-        return lam
+            ds = self._states_c(xc) if ds is None else ds
+            out[:, 1:] += _mv(getattr(self, Ms)[1:], ds)
+        return out
+
+    def _adjoint_c(self, Ms: str, Mw: str, zc: np.ndarray) -> np.ndarray:
+        """The transpose of :meth:`_tangent_c`: (M^w_k)^T z_k + (F^w_k)^T lam_{k+1}, lam the co-states of
+        r_k = (M^s_k)^T z_k; (B, N, m) from the columns z (B, N, rows of M)."""
+        out = _mv(self._tr(Mw), zc)
+        if self.N > 1:
+            lam = self._costates_c(_mv(self._tr(Ms)[1:], zc[:, 1:]))
+            out[:, :-1] += _mv(self._tr("_Fw0"), lam)
+        return out
 
     def _filter(self, x):
         return self.law.qfilter(x, self.dt) if self.law.qfilter is not None else x
@@ -159,67 +212,47 @@ class TrialMap:
     def apply(self, dw: np.ndarray) -> np.ndarray:
         """T dw for dw of shape (N, m) or (N, m, B)."""
         one = dw.ndim == 2
-        dw = dw[..., None] if one else dw
         if not self.law.feedforward:
-            return dw[..., 0] if one else dw
-        ds = self._states(dw)
-        du = self.Us @ ds + self.Uw @ dw
-        dl = self.Ls @ ds + self.Lw @ dw
+            return dw
+        xc = self._cols(dw[..., None] if one else dw)
         qf = self.law.qfilter
-        if qf is None:
-            out = du + dl
-        elif qf.apply == "input":
-            out = self._filter(du + dl)
-        else:
-            out = du + self._filter(dl)
-        return out[..., 0] if one else out
+        if qf is None or qf.apply == "input":
+            out = self._out(self._tangent_c("Gs", "Gw", xc), one)       # du + dl
+            return out if qf is None else self._filter(out)
+        ds = self._states_c(xc) if self.N > 1 else None
+        du = self._out(self._tangent_c("Us", "Uw", xc, ds), one)
+        return du + self._filter(self._out(self._tangent_c("Ls", "Lw", xc, ds), one))
 
     def apply_T(self, y: np.ndarray) -> np.ndarray:
         """T^T y (the adjoint: filter adjoint, then the time-reversed co-state scan)."""
         one = y.ndim == 2
-        y = y[..., None] if one else y
         if not self.law.feedforward:
-            return y[..., 0] if one else y
+            return y
         qf = self.law.qfilter
-        if qf is None:
-            yu = yl = y
-        elif qf.apply == "input":
-            yu = yl = self._filter_T(y)
-        else:
-            yu, yl = y, self._filter_T(y)
-        tr = lambda M: np.transpose(M, (0, 2, 1))  # noqa: E731
-        r = tr(self.Us) @ yu + tr(self.Ls) @ yl                # (N, d, B): G^s_k^T y_k
-        lam = self._costates(r)
-        out = tr(self.Uw) @ yu + tr(self.Lw) @ yl
-        out[:-1] += tr(self.Fw[:-1]) @ lam[1:]
-        return out[..., 0] if one else out
+        y3 = y[..., None] if one else y
+        if qf is None or qf.apply == "input":
+            return self._out(self._adjoint_c("Gs", "Gw", self._cols(self._filter_T(y3))), one)
+        yu, yl = self._cols(y3), self._cols(self._filter_T(y3))
+        # [U L] (du; dl) with yu on u and yl on the learned part: one co-state solve for both
+        return self._out(self._adjoint_c("ULs", "ULw", np.concatenate([yu, yl], axis=2)), one)
 
     # ---------------------------------------------------------------- E = de/dw and E^T
     def error_tangent(self, dw: np.ndarray) -> np.ndarray:
         """E dw: the change of the learned error e (N, m) of the trial for a feedforward change dw (N, m) or
         (N, m, B) (a tangent rollout: the banded forward recursion)."""
         one = dw.ndim == 2
-        dw = dw[..., None] if one else dw
-        out = self.Es @ self._states(dw) + self.Ew @ dw
-        return out[..., 0] if one else out
+        return self._out(self._tangent_c("Es", "Ew", self._cols(dw[..., None] if one else dw)), one)
 
     def output_tangent(self, dw: np.ndarray) -> np.ndarray:
         """dy: the change of the trial's output y (N, p; position, as measured without noise) for a feedforward
         change dw (N, m) or (N, m, B); the tracking error y_d - y changes by -dy."""
         one = dw.ndim == 2
-        dw = dw[..., None] if one else dw
-        out = self.Ys @ self._states(dw) + self.Yw @ dw
-        return out[..., 0] if one else out
+        return self._out(self._tangent_c("Ys", "Yw", self._cols(dw[..., None] if one else dw)), one)
 
     def error_adjoint(self, z: np.ndarray) -> np.ndarray:
         """E^T z (an adjoint rollout: the co-state recursion backwards in time); <E v, z> = <v, E^T z>."""
         one = z.ndim == 2
-        z = z[..., None] if one else z
-        tr = lambda M: np.transpose(M, (0, 2, 1))  # noqa: E731
-        lam = self._costates(tr(self.Es) @ z)
-        out = tr(self.Ew) @ z
-        out[:-1] += tr(self.Fw[:-1]) @ lam[1:]
-        return out[..., 0] if one else out
+        return self._out(self._adjoint_c("Es", "Ew", self._cols(z[..., None] if one else z)), one)
 
     def operator(self, power: int = 1):
         """``T^power`` as a :class:`scipy.sparse.linalg.LinearOperator` on flattened (N m) vectors."""

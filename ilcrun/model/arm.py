@@ -15,6 +15,9 @@ The integrator uses ABA (:func:`pinocchio.aba`), ``q'' = M^-1 (tau - C q' - G)``
 Since q'' is affine in u, one ABA call at u = 0 gives the drift acceleration
 ``a0(x) = -M^-1 (C q' + G + H q' + K (q - q_rest))`` and ``M^-1`` (:func:`minverse`) gives ``B(q) = M^-1 S``,
 so that ``q'' = a0(x) + B(q) u`` for any u.
+
+Size: just over 500 lines because the URDF's checks before urdfdom and Pinocchio see it (bounds, numbers, names,
+inertias: the one place a user's file is read) belong next to the model they guard.
 """
 
 from __future__ import annotations
@@ -40,6 +43,11 @@ MAX_URDF_BYTES = 64 << 20
 #: ran out of 4 GB, a 5000-joint chain crashed the process); an arm has tens of joints
 MAX_URDF_JOINTS = 100
 MAX_URDF_LINKS = 200
+#: at most this many attributes on one element and elements in all (a URDF element has a handful: <inertia> six):
+#: urdfdom's XML reader looks attributes up one by one, so an element with 200 000 of them (2.3 MB) kept Pinocchio's
+#: build busy for minutes, inside C where no signal is acted on
+MAX_URDF_ATTRIBUTES = 64
+MAX_URDF_ELEMENTS = 200_000
 #: magnitudes beyond which the model's terms are not those of an arm (and their products overflow)
 NUMERIC_BOUND = 1e100
 #: largest condition number of M(q) accepted (beyond it M^-1 and D(x) = C M^-1 S are numerically singular)
@@ -120,6 +128,10 @@ _URDF_NUMBERS = {
 _MOVABLE = ("revolute", "prismatic", "continuous", "planar", "floating")
 
 
+class _Oversized(Exception):
+    """A URDF beyond the element or attribute bounds (raised inside expat's handler, said as a ModelError)."""
+
+
 def _urdf_elements(urdf_text: str) -> list[tuple[str, dict, int, int]]:
     """(tag, attributes, line, index of the parent element or -1) of every element, in document order (expat keeps
     line numbers)."""
@@ -130,6 +142,11 @@ def _urdf_elements(urdf_text: str) -> list[tuple[str, dict, int, int]]:
     parser = xml.parsers.expat.ParserCreate()
 
     def start(tag, attrs):
+        if len(attrs) > MAX_URDF_ATTRIBUTES:
+            raise _Oversized(f"line {parser.CurrentLineNumber}: <{tag}> has {len(attrs)} attributes; at most "
+                             f"{MAX_URDF_ATTRIBUTES} per element are read")
+        if len(out) >= MAX_URDF_ELEMENTS:
+            raise _Oversized(f"more than {MAX_URDF_ELEMENTS} elements; at most that many are read")
         out.append((tag, dict(attrs), parser.CurrentLineNumber, stack[-1] if stack else -1))
         stack.append(len(out) - 1)
 
@@ -148,7 +165,10 @@ def check_urdf(urdf_text: str, source: str) -> None:
     no <mimic> joints (ilcrun has no coupled joints), a positive mass and a positive-definite inertia on every link a
     joint moves, a non-zero axis on every moving joint."""
     where = f"robot.urdf = '{source}'"
-    el = _urdf_elements(urdf_text)
+    try:
+        el = _urdf_elements(urdf_text)
+    except _Oversized as exc:
+        raise ModelError(f"{where}: {exc} (checked before Pinocchio builds the model)") from None
     kids: dict[int, list[int]] = {}
     for i, (_, _, _, par) in enumerate(el):
         kids.setdefault(par, []).append(i)
@@ -178,6 +198,11 @@ def check_urdf(urdf_text: str, source: str) -> None:
             raise ModelError(f"{where}: line {el[mimic[0]][2]}: joint '{attrs.get('name', '?')}' has <mimic>: coupled "
                              "(mimic) joints are not supported; model the coupling as one joint or remove the element")
         if attrs.get("type") in _MOVABLE:
+            name = attrs.get("name", "?")
+            if name != name.strip() or any(ord(ch) < 32 or ord(ch) == 127 for ch in name):
+                raise ModelError(f"{where}: line {line}: joint name {name!r}: a moving joint's name names the CSV "
+                                 "columns of its signals (q_<joint>, u_<joint>, ...): no line breaks or other control "
+                                 "characters, no spaces around it")
             for k in kids.get(i, []):
                 if el[k][0] == "child" and "link" in el[k][1]:
                     moved[el[k][1]["link"]] = attrs.get("name", "?")

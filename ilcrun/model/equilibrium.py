@@ -6,9 +6,17 @@ Equilibrium. For an output value y_f, find q~ with::
     [G(q~) + K (q~ - q_rest)]_i = 0   for passive i       (n - m equations: static balance)
     u~ = [G(q~) + K (q~ - q_rest)]_actuated               (the actuated rows of (1) at rest)
 
-solved by :func:`scipy.optimize.root` (hybr) with the analytical Jacobian
-``[dh/dq; (dG/dq + K)_passive]`` (``dG/dq`` from :func:`pinocchio.computeGeneralizedGravityDerivatives`).
-Several equilibria can exist; the one returned is the one the solver reaches from the guess.
+with the residual ``F(q) = [h(q) - y_f; (G(q) + K (q - q_rest))_passive]`` and its analytical Jacobian
+``J(q) = [dh/dq; (dG/dq + K)_passive]`` (``dG/dq`` from :func:`pinocchio.computeGeneralizedGravityDerivatives`),
+solved by a damped Newton iteration (:func:`newton`) from the guess::
+
+    J(q_j) d_j = -F(q_j),   q_{j+1} = q_j + a_j d_j,   a_j = 2^-l, l >= 0 the first with
+    ||F(q_j + a_j d_j)||_2 <= (1 - 1e-4 a_j) ||F(q_j)||_2          (backtracking; a_j = 1 near the root)
+
+stopped when the full step is below 1e-14 (1 + ||q||_inf) (MINPACK hybr's xtol). Only when it fails (singular J,
+no decrease, not finite, or a result off by more than 1e-8) :func:`scipy.optimize.root` is used (imported then):
+hybr, hybr from the guess moved by 1e-6 rad, Levenberg-Marquardt, the best kept. Several equilibria can exist;
+the one returned is the one the solver reaches from the guess.
 
 Open loop, eq. (10), at x~ = [q~, 0], u~::
 
@@ -27,7 +35,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
-from scipy import optimize
 
 from ilcrun.errors import EquilibriumError
 from ilcrun.model.arm import ArmModel, dynamics_key
@@ -36,8 +43,8 @@ from ilcrun.reference.base import Reference
 from ilcrun.reference.min_jerk import min_jerk
 
 __all__ = ["Equilibrium", "EquilibriumError", "as_output", "cached_quasi_static_input", "cached_quasi_static_path",
-           "find_equilibrium", "gravity_jacobian", "open_loop", "quasi_static_input", "quasi_static_path",
-           "QuasiStaticPath", "static_torque"]
+           "find_equilibrium", "gravity_jacobian", "newton", "open_loop", "open_loop_many", "quasi_static_input",
+           "quasi_static_path", "QuasiStaticPath", "static_torque"]
 
 
 @dataclass
@@ -66,25 +73,95 @@ def as_output(C_or_output):
     return LinearOutput(np.asarray(C_or_output, dtype=float))
 
 
+NEWTON_XTOL = 1e-14   # relative step at which the Newton iteration stops (MINPACK hybr's xtol of the fallback)
+NEWTON_MAX_ITER = 50
+
+
+def newton(fun, x0: np.ndarray, xtol: float = NEWTON_XTOL, max_iter: int = NEWTON_MAX_ITER) -> np.ndarray | None:
+    """A root of ``fun(x) -> (F, dF/dx)`` (square) by damped Newton from ``x0`` (module docstring), None when it fails
+    (singular or non-finite Jacobian, no decrease of ||F||_2 along the Newton direction, ``max_iter`` reached)."""
+    x = np.array(x0, dtype=float)
+    F, J = fun(x)
+    f = float(np.sqrt(F @ F))
+    solve = np.linalg.solve
+    for _ in range(max_iter):
+        if not (np.isfinite(f) and np.isfinite(J.sum())):
+            return None
+        if f == 0.0:
+            return x
+        try:
+            d = -solve(J, F)
+        except np.linalg.LinAlgError:
+            return None
+        step = float(np.abs(d).max())
+        if not np.isfinite(step):
+            return None
+        if step <= xtol * (1.0 + float(np.abs(x).max())):  # converged: this step only polishes the last digits
+            return x + d
+        a = 1.0
+        while True:
+            xn = x + a * d
+            Fn, Jn = fun(xn)
+            fn = float(np.sqrt(Fn @ Fn))
+            if fn <= (1.0 - 1e-4 * a) * f:  # False for NaN
+                break
+            a *= 0.5
+            if a < 1e-10:  # no decrease along the Newton direction: at the root to rounding, or stuck
+                return x if f <= 1e-13 * (1.0 + float(np.abs(x).max())) else None
+        x, F, J, f = xn, Fn, Jn, fn
+    return None
+
+
 def find_equilibrium(arm: ArmModel, C, y_f: np.ndarray, guess: np.ndarray, guess_source: str) -> Equilibrium:
-    """``C`` is the matrix of y = C q or an output map (frame outputs: h(q) and its Jacobian from Pinocchio)."""
+    """``C`` is the matrix of y = C q or an output map (frame outputs: h(q) and its Jacobian from Pinocchio).
+    Damped Newton (:func:`newton`), scipy's root solvers only when it fails (module docstring)."""
     pas = arm.passive_idx
     act = arm.actuated_idx
     out = as_output(C)
-    zero = np.zeros(arm.n)
+    n = arm.n
+    zero = np.zeros(n)
+    model, data, K, q_rest = arm.model, arm.data, arm.K, arm.q_rest
+    y_f = np.asarray(y_f, dtype=float)
+    p = len(y_f)
+    Kp = np.diag(K)[pas]
+    Cm = np.asarray(out.C, dtype=float) if getattr(out, "linear", False) else None
 
-    def fun(q):
-        tau = static_torque(arm, q)
-        y, Jy, _ = out.evaluate(arm, q, zero)
-        F = np.concatenate([y - y_f, tau[pas]])
-        J = np.vstack([Jy, (gravity_jacobian(arm, q) + np.diag(arm.K))[pas]])
-        return F, J
+    def residual(q):  # F(q) (module docstring)
+        tau = pin.computeGeneralizedGravity(model, data, q)[pas] + K[pas] * (q[pas] - q_rest[pas])
+        y = Cm @ q if Cm is not None else out.evaluate(arm, q, zero)[0]
+        return np.concatenate([y - y_f, tau])
+
+    def fun(q):  # F(q), J(q)
+        J = np.empty((p + len(pas), n))
+        if Cm is not None:
+            J[:p] = Cm
+        else:
+            J[:p] = out.evaluate(arm, q, zero)[1]
+        J[p:] = np.asarray(pin.computeGeneralizedGravityDerivatives(model, data, q))[pas] + Kp
+        return residual(q), J
 
     def residual_of(q):
-        tau = static_torque(arm, q)
-        return float(max(np.abs(out.evaluate(arm, q, zero)[0] - y_f).max(), np.abs(tau - arm.S @ tau[act]).max()))
+        return float(np.abs(residual(q)).max())
 
     g0 = np.asarray(guess, dtype=float)
+    with np.errstate(all="ignore"):
+        qn = newton(fun, g0)
+        res = residual_of(qn) if qn is not None else np.inf
+    if qn is not None and np.isfinite(res) and res <= 1e-8:
+        return Equilibrium(q=qn, u=static_torque(arm, qn)[act], residual=res, guess=g0.copy(),
+                           guess_source=guess_source)
+    return _find_equilibrium_scipy(arm, fun, residual_of, y_f, g0, guess_source)
+
+
+def _find_equilibrium_scipy(arm: ArmModel, fun, residual_of, y_f: np.ndarray, g0: np.ndarray,
+                            guess_source: str) -> Equilibrium:
+    """The fallback of :func:`find_equilibrium` when Newton fails: :func:`scipy.optimize.root` (hybr, then hybr and
+    Levenberg-Marquardt from the guess moved by 1e-6 rad), the best kept; :class:`EquilibriumError` when none
+    reaches a residual of 1e-8."""
+    from scipy import optimize  # imported only here: the common path (Newton) does without it
+
+    act = arm.actuated_idx
+    guess = g0
     sol = optimize.root(fun, g0, jac=True, method="hybr", options={"xtol": 1e-14})
     # MINPACK scales its first step by |x|: from a guess at (or of denormal size near) q = 0 it cannot move.
     # Retry from a guess moved by 1e-6 rad, then with Levenberg-Marquardt; keep the best.
@@ -118,6 +195,35 @@ def open_loop(arm: ArmModel, C, q: np.ndarray):
     A = np.block([[np.zeros((n, n)), np.eye(n)], [-A21, -A22]])
     B = np.vstack([np.zeros((n, arm.m)), B2])
     Cx = np.hstack([C, np.zeros((C.shape[0], n))])
+    return A, B, Cx
+
+
+def open_loop_many(arm: ArmModel, C, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`open_loop` at each pose of ``qs`` (P, n), stacked: A (P, 2n, 2n), B (P, 2n, m), Cx (P, p, 2n); the
+    three solves with M(q) of each pose done as one batched solve of ``M [A21 A22 B2] = [dG/dq + K, H, S]``."""
+    qs = np.asarray(qs, dtype=float)
+    P, n, m = len(qs), arm.n, arm.m
+    out = as_output(C)
+    zero = np.zeros(n)
+    M = np.empty((P, n, n))
+    rhs = np.empty((P, n, 2 * n + m))
+    rhs[:, :, n:2 * n] = np.diag(arm.H)
+    rhs[:, :, 2 * n:] = arm.S
+    Cq = None if getattr(out, "linear", False) else np.empty((P, out.p, n))
+    for i, q in enumerate(qs):
+        M[i] = arm.mass_matrix(q)
+        rhs[i, :, :n] = gravity_jacobian(arm, q) + np.diag(arm.K)
+        if Cq is not None:
+            Cq[i] = out.evaluate(arm, q, zero)[1]
+    X = np.linalg.solve(M, rhs)
+    A = np.zeros((P, 2 * n, 2 * n))
+    A[:, :n, n:] = np.eye(n)
+    A[:, n:, :n] = -X[:, :, :n]
+    A[:, n:, n:] = -X[:, :, n:2 * n]
+    B = np.zeros((P, 2 * n, m))
+    B[:, n:] = X[:, :, 2 * n:]
+    C1 = np.broadcast_to(np.asarray(out.C, dtype=float), (P, out.p, n)) if Cq is None else Cq
+    Cx = np.concatenate([C1, np.zeros((P, out.p, n))], axis=2)
     return A, B, Cx
 
 

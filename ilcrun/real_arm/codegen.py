@@ -182,9 +182,22 @@ def _law_lines(exp, kind: str, loop: str) -> list[str]:
     return lines
 
 
+def _run_status(path: Path) -> tuple[str, str]:
+    """The run file's root attributes ``status`` and ``message`` ('' where missing)."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            why = " ".join(str(f.attrs.get("message", "")).split())
+            return str(f.attrs.get("status", "")), why if len(why) <= 300 else why[:297].rstrip() + " ..."
+    except (OSError, KeyError):
+        return "", ""
+
+
 # ------------------------------------------------------------------------------------------------ generate
 def generate_controller(result: str | Path, trial: int | None = None) -> GeneratedController:
-    """The C sources of the controller of learning trial ``trial`` (default: the last) of the run file ``result``:
+    """The C sources of the controller of learning trial ``trial`` (default: the last that did not diverge) of the
+    run file ``result``:
     the experiment rebuilt from the file (:func:`ilcrun.experiment.replay.stored_experiment`), the feedforward the
     trial applied (its ``u_ff``) as the table. Raises :class:`CodegenError` (bad input) or :class:`CodegenVerdict`."""
     from ilcrun.experiment.replay import RerunError, stored_experiment
@@ -267,7 +280,7 @@ def generate_controller(result: str | Path, trial: int | None = None) -> Generat
         + "\n" + _table("ilc_u_limit", np.zeros(m) if u_lim is None else u_lim, "ILC_M")
         + _names("ilc_joint_names", exp.ctrl.joint_names, "ILC_NQ")
         + _names("ilc_actuated_names", exp.ctrl.actuated, "ILC_M"))
-    notes = []
+    notes = [got.note] if got.note else []
     umax = float(np.max(np.abs(ulog)))
     if not noise and not check <= 1e-9 * max(1.0, umax):
         notes.append("the difference is above rounding (1e-9 max(1, max |u|)): the logged u of this trial is not the "
@@ -275,6 +288,10 @@ def generate_controller(result: str | Path, trial: int | None = None) -> Generat
     if noise:
         notes.append("the run had measurement noise: the logged u saw it, the controller (reading q, q') does not, so "
                      "the replay differs by the noise's effect")
+    status, why = _run_status(result)
+    if status and status != "complete":
+        notes.append(f"the run's status is {status}" + (f" ({why})" if why else "") + f": the table is {got.label}'s "
+                     "feedforward, from a run that did not finish its trials")
     return GeneratedController(files, label, kind, loop, N, float(exp.dt), n, m, p, u_lim, check, umax, noise, notes)
 
 
@@ -294,6 +311,10 @@ def check_output_dir(out: str | Path, force: bool) -> None:
     if not out.exists():
         parent = out.parent if str(out.parent) else Path(".")
         if not parent.is_dir():
+            there = next((a for a in [parent, *parent.parents] if a.exists() or a.is_symlink()), None)
+            if there is not None and not there.is_dir():
+                raise CodegenError(f"{out}: {there} is a file, not a folder; -o names the folder to write the C "
+                                   "sources into")
             raise CodegenError(f"{out}: folder {parent} does not exist")
         return
     if any(out.iterdir()) and not force:

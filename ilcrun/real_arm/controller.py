@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 
 import numpy as np
 
@@ -12,6 +13,16 @@ from ilcrun.real_arm.trial import TrialError
 
 
 # ------------------------------------------------------------------------------------------------ the controller
+def _real_vector(name: str, x, size: int, what: str) -> np.ndarray:
+    """``x`` as ``size`` finite real numbers (float64), else one ValueError line naming the argument (a complex,
+    boolean, text or None value, a scalar or another length, NaN or infinity are refused, not converted)."""
+    a = np.asarray(x)
+    if a.dtype.kind not in "iuf" or a.ndim > 1 or a.size != size or not np.isfinite(a).all():
+        shown = a.tolist() if a.dtype.kind != "O" or a.ndim else repr(x)
+        raise ValueError(f"compute_input: {name} must be {size} finite real numbers ({what}), got {shown}")
+    return a.astype(float).reshape(size)
+
+
 class FeedbackController:
     """The feedback term of law (4) for a real-time loop: ``compute_input(t, q, dq) -> u``.
 
@@ -65,6 +76,8 @@ class FeedbackController:
 
     def sample(self, t: float) -> int:
         """The sample index k of time t (nearest grid point; t within [-dt/2, T + dt/2])."""
+        if isinstance(t, (bool, np.bool_)) or not isinstance(t, numbers.Real):
+            raise ValueError(f"t = {t!r}: must be a time in s (a real number)")
         if not math.isfinite(t):
             raise ValueError(f"t = {t!r} s is not a finite time")
         k = int(math.floor(t / self.dt + 0.5))
@@ -74,38 +87,48 @@ class FeedbackController:
 
     def compute_input(self, t: float, q: np.ndarray, dq: np.ndarray, ddy_prev: np.ndarray | None = None,
                       ddq_prev: np.ndarray | None = None) -> np.ndarray:
-        """u (m,) at time t for the measured state (q, q') (see the class docstring)."""
+        """u (m,) at time t for the measured state (q, q') (see the class docstring). Refused (ValueError, one line):
+        arguments that are not finite real numbers of the right count, a state beyond divergence.q_max / dq_max, and
+        an input that comes out non-finite."""
+        return self.input_at(t, q, dq, ddy_prev, ddq_prev, checked=True)
+
+    def input_at(self, t: float, q, dq, ddy_prev=None, ddq_prev=None, checked: bool = True) -> np.ndarray:
+        """:meth:`compute_input`; ``checked=False`` (replaying a logged trial, whose states may have diverged)
+        computes the input at any finite state and returns it as it comes out, non-finite included."""
         k = self.sample(t)
         n = self.exp.plant.n
+        qv = _real_vector("q", q, n, "the joint positions")
+        dqv = _real_vector("dq", dq, n, "the joint velocities")
+        div = self.exp.cfg.divergence
+        if checked and (np.abs(qv).max() > div.q_max or np.abs(dqv).max() > div.dq_max):
+            raise ValueError(f"compute_input: the state q = {qv.tolist()}, dq = {dqv.tolist()} is beyond "
+                             f"divergence.q_max = {div.q_max:g} rad or dq_max = {div.dq_max:g} rad/s, where a "
+                             "simulated trial counts as diverged: no input is computed for it")
         if self.needs_ddy:
             if ddy_prev is not None:
-                y2 = np.asarray(ddy_prev, dtype=float)
-                if y2.size != self.p or not np.isfinite(y2).all():
-                    raise ValueError(f"compute_input: ddy_prev must be {self.p} finite numbers (the output's y'' at "
-                                     f"the previous sample), got {y2.tolist()}")
-                self._y2 = y2.reshape(self.p)
+                y2 = _real_vector("ddy_prev", ddy_prev, self.p, "the output's y'' at the previous sample")
+                self._y2 = y2
             elif ddq_prev is not None:
                 if self._prev is None:
                     raise ValueError("ddq_prev given at the first call after reset(): there is no previous sample")
-                a = np.asarray(ddq_prev, dtype=float)
-                if a.shape != (n,) or not np.isfinite(a).all():
-                    raise ValueError(f"compute_input: ddq_prev must be {n} finite numbers (the joints' q'' at the "
-                                     f"previous sample), got {a.tolist()}")
+                a = _real_vector("ddq_prev", ddq_prev, n, "the joints' q'' at the previous sample")
                 J, Jdv = self._prev
                 y2 = J @ a
                 self._y2 = y2 if Jdv is None else y2 + Jdv
             elif self._calls:
                 raise ValueError("loop previous_step needs the measured y'' of the previous sample: pass ddy_prev (p,) "
                                  "or ddq_prev (n,)")
-        X = np.concatenate((q, dq)).astype(float, copy=False)
-        if X.shape != (2 * n,) or len(q) != n or not np.isfinite(X).all():
-            raise ValueError(f"compute_input: q and dq must be {n} finite numbers each, got q = "
-                             f"{np.asarray(q).tolist()}, dq = {np.asarray(dq).tolist()}")
-        s = self.loop.step(X, self._y2, self._w[k], self._c[k], self._K, integrate=False)
+        X = np.concatenate((qv, dqv))
+        with np.errstate(all="ignore"):
+            s = self.loop.step(X, self._y2, self._w[k], self._c[k], self._K, integrate=False)
+        u = s.u
+        if checked and not np.isfinite(u).all():
+            raise ValueError(f"compute_input: the input at t = {t!r} s is not finite (u = {np.asarray(u).tolist()}) "
+                             f"for q = {qv.tolist()}, dq = {dqv.tolist()}: D(x) is singular there (the relative "
+                             "degree is lost) or the law's numbers overflow")
         if self.needs_ddy:
             self._prev = (s.J, s.Jdv)
         self._calls += 1
-        u = s.u
         return u.copy() if u is self._w[k] else u   # feedback off: u = w_k, never the controller's own row
 
     def step_out(self, k: int, q: np.ndarray, dq: np.ndarray, y2_prev: np.ndarray, c: np.ndarray | None = None):

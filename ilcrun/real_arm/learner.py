@@ -230,8 +230,8 @@ class Learner:
                 prev = {}
                 if k and ctrl.needs_ddy:
                     prev = {"ddy_prev": y2[k - 1]} if y2 is not None else {"ddq_prev": np.asarray(trial.ddq)[k - 1]}
-                u[k] = ctrl.compute_input(float(self.exp.t[k]), np.asarray(trial.q[k], dtype=float),
-                                          np.asarray(trial.dq[k], dtype=float), **prev)
+                u[k] = ctrl.input_at(float(self.exp.t[k]), np.asarray(trial.q[k], dtype=float),
+                                     np.asarray(trial.dq[k], dtype=float), checked=False, **prev)
         return u
 
     def output_deviation(self, trial: MeasuredTrial) -> np.ndarray:

@@ -68,8 +68,8 @@ class MeasuredTrial:
 
     @classmethod
     def from_run(cls, path: str | Path, trial: int | None = None) -> tuple["MeasuredTrial", int]:
-        """Trial ``trial`` (default: the last learning trial) of an ilcrun run file, as a measured trial: the stored
-        q, q', q'', u, u_ff and the output the law saw (the true y plus the stored measurement noise). Returns
+        """Trial ``trial`` (default: the last that did not diverge) of an ilcrun run file, as a measured trial: the
+        stored q, q', q'', u, u_ff and the output the law saw (the true y plus the stored measurement noise). Returns
         (trial, its index)."""
         return read_trial_run(path, trial)
 
@@ -141,7 +141,10 @@ def check_finite(src: str, name: str, a: np.ndarray, t: np.ndarray) -> None:
 
 def read_csv(path: Path) -> tuple[list[str], np.ndarray]:
     """(header, data) of a CSV: '#' lines are comments, the first other line names the columns, then one row of
-    numbers per sample (commas; spaces around values allowed)."""
+    numbers per sample (commas; spaces around values allowed), each row ended by a line end: a file whose last row
+    has none is refused as truncated (a copy or a logger cut off inside the row: ``7.9970902788772955e-08`` cut to
+    ``7.9970902788`` is still a number; the measured trials and feedforward tables this reads are written by
+    programs, which end every row)."""
     import os
     import stat
 
@@ -163,10 +166,15 @@ def read_csv(path: Path) -> tuple[list[str], np.ndarray]:
         raise TrialError(f"{path}: cannot read ({exc.strerror or exc})") from None
     header, rows, lines = None, [], []
     text = text.removeprefix("\ufeff")   # a byte-order mark written by spreadsheet programs
-    for ln, raw in enumerate(text.splitlines(), 1):
+    split = text.splitlines()
+    unended = len(split) if not text.endswith(("\n", "\r")) else 0   # the last line when no line end follows it
+    for ln, raw in enumerate(split, 1):
         s = raw.strip()
         if not s or s.startswith("#"):
             continue
+        if ln == unended and header is not None:
+            raise TrialError(f"{path}: line {ln}: the file ends inside this row (no line end after it): a truncated "
+                             "file? Every row of a measured trial or feedforward table ends with a line end")
         try:
             cells = csv_cells(s)
         except ValueError as exc:
@@ -312,6 +320,8 @@ class RunTrial:
     joints: list[str]
     actuated: list[str]
     disturbances: list = field(default_factory=list)
+    #: said when the default (the last trial) was not taken: it diverged, the last trial that did not is used
+    note: str = ""
 
     @property
     def label(self) -> str:
@@ -327,9 +337,9 @@ def read_trial_run(path: str | Path, trial: int | None = None) -> tuple[Measured
 
 def read_run_trial(path: str | Path, trial: int | None = None, evaluation: bool = False,
                    command: str = "learn") -> RunTrial:
-    """Learning trial ``trial`` (default: the last) or, ``evaluation``, the evaluation rollout of a run file, as a
-    measured trial: the stored q, q', q'', u, u_ff and the output the law saw (the true y plus the stored measurement
-    noise). Every problem is one :class:`TrialError` line naming the file and what is wrong."""
+    """Learning trial ``trial`` (default: the last that did not diverge) or, ``evaluation``, the evaluation rollout of
+    a run file, as a measured trial: the stored q, q', q'', u, u_ff and the output the law saw (the true y plus the
+    stored measurement noise). Every problem is one :class:`TrialError` line naming the file and what is wrong."""
     from ilcrun.results.check import DamagedFileError, check_run_file
     from ilcrun.results.readers import open_h5, read_rollout_data, root_kind, strings
 
@@ -351,6 +361,7 @@ def read_run_trial(path: str | Path, trial: int | None = None, evaluation: bool 
         except DamagedFileError as exc:
             raise TrialError(str(exc)) from None
         its = sorted(f["iterations"].keys()) if "iterations" in f else []
+        note, ok = "", []
         if evaluation:
             if trial is not None:
                 raise TrialError(f"{path}: --trial {trial} and --evaluation: give one of them")
@@ -361,16 +372,31 @@ def read_run_trial(path: str | Path, trial: int | None = None, evaluation: bool 
         else:
             if not its:
                 raise TrialError(f"{path}: no learning trial in the file (/iterations is empty)")
+            ok = [i for i, k in enumerate(its) if not bool(f["iterations"][k].attrs.get("diverged", False))]
             if trial is None:
-                trial = len(its) - 1
+                if not ok:
+                    g0 = f["iterations"][its[0]]
+                    raise TrialError(f"{path}: every learning trial diverged (trial 0 at t = "
+                                     f"{float(g0.attrs.get('diverged_at', float('nan'))):.3f} s); there is no trial "
+                                     f"to {command}")
+                trial = ok[-1]
+                if trial != len(its) - 1:
+                    note = (f"the last learning trial ({len(its) - 1}) diverged; using trial {trial}, the last that "
+                            "did not")
             if not 0 <= trial < len(its):
                 raise TrialError(f"{path}: --trial {trial}: out of range; the file has learning trials 0 .. "
                                  f"{len(its) - 1}")
             g, where = f["iterations"][its[trial]], f"iterations/{its[trial]}"
         which = "the evaluation rollout" if evaluation else f"trial {trial}"
         if bool(g.attrs.get("diverged", False)):
+            why = {"learn": "a diverged trial has no next feedforward",
+                   "codegen": "a diverged trial's feedforward is no controller for the arm",
+                   "export": "a diverged trial stops at the divergence, it is no whole trial"}.get(
+                       command, "a diverged trial stops at the divergence")
+            hint = "" if evaluation or not ok else (f" (the last learning trial that did not diverge: --trial "
+                                                    f"{ok[-1]})")
             raise TrialError(f"{path}: {which} diverged at t = {float(g.attrs['diverged_at']):.3f} s "
-                             f"({g.attrs.get('reason', '')}); a diverged trial has no next feedforward")
+                             f"({g.attrs.get('reason', '')}); {why}{hint}")
         need = ("q", "dq", "ddq", "u", "u_ff", "y")
         missing = [k for k in need if k not in g]
         if missing:
@@ -388,7 +414,7 @@ def read_run_trial(path: str | Path, trial: int | None = None, evaluation: bool 
     y = arr["y"] if noise is None else arr["y"] + noise
     tr = MeasuredTrial(t=arr["t"], q=arr["q"], dq=arr["dq"], ddq=arr["ddq"], u=arr["u"], u_ff=arr["u_ff"], y=y,
                        source=f"{path}:/{where}")
-    return RunTrial(tr, None if evaluation else trial, joints, actuated, list(ro.disturbances))
+    return RunTrial(tr, None if evaluation else trial, joints, actuated, list(ro.disturbances), note)
 
 
 def check_run_reference(path: str | Path, exp, config: str | Path) -> None:

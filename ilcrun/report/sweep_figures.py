@@ -66,6 +66,25 @@ _UNITS = [  # (suffix of the dotted path, unit) for paths without a symbol
 ]
 
 
+_SHORT = {"diverged": "div.", "error": "err.", "unsafe": "uns."}  # status labels in the heat map cells
+_FAILED_WORDS = {"diverged": "diverged", "error": "error", "unsafe": "left the safety envelope"}
+#: smallest font a heat-map cell label is drawn in; a cell narrower than that label has none (its colour and the
+#: legend say what it is)
+MIN_CELL_FONT = 5.0
+
+
+def _fitting_fontsize(fig: Figure, columns: int, label: str) -> float | None:
+    """The font size [pt] at which ``label`` fits in one of ``columns`` heat-map cells across the axes (taken as 70 %
+    of the figure's width; a character about 0.6 em wide): the default size when it fits, smaller down to
+    MIN_CELL_FONT, None when not even that fits."""
+    size = float(matplotlib.rcParams["font.size"])
+    cell = 0.7 * fig.get_size_inches()[0] * 72.0 / max(columns, 1)
+    fit = 0.9 * cell / (0.6 * max(len(label), 1))
+    if fit >= size:
+        return size
+    return fit if fit >= MIN_CELL_FONT else None
+
+
 def symbol(path: str) -> tuple[str, str]:
     r"""(symbol, unit) of a swept config path: ``controller.feedback.scale`` -> (``$\Gamma_{fb}$``, ``""``);
     paths without a symbol keep their last component."""
@@ -242,14 +261,17 @@ def _heatmap(sw: SweepData, ax_x: str, ax_y: str, metric: str, fig: Figure, ctx:
     leg: dict[str, Any] = {}
     best = sw.best()
     best_cell = (yi[best], xi[best]) if best is not None and mask[best] and ok[best] else None
+    failed: set[str] = set()
     for (yy, xx), r in cell.items():
         st = status[r]
         v = Z[yy, xx]
         if st != "complete":
             ax.add_patch(Rectangle((xx - 0.5, yy - 0.5), 1, 1, fc=FAILED_FC, ec="none"))
-            ax.text(xx, yy, {"diverged": "div.", "error": "err."}.get(st, st[:5]), ha="center", va="center",
-                    color="white")
-            leg["fail"] = Patch(fc=FAILED_FC, ec="none", label="failed (div., err.)")
+            label = _SHORT.get(st, st[:5])
+            fs = _fitting_fontsize(fig, len(xs), label)
+            if fs is not None:  # a label wider than its cell ran into its neighbours' ("err. err.uns.")
+                ax.text(xx, yy, label, ha="center", va="center", color="white", fontsize=fs)
+            failed.add(st)
             continue
         if not np.isfinite(v):
             ax.add_patch(Rectangle((xx - 0.5, yy - 0.5), 1, 1, fc=NOT_REACHED_FC, ec="none"))
@@ -265,10 +287,17 @@ def _heatmap(sw: SweepData, ax_x: str, ax_y: str, metric: str, fig: Figure, ctx:
                                  label=fr"$\|\Delta K\|_2 > \kappa$ = {sw.kappa:g}")
         dy = -0.22 if (yy, xx) == best_cell else 0.0  # below the star
         if not np.isfinite(v):
-            ax.text(xx, yy + dy, "n.r.", ha="center", va="center", color="black", bbox=box)
+            fs = _fitting_fontsize(fig, len(xs), "n.r.")
+            if fs is not None:
+                ax.text(xx, yy + dy, "n.r.", ha="center", va="center", color="black", bbox=box, fontsize=fs)
         elif annotate:
             ax.text(xx, yy + dy, f"{v:.2g}" if metric == "final_rms" else f"{int(v)}", ha="center", va="center",
                     color="black", bbox=box)
+    if failed:  # every cell label present (the legend fits a one-column figure: index.md spells them out)
+        said = ", ".join(_SHORT.get(k, k[:5]) for k in sorted(failed))
+        leg["fail"] = Patch(fc=FAILED_FC, ec="none", label=f"failed ({said})")
+        ctx.note("failed cells: " + ", ".join(f"{_SHORT.get(k, k[:5])} {_FAILED_WORDS.get(k, k)}"
+                                               for k in sorted(failed)))
     if best_cell is not None:
         ax.plot([best_cell[1]], [best_cell[0]], marker="*", ms=10, color="tab:red", mec="white", mew=0.6, ls="none",
                 label="best point")

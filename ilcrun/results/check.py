@@ -77,6 +77,22 @@ class Checker:
     def fail(self, member: str, what: str) -> None:
         raise DamagedFileError(f"{self.source}: damaged result file: {member}: {what}")
 
+    def schema(self) -> None:
+        """The root attribute ``schema_version``: an integer this version reads (absent: schema 1)."""
+        from ilcrun.results import names as N
+
+        raw = self.f.attrs.get(N.ATTR_SCHEMA, 1)
+        try:
+            ok = not isinstance(raw, (bool, np.bool_)) and float(raw) == int(raw)
+            version = int(raw)
+        except (TypeError, ValueError, OverflowError):
+            ok, version = False, 0
+        if not ok:
+            self.fail("/", f"attribute schema_version = {raw!r} is not an integer")
+        if version not in N.READABLE_SCHEMAS:
+            raise DamagedFileError(f"{self.source}: schema_version = {version}; this ilcrun reads versions "
+                                   f"{', '.join(map(str, N.READABLE_SCHEMAS))}")
+
     # ------------------------------------------------------------------ every member, no link followed
     def walk(self, skip: Collection[str] = frozenset()) -> Iterator[tuple[str, str, Any]]:
         """(path, kind, object or link) for every member: kind 'group', 'dataset', 'soft', 'external' (not inside
@@ -296,8 +312,8 @@ def check_run_file(f: h5py.File, source: str) -> None:
     the right type and shape."""
     c = Checker(f, source)
     c.readable()
-    for k in ("kind", "status", "name", "message"):
-        c.attr_text("/", f, k)
+    root = {k: c.attr_text("/", f, k) for k in ("kind", "status", "name", "message")}
+    c.schema()
     c.text("/config")
     c.text("/config_resolved", json_dict=True)
     sizes: dict = {}
@@ -326,10 +342,16 @@ def check_run_file(f: h5py.File, source: str) -> None:
     del t
     groups = []
     it = c.hard("/iterations")
+    if it is None and root["status"] == "complete":
+        c.fail("/iterations", "missing in a complete run (its learning trials)")
     if it is not None:
         if not isinstance(it, h5py.Group):
             c.fail("/iterations", "a dataset where ilcrun writes a group")
-        groups += [f"/iterations/{k}" for k in it.keys()]
+        names = list(it.keys())
+        if names != [f"{j:04d}" for j in range(len(names))]:
+            shown = ", ".join(names[:6]) + (" ..." if len(names) > 6 else "")
+            c.fail("/iterations", f"holds {shown}; ilcrun writes the trials 0000 .. J-1 without a gap")
+        groups += [f"/iterations/{k}" for k in names]
     if c.hard("/evaluation") is not None:
         groups.append("/evaluation")
     for gp in groups:
@@ -400,6 +422,7 @@ def check_sweep_file(f: h5py.File, source: str, finished_only: bool = False) -> 
     """A sweep file (``kind = sweep``). With ``finished_only`` (``--resume``) the point groups not marked done, which
     a killed sweep may have left cut, are not read: they are simulated again."""
     c = Checker(f, source)
+    c.schema()
     if finished_only:
         c.readable(skip=_unfinished_points(c))
     else:
@@ -408,6 +431,8 @@ def check_sweep_file(f: h5py.File, source: str, finished_only: bool = False) -> 
     c.text("/sweep")
     t = c.hard("/table")
     axes = None
+    if t is None and not finished_only:  # every sweep file ilcrun places has its table (a resume rebuilds it)
+        c.fail("/table", "missing (every sweep file holds its result table)")
     if t is not None and not finished_only:
         if not isinstance(t, h5py.Dataset) or t.dtype.names is None or t.ndim != 1:
             c.fail("/table", f"holds {_describe(t)}, not a one-dimensional table (compound dataset)")

@@ -63,7 +63,7 @@ class _Scope:
             ds.attrs["units"] = ""
         else:
             arr = np.asarray(data)
-            comp = dict(chunks=True, compression="gzip", compression_opts=4, shuffle=True) if arr.size >= 256 else {}
+            comp = dict(chunks=True, compression="gzip", compression_opts=1, shuffle=True) if arr.size >= 256 else {}
             ds = g.create_dataset(dim, data=arr, **comp)
             ds.attrs["units"] = "s" if dim == "time" else "1"
         ds.make_scale(dim)
@@ -91,31 +91,51 @@ def fill_units(units: str, subst: dict[str, str]) -> str:
     return units
 
 
+_TEXT = h5py.string_dtype("utf-8")
+_TEXT_TYPE = h5py.h5t.py_create(_TEXT, logical=True)
+_SCALAR = h5py.h5s.create(h5py.h5s.SCALAR)
+
+
+def set_text_attr(obj: h5py.HLObject, name: str, text: str) -> None:
+    """``obj.attrs[name] = text`` (a scalar variable-length UTF-8 string, replacing one there), with h5py's low-level
+    calls: the same attribute at a fraction of the cost of h5py's generic attribute path (type guessing, array
+    conversion), which is most of what describing a file with hundreds of datasets costs."""
+    key = name.encode()
+    if h5py.h5a.exists(obj.id, key):
+        h5py.h5a.delete(obj.id, key)
+    h5py.h5a.create(obj.id, key, _TEXT_TYPE, _SCALAR).write(np.array(text, dtype=_TEXT))
+
+
 def _annotate(ds: h5py.Dataset, kind: str, name: str, scope: _Scope, subst: dict[str, str]) -> None:
     spec = N.DATASETS.get((kind, name))
+    shape = ds.shape
     if spec is None:
-        units, dims, desc = "", tuple(f"{name}_{i}" for i in range(ds.ndim)), "(not described)"
+        units, dims, desc = "", tuple(f"{name}_{i}" for i in range(len(shape))), "(not described)"
     else:
         units, dims, desc = spec
-    ds.attrs["units"] = fill_units(units, subst)
-    ds.attrs["description"] = desc
-    if ds.ndim != len(dims):  # an unexpected shape: name the axes after the dataset rather than guess
-        dims = tuple(f"{name}_{i}" for i in range(ds.ndim))
-    for axis, dim in enumerate(dims):
-        if len(ds.dims[axis]):
+    set_text_attr(ds, "units", fill_units(units, subst))
+    set_text_attr(ds, "description", desc)
+    if len(shape) != len(dims):  # an unexpected shape: name the axes after the dataset rather than guess
+        dims = tuple(f"{name}_{i}" for i in range(len(shape)))
+    did = ds.id
+    for axis, dim in enumerate(dims):  # (h5py's ds.dims[axis] calls, without building a proxy per call)
+        if h5py.h5ds.get_num_scales(did, axis):
             continue
-        sc = scope.scale(dim, ds.shape[axis])
-        if sc.id == ds.id:
+        sc = scope.scale(dim, shape[axis])
+        if sc.id == did:
             continue
-        ds.dims[axis].attach_scale(sc)
-        ds.dims[axis].label = dim
+        h5py.h5ds.attach_scale(did, sc.id, axis)
+        h5py.h5ds.set_label(did, axis, dim.encode())
 
 
 def _annotate_group(g: h5py.Group, kind: str, scope: _Scope, subst: dict[str, str]) -> None:
-    for name, obj in list(g.items()):
+    for name in list(g):
         if kind in ("root", "point") and name in N.DIMS:  # a coordinate (made a scale when first used)
             continue
-        if isinstance(obj, h5py.Dataset) and not obj.is_scale:
+        if g.get(name, getclass=True) is not h5py.Dataset:
+            continue
+        obj = g[name]
+        if not h5py.h5ds.is_scale(obj.id):
             _annotate(obj, kind, name, scope, subst)
 
 

@@ -5,9 +5,27 @@ earlier groups no longer open), however often it was flushed. So nothing that mu
 into a file that is open for writing at the moment of the kill. While ``ilcrun run`` or ``ilcrun sweep`` is going,
 each finished piece (a run's header, a learning trial, a sweep point, the latest trial of an unfinished sweep point)
 is its own small HDF5 file in the run folder ``.<result name>.<pid>.run/`` next to the result: written under a
-dot-name, fsynced, renamed to its final name, then the folder fsynced. A piece is therefore either there, whole, or
-not there at all; a kill at any write loses at most the piece being written. At the end the result file is assembled
-from the pieces under ``.<result name>.<pid>.tmp``, fsynced, and placed with :func:`place`; then the folder goes.
+dot-name, fsynced, renamed to its final name, then (except for a run's trial pieces, below) the folder fsynced. A
+piece is therefore either there, whole, or not there at all; a kill at any write loses at most the piece being
+written. At the end the result file is assembled from the pieces under ``.<result name>.<pid>.tmp``, fsynced, and
+placed with :func:`place` (the folder fsynced after the placement); then the run folder goes.
+
+What each fsync is for. A killed process (``kill -9``, an out-of-memory kill, a crash of Python) loses nothing that
+it had handed to the kernel: every other process, and a later ``--resume``, sees the page cache, so the promise "a
+kill loses at most the piece being written" rests on the rename alone (a piece gets its name only after it was
+written, closed and read back). fsync is for a power loss or an operating-system crash, which lose what was not yet
+on the disk:
+
+* the piece's own fsync before its rename: its data reach the disk before its name can (without it a power loss
+  could leave a named piece with missing data, which a resume would trust);
+* the folder fsync after a rename makes the name itself durable. A run's trial pieces skip it
+  (``atomic_h5(..., sync_folder=False)``, one fsync less per trial): after a power loss the renames of the last
+  trials may be missing (the file system commits them on its own within seconds, ext4 every 5 s by default), so those
+  trials count as not finished; every piece that is there is whole, and ``--resume`` takes the leading run of trials
+  without gaps. The run folder itself, its header piece, a sweep's points and round pieces, and the placed result
+  keep the folder fsync;
+* the assembled result's fsync before :func:`place`, and the folder fsync after it: a placed name (which may replace
+  the previous file with ``--force``) never points at a file whose data are not on the disk.
 
 :func:`place` never replaces a name that appeared after the run started, unless ``--force``: it hard-links the
 assembled file to the target name (``link`` fails when the name exists: atomic no-replace), falling back to
@@ -72,9 +90,10 @@ def _read_back(path: Path) -> None:
         f.visit(lambda name: None)
 
 
-def atomic_h5(path: Path, fill: Callable[[h5py.File], None]) -> Path:
+def atomic_h5(path: Path, fill: Callable[[h5py.File], None], sync_folder: bool = True) -> Path:
     """Write ``path`` (an HDF5 file) so that it is either complete or absent: ``.<name>.tmp``, read back, fsync,
-    rename, fsync the folder. A failed write removes the temporary piece and raises."""
+    rename, fsync the folder (unless ``sync_folder`` is False: the name may then be lost in a power loss, never the
+    data of a name that is there; see the module docstring). A failed write removes the temporary piece and raises."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
     try:
@@ -92,7 +111,8 @@ def atomic_h5(path: Path, fill: Callable[[h5py.File], None]) -> Path:
             pass
         raise
     os.rename(tmp, path)
-    fsync_dir(path.parent)
+    if sync_folder:
+        fsync_dir(path.parent)
     return path
 
 

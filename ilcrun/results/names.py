@@ -20,6 +20,11 @@ from ilcrun.results.rollout import ROLLOUT_KEYS as ROLLOUT_KEYS
 from ilcrun.results.rollout import ROLLOUT_OPTIONAL as ROLLOUT_OPTIONAL
 
 # ------------------------------------------------------------------------------------------- kinds, root attributes
+#: HDF5 file-format bounds of a result file: the 1.8 format (HDF5 >= 1.8 reads it) stores an attribute larger than
+#: 64 KB densely; the earliest format cannot, and the list of datasets attached to the /time dimension scale (about
+#: 10 per trial) outgrew it past ~400 trials (H5DSattach_scale failed when the finished run was assembled)
+LIBVER = ("v108", "latest")
+
 KIND_RUN = "run"
 KIND_SWEEP = "sweep"
 #: schema versions the readers accept (1: first layout; 2: certificate on the trial's grid; 3: self-describing)
@@ -34,8 +39,8 @@ ATTR_RERUN_OF = "rerun_of"
 #: JSON of what bitwise identity of a rerun depends on (run and sweep files written since issue 25; older files lack
 #: it: environment unknown); the keys, in the writer's order:
 ATTR_ENVIRONMENT = "environment"
-ENVIRONMENT_KEYS = ("ilcrun", "numpy", "scipy", "pinocchio", "casadi", "blas", "lapack", "cpu", "machine", "os",
-                    "python")
+ENVIRONMENT_KEYS = ("ilcrun", "numpy", "scipy", "pinocchio", "casadi", "blas", "lapack", "cpu", "cpu_features",
+                    "machine", "os", "python")
 STATUS_COMPLETE, STATUS_DIVERGED, STATUS_INCOMPLETE = "complete", "diverged", "incomplete"
 
 # ------------------------------------------------------------------------------------------- groups and datasets
@@ -113,6 +118,7 @@ DIMS = {
     "mode": "index of an eigenvalue of the open-loop A (and its linear closed-loop counterpart)",
     "closed_mode": "index of an eigenvalue of the closed-loop step map",
     "growth_step": "row of the growth curve",
+    "byte": "byte offset in a stored file",
     "growth_column": "column of the growth curve: 0 = j, 1 = lower bound of ||T^j||",
     "point": "sweep point (row of /table)",
     "path_point": "point k of the quasi-static path along the reference (/diagnosis)",
@@ -152,6 +158,8 @@ DATASETS: dict[tuple[str, str], tuple[str, tuple[str, ...], str]] = {
     ("reference", "t"): ("s", ("time",), "sample instants t_k = k dt"),
     ("reference", "y_d"): (OUTPUT_U + "/s^i", ("time", "output", "derivative"),
                            "reference y_d and its derivatives up to order r"),
+    ("reference", "source"): ("byte", ("byte",), "bytes of the reference file (reference.path) the run read; attrs "
+                              "path, sha256, derivatives"),
     ("model", "urdf"): ("", (), "URDF text of the arm"),
     ("model", "joint_names"): ("", ("joint",), "names of the movable joints"),
     ("model", "actuated"): ("", ("input",), "names of the actuated joints"),

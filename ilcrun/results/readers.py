@@ -111,9 +111,11 @@ def attr(obj: Any, key: str, default: Any = None) -> Any:
 
 
 def root_kind(f: h5py.File) -> Any:
-    """The root attribute ``kind`` as stored, bytes decoded (``None`` when missing; raises when unreadable)."""
+    """The root attribute ``kind`` as stored, bytes decoded (``None`` when missing or not one string, e.g. an
+    array: no kind ilcrun writes; raises when unreadable)."""
     kind = f.attrs.get(N.ATTR_KIND)
-    return kind.decode("utf-8", "replace") if isinstance(kind, bytes) else kind
+    kind = kind.decode("utf-8", "replace") if isinstance(kind, bytes) else kind
+    return str(kind) if isinstance(kind, str) else None
 
 
 def member(group: Any, key: str) -> Any:

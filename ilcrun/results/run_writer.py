@@ -3,11 +3,13 @@
 
 Safety (see :mod:`ilcrun.results.durable`): while a run is going nothing is written into the result file. The header and
 every finished rollout are small files of the run folder ``.<name>.<pid>.run/`` next to the result (temporary name,
-fsync, rename), so a kill at any write loses at most the rollout being written; ``ilcrun run --resume`` continues from
-them. At the end the result is assembled under ``.<name>.<pid>.tmp`` and placed with
-:func:`ilcrun.results.durable.place`:
-a name that appeared while the run was going is never replaced (unless ``force``); an interrupted or failed run puts
-its incomplete file in place only where no file exists, else leaves it under the temporary name.
+fsync, rename; the folder is fsynced after the header, not after each rollout: a power loss may lose the last
+rollouts' names, a kill loses nothing renamed), so a kill at any write loses at most the rollout being written;
+``ilcrun run --resume`` continues from them. At the end the result is assembled under ``.<name>.<pid>.tmp``
+(the pieces' objects copied as stored, not recompressed), fsynced and placed with
+:func:`ilcrun.results.durable.place`: a name that appeared while the run was going is never replaced (unless
+``force``); an interrupted or failed run puts its incomplete file in place only where no file exists, else leaves it
+under the temporary name.
 
 Size: over 500 lines because the writer's crash-consistent pieces, their assembly into the final file and the
 one rollout-group layout are one format and must change together.
@@ -51,7 +53,11 @@ class Provenance:
     text: str
     resolved_json: str
 
-_COMP = dict(compression="gzip", compression_opts=4, shuffle=True)
+#: gzip (deflate, in every HDF5 build) after the byte shuffle, level 1: on the 11 rollouts of configs/two_link.yaml
+#: (14.2 MB of float64) it takes 0.9x the CPU time of level 4 at 1.004x the size; without the shuffle the pieces are
+#: 1.19x larger and no faster, plain ones 1.6x larger (``python benchmarks/bench_writer.py``). Almost all of the cost
+#: is deflate itself, whatever the level.
+_COMP = dict(compression="gzip", compression_opts=1, shuffle=True)
 ROLLOUT_KEYS = N.ROLLOUT_KEYS
 #: HDF5 files whose writes failed for want of space: kept open, never flushed (see ResultWriter.abort)
 _BROKEN: list = []
@@ -222,19 +228,19 @@ def write_reference_source(ref: h5py.Group, exp) -> None:
 
 
 def write_rollout_group(parent: h5py.Group, name: str, ro, compress: bool = True,
-                        t: h5py.Dataset | None = None) -> h5py.Group:
+                        t: h5py.Dataset | None = None, plain: tuple[str, ...] = ()) -> h5py.Group:
     """One rollout (a :class:`ilcrun.loop.rollout.Rollout`) as the group ``parent/name``: the datasets and
     attributes of
     the README's /iterations/<jjjj>. Without ``compress`` the arrays are stored plain (6x faster than gzip, 1.6x the
-    size: pieces only a resume reads). With ``t`` (a dataset holding the same samples, bit for bit) the group's ``t``
-    is a hard link to it instead of a copy."""
+    size: pieces only a resume reads); the members named in ``plain`` are stored plain in any case. With ``t`` (a
+    dataset holding the same samples, bit for bit) the group's ``t`` is a hard link to it instead of a copy."""
     sub = os.path.dirname(name)
     g = (parent.require_group(sub) if sub else parent).create_group(os.path.basename(name))
     for key in ROLLOUT_KEYS:
         if key == "t" and t is not None and _same_bytes(t[()], ro.t):
             g["t"] = t
             continue
-        _ds(g, key, getattr(ro, key), compress=compress)
+        _ds(g, key, getattr(ro, key), compress=compress and key not in plain)
     for key in N.ROLLOUT_OPTIONAL:
         if getattr(ro, key, None) is not None:
             _ds(g, key, getattr(ro, key), compress=compress)
@@ -259,18 +265,32 @@ def _same_bytes(a, b) -> bool:
     )
 
 
-def copy_rollout(src: h5py.Group, parent: h5py.Group, name: str, t: h5py.Dataset | None = None) -> h5py.Group:
+def copy_rollout(src: h5py.Group, parent: h5py.Group, name: str, t: h5py.Dataset | None = None,
+                 t_bytes: np.ndarray | None = None) -> h5py.Group:
     """The rollout group ``src`` (of a piece) as ``parent/name``, its ``t`` a hard link to ``t`` when the samples
-    are the same bytes (the stored bytes of every other member unchanged)."""
+    are the same bytes (the stored bytes of every other member unchanged). ``t_bytes``: ``t[()]`` when the caller
+    has read it already (the assembly copies many rollouts against one ``t``)."""
     g = parent.create_group(name)
     for k, v in src.attrs.items():
         g.attrs[k] = v
+    same_t = t is not None and "t" in src and _same_bytes(src["t"][()], t[()] if t_bytes is None else t_bytes)
     for k in src.keys():
-        if k == "t" and t is not None and _same_bytes(src[k][()], t[()]):
+        if k == "t" and same_t:
             g["t"] = t
         else:
-            src.copy(src[k], g, name=k)
+            _copy_object(src, k, g)
     return g
+
+
+_LCPL = h5py.h5p.create(h5py.h5p.LINK_CREATE)  # h5py's own (Group.copy's): intermediate groups created
+_LCPL.set_create_intermediate_group(True)
+
+
+def _copy_object(src: h5py.Group, name: str, dst: h5py.Group) -> None:
+    """``src[name]`` into ``dst`` under the same name: one HDF5 object copy (H5Ocopy: the stored, compressed bytes
+    and the attributes as they are), h5py's ``Group.copy`` without its Python-level overhead."""
+    key = name.encode()
+    h5py.h5o.copy(src.id, key, dst.id, key, None, _LCPL)
 
 
 def write_summary(g: h5py.Group, rms, iterations_done: int, evaluation_rms: float | None) -> h5py.Group:
@@ -298,7 +318,7 @@ def copy_members(src: h5py.Group, dst: h5py.Group) -> None:
     for k, v in src.attrs.items():
         dst.attrs[k] = v
     for k in src.keys():
-        src.copy(src[k], dst, name=k)
+        _copy_object(src, k, dst)
 
 
 class ResultWriter:
@@ -334,6 +354,7 @@ class ResultWriter:
         self.merged: list[Path] = []              # folders of interrupted runs taken over (removed at the end)
         self._header_done = False
         self._analysis = None
+        self._ref_t: np.ndarray | None = None     # /reference/t as written into the header piece
         self._takeover: list[Path] = []           # pieces of the resumed run, linked into this run's folder
 
     def _placed_by_leftover(self) -> bool:
@@ -438,6 +459,7 @@ class ResultWriter:
                                          "u0_projection_residual: per input max_k |u_0(t_k) - w_0(t_k)| [N m]")
         ref = f.create_group("reference")
         _ds(ref, "t", exp.t)
+        self._ref_t = np.asarray(exp.t)
         _ds(ref, "y_d", exp.y_d)
         write_reference_source(ref, exp)
         if diagnosis is not None:
@@ -464,7 +486,12 @@ class ResultWriter:
             self, sum(np.asarray(getattr(ro, k)).nbytes for k in ROLLOUT_KEYS if getattr(ro, k, None) is not None)
         )
         piece = "evaluation.h5" if name == "evaluation" else f"iter_{int(os.path.basename(name)):04d}.h5"
-        journal.atomic_h5(self.folder / piece, lambda f: write_rollout_group(f, "rollout", ro))
+        # no folder fsync per trial: a kill keeps every renamed piece (page cache); a power loss may lose the names
+        # of the last few trials, never a named piece's data (:mod:`ilcrun.results.durable`, what each fsync is for)
+        # a t equal to /reference/t becomes a hard link to it in the result file: compressing it here would be lost
+        plain = ("t",) if self._ref_t is not None and _same_bytes(ro.t, self._ref_t) else ()
+        journal.atomic_h5(self.folder / piece, lambda f: write_rollout_group(f, "rollout", ro, plain=plain),
+                          sync_folder=False)
         if name != "evaluation":
             self.trials += 1
 
@@ -555,7 +582,7 @@ class ResultWriter:
         if not self._header_done:
             if self.f is not None:
                 self._commit_header()
-        with h5py.File(self.tmp, "w") as out:
+        with h5py.File(self.tmp, "w", libver=N.LIBVER) as out:
             hdr = self.folder / "header.h5"
             if hdr.exists():
                 with open_h5(hdr) as h:
@@ -564,15 +591,16 @@ class ResultWriter:
             if result is not None:
                 pieces = pieces[:len(result.iterations)]
             ref_t = out[N.REFERENCE]["t"] if N.REFERENCE in out and "t" in out[N.REFERENCE] else None
+            ref_tb = None if ref_t is None else ref_t[()]
             if pieces:
                 its = out.create_group(N.ITERATIONS)
                 for p in pieces:
                     with open_h5(p) as t:
-                        copy_rollout(t["rollout"], its, p.stem.removeprefix("iter_"), ref_t)
+                        copy_rollout(t["rollout"], its, p.stem.removeprefix("iter_"), ref_t, ref_tb)
             ev = self.folder / "evaluation.h5"
             if ev.exists() and (result is None or result.evaluation is not None):
                 with open_h5(ev) as t:
-                    copy_rollout(t["rollout"], out, N.EVALUATION, ref_t)
+                    copy_rollout(t["rollout"], out, N.EVALUATION, ref_t, ref_tb)
             if result is not None:
                 self.write_summary_into(out, result, saturation)
                 if self._analysis is not None:
@@ -726,6 +754,16 @@ def _blas(cfg: Any, which: str) -> str:
     return " ".join(str(dep[k]) for k in ("name", "version") if dep.get(k))
 
 
+def _cpu_features(cfg: Any) -> str:
+    """The SIMD extensions numpy uses on this CPU (``numpy.show_config(mode="dicts")["SIMD Extensions"]``: its
+    baseline and the dispatch targets found, e.g. ``X86_V2 X86_V3``): two CPUs of one model name may differ in them
+    (AVX-512 on or off in a virtual machine), and numpy's kernels, so the last bits of a result, with them."""
+    simd = cfg.get("SIMD Extensions", {}) if isinstance(cfg, dict) else {}
+    if not isinstance(simd, dict):
+        return ""
+    return " ".join(str(x) for k in ("baseline", "found") for x in (simd.get(k) or []))
+
+
 def _cpu_model() -> str:
     """The CPU model: /proc/cpuinfo ``model name`` on Linux, else platform.processor(), else platform.machine()."""
     import platform
@@ -744,14 +782,12 @@ def _cpu_model() -> str:
 @functools.lru_cache(maxsize=1)
 def environment() -> dict[str, str]:
     """What bitwise identity of a rerun depends on besides ilcrun's own code: the numerical libraries' versions,
-    the BLAS/LAPACK numpy uses, the CPU model, the OS (with its C library, whose libm the math functions use) and
-    Python. Written as JSON into the root attribute ``environment`` of every run and sweep file
-    (:data:`ilcrun.results.names.ENVIRONMENT_KEYS`); values not found are ``""``."""
+    the BLAS/LAPACK numpy uses, the CPU model and the SIMD extensions numpy uses on it, the OS (with its C library,
+    whose libm the math functions use) and Python. Written as JSON into the root attribute ``environment`` of every
+    run and sweep file (:data:`ilcrun.results.names.ENVIRONMENT_KEYS`); values not found are ``""``."""
     import io as _io
     import platform
     from contextlib import redirect_stdout
-
-    import scipy
 
     cfg: Any = {}
     try:
@@ -762,12 +798,13 @@ def environment() -> dict[str, str]:
     env = {
         "ilcrun": __version__,
         "numpy": np.__version__,
-        "scipy": scipy.__version__,
+        "scipy": _version("scipy"),
         "pinocchio": str(pin.__version__),
         "casadi": _casadi_version(),
         "blas": _blas(cfg, "blas"),
         "lapack": _blas(cfg, "lapack"),
         "cpu": _cpu_model(),
+        "cpu_features": _cpu_features(cfg),
         "machine": platform.machine(),
         "os": platform.platform(),
         "python": f"{platform.python_implementation()} {platform.python_version()}",
@@ -781,10 +818,33 @@ def environment_json() -> str:
     return json.dumps(environment(), sort_keys=True)
 
 
-def _casadi_version() -> str:
-    try:
-        import casadi
+def _version(module: str) -> str:
+    """The version of the installed package ``module`` without importing it when the run did not (``import casadi``
+    alone costs ~30 ms CPU, ``import scipy`` ~20 ms, ``import importlib.metadata`` as much): its ``__version__`` when it
+    is imported already, else the version in the name of its wheel's ``<module>-<version>.dist-info`` folder beside
+    the package (the same string), else imported after all; "not installed" when it is not there."""
+    import importlib.util
+    import sys
 
-        return str(casadi.__version__)  # type: ignore[attr-defined]
-    except Exception:  # pragma: no cover - casadi is a dependency
-        return "not installed"
+    mod = sys.modules.get(module)
+    if mod is None:
+        try:
+            spec = importlib.util.find_spec(module)
+        except (ImportError, ValueError):
+            spec = None
+        if spec is None:
+            return "not installed"
+        if spec.origin:
+            site = Path(spec.origin).parent.parent
+            found = sorted(site.glob(f"{module}-*.dist-info"))
+            if len(found) == 1:
+                return found[0].name[len(module) + 1:-len(".dist-info")]
+        try:
+            mod = __import__(module)
+        except Exception:  # noqa: BLE001 - found but broken: no version to record
+            return "not installed"
+    return str(getattr(mod, "__version__", "unknown"))
+
+
+def _casadi_version() -> str:
+    return _version("casadi")

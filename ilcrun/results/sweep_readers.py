@@ -194,6 +194,7 @@ class StoredSweep:
     reference_sha256: Any
     created_utc: str
     points: list[StoredPoint]
+    urdf_sha256: Any = None   # None: written before it was recorded (not checked)
 
 
 def read_stored_sweep(path: Path) -> StoredSweep:
@@ -206,7 +207,7 @@ def read_stored_sweep(path: Path) -> StoredSweep:
             pts.append(StoredPoint(gid, done, str(g.attrs["params_key"]) if whole else None,
                                    g.attrs["params"] if whole else None))
         return StoredSweep(f["config"][()].decode() if "config" in f else None, f.attrs.get("reference_sha256"),
-                           str(f.attrs.get("created_utc", "")), pts)
+                           str(f.attrs.get("created_utc", "")), pts, f.attrs.get("urdf_sha256"))
 
 
 def read_point_piece(path: Path) -> tuple[str, Any]:

@@ -71,6 +71,8 @@ class SweepPlan:
     kappa: float                       # the base config's kappa (attr kappa of /table)
     #: sha256 of the base config's reference file ('' unless it reads one), computed when asked (each write of it)
     reference_sha256: Callable[[], str] = field(default=lambda: "")
+    #: sha256 over the URDF files the points read ('' when none), computed when asked
+    urdf_sha256: Callable[[], str] = field(default=lambda: "")
 
 
 @dataclass
@@ -304,6 +306,7 @@ class SweepWriter:
                 "base_text": self.plan.base_text,
                 "sweep_text": self.plan.text,
                 "reference_sha256": self.plan.reference_sha256(),
+                "urdf_sha256": self.plan.urdf_sha256(),
             },
         )
         return self
@@ -388,7 +391,7 @@ class SweepWriter:
         sw = self.plan
         opened: dict[Path, h5py.File] = {}
         try:
-            with h5py.File(self.tmp, "w") as f:
+            with h5py.File(self.tmp, "w", libver=N.LIBVER) as f:
                 a = f.attrs
                 a["kind"] = "sweep"
                 a["name"] = sw.name
@@ -403,6 +406,7 @@ class SweepWriter:
                     a["resumed_utc"] = _now()
                 _text(f, "config", sw.base_text)
                 a["reference_sha256"] = sw.reference_sha256()  # '' unless the base reads a reference file
+                a["urdf_sha256"] = sw.urdf_sha256()
                 _text(f, "sweep", sw.text)
                 pts = f.create_group("points")
                 ids = []

@@ -163,12 +163,33 @@ class LocalExecutor:
                 except BaseException:
                     # interrupted: stop at once. The workers' finished trials and points are already durable pieces
                     # of the run folder; waiting for the running chunks would take as long as a chunk (many seconds)
+                    _quiet_pool_manager()
                     for fu in futs:
                         fu.cancel()
                     for proc in list((getattr(pool, "_processes", None) or {}).values()):
                         with contextlib.suppress(Exception):
                             proc.kill()
                     raise  # the pool's shutdown then only joins dead processes
+
+
+def _quiet_pool_manager() -> None:
+    """After an interrupt the pool's manager thread may still try to set a result on a future this process has
+    cancelled (the killed workers' chunks): CPython 3.11's concurrent.futures then raises InvalidStateError in that
+    thread and prints its traceback ("Exception in thread ... CANCELLED: <Future ...>") before the sweep's one
+    line. That exception (only that one, only in a thread) is not printed: the process is ending on the interrupt."""
+    import threading
+
+    previous = threading.excepthook
+    if getattr(previous, "_ilcrun_quiet", False):
+        return
+
+    def hook(args) -> None:
+        if args.exc_type is not None and issubclass(args.exc_type, cf.InvalidStateError):
+            return
+        previous(args)
+
+    hook._ilcrun_quiet = True  # type: ignore[attr-defined]
+    threading.excepthook = hook
 
 
 @contextlib.contextmanager

@@ -2,7 +2,7 @@
 --resume``), and the sweep's writer built from a :class:`~ilcrun.sweep.spec.Sweep`.
 
 The policy is the sweep's: a file or run folder is taken over only when its base config text is the sweep's (and
-its reference file, ``reference.kind: file``, has the same content), every finished point of it is a point of this
+its reference and URDF files have the same content), every finished point of it is a point of this
 sweep, and its finished points are readable and whole (else one ConfigError line saying why and what to do). The
 writer (:class:`ilcrun.results.sweep_writer.SweepWriter`) receives the outcome as plain data
 (:class:`~ilcrun.results.sweep_writer.Resumable`) and the sweep as a :class:`~ilcrun.results.sweep_writer.SweepPlan`;
@@ -42,8 +42,7 @@ def reference_sha256(sweep: Sweep) -> str:
         assert isinstance(ref, FileReference)
         others.pop(str(resolve_reference_path(ref.path, sweep.base.base_dir)), None)
     if others:
-        return hashlib.sha256("".join(f"{p} {h}\n" for p, h in sorted(sweep.reference_files.items()))
-                              .encode()).hexdigest()
+        return _digest(sweep.reference_files)
     if ref.kind != "file":
         return ""
     assert isinstance(ref, FileReference)  # the kind tag selects the member
@@ -54,6 +53,17 @@ def reference_sha256(sweep: Sweep) -> str:
         return ""
 
 
+def urdf_sha256(sweep: Sweep) -> str:
+    """sha256 of the lines ``<path> <sha256>`` of every URDF file the points read (resolved path, sorted): an edit
+    of any of them is seen by --resume ('' when none could be read)."""
+    return _digest(sweep.urdf_files) if sweep.urdf_files else ""
+
+
+def _digest(files: dict[str, str]) -> str:
+    """sha256 of the lines ``<path> <sha256>`` of ``files`` (path -> sha256), sorted by path."""
+    return hashlib.sha256("".join(f"{p} {h}\n" for p, h in sorted(files.items())).encode()).hexdigest()
+
+
 def plan_of(sweep: Sweep) -> SweepPlan:
     """What the sweep writer needs of ``sweep``, as plain data."""
     assert sweep.base.path is not None  # the base config is loaded from its file
@@ -61,7 +71,7 @@ def plan_of(sweep: Sweep) -> SweepPlan:
                      base_path=sweep.base.path, axis_names=list(sweep.axis_names), points=list(sweep.points),
                      store=sweep.spec.store, tol=float(sweep.spec.tol),
                      kappa=float(sweep.base.config.controller.kappa),
-                     reference_sha256=lambda: reference_sha256(sweep))
+                     reference_sha256=lambda: reference_sha256(sweep), urdf_sha256=lambda: urdf_sha256(sweep))
 
 
 def _not_in_sweep(sweep: Sweep, where, gid, params) -> ConfigError:
@@ -81,6 +91,16 @@ def _reference_changed(sweep: Sweep, where, stored) -> ConfigError | None:
     return ConfigError(f"{where}: --resume: the reference file reference.path = "
                        f"'{ref.path}' has changed since this file was written (its "
                        "content differs); use --force to start over or -o for another file")
+
+
+def _urdf_changed(sweep: Sweep, where, stored) -> ConfigError | None:
+    if stored is None or str(stored) == urdf_sha256(sweep):
+        return None  # a file of an older version has no urdf_sha256: not checked
+    return ConfigError(f"{where}: --resume: the URDF file{'s' if len(sweep.urdf_files) > 1 else ''} the points read "
+                       f"(robot.urdf: {', '.join(sorted(sweep.urdf_files)) or 'none readable'}) "
+                       f"{'have' if len(sweep.urdf_files) > 1 else 'has'} changed since this file was written (the "
+                       "sha256 of the contents differs): its finished points are of another arm; use --force to start "
+                       "over or -o for another file")
 
 
 def _changed(sweep: Sweep, where) -> ConfigError:
@@ -119,7 +139,8 @@ def gather(sweep: Sweep, path: Path) -> Resumable:
         stored = read_stored_sweep(file)
         if stored.config != sweep.base.text:
             raise _changed(sweep, file)
-        err = _reference_changed(sweep, file, stored.reference_sha256)
+        err = _reference_changed(sweep, file, stored.reference_sha256) or _urdf_changed(sweep, file,
+                                                                                         stored.urdf_sha256)
         if err is not None:
             raise err
         got.created = got.created or stored.created_utc or None
@@ -143,7 +164,8 @@ def gather(sweep: Sweep, path: Path) -> Resumable:
             continue
         if meta.get("base_text") != sweep.base.text:
             raise _changed(sweep, d)
-        err = _reference_changed(sweep, d, meta.get("reference_sha256"))
+        err = _reference_changed(sweep, d, meta.get("reference_sha256")) or _urdf_changed(sweep, d,
+                                                                                           meta.get("urdf_sha256"))
         if err is not None:
             raise err
         got.created = got.created or meta.get("created_utc")

@@ -116,6 +116,8 @@ class Sweep:
     files: dict[str, tuple[str, bytes, str]] = field(default_factory=dict)
     #: resolved path -> sha256 of every reference file a point reads (the resume check covers each)
     reference_files: dict[str, str] = field(default_factory=dict)
+    #: resolved path -> sha256 of every URDF file a point reads (the resume check covers each)
+    urdf_files: dict[str, str] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -321,10 +323,22 @@ def load_sweep_spec(path: str | Path, build: bool = True, max_work: float | None
                 sw.reference_files.setdefault(key, hashlib.sha256(Path(key).read_bytes()).hexdigest())
             except OSError:
                 pass  # unreadable: the resume check then sees a change, and says so
+        _add_urdf_file(sw, lc)
         sw.points.append(pt)
         if on_validated is not None:
             on_validated(i + 1, n_points)
     return sw
+
+
+def _add_urdf_file(sw: Sweep, lc: LoadedConfig) -> None:
+    """Record the sha256 of the URDF file the point reads (built or not: a finished point taken over by --resume
+    still counts); an unreadable file is left out (the point's build, or the resume check, then says why)."""
+    try:
+        path = _urdf_path(lc)
+        if path not in sw.urdf_files:
+            sw.urdf_files[path] = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except (IlcrunError, OSError):
+        pass
 
 
 def _urdf_path(lc: LoadedConfig) -> str:

@@ -136,7 +136,7 @@ def point_summary(exp, result, tol: float) -> dict:
     """The table fields of one finished point (stability from ilcrun.analysis.stability when it is there)."""
     rms = np.array([r.rms for r in result.iterations], dtype=float)
     below = np.flatnonzero(rms <= tol)
-    rec = dict(status=result.status if result.status in ("complete", "diverged") else "error",
+    rec = dict(status=result.status if result.status in ("complete", "diverged", "unsafe") else "error",
                message=result.message, rms=rms, iterations_done=len(result.iterations),
                final_rms=float(rms[-1]) if len(rms) else float("nan"),
                evaluation_rms=float(result.evaluation.rms) if result.evaluation is not None else float("nan"),

@@ -23,6 +23,11 @@ BATCH = 24
 ONE_TURN = 2 * math.pi
 
 
+def y_unit(lc: LoadedConfig) -> str:
+    """The output's unit in tune's messages: m for a frame position output, rad otherwise."""
+    return "m" if lc.config.output.kind == "frame_position" else "rad"
+
+
 class TuneError(IlcrunError):
     """No candidate meets the constraints (the message names the binding one)."""
 

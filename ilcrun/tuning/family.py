@@ -396,7 +396,7 @@ def family_search(lc, facts: PathFacts, t0: float, budget: float, threads: int, 
             if min((c.final for c in part if c.learns), default=math.inf) <= TARGET_RMS:
                 if i + FAMILY_BATCH < len(cands):
                     searched.append(f"stopped after {len(done)} of {len(cands)} laws: one ends at or below "
-                                    f"{TARGET_RMS:g} rad")
+                                    f"{TARGET_RMS:g} {S.y_unit(lc)}")
                 break
         pool += done
     pool.sort(key=lambda c: c.final)
@@ -406,9 +406,9 @@ def family_search(lc, facts: PathFacts, t0: float, budget: float, threads: int, 
         b = safe[0] if safe else (pool[0] if pool else None)
         unsafe = sum(1 for c in pool if c.unsafe)
         fw = facts_words(facts)
-        what = (f"{fw + ' and ' if fw else ''}no law of {runs} reached {TARGET_RMS:g} rad or learnt in "
+        what = (f"{fw + ' and ' if fw else ''}no law of {runs} reached {TARGET_RMS:g} {S.y_unit(lc)} or learnt in "
                 f"{lc.config.iterations} trials" + ("" if b is None else
-                f" (best: RMS {b.final:.3g} rad, {b.status or 'not run'}, with {b.label})"))
+                f" (best: RMS {b.final:.3g} {S.y_unit(lc)}, {b.status or 'not run'}, with {b.label})"))
         if unsafe:
             first = next(c for c in pool if c.unsafe)
             what += f"; {unsafe} of {len(pool)} left the safety envelope (e.g. {first.unsafe})"
@@ -444,7 +444,7 @@ def family_search(lc, facts: PathFacts, t0: float, budget: float, threads: int, 
         raise S.TuneError(_with_findings(
             f"none of the {len(tried)} best learning laws certifies (verdicts: "
             f"{', '.join(sorted({c.verdict or 'n/a' for c in tried}))}); the best learning run ends at RMS "
-            f"{tried[0].final:.3g} rad ({tried[0].label})", facts))
+            f"{tried[0].final:.3g} {S.y_unit(lc)} ({tried[0].label})", facts))
     return chosen, pool, runs
 
 

@@ -66,6 +66,7 @@ from ilcrun.tuning.candidates import (  # noqa: F401 - LEARN_FACTOR, BATCH and T
     LEARN_FACTOR,
     Candidate,
     TuneError,
+    y_unit,
 )
 from ilcrun.tuning.candidates import loaded_config as _loaded
 from ilcrun.tuning.candidates import problem_of as _problem
@@ -206,6 +207,7 @@ def _ticker(progress):
     return tick_for
 
 
+
 def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, budget: float = 300.0,
          threads: int = 1, progress: Callable[[str, int, int], None] | None = None,
          max_candidates: int | None = None) -> TuneResult:
@@ -268,8 +270,8 @@ def tune(config: str | Path | LoadedConfig, overrides: list[str] | None = None, 
         raise
     runs += n
     if paper is not None and paper.chosen.final <= chosen.final:
-        paper.searched = searched + [f"beyond the paper: best {chosen.final:.3g} rad ({chosen.label}); the paper's "
-                                     "law is lower"]
+        paper.searched = searched + [f"beyond the paper: best {chosen.final:.3g} {y_unit(lc)} ({chosen.label}); "
+                                     "the paper's law is lower"]
         return _with_shortfall(lc, paper, facts)
     raw = _with(lc.raw, chosen.controller, chosen.u0)
     table = sorted([c for c in pool if c.final < math.inf] + (paper.table if paper is not None else []),
@@ -287,8 +289,8 @@ def _with_shortfall(lc: LoadedConfig, res: TuneResult, facts) -> TuneResult:
     c = res.chosen
     fw = res.cause = fam.facts_words(facts)
     if c.final > fam.TARGET_RMS:
-        res.shortfall = (f"{fw + ': ' if fw else ''}no law reached {fam.TARGET_RMS:g} rad in "
-                         f"{lc.config.iterations} trials (best: RMS {c.rms[0]:.3g} -> {c.final:.3g} rad with "
+        res.shortfall = (f"{fw + ': ' if fw else ''}no law reached {fam.TARGET_RMS:g} {y_unit(lc)} in "
+                         f"{lc.config.iterations} trials (best: RMS {c.rms[0]:.3g} -> {c.final:.3g} {y_unit(lc)} with "
                          f"{c.label})")
     res.yaml_text = tuned_yaml(lc, res)
     return res
@@ -383,7 +385,7 @@ def _paper_tune(lc: LoadedConfig, t0: float, budget: float, threads: int,
     learners = [c for c in pool if c.learns]
     if not learners:
         best = pool[0]
-        raise TuneError(f"no candidate learns: the best of {runs} runs ends at RMS {best.final:.3g} rad after "
+        raise TuneError(f"no candidate learns: the best of {runs} runs ends at RMS {best.final:.3g} {y_unit(lc)} after "
                         f"{lc.config.iterations} trials ({best.status or 'not run'}; {best.label}); a candidate must "
                         f"end at or below {LEARN_FACTOR:g} x its trial-0 RMS")
 
@@ -418,7 +420,7 @@ def _paper_tune(lc: LoadedConfig, t0: float, budget: float, threads: int,
         tried = [c for c in learners[:CONFIRM] if c.verdict]
         raise TuneError(f"none of the {len(tried)} best learning laws certifies (verdicts: "
                         f"{', '.join(sorted({c.verdict or 'n/a' for c in tried}))}); the best learning run ends at RMS "
-                        f"{tried[0].final:.3g} rad ({tried[0].label})")
+                        f"{tried[0].final:.3g} {y_unit(lc)} ({tried[0].label})")
     raw = _with(lc.raw, chosen.controller, chosen.u0)
     elapsed = time.perf_counter() - t0
     table = [c for c in pool if c.final < math.inf][:10]
@@ -449,10 +451,11 @@ def tuned_yaml(lc: LoadedConfig, res: TuneResult) -> str:
         s = res.start
         finite = [x for x in s.rms if np.isfinite(x)]
         why = f"({s.status}: {' '.join(s.message.split())[:160]})"
+        unit = y_unit(lc)
         lines.append("#   the config's own controller: " + (
             f"{' '.join(s.message.split())[:160]} ({s.status})" if s.status == "unsafe" else
-            f"RMS {s.rms[0]:.4g} -> {s.rms[-1]:.4g} rad ({s.status})" if s.status == "complete" and s.rms else
-            f"stopped after {len(finite)} trials, RMS {finite[0]:.4g} -> {finite[-1]:.4g} rad {why}" if finite else
+            f"RMS {s.rms[0]:.4g} -> {s.rms[-1]:.4g} {unit} ({s.status})" if s.status == "complete" and s.rms else
+            f"stopped after {len(finite)} trials, RMS {finite[0]:.4g} -> {finite[-1]:.4g} {unit} {why}" if finite else
             f"did not run {why}"))
     return "\n".join(lines) + "\n" + yaml.safe_dump(res.raw, sort_keys=False)
 

@@ -59,9 +59,11 @@ extern "C" {
 #define ILC_OK 0
 #define ILC_E_ARGUMENT 1      /* a NULL state, q, dq or u_out */
 #define ILC_E_SAMPLE 2        /* k outside 0 .. ILC_N - 1 */
-#define ILC_E_NOT_FINITE 3    /* q, dq, ddy_prev, ddq_prev or a feedforward entry is NaN or infinite */
+#define ILC_E_NOT_FINITE 3    /* q, dq or a feedforward entry is NaN or infinite; ddy_prev or ddq_prev too where
+                               * they are read (loop previous_step; loop model and the pd and state kinds ignore them) */
 #define ILC_E_NEED_DDY 4      /* loop previous_step: y''_{k-1} (or q''_{k-1}) missing after the first call */
-#define ILC_E_NO_PREVIOUS 5   /* q''_{k-1} given at the first call after a reset: there is no previous sample */
+#define ILC_E_NO_PREVIOUS 5   /* loop previous_step: q''_{k-1} given at the first call after a reset (no previous
+                               * sample); other laws ignore ddq_prev */
 #define ILC_E_INPUT 6         /* the computed u is not finite (D(x) singular: the relative degree is lost) */
 #define ILC_E_EVALUATION 7    /* the generated function failed */
 
