@@ -332,6 +332,30 @@ def test_ambiguous_or_unit_suspicious_reference_columns_are_named(tmp_path, case
     assert pattern in text, text
 
 
+@pytest.mark.parametrize("last", [2.0, 2.5, 6.0, 150.0])
+def test_a_reference_file_longer_than_the_horizon_is_named(tmp_path, last):
+    """A file whose samples run past the horizon was cropped to [0, horizon] without a word (a file of seconds
+    running to 100 horizons, or a horizon shorter than meant): `run` and `info` say how far the file runs and what
+    is used; a file that ends at the horizon gets no note."""
+    t = np.linspace(0, last, int(50 * last) + 1)
+    y = 0.1 * np.sin(np.pi * np.minimum(t, 1.0) / 2) ** 2
+    _ref_csv(tmp_path / "ref.csv", t, {"y": y})
+    raw = _ref_raw(tmp_path)
+    raw.update(iterations=1, evaluation=False)
+    raw["disturbances"] = []
+    cfg = _config(tmp_path, raw, "r.yaml")
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(tmp_path / "x.h5")])
+    assert r.exit_code == 0, r.output
+    info = runner.invoke(app, ["info", str(cfg)])
+    assert info.exit_code == 0, info.output
+    note = f"its samples run to t = {last:g} s, past the horizon 2 s; only t in [0, 2] s is used"
+    if last == 2.0:
+        assert "past the horizon" not in r.output and "past the horizon" not in info.output
+    else:
+        assert f"note: reference.path = 'ref.csv': {note}" in " ".join(r.output.split()), r.output
+        assert note in " ".join(info.output.replace("│", " ").split()), info.output
+
+
 # ---------------------------------------------------------------------------------------------- the real-arm controller
 def test_compute_input_refuses_non_finite_and_wrongly_sized_inputs():
     """NaN in ddy_prev or ddq_prev returned NaN inputs; q of n+1 and dq of n-1 numbers passed the joint size check."""

@@ -105,6 +105,8 @@ def print_info(d: dict, console) -> None:
     _row(t, "det D(x0), cond D(x0)", f"{_fmt(D['det'])}, {_fmt(D['cond'])}")
     r = d["reference"]
     _row(t, "y_f = y_d(T)", _vec(r["y_f"]) + ("" if r["ends_at_rest"] else " (the reference does not end at rest)"))
+    if r.get("note"):
+        _row(t, "reference file", Text(r["note"]))
     e = d["equilibrium"]
     if "error" in e:
         _row(t, "final equilibrium", Text(f"not found: {e['error']}"))

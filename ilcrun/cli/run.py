@@ -207,7 +207,13 @@ def urdf_damping_ignored(exp) -> list[tuple[str, float]]:
 
 
 def damping_warning(exp) -> None:
-    """One stderr line when the URDF has nonzero damping that the config does not use."""
+    """One stderr line when the URDF has nonzero damping that the config does not use, and one when a file
+    reference's samples run past the horizon (the rest of the file is not used)."""
+    from ilcrun.reference.base import unused_samples_note
+
+    note = unused_samples_note(exp.reference.source)
+    if note:
+        err_console.print(f"note: {note}", markup=False, soft_wrap=True)
     ignored = urdf_damping_ignored(exp)
     if ignored:
         import numpy as np

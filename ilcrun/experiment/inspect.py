@@ -162,6 +162,11 @@ def config_info(loaded) -> dict:
         "y_f": y_f.tolist(),
         "ends_at_rest": bool(exp.reference.ends_at_rest),
     }
+    from ilcrun.reference.base import unused_samples_note
+
+    note = unused_samples_note(exp.reference.source)
+    if note:
+        out["reference"]["note"] = note
     guess, source = final_guess(exp.problem, None)
     try:
         eq = find_equilibrium(arm, exp.output, y_f, guess, source)

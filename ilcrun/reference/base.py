@@ -99,6 +99,23 @@ class Reference:
     source: dict | None = None       # file: {'path', 'resolved', 'sha256', 'bytes', 'derivatives'}
 
 
+#: a file's samples past the horizon by more than this fraction of it are named (only [0, horizon] is used)
+BEYOND_HORIZON = 1e-6
+
+
+def unused_samples_note(source: dict | None) -> str | None:
+    """One line when a file reference's samples run past the horizon: only t in [0, horizon] is used, the rest of
+    the file is left out (a file of a longer recording, or a horizon shorter than intended); None otherwise."""
+    if not source or "t_last" not in source:
+        return None
+    last, horizon = float(source["t_last"]), float(source["horizon"])
+    if last <= horizon * (1.0 + BEYOND_HORIZON):
+        return None
+    return (f"reference.path = '{source['path']}': its samples run to t = {last:g} s, past the horizon "
+            f"{horizon:g} s; only t in [0, {horizon:g}] s is used ({last / horizon:.3g} horizons in the file; set "
+            "horizon to use more of it)")
+
+
 def broadcast_rows(rows: list[list[float]], p: int, field: str) -> np.ndarray:
     a = np.asarray(rows, dtype=float)
     if a.shape[0] == 1:
@@ -531,7 +548,8 @@ def file_reference(ref_path: str, smoothing: Any, grid: np.ndarray, p: int, r: i
     if not np.all(np.isfinite(y_d)):
         raise ConfigError(f"{where}: the resampled reference is not finite (the smoothing spline failed)")
     source = {"path": ref_path, "resolved": str(path.resolve()), "sha256": hashlib.sha256(data).hexdigest(),
-              "bytes": data, "derivatives": how, "samples": int(t.size)}
+              "bytes": data, "derivatives": how, "samples": int(t.size), "t_first": float(t[0]),
+              "t_last": float(t[-1]), "horizon": float(horizon)}
     return Reference(y_d=y_d, kind="file", ends_at_rest=at_rest(y_d, AT_REST_FILE), source=source)
 
 
