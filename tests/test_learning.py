@@ -564,6 +564,40 @@ def test_logged_input_check_flags_a_different_loop(tmp_path):
     assert "ABOVE it, so the arm's loop did not apply law (4)" in r.output
 
 
+@pytest.mark.parametrize("damage", ["scaled", "offset", "shifted"])
+def test_a_damaged_output_column_is_named(tmp_path, damage):
+    """The noise effect of the logged-u check comes from the logged outputs' deviation from the output map, so a
+    damaged y'' column (scaled, offset, shifted by a few samples) widened the threshold by part of the damage's
+    effect (0.4 to 1.3 N m of 1.4 to 2.4 here), and the update learns from it, without a word. Such a column departs
+    from J q'' + J' q' of the logged accelerations by far more than noise: the check names it. The clean noisy trial
+    (std 1e-2 on y'', under 1 % of its range) names nothing."""
+    cfg, out = _run_file(tmp_path, _raw(**CASES["noise"]))
+    learner = Learner.from_config(cfg)
+    tr, _ = MeasuredTrial.from_run(out, 1)
+    assert tr.ddq is not None and tr.y is not None
+    c = learner.logged_input_check(tr)
+    assert not c["matters"] and c["implausible"] == [], c
+    ddy = np.array(tr.y[:, 0, 2])
+    span = float(np.ptp(ddy))
+    tr.y = np.array(tr.y)
+    tr.y[:, 0, 2] = {"scaled": 1.5 * ddy, "offset": ddy + 0.3 * span, "shifted": np.roll(ddy, 3)}[damage]
+    c2 = learner.logged_input_check(tr)
+    assert [b["column"] for b in c2["implausible"]] == ["ddy_0"], c2
+    assert c2["implausible"][0]["deviation"] > 0.1 * c2["implausible"][0]["range"] > 0
+    csv = tmp_path / "damaged.csv"
+    write_trial_csv(csv, tr, learner.joint_names, learner.actuated)
+    r = runner.invoke(app, ["learn", str(cfg), str(csv), "-o", str(tmp_path / "n.csv")])
+    assert r.exit_code == 0, r.output
+    text = " ".join(r.output.split())
+    assert "the logged ddy_0 departs from J q'' + J' q' at the logged states by" in text, text
+    assert "more than measurement noise" in text and "the threshold counts it as noise" in text, text
+    clean = tmp_path / "clean.csv"
+    tr.y[:, 0, 2] = ddy
+    write_trial_csv(clean, tr, learner.joint_names, learner.actuated)
+    r = runner.invoke(app, ["learn", str(cfg), str(clean), "-o", str(tmp_path / "n2.csv")])
+    assert r.exit_code == 0 and "departs from" not in r.output, r.output
+
+
 def test_export_and_codegen_default_to_the_last_trial_that_did_not_diverge(bad_setup, tmp_path):
     """A run whose last trial diverged (a run stopped by the safety envelope or the divergence bound): the default
     trial of export (and codegen, read the same way) is the last trial that did not, said in a note; the diverged

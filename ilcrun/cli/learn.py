@@ -43,6 +43,12 @@ def logged_input_line(learner, tr) -> str:
             f"({rel:.2g} of max|u| = {c['u_max']:.4g} {unit}; u_{c['joint']} at t = {c['at']:g} s); threshold "
             f"{c['threshold']:.3g} {unit} = noise effect {c['noise_effect']:.3g} (the law's input moved by the logged "
             f"outputs' deviation from h(q), J q', J q'' + J' q') + rounding {c['rounding']:.1g}")
+    for b in c.get("implausible", ()):
+        share = (f"{b['deviation'] / b['range']:.0%} of its range {b['range']:.3g}" if b["range"] > 0 else
+                 "it is constant")
+        head += (f"; the logged {b['column']} departs from {b['map']} at the logged states by {b['deviation']:.3g} "
+                 f"({share}): more than measurement noise (a damaged or mislabelled column, or a model whose output "
+                 "map is far from the arm's); the threshold counts it as noise and the update learns from it")
     if c["matters"]:
         return (head + ": ABOVE it, so the arm's loop did not apply law (4) with this config (gains, dt, controller "
                 "model, saturation or delays differ); the update learns from the logged u regardless")

@@ -51,6 +51,12 @@ if TYPE_CHECKING:
 
 #: learning rules whose update needs rollouts beyond the one trial measured (refused by Learner.next_feedforward)
 EXTRA_ROLLOUT_RULES = ("model_free",)
+#: a logged output column that departs from the output map at the logged states (h(q), J q', J q'' + J' q') by more
+#: than this fraction of the map's range over the trial is more than measurement noise: the logged-input check names
+#: it (its deviation widens the check's threshold, and the update learns from it)
+NOISE_PLAUSIBLE = 0.1
+_OUTPUT_COLUMNS = ("y", "dy", "ddy")
+_OUTPUT_MAPS = ("h(q)", "J q'", "J q'' + J' q'")
 
 # ------------------------------------------------------------------------------------------------ the learner
 class Learner:
@@ -263,7 +269,10 @@ class Learner:
         output map (measurement noise, sensor offsets) moves the input by; ``rounding``: ``1e-9 max(1, max |u|)``;
         ``threshold`` = noise_effect + rounding. A difference above the threshold means the arm's loop did not apply
         law (4) with this config (other gains, dt, controller model, saturation or delays), and the learning update,
-        which uses the logged u, then learns from a different law; ``matters`` says so."""
+        which uses the logged u, then learns from a different law; ``matters`` says so. ``implausible``: the logged
+        output columns too far from the output map to be measurement noise (:meth:`implausible_outputs`): the noise
+        effect counts their deviation too, so the threshold can hide a loop that did not apply law (4), and the
+        update learns from them (a damaged column, or a model whose output map is far from the arm's)."""
         u = np.asarray(trial.u, dtype=float)
         at_q = self.law_input(trial)
         diff = float(np.max(np.abs(at_q - u)))
@@ -275,7 +284,32 @@ class Learner:
         k, i = np.unravel_index(int(np.argmax(np.abs(at_q - u))), u.shape)
         return {"difference": diff, "u_max": u_max, "noise_effect": noise, "rounding": rounding,
                 "threshold": noise + rounding, "matters": bool(diff > noise + rounding), "at": float(self.exp.t[k]),
-                "joint": self.actuated[int(i)]}
+                "joint": self.actuated[int(i)],
+                "implausible": self.implausible_outputs(trial) if trial.y is not None else []}
+
+    def implausible_outputs(self, trial: MeasuredTrial) -> list[dict]:
+        """The logged output columns that depart from the output map at the logged states (:meth:`output_deviation`)
+        by more than :data:`NOISE_PLAUSIBLE` of the map's range over the trial (at least 1e-9 of its largest
+        magnitude), e.g. a ``ddy_0`` column that is not y'' of the logged accelerations: more than measurement noise.
+        Each as {"column", "deviation" (the largest), "range", "map", "order"}."""
+        dev = self.output_deviation(trial)
+        given = np.asarray(trial.y, dtype=float)
+        out = []
+        for order in range(dev.shape[2]):
+            for c in range(dev.shape[1]):
+                d = dev[:, c, order]
+                if not np.any(d):
+                    continue
+                model = given[:, c, order] - d
+                model = model[np.isfinite(model)]
+                rng = float(np.ptp(model)) if model.size else 0.0
+                big = float(np.max(np.abs(d)))
+                scale = max(rng, 1e-9 * max(1.0, float(np.max(np.abs(model), initial=0.0))))
+                if big > NOISE_PLAUSIBLE * scale:
+                    name = _OUTPUT_COLUMNS[min(order, 2)]
+                    out.append({"column": f"{name}_{c}", "deviation": big, "range": rng,
+                                "map": _OUTPUT_MAPS[min(order, 2)], "order": order})
+        return out
 
     # -------------------------------------------------------------- the update
     def next_feedforward(self, trial: MeasuredTrial, j: int = 0) -> np.ndarray:
