@@ -59,11 +59,17 @@ def replay(folder: Path, csv: Path, *opts) -> subprocess.CompletedProcess:
     return subprocess.run([str(folder / "replay"), *opts, str(csv)], capture_output=True, text=True, timeout=600)
 
 
-def parse(proc) -> tuple[float, float]:
-    """(X, Y) of replay's two lines `max_abs_diff X` and `us_per_call Y`."""
+def parse(proc, note: bool = False) -> tuple[float, float]:
+    """(X, Y) of replay's two lines `max_abs_diff X` and `us_per_call Y`; ``note``: stderr holds the one note of a
+    difference above 1e-6 max(1, max|u|) (else nothing)."""
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
-    assert len(lines) == 2 and proc.stderr == "", proc.stdout + proc.stderr
+    assert len(lines) == 2, proc.stdout + proc.stderr
+    if note:
+        assert len(proc.stderr.splitlines()) == 1 and "replay: note:" in proc.stderr, proc.stderr
+        assert "this trial was not run by this controller" in proc.stderr, proc.stderr
+    else:
+        assert proc.stderr == "", proc.stderr
     k0, x = lines[0].split()
     k1, y = lines[1].split()
     assert (k0, k1) == ("max_abs_diff", "us_per_call")
@@ -152,7 +158,7 @@ def test_replay_measures_a_difference_and_takes_a_table(paper_model):
     row[iu] = repr(float(row[iu]) + 1e-3)
     moved = tmp / "moved.csv"
     moved.write_text("\n".join(text[:11] + [",".join(row)] + text[12:]) + "\n")
-    x, _ = parse(replay(folder, moved))
+    x, _ = parse(replay(folder, moved), note=True)
     assert abs(x - 1e-3) <= 1e-9
     other = tmp / "trial0.csv"
     ilcrun("export", run, "--trial", 0, "-o", other, "-q")
@@ -161,6 +167,31 @@ def test_replay_measures_a_difference_and_takes_a_table(paper_model):
     assert "differs from the feedforward built in" in proc.stderr and "--csv-feedforward" in proc.stderr
     x, _ = parse(replay(folder, other, "--csv-feedforward"))
     assert x <= 1e-9 * np.abs(read_csv(other)[1][:, iu]).max()
+
+
+@pytest.mark.process
+@needs_cc
+def test_replay_of_another_controllers_trial_is_noted(paper_model, tmp_path):
+    """Trial 0 of a run under other gains has the same feedforward u0, so it passes the table check; its logged u is
+    another controller's and replay printed the difference with nothing else, exit 0. Now one note on stderr says
+    the trial was not run by this controller (the two lines and exit 0 stay: the difference is the measurement)."""
+    tmp, run, _, _ = paper_model
+    folder = tmp_path / "c0"
+    ilcrun("codegen", run, "--trial", 0, "-o", folder)
+    make(folder)
+    own = tmp_path / "own0.csv"
+    ilcrun("export", run, "--trial", 0, "-o", own, "-q")
+    x0, _ = parse(replay(folder, own))
+    raw = short_raw(**{**SHORT, **CASES["paper_model"], "controller.feedback.scale": -0.3})
+    raw["disturbances"] = []
+    raw["evaluation"] = False
+    cfg = tmp_path / "other.yaml"
+    cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
+    other_run, other = tmp_path / "other.h5", tmp_path / "other0.csv"
+    ilcrun("run", cfg, "-o", other_run, "-q")
+    ilcrun("export", other_run, "--trial", 0, "-o", other, "-q")
+    x, _ = parse(replay(folder, other), note=True)
+    assert x > 1e3 * max(x0, 1e-12), (x, x0)
 
 
 def _edited(tmp: Path, good: Path, name: str, fn) -> Path:

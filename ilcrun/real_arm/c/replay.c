@@ -14,7 +14,9 @@
  * trial the code was generated for); --csv-feedforward uses the CSV's u_ff_* columns as the table instead
  * (ilc_controller_init with a table). Bad input (a file that cannot be read, a column of another arm, a missing or
  * unknown column, a cell that is not a finite number, another number of samples or another time grid): one line on
- * stderr, exit 2. A controller error at a sample: one line, exit 1.
+ * stderr, exit 2. A controller error at a sample: one line, exit 1. A difference above REPLAY_NOTE_REL (1e-6) of
+ * max(1, max|u_logged|) adds one note on stderr (the trial was not run by this controller, e.g. a trial 0 of the
+ * same u0 under other gains); the two lines and exit 0 stay.
  */
 #define _POSIX_C_SOURCE 200809L
 #include "ilc_controller.h"
@@ -28,6 +30,8 @@
 #include <time.h>
 
 #define REPLAY_MIN_CALLS 20000L
+/* above this fraction of max(1, max|u_logged|) the difference gets a note on stderr (exit status unchanged) */
+#define REPLAY_NOTE_REL 1e-6
 #define REPLAY_MAX_BYTES (512L << 20)
 
 static const char *g_path = "replay";
@@ -301,7 +305,7 @@ int main(int argc, char **argv) {
         double *w = grow(NULL, sizeof(double) * ILC_N * ILC_M);
         double *qk = grow(NULL, sizeof(double) * ILC_NQ), *dqk = grow(NULL, sizeof(double) * ILC_NQ);
         double *acc = grow(NULL, sizeof(double) * (ILC_NQ > ILC_P ? ILC_NQ : ILC_P));
-        double u[ILC_M], maxdiff = 0.0;
+        double u[ILC_M], maxdiff = 0.0, umax = 0.0;
         long passes = (REPLAY_MIN_CALLS + ILC_N - 1) / ILC_N, p, ncalls = 0, *ns;
         ilc_controller_state st;
         int rc;
@@ -346,6 +350,7 @@ int main(int argc, char **argv) {
                 for (i = 0; i < ILC_M; ++i) {
                     double d = fabs(u[i] - row[find_known(C_U, i)]);
                     if (!(d <= maxdiff)) maxdiff = d;
+                    if (fabs(row[find_known(C_U, i)]) > umax) umax = fabs(row[find_known(C_U, i)]);
                 }
             }
         }
@@ -354,6 +359,11 @@ int main(int argc, char **argv) {
         printf("us_per_call %.6g\n",
                (ncalls % 2 ? (double)ns[ncalls / 2] : 0.5 * ((double)ns[ncalls / 2 - 1] + (double)ns[ncalls / 2])) /
                    1e3);
+        if (!(maxdiff <= REPLAY_NOTE_REL * (umax > 1.0 ? umax : 1.0)))
+            fprintf(stderr, "replay: note: %s: the logged u departs from this controller's by %.3g (%.2g of "
+                            "max|u| = %.4g): this trial was not run by this controller (other gains, loop, "
+                            "limits or model), or its u was logged after another stage (rounding, saturation)\n",
+                    g_path, maxdiff, umax > 0 ? maxdiff / umax : HUGE_VAL, umax);
     }
     return 0;
 }
