@@ -131,3 +131,19 @@ def test_certify_names_a_fix_that_improves_the_certificate(tmp_path):
     better = out2["verdict"].startswith("converges") or (out2["spectral_radius"] < 1 and out2["growth"] < out["growth"])
     assert better, (out["likely_fix"], out2)
     assert out2["verdict"] in out["likely_fix"].split("->")[1]  # the line said what the change gives
+
+
+def test_a_search_past_its_budget_says_so(tmp_path):
+    """--budget is not a hard bound (the feedback scan, the first batch and the certificates of the best laws always
+    run): --budget 5 on the paper's case took 19 s and said nothing about it. Now a note says how long it took; the
+    tuned YAML is written as before."""
+    p, _ = _literal_short(tmp_path)
+    out = tmp_path / "t.yaml"
+    r = runner.invoke(app, ["tune", str(p), "--budget", "1", "-q", "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    text = " ".join(r.output.split())
+    got = re.search(r"note: the search took (\d+) s, past the budget of 1 s \(the feedback scan, the first batch of "
+                    r"learning runs and the certificates of the best laws always run\)", text)
+    assert got and int(got.group(1)) >= 1, text
+    assert out.is_file() and f"wrote {out}" in text
+    assert "--budget" in runner.invoke(app, ["tune", "--help"]).output

@@ -91,7 +91,10 @@ def register(app: typer.Typer) -> None:
             300.0,
             "--budget",
             min=1.0,
-            help="Wall-time budget of the search in seconds; the best so far is certified when it is spent.",
+            help="Wall-time budget of the search in seconds: no new batch of candidate laws starts once it is spent, "
+            "and the best so far is certified. Not a hard bound: the feedback scan, the first batch of learning runs "
+            "and the certificates of the best few laws always run, and a note "
+            "says when the search took longer than the budget.",
         ),
         workers: int = typer.Option(1, "--workers", min=1, max=64, help="Threads for the batched learning runs."),
         force: bool = typer.Option(
@@ -187,4 +190,8 @@ def register(app: typer.Typer) -> None:
                            f"{y_unit(lc)} in {len(c.rms)} trials"), soft_wrap=True)
         if res.shortfall:
             console.print(Text(f"note: {res.shortfall}"), soft_wrap=True)
+        if res.elapsed > 1.1 * budget:
+            console.print(Text(f"note: the search took {res.elapsed:.0f} s, past the budget of {budget:g} s (the "
+                               "feedback scan, the first batch of learning runs and the certificates of the best laws "
+                               "always run)"), soft_wrap=True)
         console.print(Text(f"wrote {out}"), soft_wrap=True)
