@@ -28,6 +28,7 @@ def _probe(args: list[str], cwd: Path, **extra_env: str) -> dict:
     env.update(extra_env)
     out, proc = cli_probe(args, cwd, _REPORT, env=env, timeout=120)
     out["stderr"] = proc.stderr
+    out["stdout"] = "\n".join(ln for ln in proc.stdout.splitlines() if not ln.startswith("PROBE "))
     return out
 
 
@@ -77,6 +78,23 @@ def test_help_does_not_build_the_config_models(tmp_path):
     loaded = {m for m in got["modules"] if m.split(".")[0] in ("pydantic", "yaml") or m.startswith("ilcrun.config")}
     assert loaded == set()
     assert "ilcrun.cli.run" in got["modules"]  # the probe sees the modules the command did import
+
+
+@pytest.mark.process
+@pytest.mark.parametrize("args", [["--help"], ["run", "--help"], ["sweep", "--help"], ["certify", "--help"], []])
+def test_help_is_printed_without_rich(tmp_path, args):
+    """The process prints its help with click's plain formatter: typer's rich formatter imported rich (~0.1 s of
+    every --help, a third of `ilcrun run --help`). Every command is listed with its one-line summary, whole; `ilcrun`
+    alone prints the same help (in plain mode click leaves it in its NoArgsIsHelp error, which printed nothing)."""
+    from ilcrun.cli import SUMMARIES
+
+    got = _probe(args, tmp_path)
+    assert got["code"] == 0, got["stderr"]
+    assert not [m for m in got["modules"] if m.split(".")[0] == "rich"], args
+    if args in (["--help"], []):
+        out = " ".join(got["stdout"].split())
+        for name, line in SUMMARIES.items():
+            assert f"{name} {line}" in out, (name, out)
 
 
 @pytest.mark.process

@@ -59,6 +59,10 @@ def main_process(argv: list[str] | None = None) -> None:
     try:
         try:
             signals.install()
+            # the process prints its help with click's plain formatter: typer's rich one costs the import of rich
+            # (about 0.1 s of every --help; the commands import rich only for their tables and progress bars). The
+            # app object keeps typer's default for the docs (sphinxcontrib-typer renders the help through rich).
+            app.rich_markup_mode = None
             code = app(args=argv, prog_name="ilcrun", standalone_mode=False)
             sys.stdout.flush()   # what click's echo left in the buffer: a closed pipe shows here, not at exit
         finally:
@@ -74,7 +78,13 @@ def main_process(argv: list[str] | None = None) -> None:
     except Exception as exc:  # click's (typer's) UsageError family, matched by name: typer ships its own copy
         names = {c.__name__ for c in type(exc).__mro__}
         message = getattr(exc, "format_message", lambda: "")
-        if "NoArgsIsHelpError" in names or ("UsageError" in names and not message().strip()):
+        if "NoArgsIsHelpError" in names:  # `ilcrun` alone: the help (click's plain formatter leaves it in the error)
+            text = message()
+            if text.strip():
+                sys.stdout.write(text.rstrip("\n") + "\n")
+                sys.stdout.flush()
+            sys.exit(0)
+        if "UsageError" in names and not message().strip():
             sys.exit(2)  # the help was printed
         if "UsageError" in names and not state["debug"]:
             ctx = getattr(exc, "ctx", None)

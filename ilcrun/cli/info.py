@@ -147,7 +147,8 @@ def register(app: typer.Typer) -> None:
             help="A URDF instead of a config (a path, a shipped arm "
             "such as two_link.urdf, or example-robot-data:<path>): joints, frames, masses.",
         ),
-        set_: list[str] = typer.Option([], "--set", help="Override a config field (as for `run`)."),
+        set_: list[str] = typer.Option([], "--set", metavar="FIELD=VALUE",
+                                      help="Override a config field (as for `run`)."),
         json_: bool = typer.Option(False, "--json", help="Print one JSON object (for scripts)."),
     ) -> None:
         import json

@@ -70,7 +70,8 @@ def register(app: typer.Typer) -> None:
             "--trial",
             help="Run file: which learning trial j (default the last); CSV: the measured trial's index j (default 0).",
         ),
-        set_: list[str] = typer.Option([], "--set", help="Override a config field (as for `run`)."),
+        set_: list[str] = typer.Option([], "--set", metavar="FIELD=VALUE",
+                                      help="Override a config field (as for `run`)."),
         certify_: bool = typer.Option(
             False,
             "--certify",

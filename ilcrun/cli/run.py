@@ -29,7 +29,7 @@ def run(
     ),
     set_: list[str] = typer.Option(
         [],
-        "--set",
+        "--set", metavar="FIELD=VALUE",
         help="Override a config field: --set controller.epsilon=0.5, list items by index "
         "(--set controller.feedback.upsilon.0=5). Repeatable; validated like the file.",
     ),
@@ -280,7 +280,8 @@ def _is_result_file(path: Path) -> bool:
 
 def certify(
     config: Path = typer.Argument(..., help="Experiment YAML file, or the result file (.h5) of a finished run."),
-    set_: list[str] = typer.Option([], "--set", help="Override a config field (as for `run`; not with a result file)."),
+    set_: list[str] = typer.Option([], "--set", metavar="FIELD=VALUE",
+                                      help="Override a config field (as for `run`; not with a result file)."),
     json_: bool = typer.Option(False, "--json", help="Print the verdict and numbers as one JSON object (for scripts)."),
     tolerance: float = typer.Option(0.002, "--tolerance", min=0.0,
                                     help="RMS of y_d - y (in the output's units) below which the fixed point counts as "

@@ -86,7 +86,8 @@ def register(app: typer.Typer) -> None:
         output: Optional[Path] = typer.Option(
             None, "-o", "--output", help="Tuned YAML (default: ./<stem>.tuned.yaml)."
         ),
-        set_: list[str] = typer.Option([], "--set", help="Override a config field before tuning (as for `run`)."),
+        set_: list[str] = typer.Option([], "--set", metavar="FIELD=VALUE",
+                                      help="Override a config field before tuning (as for `run`)."),
         budget: float = typer.Option(
             300.0,
             "--budget",
