@@ -199,14 +199,15 @@ def _ref_raw(tmp, path="ref.csv"):
     return raw
 
 
-@pytest.mark.parametrize("cell", ["1_0", "\u0661", "\u0661.5", "0x1", "\uff11"])
+@pytest.mark.parametrize("cell", ["1_0", "\u0661", "\u0661.5", "0x1", "\uff11", "\u00a01", "1\u00a0", "\u20071"])
 def test_one_number_format_for_references_and_measured_trials(setup, tmp_path, cell):
-    """`1_0` (Python's float reads 10), Arabic-Indic and full-width digits (float reads 1): refused by the measured-
-    trial reader exactly as by the reference reader (one parser), naming the file, the line and the column."""
+    """`1_0` (Python's float reads 10), Arabic-Indic and full-width digits (float reads 1), a no-break or figure
+    space around the digits (str.strip() dropped them, so the cell read as 1): refused by the measured-trial reader
+    exactly as by the reference reader (one parser), naming the file, the line and the column."""
     tmp, cfg, out, good = setup
     bad = _edit_cell(good, tmp_path / "trial.csv", 3, "q_shoulder", cell)
     text = one_line(runner.invoke(app, ["learn", str(cfg), str(bad), "-o", str(tmp_path / "n.csv")]), 2)
-    assert f"{bad}: line 4: column 'q_shoulder': '{cell}' is not a number (ASCII digits" in text, text
+    assert f"{bad}: line 4: column 'q_shoulder': {cell!r} is not a number (ASCII digits" in text, text
     assert not (tmp_path / "n.csv").exists()
     t = np.linspace(0, 2, 101)
     _ref_csv(tmp_path / "ref.csv", t, {"y": 0.1 * np.sin(t) ** 2})
@@ -215,7 +216,7 @@ def test_one_number_format_for_references_and_measured_trials(setup, tmp_path, c
     (tmp_path / "ref.csv").write_text("\n".join(lines) + "\n")
     cfgr = _config(tmp_path, _ref_raw(tmp_path), "ref.yaml")
     text = one_line(runner.invoke(app, ["run", str(cfgr), "-q", "-o", str(tmp_path / "x.h5")]), 2)
-    assert f"data line 3: '{cell}' is not a number (ASCII digits" in text, text
+    assert f"data line 3: {cell!r} is not a number (ASCII digits" in text, text
 
 
 def test_a_measured_trial_cut_off_inside_its_last_row_is_refused_as_truncated(setup, tmp_path):
@@ -793,3 +794,22 @@ def test_a_run_file_without_its_trials_or_with_renamed_trials_is_damaged_for_eve
         text = one_line(runner.invoke(app, args), 2)
         assert f"{bad}: damaged result file: {expect}" in text, (args[0], text)
     assert not (tmp_path / "rep").exists()
+
+
+@pytest.mark.parametrize("command", [["run"], ["info"], ["tune"], ["info", "--urdf"], ["run", "urdf"]])
+def test_a_binary_file_where_a_text_file_is_read_is_named(setup, tmp_path, command):
+    """An HDF5 result file given as the config (or as --urdf, or as robot.urdf) was 'cannot read:
+    UnicodeDecodeError'; it is named as an HDF5 file, and another binary file as not UTF-8 text with the offset."""
+    tmp, cfg, out, good = setup
+    if command == ["run", "urdf"]:
+        raw = _raw()
+        raw["robot"]["urdf"] = str(out)
+        args = ["run", str(_config(tmp_path, raw, "u.yaml")), "-q", "-o", str(tmp_path / "x.h5")]
+    else:
+        args = [*command, str(out)]
+    text = one_line(runner.invoke(app, args), 2)
+    assert "is an HDF5 file (an ilcrun result or sweep file?), not a text file" in text, text
+    junk = tmp_path / "junk.yaml"
+    junk.write_bytes(b"a: 1\n\xff\xfe")
+    text = one_line(runner.invoke(app, ["run", str(junk)]), 2)
+    assert f"{junk}: is not UTF-8 text (byte 0xff at offset 5): a binary file?" in text, text

@@ -155,5 +155,17 @@ def read_text_file(path: str | Path, limit: int | None = None) -> str:
         raise ConfigError(f"{source}: the file has more than {limit} bytes; at most {limit} are read")
     try:
         return data.decode("utf-8")
-    except UnicodeDecodeError:
-        raise ConfigError(f"{source}: cannot read: UnicodeDecodeError") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{source}: {not_text(data, exc)}") from None
+
+
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+def not_text(data: bytes, exc: UnicodeDecodeError) -> str:
+    """Why bytes that do not decode as UTF-8 are no text file: an HDF5 file (an ilcrun result or sweep file, given
+    where a YAML or URDF text is read) or another binary file, with the first offending byte's offset."""
+    if data.startswith(HDF5_SIGNATURE):
+        return ("is an HDF5 file (an ilcrun result or sweep file?), not a text file; this takes a YAML config (or a "
+                "URDF where one is asked for)")
+    return f"is not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start}): a binary file?"

@@ -40,8 +40,13 @@ def arm_from_config(robot_cfg: Any, base_dir: Path) -> ArmModel:
             raise ModelError(
                 f"robot.urdf = '{robot_cfg.urdf}': {path} has {size} bytes; at most {MAX_URDF_BYTES} are read"
             )
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
+        data = path.read_bytes()
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        from ilcrun.config.safe_yaml import not_text
+
+        raise ModelError(f"robot.urdf = '{robot_cfg.urdf}': {path} {not_text(data, exc)}") from None
+    except OSError as exc:
         raise ModelError(f"robot.urdf = '{robot_cfg.urdf}': cannot read {path}: {exc.__class__.__name__}") from None
     return ArmModel(text, robot_cfg.actuated, robot_cfg.stiffness, robot_cfg.damping, robot_cfg.rest,
                     robot_cfg.gravity, robot_cfg.armature, source=str(robot_cfg.urdf))

@@ -15,8 +15,8 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 
 from ilcrun.errors import IlcrunError
+from ilcrun.reference.csv_text import SPACES, header_line, kind_hint
 from ilcrun.reference.csv_text import cells as csv_cells
-from ilcrun.reference.csv_text import header_line, kind_hint
 from ilcrun.reference.csv_text import number as csv_number
 
 
@@ -169,7 +169,7 @@ def read_csv(path: Path) -> tuple[list[str], np.ndarray]:
     split = text.splitlines()
     unended = len(split) if not text.endswith(("\n", "\r")) else 0   # the last line when no line end follows it
     for ln, raw in enumerate(split, 1):
-        s = raw.strip()
+        s = raw.strip(SPACES)
         if not s or s.startswith("#"):
             continue
         if ln == unended and header is not None:
@@ -196,7 +196,7 @@ def read_csv(path: Path) -> tuple[list[str], np.ndarray]:
             try:
                 vals.append(csv_number(c))
             except ValueError:
-                raise TrialError(f"{path}: line {ln}: column '{name}': '{c[:40]}' is not a number (ASCII digits, "
+                raise TrialError(f"{path}: line {ln}: column '{name}': {c[:40]!r} is not a number (ASCII digits, "
                                  "'.', an exponent)") from None
         rows.append(vals)
         lines.append(ln)

@@ -204,7 +204,8 @@ def _read_csv(data: bytes, where: str, p: int, r: int) -> tuple[np.ndarray, list
             raise ConfigError(f"{where}: data line {i - 1} has {len(cells)} values, the header {len(header)} columns")
         bad = next((c for c in cells if not csv_text.is_number(c)), None)
         if bad is not None:
-            raise ConfigError(f"{where}: data line {i - 1}: {bad.strip()!r} is not a number (ASCII digits, '.', an "
+            raise ConfigError(f"{where}: data line {i - 1}: {bad.strip(csv_text.SPACES)!r} is not a number (ASCII "
+                              "digits, '.', an "
                               "exponent)")
         rows.append([csv_text.number(c) for c in cells])
     arr = np.asarray(rows, dtype=float).reshape(len(rows), len(header))

@@ -1,8 +1,9 @@
 """The one CSV text format of ilcrun's files (references, measured trials, feedforwards): how a line splits into
 cells, what a number is, how a header is written, and which kind of file a header belongs to.
 
-* Lines split as RFC 4180 CSV (:mod:`csv`): a cell in double quotes may hold commas (a joint name ``"a,b"``); spaces
-  around cells are dropped; ``#`` lines and blank lines are comments.
+* Lines split as RFC 4180 CSV (:mod:`csv`): a cell in double quotes may hold commas (a joint name ``"a,b"``); ASCII
+  spaces and tabs around cells are dropped (a no-break or other Unicode space is part of the cell, so a number with
+  one is refused); ``#`` lines and blank lines are comments.
 * A number is plain ASCII decimal text: ``[+-]`` digits, an optional ``.`` and fraction, an optional exponent
   (``1.5e-3``), or ``nan`` / ``inf`` (refused later as not finite). Python's ``float`` also reads ``1_0`` as 10 and
   Arabic-Indic digits as numbers; those are refused here, the same way in every reader.
@@ -18,16 +19,19 @@ import re
 from typing import Sequence
 
 _NUMBER = re.compile(r"[+-]?(([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]+)?|nan|inf|infinity)", re.IGNORECASE)
+#: the spaces dropped around a cell: ASCII ones only (str.strip() also drops a no-break space U+00A0 and the other
+#: Unicode spaces, which then passed inside a number cell as if they were not there)
+SPACES = " \t\r\n\f\v"
 
 
 def is_number(cell: str) -> bool:
     """``cell`` (spaces around it allowed) is a number of the format (module docstring)."""
-    return _NUMBER.fullmatch(cell.strip()) is not None
+    return _NUMBER.fullmatch(cell.strip(SPACES)) is not None
 
 
 def number(cell: str) -> float:
     """The number in ``cell``; ``ValueError`` when it is not one of the format (``1_0``, ``١``, ``0x1``, ``1,0``)."""
-    s = cell.strip()
+    s = cell.strip(SPACES)
     if _NUMBER.fullmatch(s) is None:
         raise ValueError(f"{s[:40]!r} is not a number")
     return float(s)
@@ -39,7 +43,7 @@ def cells(line: str) -> list[str]:
         rows = list(csv.reader([line], skipinitialspace=True, strict=True))
     except csv.Error as exc:
         raise ValueError(f"not a CSV line ({exc})") from None
-    return [c.strip() for c in rows[0]] if rows else []
+    return [c.strip(SPACES) for c in rows[0]] if rows else []
 
 
 def header_line(names: Sequence[str]) -> str:
