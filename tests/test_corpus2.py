@@ -71,19 +71,54 @@ def _edit_cell(good, dst, row: int, col: str, text: str):
 
 
 # ------------------------------------------------------------------------------------------------ numerical failures
-def test_certifying_a_trial_with_huge_positions_is_a_one_line_verdict(setup, tmp_path):
+@pytest.mark.parametrize("value", ["1e10", "150", "-101"])
+def test_a_measured_trial_beyond_the_divergence_bound_is_refused(setup, tmp_path, value):
+    """A trial CSV whose q_elbow is 1e10 was learned from (the logged-u check's "noise effect" was 1e10 too, so it
+    said the logged u was the law's input) and certified as "not computable". A position beyond divergence.q_max
+    (100 rad) is where the simulation stops a trial as diverged: one line names the column, the joint, the sample
+    and the bound, and nothing is written."""
     tmp, cfg, out, good = setup
     bad = tmp_path / "huge.csv"
     lines = good.read_text().splitlines()
     k = lines[0].split(",").index("q_elbow")
-    bad.write_text("\n".join([lines[0]] + [",".join(c if i != k else "1e10" for i, c in enumerate(ln.split(",")))
-                                          for ln in lines[1:]]) + "\n")
+    bad.write_text("\n".join([lines[0]] + [",".join(c if i != k or j < 5 else value
+                                                     for i, c in enumerate(ln.split(",")))
+                                          for j, ln in enumerate(lines[1:])]) + "\n")
     r = runner.invoke(app, ["learn", str(cfg), str(bad), "--certify", "-o", str(tmp_path / "n.csv")])
-    assert "Traceback" not in r.output and r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
-    assert r.exit_code == 1, r.output
-    text = " ".join(r.output.split())
-    assert f"certificate about {bad}: not certified: the trial map about {bad} is not computable (" in text, text
-    assert (tmp_path / "n.csv").is_file()   # the update itself is written; the verdict is about learning
+    text = one_line(r, 2)
+    assert (f"{bad}: columns q_*: |q| = {abs(float(value)):g} of joint elbow at sample 5 (t = 0.05 s), beyond "
+            "divergence.q_max = 100: the trial diverged there (or the log is damaged)") in text, text
+    assert not (tmp_path / "n.csv").exists()
+
+
+@pytest.mark.parametrize("member,value", [("q", 1e10), ("q", np.nan), ("dq", np.inf), ("u", np.nan), ("y", np.nan),
+                                          ("dq", -5e4)])
+def test_a_stored_trial_with_impossible_states_is_a_damaged_file(setup, tmp_path, member, value):
+    """A run file whose last trial (not diverged) holds q = 1e10 or NaN from sample 20 on: learn, continue, codegen,
+    certify and export used it with exit 0 (certify printed LAPACK's "DLASCL parameter number 4" lines and blamed
+    the gains). Every reader of a stored trial refuses it in one line naming the member, the sample and why."""
+    import shutil
+
+    tmp, cfg, out, good = setup
+    bad = tmp_path / "bad.h5"
+    shutil.copy(out, bad)
+    with h5py.File(bad, "r+") as f:
+        last = sorted(f["iterations"])[-1]
+        ds = f["iterations"][last][member]
+        a = ds[()]
+        a[20:] = value
+        ds[...] = a
+    why = (f"/iterations/{last}/{member}: |value| {abs(value):g} at sample 20" if np.isfinite(value) else
+           f"/iterations/{last}/{member}: value {value!r} at sample 20 in a trial that did not diverge")
+    for args in (["learn", str(cfg), str(bad), "-o", str(tmp_path / "n.csv")],
+                 ["continue", str(bad), "-n", "1", "-o", str(tmp_path / "c.h5")],
+                 ["certify", str(bad)],
+                 ["codegen", str(bad), "-o", str(tmp_path / "cg")],
+                 ["export", str(bad), "-o", str(tmp_path / "e.csv")]):
+        r = runner.invoke(app, args)
+        text = one_line(r, 2)
+        assert f"{bad}: damaged result file: {why}" in text, (args, text)
+    assert not any((tmp_path / n).exists() for n in ("n.csv", "c.h5", "e.csv", "cg"))
 
 
 @pytest.mark.slow

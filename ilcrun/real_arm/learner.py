@@ -144,6 +144,17 @@ class Learner:
                 raise TrialError(f"{src}: {nm(key)}: shape {list(a.shape)}; needs ({N}, {cols}) (samples x "
                                  f"{'joints' if cols == n else 'actuated joints'})")
             check_finite(src, nm(key), a, t)
+        dv = exp.cfg.divergence
+        for key, bound, name in (("q", float(dv.q_max), "divergence.q_max"),
+                                 ("dq", float(dv.dq_max), "divergence.dq_max")):
+            a = np.asarray(getattr(trial, key), dtype=float)
+            over = np.argwhere(np.abs(a) > bound)
+            if over.size:
+                k, i = (int(x) for x in over[0])
+                raise TrialError(f"{src}: {nm(key)}: |{key}| = {abs(float(a[k, i])):.6g} of joint "
+                                 f"{exp.ctrl.joint_names[i]} at sample {k} (t = {float(t[k])!r} s), beyond {name} = "
+                                 f"{bound:g}: the trial diverged there (or the log is damaged); no update is learned "
+                                 "from it")
         if trial.y is not None:
             y = np.asarray(trial.y, dtype=float)
             if y.shape != (N, p, exp.r + 1):

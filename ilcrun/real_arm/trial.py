@@ -407,6 +407,11 @@ def read_run_trial(path: str | Path, trial: int | None = None, evaluation: bool 
                                    keys=("t", "q", "dq", "ddq", "u", "u_ff", "y", "noise"))
         except KeyError as exc:  # a member the layout check does not require (a dangling t link, ...)
             raise TrialError(f"{path}: /{where}: member {exc} missing; the file is damaged") from None
+        from ilcrun.results.readers import divergence_bounds, json_dataset, trial_state_problem
+
+        problem = trial_state_problem(ro.arrays, False, *divergence_bounds(json_dataset(f, "config_resolved")))
+        if problem is not None:
+            raise TrialError(f"{path}: damaged result file: /{where}/{problem}")
         model = f["model"] if "model" in f else {}
         joints = strings(model["joint_names"][()]) if "joint_names" in model else []
         actuated = strings(model["actuated"][()]) if "actuated" in model else []

@@ -176,6 +176,54 @@ def read_rollout_data(g: h5py.Group, j: int | None, keys: tuple[str, ...] | None
                        dist if isinstance(dist, list) else [])
 
 
+#: the stored signals of a trial that must be finite where the trial did not diverge
+STATE_KEYS = ("q", "dq", "u", "u_ff", "y")
+
+
+def trial_state_problem(arrays: dict, diverged: bool, q_max: float | None = None,
+                        dq_max: float | None = None) -> str | None:
+    """What makes a stored trial that did not diverge impossible, or None: a signal of :data:`STATE_KEYS` that is not
+    finite, or a joint position or velocity beyond the run's divergence bounds (``divergence.q_max``, ``dq_max``:
+    the simulation stops a trial there and marks it diverged). A diverged trial is not checked (NaN after the
+    divergence is what it stores)."""
+    if diverged:
+        return None
+    for key in STATE_KEYS:
+        a = arrays.get(key)
+        if a is None:
+            continue
+        a = np.asarray(a)
+        if not np.issubdtype(a.dtype, np.number):
+            return f"{key}: not numbers (dtype {a.dtype})"
+        bad = np.argwhere(~np.isfinite(a))
+        if bad.size:
+            k = int(bad[0][0])
+            return f"{key}: value {float(a[tuple(bad[0])])!r} at sample {k} in a trial that did not diverge"
+    for key, bound, name in (("q", q_max, "divergence.q_max"), ("dq", dq_max, "divergence.dq_max")):
+        a = arrays.get(key)
+        if a is None or bound is None or not np.isfinite(bound):
+            continue
+        a = np.asarray(a, dtype=float)
+        over = np.argwhere(np.abs(a) > bound)
+        if over.size:
+            k, i = (int(x) for x in over[0])
+            return (f"{key}: |value| {abs(float(a[k, i])):.6g} at sample {k} (joint {i}) beyond {name} = {bound:g} in "
+                    "a trial that did not diverge (the simulation stops a trial there)")
+    return None
+
+
+def divergence_bounds(config_resolved: dict) -> tuple[float | None, float | None]:
+    """(q_max, dq_max) of a stored validated config's ``divergence`` section (None where it is missing)."""
+    dv = config_resolved.get("divergence") if isinstance(config_resolved, dict) else None
+    if not isinstance(dv, dict):
+        return None, None
+    out = []
+    for key in ("q_max", "dq_max"):
+        v = dv.get(key)
+        out.append(float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None)
+    return out[0], out[1]
+
+
 def rollout_fields(g: h5py.Group, y_d: np.ndarray | None = None) -> dict[str, Any]:
     """The rollout group ``g`` (written by :func:`ilcrun.results.run_writer.write_rollout_group`) as the keyword
     arguments of the simulation's :class:`ilcrun.loop.rollout.Rollout`, bit for bit (resume, continue):
@@ -409,9 +457,9 @@ class RunFile(ResultFile):
         except (KeyError, OSError, ValueError, TypeError) as exc:
             why = " ".join(f"{exc.__class__.__name__}: {exc}".split())[:200]
             raise ResultFileError(f"{self.path}: damaged result file: {g.name}: cannot be read ({why})") from None
-        if not np.isfinite(ro["u_ff"]).all() and not ro["diverged"]:
-            raise ResultFileError(f"{self.path}: damaged result file: {g.name}/u_ff: not finite in a trial that did "
-                                  "not diverge")
+        problem = trial_state_problem(ro, bool(ro["diverged"]), *divergence_bounds(self.config_resolved))
+        if problem is not None:
+            raise ResultFileError(f"{self.path}: damaged result file: {g.name}/{problem}")
         return ro
 
     # ------------------------------------------------------------------ summary and analysis
