@@ -848,3 +848,32 @@ def test_a_binary_file_where_a_text_file_is_read_is_named(setup, tmp_path, comma
     junk.write_bytes(b"a: 1\n\xff\xfe")
     text = one_line(runner.invoke(app, ["run", str(junk)]), 2)
     assert f"{junk}: is not UTF-8 text (byte 0xff at offset 5): a binary file?" in text, text
+
+
+def test_a_run_whose_arrays_would_not_fit_is_refused_up_front(setup, tmp_path):
+    """20000 trials of the two-link arm at 2001 samples are 4e7 samples, under the 1e8 work bound: the run held 5.5
+    GB of arrays and wrote over 7 GB. The arrays a run keeps are bounded too (4 GB by default): `run` and
+    `continue` refuse in one line naming the estimate, before any trial; an explicit --max-work lifts it."""
+    from ilcrun.config import check_memory, rollout_bytes_per_sample
+    from ilcrun.errors import ConfigError
+
+    tmp, cfg, out, good = setup
+    raw = _raw(iterations=20000, horizon=20.0)
+    big = _config(tmp_path, raw, "big.yaml")
+    text = one_line(runner.invoke(app, ["run", str(big), "-q", "-o", str(tmp_path / "b.h5")]), 2)
+    need = 20000 * 2001 * rollout_bytes_per_sample(2, 1, 1) / 1e9
+    assert (f"(iterations + evaluation) x samples = 4e+07 simulated samples of 2 joints, 1 inputs, 1 outputs keep "
+            f"about {need:.3g} GB of arrays in memory") in text, text
+    assert "at most 4 GB by default" in text and "--max-work N" in text
+    assert not (tmp_path / "b.h5").exists() and not list(tmp_path.glob(".b.h5.*"))
+    raw = _raw(iterations=1, horizon=20.0)
+    raw["evaluation"] = False
+    one = tmp_path / "one.h5"
+    r = runner.invoke(app, ["run", str(_config(tmp_path, raw, "one.yaml")), "-q", "-o", str(one)])
+    assert r.exit_code == 0, r.output
+    text = one_line(runner.invoke(app, ["continue", str(one), "-n", "20000", "-o", str(tmp_path / "c.h5")]), 2)
+    assert "continue -n 20000: (stored + new iterations + evaluation) x samples = 1 + 20000 + 0 x 2001" in text, text
+    assert "GB of arrays in memory" in text and not (tmp_path / "c.h5").exists(), text
+    check_memory(4e7, 2, 1, 1, 1e9, "x", "y")   # the user sized the run: no memory bound
+    with pytest.raises(ConfigError):
+        check_memory(4e7, 2, 1, 1, None, "x", "y")

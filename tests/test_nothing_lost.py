@@ -445,6 +445,39 @@ def test_interrupted_sweep_with_nothing_finished_says_so(tmp_path, monkeypatch):
     assert not list(tmp_path.glob(".s.h5.*")) and not (tmp_path / "s.h5").exists()
 
 
+def test_an_interrupted_large_run_keeps_its_folder_without_assembling(tmp_path, monkeypatch):
+    """Interrupted, a run assembled an incomplete result file from all its pieces while further signals waited: for
+    a 20000-trial run that took minutes (a second SIGTERM was ignored for 35 s, then SIGKILL). Above
+    ABORT_ASSEMBLY_BYTES of pieces the run folder is what is kept: no file is assembled, the line names the folder,
+    and --resume finishes the run to the same result as an uninterrupted one."""
+    import ilcrun.results.run_writer as rw
+    from ilcrun.loop.closed_loop import ClosedLoop
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(rw, "ABORT_ASSEMBLY_BYTES", 0)
+    cfg = _write_short(tmp_path, iterations=4)
+    calls = {"n": 0}
+    real = ClosedLoop.trial
+
+    def interrupt_third(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(ClosedLoop, "trial", interrupt_third)
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5"])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 130 and "2 finished trials saved in .r.h5." in text and "continue with --resume" in text, \
+        r.output
+    assert not (tmp_path / "r.h5").exists() and not list(tmp_path.glob(".r.h5.*.tmp"))
+    monkeypatch.setattr(ClosedLoop, "trial", real)
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5", "--resume"])
+    assert r.exit_code == 0 and "2 of 4 trials already done" in " ".join(r.output.split()), r.output
+    assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "ref.h5"]).exit_code == 0
+    assert compare_files("ref.h5", "r.h5").identical and not list(tmp_path.glob(".r.h5.*"))
+
+
 def test_run_interrupted_then_resumed_replaces_its_own_incomplete_file(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     cfg = _write_short(tmp_path, iterations=4)

@@ -76,6 +76,10 @@ def run(
 
     try:
         exp = Experiment(loaded)
+        from ilcrun.config import check_memory
+
+        check_memory(run_work(cfg), exp.plant.n, exp.plant.m, exp.output.p, max_work, str(config),
+                     "(iterations + evaluation) x samples")
         out = loaded.output_file(output)  # -o: working directory; output_path: the config's folder
         writer = ResultWriter(out, force=force, protect=[protect_as(config, "config")], resume=resume)
         start = writer.resume_trials(exp.problem, exp.provenance, Rollout) if resume else []

@@ -30,12 +30,15 @@ _plugins_were = _os.environ.get("PYDANTIC_DISABLE_PLUGINS")
 _os.environ["PYDANTIC_DISABLE_PLUGINS"] = "__all__"
 
 from ilcrun.config.budget import (
+    MAX_RUN_BYTES,
     MAX_SINE_TERMS,
     MAX_STEPS,
     MAX_WORK,
     MIN_MOVE_SAMPLES,
     MIN_POINT_WORK,
+    check_memory,
     check_work,
+    rollout_bytes_per_sample,
     run_work,
 )
 from ilcrun.config.gains import controller_gains, gain_matrices, gain_matrix
@@ -100,6 +103,7 @@ __all__ = [
     "RobotConfig", "Rows", "SafetyConfig", "SimulationConfig", "Strict", "TermConfig", "Weight", "reference_member",
     # budget
     "MAX_SINE_TERMS", "MAX_STEPS", "MAX_WORK", "MIN_MOVE_SAMPLES", "MIN_POINT_WORK", "check_work", "run_work",
+    "MAX_RUN_BYTES", "check_memory", "rollout_bytes_per_sample",
     # messages
     "field_names", "format_validation_error",
     # overrides

@@ -42,6 +42,31 @@ MAX_WORK = 100_000_000
 MIN_POINT_WORK = 1_000
 
 
+#: default bound on the arrays a run keeps in memory (every rollout of the run, :func:`rollout_bytes_per_sample`):
+#: the sample bound alone let a 20000-trial run of the two-link arm (4e7 samples, under MAX_WORK) hold 5.5 GB and
+#: write over 7 GB; an explicit ``--max-work`` lifts it (the user has sized the run)
+MAX_RUN_BYTES = 4e9
+
+
+def rollout_bytes_per_sample(n: int, m: int, p: int) -> int:
+    """Bytes of one sample of a rollout as a run keeps and stores it (float64): q, q', q'' (3n); u, u_ff, u_fb, the
+    composite errors e, e_fb (5m); y and y_d with two derivatives (6p); D and D_plant (2 m^2); t (1)."""
+    return 8 * (3 * n + 5 * m + 6 * p + 2 * m * m + 1)
+
+
+def check_memory(work: float, n: int, m: int, p: int, max_work: float | None, source: str, what: str) -> None:
+    """One ConfigError line when ``work`` samples of rollouts of an arm with n joints, m inputs and p outputs keep
+    more than :data:`MAX_RUN_BYTES` of arrays (only with the default bound: ``max_work`` None)."""
+    if max_work is not None:
+        return
+    need = work * rollout_bytes_per_sample(n, m, p)
+    if need > MAX_RUN_BYTES:
+        raise ConfigError(f"{source}: {what} = {work:.3g} simulated samples of {n} joints, {m} inputs, {p} outputs "
+                          f"keep about {need / 1e9:.3g} GB of arrays in memory (and up to as much in the result "
+                          f"file); at most {MAX_RUN_BYTES / 1e9:g} GB by default: fewer iterations or a coarser dt, "
+                          "or give --max-work N to run it anyway")
+
+
 def run_work(cfg: _Sized) -> int:
     """Simulated samples of one run: (learning iterations + evaluation) x (horizon / dt + 1)."""
     return (cfg.iterations + int(cfg.evaluation)) * (cfg.n_steps + 1)

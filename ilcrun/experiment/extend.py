@@ -115,6 +115,11 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
     J = _check_source(path, n, max_work)
     with tempfile.TemporaryDirectory(prefix="ilcrun-continue-") as tmp:
         exp = stored_experiment(path, Path(tmp), {"iterations": J + int(n)})
+        from ilcrun.config.budget import check_memory, run_work
+
+        check_memory(run_work(exp.cfg), exp.plant.n, exp.plant.m, exp.output.p, max_work, f"{path}: continue -n {n}",
+                     f"(stored + new iterations + evaluation) x samples = {J} + {n} + {int(exp.cfg.evaluation)} x "
+                     f"{exp.cfg.n_steps + 1}")
         with RunFile(path) as run:  # the stored trials, bit for bit: the trial loop's start
             start = [Rollout(**run.rollout_fields(j, exp.y_d)) for j in range(J)]
         _check_grid(path, start, exp)

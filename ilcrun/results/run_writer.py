@@ -646,6 +646,11 @@ class ResultWriter:
                 self.f = None
             self.final_path = self.folder
             return self.final_path
+        if keep and _pieces_bytes(self.folder) > ABORT_ASSEMBLY_BYTES:
+            # an interrupted large run: assembling its incomplete file would take as long as its whole write (minutes,
+            # while further signals wait for the cleanup); the pieces in the run folder are what is kept (--resume)
+            self.final_path = self.folder
+            return self.final_path
         try:
             self._assemble("incomplete", reason)
         except Exception:  # e.g. no space left: the pieces in the run folder are what is kept
@@ -672,6 +677,19 @@ class ResultWriter:
             raise journal.PlacementRefused(journal.refused_message(self.path, self.tmp), self.tmp)
         self._cleanup()
         return self.path
+
+
+#: an interrupted run whose pieces hold more than this many bytes is not assembled into an incomplete result file:
+#: its run folder is what is kept (a 20000-trial run's incomplete file took minutes, and a second SIGTERM waited)
+ABORT_ASSEMBLY_BYTES = 256e6
+
+
+def _pieces_bytes(folder: Path) -> int:
+    """Bytes of the run folder's files (0 when it is gone)."""
+    try:
+        return sum(p.stat().st_size for p in folder.iterdir() if p.is_file())
+    except OSError:
+        return 0
 
 
 def _trial_pieces(folder: Path) -> list[Path]:
