@@ -877,3 +877,46 @@ def test_a_run_whose_arrays_would_not_fit_is_refused_up_front(setup, tmp_path):
     check_memory(4e7, 2, 1, 1, 1e9, "x", "y")   # the user sized the run: no memory bound
     with pytest.raises(ConfigError):
         check_memory(4e7, 2, 1, 1, None, "x", "y")
+
+
+@pytest.mark.parametrize("damage,why", [
+    ("garbage", "/config_resolved: is not valid JSON"),
+    ("list", "/config_resolved: holds JSON list, not an object"),
+    ("missing", "/config_resolved: missing"),
+])
+def test_continue_and_certify_of_a_file_without_a_readable_config_name_it(setup, tmp_path, damage, why):
+    """A missing or unreadable /config_resolved was reported as "/config_resolved iterations = None but /iterations
+    holds 3 trials" by continue and certify; now as the damaged member, as export, rerun and codegen say."""
+    import shutil
+
+    tmp, cfg, out, good = setup
+    bad = tmp_path / "bad.h5"
+    shutil.copy(out, bad)
+    with h5py.File(bad, "r+") as f:
+        del f["config_resolved"]
+        if damage != "missing":
+            f["config_resolved"] = "{not json" if damage == "garbage" else "[1, 2]"
+    for command, args in (("continue", ["continue", str(bad), "-n", "1", "-o", str(tmp_path / "c.h5")]),
+                          ("certify", ["certify", str(bad)])):
+        text = one_line(runner.invoke(app, args), 2)
+        assert f"{bad}: damaged result file: {why} ({command} rebuilds the experiment from the stored config)" \
+            in text, text
+
+
+def test_certify_of_a_file_with_an_absurd_grid_speaks_of_certify(setup, tmp_path):
+    """certify RESULT.h5 whose stored horizon is 1e9 s said "continue -n 1: ... --max-work N" (certify has no such
+    option, and nothing was continued); now the grid against the bound on one rollout's steps."""
+    import json
+    import shutil
+
+    tmp, cfg, out, good = setup
+    bad = tmp_path / "bad.h5"
+    shutil.copy(out, bad)
+    with h5py.File(bad, "r+") as f:
+        d = json.loads(f["config_resolved"][()])
+        d["horizon"] = 1e9
+        del f["config_resolved"]
+        f["config_resolved"] = json.dumps(d)
+    text = one_line(runner.invoke(app, ["certify", str(bad)]), 2)
+    assert f"{bad}: /config_resolved: horizon / dt = 1000000000.0 / 0.01 = 1e+11 steps; at most 1e+07" in text, text
+    assert "continue" not in text and "--max-work" not in text

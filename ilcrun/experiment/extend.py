@@ -53,8 +53,22 @@ def _check_source(path: Path, n: int, max_work: float | None = None, command: st
         status, message = run.status, run.message
         keys = run.trial_keys()
         resolved = run.config_resolved
+        text = run.config_resolved_text
         iterations = resolved.get("iterations")
         diverged = run.diverged_trials()
+    if not text:
+        raise ContinueError(f"{path}: damaged result file: /config_resolved: missing ({command} rebuilds the "
+                            "experiment from the stored config)")
+    if not resolved:
+        import json
+
+        try:
+            got = json.loads(text)
+            why = f"holds JSON {type(got).__name__}, not an object"
+        except ValueError:
+            why = "is not valid JSON"
+        raise ContinueError(f"{path}: damaged result file: /config_resolved: {why} ({command} rebuilds the "
+                            "experiment from the stored config)")
     if status == N.STATUS_DIVERGED or diverged:
         where = f" (trial {diverged[0]})" if diverged else ""
         what = "state to continue from" if command == "continue" else f"trial to {command} about"
@@ -72,19 +86,26 @@ def _check_source(path: Path, n: int, max_work: float | None = None, command: st
     if iterations != len(keys):
         raise ContinueError(f"{path}: /config_resolved iterations = {iterations!r} but /iterations holds "
                             f"{len(keys)} trials")
-    _check_work(path, n, resolved, max_work)
+    _check_work(path, n, resolved, max_work, command)
     return len(keys)
 
 
-def _check_work(path: Path, n: int, resolved: dict, max_work: float | None) -> None:
+def _check_work(path: Path, n: int, resolved: dict, max_work: float | None, command: str = "continue") -> None:
     """The work bound of `run` (:func:`ilcrun.config.budget.check_work`) on the rollouts continue simulates: the n
-    new trials and the evaluation rollout, each of horizon / dt + 1 samples."""
-    from ilcrun.config.budget import check_work
+    new trials and the evaluation rollout, each of horizon / dt + 1 samples. For ``certify`` (one trial rebuilt and
+    linearised, no --max-work): the grid of the stored config against the bound on the steps of one rollout."""
+    from ilcrun.config.budget import MAX_STEPS, check_work
 
     try:
         samples = int(round(float(resolved["horizon"]) / float(resolved["dt"]))) + 1
-    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+    except (KeyError, TypeError, ValueError, ZeroDivisionError, OverflowError):
         return  # an unreadable grid is reported where the stored experiment is built
+    if command != "continue":
+        if samples - 1 > MAX_STEPS:
+            raise ContinueError(f"{path}: /config_resolved: horizon / dt = {resolved['horizon']!r} / "
+                                f"{resolved['dt']!r} = {samples - 1:.3g} steps; at most {MAX_STEPS:.3g} (a damaged "
+                                "file? ilcrun run refuses such a grid)")
+        return
     ev = int(bool(resolved.get("evaluation", False)))
     check_work((n + ev) * samples, max_work, f"{path}: continue -n {n}",
                f"(new iterations + evaluation) x samples = {n + ev} x {samples}")
