@@ -189,6 +189,11 @@ def test_continue_onto_its_source_keeps_a_result_that_replaced_the_source_meanwh
     assert exc.value.kept.is_file() and exc.value.kept != src
     assert not theirs.exists() and src.is_file()      # theirs is in place, not replaced
     assert str(src) in str(exc.value)
+    # the line said "appeared while this result was being made ... or use --force" of a file that existed and was
+    # given with --force: it says the file was replaced after this run read it
+    assert (f"{src}: was replaced by another process after this run read it (another `ilcrun continue ... -o R.h5 "
+            f"--force`?); not replaced again: this result is kept in {exc.value.kept}") in str(exc.value)
+    assert "use --force" not in str(exc.value)
 
 
 @pytest.mark.process

@@ -674,6 +674,11 @@ class ResultWriter:
         self._assemble(result.status, result.message, result, saturation)
         if not self._place(allow_force=True):
             self._cleanup()
+            if self.replace_if is not None:  # continue onto the file it read: that file changed meanwhile
+                raise journal.PlacementRefused(
+                    f"{self.path}: was replaced by another process after this run read it (another `ilcrun continue "
+                    f"... -o {self.path.name} --force`?); not replaced again: this result is kept in {self.tmp} "
+                    "(rename it yourself, or continue the file now there)", self.tmp)
             raise journal.PlacementRefused(journal.refused_message(self.path, self.tmp), self.tmp)
         self._cleanup()
         return self.path
