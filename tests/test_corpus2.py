@@ -3,6 +3,8 @@ value and what is allowed (exit 2 for bad input, 1 for a verdict), or works; not
 
 from __future__ import annotations
 
+import re
+
 import h5py
 import numpy as np
 import pytest
@@ -395,6 +397,30 @@ def test_a_reference_file_longer_than_the_horizon_is_named(tmp_path, last):
     else:
         assert f"note: reference.path = 'ref.csv': {note}" in " ".join(r.output.split()), r.output
         assert note in " ".join(info.output.replace("│", " ").split()), info.output
+
+
+def test_compute_input_refuses_absurd_accelerations_two_of_them_and_masked_states():
+    """ddy_prev = 1e308 gave u = -2e306 N m for the motors; ddy_prev and ddq_prev together were accepted (one was
+    used, silently); a masked q passed (numpy uses the masked entry's data). Each is one ValueError line."""
+    from ilcrun.config import config_from_dict
+    from ilcrun.experiment.experiment import Experiment
+    from ilcrun.real_arm import Learner
+
+    exp = Experiment(config_from_dict(_raw(**{"controller.feedback.loop": "previous_step"})))
+    learner = Learner(exp)
+    ctrl = learner.controller(learner.initial_feedforward())
+    q, v = np.asarray(exp.q0, dtype=float), np.zeros(exp.ctrl.n)
+    ctrl.compute_input(0.0, q, v)
+    bound = exp.cfg.divergence.dq_max / exp.dt
+    for kw, what in (({"ddy_prev": [1e308]}, f"ddy_prev = [1e+308] is beyond divergence.dq_max / dt = {bound:g}"),
+                     ({"ddq_prev": [0.0, 2 * bound]}, "ddq_prev = [0.0, 2000000.0] is beyond divergence.dq_max / dt"),
+                     ({"ddy_prev": [0.0], "ddq_prev": [0.0, 0.0]}, "ddy_prev and ddq_prev both given")):
+        with pytest.raises(ValueError, match=re.escape(what)) as exc:
+            ctrl.compute_input(0.01, q, v, **kw)
+        assert "\n" not in str(exc.value)
+    with pytest.raises(ValueError, match="got a masked array with 1 masked entries"):
+        ctrl.compute_input(0.01, np.ma.masked_array(q, mask=[True, False]), v, ddy_prev=[0.0])
+    assert np.isfinite(ctrl.compute_input(0.01, np.ma.masked_array(q, mask=[False, False]), v, ddy_prev=[1.0])).all()
 
 
 # ---------------------------------------------------------------------------------------------- the real-arm controller

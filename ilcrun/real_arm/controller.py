@@ -15,7 +15,11 @@ from ilcrun.real_arm.trial import TrialError
 # ------------------------------------------------------------------------------------------------ the controller
 def _real_vector(name: str, x, size: int, what: str) -> np.ndarray:
     """``x`` as ``size`` finite real numbers (float64), else one ValueError line naming the argument (a complex,
-    boolean, text or None value, a scalar or another length, NaN or infinity are refused, not converted)."""
+    boolean, text or None value, a scalar or another length, NaN or infinity are refused, not converted; so is a
+    masked array with a masked entry, whose data numpy would use as if it were a value)."""
+    if np.ma.isMaskedArray(x) and np.ma.getmaskarray(x).any():
+        raise ValueError(f"compute_input: {name} must be {size} finite real numbers ({what}), got a masked array with "
+                         f"{int(np.ma.getmaskarray(x).sum())} masked entries")
     a = np.asarray(x)
     if a.dtype.kind not in "iuf" or a.ndim > 1 or a.size != size or not np.isfinite(a).all():
         shown = a.tolist() if a.dtype.kind != "O" or a.ndim else repr(x)
@@ -104,14 +108,27 @@ class FeedbackController:
             raise ValueError(f"compute_input: the state q = {qv.tolist()}, dq = {dqv.tolist()} is beyond "
                              f"divergence.q_max = {div.q_max:g} rad or dq_max = {div.dq_max:g} rad/s, where a "
                              "simulated trial counts as diverged: no input is computed for it")
+        if ddy_prev is not None and ddq_prev is not None:
+            raise ValueError("compute_input: ddy_prev and ddq_prev both given; pass one of them (the output's y'' or "
+                             "the joints' q'' at the previous sample)")
+        # an acceleration that changes a velocity by more than divergence.dq_max within one step is no measurement
+        acc_max = float(div.dq_max) / self.dt
         if self.needs_ddy:
             if ddy_prev is not None:
                 y2 = _real_vector("ddy_prev", ddy_prev, self.p, "the output's y'' at the previous sample")
+                if checked and np.abs(y2).max() > acc_max:
+                    raise ValueError(f"compute_input: ddy_prev = {y2.tolist()} is beyond divergence.dq_max / dt = "
+                                     f"{acc_max:g} (a velocity change above dq_max within one step): not a measured "
+                                     "y''")
                 self._y2 = y2
             elif ddq_prev is not None:
                 if self._prev is None:
                     raise ValueError("ddq_prev given at the first call after reset(): there is no previous sample")
                 a = _real_vector("ddq_prev", ddq_prev, n, "the joints' q'' at the previous sample")
+                if checked and np.abs(a).max() > acc_max:
+                    raise ValueError(f"compute_input: ddq_prev = {a.tolist()} is beyond divergence.dq_max / dt = "
+                                     f"{acc_max:g} rad/s^2 (a velocity change above dq_max within one step): not a "
+                                     "measured q''")
                 J, Jdv = self._prev
                 y2 = J @ a
                 self._y2 = y2 if Jdv is None else y2 + Jdv
