@@ -423,6 +423,27 @@ def test_compute_input_refuses_absurd_accelerations_two_of_them_and_masked_state
     assert np.isfinite(ctrl.compute_input(0.01, np.ma.masked_array(q, mask=[False, False]), v, ddy_prev=[1.0])).all()
 
 
+@pytest.mark.parametrize("case,pattern", [
+    ("no header", "no header line: the first line '0,0' holds numbers; a reference CSV starts with a line naming"),
+    ("trailing comma", "header ['t', 'y', '']: an empty column name (a trailing comma?)"),
+])
+def test_a_reference_csv_without_a_header_or_with_a_trailing_comma_is_named(tmp_path, case, pattern):
+    """A header-less file was "header ['0.0', '0.0']: a column name appears twice", a trailing comma on every line
+    "data line 1: '' is not a number": each now says what is wrong with the header."""
+    t = np.linspace(0, 2, 101)
+    y = 0.1 * np.sin(np.pi * t / 2) ** 2
+    rows = [f"{a!r},{b!r}" for a, b in zip(t, y)]
+    if case == "no header":
+        text = "0,0\n" + "\n".join(rows[1:]) + "\n"
+    else:
+        text = "t,y,\n" + "\n".join(r + "," for r in rows) + "\n"
+    (tmp_path / "ref.csv").write_text(text)
+    raw = _ref_raw(tmp_path)
+    out = one_line(runner.invoke(app, ["run", str(_config(tmp_path, raw, "r.yaml")), "-q", "-o",
+                                       str(tmp_path / "x.h5")]), 2)
+    assert pattern in out, out
+
+
 # ---------------------------------------------------------------------------------------------- the real-arm controller
 def test_compute_input_refuses_non_finite_and_wrongly_sized_inputs():
     """NaN in ddy_prev or ddq_prev returned NaN inputs; q of n+1 and dq of n-1 numbers passed the joint size check."""

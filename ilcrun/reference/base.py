@@ -192,6 +192,12 @@ def _read_csv(data: bytes, where: str, p: int, r: int) -> tuple[np.ndarray, list
         header = csv_text.cells(lines[0])
     except ValueError as exc:
         raise ConfigError(f"{where}: header line: {exc}") from None
+    if header and all(csv_text.is_number(c) for c in header):
+        raise ConfigError(f"{where}: no header line: the first line {lines[0].strip()[:60]!r} holds numbers; a "
+                          f"reference CSV starts with a line naming its columns (t, y or y0 .. y{p - 1}, optional dy, "
+                          "ddy)")
+    if any(not c for c in header):
+        raise ConfigError(f"{where}: header {header}: an empty column name (a trailing comma?)")
     if len(set(header)) != len(header):
         raise ConfigError(f"{where}: header {header}: a column name appears twice")
     rows = []
