@@ -972,3 +972,40 @@ def test_certify_of_a_file_with_an_absurd_grid_speaks_of_certify(setup, tmp_path
     text = one_line(runner.invoke(app, ["certify", str(bad)]), 2)
     assert f"{bad}: /config_resolved: horizon / dt = 1000000000.0 / 0.01 = 1e+11 steps; at most 1e+07" in text, text
     assert "continue" not in text and "--max-work" not in text
+
+
+def _prismatic_pair(tmp_path):
+    """Two prismatic joints in series along y (gravity along z), the first actuated, the output y = q1 + q2: the
+    input reaches y only through the spring, D = J M^-1 S = [1 1] M^-1 [1 0]^T = 0 at every state."""
+    parts = ['<?xml version="1.0"?>', '<robot name="pair">', '<link name="base"/>']
+    for i in range(2):
+        parts.append(f'<link name="l{i}"><inertial><origin xyz="0 0 -0.05"/><mass value="0.55"/><inertia ixx="0.01" '
+                     'iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial></link>')
+        parts.append(f'<joint name="j{i}" type="prismatic"><parent link="{"base" if i == 0 else "l0"}"/><child '
+                     f'link="l{i}"/><origin xyz="0 0 -0.1"/><axis xyz="0 1 0"/><limit lower="-10" upper="10" '
+                     'effort="100" velocity="100"/></joint>')
+    (tmp_path / "pair.urdf").write_text("\n".join(parts + ["</robot>"]) + "\n")
+    raw = _raw()
+    raw["robot"].update(urdf=str(tmp_path / "pair.urdf"), actuated=["j0"])
+    raw["robot"].pop("effort_limits", None)
+    return raw
+
+
+@pytest.mark.parametrize("gain_rule", ["kappa", "paper"])
+def test_an_output_the_input_does_not_reach_is_a_verdict_naming_assumption_1(tmp_path, gain_rule):
+    """D(x) = 0 at every state (prismatic pair, output their sum): certify and run with the kappa rule said "the
+    experiment cannot be built, its linear algebra fails ... numbers too extreme" (exit 2) and info raised no
+    problem. Now certify and run end on the verdict (exit 1) naming Assumption 1 and D(x0)'s singular values, and
+    info lists it as a problem (exit 0)."""
+    raw = _prismatic_pair(tmp_path)
+    raw["controller"]["gain_rule"] = gain_rule
+    cfg = _config(tmp_path, raw, "pair.yaml")
+    want = "Assumption 1 fails at the start: D(x0) = J M^-1 S at q0 = [0.0, 0.0] is singular (singular values 0)"
+    r = runner.invoke(app, ["certify", str(cfg)])
+    assert r.exit_code == 1 and want in " ".join(r.output.split()), r.output
+    assert "too extreme" not in r.output and "Traceback" not in r.output
+    r = runner.invoke(app, ["info", str(cfg)])
+    assert r.exit_code == 0 and f"problem: {want}" in " ".join(r.output.split()), r.output
+    if gain_rule == "kappa":
+        r = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(tmp_path / "x.h5")])
+        assert r.exit_code == 1 and want in " ".join(r.output.split()), r.output

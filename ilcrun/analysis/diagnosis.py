@@ -288,6 +288,35 @@ def _runs(at: np.ndarray, flag: np.ndarray, what: str) -> str:
     return f"{what} for t in " + ", ".join(spans[:3]) + (" ..." if len(spans) > 3 else "") + " s"
 
 
+#: D(x0) counts as singular when its smallest singular value is below this fraction of ||J|| ||M^-1|| ||S||
+SINGULAR_D = 1e-12
+
+
+def singular_start_D(problem: ILCProblem) -> str | None:
+    """Why D(x0) = J M^-1 S of the controller's model at x0 = (q0, 0) is singular, or None (a square D only): its
+    singular values, the smallest below :data:`SINGULAR_D` of ||J|| ||M^-1|| ||S|| (an output the input does not
+    reach at the relative degree, e.g. the sum of two prismatic joints in series with only the first actuated,
+    where D = 0 at every state)."""
+    arm, out = problem.ctrl, problem.output
+    if out.p != arm.m:
+        return None
+    q0 = np.asarray(problem.q0, dtype=float)
+    _y, J, _ = out.evaluate(arm, q0, np.zeros(arm.n))
+    J = np.asarray(J, dtype=float)
+    try:
+        Minv = np.linalg.inv(arm.mass_matrix(q0))
+    except np.linalg.LinAlgError:
+        return f"M(q0) is singular at q0 = {q0.tolist()}"
+    D = J @ Minv @ arm.S
+    sv = np.linalg.svd(D, compute_uv=False)
+    scale = float(np.linalg.norm(J, 2) * np.linalg.norm(Minv, 2) * np.linalg.norm(arm.S, 2)) or 1.0
+    if np.isfinite(sv).all() and sv.min() > SINGULAR_D * scale:
+        return None
+    return (f"D(x0) = J M^-1 S at q0 = {q0.tolist()} is singular (singular values "
+            f"{', '.join(f'{v:.3g}' for v in sv)}): the input does not reach y'' there (the output's relative degree "
+            f"is above {problem.r} at x0)")
+
+
 def _yw(y) -> str:
     return f"y = {vec(y)}"
 
@@ -376,6 +405,19 @@ def _words(d: Diagnosis, problem: ILCProblem, kappa: float) -> None:
         F.append(f"the static input along the path reaches {vec(d.u_path_max)} N m, above the input limit "
                  f"{vec(d.u_lim)} N m (at {_yw(d.y[kb])}, t = {d.at[kb]:.3g} s): the motion cannot be followed "
                  "slowly; raise the limit or choose " + (reach_of(kb) or "another reference"))
+    start = singular_start_D(problem)
+    if start and d.uses_D_inverse:
+        fb = d.configured == "paper"
+        needs = " and ".join((["the feedback gain (6)"] if fb else [])
+                             + (["the feedforward gain (6)"] if problem.law.feedforward
+                                and problem.law.ff_rule == "paper" else []))
+        msg = (f"Assumption 1 fails at the start: {start}; {needs} divide{'s' if ' and ' not in needs else ''} by "
+               "D(x): use controller.feedback.kind pd or state with an optimisation rule (controller.feedforward."
+               "rule norm_optimal or gradient), or an output the actuated joints move directly")
+        F.append(msg)
+        d.blocking.append(msg)
+    elif start:
+        L.append(f"{start}: not fatal for this law (it needs no D^-1)")
     if len(d.crossings):
         c = d.crossings[0]
         kb = int(np.searchsorted(d.at, c[0]))

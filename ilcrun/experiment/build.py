@@ -333,11 +333,30 @@ def _build(loaded: LoadedConfig) -> Built:
     check_envelope_start(problem.envelope, q0, cfg.safety.q_max is not None)
     table = None
     if cfg.controller.gain_rule == "kappa" and cfg.controller.feedback.enabled:  # no feedback: nothing to choose
+        check_decoupling_at_start(problem, cfg)
         ks = cfg.controller.kappa_search
         scale, _, table = kappa_rule(problem, ks.scale_min, ks.scale_max, ks.num)
         problem = problem.with_law(problem.law.with_feedback_scale(scale))
     problem = replace(problem, disturbances=disturbance_schedule(cfg, plant, dt))
     return Built(problem, rule, table)
+
+
+def check_decoupling_at_start(problem: ILCProblem, cfg: Any) -> None:
+    """Assumption 1 at the start, before the kappa rule linearises the paper's feedback (which divides by D(x)): a
+    singular D(x0) (:func:`ilcrun.analysis.diagnosis.singular_start_D`) is a verdict, exit 1, naming the cause,
+    instead of the kappa rule's linear algebra failing on D^-1 ("numbers too extreme", exit 2)."""
+    from ilcrun.analysis.diagnosis import singular_start_D
+    from ilcrun.errors import VerdictError
+
+    if not (cfg.controller.feedback.enabled and problem.law.fb_kind == "paper"):
+        return
+    why = singular_start_D(problem)
+    if why:
+        raise VerdictError(f"Assumption 1 fails at the start: {why}, and the paper's feedback (controller.feedback, "
+                           "kind paper, whose scale the kappa rule chooses) divides by D(x); use "
+                           "controller.feedback.kind pd or state with an optimisation rule (controller.feedforward."
+                           "rule norm_optimal or gradient), which do not, or an output the actuated joints move "
+                           "directly", problem=problem)
 
 
 def build_problem(loaded: LoadedConfig) -> ILCProblem:
