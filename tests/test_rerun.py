@@ -318,3 +318,27 @@ def test_the_environment_is_not_compared_and_versions_are_its_own_under_a_tolera
     assert environment_change({"numpy": "1", "os": "A"}, {"numpy": "2", "os": "A"}) == \
         "environment differs: numpy 1 -> 2"
     assert environment_change({"numpy": "1"}, {"numpy": "1"}) == ""
+
+
+def test_the_comparison_counts_what_it_calls_different(tmp_path, exp_file):
+    """NaN put into a stored q was "3002 of 4002 values differ (max |diff| 0)" (the max over the finite samples,
+    which agree); a trial deleted from the original was "DIFFERENT: 0 of 123 datasets/attributes differ ... in 1 of
+    11 groups". Each line now counts and names what differs."""
+    orig = exp_file
+    nan = tmp_path / "nan.h5"
+    shutil.copy(orig, nan)
+    with h5py.File(nan, "r+") as f:
+        a = f["iterations/0001/q"][()]
+        a[10:] = np.nan
+        f["iterations/0001/q"][...] = a
+    text = " ".join(compare_files(orig, nan).lines())
+    k = int(np.isfinite(h5py.File(orig, "r")["iterations/0001/q"][()][10:]).sum())
+    assert f"q: {k} of " in text and f"values differ, {k} finite in one file and not in the other" in text, text
+    assert "max |diff| 0" not in text
+    fewer = tmp_path / "fewer.h5"
+    shutil.copy(orig, fewer)
+    with h5py.File(fewer, "r+") as f:
+        last = sorted(f["iterations"])[-1]
+        del f["iterations"][last]
+    verdict = compare_files(fewer, orig).lines()[-1]
+    assert verdict.startswith("DIFFERENT: ") and not verdict.startswith("DIFFERENT: 0 of"), verdict

@@ -113,7 +113,9 @@ class Comparison:
 
     @property
     def n_differ(self) -> int:
-        return sum(len(d.differ) + len(d.missing) for d in self.mismatches)
+        """Datasets/attributes that differ, are missing in the rerun or (original finished) only in the rerun."""
+        return sum(len(d.differ) + len(d.missing) + (0 if self.tolerate_extra else len(d.extra))
+                   for d in self.mismatches)
 
     def lines(self) -> list[str]:
         """One line per group with a difference (or extra content), then the verdict."""
@@ -138,8 +140,9 @@ class Comparison:
                 how = f" ({self.environment})"
             else:
                 how = ""
-            out.append(f"DIFFERENT: {self.n_differ} of {self.datasets} datasets/attributes differ{how}, "
-                       f"in {len(self.mismatches)} of {self.groups} groups ({self.original} vs {self.rerun})")
+            out.append(f"DIFFERENT: {self.n_differ} of {self.datasets} datasets/attributes differ or are on one side "
+                       f"only{how}, in {len(self.mismatches)} of {self.groups} groups ({self.original} vs "
+                       f"{self.rerun})")
         return out
 
     @property
@@ -177,12 +180,18 @@ def _same(a, b, rtol: float = 0.0) -> tuple[bool, str]:
     why = "values differ"
     if a.dtype.kind in "fc" and a.size:
         fa, fb = np.isfinite(a), np.isfinite(b)
-        n = int(np.count_nonzero(~((a == b) | (~fa & ~fb))))
+        differ = ~((a == b) | (~fa & ~fb))
+        n = int(np.count_nonzero(differ))
         both = fa & fb
-        dmax = float(np.max(np.abs(a[both] - b[both]))) if both.any() else float("nan")
-        why = f"{n} of {a.size} values differ (max |diff| {dmax:.3g})"
+        finite_differ = differ & both
+        if finite_differ.any():
+            dmax = float(np.max(np.abs(a[finite_differ] - b[finite_differ])))
+            why = f"{n} of {a.size} values differ (max |diff| {dmax:.3g} where both are finite)"
+        else:
+            why = f"{n} of {a.size} values differ"
         if not np.array_equal(fa, fb):
-            why += ", non-finite samples differ"
+            k = int(np.count_nonzero(fa != fb))
+            why += f", {k} finite in one file and not in the other"
         elif rtol > 0:
             nonfinite_same = bool(np.all((a == b)[~both])) if (~both).any() else True
             scale = np.maximum(1.0, np.maximum(np.abs(a[both]), np.abs(b[both])))
