@@ -342,3 +342,18 @@ def test_the_comparison_counts_what_it_calls_different(tmp_path, exp_file):
         del f["iterations"][last]
     verdict = compare_files(fewer, orig).lines()[-1]
     assert verdict.startswith("DIFFERENT: ") and not verdict.startswith("DIFFERENT: 0 of"), verdict
+
+
+def test_a_damaged_stored_urdf_is_named_as_the_files_member(tmp_path, exp_file):
+    """rerun, codegen, continue and certify of a file whose /model/urdf is not XML named the temporary copy
+    (robot.urdf = '/tmp/ilcrun-rerun-.../two_link.urdf'); they name the file's member /model/urdf."""
+    with h5py.File(exp_file, "r+") as f:
+        del f["model/urdf"]
+        f["model/urdf"] = "<robot><<<"
+    for args in (["rerun", str(exp_file), "-o", str(tmp_path / "r.h5")], ["certify", str(exp_file)],
+                 ["continue", str(exp_file), "-n", "1", "-o", str(tmp_path / "c.h5")],
+                 ["codegen", str(exp_file), "-o", str(tmp_path / "cg")]):
+        r = runner.invoke(app, args)
+        text = " ".join(r.output.split())
+        assert r.exit_code == 2 and f"{exp_file}:/model/urdf" in text and "does not parse as a URDF" in text, (args, text)
+        assert "ilcrun-" not in text, text

@@ -544,7 +544,16 @@ def stored_experiment(path: str | Path, tmpdir: Path, changes: dict | None = Non
         cfg.simulation.backend = urdf_source["backend"]
     lc = _StoredConfig(cfg, tmpdir / f"{name}.yaml", text, raw, source=f"{path}:/config_resolved",
                        urdf_spec=urdf_spec, backend_requested=requested, reference_path=ref_path, drop=added)
-    exp = Experiment(lc)
+    try:
+        exp = Experiment(lc)
+    except IlcrunError as exc:  # the stored URDF is written to a temporary file: name the member it came from
+        msg = str(exc.args[0]) if exc.args else str(exc)
+        if str(urdf_file) in msg:
+            msg = msg.replace(f"robot.urdf = '{urdf_file}'", f"/model/urdf (robot.urdf = '{urdf_spec}')")
+            msg = msg.replace(str(urdf_file), f"{path}:/model/urdf")
+            msg = msg.replace(f"{path}:/config_resolved: /model/urdf", f"{path}:/model/urdf")
+            exc.args = (msg,) + tuple(exc.args[1:])
+        raise
     src = getattr(getattr(exp, "reference", None), "source", None)
     if ref_path is not None and src is not None:  # read from the stored bytes; /reference/source@path the original's
         src["path"] = ref_path
