@@ -1009,3 +1009,14 @@ def test_an_output_the_input_does_not_reach_is_a_verdict_naming_assumption_1(tmp
     if gain_rule == "kappa":
         r = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(tmp_path / "x.h5")])
         assert r.exit_code == 1 and want in " ".join(r.output.split()), r.output
+
+
+@pytest.mark.parametrize("value,want", [("[1e-3]", "needs exactly 3 values, 1 given"),
+                                        ("[1e-3, 1e-3, 1e-3, 1e-3]", "needs exactly 3 values, 4 given")])
+def test_a_list_of_the_wrong_length_says_what_its_items_are(tmp_path, value, want):
+    """--set noise.std=[1e200] was pydantic's "List should have at least 3 items after validation, not 1": the line
+    says how many values the field takes and what they are (its schema description)."""
+    cfg = _config(tmp_path, _raw(), "n.yaml")
+    text = one_line(runner.invoke(app, ["run", str(cfg), "--set", f"noise.std={value}"]), 2)
+    assert f"noise.std = " in text and want in text and "Standard deviations for [y, y', y'']" in text, text
+    assert "List should have" not in text

@@ -46,6 +46,22 @@ def field_names(model: type[BaseModel], loc: tuple, reference: type | None = Non
     return []
 
 
+def field_info(model: type[BaseModel], loc: tuple, reference: type | None = None) -> Any:
+    """The schema's FieldInfo of the field at ``loc`` (None when the path leaves the models)."""
+    cur: Any = model
+    for i, part in enumerate(loc):
+        if isinstance(part, int):
+            continue
+        if not (isinstance(cur, type) and issubclass(cur, BaseModel)) or part not in cur.model_fields:
+            return None
+        info = cur.model_fields[part]
+        if i == len(loc) - 1:
+            return info
+        cur = (reference if (cur is ExperimentConfig and part == "reference" and reference is not None)
+               else _unwrap_model(info.annotation))
+    return None
+
+
 def _unwrap_model(ann: Any) -> Any:
     if isinstance(ann, type) and issubclass(ann, BaseModel):
         return ann
@@ -105,6 +121,18 @@ def format_validation_error(err: ValidationError, source: str, model: type[BaseM
         return f"{source}: {path}: required field is missing"
     if e["type"] == "bool_type":  # StrictBool: a quoted 'yes' or 'no' is a string, not a boolean
         msg = "must be true or false (a YAML boolean, unquoted)"
+    if e["type"] in ("too_short", "too_long"):  # pydantic's "List should have at least 3 items after validation"
+        ctx = e.get("ctx") or {}
+        lo, hi, got = ctx.get("min_length"), ctx.get("max_length"), ctx.get("actual_length")
+        info = field_info(model, loc, reference_member(err))
+        for m in (info.metadata if info is not None else ()):
+            lo = lo if lo is not None else getattr(m, "min_length", None)
+            hi = hi if hi is not None else getattr(m, "max_length", None)
+        want = (f"exactly {lo}" if lo is not None and lo == hi else f"at least {lo}" if e["type"] == "too_short"
+                and lo is not None else f"at most {hi}" if hi is not None else "another number of")
+        desc = (info.description or "") if info is not None else ""
+        msg = f"needs {want} values, {got if got is not None else 'another number'} given" + (
+            f" ({desc.rstrip('.')})" if desc else "")
     more = f" (+{len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
     if loc:
         return f"{source}: {path} = {_fmt_value(e.get('input'))}: {msg}{more}"
