@@ -1020,3 +1020,42 @@ def test_a_list_of_the_wrong_length_says_what_its_items_are(tmp_path, value, wan
     text = one_line(runner.invoke(app, ["run", str(cfg), "--set", f"noise.std={value}"]), 2)
     assert f"noise.std = " in text and want in text and "Standard deviations for [y, y', y'']" in text, text
     assert "List should have" not in text
+
+
+def _chain(tmp_path, name, joint_type="revolute", cycle=False):
+    parts = ['<?xml version="1.0"?>', '<robot name="c">', '<link name="base"/>']
+    for i in range(2):
+        parts.append(f'<link name="l{i}"><inertial><origin xyz="0 0 -0.05"/><mass value="0.5"/><inertia ixx="0.01" '
+                     'iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial></link>')
+        jt = joint_type if i == 0 else "revolute"
+        parts.append(f'<joint name="j{i}" type="{jt}"><parent link="{"base" if i == 0 else "l0"}"/><child '
+                     f'link="l{i}"/><origin xyz="0 0 -0.1"/><axis xyz="0 1 0"/><limit lower="-3" upper="3" '
+                     'effort="10" velocity="10"/></joint>')
+    if cycle:  # a second parent for l0
+        parts.append('<joint name="jx" type="revolute"><parent link="l1"/><child link="l0"/><axis xyz="0 1 0"/>'
+                     '<limit lower="-3" upper="3" effort="10" velocity="10"/></joint>')
+    (tmp_path / name).write_text("\n".join(parts + ["</robot>"]) + "\n")
+    raw = _raw()
+    raw["robot"].update(urdf=str(tmp_path / name), actuated=["j0"])
+    return _config(tmp_path, raw, name.replace(".urdf", ".yaml"))
+
+
+@pytest.mark.parametrize("joint_type,pattern", [
+    ("floating", "is JointModelFreeFlyer with nq=7, nv=6; only 1-dof joints are supported (a floating or planar"),
+    ("planar", "is JointModelPlanar with nq=4, nv=3; only 1-dof joints are supported (a floating or planar"),
+    ("continuous", "nq=2, nv=1; only 1-dof joints are supported (use 'revolute' with wide limits instead of "
+                   "'continuous')"),
+])
+def test_a_joint_of_more_than_one_dof_gets_the_hint_of_its_kind(tmp_path, joint_type, pattern):
+    """A floating or planar joint got the hint about 'continuous' joints."""
+    cfg = _chain(tmp_path, f"{joint_type}.urdf", joint_type)
+    text = one_line(runner.invoke(app, ["info", str(cfg)]), 2)
+    assert pattern in text, text
+
+
+def test_a_link_with_two_parent_joints_is_named(tmp_path):
+    """A closed chain (a link the child of two joints) was Pinocchio's "Model does not have any body named l0"."""
+    cfg = _chain(tmp_path, "cycle.urdf", cycle=True)
+    for args in (["info", str(cfg)], ["info", "--urdf", str(tmp_path / "cycle.urdf")]):
+        text = one_line(runner.invoke(app, args), 2)
+        assert "link 'l0' is the child of joints 'j0' and 'jx': a URDF is a tree" in text, text

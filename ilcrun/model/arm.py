@@ -189,10 +189,19 @@ def check_urdf(urdf_text: str, source: str) -> None:
                          f"joints and {MAX_URDF_LINKS} links are modelled (the dynamics and analysis grow faster than "
                          "linearly with the joint count)")
     moved: dict[str, str] = {}  # child link -> the movable joint that carries it
+    parent_joint: dict[str, str] = {}  # child link -> the joint (any type) whose child it is
     for i in top:
         tag, attrs, line, _ = el[i]
         if tag != "joint":
             continue
+        for k in kids.get(i, []):
+            if el[k][0] == "child" and "link" in el[k][1]:
+                child, name = el[k][1]["link"], attrs.get("name", "?")
+                if child in parent_joint:
+                    raise ModelError(f"{where}: line {line}: link '{child}' is the child of joints "
+                                     f"'{parent_joint[child]}' and '{name}': a URDF is a tree (one parent joint per "
+                                     "link), a closed kinematic chain cannot be modelled")
+                parent_joint[child] = name
         mimic = [k for k in kids.get(i, []) if el[k][0] == "mimic"]
         if mimic:
             raise ModelError(f"{where}: line {el[mimic[0]][2]}: joint '{attrs.get('name', '?')}' has <mimic>: coupled "
@@ -329,10 +338,13 @@ class ArmModel:
         for jid in range(1, model.njoints):
             j = model.joints[jid]
             if j.nq != 1 or j.nv != 1:
+                short = j.shortname()
+                hint = ("use 'revolute' with wide limits instead of 'continuous'" if j.nq == 2 and j.nv == 1 else
+                        "a floating or planar joint gives the body free motion, which has no actuator or spring "
+                        "here: model it as 1-dof joints (revolute, prismatic) or fix it ('fixed')")
                 raise ModelError(
-                    f"robot.urdf = '{source}': joint '{model.names[jid]}' is {j.shortname()} with nq={j.nq}, "
-                    f"nv={j.nv}; "
-                    "only 1-dof joints are supported (use 'revolute' with wide limits instead of 'continuous')"
+                    f"robot.urdf = '{source}': joint '{model.names[jid]}' is {short} with nq={j.nq}, nv={j.nv}; "
+                    f"only 1-dof joints are supported ({hint})"
                 )
         self.model = model
         self.data = model.createData()
