@@ -89,7 +89,7 @@ def test_help_is_printed_without_rich(tmp_path, args):
     from ilcrun.cli import SUMMARIES
 
     got = _probe(args, tmp_path)
-    assert got["code"] == 0, got["stderr"]
+    assert got["code"] == (0 if args else 2), got["stderr"]
     assert not [m for m in got["modules"] if m.split(".")[0] == "rich"], args
     if args in (["--help"], []):
         out = " ".join(got["stdout"].split())

@@ -83,7 +83,7 @@ def main_process(argv: list[str] | None = None) -> None:
             if text.strip():
                 sys.stdout.write(text.rstrip("\n") + "\n")
                 sys.stdout.flush()
-            sys.exit(0)
+            sys.exit(2)   # no command given: click's usage-error status, with the help on stdout
         if "UsageError" in names and not message().strip():
             sys.exit(2)  # the help was printed
         if "UsageError" in names and not state["debug"]:
