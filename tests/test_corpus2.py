@@ -1059,3 +1059,16 @@ def test_a_link_with_two_parent_joints_is_named(tmp_path):
     for args in (["info", str(cfg)], ["info", "--urdf", str(tmp_path / "cycle.urdf")]):
         text = one_line(runner.invoke(app, args), 2)
         assert "link 'l0' is the child of joints 'j0' and 'jx': a URDF is a tree" in text, text
+
+
+@pytest.mark.parametrize("limit", [1e300, 1e10])
+def test_a_huge_input_limit_keeps_the_compiled_step(tmp_path, limit):
+    """robot.effort_limits = [1e300] with simulation.backend = casadi: the compiled step's check drew inputs of
+    1.5 x the limit, overflowed, and fell back to Pinocchio ("differs from the Pinocchio step by inf"); [1e10] gave
+    a difference of 1e-5 from inputs of 1e10 N m. The check's inputs are capped: the compiled step is used."""
+    raw = _raw(**{"simulation.backend": "casadi", "robot.effort_limits": [limit], "iterations": 1})
+    cfg = _config(tmp_path, raw, "lim.yaml")
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", str(tmp_path / "x.h5")])
+    assert r.exit_code == 0 and "compiled step" not in r.output, r.output
+    with h5py.File(tmp_path / "x.h5", "r") as f:
+        assert f["law"].attrs["backend"] == "casadi"

@@ -441,6 +441,10 @@ def warn_fallback_jit(reason: str) -> None:
         print(msg, file=sys.stderr)
 
 
+#: the largest input magnitude [N m or N] at which the compiled step is checked against the Pinocchio step
+CHECK_INPUT_MAX = 1e3
+
+
 def _check_step(comp: _Compiled, lane, has_tau: bool, reference: Callable[[Sequence], Any], samples: int = 4,
                 seed: int = 1) -> float:
     """Largest difference (relative to each quantity's scale) between the compiled step and the Pinocchio step of
@@ -454,8 +458,11 @@ def _check_step(comp: _Compiled, lane, has_tau: bool, reference: Callable[[Seque
     X = np.concatenate([q0 + rng.uniform(-0.3, 0.3, (samples, n)), rng.uniform(-1, 1, (samples, n))], axis=1)
     Y2 = rng.uniform(-1, 1, (samples, p))
     W = rng.uniform(-0.5, 0.5, (samples, m))
-    if _limited(lane):  # inputs on both sides of the limits, so that the clip itself is checked
-        W = rng.uniform(-1.5, 1.5, (samples, m)) * np.asarray(lane.u_lim, dtype=float)[None, :]
+    if _limited(lane):  # inputs on both sides of the limits, so that the clip itself is checked; a limit above
+        # CHECK_INPUT_MAX is no bound on any input a trial reaches: inputs of 1.5e300 (effort_limits: [1e300])
+        # overflowed both steps and disabled the compiled step for a limit that never binds
+        lim = np.minimum(np.asarray(lane.u_lim, dtype=float), CHECK_INPUT_MAX)
+        W = rng.uniform(-1.5, 1.5, (samples, m)) * lim[None, :]
     c = lane_c0(lane)[None] + rng.uniform(-0.1, 0.1, (samples, m))
     tau = rng.uniform(-0.2, 0.2, (samples, n)) if has_tau else None
     with np.errstate(all="ignore"):
