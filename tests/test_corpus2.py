@@ -1022,7 +1022,7 @@ def test_a_list_of_the_wrong_length_says_what_its_items_are(tmp_path, value, wan
     assert "List should have" not in text
 
 
-def _chain(tmp_path, name, joint_type="revolute", cycle=False):
+def _two_joint_chain(tmp_path, name, joint_type="revolute", cycle=False):
     parts = ['<?xml version="1.0"?>', '<robot name="c">', '<link name="base"/>']
     for i in range(2):
         parts.append(f'<link name="l{i}"><inertial><origin xyz="0 0 -0.05"/><mass value="0.5"/><inertia ixx="0.01" '
@@ -1048,14 +1048,14 @@ def _chain(tmp_path, name, joint_type="revolute", cycle=False):
 ])
 def test_a_joint_of_more_than_one_dof_gets_the_hint_of_its_kind(tmp_path, joint_type, pattern):
     """A floating or planar joint got the hint about 'continuous' joints."""
-    cfg = _chain(tmp_path, f"{joint_type}.urdf", joint_type)
+    cfg = _two_joint_chain(tmp_path, f"{joint_type}.urdf", joint_type)
     text = one_line(runner.invoke(app, ["info", str(cfg)]), 2)
     assert pattern in text, text
 
 
 def test_a_link_with_two_parent_joints_is_named(tmp_path):
     """A closed chain (a link the child of two joints) was Pinocchio's "Model does not have any body named l0"."""
-    cfg = _chain(tmp_path, "cycle.urdf", cycle=True)
+    cfg = _two_joint_chain(tmp_path, "cycle.urdf", cycle=True)
     for args in (["info", str(cfg)], ["info", "--urdf", str(tmp_path / "cycle.urdf")]):
         text = one_line(runner.invoke(app, args), 2)
         assert "link 'l0' is the child of joints 'j0' and 'jx': a URDF is a tree" in text, text
