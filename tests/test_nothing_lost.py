@@ -677,3 +677,67 @@ def test_no_replace_placement_on_every_path(tmp_path, monkeypatch, how):
     with pytest.raises(Exception, match="is a FIFO"):
         journal.place(tmp, tmp_path / "fifo", force=True)
     assert stat.S_ISFIFO(os.lstat(tmp_path / "fifo").st_mode)
+
+
+@pytest.mark.parametrize("command", ["run", "run --force", "continue", "continue onto itself", "sweep", "tune"])
+def test_an_interrupt_while_the_result_is_placed_waits_for_the_placement(tmp_path, monkeypatch, command):
+    """A signal right after the hard link of the finished file (before its temporary name was removed) made the
+    interrupted path re-assemble an "incomplete" file through that link, over the placed complete result; a signal
+    just after the placement made the command say nothing was written (and point to --resume, which then refused).
+    The signal is held during the placement: the result stays complete under its name, nothing else is left, and
+    the one line says it was written. (The signal is raised from inside os.link, the placement's first step.)"""
+    import signal as _signal
+
+    import ilcrun.results.durable as durable
+
+    monkeypatch.chdir(tmp_path)
+    cfg = _write_short(tmp_path, iterations=2)
+    if command in ("continue", "continue onto itself", "run --force"):
+        assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5"]).exit_code == 0
+    real_link = os.link
+    fired = []
+
+    def link_then_signal(src, dst, *a, **k):
+        real_link(src, dst, *a, **k)
+        if not fired and Path(dst).name in ("r.h5", "out.h5", "c.h5", "s.h5", "t.yaml"):
+            fired.append(dst)
+            _signal.raise_signal(_signal.SIGINT)
+
+    real_replace = os.replace
+
+    def replace_then_signal(src, dst, *a, **k):
+        real_replace(src, dst, *a, **k)
+        if not fired and Path(dst).name in ("r.h5", "out.h5", "c.h5", "s.h5", "t.yaml"):
+            fired.append(dst)
+            _signal.raise_signal(_signal.SIGINT)
+
+    monkeypatch.setattr(durable.os, "link", link_then_signal)
+    monkeypatch.setattr(durable.os, "replace", replace_then_signal)
+    if command == "run":
+        args, out = ["run", str(cfg), "-q", "-o", "out.h5"], tmp_path / "out.h5"
+    elif command == "run --force":
+        args, out = ["run", str(cfg), "-q", "-o", "r.h5", "--force"], tmp_path / "r.h5"
+    elif command == "continue":
+        args, out = ["continue", "r.h5", "-n", "1", "-o", "c.h5", "-q"], tmp_path / "c.h5"
+    elif command == "continue onto itself":
+        args, out = ["continue", "r.h5", "-n", "1", "-o", "r.h5", "--force", "-q"], tmp_path / "r.h5"
+    elif command == "sweep":
+        (tmp_path / "sw.yaml").write_text(yaml.safe_dump({"base": cfg.name,
+                                                          "axes": {"controller.feedback.scale": [-0.6, -0.4]}}))
+        args, out = ["sweep", "sw.yaml", "-o", "s.h5", "-q", "--workers", "1"], tmp_path / "s.h5"
+    else:
+        args, out = ["tune", str(cfg), "-q", "-o", "t.yaml", "--budget", "1"], tmp_path / "t.yaml"
+    r = runner.invoke(app, args)
+    assert fired, "the placement did not link"
+    text = " ".join(r.output.split())
+    assert r.exit_code == 130, r.output
+    assert "Traceback" not in r.output and "no tuned config was written" not in text, r.output
+    if command == "tune":
+        assert f"interrupted after the tuned config was written: {out.name}" in text, text
+        assert yaml.safe_load(out.read_text())
+    else:
+        with h5py.File(out, "r") as f:
+            assert f.attrs["status"] == "complete", dict(f.attrs)
+        assert "was written" in text and "nothing to resume" in text, text
+    assert os.stat(out).st_nlink == 1
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], list(tmp_path.iterdir())

@@ -118,13 +118,21 @@ def place_text(out: Path, text: str, what: str, force: bool, protect: Sequence[P
     Interrupted: nothing is written, exit 130 (143 for SIGTERM); refused or failed: one line, exit 2."""
     from ilcrun.cli.signals import exit_code
     from ilcrun.errors import IlcrunError
+    from ilcrun.loop.hold import signals_held
     from ilcrun.results import durable as journal
 
     tmp = out.parent / f".{out.name}.{os.getpid()}.tmp"
+    placed = False
     try:
         tmp.write_text(text)
-        placed = journal.place(tmp, out, force=force, protect=[Path(p) for p in protect])
+        with signals_held():  # an interrupt during the placement is delivered after it: the line then says so
+            placed = journal.place(tmp, out, force=force, protect=[Path(p) for p in protect])
     except KeyboardInterrupt as stop:
+        if placed:
+            from rich.text import Text
+
+            err_console.print(Text(f"interrupted after the {what} was written: {out}"), soft_wrap=True)
+            raise typer.Exit(exit_code(stop)) from None
         tmp.unlink(missing_ok=True)
         from rich.text import Text
 

@@ -60,19 +60,22 @@ def register(app: typer.Typer) -> None:
                 new, res, _an, _exp, J = continue_run(result, iterations, output, force, on_rollout=on_rollout,
                                                          max_work=max_work)
         except KeyboardInterrupt as stop:
-            from ilcrun.experiment.extend import default_continue_path
-
-            out = output if output is not None else default_continue_path(result)
             kept = getattr(stop, "ilcrun_kept", None)
-            if kept is not None:  # the writer said where it placed them
-                n, where = kept
-                line = (f"interrupted: the continued run did not finish; the original is unchanged; {n} finished "
-                        f"trial{'s' if n != 1 else ''} (the stored ones and the new) kept in {where} (status "
-                        "incomplete)")
+            if kept is None:  # before the writer began: nothing on disk
+                line = ("interrupted before the continued run began writing: nothing was written; the original is "
+                        "unchanged")
+            elif getattr(stop, "ilcrun_placed", False):  # after the longer run was placed
+                line = (f"interrupted after the continued run was written: {kept[1]} (status complete, {kept[0]} "
+                        "trials; nothing to resume)")
             else:
-                line = (f"interrupted: the continued run did not finish; the original is unchanged; its finished "
-                        f"trials are kept in {out} (status incomplete) or, if that name was taken, in the hidden "
-                        f".{out.name}.<pid>.tmp file and .run folder beside it")
+                n, where, J = kept
+                if n == 0 or not Path(where).exists():
+                    line = "interrupted: the continued run did not finish; nothing was kept; the original is unchanged"
+                else:
+                    what = (f"{n} finished trial{'s' if n != 1 else ''} ({J} stored, {n - J} new)" if n >= J else
+                            f"{n} of its {J} stored trials (copied before the interrupt; no new trial)")
+                    line = (f"interrupted: the continued run did not finish; the original is unchanged; {what} kept "
+                            f"in {where} (status incomplete)")
             err_console.print(Text(line), soft_wrap=True)
             raise typer.Exit(exit_code(stop)) from None
         except PlacementRefused as exc:

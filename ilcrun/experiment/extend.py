@@ -165,7 +165,10 @@ def continue_run(path: str | Path, n: int, output: str | Path | None = None, for
                 writer.write_analysis(analysis)
                 new = writer.finish(result, saturation)
         except KeyboardInterrupt as stop:  # what was kept, for the command's line (the writer placed it on exit)
-            stop.ilcrun_kept = (writer.trials, Path(writer.final_path or writer.tmp))  # type: ignore[attr-defined]
+            stop.ilcrun_kept = (writer.trials, Path(writer.final_path or writer.tmp), J)  # type: ignore[attr-defined]
+            # the interrupt came after the finished result had been placed (it is held during the placement)
+            stop.ilcrun_placed = (writer.final_path is not None and Path(writer.final_path) == writer.path  # type: ignore[attr-defined]
+                                  and not writer.refused and writer.placed_complete)
             raise
     return new, result, analysis, exp, J
 

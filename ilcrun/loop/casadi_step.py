@@ -37,17 +37,16 @@ the mapped trials and the exact Jacobians must be read together: they share one 
 
 from __future__ import annotations
 
-import contextlib
 import os
-import signal
 import sys
 import threading
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from ilcrun.loop.checks import apply_jump, state_reason
+from ilcrun.loop.hold import signals_held
 from ilcrun.loop.recorder import TrialRecord
 from ilcrun.model.arm import dynamics_key, minverse
 
@@ -66,36 +65,6 @@ _WARNED: set = set()
 _LOCK = threading.RLock()
 
 
-@contextlib.contextmanager
-def signals_held() -> Iterator[list[int]]:
-    """Hold SIGINT and SIGTERM while CasADi runs (in the main thread), then deliver them: inside CasADi a
-    KeyboardInterrupt raised by a Python handler is swallowed (CasADi turns it into a RuntimeError, or a call returns
-    no outputs). Yields the list of signals held so far. Delivered means: the handler that was in place is called (the
-    CLI's raises KeyboardInterrupt, or its subclass for SIGTERM, unless the command is already ending); a default
-    signal is raised again with that default in place (the process ends as it would have); an ignored signal, or one
-    whose handler was not set from Python, is not held.
-
-    The handlers are swapped inside the ``try``: a signal that the CLI's handler raises between two swaps (Python runs
-    handlers between statements) cannot leave the holding handler in place."""
-    got: list[int] = []
-    old: dict = {}
-    try:
-        if threading.current_thread() is threading.main_thread():
-            for s in _HELD:
-                if signal.getsignal(s) not in (signal.SIG_IGN, None):
-                    old[s] = signal.signal(s, lambda signum, frame: got.append(signum))
-        yield got
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-    for signum in dict.fromkeys(got):  # each signal once, in the order they came
-        h = old[signal.Signals(signum)]
-        if callable(h):
-            h(signum, None)   # the handler that was in place (the default SIGINT handler raises KeyboardInterrupt)
-        elif h == signal.SIG_DFL:
-            signal.raise_signal(signum)  # the default (SIGTERM's: the process ends now), as without the hold
-
-
 def _call(f, args) -> list[np.ndarray]:
     """Evaluate a CasADi function on numpy arrays, with SIGINT and SIGTERM held during the call
     (:func:`signals_held`; one call is one trial of the lanes, a fraction of a second)."""
@@ -106,8 +75,6 @@ def _call(f, args) -> list[np.ndarray]:
         raise RuntimeError(f"CasADi function {f.name()} returned no output")
     return out
 
-
-_HELD = (signal.SIGINT, signal.SIGTERM)
 
 
 def _rowmajor(M):

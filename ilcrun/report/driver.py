@@ -190,12 +190,14 @@ def _place_in(found: tuple | None, path: Path, write: Callable[[Path], None]) ->
 def _place_file(path: Path, found: tuple | None, write: Callable[[Path], None]) -> None:
     """Write ``path`` under a temporary name and put it in place: over the file that was there when the report
     started, or where nothing is; never over anything that appeared meanwhile."""
+    from ilcrun.loop.hold import signals_held
     from ilcrun.results import durable as journal
 
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         write(tmp)
-        placed = journal.place(tmp, path, own=found)
+        with signals_held():  # a figure is placed whole, its temporary name gone, before an interrupt is raised
+            placed = journal.place(tmp, path, own=found)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         raise ReportError(f"{path}: cannot write ({exc.strerror or exc})") from None

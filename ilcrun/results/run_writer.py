@@ -337,6 +337,7 @@ class ResultWriter:
         self.resume = resume
         self.own: tuple[int, int] | None = None   # an earlier incomplete result of a resumed run: may be replaced
         self.replace_if: tuple[int, int] | None = None  # finished: replace the target only if it is still this file
+        self.placed_complete = False  # finish() placed the finished result under its name
         self.leftovers = journal.useful_leftovers(self.path, "iter_*.h5")
         if not resume or not self._placed_by_leftover():
             check_target(self.path, force, self.protect)
@@ -582,6 +583,9 @@ class ResultWriter:
         if not self._header_done:
             if self.f is not None:
                 self._commit_header()
+        # a name of its own: a temporary name left linked to a placed result (an interrupt between link and unlink)
+        # is unlinked, never truncated through the link
+        self.tmp.unlink(missing_ok=True)
         with h5py.File(self.tmp, "w", libver=N.LIBVER) as out:
             hdr = self.folder / "header.h5"
             if hdr.exists():
@@ -672,15 +676,22 @@ class ResultWriter:
         kept under ``self.tmp``) when its name was taken while the run was going. ``saturation``: see
         :func:`write_rule_summary` (needed when the result has input limits)."""
         self._assemble(result.status, result.message, result, saturation)
-        if not self._place(allow_force=True):
+        from ilcrun.loop.hold import signals_held
+
+        # an interrupt during the placement is delivered after it, with final_path saying where the result is (between
+        # the hard link and the removal of the temporary name it made abort() re-assemble through that link, over the
+        # placed result; after the link it made the command say nothing had been written)
+        with signals_held():
+            placed = self._place(allow_force=True)
+            self.placed_complete = placed
             self._cleanup()
+        if not placed:
             if self.replace_if is not None:  # continue onto the file it read: that file changed meanwhile
                 raise journal.PlacementRefused(
                     f"{self.path}: was replaced by another process after this run read it (another `ilcrun continue "
                     f"... -o {self.path.name} --force`?); not replaced again: this result is kept in {self.tmp} "
                     "(rename it yourself, or continue the file now there)", self.tmp)
             raise journal.PlacementRefused(journal.refused_message(self.path, self.tmp), self.tmp)
-        self._cleanup()
         return self.path
 
 

@@ -391,6 +391,7 @@ class SweepWriter:
         sw = self.plan
         opened: dict[Path, h5py.File] = {}
         try:
+            self.tmp.unlink(missing_ok=True)  # never truncate through a link left to a placed result
             with h5py.File(self.tmp, "w", libver=N.LIBVER) as f:
                 a = f.attrs
                 a["kind"] = "sweep"
@@ -472,10 +473,13 @@ class SweepWriter:
         self._assemble(
             "complete" if missing == 0 else "incomplete", "" if missing == 0 else f"{missing} points missing"
         )
-        ok = journal.place(self.tmp, self.path, force=self.force, own=self.own, protect=self.protect)
-        self.final_path = self.path if ok else self.tmp
-        self.refused = not ok
-        self._cleanup(merged=ok)
+        from ilcrun.loop.hold import signals_held
+
+        with signals_held():  # an interrupt is delivered after the placement, final_path saying where the file is
+            ok = journal.place(self.tmp, self.path, force=self.force, own=self.own, protect=self.protect)
+            self.final_path = self.path if ok else self.tmp
+            self.refused = not ok
+            self._cleanup(merged=ok)
         if not ok:
             raise journal.PlacementRefused(journal.refused_message(self.path, self.tmp, "sweep"), self.tmp)
         return self.path
