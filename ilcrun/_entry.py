@@ -23,18 +23,21 @@ def _early(signum, _frame) -> None:
 def main() -> None:
     """Import the CLI with the early handlers in place, then run it (:func:`ilcrun.cli.app.main_process`, which
     replaces them)."""
-    try:
-        previous = signal.signal(signal.SIGTERM, _early)
-    except (ValueError, OSError):  # not the main thread (an embedding program): nothing to hold
-        previous = None
+    previous = {}
+    for s in (signal.SIGTERM, signal.SIGHUP):
+        try:
+            previous[s] = signal.signal(s, _early)
+        except (ValueError, OSError):  # not the main thread (an embedding program): nothing to hold
+            pass
     try:
         from ilcrun.cli import main_process
     except KeyboardInterrupt:
-        term = bool(_received) and _received[-1] == signal.SIGTERM
-        sys.stderr.write(f"interrupted: {'SIGTERM' if term else 'Ctrl-C'} before the command started; nothing "
-                         "was done\n")
+        last = _received[-1] if _received else int(signal.SIGINT)
+        name = {int(signal.SIGTERM): "SIGTERM", int(signal.SIGHUP): "SIGHUP"}.get(last, "Ctrl-C")
+        sys.stderr.write(f"interrupted: {name} before the command started; nothing was done\n")
         sys.stderr.flush()
-        raise SystemExit(143 if term else 130) from None
-    if previous is not None and signal.getsignal(signal.SIGTERM) is _early:
-        signal.signal(signal.SIGTERM, previous)
+        raise SystemExit(128 + int(last)) from None
+    for s, h in previous.items():
+        if signal.getsignal(s) is _early:
+            signal.signal(s, h)
     main_process()

@@ -741,3 +741,31 @@ def test_an_interrupt_while_the_result_is_placed_waits_for_the_placement(tmp_pat
         assert "was written" in text and "nothing to resume" in text, text
     assert os.stat(out).st_nlink == 1
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], list(tmp_path.iterdir())
+
+
+def test_an_interrupted_run_with_force_says_to_resume_with_force(tmp_path, monkeypatch):
+    """`run --force` over an existing file, interrupted: the old file is still in place, so the advised `--resume`
+    refused ("result file exists; use --force"); the line says `--resume --force`, which completes the run."""
+    from ilcrun.loop.closed_loop import ClosedLoop
+
+    monkeypatch.chdir(tmp_path)
+    cfg = _write_short(tmp_path, iterations=4)
+    assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5", "--set", "iterations=2"]).exit_code == 0
+    calls = {"n": 0}
+    real = ClosedLoop.trial
+
+    def interrupt_third(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(ClosedLoop, "trial", interrupt_third)
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5", "--force"])
+    assert r.exit_code == 130 and "continue with --resume --force)" in " ".join(r.output.split()), r.output
+    monkeypatch.setattr(ClosedLoop, "trial", real)
+    assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5", "--resume"]).exit_code == 2
+    r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5", "--resume", "--force"])
+    assert r.exit_code == 0, r.output
+    with h5py.File("r.h5", "r") as f:
+        assert f.attrs["status"] == "complete" and len(f["iterations"]) == 4

@@ -491,3 +491,29 @@ def test_cli_report_errors_one_line_exit_2(tmp_path, files):
         make_report(files[1], tmp_path / "o", fmt="svg")
     r = runner.invoke(app, ["report", "--help"])
     assert r.exit_code == 0 and "(a) RMS error" in r.output and "--format" in r.output
+
+
+def test_two_reports_into_one_folder_do_not_mix(run_file, tmp_path):
+    """Two `report -o DD` at once: the later replaced three of the earlier's figures (it took them for files that
+    were there before it started) and the earlier still exited 0 with another run's figures. A report claims its
+    folder (DD/.ilcrun-report.lock, its pid): a second one while the first's process lives is one line, exit 2,
+    nothing written; a lock left by a killed report is taken over; a finished report leaves no lock."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "DD"
+    out.mkdir()
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (out / ".ilcrun-report.lock").write_text(str(sleeper.pid))
+        r = runner.invoke(app, ["report", str(run_file), "-o", str(out), "-q"])
+        assert r.exit_code == 2, r.output
+        assert (f"{out}: another ilcrun report (pid {sleeper.pid}) is writing this folder; wait for it to finish or "
+                "choose another -o") in " ".join(r.output.split())
+        assert not list(out.glob("fig_*")) and not (out / "index.md").exists()
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    r = runner.invoke(app, ["report", str(run_file), "-o", str(out), "-q"])   # the lock's process is gone
+    assert r.exit_code == 0, r.output
+    assert (out / "index.md").is_file() and not (out / ".ilcrun-report.lock").exists()

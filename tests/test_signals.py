@@ -472,8 +472,8 @@ class Interrupting:  # the signal arrives while the CLI's modules are imported (
     def find_spec(self, name, path=None, target=None):
         if name == "ilcrun.cli":
             sys.meta_path.remove(self)
-            if MODE == "TERM":
-                os.kill(os.getpid(), signal.SIGTERM)
+            if MODE in ("TERM", "HUP"):
+                os.kill(os.getpid(), getattr(signal, "SIG" + MODE))
             else:
                 raise KeyboardInterrupt
         return None
@@ -486,7 +486,7 @@ main()
 
 
 @pytest.mark.process
-@pytest.mark.parametrize("sig, code", [("INT", 130), ("TERM", 143)])
+@pytest.mark.parametrize("sig, code", [("INT", 130), ("TERM", 143), ("HUP", 129)])
 def test_a_signal_while_the_cli_is_imported_is_one_line_with_its_status(tmp_path, sig, code):
     """Ctrl-C 0.1 s after start printed the import's KeyboardInterrupt traceback; SIGTERM then killed the process
     silently (-15). One line and the signal's status (nothing was done yet)."""
@@ -495,4 +495,36 @@ def test_a_signal_while_the_cli_is_imported_is_one_line_with_its_status(tmp_path
                        text=True, timeout=120)
     assert p.returncode == code, (p.returncode, p.stderr)
     assert p.stderr.strip().splitlines() == [
-        f"interrupted: {'SIGTERM' if sig == 'TERM' else 'Ctrl-C'} before the command started; nothing was done"]
+        f"interrupted: {({'TERM': 'SIGTERM', 'HUP': 'SIGHUP'}).get(sig, 'Ctrl-C')} before the command started; "
+        "nothing was done"]
+
+
+@pytest.mark.process
+@pytest.mark.parametrize("command", ["run", "sweep"])
+def test_sighup_ends_a_command_as_sigterm_does(tmp_path, command):
+    """SIGHUP (the terminal closed, an ssh connection dropped) killed a run silently (exit -1) and a sweep printed
+    the multiprocessing resource tracker's "leaked semaphore objects" warning. It is handled as SIGTERM: one line
+    naming what was kept, exit 129 (128 + 1), the workers ended, --resume completes it."""
+    if command == "run":
+        out = tmp_path / "r.h5"
+        proc = _start(_run_args(out), tmp_path)
+        folder = tmp_path / f".r.h5.{proc.pid}.run"
+        _wait_for(proc, lambda: (folder / "iter_0000.h5").exists(), "run")
+    else:
+        sw = _sweep_files(tmp_path)
+        out = tmp_path / "s.h5"
+        proc = _start(["sweep", str(sw), "-o", str(out), "--workers", "2", "--chunk", "2", "-q"], tmp_path,
+                      start_new_session=True)
+        folder = tmp_path / f".s.h5.{proc.pid}.run"
+        _wait_for(proc, lambda: bool(list(folder.glob("trial_*.h5"))), "sweep")
+    proc.send_signal(signal.SIGHUP)   # to the main process alone, as a terminal's hang-up
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 129, (proc.returncode, stderr)
+    line = _one_clean_line(stderr)
+    assert "--resume" in line and "leaked" not in stderr, stderr
+    args = _run_args(out, "--resume") if command == "run" else ["sweep", str(sw), "-o", str(out), "--resume", "-q",
+                                                                  "--workers", "1"]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    with h5py.File(out, "r") as f:
+        assert f.attrs["status"] == "complete"

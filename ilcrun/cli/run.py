@@ -257,7 +257,11 @@ def _interrupted(writer) -> str:
             status = None
     if status and status != "incomplete":
         return f"interrupted after the result was written: {writer.path} (status {status}; nothing to resume)"
-    return f"interrupted: {_kept(writer)} (status incomplete; continue with --resume)"
+    # with --force over an existing file, that file is still there (the new result was not placed): --resume must
+    # replace it too
+    again = "--resume --force" if writer.force and writer.path.exists() and writer.final_path != writer.path \
+        else "--resume"
+    return f"interrupted: {_kept(writer)} (status incomplete; continue with {again})"
 
 
 def _kept(writer) -> str:

@@ -38,11 +38,17 @@ SIGTERM_EXIT = 128 + int(signal.SIGTERM)
 #: seconds after which an interrupt that a finaliser swallowed is delivered again
 REDELIVER_AFTER = 0.05
 
-_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+#: SIGHUP (the terminal closed, an ssh connection dropped) ends a command as SIGTERM does, exit status 129
+_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 
 
 class Terminated(KeyboardInterrupt):
-    """SIGTERM arrived: handled as Ctrl-C (a :class:`KeyboardInterrupt`), exit status 143."""
+    """SIGTERM (or SIGHUP) arrived: handled as Ctrl-C (a :class:`KeyboardInterrupt`), exit status 128 + the signal's
+    number (143, 129)."""
+
+    def __init__(self, signum: int = int(signal.SIGTERM)) -> None:
+        super().__init__()
+        self.signum = int(signum)
 
 
 class _State:
@@ -69,7 +75,8 @@ def _handler(signum: int, frame: Any) -> None:
         return  # the command is already ending: let its cleanup finish
     _state.swallowed = False
     # the command's first signal names the interrupt (and the exit status), also when it is delivered again
-    exc = Terminated() if _state.received[0] == signal.SIGTERM else KeyboardInterrupt()
+    first = _state.received[0]
+    exc = KeyboardInterrupt() if first == signal.SIGINT else Terminated(first)
     _state.raised = exc
     raise exc
 
@@ -195,10 +202,10 @@ def exit_code(exc: BaseException | None = None) -> int:
     interrupt = False
     while seen is not None:  # click's Abort wraps the interrupt: look at what caused it
         if isinstance(seen, Terminated):
-            return SIGTERM_EXIT
+            return 128 + seen.signum
         interrupt = interrupt or isinstance(seen, KeyboardInterrupt)
         seen = seen.__cause__ or seen.__context__
     # no interrupt in the chain (an Abort that lost its cause, or no exception): the command's first signal decides
-    if not interrupt and _state.received and _state.received[0] == signal.SIGTERM:
-        return SIGTERM_EXIT
+    if not interrupt and _state.received and _state.received[0] != signal.SIGINT:
+        return 128 + int(_state.received[0])
     return SIGINT_EXIT

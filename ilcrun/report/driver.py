@@ -224,10 +224,52 @@ def _style(style: Style | str, size: tuple[float, float] | None) -> Style:
     return Style(name, size)
 
 
+#: the lock file of a report folder: one report writes a folder at a time
+LOCK_NAME = ".ilcrun-report.lock"
+
+
+def _claim_folder(out: Path) -> Path:
+    """Claim ``out`` for this process (``out/.ilcrun-report.lock`` with its pid, made exclusively): two reports
+    writing one folder at once mixed their figures (the later one replaced the earlier's as if they had been there
+    before it started) and the earlier one still exited 0. A lock whose process is gone (killed) is taken over."""
+    from ilcrun.results.durable import alive
+
+    lock = out / LOCK_NAME
+    for _ in range(3):
+        try:
+            fd = os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().strip() or "0")
+            except (OSError, ValueError):
+                pid = 0
+            if pid and pid != os.getpid() and alive(pid):
+                raise ReportError(f"{out}: another ilcrun report (pid {pid}) is writing this folder; wait for it to "
+                                  "finish or choose another -o") from None
+            lock.unlink(missing_ok=True)   # its writer is gone: take the folder over
+            continue
+        except OSError as exc:
+            raise ReportError(f"{out}: cannot write in the output folder ({exc.strerror or exc})") from None
+        with os.fdopen(fd, "w") as fh:
+            fh.write(str(os.getpid()))
+        return lock
+    raise ReportError(f"{out}: could not claim the output folder (its lock {LOCK_NAME} keeps changing)")
+
+
 def _execute(res: ReportResult, jobs: list[Job], header: str, extra: list[Section], style: Style,
              keep_figures: bool, first: Sequence[Section] = ()) -> ReportResult:
     out = res.out_dir
     _prepare_out(out)
+    lock = _claim_folder(out)
+    try:
+        return _execute_claimed(res, jobs, header, extra, style, keep_figures, first)
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _execute_claimed(res: ReportResult, jobs: list[Job], header: str, extra: list[Section], style: Style,
+                     keep_figures: bool, first: Sequence[Section] = ()) -> ReportResult:
+    out = res.out_dir
     res.found = _check_targets([out / f"fig_{j.key}.{j.ext}" for j in jobs] + [res.index])
     sections = list(first)
     for job in jobs:

@@ -67,7 +67,7 @@ def _init_worker(q) -> None:
     signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP)  # blocked since the worker started (_workers_start_deaf)
 
 
-_STOP = (signal.SIGINT, signal.SIGTERM)
+_STOP = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 @contextlib.contextmanager
