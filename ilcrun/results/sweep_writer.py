@@ -23,6 +23,7 @@ import numpy as np
 
 from ilcrun import SCHEMA_VERSION, __version__
 from ilcrun.errors import OutputExistsError
+from ilcrun.loop.hold import signals_held
 from ilcrun.results import durable as journal
 from ilcrun.results import names as N
 from ilcrun.results.describe import describe_point, describe_sweep, strip_scales
@@ -473,8 +474,6 @@ class SweepWriter:
         self._assemble(
             "complete" if missing == 0 else "incomplete", "" if missing == 0 else f"{missing} points missing"
         )
-        from ilcrun.loop.hold import signals_held
-
         with signals_held():  # an interrupt is delivered after the placement, final_path saying where the file is
             ok = journal.place(self.tmp, self.path, force=self.force, own=self.own, protect=self.protect)
             self.final_path = self.path if ok else self.tmp
