@@ -26,6 +26,8 @@ def main() -> None:
     previous = {}
     for s in (signal.SIGTERM, signal.SIGHUP):
         try:
+            if signal.getsignal(s) == signal.SIG_IGN:  # ignored by the caller (nohup): left ignored
+                continue
             previous[s] = signal.signal(s, _early)
         except (ValueError, OSError):  # not the main thread (an embedding program): nothing to hold
             pass

@@ -713,6 +713,17 @@ def test_an_interrupt_while_the_result_is_placed_waits_for_the_placement(tmp_pat
 
     monkeypatch.setattr(durable.os, "link", link_then_signal)
     monkeypatch.setattr(durable.os, "replace", replace_then_signal)
+    # Python's own SIGINT handler for this test: an earlier test of the session may have left SIGINT ignored (the
+    # CLI's entry point ignores it once a command has ended)
+    previous = _signal.signal(_signal.SIGINT, _signal.default_int_handler)
+    try:
+        _placed_interrupt_case(tmp_path, cfg, command, fired)
+    finally:
+        _signal.signal(_signal.SIGINT, previous)
+
+
+def _placed_interrupt_case(tmp_path, cfg, command, fired):
+    """One command of the test above, run with the placement's first step raising SIGINT."""
     if command == "run":
         args, out = ["run", str(cfg), "-q", "-o", "out.h5"], tmp_path / "out.h5"
     elif command == "run --force":

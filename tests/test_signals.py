@@ -161,10 +161,16 @@ def test_abort_caused_by_sigterm_is_143():
 # ------------------------------------------------------------------ real processes
 
 
+def _defaults() -> None:
+    """The child's SIGINT and SIGHUP at their defaults: a background job of a non-interactive shell inherits SIGINT
+    ignored, and one started under nohup SIGHUP ignored (the CLI leaves ignored signals alone, as it should)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)
+
+
 def _start(args: list[str], cwd: Path, **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "ilcrun", *args], cwd=cwd, env=ENV, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL), **kw)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_defaults, **kw)
 
 
 def _wait_for(proc: subprocess.Popen, ready, what: str, limit: float = 120.0) -> None:
@@ -492,6 +498,7 @@ def test_a_signal_while_the_cli_is_imported_is_one_line_with_its_status(tmp_path
     silently (-15). One line and the signal's status (nothing was done yet)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     p = subprocess.run([sys.executable, "-c", _DURING_IMPORT, sig], cwd=tmp_path, env=env, capture_output=True,
+                       preexec_fn=_defaults,
                        text=True, timeout=120)
     assert p.returncode == code, (p.returncode, p.stderr)
     assert p.stderr.strip().splitlines() == [
