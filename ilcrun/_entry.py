@@ -15,9 +15,25 @@ import sys
 _received: list[int] = []
 
 
+class EarlyInterrupt(KeyboardInterrupt):
+    """A SIGTERM or SIGHUP before the command's own handlers are in place; ``signum`` gives its exit status."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__()
+        self.signum = int(signum)
+
+
 def _early(signum, _frame) -> None:
     _received.append(signum)
-    raise KeyboardInterrupt
+    raise EarlyInterrupt(signum)
+
+
+def _say_early() -> None:
+    last = _received[-1] if _received else int(signal.SIGINT)
+    name = {int(signal.SIGTERM): "SIGTERM", int(signal.SIGHUP): "SIGHUP"}.get(last, "Ctrl-C")
+    sys.stderr.write(f"interrupted: {name} before the command started; nothing was done\n")
+    sys.stderr.flush()
+    raise SystemExit(128 + int(last)) from None
 
 
 def main() -> None:
@@ -34,12 +50,10 @@ def main() -> None:
     try:
         from ilcrun.cli import main_process
     except KeyboardInterrupt:
-        last = _received[-1] if _received else int(signal.SIGINT)
-        name = {int(signal.SIGTERM): "SIGTERM", int(signal.SIGHUP): "SIGHUP"}.get(last, "Ctrl-C")
-        sys.stderr.write(f"interrupted: {name} before the command started; nothing was done\n")
-        sys.stderr.flush()
-        raise SystemExit(128 + int(last)) from None
-    for s, h in previous.items():
-        if signal.getsignal(s) is _early:
-            signal.signal(s, h)
-    main_process()
+        _say_early()
+    # the early handlers stay until main_process installs the command's (ilcrun.cli.signals takes _early for the
+    # default it replaces): restoring the defaults first left a moment in which SIGTERM killed the process silently
+    try:
+        main_process()
+    except KeyboardInterrupt:  # before main_process's own handling began (it ends in SystemExit otherwise)
+        _say_early()

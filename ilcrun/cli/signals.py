@@ -120,7 +120,10 @@ def _redeliver() -> None:
 
 
 def _ours(signum: int, current: Any) -> bool:
-    """Whether ``current`` (the handler in place) is the interpreter's default, which :func:`install` replaces."""
+    """Whether ``current`` (the handler in place) is the interpreter's default, or the early handler the process's
+    entry point (:mod:`ilcrun._entry`) holds it with during the imports, which :func:`install` replaces."""
+    if getattr(current, "__module__", None) == "ilcrun._entry":
+        return True
     if signum == signal.SIGINT:
         return current is signal.default_int_handler
     return current == signal.SIG_DFL
@@ -201,8 +204,9 @@ def exit_code(exc: BaseException | None = None) -> int:
     seen: BaseException | None = exc
     interrupt = False
     while seen is not None:  # click's Abort wraps the interrupt: look at what caused it
-        if isinstance(seen, Terminated):
-            return 128 + seen.signum
+        num = getattr(seen, "signum", None) if isinstance(seen, KeyboardInterrupt) else None
+        if num is not None and num != int(signal.SIGINT):
+            return 128 + int(num)   # Terminated, or the entry point's early interrupt (SIGTERM, SIGHUP)
         interrupt = interrupt or isinstance(seen, KeyboardInterrupt)
         seen = seen.__cause__ or seen.__context__
     # no interrupt in the chain (an Abort that lost its cause, or no exception): the command's first signal decides
