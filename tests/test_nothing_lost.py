@@ -445,6 +445,24 @@ def test_interrupted_sweep_with_nothing_finished_says_so(tmp_path, monkeypatch):
     assert not list(tmp_path.glob(".s.h5.*")) and not (tmp_path / "s.h5").exists()
 
 
+def _interrupt_third_trial(monkeypatch):
+    """Replace ClosedLoop.trial by one that raises KeyboardInterrupt at its third call (a fresh count each time this
+    is called) and runs the real one otherwise; returns the real one, to put back."""
+    from ilcrun.loop.closed_loop import ClosedLoop
+
+    calls = {"n": 0}
+    real = ClosedLoop.trial
+
+    def interrupt_third(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(ClosedLoop, "trial", interrupt_third)
+    return real
+
+
 def test_an_interrupted_large_run_keeps_its_folder_without_assembling(tmp_path, monkeypatch):
     """Interrupted, a run assembled an incomplete result file from all its pieces while further signals waited: for
     a 20000-trial run that took minutes (a second SIGTERM was ignored for 35 s, then SIGKILL). Above
@@ -456,16 +474,7 @@ def test_an_interrupted_large_run_keeps_its_folder_without_assembling(tmp_path, 
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(rw, "ABORT_ASSEMBLY_BYTES", 0)
     cfg = _write_short(tmp_path, iterations=4)
-    calls = {"n": 0}
-    real = ClosedLoop.trial
-
-    def interrupt_third(self, *a, **k):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return real(self, *a, **k)
-
-    monkeypatch.setattr(ClosedLoop, "trial", interrupt_third)
+    real = _interrupt_third_trial(monkeypatch)
     r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5"])
     text = " ".join(r.output.split())
     assert r.exit_code == 130 and "2 finished trials saved in .r.h5." in text and "continue with --resume" in text, \
@@ -483,16 +492,7 @@ def test_run_interrupted_then_resumed_replaces_its_own_incomplete_file(tmp_path,
     cfg = _write_short(tmp_path, iterations=4)
     from ilcrun.loop.closed_loop import ClosedLoop
 
-    calls = {"n": 0}
-    real = ClosedLoop.trial
-
-    def interrupt_third(self, *a, **k):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return real(self, *a, **k)
-
-    monkeypatch.setattr(ClosedLoop, "trial", interrupt_third)
+    real = _interrupt_third_trial(monkeypatch)
     r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5"])
     assert r.exit_code == 130 and "2 finished trials saved in r.h5" in " ".join(r.output.split()), r.output
     monkeypatch.setattr(ClosedLoop, "trial", real)
@@ -504,8 +504,7 @@ def test_run_interrupted_then_resumed_replaces_its_own_incomplete_file(tmp_path,
     assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "ref.h5"]).exit_code == 0
     assert compare_files("ref.h5", "r.h5").identical and not list(tmp_path.glob(".r.h5.*"))
     # a config that differs from the interrupted run's is refused by --resume (one line, exit 2)
-    monkeypatch.setattr(ClosedLoop, "trial", interrupt_third)
-    calls["n"] = 0
+    _interrupt_third_trial(monkeypatch)
     assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "x.h5"]).exit_code == 130
     monkeypatch.setattr(ClosedLoop, "trial", real)
     r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "x.h5", "--resume", "--set", "controller.epsilon=0.5"])
@@ -762,16 +761,7 @@ def test_an_interrupted_run_with_force_says_to_resume_with_force(tmp_path, monke
     monkeypatch.chdir(tmp_path)
     cfg = _write_short(tmp_path, iterations=4)
     assert runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5", "--set", "iterations=2"]).exit_code == 0
-    calls = {"n": 0}
-    real = ClosedLoop.trial
-
-    def interrupt_third(self, *a, **k):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return real(self, *a, **k)
-
-    monkeypatch.setattr(ClosedLoop, "trial", interrupt_third)
+    real = _interrupt_third_trial(monkeypatch)
     r = runner.invoke(app, ["run", str(cfg), "-q", "-o", "r.h5", "--force"])
     assert r.exit_code == 130 and "continue with --resume --force)" in " ".join(r.output.split()), r.output
     monkeypatch.setattr(ClosedLoop, "trial", real)

@@ -358,6 +358,18 @@ def _sweep_files(tmp_path: Path) -> Path:
     return sw
 
 
+def _sweep_started(tmp_path: Path) -> tuple[Path, Path, subprocess.Popen, Path]:
+    """The sweep of :func:`_sweep_files` on two workers in its own session, once a trial piece is written:
+    (sweep file, result file, process, run folder)."""
+    sw = _sweep_files(tmp_path)
+    out = tmp_path / "s.h5"
+    proc = _start(["sweep", str(sw), "-o", str(out), "--workers", "2", "--chunk", "2", "-q"], tmp_path,
+                  start_new_session=True)
+    folder = tmp_path / f".s.h5.{proc.pid}.run"
+    _wait_for(proc, lambda: bool(list(folder.glob("trial_*.h5"))), "sweep")
+    return sw, out, proc, folder
+
+
 def _children(pid: int) -> list[int]:
     got = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout.split()
     return [int(x) for x in got]
@@ -376,12 +388,7 @@ def _running(pid: int) -> bool:
 def test_sigterm_mid_sweep_ends_the_workers_quietly_and_resume_matches(tmp_path, to):
     """SIGTERM to the sweep's main process alone (docker stop) or to its whole process group (timeout, Slurm,
     systemd): one line, exit 143, the workers end without a resource-tracker warning, --resume completes it."""
-    sw = _sweep_files(tmp_path)
-    out = tmp_path / "s.h5"
-    proc = _start(["sweep", str(sw), "-o", str(out), "--workers", "2", "--chunk", "2", "-q"], tmp_path,
-                  start_new_session=True)
-    folder = tmp_path / f".s.h5.{proc.pid}.run"
-    _wait_for(proc, lambda: bool(list(folder.glob("trial_*.h5"))), "sweep")
+    sw, out, proc, folder = _sweep_started(tmp_path)
     children = _children(proc.pid)
     assert len(children) >= 2  # the workers (and the resource tracker)
     t0 = time.monotonic()
@@ -518,12 +525,7 @@ def test_sighup_ends_a_command_as_sigterm_does(tmp_path, command):
         folder = tmp_path / f".r.h5.{proc.pid}.run"
         _wait_for(proc, lambda: (folder / "iter_0000.h5").exists(), "run")
     else:
-        sw = _sweep_files(tmp_path)
-        out = tmp_path / "s.h5"
-        proc = _start(["sweep", str(sw), "-o", str(out), "--workers", "2", "--chunk", "2", "-q"], tmp_path,
-                      start_new_session=True)
-        folder = tmp_path / f".s.h5.{proc.pid}.run"
-        _wait_for(proc, lambda: bool(list(folder.glob("trial_*.h5"))), "sweep")
+        sw, out, proc, folder = _sweep_started(tmp_path)
     proc.send_signal(signal.SIGHUP)   # to the main process alone, as a terminal's hang-up
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 129, (proc.returncode, stderr)

@@ -95,6 +95,18 @@ def fail(exc: BaseException, code: int) -> NoReturn:
     raise typer.Exit(code)
 
 
+def result_status(path: Path) -> str | None:
+    """The root attribute ``status`` of a result file (run or sweep), None when it cannot be read: what an
+    interrupted command says when its result was placed before the interrupt."""
+    try:
+        import h5py
+
+        with h5py.File(path, "r") as f:
+            return str(f.attrs.get("status", ""))
+    except (OSError, KeyError):
+        return None
+
+
 def require_existing(path: Path, hint: str = "") -> None:
     """A missing input file ends the command at once with ``PATH: file not found<hint>`` (exit 2), before the
     command imports the numerical stack to read it (the readers say the same, and more for a damaged file)."""

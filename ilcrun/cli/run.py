@@ -246,15 +246,11 @@ GLOSSARY = (
 def _interrupted(writer) -> str:
     """The line of an interrupted run: what was kept, or, when the interrupt came after the finished result had been
     placed (between the writer's last step and the command's return), that the result is complete."""
+    from ilcrun.cli.common import result_status
+
     status = None
     if writer.final_path is not None and writer.final_path == writer.path and not writer.refused:
-        try:
-            import h5py
-
-            with h5py.File(writer.path, "r") as f:
-                status = str(f.attrs.get("status", ""))
-        except (OSError, KeyError):
-            status = None
+        status = result_status(writer.path)
     if status and status != "incomplete":
         return f"interrupted after the result was written: {writer.path} (status {status}; nothing to resume)"
     # with --force over an existing file, that file is still there (the new result was not placed): --resume must

@@ -215,7 +215,9 @@ class _LazyBar:
 def _kept(writer) -> str:
     """What an interrupted sweep kept, in words (nothing finished: say so; placed complete: say that)."""
     if writer.final_path is not None and writer.final_path == writer.path and not writer.refused:
-        status = _status_of(writer.path)
+        from ilcrun.cli.common import result_status
+
+        status = result_status(writer.path)
         if status and status != "incomplete":
             return f"the sweep had finished: {writer.path} was written (status {status}; nothing to resume)"
     points, trials, partial = writer.kept()
@@ -232,17 +234,6 @@ def _kept(writer) -> str:
                      f"{'s' if partial != 1 else ''}")
     what = " and ".join(parts)
     return f"{what} saved in {' and '.join(where)} (status incomplete; complete it with --resume)"
-
-
-def _status_of(path) -> str | None:
-    """The root attribute ``status`` of a result file (None when it cannot be read)."""
-    try:
-        import h5py
-
-        with h5py.File(path, "r") as f:
-            return str(f.attrs.get("status", ""))
-    except (OSError, KeyError):
-        return None
 
 
 def column_names(axes: list[str]) -> list[str]:
